@@ -1,0 +1,79 @@
+"""pcbfopt: intent-privacy control against a Rao–Blackwellized particle-filter observer.
+
+The public names of SPEC §A are importable from here. They load lazily, so ``import pcbfopt``
+stays light: the solver backends, scipy.spatial, matplotlib and numba load only when used.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from .belief import Belief
+from .errors import ParameterError, PcbfError, ProgramError, SolverError, SolverNotFound
+from .params import (
+    AgentParams,
+    Envelope,
+    Intent,
+    IntentDomain,
+    ObserverParams,
+    PrivacyParams,
+    SimulateParams,
+    SolverParams,
+    lambda_gain,
+)
+from .scenario import Scenario
+
+__version__ = "0.1.0"
+
+# name -> module (relative to the package) for lazily loaded public names
+_LAZY: dict[str, str] = {
+    # observer (SPEC §B)
+    "Prediction": "observer",
+    "predict": "observer",
+    "update": "observer",
+    "resample": "observer",
+    "step": "observer",
+    "effective_sample_size": "observer",
+    "paper_copies": "observer",
+    "distinct_count": "observer",
+    "neff_distinct": "observer",
+    "log_likelihood": "observer",
+    "log_likelihood_ratio": "observer",
+}
+
+__all__ = [
+    "AgentParams",
+    "Belief",
+    "Envelope",
+    "Intent",
+    "IntentDomain",
+    "ObserverParams",
+    "ParameterError",
+    "PcbfError",
+    "PrivacyParams",
+    "ProgramError",
+    "Scenario",
+    "SimulateParams",
+    "SolverError",
+    "SolverNotFound",
+    "SolverParams",
+    "lambda_gain",
+    "solvers",
+    *_LAZY,
+]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "solvers":
+        return importlib.import_module(".solvers", __name__)
+    mod = _LAZY.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'pcbfopt' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{mod}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)
