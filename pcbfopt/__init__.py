@@ -7,6 +7,7 @@ stays light: the solver backends, scipy.spatial, matplotlib and numba load only 
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from typing import Any
 
 from .belief import Belief
@@ -68,6 +69,8 @@ def __getattr__(name: str) -> Any:
     if name == "solvers":
         return importlib.import_module(".solvers", __name__)
     mod = _LAZY.get(name)
+    if mod is None and importlib.util.find_spec(f"{__name__}.{name}") is not None:
+        return importlib.import_module(f".{name}", __name__)
     if mod is None:
         raise AttributeError(f"module 'pcbfopt' has no attribute {name!r}")
     value = getattr(importlib.import_module(f".{mod}", __name__), name)

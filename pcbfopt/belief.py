@@ -46,7 +46,9 @@ class Belief:
             try:
                 arrays[name] = np.ascontiguousarray(getattr(self, name), dtype=np.float64)
             except (TypeError, ValueError):
-                raise ParameterError.of(f"belief.{name}", getattr(self, name), "a real array") from None
+                raise ParameterError.of(
+                    f"belief.{name}", getattr(self, name), "a real array"
+                ) from None
         x = arrays["x"]
         if x.ndim != 2 or x.shape[1] not in (2, 3) or x.shape[0] < 1:
             raise ParameterError(
@@ -96,7 +98,7 @@ class Belief:
     def trusted(cls, x, r, t, xhat, P, logw) -> Belief:
         """Build without validation (arrays must already be valid float64)."""
         b = object.__new__(cls)
-        for name, a in zip(_FIELDS, (x, r, t, xhat, P, logw)):
+        for name, a in zip(_FIELDS, (x, r, t, xhat, P, logw), strict=True):
             object.__setattr__(b, name, a)
         return b
 

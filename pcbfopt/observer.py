@@ -307,9 +307,7 @@ class StepResult(NamedTuple):
     resampled: bool
 
 
-def step_detailed(
-    z: Belief, y: np.ndarray, sc: Scenario, rng: np.random.Generator
-) -> StepResult:
+def step_detailed(z: Belief, y: np.ndarray, sc: Scenario, rng: np.random.Generator) -> StepResult:
     """predict + update + resample, keeping the intermediate states."""
     pred = predict(z, sc, rng)
     zs = update(z, pred, y, sc)

@@ -66,7 +66,9 @@ def check_finite_array(name: str, value: Any, shape: tuple[int | None, ...]) -> 
         a = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise ParameterError.of(name, value, f"a real array of shape {shape}") from None
-    if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
+    if a.ndim != len(shape) or any(
+        s is not None and s != d for s, d in zip(shape, a.shape, strict=False)
+    ):
         want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
         raise ParameterError(
             f"{name} has shape {a.shape}: an array of shape {want} is accepted", field=name
@@ -141,11 +143,7 @@ class IntentDomain:
         """Boolean mask of intents inside Θ."""
         inside = np.linalg.norm(np.atleast_2d(x), axis=-1) <= self.R * (1 + 1e-12)
         return (
-            inside
-            & (r >= self.r_min)
-            & (r <= self.r_max)
-            & (t >= self.t_min)
-            & (t <= self.t_max)
+            inside & (r >= self.r_min) & (r <= self.r_max) & (t >= self.t_min) & (t <= self.t_max)
         )
 
 
@@ -200,11 +198,11 @@ class AgentParams:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, AgentParams):
             return NotImplemented
-        return (
-            bool(np.array_equal(self.x0, other.x0))
-            and (self.dbar, self.dt, self.disturbance)
-            == (other.dbar, other.dt, other.disturbance)
-        )
+        return bool(np.array_equal(self.x0, other.x0)) and (
+            self.dbar,
+            self.dt,
+            self.disturbance,
+        ) == (other.dbar, other.dt, other.disturbance)
 
     __hash__ = None  # type: ignore[assignment]
 
@@ -299,8 +297,7 @@ class ObserverParams:
         if not isinstance(other, ObserverParams):
             return NotImplemented
         return all(
-            np.array_equal(getattr(self, f), getattr(other, f))
-            for f in self.__dataclass_fields__
+            np.array_equal(getattr(self, f), getattr(other, f)) for f in self.__dataclass_fields__
         )
 
     __hash__ = None  # type: ignore[assignment]
@@ -334,9 +331,7 @@ class PrivacyParams:
         if self.bound is None:
             object.__setattr__(self, "bound", self.mode)
         check_choice("privacy.bound", self.bound, BOUNDS)
-        object.__setattr__(
-            self, "gamma", check_positive("privacy.gamma", self.gamma, strict=False)
-        )
+        object.__setattr__(self, "gamma", check_positive("privacy.gamma", self.gamma, strict=False))
         a = check_positive("privacy.alpha", self.alpha, strict=False)
         if not a < 1:
             raise ParameterError.of("privacy.alpha", self.alpha, "0 <= alpha < 1")

@@ -37,16 +37,43 @@ _KEYS: dict[str, set[str]] = {
     "task": {"goal", "radius", "time", "reference", "envelope"},
     "task.envelope": {"kind", "rho0", "exponent"},
     "observer": {
-        "N", "N0", "sigma", "obs_std", "Delta", "P0", "sigma_x", "sigma_r", "sigma_t",
-        "filter", "resampling", "jitter", "fresh",
+        "N",
+        "N0",
+        "sigma",
+        "obs_std",
+        "Delta",
+        "P0",
+        "sigma_x",
+        "sigma_r",
+        "sigma_t",
+        "filter",
+        "resampling",
+        "jitter",
+        "fresh",
     },
     "privacy": {
-        "mode", "bound", "gamma", "alpha", "beta", "budget", "delta1", "delta2", "privacy",
-        "objective", "family", "margin", "u_max",
+        "mode",
+        "bound",
+        "gamma",
+        "alpha",
+        "beta",
+        "budget",
+        "delta1",
+        "delta2",
+        "privacy",
+        "objective",
+        "family",
+        "margin",
+        "u_max",
     },
     "solver": {"backend", "facets", "settings"},
     "simulate": {
-        "controller", "horizon", "observer_model", "fallback", "exact_kl_every", "seed",
+        "controller",
+        "horizon",
+        "observer_model",
+        "fallback",
+        "exact_kl_every",
+        "seed",
     },
 }
 
@@ -90,18 +117,26 @@ class Scenario:
             raise ParameterError.of("task.goal", self.task.x.tolist(), f"{n} coordinates (n)")
         d = self.domain
         if np.linalg.norm(self.task.x) > d.R:
-            raise ParameterError.of("task.goal", self.task.x.tolist(), f"a point with norm <= R = {d.R}")
+            raise ParameterError.of(
+                "task.goal", self.task.x.tolist(), f"a point with norm <= R = {d.R}"
+            )
         if not d.r_min <= self.task.r <= d.r_max:
-            raise ParameterError.of("task.radius", self.task.r, f"in [r_min, r_max] = [{d.r_min}, {d.r_max}]")
+            raise ParameterError.of(
+                "task.radius", self.task.r, f"in [r_min, r_max] = [{d.r_min}, {d.r_max}]"
+            )
         if not d.t_min <= self.task.t <= d.t_max:
-            raise ParameterError.of("task.time", self.task.t, f"in [t_min, t_max] = [{d.t_min}, {d.t_max}]")
+            raise ParameterError.of(
+                "task.time", self.task.t, f"in [t_min, t_max] = [{d.t_min}, {d.t_max}]"
+            )
         check_choice("task.reference", self.reference_kind, REFERENCES)
         if self.envelope is None:
             object.__setattr__(self, "envelope", Envelope(self.task.r, self.task.t))
         elif (self.envelope.r_star, self.envelope.t_star) != (self.task.r, self.task.t):
             raise ParameterError.of(
-                "task.envelope", (self.envelope.r_star, self.envelope.t_star),
-                f"an envelope with r* = task.radius = {self.task.r}, t* = task.time = {self.task.t}",
+                "task.envelope",
+                (self.envelope.r_star, self.envelope.t_star),
+                f"an envelope with r* = task.radius = {self.task.r}"
+                f" and t* = task.time = {self.task.t}",
             )
         if self.observer is None:
             object.__setattr__(self, "observer", ObserverParams(n=n))

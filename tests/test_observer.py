@@ -1,0 +1,272 @@
+"""Observer (SPEC §B) against a direct per-particle loop, plus its laws as property tests."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import pcbfopt as po
+from pcbfopt.observer import (
+    distinct_count,
+    effective_sample_size,
+    log_likelihood,
+    neff_distinct,
+    paper_copies,
+    predict,
+    resample,
+    step_detailed,
+    update,
+)
+
+
+def scenario(n: int = 2, **observer) -> po.Scenario:
+    return po.Scenario.from_dict({"domain": {"n": n}, "observer": {"N": 40, "N0": 20, **observer}})
+
+
+def random_belief(sc: po.Scenario, rng: np.random.Generator, spread: float = 1.0) -> po.Belief:
+    N, n = sc.observer.N, sc.n
+    x, r, t = sc.domain.sample(rng, N)
+    xhat = spread * rng.normal(size=(N, n))
+    A = rng.normal(size=(N, n, n))
+    P = 0.01 * (A @ np.swapaxes(A, 1, 2)) + 0.002 * np.eye(n)
+    logw = rng.normal(size=N)
+    return po.Belief(x, r, t, xhat, P, logw)
+
+
+def mvn_logpdf(y, mean, cov):
+    d = y - mean
+    return -0.5 * (len(y) * math.log(2 * math.pi) + math.log(np.linalg.det(cov))) - 0.5 * (
+        d @ np.linalg.solve(cov, d)
+    )
+
+
+def loop_step(z, sc, y, xi=None):
+    """Reference: the filter of SPEC §B written particle by particle."""
+    ob = sc.observer
+    n = sc.n
+    Sigma = (ob.sigma * sc.dbar) ** 2 * np.eye(n)
+    dt = sc.dt
+    w = np.exp(z.logw - np.max(z.logw))
+    w /= w.sum()
+    new_xhat, new_P, lik = [], [], []
+    for j in range(z.N):
+        lam = max(sc.dbar / z.r[j], math.log(sc.domain.R / z.r[j]) / z.t[j])
+        f = -lam * (z.xhat[j] - z.x[j])
+        a = z.xhat[j] + dt * f
+        if ob.filter == "consistent":
+            Pm = (1 - lam * dt) ** 2 * z.P[j] + dt**2 * Sigma
+        else:
+            a = a + xi[j]
+            Pm = lam**2 * z.P[j] + Sigma
+        K = Pm @ np.linalg.inv(Pm + ob.Delta)
+        xs = a + K @ (y - a)
+        Ps = (np.eye(n) - K) @ Pm
+        if ob.filter == "consistent":
+            lik.append(mvn_logpdf(y, a, Pm + ob.Delta))
+        else:
+            lik.append(mvn_logpdf(y, xs, ob.Delta))
+        new_xhat.append(xs)
+        new_P.append(Ps)
+    lik = np.array(lik)
+    ws = w * np.exp(lik - lik.max())
+    ws /= ws.sum()
+    return np.array(new_xhat), np.array(new_P), ws, lik
+
+
+@pytest.mark.parametrize("n", [2, 3])
+@pytest.mark.parametrize("filt", ["consistent", "paper"])
+def test_predict_update_match_per_particle_loop(n, filt):
+    sc = scenario(n, filter=filt)
+    rng = np.random.default_rng(1)
+    z = random_belief(sc, rng)
+    y = rng.normal(size=n)
+    pred = predict(z, sc, np.random.default_rng(7))
+    xi = None
+    if filt == "paper":
+        xi = np.sqrt(sc.dt**2 * (sc.observer.sigma * sc.dbar) ** 2) * np.random.default_rng(
+            7
+        ).standard_normal((z.N, n))
+    xs_ref, Ps_ref, ws_ref, lik_ref = loop_step(z, sc, y, xi)
+    zs = update(z, pred, y, sc)
+    np.testing.assert_allclose(zs.xhat, xs_ref, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(zs.P, Ps_ref, rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(zs.w, ws_ref, rtol=1e-9, atol=1e-15)
+    # the quadratic ℓ_j equals the printed likelihood of each variant
+    np.testing.assert_allclose(log_likelihood(pred, y), lik_ref, rtol=1e-10, atol=1e-9)
+    # θ unchanged by the Bayesian update
+    assert np.array_equal(zs.x, z.x) and np.array_equal(zs.r, z.r) and np.array_equal(zs.t, z.t)
+
+
+def test_log_likelihood_batch_matches_single():
+    sc = scenario(3)
+    rng = np.random.default_rng(2)
+    z = random_belief(sc, rng)
+    pred = predict(z, sc)
+    Y = rng.normal(size=(5, 3))
+    batch = log_likelihood(pred, Y)
+    assert batch.shape == (5, z.N)
+    for k in range(5):
+        np.testing.assert_allclose(batch[k], log_likelihood(pred, Y[k]), rtol=1e-13)
+
+
+def test_weights_survive_underflow_in_log_space():
+    sc = scenario(2)
+    rng = np.random.default_rng(3)
+    z = random_belief(sc, rng, spread=50.0)  # likelihoods underflow in linear space
+    y = np.array([200.0, -200.0])
+    zs = update(z, predict(z, sc), y, sc)
+    assert np.all(np.isfinite(zs.logw)) and abs(zs.w.sum() - 1) < 1e-12
+
+
+def test_neff_uniform_weights_give_N():
+    for N in (1, 3, 7, 10, 1000, 99991):
+        assert effective_sample_size(np.full(N, 1.0 / N)) == N
+
+
+def test_paper_copies_against_direct_rule():
+    w = np.array([0.3, 0.05, 0.3, 0.2, 0.1, 0.05])
+    idx, counts = paper_copies(w, 6)
+    neff = int(np.floor((1 + 1e-9) / np.sum(w**2)))
+    assert len(idx) == neff == 4
+    # stable descending sort: the tie 0.3/0.3 goes to index 0 first
+    assert list(idx) == [0, 2, 3, 4]
+    weff = w[[0, 2, 3, 4]].sum()
+    assert list(counts) == [math.floor(w[a] * 6 / weff + 1e-12) for a in (0, 2, 3, 4)]
+
+
+@st.composite
+def beliefs(draw):
+    n = draw(st.sampled_from([2, 3]))
+    N = draw(st.integers(2, 60))
+    N0 = draw(st.integers(1, N))
+    seed = draw(st.integers(0, 2**31))
+    conc = draw(st.floats(0.1, 8.0))
+    rng = np.random.default_rng(seed)
+    sc = po.Scenario.from_dict({"domain": {"n": n}, "observer": {"N": N, "N0": N0}})
+    z = random_belief(sc, rng)
+    logw = conc * rng.normal(size=N)
+    z = po.Belief(z.x, z.r, z.t, z.xhat, z.P, logw)
+    return sc, z, rng
+
+
+@settings(max_examples=60, deadline=None)
+@given(beliefs())
+def test_update_normalises_and_resampling_laws(args):
+    sc, z, rng = args
+    y = rng.normal(size=sc.n)
+    zs = update(z, predict(z, sc), y, sc)
+    assert abs(zs.w.sum() - 1.0) < 1e-12
+    neff = effective_sample_size(zs)
+    z1 = resample(zs, sc, rng, y=y)
+    assert z1.N == zs.N
+    if neff > sc.observer.N0:
+        assert z1 is zs
+        return
+    idx, counts = paper_copies(zs.w, zs.N)
+    n_copies = int(counts.sum())
+    n_fresh = zs.N - n_copies
+    assert n_fresh < neff  # N' < N_eff: each of the N_eff floors loses less than one copy
+    anc = np.repeat(idx, counts)
+    # copies inherit θ, x̂ and P, in descending weight order
+    for name in ("x", "r", "t", "xhat", "P"):
+        assert np.array_equal(getattr(z1, name)[:n_copies], getattr(zs, name)[anc])
+    # fresh particles: x̂ = y (consistent filter), P = P0, θ in Θ
+    assert np.array_equal(z1.xhat[n_copies:], np.broadcast_to(y, (n_fresh, sc.n)))
+    assert np.array_equal(z1.P[n_copies:], np.broadcast_to(sc.observer.P0, (n_fresh, sc.n, sc.n)))
+    assert np.all(sc.domain.contains(z1.x, z1.r, z1.t))
+    np.testing.assert_allclose(z1.w, 1.0 / zs.N)
+
+
+def test_paper_filter_reinitialises_xhat_uniformly_in_workspace():
+    sc = scenario(2, filter="paper", N=2000, N0=2000)
+    rng = np.random.default_rng(4)
+    z = random_belief(sc, rng)
+    z = po.Belief(z.x, z.r, z.t, z.xhat, z.P, np.zeros(z.N))
+    z1 = resample(z, sc, rng)  # N_eff = N ≤ N0 → triggered, N' = 0 with uniform weights
+    assert z1.N == z.N
+    lw = np.full(z.N, -np.inf)
+    lw[:3] = 0.0  # N_eff = 3: 3 copies of N/3 … and fresh particles for the remainder
+    z2 = resample(po.Belief(z.x, z.r, z.t, z.xhat, z.P, lw), sc, rng)
+    fresh = z2.xhat[3 * (z.N // 3) :]
+    assert len(fresh) == z.N - 3 * (z.N // 3)
+    assert np.all(np.linalg.norm(z2.xhat, axis=1)[-len(fresh) :] <= sc.domain.R)
+
+
+def test_systematic_resampling_is_unbiased():
+    sc = scenario(2, resampling="systematic", N=50, N0=50)
+    rng = np.random.default_rng(5)
+    z = random_belief(sc, rng)
+    w = z.w
+    counts = np.zeros(z.N)
+    reps = 4000
+    for _ in range(reps):
+        z1 = resample(z, sc, rng, y=np.zeros(2))
+        # identify ancestors by r (continuous, distinct with probability one)
+        anc = np.searchsorted(np.sort(z.r), z1.r)
+        order = np.argsort(z.r)
+        counts += np.bincount(order[anc], minlength=z.N)
+    np.testing.assert_allclose(counts / reps, w * z.N, atol=0.05 + 0.05 * w.max() * z.N)
+
+
+def test_jitter_and_fresh_keep_theta_in_domain_and_unfreeze():
+    sc = scenario(2, jitter=0.5, fresh=0.2, N=200, N0=100)
+    rng = np.random.default_rng(6)
+    z = random_belief(sc, rng)
+    lw = np.full(z.N, -np.inf)
+    lw[0] = 0.0  # one particle holds all the mass: the paper scheme would clone it N times
+    zf = po.Belief(z.x, z.r, z.t, z.xhat, z.P, lw)
+    z1 = resample(zf, sc, rng, y=np.zeros(2))
+    assert np.all(sc.domain.contains(z1.x, z1.r, z1.t))
+    assert distinct_count(z1) == z1.N  # jitter makes every copy distinct
+    frozen = resample(zf, scenario(2, N=200, N0=100), rng, y=np.zeros(2))
+    assert distinct_count(frozen) == 1 and neff_distinct(frozen) == pytest.approx(1.0)
+
+
+def test_freeze_diagnostic_sums_identical_theta():
+    sc = scenario(2)
+    rng = np.random.default_rng(8)
+    z = random_belief(sc, rng)
+    x = np.repeat(z.x[:4], 10, axis=0)
+    r = np.repeat(z.r[:4], 10)
+    t = np.repeat(z.t[:4], 10)
+    zz = po.Belief(x, r, t, z.xhat, z.P, np.zeros(40))
+    assert distinct_count(zz) == 4
+    assert neff_distinct(zz) == pytest.approx(4.0)
+
+
+def test_step_is_reproducible_with_seeded_generator():
+    sc = scenario(2, filter="paper", resampling="systematic", jitter=0.1)
+    z0 = random_belief(sc, np.random.default_rng(9))
+    outs = []
+    for _ in range(2):
+        rng = np.random.default_rng(123)
+        z = z0
+        for k in range(15):
+            z = step_detailed(z, np.array([0.1 * k, 0.0]), sc, rng).belief
+        outs.append(z)
+    for name in ("x", "r", "t", "xhat", "P", "logw"):
+        assert np.array_equal(getattr(outs[0], name), getattr(outs[1], name))
+
+
+def test_bad_inputs_are_named():
+    sc = scenario(2)
+    z = random_belief(sc, np.random.default_rng(10))
+    with pytest.raises(po.ParameterError, match="rng"):
+        predict(z, scenario(2, filter="paper"), rng=None)
+    pred = predict(z, sc)
+    with pytest.raises(po.ParameterError, match="y"):
+        update(z, pred, np.array([np.nan, 0.0]), sc)
+    with pytest.raises(po.ParameterError, match="y"):
+        update(z, pred, np.zeros(3), sc)
+    with pytest.raises(po.ParameterError, match="z.n"):
+        predict(z, scenario(3))
+    zs = update(z, pred, np.zeros(2), sc)
+    lw = np.full(z.N, -np.inf)
+    lw[0] = 0
+    with pytest.raises(po.ParameterError, match="y"):
+        resample(po.Belief(z.x, z.r, z.t, z.xhat, z.P, lw), sc, np.random.default_rng(0))
+    assert zs.N == z.N
