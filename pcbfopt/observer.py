@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 from scipy.special import logsumexp
 
+from . import _kernels
 from .belief import Belief
 from .errors import ParameterError
 from .params import lambda_gain
@@ -121,6 +122,33 @@ def predict(z: Belief, sc: Scenario, rng: np.random.Generator | None = None) -> 
     """
     _check_belief(z, sc)
     ob = sc.observer
+    paper = ob.filter == "paper"
+    xi = None
+    if paper:
+        rng = _check_rng(rng)
+        xi = (sc.dt * ob.sigma * sc.dbar) * rng.standard_normal(z.xhat.shape)
+    if _kernels.enabled():
+        a, M, c, Pm, Sinv = _kernels.predict_fused(
+            z.x,
+            z.r,
+            z.t,
+            z.xhat,
+            z.P,
+            sc.dt,
+            sc.dbar,
+            sc.domain.R,
+            (ob.sigma * sc.dbar) ** 2,
+            ob.Delta,
+            paper,
+            xi,
+        )
+        return Prediction(a=a, M=M, c=c, Pminus=Pm, Sinv=Sinv, filter=ob.filter)
+    return _predict_numpy(z, sc, xi)
+
+
+def _predict_numpy(z: Belief, sc: Scenario, xi: np.ndarray | None) -> Prediction:
+    """Reference numpy implementation of :func:`predict` (ξ given for the paper filter)."""
+    ob = sc.observer
     dt, dbar = sc.dt, sc.dbar
     lam = lambda_gain(z.r, z.t, dbar, sc.domain.R)
     a = z.xhat - (dt * lam)[:, None] * (z.xhat - z.x)
@@ -130,8 +158,7 @@ def predict(z: Belief, sc: Scenario, rng: np.random.Generator | None = None) -> 
     if ob.filter == "consistent":
         Pm = ((1.0 - lam * dt) ** 2)[:, None, None] * z.P + (dt * dt * Sigma) * eye
     else:
-        rng = _check_rng(rng)
-        a = a + (dt * ob.sigma * dbar) * rng.standard_normal(a.shape)
+        a = a + xi
         Pm = (lam * lam)[:, None, None] * z.P + Sigma * eye
     Sinv, logdetS = _inv_spd(Pm + ob.Delta)
     if ob.filter == "consistent":
@@ -172,6 +199,17 @@ def update(z: Belief, pred: Prediction, y: np.ndarray, sc: Scenario) -> Belief:
     y = _check_y(y, sc.n)
     if pred.N != z.N:
         raise ParameterError.of("pred.N", pred.N, f"the belief's N = {z.N}")
+    if _kernels.enabled():
+        xhat, P, lw = _kernels.update_fused(
+            pred.a, pred.M, pred.c, pred.Pminus, pred.Sinv, z.logw, y
+        )
+    else:
+        xhat, P, lw = _update_numpy(z, pred, y)
+    return Belief.trusted(z.x, z.r, z.t, xhat, P, lw)
+
+
+def _update_numpy(z: Belief, pred: Prediction, y: np.ndarray):
+    """Reference numpy implementation of :func:`update`: (x̂♯, P♯, log w♯)."""
     K = pred.Pminus @ pred.Sinv
     d = y - pred.a
     xhat = pred.a + np.einsum("jik,jk->ji", K, d)
@@ -179,8 +217,7 @@ def update(z: Belief, pred: Prediction, y: np.ndarray, sc: Scenario) -> Belief:
     P = 0.5 * (P + np.swapaxes(P, 1, 2))
     ell = pred.c - 0.5 * np.einsum("ji,jik,jk->j", d, pred.M, d)
     lw = z.logw + ell
-    lw = lw - logsumexp(lw)
-    return Belief.trusted(z.x, z.r, z.t, xhat, P, lw)
+    return xhat, P, lw - logsumexp(lw)
 
 
 # --------------------------------------------------------------------------- resampling
