@@ -270,3 +270,38 @@ def test_bad_inputs_are_named():
     with pytest.raises(po.ParameterError, match="y"):
         resample(po.Belief(z.x, z.r, z.t, z.xhat, z.P, lw), sc, np.random.default_rng(0))
     assert zs.N == z.N
+
+
+@pytest.mark.parametrize("n", [2, 3])
+@pytest.mark.parametrize("filt", ["consistent", "paper"])
+def test_fused_kernels_equal_numpy_reference(n, filt):
+    from pcbfopt import _kernels
+    from pcbfopt.observer import _predict_numpy, _update_numpy
+
+    if not _kernels.HAVE_NUMBA:
+        pytest.skip("numba not installed: only the numpy path exists")
+    sc = scenario(n, filter=filt, N=500, N0=250)
+    rng = np.random.default_rng(11)
+    z = random_belief(sc, rng)
+    xi = rng.normal(size=(z.N, n)) if filt == "paper" else None
+    ref = _predict_numpy(z, sc, xi)
+    a, M, c, Pm, Sinv = _kernels.predict_fused(
+        z.x,
+        z.r,
+        z.t,
+        z.xhat,
+        z.P,
+        sc.dt,
+        sc.dbar,
+        sc.domain.R,
+        (sc.observer.sigma * sc.dbar) ** 2,
+        sc.Delta,
+        filt == "paper",
+        xi,
+    )
+    for got, want in ((a, ref.a), (M, ref.M), (c, ref.c), (Pm, ref.Pminus), (Sinv, ref.Sinv)):
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+    y = rng.normal(size=n)
+    fused = _kernels.update_fused(ref.a, ref.M, ref.c, ref.Pminus, ref.Sinv, z.logw, y)
+    for got, want in zip(fused, _update_numpy(z, ref, y), strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
