@@ -1,0 +1,266 @@
+"""Interchangeable convex backends behind one call (SPEC §F).
+
+>>> import pcbfopt as po                                       # doctest: +SKIP
+>>> po.solvers.available()                                     # doctest: +SKIP
+['clarabel', 'proxsuite', 'piqp', 'daqp', 'osqp', 'casadi', 'casadi:ipopt', 'qpsolvers:quadprog']
+>>> sol = po.solvers.solve(program, backend="osqp", eps_abs=1e-10)   # doctest: +SKIP
+
+Each backend is one module ``solvers/<name>_.py`` with ``solve(program, settings) ->
+Solution`` and the capability flags ``NAME``, ``PACKAGE``, ``CONES``, ``WARM_START``,
+``DEFAULTS``, ``STATUS_MAP``. Availability is answered with ``importlib.util.find_spec``:
+no native library is imported until a backend is used. Cone-capable backends receive the
+program as it is; the others receive ``program.to_polytope(facets)`` (the inscribed polytope,
+setting ``facets``, default 32), converted here, once, and cached on the program.
+
+``qpsolvers:<solver>`` runs any solver that qpsolvers wraps (``qpsolvers:quadprog``, …) on the
+polytope program. ``casadi`` is casadi's ``conic`` interface to qpOASES (polytope) and
+``casadi:ipopt`` is ``nlpsol`` with IPOPT on the exact cone form.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import importlib.metadata
+import importlib.util
+import time
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from pcbfopt.errors import ParameterError, SolverNotFound
+from pcbfopt.program import Program
+from pcbfopt.solution import Solution, Status
+
+__all__ = ["available", "known", "info", "solve", "Backend", "BackendInfo"]
+
+
+class Backend(Protocol):
+    """What a backend module provides."""
+
+    NAME: str
+    PACKAGE: str
+    CONES: bool
+    WARM_START: bool
+    DEFAULTS: dict
+    STATUS_MAP: dict
+
+    def solve(self, program: Program, settings: dict) -> Solution: ...
+
+
+@dataclass(frozen=True)
+class _Spec:
+    module: str  # module inside pcbfopt.solvers
+    solve_attr: str  # function name in that module
+    flags: str  # attribute holding the flags ("" = module level)
+    import_name: str  # importable package, checked with find_spec
+    dist: str  # distribution name for the version
+    extra: str  # pip extra of pcbfopt
+
+
+_SPECS: dict[str, _Spec] = {
+    "clarabel": _Spec("clarabel_", "solve", "", "clarabel", "clarabel", "clarabel"),
+    "proxsuite": _Spec("proxsuite_", "solve", "", "proxsuite", "proxsuite", "proxsuite"),
+    "piqp": _Spec("piqp_", "solve", "", "piqp", "piqp", "piqp"),
+    "daqp": _Spec("daqp_", "solve", "", "daqp", "daqp", "daqp"),
+    "osqp": _Spec("osqp_", "solve", "", "osqp", "osqp", "osqp"),
+    "casadi": _Spec("casadi_", "solve", "", "casadi", "casadi", "casadi"),
+    "casadi:ipopt": _Spec("casadi_", "solve_ipopt", "IPOPT", "casadi", "casadi", "casadi"),
+}
+
+# qpsolvers' solver names -> the importable package that provides each (find_spec, no import).
+QPSOLVERS_PACKAGES: dict[str, str] = {
+    "clarabel": "clarabel",
+    "cvxopt": "cvxopt",
+    "daqp": "daqp",
+    "ecos": "ecos",
+    "gurobi": "gurobipy",
+    "highs": "highspy",
+    "hpipm": "hpipm_python",
+    "kvxopt": "kvxopt",
+    "mosek": "mosek",
+    "osqp": "osqp",
+    "piqp": "piqp",
+    "proxqp": "proxsuite",
+    "qpalm": "qpalm",
+    "qpoases": "qpoases",
+    "quadprog": "quadprog",
+    "scs": "scs",
+}
+
+REGISTRY_SETTINGS = frozenset({"facets"})
+"""Settings that the registry itself consumes (never passed to a backend)."""
+
+_DEFAULT_FACETS = 32
+
+
+@dataclass(frozen=True)
+class BackendInfo:
+    """What :func:`info` reports about one backend."""
+
+    name: str
+    package: str
+    installed: bool
+    version: str | None
+    cones: bool
+    warm_start: bool
+    extra: str
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _installed(import_name: str) -> bool:
+    try:
+        return importlib.util.find_spec(import_name) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def known() -> list[str]:
+    """Every backend name pcbfopt knows, installed or not (qpsolvers as ``qpsolvers:<s>``)."""
+    return list(_SPECS) + [f"qpsolvers:{s}" for s in QPSOLVERS_PACKAGES]
+
+
+def available() -> list[str]:
+    """The installed backends, checked with ``find_spec`` (no native library is imported)."""
+    names = [n for n, s in _SPECS.items() if _installed(s.import_name)]
+    if _installed("qpsolvers"):
+        names += [f"qpsolvers:{s}" for s, pkg in QPSOLVERS_PACKAGES.items() if _installed(pkg)]
+    return names
+
+
+def _spec(name: str) -> _Spec:
+    if name in _SPECS:
+        return _SPECS[name]
+    if isinstance(name, str) and name.startswith("qpsolvers:"):
+        sub = name.split(":", 1)[1]
+        if sub in QPSOLVERS_PACKAGES:
+            return _Spec("qpsolvers_", "solve", "", QPSOLVERS_PACKAGES[sub], "qpsolvers",
+                         "qpsolvers")
+    raise SolverNotFound(
+        f"backend = {name!r}: unknown; choices: {', '.join(known())}"
+    )
+
+
+def _not_installed(name: str, spec: _Spec) -> SolverNotFound:
+    pkg = spec.import_name if spec.module != "qpsolvers_" else (
+        "qpsolvers" if not _installed("qpsolvers") else spec.import_name)
+    return SolverNotFound(
+        f"backend {name!r} is not installed (package {pkg!r} not found); install it with "
+        f'pip install "pcbfopt[{spec.extra}]"; installed: {", ".join(available()) or "none"}'
+    )
+
+
+def _module(name: str) -> tuple[_Spec, Any, Any]:
+    spec = _spec(name)
+    if spec.module == "qpsolvers_" and not _installed("qpsolvers"):
+        raise _not_installed(name, spec)
+    if not _installed(spec.import_name):
+        raise _not_installed(name, spec)
+    mod = importlib.import_module(f"{__name__}.{spec.module}")
+    flags = getattr(mod, spec.flags) if spec.flags else mod
+    return spec, mod, flags
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def info(name: str) -> BackendInfo:
+    """Name, pip package, installed version, cone and warm-start capability of a backend.
+
+    Reads the flags from the backend module (which imports no native library at module level).
+    """
+    spec = _spec(name)
+    mod = importlib.import_module(f"{__name__}.{spec.module}")
+    flags = getattr(mod, spec.flags) if spec.flags else mod
+    installed = _installed(spec.import_name) and (
+        spec.module != "qpsolvers_" or _installed("qpsolvers"))
+    return BackendInfo(
+        name=name, package=flags.PACKAGE, installed=installed,
+        version=_version(spec.dist) if installed else None,
+        cones=bool(flags.CONES), warm_start=bool(flags.WARM_START), extra=spec.extra,
+    )
+
+
+def _facets(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 3:
+        raise ParameterError.of("facets", value, "an integer ≥ 3 (≥ 8 for 3-D balls)")
+    return value
+
+
+def solve(program: Program, backend: str = "clarabel", **settings: Any) -> Solution:
+    """Solve ``program`` with ``backend``; never raises for a solver failure.
+
+    Parameters
+    ----------
+    program : Program
+    backend : str
+        One of :func:`available` (default ``"clarabel"``).
+    **settings
+        The backend's own settings (validated against its option names; an unknown name raises
+        :class:`~pcbfopt.errors.SolverError`), plus ``facets`` (default 32) for the polytope
+        that replaces each ball on a QP-only backend.
+
+    Returns
+    -------
+    Solution
+        ``status`` is pcbfopt's verdict (see :class:`~pcbfopt.solution.Solution`); an exception
+        inside the solver is ``status = error`` with its message.
+
+    Raises
+    ------
+    SolverNotFound
+        Unknown or uninstalled backend (the message has the ``pip install`` line).
+    SolverError
+        Unknown setting.
+    ProgramError
+        A QP-only backend was given a cone that has no inscribed polytope (c ≠ 0 or k > 3).
+    """
+    if not isinstance(program, Program):
+        raise ParameterError.of("program", type(program).__name__, "a pcbfopt Program")
+    spec, mod, flags = _module(backend)
+    facets = _facets(settings.pop("facets", _DEFAULT_FACETS))
+    merged = dict(flags.DEFAULTS)
+    if settings:
+        mod.validate(backend, settings)
+        merged.update(settings)
+    t0 = time.perf_counter()
+    prog = program if flags.CONES else program.to_polytope(facets)
+    t_conv = time.perf_counter() - t0
+    extra = {"facets": prog.polytope_facets} if prog is not program else {}
+    if prog.trivially_infeasible:
+        return Solution.failed(backend, "lb > ub (detected by pcbfopt)",
+                               status=Status.infeasible, info=extra)
+    try:
+        fn = getattr(mod, spec.solve_attr)
+        sol = fn(prog, merged) if spec.module != "qpsolvers_" else fn(prog, merged, backend)
+    except Exception as exc:  # noqa: BLE001 - a backend exception is a status, not a crash
+        return Solution.failed(backend, f"{type(exc).__name__}: {exc}", info=extra)
+    if prog is not program:
+        sol = dataclasses.replace(
+            sol, build_time_s=sol.build_time_s + t_conv, info={**sol.info, **extra}
+        )
+    return sol
+
+
+def validate(backend: str, settings: dict) -> None:
+    """Raise :class:`SolverError` if ``settings`` has a name ``backend`` does not accept."""
+    _, mod, _ = _module(backend)
+    rest = {k: v for k, v in settings.items() if k not in REGISTRY_SETTINGS}
+    if "facets" in settings:
+        _facets(settings["facets"])
+    if rest:
+        mod.validate(backend, rest)
+
+
+def __getattr__(name: str) -> Any:
+    # ClarabelSession without importing clarabel until it is asked for.
+    if name == "ClarabelSession":
+        from .clarabel_ import ClarabelSession
+
+        return ClarabelSession
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

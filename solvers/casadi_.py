@@ -1,0 +1,285 @@
+"""CasADi backends: ``casadi`` (``conic`` with qpOASES, polytope) and ``casadi:ipopt``
+(``nlpsol`` with IPOPT, exact cones as smooth constraints).
+
+Both build their CasADi function once per *structure* (sizes and settings) with every number
+of the program as a parameter, and keep it in a module cache; re-solving a program of the same
+shape costs only the call.
+
+``casadi`` — qpOASES via ``casadi.conic("S", "qpoases", {"h", "a"})``: ``[A; G]`` with
+``lba = [b; −∞]``, ``uba = [b; h]``, ``lbx = lb``, ``ubx = ub``. Settings: qpOASES plugin
+options (the names in ``casadi.doc_conic("qpoases")``, e.g. ``printLevel``, ``nWSR``,
+``terminationTolerance``, ``enableRegularisation``, ``hessian_type``, ``sparse``, ``schur``)
+and CasADi's ``error_on_fail``, ``print_time``, ``verbose``. Defaults: ``printLevel =
+"none"``, ``error_on_fail = False``. A singular ``P`` is handed to qpOASES as
+``hessian_type = "semidef"``, which regularises; a degenerate (rank-deficient) program may
+still end in a qpOASES error status, reported as ``error``.
+
+``casadi:ipopt`` — IPOPT via ``casadi.nlpsol``: the cone ``‖F x + g‖ ≤ cᵀx + d`` is the smooth
+pair ``‖F x + g‖² − (cᵀx + d)² ≤ 0`` and ``cᵀx + d ≥ 0`` (for a ball, ``c = 0``, the single
+convex ``‖F x + g‖² ≤ d²``; a ball of negative radius is reported infeasible by pcbfopt before
+IPOPT runs). Settings: ``"ipopt.<option>"`` for the IPOPT options in ``IPOPT_OPTIONS`` and
+CasADi's ``print_time``, ``error_on_fail``, ``verbose``, plus pcbfopt's ``x0`` (initial point).
+Defaults: ``ipopt.tol = 1e-10``, ``ipopt.constr_viol_tol = 1e-10``, ``ipopt.print_level = 0``,
+``ipopt.sb = "yes"``, ``print_time = False``.
+
+Limitations, kept honest:
+
+- IPOPT is a local NLP method. Its ``Infeasible_Problem_Detected`` is a *local* certificate (a
+  stationary point of the constraint violation); for these convex constraints it is right in
+  practice, but IPOPT can also stop in ``Restoration_Failed`` or similar on an infeasible
+  program — reported as ``error``, never as a point.
+- A ball of radius 0 (a pinned point) violates IPOPT's constraint qualification: it converges
+  slowly and the result is often ``inaccurate`` (pcbfopt's residual check), not optimal.
+- The cone-as-square form with ``c ≠ 0`` is a nonconvex description of a convex set; IPOPT
+  handles it but without the guarantees of a conic solver. Prefer ``clarabel``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from pcbfopt.program import Program
+from pcbfopt.solution import Solution, Status
+
+from ._common import check_settings, qp_form
+
+NAME = "casadi"
+PACKAGE = "casadi"
+CONES = False
+WARM_START = False
+DEFAULTS: dict[str, Any] = {"printLevel": "none", "error_on_fail": False}
+STATUS_MAP: dict[str, Status] = {
+    "SUCCESSFUL_RETURN": Status.optimal,
+    "RET_MAX_NWSR_REACHED": Status.max_iter,
+    "RET_INIT_FAILED_INFEASIBILITY": Status.infeasible,
+    "RET_HOTSTART_STOPPED_INFEASIBILITY": Status.infeasible,
+    "RET_QP_INFEASIBLE": Status.infeasible,
+    "RET_QP_UNBOUNDED": Status.error,
+    "RET_INIT_FAILED_UNBOUNDEDNESS": Status.error,
+    "RET_HOTSTART_STOPPED_UNBOUNDEDNESS": Status.error,
+}
+CASADI_COMMON = frozenset({"error_on_fail", "print_time", "verbose"})
+
+IPOPT_OPTIONS = frozenset({
+    "tol", "acceptable_tol", "acceptable_iter", "acceptable_constr_viol_tol", "max_iter",
+    "max_cpu_time", "print_level", "sb", "mu_strategy", "mu_init", "constr_viol_tol",
+    "dual_inf_tol", "compl_inf_tol", "bound_relax_factor", "honor_original_bounds",
+    "linear_solver", "hessian_approximation", "nlp_scaling_method", "warm_start_init_point",
+    "warm_start_bound_push", "warm_start_mult_bound_push", "fixed_variable_treatment",
+    "print_timing_statistics", "check_derivatives_for_naninf", "bound_push", "bound_frac",
+})
+IPOPT = SimpleNamespace(
+    NAME="casadi:ipopt",
+    PACKAGE="casadi",
+    CONES=True,
+    WARM_START=True,
+    DEFAULTS={
+        "ipopt.tol": 1e-10,
+        "ipopt.constr_viol_tol": 1e-10,
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "print_time": False,
+    },
+    STATUS_MAP={
+        "Solve_Succeeded": Status.optimal,
+        "Solved_To_Acceptable_Level": Status.inaccurate,
+        "Infeasible_Problem_Detected": Status.infeasible,
+        "Maximum_Iterations_Exceeded": Status.max_iter,
+        "Maximum_CpuTime_Exceeded": Status.max_iter,
+        "Search_Direction_Becomes_Too_Small": Status.inaccurate,
+        "Feasible_Point_Found": Status.inaccurate,
+    },
+)
+
+_QPOASES: frozenset[str] | None = None
+_CACHE: OrderedDict = OrderedDict()
+_CACHE_SIZE = 32
+
+
+def setting_names() -> frozenset[str]:
+    """qpOASES plugin options (parsed from ``casadi.doc_conic("qpoases")``) and CasADi's."""
+    global _QPOASES
+    if _QPOASES is None:
+        import re
+
+        import casadi
+
+        doc = casadi.doc_conic("qpoases")
+        _QPOASES = frozenset(re.findall(r"^\| (\w+)\s+\| OT_", doc, re.M)) | CASADI_COMMON
+    return _QPOASES
+
+
+def validate(backend: str, settings: dict) -> None:
+    if backend == "casadi:ipopt":
+        accepted = {f"ipopt.{k}" for k in IPOPT_OPTIONS} | CASADI_COMMON | {"x0"}
+        check_settings(backend, settings, accepted)
+    else:
+        check_settings(backend, settings, setting_names())
+
+
+def _key(settings: dict) -> tuple:
+    return tuple(sorted((k, repr(v)) for k, v in settings.items()))
+
+
+def _cached(key: tuple, make: Any) -> Any:
+    fn = _CACHE.get(key)
+    if fn is None:
+        fn = make()
+        _CACHE[key] = fn
+        if len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    else:
+        _CACHE.move_to_end(key)
+    return fn
+
+
+# ---------------------------------------------------------------------------- qpOASES
+def solve(program: Program, settings: dict) -> Solution:
+    """Solve a cone-free program with qpOASES through ``casadi.conic``."""
+    import casadi
+
+    t0 = time.perf_counter()
+    f = qp_form(program)
+    nv, me, mi = program.nv, program.n_eq, program.n_in
+    opts = dict(settings)
+    if "hessian_type" not in opts and np.linalg.eigvalsh(f.P)[0] <= 1e-12 * (
+            1.0 + np.abs(f.P).max()):
+        opts["hessian_type"] = "semidef"
+    M = np.vstack((f.A, f.G))
+
+    def make() -> Any:
+        Hs = casadi.Sparsity.dense(nv, nv)
+        As = casadi.Sparsity.dense(me + mi, nv)
+        return casadi.conic("S", "qpoases", {"h": Hs, "a": As}, opts)
+
+    fn = _cached(("qpoases", nv, me, mi, _key(opts)), make)
+    args = {
+        "h": casadi.DM(f.P), "g": casadi.DM(f.q), "a": casadi.DM(M),
+        "lba": casadi.DM(np.concatenate((f.b, np.full(mi, -np.inf)))),
+        "uba": casadi.DM(np.concatenate((f.b, f.h))),
+        "lbx": casadi.DM(f.lb), "ubx": casadi.DM(f.ub),
+    }
+    t1 = time.perf_counter()
+    out = fn(**args)
+    t2 = time.perf_counter()
+    stats = fn.stats()
+    text = str(stats.get("return_status", "unknown"))
+    if bool(stats.get("success", False)):
+        status = Status.optimal
+    else:
+        status = STATUS_MAP.get(text, Status.error)
+        if status is Status.optimal:
+            status = Status.error
+        if "infeasib" in text.lower():
+            status = Status.infeasible
+    x = np.array(out["x"]).reshape(-1) if status not in (Status.infeasible,
+                                                         Status.error) else None
+    y = None
+    if x is not None:
+        la = np.array(out["lam_a"]).reshape(-1)
+        lx = np.array(out["lam_x"]).reshape(-1)
+        y = {"eq": la[:me].copy(), "ineq": np.maximum(la[me:], 0.0),
+             "lb": np.maximum(-lx, 0.0), "ub": np.maximum(lx, 0.0), "soc": []}
+    return Solution.from_backend(
+        program, NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
+        solve_time_s=t2 - t1,
+    )
+
+
+# ---------------------------------------------------------------------------- IPOPT
+def _nlp(nv: int, me: int, mi: int, dims: tuple, cs: tuple, opts: dict) -> Any:
+    import casadi
+
+    x = casadi.SX.sym("x", nv)
+    parts = []
+    Pm = casadi.SX.sym("P", nv, nv)
+    q = casadi.SX.sym("q", nv)
+    A = casadi.SX.sym("A", me, nv)
+    b = casadi.SX.sym("b", me)
+    G = casadi.SX.sym("G", mi, nv)
+    h = casadi.SX.sym("h", mi)
+    parts += [casadi.vec(Pm), q, casadi.vec(A), b, casadi.vec(G), h]
+    g = [A @ x - b, G @ x - h]
+    for k, has_c in zip(dims, cs, strict=True):
+        F = casadi.SX.sym("F", k, nv)
+        gg = casadi.SX.sym("g", k)
+        c = casadi.SX.sym("c", nv)
+        d = casadi.SX.sym("d", 1)
+        parts += [casadi.vec(F), gg, c, d]
+        v = F @ x + gg
+        t = casadi.dot(c, x) + d
+        g.append(casadi.dot(v, v) - t * t)
+        if has_c:
+            g.append(-t)
+    p = casadi.vertcat(*parts)
+    obj = 0.5 * casadi.dot(x, Pm @ x) + casadi.dot(q, x)
+    nlp = {"x": x, "p": p, "f": obj, "g": casadi.vertcat(*g)}
+    return casadi.nlpsol("S", "ipopt", nlp, opts)
+
+
+def solve_ipopt(program: Program, settings: dict) -> Solution:
+    """Solve ``program`` (exact cones as smooth constraints) with IPOPT through nlpsol."""
+
+    t0 = time.perf_counter()
+    for i, cone in enumerate(program.cones):
+        if cone.is_ball and cone.d < 0:
+            return Solution.failed(
+                IPOPT.NAME, f"cones[{i}] is a ball of negative radius {cone.d:.6g} "
+                "(detected by pcbfopt)", status=Status.infeasible)
+    opts = dict(settings)
+    x0 = opts.pop("x0", None)
+    nv, me, mi = program.nv, program.n_eq, program.n_in
+    dims = tuple(c.k for c in program.cones)
+    cs = tuple(not c.is_ball for c in program.cones)
+    fn = _cached(("ipopt", nv, me, mi, dims, cs, _key(opts)),
+                 lambda: _nlp(nv, me, mi, dims, cs, opts))
+    pv = [program.P.ravel(order="F"), program.q, program.A.ravel(order="F"), program.b,
+          program.G.ravel(order="F"), program.h]
+    ubg = [np.zeros(me), np.zeros(mi)]
+    lbg = [np.zeros(me), np.full(mi, -np.inf)]
+    for cone, has_c in zip(program.cones, cs, strict=True):
+        pv += [cone.F.ravel(order="F"), cone.g, cone.c, [cone.d]]
+        ubg.append([0.0])
+        lbg.append([-np.inf])
+        if has_c:
+            ubg.append([0.0])
+            lbg.append([-np.inf])
+    if x0 is None:
+        x0 = np.clip(np.zeros(nv), program.lb, program.ub)
+    args = {"p": np.concatenate(pv), "lbg": np.concatenate(lbg), "ubg": np.concatenate(ubg),
+            "lbx": program.lb, "ubx": program.ub, "x0": np.asarray(x0, dtype=float)}
+    t1 = time.perf_counter()
+    out = fn(**args)
+    t2 = time.perf_counter()
+    stats = fn.stats()
+    text = str(stats.get("return_status", "unknown"))
+    status = IPOPT.STATUS_MAP.get(text, Status.error)
+    x = np.array(out["x"]).reshape(-1) if status not in (Status.infeasible,
+                                                         Status.error) else None
+    y = None
+    if x is not None:
+        lg = np.array(out["lam_g"]).reshape(-1)
+        lx = np.array(out["lam_x"]).reshape(-1)
+        i = me + mi
+        soc = []
+        for cone, has_c in zip(program.cones, cs, strict=True):
+            v = cone.F @ x + cone.g
+            t = float(cone.c @ x + cone.d)
+            lam = max(float(lg[i]), 0.0)
+            i += 1
+            extra = 0.0
+            if has_c:
+                extra = max(float(lg[i]), 0.0)
+                i += 1
+            soc.append(np.concatenate(([2.0 * lam * t + extra], -2.0 * lam * v)))
+        y = {"eq": lg[:me].copy(), "ineq": np.maximum(lg[me:me + mi], 0.0),
+             "lb": np.maximum(-lx, 0.0), "ub": np.maximum(lx, 0.0), "soc": soc}
+    return Solution.from_backend(
+        program, IPOPT.NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
+        solve_time_s=t2 - t1, info={"iterations": int(stats.get("iter_count", -1))},
+    )

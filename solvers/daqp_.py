@@ -1,0 +1,119 @@
+"""DAQP backend: dual active set, QP only (polytope).
+
+The polytope program goes to ``daqp.solve(H, f, A, bupper, blower, sense, **settings)``: the
+first ``nv`` entries of ``bupper``/``blower`` are the simple bounds, then the rows
+``[A; G]`` with ``sense = 5`` (equality) for ``A`` and ``0`` (inequality) for ``G``.
+
+Settings (the keys of ``daqp.Model().settings``, DAQP's documented parameters):
+``primal_tol`` (1e-6), ``dual_tol`` (1e-12), ``zero_tol``, ``pivot_tol``, ``progress_tol``,
+``cycle_tol``, ``iter_limit`` (10000), ``fval_bound``, ``eps_prox`` (−1e-6: a negative value
+regularises a singular ``P`` automatically), ``eta_prox``, ``rho_soft``, ``w_soft``,
+``rel_subopt``, ``abs_subopt``, ``sing_tol``, ``refactor_tol``, ``time_limit``,
+``eq_reduction``, ``presolve``; plus pcbfopt's ``x0`` (``primal_start``, a warm start).
+pcbfopt's default tightens ``primal_tol`` to 1e-9.
+
+Limitation: DAQP needs a positive definite ``P``; a singular one (rank-deficient, LP) goes
+through its proximal-point iteration, which ends at tolerance ``eta_prox`` — usually accurate,
+and pcbfopt's residual check downgrades it otherwise.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from pcbfopt.program import Program
+from pcbfopt.solution import Solution, Status
+
+from ._common import check_settings, qp_form
+
+NAME = "daqp"
+PACKAGE = "daqp"
+CONES = False
+WARM_START = True
+DEFAULTS: dict[str, Any] = {"primal_tol": 1e-9}
+STATUS_MAP: dict[int, Status] = {
+    2: Status.optimal,  # soft optimal (only with soft constraints, which pcbfopt never sets)
+    1: Status.optimal,
+    -1: Status.infeasible,
+    -2: Status.error,  # cycling
+    -3: Status.error,  # unbounded
+    -4: Status.max_iter,
+    -5: Status.error,  # non-convex
+    -6: Status.error,  # overdetermined initial active set
+    -7: Status.max_iter,  # time limit
+    -8: Status.error,  # unsupported
+}
+_TEXT = {2: "SOFT_OPTIMAL", 1: "OPTIMAL", -1: "INFEASIBLE", -2: "CYCLE", -3: "UNBOUNDED",
+         -4: "ITERLIMIT", -5: "NONCONVEX", -6: "OVERDETERMINED_INITIAL", -7: "TIMELIMIT",
+         -8: "UNSUPPORTED"}
+
+_NAMES: frozenset[str] | None = None
+
+
+def setting_names() -> frozenset[str]:
+    """DAQP's parameter names (``daqp.Model().settings`` keys) plus ``x0``."""
+    global _NAMES
+    if _NAMES is None:
+        import daqp
+
+        _NAMES = frozenset(daqp.Model().settings) | {"x0"}
+    return _NAMES
+
+
+def validate(backend: str, settings: dict) -> None:
+    check_settings(backend, settings, setting_names())
+
+
+def _form(program: Program) -> tuple:
+    c = program._cache.get("daqp")
+    if c is None:
+        f = qp_form(program)
+        m = program.n_eq + program.n_in
+        M = np.ascontiguousarray(np.vstack((f.A, f.G))) if m else np.zeros((0, program.nv))
+        bu = np.concatenate((f.ub, f.b, f.h))
+        bl = np.concatenate((f.lb, f.b, np.full(program.n_in, -np.inf)))
+        sense = np.zeros(program.nv + m, dtype=np.int32)
+        sense[program.nv:program.nv + program.n_eq] = 5
+        c = (np.array(f.P), np.array(f.q), np.array(M), bu, bl, sense)
+        program._cache["daqp"] = c
+    return c
+
+
+def solve(program: Program, settings: dict) -> Solution:
+    """Solve a cone-free program with DAQP."""
+    import daqp
+
+    t0 = time.perf_counter()
+    H, q, M, bu, bl, sense = _form(program)
+    opts = dict(settings)
+    x0 = opts.pop("x0", None)
+    kw: dict[str, Any] = {}
+    if x0 is not None:
+        kw["primal_start"] = np.asarray(x0, dtype=float)
+    t1 = time.perf_counter()
+    x, _fval, flag, inf = daqp.solve(H.copy(), q.copy(), M.copy(), bu.copy(), bl.copy(),
+                                     sense.copy(), **kw, **opts)
+    t2 = time.perf_counter()
+    flag = int(flag)
+    status = STATUS_MAP.get(flag, Status.error)
+    text = _TEXT.get(flag, str(flag))
+    xv = np.asarray(x) if status not in (Status.infeasible, Status.error) else None
+    y = None
+    if xv is not None:
+        lam = np.asarray(inf["lam"], dtype=float)
+        nv, me = program.nv, program.n_eq
+        lb_, ub_ = lam[:nv], lam[:nv]
+        y = {
+            "eq": lam[nv:nv + me].copy(),
+            "ineq": np.maximum(lam[nv + me:], 0.0),
+            "lb": np.maximum(-lb_, 0.0),
+            "ub": np.maximum(ub_, 0.0),
+            "soc": [],
+        }
+    return Solution.from_backend(
+        program, NAME, status, xv, backend_status=text, y=y, build_time_s=t1 - t0,
+        solve_time_s=t2 - t1, info={"iterations": int(inf.get("iterations", -1))},
+    )

@@ -1,0 +1,134 @@
+"""OSQP backend (1.x API): ADMM, QP only (polytope).
+
+The polytope program goes to ``osqp.OSQP().setup(P, q, A, l, u, **settings)`` with
+``A = [A_eq; G; I_finite-bounds]``, ``l = [b; −∞; lb]``, ``u = [b; h; ub]`` (upper triangle of
+``P``, CSC).
+
+OSQP's defaults are not accurate enough for pcbfopt's check (SPEC §F measured errors up to
+0.09 and, when infeasible, ``x`` filled with 2.1e9), so pcbfopt sets:
+
+================  ========  =====================================================
+setting           default   meaning (OSQP default)
+================  ========  =====================================================
+eps_abs           1e-9      absolute tolerance (1e-3)
+eps_rel           1e-9      relative tolerance (1e-3)
+polishing         True      active-set polish after ADMM (off)
+polish_refine_iter 10       iterative refinement steps of the polish (3)
+max_iter          200000    ADMM iterations (4000)
+eps_prim_inf      1e-7      primal infeasibility tolerance (1e-4)
+eps_dual_inf      1e-7      dual infeasibility tolerance (1e-4)
+verbose           False
+================  ========  =====================================================
+
+Accepted names: the fields of OSQP's settings object (``OSQPSettings``) plus ``x0`` (pcbfopt's
+warm start: ``warm_start(x=x0)``). On any infeasible status ``x`` is None.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from pcbfopt.program import Program
+from pcbfopt.solution import Solution, Status
+
+from ._common import check_settings, csc, qp_form
+
+NAME = "osqp"
+PACKAGE = "osqp"
+CONES = False
+WARM_START = True
+DEFAULTS: dict[str, Any] = {
+    "eps_abs": 1e-9,
+    "eps_rel": 1e-9,
+    "polishing": True,
+    "polish_refine_iter": 10,
+    "max_iter": 200000,
+    "eps_prim_inf": 1e-7,
+    "eps_dual_inf": 1e-7,
+    "verbose": False,
+}
+STATUS_MAP: dict[str, Status] = {
+    "solved": Status.optimal,
+    "solved inaccurate": Status.inaccurate,
+    "primal infeasible": Status.infeasible,
+    "primal infeasible inaccurate": Status.infeasible,
+    "dual infeasible": Status.error,
+    "dual infeasible inaccurate": Status.error,
+    "maximum iterations reached": Status.max_iter,
+    "run time limit reached": Status.max_iter,
+    "problem non convex": Status.error,
+    "interrupted": Status.error,
+    "unsolved": Status.error,
+}
+
+_NAMES: frozenset[str] | None = None
+
+
+def setting_names() -> frozenset[str]:
+    """Fields of OSQP's settings object, plus ``x0``."""
+    global _NAMES
+    if _NAMES is None:
+        import osqp
+
+        s = osqp.OSQP().ext.OSQPSettings()
+        _NAMES = frozenset(a for a in dir(s) if not a.startswith("_")
+                           and not callable(getattr(s, a))) | {"x0"}
+    return _NAMES
+
+
+def validate(backend: str, settings: dict) -> None:
+    check_settings(backend, settings, setting_names())
+
+
+def _form(program: Program) -> tuple:
+    c = program._cache.get("osqp")
+    if c is None:
+        f = qp_form(program)
+        nv = program.nv
+        eye = np.eye(nv)
+        idx = np.union1d(f.lbi, f.ubi)
+        M = np.vstack((f.A, f.G, eye[idx]))
+        lo = np.concatenate((f.b, np.full(program.n_in, -np.inf), f.lb[idx]))
+        hi = np.concatenate((f.b, f.h, f.ub[idx]))
+        if M.shape[0] == 0:  # OSQP needs a constraint: add 0 ≤ 0·x ≤ 0... as a free row
+            M = np.zeros((1, nv))
+            lo, hi = np.array([-np.inf]), np.array([np.inf])
+        c = (csc(np.triu(f.P)), np.array(f.q), csc(M), lo, hi, idx)
+        program._cache["osqp"] = c
+    return c
+
+
+def solve(program: Program, settings: dict) -> Solution:
+    """Solve a cone-free program with OSQP."""
+    import osqp
+
+    t0 = time.perf_counter()
+    P, q, M, lo, hi, idx = _form(program)
+    opts = dict(settings)
+    x0 = opts.pop("x0", None)
+    solver = osqp.OSQP()
+    solver.setup(P, q, M, lo, hi, **opts)
+    if x0 is not None:
+        solver.warm_start(x=np.asarray(x0, dtype=float))
+    t1 = time.perf_counter()
+    res = solver.solve(raise_error=False)
+    t2 = time.perf_counter()
+    text = str(res.info.status)
+    status = STATUS_MAP.get(text, Status.error)
+    x = np.array(res.x) if status not in (Status.infeasible, Status.error) else None
+    y = None
+    if x is not None and res.y is not None:
+        z = np.asarray(res.y, dtype=float)
+        me, mi = program.n_eq, program.n_in
+        zb = np.zeros(program.nv)
+        if idx.size:
+            zb[idx] = z[me + mi:me + mi + idx.size]
+        y = {"eq": z[:me].copy(), "ineq": np.maximum(z[me:me + mi], 0.0),
+             "lb": np.maximum(-zb, 0.0), "ub": np.maximum(zb, 0.0), "soc": []}
+    return Solution.from_backend(
+        program, NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
+        solve_time_s=t2 - t1, info={"iterations": int(res.info.iter)},
+    )
