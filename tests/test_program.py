@@ -1,0 +1,239 @@
+"""Program (cone form) and Solution rules: shapes, finiteness, residuals, polytope, files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pcbfopt.errors import ProgramError
+from pcbfopt.program import SOC, Program
+from pcbfopt.solution import Solution, Status
+
+
+def _prog(**kw):
+    base = dict(P=np.eye(2), q=np.array([-2.0, 0.0]))
+    base.update(kw)
+    return Program(**base)
+
+
+# --------------------------------------------------------------------------- shapes
+@pytest.mark.parametrize(
+    "kw, words",
+    [
+        (dict(P=np.eye(3)), ["q", "(2,)", "(3,)"]),
+        (dict(q=np.zeros(3)), ["q", "(3,)", "(2,)"]),
+        (dict(P=np.ones((2, 3))), ["P", "(2, 3)", "square"]),
+        (dict(A=np.ones((1, 3)), b=np.ones(1)), ["A", "(1, 3)"]),
+        (dict(A=np.ones((2, 2)), b=np.ones(3)), ["b", "(3,)", "(2,)"]),
+        (dict(G=np.ones((2, 2))), ["h", "missing"]),
+        (dict(G=np.ones((2, 2)), h=np.ones(1)), ["h", "(1,)"]),
+        (dict(lb=np.zeros(3)), ["lb", "(3,)"]),
+        (dict(names=("u0",)), ["names"]),
+        (dict(names=("u0", "u0")), ["distinct"]),
+        (dict(cones=[SOC.ball(np.eye(3), np.zeros(3), 1.0)]), ["cones[0].F", "(3, 3)"]),
+        (dict(cones=["ball"]), ["cones[0]", "SOC"]),
+        (dict(P=np.array([[1.0, 2.0], [0.0, 1.0]])), ["symmetric"]),
+        (dict(P=np.array([[1.0, 0.0], [0.0, -1.0]])), ["semidefinite", "-1"]),
+    ],
+)
+def test_shape_errors_name_the_array(kw, words):
+    with pytest.raises(ProgramError) as e:
+        _prog(**kw)
+    for w in words:
+        assert w in str(e.value)
+
+
+@pytest.mark.parametrize(
+    "kw, name",
+    [
+        (dict(q=np.array([np.nan, 0.0])), "q"),
+        (dict(P=np.array([[np.inf, 0], [0, 1.0]])), "P"),
+        (dict(G=np.ones((1, 2)), h=np.array([np.inf])), "h"),
+        (dict(A=np.ones((1, 2)), b=np.array([np.nan])), "b"),
+        (dict(lb=np.array([np.nan, 0.0])), "lb"),
+        (dict(lb=np.array([np.inf, 0.0])), "lb"),
+        (dict(ub=np.array([-np.inf, 0.0])), "ub"),
+    ],
+)
+def test_non_finite_rejected(kw, name):
+    with pytest.raises(ProgramError) as e:
+        _prog(**kw)
+    assert name in str(e.value)
+
+
+def test_non_finite_cone_rejected():
+    with pytest.raises(ProgramError, match="SOC.g"):
+        SOC.ball(np.eye(2), [np.nan, 0.0], 1.0)
+    with pytest.raises(ProgramError, match="SOC.d"):
+        SOC.ball(np.eye(2), [0.0, 0.0], np.inf)
+    with pytest.raises(ProgramError, match="center"):
+        SOC.ball(np.eye(2), [0.0, 0.0, 0.0], 1.0)
+
+
+def test_infinite_bounds_allowed_and_read_only():
+    p = _prog(lb=[-np.inf, 0.0], ub=[np.inf, 1.0])
+    assert p.nv == 2 and not p.has_cones
+    with pytest.raises(ValueError):
+        p.q[0] = 1.0
+
+
+def test_from_qp_accepts_sparse_and_qpsolvers_order():
+    sp = pytest.importorskip("scipy.sparse")
+    P = sp.csc_matrix(np.diag([2.0, 1.0, 0.0]))
+    p = Program.from_qp(P, np.ones(3), G=np.ones((1, 3)), h=[1.0], A=[[1.0, 0, 0]], b=[0.5],
+                        lb=[-1, -1, -1], ub=[1, 1, 1])
+    assert (p.n_eq, p.n_in) == (1, 1)
+    np.testing.assert_array_equal(p.P, np.diag([2.0, 1.0, 0.0]))
+
+
+def test_from_qp_large():
+    rng = np.random.default_rng(0)
+    M = rng.standard_normal((300, 300))
+    p = Program.from_qp(M @ M.T, rng.standard_normal(300), G=rng.standard_normal((50, 300)),
+                        h=np.ones(50))
+    assert p.nv == 300
+
+
+# --------------------------------------------------------------------------- helpers
+def test_ball_constraint_index_and_matrix():
+    s = Program.ball_constraint([0, 2], [1.0, 2.0], 0.5, nv=3)
+    np.testing.assert_array_equal(s.F, [[1, 0, 0], [0, 0, 1.0]])
+    np.testing.assert_array_equal(s.g, [-1.0, -2.0])
+    assert s.is_ball and s.d == 0.5
+    s2 = Program.ball_constraint(0.1 * np.eye(2), [1.0, 2.0], 0.5)
+    np.testing.assert_allclose(s2.F, 0.1 * np.eye(2))
+    with pytest.raises(ProgramError, match="nv is required"):
+        Program.ball_constraint([0, 1], [0, 0], 1.0)
+    with pytest.raises(ProgramError, match="indices"):
+        Program.ball_constraint([0, 3], [0, 0], 1.0, nv=3)
+
+
+def test_residual_and_rhs_scale_by_hand():
+    cone = SOC(np.eye(2), np.array([0.0, -3.0]), np.array([0.0, 1.0]), 0.5)  # ‖(x0, x1−3)‖ ≤ x1+.5
+    p = Program(
+        np.eye(2), np.zeros(2), A=[[1.0, 1.0]], b=[1.0], G=[[1.0, 0.0]], h=[0.25],
+        lb=[-np.inf, -2.0], ub=[4.0, np.inf], cones=[cone],
+    )
+    x = np.array([0.5, 1.0])
+    # eq: |1.5 − 1| = 0.5; ineq: 0.5 − 0.25 = 0.25; bounds fine; cone: √(0.25+4) − 1.5
+    expected = max(0.5, 0.25, np.sqrt(4.25) - 1.5)
+    assert p.residual(x) == pytest.approx(expected)
+    assert p.residual([np.nan, 0.0]) == np.inf
+    # 1 + max(|b|, |h|, finite bounds 4 and 2, d = 0.5, ‖g‖ = 3)
+    assert p.rhs_scale() == pytest.approx(5.0)
+    assert p.objective(x) == pytest.approx(0.5 * 1.25)
+
+
+def test_names_u_and_mu():
+    p = Program(np.eye(3), np.zeros(3), names=("u0", "u1", "mu"))
+    np.testing.assert_array_equal(p.u_index, [0, 1])
+    assert p.mu_index == 2
+    q = Program(np.eye(2), np.zeros(2))
+    np.testing.assert_array_equal(q.u_index, [0, 1])
+    assert q.mu_index is None
+
+
+# --------------------------------------------------------------------------- polytope
+def test_to_polytope_replaces_balls():
+    c = np.array([0.5, -0.25])
+    p = _prog(cones=[SOC.ball(2 * np.eye(2), c, 1.0), SOC.ball(np.eye(2)[:1], [0.2], 0.3)],
+              G=[[1.0, 1.0]], h=[3.0])
+    poly = p.to_polytope(16)
+    assert not poly.has_cones
+    assert poly.polytope_facets == 16 + 2
+    assert poly.n_in == 1 + 18
+    assert p.to_polytope(16) is poly  # cached
+    rng = np.random.default_rng(1)
+    for x in rng.uniform(-2, 2, size=(500, 2)):
+        if poly.residual(x) == 0.0:
+            assert p.residual(x) <= 1e-12
+    # the 1-D ball is an exact interval |x0 − 0.2| ≤ 0.3
+    np.testing.assert_allclose(poly.G[-2:], [[1.0, 0.0], [-1.0, 0.0]])
+    np.testing.assert_allclose(poly.h[-2:], [0.5, 0.1])
+
+
+def test_to_polytope_rejects_true_cones_and_high_dimension():
+    cone = SOC(np.eye(2), np.zeros(2), np.array([1.0, 0.0]), 1.0)
+    with pytest.raises(ProgramError, match="c ≠ 0"):
+        _prog(cones=[cone]).to_polytope()
+    big = Program(np.eye(4), np.zeros(4), cones=[SOC.ball(np.eye(4), np.zeros(4), 1.0)])
+    with pytest.raises(ProgramError, match="dimension 4"):
+        big.to_polytope()
+
+
+def test_to_qpsolvers_problem():
+    pytest.importorskip("qpsolvers")
+    p = _prog(cones=[SOC.ball(np.eye(2), [0, 0], 1.0)], lb=[-5, -np.inf])
+    prob = p.to_qpsolvers(facets=8)
+    assert prob.G.shape == (8, 2) and prob.A is None
+    np.testing.assert_array_equal(prob.lb, [-5, -np.inf])
+
+
+# --------------------------------------------------------------------------- files
+def test_save_load_round_trip(tmp_path):
+    p = Program(
+        np.diag([1.0, 2.0, 0.0]), np.array([1.0, -1.0, 0.0]), A=[[1.0, 0, 1]], b=[0.3],
+        G=[[0, 1.0, 1]], h=[2.0], lb=[-np.inf, -1, 0], ub=[1, np.inf, 2],
+        cones=[SOC(np.eye(3)[:2], [0.1, 0.2], [0, 0, 1.0], 0.4)], names=("u0", "u1", "mu"),
+    )
+    f = tmp_path / "prog.npz"
+    p.save(f)
+    r = Program.load(f)
+    for k in ("P", "q", "A", "b", "G", "h", "lb", "ub"):
+        np.testing.assert_array_equal(getattr(r, k), getattr(p, k))
+    assert r.names == p.names and len(r.cones) == 1
+    np.testing.assert_array_equal(r.cones[0].c, [0, 0, 1.0])
+    assert r.cones[0].d == 0.4
+
+
+def test_load_bad_files(tmp_path):
+    with pytest.raises(ProgramError, match="no such file"):
+        Program.load(tmp_path / "missing.npz")
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(ProgramError, match="junk.npz"):
+        Program.load(junk)
+    other = tmp_path / "other.npz"
+    np.savez(other, x=np.zeros(2))
+    with pytest.raises(ProgramError, match="missing"):
+        Program.load(other)
+    p = _prog()
+    good = tmp_path / "good.npz"
+    p.save(good)
+    data = dict(np.load(good))
+    data["q"] = np.array([np.nan, 1.0])
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **data)
+    with pytest.raises(ProgramError) as e:
+        Program.load(bad)
+    assert "bad.npz" in str(e.value) and "q" in str(e.value)
+
+
+# --------------------------------------------------------------------------- Solution rules
+def test_solution_optimal_needs_small_residual():
+    p = _prog(cones=[SOC.ball(np.eye(2), [0, 0], 1.0)])
+    ok = Solution.from_backend(p, "t", Status.optimal, [1.0, 0.0])
+    assert ok.status is Status.optimal and ok.primal_residual == 0.0
+    # violation 1e-5 > 1e-6 · rhs_scale (= 2e-6): a solver-optimal point becomes inaccurate
+    bad = Solution.from_backend(p, "t", Status.optimal, [1.0 + 1e-5, 0.0])
+    assert bad.status is Status.inaccurate
+    assert bad.primal_residual == pytest.approx(1e-5)
+    edge = Solution.from_backend(p, "t", Status.optimal, [1.0 + 1.5e-6, 0.0])
+    assert edge.status is Status.optimal
+
+
+def test_solution_infeasible_drops_garbage():
+    p = _prog()
+    s = Solution.from_backend(p, "osqp", Status.infeasible, [2.1e9, 2.1e9],
+                              y={"eq": np.zeros(0)})
+    assert s.x is None and s.u is None and s.mu is None and s.y is None
+    nan = Solution.from_backend(p, "t", Status.optimal, [np.nan, 0.0])
+    assert nan.status is Status.error and nan.x is None
+
+
+def test_solution_u_mu_from_names():
+    p = Program(np.eye(3), np.zeros(3), names=("u0", "u1", "mu"))
+    s = Solution.from_backend(p, "t", Status.optimal, [1.0, 2.0, 0.5])
+    np.testing.assert_array_equal(s.u, [1.0, 2.0])
+    assert s.mu == 0.5 and s.objective == pytest.approx(0.5 * 5.25)
+    assert s.status == "optimal"  # a str enum
