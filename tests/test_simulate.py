@@ -1,0 +1,277 @@
+"""Closed loop (SPEC §H): dynamics, reproducibility, random streams, log, summary, freezing."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pcbfopt.belief import Belief
+from pcbfopt.errors import ParameterError
+from pcbfopt.observer import step as observer_step
+from pcbfopt.scenario import Scenario
+from pcbfopt.simulate import (
+    freeze_time,
+    read_log,
+    robust_observer,
+    simulate,
+    streams,
+    summarise,
+    time_to_inference,
+)
+
+
+@pytest.fixture(scope="module")
+def small() -> Scenario:
+    return Scenario.default().with_(observer={"N": 60, "N0": 30})
+
+
+def _same(a: dict, b: dict, skip=("wall_s",)) -> bool:
+    for c in a:
+        if c in skip:
+            continue
+        x, y = a[c], b[c]
+        if x.dtype == object:
+            if not np.array_equal(x, y):
+                return False
+        elif not np.array_equal(x, y, equal_nan=True):
+            return False
+    return True
+
+
+# --------------------------------------------------------------------------- dynamics
+@pytest.mark.parametrize("reference", ["line", "compliant"])
+def test_zero_noise_track_follows_reference(reference):
+    sc = Scenario.default().with_(
+        observer={"N": 40, "N0": 20, "obs_std": 1e-6},
+        agent={"disturbance": "none"},
+        task={"reference": reference},
+    )
+    r = simulate(sc, controller="track", seed=3, exact_kl_every=0)
+    x = r.vector("x")
+    ref = np.array([sc.reference(t) for t in r.log["t"]])
+    np.testing.assert_allclose(x, ref, rtol=0, atol=1e-12)
+    assert np.all(r.log["mu"][:-1] == 0.0)
+    assert r.summary["envelope_kept"]
+    # y = x + ξ with ξ ~ N(0, (1e-6)² I)
+    assert np.max(np.abs(r.vector("y") - x)) < 1e-5
+    if reference == "line":
+        np.testing.assert_allclose(x[-1], sc.task.x, atol=1e-12)
+        assert r.summary["goal_reached_by_tstar"]
+
+
+def test_dynamics_and_disturbance_ball(small):
+    r = simulate(small, controller="compliant", seed=5, exact_kl_every=0, horizon=3.0)
+    x, u, d = r.vector("x"), r.vector("u"), r.vector("d")
+    dt = small.dt
+    # x_{k+1} = x_k + Δt (u_k + d_k), an independent recomputation
+    np.testing.assert_allclose(x[1:], x[:-1] + dt * (u[:-1] + d[:-1]), atol=1e-13)
+    # compliant: u = −λ(θ*)(x − x*), λ(θ*) = max(d̄/r*, log(R/r*)/t*)
+    lam = max(small.dbar / small.task.r, math.log(small.domain.R / small.task.r) / small.task.t)
+    np.testing.assert_allclose(u[:-1], -lam * (x[:-1] - small.task.x), atol=1e-13)
+    nd = np.linalg.norm(d[:-1], axis=1)
+    assert np.all(nd <= small.dbar * (1 + 1e-12)) and np.all(nd > 0)
+    # uniform in the ball: E‖d‖² = d̄² n/(n+2) — many draws from the stream's own generator
+    from pcbfopt.simulate import uniform_ball
+
+    rng = np.random.default_rng(0)
+    pts = np.array([uniform_ball(rng, 2, 1.0) for _ in range(20000)])
+    assert abs(np.mean(np.sum(pts**2, axis=1)) - 0.5) < 0.01
+    assert np.all(np.abs(np.mean(pts, axis=0)) < 0.02)
+
+
+def test_none_disturbance_and_track_envelope(small):
+    r = simulate(small, controller="track", seed=1, exact_kl_every=0, disturbance="none")
+    assert np.all(r.vector("d")[:-1] == 0.0)
+    assert r.summary["envelope_kept"]
+    assert r.summary["feasible_fraction"] is None  # a baseline has no step program
+
+
+# --------------------------------------------------------------------------- randomness
+def test_seeded_run_is_bit_for_bit_reproducible(small, tmp_path):
+    a = simulate(small, controller="track", seed=11, log_path=tmp_path / "a.csv", horizon=3.0)
+    b = simulate(small, controller="track", seed=11, log_path=tmp_path / "b.csv", horizon=3.0)
+    assert _same(a.log, b.log)
+    ta = (tmp_path / "a.csv").read_text().splitlines()
+    tb = (tmp_path / "b.csv").read_text().splitlines()
+    cut = lambda lines: [ln.rsplit(",", 1)[0] for ln in lines]  # noqa: E731 - drop wall_s
+    assert cut(ta) == cut(tb)
+    c = simulate(small, controller="track", seed=12, horizon=3.0)
+    assert not np.array_equal(a.log["y0"], c.log["y0"])
+
+
+def test_streams_are_independent_spawns():
+    s = streams(7)
+    assert list(s) == ["disturbance", "noise", "observer", "proxy", "kl"]
+    draws = [np.random.default_rng(v).random() for v in s.values()]
+    assert len(set(draws)) == 5
+    again = [np.random.default_rng(v).random() for v in streams(7).values()]
+    assert draws == again
+
+
+def test_observer_matches_a_direct_replay(small):
+    """The logged observer is exactly observer.step fed the logged y with the observer stream."""
+    r = simulate(small, controller="track", seed=4, exact_kl_every=0, horizon=2.0)
+    rng = np.random.default_rng(streams(4)["observer"])
+    y = r.vector("y")
+    z = Belief.initial(small, y[0], rng)
+    for k in range(1, y.shape[0]):
+        z = observer_step(z, y[k], small, rng)
+    np.testing.assert_array_equal(z.x, r.belief.x)
+    np.testing.assert_array_equal(z.logw, r.belief.logw)
+    g = z.w @ z.x
+    assert abs(np.linalg.norm(g - small.task.x) - r.log["goal_err"][-1]) < 1e-12
+
+
+def test_disturbance_and_noise_do_not_depend_on_controller(small):
+    a = simulate(small, controller="track", seed=9, exact_kl_every=0, horizon=2.0)
+    b = simulate(small, controller="compliant", seed=9, exact_kl_every=0, horizon=2.0)
+    np.testing.assert_array_equal(a.vector("d")[:-1], b.vector("d")[:-1])
+    np.testing.assert_allclose(
+        a.vector("y") - a.vector("x"), b.vector("y") - b.vector("x"), atol=1e-13
+    )
+
+
+def test_exact_and_proxy_identical_for_baselines(small):
+    """A baseline never looks at the agent's model: exact and proxy runs are the same run."""
+    a = simulate(small, controller="track", seed=2, observer_model="exact", horizon=2.0)
+    b = simulate(small, controller="track", seed=2, observer_model="proxy", horizon=2.0)
+    assert _same(a.log, b.log)
+
+
+# --------------------------------------------------------------------------- log
+def test_csv_log_written_per_step_and_round_trips(small, tmp_path):
+    path = tmp_path / "log.csv"
+    seen = []
+
+    def cb(row):
+        seen.append(len(path.read_text().splitlines()))  # flushed before the callback
+
+    r = simulate(small, controller="track", seed=0, log_path=path, horizon=1.0, callback=cb)
+    assert seen == list(range(2, len(r.log["t"]) + 2))
+    back = read_log(path)
+    assert _same(r.log, back)
+    K = len(r.log["t"]) - 1
+    assert K == 10
+    # exact KL every 5 steps and at the last row
+    finite = np.flatnonzero(np.isfinite(r.log["exact_kl"]))
+    assert finite.tolist() == [0, 5, 10]
+    # last row holds no decision
+    assert math.isnan(r.log["u0"][-1]) and r.log["controller_used"][-1] == ""
+
+
+def test_logged_bounds_are_the_leakage_functions(small):
+    from pcbfopt.leakage import lower_bound, upper_bound
+
+    r = simulate(small, controller="track", seed=0, horizon=1.0, snapshot_times=[0.0, 1.0])
+    (t0, z0), (t1, z1) = r.snapshots
+    assert (t0, t1) == (0.0, 1.0)
+    assert z1 is r.belief
+    for k, z in ((0, z0), (-1, z1)):
+        assert r.log["lb_sound"][k] == lower_bound(z, small, "sound")
+        assert r.log["lb_paper"][k] == lower_bound(z, small, "paper")
+        assert r.log["H_upper"][k] == upper_bound(z, small)
+        assert r.log["b"][k] == lower_bound(z, small, "sound") - small.privacy.gamma
+
+
+# --------------------------------------------------------------------------- summary pieces
+def test_time_to_inference_and_freeze_time_by_hand():
+    t = np.arange(8) * 0.5
+    err = np.array([5, 0.4, 2, 0.3, 0.2, 0.1, 0.1, 0.1])
+    assert time_to_inference(t, err, 0.5) == 1.5  # entered at 0.5, left, re-entered at 1.5
+    assert time_to_inference(t, err, 0.05) is None
+    assert time_to_inference(t, err, 10.0) == 0.0
+    er = np.array([1, 1, 1, 1, 1, 0.0, 0, 0])
+    assert time_to_inference(t, err, 0.5, err_r=er, tol_r=0.5) == 2.5
+    nd = np.array([900, 40, 1.2, 3, 1.0, 1.0, 1.0, 1.0])
+    assert freeze_time(t, nd, min_steps=4) == 2.0
+    assert freeze_time(t, nd, min_steps=5) is None
+    assert freeze_time(t, nd[:-1].tolist() + [2.0], min_steps=1) is None
+
+
+def test_summary_against_direct_computation(small):
+    r = simulate(small, controller="compliant", seed=3, horizon=12.0, exact_kl_every=10)
+    s, log = r.summary, r.log
+    x = r.vector("x")
+    d = np.linalg.norm(x - small.task.x, axis=1)
+    t = log["t"]
+    manual_reached = any(d[k] <= small.task.r for k in range(len(t)) if t[k] <= 10 + 1e-9)
+    assert s["goal_reached_by_tstar"] == manual_reached
+    ref = np.array([small.reference(tk) for tk in t])
+    err = np.linalg.norm(x - ref, axis=1)
+    rho = np.array([small.envelope(tk) for tk in t])
+    assert s["envelope_kept"] == bool(np.all(err <= rho + 1e-9))
+    assert not s["envelope_kept"]  # the compliant path leaves the straight-line tube
+    assert s["exact_kl_end"] == log["exact_kl"][-1]
+    assert s["steps"] == 120 and s["resamplings"] == int(np.sum(log["resampled"]))
+    assert s["controller"] == "compliant" and s["seed"] == 3
+
+
+# --------------------------------------------------------------------------- the observer
+def test_robust_observer_preset():
+    sc = robust_observer(Scenario.default())
+    assert sc.observer.resampling == "systematic" and sc.observer.jitter == 0.1
+
+
+@pytest.mark.parametrize("controller", ["compliant", "track"])
+def test_robust_observer_learns(controller):
+    """Default scenario: against the robust observer the goal estimate ends far better than it
+    starts (SPEC §H measured 0.3 under tracking, 0.45–0.7 compliant, from ≈ 7 at t = 0)."""
+    sc = Scenario.default()
+    for seed in (0, 1):
+        r = simulate(sc, controller=controller, seed=seed, observer="robust", exact_kl_every=0)
+        s = r.summary
+        assert s["goal_err_0"] > 3.0
+        assert s["goal_err_end"] < 0.2 * s["goal_err_0"]
+        assert s["goal_err_end"] < 1.2
+        assert not s["froze"] and s["neff_distinct_end"] > 50
+
+
+def test_freeze_diagnostic_detects_paper_observer():
+    sc = Scenario.default()
+    r = simulate(sc, controller="track", seed=1, observer="paper", exact_kl_every=0)
+    s = r.summary
+    assert s["froze"] and s["froze_at"] is not None and s["froze_at"] < sc.horizon
+    k = int(round(s["froze_at"] / sc.dt))
+    assert np.all(r.log["neff_distinct"][k:] < 1.5)
+    assert s["distinct_end"] == 1
+    # frozen: every particle carries the same θ
+    z = r.belief
+    assert np.all(z.x == z.x[0]) and np.all(z.r == z.r[0]) and np.all(z.t == z.t[0])
+    rr = simulate(sc, controller="track", seed=1, observer="robust", exact_kl_every=0)
+    assert not rr.summary["froze"]
+
+
+# --------------------------------------------------------------------------- validation
+@pytest.mark.parametrize(
+    ("kw", "field"),
+    [
+        ({"controller": "teleport"}, "controller"),
+        ({"seed": -1}, "seed"),
+        ({"seed": 1.5}, "seed"),
+        ({"observer": "psychic"}, "observer"),
+        ({"observer_model": "oracle"}, "observer_model"),
+        ({"disturbance": "gale"}, "disturbance"),
+        ({"fallback": "pray"}, "fallback"),
+        ({"exact_kl_every": -2}, "exact_kl_every"),
+        ({"horizon": -1.0}, "horizon"),
+        ({"horizon": 0.01}, "horizon"),
+        ({"mu": 1.5}, "mu"),
+        ({"certify_modes": ("loose",)}, "certify_modes"),
+        ({"snapshot_times": [-1.0]}, "snapshot_times"),
+        ({"exact_kl_samples": 1}, "exact_kl_samples"),
+    ],
+)
+def test_bad_input_raises_naming_the_parameter(small, kw, field):
+    with pytest.raises(ParameterError) as e:
+        simulate(small, **kw)
+    assert field in str(e.value)
+
+
+def test_summarise_tolerance_validation(small):
+    r = simulate(small, controller="track", seed=0, horizon=0.5, exact_kl_every=0)
+    with pytest.raises(ParameterError, match="tol_x"):
+        summarise(r.log, small, tol_x=-1.0)
+    s = summarise(r.log, small, tol_x=100.0)
+    assert s["time_to_inference"] == 0.0
