@@ -1,0 +1,522 @@
+"""Chebyshev centre (minimum enclosing ball) and diameter of a point cloud (paper §4.2).
+
+The paper's ȳ(z) = argmin_y max_j ‖y − x̂_j‖ is the centre of the cloud's minimum enclosing ball
+(MEB) [Boyd & Vandenberghe, §8.5.1], and D(z) its diameter (eq. lip). Both are computed exactly
+(to rounding) for n = 2 and 3, and never by an O(N²) pass over all N points:
+
+* MEB — a core-set iteration. The exact MEB of a small subset S is found by Welzl's algorithm in
+  Gärtner's move-to-front form (pure Python, |S| is a few dozen at most); one vectorised pass of
+  squared distances over all N points finds the farthest point outside the ball; it joins S and
+  the subset's ball is recomputed, until no point lies outside radius·(1 + 1e-12). The radius
+  strictly grows at every round, so the loop ends. S starts from the extreme points of the cloud
+  along a few fixed directions.
+* Diameter — a pair at distance D ≥ L (L = the largest distance within S) has both points at
+  distance ≥ L − ρ from the centre; only those candidates are kept (one comparison against the
+  last pass's distances), their convex hull is taken (scipy.spatial.ConvexHull) and the diameter
+  is found over the hull's vertices: by antipodal pairs (rotating calipers, vectorised,
+  O(h log h)) in the plane, by a blocked, pruned pairwise search in space (O(h²) worst case in
+  the number h of hull vertices, reached only by nearly co-spherical clouds). Degenerate clouds
+  (collinear, coplanar, repeated points) are reduced to their affine hull.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from .errors import ParameterError
+
+__all__ = ["chebyshev_center", "diameter", "cloud_geometry", "CloudGeometry"]
+
+_EPS = np.finfo(np.float64).eps
+_REL = 1e-12  # a point is inside the ball when its distance is <= radius (1 + _REL) (+ rounding)
+_SMALL = 48  # below this many candidate points the diameter is found by brute force
+_MAX_ROUNDS = 200
+
+
+class CloudGeometry(NamedTuple):
+    """Minimum enclosing ball and diameter of a point cloud.
+
+    Attributes
+    ----------
+    center : (n,) array, the Chebyshev centre ȳ.
+    radius : float, the MEB radius ρ_c.
+    diameter : float, the exact diameter D (max pairwise distance).
+    support : (k,) int array, indices of the points on the ball's boundary (k ≤ n + 1) whose
+        circumball is the MEB.
+    """
+
+    center: np.ndarray
+    radius: float
+    diameter: float
+    support: np.ndarray
+
+
+# ----------------------------------------------------------------------------- validation
+def _check_points(points: object) -> np.ndarray:
+    try:
+        P = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ParameterError.of(
+            "points", points, "a real array of shape (N, n), n in (2, 3)"
+        ) from None
+    if P.ndim != 2 or P.shape[1] not in (2, 3) or P.shape[0] < 1:
+        raise ParameterError(
+            f"points has shape {P.shape}: an array of shape (N, n), N >= 1, n in (2, 3)"
+            " is accepted",
+            "points",
+        )
+    if not np.all(np.isfinite(P)):
+        raise ParameterError("points contains non-finite values: finite numbers only", "points")
+    return P
+
+
+# ----------------------------------------------------------------------------- small exact MEB
+def _solve_small(G: list[list[float]], b: list[float]) -> list[float] | None:
+    """Solve G λ = b (k ≤ 3) by Gaussian elimination with partial pivoting; None if singular."""
+    k = len(b)
+    A = [row[:] + [b[i]] for i, row in enumerate(G)]
+    scale = max((abs(A[i][i]) for i in range(k)), default=0.0)
+    if scale == 0.0:
+        return None
+    for col in range(k):
+        piv = max(range(col, k), key=lambda r: abs(A[r][col]))
+        if abs(A[piv][col]) <= 1e-14 * scale:
+            return None
+        A[col], A[piv] = A[piv], A[col]
+        for r in range(col + 1, k):
+            f = A[r][col] / A[col][col]
+            if f:
+                for c in range(col, k + 1):
+                    A[r][c] -= f * A[col][c]
+    lam = [0.0] * k
+    for r in range(k - 1, -1, -1):
+        s = A[r][k] - sum(A[r][c] * lam[c] for c in range(r + 1, k))
+        lam[r] = s / A[r][r]
+    return lam
+
+
+def _d2(p: tuple, c: tuple) -> float:
+    return sum((pi - ci) * (pi - ci) for pi, ci in zip(p, c, strict=True))
+
+
+def _circumball(B: list[tuple]) -> tuple[tuple | None, float]:
+    """Smallest ball with every point of B on its boundary (circumball within aff(B))."""
+    if not B:
+        return None, -1.0
+    p0 = B[0]
+    if len(B) == 1:
+        return p0, 0.0
+    Q = [tuple(pi - qi for pi, qi in zip(p, p0, strict=True)) for p in B[1:]]
+    G = [[sum(a * b for a, b in zip(qi, ql, strict=True)) for ql in Q] for qi in Q]
+    rhs = [0.5 * G[i][i] for i in range(len(Q))]
+    lam = _solve_small(G, rhs)
+    if lam is None:  # affinely dependent boundary set: take the smallest ball of B instead
+        return _ball_of_few(B)
+    c = tuple(p0[d] + sum(lam[i] * Q[i][d] for i in range(len(Q))) for d in range(len(p0)))
+    return c, max(_d2(p, c) for p in B)
+
+
+def _ball_of_few(B: list[tuple]) -> tuple[tuple | None, float]:
+    """MEB of at most n + 1 points by brute force over their subsets (degenerate fallback)."""
+    from itertools import combinations
+
+    best: tuple[tuple | None, float] = (None, math.inf)
+    for k in range(1, len(B)):
+        for sub in combinations(B, k):
+            c, r2 = _circumball(list(sub))
+            if all(_d2(p, c) <= r2 * (1 + 1e-12) + 1e-300 for p in B) and r2 < best[1]:
+                best = (c, r2)
+    return best
+
+
+def _mtf(
+    L: list[tuple], end: int, B: list[tuple], d: int, tol: float
+) -> tuple[tuple | None, float]:
+    """Welzl's MEB in Gärtner's move-to-front form: MEB of L[:end] with B on the boundary."""
+    c, r2 = _circumball(B)
+    if len(B) == d + 1:
+        return c, r2
+    i = 0
+    while i < end:
+        p = L[i]
+        if c is None or _d2(p, c) > r2 * (1.0 + 0.1 * _REL) + tol:
+            c, r2 = _mtf(L, i, B + [p], d, tol)
+            L.insert(0, L.pop(i))
+        i += 1
+    return c, r2
+
+
+def _meb_of_subset(P: np.ndarray, idx: list[int]) -> tuple[np.ndarray, float, np.ndarray]:
+    """Exact MEB of the points P[idx]; returns (centre, radius, support indices into P)."""
+    o = P[idx[0]]
+    Q = P[idx] - o  # shift for conditioning
+    pts = [tuple(map(float, q)) for q in Q]
+    scale = max(float(np.abs(Q).max()), 1e-300)
+    tol = (1e-15 * scale) ** 2
+    L = list(pts)
+    c, r2 = _mtf(L, len(L), [], P.shape[1], tol)
+    center = o + np.asarray(c)
+    radius = math.sqrt(max(r2, 0.0))
+    # support: boundary points whose convex hull contains the centre (the optimality
+    # certificate of the MEB), reduced to at most n + 1 points by a basic NNLS solution
+    cq = np.asarray(c)
+    d2 = ((Q - cq) ** 2).sum(axis=1)
+    on = np.flatnonzero(d2 >= r2 * (1 - 1e-9) - 1e-9 * tol)
+    ids = np.asarray(idx)[on]
+    ids, first = np.unique(ids, return_index=True)
+    S = Q[on][first]
+    n = P.shape[1]
+    if len(ids) > 1:
+        from scipy.optimize import nnls
+
+        w = 1e3 * scale
+        lam, _ = nnls(np.vstack([S.T, np.full(len(S), w)]), np.concatenate([cq, [w]]))
+        keep = np.argsort(-lam, kind="stable")[: n + 1]
+        keep = keep[lam[keep] > 1e-12]
+        ids = np.sort(ids[keep]) if len(keep) else ids[: n + 1]
+    return center, radius, ids
+
+
+# ----------------------------------------------------------------------------- passes over N
+# Each pass over all N points is one fused loop when numba is installed (no temporaries, no
+# BLAS threads: a threaded gemv on a busy 2-core machine was 50x slower than this loop), and the
+# equivalent numpy expression otherwise; tests check both give the same results.
+try:  # pragma: no cover - exercised when numba is installed
+    import numba as _numba
+
+    @_numba.njit(cache=True, nogil=True)
+    def _far_nb(P, c):  # noqa: ANN001, ANN202
+        n = P.shape[1]
+        m = 1 << n
+        best = np.full(m, -1.0)
+        bi = np.zeros(m, dtype=np.int64)
+        for i in range(P.shape[0]):
+            s = 0.0
+            o = 0
+            for d in range(n):
+                x = P[i, d] - c[d]
+                s += x * x
+                if x > 0:
+                    o |= 1 << d
+            if s > best[o]:
+                best[o] = s
+                bi[o] = i
+        return best, bi
+
+    @_numba.njit(cache=True, nogil=True)
+    def _extremes_nb(P):  # noqa: ANN001, ANN202
+        n = P.shape[1]
+        ihi = np.zeros(n, dtype=np.int64)
+        ilo = np.zeros(n, dtype=np.int64)
+        hi = P[0].copy()
+        lo = P[0].copy()
+        for i in range(P.shape[0]):
+            for d in range(n):
+                x = P[i, d]
+                if x > hi[d]:
+                    hi[d] = x
+                    ihi[d] = i
+                elif x < lo[d]:
+                    lo[d] = x
+                    ilo[d] = i
+        return ihi, ilo
+
+    @_numba.njit(cache=True, nogil=True)
+    def _select_nb(P, c, lim2):  # noqa: ANN001, ANN202
+        out = np.empty(P.shape[0], dtype=np.int64)
+        m = 0
+        n = P.shape[1]
+        for i in range(P.shape[0]):
+            s = 0.0
+            for d in range(n):
+                x = P[i, d] - c[d]
+                s += x * x
+            if s >= lim2:
+                out[m] = i
+                m += 1
+        return out[:m]
+
+    @_numba.njit(cache=True, nogil=True)
+    def _pruned_nb(V, rad, lb):  # noqa: ANN001, ANN202
+        # V sorted by rad = ‖v − c‖ descending; a pair (i, j) can beat `best` only if
+        # rad[i] + rad[j] > best, so both loops stop at the first failing index.
+        h = V.shape[0]
+        n = V.shape[1]
+        best = lb
+        best2 = lb * lb
+        bi = -1
+        bj = -1
+        for i in range(h):
+            if rad[i] + rad[0] <= best:
+                break
+            for j in range(i + 1, h):
+                if rad[i] + rad[j] <= best:
+                    break
+                s = 0.0
+                for d in range(n):
+                    x = V[i, d] - V[j, d]
+                    s += x * x
+                if s > best2:
+                    best2 = s
+                    best = np.sqrt(s)
+                    bi = i
+                    bj = j
+        return best, bi, bj
+
+    _HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - numba absent
+    _HAVE_NUMBA = False
+
+_use_numba = _HAVE_NUMBA  # tests switch this off to check the numpy path gives the same results
+
+
+def _sqdist(P: np.ndarray, c: np.ndarray) -> np.ndarray:
+    X = P - c
+    return np.einsum("ij,ij->i", X, X)
+
+
+def _far(P: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """In each orthant around c, the largest squared distance from c and its index.
+
+    Returns (d2 (2ⁿ,), index (2ⁿ,)); an empty orthant has d2 = −1.
+    """
+    if _use_numba:
+        return _far_nb(P, c)
+    X = P - c
+    d2 = np.einsum("ij,ij->i", X, X)
+    code = (X > 0) @ (1 << np.arange(P.shape[1]))
+    m = 1 << P.shape[1]
+    best = np.full(m, -1.0)
+    bi = np.zeros(m, dtype=np.int64)
+    for o in range(m):
+        idx = np.flatnonzero(code == o)
+        if idx.size:
+            k = int(np.argmax(d2[idx]))
+            best[o], bi[o] = d2[idx[k]], idx[k]
+    return best, bi
+
+
+def _extremes(P: np.ndarray) -> set[int]:
+    """Indices of the points with the smallest and largest value of each coordinate."""
+    if _use_numba:
+        ihi, ilo = _extremes_nb(P)
+    else:
+        ihi, ilo = np.argmax(P, axis=0), np.argmin(P, axis=0)
+    return set(ihi.tolist()) | set(ilo.tolist())
+
+
+def _select(P: np.ndarray, c: np.ndarray, lim2: float) -> np.ndarray:
+    """Indices of the points at squared distance >= lim2 from c."""
+    if _use_numba:
+        return _select_nb(P, c, lim2)
+    return np.flatnonzero(_sqdist(P, c) >= lim2)
+
+
+# ----------------------------------------------------------------------------- the MEB loop
+def _meb(P: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, list[int]]:
+    """Core-set MEB: centre, radius, support indices, final core set.
+
+    The core set starts from the coordinate-wise extreme points; each round keeps the current
+    ball's support and adds, in every orthant around the centre, the farthest point if it lies
+    outside the ball. MEB(support ∪ new) has a strictly larger radius, so no ball repeats and
+    the loop ends (it also stops if rounding stalls the growth).
+    """
+    N, n = P.shape
+    if N == 1:
+        return P[0].copy(), 0.0, np.array([0]), [0]
+    core = sorted(_extremes(P))
+    r_prev = -1.0
+    for _ in range(_MAX_ROUNDS):
+        c, r, sup = _meb_of_subset(P, core)
+        thr = (r * (1 + _REL) + 4 * _EPS * (float(np.abs(c).max()) + r)) ** 2
+        best, bi = _far(P, c)
+        on = set(sup.tolist())
+        new = [
+            int(j)
+            for d2, j in zip(best.tolist(), bi.tolist(), strict=True)
+            if d2 > thr and j not in on
+        ]
+        if not new or r <= r_prev:  # all inside (or no growth: the rounding floor)
+            return c, r, sup, core
+        r_prev = r
+        # MEB(core) = MEB(support): keep only the support and the new points
+        core = sorted(on) + sorted(set(new))
+    return c, r, sup, core  # pragma: no cover - bounded by the strict radius growth
+
+
+# ----------------------------------------------------------------------------- the diameter
+def _pairwise_max(A: np.ndarray, B: np.ndarray | None = None) -> tuple[float, int, int]:
+    """max ‖a − b‖ over A × B (B = A if None), blocked; returns (D, i, j)."""
+    if B is None:
+        B = A
+    best, bi, bj = -1.0, 0, 0
+    step = max(1, 2_000_000 // max(len(B), 1))
+    for s in range(0, len(A), step):
+        blk = A[s : s + step]
+        d2 = ((blk[:, None, :] - B[None, :, :]) ** 2).sum(axis=2)
+        k = int(np.argmax(d2))
+        i, j = divmod(k, len(B))
+        if d2[i, j] > best:
+            best, bi, bj = float(d2[i, j]), s + i, j
+    return math.sqrt(best), bi, bj
+
+
+def _calipers(V: np.ndarray) -> tuple[float, int, int]:
+    """Diameter of a convex polygon with vertices V (h, 2) in counter-clockwise order.
+
+    Every antipodal pair is (an endpoint of edge i, the vertex extreme in the direction opposite
+    to edge i's outward normal); the extreme vertex is found by binary search over the monotone
+    normal angles, and its neighbours are included against rounding.
+    """
+    h = len(V)
+    E = np.roll(V, -1, axis=0) - V
+    phi = np.arctan2(E[:, 1], E[:, 0]) - np.pi / 2  # outward normal of edge i (CCW polygon)
+    phi_u = phi[0] + np.mod(phi - phi[0], 2 * np.pi)
+    phi_u = np.maximum.accumulate(phi_u)
+    target = phi[0] + np.mod(phi + np.pi - phi[0], 2 * np.pi)
+    k = np.searchsorted(phi_u, target)
+    cand = (k[:, None] + np.arange(-2, 3)[None, :]) % h  # (h, 5)
+    ends = np.stack([np.arange(h), (np.arange(h) + 1) % h], axis=1)  # (h, 2)
+    I = np.broadcast_to(ends[:, :, None], (h, 2, 5)).reshape(-1)
+    J = np.broadcast_to(cand[:, None, :], (h, 2, 5)).reshape(-1)
+    d2 = ((V[I] - V[J]) ** 2).sum(axis=1)
+    m = int(np.argmax(d2))
+    return math.sqrt(float(d2[m])), int(I[m]), int(J[m])
+
+
+def _pruned_pairs(V: np.ndarray, c: np.ndarray, lb: float) -> tuple[float, int, int]:
+    """Diameter of a point set V by a pairwise search pruned with the bound ‖p−c‖ + ‖q−c‖.
+
+    Returns (D, i, j), or (lb, −1, −1) when no pair is longer than lb. O(h²) at worst (nearly
+    co-spherical sets), usually far less.
+    """
+    rad = np.sqrt(_sqdist(V, c))
+    order = np.argsort(-rad, kind="stable")
+    V, rad = np.ascontiguousarray(V[order]), rad[order]
+    if _use_numba:
+        best, bi, bj = _pruned_nb(V, rad, lb)
+    else:
+        best, bi, bj = lb, -1, -1
+        step = max(1, 1_000_000 // max(len(V), 1))
+        for s in range(0, len(V), step):
+            if rad[s] + rad[0] <= best:
+                break
+            # partners q must satisfy rad_q > best − rad_p >= best − rad[s]
+            m = int(np.searchsorted(-rad, -(best - rad[s]), side="right"))
+            W = V[: max(m, 1)]
+            blk = V[s : s + step]
+            d2 = ((blk[:, None, :] - W[None, :, :]) ** 2).sum(axis=2)
+            k = int(np.argmax(d2))
+            i, j = divmod(k, W.shape[0])
+            if math.sqrt(float(d2[i, j])) > best:
+                best, bi, bj = math.sqrt(float(d2[i, j])), s + i, j
+    if bi < 0:
+        return float(best), -1, -1
+    return float(best), int(order[bi]), int(order[bj])
+
+
+def _diameter_of(Q: np.ndarray) -> tuple[float, int, int]:
+    """Exact diameter of the candidate points Q (m, d), d ≤ 3; returns (D, i, j) into Q."""
+    m, d = Q.shape
+    if m <= _SMALL:
+        return _pairwise_max(Q)
+    if d == 1:
+        i, j = int(np.argmin(Q[:, 0])), int(np.argmax(Q[:, 0]))
+        return float(Q[j, 0] - Q[i, 0]), i, j
+    from scipy.spatial import ConvexHull, QhullError
+
+    mean = Q.mean(axis=0)
+    try:
+        hull = ConvexHull(Q)
+    except (QhullError, ValueError):
+        # degenerate: reduce to the affine hull (collinear / coplanar candidates)
+        X = Q - mean
+        _, s, Vt = np.linalg.svd(X, full_matrices=False)
+        rank = int(np.sum(s > s[0] * 1e-10)) if s[0] > 0 else 0
+        if rank == 0:
+            return 0.0, 0, 0
+        rank = min(rank, d - 1)
+        _, i, j = _diameter_of(X @ Vt[:rank].T)
+        return float(np.linalg.norm(Q[i] - Q[j])), i, j
+    vid = hull.vertices
+    V = Q[vid]
+    if len(V) <= _SMALL:
+        D, i, j = _pairwise_max(V)
+    elif d == 2:
+        D, i, j = _calipers(V)
+    else:
+        lb, i0, j0 = _pairwise_max(V[:: max(1, len(V) // _SMALL)])
+        D, i, j = _pruned_pairs(V, mean, lb)
+        if i < 0:
+            step = max(1, len(V) // _SMALL)
+            i, j = i0 * step, j0 * step
+    return float(np.linalg.norm(Q[vid[i]] - Q[vid[j]])), int(vid[i]), int(vid[j])
+
+
+def _geometry(P: np.ndarray, want_diameter: bool) -> CloudGeometry:
+    c, r, sup, core = _meb(P)
+    if not want_diameter:
+        return CloudGeometry(c, r, math.nan, sup)
+    if len(P) == 1:
+        return CloudGeometry(c, r, 0.0, sup)
+    lb, i, _ = _pairwise_max(P[core])
+    # a better lower bound by two farthest-point ("double normal") passes
+    a = core[i]
+    for _ in range(2):
+        best, bi = _far(P, P[a])
+        k = int(np.argmax(best))
+        lb = max(lb, math.sqrt(float(best[k])))
+        a = int(bi[k])
+    # a pair at distance >= lb has both points at distance >= lb − r·(1 + slack) from c
+    lim = max(lb - r * (1 + 1e-9) - 1e-12 * (lb + 1e-300), 0.0)
+    if lim > 0:
+        Q = P[_select(P, c, lim * lim * (1 - 1e-12))]
+    else:
+        Q = P
+    D, i, j = _diameter_of(Q)
+    return CloudGeometry(c, r, max(D, lb), sup)
+
+
+# ----------------------------------------------------------------------------- public API
+def chebyshev_center(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Chebyshev centre ȳ and radius of a point cloud (paper §4.2, both modes).
+
+    ȳ = argmin_y max_j ‖y − p_j‖ is the centre of the minimum enclosing ball, computed exactly
+    (to rounding: every point lies within radius·(1 + 1e-12)) by a core-set iteration with
+    Welzl's algorithm on the core set; O(N) per round, a handful of rounds.
+
+    Parameters
+    ----------
+    points : (N, n) array, n ∈ {2, 3}, finite.
+
+    Returns
+    -------
+    center : (n,) array
+    radius : float
+    """
+    P = _check_points(points)
+    g = _geometry(P, want_diameter=False)
+    return g.center, g.radius
+
+
+def diameter(points: np.ndarray) -> float:
+    """Exact diameter max_{i,j} ‖p_i − p_j‖ of a point cloud (paper eq. lip, D(z)), n ∈ {2, 3}.
+
+    Computed over the convex-hull vertices of the points that can belong to a diametral pair
+    (never an O(N²) pass over all points).
+    """
+    P = _check_points(points)
+    return _geometry(P, want_diameter=True).diameter
+
+
+def cloud_geometry(points: np.ndarray) -> CloudGeometry:
+    """Chebyshev centre, MEB radius, diameter and support of a point cloud in one go.
+
+    Shares the passes over the points between :func:`chebyshev_center` and :func:`diameter`
+    (the diameter's candidate filter reuses the MEB's last distance pass).
+    """
+    P = _check_points(points)
+    return _geometry(P, want_diameter=True)
