@@ -74,8 +74,6 @@ CONTROLS = ("quadratic", "linear", "none")
 
 # Bytes allowed for one temporary array of the chunked computations (exact_kl, log_S_batch).
 _CHUNK_BYTES = 64 * 2**20
-# engine=None uses numba (if importable) from this many particles on; below, numpy is as fast.
-_NUMBA_MIN_N = 50_000
 # engine=None in exact_kl uses numba (if importable) from this many (sample, particle) pairs on.
 _NUMBA_MIN_PAIRS = 10_000_000
 
@@ -452,8 +450,6 @@ def _log_S_vector(logw, x, r, t, sc: Scenario, engine: str | None) -> np.ndarray
         raise ParameterError("logw is -inf everywhere: some weight must be > 0", "logw")
     if not math.isfinite(top):
         raise ParameterError("logw contains NaN or +inf: finite values or -inf only", "logw")
-    if engine is None:
-        engine = "numba" if x.shape[0] >= _NUMBA_MIN_N and numba_available() else "numpy"
     if engine == "numba":
         out = _log_S_numba(logw, x, r, t, sc)
     else:
@@ -475,8 +471,10 @@ def log_S_arrays(logw, x, r, t, sc: Scenario, *, engine: str | None = None) -> d
     x, r, t : arrays (N, n), (N,), (N,)
     sc : Scenario
     engine : None, "numpy" or "numba"
-        None: the fused numba kernel from N = 50 000 on if numba is importable, else numpy.
-        Both give the same values up to rounding (tested).
+        None means numpy (about 35 ms for N = 10⁶ on 2 cores). "numba" is a fused two-pass
+        parallel kernel without (N,) temporaries; it was measured 1.7× faster on idle cores
+        and slower on busy ones, so it is opt-in. Both give the same values up to rounding
+        (tested).
 
     Returns
     -------
