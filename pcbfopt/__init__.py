@@ -41,6 +41,20 @@ _LAZY: dict[str, str] = {
     "neff_distinct": "observer",
     "log_likelihood": "observer",
     "log_likelihood_ratio": "observer",
+    "step_detailed": "observer",
+    # leakage (SPEC §C)
+    "log_kernels": "leakage",
+    "log_S": "leakage",
+    "log_S_batch": "leakage",
+    "lower_bound": "leakage",
+    "lower_bound_terms": "leakage",
+    "upper_bound": "leakage",
+    "exact_kl": "leakage",
+    "barrier": "leakage",
+    "effective_mass_bound": "leakage",
+    # Chebyshev centre (paper §4.2)
+    "chebyshev_center": "chebyshev",
+    "diameter": "chebyshev",
 }
 
 __all__ = [
