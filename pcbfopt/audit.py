@@ -22,6 +22,7 @@ from .scenario import Scenario
 __all__ = [
     "AuditRow",
     "run_audit",
+    "run_audit_command",
     "to_markdown",
     "AUDITS",
     "theorem1_example",
@@ -466,3 +467,27 @@ AUDITS.update(
         "freezing": lambda **k: freezing(seeds=k["seeds"], n_jobs=k["n_jobs"]),
     }
 )
+
+
+def run_audit_command(args: Any) -> list[AuditRow]:
+    """``pcbfopt audit [--out FILE.md] [--seed S]``: print the audit table (and write it).
+
+    Optional attributes read when present: ``draws`` (default 2000), ``beliefs`` (300),
+    ``seeds`` (6), ``jobs``.
+    """
+    rows = run_audit(
+        draws=int(getattr(args, "draws", None) or 2000),
+        beliefs=int(getattr(args, "beliefs", None) or 300),
+        seeds=int(getattr(args, "seeds", None) or 6),
+        seed=int(getattr(args, "seed", 0) or 0),
+        n_jobs=getattr(args, "jobs", None),
+    )
+    text = to_markdown(rows)
+    print(text)
+    out = getattr(args, "out", None)
+    if out:
+        from pathlib import Path
+
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(text)
+    return rows

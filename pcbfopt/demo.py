@@ -31,7 +31,16 @@ import numpy as np
 from .errors import ParameterError
 from .scenario import Scenario
 
-__all__ = ["AGENTS", "OBSERVERS", "run_demo", "run_study", "agent_scenario", "aggregate"]
+__all__ = [
+    "AGENTS",
+    "OBSERVERS",
+    "run_demo",
+    "run_study",
+    "run_simulate_command",
+    "agent_scenario",
+    "aggregate",
+    "table_markdown",
+]
 
 AGENTS = ("compliant", "track", "privacy")
 """Agents of the demo: label → controller (``privacy`` is the step program, objective privacy)."""
@@ -318,3 +327,53 @@ def run_study(
     """The committed study: :func:`run_demo` with ≥ 20 seeds and 20000-sample exact KL."""
     kw.setdefault("exact_kl_samples", 20000)
     return run_demo(out_dir, seeds=seeds, progress=progress, **kw)
+
+
+# --------------------------------------------------------------------------- CLI adapter
+def run_simulate_command(args: Any) -> dict[str, Any]:
+    """``pcbfopt simulate [SCENARIO.toml] [--controller C] [--observer paper|robust]
+    [--seed S] [--out DIR] [--quiet]``: one closed-loop run; writes ``DIR/log.csv`` (per step),
+    ``DIR/summary.json`` and ``DIR/trajectory.png``, and prints the summary.
+
+    Optional attributes read when present: ``observer_model``, ``horizon``, ``backend``,
+    ``fallback``, ``disturbance``.
+    """
+    from . import plots
+    from .simulate import simulate
+
+    path = getattr(args, "scenario", None)
+    sc = Scenario.from_toml(path) if path else Scenario.default()
+    out = Path(getattr(args, "out", None) or "pcbfopt-out/simulate")
+    out.mkdir(parents=True, exist_ok=True)
+    quiet = bool(getattr(args, "quiet", False))
+    obs = getattr(args, "observer", None)
+    H = getattr(args, "horizon", None) or sc.horizon
+    r = simulate(
+        sc,
+        controller=getattr(args, "controller", None),
+        seed=getattr(args, "seed", None),
+        observer=None if obs in (None, "scenario") else obs,
+        observer_model=getattr(args, "observer_model", None),
+        backend=getattr(args, "backend", None),
+        fallback=getattr(args, "fallback", None),
+        disturbance=getattr(args, "disturbance", None),
+        horizon=H,
+        log_path=out / "log.csv",
+        progress=not quiet,
+        snapshot_times=(0.0, round(H / 4, 1), round(H / 2, 1), H),
+    )
+    s = dict(r.summary)
+    (out / "summary.json").write_text(json.dumps(s, indent=1, default=_json))
+    plots.plot_trajectories({f"{r.controller} (seed {r.seed})": r}, out / "trajectory.png",
+                            title=f"observer: {r.observer}")
+    if not quiet:
+        for k in (
+            "controller", "observer", "observer_model", "seed", "steps", "time_to_inference",
+            "exact_kl_0", "exact_kl_end", "H_lower_end", "goal_err_end",
+            "goal_reached_by_tstar", "envelope_kept", "feasible_fraction", "fallback_steps",
+            "froze", "froze_at",
+        ):
+            v = s.get(k)
+            print(f"{k:<22} {v:.4g}" if isinstance(v, float) else f"{k:<22} {v}")
+        print(f"log, summary and trajectory in {out}/")
+    return s

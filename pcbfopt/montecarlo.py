@@ -50,6 +50,7 @@ __all__ = [
     "run_episodes",
     "estimates_from_events",
     "run_mc",
+    "run_mc_command",
 ]
 
 MODES = ("sound", "paper")
@@ -511,4 +512,41 @@ def run_mc(
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         res.to_csv(Path(out_dir) / "mc.csv")
         (Path(out_dir) / "mc.md").write_text(res.to_markdown())
+    return res
+
+
+def run_mc_command(args: Any) -> MCResult:
+    """``pcbfopt mc [--scenario S.toml] [--draws M] [--seed S] [--jobs J] [--scheduler ADDR]
+    [--out DIR] [--quiet]``: :func:`run_mc` with M episodes per controller; writes
+    ``DIR/mc.csv``, ``DIR/mc.md``, ``DIR/mc.png`` and the resumable chunks, prints the table.
+
+    Optional attributes read when present: ``horizon`` (s, default 1), ``controllers``
+    (list, default track and obfuscate), ``observer`` (default robust), ``mu``, ``chunk``.
+    """
+    from .plots import plot_mc
+
+    path = getattr(args, "scenario", None)
+    sc = Scenario.from_toml(path) if path else None
+    out = Path(getattr(args, "out", None) or "pcbfopt-out/mc")
+    quiet = bool(getattr(args, "quiet", False))
+    jobs = getattr(args, "jobs", None)
+    res = run_mc(
+        sc,
+        episodes=int(getattr(args, "draws", 2000)),
+        horizon=float(getattr(args, "horizon", None) or 1.0),
+        controllers=tuple(getattr(args, "controllers", None) or ("track", "obfuscate")),
+        observer=getattr(args, "observer", None) or "robust",
+        mu=getattr(args, "mu", None),
+        seed=int(getattr(args, "seed", 0) or 0),
+        chunk=int(getattr(args, "chunk", None) or 50),
+        n_jobs=None if jobs in (None, -1) else int(jobs),
+        out_dir=out,
+        scheduler=getattr(args, "scheduler", None),
+        progress=not quiet,
+    )
+    plot_mc(res, out / "mc.png", title=f"{res.config['episodes']} episodes of "
+            f"{res.config['steps']} steps, observer {res.config['observer']}")
+    if not quiet:
+        print(res.to_markdown())
+        print(f"results in {out}/")
     return res
