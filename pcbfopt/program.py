@@ -114,7 +114,20 @@ class SOC:
                 f"ball center has shape {center.shape}: expected ({S.shape[0]},) to match S "
                 f"{S.shape}"
             )
-        return cls(S, -center, np.zeros(S.shape[1]), radius)
+        try:
+            d = float(radius)
+        except (TypeError, ValueError):
+            raise ProgramError(f"ball radius = {radius!r}: expected a float") from None
+        _finite("ball S", S)
+        _finite("ball center", center)
+        if not np.isfinite(d):
+            raise ProgramError(f"SOC.d (ball radius) = {d!r}: expected a finite float")
+        # validated here: build without re-checking (the hot path of step programs)
+        cone = object.__new__(cls)
+        for name, val in (("F", _ro(S)), ("g", _ro(-center)), ("c", _ro(np.zeros(S.shape[1]))),
+                          ("d", d)):
+            object.__setattr__(cone, name, val)
+        return cone
 
     def violation(self, x: np.ndarray) -> float:
         """``max(‖F x + g‖ − cᵀ x − d, 0)``."""
@@ -173,7 +186,11 @@ class Program:
         if asym > 1e-9 * scale:
             raise ProgramError(f"P is not symmetric: max |P − Pᵀ| = {asym:.3g}")
         P = 0.5 * (P + P.T)
-        lam = float(np.linalg.eigvalsh(P)[0]) if nv > 1 else float(P[0, 0])
+        diag = P.diagonal()
+        if nv == 1 or not (P - np.diag(diag)).any():  # diagonal: the common case, no eig
+            lam = float(diag.min())
+        else:
+            lam = float(np.linalg.eigvalsh(P)[0])
         if lam < -1e-9 * scale:
             raise ProgramError(
                 f"P is not positive semidefinite: smallest eigenvalue {lam:.3g} < 0"
@@ -328,7 +345,10 @@ class Program:
     @property
     def trivially_infeasible(self) -> bool:
         """True when some ``lb > ub``: infeasible without any solver."""
-        return bool((self.lb > self.ub).any())
+        v = self._cache.get("trivially_infeasible")
+        if v is None:
+            v = self._cache["trivially_infeasible"] = bool((self.lb > self.ub).any())
+        return v
 
     # ------------------------------------------------------------------ evaluation
     def objective(self, x: Any) -> float:
@@ -345,15 +365,39 @@ class Program:
         x = np.asarray(x, dtype=float)
         if x.shape != (self.nv,) or not np.isfinite(x).all():
             return float("inf")
+        M, h, A, b, Fs, gs, Cs, ds, starts = self._residual_form()
         r = 0.0
-        if self.A.shape[0]:
-            r = max(r, float(np.abs(self.A @ x - self.b).max()))
-        if self.G.shape[0]:
-            r = max(r, float((self.G @ x - self.h).max()))
-        r = max(r, float((self.lb - x).max()), float((x - self.ub).max()))
-        for cone in self.cones:
-            r = max(r, cone.violation(x))
+        if h.size:
+            r = max(r, float((M @ x - h).max()))
+        if b.size:
+            r = max(r, float(np.abs(A @ x - b).max()))
+        if ds.size:
+            v = Fs @ x + gs
+            norms = np.sqrt(np.add.reduceat(v * v, starts))
+            r = max(r, float((norms - Cs @ x - ds).max()))
         return r
+
+    def _residual_form(self) -> tuple:
+        form = self._cache.get("residual_form")
+        if form is None:
+            nv = self.nv
+            lbi = np.flatnonzero(np.isfinite(self.lb))
+            ubi = np.flatnonzero(np.isfinite(self.ub))
+            eye = np.eye(nv)
+            M = np.vstack((self.G, eye[ubi], -eye[lbi]))
+            h = np.concatenate((self.h, self.ub[ubi], -self.lb[lbi]))
+            if self.cones:
+                Fs = np.vstack([c.F for c in self.cones])
+                gs = np.concatenate([c.g for c in self.cones])
+                Cs = np.vstack([c.c for c in self.cones])
+                ds = np.array([c.d for c in self.cones])
+                starts = np.cumsum([0] + [c.k for c in self.cones[:-1]])
+            else:
+                Fs, gs = np.zeros((0, nv)), np.zeros(0)
+                Cs, ds, starts = np.zeros((0, nv)), np.zeros(0), np.zeros(0, dtype=int)
+            form = (M, h, self.A, self.b, Fs, gs, Cs, ds, starts)
+            self._cache["residual_form"] = form
+        return form
 
     def rhs_scale(self) -> float:
         """``1 +`` the largest |right-hand side| over b, h, finite bounds, cone d and ‖g‖."""

@@ -5,7 +5,9 @@ applies the rules once, for every backend:
 
 - ``optimal`` only when pcbfopt's primal residual (:meth:`Program.residual`, the largest
   constraint violation) is ≤ ``1e-6 · program.rhs_scale()``; a solver-optimal point that fails
-  this check becomes ``inaccurate``;
+  this check becomes ``inaccurate``; where the backend returns duals, ``optimal`` also needs
+  pcbfopt's scaled KKT residual (stationarity, dual sign, complementarity) ≤ ``DUAL_TOL`` —
+  this catches a feasible point from a wrong active set, which no primal check can;
 - on ``infeasible`` (and ``error``) ``x``, ``u`` and ``mu`` are None — never the finite garbage
   some solvers return (OSQP fills 2.1e9);
 - a backend exception becomes ``error`` with the exception's message (:meth:`Solution.failed`).
@@ -22,10 +24,54 @@ import numpy as np
 if TYPE_CHECKING:
     from .program import Program
 
-__all__ = ["Status", "Solution", "OPTIMAL_TOL"]
+__all__ = ["Status", "Solution", "OPTIMAL_TOL", "DUAL_TOL", "kkt_residual"]
 
 OPTIMAL_TOL = 1e-6
 """Relative primal-residual tolerance of ``optimal``: residual ≤ OPTIMAL_TOL · rhs_scale."""
+
+DUAL_TOL = 1e-5
+"""Relative KKT tolerance applied when a backend returns duals (see :func:`kkt_residual`)."""
+
+
+def kkt_residual(program: Program, x: np.ndarray, y: dict) -> float:
+    """Largest scaled violation of stationarity, dual sign and complementarity of (x, y).
+
+    Uses the sign convention of :attr:`Solution.y`. Scaled by ``(1 + max|q|, |P|, |y|) ·
+    rhs_scale`` so that it is comparable to ``DUAL_TOL``. Infinite bounds carry no multiplier.
+    """
+    try:
+        ye, yi, yl, yu, soc = y["eq"], y["ineq"], y["lb"], y["ub"], y["soc"]
+        r = program.P @ x + program.q - yl + yu
+        if ye.size:
+            r = r + program.A.T @ ye
+        if yi.size:
+            r = r + program.G.T @ yi
+        worst = 0.0
+        big = max(1.0, float(np.abs(program.q).max()), float(np.abs(program.P).max()))
+        for arr in (ye, yi, yl, yu):
+            if arr.size:
+                big = max(big, float(np.abs(arr).max()))
+        for cone, lam in zip(program.cones, soc, strict=True):
+            r = r - (cone.c * lam[0] + cone.F.T @ lam[1:])
+            t = float(cone.c @ x) + cone.d
+            v = cone.F @ x + cone.g
+            big = max(big, float(np.abs(lam).max()))
+            worst = max(worst, float(np.linalg.norm(lam[1:])) - lam[0],
+                        abs(float(lam[0] * t + lam[1:] @ v)))
+        worst = max(worst, float(np.abs(r).max()))
+        if yi.size:
+            worst = max(worst, -float(yi.min()),
+                        float(np.abs(yi * (program.h - program.G @ x)).max()))
+        worst = max(worst, -float(yl.min()), -float(yu.min()))
+        fl = np.isfinite(program.lb)
+        fu = np.isfinite(program.ub)
+        worst = max(worst, float(np.abs(np.where(fl, yl * (x - np.where(fl, program.lb, 0)),
+                                                 yl)).max()))
+        worst = max(worst, float(np.abs(np.where(fu, yu * (np.where(fu, program.ub, 0) - x),
+                                                 yu)).max()))
+        return worst / (big * program.rhs_scale())
+    except (KeyError, ValueError, TypeError, IndexError):
+        return float("nan")
 
 
 class Status(StrEnum):
@@ -102,9 +148,12 @@ class Solution:
         """
         status = Status(raw_status)
         xv: np.ndarray | None = None
-        if x is not None and status not in (Status.infeasible, Status.error):
-            xv = np.array(x, dtype=float).reshape(-1)
-            if xv.shape != (program.nv,) or not np.isfinite(xv).all():
+        if x is not None and status is not Status.infeasible and status is not Status.error:
+            xv = np.asarray(x, dtype=float)
+            if xv is x and not xv.flags.owndata:
+                xv = xv.copy()
+            xv = xv.reshape(-1)
+            if xv.shape != (program.nv,):
                 xv = None
         if xv is None:
             residual = float("nan")
@@ -113,21 +162,39 @@ class Solution:
                 backend_status = f"{backend_status} (no finite solution vector returned)".strip()
             y = None
         else:
-            residual = program.residual(xv)
-            if status is Status.optimal and not residual <= OPTIMAL_TOL * program.rhs_scale():
+            residual = program.residual(xv)  # inf when x is not finite
+            if residual == float("inf"):
+                xv = None
+                y = None
+                residual = float("nan")
+                if status in (Status.optimal, Status.inaccurate):
+                    status = Status.error
+                    backend_status = f"{backend_status} (non-finite solution vector)".strip()
+            elif status is Status.optimal and not residual <= OPTIMAL_TOL * program.rhs_scale():
                 status = Status.inaccurate
+            elif status is Status.optimal and y is not None:
+                kkt = kkt_residual(program, xv, y)
+                if info is None:
+                    info = {}
+                info["kkt_residual"] = kkt
+                if kkt > DUAL_TOL:  # a feasible but not optimal point (wrong active set)
+                    status = Status.inaccurate
+                    backend_status = f"{backend_status} (KKT residual {kkt:.2g} > {DUAL_TOL:g})"
         if xv is None:
             u = mu = objective = None
         else:
             xv.setflags(write=False)
             u = xv[program.u_index]
-            mi = program.mu_index
+            mi = program._cache.get("mu_index", -1)
+            if mi == -1:
+                mi = program._cache["mu_index"] = program.mu_index
             mu = None if mi is None else float(xv[mi])
-            objective = program.objective(xv)
+            objective = float(0.5 * (xv @ (program.P @ xv)) + program.q @ xv)
         return cls(
             status=status, x=xv, u=u, mu=mu, y=y, objective=objective, backend=backend,
             backend_status=str(backend_status), build_time_s=float(build_time_s),
-            solve_time_s=float(solve_time_s), primal_residual=residual, info=dict(info or {}),
+            solve_time_s=float(solve_time_s), primal_residual=residual,
+            info=info if info is not None else {},
         )
 
     @classmethod

@@ -151,7 +151,13 @@ def _not_installed(name: str, spec: _Spec) -> SolverNotFound:
     )
 
 
+_RESOLVED: dict[str, tuple[_Spec, Any, Any]] = {}
+
+
 def _module(name: str) -> tuple[_Spec, Any, Any]:
+    hit = _RESOLVED.get(name)
+    if hit is not None:
+        return hit
     spec = _spec(name)
     if spec.module == "qpsolvers_" and not _installed("qpsolvers"):
         raise _not_installed(name, spec)
@@ -159,6 +165,7 @@ def _module(name: str) -> tuple[_Spec, Any, Any]:
         raise _not_installed(name, spec)
     mod = importlib.import_module(f"{__name__}.{spec.module}")
     flags = getattr(mod, spec.flags) if spec.flags else mod
+    _RESOLVED[name] = (spec, mod, flags)
     return spec, mod, flags
 
 
@@ -223,11 +230,15 @@ def solve(program: Program, backend: str = "clarabel", **settings: Any) -> Solut
     if not isinstance(program, Program):
         raise ParameterError.of("program", type(program).__name__, "a pcbfopt Program")
     spec, mod, flags = _module(backend)
-    facets = _facets(settings.pop("facets", _DEFAULT_FACETS))
-    merged = dict(flags.DEFAULTS)
     if settings:
-        mod.validate(backend, settings)
-        merged.update(settings)
+        facets = _facets(settings.pop("facets", _DEFAULT_FACETS))
+        merged = dict(flags.DEFAULTS)
+        if settings:
+            mod.validate(backend, settings)
+            merged.update(settings)
+    else:
+        facets = _DEFAULT_FACETS
+        merged = flags.DEFAULTS  # backends never mutate their settings
     t0 = time.perf_counter()
     prog = program if flags.CONES else program.to_polytope(facets)
     t_conv = time.perf_counter() - t0

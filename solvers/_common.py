@@ -12,7 +12,39 @@ import numpy as np
 
 from pcbfopt.program import Program
 
-__all__ = ["QPForm", "qp_form", "csc", "triu_csc", "check_settings"]
+__all__ = ["QPForm", "qp_form", "csc", "light_csc", "triu_csc", "check_settings"]
+
+
+class LightCSC:
+    """The CSC arrays of a dense matrix without scipy's constructor checks.
+
+    clarabel's Python API reads ``data``, ``indices``, ``indptr``, ``shape`` (and the format
+    flags) from the object it is given, so this duck type is accepted; building it costs a few
+    µs where ``scipy.sparse.csc_matrix`` costs tens, which dominated pcbfopt's overhead on
+    step programs. Only for solvers that read the arrays (clarabel); OSQP gets scipy's type.
+    """
+
+    __slots__ = ("data", "indices", "indptr", "shape", "nnz")
+    has_canonical_format = True
+    has_sorted_indices = True
+    format = "csc"
+
+    def __init__(self, M: np.ndarray) -> None:
+        m, n = M.shape
+        MT = M.T
+        mask = MT != 0.0
+        counts = mask.sum(axis=1)
+        indptr = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(counts, out=indptr[1:])
+        self.indices = np.nonzero(mask)[1].astype(np.int64)
+        self.data = np.ascontiguousarray(MT[mask], dtype=float)
+        self.indptr = indptr
+        self.shape = (m, n)
+        self.nnz = int(indptr[-1])
+
+
+def light_csc(M: np.ndarray) -> LightCSC:
+    return LightCSC(M)
 
 
 def csc(M: np.ndarray) -> Any:
@@ -74,6 +106,30 @@ def qp_form(program: Program) -> QPForm:
         )
         program._cache["qp_form"] = form
     return form
+
+
+def independent_equalities(
+    A: np.ndarray, b: np.ndarray, rtol: float = 1e-10
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Full-row-rank equalities ``A' x = b'`` with the solutions of ``A x = b``, by SVD.
+
+    ``A = U Σ Vᵀ``; with the r singular values above ``rtol · σ_max``, ``A' = U_rᵀ A`` and
+    ``b' = U_rᵀ b``. Returns ``(A', b', U_r)`` (a multiplier ``y'`` of ``A'`` is ``U_r y'`` for
+    ``A``), or None when ``A x = b`` is inconsistent (``b`` has a component outside the range).
+    Active-set and NLP solvers (DAQP, quadprog, IPOPT) fail or misreport on dependent rows.
+    """
+    m = A.shape[0]
+    if m == 0:
+        return A, b, np.zeros((0, 0))
+    U, sv, _ = np.linalg.svd(A, full_matrices=False)
+    r = int((sv > rtol * max(sv[0], 1e-300)).sum()) if sv.size else 0
+    Ur = U[:, :r]
+    resid = b - Ur @ (Ur.T @ b)
+    if np.abs(resid).max(initial=0.0) > 1e-9 * (1.0 + np.abs(b).max(initial=0.0)):
+        return None
+    if r == m:
+        return A, b, np.eye(m)
+    return Ur.T @ A, Ur.T @ b, Ur
 
 
 def split_box_duals(

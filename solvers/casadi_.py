@@ -22,6 +22,10 @@ CasADi's ``print_time``, ``error_on_fail``, ``verbose``, plus pcbfopt's ``x0`` (
 Defaults: ``ipopt.tol = 1e-10``, ``ipopt.constr_viol_tol = 1e-10``, ``ipopt.print_level = 0``,
 ``ipopt.sb = "yes"``, ``print_time = False``.
 
+Dependent equality rows are reduced first (SVD), for both: IPOPT stops with
+``Not_Enough_Degrees_Of_Freedom`` when there are more equalities than variables, and qpOASES
+declared a feasible LP with a redundant equality infeasible.
+
 Limitations, kept honest:
 
 - IPOPT is a local NLP method. Its ``Infeasible_Problem_Detected`` is a *local* certificate (a
@@ -46,7 +50,7 @@ import numpy as np
 from pcbfopt.program import Program
 from pcbfopt.solution import Solution, Status
 
-from ._common import check_settings, qp_form
+from ._common import check_settings, independent_equalities, qp_form
 
 NAME = "casadi"
 PACKAGE = "casadi"
@@ -145,12 +149,17 @@ def solve(program: Program, settings: dict) -> Solution:
 
     t0 = time.perf_counter()
     f = qp_form(program)
-    nv, me, mi = program.nv, program.n_eq, program.n_in
+    eq = independent_equalities(f.A, f.b)
+    if eq is None:
+        return Solution.failed(NAME, "inconsistent equalities A x = b (detected by pcbfopt)",
+                               status=Status.infeasible)
+    Ae, be, U = eq
+    nv, me, mi = program.nv, Ae.shape[0], program.n_in
     opts = dict(settings)
     if "hessian_type" not in opts and np.linalg.eigvalsh(f.P)[0] <= 1e-12 * (
             1.0 + np.abs(f.P).max()):
         opts["hessian_type"] = "semidef"
-    M = np.vstack((f.A, f.G))
+    M = np.vstack((Ae, f.G))
 
     def make() -> Any:
         Hs = casadi.Sparsity.dense(nv, nv)
@@ -160,8 +169,8 @@ def solve(program: Program, settings: dict) -> Solution:
     fn = _cached(("qpoases", nv, me, mi, _key(opts)), make)
     args = {
         "h": casadi.DM(f.P), "g": casadi.DM(f.q), "a": casadi.DM(M),
-        "lba": casadi.DM(np.concatenate((f.b, np.full(mi, -np.inf)))),
-        "uba": casadi.DM(np.concatenate((f.b, f.h))),
+        "lba": casadi.DM(np.concatenate((be, np.full(mi, -np.inf)))),
+        "uba": casadi.DM(np.concatenate((be, f.h))),
         "lbx": casadi.DM(f.lb), "ubx": casadi.DM(f.ub),
     }
     t1 = time.perf_counter()
@@ -183,7 +192,7 @@ def solve(program: Program, settings: dict) -> Solution:
     if x is not None:
         la = np.array(out["lam_a"]).reshape(-1)
         lx = np.array(out["lam_x"]).reshape(-1)
-        y = {"eq": la[:me].copy(), "ineq": np.maximum(la[me:], 0.0),
+        y = {"eq": U @ la[:me], "ineq": np.maximum(la[me:], 0.0),
              "lb": np.maximum(-lx, 0.0), "ub": np.maximum(lx, 0.0), "soc": []}
     return Solution.from_backend(
         program, NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
@@ -231,14 +240,19 @@ def solve_ipopt(program: Program, settings: dict) -> Solution:
             return Solution.failed(
                 IPOPT.NAME, f"cones[{i}] is a ball of negative radius {cone.d:.6g} "
                 "(detected by pcbfopt)", status=Status.infeasible)
+    eq = independent_equalities(program.A, program.b)
+    if eq is None:
+        return Solution.failed(IPOPT.NAME, "inconsistent equalities A x = b (detected by "
+                               "pcbfopt)", status=Status.infeasible)
+    Ae, be, U = eq
     opts = dict(settings)
     x0 = opts.pop("x0", None)
-    nv, me, mi = program.nv, program.n_eq, program.n_in
+    nv, me, mi = program.nv, Ae.shape[0], program.n_in
     dims = tuple(c.k for c in program.cones)
     cs = tuple(not c.is_ball for c in program.cones)
     fn = _cached(("ipopt", nv, me, mi, dims, cs, _key(opts)),
                  lambda: _nlp(nv, me, mi, dims, cs, opts))
-    pv = [program.P.ravel(order="F"), program.q, program.A.ravel(order="F"), program.b,
+    pv = [program.P.ravel(order="F"), program.q, Ae.ravel(order="F"), be,
           program.G.ravel(order="F"), program.h]
     ubg = [np.zeros(me), np.zeros(mi)]
     lbg = [np.zeros(me), np.full(mi, -np.inf)]
@@ -277,7 +291,7 @@ def solve_ipopt(program: Program, settings: dict) -> Solution:
                 extra = max(float(lg[i]), 0.0)
                 i += 1
             soc.append(np.concatenate(([2.0 * lam * t + extra], -2.0 * lam * v)))
-        y = {"eq": lg[:me].copy(), "ineq": np.maximum(lg[me:me + mi], 0.0),
+        y = {"eq": U @ lg[:me], "ineq": np.maximum(lg[me:me + mi], 0.0),
              "lb": np.maximum(-lx, 0.0), "ub": np.maximum(lx, 0.0), "soc": soc}
     return Solution.from_backend(
         program, IPOPT.NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,

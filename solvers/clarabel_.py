@@ -9,13 +9,18 @@ Settings (``clarabel.DefaultSettings`` attribute names; pcbfopt's defaults in ``
 =====================  =========  =====================================================
 setting                default    meaning
 =====================  =========  =====================================================
-tol_feas               1e-9       primal/dual feasibility tolerance (clarabel: 1e-8)
-tol_gap_abs/rel        1e-9       duality gap tolerances (clarabel: 1e-8)
-tol_ktratio            1e-7       κ/τ ratio (clarabel: 1e-6)
+tol_feas               1e-10      primal/dual feasibility tolerance (clarabel: 1e-8)
+tol_gap_abs/rel        1e-11      duality gap tolerances (clarabel: 1e-8)
+tol_ktratio            1e-8       κ/τ ratio (clarabel: 1e-6)
 max_iter               200        iterations
 presolve_enable        False      off, so that :class:`ClarabelSession` may ``update``
 verbose                False      clarabel prints nothing
 =====================  =========  =====================================================
+
+Why so tight: an interior point method's error in ``x`` along an active cone's boundary
+scales like the square root of the gap (the objective is flat to first order there). At
+clarabel's defaults a projection onto a ball was off by 3e-6 tangentially; at 1e-11 the error
+is ≈1e-7, for one or two extra iterations.
 
 Re-solving: :class:`ClarabelSession` keeps one ``clarabel.DefaultSolver`` and, when a new
 program differs only in ``q`` and right-hand sides (``b``, ``h``, bounds, cone ``g``/``d``),
@@ -35,17 +40,17 @@ from pcbfopt.errors import SolverError
 from pcbfopt.program import Program
 from pcbfopt.solution import Solution, Status
 
-from ._common import check_settings, csc
+from ._common import check_settings, light_csc
 
 NAME = "clarabel"
 PACKAGE = "clarabel"
 CONES = True
 WARM_START = False
 DEFAULTS: dict[str, Any] = {
-    "tol_feas": 1e-9,
-    "tol_gap_abs": 1e-9,
-    "tol_gap_rel": 1e-9,
-    "tol_ktratio": 1e-7,
+    "tol_feas": 1e-10,
+    "tol_gap_abs": 1e-11,
+    "tol_gap_rel": 1e-11,
+    "tol_ktratio": 1e-8,
     "max_iter": 200,
     "presolve_enable": False,
     "verbose": False,
@@ -81,24 +86,29 @@ def setting_names() -> frozenset[str]:
     return _NAMES
 
 
+PCBFOPT_SETTINGS = frozenset({"polish"})
+
+
 def validate(backend: str, settings: dict) -> None:
-    """Raise SolverError for a name that is not a ``DefaultSettings`` attribute."""
-    check_settings(backend, settings, setting_names())
+    """Raise SolverError for a name that is not a ``DefaultSettings`` attribute (or polish)."""
+    check_settings(backend, settings, setting_names() | PCBFOPT_SETTINGS)
 
 
 def _settings(settings: dict) -> Any:
     import clarabel
 
     try:
-        key = tuple(sorted(settings.items()))
-        hash(key)
+        key = tuple(settings.items())
+        hit = _SETTINGS_CACHE.get(key)
     except TypeError:
-        key = None
-    if key is not None and key in _SETTINGS_CACHE:
-        return _SETTINGS_CACHE[key]
-    check_settings(NAME, settings, setting_names())
+        key = hit = None
+    if hit is not None:
+        return hit
+    check_settings(NAME, settings, setting_names() | PCBFOPT_SETTINGS)
     s = clarabel.DefaultSettings()
     for k, v in settings.items():
+        if k in PCBFOPT_SETTINGS:
+            continue
         try:
             setattr(s, k, v)
         except (TypeError, ValueError) as exc:
@@ -120,9 +130,12 @@ class _Form:
         nv = program.nv
         lbi = np.flatnonzero(np.isfinite(program.lb))
         ubi = np.flatnonzero(np.isfinite(program.ub))
-        eye = np.eye(nv)
-        blocks = [program.A, program.G, eye[ubi], -eye[lbi]]
-        rhs = [program.b, program.h, program.ub[ubi], -program.lb[lbi]]
+        blocks = [program.A, program.G]
+        rhs = [program.b, program.h]
+        if ubi.size or lbi.size:
+            eye = np.eye(nv)
+            blocks += [eye[ubi], -eye[lbi]]
+            rhs += [program.ub[ubi], -program.lb[lbi]]
         soc_dims = []
         for cone in program.cones:
             blocks.append(-np.vstack((cone.c[None, :], cone.F)))
@@ -130,9 +143,9 @@ class _Form:
             soc_dims.append(cone.k + 1)
         Ad = np.vstack(blocks)
         self.Adense = Ad
-        self.P = csc(np.triu(program.P))
+        self.P = light_csc(np.triu(program.P))
         self.q = np.array(program.q)
-        self.A = csc(Ad)
+        self.A = light_csc(Ad)
         self.b = np.concatenate(rhs)
         m_nn = program.n_in + ubi.size + lbi.size
         cones: list[Any] = []
@@ -176,14 +189,137 @@ def _duals(program: Program, f: _Form, z: np.ndarray) -> dict:
     return {"eq": y_eq, "ineq": y_in, "lb": y_lb, "ub": y_ub, "soc": soc}
 
 
-def _solution(program: Program, f: _Form, res: Any, t_build: float, t_solve: float) -> Solution:
+def polish(program: Program, f: _Form, x: np.ndarray, z: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Newton refinement of an interior-point answer on its active set (None if it fails).
+
+    Rows ``s = b − A x`` of the stacked cone form. The active set is: every zero-cone row, the
+    nonnegative rows with slack ≤ 1e-7·rhs_scale, and the second-order cones with
+    ``t − ‖v‖ ≤ 1e-7·rhs_scale`` — as ``φ = ½(‖v‖² − t²) = 0`` when ``‖v‖`` is not small, or as
+    the equalities ``s_i = 0`` at the apex. Newton's method on the KKT equations
+    ``P x + q + Σ μ_j ∇c_j(x) = 0, c(x) = 0`` (2–4 steps, quadratic from the IPM point) gives
+    ``(x, z)``; it is accepted only if it converged, its multipliers have the right sign, and
+    pcbfopt's residual did not grow. Otherwise the IPM answer stands.
+    """
+    A, b = f.Adense, f.b
+    P, q = program.P, program.q
+    nv = program.nv
+    tau = 1e-7 * program.rhs_scale()
+    sl = b - A @ x
+    m_nn = f.dims[1]
+    nn = np.arange(f.m_eq, f.m_eq + m_nn)
+    act_nn = nn[sl[nn] <= tau]
+    lin = np.concatenate((np.arange(f.m_eq), act_nn)).astype(int)
+    quad = []  # (row slice) of cones handled by φ
+    apex = []
+    i = f.m_eq + m_nn
+    for k in f.soc_dims:
+        t, v = sl[i], sl[i + 1:i + k]
+        nvv = float(np.linalg.norm(v))
+        if t - nvv <= tau:
+            if nvv > 1e3 * tau:
+                quad.append((i, k))
+            else:
+                apex.append((i, k))
+        i += k
+    apex_rows = [r for (i0, k) in apex for r in range(i0, i0 + k)]
+    L = A[np.concatenate((lin, np.array(apex_rows, dtype=int))).astype(int)]
+    bL = b[np.concatenate((lin, np.array(apex_rows, dtype=int))).astype(int)]
+    nl, nqc = L.shape[0], len(quad)
+    m = nl + nqc
+    if m == 0:
+        return None
+    sgn = [np.r_[-1.0, np.ones(k - 1)] for _, k in quad]
+    Aq = [A[i0:i0 + k] for i0, k in quad]
+    bq = [b[i0:i0 + k] for i0, k in quad]
+    rows = np.concatenate((lin, np.array(apex_rows, dtype=int))).astype(int)
+    # initial multipliers from clarabel's z: linear rows z_j, cones λ = z_i0 / t_i
+    mu = np.empty(m)
+    mu[:nl] = z[rows]
+    for j, (i0, _k) in enumerate(quad):
+        mu[nl + j] = z[i0] / max(sl[i0], 1e-300)
+    xk = np.array(x, dtype=float)
+    K = np.zeros((nv + m, nv + m))
+    K[nv:nv + nl, :nv] = L
+    K[:nv, nv:nv + nl] = L.T
+    gscale = (1.0 + float(np.abs(q).max())) * program.rhs_scale()
+    err = np.inf
+    for _ in range(4):
+        c = np.empty(m)
+        c[:nl] = L @ xk - bL
+        H = P.copy()
+        for j in range(nqc):
+            si = bq[j] - Aq[j] @ xk
+            ds = sgn[j] * si
+            c[nl + j] = 0.5 * (si @ ds)
+            Jj = -(Aq[j].T @ ds)
+            K[nv + nl + j, :nv] = Jj
+            K[:nv, nv + nl + j] = Jj
+            H += mu[nl + j] * ((Aq[j].T * sgn[j]) @ Aq[j])
+        r_stat = P @ xk + q + K[:nv, nv:] @ mu
+        err = max(float(np.abs(r_stat).max()), float(np.abs(c).max()))
+        if err <= 1e-13 * gscale:
+            break
+        K[:nv, :nv] = H
+        rhs = -np.concatenate((r_stat, c))
+        try:
+            step = np.linalg.solve(K, rhs)
+        except np.linalg.LinAlgError:
+            step = np.linalg.lstsq(K, rhs, rcond=None)[0]
+        xk = xk + step[:nv]
+        mu = mu + step[nv:]
+    if not err <= 1e-10 * gscale:
+        return None
+    if not np.isfinite(xk).all() or np.abs(xk - x).max() > 1e-3 * (1 + np.abs(x).max()):
+        return None
+    scale_mu = 1.0 + float(np.abs(mu).max())
+    n_eq = f.m_eq
+    if (mu[n_eq:len(lin)] < -1e-9 * scale_mu).any() or (mu[nl:] < -1e-9 * scale_mu).any():
+        return None
+    if program.residual(xk) > 1e-9 * program.rhs_scale():
+        return None
+    zn = np.zeros_like(z)
+    zn[lin] = mu[:len(lin)]
+    zn[act_nn] = np.maximum(zn[act_nn], 0.0)
+    pos = len(lin)
+    for i0, k in apex:
+        zi = mu[pos:pos + k].copy()
+        pos += k
+        if not A[i0].any():  # a ball's constant t-row: its multiplier is free, put it in K
+            zi[0] = np.linalg.norm(zi[1:])
+        if zi[0] < np.linalg.norm(zi[1:]) - 1e-9 * scale_mu:
+            return None
+        zn[i0:i0 + k] = zi
+    sl = b - A @ xk
+    for j, (i0, k) in enumerate(quad):
+        lam = max(float(mu[nl + j]), 0.0)
+        zn[i0] = lam * sl[i0]
+        zn[i0 + 1:i0 + k] = -lam * sl[i0 + 1:i0 + k]
+    return xk, zn
+
+
+def _solution(program: Program, f: _Form, res: Any, t_build: float, t_solve: float,
+              do_polish: bool = True) -> Solution:
     text = str(res.status)
     status = STATUS_MAP.get(text, Status.error)
-    x = np.asarray(res.x) if status not in (Status.infeasible, Status.error) else None
-    y = _duals(program, f, np.asarray(res.z)) if x is not None else None
+    info: dict[str, Any] = {"iterations": res.iterations}
+    x = y = None
+    if status not in (Status.infeasible, Status.error):
+        x = np.asarray(res.x)
+        z = np.asarray(res.z)
+        if do_polish and status in (Status.optimal, Status.inaccurate) and x.size:
+            t0 = time.perf_counter()
+            out = polish(program, f, x, z)
+            info["polished"] = out is not None
+            if out is not None:
+                x, z = out
+                if status is Status.inaccurate:  # AlmostSolved made exact on its active set
+                    status = Status.optimal
+            t_solve += time.perf_counter() - t0
+        y = _duals(program, f, z)
     return Solution.from_backend(
         program, NAME, status, x, backend_status=text, y=y, build_time_s=t_build,
-        solve_time_s=t_solve, info={"iterations": res.iterations},
+        solve_time_s=t_solve, info=info,
     )
 
 
@@ -192,13 +328,14 @@ def solve(program: Program, settings: dict) -> Solution:
     import clarabel
 
     t0 = time.perf_counter()
+    do_polish = bool(settings.get("polish", True))
     s = _settings(settings)
     f = _form(program)
     solver = clarabel.DefaultSolver(f.P, f.q, f.A, f.b, f.cones, s)
     t1 = time.perf_counter()
     res = solver.solve()
     t2 = time.perf_counter()
-    return _solution(program, f, res, t1 - t0, t2 - t1)
+    return _solution(program, f, res, t1 - t0, t2 - t1, do_polish)
 
 
 class ClarabelSession:
@@ -218,6 +355,7 @@ class ClarabelSession:
     def __init__(self, **settings: Any) -> None:
         merged = dict(DEFAULTS)
         merged.update(settings)
+        self._polish = bool(merged.get("polish", True))
         if merged.get("presolve_enable"):
             raise SolverError("ClarabelSession needs presolve_enable = False (data updates)")
         self._settings = _settings(merged)
@@ -260,4 +398,4 @@ class ClarabelSession:
         except Exception as exc:  # noqa: BLE001 - a backend exception is a status
             self._solver = self._form = None
             return Solution.failed(NAME, f"{type(exc).__name__}: {exc}")
-        return _solution(program, f, res, t1 - t0, t2 - t1)
+        return _solution(program, f, res, t1 - t0, t2 - t1, self._polish)

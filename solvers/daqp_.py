@@ -12,6 +12,10 @@ regularises a singular ``P`` automatically), ``eta_prox``, ``rho_soft``, ``w_sof
 ``eq_reduction``, ``presolve``; plus pcbfopt's ``x0`` (``primal_start``, a warm start).
 pcbfopt's default tightens ``primal_tol`` to 1e-9.
 
+Dependent equality rows are reduced first (SVD, ``_common.independent_equalities``): with
+them DAQP declared a feasible LP infeasible. Inconsistent equalities are reported infeasible
+by pcbfopt.
+
 Limitation: DAQP needs a positive definite ``P``; a singular one (rank-deficient, LP) goes
 through its proximal-point iteration, which ends at tolerance ``eta_prox`` — usually accurate,
 and pcbfopt's residual check downgrades it otherwise.
@@ -27,7 +31,7 @@ import numpy as np
 from pcbfopt.program import Program
 from pcbfopt.solution import Solution, Status
 
-from ._common import check_settings, qp_form
+from ._common import check_settings, independent_equalities, qp_form
 
 NAME = "daqp"
 PACKAGE = "daqp"
@@ -67,17 +71,23 @@ def validate(backend: str, settings: dict) -> None:
     check_settings(backend, settings, setting_names())
 
 
-def _form(program: Program) -> tuple:
-    c = program._cache.get("daqp")
-    if c is None:
+def _form(program: Program) -> tuple | None:
+    c = program._cache.get("daqp", False)
+    if c is False:
         f = qp_form(program)
-        m = program.n_eq + program.n_in
-        M = np.ascontiguousarray(np.vstack((f.A, f.G))) if m else np.zeros((0, program.nv))
-        bu = np.concatenate((f.ub, f.b, f.h))
-        bl = np.concatenate((f.lb, f.b, np.full(program.n_in, -np.inf)))
-        sense = np.zeros(program.nv + m, dtype=np.int32)
-        sense[program.nv:program.nv + program.n_eq] = 5
-        c = (np.array(f.P), np.array(f.q), np.array(M), bu, bl, sense)
+        eq = independent_equalities(f.A, f.b)
+        if eq is None:
+            c = None
+        else:
+            Ae, be, U = eq
+            me = Ae.shape[0]
+            m = me + program.n_in
+            M = np.vstack((Ae, f.G)) if m else np.zeros((0, program.nv))
+            bu = np.concatenate((f.ub, be, f.h))
+            bl = np.concatenate((f.lb, be, np.full(program.n_in, -np.inf)))
+            sense = np.zeros(program.nv + m, dtype=np.int32)
+            sense[program.nv:program.nv + me] = 5
+            c = (np.array(f.P), np.array(f.q), np.array(M), bu, bl, sense, me, U)
         program._cache["daqp"] = c
     return c
 
@@ -87,7 +97,11 @@ def solve(program: Program, settings: dict) -> Solution:
     import daqp
 
     t0 = time.perf_counter()
-    H, q, M, bu, bl, sense = _form(program)
+    form = _form(program)
+    if form is None:
+        return Solution.failed(NAME, "inconsistent equalities A x = b (detected by pcbfopt)",
+                               status=Status.infeasible)
+    H, q, M, bu, bl, sense, me, U = form
     opts = dict(settings)
     x0 = opts.pop("x0", None)
     kw: dict[str, Any] = {}
@@ -104,10 +118,10 @@ def solve(program: Program, settings: dict) -> Solution:
     y = None
     if xv is not None:
         lam = np.asarray(inf["lam"], dtype=float)
-        nv, me = program.nv, program.n_eq
+        nv = program.nv
         lb_, ub_ = lam[:nv], lam[:nv]
         y = {
-            "eq": lam[nv:nv + me].copy(),
+            "eq": U @ lam[nv:nv + me],
             "ineq": np.maximum(lam[nv + me:], 0.0),
             "lb": np.maximum(-lb_, 0.0),
             "ub": np.maximum(ub_, 0.0),

@@ -20,6 +20,10 @@ eps_dual_inf      1e-7      dual infeasibility tolerance (1e-4)
 verbose           False
 ================  ========  =====================================================
 
+Limitation: ADMM converges slowly on degenerate, LP-like programs (``P`` = 0 or rank-deficient
+with many active constraints); at 1e-9 it can hit ``max_iter`` there — reported as
+``max_iter``, never as optimal.
+
 Accepted names: the fields of OSQP's settings object (``OSQPSettings``) plus ``x0`` (pcbfopt's
 warm start: ``warm_start(x=x0)``). On any infeasible status ``x`` is None.
 """

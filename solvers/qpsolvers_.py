@@ -12,14 +12,21 @@ tunable accuracy get pcbfopt's tight tolerances (``SUB_DEFAULTS``).
 
 Limitations, kept honest:
 
-- qpsolvers reports only ``found``; pcbfopt maps ``found = False`` to ``infeasible``
-  (``backend_status`` says that qpsolvers does not distinguish infeasibility from a solver
-  failure). Use the native backend when the difference matters.
+- qpsolvers reports only ``found``. pcbfopt reads the sub-solver's own status from
+  ``Solution.extras`` where qpsolvers keeps it (osqp, piqp, proxqp, clarabel, scs): a status
+  that mentions infeasibility is ``infeasible``; any other not-found is ``error`` — never a
+  guessed infeasibility (quadprog's "constraints are inconsistent" was measured on feasible
+  random QPs, so it is not trusted either). Use the native backend when the
+  difference matters (e.g. ``qpsolvers:highs``, ``qpsolvers:daqp`` say nothing more).
+- Dependent equality rows are reduced by pcbfopt first (SVD), as for the native DAQP.
 - ``quadprog`` needs a positive definite ``P``: a semidefinite one (rank-deficient, LP) is
-  ``error`` (qpsolvers raises ``ProblemError``).
+  ``error`` (qpsolvers raises ``ProblemError``) or, when the factorisation passes numerically,
+  a wrong point that pcbfopt's KKT check marks ``inaccurate`` (measured: 42 of 600 random
+  rank-deficient QPs).
 - ``proxqp`` through qpsolvers uses proxsuite's one-shot ``solve`` function, which does not
   take ``eps_primal_inf``: it runs at proxsuite's default 1e-4, which SPEC §F found to declare
-  feasible programs infeasible. Use the native ``proxsuite`` backend.
+  feasible programs infeasible: its "infeasible" is therefore reported as ``error``. Use the
+  native ``proxsuite`` backend.
 - ``scs`` is a first-order conic solver: at 1e-9 tolerances it may hit its iteration limit,
   which comes back as ``found = False``.
 """
@@ -34,14 +41,36 @@ import numpy as np
 from pcbfopt.program import Program
 from pcbfopt.solution import Solution, Status
 
-from ._common import check_settings, qp_form
+from ._common import check_settings, independent_equalities, qp_form
 
 NAME = "qpsolvers"
 PACKAGE = "qpsolvers"
 CONES = False
 WARM_START = False
 DEFAULTS: dict[str, Any] = {}
-STATUS_MAP: dict[bool, Status] = {True: Status.optimal, False: Status.infeasible}
+STATUS_MAP: dict[str, Status] = {
+    "found": Status.optimal,
+    "not found, sub-solver status mentions infeasibility": Status.infeasible,
+    "not found, otherwise": Status.error,
+}
+INFEASIBLE_WHEN_NOT_FOUND: frozenset[str] = frozenset()
+UNRELIABLE_INFEASIBLE = {
+    "proxqp": "proxsuite's one-shot solve runs at eps_primal_inf = 1e-4, which declares "
+              "feasible programs infeasible (SPEC §F); use the native 'proxsuite' backend",
+}
+
+
+def _sub_status(sol: Any) -> str:
+    """The sub-solver's own status text, where qpsolvers keeps it in ``extras``."""
+    ex = getattr(sol, "extras", None) or {}
+    info = ex.get("info") if isinstance(ex, dict) else None
+    for obj in (info, ex):
+        if obj is None:
+            continue
+        st = obj.get("status") if isinstance(obj, dict) else getattr(obj, "status", None)
+        if st is not None:
+            return str(st)
+    return ""
 
 COMMON = frozenset({"initvals", "verbose"})
 SUB_SETTINGS: dict[str, frozenset[str]] = {
@@ -105,6 +134,12 @@ def solve(program: Program, settings: dict, backend: str) -> Solution:
     sub = backend.split(":", 1)[1]
     t0 = time.perf_counter()
     f = qp_form(program)
+    eq = independent_equalities(f.A, f.b)
+    if eq is None:
+        return Solution.failed(backend, "inconsistent equalities A x = b (detected by pcbfopt)",
+                               status=Status.infeasible)
+    Ae, be, U = eq
+    me = Ae.shape[0]
     nv = program.nv
     eye = np.eye(nv)
     G = np.vstack((f.G, eye[f.ubi], -eye[f.lbi]))
@@ -112,16 +147,24 @@ def solve(program: Program, settings: dict, backend: str) -> Solution:
     problem = qpsolvers.Problem(
         np.array(f.P), np.array(f.q),
         G if G.shape[0] else None, h if G.shape[0] else None,
-        np.array(f.A) if program.n_eq else None, np.array(f.b) if program.n_eq else None,
+        Ae if me else None, be if me else None,
     )
     opts = {**SUB_DEFAULTS.get(sub, {}), **settings}
     t1 = time.perf_counter()
     sol = qpsolvers.solve_problem(problem, solver=sub, **opts)
     t2 = time.perf_counter()
     found = bool(sol.found)
-    status = STATUS_MAP[found]
-    text = "found" if found else (
-        "found=False (infeasible or solver failure: qpsolvers does not distinguish)")
+    text = _sub_status(sol)
+    if found:
+        status = Status.optimal
+    elif sub in UNRELIABLE_INFEASIBLE:
+        status = Status.error
+        text = f"{text}; not trusted as infeasible: {UNRELIABLE_INFEASIBLE[sub]}"
+    elif sub in INFEASIBLE_WHEN_NOT_FOUND or "infeas" in text.lower():
+        status = Status.infeasible
+    else:
+        status = Status.error
+    text = f"found={found}" + (f" ({text})" if text else "")
     x = sol.x if found else None
     y = None
     if found and sol.z is not None:
@@ -132,7 +175,7 @@ def solve(program: Program, settings: dict, backend: str) -> Solution:
         y_ub[f.ubi] = z[mi:mi + f.ubi.size]
         y_lb[f.lbi] = z[mi + f.ubi.size:]
         y = {
-            "eq": np.asarray(sol.y, dtype=float) if program.n_eq and sol.y is not None
+            "eq": U @ np.asarray(sol.y, dtype=float) if me and sol.y is not None
             else np.zeros(program.n_eq),
             "ineq": z[:mi].copy(), "lb": y_lb, "ub": y_ub, "soc": [],
         }

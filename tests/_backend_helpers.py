@@ -30,6 +30,29 @@ X_TOL: dict[str, float] = {
 MAY_BE_INACCURATE: dict[str, str] = {
     "casadi:ipopt": "radius-0 balls violate IPOPT's constraint qualification",
 }
+# Backends allowed "inaccurate" on any program (pcbfopt's KKT check flags their answers).
+ALWAYS_MAY_BE_INACCURATE = {
+    "qpsolvers:proxqp": "proxsuite's one-shot solve through qpsolvers stops early",
+    "qpsolvers:scs": "first-order conic solver",
+}
+# Backends allowed to return "error" (no point) on a feasible program: a verdict pcbfopt does
+# not trust (see solvers/qpsolvers_.py).
+FEASIBLE_MAY_ERROR = {
+    "qpsolvers:proxqp": "PROXQP_PRIMAL_INFEASIBLE at eps_primal_inf = 1e-4 on feasible programs",
+}
+# Backends that may stop at max_iter on non-degenerate random QPs (never a wrong optimal).
+MAY_HIT_MAX_ITER = {"osqp": "ADMM", "qpsolvers:osqp": "ADMM", "qpsolvers:scs": "first-order"}
+# Backends that cannot tell infeasible from a failure: "error" (never a point) is accepted
+# where clarabel certifies infeasibility.
+INFEASIBLE_AS_ERROR = {
+    "qpsolvers:daqp": "qpsolvers keeps no DAQP exit flag",
+    "qpsolvers:highs": "qpsolvers keeps no HiGHS model status",
+    "qpsolvers:proxqp": "its infeasibility verdict at eps_primal_inf = 1e-4 is not trusted",
+    "qpsolvers:quadprog": "quadprog's 'inconsistent constraints' is not trusted",
+}
+# Backends that may stop at max_iter (never a wrong optimal) on degenerate LP-like QPs.
+DEGENERATE_MAX_ITER = {"osqp": "ADMM on P = 0", "qpsolvers:osqp": "ADMM on P = 0",
+                       "qpsolvers:scs": "first-order", "qpsolvers:proxqp": "eps_primal_inf"}
 # Backends allowed to return "error" on a singular P (documented limitation).
 SINGULAR_P_ERROR = {"qpsolvers:quadprog": "quadprog needs a positive definite P"}
 # KKT tolerance (relative), for backends whose duals are exact at solver accuracy.

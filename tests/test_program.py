@@ -62,8 +62,10 @@ def test_non_finite_rejected(kw, name):
 
 
 def test_non_finite_cone_rejected():
-    with pytest.raises(ProgramError, match="SOC.g"):
+    with pytest.raises(ProgramError, match="center"):
         SOC.ball(np.eye(2), [np.nan, 0.0], 1.0)
+    with pytest.raises(ProgramError, match="SOC.g"):
+        SOC(np.eye(2), [np.nan, 0.0], None, 1.0)
     with pytest.raises(ProgramError, match="SOC.d"):
         SOC.ball(np.eye(2), [0.0, 0.0], np.inf)
     with pytest.raises(ProgramError, match="center"):
