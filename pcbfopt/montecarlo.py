@@ -49,12 +49,12 @@ __all__ = [
     "episode_events",
     "run_episodes",
     "estimates_from_events",
+    "context_from_events",
     "run_mc",
     "run_mc_command",
 ]
 
 MODES = ("sound", "paper")
-_EVENTS = ("lemma1", "lemma2", "step", "pcbf", "thm2")
 
 
 # --------------------------------------------------------------------------- statistics
@@ -191,6 +191,13 @@ def episode_events(
 
 
 def _events_from_log(log: dict[str, np.ndarray], sc: Scenario, modes) -> dict[str, np.ndarray]:
+    """Event indicators of one episode's log (rows k = 0 … H; step k is row k → row k+1).
+
+    A step enters an estimate only where its certificates are defined (finite): Lemma 1 where
+    Δ_b is, Lemma 2 on resampling steps where Δ_r is (it is undefined for a random resampling
+    scheme, SPEC §D), the one-step bound where both are; the horizon event only when every step
+    is certified. ``uncertified_<m>`` counts the steps left out.
+    """
     out: dict[str, np.ndarray] = {}
     alpha = sc.privacy.alpha
     beta = sc.privacy.beta
@@ -201,28 +208,37 @@ def _events_from_log(log: dict[str, np.ndarray], sc: Scenario, modes) -> dict[st
         b = log[f"b_{m}"]
         bs = log[f"b_sharp_{m}"][1:]
         Db = log[f"Delta_b_{m}"][:-1]
-        Dr = log[f"Delta_r_{m}"][:-1]
-        Dr = np.where(resampled, Dr, 0.0)
+        Dr = np.where(resampled, log[f"Delta_r_{m}"][:-1], 0.0)
         b0, b1 = b[:-1], b[1:]
         tot = Db + Dr
-        # NaN certificates (infinite or undefined) compare False; +inf certificates hold.
+        ok_b = np.isfinite(Db)
+        ok_r = np.isfinite(Dr)
+        ok = ok_b & ok_r
         with np.errstate(invalid="ignore"):
-            e1 = bs >= b0 - Db
-            e2 = b1 >= bs - Dr
-            est = b1 >= b0 - tot
-            epc = b1 >= alpha * b0
-            out[f"lemma1_{m}"] = e1
-            out[f"lemma1_margin_{m}"] = bs - b0 + Db
-            out[f"lemma2_{m}"] = e2[resampled]
-            out[f"step_{m}"] = est
-            out[f"pcbf_{m}"] = epc
+            out[f"lemma1_{m}"] = (bs >= b0 - Db)[ok_b]
+            out[f"lemma1_margin_{m}"] = (bs - b0 + Db)[ok_b]
+            Dp = log.get(f"Delta_b_proof_{m}")
+            if Dp is not None:
+                Dp = Dp[:-1]
+                okp = np.isfinite(Dp)
+                out[f"lemma1proof_{m}"] = (bs >= b0 - Dp)[okp]
+            out[f"Delta_b_{m}"] = Db[ok_b]
+            out[f"Delta_r_{m}"] = Dr[resampled & ok_r]
+            out[f"b_{m}"] = b0
+            out[f"lemma2_{m}"] = (b1 >= bs - Dr)[resampled & ok_r]
+            out[f"step_{m}"] = (b1 >= b0 - tot)[ok]
+            out[f"pcbf_{m}"] = b1 >= alpha * b0
             if beta is not None:
                 a2 = log[f"alpha_thm2_{m}"][:-1]
-                ok = (b0 >= beta) & (beta > tot)
-                out[f"thm2_{m}"] = (b1 >= a2 * b0)[ok]
+                inside = ok & (b0 >= beta) & (beta > tot)
+                out[f"thm2_{m}"] = (b1 >= a2 * b0)[inside]
             else:
                 out[f"thm2_{m}"] = np.zeros(0, dtype=bool)
-            out[f"horizon_{m}"] = np.array([b[-1] >= b[0] - np.sum(tot)])
+            if np.all(ok):
+                out[f"horizon_{m}"] = np.array([b[-1] >= b[0] - np.sum(tot)])
+            else:
+                out[f"horizon_{m}"] = np.zeros(0, dtype=bool)
+        out[f"uncertified_{m}"] = np.array([int(np.sum(~ok))])
     return out
 
 
@@ -346,12 +362,13 @@ def run_episodes(
 
 # --------------------------------------------------------------------------- estimates
 _CLAIMS = {
-    "lemma1": ("Lemma 1: b(z♯) ≥ b(z) − Δ_b", "1 − δ1"),
-    "lemma2": ("Lemma 2: b(z') ≥ b(z♯) − Δ_r (resampling steps)", "1 − δ2"),
-    "step": ("one step: b(z') ≥ b(z) − Δ_tot", "1 − δ_f"),
-    "pcbf": ("PCBF: b(z') ≥ α b(z), α of the scenario", "1 − δ_f"),
-    "thm2": ("Theorem 2: b(z') ≥ α_thm2 b(z) on C^β, β > Δ_tot", "1 − δ_f"),
-    "horizon": ("horizon: b(z_H) ≥ b(z_0) − Σ Δ_tot,k", "(1 − δ_f)^H"),
+    "lemma1": "Lemma 1: b(z♯) ≥ b(z) − Δ_b",
+    "lemma1proof": "Lemma 1 with the proof's Δ_b = A1 + (1−μ)B1",
+    "lemma2": "Lemma 2: b(z') ≥ b(z♯) − Δ_r (resampling steps)",
+    "step": "one step: b(z') ≥ b(z) − Δ_tot",
+    "pcbf": "PCBF: b(z') ≥ α b(z), α of the scenario",
+    "thm2": "Theorem 2: b(z') ≥ α_thm2 b(z) on C^β, β > Δ_tot",
+    "horizon": "horizon: b(z_H) ≥ b(z_0) − Σ Δ_tot,k",
 }
 
 
@@ -364,29 +381,42 @@ def estimates_from_events(
     confidence: float = 0.95,
     note: str = "",
 ) -> list[Estimate]:
-    """Turn pooled event arrays (from :func:`run_episodes`) into :class:`Estimate` rows."""
+    """Turn pooled event arrays (from :func:`run_episodes`) into :class:`Estimate` rows.
+
+    ``lemma1proof`` is reported in mode paper only (in mode sound it is Lemma 1 itself);
+    ``pcbf`` only for the step program (``controller`` "program…" or "privacy…"), the one
+    controller that targets b(z') ≥ α b(z) with the scenario's α.
+    """
     d1, d2 = sc.privacy.delta1, sc.privacy.delta2
     df = 1.0 - (1.0 - d1) * (1.0 - d2)
     H = int(events["H_steps"][0]) if events["H_steps"].size else 0
     bounds = {
         "lemma1": 1 - d1,
+        "lemma1proof": 1 - d1,
         "lemma2": 1 - d2,
         "step": 1 - df,
         "pcbf": 1 - df,
         "thm2": 1 - df,
         "horizon": (1 - df) ** H,
     }
+    program = controller.startswith(("program", "privacy"))
     out = []
     for m in modes:
-        for e in (*_EVENTS, "horizon"):
-            a = np.asarray(events[f"{e}_{m}"], dtype=bool)
-            claim, _ = _CLAIMS[e]
+        for e in ("lemma1", "lemma1proof", "lemma2", "step", "pcbf", "thm2", "horizon"):
+            if e == "lemma1proof" and m != "paper":
+                continue
+            if e == "pcbf" and not program:
+                continue
+            key = f"{e}_{m}"
+            if key not in events:
+                continue
+            a = np.asarray(events[key], dtype=bool)
             out.append(
                 Estimate(
                     name=e,
                     mode=m,
                     controller=controller,
-                    claim=claim,
+                    claim=_CLAIMS[e],
                     successes=int(a.sum()),
                     trials=int(a.size),
                     bound=float(bounds[e]),
@@ -394,6 +424,21 @@ def estimates_from_events(
                     note=note,
                 )
             )
+    return out
+
+
+def context_from_events(events: dict[str, np.ndarray], modes: Sequence[str] = MODES) -> dict:
+    """Medians of b(z_k), Δ_b and Δ_r (resampling steps) per mode, and uncertified steps: the
+    scale against which the certificates' size can be judged (Theorem 2 needs β > Δ_tot)."""
+    out = {}
+    for m in modes:
+        med = lambda k: float(np.median(events[k])) if events.get(k, np.zeros(0)).size else None  # noqa: E731
+        out[m] = {
+            "b_median": med(f"b_{m}"),
+            "Delta_b_median": med(f"Delta_b_{m}"),
+            "Delta_r_median": med(f"Delta_r_{m}"),
+            "uncertified_steps": int(np.sum(events.get(f"uncertified_{m}", 0))),
+        }
     return out
 
 
@@ -436,7 +481,19 @@ class MCResult:
                 f"| {e.controller} | {e.mode} | {e.claim} | {e.trials} | {p} | {ci} |"
                 f" {e.bound:.4f} | {e.verdict} |"
             )
-        return head + "\n".join(lines) + "\n"
+        text = head + "\n".join(lines) + "\n"
+        ctx = self.config.get("context")
+        if ctx:
+            text += "\nScale of the certificates (medians over the steps):\n\n"
+            for ctl, per in ctx.items():
+                for m, c in per.items():
+                    f = lambda v: "—" if v is None else f"{v:.3g}"  # noqa: E731
+                    text += (
+                        f"- {ctl}, {m}: b(z_k) {f(c['b_median'])}, Δ_b {f(c['Delta_b_median'])},"
+                        f" Δ_r {f(c['Delta_r_median'])} (resampling steps),"
+                        f" uncertified steps {c['uncertified_steps']}\n"
+                    )
+        return text
 
 
 def run_mc(
@@ -445,7 +502,7 @@ def run_mc(
     episodes: int = 2000,
     horizon: float = 1.0,
     controllers: Sequence[str] = ("track", "obfuscate"),
-    observer: str | None = "robust",
+    observer: str | None = "paper",
     mu: float | None = None,
     modes: Sequence[str] = MODES,
     seed: int = 0,
@@ -465,7 +522,9 @@ def run_mc(
     episodes : episodes per controller (≥ 2000 for committed results).
     horizon : seconds per episode (H = round(horizon/Δt) steps).
     controllers : closed-loop controllers to check (``"obfuscate"`` uses ``mu`` when given).
-    observer : observer preset (``"robust"``, ``"paper"`` or None for the scenario's).
+    observer : observer preset (``"paper"``, the default: the lemmas' setting, and Lemma 2 needs
+        the paper's deterministic copies; ``"robust"``: only Lemma 1 is certified; None: the
+        scenario's).
     out_dir : resumable chunk files under ``out_dir/<controller>/``; the estimates are also
         written to ``out_dir/mc.csv`` and ``out_dir/mc.md``.
     scheduler : Dask scheduler address (optional).
@@ -473,6 +532,7 @@ def run_mc(
     if sc is None:
         sc = Scenario.default().with_(observer={"N": 200, "N0": 100})
     allm = []
+    context: dict[str, Any] = {}
     for ctl in controllers:
         sub = None if out_dir is None else Path(out_dir) / (
             ctl if mu is None or ctl != "obfuscate" else f"{ctl}_mu{mu:g}"
@@ -495,6 +555,7 @@ def run_mc(
         )
         label = ctl if mu is None or ctl != "obfuscate" else f"obfuscate(μ≤{mu:g})"
         allm += estimates_from_events(ev, sc, controller=label, modes=modes)
+        context[label] = context_from_events(ev, modes)
     res = MCResult(
         allm,
         config={
@@ -506,12 +567,14 @@ def run_mc(
             "mu": mu,
             "seed": seed,
             "N": sc.observer.N,
+            "context": context,
         },
     )
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         res.to_csv(Path(out_dir) / "mc.csv")
         (Path(out_dir) / "mc.md").write_text(res.to_markdown())
+        (Path(out_dir) / "mc.json").write_text(json.dumps(res.config, indent=1, default=str))
     return res
 
 
@@ -521,7 +584,7 @@ def run_mc_command(args: Any) -> MCResult:
     ``DIR/mc.csv``, ``DIR/mc.md``, ``DIR/mc.png`` and the resumable chunks, prints the table.
 
     Optional attributes read when present: ``horizon`` (s, default 1), ``controllers``
-    (list, default track and obfuscate), ``observer`` (default robust), ``mu``, ``chunk``.
+    (list, default track and obfuscate), ``observer`` (default paper), ``mu``, ``chunk``.
     """
     from .plots import plot_mc
 
@@ -535,7 +598,7 @@ def run_mc_command(args: Any) -> MCResult:
         episodes=int(getattr(args, "draws", 2000)),
         horizon=float(getattr(args, "horizon", None) or 1.0),
         controllers=tuple(getattr(args, "controllers", None) or ("track", "obfuscate")),
-        observer=getattr(args, "observer", None) or "robust",
+        observer=getattr(args, "observer", None) or "paper",
         mu=getattr(args, "mu", None),
         seed=int(getattr(args, "seed", 0) or 0),
         chunk=int(getattr(args, "chunk", None) or 50),

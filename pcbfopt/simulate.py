@@ -131,7 +131,8 @@ def log_columns(n: int, certify_modes: Sequence[str] = ()) -> list[str]:
     cols += [*v("u"), "mu", *v("d"), "controller_used", "feasible", "fallback"]
     cols += ["status", "solve_time_s", "mu_max"]
     for m in certify_modes:
-        cols += [f"b_{m}", f"b_sharp_{m}", f"Delta_b_{m}", f"Delta_r_{m}", f"alpha_thm2_{m}"]
+        cols += [f"b_{m}", f"b_sharp_{m}", f"Delta_b_{m}", f"Delta_b_proof_{m}"]
+        cols += [f"Delta_r_{m}", f"alpha_thm2_{m}"]
     cols += ["wall_s"]
     return cols
 
@@ -392,7 +393,7 @@ def _worst_direction(z: Belief, pred: Prediction, sc: Scenario, p: np.ndarray) -
     """Unit direction that lowers b♯ most at the nominal next position p: −∇b♯(p)/‖∇b♯(p)‖."""
     from .certificates import barrier_sharp_gradient
 
-    g = np.asarray(barrier_sharp_gradient(z, pred, sc, p), dtype=np.float64)
+    g = np.asarray(barrier_sharp_gradient(z, pred, p, sc), dtype=np.float64)
     nrm = float(np.linalg.norm(g))
     if not math.isfinite(nrm) or nrm == 0.0:
         return np.zeros(sc.n)
@@ -448,8 +449,9 @@ def simulate(
     exact_kl_every : measure the exact KL (Monte Carlo, ``exact_kl_samples`` draws) every this
         many steps and at the last row; 0 = never.
     certify_modes : certificate modes ("sound", "paper") whose Δ_b (at the applied u_k, before
-        y) and Δ_r (at the realised z♯_k, after y) are logged with b and b♯ in that mode's bound
-        kind: what the Monte-Carlo checks of Lemma 1, Lemma 2 and Theorem 2 need.
+        y; at u_b(μ_k) for the controllers on the u_b family), the proof's A1 + (1−μ)B1 (mode
+        paper) and Δ_r (at the realised z♯_k, after y) are logged with b and b♯ in that mode's
+        bound kind: what the Monte-Carlo checks of Lemma 1, Lemma 2 and Theorem 2 need.
     snapshot_times : times at which to keep the observer's belief (for plots).
     proxy_seed : seed of the proxy RBPF (default ``streams(seed)["proxy"]``).
     tol_x, tol_r, tol_t : time-to-inference tolerances (see :func:`summarise`).
@@ -585,6 +587,7 @@ def simulate(
                 row.update(status="", solve_time_s=float("nan"), mu_max=float("nan"))
                 for m in certify_modes:
                     row.update({f"Delta_b_{m}": None, f"Delta_r_{m}": None})
+                    row[f"Delta_b_proof_{m}"] = None
                     row[f"alpha_thm2_{m}"] = None
                 _emit(row, cols, rows, writer, fh, t_wall, callback)
                 break
@@ -666,7 +669,15 @@ def simulate(
                     kw = {"mu": mu_k} if on_family else {"u": u}
                     c = _certs(z, pred, sc, x, t, mode=m, y=y1, **kw)
                     row[f"Delta_b_{m}"] = _num(c.get("Delta_b"))
-                    row[f"Delta_r_{m}"] = _num(c.get("Delta_r")) if neff <= sc.observer.N0 else 0.0
+                    # what the proof of Lemma 1 gives on the u_b family (SPEC §E2): A1 + (1−μ)B1
+                    # in mode paper (the printed μA1 + (1−μ)B1 drops (1−μ)A1); else Δ_b itself
+                    proof = row[f"Delta_b_{m}"]
+                    if m == "paper" and on_family:
+                        proof = _num(c.get("A1")) + (1.0 - mu_k) * _num(c.get("B1"))
+                    row[f"Delta_b_proof_{m}"] = proof
+                    # at y = y_{k+1}: Δ_r at the realised z♯_k (0 when no resampling; nan when
+                    # Lemma 2 does not apply to the configured resampling)
+                    row[f"Delta_r_{m}"] = _num(c.get("Delta_r"))
                     row[f"alpha_thm2_{m}"] = _num(c.get("alpha_thm2"))
                     prev_sharp_modes[m] = bsh[m] - gamma
             _emit(row, cols, rows, writer, fh, t_wall, callback)

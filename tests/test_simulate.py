@@ -275,3 +275,90 @@ def test_summarise_tolerance_validation(small):
         summarise(r.log, small, tol_x=-1.0)
     s = summarise(r.log, small, tol_x=100.0)
     assert s["time_to_inference"] == 0.0
+
+
+# --------------------------------------------------------------------------- model-based agents
+def _replay(sc, r, k_max):
+    """The observer's z_k and prediction for k < k_max, replayed from the logged y (consistent
+    filter: predict draws nothing)."""
+    from pcbfopt.observer import predict, resample, update
+
+    rng = np.random.default_rng(streams(r.seed)["observer"])
+    y = r.vector("y")
+    z = Belief.initial(sc, y[0], rng)
+    out = []
+    for k in range(k_max):
+        pred = predict(z, sc, rng)
+        out.append((z, pred))
+        z = resample(update(z, pred, y[k + 1], sc), sc, rng, y=y[k + 1])
+    return out
+
+
+def test_obfuscate_lands_on_the_interpolation_point(small):
+    """u_b(μ_max): x_{k+1} − Δt d_k = μ ȳ + (1 − μ) x_q(t_{k+1}) with ȳ the Chebyshev centre of
+    the likelihood centres (sound mode) and μ_max of Remark 3, recomputed independently."""
+    from pcbfopt.chebyshev import chebyshev_center
+
+    r = simulate(small, controller="obfuscate", seed=6, exact_kl_every=0, horizon=1.0)
+    x, d = r.vector("x"), r.vector("d")
+    dt = small.dt
+    for k, (z, pred) in enumerate(_replay(small, r, 10)):
+        ybar, _ = chebyshev_center(pred.a[z.support])
+        xq = small.reference((k + 1) * dt)
+        Dq = np.linalg.norm(xq - ybar)
+        mu = 1.0 if Dq == 0 else min(1.0, (small.envelope((k + 1) * dt) - small.dbar * dt) / Dq)
+        assert r.log["mu"][k] == pytest.approx(mu, abs=1e-9)
+        np.testing.assert_allclose(x[k + 1] - dt * d[k], mu * ybar + (1 - mu) * xq, atol=1e-9)
+    assert r.summary["envelope_kept"]  # Remark 3: μ ≤ μ_max keeps ‖x − x_q‖ ≤ ϱ
+
+
+def test_proxy_differs_only_through_the_observer_randomness(small):
+    kw = {"controller": "obfuscate", "seed": 8, "exact_kl_every": 0, "horizon": 1.5}
+    ex = simulate(small, observer_model="exact", **kw)
+    same = simulate(small, observer_model="proxy", proxy_seed=streams(8)["observer"], **kw)
+    assert _same(ex.log, same.log)  # a proxy seeded like the observer is the observer
+    px = simulate(small, observer_model="proxy", **kw)
+    assert not np.array_equal(ex.log["u0"][:-1], px.log["u0"][:-1])
+    # the world's randomness is untouched: same disturbances, same noise, same initial observer
+    np.testing.assert_array_equal(ex.vector("d"), px.vector("d"))
+    np.testing.assert_allclose(ex.vector("y") - ex.vector("x"), px.vector("y") - px.vector("x"),
+                               atol=1e-13)
+    assert ex.log["lb_sound"][0] == px.log["lb_sound"][0]
+
+
+def test_worst_disturbance_lowers_the_barrier_most(small):
+    from pcbfopt.certificates import barrier_sharp
+
+    r = simulate(small, controller="track", seed=2, exact_kl_every=0, horizon=0.3,
+                 disturbance="worst")
+    rng = np.random.default_rng(0)
+    dt = small.dt
+    for k, (z, pred) in enumerate(_replay(small, r, 3)):
+        d = r.vector("d")[k]
+        assert np.linalg.norm(d) == pytest.approx(small.dbar)
+        p = r.vector("x")[k] + dt * r.vector("u")[k]
+        worst = barrier_sharp(z, pred, p + dt * d, small)
+        dirs = rng.standard_normal((64, 2))
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        others = barrier_sharp(z, pred, p + dt * small.dbar * dirs, small)
+        assert worst <= others.min() + 1e-6 * (1 + abs(worst))
+
+
+def test_certified_columns_are_the_certificates_at_the_replayed_state(small):
+    from pcbfopt.certificates import certificates
+    from pcbfopt.leakage import lower_bound
+
+    r = simulate(small, controller="track", seed=3, exact_kl_every=0, horizon=0.5,
+                 certify_modes=("sound", "paper"), observer="paper")
+    y = r.vector("y")
+    for k, (z, pred) in enumerate(_replay(r.scenario, r, 5)):
+        for m in ("sound", "paper"):
+            c = certificates(z, pred, r.scenario, x=r.vector("x")[k], t=k * small.dt, mode=m,
+                             mu=0.0, y=y[k + 1])
+            assert r.log[f"Delta_b_{m}"][k] == c["Delta_b"]
+            assert r.log[f"Delta_r_{m}"][k] == c["Delta_r"]
+            assert r.log[f"b_{m}"][k] == pytest.approx(lower_bound(z, small, m), abs=0)
+        cp = certificates(z, pred, r.scenario, x=r.vector("x")[k], t=k * small.dt,
+                          mode="paper", mu=0.0)
+        # the proof's A1 + (1 − μ)B1 at μ = 0
+        assert r.log["Delta_b_proof_paper"][k] == pytest.approx(cp["A1"] + cp["B1"])
