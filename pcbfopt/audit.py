@@ -31,6 +31,12 @@ __all__ = [
     "effective_mass",
     "gradient_formula",
     "u_b_scaling",
+    "lemma1",
+    "lemma1_state",
+    "lemma2",
+    "lemma2_state",
+    "sup_infinite",
+    "theorem2_iteration",
     "freezing",
 ]
 
@@ -369,7 +375,7 @@ def u_b_scaling() -> AuditRow:
         worst_pr = max(worst_pr, e_pr - rho)
         worst_ok = max(worst_ok, float(np.linalg.norm(x_ok - xq)) - rho)
         if first_out is None and e_pr > rho:
-            first_out = (k + 1) * dt
+            first_out = round((k + 1) * dt, 10)
     return AuditRow(
         claim="u_b = μu_p + (1−μ)(x_q(t_{k+1}) − x_k) with x_k + Δt u_p = ȳ",
         paper_says="x_{k+1} ≈ μȳ + (1−μ)x_q(t_{k+1}) (proof of Lemma 1)",
@@ -380,6 +386,276 @@ def u_b_scaling() -> AuditRow:
         holds=first_out is None,
         ref="§E2",
         values={"first_out": first_out, "excess": worst_pr},
+    )
+
+
+# --------------------------------------------------------------------------- §E2 Lemma 1
+def _cp_text(k: int, n: int, bound: float) -> tuple[str, bool]:
+    """'p̂ (95 % CP lower/upper)' and whether the one-sided lower bound reaches ``bound``."""
+    from .montecarlo import clopper_pearson
+
+    lo = clopper_pearson(k, n, 0.95, "lower")[0]
+    hi = clopper_pearson(k, n, 0.95, "upper")[1]
+    p = k / n
+    if lo >= bound:
+        return f"{p:.4f} (95 % CP ≥ {lo:.4f})", True
+    return f"{p:.4f} (95 % CP ≤ {hi:.4f})", False
+
+
+def lemma1_state(sc: Scenario | None = None, s: float = 0.1, t: float = 2.0):
+    """A one-step state where the reference passes through the Chebyshev centre (SPEC §E2).
+
+    Three particles with x̂ at p* = x_q(t_{k+1}) and p* ± (s, 0); θ* on the centre particle, two
+    far intents on the others; equal weights. The prediction is the fixed-x̂ likelihood
+    N(y; x̂_j, Δ) of the paper's reading (a = x̂, M = Δ⁻¹), so the paper mode's r_j are exactly
+    the update's and only the Δ_b formula is under test. Returns (sc, z, pred, x_k, t_k).
+    """
+    from .observer import Prediction
+
+    sc = Scenario.default() if sc is None else sc
+    n, dt = sc.n, sc.dt
+    p = sc.reference(t + dt)
+    off = np.zeros(n)
+    off[0] = s
+    xhat = np.array([p, p + off, p - off])
+    far = [sc.task.x, -np.full(n, 5.0) / np.sqrt(n) * 1.2, np.r_[-5.0, 5.0, np.zeros(n - 2)]]
+    z = _belief(far, [sc.task.r, 2.0, 0.5], [sc.task.t, 20.0, 5.0], [1, 1, 1], xhat=xhat,
+                P=np.broadcast_to(sc.Delta, (3, n, n)).copy())
+    Dinv = np.linalg.inv(sc.Delta)
+    _, logdet = np.linalg.slogdet(2 * np.pi * sc.Delta)
+    P = z.P
+    pred = Prediction(
+        a=xhat.copy(), M=np.broadcast_to(Dinv, (3, n, n)).copy(), c=np.full(3, -0.5 * logdet),
+        Pminus=P.copy(), Sinv=np.linalg.inv(P + sc.Delta), filter="consistent",
+    )
+    return sc, z, pred, sc.reference(t), t
+
+
+def _lemma1_draws(sc, z, pred, x, t, mu, ybar, draws, rng):
+    """b(z♯) for ``draws`` observations y = u_b(μ) landing + Δt d + ξ (d uniform, ξ ~ N(0, Δ))."""
+    from .leakage import bounds_from_log_S, log_S
+    from .observer import update
+    from .simulate import uniform_ball
+
+    dt = sc.dt
+    target = mu * np.asarray(ybar) + (1 - mu) * sc.reference(t + dt)
+    chol = np.linalg.cholesky(sc.Delta)
+    out = {"sound": [], "paper": []}
+    for _ in range(draws):
+        y = target + dt * uniform_ball(rng, sc.n, sc.dbar) + chol @ rng.standard_normal(sc.n)
+        zs = update(z, pred, y, sc)
+        bd = bounds_from_log_S(log_S(zs, sc), sc.n, sc.observer.sigma_x)
+        out["sound"].append(bd["sound"] - sc.privacy.gamma)
+        out["paper"].append(bd["paper"] - sc.privacy.gamma)
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def lemma1(draws: int = 2000, seed: int = 0, mu: float = 0.0) -> list[AuditRow]:
+    """Lemma 1 by Monte Carlo (``draws`` one-step draws) at :func:`lemma1_state`: the printed
+    Δ_b = μA1 + (1−μ)B1, the proof's A1 + (1−μ)B1 and the sound Δ_b, each against 1 − δ1;
+    and the sound Δ_b under the real (consistent) filter at the same belief."""
+    from .certificates import certificates
+    from .leakage import lower_bound
+    from .observer import predict
+
+    sc, z, pred, x, t = lemma1_state()
+    rng = np.random.default_rng(seed)
+    bound = 1 - sc.privacy.delta1
+    cp = certificates(z, pred, sc, x=x, t=t, mode="paper", mu=mu)
+    cs = certificates(z, pred, sc, x=x, t=t, mode="sound", mu=mu)
+    bsharp = _lemma1_draws(sc, z, pred, x, t, mu, cs["chebyshev_center"], draws, rng)
+    b0p = lower_bound(z, sc, "paper") - sc.privacy.gamma
+    b0s = lower_bound(z, sc, "sound") - sc.privacy.gamma
+    printed = cp["Delta_b"]
+    proof = cp["A1"] + (1 - mu) * cp["B1"]
+    k_pr = int(np.sum(bsharp["paper"] >= b0p - printed))
+    k_pf = int(np.sum(bsharp["paper"] >= b0p - proof))
+    k_s = int(np.sum(bsharp["sound"] >= b0s - cs["Delta_b"]))
+    t_pr, h_pr = _cp_text(k_pr, draws, bound)
+    t_pf, h_pf = _cp_text(k_pf, draws, bound)
+    t_s, h_s = _cp_text(k_s, draws, bound)
+    drop = b0p - bsharp["paper"]
+    # the real filter at the same belief: its own prediction, sound certificates
+    pr = predict(z, sc)
+    cr = certificates(z, pr, sc, x=x, t=t, mode="sound", mu=mu)
+    br = _lemma1_draws(sc, z, pr, x, t, mu, cr["chebyshev_center"], draws, rng)
+    k_r = int(np.sum(br["sound"] >= b0s - cr["Delta_b"]))
+    t_r, h_r = _cp_text(k_r, draws, bound)
+    where = (
+        f"D_q = {cp['D_q']:.2g} (x_q(t_k+1) = ȳ), μ = {mu:g}, {draws} draws"
+    )
+    return [
+        AuditRow(
+            claim="Lemma 1 with the printed Δ_b = μA1 + (1−μ)B1",
+            paper_says=f"P[b(z♯) ≥ b(z) − Δ_b] ≥ 1 − δ1 = {bound:g}",
+            measured=(
+                f"{where}: Δ_b = {printed:.3g}, median drop of b {np.median(drop):.3g}; "
+                f"P = {t_pr}"
+            ),
+            holds=h_pr,
+            ref="§E2, Lemma 1",
+            values={"printed": printed, "successes": k_pr, "draws": draws},
+        ),
+        AuditRow(
+            claim="Lemma 1 with the proof's Δ_b = A1 + (1−μ)B1 (linear G)",
+            paper_says="(what the proof shows)",
+            measured=f"{where}: Δ_b = {proof:.3g}; P = {t_pf}",
+            holds=h_pf,
+            ref="§E2, Lemma 1",
+            values={"proof": proof, "successes": k_pf},
+        ),
+        AuditRow(
+            claim="sound Δ_b = c_B(ψ + g((1−μ)D_q + e)), same state",
+            paper_says="(pcbfopt's correction)",
+            measured=f"Δ_b = {cs['Delta_b']:.3g}; P = {t_s}; under the real consistent filter "
+            f"(Δ_b = {cr['Delta_b']:.3g}): P = {t_r}",
+            holds=h_s and h_r,
+            ref="§D, Lemma 1",
+            values={"sound": cs["Delta_b"], "successes": (k_s, k_r)},
+        ),
+    ]
+
+
+# --------------------------------------------------------------------------- §E4 Lemma 2
+def lemma2_state(sc: Scenario | None = None, seed: int = 0, steps: int = 3):
+    """A belief z whose update z♯ triggers the paper's resampling (N_eff(z♯) ≤ N0): a few
+    observer steps along the reference from the prior (N = 200, N0 = 100, paper resampling).
+    Returns (sc, z, pred, y)."""
+    from .observer import effective_sample_size, predict, resample, update
+
+    sc = Scenario.default().with_(observer={"N": 200, "N0": 100}) if sc is None else sc
+    rng = np.random.default_rng(seed)
+    chol = np.linalg.cholesky(sc.Delta)
+    z = Belief.initial(sc, sc.agent.x0, rng)
+    k = 0
+    while True:
+        pred = predict(z, sc, rng)
+        y = sc.reference((k + 1) * sc.dt) + chol @ rng.standard_normal(sc.n)
+        zs = update(z, pred, y, sc)
+        if k >= steps and effective_sample_size(zs) <= sc.observer.N0:
+            return sc, z, pred, y
+        z = resample(zs, sc, rng, y=y)
+        k += 1
+        if k > 200:  # pragma: no cover - the default scenario resamples within a few steps
+            raise RuntimeError("no resampling state found")
+
+
+def lemma2(draws: int = 2000, seed: int = 0) -> list[AuditRow]:
+    """Lemma 2 by Monte Carlo: ``draws`` resamplings of one z♯ ∈ Z0, event b(z') ≥ b(z♯) − Δ_r
+    against 1 − δ2 (paper and sound), and how conservative Δ_r is: the empirical (1 − δ2)
+    quantile of b(z♯) − b(z')."""
+    from .certificates import Delta_r
+    from .leakage import bounds_from_log_S, log_S
+    from .observer import resample, update
+
+    sc, z, pred, y = lemma2_state(seed=seed)
+    zs = update(z, pred, y, sc)
+    rng = np.random.default_rng(seed + 1)
+    bound = 1 - sc.privacy.delta2
+    gam = sc.privacy.gamma
+
+    def bounds(zz):
+        return bounds_from_log_S(log_S(zz, sc), sc.n, sc.observer.sigma_x)
+
+    bsh = bounds(zs)
+    drops = {"sound": [], "paper": []}
+    for _ in range(draws):
+        bz = bounds(resample(zs, sc, rng, y=y))
+        for m in drops:
+            drops[m].append(bsh[m] - bz[m])
+    rows = []
+    for m in ("paper", "sound"):
+        dr = Delta_r(z, pred, sc, y, mode=m)
+        d = np.array(drops[m])
+        k = int(np.sum(d <= dr.value))
+        txt, ok = _cp_text(k, draws, bound)
+        q = float(np.quantile(d, bound))
+        rows.append(
+            AuditRow(
+                claim=f"Lemma 2 ({m} Δ_r) holds, and how tight it is",
+                paper_says=f"P[b(z') ≥ b(z♯) − Δ_r] ≥ 1 − δ2 = {bound:g}",
+                measured=(
+                    f"N_eff(z♯) = {dr.N_eff}, N' = {dr.N_prime}, {draws} resamplings: "
+                    f"P = {txt}; Δ_r = {dr.value:.3g} vs the empirical {bound:g}-quantile of "
+                    f"the drop {q:.3g} (conservative by {dr.value - q:.3g} nats)"
+                ),
+                holds=ok,
+                ref="§E4, Lemma 2",
+                values={"Delta_r": dr.value, "quantile": q, "successes": k, "gamma": gam},
+            )
+        )
+    return rows
+
+
+# --------------------------------------------------------------------------- §E6
+def sup_infinite(spacings: tuple[float, ...] = (0.1, 1.0, 10.0)) -> AuditRow:
+    """SPEC §E6: ψ and L grow without limit with the cloud's spread: three particles on a line at
+    spacing a give ψ ≈ a²/(2‖Δ‖) − log 3 (paper mode, x̂ cloud), L = ‖Δ⁻¹‖ 2a."""
+    from .certificates import L_paper, psi
+    from .observer import predict
+
+    sc = Scenario.default()
+    vals = []
+    for a in spacings:
+        xhat = np.array([[0.0, 0.0], [a, 0.0], [2 * a, 0.0]])
+        z = _belief(np.tile(sc.task.x, (3, 1)), [1.0] * 3, [10.0] * 3, [1, 1, 1], xhat=xhat)
+        pred = predict(z, sc)
+        ps = psi(z, pred, sc, mode="paper")
+        approx = a * a / (2 * np.linalg.norm(sc.Delta, 2)) - math.log(3)
+        vals.append((a, ps, approx, L_paper(sc.Delta, 2 * a)))
+    txt = "; ".join(f"a = {a:g}: ψ = {p:.4g} (a²/2‖Δ‖ − log 3 = {q:.4g}), L = {L:.3g}"
+                    for a, p, q, L in vals)
+    return AuditRow(
+        claim="A1, B1, Δ_r are finite sup's over 𝒵",
+        paper_says="A1 = sup_z 3ψ(z) + 3L(z)(d̄Δt + κ), B1 = sup_z 3L(z)‖x_q − ȳ‖, Δ_r = sup …",
+        measured=txt + " — unbounded, so pcbfopt evaluates pointwise",
+        holds=False,
+        ref="§E6",
+        values={"psi": [v[1] for v in vals]},
+    )
+
+
+def theorem2_iteration(seeds: int = 6, n_jobs: int | None = None) -> AuditRow:
+    """SPEC §E6: Theorem 2 cannot be iterated — b(z') ≥ αb(z) lets z' leave C^β, where the
+    theorem no longer applies. Measured on closed-loop runs (track, paper observer, default
+    scenario): with β = b(z_0) and α = 0.5, steps whose PCBF event held while z_{k+1} left
+    C^β; and the precondition β > Δ_tot (sound certificates at every step)."""
+    from joblib import Parallel, delayed
+
+    from .simulate import simulate
+
+    sc = Scenario.default().with_(observer={"N": 200, "N0": 100}, privacy={"alpha": 0.5})
+
+    def one(s):
+        r = simulate(sc, controller="track", seed=s, observer="paper", exact_kl_every=0,
+                     horizon=3.0, certify_modes=("sound",))
+        return r.log
+
+    logs = Parallel(n_jobs=n_jobs or -1)(delayed(one)(s) for s in range(seeds))
+    left = held = inside = pre = 0
+    for L in logs:
+        b = L["b_sound"]
+        beta = b[0]
+        tot = L["Delta_b_sound"][:-1] + np.nan_to_num(L["Delta_r_sound"][:-1])
+        b0, b1 = b[:-1], b[1:]
+        ins = b0 >= beta
+        ev = b1 >= 0.5 * b0
+        inside += int(ins.sum())
+        held += int((ins & ev).sum())
+        left += int((ins & ev & (b1 < beta)).sum())
+        pre += int((ins & (beta > tot)).sum())
+    return AuditRow(
+        claim="Theorem 2 iterated over a horizon on C^β",
+        paper_says="for z ∈ C^β: P[b(z') ≥ αb(z)] ≥ 1 − δ_f, α = 1 − Δ_tot/β",
+        measured=(
+            f"{seeds} runs × 30 steps, β = b(z_0), α = 0.5: of {inside} steps in C^β the "
+            f"event b' ≥ αb held in {held}, and z' left C^β in {left} of those (no guarantee "
+            f"after); β > Δ_tot (sound) held in {pre} of {inside} steps. What holds: "
+            "b(z_H) ≥ b(z_0) − Σ Δ_tot,k w.p. ≥ (1−δ_f)^H (see `pcbfopt mc`)"
+        ),
+        holds=left == 0,
+        ref="§E6, Thm 2",
+        values={"inside": inside, "held": held, "left": left, "precondition": pre},
     )
 
 
@@ -464,6 +740,11 @@ AUDITS.update(
         "gradient_formula": lambda **k: gradient_formula(seed=k["seed"]),
         "u_b_scaling": lambda **k: u_b_scaling(),
         "effective_mass": lambda **k: effective_mass(),
+        "lemma1": lambda **k: lemma1(draws=k["draws"], seed=k["seed"]),
+        "lemma2": lambda **k: lemma2(draws=k["draws"], seed=k["seed"]),
+        "sup_infinite": lambda **k: sup_infinite(),
+        "theorem2_iteration": lambda **k: theorem2_iteration(seeds=k["seeds"],
+                                                             n_jobs=k["n_jobs"]),
         "freezing": lambda **k: freezing(seeds=k["seeds"], n_jobs=k["n_jobs"]),
     }
 )
