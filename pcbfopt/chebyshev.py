@@ -22,6 +22,7 @@ The paper's ȳ(z) = argmin_y max_j ‖y − x̂_j‖ is the centre of the cloud'
 from __future__ import annotations
 
 import math
+import os
 from typing import NamedTuple
 
 import numpy as np
@@ -270,7 +271,9 @@ try:  # pragma: no cover - exercised when numba is installed
 except ImportError:  # pragma: no cover - numba absent
     _HAVE_NUMBA = False
 
-_use_numba = _HAVE_NUMBA  # tests switch this off to check the numpy path gives the same results
+# the fused loops are used when numba is importable unless PCBFOPT_NO_NUMBA=1 (as the observer);
+# tests switch this flag to check the numpy path gives the same results
+_use_numba = _HAVE_NUMBA and os.environ.get("PCBFOPT_NO_NUMBA", "") not in ("1", "true", "yes")
 
 
 def _sqdist(P: np.ndarray, c: np.ndarray) -> np.ndarray:

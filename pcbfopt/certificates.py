@@ -1,0 +1,1474 @@
+"""Certificates of one control step: Lemma 1, Lemma 2, Theorem 2, Remark 3 and §6 (SPEC §D).
+
+Every quantity is evaluated **pointwise** at the current belief z and the observer's prediction
+(``pcbfopt.observer.predict``), before the observation y is known. The paper takes sup's over the
+whole information-state space 𝒵; those are infinite (ψ and L grow without limit with the cloud's
+spread, SPEC §E6), so a pointwise value is the only finite reading. Each function states its
+equation and its mode:
+
+``mode="paper"``
+    the formulas as printed: the cloud is the x̂_j of z, r_j from N(y; x̂_j, Δ) (the fixed-x̂
+    reading under which the paper's gradient formula is exact), L = ‖Δ⁻¹‖ D, c_B = 3,
+    Δ_b = μA1 + (1−μ)B1, Lemma 2 with ε = sqrt(log(3/δ2) / (2N0)). Reproduction only: the
+    printed Δ_b fails its own probability claim (SPEC §E2).
+``mode="sound"`` (default)
+    corrected and provably valid: the cloud is the likelihood centres a_j of the prediction, r_j
+    from the prediction's exact quadratic ℓ_j, the increment bound g(s) = k s + dM s²/2, c_B = 1
+    (one log-ratio per term of the sound bound), Δ_b = c_B(ψ + g((1−μ)D_q + e)), and Lemma 2 for
+    the active term with the Hoeffding radius of N' terms in [0, 1/N0].
+
+Only particles with w_j > 0 enter the cloud, the maxima and the minima. Δ_r is computed at
+z♯(y0), y0 = x_q(t_{k+1}) unless the caller passes y: it is **conditional on y0** (the real y
+may trigger a resampling that y0 did not).
+
+Performance: :func:`certificates` makes one fused pass over the particles (numba, when
+importable and not disabled by ``PCBFOPT_NO_NUMBA=1``; the numpy reference path gives the same
+values, tested) after the Chebyshev-centre passes; the update z♯(y0) is formed only when
+resampling may trigger.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from functools import lru_cache
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+from scipy.special import erf, erfc, i0e, logsumexp
+
+from . import chebyshev as _cheb
+from .belief import Belief
+from .errors import ParameterError
+from .leakage import (
+    KINDS,
+    bounds_from_log_S,
+    log_kernel_matrix,
+    log_S,
+    log_S_arrays,
+    log_S_batch,
+)
+from .observer import (
+    Prediction,
+    effective_sample_size,
+    log_likelihood,
+    paper_copies,
+)
+
+if TYPE_CHECKING:
+    from .scenario import Scenario
+
+__all__ = [
+    "MODES",
+    "TERMS",
+    "CloudStats",
+    "DeltaR",
+    "Increment",
+    "bound_kind",
+    "c_B",
+    "cloud_points",
+    "cloud_geometry",
+    "log_r",
+    "B",
+    "psi",
+    "spectral_norms",
+    "curvature_bounds",
+    "L_paper",
+    "increment_bound",
+    "increment_bound_inverse",
+    "kappa_n",
+    "u_p",
+    "u_t",
+    "u_b",
+    "e_radius",
+    "D_q",
+    "Delta_b_at",
+    "A1_B1",
+    "Delta_b",
+    "hoeffding_epsilon",
+    "E_pi_gamma",
+    "Delta_r_paper",
+    "Delta_r_sound",
+    "Delta_r",
+    "Delta_tot",
+    "delta_f",
+    "alpha_thm2",
+    "per_step_delta",
+    "horizon_guarantee",
+    "mu_max",
+    "privacy_radius",
+    "mu_interval",
+    "barrier_sharp",
+    "barrier_sharp_gradient",
+    "certificates",
+    "REASONS",
+]
+
+#: Certificate modes (SPEC §D).
+MODES = ("sound", "paper")
+#: Terms of the sound bound, in the order that breaks ties (SPEC §D, Δ_r).
+TERMS = ("joint", "x", "r", "t")
+#: Identifiers of the analytic checks of :func:`certificates` (``reasons``), in report order.
+REASONS = (
+    "envelope",
+    "privacy_radius",
+    "balls_disjoint",
+    "Delta_r_uncertified",
+    "barrier_below_beta",
+    "beta_too_small",
+    "mu_interval_empty",
+)
+_CH = {"x": 0, "r": 1, "t": 2, "joint": 3}  # rows of leakage.log_kernel_matrix
+_CHUNK_BYTES = 64 * 2**20
+
+
+# ============================================================================ validation
+def _check_scenario(sc: object) -> None:
+    from .scenario import Scenario
+
+    if not isinstance(sc, Scenario):
+        raise ParameterError.of("sc", type(sc).__name__, "a pcbfopt.Scenario")
+
+
+def _check_mode(sc: Scenario, mode: object) -> str:
+    if mode is None:
+        return sc.privacy.mode
+    if mode not in MODES:
+        raise ParameterError.of("mode", mode, "None or one of " + ", ".join(map(repr, MODES)))
+    return mode  # type: ignore[return-value]
+
+
+def _check_zp(z: object, pred: object, sc: Scenario) -> None:
+    _check_scenario(sc)
+    if not isinstance(z, Belief):
+        raise ParameterError.of("z", type(z).__name__, "a pcbfopt.Belief")
+    if z.n != sc.n:
+        raise ParameterError.of("z.n", z.n, f"the scenario's n = {sc.n}")
+    if not isinstance(pred, Prediction):
+        raise ParameterError.of("pred", type(pred).__name__, "a pcbfopt.Prediction (predict())")
+    N, n = z.N, z.n
+    for name, arr, shape in (
+        ("pred.a", pred.a, (N, n)),
+        ("pred.M", pred.M, (N, n, n)),
+        ("pred.c", pred.c, (N,)),
+    ):
+        if np.shape(arr) != shape:
+            raise ParameterError(
+                f"{name} has shape {np.shape(arr)}: shape {shape} (the belief's N, n) is accepted",
+                name,
+            )
+
+
+def _check_point(name: str, v: object, n: int) -> np.ndarray:
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ParameterError.of(name, v, f"a finite point of {n} coordinates") from None
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ParameterError.of(name, np.asarray(v).tolist(), f"a finite point of {n} coordinates")
+    return a
+
+
+def _check_points(name: str, v: object, n: int) -> tuple[np.ndarray, bool]:
+    """y of shape (n,) or (K, n); returns (array (K, n), was_single)."""
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ParameterError.of(name, v, f"a point ({n},) or a batch (K, {n})") from None
+    if a.ndim == 1 and a.shape == (n,):
+        single = True
+        a = a[None, :]
+    elif a.ndim == 2 and a.shape[1] == n and a.shape[0] >= 1:
+        single = False
+    else:
+        raise ParameterError(
+            f"{name} has shape {a.shape}: a point ({n},) or a batch (K, {n}) is accepted", name
+        )
+    if not np.all(np.isfinite(a)):
+        raise ParameterError(f"{name} contains non-finite values: finite numbers only", name)
+    return a, single
+
+
+def _check_real(name: str, v: object, accepted: str, lo: float = -math.inf) -> float:
+    try:
+        f = float(v)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ParameterError.of(name, v, accepted) from None
+    if isinstance(v, bool) or not math.isfinite(f) or f < lo:
+        raise ParameterError.of(name, v, accepted)
+    return f
+
+
+def _check_unit(name: str, v: object) -> float:
+    f = _check_real(name, v, "a number in the open interval (0, 1)")
+    if not 0.0 < f < 1.0:
+        raise ParameterError.of(name, v, "a number in the open interval (0, 1)")
+    return f
+
+
+def bound_kind(sc: Scenario, mode: str | None = None, bound: str | None = None) -> str:
+    """The lower-bound kind of the barrier b(z) = H_lower(z) − γ for a mode (SPEC §C).
+
+    ``bound`` if given; else the scenario's ``privacy.bound`` — except that when ``mode``
+    overrides the scenario's mode and the scenario's bound is its mode's default, the new mode's
+    default is taken ("paper" for mode paper, "sound" for mode sound).
+    """
+    _check_scenario(sc)
+    mode = _check_mode(sc, mode)
+    if bound is not None:
+        if bound not in KINDS:
+            raise ParameterError.of("bound", bound, "None or one of " + ", ".join(map(repr, KINDS)))
+        return bound
+    pv = sc.privacy
+    if mode != pv.mode and pv.bound == pv.mode:
+        return mode
+    return pv.bound
+
+
+def c_B(mode: str, kind: str) -> int:
+    """Number of log-ratios in the barrier change bound (eq. rsp_bound).
+
+    Mode paper: 3 (as printed, Σ over ν ∈ {x, r, t}). Mode sound: 1 for the sound and joint
+    bounds (b(z♯) ≥ term_f(z♯) ≥ term_f(z) − B for the term f active at z), 3 for the paper
+    kind (its change is a sum of three log-ratios).
+    """
+    if mode not in MODES:
+        raise ParameterError.of("mode", mode, "one of " + ", ".join(map(repr, MODES)))
+    if kind not in KINDS:
+        raise ParameterError.of("kind", kind, "one of " + ", ".join(map(repr, KINDS)))
+    return 3 if (mode == "paper" or kind == "paper") else 1
+
+
+# ============================================================================ cloud
+def cloud_points(z: Belief, pred: Prediction, mode: str = "sound") -> np.ndarray:
+    """The particle cloud of §4.2, particles with w_j > 0 only.
+
+    Mode paper: the state estimates x̂_j of z (as printed). Mode sound: the likelihood centres
+    a_j = x̂⁻_j of the prediction (the points the observation is compared with).
+    """
+    if mode not in MODES:
+        raise ParameterError.of("mode", mode, "one of " + ", ".join(map(repr, MODES)))
+    pts = z.xhat if mode == "paper" else pred.a
+    s = z.support
+    return pts if s.all() else pts[s]
+
+
+def cloud_geometry(z: Belief, pred: Prediction, mode: str = "sound") -> _cheb.CloudGeometry:
+    """Chebyshev centre ȳ, MEB radius ρ_c, diameter D of the cloud (§4.2, eq. lip), exact."""
+    return _cheb.cloud_geometry(cloud_points(z, pred, mode))
+
+
+# ============================================================================ likelihood ratios
+def _ell_paper(z: Belief, Delta: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """−½ (y − x̂_j)ᵀ Δ⁻¹ (y − x̂_j) (N(y; x̂_j, Δ) up to its constant); Y (K, n) → (K, N)."""
+    Di = np.linalg.inv(Delta)
+    d = Y[:, None, :] - z.xhat[None, :, :]
+    return -0.5 * np.einsum("kji,il,kjl->kj", d, Di, d, optimize=True)
+
+
+def log_r(z: Belief, pred: Prediction, y: np.ndarray, sc: Scenario, mode: str | None = None):
+    """log r_j(y) = log p_j(y) − log Σ_i w_i p_i(y) (paper eq. observation likelihood ratio).
+
+    Mode paper: p_j = N(y; x̂_j(z), Δ) (fixed-x̂ reading, as in the paper's gradient formula).
+    Mode sound: p_j = exp ℓ_j, the prediction's exact quadratic. y (n,) gives (N,), a batch
+    (K, n) gives (K, N); entries of particles with w_j = 0 are defined but enter no bound.
+    """
+    _check_zp(z, pred, sc)
+    mode = _check_mode(sc, mode)
+    Y, single = _check_points("y", y, sc.n)
+    ell = _ell_paper(z, sc.Delta, Y) if mode == "paper" else log_likelihood(pred, Y)
+    lw = z.logw_normalised
+    out = ell - logsumexp(lw + ell, axis=-1, keepdims=True)
+    return out[0] if single else out
+
+
+def B(z: Belief, pred: Prediction, y: np.ndarray, sc: Scenario, mode: str | None = None):
+    """B(z, y) = max(|log max_j r_j(y)|, |log min_j r_j(y)|) over w_j > 0 (eq. rsp_bound)."""
+    lr = np.atleast_2d(log_r(z, pred, y, sc, mode))
+    s = z.support
+    lr = lr[:, s]
+    out = np.maximum(np.abs(lr.max(axis=1)), np.abs(lr.min(axis=1)))
+    return float(out[0]) if np.ndim(y) == 1 else out
+
+
+def psi(z: Belief, pred: Prediction, sc: Scenario, mode: str | None = None) -> float:
+    """ψ(z) = B(z, ȳ(z)), ȳ the Chebyshev centre of the mode's cloud (§4.2), pointwise."""
+    _check_zp(z, pred, sc)
+    mode = _check_mode(sc, mode)
+    ybar = cloud_geometry(z, pred, mode).center
+    return B(z, pred, ybar, sc, mode)
+
+
+# ============================================================================ increments
+def spectral_norms(M: np.ndarray) -> np.ndarray:
+    """Spectral norms ‖M_j‖ = max |eigenvalue| of a batch (N, n, n) of symmetric matrices.
+
+    Closed forms, vectorised: n = 2 from the 2×2 eigenvalues, n = 3 by the trigonometric
+    solution of the characteristic cubic (accurate to rounding relative to ‖M_j‖).
+    """
+    M = np.asarray(M, dtype=np.float64)
+    if M.ndim != 3 or M.shape[1] != M.shape[2] or M.shape[1] not in (2, 3):
+        raise ParameterError(
+            f"M has shape {M.shape}: a batch (N, n, n), n in (2, 3), is accepted", "M"
+        )
+    if M.shape[1] == 2:
+        a, b, d = M[:, 0, 0], 0.5 * (M[:, 0, 1] + M[:, 1, 0]), M[:, 1, 1]
+        return np.abs(0.5 * (a + d)) + np.hypot(0.5 * (a - d), b)
+    S = 0.5 * (M + np.swapaxes(M, 1, 2))
+    a00, a11, a22 = S[:, 0, 0], S[:, 1, 1], S[:, 2, 2]
+    a01, a02, a12 = S[:, 0, 1], S[:, 0, 2], S[:, 1, 2]
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
+    p = np.sqrt(p2 / 6.0)
+    ps = np.where(p > 0, p, 1.0)
+    det = (
+        b00 * (b11 * b22 - a12 * a12)
+        - a01 * (a01 * b22 - a12 * a02)
+        + a02 * (a01 * a12 - b11 * a02)
+    )
+    rr = np.clip(det / (2.0 * ps**3), -1.0, 1.0)
+    phi = np.arccos(rr) / 3.0
+    lmax = q + 2.0 * p * np.cos(phi)
+    lmin = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    return np.maximum(np.abs(lmax), np.abs(lmin))
+
+
+def curvature_bounds(M: np.ndarray, support: np.ndarray | None = None) -> tuple[float, float]:
+    """m = max_j ‖M_j‖ and dM = 2 max_j ‖M_j − M_1‖ over w_j > 0 (SPEC §D, mode sound).
+
+    M_1 is the first particle with w > 0; dM = 0 when all M_j are equal.
+    """
+    M = np.asarray(M, dtype=np.float64)
+    if support is not None:
+        M = M[np.asarray(support, dtype=bool)]
+    if M.shape[0] == 0:
+        raise ParameterError("M has no particle with w > 0: one at least is needed", "M")
+    m = float(spectral_norms(M).max())
+    dM = 2.0 * float(spectral_norms(M - M[0]).max())
+    return m, dM
+
+
+def L_paper(Delta: np.ndarray, D: float) -> float:
+    """L(z) = ‖Δ⁻¹‖ D(z) (paper eq. lip), mode paper; ‖·‖ spectral."""
+    return float(1.0 / np.linalg.eigvalsh(np.asarray(Delta, dtype=np.float64))[0]) * float(D)
+
+
+def increment_bound(s, k: float, dM: float):
+    """g(s) = k s + dM s²/2 ≥ |log r_j(y) − log r_j(ȳ)| for ‖y − ȳ‖ ≤ s (SPEC §D, mode sound).
+
+    With k = m D + dM ρ_c it bounds the increment of every log r_j: ‖∇ log r_j(ȳ + v)‖ ≤
+    Σ_i w♯_i ‖∇ℓ_j − ∇ℓ_i‖ ≤ dM(‖v‖ + ρ_c) + m D. With dM = 0 and k = L it is the paper's L s.
+    """
+    s = np.asarray(s, dtype=np.float64)
+    out = k * s + 0.5 * dM * s * s
+    return float(out) if out.ndim == 0 else out
+
+
+def increment_bound_inverse(v: float, k: float, dM: float) -> float | None:
+    """g⁻¹(v) = 2v / (sqrt(k² + 2 dM v) + k), the stable form of (sqrt(k² + 2 dM v) − k)/dM.
+
+    v/k when dM = 0; +inf when k = dM = 0 and v ≥ 0 (also the paper's L⁻¹ with L = 0);
+    ``None`` (undefined: no s ≥ 0 has g(s) ≤ v) when v < 0.
+    """
+    v = float(v)
+    if math.isnan(v) or v < 0:
+        return None
+    if v == math.inf:
+        return math.inf
+    if k == 0.0 and dM == 0.0:
+        return math.inf
+    if v == 0.0:
+        return 0.0
+    return 2.0 * v / (math.sqrt(k * k + 2.0 * dM * v) + k)
+
+
+class Increment(NamedTuple):
+    """The increment bound G(s) = k s + dM s²/2 and its inverse (SPEC §D).
+
+    Mode paper: k = L = ‖Δ⁻¹‖ D, dM = 0 (G(s) = L s); mode sound: g with k = m D + dM ρ_c.
+    """
+
+    k: float
+    dM: float
+
+    def __call__(self, s):
+        return increment_bound(s, self.k, self.dM)
+
+    def inverse(self, v: float) -> float | None:
+        return increment_bound_inverse(v, self.k, self.dM)
+
+
+def kappa_n(delta1: float, Delta: np.ndarray, n: int) -> float:
+    """κ_n(δ1) = sqrt(‖Δ‖ (n + 2 sqrt(n log(1/δ1)) − 2 log δ1)) (Lemma 1, Laurent–Massart).
+
+    P[‖ξ‖ ≤ κ_n(δ1)] ≥ 1 − δ1 for ξ ~ N(0, Δ) in ℝⁿ (both modes).
+    """
+    d1 = _check_unit("delta1", delta1)
+    D = np.asarray(Delta, dtype=np.float64)
+    lam = float(np.linalg.eigvalsh(D)[-1])
+    L = math.log(1.0 / d1)
+    return math.sqrt(lam * (n + 2.0 * math.sqrt(n * L) + 2.0 * L))
+
+
+def u_p(ybar: np.ndarray, x: np.ndarray, dt: float) -> np.ndarray:
+    """Privacy control u_p = (ȳ − x_k)/Δt: x_k + Δt u_p = ȳ (Lemma 1's proof)."""
+    return (np.asarray(ybar, dtype=np.float64) - x) / dt
+
+
+def u_t(xq: np.ndarray, x: np.ndarray, dt: float) -> np.ndarray:
+    """Tracking control u_t = (x_q(t_{k+1}) − x_k)/Δt (Lemma 1's proof, with the 1/Δt)."""
+    return (np.asarray(xq, dtype=np.float64) - x) / dt
+
+
+def u_b(mu: float, up: np.ndarray, ut: np.ndarray) -> np.ndarray:
+    """u_b(μ) = μ u_p + (1 − μ) u_t; x_k + Δt u_b = μ ȳ + (1 − μ) x_q (SPEC §D; the printed
+    u_b lacks the 1/Δt, SPEC §E2)."""
+    return mu * np.asarray(up) + (1.0 - mu) * np.asarray(ut)
+
+
+def e_radius(dbar: float, dt: float, kappa: float) -> float:
+    """e = d̄Δt + κ: ‖y − p‖ ≤ e with probability ≥ 1 − δ1, p = x_k + Δt u (Lemma 1)."""
+    return dbar * dt + kappa
+
+
+def D_q(xq: np.ndarray, ybar: np.ndarray) -> float:
+    """D_q = ‖x_q(t_{k+1}) − ȳ‖ (Lemma 1's B1, Remark 3)."""
+    return float(np.linalg.norm(np.asarray(xq, dtype=np.float64) - ybar))
+
+
+def Delta_b_at(p: np.ndarray, ybar: np.ndarray, psi: float, G: Increment, e: float, cB: int):
+    """Δ_b at the next nominal position p: c_B (ψ + G(‖p − ȳ‖ + e)) (Lemma 1's proof; both
+    modes with the mode's ψ, G, c_B). P[b(z♯) ≥ b(z) − Δ_b] ≥ 1 − δ1 in mode sound."""
+    dist = float(np.linalg.norm(np.asarray(p, dtype=np.float64) - ybar))
+    return cB * (psi + G(dist + e))
+
+
+def A1_B1(psi: float, G: Increment, e: float, Dq: float, cB: int, mode: str):
+    """(A1, B1) of Lemma 1, pointwise.
+
+    Mode paper (as printed): A1 = c_B(ψ + L e), B1 = c_B L D_q. Mode sound: A1 = Δ_b(μ=1) =
+    c_B(ψ + g(e)) and B1 = Δ_b(μ=0) − Δ_b(μ=1) = c_B(g(D_q + e) − g(e)).
+    """
+    if mode == "paper":
+        return cB * (psi + G.k * e), cB * G.k * Dq
+    A1 = cB * (psi + G(e))
+    return A1, cB * (psi + G(Dq + e)) - A1
+
+
+def Delta_b(mu: float, psi: float, G: Increment, e: float, Dq: float, cB: int, mode: str) -> float:
+    """Δ_b(μ) at u_b(μ) (Lemma 1).
+
+    Mode paper, **as printed**: μ A1 + (1 − μ) B1 — it drops (1 − μ) A1 and fails its
+    probability claim where x_q passes through ȳ with small μ (SPEC §E2). Mode sound:
+    c_B (ψ + g((1 − μ) D_q + e)), since ‖p − ȳ‖ = (1 − μ) D_q at u_b(μ).
+    """
+    if mode == "paper":
+        A1, B1 = A1_B1(psi, G, e, Dq, cB, mode)
+        return mu * A1 + (1.0 - mu) * B1
+    return cB * (psi + G((1.0 - mu) * Dq + e))
+
+
+# ============================================================================ Lemma 2
+def hoeffding_epsilon(N0: int, N_prime: int, delta2: float, mode: str, terms: int = 1) -> float:
+    """Hoeffding radius of Lemma 2.
+
+    Mode paper (as printed): ε = sqrt(log(3/δ2) / (2 N0)). Mode sound: N' terms in [0, 1/N0],
+    ε = sqrt(N' log(terms/δ2) / (2 N0²)) (δ2 split over ``terms`` terms; 1 for the sound and
+    joint bounds, 3 for the paper kind).
+    """
+    if mode == "paper":
+        return math.sqrt(math.log(3.0 / delta2) / (2.0 * N0))
+    return math.sqrt(N_prime * math.log(terms / delta2) / (2.0 * N0 * N0))
+
+
+def _erf_diff(a: float, b: float) -> float:
+    """erf(b) − erf(a), b ≥ a, without cancellation in the tails."""
+    if a >= 0:
+        return float(erfc(a) - erfc(b))
+    if b <= 0:
+        return float(erfc(-b) - erfc(-a))
+    return float(erf(b) - erf(a))
+
+
+@lru_cache(maxsize=256)
+def _E_gamma_x(n: int, R: float, a: float, c: float) -> float:
+    from scipy.integrate import quad
+
+    if n == 2:
+
+        def A(s: float) -> float:
+            return float(i0e(2.0 * a * s / c)) * math.exp(-((a - s) ** 2) / c)
+    else:
+
+        def A(s: float) -> float:
+            u = 4.0 * a * s / c
+            f = 1.0 if u == 0.0 else -math.expm1(-u) / u
+            return math.exp(-((a - s) ** 2) / c) * f
+
+    def integrand(s: float) -> float:
+        return n * s ** (n - 1) / R**n * A(s)
+
+    pts = [a] if 0.0 < a < R else None
+    val, _ = quad(integrand, 0.0, R, points=pts, limit=200, epsabs=0.0, epsrel=1e-12)
+    return float(val)
+
+
+def E_pi_gamma(nu: str, sc: Scenario) -> float:
+    """E_π[γ_ν] for fresh particles θ ~ π, deterministic (Lemma 2; SPEC §D).
+
+    ν = r, t: uniform on [lo, hi], E = σ√π [erf((hi − ν*)/(2σ)) − erf((lo − ν*)/(2σ))]/(hi − lo).
+    ν = x: uniform in R𝔹, c = 4σ_x², a = ‖x*‖: E = ∫_0^R n s^{n−1}/Rⁿ A(s) ds with the shell
+    average A(s) = e^{−(a−s)²/c} i0e(2as/c) (n = 2) or (c/(4as))(e^{−(a−s)²/c} − e^{−(a+s)²/c})
+    (n = 3, limit e^{−s²/c} at a = 0), by adaptive quadrature (scipy.integrate.quad).
+    ν = joint: E_π[Γ] = Π_ν E_π[γ_ν] (π is a product measure). Both modes.
+    """
+    _check_scenario(sc)
+    if nu == "joint":
+        return E_pi_gamma("x", sc) * E_pi_gamma("r", sc) * E_pi_gamma("t", sc)
+    d, ob, th = sc.domain, sc.observer, sc.task
+    if nu == "r":
+        lo, hi, star, s = d.r_min, d.r_max, th.r, ob.sigma_r
+    elif nu == "t":
+        lo, hi, star, s = d.t_min, d.t_max, th.t, ob.sigma_t
+    elif nu == "x":
+        return _E_gamma_x(d.n, float(d.R), float(np.linalg.norm(th.x)), 4.0 * ob.sigma_x**2)
+    else:
+        raise ParameterError.of("nu", nu, "one of 'x', 'r', 't', 'joint'")
+    return (
+        s * math.sqrt(math.pi) * _erf_diff((lo - star) / (2 * s), (hi - star) / (2 * s)) / (hi - lo)
+    )
+
+
+def _log_add(la: float, b: float) -> float:
+    """log(e^la + b), b ≥ 0."""
+    if b <= 0.0:
+        return la
+    return float(np.logaddexp(la, math.log(b)))
+
+
+def Delta_r_paper(
+    log_A: dict, log_S_sharp: dict, N: int, N0: int, N_prime: int, E: dict, delta2: float
+) -> float:
+    """Lemma 2 as printed (mode paper), at z♯:
+
+    Δ_r = Σ_ν log((A_ν + N0(E_π[Ȳ_ν] + ε)) / (N S_ν(z♯))), E_π[Ȳ_ν] = (N'/N0) E_π[γ_ν],
+    ε = sqrt(log(3/δ2)/(2N0)); ν ∈ {x, r, t}. ``log_A``, ``log_S_sharp`` in log space.
+    """
+    eps = hoeffding_epsilon(N0, N_prime, delta2, "paper")
+    tot = 0.0
+    for nu in ("x", "r", "t"):
+        num = _log_add(log_A[nu], N_prime * E[nu] + N0 * eps)
+        tot += num - math.log(N) - log_S_sharp[nu]
+    return tot
+
+
+def Delta_r_sound(
+    log_A_f: float,
+    log_S_f: float,
+    N: int,
+    N0: int,
+    N_prime: int,
+    E_f: float,
+    delta2: float,
+    terms: int = 1,
+) -> float:
+    """Lemma 2 for one term f of the sound bound (mode sound), at z♯:
+
+    Δ_r = log((A_f + N0((N'/N0) E_π[f] + ε)) / (N S_f(z♯))), ε = sqrt(N' log(terms/δ2)/(2N0²))
+    (Hoeffding for the N' fresh terms f(θ_b)/N0 ∈ [0, 1/N0]). Then b(z') ≥ b(z♯) − Δ_r with
+    probability ≥ 1 − δ2/terms for this term.
+    """
+    eps = hoeffding_epsilon(N0, N_prime, delta2, "sound", terms)
+    return _log_add(log_A_f, N_prime * E_f + N0 * eps) - math.log(N) - log_S_f
+
+
+class DeltaR(NamedTuple):
+    """Result of :func:`Delta_r`.
+
+    value: Δ_r (0 when resampling is not triggered at z♯(y0); None when triggered but the
+    configured resampling is not the paper's deterministic copy scheme, see ``reason``);
+    triggered: N_eff(z♯) ≤ N0; N_eff: N_eff(z♯); N_prime: fresh slots N'; term: the term(s) used;
+    epsilon: the Hoeffding radius; y0: the observation z♯ was formed with; conditional_on_y0:
+    always True.
+    """
+
+    value: float | None
+    triggered: bool
+    N_eff: int
+    N_prime: int | None
+    term: str | None
+    epsilon: float | None
+    y0: np.ndarray
+    reason: str | None = None
+    conditional_on_y0: bool = True
+
+
+def _top_copies(w: np.ndarray, N: int, neff: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The copies of :func:`pcbfopt.observer.paper_copies` in O(N): the same set (the N_eff
+    largest weights, ties to the lower index) and counts, in index order instead of weight
+    order (the order matters only for the ``fresh`` truncation)."""
+    if neff is None:
+        neff = effective_sample_size(w)
+    if neff >= w.shape[0]:
+        sel = np.arange(w.shape[0])
+    else:
+        th = float(w[np.argpartition(-w, neff - 1)[neff - 1]])
+        greater = np.flatnonzero(w > th)
+        ties = np.flatnonzero(w == th)[: neff - greater.shape[0]]
+        sel = np.sort(np.concatenate([greater, ties]))
+    weff = w[sel].sum()
+    counts = np.floor((1.0 + 1e-12) * w[sel] * N / weff).astype(np.int64)
+    return sel, counts
+
+
+def _copies(w: np.ndarray, sc: Scenario, neff: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic copies of the resampling at z♯: (idx, counts), as the observer makes them.
+
+    The paper scheme's N_a copies of the top-N_eff particles, truncated to N − round(fresh N)
+    slots when ``observer.fresh`` > 0 (the observer keeps the first slots of the copy list).
+    """
+    N = w.shape[0]
+    n_keep = N - int(round(sc.observer.fresh * N))
+    if n_keep == N:
+        return _top_copies(w, N, neff)
+    idx, counts = paper_copies(w, N)
+    cum = np.cumsum(counts)
+    if cum.size and cum[-1] > n_keep:
+        counts = np.minimum(counts, np.maximum(n_keep - (cum - counts), 0))
+    return idx, counts
+
+
+def _sharp_logw(z: Belief, pred: Prediction, y0: np.ndarray) -> np.ndarray:
+    """Normalised log-weights of z♯(y0) (paper eq. weight update): log w + ℓ(y0) − lse.
+
+    The weights ``update(z, pred, y0, sc)`` gives (tested), without its Kalman update.
+    """
+    if _use_numba:
+        return _get_fused_kernel()[1](
+            z.logw,
+            np.ascontiguousarray(pred.a),
+            np.ascontiguousarray(pred.M),
+            np.ascontiguousarray(pred.c),
+            np.ascontiguousarray(y0),
+        )
+    v = z.logw + log_likelihood(pred, y0)
+    return v - logsumexp(v)
+
+
+def _Delta_r_at(
+    lws: np.ndarray, z: Belief, sc: Scenario, mode: str, kind: str, y0: np.ndarray
+) -> DeltaR:
+    """Lemma 2 at z♯ given its normalised log-weights ``lws`` (θ are those of z)."""
+    ob, pv = sc.observer, sc.privacy
+    N, N0 = z.N, ob.N0
+    w = np.exp(lws)
+    neff = effective_sample_size(w)
+    if neff > N0:
+        return DeltaR(0.0, False, neff, None, None, None, y0)
+    if ob.resampling != "paper" or ob.jitter > 0:
+        why = "resampling = 'systematic'" if ob.resampling != "paper" else "jitter > 0"
+        return DeltaR(
+            None,
+            True,
+            neff,
+            None,
+            None,
+            None,
+            y0,
+            reason=f"Lemma 2 needs the paper's deterministic copies ({why} draws them at random)",
+        )
+    idx, counts = _copies(w, sc, neff)
+    N_prime = int(N - counts.sum())
+    keep = counts > 0
+    Lk = log_kernel_matrix(z.x[idx[keep]], z.r[idx[keep]], z.t[idx[keep]], sc)
+    lc = np.log(counts[keep].astype(np.float64))
+    log_A = {nu: float(logsumexp(lc + Lk[_CH[nu]])) for nu in _CH}
+    lS = log_S_arrays(lws, z.x, z.r, z.t, sc)
+    d2 = pv.delta2
+    if mode == "paper":
+        E = {nu: E_pi_gamma(nu, sc) for nu in ("x", "r", "t")}
+        val = Delta_r_paper(log_A, lS, N, N0, N_prime, E, d2)
+        return DeltaR(
+            val, True, neff, N_prime, "x+r+t", hoeffding_epsilon(N0, N_prime, d2, mode), y0
+        )
+    if kind == "paper":
+        val = sum(
+            Delta_r_sound(log_A[nu], lS[nu], N, N0, N_prime, E_pi_gamma(nu, sc), d2, terms=3)
+            for nu in ("x", "r", "t")
+        )
+        eps = hoeffding_epsilon(N0, N_prime, d2, "sound", 3)
+        return DeltaR(val, True, neff, N_prime, "x+r+t", eps, y0)
+    if kind == "joint":
+        f = "joint"
+    else:
+        bd = bounds_from_log_S(lS, sc.n, ob.sigma_x)
+        f = TERMS[int(np.argmax([bd[t] for t in TERMS]))]
+    val = Delta_r_sound(log_A[f], lS[f], N, N0, N_prime, E_pi_gamma(f, sc), d2)
+    return DeltaR(val, True, neff, N_prime, f, hoeffding_epsilon(N0, N_prime, d2, "sound"), y0)
+
+
+def Delta_r(
+    z: Belief,
+    pred: Prediction,
+    sc: Scenario,
+    y0: np.ndarray,
+    mode: str | None = None,
+    bound: str | None = None,
+) -> DeltaR:
+    """Δ_r of Lemma 2 at z♯ = update(z, pred, y0, sc) (its weights), pointwise, **conditional
+    on y0**.
+
+    0 when N_eff(z♯) > N0 (no resampling). Otherwise, with the copies A_ν = Σ_copies γ_ν and
+    N' = N − Σ N_a fresh slots: mode paper — :func:`Delta_r_paper`; mode sound —
+    :func:`Delta_r_sound` for the term f of the sound bound attaining the max at z♯ (ties: joint,
+    x, r, t), the joint term for the joint bound, the three marginals with δ2/3 each for the
+    paper kind. Needs the paper's resampling without jitter (``fresh`` > 0 is accounted for:
+    fewer copies, more fresh slots); otherwise a triggered Δ_r is None.
+    """
+    _check_zp(z, pred, sc)
+    mode = _check_mode(sc, mode)
+    kind = bound_kind(sc, mode, bound)
+    y0 = _check_point("y0", y0, sc.n)
+    return _Delta_r_at(_sharp_logw(z, pred, y0), z, sc, mode, kind, y0)
+
+
+# ============================================================================ Theorem 2, horizon
+def Delta_tot(Db: float, Dr: float) -> float:
+    """Δ_tot = Δ_b + Δ_r (Theorem 2)."""
+    return Db + Dr
+
+
+def delta_f(delta1: float, delta2: float) -> float:
+    """δ_f = 1 − (1 − δ1)(1 − δ2) (Theorem 2): P[E1 ∩ E2] ≥ 1 − δ_f (ξ, ζ independent)."""
+    return 1.0 - (1.0 - delta1) * (1.0 - delta2)
+
+
+def alpha_thm2(Dtot: float, beta: float) -> float | None:
+    """α = 1 − Δ_tot/β when β > Δ_tot (Theorem 2), else None. Needs b(z) ≥ β (z ∈ C^β)."""
+    if beta is None or Dtot is None or not beta > Dtot:
+        return None
+    return 1.0 - Dtot / beta
+
+
+def per_step_delta(epsilon: float, H: int) -> float:
+    """Largest per-step δ with (1 − δ)^H ≥ 1 − ε: δ = 1 − (1 − ε)^{1/H} (§3, horizon)."""
+    eps = _check_unit("epsilon", epsilon)
+    if isinstance(H, bool) or not isinstance(H, int | np.integer) or H < 1:
+        raise ParameterError.of("H", H, "an integer >= 1")
+    return -math.expm1(math.log1p(-eps) / int(H))
+
+
+def horizon_guarantee(b0: float, Delta_tots, delta_f: float) -> tuple[float, float]:
+    """What holds over a horizon (SPEC §D): b(z_H) ≥ b(z_0) − Σ_k Δ_tot,k with probability
+    ≥ (1 − δ_f)^H (per-step additive bounds chained; Theorem 2 itself cannot be iterated,
+    SPEC §E6). Returns (the lower bound on b(z_H), the probability)."""
+    D = np.asarray(Delta_tots, dtype=np.float64).ravel()
+    if not np.all(np.isfinite(D)):
+        raise ParameterError(
+            "Delta_tots contains non-finite values: finite numbers only", "Delta_tots"
+        )
+    return float(b0 - D.sum()), float((1.0 - delta_f) ** D.size)
+
+
+# ============================================================================ Remark 3, §6
+def mu_max(rho_next: float, dbar: float, dt: float, Dq: float) -> float:
+    """μ_max = min{1, (ϱ(t_{k+1}) − d̄Δt)/D_q} (Remark 3), 1 if D_q = 0 (both modes).
+
+    Negative when ϱ(t_{k+1}) < d̄Δt (the envelope alone is then infeasible).
+    """
+    if Dq == 0.0:
+        return 1.0
+    return min(1.0, (rho_next - dbar * dt) / Dq)
+
+
+def privacy_radius(
+    budget: float, Delta_r: float | None, psi: float, G: Increment, e: float, cB: int
+) -> float | None:
+    """ρ_priv = G⁻¹((budget − Δ_r)/c_B − ψ) − e (SPEC §F): the ball ‖p − ȳ‖ ≤ ρ_priv is where
+    Δ_b(p) + Δ_r ≤ budget. Negative when negative, +inf possible, None when undefined (the
+    argument of G⁻¹ is negative, or Δ_r is None). Both modes (the mode's G, ψ, c_B)."""
+    if Delta_r is None or budget is None:
+        return None
+    g = G.inverse((budget - Delta_r) / cB - psi)
+    if g is None:
+        return None
+    return g - e
+
+
+def mu_interval(
+    beta: float | None,
+    mu_max: float,
+    mode: str,
+    *,
+    Delta_r: float | None,
+    A1: float | None = None,
+    B1: float | None = None,
+    rho_priv: float | None = None,
+    Dq: float | None = None,
+) -> list[float] | None:
+    """The closed μ-interval within [0, μ_max] where Δ_tot ≤ β (§6); None when β is None.
+
+    Returned as [lo, hi], empty iff lo > hi. Endpoints give Δ_tot = β (α = 0).
+    Mode paper, as printed: μ(A1 − B1) ≤ β − Δ_r − B1 (and β > min(A1, B1) + Δ_r).
+    Mode sound: with ρ_priv = ρ_priv(β) (:func:`privacy_radius` with budget β), μ ≥
+    1 − ρ_priv/D_q (any μ when D_q ≤ ρ_priv); empty if ρ_priv is undefined (None) or < 0.
+    When no bound exists (undefined ρ_priv, D_q = 0 with ρ_priv < 0, Δ_r None, or the paper's
+    conditions fail for every μ) the empty interval is reported as [1.0, 0.0].
+    """
+    if beta is None:
+        return None
+    hi = min(1.0, mu_max)
+    empty = [1.0, 0.0]
+    if Delta_r is None:
+        return empty
+    if mode == "paper":
+        rhs = beta - Delta_r - B1
+        slope = A1 - B1
+        if slope > 0:
+            return [0.0, min(hi, rhs / slope)]
+        if slope < 0:
+            return [max(0.0, rhs / slope), hi]
+        return [0.0, hi] if rhs >= 0 else empty
+    if rho_priv is None or rho_priv < 0:
+        return empty
+    if Dq == 0.0 or rho_priv == math.inf or Dq <= rho_priv:
+        return [0.0, hi]
+    return [max(0.0, 1.0 - rho_priv / Dq), hi]
+
+
+# ============================================================================ b♯(y)
+def _sharp_rows(z: Belief, pred: Prediction, Y: np.ndarray):
+    """Chunks of log w + ℓ(y) for the rows of Y: yields (row slice, (k, N) array)."""
+    K, N = Y.shape[0], z.N
+    rows = max(1, _CHUNK_BYTES // (8 * 4 * max(N, 1)))
+    for k0 in range(0, K, rows):
+        sl = slice(k0, min(K, k0 + rows))
+        yield sl, z.logw + log_likelihood(pred, Y[sl])
+
+
+def barrier_sharp(
+    z: Belief, pred: Prediction, y: np.ndarray, sc: Scenario, kind: str | None = None
+):
+    """b♯(y) = b(z♯(y)), the barrier after the Bayesian update with observation y (§4.2).
+
+    y (n,) gives a float, a batch (K, n) gives (K,) (vectorised over K and the particles).
+    ``kind`` None takes ``sc.privacy.bound``. Uses the configured filter's exact update.
+    """
+    _check_zp(z, pred, sc)
+    kind = bound_kind(sc, None, kind)
+    Y, single = _check_points("y", y, sc.n)
+    L4 = log_kernel_matrix(z.x, z.r, z.t, sc)
+    out = np.empty(Y.shape[0])
+    for sl, lw in _sharp_rows(z, pred, Y):
+        S = log_S_batch(lw, L4)
+        bd = bounds_from_log_S(
+            {"x": S[:, 0], "r": S[:, 1], "t": S[:, 2], "joint": S[:, 3]}, sc.n, sc.observer.sigma_x
+        )
+        out[sl] = np.asarray(bd[kind]) - sc.privacy.gamma
+    return float(out[0]) if single else out
+
+
+def _softmax_rows(A: np.ndarray) -> np.ndarray:
+    m = A.max(axis=1, keepdims=True)
+    E = np.exp(A - m)
+    E /= E.sum(axis=1, keepdims=True)
+    return E
+
+
+def barrier_sharp_gradient(
+    z: Belief, pred: Prediction, y: np.ndarray, sc: Scenario, kind: str | None = None
+):
+    """Exact gradient ∇_y b♯(y) of b♯(y) = b(z♯(y)) through the weight update (SPEC §F).
+
+    d/dy log S_f(z♯(y)) = Σ_j (ŵ^f_j − w♯_j) ∇ℓ_j(y), ∇ℓ_j(y) = −M_j (y − a_j), ŵ^f ∝ w♯ f, so
+    a term C_f − log S_f has gradient Σ_j (ŵ^f_j − w♯_j) M_j (y − a_j). The sound bound's
+    gradient is its active term's (ties: joint, x, r, t); the paper kind sums the three
+    marginal terms. y (n,) gives (n,), a batch (K, n) gives (K, n).
+    """
+    _check_zp(z, pred, sc)
+    kind = bound_kind(sc, None, kind)
+    Y, single = _check_points("y", y, sc.n)
+    n, N = sc.n, z.N
+    L4 = log_kernel_matrix(z.x, z.r, z.t, sc)
+    s = z.support
+    o = pred.a[int(np.argmax(s))]
+    Mf = pred.M.reshape(N, n * n)
+    Ma = np.einsum("jik,jk->ji", pred.M, pred.a - o)  # M_j (a_j − o)
+    Ma[~s] = 0.0
+    Mf = np.where(s[:, None], Mf, 0.0)
+    out = np.empty(Y.shape)
+    for sl, lw in _sharp_rows(z, pred, Y):
+        ws = _softmax_rows(lw)
+        if kind == "paper":
+            C = sum(_softmax_rows(lw + L4[_CH[nu]]) for nu in ("x", "r", "t")) - 3.0 * ws
+        elif kind == "joint":
+            C = _softmax_rows(lw + L4[3]) - ws
+        else:
+            S = log_S_batch(lw, L4)
+            bd = bounds_from_log_S(
+                {"x": S[:, 0], "r": S[:, 1], "t": S[:, 2], "joint": S[:, 3]},
+                n,
+                sc.observer.sigma_x,
+            )
+            act = np.argmax(np.stack([bd[t] for t in TERMS], axis=1), axis=1)
+            C = np.empty_like(lw)
+            for i, term in enumerate(TERMS):
+                rows = act == i
+                if np.any(rows):
+                    C[rows] = _softmax_rows(lw[rows] + L4[_CH[term]]) - ws[rows]
+        C[:, ~s] = 0.0
+        Msum = (C @ Mf).reshape(-1, n, n)  # Σ_j C_kj M_j
+        out[sl] = np.einsum("kil,kl->ki", Msum, Y[sl] - o) - C @ Ma
+    return out[0] if single else out
+
+
+# ============================================================================ the fused pass
+class CloudStats(NamedTuple):
+    """What one pass over the particles gives the certificates (w_j > 0 particles only).
+
+    lse_w: log Σ w_j (unnormalised log-weights); log_r_max, log_r_min: max/min of log r_j(ȳ);
+    m, dM: curvature bounds (mode sound; 0 in mode paper); sum_w2_sharp: Σ (w♯_j)² at z♯(y0);
+    log_S: log S_ν(z) for x, r, t, joint; n_support: number of particles with w > 0.
+    """
+
+    lse_w: float
+    log_r_max: float
+    log_r_min: float
+    m: float
+    dM: float
+    sum_w2_sharp: float
+    log_S: dict
+    n_support: int
+
+
+def _stats_numpy(
+    z: Belief, pred: Prediction, sc: Scenario, ybar: np.ndarray, y0: np.ndarray, mode: str
+) -> CloudStats:
+    """Reference implementation of the fused pass, from the library's own functions."""
+    s = z.support
+    lw = z.logw[s]
+    lse_w = float(logsumexp(lw))
+    ellb = (
+        _ell_paper(z, sc.Delta, ybar[None])[0] if mode == "paper" else log_likelihood(pred, ybar)
+    )[s]
+    shift = float(logsumexp(lw + ellb)) - lse_w
+    ell0 = log_likelihood(pred, y0)[s]
+    v = lw + ell0
+    lws = v - logsumexp(v)
+    sum_w2 = float(np.sum(np.exp(2.0 * lws)))
+    if not (np.all(np.isfinite(ellb)) and np.all(np.isfinite(ell0))):
+        raise ParameterError(
+            "pred or the belief has non-finite values at particles with w > 0: finite only", "pred"
+        )
+    if mode == "sound":
+        m, dM = curvature_bounds(pred.M, s)
+    else:
+        m, dM = 0.0, 0.0
+    return CloudStats(
+        lse_w,
+        float(ellb.max() - shift),
+        float(ellb.min() - shift),
+        m,
+        dM,
+        sum_w2,
+        log_S(z, sc, engine="numpy"),
+        int(s.sum()),
+    )
+
+
+_fused_kernel = None
+
+
+def _get_fused_kernel():  # pragma: no cover - compiled
+    """Compile (once) the fused numba pass over the particles (two sweeps, scalar accumulators).
+
+    Serial on purpose: on the 2-core test machine, under load, a 2-thread parallel version
+    was 5x slower than a serial one (8 ms vs 40 ms at N = 1e5).
+    """
+    global _fused_kernel
+    if _fused_kernel is not None:
+        return _fused_kernel
+    import numba
+
+    @numba.njit(cache=True, inline="always")
+    def symnorm(a00, a01, a02, a11, a12, a22, n):
+        if n == 2:
+            return abs(0.5 * (a00 + a11)) + math.hypot(0.5 * (a00 - a11), a01)
+        q = (a00 + a11 + a22) / 3.0
+        p1 = a01 * a01 + a02 * a02 + a12 * a12
+        b00 = a00 - q
+        b11 = a11 - q
+        b22 = a22 - q
+        p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
+        p = math.sqrt(p2 / 6.0)
+        if p == 0.0:
+            return abs(q)
+        det = (
+            b00 * (b11 * b22 - a12 * a12)
+            - a01 * (a01 * b22 - a12 * a02)
+            + a02 * (a01 * a12 - b11 * a02)
+        )
+        rr = det / (2.0 * p * p * p)
+        rr = min(1.0, max(-1.0, rr))
+        phi = math.acos(rr) / 3.0
+        lmax = q + 2.0 * p * math.cos(phi)
+        lmin = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+        return max(abs(lmax), abs(lmin))
+
+    # Helpers take scalars only: passing arrays to a jitted helper costs reference counting
+    # per call (it made the loop 30x slower).
+    @numba.njit(cache=True, inline="always")
+    def qf(q00, q01, q02, q11, q12, q22, d0, d1, d2):
+        # dᵀ Q d for symmetric Q given by its upper triangle (d2 = 0, q·2 = 0 for n = 2)
+        return (
+            q00 * d0 * d0
+            + q11 * d1 * d1
+            + q22 * d2 * d2
+            + 2.0 * (q01 * d0 * d1 + q02 * d0 * d2 + q12 * d1 * d2)
+        )
+
+    @numba.njit(cache=True)
+    def kernel(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0, j1):
+        # Sweep 1: the maxima (and ℓ(ȳ) max/min, curvature, finiteness); sweep 2: the sums.
+        N, n = a.shape
+        three = n == 3
+        D00 = Dinv[0, 0]
+        D01 = 0.5 * (Dinv[0, 1] + Dinv[1, 0])
+        D11 = Dinv[1, 1]
+        D02 = 0.5 * (Dinv[0, 2] + Dinv[2, 0]) if three else 0.0
+        D12 = 0.5 * (Dinv[1, 2] + Dinv[2, 1]) if three else 0.0
+        D22 = Dinv[2, 2] if three else 0.0
+        yb0, yb1 = ybar[0], ybar[1]
+        yb2 = ybar[2] if three else 0.0
+        y00, y01 = y0[0], y0[1]
+        y02 = y0[2] if three else 0.0
+        xs0, xs1 = xs[0], xs[1]
+        xs2 = xs[2] if three else 0.0
+        r00 = M[j1, 0, 0]
+        r01 = 0.5 * (M[j1, 0, 1] + M[j1, 1, 0])
+        r11 = M[j1, 1, 1]
+        r02 = 0.5 * (M[j1, 0, 2] + M[j1, 2, 0]) if three else 0.0
+        r12 = 0.5 * (M[j1, 1, 2] + M[j1, 2, 1]) if three else 0.0
+        r22 = M[j1, 2, 2] if three else 0.0
+        m0 = m1 = m2 = m3 = m4 = m5 = m6 = -np.inf
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = sq = 0.0
+        lbmax = -np.inf
+        lbmin = np.inf
+        mn = 0.0
+        md = 0.0
+        count = 0
+        bad = 0
+        for sweep in range(2):
+            if sweep == 1 and (bad != 0 or count == 0):
+                break
+            for j in range(N):
+                lw = logw[j]
+                if lw == -np.inf:
+                    continue
+                q00 = M[j, 0, 0]
+                q01 = 0.5 * (M[j, 0, 1] + M[j, 1, 0])
+                q11 = M[j, 1, 1]
+                if three:
+                    q02 = 0.5 * (M[j, 0, 2] + M[j, 2, 0])
+                    q12 = 0.5 * (M[j, 1, 2] + M[j, 2, 1])
+                    q22 = M[j, 2, 2]
+                    a2 = a[j, 2]
+                else:
+                    q02 = q12 = q22 = a2 = 0.0
+                a0, a1 = a[j, 0], a[j, 1]
+                if paper:
+                    h2 = xh[j, 2] if three else 0.0
+                    lb = -0.5 * qf(
+                        D00, D01, D02, D11, D12, D22, yb0 - xh[j, 0], yb1 - xh[j, 1], yb2 - h2
+                    )
+                else:
+                    lb = c[j] - 0.5 * qf(q00, q01, q02, q11, q12, q22, yb0 - a0, yb1 - a1, yb2 - a2)
+                l0 = c[j] - 0.5 * qf(q00, q01, q02, q11, q12, q22, y00 - a0, y01 - a1, y02 - a2)
+                g0 = x[j, 0] - xs0
+                g1 = x[j, 1] - xs1
+                g2 = (x[j, 2] - xs2) if three else 0.0
+                gx = (g0 * g0 + g1 * g1 + g2 * g2) * cx
+                gr = (r[j] - rs) * (r[j] - rs) * cr
+                gt = (t[j] - ts) * (t[j] - ts) * ct
+                gj = gx + gr + gt
+                if sweep == 0:
+                    count += 1
+                    if not math.isfinite(lb + l0 + gj + lw):
+                        bad = 1
+                        continue
+                    m0 = max(m0, lw)
+                    m1 = max(m1, lw + lb)
+                    m2 = max(m2, lw + l0)
+                    m3 = max(m3, lw + gx)
+                    m4 = max(m4, lw + gr)
+                    m5 = max(m5, lw + gt)
+                    m6 = max(m6, lw + gj)
+                    lbmax = max(lbmax, lb)
+                    lbmin = min(lbmin, lb)
+                    if not paper:
+                        nm = symnorm(q00, q01, q02, q11, q12, q22, n)
+                        nd = symnorm(
+                            q00 - r00, q01 - r01, q02 - r02, q11 - r11, q12 - r12, q22 - r22, n
+                        )
+                        if not (math.isfinite(nm) and math.isfinite(nd)):
+                            bad = 1
+                        mn = max(mn, nm)
+                        md = max(md, nd)
+                else:
+                    s0 += math.exp(lw - m0)
+                    s1 += math.exp(lw + lb - m1)
+                    v = lw + l0 - m2
+                    e2 = math.exp(v)
+                    s2 += e2
+                    if v > -300.0:  # e2² would underflow (and a subnormal product is slow)
+                        sq += e2 * e2
+                    s3 += math.exp(lw + gx - m3)
+                    s4 += math.exp(lw + gr - m4)
+                    s5 += math.exp(lw + gt - m5)
+                    s6 += math.exp(lw + gj - m6)
+        m = np.array([m0, m1, m2, m3, m4, m5, m6])
+        sums = np.array([s0, s1, s2, s3, s4, s5, s6])
+        z2 = sq / (s2 * s2) if s2 > 0 else 0.0  # Σ w♯² = Σ e^{2(v−m2)} / (Σ e^{v−m2})²
+        e = np.array([lbmax, lbmin, mn, md, float(count), float(bad), z2])
+        return m, sums, e
+
+    @numba.njit(cache=True)
+    def sharp(logw, a, M, c, y0):
+        N, n = a.shape
+        three = n == 3
+        out = np.empty(N)
+        mx = -np.inf
+        y00, y01 = y0[0], y0[1]
+        y02 = y0[2] if three else 0.0
+        for j in range(N):
+            lw = logw[j]
+            if lw == -np.inf:
+                out[j] = -np.inf
+                continue
+            if three:
+                q = qf(
+                    M[j, 0, 0],
+                    0.5 * (M[j, 0, 1] + M[j, 1, 0]),
+                    0.5 * (M[j, 0, 2] + M[j, 2, 0]),
+                    M[j, 1, 1],
+                    0.5 * (M[j, 1, 2] + M[j, 2, 1]),
+                    M[j, 2, 2],
+                    y00 - a[j, 0],
+                    y01 - a[j, 1],
+                    y02 - a[j, 2],
+                )
+            else:
+                q = qf(
+                    M[j, 0, 0],
+                    0.5 * (M[j, 0, 1] + M[j, 1, 0]),
+                    0.0,
+                    M[j, 1, 1],
+                    0.0,
+                    0.0,
+                    y00 - a[j, 0],
+                    y01 - a[j, 1],
+                    0.0,
+                )
+            v = lw + c[j] - 0.5 * q
+            out[j] = v
+            if v > mx:
+                mx = v
+        s = 0.0
+        for j in range(N):
+            s += math.exp(out[j] - mx)
+        lse = mx + math.log(s)
+        for j in range(N):
+            out[j] -= lse
+        return out
+
+    _fused_kernel = (kernel, sharp)
+    return _fused_kernel
+
+
+def _stats_numba(
+    z: Belief,
+    pred: Prediction,
+    sc: Scenario,
+    ybar: np.ndarray,
+    y0: np.ndarray,
+    mode: str,
+    j1: int,
+) -> CloudStats:
+    ob, th = sc.observer, sc.task
+    paper = mode == "paper"
+    Dinv = np.linalg.inv(sc.Delta) if paper else np.zeros((sc.n, sc.n))
+    m, sums, e = _get_fused_kernel()[0](
+        z.logw,
+        np.ascontiguousarray(pred.a),
+        np.ascontiguousarray(pred.M),
+        np.ascontiguousarray(pred.c),
+        z.xhat,
+        Dinv,
+        paper,
+        z.x,
+        z.r,
+        z.t,
+        np.ascontiguousarray(th.x),
+        float(th.r),
+        float(th.t),
+        -1.0 / (4.0 * ob.sigma_x**2),
+        -1.0 / (4.0 * ob.sigma_r**2),
+        -1.0 / (4.0 * ob.sigma_t**2),
+        np.ascontiguousarray(ybar),
+        np.ascontiguousarray(y0),
+        int(j1),
+    )
+    if e[5] != 0.0:
+        raise ParameterError(
+            "pred or the belief has non-finite values at particles with w > 0: finite only", "pred"
+        )
+    lse_w = m[0] + math.log(sums[0])
+    shift = m[1] + math.log(sums[1]) - lse_w
+    log_S_z = {
+        nu: float(m[q] + math.log(sums[q]) - lse_w)
+        for nu, q in (("x", 3), ("r", 4), ("t", 5), ("joint", 6))
+    }
+    dM = 2.0 * float(e[3]) if not paper else 0.0
+    return CloudStats(
+        float(lse_w),
+        float(e[0] - shift),
+        float(e[1] - shift),
+        float(e[2]),
+        dM,
+        float(e[6]),
+        log_S_z,
+        int(e[4]),
+    )
+
+
+_use_numba = _cheb._HAVE_NUMBA and os.environ.get("PCBFOPT_NO_NUMBA", "") not in (
+    "1",
+    "true",
+    "yes",
+)
+
+
+def _stats(z, pred, sc, ybar, y0, mode) -> CloudStats:
+    if _use_numba:
+        j1 = int(np.argmax(np.isfinite(z.logw)))
+        return _stats_numba(z, pred, sc, ybar, y0, mode, j1)
+    return _stats_numpy(z, pred, sc, ybar, y0, mode)
+
+
+# ============================================================================ certificates()
+def _num(v) -> float | None:
+    if v is None:
+        return None
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+def _vec(v) -> list | None:
+    if v is None:
+        return None
+    return [_num(a) for a in np.asarray(v, dtype=np.float64).ravel()]
+
+
+def certificates(
+    z: Belief,
+    pred: Prediction,
+    sc: Scenario,
+    x: np.ndarray,
+    t: float,
+    mode: str | None = None,
+    mu: float | None = None,
+    u: np.ndarray | None = None,
+    y: np.ndarray | None = None,
+    beta: float | None = None,
+    bound: str | None = None,
+) -> dict:
+    """All certificates of one step at (z, pred), agent at x = x_k, time t = t_k (SPEC §D, §G).
+
+    Parameters
+    ----------
+    z, pred : the belief and ``predict(z, sc, rng)``.
+    sc : Scenario (θ*, the agent, the envelope, the observer, ``privacy`` options).
+    x : (n,) the agent's position x_k; t : t_k ≥ 0 (t_{k+1} = t_k + Δt).
+    mode : "sound" | "paper" | None (the scenario's ``privacy.mode``).
+    mu, u : Δ_b is reported at u if given (next nominal position p = x + Δt u), else at u_b(μ)
+        if μ ∈ [0, 1] is given, else at μ = 0, i.e. the tracking control u_t (key
+        ``Delta_b_at`` says which).
+    y : the observation for z♯ (default y0 = x_q(t_{k+1})); Δ_r is conditional on it.
+    beta : the level β of C^β (default ``privacy.beta``); enables alpha_thm2, mu_interval and the
+        β checks.
+    bound : the barrier's lower-bound kind (default :func:`bound_kind`).
+
+    Returns
+    -------
+    dict
+        The keys of SPEC §G minus the solver's: H_lower, b, log_S_x, log_S_r, log_S_t,
+        log_S_joint, chebyshev_center, chebyshev_radius, psi, L (paper: ‖Δ⁻¹‖D; sound: k),
+        kappa, A1, B1, Delta_b, Delta_r, Delta_tot, alpha, alpha_thm2, delta_f, mu_max,
+        mu_interval, privacy_radius (budget (1 − α) b(z), or β when ``privacy.budget = "beta"``),
+        envelope_center (x_q(t_{k+1})), envelope_radius (ϱ(t_{k+1}) − d̄Δt), feasible, reasons,
+        conditional_on_y0 (always True); and extra keys: mode, bound, D, m, k, dM, c_B, e, D_q,
+        u_p, u_t, t_next, rho_next, y0, budget, Delta_b_at, N_eff_sharp, resampling_triggered,
+        N_prime, Delta_r_term, epsilon, beta. Vectors are lists; None = not applicable or not
+        finite.
+
+    ``feasible`` / ``reasons`` are the analytic checks available here (identifiers in
+    :data:`REASONS`): "envelope" (ϱ(t_{k+1}) < d̄Δt), "privacy_radius" (ρ_priv undefined or
+    < 0), "balls_disjoint" (the privacy ball B(ȳ, ρ_priv) misses the envelope ball
+    B(x_q, ϱ − d̄Δt)), "Delta_r_uncertified" (resampling triggers but Lemma 2 does not apply to
+    the configured scheme); with β: "barrier_below_beta" (b(z) < β), "beta_too_small" (β ≤ the
+    least Δ_tot: min(A1, B1) + Δ_r in mode paper, A1 + Δ_r in mode sound),
+    "mu_interval_empty".
+    """
+    # ---------------------------------------------------------------- validation (before work)
+    _check_zp(z, pred, sc)
+    mode = _check_mode(sc, mode)
+    kind = bound_kind(sc, mode, bound)
+    n = sc.n
+    x = _check_point("x", x, n)
+    t = _check_real("t", t, "a finite time >= 0", lo=0.0)
+    if mu is not None:
+        mu = _check_real("mu", mu, "a number in [0, 1]")
+        if not 0.0 <= mu <= 1.0:
+            raise ParameterError.of("mu", mu, "a number in [0, 1]")
+    if u is not None:
+        u = _check_point("u", u, n)
+    if y is not None:
+        y = _check_point("y", y, n)
+    beta = sc.privacy.beta if beta is None else _check_real("beta", beta, "a finite number > 0")
+    if beta is not None and not beta > 0:
+        raise ParameterError.of("beta", beta, "a finite number > 0")
+
+    pv, ob = sc.privacy, sc.observer
+    dt, dbar = sc.dt, sc.dbar
+    t1 = t + dt
+    xq = sc.reference(t1)
+    rho1 = float(sc.envelope(t1))
+    y0 = xq if y is None else y
+
+    # ---------------------------------------------------------------- cloud and one pass
+    pts = cloud_points(z, pred, mode)
+    if not np.all(np.isfinite(pts)):
+        raise ParameterError(
+            ("belief.xhat" if mode == "paper" else "pred.a")
+            + " has non-finite values at particles with w > 0: finite only",
+            "pred",
+        )
+    geo = _cheb._geometry(pts, want_diameter=True)
+    ybar, rho_c, D = geo.center, geo.radius, geo.diameter
+    st = _stats(z, pred, sc, ybar, y0, mode)
+
+    bounds = bounds_from_log_S(st.log_S, n, ob.sigma_x)
+    H = float(bounds[kind])
+    b = H - pv.gamma
+    ps = max(abs(st.log_r_max), abs(st.log_r_min))
+    if mode == "paper":
+        Lval = L_paper(sc.Delta, D)
+        G = Increment(Lval, 0.0)
+        m, dM = None, None
+    else:
+        m, dM = st.m, st.dM
+        G = Increment(m * D + dM * rho_c, dM)
+        Lval = G.k
+    kap = kappa_n(pv.delta1, sc.Delta, n)
+    e = e_radius(dbar, dt, kap)
+    Dq = D_q(xq, ybar)
+    cB = c_B(mode, kind)
+    A1, B1 = A1_B1(ps, G, e, Dq, cB, mode)
+    up, ut = u_p(ybar, x, dt), u_t(xq, x, dt)
+    if u is not None:
+        Db = Delta_b_at(x + dt * u, ybar, ps, G, e, cB)
+        at = "u"
+    else:
+        Db = Delta_b(0.0 if mu is None else mu, ps, G, e, Dq, cB, mode)
+        at = "u_t" if mu is None else "mu"
+
+    # ---------------------------------------------------------------- Lemma 2 at z♯(y0)
+    q = (1.0 + 1e-9) / st.sum_w2_sharp
+    if math.floor(q * (1.0 - 1e-9)) > ob.N0:  # clearly no resampling (exact check otherwise)
+        dr = DeltaR(0.0, False, int(math.floor(q)), None, None, None, y0)
+    else:
+        dr = _Delta_r_at(_sharp_logw(z, pred, y0), z, sc, mode, kind, y0)
+    Dr = dr.value
+    Dtot = None if Dr is None else Delta_tot(Db, Dr)
+
+    # ---------------------------------------------------------------- Remark 3, §6, §F
+    mmax = mu_max(rho1, dbar, dt, Dq)
+    env_r = rho1 - dbar * dt
+    budget = (1.0 - pv.alpha) * b if pv.budget == "alpha" else beta
+    rho_priv = privacy_radius(budget, Dr, ps, G, e, cB)
+    rho_beta = privacy_radius(beta, Dr, ps, G, e, cB) if beta is not None else None
+    interval = mu_interval(beta, mmax, mode, Delta_r=Dr, A1=A1, B1=B1, rho_priv=rho_beta, Dq=Dq)
+
+    reasons = []
+    if env_r < 0:
+        reasons.append("envelope")
+    if rho_priv is None or rho_priv < 0:
+        reasons.append("privacy_radius")
+    elif env_r >= 0 and Dq > rho_priv + env_r:
+        reasons.append("balls_disjoint")
+    if dr.triggered and Dr is None:
+        reasons.append("Delta_r_uncertified")
+    if beta is not None:
+        if b < beta:
+            reasons.append("barrier_below_beta")
+        if Dr is not None:
+            least = (min(A1, B1) if mode == "paper" else A1) + Dr
+            if beta <= least:
+                reasons.append("beta_too_small")
+        if interval[0] > interval[1]:
+            reasons.append("mu_interval_empty")
+
+    return {
+        "H_lower": _num(H),
+        "b": _num(b),
+        "log_S_x": _num(st.log_S["x"]),
+        "log_S_r": _num(st.log_S["r"]),
+        "log_S_t": _num(st.log_S["t"]),
+        "log_S_joint": _num(st.log_S["joint"]),
+        "chebyshev_center": _vec(ybar),
+        "chebyshev_radius": _num(rho_c),
+        "psi": _num(ps),
+        "L": _num(Lval),
+        "kappa": _num(kap),
+        "A1": _num(A1),
+        "B1": _num(B1),
+        "Delta_b": _num(Db),
+        "Delta_r": _num(Dr),
+        "Delta_tot": _num(Dtot),
+        "alpha": _num(pv.alpha),
+        "alpha_thm2": _num(alpha_thm2(Dtot, beta)),
+        "delta_f": _num(delta_f(pv.delta1, pv.delta2)),
+        "mu_max": _num(mmax),
+        "mu_interval": None if interval is None else [float(interval[0]), float(interval[1])],
+        "privacy_radius": _num(rho_priv),
+        "envelope_center": _vec(xq),
+        "envelope_radius": _num(env_r),
+        "feasible": not reasons,
+        "reasons": reasons,
+        "conditional_on_y0": True,
+        # extra keys
+        "mode": mode,
+        "bound": kind,
+        "D": _num(D),
+        "m": _num(m),
+        "k": _num(G.k) if mode == "sound" else None,
+        "dM": _num(dM),
+        "c_B": cB,
+        "e": _num(e),
+        "D_q": _num(Dq),
+        "u_p": _vec(up),
+        "u_t": _vec(ut),
+        "t_next": _num(t1),
+        "rho_next": _num(rho1),
+        "y0": _vec(y0),
+        "budget": _num(budget),
+        "beta": _num(beta),
+        "Delta_b_at": at,
+        "N_eff_sharp": int(dr.N_eff),
+        "resampling_triggered": bool(dr.triggered),
+        "N_prime": dr.N_prime,
+        "Delta_r_term": dr.term,
+        "epsilon": _num(dr.epsilon),
+    }

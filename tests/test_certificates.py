@@ -1,0 +1,668 @@
+"""Certificates (SPEC §D) against independent computations.
+
+References: per-particle Python loops (log r_j, B, ψ, m, dM, copies, A_ν, N', S_ν), scipy's
+multivariate normal log-density, np.linalg.norm(·, 2) per matrix, finite differences (∇b♯), the
+χ² quantile (κ), scipy.integrate over the ball (E_π[γ_x]) and over the interval (E_π[γ_r,t]),
+and the observer's own update/paper_copies and the leakage module's barrier.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import integrate
+from scipy.stats import chi2, multivariate_normal
+
+from pcbfopt import certificates as C
+from pcbfopt import leakage
+from pcbfopt.belief import Belief
+from pcbfopt.errors import ParameterError
+from pcbfopt.observer import paper_copies, predict, resample, step, update
+from pcbfopt.scenario import Scenario
+
+SPEC_KEYS = {
+    "H_lower", "b", "log_S_x", "log_S_r", "log_S_t", "log_S_joint", "chebyshev_center",
+    "chebyshev_radius", "psi", "L", "kappa", "A1", "B1", "Delta_b", "Delta_r", "Delta_tot",
+    "alpha", "alpha_thm2", "delta_f", "mu_max", "mu_interval", "privacy_radius",
+    "envelope_center", "envelope_radius", "feasible", "reasons", "conditional_on_y0",
+}  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- states
+def make_state(n=2, filt="consistent", N=120, N0=60, seed=0, steps=6, obs_std=0.3, zero=3, **obs):
+    """A belief after a few tracking steps (diverse weights, P and x̂), some weights set to 0."""
+    sc = Scenario.default().with_(
+        domain={"n": n},
+        agent={"x0": [-4.0, -3.0] + [0.5] * (n - 2)},
+        task={"goal": [6.0, 4.0] + [1.0] * (n - 2)},
+        observer={"N": N, "N0": N0, "obs_std": obs_std, "filter": filt, **obs},
+    )
+    rng = np.random.default_rng(seed)
+    z = Belief.initial(sc, sc.agent.x0, rng)
+    x = sc.agent.x0.copy()
+    for k in range(steps):
+        x = sc.reference((k + 1) * sc.dt) + 0.02 * rng.standard_normal(n)
+        y = x + obs_std * rng.standard_normal(n)
+        z = step(z, y, sc, rng)
+    if zero:
+        lw = z.logw.copy()
+        lw[rng.choice(N, zero, replace=False)] = -np.inf
+        z = Belief(z.x, z.r, z.t, z.xhat, z.P, lw)
+    pred = predict(z, sc, rng)
+    return sc, z, pred, x, steps * sc.dt
+
+
+STATES = [
+    dict(n=2, filt="consistent"),
+    dict(n=2, filt="paper", seed=1),
+    dict(n=3, filt="consistent", seed=2),
+    dict(n=3, filt="paper", seed=3),
+]
+
+
+@pytest.fixture(params=range(len(STATES)), ids=lambda i: "{n}d-{filt}".format(**STATES[i]))
+def state(request):
+    return make_state(**STATES[request.param])
+
+
+# ----------------------------------------------------------------------------- references
+def ref_log_r(z, pred, sc, y, mode):
+    """log r_j(y) by a per-particle loop with scipy's log-density."""
+    out = []
+    for j in range(z.N):
+        if mode == "paper":
+            out.append(multivariate_normal.logpdf(y, z.xhat[j], sc.Delta))
+        elif pred.filter == "consistent":
+            out.append(multivariate_normal.logpdf(y, pred.a[j], pred.Pminus[j] + sc.Delta))
+        else:  # the printed posterior likelihood N(y; x̂♯_j(y), Δ)
+            K = pred.Pminus[j] @ np.linalg.inv(pred.Pminus[j] + sc.Delta)
+            xs = pred.a[j] + K @ (y - pred.a[j])
+            out.append(multivariate_normal.logpdf(y, xs, sc.Delta))
+    ell = np.array(out)
+    w = z.w
+    top = max(ell[j] for j in range(z.N) if w[j] > 0)
+    den = top + math.log(sum(w[j] * math.exp(ell[j] - top) for j in range(z.N) if w[j] > 0))
+    return ell - den
+
+
+def ref_B(z, pred, sc, y, mode):
+    lr = ref_log_r(z, pred, sc, y, mode)
+    vals = [lr[j] for j in range(z.N) if z.w[j] > 0]
+    return max(abs(max(vals)), abs(min(vals)))
+
+
+# ----------------------------------------------------------------------------- log r, B, ψ
+@pytest.mark.parametrize("mode", ["sound", "paper"])
+def test_log_r_and_B_match_a_particle_loop(state, mode) -> None:
+    sc, z, pred, x, t = state
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        y = x + 0.5 * rng.standard_normal(sc.n)
+        lr = C.log_r(z, pred, y, sc, mode)
+        ref = ref_log_r(z, pred, sc, y, mode)
+        np.testing.assert_allclose(lr, ref, rtol=1e-9, atol=1e-9)
+        assert C.B(z, pred, y, sc, mode) == pytest.approx(ref_B(z, pred, sc, y, mode), rel=1e-9)
+    Y = x + rng.standard_normal((4, sc.n))
+    np.testing.assert_allclose(C.log_r(z, pred, Y, sc, mode)[2], C.log_r(z, pred, Y[2], sc, mode))
+
+
+@pytest.mark.parametrize("mode", ["sound", "paper"])
+def test_psi_is_B_at_the_chebyshev_centre_of_the_mode_cloud(state, mode) -> None:
+    sc, z, pred, x, t = state
+    pts = [(z.xhat if mode == "paper" else pred.a)[j] for j in range(z.N) if z.w[j] > 0]
+    g = C.cloud_geometry(z, pred, mode)
+    assert np.max(np.linalg.norm(np.array(pts) - g.center, axis=1)) <= g.radius * (1 + 1e-9)
+    assert C.psi(z, pred, sc, mode) == pytest.approx(ref_B(z, pred, sc, g.center, mode), rel=1e-9)
+
+
+# ----------------------------------------------------------------------------- norms, m, dM
+@settings(max_examples=40, deadline=None)
+@given(n=st.sampled_from([2, 3]), seed=st.integers(0, 2**31 - 1), kind=st.sampled_from("rsid"))
+def test_spectral_norms_match_numpy(n, seed, kind) -> None:
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(20, n, n)) * 10.0 ** rng.uniform(-3, 3)
+    A = A + np.swapaxes(A, 1, 2)
+    if kind == "s":  # SPD
+        A = A @ np.swapaxes(A, 1, 2)
+    if kind == "i":  # nearly isotropic
+        A = np.eye(n) * 5.0 + 1e-9 * A
+    if kind == "d":  # repeated eigenvalues
+        Q = np.linalg.qr(rng.normal(size=(n, n)))[0]
+        A = np.stack([Q @ np.diag([2.0] * (n - 1) + [-7.0]) @ Q.T] * 20)
+    ref = np.array([np.linalg.norm(a, 2) for a in A])
+    np.testing.assert_allclose(C.spectral_norms(A), ref, rtol=1e-9, atol=1e-12 * ref.max())
+
+
+def test_curvature_bounds_loop(state) -> None:
+    sc, z, pred, x, t = state
+    sup = [j for j in range(z.N) if z.w[j] > 0]
+    m = max(np.linalg.norm(pred.M[j], 2) for j in sup)
+    dM = 2 * max(np.linalg.norm(pred.M[j] - pred.M[sup[0]], 2) for j in sup)
+    mm, dd = C.curvature_bounds(pred.M, z.support)
+    assert mm == pytest.approx(m, rel=1e-12)
+    assert dd == pytest.approx(dM, rel=1e-9, abs=1e-12 * m)
+
+
+# ----------------------------------------------------------------------------- increments
+def test_increment_bound_holds_on_random_y(state) -> None:
+    """|log r_j(y) − log r_j(ȳ)| ≤ g(‖y − ȳ‖) for every j with w > 0 (mode sound)."""
+    sc, z, pred, x, t = state
+    g = C.cloud_geometry(z, pred, "sound")
+    m, dM = C.curvature_bounds(pred.M, z.support)
+    k = m * g.diameter + dM * g.radius
+    rng = np.random.default_rng(9)
+    base = C.log_r(z, pred, g.center, sc, "sound")[z.support]
+    for scale in (1e-3, 0.05, 0.5, 3.0, 30.0):
+        Y = g.center + scale * rng.standard_normal((40, sc.n))
+        lr = C.log_r(z, pred, Y, sc, "sound")[:, z.support]
+        s = np.linalg.norm(Y - g.center, axis=1)
+        lhs = np.max(np.abs(lr - base), axis=1)
+        assert np.all(lhs <= C.increment_bound(s, k, dM) * (1 + 1e-9) + 1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    k=st.just(0.0) | st.floats(1e-100, 1e4),
+    dM=st.just(0.0) | st.floats(1e-100, 1e4),
+    v=st.just(0.0) | st.floats(1e-100, 1e6),
+)
+def test_increment_inverse_inverts(k, dM, v) -> None:
+    s = C.increment_bound_inverse(v, k, dM)
+    if k == 0 and dM == 0:
+        assert s == math.inf
+        return
+    assert s >= 0
+    assert C.increment_bound(s, k, dM) == pytest.approx(v, rel=1e-9, abs=1e-300)
+
+
+def test_increment_inverse_edge_cases() -> None:
+    assert C.increment_bound_inverse(-1e-12, 1.0, 1.0) is None
+    assert C.increment_bound_inverse(0.0, 0.0, 0.0) == math.inf
+    assert C.increment_bound_inverse(3.0, 2.0, 0.0) == 1.5
+    assert C.increment_bound_inverse(0.0, 2.0, 5.0) == 0.0
+    # stable form: no cancellation for tiny v
+    assert C.increment_bound_inverse(1e-20, 1.0, 1e6) == pytest.approx(1e-20, rel=1e-12)
+    G = C.Increment(2.0, 4.0)
+    assert G(1.5) == 2.0 * 1.5 + 2.0 * 1.5**2
+    assert G.inverse(G(1.5)) == pytest.approx(1.5)
+    assert C.L_paper(np.diag([0.25, 4.0]), 3.0) == pytest.approx(12.0)
+
+
+# ----------------------------------------------------------------------------- κ
+@pytest.mark.parametrize("n", [2, 3])
+@pytest.mark.parametrize("d1", [0.5, 0.1, 0.01, 1e-4])
+def test_kappa_bounds_the_chi2_quantile(n, d1) -> None:
+    D = np.diag([0.3, 2.0, 0.7][:n])
+    kap = C.kappa_n(d1, D, n)
+    assert kap**2 / 2.0 >= chi2.ppf(1 - d1, n)  # Laurent–Massart ≥ the exact quantile
+    assert kap == pytest.approx(
+        math.sqrt(2.0 * (n + 2 * math.sqrt(n * math.log(1 / d1)) - 2 * math.log(d1)))
+    )
+    xi = np.random.default_rng(1).multivariate_normal(np.zeros(n), D, size=20000)
+    assert np.mean(np.linalg.norm(xi, axis=1) <= kap) >= 1 - d1
+
+
+# ----------------------------------------------------------------------------- E_π[γ]
+@pytest.mark.parametrize("goal", [[6.0, 4.0], [0.0, 0.0], [10.0, 0.0], [3.0, -2.0]])
+def test_E_pi_gamma_x_2d_against_dblquad(goal) -> None:
+    sc = Scenario.default().with_(task={"goal": goal}, observer={"sigma_x": 1.3})
+    R, c, xs = sc.domain.R, 4 * 1.3**2, np.array(goal)
+
+    def f(yy, xx):
+        return math.exp(-((xx - xs[0]) ** 2 + (yy - xs[1]) ** 2) / c) / (math.pi * R**2)
+
+    ref, _ = integrate.dblquad(
+        f,
+        -R,
+        R,
+        lambda u: -math.sqrt(R * R - u * u),
+        lambda u: math.sqrt(R * R - u * u),
+        epsabs=1e-13,
+        epsrel=1e-11,
+    )
+    assert C.E_pi_gamma("x", sc) == pytest.approx(ref, rel=1e-7)
+
+
+@pytest.mark.parametrize("goal", [[6.0, 4.0, 1.0], [0.0, 0.0, 0.0], [0.0, 0.0, 9.5]])
+def test_E_pi_gamma_x_3d_against_tplquad(goal) -> None:
+    sc = Scenario.default().with_(
+        domain={"n": 3, "R": 4.0},
+        agent={"x0": [-2.0, -1.0, 0.0]},
+        task={"goal": [g * 0.4 for g in goal]},
+        observer={"sigma_x": 0.8, "obs_std": 0.05},
+    )
+    R, c, xs = 4.0, 4 * 0.8**2, 0.4 * np.array(goal)
+    vol = 4 / 3 * math.pi * R**3
+
+    def f(zz, yy, xx):
+        return math.exp(-((xx - xs[0]) ** 2 + (yy - xs[1]) ** 2 + (zz - xs[2]) ** 2) / c) / vol
+
+    ref, _ = integrate.tplquad(
+        f, -R, R,
+        lambda u: -math.sqrt(R * R - u * u), lambda u: math.sqrt(R * R - u * u),
+        lambda u, v: -math.sqrt(max(R * R - u * u - v * v, 0.0)),
+        lambda u, v: math.sqrt(max(R * R - u * u - v * v, 0.0)),
+        epsabs=1e-10, epsrel=1e-8,
+    )  # fmt: skip
+    assert C.E_pi_gamma("x", sc) == pytest.approx(ref, rel=1e-6)
+
+
+@pytest.mark.parametrize("nu", ["r", "t"])
+@pytest.mark.parametrize("sig", [0.05, 0.5, 5.0])
+def test_E_pi_gamma_r_t_against_quad(nu, sig) -> None:
+    sc = Scenario.default().with_(observer={"sigma_r": sig, "sigma_t": sig})
+    d = sc.domain
+    lo, hi, star = (d.r_min, d.r_max, 1.0) if nu == "r" else (d.t_min, d.t_max, 10.0)
+    ref, _ = integrate.quad(
+        lambda v: math.exp(-((v - star) ** 2) / (4 * sig * sig)), lo, hi,
+        points=[star], epsabs=0, epsrel=1e-12,
+    )  # fmt: skip
+    assert C.E_pi_gamma(nu, sc) == pytest.approx(ref / (hi - lo), rel=1e-10)
+    assert C.E_pi_gamma("joint", sc) == pytest.approx(
+        C.E_pi_gamma("x", sc) * C.E_pi_gamma("r", sc) * C.E_pi_gamma("t", sc), rel=1e-14
+    )
+
+
+def test_E_pi_gamma_x_monte_carlo_sanity() -> None:
+    sc = Scenario.default()
+    x, r, t = sc.domain.sample(np.random.default_rng(0), 200000)
+    g = np.exp(leakage.log_kernels(x, r, t, sc)["x"])
+    assert C.E_pi_gamma("x", sc) == pytest.approx(g.mean(), abs=4 * g.std() / math.sqrt(len(g)))
+
+
+# ----------------------------------------------------------------------------- Lemma 2
+def test_top_copies_equal_paper_copies() -> None:
+    rng = np.random.default_rng(0)
+    for trial in range(60):
+        N = int(rng.integers(2, 200))
+        w = rng.random(N) ** rng.uniform(1, 30)
+        if trial % 3 == 0:  # ties, also at the N_eff boundary
+            w = np.round(w * 4) / 4 + 1e-3
+        if trial % 5 == 0:
+            w[rng.integers(0, N, size=N // 3)] = 0.0
+        w = w / w.sum()
+        idx, cnt = paper_copies(w, N)
+        sel, cnt2 = C._top_copies(w, N)
+        a = dict(zip(idx.tolist(), cnt.tolist(), strict=True))
+        b = dict(zip(sel.tolist(), cnt2.tolist(), strict=True))
+        assert a == b
+
+
+def ref_Delta_r(z, pred, sc, y0, mode, kind):
+    """Lemma 2 from the observer's z♯ and paper_copies, by loops."""
+    zs = update(z, pred, y0, sc)
+    w = zs.w
+    N, N0 = z.N, sc.observer.N0
+    neff = int(math.floor((1 + 1e-9) / sum(v * v for v in w)))
+    if neff > N0:
+        return 0.0, None
+    idx, counts = paper_copies(w, N)
+    Np = N - int(sum(counts))
+    th, ob = sc.task, sc.observer
+
+    def gam(j):
+        gx = math.exp(-float(np.sum((z.x[j] - th.x) ** 2)) / (4 * ob.sigma_x**2))
+        gr = math.exp(-((z.r[j] - th.r) ** 2) / (4 * ob.sigma_r**2))
+        gt = math.exp(-((z.t[j] - th.t) ** 2) / (4 * ob.sigma_t**2))
+        return {"x": gx, "r": gr, "t": gt, "joint": gx * gr * gt}
+
+    A = {f: 0.0 for f in ("x", "r", "t", "joint")}
+    S = {f: 0.0 for f in A}
+    for a, cnt in zip(idx, counts, strict=True):
+        for f, v in gam(a).items():
+            A[f] += cnt * v
+    for j in range(N):
+        for f, v in gam(j).items():
+            S[f] += w[j] * v
+    E = {f: C.E_pi_gamma(f, sc) for f in A}
+    d2 = sc.privacy.delta2
+    if mode == "paper":
+        eps = math.sqrt(math.log(3 / d2) / (2 * N0))
+        return sum(
+            math.log((A[f] + N0 * (Np / N0 * E[f] + eps)) / (N * S[f])) for f in ("x", "r", "t")
+        ), Np
+    if kind == "joint":
+        f = "joint"
+    else:
+        c = 1 - math.log(2)
+        n = sc.n
+        terms = {
+            "joint": -(n + 2) / 2 * c - math.log(S["joint"]),
+            "x": -n / 2 * c - math.log(S["x"]),
+            "r": -c / 2 - math.log(S["r"]),
+            "t": -c / 2 - math.log(S["t"]),
+        }
+        f = max(("joint", "x", "r", "t"), key=lambda k: terms[k])
+    eps = math.sqrt(Np * math.log(1 / d2) / (2 * N0 * N0))
+    return math.log((A[f] + N0 * (Np / N0 * E[f] + eps)) / (N * S[f])), Np
+
+
+@pytest.mark.parametrize("mode,kind", [("sound", "sound"), ("sound", "joint"), ("paper", "paper")])
+def test_Delta_r_matches_loop(mode, kind) -> None:
+    hits = 0
+    for seed in range(4):
+        sc, z, pred, x, t = make_state(N=80, N0=80, seed=seed, obs_std=0.2)
+        y0 = sc.reference(t + sc.dt)
+        dr = C.Delta_r(z, pred, sc, y0, mode=mode, bound=kind)
+        ref, Np = ref_Delta_r(z, pred, sc, y0, mode, kind)
+        assert dr.conditional_on_y0 is True
+        assert dr.value == pytest.approx(ref, rel=1e-9, abs=1e-12)
+        if dr.triggered:
+            hits += 1
+            assert dr.N_prime == Np
+    assert hits >= 2
+
+
+def test_Delta_r_zero_without_resampling_and_none_for_random_schemes() -> None:
+    sc, z, pred, x, t = make_state(N=80, N0=1, seed=0)
+    dr = C.Delta_r(z, pred, sc, x, mode="sound")
+    assert not dr.triggered and dr.value == 0.0
+    for obs in ({"resampling": "systematic"}, {"jitter": 0.1}):
+        sc, z, pred, x, t = make_state(N=80, N0=80, seed=0, **obs)
+        dr = C.Delta_r(z, pred, sc, x, mode="sound")
+        assert dr.triggered and dr.value is None and dr.reason
+
+
+def test_Delta_r_with_fresh_fraction_counts_the_observers_slots() -> None:
+    sc, z, pred, x, t = make_state(N=80, N0=80, seed=1, fresh=0.25)
+    y0 = sc.reference(t + sc.dt)
+    dr = C.Delta_r(z, pred, sc, y0, mode="sound")
+    zs = update(z, pred, y0, sc)
+    z1 = resample(zs, sc, np.random.default_rng(0), y=y0)
+    # the observer's fresh particles are the slots after the copies: count the non-copies
+    idx, counts = paper_copies(zs.w, z.N)
+    n_copy = min(int(counts.sum()), z.N - round(0.25 * z.N))
+    assert dr.N_prime == z.N - n_copy
+    assert z1.N == z.N
+
+
+# ----------------------------------------------------------------------------- b♯ and ∇b♯
+@pytest.mark.parametrize("kind", ["sound", "joint", "paper"])
+def test_barrier_sharp_matches_update_and_barrier(state, kind) -> None:
+    sc, z, pred, x, t = state
+    rng = np.random.default_rng(2)
+    Y = x + 0.3 * rng.standard_normal((5, sc.n))
+    got = C.barrier_sharp(z, pred, Y, sc, kind=kind)
+    for k in range(5):
+        ref = leakage.barrier(update(z, pred, Y[k], sc), sc, kind=kind)
+        assert got[k] == pytest.approx(ref, rel=1e-10, abs=1e-10)
+    assert C.barrier_sharp(z, pred, Y[1], sc, kind=kind) == pytest.approx(got[1])
+
+
+@pytest.mark.parametrize("kind", ["sound", "joint", "paper"])
+def test_barrier_sharp_gradient_finite_differences(state, kind) -> None:
+    sc, z, pred, x, t = state
+    rng = np.random.default_rng(3)
+    Y = x + 0.3 * rng.standard_normal((4, sc.n))
+    G = C.barrier_sharp_gradient(z, pred, Y, sc, kind=kind)
+    h = 1e-6
+    for k in range(4):
+        fd = np.empty(sc.n)
+        for i in range(sc.n):
+            e = np.zeros(sc.n)
+            e[i] = h
+            fd[i] = (
+                C.barrier_sharp(z, pred, Y[k] + e, sc, kind=kind)
+                - C.barrier_sharp(z, pred, Y[k] - e, sc, kind=kind)
+            ) / (2 * h)
+        np.testing.assert_allclose(G[k], fd, rtol=1e-5, atol=1e-5 * (1 + np.abs(fd).max()))
+    np.testing.assert_allclose(C.barrier_sharp_gradient(z, pred, Y[0], sc, kind=kind), G[0])
+
+
+# ----------------------------------------------------------------------------- fused pass
+@pytest.mark.parametrize("mode", ["sound", "paper"])
+def test_fused_pass_equals_numpy_reference(state, mode, monkeypatch) -> None:
+    if not C._cheb._HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    sc, z, pred, x, t = state
+    ybar = C.cloud_geometry(z, pred, mode).center
+    y0 = sc.reference(t + sc.dt)
+    a = C._stats_numpy(z, pred, sc, ybar, y0, mode)
+    b = C._stats_numba(z, pred, sc, ybar, y0, mode, int(np.argmax(z.support)))
+    for f in ("lse_w", "log_r_max", "log_r_min", "m", "dM", "sum_w2_sharp"):
+        assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
+    for nu in ("x", "r", "t", "joint"):
+        assert b.log_S[nu] == pytest.approx(a.log_S[nu], rel=1e-10, abs=1e-10)
+    assert a.n_support == b.n_support == int(z.support.sum())
+    ws = update(z, pred, y0, sc).w
+    assert a.sum_w2_sharp == pytest.approx(float(ws @ ws), rel=1e-10)
+    np.testing.assert_allclose(np.exp(C._sharp_logw(z, pred, y0)), ws, rtol=1e-9, atol=1e-300)
+    monkeypatch.setattr(C, "_use_numba", False)
+    np.testing.assert_allclose(np.exp(C._sharp_logw(z, pred, y0)), ws, rtol=1e-9, atol=1e-300)
+
+
+def test_certificates_numba_and_numpy_paths_agree(state, monkeypatch) -> None:
+    sc, z, pred, x, t = state
+    for mode in ("sound", "paper"):
+        monkeypatch.setattr(C, "_use_numba", False)
+        a = C.certificates(z, pred, sc, x, t, mode=mode, beta=0.5)
+        monkeypatch.setattr(C, "_use_numba", C._cheb._HAVE_NUMBA)
+        b = C.certificates(z, pred, sc, x, t, mode=mode, beta=0.5)
+        assert a.keys() == b.keys()
+        for k in a:
+            if isinstance(a[k], float):
+                assert b[k] == pytest.approx(a[k], rel=1e-9, abs=1e-9), k
+            elif isinstance(a[k], list) and a[k] and isinstance(a[k][0], float):
+                np.testing.assert_allclose(b[k], a[k], rtol=1e-9, atol=1e-9)
+            else:
+                assert a[k] == b[k], k
+
+
+# ----------------------------------------------------------------------------- certificates()
+def test_certificates_keys_and_consistency(state) -> None:
+    sc, z, pred, x, t = state
+    d = C.certificates(z, pred, sc, x, t, beta=0.7)
+    assert SPEC_KEYS <= d.keys()
+    assert not ({"status", "u", "mu", "backend", "solve_time_s"} & d.keys())
+    json.dumps(d)  # plain types only
+    assert d["conditional_on_y0"] is True
+    assert d["mode"] == "sound" and d["bound"] == "sound" and d["c_B"] == 1
+    assert d["H_lower"] == pytest.approx(leakage.lower_bound(z, sc, "sound"), rel=1e-10)
+    ls = leakage.log_S(z, sc)
+    for nu in ("x", "r", "t", "joint"):
+        assert d[f"log_S_{nu}"] == pytest.approx(ls[nu], rel=1e-10, abs=1e-12)
+    g = C.cloud_geometry(z, pred, "sound")
+    np.testing.assert_allclose(d["chebyshev_center"], g.center)
+    assert d["D"] == pytest.approx(g.diameter)
+    assert d["psi"] == pytest.approx(ref_B(z, pred, sc, g.center, "sound"), rel=1e-9)
+    m, dM = C.curvature_bounds(pred.M, z.support)
+    assert d["L"] == d["k"] == pytest.approx(m * g.diameter + dM * g.radius, rel=1e-9)
+    xq = sc.reference(t + sc.dt)
+    np.testing.assert_allclose(d["envelope_center"], xq)
+    assert d["envelope_radius"] == pytest.approx(sc.envelope(t + sc.dt) - sc.dbar * sc.dt)
+    assert d["D_q"] == pytest.approx(np.linalg.norm(xq - g.center))
+    # default: Δ_b at the tracking control u_t (μ = 0)
+    assert d["Delta_b_at"] == "u_t"
+    G = C.Increment(d["k"], d["dM"])
+    assert d["Delta_b"] == pytest.approx(d["psi"] + G(d["D_q"] + d["e"]), rel=1e-12)
+    assert d["A1"] == pytest.approx(d["psi"] + G(d["e"]), rel=1e-12)
+    assert d["A1"] + d["B1"] == pytest.approx(d["Delta_b"], rel=1e-12)
+    assert d["Delta_tot"] == pytest.approx(d["Delta_b"] + d["Delta_r"])
+    assert d["delta_f"] == pytest.approx(1 - 0.99 * 0.99)
+    ut = np.asarray(d["u_t"])
+    e = C.certificates(z, pred, sc, x, t, u=ut)
+    assert e["Delta_b_at"] == "u" and e["Delta_b"] == pytest.approx(d["Delta_b"], rel=1e-12)
+    f = C.certificates(z, pred, sc, x, t, mu=1.0)
+    assert f["Delta_b"] == pytest.approx(d["A1"], rel=1e-12)
+
+
+def test_certificates_paper_mode_as_printed(state) -> None:
+    sc, z, pred, x, t = state
+    d = C.certificates(z, pred, sc, x, t, mode="paper", mu=0.3)
+    assert d["mode"] == "paper" and d["bound"] == "paper" and d["c_B"] == 3
+    g = C.cloud_geometry(z, pred, "paper")
+    L = np.linalg.norm(np.linalg.inv(sc.Delta), 2) * g.diameter
+    assert d["L"] == pytest.approx(L, rel=1e-12)
+    assert d["psi"] == pytest.approx(ref_B(z, pred, sc, g.center, "paper"), rel=1e-9)
+    assert d["A1"] == pytest.approx(3 * (d["psi"] + L * d["e"]), rel=1e-12)
+    assert d["B1"] == pytest.approx(3 * L * d["D_q"], rel=1e-12)
+    assert d["Delta_b"] == pytest.approx(0.3 * d["A1"] + 0.7 * d["B1"], rel=1e-12)
+    assert d["H_lower"] == pytest.approx(leakage.lower_bound(z, sc, "paper"), rel=1e-10)
+    assert d["m"] is None and d["k"] is None
+
+
+def test_mode_override_follows_the_bound_default() -> None:
+    sc, z, pred, x, t = make_state()
+    assert C.bound_kind(sc, "paper") == "paper"
+    sj = sc.with_(privacy={"bound": "joint"})
+    assert C.bound_kind(sj, "paper") == "joint"
+    assert C.bound_kind(sj, "sound", bound="paper") == "paper"
+    assert C.c_B("sound", "paper") == 3 and C.c_B("sound", "joint") == 1
+    assert C.c_B("paper", "sound") == 3
+    sp = sc.with_(privacy={"mode": "paper"})
+    assert C.certificates(z, pred, sp, x, t)["mode"] == "paper"
+    assert C.certificates(z, pred, sp, x, t, mode="sound")["bound"] == "sound"
+
+
+# ----------------------------------------------------------------------------- Remark 3, §6
+def test_mu_max_and_interval_formulas() -> None:
+    assert C.mu_max(0.5, 0.1, 0.1, 0.0) == 1.0
+    assert C.mu_max(0.5, 0.1, 0.1, 2.0) == pytest.approx(0.245)
+    assert C.mu_max(0.005, 0.1, 0.1, 2.0) < 0
+    assert C.mu_max(5.0, 0.1, 0.1, 2.0) == 1.0
+    assert C.mu_interval(None, 1.0, "sound", Delta_r=0.0, rho_priv=1.0, Dq=1.0) is None
+    # sound: μ ≥ 1 − ρ/D_q
+    assert C.mu_interval(1.0, 0.9, "sound", Delta_r=0.0, rho_priv=0.5, Dq=2.0) == [0.75, 0.9]
+    assert C.mu_interval(1.0, 0.9, "sound", Delta_r=0.0, rho_priv=3.0, Dq=2.0) == [0.0, 0.9]
+    assert C.mu_interval(1.0, 0.9, "sound", Delta_r=0.0, rho_priv=-0.1, Dq=2.0) == [1.0, 0.0]
+    assert C.mu_interval(1.0, 0.9, "sound", Delta_r=0.0, rho_priv=None, Dq=2.0) == [1.0, 0.0]
+    lo, hi = C.mu_interval(1.0, 0.6, "sound", Delta_r=0.0, rho_priv=0.2, Dq=2.0)
+    assert lo == 0.9 and hi == 0.6  # empty: lo > hi
+    # paper as printed: μ(A1 − B1) ≤ β − Δ_r − B1
+    assert C.mu_interval(5.0, 1.0, "paper", Delta_r=1.0, A1=6.0, B1=2.0) == [0.0, 0.5]
+    assert C.mu_interval(5.0, 1.0, "paper", Delta_r=1.0, A1=2.0, B1=6.0) == [0.5, 1.0]
+    assert C.mu_interval(5.0, 1.0, "paper", Delta_r=1.0, A1=3.0, B1=3.0) == [0.0, 1.0]
+    assert C.mu_interval(1.0, 1.0, "paper", Delta_r=1.0, A1=3.0, B1=3.0) == [1.0, 0.0]
+
+
+def test_sound_mu_interval_is_where_Delta_tot_is_at_most_beta() -> None:
+    sc, z, pred, x, t = make_state(obs_std=1.0, N=60, N0=1)
+    sc = sc.with_(task={"envelope": {"rho0": 0.9}})
+    d = C.certificates(z, pred, sc, x, t)
+    beta = d["A1"] + 0.6 * d["B1"]  # feasible for μ close enough to 1
+    d = C.certificates(z, pred, sc, x, t, beta=beta)
+    lo, hi = d["mu_interval"]
+    for mu in np.linspace(0, 1, 41):
+        Db = C.certificates(z, pred, sc, x, t, mu=float(mu))["Delta_b"]
+        inside = lo - 1e-9 <= mu <= hi + 1e-9
+        if mu <= d["mu_max"]:
+            assert inside == (Db + d["Delta_r"] <= beta * (1 + 1e-12)), mu
+
+
+def test_privacy_radius_is_the_budget_ball() -> None:
+    G = C.Increment(3.0, 2.0)
+    rho = C.privacy_radius(10.0, 1.0, 2.0, G, 0.1, 1)
+    assert C.Delta_b_at(np.array([rho, 0.0]), np.zeros(2), 2.0, G, 0.1, 1) + 1.0 == (
+        pytest.approx(10.0)
+    )
+    assert C.privacy_radius(10.0, 1.0, 2.0, C.Increment(0.0, 0.0), 0.1, 1) == math.inf
+    assert C.privacy_radius(2.0, 1.0, 2.0, G, 0.1, 1) is None
+    assert C.privacy_radius(10.0, None, 2.0, G, 0.1, 1) is None
+    assert C.privacy_radius(3.01, 1.0, 2.0, G, 0.1, 1) < 0
+
+
+def test_composite_and_horizon_helpers() -> None:
+    assert C.delta_f(0.01, 0.02) == pytest.approx(1 - 0.99 * 0.98)
+    assert C.alpha_thm2(1.0, 4.0) == pytest.approx(0.75)
+    assert C.alpha_thm2(4.0, 4.0) is None
+    assert C.alpha_thm2(1.0, None) is None
+    d = C.per_step_delta(0.05, 20)
+    assert (1 - d) ** 20 == pytest.approx(0.95)
+    b, p = C.horizon_guarantee(10.0, [1.0, 2.0, 0.5], 0.01)
+    assert b == 6.5 and p == pytest.approx(0.99**3)
+    assert C.Delta_tot(1.0, 2.0) == 3.0
+    with pytest.raises(ParameterError, match="H"):
+        C.per_step_delta(0.1, 0)
+    with pytest.raises(ParameterError, match="epsilon"):
+        C.per_step_delta(1.5, 3)
+
+
+def test_feasibility_reasons() -> None:
+    sc, z, pred, x, t = make_state(obs_std=0.05)
+    d = C.certificates(z, pred, sc, x, t, beta=1e-3)
+    # tiny Δ: ψ is huge, nothing is certified
+    assert "privacy_radius" in d["reasons"] and not d["feasible"]
+    assert d["privacy_radius"] is None
+    assert "beta_too_small" in d["reasons"] and "mu_interval_empty" in d["reasons"]
+    # envelope infeasible: ϱ(t1) < d̄Δt
+    sc2, z2, pred2, x2, t2 = make_state(obs_std=2.0, N0=1, steps=0, zero=0)
+    sc2 = sc2.with_(agent={"dbar": 5.0}, task={"envelope": {"rho0": 0.0}})
+    d2 = C.certificates(z2, pred2, sc2, x2, 0.0)
+    assert "envelope" in d2["reasons"] and d2["envelope_radius"] < 0
+    assert d2["mu_max"] < 0 or d2["D_q"] == 0
+    # a generous observation noise and a loose envelope: feasible
+    sc3, z3, pred3, x3, t3 = make_state(obs_std=3.0, N0=1, steps=2, zero=0)
+    sc3 = sc3.with_(task={"envelope": {"rho0": 0.9}})
+    d3 = C.certificates(z3, pred3, sc3, x3, t3)
+    assert d3["privacy_radius"] is not None
+    if d3["privacy_radius"] >= 0:
+        disjoint = d3["D_q"] > d3["privacy_radius"] + d3["envelope_radius"]
+        assert ("balls_disjoint" in d3["reasons"]) == disjoint
+    d4 = C.certificates(z3, pred3, sc3, x3, t3, beta=d3["b"] + 1.0)
+    assert "barrier_below_beta" in d4["reasons"]
+    # Lemma 2 does not apply to systematic resampling
+    sc5, z5, pred5, x5, t5 = make_state(N0=120, resampling="systematic")
+    d5 = C.certificates(z5, pred5, sc5, x5, t5)
+    if d5["resampling_triggered"]:
+        assert "Delta_r_uncertified" in d5["reasons"] and d5["Delta_r"] is None
+        assert d5["Delta_tot"] is None
+
+
+# ----------------------------------------------------------------------------- bad input
+def test_bad_inputs_raise_before_work() -> None:
+    sc, z, pred, x, t = make_state()
+    cases = [
+        (dict(x=np.zeros(3)), "x"),
+        (dict(x=[np.nan, 0.0]), "x"),
+        (dict(t=-1.0), "t"),
+        (dict(t=float("nan")), "t"),
+        (dict(t="soon"), "t"),
+        (dict(mode="exact"), "mode"),
+        (dict(mu=1.5), "mu"),
+        (dict(mu=-0.1), "mu"),
+        (dict(u=np.zeros(5)), "u"),
+        (dict(y=[1.0]), "y"),
+        (dict(beta=0.0), "beta"),
+        (dict(beta=-2.0), "beta"),
+        (dict(bound="tight"), "bound"),
+    ]
+    for kw, field in cases:
+        args = dict(x=x, t=t)
+        args.update(kw)
+        with pytest.raises(ParameterError, match=field):
+            C.certificates(z, pred, sc, **args)
+    with pytest.raises(ParameterError, match="pred"):
+        C.certificates(z, "pred", sc, x, t)
+    with pytest.raises(ParameterError, match="z"):
+        C.certificates(None, pred, sc, x, t)
+    with pytest.raises(ParameterError, match="sc"):
+        C.certificates(z, pred, {}, x, t)
+    sc3 = make_state(n=3)[0]
+    with pytest.raises(ParameterError, match="z.n"):
+        C.certificates(z, pred, sc3, x, t)
+    other = make_state(N=50, N0=10)[2]
+    with pytest.raises(ParameterError, match="pred.a"):
+        C.certificates(z, other, sc, x, t)
+    with pytest.raises(ParameterError, match="delta1"):
+        C.kappa_n(1.0, sc.Delta, 2)
+    with pytest.raises(ParameterError, match="nu"):
+        C.E_pi_gamma("s", sc)
+    with pytest.raises(ParameterError, match="y"):
+        C.barrier_sharp(z, pred, np.zeros((2, 3)), sc)
+    with pytest.raises(ParameterError, match="M"):
+        C.spectral_norms(np.zeros((3, 4, 4)))
+
+
+def test_non_finite_prediction_is_rejected(monkeypatch) -> None:
+    sc, z, pred, x, t = make_state(zero=0)
+    bad = type(pred)(pred.a, pred.M.copy(), pred.c, pred.Pminus, pred.Sinv, pred.filter)
+    bad.M[5, 0, 0] = np.nan
+    for use in (False, C._cheb._HAVE_NUMBA):
+        monkeypatch.setattr(C, "_use_numba", use)
+        with pytest.raises(ParameterError, match="non-finite"):
+            C.certificates(z, bad, sc, x, t)
