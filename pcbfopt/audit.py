@@ -468,9 +468,10 @@ def lemma1(draws: int = 2000, seed: int = 0, mu: float = 0.0) -> list[AuditRow]:
     b0s = lower_bound(z, sc, "sound") - sc.privacy.gamma
     printed = cp["Delta_b"]
     proof = cp["A1"] + (1 - mu) * cp["B1"]
-    k_pr = int(np.sum(bsharp["paper"] >= b0p - printed))
-    k_pf = int(np.sum(bsharp["paper"] >= b0p - proof))
-    k_s = int(np.sum(bsharp["sound"] >= b0s - cs["Delta_b"]))
+    tp, ts = 1e-9 * (1 + abs(b0p)), 1e-9 * (1 + abs(b0s))  # rounding slack
+    k_pr = int(np.sum(bsharp["paper"] >= b0p - printed - tp))
+    k_pf = int(np.sum(bsharp["paper"] >= b0p - proof - tp))
+    k_s = int(np.sum(bsharp["sound"] >= b0s - cs["Delta_b"] - ts))
     t_pr, h_pr = _cp_text(k_pr, draws, bound)
     t_pf, h_pf = _cp_text(k_pf, draws, bound)
     t_s, h_s = _cp_text(k_s, draws, bound)
@@ -479,7 +480,7 @@ def lemma1(draws: int = 2000, seed: int = 0, mu: float = 0.0) -> list[AuditRow]:
     pr = predict(z, sc)
     cr = certificates(z, pr, sc, x=x, t=t, mode="sound", mu=mu)
     br = _lemma1_draws(sc, z, pr, x, t, mu, cr["chebyshev_center"], draws, rng)
-    k_r = int(np.sum(br["sound"] >= b0s - cr["Delta_b"]))
+    k_r = int(np.sum(br["sound"] >= b0s - cr["Delta_b"] - ts))
     t_r, h_r = _cp_text(k_r, draws, bound)
     where = (
         f"D_q = {cp['D_q']:.2g} (x_q(t_k+1) = ȳ), μ = {mu:g}, {draws} draws"
@@ -567,7 +568,7 @@ def lemma2(draws: int = 2000, seed: int = 0) -> list[AuditRow]:
     for m in ("paper", "sound"):
         dr = Delta_r(z, pred, sc, y, mode=m)
         d = np.array(drops[m])
-        k = int(np.sum(d <= dr.value))
+        k = int(np.sum(d <= dr.value + 1e-9 * (1 + abs(bsh[m]))))
         txt, ok = _cp_text(k, draws, bound)
         q = float(np.quantile(d, bound))
         rows.append(

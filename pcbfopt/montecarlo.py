@@ -14,12 +14,14 @@ certificate mode (paper, sound), the barrier b(z_k), b(z♯_k), b(z_{k+1}) and t
 | ``thm2`` | b(z_{k+1}) ≥ α_thm2 b(z_k), steps with b(z_k) ≥ β > Δ_tot (Theorem 2) | ≥ 1 − δ_f |
 | ``horizon`` | b(z_H) ≥ b(z_0) − Σ_k Δ_tot,k, one draw per episode (SPEC §D) | ≥ (1 − δ_f)^H |
 
-Per-step events are pooled over steps and episodes. This is sound: each step's event has
-conditional failure probability ≤ δ given the past (that is what the lemmas claim, pointwise in
-z), so the number of failures is stochastically dominated by a binomial and the Clopper–Pearson
-bound on the pooled frequency is conservative. A claim *holds* when the one-sided lower
-Clopper–Pearson bound (confidence 95 %) is ≥ the claimed probability, *fails* when the one-sided
-upper bound is below it, and is *inconclusive* otherwise.
+Every inequality is judged with a rounding slack of 1e-9 (1 + |b(z_k)|) (a frozen belief has
+Δ_b = 0 while b moves by 1e-14). Per-step events are pooled over steps and episodes. This is
+sound: each step's event has conditional failure probability ≤ δ given the past (that is what
+the lemmas claim, pointwise in z), so the number of failures is stochastically dominated by a
+binomial and the Clopper–Pearson bound on the pooled frequency is conservative. A claim
+*holds* when the one-sided lower Clopper–Pearson bound (confidence 95 %) is ≥ the claimed
+probability, *fails* when the one-sided upper bound is below it, and is *inconclusive*
+otherwise.
 
 Results are resumable: each chunk of episodes is written to ``out_dir/chunk_<i>.npz`` (with the
 configuration's fingerprint) and skipped when it is already there.
@@ -55,6 +57,7 @@ __all__ = [
 ]
 
 MODES = ("sound", "paper")
+_RTOL = 1e-9  # events are judged with slack 1e-9 (1 + |b(z_k)|) against rounding
 
 
 # --------------------------------------------------------------------------- statistics
@@ -211,31 +214,34 @@ def _events_from_log(log: dict[str, np.ndarray], sc: Scenario, modes) -> dict[st
         Dr = np.where(resampled, log[f"Delta_r_{m}"][:-1], 0.0)
         b0, b1 = b[:-1], b[1:]
         tot = Db + Dr
+        # rounding slack: a frozen belief has Δ = 0 and b moving by 1e-14
+        tol = _RTOL * (1.0 + np.abs(b0))
         ok_b = np.isfinite(Db)
         ok_r = np.isfinite(Dr)
         ok = ok_b & ok_r
         with np.errstate(invalid="ignore"):
-            out[f"lemma1_{m}"] = (bs >= b0 - Db)[ok_b]
+            out[f"lemma1_{m}"] = (bs >= b0 - Db - tol)[ok_b]
             out[f"lemma1_margin_{m}"] = (bs - b0 + Db)[ok_b]
+            out[f"lemma1_k_{m}"] = np.arange(K)[ok_b]  # step index, for attributing failures
             Dp = log.get(f"Delta_b_proof_{m}")
             if Dp is not None:
                 Dp = Dp[:-1]
                 okp = np.isfinite(Dp)
-                out[f"lemma1proof_{m}"] = (bs >= b0 - Dp)[okp]
+                out[f"lemma1proof_{m}"] = (bs >= b0 - Dp - tol)[okp]
             out[f"Delta_b_{m}"] = Db[ok_b]
             out[f"Delta_r_{m}"] = Dr[resampled & ok_r]
             out[f"b_{m}"] = b0
-            out[f"lemma2_{m}"] = (b1 >= bs - Dr)[resampled & ok_r]
-            out[f"step_{m}"] = (b1 >= b0 - tot)[ok]
-            out[f"pcbf_{m}"] = b1 >= alpha * b0
+            out[f"lemma2_{m}"] = (b1 >= bs - Dr - tol)[resampled & ok_r]
+            out[f"step_{m}"] = (b1 >= b0 - tot - tol)[ok]
+            out[f"pcbf_{m}"] = b1 >= alpha * b0 - tol
             if beta is not None:
                 a2 = log[f"alpha_thm2_{m}"][:-1]
                 inside = ok & (b0 >= beta) & (beta > tot)
-                out[f"thm2_{m}"] = (b1 >= a2 * b0)[inside]
+                out[f"thm2_{m}"] = (b1 >= a2 * b0 - tol)[inside]
             else:
                 out[f"thm2_{m}"] = np.zeros(0, dtype=bool)
             if np.all(ok):
-                out[f"horizon_{m}"] = np.array([b[-1] >= b[0] - np.sum(tot)])
+                out[f"horizon_{m}"] = np.array([b[-1] >= b[0] - np.sum(tot) - K * tol[0]])
             else:
                 out[f"horizon_{m}"] = np.zeros(0, dtype=bool)
         out[f"uncertified_{m}"] = np.array([int(np.sum(~ok))])

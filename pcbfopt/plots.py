@@ -128,9 +128,12 @@ def plot_trajectories(
         )
         for j, (ts, z) in enumerate(r.snapshots):
             # identical goals (clones after resampling) merged, their weights summed
-            pts, inv = np.unique(z.x[:, :2], axis=0, return_inverse=True)
+            pts, first, inv = np.unique(
+                z.x[:, :2], axis=0, return_index=True, return_inverse=True
+            )
             W = np.bincount(inv.ravel(), weights=z.w)
-            idx = np.argsort(-W)[:max_particles]
+            # heaviest first; equal weights in particle order (not in unique's sorted order)
+            idx = np.lexsort((first, -W))[:max_particles]
             size = 3.0 + 150.0 * np.sqrt(W[idx])  # area grows with √(summed weight)
             ax.scatter(pts[idx, 0], pts[idx, 1], s=size, color=cmap_times[j % 4], alpha=0.45,
                        linewidths=0, label=rf"$x(\theta_j)$ at $t={ts:g}$")

@@ -142,3 +142,31 @@ def test_run_episodes_validation():
         run_episodes(sc, 5, chunk=0)
     with pytest.raises(ParameterError, match="controller"):
         run_episodes(sc, 5, controller="nope")
+
+
+# --------------------------------------------------------------------------- closed loop
+def test_closed_loop_sound_claims_hold_and_printed_delta_b_fails():
+    """Seeded closed-loop Monte Carlo (400 episodes × 10 steps of the default scenario with
+    N = 100, the paper's observer, straight-line tracking: μ = 0): ≥ 2000 draws per per-step
+    estimate. Sound Lemma 1, Lemma 2, the one-step bound and the horizon statement hold (one-sided
+    95 % Clopper–Pearson lower bound ≥ the claim); the printed Lemma 1 (mode paper) fails (upper
+    bound < 1 − δ1). In closed loop its failures sit at the first step, where the paper's cloud
+    x̂_j = y_0 is one point: L = ψ = 0 gives Δ_b = 0 — printed and proof's form alike — while the
+    real update moves the weights. The one-step state where only the printed form fails (x_q
+    through ȳ, small μ, the fixed-x̂ likelihood) is `pcbfopt.audit.lemma1` (tested there)."""
+    sc = Scenario.default().with_(observer={"N": 100, "N0": 50})
+    ev = run_episodes(sc, 400, seed=11, chunk=50, n_jobs=2, progress=False,
+                      controller="track", horizon=1.0, observer="paper")
+    est = {(e.name, e.mode): e for e in mc.estimates_from_events(ev, sc, controller="track")}
+    for name in ("lemma1", "lemma2", "step"):
+        e = est[(name, "sound")]
+        assert e.trials >= 2000, (name, e.trials)
+        assert e.lower >= e.bound, (name, e.successes, e.trials)
+    h = est[("horizon", "sound")]
+    assert h.trials == 400 and h.verdict == "holds"
+    p = est[("lemma1", "paper")]
+    assert p.trials >= 2000 and p.upper < p.bound
+    fails_k = ev["lemma1_k_paper"][~ev["lemma1_paper"]]
+    assert np.mean(fails_k == 0) > 0.9
+    # paper-mode Lemma 2 holds too (conservative, SPEC §E4)
+    assert est[("lemma2", "paper")].verdict == "holds"

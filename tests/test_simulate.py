@@ -27,7 +27,7 @@ def small() -> Scenario:
     return Scenario.default().with_(observer={"N": 60, "N0": 30})
 
 
-def _same(a: dict, b: dict, skip=("wall_s",)) -> bool:
+def _same(a: dict, b: dict, skip=("wall_s", "solve_time_s")) -> bool:
     for c in a:
         if c in skip:
             continue
@@ -362,3 +362,41 @@ def test_certified_columns_are_the_certificates_at_the_replayed_state(small):
                           mode="paper", mu=0.0)
         # the proof's A1 + (1 − μ)B1 at μ = 0
         assert r.log["Delta_b_proof_paper"][k] == pytest.approx(cp["A1"] + cp["B1"])
+
+
+# --------------------------------------------------------------------------- the step program
+@pytest.mark.parametrize(
+    ("observer", "disturbance", "fallback"),
+    [("paper", "uniform", "track"), ("paper", "worst", "max_mu"), ("robust", "uniform", "track")],
+)
+def test_envelope_never_exceeded_when_programs_feasible(observer, disturbance, fallback):
+    sc = Scenario.default().with_(observer={"N": 100, "N0": 50}, privacy={"objective": "privacy"})
+    r = simulate(sc, controller="program", seed=4, observer=observer, disturbance=disturbance,
+                 fallback=fallback, exact_kl_every=0, horizon=4.0)
+    log = r.log
+    x, xref = r.vector("x"), r.vector("xref")
+    feas = log["feasible"][:-1] > 0.5
+    assert feas.any() or observer == "robust"  # robust: Δ_r is often uncertified (SPEC §D)
+    err_next = np.linalg.norm(x[1:] - xref[1:], axis=1)
+    assert np.all(err_next[feas] <= log["rho"][1:][feas] + 1e-9)
+    # every infeasible step is logged as a fallback with the configured policy
+    fb = log["fallback"][:-1] > 0.5
+    assert np.array_equal(fb, ~feas)
+    assert set(log["controller_used"][:-1][fb]) <= {"fallback"}
+    assert r.summary["fallback_steps"] == int(fb.sum())
+    assert r.summary["feasible_fraction"] == pytest.approx(feas.mean())
+    if fallback == "track" and fb.any():
+        np.testing.assert_array_equal(log["mu"][:-1][fb], 0.0)
+    # and the fallbacks keep the envelope too (tracking lands on x_q, max_mu ≤ μ_max)
+    assert r.summary["envelope_kept"]
+
+
+def test_program_run_is_reproducible_and_uses_the_agent_model():
+    sc = Scenario.default().with_(observer={"N": 60, "N0": 30}, privacy={"objective": "privacy"})
+    kw = {"controller": "program", "seed": 5, "exact_kl_every": 0, "horizon": 1.0}
+    a = simulate(sc, **kw)
+    b = simulate(sc, **kw)
+    assert _same(a.log, b.log)
+    px = simulate(sc, observer_model="proxy", **kw)
+    assert not np.array_equal(a.log["u0"][:-1], px.log["u0"][:-1])
+    np.testing.assert_array_equal(a.vector("d"), px.vector("d"))
