@@ -377,6 +377,18 @@ class Program:
             r = max(r, float((norms - Cs @ x - ds).max()))
         return r
 
+    def _kkt_form(self) -> tuple:
+        """Cached (M, h, lbi, ubi, scale) with rows ``[G; I_ub; −I_lb] x ≤ h``."""
+        form = self._cache.get("kkt_form")
+        if form is None:
+            M, h = self._residual_form()[:2]
+            lbi = np.flatnonzero(np.isfinite(self.lb))
+            ubi = np.flatnonzero(np.isfinite(self.ub))
+            big = max(1.0, float(np.abs(self.q).max()), float(np.abs(self.P).max()))
+            form = (M, h, lbi, ubi, big)
+            self._cache["kkt_form"] = form
+        return form
+
     def _residual_form(self) -> tuple:
         form = self._cache.get("residual_form")
         if form is None:

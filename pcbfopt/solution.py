@@ -37,38 +37,36 @@ def kkt_residual(program: Program, x: np.ndarray, y: dict) -> float:
     """Largest scaled violation of stationarity, dual sign and complementarity of (x, y).
 
     Uses the sign convention of :attr:`Solution.y`. Scaled by ``(1 + max|q|, |P|, |y|) ·
-    rhs_scale`` so that it is comparable to ``DUAL_TOL``. Infinite bounds carry no multiplier.
+    rhs_scale`` so that it is comparable to ``DUAL_TOL``. Infinite bounds carry no multiplier
+    (a nonzero one counts as a violation).
     """
     try:
         ye, yi, yl, yu, soc = y["eq"], y["ineq"], y["lb"], y["ub"], y["soc"]
+        M, h, lbi, ubi, big0 = program._kkt_form()
+        w = np.concatenate((yi, yu[ubi], yl[lbi]))
         r = program.P @ x + program.q - yl + yu
         if ye.size:
-            r = r + program.A.T @ ye
+            r += program.A.T @ ye
         if yi.size:
-            r = r + program.G.T @ yi
+            r += program.G.T @ yi
         worst = 0.0
-        big = max(1.0, float(np.abs(program.q).max()), float(np.abs(program.P).max()))
-        for arr in (ye, yi, yl, yu):
-            if arr.size:
-                big = max(big, float(np.abs(arr).max()))
+        big = big0
+        if w.size:
+            big = max(big, float(np.abs(w).max()))
+            worst = max(-float(w.min()), float(np.abs(w * (h - M @ x)).max()))
+        if ye.size:
+            big = max(big, float(np.abs(ye).max()))
         for cone, lam in zip(program.cones, soc, strict=True):
-            r = r - (cone.c * lam[0] + cone.F.T @ lam[1:])
+            r -= cone.c * lam[0] + cone.F.T @ lam[1:]
             t = float(cone.c @ x) + cone.d
             v = cone.F @ x + cone.g
             big = max(big, float(np.abs(lam).max()))
-            worst = max(worst, float(np.linalg.norm(lam[1:])) - lam[0],
+            worst = max(worst, float(np.sqrt(lam[1:] @ lam[1:])) - lam[0],
                         abs(float(lam[0] * t + lam[1:] @ v)))
-        worst = max(worst, float(np.abs(r).max()))
-        if yi.size:
-            worst = max(worst, -float(yi.min()),
-                        float(np.abs(yi * (program.h - program.G @ x)).max()))
-        worst = max(worst, -float(yl.min()), -float(yu.min()))
-        fl = np.isfinite(program.lb)
-        fu = np.isfinite(program.ub)
-        worst = max(worst, float(np.abs(np.where(fl, yl * (x - np.where(fl, program.lb, 0)),
-                                                 yl)).max()))
-        worst = max(worst, float(np.abs(np.where(fu, yu * (np.where(fu, program.ub, 0) - x),
-                                                 yu)).max()))
+        # multipliers of infinite bounds must vanish; both enter r as well
+        stray = float(np.abs(yl).sum() + np.abs(yu).sum() - np.abs(yl[lbi]).sum()
+                      - np.abs(yu[ubi]).sum())
+        worst = max(worst, float(np.abs(r).max()), stray)
         return worst / (big * program.rhs_scale())
     except (KeyError, ValueError, TypeError, IndexError):
         return float("nan")
@@ -172,14 +170,7 @@ class Solution:
                     backend_status = f"{backend_status} (non-finite solution vector)".strip()
             elif status is Status.optimal and not residual <= OPTIMAL_TOL * program.rhs_scale():
                 status = Status.inaccurate
-            elif status is Status.optimal and y is not None:
-                kkt = kkt_residual(program, xv, y)
-                if info is None:
-                    info = {}
-                info["kkt_residual"] = kkt
-                if kkt > DUAL_TOL:  # a feasible but not optimal point (wrong active set)
-                    status = Status.inaccurate
-                    backend_status = f"{backend_status} (KKT residual {kkt:.2g} > {DUAL_TOL:g})"
+
         if xv is None:
             u = mu = objective = None
         else:
@@ -208,6 +199,24 @@ class Solution:
             backend=backend, backend_status=message, build_time_s=build_time_s,
             solve_time_s=solve_time_s, primal_residual=float("nan"), info=dict(info or {}),
         )
+
+    def verify_kkt(self, program: Program) -> Solution:
+        """Downgrade ``optimal`` to ``inaccurate`` when the returned duals fail the KKT check.
+
+        Applied by the registry (setting ``verify``, default True) to every backend that returns
+        duals: a feasible point from a wrong active set passes the primal check but not this one.
+        Records ``info["kkt_residual"]``. Returns ``self`` (modified in place: call it only on a
+        Solution you have just made).
+        """
+        if self.status is not Status.optimal or self.y is None or self.x is None:
+            return self
+        kkt = kkt_residual(program, self.x, self.y)
+        self.info["kkt_residual"] = kkt
+        if kkt > DUAL_TOL:
+            object.__setattr__(self, "status", Status.inaccurate)
+            object.__setattr__(self, "backend_status",
+                               f"{self.backend_status} (KKT residual {kkt:.2g} > {DUAL_TOL:g})")
+        return self
 
     def __repr__(self) -> str:
         u = None if self.u is None else np.array2string(self.u, precision=6)

@@ -87,7 +87,7 @@ QPSOLVERS_PACKAGES: dict[str, str] = {
     "scs": "scs",
 }
 
-REGISTRY_SETTINGS = frozenset({"facets"})
+REGISTRY_SETTINGS = frozenset({"facets", "verify"})
 """Settings that the registry itself consumes (never passed to a backend)."""
 
 _DEFAULT_FACETS = 32
@@ -210,7 +210,9 @@ def solve(program: Program, backend: str = "clarabel", **settings: Any) -> Solut
     **settings
         The backend's own settings (validated against its option names; an unknown name raises
         :class:`~pcbfopt.errors.SolverError`), plus ``facets`` (default 32) for the polytope
-        that replaces each ball on a QP-only backend.
+        that replaces each ball on a QP-only backend, and ``verify`` (default True): check the
+        returned duals' KKT conditions before calling a point optimal (see
+        :meth:`~pcbfopt.solution.Solution.verify_kkt`; False saves its 10–30 µs).
 
     Returns
     -------
@@ -230,8 +232,10 @@ def solve(program: Program, backend: str = "clarabel", **settings: Any) -> Solut
     if not isinstance(program, Program):
         raise ParameterError.of("program", type(program).__name__, "a pcbfopt Program")
     spec, mod, flags = _module(backend)
+    verify = True
     if settings:
         facets = _facets(settings.pop("facets", _DEFAULT_FACETS))
+        verify = bool(settings.pop("verify", True))
         merged = dict(flags.DEFAULTS)
         if settings:
             mod.validate(backend, settings)
@@ -251,10 +255,11 @@ def solve(program: Program, backend: str = "clarabel", **settings: Any) -> Solut
         sol = fn(prog, merged) if spec.module != "qpsolvers_" else fn(prog, merged, backend)
     except Exception as exc:  # noqa: BLE001 - a backend exception is a status, not a crash
         return Solution.failed(backend, f"{type(exc).__name__}: {exc}", info=extra)
-    if prog is not program:
-        sol = dataclasses.replace(
-            sol, build_time_s=sol.build_time_s + t_conv, info={**sol.info, **extra}
-        )
+    if verify:
+        sol.verify_kkt(prog)
+    if prog is not program:  # the Solution is ours until returned: record the conversion
+        object.__setattr__(sol, "build_time_s", sol.build_time_s + t_conv)
+        sol.info.update(extra)
     return sol
 
 

@@ -167,11 +167,11 @@ def solve(program: Program, settings: dict) -> Solution:
         return casadi.conic("S", "qpoases", {"h": Hs, "a": As}, opts)
 
     fn = _cached(("qpoases", nv, me, mi, _key(opts)), make)
-    args = {
-        "h": casadi.DM(f.P), "g": casadi.DM(f.q), "a": casadi.DM(M),
-        "lba": casadi.DM(np.concatenate((be, np.full(mi, -np.inf)))),
-        "uba": casadi.DM(np.concatenate((be, f.h))),
-        "lbx": casadi.DM(f.lb), "ubx": casadi.DM(f.ub),
+    args = {  # numpy arrays go in directly (casadi.DM conversion cost ~200 µs a call)
+        "h": f.P, "g": f.q, "a": M,
+        "lba": np.concatenate((be, np.full(mi, -np.inf))),
+        "uba": np.concatenate((be, f.h)),
+        "lbx": f.lb, "ubx": f.ub,
     }
     t1 = time.perf_counter()
     out = fn(**args)

@@ -243,7 +243,7 @@ def polish(program: Program, f: _Form, x: np.ndarray, z: np.ndarray
     K[nv:nv + nl, :nv] = L
     K[:nv, nv:nv + nl] = L.T
     gscale = (1.0 + float(np.abs(q).max())) * program.rhs_scale()
-    err = np.inf
+    err = prev = np.inf
     for _ in range(4):
         c = np.empty(m)
         c[:nl] = L @ xk - bL
@@ -258,8 +258,9 @@ def polish(program: Program, f: _Form, x: np.ndarray, z: np.ndarray
             H += mu[nl + j] * ((Aq[j].T * sgn[j]) @ Aq[j])
         r_stat = P @ xk + q + K[:nv, nv:] @ mu
         err = max(float(np.abs(r_stat).max()), float(np.abs(c).max()))
-        if err <= 1e-13 * gscale:
+        if err <= 1e-13 * gscale or err > 0.1 * prev:  # converged, or at the rounding floor
             break
+        prev = err
         K[:nv, :nv] = H
         rhs = -np.concatenate((r_stat, c))
         try:
@@ -398,4 +399,4 @@ class ClarabelSession:
         except Exception as exc:  # noqa: BLE001 - a backend exception is a status
             self._solver = self._form = None
             return Solution.failed(NAME, f"{type(exc).__name__}: {exc}")
-        return _solution(program, f, res, t1 - t0, t2 - t1, self._polish)
+        return _solution(program, f, res, t1 - t0, t2 - t1, self._polish).verify_kkt(program)

@@ -108,8 +108,8 @@ def solve(program: Program, settings: dict) -> Solution:
     if x0 is not None:
         kw["primal_start"] = np.asarray(x0, dtype=float)
     t1 = time.perf_counter()
-    x, _fval, flag, inf = daqp.solve(H.copy(), q.copy(), M.copy(), bu.copy(), bl.copy(),
-                                     sense.copy(), **kw, **opts)
+    # DAQP does not write to H, f, A or the bounds (checked); the sense flags are copied
+    x, _fval, flag, inf = daqp.solve(H, q, M, bu, bl, sense.copy(), **kw, **opts)
     t2 = time.perf_counter()
     flag = int(flag)
     status = STATUS_MAP.get(flag, Status.error)
