@@ -368,8 +368,10 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
                   "40–110 µs, the price of the checks that caught wrong 'optimal' answers in the "
                   "tests (quadprog on singular P, proxsuite's one-shot solve via qpsolvers) and "
                   "of the clarabel polish (x error 1e-6 → 1e-9 on cones).",
-                  "- casadi (qpOASES): ~200 µs per call go into the CasADi Function call's own argument conversion (numpy → DM) and output dict, not measurable in "raw", which reuses DM arguments; "
-                  "casadi:ipopt's overhead is the same conversion around a ~1.2 ms NLP solve."]
+                  "- casadi (qpOASES): ~200 µs per call go into the CasADi Function call's "
+                  "own argument conversion (numpy → DM) and output dict, not measurable in "
+                  '"raw", which reuses DM arguments; casadi:ipopt\'s overhead is the same '
+                  "conversion around a ~1.2 ms NLP solve."]
     agree = [r for r in rows if r["cvxpy_agree"] is not None]
     if agree:
         worst = max(agree, key=lambda r: r["cvxpy_agree"])
