@@ -15,7 +15,15 @@ tol_ktratio            1e-8       κ/τ ratio (clarabel: 1e-6)
 max_iter               200        iterations
 presolve_enable        False      off, so that :class:`ClarabelSession` may ``update``
 verbose                False      clarabel prints nothing
+polish                 True       pcbfopt's Newton refinement on the active set (below)
 =====================  =========  =====================================================
+
+``polish`` (pcbfopt's own setting, see :func:`polish`): 1–3 Newton steps on the KKT equations
+of the interior-point answer's active set (active linear rows, active cones as
+``½(‖v‖² − t²) = 0``, apex cones as equalities), kept only if they converge with correctly
+signed multipliers and no larger residual. Measured on 600 random step programs: largest
+‖x − x_exact‖∞ 2.2e-6 → 1e-9, and the 1.5 % ``AlmostSolved`` answers become exact. Cost
+0–110 µs (see benchmarks/solvers_report.md); ``polish=False`` skips it.
 
 Why so tight: an interior point method's error in ``x`` along an active cone's boundary
 scales like the square root of the gap (the objective is flat to first order there). At
