@@ -55,6 +55,12 @@ _LAZY: dict[str, str] = {
     # Chebyshev centre (paper §4.2)
     "chebyshev_center": "chebyshev",
     "diameter": "chebyshev",
+    # the step program (SPEC §F)
+    "Program": "program",
+    "SOC": "program",
+    "Solution": "solution",
+    "Status": "solution",
+    "unit_ball_polytope": "polytope",
 }
 
 __all__ = [
