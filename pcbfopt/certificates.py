@@ -978,22 +978,14 @@ def _stats_numpy(
     )
 
 
-_fused_kernel = None
+# The fused pass (numba). Serial on purpose: on the 2-core test machine, under load, a 2-thread
+# parallel version was 5x slower than a serial one (8 ms vs 40 ms at N = 1e5). Defined at module
+# level so that numba's on-disk cache is reused across processes.
+if _cheb._HAVE_NUMBA:  # pragma: no cover - compiled
+    import numba as _numba
 
-
-def _get_fused_kernel():  # pragma: no cover - compiled
-    """Compile (once) the fused numba pass over the particles (two sweeps, scalar accumulators).
-
-    Serial on purpose: on the 2-core test machine, under load, a 2-thread parallel version
-    was 5x slower than a serial one (8 ms vs 40 ms at N = 1e5).
-    """
-    global _fused_kernel
-    if _fused_kernel is not None:
-        return _fused_kernel
-    import numba
-
-    @numba.njit(cache=True, inline="always")
-    def symnorm(a00, a01, a02, a11, a12, a22, n):
+    @_numba.njit(cache=True)
+    def _symnorm_nb(a00, a01, a02, a11, a12, a22, n):
         if n == 2:
             return abs(0.5 * (a00 + a11)) + math.hypot(0.5 * (a00 - a11), a01)
         q = (a00 + a11 + a22) / 3.0
@@ -1019,8 +1011,8 @@ def _get_fused_kernel():  # pragma: no cover - compiled
 
     # Helpers take scalars only: passing arrays to a jitted helper costs reference counting
     # per call (it made the loop 30x slower).
-    @numba.njit(cache=True, inline="always")
-    def qf(q00, q01, q02, q11, q12, q22, d0, d1, d2):
+    @_numba.njit(cache=True)
+    def _qf_nb(q00, q01, q02, q11, q12, q22, d0, d1, d2):
         # dᵀ Q d for symmetric Q given by its upper triangle (d2 = 0, q·2 = 0 for n = 2)
         return (
             q00 * d0 * d0
@@ -1029,8 +1021,10 @@ def _get_fused_kernel():  # pragma: no cover - compiled
             + 2.0 * (q01 * d0 * d1 + q02 * d0 * d2 + q12 * d1 * d2)
         )
 
-    @numba.njit(cache=True)
-    def kernel(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0, j1):
+    @_numba.njit(cache=True)
+    def _stats_kernel_nb(
+        logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0, j1
+    ):
         # Sweep 1: the maxima (and ℓ(ȳ) max/min, curvature, finiteness); sweep 2: the sums.
         N, n = a.shape
         three = n == 3
@@ -1080,12 +1074,14 @@ def _get_fused_kernel():  # pragma: no cover - compiled
                 a0, a1 = a[j, 0], a[j, 1]
                 if paper:
                     h2 = xh[j, 2] if three else 0.0
-                    lb = -0.5 * qf(
+                    lb = -0.5 * _qf_nb(
                         D00, D01, D02, D11, D12, D22, yb0 - xh[j, 0], yb1 - xh[j, 1], yb2 - h2
                     )
                 else:
-                    lb = c[j] - 0.5 * qf(q00, q01, q02, q11, q12, q22, yb0 - a0, yb1 - a1, yb2 - a2)
-                l0 = c[j] - 0.5 * qf(q00, q01, q02, q11, q12, q22, y00 - a0, y01 - a1, y02 - a2)
+                    lb = c[j] - 0.5 * _qf_nb(
+                        q00, q01, q02, q11, q12, q22, yb0 - a0, yb1 - a1, yb2 - a2
+                    )
+                l0 = c[j] - 0.5 * _qf_nb(q00, q01, q02, q11, q12, q22, y00 - a0, y01 - a1, y02 - a2)
                 g0 = x[j, 0] - xs0
                 g1 = x[j, 1] - xs1
                 g2 = (x[j, 2] - xs2) if three else 0.0
@@ -1108,8 +1104,8 @@ def _get_fused_kernel():  # pragma: no cover - compiled
                     lbmax = max(lbmax, lb)
                     lbmin = min(lbmin, lb)
                     if not paper:
-                        nm = symnorm(q00, q01, q02, q11, q12, q22, n)
-                        nd = symnorm(
+                        nm = _symnorm_nb(q00, q01, q02, q11, q12, q22, n)
+                        nd = _symnorm_nb(
                             q00 - r00, q01 - r01, q02 - r02, q11 - r11, q12 - r12, q22 - r22, n
                         )
                         if not (math.isfinite(nm) and math.isfinite(nd)):
@@ -1134,8 +1130,8 @@ def _get_fused_kernel():  # pragma: no cover - compiled
         e = np.array([lbmax, lbmin, mn, md, float(count), float(bad), z2])
         return m, sums, e
 
-    @numba.njit(cache=True)
-    def sharp(logw, a, M, c, y0):
+    @_numba.njit(cache=True)
+    def _sharp_kernel_nb(logw, a, M, c, y0):
         N, n = a.shape
         three = n == 3
         out = np.empty(N)
@@ -1148,7 +1144,7 @@ def _get_fused_kernel():  # pragma: no cover - compiled
                 out[j] = -np.inf
                 continue
             if three:
-                q = qf(
+                q = _qf_nb(
                     M[j, 0, 0],
                     0.5 * (M[j, 0, 1] + M[j, 1, 0]),
                     0.5 * (M[j, 0, 2] + M[j, 2, 0]),
@@ -1160,7 +1156,7 @@ def _get_fused_kernel():  # pragma: no cover - compiled
                     y02 - a[j, 2],
                 )
             else:
-                q = qf(
+                q = _qf_nb(
                     M[j, 0, 0],
                     0.5 * (M[j, 0, 1] + M[j, 1, 0]),
                     0.0,
@@ -1183,8 +1179,10 @@ def _get_fused_kernel():  # pragma: no cover - compiled
             out[j] -= lse
         return out
 
-    _fused_kernel = (kernel, sharp)
-    return _fused_kernel
+
+def _get_fused_kernel():
+    """The fused numba kernels: (two-sweep pass of :class:`CloudStats`, z♯ log-weights)."""
+    return _stats_kernel_nb, _sharp_kernel_nb
 
 
 def _stats_numba(
