@@ -1,0 +1,627 @@
+"""The step program of one control step (paper §5–§6, SPEC §F) and its one-call solve.
+
+One control step at agent position x_k, time t_k, belief z and prediction ``pred`` becomes one
+convex program in cone form (:class:`~pcbfopt.program.Program`), built here from the
+certificates of :func:`pcbfopt.certificates.certificates` and from no solver:
+
+variables
+    u ∈ ℝⁿ (named ``u0 … u{n−1}``), plus μ (``"mu"``) in the ``interpolation`` family;
+    p(u) = x_k + Δt u is the next nominal position.
+objective
+    ``"track"`` (default, the CBF form): ½‖u − u_nom‖², u_nom = u_t unless given;
+    ``"privacy"``: −∇b♯(y0)ᵀ Δt u + (ε/2)‖u − u_nom‖², ε = :data:`EPS_PRIVACY` = 1e-3 (maximise
+    the linearised b♯ within the constraints; ε makes the minimiser unique).
+privacy ``"certified"``
+    the ball ‖p(u) − ȳ‖ ≤ ρ_priv, ρ_priv = G⁻¹((budget − Δ_r)/c_B − ψ) − e
+    (:func:`~pcbfopt.certificates.privacy_radius`): exactly the p where Δ_b(p) + Δ_r ≤ budget
+    (Lemma 1's proof, mode paper or sound), budget = (1 − α) b(z) (``budget="alpha"``) or β
+    (``budget="beta"``, §6; Theorem 2 needs b(z) ≥ β, which :func:`pcbfopt.feasibility.analyse`
+    checks). Conditional on y0 through Δ_r (SPEC §D).
+privacy ``"linearised"``
+    b♯(y0) + ∇b♯(y0)ᵀ(p(u) − y0) − margin ≥ α b(z) + Δ_r, y0 = p(u_nom), with the exact gradient
+    of b♯(y) = b(z♯(y)) through the weight update
+    (:func:`~pcbfopt.certificates.barrier_sharp_gradient`); margin 0 (``"nominal"``) or
+    c_B G(e) (``"robust"``). Not a certificate.
+tracking envelope
+    ‖p(u) − x_q(t_{k+1})‖ ≤ ϱ(t_{k+1}) − d̄Δt (Remark 3).
+family
+    ``"free"`` (any u) or ``"interpolation"``: u = u_t + μ(u_p − u_t) with μ in the §6 interval
+    (:func:`~pcbfopt.certificates.mu_interval`, or [0, μ_max] when β is not given). In this family
+    the privacy, envelope and box constraints stay in the program as well (they are then
+    intervals in μ; in mode sound with ``budget="beta"`` the ball and the μ-interval coincide).
+input box
+    |u_i| ≤ u_max when ``u_max`` is given (variable bounds).
+
+Balls are second-order cones in u-space: ‖u − u_p‖ ≤ ρ_priv/Δt and ‖u − u_t‖ ≤ (ϱ − d̄Δt)/Δt;
+QP-only backends receive the inscribed polytope from the registry (SPEC §F).
+
+Empty constraints. When ρ_priv is undefined (the argument of G⁻¹ is negative, or Δ_r has no
+certificate) the privacy ball is built with radius −1 (an empty ball); a negative ρ_priv or a
+negative envelope radius is kept as it is (also an empty ball); a linearised constraint without a
+Δ_r, and an empty μ-interval, become variable bounds with lb > ub. So a built program is
+infeasible on every backend. :func:`solve_step` does not call a backend at all in those cases:
+it returns ``Status.infeasible`` at once, with the reason in ``backend_status`` (measured: some
+QP backends report ``max_iter`` or ``error`` rather than infeasible on a ball of radius −1e-6).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .certificates import (
+    Delta_b_at,
+    Increment,
+    alpha_thm2,
+    barrier_sharp,
+    barrier_sharp_gradient,
+    certificates,
+    mu_interval,
+    mu_max,
+    privacy_radius,
+)
+from .errors import ParameterError
+from .params import check_choice
+from .program import SOC, Program
+from .solution import Solution, Status
+
+if TYPE_CHECKING:
+    from .belief import Belief
+    from .observer import Prediction
+    from .scenario import Scenario
+
+__all__ = [
+    "EPS_PRIVACY",
+    "OVERRIDES",
+    "StepData",
+    "step_data",
+    "program_from_data",
+    "build_step",
+    "solve_step",
+    "step_report",
+]
+
+#: ε of the ``"privacy"`` objective (SPEC §F).
+EPS_PRIVACY = 1e-3
+
+#: Keyword overrides of the scenario's ``[privacy]`` options accepted by the builder.
+OVERRIDES = (
+    "mode",
+    "bound",
+    "privacy",
+    "objective",
+    "family",
+    "margin",
+    "u_max",
+    "budget",
+    "alpha",
+    "beta",
+    "rho_next",
+)
+
+_CHOICES = {
+    "mode": ("sound", "paper"),
+    "privacy": ("certified", "linearised"),
+    "objective": ("track", "privacy"),
+    "family": ("free", "interpolation"),
+    "margin": ("nominal", "robust"),
+    "budget": ("alpha", "beta"),
+}
+
+
+def _inf_if_none(v: Any) -> float:
+    return math.inf if v is None else float(v)
+
+
+def _finite_or_none(v: float | None) -> float | None:
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+@dataclass(frozen=True, eq=False)
+class StepData:
+    """Everything the step program and the feasibility analyser need, as small arrays/scalars.
+
+    Built once per step by :func:`step_data` from :func:`~pcbfopt.certificates.certificates`
+    (the belief-dependent part, one pass over the particles) and the step options (the rest is
+    O(1)). Attribute names follow the paper: ``ybar`` ȳ, ``xq`` x_q(t_{k+1}), ``Dq`` D_q,
+    ``up``/``ut`` u_p/u_t, ``psi`` ψ, ``G`` the increment bound (L s in mode paper, g in mode
+    sound), ``e`` = d̄Δt + κ, ``cB`` c_B, ``Delta_r`` Δ_r (None: triggered without a Lemma 2
+    certificate), ``rho_next`` ϱ(t_{k+1}), ``env_r`` ϱ(t_{k+1}) − d̄Δt, ``rho_priv`` ρ_priv
+    (None: undefined), ``mu_max`` μ_max, ``mu_iv`` the §6 μ-interval (None without β).
+    """
+
+    n: int
+    dt: float
+    dbar: float
+    x: np.ndarray
+    t: float
+    mode: str
+    bound: str
+    privacy: str
+    objective: str
+    family: str
+    margin_kind: str
+    u_max: float | None
+    budget_kind: str
+    alpha: float
+    beta: float | None
+    certs: dict
+    ybar: np.ndarray
+    xq: np.ndarray
+    Dq: float
+    up: np.ndarray
+    ut: np.ndarray
+    u_nom: np.ndarray
+    y0: np.ndarray
+    b: float
+    psi: float
+    G: Increment
+    e: float
+    cB: int
+    Delta_r: float | None
+    triggered: bool
+    A1: float
+    B1: float
+    rho_next: float
+    env_r: float
+    budget: float | None
+    rho_priv: float | None
+    mu_max: float
+    mu_iv: list | None
+    bsharp0: float | None = None
+    grad: np.ndarray | None = None
+    lin_margin: float = 0.0
+
+    # ------------------------------------------------------------------ derived quantities
+    def radius_budget(self, s: float) -> float:
+        """The budget at which ρ_priv = s ≥ 0: Δ_b at distance s from ȳ plus Δ_r (Lemma 1)."""
+        p = self.ybar.copy()
+        p[0] += s
+        return Delta_b_at(p, self.ybar, self.psi, self.G, self.e, self.cB) + (
+            math.inf if self.Delta_r is None else self.Delta_r
+        )
+
+    def rho_priv_for(self, budget: float) -> float | None:
+        """ρ_priv at another budget (:func:`~pcbfopt.certificates.privacy_radius`)."""
+        return privacy_radius(budget, self.Delta_r, self.psi, self.G, self.e, self.cB)
+
+    def lin_rhs(self) -> float:
+        """Right-hand side α b(z) + Δ_r of the linearised constraint (None Δ_r → +inf)."""
+        return self.alpha * self.b + (math.inf if self.Delta_r is None else self.Delta_r)
+
+    def lin_offset(self) -> float:
+        """c with the linearised constraint written ∇b♯(y0)ᵀ p ≥ c."""
+        assert self.grad is not None and self.bsharp0 is not None
+        return self.lin_rhs() + self.lin_margin - self.bsharp0 + float(self.grad @ self.y0)
+
+    def empty_reason(self) -> str | None:
+        """Why one constraint of the program is empty on its own (None if none is)."""
+        if self.env_r < 0:
+            return (f"envelope: ϱ(t_{{k+1}}) − d̄Δt = {self.env_r:.6g} < 0 (the envelope ball is "
+                    "empty)")
+        if self.Delta_r is None:
+            return ("Delta_r_uncertified: resampling triggers at z♯(y0) and Lemma 2 gives no Δ_r "
+                    "for the configured resampling")
+        if self.privacy == "certified":
+            if self.rho_priv is None:
+                return "privacy_radius: ρ_priv is undefined (the budget is below Δ_r + c_B ψ)"
+            if self.rho_priv < 0:
+                return f"privacy_radius: ρ_priv = {self.rho_priv:.6g} < 0"
+        if self.family == "interpolation":
+            lo, hi = self.mu_bounds()
+            if lo > hi:
+                return f"mu_interval_empty: μ ∈ [{lo:.6g}, {hi:.6g}]"
+        return None
+
+    def with_levels(
+        self,
+        *,
+        beta: float | None | str = "keep",
+        rho_next: float | None = None,
+        budget_kind: str | None = None,
+    ) -> StepData:
+        """This step at another β, ϱ(t_{k+1}) or budget kind (the belief-dependent part kept).
+
+        Recomputes env_r, μ_max, the budget, ρ_priv and the μ-interval with the functions of
+        :mod:`pcbfopt.certificates`. ``beta="keep"`` keeps β (None removes it).
+        """
+        beta = self.beta if beta == "keep" else beta
+        budget_kind = budget_kind or self.budget_kind
+        if budget_kind == "beta" and beta is None:
+            raise ParameterError.of("beta", None, 'a number > 0 when budget = "beta"')
+        rho_next = self.rho_next if rho_next is None else float(rho_next)
+        return _levels(self, beta=beta, rho_next=rho_next, budget_kind=budget_kind)
+
+    def mu_bounds(self) -> tuple[float, float]:
+        """The bounds on μ of the ``interpolation`` family: the §6 interval or [0, μ_max]."""
+        if self.mu_iv is not None:
+            return float(self.mu_iv[0]), float(self.mu_iv[1])
+        return 0.0, float(self.mu_max)
+
+
+def _check_overrides(overrides: dict) -> None:
+    for k in overrides:
+        if k not in OVERRIDES:
+            raise ParameterError.of(k, overrides[k], "an option of " + ", ".join(OVERRIDES))
+    for k, choices in _CHOICES.items():
+        if k in overrides and overrides[k] is not None:
+            check_choice(k, overrides[k], choices)
+
+
+def _real(name: str, v: Any, accepted: str, lo: float = -math.inf, strict: bool = False):
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ParameterError.of(name, v, accepted) from None
+    if isinstance(v, bool) or not math.isfinite(f) or f < lo or (strict and f <= lo):
+        raise ParameterError.of(name, v, accepted)
+    return f
+
+
+def _point(name: str, v: Any, n: int) -> np.ndarray:
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ParameterError.of(name, v, f"a finite point of {n} coordinates") from None
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ParameterError.of(name, np.asarray(v).tolist(), f"a finite point of {n} coordinates")
+    return a
+
+
+def step_data(
+    z: Belief,
+    pred: Prediction,
+    sc: Scenario,
+    x: np.ndarray,
+    t: float,
+    u_nom: np.ndarray | None = None,
+    *,
+    certs: dict | None = None,
+    **overrides: Any,
+) -> StepData:
+    """The data of one step program (SPEC §F), from the certificates and the options.
+
+    Parameters
+    ----------
+    z, pred, sc, x, t : belief, ``predict(z, sc, rng)``, scenario, x_k, t_k.
+    u_nom : nominal control (default u_t); y0 = p(u_nom).
+    certs : a dict from :func:`~pcbfopt.certificates.certificates` for this (z, pred, x, t) —
+        reused as it is (its Δ_r is conditional on its ``y0``); computed here when None.
+    **overrides : any of :data:`OVERRIDES`, replacing the scenario's ``[privacy]`` option of the
+        same name; ``rho_next`` replaces ϱ(t_{k+1}) (the feasibility maps use it). Passing
+        ``beta`` without ``budget`` keeps the scenario's budget.
+    """
+    _check_overrides(overrides)
+    n = sc.n
+    x = _point("x", x, n)
+    t = _real("t", t, "a finite time >= 0", lo=0.0)
+    pv = sc.privacy
+    mode = overrides.get("mode") or pv.mode
+    privacy = overrides.get("privacy") or pv.privacy
+    objective = overrides.get("objective") or pv.objective
+    family = overrides.get("family") or pv.family
+    margin_kind = overrides.get("margin") or pv.margin
+    budget_kind = overrides.get("budget") or pv.budget
+    alpha = pv.alpha
+    if overrides.get("alpha") is not None:
+        alpha = _real("alpha", overrides["alpha"], "0 <= alpha < 1", lo=0.0)
+        if not alpha < 1:
+            raise ParameterError.of("alpha", overrides["alpha"], "0 <= alpha < 1")
+    beta = pv.beta
+    if overrides.get("beta") is not None:
+        beta = _real("beta", overrides["beta"], "a finite number > 0", lo=0.0, strict=True)
+    if budget_kind == "beta" and beta is None:
+        raise ParameterError.of("beta", None, 'a number > 0 when budget = "beta"')
+    u_max = pv.u_max if "u_max" not in overrides else overrides["u_max"]
+    if u_max is not None:
+        u_max = _real("u_max", u_max, "None or a finite number > 0", lo=0.0, strict=True)
+    dt, dbar = sc.dt, sc.dbar
+
+    if certs is None:
+        y = None
+        if u_nom is not None:
+            u_nom = _point("u_nom", u_nom, n)
+            y = x + dt * u_nom
+        certs = certificates(z, pred, sc, x=x, t=t, mode=mode, y=y, beta=beta,
+                             bound=overrides.get("bound"))
+    elif not isinstance(certs, dict) or "chebyshev_center" not in certs:
+        raise ParameterError.of("certs", type(certs).__name__,
+                                "a dict returned by pcbfopt.certificates.certificates")
+    elif certs.get("mode") != mode:
+        raise ParameterError.of("certs['mode']", certs.get("mode"),
+                                f"the step's mode {mode!r} (recompute the certificates)")
+    elif overrides.get("bound") is not None and certs.get("bound") != overrides["bound"]:
+        raise ParameterError.of("certs['bound']", certs.get("bound"),
+                                f"the step's bound {overrides['bound']!r}")
+
+    ybar = np.asarray(certs["chebyshev_center"], dtype=np.float64)
+    xq = np.asarray(certs["envelope_center"], dtype=np.float64)
+    up = (ybar - x) / dt
+    ut = (xq - x) / dt
+    if u_nom is None:
+        u_nom = ut
+    else:
+        u_nom = _point("u_nom", u_nom, n)
+    y0 = x + dt * u_nom
+    if mode == "paper":
+        G = Increment(_inf_if_none(certs["L"]), 0.0)
+    else:
+        G = Increment(_inf_if_none(certs["k"]), _inf_if_none(certs["dM"]))
+    psi = _inf_if_none(certs["psi"])
+    e = float(certs["e"])
+    cB = int(certs["c_B"])
+    Dr = certs["Delta_r"]
+    Dq = float(certs["D_q"])
+    b = certs["b"]
+    b = -math.inf if b is None else float(b)
+    if "rho_next" in overrides and overrides["rho_next"] is not None:
+        rho_next = _real("rho_next", overrides["rho_next"], "a finite number >= 0", lo=0.0)
+    else:
+        rho_next = float(certs["rho_next"])
+    A1, B1 = _inf_if_none(certs["A1"]), _inf_if_none(certs["B1"])
+
+    bsharp0 = grad = None
+    lin_margin = 0.0
+    if privacy == "linearised" or objective == "privacy":
+        kind = certs["bound"]
+        grad = np.asarray(barrier_sharp_gradient(z, pred, y0, sc, kind=kind), dtype=np.float64)
+        if privacy == "linearised":
+            bsharp0 = float(barrier_sharp(z, pred, y0, sc, kind=kind))
+            if margin_kind == "robust":
+                lin_margin = float(cB * G(e))
+        if not np.all(np.isfinite(grad)):
+            raise ParameterError("∇b♯(y0) is not finite: check the belief and prediction", "grad")
+
+    base = StepData(
+        n=n, dt=dt, dbar=dbar, x=x, t=t, mode=mode, bound=certs["bound"], privacy=privacy,
+        objective=objective, family=family, margin_kind=margin_kind, u_max=u_max,
+        budget_kind=budget_kind, alpha=alpha, beta=beta, certs=certs, ybar=ybar, xq=xq, Dq=Dq,
+        up=up, ut=ut, u_nom=u_nom, y0=y0, b=b, psi=psi, G=G, e=e, cB=cB, Delta_r=Dr,
+        triggered=bool(certs.get("resampling_triggered", False)), A1=A1, B1=B1,
+        rho_next=rho_next, env_r=math.nan, budget=None, rho_priv=None, mu_max=math.nan,
+        mu_iv=None, bsharp0=bsharp0, grad=grad, lin_margin=lin_margin,
+    )
+    return _levels(base, beta=beta, rho_next=rho_next, budget_kind=budget_kind)
+
+
+def _levels(d: StepData, *, beta: float | None, rho_next: float, budget_kind: str) -> StepData:
+    """Fill the level-dependent fields of ``d`` (Remark 3, §6, §F) for β, ϱ(t_{k+1}), budget."""
+    env_r = rho_next - d.dbar * d.dt
+    mmax = mu_max(rho_next, d.dbar, d.dt, d.Dq)
+    budget = (1.0 - d.alpha) * d.b if budget_kind == "alpha" else beta
+    if budget is not None and not math.isfinite(budget):
+        budget = None
+    rho_priv = privacy_radius(budget, d.Delta_r, d.psi, d.G, d.e, d.cB)
+    mu_iv = None
+    if beta is not None:
+        rho_beta = rho_priv if budget_kind == "beta" else privacy_radius(
+            beta, d.Delta_r, d.psi, d.G, d.e, d.cB)
+        mu_iv = mu_interval(beta, mmax, d.mode, Delta_r=d.Delta_r, A1=d.A1, B1=d.B1,
+                            rho_priv=rho_beta, Dq=d.Dq)
+    return dataclasses.replace(
+        d, beta=beta, budget_kind=budget_kind, rho_next=rho_next, env_r=env_r, mu_max=mmax,
+        budget=budget, rho_priv=rho_priv, mu_iv=mu_iv,
+    )
+
+
+def program_from_data(d: StepData) -> Program:
+    """The cone-form step program of SPEC §F from :class:`StepData` (small dense arrays)."""
+    n, dt = d.n, d.dt
+    interp = d.family == "interpolation"
+    nv = n + 1 if interp else n
+    names = tuple(f"u{i}" for i in range(n)) + (("mu",) if interp else ())
+    P = np.zeros((nv, nv))
+    q = np.zeros(nv)
+    if d.objective == "track":
+        P[:n, :n] = np.eye(n)
+        q[:n] = -d.u_nom
+    else:
+        assert d.grad is not None
+        P[:n, :n] = EPS_PRIVACY * np.eye(n)
+        q[:n] = -dt * d.grad - EPS_PRIVACY * d.u_nom
+    Su = np.eye(n, nv)
+    cones = []
+    G = h = None
+    lb = np.full(nv, -np.inf)
+    ub = np.full(nv, np.inf)
+    if d.u_max is not None:
+        lb[:n] = -d.u_max
+        ub[:n] = d.u_max
+    marker = False  # a constraint with no finite data: lb > ub
+    if d.privacy == "certified":
+        r = -1.0 if d.rho_priv is None else d.rho_priv
+        if r == math.inf:
+            pass  # no privacy constraint at all
+        else:
+            cones.append(SOC.ball(Su, d.up, r / dt))
+    elif d.Delta_r is None:
+        marker = True
+    else:
+        assert d.grad is not None
+        G = np.zeros((1, nv))
+        G[0, :n] = -dt * d.grad
+        h = np.array([d.bsharp0 + float(d.grad @ (d.x - d.y0)) - d.lin_margin - d.lin_rhs()])
+    cones.append(SOC.ball(Su, d.ut, d.env_r / dt))
+    A = b = None
+    if interp:
+        A = np.zeros((n, nv))
+        A[:, :n] = np.eye(n)
+        A[:, n] = -(d.up - d.ut)
+        b = d.ut.copy()
+        lo, hi = d.mu_bounds()
+        if d.Delta_r is None or lo > hi:
+            marker = True
+        else:
+            lb[n], ub[n] = lo, hi
+    if marker:
+        lb[0], ub[0] = 1.0, -1.0
+    return Program(P, q, A=A, b=b, G=G, h=h, lb=lb, ub=ub, cones=tuple(cones), names=names)
+
+
+def build_step(
+    z: Belief,
+    pred: Prediction,
+    sc: Scenario,
+    x: np.ndarray,
+    t: float,
+    u_nom: np.ndarray | None = None,
+    *,
+    certs: dict | None = None,
+    **overrides: Any,
+) -> Program:
+    """The step program of one control step (SPEC §F, paper §5–§6) as a cone-form Program.
+
+    Parameters
+    ----------
+    z, pred : the belief z_k and ``predict(z, sc, rng)``.
+    sc : Scenario; its ``[privacy]`` table chooses mode (paper|sound), privacy
+        (certified|linearised), objective (track|privacy), family (free|interpolation), margin,
+        budget (alpha|beta), β, α and the input box u_max.
+    x, t : agent position x_k and time t_k (t_{k+1} = t_k + Δt).
+    u_nom : nominal control (default u_t = (x_q(t_{k+1}) − x_k)/Δt).
+    certs : precomputed ``certificates(z, pred, sc, x=x, t=t, mode=...)`` to reuse (a closed
+        loop computes them once per step).
+    **overrides : options of :data:`OVERRIDES` replacing the scenario's (e.g. ``privacy=
+        "certified"``, ``beta=2.0, budget="beta"``, ``rho_next=0.5``).
+
+    Returns
+    -------
+    Program
+        Variables ``u0 … u{n−1}`` (and ``mu``); see the module docstring for every constraint.
+        Backend independent.
+    """
+    return program_from_data(step_data(z, pred, sc, x, t, u_nom, certs=certs, **overrides))
+
+
+def _settings(sc: Scenario, settings: dict) -> dict:
+    out = dict(sc.solver.settings)
+    out.setdefault("facets", sc.solver.facets)
+    out.update(settings)
+    return out
+
+
+def solve_data(d: StepData, backend: str, **settings: Any) -> Solution:
+    """Build the program of ``d`` and solve it with ``backend`` (settings passed through).
+
+    A program with an empty constraint (:meth:`StepData.empty_reason`) is reported infeasible
+    without calling the backend (the backend name and settings are still validated).
+    """
+    from . import solvers
+
+    t0 = time.perf_counter()
+    why = d.empty_reason()
+    if why is not None:
+        solvers.validate(backend, settings)
+        return Solution.failed(
+            backend, f"infeasible before solving (pcbfopt): {why}", status=Status.infeasible,
+            build_time_s=time.perf_counter() - t0, info={"empty": why.split(":")[0]},
+        )
+    prog = program_from_data(d)
+    t_build = time.perf_counter() - t0
+    sol = solvers.solve(prog, backend=backend, **settings)
+    return dataclasses.replace(sol, info={**sol.info, "program_build_s": t_build})
+
+
+def solve_step(
+    z: Belief,
+    pred: Prediction,
+    sc: Scenario,
+    x: np.ndarray,
+    t: float,
+    backend: str | None = None,
+    u_nom: np.ndarray | None = None,
+    *,
+    certs: dict | None = None,
+    options: dict | None = None,
+    **settings: Any,
+) -> Solution:
+    """Build and solve one step program (SPEC §F) in one call.
+
+    Parameters
+    ----------
+    backend : a name of :func:`pcbfopt.solvers.available` (default ``sc.solver.backend``).
+    u_nom, certs : as in :func:`build_step`.
+    options : builder overrides (:data:`OVERRIDES`), e.g. ``{"privacy": "certified"}``.
+    **settings : the backend's own settings (plus ``facets``), over ``sc.solver.settings``.
+
+    Returns
+    -------
+    Solution
+        ``u`` the control (None when infeasible), ``mu`` in the interpolation family. When a
+        constraint is empty on its own (ρ_priv undefined or < 0, ϱ(t_{k+1}) < d̄Δt, Δ_r
+        uncertified, empty μ-interval) the status is ``infeasible`` without a backend call and
+        ``backend_status`` says why.
+    """
+    d = step_data(z, pred, sc, x, t, u_nom, certs=certs, **(options or {}))
+    return solve_data(d, backend or sc.solver.backend, **_settings(sc, settings))
+
+
+def step_report(
+    z: Belief,
+    pred: Prediction,
+    sc: Scenario,
+    x: np.ndarray,
+    t: float,
+    backend: str | None = None,
+    u_nom: np.ndarray | None = None,
+    *,
+    options: dict | None = None,
+    **settings: Any,
+) -> dict:
+    """The JSON object of ``pcbfopt step`` (SPEC §G): certificates + the solve.
+
+    The keys of :func:`~pcbfopt.certificates.certificates` (its extras included), with
+    ``feasible``/``reasons`` from :func:`pcbfopt.feasibility.analyse` (the checks that apply to
+    the configured program), plus ``status``, ``u``, ``mu``, ``backend``, ``solve_time_s``;
+    ``Delta_b``, ``Delta_tot`` and ``alpha_thm2`` are at the returned u (None when infeasible),
+    ``privacy_radius``/``mu_interval``/``mu_max``/``envelope_radius`` those of the program.
+    Values not finite are None; vectors are lists.
+    """
+    from .feasibility import analyse_data
+
+    backend = backend or sc.solver.backend
+    d = step_data(z, pred, sc, x, t, u_nom, **(options or {}))
+    sol = solve_data(d, backend, **_settings(sc, settings))
+    rep = analyse_data(d, solve_box=True)
+    out = dict(d.certs)
+    out["privacy_radius"] = _finite_or_none(d.rho_priv)
+    out["envelope_radius"] = _finite_or_none(d.env_r)
+    out["mu_max"] = _finite_or_none(d.mu_max)
+    out["mu_interval"] = None if d.mu_iv is None else [float(v) for v in d.mu_iv]
+    out["budget"] = _finite_or_none(d.budget)
+    out["beta"] = _finite_or_none(d.beta)
+    out["alpha"] = d.alpha
+    out["feasible"] = rep.feasible
+    out["reasons"] = list(rep.reasons)
+    u = None if sol.u is None else np.asarray(sol.u, dtype=np.float64)
+    if u is not None and sol.status in (Status.optimal, Status.inaccurate):
+        Db = Delta_b_at(d.x + d.dt * u, d.ybar, d.psi, d.G, d.e, d.cB)
+        Dtot = None if d.Delta_r is None else Db + d.Delta_r
+        out["Delta_b"] = _finite_or_none(Db)
+        out["Delta_tot"] = _finite_or_none(Dtot)
+        out["alpha_thm2"] = _finite_or_none(alpha_thm2(Dtot, d.beta))
+        out["Delta_b_at"] = "u"
+    else:
+        u = None
+        out["Delta_b"] = out["Delta_tot"] = out["alpha_thm2"] = None
+        out["Delta_b_at"] = None
+    out.update(
+        status=str(sol.status),
+        u=None if u is None else [float(v) for v in u],
+        mu=None if sol.mu is None or u is None else float(sol.mu),
+        backend=sol.backend,
+        solve_time_s=float(sol.solve_time_s),
+        backend_status=sol.backend_status,
+        privacy=d.privacy,
+        objective=d.objective,
+        family=d.family,
+    )
+    return out
