@@ -640,31 +640,51 @@ def _copies(w: np.ndarray, sc: Scenario, neff: int | None = None) -> tuple[np.nd
     return idx, counts
 
 
-def _sharp_logw(z: Belief, pred: Prediction, y0: np.ndarray) -> np.ndarray:
-    """Normalised log-weights of z♯(y0) (paper eq. weight update): log w + ℓ(y0) − lse.
+class _Sharp(NamedTuple):
+    """z♯(y0): normalised log-weights, Σ (w♯_j)², log S_ν(z♯) (ν = x, r, t, joint)."""
 
-    The weights ``update(z, pred, y0, sc)`` gives (tested), without its Kalman update.
-    """
+    lws: np.ndarray
+    sum_w2: float
+    log_S: dict
+
+
+def _sharp(z: Belief, pred: Prediction, sc: Scenario, y0: np.ndarray) -> _Sharp:
+    """The weights of z♯(y0) = update(z, pred, y0, sc) (paper eq. weight update, log w + ℓ(y0)
+    − lse; tested equal to the observer's), without its Kalman update, with Σ w♯² and the
+    log-sums of z♯ (the fused path computes them in the same sweeps)."""
     if _use_numba:
-        return _get_fused_kernel()[1](
+        ob, th = sc.observer, sc.task
+        lws, s2, lS = _get_fused_kernel()[1](
             z.logw,
             np.ascontiguousarray(pred.a),
             np.ascontiguousarray(pred.M),
             np.ascontiguousarray(pred.c),
             np.ascontiguousarray(y0),
+            z.x,
+            z.r,
+            z.t,
+            np.ascontiguousarray(th.x),
+            float(th.r),
+            float(th.t),
+            -1.0 / (4.0 * ob.sigma_x**2),
+            -1.0 / (4.0 * ob.sigma_r**2),
+            -1.0 / (4.0 * ob.sigma_t**2),
         )
+        return _Sharp(lws, float(s2), dict(zip(("x", "r", "t", "joint"), lS.tolist(), strict=True)))
     v = z.logw + log_likelihood(pred, y0)
-    return v - logsumexp(v)
+    lws = v - logsumexp(v)
+    w = np.exp(lws)
+    return _Sharp(lws, float(w @ w), log_S_arrays(lws, z.x, z.r, z.t, sc, engine="numpy"))
 
 
 def _Delta_r_at(
-    lws: np.ndarray, z: Belief, sc: Scenario, mode: str, kind: str, y0: np.ndarray
+    sh: _Sharp, z: Belief, sc: Scenario, mode: str, kind: str, y0: np.ndarray
 ) -> DeltaR:
-    """Lemma 2 at z♯ given its normalised log-weights ``lws`` (θ are those of z)."""
+    """Lemma 2 at z♯ given by :func:`_sharp` (its θ are those of z)."""
     ob, pv = sc.observer, sc.privacy
     N, N0 = z.N, ob.N0
-    w = np.exp(lws)
-    neff = effective_sample_size(w)
+    # N_eff = ⌊(1 + 1e-9)/Σw²⌋, the observer's formula (effective_sample_size), from the fused Σw²
+    neff = int(math.floor((1.0 + 1e-9) / sh.sum_w2))
     if neff > N0:
         return DeltaR(0.0, False, neff, None, None, None, y0)
     if ob.resampling != "paper" or ob.jitter > 0:
@@ -679,13 +699,13 @@ def _Delta_r_at(
             y0,
             reason=f"Lemma 2 needs the paper's deterministic copies ({why} draws them at random)",
         )
-    idx, counts = _copies(w, sc, neff)
+    idx, counts = _copies(np.exp(sh.lws), sc, neff)
     N_prime = int(N - counts.sum())
     keep = counts > 0
     Lk = log_kernel_matrix(z.x[idx[keep]], z.r[idx[keep]], z.t[idx[keep]], sc)
     lc = np.log(counts[keep].astype(np.float64))
     log_A = {nu: float(logsumexp(lc + Lk[_CH[nu]])) for nu in _CH}
-    lS = log_S_arrays(lws, z.x, z.r, z.t, sc)
+    lS = sh.log_S
     d2 = pv.delta2
     if mode == "paper":
         E = {nu: E_pi_gamma(nu, sc) for nu in ("x", "r", "t")}
@@ -731,7 +751,7 @@ def Delta_r(
     mode = _check_mode(sc, mode)
     kind = bound_kind(sc, mode, bound)
     y0 = _check_point("y0", y0, sc.n)
-    return _Delta_r_at(_sharp_logw(z, pred, y0), z, sc, mode, kind, y0)
+    return _Delta_r_at(_sharp(z, pred, sc, y0), z, sc, mode, kind, y0)
 
 
 # ============================================================================ Theorem 2, horizon
@@ -1131,53 +1151,80 @@ if _cheb._HAVE_NUMBA:  # pragma: no cover - compiled
         return m, sums, e
 
     @_numba.njit(cache=True)
-    def _sharp_kernel_nb(logw, a, M, c, y0):
+    def _sharp_kernel_nb(logw, a, M, c, y0, x, r, t, xs, rs, ts, cx, cr, ct):
+        # z♯(y0): normalised log-weights, Σ w♯², and log S_f(z♯) for f = x, r, t, joint
         N, n = a.shape
         three = n == 3
         out = np.empty(N)
-        mx = -np.inf
         y00, y01 = y0[0], y0[1]
         y02 = y0[2] if three else 0.0
-        for j in range(N):
-            lw = logw[j]
-            if lw == -np.inf:
-                out[j] = -np.inf
-                continue
-            if three:
-                q = _qf_nb(
-                    M[j, 0, 0],
-                    0.5 * (M[j, 0, 1] + M[j, 1, 0]),
-                    0.5 * (M[j, 0, 2] + M[j, 2, 0]),
-                    M[j, 1, 1],
-                    0.5 * (M[j, 1, 2] + M[j, 2, 1]),
-                    M[j, 2, 2],
-                    y00 - a[j, 0],
-                    y01 - a[j, 1],
-                    y02 - a[j, 2],
-                )
-            else:
-                q = _qf_nb(
-                    M[j, 0, 0],
-                    0.5 * (M[j, 0, 1] + M[j, 1, 0]),
-                    0.0,
-                    M[j, 1, 1],
-                    0.0,
-                    0.0,
-                    y00 - a[j, 0],
-                    y01 - a[j, 1],
-                    0.0,
-                )
-            v = lw + c[j] - 0.5 * q
-            out[j] = v
-            if v > mx:
-                mx = v
-        s = 0.0
-        for j in range(N):
-            s += math.exp(out[j] - mx)
+        xs0, xs1 = xs[0], xs[1]
+        xs2 = xs[2] if three else 0.0
+        mx = mxx = mxr = mxt = mxj = -np.inf
+        for sweep in range(2):
+            s = sx = sr = st = sj = s2 = 0.0
+            for j in range(N):
+                lw = logw[j]
+                if lw == -np.inf:
+                    out[j] = -np.inf
+                    continue
+                if sweep == 0:
+                    if three:
+                        q = _qf_nb(
+                            M[j, 0, 0],
+                            0.5 * (M[j, 0, 1] + M[j, 1, 0]),
+                            0.5 * (M[j, 0, 2] + M[j, 2, 0]),
+                            M[j, 1, 1],
+                            0.5 * (M[j, 1, 2] + M[j, 2, 1]),
+                            M[j, 2, 2],
+                            y00 - a[j, 0],
+                            y01 - a[j, 1],
+                            y02 - a[j, 2],
+                        )
+                    else:
+                        q = _qf_nb(
+                            M[j, 0, 0],
+                            0.5 * (M[j, 0, 1] + M[j, 1, 0]),
+                            0.0,
+                            M[j, 1, 1],
+                            0.0,
+                            0.0,
+                            y00 - a[j, 0],
+                            y01 - a[j, 1],
+                            0.0,
+                        )
+                    v = lw + c[j] - 0.5 * q
+                    out[j] = v
+                else:
+                    v = out[j]
+                g0 = x[j, 0] - xs0
+                g1 = x[j, 1] - xs1
+                g2 = (x[j, 2] - xs2) if three else 0.0
+                gx = (g0 * g0 + g1 * g1 + g2 * g2) * cx
+                gr = (r[j] - rs) * (r[j] - rs) * cr
+                gt = (t[j] - ts) * (t[j] - ts) * ct
+                if sweep == 0:
+                    mx = max(mx, v)
+                    mxx = max(mxx, v + gx)
+                    mxr = max(mxr, v + gr)
+                    mxt = max(mxt, v + gt)
+                    mxj = max(mxj, v + gx + gr + gt)
+                else:
+                    e = math.exp(v - mx)
+                    s += e
+                    if v - mx > -300.0:  # e² would underflow (a subnormal product is slow)
+                        s2 += e * e
+                    sx += math.exp(v + gx - mxx)
+                    sr += math.exp(v + gr - mxr)
+                    st += math.exp(v + gt - mxt)
+                    sj += math.exp(v + gx + gr + gt - mxj)
         lse = mx + math.log(s)
         for j in range(N):
             out[j] -= lse
-        return out
+        lS = np.array(
+            [mxx + math.log(sx), mxr + math.log(sr), mxt + math.log(st), mxj + math.log(sj)]
+        )
+        return out, s2 / (s * s), lS - lse  # fmt: skip
 
 
 def _get_fused_kernel():
@@ -1387,7 +1434,7 @@ def certificates(
     if math.floor(q * (1.0 - 1e-9)) > ob.N0:  # clearly no resampling (exact check otherwise)
         dr = DeltaR(0.0, False, int(math.floor(q)), None, None, None, y0)
     else:
-        dr = _Delta_r_at(_sharp_logw(z, pred, y0), z, sc, mode, kind, y0)
+        dr = _Delta_r_at(_sharp(z, pred, sc, y0), z, sc, mode, kind, y0)
     Dr = dr.value
     Dtot = None if Dr is None else Delta_tot(Db, Dr)
 

@@ -22,7 +22,14 @@ from pcbfopt import certificates as C
 from pcbfopt import leakage
 from pcbfopt.belief import Belief
 from pcbfopt.errors import ParameterError
-from pcbfopt.observer import paper_copies, predict, resample, step, update
+from pcbfopt.observer import (
+    effective_sample_size,
+    paper_copies,
+    predict,
+    resample,
+    step,
+    update,
+)
 from pcbfopt.scenario import Scenario
 
 SPEC_KEYS = {
@@ -429,11 +436,18 @@ def test_fused_pass_equals_numpy_reference(state, mode, monkeypatch) -> None:
     for nu in ("x", "r", "t", "joint"):
         assert b.log_S[nu] == pytest.approx(a.log_S[nu], rel=1e-10, abs=1e-10)
     assert a.n_support == b.n_support == int(z.support.sum())
-    ws = update(z, pred, y0, sc).w
+    zs = update(z, pred, y0, sc)
+    ws = zs.w
     assert a.sum_w2_sharp == pytest.approx(float(ws @ ws), rel=1e-10)
-    np.testing.assert_allclose(np.exp(C._sharp_logw(z, pred, y0)), ws, rtol=1e-9, atol=1e-300)
-    monkeypatch.setattr(C, "_use_numba", False)
-    np.testing.assert_allclose(np.exp(C._sharp_logw(z, pred, y0)), ws, rtol=1e-9, atol=1e-300)
+    ref_S = leakage.log_S(zs, sc)
+    for use in (True, False):  # z♯(y0): weights, Σw², log S against the observer and leakage
+        monkeypatch.setattr(C, "_use_numba", use)
+        sh = C._sharp(z, pred, sc, y0)
+        np.testing.assert_allclose(np.exp(sh.lws), ws, rtol=1e-9, atol=1e-300)
+        assert sh.sum_w2 == pytest.approx(float(ws @ ws), rel=1e-10)
+        assert math.floor((1 + 1e-9) / sh.sum_w2) == effective_sample_size(zs)
+        for nu in ("x", "r", "t", "joint"):
+            assert sh.log_S[nu] == pytest.approx(ref_S[nu], rel=1e-10, abs=1e-10)
 
 
 def test_certificates_numba_and_numpy_paths_agree(state, monkeypatch) -> None:
