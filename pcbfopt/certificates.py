@@ -67,7 +67,7 @@ __all__ = [
     "bound_kind",
     "c_B",
     "cloud_points",
-    "cloud_geometry",
+    "chebyshev_cloud",
     "log_r",
     "B",
     "psi",
@@ -253,7 +253,7 @@ def cloud_points(z: Belief, pred: Prediction, mode: str = "sound") -> np.ndarray
     return pts if s.all() else pts[s]
 
 
-def cloud_geometry(z: Belief, pred: Prediction, mode: str = "sound") -> _cheb.CloudGeometry:
+def chebyshev_cloud(z: Belief, pred: Prediction, mode: str = "sound") -> _cheb.CloudGeometry:
     """Chebyshev centre ȳ, MEB radius ρ_c, diameter D of the cloud (§4.2, eq. lip), exact."""
     return _cheb.cloud_geometry(cloud_points(z, pred, mode))
 
@@ -295,7 +295,7 @@ def psi(z: Belief, pred: Prediction, sc: Scenario, mode: str | None = None) -> f
     """ψ(z) = B(z, ȳ(z)), ȳ the Chebyshev centre of the mode's cloud (§4.2), pointwise."""
     _check_zp(z, pred, sc)
     mode = _check_mode(sc, mode)
-    ybar = cloud_geometry(z, pred, mode).center
+    ybar = chebyshev_cloud(z, pred, mode).center
     return B(z, pred, ybar, sc, mode)
 
 

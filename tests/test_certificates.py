@@ -122,7 +122,7 @@ def test_log_r_and_B_match_a_particle_loop(state, mode) -> None:
 def test_psi_is_B_at_the_chebyshev_centre_of_the_mode_cloud(state, mode) -> None:
     sc, z, pred, x, t = state
     pts = [(z.xhat if mode == "paper" else pred.a)[j] for j in range(z.N) if z.w[j] > 0]
-    g = C.cloud_geometry(z, pred, mode)
+    g = C.chebyshev_cloud(z, pred, mode)
     assert np.max(np.linalg.norm(np.array(pts) - g.center, axis=1)) <= g.radius * (1 + 1e-9)
     assert C.psi(z, pred, sc, mode) == pytest.approx(ref_B(z, pred, sc, g.center, mode), rel=1e-9)
 
@@ -159,7 +159,7 @@ def test_curvature_bounds_loop(state) -> None:
 def test_increment_bound_holds_on_random_y(state) -> None:
     """|log r_j(y) − log r_j(ȳ)| ≤ g(‖y − ȳ‖) for every j with w > 0 (mode sound)."""
     sc, z, pred, x, t = state
-    g = C.cloud_geometry(z, pred, "sound")
+    g = C.chebyshev_cloud(z, pred, "sound")
     m, dM = C.curvature_bounds(pred.M, z.support)
     k = m * g.diameter + dM * g.radius
     rng = np.random.default_rng(9)
@@ -427,7 +427,7 @@ def test_fused_pass_equals_numpy_reference(state, mode, monkeypatch) -> None:
     if not C._cheb._HAVE_NUMBA:
         pytest.skip("numba not installed")
     sc, z, pred, x, t = state
-    ybar = C.cloud_geometry(z, pred, mode).center
+    ybar = C.chebyshev_cloud(z, pred, mode).center
     y0 = sc.reference(t + sc.dt)
     a = C._stats_numpy(z, pred, sc, ybar, y0, mode)
     b = C._stats_numba(z, pred, sc, ybar, y0, mode, int(np.argmax(z.support)))
@@ -480,7 +480,7 @@ def test_certificates_keys_and_consistency(state) -> None:
     ls = leakage.log_S(z, sc)
     for nu in ("x", "r", "t", "joint"):
         assert d[f"log_S_{nu}"] == pytest.approx(ls[nu], rel=1e-10, abs=1e-12)
-    g = C.cloud_geometry(z, pred, "sound")
+    g = C.chebyshev_cloud(z, pred, "sound")
     np.testing.assert_allclose(d["chebyshev_center"], g.center)
     assert d["D"] == pytest.approx(g.diameter)
     assert d["psi"] == pytest.approx(ref_B(z, pred, sc, g.center, "sound"), rel=1e-9)
@@ -509,7 +509,7 @@ def test_certificates_paper_mode_as_printed(state) -> None:
     sc, z, pred, x, t = state
     d = C.certificates(z, pred, sc, x, t, mode="paper", mu=0.3)
     assert d["mode"] == "paper" and d["bound"] == "paper" and d["c_B"] == 3
-    g = C.cloud_geometry(z, pred, "paper")
+    g = C.chebyshev_cloud(z, pred, "paper")
     L = np.linalg.norm(np.linalg.inv(sc.Delta), 2) * g.diameter
     assert d["L"] == pytest.approx(L, rel=1e-12)
     assert d["psi"] == pytest.approx(ref_B(z, pred, sc, g.center, "paper"), rel=1e-9)

@@ -182,7 +182,7 @@ def test_E3_gradient_formula_wrong_for_the_printed_posterior_likelihood() -> Non
 
 def test_E3_no_global_lipschitz_constant_with_unequal_curvatures() -> None:
     sc, z, pred = small_belief("consistent", seed=2)
-    g = C.cloud_geometry(z, pred, "sound")
+    g = C.chebyshev_cloud(z, pred, "sound")
     v = np.array([0.6, 0.8])
     norms = []
     for s in (10.0, 100.0, 1000.0):
