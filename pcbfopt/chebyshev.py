@@ -463,7 +463,7 @@ def _geometry(P: np.ndarray, want_diameter: bool) -> CloudGeometry:
     c, r, sup, core = _meb(P)
     if not want_diameter:
         return CloudGeometry(c, r, math.nan, sup)
-    if len(P) == 1:
+    if len(P) == 1 or r == 0.0:  # one point, or all points equal
         return CloudGeometry(c, r, 0.0, sup)
     lb, i, _ = _pairwise_max(P[core])
     # a better lower bound by two farthest-point ("double normal") passes
