@@ -456,6 +456,19 @@ def simulate(
     proxy_seed : seed of the proxy RBPF (default ``streams(seed)["proxy"]``).
     tol_x, tol_r, tol_t : time-to-inference tolerances (see :func:`summarise`).
     callback : called with each row dict after it is written.
+
+    Returns
+    -------
+    SimulationResult
+        the log (rows k = 0 … K, :func:`log_columns`), its :func:`summarise` summary, the final
+        belief and the snapshots. Everything but the timing columns ``wall_s`` and
+        ``solve_time_s`` is bit-for-bit reproducible from ``seed``.
+
+    Notes
+    -----
+    In ``"exact"`` mode the agent plans with the observer's own prediction (for
+    ``filter="paper"`` including its ξ draws), which the observer then updates with; baselines
+    (``track``, ``compliant``) never look at a model, so no proxy is run for them.
     """
     t_wall = time.perf_counter()
     if not isinstance(sc, Scenario):
