@@ -300,7 +300,13 @@ class Scenario:
                 k: (getattr(ob, k).tolist() if k in ("Delta", "P0") else getattr(ob, k))
                 for k in _KEYS["observer"] - {"obs_std"}
             },
-            "privacy": {k: getattr(pr, k) for k in _KEYS["privacy"] if getattr(pr, k) is not None},
+            # the bound is written only when it differs from its mode's default, so that
+            # with_(privacy={"mode": ...}) changes a defaulted bound along with the mode
+            "privacy": {
+                k: getattr(pr, k)
+                for k in _KEYS["privacy"]
+                if getattr(pr, k) is not None and not (k == "bound" and pr.bound == pr.mode)
+            },
             "solver": {
                 "backend": self.solver.backend,
                 "facets": self.solver.facets,

@@ -210,3 +210,10 @@ def test_initial_belief():
     assert np.all(z.xhat == [1.0, 2.0]) and np.all(z.P == sc.observer.P0)
     with pytest.raises(po.ParameterError, match="y0"):
         po.Belief.initial(sc, np.array([1.0]), np.random.default_rng(0))
+
+
+def test_with_mode_change_moves_a_defaulted_bound_along():
+    sc = po.Scenario.default()
+    assert sc.with_(privacy={"mode": "paper"}).privacy.bound == "paper"
+    explicit = sc.with_(privacy={"mode": "paper", "bound": "joint"})
+    assert explicit.with_(privacy={"gamma": 1.0}).privacy.bound == "joint"
