@@ -32,7 +32,8 @@ from pcbfopt.scenario import Scenario
 from pcbfopt.solution import Status
 from pcbfopt.step import build_step, step_data
 
-HYP = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+HYP = settings(max_examples=40, deadline=None, derandomize=True,
+               suppress_health_check=[HealthCheck.too_slow])
 
 
 # --------------------------------------------------------------------------- brute force

@@ -34,7 +34,8 @@ from pcbfopt.scenario import Scenario
 from pcbfopt.solution import Status
 from pcbfopt.step import EPS_PRIVACY, build_step, solve_step, step_data, step_report
 
-HYP = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+HYP = settings(max_examples=30, deadline=None, derandomize=True,
+               suppress_health_check=[HealthCheck.too_slow])
 
 
 # --------------------------------------------------------------------------- random steps

@@ -1,0 +1,340 @@
+"""Feasibility maps (issue 4): cells equal the analyser, parallel equals serial, runs resume.
+
+- a map's cell verdicts equal :func:`pcbfopt.feasibility.analyse` at sampled cells (one step,
+  every second-axis kind, both budgets, the solver-based input box), and a trajectory map's cell
+  is the fraction of its steps that analyse calls feasible;
+- joblib (2 workers) and a local Dask cluster give the serial result;
+- with an output folder, blocks are written as they finish; deleting some blocks (or an
+  interrupted run) recomputes only those;
+- the .npz round-trips, the PNG is an image, matplotlib is imported only by ``plot``.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from test_step import beta_for_radius, make_step
+
+import pcbfopt.maps as maps
+from pcbfopt.certificates import certificates
+from pcbfopt.errors import ParameterError
+from pcbfopt.feasibility import analyse
+from pcbfopt.maps import FeasibilityMap, envelope_values, feasibility_map, trajectory_map
+from pcbfopt.params import Envelope
+
+
+def _step(seed=1, n=2, mode="sound"):
+    sc, z, pred, x, t = make_step(seed, n=n)
+    c = certificates(z, pred, sc, x=x, t=t, mode=mode)
+    Dq = c["D_q"]
+    lo, hi = beta_for_radius(c, -0.5 * c["e"]), beta_for_radius(c, 1.5 * Dq)
+    return sc, z, pred, x, t, c, np.linspace(lo, hi, 23), np.linspace(0.0, 2.0 * Dq, 17)
+
+
+def _assert_same(a: FeasibilityMap, b: FeasibilityMap) -> None:
+    np.testing.assert_array_equal(a.verdict, b.verdict)
+    np.testing.assert_array_equal(a.program, b.program)
+    assert a.failed.keys() == b.failed.keys()
+    for k in a.failed:
+        np.testing.assert_array_equal(a.failed[k], b.failed[k])
+    for k in a.margins:
+        np.testing.assert_array_equal(a.margins[k], b.margins[k])
+
+
+# --------------------------------------------------------------------------- cells = analyse
+@pytest.mark.parametrize("opts", [
+    dict(privacy="certified"),
+    dict(privacy="certified", mode="paper"),
+    dict(privacy="certified", family="interpolation"),
+    dict(privacy="linearised"),
+    dict(privacy="certified", budget="alpha", alpha=0.0),
+])
+@pytest.mark.parametrize("n", [2, 3])
+def test_cells_equal_analyse(opts, n):
+    sc, z, pred, x, t, c, betas, rhos = _step(3, n, opts.get("mode", "sound"))
+    opts = dict(opts)
+    budget = opts.pop("budget", "beta")
+    m = feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, budget=budget, certs=c,
+                        **opts)
+    assert m.shape == (betas.size, rhos.size)
+    if budget == "beta":
+        assert 0 < m.program.mean() < 1  # the grid crosses the boundary
+    rng = np.random.default_rng(n)
+    cells = [(int(i), int(j)) for i, j in zip(rng.integers(0, betas.size, 25),
+                                              rng.integers(0, rhos.size, 25), strict=True)]
+    # and the cells next to the boundary
+    edge = np.argwhere(np.diff(m.program, axis=0) != 0)[:10]
+    cells += [(int(i), int(j)) for i, j in edge] + [(int(i) + 1, int(j)) for i, j in edge]
+    for i, j in cells:
+        rep = analyse(z, pred, sc, x, t, beta=float(betas[i]), rho_next=float(rhos[j]),
+                      budget=budget, **opts)
+        assert m.verdict[i, j] == float(rep.feasible), (i, j, rep.reasons)
+        assert m.program[i, j] == float(rep.program_feasible), (i, j)
+        for cid in rep.reasons:
+            assert m.failed[cid][i, j] == 1.0
+        for ch in rep.checks:
+            if ch.margin is not None and ch.id in m.margins:
+                assert m.margins[ch.id][i, j] == pytest.approx(ch.margin, rel=1e-12, abs=1e-12)
+
+
+@pytest.mark.parametrize("axis", ["rho0", "exponent"])
+def test_envelope_family_axes(axis):
+    sc, z, pred, x, t, c, betas, _ = _step(4)
+    vals = np.linspace(0.0, 0.9, 7) if axis == "rho0" else np.linspace(0.2, 3.0, 7)
+    kw = {"rho0s": vals} if axis == "rho0" else {"exponents": vals}
+    m = feasibility_map(z, pred, sc, x, t, betas=betas, certs=c, privacy="certified", **kw)
+    assert m.axis == axis
+    env = sc.envelope
+    for j, v in enumerate(vals):
+        e = (Envelope(env.r_star, env.t_star, env.kind, v, env.exponent) if axis == "rho0"
+             else Envelope(env.r_star, env.t_star, "power", env.rho0, v))
+        rho = float(e(t + sc.dt))
+        assert envelope_values(sc, axis, vals, t + sc.dt)[j] == pytest.approx(rho)
+        for i in (0, betas.size // 2, betas.size - 1):
+            rep = analyse(z, pred, sc, x, t, beta=float(betas[i]), rho_next=rho,
+                          privacy="certified")
+            assert m.verdict[i, j] == float(rep.feasible)
+
+
+def test_input_box_cells_use_the_solver_and_equal_analyse():
+    sc, z, pred, x, t, c, betas, rhos = _step(5)
+    u_max = 0.8 * float(np.abs(np.array(c["u_t"])).max())
+    b, r = betas[::4], rhos[::3]
+    m = feasibility_map(z, pred, sc, x, t, betas=b, rhos=r, certs=c, privacy="certified",
+                        u_max=u_max)
+    assert "input_box" in m.failed
+    for i in range(b.size):
+        for j in range(r.size):
+            rep = analyse(z, pred, sc, x, t, beta=float(b[i]), rho_next=float(r[j]),
+                          privacy="certified", u_max=u_max)
+            assert m.verdict[i, j] == float(rep.feasible), (i, j)
+
+
+def test_trajectory_cell_is_the_fraction_of_feasible_steps():
+    states = []
+    for s in range(5):
+        sc, z, pred, x, t = make_step(40 + s)
+        states.append((z, pred, x, t))
+    betas = np.geomspace(0.5, 5e3, 9)
+    rhos = np.linspace(0.0, 1.0, 6)
+    m = trajectory_map(states, sc, betas=betas, rhos=rhos, privacy="certified")
+    assert m.n_states == 5
+    for i in range(betas.size):
+        for j in range(rhos.size):
+            v = np.mean([analyse(z, pred, sc, x, t, beta=float(betas[i]),
+                                 rho_next=float(rhos[j]), privacy="certified").feasible
+                         for z, pred, x, t in states])
+            assert m.verdict[i, j] == pytest.approx(v)
+    m2 = feasibility_map(None, None, sc, betas=betas, rhos=rhos, states=states,
+                         privacy="certified")
+    _assert_same(m, m2)
+
+
+# --------------------------------------------------------------------------- parallel
+def _states(k=6):
+    out = []
+    for s in range(k):
+        sc, z, pred, x, t = make_step(60 + s)
+        out.append((z, pred, x, t))
+    return sc, out
+
+
+def test_joblib_equals_serial():
+    sc, states = _states()
+    betas, rhos = np.geomspace(0.5, 5e3, 11), np.linspace(0.0, 1.0, 7)
+    a = trajectory_map(states, sc, betas=betas, rhos=rhos, block_states=2, privacy="certified")
+    b = trajectory_map(states, sc, betas=betas, rhos=rhos, block_states=2, n_jobs=2,
+                       privacy="certified")
+    _assert_same(a, b)
+    sc, z, pred, x, t, c, betas, rhos = _step(7)
+    a = feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, block_rows=5, certs=c,
+                        privacy="certified")
+    b = feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, block_rows=5, certs=c,
+                        n_jobs=2, privacy="certified")
+    _assert_same(a, b)
+
+
+def test_dask_equals_serial():
+    distributed = pytest.importorskip("distributed")
+    sc, states = _states(4)
+    betas, rhos = np.geomspace(0.5, 5e3, 9), np.linspace(0.0, 1.0, 5)
+    a = trajectory_map(states, sc, betas=betas, rhos=rhos, block_states=1, privacy="certified")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        b = trajectory_map(states, sc, betas=betas, rhos=rhos, block_states=1,
+                           scheduler=cluster.scheduler_address, privacy="certified")
+        # the work ran on the cluster's workers
+        assert sum(w.state.transition_counter for w in cluster.workers.values()) > 0
+        sc1, z, pred, x, t, c, bb, rr = _step(8)
+        s1 = feasibility_map(z, pred, sc1, x, t, betas=bb, rhos=rr, block_rows=4, certs=c,
+                             privacy="certified")
+        s2 = feasibility_map(z, pred, sc1, x, t, betas=bb, rhos=rr, block_rows=4, certs=c,
+                             privacy="certified", scheduler=cluster.scheduler_address)
+    _assert_same(a, b)
+    _assert_same(s1, s2)
+
+
+# --------------------------------------------------------------------------- resume
+def test_resume_recomputes_only_missing_blocks(tmp_path, monkeypatch):
+    sc, z, pred, x, t, c, betas, rhos = _step(9)
+    kw = dict(betas=betas, rhos=rhos, block_rows=4, certs=c, privacy="certified", out=tmp_path)
+    full = feasibility_map(z, pred, sc, x, t, **kw)
+    blocks = sorted(tmp_path.glob("block_*.npz"))
+    assert len(blocks) == 6 and (tmp_path / "map.npz").exists()
+    calls = []
+    orig = maps._single_block
+
+    def counting(i, *a):
+        calls.append(i)
+        return orig(i, *a)
+
+    monkeypatch.setattr(maps, "_single_block", counting)
+    again = feasibility_map(z, pred, sc, x, t, **kw)
+    assert calls == []  # everything loaded
+    _assert_same(full, again)
+    blocks[1].unlink()
+    blocks[4].unlink()
+    again = feasibility_map(z, pred, sc, x, t, **kw)
+    assert sorted(calls) == [1, 4]
+    _assert_same(full, again)
+    # another configuration does not reuse the blocks (fingerprint)
+    calls.clear()
+    feasibility_map(z, pred, sc, x, t, **{**kw, "betas": betas * 1.01})
+    assert sorted(calls) == list(range(6))
+
+
+def test_interrupted_run_keeps_finished_blocks(tmp_path, monkeypatch):
+    sc, states = _states(6)
+    kw = dict(betas=np.geomspace(0.5, 5e3, 7), rhos=np.linspace(0, 1, 5), block_states=1,
+              privacy="certified", out=tmp_path)
+    orig = maps._traj_block
+
+    def dying(i, *a):
+        if i == 3:
+            raise KeyboardInterrupt
+        return orig(i, *a)
+
+    monkeypatch.setattr(maps, "_traj_block", dying)
+    with pytest.raises(KeyboardInterrupt):
+        trajectory_map(states, sc, **kw)
+    done = sorted(p.name for p in tmp_path.glob("block_*.npz"))
+    assert done == [f"block_{i:05d}.npz" for i in range(3)]
+    calls = []
+
+    def counting(i, *a):
+        calls.append(i)
+        return orig(i, *a)
+
+    monkeypatch.setattr(maps, "_traj_block", counting)
+    m = trajectory_map(states, sc, **kw)
+    assert sorted(calls) == [3, 4, 5]
+    monkeypatch.setattr(maps, "_traj_block", orig)
+    ref = trajectory_map(states, sc, **{**kw, "out": None})
+    _assert_same(m, ref)
+
+
+# --------------------------------------------------------------------------- files, plot
+def test_npz_round_trip_and_png(tmp_path):
+    sc, z, pred, x, t, c, betas, rhos = _step(10)
+    m = feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, certs=c, privacy="certified")
+    p = m.save_npz(tmp_path / "m.npz")
+    m2 = FeasibilityMap.load_npz(p)
+    _assert_same(m, m2)
+    np.testing.assert_array_equal(m2.betas, betas)
+    np.testing.assert_array_equal(m2.values, rhos)
+    assert m2.axis == "rho" and m2.meta["privacy"] == "certified"
+    for which in ("verdict", "program"):
+        png = m.plot(tmp_path / f"{which}.png", which=which)
+        import matplotlib.image as mpimg
+
+        img = mpimg.imread(png)
+        assert img.shape[0] > 200 and img.shape[1] > 200
+        assert img[..., :3].std() > 0.05  # not blank
+    with pytest.raises(ParameterError):
+        m.plot(tmp_path / "x.png", which="both")
+    with pytest.raises(ParameterError):
+        FeasibilityMap.load_npz(tmp_path / "missing.npz")
+
+
+def test_matplotlib_is_imported_lazily():
+    code = "import sys, pcbfopt.maps, pcbfopt.feasibility; print('matplotlib' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "False"
+
+
+# --------------------------------------------------------------------------- bad input
+def test_bad_input():
+    sc, z, pred, x, t, c, betas, rhos = _step(11)
+    with pytest.raises(ParameterError, match="exactly one"):
+        feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, rho0s=[0.1])
+    with pytest.raises(ParameterError, match="exactly one"):
+        feasibility_map(z, pred, sc, x, t, betas=betas)
+    with pytest.raises(ParameterError, match="rho0s"):
+        feasibility_map(z, pred, sc, x, t, betas=betas, rho0s=[sc.task.r])
+    with pytest.raises(ParameterError, match="exponents"):
+        feasibility_map(z, pred, sc, x, t, betas=betas, exponents=[0.0])
+    with pytest.raises(ParameterError, match="betas"):
+        feasibility_map(z, pred, sc, x, t, betas=[-1.0], rhos=rhos)
+    with pytest.raises(ParameterError, match="betas"):
+        feasibility_map(z, pred, sc, x, t, betas=[], rhos=rhos)
+    with pytest.raises(ParameterError, match="rhos"):
+        feasibility_map(z, pred, sc, x, t, betas=betas, rhos=[np.nan])
+    with pytest.raises(ParameterError, match="n_jobs"):
+        feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, n_jobs=0)
+    with pytest.raises(ParameterError, match="scheduler"):
+        feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, scheduler=5)
+    with pytest.raises(ParameterError, match="budget"):
+        feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, budget="gamma")
+    with pytest.raises(ParameterError, match="block_rows"):
+        feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, block_rows=0)
+    with pytest.raises(ParameterError, match="privacy"):
+        feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, privacy="exact")
+    with pytest.raises(ParameterError, match="states"):
+        trajectory_map([], sc, betas=betas, rhos=rhos)
+    with pytest.raises(ParameterError, match="states"):
+        trajectory_map([(z, pred)], sc, betas=betas, rhos=rhos)
+    with pytest.raises(ParameterError, match="z"):
+        feasibility_map(z, pred, sc, betas=betas, rhos=rhos, states=[(z, pred, x, t)])
+
+
+# --------------------------------------------------------------------------- CLI adapter
+def test_run_map_command_single_step(tmp_path):
+    import argparse
+
+    from pcbfopt.observer import predict
+
+    sc, z, pred, x, t = make_step(12)
+    sc = type(sc).default()  # the CLI's default scenario (n = 2)
+    bpath = tmp_path / "z.npz"
+    z.save(bpath)
+    args = argparse.Namespace(scenario=None, belief=str(bpath), state=list(x), time=t,
+                              trajectory=False, betas=(1.0, 500.0, 6), rhos=(0.0, 1.0, 5),
+                              axis="rho", mode="paper", scheduler=None, jobs=1,
+                              out=str(tmp_path / "out"), quiet=True)
+    m = maps.run_map_command(args)
+    for f in ("map.npz", "map.png", "program.png"):
+        assert (tmp_path / "out" / f).stat().st_size > 0
+    zz = type(z).load(bpath)
+    pz = predict(zz, sc, np.random.default_rng(sc.simulate.seed))
+    ref = feasibility_map(zz, pz, sc, x, t, betas=np.linspace(1.0, 500.0, 6),
+                          rhos=np.linspace(0.0, 1.0, 5), mode="paper")
+    _assert_same(m, ref)
+    bad = argparse.Namespace(**{**vars(args), "belief": None})
+    with pytest.raises(ParameterError):
+        maps.run_map_command(bad)
+    bad = argparse.Namespace(**{**vars(args), "betas": (5.0, 1.0, 3)})
+    with pytest.raises(ParameterError, match="betas"):
+        maps.run_map_command(bad)
+
+
+def test_simulated_states_feed_a_trajectory_map():
+    sc = type(make_step(0)[0]).default().with_(observer={"N": 100, "N0": 50})
+    states = maps.simulated_states(sc, seed=3, horizon=0.6, every=2)
+    assert len(states) == 3
+    assert [s[3] for s in states] == pytest.approx([0.0, 0.2, 0.4])
+    m = trajectory_map(states, sc, betas=[1.0, 10.0], rhos=[0.1, 1.0])
+    assert m.n_states == 3 and m.verdict.shape == (2, 2)
