@@ -23,6 +23,14 @@ except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
 
 
+PARALLEL_MIN_N = 200_000
+"""Particle count from which the threaded kernels are used (when numba has > 1 thread)."""
+
+
+def _threaded(N: int) -> bool:
+    return N >= PARALLEL_MIN_N and _nb.config.NUMBA_NUM_THREADS > 1
+
+
 def enabled() -> bool:
     """True when the fused kernels are used (numba present and not disabled)."""
     return HAVE_NUMBA and os.environ.get("PCBFOPT_NO_NUMBA", "") not in ("1", "true", "yes")
@@ -57,8 +65,7 @@ if HAVE_NUMBA:
         Si[2, 2] = (S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]) / det
         return np.log(det)
 
-    @_nb.njit(cache=True, parallel=True)
-    def _predict(x, r, t, xhat, P, dt, dbar, R, sig2, Delta, paper, xi, a, Pm, Sinv, M, c):
+    def _predict_py(x, r, t, xhat, P, dt, dbar, R, sig2, Delta, paper, xi, a, Pm, Sinv, M, c):
         N, n = x.shape
         logR = np.log(R)
         for j in _nb.prange(N):
@@ -101,8 +108,7 @@ if HAVE_NUMBA:
             else:
                 c[j] = -0.5 * (n * _LOG2PI + logdet)
 
-    @_nb.njit(cache=True, parallel=True)
-    def _update(a, M, c, Pm, Sinv, logw, y, xhat, P, ell):
+    def _update_py(a, M, c, Pm, Sinv, logw, y, xhat, P, ell):
         N, n = a.shape
         for j in _nb.prange(N):
             d = np.empty(n)
@@ -138,6 +144,13 @@ if HAVE_NUMBA:
                     P[j, k, i] = v
             ell[j] = logw[j] + c[j] - 0.5 * q
 
+    # Each kernel in two builds: serial, and threaded (prange) for large N only — on a loaded
+    # 2-core machine the thread pool costs milliseconds per call, which small N cannot repay.
+    _predict_serial = _nb.njit(cache=True)(_predict_py)
+    _predict_parallel = _nb.njit(cache=True, parallel=True)(_predict_py)
+    _update_serial = _nb.njit(cache=True)(_update_py)
+    _update_parallel = _nb.njit(cache=True, parallel=True)(_update_py)
+
     @_nb.njit(cache=True)
     def _normalise(lw):
         N = lw.shape[0]
@@ -166,7 +179,8 @@ def predict_fused(x, r, t, xhat, P, dt, dbar, R, sig2, Delta, paper, xi):
         M = Sinv
         c = np.empty(N)
     xi_arr = xi if paper else np.empty((0, n))
-    _predict(x, r, t, xhat, P, dt, dbar, R, sig2, Delta, paper, xi_arr, a, Pm, Sinv, M, c)
+    kernel = _predict_parallel if _threaded(N) else _predict_serial
+    kernel(x, r, t, xhat, P, dt, dbar, R, sig2, Delta, paper, xi_arr, a, Pm, Sinv, M, c)
     return a, M, c, Pm, Sinv
 
 
@@ -176,6 +190,7 @@ def update_fused(a, M, c, Pm, Sinv, logw, y):
     xhat = np.empty((N, n))
     P = np.empty((N, n, n))
     lw = np.empty(N)
-    _update(a, M, c, Pm, Sinv, logw, y, xhat, P, lw)
+    kernel = _update_parallel if _threaded(N) else _update_serial
+    kernel(a, M, c, Pm, Sinv, logw, y, xhat, P, lw)
     _normalise(lw)
     return xhat, P, lw

@@ -272,14 +272,17 @@ def test_bad_inputs_are_named():
     assert zs.N == z.N
 
 
+@pytest.mark.parametrize("threaded", [False, True])
 @pytest.mark.parametrize("n", [2, 3])
 @pytest.mark.parametrize("filt", ["consistent", "paper"])
-def test_fused_kernels_equal_numpy_reference(n, filt):
+def test_fused_kernels_equal_numpy_reference(n, filt, threaded, monkeypatch):
     from pcbfopt import _kernels
     from pcbfopt.observer import _predict_numpy, _update_numpy
 
     if not _kernels.HAVE_NUMBA:
         pytest.skip("numba not installed: only the numpy path exists")
+    if threaded:
+        monkeypatch.setattr(_kernels, "PARALLEL_MIN_N", 0)
     sc = scenario(n, filter=filt, N=500, N0=250)
     rng = np.random.default_rng(11)
     z = random_belief(sc, rng)

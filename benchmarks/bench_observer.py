@@ -1,0 +1,161 @@
+"""Observer and certificate timings at N = 1e4, 1e5, 1e6 for n = 2, 3 (issue 2).
+
+Every figure is a median over repeats, reported as a ratio to one numpy copy of the belief's
+arrays (x, r, t, x̂, P, log w) timed in the same run — the memory-bandwidth floor of this
+machine. Writes ``benchmarks/observer_report.md`` and ``benchmarks/observer_results.csv``.
+
+Run: ``python benchmarks/bench_observer.py [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from machine import describe_machine  # noqa: E402
+
+import pcbfopt as po  # noqa: E402
+from pcbfopt import _kernels  # noqa: E402
+from pcbfopt.certificates import certificates  # noqa: E402
+from pcbfopt.chebyshev import chebyshev_center  # noqa: E402
+from pcbfopt.observer import predict, resample, update  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+
+
+def median_time(f, repeats: int) -> float:
+    f()  # warm-up (numba compilation, caches)
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def belief_after_some_steps(sc: po.Scenario, rng: np.random.Generator) -> po.Belief:
+    """A realistic belief: a few observer steps along the reference line."""
+    z = po.Belief.initial(sc, sc.agent.x0, rng)
+    for k in range(3):
+        y = sc.reference((k + 1) * sc.dt) + 0.05 * rng.standard_normal(sc.n)
+        z = po.step(z, y, sc, rng)
+    return z
+
+
+def run(quick: bool) -> list[dict]:
+    rows = []
+    sizes = (10**4, 10**5) if quick else (10**4, 10**5, 10**6)
+    for n in (2, 3):
+        for N in sizes:
+            repeats = 5 if N >= 10**6 else (9 if quick else 21)
+            sc = po.Scenario.from_dict({"domain": {"n": n}, "observer": {"N": N, "N0": N // 2}})
+            rng = np.random.default_rng(0)
+            z = belief_after_some_steps(sc, rng)
+            x = sc.reference(3 * sc.dt)
+            t = 3 * sc.dt
+            y = sc.reference(4 * sc.dt)
+            pred = predict(z, sc)
+            zs = update(z, pred, y, sc)
+            sc_force = sc.with_(observer={"N0": N})  # resampling always triggered
+            arrays = (z.x, z.r, z.t, z.xhat, z.P, z.logw)
+
+            def copy(arrays=arrays):
+                return [a.copy() for a in arrays]
+
+            def step_pcu(z=z, sc=sc, x=x, t=t, y=y):
+                p = predict(z, sc)
+                certificates(z, p, sc, x=x, t=t)
+                update(z, p, y, sc)
+
+            timings = {
+                "copy": median_time(copy, repeats),
+                "predict": median_time(lambda z=z, sc=sc: predict(z, sc), repeats),
+                "update": median_time(
+                    lambda z=z, pred=pred, y=y, sc=sc: update(z, pred, y, sc), repeats
+                ),
+                "resample (forced)": median_time(
+                    lambda zs=zs, sc=sc_force, y=y: resample(zs, sc, np.random.default_rng(1), y=y),
+                    repeats,
+                ),
+                "certificates": median_time(
+                    lambda z=z, pred=pred, sc=sc, x=x, t=t: certificates(z, pred, sc, x=x, t=t),
+                    repeats,
+                ),
+                "chebyshev_center": median_time(lambda a=pred.a: chebyshev_center(a), repeats),
+                "predict + update + certificates": median_time(step_pcu, repeats),
+            }
+            for name, sec in timings.items():
+                rows.append(
+                    {
+                        "n": n,
+                        "N": N,
+                        "operation": name,
+                        "median_ms": 1e3 * sec,
+                        "ratio_to_copy": sec / timings["copy"],
+                    }
+                )
+                print(
+                    f"n={n} N={N:>8} {name:<34} {1e3 * sec:9.3f} ms "
+                    f"{sec / timings['copy']:7.1f}x copy",
+                    flush=True,
+                )
+    return rows
+
+
+def report(rows: list[dict], quick: bool) -> str:
+    ops = list(dict.fromkeys(r["operation"] for r in rows))
+    cells = sorted({(r["n"], r["N"]) for r in rows})
+    head = "| operation | " + " | ".join(f"n={n}, N={N:.0e}" for n, N in cells) + " |"
+    lines = [
+        "# Observer and certificate timings",
+        "",
+        describe_machine(),
+        f"Fused numba kernels: {'on' if _kernels.enabled() else 'off'}. "
+        f"{'Quick run. ' if quick else ''}Medians; each cell is `ms (ratio to one numpy copy "
+        "of the belief arrays, same run)`.",
+        "",
+        head,
+        "|" + "---|" * (len(cells) + 1),
+    ]
+    for op in ops:
+        vals = []
+        for n, N in cells:
+            r = next(r for r in rows if r["operation"] == op and (r["n"], r["N"]) == (n, N))
+            vals.append(f"{r['median_ms']:.3g} ms ({r['ratio_to_copy']:.1f}×)")
+        lines.append(f"| {op} | " + " | ".join(vals) + " |")
+    lines += [
+        "",
+        "Targets (issue 2): predict + update + certificates within 8× of the copy at N = 1e5 "
+        "and 1e6; Chebyshev centre ≤ 3 ms at N = 1e5.",
+        "",
+        "Regenerate: `python benchmarks/bench_observer.py` (or `pcbfopt bench run --suite "
+        "observer`).",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", default=str(HERE))
+    args = ap.parse_args(argv)
+    rows = run(args.quick)
+    out = Path(args.out)
+    with open(out / "observer_results.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    (out / "observer_report.md").write_text(report(rows, args.quick))
+    print(f"wrote {out / 'observer_report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
