@@ -590,7 +590,7 @@ def step_report(
     backend = backend or sc.solver.backend
     d = step_data(z, pred, sc, x, t, u_nom, **(options or {}))
     sol = solve_data(d, backend, **_settings(sc, settings))
-    rep = analyse_data(d, solve_box=True)
+    rep = analyse_data(d, solve_box=True, thresholds=False)
     out = dict(d.certs)
     out["privacy_radius"] = _finite_or_none(d.rho_priv)
     out["envelope_radius"] = _finite_or_none(d.env_r)
