@@ -48,7 +48,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
+import types
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -625,3 +627,17 @@ def step_report(
         family=d.family,
     )
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# ``pcbfopt.step`` is also the observer's step function of SPEC §A (``po.step(z, y, sc, rng)``).
+# Importing this module sets the package attribute ``pcbfopt.step`` to the module, which would
+# shadow that function; so the module forwards calls to :func:`pcbfopt.observer.step`.
+class _StepModule(types.ModuleType):
+    def __call__(self, z, y, sc, rng):  # noqa: D102 - see pcbfopt.observer.step
+        from .observer import step as _observer_step
+
+        return _observer_step(z, y, sc, rng)
+
+
+sys.modules[__name__].__class__ = _StepModule

@@ -460,3 +460,15 @@ def test_bad_inputs_raise():
         solve_step(z, pred, sc, x, t, backend="nope")
     with pytest.raises(SolverNotFound):  # also on the short-circuit path
         solve_step(z, pred, sc, x, t, backend="nope", options={"rho_next": 0.0})
+
+
+def test_po_step_is_still_the_observer_step_after_importing_this_module():
+    import pcbfopt as po
+    import pcbfopt.step  # noqa: F401 - sets the package attribute to the module
+    from pcbfopt.observer import step as observer_step
+
+    sc, z, pred, x, t = make_step(80)
+    a = po.step(z, x, sc, np.random.default_rng(1))
+    b = observer_step(z, x, sc, np.random.default_rng(1))
+    np.testing.assert_array_equal(a.logw, b.logw)
+    np.testing.assert_array_equal(a.xhat, b.xhat)
