@@ -173,7 +173,8 @@ def grid_checks(
     if budget_kind == "beta":
         rp = np.array([_nan(privacy_radius(bb, Dr, d.psi, d.G, d.e, d.cB)) for bb in betas_a])
     else:
-        rp = np.full(B, _nan(d.rho_priv_for(d.budget) if d.budget is not None else None))
+        bud = (1.0 - d.alpha) * d.b
+        rp = np.full(B, _nan(d.rho_priv_for(bud) if math.isfinite(bud) else None))
     rp = rp[:, None]
     mmax = np.array([mu_max(r, d.dbar, d.dt, d.Dq) for r in rhos_a])[None, :]
     env_r = (rhos_a - d.dbar * d.dt)[None, :]

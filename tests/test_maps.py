@@ -338,3 +338,22 @@ def test_simulated_states_feed_a_trajectory_map():
     assert [s[3] for s in states] == pytest.approx([0.0, 0.2, 0.4])
     m = trajectory_map(states, sc, betas=[1.0, 10.0], rhos=[0.1, 1.0])
     assert m.n_states == 3 and m.verdict.shape == (2, 2)
+
+
+def test_budget_alpha_map_ignores_the_scenarios_beta_budget():
+    sc, z, pred, x, t, c, betas, rhos = _step(13)
+    # the scenario's own budget β = betas[-1] would make the ball program feasible; the
+    # map's budget="alpha" must use (1 − α) b(z) instead (here too small: empty everywhere)
+    sc2 = sc.with_(privacy={"budget": "beta", "beta": float(betas[-1]), "alpha": 0.0})
+    assert analyse(z, pred, sc2, x, t, privacy="certified",
+                   rho_next=float(rhos[-1])).program_feasible
+    m = feasibility_map(z, pred, sc2, x, t, betas=betas[::5], rhos=rhos[::4], budget="alpha",
+                        privacy="certified")
+    assert m.program.max() == 0.0 and c["b"] < beta_for_radius(c, 0.0)
+    for i, bb in enumerate(betas[::5]):
+        for j, r in enumerate(rhos[::4]):
+            rep = analyse(z, pred, sc2, x, t, beta=float(bb), rho_next=float(r), budget="alpha",
+                          privacy="certified")
+            assert rep.budget == pytest.approx(c["b"])  # (1 − α) b(z) with α = 0
+            assert m.verdict[i, j] == float(rep.feasible)
+            assert m.program[i, j] == float(rep.program_feasible)
