@@ -272,7 +272,7 @@ def plot_mc(mc: MCResult, path: str | Path, *, title: str | None = None) -> Path
     ax.set_xlim(max(0.0, lo - 0.05), 1.005)
     ax.grid(axis="x", alpha=0.3)
     if title:
-        ax.set_title(title, fontsize=10)
+        fig.suptitle(title, fontsize=9, wrap=True)
     return _save(fig, path)
 
 
