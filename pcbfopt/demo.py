@@ -189,7 +189,7 @@ def run_demo(
     exact_kl_every: int = 5,
     logs: bool = False,
     plots: bool = True,
-    print_table: bool | None = None,
+    print_table: bool = True,
 ) -> dict[str, Any]:
     """Run the demo: every agent against every observer for each seed; table and figures.
 
@@ -199,7 +199,8 @@ def run_demo(
         ``summary.json`` and the PNGs ``trajectories_<observer>.png``, ``leakage.png``,
         ``goal_error.png``, ``neff.png``; with ``logs`` also ``logs/<observer>_<agent>_<seed>.csv``.
     seeds : number of seeds (0 … seeds−1) or the list of seeds.
-    progress : print progress and the table.
+    progress : show a progress bar over the runs.
+    print_table : print the summary table when done (default True).
     sc : scenario (default: the built-in one); ``N`` overrides its particle count (N0 = N/2).
     agents, observers : subsets of :data:`AGENTS`, :data:`OBSERVERS`.
     n_jobs : joblib workers (default: all cores).
@@ -228,8 +229,6 @@ def run_demo(
     H = sc.horizon if horizon is None else float(horizon)
     snaps = (0.0, round(H / 4, 1), round(H / 2, 1), H)
     jobs = [(a, o, s) for o in observers for a in agents for s in seed_list]
-    if print_table is None:
-        print_table = progress
 
     def opts(a: str, o: str, s: int) -> dict:
         d = {
