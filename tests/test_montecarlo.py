@@ -170,3 +170,16 @@ def test_closed_loop_sound_claims_hold_and_printed_delta_b_fails():
     assert np.mean(fails_k == 0) > 0.9
     # paper-mode Lemma 2 holds too (conservative, SPEC §E4)
     assert est[("lemma2", "paper")].verdict == "holds"
+
+
+def test_dask_scheduler_gives_the_serial_result():
+    distributed = pytest.importorskip("distributed")
+    sc = Scenario.default().with_(observer={"N": 40, "N0": 20})
+    kw = {"chunk": 4, "progress": False, "controller": "track", "horizon": 0.3}
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster:
+        a = run_episodes(sc, 8, scheduler=cluster.scheduler_address, **kw)
+    b = run_episodes(sc, 8, n_jobs=1, **kw)
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
