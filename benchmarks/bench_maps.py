@@ -7,7 +7,7 @@ line (y = x + noise, seeded) for 20 steps; the map is then taken at that step ov
 Timed (medians over ``--repeats`` runs, after one warm-up call that compiles/loads numba's
 cached kernels; the cold first call in a fresh process is reported on its own):
 
-- ``certificates``: :func:`pcbfopt.certificates.certificates` (one pass over the particles);
+- ``certificates``: :func:`pcbfopt.pcbf.certificates` (one pass over the particles);
 - ``map (from z, pred)``: :func:`pcbfopt.maps.feasibility_map` end to end, certificates
   included — the number the target is about;
 - ``map (given certs)``: the same with the certificates passed in (the grid alone);
@@ -33,9 +33,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import describe_machine  # noqa: E402
 
 from pcbfopt.belief import Belief  # noqa: E402
-from pcbfopt.certificates import certificates  # noqa: E402
 from pcbfopt.maps import feasibility_map  # noqa: E402
 from pcbfopt.observer import predict, step  # noqa: E402
+from pcbfopt.pcbf import certificates  # noqa: E402
 from pcbfopt.scenario import Scenario  # noqa: E402
 
 SIZE = 500

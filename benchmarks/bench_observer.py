@@ -23,9 +23,9 @@ from machine import describe_machine  # noqa: E402
 
 import pcbfopt as po  # noqa: E402
 from pcbfopt import _kernels  # noqa: E402
-from pcbfopt.certificates import certificates  # noqa: E402
 from pcbfopt.chebyshev import chebyshev_center  # noqa: E402
 from pcbfopt.observer import predict, resample, update  # noqa: E402
+from pcbfopt.pcbf import certificates  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 

@@ -454,9 +454,9 @@ def lemma1(draws: int = 2000, seed: int = 0, mu: float = 0.0) -> list[AuditRow]:
     """Lemma 1 by Monte Carlo (``draws`` one-step draws) at :func:`lemma1_state`: the printed
     Δ_b = μA1 + (1−μ)B1, the proof's A1 + (1−μ)B1 and the sound Δ_b, each against 1 − δ1;
     and the sound Δ_b under the real (consistent) filter at the same belief."""
-    from .certificates import certificates
     from .leakage import lower_bound
     from .observer import predict
+    from .pcbf import certificates
 
     sc, z, pred, x, t = lemma1_state()
     rng = np.random.default_rng(seed)
@@ -545,9 +545,9 @@ def lemma2(draws: int = 2000, seed: int = 0) -> list[AuditRow]:
     """Lemma 2 by Monte Carlo: ``draws`` resamplings of one z♯ ∈ Z0, event b(z') ≥ b(z♯) − Δ_r
     against 1 − δ2 (paper and sound), and how conservative Δ_r is: the empirical (1 − δ2)
     quantile of b(z♯) − b(z')."""
-    from .certificates import Delta_r
     from .leakage import bounds_from_log_S, log_S
     from .observer import resample, update
+    from .pcbf import Delta_r
 
     sc, z, pred, y = lemma2_state(seed=seed)
     zs = update(z, pred, y, sc)
@@ -592,8 +592,8 @@ def lemma2(draws: int = 2000, seed: int = 0) -> list[AuditRow]:
 def sup_infinite(spacings: tuple[float, ...] = (0.1, 1.0, 10.0)) -> AuditRow:
     """SPEC §E6: ψ and L grow without limit with the cloud's spread: three particles on a line at
     spacing a give ψ ≈ a²/(2‖Δ‖) − log 3 (paper mode, x̂ cloud), L = ‖Δ⁻¹‖ 2a."""
-    from .certificates import L_paper, psi
     from .observer import predict
+    from .pcbf import L_paper, psi
 
     sc = Scenario.default()
     vals = []

@@ -5,8 +5,8 @@ as a named :class:`Check` (its two sides, the margin, passed or not), and says w
 how much, and what would make the step feasible: the smallest β at this ϱ(t_{k+1}) and the
 smallest ϱ(t_{k+1}) at this β.
 
-Check identifiers are those of :data:`pcbfopt.certificates.REASONS` (the ``reasons`` of
-:func:`~pcbfopt.certificates.certificates`), plus three for the parts of the program the
+Check identifiers are those of :data:`pcbfopt.pcbf.REASONS` (the ``reasons`` of
+:func:`~pcbfopt.pcbf.certificates`), plus three for the parts of the program the
 certificates do not see:
 
 =====================  ============================================================  =========
@@ -46,10 +46,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .certificates import REASONS, mu_interval, mu_max, privacy_radius
 from .errors import ParameterError
+from .pcbf import REASONS, mu_interval, mu_max, privacy_radius
 from .program import SOC, Program
-from .step import StepData, program_from_data, step_data
+from .step_program import StepData, program_from_data, step_data
 
 if TYPE_CHECKING:
     from .belief import Belief
@@ -135,7 +135,7 @@ def grid_checks(
 
     Parameters
     ----------
-    d : the step (:func:`pcbfopt.step.step_data`).
+    d : the step (:func:`pcbfopt.step_program.step_data`).
     betas : (B,) levels β; None uses the step's own β (or no β checks when it has none).
     rhos : (R,) values of ϱ(t_{k+1}); None uses the step's own.
     budget_kind : "alpha" | "beta" (default the step's); with "beta" the privacy ball's budget
@@ -146,8 +146,8 @@ def grid_checks(
     dict id → :class:`CheckGrid` of shape (B, R). ``input_box`` of the free family needs a
     solver: it is absent here (see :func:`analyse_data` and :mod:`pcbfopt.maps`).
 
-    Only the axes are looped over (one call of :func:`~pcbfopt.certificates.privacy_radius`,
-    :func:`~pcbfopt.certificates.mu_interval` per β and :func:`~pcbfopt.certificates.mu_max`
+    Only the axes are looped over (one call of :func:`~pcbfopt.pcbf.privacy_radius`,
+    :func:`~pcbfopt.pcbf.mu_interval` per β and :func:`~pcbfopt.pcbf.mu_max`
     per ϱ); the cells are numpy expressions.
     """
     budget_kind = budget_kind or d.budget_kind
@@ -731,7 +731,7 @@ def _rho_min(d: StepData, solve_box: bool) -> tuple[float | None, bool]:
 
 def analyse_data(d: StepData, *, solve_box: bool = True, thresholds: bool = True
                  ) -> FeasibilityReport:
-    """:func:`analyse` from a prepared :class:`~pcbfopt.step.StepData`."""
+    """:func:`analyse` from a prepared :class:`~pcbfopt.step_program.StepData`."""
     checks, method, status = _checks_at(d, solve_box)
     feasible = _verdict(checks)
     prog = _verdict(checks, program_only=True)
@@ -778,16 +778,16 @@ def analyse(
 
     Parameters
     ----------
-    z, pred, sc, x, t : the step, as for :func:`pcbfopt.step.build_step`.
+    z, pred, sc, x, t : the step, as for :func:`pcbfopt.step_program.build_step`.
     beta : the level β; given, the privacy budget becomes β (``budget="beta"``, §6) unless a
         ``budget`` override says otherwise. Default: the scenario's.
     alpha : the PCBF decay α (budget (1 − α) b(z), and the linearised constraint's α b(z)).
     envelope_radius : the radius ϱ(t_{k+1}) − d̄Δt of the envelope ball (SPEC §G's
         ``envelope_radius``), replacing the scenario's envelope; or ``rho_next``: ϱ(t_{k+1})
         itself (not both).
-    u_nom, certs : as for :func:`pcbfopt.step.build_step`.
+    u_nom, certs : as for :func:`pcbfopt.step_program.build_step`.
     solve_box : allow the clarabel solve of the input-box check (free family with ``u_max``).
-    **overrides : builder options (:data:`pcbfopt.step.OVERRIDES`): mode, privacy, family, …
+    **overrides : builder options (:data:`pcbfopt.step_program.OVERRIDES`): mode, privacy, family, …
 
     Returns
     -------

@@ -37,7 +37,7 @@ import numpy as np
 from .errors import ParameterError
 from .feasibility import grid_checks, grid_verdict, min_box_radius
 from .params import Envelope
-from .step import StepData, step_data
+from .step_program import StepData, step_data
 
 if TYPE_CHECKING:
     from .belief import Belief
@@ -423,7 +423,7 @@ def feasibility_map(
     n_jobs, scheduler : joblib workers, or a Dask scheduler address (joblib's dask backend).
     block_rows : rows of β per block (one step); ``block_states``: states per block.
     progress : tqdm bar over blocks.
-    **overrides : step options (:data:`pcbfopt.step.OVERRIDES`), e.g. ``mode="paper",
+    **overrides : step options (:data:`pcbfopt.step_program.OVERRIDES`), e.g. ``mode="paper",
         privacy="certified"``.
 
     Returns

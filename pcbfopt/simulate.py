@@ -375,7 +375,7 @@ def _u_b(sc: Scenario, x: np.ndarray, t_next: float, ybar: np.ndarray, mu: float
 
 
 def _certs(z, pred, sc, x, t, **kw) -> dict:
-    from .certificates import certificates
+    from .pcbf import certificates
 
     return certificates(z, pred, sc, x=x, t=t, **kw)
 
@@ -391,7 +391,7 @@ def _max_mu(certs: dict) -> float:
 
 def _worst_direction(z: Belief, pred: Prediction, sc: Scenario, p: np.ndarray) -> np.ndarray:
     """Unit direction that lowers b♯ most at the nominal next position p: −∇b♯(p)/‖∇b♯(p)‖."""
-    from .certificates import barrier_sharp_gradient
+    from .pcbf import barrier_sharp_gradient
 
     g = np.asarray(barrier_sharp_gradient(z, pred, p, sc), dtype=np.float64)
     nrm = float(np.linalg.norm(g))
@@ -630,7 +630,7 @@ def simulate(
                 mu_k = float(certs_a["mu_max"]) if mu is None else min(mu, certs_a["mu_max"])
                 u = _u_b(sc, x, t_next, certs_a["chebyshev_center"], mu_k)
             else:
-                from .step import solve_step
+                from .step_program import solve_step
 
                 sol = solve_step(z_a, pred_a, sc, x=x, t=t)
                 status = str(sol.status)

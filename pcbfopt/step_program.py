@@ -2,7 +2,7 @@
 
 One control step at agent position x_k, time t_k, belief z and prediction ``pred`` becomes one
 convex program in cone form (:class:`~pcbfopt.program.Program`), built here from the
-certificates of :func:`pcbfopt.certificates.certificates` and from no solver:
+certificates of :func:`pcbfopt.pcbf.certificates` and from no solver:
 
 variables
     u ∈ ℝⁿ (named ``u0 … u{n−1}``), plus μ (``"mu"``) in the ``interpolation`` family;
@@ -13,20 +13,20 @@ objective
     the linearised b♯ within the constraints; ε makes the minimiser unique).
 privacy ``"certified"``
     the ball ‖p(u) − ȳ‖ ≤ ρ_priv, ρ_priv = G⁻¹((budget − Δ_r)/c_B − ψ) − e
-    (:func:`~pcbfopt.certificates.privacy_radius`): exactly the p where Δ_b(p) + Δ_r ≤ budget
+    (:func:`~pcbfopt.pcbf.privacy_radius`): exactly the p where Δ_b(p) + Δ_r ≤ budget
     (Lemma 1's proof, mode paper or sound), budget = (1 − α) b(z) (``budget="alpha"``) or β
     (``budget="beta"``, §6; Theorem 2 needs b(z) ≥ β, which :func:`pcbfopt.feasibility.analyse`
     checks). Conditional on y0 through Δ_r (SPEC §D).
 privacy ``"linearised"``
     b♯(y0) + ∇b♯(y0)ᵀ(p(u) − y0) − margin ≥ α b(z) + Δ_r, y0 = p(u_nom), with the exact gradient
     of b♯(y) = b(z♯(y)) through the weight update
-    (:func:`~pcbfopt.certificates.barrier_sharp_gradient`); margin 0 (``"nominal"``) or
+    (:func:`~pcbfopt.pcbf.barrier_sharp_gradient`); margin 0 (``"nominal"``) or
     c_B G(e) (``"robust"``). Not a certificate.
 tracking envelope
     ‖p(u) − x_q(t_{k+1})‖ ≤ ϱ(t_{k+1}) − d̄Δt (Remark 3).
 family
     ``"free"`` (any u) or ``"interpolation"``: u = u_t + μ(u_p − u_t) with μ in the §6 interval
-    (:func:`~pcbfopt.certificates.mu_interval`, or [0, μ_max] when β is not given). In this family
+    (:func:`~pcbfopt.pcbf.mu_interval`, or [0, μ_max] when β is not given). In this family
     the privacy, envelope and box constraints stay in the program as well (they are then
     intervals in μ; in mode sound with ``budget="beta"`` the ball and the μ-interval coincide).
 input box
@@ -48,15 +48,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 import time
-import types
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .certificates import (
+from .errors import ParameterError
+from .params import check_choice
+from .pcbf import (
     Delta_b_at,
     Increment,
     alpha_thm2,
@@ -67,8 +67,6 @@ from .certificates import (
     mu_max,
     privacy_radius,
 )
-from .errors import ParameterError
-from .params import check_choice
 from .program import SOC, Program
 from .solution import Solution, Status
 
@@ -131,7 +129,7 @@ def _finite_or_none(v: float | None) -> float | None:
 class StepData:
     """Everything the step program and the feasibility analyser need, as small arrays/scalars.
 
-    Built once per step by :func:`step_data` from :func:`~pcbfopt.certificates.certificates`
+    Built once per step by :func:`step_data` from :func:`~pcbfopt.pcbf.certificates`
     (the belief-dependent part, one pass over the particles) and the step options (the rest is
     O(1)). Attribute names follow the paper: ``ybar`` ȳ, ``xq`` x_q(t_{k+1}), ``Dq`` D_q,
     ``up``/``ut`` u_p/u_t, ``psi`` ψ, ``G`` the increment bound (L s in mode paper, g in mode
@@ -192,7 +190,7 @@ class StepData:
         )
 
     def rho_priv_for(self, budget: float) -> float | None:
-        """ρ_priv at another budget (:func:`~pcbfopt.certificates.privacy_radius`)."""
+        """ρ_priv at another budget (:func:`~pcbfopt.pcbf.privacy_radius`)."""
         return privacy_radius(budget, self.Delta_r, self.psi, self.G, self.e, self.cB)
 
     def lin_rhs(self) -> float:
@@ -295,7 +293,7 @@ def step_data(
     ----------
     z, pred, sc, x, t : belief, ``predict(z, sc, rng)``, scenario, x_k, t_k.
     u_nom : nominal control (default u_t); y0 = p(u_nom).
-    certs : a dict from :func:`~pcbfopt.certificates.certificates` for this (z, pred, x, t) —
+    certs : a dict from :func:`~pcbfopt.pcbf.certificates` for this (z, pred, x, t) —
         reused as it is (its Δ_r is conditional on its ``y0``); computed here when None.
     **overrides : any of :data:`OVERRIDES`, replacing the scenario's ``[privacy]`` option of the
         same name; ``rho_next`` replaces ϱ(t_{k+1}) (the feasibility maps use it). Passing
@@ -336,7 +334,7 @@ def step_data(
                              bound=overrides.get("bound"))
     elif not isinstance(certs, dict) or "chebyshev_center" not in certs:
         raise ParameterError.of("certs", type(certs).__name__,
-                                "a dict returned by pcbfopt.certificates.certificates")
+                                "a dict returned by pcbfopt.pcbf.certificates")
     elif certs.get("mode") != mode:
         raise ParameterError.of("certs['mode']", certs.get("mode"),
                                 f"the step's mode {mode!r} (recompute the certificates)")
@@ -580,7 +578,7 @@ def step_report(
 ) -> dict:
     """The JSON object of ``pcbfopt step`` (SPEC §G): certificates + the solve.
 
-    The keys of :func:`~pcbfopt.certificates.certificates` (its extras included), with
+    The keys of :func:`~pcbfopt.pcbf.certificates` (its extras included), with
     ``feasible``/``reasons`` from :func:`pcbfopt.feasibility.analyse` (the checks that apply to
     the configured program), plus ``status``, ``u``, ``mu``, ``backend``, ``solve_time_s``;
     ``Delta_b``, ``Delta_tot`` and ``alpha_thm2`` are at the returned u (None when infeasible),
@@ -627,17 +625,3 @@ def step_report(
         family=d.family,
     )
     return out
-
-
-# ---------------------------------------------------------------------------------------------
-# ``pcbfopt.step`` is also the observer's step function of SPEC §A (``po.step(z, y, sc, rng)``).
-# Importing this module sets the package attribute ``pcbfopt.step`` to the module, which would
-# shadow that function; so the module forwards calls to :func:`pcbfopt.observer.step`.
-class _StepModule(types.ModuleType):
-    def __call__(self, z, y, sc, rng):  # noqa: D102 - see pcbfopt.observer.step
-        from .observer import step as _observer_step
-
-        return _observer_step(z, y, sc, rng)
-
-
-sys.modules[__name__].__class__ = _StepModule

@@ -18,8 +18,8 @@ from hypothesis import strategies as st
 from scipy import integrate
 from scipy.stats import chi2, multivariate_normal
 
-from pcbfopt import certificates as C
 from pcbfopt import leakage
+from pcbfopt import pcbf as C
 from pcbfopt.belief import Belief
 from pcbfopt.errors import ParameterError
 from pcbfopt.observer import (

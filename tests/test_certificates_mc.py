@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from scipy.stats import beta as beta_dist
 
-from pcbfopt import certificates as C
 from pcbfopt import leakage
+from pcbfopt import pcbf as C
 from pcbfopt.belief import Belief
 from pcbfopt.observer import log_likelihood, predict, resample, step, update
 from pcbfopt.scenario import Scenario

@@ -24,13 +24,13 @@ from pcbfopt.solvers import solve
 from test_step import beta_for_radius, cloud_center, make_step
 
 from pcbfopt.belief import Belief
-from pcbfopt.certificates import certificates
 from pcbfopt.errors import ParameterError
 from pcbfopt.feasibility import CHECKS, FeasibilityReport, analyse, grid_checks
 from pcbfopt.observer import predict, step
+from pcbfopt.pcbf import certificates
 from pcbfopt.scenario import Scenario
 from pcbfopt.solution import Status
-from pcbfopt.step import build_step, step_data
+from pcbfopt.step_program import build_step, step_data
 
 HYP = settings(max_examples=40, deadline=None, derandomize=True,
                suppress_health_check=[HealthCheck.too_slow])
@@ -118,7 +118,7 @@ def test_linearised_verdict_equals_brute_force(seed, n, mode, alpha, f2, margin)
     d = step_data(z, pred, sc, x, t, **opts)
     rep = analyse(z, pred, sc, x, t, **opts)
     # brute force in p-space: the envelope ball ∩ {b♯(y0) + gᵀ(p − y0) − m ≥ α b + Δ_r}
-    from pcbfopt.certificates import barrier_sharp, barrier_sharp_gradient
+    from pcbfopt.pcbf import barrier_sharp, barrier_sharp_gradient
 
     c = d.certs
     y0 = np.array(c["y0"])

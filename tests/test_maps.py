@@ -19,11 +19,11 @@ import pytest
 from test_step import beta_for_radius, make_step
 
 import pcbfopt.maps as maps
-from pcbfopt.certificates import certificates
 from pcbfopt.errors import ParameterError
 from pcbfopt.feasibility import analyse
 from pcbfopt.maps import FeasibilityMap, envelope_values, feasibility_map, trajectory_map
 from pcbfopt.params import Envelope
+from pcbfopt.pcbf import certificates
 
 
 def _step(seed=1, n=2, mode="sound"):

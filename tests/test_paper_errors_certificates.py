@@ -14,8 +14,8 @@ import pytest
 from scipy.special import logsumexp
 from scipy.stats import beta as beta_dist
 
-from pcbfopt import certificates as C
 from pcbfopt import leakage
+from pcbfopt import pcbf as C
 from pcbfopt.belief import Belief
 from pcbfopt.observer import log_likelihood, predict, resample, update
 from pcbfopt.scenario import Scenario

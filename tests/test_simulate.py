@@ -327,7 +327,7 @@ def test_proxy_differs_only_through_the_observer_randomness(small):
 
 
 def test_worst_disturbance_lowers_the_barrier_most(small):
-    from pcbfopt.certificates import barrier_sharp
+    from pcbfopt.pcbf import barrier_sharp
 
     r = simulate(small, controller="track", seed=2, exact_kl_every=0, horizon=0.3,
                  disturbance="worst")
@@ -345,8 +345,8 @@ def test_worst_disturbance_lowers_the_barrier_most(small):
 
 
 def test_certified_columns_are_the_certificates_at_the_replayed_state(small):
-    from pcbfopt.certificates import certificates
     from pcbfopt.leakage import lower_bound
+    from pcbfopt.pcbf import certificates
 
     r = simulate(small, controller="track", seed=3, exact_kl_every=0, horizon=0.5,
                  certify_modes=("sound", "paper"), observer="paper")

@@ -25,14 +25,14 @@ from pcbfopt.solvers import available, solve
 from scipy.stats import beta as beta_dist
 
 from pcbfopt.belief import Belief
-from pcbfopt.certificates import barrier_sharp, certificates
 from pcbfopt.chebyshev import chebyshev_center
 from pcbfopt.errors import ParameterError
 from pcbfopt.leakage import barrier
 from pcbfopt.observer import predict, update
+from pcbfopt.pcbf import barrier_sharp, certificates
 from pcbfopt.scenario import Scenario
 from pcbfopt.solution import Status
-from pcbfopt.step import EPS_PRIVACY, build_step, solve_step, step_data, step_report
+from pcbfopt.step_program import EPS_PRIVACY, build_step, solve_step, step_data, step_report
 
 HYP = settings(max_examples=30, deadline=None, derandomize=True,
                suppress_health_check=[HealthCheck.too_slow])
@@ -462,9 +462,10 @@ def test_bad_inputs_raise():
         solve_step(z, pred, sc, x, t, backend="nope", options={"rho_next": 0.0})
 
 
-def test_po_step_is_still_the_observer_step_after_importing_this_module():
+def test_po_step_and_po_certificates_stay_functions_after_importing_the_modules():
     import pcbfopt as po
-    import pcbfopt.step  # noqa: F401 - sets the package attribute to the module
+    import pcbfopt.pcbf  # noqa: F401
+    import pcbfopt.step_program  # noqa: F401
     from pcbfopt.observer import step as observer_step
 
     sc, z, pred, x, t = make_step(80)
@@ -472,3 +473,4 @@ def test_po_step_is_still_the_observer_step_after_importing_this_module():
     b = observer_step(z, x, sc, np.random.default_rng(1))
     np.testing.assert_array_equal(a.logw, b.logw)
     np.testing.assert_array_equal(a.xhat, b.xhat)
+    assert callable(po.certificates) and po.certificates is pcbfopt.pcbf.certificates
