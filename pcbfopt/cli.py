@@ -120,16 +120,17 @@ def cmd_feasibility(args) -> int:
 def cmd_backends(args) -> int:
     from . import solvers
 
-    rows = [solvers.info(name) for name in solvers.known()]
+    rows = [solvers.info(name).as_dict() for name in solvers.known()]
     if args.json:
         print(json.dumps(jsonable(rows)))
         return 0
-    print(f"{'backend':<22}{'installed':<14}{'cones':<7}{'warm start'}")
+    print(f"{'backend':<22}{'installed':<16}{'cones':<7}{'warm start':<12}{'install with'}")
     for r in rows:
-        ver = r.get("version") or "no"
+        ver = r["version"] if r["installed"] else "not installed"
         cones = "yes" if r.get("cones") else "no"
         ws = "yes" if r.get("warm_start") else "no"
-        print(f"{r['name']:<22}{ver:<14}{cones:<7}{ws}")
+        extra = f'pip install "pcbfopt[{r["extra"]}]"' if r["extra"] != "clarabel" else "(core)"
+        print(f"{r['name']:<22}{ver:<16}{cones:<7}{ws:<12}{extra}")
     return 0
 
 
@@ -207,13 +208,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="closed loop on a scenario TOML")
     p.add_argument("scenario", metavar="SCENARIO.toml", nargs="?", help="default: built-in")
-    p.add_argument("--controller", choices=["program", "track", "compliant", "obfuscate"])
+    p.add_argument(
+        "--controller",
+        choices=["program", "track", "compliant", "obfuscate"],
+        help="default: the scenario's [simulate] controller",
+    )
     p.add_argument(
         "--observer",
-        choices=["paper", "robust"],
-        default="paper",
-        help="the scenario's observer, or the robust preset (systematic + jitter)",
+        choices=["scenario", "paper", "robust"],
+        default="scenario",
+        help="the scenario's observer, the paper's, or the robust preset "
+        "(systematic resampling + jitter 0.1)",
     )
+    p.add_argument("--observer-model", dest="observer_model", choices=["exact", "proxy"])
+    p.add_argument("--horizon", type=float, help="seconds (default t* + 2)")
+    p.add_argument("--backend", help="solver backend for controller 'program'")
+    p.add_argument("--fallback", choices=["track", "max_mu"])
+    p.add_argument("--disturbance", choices=["uniform", "none", "worst"])
     p.add_argument("--seed", type=int)
     p.add_argument("--out", default="pcbfopt-out/simulate", help="output folder")
     p.add_argument("--quiet", action="store_true")
@@ -251,17 +262,31 @@ def build_parser() -> argparse.ArgumentParser:
         help="envelope parameter on the second axis",
     )
     p.add_argument("--mode", choices=["sound", "paper"])
+    p.add_argument(
+        "--privacy",
+        choices=["certified", "linearised"],
+        help="privacy constraint (default: the scenario's)",
+    )
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (optional)")
     p.add_argument("--jobs", type=int, default=-1, help="joblib workers")
     p.add_argument("--out", default="pcbfopt-out/map")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_map)
 
-    p = sub.add_parser("mc", help="Monte-Carlo checks of the probability claims")
+    p = sub.add_parser("mc", help="Monte-Carlo checks of the probability claims (closed loop)")
     p.add_argument("--scenario", metavar="S.toml")
-    p.add_argument("--draws", type=int, default=2000)
-    p.add_argument("--states", type=int, default=4)
-    p.add_argument("--scheduler", metavar="ADDRESS")
+    p.add_argument("--draws", type=int, default=2000, help="episodes per controller")
+    p.add_argument("--horizon", type=float, default=1.0, help="episode length (s)")
+    p.add_argument(
+        "--controllers",
+        nargs="+",
+        default=["track", "obfuscate"],
+        choices=["program", "track", "compliant", "obfuscate"],
+    )
+    p.add_argument("--observer", choices=["scenario", "paper", "robust"], default="paper")
+    p.add_argument("--mu", type=float, help="fixed μ for obfuscate (default μ_max)")
+    p.add_argument("--chunk", type=int, default=50, help="episodes per resumable chunk")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (optional)")
     p.add_argument("--jobs", type=int, default=-1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="pcbfopt-out/mc")
@@ -270,6 +295,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("audit", help="which of the paper's claims hold, with numbers")
     p.add_argument("--out", default=None, help="also write the table as Markdown here")
+    p.add_argument("--draws", type=int, default=2000, help="Monte-Carlo draws per claim")
+    p.add_argument("--beliefs", type=int, default=300, help="random beliefs for Theorem 1")
+    p.add_argument("--seeds", type=int, default=6, help="closed-loop runs for freezing")
+    p.add_argument("--jobs", type=int)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_audit)
 

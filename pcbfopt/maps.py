@@ -596,7 +596,7 @@ def run_map_command(args: Any) -> FeasibilityMap:
     lo, hi, cnt = args.rhos
     vals = _linspace("--rhos", lo, hi, cnt)
     axis_kw = {{"rho": "rhos", "rho0": "rho0s", "exponent": "exponents"}[args.axis]: vals}
-    ov = {} if getattr(args, "mode", None) is None else {"mode": args.mode}
+    ov = {k: getattr(args, k) for k in ("mode", "privacy") if getattr(args, k, None) is not None}
     jobs = getattr(args, "jobs", -1)
     common = dict(out=args.out, n_jobs=jobs, scheduler=args.scheduler,
                   progress=not args.quiet, **axis_kw, **ov)

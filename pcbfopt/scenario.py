@@ -222,7 +222,10 @@ class Scenario:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as e:
             raise ParameterError(f"scenario file {str(p)!r} is not valid TOML: {e}") from None
-        return cls.from_dict(data)
+        try:
+            return cls.from_dict(data)
+        except ParameterError as e:
+            raise ParameterError(f"scenario file {str(p)!r}: {e}", e.field) from None
 
     @classmethod
     def from_dict(cls, data: dict) -> Scenario:

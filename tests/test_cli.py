@@ -1,0 +1,245 @@
+"""The command line (SPEC §G): keys, exit codes, one-line errors; the commands run end to end."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import pcbfopt as po
+from pcbfopt.cli import jsonable, main
+
+SPEC_STEP_KEYS = (
+    "H_lower b log_S_x log_S_r log_S_t log_S_joint chebyshev_center chebyshev_radius psi L "
+    "kappa A1 B1 Delta_b Delta_r Delta_tot alpha alpha_thm2 delta_f mu_max mu_interval "
+    "privacy_radius envelope_center envelope_radius feasible reasons status u mu backend "
+    "solve_time_s conditional_on_y0"
+).split()
+
+
+@pytest.fixture(scope="module")
+def saved_step(tmp_path_factory):
+    """A belief after a few observer steps along the reference, saved as SPEC §G's .npz."""
+    d = tmp_path_factory.mktemp("cli")
+    sc = po.Scenario.default().with_(observer={"N": 300, "N0": 150})
+    (d / "s.toml").write_text(sc.to_toml())
+    rng = np.random.default_rng(0)
+    z = po.Belief.initial(sc, sc.agent.x0, rng)
+    for k in range(1, 6):
+        z = po.step(z, sc.reference(k * sc.dt) + 0.05 * rng.standard_normal(2), sc, rng)
+    z.save(d / "z.npz")
+    x = sc.reference(0.5)
+    return d, sc, z, x
+
+
+def run_cli(args, capsys):
+    rc = main(args)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_step_json_has_every_spec_key(saved_step, capsys):
+    d, sc, z, x = saved_step
+    args = [
+        "step",
+        "--scenario",
+        str(d / "s.toml"),
+        "--belief",
+        str(d / "z.npz"),
+        "--state",
+        *map(str, x),
+        "--time",
+        "0.5",
+        "--json",
+    ]
+    rc, out, err = run_cli(args, capsys)
+    assert rc == 0, err
+    obj = json.loads(out)
+    missing = [k for k in SPEC_STEP_KEYS if k not in obj]
+    assert not missing
+    assert obj["backend"] == "clarabel" and obj["conditional_on_y0"] is True
+    assert isinstance(obj["reasons"], list) and isinstance(obj["chebyshev_center"], list)
+    # independent check: the JSON's certificate values are those of the library call
+    pred = po.predict(z, sc, np.random.default_rng(sc.simulate.seed))
+    c = po.certificates(z, pred, sc, x=x, t=0.5)
+    assert obj["b"] == pytest.approx(c["b"]) and obj["psi"] == pytest.approx(c["psi"])
+    np.testing.assert_allclose(obj["chebyshev_center"], c["chebyshev_center"])
+    if obj["status"] == "optimal":
+        u = np.array(obj["u"])
+        # the returned u keeps the tracking envelope (SPEC §F)
+        p = x + sc.dt * u
+        assert np.linalg.norm(p - np.array(obj["envelope_center"])) <= (
+            obj["envelope_radius"] + 1e-6
+        )
+
+
+def test_step_text_output_and_other_backend(saved_step, capsys):
+    d, sc, z, x = saved_step
+    args = [
+        "step",
+        "--belief",
+        str(d / "z.npz"),
+        "--scenario",
+        str(d / "s.toml"),
+        "--state",
+        *map(str, x),
+        "--time",
+        "0.5",
+    ]
+    backend = "daqp" if "daqp" in po.solvers.available() else "clarabel"
+    rc, out, err = run_cli([*args, "--backend", backend], capsys)
+    assert rc == 0, err
+    assert f"backend: {backend}" in out
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        ({"belief": "missing.npz"}, "missing.npz"),
+        ({"belief": "junk.npz"}, "junk.npz"),
+        ({"state": ["1.0"]}, "--state"),
+        ({"state": ["1.0", "nan"]}, "--state"),
+        ({"time": "-1"}, "--time"),
+        ({"backend": "nope"}, "nope"),
+        ({"scenario": "bad.toml"}, "bad.toml"),
+    ],
+)
+def test_bad_input_gives_exit_2_and_one_line(saved_step, capsys, change, needle):
+    d, sc, z, x = saved_step
+    (d / "junk.npz").write_text("not a zip")
+    (d / "bad.toml").write_text("[observer]\nN = -1\n")
+    opts = {
+        "belief": str(d / "z.npz"),
+        "state": list(map(str, x)),
+        "time": "0.5",
+        "scenario": str(d / "s.toml"),
+        "backend": None,
+    }
+    opts.update(change)
+    if opts["belief"] in ("missing.npz", "junk.npz"):
+        opts["belief"] = str(d / opts["belief"])
+    if opts["scenario"] == "bad.toml":
+        opts["scenario"] = str(d / "bad.toml")
+    args = [
+        "step",
+        "--scenario",
+        opts["scenario"],
+        "--belief",
+        opts["belief"],
+        "--state",
+        *opts["state"],
+        "--time",
+        opts["time"],
+        "--json",
+    ]
+    if opts["backend"]:
+        args += ["--backend", opts["backend"]]
+    rc, out, err = run_cli(args, capsys)
+    assert rc == 2
+    assert out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0]
+
+
+def test_feasibility_text_and_json(saved_step, capsys):
+    d, sc, z, x = saved_step
+    base = [
+        "feasibility",
+        "--scenario",
+        str(d / "s.toml"),
+        "--belief",
+        str(d / "z.npz"),
+        "--state",
+        *map(str, x),
+        "--time",
+        "0.5",
+        "--beta",
+        "2.0",
+    ]
+    rc, out, err = run_cli([*base, "--json"], capsys)
+    assert rc == 0, err
+    rep = json.loads(out)
+    assert "feasible" in rep and "checks" in rep and "reasons" in rep
+    rc, out, err = run_cli(base, capsys)
+    assert rc == 0 and len(out.strip()) > 40
+
+
+def test_backends_lists_installed_with_capabilities(capsys):
+    rc, out, err = run_cli(["backends", "--json"], capsys)
+    assert rc == 0
+    rows = {r["name"]: r for r in json.loads(out)}
+    assert rows["clarabel"]["cones"] is True and rows["clarabel"]["installed"] is True
+    for name in po.solvers.available():
+        assert rows[name]["installed"]
+    rc, out, _ = run_cli(["backends"], capsys)
+    assert "clarabel" in out and "cones" in out
+
+
+def test_audit_and_map_commands_write_results(tmp_path, saved_step, capsys):
+    d, sc, z, x = saved_step
+    rc, out, err = run_cli(
+        [
+            "map",
+            "--scenario",
+            str(d / "s.toml"),
+            "--belief",
+            str(d / "z.npz"),
+            "--state",
+            *map(str, x),
+            "--time",
+            "0.5",
+            "--betas",
+            "0.5",
+            "20",
+            "30",
+            "--rhos",
+            "0.05",
+            "3",
+            "30",
+            "--privacy",
+            "certified",
+            "--out",
+            str(tmp_path / "map"),
+            "--quiet",
+            "--jobs",
+            "1",
+        ],
+        capsys,
+    )
+    assert rc == 0, err
+    with np.load(tmp_path / "map" / "map.npz") as m:
+        assert m["verdict"].shape in ((30, 30),)
+    assert (tmp_path / "map" / "map.png").stat().st_size > 1000
+
+
+def test_bench_needs_the_benchmarks_folder(tmp_path, capsys):
+    rc, out, err = run_cli(["bench", "report", "--out", str(tmp_path)], capsys)
+    assert rc == 2 and "benchmark scripts" in err
+
+
+def test_jsonable_turns_non_finite_into_null():
+    obj = jsonable({"a": np.array([1.0, np.inf]), "b": np.float64("nan"), "c": (np.int64(3),)})
+    assert obj == {"a": [1.0, None], "b": None, "c": [3]}
+    json.dumps(obj)
+
+
+def test_console_script_entry_point_runs():
+    r = subprocess.run(
+        [sys.executable, "-m", "pcbfopt.cli", "--help"], capture_output=True, text=True, check=False
+    )
+    assert r.returncode == 0
+    for cmd in (
+        "demo",
+        "simulate",
+        "step",
+        "feasibility",
+        "map",
+        "mc",
+        "audit",
+        "bench",
+        "backends",
+    ):
+        assert cmd in r.stdout
