@@ -35,7 +35,7 @@ from scipy.special import logsumexp
 from . import _kernels
 from .belief import Belief
 from .errors import ParameterError
-from .params import lambda_gain
+from .params import check_point, lambda_gain
 
 if TYPE_CHECKING:
     from .scenario import Scenario
@@ -94,13 +94,6 @@ def _check_belief(z: Belief, sc: Scenario) -> None:
         raise ParameterError.of("z", type(z).__name__, "a pcbfopt.Belief")
     if z.n != sc.n:
         raise ParameterError.of("z.n", z.n, f"the scenario's n = {sc.n}")
-
-
-def _check_y(y: np.ndarray, n: int, name: str = "y") -> np.ndarray:
-    y = np.asarray(y, dtype=np.float64)
-    if y.shape != (n,) or not np.all(np.isfinite(y)):
-        raise ParameterError.of(name, np.asarray(y).tolist(), f"a finite point of {n} coordinates")
-    return y
 
 
 def _check_rng(rng: object) -> np.random.Generator:
@@ -196,7 +189,7 @@ def update(z: Belief, pred: Prediction, y: np.ndarray, sc: Scenario) -> Belief:
     P♯ = (I − K)P⁻ with K = P⁻(P⁻ + Δ)⁻¹. θ is unchanged.
     """
     _check_belief(z, sc)
-    y = _check_y(y, sc.n)
+    y = check_point("y", y, sc.n)
     if pred.N != z.N:
         raise ParameterError.of("pred.N", pred.N, f"the belief's N = {z.N}")
     if _kernels.enabled():
@@ -303,7 +296,7 @@ def resample(
             raise ParameterError.of(
                 "y", None, 'the current observation (filter="consistent" re-initialises x̂ = y)'
             )
-        y = _check_y(y, n)
+        y = check_point("y", y, n)
     n_fresh_min = int(round(ob.fresh * N))
     n_keep = N - n_fresh_min
     if ob.resampling == "paper":

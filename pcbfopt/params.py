@@ -28,6 +28,7 @@ __all__ = [
     "check_choice",
     "check_positive",
     "check_finite_array",
+    "check_point",
     "check_spd",
 ]
 
@@ -75,6 +76,17 @@ def check_finite_array(name: str, value: Any, shape: tuple[int | None, ...]) -> 
         )
     if not np.all(np.isfinite(a)):
         raise ParameterError(f"{name} contains non-finite values: finite numbers only", name)
+    return a
+
+
+def check_point(name: str, value: Any, n: int) -> np.ndarray:
+    """Return ``value`` as a finite float64 point of ℝⁿ, shape (n,)."""
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ParameterError.of(name, value, f"a finite point of {n} coordinates") from None
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ParameterError.of(name, a.tolist(), f"a finite point of {n} coordinates")
     return a
 
 

@@ -54,6 +54,7 @@ from .observer import (
     log_likelihood,
     paper_copies,
 )
+from .params import check_point
 
 if TYPE_CHECKING:
     from .scenario import Scenario
@@ -157,16 +158,6 @@ def _check_zp(z: object, pred: object, sc: Scenario) -> None:
                 f"{name} has shape {np.shape(arr)}: shape {shape} (the belief's N, n) is accepted",
                 name,
             )
-
-
-def _check_point(name: str, v: object, n: int) -> np.ndarray:
-    try:
-        a = np.asarray(v, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ParameterError.of(name, v, f"a finite point of {n} coordinates") from None
-    if a.shape != (n,) or not np.all(np.isfinite(a)):
-        raise ParameterError.of(name, np.asarray(v).tolist(), f"a finite point of {n} coordinates")
-    return a
 
 
 def _check_points(name: str, v: object, n: int) -> tuple[np.ndarray, bool]:
@@ -750,7 +741,7 @@ def Delta_r(
     _check_zp(z, pred, sc)
     mode = _check_mode(sc, mode)
     kind = bound_kind(sc, mode, bound)
-    y0 = _check_point("y0", y0, sc.n)
+    y0 = check_point("y0", y0, sc.n)
     return _Delta_r_at(_sharp(z, pred, sc, y0), z, sc, mode, kind, y0)
 
 
@@ -1371,16 +1362,16 @@ def certificates(
     mode = _check_mode(sc, mode)
     kind = bound_kind(sc, mode, bound)
     n = sc.n
-    x = _check_point("x", x, n)
+    x = check_point("x", x, n)
     t = _check_real("t", t, "a finite time >= 0", lo=0.0)
     if mu is not None:
         mu = _check_real("mu", mu, "a number in [0, 1]")
         if not 0.0 <= mu <= 1.0:
             raise ParameterError.of("mu", mu, "a number in [0, 1]")
     if u is not None:
-        u = _check_point("u", u, n)
+        u = check_point("u", u, n)
     if y is not None:
-        y = _check_point("y", y, n)
+        y = check_point("y", y, n)
     beta = sc.privacy.beta if beta is None else _check_real("beta", beta, "a finite number > 0")
     if beta is not None and not beta > 0:
         raise ParameterError.of("beta", beta, "a finite number > 0")
