@@ -243,3 +243,26 @@ def test_console_script_entry_point_runs():
         "backends",
     ):
         assert cmd in r.stdout
+
+
+def test_pcbfopt_demo_command_writes_images(tmp_path):
+    """The main job itself, through the installed console script (one seed to keep CI short)."""
+    import shutil
+
+    exe = shutil.which("pcbfopt")
+    cmd = [exe] if exe else [sys.executable, "-m", "pcbfopt.cli"]
+    out = tmp_path / "demo"
+    r = subprocess.run(
+        [*cmd, "demo", "--seeds", "1", "--quiet", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr
+    assert "| observer | agent |" in r.stdout
+    pngs = sorted(out.glob("*.png"))
+    assert len(pngs) >= 5
+    for p in pngs:
+        data = p.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000, p.name
