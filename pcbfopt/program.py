@@ -18,6 +18,7 @@ the solver call.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -26,11 +27,13 @@ from typing import Any
 import numpy as np
 
 from .errors import ProgramError
-from .polytope import ball_halfspaces, unit_ball_polytope
+from .polytope import unit_ball_polytope
 
 __all__ = ["SOC", "Program"]
 
 _EMPTY = np.zeros(0)
+_MAXAT = np.maximum.reduceat
+_MINRED = np.minimum.reduce
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
@@ -56,6 +59,78 @@ def _finite(name: str, a: np.ndarray) -> None:
         raise ProgramError(
             f"{name} has a non-finite entry {a[bad]!r} at index {bad}: only lb/ub may hold ±inf"
         )
+
+
+_HALFSPACE_CACHE: dict[tuple, tuple] = {}
+
+
+def _cone_halfspaces(cones: tuple, facets: int) -> np.ndarray:
+    """The stacked ``A_i F_i`` of the inscribed polytopes of ``cones`` (all balls), read-only.
+
+    Checks that every cone is a ball of dimension 1..3. Cached by the identity of the ``F``
+    arrays (kept alive by the cache, so an id is never reused while cached): a builder that
+    passes the same read-only ``F`` at every step pays for the products once.
+    """
+    for i, cone in enumerate(cones):
+        if not cone.is_ball:
+            raise ProgramError(
+                f"cones[{i}] has c ≠ 0: only balls (c = 0) have an inscribed polytope; use a "
+                "cone-capable backend"
+            )
+        if cone.k not in (1, 2, 3):
+            raise ProgramError(
+                f"cones[{i}] has dimension {cone.k}: an inscribed polytope needs 1..3"
+            )
+    key = (facets, *(id(c.F) for c in cones))
+    hit = _HALFSPACE_CACHE.get(key)
+    if hit is not None and all(f is c.F for f, c in zip(hit[0], cones, strict=True)):
+        return hit[1]
+    G = _ro(np.vstack([unit_ball_polytope(c.k, facets)[0] @ c.F for c in cones]))
+    if not all(c.F.flags.writeable is False for c in cones):
+        return G  # a writable F may change: do not cache
+    if len(_HALFSPACE_CACHE) >= 256:
+        _HALFSPACE_CACHE.clear()
+    _HALFSPACE_CACHE[key] = (tuple(c.F for c in cones), G)
+    return G
+
+
+_STRUCTURE_CACHE: dict[tuple, tuple] = {}
+
+
+def _structure(p: Program, lfin: np.ndarray, ufin: np.ndarray) -> tuple:
+    """``(E, K, spans, Z, max|P|)`` of :meth:`Program._vform`, shared by structure.
+
+    Keyed by the identity of the read-only arrays ``P``, ``A``, ``G`` and the cones' ``F``/``c``
+    (kept alive by the cache and compared with ``is``, so a hit is the very same data) and by
+    the finite-bound pattern: a step-program builder that reuses its structural arrays pays for
+    the stacking once, not at every step. Arrays that are writable are not cached.
+    """
+    arrays = (p.P, p.A, p.G, *(a for c in p.cones for a in (c.F, c.c)))
+    cacheable = not any(a.flags.writeable for a in arrays)
+    if cacheable:
+        key = (*(id(a) for a in arrays), lfin.tobytes(), ufin.tobytes())
+        hit = _STRUCTURE_CACHE.get(key)
+        if hit is not None and all(a is b for a, b in zip(hit[0], arrays, strict=True)):
+            return hit[1]
+    nv = p.nv
+    eye = np.eye(nv)
+    E = np.vstack((p.G, eye * ufin[:, None], -eye * lfin[:, None]))
+    if p.cones:
+        K = np.vstack([np.vstack((c.c[None, :], c.F)) for c in p.cones])
+    else:
+        K = np.zeros((0, nv))
+    spans = []
+    o = 0
+    for c in p.cones:
+        spans.append((o, o + 1, o + 1 + c.k))
+        o += 1 + c.k
+    Z = np.hstack((p.P, p.A.T, p.G.T, eye, -eye, -K.T))
+    out = (E, K, tuple(spans), Z, float(np.abs(p.P).max()))
+    if cacheable:
+        if len(_STRUCTURE_CACHE) >= 256:
+            _STRUCTURE_CACHE.clear()
+        _STRUCTURE_CACHE[key] = (arrays, out)
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,10 +198,16 @@ class SOC:
         if not np.isfinite(d):
             raise ProgramError(f"SOC.d (ball radius) = {d!r}: expected a finite float")
         # validated here: build without re-checking (the hot path of step programs)
+        return cls._trusted(_ro(S), _ro(-center), _ro(np.zeros(S.shape[1])), d)
+
+    @classmethod
+    def _trusted(cls, F: np.ndarray, g: np.ndarray, c: np.ndarray, d: float) -> SOC:
+        """An SOC from arrays already known to be valid (float, shapes, finite; no copy).
+
+        For pcbfopt's own builders only: nothing is checked. The arrays should be read-only.
+        """
         cone = object.__new__(cls)
-        for name, val in (("F", _ro(S)), ("g", _ro(-center)), ("c", _ro(np.zeros(S.shape[1]))),
-                          ("d", d)):
-            object.__setattr__(cone, name, val)
+        cone.__dict__.update(F=F, g=g, c=c, d=d)
         return cone
 
     def violation(self, x: np.ndarray) -> float:
@@ -259,6 +340,38 @@ class Program:
         return _ro(v)
 
     @classmethod
+    def _trusted(
+        cls,
+        P: np.ndarray,
+        q: np.ndarray,
+        A: np.ndarray,
+        b: np.ndarray,
+        G: np.ndarray,
+        h: np.ndarray,
+        lb: np.ndarray,
+        ub: np.ndarray,
+        cones: tuple[SOC, ...] = (),
+        names: tuple[str, ...] | None = None,
+        polytope_facets: int | None = None,
+    ) -> Program:
+        """A Program from arrays already known to be valid, without any check or copy.
+
+        For pcbfopt's own builders (the step program, :meth:`to_polytope`), whose shapes are
+        right by construction: ``P`` symmetric PSD ``(nv, nv)``, ``A``/``G`` 2-D with ``nv``
+        columns (``(0, nv)`` when absent), ``b``/``h``/``lb``/``ub`` 1-D, finite except
+        ``±inf`` bounds, cones :class:`SOC` with ``nv`` columns, names a tuple or None. The
+        arrays are made read-only (they become the program's). Users call ``Program(...)``.
+        """
+        for a in (P, q, A, b, G, h, lb, ub):
+            a.flags.writeable = False
+        prog = object.__new__(cls)
+        prog.__dict__.update(
+            P=P, q=q, A=A, b=b, G=G, h=h, lb=lb, ub=ub, cones=cones, names=names,
+            polytope_facets=polytope_facets, _cache={},
+        )
+        return prog
+
+    @classmethod
     def from_qp(
         cls,
         P: Any,
@@ -363,53 +476,99 @@ class Program:
         when ``x`` is not a finite vector of length nv.
         """
         x = np.asarray(x, dtype=float)
-        if x.shape != (self.nv,) or not np.isfinite(x).all():
-            return float("inf")
-        M, h, A, b, Fs, gs, Cs, ds, starts = self._residual_form()
-        r = 0.0
-        if h.size:
-            r = max(r, float((M @ x - h).max()))
-        if b.size:
-            r = max(r, float(np.abs(A @ x - b).max()))
-        if ds.size:
-            v = Fs @ x + gs
-            norms = np.sqrt(np.add.reduceat(v * v, starts))
-            r = max(r, float((norms - Cs @ x - ds).max()))
-        return r
+        if x.shape != (self.nv,):
+            return math.inf
+        return self._check(x, None)[0]
 
-    def _kkt_form(self) -> tuple:
-        """Cached (M, h, lbi, ubi, scale) with rows ``[G; I_ub; −I_lb] x ≤ h``."""
-        form = self._cache.get("kkt_form")
-        if form is None:
-            M, h = self._residual_form()[:2]
-            lbi = np.flatnonzero(np.isfinite(self.lb))
-            ubi = np.flatnonzero(np.isfinite(self.ub))
-            big = max(1.0, float(np.abs(self.q).max()), float(np.abs(self.P).max()))
-            form = (M, h, lbi, ubi, big)
-            self._cache["kkt_form"] = form
-        return form
+    def _vform(self) -> tuple:
+        """Cached matrices of the residual and KKT checks (built once per program).
 
-    def _residual_form(self) -> tuple:
-        form = self._cache.get("residual_form")
+        ``E`` stacks the inequality rows ``[G; I; −I]`` (upper, then lower bounds, one row per
+        variable; rows of infinite bounds are zero with right-hand side 1, so their slack is
+        1 and the product with their multiplier is the multiplier itself), ``r`` their right-hand
+        sides. ``K``/``k`` stack each cone's ``(cᵀ; F)`` and ``(d; g)`` so that ``K x + k`` is
+        ``(t_1, v_1, t_2, v_2, …)``. ``Z = [P, Aᵀ, Gᵀ, I, −I, −Kᵀ]`` maps the stacked primal
+        and dual vector ``(x, y_eq, y_ineq, y_ub, y_lb, λ_1, …)`` to the stationarity residual
+        minus ``q``. The matrices depend only on the structure (``P``, ``A``, ``G``, the cones'
+        ``F``/``c``, which bounds are finite) and are shared between programs built from the
+        same read-only arrays (see :func:`_structure`).
+        """
+        form = self._cache.get("vform")
         if form is None:
-            nv = self.nv
-            lbi = np.flatnonzero(np.isfinite(self.lb))
-            ubi = np.flatnonzero(np.isfinite(self.ub))
-            eye = np.eye(nv)
-            M = np.vstack((self.G, eye[ubi], -eye[lbi]))
-            h = np.concatenate((self.h, self.ub[ubi], -self.lb[lbi]))
+            nv, me = self.nv, self.n_eq
+            lfin = np.isfinite(self.lb)
+            ufin = np.isfinite(self.ub)
+            E, K, spans, Z, Pmax = _structure(self, lfin, ufin)
+            r = np.concatenate((self.h, np.where(ufin, self.ub, 1.0),
+                                np.where(lfin, -self.lb, 1.0)))
             if self.cones:
-                Fs = np.vstack([c.F for c in self.cones])
-                gs = np.concatenate([c.g for c in self.cones])
-                Cs = np.vstack([c.c for c in self.cones])
-                ds = np.array([c.d for c in self.cones])
-                starts = np.cumsum([0] + [c.k for c in self.cones[:-1]])
+                k = np.concatenate([np.concatenate(((c.d,), c.g)) for c in self.cones])
             else:
-                Fs, gs = np.zeros((0, nv)), np.zeros(0)
-                Cs, ds, starts = np.zeros((0, nv)), np.zeros(0), np.zeros(0, dtype=int)
-            form = (M, h, self.A, self.b, Fs, gs, Cs, ds, starts)
-            self._cache["residual_form"] = form
+                k = _EMPTY
+            big = max(1.0, float(np.abs(self.q).max()), Pmax)
+            n_w = self.n_in + 2 * nv
+            form = (E, r, K, k, spans, Z, nv + me, nv + me + n_w, big, me)
+            self._cache["vform"] = form
         return form
+
+    def _check(self, x: np.ndarray, y: dict | None) -> tuple[float, float]:
+        """``(primal residual, scaled KKT residual)`` at ``x`` (float, shape (nv,)).
+
+        The residual is :meth:`residual` (``inf`` when ``x`` is not finite); the KKT residual
+        is that of :func:`pcbfopt.solution.kkt_residual` when the duals ``y`` are given
+        (``nan`` when ``y`` is malformed), else ``nan``. A few stacked numpy operations: this
+        runs at every solve.
+        """
+        E, r, K, k, spans, Z, w0, w1, big, me = self._cache.get("vform") or self._vform()
+        last = self._cache.get("last_check")
+        if last is not None and last[0] is x:  # the primal part of this very x (read-only)
+            res, s, sv = last[1:]
+        else:
+            if not math.isfinite(float(x.sum())):
+                return math.inf, math.nan
+            s = r - E @ x
+            res = max(0.0, -float(_MINRED(s)))
+            if me:
+                res = max(res, float(np.abs(self.A @ x - self.b).max()))
+            sv: list = []
+            if spans:
+                sv = (K @ x + k).tolist()
+                for o, o1, o2 in spans:
+                    res = max(res, math.hypot(*sv[o1:o2]) - sv[o])
+            if not x.flags.writeable and x.flags.owndata:  # a Solution's x: duals may follow
+                self._cache["last_check"] = (x, res, s, sv)
+        if y is None:
+            return res, math.nan
+        try:
+            soc = y["soc"]
+            if len(soc) != len(spans):
+                raise ValueError("one multiplier per cone")
+            v = np.concatenate((x, y["eq"], y["ineq"], y["ub"], y["lb"], *soc))
+            nv = x.shape[0]
+            # |stationarity|, |w ∘ slack| (complementarity; stray multipliers of infinite
+            # bounds), |duals| (the scale) and −w (sign), maxima in one reduceat
+            c = np.concatenate((Z @ v + self.q, v[w0:w1] * s, v[nv:]))
+            c = np.abs(c, out=c)
+            n1 = nv + w1 - w0
+            if c.shape[0] > n1:
+                st, comp, ymax = _MAXAT(c, (0, nv, n1)).tolist()
+                big = max(big, ymax)
+            else:
+                st, comp = _MAXAT(c, (0, nv)).tolist()
+            worst = max(st, comp, -float(_MINRED(v[w0:w1])))
+            if spans:
+                lam = v[w1:].tolist()
+                for (o, o1, o2), ls in zip(spans, soc, strict=True):
+                    if len(ls) != o2 - o:
+                        raise ValueError("cone multiplier of the wrong size")
+                    l1 = lam[o1:o2]
+                    dot = lam[o] * sv[o]
+                    for a, b in zip(l1, sv[o1:o2], strict=True):
+                        dot += a * b
+                    worst = max(worst, math.hypot(*l1) - lam[o], abs(dot))
+        except (KeyError, ValueError, TypeError, IndexError):
+            return res, math.nan
+        return res, worst / (big * self.rhs_scale())
 
     def rhs_scale(self) -> float:
         """``1 +`` the largest |right-hand side| over b, h, finite bounds, cone d and ‖g‖."""
@@ -439,28 +598,17 @@ class Program:
         cached = self._cache.get(key)
         if cached is not None:
             return cached
-        Gs = [self.G]
-        hs = [self.h]
-        count = 0
-        for i, cone in enumerate(self.cones):
-            if not cone.is_ball:
-                raise ProgramError(
-                    f"cones[{i}] has c ≠ 0: only balls (c = 0) have an inscribed polytope; use a "
-                    "cone-capable backend"
-                )
-            if cone.k not in (1, 2, 3):
-                raise ProgramError(
-                    f"cones[{i}] has dimension {cone.k}: an inscribed polytope needs 1..3"
-                )
-            unit_ball_polytope(cone.k, facets)  # validates facets
-            Gi, hi = ball_halfspaces(cone.F, -cone.g, cone.d, facets)
-            Gs.append(Gi)
-            hs.append(hi)
-            count += Gi.shape[0]
-        out = Program(
-            self.P, self.q, A=self.A, b=self.b, G=np.vstack(Gs), h=np.concatenate(hs),
-            lb=self.lb, ub=self.ub, names=self.names, polytope_facets=count,
+        Gc = _cone_halfspaces(self.cones, facets)
+        hs = [self.h] if self.n_in else []
+        for cone in self.cones:
+            A, bb = unit_ball_polytope(cone.k, facets)
+            hs.append(cone.d * bb - A @ cone.g)  # radius · b + A · centre, centre = −g
+        G = np.vstack((self.G, Gc)) if self.n_in else Gc
+        out = Program._trusted(
+            self.P, self.q, self.A, self.b, G, np.concatenate(hs), self.lb, self.ub,
+            names=self.names, polytope_facets=Gc.shape[0],
         )
+        out._cache["u_index"] = self.u_index
         self._cache[key] = out
         return out
 

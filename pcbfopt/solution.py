@@ -15,6 +15,7 @@ applies the rules once, for every backend:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import TYPE_CHECKING, Any
@@ -40,36 +41,10 @@ def kkt_residual(program: Program, x: np.ndarray, y: dict) -> float:
     rhs_scale`` so that it is comparable to ``DUAL_TOL``. Infinite bounds carry no multiplier
     (a nonzero one counts as a violation).
     """
-    try:
-        ye, yi, yl, yu, soc = y["eq"], y["ineq"], y["lb"], y["ub"], y["soc"]
-        M, h, lbi, ubi, big0 = program._kkt_form()
-        w = np.concatenate((yi, yu[ubi], yl[lbi]))
-        r = program.P @ x + program.q - yl + yu
-        if ye.size:
-            r += program.A.T @ ye
-        if yi.size:
-            r += program.G.T @ yi
-        worst = 0.0
-        big = big0
-        if w.size:
-            big = max(big, float(np.abs(w).max()))
-            worst = max(-float(w.min()), float(np.abs(w * (h - M @ x)).max()))
-        if ye.size:
-            big = max(big, float(np.abs(ye).max()))
-        for cone, lam in zip(program.cones, soc, strict=True):
-            r -= cone.c * lam[0] + cone.F.T @ lam[1:]
-            t = float(cone.c @ x) + cone.d
-            v = cone.F @ x + cone.g
-            big = max(big, float(np.abs(lam).max()))
-            worst = max(worst, float(np.sqrt(lam[1:] @ lam[1:])) - lam[0],
-                        abs(float(lam[0] * t + lam[1:] @ v)))
-        # multipliers of infinite bounds must vanish; both enter r as well
-        stray = float(np.abs(yl).sum() + np.abs(yu).sum() - np.abs(yl[lbi]).sum()
-                      - np.abs(yu[ubi]).sum())
-        worst = max(worst, float(np.abs(r).max()), stray)
-        return worst / (big * program.rhs_scale())
-    except (KeyError, ValueError, TypeError, IndexError):
+    x = np.asarray(x, dtype=float)
+    if x.shape != (program.nv,):
         return float("nan")
+    return program._check(x, y)[1]
 
 
 class Status(StrEnum):
@@ -144,28 +119,30 @@ class Solution:
         is computed here; ``optimal`` is downgraded to ``inaccurate`` when it fails the check,
         and ``x`` is dropped on ``infeasible``/``error`` or when it is not a finite vector.
         """
-        status = Status(raw_status)
+        status = raw_status if raw_status.__class__ is Status else Status(raw_status)
         xv: np.ndarray | None = None
         if x is not None and status is not Status.infeasible and status is not Status.error:
             xv = np.asarray(x, dtype=float)
             if xv is x and not xv.flags.owndata:
                 xv = xv.copy()
-            xv = xv.reshape(-1)
-            if xv.shape != (program.nv,):
+            if xv.ndim != 1:
+                xv = xv.reshape(-1)
+            if xv.shape[0] != program.nv:
                 xv = None
         if xv is None:
-            residual = float("nan")
-            if status in (Status.optimal, Status.inaccurate):
+            residual = math.nan
+            if status is Status.optimal or status is Status.inaccurate:
                 status = Status.error
                 backend_status = f"{backend_status} (no finite solution vector returned)".strip()
             y = None
         else:
-            residual = program.residual(xv)  # inf when x is not finite
-            if residual == float("inf"):
+            xv.flags.writeable = False
+            residual = program._check(xv, None)[0]  # inf when x is not finite
+            if residual == math.inf:
                 xv = None
                 y = None
-                residual = float("nan")
-                if status in (Status.optimal, Status.inaccurate):
+                residual = math.nan
+                if status is Status.optimal or status is Status.inaccurate:
                     status = Status.error
                     backend_status = f"{backend_status} (non-finite solution vector)".strip()
             elif status is Status.optimal and not residual <= OPTIMAL_TOL * program.rhs_scale():
@@ -174,19 +151,26 @@ class Solution:
         if xv is None:
             u = mu = objective = None
         else:
-            xv.setflags(write=False)
-            u = xv[program.u_index]
-            mi = program._cache.get("mu_index", -1)
+            cache = program._cache
+            ui = cache.get("u_slice")
+            if ui is None:
+                idx = program.u_index
+                ui = cache["u_slice"] = (slice(0, idx.size) if np.array_equal(
+                    idx, np.arange(idx.size)) else idx)
+            u = xv[ui]
+            mi = cache.get("mu_index", -1)
             if mi == -1:
-                mi = program._cache["mu_index"] = program.mu_index
+                mi = cache["mu_index"] = program.mu_index
             mu = None if mi is None else float(xv[mi])
-            objective = float(0.5 * (xv @ (program.P @ xv)) + program.q @ xv)
-        return cls(
+            objective = float(xv @ (0.5 * (program.P @ xv) + program.q))
+        sol = object.__new__(cls)
+        sol.__dict__.update(
             status=status, x=xv, u=u, mu=mu, y=y, objective=objective, backend=backend,
             backend_status=str(backend_status), build_time_s=float(build_time_s),
             solve_time_s=float(solve_time_s), primal_residual=residual,
             info=info if info is not None else {},
         )
+        return sol
 
     @classmethod
     def failed(
@@ -210,9 +194,9 @@ class Solution:
         """
         if self.status is not Status.optimal or self.y is None or self.x is None:
             return self
-        kkt = kkt_residual(program, self.x, self.y)
+        kkt = program._check(self.x, self.y)[1]
         self.info["kkt_residual"] = kkt
-        if kkt > DUAL_TOL:
+        if not kkt <= DUAL_TOL:  # nan (malformed duals) fails too
             object.__setattr__(self, "status", Status.inaccurate)
             object.__setattr__(self, "backend_status",
                                f"{self.backend_status} (KKT residual {kkt:.2g} > {DUAL_TOL:g})")

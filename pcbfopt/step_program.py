@@ -412,36 +412,75 @@ def _levels(d: StepData, *, beta: float | None, rho_next: float, budget_kind: st
     )
 
 
+_CONST: dict[tuple, np.ndarray] = {}
+
+
+def _const(key: tuple) -> np.ndarray:
+    """Read-only structural arrays shared by every step program of one shape.
+
+    Sharing them (same objects at every step) lets :meth:`Program.to_polytope` and the
+    residual/KKT check reuse their products (caches keyed by array identity).
+    """
+    a = _CONST.get(key)
+    if a is None:
+        kind, n, nv = key[:3]
+        if kind == "S":
+            a = np.eye(n, nv)
+        elif kind == "P":
+            a = np.zeros((nv, nv))
+            a[:n, :n] = key[3] * np.eye(n)
+        elif kind == "c":
+            a = np.zeros(nv)
+        else:  # "0": no rows
+            a = np.zeros((0, nv))
+        a.setflags(write=False)
+        _CONST[key] = a
+    return a
+
+
 def program_from_data(d: StepData) -> Program:
-    """The cone-form step program of SPEC §F from :class:`StepData` (small dense arrays)."""
+    """The cone-form step program of SPEC §F from :class:`StepData` (small dense arrays).
+
+    Built with :meth:`Program._trusted` (its shapes are right by construction) when every
+    number is finite; otherwise through the validating constructor, which raises
+    :class:`~pcbfopt.errors.ProgramError` naming the bad array.
+    """
     n, dt = d.n, d.dt
     interp = d.family == "interpolation"
     nv = n + 1 if interp else n
-    names = tuple(f"u{i}" for i in range(n)) + (("mu",) if interp else ())
-    P = np.zeros((nv, nv))
+    names = _NAMES.get(n) if not interp else _NAMES_MU.get(n)
+    if names is None:
+        names = tuple(f"u{i}" for i in range(n)) + (("mu",) if interp else ())
+        (_NAMES_MU if interp else _NAMES)[n] = names
     q = np.zeros(nv)
     if d.objective == "track":
-        P[:n, :n] = np.eye(n)
+        P = _const(("P", n, nv, 1.0))
         q[:n] = -d.u_nom
     else:
         assert d.grad is not None
-        P[:n, :n] = EPS_PRIVACY * np.eye(n)
+        P = _const(("P", n, nv, EPS_PRIVACY))
         q[:n] = -dt * d.grad - EPS_PRIVACY * d.u_nom
-    Su = np.eye(n, nv)
+    Su = _const(("S", n, nv))
+    c0 = _const(("c", n, nv))
     cones = []
-    G = h = None
+    none = _const(("0", n, nv))
+    G = A = none
+    h = b = _EMPTY
     lb = np.full(nv, -np.inf)
     ub = np.full(nv, np.inf)
     if d.u_max is not None:
         lb[:n] = -d.u_max
         ub[:n] = d.u_max
     marker = False  # a constraint with no finite data: lb > ub
+    checks = [q]
     if d.privacy == "certified":
         r = -1.0 if d.rho_priv is None else d.rho_priv
         if r == math.inf:
             pass  # no privacy constraint at all
         else:
-            cones.append(SOC.ball(Su, d.up, r / dt))
+            g = -d.up
+            cones.append(SOC._trusted(Su, g, c0, r / dt))
+            checks.append(g)
     elif d.Delta_r is None:
         marker = True
     else:
@@ -449,13 +488,16 @@ def program_from_data(d: StepData) -> Program:
         G = np.zeros((1, nv))
         G[0, :n] = -dt * d.grad
         h = np.array([d.bsharp0 + float(d.grad @ (d.x - d.y0)) - d.lin_margin - d.lin_rhs()])
-    cones.append(SOC.ball(Su, d.ut, d.env_r / dt))
-    A = b = None
+        checks += [G[0], h]
+    g = -d.ut
+    cones.append(SOC._trusted(Su, g, c0, d.env_r / dt))
+    checks.append(g)
     if interp:
         A = np.zeros((n, nv))
         A[:, :n] = np.eye(n)
         A[:, n] = -(d.up - d.ut)
         b = d.ut.copy()
+        checks.append(A[:, n])
         lo, hi = d.mu_bounds()
         if d.Delta_r is None or lo > hi:
             marker = True
@@ -463,7 +505,24 @@ def program_from_data(d: StepData) -> Program:
             lb[n], ub[n] = lo, hi
     if marker:
         lb[0], ub[0] = 1.0, -1.0
-    return Program(P, q, A=A, b=b, G=G, h=h, lb=lb, ub=ub, cones=tuple(cones), names=names)
+    scalars = [c.d for c in cones]
+    if d.u_max is not None:
+        scalars.append(d.u_max)
+    if interp and not marker:
+        scalars += [0.0 if lo == -math.inf else lo, 0.0 if hi == math.inf else hi]
+    if math.isfinite(sum(float(v.sum()) for v in checks) + sum(scalars)):
+        for c in cones:
+            c.g.flags.writeable = False
+        return Program._trusted(P, q, A, b, G, h, lb, ub, tuple(cones), names)
+    # something is not finite: let the validating constructor name it
+    return Program(np.array(P), q, A=A, b=b, G=G, h=h, lb=lb, ub=ub,
+                   cones=tuple(SOC(c.F, c.g, c.c, c.d) for c in cones), names=names)
+
+
+_NAMES: dict[int, tuple[str, ...]] = {}
+_NAMES_MU: dict[int, tuple[str, ...]] = {}
+_EMPTY = np.zeros(0)
+_EMPTY.setflags(write=False)
 
 
 def build_step(
@@ -508,26 +567,47 @@ def _settings(sc: Scenario, settings: dict) -> dict:
     return out
 
 
-def solve_data(d: StepData, backend: str, **settings: Any) -> Solution:
+def solve_data(
+    d: StepData, backend: str | None = None, *, solver: Any = None, **settings: Any
+) -> Solution:
     """Build the program of ``d`` and solve it with ``backend`` (settings passed through).
 
-    A program with an empty constraint (:meth:`StepData.empty_reason`) is reported infeasible
-    without calling the backend (the backend name and settings are still validated).
+    ``solver`` (a :class:`pcbfopt.solvers.Solver`, instead of ``backend`` and ``settings``)
+    reuses a backend resolved once — the per-step fast path. A program with an empty
+    constraint (:meth:`StepData.empty_reason`) is reported infeasible without calling the
+    backend (the backend name and settings are still validated).
     """
     from . import solvers
 
+    if solver is not None:
+        if not isinstance(solver, solvers.Solver):
+            raise ParameterError.of("solver", type(solver).__name__,
+                                    "a pcbfopt.solvers.Solver (or pass backend=<name>)")
+        if backend is not None or settings:
+            raise ParameterError.of(
+                "solver", repr(solver),
+                "either solver=Solver(...) or backend + settings, not both")
+        name = solver.backend
+    elif backend is None:
+        raise ParameterError.of("backend", None, "a backend name or solver=Solver(...)")
+    else:
+        name = backend
     t0 = time.perf_counter()
     why = d.empty_reason()
     if why is not None:
-        solvers.validate(backend, settings)
+        if solver is None:
+            solvers.validate(backend, settings)
         return Solution.failed(
-            backend, f"infeasible before solving (pcbfopt): {why}", status=Status.infeasible,
+            name, f"infeasible before solving (pcbfopt): {why}", status=Status.infeasible,
             build_time_s=time.perf_counter() - t0, info={"empty": why.split(":")[0]},
         )
     prog = program_from_data(d)
     t_build = time.perf_counter() - t0
-    sol = solvers.solve(prog, backend=backend, **settings)
-    return dataclasses.replace(sol, info={**sol.info, "program_build_s": t_build})
+    if solver is None:
+        solver = solvers.Solver(backend, **settings)
+    sol = solver.solve(prog)
+    sol.info["program_build_s"] = t_build  # the Solution is ours until returned
+    return sol
 
 
 def solve_step(
@@ -541,6 +621,7 @@ def solve_step(
     *,
     certs: dict | None = None,
     options: dict | None = None,
+    solver: Any = None,
     **settings: Any,
 ) -> Solution:
     """Build and solve one step program (SPEC §F) in one call.
@@ -551,6 +632,8 @@ def solve_step(
     u_nom, certs : as in :func:`build_step`.
     options : builder overrides (:data:`OVERRIDES`), e.g. ``{"privacy": "certified"}``.
     **settings : the backend's own settings (plus ``facets``), over ``sc.solver.settings``.
+    solver : a :class:`pcbfopt.solvers.Solver` made once and reused at every step, instead of
+        ``backend`` and ``settings`` (its own settings apply; ``sc.solver`` is not read).
 
     Returns
     -------
@@ -560,6 +643,13 @@ def solve_step(
         uncertified, empty μ-interval) the status is ``infeasible`` without a backend call and
         ``backend_status`` says why.
     """
+    if solver is not None:
+        if backend is not None or settings:
+            raise ParameterError.of(
+                "solver", repr(solver),
+                "either solver=Solver(...) or backend + settings, not both")
+        d = step_data(z, pred, sc, x, t, u_nom, certs=certs, **(options or {}))
+        return solve_data(d, solver=solver)
     d = step_data(z, pred, sc, x, t, u_nom, certs=certs, **(options or {}))
     return solve_data(d, backend or sc.solver.backend, **_settings(sc, settings))
 

@@ -20,6 +20,7 @@ polytope program. ``casadi`` is casadi's ``conic`` interface to qpOASES (polytop
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import importlib.metadata
 import importlib.util
@@ -31,7 +32,7 @@ from pcbfopt.errors import ParameterError, SolverNotFound
 from pcbfopt.program import Program
 from pcbfopt.solution import Solution, Status
 
-__all__ = ["available", "known", "info", "solve", "Backend", "BackendInfo"]
+__all__ = ["available", "known", "info", "solve", "Solver", "Backend", "BackendInfo"]
 
 
 class Backend(Protocol):
@@ -199,6 +200,77 @@ def _facets(value: Any) -> int:
     return value
 
 
+class Solver:
+    """One backend with its settings resolved once, for solving many programs.
+
+    ``Solver(backend, **settings)`` looks the backend up, imports it, validates and merges
+    the settings once; :meth:`solve` then costs only the backend call and pcbfopt's checks —
+    the per-step form of :func:`solve` (which builds a ``Solver`` per call). Same results as
+    :func:`solve` with the same arguments.
+
+    Examples
+    --------
+    >>> fast = Solver("daqp")                              # doctest: +SKIP
+    >>> for prog in programs: sol = fast.solve(prog)       # doctest: +SKIP
+    """
+
+    __slots__ = ("backend", "settings", "facets", "verify", "_fn", "_merged", "_cones")
+
+    def __init__(self, backend: str = "clarabel", **settings: Any) -> None:
+        spec, mod, flags = _module(backend)
+        facets = _facets(settings.pop("facets", _DEFAULT_FACETS))
+        verify = bool(settings.pop("verify", True))
+        if settings:
+            mod.validate(backend, settings)
+            merged = {**flags.DEFAULTS, **settings}
+        else:
+            merged = flags.DEFAULTS  # backends never mutate their settings
+        fn = getattr(mod, spec.solve_attr)
+        if spec.module == "qpsolvers_":
+            fn = functools.partial(fn, backend=backend)
+        self.backend = backend
+        self.settings = dict(settings)
+        self.facets = facets
+        self.verify = verify
+        self._fn = fn
+        self._merged = merged
+        self._cones = bool(flags.CONES)
+
+    def solve(self, program: Program) -> Solution:
+        """Solve ``program``; never raises for a solver failure (see :func:`solve`)."""
+        if program.__class__ is not Program and not isinstance(program, Program):
+            raise ParameterError.of("program", type(program).__name__, "a pcbfopt Program")
+        if self._cones or not program.cones:
+            prog = program
+            t_conv = 0.0
+        else:
+            t0 = time.perf_counter()
+            prog = program.to_polytope(self.facets)
+            t_conv = time.perf_counter() - t0
+        if prog.trivially_infeasible:
+            return Solution.failed(self.backend, "lb > ub (detected by pcbfopt)",
+                                   status=Status.infeasible, info=_facet_info(prog, program))
+        try:
+            sol = self._fn(prog, self._merged)
+        except Exception as exc:  # noqa: BLE001 - a backend exception is a status, not a crash
+            return Solution.failed(self.backend, f"{type(exc).__name__}: {exc}",
+                                   info=_facet_info(prog, program))
+        if self.verify:
+            sol.verify_kkt(prog)
+        if prog is not program:  # the Solution is ours until returned: record the conversion
+            object.__setattr__(sol, "build_time_s", sol.build_time_s + t_conv)
+            sol.info["facets"] = prog.polytope_facets
+        return sol
+
+    def __repr__(self) -> str:
+        opts = "".join(f", {k}={v!r}" for k, v in self.settings.items())
+        return f"Solver({self.backend!r}{opts}, facets={self.facets}, verify={self.verify})"
+
+
+def _facet_info(prog: Program, program: Program) -> dict:
+    return {"facets": prog.polytope_facets} if prog is not program else {}
+
+
 def solve(program: Program, backend: str = "clarabel", **settings: Any) -> Solution:
     """Solve ``program`` with ``backend``; never raises for a solver failure.
 
@@ -231,36 +303,7 @@ def solve(program: Program, backend: str = "clarabel", **settings: Any) -> Solut
     """
     if not isinstance(program, Program):
         raise ParameterError.of("program", type(program).__name__, "a pcbfopt Program")
-    spec, mod, flags = _module(backend)
-    verify = True
-    if settings:
-        facets = _facets(settings.pop("facets", _DEFAULT_FACETS))
-        verify = bool(settings.pop("verify", True))
-        merged = dict(flags.DEFAULTS)
-        if settings:
-            mod.validate(backend, settings)
-            merged.update(settings)
-    else:
-        facets = _DEFAULT_FACETS
-        merged = flags.DEFAULTS  # backends never mutate their settings
-    t0 = time.perf_counter()
-    prog = program if flags.CONES else program.to_polytope(facets)
-    t_conv = time.perf_counter() - t0
-    extra = {"facets": prog.polytope_facets} if prog is not program else {}
-    if prog.trivially_infeasible:
-        return Solution.failed(backend, "lb > ub (detected by pcbfopt)",
-                               status=Status.infeasible, info=extra)
-    try:
-        fn = getattr(mod, spec.solve_attr)
-        sol = fn(prog, merged) if spec.module != "qpsolvers_" else fn(prog, merged, backend)
-    except Exception as exc:  # noqa: BLE001 - a backend exception is a status, not a crash
-        return Solution.failed(backend, f"{type(exc).__name__}: {exc}", info=extra)
-    if verify:
-        sol.verify_kkt(prog)
-    if prog is not program:  # the Solution is ours until returned: record the conversion
-        object.__setattr__(sol, "build_time_s", sol.build_time_s + t_conv)
-        sol.info.update(extra)
-    return sol
+    return Solver(backend, **settings).solve(program)
 
 
 def validate(backend: str, settings: dict) -> None:

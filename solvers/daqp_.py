@@ -71,23 +71,43 @@ def validate(backend: str, settings: dict) -> None:
     check_settings(backend, settings, setting_names())
 
 
+_SENSE: dict[tuple, np.ndarray] = {}
+_NO_ROWS: dict[int, np.ndarray] = {}
+
+
+def _sense(nv: int, me: int, m: int) -> np.ndarray:
+    s = _SENSE.get((nv, me, m))
+    if s is None:
+        s = np.zeros(nv + m, dtype=np.int32)
+        s[nv:nv + me] = 5
+        _SENSE[(nv, me, m)] = s
+    return s
+
+
 def _form(program: Program) -> tuple | None:
     c = program._cache.get("daqp", False)
     if c is False:
-        f = qp_form(program)
-        eq = independent_equalities(f.A, f.b)
-        if eq is None:
-            c = None
+        nv, mi = program.nv, program.n_in
+        if program.n_eq == 0:  # the common case (step programs): no SVD
+            # DAQP's memoryviews need writable buffers (it does not write to them): copies
+            bu = np.concatenate((program.ub, program.h))
+            bl = np.concatenate((program.lb, np.full(mi, -np.inf)))
+            c = (np.array(program.P), np.array(program.q), np.array(program.G), bu, bl,
+                 _sense(nv, 0, mi), 0, None)
         else:
-            Ae, be, U = eq
-            me = Ae.shape[0]
-            m = me + program.n_in
-            M = np.vstack((Ae, f.G)) if m else np.zeros((0, program.nv))
-            bu = np.concatenate((f.ub, be, f.h))
-            bl = np.concatenate((f.lb, be, np.full(program.n_in, -np.inf)))
-            sense = np.zeros(program.nv + m, dtype=np.int32)
-            sense[program.nv:program.nv + me] = 5
-            c = (np.array(f.P), np.array(f.q), np.array(M), bu, bl, sense, me, U)
+            f = qp_form(program)
+            eq = independent_equalities(f.A, f.b)
+            if eq is None:
+                c = None
+            else:
+                Ae, be, U = eq
+                me = Ae.shape[0]
+                m = me + mi
+                M = np.vstack((Ae, f.G)) if m else np.zeros((0, nv))
+                bu = np.concatenate((f.ub, be, f.h))
+                bl = np.concatenate((f.lb, be, np.full(mi, -np.inf)))
+                c = (np.array(f.P), np.array(f.q), np.array(M), bu, bl, _sense(nv, me, m),
+                     me, U)
         program._cache["daqp"] = c
     return c
 
@@ -102,11 +122,12 @@ def solve(program: Program, settings: dict) -> Solution:
         return Solution.failed(NAME, "inconsistent equalities A x = b (detected by pcbfopt)",
                                status=Status.infeasible)
     H, q, M, bu, bl, sense, me, U = form
-    opts = dict(settings)
-    x0 = opts.pop("x0", None)
-    kw: dict[str, Any] = {}
-    if x0 is not None:
-        kw["primal_start"] = np.asarray(x0, dtype=float)
+    if "x0" in settings:
+        opts = dict(settings)
+        x0 = opts.pop("x0")
+        kw: dict[str, Any] = {} if x0 is None else {"primal_start": np.asarray(x0, dtype=float)}
+    else:
+        opts, kw = settings, {}
     t1 = time.perf_counter()
     # DAQP does not write to H, f, A or the bounds (checked); the sense flags are copied
     x, _fval, flag, inf = daqp.solve(H, q, M, bu, bl, sense.copy(), **kw, **opts)
@@ -114,20 +135,25 @@ def solve(program: Program, settings: dict) -> Solution:
     flag = int(flag)
     status = STATUS_MAP.get(flag, Status.error)
     text = _TEXT.get(flag, str(flag))
-    xv = np.asarray(x) if status not in (Status.infeasible, Status.error) else None
     y = None
-    if xv is not None:
-        lam = np.asarray(inf["lam"], dtype=float)
+    if status is Status.infeasible or status is Status.error:
+        x = None
+    else:
+        lam = inf["lam"]
         nv = program.nv
-        lb_, ub_ = lam[:nv], lam[:nv]
+        b = lam[:nv]
         y = {
-            "eq": U @ lam[nv:nv + me],
+            "eq": _EMPTY if U is None else U @ lam[nv:nv + me],
             "ineq": np.maximum(lam[nv + me:], 0.0),
-            "lb": np.maximum(-lb_, 0.0),
-            "ub": np.maximum(ub_, 0.0),
+            "lb": np.maximum(-b, 0.0),
+            "ub": np.maximum(b, 0.0),
             "soc": [],
         }
     return Solution.from_backend(
-        program, NAME, status, xv, backend_status=text, y=y, build_time_s=t1 - t0,
+        program, NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
         solve_time_s=t2 - t1, info={"iterations": int(inf.get("iterations", -1))},
     )
+
+
+_EMPTY = np.zeros(0)
+_EMPTY.setflags(write=False)

@@ -454,3 +454,38 @@ def test_clarabel_session_updates_and_rebuilds():
     np.testing.assert_allclose(s.x, [1.0, 0.0], atol=1e-7)
     inf = sess.solve(proj_program([0.0, 0.0], [(c1, 0.4), (np.array([1.0, 0.0]), 0.4)]))
     assert inf.status is Status.infeasible and inf.x is None
+
+
+# --------------------------------------------------------------------------- Solver object
+@pytest.mark.filterwarnings("ignore")
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_solver_object_equals_solve_function(backend):
+    """Solver(backend).solve(p) is solvers.solve(p, backend): same status and point."""
+    rng = np.random.default_rng(11)
+    fast = solvers.Solver(backend)
+    for _ in range(6):
+        n = int(rng.integers(2, 4))
+        c = rng.normal(0, 0.3, n)
+        p = proj_program(rng.normal(0, 2, n), balls=[(c, 1.0), (c + rng.normal(0, 0.5, n), 0.8)],
+                         ub=np.full(n, 3.0), lb=np.full(n, -3.0))
+        a, b = fast.solve(p), solvers.solve(p, backend)
+        assert a.status == b.status
+        if a.x is not None:
+            assert np.allclose(a.x, b.x, atol=1e-12, rtol=0)
+    empty = proj_program(np.zeros(2), balls=[(np.zeros(2), 0.5), (np.full(2, 3.0), 0.5)])
+    assert fast.solve(empty).u is None and fast.solve(empty).status != Status.optimal
+    box = Program(np.eye(2), np.zeros(2), lb=[1.0, 0.0], ub=[-1.0, 1.0])
+    assert fast.solve(box).status == Status.infeasible and fast.solve(box).u is None
+
+
+def test_solver_object_validates_once_and_rejects_bad_input():
+    name = BACKENDS[0]
+    with pytest.raises(SolverError):
+        solvers.Solver(name, no_such_setting=1)
+    with pytest.raises(ParameterError):
+        solvers.Solver(name, facets=2)
+    with pytest.raises(SolverNotFound):
+        solvers.Solver("no-such-backend")
+    with pytest.raises(ParameterError):
+        solvers.Solver(name).solve("not a program")
+    assert "verify=False" in repr(solvers.Solver(name, verify=False))

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pcbfopt.errors import ProgramError
 from pcbfopt.program import SOC, Program
-from pcbfopt.solution import Solution, Status
+from pcbfopt.solution import Solution, Status, kkt_residual
 
 
 def _prog(**kw):
@@ -239,3 +243,82 @@ def test_solution_u_mu_from_names():
     np.testing.assert_array_equal(s.u, [1.0, 2.0])
     assert s.mu == 0.5 and s.objective == pytest.approx(0.5 * 5.25)
     assert s.status == "optimal"  # a str enum
+
+
+# --------------------------------------------------------------------------- fast checks
+def _loop_residual(p, x):
+    """Independent primal residual: one constraint at a time, plain Python."""
+    worst = 0.0
+    for i in range(p.n_eq):
+        worst = max(worst, abs(sum(p.A[i, j] * x[j] for j in range(p.nv)) - p.b[i]))
+    for i in range(p.n_in):
+        worst = max(worst, sum(p.G[i, j] * x[j] for j in range(p.nv)) - p.h[i])
+    for j in range(p.nv):
+        worst = max(worst, p.lb[j] - x[j], x[j] - p.ub[j])
+    for c in p.cones:
+        v = [sum(c.F[i, j] * x[j] for j in range(p.nv)) + c.g[i] for i in range(c.k)]
+        t = sum(c.c[j] * x[j] for j in range(p.nv)) + c.d
+        worst = max(worst, math.sqrt(sum(a * a for a in v)) - t)
+    return worst
+
+
+def _random_program(rng, nv, shared=None):
+    P = rng.normal(size=(nv, nv))
+    P = P @ P.T
+    G = rng.normal(size=(int(rng.integers(0, 4)), nv))
+    A = rng.normal(size=(int(rng.integers(0, 2)), nv))
+    lb = np.where(rng.random(nv) < 0.5, -np.inf, -rng.random(nv))
+    ub = np.where(rng.random(nv) < 0.5, np.inf, rng.random(nv))
+    cones = []
+    for _ in range(int(rng.integers(0, 3))):
+        k = int(rng.integers(1, 4))
+        F = rng.normal(size=(k, nv)) if shared is None else shared[:k]
+        cones.append(SOC(F, rng.normal(size=k), rng.normal(size=nv), 2.0))
+    return Program(P, rng.normal(size=nv), A=A, b=rng.normal(size=A.shape[0]), G=G,
+                   h=rng.normal(size=G.shape[0]), lb=lb, ub=ub, cones=tuple(cones))
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), nv=st.integers(1, 4))
+def test_fast_residual_and_kkt_equal_loops(seed, nv):
+    from _backend_helpers import dual_scale, kkt_residuals
+
+    rng = np.random.default_rng(seed)
+    p = _random_program(rng, nv)
+    x = rng.normal(size=nv)
+    assert p.residual(x) == pytest.approx(max(_loop_residual(p, x), 0.0), rel=1e-9, abs=1e-12)
+    fin_l, fin_u = np.isfinite(p.lb), np.isfinite(p.ub)
+    y = {"eq": rng.normal(size=p.n_eq), "ineq": rng.random(p.n_in),
+         "lb": np.where(fin_l, rng.random(nv), 0.0), "ub": np.where(fin_u, rng.random(nv), 0.0),
+         "soc": [np.r_[2.0 + c.k, rng.normal(size=c.k)] for c in p.cones]}
+    parts = kkt_residuals(p, x, y)
+    ref = max(parts.values()) / dual_scale(p, y)
+    assert kkt_residual(p, x, y) == pytest.approx(ref, rel=1e-9, abs=1e-14)
+    # a stray multiplier on an infinite bound is a violation; malformed duals give nan
+    if not fin_l.all():
+        bad = dict(y, lb=np.where(fin_l, y["lb"], 1.0))
+        assert kkt_residual(p, x, bad) > 0.5 / dual_scale(p, bad)
+    assert math.isnan(kkt_residual(p, x, {k: v for k, v in y.items() if k != "eq"}))
+    assert math.isnan(kkt_residual(p, x, dict(y, soc=y["soc"] + [np.ones(3)])))
+    assert p.residual(np.r_[x[:-1], np.nan]) == math.inf
+    assert p.residual(np.zeros(nv + 1)) == math.inf
+
+
+def test_shared_structure_cache_keeps_programs_apart():
+    """Programs built from the same read-only arrays share cached products, not answers."""
+    rng = np.random.default_rng(3)
+    S = np.eye(2)
+    S.setflags(write=False)
+    p1 = Program(np.eye(2), [1.0, 0.0], cones=(SOC.ball(S, [0.0, 0.0], 1.0),))
+    p2 = Program(np.eye(2), [0.0, 1.0], cones=(SOC.ball(S, [1.0, 1.0], 0.5),), lb=[0, -np.inf])
+    for _ in range(5):
+        x = rng.normal(size=2)
+        for p in (p1, p2, p1.to_polytope(8), p2.to_polytope(8)):
+            assert p.residual(x) == pytest.approx(max(_loop_residual(p, x), 0.0), abs=1e-12)
+    from pcbfopt.polytope import ball_halfspaces
+
+    for p in (p1, p2):
+        G, h = ball_halfspaces(p.cones[0].F, -p.cones[0].g, p.cones[0].d, 8)
+        q = p.to_polytope(8)
+        assert np.allclose(q.G, G) and np.allclose(q.h, h) and q.polytope_facets == 8
+        assert not q.G.flags.writeable and not q.h.flags.writeable

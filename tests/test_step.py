@@ -474,3 +474,72 @@ def test_po_step_and_po_certificates_stay_functions_after_importing_the_modules(
     np.testing.assert_array_equal(a.logw, b.logw)
     np.testing.assert_array_equal(a.xhat, b.xhat)
     assert callable(po.certificates) and po.certificates is pcbfopt.pcbf.certificates
+
+
+# --------------------------------------------------------------------------- trusted builder
+def _validated_copy(p):
+    from pcbfopt.program import SOC, Program
+
+    return Program(np.array(p.P), np.array(p.q), A=np.array(p.A), b=np.array(p.b),
+                   G=np.array(p.G), h=np.array(p.h), lb=np.array(p.lb), ub=np.array(p.ub),
+                   cones=tuple(SOC(np.array(c.F), np.array(c.g), np.array(c.c), c.d)
+                               for c in p.cones), names=p.names)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+@pytest.mark.parametrize("opts", [
+    {}, {"u_max": 3.0}, {"privacy": "linearised"}, {"objective": "privacy"},
+    {"family": "interpolation", "beta": 0.05},
+])
+def test_trusted_builder_equals_validated_program(seed, opts):
+    """program_from_data's unchecked construction gives the program the checks accept, and
+    the same solution as the validated copy (also when infeasible)."""
+    from pcbfopt.solvers import Solver
+
+    from pcbfopt.step_program import program_from_data
+
+    sc, z, pred, x, t = make_step(seed, n=2 + seed % 2)
+    d = step_data(z, pred, sc, x, t, **opts)
+    p = program_from_data(d)
+    v = _validated_copy(p)  # raises ProgramError if the trusted build were malformed
+    for name in ("P", "q", "A", "b", "G", "h", "lb", "ub"):
+        assert np.array_equal(getattr(p, name), getattr(v, name)), name
+        assert not getattr(p, name).flags.writeable
+    fast = Solver("clarabel")
+    a, b = fast.solve(p), solve(v, "clarabel")
+    assert a.status == b.status
+    if a.u is not None:
+        assert np.allclose(a.u, b.u, atol=1e-12)
+    # the Solver object through solve_step equals the string backend
+    s1 = solve_step(z, pred, sc, x, t, options=opts, solver=fast)
+    s2 = solve_step(z, pred, sc, x, t, "clarabel", options=opts)
+    assert s1.status == s2.status
+    assert (s1.u is None) == (s2.u is None)
+    if s1.u is not None:
+        assert np.allclose(s1.u, s2.u, atol=1e-12)
+
+
+def test_trusted_builder_rejects_non_finite_data():
+    import dataclasses
+
+    from pcbfopt.errors import ProgramError
+    from pcbfopt.step_program import program_from_data
+
+    sc, z, pred, x, t = make_step(5)
+    d = step_data(z, pred, sc, x, t)
+    with pytest.raises(ProgramError, match="q"):
+        program_from_data(dataclasses.replace(d, u_nom=np.array([np.nan, 0.0])))
+    with pytest.raises(ProgramError):
+        program_from_data(dataclasses.replace(d, ut=np.array([np.inf, 0.0])))
+
+
+def test_solve_step_solver_object_excludes_backend_and_settings():
+    from pcbfopt.solvers import Solver
+
+    sc, z, pred, x, t = make_step(6)
+    with pytest.raises(ParameterError):
+        solve_step(z, pred, sc, x, t, "clarabel", solver=Solver("clarabel"))
+    with pytest.raises(ParameterError):
+        solve_step(z, pred, sc, x, t, solver=Solver("clarabel"), max_iter=5)
+    with pytest.raises(ParameterError):
+        solve_step(z, pred, sc, x, t, solver="clarabel")
