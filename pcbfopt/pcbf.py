@@ -15,7 +15,9 @@ equation and its mode:
     corrected and provably valid: the cloud is the likelihood centres a_j of the prediction, r_j
     from the prediction's exact quadratic ℓ_j, the increment bound g(s) = k s + dM s²/2, c_B = 1
     (one log-ratio per term of the sound bound), Δ_b = c_B(ψ + g((1−μ)D_q + e)), and Lemma 2 for
-    the active term with the Hoeffding radius of N' terms in [0, 1/N0].
+    the active term with the Hoeffding radius of N' terms in [0, 1/N0]. Lemma 2 is also
+    certified for ``resampling="systematic"`` without jitter (the copies bounded with
+    probability 1, :func:`systematic_log_A_max`); jittered resampling is not certified.
 
 Only particles with w_j > 0 enter the cloud, the maxima and the minima. Δ_r is computed at
 z♯(y0), y0 = x_q(t_{k+1}) unless the caller passes y: it is **conditional on y0** (the real y
@@ -90,6 +92,9 @@ __all__ = [
     "E_pi_gamma",
     "Delta_r_paper",
     "Delta_r_sound",
+    "systematic_count_bounds",
+    "systematic_log_A_max",
+    "systematic_fp_slack",
     "Delta_r",
     "Delta_tot",
     "delta_f",
@@ -575,11 +580,117 @@ def Delta_r_sound(
     return _log_add(log_A_f, N_prime * E_f + N0 * eps) - math.log(N) - log_S_f
 
 
+# ---------------------------------------------------------------- Lemma 2, systematic scheme
+#: Count-space tolerance per ancestor of :func:`systematic_count_bounds` (floating point).
+_SYS_TOL = 1e-9
+
+
+def systematic_fp_slack(N: int, M: int) -> float:
+    """Probability charged to floating-point events of the systematic certificate (sound mode).
+
+    η = (N + 1) M 2⁻⁴⁸, a generous cover of (i) the last grid point (U + M − 1)/M rounding to
+    1.0, which ``systematic_ancestors`` clips to particle N − 1 (possibly of zero weight), and
+    (ii) a particle whose cumulative-weight interval is empty in the certificate's cumsum but
+    not in the observer's (weights below one ulp of the running sum); each has probability
+    ≤ M 2⁻⁵¹ per particle. It is taken out of δ2 (the Hoeffding part gets δ2 − η).
+    """
+    return (N + 1) * M * 2.0**-48
+
+
+def systematic_count_bounds(w: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic bounds lo ≤ c ≤ hi on the ancestor counts of systematic resampling of M
+    ancestors by the weights w (:func:`pcbfopt.observer.systematic_ancestors`), for every
+    uniform draw. Sound certificate for Lemma 2 (§4.3) under ``resampling="systematic"``.
+
+    Claim (exact arithmetic). With C_i = Σ_{j≤i} w_j / Σ w (C_{−1} = 0) and the grid
+    u_k = (U + k)/M, k = 0..M−1, U ∈ [0, 1), ``searchsorted(C, u, side="right")`` gives the least
+    i with C_i > u, i.e. u ∈ [C_{i−1}, C_i); so c_i = #{k ∈ {0..M−1}: M C_{i−1} − U ≤ k < M C_i
+    − U}. Because M C_{i−1} − U > −1 and M C_i − U ≤ M, the restriction k ∈ {0..M−1} is void
+    and c_i = ⌈M C_i − U⌉ − ⌈M C_{i−1} − U⌉. For reals p ≤ q, ⌈q⌉ − ⌈p⌉ is an integer in
+    (q − p − 1, q − p + 1), hence ⌊q − p⌋ or ⌈q − p⌉ (exactly q − p when that is an integer).
+    With q − p = M w_i/Σw = x_i: c_i ∈ {⌊x_i⌋, ⌈x_i⌉}, c_i = 0 when w_i = 0, and Σ c_i = M (the
+    intervals partition [0, 1), which holds every u_k). Each particle thus gets at most one copy
+    above ⌊x_i⌋, and exactly x_i copies when x_i is an integer.
+
+    Floating point. The observer works with the float cumsum Ĉ and rounded grid points; a
+    rounded grid point can cross a boundary Ĉ_i it is within a few ulps of. This moves one copy
+    between neighbours, and only matters when x_i is within rounding of an integer (seen in
+    practice: uniform weights, U = 0 or U near 1). So the bounds are taken on the float
+    interval lengths x_i = M(Ĉ_i − Ĉ_{i−1}) with a tolerance τ = 10⁻⁹ max(M, 1) (far above
+    the rounding, and above the ~10⁻¹² relative difference between the certificate's and the
+    observer's weights): lo_i = ⌊x_i⌋, hi_i = ⌈x_i⌉ when x_i is farther than τ from an integer;
+    lo_i = k − 1, hi_i = k + 1 when |x_i − k| ≤ τ, k ≥ 1; lo_i = 0, hi_i = 1 for 0 < x_i ≤ τ;
+    lo_i = hi_i = 0 when the interval is empty (Ĉ_i = Ĉ_{i−1}: no grid point can land in it);
+    hi ≤ M. The two float events this does not cover are charged to δ2
+    (:func:`systematic_fp_slack`).
+
+    Returns
+    -------
+    lo, hi : int64 arrays (N,), with Σ lo ≤ M ≤ Σ hi.
+    """
+    w = np.asarray(w, dtype=np.float64)
+    if w.ndim != 1 or w.size == 0 or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+        raise ParameterError.of("w", w, "a 1-D array of finite weights >= 0 with a positive sum")
+    if isinstance(M, bool) or not isinstance(M, int | np.integer) or M < 0:
+        raise ParameterError.of("M", M, "an integer >= 0")
+    C = np.cumsum(w)
+    C /= C[-1]  # the observer's normalisation, bit for bit
+    om = np.diff(C, prepend=0.0)
+    x = M * om
+    tau = _SYS_TOL * max(int(M), 1)
+    lo = np.maximum(np.ceil(x - tau) - 1.0, 0.0)
+    hi = np.minimum(np.floor(x + tau) + 1.0, float(M))
+    empty = om <= 0.0
+    lo[empty] = 0.0
+    hi[empty] = 0.0
+    return lo.astype(np.int64), hi.astype(np.int64)
+
+
+def systematic_log_A_max(log_f: np.ndarray, w: np.ndarray, M: int) -> float | np.ndarray:
+    """log A_max, the largest copies' contribution A = Σ_i c_i f_i over all count vectors
+    lo ≤ c ≤ hi, Σ c = M of :func:`systematic_count_bounds` (Lemma 2 for ``resampling=
+    "systematic"``, sound).
+
+    A_max = Σ_i lo_i f_i + the R = M − Σ lo largest f among the extra units (particle i offers
+    hi_i − lo_i units of f_i; in exact arithmetic one unit per particle with non-integer x_i).
+    This greedy choice is the exact maximum over that set (exchange argument: a feasible c
+    lacking a larger unit while using a smaller one is improved by swapping them). Systematic
+    resampling realises only a one-parameter family c(U) of that set, so A_max may exceed
+    max_U A(U); it holds with probability 1 (up to :func:`systematic_fp_slack`).
+
+    Parameters
+    ----------
+    log_f : (N,) or (K, N) log-kernels log f(θ_i) (f ∈ (0, 1]: Γ or γ_ν), one row per kernel.
+    w : (N,) weights of z♯ (normalised or not); M : the number of ancestors (N − round(fresh N)).
+
+    Returns
+    -------
+    float, or (K,) array for 2-D ``log_f``; −inf when M = 0.
+    """
+    lf = np.asarray(log_f, dtype=np.float64)
+    one = lf.ndim == 1
+    lf2 = np.atleast_2d(lf)
+    lo, hi = systematic_count_bounds(w, M)
+    if lf2.shape[1] != lo.shape[0]:
+        raise ParameterError.of("log_f", lf.shape, f"shape (N,) or (K, N) with N = {lo.shape[0]}")
+    R = int(M - lo.sum())
+    base_idx = np.flatnonzero(lo > 0)
+    base = logsumexp(np.log(lo[base_idx].astype(np.float64)) + lf2[:, base_idx], axis=1)
+    if R > 0:
+        units = np.repeat(np.arange(lo.shape[0]), hi - lo)
+        vals = lf2[:, units]
+        if R < units.shape[0]:
+            vals = -np.partition(-vals, R - 1, axis=1)[:, :R]
+        extra = logsumexp(vals, axis=1)
+        base = np.logaddexp(base, extra)
+    return float(base[0]) if one else base
+
+
 class DeltaR(NamedTuple):
     """Result of :func:`Delta_r`.
 
     value: Δ_r (0 when resampling is not triggered at z♯(y0); None when triggered but the
-    configured resampling is not the paper's deterministic copy scheme, see ``reason``);
+    configured resampling is jittered, see ``reason``);
     triggered: N_eff(z♯) ≤ N0; N_eff: N_eff(z♯); N_prime: fresh slots N'; term: the term(s) used;
     epsilon: the Hoeffding radius; y0: the observation z♯ was formed with; conditional_on_y0:
     always True.
@@ -671,34 +782,50 @@ def _sharp(z: Belief, pred: Prediction, sc: Scenario, y0: np.ndarray) -> _Sharp:
 def _Delta_r_at(
     sh: _Sharp, z: Belief, sc: Scenario, mode: str, kind: str, y0: np.ndarray
 ) -> DeltaR:
-    """Lemma 2 at z♯ given by :func:`_sharp` (its θ are those of z)."""
+    """Lemma 2 at z♯ given by :func:`_sharp` (its θ are those of z).
+
+    Paper scheme: the deterministic copies of :func:`_copies`. Systematic scheme without jitter:
+    the copies' contribution bounded by :func:`systematic_log_A_max` (probability 1), the
+    F = round(fresh N) fresh particles by Hoeffding, δ2 less :func:`systematic_fp_slack`.
+    Jitter: uncertified (see :func:`Delta_r`).
+    """
     ob, pv = sc.observer, sc.privacy
     N, N0 = z.N, ob.N0
     # N_eff = ⌊(1 + 1e-9)/Σw²⌋, the observer's formula (effective_sample_size), from the fused Σw²
     neff = int(math.floor((1.0 + 1e-9) / sh.sum_w2))
     if neff > N0:
         return DeltaR(0.0, False, neff, None, None, None, y0)
-    if ob.resampling != "paper" or ob.jitter > 0:
-        why = "resampling = 'systematic'" if ob.resampling != "paper" else "jitter > 0"
-        return DeltaR(
-            None,
-            True,
-            neff,
-            None,
-            None,
-            None,
-            y0,
-            reason=f"Lemma 2 needs the paper's deterministic copies ({why} draws them at random)",
-        )
-    idx, counts = _copies(np.exp(sh.lws), sc, neff)
-    N_prime = int(N - counts.sum())
-    keep = counts > 0
-    Lk = log_kernel_matrix(z.x[idx[keep]], z.r[idx[keep]], z.t[idx[keep]], sc)
-    lc = np.log(counts[keep].astype(np.float64))
-    log_A = {nu: float(logsumexp(lc + Lk[_CH[nu]])) for nu in _CH}
-    lS = sh.log_S
     d2 = pv.delta2
-    if mode == "paper":
+    if ob.jitter > 0:
+        return DeltaR(
+            None, True, neff, None, None, None, y0,
+            reason="Lemma 2 has no bound for jittered copies (jitter > 0 moves them at random, "
+            "reflected into Θ, possibly towards θ*)",
+        )  # fmt: skip
+    if ob.resampling == "paper":
+        idx, counts = _copies(np.exp(sh.lws), sc, neff)
+        N_prime = int(N - counts.sum())
+        keep = counts > 0
+        Lk = log_kernel_matrix(z.x[idx[keep]], z.r[idx[keep]], z.t[idx[keep]], sc)
+        lc = np.log(counts[keep].astype(np.float64))
+        log_A = {nu: float(logsumexp(lc + Lk[_CH[nu]])) for nu in _CH}
+    else:  # systematic, jitter 0
+        F = int(round(ob.fresh * N))
+        M = N - F
+        eta = systematic_fp_slack(N, M)
+        if not d2 > eta:
+            return DeltaR(
+                None, True, neff, F, None, None, y0,
+                reason=f"delta2 = {d2} is below the floating-point slack {eta:.3g}",
+            )  # fmt: skip
+        d2 = d2 - eta
+        N_prime = F
+        la = systematic_log_A_max(log_kernel_matrix(z.x, z.r, z.t, sc), np.exp(sh.lws), M)
+        log_A = {nu: float(la[_CH[nu]]) for nu in _CH}
+        # mode paper: no printed Lemma 2 for this scheme; the valid bound of the barrier's kind
+        # below (the paper kind, mode paper's default: the per-ν sum with δ2/3 each)
+    lS = sh.log_S
+    if mode == "paper" and ob.resampling == "paper":
         E = {nu: E_pi_gamma(nu, sc) for nu in ("x", "r", "t")}
         val = Delta_r_paper(log_A, lS, N, N0, N_prime, E, d2)
         return DeltaR(
@@ -735,8 +862,24 @@ def Delta_r(
     N' = N − Σ N_a fresh slots: mode paper — :func:`Delta_r_paper`; mode sound —
     :func:`Delta_r_sound` for the term f of the sound bound attaining the max at z♯ (ties: joint,
     x, r, t), the joint term for the joint bound, the three marginals with δ2/3 each for the
-    paper kind. Needs the paper's resampling without jitter (``fresh`` > 0 is accounted for:
-    fewer copies, more fresh slots); otherwise a triggered Δ_r is None.
+    paper kind. ``fresh`` > 0 is accounted for (fewer copies, more fresh slots).
+
+    ``resampling="systematic"`` with ``jitter = 0`` (sound, both modes): the M = N − F ancestors
+    (F = round(fresh N)) get counts c_i ∈ {⌊M w_i⌋, ⌈M w_i⌉} summing to M for every uniform
+    draw (:func:`systematic_count_bounds`, proof there), so A_f ≤ A_max = Σ ⌊M w_i⌋ f_i + the
+    R = M − Σ⌊M w_i⌋ largest f_i among particles with non-integer M w_i
+    (:func:`systematic_log_A_max`) with probability 1, and the F fresh θ ~ π i.i.d. give
+    Y = Σ_fresh f ∈ [0, F] with P[Y ≥ F(E_π f + ε')] ≤ exp(−2Fε'²), ε' = sqrt(log(1/δ2)/(2F)) —
+    the sound radius N0 ε with N' = F. So Δ_r = log((A_max + F E_π f + N0 ε) / (N S_f(z♯))),
+    and b(z') ≥ b(z♯) − Δ_r with probability ≥ 1 − δ2 (F = 0: no randomness left; δ2 only
+    covers :func:`systematic_fp_slack`, which is also taken out of δ2 when F > 0). For the paper
+    kind the three marginals with δ2/3 each, as above. Mode paper has no printed Lemma 2 for this
+    scheme: the same valid construction for the barrier's kind (the paper kind by default).
+
+    ``jitter > 0``: a triggered Δ_r is None (reason given). The jittered copy θ_i + σξ, reflected
+    into Θ, can land closer to θ* than θ_i (f can rise from ≈ 0 to 1), the reflection folds the
+    Gaussian into a non-Gaussian law on Θ, and E[f] after jitter has no closed form; a
+    deterministic A_max would be M (all copies at θ*), which certifies nothing.
     """
     _check_zp(z, pred, sc)
     mode = _check_mode(sc, mode)
@@ -1353,9 +1496,9 @@ def certificates(
     :data:`REASONS`): "envelope" (ϱ(t_{k+1}) < d̄Δt), "privacy_radius" (ρ_priv undefined or
     < 0), "balls_disjoint" (the privacy ball B(ȳ, ρ_priv) misses the envelope ball
     B(x_q, ϱ − d̄Δt)), "Delta_r_uncertified" (resampling triggers but Lemma 2 does not apply to
-    the configured scheme); with β: "barrier_below_beta" (b(z) < β), "beta_too_small" (β ≤ the
-    least Δ_tot: min(A1, B1) + Δ_r in mode paper, A1 + Δ_r in mode sound),
-    "mu_interval_empty".
+    the configured scheme: jitter > 0; systematic without jitter is certified); with β:
+    "barrier_below_beta" (b(z) < β), "beta_too_small" (β ≤ the least Δ_tot: min(A1, B1) + Δ_r
+    in mode paper, A1 + Δ_r in mode sound), "mu_interval_empty".
     """
     # ---------------------------------------------------------------- validation (before work)
     _check_zp(z, pred, sc)

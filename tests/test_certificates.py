@@ -365,14 +365,20 @@ def test_Delta_r_matches_loop(mode, kind) -> None:
     assert hits >= 2
 
 
-def test_Delta_r_zero_without_resampling_and_none_for_random_schemes() -> None:
+def test_Delta_r_zero_without_resampling_and_none_for_jittered_schemes() -> None:
     sc, z, pred, x, t = make_state(N=80, N0=1, seed=0)
     dr = C.Delta_r(z, pred, sc, x, mode="sound")
     assert not dr.triggered and dr.value == 0.0
-    for obs in ({"resampling": "systematic"}, {"jitter": 0.1}):
+    for obs in ({"jitter": 0.1}, {"resampling": "systematic", "jitter": 0.1}):
         sc, z, pred, x, t = make_state(N=80, N0=80, seed=0, **obs)
         dr = C.Delta_r(z, pred, sc, x, mode="sound")
-        assert dr.triggered and dr.value is None and dr.reason
+        assert dr.triggered and dr.value is None and "jitter" in dr.reason
+    # systematic without jitter is certified (tests/test_systematic_lemma2.py checks the value)
+    for mode in ("sound", "paper"):
+        sc, z, pred, x, t = make_state(N=80, N0=80, seed=0, resampling="systematic")
+        dr = C.Delta_r(z, pred, sc, x, mode=mode)
+        assert dr.triggered and dr.reason is None and math.isfinite(dr.value)
+        assert dr.N_prime == 0
 
 
 def test_Delta_r_with_fresh_fraction_counts_the_observers_slots() -> None:
@@ -619,12 +625,18 @@ def test_feasibility_reasons() -> None:
         assert ("balls_disjoint" in d3["reasons"]) == disjoint
     d4 = C.certificates(z3, pred3, sc3, x3, t3, beta=d3["b"] + 1.0)
     assert "barrier_below_beta" in d4["reasons"]
-    # Lemma 2 does not apply to systematic resampling
-    sc5, z5, pred5, x5, t5 = make_state(N0=120, resampling="systematic")
+    # Lemma 2 does not apply to jittered resampling; it does to systematic without jitter
+    sc5, z5, pred5, x5, t5 = make_state(N0=120, resampling="systematic", jitter=0.1)
     d5 = C.certificates(z5, pred5, sc5, x5, t5)
-    if d5["resampling_triggered"]:
-        assert "Delta_r_uncertified" in d5["reasons"] and d5["Delta_r"] is None
-        assert d5["Delta_tot"] is None
+    assert d5["resampling_triggered"]
+    assert "Delta_r_uncertified" in d5["reasons"] and d5["Delta_r"] is None
+    assert d5["Delta_tot"] is None
+    sc6 = sc5.with_(observer={"jitter": 0.0})
+    d6 = C.certificates(z5, pred5, sc6, x5, t5)
+    assert d6["resampling_triggered"] and "Delta_r_uncertified" not in d6["reasons"]
+    assert d6["Delta_r"] is not None and d6["Delta_tot"] == pytest.approx(
+        d6["Delta_b"] + d6["Delta_r"]
+    )
 
 
 # ----------------------------------------------------------------------------- bad input
