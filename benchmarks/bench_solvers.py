@@ -10,10 +10,11 @@ columns alike), medians over many repeats of:
 
 - ``raw``: the backend's own native call on the same, already converted matrices (what the
   backend module does inside, without pcbfopt around it);
-- ``solve``: ``pcbfopt.solvers.solve(program, backend)`` on an already built program (its
-  matrices cached on the program);
-- ``build+solve``: building the Program from (u_nom, ball centres, radii) with
-  ``Program.ball_constraint`` and solving it (conversion and polytope included);
+- ``solve``: ``pcbfopt.solvers.Solver(backend).solve(program)`` on an already built program
+  (its matrices cached on the program), and the one-call ``solvers.solve(program, backend)``;
+- ``build+solve``: building the step program from the given certificate values with pcbfopt's
+  builder ``program_from_data(StepData)`` and solving it with the same ``Solver`` (conversion
+  and polytope included); ``generic build+solve`` builds it with ``Program(...)`` instead;
 - ``cvxpy``: the same program written once in cvxpy with parameters (u_nom, centres, radii),
   parameters updated and re-solved on the same backend (where cvxpy has it).
 
@@ -34,8 +35,10 @@ from typing import Any
 import numpy as np
 import pcbfopt.solvers as solvers
 
+from pcbfopt.pcbf import Increment
 from pcbfopt.polytope import unit_ball_polytope
 from pcbfopt.program import Program
+from pcbfopt.step_program import StepData, program_from_data
 
 DT = 0.1
 FACETS = 32
@@ -58,6 +61,24 @@ def step_data(n: int, seed: int, box: bool) -> dict:
     u_nom = (x_q - x_k) / DT + rng.uniform(-2, 2, n)
     return dict(n=n, x_k=x_k, x_q=x_q, ybar=ybar, rho_priv=rho_priv, rho_env=rho_env,
                 u_nom=u_nom, u_max=6.0 if box else None)
+
+
+def step_values(d: dict) -> StepData:
+    """The same step as pcbfopt's StepData (the given certificate values; no belief needed).
+
+    Only the fields the builder reads for ``privacy="certified"``, ``objective="track"``,
+    ``family="free"`` matter; the rest are placeholders of the right type.
+    """
+    n, x = d["n"], d["x_k"]
+    return StepData(
+        n=n, dt=DT, dbar=0.0, x=x, t=0.0, mode="sound", bound="sound", privacy="certified",
+        objective="track", family="free", margin_kind="nominal", u_max=d["u_max"],
+        budget_kind="alpha", alpha=0.0, beta=None, certs={}, ybar=d["ybar"], xq=d["x_q"],
+        Dq=0.0, up=(d["ybar"] - x) / DT, ut=(d["x_q"] - x) / DT, u_nom=d["u_nom"],
+        y0=x + DT * d["u_nom"], b=1.0, psi=0.0, G=Increment(1.0, 0.0), e=0.0, cB=1,
+        Delta_r=0.0, triggered=False, A1=0.0, B1=0.0, rho_next=d["rho_env"],
+        env_r=d["rho_env"], budget=None, rho_priv=d["rho_priv"], mu_max=1.0, mu_iv=None,
+    )
 
 
 def build(d: dict) -> Program:
@@ -234,47 +255,63 @@ def bench(backend: str, n: int, box: bool, repeats: int, rounds: int) -> dict:
         prob.solve(**ckw)  # compile once
     t_raw: list[float] = []
     t_solve: list[float] = []
+    t_func: list[float] = []
     t_build: list[float] = []
+    t_generic: list[float] = []
     t_cvx: list[float] = []
     agree = 0.0
+    same = 0.0
     statuses = set()
     clk = time.perf_counter
+    solver = solvers.Solver(backend)  # the per-step API: backend resolved once
+    svals = [step_values(d) for d in datas]
     for _ in range(repeats):
         for i in range(rounds):
+            raws[i]()  # untimed: absorbs the cache misses left by the previous cvxpy solve
+            solver.solve(progs[i])
             t0 = clk()
             raws[i]()
             t1 = clk()
-            sol = solvers.solve(progs[i], backend)
+            sol = solver.solve(progs[i])
             t2 = clk()
-            fresh = build(datas[i])
-            sol2 = solvers.solve(fresh, backend)
+            sol2 = solver.solve(program_from_data(svals[i]))
             t3 = clk()
+            solvers.solve(progs[i], backend)
+            t4 = clk()
+            sol3 = solver.solve(build(datas[i]))
+            t5 = clk()
             t_raw.append(t1 - t0)
             t_solve.append(t2 - t1)
             t_build.append(t3 - t2)
-            statuses.add(sol.status.value)
-            statuses.add(sol2.status.value)
+            t_func.append(t4 - t3)
+            t_generic.append(t5 - t4)
+            statuses.update((sol.status.value, sol2.status.value, sol3.status.value))
+            if sol.x is not None and sol2.x is not None:
+                same = max(same, float(np.abs(sol.x - sol2.x).max()))
             if cv is not None:
-                t4 = clk()
+                t6 = clk()
                 setp(datas[i])
                 prob.solve(**ckw)
-                t5 = clk()
-                t_cvx.append(t5 - t4)
+                t7 = clk()
+                t_cvx.append(t7 - t6)
                 if sol.x is not None and prob.variables()[0].value is not None:
                     agree = max(agree, float(np.abs(sol.x - prob.variables()[0].value).max()))
     out = dict(backend=backend, n=n, box=box, raw=median_us(t_raw), solve=median_us(t_solve),
-               build_solve=median_us(t_build), cvxpy=median_us(t_cvx) if t_cvx else None,
+               solve_func=median_us(t_func), build_solve=median_us(t_build),
+               build_generic=median_us(t_generic),
+               cvxpy=median_us(t_cvx) if t_cvx else None, same=same,
                statuses=sorted(statuses), cvxpy_agree=agree if cv is not None else None)
     fast = {"verify": False}
     if backend == "clarabel":
         fast["polish"] = False
+    fast_solver = solvers.Solver(backend, **fast)
     tp: list[float] = []
     for _ in range(repeats):
         for i in range(rounds):
             t0 = clk()
             raws[i]()
             t1 = clk()
-            solvers.solve(progs[i], backend, **fast)
+            fast_solver.solve(progs[i])
             tp.append(clk() - t1)
     out["solve_fast"] = median_us(tp)
     out["fast_settings"] = ", ".join(f"{k}={v}" for k, v in fast.items())
@@ -309,7 +346,11 @@ def machine() -> list[str]:
 def report(rows: list[dict], repeats: int, rounds: int) -> str:
     lines = ["# Solver benchmark: pcbfopt vs native vs cvxpy", "",
              "Generated by `python benchmarks/bench_solvers.py`. Medians (µs) over "
-             f"{repeats} × {rounds} solves per cell, all columns interleaved in one run.", "",
+             f"{repeats} × {rounds} solves per cell, all columns interleaved in one run (each "
+             "round starts with an untimed raw call and solve, so that the cache misses left by "
+             "the previous round's cvxpy solve fall on no column). The machine is a shared "
+             "2-core VM with other jobs running: absolute times vary by up to 2× between runs; "
+             "ratios are measured side by side in the same run.", "",
              "## Machine", "", *machine(), "",
              "## Program", "",
              "Step program of SPEC §F: `min ½‖u − u_nom‖²` s.t. privacy ball and envelope ball "
@@ -319,10 +360,17 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
              "column; cvxpy receives the same program with parameters and its own defaults "
              "for the solver.", "",
              "## Results", "",
-             "| backend | n | box | raw µs | pcbfopt solve µs | solve/raw | overhead µs "
-             "| target max(1.5×, +20 µs) | build+solve µs | cvxpy µs | cvxpy/(build+solve) "
-             "| target ≥ 30× | statuses |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "`solve` is `Solver(backend).solve(program)` on an already built program (the "
+             "backend resolved once, KKT verification and clarabel's polish on: the defaults); "
+             "`solvers.solve()` the one-call function. `build+solve` builds the step program "
+             "from given certificate values with `program_from_data(StepData)` (pcbfopt's "
+             "builder) and solves it with the same `Solver`; `generic build` builds it with "
+             "`Program(...)` + `Program.ball_constraint` (every check) instead.", "",
+             "| backend | n | box | raw µs | solve µs | solve/raw | overhead µs "
+             "| target max(1.5×, +20 µs) | solvers.solve() µs | build+solve µs "
+             "| generic build+solve µs | cvxpy µs | cvxpy/(build+solve) | target ≥ 30× "
+             "| cap cvxpy/raw | statuses |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ratio = r["solve"] / r["raw"]
         over = r["solve"] - r["raw"]
@@ -330,13 +378,13 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
         cv = r["cvxpy"]
         cvr = f"{cv / r['build_solve']:.1f}×" if cv else "n/a"
         ok2 = ("met" if cv / r["build_solve"] >= 30 else "**missed**") if cv else "n/a"
+        cap = f"{cv / r['raw']:.0f}×" if cv else "n/a"
+        cvs = f"{cv:.0f}" if cv else "n/a"
         lines.append(
             f"| {r['backend']} | {r['n']} | {'yes' if r['box'] else 'no'} | {r['raw']:.1f} | "
-            f"{r['solve']:.1f} | {ratio:.2f} | {over:+.1f} | {ok1} | {r['build_solve']:.1f} | "
-            f"{cv:.0f} | {cvr} | {ok2} | {', '.join(r['statuses'])} |" if cv else
-            f"| {r['backend']} | {r['n']} | {'yes' if r['box'] else 'no'} | {r['raw']:.1f} | "
-            f"{r['solve']:.1f} | {ratio:.2f} | {over:+.1f} | {ok1} | {r['build_solve']:.1f} | "
-            f"n/a | n/a | n/a | {', '.join(r['statuses'])} |")
+            f"{r['solve']:.1f} | {ratio:.2f} | {over:+.1f} | {ok1} | {r['solve_func']:.1f} | "
+            f"{r['build_solve']:.1f} | {r['build_generic']:.1f} | {cvs} | {cvr} | {ok2} | "
+            f"{cap} | {', '.join(r['statuses'])} |")
     lines += ["", "### Without pcbfopt's verification extras", "",
               "The default `solve` above includes pcbfopt's KKT verification of the returned "
               "duals (`verify=True`) and, for clarabel, the active-set polish (`polish=True`). "
@@ -354,30 +402,29 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
     if cvx:
         bound = max(r["cvxpy"] / r["raw"] for r in cvx)
         best = max(r["cvxpy"] / r["build_solve"] for r in cvx)
+        met = [r for r in cvx if r["cvxpy"] / r["build_solve"] >= 30]
         lines += ["", "## Findings", "",
-                  f"- The ≥ 30× target for build+solve against cvxpy is **not met**: the best "
-                  f"measured ratio is {best:.1f}×. Even with zero pcbfopt cost the ratio could "
-                  f"not exceed cvxpy/raw, at most {bound:.1f}× here (cvxpy's parametrised "
-                  "re-solve costs about 1 ms; the native solves alone cost 10–600 µs). The "
-                  "build part (Program validation, ball helper, polytope for QP backends, each "
-                  "backend's matrix conversion for a fresh program) costs 150–250 µs.",
-                  "- The max(1.5×, +20 µs) target for re-solving a built program is met for "
-                  "clarabel, piqp, proxsuite, osqp and most DAQP cells when pcbfopt's optional "
-                  "verification is off (`verify=False`, and `polish=False` for clarabel); with "
-                  "the defaults (KKT verification on, clarabel polish on) it is missed by "
-                  "40–110 µs, the price of the checks that caught wrong 'optimal' answers in the "
-                  "tests (quadprog on singular P, proxsuite's one-shot solve via qpsolvers) and "
-                  "of the clarabel polish (x error 1e-6 → 1e-9 on cones).",
-                  "- casadi (qpOASES): ~200 µs per call go into the CasADi Function call's "
-                  "own argument conversion (numpy → DM) and output dict, not measurable in "
-                  '"raw", which reuses DM arguments; casadi:ipopt\'s overhead is the same '
-                  "conversion around a ~1.2 ms NLP solve."]
+                  f"- build+solve against cvxpy: best {best:.1f}×, ≥ 30× in {len(met)} of "
+                  f"{len(cvx)} cells. The ratio cannot exceed cvxpy/raw (column 'cap', at most "
+                  f"{bound:.0f}× here): with clarabel (raw ≈ 50–110 µs against cvxpy's ≈ 1.1–1.8 "
+                  "ms) the target is out of reach even at zero pcbfopt cost; it needs a ~10 µs "
+                  "native solve (DAQP, quadprog) and ≤ ~25 µs of build + conversion + checks.",
+                  "- What remains per fresh program: the backend's own matrix form (clarabel's "
+                  "CSC arrays and cone list, each QP backend's stacked bounds), the polytope's "
+                  "right-hand sides, pcbfopt's residual and KKT check (a handful of stacked numpy "
+                  "operations, their matrices shared between programs of one structure), and the "
+                  "Solution; `Program(...)` with every check costs the difference between the "
+                  "two build columns.",
+                  "- casadi (qpOASES): most of its overhead is the CasADi Function call's own "
+                  "argument conversion (numpy → DM) and output dict, not in \"raw\", which "
+                  "reuses DM arguments."]
     agree = [r for r in rows if r["cvxpy_agree"] is not None]
     if agree:
         worst = max(agree, key=lambda r: r["cvxpy_agree"])
         lines += ["", f"Largest ‖u_pcbfopt − u_cvxpy‖∞ over all cells: "
                   f"{worst['cvxpy_agree']:.2e} ({worst['backend']}, n = {worst['n']}; cvxpy "
-                  "runs the solver at its own default tolerances)."]
+                  "runs the solver at its own default tolerances). Largest ‖x_solve − "
+                  f"x_build+solve‖∞: {max(r['same'] for r in rows):.1e}."]
     return "\n".join(lines) + "\n"
 
 
