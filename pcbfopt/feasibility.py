@@ -528,7 +528,7 @@ def _why(c: Check, r: FeasibilityReport) -> str:
                 f"(short by {_fmt(-c.margin if c.margin is not None else None)})")
     if c.id == "Delta_r_uncertified":
         return ("Delta_r_uncertified: resampling triggers at z♯(y0) and Lemma 2 does not apply to "
-                "the configured resampling (systematic or jittered)")
+                "the configured resampling (jittered resampling has no certificate)")
     if c.id == "barrier_below_beta":
         return (f"barrier_below_beta: b(z) = {_fmt(c.lhs)} < β = {_fmt(c.rhs)}, so z ∉ C^β and "
                 "Theorem 2 does not apply")
