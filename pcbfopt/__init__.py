@@ -78,6 +78,8 @@ _LAZY: dict[str, str] = {
     "u_b": "pcbf",
     "u_p": "pcbf",
     "u_t": "pcbf",
+    "systematic_count_bounds": "pcbf",
+    "systematic_log_A_max": "pcbf",
     "cloud_geometry": "chebyshev",
     # the step program (SPEC §F)
     "build_step": "step_program",
