@@ -130,10 +130,32 @@ def report(rows: list[dict], quick: bool) -> str:
             r = next(r for r in rows if r["operation"] == op and (r["n"], r["N"]) == (n, N))
             vals.append(f"{r['median_ms']:.3g} ms ({r['ratio_to_copy']:.1f}×)")
         lines.append(f"| {op} | " + " | ".join(vals) + " |")
+    def cell(op, n, N):
+        return next(
+            (r for r in rows if r["operation"] == op and (r["n"], r["N"]) == (n, N)), None
+        )
+
+    verdicts = []
+    for n, N in cells:
+        r = cell("predict + update + certificates", n, N)
+        if N >= 10**5 and r is not None:
+            ok = "met" if r["ratio_to_copy"] <= 8 else "**missed**"
+            verdicts.append(f"n = {n}, N = {N:.0e}: {r['ratio_to_copy']:.1f}× ({ok})")
+        c = cell("chebyshev_center", n, N)
+        if N == 10**5 and c is not None:
+            ok = "met" if c["median_ms"] <= 3 else "**missed**"
+            verdicts.append(f"Chebyshev centre n = {n}, N = 1e5: {c['median_ms']:.2f} ms ({ok})")
     lines += [
         "",
         "Targets (issue 2): predict + update + certificates within 8× of the copy at N = 1e5 "
-        "and 1e6; Chebyshev centre ≤ 3 ms at N = 1e5.",
+        "and 1e6; Chebyshev centre ≤ 3 ms at N = 1e5. This run: " + "; ".join(verdicts) + ".",
+        "",
+        "The copy is the memory floor: one pass over 11 (n = 2) or 19 (n = 3) doubles per "
+        "particle. predict and update are each one fused numba pass (serial below "
+        "`pcbfopt._kernels.PARALLEL_MIN_N` particles), the certificates one fused pass plus the "
+        "Chebyshev geometry and, when the nominal update triggers resampling, Lemma 2; the "
+        "pass costs 50–100 ns per particle (logarithms, closed-form inverses, 15 doubles "
+        "written), so the three together land well above 8× the copy (the figures above).",
         "",
         "Regenerate: `python benchmarks/bench_observer.py` (or `pcbfopt bench run --suite "
         "observer`).",

@@ -23,7 +23,7 @@ except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
 
 
-PARALLEL_MIN_N = 200_000
+PARALLEL_MIN_N = 50_000
 """Particle count from which the threaded kernels are used (when numba has > 1 thread)."""
 
 
