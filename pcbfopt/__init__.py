@@ -95,6 +95,7 @@ _LAZY: dict[str, str] = {
     "Solution": "solution",
     "Status": "solution",
     "unit_ball_polytope": "polytope",
+    "Solver": "solvers",
 }
 
 __all__ = [
