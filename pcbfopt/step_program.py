@@ -438,20 +438,13 @@ def _const(key: tuple) -> np.ndarray:
     return a
 
 
-def program_from_data(d: StepData) -> Program:
-    """The cone-form step program of SPEC §F from :class:`StepData` (small dense arrays).
+def step_objective(d: StepData, nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(P, q)`` of the step objective over ``nv`` variables (SPEC §F).
 
-    Built with :meth:`Program._trusted` (its shapes are right by construction) when every
-    number is finite; otherwise through the validating constructor, which raises
-    :class:`~pcbfopt.errors.ProgramError` naming the bad array.
+    ``"track"``: P = I, q = −u_nom; ``"privacy"``: P = ε I, q = −Δt ∇b♯(y0) − ε u_nom.
+    ``P`` is the read-only array shared by every program of this shape.
     """
-    n, dt = d.n, d.dt
-    interp = d.family == "interpolation"
-    nv = n + 1 if interp else n
-    names = _NAMES.get(n) if not interp else _NAMES_MU.get(n)
-    if names is None:
-        names = tuple(f"u{i}" for i in range(n)) + (("mu",) if interp else ())
-        (_NAMES_MU if interp else _NAMES)[n] = names
+    n = d.n
     q = np.zeros(nv)
     if d.objective == "track":
         P = _const(("P", n, nv, 1.0))
@@ -459,7 +452,52 @@ def program_from_data(d: StepData) -> Program:
     else:
         assert d.grad is not None
         P = _const(("P", n, nv, EPS_PRIVACY))
-        q[:n] = -dt * d.grad - EPS_PRIVACY * d.u_nom
+        q[:n] = -d.dt * d.grad - EPS_PRIVACY * d.u_nom
+    return P, q
+
+
+def linearised_row(d: StepData, nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(G (1, nv), h (1,))`` of the linearised privacy constraint ``G u ≤ h`` (SPEC §F).
+
+    b♯(y0) + ∇b♯(y0)ᵀ(x_k + Δt u − y0) − margin ≥ α b(z) + Δ_r; needs ``d.Delta_r``.
+    """
+    assert d.grad is not None and d.Delta_r is not None
+    G = np.zeros((1, nv))
+    G[0, :d.n] = -d.dt * d.grad
+    h = np.array([d.bsharp0 + float(d.grad @ (d.x - d.y0)) - d.lin_margin - d.lin_rhs()])
+    return G, h
+
+
+def step_balls(d: StepData) -> list[tuple[np.ndarray, float]]:
+    """The balls ``‖u − centre‖ ≤ radius`` of the step program in u-space, in program order.
+
+    The certified privacy ball (centre u_p, radius ρ_priv/Δt; −1/Δt when ρ_priv is undefined,
+    absent when ρ_priv = +inf), then the envelope ball (centre u_t, radius (ϱ − d̄Δt)/Δt).
+    """
+    out = []
+    if d.privacy == "certified":
+        r = -1.0 if d.rho_priv is None else d.rho_priv
+        if r != math.inf:  # +inf: no privacy constraint at all
+            out.append((d.up, r / d.dt))
+    out.append((d.ut, d.env_r / d.dt))
+    return out
+
+
+def program_from_data(d: StepData) -> Program:
+    """The cone-form step program of SPEC §F from :class:`StepData` (small dense arrays).
+
+    Built with :meth:`Program._trusted` (its shapes are right by construction) when every
+    number is finite; otherwise through the validating constructor, which raises
+    :class:`~pcbfopt.errors.ProgramError` naming the bad array.
+    """
+    n = d.n
+    interp = d.family == "interpolation"
+    nv = n + 1 if interp else n
+    names = _NAMES.get(n) if not interp else _NAMES_MU.get(n)
+    if names is None:
+        names = tuple(f"u{i}" for i in range(n)) + (("mu",) if interp else ())
+        (_NAMES_MU if interp else _NAMES)[n] = names
+    P, q = step_objective(d, nv)
     Su = _const(("S", n, nv))
     c0 = _const(("c", n, nv))
     cones = []
@@ -474,24 +512,16 @@ def program_from_data(d: StepData) -> Program:
     marker = False  # a constraint with no finite data: lb > ub
     checks = [q]
     if d.privacy == "certified":
-        r = -1.0 if d.rho_priv is None else d.rho_priv
-        if r == math.inf:
-            pass  # no privacy constraint at all
-        else:
-            g = -d.up
-            cones.append(SOC._trusted(Su, g, c0, r / dt))
-            checks.append(g)
+        pass
     elif d.Delta_r is None:
         marker = True
     else:
-        assert d.grad is not None
-        G = np.zeros((1, nv))
-        G[0, :n] = -dt * d.grad
-        h = np.array([d.bsharp0 + float(d.grad @ (d.x - d.y0)) - d.lin_margin - d.lin_rhs()])
+        G, h = linearised_row(d, nv)
         checks += [G[0], h]
-    g = -d.ut
-    cones.append(SOC._trusted(Su, g, c0, d.env_r / dt))
-    checks.append(g)
+    for centre, radius in step_balls(d):
+        g = -centre
+        cones.append(SOC._trusted(Su, g, c0, radius))
+        checks.append(g)
     if interp:
         A = np.zeros((n, nv))
         A[:, :n] = np.eye(n)
@@ -567,19 +597,40 @@ def _settings(sc: Scenario, settings: dict) -> dict:
     return out
 
 
+def empty_solution(backend: str, why: str, build_time_s: float = 0.0) -> Solution:
+    """The ``infeasible`` Solution of a program with an empty constraint (no backend call).
+
+    ``why`` is :meth:`StepData.empty_reason`; shared by :func:`solve_data` and the per-step
+    fast path :class:`pcbfopt.fast_step.StepQP`.
+    """
+    return Solution.failed(
+        backend, f"infeasible before solving (pcbfopt): {why}", status=Status.infeasible,
+        build_time_s=build_time_s, info={"empty": why.split(":")[0]},
+    )
+
+
 def solve_data(
     d: StepData, backend: str | None = None, *, solver: Any = None, **settings: Any
 ) -> Solution:
     """Build the program of ``d`` and solve it with ``backend`` (settings passed through).
 
     ``solver`` (a :class:`pcbfopt.solvers.Solver`, instead of ``backend`` and ``settings``)
-    reuses a backend resolved once — the per-step fast path. A program with an empty
+    reuses a backend resolved once; a :class:`pcbfopt.fast_step.StepQP` solves ``d`` on its
+    precomputed matrices (the per-step fast path, same Solution). A program with an empty
     constraint (:meth:`StepData.empty_reason`) is reported infeasible without calling the
     backend (the backend name and settings are still validated).
     """
     from . import solvers
 
     if solver is not None:
+        from .fast_step import StepQP
+
+        if isinstance(solver, StepQP):  # the per-step fast path (pcbfopt.fast_step)
+            if backend is not None or settings:
+                raise ParameterError.of(
+                    "solver", repr(solver),
+                    "either solver=StepQP(...) or backend + settings, not both")
+            return solver.solve(d)
         if not isinstance(solver, solvers.Solver):
             raise ParameterError.of("solver", type(solver).__name__,
                                     "a pcbfopt.solvers.Solver (or pass backend=<name>)")
@@ -597,10 +648,7 @@ def solve_data(
     if why is not None:
         if solver is None:
             solvers.validate(backend, settings)
-        return Solution.failed(
-            name, f"infeasible before solving (pcbfopt): {why}", status=Status.infeasible,
-            build_time_s=time.perf_counter() - t0, info={"empty": why.split(":")[0]},
-        )
+        return empty_solution(name, why, time.perf_counter() - t0)
     prog = program_from_data(d)
     t_build = time.perf_counter() - t0
     if solver is None:
@@ -633,7 +681,8 @@ def solve_step(
     options : builder overrides (:data:`OVERRIDES`), e.g. ``{"privacy": "certified"}``.
     **settings : the backend's own settings (plus ``facets``), over ``sc.solver.settings``.
     solver : a :class:`pcbfopt.solvers.Solver` made once and reused at every step, instead of
-        ``backend`` and ``settings`` (its own settings apply; ``sc.solver`` is not read).
+        ``backend`` and ``settings`` (its own settings apply; ``sc.solver`` is not read), or a
+        :class:`pcbfopt.fast_step.StepQP` (the fast path on precomputed matrices).
 
     Returns
     -------

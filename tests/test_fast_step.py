@@ -1,0 +1,315 @@
+"""The per-step fast path (pcbfopt.fast_step.StepQP) against the normal path.
+
+The reference is the normal path on the same backend — ``solve_data(d, backend)`` (builder,
+polytope conversion, backend module, KKT check on) — and, for the polytope, clarabel's exact
+cone solution: the polytope is inscribed, so its optimum is ball-feasible, no better than the
+ball's, and within the polytope gap of it. The fast path's own residual/optimal rule is checked
+against ``Solution.from_backend`` on the normal path's polytope program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from pcbfopt.solvers import available
+
+from pcbfopt.belief import Belief
+from pcbfopt.errors import ParameterError, ProgramError, SolverError
+from pcbfopt.fast_step import StepQP, _solution
+from pcbfopt.observer import predict
+from pcbfopt.pcbf import certificates
+from pcbfopt.polytope import inscribed_gap
+from pcbfopt.scenario import Scenario
+from pcbfopt.solution import Solution, Status
+from pcbfopt.step_program import program_from_data, solve_data, solve_step, step_data
+
+pytestmark = pytest.mark.skipif("daqp" not in available(), reason="daqp not installed")
+
+HYP = settings(max_examples=40, deadline=None, derandomize=True,
+               suppress_health_check=[HealthCheck.too_slow])
+
+
+def make_scenario(n: int, dt: float = 0.1, facets: int = 32) -> Scenario:
+    return Scenario.from_dict({"domain": {"n": n}, "agent": {"dt": dt},
+                               "observer": {"N": 30, "N0": 1, "obs_std": 0.5},
+                               "solver": {"facets": facets}})
+
+
+_SC: dict[tuple, Scenario] = {}
+
+
+def scenario(n: int, dt: float = 0.1, facets: int = 32) -> Scenario:
+    key = (n, dt, facets)
+    if key not in _SC:
+        _SC[key] = make_scenario(n, dt, facets)
+    return _SC[key]
+
+
+def make_step(seed: int, sc: Scenario):
+    """A random belief near the reference, the agent near x_q(t_{k+1}) (as test_step)."""
+    rng = np.random.default_rng(seed)
+    n, N = sc.n, sc.observer.N
+    t = float(rng.uniform(0.0, 8.0))
+    xq = sc.reference(t + sc.dt)
+    x = xq + rng.normal(0.0, 0.08, n)
+    center = xq + rng.normal(0.0, 0.3, n)
+    xs, rs, ts = sc.domain.sample(rng, N)
+    xhat = center + 0.3 * rng.standard_normal((N, n))
+    P = np.broadcast_to(sc.observer.P0, (N, n, n)).copy()
+    z = Belief(xs, rs, ts, xhat, P, rng.normal(0.0, 1.0, N))
+    return z, predict(z, sc), x, t, rng
+
+
+def beta_for_radius(c: dict, s: float) -> float:
+    """β with ρ_priv(β) = s (SPEC §F), written out from the certificate scalars."""
+    u = s + c["e"]
+    G = c["L"] * u if c["mode"] == "paper" else c["k"] * u + 0.5 * c["dM"] * u * u
+    return c["Delta_r"] + c["c_B"] * (c["psi"] + G)
+
+
+def random_data(seed: int, n: int, privacy: str, objective: str, box: float | None,
+                f_priv: float, f_env: float, mode: str = "sound"):
+    """StepData of a random step: privacy radius f_priv·D_q (through β), envelope f_env·D_q."""
+    sc = scenario(n)
+    z, pred, x, t, rng = make_step(seed, sc)
+    c = certificates(z, pred, sc, x=x, t=t, mode=mode)
+    Dq = max(float(c["D_q"]), 1e-3)
+    opts = dict(privacy=privacy, objective=objective, u_max=box, mode=mode,
+                rho_next=sc.dbar * sc.dt + f_env * Dq)
+    if privacy == "certified" and c["Delta_r"] is not None:
+        opts.update(budget="beta", beta=beta_for_radius(c, f_priv * Dq))
+    u_nom = (np.asarray(c["envelope_center"]) - x) / sc.dt + rng.normal(0.0, 2.0, n)
+    d = step_data(z, pred, sc, x, t, u_nom=u_nom, certs=None if privacy != "certified" else c,
+                  **opts)
+    return sc, z, pred, x, t, d
+
+
+def assert_same(a: Solution, b: Solution, tol: float = 1e-7) -> None:
+    assert a.status is b.status, (a, b)
+    assert a.backend == b.backend
+    if b.u is None:
+        assert a.u is None and a.x is None
+        return
+    np.testing.assert_allclose(a.u, b.u, rtol=0, atol=tol * (1 + np.abs(b.u).max()))
+    assert a.mu == b.mu
+    assert math.isclose(a.objective, b.objective, rel_tol=1e-9, abs_tol=tol)
+    assert a.primal_residual <= 1e-6 * (1 + np.abs(b.u).max()) or a.status is not Status.optimal
+
+
+STEP = dict(seed=st.integers(0, 10_000), n=st.sampled_from([2, 3]),
+            privacy=st.sampled_from(["certified", "linearised"]),
+            objective=st.sampled_from(["track", "privacy"]),
+            box=st.sampled_from([None, 3.0, 40.0]),
+            f_priv=st.floats(0.05, 1.5), f_env=st.floats(0.05, 1.5))
+
+
+# --------------------------------------------------------------------------- daqp vs normal path
+@HYP
+@given(**STEP)
+def test_daqp_fast_path_equals_normal_path(seed, n, privacy, objective, box, f_priv, f_env):
+    sc, z, pred, x, t, d = random_data(seed, n, privacy, objective, box, f_priv, f_env)
+    ref = solve_data(d, "daqp", facets=sc.solver.facets)  # verified (KKT) normal path
+    fast = StepQP(sc, "daqp").solve(d)  # verify off (the default for daqp)
+    assert_same(fast, ref)
+    checked = StepQP(sc, "daqp", verify=True).solve(d)
+    assert_same(checked, ref)
+    assert checked.backend_status == ref.backend_status
+    if ref.u is not None:
+        assert fast.info["facets"] == ref.info["facets"]
+        for k in ("ineq", "lb", "ub"):
+            np.testing.assert_allclose(fast.y[k], ref.y[k], atol=1e-8)
+    # solve_step with the StepQP as solver: the same
+    via = solve_step(z, pred, sc, x, t, u_nom=d.u_nom, solver=StepQP(sc, "daqp"),
+                     certs=d.certs, options=dict(privacy=privacy, objective=objective,
+                                                 u_max=box, mode=d.mode,
+                                                 rho_next=d.rho_next, budget=d.budget_kind,
+                                                 beta=d.beta))
+    assert_same(via, ref)
+
+
+def test_random_steps_cover_every_outcome():
+    """The random steps above reach optimal and infeasible (also before solving)."""
+    seen = set()
+    qp = StepQP(scenario(2), "daqp")
+    for seed in range(40):
+        for fp, fe in ((0.6, 0.6), (0.1, 0.1), (1.2, 0.05)):
+            *_, d = random_data(seed, 2, "certified", "track", None, fp, fe)
+            sol = qp.solve(d)
+            seen.add((sol.status.value, "empty" in sol.info))
+    assert ("optimal", False) in seen
+    assert ("infeasible", False) in seen  # disjoint balls: DAQP's own verdict
+
+
+# --------------------------------------------------------------------------- the residual rule
+@HYP
+@given(seed=st.integers(0, 10_000), n=st.sampled_from([2, 3]),
+       box=st.sampled_from([None, 3.0]), shift=st.sampled_from([0.0, 1e-9, 1e-5, 0.3, math.inf]),
+       status=st.sampled_from([Status.optimal, Status.inaccurate, Status.max_iter,
+                               Status.infeasible, Status.error]))
+def test_fast_solution_rules_equal_from_backend(seed, n, box, shift, status):
+    """_solution (small dense arrays) against Solution.from_backend on the normal polytope."""
+    sc, *_, d = random_data(seed, n, "certified", "track", box, 0.8, 0.8)
+    if d.empty_reason() is not None:
+        return
+    prog = program_from_data(d).to_polytope(sc.solver.facets)
+    ref0 = solve_data(d, "daqp", facets=sc.solver.facets)
+    if ref0.x is None:
+        return
+    rng = np.random.default_rng(seed)
+    x = np.array(ref0.x) + shift * rng.standard_normal(n) if shift != math.inf else np.full(
+        n, np.inf)
+    a = Solution.from_backend(prog, "daqp", status, x.copy(), backend_status="T")
+    b = _solution("daqp", status, x.copy(), None, prog.P, float(prog.P[0, 0]), prog.q, prog.G,
+                  prog.h, box, "T", 0.0, 0.0, {})
+    assert a.status is b.status and a.backend_status == b.backend_status
+    if a.x is None:
+        assert b.x is None and b.u is None and math.isnan(b.primal_residual)
+    else:
+        assert b.primal_residual == pytest.approx(a.primal_residual, rel=1e-12, abs=1e-15)
+        assert b.objective == pytest.approx(a.objective, rel=1e-12, abs=1e-12)
+        np.testing.assert_array_equal(a.u, b.u)
+
+
+# --------------------------------------------------------------------------- empty constraints
+def test_empty_constraints_short_circuit_like_solve_data():
+    sc, z, pred, x, t, d = random_data(3, 2, "certified", "track", None, 0.5, 0.5)
+    cases = [
+        dataclasses.replace(d, rho_priv=None),
+        dataclasses.replace(d, rho_priv=-0.01),
+        dataclasses.replace(d, env_r=-1e-3),
+        dataclasses.replace(d, Delta_r=None),
+        dataclasses.replace(random_data(3, 2, "linearised", "track", None, 0.5, 0.5)[-1],
+                            Delta_r=None),
+    ]
+    for backend in ("daqp", "clarabel"):
+        if backend not in available():
+            continue
+        qp = StepQP(sc, backend)
+        for c in cases:
+            ref = solve_data(c, backend)
+            sol = qp.solve(c)
+            assert sol.status is Status.infeasible and sol.u is None and sol.x is None
+            assert sol.backend_status == ref.backend_status
+            assert sol.info == ref.info
+
+
+def test_non_finite_data_raises_like_the_builder():
+    sc, *_, d = random_data(5, 2, "certified", "track", None, 0.6, 0.6)
+    bad = dataclasses.replace(d, u_nom=np.array([np.nan, 0.0]))
+    with pytest.raises(ProgramError):
+        program_from_data(bad)
+    with pytest.raises(ProgramError):
+        StepQP(sc, "daqp").solve(bad)
+
+
+def test_no_privacy_ball_when_rho_priv_is_infinite():
+    sc, *_, d = random_data(6, 2, "certified", "track", None, 0.6, 0.6)
+    d = dataclasses.replace(d, rho_priv=math.inf)
+    assert_same(StepQP(sc, "daqp").solve(d), solve_data(d, "daqp"))
+
+
+# --------------------------------------------------------------------------- clarabel
+@pytest.mark.skipif("clarabel" not in available(), reason="clarabel not installed")
+@settings(max_examples=25, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(**STEP)
+def test_clarabel_fast_path_and_polytope_gap(seed, n, privacy, objective, box, f_priv, f_env):
+    sc, z, pred, x, t, d = random_data(seed, n, privacy, objective, box, f_priv, f_env)
+    cone = solve_data(d, "clarabel")
+    qp = StepQP(sc, "clarabel")
+    for _ in range(2):  # the second solve goes through update(q=, b=) on the kept solver
+        assert_same(qp.solve(d), cone, tol=1e-7)
+    poly = StepQP(sc, "daqp").solve(d)
+    if poly.status is Status.optimal:
+        # inscribed: the polytope optimum is feasible for the cones, and no better
+        assert cone.status is Status.optimal
+        prog = program_from_data(d)
+        assert prog.residual(poly.x) <= 1e-6 * prog.rhs_scale()
+        assert poly.objective >= cone.objective - 1e-7 * (1 + abs(cone.objective))
+        radii = [c.d for c in prog.cones]
+        tol = 2.0 * max(radii) * math.sqrt(2.0 * inscribed_gap(n, sc.solver.facets))
+        assert np.abs(poly.u - cone.u).max() <= tol
+    if cone.status is Status.infeasible:
+        assert poly.status is Status.infeasible
+
+
+@pytest.mark.skipif("clarabel" not in available(), reason="clarabel not installed")
+def test_clarabel_kept_solver_follows_changing_steps():
+    """One StepQP over a sequence of different steps: each equals a fresh normal solve."""
+    sc = scenario(3)
+    qp = StepQP(sc, "clarabel")
+    for seed in range(12):
+        *_, d = random_data(seed, 3, "certified", ["track", "privacy"][seed % 2],
+                            [None, 3.0][seed % 3 == 0], 0.7, 0.7)
+        assert_same(qp.solve(d), solve_data(d, "clarabel"))
+
+
+def test_other_backends_take_the_normal_path():
+    other = [b for b in ("piqp", "qpsolvers:quadprog") if b in available()]
+    for backend in other:
+        sc, *_, d = random_data(8, 2, "certified", "track", 3.0, 0.7, 0.7)
+        assert_same(StepQP(sc, backend).solve(d), solve_data(d, backend))
+        assert StepQP(sc, backend).native is False
+
+
+def test_interpolation_family_takes_the_normal_path():
+    sc = scenario(2)
+    z, pred, x, t, _ = make_step(11, sc)
+    d = step_data(z, pred, sc, x, t, family="interpolation", privacy="certified")
+    assert_same(StepQP(sc, "daqp").solve(d), solve_data(d, "daqp"))
+
+
+# --------------------------------------------------------------------------- structure sharing
+def test_matrices_not_shared_between_shapes():
+    """Δt, n and facets each give their own matrices; a step of another shape is refused."""
+    seeds = range(6)
+    for (n, dt, facets) in ((2, 0.1, 32), (2, 0.05, 32), (2, 0.1, 8), (3, 0.1, 32),
+                            (3, 0.1, 12)):
+        sc = scenario(n, dt, facets)
+        qp = StepQP(sc, "daqp")
+        assert qp.facets == facets
+        for seed in seeds:
+            z, pred, x, t, rng = make_step(seed, sc)
+            c = certificates(z, pred, sc, x=x, t=t)
+            d = step_data(z, pred, sc, x, t, certs=c, privacy="certified", budget="beta",
+                          beta=beta_for_radius(c, 0.8 * max(c["D_q"], 1e-3)),
+                          rho_next=sc.dbar * sc.dt + 0.8 * max(c["D_q"], 1e-3))
+            assert_same(qp.solve(d), solve_data(d, "daqp", facets=facets))
+    a, b = StepQP(scenario(2, 0.1), "daqp"), StepQP(scenario(2, 0.05), "daqp")
+    *_, d = random_data(1, 2, "certified", "track", None, 0.7, 0.7)
+    with pytest.raises(ParameterError, match="dt"):
+        b.solve(d)
+    with pytest.raises(ParameterError, match="n=3"):
+        StepQP(scenario(3), "daqp").solve(d)
+    assert a.solve(d).status is solve_data(d, "daqp").status
+    # facets: 8 and 32 are different programs, each matching its own normal path
+    s8, s32 = StepQP(scenario(2), "daqp", facets=8), StepQP(scenario(2), "daqp")
+    r8, r32 = s8.solve(d), s32.solve(d)
+    assert_same(r8, solve_data(d, "daqp", facets=8))
+    assert_same(r32, solve_data(d, "daqp", facets=32))
+    assert r8.info["facets"] != r32.info["facets"]
+
+
+# --------------------------------------------------------------------------- bad input
+def test_bad_input_raises_parameter_error():
+    sc = scenario(2)
+    with pytest.raises(ParameterError, match="sc"):
+        StepQP("not a scenario")
+    with pytest.raises(ParameterError, match="verify"):
+        StepQP(sc, "daqp", verify="yes")
+    with pytest.raises(ParameterError, match="x0"):
+        StepQP(sc, "daqp", x0=[0.0, 0.0])
+    with pytest.raises(ParameterError, match="data"):
+        StepQP(sc, "daqp").solve({"u": 1})
+    with pytest.raises(SolverError):
+        StepQP(sc, "daqp", not_a_setting=1)
+    with pytest.raises(ParameterError, match="facets"):
+        StepQP(sc, "daqp", facets=2)
+    z, pred, x, t, _ = make_step(0, sc)
+    with pytest.raises(ParameterError, match="solver"):
+        solve_step(z, pred, sc, x, t, "daqp", solver=StepQP(sc, "daqp"))
