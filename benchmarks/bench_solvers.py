@@ -16,7 +16,10 @@ columns alike), medians over many repeats of:
   builder ``program_from_data(StepData)`` and solving it with the same ``Solver`` (conversion
   and polytope included); ``generic build+solve`` builds it with ``Program(...)`` instead;
 - ``cvxpy``: the same program written once in cvxpy with parameters (u_nom, centres, radii),
-  parameters updated and re-solved on the same backend (where cvxpy has it).
+  parameters updated and re-solved on the same backend (where cvxpy has it);
+- ``fast build+solve``: ``pcbfopt.fast_step.StepQP(sc, backend).solve(StepData)`` — the
+  per-step fast path (constant matrices built once, right-hand sides filled, native call;
+  daqp and clarabel), from the same certificate values.
 
 Run: ``python benchmarks/bench_solvers.py [--repeats N] [--out benchmarks/solvers_report.md]``.
 """
@@ -35,9 +38,11 @@ from typing import Any
 import numpy as np
 import pcbfopt.solvers as solvers
 
+from pcbfopt.fast_step import NATIVE, StepQP
 from pcbfopt.pcbf import Increment
 from pcbfopt.polytope import unit_ball_polytope
 from pcbfopt.program import Program
+from pcbfopt.scenario import Scenario
 from pcbfopt.step_program import StepData, program_from_data
 
 DT = 0.1
@@ -265,6 +270,14 @@ def bench(backend: str, n: int, box: bool, repeats: int, rounds: int) -> dict:
     clk = time.perf_counter
     solver = solvers.Solver(backend)  # the per-step API: backend resolved once
     svals = [step_values(d) for d in datas]
+    fastqp = None
+    if backend in NATIVE:
+        fastqp = StepQP(Scenario.from_dict({"domain": {"n": n}, "agent": {"dt": DT},
+                                            "solver": {"facets": FACETS}}), backend)
+        for sv in svals:
+            fastqp.solve(sv)
+    t_fast: list[float] = []
+    same_fast = 0.0
     for _ in range(repeats):
         for i in range(rounds):
             raws[i]()  # untimed: absorbs the cache misses left by the previous cvxpy solve
@@ -286,6 +299,15 @@ def bench(backend: str, n: int, box: bool, repeats: int, rounds: int) -> dict:
             t_func.append(t4 - t3)
             t_generic.append(t5 - t4)
             statuses.update((sol.status.value, sol2.status.value, sol3.status.value))
+            if fastqp is not None:
+                t8 = clk()
+                sol4 = fastqp.solve(svals[i])
+                t_fast.append(clk() - t8)
+                statuses.add(sol4.status.value)
+                if sol2.x is not None and sol4.x is not None:
+                    same_fast = max(same_fast, float(np.abs(sol2.x - sol4.x).max()))
+                elif (sol2.x is None) != (sol4.x is None):
+                    same_fast = np.inf
             if sol.x is not None and sol2.x is not None:
                 same = max(same, float(np.abs(sol.x - sol2.x).max()))
             if cv is not None:
@@ -300,7 +322,8 @@ def bench(backend: str, n: int, box: bool, repeats: int, rounds: int) -> dict:
                solve_func=median_us(t_func), build_solve=median_us(t_build),
                build_generic=median_us(t_generic),
                cvxpy=median_us(t_cvx) if t_cvx else None, same=same,
-               statuses=sorted(statuses), cvxpy_agree=agree if cv is not None else None)
+               statuses=sorted(statuses), cvxpy_agree=agree if cv is not None else None,
+               fast=median_us(t_fast) if t_fast else None, same_fast=same_fast)
     fast = {"verify": False}
     if backend == "clarabel":
         fast["polish"] = False
@@ -385,6 +408,29 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
             f"{r['solve']:.1f} | {ratio:.2f} | {over:+.1f} | {ok1} | {r['solve_func']:.1f} | "
             f"{r['build_solve']:.1f} | {r['build_generic']:.1f} | {cvs} | {cvr} | {ok2} | "
             f"{cap} | {', '.join(r['statuses'])} |")
+    fr = [r for r in rows if r["fast"] is not None]
+    if fr:
+        lines += ["", "### The per-step fast path (`StepQP`)", "",
+                  "`fast build+solve` is `pcbfopt.fast_step.StepQP(sc, backend).solve(StepData)` "
+                  "from the same certificate values, timed in the same interleaved loop as every "
+                  "column above: the constraint matrix (the polytope's unit normals, or "
+                  "clarabel's stacked cone rows) is built once per shape, each step fills the "
+                  "right-hand sides and calls the backend natively; the primal-residual rule "
+                  "of SPEC §F is applied as always. DAQP runs with `verify=False` (its default "
+                  "on this path: exact active set, checked against the verified path in "
+                  "tests/test_fast_step.py); clarabel keeps its polish and KKT check and "
+                  "re-solves one kept solver after `update(q=, b=)`.", "",
+                  "| backend | n | box | raw µs | build+solve µs | fast build+solve µs | cvxpy µs "
+                  "| cvxpy/(build+solve) | cvxpy/fast | target ≥ 30× | ‖x_fast − x_build+solve‖∞ |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in fr:
+            cv = r["cvxpy"]
+            ok = ("met" if cv / r["fast"] >= 30 else "**missed**") if cv else "n/a"
+            lines.append(
+                f"| {r['backend']} | {r['n']} | {'yes' if r['box'] else 'no'} | {r['raw']:.1f} | "
+                f"{r['build_solve']:.1f} | {r['fast']:.1f} | {cv:.0f} | "
+                f"{cv / r['build_solve']:.1f}× | {cv / r['fast']:.1f}× | {ok} | "
+                f"{r['same_fast']:.1e} |")
     lines += ["", "### Without pcbfopt's verification extras", "",
               "The default `solve` above includes pcbfopt's KKT verification of the returned "
               "duals (`verify=True`) and, for clarabel, the active-set polish (`polish=True`). "
@@ -418,6 +464,18 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
                   "- casadi (qpOASES): most of its overhead is the CasADi Function call's own "
                   "argument conversion (numpy → DM) and output dict, not in \"raw\", which "
                   "reuses DM arguments."]
+    if fr:
+        fc = [r for r in fr if r["cvxpy"]]
+        best = max(r["cvxpy"] / r["fast"] for r in fc)
+        worst = min(r["cvxpy"] / r["fast"] for r in fc)
+        metf = [r for r in fc if r["cvxpy"] / r["fast"] >= 30]
+        lines += [f"- fast path (`StepQP`) against cvxpy: {worst:.1f}–{best:.1f}×, ≥ 30× in "
+                  f"{len(metf)} of {len(fc)} cells (build+solve through `program_from_data` + "
+                  "`Solver`: see the column beside it). Every column runs inside the same "
+                  "interleaved loop, where each call follows ~1.5 ms of other work (cvxpy and "
+                  "the other columns), so every Python-level path is slower here than in a "
+                  "tight loop of itself (the raw DAQP call as well: compare raw with DAQP's "
+                  "~4 µs back to back)."]
     agree = [r for r in rows if r["cvxpy_agree"] is not None]
     if agree:
         worst = max(agree, key=lambda r: r["cvxpy_agree"])

@@ -12,7 +12,8 @@ linearised privacy halfspace is one more row, the input box is bounds.
 its :meth:`StepQP.solve` fills the right-hand sides from a :class:`~pcbfopt.step_program.StepData`
 and calls the backend's native API directly:
 
-- ``daqp``: ``daqp.solve`` on the polytope program, exactly the call of ``solvers/daqp_.py``;
+- ``daqp``: the polytope program of the normal path on one kept ``daqp.Model`` workspace per
+  structure (``setup`` once with the settings, then ``update(f=, bupper=)`` and ``solve``);
 - ``clarabel``: one kept ``clarabel.DefaultSolver`` per constraint structure, re-solved after
   ``update(q=, b=)`` (exact cones; polish and KKT check as in ``solvers/clarabel_.py``);
 - any other backend, and the ``interpolation`` family: the normal path
@@ -248,7 +249,8 @@ class StepQP:
 
             from .solvers import daqp_
 
-            self._daqp_solve = daqp.solve
+            self._daqp_model = daqp.Model
+            self._models: dict[tuple, Any] = {}
             self._status_map = daqp_.STATUS_MAP
             self._text = daqp_._TEXT
         if backend == "clarabel":
@@ -350,11 +352,27 @@ class StepQP:
         if hit is None:  # writable, as bl; P is one of step_program's shared constants
             hit = self._H[id(P)] = (np.array(P), _diag(P), P)
         H, pdiag, _ = hit
-        M = G if rows.lin else rows.Gw
+        # one daqp.Model (workspace) per structure, bounds and P: set up once, then only
+        # f, bupper (and the linearised row) are updated; the settings are set once
+        key = (rows.lin, rows.k, u_max, id(P))
+        model = self._models.get(key)
         try:
-            x, _fval, flag, inf = self._daqp_solve(H, q, M, bu, bl, rows.sense.copy(),
-                                                   **self._settings)
+            if model is None:
+                if len(self._models) > 64:
+                    self._models.clear()
+                model = self._daqp_model()
+                opts = model.settings
+                opts.update(self._settings)
+                model.settings = opts
+                model.setup(H, q, G if rows.lin else rows.Gw, bu, bl, rows.sense.copy())
+                self._models[key] = model
+            elif rows.lin:
+                model.update(f=q, bupper=bu, A=G)
+            else:
+                model.update(f=q, bupper=bu)
+            x, _fval, flag, inf = model.solve()
         except Exception as exc:  # noqa: BLE001 - a backend exception is a status
+            self._models.pop(key, None)
             return Solution.failed(self.backend, f"{type(exc).__name__}: {exc}",
                                    info={"facets": m - rows.lin})
         t1 = time.perf_counter()

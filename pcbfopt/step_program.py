@@ -445,14 +445,17 @@ def step_objective(d: StepData, nv: int) -> tuple[np.ndarray, np.ndarray]:
     ``P`` is the read-only array shared by every program of this shape.
     """
     n = d.n
-    q = np.zeros(nv)
     if d.objective == "track":
         P = _const(("P", n, nv, 1.0))
-        q[:n] = -d.u_nom
+        qu = -d.u_nom
     else:
         assert d.grad is not None
         P = _const(("P", n, nv, EPS_PRIVACY))
-        q[:n] = -d.dt * d.grad - EPS_PRIVACY * d.u_nom
+        qu = -d.dt * d.grad - EPS_PRIVACY * d.u_nom
+    if nv == n:
+        return P, np.array(qu, dtype=np.float64)
+    q = np.zeros(nv)
+    q[:n] = qu
     return P, q
 
 

@@ -132,14 +132,16 @@ def test_daqp_fast_path_equals_normal_path(seed, n, privacy, objective, box, f_p
     assert_same(via, ref)
 
 
-def test_random_steps_cover_every_outcome():
-    """The random steps above reach optimal and infeasible (also before solving)."""
+def test_one_kept_workspace_over_mixed_outcomes():
+    """One StepQP (one kept DAQP workspace per structure) over a sequence of optimal and
+    infeasible steps: each answer equals a fresh normal solve; both outcomes occur."""
     seen = set()
     qp = StepQP(scenario(2), "daqp")
     for seed in range(40):
         for fp, fe in ((0.6, 0.6), (0.1, 0.1), (1.2, 0.05)):
             *_, d = random_data(seed, 2, "certified", "track", None, fp, fe)
             sol = qp.solve(d)
+            assert_same(sol, solve_data(d, "daqp"))
             seen.add((sol.status.value, "empty" in sol.info))
     assert ("optimal", False) in seen
     assert ("infeasible", False) in seen  # disjoint balls: DAQP's own verdict
