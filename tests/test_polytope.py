@@ -98,8 +98,11 @@ def test_polytope_feasible_points_are_in_ball(k, m, v):
         assert np.linalg.norm(v) <= 1.0 + 1e-12
     # and the ball of radius min(b) is inside the polytope
     r_in = float(b.min())
-    n = np.linalg.norm(v)
-    w = v / n * r_in if n > 0 else v
+    # scale first: the norm of a tiny v underflows (v² subnormal) and v/‖v‖ is then not unit
+    s = float(np.abs(v).max())
+    u = v / s if s > 0 else v
+    n = np.linalg.norm(u)
+    w = u / n * r_in if n > 0 else v
     assert (A @ w <= b + 1e-12).all()
 
 
