@@ -85,6 +85,8 @@ _LAZY: dict[str, str] = {
     "build_step": "step_program",
     "solve_step": "step_program",
     "step_report": "step_program",
+    "step_data": "step_program",
+    "StepQP": "fast_step",
     # feasibility (issue 4)
     "analyse": "feasibility",
     "FeasibilityReport": "feasibility",
