@@ -55,7 +55,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .errors import ParameterError
-from .params import check_choice
+from .params import check_choice, check_point
 from .pcbf import (
     Delta_b_at,
     Increment,
@@ -266,16 +266,6 @@ def _real(name: str, v: Any, accepted: str, lo: float = -math.inf, strict: bool 
     return f
 
 
-def _point(name: str, v: Any, n: int) -> np.ndarray:
-    try:
-        a = np.asarray(v, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ParameterError.of(name, v, f"a finite point of {n} coordinates") from None
-    if a.shape != (n,) or not np.all(np.isfinite(a)):
-        raise ParameterError.of(name, np.asarray(v).tolist(), f"a finite point of {n} coordinates")
-    return a
-
-
 def step_data(
     z: Belief,
     pred: Prediction,
@@ -301,7 +291,7 @@ def step_data(
     """
     _check_overrides(overrides)
     n = sc.n
-    x = _point("x", x, n)
+    x = check_point("x", x, n)
     t = _real("t", t, "a finite time >= 0", lo=0.0)
     pv = sc.privacy
     mode = overrides.get("mode") or pv.mode
@@ -328,7 +318,7 @@ def step_data(
     if certs is None:
         y = None
         if u_nom is not None:
-            u_nom = _point("u_nom", u_nom, n)
+            u_nom = check_point("u_nom", u_nom, n)
             y = x + dt * u_nom
         certs = certificates(z, pred, sc, x=x, t=t, mode=mode, y=y, beta=beta,
                              bound=overrides.get("bound"))
@@ -349,7 +339,7 @@ def step_data(
     if u_nom is None:
         u_nom = ut
     else:
-        u_nom = _point("u_nom", u_nom, n)
+        u_nom = check_point("u_nom", u_nom, n)
     y0 = x + dt * u_nom
     if mode == "paper":
         G = Increment(_inf_if_none(certs["L"]), 0.0)
