@@ -1492,13 +1492,16 @@ def certificates(
         N_prime, Delta_r_term, epsilon, beta. Vectors are lists; None = not applicable or not
         finite.
 
-    ``feasible`` / ``reasons`` are the analytic checks available here (identifiers in
-    :data:`REASONS`): "envelope" (ϱ(t_{k+1}) < d̄Δt), "privacy_radius" (ρ_priv undefined or
-    < 0), "balls_disjoint" (the privacy ball B(ȳ, ρ_priv) misses the envelope ball
-    B(x_q, ϱ − d̄Δt)), "Delta_r_uncertified" (resampling triggers but Lemma 2 does not apply to
-    the configured scheme: jitter > 0; systematic without jitter is certified); with β:
-    "barrier_below_beta" (b(z) < β), "beta_too_small" (β ≤ the least Δ_tot: min(A1, B1) + Δ_r
-    in mode paper, A1 + Δ_r in mode sound), "mu_interval_empty".
+    ``feasible`` / ``reasons`` are the analytic checks of the *certified* program (Lemma 1's
+    ball and §6), whatever ``privacy.privacy`` is configured; the verdict of the configured
+    program (e.g. the default linearised one) is :func:`pcbfopt.feasibility.analyse`'s, which
+    ``pcbfopt step`` reports. Identifiers (in :data:`REASONS`): "envelope"
+    (ϱ(t_{k+1}) < d̄Δt), "privacy_radius" (ρ_priv undefined or < 0), "balls_disjoint" (the
+    privacy ball B(ȳ, ρ_priv) misses the envelope ball B(x_q, ϱ − d̄Δt)),
+    "Delta_r_uncertified" (resampling triggers but Lemma 2 does not apply to the configured
+    scheme: jitter > 0; systematic without jitter is certified); with β: "barrier_below_beta"
+    (b(z) < β), "beta_too_small" (β ≤ the least Δ_tot: min(A1, B1) + Δ_r in mode paper,
+    A1 + Δ_r in mode sound), "mu_interval_empty".
     """
     # ---------------------------------------------------------------- validation (before work)
     _check_zp(z, pred, sc)
