@@ -302,6 +302,17 @@ def _get_numba_kernel():
         return _numba_kernel
     import numba
 
+    @numba.njit(cache=True, inline="always")
+    def _log_gammas(j, x, r, t, xs, rs, ts, cx, cr, ct):  # pragma: no cover - jitted
+        """log γ_x, log γ_r, log γ_t of particle j (both sweeps of the kernel share it)."""
+        d2 = 0.0
+        for k in range(x.shape[1]):
+            dk = x[j, k] - xs[k]
+            d2 += dk * dk
+        dr = r[j] - rs
+        dt = t[j] - ts
+        return d2 * cx, dr * dr * cr, dt * dt * ct
+
     @numba.njit(parallel=True, cache=True)
     def kernel(logw, x, r, t, xs, rs, ts, cx, cr, ct, nblocks):  # pragma: no cover - jitted
         N, n = x.shape
@@ -315,15 +326,7 @@ def _get_numba_kernel():
                 lw = logw[j]
                 if lw == -np.inf:
                     continue
-                d2 = 0.0
-                for k in range(n):
-                    dk = x[j, k] - xs[k]
-                    d2 += dk * dk
-                lx = d2 * cx
-                dr = r[j] - rs
-                lr = dr * dr * cr
-                dt = t[j] - ts
-                lt = dt * dt * ct
+                lx, lr, lt = _log_gammas(j, x, r, t, xs, rs, ts, cx, cr, ct)
                 lj = lx + lr + lt
                 v0 = lw + lx
                 v1 = lw + lr
@@ -352,15 +355,7 @@ def _get_numba_kernel():
                 lw = logw[j]
                 if lw == -np.inf:
                     continue
-                d2 = 0.0
-                for k in range(n):
-                    dk = x[j, k] - xs[k]
-                    d2 += dk * dk
-                lx = d2 * cx
-                dr = r[j] - rs
-                lr = dr * dr * cr
-                dt = t[j] - ts
-                lt = dt * dt * ct
+                lx, lr, lt = _log_gammas(j, x, r, t, xs, rs, ts, cx, cr, ct)
                 lj = lx + lr + lt
                 acc[b, 0] += np.exp(lw + lx - m[0])
                 acc[b, 1] += np.exp(lw + lr - m[1])
