@@ -8,6 +8,7 @@ check both paths against a per-particle loop and against each other.
 
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
@@ -37,133 +38,128 @@ def enabled() -> bool:
 
 
 if HAVE_NUMBA:
+    from ._tiny import (
+        add_eye,
+        inv_det,
+        ld_mat,
+        ld_vec,
+        madd,
+        mm,
+        mscale,
+        msub,
+        mv,
+        quad,
+        st_mat,
+        st_vec,
+        sym,
+        vadd,
+        vaxpy,
+        vexp,
+        vlog,
+        vsub,
+    )
+
     _LOG2PI = float(np.log(2.0 * np.pi))
+    # error_model="numpy": float division by zero gives inf/nan instead of a Python exception
+    # check, which keeps the loops vectorisable; fastmath "contract" allows fused multiply-adds.
+    _JIT = {"cache": True, "error_model": "numpy", "fastmath": {"contract"}}
 
-    @_nb.njit(cache=True, inline="always")
-    def _inv_logdet(S, Si):
-        """Closed-form inverse and log-determinant of an SPD 2×2 or 3×3 matrix."""
-        n = S.shape[0]
-        if n == 2:
-            det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-            Si[0, 0] = S[1, 1] / det
-            Si[1, 1] = S[0, 0] / det
-            Si[0, 1] = -S[0, 1] / det
-            Si[1, 0] = -S[1, 0] / det
-            return np.log(det)
-        c00 = S[1, 1] * S[2, 2] - S[1, 2] * S[2, 1]
-        c01 = S[1, 2] * S[2, 0] - S[1, 0] * S[2, 2]
-        c02 = S[1, 0] * S[2, 1] - S[1, 1] * S[2, 0]
-        det = S[0, 0] * c00 + S[0, 1] * c01 + S[0, 2] * c02
-        Si[0, 0] = c00 / det
-        Si[1, 0] = c01 / det
-        Si[2, 0] = c02 / det
-        Si[0, 1] = (S[0, 2] * S[2, 1] - S[0, 1] * S[2, 2]) / det
-        Si[1, 1] = (S[0, 0] * S[2, 2] - S[0, 2] * S[2, 0]) / det
-        Si[2, 1] = (S[0, 1] * S[2, 0] - S[0, 0] * S[2, 1]) / det
-        Si[0, 2] = (S[0, 1] * S[1, 2] - S[0, 2] * S[1, 1]) / det
-        Si[1, 2] = (S[0, 2] * S[1, 0] - S[0, 0] * S[1, 2]) / det
-        Si[2, 2] = (S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]) / det
-        return np.log(det)
-
-    def _predict_py(x, r, t, xhat, P, dt, dbar, R, sig2, Delta, paper, xi, a, Pm, Sinv, M, c):
-        N, n = x.shape
-        logR = np.log(R)
-        for j in _nb.prange(N):
-            lam = max(dbar / r[j], (logR - np.log(r[j])) / t[j])
-            for i in range(n):
-                a[j, i] = xhat[j, i] - dt * lam * (xhat[j, i] - x[j, i])
+    def _predict_py(x, r, t, xhat, P, dt, dbar, logR, sig2, Dt, paper, xi, a, Pm, Sinv, M, c, nch):
+        # vectors and matrices flat (see pcbfopt._tiny); n from Δ's tuple. Per chunk three
+        # loops: the logarithms in loops of one or three arrays, which LLVM vectorises; the
+        # matrix loop touches too many arrays for its alias checks and runs scalar, but has no
+        # call in it. c holds λ, then det S, then the log-normaliser.
+        N = r.shape[0]
+        n = 2 if len(Dt) == 4 else 3
+        step = (N + nch - 1) // nch
+        for ch in _nb.prange(nch):
+            lo, hi = ch * step, min(N, (ch + 1) * step)
+            for j in range(lo, hi):
+                c[j] = max(dbar / r[j], (logR - vlog(r[j])) / t[j])
+            for j in range(lo, hi):
+                lam = c[j]
+                g = dt * lam
+                xh = ld_vec(xhat, j, Dt)
+                av = vaxpy(-g, vsub(xh, ld_vec(x, j, Dt)), xh)
                 if paper:
-                    a[j, i] += xi[j, i]
-            if paper:
-                f = lam * lam
-                add = sig2
-            else:
-                f = (1.0 - lam * dt) ** 2
-                add = dt * dt * sig2
-            S = np.empty((n, n))
-            for i in range(n):
-                for k in range(n):
-                    v = f * P[j, i, k]
-                    if i == k:
-                        v += add
-                    Pm[j, i, k] = v
-                    S[i, k] = v + Delta[i, k]
-            Si = Sinv[j]
-            logdet = _inv_logdet(S, Si)
-            if paper:
-                # M = Si Δ Si
-                T = np.zeros((n, n))
-                for i in range(n):
-                    for k in range(n):
-                        s = 0.0
-                        for m in range(n):
-                            s += Si[i, m] * Delta[m, k]
-                        T[i, k] = s
-                for i in range(n):
-                    for k in range(n):
-                        s = 0.0
-                        for m in range(n):
-                            s += T[i, m] * Si[m, k]
-                        M[j, i, k] = s
-            else:
-                c[j] = -0.5 * (n * _LOG2PI + logdet)
+                    av = vadd(av, ld_vec(xi, j, Dt))
+                    pm = add_eye(mscale(ld_mat(P, j, Dt), lam * lam), sig2)
+                else:
+                    pm = add_eye(mscale(ld_mat(P, j, Dt), (1.0 - g) * (1.0 - g)), dt * dt * sig2)
+                st_vec(a, j, av)
+                st_mat(Pm, j, pm)
+                si, det = inv_det(madd(pm, Dt))
+                st_mat(Sinv, j, si)
+                if paper:
+                    st_mat(M, j, mm(mm(si, Dt), si))
+                else:
+                    c[j] = det
+            if not paper:
+                for j in range(lo, hi):
+                    c[j] = -0.5 * (n * _LOG2PI + vlog(c[j]))
 
-    def _update_py(a, M, c, Pm, Sinv, logw, y, xhat, P, ell):
-        N, n = a.shape
-        for j in _nb.prange(N):
-            d = np.empty(n)
-            for i in range(n):
-                d[i] = y[i] - a[j, i]
-            # K = Pm Sinv
-            K = np.empty((n, n))
-            for i in range(n):
-                for k in range(n):
-                    s = 0.0
-                    for m in range(n):
-                        s += Pm[j, i, m] * Sinv[j, m, k]
-                    K[i, k] = s
-            q = 0.0
-            for i in range(n):
-                s = 0.0
-                sm = 0.0
-                for k in range(n):
-                    s += K[i, k] * d[k]
-                    sm += M[j, i, k] * d[k]
-                xhat[j, i] = a[j, i] + s
-                q += d[i] * sm
-            # P = Pm − K Pm, symmetrised
-            for i in range(n):
-                for k in range(i, n):
-                    s1 = 0.0
-                    s2 = 0.0
-                    for m in range(n):
-                        s1 += K[i, m] * Pm[j, m, k]
-                        s2 += K[k, m] * Pm[j, m, i]
-                    v = 0.5 * ((Pm[j, i, k] - s1) + (Pm[j, k, i] - s2))
-                    P[j, i, k] = v
-                    P[j, k, i] = v
-            ell[j] = logw[j] + c[j] - 0.5 * q
+    def _update_py(a, M, c, Pm, Sinv, logw, y, xhat, P, ell, mx, Dt, nch):
+        N = c.shape[0]
+        step = (N + nch - 1) // nch
+        yv = ld_vec(y, 0, Dt)
+        for ch in _nb.prange(nch):
+            m = -np.inf
+            for j in range(ch * step, min(N, (ch + 1) * step)):
+                av = ld_vec(a, j, Dt)
+                d = vsub(yv, av)
+                pm = ld_mat(Pm, j, Dt)
+                K = mm(pm, ld_mat(Sinv, j, Dt))
+                st_vec(xhat, j, vadd(av, mv(K, d)))
+                st_mat(P, j, sym(msub(pm, mm(K, pm))))
+                v = logw[j] + c[j] - 0.5 * quad(ld_mat(M, j, Dt), d)
+                ell[j] = v
+                m = max(m, v)
+            mx[ch] = m
 
-    # Each kernel in two builds: serial, and threaded (prange) for large N only — on a loaded
-    # 2-core machine the thread pool costs milliseconds per call, which small N cannot repay.
-    _predict_serial = _nb.njit(cache=True)(_predict_py)
-    _predict_parallel = _nb.njit(cache=True, parallel=True)(_predict_py)
-    _update_serial = _nb.njit(cache=True)(_update_py)
-    _update_parallel = _nb.njit(cache=True, parallel=True)(_update_py)
+    def _sumexp_py(v, shift, out, nch):
+        N = v.shape[0]
+        step = (N + nch - 1) // nch
+        for ch in _nb.prange(nch):
+            s = 0.0
+            for j in range(ch * step, min(N, (ch + 1) * step)):
+                s += vexp(v[j] - shift)
+            out[ch] = s
 
-    @_nb.njit(cache=True)
-    def _normalise(lw):
-        N = lw.shape[0]
-        mx = -np.inf
-        for j in range(N):
-            if lw[j] > mx:
-                mx = lw[j]
-        s = 0.0
-        for j in range(N):
-            s += np.exp(lw[j] - mx)
-        lse = mx + np.log(s)
-        for j in range(N):
-            lw[j] -= lse
+    def _shift_py(v, s, nch):
+        N = v.shape[0]
+        step = (N + nch - 1) // nch
+        for ch in _nb.prange(nch):
+            for j in range(ch * step, min(N, (ch + 1) * step)):
+                v[j] -= s
+
+    # Each kernel in two builds: serial, and threaded (prange over chunks) for large N only —
+    # on a loaded 2-core machine the thread pool costs tens of microseconds per call, which
+    # small N cannot repay. The chunk loops are plain, so LLVM vectorises them.
+    _predict_serial = _nb.njit(**_JIT)(_predict_py)
+    _predict_parallel = _nb.njit(parallel=True, **_JIT)(_predict_py)
+    _update_serial = _nb.njit(**_JIT)(_update_py)
+    _update_parallel = _nb.njit(parallel=True, **_JIT)(_update_py)
+    _sumexp_serial = _nb.njit(**{**_JIT, "fastmath": {"contract", "reassoc"}})(_sumexp_py)
+    _sumexp_parallel = _nb.njit(parallel=True, **{**_JIT, "fastmath": {"contract", "reassoc"}})(
+        _sumexp_py
+    )
+    _shift_serial = _nb.njit(**_JIT)(_shift_py)
+    _shift_parallel = _nb.njit(parallel=True, **_JIT)(_shift_py)
+
+
+def _flat(A: np.ndarray) -> np.ndarray:
+    """A C-contiguous float64 1-D view of A (a copy only if A is not contiguous)."""
+    return np.ascontiguousarray(A, dtype=np.float64).reshape(-1)
+
+
+CHUNK = 4096
+"""Particles per chunk of the kernels' loops: a chunk's arrays stay in the L1/L2 cache between
+the loops of one chunk."""
+
+
+def _chunks(N: int) -> int:
+    """Number of chunks of CHUNK particles (the threads take chunks from the pool)."""
+    return max(1, -(-N // CHUNK))
 
 
 def predict_fused(x, r, t, xhat, P, dt, dbar, R, sig2, Delta, paper, xi):
@@ -174,14 +170,32 @@ def predict_fused(x, r, t, xhat, P, dt, dbar, R, sig2, Delta, paper, xi):
     Sinv = np.empty((N, n, n))
     if paper:
         M = np.empty((N, n, n))
-        c = np.full(N, -0.5 * (n * np.log(2 * np.pi) + np.linalg.slogdet(Delta)[1]))
     else:
         M = Sinv
-        c = np.empty(N)
+    c = np.empty(N)
     xi_arr = xi if paper else np.empty((0, n))
+    Dt = tuple(float(v) for v in np.asarray(Delta, dtype=np.float64).ravel())
     kernel = _predict_parallel if _threaded(N) else _predict_serial
-    kernel(x, r, t, xhat, P, dt, dbar, R, sig2, Delta, paper, xi_arr, a, Pm, Sinv, M, c)
+    kernel(
+        _flat(x), r, t, _flat(xhat), _flat(P), dt, dbar, float(np.log(R)), sig2, Dt, paper,
+        _flat(xi_arr), a.reshape(-1), Pm.reshape(-1), Sinv.reshape(-1), M.reshape(-1), c,
+        _chunks(N),
+    )  # fmt: skip
+    if paper:
+        c.fill(-0.5 * (n * np.log(2 * np.pi) + np.linalg.slogdet(Delta)[1]))
     return a, M, c, Pm, Sinv
+
+
+def normalise_log_weights(v: np.ndarray, vmax: float | None = None) -> None:
+    """v ← v − logsumexp(v) in place (the fused path's normalisation; vmax = max v if known)."""
+    N = v.shape[0]
+    nch = _chunks(N)
+    th = _threaded(N)
+    if vmax is None:
+        vmax = float(v.max())
+    sums = np.empty(nch)
+    (_sumexp_parallel if th else _sumexp_serial)(v, vmax, sums, nch)
+    (_shift_parallel if th else _shift_serial)(v, vmax + math.log(float(sums.sum())), nch)
 
 
 def update_fused(a, M, c, Pm, Sinv, logw, y):
@@ -190,7 +204,13 @@ def update_fused(a, M, c, Pm, Sinv, logw, y):
     xhat = np.empty((N, n))
     P = np.empty((N, n, n))
     lw = np.empty(N)
+    nch = _chunks(N)
+    mx = np.empty(nch)
+    Dt = (0.0,) * (n * n)  # only its length is used: it fixes n for the tuple helpers
     kernel = _update_parallel if _threaded(N) else _update_serial
-    kernel(a, M, c, Pm, Sinv, logw, y, xhat, P, lw)
-    _normalise(lw)
+    kernel(
+        _flat(a), _flat(M), c, _flat(Pm), _flat(Sinv), logw, _flat(y), xhat.reshape(-1),
+        P.reshape(-1), lw, mx, Dt, nch,
+    )  # fmt: skip
+    normalise_log_weights(lw, float(mx.max()))
     return xhat, P, lw

@@ -1,0 +1,381 @@
+"""2×2 and 3×3 linear algebra on tuples, for the fused numba kernels (optional, numba).
+
+A per-particle ``np.empty((n, n))`` inside a numba loop is a heap allocation per particle (it
+cost the first kernels most of their 70 ns per particle). These helpers hold small vectors and
+matrices in tuples of floats, which LLVM keeps in registers. A matrix is a row-major tuple of
+n² floats, a vector a tuple of n floats; the dimension is read from the tuple's length at
+compile time, so one kernel body serves n = 2 and n = 3 (numba compiles one specialisation per
+length). Loads take a flat array and a ``like`` tuple (e.g. the Δ matrix) that fixes n.
+
+All are ``@overload(..., inline="always")``: inlined into the calling kernel, no call, no
+reference counting. The kernels that use them are tested against numpy references.
+"""
+
+from __future__ import annotations
+
+from numba.extending import overload
+
+from ._vmath import vexp, vlog  # noqa: F401  (re-exported for the kernels)
+
+__all__ = [
+    "ld_mat",
+    "st_mat",
+    "ld_vec",
+    "st_vec",
+    "madd",
+    "msub",
+    "mscale",
+    "add_eye",
+    "mm",
+    "mv",
+    "vsub",
+    "vadd",
+    "vaxpy",
+    "dot",
+    "quad",
+    "inv_det",
+    "sym",
+    "sym_norm",
+    "sq_norm",
+]
+
+
+def _numba_only(name: str):
+    """The Python-level name of a helper: callable only from numba code (it is overloaded)."""
+
+    def helper(*args):  # pragma: no cover
+        raise NotImplementedError(f"{name} is a numba-only helper (pcbfopt._tiny)")
+
+    helper.__name__ = helper.__qualname__ = name
+    return helper
+
+
+ld_mat = _numba_only("ld_mat")
+st_mat = _numba_only("st_mat")
+ld_vec = _numba_only("ld_vec")
+st_vec = _numba_only("st_vec")
+madd = _numba_only("madd")
+msub = _numba_only("msub")
+mscale = _numba_only("mscale")
+add_eye = _numba_only("add_eye")
+mm = _numba_only("mm")
+mv = _numba_only("mv")
+vsub = _numba_only("vsub")
+vadd = _numba_only("vadd")
+vaxpy = _numba_only("vaxpy")
+dot = _numba_only("dot")
+quad = _numba_only("quad")
+inv_det = _numba_only("inv_det")
+sym = _numba_only("sym")
+sym_norm = _numba_only("sym_norm")
+sq_norm = _numba_only("sq_norm")
+
+
+def _dim(tup) -> int:
+    """n of a tuple type: a vector holds n floats, a matrix n² (n = 2, 3)."""
+    c = tup.count
+    return {2: 2, 3: 3, 4: 2, 9: 3}[c]
+
+
+# ------------------------------------------------------------------ loads and stores
+# Arrays are passed flat (``A.reshape(-1)`` of a C-contiguous (N, n, n) or (N, n) array): the
+# index j n² + k then has a compile-time stride, which LLVM turns into vector loads; the
+# strides of a 3-D numba array are run-time values and keep the loop scalar.
+@overload(ld_mat, inline="always")
+def _ld_mat(A, j, like):
+    if _dim(like) == 2:
+
+        def impl(A, j, like):
+            b = 4 * j
+            return (A[b], A[b + 1], A[b + 2], A[b + 3])
+
+        return impl
+
+    def impl3(A, j, like):
+        b = 9 * j
+        return (
+            A[b], A[b + 1], A[b + 2], A[b + 3], A[b + 4], A[b + 5], A[b + 6], A[b + 7], A[b + 8]
+        )
+
+    return impl3
+
+
+@overload(st_mat, inline="always")
+def _st_mat(A, j, T):
+    if T.count == 4:
+
+        def impl(A, j, T):
+            b = 4 * j
+            A[b] = T[0]
+            A[b + 1] = T[1]
+            A[b + 2] = T[2]
+            A[b + 3] = T[3]
+
+        return impl
+
+    def impl3(A, j, T):
+        b = 9 * j
+        A[b] = T[0]
+        A[b + 1] = T[1]
+        A[b + 2] = T[2]
+        A[b + 3] = T[3]
+        A[b + 4] = T[4]
+        A[b + 5] = T[5]
+        A[b + 6] = T[6]
+        A[b + 7] = T[7]
+        A[b + 8] = T[8]
+
+    return impl3
+
+
+@overload(ld_vec, inline="always")
+def _ld_vec(a, j, like):
+    if _dim(like) == 2:
+
+        def impl(a, j, like):
+            b = 2 * j
+            return (a[b], a[b + 1])
+
+        return impl
+
+    def impl3(a, j, like):
+        b = 3 * j
+        return (a[b], a[b + 1], a[b + 2])
+
+    return impl3
+
+
+@overload(st_vec, inline="always")
+def _st_vec(a, j, v):
+    if v.count == 2:
+
+        def impl(a, j, v):
+            b = 2 * j
+            a[b] = v[0]
+            a[b + 1] = v[1]
+
+        return impl
+
+    def impl3(a, j, v):
+        b = 3 * j
+        a[b] = v[0]
+        a[b + 1] = v[1]
+        a[b + 2] = v[2]
+
+    return impl3
+
+
+# ------------------------------------------------------------------ elementwise
+@overload(madd, inline="always")
+def _madd(A, B):
+    if A.count == 4:
+        return lambda A, B: (A[0] + B[0], A[1] + B[1], A[2] + B[2], A[3] + B[3])
+    return lambda A, B: (
+        A[0] + B[0], A[1] + B[1], A[2] + B[2],
+        A[3] + B[3], A[4] + B[4], A[5] + B[5],
+        A[6] + B[6], A[7] + B[7], A[8] + B[8],
+    )  # fmt: skip
+
+
+@overload(msub, inline="always")
+def _msub(A, B):
+    if A.count == 4:
+        return lambda A, B: (A[0] - B[0], A[1] - B[1], A[2] - B[2], A[3] - B[3])
+    return lambda A, B: (
+        A[0] - B[0], A[1] - B[1], A[2] - B[2],
+        A[3] - B[3], A[4] - B[4], A[5] - B[5],
+        A[6] - B[6], A[7] - B[7], A[8] - B[8],
+    )  # fmt: skip
+
+
+@overload(mscale, inline="always")
+def _mscale(A, f):
+    if A.count == 4:
+        return lambda A, f: (f * A[0], f * A[1], f * A[2], f * A[3])
+    return lambda A, f: (
+        f * A[0], f * A[1], f * A[2],
+        f * A[3], f * A[4], f * A[5],
+        f * A[6], f * A[7], f * A[8],
+    )  # fmt: skip
+
+
+@overload(add_eye, inline="always")
+def _add_eye(A, s):
+    """A + s I."""
+    if A.count == 4:
+        return lambda A, s: (A[0] + s, A[1], A[2], A[3] + s)
+    return lambda A, s: (A[0] + s, A[1], A[2], A[3], A[4] + s, A[5], A[6], A[7], A[8] + s)
+
+
+@overload(sym, inline="always")
+def _sym(A):
+    """(A + Aᵀ)/2."""
+    if A.count == 4:
+
+        def impl(A):
+            o = 0.5 * (A[1] + A[2])
+            return (A[0], o, o, A[3])
+
+        return impl
+
+    def impl3(A):
+        o01 = 0.5 * (A[1] + A[3])
+        o02 = 0.5 * (A[2] + A[6])
+        o12 = 0.5 * (A[5] + A[7])
+        return (A[0], o01, o02, o01, A[4], o12, o02, o12, A[8])
+
+    return impl3
+
+
+@overload(vsub, inline="always")
+def _vsub(a, b):
+    if a.count == 2:
+        return lambda a, b: (a[0] - b[0], a[1] - b[1])
+    return lambda a, b: (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+@overload(vadd, inline="always")
+def _vadd(a, b):
+    if a.count == 2:
+        return lambda a, b: (a[0] + b[0], a[1] + b[1])
+    return lambda a, b: (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+
+
+@overload(vaxpy, inline="always")
+def _vaxpy(s, a, b):
+    """s a + b."""
+    if a.count == 2:
+        return lambda s, a, b: (s * a[0] + b[0], s * a[1] + b[1])
+    return lambda s, a, b: (s * a[0] + b[0], s * a[1] + b[1], s * a[2] + b[2])
+
+
+@overload(dot, inline="always")
+def _dot(a, b):
+    if a.count == 2:
+        return lambda a, b: a[0] * b[0] + a[1] * b[1]
+    return lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@overload(sq_norm, inline="always")
+def _sq_norm(a):
+    if a.count == 2:
+        return lambda a: a[0] * a[0] + a[1] * a[1]
+    return lambda a: a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
+
+
+# ------------------------------------------------------------------ products
+@overload(mm, inline="always")
+def _mm(A, B):
+    if A.count == 4:
+        return lambda A, B: (
+            A[0] * B[0] + A[1] * B[2],
+            A[0] * B[1] + A[1] * B[3],
+            A[2] * B[0] + A[3] * B[2],
+            A[2] * B[1] + A[3] * B[3],
+        )
+    return lambda A, B: (
+        A[0] * B[0] + A[1] * B[3] + A[2] * B[6],
+        A[0] * B[1] + A[1] * B[4] + A[2] * B[7],
+        A[0] * B[2] + A[1] * B[5] + A[2] * B[8],
+        A[3] * B[0] + A[4] * B[3] + A[5] * B[6],
+        A[3] * B[1] + A[4] * B[4] + A[5] * B[7],
+        A[3] * B[2] + A[4] * B[5] + A[5] * B[8],
+        A[6] * B[0] + A[7] * B[3] + A[8] * B[6],
+        A[6] * B[1] + A[7] * B[4] + A[8] * B[7],
+        A[6] * B[2] + A[7] * B[5] + A[8] * B[8],
+    )
+
+
+@overload(mv, inline="always")
+def _mv(A, v):
+    if A.count == 4:
+        return lambda A, v: (A[0] * v[0] + A[1] * v[1], A[2] * v[0] + A[3] * v[1])
+    return lambda A, v: (
+        A[0] * v[0] + A[1] * v[1] + A[2] * v[2],
+        A[3] * v[0] + A[4] * v[1] + A[5] * v[2],
+        A[6] * v[0] + A[7] * v[1] + A[8] * v[2],
+    )
+
+
+@overload(quad, inline="always")
+def _quad(A, d):
+    """dᵀ A d."""
+    if A.count == 4:
+        return lambda A, d: d[0] * (A[0] * d[0] + A[1] * d[1]) + d[1] * (A[2] * d[0] + A[3] * d[1])
+    return lambda A, d: (
+        d[0] * (A[0] * d[0] + A[1] * d[1] + A[2] * d[2])
+        + d[1] * (A[3] * d[0] + A[4] * d[1] + A[5] * d[2])
+        + d[2] * (A[6] * d[0] + A[7] * d[1] + A[8] * d[2])
+    )
+
+
+@overload(inv_det, inline="always")
+def _inv_det(A):
+    """(A⁻¹, det A) in closed form (adjugate / determinant)."""
+    if A.count == 4:
+
+        def impl(A):
+            det = A[0] * A[3] - A[1] * A[2]
+            return (A[3] / det, -A[1] / det, -A[2] / det, A[0] / det), det
+
+        return impl
+
+    def impl3(A):
+        c00 = A[4] * A[8] - A[5] * A[7]
+        c01 = A[5] * A[6] - A[3] * A[8]
+        c02 = A[3] * A[7] - A[4] * A[6]
+        det = A[0] * c00 + A[1] * c01 + A[2] * c02
+        return (
+            c00 / det,
+            (A[2] * A[7] - A[1] * A[8]) / det,
+            (A[1] * A[5] - A[2] * A[4]) / det,
+            c01 / det,
+            (A[0] * A[8] - A[2] * A[6]) / det,
+            (A[2] * A[3] - A[0] * A[5]) / det,
+            c02 / det,
+            (A[1] * A[6] - A[0] * A[7]) / det,
+            (A[0] * A[4] - A[1] * A[3]) / det,
+        ), det
+
+    return impl3
+
+
+@overload(sym_norm, inline="always")
+def _sym_norm(A):
+    """Spectral norm max |λ| of the symmetric part of A (closed form: n = 2 by the quadratic
+    formula, n = 3 by the trigonometric solution of the characteristic cubic)."""
+    import math
+
+    if A.count == 4:
+
+        def impl(A):
+            o = 0.5 * (A[1] + A[2])
+            return abs(0.5 * (A[0] + A[3])) + math.hypot(0.5 * (A[0] - A[3]), o)
+
+        return impl
+
+    def impl3(A):
+        a01 = 0.5 * (A[1] + A[3])
+        a02 = 0.5 * (A[2] + A[6])
+        a12 = 0.5 * (A[5] + A[7])
+        q = (A[0] + A[4] + A[8]) / 3.0
+        p1 = a01 * a01 + a02 * a02 + a12 * a12
+        b00 = A[0] - q
+        b11 = A[4] - q
+        b22 = A[8] - q
+        p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
+        p = math.sqrt(p2 / 6.0)
+        if p == 0.0:
+            return abs(q)
+        det = (
+            b00 * (b11 * b22 - a12 * a12)
+            - a01 * (a01 * b22 - a12 * a02)
+            + a02 * (a01 * a12 - b11 * a02)
+        )
+        rr = min(1.0, max(-1.0, det / (2.0 * p * p * p)))
+        phi = math.acos(rr) / 3.0
+        lmax = q + 2.0 * p * math.cos(phi)
+        lmin = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+        return max(abs(lmax), abs(lmin))
+
+    return impl3
