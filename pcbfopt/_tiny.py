@@ -94,7 +94,15 @@ def _ld_mat(A, j, like):
     def impl3(A, j, like):
         b = 9 * j
         return (
-            A[b], A[b + 1], A[b + 2], A[b + 3], A[b + 4], A[b + 5], A[b + 6], A[b + 7], A[b + 8]
+            A[b],
+            A[b + 1],
+            A[b + 2],
+            A[b + 3],
+            A[b + 4],
+            A[b + 5],
+            A[b + 6],
+            A[b + 7],
+            A[b + 8],
         )
 
     return impl3

@@ -8,9 +8,9 @@ calls them is vectorised (AVX2/AVX-512) like any other arithmetic:
 ``vexp(x)``
     Cody–Waite reduction x = k ln 2 + r, |r| ≤ ln 2 / 2, with ln 2 split in two parts; e^r by
     its Taylor polynomial of degree 13 (truncation < 5e-18); 2^k placed in the exponent bits.
-    Accurate to about 1 ulp for −708 < x ≤ log(DBL_MAX) ≈ 709.78. **Results below 2^−1022 are flushed to 0**
-    (x ≤ −708: the kernels only take exp(v − max v) ≤ 1 inside sums that contain the term 1,
-    where such a term changes nothing); larger x gives +inf, NaN gives NaN.
+    Accurate to about 1 ulp for −708 < x ≤ log(DBL_MAX) ≈ 709.78. **Results for x ≤ −708
+    (below 3.3e-308) are flushed to 0**: the kernels only take exp(v − max v) ≤ 1 inside sums
+    that contain the term 1, where such a term changes nothing. Larger x gives +inf, NaN gives NaN.
 ``vlog(x)``
     x = 2^e m with m ∈ [√½, √2); log m = 2 atanh(f), f = (m − 1)/(m + 1), by its series to
     f^23 (truncation < 1e-18 relative); subnormal x rescaled by 2^54 first. Accurate to a few
