@@ -13,6 +13,8 @@ reference counting. The kernels that use them are tested against numpy reference
 
 from __future__ import annotations
 
+import math
+
 from numba.extending import overload
 
 from ._vmath import vexp, vlog  # noqa: F401  (re-exported for the kernels)
@@ -37,6 +39,7 @@ __all__ = [
     "sym",
     "sym_norm",
     "sq_norm",
+    "sym_norm_bound",
 ]
 
 
@@ -69,6 +72,7 @@ inv_det = _numba_only("inv_det")
 sym = _numba_only("sym")
 sym_norm = _numba_only("sym_norm")
 sq_norm = _numba_only("sq_norm")
+sym_norm_bound = _numba_only("sym_norm_bound")
 
 
 def _dim(tup) -> int:
@@ -348,19 +352,40 @@ def _inv_det(A):
     return impl3
 
 
-@overload(sym_norm, inline="always")
-def _sym_norm(A):
-    """Spectral norm max |λ| of the symmetric part of A (closed form: n = 2 by the quadratic
-    formula, n = 3 by the trigonometric solution of the characteristic cubic)."""
-    import math
-
+@overload(sym_norm_bound, inline="always")
+def _sym_norm_bound(A):
+    """An upper bound of :func:`sym_norm` without transcendental calls: exact for n = 2; for
+    n = 3, |q| + 2p with q = tr/3, p = ‖A − qI‖_F/√6 (the eigenvalues are q + 2p cos(φ + 2πk/3)).
+    """
     if A.count == 4:
 
         def impl(A):
             o = 0.5 * (A[1] + A[2])
-            return abs(0.5 * (A[0] + A[3])) + math.hypot(0.5 * (A[0] - A[3]), o)
+            h = 0.5 * (A[0] - A[3])
+            return abs(0.5 * (A[0] + A[3])) + math.sqrt(h * h + o * o)
 
         return impl
+
+    def impl3(A):
+        a01 = 0.5 * (A[1] + A[3])
+        a02 = 0.5 * (A[2] + A[6])
+        a12 = 0.5 * (A[5] + A[7])
+        q = (A[0] + A[4] + A[8]) / 3.0
+        b00 = A[0] - q
+        b11 = A[4] - q
+        b22 = A[8] - q
+        p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)
+        return abs(q) + 2.0 * math.sqrt(p2 / 6.0)
+
+    return impl3
+
+
+@overload(sym_norm, inline="always")
+def _sym_norm(A):
+    """Spectral norm max |λ| of the symmetric part of A (closed form: n = 2 by the quadratic
+    formula, n = 3 by the trigonometric solution of the characteristic cubic)."""
+    if A.count == 4:
+        return _sym_norm_bound(A)  # exact for n = 2
 
     def impl3(A):
         a01 = 0.5 * (A[1] + A[3])

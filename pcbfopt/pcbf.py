@@ -750,29 +750,19 @@ class _Sharp(NamedTuple):
     log_S: dict
 
 
-def _sharp(z: Belief, pred: Prediction, sc: Scenario, y0: np.ndarray) -> _Sharp:
+def _sharp(
+    z: Belief, pred: Prediction, sc: Scenario, y0: np.ndarray, st: CloudStats | None = None
+) -> _Sharp:
     """The weights of z♯(y0) = update(z, pred, y0, sc) (paper eq. weight update, log w + ℓ(y0)
     − lse; tested equal to the observer's), without its Kalman update, with Σ w♯² and the
-    log-sums of z♯ (the fused path computes them in the same sweeps)."""
+    log-sums of z♯. ``st``: the fused pass at this y0, whose sums are reused (only the
+    log-weights are computed then)."""
     if _use_numba:
-        ob, th = sc.observer, sc.task
-        lws, s2, lS = _get_fused_kernel()[1](
-            z.logw,
-            np.ascontiguousarray(pred.a),
-            np.ascontiguousarray(pred.M),
-            np.ascontiguousarray(pred.c),
-            np.ascontiguousarray(y0),
-            z.x,
-            z.r,
-            z.t,
-            np.ascontiguousarray(th.x),
-            float(th.r),
-            float(th.t),
-            -1.0 / (4.0 * ob.sigma_x**2),
-            -1.0 / (4.0 * ob.sigma_r**2),
-            -1.0 / (4.0 * ob.sigma_t**2),
-        )
-        return _Sharp(lws, float(s2), dict(zip(("x", "r", "t", "joint"), lS.tolist(), strict=True)))
+        if st is None:
+            ybar = np.zeros(sc.n)  # ℓ(ȳ) is not used here
+            st = _stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
+        lws = _cloud.sharp_log_weights(z.logw, pred.a, pred.M, pred.c, y0, st.lse_sharp)
+        return _Sharp(lws, st.sum_w2_sharp, st.log_S_sharp)
     v = z.logw + log_likelihood(pred, y0)
     lws = v - logsumexp(v)
     w = np.exp(lws)
@@ -806,9 +796,16 @@ def _Delta_r_at(
         idx, counts = _copies(np.exp(sh.lws), sc, neff)
         N_prime = int(N - counts.sum())
         keep = counts > 0
-        Lk = log_kernel_matrix(z.x[idx[keep]], z.r[idx[keep]], z.t[idx[keep]], sc)
         lc = np.log(counts[keep].astype(np.float64))
-        log_A = {nu: float(logsumexp(lc + Lk[_CH[nu]])) for nu in _CH}
+        if _use_numba:
+            th = sc.task
+            la = _cloud.log_kernel_sums(
+                lc, idx[keep], z.x, z.r, z.t, th.x, th.r, th.t, *_log_kernel_coefs(ob)
+            )
+            log_A = {nu: float(la[_CH[nu]]) for nu in _CH}
+        else:
+            Lk = log_kernel_matrix(z.x[idx[keep]], z.r[idx[keep]], z.t[idx[keep]], sc)
+            log_A = {nu: float(logsumexp(lc + Lk[_CH[nu]])) for nu in _CH}
     else:  # systematic, jitter 0
         F = int(round(ob.fresh * N))
         M = N - F
@@ -1084,7 +1081,8 @@ class CloudStats(NamedTuple):
 
     lse_w: log Σ w_j (unnormalised log-weights); log_r_max, log_r_min: max/min of log r_j(ȳ);
     m, dM: curvature bounds (mode sound; 0 in mode paper); sum_w2_sharp: Σ (w♯_j)² at z♯(y0);
-    log_S: log S_ν(z) for x, r, t, joint; n_support: number of particles with w > 0.
+    log_S: log S_ν(z) for x, r, t, joint; n_support: number of particles with w > 0;
+    log_S_sharp: log S_ν(z♯(y0)); lse_sharp: log Σ_j w_j p_j(y0) (z♯(y0)'s normaliser).
     """
 
     lse_w: float
@@ -1095,6 +1093,8 @@ class CloudStats(NamedTuple):
     sum_w2_sharp: float
     log_S: dict
     n_support: int
+    log_S_sharp: dict
+    lse_sharp: float
 
 
 def _stats_numpy(
@@ -1110,7 +1110,8 @@ def _stats_numpy(
     shift = float(logsumexp(lw + ellb)) - lse_w
     ell0 = log_likelihood(pred, y0)[s]
     v = lw + ell0
-    lws = v - logsumexp(v)
+    lse_sh = float(logsumexp(v))
+    lws = v - lse_sh
     sum_w2 = float(np.sum(np.exp(2.0 * lws)))
     if not (np.all(np.isfinite(ellb)) and np.all(np.isfinite(ell0))):
         raise ParameterError(
@@ -1129,241 +1130,24 @@ def _stats_numpy(
         sum_w2,
         log_S(z, sc, engine="numpy"),
         int(s.sum()),
+        log_S_arrays(lws, z.x[s], z.r[s], z.t[s], sc, engine="numpy"),
+        lse_sh,
     )
 
 
-# The fused pass (numba). Serial on purpose: on the 2-core test machine, under load, a 2-thread
-# parallel version was 5x slower than a serial one (8 ms vs 40 ms at N = 1e5). Defined at module
-# level so that numba's on-disk cache is reused across processes.
+# The fused passes (numba) are in pcbfopt._cloud, chunked and vectorised (threaded from
+# pcbfopt._kernels.PARALLEL_MIN_N particles on); this module keeps the numpy reference above.
 if _cheb._HAVE_NUMBA:  # pragma: no cover - compiled
-    import numba as _numba
-
-    @_numba.njit(cache=True)
-    def _symnorm_nb(a00, a01, a02, a11, a12, a22, n):
-        if n == 2:
-            return abs(0.5 * (a00 + a11)) + math.hypot(0.5 * (a00 - a11), a01)
-        q = (a00 + a11 + a22) / 3.0
-        p1 = a01 * a01 + a02 * a02 + a12 * a12
-        b00 = a00 - q
-        b11 = a11 - q
-        b22 = a22 - q
-        p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
-        p = math.sqrt(p2 / 6.0)
-        if p == 0.0:
-            return abs(q)
-        det = (
-            b00 * (b11 * b22 - a12 * a12)
-            - a01 * (a01 * b22 - a12 * a02)
-            + a02 * (a01 * a12 - b11 * a02)
-        )
-        rr = det / (2.0 * p * p * p)
-        rr = min(1.0, max(-1.0, rr))
-        phi = math.acos(rr) / 3.0
-        lmax = q + 2.0 * p * math.cos(phi)
-        lmin = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
-        return max(abs(lmax), abs(lmin))
-
-    # Helpers take scalars only: passing arrays to a jitted helper costs reference counting
-    # per call (it made the loop 30x slower).
-    @_numba.njit(cache=True)
-    def _qf_nb(q00, q01, q02, q11, q12, q22, d0, d1, d2):
-        # dᵀ Q d for symmetric Q given by its upper triangle (d2 = 0, q·2 = 0 for n = 2)
-        return (
-            q00 * d0 * d0
-            + q11 * d1 * d1
-            + q22 * d2 * d2
-            + 2.0 * (q01 * d0 * d1 + q02 * d0 * d2 + q12 * d1 * d2)
-        )
-
-    @_numba.njit(cache=True)
-    def _stats_kernel_nb(
-        logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0, j1
-    ):
-        # Sweep 1: the maxima (and ℓ(ȳ) max/min, curvature, finiteness); sweep 2: the sums.
-        N, n = a.shape
-        three = n == 3
-        D00 = Dinv[0, 0]
-        D01 = 0.5 * (Dinv[0, 1] + Dinv[1, 0])
-        D11 = Dinv[1, 1]
-        D02 = 0.5 * (Dinv[0, 2] + Dinv[2, 0]) if three else 0.0
-        D12 = 0.5 * (Dinv[1, 2] + Dinv[2, 1]) if three else 0.0
-        D22 = Dinv[2, 2] if three else 0.0
-        yb0, yb1 = ybar[0], ybar[1]
-        yb2 = ybar[2] if three else 0.0
-        y00, y01 = y0[0], y0[1]
-        y02 = y0[2] if three else 0.0
-        xs0, xs1 = xs[0], xs[1]
-        xs2 = xs[2] if three else 0.0
-        r00 = M[j1, 0, 0]
-        r01 = 0.5 * (M[j1, 0, 1] + M[j1, 1, 0])
-        r11 = M[j1, 1, 1]
-        r02 = 0.5 * (M[j1, 0, 2] + M[j1, 2, 0]) if three else 0.0
-        r12 = 0.5 * (M[j1, 1, 2] + M[j1, 2, 1]) if three else 0.0
-        r22 = M[j1, 2, 2] if three else 0.0
-        m0 = m1 = m2 = m3 = m4 = m5 = m6 = -np.inf
-        s0 = s1 = s2 = s3 = s4 = s5 = s6 = sq = 0.0
-        lbmax = -np.inf
-        lbmin = np.inf
-        mn = 0.0
-        md = 0.0
-        count = 0
-        bad = 0
-        for sweep in range(2):
-            if sweep == 1 and (bad != 0 or count == 0):
-                break
-            for j in range(N):
-                lw = logw[j]
-                if lw == -np.inf:
-                    continue
-                q00 = M[j, 0, 0]
-                q01 = 0.5 * (M[j, 0, 1] + M[j, 1, 0])
-                q11 = M[j, 1, 1]
-                if three:
-                    q02 = 0.5 * (M[j, 0, 2] + M[j, 2, 0])
-                    q12 = 0.5 * (M[j, 1, 2] + M[j, 2, 1])
-                    q22 = M[j, 2, 2]
-                    a2 = a[j, 2]
-                else:
-                    q02 = q12 = q22 = a2 = 0.0
-                a0, a1 = a[j, 0], a[j, 1]
-                if paper:
-                    h2 = xh[j, 2] if three else 0.0
-                    lb = -0.5 * _qf_nb(
-                        D00, D01, D02, D11, D12, D22, yb0 - xh[j, 0], yb1 - xh[j, 1], yb2 - h2
-                    )
-                else:
-                    lb = c[j] - 0.5 * _qf_nb(
-                        q00, q01, q02, q11, q12, q22, yb0 - a0, yb1 - a1, yb2 - a2
-                    )
-                l0 = c[j] - 0.5 * _qf_nb(q00, q01, q02, q11, q12, q22, y00 - a0, y01 - a1, y02 - a2)
-                g0 = x[j, 0] - xs0
-                g1 = x[j, 1] - xs1
-                g2 = (x[j, 2] - xs2) if three else 0.0
-                gx = (g0 * g0 + g1 * g1 + g2 * g2) * cx
-                gr = (r[j] - rs) * (r[j] - rs) * cr
-                gt = (t[j] - ts) * (t[j] - ts) * ct
-                gj = gx + gr + gt
-                if sweep == 0:
-                    count += 1
-                    if not math.isfinite(lb + l0 + gj + lw):
-                        bad = 1
-                        continue
-                    m0 = max(m0, lw)
-                    m1 = max(m1, lw + lb)
-                    m2 = max(m2, lw + l0)
-                    m3 = max(m3, lw + gx)
-                    m4 = max(m4, lw + gr)
-                    m5 = max(m5, lw + gt)
-                    m6 = max(m6, lw + gj)
-                    lbmax = max(lbmax, lb)
-                    lbmin = min(lbmin, lb)
-                    if not paper:
-                        nm = _symnorm_nb(q00, q01, q02, q11, q12, q22, n)
-                        nd = _symnorm_nb(
-                            q00 - r00, q01 - r01, q02 - r02, q11 - r11, q12 - r12, q22 - r22, n
-                        )
-                        if not (math.isfinite(nm) and math.isfinite(nd)):
-                            bad = 1
-                        mn = max(mn, nm)
-                        md = max(md, nd)
-                else:
-                    s0 += math.exp(lw - m0)
-                    s1 += math.exp(lw + lb - m1)
-                    v = lw + l0 - m2
-                    e2 = math.exp(v)
-                    s2 += e2
-                    if v > -300.0:  # e2² would underflow (and a subnormal product is slow)
-                        sq += e2 * e2
-                    s3 += math.exp(lw + gx - m3)
-                    s4 += math.exp(lw + gr - m4)
-                    s5 += math.exp(lw + gt - m5)
-                    s6 += math.exp(lw + gj - m6)
-        m = np.array([m0, m1, m2, m3, m4, m5, m6])
-        sums = np.array([s0, s1, s2, s3, s4, s5, s6])
-        z2 = sq / (s2 * s2) if s2 > 0 else 0.0  # Σ w♯² = Σ e^{2(v−m2)} / (Σ e^{v−m2})²
-        e = np.array([lbmax, lbmin, mn, md, float(count), float(bad), z2])
-        return m, sums, e
-
-    @_numba.njit(cache=True)
-    def _sharp_kernel_nb(logw, a, M, c, y0, x, r, t, xs, rs, ts, cx, cr, ct):
-        # z♯(y0): normalised log-weights, Σ w♯², and log S_f(z♯) for f = x, r, t, joint
-        N, n = a.shape
-        three = n == 3
-        out = np.empty(N)
-        y00, y01 = y0[0], y0[1]
-        y02 = y0[2] if three else 0.0
-        xs0, xs1 = xs[0], xs[1]
-        xs2 = xs[2] if three else 0.0
-        mx = mxx = mxr = mxt = mxj = -np.inf
-        for sweep in range(2):
-            s = sx = sr = st = sj = s2 = 0.0
-            for j in range(N):
-                lw = logw[j]
-                if lw == -np.inf:
-                    out[j] = -np.inf
-                    continue
-                if sweep == 0:
-                    if three:
-                        q = _qf_nb(
-                            M[j, 0, 0],
-                            0.5 * (M[j, 0, 1] + M[j, 1, 0]),
-                            0.5 * (M[j, 0, 2] + M[j, 2, 0]),
-                            M[j, 1, 1],
-                            0.5 * (M[j, 1, 2] + M[j, 2, 1]),
-                            M[j, 2, 2],
-                            y00 - a[j, 0],
-                            y01 - a[j, 1],
-                            y02 - a[j, 2],
-                        )
-                    else:
-                        q = _qf_nb(
-                            M[j, 0, 0],
-                            0.5 * (M[j, 0, 1] + M[j, 1, 0]),
-                            0.0,
-                            M[j, 1, 1],
-                            0.0,
-                            0.0,
-                            y00 - a[j, 0],
-                            y01 - a[j, 1],
-                            0.0,
-                        )
-                    v = lw + c[j] - 0.5 * q
-                    out[j] = v
-                else:
-                    v = out[j]
-                g0 = x[j, 0] - xs0
-                g1 = x[j, 1] - xs1
-                g2 = (x[j, 2] - xs2) if three else 0.0
-                gx = (g0 * g0 + g1 * g1 + g2 * g2) * cx
-                gr = (r[j] - rs) * (r[j] - rs) * cr
-                gt = (t[j] - ts) * (t[j] - ts) * ct
-                if sweep == 0:
-                    mx = max(mx, v)
-                    mxx = max(mxx, v + gx)
-                    mxr = max(mxr, v + gr)
-                    mxt = max(mxt, v + gt)
-                    mxj = max(mxj, v + gx + gr + gt)
-                else:
-                    e = math.exp(v - mx)
-                    s += e
-                    if v - mx > -300.0:  # e² would underflow (a subnormal product is slow)
-                        s2 += e * e
-                    sx += math.exp(v + gx - mxx)
-                    sr += math.exp(v + gr - mxr)
-                    st += math.exp(v + gt - mxt)
-                    sj += math.exp(v + gx + gr + gt - mxj)
-        lse = mx + math.log(s)
-        for j in range(N):
-            out[j] -= lse
-        lS = np.array(
-            [mxx + math.log(sx), mxr + math.log(sr), mxt + math.log(st), mxj + math.log(sj)]
-        )
-        return out, s2 / (s * s), lS - lse  # fmt: skip
+    from . import _cloud
 
 
-def _get_fused_kernel():
-    """The fused numba kernels: (two-sweep pass of :class:`CloudStats`, z♯ log-weights)."""
-    return _stats_kernel_nb, _sharp_kernel_nb
+def _log_kernel_coefs(ob) -> tuple[float, float, float]:
+    """−1/(4σ_ν²), ν = x, r, t: log γ_ν = coefficient × squared distance (SPEC §C)."""
+    return (
+        -1.0 / (4.0 * ob.sigma_x**2),
+        -1.0 / (4.0 * ob.sigma_r**2),
+        -1.0 / (4.0 * ob.sigma_t**2),
+    )
 
 
 def _stats_numba(
@@ -1378,40 +1162,27 @@ def _stats_numba(
     ob, th = sc.observer, sc.task
     paper = mode == "paper"
     Dinv = np.linalg.inv(sc.Delta) if paper else np.zeros((sc.n, sc.n))
-    m, sums, e = _get_fused_kernel()[0](
-        z.logw,
-        np.ascontiguousarray(pred.a),
-        np.ascontiguousarray(pred.M),
-        np.ascontiguousarray(pred.c),
-        z.xhat,
-        Dinv,
-        paper,
-        z.x,
-        z.r,
-        z.t,
-        np.ascontiguousarray(th.x),
-        float(th.r),
-        float(th.t),
-        -1.0 / (4.0 * ob.sigma_x**2),
-        -1.0 / (4.0 * ob.sigma_r**2),
-        -1.0 / (4.0 * ob.sigma_t**2),
-        np.ascontiguousarray(ybar),
-        np.ascontiguousarray(y0),
-        int(j1),
-    )
+    res = _cloud.cloud_pass(
+        z.logw, pred.a, pred.M, pred.c, z.xhat, Dinv, paper, not paper, z.x, z.r, z.t,
+        th.x, th.r, th.t, *_log_kernel_coefs(ob), ybar, y0, j1,
+    )  # fmt: skip
+    if res is None:  # non-finite terms at particles with w = 0: the reference drops them first
+        return _stats_numpy(z, pred, sc, ybar, y0, mode)
+    m, sums, e = res
     if e[5] != 0.0:
         raise ParameterError(
             "pred or the belief has non-finite values at particles with w > 0: finite only", "pred"
         )
-    lse_w = m[0] + math.log(sums[0])
-    shift = m[1] + math.log(sums[1]) - lse_w
-    log_S_z = {
-        nu: float(m[q] + math.log(sums[q]) - lse_w)
-        for nu, q in (("x", 3), ("r", 4), ("t", 5), ("joint", 6))
+    lse = m + np.log(sums)  # log Σ exp(family)
+    lse_w = float(lse[0])
+    shift = float(lse[1]) - lse_w
+    log_S_z = {nu: float(lse[q] - lse_w) for nu, q in (("x", 3), ("r", 4), ("t", 5), ("joint", 6))}
+    log_S_sh = {
+        nu: float(lse[q] - lse[2]) for nu, q in (("x", 7), ("r", 8), ("t", 9), ("joint", 10))
     }
     dM = 2.0 * float(e[3]) if not paper else 0.0
     return CloudStats(
-        float(lse_w),
+        lse_w,
         float(e[0] - shift),
         float(e[1] - shift),
         float(e[2]),
@@ -1419,6 +1190,8 @@ def _stats_numba(
         float(e[6]),
         log_S_z,
         int(e[4]),
+        log_S_sh,
+        float(lse[2]),
     )
 
 
@@ -1571,7 +1344,7 @@ def certificates(
     if math.floor(q * (1.0 - 1e-9)) > ob.N0:  # clearly no resampling (exact check otherwise)
         dr = DeltaR(0.0, False, int(math.floor(q)), None, None, None, y0)
     else:
-        dr = _Delta_r_at(_sharp(z, pred, sc, y0), z, sc, mode, kind, y0)
+        dr = _Delta_r_at(_sharp(z, pred, sc, y0, st), z, sc, mode, kind, y0)
     Dr = dr.value
     Dtot = None if Dr is None else Delta_tot(Db, Dr)
 

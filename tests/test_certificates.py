@@ -16,6 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import integrate
+from scipy.special import logsumexp
 from scipy.stats import chi2, multivariate_normal
 
 from pcbfopt import leakage
@@ -437,10 +438,11 @@ def test_fused_pass_equals_numpy_reference(state, mode, monkeypatch) -> None:
     y0 = sc.reference(t + sc.dt)
     a = C._stats_numpy(z, pred, sc, ybar, y0, mode)
     b = C._stats_numba(z, pred, sc, ybar, y0, mode, int(np.argmax(z.support)))
-    for f in ("lse_w", "log_r_max", "log_r_min", "m", "dM", "sum_w2_sharp"):
+    for f in ("lse_w", "log_r_max", "log_r_min", "m", "dM", "sum_w2_sharp", "lse_sharp"):
         assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
     for nu in ("x", "r", "t", "joint"):
         assert b.log_S[nu] == pytest.approx(a.log_S[nu], rel=1e-10, abs=1e-10)
+        assert b.log_S_sharp[nu] == pytest.approx(a.log_S_sharp[nu], rel=1e-10, abs=1e-10)
     assert a.n_support == b.n_support == int(z.support.sum())
     zs = update(z, pred, y0, sc)
     ws = zs.w
@@ -454,6 +456,73 @@ def test_fused_pass_equals_numpy_reference(state, mode, monkeypatch) -> None:
         assert math.floor((1 + 1e-9) / sh.sum_w2) == effective_sample_size(zs)
         for nu in ("x", "r", "t", "joint"):
             assert sh.log_S[nu] == pytest.approx(ref_S[nu], rel=1e-10, abs=1e-10)
+
+
+@pytest.mark.parametrize("threaded", [False, True])
+def test_fused_pass_chunked_threaded_and_curvature_norms_match_a_loop(threaded, monkeypatch):
+    """Many chunks (threaded or not): the fused pass against the numpy reference, and its
+    pruned curvature norms against numpy's eigenvalues particle by particle."""
+    if not C._cheb._HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    from pcbfopt import _kernels
+
+    monkeypatch.setattr(_kernels, "CHUNK", 37)
+    if threaded:
+        monkeypatch.setattr(_kernels, "PARALLEL_MIN_N", 0)
+    for n in (2, 3):
+        sc, z, pred, x, t = make_state(n=n, N=700, N0=350, seed=5)
+        ybar = C.chebyshev_cloud(z, pred, "sound").center
+        y0 = sc.reference(t + sc.dt)
+        a = C._stats_numpy(z, pred, sc, ybar, y0, "sound")
+        j1 = int(np.argmax(z.support))
+        b = C._stats_numba(z, pred, sc, ybar, y0, "sound", j1)
+        s = z.support
+        Ms = 0.5 * (pred.M + np.swapaxes(pred.M, 1, 2))[s]
+        m_loop = max(np.abs(np.linalg.eigvalsh(Mj)).max() for Mj in Ms)
+        d_loop = max(np.abs(np.linalg.eigvalsh(Mj - Ms[0])).max() for Mj in Ms)
+        assert b.m == pytest.approx(m_loop, rel=1e-12)
+        assert b.dM == pytest.approx(2.0 * d_loop, rel=1e-9, abs=1e-12)
+        for f in ("lse_w", "log_r_max", "log_r_min", "sum_w2_sharp", "lse_sharp"):
+            assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
+
+
+def test_fused_pass_falls_back_when_a_dead_particle_is_not_finite() -> None:
+    """A particle with w = 0 and a NaN likelihood is dropped, as by the reference."""
+    if not C._cheb._HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    sc, z, pred, x, t = make_state(n=2, N=200, N0=100, seed=2)
+    j = int(np.flatnonzero(~z.support)[0])
+    a = pred.a.copy()
+    a[j] = np.nan
+    bad = type(pred)(a=a, M=pred.M, c=pred.c, Pminus=pred.Pminus, Sinv=pred.Sinv,
+                     filter=pred.filter)  # fmt: skip
+    ybar = C.chebyshev_cloud(z, pred, "sound").center
+    y0 = sc.reference(t + sc.dt)
+    got = C._stats_numba(z, bad, sc, ybar, y0, "sound", int(np.argmax(z.support)))
+    want = C._stats_numpy(z, pred, sc, ybar, y0, "sound")
+    assert got.log_S_sharp["joint"] == pytest.approx(want.log_S_sharp["joint"], rel=1e-10)
+    assert got.sum_w2_sharp == pytest.approx(want.sum_w2_sharp, rel=1e-10)
+
+
+def test_log_kernel_sums_match_logsumexp() -> None:
+    """The copies' kernel sums (Lemma 2's A_ν) against scipy's logsumexp of the kernel matrix."""
+    if not C._cheb._HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    from pcbfopt import _cloud
+
+    for n in (2, 3):
+        sc, z, pred, x, t = make_state(n=n, N=300, N0=150, seed=3)
+        rng = np.random.default_rng(4)
+        idx = np.sort(rng.choice(z.N, 120, replace=False))
+        lc = np.log(rng.integers(1, 9, 120).astype(float))
+        th, ob = sc.task, sc.observer
+        got = _cloud.log_kernel_sums(lc, idx, z.x, z.r, z.t, th.x, th.r, th.t,
+                                     *C._log_kernel_coefs(ob))  # fmt: skip
+        L = leakage.log_kernel_matrix(z.x[idx], z.r[idx], z.t[idx], sc)
+        want = logsumexp(lc[None, :] + L, axis=1)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+        assert np.all(_cloud.log_kernel_sums(lc[:0], idx[:0], z.x, z.r, z.t, th.x, th.r, th.t,
+                                             -1.0, -1.0, -1.0) == -np.inf)  # fmt: skip
 
 
 def test_certificates_numba_and_numpy_paths_agree(state, monkeypatch) -> None:
