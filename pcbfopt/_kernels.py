@@ -40,7 +40,8 @@ def enabled() -> bool:
 if HAVE_NUMBA:
     from ._tiny import (
         add_eye,
-        inv_det,
+        det,
+        inv,
         ld_mat,
         ld_vec,
         madd,
@@ -88,12 +89,14 @@ if HAVE_NUMBA:
                     pm = add_eye(mscale(ld_mat(P, j, Dt), (1.0 - g) * (1.0 - g)), dt * dt * sig2)
                 st_vec(a, j, av)
                 st_mat(Pm, j, pm)
-                si, det = inv_det(madd(pm, Dt))
+                S = madd(pm, Dt)
+                dS = det(S)
+                si = inv(S, dS)
                 st_mat(Sinv, j, si)
                 if paper:
                     st_mat(M, j, mm(mm(si, Dt), si))
                 else:
-                    c[j] = det
+                    c[j] = dS
             if not paper:
                 for j in range(lo, hi):
                     c[j] = -0.5 * (n * _LOG2PI + vlog(c[j]))

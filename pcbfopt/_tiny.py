@@ -35,7 +35,8 @@ __all__ = [
     "vaxpy",
     "dot",
     "quad",
-    "inv_det",
+    "det",
+    "inv",
     "sym",
     "sym_norm",
     "sq_norm",
@@ -68,7 +69,8 @@ vadd = _numba_only("vadd")
 vaxpy = _numba_only("vaxpy")
 dot = _numba_only("dot")
 quad = _numba_only("quad")
-inv_det = _numba_only("inv_det")
+det = _numba_only("det")
+inv = _numba_only("inv")
 sym = _numba_only("sym")
 sym_norm = _numba_only("sym_norm")
 sq_norm = _numba_only("sq_norm")
@@ -321,35 +323,36 @@ def _quad(A, d):
     )
 
 
-@overload(inv_det, inline="always")
-def _inv_det(A):
-    """(A⁻¹, det A) in closed form (adjugate / determinant)."""
+@overload(det, inline="always")
+def _det(A):
+    """det A."""
     if A.count == 4:
+        return lambda A: A[0] * A[3] - A[1] * A[2]
+    return lambda A: (
+        A[0] * (A[4] * A[8] - A[5] * A[7])
+        + A[1] * (A[5] * A[6] - A[3] * A[8])
+        + A[2] * (A[3] * A[7] - A[4] * A[6])
+    )
 
-        def impl(A):
-            det = A[0] * A[3] - A[1] * A[2]
-            return (A[3] / det, -A[1] / det, -A[2] / det, A[0] / det), det
 
-        return impl
-
-    def impl3(A):
-        c00 = A[4] * A[8] - A[5] * A[7]
-        c01 = A[5] * A[6] - A[3] * A[8]
-        c02 = A[3] * A[7] - A[4] * A[6]
-        det = A[0] * c00 + A[1] * c01 + A[2] * c02
-        return (
-            c00 / det,
-            (A[2] * A[7] - A[1] * A[8]) / det,
-            (A[1] * A[5] - A[2] * A[4]) / det,
-            c01 / det,
-            (A[0] * A[8] - A[2] * A[6]) / det,
-            (A[2] * A[3] - A[0] * A[5]) / det,
-            c02 / det,
-            (A[1] * A[6] - A[0] * A[7]) / det,
-            (A[0] * A[4] - A[1] * A[3]) / det,
-        ), det
-
-    return impl3
+# (A⁻¹ and det A are two helpers, not one returning (tuple, float): numba's parfor array
+# analysis fails on unpacking such a nested tuple inside a prange loop)
+@overload(inv, inline="always")
+def _inv(A, d):
+    """A⁻¹ in closed form (adjugate / d), d = det A."""
+    if A.count == 4:
+        return lambda A, d: (A[3] / d, -A[1] / d, -A[2] / d, A[0] / d)
+    return lambda A, d: (
+        (A[4] * A[8] - A[5] * A[7]) / d,
+        (A[2] * A[7] - A[1] * A[8]) / d,
+        (A[1] * A[5] - A[2] * A[4]) / d,
+        (A[5] * A[6] - A[3] * A[8]) / d,
+        (A[0] * A[8] - A[2] * A[6]) / d,
+        (A[2] * A[3] - A[0] * A[5]) / d,
+        (A[3] * A[7] - A[4] * A[6]) / d,
+        (A[1] * A[6] - A[0] * A[7]) / d,
+        (A[0] * A[4] - A[1] * A[3]) / d,
+    )
 
 
 @overload(sym_norm_bound, inline="always")

@@ -8,7 +8,8 @@ calls them is vectorised (AVX2/AVX-512) like any other arithmetic:
 ``vexp(x)``
     Cody–Waite reduction x = k ln 2 + r, |r| ≤ ln 2 / 2, with ln 2 split in two parts; e^r by
     its Taylor polynomial of degree 13 (truncation < 5e-18); 2^k placed in the exponent bits.
-    Accurate to about 1 ulp for −708 < x ≤ log(DBL_MAX) ≈ 709.78. **Results for x ≤ −708
+    Accurate to about 1 ulp for −708 < x ≤ log(DBL_MAX) ≈ 709.78; no intermediate is ever
+    subnormal (that would cost a microcode assist, 10× the whole call). **Results for x ≤ −708
     (below 3.3e-308) are flushed to 0**: the kernels only take exp(v − max v) ≤ 1 inside sums
     that contain the term 1, where such a term changes nothing. Larger x gives +inf, NaN gives NaN.
 ``vlog(x)``
@@ -17,6 +18,11 @@ calls them is vectorised (AVX2/AVX-512) like any other arithmetic:
     ulp for x > 0; 0 gives −inf, x < 0 or NaN gives NaN, +inf gives +inf.
 
 Both are tested against numpy over their whole ranges (``tests/test_vmath.py``).
+
+Development note: numba's on-disk cache of a kernel is keyed on the kernel's own source file, so
+after editing this module (or :mod:`pcbfopt._tiny`) delete the ``__pycache__/*.nbi``/``*.nbc``
+files, or the kernels keep the old inlined code. (An installation writes every file anew, which
+invalidates every cache.)
 """
 
 from __future__ import annotations
@@ -84,7 +90,9 @@ def vexp(x: float) -> float:
     p = p * r + 0.5
     p = p * r + 1.0
     p = p * r + 1.0
-    v = (p * _bits_to_f64((k + 1022) << 52)) * 2.0  # 2^k in two steps: k may be 1024
+    # 2^k as 2 · 2^(k−1) (k may be 1024), the factor 2 first: p · 2^(k−1) alone is subnormal
+    # near k = −1021, and a subnormal intermediate costs a ~100-cycle microcode assist
+    v = (p * 2.0) * _bits_to_f64((k + 1022) << 52)
     v = v if x > -708.0 else 0.0
     v = v if x <= _XMAX else math.inf
     return v if x == x else x
