@@ -31,9 +31,9 @@ import numpy as np
 
 from . import _kernels
 from ._kernels import _chunks, _flat, _threaded
-from ._tiny import ld_mat, ld_vec, msub, quad, sq_norm, sym_norm, sym_norm_bound, vexp, vlog, vsub
+from ._tiny import ld_mat, ld_vec, msub, quad, sq_norm, sym_norm, sym_norm_bound, vexp, vsub
 
-__all__ = ["FAMILIES", "cloud_pass", "sharp_log_weights", "log_kernel_sums", "copies_log_A"]
+__all__ = ["FAMILIES", "cloud_pass", "sharp_log_weights", "log_kernel_sums"]
 
 FAMILIES = 11
 """Number of exponent families of :func:`cloud_pass` (see the module docstring)."""
@@ -245,50 +245,6 @@ def _ksum_py(lc, idx, x, r, t, xs, rs, ts, cx, cr, ct, out, nch):
         o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7] = m0, m1, m2, m3, s0, s1, s2, s3
 
 
-def _copies_py(w, th, Nf, weff, x, r, t, xs, rs, ts, cx, cr, ct, out, nch):
-    # particles with w_j > th get N_j = ⌊(1 + 1e-12) w_j N / w_eff⌋ copies (the observer's
-    # formula, evaluated in the same order): per chunk, for f = x, r, t,
-    # joint, max and Σ exp(· − max) of log N_j + log γ_f(θ_j), and Σ N_j
-    N = w.shape[0]
-    step = (N + nch - 1) // nch
-    for ch in _nb.prange(nch):
-        lo, hi = ch * step, min(N, (ch + 1) * step)
-        m0 = m1 = m2 = m3 = -np.inf
-        tot = 0.0
-        for j in range(lo, hi):
-            wj = w[j] if w[j] > th else 0.0  # no arithmetic on subnormal small weights
-            cnt = math.floor((1.0 + 1e-12) * wj * Nf / weff)
-            tot += cnt
-            lc = vlog(cnt)  # −inf for no copy
-            gx = sq_norm(vsub(ld_vec(x, j, xs), xs)) * cx
-            gr = (r[j] - rs) * (r[j] - rs) * cr
-            gt = (t[j] - ts) * (t[j] - ts) * ct
-            e = lc + gx
-            m0 = e if e > m0 else m0
-            e = lc + gr
-            m1 = e if e > m1 else m1
-            e = lc + gt
-            m2 = e if e > m2 else m2
-            e = lc + gx + gr + gt
-            m3 = e if e > m3 else m3
-        k0, k1, k2, k3 = _shift(m0), _shift(m1), _shift(m2), _shift(m3)
-        s0 = s1 = s2 = s3 = 0.0
-        for j in range(lo, hi):
-            wj = w[j] if w[j] > th else 0.0
-            cnt = math.floor((1.0 + 1e-12) * wj * Nf / weff)
-            lc = vlog(cnt)
-            gx = sq_norm(vsub(ld_vec(x, j, xs), xs)) * cx
-            gr = (r[j] - rs) * (r[j] - rs) * cr
-            gt = (t[j] - ts) * (t[j] - ts) * ct
-            s0 += vexp(lc + gx - k0)
-            s1 += vexp(lc + gr - k1)
-            s2 += vexp(lc + gt - k2)
-            s3 += vexp(lc + gx + gr + gt - k3)
-        o = out[ch]
-        o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7] = m0, m1, m2, m3, s0, s1, s2, s3
-        o[8] = tot
-
-
 def _builds(f, jit):
     return _nb.njit(**jit)(f), _nb.njit(parallel=True, **jit)(f)
 
@@ -296,7 +252,6 @@ def _builds(f, jit):
 _pass_kernels = _builds(_pass_py, _JIT_SUM)
 _sharp_kernels = _builds(_sharp_py, _JIT_SUM)
 _ksum_kernels = _builds(_ksum_py, _JIT_SUM)
-_copies_kernels = _builds(_copies_py, _JIT_SUM)
 
 
 def _tup(v) -> tuple:
@@ -376,20 +331,3 @@ def _combine4(part: np.ndarray) -> np.ndarray:
             axis=0
         )
         return np.where(np.isfinite(m), m + np.log(tot), m)
-
-
-def copies_log_A(w, th, N, weff, x, r, t, xs, rs, ts, cx, cr, ct) -> tuple[np.ndarray, int]:
-    """The copies' kernel sums of Lemma 2 for the particles with w_j > th, each copied
-    N_j = ⌊(1 + 1e-12) w_j N / w_eff⌋ times: (log Σ_j N_j γ_f(θ_j) for f = x, r, t, joint;
-    Σ_j N_j), one fused pass (the paper scheme's copies without building their index list)."""
-    N = w.shape[0]
-    nch = _chunks(N)
-    part = np.empty((nch, 9))
-    # w ≤ w_eff/(2N) gets ⌊(1 + 1e-12)/2⌋ = 0 copies: raising th to it changes no count and
-    # keeps the (slow) subnormal weights out of the arithmetic
-    th = max(float(th), 0.5 * float(weff) / N)
-    _copies_kernels[int(_threaded(N))](
-        w, th, float(N), float(weff), _flat(x), r, t, _tup(xs), float(rs), float(ts), float(cx),
-        float(cr), float(ct), part, nch,
-    )  # fmt: skip
-    return _combine4(part), int(round(float(part[:, 8].sum())))

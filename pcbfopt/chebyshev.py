@@ -5,7 +5,8 @@ The paper's ȳ(z) = argmin_y max_j ‖y − x̂_j‖ is the centre of the cloud'
 (to rounding) for n = 2 and 3, and never by an O(N²) pass over all N points:
 
 * MEB — a core-set iteration. The exact MEB of a small subset S is found by Welzl's algorithm in
-  Gärtner's move-to-front form (pure Python, |S| is a few dozen at most); one vectorised pass of
+  Gärtner's move-to-front form (numba, or pure Python without it; |S| is a few dozen at most);
+  one vectorised pass of
   squared distances over all N points finds the farthest point outside the ball; it joins S and
   the subset's ball is recomputed, until no point lies outside radius·(1 + 1e-12). The radius
   strictly grows at every round, so the loop ends. S starts from the extreme points of the cloud
@@ -150,20 +151,34 @@ def _mtf(
     return c, r2
 
 
-def _meb_of_subset(P: np.ndarray, idx: list[int]) -> tuple[np.ndarray, float, np.ndarray]:
-    """Exact MEB of the points P[idx]; returns (centre, radius, support indices into P)."""
+def _welzl(Q: np.ndarray, tol: float) -> tuple[np.ndarray, float]:
+    """MEB (centre, r²) of the few points Q (shifted near the origin) by Welzl's algorithm."""
+    if _use_numba:
+        m, d = Q.shape
+        c = np.zeros(d)
+        r2 = _mtf_nb(np.ascontiguousarray(Q), np.arange(m), m, np.zeros(d + 1, dtype=np.int64),
+                     0, tol, 0.1 * _REL, c)  # fmt: skip
+        return c, r2
+    L = [tuple(map(float, q)) for q in Q]
+    c, r2 = _mtf(L, len(L), [], Q.shape[1], tol)
+    return np.asarray(c), r2
+
+
+def _ball_of_subset(P: np.ndarray, idx: list[int]) -> tuple[np.ndarray, float, np.ndarray, float]:
+    """Exact MEB of the points P[idx]: (centre, r², Q = P[idx] − P[idx[0]], tolerance)."""
     o = P[idx[0]]
     Q = P[idx] - o  # shift for conditioning
-    pts = [tuple(map(float, q)) for q in Q]
     scale = max(float(np.abs(Q).max()), 1e-300)
     tol = (1e-15 * scale) ** 2
-    L = list(pts)
-    c, r2 = _mtf(L, len(L), [], P.shape[1], tol)
-    center = o + np.asarray(c)
-    radius = math.sqrt(max(r2, 0.0))
-    # support: boundary points whose convex hull contains the centre (the optimality
-    # certificate of the MEB), reduced to at most n + 1 points by a basic NNLS solution
-    cq = np.asarray(c)
+    c, r2 = _welzl(Q, tol)
+    return o + c, r2, Q, tol
+
+
+def _support(P: np.ndarray, idx: list[int], center: np.ndarray, r2: float, Q, tol) -> np.ndarray:
+    """Support of the MEB of P[idx]: boundary points whose convex hull contains the centre
+    (the optimality certificate of the MEB), reduced to at most n + 1 points by a basic NNLS
+    solution; indices into P."""
+    cq = center - P[idx[0]]
     d2 = ((Q - cq) ** 2).sum(axis=1)
     on = np.flatnonzero(d2 >= r2 * (1 - 1e-9) - 1e-9 * tol)
     ids = np.asarray(idx)[on]
@@ -173,12 +188,18 @@ def _meb_of_subset(P: np.ndarray, idx: list[int]) -> tuple[np.ndarray, float, np
     if len(ids) > 1:
         from scipy.optimize import nnls
 
-        w = 1e3 * scale
+        w = 1e3 * max(float(np.abs(Q).max()), 1e-300)
         lam, _ = nnls(np.vstack([S.T, np.full(len(S), w)]), np.concatenate([cq, [w]]))
         keep = np.argsort(-lam, kind="stable")[: n + 1]
         keep = keep[lam[keep] > 1e-12]
         ids = np.sort(ids[keep]) if len(keep) else ids[: n + 1]
-    return center, radius, ids
+    return ids
+
+
+def _meb_of_subset(P: np.ndarray, idx: list[int]) -> tuple[np.ndarray, float, np.ndarray]:
+    """Exact MEB of the points P[idx]; returns (centre, radius, support indices into P)."""
+    center, r2, Q, tol = _ball_of_subset(P, idx)
+    return center, math.sqrt(max(r2, 0.0)), _support(P, idx, center, r2, Q, tol)
 
 
 # ----------------------------------------------------------------------------- passes over N
@@ -267,6 +288,129 @@ try:  # pragma: no cover - exercised when numba is installed
                     bj = j
         return best, bi, bj
 
+    # ---- Welzl's algorithm (move-to-front) on a small subset, as _mtf/_circumball above
+    @_numba.njit(cache=True)
+    def _circum_nb(Q, B, nb, c):  # noqa: ANN001, ANN202
+        # circumball of Q[B[:nb]] within their affine hull into c; r² or −1 if singular
+        d = Q.shape[1]
+        p0 = Q[B[0]]
+        if nb == 1:
+            c[:] = p0
+            return 0.0
+        k = nb - 1
+        A = np.empty((k, k + 1))
+        V = np.empty((k, d))
+        for i in range(k):
+            V[i] = Q[B[i + 1]] - p0
+        for i in range(k):
+            for j in range(k):
+                s = 0.0
+                for e in range(d):
+                    s += V[i, e] * V[j, e]
+                A[i, j] = s
+        for i in range(k):
+            A[i, k] = 0.5 * A[i, i]
+        scale = 0.0
+        for i in range(k):
+            scale = max(scale, abs(A[i, i]))
+        if scale == 0.0:
+            return -1.0
+        for col in range(k):  # Gaussian elimination, partial pivoting (as _solve_small)
+            piv = col
+            for rr in range(col + 1, k):
+                if abs(A[rr, col]) > abs(A[piv, col]):
+                    piv = rr
+            if abs(A[piv, col]) <= 1e-14 * scale:
+                return -1.0
+            if piv != col:
+                for e in range(k + 1):
+                    A[col, e], A[piv, e] = A[piv, e], A[col, e]
+            for rr in range(col + 1, k):
+                f = A[rr, col] / A[col, col]
+                if f != 0.0:
+                    for e in range(col, k + 1):
+                        A[rr, e] -= f * A[col, e]
+        lam = np.empty(k)
+        for rr in range(k - 1, -1, -1):
+            s = A[rr, k]
+            for e in range(rr + 1, k):
+                s -= A[rr, e] * lam[e]
+            lam[rr] = s / A[rr, rr]
+        for e in range(d):
+            s = p0[e]
+            for i in range(k):
+                s += lam[i] * V[i, e]
+            c[e] = s
+        r2 = 0.0
+        for i in range(nb):
+            s = 0.0
+            for e in range(d):
+                x = Q[B[i], e] - c[e]
+                s += x * x
+            r2 = max(r2, s)
+        return r2
+
+    @_numba.njit(cache=True)
+    def _ball_nb(Q, B, nb, c):  # noqa: ANN001, ANN202
+        # smallest ball with Q[B[:nb]] on its boundary (the circumball), or, when they are
+        # affinely dependent, the smallest enclosing circumball of a subset (as _ball_of_few)
+        if nb == 0:
+            return -1.0
+        r2 = _circum_nb(Q, B, nb, c)
+        if r2 >= 0.0:
+            return r2
+        d = Q.shape[1]
+        best = np.inf
+        cb = np.empty(d)
+        cs = np.empty(d)
+        S = np.empty(nb, dtype=np.int64)
+        for mask in range(1, (1 << nb) - 1):
+            m = 0
+            for i in range(nb):
+                if mask & (1 << i):
+                    S[m] = B[i]
+                    m += 1
+            q2 = _circum_nb(Q, S, m, cs)
+            if q2 < 0.0 or q2 >= best:
+                continue
+            ok = True
+            for i in range(nb):
+                s = 0.0
+                for e in range(d):
+                    x = Q[B[i], e] - cs[e]
+                    s += x * x
+                if s > q2 * (1 + 1e-12) + 1e-300:
+                    ok = False
+                    break
+            if ok:
+                best = q2
+                cb[:] = cs
+        c[:] = cb
+        return best
+
+    @_numba.njit(cache=True)
+    def _mtf_nb(Q, L, end, B, nb, tol, rel, c):  # noqa: ANN001, ANN202
+        # MEB of Q[L[:end]] with Q[B[:nb]] on the boundary; L is reordered (move-to-front)
+        d = Q.shape[1]
+        r2 = _ball_nb(Q, B, nb, c)
+        if nb == d + 1:
+            return r2
+        i = 0
+        while i < end:
+            p = L[i]
+            s = 0.0
+            for e in range(d):
+                x = Q[p, e] - c[e]
+                s += x * x
+            if r2 < 0.0 or s > r2 * (1.0 + rel) + tol:
+                B[nb] = p
+                r2 = _mtf_nb(Q, L, i, B, nb + 1, tol, rel, c)
+                for k in range(i, 0, -1):
+                    L[k] = L[k - 1]
+                L[0] = p
+            i += 1
+        return r2
+
     _HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - numba absent
     _HAVE_NUMBA = False
@@ -322,10 +466,10 @@ def _select(P: np.ndarray, c: np.ndarray, lim2: float) -> np.ndarray:
 def _meb(P: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, list[int]]:
     """Core-set MEB: centre, radius, support indices, final core set.
 
-    The core set starts from the coordinate-wise extreme points; each round keeps the current
-    ball's support and adds, in every orthant around the centre, the farthest point if it lies
-    outside the ball. MEB(support ∪ new) has a strictly larger radius, so no ball repeats and
-    the loop ends (it also stops if rounding stalls the growth).
+    The core set starts from the coordinate-wise extreme points; each round adds, in every
+    orthant around the centre, the farthest point if it lies outside the ball. MEB(core ∪ new)
+    has a strictly larger radius, so no ball repeats and the loop ends (it also stops if rounding
+    stalls the growth). The support is extracted once, from the last core.
     """
     N, n = P.shape
     if N == 1:
@@ -333,21 +477,20 @@ def _meb(P: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, list[int]]:
     core = sorted(_extremes(P))
     r_prev = -1.0
     for _ in range(_MAX_ROUNDS):
-        c, r, sup = _meb_of_subset(P, core)
+        c, r2, Q, tol = _ball_of_subset(P, core)
+        r = math.sqrt(max(r2, 0.0))
         thr = (r * (1 + _REL) + 4 * _EPS * (float(np.abs(c).max()) + r)) ** 2
         best, bi = _far(P, c)
-        on = set(sup.tolist())
-        new = [
-            int(j)
-            for d2, j in zip(best.tolist(), bi.tolist(), strict=True)
-            if d2 > thr and j not in on
-        ]
+        have = set(core)
+        new = sorted(
+            {int(j) for d2, j in zip(best.tolist(), bi.tolist(), strict=True) if d2 > thr}
+            - have
+        )
         if not new or r <= r_prev:  # all inside (or no growth: the rounding floor)
-            return c, r, sup, core
+            return c, r, _support(P, core, c, r2, Q, tol), core
         r_prev = r
-        # MEB(core) = MEB(support): keep only the support and the new points
-        core = sorted(on) + sorted(set(new))
-    return c, r, sup, core  # pragma: no cover - bounded by the strict radius growth
+        core = core + new
+    return c, r, _support(P, core, c, r2, Q, tol), core  # pragma: no cover - bounded above
 
 
 # ----------------------------------------------------------------------------- the diameter

@@ -716,39 +716,13 @@ def _top_copies(w: np.ndarray, N: int, neff: int | None = None) -> tuple[np.ndar
     if neff >= w.shape[0]:
         sel = np.arange(w.shape[0])
     else:
-        th = float(w[np.argpartition(-w, neff - 1)[neff - 1]])
-        greater = np.flatnonzero(w > th)
-        ties = np.flatnonzero(w == th)[: neff - greater.shape[0]]
-        sel = np.sort(np.concatenate([greater, ties]))
+        th = float(-np.partition(-w, neff - 1)[neff - 1])  # the N_eff-th largest weight
+        mask = w > th
+        mask[np.flatnonzero(w == th)[: neff - int(np.count_nonzero(mask))]] = True
+        sel = np.flatnonzero(mask)
     weff = w[sel].sum()
     counts = np.floor((1.0 + 1e-12) * w[sel] * N / weff).astype(np.int64)
     return sel, counts
-
-
-def _copies_log_A_fused(w: np.ndarray, neff: int, z: Belief, sc: Scenario) -> tuple[dict, int]:
-    """log A_ν of the paper scheme's copies and N' (no ``fresh``), as :func:`_top_copies`
-    followed by the kernel sums, without the copies' index list: the particles above the N_eff-th
-    largest weight th by one fused pass, the first ties at th (index order) apart; w_eff summed
-    over the same set in the same order as :func:`_top_copies`."""
-    N = w.shape[0]
-    th_ = sc.task
-    coefs = _log_kernel_coefs(sc.observer)
-    if neff >= N:
-        th, ties, weff = -1.0, np.empty(0, dtype=np.int64), float(w.sum())
-    else:
-        th = float(-np.partition(-w, neff - 1)[neff - 1])
-        above = w > th
-        ties = np.flatnonzero(w == th)[: neff - int(np.count_nonzero(above))]
-        above[ties] = True
-        weff = float(w[above].sum())
-    la, total = _cloud.copies_log_A(w, th, N, weff, z.x, z.r, z.t, th_.x, th_.r, th_.t, *coefs)
-    ct = math.floor((1.0 + 1e-12) * th * N / weff) if ties.size else 0
-    if ct > 0:
-        lt = _cloud.log_kernel_sums(np.full(ties.size, math.log(ct)), ties, z.x, z.r, z.t,
-                                    th_.x, th_.r, th_.t, *coefs)  # fmt: skip
-        la = np.logaddexp(la, lt)
-        total += ct * ties.size
-    return {nu: float(la[_CH[nu]]) for nu in _CH}, int(N - total)
 
 
 def _copies(w: np.ndarray, sc: Scenario, neff: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -818,9 +792,7 @@ def _Delta_r_at(
             reason="Lemma 2 has no bound for jittered copies (jitter > 0 moves them at random, "
             "reflected into Θ, possibly towards θ*)",
         )  # fmt: skip
-    if ob.resampling == "paper" and _use_numba and round(ob.fresh * N) == 0:
-        log_A, N_prime = _copies_log_A_fused(np.exp(sh.lws), neff, z, sc)
-    elif ob.resampling == "paper":
+    if ob.resampling == "paper":
         idx, counts = _copies(np.exp(sh.lws), sc, neff)
         N_prime = int(N - counts.sum())
         keep = counts > 0

@@ -764,24 +764,18 @@ def test_non_finite_prediction_is_rejected(monkeypatch) -> None:
 
 
 @pytest.mark.parametrize("n", [2, 3])
-def test_fused_copies_equal_top_copies_with_ties(n) -> None:
-    """Lemma 2's copies by the fused pass (no index list) against :func:`_top_copies` and a
-    logsumexp over the copies, on weights with many exact ties (clones after resampling)."""
-    if not C._cheb._HAVE_NUMBA:
-        pytest.skip("numba not installed")
-    sc, z, pred, x, t = make_state(n=n, N=400, N0=200, seed=7)
+def test_top_copies_equal_paper_copies_with_ties(n) -> None:
+    """The O(N) copies of Lemma 2 are the observer's (the same set and counts; index order),
+    on weights with many exact ties (clones after resampling) and with zero-count particles."""
     rng = np.random.default_rng(8)
-    for trial in range(4):
-        w = rng.dirichlet(np.ones(z.N) * 0.3)
+    N = 400
+    for trial in range(6):
+        w = rng.dirichlet(np.ones(N) * 0.3)
         if trial % 2:  # ties: blocks of clones share a weight
-            w = np.repeat(w[: z.N // 8], 8)[: z.N]
+            w = np.repeat(w[: N // 8], 8)[:N]
             w /= w.sum()
-        neff = effective_sample_size(w)
-        idx, counts = C._top_copies(w, z.N, neff)
-        keep = counts > 0
-        L = leakage.log_kernel_matrix(z.x[idx[keep]], z.r[idx[keep]], z.t[idx[keep]], sc)
-        want = logsumexp(np.log(counts[keep])[None, :] + L, axis=1)
-        got, n_prime = C._copies_log_A_fused(w, neff, z, sc)
-        assert n_prime == z.N - int(counts.sum())
-        np.testing.assert_allclose([got[nu] for nu in ("x", "r", "t", "joint")], want,
-                                   rtol=1e-12, atol=1e-12)  # fmt: skip
+        idx, counts = C._top_copies(w, N)
+        ref_idx, ref_counts = paper_copies(w, N)
+        order = np.argsort(ref_idx)
+        np.testing.assert_array_equal(idx, ref_idx[order])
+        np.testing.assert_array_equal(counts, ref_counts[order])
