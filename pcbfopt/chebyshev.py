@@ -11,13 +11,15 @@ The paper's ȳ(z) = argmin_y max_j ‖y − x̂_j‖ is the centre of the cloud'
   the subset's ball is recomputed, until no point lies outside radius·(1 + 1e-12). The radius
   strictly grows at every round, so the loop ends. S starts from the extreme points of the cloud
   along a few fixed directions.
-* Diameter — a pair at distance D ≥ L (L = the largest distance within S) has both points at
-  distance ≥ L − ρ from the centre; only those candidates are kept (one comparison against the
-  last pass's distances), their convex hull is taken (scipy.spatial.ConvexHull) and the diameter
-  is found over the hull's vertices: by antipodal pairs (rotating calipers, vectorised,
-  O(h log h)) in the plane, by a blocked, pruned pairwise search in space (O(h²) worst case in
-  the number h of hull vertices, reached only by nearly co-spherical clouds). Degenerate clouds
-  (collinear, coplanar, repeated points) are reduced to their affine hull.
+* Diameter — a pair at distance D ≥ L (L = the largest distance within S, raised by one
+  farthest-point pass from an endpoint of that pair) has both points at distance ≥ L − ρ from
+  the centre; only those candidates are kept (collected in the same pass; a second pass only
+  when more than a few thousand qualify), their convex hull is taken
+  (scipy.spatial.ConvexHull) and the diameter is found over the hull's vertices: by antipodal
+  pairs (rotating calipers, vectorised, O(h log h)) in the plane, by a blocked, pruned pairwise
+  search in space (O(h²) worst case in the number h of hull vertices, reached only by nearly
+  co-spherical clouds). Degenerate clouds (collinear, coplanar, repeated points) are reduced to
+  their affine hull.
 """
 
 from __future__ import annotations
@@ -262,6 +264,34 @@ try:  # pragma: no cover - exercised when numba is installed
         return out[:m]
 
     @_numba.njit(cache=True, nogil=True)
+    def _far_select_nb(P, a, c, lim2, cap):  # noqa: ANN001, ANN202
+        n = P.shape[1]
+        m = 1 << n
+        best = np.full(m, -1.0)
+        bi = np.zeros(m, dtype=np.int64)
+        out = np.empty(cap, dtype=np.int64)
+        cnt = 0
+        for i in range(P.shape[0]):
+            s = 0.0
+            q = 0.0
+            o = 0
+            for d in range(n):
+                x = P[i, d] - a[d]
+                s += x * x
+                if x > 0:
+                    o |= 1 << d
+                y = P[i, d] - c[d]
+                q += y * y
+            if s > best[o]:
+                best[o] = s
+                bi[o] = i
+            if q >= lim2:
+                if cnt < cap:
+                    out[cnt] = i
+                cnt += 1
+        return best, bi, out[: min(cnt, cap)], cnt
+
+    @_numba.njit(cache=True, nogil=True)
     def _pruned_nb(V, rad, lb):  # noqa: ANN001, ANN202
         # V sorted by rad = ‖v − c‖ descending; a pair (i, j) can beat `best` only if
         # rad[i] + rad[j] > best, so both loops stop at the first failing index.
@@ -462,6 +492,19 @@ def _select(P: np.ndarray, c: np.ndarray, lim2: float) -> np.ndarray:
     return np.flatnonzero(_sqdist(P, c) >= lim2)
 
 
+def _far_select(
+    P: np.ndarray, a: np.ndarray, c: np.ndarray, lim2: float, cap: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """:func:`_far` around a, and in the same pass the indices of the points at squared
+    distance ≥ lim2 from c: (d2, index, candidates (at most cap), their full count)."""
+    if _use_numba:
+        best, bi, cand, cnt = _far_select_nb(P, a, c, lim2, cap)
+        return best, bi, cand, int(cnt)
+    best, bi = _far(P, a)
+    cand = np.flatnonzero(_sqdist(P, c) >= lim2)
+    return best, bi, cand[:cap], int(cand.size)
+
+
 # ----------------------------------------------------------------------------- the MEB loop
 def _meb(P: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, list[int]]:
     """Core-set MEB: centre, radius, support indices, final core set.
@@ -483,8 +526,7 @@ def _meb(P: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, list[int]]:
         best, bi = _far(P, c)
         have = set(core)
         new = sorted(
-            {int(j) for d2, j in zip(best.tolist(), bi.tolist(), strict=True) if d2 > thr}
-            - have
+            {int(j) for d2, j in zip(best.tolist(), bi.tolist(), strict=True) if d2 > thr} - have
         )
         if not new or r <= r_prev:  # all inside (or no growth: the rounding floor)
             return c, r, _support(P, core, c, r2, Q, tol), core
@@ -602,6 +644,14 @@ def _diameter_of(Q: np.ndarray) -> tuple[float, int, int]:
     return float(np.linalg.norm(Q[vid[i]] - Q[vid[j]])), int(vid[i]), int(vid[j])
 
 
+_CAND_CAP = 4096  # candidates collected during the double-normal pass (more: one more pass)
+
+
+def _lim(lb: float, r: float) -> float:
+    """A pair at distance ≥ lb has both points at distance ≥ lb − r·(1 + slack) from c."""
+    return max(lb - r * (1 + 1e-9) - 1e-12 * (lb + 1e-300), 0.0)
+
+
 def _geometry(P: np.ndarray, want_diameter: bool) -> CloudGeometry:
     c, r, sup, core = _meb(P)
     if not want_diameter:
@@ -609,19 +659,19 @@ def _geometry(P: np.ndarray, want_diameter: bool) -> CloudGeometry:
     if len(P) == 1 or r == 0.0:  # one point, or all points equal
         return CloudGeometry(c, r, 0.0, sup)
     lb, i, _ = _pairwise_max(P[core])
-    # a better lower bound by two farthest-point ("double normal") passes
-    a = core[i]
-    for _ in range(2):
-        best, bi = _far(P, P[a])
-        k = int(np.argmax(best))
-        lb = max(lb, math.sqrt(float(best[k])))
-        a = int(bi[k])
-    # a pair at distance >= lb has both points at distance >= lb − r·(1 + slack) from c
-    lim = max(lb - r * (1 + 1e-9) - 1e-12 * (lb + 1e-300), 0.0)
-    if lim > 0:
-        Q = P[_select(P, c, lim * lim * (1 - 1e-12))]
-    else:
+    # one farthest-point ("double normal") pass from an endpoint of the core's longest pair
+    # raises the lower bound; the same pass collects the candidates for the core's bound
+    lim0 = _lim(lb, r)
+    best, bi, cand, count = _far_select(P, P[core[i]], c, lim0 * lim0 * (1 - 1e-12), _CAND_CAP)
+    lb = max(lb, math.sqrt(float(best.max())))
+    lim = _lim(lb, r)
+    if lim <= 0:
         Q = P
+    elif count > _CAND_CAP:  # too many for the core's bound: select again with the better one
+        Q = P[_select(P, c, lim * lim * (1 - 1e-12))]
+    else:  # lim ≥ lim0: the candidates of lim are among those of lim0
+        Q = P[cand]
+        Q = Q[_sqdist(Q, c) >= lim * lim * (1 - 1e-12)]
     D, i, j = _diameter_of(Q)
     return CloudGeometry(c, r, max(D, lb), sup)
 

@@ -131,9 +131,12 @@ def test_meb_certificate_and_diameter_on_float_clouds(P: np.ndarray) -> None:
 
 
 # ----------------------------------------------------------------------------- larger clouds
+@pytest.mark.parametrize("cap", [4096, 3])
 @pytest.mark.parametrize("n", [2, 3])
 @pytest.mark.parametrize("kind", ["gauss", "ball", "sphere", "far", "dup"])
-def test_larger_clouds_against_pdist(n: int, kind: str) -> None:
+def test_larger_clouds_against_pdist(n: int, kind: str, cap: int, monkeypatch) -> None:
+    """cap = 3: the diameter's candidates overflow the double-normal pass (a second pass)."""
+    monkeypatch.setattr(ch, "_CAND_CAP", cap)
     rng = np.random.default_rng(7)
     N = 1500
     P = rng.normal(size=(N, n))
