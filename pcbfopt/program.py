@@ -33,6 +33,30 @@ __all__ = ["SOC", "Program"]
 
 _EMPTY = np.zeros(0)
 _MAXAT = np.maximum.reduceat
+_KERNELS: Any = False  # pcbfopt._kkt once loaded (None: numba missing or disabled)
+_SPANS: dict[tuple, np.ndarray] = {}
+
+
+def _kernels() -> Any:
+    """The numba residual/KKT kernels (:mod:`pcbfopt._kkt`), imported on first use; None
+    without numba or with ``PCBFOPT_NO_NUMBA=1`` (then :meth:`Program._check` uses numpy)."""
+    global _KERNELS
+    if _KERNELS is False:
+        _KERNELS = None
+        if os.environ.get("PCBFOPT_NO_NUMBA", "") not in ("1", "true", "yes"):
+            try:
+                from . import _kkt as _KERNELS  # noqa: N811
+            except ImportError:  # pragma: no cover - numba absent
+                _KERNELS = None
+    return _KERNELS
+
+
+def _span_array(spans: tuple) -> np.ndarray:
+    """The cones' spans as an (s, 3) int64 array (cached per spans tuple)."""
+    a = _SPANS.get(spans)
+    if a is None:
+        a = _SPANS[spans] = np.array(spans, dtype=np.int64).reshape(-1, 3)
+    return a
 _MINRED = np.minimum.reduce
 
 
@@ -520,9 +544,18 @@ class Program:
         runs at every solve.
         """
         E, r, K, k, spans, Z, w0, w1, big, me = self._cache.get("vform") or self._vform()
+        kern = _kernels()
         last = self._cache.get("last_check")
         if last is not None and last[0] is x:  # the primal part of this very x (read-only)
             res, s, sv = last[1:]
+        elif kern is not None:
+            res, s, sv, obj = kern.primal(E, r, self.A, self.b, K, k, _span_array(spans), x,
+                                          self.P, self.q)  # fmt: skip
+            if res == math.inf:
+                return math.inf, math.nan
+            if not x.flags.writeable and x.flags.owndata:  # a Solution's x: duals may follow
+                self._cache["last_check"] = (x, res, s, sv)
+                self._cache["last_objective"] = (x, obj)
         else:
             if not math.isfinite(float(x.sum())):
                 return math.inf, math.nan
@@ -543,7 +576,16 @@ class Program:
             soc = y["soc"]
             if len(soc) != len(spans):
                 raise ValueError("one multiplier per cone")
+            for (o, _, o2), ls in zip(spans, soc, strict=True):
+                if len(ls) != o2 - o:
+                    raise ValueError("cone multiplier of the wrong size")
             v = np.concatenate((x, y["eq"], y["ineq"], y["ub"], y["lb"], *soc))
+            if v.shape[0] != Z.shape[1]:
+                raise ValueError("multipliers of the wrong sizes")
+            if kern is not None:
+                worst, ymax = kern.kkt(Z, self.q, v, s, np.asarray(sv, dtype=float),
+                                       _span_array(spans), w0, w1)  # fmt: skip
+                return res, worst / (max(big, ymax) * self.rhs_scale())
             nv = x.shape[0]
             # |stationarity|, |w ∘ slack| (complementarity; stray multipliers of infinite
             # bounds), |duals| (the scale) and −w (sign), maxima in one reduceat
@@ -558,9 +600,7 @@ class Program:
             worst = max(st, comp, -float(_MINRED(v[w0:w1])))
             if spans:
                 lam = v[w1:].tolist()
-                for (o, o1, o2), ls in zip(spans, soc, strict=True):
-                    if len(ls) != o2 - o:
-                        raise ValueError("cone multiplier of the wrong size")
+                for o, o1, o2 in spans:
                     l1 = lam[o1:o2]
                     dot = lam[o] * sv[o]
                     for a, b in zip(l1, sv[o1:o2], strict=True):
@@ -569,6 +609,13 @@ class Program:
         except (KeyError, ValueError, TypeError, IndexError):
             return res, math.nan
         return res, worst / (big * self.rhs_scale())
+
+    def _objective(self, x: np.ndarray) -> float:
+        """½xᵀPx + qᵀx at x (taken from the last :meth:`_check` of this very x when it has it)."""
+        last = self._cache.get("last_objective")
+        if last is not None and last[0] is x:
+            return last[1]
+        return float(x @ (0.5 * (self.P @ x) + self.q))
 
     def rhs_scale(self) -> float:
         """``1 +`` the largest |right-hand side| over b, h, finite bounds, cone d and ‖g‖."""

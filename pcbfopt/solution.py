@@ -162,7 +162,7 @@ class Solution:
             if mi == -1:
                 mi = cache["mu_index"] = program.mu_index
             mu = None if mi is None else float(xv[mi])
-            objective = float(xv @ (0.5 * (program.P @ xv) + program.q))
+            objective = program._objective(xv)
         sol = object.__new__(cls)
         sol.__dict__.update(
             status=status, x=xv, u=u, mu=mu, y=y, objective=objective, backend=backend,

@@ -143,16 +143,21 @@ def _cached(key: tuple, make: Any) -> Any:
 
 
 # ---------------------------------------------------------------------------- qpOASES
-def solve(program: Program, settings: dict) -> Solution:
-    """Solve a cone-free program with qpOASES through ``casadi.conic``."""
+def _qp_setup(program: Program, settings: dict) -> tuple | None:
+    """(conic function, its arguments as casadi.DM, m_eq, U) of ``program``, cached on the
+    program per settings: the numpy → DM conversion of the seven arguments costs ~70 µs a call,
+    three times qpOASES' own solve of a step program. None: inconsistent equalities."""
     import casadi
 
-    t0 = time.perf_counter()
+    key = ("casadi", _key(settings))
+    hit = program._cache.get(key)
+    if hit is not None:
+        return hit
     f = qp_form(program)
     eq = independent_equalities(f.A, f.b)
     if eq is None:
-        return Solution.failed(NAME, "inconsistent equalities A x = b (detected by pcbfopt)",
-                               status=Status.infeasible)
+        program._cache[key] = None
+        return None
     Ae, be, U = eq
     nv, me, mi = program.nv, Ae.shape[0], program.n_in
     opts = dict(settings)
@@ -167,12 +172,25 @@ def solve(program: Program, settings: dict) -> Solution:
         return casadi.conic("S", "qpoases", {"h": Hs, "a": As}, opts)
 
     fn = _cached(("qpoases", nv, me, mi, _key(opts)), make)
-    args = {  # numpy arrays go in directly (casadi.DM conversion cost ~200 µs a call)
+    args = {
         "h": f.P, "g": f.q, "a": M,
         "lba": np.concatenate((be, np.full(mi, -np.inf))),
         "uba": np.concatenate((be, f.h)),
         "lbx": f.lb, "ubx": f.ub,
     }
+    hit = (fn, {k: casadi.DM(v) for k, v in args.items()}, me, U)
+    program._cache[key] = hit
+    return hit
+
+
+def solve(program: Program, settings: dict) -> Solution:
+    """Solve a cone-free program with qpOASES through ``casadi.conic``."""
+    t0 = time.perf_counter()
+    setup = _qp_setup(program, settings)
+    if setup is None:
+        return Solution.failed(NAME, "inconsistent equalities A x = b (detected by pcbfopt)",
+                               status=Status.infeasible)
+    fn, args, me, U = setup
     t1 = time.perf_counter()
     out = fn(**args)
     t2 = time.perf_counter()
@@ -186,12 +204,13 @@ def solve(program: Program, settings: dict) -> Solution:
             status = Status.error
         if "infeasib" in text.lower():
             status = Status.infeasible
-    x = np.array(out["x"]).reshape(-1) if status not in (Status.infeasible,
-                                                         Status.error) else None
+    # DM.nonzeros() (a list) is 5x faster than DM.full() for these dense vectors
+    x = (np.array(out["x"].nonzeros()) if status not in (Status.infeasible, Status.error)
+         else None)  # fmt: skip
     y = None
     if x is not None:
-        la = np.array(out["lam_a"]).reshape(-1)
-        lx = np.array(out["lam_x"]).reshape(-1)
+        la = np.array(out["lam_a"].nonzeros())
+        lx = np.array(out["lam_x"].nonzeros())
         y = {"eq": U @ la[:me], "ineq": np.maximum(la[me:], 0.0),
              "lb": np.maximum(-lx, 0.0), "ub": np.maximum(lx, 0.0), "soc": []}
     return Solution.from_backend(

@@ -74,21 +74,25 @@ def solve(program: Program, settings: dict) -> Solution:
     import piqp
 
     t0 = time.perf_counter()
-    f = qp_form(program)
+    args = program._cache.get("piqp")
+    if args is None:  # PIQP's dense arrays (Fortran order), converted once per program
+        f = qp_form(program)
+        has_eq, has_in = program.n_eq > 0, program.n_in > 0
+        args = program._cache["piqp"] = (
+            np.asfortranarray(f.P), f.q,
+            np.asfortranarray(f.A) if has_eq else None, f.b if has_eq else None,
+            np.asfortranarray(f.G) if has_in else None,
+            np.full(program.n_in, -np.inf) if has_in else None, f.h if has_in else None,
+            f.lb, f.ub,
+        )  # fmt: skip
+    has_eq, has_in = args[2] is not None, args[4] is not None
     solver = piqp.DenseSolver()
     for k, v in settings.items():
         try:
             setattr(solver.settings, k, v)
         except (TypeError, ValueError, AttributeError) as exc:
             raise SolverError(f"backend 'piqp': setting {k} = {v!r} rejected ({exc})") from None
-    has_eq, has_in = program.n_eq > 0, program.n_in > 0
-    solver.setup(
-        np.asfortranarray(f.P), f.q,
-        np.asfortranarray(f.A) if has_eq else None, f.b if has_eq else None,
-        np.asfortranarray(f.G) if has_in else None,
-        np.full(program.n_in, -np.inf) if has_in else None, f.h if has_in else None,
-        f.lb, f.ub,
-    )
+    solver.setup(*args)
     t1 = time.perf_counter()
     raw = solver.solve()
     t2 = time.perf_counter()

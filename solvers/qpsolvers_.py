@@ -127,21 +127,23 @@ def validate(backend: str, settings: dict) -> None:
     check_settings(backend, settings, names | COMMON)
 
 
-def solve(program: Program, settings: dict, backend: str) -> Solution:
-    """Solve a cone-free program with ``qpsolvers.solve_problem(..., solver=<sub>)``."""
+def problem_of(program: Program) -> tuple | None:
+    """(qpsolvers.Problem with the bounds as rows, U, m_eq) of ``program``, built once per
+    program; None when its equalities are inconsistent. The bounds are rows ``±x ≤ ±bound``
+    (not qpsolvers' lb/ub), so every solver gets them and their multipliers come back in z."""
+    hit = program._cache.get("qpsolvers", False)
+    if hit is not False:
+        return hit
     import qpsolvers
 
-    sub = backend.split(":", 1)[1]
-    t0 = time.perf_counter()
     f = qp_form(program)
     eq = independent_equalities(f.A, f.b)
     if eq is None:
-        return Solution.failed(backend, "inconsistent equalities A x = b (detected by pcbfopt)",
-                               status=Status.infeasible)
+        program._cache["qpsolvers"] = None
+        return None
     Ae, be, U = eq
     me = Ae.shape[0]
-    nv = program.nv
-    eye = np.eye(nv)
+    eye = np.eye(program.nv)
     G = np.vstack((f.G, eye[f.ubi], -eye[f.lbi]))
     h = np.concatenate((f.h, f.ub[f.ubi], -f.lb[f.lbi]))
     problem = qpsolvers.Problem(
@@ -149,6 +151,23 @@ def solve(program: Program, settings: dict, backend: str) -> Solution:
         G if G.shape[0] else None, h if G.shape[0] else None,
         Ae if me else None, be if me else None,
     )
+    hit = program._cache["qpsolvers"] = (problem, U, me)
+    return hit
+
+
+def solve(program: Program, settings: dict, backend: str) -> Solution:
+    """Solve a cone-free program with ``qpsolvers.solve_problem(..., solver=<sub>)``."""
+    import qpsolvers
+
+    sub = backend.split(":", 1)[1]
+    t0 = time.perf_counter()
+    f = qp_form(program)
+    setup = problem_of(program)
+    if setup is None:
+        return Solution.failed(backend, "inconsistent equalities A x = b (detected by pcbfopt)",
+                               status=Status.infeasible)
+    problem, U, me = setup
+    nv = program.nv
     opts = {**SUB_DEFAULTS.get(sub, {}), **settings}
     t1 = time.perf_counter()
     sol = qpsolvers.solve_problem(problem, solver=sub, **opts)
