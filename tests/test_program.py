@@ -281,6 +281,20 @@ def _random_program(rng, nv, shared=None):
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 10_000), nv=st.integers(1, 4))
 def test_fast_residual_and_kkt_equal_loops(seed, nv):
+    """Both engines of Program._check (numba kernels when installed, numpy) against loops."""
+    import pcbfopt.program as prog_mod
+
+    saved = prog_mod._KERNELS
+    engines = [None] + ([prog_mod._kernels()] if prog_mod._kernels() is not None else [])
+    try:
+        for eng in engines:
+            prog_mod._KERNELS = eng
+            _check_against_loops(seed, nv)
+    finally:
+        prog_mod._KERNELS = saved
+
+
+def _check_against_loops(seed, nv):
     from _backend_helpers import dual_scale, kkt_residuals
 
     rng = np.random.default_rng(seed)
