@@ -39,6 +39,7 @@ not warm start, so ``WARM_START`` is False: the saving is the setup, not iterati
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Any
 
@@ -130,7 +131,7 @@ class _Form:
     """Clarabel's matrices of one program (cached on the program)."""
 
     __slots__ = ("P", "q", "A", "Adense", "b", "cones", "dims", "m_eq", "m_in", "lbi", "ubi",
-                 "soc_dims")
+                 "soc_dims", "soc_array")
 
     def __init__(self, program: Program) -> None:
         import clarabel
@@ -167,6 +168,7 @@ class _Form:
         self.m_eq, self.m_in = program.n_eq, program.n_in
         self.lbi, self.ubi = lbi, ubi
         self.soc_dims = soc_dims
+        self.soc_array = np.array(soc_dims, dtype=np.int64)
 
 
 def _form(program: Program) -> _Form:
@@ -207,8 +209,41 @@ def polish(program: Program, f: _Form, x: np.ndarray, z: np.ndarray
     the equalities ``s_i = 0`` at the apex. Newton's method on the KKT equations
     ``P x + q + Σ μ_j ∇c_j(x) = 0, c(x) = 0`` (2–4 steps, quadratic from the IPM point) gives
     ``(x, z)``; it is accepted only if it converged, its multipliers have the right sign, and
-    pcbfopt's residual did not grow. Otherwise the IPM answer stands.
+    pcbfopt's residual did not grow. Otherwise the IPM answer stands. One numba call
+    (:mod:`pcbfopt.solvers._polish_nb`) when numba is importable, else numpy.
     """
+    kern = _polish_kernel()
+    if kern is not None:
+        tau = 1e-7 * program.rhs_scale()
+        gscale = (1.0 + float(np.abs(program.q).max())) * program.rhs_scale()
+        ok, xk, zn = kern.polish_core(f.Adense, f.b, program.P, program.q, x, z, f.m_eq,
+                                      f.dims[1], f.soc_array, tau, gscale)  # fmt: skip
+        if not ok or program.residual(xk) > 1e-9 * program.rhs_scale():
+            return None
+        return xk, zn
+    return _polish_numpy(program, f, x, z)
+
+
+_POLISH: Any = False
+
+
+def _polish_kernel() -> Any:
+    """:mod:`pcbfopt.solvers._polish_nb` (numba) on first use; None without numba or with
+    ``PCBFOPT_NO_NUMBA=1``."""
+    global _POLISH
+    if _POLISH is False:
+        _POLISH = None
+        if os.environ.get("PCBFOPT_NO_NUMBA", "") not in ("1", "true", "yes"):
+            try:
+                from . import _polish_nb as _POLISH  # noqa: N811
+            except ImportError:  # pragma: no cover - numba absent
+                _POLISH = None
+    return _POLISH
+
+
+def _polish_numpy(program: Program, f: _Form, x: np.ndarray, z: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The numpy form of :func:`polish` (the reference of the numba one)."""
     A, b = f.Adense, f.b
     P, q = program.P, program.q
     nv = program.nv

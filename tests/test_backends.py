@@ -489,3 +489,28 @@ def test_solver_object_validates_once_and_rejects_bad_input():
     with pytest.raises(ParameterError):
         solvers.Solver(name).solve("not a program")
     assert "verify=False" in repr(solvers.Solver(name, verify=False))
+
+
+@HYP
+@given(n=st.sampled_from([2, 3]), seed=st.integers(0, 2**32 - 1), box=st.booleans())
+def test_clarabel_polish_numba_equals_numpy(n, seed, box):
+    """The numba polish is the numpy one, step for step: same verdict, same (x, z)."""
+    import clarabel
+    from pcbfopt.solvers import clarabel_
+
+    if clarabel_._polish_kernel() is None:
+        pytest.skip("numba not installed: only the numpy polish exists")
+    p = _feasible_case(n, seed) if seed % 3 else _infeasible_case(n, seed)
+    if box and not np.isfinite(p.ub).any():
+        p = Program(p.P, p.q, G=p.G, h=p.h, lb=-10 * np.ones(n), ub=10 * np.ones(n),
+                    cones=p.cones)  # fmt: skip
+    f = clarabel_._form(p)
+    s = clarabel_._settings({k: v for k, v in clarabel_.DEFAULTS.items()})
+    res = clarabel.DefaultSolver(f.P, f.q, f.A, f.b, f.cones, s).solve()
+    x, z = np.asarray(res.x), np.asarray(res.z)
+    got = clarabel_.polish(p, f, x, z)
+    want = clarabel_._polish_numpy(p, f, x, z)
+    assert (got is None) == (want is None)
+    if got is not None:
+        np.testing.assert_allclose(got[0], want[0], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-9, atol=1e-12)

@@ -1,0 +1,165 @@
+"""Clarabel's active-set polish (:func:`pcbfopt.solvers.clarabel_.polish`) as one numba call.
+
+The numpy form is a few dozen small array operations (~10 µs for a step program, a quarter of
+clarabel's own solve); this is the same algorithm, step for step, on the same dense data, used
+when numba is importable. The residual check that ends the polish stays in Python (it is
+pcbfopt's :meth:`~pcbfopt.program.Program.residual`). ``tests/test_backends.py`` checks the two
+forms against each other.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as _nb
+import numpy as np
+
+__all__ = ["polish_core"]
+
+
+@_nb.njit(cache=True)
+def _norm(v):
+    s = 0.0
+    for e in v:
+        s += e * e
+    return math.sqrt(s)
+
+
+@_nb.njit(cache=True)
+def polish_core(A, b, P, q, x, z, m_eq, m_nn, soc_dims, tau, gscale):  # noqa: C901
+    """(ok, x, z) of the polish before its residual check; ok False: keep the IPM answer."""
+    nv = x.shape[0]
+    sl = b - A @ x
+    n_act = 0
+    act = np.empty(m_nn, dtype=np.int64)
+    for i in range(m_eq, m_eq + m_nn):
+        if sl[i] <= tau:
+            act[n_act] = i
+            n_act += 1
+    act = act[:n_act]
+    nlin = m_eq + n_act
+    ncone = soc_dims.shape[0]
+    quad_i = np.empty(ncone, dtype=np.int64)
+    quad_k = np.empty(ncone, dtype=np.int64)
+    apex_i = np.empty(ncone, dtype=np.int64)
+    apex_k = np.empty(ncone, dtype=np.int64)
+    nq = 0
+    na = 0
+    n_apex_rows = 0
+    i = m_eq + m_nn
+    for c in range(ncone):
+        k = soc_dims[c]
+        nvv = _norm(sl[i + 1:i + k])
+        if sl[i] - nvv <= tau:
+            if nvv > 1e3 * tau:
+                quad_i[nq] = i
+                quad_k[nq] = k
+                nq += 1
+            else:
+                apex_i[na] = i
+                apex_k[na] = k
+                na += 1
+                n_apex_rows += k
+        i += k
+    nl = nlin + n_apex_rows
+    m = nl + nq
+    if m == 0:
+        return False, x, z
+    rows = np.empty(nl, dtype=np.int64)
+    for r in range(m_eq):
+        rows[r] = r
+    rows[m_eq:nlin] = act
+    p = nlin
+    for c in range(na):
+        for r in range(apex_k[c]):
+            rows[p] = apex_i[c] + r
+            p += 1
+    L = np.empty((nl, nv))
+    bL = np.empty(nl)
+    mu = np.empty(m)
+    for r in range(nl):
+        L[r] = A[rows[r]]
+        bL[r] = b[rows[r]]
+        mu[r] = z[rows[r]]
+    for j in range(nq):
+        mu[nl + j] = z[quad_i[j]] / max(sl[quad_i[j]], 1e-300)
+    xk = x.copy()
+    K = np.zeros((nv + m, nv + m))
+    K[nv:nv + nl, :nv] = L
+    K[:nv, nv:nv + nl] = L.T
+    err = math.inf
+    prev = math.inf
+    c_ = np.empty(m)
+    for _ in range(4):
+        c_[:nl] = L @ xk - bL
+        H = P.copy()
+        for j in range(nq):
+            i0, k = quad_i[j], quad_k[j]
+            Aq = A[i0:i0 + k]
+            si = b[i0:i0 + k] - Aq @ xk
+            ds = si.copy()
+            ds[0] = -ds[0]
+            c_[nl + j] = 0.5 * (si @ ds)
+            Jj = -(Aq.T @ ds)
+            K[nv + nl + j, :nv] = Jj
+            K[:nv, nv + nl + j] = Jj
+            As = Aq.copy()
+            As[0] = -As[0]
+            H += mu[nl + j] * (Aq.T @ As)
+        r_stat = P @ xk + q
+        for r in range(nv):
+            for j in range(m):
+                r_stat[r] += K[r, nv + j] * mu[j]
+        err = max(np.abs(r_stat).max(), np.abs(c_).max())
+        if err <= 1e-13 * gscale or err > 0.1 * prev:  # converged, or at the rounding floor
+            break
+        prev = err
+        K[:nv, :nv] = H
+        rhs = -np.concatenate((r_stat, c_))
+        ok = True
+        step = np.zeros(nv + m)
+        try:
+            step = np.linalg.solve(K, rhs)
+        except Exception:  # noqa: BLE001 - singular: least squares, as the numpy form
+            ok = False
+        if not ok:
+            step = np.linalg.lstsq(K, rhs, rcond=np.finfo(np.float64).eps * (nv + m))[0]
+        xk = xk + step[:nv]
+        mu = mu + step[nv:]
+    if not err <= 1e-10 * gscale:
+        return False, x, z
+    for e in xk:
+        if not math.isfinite(e):
+            return False, x, z
+    if np.abs(xk - x).max() > 1e-3 * (1.0 + np.abs(x).max()):
+        return False, x, z
+    scale_mu = 1.0 + np.abs(mu).max()
+    for r in range(m_eq, nlin):
+        if mu[r] < -1e-9 * scale_mu:
+            return False, x, z
+    for r in range(nl, m):
+        if mu[r] < -1e-9 * scale_mu:
+            return False, x, z
+    zn = np.zeros_like(z)
+    for r in range(nlin):
+        zn[rows[r]] = mu[r]
+    for r in act:
+        zn[r] = max(zn[r], 0.0)
+    pos = nlin
+    for c in range(na):
+        i0, k = apex_i[c], apex_k[c]
+        zi = mu[pos:pos + k].copy()
+        pos += k
+        if not np.any(A[i0] != 0.0):  # a ball's constant t-row: its multiplier is free
+            zi[0] = _norm(zi[1:])
+        if zi[0] < _norm(zi[1:]) - 1e-9 * scale_mu:
+            return False, x, z
+        zn[i0:i0 + k] = zi
+    sl = b - A @ xk
+    for j in range(nq):
+        i0, k = quad_i[j], quad_k[j]
+        lam = max(mu[nl + j], 0.0)
+        zn[i0] = lam * sl[i0]
+        for r in range(i0 + 1, i0 + k):
+            zn[r] = -lam * sl[r]
+    return True, xk, zn
