@@ -2,7 +2,9 @@
 
 Every figure is a median over repeats, reported as a ratio to one numpy copy of the belief's
 arrays (x, r, t, x̂, P, log w) timed in the same run — the memory-bandwidth floor of this
-machine. Writes ``benchmarks/observer_report.md`` and ``benchmarks/observer_results.csv``.
+machine. All operations of a cell are timed in turn within each repeat (interleaved), so that
+the noise of this shared machine falls on the copy and the operations alike. Writes
+``benchmarks/observer_report.md`` and ``benchmarks/observer_results.csv``.
 
 Run: ``python benchmarks/bench_observer.py [--quick]``.
 """
@@ -30,14 +32,18 @@ from pcbfopt.pcbf import certificates  # noqa: E402
 HERE = Path(__file__).resolve().parent
 
 
-def median_time(f, repeats: int) -> float:
-    f()  # warm-up (numba compilation, caches)
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+def interleaved_medians(fns: dict, repeats: int) -> dict:
+    """Median seconds of each function, all timed in turn within every repeat (one warm-up
+    round first), so that a slow spell of this shared machine hits every column alike."""
+    for f in fns.values():
         f()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+    ts: dict = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            f()
+            ts[k].append(time.perf_counter() - t0)
+    return {k: float(np.median(v)) for k, v in ts.items()}
 
 
 def belief_after_some_steps(sc: po.Scenario, rng: np.random.Generator) -> po.Belief:
@@ -54,7 +60,7 @@ def run(quick: bool) -> list[dict]:
     sizes = (10**4, 10**5) if quick else (10**4, 10**5, 10**6)
     for n in (2, 3):
         for N in sizes:
-            repeats = 5 if N >= 10**6 else (9 if quick else 21)
+            repeats = 9 if N >= 10**6 else (9 if quick else 41)
             sc = po.Scenario.from_dict({"domain": {"n": n}, "observer": {"N": N, "N0": N // 2}})
             rng = np.random.default_rng(0)
             z = belief_after_some_steps(sc, rng)
@@ -74,23 +80,30 @@ def run(quick: bool) -> list[dict]:
                 certificates(z, p, sc, x=x, t=t)
                 update(z, p, y, sc)
 
-            timings = {
-                "copy": median_time(copy, repeats),
-                "predict": median_time(lambda z=z, sc=sc: predict(z, sc), repeats),
-                "update": median_time(
-                    lambda z=z, pred=pred, y=y, sc=sc: update(z, pred, y, sc), repeats
-                ),
-                "resample (forced)": median_time(
-                    lambda zs=zs, sc=sc_force, y=y: resample(zs, sc, np.random.default_rng(1), y=y),
-                    repeats,
-                ),
-                "certificates": median_time(
-                    lambda z=z, pred=pred, sc=sc, x=x, t=t: certificates(z, pred, sc, x=x, t=t),
-                    repeats,
-                ),
-                "chebyshev_center": median_time(lambda a=pred.a: chebyshev_center(a), repeats),
-                "predict + update + certificates": median_time(step_pcu, repeats),
-            }
+            timings = interleaved_medians(
+                {
+                    "copy": copy,
+                    "predict": lambda z=z, sc=sc: predict(z, sc),
+                    "update": lambda z=z, pred=pred, y=y, sc=sc: update(z, pred, y, sc),
+                    "certificates": lambda z=z, pred=pred, sc=sc, x=x, t=t: certificates(
+                        z, pred, sc, x=x, t=t
+                    ),
+                    "chebyshev_center": lambda a=pred.a: chebyshev_center(a),
+                    "predict + update + certificates": step_pcu,
+                },
+                repeats,
+            )
+            # resampling (large fresh arrays, sorting) is timed on its own: inside the
+            # interleaved round it evicts the others' data from the cache
+            timings["resample (forced)"] = interleaved_medians(
+                {
+                    "copy": copy,
+                    "resample (forced)": lambda zs=zs, sc=sc_force, y=y: resample(
+                        zs, sc, np.random.default_rng(1), y=y
+                    ),
+                },
+                repeats,
+            )["resample (forced)"]
             for name, sec in timings.items():
                 rows.append(
                     {
@@ -118,8 +131,9 @@ def report(rows: list[dict], quick: bool) -> str:
         "",
         describe_machine(),
         f"Fused numba kernels: {'on' if _kernels.enabled() else 'off'}. "
-        f"{'Quick run. ' if quick else ''}Medians; each cell is `ms (ratio to one numpy copy "
-        "of the belief arrays, same run)`.",
+        f"{'Quick run. ' if quick else ''}Medians, every operation of a cell timed in turn "
+        "within each repeat; each cell is `ms (ratio to one numpy copy of the belief arrays, "
+        "same run)`.",
         "",
         head,
         "|" + "---|" * (len(cells) + 1),
@@ -151,11 +165,18 @@ def report(rows: list[dict], quick: bool) -> str:
         "and 1e6; Chebyshev centre ≤ 3 ms at N = 1e5. This run: " + "; ".join(verdicts) + ".",
         "",
         "The copy is the memory floor: one pass over 11 (n = 2) or 19 (n = 3) doubles per "
-        "particle. predict and update are each one fused numba pass (serial below "
-        "`pcbfopt._kernels.PARALLEL_MIN_N` particles), the certificates one fused pass plus the "
-        "Chebyshev geometry and, when the nominal update triggers resampling, Lemma 2; the "
-        "pass costs 50–100 ns per particle (logarithms, closed-form inverses, 15 doubles "
-        "written), so the three together land well above 8× the copy (the figures above).",
+        "particle. predict and update are each one fused numba pass (`pcbfopt._kernels`), the "
+        "certificates one fused pass over memory (`pcbfopt._cloud`: per chunk of 4096 "
+        "particles a maxima sweep, the curvature norms and a sums sweep while the chunk is in "
+        "the cache), the Chebyshev geometry (core-set MEB with Welzl in numba, one "
+        "double-normal pass for the diameter) and, when the nominal update triggers "
+        "resampling, Lemma 2's copies. The loops are vectorised by LLVM: exp/log in plain "
+        "arithmetic (`pcbfopt._vmath`, ≈ 1 ns each against libm's 6.6 ns), 2×2/3×3 algebra in "
+        "registers (`pcbfopt._tiny`), flat arrays so that strides are compile-time constants. "
+        "What is left is arithmetic: the certificates' pass evaluates 11 exponentials and two "
+        "quadratic forms per particle. Threads (prange over chunks, from "
+        "`pcbfopt._kernels.PARALLEL_MIN_N` particles) gain little on this 2-vCPU VM (a "
+        "trivially parallel loop runs 1.25× faster on 2 threads).",
         "",
         "Regenerate: `python benchmarks/bench_observer.py` (or `pcbfopt bench run --suite "
         "observer`).",

@@ -13,6 +13,8 @@ import os
 
 import numpy as np
 
+from .errors import ParameterError
+
 __all__ = ["HAVE_NUMBA", "enabled", "predict_fused", "update_fused"]
 
 try:  # pragma: no cover - exercised when numba is installed
@@ -24,8 +26,24 @@ except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
 
 
-PARALLEL_MIN_N = 50_000
-"""Particle count from which the threaded kernels are used (when numba has > 1 thread)."""
+def _parallel_min_n() -> int:
+    env = os.environ.get("PCBFOPT_PARALLEL_MIN_N", "")
+    if env:
+        try:
+            return max(0, int(env))
+        except ValueError:
+            raise ParameterError.of(
+                "PCBFOPT_PARALLEL_MIN_N", env, "a particle count (integer >= 0)"
+            ) from None
+    # on 2–3 CPUs (e.g. this project's 2-vCPU CI machines) threads gained at most 1.25× on a
+    # trivially parallel loop and, interleaved with numpy work, their spinning pool slowed the
+    # kernels by several times: serial there by default
+    return 1_000_000 if (os.cpu_count() or 1) >= 4 else 2**62
+
+
+PARALLEL_MIN_N = _parallel_min_n()
+"""Particle count from which the threaded kernels are used (when numba has > 1 thread):
+``PCBFOPT_PARALLEL_MIN_N`` if set, else 10⁶ on machines with ≥ 4 CPUs and never below."""
 
 
 def _threaded(N: int) -> bool:

@@ -308,3 +308,18 @@ def test_fused_kernels_equal_numpy_reference(n, filt, threaded, monkeypatch):
     fused = _kernels.update_fused(ref.a, ref.M, ref.c, ref.Pminus, ref.Sinv, z.logw, y)
     for got, want in zip(fused, _update_numpy(z, ref, y), strict=True):
         np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+
+
+def test_parallel_threshold_from_environment(monkeypatch):
+    from pcbfopt import _kernels
+
+    monkeypatch.setenv("PCBFOPT_PARALLEL_MIN_N", "12345")
+    assert _kernels._parallel_min_n() == 12345
+    monkeypatch.setenv("PCBFOPT_PARALLEL_MIN_N", "many")
+    with pytest.raises(po.ParameterError, match="PCBFOPT_PARALLEL_MIN_N"):
+        _kernels._parallel_min_n()
+    monkeypatch.delenv("PCBFOPT_PARALLEL_MIN_N")
+    monkeypatch.setattr(_kernels.os, "cpu_count", lambda: 2)
+    assert _kernels._parallel_min_n() > 10**12  # serial on small machines
+    monkeypatch.setattr(_kernels.os, "cpu_count", lambda: 16)
+    assert _kernels._parallel_min_n() == 1_000_000
