@@ -338,6 +338,32 @@ def bench(backend: str, n: int, box: bool, repeats: int, rounds: int) -> dict:
             tp.append(clk() - t1)
     out["solve_fast"] = median_us(tp)
     out["fast_settings"] = ", ".join(f"{k}={v}" for k, v in fast.items())
+    # back to back (warm caches, as in a tight loop of solves): raw and solve alternate in
+    # bursts of 10 calls of each, nothing else in between
+    tr: list[float] = []
+    ts: list[float] = []
+    for _ in range(repeats):
+        i = _ % rounds
+        for fn, acc in ((raws[i], tr), (lambda i=i: solver.solve(progs[i]), ts)):
+            fn()
+            for _k in range(10):
+                t0 = clk()
+                fn()
+                acc.append(clk() - t0)
+    out["raw_warm"], out["solve_warm"] = median_us(tr), median_us(ts)
+    if fastqp is not None and cv is not None:  # the fast path against cvxpy, also warm
+        tf: list[float] = []
+        tc: list[float] = []
+        for _ in range(max(1, repeats // 4)):
+            i = _ % rounds
+            for fn, acc in ((lambda i=i: fastqp.solve(svals[i]), tf),
+                            (lambda i=i: (setp(datas[i]), prob.solve(**ckw)), tc)):
+                fn()
+                for _k in range(10):
+                    t0 = clk()
+                    fn()
+                    acc.append(clk() - t0)
+        out["fast_warm"], out["cvxpy_warm"] = median_us(tf), median_us(tc)
     return out
 
 
@@ -431,6 +457,32 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
                 f"{r['build_solve']:.1f} | {r['fast']:.1f} | {cv:.0f} | "
                 f"{cv / r['build_solve']:.1f}× | {cv / r['fast']:.1f}× | {ok} | "
                 f"{r['same_fast']:.1e} |")
+    lines += ["", "### Back to back (warm caches)", "",
+              "The columns above are timed inside one interleaved loop, where every call "
+              "follows ~1.5 ms of other work (cvxpy, the other columns) that evicts the "
+              "interpreter's and pcbfopt's code and data from the caches — the situation of a "
+              "control loop that does other work between solves, and it slows Python-level "
+              "code more than a native solver. Here raw and `Solver(backend).solve` (defaults) "
+              "alternate in bursts of 10 calls each, nothing in between:", "",
+              "| backend | n | box | raw µs | solve µs | solve/raw | overhead µs "
+              "| target max(1.5×, +20 µs) |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ok = ("met" if r["solve_warm"] <= max(1.5 * r["raw_warm"], r["raw_warm"] + 20)
+              else "**missed**")
+        lines.append(f"| {r['backend']} | {r['n']} | {'yes' if r['box'] else 'no'} | "
+                     f"{r['raw_warm']:.1f} | {r['solve_warm']:.1f} | "
+                     f"{r['solve_warm'] / r['raw_warm']:.2f} | "
+                     f"{r['solve_warm'] - r['raw_warm']:+.1f} | {ok} |")
+    fw = [r for r in rows if r.get("fast_warm")]
+    if fw:
+        lines += ["", "The fast path against cvxpy, back to back in the same way:", "",
+                  "| backend | n | box | fast build+solve µs | cvxpy µs | cvxpy/fast "
+                  "| target ≥ 30× |", "|---|---|---|---|---|---|---|"]
+        for r in fw:
+            q = r["cvxpy_warm"] / r["fast_warm"]
+            lines.append(f"| {r['backend']} | {r['n']} | {'yes' if r['box'] else 'no'} | "
+                         f"{r['fast_warm']:.1f} | {r['cvxpy_warm']:.0f} | {q:.1f}× | "
+                         f"{'met' if q >= 30 else '**missed**'} |")
     lines += ["", "### Without pcbfopt's verification extras", "",
               "The default `solve` above includes pcbfopt's KKT verification of the returned "
               "duals (`verify=True`) and, for clarabel, the active-set polish (`polish=True`). "

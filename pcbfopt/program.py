@@ -531,7 +531,7 @@ class Program:
                 k = _EMPTY
             big = max(1.0, float(np.abs(self.q).max()), Pmax)
             n_w = self.n_in + 2 * nv
-            form = (E, r, K, k, spans, Z, nv + me, nv + me + n_w, big, me)
+            form = (E, r, K, k, spans, Z, nv + me, nv + me + n_w, big, me, _span_array(spans))
             self._cache["vform"] = form
         return form
 
@@ -543,13 +543,13 @@ class Program:
         (``nan`` when ``y`` is malformed), else ``nan``. A few stacked numpy operations: this
         runs at every solve.
         """
-        E, r, K, k, spans, Z, w0, w1, big, me = self._cache.get("vform") or self._vform()
+        E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()
         kern = _kernels()
         last = self._cache.get("last_check")
         if last is not None and last[0] is x:  # the primal part of this very x (read-only)
             res, s, sv = last[1:]
         elif kern is not None:
-            res, s, sv, obj = kern.primal(E, r, self.A, self.b, K, k, _span_array(spans), x,
+            res, s, sv, obj = kern.primal(E, r, self.A, self.b, K, k, sa, x,
                                           self.P, self.q)  # fmt: skip
             if res == math.inf:
                 return math.inf, math.nan
@@ -583,8 +583,7 @@ class Program:
             if v.shape[0] != Z.shape[1]:
                 raise ValueError("multipliers of the wrong sizes")
             if kern is not None:
-                worst, ymax = kern.kkt(Z, self.q, v, s, np.asarray(sv, dtype=float),
-                                       _span_array(spans), w0, w1)  # fmt: skip
+                worst, ymax = kern.kkt(Z, self.q, v, s, sv, sa, w0, w1)
                 return res, worst / (max(big, ymax) * self.rhs_scale())
             nv = x.shape[0]
             # |stationarity|, |w ∘ slack| (complementarity; stray multipliers of infinite
