@@ -49,6 +49,7 @@ __all__ = [
     "update",
     "effective_sample_size",
     "paper_copies",
+    "top_weights",
     "systematic_ancestors",
     "resample",
     "step",
@@ -220,6 +221,18 @@ def effective_sample_size(z: Belief | np.ndarray) -> int:
     return int(np.floor((1.0 + 1e-9) / np.dot(w, w)))
 
 
+def top_weights(w: np.ndarray, k: int) -> np.ndarray:
+    """Indices, in index order, of the k largest weights, ties to the lower index — the set of
+    the first k entries of a stable descending sort, in O(N) (a partition, not a sort)."""
+    N = w.shape[0]
+    if k >= N:
+        return np.arange(N)
+    th = float(-np.partition(-w, k - 1)[k - 1])  # the k-th largest weight
+    mask = w > th
+    mask[np.flatnonzero(w == th)[: k - int(np.count_nonzero(mask))]] = True
+    return np.flatnonzero(mask)
+
+
 def paper_copies(w: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray]:
     """Copies of the paper's scheme (§2 "Resampling Step"): indices and counts.
 
@@ -229,7 +242,8 @@ def paper_copies(w: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray]:
     """
     w = np.asarray(w, dtype=np.float64)
     neff = effective_sample_size(w)
-    order = np.argsort(-w, kind="stable")[:neff]
+    sel = top_weights(w, neff)
+    order = sel[np.argsort(-w[sel], kind="stable")]  # = argsort(-w, "stable")[:neff]
     weff = w[order].sum()
     counts = np.floor((1.0 + 1e-12) * w[order] * N / weff).astype(np.int64)
     return order, counts

@@ -55,6 +55,7 @@ from .observer import (
     effective_sample_size,
     log_likelihood,
     paper_copies,
+    top_weights,
 )
 from .params import check_point
 
@@ -713,13 +714,7 @@ def _top_copies(w: np.ndarray, N: int, neff: int | None = None) -> tuple[np.ndar
     order (the order matters only for the ``fresh`` truncation)."""
     if neff is None:
         neff = effective_sample_size(w)
-    if neff >= w.shape[0]:
-        sel = np.arange(w.shape[0])
-    else:
-        th = float(-np.partition(-w, neff - 1)[neff - 1])  # the N_eff-th largest weight
-        mask = w > th
-        mask[np.flatnonzero(w == th)[: neff - int(np.count_nonzero(mask))]] = True
-        sel = np.flatnonzero(mask)
+    sel = top_weights(w, neff)
     weff = w[sel].sum()
     counts = np.floor((1.0 + 1e-12) * w[sel] * N / weff).astype(np.int64)
     return sel, counts

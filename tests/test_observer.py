@@ -323,3 +323,24 @@ def test_parallel_threshold_from_environment(monkeypatch):
     assert _kernels._parallel_min_n() > 10**12  # serial on small machines
     monkeypatch.setattr(_kernels.os, "cpu_count", lambda: 16)
     assert _kernels._parallel_min_n() == 1_000_000
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), N=st.integers(1, 300), blocks=st.integers(1, 40))
+def test_paper_copies_order_is_the_full_stable_sort(seed, N, blocks):
+    """The partition-based selection equals the first N_eff entries of a full stable
+    descending sort, ties (clones share a weight) included."""
+    from pcbfopt.observer import top_weights
+
+    rng = np.random.default_rng(seed)
+    w = rng.dirichlet(np.ones(min(blocks, N)) * 0.5)[rng.integers(0, min(blocks, N), N)]
+    w /= w.sum()
+    neff = effective_sample_size(w)
+    idx, counts = paper_copies(w, N)
+    want = np.argsort(-w, kind="stable")[:neff]
+    np.testing.assert_array_equal(idx, want)
+    weff = w[want].sum()
+    np.testing.assert_array_equal(counts, np.floor((1 + 1e-12) * w[want] * N / weff))
+    for k in (1, max(1, N // 3), N):
+        np.testing.assert_array_equal(top_weights(w, k),
+                                      np.sort(np.argsort(-w, kind="stable")[:k]))  # fmt: skip
