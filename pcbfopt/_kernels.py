@@ -13,6 +13,7 @@ import os
 
 import numpy as np
 
+from ._optional import numba_allowed
 from .errors import ParameterError
 
 __all__ = ["HAVE_NUMBA", "enabled", "predict_fused", "update_fused"]
@@ -52,7 +53,7 @@ def _threaded(N: int) -> bool:
 
 def enabled() -> bool:
     """True when the fused kernels are used (numba present and not disabled)."""
-    return HAVE_NUMBA and os.environ.get("PCBFOPT_NO_NUMBA", "") not in ("1", "true", "yes")
+    return HAVE_NUMBA and numba_allowed()
 
 
 if HAVE_NUMBA:

@@ -25,11 +25,11 @@ The paper's ȳ(z) = argmin_y max_j ‖y − x̂_j‖ is the centre of the cloud'
 from __future__ import annotations
 
 import math
-import os
 from typing import NamedTuple
 
 import numpy as np
 
+from ._optional import numba_allowed
 from .errors import ParameterError
 
 __all__ = ["chebyshev_center", "diameter", "cloud_geometry", "CloudGeometry"]
@@ -447,7 +447,7 @@ except ImportError:  # pragma: no cover - numba absent
 
 # the fused loops are used when numba is importable unless PCBFOPT_NO_NUMBA=1 (as the observer);
 # tests switch this flag to check the numpy path gives the same results
-_use_numba = _HAVE_NUMBA and os.environ.get("PCBFOPT_NO_NUMBA", "") not in ("1", "true", "yes")
+_use_numba = _HAVE_NUMBA and numba_allowed()
 
 
 def _sqdist(P: np.ndarray, c: np.ndarray) -> np.ndarray:

@@ -32,7 +32,6 @@ resampling may trigger.
 from __future__ import annotations
 
 import math
-import os
 from functools import lru_cache
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -40,6 +39,7 @@ import numpy as np
 from scipy.special import erf, erfc, i0e, logsumexp
 
 from . import chebyshev as _cheb
+from ._optional import numba_allowed
 from .belief import Belief
 from .errors import ParameterError
 from .leakage import (
@@ -1190,11 +1190,7 @@ def _stats_numba(
     )
 
 
-_use_numba = _cheb._HAVE_NUMBA and os.environ.get("PCBFOPT_NO_NUMBA", "") not in (
-    "1",
-    "true",
-    "yes",
-)
+_use_numba = _cheb._HAVE_NUMBA and numba_allowed()
 
 
 def _stats(z, pred, sc, ybar, y0, mode) -> CloudStats:

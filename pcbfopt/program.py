@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from ._optional import numba_module
 from .errors import ProgramError
 from .polytope import unit_ball_polytope
 
@@ -42,12 +43,7 @@ def _kernels() -> Any:
     without numba or with ``PCBFOPT_NO_NUMBA=1`` (then :meth:`Program._check` uses numpy)."""
     global _KERNELS
     if _KERNELS is False:
-        _KERNELS = None
-        if os.environ.get("PCBFOPT_NO_NUMBA", "") not in ("1", "true", "yes"):
-            try:
-                from . import _kkt as _KERNELS  # noqa: N811
-            except ImportError:  # pragma: no cover - numba absent
-                _KERNELS = None
+        _KERNELS = numba_module("pcbfopt._kkt")
     return _KERNELS
 
 

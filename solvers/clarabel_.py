@@ -39,12 +39,12 @@ not warm start, so ``WARM_START`` is False: the saving is the setup, not iterati
 
 from __future__ import annotations
 
-import os
 import time
 from typing import Any
 
 import numpy as np
 
+from pcbfopt._optional import numba_module
 from pcbfopt.errors import SolverError
 from pcbfopt.program import Program
 from pcbfopt.solution import Solution, Status
@@ -232,12 +232,7 @@ def _polish_kernel() -> Any:
     ``PCBFOPT_NO_NUMBA=1``."""
     global _POLISH
     if _POLISH is False:
-        _POLISH = None
-        if os.environ.get("PCBFOPT_NO_NUMBA", "") not in ("1", "true", "yes"):
-            try:
-                from . import _polish_nb as _POLISH  # noqa: N811
-            except ImportError:  # pragma: no cover - numba absent
-                _POLISH = None
+        _POLISH = numba_module("pcbfopt.solvers._polish_nb")
     return _POLISH
 
 

@@ -1,0 +1,36 @@
+"""Optional compiled paths: whether numba may be used, and lazy loading of numba modules.
+
+Every numba path of pcbfopt has a numpy twin (the reference the tests compare it with).
+``PCBFOPT_NO_NUMBA=1`` (or ``true``/``yes``) selects the numpy paths everywhere; without numba
+installed they are used anyway. Modules that import numba are loaded on first use, so that
+``import pcbfopt`` stays light.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from types import ModuleType
+
+__all__ = ["numba_allowed", "numba_module"]
+
+_LOADED: dict[str, ModuleType | None] = {}
+
+
+def numba_allowed() -> bool:
+    """False when ``PCBFOPT_NO_NUMBA`` is 1, true or yes."""
+    return os.environ.get("PCBFOPT_NO_NUMBA", "").lower() not in ("1", "true", "yes")
+
+
+def numba_module(name: str) -> ModuleType | None:
+    """The numba-compiled module ``name`` (e.g. ``"pcbfopt._kkt"``), imported on first use;
+    None when numba is missing or not allowed (then the caller's numpy path runs)."""
+    if name not in _LOADED:
+        mod = None
+        if numba_allowed():
+            try:
+                mod = importlib.import_module(name)
+            except ImportError:  # pragma: no cover - numba absent
+                mod = None
+        _LOADED[name] = mod
+    return _LOADED[name]
