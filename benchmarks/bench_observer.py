@@ -32,9 +32,11 @@ from pcbfopt.pcbf import certificates  # noqa: E402
 HERE = Path(__file__).resolve().parent
 
 
-def interleaved_medians(fns: dict, repeats: int) -> dict:
+def interleaved_medians(fns: dict, repeats: int) -> tuple[dict, dict]:
     """Median seconds of each function, all timed in turn within every repeat (one warm-up
-    round first), so that a slow spell of this shared machine hits every column alike."""
+    round first), and the median over repeats of each one's ratio to the ``"copy"`` of the
+    same repeat: a slow spell of this shared machine then hits a column and its baseline
+    alike (the paired ratio is what the targets are judged on)."""
     for f in fns.values():
         f()
     ts: dict = {k: [] for k in fns}
@@ -43,7 +45,10 @@ def interleaved_medians(fns: dict, repeats: int) -> dict:
             t0 = time.perf_counter()
             f()
             ts[k].append(time.perf_counter() - t0)
-    return {k: float(np.median(v)) for k, v in ts.items()}
+    base = np.asarray(ts["copy"])
+    med = {k: float(np.median(v)) for k, v in ts.items()}
+    ratio = {k: float(np.median(np.asarray(v) / base)) for k, v in ts.items()}
+    return med, ratio
 
 
 def belief_after_some_steps(sc: po.Scenario, rng: np.random.Generator) -> po.Belief:
@@ -60,7 +65,7 @@ def run(quick: bool) -> list[dict]:
     sizes = (10**4, 10**5) if quick else (10**4, 10**5, 10**6)
     for n in (2, 3):
         for N in sizes:
-            repeats = 9 if N >= 10**6 else (9 if quick else 41)
+            repeats = 15 if N >= 10**6 else (9 if quick else 61)
             sc = po.Scenario.from_dict({"domain": {"n": n}, "observer": {"N": N, "N0": N // 2}})
             rng = np.random.default_rng(0)
             z = belief_after_some_steps(sc, rng)
@@ -72,15 +77,21 @@ def run(quick: bool) -> list[dict]:
             sc_force = sc.with_(observer={"N0": N})  # resampling always triggered
             arrays = (z.x, z.r, z.t, z.xhat, z.P, z.logw)
 
-            def copy(arrays=arrays):
-                return [a.copy() for a in arrays]
+            dst = [np.empty_like(a) for a in arrays]
+
+            def copy(arrays=arrays, dst=dst):
+                # into buffers allocated once: the memory traffic of a copy without the
+                # allocator's page faults, which came and went between runs (a fresh-array copy
+                # of the same data measured 0.6 to 1.8 ms at N = 1e5)
+                for a, b in zip(arrays, dst, strict=True):
+                    np.copyto(b, a)
 
             def step_pcu(z=z, sc=sc, x=x, t=t, y=y):
                 p = predict(z, sc)
                 certificates(z, p, sc, x=x, t=t)
                 update(z, p, y, sc)
 
-            timings = interleaved_medians(
+            timings, ratios = interleaved_medians(
                 {
                     "copy": copy,
                     "predict": lambda z=z, sc=sc: predict(z, sc),
@@ -95,7 +106,7 @@ def run(quick: bool) -> list[dict]:
             )
             # resampling (large fresh arrays, sorting) is timed on its own: inside the
             # interleaved round it evicts the others' data from the cache
-            timings["resample (forced)"] = interleaved_medians(
+            tr, rr = interleaved_medians(
                 {
                     "copy": copy,
                     "resample (forced)": lambda zs=zs, sc=sc_force, y=y: resample(
@@ -103,7 +114,9 @@ def run(quick: bool) -> list[dict]:
                     ),
                 },
                 repeats,
-            )["resample (forced)"]
+            )
+            timings["resample (forced)"] = tr["resample (forced)"]
+            ratios["resample (forced)"] = rr["resample (forced)"]
             for name, sec in timings.items():
                 rows.append(
                     {
@@ -111,12 +124,12 @@ def run(quick: bool) -> list[dict]:
                         "N": N,
                         "operation": name,
                         "median_ms": 1e3 * sec,
-                        "ratio_to_copy": sec / timings["copy"],
+                        "ratio_to_copy": ratios[name],
                     }
                 )
                 print(
                     f"n={n} N={N:>8} {name:<34} {1e3 * sec:9.3f} ms "
-                    f"{sec / timings['copy']:7.1f}x copy",
+                    f"{ratios[name]:7.1f}x copy",
                     flush=True,
                 )
     return rows
@@ -132,8 +145,8 @@ def report(rows: list[dict], quick: bool) -> str:
         describe_machine(),
         f"Fused numba kernels: {'on' if _kernels.enabled() else 'off'}. "
         f"{'Quick run. ' if quick else ''}Medians, every operation of a cell timed in turn "
-        "within each repeat; each cell is `ms (ratio to one numpy copy of the belief arrays, "
-        "same run)`.",
+        "within each repeat; each cell is `ms (median over repeats of the ratio to the numpy "
+        "copy of the belief arrays timed in the same repeat)`.",
         "",
         head,
         "|" + "---|" * (len(cells) + 1),
