@@ -30,6 +30,30 @@ from pcbfopt.observer import predict, resample, update  # noqa: E402
 from pcbfopt.pcbf import certificates  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
+ALLOC_NOTE = "allocator left at its defaults."
+
+
+def steady_allocator() -> str:
+    """Make glibc keep freed memory for reuse (mallopt: mmap threshold 32 MB, no trimming).
+
+    With glibc's defaults, whether a fresh N-sized array comes from recycled heap memory or from
+    new pages the kernel must zero depended on the sizes freed earlier in the run: the same
+    fresh-array copy measured 1.0 ms in one cell and 3.0 ms in another at N = 1e5. Fixed
+    thresholds make every column (the baseline included) reuse memory the same way; arrays above
+    32 MB (P at N = 1e6, n = 3) are mapped afresh everywhere. Returns a note for the report.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        ok = libc.mallopt(-3, 32 * 2**20) and libc.mallopt(-1, 2**30)  # M_MMAP_/M_TRIM_
+    except (OSError, AttributeError):
+        ok = 0
+    if ok:
+        return ("glibc allocator held steady for the run (mallopt: mmap threshold 32 MB, no "
+                "trimming), so that every column reuses freed memory alike.")
+    return "allocator left at its defaults (mallopt unavailable)."
 
 
 def interleaved_medians(fns: dict, repeats: int) -> tuple[dict, dict]:
@@ -79,10 +103,14 @@ def run(quick: bool) -> list[dict]:
 
             dst = [np.empty_like(a) for a in arrays]
 
-            def copy(arrays=arrays, dst=dst):
-                # into buffers allocated once: the memory traffic of a copy without the
-                # allocator's page faults, which came and went between runs (a fresh-array copy
-                # of the same data measured 0.6 to 1.8 ms at N = 1e5)
+            def copy(arrays=arrays):
+                # the baseline of the targets: fresh arrays, as every operation here returns
+                return [a.copy() for a in arrays]
+
+            def copy_into(arrays=arrays, dst=dst):
+                # for comparison: into buffers allocated once, the memory traffic alone
+                # (fresh arrays also pay the kernel's zeroing of new pages when the allocator
+                # gave memory back, about 2 ms per 32 MB here)
                 for a, b in zip(arrays, dst, strict=True):
                     np.copyto(b, a)
 
@@ -94,6 +122,7 @@ def run(quick: bool) -> list[dict]:
             timings, ratios = interleaved_medians(
                 {
                     "copy": copy,
+                    "copy into buffers": copy_into,
                     "predict": lambda z=z, sc=sc: predict(z, sc),
                     "update": lambda z=z, pred=pred, y=y, sc=sc: update(z, pred, y, sc),
                     "certificates": lambda z=z, pred=pred, sc=sc, x=x, t=t: certificates(
@@ -144,7 +173,8 @@ def report(rows: list[dict], quick: bool) -> str:
         "",
         describe_machine(),
         f"Fused numba kernels: {'on' if _kernels.enabled() else 'off'}. "
-        f"{'Quick run. ' if quick else ''}Medians, every operation of a cell timed in turn "
+        f"{'Quick run. ' if quick else ''}{ALLOC_NOTE} Medians, every operation of a cell "
+        "timed in turn "
         "within each repeat; each cell is `ms (median over repeats of the ratio to the numpy "
         "copy of the belief arrays timed in the same repeat)`.",
         "",
@@ -167,7 +197,9 @@ def report(rows: list[dict], quick: bool) -> str:
         r = cell("predict + update + certificates", n, N)
         if N >= 10**5 and r is not None:
             ok = "met" if r["ratio_to_copy"] <= 8 else "**missed**"
-            verdicts.append(f"n = {n}, N = {N:.0e}: {r['ratio_to_copy']:.1f}× ({ok})")
+            ci = cell("copy into buffers", n, N)
+            extra = f", {r['median_ms'] / ci['median_ms']:.1f}× the copy into buffers" if ci else ""
+            verdicts.append(f"n = {n}, N = {N:.0e}: {r['ratio_to_copy']:.1f}× ({ok}{extra})")
         c = cell("chebyshev_center", n, N)
         if N == 10**5 and c is not None:
             ok = "met" if c["median_ms"] <= 3 else "**missed**"
@@ -202,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=str(HERE))
     args = ap.parse_args(argv)
+    global ALLOC_NOTE
+    ALLOC_NOTE = steady_allocator()
     rows = run(args.quick)
     out = Path(args.out)
     with open(out / "observer_results.csv", "w", newline="") as f:
