@@ -48,7 +48,7 @@ def _numba_only(name: str):
     """The Python-level name of a helper: callable only from numba code (it is overloaded)."""
 
     def helper(*args):  # pragma: no cover
-        raise NotImplementedError(f"{name} is a numba-only helper (pcbfopt._tiny)")
+        raise TypeError(f"{name} runs only inside numba-compiled code (pcbfopt._tiny)")
 
     helper.__name__ = helper.__qualname__ = name
     return helper
