@@ -282,7 +282,6 @@ def _log_S_numpy(logw: np.ndarray, x, r, t, sc: Scenario) -> np.ndarray:
     return s - _lse(logw)
 
 
-_numba_kernel = None
 _numba_kl_kernel = None
 
 
@@ -293,89 +292,6 @@ def numba_available() -> bool:
     except ImportError:
         return False
     return True
-
-
-def _get_numba_kernel():
-    """Compile (once) the fused numba kernel of log S: no (N,) temporaries, two passes."""
-    global _numba_kernel
-    if _numba_kernel is not None:
-        return _numba_kernel
-    import numba
-
-    @numba.njit(cache=True, inline="always")
-    def _log_gammas(j, x, r, t, xs, rs, ts, cx, cr, ct):  # pragma: no cover - jitted
-        """log γ_x, log γ_r, log γ_t of particle j (both sweeps of the kernel share it)."""
-        d2 = 0.0
-        for k in range(x.shape[1]):
-            dk = x[j, k] - xs[k]
-            d2 += dk * dk
-        dr = r[j] - rs
-        dt = t[j] - ts
-        return d2 * cx, dr * dr * cr, dt * dt * ct
-
-    @numba.njit(parallel=True, cache=True)
-    def kernel(logw, x, r, t, xs, rs, ts, cx, cr, ct, nblocks):  # pragma: no cover - jitted
-        N, n = x.shape
-        size = (N + nblocks - 1) // nblocks
-        mx = np.full((nblocks, 5), -np.inf)
-        acc = np.zeros((nblocks, 5))
-        for b in numba.prange(nblocks):
-            lo = b * size
-            hi = min(N, lo + size)
-            for j in range(lo, hi):
-                lw = logw[j]
-                if lw == -np.inf:
-                    continue
-                lx, lr, lt = _log_gammas(j, x, r, t, xs, rs, ts, cx, cr, ct)
-                lj = lx + lr + lt
-                v0 = lw + lx
-                v1 = lw + lr
-                v2 = lw + lt
-                v3 = lw + lj
-                if v0 > mx[b, 0]:
-                    mx[b, 0] = v0
-                if v1 > mx[b, 1]:
-                    mx[b, 1] = v1
-                if v2 > mx[b, 2]:
-                    mx[b, 2] = v2
-                if v3 > mx[b, 3]:
-                    mx[b, 3] = v3
-                if lw > mx[b, 4]:
-                    mx[b, 4] = lw
-        m = np.empty(5)
-        for c in range(5):
-            m[c] = -np.inf
-            for b in range(nblocks):
-                if mx[b, c] > m[c]:
-                    m[c] = mx[b, c]
-        for b in numba.prange(nblocks):
-            lo = b * size
-            hi = min(N, lo + size)
-            for j in range(lo, hi):
-                lw = logw[j]
-                if lw == -np.inf:
-                    continue
-                lx, lr, lt = _log_gammas(j, x, r, t, xs, rs, ts, cx, cr, ct)
-                lj = lx + lr + lt
-                acc[b, 0] += np.exp(lw + lx - m[0])
-                acc[b, 1] += np.exp(lw + lr - m[1])
-                acc[b, 2] += np.exp(lw + lt - m[2])
-                acc[b, 3] += np.exp(lw + lj - m[3])
-                acc[b, 4] += np.exp(lw - m[4])
-        out = np.empty(4)
-        tot4 = 0.0
-        for b in range(nblocks):
-            tot4 += acc[b, 4]
-        norm = m[4] + np.log(tot4)
-        for c in range(4):
-            tot = 0.0
-            for b in range(nblocks):
-                tot += acc[b, c]
-            out[c] = m[c] + np.log(tot) - norm
-        return out
-
-    _numba_kernel = kernel
-    return kernel
 
 
 def _get_numba_kl_kernel():
@@ -419,23 +335,20 @@ def _get_numba_kl_kernel():
 
 
 def _log_S_numba(logw: np.ndarray, x, r, t, sc: Scenario) -> np.ndarray:
-    kernel = _get_numba_kernel()
+    """The certificates' fused weighted kernel sums (:func:`pcbfopt._cloud.log_kernel_sums`)
+    over every particle, normalised by log Σ w."""
+    from . import _cloud
+
     sx, sr, st = _sigmas(sc)
     th = sc.task
-    nblocks = max(1, min(256, x.shape[0] // 4096))
-    return kernel(
-        np.ascontiguousarray(logw, dtype=np.float64),
-        np.ascontiguousarray(x, dtype=np.float64),
-        np.ascontiguousarray(r, dtype=np.float64),
-        np.ascontiguousarray(t, dtype=np.float64),
-        np.ascontiguousarray(th.x, dtype=np.float64),
-        float(th.r),
-        float(th.t),
-        -1.0 / (4.0 * sx * sx),
-        -1.0 / (4.0 * sr * sr),
+    lw = np.ascontiguousarray(logw, dtype=np.float64)
+    la = _cloud.log_kernel_sums(
+        lw, np.arange(lw.shape[0]), np.ascontiguousarray(x, dtype=np.float64),
+        np.ascontiguousarray(r, dtype=np.float64), np.ascontiguousarray(t, dtype=np.float64),
+        th.x, th.r, th.t, -1.0 / (4.0 * sx * sx), -1.0 / (4.0 * sr * sr),
         -1.0 / (4.0 * st * st),
-        nblocks,
-    )
+    )  # fmt: skip
+    return la - _lse(lw)
 
 
 def _log_S_vector(logw, x, r, t, sc: Scenario, engine: str | None) -> np.ndarray:
@@ -466,10 +379,10 @@ def log_S_arrays(logw, x, r, t, sc: Scenario, *, engine: str | None = None) -> d
     x, r, t : arrays (N, n), (N,), (N,)
     sc : Scenario
     engine : None, "numpy" or "numba"
-        None means numpy (about 35 ms for N = 10⁶ on 2 cores). "numba" is a fused two-pass
-        parallel kernel without (N,) temporaries; it was measured 1.7× faster on idle cores
-        and slower on busy ones, so it is opt-in. Both give the same values up to rounding
-        (tested).
+        None means numpy (about 35 ms for N = 10⁶ on 2 cores). "numba" is the certificates'
+        fused pass (:func:`pcbfopt._cloud.log_kernel_sums`: per chunk a maxima and a sums
+        sweep, vectorised, no (N,) temporaries); opt-in. Both give the same values up to
+        rounding (tested).
 
     Returns
     -------
