@@ -30,7 +30,9 @@ import numba as _nb
 import numpy as np
 
 from . import _kernels
-from ._kernels import _chunks, _flat, _threaded
+from ._kernels import _chunks, _threaded
+from ._optional import as_tuple as _tup
+from ._optional import flat as _flat
 from ._tiny import ld_mat, ld_vec, msub, quad, sq_norm, sym_norm, sym_norm_bound, vexp, vsub
 
 __all__ = ["FAMILIES", "cloud_pass", "sharp_log_weights", "log_kernel_sums"]
@@ -252,10 +254,6 @@ def _builds(f, jit):
 _pass_kernels = _builds(_pass_py, _JIT_SUM)
 _sharp_kernels = _builds(_sharp_py, _JIT_SUM)
 _ksum_kernels = _builds(_ksum_py, _JIT_SUM)
-
-
-def _tup(v) -> tuple:
-    return tuple(float(e) for e in np.asarray(v, dtype=np.float64).ravel())
 
 
 def cloud_pass(

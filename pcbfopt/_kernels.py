@@ -13,6 +13,7 @@ import os
 
 import numpy as np
 
+from ._optional import flat as _flat
 from ._optional import numba_allowed
 from .errors import ParameterError
 
@@ -167,11 +168,6 @@ if HAVE_NUMBA:
     )
     _shift_serial = _nb.njit(**_JIT)(_shift_py)
     _shift_parallel = _nb.njit(parallel=True, **_JIT)(_shift_py)
-
-
-def _flat(A: np.ndarray) -> np.ndarray:
-    """A C-contiguous float64 1-D view of A (a copy only if A is not contiguous)."""
-    return np.ascontiguousarray(A, dtype=np.float64).reshape(-1)
 
 
 CHUNK = 4096

@@ -12,7 +12,9 @@ import importlib
 import os
 from types import ModuleType
 
-__all__ = ["numba_allowed", "numba_module"]
+import numpy as np
+
+__all__ = ["numba_allowed", "numba_module", "flat", "as_tuple"]
 
 _LOADED: dict[str, ModuleType | None] = {}
 
@@ -34,3 +36,16 @@ def numba_module(name: str) -> ModuleType | None:
                 mod = None
         _LOADED[name] = mod
     return _LOADED[name]
+
+
+# ------------------------------------------------------------ argument forms of the kernels
+def flat(A: np.ndarray) -> np.ndarray:
+    """A as a C-contiguous float64 1-D array (a view when it already is one): the kernels'
+    form of (N, n) and (N, n, n) arrays, whose strides are then compile-time constants."""
+    return np.ascontiguousarray(A, dtype=np.float64).reshape(-1)
+
+
+def as_tuple(v) -> tuple:
+    """A small vector or matrix as a flat tuple of floats (its length fixes n at compile
+    time in the kernels)."""
+    return tuple(float(e) for e in np.asarray(v, dtype=np.float64).ravel())

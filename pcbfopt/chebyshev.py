@@ -29,6 +29,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ._optional import as_tuple as _tup
+from ._optional import flat as _flat
 from ._optional import numba_allowed
 from .errors import ParameterError
 
@@ -458,16 +460,6 @@ except ImportError:  # pragma: no cover - numba absent
 # the fused loops are used when numba is importable unless PCBFOPT_NO_NUMBA=1 (as the observer);
 # tests switch this flag to check the numpy path gives the same results
 _use_numba = _HAVE_NUMBA and numba_allowed()
-
-
-def _flat(P: np.ndarray) -> np.ndarray:
-    """P (N, n) as a flat C-contiguous float64 array (a view when it already is one)."""
-    return np.ascontiguousarray(P, dtype=np.float64).reshape(-1)
-
-
-def _tup(c: np.ndarray) -> tuple:
-    """A point as a tuple of floats (its length fixes n for the numba passes)."""
-    return tuple(float(v) for v in c)
 
 
 def _sqdist(P: np.ndarray, c: np.ndarray) -> np.ndarray:
