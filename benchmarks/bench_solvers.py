@@ -175,13 +175,28 @@ def raw_call(backend: str, prog: Program) -> Callable[[], Any]:
                                                       else "ipopt")][-1]
         fn = casadi_._CACHE[key]
         if backend == "casadi":
-            import casadi
+            # CasADi's fastest native call, the one the backend makes: a FunctionBuffer with
+            # the inputs and outputs bound to numpy arrays (fn(**DM args) costs ~20 µs more,
+            # SWIG's dicts of DMs)
             from pcbfopt.solvers._common import qp_form
 
             f = qp_form(p)
-            args = {"h": casadi.DM(f.P), "g": casadi.DM(f.q), "a": casadi.DM(f.G),
-                    "lba": casadi.DM(np.full(p.n_in, -np.inf)), "uba": casadi.DM(f.h),
-                    "lbx": casadi.DM(f.lb), "ubx": casadi.DM(f.ub)}
+            given = {"h": f.P, "g": f.q, "a": f.G, "lba": np.full(p.n_in, -np.inf),
+                     "uba": f.h, "lbx": f.lb, "ubx": f.ub}
+            buf, ev = fn.buffer()
+            keep: list = [buf]  # ev does not keep the buffer alive; the buffer not the arrays
+            for j, name in enumerate(fn.name_in()):
+                if fn.nnz_in(j):
+                    a = (np.array(given[name].ravel(order="F"), dtype=float) if name in given
+                         else np.zeros(fn.nnz_in(j)))
+                    keep.append(a)
+                    buf.set_arg(j, memoryview(a))
+            for j in range(fn.n_out()):
+                o = np.zeros(fn.nnz_out(j))
+                keep.append(o)
+                if o.size:
+                    buf.set_res(j, memoryview(o))
+            return lambda: (ev(), keep)
         else:
             pv = [p.P.ravel(order="F"), p.q, p.A.ravel(order="F"), p.b,
                   p.G.ravel(order="F"), p.h]
@@ -513,10 +528,11 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
                   "operations, their matrices shared between programs of one structure), and the "
                   "Solution; `Program(...)` with every check costs the difference between the "
                   "two build columns.",
-                  "- casadi (qpOASES): the numpy → DM conversion of the arguments (~70 µs) is "
-                  "done once per program and cached, as \"raw\" reuses DM arguments; what is "
-                  "left is CasADi's per-call output dict and `stats()`, the DM → numpy "
-                  "conversion of x and both multiplier vectors, and pcbfopt's checks.",
+                  "- casadi (qpOASES): the backend evaluates a `casadi.FunctionBuffer` bound "
+                  "once per program to numpy input and output arrays (~10 µs), not "
+                  "`fn(**DM args)` (~28 µs: SWIG's dicts of DMs in and out); \"raw\" is the "
+                  "same buffer evaluation, without `stats()` (the status text, ~4 µs), the "
+                  "copies of x and the multipliers and pcbfopt's checks.",
                   "- `qpsolvers:<name>`: \"raw\" is `qpsolvers.solve_problem` on the already "
                   "built `qpsolvers.Problem` — the backend's native API is qpsolvers' own; "
                   "qpsolvers' layer over the solver's direct call (e.g. `quadprog.solve_qp`, "

@@ -143,15 +143,82 @@ def _cached(key: tuple, make: Any) -> Any:
 
 
 # ---------------------------------------------------------------------------- qpOASES
-def _qp_setup(program: Program, settings: dict) -> tuple | None:
-    """(conic function, its arguments as casadi.DM, m_eq, U) of ``program``, cached on the
-    program per settings: the numpy → DM conversion of the seven arguments costs ~70 µs a call,
-    three times qpOASES' own solve of a step program. None: inconsistent equalities."""
+_KEYS: dict[int, tuple] = {}
+
+
+def _settings_key(settings: dict) -> tuple:
+    """``_key(settings)``, cached by the identity of the (never mutated) settings dict that
+    :class:`~pcbfopt.solvers.Solver` passes at every call (kept alive by the cache)."""
+    hit = _KEYS.get(id(settings))
+    if hit is not None and hit[0] is settings:
+        return hit[1]
+    key = ("casadi", _key(settings))
+    if len(_KEYS) >= 64:
+        _KEYS.clear()
+    _KEYS[id(settings)] = (settings, key)
+    return key
+
+
+class _QPSetup:
+    """One program's qpOASES call: the conic function, its inputs as column-major numpy
+    arrays and, for the default ``error_on_fail = False``, a ``casadi.FunctionBuffer`` bound
+    to them (inputs and outputs in numpy memory): evaluating it costs ~10 µs where
+    ``fn(**DM args)`` costs ~28 µs (SWIG's dict of DMs in and out). The DM arguments of the
+    dict call are made only when it is used (``error_on_fail``, or a concurrent solve of the
+    same program: the buffer is one qpOASES memory, taken with a non-blocking lock)."""
+
+    __slots__ = ("fn", "args", "me", "U", "buf", "ev", "arrays", "x", "lam_a", "lam_x",
+                 "lock", "_dm")
+
+    def __init__(self, fn: Any, args: dict, me: int, U: np.ndarray, buffered: bool) -> None:
+        self.fn, self.args, self.me, self.U = fn, args, me, U
+        self._dm = None
+        self.buf = self.ev = None
+        if not buffered:
+            return
+        import threading
+
+        arrays = []
+        buf, ev = fn.buffer()
+        for i, name in enumerate(fn.name_in()):
+            nnz = fn.nnz_in(i)
+            if not nnz:
+                continue
+            v = args.get(name)
+            # dense inputs: CasADi's nonzeros are the column-major entries
+            a = (np.zeros(nnz) if v is None
+                 else np.array(np.asarray(v, dtype=float).ravel(order="F")))
+            if a.shape != (nnz,):
+                return  # not the dense layout expected: the dict call only
+            arrays.append(a)
+            buf.set_arg(i, memoryview(a))
+        outs = {}
+        for i, name in enumerate(fn.name_out()):
+            o = outs[name] = np.zeros(fn.nnz_out(i))
+            arrays.append(o)
+            if o.size:
+                buf.set_res(i, memoryview(o))
+        self.arrays = arrays  # the buffer points into these: keep them alive
+        self.x, self.lam_a, self.lam_x = outs["x"], outs["lam_a"], outs["lam_x"]
+        self.lock = threading.Lock()
+        self.buf, self.ev = buf, ev
+
+    def dm_args(self) -> dict:
+        if self._dm is None:
+            import casadi
+
+            self._dm = {k: casadi.DM(v) for k, v in self.args.items()}
+        return self._dm
+
+
+def _qp_setup(program: Program, settings: dict) -> _QPSetup | None:
+    """The :class:`_QPSetup` of ``program``, cached on the program per settings (numpy → DM
+    or buffer binding once, not per call). None: inconsistent equalities."""
     import casadi
 
-    key = ("casadi", _key(settings))
-    hit = program._cache.get(key)
-    if hit is not None:
+    key = _settings_key(settings)
+    hit = program._cache.get(key, False)
+    if hit is not False:
         return hit
     f = qp_form(program)
     eq = independent_equalities(f.A, f.b)
@@ -178,7 +245,7 @@ def _qp_setup(program: Program, settings: dict) -> tuple | None:
         "uba": np.concatenate((be, f.h)),
         "lbx": f.lb, "ubx": f.ub,
     }
-    hit = (fn, {k: casadi.DM(v) for k, v in args.items()}, me, U)
+    hit = _QPSetup(fn, args, me, U, buffered=not opts.get("error_on_fail", True))
     program._cache[key] = hit
     return hit
 
@@ -190,13 +257,30 @@ def solve(program: Program, settings: dict) -> Solution:
     if setup is None:
         return Solution.failed(NAME, "inconsistent equalities A x = b (detected by pcbfopt)",
                                status=Status.infeasible)
-    fn, args, me, U = setup
-    t1 = time.perf_counter()
-    out = fn(**args)
-    t2 = time.perf_counter()
-    stats = fn.stats()
+    lock = setup.lock if setup.ev is not None else None
+    if lock is not None and lock.acquire(blocking=False):
+        try:
+            t1 = time.perf_counter()
+            setup.ev()
+            t2 = time.perf_counter()
+            stats = setup.buf.stats()
+            # copies: the buffer's outputs are overwritten by the next call
+            xo, la, lx = setup.x.copy(), setup.lam_a.copy(), setup.lam_x.copy()
+        finally:
+            lock.release()
+    else:
+        fn = setup.fn
+        args = setup.dm_args()
+        t1 = time.perf_counter()
+        out = fn(**args)
+        t2 = time.perf_counter()
+        stats = fn.stats()
+        # DM.nonzeros() (a list) is 5x faster than DM.full() for these dense vectors
+        xo = np.array(out["x"].nonzeros())
+        la = np.array(out["lam_a"].nonzeros())
+        lx = np.array(out["lam_x"].nonzeros())
     text = str(stats.get("return_status", "unknown"))
-    if bool(stats.get("success", False)):
+    if stats.get("success", False):
         status = Status.optimal
     else:
         status = STATUS_MAP.get(text, Status.error)
@@ -204,19 +288,20 @@ def solve(program: Program, settings: dict) -> Solution:
             status = Status.error
         if "infeasib" in text.lower():
             status = Status.infeasible
-    # DM.nonzeros() (a list) is 5x faster than DM.full() for these dense vectors
-    x = (np.array(out["x"].nonzeros()) if status not in (Status.infeasible, Status.error)
-         else None)  # fmt: skip
-    y = None
-    if x is not None:
-        la = np.array(out["lam_a"].nonzeros())
-        lx = np.array(out["lam_x"].nonzeros())
-        y = {"eq": U @ la[:me], "ineq": np.maximum(la[me:], 0.0),
+    x = y = None
+    if status is not Status.infeasible and status is not Status.error:
+        x = xo
+        me = setup.me
+        y = {"eq": setup.U @ la[:me] if me else _EMPTY, "ineq": np.maximum(la[me:], 0.0),
              "lb": np.maximum(-lx, 0.0), "ub": np.maximum(lx, 0.0), "soc": []}
     return Solution.from_backend(
         program, NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
         solve_time_s=t2 - t1,
     )
+
+
+_EMPTY = np.zeros(0)
+_EMPTY.setflags(write=False)
 
 
 # ---------------------------------------------------------------------------- IPOPT

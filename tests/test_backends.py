@@ -514,3 +514,28 @@ def test_clarabel_polish_numba_equals_numpy(n, seed, box):
     if got is not None:
         np.testing.assert_allclose(got[0], want[0], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(got[1], want[1], rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.skipif("casadi" not in BACKENDS, reason="casadi not installed")
+@HYP
+@given(n=st.sampled_from([2, 3]), seed=st.integers(0, 2**32 - 1))
+def test_casadi_buffer_equals_dict_call(n, seed):
+    """qpOASES through the FunctionBuffer bound to numpy arrays (the default path) gives the
+    Solution of CasADi's dict call on DM arguments (the path taken while the buffer is busy)."""
+    from pcbfopt.solvers import casadi_
+
+    p = _feasible_case(n, seed) if seed % 3 else _infeasible_case(n, seed)
+    solver = solvers.Solver("casadi")
+    got = solver.solve(p)
+    setup = casadi_._qp_setup(p.to_polytope(FACETS), solver._merged)
+    assert setup.ev is not None  # the buffer path is the default
+    with setup.lock:  # busy: the dict call
+        want = solver.solve(p)
+    assert setup._dm is not None
+    assert got.status == want.status and got.backend_status == want.backend_status
+    assert (got.x is None) == (want.x is None)
+    if got.x is not None:
+        np.testing.assert_allclose(got.x, want.x, rtol=0, atol=1e-12)
+        for k in ("eq", "ineq", "lb", "ub"):
+            np.testing.assert_allclose(got.y[k], want.y[k], rtol=0, atol=1e-10)
+        assert got.primal_residual == pytest.approx(want.primal_residual, abs=1e-12)
