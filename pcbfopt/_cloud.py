@@ -2,13 +2,19 @@
 
 :func:`pcbfopt.pcbf._stats_numpy` is the reference; :func:`cloud_pass` computes the same
 quantities in one pass over memory: chunks of :data:`pcbfopt._kernels.CHUNK` particles
-(threaded from :data:`pcbfopt._kernels.PARALLEL_MIN_N` particles on), each swept three times
-while it is in the cache, in loops that LLVM vectorises, with the exp of :mod:`pcbfopt._vmath`:
+(threaded from :data:`pcbfopt._kernels.PARALLEL_MIN_N` particles on), in loops that LLVM
+vectorises, with the exp of :mod:`pcbfopt._vmath`. Per chunk: the maxima of the eleven exponent
+families below, max/min of ℓ_j(ȳ), the support size and finiteness flags; Σ_j exp(e_j − k) for
+each family and Σ exp(2(v_j − k)) for Σ w♯²; (mode sound) the curvature norms max ‖M_j‖,
+max ‖M_j − M_j1‖.
 
-sweep 1 — the maxima of the eleven exponent families below, max/min of ℓ_j(ȳ), the support size,
-    a finiteness flag; sweep 2 (mode sound) — the curvature norms max ‖M_j‖, max ‖M_j − M_j1‖;
-sweep 3 — Σ_j exp(v_j − m) for each family, m the chunk's maximum, and Σ exp(2(v − m)) for
-    Σ w♯². The chunks are combined exactly: Σ_ch s_ch e^{m_ch − max m}.
+The shift k of the sums: chunk 0 is swept twice (its maxima, then its sums at them), and its
+maxima are the shift of every other chunk, which is then swept once (maxima and sums together).
+The shift is a value some particle attains, so no family's sum loses its largest terms to
+underflow; a chunk where a term overflowed (a sum is not finite) is swept again, for its maxima
+and then its sums at them. The chunks are combined exactly:
+Σ_ch s_ch e^{k_ch − max k}. (A log-sum-exp is the same at every shift up to rounding; the
+shift only keeps the terms in range.)
 
 Families, per particle j with log-weight lw = log w_j, ℓ(y) = c_j − ½(y − a_j)ᵀM_j(y − a_j),
 v = lw + ℓ_j(y0) (the unnormalised log w♯_j at z♯(y0)) and g_ν = log γ_ν(θ_j):
@@ -62,17 +68,78 @@ def _exponents(j, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, c
     return lw, lb, l0, gx, dr * dr * cr, dt * dt * ct
 
 
-# One pass: every chunk is swept three times while it is in the cache — its maxima, (mode
-# sound) its curvature norms, then its sums relative to its own maxima; the chunks are combined
-# exactly afterwards (Σ_ch s_ch e^{m_ch − max m}). Row layout of ``out`` (one row per chunk):
-_MAX, _LB, _CNT, _NRM, _SUM = 0, 11, 13, 16, 19  # maxima | lb max/min | cnt, bad, dead_bad |
-_ROW = 31  # mn, md, bad | 11 sums, Σ e^{2(v − m)}
+# One pass over memory. Chunk 0 is swept twice: its maxima, then its sums relative to them.
+# Every other chunk is swept once, for its sums relative to chunk 0's maxima k (values that
+# particles attain, so no family's sum loses its largest terms to underflow), with a light loop
+# for ℓ(ȳ)'s max/min; a chunk where a term overflowed or is not finite is swept again, for its
+# maxima (and flags) and then its sums at them. (Mode sound) the curvature norms after. The
+# chunks are combined exactly afterwards: Σ_ch s_ch e^{k_ch − max k}, k_ch the shift a chunk's
+# sums were taken at. Row layout of ``out`` (one row per chunk):
+_MAX, _LB, _CNT, _NRM, _SUM, _SHIFT = 0, 11, 13, 16, 19, 31  # maxima | lb max/min |
+_ROW = 42  # cnt, bad, dead_bad | mn, md, bad | 11 sums, Σ e^{2(v − k)} | 11 shifts
 
 
 @_nb.njit(inline="always")
+def _fam(lw, lb, l0, gx, gr, gt):
+    """The eleven exponents (module docstring) of one particle."""
+    gj = gx + gr + gt
+    v = lw + l0
+    return (lw, lw + lb, v, lw + gx, lw + gr, lw + gt, lw + gj, v + gx, v + gr, v + gt, v + gj)
+
+
+@_nb.njit(inline="always")
+def _vmax(e, m):
+    # select-form maxima (vectorised); a NaN of a dead particle never wins
+    return (
+        e[0] if e[0] > m[0] else m[0], e[1] if e[1] > m[1] else m[1],
+        e[2] if e[2] > m[2] else m[2], e[3] if e[3] > m[3] else m[3],
+        e[4] if e[4] > m[4] else m[4], e[5] if e[5] > m[5] else m[5],
+        e[6] if e[6] > m[6] else m[6], e[7] if e[7] > m[7] else m[7],
+        e[8] if e[8] > m[8] else m[8], e[9] if e[9] > m[9] else m[9],
+        e[10] if e[10] > m[10] else m[10],
+    )  # fmt: skip
+
+
+@_nb.njit(inline="always")
+def _vsum(e, k, s):
+    # Σ exp(e − k) per family; a particle with w = 0 has every exponent −inf, so vexp gives 0
+    # (the maxima sent the belief to the reference path if any of its terms was NaN or +inf)
+    return (
+        s[0] + vexp(e[0] - k[0]), s[1] + vexp(e[1] - k[1]), s[2] + vexp(e[2] - k[2]),
+        s[3] + vexp(e[3] - k[3]), s[4] + vexp(e[4] - k[4]), s[5] + vexp(e[5] - k[5]),
+        s[6] + vexp(e[6] - k[6]), s[7] + vexp(e[7] - k[7]), s[8] + vexp(e[8] - k[8]),
+        s[9] + vexp(e[9] - k[9]), s[10] + vexp(e[10] - k[10]),
+    )  # fmt: skip
+
+
+@_nb.njit(inline="always")
+def _sq(v, k2):
+    e2 = vexp(v - k2)
+    e2 = e2 if v - k2 > -350.0 else 0.0  # e2² would be subnormal (a microcode assist)
+    return e2 * e2
+
+
+_NEG = (-np.inf,) * FAMILIES
+_ZERO = (0.0,) * FAMILIES
+
+
+@_nb.njit(**_JIT_SUM)  # not inlined: numba 0.68's inliner lost stores of such functions
+# inlined at several call sites, so the chunk-level functions are plain calls
+def _store_chunk(o, m, lbmax, lbmin, cnt, bad, dead_bad, s, sq, k):
+    for q in range(FAMILIES):
+        o[_MAX + q] = m[q]
+        o[_SUM + q] = s[q]
+        o[_SHIFT + q] = k[q]
+    o[_LB], o[_LB + 1] = lbmax, lbmin
+    o[_CNT], o[_CNT + 1], o[_CNT + 2] = float(cnt), float(bad), float(dead_bad)
+    o[_SUM + FAMILIES] = sq
+
+
+@_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
 def _chunk_max(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
                y0, o):  # fmt: skip
-    m0 = m1 = m2 = m3 = m4 = m5 = m6 = m7 = m8 = m9 = m10 = -np.inf
+    # maxima, ℓ(ȳ) max/min, support size, finiteness flags
+    m = _NEG
     lbmax = -np.inf
     lbmin = np.inf
     cnt = 0
@@ -82,48 +149,85 @@ def _chunk_max(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, 
         lw, lb, l0, gx, gr, gt = _exponents(
             j, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0
         )
+        e = _fam(lw, lb, l0, gx, gr, gt)
+        m = _vmax(e, m)
         alive = lw > -np.inf
-        gj = gx + gr + gt
-        v = lw + l0
-        # select-form maxima (vectorised); a NaN of a dead particle never wins
-        m0 = lw if lw > m0 else m0
-        e = lw + lb
-        m1 = e if e > m1 else m1
-        m2 = v if v > m2 else m2
-        e = lw + gx
-        m3 = e if e > m3 else m3
-        e = lw + gr
-        m4 = e if e > m4 else m4
-        e = lw + gt
-        m5 = e if e > m5 else m5
-        e = lw + gj
-        m6 = e if e > m6 else m6
-        e = v + gx
-        m7 = e if e > m7 else m7
-        e = v + gr
-        m8 = e if e > m8 else m8
-        e = v + gt
-        m9 = e if e > m9 else m9
-        e = v + gj
-        m10 = e if e > m10 else m10
-        e = lb if alive else -np.inf
-        lbmax = e if e > lbmax else lbmax
-        e = lb if alive else np.inf
-        lbmin = e if e < lbmin else lbmin
+        u = lb if alive else -np.inf
+        lbmax = u if u > lbmax else lbmax
+        u = lb if alive else np.inf
+        lbmin = u if u < lbmin else lbmin
         cnt += 1 if alive else 0
-        f = lb + l0 + gj
-        # f − f ≠ 0 iff f is ±inf or NaN: bad (w > 0) or dead_bad (w = 0, whose NaN would
+        tot = lb + l0 + gx + gr + gt
+        # tot − tot ≠ 0 iff tot is ±inf or NaN: bad (w > 0) or dead_bad (w = 0, whose NaN would
         # reach the sums)
-        fin = f - f == 0.0
+        fin = tot - tot == 0.0
         bad += 0 if fin or not alive else 1
         dead_bad += 0 if fin or alive else 1
-    o[0], o[1], o[2], o[3], o[4], o[5] = m0, m1, m2, m3, m4, m5
-    o[6], o[7], o[8], o[9], o[10] = m6, m7, m8, m9, m10
-    o[_LB], o[_LB + 1] = lbmax, lbmin
-    o[_CNT], o[_CNT + 1], o[_CNT + 2] = float(cnt), float(bad), float(dead_bad)
+    _store_chunk(o, m, lbmax, lbmin, cnt, bad, dead_bad, _ZERO, 0.0, _ZERO)
 
 
-@_nb.njit(inline="always")
+
+@_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
+def _chunk_one(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
+               y0, k, o):  # fmt: skip
+    # The sums at shift k, the support size and ℓ(ȳ)'s max/min, in two loops: a max or a store
+    # in the sums' loop keeps LLVM from vectorising it. False when the chunk must be swept again
+    # (_chunk_max, _chunk_sums): a sum is not finite (a term overflowed), or some term of a
+    # particle is ±inf or NaN (chk: Σ (f − f), 0 iff every f is finite; the flags are _chunk_max's).
+    s = _ZERO
+    sq = 0.0
+    cnt = 0.0
+    chk = 0.0
+    for j in range(lo, hi):
+        lw, lb, l0, gx, gr, gt = _exponents(
+            j, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0
+        )
+        e = _fam(lw, lb, l0, gx, gr, gt)
+        s = _vsum(e, k, s)
+        sq += _sq(e[2], k[2])
+        cnt += 1.0 if lw > -np.inf else 0.0
+        tot = lb + l0 + gx + gr + gt
+        chk += tot - tot
+    lbmax = -np.inf
+    lbmin = np.inf
+    for j in range(lo, hi):
+        lw, lb, l0, gx, gr, gt = _exponents(
+            j, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0
+        )
+        u = lb + (lw - lw)  # NaN where w = 0: never the max or the min
+        lbmax = u if u > lbmax else lbmax
+        lbmin = u if u < lbmin else lbmin
+    _store_chunk(o, _NEG, lbmax, lbmin, cnt, 0.0, 0.0, s, sq, k)
+    tot = chk
+    for f in range(FAMILIES + 1):
+        tot += o[_SUM + f]
+    return tot - tot == 0.0
+
+
+@_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
+def _chunk_sums(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
+                y0, o):  # fmt: skip
+    # the sums of the chunk relative to its own maxima (row o's maxima columns)
+    k = (
+        _shift(o[0]), _shift(o[1]), _shift(o[2]), _shift(o[3]), _shift(o[4]), _shift(o[5]),
+        _shift(o[6]), _shift(o[7]), _shift(o[8]), _shift(o[9]), _shift(o[10]),
+    )  # fmt: skip
+    s = _ZERO
+    sq = 0.0
+    for j in range(lo, hi):
+        lw, lb, l0, gx, gr, gt = _exponents(
+            j, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0
+        )
+        e = _fam(lw, lb, l0, gx, gr, gt)
+        s = _vsum(e, k, s)
+        sq += _sq(e[2], k[2])
+    for f in range(FAMILIES):
+        o[_SUM + f] = s[f]
+        o[_SHIFT + f] = o[_MAX + f]  # −inf for an empty family (its sum is 0)
+    o[_SUM + FAMILIES] = sq
+
+
+@_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
 def _chunk_norms(lo, hi, logw, M, R, like, o):
     # max ‖M_j‖ and max ‖M_j − M_j1‖ over the support, pruned by an upper bound
     mn = 0.0
@@ -151,55 +255,37 @@ def _shift(m):
     return m if m > -np.inf else 0.0  # an empty family sums to 0 (no −inf − (−inf))
 
 
-@_nb.njit(inline="always")
-def _chunk_sums(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
-                y0, o):  # fmt: skip
-    k0, k1, k2, k3, k4, k5 = _shift(o[0]), _shift(o[1]), _shift(o[2]), _shift(o[3]), \
-        _shift(o[4]), _shift(o[5])  # fmt: skip
-    k6, k7, k8, k9, k10 = _shift(o[6]), _shift(o[7]), _shift(o[8]), _shift(o[9]), _shift(o[10])
-    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = s9 = s10 = sq = 0.0
-    for j in range(lo, hi):
-        lw, lb, l0, gx, gr, gt = _exponents(
-            j, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0
-        )
-        gj = gx + gr + gt
-        v = lw + l0
-        # a particle with w = 0 has every exponent −inf, so vexp gives 0 (the max sweep sent
-        # the belief to the reference path if any of its terms was NaN or +inf)
-        s0 += vexp(lw - k0)
-        s1 += vexp(lw + lb - k1)
-        e2 = vexp(v - k2)
-        s2 += e2
-        e2 = e2 if v - k2 > -350.0 else 0.0  # e2² would be subnormal (a microcode assist)
-        sq += e2 * e2
-        s3 += vexp(lw + gx - k3)
-        s4 += vexp(lw + gr - k4)
-        s5 += vexp(lw + gt - k5)
-        s6 += vexp(lw + gj - k6)
-        s7 += vexp(v + gx - k7)
-        s8 += vexp(v + gr - k8)
-        s9 += vexp(v + gt - k9)
-        s10 += vexp(v + gj - k10)
-    b = _SUM
-    o[b], o[b + 1], o[b + 2], o[b + 3], o[b + 4], o[b + 5] = s0, s1, s2, s3, s4, s5
-    o[b + 6], o[b + 7], o[b + 8], o[b + 9], o[b + 10], o[b + 11] = s6, s7, s8, s9, s10, sq
-
-
 def _pass_py(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0, sound,
              j1, out, nch):  # fmt: skip
     N = logw.shape[0]
     step = (N + nch - 1) // nch
     R = ld_mat(M, j1, Dinv)
-    for ch in _nb.prange(nch):
+    # chunk 0: maxima, then sums at them; its maxima are every other chunk's shift
+    o = out[0]
+    hi0 = min(N, step)
+    _chunk_max(0, hi0, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
+               ybar, y0, o)  # fmt: skip
+    _chunk_sums(0, hi0, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
+                ybar, y0, o)  # fmt: skip
+    k = (o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8], o[9], o[10])
+    one = o[_CNT] > 0.0  # one sweep needs finite shifts: chunk 0 has a particle with w > 0
+    for f in range(FAMILIES):
+        one = one and k[f] - k[f] == 0.0
+    o[_NRM], o[_NRM + 1], o[_NRM + 2] = 0.0, 0.0, 0.0
+    if sound:
+        _chunk_norms(0, hi0, logw, M, R, Dinv, o)
+    for ch in _nb.prange(1, nch):
         lo, hi = ch * step, min(N, (ch + 1) * step)
         o = out[ch]
-        _chunk_max(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
-                   ybar, y0, o)  # fmt: skip
+        if not (one and _chunk_one(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts,
+                                   cx, cr, ct, ybar, y0, k, o)):  # fmt: skip
+            _chunk_max(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
+                       ybar, y0, o)  # fmt: skip
+            _chunk_sums(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr,
+                        ct, ybar, y0, o)  # fmt: skip
         o[_NRM], o[_NRM + 1], o[_NRM + 2] = 0.0, 0.0, 0.0
         if sound:
             _chunk_norms(lo, hi, logw, M, R, Dinv, o)
-        _chunk_sums(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
-                    ybar, y0, o)  # fmt: skip
 
 
 def _sharp_py(logw, a, M, c, y0, like, shift, out, nch):
@@ -259,11 +345,12 @@ _ksum_kernels = _builds(_ksum_py, _JIT_SUM)
 def cloud_pass(
     logw, a, M, c, xhat, Dinv, paper, sound, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0, j1
 ):
-    """The two sweeps (module docstring). Returns (maxima (11,), sums (11,), extras), or None
+    """The pass (module docstring). Returns (shifts (11,), sums (11,), extras), log Σ_j
+    exp(family_j) = shift + log(sum) (−inf for an empty family), or None
     when a particle with w = 0 has a non-finite ℓ or log-kernel (then the numpy reference,
     which drops such particles before any arithmetic, is used). extras =
     [max ℓ(ȳ), min ℓ(ȳ), max ‖M_j‖, max ‖M_j − M_j1‖, support size, bad flag,
-    Σ exp(2(v − max v)) / (Σ exp(v − max v))² = Σ w♯²]; the sums are skipped (NaN) when the
+    Σ exp(2(v − k)) / (Σ exp(v − k))² = Σ w♯²]; the sums are skipped (NaN) when the
     flag is set or the support is empty."""
     N = logw.shape[0]
     nch = _chunks(N)
@@ -275,8 +362,7 @@ def cloud_pass(
     )  # fmt: skip
     if part[:, _CNT + 2].any():
         return None  # a particle with w = 0 has non-finite terms: the caller's reference path
-    cm = part[:, :FAMILIES]
-    mx = cm.max(axis=0)
+    mx = np.full(FAMILIES, -np.inf)
     lbmax, lbmin = float(part[:, _LB].max()), float(part[:, _LB + 1].min())
     cnt = int(part[:, _CNT].sum())
     bad = int(part[:, _CNT + 1].sum() + part[:, _NRM + 2].sum())
@@ -284,12 +370,15 @@ def cloud_pass(
     sums = np.full(FAMILIES, math.nan)
     z2 = math.nan
     if not bad and cnt:
-        with np.errstate(invalid="ignore"):  # −inf − (−inf) of empty families: weight 0
-            sc = np.where(np.isfinite(cm), np.exp(cm - mx), 0.0)
+        # the shift each chunk summed at (−inf: the family is empty in that chunk)
+        ks = part[:, _SHIFT : _SHIFT + FAMILIES]
+        kx = ks.max(axis=0)  # finite: some chunk has a particle with w > 0
+        sc = np.exp(ks - kx)
         cs = part[:, _SUM : _SUM + FAMILIES]
         sums = (cs * sc).sum(axis=0)
         sq = float((part[:, _SUM + FAMILIES] * sc[:, 2] ** 2).sum())
         z2 = sq / (sums[2] * sums[2]) if sums[2] > 0 else 0.0
+        mx = kx  # log Σ = shift + log(sum)
     return mx, sums, np.array([lbmax, lbmin, mn, md, float(cnt), float(bad), z2])
 
 

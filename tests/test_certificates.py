@@ -8,6 +8,7 @@ and the observer's own update/paper_copies and the leakage module's barrier.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -484,6 +485,63 @@ def test_fused_pass_chunked_threaded_and_curvature_norms_match_a_loop(threaded, 
         assert b.dM == pytest.approx(2.0 * d_loop, rel=1e-9, abs=1e-12)
         for f in ("lse_w", "log_r_max", "log_r_min", "sum_w2_sharp", "lse_sharp"):
             assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
+
+
+@pytest.mark.parametrize("where", ["first", "later"])
+def test_fused_pass_sweeps_a_chunk_again_when_its_terms_overflow(where, monkeypatch) -> None:
+    """Chunks after the first are summed at the first chunk's maxima; a chunk whose weights
+    exceed them by e^800 (its terms overflow there) is summed again at its own maxima, and the
+    result is the numpy reference's (or the first chunk is the light one: nothing overflows,
+    and the heavy chunks' sums are taken relative to a shift far below them)."""
+    if not C._cheb._HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    from pcbfopt import _kernels
+
+    monkeypatch.setattr(_kernels, "CHUNK", 37)
+    for n in (2, 3):
+        sc, z, pred, x, t = make_state(n=n, N=400, N0=200, seed=6, zero=0)
+        lw = z.logw.copy()
+        light = slice(0, 37) if where == "first" else slice(37 * 4, 37 * 5)
+        lw[light] -= 800.0
+        lw -= np.logaddexp.reduce(lw)
+        z = Belief(z.x, z.r, z.t, z.xhat, z.P, lw)
+        ybar = C.chebyshev_cloud(z, pred, "sound").center
+        y0 = sc.reference(t + sc.dt)
+        a = C._stats_numpy(z, pred, sc, ybar, y0, "sound")
+        b = C._stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
+        for f in ("lse_w", "log_r_max", "log_r_min", "m", "dM", "sum_w2_sharp", "lse_sharp"):
+            assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
+        for nu in ("x", "r", "t", "joint"):
+            assert b.log_S[nu] == pytest.approx(a.log_S[nu], rel=1e-10, abs=1e-10)
+            assert b.log_S_sharp[nu] == pytest.approx(a.log_S_sharp[nu], rel=1e-10, abs=1e-10)
+        assert b.n_support == a.n_support == z.N
+
+
+def test_fused_pass_flags_a_non_finite_particle_in_a_later_chunk(monkeypatch) -> None:
+    """A later chunk (summed in one sweep) with a NaN at a particle of w = 0 falls back to the
+    reference, and with an inf at a particle of w > 0 is an error, as in the first chunk."""
+    if not C._cheb._HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    from pcbfopt import _kernels
+
+    monkeypatch.setattr(_kernels, "CHUNK", 37)
+    sc, z, pred, x, t = make_state(n=2, N=300, N0=150, seed=2, zero=0)
+    lw = z.logw.copy()
+    lw[200] = -np.inf
+    z = Belief(z.x, z.r, z.t, z.xhat, z.P, lw)
+    ybar = C.chebyshev_cloud(z, pred, "sound").center
+    y0 = sc.reference(t + sc.dt)
+    a = pred.a.copy()
+    a[200] = np.nan
+    bad = dataclasses.replace(pred, a=a)
+    got = C._stats_numba(z, bad, sc, ybar, y0, "sound", 0)
+    want = C._stats_numpy(z, pred, sc, ybar, y0, "sound")
+    assert got.log_S_sharp["joint"] == pytest.approx(want.log_S_sharp["joint"], rel=1e-10)
+    assert got.log_r_min == pytest.approx(want.log_r_min, rel=1e-10)
+    c = pred.c.copy()
+    c[150] = np.inf
+    with pytest.raises(ParameterError, match="non-finite"):
+        C._stats_numba(z, dataclasses.replace(pred, c=c), sc, ybar, y0, "sound", 0)
 
 
 def test_fused_pass_falls_back_when_a_dead_particle_is_not_finite() -> None:
