@@ -20,7 +20,7 @@ import math
 import numba as _nb
 import numpy as np
 
-__all__ = ["primal", "kkt"]
+__all__ = ["primal", "kkt", "primal_kkt"]
 
 _JIT = {"cache": True, "error_model": "numpy"}
 
@@ -94,3 +94,14 @@ def kkt(Z, q, v, s, sv, spans, w0, w1):
             dot += v[w1 + i] * sv[i]
         worst = max(worst, math.sqrt(q2) - v[w1 + o], abs(dot))
     return worst, ymax
+
+
+@_nb.njit(**_JIT)
+def primal_kkt(E, r, A, b, K, k, spans, x, P, q, Z, v, w0, w1):
+    """:func:`primal` and :func:`kkt` in one call (a solve that has duals needs both):
+    ``(residual, s, sv, objective, worst, ymax)``; worst is nan when x is not finite."""
+    res, s, sv, obj = primal(E, r, A, b, K, k, spans, x, P, q)
+    if res == math.inf:
+        return res, s, sv, obj, math.nan, 0.0
+    worst, ymax = kkt(Z, q, v, s, sv, spans, w0, w1)
+    return res, s, sv, obj, worst, ymax

@@ -56,6 +56,28 @@ def _span_array(spans: tuple) -> np.ndarray:
 _MINRED = np.minimum.reduce
 
 
+def _stack(x: np.ndarray, y: dict, spans: tuple, size: int) -> np.ndarray | None:
+    """The stacked vector ``(x, y_eq, y_ineq, y_ub, y_lb, λ_1, …)`` of :meth:`Program._check`
+    (float), or None when ``y`` is malformed (a missing key, a wrong size)."""
+    try:
+        soc = y["soc"]
+        if len(soc) != len(spans):
+            return None
+        for (o, _, o2), ls in zip(spans, soc, strict=True):
+            if len(ls) != o2 - o:
+                return None
+        v = np.concatenate((x, y["eq"], y["ineq"], y["ub"], y["lb"], *soc))
+    except (KeyError, ValueError, TypeError, IndexError):
+        return None
+    if v.shape != (size,):
+        return None
+    if v.dtype != np.float64:
+        if v.dtype.kind not in "biuf":
+            return None
+        v = v.astype(float)
+    return v
+
+
 def _ro(a: np.ndarray) -> np.ndarray:
     a.setflags(write=False)
     return a
@@ -536,22 +558,30 @@ class Program:
 
         The residual is :meth:`residual` (``inf`` when ``x`` is not finite); the KKT residual
         is that of :func:`pcbfopt.solution.kkt_residual` when the duals ``y`` are given
-        (``nan`` when ``y`` is malformed), else ``nan``. A few stacked numpy operations: this
-        runs at every solve.
+        (``nan`` when ``y`` is malformed), else ``nan``. A few stacked numpy operations, or
+        one numba call for both parts (:func:`pcbfopt._kkt.primal_kkt`): this runs at every
+        solve.
         """
         E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()
         kern = _kernels()
+        v = None if y is None else _stack(x, y, spans, Z.shape[1])
         last = self._cache.get("last_check")
         if last is not None and last[0] is x:  # the primal part of this very x (read-only)
             res, s, sv = last[1:]
         elif kern is not None:
-            res, s, sv, obj = kern.primal(E, r, self.A, self.b, K, k, sa, x,
-                                          self.P, self.q)  # fmt: skip
+            if v is not None:
+                res, s, sv, obj, worst, ymax = kern.primal_kkt(
+                    E, r, self.A, self.b, K, k, sa, x, self.P, self.q, Z, v, w0, w1)
+            else:
+                res, s, sv, obj = kern.primal(E, r, self.A, self.b, K, k, sa, x,
+                                              self.P, self.q)  # fmt: skip
             if res == math.inf:
                 return math.inf, math.nan
             if not x.flags.writeable and x.flags.owndata:  # a Solution's x: duals may follow
                 self._cache["last_check"] = (x, res, s, sv)
                 self._cache["last_objective"] = (x, obj)
+            if v is not None:
+                return res, worst / (max(big, ymax) * self.rhs_scale())
         else:
             if not math.isfinite(float(x.sum())):
                 return math.inf, math.nan
@@ -566,21 +596,12 @@ class Program:
                     res = max(res, math.hypot(*sv[o1:o2]) - sv[o])
             if not x.flags.writeable and x.flags.owndata:  # a Solution's x: duals may follow
                 self._cache["last_check"] = (x, res, s, sv)
-        if y is None:
+        if v is None:  # no duals, or malformed ones
             return res, math.nan
+        if kern is not None:
+            worst, ymax = kern.kkt(Z, self.q, v, s, sv, sa, w0, w1)
+            return res, worst / (max(big, ymax) * self.rhs_scale())
         try:
-            soc = y["soc"]
-            if len(soc) != len(spans):
-                raise ValueError("one multiplier per cone")
-            for (o, _, o2), ls in zip(spans, soc, strict=True):
-                if len(ls) != o2 - o:
-                    raise ValueError("cone multiplier of the wrong size")
-            v = np.concatenate((x, y["eq"], y["ineq"], y["ub"], y["lb"], *soc))
-            if v.shape[0] != Z.shape[1]:
-                raise ValueError("multipliers of the wrong sizes")
-            if kern is not None:
-                worst, ymax = kern.kkt(Z, self.q, v, s, sv, sa, w0, w1)
-                return res, worst / (max(big, ymax) * self.rhs_scale())
             nv = x.shape[0]
             # |stationarity|, |w ∘ slack| (complementarity; stray multipliers of infinite
             # bounds), |duals| (the scale) and −w (sign), maxima in one reduceat

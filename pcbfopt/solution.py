@@ -137,7 +137,13 @@ class Solution:
             y = None
         else:
             xv.flags.writeable = False
-            residual = program._check(xv, None)[0]  # inf when x is not finite
+            if y is not None and status is Status.optimal:
+                # the duals' KKT residual in the same pass (one numba call): verify_kkt, which
+                # follows on a fresh Solution, takes it from the program's cache
+                residual, kkt = program._check(xv, y)  # inf when x is not finite
+                program._cache["last_kkt"] = (xv, y, kkt)
+            else:
+                residual = program._check(xv, None)[0]  # inf when x is not finite
             if residual == math.inf:
                 xv = None
                 y = None
@@ -194,7 +200,11 @@ class Solution:
         """
         if self.status is not Status.optimal or self.y is None or self.x is None:
             return self
-        kkt = program._check(self.x, self.y)[1]
+        last = program._cache.pop("last_kkt", None)  # from from_backend: this very (x, y)
+        if last is not None and last[0] is self.x and last[1] is self.y:
+            kkt = last[2]
+        else:
+            kkt = program._check(self.x, self.y)[1]
         self.info["kkt_residual"] = kkt
         if not kkt <= DUAL_TOL:  # nan (malformed duals) fails too
             object.__setattr__(self, "status", Status.inaccurate)

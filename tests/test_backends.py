@@ -532,7 +532,11 @@ def test_casadi_buffer_equals_dict_call(n, seed):
     with setup.lock:  # busy: the dict call
         want = solver.solve(p)
     assert setup._dm is not None
-    assert got.status == want.status and got.backend_status == want.backend_status
+    # the texts may differ on infeasible programs: qpOASES hot-starts from the previous
+    # call in the same memory (the buffer's: this program; the dict call's: a shared pool)
+    assert got.status == want.status, (got.backend_status, want.backend_status)
+    if got.status is Status.optimal:
+        assert got.backend_status == want.backend_status
     assert (got.x is None) == (want.x is None)
     if got.x is not None:
         np.testing.assert_allclose(got.x, want.x, rtol=0, atol=1e-12)

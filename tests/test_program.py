@@ -307,7 +307,11 @@ def _check_against_loops(seed, nv):
          "soc": [np.r_[2.0 + c.k, rng.normal(size=c.k)] for c in p.cones]}
     parts = kkt_residuals(p, x, y)
     ref = max(parts.values()) / dual_scale(p, y)
-    assert kkt_residual(p, x, y) == pytest.approx(ref, rel=1e-9, abs=1e-14)
+    assert kkt_residual(p, x, y) == pytest.approx(ref, rel=1e-9, abs=1e-14)  # one pass
+    xr = x.copy()
+    xr.flags.writeable = False
+    p.residual(xr)  # a Solution's x: its primal part is cached, the KKT part follows alone
+    assert kkt_residual(p, xr, y) == pytest.approx(ref, rel=1e-9, abs=1e-14)
     # a stray multiplier on an infinite bound is a violation; malformed duals give nan
     if not fin_l.all():
         bad = dict(y, lb=np.where(fin_l, y["lb"], 1.0))
