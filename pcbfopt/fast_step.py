@@ -422,6 +422,7 @@ class StepQP:
                 f = object.__new__(clarabel_._Form)
                 for k in clarabel_._Form.__slots__:
                     setattr(f, k, getattr(tmpl, k))
+                f.scales = None  # per program (q, right-hand sides): not the template's
                 # the rows of _Form: [A; G; I_ub; −I_lb; −(c; F) per cone] (no A, G here)
                 f.q = np.array(prog.q)
                 f.b = np.concatenate((prog.ub[f.ubi], -prog.lb[f.lbi],

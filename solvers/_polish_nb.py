@@ -26,10 +26,63 @@ def _norm(v):
 
 
 @_nb.njit(cache=True)
+def _mv(M, v):
+    """M @ v by loops: BLAS calls cost more than the products of these tiny matrices."""
+    out = np.empty(M.shape[0])
+    for i in range(M.shape[0]):
+        e = 0.0
+        for j in range(M.shape[1]):
+            e += M[i, j] * v[j]
+        out[i] = e
+    return out
+
+
+@_nb.njit(cache=True)
+def _gesv(K, rhs):
+    """(ok, x) with K x = rhs by Gaussian elimination with partial pivoting (the algorithm of
+    LAPACK's dgesv, without its call overhead); ok False on an exactly zero pivot (singular,
+    where dgesv reports info > 0)."""
+    n = K.shape[0]
+    M = K.copy()
+    x = rhs.copy()
+    for c in range(n):
+        p = c
+        best = abs(M[c, c])
+        for r in range(c + 1, n):
+            a = abs(M[r, c])
+            if a > best:
+                best = a
+                p = r
+        if best == 0.0:
+            return False, x
+        if p != c:
+            for j in range(n):
+                t = M[c, j]
+                M[c, j] = M[p, j]
+                M[p, j] = t
+            t = x[c]
+            x[c] = x[p]
+            x[p] = t
+        inv = 1.0 / M[c, c]
+        for r in range(c + 1, n):
+            f = M[r, c] * inv
+            if f != 0.0:
+                for j in range(c + 1, n):
+                    M[r, j] -= f * M[c, j]
+                x[r] -= f * x[c]
+    for c in range(n - 1, -1, -1):
+        t = x[c]
+        for j in range(c + 1, n):
+            t -= M[c, j] * x[j]
+        x[c] = t / M[c, c]
+    return True, x
+
+
+@_nb.njit(cache=True)
 def polish_core(A, b, P, q, x, z, m_eq, m_nn, soc_dims, tau, gscale):  # noqa: C901
     """(ok, x, z) of the polish before its residual check; ok False: keep the IPM answer."""
     nv = x.shape[0]
-    sl = b - A @ x
+    sl = b - _mv(A, x)
     n_act = 0
     act = np.empty(m_nn, dtype=np.int64)
     for i in range(m_eq, m_eq + m_nn):
@@ -91,22 +144,31 @@ def polish_core(A, b, P, q, x, z, m_eq, m_nn, soc_dims, tau, gscale):  # noqa: C
     prev = math.inf
     c_ = np.empty(m)
     for _ in range(4):
-        c_[:nl] = L @ xk - bL
+        c_[:nl] = _mv(L, xk) - bL
         H = P.copy()
         for j in range(nq):
             i0, k = quad_i[j], quad_k[j]
             Aq = A[i0:i0 + k]
-            si = b[i0:i0 + k] - Aq @ xk
+            si = b[i0:i0 + k] - _mv(Aq, xk)
             ds = si.copy()
             ds[0] = -ds[0]
-            c_[nl + j] = 0.5 * (si @ ds)
-            Jj = -(Aq.T @ ds)
-            K[nv + nl + j, :nv] = Jj
-            K[:nv, nv + nl + j] = Jj
-            As = Aq.copy()
-            As[0] = -As[0]
-            H += mu[nl + j] * (Aq.T @ As)
-        r_stat = P @ xk + q
+            dot = 0.0
+            for r in range(k):
+                dot += si[r] * ds[r]
+            c_[nl + j] = 0.5 * dot
+            w = mu[nl + j]
+            for a in range(nv):
+                Jja = 0.0
+                for r in range(k):
+                    Jja -= Aq[r, a] * ds[r]
+                K[nv + nl + j, a] = Jja
+                K[a, nv + nl + j] = Jja
+                for c2 in range(nv):  # H += w · Aqᵀ diag(−1, 1, …, 1) Aq
+                    e = -Aq[0, a] * Aq[0, c2]
+                    for r in range(1, k):
+                        e += Aq[r, a] * Aq[r, c2]
+                    H[a, c2] += w * e
+        r_stat = _mv(P, xk) + q
         for r in range(nv):
             for j in range(m):
                 r_stat[r] += K[r, nv + j] * mu[j]
@@ -116,13 +178,8 @@ def polish_core(A, b, P, q, x, z, m_eq, m_nn, soc_dims, tau, gscale):  # noqa: C
         prev = err
         K[:nv, :nv] = H
         rhs = -np.concatenate((r_stat, c_))
-        ok = True
-        step = np.zeros(nv + m)
-        try:
-            step = np.linalg.solve(K, rhs)
-        except Exception:  # noqa: BLE001 - singular: least squares, as the numpy form
-            ok = False
-        if not ok:
+        ok, step = _gesv(K, rhs)
+        if not ok:  # singular: least squares, as the numpy form
             step = np.linalg.lstsq(K, rhs, rcond=np.finfo(np.float64).eps * (nv + m))[0]
         xk = xk + step[:nv]
         mu = mu + step[nv:]
@@ -155,7 +212,7 @@ def polish_core(A, b, P, q, x, z, m_eq, m_nn, soc_dims, tau, gscale):  # noqa: C
         if zi[0] < _norm(zi[1:]) - 1e-9 * scale_mu:
             return False, x, z
         zn[i0:i0 + k] = zi
-    sl = b - A @ xk
+    sl = b - _mv(A, xk)
     for j in range(nq):
         i0, k = quad_i[j], quad_k[j]
         lam = max(mu[nl + j], 0.0)

@@ -131,7 +131,7 @@ class _Form:
     """Clarabel's matrices of one program (cached on the program)."""
 
     __slots__ = ("P", "q", "A", "Adense", "b", "cones", "dims", "m_eq", "m_in", "lbi", "ubi",
-                 "soc_dims", "soc_array")
+                 "soc_dims", "soc_array", "scales")
 
     def __init__(self, program: Program) -> None:
         import clarabel
@@ -169,6 +169,7 @@ class _Form:
         self.lbi, self.ubi = lbi, ubi
         self.soc_dims = soc_dims
         self.soc_array = np.array(soc_dims, dtype=np.int64)
+        self.scales: tuple | None = None  # polish's (tau, gscale, residual bound), on use
 
 
 def _form(program: Program) -> _Form:
@@ -214,11 +215,20 @@ def polish(program: Program, f: _Form, x: np.ndarray, z: np.ndarray
     """
     kern = _polish_kernel()
     if kern is not None:
-        tau = 1e-7 * program.rhs_scale()
-        gscale = (1.0 + float(np.abs(program.q).max())) * program.rhs_scale()
+        scales = f.scales
+        if scales is None:  # per program: tau, the gradient scale, the residual bound
+            rs = program.rhs_scale()
+            scales = f.scales = (1e-7 * rs, (1.0 + float(np.abs(program.q).max())) * rs,
+                                 1e-9 * rs)
         ok, xk, zn = kern.polish_core(f.Adense, f.b, program.P, program.q, x, z, f.m_eq,
-                                      f.dims[1], f.soc_array, tau, gscale)  # fmt: skip
-        if not ok or program.residual(xk) > 1e-9 * program.rhs_scale():
+                                      f.dims[1], f.soc_array, scales[0], scales[1])  # fmt: skip
+        if not ok:
+            return None
+        # an owned read-only x: Program._check caches its primal part, which the Solution's
+        # residual check (from_backend) then reuses instead of recomputing it
+        xk = xk.copy()
+        xk.flags.writeable = False
+        if program._check(xk, None)[0] > scales[2]:
             return None
         return xk, zn
     return _polish_numpy(program, f, x, z)
