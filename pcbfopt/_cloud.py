@@ -14,7 +14,9 @@ The shift is a value some particle attains, so no family's sum loses its largest
 underflow; a chunk where a term overflowed (a sum is not finite) is swept again, for its maxima
 and then its sums at them. The chunks are combined exactly:
 Σ_ch s_ch e^{k_ch − max k}. (A log-sum-exp is the same at every shift up to rounding; the
-shift only keeps the terms in range.)
+shift only keeps the terms in range.) When chunk 0 shows that the kernel factors are moderate
+(γ_ν within e^50 of the weighted maxima), the eight kernel families are summed as products
+exp(lw − k)·exp(g_ν − h_ν): 7 exponentials a particle instead of 11 (:func:`_sums_product`).
 
 Families, per particle j with log-weight lw = log w_j, ℓ(y) = c_j − ½(y − a_j)ᵀM_j(y − a_j),
 v = lw + ℓ_j(y0) (the unnormalised log w♯_j at z♯(y0)) and g_ν = log γ_ν(θ_j):
@@ -167,13 +169,15 @@ def _chunk_max(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, 
 
 
 
-@_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
-def _chunk_one(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
-               y0, k, o):  # fmt: skip
-    # The sums at shift k, the support size and ℓ(ȳ)'s max/min, in two loops: a max or a store
-    # in the sums' loop keeps LLVM from vectorising it. False when the chunk must be swept again
-    # (_chunk_max, _chunk_sums): a sum is not finite (a term overflowed), or some term of a
-    # particle is ±inf or NaN (chk: Σ (f − f), 0 iff every f is finite; the flags are _chunk_max's).
+_FLUSH = -340.0  # a factor of a product below e^−340 is 0: no product is ever subnormal
+_BOUND = 50.0  # the product form's margins (see _pass_py)
+
+
+@_nb.njit(inline="always")
+def _sums_direct(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
+                 y0, k):  # fmt: skip
+    # Σ exp(e_f − k_f) per family (11 exponentials a particle), Σ exp(2(v − k_2)), the support
+    # size and chk = Σ (f − f) over every particle's terms (0 iff all are finite)
     s = _ZERO
     sq = 0.0
     cnt = 0.0
@@ -188,6 +192,67 @@ def _chunk_one(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, 
         cnt += 1.0 if lw > -np.inf else 0.0
         tot = lb + l0 + gx + gr + gt
         chk += tot - tot
+    return s, sq, cnt, chk
+
+
+@_nb.njit(inline="always")
+def _fexp(e):
+    return vexp(e) if e > _FLUSH else 0.0
+
+
+@_nb.njit(inline="always")
+def _sums_product(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
+                  ybar, y0, k, h):  # fmt: skip
+    # The same sums with 7 exponentials a particle instead of 11: the kernel families as
+    # products E·G, E = exp(lw − k_0) or exp(v − k_2), G = exp(g_ν − h_ν) (ν = x, r, t, joint),
+    # i.e. at the shifts k_0 + h_ν, k_2 + h_ν (_pass_py checks that they are within _BOUND of
+    # the families' attained maxima and that G ≤ e^_BOUND; the caller that E ≤ e^_BOUND).
+    s = _ZERO
+    sq = 0.0
+    cnt = 0.0
+    chk = 0.0
+    hx, hr, ht, hj = h
+    for j in range(lo, hi):
+        lw, lb, l0, gx, gr, gt = _exponents(
+            j, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0
+        )
+        gj = gx + gr + gt
+        v = lw + l0
+        Ew = _fexp(lw - k[0])
+        Ev = _fexp(v - k[2])
+        Gx = _fexp(gx - hx)
+        Gr = _fexp(gr - hr)
+        Gt = _fexp(gt - ht)
+        Gj = _fexp(gj - hj)
+        s = (
+            s[0] + Ew, s[1] + vexp(lw + lb - k[1]), s[2] + Ev, s[3] + Ew * Gx, s[4] + Ew * Gr,
+            s[5] + Ew * Gt, s[6] + Ew * Gj, s[7] + Ev * Gx, s[8] + Ev * Gr, s[9] + Ev * Gt,
+            s[10] + Ev * Gj,
+        )  # fmt: skip
+        sq += Ev * Ev
+        cnt += 1.0 if lw > -np.inf else 0.0
+        tot = lb + l0 + gj
+        chk += tot - tot
+    return s, sq, cnt, chk
+
+
+@_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
+def _chunk_one(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
+               y0, k, h, prod, o):  # fmt: skip
+    # One sweep of the sums at shifts k (prod: the product form at k_0 + h, k_2 + h), then a
+    # light loop for ℓ(ȳ)'s max/min (a max or a store in the sums' loop keeps LLVM from
+    # vectorising it). False when the chunk must be swept again (_chunk_max, _chunk_sums): a sum
+    # is not finite (a term overflowed), some term of a particle is ±inf or NaN (chk ≠ 0; the
+    # flags are _chunk_max's), or (prod) an E factor may exceed e^_BOUND.
+    if prod:
+        s, sq, cnt, chk = _sums_product(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs,
+                                        rs, ts, cx, cr, ct, ybar, y0, k, h)  # fmt: skip
+        kk = (k[0], k[1], k[2], k[0] + h[0], k[0] + h[1], k[0] + h[2], k[0] + h[3],
+              k[2] + h[0], k[2] + h[1], k[2] + h[2], k[2] + h[3])  # fmt: skip
+    else:
+        s, sq, cnt, chk = _sums_direct(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs,
+                                       ts, cx, cr, ct, ybar, y0, k)  # fmt: skip
+        kk = k
     lbmax = -np.inf
     lbmin = np.inf
     for j in range(lo, hi):
@@ -197,11 +262,12 @@ def _chunk_one(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, 
         u = lb + (lw - lw)  # NaN where w = 0: never the max or the min
         lbmax = u if u > lbmax else lbmax
         lbmin = u if u < lbmin else lbmin
-    _store_chunk(o, _NEG, lbmax, lbmin, cnt, 0.0, 0.0, s, sq, k)
+    _store_chunk(o, _NEG, lbmax, lbmin, cnt, 0.0, 0.0, s, sq, kk)
     tot = chk
     for f in range(FAMILIES + 1):
-        tot += o[_SUM + f]
-    return tot - tot == 0.0
+        tot += s[f] if f < FAMILIES else sq
+    big = math.exp(_BOUND)
+    return tot - tot == 0.0 and not (prod and (s[0] > big or s[2] > big))
 
 
 @_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
@@ -271,6 +337,19 @@ def _pass_py(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, yb
     one = o[_CNT] > 0.0  # one sweep needs finite shifts: chunk 0 has a particle with w > 0
     for f in range(FAMILIES):
         one = one and k[f] - k[f] == 0.0
+    # The product form's component shifts h_ν = k_{3..5} − k_0 (h_joint their sum): fine when
+    # every G = e^{g − h} ≤ e^_BOUND (g ≤ 0: −h ≤ _BOUND) and the product families' shifts
+    # k_0 + h, k_2 + h are within _BOUND of chunk 0's maxima. A factor flushed below e^_FLUSH
+    # then loses a term below e^{_FLUSH + _BOUND} of the shift, below e^{_FLUSH + 2 _BOUND} of
+    # the family's sum: nothing at double precision.
+    h = (k[3] - k[0], k[4] - k[0], k[5] - k[0], k[3] + k[4] + k[5] - 3.0 * k[0])
+    prod = one
+    for q in range(4):
+        prod = prod and -_BOUND <= h[q] <= 0.0 and cx <= 0.0 and cr <= 0.0 and ct <= 0.0
+    if prod:
+        kk = (k[0] + h[3], k[2] + h[0], k[2] + h[1], k[2] + h[2], k[2] + h[3])
+        for q in range(5):
+            prod = prod and abs(kk[q] - k[6 + q]) <= _BOUND
     o[_NRM], o[_NRM + 1], o[_NRM + 2] = 0.0, 0.0, 0.0
     if sound:
         _chunk_norms(0, hi0, logw, M, R, Dinv, o)
@@ -278,7 +357,7 @@ def _pass_py(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, yb
         lo, hi = ch * step, min(N, (ch + 1) * step)
         o = out[ch]
         if not (one and _chunk_one(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts,
-                                   cx, cr, ct, ybar, y0, k, o)):  # fmt: skip
+                                   cx, cr, ct, ybar, y0, k, h, prod, o)):  # fmt: skip
             _chunk_max(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
                        ybar, y0, o)  # fmt: skip
             _chunk_sums(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr,

@@ -517,6 +517,29 @@ def test_fused_pass_sweeps_a_chunk_again_when_its_terms_overflow(where, monkeypa
         assert b.n_support == a.n_support == z.N
 
 
+@pytest.mark.parametrize("sigma", [0.02, 1.0, 30.0])
+def test_fused_pass_kernel_widths_product_and_direct_forms(sigma, monkeypatch) -> None:
+    """Narrow kernels (log γ far below 0 at every particle: the kernel families' sums one
+    exponential each) and wide ones (the product form E·G): both equal the reference."""
+    if not C._cheb._HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    from pcbfopt import _kernels
+
+    monkeypatch.setattr(_kernels, "CHUNK", 37)
+    for n in (2, 3):
+        sc, z, pred, x, t = make_state(n=n, N=500, N0=250, seed=8, sigma_x=sigma,
+                                       sigma_r=sigma, sigma_t=sigma)  # fmt: skip
+        ybar = C.chebyshev_cloud(z, pred, "sound").center
+        y0 = sc.reference(t + sc.dt)
+        a = C._stats_numpy(z, pred, sc, ybar, y0, "sound")
+        b = C._stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
+        for f in ("lse_w", "log_r_max", "log_r_min", "sum_w2_sharp", "lse_sharp"):
+            assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
+        for nu in ("x", "r", "t", "joint"):
+            assert b.log_S[nu] == pytest.approx(a.log_S[nu], rel=1e-10, abs=1e-10)
+            assert b.log_S_sharp[nu] == pytest.approx(a.log_S_sharp[nu], rel=1e-10, abs=1e-10)
+
+
 def test_fused_pass_flags_a_non_finite_particle_in_a_later_chunk(monkeypatch) -> None:
     """A later chunk (summed in one sweep) with a NaN at a particle of w = 0 falls back to the
     reference, and with an inf at a particle of w > 0 is an error, as in the first chunk."""
