@@ -20,7 +20,7 @@ import math
 import numba as _nb
 import numpy as np
 
-__all__ = ["primal", "kkt", "primal_kkt"]
+__all__ = ["primal", "kkt", "stack", "primal_kkt", "kkt_parts"]
 
 _JIT = {"cache": True, "error_model": "numpy"}
 
@@ -97,11 +97,45 @@ def kkt(Z, q, v, s, sv, spans, w0, w1):
 
 
 @_nb.njit(**_JIT)
-def primal_kkt(E, r, A, b, K, k, spans, x, P, q, Z, v, w0, w1):
-    """:func:`primal` and :func:`kkt` in one call (a solve that has duals needs both):
-    ``(residual, s, sv, objective, worst, ymax)``; worst is nan when x is not finite."""
+def stack(x, eq, ineq, ub, lb, lam, w0, w1, size):
+    """(ok, v): the stacked vector ``(x, y_eq, y_ineq, y_ub, y_lb, λ…)`` of :func:`kkt`; ok
+    False when a piece has the wrong size (the sizes follow from ``w0 = nv + m_eq``,
+    ``w1 = w0 + m_in + 2 nv`` and ``size``)."""
+    nv = x.shape[0]
+    ok = (eq.shape[0] == w0 - nv and ineq.shape[0] == w1 - w0 - 2 * nv and ub.shape[0] == nv
+          and lb.shape[0] == nv and lam.shape[0] == size - w1)
+    v = np.empty(size if ok else 0)
+    if not ok:
+        return False, v
+    m_in = ineq.shape[0]
+    v[:nv] = x
+    v[nv:w0] = eq
+    v[w0:w0 + m_in] = ineq
+    v[w0 + m_in:w0 + m_in + nv] = ub
+    v[w1 - nv:w1] = lb
+    v[w1:] = lam
+    return True, v
+
+
+@_nb.njit(**_JIT)
+def primal_kkt(E, r, A, b, K, k, spans, x, P, q, Z, w0, w1, eq, ineq, ub, lb, lam):
+    """:func:`primal` and :func:`kkt` in one call (a solve that has duals needs both), the
+    duals as their pieces (``lam`` the cones' multipliers, concatenated):
+    ``(residual, objective, worst, ymax)``, floats only (returning the slack arrays would cost
+    more than the check); worst is nan when x is not finite or a piece has the wrong size."""
     res, s, sv, obj = primal(E, r, A, b, K, k, spans, x, P, q)
-    if res == math.inf:
-        return res, s, sv, obj, math.nan, 0.0
+    ok, v = stack(x, eq, ineq, ub, lb, lam, w0, w1, Z.shape[1])
+    if res == math.inf or not ok:
+        return res, obj, math.nan, 0.0
     worst, ymax = kkt(Z, q, v, s, sv, spans, w0, w1)
-    return res, s, sv, obj, worst, ymax
+    return res, obj, worst, ymax
+
+
+@_nb.njit(**_JIT)
+def kkt_parts(Z, q, x, eq, ineq, ub, lb, lam, s, sv, spans, w0, w1):
+    """:func:`kkt` with the duals as their pieces (as :func:`primal_kkt`); worst nan when a
+    piece has the wrong size."""
+    ok, v = stack(x, eq, ineq, ub, lb, lam, w0, w1, Z.shape[1])
+    if not ok:
+        return math.nan, 0.0
+    return kkt(Z, q, v, s, sv, spans, w0, w1)

@@ -54,28 +54,63 @@ def _span_array(spans: tuple) -> np.ndarray:
         a = _SPANS[spans] = np.array(spans, dtype=np.int64).reshape(-1, 3)
     return a
 _MINRED = np.minimum.reduce
+_F64 = np.dtype(np.float64)
 
 
-def _stack(x: np.ndarray, y: dict, spans: tuple, size: int) -> np.ndarray | None:
-    """The stacked vector ``(x, y_eq, y_ineq, y_ub, y_lb, λ_1, …)`` of :meth:`Program._check`
-    (float), or None when ``y`` is malformed (a missing key, a wrong size)."""
+def _pieces(y: dict, spans: tuple) -> tuple | None:
+    """``(eq, ineq, ub, lb, λ)`` of the duals ``y`` (λ the cones' multipliers concatenated),
+    or None when ``y`` is malformed (a missing key, a cone multiplier of the wrong size)."""
     try:
         soc = y["soc"]
-        if len(soc) != len(spans):
-            return None
-        for (o, _, o2), ls in zip(spans, soc, strict=True):
-            if len(ls) != o2 - o:
+        if soc or spans:
+            if len(soc) != len(spans):
                 return None
-        v = np.concatenate((x, y["eq"], y["ineq"], y["ub"], y["lb"], *soc))
+            for (o, _, o2), ls in zip(spans, soc, strict=True):
+                if len(ls) != o2 - o:
+                    return None
+            lam = np.concatenate(soc) if soc else _EMPTY
+        else:
+            lam = _EMPTY
+        return y["eq"], y["ineq"], y["ub"], y["lb"], lam
     except (KeyError, ValueError, TypeError, IndexError):
         return None
-    if v.shape != (size,):
+
+
+def _stack(x: np.ndarray, parts: tuple, w0: int, w1: int, size: int) -> np.ndarray | None:
+    """The stacked vector ``(x, y_eq, y_ineq, y_ub, y_lb, λ_1, …)`` of :meth:`Program._check`
+    (float) from :func:`_pieces`, or None when a piece has the wrong size or type."""
+    nv = x.shape[0]
+    want = (w0 - nv, w1 - w0 - 2 * nv, nv, nv, size - w1)
+    try:
+        arrs = [np.asarray(a) for a in parts]
+        if any(a.ndim != 1 or a.shape[0] != n for a, n in zip(arrs, want, strict=True)):
+            return None
+        v = np.concatenate((x, *arrs))
+    except (ValueError, TypeError):
         return None
-    if v.dtype != np.float64:
+    if v.dtype != _F64:
         if v.dtype.kind not in "biuf":
             return None
         v = v.astype(float)
     return v
+
+
+def _float_parts(parts: tuple) -> tuple | None:
+    """The pieces as 1-D float64 arrays (what the numba kernels take), or None."""
+    out = []
+    for a in parts:
+        if a.__class__ is not np.ndarray or a.dtype != _F64:
+            try:
+                a = np.asarray(a)
+            except (ValueError, TypeError):
+                return None
+            if a.dtype.kind not in "biuf":
+                return None
+            a = a.astype(float)
+        if a.ndim != 1:
+            return None
+        out.append(a)
+    return tuple(out)
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
@@ -564,14 +599,19 @@ class Program:
         """
         E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()
         kern = _kernels()
-        v = None if y is None else _stack(x, y, spans, Z.shape[1])
+        parts = None if y is None else _pieces(y, spans)
+        if parts is not None and kern is not None:
+            parts = _float_parts(parts)
         last = self._cache.get("last_check")
-        if last is not None and last[0] is x:  # the primal part of this very x (read-only)
+        # the primal part of this very x (read-only); its slacks s, sv are None when it came
+        # from the fused kernel, and only a KKT check needs them
+        if last is not None and last[0] is x and (parts is None or last[2] is not None):
             res, s, sv = last[1:]
         elif kern is not None:
-            if v is not None:
-                res, s, sv, obj, worst, ymax = kern.primal_kkt(
-                    E, r, self.A, self.b, K, k, sa, x, self.P, self.q, Z, v, w0, w1)
+            if parts is not None:
+                res, obj, worst, ymax = kern.primal_kkt(
+                    E, r, self.A, self.b, K, k, sa, x, self.P, self.q, Z, w0, w1, *parts)
+                s = sv = None
             else:
                 res, s, sv, obj = kern.primal(E, r, self.A, self.b, K, k, sa, x,
                                               self.P, self.q)  # fmt: skip
@@ -580,7 +620,7 @@ class Program:
             if not x.flags.writeable and x.flags.owndata:  # a Solution's x: duals may follow
                 self._cache["last_check"] = (x, res, s, sv)
                 self._cache["last_objective"] = (x, obj)
-            if v is not None:
+            if parts is not None:
                 return res, worst / (max(big, ymax) * self.rhs_scale())
         else:
             if not math.isfinite(float(x.sum())):
@@ -596,11 +636,14 @@ class Program:
                     res = max(res, math.hypot(*sv[o1:o2]) - sv[o])
             if not x.flags.writeable and x.flags.owndata:  # a Solution's x: duals may follow
                 self._cache["last_check"] = (x, res, s, sv)
-        if v is None:  # no duals, or malformed ones
+        if parts is None:  # no duals, or malformed ones
             return res, math.nan
         if kern is not None:
-            worst, ymax = kern.kkt(Z, self.q, v, s, sv, sa, w0, w1)
+            worst, ymax = kern.kkt_parts(Z, self.q, x, *parts, s, sv, sa, w0, w1)
             return res, worst / (max(big, ymax) * self.rhs_scale())
+        v = _stack(x, parts, w0, w1, Z.shape[1])
+        if v is None:
+            return res, math.nan
         try:
             nv = x.shape[0]
             # |stationarity|, |w ∘ slack| (complementarity; stray multipliers of infinite

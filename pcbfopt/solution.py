@@ -136,7 +136,7 @@ class Solution:
                 backend_status = f"{backend_status} (no finite solution vector returned)".strip()
             y = None
         else:
-            xv.flags.writeable = False
+            xv.setflags(write=False)
             if y is not None and status is Status.optimal:
                 # the duals' KKT residual in the same pass (one numba call): verify_kkt, which
                 # follows on a fresh Solution, takes it from the program's cache
