@@ -250,6 +250,25 @@ def _qp_setup(program: Program, settings: dict) -> _QPSetup | None:
     return hit
 
 
+def _status(stats: dict) -> tuple[Status, str]:
+    text = str(stats.get("return_status", "unknown"))
+    if stats.get("success", False):
+        return Status.optimal, text
+    status = STATUS_MAP.get(text, Status.error)
+    if status is Status.optimal:
+        status = Status.error
+    if "infeasib" in text.lower():
+        status = Status.infeasible
+    return status, text
+
+
+def _duals(setup: _QPSetup, la: np.ndarray, lx: np.ndarray) -> dict:
+    """pcbfopt's duals from qpOASES' signed multipliers (new arrays)."""
+    me = setup.me
+    return {"eq": setup.U @ la[:me] if me else _EMPTY, "ineq": np.maximum(la[me:], 0.0),
+            "lb": np.maximum(-lx, 0.0), "ub": np.maximum(lx, 0.0), "soc": []}
+
+
 def solve(program: Program, settings: dict) -> Solution:
     """Solve a cone-free program with qpOASES through ``casadi.conic``."""
     t0 = time.perf_counter()
@@ -263,9 +282,11 @@ def solve(program: Program, settings: dict) -> Solution:
             t1 = time.perf_counter()
             setup.ev()
             t2 = time.perf_counter()
-            stats = setup.buf.stats()
-            # copies: the buffer's outputs are overwritten by the next call
-            xo, la, lx = setup.x.copy(), setup.lam_a.copy(), setup.lam_x.copy()
+            status, text = _status(setup.buf.stats())
+            # the buffer's outputs are overwritten by the next call: x copied, the duals
+            # made new by _duals, while the lock is held
+            x, y = (None, None) if status is Status.infeasible or status is Status.error else (
+                setup.x.copy(), _duals(setup, setup.lam_a, setup.lam_x))
         finally:
             lock.release()
     else:
@@ -274,26 +295,13 @@ def solve(program: Program, settings: dict) -> Solution:
         t1 = time.perf_counter()
         out = fn(**args)
         t2 = time.perf_counter()
-        stats = fn.stats()
-        # DM.nonzeros() (a list) is 5x faster than DM.full() for these dense vectors
-        xo = np.array(out["x"].nonzeros())
-        la = np.array(out["lam_a"].nonzeros())
-        lx = np.array(out["lam_x"].nonzeros())
-    text = str(stats.get("return_status", "unknown"))
-    if stats.get("success", False):
-        status = Status.optimal
-    else:
-        status = STATUS_MAP.get(text, Status.error)
-        if status is Status.optimal:
-            status = Status.error
-        if "infeasib" in text.lower():
-            status = Status.infeasible
-    x = y = None
-    if status is not Status.infeasible and status is not Status.error:
-        x = xo
-        me = setup.me
-        y = {"eq": setup.U @ la[:me] if me else _EMPTY, "ineq": np.maximum(la[me:], 0.0),
-             "lb": np.maximum(-lx, 0.0), "ub": np.maximum(lx, 0.0), "soc": []}
+        status, text = _status(fn.stats())
+        x = y = None
+        if status is not Status.infeasible and status is not Status.error:
+            # DM.nonzeros() (a list) is 5x faster than DM.full() for these dense vectors
+            x = np.array(out["x"].nonzeros())
+            y = _duals(setup, np.array(out["lam_a"].nonzeros()),
+                       np.array(out["lam_x"].nonzeros()))
     return Solution.from_backend(
         program, NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
         solve_time_s=t2 - t1,

@@ -103,7 +103,14 @@ def validate(backend: str, settings: dict) -> None:
     check_settings(backend, settings, setting_names() | PCBFOPT_SETTINGS)
 
 
+_BY_ID: dict[int, tuple] = {}
+
+
 def _settings(settings: dict) -> Any:
+    # the Solver passes the same (never mutated) dict at every call: found by identity first
+    hit = _BY_ID.get(id(settings))
+    if hit is not None and hit[0] is settings:
+        return hit[1]
     import clarabel
 
     try:
@@ -112,6 +119,9 @@ def _settings(settings: dict) -> Any:
     except TypeError:
         key = hit = None
     if hit is not None:
+        if len(_BY_ID) >= 64:
+            _BY_ID.clear()
+        _BY_ID[id(settings)] = (settings, hit)
         return hit
     check_settings(NAME, settings, setting_names() | PCBFOPT_SETTINGS)
     s = clarabel.DefaultSettings()
@@ -124,6 +134,9 @@ def _settings(settings: dict) -> Any:
             raise SolverError(f"backend 'clarabel': setting {k} = {v!r} rejected ({exc})") from None
     if key is not None:
         _SETTINGS_CACHE[key] = s
+        if len(_BY_ID) >= 64:
+            _BY_ID.clear()
+        _BY_ID[id(settings)] = (settings, s)  # keeps settings alive: its id is not reused
     return s
 
 
@@ -131,7 +144,7 @@ class _Form:
     """Clarabel's matrices of one program (cached on the program)."""
 
     __slots__ = ("P", "q", "A", "Adense", "b", "cones", "dims", "m_eq", "m_in", "lbi", "ubi",
-                 "soc_dims", "soc_array", "scales")
+                 "soc_dims", "soc_array", "scales", "slices")
 
     def __init__(self, program: Program) -> None:
         import clarabel
@@ -170,6 +183,10 @@ class _Form:
         self.soc_dims = soc_dims
         self.soc_array = np.array(soc_dims, dtype=np.int64)
         self.scales: tuple | None = None  # polish's (tau, gscale, residual bound), on use
+        # the blocks of z = (eq, ineq, ub, lb, cones…) as slices, for _duals
+        o = np.cumsum([0, program.n_eq, program.n_in, ubi.size, lbi.size, *soc_dims])
+        self.slices = (slice(o[0], o[1]), slice(o[1], o[2]), slice(o[2], o[3]),
+                       slice(o[3], o[4]), [slice(o[4 + j], o[5 + j]) for j in range(len(soc_dims))])
 
 
 def _form(program: Program) -> _Form:
@@ -181,23 +198,16 @@ def _form(program: Program) -> _Form:
 
 
 def _duals(program: Program, f: _Form, z: np.ndarray) -> dict:
+    s_eq, s_in, s_ub, s_lb, s_soc = f.slices
     nv = program.nv
-    i = 0
-    y_eq = z[i:i + f.m_eq]
-    i += f.m_eq
-    y_in = z[i:i + f.m_in]
-    i += f.m_in
     y_ub = np.zeros(nv)
-    y_ub[f.ubi] = z[i:i + f.ubi.size]
-    i += f.ubi.size
+    if f.ubi.size:
+        y_ub[f.ubi] = z[s_ub]
     y_lb = np.zeros(nv)
-    y_lb[f.lbi] = z[i:i + f.lbi.size]
-    i += f.lbi.size
-    soc = []
-    for k in f.soc_dims:
-        soc.append(z[i:i + k])
-        i += k
-    return {"eq": y_eq, "ineq": y_in, "lb": y_lb, "ub": y_ub, "soc": soc}
+    if f.lbi.size:
+        y_lb[f.lbi] = z[s_lb]
+    return {"eq": z[s_eq], "ineq": z[s_in], "lb": y_lb, "ub": y_ub,
+            "soc": [z[sl] for sl in s_soc]}
 
 
 def polish(program: Program, f: _Form, x: np.ndarray, z: np.ndarray
