@@ -55,6 +55,7 @@ def _span_array(spans: tuple) -> np.ndarray:
     return a
 _MINRED = np.minimum.reduce
 _F64 = np.dtype(np.float64)
+_ND = np.ndarray
 
 
 def _pieces(y: dict, spans: tuple) -> tuple | None:
@@ -109,7 +110,7 @@ def _float_parts(parts: tuple) -> tuple | None:
             a = a.astype(float)
         if a.ndim != 1:
             return None
-        out.append(a)
+        out.append(np.ascontiguousarray(a))
     return tuple(out)
 
 
@@ -598,10 +599,16 @@ class Program:
         solve.
         """
         E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()
-        kern = _kernels()
+        kern = _KERNELS if _KERNELS is not False else _kernels()
         parts = None if y is None else _pieces(y, spans)
         if parts is not None and kern is not None:
-            parts = _float_parts(parts)
+            eq, ineq, ub, lb, lam = parts
+            if not (eq.__class__ is _ND and ineq.__class__ is _ND and ub.__class__ is _ND
+                    and lb.__class__ is _ND and lam.__class__ is _ND and eq.dtype is _F64
+                    and ineq.dtype is _F64 and ub.dtype is _F64 and lb.dtype is _F64
+                    and lam.dtype is _F64 and eq.ndim == 1 and ineq.ndim == 1
+                    and ub.ndim == 1 and lb.ndim == 1 and lam.ndim == 1):
+                parts = _float_parts(parts)  # what the kernels take, or None
         last = self._cache.get("last_check")
         # the primal part of this very x (read-only); its slacks s, sv are None when it came
         # from the fused kernel, and only a KKT check needs them

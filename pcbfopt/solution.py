@@ -27,6 +27,9 @@ if TYPE_CHECKING:
 
 __all__ = ["Status", "Solution", "OPTIMAL_TOL", "DUAL_TOL", "kkt_residual"]
 
+_ND = np.ndarray
+_F64 = np.dtype(np.float64)
+
 OPTIMAL_TOL = 1e-6
 """Relative primal-residual tolerance of ``optimal``: residual ≤ OPTIMAL_TOL · rhs_scale."""
 
@@ -122,12 +125,15 @@ class Solution:
         status = raw_status if raw_status.__class__ is Status else Status(raw_status)
         xv: np.ndarray | None = None
         if x is not None and status is not Status.infeasible and status is not Status.error:
-            xv = np.asarray(x, dtype=float)
-            if xv is x and not xv.flags.owndata:
-                xv = xv.copy()
-            if xv.ndim != 1:
-                xv = xv.reshape(-1)
-            if xv.shape[0] != program.nv:
+            if x.__class__ is _ND and x.dtype is _F64 and x.ndim == 1 and x.flags.owndata:
+                xv = x  # the common case: a fresh float vector, taken as it is
+            else:
+                xv = np.asarray(x, dtype=float)
+                if xv is x and not xv.flags.owndata:
+                    xv = xv.copy()
+                if xv.ndim != 1:
+                    xv = xv.reshape(-1)
+            if xv.shape[0] != program.P.shape[0]:
                 xv = None
         if xv is None:
             residual = math.nan
@@ -151,8 +157,10 @@ class Solution:
                 if status is Status.optimal or status is Status.inaccurate:
                     status = Status.error
                     backend_status = f"{backend_status} (non-finite solution vector)".strip()
-            elif status is Status.optimal and not residual <= OPTIMAL_TOL * program.rhs_scale():
-                status = Status.inaccurate
+            elif status is Status.optimal and not residual <= OPTIMAL_TOL:
+                # rhs_scale ≥ 1: only a residual above OPTIMAL_TOL (or nan) needs the scale
+                if not residual <= OPTIMAL_TOL * program.rhs_scale():
+                    status = Status.inaccurate
 
         if xv is None:
             u = mu = objective = None
@@ -168,14 +176,16 @@ class Solution:
             if mi == -1:
                 mi = cache["mu_index"] = program.mu_index
             mu = None if mi is None else float(xv[mi])
-            objective = program._objective(xv)
+            last = cache.get("last_objective")  # from the residual check of this very x
+            objective = last[1] if last is not None and last[0] is xv else program._objective(xv)
         sol = object.__new__(cls)
-        sol.__dict__.update(
-            status=status, x=xv, u=u, mu=mu, y=y, objective=objective, backend=backend,
-            backend_status=str(backend_status), build_time_s=float(build_time_s),
-            solve_time_s=float(solve_time_s), primal_residual=residual,
-            info=info if info is not None else {},
-        )
+        sol.__dict__.update({
+            "status": status, "x": xv, "u": u, "mu": mu, "y": y, "objective": objective,
+            "backend": backend, "backend_status": backend_status
+            if backend_status.__class__ is str else str(backend_status),
+            "build_time_s": float(build_time_s), "solve_time_s": float(solve_time_s),
+            "primal_residual": residual, "info": info if info is not None else {},
+        })
         return sol
 
     @classmethod

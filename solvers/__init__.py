@@ -214,7 +214,7 @@ class Solver:
     >>> for prog in programs: sol = fast.solve(prog)       # doctest: +SKIP
     """
 
-    __slots__ = ("backend", "settings", "facets", "verify", "_fn", "_merged", "_cones")
+    __slots__ = ("backend", "settings", "facets", "verify", "_fn", "_merged", "_cones", "_pkey")
 
     def __init__(self, backend: str = "clarabel", **settings: Any) -> None:
         spec, mod, flags = _module(backend)
@@ -235,6 +235,7 @@ class Solver:
         self._fn = fn
         self._merged = merged
         self._cones = bool(flags.CONES)
+        self._pkey = ("polytope", facets)  # the key of Program.to_polytope's cache
 
     def solve(self, program: Program) -> Solution:
         """Solve ``program``; never raises for a solver failure (see :func:`solve`)."""
@@ -245,7 +246,8 @@ class Solver:
             t_conv = 0.0
         else:
             t0 = time.perf_counter()
-            prog = program.to_polytope(self.facets)
+            # Program.to_polytope's own cache entry, read directly (the call costs more)
+            prog = program._cache.get(self._pkey) or program.to_polytope(self.facets)
             t_conv = time.perf_counter() - t0
         if prog.trivially_infeasible:
             return Solution.failed(self.backend, "lb > ub (detected by pcbfopt)",
@@ -258,8 +260,9 @@ class Solver:
         if self.verify:
             sol.verify_kkt(prog)
         if prog is not program:  # the Solution is ours until returned: record the conversion
-            object.__setattr__(sol, "build_time_s", sol.build_time_s + t_conv)
-            sol.info["facets"] = prog.polytope_facets
+            d = sol.__dict__
+            d["build_time_s"] += t_conv
+            d["info"]["facets"] = prog.polytope_facets
         return sol
 
     def __repr__(self) -> str:
