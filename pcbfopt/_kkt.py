@@ -20,7 +20,7 @@ import math
 import numba as _nb
 import numpy as np
 
-__all__ = ["primal", "kkt", "stack", "primal_kkt", "kkt_parts"]
+__all__ = ["primal", "kkt", "stack", "primal_kkt", "kkt_parts", "signed_qp"]
 
 _JIT = {"cache": True, "error_model": "numpy"}
 
@@ -74,6 +74,11 @@ def primal(E, r, A, b, K, k, spans, x, P, q):
 def kkt(Z, q, v, s, sv, spans, w0, w1):
     """(worst unscaled KKT violation, max |dual|) at the stacked vector v (see the module)."""
     nv = q.shape[0]
+    tot = 0.0
+    for j in range(v.shape[0]):
+        tot += v[j]
+    if tot != tot:  # a nan multiplier (or ±inf ones): nan, as the numpy form, never a pass
+        return math.nan, math.nan
     worst = 0.0
     for i in range(nv):  # stationarity
         e = q[i]
@@ -139,3 +144,26 @@ def kkt_parts(Z, q, x, eq, ineq, ub, lb, lam, s, sv, spans, w0, w1):
     if not ok:
         return math.nan, 0.0
     return kkt(Z, q, v, s, sv, spans, w0, w1)
+
+
+@_nb.njit(**_JIT)
+def signed_qp(E, r, A, b, K, k, spans, x, P, q, Z, w0, w1, lrow, lbnd):
+    """A cone- and equality-free QP backend's signed multipliers (``lrow`` of the rows
+    ``G x ≤ h``, ``lbnd`` of the bounds: + upper active, − lower active) as pcbfopt's duals
+    ``(ineq, lb, ub)`` = ``(max(lrow, 0), max(−lbnd, 0), max(lbnd, 0))`` (nan kept), with
+    :func:`primal_kkt` on them: ``(ineq, lb, ub, residual, objective, worst, ymax)``."""
+    nv = x.shape[0]
+    ineq = np.empty(lrow.shape[0])
+    lb = np.empty(nv)
+    ub = np.empty(nv)
+    for i in range(lrow.shape[0]):
+        e = lrow[i]
+        ineq[i] = 0.0 if e < 0.0 else e  # nan stays nan, as np.maximum
+    for j in range(nv):
+        e = lbnd[j]
+        ub[j] = 0.0 if e < 0.0 else e
+        lb[j] = 0.0 if -e < 0.0 else -e
+    none = np.empty(0)
+    res, obj, worst, ymax = primal_kkt(E, r, A, b, K, k, spans, x, P, q, Z, w0, w1, none,
+                                       ineq, ub, lb, none)
+    return ineq, lb, ub, res, obj, worst, ymax

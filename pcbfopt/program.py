@@ -598,6 +598,10 @@ class Program:
         one numba call for both parts (:func:`pcbfopt._kkt.primal_kkt`): this runs at every
         solve.
         """
+        if y is not None:  # computed with these very duals (from_backend, _signed_duals)
+            done = self._cache.get("last_kkt")
+            if done is not None and done[0] is x and done[1] is y:
+                return done[2], done[3]
         E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()
         kern = _KERNELS if _KERNELS is not False else _kernels()
         parts = None if y is None else _pieces(y, spans)
@@ -675,6 +679,32 @@ class Program:
         except (KeyError, ValueError, TypeError, IndexError):
             return res, math.nan
         return res, worst / (big * self.rhs_scale())
+
+    def _signed_duals(self, x: np.ndarray, lrow: np.ndarray, lbnd: np.ndarray) -> dict | None:
+        """pcbfopt's duals ``y`` of a QP backend's signed multipliers (``lrow`` of ``G x ≤ h``,
+        ``lbnd`` of the bounds, + upper / − lower), made in one numba call
+        (:func:`pcbfopt._kkt.signed_qp`) with the residual and KKT checks of ``(x, y)``, which
+        are kept for :meth:`Solution.from_backend` and :meth:`Solution.verify_kkt` (``x``
+        must be the owned read-only vector passed on to ``from_backend``). None (the caller
+        maps the multipliers itself) without numba, with equalities or cones, or for other
+        arrays than 1-D float64 of the right sizes."""
+        kern = _KERNELS if _KERNELS is not False else _kernels()
+        if (kern is None or self.cones or self.A.shape[0] or x.flags.writeable
+                or not x.flags.owndata or lrow.__class__ is not _ND or lbnd.__class__ is not _ND
+                or lrow.dtype is not _F64 or lbnd.dtype is not _F64 or lrow.ndim != 1
+                or lbnd.ndim != 1 or lrow.shape[0] != self.G.shape[0]
+                or lbnd.shape[0] != x.shape[0]):
+            return None
+        E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()
+        ineq, lb, ub, res, obj, worst, ymax = kern.signed_qp(
+            E, r, self.A, self.b, K, k, sa, x, self.P, self.q, Z, w0, w1, lrow, lbnd)
+        y = {"eq": _EMPTY, "ineq": ineq, "lb": lb, "ub": ub, "soc": []}
+        if res != math.inf:
+            cache = self._cache
+            cache["last_check"] = (x, res, None, None)
+            cache["last_objective"] = (x, obj)
+            cache["last_kkt"] = (x, y, res, worst / (max(big, ymax) * self.rhs_scale()))
+        return y
 
     def _objective(self, x: np.ndarray) -> float:
         """½xᵀPx + qᵀx at x (taken from the last :meth:`_check` of this very x when it has it)."""

@@ -147,7 +147,7 @@ class Solution:
                 # the duals' KKT residual in the same pass (one numba call): verify_kkt, which
                 # follows on a fresh Solution, takes it from the program's cache
                 residual, kkt = program._check(xv, y)  # inf when x is not finite
-                program._cache["last_kkt"] = (xv, y, kkt)
+                program._cache["last_kkt"] = (xv, y, residual, kkt)
             else:
                 residual = program._check(xv, None)[0]  # inf when x is not finite
             if residual == math.inf:
@@ -212,7 +212,7 @@ class Solution:
             return self
         last = program._cache.pop("last_kkt", None)  # from from_backend: this very (x, y)
         if last is not None and last[0] is self.x and last[1] is self.y:
-            kkt = last[2]
+            kkt = last[3]
         else:
             kkt = program._check(self.x, self.y)[1]
         self.info["kkt_residual"] = kkt

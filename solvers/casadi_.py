@@ -285,8 +285,13 @@ def solve(program: Program, settings: dict) -> Solution:
             status, text = _status(setup.buf.stats())
             # the buffer's outputs are overwritten by the next call: x copied, the duals
             # made new by _duals, while the lock is held
-            x, y = (None, None) if status is Status.infeasible or status is Status.error else (
-                setup.x.copy(), _duals(setup, setup.lam_a, setup.lam_x))
+            x = y = None
+            if status is not Status.infeasible and status is not Status.error:
+                x = setup.x.copy()
+                x.setflags(write=False)
+                # duals and pcbfopt's residual/KKT checks in one numba call where it applies
+                y = (program._signed_duals(x, setup.lam_a, setup.lam_x) if not setup.me
+                     else None) or _duals(setup, setup.lam_a, setup.lam_x)
         finally:
             lock.release()
     else:

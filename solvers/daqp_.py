@@ -142,13 +142,21 @@ def solve(program: Program, settings: dict) -> Solution:
         lam = inf["lam"]
         nv = program.nv
         b = lam[:nv]
-        y = {
-            "eq": _EMPTY if U is None else U @ lam[nv:nv + me],
-            "ineq": np.maximum(lam[nv + me:], 0.0),
-            "lb": np.maximum(-b, 0.0),
-            "ub": np.maximum(b, 0.0),
-            "soc": [],
-        }
+        if U is None and x.__class__ is np.ndarray:
+            # duals and pcbfopt's residual/KKT checks in one numba call where it applies, on
+            # the owned copy of x that from_backend would make (DAQP's x is a memoryview's)
+            if not x.flags.owndata:
+                x = x.copy()
+            x.setflags(write=False)
+            y = program._signed_duals(x, lam[nv:], b)
+        if y is None:
+            y = {
+                "eq": _EMPTY if U is None else U @ lam[nv:nv + me],
+                "ineq": np.maximum(lam[nv + me:], 0.0),
+                "lb": np.maximum(-b, 0.0),
+                "ub": np.maximum(b, 0.0),
+                "soc": [],
+            }
     return Solution.from_backend(
         program, NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
         solve_time_s=t2 - t1, info={"iterations": int(inf.get("iterations", -1))},

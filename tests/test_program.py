@@ -340,3 +340,50 @@ def test_shared_structure_cache_keeps_programs_apart():
         q = p.to_polytope(8)
         assert np.allclose(q.G, G) and np.allclose(q.h, h) and q.polytope_facets == 8
         assert not q.G.flags.writeable and not q.h.flags.writeable
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), nv=st.integers(1, 4))
+def test_signed_duals_equal_the_reference_mapping_and_checks(seed, nv):
+    """Program._signed_duals (QP backends' multipliers and both checks in one numba call) gives
+    the duals of the np.maximum mapping and the residual/KKT residual of the numpy engine."""
+    import pcbfopt.program as prog_mod
+
+    if prog_mod._kernels() is None:
+        pytest.skip("numba not installed: the backends map the multipliers themselves")
+    rng = np.random.default_rng(seed)
+    m = int(rng.integers(1, 6))
+    lb = np.where(rng.random(nv) < 0.5, -np.inf, -rng.random(nv))
+    ub = np.where(rng.random(nv) < 0.5, np.inf, rng.random(nv))
+    p = Program(np.diag(rng.random(nv) + 0.1), rng.normal(size=nv), G=rng.normal(size=(m, nv)),
+                h=rng.normal(size=m), lb=lb, ub=ub)
+    x = rng.normal(size=nv)
+    x.setflags(write=False)
+    lrow, lbnd = rng.normal(size=m), rng.normal(size=nv)
+    if seed % 5 == 0:
+        lrow[0] = np.nan  # kept: the KKT check must fail, not see a zero
+    y = p._signed_duals(x, lrow, lbnd)
+    want = {"ineq": np.maximum(lrow, 0.0), "lb": np.maximum(-lbnd, 0.0),
+            "ub": np.maximum(lbnd, 0.0)}
+    for key, val in want.items():
+        np.testing.assert_array_equal(y[key], val)
+    assert y["eq"].shape == (0,) and y["soc"] == []
+    got = p._check(x, y)  # the kept values
+    saved = prog_mod._KERNELS
+    try:
+        prog_mod._KERNELS = None
+        fresh = Program(p.P, p.q, G=p.G, h=p.h, lb=p.lb, ub=p.ub)
+        ref = fresh._check(np.array(x), y)
+    finally:
+        prog_mod._KERNELS = saved
+    assert got[0] == pytest.approx(ref[0], rel=1e-12, abs=1e-14)
+    if math.isnan(ref[1]):
+        assert math.isnan(got[1])
+    else:
+        assert got[1] == pytest.approx(ref[1], rel=1e-9, abs=1e-14)
+    sol = Solution.from_backend(p, "test", Status.optimal, x, y=y)
+    assert sol.primal_residual == got[0]
+    assert sol.objective == pytest.approx(float(x @ (0.5 * p.P @ x + p.q)), rel=1e-12)
+    # not for a writable x, equalities, or arrays of the wrong size
+    assert p._signed_duals(np.array(x), lrow, lbnd) is None
+    assert p._signed_duals(x, lrow[:-1], lbnd) is None
