@@ -43,7 +43,7 @@ from ._optional import as_tuple as _tup
 from ._optional import flat as _flat
 from ._tiny import ld_mat, ld_vec, msub, quad, sq_norm, sym_norm, sym_norm_bound, vexp, vsub
 
-__all__ = ["FAMILIES", "cloud_pass", "sharp_log_weights", "log_kernel_sums"]
+__all__ = ["FAMILIES", "cloud_pass", "copies_kernel_sums", "sharp_weights", "log_kernel_sums"]
 
 FAMILIES = 11
 """Number of exponent families of :func:`cloud_pass` (see the module docstring)."""
@@ -138,7 +138,7 @@ def _store_chunk(o, m, lbmax, lbmin, cnt, bad, dead_bad, s, sq, k):
 
 
 @_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
-def _chunk_max(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
+def _chunk_max(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
                y0, o):  # fmt: skip
     # maxima, ℓ(ȳ) max/min, support size, finiteness flags
     m = _NEG
@@ -147,7 +147,7 @@ def _chunk_max(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, 
     cnt = 0
     bad = 0
     dead_bad = 0
-    for j in range(lo, hi):
+    for j in range(logw.shape[0]):
         lw, lb, l0, gx, gr, gt = _exponents(
             j, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0
         )
@@ -174,7 +174,7 @@ _BOUND = 50.0  # the product form's margins (see _pass_py)
 
 
 @_nb.njit(inline="always")
-def _sums_direct(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
+def _sums_direct(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
                  y0, k):  # fmt: skip
     # Σ exp(e_f − k_f) per family (11 exponentials a particle), Σ exp(2(v − k_2)), the support
     # size and chk = Σ (f − f) over every particle's terms (0 iff all are finite)
@@ -182,7 +182,7 @@ def _sums_direct(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx
     sq = 0.0
     cnt = 0.0
     chk = 0.0
-    for j in range(lo, hi):
+    for j in range(logw.shape[0]):
         lw, lb, l0, gx, gr, gt = _exponents(
             j, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0
         )
@@ -201,7 +201,7 @@ def _fexp(e):
 
 
 @_nb.njit(inline="always")
-def _sums_product(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
+def _sums_product(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
                   ybar, y0, k, h):  # fmt: skip
     # The same sums with 7 exponentials a particle instead of 11: the kernel families as
     # products E·G, E = exp(lw − k_0) or exp(v − k_2), G = exp(g_ν − h_ν) (ν = x, r, t, joint),
@@ -212,7 +212,7 @@ def _sums_product(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, c
     cnt = 0.0
     chk = 0.0
     hx, hr, ht, hj = h
-    for j in range(lo, hi):
+    for j in range(logw.shape[0]):
         lw, lb, l0, gx, gr, gt = _exponents(
             j, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0
         )
@@ -237,7 +237,7 @@ def _sums_product(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, c
 
 
 @_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
-def _chunk_one(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
+def _chunk_one(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
                y0, k, h, prod, o):  # fmt: skip
     # One sweep of the sums at shifts k (prod: the product form at k_0 + h, k_2 + h), then a
     # light loop for ℓ(ȳ)'s max/min (a max or a store in the sums' loop keeps LLVM from
@@ -245,17 +245,17 @@ def _chunk_one(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, 
     # is not finite (a term overflowed), some term of a particle is ±inf or NaN (chk ≠ 0; the
     # flags are _chunk_max's), or (prod) an E factor may exceed e^_BOUND.
     if prod:
-        s, sq, cnt, chk = _sums_product(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs,
+        s, sq, cnt, chk = _sums_product(logw, a, M, c, xh, Dinv, paper, x, r, t, xs,
                                         rs, ts, cx, cr, ct, ybar, y0, k, h)  # fmt: skip
         kk = (k[0], k[1], k[2], k[0] + h[0], k[0] + h[1], k[0] + h[2], k[0] + h[3],
               k[2] + h[0], k[2] + h[1], k[2] + h[2], k[2] + h[3])  # fmt: skip
     else:
-        s, sq, cnt, chk = _sums_direct(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs,
+        s, sq, cnt, chk = _sums_direct(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs,
                                        ts, cx, cr, ct, ybar, y0, k)  # fmt: skip
         kk = k
     lbmax = -np.inf
     lbmin = np.inf
-    for j in range(lo, hi):
+    for j in range(logw.shape[0]):
         lw, lb, l0, gx, gr, gt = _exponents(
             j, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0
         )
@@ -271,7 +271,7 @@ def _chunk_one(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, 
 
 
 @_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
-def _chunk_sums(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
+def _chunk_sums(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
                 y0, o):  # fmt: skip
     # the sums of the chunk relative to its own maxima (row o's maxima columns)
     k = (
@@ -280,7 +280,7 @@ def _chunk_sums(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx,
     )  # fmt: skip
     s = _ZERO
     sq = 0.0
-    for j in range(lo, hi):
+    for j in range(logw.shape[0]):
         lw, lb, l0, gx, gr, gt = _exponents(
             j, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0
         )
@@ -294,12 +294,12 @@ def _chunk_sums(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx,
 
 
 @_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
-def _chunk_norms(lo, hi, logw, M, R, like, o):
+def _chunk_norms(logw, M, R, like, o):
     # max ‖M_j‖ and max ‖M_j − M_j1‖ over the support, pruned by an upper bound
     mn = 0.0
     md = 0.0
     bad = 0
-    for j in range(lo, hi):
+    for j in range(logw.shape[0]):
         if not logw[j] > -np.inf:
             continue
         A = ld_mat(M, j, like)
@@ -321,18 +321,29 @@ def _shift(m):
     return m if m > -np.inf else 0.0  # an empty family sums to 0 (no −inf − (−inf))
 
 
+@_nb.njit(inline="always")
+def _views(lo, hi, n, logw, a, M, c, xh, x, r, t):
+    """Particles lo..hi − 1 of the (flat) arrays, as views: every chunk-level loop runs from 0.
+    (A loop from a run-time offset lo kept LLVM from vectorising the sharp weights' loop: 0.84
+    against 0.26 ms at N = 1e5.)"""
+    nn = n * n
+    return (logw[lo:hi], a[lo * n : hi * n], M[lo * nn : hi * nn], c[lo:hi],
+            xh[lo * n : hi * n], x[lo * n : hi * n], r[lo:hi], t[lo:hi])  # fmt: skip
+
+
 def _pass_py(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0, sound,
              j1, out, nch):  # fmt: skip
     N = logw.shape[0]
+    n = len(ybar)
     step = (N + nch - 1) // nch
     R = ld_mat(M, j1, Dinv)
     # chunk 0: maxima, then sums at them; its maxima are every other chunk's shift
     o = out[0]
-    hi0 = min(N, step)
-    _chunk_max(0, hi0, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
-               ybar, y0, o)  # fmt: skip
-    _chunk_sums(0, hi0, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
-                ybar, y0, o)  # fmt: skip
+    lw_, a_, M_, c_, xh_, x_, r_, t_ = _views(0, min(N, step), n, logw, a, M, c, xh, x, r, t)
+    _chunk_max(lw_, a_, M_, c_, xh_, Dinv, paper, x_, r_, t_, xs, rs, ts, cx, cr, ct, ybar, y0,
+               o)  # fmt: skip
+    _chunk_sums(lw_, a_, M_, c_, xh_, Dinv, paper, x_, r_, t_, xs, rs, ts, cx, cr, ct, ybar,
+                y0, o)  # fmt: skip
     k = (o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8], o[9], o[10])
     one = o[_CNT] > 0.0  # one sweep needs finite shifts: chunk 0 has a particle with w > 0
     for f in range(FAMILIES):
@@ -352,30 +363,75 @@ def _pass_py(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, yb
             prod = prod and abs(kk[q] - k[6 + q]) <= _BOUND
     o[_NRM], o[_NRM + 1], o[_NRM + 2] = 0.0, 0.0, 0.0
     if sound:
-        _chunk_norms(0, hi0, logw, M, R, Dinv, o)
+        _chunk_norms(lw_, M_, R, Dinv, o)
     for ch in _nb.prange(1, nch):
-        lo, hi = ch * step, min(N, (ch + 1) * step)
         o = out[ch]
-        if not (one and _chunk_one(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts,
+        lw_, a_, M_, c_, xh_, x_, r_, t_ = _views(ch * step, min(N, (ch + 1) * step), n, logw,
+                                                  a, M, c, xh, x, r, t)  # fmt: skip
+        if not (one and _chunk_one(lw_, a_, M_, c_, xh_, Dinv, paper, x_, r_, t_, xs, rs, ts,
                                    cx, cr, ct, ybar, y0, k, h, prod, o)):  # fmt: skip
-            _chunk_max(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
+            _chunk_max(lw_, a_, M_, c_, xh_, Dinv, paper, x_, r_, t_, xs, rs, ts, cx, cr, ct,
                        ybar, y0, o)  # fmt: skip
-            _chunk_sums(lo, hi, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr,
-                        ct, ybar, y0, o)  # fmt: skip
+            _chunk_sums(lw_, a_, M_, c_, xh_, Dinv, paper, x_, r_, t_, xs, rs, ts, cx, cr, ct,
+                        ybar, y0, o)  # fmt: skip
         o[_NRM], o[_NRM + 1], o[_NRM + 2] = 0.0, 0.0, 0.0
         if sound:
-            _chunk_norms(lo, hi, logw, M, R, Dinv, o)
+            _chunk_norms(lw_, M_, R, Dinv, o)
 
 
 def _sharp_py(logw, a, M, c, y0, like, shift, out, nch):
-    # out_j = log w_j + ℓ_j(y0) − shift (−inf where w_j = 0)
+    # out_j = w_j p_j(y0) e^{−shift} = exp(log w_j + ℓ_j(y0) − shift) (0 where w_j = 0)
     N = logw.shape[0]
+    n = len(y0)
     step = (N + nch - 1) // nch
     for ch in _nb.prange(nch):
-        for j in range(ch * step, min(N, (ch + 1) * step)):
-            lw = logw[j]
-            e = lw + c[j] - 0.5 * quad(ld_mat(M, j, like), vsub(y0, ld_vec(a, j, y0))) - shift
-            out[j] = e if lw > -np.inf else -np.inf
+        lo, hi = ch * step, min(N, (ch + 1) * step)
+        lw_, a_, M_, c_ = logw[lo:hi], a[lo * n : hi * n], M[lo * n * n : hi * n * n], c[lo:hi]
+        o_ = out[lo:hi]  # views: loops from 0 (see _views)
+        for j in range(hi - lo):
+            lw = lw_[j]
+            e = lw + c_[j] - 0.5 * quad(ld_mat(M_, j, like), vsub(y0, ld_vec(a_, j, y0))) - shift
+            o_[j] = vexp(e if lw > -np.inf else -np.inf)
+
+
+def _copies_py(w, th, need, jmax, N, x, r, t, xs, rs, ts, cx, cr, ct, out):
+    # The paper scheme's copies of the top-k weights (w > th, and the first `need` ties w = th)
+    # and their kernel sums, in three serial passes (see copies_kernel_sums).
+    n = w.shape[0]
+    jcut = -1  # the index of the last tie taken (ties to the lower index)
+    seen = 0
+    if need > 0:
+        for j in range(n):
+            if w[j] == th:
+                seen += 1
+                if seen == need:
+                    jcut = j
+                    break
+    weff = 0.0
+    for j in range(n):
+        wj = w[j]
+        weff += wj if (wj > th or (wj == th and j <= jcut)) else 0.0
+    # shifts: the log-kernels of the heaviest particle, which has a copy (N_a ≥ ⌊N/k⌋ ≥ 1)
+    hx = sq_norm(vsub(ld_vec(x, jmax, xs), xs)) * cx
+    hr = (r[jmax] - rs) * (r[jmax] - rs) * cr
+    ht = (t[jmax] - ts) * (t[jmax] - ts) * ct
+    hj = hx + hr + ht
+    tot = 0.0
+    s0 = s1 = s2 = s3 = 0.0
+    for j in range(n):
+        wj = w[j]
+        cj = math.floor((1.0 + 1e-12) * wj * N / weff)  # the reference's expression
+        cj = cj if (wj > th or (wj == th and j <= jcut)) else 0.0
+        gx = sq_norm(vsub(ld_vec(x, j, xs), xs)) * cx
+        gr = (r[j] - rs) * (r[j] - rs) * cr
+        gt = (t[j] - ts) * (t[j] - ts) * ct
+        tot += cj
+        s0 += cj * vexp(gx - hx)
+        s1 += cj * vexp(gr - hr)
+        s2 += cj * vexp(gt - ht)
+        s3 += cj * vexp(gx + gr + gt - hj)
+    out[0], out[1], out[2], out[3] = hx, hr, ht, hj
+    out[4], out[5], out[6], out[7], out[8] = s0, s1, s2, s3, tot
 
 
 def _ksum_py(lc, idx, x, r, t, xs, rs, ts, cx, cr, ct, out, nch):
@@ -418,6 +474,7 @@ def _builds(f, jit):
 
 _pass_kernels = _builds(_pass_py, _JIT_SUM)
 _sharp_kernels = _builds(_sharp_py, _JIT_SUM)
+_copies_kernel = _nb.njit(**_JIT_SUM)(_copies_py)
 _ksum_kernels = _builds(_ksum_py, _JIT_SUM)
 
 
@@ -461,8 +518,9 @@ def cloud_pass(
     return mx, sums, np.array([lbmax, lbmin, mn, md, float(cnt), float(bad), z2])
 
 
-def sharp_log_weights(logw, a, M, c, y0, shift: float) -> np.ndarray:
-    """log w_j + ℓ_j(y0) − shift for every particle (−inf where w_j = 0), one fused pass."""
+def sharp_weights(logw, a, M, c, y0, shift: float) -> np.ndarray:
+    """exp(log w_j + ℓ_j(y0) − shift) for every particle (0 where w_j = 0), one fused pass:
+    with shift = log Σ_j w_j p_j(y0), the weights of z♯(y0)."""
     N = logw.shape[0]
     out = np.empty(N)
     y = _tup(y0)
@@ -470,6 +528,32 @@ def sharp_log_weights(logw, a, M, c, y0, shift: float) -> np.ndarray:
     _sharp_kernels[int(_threaded(N))](logw, _flat(a), _flat(M), c, y, like, float(shift), out,
                                       _chunks(N))  # fmt: skip
     return out
+
+
+def copies_kernel_sums(w, k: int, N: int, x, r, t, xs, rs, ts, cx, cr, ct):
+    """The paper scheme's copies of the k largest weights and their kernel sums, fused.
+
+    The copies: M♯ = the k largest w (ties to the lower index), w_eff = Σ_{M♯} w,
+    N_a = ⌊(1 + 1e-12) w_a N / w_eff⌋ (:func:`pcbfopt.observer.paper_copies`). Returns
+    (Σ_a N_a, log Σ_a N_a γ_f(θ_a) for f = x, r, t, joint), or None when a sum is not finite (a
+    log-kernel exceeds the heaviest copy's by more than ~709, or is NaN: the caller's gather
+    path). The k-th largest weight by one partition of w; then three serial passes (the tie
+    cut, w_eff, the counts with the sums at the heaviest copy's log-kernels)."""
+    n = w.shape[0]
+    if k >= n:
+        th = -np.inf
+        need = 0
+    else:
+        th = float(np.partition(w, n - k)[n - k])  # the k-th largest weight
+        need = k - int(np.count_nonzero(w > th))
+    out = np.empty(9)
+    _copies_kernel(w, th, need, int(np.argmax(w)), float(N), _flat(x), r, t, _tup(xs),
+                   float(rs), float(ts), float(cx), float(cr), float(ct), out)  # fmt: skip
+    sums = out[4:8]
+    if not np.all(np.isfinite(sums)):
+        return None
+    with np.errstate(divide="ignore"):
+        return int(out[8]), out[:4] + np.log(sums)
 
 
 def log_kernel_sums(lc, idx, x, r, t, xs, rs, ts, cx, cr, ct) -> np.ndarray:

@@ -737,12 +737,23 @@ def _copies(w: np.ndarray, sc: Scenario, neff: int | None = None) -> tuple[np.nd
     return idx, counts
 
 
-class _Sharp(NamedTuple):
-    """z♯(y0): normalised log-weights, Σ (w♯_j)², log S_ν(z♯) (ν = x, r, t, joint)."""
+class _Sharp:
+    """z♯(y0): its weights ``w`` (computed on first use: Lemma 2 needs them only when the
+    resampling triggers), Σ (w♯_j)², log S_ν(z♯) (ν = x, r, t, joint)."""
 
-    lws: np.ndarray
-    sum_w2: float
-    log_S: dict
+    __slots__ = ("_w", "_make", "sum_w2", "log_S")
+
+    def __init__(self, make, sum_w2: float, log_S: dict) -> None:
+        self._w = None
+        self._make = make
+        self.sum_w2 = sum_w2
+        self.log_S = log_S
+
+    @property
+    def w(self) -> np.ndarray:
+        if self._w is None:
+            self._w = self._make()
+        return self._w
 
 
 def _sharp(
@@ -751,17 +762,50 @@ def _sharp(
     """The weights of z♯(y0) = update(z, pred, y0, sc) (paper eq. weight update, log w + ℓ(y0)
     − lse; tested equal to the observer's), without its Kalman update, with Σ w♯² and the
     log-sums of z♯. ``st``: the fused pass at this y0, whose sums are reused (only the
-    log-weights are computed then)."""
+    weights are computed then, when asked for)."""
     if _use_numba:
         if st is None:
             ybar = np.zeros(sc.n)  # ℓ(ȳ) is not used here
             st = _stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
-        lws = _cloud.sharp_log_weights(z.logw, pred.a, pred.M, pred.c, y0, st.lse_sharp)
-        return _Sharp(lws, st.sum_w2_sharp, st.log_S_sharp)
+        lse = st.lse_sharp
+        return _Sharp(
+            lambda: _cloud.sharp_weights(z.logw, pred.a, pred.M, pred.c, y0, lse),
+            st.sum_w2_sharp,
+            st.log_S_sharp,
+        )
     v = z.logw + log_likelihood(pred, y0)
     lws = v - logsumexp(v)
     w = np.exp(lws)
-    return _Sharp(lws, float(w @ w), log_S_arrays(lws, z.x, z.r, z.t, sc, engine="numpy"))
+    return _Sharp(
+        lambda: w, float(w @ w), log_S_arrays(lws, z.x, z.r, z.t, sc, engine="numpy")
+    )
+
+
+def _paper_copies_log_A(w: np.ndarray, z: Belief, sc: Scenario, neff: int) -> tuple[int, dict]:
+    """The paper scheme's copies at z♯ (weights w): N' = N − Σ N_a and log A_ν = log Σ_a N_a
+    γ_ν(θ_a) (ν = x, r, t, joint). numba: one fused kernel (:func:`_cloud.copies_kernel_sums`)
+    when ``fresh`` = 0, else the copies of :func:`_copies` and a gathered kernel sum."""
+    ob, th = sc.observer, sc.task
+    N = z.N
+    if _use_numba and int(round(ob.fresh * N)) == 0:
+        fused = _cloud.copies_kernel_sums(
+            w, neff, N, z.x, z.r, z.t, th.x, th.r, th.t, *_log_kernel_coefs(ob)
+        )
+        if fused is not None:
+            n_copies, la = fused
+            return N - n_copies, {nu: float(la[_CH[nu]]) for nu in _CH}
+    idx, counts = _copies(w, sc, neff)
+    keep = counts > 0
+    lc = np.log(counts[keep].astype(np.float64))
+    if _use_numba:
+        la = _cloud.log_kernel_sums(
+            lc, idx[keep], z.x, z.r, z.t, th.x, th.r, th.t, *_log_kernel_coefs(ob)
+        )
+        log_A = {nu: float(la[_CH[nu]]) for nu in _CH}
+    else:
+        Lk = log_kernel_matrix(z.x[idx[keep]], z.r[idx[keep]], z.t[idx[keep]], sc)
+        log_A = {nu: float(logsumexp(lc + Lk[_CH[nu]])) for nu in _CH}
+    return int(N - counts.sum()), log_A
 
 
 def _Delta_r_at(
@@ -788,19 +832,7 @@ def _Delta_r_at(
             "reflected into Θ, possibly towards θ*)",
         )  # fmt: skip
     if ob.resampling == "paper":
-        idx, counts = _copies(np.exp(sh.lws), sc, neff)
-        N_prime = int(N - counts.sum())
-        keep = counts > 0
-        lc = np.log(counts[keep].astype(np.float64))
-        if _use_numba:
-            th = sc.task
-            la = _cloud.log_kernel_sums(
-                lc, idx[keep], z.x, z.r, z.t, th.x, th.r, th.t, *_log_kernel_coefs(ob)
-            )
-            log_A = {nu: float(la[_CH[nu]]) for nu in _CH}
-        else:
-            Lk = log_kernel_matrix(z.x[idx[keep]], z.r[idx[keep]], z.t[idx[keep]], sc)
-            log_A = {nu: float(logsumexp(lc + Lk[_CH[nu]])) for nu in _CH}
+        N_prime, log_A = _paper_copies_log_A(sh.w, z, sc, neff)
     else:  # systematic, jitter 0
         F = int(round(ob.fresh * N))
         M = N - F
@@ -812,7 +844,7 @@ def _Delta_r_at(
             )  # fmt: skip
         d2 = d2 - eta
         N_prime = F
-        la = systematic_log_A_max(log_kernel_matrix(z.x, z.r, z.t, sc), np.exp(sh.lws), M)
+        la = systematic_log_A_max(log_kernel_matrix(z.x, z.r, z.t, sc), sh.w, M)
         log_A = {nu: float(la[_CH[nu]]) for nu in _CH}
         # mode paper: no printed Lemma 2 for this scheme; the valid bound of the barrier's kind
         # below (the paper kind, mode paper's default: the per-ν sum with δ2/3 each)

@@ -74,6 +74,9 @@ STATES = [
 ]
 
 
+_STATES_BY_N = {n: make_state(n=n, N=300, N0=150, seed=9) for n in (2, 3)}
+
+
 @pytest.fixture(params=range(len(STATES)), ids=lambda i: "{n}d-{filt}".format(**STATES[i]))
 def state(request):
     return make_state(**STATES[request.param])
@@ -452,7 +455,7 @@ def test_fused_pass_equals_numpy_reference(state, mode, monkeypatch) -> None:
     for use in (True, False):  # z♯(y0): weights, Σw², log S against the observer and leakage
         monkeypatch.setattr(C, "_use_numba", use)
         sh = C._sharp(z, pred, sc, y0)
-        np.testing.assert_allclose(np.exp(sh.lws), ws, rtol=1e-9, atol=1e-300)
+        np.testing.assert_allclose(sh.w, ws, rtol=1e-9, atol=1e-300)
         assert sh.sum_w2 == pytest.approx(float(ws @ ws), rel=1e-10)
         assert math.floor((1 + 1e-9) / sh.sum_w2) == effective_sample_size(zs)
         for nu in ("x", "r", "t", "joint"):
@@ -604,6 +607,65 @@ def test_log_kernel_sums_match_logsumexp() -> None:
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
         assert np.all(_cloud.log_kernel_sums(lc[:0], idx[:0], z.x, z.r, z.t, th.x, th.r, th.t,
                                              -1.0, -1.0, -1.0) == -np.inf)  # fmt: skip
+
+
+@given(seed=st.integers(0, 10**6), n=st.sampled_from([2, 3]), ties=st.booleans(),
+       frac=st.floats(0.01, 1.0))
+@settings(max_examples=40, deadline=None)
+def test_copies_kernel_sums_match_paper_copies_and_logsumexp(seed, n, ties, frac) -> None:
+    """The fused copies of Lemma 2 (set, counts, A_ν) against the observer's paper_copies (a
+    stable sort) and scipy's logsumexp over the kernel matrix, ties at the threshold included."""
+    if not C._cheb._HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    from pcbfopt import _cloud
+
+    sc, z, pred, x, t = _STATES_BY_N[n]
+    rng = np.random.default_rng(seed)
+    w = rng.random(z.N) ** 3
+    if ties:
+        w = np.round(w * 8) / 8  # many equal weights, some zero
+    w[rng.integers(z.N)] = 1.0
+    w = w / w.sum()
+    k = max(1, int(frac * z.N))
+    th, ob = sc.task, sc.observer
+    got = _cloud.copies_kernel_sums(w, k, z.N, z.x, z.r, z.t, th.x, th.r, th.t,
+                                    *C._log_kernel_coefs(ob))  # fmt: skip
+    assert got is not None
+    order = np.argsort(-w, kind="stable")[:k]
+    counts = np.floor((1.0 + 1e-12) * w[order] * z.N / w[order].sum()).astype(np.int64)
+    keep = counts > 0
+    L = leakage.log_kernel_matrix(z.x[order[keep]], z.r[order[keep]], z.t[order[keep]], sc)
+    want = logsumexp(np.log(counts[keep])[None, :] + L, axis=1)
+    assert got[0] == int(counts.sum())
+    np.testing.assert_allclose(got[1], want, rtol=1e-12, atol=1e-12)
+
+
+def test_copies_kernel_sums_hand_over_when_a_kernel_overflows() -> None:
+    """A copy whose log-kernel exceeds the heaviest copy's by more than ~709: the fused sums are
+    not finite, None is returned, and Δ_r's gathered path gives the logsumexp value."""
+    if not C._cheb._HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    from pcbfopt import _cloud
+
+    sc, z, pred, x, t = _STATES_BY_N[2]
+    sc = sc.with_(observer={"sigma_x": 0.01})
+    w = np.full(z.N, 1.0)
+    X = z.x.copy()
+    X[0] = sc.task.x  # log γ_x = 0 at a copy
+    w[1] = 2.0  # the heaviest particle, far from θ*: log γ_x ≈ −2500 · distance²
+    X[1] = sc.task.x + 3.0
+    w /= w.sum()
+    zz = Belief(X, z.r, z.t, z.xhat, z.P, z.logw)
+    th, ob = sc.task, sc.observer
+    args = (zz.x, zz.r, zz.t, th.x, th.r, th.t, *C._log_kernel_coefs(ob))
+    assert _cloud.copies_kernel_sums(w, z.N, z.N, *args) is None
+    Np, log_A = C._paper_copies_log_A(w, zz, sc, z.N)
+    counts = np.floor((1.0 + 1e-12) * w * z.N / w.sum())
+    L = leakage.log_kernel_matrix(X, zz.r, zz.t, sc)
+    keep = counts > 0
+    assert Np == z.N - int(counts.sum())
+    for nu, q in (("x", 0), ("r", 1), ("t", 2), ("joint", 3)):
+        assert log_A[nu] == pytest.approx(logsumexp(np.log(counts[keep]) + L[q][keep]), rel=1e-12)
 
 
 def test_certificates_numba_and_numpy_paths_agree(state, monkeypatch) -> None:
