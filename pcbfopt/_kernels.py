@@ -87,55 +87,69 @@ if HAVE_NUMBA:
 
     def _predict_py(x, r, t, xhat, P, dt, dbar, logR, sig2, Dt, paper, xi, a, Pm, Sinv, M, c, nch):
         # vectors and matrices flat (see pcbfopt._tiny); n from Δ's tuple. Per chunk three
-        # loops: the logarithms in loops of one or three arrays, which LLVM vectorises; the
-        # matrix loop touches too many arrays for its alias checks and runs scalar, but has no
-        # call in it. c holds λ, then det S, then the log-normaliser.
+        # loops over views of the chunk (loops from 0: from a run-time offset LLVM did not
+        # vectorise them): the logarithms in loops of one or three arrays; the matrix loop.
+        # c holds λ, then det S, then the log-normaliser.
         N = r.shape[0]
         n = 2 if len(Dt) == 4 else 3
+        nn = n * n
         step = (N + nch - 1) // nch
         for ch in _nb.prange(nch):
             lo, hi = ch * step, min(N, (ch + 1) * step)
-            for j in range(lo, hi):
-                c[j] = max(dbar / r[j], (logR - vlog(r[j])) / t[j])
-            for j in range(lo, hi):
-                lam = c[j]
+            m = hi - lo
+            r_, t_, c_ = r[lo:hi], t[lo:hi], c[lo:hi]
+            xh_, x_, a_ = xhat[lo * n : hi * n], x[lo * n : hi * n], a[lo * n : hi * n]
+            P_, Pm_, Si_ = P[lo * nn : hi * nn], Pm[lo * nn : hi * nn], Sinv[lo * nn : hi * nn]
+            xi_ = xi[lo * n : hi * n] if paper else xi
+            M_ = M[lo * nn : hi * nn] if paper else M
+            for j in range(m):
+                c_[j] = max(dbar / r_[j], (logR - vlog(r_[j])) / t_[j])
+            for j in range(m):
+                lam = c_[j]
                 g = dt * lam
-                xh = ld_vec(xhat, j, Dt)
-                av = vaxpy(-g, vsub(xh, ld_vec(x, j, Dt)), xh)
+                xh = ld_vec(xh_, j, Dt)
+                av = vaxpy(-g, vsub(xh, ld_vec(x_, j, Dt)), xh)
                 if paper:
-                    av = vadd(av, ld_vec(xi, j, Dt))
-                    pm = add_eye(mscale(ld_mat(P, j, Dt), lam * lam), sig2)
+                    av = vadd(av, ld_vec(xi_, j, Dt))
+                    pm = add_eye(mscale(ld_mat(P_, j, Dt), lam * lam), sig2)
                 else:
-                    pm = add_eye(mscale(ld_mat(P, j, Dt), (1.0 - g) * (1.0 - g)), dt * dt * sig2)
-                st_vec(a, j, av)
-                st_mat(Pm, j, pm)
+                    pm = add_eye(mscale(ld_mat(P_, j, Dt), (1.0 - g) * (1.0 - g)), dt * dt * sig2)
+                st_vec(a_, j, av)
+                st_mat(Pm_, j, pm)
                 S = madd(pm, Dt)
                 dS = det(S)
                 si = inv(S, dS)
-                st_mat(Sinv, j, si)
+                st_mat(Si_, j, si)
                 if paper:
-                    st_mat(M, j, mm(mm(si, Dt), si))
+                    st_mat(M_, j, mm(mm(si, Dt), si))
                 else:
-                    c[j] = dS
+                    c_[j] = dS
             if not paper:
-                for j in range(lo, hi):
-                    c[j] = -0.5 * (n * _LOG2PI + vlog(c[j]))
+                for j in range(m):
+                    c_[j] = -0.5 * (n * _LOG2PI + vlog(c_[j]))
 
     def _update_py(a, M, c, Pm, Sinv, logw, y, xhat, P, ell, mx, Dt, nch):
         N = c.shape[0]
+        n = 2 if len(Dt) == 4 else 3
+        nn = n * n
         step = (N + nch - 1) // nch
         yv = ld_vec(y, 0, Dt)
         for ch in _nb.prange(nch):
+            lo, hi = ch * step, min(N, (ch + 1) * step)
+            a_, xh_ = a[lo * n : hi * n], xhat[lo * n : hi * n]  # views: loops from 0
+            M_, Pm_, Si_, P_ = (M[lo * nn : hi * nn], Pm[lo * nn : hi * nn],
+                                Sinv[lo * nn : hi * nn], P[lo * nn : hi * nn])  # fmt: skip
+            c_, lw_, ell_ = c[lo:hi], logw[lo:hi], ell[lo:hi]
             m = -np.inf
-            for j in range(ch * step, min(N, (ch + 1) * step)):
-                av = ld_vec(a, j, Dt)
+            for j in range(hi - lo):
+                av = ld_vec(a_, j, Dt)
                 d = vsub(yv, av)
-                pm = ld_mat(Pm, j, Dt)
-                K = mm(pm, ld_mat(Sinv, j, Dt))
-                st_vec(xhat, j, vadd(av, mv(K, d)))
-                st_mat(P, j, sym(msub(pm, mm(K, pm))))
-                v = logw[j] + c[j] - 0.5 * quad(ld_mat(M, j, Dt), d)
-                ell[j] = v
+                pm = ld_mat(Pm_, j, Dt)
+                K = mm(pm, ld_mat(Si_, j, Dt))
+                st_vec(xh_, j, vadd(av, mv(K, d)))
+                st_mat(P_, j, sym(msub(pm, mm(K, pm))))
+                v = lw_[j] + c_[j] - 0.5 * quad(ld_mat(M_, j, Dt), d)
+                ell_[j] = v
                 m = max(m, v)
             mx[ch] = m
 
@@ -143,17 +157,19 @@ if HAVE_NUMBA:
         N = v.shape[0]
         step = (N + nch - 1) // nch
         for ch in _nb.prange(nch):
+            v_ = v[ch * step : min(N, (ch + 1) * step)]
             s = 0.0
-            for j in range(ch * step, min(N, (ch + 1) * step)):
-                s += vexp(v[j] - shift)
+            for j in range(v_.shape[0]):
+                s += vexp(v_[j] - shift)
             out[ch] = s
 
     def _shift_py(v, s, nch):
         N = v.shape[0]
         step = (N + nch - 1) // nch
         for ch in _nb.prange(nch):
-            for j in range(ch * step, min(N, (ch + 1) * step)):
-                v[j] -= s
+            v_ = v[ch * step : min(N, (ch + 1) * step)]
+            for j in range(v_.shape[0]):
+                v_[j] -= s
 
     # Each kernel in two builds: serial, and threaded (prange over chunks) for large N only —
     # on a loaded 2-core machine the thread pool costs tens of microseconds per call, which
