@@ -699,12 +699,28 @@ class Program:
         ineq, lb, ub, res, obj, worst, ymax = kern.signed_qp(
             E, r, self.A, self.b, K, k, sa, x, self.P, self.q, Z, w0, w1, lrow, lbnd)
         y = {"eq": _EMPTY, "ineq": ineq, "lb": lb, "ub": ub, "soc": []}
-        if res != math.inf:
-            cache = self._cache
-            cache["last_check"] = (x, res, None, None)
-            cache["last_objective"] = (x, obj)
-            cache["last_kkt"] = (x, y, res, worst / (max(big, ymax) * self.rhs_scale()))
+        self._keep_checks(x, y, res, obj, worst, ymax)
         return y
+
+    def _kernel_args(self) -> tuple:
+        """``(E, r, A, b, K, k, spans, P, q, Z, w0, w1)``: the arguments of the numba checks
+        (:func:`pcbfopt._kkt.primal_kkt`) other than x and the duals, for a backend that
+        runs them inside its own kernel (then :meth:`_keep_checks`)."""
+        E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()
+        return E, r, self.A, self.b, K, k, sa, self.P, self.q, Z, w0, w1
+
+    def _keep_checks(self, x: np.ndarray, y: dict, res: float, obj: float, worst: float,
+                     ymax: float) -> None:
+        """Keep the values of :func:`pcbfopt._kkt.primal_kkt` at ``(x, y)`` (computed in a
+        backend's kernel) for :meth:`_check`, ``from_backend`` and ``verify_kkt`` — only for
+        the owned read-only x of a Solution, and a finite residual."""
+        if res == math.inf or x.flags.writeable or not x.flags.owndata:
+            return
+        big = (self._cache.get("vform") or self._vform())[8]
+        cache = self._cache
+        cache["last_check"] = (x, res, None, None)
+        cache["last_objective"] = (x, obj)
+        cache["last_kkt"] = (x, y, res, worst / (max(big, ymax) * self.rhs_scale()))
 
     def _objective(self, x: np.ndarray) -> float:
         """½xᵀPx + qᵀx at x (taken from the last :meth:`_check` of this very x when it has it)."""

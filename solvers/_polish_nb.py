@@ -14,7 +14,9 @@ import math
 import numba as _nb
 import numpy as np
 
-__all__ = ["polish_core"]
+from pcbfopt._kkt import primal_kkt as _primal_kkt
+
+__all__ = ["polish_core", "cone_duals"]
 
 
 @_nb.njit(cache=True)
@@ -220,3 +222,24 @@ def polish_core(A, b, P, q, x, z, m_eq, m_nn, soc_dims, tau, gscale):  # noqa: C
         for r in range(i0 + 1, i0 + k):
             zn[r] = -lam * sl[r]
     return True, xk, zn
+
+
+@_nb.njit(cache=True)
+def cone_duals(E, r, A, b, K, k, spans, x, P, q, Z, w0, w1, z, m_eq, m_in, ubi, lbi):
+    """pcbfopt's bound duals from clarabel's stacked ``z = (eq, ineq, ub, lb, cones…)`` (the
+    finite bounds' entries scattered into zeros of length nv, as ``clarabel_._duals``) and
+    :func:`pcbfopt._kkt.primal_kkt` on ``(x, y)``: ``(ub, lb, residual, objective, worst,
+    ymax)``."""
+    nv = x.shape[0]
+    ub = np.zeros(nv)
+    lb = np.zeros(nv)
+    o = m_eq + m_in
+    for j in range(ubi.shape[0]):
+        ub[ubi[j]] = z[o + j]
+    o += ubi.shape[0]
+    for j in range(lbi.shape[0]):
+        lb[lbi[j]] = z[o + j]
+    o += lbi.shape[0]
+    res, obj, worst, ymax = _primal_kkt(E, r, A, b, K, k, spans, x, P, q, Z, w0, w1,
+                                        z[:m_eq], z[m_eq:m_eq + m_in], ub, lb, z[o:])
+    return ub, lb, res, obj, worst, ymax

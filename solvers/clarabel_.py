@@ -225,23 +225,47 @@ def polish(program: Program, f: _Form, x: np.ndarray, z: np.ndarray
     """
     kern = _polish_kernel()
     if kern is not None:
-        scales = f.scales
-        if scales is None:  # per program: tau, the gradient scale, the residual bound
-            rs = program.rhs_scale()
-            scales = f.scales = (1e-7 * rs, (1.0 + float(np.abs(program.q).max())) * rs,
-                                 1e-9 * rs)
-        ok, xk, zn = kern.polish_core(f.Adense, f.b, program.P, program.q, x, z, f.m_eq,
-                                      f.dims[1], f.soc_array, scales[0], scales[1])  # fmt: skip
-        if not ok:
-            return None
+        out = _candidate(kern, program, f, x, z)
         # an owned read-only x: Program._check caches its primal part, which the Solution's
         # residual check (from_backend) then reuses instead of recomputing it
-        xk = xk.copy()
-        xk.flags.writeable = False
-        if program._check(xk, None)[0] > scales[2]:
+        if out is None or program._check(out[0], None)[0] > f.scales[2]:
             return None
-        return xk, zn
+        return out
     return _polish_numpy(program, f, x, z)
+
+
+def _candidate(kern: Any, program: Program, f: _Form, x: np.ndarray, z: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The numba polish before its residual check: (x as an owned read-only copy, z) or
+    None."""
+    scales = f.scales
+    if scales is None:  # per program: tau, the gradient scale, the residual bound
+        rs = program.rhs_scale()
+        scales = f.scales = (1e-7 * rs, (1.0 + float(np.abs(program.q).max())) * rs,
+                             1e-9 * rs)
+    ok, xk, zn = kern.polish_core(f.Adense, f.b, program.P, program.q, x, z, f.m_eq,
+                                  f.dims[1], f.soc_array, scales[0], scales[1])  # fmt: skip
+    if not ok:
+        return None
+    # a numpy-made copy: numba's arrays carry a dtype that is equal but not numpy's own
+    # instance, and np.asarray(x, dtype=float) in from_backend would copy such an x again
+    xk = xk.astype(np.float64)
+    xk.setflags(write=False)
+    return xk, zn
+
+
+def _checked_duals(kern: Any, program: Program, f: _Form, x: np.ndarray, z: np.ndarray
+                   ) -> tuple[dict, float]:
+    """(y, residual): :func:`_duals` of ``z`` made in one numba call with pcbfopt's residual
+    and KKT checks of ``(x, y)`` (:func:`pcbfopt.solvers._polish_nb.cone_duals`), which the
+    program keeps for ``from_backend`` and ``verify_kkt``. ``x``: owned, read-only."""
+    E, r, A, b, K, k, sa, P, q, Z, w0, w1 = program._kernel_args()
+    ub, lb, res, obj, worst, ymax = kern.cone_duals(E, r, A, b, K, k, sa, x, P, q, Z, w0, w1,
+                                                    z, f.m_eq, f.m_in, f.ubi, f.lbi)
+    s_eq, s_in, _, _, s_soc = f.slices
+    y = {"eq": z[s_eq], "ineq": z[s_in], "lb": lb, "ub": ub, "soc": [z[sl] for sl in s_soc]}
+    program._keep_checks(x, y, res, obj, worst, ymax)
+    return y, res
 
 
 _POLISH: Any = False
@@ -363,19 +387,39 @@ def _solution(program: Program, f: _Form, res: Any, t_build: float, t_solve: flo
     status = STATUS_MAP.get(text, Status.error)
     info: dict[str, Any] = {"iterations": res.iterations}
     x = y = None
-    if status not in (Status.infeasible, Status.error):
-        x = np.asarray(res.x)
-        z = np.asarray(res.z)
-        if do_polish and status in (Status.optimal, Status.inaccurate) and x.size:
-            t0 = time.perf_counter()
-            out = polish(program, f, x, z)
-            info["polished"] = out is not None
-            if out is not None:
-                x, z = out
-                if status is Status.inaccurate:  # AlmostSolved made exact on its active set
-                    status = Status.optimal
-            t_solve += time.perf_counter() - t0
-        y = _duals(program, f, z)
+    if status is not Status.infeasible and status is not Status.error:
+        x = np.asarray(res.x, dtype=float)  # new arrays (clarabel returns lists)
+        z = np.asarray(res.z, dtype=float)
+        kern = _polish_kernel()
+        if kern is None or x.shape != (program.nv,) or z.shape != (f.b.shape[0],):
+            if do_polish and status in (Status.optimal, Status.inaccurate) and x.size:
+                t0 = time.perf_counter()
+                out = polish(program, f, x, z)
+                info["polished"] = out is not None
+                if out is not None:
+                    x, z = out
+                    if status is Status.inaccurate:  # AlmostSolved made exact
+                        status = Status.optimal
+                t_solve += time.perf_counter() - t0
+            y = _duals(program, f, z)
+        else:
+            # numba: the polish, then the duals with pcbfopt's residual and KKT checks in one
+            # kernel call — the polish's own residual check is that call's residual
+            x.setflags(write=False)
+            y = None
+            if do_polish and (status is Status.optimal or status is Status.inaccurate):
+                t0 = time.perf_counter()
+                out = _candidate(kern, program, f, x, z)
+                if out is not None:
+                    yk, rk = _checked_duals(kern, program, f, out[0], out[1])
+                    if rk <= f.scales[2]:
+                        x, y = out[0], yk
+                        if status is Status.inaccurate:  # AlmostSolved made exact
+                            status = Status.optimal
+                info["polished"] = y is not None
+                t_solve += time.perf_counter() - t0
+            if y is None:
+                y = _checked_duals(kern, program, f, x, z)[0]
     return Solution.from_backend(
         program, NAME, status, x, backend_status=text, y=y, build_time_s=t_build,
         solve_time_s=t_solve, info=info,

@@ -543,3 +543,59 @@ def test_casadi_buffer_equals_dict_call(n, seed):
         for k in ("eq", "ineq", "lb", "ub"):
             np.testing.assert_allclose(got.y[k], want.y[k], rtol=0, atol=1e-10)
         assert got.primal_residual == pytest.approx(want.primal_residual, abs=1e-12)
+
+
+@HYP
+@given(n=st.sampled_from([2, 3]), seed=st.integers(0, 2**32 - 1), box=st.booleans())
+def test_clarabel_checked_duals_equal_reference(n, seed, box):
+    """clarabel's duals made in one numba call with the residual/KKT checks (_checked_duals)
+    are _duals' split of z, and the kept residual/KKT values are those of the numpy engine."""
+    import clarabel
+    from pcbfopt.solvers import clarabel_
+
+    import pcbfopt.program as prog_mod
+
+    kern = clarabel_._polish_kernel()
+    if kern is None:
+        pytest.skip("numba not installed: the numpy path is the only one")
+    p = _feasible_case(n, seed) if seed % 3 else _infeasible_case(n, seed)
+    if box and not np.isfinite(p.ub).any():
+        p = Program(p.P, p.q, G=p.G, h=p.h, lb=-10 * np.ones(n), ub=10 * np.ones(n),
+                    cones=p.cones)  # fmt: skip
+    f = clarabel_._form(p)
+    s = clarabel_._settings({k: v for k, v in clarabel_.DEFAULTS.items()})
+    res = clarabel.DefaultSolver(f.P, f.q, f.A, f.b, f.cones, s).solve()
+    x, z = np.asarray(res.x, dtype=float), np.asarray(res.z, dtype=float)
+    x.setflags(write=False)
+    y, r = clarabel_._checked_duals(kern, p, f, x, z)
+    want = clarabel_._duals(p, f, z)
+    for key in ("eq", "ineq", "lb", "ub"):
+        np.testing.assert_array_equal(y[key], want[key])
+    assert len(y["soc"]) == len(want["soc"])
+    for a, b in zip(y["soc"], want["soc"], strict=True):
+        np.testing.assert_array_equal(a, b)
+    got = p._check(x, y)  # the kept values
+    saved = prog_mod._KERNELS
+    try:
+        prog_mod._KERNELS = None
+        fresh = Program(p.P, p.q, A=p.A, b=p.b, G=p.G, h=p.h, lb=p.lb, ub=p.ub, cones=p.cones)
+        ref = fresh._check(np.array(x), want)
+    finally:
+        prog_mod._KERNELS = saved
+    assert r == got[0] == pytest.approx(ref[0], rel=1e-9, abs=1e-15)
+    assert got[1] == pytest.approx(ref[1], rel=1e-7, abs=1e-15)
+    # the whole Solution agrees with the numpy path's
+    sol = clarabel_._solution(p, f, res, 0.0, 0.0)
+    try:
+        prog_mod._KERNELS = None
+        clarabel_._POLISH = None
+        fresh2 = Program(p.P, p.q, A=p.A, b=p.b, G=p.G, h=p.h, lb=p.lb, ub=p.ub, cones=p.cones)
+        ref_sol = clarabel_._solution(fresh2, clarabel_._form(fresh2), res, 0.0, 0.0)
+    finally:
+        prog_mod._KERNELS = saved
+        clarabel_._POLISH = kern
+    assert sol.status == ref_sol.status and sol.info == ref_sol.info
+    if sol.x is not None:
+        np.testing.assert_allclose(sol.x, ref_sol.x, rtol=0, atol=1e-12)
+        assert sol.primal_residual == pytest.approx(ref_sol.primal_residual, rel=1e-6,
+                                                    abs=1e-15)
