@@ -111,20 +111,11 @@ def _solution(backend: str, status: Status, x: Any, y: dict | None, P: np.ndarra
                 status = Status.error
                 text = f"{text} (non-finite solution vector)".strip()
         else:
-            xv.flags.writeable = False
             s = G @ xv
             s -= h
             residual = max(0.0, float(_MAX(s)))
             if u_max is not None:
                 residual = max(residual, float(np.abs(xv).max()) - u_max)
-            # rhs_scale ≥ 1: only a residual above OPTIMAL_TOL needs the scale
-            if status is Status.optimal and residual > OPTIMAL_TOL:
-                scale = float(np.abs(h).max())
-                if u_max is not None:
-                    scale = max(scale, u_max)
-                if not residual <= OPTIMAL_TOL * (1.0 + scale):
-                    status = Status.inaccurate
-            u = xv
             if pdiag is None:
                 objective = float(xv @ (0.5 * (P @ xv) + q))
             else:
@@ -132,6 +123,8 @@ def _solution(backend: str, status: Status, x: Any, y: dict | None, P: np.ndarra
                 objective = 0.0
                 for xi, qi in zip(xs, q.tolist(), strict=True):
                     objective += xi * (0.5 * pdiag * xi + qi)
+            return _finish(backend, status, xv, y, residual, objective, h, u_max, text,
+                           t_build, t_solve, info)
     if xv is None:
         y = None
     sol = object.__new__(Solution)
@@ -141,6 +134,43 @@ def _solution(backend: str, status: Status, x: Any, y: dict | None, P: np.ndarra
         primal_residual=residual, info=info,
     )
     return sol
+
+
+def _finish(backend: str, status: Status, xv: np.ndarray, y: dict | None, residual: float,
+            objective: float, h: np.ndarray, u_max: float | None, text: str, t_build: float,
+            t_solve: float, info: dict) -> Solution:
+    """The Solution of a finite x (owned, shape (n,)) with its residual and objective
+    computed (by :func:`_solution` or the numba kernel): ``optimal`` → ``inaccurate`` when
+    the residual exceeds ``OPTIMAL_TOL · (1 + max(|h|, u_max))``."""
+    xv.flags.writeable = False
+    # rhs_scale ≥ 1: only a residual above OPTIMAL_TOL needs the scale
+    if status is Status.optimal and residual > OPTIMAL_TOL:
+        scale = float(np.abs(h).max())
+        if u_max is not None:
+            scale = max(scale, u_max)
+        if not residual <= OPTIMAL_TOL * (1.0 + scale):
+            status = Status.inaccurate
+    sol = object.__new__(Solution)
+    sol.__dict__.update({
+        "status": status, "x": xv, "u": xv, "mu": None, "y": y, "objective": objective,
+        "backend": backend, "backend_status": text, "build_time_s": float(t_build),
+        "solve_time_s": float(t_solve), "primal_residual": residual, "info": info,
+    })
+    return sol
+
+
+_STEP: Any = False
+
+
+def _step_kernel() -> Any:
+    """:mod:`pcbfopt._step_nb` (numba) on first use; None without numba or with
+    ``PCBFOPT_NO_NUMBA=1`` (then the numpy form runs)."""
+    global _STEP
+    if _STEP is False:
+        from ._optional import numba_module
+
+        _STEP = numba_module("pcbfopt._step_nb")
+    return _STEP
 
 
 def _diag(P: np.ndarray) -> float | None:
@@ -317,17 +347,24 @@ class StepQP:
         lb, ub = self._bounds_for(d.u_max)
         # bu = (ub, h): DAQP's upper bounds; h = [linearised; radius · b + A · centre per ball]
         # (the right-hand sides of Program.to_polytope), one matvec with [b | A] blocks
-        bu = np.empty(n + rows.m)
-        bu[:n] = ub
         G = rows.G
-        if lin:
-            Gl, hl = linearised_row(d, n)
-            bu[n] = hl[0]
-            G = np.vstack((Gl, rows.Aall))
-        v = np.concatenate(([r for _, r in balls], *(c for c, _ in balls)))
-        np.matmul(rows.K, v, out=bu[n + lin:])
+        kern = _step_kernel()
+        if kern is not None and not lin and 1 <= len(balls) <= 2:  # one numba call
+            (c1, r1), (c2, r2) = balls[0], balls[-1]
+            bu, finite = kern.rhs(rows.Aball, rows.bstack, ub, c1, float(r1), c2, float(r2),
+                                  len(balls), q)
+        else:
+            bu = np.empty(n + rows.m)
+            bu[:n] = ub
+            if lin:
+                Gl, hl = linearised_row(d, n)
+                bu[n] = hl[0]
+                G = np.vstack((Gl, rows.Aall))
+            v = np.concatenate(([r for _, r in balls], *(c for c, _ in balls)))
+            np.matmul(rows.K, v, out=bu[n + lin:])
+            finite = math.isfinite(float(_ADD(bu[n:])) + float(_ADD(q)))
         h = bu[n:]
-        if not math.isfinite(float(_ADD(h)) + float(_ADD(q))):
+        if not finite:
             return solve_data(d, solver=self._solver)  # raises the normal path's ProgramError
         t1 = time.perf_counter()
         return self._daqp(P, q, G, h, lb, ub, d.u_max, rows, t1 - t0)
@@ -378,17 +415,30 @@ class StepQP:
         t1 = time.perf_counter()
         flag = int(flag)
         status = self._status_map.get(flag, Status.error)
+        info = {"iterations": int(inf.get("iterations", -1)), "facets": m - rows.lin,
+                "fast_path": True}
+        text = self._text.get(flag, str(flag))
         y = None
         if status is Status.infeasible or status is Status.error:
             x = None
         else:
             lam = inf["lam"]
-            bd = lam[:n]
-            y = {"eq": _EMPTY, "ineq": np.maximum(lam[n:], 0.0), "lb": np.maximum(-bd, 0.0),
-                 "ub": np.maximum(bd, 0.0), "soc": []}
-        info = {"iterations": int(inf.get("iterations", -1)), "facets": m - rows.lin,
-                "fast_path": True}
-        text = self._text.get(flag, str(flag))
+            kern = _step_kernel()
+            if (kern is not None and not self.verify and x.__class__ is np.ndarray
+                    and x.dtype == np.float64 and x.shape == (n,) and x.flags.owndata
+                    and lam.__class__ is np.ndarray and lam.shape == (n + m,)):
+                # duals, residual and objective in one numba call (the numpy form below)
+                ineq, lbd, ubd, res, finite, obj = kern.post(
+                    x, lam, G, h, math.nan if u_max is None else u_max,
+                    math.nan if pdiag is None else pdiag, P, q)
+                y = {"eq": _EMPTY, "ineq": ineq, "lb": lbd, "ub": ubd, "soc": []}
+                if finite:
+                    return _finish(self.backend, status, x, y, res, obj, h, u_max, text,
+                                   t_build, t1 - t0, info)
+            else:
+                bd = lam[:n]
+                y = {"eq": _EMPTY, "ineq": np.maximum(lam[n:], 0.0),
+                     "lb": np.maximum(-bd, 0.0), "ub": np.maximum(bd, 0.0), "soc": []}
         if self.verify:  # the normal path's rules on the normal path's polytope program
             prog = self._program(P, q, G, h, lb, ub, rows)
             sol = Solution.from_backend(prog, self.backend, status, x, backend_status=text,

@@ -315,3 +315,33 @@ def test_bad_input_raises_parameter_error():
     z, pred, x, t, _ = make_step(0, sc)
     with pytest.raises(ParameterError, match="solver"):
         solve_step(z, pred, sc, x, t, "daqp", solver=StepQP(sc, "daqp"))
+
+
+@HYP
+@given(**STEP)
+def test_daqp_numba_step_equals_numpy_step(seed, n, privacy, objective, box, f_priv, f_env):
+    """The fast path's two numba calls (right-hand sides; duals, residual, objective) give the
+    Solution of its numpy form."""
+    import pcbfopt.fast_step as fs
+
+    if fs._step_kernel() is None:
+        pytest.skip("numba not installed: the numpy form is the only one")
+    sc, z, pred, x, t, d = random_data(seed, n, privacy, objective, box, f_priv, f_env)
+    got = StepQP(sc, "daqp").solve(d)
+    saved = fs._STEP
+    try:
+        fs._STEP = None
+        want = StepQP(sc, "daqp").solve(d)
+    finally:
+        fs._STEP = saved
+    assert got.status is want.status and got.backend_status == want.backend_status
+    assert got.info == want.info
+    if want.x is None:
+        assert got.x is None and got.y is None
+        return
+    np.testing.assert_allclose(got.x, want.x, rtol=0, atol=1e-12 * (1 + np.abs(want.x).max()))
+    assert got.primal_residual == pytest.approx(want.primal_residual, rel=1e-9, abs=1e-14)
+    assert got.objective == pytest.approx(want.objective, rel=1e-12, abs=1e-12)
+    for k in ("ineq", "lb", "ub"):
+        np.testing.assert_allclose(got.y[k], want.y[k], rtol=0, atol=1e-12)
+    assert not got.x.flags.writeable and got.u is got.x
