@@ -54,6 +54,7 @@ def _span_array(spans: tuple) -> np.ndarray:
         a = _SPANS[spans] = np.array(spans, dtype=np.int64).reshape(-1, 3)
     return a
 _MINRED = np.minimum.reduce
+_MAXRED = np.maximum.reduce
 _F64 = np.dtype(np.float64)
 _ND = np.ndarray
 
@@ -183,13 +184,23 @@ def _structure(p: Program, lfin: np.ndarray, ufin: np.ndarray) -> tuple:
     the finite-bound pattern: a step-program builder that reuses its structural arrays pays for
     the stacking once, not at every step. Arrays that are writable are not cached.
     """
-    arrays = (p.P, p.A, p.G, *(a for c in p.cones for a in (c.F, c.c)))
-    cacheable = not any(a.flags.writeable for a in arrays)
-    if cacheable:
-        key = (*(id(a) for a in arrays), lfin.tobytes(), ufin.tobytes())
+    arrays = [p.P, p.A, p.G]
+    for c in p.cones:
+        arrays += (c.F, c.c)
+    cacheable = True
+    for a in arrays:
+        if a.flags.writeable:
+            cacheable = False
+            break
+    if cacheable:  # (plain loops: this runs for every fresh program of a step builder)
+        key = (*map(id, arrays), lfin.tobytes(), ufin.tobytes())
         hit = _STRUCTURE_CACHE.get(key)
-        if hit is not None and all(a is b for a, b in zip(hit[0], arrays, strict=True)):
-            return hit[1]
+        if hit is not None and len(hit[0]) == len(arrays):
+            for a, b in zip(hit[0], arrays):  # noqa: B905 - lengths checked
+                if a is not b:
+                    break
+            else:
+                return hit[1]
     nv = p.nv
     eye = np.eye(nv)
     E = np.vstack((p.G, eye * ufin[:, None], -eye * lfin[:, None]))
@@ -207,7 +218,7 @@ def _structure(p: Program, lfin: np.ndarray, ufin: np.ndarray) -> tuple:
     if cacheable:
         if len(_STRUCTURE_CACHE) >= 256:
             _STRUCTURE_CACHE.clear()
-        _STRUCTURE_CACHE[key] = (arrays, out)
+        _STRUCTURE_CACHE[key] = (tuple(arrays), out)
     return out
 
 
@@ -579,11 +590,15 @@ class Program:
             E, K, spans, Z, Pmax = _structure(self, lfin, ufin)
             r = np.concatenate((self.h, np.where(ufin, self.ub, 1.0),
                                 np.where(lfin, -self.lb, 1.0)))
-            if self.cones:
-                k = np.concatenate([np.concatenate(((c.d,), c.g)) for c in self.cones])
+            if self.cones:  # (d; g) per cone, in Python floats (tiny)
+                kl: list = []
+                for c in self.cones:
+                    kl.append(c.d)
+                    kl += c.g.tolist()
+                k = np.array(kl)
             else:
                 k = _EMPTY
-            big = max(1.0, float(np.abs(self.q).max()), Pmax)
+            big = max(1.0, float(_MAXRED(np.abs(self.q))), Pmax)
             n_w = self.n_in + 2 * nv
             form = (E, r, K, k, spans, Z, nv + me, nv + me + n_w, big, me, _span_array(spans))
             self._cache["vform"] = form
@@ -731,16 +746,20 @@ class Program:
 
     def rhs_scale(self) -> float:
         """``1 +`` the largest |right-hand side| over b, h, finite bounds, cone d and ‖g‖."""
-        key = "rhs_scale"
-        if key not in self._cache:
+        v = self._cache.get("rhs_scale")
+        if v is None:  # once per program; Python floats (the arrays are tiny on step programs)
             m = 0.0
-            for v in (self.b, self.h, self.lb[np.isfinite(self.lb)], self.ub[np.isfinite(self.ub)]):
-                if v.size:
-                    m = max(m, float(np.abs(v).max()))
+            for a in (self.b, self.h):
+                if a.size:
+                    m = max(m, float(_MAXRED(np.abs(a))))
+            for a in (self.lb, self.ub):
+                for t in a.tolist():
+                    if -math.inf < t < math.inf and abs(t) > m:
+                        m = abs(t)
             for cone in self.cones:
-                m = max(m, abs(cone.d), float(np.linalg.norm(cone.g)))
-            self._cache[key] = 1.0 + m
-        return self._cache[key]
+                m = max(m, abs(cone.d), math.hypot(*cone.g.tolist()))
+            v = self._cache["rhs_scale"] = 1.0 + m
+        return v
 
     # ------------------------------------------------------------------ conversions
     def to_polytope(self, facets: int = 32) -> Program:
@@ -768,6 +787,9 @@ class Program:
             names=self.names, polytope_facets=Gc.shape[0],
         )
         out._cache["u_index"] = self.u_index
+        for k in ("u_slice", "mu_index"):  # the same variables: the Solution's u and mu
+            if k in self._cache:
+                out._cache[k] = self._cache[k]
         self._cache[key] = out
         return out
 

@@ -536,7 +536,11 @@ def program_from_data(d: StepData) -> Program:
     if math.isfinite(sum(float(v.sum()) for v in checks) + sum(scalars)):
         for c in cones:
             c.g.flags.writeable = False
-        return Program._trusted(P, q, A, b, G, h, lb, ub, tuple(cones), names)
+        prog = Program._trusted(P, q, A, b, G, h, lb, ub, tuple(cones), names)
+        # the Solution's u and mu by the names u0…u{n-1} (+ "mu"): known here, not searched
+        prog._cache["u_slice"] = slice(0, n)
+        prog._cache["mu_index"] = n if interp else None
+        return prog
     # something is not finite: let the validating constructor name it
     return Program(np.array(P), q, A=A, b=b, G=G, h=h, lb=lb, ub=ub,
                    cones=tuple(SOC(c.F, c.g, c.c, c.d) for c in cones), names=names)

@@ -345,3 +345,21 @@ def test_daqp_numba_step_equals_numpy_step(seed, n, privacy, objective, box, f_p
     for k in ("ineq", "lb", "ub"):
         np.testing.assert_allclose(got.y[k], want.y[k], rtol=0, atol=1e-12)
     assert not got.x.flags.writeable and got.u is got.x
+
+
+@pytest.mark.parametrize("family", ["free", "interpolation"])
+def test_builder_u_and_mu_entries_equal_the_names(family):
+    """program_from_data records the Solution's u slice and mu index; they are the ones the
+    names give (Program.u_index, Program.mu_index), on the program and its polytope."""
+    from pcbfopt.program import Program
+
+    for n in (2, 3):
+        sc, z, pred, x, t, _ = random_data(3, n, "certified", "track", 3.0, 0.8, 0.8)
+        d = step_data(z, pred, sc, x, t, family=family, privacy="certified")
+        prog = program_from_data(d)
+        for p in (prog, prog.to_polytope(sc.solver.facets)):
+            fresh = Program(p.P, p.q, A=p.A, b=p.b, G=p.G, h=p.h, lb=p.lb, ub=p.ub,
+                            cones=p.cones, names=p.names)
+            idx = np.arange(p.nv)
+            np.testing.assert_array_equal(idx[p._cache["u_slice"]], fresh.u_index)
+            assert p._cache["mu_index"] == fresh.mu_index
