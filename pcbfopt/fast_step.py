@@ -469,14 +469,13 @@ class StepQP:
                 self._csolvers[key] = (f, solver)
             else:
                 tmpl, solver = hit
-                f = object.__new__(clarabel_._Form)
-                for k in clarabel_._Form.__slots__:
-                    setattr(f, k, getattr(tmpl, k))
-                f.scales = None  # per program (q, right-hand sides): not the template's
-                # the rows of _Form: [A; G; I_ub; −I_lb; −(c; F) per cone] (no A, G here)
-                f.q = np.array(prog.q)
-                f.b = np.concatenate((prog.ub[f.ubi], -prog.lb[f.lbi],
-                                      *(np.concatenate(((c.d,), c.g)) for c in prog.cones)))
+                # the rows of _Form: [A; G; I_ub; −I_lb; −(c; F) per cone] (no A, G here),
+                # their right-hand sides in Python floats (tiny)
+                bl = prog.ub[tmpl.ubi].tolist() + (-prog.lb[tmpl.lbi]).tolist()
+                for c in prog.cones:
+                    bl.append(c.d)
+                    bl += c.g.tolist()
+                f = clarabel_._with_data(tmpl, np.array(prog.q), np.array(bl))
                 solver.update(q=f.q, b=f.b)
             t1 = time.perf_counter()
             res = solver.solve()

@@ -189,6 +189,17 @@ class _Form:
                        slice(o[3], o[4]), [slice(o[4 + j], o[5 + j]) for j in range(len(soc_dims))])
 
 
+def _with_data(tmpl: _Form, q: np.ndarray, b: np.ndarray) -> _Form:
+    """A form of ``tmpl``'s structure (matrices, cones, index sets shared) with new ``q`` and
+    right-hand sides ``b``; its per-program polish scales are left to be computed."""
+    f = object.__new__(_Form)
+    f.P, f.A, f.Adense, f.cones, f.dims = tmpl.P, tmpl.A, tmpl.Adense, tmpl.cones, tmpl.dims
+    f.m_eq, f.m_in, f.lbi, f.ubi = tmpl.m_eq, tmpl.m_in, tmpl.lbi, tmpl.ubi
+    f.soc_dims, f.soc_array, f.slices = tmpl.soc_dims, tmpl.soc_array, tmpl.slices
+    f.q, f.b, f.scales = q, b, None
+    return f
+
+
 def _form(program: Program) -> _Form:
     f = program._cache.get("clarabel")
     if f is None:
