@@ -410,7 +410,8 @@ def _copies_py(w, th, need, jmax, N, x, r, t, xs, rs, ts, cx, cr, ct, out):
     weff = 0.0
     for j in range(n):
         wj = w[j]
-        weff += wj if (wj > th or (wj == th and j <= jcut)) else 0.0
+        inset = (wj > th) | ((wj == th) & (j <= jcut))  # no short circuit: vectorisable
+        weff += wj * inset
     # shifts: the log-kernels of the heaviest particle, which has a copy (N_a ≥ ⌊N/k⌋ ≥ 1)
     hx = sq_norm(vsub(ld_vec(x, jmax, xs), xs)) * cx
     hr = (r[jmax] - rs) * (r[jmax] - rs) * cr
@@ -420,8 +421,8 @@ def _copies_py(w, th, need, jmax, N, x, r, t, xs, rs, ts, cx, cr, ct, out):
     s0 = s1 = s2 = s3 = 0.0
     for j in range(n):
         wj = w[j]
-        cj = math.floor((1.0 + 1e-12) * wj * N / weff)  # the reference's expression
-        cj = cj if (wj > th or (wj == th and j <= jcut)) else 0.0
+        inset = (wj > th) | ((wj == th) & (j <= jcut))
+        cj = np.floor((1.0 + 1e-12) * wj * N / weff) * inset  # the reference's expression
         gx = sq_norm(vsub(ld_vec(x, j, xs), xs)) * cx
         gr = (r[j] - rs) * (r[j] - rs) * cr
         gt = (t[j] - ts) * (t[j] - ts) * ct
