@@ -695,19 +695,23 @@ class Program:
             return res, math.nan
         return res, worst / (big * self.rhs_scale())
 
-    def _signed_duals(self, x: np.ndarray, lrow: np.ndarray, lbnd: np.ndarray) -> dict | None:
+    def _signed_duals(self, x: np.ndarray, lrow: np.ndarray, lbnd: np.ndarray,
+                      checked: bool = False) -> dict | None:
         """pcbfopt's duals ``y`` of a QP backend's signed multipliers (``lrow`` of ``G x ≤ h``,
         ``lbnd`` of the bounds, + upper / − lower), made in one numba call
         (:func:`pcbfopt._kkt.signed_qp`) with the residual and KKT checks of ``(x, y)``, which
         are kept for :meth:`Solution.from_backend` and :meth:`Solution.verify_kkt` (``x``
         must be the owned read-only vector passed on to ``from_backend``). None (the caller
         maps the multipliers itself) without numba, with equalities or cones, or for other
-        arrays than 1-D float64 of the right sizes."""
+        arrays than 1-D float64 of the right sizes (``checked``: the caller's own arrays, of
+        those types and sizes by construction, and x owned and read-only)."""
         kern = _KERNELS if _KERNELS is not False else _kernels()
-        if (kern is None or self.cones or self.A.shape[0] or x.flags.writeable
-                or not x.flags.owndata or lrow.__class__ is not _ND or lbnd.__class__ is not _ND
-                or lrow.dtype is not _F64 or lbnd.dtype is not _F64 or lrow.ndim != 1
-                or lbnd.ndim != 1 or lrow.shape[0] != self.G.shape[0]
+        if kern is None or self.cones or self.A.shape[0]:
+            return None
+        if not checked and (
+                x.flags.writeable or not x.flags.owndata or lrow.__class__ is not _ND
+                or lbnd.__class__ is not _ND or lrow.dtype is not _F64 or lbnd.dtype is not _F64
+                or lrow.ndim != 1 or lbnd.ndim != 1 or lrow.shape[0] != self.G.shape[0]
                 or lbnd.shape[0] != x.shape[0]):
             return None
         E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()

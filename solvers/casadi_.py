@@ -272,7 +272,10 @@ def _duals(setup: _QPSetup, la: np.ndarray, lx: np.ndarray) -> dict:
 def solve(program: Program, settings: dict) -> Solution:
     """Solve a cone-free program with qpOASES through ``casadi.conic``."""
     t0 = time.perf_counter()
-    setup = _qp_setup(program, settings)
+    key = _KEYS.get(id(settings))  # _qp_setup's cache entry, looked up inline
+    setup = program._cache.get(key[1], False) if key is not None and key[0] is settings else False
+    if setup is False:
+        setup = _qp_setup(program, settings)
     if setup is None:
         return Solution.failed(NAME, "inconsistent equalities A x = b (detected by pcbfopt)",
                                status=Status.infeasible)
@@ -282,7 +285,11 @@ def solve(program: Program, settings: dict) -> Solution:
             t1 = time.perf_counter()
             setup.ev()
             t2 = time.perf_counter()
-            status, text = _status(setup.buf.stats())
+            stats = setup.buf.stats()
+            if stats.get("success", False):
+                status, text = Status.optimal, str(stats.get("return_status", "unknown"))
+            else:
+                status, text = _status(stats)
             # the buffer's outputs are overwritten by the next call: x copied, the duals
             # made new by _duals, while the lock is held
             x = y = None
@@ -290,8 +297,9 @@ def solve(program: Program, settings: dict) -> Solution:
                 x = setup.x.copy()
                 x.setflags(write=False)
                 # duals and pcbfopt's residual/KKT checks in one numba call where it applies
-                y = (program._signed_duals(x, setup.lam_a, setup.lam_x) if not setup.me
-                     else None) or _duals(setup, setup.lam_a, setup.lam_x)
+                # (the buffer's own float arrays of the program's sizes: checked)
+                y = (program._signed_duals(x, setup.lam_a, setup.lam_x, checked=True)
+                     if not setup.me else None) or _duals(setup, setup.lam_a, setup.lam_x)
         finally:
             lock.release()
     else:
