@@ -548,7 +548,14 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
                   "interleaved loop, where each call follows ~1.5 ms of other work (cvxpy and "
                   "the other columns), so every Python-level path is slower here than in a "
                   "tight loop of itself (the raw DAQP call as well: compare raw with DAQP's "
-                  "~4 µs back to back)."]
+                  "~4 µs back to back).",
+                  "- clarabel's fast path, measured piece by piece back to back (n = 2): "
+                  "`update(q=, b=)` + `solve()` of the kept solver ≈ 30 µs (the update saves "
+                  "clarabel's ~15 µs setup, not iterations: an interior point method does not "
+                  "warm start), building the step program ≈ 12 µs, its residual/KKT matrices "
+                  "≈ 9 µs, the polish, the duals with both checks and the Solution ≈ 25 µs. "
+                  "30× against cvxpy's ≈ 1.1 ms needs ≤ ~37 µs per step, about clarabel's own "
+                  "solve: not reachable with an interior point solver."]
     agree = [r for r in rows if r["cvxpy_agree"] is not None]
     if agree:
         worst = max(agree, key=lambda r: r["cvxpy_agree"])

@@ -724,9 +724,13 @@ class Program:
     def _kernel_args(self) -> tuple:
         """``(E, r, A, b, K, k, spans, P, q, Z, w0, w1)``: the arguments of the numba checks
         (:func:`pcbfopt._kkt.primal_kkt`) other than x and the duals, for a backend that
-        runs them inside its own kernel (then :meth:`_keep_checks`)."""
-        E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()
-        return E, r, self.A, self.b, K, k, sa, self.P, self.q, Z, w0, w1
+        runs them inside its own kernel (then :meth:`_keep_checks`); cached."""
+        args = self._cache.get("kernel_args")
+        if args is None:
+            E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()
+            args = self._cache["kernel_args"] = (E, r, self.A, self.b, K, k, sa, self.P, self.q,
+                                                 Z, w0, w1)
+        return args
 
     def _keep_checks(self, x: np.ndarray, y: dict, res: float, obj: float, worst: float,
                      ymax: float) -> None:
@@ -735,11 +739,12 @@ class Program:
         the owned read-only x of a Solution, and a finite residual."""
         if res == math.inf or x.flags.writeable or not x.flags.owndata:
             return
-        big = (self._cache.get("vform") or self._vform())[8]
         cache = self._cache
+        big = (cache.get("vform") or self._vform())[8]
+        rs = cache.get("rhs_scale") or self.rhs_scale()
         cache["last_check"] = (x, res, None, None)
         cache["last_objective"] = (x, obj)
-        cache["last_kkt"] = (x, y, res, worst / (max(big, ymax) * self.rhs_scale()))
+        cache["last_kkt"] = (x, y, res, worst / (max(big, ymax) * rs))
 
     def _objective(self, x: np.ndarray) -> float:
         """½xᵀPx + qᵀx at x (taken from the last :meth:`_check` of this very x when it has it)."""

@@ -401,8 +401,8 @@ def _solution(program: Program, f: _Form, res: Any, t_build: float, t_solve: flo
     if status is not Status.infeasible and status is not Status.error:
         x = np.asarray(res.x, dtype=float)  # new arrays (clarabel returns lists)
         z = np.asarray(res.z, dtype=float)
-        kern = _polish_kernel()
-        if kern is None or x.shape != (program.nv,) or z.shape != (f.b.shape[0],):
+        kern = _POLISH if _POLISH is not False else _polish_kernel()
+        if kern is None or x.shape[0] != f.P.shape[0] or z.shape[0] != f.b.shape[0]:
             if do_polish and status in (Status.optimal, Status.inaccurate) and x.size:
                 t0 = time.perf_counter()
                 out = polish(program, f, x, z)
@@ -437,15 +437,25 @@ def _solution(program: Program, f: _Form, res: Any, t_build: float, t_solve: flo
     )
 
 
-def solve(program: Program, settings: dict) -> Solution:
-    """Solve ``program`` (cones exact) with clarabel; see the module docstring for settings."""
+_SOLVER: Any = None
+
+
+def _solver_class() -> Any:
+    """``clarabel.DefaultSolver``, imported on first use (no native import at module level)."""
+    global _SOLVER
     import clarabel
 
+    _SOLVER = clarabel.DefaultSolver
+    return _SOLVER
+
+
+def solve(program: Program, settings: dict) -> Solution:
+    """Solve ``program`` (cones exact) with clarabel; see the module docstring for settings."""
     t0 = time.perf_counter()
     do_polish = bool(settings.get("polish", True))
     s = _settings(settings)
-    f = _form(program)
-    solver = clarabel.DefaultSolver(f.P, f.q, f.A, f.b, f.cones, s)
+    f = program._cache.get("clarabel") or _form(program)
+    solver = (_SOLVER or _solver_class())(f.P, f.q, f.A, f.b, f.cones, s)
     t1 = time.perf_counter()
     res = solver.solve()
     t2 = time.perf_counter()
