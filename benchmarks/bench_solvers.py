@@ -524,10 +524,10 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
                   "native solve (DAQP, quadprog) and ≤ ~25 µs of build + conversion + checks.",
                   "- What remains per fresh program: the backend's own matrix form (clarabel's "
                   "CSC arrays and cone list, each QP backend's stacked bounds), the polytope's "
-                  "right-hand sides, pcbfopt's residual and KKT check (a handful of stacked numpy "
-                  "operations, their matrices shared between programs of one structure), and the "
-                  "Solution; `Program(...)` with every check costs the difference between the "
-                  "two build columns.",
+                  "right-hand sides, pcbfopt's residual and KKT check (one numba call, with "
+                  "the duals' mapping for clarabel, daqp and casadi; its matrices shared between "
+                  "programs of one structure), and the Solution; `Program(...)` with every check "
+                  "costs the difference between the two build columns.",
                   "- casadi (qpOASES): the backend evaluates a `casadi.FunctionBuffer` bound "
                   "once per program to numpy input and output arrays (~10 µs), not "
                   "`fn(**DM args)` (~28 µs: SWIG's dicts of DMs in and out); \"raw\" is the "
