@@ -287,7 +287,8 @@ def solve(program: Program, backend: str = "clarabel", **settings: Any) -> Solut
         :class:`~pcbfopt.errors.SolverError`), plus ``facets`` (default 32) for the polytope
         that replaces each ball on a QP-only backend, and ``verify`` (default True): check the
         returned duals' KKT conditions before calling a point optimal (see
-        :meth:`~pcbfopt.solution.Solution.verify_kkt`; False saves its 10–30 µs).
+        :meth:`~pcbfopt.solution.Solution.verify_kkt`; the KKT residual is computed in the
+        same numba pass as the primal residual, so False saves only ~1 µs).
 
     Returns
     -------
