@@ -250,6 +250,10 @@ def _qp_setup(program: Program, settings: dict) -> _QPSetup | None:
     return hit
 
 
+_SUCCESS_TEXT: list[str] = []
+"""qpOASES' text for SUCCESSFUL_RETURN, as its stats() gave it on the first successful solve."""
+
+
 def _status(stats: dict) -> tuple[Status, str]:
     text = str(stats.get("return_status", "unknown"))
     if stats.get("success", False):
@@ -285,11 +289,19 @@ def solve(program: Program, settings: dict) -> Solution:
             t1 = time.perf_counter()
             setup.ev()
             t2 = time.perf_counter()
-            stats = setup.buf.stats()
-            if stats.get("success", False):
-                status, text = Status.optimal, str(stats.get("return_status", "unknown"))
+            # ret() is CasADi's unified return code: 0 exactly when qpOASES returned
+            # SUCCESSFUL_RETURN (stats()["success"]); stats() (a 13-entry dict, ~4 µs) is
+            # read only for other codes and for the success text, kept from the first success
+            if setup.buf.ret() == 0 and _SUCCESS_TEXT:
+                status, text = Status.optimal, _SUCCESS_TEXT[0]
             else:
-                status, text = _status(stats)
+                stats = setup.buf.stats()
+                if stats.get("success", False):
+                    status, text = Status.optimal, str(stats.get("return_status", "unknown"))
+                    if not _SUCCESS_TEXT:
+                        _SUCCESS_TEXT.append(text)
+                else:
+                    status, text = _status(stats)
             # the buffer's outputs are overwritten by the next call: x copied, the duals
             # made new by _duals, while the lock is held
             x = y = None

@@ -529,6 +529,10 @@ def test_casadi_buffer_equals_dict_call(n, seed):
     got = solver.solve(p)
     setup = casadi_._qp_setup(p.to_polytope(FACETS), solver._merged)
     assert setup.ev is not None  # the buffer path is the default
+    # the backend reads stats() only when CasADi's return code is not 0: 0 iff success
+    assert (setup.buf.ret() == 0) == bool(setup.buf.stats()["success"])
+    if setup.buf.ret() != 0:
+        assert got.status is not Status.optimal
     with setup.lock:  # busy: the dict call
         want = solver.solve(p)
     assert setup._dm is not None
