@@ -210,18 +210,22 @@ def report(rows: list[dict], quick: bool) -> str:
         "and 1e6; Chebyshev centre ≤ 3 ms at N = 1e5. This run: " + "; ".join(verdicts) + ".",
         "",
         "The copy is the memory floor: one pass over 11 (n = 2) or 19 (n = 3) doubles per "
-        "particle. predict and update are each one fused numba pass (`pcbfopt._kernels`), the "
-        "certificates one fused pass over memory (`pcbfopt._cloud`: per chunk of 4096 "
-        "particles a maxima sweep, the curvature norms and a sums sweep while the chunk is in "
-        "the cache), the Chebyshev geometry (core-set MEB with Welzl in numba, one "
-        "double-normal pass for the diameter) and, when the nominal update triggers "
-        "resampling, Lemma 2's copies. The loops are vectorised by LLVM: exp/log in plain "
-        "arithmetic (`pcbfopt._vmath`, ≈ 1 ns each against libm's 6.6 ns), 2×2/3×3 algebra in "
-        "registers (`pcbfopt._tiny`), flat arrays so that strides are compile-time constants. "
-        "What is left is arithmetic: the certificates' pass evaluates 11 exponentials and two "
-        "quadratic forms per particle. Threads (prange over chunks, from "
-        "`pcbfopt._kernels.PARALLEL_MIN_N` particles) gain little on this 2-vCPU VM (a "
-        "trivially parallel loop runs 1.25× faster on 2 threads).",
+        "particle; at N = 1e5 the belief (9–15 MB) is served from the cache, at 1e6 from memory. "
+        "predict and update are each one fused numba pass (`pcbfopt._kernels`); the "
+        "certificates one fused pass over memory (`pcbfopt._cloud`: chunks of 4096 particles; "
+        "chunk 0 swept for its maxima and then its sums, every other chunk summed in one sweep "
+        "at chunk 0's maxima, with a light loop for ℓ(ȳ)'s max/min and the curvature norms), "
+        "the Chebyshev geometry (core-set MEB with Welzl in numba, one double-normal pass for "
+        "the diameter) and, when the nominal update triggers resampling, Lemma 2's copies "
+        "(z♯'s weights, one partition, one fused kernel for the counts and A_ν). The loops are "
+        "vectorised by LLVM: exp/log in plain arithmetic (`pcbfopt._vmath`, ≈ 1 ns each "
+        "against libm's 6.6 ns), 2×2/3×3 algebra in registers (`pcbfopt._tiny`), flat arrays "
+        "so that strides are compile-time constants, every chunk loop over views from index 0 "
+        "(from a run-time offset LLVM left them scalar). What is left is arithmetic: per "
+        "particle the pass evaluates 7 exponentials (the kernel families as products) and "
+        "three quadratic forms, Lemma 2 (when resampling triggers) five exponentials and one. Threads (prange over "
+        "chunks, from `pcbfopt._kernels.PARALLEL_MIN_N` particles) gain little on this 2-vCPU "
+        "VM (a trivially parallel loop runs 1.25× faster on 2 threads).",
         "",
         "Regenerate: `python benchmarks/bench_observer.py` (or `pcbfopt bench run --suite "
         "observer`).",
