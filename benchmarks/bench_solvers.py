@@ -531,8 +531,9 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
                   "- casadi (qpOASES): the backend evaluates a `casadi.FunctionBuffer` bound "
                   "once per program to numpy input and output arrays (~10 µs), not "
                   "`fn(**DM args)` (~28 µs: SWIG's dicts of DMs in and out); \"raw\" is the "
-                  "same buffer evaluation, without `stats()` (the status text, ~4 µs), the "
-                  "copies of x and the multipliers and pcbfopt's checks.",
+                  "same buffer evaluation, without the return code's check (CasADi's "
+                  "`ret()`; `stats()`, ~4 µs, only for a code other than success), the copy "
+                  "of x and pcbfopt's duals and checks.",
                   "- `qpsolvers:<name>`: \"raw\" is `qpsolvers.solve_problem` on the already "
                   "built `qpsolvers.Problem` — the backend's native API is qpsolvers' own; "
                   "qpsolvers' layer over the solver's direct call (e.g. `quadprog.solve_qp`, "
