@@ -223,9 +223,10 @@ def report(rows: list[dict], quick: bool) -> str:
         "so that strides are compile-time constants, every chunk loop over views from index 0 "
         "(from a run-time offset LLVM left them scalar). What is left is arithmetic: per "
         "particle the pass evaluates 7 exponentials (the kernel families as products) and "
-        "three quadratic forms, Lemma 2 (when resampling triggers) five exponentials and one. Threads (prange over "
-        "chunks, from `pcbfopt._kernels.PARALLEL_MIN_N` particles) gain little on this 2-vCPU "
-        "VM (a trivially parallel loop runs 1.25× faster on 2 threads).",
+        "three quadratic forms, Lemma 2 (when resampling triggers) five exponentials and one "
+        "quadratic form. Threads (prange over chunks, from "
+        "`pcbfopt._kernels.PARALLEL_MIN_N` particles) gain little on this 2-vCPU VM (a "
+        "trivially parallel loop runs 1.25× faster on 2 threads).",
         "",
         "Regenerate: `python benchmarks/bench_observer.py` (or `pcbfopt bench run --suite "
         "observer`).",
