@@ -544,8 +544,14 @@ def test_casadi_buffer_equals_dict_call(n, seed):
     assert (got.x is None) == (want.x is None)
     if got.x is not None:
         np.testing.assert_allclose(got.x, want.x, rtol=0, atol=1e-12)
-        for k in ("eq", "ineq", "lb", "ub"):
-            np.testing.assert_allclose(got.y[k], want.y[k], rtol=0, atol=1e-10)
+        # at a degenerate vertex (more active facets than n) the multipliers are not unique,
+        # and the two memories' hot starts may return different ones: each must then satisfy
+        # the KKT conditions of the polytope program (checked by the tests' own residuals)
+        poly = p.to_polytope(FACETS)
+        if not all(np.allclose(got.y[k], want.y[k], rtol=0, atol=1e-10)
+                   for k in ("eq", "ineq", "lb", "ub")):  # fmt: skip
+            for sol in (got, want):
+                kkt_ok(poly, sol, "casadi")
         assert got.primal_residual == pytest.approx(want.primal_residual, abs=1e-12)
 
 
