@@ -22,6 +22,7 @@ import csv
 import json
 import math
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -252,11 +253,18 @@ def run_demo(
 
         bar = tqdm(total=len(jobs), desc="demo runs")
     try:
-        for (a, _o, _s), r in zip(jobs, gen, strict=True):
-            r.summary["agent"] = a
-            results.append(r)
-            if bar is not None:
-                bar.update(1)
+        with warnings.catch_warnings():
+            # loky restarts a worker whose memory grew by > 300 MB (its leak heuristic), and says
+            # so with this warning; a worker compiling numba's kernels on a first run grows that
+            # much. The restarted worker loads the compiled kernels from numba's cache.
+            warnings.filterwarnings(
+                "ignore", "A worker stopped while some jobs were given", UserWarning
+            )
+            for (a, _o, _s), r in zip(jobs, gen, strict=True):
+                r.summary["agent"] = a
+                results.append(r)
+                if bar is not None:
+                    bar.update(1)
     finally:
         if bar is not None:
             bar.close()
