@@ -278,15 +278,8 @@ def _chunk_sums(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
         _shift(o[0]), _shift(o[1]), _shift(o[2]), _shift(o[3]), _shift(o[4]), _shift(o[5]),
         _shift(o[6]), _shift(o[7]), _shift(o[8]), _shift(o[9]), _shift(o[10]),
     )  # fmt: skip
-    s = _ZERO
-    sq = 0.0
-    for j in range(logw.shape[0]):
-        lw, lb, l0, gx, gr, gt = _exponents(
-            j, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0
-        )
-        e = _fam(lw, lb, l0, gx, gr, gt)
-        s = _vsum(e, k, s)
-        sq += _sq(e[2], k[2])
+    s, sq, _, _ = _sums_direct(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
+                               ybar, y0, k)  # fmt: skip
     for f in range(FAMILIES):
         o[_SUM + f] = s[f]
         o[_SHIFT + f] = o[_MAX + f]  # −inf for an empty family (its sum is 0)
