@@ -491,15 +491,12 @@ def test_solver_object_validates_once_and_rejects_bad_input():
     assert "verify=False" in repr(solvers.Solver(name, verify=False))
 
 
-@HYP
-@given(n=st.sampled_from([2, 3]), seed=st.integers(0, 2**32 - 1), box=st.booleans())
-def test_clarabel_polish_numba_equals_numpy(n, seed, box):
-    """The numba polish is the numpy one, step for step: same verdict, same (x, z)."""
+def _raw_clarabel_case(n, seed, box):
+    """A random feasible or infeasible program (box bounds added if asked), its clarabel form
+    and clarabel's raw result with its (x, z), at pcbfopt's default settings."""
     import clarabel
     from pcbfopt.solvers import clarabel_
 
-    if clarabel_._polish_kernel() is None:
-        pytest.skip("numba not installed: only the numpy polish exists")
     p = _feasible_case(n, seed) if seed % 3 else _infeasible_case(n, seed)
     if box and not np.isfinite(p.ub).any():
         p = Program(p.P, p.q, G=p.G, h=p.h, lb=-10 * np.ones(n), ub=10 * np.ones(n),
@@ -507,7 +504,18 @@ def test_clarabel_polish_numba_equals_numpy(n, seed, box):
     f = clarabel_._form(p)
     s = clarabel_._settings({k: v for k, v in clarabel_.DEFAULTS.items()})
     res = clarabel.DefaultSolver(f.P, f.q, f.A, f.b, f.cones, s).solve()
-    x, z = np.asarray(res.x), np.asarray(res.z)
+    return p, f, res, np.asarray(res.x, dtype=float), np.asarray(res.z, dtype=float)
+
+
+@HYP
+@given(n=st.sampled_from([2, 3]), seed=st.integers(0, 2**32 - 1), box=st.booleans())
+def test_clarabel_polish_numba_equals_numpy(n, seed, box):
+    """The numba polish is the numpy one, step for step: same verdict, same (x, z)."""
+    from pcbfopt.solvers import clarabel_
+
+    if clarabel_._polish_kernel() is None:
+        pytest.skip("numba not installed: only the numpy polish exists")
+    p, f, res, x, z = _raw_clarabel_case(n, seed, box)
     got = clarabel_.polish(p, f, x, z)
     want = clarabel_._polish_numpy(p, f, x, z)
     assert (got is None) == (want is None)
@@ -560,7 +568,6 @@ def test_casadi_buffer_equals_dict_call(n, seed):
 def test_clarabel_checked_duals_equal_reference(n, seed, box):
     """clarabel's duals made in one numba call with the residual/KKT checks (_checked_duals)
     are _duals' split of z, and the kept residual/KKT values are those of the numpy engine."""
-    import clarabel
     from pcbfopt.solvers import clarabel_
 
     import pcbfopt.program as prog_mod
@@ -568,14 +575,7 @@ def test_clarabel_checked_duals_equal_reference(n, seed, box):
     kern = clarabel_._polish_kernel()
     if kern is None:
         pytest.skip("numba not installed: the numpy path is the only one")
-    p = _feasible_case(n, seed) if seed % 3 else _infeasible_case(n, seed)
-    if box and not np.isfinite(p.ub).any():
-        p = Program(p.P, p.q, G=p.G, h=p.h, lb=-10 * np.ones(n), ub=10 * np.ones(n),
-                    cones=p.cones)  # fmt: skip
-    f = clarabel_._form(p)
-    s = clarabel_._settings({k: v for k, v in clarabel_.DEFAULTS.items()})
-    res = clarabel.DefaultSolver(f.P, f.q, f.A, f.b, f.cones, s).solve()
-    x, z = np.asarray(res.x, dtype=float), np.asarray(res.z, dtype=float)
+    p, f, res, x, z = _raw_clarabel_case(n, seed, box)
     x.setflags(write=False)
     y, r = clarabel_._checked_duals(kern, p, f, x, z)
     want = clarabel_._duals(p, f, z)
