@@ -25,9 +25,11 @@ g_joint (log S_ν(z)); 7–10 v + g_x, g_r, g_t, g_joint (log S_ν(z♯(y0))). P
 (lw = −inf) drop out of every family.
 
 The curvature norms are the spectral norms of 2×2 / 3×3 symmetric matrices (closed forms, with
-acos/cos for n = 3): each is computed only when a cheap upper bound
-(:func:`pcbfopt._tiny.sym_norm_bound`) exceeds the running maximum, which leaves the exact
-maximum unchanged and skips most of them.
+acos/cos for n = 3). A vectorised loop takes the maximum of a cheap upper bound
+(:func:`pcbfopt._tiny.sym_norm_bound`, exact for n = 2) on its bit patterns (an integer max
+reduction, which LLVM vectorises; it does not vectorise a float one); for n = 3 the exact norm
+is then computed only where a particle's bound exceeds the running maximum, which leaves the
+exact maximum unchanged and skips most of them.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from ._kernels import _chunks, _threaded
 from ._optional import as_tuple as _tup
 from ._optional import flat as _flat
 from ._tiny import ld_mat, ld_vec, msub, quad, sq_norm, sym_norm, sym_norm_bound, vexp, vsub
+from ._vmath import _bits_to_f64, _f64_to_bits
 
 __all__ = ["FAMILIES", "cloud_pass", "copies_kernel_sums", "sharp_weights", "log_kernel_sums"]
 
@@ -288,24 +291,54 @@ def _chunk_sums(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
 
 @_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
 def _chunk_norms(logw, M, R, like, o):
-    # max ‖M_j‖ and max ‖M_j − M_j1‖ over the support, pruned by an upper bound
-    mn = 0.0
-    md = 0.0
+    # max ‖M_j‖ and max ‖M_j − M_j1‖ over the support. One vectorised loop of the bounds
+    # (sym_norm_bound, exact for n = 2) with their maxima taken on the bit patterns: for
+    # doubles ≥ 0 the int64 order is the float order, and LLVM vectorises an integer max
+    # reduction but not a float one (a float max kept this loop scalar: 1.0 against 0.3 ms at
+    # N = 1e5, n = 2). n = 3: the exact norms after, starting from the particle of the largest
+    # bound and computed only where a particle's bound exceeds the running maximum.
+    m = logw.shape[0]
+    three = len(like) == 9
+    ia = 0
+    idd = 0
     bad = 0
-    for j in range(logw.shape[0]):
-        if not logw[j] > -np.inf:
-            continue
+    ba = np.empty(m if three else 0)
+    bd = np.empty(m if three else 0)
+    for j in range(m):
         A = ld_mat(M, j, like)
-        D = msub(A, R)
         ua = sym_norm_bound(A)
-        ud = sym_norm_bound(D)
-        if not (ua < np.inf and ud < np.inf):
-            bad = 1
-            continue
-        if ua > mn:
-            mn = max(mn, sym_norm(A))
-        if ud > md:
-            md = max(md, sym_norm(D))
+        ud = sym_norm_bound(msub(A, R))
+        alive = logw[j] > -np.inf
+        fin = (ua - ua == 0.0) & (ud - ud == 0.0)  # both finite (no short circuit)
+        bad += 1 if alive & (not fin) else 0
+        ok = alive & fin
+        ua = ua if ok else 0.0  # ≥ 0: the bit patterns order as the values
+        ud = ud if ok else 0.0
+        ia = max(ia, _f64_to_bits(ua))
+        idd = max(idd, _f64_to_bits(ud))
+        if three:
+            ba[j] = ua
+            bd[j] = ud
+    mn = _bits_to_f64(ia)
+    md = _bits_to_f64(idd)
+    if three:
+        # a largest bound > 0 belongs to a support particle (the others' are 0)
+        la = 0.0
+        ld = 0.0
+        for j in range(m):
+            if mn > 0.0 and ba[j] == mn:
+                la = sym_norm(ld_mat(M, j, like))
+                break
+        for j in range(m):
+            if md > 0.0 and bd[j] == md:
+                ld = sym_norm(msub(ld_mat(M, j, like), R))
+                break
+        for j in range(m):
+            if ba[j] > la:
+                la = max(la, sym_norm(ld_mat(M, j, like)))
+            if bd[j] > ld:
+                ld = max(ld, sym_norm(msub(ld_mat(M, j, like), R)))
+        mn, md = la, ld
     o[_NRM], o[_NRM + 1], o[_NRM + 2] = mn, md, float(bad)
 
 

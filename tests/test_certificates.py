@@ -490,6 +490,49 @@ def test_fused_pass_chunked_threaded_and_curvature_norms_match_a_loop(threaded, 
             assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.sampled_from([2, 3]),
+    seed=st.integers(0, 2**31 - 1),
+    m=st.integers(1, 60),
+    dead=st.floats(0.0, 0.9),
+    kind=st.sampled_from(["spd", "indefinite", "zero", "equal"]),
+)
+def test_chunk_curvature_norms_match_eigenvalues(n, seed, m, dead, kind) -> None:
+    """The chunk kernel's curvature norms (bounds maximised on their bit patterns, n = 3 exact
+    norms pruned by them) against numpy's eigenvalues over the live particles; dead particles
+    (w = 0) carry NaN matrices that must not count, and a live non-finite one sets the flag."""
+    if not C._cheb._HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    from pcbfopt import _cloud
+
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(m, n, n)) * 10.0 ** rng.uniform(-3, 3)
+    if kind == "spd":
+        A = A @ np.swapaxes(A, 1, 2)
+    elif kind == "zero":
+        A[:] = 0.0
+    elif kind == "equal":
+        A[:] = A[0]
+    logw = np.where(rng.random(m) < dead, -np.inf, -1.0)
+    logw[rng.integers(m)] = -1.0  # at least one live particle
+    A[logw == -np.inf] = np.nan
+    live = np.flatnonzero(logw > -np.inf)
+    R = A[live[0]]
+    o = np.zeros(_cloud._ROW)
+    _cloud._chunk_norms(logw, A.reshape(-1), tuple(R.ravel()), (0.0,) * (n * n), o)
+    S = 0.5 * (A + np.swapaxes(A, 1, 2))[live]
+    m_ref = max(np.abs(np.linalg.eigvalsh(Mj)).max() for Mj in S)
+    d_ref = max(np.abs(np.linalg.eigvalsh(Mj - S[0])).max() for Mj in S)
+    scale = max(m_ref, 1e-300)
+    assert o[_cloud._NRM] == pytest.approx(m_ref, rel=1e-12, abs=1e-13 * scale)
+    assert o[_cloud._NRM + 1] == pytest.approx(d_ref, rel=1e-9, abs=1e-12 * scale)
+    assert o[_cloud._NRM + 2] == 0.0
+    A[live[-1], 0, 0] = np.inf  # a live non-finite matrix: flagged
+    _cloud._chunk_norms(logw, A.reshape(-1), tuple(R.ravel()), (0.0,) * (n * n), o)
+    assert o[_cloud._NRM + 2] > 0.0
+
+
 @pytest.mark.parametrize("where", ["first", "later"])
 def test_fused_pass_sweeps_a_chunk_again_when_its_terms_overflow(where, monkeypatch) -> None:
     """Chunks after the first are summed at the first chunk's maxima; a chunk whose weights
