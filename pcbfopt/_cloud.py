@@ -44,7 +44,7 @@ from ._kernels import _chunks, _threaded
 from ._optional import as_tuple as _tup
 from ._optional import flat as _flat
 from ._tiny import ld_mat, ld_vec, msub, quad, sq_norm, sym_norm, sym_norm_bound, vexp, vsub
-from ._vmath import _bits_to_f64, _f64_to_bits
+from ._vmath import fkey, fkey_inv
 
 __all__ = ["FAMILIES", "cloud_pass", "copies_kernel_sums", "sharp_weights", "log_kernel_sums"]
 
@@ -256,16 +256,16 @@ def _chunk_one(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, 
         s, sq, cnt, chk = _sums_direct(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs,
                                        ts, cx, cr, ct, ybar, y0, k)  # fmt: skip
         kk = k
-    lbmax = -np.inf
-    lbmin = np.inf
+    kmax = fkey(-np.inf)  # order keys (_vmath.fkey): a float max or min keeps a loop scalar
+    kmin = fkey(np.inf)
     for j in range(logw.shape[0]):
         lw, lb, l0, gx, gr, gt = _exponents(
             j, logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0
         )
-        u = lb + (lw - lw)  # NaN where w = 0: never the max or the min
-        lbmax = u if u > lbmax else lbmax
-        lbmin = u if u < lbmin else lbmin
-    _store_chunk(o, _NEG, lbmax, lbmin, cnt, 0.0, 0.0, s, sq, kk)
+        alive = lw > -np.inf  # w = 0 (or a NaN weight): never the max or the min
+        kmax = max(kmax, fkey(lb if alive else -np.inf))
+        kmin = min(kmin, fkey(lb if alive else np.inf))
+    _store_chunk(o, _NEG, fkey_inv(kmax), fkey_inv(kmin), cnt, 0.0, 0.0, s, sq, kk)
     tot = chk
     for f in range(FAMILIES + 1):
         tot += s[f] if f < FAMILIES else sq
@@ -292,15 +292,15 @@ def _chunk_sums(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
 @_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
 def _chunk_norms(logw, M, R, like, o):
     # max ‖M_j‖ and max ‖M_j − M_j1‖ over the support. One vectorised loop of the bounds
-    # (sym_norm_bound, exact for n = 2) with their maxima taken on the bit patterns: for
-    # doubles ≥ 0 the int64 order is the float order, and LLVM vectorises an integer max
-    # reduction but not a float one (a float max kept this loop scalar: 1.0 against 0.3 ms at
-    # N = 1e5, n = 2). n = 3: the exact norms after, starting from the particle of the largest
-    # bound and computed only where a particle's bound exceeds the running maximum.
+    # (sym_norm_bound, exact for n = 2) with their maxima taken on order keys (_vmath.fkey:
+    # LLVM vectorises an integer max reduction but not a float one; a float max kept this loop
+    # scalar: 1.0 against 0.2 ms at N = 1e5, n = 2). n = 3: the exact norms after, starting
+    # from the particle of the largest bound and computed only where a particle's bound exceeds
+    # the running maximum.
     m = logw.shape[0]
     three = len(like) == 9
-    ia = 0
-    idd = 0
+    ia = fkey(0.0)
+    idd = fkey(0.0)
     bad = 0
     ba = np.empty(m if three else 0)
     bd = np.empty(m if three else 0)
@@ -312,15 +312,15 @@ def _chunk_norms(logw, M, R, like, o):
         fin = (ua - ua == 0.0) & (ud - ud == 0.0)  # both finite (no short circuit)
         bad += 1 if alive & (not fin) else 0
         ok = alive & fin
-        ua = ua if ok else 0.0  # ≥ 0: the bit patterns order as the values
+        ia = max(ia, fkey(ua if ok else 0.0))
+        idd = max(idd, fkey(ud if ok else 0.0))
+        ua = ua if ok else 0.0
         ud = ud if ok else 0.0
-        ia = max(ia, _f64_to_bits(ua))
-        idd = max(idd, _f64_to_bits(ud))
         if three:
             ba[j] = ua
             bd[j] = ud
-    mn = _bits_to_f64(ia)
-    md = _bits_to_f64(idd)
+    mn = fkey_inv(ia)
+    md = fkey_inv(idd)
     if three:
         # a largest bound > 0 belongs to a support particle (the others' are 0)
         la = 0.0

@@ -17,7 +17,13 @@ calls them is vectorised (AVX2/AVX-512) like any other arithmetic:
     f^23 (truncation < 1e-18 relative); subnormal x rescaled by 2^54 first. Accurate to a few
     ulp for x > 0; 0 gives −inf, x < 0 or NaN gives NaN, +inf gives +inf.
 
-Both are tested against numpy over their whole ranges (``tests/test_vmath.py``).
+``fkey(x)`` / ``fkey_inv(k)``
+    An int64 whose order is the order of the doubles (−inf < … < −0.0 < +0.0 < … < +inf; NaN
+    with its sign bit clear above +inf, with it set below −inf), and back. LLVM vectorises an
+    integer max/min reduction but not a float one (a float max kept whole loops scalar), so the
+    kernels take ``max(m, fkey(v))`` and convert once at the end.
+
+All are tested against numpy (``tests/test_vmath.py``; vexp and vlog over their whole ranges).
 
 Development note: numba's on-disk cache of a kernel is keyed on the kernel's own source file, so
 after editing this module (or :mod:`pcbfopt._tiny`) delete the ``__pycache__/*.nbi``/``*.nbc``
@@ -34,7 +40,7 @@ from llvmlite import ir as _ir
 from numba.core import types as _types
 from numba.extending import intrinsic as _intrinsic
 
-__all__ = ["vexp", "vlog"]
+__all__ = ["vexp", "vlog", "fkey", "fkey_inv"]
 
 
 @_intrinsic
@@ -128,3 +134,20 @@ def vlog(x: float) -> float:
     v = v if x > 0.0 else (-math.inf if x == 0.0 else math.nan)
     v = v if x < math.inf else x
     return v if x == x else x
+
+
+_MAG = 0x7FFFFFFFFFFFFFFF
+
+
+@_nb.njit(cache=True, inline="always")
+def fkey(x: float) -> int:
+    """The order key of a double (module docstring): its bits, the magnitude bits flipped when
+    the sign bit is set."""
+    b = _f64_to_bits(x)
+    return b ^ ((b >> 63) & _MAG)
+
+
+@_nb.njit(cache=True, inline="always")
+def fkey_inv(k: int) -> float:
+    """The double of an order key (the transform is its own inverse on the bits)."""
+    return _bits_to_f64(k ^ ((k >> 63) & _MAG))

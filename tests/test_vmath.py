@@ -1,4 +1,5 @@
-"""The vectorisable exp/log of the fused kernels against numpy, over their whole ranges."""
+"""The vectorisable exp/log of the fused kernels against numpy, over their whole ranges, and
+the order keys of doubles against numpy's ordering."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from hypothesis import strategies as st
 
 numba = pytest.importorskip("numba")
 
-from pcbfopt._vmath import vexp, vlog  # noqa: E402
+from pcbfopt._vmath import fkey, fkey_inv, vexp, vlog  # noqa: E402
 
 ULP = np.finfo(np.float64).eps
 
@@ -83,3 +84,52 @@ def test_vexp_property(v):
 def test_vlog_property(v):
     got = _apply(_log_loop, [v])[0]
     assert abs(got - np.log(v)) <= 3 * ULP * max(abs(np.log(v)), 1.0)
+
+
+@numba.njit
+def _key_max_min(x):
+    hi = fkey(-np.inf)
+    lo = fkey(np.inf)
+    for i in range(x.shape[0]):
+        hi = max(hi, fkey(x[i]))
+        lo = min(lo, fkey(x[i]))
+    return fkey_inv(hi), fkey_inv(lo)
+
+
+@numba.njit
+def _keys(x, out):
+    for i in range(x.shape[0]):
+        out[i] = fkey(x[i])
+
+
+@numba.njit
+def _unkeys(k, out):
+    for i in range(k.shape[0]):
+        out[i] = fkey_inv(k[i])
+
+
+@given(st.lists(st.floats(allow_nan=False), min_size=1, max_size=40))
+def test_fkey_orders_as_the_doubles(v):
+    """max/min of the keys give numpy's max/min (bit for bit, −0.0 below +0.0), and the keys'
+    order is the values' order."""
+    x = np.asarray(v, dtype=np.float64)
+    hi, lo = _key_max_min(x)
+    assert hi == x.max() and lo == x.min()
+    keys = np.empty(x.shape[0], dtype=np.int64)
+    _keys(x, keys)
+    i, j = np.meshgrid(np.arange(x.size), np.arange(x.size))
+    strict = (x[i] < x[j]) | ((x[i] == x[j]) & np.signbit(x[i]) & ~np.signbit(x[j]))
+    assert np.array_equal(keys[i] < keys[j], strict)
+    back = np.empty_like(x)
+    _unkeys(keys, back)
+    assert np.array_equal(back.view(np.int64), x.view(np.int64))  # bit for bit
+
+
+def test_fkey_roundtrip_specials():
+    x = np.array([-np.inf, -1e308, -5e-324, -0.0, 0.0, 5e-324, 1.0, np.inf])
+    keys = np.empty(x.size, dtype=np.int64)
+    _keys(x, keys)
+    assert np.all(np.diff(keys) > 0)
+    hi, lo = _key_max_min(x[::-1].copy())
+    assert hi == np.inf and lo == -np.inf
+    assert np.signbit(_key_max_min(np.array([0.0, -0.0]))[1])
