@@ -212,6 +212,7 @@ def _meb_of_subset(P: np.ndarray, idx: list[int]) -> tuple[np.ndarray, float, np
 # equivalent numpy expression otherwise; tests check both give the same results.
 try:  # pragma: no cover - exercised when numba is installed
     import numba as _numba
+    from numba.extending import overload as _overload
 
     # The passes take the points flat (P.reshape(-1) of a C-contiguous (N, n) array) and
     # the centre as a tuple, whose length fixes n at compile time: the strides are then
@@ -219,44 +220,179 @@ try:  # pragma: no cover - exercised when numba is installed
     # with a run-time n).
     from ._tiny import ld_vec as _ld_vec
     from ._tiny import vsub as _vsub
+    from ._vmath import fkey as _fkey
+    from ._vmath import fkey_inv as _fkey_inv
+
+    # The passes are vectorised: their maxima are taken on order keys (pcbfopt._vmath.fkey;
+    # LLVM vectorises an integer max reduction, not a float one or a branch), block by block of
+    # _BLK points; a block that raises a maximum is remembered, and the index of the maximum is
+    # found afterwards by a scalar scan of that block alone (the first point attaining it, as
+    # the numpy path's argmax). The distances are computed without fused multiply-adds, so the
+    # scan recomputes them bit for bit.
+    _BLK = 256
+
+    def _orth_max(d, key, acc):  # noqa: ANN001, ANN202 - numba only (overloaded below)
+        raise TypeError("numba only")
+
+    @_overload(_orth_max, inline="always")
+    def _orth_max_ov(d, key, acc):  # noqa: ANN001, ANN202
+        # acc[o] = max(acc[o], key) for the orthant o of d (bit k set: d[k] > 0), −1 elsewhere
+        # (nested selects: 30 % faster than comparing an orthant code with each o)
+        if d.count == 2:
+
+            def impl2(d, key, acc):  # noqa: ANN001, ANN202
+                kp = key if d[0] > 0 else -1
+                kn = -1 if d[0] > 0 else key
+                return (
+                    max(acc[0], kn if d[1] <= 0 else -1), max(acc[1], kp if d[1] <= 0 else -1),
+                    max(acc[2], kn if d[1] > 0 else -1), max(acc[3], kp if d[1] > 0 else -1),
+                )  # fmt: skip
+
+            return impl2
+
+        def impl3(d, key, acc):  # noqa: ANN001, ANN202
+            kp = key if d[0] > 0 else -1
+            kn = -1 if d[0] > 0 else key
+            up = d[1] > 0
+            k0, k1, k2, k3 = (-1 if up else kn), (-1 if up else kp), (kn if up else -1), (
+                kp if up else -1)  # fmt: skip
+            hi = d[2] > 0
+            return (
+                max(acc[0], -1 if hi else k0), max(acc[1], -1 if hi else k1),
+                max(acc[2], -1 if hi else k2), max(acc[3], -1 if hi else k3),
+                max(acc[4], k0 if hi else -1), max(acc[5], k1 if hi else -1),
+                max(acc[6], k2 if hi else -1), max(acc[7], k3 if hi else -1),
+            )  # fmt: skip
+
+        return impl3
+
+    def _no_orth(c):  # noqa: ANN001, ANN202 - numba only (overloaded below)
+        raise TypeError("numba only")
+
+    @_overload(_no_orth, inline="always")
+    def _no_orth_ov(c):  # noqa: ANN001, ANN202
+        if c.count == 2:
+            return lambda c: (-1, -1, -1, -1)
+        return lambda c: (-1, -1, -1, -1, -1, -1, -1, -1)
+
+    @_numba.njit(inline="always")
+    def _sq_nb(d):  # noqa: ANN001, ANN202
+        s = 0.0
+        for k in range(len(d)):
+            s += d[k] * d[k]
+        return s
+
+    @_numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _orth_block(P, a, lo, hi, acc):  # noqa: ANN001, ANN202
+        # per orthant around a, the largest key of ‖p − a‖² over the points lo..hi − 1
+        V = P[lo * len(a) : hi * len(a)]  # a view: the loop runs from 0 (vectorised)
+        for i in range(hi - lo):
+            d = _vsub(_ld_vec(V, i, a), a)
+            acc = _orth_max(d, _fkey(_sq_nb(d)), acc)
+        return acc
+
+    @_numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _orth_find(P, a, blk, best, bi):  # noqa: ANN001, ANN202
+        # the first point of each orthant's remembered block attaining its maximum
+        n = len(a)
+        N = P.shape[0] // n
+        for o in range(best.shape[0]):
+            if best[o] < 0.0:
+                continue
+            for i in range(blk[o] * _BLK, min(N, (blk[o] + 1) * _BLK)):
+                d = _vsub(_ld_vec(P, i, a), a)
+                code = 0
+                for k in range(n):
+                    code |= (1 << k) if d[k] > 0 else 0
+                if code == o and _sq_nb(d) == best[o]:
+                    bi[o] = i
+                    break
 
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
     def _far_nb(P, c):  # noqa: ANN001, ANN202
         n = len(c)
         m = 1 << n
+        N = P.shape[0] // n
         best = np.full(m, -1.0)
         bi = np.zeros(m, dtype=np.int64)
-        for i in range(P.shape[0] // n):
-            d = _vsub(_ld_vec(P, i, c), c)
-            s = 0.0
-            o = 0
-            for k in range(n):
-                s += d[k] * d[k]
-                o |= (1 << k) if d[k] > 0 else 0
-            if s > best[o]:
-                best[o] = s
-                bi[o] = i
+        blk = np.zeros(m, dtype=np.int64)
+        for b in range(-(-N // _BLK)):
+            acc = _orth_block(P, c, b * _BLK, min(N, (b + 1) * _BLK), _no_orth(c))
+            for o in range(m):
+                if acc[o] >= 0:
+                    v = _fkey_inv(acc[o])
+                    if v > best[o]:
+                        best[o] = v
+                        blk[o] = b
+        _orth_find(P, c, blk, best, bi)
         return best, bi
+
+    def _kinit(v):  # noqa: ANN001, ANN202 - numba only: the keys of a point's coordinates
+        raise TypeError("numba only")
+
+    def _kmax(kh, v):  # noqa: ANN001, ANN202 - numba only: coordinate-wise max of keys
+        raise TypeError("numba only")
+
+    def _kmin(kl, v):  # noqa: ANN001, ANN202 - numba only: coordinate-wise min of keys
+        raise TypeError("numba only")
+
+    @_overload(_kinit, inline="always")
+    def _kinit_ov(v):  # noqa: ANN001, ANN202
+        if v.count == 2:
+            return lambda v: (_fkey(v[0]), _fkey(v[1]))
+        return lambda v: (_fkey(v[0]), _fkey(v[1]), _fkey(v[2]))
+
+    @_overload(_kmax, inline="always")
+    def _kmax_ov(kh, v):  # noqa: ANN001, ANN202
+        if v.count == 2:
+            return lambda kh, v: (max(kh[0], _fkey(v[0])), max(kh[1], _fkey(v[1])))
+        return lambda kh, v: (
+            max(kh[0], _fkey(v[0])), max(kh[1], _fkey(v[1])), max(kh[2], _fkey(v[2]))
+        )  # fmt: skip
+
+    @_overload(_kmin, inline="always")
+    def _kmin_ov(kl, v):  # noqa: ANN001, ANN202
+        if v.count == 2:
+            return lambda kl, v: (min(kl[0], _fkey(v[0])), min(kl[1], _fkey(v[1])))
+        return lambda kl, v: (
+            min(kl[0], _fkey(v[0])), min(kl[1], _fkey(v[1])), min(kl[2], _fkey(v[2]))
+        )  # fmt: skip
 
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
     def _extremes_nb(P, like):  # noqa: ANN001, ANN202
+        # first indices of each coordinate's largest and smallest value
         n = len(like)
+        N = P.shape[0] // n
+        hi = np.full(n, _fkey(-np.inf))
+        lo = np.full(n, _fkey(np.inf))
+        bhi = np.zeros(n, dtype=np.int64)
+        blo = np.zeros(n, dtype=np.int64)
+        for b in range(-(-N // _BLK)):
+            V = P[b * _BLK * n : min(N, (b + 1) * _BLK) * n]
+            kh = _kinit(_ld_vec(V, 0, like))
+            kl = kh
+            for i in range(V.shape[0] // n):
+                v = _ld_vec(V, i, like)
+                kh = _kmax(kh, v)
+                kl = _kmin(kl, v)
+            for k in range(n):
+                if kh[k] > hi[k]:
+                    hi[k] = kh[k]
+                    bhi[k] = b
+                if kl[k] < lo[k]:
+                    lo[k] = kl[k]
+                    blo[k] = b
         ihi = np.zeros(n, dtype=np.int64)
         ilo = np.zeros(n, dtype=np.int64)
-        hi = np.empty(n)
-        lo = np.empty(n)
         for k in range(n):
-            hi[k] = lo[k] = P[k]
-        for i in range(P.shape[0] // n):
-            v = _ld_vec(P, i, like)
-            for k in range(n):
-                x = v[k]
-                if x > hi[k]:
-                    hi[k] = x
+            for i in range(bhi[k] * _BLK, min(N, (bhi[k] + 1) * _BLK)):
+                if _fkey(P[i * n + k]) == hi[k]:
                     ihi[k] = i
-                elif x < lo[k]:
-                    lo[k] = x
+                    break
+            for i in range(blo[k] * _BLK, min(N, (blo[k] + 1) * _BLK)):
+                if _fkey(P[i * n + k]) == lo[k]:
                     ilo[k] = i
+                    break
         return ihi, ilo
 
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -266,41 +402,45 @@ try:  # pragma: no cover - exercised when numba is installed
         out = np.empty(N, dtype=np.int64)
         m = 0
         for i in range(N):
-            d = _vsub(_ld_vec(P, i, c), c)
-            s = 0.0
-            for k in range(n):
-                s += d[k] * d[k]
-            if s >= lim2:
+            if _sq_nb(_vsub(_ld_vec(P, i, c), c)) >= lim2:
                 out[m] = i
                 m += 1
         return out[:m]
 
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _count_block(P, c, lo, hi, lim2):  # noqa: ANN001, ANN202
+        V = P[lo * len(c) : hi * len(c)]
+        cnt = 0
+        for i in range(hi - lo):
+            cnt += 1 if _sq_nb(_vsub(_ld_vec(V, i, c), c)) >= lim2 else 0
+        return cnt
+
+    @_numba.njit(cache=True, nogil=True, error_model="numpy")
     def _far_select_nb(P, a, c, lim2, cap):  # noqa: ANN001, ANN202
         n = len(c)
         m = 1 << n
+        N = P.shape[0] // n
         best = np.full(m, -1.0)
         bi = np.zeros(m, dtype=np.int64)
+        blk = np.zeros(m, dtype=np.int64)
         out = np.empty(cap, dtype=np.int64)
         cnt = 0
-        for i in range(P.shape[0] // n):
-            p = _ld_vec(P, i, c)
-            d = _vsub(p, a)
-            e = _vsub(p, c)
-            s = 0.0
-            q = 0.0
-            o = 0
-            for k in range(n):
-                s += d[k] * d[k]
-                o |= (1 << k) if d[k] > 0 else 0
-                q += e[k] * e[k]
-            if s > best[o]:
-                best[o] = s
-                bi[o] = i
-            if q >= lim2:
-                if cnt < cap:
-                    out[cnt] = i
-                cnt += 1
+        for b in range(-(-N // _BLK)):
+            lo, hi = b * _BLK, min(N, (b + 1) * _BLK)
+            acc = _orth_block(P, a, lo, hi, _no_orth(a))
+            for o in range(m):
+                if acc[o] >= 0:
+                    v = _fkey_inv(acc[o])
+                    if v > best[o]:
+                        best[o] = v
+                        blk[o] = b
+            if _count_block(P, c, lo, hi, lim2) > 0:  # rare: the points near the sphere
+                for i in range(lo, hi):
+                    if _sq_nb(_vsub(_ld_vec(P, i, c), c)) >= lim2:
+                        if cnt < cap:
+                            out[cnt] = i
+                        cnt += 1
+        _orth_find(P, a, blk, best, bi)
         return best, bi, out[: min(cnt, cap)], cnt
 
     @_numba.njit(cache=True, nogil=True)
@@ -518,8 +658,11 @@ def _far_select(
 
 
 # ----------------------------------------------------------------------------- the MEB loop
-def _meb(P: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, list[int]]:
-    """Core-set MEB: centre, radius, support indices, final core set.
+def _meb(
+    P: np.ndarray, want_support: bool = True
+) -> tuple[np.ndarray, float, np.ndarray | None, list[int]]:
+    """Core-set MEB: centre, radius, support indices (None unless ``want_support``), final core
+    set.
 
     The core set starts from the coordinate-wise extreme points; each round adds, in every
     orthant around the centre, the farthest point if it lies outside the ball. MEB(core ∪ new)
@@ -541,10 +684,10 @@ def _meb(P: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, list[int]]:
             {int(j) for d2, j in zip(best.tolist(), bi.tolist(), strict=True) if d2 > thr} - have
         )
         if not new or r <= r_prev:  # all inside (or no growth: the rounding floor)
-            return c, r, _support(P, core, c, r2, Q, tol), core
+            break
         r_prev = r
         core = core + new
-    return c, r, _support(P, core, c, r2, Q, tol), core  # pragma: no cover - bounded above
+    return c, r, (_support(P, core, c, r2, Q, tol) if want_support else None), core
 
 
 # ----------------------------------------------------------------------------- the diameter
@@ -664,8 +807,10 @@ def _lim(lb: float, r: float) -> float:
     return max(lb - r * (1 + 1e-9) - 1e-12 * (lb + 1e-300), 0.0)
 
 
-def _geometry(P: np.ndarray, want_diameter: bool) -> CloudGeometry:
-    c, r, sup, core = _meb(P)
+def _geometry(P: np.ndarray, want_diameter: bool, want_support: bool = True) -> CloudGeometry:
+    """MEB and (if asked) diameter; ``want_support=False`` leaves ``support`` None (the
+    certificates use the centre, radius and diameter only; the support costs an NNLS)."""
+    c, r, sup, core = _meb(P, want_support)
     if not want_diameter:
         return CloudGeometry(c, r, math.nan, sup)
     if len(P) == 1 or r == 0.0:  # one point, or all points equal

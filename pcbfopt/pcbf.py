@@ -1333,7 +1333,7 @@ def certificates(
             + " has non-finite values at particles with w > 0: finite only",
             "pred",
         )
-    geo = _cheb._geometry(pts, want_diameter=True)
+    geo = _cheb._geometry(pts, want_diameter=True, want_support=False)
     ybar, rho_c, D = geo.center, geo.radius, geo.diameter
     st = _stats(z, pred, sc, ybar, y0, mode)
 

@@ -232,6 +232,50 @@ def test_numba_and_numpy_paths_agree(monkeypatch) -> None:
         assert a.diameter == pytest.approx(b.diameter, rel=1e-14)
 
 
+@settings(max_examples=40, deadline=None)
+@given(
+    n=st.sampled_from([2, 3]),
+    seed=st.integers(0, 2**31 - 1),
+    N=st.sampled_from([1, 2, 255, 256, 257, 700, 3000]),
+    dup=st.booleans(),
+)
+def test_vectorised_passes_match_numpy(n: int, seed: int, N: int, dup: bool) -> None:
+    """The numba passes (maxima on order keys, block by block, the index found by rescanning the
+    block) against the numpy expressions: the same maxima and the first index attaining them,
+    per orthant, per coordinate; the same candidates. Clouds of exact copies (ties), sizes
+    around the block length, points on the centre's axes (d = 0 goes to the lower orthant)."""
+    if not ch._HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    rng = np.random.default_rng(seed)
+    P = rng.normal(size=(N, n))
+    if dup:
+        P = P[rng.integers(0, max(1, N // 10), size=N)]
+    c = P[rng.integers(N)].copy()
+    if N > 1:
+        P[rng.integers(N), 0] = c[0]  # a point on an axis through c
+    a = P.mean(axis=0)
+    # off any point's distance (the numpy path sums the squares in another order: 1 ulp)
+    lim2 = float(np.quantile(((P - c) ** 2).sum(axis=1), 0.9)) * (1 + 1e-9) + 1e-12
+    out = {}
+    keep = ch._use_numba
+    try:
+        for use in (True, False):
+            ch._use_numba = use
+            out[use] = (ch._far(P, c), ch._extremes(P), ch._far_select(P, a, c, lim2, 50),
+                        ch._select(P, c, lim2))  # fmt: skip
+    finally:
+        ch._use_numba = keep
+    (fa, ea, sa, la), (fb, eb, sb, lb) = out[True], out[False]
+    np.testing.assert_allclose(fa[0], fb[0], rtol=1e-14, atol=0)
+    np.testing.assert_array_equal(fa[1], fb[1])
+    assert ea == eb
+    np.testing.assert_allclose(sa[0], sb[0], rtol=1e-14, atol=0)
+    for u, v in zip(sa[1:3], sb[1:3], strict=True):
+        np.testing.assert_array_equal(u, v)
+    assert sa[3] == sb[3]
+    np.testing.assert_array_equal(la, lb)
+
+
 # ----------------------------------------------------------------------------- bad input
 @pytest.mark.parametrize(
     "bad",
