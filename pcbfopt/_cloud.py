@@ -422,7 +422,7 @@ def _sharp_py(logw, a, M, c, y0, like, shift, out, nch):
 
 def _copies_py(w, th, need, jmax, N, x, r, t, xs, rs, ts, cx, cr, ct, out):
     # The paper scheme's copies of the top-k weights (w > th, and the first `need` ties w = th)
-    # and their kernel sums, in three serial passes (see copies_kernel_sums).
+    # and their kernel sums, in serial passes (see copies_kernel_sums).
     n = w.shape[0]
     jcut = -1  # the index of the last tie taken (ties to the lower index)
     seen = 0
@@ -433,22 +433,30 @@ def _copies_py(w, th, need, jmax, N, x, r, t, xs, rs, ts, cx, cr, ct, out):
                 if seen == need:
                     jcut = j
                     break
-    weff = 0.0
-    for j in range(n):
-        wj = w[j]
-        inset = (wj > th) | ((wj == th) & (j <= jcut))  # no short circuit: vectorisable
-        weff += wj * inset
     # shifts: the log-kernels of the heaviest particle, which has a copy (N_a ≥ ⌊N/k⌋ ≥ 1)
     hx = sq_norm(vsub(ld_vec(x, jmax, xs), xs)) * cx
     hr = (r[jmax] - rs) * (r[jmax] - rs) * cr
     ht = (t[jmax] - ts) * (t[jmax] - ts) * ct
     hj = hx + hr + ht
-    tot = 0.0
-    s0 = s1 = s2 = s3 = 0.0
+    # w_eff in a vectorised loop of its own (partial sums, about as accurate as numpy's pairwise
+    # sum); the copies' indices compacted without a branch (a store every step: a branch on the
+    # set would mispredict on about a third of the particles); then the kernels of the copies
+    weff = 0.0
     for j in range(n):
         wj = w[j]
-        inset = (wj > th) | ((wj == th) & (j <= jcut))
-        cj = np.floor((1.0 + 1e-12) * wj * N / weff) * inset  # the reference's expression
+        inset = (wj > th) | ((wj == th) & (j <= jcut))  # no short circuit: vectorisable
+        weff += wj * inset
+    sel = np.empty(n, dtype=np.int64)
+    k = 0
+    for j in range(n):
+        wj = w[j]
+        sel[k] = j
+        k += 1 if (wj > th) | ((wj == th) & (j <= jcut)) else 0
+    tot = 0.0
+    s0 = s1 = s2 = s3 = 0.0
+    for q in range(k):
+        j = sel[q]
+        cj = np.floor((1.0 + 1e-12) * w[j] * N / weff)  # the reference's expression
         gx = sq_norm(vsub(ld_vec(x, j, xs), xs)) * cx
         gr = (r[j] - rs) * (r[j] - rs) * cr
         gt = (t[j] - ts) * (t[j] - ts) * ct
@@ -564,8 +572,9 @@ def copies_kernel_sums(w, k: int, N: int, x, r, t, xs, rs, ts, cx, cr, ct):
     N_a = ⌊(1 + 1e-12) w_a N / w_eff⌋ (:func:`pcbfopt.observer.paper_copies`). Returns
     (Σ_a N_a, log Σ_a N_a γ_f(θ_a) for f = x, r, t, joint), or None when a sum is not finite (a
     log-kernel exceeds the heaviest copy's by more than ~709, or is NaN: the caller's gather
-    path). The k-th largest weight by one partition of w; then three serial passes (the tie
-    cut, w_eff, the counts with the sums at the heaviest copy's log-kernels)."""
+    path). The k-th largest weight by one partition of w; then serial passes: the tie cut,
+    w_eff, the copies' indices (compacted), and over the k copies only the counts with the sums
+    at the heaviest copy's log-kernels."""
     n = w.shape[0]
     if k >= n:
         th = -np.inf
