@@ -46,7 +46,10 @@ from ._optional import flat as _flat
 from ._tiny import ld_mat, ld_vec, msub, quad, sq_norm, sym_norm, sym_norm_bound, vexp, vsub
 from ._vmath import fkey, fkey_inv
 
-__all__ = ["FAMILIES", "cloud_pass", "copies_kernel_sums", "sharp_weights", "log_kernel_sums"]
+__all__ = [
+    "FAMILIES", "cloud_pass", "copies_kernel_sums", "sharp_weights", "sharp_weights_from_v",
+    "log_kernel_sums",
+]  # fmt: skip
 
 FAMILIES = 11
 """Number of exponent families of :func:`cloud_pass` (see the module docstring)."""
@@ -142,8 +145,9 @@ def _store_chunk(o, m, lbmax, lbmin, cnt, bad, dead_bad, s, sq, k):
 
 @_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
 def _chunk_max(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
-               y0, o):  # fmt: skip
-    # maxima, ℓ(ȳ) max/min, support size, finiteness flags
+               y0, o, vo):  # fmt: skip
+    # maxima, ℓ(ȳ) max/min, support size, finiteness flags; vo ← v = log w + ℓ(y0) (−inf where
+    # w = 0)
     m = _NEG
     lbmax = -np.inf
     lbmin = np.inf
@@ -157,6 +161,7 @@ def _chunk_max(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, 
         e = _fam(lw, lb, l0, gx, gr, gt)
         m = _vmax(e, m)
         alive = lw > -np.inf
+        vo[j] = lw + l0 if alive else -np.inf
         u = lb if alive else -np.inf
         lbmax = u if u > lbmax else lbmax
         u = lb if alive else np.inf
@@ -241,12 +246,14 @@ def _sums_product(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, c
 
 @_nb.njit(**_JIT_SUM)  # a call per chunk; see _store_chunk
 def _chunk_one(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar,
-               y0, k, h, prod, o):  # fmt: skip
+               y0, k, h, prod, o, vo):  # fmt: skip
     # One sweep of the sums at shifts k (prod: the product form at k_0 + h, k_2 + h), then a
-    # light loop for ℓ(ȳ)'s max/min (a max or a store in the sums' loop keeps LLVM from
-    # vectorising it). False when the chunk must be swept again (_chunk_max, _chunk_sums): a sum
-    # is not finite (a term overflowed), some term of a particle is ±inf or NaN (chk ≠ 0; the
-    # flags are _chunk_max's), or (prod) an E factor may exceed e^_BOUND.
+    # light loop for ℓ(ȳ)'s max/min and vo ← v = log w + ℓ(y0) (a max or a store in the sums'
+    # loop keeps LLVM from vectorising it; here the chunk is in the cache, and the sharp
+    # weights need not stream the belief again). False when the chunk must be swept again
+    # (_chunk_max, _chunk_sums): a sum is not finite (a term overflowed), some term of a
+    # particle is ±inf or NaN (chk ≠ 0; the flags are _chunk_max's), or (prod) an E factor may
+    # exceed e^_BOUND.
     if prod:
         s, sq, cnt, chk = _sums_product(logw, a, M, c, xh, Dinv, paper, x, r, t, xs,
                                         rs, ts, cx, cr, ct, ybar, y0, k, h)  # fmt: skip
@@ -265,6 +272,7 @@ def _chunk_one(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, 
         alive = lw > -np.inf  # w = 0 (or a NaN weight): never the max or the min
         kmax = max(kmax, fkey(lb if alive else -np.inf))
         kmin = min(kmin, fkey(lb if alive else np.inf))
+        vo[j] = lw + l0 if alive else -np.inf
     _store_chunk(o, _NEG, fkey_inv(kmax), fkey_inv(kmin), cnt, 0.0, 0.0, s, sq, kk)
     tot = chk
     for f in range(FAMILIES + 1):
@@ -358,7 +366,7 @@ def _views(lo, hi, n, logw, a, M, c, xh, x, r, t):
 
 
 def _pass_py(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0, sound,
-             j1, out, nch):  # fmt: skip
+             j1, out, v, nch):  # fmt: skip
     N = logw.shape[0]
     n = len(ybar)
     step = (N + nch - 1) // nch
@@ -367,7 +375,7 @@ def _pass_py(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, yb
     o = out[0]
     lw_, a_, M_, c_, xh_, x_, r_, t_ = _views(0, min(N, step), n, logw, a, M, c, xh, x, r, t)
     _chunk_max(lw_, a_, M_, c_, xh_, Dinv, paper, x_, r_, t_, xs, rs, ts, cx, cr, ct, ybar, y0,
-               o)  # fmt: skip
+               o, v[0 : min(N, step)])  # fmt: skip
     _chunk_sums(lw_, a_, M_, c_, xh_, Dinv, paper, x_, r_, t_, xs, rs, ts, cx, cr, ct, ybar,
                 y0, o)  # fmt: skip
     k = (o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8], o[9], o[10])
@@ -394,10 +402,11 @@ def _pass_py(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, yb
         o = out[ch]
         lw_, a_, M_, c_, xh_, x_, r_, t_ = _views(ch * step, min(N, (ch + 1) * step), n, logw,
                                                   a, M, c, xh, x, r, t)  # fmt: skip
+        v_ = v[ch * step : min(N, (ch + 1) * step)]
         if not (one and _chunk_one(lw_, a_, M_, c_, xh_, Dinv, paper, x_, r_, t_, xs, rs, ts,
-                                   cx, cr, ct, ybar, y0, k, h, prod, o)):  # fmt: skip
+                                   cx, cr, ct, ybar, y0, k, h, prod, o, v_)):  # fmt: skip
             _chunk_max(lw_, a_, M_, c_, xh_, Dinv, paper, x_, r_, t_, xs, rs, ts, cx, cr, ct,
-                       ybar, y0, o)  # fmt: skip
+                       ybar, y0, o, v_)  # fmt: skip
             _chunk_sums(lw_, a_, M_, c_, xh_, Dinv, paper, x_, r_, t_, xs, rs, ts, cx, cr, ct,
                         ybar, y0, o)  # fmt: skip
         o[_NRM], o[_NRM + 1], o[_NRM + 2] = 0.0, 0.0, 0.0
@@ -516,8 +525,9 @@ _ksum_kernels = _builds(_ksum_py, _JIT_SUM)
 def cloud_pass(
     logw, a, M, c, xhat, Dinv, paper, sound, x, r, t, xs, rs, ts, cx, cr, ct, ybar, y0, j1
 ):
-    """The pass (module docstring). Returns (shifts (11,), sums (11,), extras), log Σ_j
-    exp(family_j) = shift + log(sum) (−inf for an empty family), or None
+    """The pass (module docstring). Returns (shifts (11,), sums (11,), extras, v), log Σ_j
+    exp(family_j) = shift + log(sum) (−inf for an empty family), v_j = log w_j + ℓ_j(y0)
+    (−inf where w_j = 0: :func:`sharp_weights_from_v`), or None
     when a particle with w = 0 has a non-finite ℓ or log-kernel (then the numpy reference,
     which drops such particles before any arithmetic, is used). extras =
     [max ℓ(ȳ), min ℓ(ȳ), max ‖M_j‖, max ‖M_j − M_j1‖, support size, bad flag,
@@ -526,10 +536,11 @@ def cloud_pass(
     N = logw.shape[0]
     nch = _chunks(N)
     part = np.empty((nch, _ROW))
+    v = np.empty(N)
     _pass_kernels[int(_threaded(N))](
         logw, _flat(a), _flat(M), c, _flat(xhat), _tup(Dinv), bool(paper), _flat(x), r, t,
         _tup(xs), float(rs), float(ts), float(cx), float(cr), float(ct), _tup(ybar), _tup(y0),
-        bool(sound), int(j1), part, nch,
+        bool(sound), int(j1), part, v, nch,
     )  # fmt: skip
     if part[:, _CNT + 2].any():
         return None  # a particle with w = 0 has non-finite terms: the caller's reference path
@@ -550,7 +561,28 @@ def cloud_pass(
         sq = float((part[:, _SUM + FAMILIES] * sc[:, 2] ** 2).sum())
         z2 = sq / (sums[2] * sums[2]) if sums[2] > 0 else 0.0
         mx = kx  # log Σ = shift + log(sum)
-    return mx, sums, np.array([lbmax, lbmin, mn, md, float(cnt), float(bad), z2])
+    return mx, sums, np.array([lbmax, lbmin, mn, md, float(cnt), float(bad), z2]), v
+
+
+def _expshift_py(v, shift, out, nch):
+    N = v.shape[0]
+    step = (N + nch - 1) // nch
+    for ch in _nb.prange(nch):
+        v_, o_ = v[ch * step : min(N, (ch + 1) * step)], out[ch * step : min(N, (ch + 1) * step)]
+        for j in range(v_.shape[0]):
+            o_[j] = vexp(v_[j] - shift)
+
+
+_expshift_kernels = _builds(_expshift_py, _JIT)
+
+
+def sharp_weights_from_v(v: np.ndarray, shift: float) -> np.ndarray:
+    """exp(v_j − shift) for the v = log w + ℓ(y0) that :func:`cloud_pass` returns (−inf where
+    w = 0, whose weight is 0): with shift = log Σ_j w_j p_j(y0), the weights of z♯(y0)."""
+    N = v.shape[0]
+    out = np.empty(N)
+    _expshift_kernels[int(_threaded(N))](v, float(shift), out, _chunks(N))
+    return out
 
 
 def sharp_weights(logw, a, M, c, y0, shift: float) -> np.ndarray:

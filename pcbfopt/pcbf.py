@@ -768,11 +768,11 @@ def _sharp(
             ybar = np.zeros(sc.n)  # ℓ(ȳ) is not used here
             st = _stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
         lse = st.lse_sharp
-        return _Sharp(
-            lambda: _cloud.sharp_weights(z.logw, pred.a, pred.M, pred.c, y0, lse),
-            st.sum_w2_sharp,
-            st.log_S_sharp,
-        )
+        if st.v_sharp is not None:
+            make = lambda: _cloud.sharp_weights_from_v(st.v_sharp, lse)  # noqa: E731
+        else:  # the numpy reference of the pass was used (non-finite terms at w = 0)
+            make = lambda: _cloud.sharp_weights(z.logw, pred.a, pred.M, pred.c, y0, lse)  # noqa: E731
+        return _Sharp(make, st.sum_w2_sharp, st.log_S_sharp)
     v = z.logw + log_likelihood(pred, y0)
     lws = v - logsumexp(v)
     w = np.exp(lws)
@@ -1109,7 +1109,9 @@ class CloudStats(NamedTuple):
     lse_w: log Σ w_j (unnormalised log-weights); log_r_max, log_r_min: max/min of log r_j(ȳ);
     m, dM: curvature bounds (mode sound; 0 in mode paper); sum_w2_sharp: Σ (w♯_j)² at z♯(y0);
     log_S: log S_ν(z) for x, r, t, joint; n_support: number of particles with w > 0;
-    log_S_sharp: log S_ν(z♯(y0)); lse_sharp: log Σ_j w_j p_j(y0) (z♯(y0)'s normaliser).
+    log_S_sharp: log S_ν(z♯(y0)); lse_sharp: log Σ_j w_j p_j(y0) (z♯(y0)'s normaliser);
+    v_sharp: log w_j + ℓ_j(y0) per particle (the fused pass only), from which z♯'s weights are
+    one exponential each.
     """
 
     lse_w: float
@@ -1122,6 +1124,7 @@ class CloudStats(NamedTuple):
     n_support: int
     log_S_sharp: dict
     lse_sharp: float
+    v_sharp: np.ndarray | None = None  # the fused pass's log w + ℓ(y0) (−inf where w = 0)
 
 
 def _stats_numpy(
@@ -1195,7 +1198,7 @@ def _stats_numba(
     )  # fmt: skip
     if res is None:  # non-finite terms at particles with w = 0: the reference drops them first
         return _stats_numpy(z, pred, sc, ybar, y0, mode)
-    m, sums, e = res
+    m, sums, e, v = res
     if e[5] != 0.0:
         raise ParameterError(
             "pred or the belief has non-finite values at particles with w > 0: finite only", "pred"
@@ -1219,6 +1222,7 @@ def _stats_numba(
         int(e[4]),
         log_S_sh,
         float(lse[2]),
+        v,
     )
 
 

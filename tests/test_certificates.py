@@ -83,6 +83,15 @@ def state(request):
 
 
 # ----------------------------------------------------------------------------- references
+def ref_v_sharp(z, pred, sc, y0):
+    """log w_j + log p_j(y0) by a per-particle loop with scipy (−inf where w_j = 0)."""
+    return np.array([
+        z.logw[j] + multivariate_normal.logpdf(y0, pred.a[j], pred.Pminus[j] + sc.Delta)
+        if z.logw[j] > -np.inf else -np.inf
+        for j in range(z.N)
+    ])  # fmt: skip
+
+
 def ref_log_r(z, pred, sc, y, mode):
     """log r_j(y) by a per-particle loop with scipy's log-density."""
     out = []
@@ -486,6 +495,8 @@ def test_fused_pass_chunked_threaded_and_curvature_norms_match_a_loop(threaded, 
         d_loop = max(np.abs(np.linalg.eigvalsh(Mj - Ms[0])).max() for Mj in Ms)
         assert b.m == pytest.approx(m_loop, rel=1e-12)
         assert b.dM == pytest.approx(2.0 * d_loop, rel=1e-9, abs=1e-12)
+        np.testing.assert_allclose(b.v_sharp, ref_v_sharp(z, pred, sc, y0), rtol=1e-12)
+        assert np.isneginf(b.v_sharp[~s]).all() and (~s).any()
         for f in ("lse_w", "log_r_max", "log_r_min", "sum_w2_sharp", "lse_sharp"):
             assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
 
@@ -557,6 +568,8 @@ def test_fused_pass_sweeps_a_chunk_again_when_its_terms_overflow(where, monkeypa
         b = C._stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
         for f in ("lse_w", "log_r_max", "log_r_min", "m", "dM", "sum_w2_sharp", "lse_sharp"):
             assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
+        # v from every kind of chunk: chunk 0, the one-sweep chunks, the swept-again chunk
+        np.testing.assert_allclose(b.v_sharp, ref_v_sharp(z, pred, sc, y0), rtol=1e-12)
         for nu in ("x", "r", "t", "joint"):
             assert b.log_S[nu] == pytest.approx(a.log_S[nu], rel=1e-10, abs=1e-10)
             assert b.log_S_sharp[nu] == pytest.approx(a.log_S_sharp[nu], rel=1e-10, abs=1e-10)
