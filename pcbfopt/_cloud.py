@@ -43,7 +43,18 @@ from . import _kernels
 from ._kernels import _chunks, _threaded
 from ._optional import as_tuple as _tup
 from ._optional import flat as _flat
-from ._tiny import ld_mat, ld_vec, msub, quad, sq_norm, sym_norm, sym_norm_bound, vexp, vsub
+from ._tiny import (
+    ld_mat,
+    ld_vec,
+    msub,
+    quad,
+    soa3,
+    sq_norm,
+    sym_norm,
+    sym_norm_bound,
+    vexp,
+    vsub,
+)  # fmt: skip
 from ._vmath import fkey, fkey_inv
 
 __all__ = [
@@ -373,7 +384,8 @@ def _pass_py(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, yb
     R = ld_mat(M, j1, Dinv)
     # chunk 0: maxima, then sums at them; its maxima are every other chunk's shift
     o = out[0]
-    lw_, a_, M_, c_, xh_, x_, r_, t_ = _views(0, min(N, step), n, logw, a, M, c, xh, x, r, t)
+    lw_, a0, M0, c_, xh_, x0, r_, t_ = _views(0, min(N, step), n, logw, a, M, c, xh, x, r, t)
+    a_, M_, x_ = soa3(a0, M0, x0, Dinv)
     _chunk_max(lw_, a_, M_, c_, xh_, Dinv, paper, x_, r_, t_, xs, rs, ts, cx, cr, ct, ybar, y0,
                o, v[0 : min(N, step)])  # fmt: skip
     _chunk_sums(lw_, a_, M_, c_, xh_, Dinv, paper, x_, r_, t_, xs, rs, ts, cx, cr, ct, ybar,
@@ -400,8 +412,9 @@ def _pass_py(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, yb
         _chunk_norms(lw_, M_, R, Dinv, o)
     for ch in _nb.prange(1, nch):
         o = out[ch]
-        lw_, a_, M_, c_, xh_, x_, r_, t_ = _views(ch * step, min(N, (ch + 1) * step), n, logw,
+        lw_, a1, M1, c_, xh_, x1, r_, t_ = _views(ch * step, min(N, (ch + 1) * step), n, logw,
                                                   a, M, c, xh, x, r, t)  # fmt: skip
+        a_, M_, x_ = soa3(a1, M1, x1, Dinv)
         v_ = v[ch * step : min(N, (ch + 1) * step)]
         if not (one and _chunk_one(lw_, a_, M_, c_, xh_, Dinv, paper, x_, r_, t_, xs, rs, ts,
                                    cx, cr, ct, ybar, y0, k, h, prod, o, v_)):  # fmt: skip

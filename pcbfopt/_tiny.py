@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba.extending import overload
 
 from ._vmath import vexp, vlog  # noqa: F401  (re-exported for the kernels)
@@ -41,6 +42,7 @@ __all__ = [
     "sym_norm",
     "sq_norm",
     "sym_norm_bound",
+    "soa3",
 ]
 
 
@@ -89,6 +91,12 @@ def _dim(tup) -> int:
 # strides of a 3-D numba array are run-time values and keep the loop scalar.
 @overload(ld_mat, inline="always")
 def _ld_mat(A, j, like):
+    if A.ndim == 2:  # structure of arrays: row k holds entry k of every matrix (soa3)
+        if _dim(like) == 2:
+            return lambda A, j, like: (A[0, j], A[1, j], A[2, j], A[3, j])
+        return lambda A, j, like: (
+            A[0, j], A[1, j], A[2, j], A[3, j], A[4, j], A[5, j], A[6, j], A[7, j], A[8, j]
+        )  # fmt: skip
     if _dim(like) == 2:
 
         def impl(A, j, like):
@@ -144,6 +152,10 @@ def _st_mat(A, j, T):
 
 @overload(ld_vec, inline="always")
 def _ld_vec(a, j, like):
+    if a.ndim == 2:  # structure of arrays (soa3)
+        if _dim(like) == 2:
+            return lambda a, j, like: (a[0, j], a[1, j])
+        return lambda a, j, like: (a[0, j], a[1, j], a[2, j])
     if _dim(like) == 2:
 
         def impl(a, j, like):
@@ -413,5 +425,48 @@ def _sym_norm(A):
         lmax = q + 2.0 * p * math.cos(phi)
         lmin = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
         return max(abs(lmax), abs(lmin))
+
+    return impl3
+
+
+soa3 = _numba_only("soa3")
+
+
+@overload(soa3, inline="always")
+def _soa3(a, M, x, like):
+    """(a, M, x) of one chunk for the loops over it: for n = 3 copied into structure-of-arrays
+    buffers ((3, m), (9, m), (3, m); ld_vec / ld_mat read them), for n = 2 the flat views
+    themselves. LLVM vectorises the n = 3 loops poorly over stride-9 matrices (the certificates'
+    sums loop ran 2× faster on such buffers); stride 4 (n = 2) it handles well."""
+    if _dim(like) == 2:
+        return lambda a, M, x, like: (a, M, x)
+
+    def impl3(a, M, x, like):
+        m = a.shape[0] // 3
+        A = np.empty((3, m))
+        X = np.empty((3, m))
+        B = np.empty((9, m))
+        a0, a1, a2, x0, x1, x2 = A[0], A[1], A[2], X[0], X[1], X[2]
+        for j in range(m):
+            b = 3 * j
+            a0[j] = a[b]
+            a1[j] = a[b + 1]
+            a2[j] = a[b + 2]
+            x0[j] = x[b]
+            x1[j] = x[b + 1]
+            x2[j] = x[b + 2]
+        m0, m1, m2, m3, m4, m5, m6, m7, m8 = B[0], B[1], B[2], B[3], B[4], B[5], B[6], B[7], B[8]
+        for j in range(m):
+            b = 9 * j
+            m0[j] = M[b]
+            m1[j] = M[b + 1]
+            m2[j] = M[b + 2]
+            m3[j] = M[b + 3]
+            m4[j] = M[b + 4]
+            m5[j] = M[b + 5]
+            m6[j] = M[b + 6]
+            m7[j] = M[b + 7]
+            m8[j] = M[b + 8]
+        return A, B, X
 
     return impl3

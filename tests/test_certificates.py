@@ -442,10 +442,15 @@ def test_barrier_sharp_gradient_finite_differences(state, kind) -> None:
 
 
 # ----------------------------------------------------------------------------- fused pass
+@pytest.mark.parametrize("chunk", [4096, 37])
 @pytest.mark.parametrize("mode", ["sound", "paper"])
-def test_fused_pass_equals_numpy_reference(state, mode, monkeypatch) -> None:
+def test_fused_pass_equals_numpy_reference(state, mode, chunk, monkeypatch) -> None:
+    """One chunk (chunk 0's two sweeps) or many (the one-sweep chunks), both modes."""
     if not C._cheb._HAVE_NUMBA:
         pytest.skip("numba not installed")
+    from pcbfopt import _kernels
+
+    monkeypatch.setattr(_kernels, "CHUNK", chunk)
     sc, z, pred, x, t = state
     ybar = C.chebyshev_cloud(z, pred, mode).center
     y0 = sc.reference(t + sc.dt)
