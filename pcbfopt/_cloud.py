@@ -589,6 +589,29 @@ def _expshift_py(v, shift, out, nch):
 _expshift_kernels = _builds(_expshift_py, _JIT)
 
 
+@_nb.njit(**_JIT_SUM)
+def _scan_py(logw, pts):
+    # one pass each, vectorised: the first particle with w > 0 (−1 if none), whether all have
+    # w > 0, whether every coordinate of pts is finite (x − x ≠ 0 iff x is ±inf or NaN)
+    alive = 0
+    first = logw.shape[0]
+    for j in range(logw.shape[0]):
+        ok = logw[j] > -np.inf
+        alive += 1 if ok else 0
+        first = min(first, j if ok else logw.shape[0])
+    chk = 0.0
+    for i in range(pts.shape[0]):
+        chk += pts[i] - pts[i]
+    return (first if first < logw.shape[0] else -1), alive == logw.shape[0], chk == 0.0
+
+
+def support_scan(logw: np.ndarray, pts: np.ndarray) -> tuple[int, bool, bool]:
+    """(index of the first particle with w > 0 or −1, all w > 0, all of pts finite) in one
+    call: the checks of :func:`pcbfopt.pcbf.certificates` without numpy's temporaries (four
+    passes and two N-sized masks)."""
+    return _scan_py(logw, _flat(pts))
+
+
 def sharp_weights_from_v(v: np.ndarray, shift: float) -> np.ndarray:
     """exp(v_j − shift) for the v = log w + ℓ(y0) that :func:`cloud_pass` returns (−inf where
     w = 0, whose weight is 0): with shift = log Σ_j w_j p_j(y0), the weights of z♯(y0)."""

@@ -1229,10 +1229,13 @@ def _stats_numba(
 _use_numba = _cheb._HAVE_NUMBA and numba_allowed()
 
 
-def _stats(z, pred, sc, ybar, y0, mode) -> CloudStats:
+def _stats(z, pred, sc, ybar, y0, mode, j1: int | None = None) -> CloudStats:
+    """The fused pass (numba) or its numpy reference; j1: the first particle with w > 0, if
+    known."""
     if _use_numba:
-        j1 = int(np.argmax(np.isfinite(z.logw)))
-        return _stats_numba(z, pred, sc, ybar, y0, mode, j1)
+        if j1 is None:
+            j1 = int(np.argmax(np.isfinite(z.logw)))
+        return _stats_numba(z, pred, sc, ybar, y0, mode, max(j1, 0))
     return _stats_numpy(z, pred, sc, ybar, y0, mode)
 
 
@@ -1330,8 +1333,16 @@ def certificates(
     y0 = xq if y is None else y
 
     # ---------------------------------------------------------------- cloud and one pass
-    pts = cloud_points(z, pred, mode)
-    if not np.all(np.isfinite(pts)):
+    if _use_numba:  # the same checks in one scan (no N-sized masks unless some w = 0)
+        src = z.xhat if mode == "paper" else pred.a
+        j1, every, finite = _cloud.support_scan(z.logw, src)
+        pts = src if every else src[z.support]
+        finite = finite or bool(np.all(np.isfinite(pts)))  # non-finite values at w = 0 only
+    else:
+        pts = cloud_points(z, pred, mode)
+        finite = bool(np.all(np.isfinite(pts)))
+        j1 = None
+    if not finite:
         raise ParameterError(
             ("belief.xhat" if mode == "paper" else "pred.a")
             + " has non-finite values at particles with w > 0: finite only",
@@ -1339,7 +1350,7 @@ def certificates(
         )
     geo = _cheb._geometry(pts, want_diameter=True, want_support=False)
     ybar, rho_c, D = geo.center, geo.radius, geo.diameter
-    st = _stats(z, pred, sc, ybar, y0, mode)
+    st = _stats(z, pred, sc, ybar, y0, mode, j1)
 
     bounds = bounds_from_log_S(st.log_S, n, ob.sigma_x)
     H = float(bounds[kind])
