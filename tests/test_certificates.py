@@ -983,3 +983,30 @@ def test_top_copies_equal_paper_copies_with_ties(n) -> None:
         order = np.argsort(ref_idx)
         np.testing.assert_array_equal(idx, ref_idx[order])
         np.testing.assert_array_equal(counts, ref_counts[order])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    N=st.integers(1, 300),
+    n=st.sampled_from([2, 3]),
+    seed=st.integers(0, 2**31 - 1),
+    dead=st.floats(0.0, 1.0),
+    bad=st.sampled_from([None, np.nan, np.inf, -np.inf]),
+)
+def test_support_scan_matches_numpy(N, n, seed, dead, bad) -> None:
+    """The certificates' one-pass checks against numpy: first particle with w > 0 (−1 if none),
+    all w > 0, every coordinate of the cloud finite."""
+    if not C._cheb._HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    from pcbfopt import _cloud
+
+    rng = np.random.default_rng(seed)
+    logw = np.where(rng.random(N) < dead, -np.inf, -rng.random(N))
+    pts = rng.normal(size=(N, n))
+    if bad is not None:
+        pts[rng.integers(N), rng.integers(n)] = bad
+    j1, every, finite = _cloud.support_scan(logw, pts)
+    alive = np.isfinite(logw)
+    assert j1 == (int(np.argmax(alive)) if alive.any() else -1)
+    assert every == bool(alive.all())
+    assert finite == bool(np.isfinite(pts).all())
