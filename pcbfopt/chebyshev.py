@@ -231,49 +231,41 @@ try:  # pragma: no cover - exercised when numba is installed
     # scan recomputes them bit for bit.
     _BLK = 256
 
-    def _orth_max(d, key, acc):  # noqa: ANN001, ANN202 - numba only (overloaded below)
+    def _side_max(d, key, acc):  # noqa: ANN001, ANN202 - numba only (overloaded below)
         raise TypeError("numba only")
 
-    @_overload(_orth_max, inline="always")
-    def _orth_max_ov(d, key, acc):  # noqa: ANN001, ANN202
-        # acc[o] = max(acc[o], key) for the orthant o of d (bit k set: d[k] > 0), −1 elsewhere
-        # (nested selects: 30 % faster than comparing an orthant code with each o)
+    @_overload(_side_max, inline="always")
+    def _side_max_ov(d, key, acc):  # noqa: ANN001, ANN202
+        # acc[2k] = max(acc[2k], key) if d[k] > 0, acc[2k + 1] if d[k] ≤ 0 (the 2n half-spaces
+        # around the centre; 2n selects a point, against 2ⁿ + … for the orthants: n = 3 runs
+        # 35 % faster)
         if d.count == 2:
 
             def impl2(d, key, acc):  # noqa: ANN001, ANN202
-                kp = key if d[0] > 0 else -1
-                kn = -1 if d[0] > 0 else key
                 return (
-                    max(acc[0], kn if d[1] <= 0 else -1), max(acc[1], kp if d[1] <= 0 else -1),
-                    max(acc[2], kn if d[1] > 0 else -1), max(acc[3], kp if d[1] > 0 else -1),
+                    max(acc[0], key if d[0] > 0 else -1), max(acc[1], -1 if d[0] > 0 else key),
+                    max(acc[2], key if d[1] > 0 else -1), max(acc[3], -1 if d[1] > 0 else key),
                 )  # fmt: skip
 
             return impl2
 
         def impl3(d, key, acc):  # noqa: ANN001, ANN202
-            kp = key if d[0] > 0 else -1
-            kn = -1 if d[0] > 0 else key
-            up = d[1] > 0
-            k0, k1, k2, k3 = (-1 if up else kn), (-1 if up else kp), (kn if up else -1), (
-                kp if up else -1)  # fmt: skip
-            hi = d[2] > 0
             return (
-                max(acc[0], -1 if hi else k0), max(acc[1], -1 if hi else k1),
-                max(acc[2], -1 if hi else k2), max(acc[3], -1 if hi else k3),
-                max(acc[4], k0 if hi else -1), max(acc[5], k1 if hi else -1),
-                max(acc[6], k2 if hi else -1), max(acc[7], k3 if hi else -1),
+                max(acc[0], key if d[0] > 0 else -1), max(acc[1], -1 if d[0] > 0 else key),
+                max(acc[2], key if d[1] > 0 else -1), max(acc[3], -1 if d[1] > 0 else key),
+                max(acc[4], key if d[2] > 0 else -1), max(acc[5], -1 if d[2] > 0 else key),
             )  # fmt: skip
 
         return impl3
 
-    def _no_orth(c):  # noqa: ANN001, ANN202 - numba only (overloaded below)
+    def _no_side(c):  # noqa: ANN001, ANN202 - numba only (overloaded below)
         raise TypeError("numba only")
 
-    @_overload(_no_orth, inline="always")
-    def _no_orth_ov(c):  # noqa: ANN001, ANN202
+    @_overload(_no_side, inline="always")
+    def _no_side_ov(c):  # noqa: ANN001, ANN202
         if c.count == 2:
             return lambda c: (-1, -1, -1, -1)
-        return lambda c: (-1, -1, -1, -1, -1, -1, -1, -1)
+        return lambda c: (-1, -1, -1, -1, -1, -1)
 
     @_numba.njit(inline="always")
     def _sq_nb(d):  # noqa: ANN001, ANN202
@@ -283,48 +275,46 @@ try:  # pragma: no cover - exercised when numba is installed
         return s
 
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
-    def _orth_block(P, a, lo, hi, acc):  # noqa: ANN001, ANN202
-        # per orthant around a, the largest key of ‖p − a‖² over the points lo..hi − 1
+    def _side_block(P, a, lo, hi, acc):  # noqa: ANN001, ANN202
+        # per half-space around a, the largest key of ‖p − a‖² over the points lo..hi − 1
         V = P[lo * len(a) : hi * len(a)]  # a view: the loop runs from 0 (vectorised)
         for i in range(hi - lo):
             d = _vsub(_ld_vec(V, i, a), a)
-            acc = _orth_max(d, _fkey(_sq_nb(d)), acc)
+            acc = _side_max(d, _fkey(_sq_nb(d)), acc)
         return acc
 
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
-    def _orth_find(P, a, blk, best, bi):  # noqa: ANN001, ANN202
-        # the first point of each orthant's remembered block attaining its maximum
+    def _side_find(P, a, blk, best, bi):  # noqa: ANN001, ANN202
+        # the first point of each half-space's remembered block attaining its maximum
         n = len(a)
         N = P.shape[0] // n
         for o in range(best.shape[0]):
             if best[o] < 0.0:
                 continue
+            k, pos = o // 2, o % 2 == 0
             for i in range(blk[o] * _BLK, min(N, (blk[o] + 1) * _BLK)):
                 d = _vsub(_ld_vec(P, i, a), a)
-                code = 0
-                for k in range(n):
-                    code |= (1 << k) if d[k] > 0 else 0
-                if code == o and _sq_nb(d) == best[o]:
+                if (d[k] > 0) == pos and _sq_nb(d) == best[o]:
                     bi[o] = i
                     break
 
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
     def _far_nb(P, c):  # noqa: ANN001, ANN202
         n = len(c)
-        m = 1 << n
+        m = 2 * n
         N = P.shape[0] // n
         best = np.full(m, -1.0)
         bi = np.zeros(m, dtype=np.int64)
         blk = np.zeros(m, dtype=np.int64)
         for b in range(-(-N // _BLK)):
-            acc = _orth_block(P, c, b * _BLK, min(N, (b + 1) * _BLK), _no_orth(c))
+            acc = _side_block(P, c, b * _BLK, min(N, (b + 1) * _BLK), _no_side(c))
             for o in range(m):
                 if acc[o] >= 0:
                     v = _fkey_inv(acc[o])
                     if v > best[o]:
                         best[o] = v
                         blk[o] = b
-        _orth_find(P, c, blk, best, bi)
+        _side_find(P, c, blk, best, bi)
         return best, bi
 
     def _kinit(v):  # noqa: ANN001, ANN202 - numba only: the keys of a point's coordinates
@@ -418,7 +408,7 @@ try:  # pragma: no cover - exercised when numba is installed
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
     def _far_select_nb(P, a, c, lim2, cap):  # noqa: ANN001, ANN202
         n = len(c)
-        m = 1 << n
+        m = 2 * n
         N = P.shape[0] // n
         best = np.full(m, -1.0)
         bi = np.zeros(m, dtype=np.int64)
@@ -427,7 +417,7 @@ try:  # pragma: no cover - exercised when numba is installed
         cnt = 0
         for b in range(-(-N // _BLK)):
             lo, hi = b * _BLK, min(N, (b + 1) * _BLK)
-            acc = _orth_block(P, a, lo, hi, _no_orth(a))
+            acc = _side_block(P, a, lo, hi, _no_side(a))
             for o in range(m):
                 if acc[o] >= 0:
                     v = _fkey_inv(acc[o])
@@ -440,7 +430,7 @@ try:  # pragma: no cover - exercised when numba is installed
                         if cnt < cap:
                             out[cnt] = i
                         cnt += 1
-        _orth_find(P, a, blk, best, bi)
+        _side_find(P, a, blk, best, bi)
         return best, bi, out[: min(cnt, cap)], cnt
 
     @_numba.njit(cache=True, nogil=True)
@@ -608,20 +598,21 @@ def _sqdist(P: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 
 def _far(P: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """In each orthant around c, the largest squared distance from c and its index.
+    """In each of the 2n half-spaces around c ({(p − c)_k > 0} at 2k, {(p − c)_k ≤ 0} at
+    2k + 1), the largest squared distance from c and its first index.
 
-    Returns (d2 (2ⁿ,), index (2ⁿ,)); an empty orthant has d2 = −1.
+    Returns (d2 (2n,), index (2n,)); an empty half-space has d2 = −1.
     """
     if _use_numba:
         return _far_nb(_flat(P), _tup(c))
     X = P - c
     d2 = np.einsum("ij,ij->i", X, X)
-    code = (X > 0) @ (1 << np.arange(P.shape[1]))
-    m = 1 << P.shape[1]
+    m = 2 * P.shape[1]
     best = np.full(m, -1.0)
     bi = np.zeros(m, dtype=np.int64)
     for o in range(m):
-        idx = np.flatnonzero(code == o)
+        side = X[:, o // 2] > 0
+        idx = np.flatnonzero(side if o % 2 == 0 else ~side)
         if idx.size:
             k = int(np.argmax(d2[idx]))
             best[o], bi[o] = d2[idx[k]], idx[k]
@@ -664,8 +655,9 @@ def _meb(
     """Core-set MEB: centre, radius, support indices (None unless ``want_support``), final core
     set.
 
-    The core set starts from the coordinate-wise extreme points; each round adds, in every
-    orthant around the centre, the farthest point if it lies outside the ball. MEB(core ∪ new)
+    The core set starts from the coordinate-wise extreme points; each round adds, in each of
+    the 2n half-spaces {±(p − c)_k > 0} around the centre, the farthest point if it lies
+    outside the ball (the farthest point of all is among them). MEB(core ∪ new)
     has a strictly larger radius, so no ball repeats and the loop ends (it also stops if rounding
     stalls the growth). The support is extracted once, from the last core.
     """
