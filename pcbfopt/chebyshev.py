@@ -583,6 +583,71 @@ try:  # pragma: no cover - exercised when numba is installed
             i += 1
         return r2
 
+    def _as_tup(v, like):  # noqa: ANN001, ANN202 - numba only: a (n,) array as an n-tuple
+        raise TypeError("numba only")
+
+    @_overload(_as_tup, inline="always")
+    def _as_tup_ov(v, like):  # noqa: ANN001, ANN202
+        if like.count == 2:
+            return lambda v, like: (v[0], v[1])
+        return lambda v, like: (v[0], v[1], v[2])
+
+    @_numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _meb_nb(P, like, core0, rounds, rel, eps):  # noqa: ANN001, ANN202
+        # the loop of _meb (its docstring) without a return to Python per round: the exact MEB of
+        # the core by _mtf_nb, one _far_nb pass, the new farthest points appended in index order
+        n = len(like)
+        core = np.empty(core0.shape[0] + rounds * 2 * n, dtype=np.int64)
+        k = core0.shape[0]
+        core[:k] = core0
+        c = np.zeros(n)
+        r = 0.0
+        r2 = 0.0
+        r_prev = -1.0
+        for _ in range(rounds):
+            b0 = core[0] * n
+            Q = np.empty((k, n))
+            scale = 0.0
+            for i in range(k):
+                for e in range(n):
+                    Q[i, e] = P[core[i] * n + e] - P[b0 + e]
+                    scale = max(scale, abs(Q[i, e]))
+            tol = (1e-15 * max(scale, 1e-300)) ** 2
+            cq = np.zeros(n)
+            # nb = k − k, an int64 as from Python, not the literal 0: a literal makes numba
+            # compile a second specialisation of the recursive kernel, which its cache cannot
+            # link (a cached _meb_nb then crashed in a new process; numba issues 6061, 6713)
+            r2 = _mtf_nb(Q, np.arange(k), k, np.zeros(n + 1, dtype=np.int64), k - k, tol,
+                         0.1 * rel, cq)  # fmt: skip
+            cmax = 0.0
+            for e in range(n):
+                c[e] = P[b0 + e] + cq[e]
+                cmax = max(cmax, abs(c[e]))
+            r = math.sqrt(max(r2, 0.0))
+            thr = (r * (1 + rel) + 4 * eps * (cmax + r)) ** 2
+            best, bi = _far_nb(P, _as_tup(c, like))
+            new = np.empty(best.shape[0], dtype=np.int64)
+            m = 0
+            for o in range(best.shape[0]):
+                j = bi[o]
+                if not best[o] > thr:
+                    continue
+                dup = False
+                for i in range(k):
+                    dup = dup or core[i] == j
+                for i in range(m):
+                    dup = dup or new[i] == j
+                if not dup:
+                    new[m] = j
+                    m += 1
+            if m == 0 or r <= r_prev:  # all inside (or no growth: the rounding floor)
+                break
+            r_prev = r
+            new = np.sort(new[:m])
+            core[k : k + m] = new
+            k += m
+        return c, r, r2, core[:k].copy()
+
     _HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - numba absent
     _HAVE_NUMBA = False
@@ -665,6 +730,16 @@ def _meb(
     if N == 1:
         return P[0].copy(), 0.0, np.array([0]), [0]
     core = sorted(_extremes(P))
+    if _use_numba:
+        c, r, r2, cr = _meb_nb(_flat(P), (0.0,) * n, np.asarray(core, dtype=np.int64),
+                               _MAX_ROUNDS, _REL, _EPS)  # fmt: skip
+        core = cr.tolist()
+        if not want_support:
+            return c, r, None, core
+        o = P[core[0]]
+        Q = P[core] - o
+        tol = (1e-15 * max(float(np.abs(Q).max()), 1e-300)) ** 2  # as _ball_of_subset
+        return c, r, _support(P, core, c, r2, Q, tol), core
     r_prev = -1.0
     for _ in range(_MAX_ROUNDS):
         c, r2, Q, tol = _ball_of_subset(P, core)

@@ -292,3 +292,28 @@ def test_bad_points_raise(bad) -> None:
     for f in (chebyshev_center, diameter, cloud_geometry):
         with pytest.raises(ParameterError, match="points"):
             f(bad)
+
+
+def test_cached_meb_kernel_runs_in_a_new_process() -> None:
+    """The numba MEB loop calls the recursive Welzl kernel; loading both from numba's on-disk
+    cache in a fresh process crashed when the call's argument types made a second
+    specialisation of it (numba issues 6061, 6713; see chebyshev._meb_nb). Two processes in
+    turn: the second loads what the first compiled."""
+    if not ch._HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np\n"
+        "from pcbfopt.chebyshev import chebyshev_center\n"
+        "for n in (2, 3):\n"
+        "    P = np.random.default_rng(n).normal(size=(5000, n))\n"
+        "    c, r = chebyshev_center(P)\n"
+        "    assert np.linalg.norm(P - c, axis=1).max() <= r * (1 + 1e-9)\n"
+        "print('ok')\n"
+    )
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             timeout=300)  # fmt: skip
+        assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
