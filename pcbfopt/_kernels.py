@@ -62,17 +62,16 @@ if HAVE_NUMBA:
         add_eye,
         det,
         inv,
+        kalman_cov_post,
         ld_mat,
         ld_vec,
         madd,
         mm,
         mscale,
-        msub,
         mv,
         quad,
         st_mat,
         st_vec,
-        sym,
         vadd,
         vaxpy,
         vexp,
@@ -147,7 +146,7 @@ if HAVE_NUMBA:
                 pm = ld_mat(Pm_, j, Dt)
                 K = mm(pm, ld_mat(Si_, j, Dt))
                 st_vec(xh_, j, vadd(av, mv(K, d)))
-                st_mat(P_, j, sym(msub(pm, mm(K, pm))))
+                st_mat(P_, j, kalman_cov_post(pm, K))  # P − KP, symmetric by construction
                 v = lw_[j] + c_[j] - 0.5 * quad(ld_mat(M_, j, Dt), d)
                 ell_[j] = v
                 m = max(m, v)

@@ -43,6 +43,7 @@ __all__ = [
     "sq_norm",
     "sym_norm_bound",
     "soa3",
+    "kalman_cov_post",
 ]
 
 
@@ -468,5 +469,35 @@ def _soa3(a, M, x, like):
             m7[j] = M[b + 7]
             m8[j] = M[b + 8]
         return A, B, X
+
+    return impl3
+
+
+kalman_cov_post = _numba_only("kalman_cov_post")
+
+
+@overload(kalman_cov_post, inline="always")
+def _kalman_cov_post(P, K):
+    """P − K P for the Kalman gain K = P S⁻¹ (S symmetric): K P = P S⁻¹ P is symmetric, so its
+    upper triangle is computed and mirrored — the symmetrised covariance update in 6 of 9
+    entries (n = 3; 3 of 4 for n = 2), without the average of the two triangles."""
+    if P.count == 4:
+
+        def impl(P, K):
+            p00 = P[0] - (K[0] * P[0] + K[1] * P[2])
+            p01 = P[1] - (K[0] * P[1] + K[1] * P[3])
+            p11 = P[3] - (K[2] * P[1] + K[3] * P[3])
+            return (p00, p01, p01, p11)
+
+        return impl
+
+    def impl3(P, K):
+        p00 = P[0] - (K[0] * P[0] + K[1] * P[3] + K[2] * P[6])
+        p01 = P[1] - (K[0] * P[1] + K[1] * P[4] + K[2] * P[7])
+        p02 = P[2] - (K[0] * P[2] + K[1] * P[5] + K[2] * P[8])
+        p11 = P[4] - (K[3] * P[1] + K[4] * P[4] + K[5] * P[7])
+        p12 = P[5] - (K[3] * P[2] + K[4] * P[5] + K[5] * P[8])
+        p22 = P[8] - (K[6] * P[2] + K[7] * P[5] + K[8] * P[8])
+        return (p00, p01, p02, p01, p11, p12, p02, p12, p22)
 
     return impl3
