@@ -352,20 +352,31 @@ def _det(A):
 # analysis fails on unpacking such a nested tuple inside a prange loop)
 @overload(inv, inline="always")
 def _inv(A, d):
-    """A⁻¹ in closed form (adjugate / d), d = det A."""
+    """A⁻¹ in closed form: the adjugate times 1/d, d = det A (one division, not n²: a division
+    costs several multiplications, and the scalar loops that call this are bound by them)."""
     if A.count == 4:
-        return lambda A, d: (A[3] / d, -A[1] / d, -A[2] / d, A[0] / d)
-    return lambda A, d: (
-        (A[4] * A[8] - A[5] * A[7]) / d,
-        (A[2] * A[7] - A[1] * A[8]) / d,
-        (A[1] * A[5] - A[2] * A[4]) / d,
-        (A[5] * A[6] - A[3] * A[8]) / d,
-        (A[0] * A[8] - A[2] * A[6]) / d,
-        (A[2] * A[3] - A[0] * A[5]) / d,
-        (A[3] * A[7] - A[4] * A[6]) / d,
-        (A[1] * A[6] - A[0] * A[7]) / d,
-        (A[0] * A[4] - A[1] * A[3]) / d,
-    )
+
+        def impl(A, d):
+            q = 1.0 / d
+            return (A[3] * q, -A[1] * q, -A[2] * q, A[0] * q)
+
+        return impl
+
+    def impl3(A, d):
+        q = 1.0 / d
+        return (
+            (A[4] * A[8] - A[5] * A[7]) * q,
+            (A[2] * A[7] - A[1] * A[8]) * q,
+            (A[1] * A[5] - A[2] * A[4]) * q,
+            (A[5] * A[6] - A[3] * A[8]) * q,
+            (A[0] * A[8] - A[2] * A[6]) * q,
+            (A[2] * A[3] - A[0] * A[5]) * q,
+            (A[3] * A[7] - A[4] * A[6]) * q,
+            (A[1] * A[6] - A[0] * A[7]) * q,
+            (A[0] * A[4] - A[1] * A[3]) * q,
+        )
+
+    return impl3
 
 
 @overload(sym_norm_bound, inline="always")
