@@ -6,7 +6,10 @@ quantities in one pass over memory: chunks of :data:`pcbfopt._kernels.CHUNK` par
 vectorises, with the exp of :mod:`pcbfopt._vmath`. Per chunk: the maxima of the eleven exponent
 families below, max/min of ℓ_j(ȳ), the support size and finiteness flags; Σ_j exp(e_j − k) for
 each family and Σ exp(2(v_j − k)) for Σ w♯²; (mode sound) the curvature norms max ‖M_j‖,
-max ‖M_j − M_j1‖.
+max ‖M_j − M_j1‖; and v_j itself, stored (z♯'s weights are then exp(v_j − lse) each: the
+Lemma-2 path does not stream a, M, c again). For n = 3 each chunk's a, M, x are first copied
+into structure-of-arrays buffers (:func:`pcbfopt._tiny.soa3`): LLVM vectorises loads of
+stride 9 poorly (the pass ran 3.2 ms against 2.5 ms with the copies, at N = 1e5).
 
 The shift k of the sums: chunk 0 is swept twice (its maxima, then its sums at them), and its
 maxima are the shift of every other chunk, which is then swept once (maxima and sums together).
@@ -26,8 +29,9 @@ g_joint (log S_ν(z)); 7–10 v + g_x, g_r, g_t, g_joint (log S_ν(z♯(y0))). P
 
 The curvature norms are the spectral norms of 2×2 / 3×3 symmetric matrices (closed forms, with
 acos/cos for n = 3). A vectorised loop takes the maximum of a cheap upper bound
-(:func:`pcbfopt._tiny.sym_norm_bound`, exact for n = 2) on its bit patterns (an integer max
-reduction, which LLVM vectorises; it does not vectorise a float one); for n = 3 the exact norm
+(:func:`pcbfopt._tiny.sym_norm_bound`, exact for n = 2) on order keys (:func:`_vmath.fkey`:
+an integer max reduction, which LLVM vectorises; it does not vectorise a float one, nor an
+integer one beside the float sums, so the light loops are separate); for n = 3 the exact norm
 is then computed only where a particle's bound exceeds the running maximum, which leaves the
 exact maximum unchanged and skips most of them.
 """
