@@ -320,10 +320,7 @@ try:  # pragma: no cover - exercised when numba is installed
     def _kinit(v):  # noqa: ANN001, ANN202 - numba only: the keys of a point's coordinates
         raise TypeError("numba only")
 
-    def _kmax(kh, v):  # noqa: ANN001, ANN202 - numba only: coordinate-wise max of keys
-        raise TypeError("numba only")
-
-    def _kmin(kl, v):  # noqa: ANN001, ANN202 - numba only: coordinate-wise min of keys
+    def _kext(kh, kl, v):  # noqa: ANN001, ANN202 - numba only: (max, min) of keys, by coordinate
         raise TypeError("numba only")
 
     @_overload(_kinit, inline="always")
@@ -332,21 +329,22 @@ try:  # pragma: no cover - exercised when numba is installed
             return lambda v: (_fkey(v[0]), _fkey(v[1]))
         return lambda v: (_fkey(v[0]), _fkey(v[1]), _fkey(v[2]))
 
-    @_overload(_kmax, inline="always")
-    def _kmax_ov(kh, v):  # noqa: ANN001, ANN202
+    @_overload(_kext, inline="always")
+    def _kext_ov(kh, kl, v):  # noqa: ANN001, ANN202
         if v.count == 2:
-            return lambda kh, v: (max(kh[0], _fkey(v[0])), max(kh[1], _fkey(v[1])))
-        return lambda kh, v: (
-            max(kh[0], _fkey(v[0])), max(kh[1], _fkey(v[1])), max(kh[2], _fkey(v[2]))
-        )  # fmt: skip
 
-    @_overload(_kmin, inline="always")
-    def _kmin_ov(kl, v):  # noqa: ANN001, ANN202
-        if v.count == 2:
-            return lambda kl, v: (min(kl[0], _fkey(v[0])), min(kl[1], _fkey(v[1])))
-        return lambda kl, v: (
-            min(kl[0], _fkey(v[0])), min(kl[1], _fkey(v[1])), min(kl[2], _fkey(v[2]))
-        )  # fmt: skip
+            def impl2(kh, kl, v):  # noqa: ANN001, ANN202
+                k0, k1 = _fkey(v[0]), _fkey(v[1])
+                return (max(kh[0], k0), max(kh[1], k1)), (min(kl[0], k0), min(kl[1], k1))
+
+            return impl2
+
+        def impl3(kh, kl, v):  # noqa: ANN001, ANN202
+            k0, k1, k2 = _fkey(v[0]), _fkey(v[1]), _fkey(v[2])
+            return (max(kh[0], k0), max(kh[1], k1), max(kh[2], k2)), (
+                min(kl[0], k0), min(kl[1], k1), min(kl[2], k2))  # fmt: skip
+
+        return impl3
 
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
     def _extremes_nb(P, like):  # noqa: ANN001, ANN202
@@ -362,9 +360,7 @@ try:  # pragma: no cover - exercised when numba is installed
             kh = _kinit(_ld_vec(V, 0, like))
             kl = kh
             for i in range(V.shape[0] // n):
-                v = _ld_vec(V, i, like)
-                kh = _kmax(kh, v)
-                kl = _kmin(kl, v)
+                kh, kl = _kext(kh, kl, _ld_vec(V, i, like))
             for k in range(n):
                 if kh[k] > hi[k]:
                     hi[k] = kh[k]
