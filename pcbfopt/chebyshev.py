@@ -298,6 +298,16 @@ try:  # pragma: no cover - exercised when numba is installed
                     bi[o] = i
                     break
 
+    @_numba.njit(inline="always")
+    def _merge_sides(acc, b, best, blk):  # noqa: ANN001, ANN202
+        # block b's maxima (keys; −1: none there) into the running maxima, remembering the block
+        for o in range(best.shape[0]):
+            if acc[o] >= 0:
+                v = _fkey_inv(acc[o])
+                if v > best[o]:
+                    best[o] = v
+                    blk[o] = b
+
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
     def _far_nb(P, c):  # noqa: ANN001, ANN202
         n = len(c)
@@ -307,13 +317,8 @@ try:  # pragma: no cover - exercised when numba is installed
         bi = np.zeros(m, dtype=np.int64)
         blk = np.zeros(m, dtype=np.int64)
         for b in range(-(-N // _BLK)):
-            acc = _side_block(P, c, b * _BLK, min(N, (b + 1) * _BLK), _no_side(c))
-            for o in range(m):
-                if acc[o] >= 0:
-                    v = _fkey_inv(acc[o])
-                    if v > best[o]:
-                        best[o] = v
-                        blk[o] = b
+            _merge_sides(_side_block(P, c, b * _BLK, min(N, (b + 1) * _BLK), _no_side(c)), b,
+                         best, blk)  # fmt: skip
         _side_find(P, c, blk, best, bi)
         return best, bi
 
@@ -413,13 +418,7 @@ try:  # pragma: no cover - exercised when numba is installed
         cnt = 0
         for b in range(-(-N // _BLK)):
             lo, hi = b * _BLK, min(N, (b + 1) * _BLK)
-            acc = _side_block(P, a, lo, hi, _no_side(a))
-            for o in range(m):
-                if acc[o] >= 0:
-                    v = _fkey_inv(acc[o])
-                    if v > best[o]:
-                        best[o] = v
-                        blk[o] = b
+            _merge_sides(_side_block(P, a, lo, hi, _no_side(a)), b, best, blk)
             if _count_block(P, c, lo, hi, lim2) > 0:  # rare: the points near the sphere
                 for i in range(lo, hi):
                     if _sq_nb(_vsub(_ld_vec(P, i, c), c)) >= lim2:
