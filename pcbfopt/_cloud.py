@@ -335,10 +335,10 @@ def _chunk_norms(logw, M, R, like, o):
         fin = (ua - ua == 0.0) & (ud - ud == 0.0)  # both finite (no short circuit)
         bad += 1 if alive & (not fin) else 0
         ok = alive & fin
-        ia = max(ia, fkey(ua if ok else 0.0))
-        idd = max(idd, fkey(ud if ok else 0.0))
-        ua = ua if ok else 0.0
+        ua = ua if ok else 0.0  # dead or flagged particles do not count
         ud = ud if ok else 0.0
+        ia = max(ia, fkey(ua))
+        idd = max(idd, fkey(ud))
         if three:
             ba[j] = ua
             bd[j] = ud

@@ -168,12 +168,16 @@ def _welzl(Q: np.ndarray, tol: float) -> tuple[np.ndarray, float]:
     return np.asarray(c), r2
 
 
+def _shifted(P: np.ndarray, idx: list[int]) -> tuple[np.ndarray, np.ndarray, float]:
+    """(o = P[idx[0]], Q = P[idx] − o (shifted for conditioning), Welzl's tolerance)."""
+    o = P[idx[0]]
+    Q = P[idx] - o
+    return o, Q, (1e-15 * max(float(np.abs(Q).max()), 1e-300)) ** 2
+
+
 def _ball_of_subset(P: np.ndarray, idx: list[int]) -> tuple[np.ndarray, float, np.ndarray, float]:
     """Exact MEB of the points P[idx]: (centre, r², Q = P[idx] − P[idx[0]], tolerance)."""
-    o = P[idx[0]]
-    Q = P[idx] - o  # shift for conditioning
-    scale = max(float(np.abs(Q).max()), 1e-300)
-    tol = (1e-15 * scale) ** 2
+    o, Q, tol = _shifted(P, idx)
     c, r2 = _welzl(Q, tol)
     return o + c, r2, Q, tol
 
@@ -731,9 +735,7 @@ def _meb(
         core = cr.tolist()
         if not want_support:
             return c, r, None, core
-        o = P[core[0]]
-        Q = P[core] - o
-        tol = (1e-15 * max(float(np.abs(Q).max()), 1e-300)) ** 2  # as _ball_of_subset
+        _, Q, tol = _shifted(P, core)
         return c, r, _support(P, core, c, r2, Q, tol), core
     r_prev = -1.0
     for _ in range(_MAX_ROUNDS):
