@@ -10,11 +10,14 @@ The paper's ȳ(z) = argmin_y max_j ‖y − x̂_j‖ is the centre of the cloud'
   squared distances over all N points finds the farthest point outside the ball; it joins S and
   the subset's ball is recomputed, until no point lies outside radius·(1 + 1e-12). The radius
   strictly grows at every round, so the loop ends. S starts from the extreme points of the cloud
-  along a few fixed directions.
+  along a few fixed directions. (numba: the rounds after the first pass over only the points
+  that a later round can still select — a few per cent of a particle cloud — by a lemma on
+  nested balls, with a final check; see _meb.)
 * Diameter — a pair at distance D ≥ L (L = the largest distance within S, raised by one
   farthest-point pass from an endpoint of that pair) has both points at distance ≥ L − ρ from
   the centre; only those candidates are kept (collected in the same pass; a second pass only
-  when more than a few thousand qualify), their convex hull is taken
+  when more than a few thousand qualify; numba: both over the points that the MEB's first-round
+  distances and the triangle inequality do not rule out), their convex hull is taken
   (scipy.spatial.ConvexHull) and the diameter is found over the hull's vertices: by antipodal
   pairs (rotating calipers, vectorised, O(h log h)) in the plane, by a blocked, pruned pairwise
   search in space (O(h²) worst case in the number h of hull vertices, reached only by nearly
@@ -592,18 +595,73 @@ try:  # pragma: no cover - exercised when numba is installed
         return lambda v, like: (v[0], v[1], v[2])
 
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
-    def _meb_nb(P, like, core0, rounds, rel, eps):  # noqa: ANN001, ANN202
+    def _side_block_d2(P, a, lo, hi, acc, D2):  # noqa: ANN001, ANN202
+        # _side_block, storing each point's ‖p − a‖² into D2
+        V = P[lo * len(a) : hi * len(a)]
+        W = D2[lo:hi]
+        for i in range(hi - lo):
+            d = _vsub(_ld_vec(V, i, a), a)
+            s = _sq_nb(d)
+            W[i] = s
+            acc = _side_max(d, _fkey(s), acc)
+        return acc
+
+    @_numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _far_d2_nb(P, c, D2):  # noqa: ANN001, ANN202
+        # _far_nb, storing every point's squared distance from c into D2
+        n = len(c)
+        N = P.shape[0] // n
+        best = np.full(2 * n, -1.0)
+        bi = np.zeros(2 * n, dtype=np.int64)
+        blk = np.zeros(2 * n, dtype=np.int64)
+        for b in range(-(-N // _BLK)):
+            _merge_sides(_side_block_d2(P, c, b * _BLK, min(N, (b + 1) * _BLK), _no_side(c),
+                                        D2), b, best, blk)  # fmt: skip
+        _side_find(P, c, blk, best, bi)
+        return best, bi
+
+    @_numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _above_nb(D2, lim2):  # noqa: ANN001, ANN202
+        # the indices i with D2[i] > lim2, ascending (compacted without a branch)
+        out = np.empty(D2.shape[0], dtype=np.int64)
+        m = 0
+        for i in range(D2.shape[0]):
+            out[m] = i
+            m += 1 if D2[i] > lim2 else 0
+        return out[:m]
+
+    @_numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _gather_nb(P, ids, n):  # noqa: ANN001, ANN202
+        out = np.empty(ids.shape[0] * n)
+        for q in range(ids.shape[0]):
+            for e in range(n):
+                out[q * n + e] = P[ids[q] * n + e]
+        return out
+
+    @_numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _meb_nb(P, like, core0, rounds, rel, eps, grow):  # noqa: ANN001, ANN202
         # the loop of _meb (its docstring) without a return to Python per round: the exact MEB of
-        # the core by _mtf_nb, one _far_nb pass, the new farthest points appended in index order
+        # the core by _mtf_nb, one farthest-point pass, the new farthest points appended in
+        # index order. The first pass (around c1, r1) also stores D2 = ‖p − c1‖²; every later
+        # pass runs over the points with ‖p − c1‖ > τ = r1 − ρ only, ρ = √(D1² − r1²), D1 the
+        # largest distance from c1 (see _meb on why the others cannot be selected again);
+        # grow > 0 (tests only) widens τ beyond what is safe, to exercise the final check
         n = len(like)
+        N = P.shape[0] // n
         core = np.empty(core0.shape[0] + rounds * 2 * n, dtype=np.int64)
         k = core0.shape[0]
         core[:k] = core0
         c = np.zeros(n)
+        c1 = np.zeros(n)
+        D2 = np.empty(N)
         r = 0.0
         r2 = 0.0
         r_prev = -1.0
-        for _ in range(rounds):
+        tau = -1.0
+        sub = False
+        ids = np.arange(N)
+        Ps = P
+        for it in range(rounds):
             b0 = core[0] * n
             Q = np.empty((k, n))
             scale = 0.0
@@ -624,7 +682,21 @@ try:  # pragma: no cover - exercised when numba is installed
                 cmax = max(cmax, abs(c[e]))
             r = math.sqrt(max(r2, 0.0))
             thr = (r * (1 + rel) + 4 * eps * (cmax + r)) ** 2
-            best, bi = _far_nb(P, _as_tup(c, like))
+            if it == 0:
+                best, bi = _far_d2_nb(P, _as_tup(c, like), D2)
+                c1[:] = c
+                D1 = math.sqrt(max(max(best[0], best[1]), 0.0))
+                tau = r - math.sqrt(max(D1 * D1 - r * r, 0.0)) - 1e-9 * D1 + grow
+                if tau > 0.0:
+                    ids = _above_nb(D2, tau * tau)
+                    sub = ids.shape[0] <= N // 2
+                    if sub:
+                        Ps = _gather_nb(P, ids, n)
+            else:
+                best, bi = _far_nb(Ps, _as_tup(c, like))
+                if sub:
+                    for o in range(best.shape[0]):
+                        bi[o] = ids[bi[o]] if best[o] >= 0.0 else 0
             new = np.empty(best.shape[0], dtype=np.int64)
             m = 0
             for o in range(best.shape[0]):
@@ -639,13 +711,28 @@ try:  # pragma: no cover - exercised when numba is installed
                 if not dup:
                     new[m] = j
                     m += 1
+            if m == 0 and sub:
+                # the points left out lie within τ of c1, so within τ + ‖c − c1‖ of c: inside
+                # the ball when that is below r (with margins for rounding); otherwise (never
+                # seen) one more round over all points, at the same centre
+                dc = 0.0
+                for e in range(n):
+                    dc += (c[e] - c1[e]) * (c[e] - c1[e])
+                if (tau + math.sqrt(dc)) * (1 + 1e-12) + 4 * eps * (cmax + r) <= r:
+                    break
+                sub = False
+                Ps = P
+                continue
             if m == 0 or r <= r_prev:  # all inside (or no growth: the rounding floor)
                 break
             r_prev = r
             new = np.sort(new[:m])
             core[k : k + m] = new
             k += m
-        return c, r, r2, core[:k].copy()
+        if not sub:
+            tau = -1.0
+            ids = np.arange(N)
+        return c, r, r2, core[:k].copy(), c1, D2, tau, ids
 
     _HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - numba absent
@@ -713,30 +800,54 @@ def _far_select(
 
 
 # ----------------------------------------------------------------------------- the MEB loop
+class _Pruned(NamedTuple):
+    """What the numba MEB loop knows after its first pass over all points: the first round's
+    centre c1, every point's squared distance D2 from it, and the points it kept for the later
+    rounds (those with ‖p − c1‖ > tau; tau < 0 when it kept all)."""
+
+    c1: np.ndarray
+    D2: np.ndarray
+    tau: float
+    ids: np.ndarray
+
+
 def _meb(
     P: np.ndarray, want_support: bool = True
-) -> tuple[np.ndarray, float, np.ndarray | None, list[int]]:
+) -> tuple[np.ndarray, float, np.ndarray | None, list[int], _Pruned | None]:
     """Core-set MEB: centre, radius, support indices (None unless ``want_support``), final core
-    set.
+    set, and (numba path) the first round's distances (:class:`_Pruned`, for the diameter).
 
     The core set starts from the coordinate-wise extreme points; each round adds, in each of
     the 2n half-spaces {±(p − c)_k > 0} around the centre, the farthest point if it lies
     outside the ball (the farthest point of all is among them). MEB(core ∪ new)
     has a strictly larger radius, so no ball repeats and the loop ends (it also stops if rounding
     stalls the growth). The support is extracted once, from the last core.
+
+    The numba loop passes over all N points once (after the extremes): the rounds after the
+    first run over the points farther than τ = r1 − ρ from the first centre c1 only (a few per
+    cent of a particle cloud), ρ = √(D1² − r1²), D1 = max_p ‖p − c1‖. Why the others cannot be
+    selected again: the cores grow, and for MEBs of nested sets S1 ⊂ S, ‖c − c1‖² ≤ r² − r1²
+    (the ball of S contains S1, and c1 lies in the convex hull of S1's boundary points), with
+    r ≤ R* ≤ D1 (R* the radius of all points). So a point within τ of c1 lies within
+    τ + ρ = r1 ≤ r of every later centre: never outside a later ball, never a farthest point
+    that is selected, and the rounds are those of the full passes. The last round also checks,
+    without the lemma, that τ + ‖c − c1‖ ≤ r (the points left out are inside the final ball);
+    were it not so (rounding), one more round runs over all points.
     """
     N, n = P.shape
     if N == 1:
-        return P[0].copy(), 0.0, np.array([0]), [0]
+        return P[0].copy(), 0.0, np.array([0]), [0], None
     core = sorted(_extremes(P))
     if _use_numba:
-        c, r, r2, cr = _meb_nb(_flat(P), (0.0,) * n, np.asarray(core, dtype=np.int64),
-                               _MAX_ROUNDS, _REL, _EPS)  # fmt: skip
+        c, r, r2, cr, c1, D2, tau, ids = _meb_nb(
+            _flat(P), (0.0,) * n, np.asarray(core, dtype=np.int64), _MAX_ROUNDS, _REL, _EPS, 0.0
+        )
         core = cr.tolist()
+        hint = _Pruned(c1, D2, float(tau), ids)
         if not want_support:
-            return c, r, None, core
+            return c, r, None, core, hint
         _, Q, tol = _shifted(P, core)
-        return c, r, _support(P, core, c, r2, Q, tol), core
+        return c, r, _support(P, core, c, r2, Q, tol), core, hint
     r_prev = -1.0
     for _ in range(_MAX_ROUNDS):
         c, r2, Q, tol = _ball_of_subset(P, core)
@@ -751,7 +862,7 @@ def _meb(
             break
         r_prev = r
         core = core + new
-    return c, r, (_support(P, core, c, r2, Q, tol) if want_support else None), core
+    return c, r, (_support(P, core, c, r2, Q, tol) if want_support else None), core, None
 
 
 # ----------------------------------------------------------------------------- the diameter
@@ -871,27 +982,50 @@ def _lim(lb: float, r: float) -> float:
     return max(lb - r * (1 + 1e-9) - 1e-12 * (lb + 1e-300), 0.0)
 
 
+def _far_candidates(h: _Pruned, c: np.ndarray, lim0: float) -> np.ndarray | None:
+    """The indices (ascending) of the points that may lie at distance ≥ lim0 from c — every
+    point whose computed ‖p − c‖² ≥ lim0²(1 − 1e-12) is among them — from the MEB's first-round
+    distances: ‖p − c1‖ ≥ ‖p − c‖ − ‖c − c1‖ (the triangle inequality, with margins for
+    rounding). None (all points) when that would keep more than half of them."""
+    N = h.D2.shape[0]
+    scale = float(np.abs(c).max()) + lim0
+    dc = float(np.sqrt(np.sum((c - h.c1) ** 2)))
+    lo = lim0 * (1 - 1e-12) - dc * (1 + 1e-12) - 1e-12 * scale
+    if not lo > 0.0:
+        return None
+    thr = lo * lo * (1 - 1e-12)
+    if h.tau >= 0.0 and thr > h.tau * h.tau:  # within the points the MEB kept
+        ids = h.ids[h.D2[h.ids] >= thr]
+    else:
+        ids = np.flatnonzero(h.D2 >= thr)
+    return None if 2 * ids.size > N else ids
+
+
 def _geometry(P: np.ndarray, want_diameter: bool, want_support: bool = True) -> CloudGeometry:
     """MEB and (if asked) diameter; ``want_support=False`` leaves ``support`` None (the
     certificates use the centre, radius and diameter only; the support costs an NNLS)."""
-    c, r, sup, core = _meb(P, want_support)
+    c, r, sup, core, hint = _meb(P, want_support)
     if not want_diameter:
         return CloudGeometry(c, r, math.nan, sup)
     if len(P) == 1 or r == 0.0:  # one point, or all points equal
         return CloudGeometry(c, r, 0.0, sup)
     lb, i, _ = _pairwise_max(P[core])
-    # one farthest-point ("double normal") pass from an endpoint of the core's longest pair
-    # raises the lower bound; the same pass collects the candidates for the core's bound
+    # one farthest-point ("double normal") pass from an endpoint q of the core's longest pair
+    # raises the lower bound; the same pass collects the candidates for the core's bound. A
+    # point p farther than lb from q has ‖p − c‖ ≥ lb − ‖q − c‖ ≥ lim0, so both may run over
+    # any subset V holding every point at distance ≥ lim0 from c (_far_candidates)
     lim0 = _lim(lb, r)
-    best, bi, cand, count = _far_select(P, P[core[i]], c, lim0 * lim0 * (1 - 1e-12), _CAND_CAP)
+    ids = None if hint is None else _far_candidates(hint, c, lim0)
+    V = P if ids is None else P[ids]
+    best, bi, cand, count = _far_select(V, P[core[i]], c, lim0 * lim0 * (1 - 1e-12), _CAND_CAP)
     lb = max(lb, math.sqrt(float(best.max())))
     lim = _lim(lb, r)
     if lim <= 0:
         Q = P
     elif count > _CAND_CAP:  # too many for the core's bound: select again with the better one
-        Q = P[_select(P, c, lim * lim * (1 - 1e-12))]
+        Q = V[_select(V, c, lim * lim * (1 - 1e-12))]
     else:  # lim ≥ lim0: the candidates of lim are among those of lim0
-        Q = P[cand]
+        Q = V[cand]
         Q = Q[_sqdist(Q, c) >= lim * lim * (1 - 1e-12)]
     D, i, j = _diameter_of(Q)
     return CloudGeometry(c, r, max(D, lb), sup)

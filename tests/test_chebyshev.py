@@ -276,6 +276,110 @@ def test_vectorised_passes_match_numpy(n: int, seed: int, N: int, dup: bool) -> 
     np.testing.assert_array_equal(la, lb)
 
 
+def _cloud(kind: str, n: int, N: int, rng: np.random.Generator) -> np.ndarray:
+    P = rng.normal(size=(N, n)) * rng.uniform(0.2, 3.0, size=n)
+    if kind in ("ball", "sphere"):
+        P /= np.linalg.norm(P, axis=1, keepdims=True)
+        if kind == "ball":
+            P *= rng.random(N)[:, None] ** (1 / n)
+    if kind == "dup":
+        P = P[rng.integers(0, max(1, N // 20), size=N)]
+    if kind == "far":
+        P = 1e-4 * P + 1e4
+    if kind == "heavy":  # heavy tails: a few points far out
+        P = P * np.exp(rng.normal(size=(N, 1)))
+    return P
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    n=st.sampled_from([2, 3]),
+    kind=st.sampled_from(["gauss", "ball", "sphere", "dup", "far", "heavy"]),
+    N=st.sampled_from([2, 50, 700, 3000, 20000]),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_pruned_rounds_are_the_full_rounds(n: int, kind: str, N: int, seed: int) -> None:
+    """The numba loop's rounds after the first run over the points farther than τ from the first
+    centre only; by the nested-MEB lemma (chebyshev._meb) they select what full passes select.
+    The reference: the numpy loop's full passes. The same core, round by round (so the same
+    final core), and the same ball."""
+    if not ch._use_numba:  # set by the path fixture
+        pytest.skip("the numba loop's pruning (the numpy path passes over all points)")
+    P = _cloud(kind, n, N, np.random.default_rng(seed))
+    keep = ch._use_numba
+    try:
+        ch._use_numba = True
+        c_a, r_a, _, core_a, hint = ch._meb(P, want_support=False)
+        ch._use_numba = False
+        c_b, r_b, _, core_b, _ = ch._meb(P, want_support=False)
+    finally:
+        ch._use_numba = keep
+    assert core_a == core_b
+    np.testing.assert_allclose(c_a, c_b, rtol=0, atol=1e-12 * (1 + np.abs(c_b).max()))
+    assert r_a == pytest.approx(r_b, rel=1e-12)
+    # the first round's distances are those from c1, and the kept points are those beyond τ
+    np.testing.assert_allclose(hint.D2, ((P - hint.c1) ** 2).sum(axis=1), rtol=1e-13, atol=0)
+    if hint.tau >= 0:
+        np.testing.assert_array_equal(hint.ids, np.flatnonzero(hint.D2 > hint.tau**2))
+
+
+@pytest.mark.parametrize("n", [2, 3])
+@pytest.mark.parametrize("kind", ["gauss", "heavy", "ball"])
+def test_pruning_too_far_is_caught_by_the_final_check(n: int, kind: str, path) -> None:
+    """τ widened beyond the safe value (grow > 0, a test hook) leaves out points the later
+    balls need; the final check (the points left out lie within τ + ‖c − c1‖ ≤ r of c) then
+    fails and a round over all points runs: the result is still the exact MEB."""
+    if not path:
+        pytest.skip("the numba loop's pruning (the numpy path passes over all points)")
+    rng = np.random.default_rng(11)
+    P = _cloud(kind, n, 20000, rng)
+    core0 = np.asarray(sorted(ch._extremes(P)), dtype=np.int64)
+    like = (0.0,) * n
+    ref = ch._meb_nb(P.ravel(), like, core0, ch._MAX_ROUNDS, ch._REL, ch._EPS, 0.0)
+    r0 = ref[1]
+    for grow in (0.3 * r0, 0.9 * r0, 2.0 * r0):
+        c, r, _, core, _, _, _, _ = ch._meb_nb(P.ravel(), like, core0, ch._MAX_ROUNDS, ch._REL,
+                                              ch._EPS, grow)  # fmt: skip
+        d = np.linalg.norm(P - c, axis=1)
+        assert d.max() <= r * (1 + 1e-9)
+        assert r == pytest.approx(r0, rel=1e-12)
+        np.testing.assert_allclose(c, ref[0], atol=1e-12 * (1 + np.abs(c).max()))
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    n=st.sampled_from([2, 3]),
+    kind=st.sampled_from(["gauss", "ball", "sphere", "dup", "heavy"]),
+    N=st.sampled_from([700, 3000, 20000]),
+    q=st.floats(0.0, 1.0),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_far_candidates_hold_every_far_point(n: int, kind: str, N: int, q: float,
+                                             seed: int) -> None:  # fmt: skip
+    """The diameter's candidates from the MEB's first-round distances (triangle inequality)
+    against brute force: every point whose squared distance from the centre reaches
+    lim0²(1 − 1e-12) is among them, in index order, for a lim0 at any quantile of the
+    distances (and exactly at a point's distance)."""
+    if not ch._use_numba:  # set by the path fixture
+        pytest.skip("the numba loop's pruning (the numpy path passes over all points)")
+    P = _cloud(kind, n, N, np.random.default_rng(seed))
+    keep = ch._use_numba
+    try:
+        ch._use_numba = True
+        c, r, _, _, hint = ch._meb(P, want_support=False)
+    finally:
+        ch._use_numba = keep
+    d = np.sqrt(ch._sqdist(P, c))
+    d2 = ch._sqdist(P, c)
+    for lim0 in (float(np.quantile(d, q)), float(d[int(q * (N - 1))]), 0.0):
+        ids = ch._far_candidates(hint, c, lim0)
+        need = np.flatnonzero(d2 >= lim0 * lim0 * (1 - 1e-12))
+        if ids is None:  # all points
+            continue
+        assert np.all(np.diff(ids) > 0)
+        assert np.isin(need, ids).all(), np.setdiff1d(need, ids)
+
+
 # ----------------------------------------------------------------------------- bad input
 @pytest.mark.parametrize(
     "bad",
