@@ -63,6 +63,7 @@ if HAVE_NUMBA:
         det,
         inv,
         kalman_cov_post,
+        kalman_cov_post_diag,
         ld_mat,
         ld_vec,
         madd,
@@ -127,7 +128,8 @@ if HAVE_NUMBA:
                 for j in range(m):
                     c_[j] = -0.5 * (n * _LOG2PI + vlog(c_[j]))
 
-    def _update_py(a, M, c, Pm, Sinv, logw, y, xhat, P, ell, mx, Dt, nch):
+    def _update_py(a, M, c, Pm, Sinv, logw, y, xhat, P, ell, mx, Dt, dg, diag, nch):
+        # diag: Δ = diag(dg) (n-tuple), and P♯ = KΔ (kalman_cov_post_diag); else P⁻ − KP⁻
         N = c.shape[0]
         n = 2 if len(Dt) == 4 else 3
         nn = n * n
@@ -146,7 +148,10 @@ if HAVE_NUMBA:
                 pm = ld_mat(Pm_, j, Dt)
                 K = mm(pm, ld_mat(Si_, j, Dt))
                 st_vec(xh_, j, vadd(av, mv(K, d)))
-                st_mat(P_, j, kalman_cov_post(pm, K))  # P − KP, symmetric by construction
+                if diag:
+                    st_mat(P_, j, kalman_cov_post_diag(K, dg))  # KΔ = (I − K)P⁻
+                else:
+                    st_mat(P_, j, kalman_cov_post(pm, K))  # P − KP, symmetric by construction
                 v = lw_[j] + c_[j] - 0.5 * quad(ld_mat(M_, j, Dt), d)
                 ell_[j] = v
                 m = max(m, v)
@@ -231,8 +236,10 @@ def normalise_log_weights(v: np.ndarray, vmax: float | None = None) -> None:
     (_shift_parallel if th else _shift_serial)(v, vmax + math.log(float(sums.sum())), nch)
 
 
-def update_fused(a, M, c, Pm, Sinv, logw, y):
-    """Fused update: returns (xhat♯, P♯, logw♯ normalised)."""
+def update_fused(a, M, c, Pm, Sinv, logw, y, Delta=None):
+    """Fused update: returns (xhat♯, P♯, logw♯ normalised). With ``Delta`` diagonal, P♯ is
+    computed as KΔ (equal to (I − K)P⁻; :func:`pcbfopt._tiny.kalman_cov_post_diag`: 6 products
+    instead of 18 for n = 3, and no cancellation when P⁻ ≫ Δ), else as P⁻ − KP⁻."""
     N, n = a.shape
     xhat = np.empty((N, n))
     P = np.empty((N, n, n))
@@ -240,10 +247,15 @@ def update_fused(a, M, c, Pm, Sinv, logw, y):
     nch = _chunks(N)
     mx = np.empty(nch)
     Dt = (0.0,) * (n * n)  # only its length is used: it fixes n for the tuple helpers
+    dg, diag = (0.0,) * n, False  # an n-tuple either way: its length types the kernel
+    if Delta is not None:
+        D = np.asarray(Delta, dtype=np.float64)
+        if not np.any(D - np.diag(np.diag(D))):
+            dg, diag = tuple(float(v) for v in np.diag(D)), True
     kernel = _update_parallel if _threaded(N) else _update_serial
     kernel(
         _flat(a), _flat(M), c, _flat(Pm), _flat(Sinv), logw, _flat(y), xhat.reshape(-1),
-        P.reshape(-1), lw, mx, Dt, nch,
+        P.reshape(-1), lw, mx, Dt, dg, diag, nch,
     )  # fmt: skip
     normalise_log_weights(lw, float(mx.max()))
     return xhat, P, lw

@@ -44,6 +44,7 @@ __all__ = [
     "sym_norm_bound",
     "soa3",
     "kalman_cov_post",
+    "kalman_cov_post_diag",
 ]
 
 
@@ -516,5 +517,31 @@ def _kalman_cov_post(P, K):
         p12 = P[5] - (K[3] * P[2] + K[4] * P[5] + K[5] * P[8])
         p22 = P[8] - (K[6] * P[2] + K[7] * P[5] + K[8] * P[8])
         return (p00, p01, p02, p01, p11, p12, p02, p12, p22)
+
+    return impl3
+
+
+kalman_cov_post_diag = _numba_only("kalman_cov_post_diag")
+
+
+@overload(kalman_cov_post_diag, inline="always")
+def _kalman_cov_post_diag(K, dg):
+    """(I − K) P⁻ for a diagonal Δ = diag(dg), as K Δ: with S = P⁻ + Δ and K = P⁻S⁻¹,
+    (I − K) P⁻ = P⁻ S⁻¹ (S − P⁻) = P⁻ S⁻¹ Δ = K Δ — a column scaling, the upper triangle
+    mirrored (K Δ = P⁻S⁻¹Δ is symmetric). Exact in exact arithmetic; in floating point no
+    cancellation when P⁻ ≫ Δ (P⁻ − K P⁻ loses the digits of Δ there)."""
+    if K.count == 4:
+
+        def impl(K, dg):
+            p01 = K[1] * dg[1]
+            return (K[0] * dg[0], p01, p01, K[3] * dg[1])
+
+        return impl
+
+    def impl3(K, dg):
+        p01 = K[1] * dg[1]
+        p02 = K[2] * dg[2]
+        p12 = K[5] * dg[2]
+        return (K[0] * dg[0], p01, p02, p01, K[4] * dg[1], p12, p02, p12, K[8] * dg[2])
 
     return impl3

@@ -195,7 +195,7 @@ def update(z: Belief, pred: Prediction, y: np.ndarray, sc: Scenario) -> Belief:
         raise ParameterError.of("pred.N", pred.N, f"the belief's N = {z.N}")
     if _kernels.enabled():
         xhat, P, lw = _kernels.update_fused(
-            pred.a, pred.M, pred.c, pred.Pminus, pred.Sinv, z.logw, y
+            pred.a, pred.M, pred.c, pred.Pminus, pred.Sinv, z.logw, y, sc.observer.Delta
         )
     else:
         xhat, P, lw = _update_numpy(z, pred, y)

@@ -79,8 +79,15 @@ def loop_step(z, sc, y, xi=None):
 
 @pytest.mark.parametrize("n", [2, 3])
 @pytest.mark.parametrize("filt", ["consistent", "paper"])
-def test_predict_update_match_per_particle_loop(n, filt):
-    sc = scenario(n, filter=filt)
+@pytest.mark.parametrize("delta", ["diagonal", "full"])
+def test_predict_update_match_per_particle_loop(n, filt, delta):
+    """Diagonal Δ: P♯ computed as KΔ; a full Δ: as P⁻ − KP⁻. Both against the loop's (I − K)P⁻."""
+    extra = {}
+    if delta == "full":
+        B = np.random.default_rng(9).normal(size=(n, n))
+        extra["Delta"] = (0.003 * (B @ B.T) + 0.002 * np.eye(n)).tolist()
+    sc = scenario(n, filter=filt, **extra)
+    assert (delta == "full") == bool(np.any(sc.Delta - np.diag(np.diag(sc.Delta))))
     rng = np.random.default_rng(1)
     z = random_belief(sc, rng)
     y = rng.normal(size=n)
@@ -99,6 +106,44 @@ def test_predict_update_match_per_particle_loop(n, filt):
     np.testing.assert_allclose(log_likelihood(pred, y), lik_ref, rtol=1e-10, atol=1e-9)
     # θ unchanged by the Bayesian update
     assert np.array_equal(zs.x, z.x) and np.array_equal(zs.r, z.r) and np.array_equal(zs.t, z.t)
+
+
+def test_covariance_update_without_cancellation_when_the_prior_dwarfs_delta():
+    """P⁻ ≫ Δ (10⁸×): (I − K)P⁻ ≈ Δ. As P⁻ − KP⁻ it loses the digits of Δ (KP⁻ ≈ P⁻); as KΔ
+    (diagonal Δ) it keeps them. Reference: exact rational arithmetic on the same float inputs
+    (P⁻, Δ), K = P⁻(P⁻ + Δ)⁻¹ exactly."""
+    from fractions import Fraction as F
+
+    from pcbfopt import _kernels
+
+    if not _kernels.enabled():
+        pytest.skip("numba not installed")
+    rng = np.random.default_rng(4)
+    N = 6
+    A = rng.normal(size=(N, 2, 2))
+    Pm = 1e6 * (A @ np.swapaxes(A, 1, 2) + np.eye(2))
+    Pm = 0.5 * (Pm + np.swapaxes(Pm, 1, 2))
+    Delta = np.diag([0.01, 0.02])
+    Sinv = np.linalg.inv(Pm + Delta)
+    a = rng.normal(size=(N, 2))
+    c = np.zeros(N)
+    y = np.zeros(2)
+    exact = []
+    for j in range(N):
+        p = [[F(v) for v in row] for row in Pm[j]]
+        s = [[p[0][0] + F(0.01), p[0][1]], [p[1][0], p[1][1] + F(0.02)]]
+        det = s[0][0] * s[1][1] - s[0][1] * s[1][0]
+        si = [[s[1][1] / det, -s[0][1] / det], [-s[1][0] / det, s[0][0] / det]]
+        K = [[sum(p[i][k] * si[k][m] for k in range(2)) for m in range(2)] for i in range(2)]
+        IK = [[(1 if i == m else 0) - K[i][m] for m in range(2)] for i in range(2)]
+        exact.append([[float(sum(IK[i][k] * p[k][m] for k in range(2))) for m in range(2)]
+                      for i in range(2)])  # fmt: skip
+    exact = np.array(exact)
+    _, P_kd, _ = _kernels.update_fused(a, Sinv, c, Pm, Sinv, np.zeros(N), y, Delta)
+    _, P_sub, _ = _kernels.update_fused(a, Sinv, c, Pm, Sinv, np.zeros(N), y, None)
+    err = lambda P: float(np.max(np.abs(P - exact)) / np.max(np.abs(exact)))  # noqa: E731
+    assert err(P_kd) < 1e-12
+    assert err(P_sub) > 1e-10  # the cancellation that KΔ avoids
 
 
 def test_log_likelihood_batch_matches_single():
@@ -305,9 +350,13 @@ def test_fused_kernels_equal_numpy_reference(n, filt, threaded, monkeypatch):
     for got, want in ((a, ref.a), (M, ref.M), (c, ref.c), (Pm, ref.Pminus), (Sinv, ref.Sinv)):
         np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
     y = rng.normal(size=n)
-    fused = _kernels.update_fused(ref.a, ref.M, ref.c, ref.Pminus, ref.Sinv, z.logw, y)
-    for got, want in zip(fused, _update_numpy(z, ref, y), strict=True):
-        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+    want = _update_numpy(z, ref, y)
+    # P♯ as P⁻ − KP⁻ (any Δ) and as KΔ (diagonal Δ, the scenario's)
+    assert not np.any(sc.Delta - np.diag(np.diag(sc.Delta)))
+    for Delta in (None, sc.Delta):
+        fused = _kernels.update_fused(ref.a, ref.M, ref.c, ref.Pminus, ref.Sinv, z.logw, y, Delta)
+        for got, w in zip(fused, want, strict=True):
+            np.testing.assert_allclose(got, w, rtol=1e-10, atol=1e-12)
 
 
 def test_parallel_threshold_from_environment(monkeypatch):
