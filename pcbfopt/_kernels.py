@@ -85,11 +85,13 @@ if HAVE_NUMBA:
     # check, which keeps the loops vectorisable; fastmath "contract" allows fused multiply-adds.
     _JIT = {"cache": True, "error_model": "numpy", "fastmath": {"contract"}}
 
-    def _predict_py(x, r, t, xhat, P, dt, dbar, logR, sig2, Dt, paper, xi, a, Pm, Sinv, M, c, nch):
+    def _predict_py(x, r, t, xhat, P, dt, dbar, logR, sig2, Dt, paper, xi, a, scl, Sinv, M, c,
+                    nch):  # fmt: skip
         # vectors and matrices flat (see pcbfopt._tiny); n from Δ's tuple. Per chunk three
         # loops over views of the chunk (loops from 0: from a run-time offset LLVM did not
         # vectorise them): the logarithms in loops of one or three arrays; the matrix loop.
-        # c holds λ, then det S, then the log-normaliser.
+        # c holds λ, then det S, then the log-normaliser. P⁻ = scl·P + e I is not stored, only
+        # its scale scl (n² doubles a particle less to write; the update forms P⁻ from it).
         N = r.shape[0]
         n = 2 if len(Dt) == 4 else 3
         nn = n * n
@@ -99,7 +101,7 @@ if HAVE_NUMBA:
             m = hi - lo
             r_, t_, c_ = r[lo:hi], t[lo:hi], c[lo:hi]
             xh_, x_, a_ = xhat[lo * n : hi * n], x[lo * n : hi * n], a[lo * n : hi * n]
-            P_, Pm_, Si_ = P[lo * nn : hi * nn], Pm[lo * nn : hi * nn], Sinv[lo * nn : hi * nn]
+            P_, s_, Si_ = P[lo * nn : hi * nn], scl[lo:hi], Sinv[lo * nn : hi * nn]
             xi_ = xi[lo * n : hi * n] if paper else xi
             M_ = M[lo * nn : hi * nn] if paper else M
             for j in range(m):
@@ -111,11 +113,14 @@ if HAVE_NUMBA:
                 av = vaxpy(-g, vsub(xh, ld_vec(x_, j, Dt)), xh)
                 if paper:
                     av = vadd(av, ld_vec(xi_, j, Dt))
-                    pm = add_eye(mscale(ld_mat(P_, j, Dt), lam * lam), sig2)
+                    f = lam * lam
+                    e = sig2
                 else:
-                    pm = add_eye(mscale(ld_mat(P_, j, Dt), (1.0 - g) * (1.0 - g)), dt * dt * sig2)
+                    f = (1.0 - g) * (1.0 - g)
+                    e = dt * dt * sig2
+                pm = add_eye(mscale(ld_mat(P_, j, Dt), f), e)  # as the update forms it again
                 st_vec(a_, j, av)
-                st_mat(Pm_, j, pm)
+                s_[j] = f
                 S = madd(pm, Dt)
                 dS = det(S)
                 si = inv(S, dS)
@@ -128,8 +133,10 @@ if HAVE_NUMBA:
                 for j in range(m):
                     c_[j] = -0.5 * (n * _LOG2PI + vlog(c_[j]))
 
-    def _update_py(a, M, c, Pm, Sinv, logw, y, xhat, P, ell, mx, Dt, dg, diag, nch):
-        # diag: Δ = diag(dg) (n-tuple), and P♯ = KΔ (kalman_cov_post_diag); else P⁻ − KP⁻
+    def _update_py(a, M, c, Pb, scl, e, Sinv, logw, y, xhat, P, ell, mx, Dt, dg, diag, nch):
+        # P⁻_j = scl_j Pb_j + e I, formed as predict formed it (Pb = P⁻, scl = 1, e = 0 for a
+        # given P⁻); diag: Δ = diag(dg) (n-tuple), and P♯ = KΔ (kalman_cov_post_diag); else
+        # P⁻ − KP⁻
         N = c.shape[0]
         n = 2 if len(Dt) == 4 else 3
         nn = n * n
@@ -138,14 +145,14 @@ if HAVE_NUMBA:
         for ch in _nb.prange(nch):
             lo, hi = ch * step, min(N, (ch + 1) * step)
             a_, xh_ = a[lo * n : hi * n], xhat[lo * n : hi * n]  # views: loops from 0
-            M_, Pm_, Si_, P_ = (M[lo * nn : hi * nn], Pm[lo * nn : hi * nn],
+            M_, Pb_, Si_, P_ = (M[lo * nn : hi * nn], Pb[lo * nn : hi * nn],
                                 Sinv[lo * nn : hi * nn], P[lo * nn : hi * nn])  # fmt: skip
-            c_, lw_, ell_ = c[lo:hi], logw[lo:hi], ell[lo:hi]
+            c_, lw_, ell_, s_ = c[lo:hi], logw[lo:hi], ell[lo:hi], scl[lo:hi]
             m = -np.inf
             for j in range(hi - lo):
                 av = ld_vec(a_, j, Dt)
                 d = vsub(yv, av)
-                pm = ld_mat(Pm_, j, Dt)
+                pm = add_eye(mscale(ld_mat(Pb_, j, Dt), s_[j]), e)
                 K = mm(pm, ld_mat(Si_, j, Dt))
                 st_vec(xh_, j, vadd(av, mv(K, d)))
                 if diag:
@@ -201,10 +208,11 @@ def _chunks(N: int) -> int:
 
 
 def predict_fused(x, r, t, xhat, P, dt, dbar, R, sig2, Delta, paper, xi):
-    """Fused predict: (a, M, c, Pminus, Sinv); M is Sinv itself for the consistent filter."""
+    """Fused predict: (a, M, c, (scale, e), Sinv) with P⁻_j = scale_j P_j + e I (not formed);
+    M is Sinv itself for the consistent filter."""
     N, n = x.shape
     a = np.empty((N, n))
-    Pm = np.empty((N, n, n))
+    scl = np.empty(N)
     Sinv = np.empty((N, n, n))
     if paper:
         M = np.empty((N, n, n))
@@ -216,12 +224,12 @@ def predict_fused(x, r, t, xhat, P, dt, dbar, R, sig2, Delta, paper, xi):
     kernel = _predict_parallel if _threaded(N) else _predict_serial
     kernel(
         _flat(x), r, t, _flat(xhat), _flat(P), dt, dbar, float(np.log(R)), sig2, Dt, paper,
-        _flat(xi_arr), a.reshape(-1), Pm.reshape(-1), Sinv.reshape(-1), M.reshape(-1), c,
-        _chunks(N),
+        _flat(xi_arr), a.reshape(-1), scl, Sinv.reshape(-1), M.reshape(-1), c, _chunks(N),
     )  # fmt: skip
     if paper:
         c.fill(-0.5 * (n * np.log(2 * np.pi) + np.linalg.slogdet(Delta)[1]))
-    return a, M, c, Pm, Sinv
+    e = float(sig2) if paper else float(dt * dt * sig2)
+    return a, M, c, (scl, e), Sinv
 
 
 def normalise_log_weights(v: np.ndarray, vmax: float | None = None) -> None:
@@ -236,10 +244,11 @@ def normalise_log_weights(v: np.ndarray, vmax: float | None = None) -> None:
     (_shift_parallel if th else _shift_serial)(v, vmax + math.log(float(sums.sum())), nch)
 
 
-def update_fused(a, M, c, Pm, Sinv, logw, y, Delta=None):
-    """Fused update: returns (xhat♯, P♯, logw♯ normalised). With ``Delta`` diagonal, P♯ is
-    computed as KΔ (equal to (I − K)P⁻; :func:`pcbfopt._tiny.kalman_cov_post_diag`: 6 products
-    instead of 18 for n = 3, and no cancellation when P⁻ ≫ Δ), else as P⁻ − KP⁻."""
+def update_fused(a, M, c, Pm, Sinv, logw, y, Delta=None, scale=None, add=0.0):
+    """Fused update: returns (xhat♯, P♯, logw♯ normalised). P⁻_j = scale_j Pm_j + add·I
+    (predict's form: Pm the belief's P; by default Pm is P⁻ itself). With ``Delta`` diagonal,
+    P♯ is computed as KΔ (equal to (I − K)P⁻; :func:`pcbfopt._tiny.kalman_cov_post_diag`: 6
+    products instead of 18 for n = 3, and no cancellation when P⁻ ≫ Δ), else as P⁻ − KP⁻."""
     N, n = a.shape
     xhat = np.empty((N, n))
     P = np.empty((N, n, n))
@@ -252,10 +261,11 @@ def update_fused(a, M, c, Pm, Sinv, logw, y, Delta=None):
         D = np.asarray(Delta, dtype=np.float64)
         if not np.any(D - np.diag(np.diag(D))):
             dg, diag = tuple(float(v) for v in np.diag(D)), True
+    scl = np.ones(N) if scale is None else np.ascontiguousarray(scale, dtype=np.float64)
     kernel = _update_parallel if _threaded(N) else _update_serial
     kernel(
-        _flat(a), _flat(M), c, _flat(Pm), _flat(Sinv), logw, _flat(y), xhat.reshape(-1),
-        P.reshape(-1), lw, mx, Dt, dg, diag, nch,
+        _flat(a), _flat(M), c, _flat(Pm), scl, float(add), _flat(Sinv), logw, _flat(y),
+        xhat.reshape(-1), P.reshape(-1), lw, mx, Dt, dg, diag, nch,
     )  # fmt: skip
     normalise_log_weights(lw, float(mx.max()))
     return xhat, P, lw

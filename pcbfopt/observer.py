@@ -42,6 +42,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "Prediction",
+    "ScaledPrior",
     "StepResult",
     "predict",
     "log_likelihood",
@@ -62,6 +63,39 @@ __all__ = [
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
 
+class ScaledPrior(NamedTuple):
+    """P⁻_j = s_j P_j + e I, as :func:`predict`'s fused path keeps it instead of the array:
+    P the belief's (N, n, n) covariances (not copied), s (N,) the scales ((1 − λΔt)², or λ² for
+    the paper filter), e the added variance (Δt² Σ, or Σ)."""
+
+    P: np.ndarray
+    s: np.ndarray
+    e: float
+
+    def array(self) -> np.ndarray:
+        return self.s[:, None, None] * self.P + self.e * np.eye(self.P.shape[1])
+
+
+class _PminusField:
+    """The ``Pminus`` field of :class:`Prediction`: an array, or a :class:`ScaledPrior` that is
+    turned into the array on first access (and kept). predict's fused path passes the latter:
+    writing P⁻ (n² doubles a particle) cost about a quarter of the prediction's time, and
+    :func:`update` forms each P⁻_j in registers from it instead."""
+
+    def __get__(self, obj, objtype=None):
+        if obj is None:
+            raise AttributeError("Pminus")  # no default: the dataclass field stays required
+        v = obj.__dict__["_Pminus"]
+        if isinstance(v, ScaledPrior):
+            v = v.array()
+            obj.__dict__["_Pminus"] = v
+        return v
+
+    def __set__(self, obj, value) -> None:
+        obj.__dict__["_Pminus"] = value
+        obj.__dict__["_Pminus_parts"] = value if isinstance(value, ScaledPrior) else None
+
+
 @dataclass(frozen=True, eq=False)
 class Prediction:
     """The likelihood quadratic of one filter step (SPEC §B), known before y.
@@ -73,7 +107,9 @@ class Prediction:
     a : (N, n) prior means x̂⁻_j (for ``"paper"``, including the drawn ξ_j).
     M : (N, n, n) SPD curvature: (P⁻+Δ)⁻¹ (consistent) or (P⁻+Δ)⁻¹Δ(P⁻+Δ)⁻¹ (paper).
     c : (N,) log-normalisers: −½ log det 2π(P⁻+Δ) (consistent) or −½ log det 2πΔ (paper).
-    Pminus : (N, n, n) prior covariances P⁻_j.
+    Pminus : (N, n, n) prior covariances P⁻_j. May be given as a :class:`ScaledPrior`
+        (predict's fused path does): the array is then formed on first access, from the
+        belief's P, which must not be modified in place meanwhile (pcbfopt never does).
     Sinv : (N, n, n) (P⁻_j + Δ)⁻¹, used by the Kalman gain.
     filter : the filter variant that produced it.
     """
@@ -81,9 +117,18 @@ class Prediction:
     a: np.ndarray
     M: np.ndarray
     c: np.ndarray
-    Pminus: np.ndarray
+    Pminus: np.ndarray = _PminusField()  # type: ignore[assignment]  # required (no default)
     Sinv: np.ndarray
     filter: str
+
+    def _prior_parts(self) -> ScaledPrior:
+        """P⁻ as (P, s, e) for the fused update: the ScaledPrior given (also after the array
+        was formed: the update is the same whether or not P⁻ was read), or (P⁻, 1, 0)."""
+        parts = self.__dict__["_Pminus_parts"]
+        if parts is not None:
+            return parts
+        Pm = self.__dict__["_Pminus"]
+        return ScaledPrior(Pm, np.ones(Pm.shape[0]), 0.0)
 
     @property
     def N(self) -> int:
@@ -122,7 +167,7 @@ def predict(z: Belief, sc: Scenario, rng: np.random.Generator | None = None) -> 
         rng = _check_rng(rng)
         xi = (sc.dt * ob.sigma * sc.dbar) * rng.standard_normal(z.xhat.shape)
     if _kernels.enabled():
-        a, M, c, Pm, Sinv = _kernels.predict_fused(
+        a, M, c, (scale, e), Sinv = _kernels.predict_fused(
             z.x,
             z.r,
             z.t,
@@ -136,6 +181,7 @@ def predict(z: Belief, sc: Scenario, rng: np.random.Generator | None = None) -> 
             paper,
             xi,
         )
+        Pm = ScaledPrior(z.P, scale, e)  # P⁻ = s P + e I, formed when read (or by update)
         return Prediction(a=a, M=M, c=c, Pminus=Pm, Sinv=Sinv, filter=ob.filter)
     return _predict_numpy(z, sc, xi)
 
@@ -194,8 +240,10 @@ def update(z: Belief, pred: Prediction, y: np.ndarray, sc: Scenario) -> Belief:
     if pred.N != z.N:
         raise ParameterError.of("pred.N", pred.N, f"the belief's N = {z.N}")
     if _kernels.enabled():
+        prior = pred._prior_parts()
         xhat, P, lw = _kernels.update_fused(
-            pred.a, pred.M, pred.c, pred.Pminus, pred.Sinv, z.logw, y, sc.observer.Delta
+            pred.a, pred.M, pred.c, prior.P, pred.Sinv, z.logw, y, sc.observer.Delta, prior.s,
+            prior.e,
         )
     else:
         xhat, P, lw = _update_numpy(z, pred, y)

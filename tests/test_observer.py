@@ -11,6 +11,8 @@ from hypothesis import strategies as st
 
 import pcbfopt as po
 from pcbfopt.observer import (
+    Prediction,
+    ScaledPrior,
     distinct_count,
     effective_sample_size,
     log_likelihood,
@@ -333,7 +335,7 @@ def test_fused_kernels_equal_numpy_reference(n, filt, threaded, monkeypatch):
     z = random_belief(sc, rng)
     xi = rng.normal(size=(z.N, n)) if filt == "paper" else None
     ref = _predict_numpy(z, sc, xi)
-    a, M, c, Pm, Sinv = _kernels.predict_fused(
+    a, M, c, (scale, e), Sinv = _kernels.predict_fused(
         z.x,
         z.r,
         z.t,
@@ -347,16 +349,48 @@ def test_fused_kernels_equal_numpy_reference(n, filt, threaded, monkeypatch):
         filt == "paper",
         xi,
     )
+    # P⁻ is kept as scale·P + e I (not formed); formed, it is the reference's
+    Pm = ScaledPrior(z.P, scale, e).array()
     for got, want in ((a, ref.a), (M, ref.M), (c, ref.c), (Pm, ref.Pminus), (Sinv, ref.Sinv)):
         np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
     y = rng.normal(size=n)
     want = _update_numpy(z, ref, y)
-    # P♯ as P⁻ − KP⁻ (any Δ) and as KΔ (diagonal Δ, the scenario's)
+    # P⁻ given (scale 1) or as predict keeps it (z.P, scale, e); P♯ as P⁻ − KP⁻ (any Δ) and as
+    # KΔ (diagonal Δ, the scenario's)
     assert not np.any(sc.Delta - np.diag(np.diag(sc.Delta)))
     for Delta in (None, sc.Delta):
-        fused = _kernels.update_fused(ref.a, ref.M, ref.c, ref.Pminus, ref.Sinv, z.logw, y, Delta)
-        for got, w in zip(fused, want, strict=True):
-            np.testing.assert_allclose(got, w, rtol=1e-10, atol=1e-12)
+        for args in ((ref.Pminus, ref.Sinv, z.logw, y, Delta),
+                     (z.P, ref.Sinv, z.logw, y, Delta, scale, e)):  # fmt: skip
+            fused = _kernels.update_fused(ref.a, ref.M, ref.c, *args)
+            for got, w in zip(fused, want, strict=True):
+                np.testing.assert_allclose(got, w, rtol=1e-10, atol=1e-12)
+
+
+def test_prediction_forms_its_prior_covariance_when_read():
+    """predict's fused path keeps P⁻ = s P + e I unformed (a ScaledPrior); reading Pminus
+    forms it (the numpy reference's P⁻), update gives the same belief whether or not it was
+    read, and a Prediction with an explicit P⁻ (or dataclasses.replace) updates alike."""
+    import dataclasses
+
+    from pcbfopt.observer import _predict_numpy
+
+    sc = scenario(3, N=300, N0=150)
+    z = random_belief(sc, np.random.default_rng(12))
+    y = np.array([0.1, -0.2, 0.3])
+    p1, p2 = predict(z, sc), predict(z, sc)
+    if po._kernels.enabled():
+        assert isinstance(p1.__dict__["_Pminus"], ScaledPrior)
+    u1 = update(z, p1, y, sc)
+    np.testing.assert_allclose(p2.Pminus, _predict_numpy(z, sc, None).Pminus, rtol=1e-13)
+    u2 = update(z, p2, y, sc)  # after the read
+    for f in ("xhat", "P", "logw"):
+        np.testing.assert_array_equal(getattr(u1, f), getattr(u2, f))
+    p3 = dataclasses.replace(p1, a=p1.a.copy())  # the formed array, given explicitly
+    p4 = Prediction(p1.a, p1.M, p1.c, p1.Pminus.copy(), p1.Sinv, p1.filter)
+    for p in (p3, p4):
+        u = update(z, p, y, sc)
+        for f in ("xhat", "P", "logw"):
+            np.testing.assert_allclose(getattr(u, f), getattr(u1, f), rtol=1e-12, atol=1e-15)
 
 
 def test_parallel_threshold_from_environment(monkeypatch):
