@@ -594,26 +594,22 @@ _expshift_kernels = _builds(_expshift_py, _JIT)
 
 
 @_nb.njit(**_JIT_SUM)
-def _scan_py(logw, pts):
-    # one pass each, vectorised: the first particle with w > 0 (−1 if none), whether all have
-    # w > 0, whether every coordinate of pts is finite (x − x ≠ 0 iff x is ±inf or NaN)
+def _scan_py(logw):
+    # one vectorised pass: the first particle with w > 0 (−1 if none), whether all have w > 0
     alive = 0
     first = logw.shape[0]
     for j in range(logw.shape[0]):
         ok = logw[j] > -np.inf
         alive += 1 if ok else 0
         first = min(first, j if ok else logw.shape[0])
-    chk = 0.0
-    for i in range(pts.shape[0]):
-        chk += pts[i] - pts[i]
-    return (first if first < logw.shape[0] else -1), alive == logw.shape[0], chk == 0.0
+    return (first if first < logw.shape[0] else -1), alive == logw.shape[0]
 
 
-def support_scan(logw: np.ndarray, pts: np.ndarray) -> tuple[int, bool, bool]:
-    """(index of the first particle with w > 0 or −1, all w > 0, all of pts finite) in one
-    call: the checks of :func:`pcbfopt.pcbf.certificates` without numpy's temporaries (four
-    passes and two N-sized masks)."""
-    return _scan_py(logw, _flat(pts))
+def support_scan(logw: np.ndarray) -> tuple[int, bool]:
+    """(index of the first particle with w > 0 or −1, all w > 0) in one pass: the support
+    checks of :func:`pcbfopt.pcbf.certificates` without numpy's temporaries (the cloud's
+    finiteness comes with its extremes: :func:`pcbfopt.chebyshev.extremes_and_finite`)."""
+    return _scan_py(logw)
 
 
 def sharp_weights_from_v(v: np.ndarray, shift: float) -> np.ndarray:

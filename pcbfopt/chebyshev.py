@@ -360,7 +360,9 @@ try:  # pragma: no cover - exercised when numba is installed
 
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
     def _extremes_nb(P, like):  # noqa: ANN001, ANN202
-        # first indices of each coordinate's largest and smallest value
+        # first indices of each coordinate's largest and smallest value, and whether every
+        # coordinate is finite (from the same keys: ±inf and NaN of either sign have keys at
+        # or beyond those of ±inf)
         n = len(like)
         N = P.shape[0] // n
         hi = np.full(n, _fkey(-np.inf))
@@ -391,7 +393,10 @@ try:  # pragma: no cover - exercised when numba is installed
                 if _fkey(P[i * n + k]) == lo[k]:
                     ilo[k] = i
                     break
-        return ihi, ilo
+        fin = True
+        for k in range(n):
+            fin = fin and hi[k] < _fkey(np.inf) and lo[k] > _fkey(-np.inf)
+        return ihi, ilo, fin
 
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
     def _select_nb(P, c, lim2):  # noqa: ANN001, ANN202
@@ -773,10 +778,21 @@ def _far(P: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _extremes(P: np.ndarray) -> set[int]:
     """Indices of the points with the smallest and largest value of each coordinate."""
     if _use_numba:
-        ihi, ilo = _extremes_nb(_flat(P), (0.0,) * P.shape[1])
+        ihi, ilo, _ = _extremes_nb(_flat(P), (0.0,) * P.shape[1])
     else:
         ihi, ilo = np.argmax(P, axis=0), np.argmin(P, axis=0)
     return set(ihi.tolist()) | set(ilo.tolist())
+
+
+def extremes_and_finite(P: np.ndarray) -> tuple[set[int], bool]:
+    """(:func:`_extremes`, whether every coordinate of P is finite) in one pass (numba path;
+    the certificates' check of the cloud and the MEB's first core). The extremes are valid
+    only when P is finite."""
+    if _use_numba:
+        ihi, ilo, fin = _extremes_nb(_flat(P), (0.0,) * P.shape[1])
+        return set(ihi.tolist()) | set(ilo.tolist()), bool(fin)
+    fin = bool(np.all(np.isfinite(P)))
+    return (_extremes(P) if fin else set()), fin
 
 
 def _select(P: np.ndarray, c: np.ndarray, lim2: float) -> np.ndarray:
@@ -812,10 +828,11 @@ class _Pruned(NamedTuple):
 
 
 def _meb(
-    P: np.ndarray, want_support: bool = True
+    P: np.ndarray, want_support: bool = True, core0: set[int] | None = None
 ) -> tuple[np.ndarray, float, np.ndarray | None, list[int], _Pruned | None]:
     """Core-set MEB: centre, radius, support indices (None unless ``want_support``), final core
     set, and (numba path) the first round's distances (:class:`_Pruned`, for the diameter).
+    ``core0``: :func:`_extremes` of P if already known (:func:`extremes_and_finite`).
 
     The core set starts from the coordinate-wise extreme points; each round adds, in each of
     the 2n half-spaces {±(p − c)_k > 0} around the centre, the farthest point if it lies
@@ -837,7 +854,7 @@ def _meb(
     N, n = P.shape
     if N == 1:
         return P[0].copy(), 0.0, np.array([0]), [0], None
-    core = sorted(_extremes(P))
+    core = sorted(_extremes(P) if core0 is None else core0)
     if _use_numba:
         c, r, r2, cr, c1, D2, tau, ids = _meb_nb(
             _flat(P), (0.0,) * n, np.asarray(core, dtype=np.int64), _MAX_ROUNDS, _REL, _EPS, 0.0
@@ -1001,10 +1018,13 @@ def _far_candidates(h: _Pruned, c: np.ndarray, lim0: float) -> np.ndarray | None
     return None if 2 * ids.size > N else ids
 
 
-def _geometry(P: np.ndarray, want_diameter: bool, want_support: bool = True) -> CloudGeometry:
+def _geometry(
+    P: np.ndarray, want_diameter: bool, want_support: bool = True, core0: set[int] | None = None
+) -> CloudGeometry:
     """MEB and (if asked) diameter; ``want_support=False`` leaves ``support`` None (the
-    certificates use the centre, radius and diameter only; the support costs an NNLS)."""
-    c, r, sup, core, hint = _meb(P, want_support)
+    certificates use the centre, radius and diameter only; the support costs an NNLS);
+    ``core0``: the extreme points' indices if known."""
+    c, r, sup, core, hint = _meb(P, want_support, core0)
     if not want_diameter:
         return CloudGeometry(c, r, math.nan, sup)
     if len(P) == 1 or r == 0.0:  # one point, or all points equal

@@ -1333,11 +1333,12 @@ def certificates(
     y0 = xq if y is None else y
 
     # ---------------------------------------------------------------- cloud and one pass
-    if _use_numba:  # the same checks in one scan (no N-sized masks unless some w = 0)
+    core0 = None
+    if _use_numba:  # the same checks in two scans (no N-sized masks unless some w = 0)
         src = z.xhat if mode == "paper" else pred.a
-        j1, every, finite = _cloud.support_scan(z.logw, src)
+        j1, every = _cloud.support_scan(z.logw)
         pts = src if every else src[z.support]
-        finite = finite or bool(np.all(np.isfinite(pts)))  # non-finite values at w = 0 only
+        core0, finite = _cheb.extremes_and_finite(pts) if len(pts) else (None, True)
     else:
         pts = cloud_points(z, pred, mode)
         finite = bool(np.all(np.isfinite(pts)))
@@ -1348,7 +1349,7 @@ def certificates(
             + " has non-finite values at particles with w > 0: finite only",
             "pred",
         )
-    geo = _cheb._geometry(pts, want_diameter=True, want_support=False)
+    geo = _cheb._geometry(pts, want_diameter=True, want_support=False, core0=core0)
     ybar, rho_c, D = geo.center, geo.radius, geo.diameter
     st = _stats(z, pred, sc, ybar, y0, mode, j1)
 

@@ -991,11 +991,13 @@ def test_top_copies_equal_paper_copies_with_ties(n) -> None:
     n=st.sampled_from([2, 3]),
     seed=st.integers(0, 2**31 - 1),
     dead=st.floats(0.0, 1.0),
-    bad=st.sampled_from([None, np.nan, np.inf, -np.inf]),
+    bad=st.sampled_from([None, np.nan, -np.nan, np.inf, -np.inf, 1.7e308, -1.7e308]),
 )
 def test_support_scan_matches_numpy(N, n, seed, dead, bad) -> None:
     """The certificates' one-pass checks against numpy: first particle with w > 0 (−1 if none),
-    all w > 0, every coordinate of the cloud finite."""
+    all w > 0; and, from the extremes' order keys, every coordinate of the cloud finite (NaN of
+    either sign, ±inf, and the largest finite values, which are finite), with the extremes
+    themselves those of numpy's argmax/argmin when it is."""
     if not C._cheb._HAVE_NUMBA:
         pytest.skip("numba not installed")
     from pcbfopt import _cloud
@@ -1005,8 +1007,16 @@ def test_support_scan_matches_numpy(N, n, seed, dead, bad) -> None:
     pts = rng.normal(size=(N, n))
     if bad is not None:
         pts[rng.integers(N), rng.integers(n)] = bad
-    j1, every, finite = _cloud.support_scan(logw, pts)
+    j1, every = _cloud.support_scan(logw)
     alive = np.isfinite(logw)
     assert j1 == (int(np.argmax(alive)) if alive.any() else -1)
     assert every == bool(alive.all())
+    keep = C._cheb._use_numba
+    try:
+        C._cheb._use_numba = True
+        core, finite = C._cheb.extremes_and_finite(pts)
+    finally:
+        C._cheb._use_numba = keep
     assert finite == bool(np.isfinite(pts).all())
+    if finite:
+        assert core == set(np.argmax(pts, axis=0).tolist()) | set(np.argmin(pts, axis=0).tolist())
