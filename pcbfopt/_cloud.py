@@ -446,10 +446,21 @@ def _sharp_py(logw, a, M, c, y0, like, shift, out, nch):
             o_[j] = vexp(e if lw > -np.inf else -np.inf)
 
 
-def _copies_py(w, th, need, jmax, N, x, r, t, xs, rs, ts, cx, cr, ct, out):
-    # The paper scheme's copies of the top-k weights (w > th, and the first `need` ties w = th)
-    # and their kernel sums, in serial passes (see copies_kernel_sums).
+def _copies_py(w, th, k, N, x, r, t, xs, rs, ts, cx, cr, ct, out):
+    # The paper scheme's copies of the top-k weights (w > th, and the first k − #{w > th} ties
+    # w = th) and their kernel sums, in serial passes (see copies_kernel_sums).
     n = w.shape[0]
+    above = 0
+    km = fkey(-np.inf)  # the largest weight's order key (an integer max: vectorised)
+    for j in range(n):
+        above += 1 if w[j] > th else 0
+        km = max(km, fkey(w[j]))
+    need = k - above
+    jmax = 0  # the heaviest particle: the first attaining the largest weight (numpy's argmax)
+    for j in range(n):
+        if fkey(w[j]) == km:
+            jmax = j
+            break
     jcut = -1  # the index of the last tie taken (ties to the lower index)
     seen = 0
     if need > 0:
@@ -640,19 +651,17 @@ def copies_kernel_sums(w, k: int, N: int, x, r, t, xs, rs, ts, cx, cr, ct):
     N_a = ⌊(1 + 1e-12) w_a N / w_eff⌋ (:func:`pcbfopt.observer.paper_copies`). Returns
     (Σ_a N_a, log Σ_a N_a γ_f(θ_a) for f = x, r, t, joint), or None when a sum is not finite (a
     log-kernel exceeds the heaviest copy's by more than ~709, or is NaN: the caller's gather
-    path). The k-th largest weight by one partition of w; then serial passes: the tie cut,
-    w_eff, the copies' indices (compacted), and over the k copies only the counts with the sums
-    at the heaviest copy's log-kernels."""
+    path). The k-th largest weight by one partition of w; then serial passes: the count above it
+    with the heaviest particle, the tie cut, w_eff, the copies' indices (compacted), and over the
+    k copies only the counts with the sums at the heaviest copy's log-kernels."""
     n = w.shape[0]
     if k >= n:
-        th = -np.inf
-        need = 0
+        th, k = -np.inf, n  # every particle (w ≥ 0 > −inf): no tie to cut
     else:
         th = float(np.partition(w, n - k)[n - k])  # the k-th largest weight
-        need = k - int(np.count_nonzero(w > th))
     out = np.empty(9)
-    _copies_kernel(w, th, need, int(np.argmax(w)), float(N), _flat(x), r, t, _tup(xs),
-                   float(rs), float(ts), float(cx), float(cr), float(ct), out)  # fmt: skip
+    _copies_kernel(w, th, int(k), float(N), _flat(x), r, t, _tup(xs), float(rs), float(ts),
+                   float(cx), float(cr), float(ct), out)  # fmt: skip
     sums = out[4:8]
     if not np.all(np.isfinite(sums)):
         return None

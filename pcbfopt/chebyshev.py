@@ -440,6 +440,22 @@ try:  # pragma: no cover - exercised when numba is installed
         _side_find(P, a, blk, best, bi)
         return best, bi, out[: min(cnt, cap)], cnt
 
+    @_numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _pairwise_nb(A):  # noqa: ANN001, ANN202
+        # _pairwise_max(A) of a small set: the same squared distances (no fused multiply-adds),
+        # the first maximum in row-major order (numpy's argmax of the full matrix)
+        m, d = A.shape
+        best, bi, bj = -1.0, 0, 0
+        for i in range(m):
+            for j in range(m):
+                s = 0.0
+                for e in range(d):
+                    x = A[i, e] - A[j, e]
+                    s += x * x
+                if s > best:
+                    best, bi, bj = s, i, j
+        return best, bi, bj
+
     @_numba.njit(cache=True, nogil=True)
     def _pruned_nb(V, rad, lb):  # noqa: ANN001, ANN202
         # V sorted by rad = ‖v − c‖ descending; a pair (i, j) can beat `best` only if
@@ -886,6 +902,9 @@ def _meb(
 def _pairwise_max(A: np.ndarray, B: np.ndarray | None = None) -> tuple[float, int, int]:
     """max ‖a − b‖ over A × B (B = A if None), blocked; returns (D, i, j)."""
     if B is None:
+        if _use_numba and len(A) <= 256:  # the core, small candidate sets: no temporaries
+            best, i, j = _pairwise_nb(np.ascontiguousarray(A, dtype=np.float64))
+            return math.sqrt(best), int(i), int(j)
         B = A
     best, bi, bj = -1.0, 0, 0
     step = max(1, 2_000_000 // max(len(B), 1))

@@ -380,6 +380,28 @@ def test_far_candidates_hold_every_far_point(n: int, kind: str, N: int, q: float
         assert np.isin(need, ids).all(), np.setdiff1d(need, ids)
 
 
+@settings(max_examples=40, deadline=None)
+@given(n=st.sampled_from([2, 3]), m=st.integers(1, 300), seed=st.integers(0, 2**31 - 1),
+       grid=st.booleans())  # fmt: skip
+def test_small_pairwise_max_matches_numpy(n: int, m: int, seed: int, grid: bool) -> None:
+    """The numba pairwise maximum of small sets against the blocked numpy one: the same distance
+    bit for bit and the same first pair in row-major order (ties on a coarse grid)."""
+    if not ch._HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    rng = np.random.default_rng(seed)
+    A = rng.integers(-3, 4, size=(m, n)).astype(float) if grid else rng.normal(size=(m, n))
+    keep = ch._use_numba
+    try:
+        out = {}
+        for use in (True, False):
+            ch._use_numba = use
+            out[use] = ch._pairwise_max(A)
+    finally:
+        ch._use_numba = keep
+    assert out[True] == out[False]
+    assert out[True][0] == pytest.approx(brute_diameter(A), rel=1e-15, abs=0)
+
+
 # ----------------------------------------------------------------------------- bad input
 @pytest.mark.parametrize(
     "bad",
