@@ -363,12 +363,7 @@ def test_far_candidates_hold_every_far_point(n: int, kind: str, N: int, q: float
     if not ch._use_numba:  # set by the path fixture
         pytest.skip("the numba loop's pruning (the numpy path passes over all points)")
     P = _cloud(kind, n, N, np.random.default_rng(seed))
-    keep = ch._use_numba
-    try:
-        ch._use_numba = True
-        c, r, _, _, hint = ch._meb(P, want_support=False)
-    finally:
-        ch._use_numba = keep
+    c, r, _, _, hint = ch._meb(P, want_support=False)
     d = np.sqrt(ch._sqdist(P, c))
     d2 = ch._sqdist(P, c)
     for lim0 in (float(np.quantile(d, q)), float(d[int(q * (N - 1))]), 0.0):
