@@ -231,7 +231,7 @@ def report(rows: list[dict], quick: bool) -> str:
         "of the doubles (`_vmath.fkey`: LLVM vectorises an integer max reduction, not a float "
         "one), 2×2/3×3 algebra in registers (`pcbfopt._tiny`), flat arrays so that strides are "
         "compile-time constants, every chunk loop over views from index 0. What is left: per "
-        "particle the pass evaluates 7 exponentials (the kernel families as products) and "
+        "particle the pass evaluates 6 exponentials (the kernel families as products) and "
         "three quadratic forms, Lemma 2 (when resampling triggers) one exponential a particle "
         "and four a copy; predict and update run near the memory traffic of their arrays "
         "(their loops store strided matrices, which keeps them scalar). In this interleaved "

@@ -19,7 +19,8 @@ and then its sums at them. The chunks are combined exactly:
 Σ_ch s_ch e^{k_ch − max k}. (A log-sum-exp is the same at every shift up to rounding; the
 shift only keeps the terms in range.) When chunk 0 shows that the kernel factors are moderate
 (γ_ν within e^50 of the weighted maxima), the eight kernel families are summed as products
-exp(lw − k)·exp(g_ν − h_ν): 7 exponentials a particle instead of 11 (:func:`_sums_product`).
+exp(lw − k)·exp(g_ν − h_ν), G_joint = G_x G_r G_t: 6 exponentials a particle instead of 11
+(:func:`_sums_product`).
 
 Families, per particle j with log-weight lw = log w_j, ℓ(y) = c_j − ½(y − a_j)ᵀM_j(y − a_j),
 v = lw + ℓ_j(y0) (the unnormalised log w♯_j at z♯(y0)) and g_ν = log γ_ν(θ_j):
@@ -226,7 +227,7 @@ def _fexp(e):
 @_nb.njit(inline="always")
 def _sums_product(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct,
                   ybar, y0, k, h):  # fmt: skip
-    # The same sums with 7 exponentials a particle instead of 11: the kernel families as
+    # The same sums with 6 exponentials a particle instead of 11: the kernel families as
     # products E·G, E = exp(lw − k_0) or exp(v − k_2), G = exp(g_ν − h_ν) (ν = x, r, t, joint),
     # i.e. at the shifts k_0 + h_ν, k_2 + h_ν (_pass_py checks that they are within _BOUND of
     # the families' attained maxima and that G ≤ e^_BOUND; the caller that E ≤ e^_BOUND).
@@ -246,7 +247,10 @@ def _sums_product(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, c
         Gx = _fexp(gx - hx)
         Gr = _fexp(gr - hr)
         Gt = _fexp(gt - ht)
-        Gj = _fexp(gj - hj)
+        # G_joint = G_x G_r G_t (h_joint = h_x + h_r + h_t): one exponential fewer; 0 below
+        # e^_FLUSH, as the others (a product of three factors could be subnormal)
+        ej = (gx - hx) + (gr - hr) + (gt - ht)
+        Gj = Gx * Gr * Gt if ej > _FLUSH else 0.0
         s = (
             s[0] + Ew, s[1] + vexp(lw + lb - k[1]), s[2] + Ev, s[3] + Ew * Gx, s[4] + Ew * Gr,
             s[5] + Ew * Gt, s[6] + Ew * Gj, s[7] + Ev * Gx, s[8] + Ev * Gr, s[9] + Ev * Gt,
@@ -403,7 +407,8 @@ def _pass_py(logw, a, M, c, xh, Dinv, paper, x, r, t, xs, rs, ts, cx, cr, ct, yb
     # k_0 + h, k_2 + h are within _BOUND of chunk 0's maxima. A factor flushed below e^_FLUSH
     # then loses a term below e^{_FLUSH + _BOUND} of the shift, below e^{_FLUSH + 2 _BOUND} of
     # the family's sum: nothing at double precision.
-    h = (k[3] - k[0], k[4] - k[0], k[5] - k[0], k[3] + k[4] + k[5] - 3.0 * k[0])
+    hx, hr, ht = k[3] - k[0], k[4] - k[0], k[5] - k[0]
+    h = (hx, hr, ht, hx + hr + ht)  # h_joint: their sum, as G_joint = G_x G_r G_t
     prod = one
     for q in range(4):
         prod = prod and -_BOUND <= h[q] <= 0.0 and cx <= 0.0 and cr <= 0.0 and ct <= 0.0
