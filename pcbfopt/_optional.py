@@ -48,4 +48,4 @@ def flat(A: np.ndarray) -> np.ndarray:
 def as_tuple(v) -> tuple:
     """A small vector or matrix as a flat tuple of floats (its length fixes n at compile
     time in the kernels)."""
-    return tuple(float(e) for e in np.asarray(v, dtype=np.float64).ravel())
+    return tuple(np.asarray(v, dtype=np.float64).ravel().tolist())  # tolist: Python floats

@@ -31,6 +31,7 @@ resampling may trigger.
 
 from __future__ import annotations
 
+import functools
 import math
 from functools import lru_cache
 from typing import TYPE_CHECKING, NamedTuple
@@ -397,14 +398,21 @@ class Increment(NamedTuple):
         return increment_bound_inverse(v, self.k, self.dM)
 
 
+@functools.lru_cache(maxsize=64)
+def _largest_eigenvalue(data: bytes, shape: tuple) -> float:
+    """‖Δ‖ of a symmetric matrix given by its bytes: Δ is fixed per scenario, and an eigvalsh
+    at every step cost a tenth of the certificates' fixed overhead."""
+    return float(np.linalg.eigvalsh(np.frombuffer(data).reshape(shape))[-1])
+
+
 def kappa_n(delta1: float, Delta: np.ndarray, n: int) -> float:
     """κ_n(δ1) = sqrt(‖Δ‖ (n + 2 sqrt(n log(1/δ1)) − 2 log δ1)) (Lemma 1, Laurent–Massart).
 
     P[‖ξ‖ ≤ κ_n(δ1)] ≥ 1 − δ1 for ξ ~ N(0, Δ) in ℝⁿ (both modes).
     """
     d1 = _check_unit("delta1", delta1)
-    D = np.asarray(Delta, dtype=np.float64)
-    lam = float(np.linalg.eigvalsh(D)[-1])
+    D = np.ascontiguousarray(Delta, dtype=np.float64)
+    lam = _largest_eigenvalue(D.tobytes(), D.shape)
     L = math.log(1.0 / d1)
     return math.sqrt(lam * (n + 2.0 * math.sqrt(n * L) + 2.0 * L))
 
