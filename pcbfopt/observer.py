@@ -157,7 +157,9 @@ def _inv_spd(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def predict(z: Belief, sc: Scenario, rng: np.random.Generator | None = None) -> Prediction:
     """Propagation step and likelihood quadratic (paper §2 "Propagation Step", SPEC §B).
 
-    ``filter="paper"`` draws ξ_j ~ N(0, Δt² Σ) per particle and needs ``rng``.
+    ``filter="paper"`` draws ξ_j ~ N(0, Δt² Σ) per particle and needs ``rng``. With the fused
+    kernels, ``Pminus`` is held as a :class:`ScaledPrior` (s_j P_j + e I over the belief's own
+    P) and formed when first read.
     """
     _check_belief(z, sc)
     ob = sc.observer
@@ -233,7 +235,9 @@ def update(z: Belief, pred: Prediction, y: np.ndarray, sc: Scenario) -> Belief:
     """Kalman update and weight update z ↦ z♯ (paper eq. weight update, in log space).
 
     log w♯_j = log w_j + ℓ_j(y) − logsumexp(log w + ℓ(y)); x̂♯ = a + K(y − a),
-    P♯ = (I − K)P⁻ with K = P⁻(P⁻ + Δ)⁻¹. θ is unchanged.
+    P♯ = (I − K)P⁻ with K = P⁻(P⁻ + Δ)⁻¹. θ is unchanged. The fused path computes P♯ as KΔ
+    when Δ is diagonal (the same matrix: (I − K)P⁻ = P⁻S⁻¹Δ; it avoids the cancellation of
+    P⁻ − KP⁻ when P⁻ ≫ Δ) and forms P⁻ from predict's :class:`ScaledPrior` in registers.
     """
     _check_belief(z, sc)
     y = check_point("y", y, sc.n)
