@@ -13,6 +13,7 @@ import os
 
 import numpy as np
 
+from ._optional import as_tuple as _tup
 from ._optional import flat as _flat
 from ._optional import numba_allowed
 from .errors import ParameterError
@@ -260,7 +261,7 @@ def update_fused(a, M, c, Pm, Sinv, logw, y, Delta=None, scale=None, add=0.0):
     if Delta is not None:
         D = np.asarray(Delta, dtype=np.float64)
         if not np.any(D - np.diag(np.diag(D))):
-            dg, diag = tuple(float(v) for v in np.diag(D)), True
+            dg, diag = _tup(np.diag(D)), True
     scl = np.ones(N) if scale is None else np.ascontiguousarray(scale, dtype=np.float64)
     kernel = _update_parallel if _threaded(N) else _update_serial
     kernel(

@@ -316,18 +316,34 @@ try:  # pragma: no cover - exercised when numba is installed
                     blk[o] = b
 
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
-    def _far_nb(P, c):  # noqa: ANN001, ANN202
+    def _side_block_d2(P, a, lo, hi, acc, D2):  # noqa: ANN001, ANN202
+        # _side_block, storing each point's ‖p − a‖² into D2
+        V = P[lo * len(a) : hi * len(a)]
+        W = D2[lo:hi]
+        for i in range(hi - lo):
+            d = _vsub(_ld_vec(V, i, a), a)
+            s = _sq_nb(d)
+            W[i] = s
+            acc = _side_max(d, _fkey(s), acc)
+        return acc
+
+    @_numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _far_d2_nb(P, c, D2):  # noqa: ANN001, ANN202
+        # _far_nb, storing every point's squared distance from c into D2
         n = len(c)
-        m = 2 * n
         N = P.shape[0] // n
-        best = np.full(m, -1.0)
-        bi = np.zeros(m, dtype=np.int64)
-        blk = np.zeros(m, dtype=np.int64)
+        best = np.full(2 * n, -1.0)
+        bi = np.zeros(2 * n, dtype=np.int64)
+        blk = np.zeros(2 * n, dtype=np.int64)
         for b in range(-(-N // _BLK)):
-            _merge_sides(_side_block(P, c, b * _BLK, min(N, (b + 1) * _BLK), _no_side(c)), b,
-                         best, blk)  # fmt: skip
+            _merge_sides(_side_block_d2(P, c, b * _BLK, min(N, (b + 1) * _BLK), _no_side(c),
+                                        D2), b, best, blk)  # fmt: skip
         _side_find(P, c, blk, best, bi)
         return best, bi
+
+    @_numba.njit(cache=True, nogil=True, error_model="numpy")
+    def _far_nb(P, c):  # noqa: ANN001, ANN202
+        return _far_d2_nb(P, c, np.empty(P.shape[0] // len(c)))  # the distances discarded
 
     def _kinit(v):  # noqa: ANN001, ANN202 - numba only: the keys of a point's coordinates
         raise TypeError("numba only")
@@ -616,32 +632,6 @@ try:  # pragma: no cover - exercised when numba is installed
         return lambda v, like: (v[0], v[1], v[2])
 
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
-    def _side_block_d2(P, a, lo, hi, acc, D2):  # noqa: ANN001, ANN202
-        # _side_block, storing each point's ‖p − a‖² into D2
-        V = P[lo * len(a) : hi * len(a)]
-        W = D2[lo:hi]
-        for i in range(hi - lo):
-            d = _vsub(_ld_vec(V, i, a), a)
-            s = _sq_nb(d)
-            W[i] = s
-            acc = _side_max(d, _fkey(s), acc)
-        return acc
-
-    @_numba.njit(cache=True, nogil=True, error_model="numpy")
-    def _far_d2_nb(P, c, D2):  # noqa: ANN001, ANN202
-        # _far_nb, storing every point's squared distance from c into D2
-        n = len(c)
-        N = P.shape[0] // n
-        best = np.full(2 * n, -1.0)
-        bi = np.zeros(2 * n, dtype=np.int64)
-        blk = np.zeros(2 * n, dtype=np.int64)
-        for b in range(-(-N // _BLK)):
-            _merge_sides(_side_block_d2(P, c, b * _BLK, min(N, (b + 1) * _BLK), _no_side(c),
-                                        D2), b, best, blk)  # fmt: skip
-        _side_find(P, c, blk, best, bi)
-        return best, bi
-
-    @_numba.njit(cache=True, nogil=True, error_model="numpy")
     def _above_nb(D2, lim2):  # noqa: ANN001, ANN202
         # the indices i with D2[i] > lim2, ascending (compacted without a branch)
         out = np.empty(D2.shape[0], dtype=np.int64)
@@ -650,14 +640,6 @@ try:  # pragma: no cover - exercised when numba is installed
             out[m] = i
             m += 1 if D2[i] > lim2 else 0
         return out[:m]
-
-    @_numba.njit(cache=True, nogil=True, error_model="numpy")
-    def _gather_nb(P, ids, n):  # noqa: ANN001, ANN202
-        out = np.empty(ids.shape[0] * n)
-        for q in range(ids.shape[0]):
-            for e in range(n):
-                out[q * n + e] = P[ids[q] * n + e]
-        return out
 
     @_numba.njit(cache=True, nogil=True, error_model="numpy")
     def _meb_nb(P, like, core0, rounds, rel, eps, grow):  # noqa: ANN001, ANN202
@@ -680,7 +662,7 @@ try:  # pragma: no cover - exercised when numba is installed
         r_prev = -1.0
         tau = -1.0
         sub = False
-        ids = np.arange(N)
+        ids = np.empty(0, dtype=np.int64)
         Ps = P
         for it in range(rounds):
             b0 = core[0] * n
@@ -712,7 +694,7 @@ try:  # pragma: no cover - exercised when numba is installed
                     ids = _above_nb(D2, tau * tau)
                     sub = ids.shape[0] <= N // 2
                     if sub:
-                        Ps = _gather_nb(P, ids, n)
+                        Ps = P.reshape((N, n))[ids].ravel()
             else:
                 best, bi = _far_nb(Ps, _as_tup(c, like))
                 if sub:
@@ -752,7 +734,7 @@ try:  # pragma: no cover - exercised when numba is installed
             k += m
         if not sub:
             tau = -1.0
-            ids = np.arange(N)
+            ids = ids[:0]
         return c, r, r2, core[:k].copy(), c1, D2, tau, ids
 
     _HAVE_NUMBA = True
@@ -835,7 +817,7 @@ def _far_select(
 class _Pruned(NamedTuple):
     """What the numba MEB loop knows after its first pass over all points: the first round's
     centre c1, every point's squared distance D2 from it, and the points it kept for the later
-    rounds (those with ‖p − c1‖ > tau; tau < 0 when it kept all)."""
+    rounds (those with ‖p − c1‖ > tau; tau < 0 and ids empty when it kept all)."""
 
     c1: np.ndarray
     D2: np.ndarray

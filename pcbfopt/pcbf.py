@@ -31,7 +31,6 @@ resampling may trigger.
 
 from __future__ import annotations
 
-import functools
 import math
 from functools import lru_cache
 from typing import TYPE_CHECKING, NamedTuple
@@ -398,7 +397,7 @@ class Increment(NamedTuple):
         return increment_bound_inverse(v, self.k, self.dM)
 
 
-@functools.lru_cache(maxsize=64)
+@lru_cache(maxsize=64)
 def _largest_eigenvalue(data: bytes, shape: tuple) -> float:
     """‖Δ‖ of a symmetric matrix given by its bytes: Δ is fixed per scenario, and an eigvalsh
     at every step cost a tenth of the certificates' fixed overhead."""
