@@ -121,12 +121,15 @@ class Prediction:
     Sinv: np.ndarray
     filter: str
 
+    def _scaled(self) -> bool:
+        """Whether P⁻ was given as a :class:`ScaledPrior`."""
+        return self.__dict__["_Pminus_parts"] is not None
+
     def _prior_parts(self) -> ScaledPrior:
         """P⁻ as (P, s, e) for the fused update: the ScaledPrior given (also after the array
         was formed: the update is the same whether or not P⁻ was read), or (P⁻, 1, 0)."""
-        parts = self.__dict__["_Pminus_parts"]
-        if parts is not None:
-            return parts
+        if self._scaled():
+            return self.__dict__["_Pminus_parts"]
         Pm = self.__dict__["_Pminus"]
         return ScaledPrior(Pm, np.ones(Pm.shape[0]), 0.0)
 
@@ -243,8 +246,20 @@ def update(z: Belief, pred: Prediction, y: np.ndarray, sc: Scenario) -> Belief:
     y = check_point("y", y, sc.n)
     if pred.N != z.N:
         raise ParameterError.of("pred.N", pred.N, f"the belief's N = {z.N}")
+    N, n = z.N, z.n
+    prior = pred._prior_parts()
+    for name, arr, shape in (
+        ("pred.Pminus.P" if pred._scaled() else "pred.Pminus", prior.P, (N, n, n)),
+        ("pred.Pminus.s", prior.s, (N,)),
+        ("pred.Sinv", pred.Sinv, (N, n, n)),
+        ("pred.a", pred.a, (N, n)),
+    ):
+        if np.shape(arr) != shape:
+            raise ParameterError(
+                f"{name} has shape {np.shape(arr)}: shape {shape} (the belief's N, n) is accepted",
+                name,
+            )
     if _kernels.enabled():
-        prior = pred._prior_parts()
         xhat, P, lw = _kernels.update_fused(
             pred.a, pred.M, pred.c, prior.P, pred.Sinv, z.logw, y, sc.observer.Delta, prior.s,
             prior.e,

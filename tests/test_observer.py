@@ -148,6 +148,27 @@ def test_covariance_update_without_cancellation_when_the_prior_dwarfs_delta():
     assert err(P_sub) > 1e-10  # the cancellation that KΔ avoids
 
 
+def test_update_rejects_a_prediction_of_other_shapes():
+    """A hand-made Prediction whose P⁻ (array or ScaledPrior) or S⁻¹ does not match the belief
+    is refused, naming the field, before any work (the kernels index them by the belief's N)."""
+    sc = scenario(2, N=50, N0=25)
+    z = random_belief(sc, np.random.default_rng(5))
+    p = predict(z, sc)
+    y = np.zeros(2)
+    short = z.P[:-1]
+    bad = [
+        (Prediction(p.a, p.M, p.c, short, p.Sinv, p.filter), "pred.Pminus"),
+        (Prediction(p.a, p.M, p.c, ScaledPrior(short, np.ones(z.N - 1), 0.1), p.Sinv,
+                    p.filter), "pred.Pminus.P"),  # fmt: skip
+        (Prediction(p.a, p.M, p.c, ScaledPrior(z.P, np.ones(3), 0.1), p.Sinv, p.filter),
+         "pred.Pminus.s"),  # fmt: skip
+        (Prediction(p.a, p.M, p.c, p.Pminus, p.Sinv[:, :1], p.filter), "pred.Sinv"),
+    ]
+    for q, name in bad:
+        with pytest.raises(po.ParameterError, match=name.replace(".", r"\.")):
+            update(z, q, y, sc)
+
+
 def test_log_likelihood_batch_matches_single():
     sc = scenario(3)
     rng = np.random.default_rng(2)
