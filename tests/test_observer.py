@@ -249,6 +249,37 @@ def test_update_normalises_and_resampling_laws(args):
     np.testing.assert_allclose(z1.w, 1.0 / zs.N)
 
 
+@pytest.mark.parametrize("filt", ["consistent", "paper"])
+@pytest.mark.parametrize("scheme", ["paper", "systematic"])
+def test_no_resampling_when_neff_exceeds_N0_and_resampling_at_N0(filt, scheme):
+    """The branch N_eff(z♯) > N0 of SPEC §B, forced (the property test above may not reach it):
+    K equal weights and N − K zeros give Σ w² = 1/K, so N_eff = K exactly. K = N0 + 1 returns
+    z♯ itself and draws nothing; K = N0 resamples (uniform weights, not the same object)."""
+    sc = scenario(2, filter=filt, resampling=scheme)
+    N, N0 = sc.observer.N, sc.observer.N0
+    rng = np.random.default_rng(31)
+    z = random_belief(sc, rng)
+    y = np.array([0.3, -0.2])
+    for K, triggered in ((N0 + 1, False), (N0, True), (N, False)):
+        lw = np.full(N, -np.inf)
+        lw[rng.permutation(N)[:K]] = math.log(3.0)  # any common value: normalised away
+        zs = po.Belief(z.x, z.r, z.t, z.xhat, z.P, lw)
+        w = np.exp(lw - lw.max())
+        assert math.floor((1 + 1e-9) / np.sum((w / w.sum()) ** 2)) == K  # N_eff by hand
+        assert effective_sample_size(zs) == K
+        g = np.random.default_rng(5)
+        before = g.bit_generator.state
+        z1 = resample(zs, sc, g, y=y)
+        if triggered:
+            assert z1 is not zs
+            np.testing.assert_allclose(z1.w, 1.0 / N)
+            if scheme == "systematic":  # (the paper copies 20 equal weights twice each: N' = 0)
+                assert g.bit_generator.state != before  # the systematic U was drawn
+        else:
+            assert z1 is zs  # no resampling: the belief itself, no random number drawn
+            assert g.bit_generator.state == before
+
+
 def test_paper_filter_reinitialises_xhat_uniformly_in_workspace():
     sc = scenario(2, filter="paper", N=2000, N0=2000)
     rng = np.random.default_rng(4)
