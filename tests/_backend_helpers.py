@@ -34,6 +34,9 @@ MAY_BE_INACCURATE: dict[str, str] = {
 ALWAYS_MAY_BE_INACCURATE = {
     "qpsolvers:proxqp": "proxsuite's one-shot solve through qpsolvers stops early",
     "qpsolvers:scs": "first-order conic solver",
+    # proxsuite stops on its primal/dual residuals (eps_abs), not on the duality gap: pcbfopt's
+    # gap check (solution.GAP_TOL) flags answers a few 1e-6 (relative) off in objective
+    "proxsuite": "ALM stopped on residuals, not on the gap",
 }
 # Backends allowed to return "error" (no point) on a feasible program: a verdict pcbfopt does
 # not trust (see solvers/qpsolvers_.py).
@@ -207,3 +210,54 @@ def dual_scale(program, y: dict) -> float:
     for lam in y["soc"]:
         parts.append(float(np.abs(lam).max()))
     return max(parts) * max(1.0, program.rhs_scale())
+
+
+# --------------------------------------------------------------------------- independent solver
+#: Backends that run clarabel underneath: compared with clarabel they would be compared with
+#: themselves, so their agreement tests use :func:`slsqp_reference` (cone and polytope
+#: programs) or another QP backend (random QPs) instead.
+CLARABEL_BASED = frozenset({"clarabel", "qpsolvers:clarabel"})
+
+
+def slsqp_reference(program):
+    """An independent solution of a (small) program by scipy's SLSQP, with no pcbfopt solver.
+
+    Cones ‖F x + g‖ ≤ cᵀx + d enter as the smooth (cᵀx + d)² − ‖F x + g‖² ≥ 0 (their c is 0 for
+    the balls of these tests, so the squared form is equivalent), inequalities, equalities and
+    bounds as they are; exact gradients, ftol 1e-15. Measured on 600 random feasible ball
+    programs of test_backends: within 2e-8 of clarabel (SLSQP often ends with "positive
+    directional derivative", i.e. it cannot improve further: the point is still accurate, and
+    feasibility is checked here). Not for degenerate QPs (singular P with redundant equalities:
+    SLSQP fails there). Returns an object with ``status`` (Status.optimal), ``x``,
+    ``objective``.
+    """
+    from types import SimpleNamespace
+
+    from scipy.optimize import minimize
+
+    from pcbfopt.solution import Status
+
+    P, q = np.asarray(program.P, float), np.asarray(program.q, float)
+    cons = []
+    for c in program.cones:
+        F, g, cc, d = np.asarray(c.F), np.asarray(c.g), np.asarray(c.c), float(c.d)
+        assert not cc.any(), "slsqp_reference: cones with c = 0 (balls) only"
+        cons.append({
+            "type": "ineq",
+            "fun": lambda x, F=F, g=g, d=d: d * d - np.sum((F @ x + g) ** 2),
+            "jac": lambda x, F=F, g=g: -2.0 * F.T @ (F @ x + g),
+        })
+    if program.n_in:
+        cons.append({"type": "ineq", "fun": lambda x: program.h - program.G @ x,
+                     "jac": lambda x: -program.G})
+    if program.n_eq:
+        cons.append({"type": "eq", "fun": lambda x: program.A @ x - program.b,
+                     "jac": lambda x: program.A})
+    bounds = [(lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
+              for lo, hi in zip(program.lb, program.ub, strict=True)]
+    res = minimize(lambda x: 0.5 * x @ P @ x + q @ x, np.zeros(program.nv),
+                   jac=lambda x: P @ x + q, constraints=cons, bounds=bounds, method="SLSQP",
+                   options={"ftol": 1e-15, "maxiter": 500})
+    x = np.asarray(res.x, float)
+    assert program.residual(x) <= 1e-8 * program.rhs_scale(), (res.message, x)
+    return SimpleNamespace(status=Status.optimal, x=x, objective=float(0.5 * x @ P @ x + q @ x))

@@ -19,6 +19,7 @@ import pcbfopt.solvers as solvers
 import pytest
 from _backend_helpers import (
     ALWAYS_MAY_BE_INACCURATE,
+    CLARABEL_BASED,
     DEGENERATE_MAX_ITER,
     FEASIBLE_MAY_ERROR,
     INFEASIBLE_AS_ERROR,
@@ -32,6 +33,7 @@ from _backend_helpers import (
     project_ball,
     project_halfspace_ball_2d,
     project_two_balls_2d,
+    slsqp_reference,
     x_tol,
 )
 from hypothesis import HealthCheck, given, settings
@@ -67,9 +69,25 @@ def solved_program(program, backend):
 
 
 def reference(program, backend):
-    """clarabel on the program the backend receives."""
-    ref = run(solved_program(program, backend), "clarabel")
-    return ref
+    """clarabel on the program the backend receives; for a backend that runs clarabel itself
+    (CLARABEL_BASED) an independent solution by scipy's SLSQP instead (never clarabel against
+    clarabel)."""
+    prog = solved_program(program, backend)
+    if backend in CLARABEL_BASED:
+        return slsqp_reference(prog)
+    return run(prog, "clarabel")
+
+
+def qp_reference_backend(backend):
+    """The reference for random QPs: clarabel, or for a clarabel-based backend the first
+    installed interior-point / active-set QP backend that is not (SLSQP fails on the degenerate
+    QPs there)."""
+    if backend not in CLARABEL_BASED:
+        return "clarabel"
+    for b in ("piqp", "proxsuite", "daqp"):
+        if b in BACKENDS:
+            return b
+    pytest.fail("no QP backend other than clarabel installed to compare clarabel with")
 
 
 def assert_close(x, ref, backend, scale=1.0):
@@ -346,6 +364,8 @@ def _infeasible_case(n, seed):
 @HYP
 @given(n=st.sampled_from([2, 3]), seed=st.integers(0, 2**32 - 1))
 def test_random_feasible_agree_with_clarabel(backend, n, seed):
+    """Every backend against clarabel on the program it receives (clarabel-based backends
+    against scipy's SLSQP)."""
     p = _feasible_case(n, seed)
     ref = reference(p, backend)
     assert ref.status is Status.optimal
@@ -404,13 +424,15 @@ def _random_qp(seed, degenerate):
 @HYP
 @given(seed=st.integers(0, 2**32 - 1), degenerate=st.booleans())
 def test_from_qp_agree_with_clarabel(backend, seed, degenerate):
+    """Every backend against clarabel on random QPs (clarabel itself against piqp)."""
     p, unique = _random_qp(seed, degenerate)
-    ref = run(p, "clarabel")
+    rb = qp_reference_backend(backend)
+    ref = run(p, rb)
     assert ref.status is Status.optimal, ref.backend_status
     sol = run(p, backend)
     # The invariant for every backend and every QP: never a wrong "optimal".
     if sol.status is Status.optimal:
-        tol = x_tol(backend) * 10
+        tol = max(x_tol(backend), x_tol(rb)) * 10
         assert abs(sol.objective - ref.objective) <= tol * (1 + abs(ref.objective)), (
             f"{backend}: objective {sol.objective} vs {ref.objective}")
         assert sol.primal_residual <= 1e-6 * p.rhs_scale()

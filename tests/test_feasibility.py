@@ -412,6 +412,29 @@ def test_report_is_json_and_explains():
     assert "conditional on y0" in rep.explain()
     ok = analyse(z, pred, sc, x, t)  # linearised default
     assert "FEASIBLE" in ok.explain() or "INFEASIBLE" in ok.explain()
+    # JSON: a lossless round trip of plain types, the explanation included
+    assert json.loads(s) == d
+    assert d["explanation"] == rep.explain() and "INFEASIBLE" in d["explanation"]
+    # the reasons are exactly the failed checks, in check order, each explained with its numbers
+    assert list(rep.reasons) == [c["id"] for c in d["checks"] if c["passed"] is False]
+    assert set(rep.reasons) == {"privacy_radius", "beta_too_small", "mu_interval_empty"}
+    c = certificates(z, pred, sc, x=x, t=t, beta=1e-3)
+    least = c["A1"] + c["Delta_r"]  # SPEC §D: the least Δ_tot over μ, mode sound
+    assert d["beta_min"] == pytest.approx(least, rel=1e-12)
+    chk = {k["id"]: k for k in d["checks"]}
+    assert chk["beta_too_small"]["lhs"] == 1e-3
+    assert chk["beta_too_small"]["rhs"] == pytest.approx(least, rel=1e-12)
+    assert chk["beta_too_small"]["margin"] == pytest.approx(1e-3 - least, rel=1e-12)
+    assert chk["envelope"]["passed"] and chk["envelope"]["margin"] == pytest.approx(
+        sc.envelope(t + sc.dt) - sc.dbar * sc.dt, rel=1e-12)
+    text = rep.explain()
+    assert f"{least:.6g}" in text and f"{d['b']:.6g}" in text and "0.001" in text
+    # ... and the remedy it states is right: just above the β it names, beta_too_small is gone
+    # and ρ_priv is defined; just below, it is not
+    above = analyse(z, pred, sc, x, t, privacy="certified", beta=least * (1 + 1e-6))
+    below = analyse(z, pred, sc, x, t, privacy="certified", beta=least * (1 - 1e-6))
+    assert "beta_too_small" not in above.reasons and "privacy_radius" not in above.reasons
+    assert "beta_too_small" in below.reasons
 
 
 def test_envelope_radius_argument():

@@ -406,12 +406,46 @@ def test_exact_kl_chunks_give_the_same_value(monkeypatch):
 
 
 def test_exact_kl_small_sample_counts_degrade_controls():
+    """Below 10 × (controls + 1) samples the controls degrade quadratic → linear → none (n = 2:
+    d = 4 coordinates, 14 quadratic and 4 linear controls: thresholds 150 and 50). The degraded
+    estimate is the one the lower control gives from the same draws, exactly; at "none" it is
+    the plain mean of the summands, whose standard error is the sample std over √samples."""
     rng = np.random.default_rng(14)
     sc = scenario(2)
     z = random_belief(rng, sc, 3)
     for samples in (2, 3, 30, 100):
         v, se = lk.exact_kl(z, sc, samples=samples, rng=rng)
         assert math.isfinite(v) and math.isfinite(se) and se >= 0
+
+    def kl(samples, control):
+        return lk.exact_kl(z, sc, samples=samples, rng=np.random.default_rng(7),
+                           control=control, engine="numpy")
+
+    for samples, used in ((2, "none"), (49, "none"), (50, "linear"), (149, "linear"),
+                          (150, "quadratic")):
+        for control in ("quadratic", "linear", "none"):
+            rank = {"none": 0, "linear": 1, "quadratic": 2}
+            expect = control if rank[control] <= rank[used] else used
+            assert kl(samples, control) == kl(samples, expect), (samples, control)
+    # the undegraded controls differ from each other (so the equalities above are not trivial)
+    assert kl(150, "quadratic") != kl(150, "linear") != kl(150, "none")
+    assert kl(50, "linear") != kl(50, "none")
+    # "none" is the plain Monte-Carlo mean: against a direct evaluation of the summand
+    # log q_θ*(u) − log Σ_j w_j q_θj(u) from the same draws (ε ~ N(0, I_4) through rng)
+    eps = np.random.default_rng(7).standard_normal((30, 4))
+    ob, th = sc.observer, sc.task
+    sig = np.array([ob.sigma_x, ob.sigma_x, ob.sigma_r, ob.sigma_t])
+    mu_star = np.array([*th.x, th.r, th.t])
+    mus = np.column_stack([z.x, z.r, z.t])
+    f = []
+    for e in eps:
+        u = mu_star + sig * e
+        terms = [math.log(z.w[j]) - 0.5 * float(np.sum(((u - mus[j]) / sig) ** 2))
+                 for j in range(z.N)]
+        f.append(-0.5 * float(e @ e) - float(logsumexp(terms)))
+    v, se = kl(30, "none")
+    assert v == pytest.approx(np.mean(f), rel=1e-12, abs=1e-12)
+    assert se == pytest.approx(np.std(f, ddof=1) / math.sqrt(30), rel=1e-10)
 
 
 # --------------------------------------------------------------------------- laws

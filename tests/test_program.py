@@ -93,11 +93,37 @@ def test_from_qp_accepts_sparse_and_qpsolvers_order():
 
 
 def test_from_qp_large():
+    """A 300-variable QP with 50 inequalities: from_qp keeps the arrays as given, and the
+    program it makes is the QP — clarabel's solution satisfies the QP's own KKT conditions
+    (recomputed here from P, q, G, h with the duals), and an active-set backend agrees."""
+    from _backend_helpers import kkt_residuals
+    from pcbfopt.solvers import available, solve
+
     rng = np.random.default_rng(0)
     M = rng.standard_normal((300, 300))
-    p = Program.from_qp(M @ M.T, rng.standard_normal(300), G=rng.standard_normal((50, 300)),
-                        h=np.ones(50))
-    assert p.nv == 300
+    P, q = M @ M.T + 1e-2 * np.eye(300), rng.standard_normal(300)
+    G, h = rng.standard_normal((50, 300)), np.ones(50)
+    p = Program.from_qp(P, q, G=G, h=h)
+    assert p.nv == 300 and (p.n_eq, p.n_in) == (0, 50) and not p.has_cones
+    np.testing.assert_array_equal(p.P, P)
+    np.testing.assert_array_equal(p.q, q)
+    np.testing.assert_array_equal(p.G, G)
+    np.testing.assert_array_equal(p.h, h)
+    assert np.all(np.isinf(p.lb)) and np.all(np.isinf(p.ub))
+    sol = solve(p, "clarabel")
+    assert sol.status is Status.optimal
+    x, lam = sol.x, sol.y["ineq"]
+    scale = 1 + np.abs(q).max() + np.abs(lam).max() * np.abs(G).max()
+    assert np.abs(P @ x + q + G.T @ lam).max() <= 1e-6 * scale  # stationarity
+    assert (G @ x - h).max() <= 1e-7 and lam.min() >= -1e-9  # primal, dual feasibility
+    assert np.abs(lam * (h - G @ x)).max() <= 1e-6 * scale  # complementarity
+    assert 0 < int(np.sum(lam > 1e-6)) < 50  # some, not all, constraints active
+    assert max(kkt_residuals(p, x, sol.y).values()) <= 1e-6 * scale
+    assert sol.objective == pytest.approx(0.5 * x @ P @ x + q @ x, rel=1e-9)
+    if "daqp" in available():
+        ref = solve(p, "daqp")
+        assert ref.status is Status.optimal
+        np.testing.assert_allclose(ref.x, x, atol=1e-5 * (1 + np.abs(x).max()))
 
 
 # --------------------------------------------------------------------------- helpers
@@ -224,8 +250,12 @@ def test_solution_optimal_needs_small_residual():
     bad = Solution.from_backend(p, "t", Status.optimal, [1.0 + 1e-5, 0.0])
     assert bad.status is Status.inaccurate
     assert bad.primal_residual == pytest.approx(1e-5)
+    # 1.5e-6 ≤ 1e-6 · rhs_scale passes the primal check; with q = (−1.5, 0) (multiplier
+    # 0.5) the objective moves by 0.75e-6 only, within the gap tolerance too (solution.GAP_TOL)
+    p = _prog(q=np.array([-1.5, 0.0]), cones=[SOC.ball(np.eye(2), [0, 0], 1.0)])
     edge = Solution.from_backend(p, "t", Status.optimal, [1.0 + 1.5e-6, 0.0])
-    assert edge.status is Status.optimal
+    assert edge.status is Status.optimal and edge.info["duals_recovered"]
+    assert edge.primal_residual == pytest.approx(1.5e-6)
 
 
 def test_solution_infeasible_drops_garbage():
@@ -242,7 +272,9 @@ def test_solution_u_mu_from_names():
     s = Solution.from_backend(p, "t", Status.optimal, [1.0, 2.0, 0.5])
     np.testing.assert_array_equal(s.u, [1.0, 2.0])
     assert s.mu == 0.5 and s.objective == pytest.approx(0.5 * 5.25)
-    assert s.status == "optimal"  # a str enum
+    # a str enum; (1, 2, 0.5) does not minimise ½‖x‖² (stationarity fails): not optimal
+    assert s.status == "inaccurate" and "dual residual" in s.info["verdict"]
+    assert Solution.from_backend(p, "t", Status.optimal, np.zeros(3)).status == "optimal"
 
 
 # --------------------------------------------------------------------------- fast checks

@@ -322,6 +322,61 @@ def test_interpolation_family_takes_the_least_mu(mode):
     del s
 
 
+@pytest.mark.parametrize("mode,seed,obs_std,spread", [
+    ("paper", 21, 0.5, 0.3), ("paper", 23, 0.05, 0.05), ("sound", 21, 0.5, 0.3)])
+def test_interpolation_family_least_mu_on_a_feasible_step(mode, seed, obs_std, spread):
+    """The least μ of the interpolation family (track objective: ½μ²‖u_p − u_t‖² grows with μ)
+    on a step that is feasible, against a hand computation from SPEC §D/§6 with e = d̄Δt + κ_n
+    and L (paper) recomputed here: the ball (1 − μ)D_q ≤ ρ_priv, the printed interval
+    μA1 + (1 − μ)B1 + Δ_r ≤ β (paper; A1 > B1 in the first case, A1 < B1 in the second) and the
+    envelope μ ≤ μ_max; checked on a μ grid too. With ρ_priv from the same β the ball is the
+    binding constraint: 1 − s/(D_q − e − ψ/L) < 1 − s/D_q for the printed interval."""
+    sc, z, pred, x, t = make_step(seed, mode=mode, obs_std=obs_std, spread=spread)
+    c = certificates(z, pred, sc, x=x, t=t, mode=mode)
+    n = sc.n
+    d1 = sc.privacy.delta1
+    lam = np.linalg.eigvalsh(sc.Delta)
+    e = sc.dbar * sc.dt + math.sqrt(lam[-1] * (n + 2 * math.sqrt(n * math.log(1 / d1))
+                                               - 2 * math.log(d1)))
+    ybar = cloud_center(z, pred, mode)
+    xq = sc.reference(t + sc.dt)
+    Dq = float(np.linalg.norm(ybar - xq))
+    pts = z.xhat if mode == "paper" else pred.a
+    D = max(float(np.linalg.norm(p - q)) for p in pts for q in pts)
+    cB = 3 if mode == "paper" else 1
+    if mode == "paper":
+        k, dM = D / lam[0], 0.0
+    else:
+        k, dM = c["k"], c["dM"]
+    G = lambda s: k * s + 0.5 * dM * s * s  # noqa: E731
+    psi, Dr = c["psi"], c["Delta_r"]
+    s = 0.4 * Dq  # the ball alone needs μ ≥ 0.6
+    beta = Dr + cB * (psi + G(s + e))
+    rho_next = sc.dbar * sc.dt + 0.9 * Dq  # envelope: μ ≤ 0.9
+    sol = solve_step(z, pred, sc, x, t, certs=c,
+                     options=dict(family="interpolation", privacy="certified", mode=mode,
+                                  budget="beta", beta=beta, rho_next=rho_next))
+    A1, B1 = cB * (psi + k * e), cB * k * Dq  # paper, as printed
+    lo = 0.6
+    if mode == "paper":  # μ(A1 − B1) ≤ β − Δ_r − B1
+        slope, rhs = A1 - B1, beta - Dr - B1
+        assert (slope > 0) == (seed == 21)
+        if slope < 0:
+            lo = max(lo, rhs / slope)
+        else:
+            assert rhs >= 0.9 * slope
+    assert lo <= 0.9 and sol.status is Status.optimal, (lo, sol.status)
+    assert sol.mu == pytest.approx(lo, abs=1e-6)
+    # a grid: every μ below the solver's violates a constraint, the solver's satisfies all
+    for mu in np.linspace(0.0, 0.9, 901):
+        ok = (1 - mu) * Dq <= s * (1 + 1e-12)
+        if mode == "paper":
+            ok = ok and mu * A1 + (1 - mu) * B1 + Dr <= beta * (1 + 1e-12)
+        assert ok == (mu >= sol.mu - 1e-6), mu
+    up, ut = (ybar - x) / sc.dt, (xq - x) / sc.dt
+    np.testing.assert_allclose(sol.u, ut + sol.mu * (up - ut), atol=1e-6 * (1 + np.abs(up).max()))
+
+
 def test_interpolation_segment_with_beta_matches_hand_interval():
     sc, z, pred, x, t = make_step(22)
     c = certificates(z, pred, sc, x=x, t=t)
@@ -413,11 +468,21 @@ def test_reusing_certificates_gives_the_same_program():
 
 
 def test_solve_step_default_backend_and_settings():
+    """The backend defaults to ``sc.solver.backend``, the settings to ``sc.solver.settings``
+    (they reach the backend: max_iter = 1 stops clarabel), and keyword settings override them."""
     sc, z, pred, x, t = make_step(62)
     sol = solve_step(z, pred, sc, x, t)
-    assert sol.backend == sc.solver.backend and sol.status is Status.optimal
+    assert sol.backend == sc.solver.backend == "clarabel" and sol.status is Status.optimal
     sol2 = solve_step(z, pred, sc, x, t, backend="clarabel", max_iter=50)
     np.testing.assert_allclose(sol.u, sol2.u, atol=1e-8)
+    if "daqp" in available():  # another default backend, from the scenario
+        sd = solve_step(z, pred, sc.with_(solver={"backend": "daqp"}), x, t)
+        assert sd.backend == "daqp" and sd.status is Status.optimal
+        np.testing.assert_allclose(sd.u, sol.u, atol=1e-6)
+    s1 = sc.with_(solver={"settings": {"max_iter": 1}})
+    stopped = solve_step(z, pred, s1, x, t)
+    assert stopped.backend == "clarabel" and stopped.status is Status.max_iter
+    assert solve_step(z, pred, s1, x, t, max_iter=50).status is Status.optimal  # keyword wins
 
 
 # --------------------------------------------------------------------------- bad input
