@@ -77,9 +77,39 @@ def test_sup_infinite_psi_grows_like_a_squared():
     assert not r.holds and ps[2] > 90 * ps[1] > 0
 
 
-def test_theorem2_iteration_and_freezing():
+def test_theorem2_iteration_and_freezing(monkeypatch):
+    """§E6's finding: on closed-loop runs with β = b(z_0), α = 0.5, steps whose event
+    b(z_{k+1}) ≥ αb(z_k) held still left C^β (no guarantee after them). The counts are recomputed
+    here from the runs' own logs (the simulate calls are recorded), not read off the row."""
+    import pcbfopt.simulate as sim
+
+    logs = []
+    real = sim.simulate
+
+    def recording(*a, **kw):
+        res = real(*a, **kw)
+        logs.append(res.log)
+        return res
+
+    monkeypatch.setattr(sim, "simulate", recording)
     r = audit.theorem2_iteration(seeds=3, n_jobs=1)
-    assert r.values["inside"] > 0
+    monkeypatch.undo()
+    assert len(logs) == 3
+    inside = held = left = 0
+    for log in logs:
+        b = np.asarray(log["b_sound"], dtype=float)
+        beta = b[0]
+        for k in range(len(b) - 1):
+            if b[k] >= beta:
+                inside += 1
+                if b[k + 1] >= 0.5 * b[k]:
+                    held += 1
+                    left += int(b[k + 1] < beta)
+    v = r.values
+    assert (v["inside"], v["held"], v["left"]) == (inside, held, left)
+    assert inside > 0 and 0 < left <= held <= inside  # the finding: z' leaves C^β ...
+    assert not r.holds  # ... so the row reports the claim as failing
+    assert f"left C^β in {left}" in r.measured
     f = audit.freezing(seeds=2, n_jobs=2)
     assert not f.holds and f.values["froze_paper"] >= 1 and f.values["froze_robust"] == 0
 

@@ -2,7 +2,7 @@
 
 Every check is against an independent computation: Monte Carlo over the agent's disturbance and
 the observation noise (E2) or over the resampling's fresh particles (E4), finite differences of
-the log-likelihood ratio (E3), and a closed form (E6).
+the log-likelihood ratio (E3), a closed form (E6, ψ) and the observer's own steps (E6, Theorem 2).
 """
 
 from __future__ import annotations
@@ -256,10 +256,62 @@ def test_E6_psi_grows_without_limit_with_the_spread(sigma) -> None:
     assert psis[2] > 50 * psis[0] and Ls[2] > 5 * Ls[0] and sound[2] > 50 * sound[0]
 
 
+def tight_cloud_state(seed=0, N=60, spread=0.001):
+    """A belief whose likelihood centres a_j lie within ~spread of x_q(t_{k+1}) (the goals x_j
+    spread over the workspace, x̂_j solved from a_j = x̂_j − Δt λ_j (x̂_j − x_j)): a small cloud,
+    so Δ_tot < b(z) and Theorem 2's α = 1 − Δ_tot/β is in (0, 1) at β = b(z)."""
+    from pcbfopt.params import lambda_gain
+
+    sc = Scenario.default().with_(observer={"N": N, "N0": 1})
+    rng = np.random.default_rng(seed)
+    x, r, t = sc.domain.sample(rng, N)
+    t0 = 1.0
+    c0 = sc.reference(t0 + sc.dt)
+    a = c0 + spread * rng.standard_normal((N, 2))
+    f = (sc.dt * lambda_gain(r, t, sc.dbar, sc.domain.R))[:, None]
+    P = np.broadcast_to(sc.observer.P0, (N, 2, 2)).copy()
+    z = Belief(x, r, t, (a - f * x) / (1 - f), P, rng.normal(0.0, 0.5, N))
+    pred = predict(z, sc)
+    np.testing.assert_allclose(pred.a, a, atol=1e-12)
+    return sc, z, pred, sc.reference(t0), t0
+
+
 def test_E6_theorem2_cannot_be_iterated_on_C_beta() -> None:
-    beta, Dtot = 2.0, 0.5
+    """Theorem 2 at z ∈ C^β, β = b(z): P[b(z') ≥ αb(z)] ≥ 1 − δ_f with α = 1 − Δ_tot/β ∈ (0, 1),
+    all computed (certificates at u = u_p, the observer's own update and resampling over 300
+    draws of d and ξ). The event holds — and in a large share of those draws z' has left C^β
+    (b(z') < β), where the theorem no longer applies: the certificates at z' report
+    barrier_below_beta. What does chain is the additive bound b(z') ≥ b(z) − Δ_tot."""
+    from pcbfopt.observer import step
+
+    sc, z, pred, x, t = tight_cloud_state()
+    b0 = leakage.barrier(z, sc)
+    beta = b0
+    u = (np.asarray(C.chebyshev_cloud(z, pred).center) - x) / sc.dt  # u_p: p = ȳ
+    c = C.certificates(z, pred, sc, x, t, u=u, beta=beta)
+    assert c["b"] == pytest.approx(b0, rel=1e-12) and not c["resampling_triggered"]
+    Dtot = c["Delta_tot"]
     alpha = C.alpha_thm2(Dtot, beta)
-    assert alpha * beta < beta  # b' ≥ α b(z) with b(z) = β leaves C^β: no second step
-    # what does hold over a horizon: additive bounds chained
-    b_H, p = C.horizon_guarantee(5.0, [Dtot] * 10, C.delta_f(0.01, 0.01))
-    assert b_H == pytest.approx(0.0) and p == pytest.approx(0.9801**10)
+    assert c["alpha_thm2"] == pytest.approx(alpha)
+    assert 0.5 < alpha < 1.0 and Dtot == pytest.approx(c["Delta_b"] + c["Delta_r"])
+    rng = np.random.default_rng(1)
+    K = 300
+    Y = observations(sc, x, u, rng, K)
+    b1 = np.array([leakage.barrier(resample(update(z, pred, y, sc), sc, rng, y=y), sc)
+                   for y in Y])
+    held = b1 >= alpha * b0
+    left = held & (b1 < beta)
+    assert cp_lower(int(held.sum()), K) >= 1 - c["delta_f"]  # Theorem 2's event holds ...
+    assert left.sum() > 0.2 * K  # ... and z' leaves C^β in a large share of the draws
+    assert np.all(b1 >= b0 - Dtot)  # additive: the same event, the form that chains
+    # at such a z', Theorem 2 cannot be applied again: b(z') < β is its own failed check
+    y = Y[int(np.flatnonzero(left)[0])]
+    z1 = step(z, y, sc, np.random.default_rng(2))
+    assert leakage.barrier(z1, sc) < beta
+    pred1 = predict(z1, sc)
+    c1 = C.certificates(z1, pred1, sc, x + sc.dt * u, t + sc.dt, beta=beta)
+    assert "barrier_below_beta" in c1["reasons"]
+    # what does hold over the horizon: b(z_H) ≥ b(z_0) − Σ Δ_tot,k w.p. ≥ (1 − δ_f)^H
+    b_H, p = C.horizon_guarantee(b0, [Dtot, c1["Delta_tot"]], c["delta_f"])
+    assert b_H == pytest.approx(b0 - Dtot - c1["Delta_tot"])
+    assert p == pytest.approx((1 - C.delta_f(sc.privacy.delta1, sc.privacy.delta2)) ** 2)
