@@ -365,18 +365,21 @@ def ref_Delta_r(z, pred, sc, y0, mode, kind):
 
 @pytest.mark.parametrize("mode,kind", [("sound", "sound"), ("sound", "joint"), ("paper", "paper")])
 def test_Delta_r_matches_loop(mode, kind) -> None:
-    hits = 0
-    for seed in range(4):
-        sc, z, pred, x, t = make_state(N=80, N0=80, seed=seed, obs_std=0.2)
-        y0 = sc.reference(t + sc.dt)
-        dr = C.Delta_r(z, pred, sc, y0, mode=mode, bound=kind)
-        ref, Np = ref_Delta_r(z, pred, sc, y0, mode, kind)
-        assert dr.conditional_on_y0 is True
-        assert dr.value == pytest.approx(ref, rel=1e-9, abs=1e-12)
-        if dr.triggered:
-            hits += 1
-            assert dr.N_prime == Np
-    assert hits >= 2
+    """Against the loop, with N0 = N and with N0 < N (where N and N0 are not interchangeable
+    in Lemma 2: the denominator is N S_f(z♯), the fresh mass N' E_π[f], the radius N0 ε)."""
+    for N0 in (80, 50):
+        hits = 0
+        for seed in range(4):
+            sc, z, pred, x, t = make_state(N=80, N0=N0, seed=seed, obs_std=0.2)
+            y0 = sc.reference(t + sc.dt)
+            dr = C.Delta_r(z, pred, sc, y0, mode=mode, bound=kind)
+            ref, Np = ref_Delta_r(z, pred, sc, y0, mode, kind)
+            assert dr.conditional_on_y0 is True
+            assert dr.value == pytest.approx(ref, rel=1e-9, abs=1e-12)
+            if dr.triggered:
+                hits += 1
+                assert dr.N_prime == Np
+        assert hits >= 2, N0
 
 
 def test_Delta_r_zero_without_resampling_and_none_for_jittered_schemes() -> None:

@@ -1,0 +1,242 @@
+"""Mutation check of the certificate chain: every named mutant must be killed by the tests.
+
+Not a test module (pytest collects ``test_*.py`` only); run it from the project root::
+
+    python tests/mutation_check.py              # all mutants, numpy paths (PCBFOPT_NO_NUMBA=1)
+    python tests/mutation_check.py --list       # the mutants and the tests that must kill them
+    python tests/mutation_check.py -k kappa     # the mutants whose name contains "kappa"
+    python tests/mutation_check.py --numba      # with the compiled kernels (compiles once)
+
+How it works: the packages of ``[tool.setuptools] package-dir`` in pyproject.toml, ``tests/``
+and ``pyproject.toml`` are copied to a temporary directory (the working tree is never touched:
+others edit it at the same time). Each mutant is a textual patch — one exact ``old`` string,
+which must occur exactly once in the package sources, replaced by ``new`` — applied to the copy
+alone; its tests run there with ``python -m pytest -x -q`` on ``PYTHONPATH=<copy>`` (checked:
+``pcbfopt`` and ``pcbfopt.solvers`` must import from the copy), then the file is restored. A
+mutant is *killed* when pytest fails. Before the mutants, the unmutated copy must pass every
+selected test (else the check is meaningless and stops).
+
+Mutants are located by their text, not their module path, so they survive moves of code
+between modules; a mutant whose ``old`` text is gone (or ambiguous) is reported as STALE and
+fails the check — update its text (and ``file``, the hint shown in the report) when the code
+it mutates changes. Exit status: 0 when every mutant was killed, 1 otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+CHAIN = ["tests/test_certificate_chain.py"]
+DELTA_R = ["tests/test_certificates.py::test_Delta_r_matches_loop"]
+STEP_LEAST_MU = "tests/test_step.py::test_interpolation_family_least_mu_on_a_feasible_step"
+
+
+@dataclass(frozen=True)
+class Mutant:
+    name: str
+    file: str  # where the text is today (a hint: the text is searched in every source file)
+    old: str
+    new: str
+    tests: list[str] = field(default_factory=lambda: list(CHAIN))
+    why: str = ""
+
+
+MUTANTS = [
+    Mutant("e_without_kappa", "pcbfopt/pcbf.py",
+           "    return dbar * dt + kappa\n", "    return dbar * dt + 0.0 * kappa\n",
+           why="e = d̄Δt + κ_n loses κ_n (2.09 → 0.01 on the default scenario)"),
+    Mutant("kappa_smallest_eigenvalue", "pcbfopt/pcbf.py",
+           "np.frombuffer(data).reshape(shape))[-1])", "np.frombuffer(data).reshape(shape))[0])",
+           why="‖Δ‖ taken as the smallest eigenvalue (equal only for Δ ∝ I)"),
+    Mutant("kappa_log_term", "pcbfopt/pcbf.py",
+           "2.0 * math.sqrt(n * L) + 2.0 * L)", "2.0 * math.sqrt(n * L) + L)",
+           why="Laurent–Massart's −2 log δ1 halved"),
+    Mutant("c_B_paper_3_to_1", "pcbfopt/pcbf.py",
+           'return 3 if (mode == "paper" or kind == "paper") else 1',
+           'return 1 if (mode == "paper" or kind == "paper") else 1',
+           why="c_B = 1 in mode paper (three log-ratios printed)"),
+    Mutant("c_B_sound_1_to_3", "pcbfopt/pcbf.py",
+           'return 3 if (mode == "paper" or kind == "paper") else 1',
+           'return 3 if (mode == "paper" or kind == "paper") else 3',
+           why="c_B = 3 in mode sound (one log-ratio per term is due)"),
+    Mutant("dM_sign_in_k", "pcbfopt/pcbf.py",
+           "G = Increment(m * D + dM * rho_c, dM)", "G = Increment(m * D - dM * rho_c, dM)",
+           why="k = m D − dM ρ_c"),
+    Mutant("dM_drops_factor_2", "pcbfopt/pcbf.py",
+           "dM = 2.0 * float(spectral_norms(M - M[0]).max())",
+           "dM = 1.0 * float(spectral_norms(M - M[0]).max())",
+           tests=["tests/test_certificates.py::test_curvature_bounds_loop"] + CHAIN,
+           why="dM = max ‖M_j − M_1‖ without the 2 (numpy path of curvature_bounds)"),
+    Mutant("psi_without_abs", "pcbfopt/pcbf.py",
+           "ps = max(abs(st.log_r_max), abs(st.log_r_min))",
+           "ps = max(st.log_r_max, st.log_r_min)",
+           why="ψ = max log r_j, ignoring |log min_j r_j|"),
+    Mutant("hoeffding_sound_N0_not_squared", "pcbfopt/pcbf.py",
+           "math.log(terms / delta2) / (2.0 * N0 * N0))",
+           "math.log(terms / delta2) / (2.0 * N0))",
+           tests=DELTA_R + CHAIN, why="sound ε = sqrt(N' log(1/δ2)/(2 N0))"),
+    Mutant("hoeffding_paper_3_to_1", "pcbfopt/pcbf.py",
+           "math.sqrt(math.log(3.0 / delta2) / (2.0 * N0))",
+           "math.sqrt(math.log(1.0 / delta2) / (2.0 * N0))",
+           tests=DELTA_R + CHAIN, why="printed ε without the split of δ2 over three terms"),
+    Mutant("Delta_r_N_to_N0", "pcbfopt/pcbf.py",
+           "return _log_add(log_A_f, N_prime * E_f + N0 * eps) - math.log(N) - log_S_f",
+           "return _log_add(log_A_f, N_prime * E_f + N0 * eps) - math.log(N0) - log_S_f",
+           tests=DELTA_R + CHAIN, why="Δ_r's denominator N S_f(z♯) with N0 for N"),
+    Mutant("Delta_r_fresh_N0_for_N_prime", "pcbfopt/pcbf.py",
+           "return _log_add(log_A_f, N_prime * E_f + N0 * eps) - math.log(N) - log_S_f",
+           "return _log_add(log_A_f, N0 * E_f + N0 * eps) - math.log(N) - log_S_f",
+           tests=DELTA_R + CHAIN, why="E_π[Ȳ] = (N'/N0) E_π[f] with N0 fresh slots for N'"),
+    Mutant("paper_B1_plus_e", "pcbfopt/pcbf.py",
+           "return cB * (psi + G.k * e), cB * G.k * Dq",
+           "return cB * (psi + G.k * e), cB * G.k * (Dq + e)",
+           why="printed B1 = c_B L (D_q + e)"),
+    Mutant("sound_Delta_b_mu_for_1_minus_mu", "pcbfopt/pcbf.py",
+           "return cB * (psi + G((1.0 - mu) * Dq + e))",
+           "return cB * (psi + G(mu * Dq + e))",
+           why="‖p − ȳ‖ = μ D_q at u_b(μ) instead of (1 − μ) D_q"),
+    Mutant("privacy_radius_keeps_e", "pcbfopt/pcbf.py",
+           "        return None\n    return g - e\n", "        return None\n    return g\n",
+           tests=CHAIN + [STEP_LEAST_MU],
+           why="ρ_priv = G⁻¹(·) without − e"),
+    Mutant("g_inverse_half", "pcbfopt/pcbf.py",
+           "return 2.0 * v / (math.sqrt(k * k + 2.0 * dM * v) + k)",
+           "return v / (math.sqrt(k * k + 2.0 * dM * v) + k)",
+           why="g⁻¹ off by a factor 2"),
+    Mutant("L_paper_largest_eigenvalue", "pcbfopt/pcbf.py",
+           "np.linalg.eigvalsh(np.asarray(Delta, dtype=np.float64))[0]",
+           "np.linalg.eigvalsh(np.asarray(Delta, dtype=np.float64))[-1]",
+           why="‖Δ⁻¹‖ = 1/λ_max(Δ) instead of 1/λ_min(Δ)"),
+    Mutant("resample_at_N_eff_equal_N0_skipped", "pcbfopt/observer.py",
+           "    if effective_sample_size(w) > ob.N0:\n        return zs\n",
+           "    if effective_sample_size(w) >= ob.N0:\n        return zs\n",
+           tests=["tests/test_observer.py::test_no_resampling_when_neff_exceeds_N0_and_resampling_at_N0"],
+           why="resampling triggered only when N_eff < N0 (SPEC §B: N_eff ≤ N0)"),
+]
+
+
+# ----------------------------------------------------------------------------- the copy
+def package_dirs() -> dict[str, str]:
+    """{source dir relative to ROOT: destination dir relative to the copy}, from pyproject."""
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    mapping = cfg.get("package-dir") or {p: p.replace(".", "/") for p in cfg["packages"]}
+    return {src: pkg.replace(".", "/") for pkg, src in mapping.items()}
+
+
+def make_copy(dest: Path) -> dict[str, Path]:
+    """Copy the packages, tests/ and pyproject.toml; return {source file: its copy}."""
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".hypothesis")
+    files: dict[str, Path] = {}
+    # parents first, so that a sub-package's copy (pcbfopt/solvers) lands inside its parent's
+    for src, dst in sorted(package_dirs().items(), key=lambda kv: kv[1].count("/")):
+        shutil.copytree(ROOT / src, dest / dst, ignore=ignore, dirs_exist_ok=True)
+        for f in (ROOT / src).rglob("*.py"):
+            if "__pycache__" not in f.parts:
+                files[str(f.relative_to(ROOT))] = dest / dst / f.relative_to(ROOT / src)
+    shutil.copytree(ROOT / "tests", dest / "tests", ignore=ignore)
+    shutil.copy2(ROOT / "pyproject.toml", dest / "pyproject.toml")
+    return files
+
+
+def environment(copy: Path, numba: bool) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(copy) + os.pathsep + env.get("PYTHONPATH", "")
+    env.pop("PCBFOPT_EXPLORE", None)
+    if numba:
+        env.pop("PCBFOPT_NO_NUMBA", None)
+        env["NUMBA_CACHE_DIR"] = str(copy / ".numba_cache")
+    else:
+        env["PCBFOPT_NO_NUMBA"] = "1"
+    return env
+
+
+def check_imports_from(copy: Path, env: dict[str, str]) -> None:
+    code = ("import pcbfopt, pcbfopt.solvers; "
+            "print(pcbfopt.__file__); print(pcbfopt.solvers.__file__)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=copy, env=env, capture_output=True,
+                         text=True, check=True).stdout.split()
+    for path in out:
+        if not Path(path).resolve().is_relative_to(copy.resolve()):
+            sys.exit(f"mutation_check: {path} is imported, not the copy in {copy}: "
+                     "the mutants would not be seen (check PYTHONPATH / the editable install)")
+
+
+def run_tests(copy: Path, env: dict[str, str], tests: list[str]) -> tuple[bool, str, float]:
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider",
+                        *tests], cwd=copy, env=env, capture_output=True, text=True)
+    tail = (r.stdout.strip().splitlines() or [""])[-1]
+    return r.returncode == 0, tail, time.perf_counter() - t0
+
+
+def locate(m: Mutant, files: dict[str, Path]) -> tuple[str, Path] | str:
+    """The one source file holding m.old exactly once, or why not (STALE)."""
+    hits = [(rel, p) for rel, p in files.items() if p.read_text().count(m.old) > 0]
+    if len(hits) == 1 and hits[0][1].read_text().count(m.old) == 1:
+        return hits[0]
+    where = ", ".join(rel for rel, _ in hits) or "no source file"
+    count = sum(p.read_text().count(m.old) for _, p in hits)
+    return f"STALE: the text occurs in {where} ({count} times, once is needed)"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("-k", default="", help="only the mutants whose name contains this")
+    ap.add_argument("--list", action="store_true", help="list the mutants and exit")
+    ap.add_argument("--numba", action="store_true", help="run with the compiled kernels")
+    args = ap.parse_args(argv)
+    chosen = [m for m in MUTANTS if args.k in m.name]
+    if args.list:
+        for m in chosen:
+            print(f"{m.name:38s} {m.file}: {m.why}\n{'':38s} tests: {' '.join(m.tests)}")
+        return 0
+    if not chosen:
+        print(f"no mutant matches -k {args.k!r}")
+        return 1
+    with tempfile.TemporaryDirectory(prefix="pcbfopt-mutants-") as tmp:
+        copy = Path(tmp)
+        files = make_copy(copy)
+        env = environment(copy, args.numba)
+        check_imports_from(copy, env)
+        selected = sorted({t for m in chosen for t in m.tests})
+        ok, tail, sec = run_tests(copy, env, selected)
+        print(f"baseline (unmutated copy): {'pass' if ok else 'FAIL'} in {sec:.1f} s — {tail}")
+        if not ok:
+            print("the unmutated copy must pass the selected tests: fix them first")
+            return 1
+        survived = []
+        for m in chosen:
+            loc = locate(m, files)
+            if isinstance(loc, str):
+                print(f"{m.name:38s} {loc}")
+                survived.append(m.name)
+                continue
+            rel, path = loc
+            text = path.read_text()
+            path.write_text(text.replace(m.old, m.new, 1))
+            try:
+                passed, tail, sec = run_tests(copy, env, m.tests)
+            finally:
+                path.write_text(text)
+            verdict = "SURVIVED" if passed else "killed"
+            print(f"{m.name:38s} {verdict:8s} {sec:5.1f} s  {rel}  ({tail})")
+            if passed:
+                survived.append(m.name)
+    print(f"{len(chosen) - len(survived)} of {len(chosen)} mutants killed"
+          + (f"; not killed: {', '.join(survived)}" if survived else ""))
+    return 1 if survived else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
