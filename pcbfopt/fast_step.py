@@ -47,6 +47,7 @@ from .errors import ParameterError
 from .polytope import unit_ball_polytope
 from .program import Program
 from .solution import OPTIMAL_TOL, Solution, Status
+from .solvers import decide_infeasible
 from .step_program import (
     StepData,
     _settings,
@@ -410,8 +411,10 @@ class StepQP:
             x, _fval, flag, inf = model.solve()
         except Exception as exc:  # noqa: BLE001 - a backend exception is a status
             self._models.pop(key, None)
-            return Solution.failed(self.backend, f"{type(exc).__name__}: {exc}",
-                                   info={"facets": m - rows.lin})
+            return decide_infeasible(  # as the normal path: a certificate or error
+                self._program(P, q, G, h, lb, ub, rows),
+                Solution.failed(self.backend, f"{type(exc).__name__}: {exc}",
+                                info={"facets": m - rows.lin}))
         t1 = time.perf_counter()
         flag = int(flag)
         status = self._status_map.get(flag, Status.error)
@@ -420,7 +423,11 @@ class StepQP:
         text = self._text.get(flag, str(flag))
         y = None
         if status is Status.infeasible or status is Status.error:
-            x = None
+            # DAQP gives no certificate: pcbfopt's Farkas check on the normal path's polytope
+            # program decides infeasible (certificate found) or error (solvers.decide_infeasible)
+            sol = _solution(self.backend, status, None, None, P, pdiag, q, G, h, u_max, text,
+                            t_build, t1 - t0, info)
+            return decide_infeasible(self._program(P, q, G, h, lb, ub, rows), sol)
         else:
             lam = inf["lam"]
             kern = _step_kernel()
@@ -482,9 +489,12 @@ class StepQP:
             t2 = time.perf_counter()
         except Exception as exc:  # noqa: BLE001 - a backend exception is a status
             self._csolvers.pop(key, None)
-            return Solution.failed(self.backend, f"{type(exc).__name__}: {exc}")
+            return decide_infeasible(prog, Solution.failed(self.backend,
+                                                           f"{type(exc).__name__}: {exc}"))
         sol = clarabel_._solution(prog, f, res, t1 - t0, t2 - t1, self._polish)
         sol.info["fast_path"] = True
+        if sol.x is None:  # clarabel's certificate, checked by pcbfopt (as the normal path)
+            return decide_infeasible(prog, sol)
         return sol.verify_kkt(prog) if self.verify else sol
 
     def step(

@@ -30,9 +30,10 @@ from typing import Any, Protocol
 
 from pcbfopt.errors import ParameterError, SolverNotFound
 from pcbfopt.program import Program
-from pcbfopt.solution import Solution, Status
+from pcbfopt.solution import OPTIMAL_TOL, Solution, Status
 
-__all__ = ["available", "known", "info", "solve", "Solver", "Backend", "BackendInfo"]
+__all__ = ["available", "known", "info", "solve", "Solver", "Backend", "BackendInfo",
+           "decide_infeasible"]
 
 
 class Backend(Protocol):
@@ -250,13 +251,19 @@ class Solver:
             prog = program._cache.get(self._pkey) or program.to_polytope(self.facets)
             t_conv = time.perf_counter() - t0
         if prog.trivially_infeasible:
-            return Solution.failed(self.backend, "lb > ub (detected by pcbfopt)",
-                                   status=Status.infeasible, info=_facet_info(prog, program))
+            return decide_infeasible(prog, Solution.failed(
+                self.backend, "lb > ub (detected by pcbfopt)", status=Status.infeasible,
+                info=_facet_info(prog, program)))
         try:
             sol = self._fn(prog, self._merged)
         except Exception as exc:  # noqa: BLE001 - a backend exception is a status, not a crash
-            return Solution.failed(self.backend, f"{type(exc).__name__}: {exc}",
-                                   info=_facet_info(prog, program))
+            return decide_infeasible(prog, Solution.failed(
+                self.backend, f"{type(exc).__name__}: {exc}", info=_facet_info(prog, program)))
+        if sol.x is None or (sol.status is not Status.optimal and not sol.primal_residual
+                             <= OPTIMAL_TOL * prog.rhs_scale()):
+            # no solution (or a vector that violates the constraints): infeasible only with a
+            # Farkas certificate that pcbfopt's check accepts
+            sol = decide_infeasible(prog, sol)
         if self.verify:
             sol.verify_kkt(prog)
         if prog is not program:  # the Solution is ours until returned: record the conversion
@@ -268,6 +275,46 @@ class Solver:
     def __repr__(self) -> str:
         opts = "".join(f", {k}={v!r}" for k, v in self.settings.items())
         return f"Solver({self.backend!r}{opts}, facets={self.facets}, verify={self.verify})"
+
+
+def decide_infeasible(program: Program, sol: Solution) -> Solution:
+    """pcbfopt's verdict on a backend answer without a solution vector (issue 12, item 3).
+
+    ``sol`` (status infeasible, error or max_iter, ``x`` None) becomes ``infeasible`` when
+    :func:`pcbfopt.farkas.certify` finds a certificate that pcbfopt's own check accepts (it is
+    stored JSON-friendly in ``sol.info["farkas"]``); otherwise a backend "infeasible" becomes
+    ``error`` ("backend reported infeasible; no Farkas certificate found: …") and ``error`` /
+    ``max_iter`` stay. The backend's own message is kept in ``backend_status``. The backend's
+    own certificate, where it gives one, is left by the backend module in
+    ``program._cache["farkas_candidate"]`` as ``(backend name, multipliers)`` (clarabel, osqp)
+    and read (and removed) here.
+    A non-optimal answer *with* a vector that violates the constraints (``max_iter`` or
+    ``inaccurate`` above the residual tolerance) is also certified: with a certificate it
+    becomes ``infeasible`` and the vector is dropped; without one it stays as it is.
+    Modifies and returns ``sol`` (a Solution just made).
+    """
+    from pcbfopt import farkas
+
+    d = sol.__dict__
+    info = d["info"]
+    hit = program._cache.pop("farkas_candidate", None)
+    cand = hit[1] if hit is not None and hit[0] == sol.backend else None
+    if sol.status is Status.optimal:
+        return sol
+    cert = farkas.certify(program, cand)
+    text = d["backend_status"]
+    if sol.x is not None and not cert.verified:
+        return sol
+    info["farkas"] = cert.as_dict()
+    if cert.verified:
+        d.update(status=Status.infeasible, x=None, u=None, mu=None, y=None, objective=None,
+                 primal_residual=float("nan"))
+        d["backend_status"] = f"{text}; {cert.message}" if text else cert.message
+    elif sol.status is Status.infeasible:
+        d["status"] = Status.error
+        d["backend_status"] = (f"backend reported infeasible; no Farkas certificate found: "
+                               f"{cert.message} (backend: {text})")
+    return sol
 
 
 def _facet_info(prog: Program, program: Program) -> dict:

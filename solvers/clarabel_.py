@@ -398,6 +398,12 @@ def _solution(program: Program, f: _Form, res: Any, t_build: float, t_solve: flo
     status = STATUS_MAP.get(text, Status.error)
     info: dict[str, Any] = {"iterations": res.iterations}
     x = y = None
+    if status is Status.infeasible and text.endswith("PrimalInfeasible"):
+        # clarabel's z is its certificate: Aᵀz = 0, bᵀz < 0, z ∈ K* — in _Form's row order,
+        # which is pcbfopt.farkas's stacking; checked by pcbfopt (solvers.decide_infeasible)
+        z = np.asarray(res.z, dtype=float)
+        if z.shape[0] == f.b.shape[0]:
+            program._cache["farkas_candidate"] = (NAME, _duals(program, f, z))
     if status is not Status.infeasible and status is not Status.error:
         x = np.asarray(res.x, dtype=float)  # new arrays (clarabel returns lists)
         z = np.asarray(res.z, dtype=float)

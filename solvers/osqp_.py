@@ -124,6 +124,19 @@ def solve(program: Program, settings: dict) -> Solution:
     status = STATUS_MAP.get(text, Status.error)
     x = np.array(res.x) if status not in (Status.infeasible, Status.error) else None
     y = None
+    info: dict[str, Any] = {"iterations": int(res.info.iter)}
+    cert = getattr(res, "prim_inf_cert", None)
+    if status is Status.infeasible and cert is not None:
+        # OSQP's δy (Mᵀδy ≈ 0, uᵀδy₊ + lᵀδy₋ < 0) in pcbfopt's layout, checked by pcbfopt
+        # (solvers.decide_infeasible): bound rows split into their ub (δy > 0) and lb parts
+        dy = np.asarray(cert, dtype=float)
+        me, mi = program.n_eq, program.n_in
+        if dy.shape[0] == me + mi + idx.size:
+            wb = np.zeros(program.nv)
+            wb[idx] = dy[me + mi:]
+            program._cache["farkas_candidate"] = (NAME, {
+                "eq": dy[:me].copy(), "ineq": dy[me:me + mi].copy(),
+                "lb": np.maximum(-wb, 0.0), "ub": np.maximum(wb, 0.0), "soc": []})
     if x is not None and res.y is not None:
         z = np.asarray(res.y, dtype=float)
         me, mi = program.n_eq, program.n_in
@@ -134,5 +147,5 @@ def solve(program: Program, settings: dict) -> Solution:
              "lb": np.maximum(-zb, 0.0), "ub": np.maximum(zb, 0.0), "soc": []}
     return Solution.from_backend(
         program, NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
-        solve_time_s=t2 - t1, info={"iterations": int(res.info.iter)},
+        solve_time_s=t2 - t1, info=info,
     )

@@ -13,11 +13,13 @@ tunable accuracy get pcbfopt's tight tolerances (``SUB_DEFAULTS``).
 Limitations, kept honest:
 
 - qpsolvers reports only ``found``. pcbfopt reads the sub-solver's own status from
-  ``Solution.extras`` where qpsolvers keeps it (osqp, piqp, proxqp, clarabel, scs): a status
-  that mentions infeasibility is ``infeasible``; any other not-found is ``error`` — never a
-  guessed infeasibility (quadprog's "constraints are inconsistent" was measured on feasible
-  random QPs, so it is not trusted either). Use the native backend when the
-  difference matters (e.g. ``qpsolvers:highs``, ``qpsolvers:daqp`` say nothing more).
+  ``Solution.extras`` where qpsolvers keeps it (osqp, piqp, proxqp, clarabel, scs) for the
+  message, but the verdict on a not-found answer is pcbfopt's: the registry
+  (:func:`pcbfopt.solvers.decide_infeasible`) looks for a Farkas certificate
+  (:mod:`pcbfopt.farkas`) and says ``infeasible`` only when pcbfopt's check accepts one, and
+  ``error`` otherwise — whatever the sub-solver's text says (quadprog's "constraints are
+  inconsistent" was measured on feasible random QPs; ``qpsolvers:highs`` and
+  ``qpsolvers:daqp`` say nothing at all).
 - Dependent equality rows are reduced by pcbfopt first (SVD), as for the native DAQP.
 - ``quadprog`` needs a positive definite ``P``: a semidefinite one (rank-deficient, LP) is
   ``error`` (qpsolvers raises ``ProblemError``) or, when the factorisation passes numerically,
@@ -25,8 +27,7 @@ Limitations, kept honest:
   rank-deficient QPs).
 - ``proxqp`` through qpsolvers uses proxsuite's one-shot ``solve`` function, which does not
   take ``eps_primal_inf``: it runs at proxsuite's default 1e-4, which SPEC §F found to declare
-  feasible programs infeasible: its "infeasible" is therefore reported as ``error``. Use the
-  native ``proxsuite`` backend.
+  feasible programs infeasible; such a claim finds no certificate and is reported ``error``.
 - ``scs`` is a first-order conic solver: at 1e-9 tolerances it may hit its iteration limit,
   which comes back as ``found = False``.
 """
@@ -50,6 +51,7 @@ WARM_START = False
 DEFAULTS: dict[str, Any] = {}
 STATUS_MAP: dict[str, Status] = {
     "found": Status.optimal,
+    # not found: a claim only; the registry's Farkas check decides infeasible vs error
     "not found, sub-solver status mentions infeasibility": Status.infeasible,
     "not found, otherwise": Status.error,
 }
@@ -174,11 +176,12 @@ def solve(program: Program, settings: dict, backend: str) -> Solution:
     t2 = time.perf_counter()
     found = bool(sol.found)
     text = _sub_status(sol)
+    # not found: x is None and the registry's Farkas check decides (solvers.decide_infeasible)
     if found:
         status = Status.optimal
     elif sub in UNRELIABLE_INFEASIBLE:
         status = Status.error
-        text = f"{text}; not trusted as infeasible: {UNRELIABLE_INFEASIBLE[sub]}"
+        text = f"{text}; its own infeasibility claim is not used: {UNRELIABLE_INFEASIBLE[sub]}"
     elif sub in INFEASIBLE_WHEN_NOT_FOUND or "infeas" in text.lower():
         status = Status.infeasible
     else:
