@@ -291,8 +291,9 @@ def test_E6_theorem2_cannot_be_iterated_on_C_beta() -> None:
     c = C.certificates(z, pred, sc, x, t, u=u, beta=beta)
     assert c["b"] == pytest.approx(b0, rel=1e-12) and not c["resampling_triggered"]
     Dtot = c["Delta_tot"]
-    alpha = C.alpha_thm2(Dtot, beta)
-    assert c["alpha_thm2"] == pytest.approx(alpha)
+    alpha = 1.0 - Dtot / beta  # Theorem 2
+    assert c["alpha_thm2"] == pytest.approx(alpha, rel=1e-12)
+    assert C.alpha_thm2(Dtot, beta) == pytest.approx(alpha, rel=1e-12)
     assert 0.5 < alpha < 1.0 and Dtot == pytest.approx(c["Delta_b"] + c["Delta_r"])
     rng = np.random.default_rng(1)
     K = 300
