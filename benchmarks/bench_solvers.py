@@ -21,6 +21,10 @@ columns alike), medians over many repeats of:
   per-step fast path (constant matrices built once, right-hand sides filled, native call;
   daqp and clarabel), from the same certificate values.
 
+Also: the cost of the output capture (``pcbfopt.solvers._quiet``) per solve, for the backends
+that use it, with and without it side by side (``capture_cost``; ``--capture-only`` runs just
+that and prints the table).
+
 Run: ``python benchmarks/bench_solvers.py [--repeats N] [--out benchmarks/solvers_report.md]``.
 """
 
@@ -214,7 +218,7 @@ def raw_call(backend: str, prog: Program) -> Callable[[], Any]:
         from pcbfopt.solvers import qpsolvers_
 
         sub = backend.split(":", 1)[1]
-        problem = qpsolvers_.problem_of(p)[0]
+        problem = qpsolvers_.problem_of(p, qpsolvers_.wants_sparse(sub))[0]
         opts = {**qpsolvers_.SUB_DEFAULTS.get(sub, {}), **settings}
         return lambda: qpsolvers.solve_problem(problem, solver=sub, **opts)
     raise KeyError(backend)
@@ -380,6 +384,89 @@ def bench(backend: str, n: int, box: bool, repeats: int, rounds: int) -> dict:
                     acc.append(clk() - t0)
         out["fast_warm"], out["cvxpy_warm"] = median_us(tf), median_us(tc)
     return out
+
+
+# --------------------------------------------------------------------------- output capture
+CAPTURE_BACKENDS = ["osqp", "casadi", "qpsolvers:osqp", "qpsolvers:clarabel",
+                    "qpsolvers:quadprog"]
+
+
+def _capture_module(backend: str) -> Any:
+    """The backend module whose ``CAPTURE_OUTPUT`` flag switches its capture."""
+    from pcbfopt.solvers import casadi_, osqp_, qpsolvers_
+
+    if backend.startswith("qpsolvers:"):
+        return qpsolvers_
+    return {"osqp": osqp_, "casadi": casadi_}[backend]
+
+
+def capture_cost(backend: str, n: int, repeats: int, rounds: int) -> dict:
+    """What ``_quiet.capture`` costs per solve: the same step programs solved with the
+    backend's capture on (its default) and off (``CAPTURE_OUTPUT = None``), alternating call by
+    call so that machine noise hits both alike; medians. For ``casadi`` the capture sits
+    around the per-program setup only, so each call solves a fresh copy of the program (what
+    a closed loop does: a new program every step); the others re-solve a built program.
+    Without the capture OSQP prints: fd 1 and ``sys.stdout`` point at /dev/null during the
+    measurement (both columns), so the uncaptured text costs its write, not a terminal's."""
+    import contextlib
+    import os
+    import sys
+
+    mod = _capture_module(backend)
+    flag = mod.CAPTURE_OUTPUT
+    progs = [build(step_data(n, s, False)) for s in range(rounds)]
+    fresh = backend == "casadi"
+    solver = solvers.Solver(backend)
+    clk = time.perf_counter
+    t_on: list[float] = []
+    t_off: list[float] = []
+    said = 0
+    sys.stdout.flush()
+    saved = os.dup(1)
+    with open(os.devnull, "w") as devnull, contextlib.redirect_stdout(devnull):
+        os.dup2(devnull.fileno(), 1)
+        try:
+            for p in progs:  # warm: conversions, CasADi functions
+                solver.solve(p)
+            for r in range(repeats):
+                for i, p in enumerate(progs):
+                    order = ((flag, t_on), (None, t_off)) if (r + i) % 2 else (
+                        (None, t_off), (flag, t_on))
+                    for f, acc in order:
+                        mod.CAPTURE_OUTPUT = f
+                        q = Program(p.P, p.q, lb=p.lb, ub=p.ub, cones=p.cones) if fresh else p
+                        t0 = clk()
+                        sol = solver.solve(q)
+                        acc.append(clk() - t0)
+                        if f is not None and "solver_output" in sol.info:
+                            said += 1
+        finally:
+            mod.CAPTURE_OUTPUT = flag
+            devnull.flush()
+            os.dup2(saved, 1)
+            os.close(saved)
+    on, off = median_us(t_on), median_us(t_off)
+    fds = backend.startswith("qpsolvers:") and backend.split(":", 1)[1] not in mod.SILENT_AT_FDS
+    return dict(backend=backend, n=n, on=on, off=off, diff=on - off, ratio=on / off,
+                said=said / len(t_on),
+                capture=", ".join([k for k, v in flag.items() if v] + (["fds"] if fds else [])))
+
+
+def capture_report(rows: list[dict], repeats: int, rounds: int) -> str:
+    lines = ["### Cost of capturing what a backend prints", "",
+             "`Solver(backend).solve(program)` with the backend's output capture "
+             "(`pcbfopt.solvers._quiet.capture`, on by default) and without it "
+             "(`CAPTURE_OUTPUT = None`), alternating call by call; medians over "
+             f"{repeats} × {rounds} solves. casadi: a fresh program per call (its capture "
+             "wraps the per-program setup only). `said`: share of the solves whose "
+             "`info[\"solver_output\"]` is non-empty.", "",
+             "| backend | n | captured | with µs | without µs | difference µs | ratio | said |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['backend']} | {r['n']} | {r['capture']} | {r['on']:.1f} | "
+                     f"{r['off']:.1f} | {r['diff']:+.1f} | {r['ratio']:.2f} | "
+                     f"{r['said']:.0%} |")
+    return "\n".join(lines) + "\n"
 
 
 # --------------------------------------------------------------------------- report
@@ -573,7 +660,14 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=8, help="distinct programs per cell")
     ap.add_argument("--backends", nargs="*", default=None)
     ap.add_argument("--out", default="benchmarks/solvers_report.md")
+    ap.add_argument("--capture-only", action="store_true",
+                    help="only the output-capture cost (printed; no report written)")
     args = ap.parse_args()
+    cap_names = [b for b in CAPTURE_BACKENDS if b in solvers.available()]
+    if args.capture_only:
+        rows = [capture_cost(b, n, args.repeats, args.rounds) for b in cap_names for n in (2, 3)]
+        print(capture_report(rows, args.repeats, args.rounds))
+        return
     names = [b for b in (args.backends or BACKENDS) if b in solvers.available()]
     rows = []
     with warnings.catch_warnings():
@@ -587,6 +681,8 @@ def main() -> None:
                           f"{r['solve']:8.1f}  build+solve {r['build_solve']:8.1f}  cvxpy "
                           f"{r['cvxpy'] or float('nan'):8.0f}  {r['statuses']}", flush=True)
     text = report(rows, args.repeats, args.rounds)
+    cap = [capture_cost(b, n, args.repeats, args.rounds) for b in cap_names for n in (2, 3)]
+    text += "\n" + capture_report(cap, args.repeats, args.rounds)
     with open(args.out, "w") as f:
         f.write(text)
     print(f"wrote {args.out}")

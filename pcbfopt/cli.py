@@ -87,6 +87,81 @@ def _step_inputs(args):
     return sc, z, pred, x, t
 
 
+# --------------------------------------------------------------------------- JSON output
+def _emit_json(args, obj: Any) -> None:
+    """Print ``obj`` as one JSON document; under :func:`main`'s ``--json`` mode it is held in
+    ``args.json_sink`` and printed when the command is done (see :func:`_main_json`)."""
+    text = json.dumps(jsonable(obj))
+    sink = getattr(args, "json_sink", None)
+    if sink is None:
+        print(text)
+    else:
+        sink.append(text)
+
+
+def _main_json(parser: argparse.ArgumentParser, argv: list[str]) -> int:
+    """``main`` for a command line with ``--json``: stdout is exactly one JSON document.
+
+    While the command runs, stdout (``sys.stdout`` and fd 1) points at stderr
+    (:func:`pcbfopt.solvers._quiet.stdout_to_stderr`), so that nothing a library prints — a
+    backend's log asked for in the scenario's ``[solver] settings`` included — reaches the
+    document; the command's document is printed afterwards. Bad input (argparse's usage error
+    or a :class:`~pcbfopt.errors.PcbfError`): ``{"error": message, "command": …}`` on stdout,
+    the message on stderr as without ``--json``, exit 2. An interrupt: ``{"error":
+    "interrupted"}``, exit 130. An unexpected exception: ``{"error": "Type: message"}``, then
+    the traceback on stderr as usual.
+    """
+    import contextlib
+    import io
+
+    command = next((a for a in argv if not a.startswith("-")), None)
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            args = parser.parse_args(argv)
+    except SystemExit as e:
+        sys.stderr.write(err.getvalue())
+        if e.code in (0, None):  # --help: argparse printed the help, as without --json
+            raise
+        lines = [ln for ln in err.getvalue().splitlines() if ln.strip()]
+        msg = lines[-1] if lines else "bad command line"
+        prefix = f"{parser.prog} {command}: error: " if command else f"{parser.prog}: error: "
+        for p in (prefix, f"{parser.prog}: error: "):
+            if msg.startswith(p):
+                msg = msg[len(p):]
+                break
+        print(json.dumps({"error": msg, "command": command}))
+        return 2
+    sys.stderr.write(err.getvalue())
+    from .solvers._quiet import stdout_to_stderr
+
+    sink: list[str] = []
+    args.json_sink = sink
+    try:
+        with stdout_to_stderr():
+            rc = args.func(args)
+    except PcbfError as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        print(f"pcbfopt {args.command}: error: {msg}", file=sys.stderr)
+        print(json.dumps({"error": msg, "command": args.command}))
+        return 2
+    except KeyboardInterrupt:
+        print(f"pcbfopt {args.command}: interrupted", file=sys.stderr)
+        print(json.dumps({"error": "interrupted", "command": args.command}))
+        return 130
+    except Exception as e:
+        print(json.dumps({"error": f"{type(e).__name__}: {e}", "command": args.command}))
+        raise
+    if len(sink) != 1:  # a command with --json prints exactly one document
+        print(json.dumps({"error": f"internal: {len(sink)} JSON documents",
+                          "command": args.command}))
+        print(f"pcbfopt {args.command}: error: internal: {len(sink)} JSON documents",
+              file=sys.stderr)
+        return 1
+    print(sink[0], flush=True)
+    return rc
+
+
 # --------------------------------------------------------------------------- commands
 def cmd_step(args) -> int:
     from .step_program import step_report
@@ -94,7 +169,7 @@ def cmd_step(args) -> int:
     sc, z, pred, x, t = _step_inputs(args)
     out = step_report(z, pred, sc, x=x, t=t, backend=sc.solver.backend)
     if args.json:
-        print(json.dumps(jsonable(out)))
+        _emit_json(args, out)
     else:
         u = out["u"]
         print(f"status: {out['status']}  backend: {out['backend']}  feasible: {out['feasible']}")
@@ -111,7 +186,7 @@ def cmd_feasibility(args) -> int:
     sc, z, pred, x, t = _step_inputs(args)
     rep = analyse(z, pred, sc, x=x, t=t, beta=args.beta)
     if args.json:
-        print(json.dumps(jsonable(rep.to_dict())))
+        _emit_json(args, rep.to_dict())
     else:
         print(rep.explain())
     return 0
@@ -122,7 +197,7 @@ def cmd_backends(args) -> int:
 
     rows = [solvers.info(name).as_dict() for name in solvers.known()]
     if args.json:
-        print(json.dumps(jsonable(rows)))
+        _emit_json(args, rows)
         return 0
     print(f"{'backend':<22}{'installed':<16}{'cones':<7}{'warm start':<12}{'install with'}")
     for r in rows:
@@ -316,6 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--json" in argv:  # stdout: exactly one JSON document, whatever happens
+        return _main_json(build_parser(), argv)
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

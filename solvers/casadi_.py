@@ -22,6 +22,20 @@ CasADi's ``print_time``, ``error_on_fail``, ``verbose``, plus pcbfopt's ``x0`` (
 Defaults: ``ipopt.tol = 1e-10``, ``ipopt.constr_viol_tol = 1e-10``, ``ipopt.print_level = 0``,
 ``ipopt.sb = "yes"``, ``print_time = False``.
 
+Output: qpOASES prints its licence banner whenever a solver memory is created — at
+``casadi.conic`` and at each ``Function.buffer()`` — whatever ``printLevel`` says; the solves
+themselves print nothing with ``printLevel = "none"``. CasADi's Python module sends its output
+stream to ``sys.stdout`` (measured: nothing reaches fds 1/2; tests/test_quiet.py checks it in a
+subprocess), so the backend captures the Python streams (``_quiet.capture``,
+``CAPTURE_OUTPUT``; no fd redirection, whose syscalls would cost ~20 µs on every new program)
+around the per-program setup (function and buffer, once per program and settings) and around
+the rarely used dict call (a concurrent solve may create a memory), never around the buffered
+hot call; the banner is kept in the ``Solution.info["solver_output"]`` of the solve that built
+the setup. A ``printLevel`` other than ``"none"`` or ``verbose = True`` turns the capture off
+(the user asked for the log).
+``casadi:ipopt`` is silenced by its settings alone (``ipopt.print_level = 0``, ``ipopt.sb =
+"yes"``, ``print_time = False``): no capture.
+
 Dependent equality rows are reduced first (SVD), for both: IPOPT stops with
 ``Not_Enough_Degrees_Of_Freedom`` when there are more equalities than variables, and qpOASES
 declared a feasible LP with a redundant equality infeasible.
@@ -42,6 +56,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
+from contextlib import nullcontext
 from types import SimpleNamespace
 from typing import Any
 
@@ -51,6 +66,7 @@ from pcbfopt.program import Program
 from pcbfopt.solution import Solution, Status
 
 from ._common import check_settings, independent_equalities, qp_form
+from ._quiet import capture
 
 NAME = "casadi"
 PACKAGE = "casadi"
@@ -68,6 +84,17 @@ STATUS_MAP: dict[str, Status] = {
     "RET_HOTSTART_STOPPED_UNBOUNDEDNESS": Status.error,
 }
 CASADI_COMMON = frozenset({"error_on_fail", "print_time", "verbose"})
+CAPTURE_OUTPUT: dict[str, bool] | None = {"fds": False, "streams": True}
+"""How the qpOASES setup is captured (``_quiet.capture`` keywords); None: never."""
+
+
+def _capture_for(settings: dict) -> Any:
+    """A capture for qpOASES' banner, or None when the user asked for its output."""
+    if (CAPTURE_OUTPUT is None or settings.get("verbose")
+            or settings.get("printLevel", "none") != "none"):
+        return None
+    return capture(**CAPTURE_OUTPUT)
+
 
 IPOPT_OPTIONS = frozenset({
     "tol", "acceptable_tol", "acceptable_iter", "acceptable_constr_viol_tol", "max_iter",
@@ -168,10 +195,11 @@ class _QPSetup:
     same program: the buffer is one qpOASES memory, taken with a non-blocking lock)."""
 
     __slots__ = ("fn", "args", "me", "U", "buf", "ev", "arrays", "x", "lam_a", "lam_x",
-                 "lock", "_dm")
+                 "lock", "_dm", "output")
 
     def __init__(self, fn: Any, args: dict, me: int, U: np.ndarray, buffered: bool) -> None:
         self.fn, self.args, self.me, self.U = fn, args, me, U
+        self.output = ""  # what qpOASES printed while this setup was built (its banner)
         self._dm = None
         self.buf = self.ev = None
         if not buffered:
@@ -238,14 +266,18 @@ def _qp_setup(program: Program, settings: dict) -> _QPSetup | None:
         As = casadi.Sparsity.dense(me + mi, nv)
         return casadi.conic("S", "qpoases", {"h": Hs, "a": As}, opts)
 
-    fn = _cached(("qpoases", nv, me, mi, _key(opts)), make)
     args = {
         "h": f.P, "g": f.q, "a": M,
         "lba": np.concatenate((be, np.full(mi, -np.inf))),
         "uba": np.concatenate((be, f.h)),
         "lbx": f.lb, "ubx": f.ub,
     }
-    hit = _QPSetup(fn, args, me, U, buffered=not opts.get("error_on_fail", True))
+    out = _capture_for(opts)
+    with out or _NO_CAPTURE:  # the banner of a new qpOASES memory (conic and buffer)
+        fn = _cached(("qpoases", nv, me, mi, _key(opts)), make)
+        hit = _QPSetup(fn, args, me, U, buffered=not opts.get("error_on_fail", True))
+    if out is not None:
+        hit.output = out.text
     program._cache[key] = hit
     return hit
 
@@ -278,8 +310,11 @@ def solve(program: Program, settings: dict) -> Solution:
     t0 = time.perf_counter()
     key = _KEYS.get(id(settings))  # _qp_setup's cache entry, looked up inline
     setup = program._cache.get(key[1], False) if key is not None and key[0] is settings else False
+    said = ""  # what qpOASES printed in this call (the banner of a setup built here)
     if setup is False:
         setup = _qp_setup(program, settings)
+        if setup is not None:
+            said = setup.output
     if setup is None:
         return Solution.failed(NAME, "inconsistent equalities A x = b (detected by pcbfopt)",
                                status=Status.infeasible)
@@ -317,9 +352,13 @@ def solve(program: Program, settings: dict) -> Solution:
     else:
         fn = setup.fn
         args = setup.dm_args()
+        quiet = _capture_for(settings)
         t1 = time.perf_counter()
-        out = fn(**args)
+        with quiet or _NO_CAPTURE:  # a concurrent call may create a memory: its banner
+            out = fn(**args)
         t2 = time.perf_counter()
+        if quiet is not None:
+            said += quiet.text
         status, text = _status(fn.stats())
         x = y = None
         if status is not Status.infeasible and status is not Status.error:
@@ -327,13 +366,17 @@ def solve(program: Program, settings: dict) -> Solution:
             x = np.array(out["x"].nonzeros())
             y = _duals(setup, np.array(out["lam_a"].nonzeros()),
                        np.array(out["lam_x"].nonzeros()))
-    return Solution.from_backend(
+    sol = Solution.from_backend(
         program, NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
         solve_time_s=t2 - t1,
     )
+    if said:  # kept, not printed
+        sol.info["solver_output"] = said
+    return sol
 
 
 _EMPTY = np.zeros(0)
+_NO_CAPTURE = nullcontext()
 _EMPTY.setflags(write=False)
 
 

@@ -26,11 +26,20 @@ with many active constraints); at 1e-9 it can hit ``max_iter`` there — reporte
 
 Accepted names: the fields of OSQP's settings object (``OSQPSettings``) plus ``x0`` (pcbfopt's
 warm start: ``warm_start(x=x0)``). On any infeasible status ``x`` is None.
+
+Output: OSQP 1.x prints "Polishing not needed - no active set detected at optimal point" on
+every polished solve without active constraints, even with ``verbose = False`` (an open upstream
+bug). Its Python module prints through ``PySys_WriteStdout`` (the ``sys.stdout`` object, not fd
+1), so with ``verbose`` off the setup and solve run inside ``_quiet.capture`` of the Python
+streams (``CAPTURE_OUTPUT``; no fd redirection, which costs ~4 syscalls per descriptor); what
+was printed is kept in ``Solution.info["solver_output"]``. With ``verbose = True`` nothing is
+captured: OSQP's log is printed as usual.
 """
 
 from __future__ import annotations
 
 import time
+from contextlib import nullcontext
 from typing import Any
 
 import numpy as np
@@ -39,6 +48,7 @@ from pcbfopt.program import Program
 from pcbfopt.solution import Solution, Status
 
 from ._common import check_settings, csc, qp_form
+from ._quiet import capture
 
 NAME = "osqp"
 PACKAGE = "osqp"
@@ -54,6 +64,8 @@ DEFAULTS: dict[str, Any] = {
     "eps_dual_inf": 1e-7,
     "verbose": False,
 }
+CAPTURE_OUTPUT: dict[str, bool] | None = {"fds": False, "streams": True}
+"""How ``solve`` captures what OSQP prints with ``verbose`` off (``_quiet.capture`` keywords)."""
 STATUS_MAP: dict[str, Status] = {
     "solved": Status.optimal,
     "solved inaccurate": Status.inaccurate,
@@ -69,6 +81,7 @@ STATUS_MAP: dict[str, Status] = {
 }
 
 _NAMES: frozenset[str] | None = None
+_NO_CAPTURE = nullcontext()
 
 
 def setting_names() -> frozenset[str]:
@@ -114,12 +127,15 @@ def solve(program: Program, settings: dict) -> Solution:
     opts = dict(settings)
     x0 = opts.pop("x0", None)
     solver = osqp.OSQP()
-    solver.setup(P, q, M, lo, hi, **opts)
-    if x0 is not None:
-        solver.warm_start(x=np.asarray(x0, dtype=float))
-    t1 = time.perf_counter()
-    res = solver.solve(raise_error=False)
-    t2 = time.perf_counter()
+    # verbose: the user asked for OSQP's log, nothing is captured
+    out = None if CAPTURE_OUTPUT is None or opts.get("verbose") else capture(**CAPTURE_OUTPUT)
+    with out or _NO_CAPTURE:
+        solver.setup(P, q, M, lo, hi, **opts)
+        if x0 is not None:
+            solver.warm_start(x=np.asarray(x0, dtype=float))
+        t1 = time.perf_counter()
+        res = solver.solve(raise_error=False)
+        t2 = time.perf_counter()
     text = str(res.info.status)
     status = STATUS_MAP.get(text, Status.error)
     x = np.array(res.x) if status not in (Status.infeasible, Status.error) else None
@@ -145,7 +161,10 @@ def solve(program: Program, settings: dict) -> Solution:
             zb[idx] = z[me + mi:me + mi + idx.size]
         y = {"eq": z[:me].copy(), "ineq": np.maximum(z[me:me + mi], 0.0),
              "lb": np.maximum(-zb, 0.0), "ub": np.maximum(zb, 0.0), "soc": []}
-    return Solution.from_backend(
+    sol = Solution.from_backend(
         program, NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
         solve_time_s=t2 - t1, info=info,
     )
+    if out is not None and out.text:  # what OSQP printed, kept (with verbose off)
+        sol.info["solver_output"] = out.text
+    return sol

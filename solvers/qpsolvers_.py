@@ -30,11 +30,22 @@ Limitations, kept honest:
   feasible programs infeasible; such a claim finds no certificate and is reported ``error``.
 - ``scs`` is a first-order conic solver: at 1e-9 tolerances it may hit its iteration limit,
   which comes back as ``found = False``.
+
+Matrix format and output: each sub-solver gets the format qpsolvers hands it without
+conversion (:func:`wants_sparse`: CSC for the sparse-only solvers, dense arrays for the others),
+so qpsolvers raises no ``SparseConversionWarning``; ``osqp`` gets ``raise_error = False``
+(OSQP's default, stated, which silences its ``PendingDeprecationWarning``). What remains —
+qpsolvers' own warnings on a not-found answer ("Clarabel.rs terminated with status …"), text a
+sub-solver prints through Python (OSQP's "Polishing not needed …") and, for sub-solvers not in
+``SILENT_AT_FDS``, what native code writes to fds 1/2 (e.g. qpOASES' banner) — is captured
+around the call (:mod:`pcbfopt.solvers._quiet`) and kept in ``Solution.info["solver_output"]``.
+With ``verbose = True`` nothing is captured.
 """
 
 from __future__ import annotations
 
 import time
+from contextlib import nullcontext
 from typing import Any
 
 import numpy as np
@@ -42,7 +53,8 @@ import numpy as np
 from pcbfopt.program import Program
 from pcbfopt.solution import Solution, Status
 
-from ._common import check_settings, independent_equalities, qp_form
+from ._common import check_settings, csc, independent_equalities, qp_form
+from ._quiet import capture
 
 NAME = "qpsolvers"
 PACKAGE = "qpsolvers"
@@ -75,6 +87,16 @@ def _sub_status(sol: Any) -> str:
     return ""
 
 COMMON = frozenset({"initvals", "verbose"})
+CAPTURE_OUTPUT: dict[str, bool] | None = {"streams": True, "warns": True}
+"""How ``solve`` captures the call (``_quiet.capture`` keywords; fds unless the sub-solver is in
+``SILENT_AT_FDS``); None: never."""
+SILENT_AT_FDS = frozenset({"clarabel", "daqp", "highs", "osqp", "piqp", "proxqp", "quadprog",
+                           "scs"})
+"""Sub-solvers measured to write nothing to fds 1/2 with ``verbose`` off (tests/test_quiet.py
+checks every installed one in a subprocess): their calls skip the fd redirection (~30 µs of
+syscalls on this machine) and capture only the Python streams and warnings."""
+_SPARSE: dict[str, bool] = {}  # wants_sparse per sub-solver, asked once
+_NO_CAPTURE = nullcontext()
 SUB_SETTINGS: dict[str, frozenset[str]] = {
     "quadprog": frozenset(),
     "scs": frozenset({"eps_abs", "eps_rel", "eps_infeas", "max_iters", "time_limit_secs",
@@ -89,8 +111,9 @@ SUB_SETTINGS: dict[str, frozenset[str]] = {
                         "dual_feasibility_tolerance", "qp_iteration_limit", "output_flag"}),
 }
 SUB_DEFAULTS: dict[str, dict[str, Any]] = {
+    # raise_error=False: OSQP's own default, stated (osqp 1.x warns that it will change)
     "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "max_iter": 200000,
-             "eps_prim_inf": 1e-7, "eps_dual_inf": 1e-7},
+             "eps_prim_inf": 1e-7, "eps_dual_inf": 1e-7, "raise_error": False},
     "proxqp": {"eps_abs": 1e-9, "eps_rel": 0.0},
     "highs": {"output_flag": False},
     "piqp": {"eps_abs": 1e-9, "eps_rel": 1e-10},
@@ -129,11 +152,25 @@ def validate(backend: str, settings: dict) -> None:
     check_settings(backend, settings, names | COMMON)
 
 
-def problem_of(program: Program) -> tuple | None:
+def wants_sparse(sub: str) -> bool:
+    """True when qpsolvers hands ``sub`` CSC matrices only (it is in qpsolvers'
+    ``sparse_solvers`` and not in its ``dense_solvers``: clarabel, highs, osqp, scs, …); qpsolvers
+    converts a dense matrix for these with a ``SparseConversionWarning`` on every call. Solvers
+    in both lists (piqp, proxqp) pick their dense or sparse backend from the matrix type: they get
+    dense matrices, as do the dense-only ones (daqp, quadprog) and any solver in neither list."""
+    import qpsolvers
+
+    return sub in qpsolvers.sparse_solvers and sub not in qpsolvers.dense_solvers
+
+
+def problem_of(program: Program, sparse: bool = False) -> tuple | None:
     """(qpsolvers.Problem with the bounds as rows, U, m_eq) of ``program``, built once per
-    program; None when its equalities are inconsistent. The bounds are rows ``±x ≤ ±bound``
-    (not qpsolvers' lb/ub), so every solver gets them and their multipliers come back in z."""
-    hit = program._cache.get("qpsolvers", False)
+    program and matrix format; None when its equalities are inconsistent. The bounds are rows
+    ``±x ≤ ±bound`` (not qpsolvers' lb/ub), so every solver gets them and their multipliers come
+    back in z. ``sparse``: ``P``, ``G``, ``A`` as ``scipy.sparse.csc_matrix`` (see
+    :func:`wants_sparse`), otherwise dense arrays."""
+    key = "qpsolvers_csc" if sparse else "qpsolvers"
+    hit = program._cache.get(key, False)
     if hit is not False:
         return hit
     import qpsolvers
@@ -141,19 +178,20 @@ def problem_of(program: Program) -> tuple | None:
     f = qp_form(program)
     eq = independent_equalities(f.A, f.b)
     if eq is None:
-        program._cache["qpsolvers"] = None
+        program._cache[key] = None
         return None
     Ae, be, U = eq
     me = Ae.shape[0]
     eye = np.eye(program.nv)
     G = np.vstack((f.G, eye[f.ubi], -eye[f.lbi]))
     h = np.concatenate((f.h, f.ub[f.ubi], -f.lb[f.lbi]))
+    mat = csc if sparse else np.array
     problem = qpsolvers.Problem(
-        np.array(f.P), np.array(f.q),
-        G if G.shape[0] else None, h if G.shape[0] else None,
-        Ae if me else None, be if me else None,
+        mat(f.P), np.array(f.q),
+        mat(G) if G.shape[0] else None, h if G.shape[0] else None,
+        mat(Ae) if me else None, be if me else None,
     )
-    hit = program._cache["qpsolvers"] = (problem, U, me)
+    hit = program._cache[key] = (problem, U, me)
     return hit
 
 
@@ -164,16 +202,23 @@ def solve(program: Program, settings: dict, backend: str) -> Solution:
     sub = backend.split(":", 1)[1]
     t0 = time.perf_counter()
     f = qp_form(program)
-    setup = problem_of(program)
+    sparse = _SPARSE.get(sub)
+    if sparse is None:
+        sparse = _SPARSE[sub] = wants_sparse(sub)
+    setup = problem_of(program, sparse)
     if setup is None:
         return Solution.failed(backend, "inconsistent equalities A x = b (detected by pcbfopt)",
                                status=Status.infeasible)
     problem, U, me = setup
     nv = program.nv
     opts = {**SUB_DEFAULTS.get(sub, {}), **settings}
-    t1 = time.perf_counter()
-    sol = qpsolvers.solve_problem(problem, solver=sub, **opts)
-    t2 = time.perf_counter()
+    # verbose: the user asked for the sub-solver's log, nothing is captured
+    out = None if CAPTURE_OUTPUT is None or opts.get("verbose") else capture(
+        fds=sub not in SILENT_AT_FDS, **CAPTURE_OUTPUT)
+    with out or _NO_CAPTURE:
+        t1 = time.perf_counter()
+        sol = qpsolvers.solve_problem(problem, solver=sub, **opts)
+        t2 = time.perf_counter()
     found = bool(sol.found)
     text = _sub_status(sol)
     # not found: x is None and the registry's Farkas check decides (solvers.decide_infeasible)
@@ -201,7 +246,10 @@ def solve(program: Program, settings: dict, backend: str) -> Solution:
             else np.zeros(program.n_eq),
             "ineq": z[:mi].copy(), "lb": y_lb, "ub": y_ub, "soc": [],
         }
-    return Solution.from_backend(
+    result = Solution.from_backend(
         program, backend, status, x, backend_status=text, y=y,
         build_time_s=t1 - t0, solve_time_s=t2 - t1,
     )
+    if out is not None and out.text:  # what the sub-solver and qpsolvers said, kept
+        result.info["solver_output"] = out.text
+    return result

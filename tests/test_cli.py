@@ -139,7 +139,8 @@ def test_bad_input_gives_exit_2_and_one_line(saved_step, capsys, change, needle)
         args += ["--backend", opts["backend"]]
     rc, out, err = run_cli(args, capsys)
     assert rc == 2
-    assert out == ""
+    # --json: stdout is one JSON document also on bad input, the error's message in it
+    assert json.loads(out) == {"error": err.strip().split("error: ", 1)[1], "command": "step"}
     lines = err.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0]
 
