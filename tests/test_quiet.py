@@ -335,6 +335,35 @@ def test_capture_round_trips_any_text(py_text, err_text, raw):
     assert empty.text == ""
 
 
+def test_concurrent_captures_keep_their_own_text():
+    """Captures in threads are serialised: each gets exactly what it wrote, and the streams
+    and fds are the user's again afterwards."""
+    import threading
+    import time
+
+    before = (os.fstat(1).st_ino, sys.stdout, sys.stderr)
+    got: dict[int, list[str]] = {i: [] for i in range(4)}
+
+    def work(i: int) -> None:
+        for k in range(40):
+            with _quiet.capture(fds=k % 2 == 0) as c:
+                print(f"thread {i} call {k}")
+                time.sleep(0.0005)  # let the other threads run inside this window
+                if k % 2 == 0:
+                    os.write(1, f"fd {i} {k}\n".encode())
+            got[i].append(c.text)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for i in range(4):
+        assert got[i] == [(f"fd {i} {k}\n" if k % 2 == 0 else "") + f"thread {i} call {k}\n"
+                          for k in range(40)]
+    assert (os.fstat(1).st_ino, sys.stdout, sys.stderr) == before
+
+
 def test_capture_flushes_c_stdio_before_restoring(tmp_path):
     """In a child whose stdout is a file (fully buffered C stdio), a printf inside the capture
     is captured and nothing reaches the file, also at exit."""
@@ -419,6 +448,28 @@ def test_step_json_infeasible_program(saved_step, capfd, backend):
     assert rc == 0, err
     obj = json.loads(out)
     assert obj["status"] in ("infeasible", "error") and obj["u"] is None and err == ""
+
+
+@pytest.mark.parametrize("backend", [b for b in ("osqp", "casadi", "qpsolvers:osqp")
+                                     if b in BACKENDS])
+def test_feasibility_json_with_a_noisy_backend(saved_step, capfd, backend):
+    from pcbfopt.cli import main
+
+    d, sc = saved_step
+    args = _step_args(d, sc, "--backend", backend)
+    args[0] = "feasibility"
+    rc = main(args)
+    out, err = capfd.readouterr()
+    assert rc == 0, err
+    assert isinstance(json.loads(out), dict) and err == ""
+
+
+def test_backends_json(capfd):
+    from pcbfopt.cli import main
+
+    assert main(["backends", "--json"]) == 0
+    out, err = capfd.readouterr()
+    assert {r["name"] for r in json.loads(out)} >= set(BACKENDS) and err == ""
 
 
 @pytest.mark.parametrize("bad, needle", [
