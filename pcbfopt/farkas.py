@@ -77,6 +77,9 @@ X_LIMIT = 1e6
 
 _EPS = np.finfo(float).eps / 2  # unit roundoff u
 _PHASE1_EPS = 1e-8
+_PHASE1_CACHE: dict[tuple, tuple] = {}
+_INF1 = np.array([np.inf])
+_NINF1 = np.array([-np.inf])
 
 
 @dataclass(frozen=True)
@@ -213,17 +216,14 @@ def check(program: Program, multipliers: dict, source: str = "") -> FarkasCertif
     A, G, lbv, ubv = program.A, program.G, program.lb, program.ub
     aA, amin_a = _abs_rows(A)
     aG, amin_g = _abs_rows(G)
-    amin = min(amin_a, amin_g)
-    lfin, ufin = lbv > -math.inf, ubv < math.inf
-    if lfin.any() or ufin.any():
-        amin = min(amin, 1.0)
+    amin = min(amin_a, amin_g)  # (a bound's row e_j has norm 1: in the min(1, ·) below)
     cones = program.cones
-    aF = []
+    aF, ball = [], []
     for c in cones:
         a, am = _abs_rows(c.F)
         aF.append(a)
-        ac = float(np.abs(c.c).max()) if c.c.any() else math.inf
-        amin = min(amin, am, ac)
+        ball.append(not c.c.any())
+        amin = min(amin, am, math.inf if ball[-1] else float(np.abs(c.c).max()))
     x_limit = X_LIMIT * program.rhs_scale() / min(1.0, amin)
     parts = _parts(program, multipliers)
     if isinstance(parts, str):
@@ -233,8 +233,9 @@ def check(program: Program, multipliers: dict, source: str = "") -> FarkasCertif
     # u ∈ K* (as given: nothing clipped) and the bounds' part of β, in Python floats (the
     # per-variable work: nv is small); Σ|terms| alongside for the rounding bound
     beta = abeta = 0.0
-    for j, (wu, wl, uj, lj) in enumerate(zip(ub.tolist(), lb.tolist(), ubv.tolist(),
-                                             lbv.tolist(), strict=True)):
+    lbl, ubl = lbv.tolist(), ubv.tolist()
+    for j, (wu, wl, uj, lj) in enumerate(zip(ub.tolist(), lb.tolist(), ubl, lbl,
+                                             strict=True)):
         if not (wu >= 0.0 and wl >= 0.0):  # nan fails too
             return _reject(multipliers, x_limit, source,
                            f"multipliers['ub'/'lb'][{j}] = ({wu:.3g}, {wl:.3g}): expected ≥ 0")
@@ -253,9 +254,9 @@ def check(program: Program, multipliers: dict, source: str = "") -> FarkasCertif
     if ineq.size and not ineq.min() >= 0.0:  # nan fails too
         return _reject(multipliers, x_limit, source,
                        f"multipliers['ineq'] has a negative (or nan) entry {ineq.min():.3g}")
-    for j, v in enumerate(soc):
-        t, w = float(v[0]), v[1:]
-        if not (math.isfinite(t) and t >= float(np.linalg.norm(w)) * (1.0 + (w.size + 2) * _EPS)):
+    socl = [v.tolist() for v in soc]
+    for j, v in enumerate(socl):
+        if not (math.isfinite(v[0]) and v[0] >= math.hypot(*v[1:]) * (1.0 + (len(v) + 1) * _EPS)):
             return _reject(multipliers, x_limit, source,
                            f"cone multiplier {j} is outside the second-order cone")
     # r = Aᵀy + Gᵀz + w_ub − w_lb − Σ (t c + Fᵀv) and β, each with the sum of |terms| for
@@ -275,24 +276,25 @@ def check(program: Program, multipliers: dict, source: str = "") -> FarkasCertif
         ar += aG.T @ aineq
         beta += float(program.h @ ineq)
         abeta += float(np.abs(program.h) @ aineq)
-    for c, a, v in zip(cones, aF, soc, strict=True):
-        t, w = float(v[0]), v[1:]
-        aw = np.abs(w)
+    for c, a, isball, v, vl in zip(cones, aF, ball, soc, socl, strict=True):
+        t, w = vl[0], v[1:]
         r -= c.F.T @ w
-        ar += a.T @ aw
-        if c.c.any():
+        ar += a.T @ np.abs(w)
+        if not isball:
             r -= t * c.c
             ar += t * np.abs(c.c)
-        beta += t * c.d + float(c.g @ w)
-        abeta += t * abs(c.d) + float(np.abs(c.g) @ aw)
+        beta += t * c.d
+        abeta += abs(t * c.d)
+        for gi, wi in zip(c.g.tolist(), vl[1:], strict=True):
+            beta += gi * wi
+            abeta += abs(gi * wi)
     m = eq.size + ineq.size + 2 * program.nv + sum(v.size for v in soc)
     gam = 2.0 * m * _EPS / (1.0 - m * _EPS)  # γ_m, doubled for the bound's own rounding
     ebeta = gam * abeta
     # m_B: the least r_j x_j over lb_j ≤ x_j ≤ ub_j and r_j's rounding interval [lo, hi]
     # (a zero coefficient times an infinite bound contributes 0); U: the unbounded ones
     mB = amB = rU = rnorm = 0.0
-    for rj, aj, lj, uj in zip(r.tolist(), ar.tolist(), lbv.tolist(), ubv.tolist(),
-                              strict=True):
+    for rj, aj, lj, uj in zip(r.tolist(), ar.tolist(), lbl, ubl, strict=True):
         ej = gam * aj
         if not (math.isfinite(rj) and math.isfinite(ej)):
             return _reject(multipliers, x_limit, source, "multipliers are not finite")
@@ -340,13 +342,14 @@ def _clean(program: Program, mult: dict) -> dict:
     bounds, each cone multiplier lifted to ``t = max(t, ‖v‖(1 + 8u(k+2)))``."""
     ub = np.maximum(np.asarray(mult["ub"], dtype=float), 0.0)
     lb = np.maximum(np.asarray(mult["lb"], dtype=float), 0.0)
-    ub[~np.isfinite(program.ub)] = 0.0
-    lb[~np.isfinite(program.lb)] = 0.0
+    ub[program.ub == math.inf] = 0.0
+    lb[program.lb == -math.inf] = 0.0
     soc = []
     for v in mult["soc"]:
         v = np.array(v, dtype=float)
         if v.size:
-            v[0] = max(v[0], float(np.linalg.norm(v[1:])) * (1.0 + 8 * _EPS * (v.size + 2)))
+            vl = v.tolist()
+            v[0] = max(vl[0], math.hypot(*vl[1:]) * (1.0 + 8 * _EPS * (v.size + 2)))
         soc.append(v)
     return {"eq": np.asarray(mult["eq"], dtype=float),
             "ineq": np.maximum(np.asarray(mult["ineq"], dtype=float), 0.0),
@@ -381,19 +384,29 @@ def _phase1(program: Program) -> dict | str:
     if mi == 0:
         return "no inequality rows to relax"
     n1 = nv + 1
-    H = np.eye(n1) * _PHASE1_EPS
-    f = np.zeros(n1)
-    f[nv] = 1.0
-    Mrows = np.zeros((me + mi, n1))
-    Mrows[:me, :nv] = program.A
-    Mrows[me:, :nv] = program.G
-    Mrows[me:, nv] = -1.0
-    bu = np.concatenate((program.ub, [np.inf], program.b, program.h))
-    bl = np.concatenate((program.lb, [-np.inf], program.b, np.full(mi, -np.inf)))
-    sense = np.zeros(n1 + me + mi, dtype=np.int32)
-    sense[n1:n1 + me] = 5
-    try:
-        x, _f, flag, info = daqp.solve(H, f, Mrows, bu, bl, sense, primal_tol=1e-12)
+    A, G = program.A, program.G
+    hit = _PHASE1_CACHE.get((id(A), id(G)))
+    if hit is not None and hit[0] is A and hit[1] is G:
+        H, f, Mrows, sense, minf = hit[2]
+    else:
+        H = np.eye(n1) * _PHASE1_EPS
+        f = np.zeros(n1)
+        f[nv] = 1.0
+        Mrows = np.zeros((me + mi, n1))
+        Mrows[:me, :nv] = A
+        Mrows[me:, :nv] = G
+        Mrows[me:, nv] = -1.0
+        sense = np.zeros(n1 + me + mi, dtype=np.int32)
+        sense[n1:n1 + me] = 5
+        minf = np.full(mi, -np.inf)
+        if not (A.flags.writeable or G.flags.writeable):  # kept alive: ids not reused
+            if len(_PHASE1_CACHE) >= 64:
+                _PHASE1_CACHE.clear()
+            _PHASE1_CACHE[(id(A), id(G))] = (A, G, (H, f, Mrows, sense, minf))
+    bu = np.concatenate((program.ub, _INF1, program.b, program.h))
+    bl = np.concatenate((program.lb, _NINF1, program.b, minf))
+    try:  # (DAQP does not write to its arguments; the sense flags are copied)
+        x, _f, flag, info = daqp.solve(H, f, Mrows, bu, bl, sense.copy(), primal_tol=1e-12)
     except Exception as exc:  # noqa: BLE001 - a failure here is "not found"
         return f"phase 1 (DAQP) raised {type(exc).__name__}: {exc}"
     if int(flag) not in (1, 2):
