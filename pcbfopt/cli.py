@@ -180,15 +180,66 @@ def cmd_step(args) -> int:
     return 0
 
 
+def _builtin_inputs(args):
+    """No ``--belief``: the step of the scenario's seeded tracking run at ``--time`` (default
+    :func:`pcbfopt.maps.builtin_time`), see :func:`pcbfopt.maps.builtin_step`."""
+    from .errors import ParameterError
+    from .maps import builtin_step
+
+    if args.state is not None:
+        raise ParameterError.of("--state", args.state,
+                                "only with --belief (without both: the built-in run's step)")
+    sc = _scenario(args.scenario)
+    if args.backend is not None:
+        from dataclasses import replace
+
+        sc = sc.replace(solver=replace(sc.solver, backend=args.backend))
+    t = None if args.time is None else _time(args.time)
+    z, pred, x, t, info = builtin_step(sc, t=t)
+    info["scenario"] = args.scenario or "built-in"
+    return sc, z, pred, x, t, info
+
+
 def cmd_feasibility(args) -> int:
+    """``pcbfopt feasibility``: :func:`pcbfopt.feasibility.analyse` of one step. Without
+    ``--belief`` (and ``--state``), of the scenario's seeded tracking run at ``--time`` (default
+    t*/2): a line on stderr says what it ran on, the JSON has it under ``ran_on``, and
+    ``feasibility.json``, ``feasibility.txt`` and the belief ``belief.npz`` are written to
+    ``--out`` (default ``pcbfopt-out/feasibility``, beside the demo's ``pcbfopt-out/demo``).
+    With ``--belief`` it writes files only when ``--out`` is given."""
     from .feasibility import analyse
 
-    sc, z, pred, x, t = _step_inputs(args)
+    info = None
+    if args.belief is None:
+        sc, z, pred, x, t, info = _builtin_inputs(args)
+        from .maps import describe_builtin
+
+        print(f"pcbfopt feasibility: {describe_builtin(info, args.scenario)}", file=sys.stderr)
+    else:
+        if args.state is None or args.time is None:
+            from .errors import ParameterError
+
+            raise ParameterError.of("--belief", args.belief,
+                                    "with --state X and --time T (or neither: the built-in run)")
+        sc, z, pred, x, t = _step_inputs(args)
     rep = analyse(z, pred, sc, x=x, t=t, beta=args.beta)
+    doc = rep.to_dict()
+    if info is not None:
+        doc["ran_on"] = info
+    out = args.out if args.out is not None or info is None else "pcbfopt-out/feasibility"
+    if out is not None:
+        d = Path(out)
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "feasibility.json").write_text(json.dumps(jsonable(doc), indent=1))
+        (d / "feasibility.txt").write_text(rep.explain() + "\n")
+        z.save(d / "belief.npz")
     if args.json:
-        _emit_json(args, rep.to_dict())
+        _emit_json(args, doc)
     else:
         print(rep.explain())
+    if out is not None:
+        print(f"pcbfopt feasibility: wrote {out}/feasibility.json, feasibility.txt and "
+              "belief.npz", file=sys.stderr)
     return 0
 
 
@@ -252,18 +303,33 @@ def cmd_bench(args) -> int:
 
 
 # --------------------------------------------------------------------------- parser
-def _step_args(p: argparse.ArgumentParser) -> None:
+def _step_args(p: argparse.ArgumentParser, builtin: bool = False) -> None:
+    """The one-step arguments; ``builtin``: --belief, --state, --time optional (without a
+    belief: the scenario's seeded tracking run, its step at --time, default t*/2)."""
     p.add_argument("--scenario", metavar="S.toml", help="scenario TOML (default: built-in)")
-    p.add_argument("--belief", metavar="B.npz", required=True, help="belief file (SPEC §G)")
+    p.add_argument(
+        "--belief",
+        metavar="B.npz",
+        required=not builtin,
+        help="belief file (SPEC §G)" + ("; default: the built-in tracking run's" if builtin
+                                        else ""),
+    )
     p.add_argument(
         "--state",
         metavar="X",
         type=float,
         nargs="+",
-        required=True,
-        help="agent position x_k (n numbers)",
+        required=not builtin,
+        help="agent position x_k (n numbers)" + ("; with --belief" if builtin else ""),
     )
-    p.add_argument("--time", metavar="T", type=float, required=True, help="time t_k")
+    p.add_argument(
+        "--time",
+        metavar="T",
+        type=float,
+        required=not builtin,
+        help="time t_k" + ("; without --belief: the time on the built-in run (default t*/2)"
+                           if builtin else ""),
+    )
     p.add_argument("--backend", metavar="NAME", help="solver backend (see `pcbfopt backends`)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -309,9 +375,18 @@ def build_parser() -> argparse.ArgumentParser:
     _step_args(p)
     p.set_defaults(func=cmd_step)
 
-    p = sub.add_parser("feasibility", help="why one step's program is (in)feasible")
-    _step_args(p)
+    p = sub.add_parser(
+        "feasibility",
+        help="why one step's program is (in)feasible (default: the built-in run at t*/2)",
+    )
+    _step_args(p, builtin=True)
     p.add_argument("--beta", type=float, help="barrier level β (budget='beta', §6)")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="write feasibility.json/.txt and belief.npz here (default without --belief: "
+        "pcbfopt-out/feasibility; with --belief: nothing written)",
+    )
     p.set_defaults(func=cmd_feasibility)
 
     p = sub.add_parser("map", help="feasibility map over (β, ϱ)")

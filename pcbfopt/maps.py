@@ -27,6 +27,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +51,8 @@ __all__ = [
     "feasibility_map",
     "trajectory_map",
     "simulated_states",
+    "builtin_step",
+    "builtin_time",
     "envelope_values",
     "run_map_command",
 ]
@@ -577,6 +580,67 @@ def simulated_states(
     return out
 
 
+#: The built-in step's time, as a fraction of the deadline t*: ``pcbfopt feasibility`` and
+#: ``pcbfopt map --time`` without a belief file analyse the tracking run's belief at
+#: t_k = round(0.5 t* / Δt) Δt (5 s in the default scenario: the observer has seen half the
+#: approach, its belief is neither the prior nor collapsed onto the goal, and the step's
+#: program is decided by the certificates rather than by the deadline).
+BUILTIN_TIME_FRACTION = 0.5
+
+
+def builtin_time(sc: Scenario) -> float:
+    """The built-in step's time t_k = round(:data:`BUILTIN_TIME_FRACTION` t* / Δt) Δt."""
+    return round(BUILTIN_TIME_FRACTION * sc.task.t / sc.dt) * sc.dt
+
+
+def builtin_step(
+    sc: Scenario, *, t: float | None = None, seed: int | None = None
+) -> tuple[Belief, Prediction, np.ndarray, float, dict]:
+    """One step of the seeded tracking run: (z_k, pred_k, x_k, t_k, description).
+
+    The run is :func:`pcbfopt.simulate.simulate` with ``controller="track"`` (u = u_t, the
+    agent of the paper's §6 discussion), seed ``seed`` (default ``sc.simulate.seed``) and the
+    scenario's horizon — the run :func:`simulated_states` walks, whose states ``pcbfopt map``
+    maps. z_k is the observer's belief at step k = round(t / Δt) (t default
+    :func:`builtin_time`), x_k the agent's position there, and pred_k = predict(z_k) with
+    ``numpy.random.default_rng(seed)`` — what ``pcbfopt feasibility --belief`` does with a saved
+    belief, so saving z_k and passing it back gives the same report. The description (a dict:
+    run, seed, N, t, x, horizon) is what the commands print and store as ``ran_on``.
+    """
+    from .observer import predict
+    from .simulate import simulate
+
+    seed = sc.simulate.seed if seed is None else seed
+    t = builtin_time(sc) if t is None else t
+    H = sc.horizon
+    K = int(round(H / sc.dt))
+    if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+        raise ParameterError.of("--time", t, f"a time in [0, {H:g}) s on the built-in run")
+    k = int(round(t / sc.dt))
+    if not 0 <= k < K:
+        raise ParameterError.of("--time", t, f"a time in [0, {H:g}) s on the built-in run")
+    tk = k * sc.dt
+    res = simulate(sc, controller="track", seed=seed, horizon=H, snapshot_times=(tk,))
+    (_, z), = res.snapshots
+    x = res.vector("x")[k].copy()
+    pred = predict(z, res.scenario, np.random.default_rng(seed))
+    info = {"run": "tracking run (controller 'track') of the scenario", "seed": int(seed),
+            "N": int(z.N), "t": float(tk), "x": [float(v) for v in x], "horizon": float(H)}
+    return z, pred, x, float(tk), info
+
+
+def describe_builtin(info: dict, scenario: str | None) -> str:
+    """One line saying what a command without a belief file ran on (printed on stderr)."""
+    where = "the built-in scenario" if scenario is None else f"scenario {scenario!r}"
+    if "t" in info:
+        x = ", ".join(f"{v:.3g}" for v in info["x"])
+        return (f"no --belief: ran on {where}, its seeded tracking run (seed {info['seed']}, "
+                f"N = {info['N']}), the observer's belief at t_k = {info['t']:g} s, "
+                f"x_k = ({x})")
+    return (f"no --belief: ran on {where}, the {info['steps']} steps of its seeded tracking "
+            f"run (seed {info['seed']}, N = {info['N']}, horizon {info['horizon']:g} s)")
+
+
 # ============================================================================ CLI adapter
 def run_map_command(args: Any) -> FeasibilityMap:
     """``pcbfopt map``: compute a map from parsed arguments; write ``map.npz``, ``map.png``
@@ -585,6 +649,11 @@ def run_map_command(args: Any) -> FeasibilityMap:
     Expects the attributes of the CLI's ``map`` parser: scenario, belief, state, time,
     trajectory, betas (lo, hi, count), rhos (lo, hi, count; the second axis), axis, mode,
     scheduler, jobs, out, quiet.
+
+    Without ``--belief`` and ``--state`` the map is of the scenario's seeded tracking run (the
+    built-in scenario unless ``--scenario``): along all its steps (:func:`simulated_states`,
+    as ``--trajectory``), or with ``--time T`` of its step at T (:func:`builtin_step`). Such a
+    run says what it ran on in a line on stderr and in ``map.npz``'s ``meta["ran_on"]``.
     """
     from .belief import Belief
     from .observer import predict
@@ -600,9 +669,19 @@ def run_map_command(args: Any) -> FeasibilityMap:
     jobs = getattr(args, "jobs", -1)
     common = dict(out=args.out, n_jobs=jobs, scheduler=args.scheduler,
                   progress=not args.quiet, **axis_kw, **ov)
-    if args.trajectory:
+    ran_on = None
+    builtin = args.belief is None and args.state is None
+    if args.trajectory or (builtin and args.time is None):
         states = simulated_states(sc, seed=sc.simulate.seed)
         fmap = trajectory_map(states, sc, betas=betas, **common)
+        if builtin and not args.trajectory:
+            z0 = states[0][0]
+            ran_on = {"run": "tracking run (controller 'track') of the scenario",
+                      "seed": int(sc.simulate.seed), "N": int(z0.N), "steps": len(states),
+                      "horizon": float(sc.horizon)}
+    elif builtin:  # --time alone: one step of the built-in run
+        z, pred, x, t, ran_on = builtin_step(sc, t=float(args.time))
+        fmap = feasibility_map(z, pred, sc, x, t, betas=betas, **common)
     else:
         if args.belief is None or args.state is None or args.time is None:
             raise ParameterError.of("--belief/--state/--time", None,
@@ -613,6 +692,11 @@ def run_map_command(args: Any) -> FeasibilityMap:
             raise ParameterError.of("--state", list(args.state), f"{sc.n} numbers")
         pred = predict(z, sc, np.random.default_rng(sc.simulate.seed))
         fmap = feasibility_map(z, pred, sc, x, float(args.time), betas=betas, **common)
+    if ran_on is not None:  # say what the map is of: on stderr and in map.npz's meta
+        ran_on["scenario"] = args.scenario or "built-in"
+        fmap.meta["ran_on"] = ran_on
+        fmap.save_npz(Path(args.out) / "map.npz")
+        print(f"pcbfopt map: {describe_builtin(ran_on, args.scenario)}", file=sys.stderr)
     png = Path(args.out) / "map.png"
     fmap.plot(png)
     fmap.plot(Path(args.out) / "program.png", which="program")

@@ -267,3 +267,114 @@ def test_pcbfopt_demo_command_writes_images(tmp_path):
     for p in pngs:
         data = p.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000, p.name
+
+
+# --------------------------------------------------------------------------- no arguments
+@pytest.fixture(scope="module")
+def builtin_run():
+    """The built-in run rebuilt through the API, independently of pcbfopt.maps.builtin_step:
+    the default scenario's seeded tracking run with every step's belief kept."""
+    from pcbfopt.simulate import simulate
+
+    sc = po.Scenario.default()
+    seed = sc.simulate.seed
+    K = int(round(sc.horizon / sc.dt))
+    res = simulate(sc, controller="track", seed=seed, horizon=sc.horizon,
+                   snapshot_times=[k * sc.dt for k in range(K)])
+    return sc, seed, res
+
+
+def test_feasibility_without_arguments_runs_on_the_builtin_run(builtin_run, tmp_path,
+                                                               monkeypatch, capsys):
+    sc, seed, res = builtin_run
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = run_cli(["feasibility"], capsys)
+    assert rc == 0, err
+    # it says what it ran on, and writes where the demo writes (pcbfopt-out/)
+    assert "built-in scenario" in err and "t_k = 5 s" in err and "seed 0" in err
+    d = tmp_path / "pcbfopt-out" / "feasibility"
+    doc = json.loads((d / "feasibility.json").read_text())
+    assert (d / "feasibility.txt").read_text().strip() == out.strip()
+    # independent reconstruction: the run's belief at t*/2 = 5 s (step 50), analysed directly
+    k = 50
+    tk, z = res.snapshots[k]
+    assert tk == pytest.approx(5.0)
+    x = res.vector("x")[k]
+    pred = po.predict(z, sc, np.random.default_rng(seed))
+    ref = jsonable(po.analyse(z, pred, sc, x=x, t=tk).to_dict())
+    ran_on = doc.pop("ran_on")
+    assert doc == ref
+    assert ran_on["t"] == pytest.approx(5.0) and ran_on["seed"] == seed
+    assert ran_on["N"] == sc.observer.N and ran_on["scenario"] == "built-in"
+    np.testing.assert_array_equal(ran_on["x"], x)
+    zz = po.Belief.load(d / "belief.npz")
+    for f in ("x", "r", "t", "xhat", "P", "logw"):
+        np.testing.assert_array_equal(getattr(zz, f), getattr(z, f))
+    # with arguments it behaves as before: the saved belief gives the same report, no files
+    rc, out2, err2 = run_cli(["feasibility", "--belief", str(d / "belief.npz"), "--state",
+                              *map(repr, x.tolist()), "--time", "5.0"], capsys)
+    assert rc == 0 and out2 == out and "built-in" not in err2
+    assert sorted(p.name for p in (tmp_path / "pcbfopt-out").iterdir()) == ["feasibility"]
+    # --time picks another step of the same run; --json carries ran_on
+    rc, out3, err3 = run_cli(["feasibility", "--time", "2", "--json", "--out",
+                              str(tmp_path / "f2")], capsys)
+    assert rc == 0, err3
+    doc3 = json.loads(out3)
+    tk, z = res.snapshots[20]
+    x = res.vector("x")[20]
+    pred = po.predict(z, sc, np.random.default_rng(seed))
+    assert doc3.pop("ran_on")["t"] == pytest.approx(2.0)
+    assert doc3 == jsonable(po.analyse(z, pred, sc, x=x, t=tk).to_dict())
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--state", "1", "1"], "--state"),
+    (["--belief", "z.npz"], "--belief"),
+    (["--time", "12"], "--time"),
+    (["--time", "-1"], "--time"),
+])
+def test_feasibility_partial_arguments_are_refused(args, needle, tmp_path, monkeypatch,
+                                                   capsys):
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = run_cli(["feasibility", *args], capsys)
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0]
+    assert not (tmp_path / "pcbfopt-out").exists()
+
+
+def test_map_without_arguments_maps_the_builtin_run(builtin_run, tmp_path, monkeypatch,
+                                                    capsys):
+    sc, seed, res = builtin_run
+    monkeypatch.chdir(tmp_path)
+    grid = ["--betas", "0.5", "40", "4", "--rhos", "0.05", "2", "3", "--jobs", "1"]
+    rc, out, err = run_cli(["map", *grid, "--quiet"], capsys)
+    assert rc == 0, err
+    assert "built-in scenario" in err and f"the {len(res.snapshots)} steps" in err
+    d = tmp_path / "pcbfopt-out" / "map"
+    for f in ("map.npz", "map.png", "program.png"):
+        assert (d / f).stat().st_size > 0
+    from pcbfopt.maps import FeasibilityMap, feasibility_map, trajectory_map
+
+    m = FeasibilityMap.load_npz(d / "map.npz")
+    assert m.meta["ran_on"]["steps"] == len(res.snapshots) and m.n_states == len(res.snapshots)
+    # independent reconstruction: every step of the run, one generator for the predictions
+    rng = np.random.default_rng(seed)
+    X = res.vector("x")
+    states = [(z, po.predict(z, sc, rng), X[k], tk) for k, (tk, z) in enumerate(res.snapshots)]
+    betas, rhos = np.linspace(0.5, 40, 4), np.linspace(0.05, 2, 3)
+    ref = trajectory_map(states, sc, betas=betas, rhos=rhos)
+    np.testing.assert_array_equal(m.verdict, ref.verdict)
+    np.testing.assert_array_equal(m.program, ref.program)
+    assert 0 < m.program.mean() < 1  # the grid spans cells with and without a program
+    # --time alone: the one-step map of that step of the run
+    rc, out, err = run_cli(["map", *grid, "--time", "5", "--quiet", "--out", "one"], capsys)
+    assert rc == 0, err
+    assert "t_k = 5 s" in err
+    m1 = FeasibilityMap.load_npz(tmp_path / "one" / "map.npz")
+    tk, z = res.snapshots[50]
+    pred = po.predict(z, sc, np.random.default_rng(seed))
+    ref1 = feasibility_map(z, pred, sc, X[50], tk, betas=betas, rhos=rhos)
+    np.testing.assert_array_equal(m1.verdict, ref1.verdict)
+    for k in ref1.margins:
+        np.testing.assert_array_equal(m1.margins[k], ref1.margins[k])
