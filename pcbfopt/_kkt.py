@@ -20,7 +20,7 @@ import math
 import numba as _nb
 import numpy as np
 
-__all__ = ["primal", "kkt", "stack", "primal_kkt", "kkt_parts", "signed_qp"]
+__all__ = ["primal", "kkt", "stack", "primal_kkt", "kkt_parts", "signed_qp", "figures"]
 
 _JIT = {"cache": True, "error_model": "numpy"}
 
@@ -167,3 +167,63 @@ def signed_qp(E, r, A, b, K, k, spans, x, P, q, Z, w0, w1, lrow, lbnd):
     res, obj, worst, ymax = primal_kkt(E, r, A, b, K, k, spans, x, P, q, Z, w0, w1, none,
                                        ineq, ub, lb, none)
     return ineq, lb, ub, res, obj, worst, ymax
+
+
+@_nb.njit(**_JIT)
+def figures(E, r, A, b, K, k, spans, x, P, q, Z, w0, w1, eq, ineq, ub, lb, lam):
+    """The three optimality figures of :meth:`pcbfopt.program.Program._figures` in one loop
+    (its numpy form, :func:`pcbfopt.program._figures_np`, is the reference):
+    ``(residual, objective, dual residual, dual scale, gap, gap scale)``.
+
+    - residual, objective: :func:`primal` (inf / nan when x is not finite);
+    - dual residual: ``max(‖Z v + q‖∞, max(−w)⁺, max_i (‖λ_i1‖ − λ_i0)⁺)`` — stationarity,
+      the sign of the linear multipliers w = (y_ineq, y_ub, y_lb), the cones' dual membership;
+      its scale ``1 + max_i (|q_i| + Σ_j |Z_ij v_j|)``, the size of the terms row i sums;
+    - gap: ``|xᵀ(Z v + q) + Σ w_j s_j + Σ_i λ_iᵀ(K x + k)_i − y_eqᵀ(A x − b)|``, which equals
+      ``|primal − dual objective|`` (the dual objective ``−½xᵀPx − bᵀy_eq − rᵀw − Σ λ_iᵀk_i``)
+      written in slacks; its scale ``1 + max(|primal objective|, |dual objective|)``.
+
+    The dual figures are nan when a piece has the wrong size, a multiplier is not finite or x
+    is not finite (nan never passes a ``≤`` test)."""
+    res, s, sv, obj = primal(E, r, A, b, K, k, spans, x, P, q)
+    ok, v = stack(x, eq, ineq, ub, lb, lam, w0, w1, Z.shape[1])
+    nan = math.nan
+    if res == math.inf or not ok:
+        return res, obj, nan, nan, nan, nan
+    tot = 0.0
+    for j in range(v.shape[0]):
+        tot += v[j]
+    if not math.isfinite(tot):
+        return res, obj, nan, nan, nan, nan
+    nv = q.shape[0]
+    dres = 0.0
+    dsc = 0.0
+    gap = 0.0
+    for i in range(nv):  # stationarity and its scale
+        e = q[i]
+        a = abs(q[i])
+        for j in range(v.shape[0]):
+            t = Z[i, j] * v[j]
+            e += t
+            a += abs(t)
+        dres = max(dres, abs(e))
+        dsc = max(dsc, a)
+        gap += x[i] * e
+    for j in range(w0, w1):  # sign of the linear multipliers, their complementarity
+        dres = max(dres, -v[j])
+        gap += v[j] * s[j - w0]
+    for i in range(A.shape[0]):
+        e = -b[i]
+        for j in range(nv):
+            e += A[i, j] * x[j]
+        gap -= v[nv + i] * e
+    for c in range(spans.shape[0]):  # the cones' multipliers: dual membership, complementarity
+        o, o1, o2 = spans[c, 0], spans[c, 1], spans[c, 2]
+        q2 = 0.0
+        gap += v[w1 + o] * sv[o]
+        for i in range(o1, o2):
+            q2 += v[w1 + i] * v[w1 + i]
+            gap += v[w1 + i] * sv[i]
+        dres = max(dres, math.sqrt(q2) - v[w1 + o])
+    dobj = obj - gap
+    return res, obj, dres, 1.0 + dsc, abs(gap), 1.0 + max(abs(obj), abs(dobj))

@@ -21,18 +21,20 @@ and calls the backend's native API directly:
 
 Every formula comes from :mod:`pcbfopt.step_program` (:func:`step_objective`,
 :func:`linearised_row`, :func:`step_balls`, :meth:`StepData.empty_reason`) and the result is
-made by :meth:`Solution.from_backend` on the same program the normal path solves, so the
-rules of SPEC §F hold unchanged: ``optimal`` only when pcbfopt's primal residual is ≤
-1e-6 (1 + the largest |right-hand side|), otherwise ``inaccurate``; ``infeasible`` gives
-``u = None``; an empty constraint (ρ_priv undefined or < 0, ϱ(t_{k+1}) < d̄Δt, Δ_r uncertified)
-is ``infeasible`` without a backend call, with the same ``backend_status``.
+made by :meth:`Solution.from_backend` on the same program the normal path solves (one way to
+build a Solution), so the rules of SPEC §F hold unchanged: ``optimal`` only when pcbfopt's
+primal residual, dual residual and duality gap pass (:mod:`pcbfopt.solution`), otherwise
+``inaccurate``; ``infeasible`` gives ``u = None``; an empty constraint (ρ_priv undefined or
+< 0, ϱ(t_{k+1}) < d̄Δt, Δ_r uncertified) is ``infeasible`` without a backend call, with the
+same ``backend_status``.
 
-What the fast path skips: the cone → polytope conversion, the backend's matrix form and, for
-DAQP, the KKT check of the duals. ``verify`` defaults to False for DAQP: it is an exact dual
-active-set solver whose answer is the KKT point of its final active set (its duals are exact,
-and the test suite checks that the verified and unverified answers agree); ``verify=True``
-runs the same check as the normal path (:meth:`Solution.verify_kkt`). For clarabel ``verify``
-defaults to True, as in the normal path.
+What the fast path skips: the cone → polytope conversion and the backend's matrix form. The
+three checks run at every step as on the normal path (one numba call); ``verify`` only adds
+the legacy combined KKT figure ``info["kkt_residual"]`` (:meth:`Solution.verify_kkt`), and
+defaults to False for DAQP, True for clarabel, as before. (Until this change the DAQP fast
+path built its Solution itself, with the primal check only, in ``_solution``/``_finish`` and
+a fused numba kernel; measured side by side, building it through ``from_backend`` on the
+polytope program costs the step a few µs — see the commit message.)
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ import numpy as np
 from .errors import ParameterError
 from .polytope import unit_ball_polytope
 from .program import Program
-from .solution import OPTIMAL_TOL, Solution, Status
+from .solution import Solution, Status
 from .solvers import decide_infeasible
 from .step_program import (
     StepData,
@@ -72,92 +74,12 @@ NATIVE = ("daqp", "clarabel")
 
 _EMPTY = np.zeros(0)
 _EMPTY.setflags(write=False)
-_ADD = np.add.reduce  # the ufunc reductions without ndarray.sum/max's Python wrappers
-_MAX = np.maximum.reduce
+_ADD = np.add.reduce  # the ufunc reduction without ndarray.sum's Python wrapper
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
     a.setflags(write=False)
     return a
-
-
-def _solution(backend: str, status: Status, x: Any, y: dict | None, P: np.ndarray,
-              pdiag: float | None, q: np.ndarray, G: np.ndarray, h: np.ndarray,
-              u_max: float | None, text: str, t_build: float, t_solve: float,
-              info: dict) -> Solution:
-    """:meth:`Solution.from_backend` on the polytope step program, on its small dense arrays.
-
-    The same rules: ``x`` dropped on infeasible/error or when not finite (then ``error``);
-    pcbfopt's primal residual — the largest violation of ``G u ≤ h`` and ``|u_i| ≤ u_max`` —
-    against ``OPTIMAL_TOL · (1 + max(|h|, u_max))`` (``Program.rhs_scale``), ``optimal`` →
-    ``inaccurate`` when it fails. ``pdiag`` is c when ``P = c I`` (the objective is then
-    summed in Python floats). The tests check the result against ``from_backend`` itself.
-    """
-    residual = math.nan
-    xv = u = objective = None
-    if x is not None and status is not Status.infeasible and status is not Status.error:
-        xv = np.asarray(x, dtype=float)
-        if xv is x and not xv.flags.owndata:
-            xv = xv.copy()
-        if xv.ndim != 1:
-            xv = xv.reshape(-1)
-        if xv.shape[0] != q.shape[0]:
-            xv = None
-            if status is Status.optimal or status is Status.inaccurate:
-                status = Status.error
-                text = f"{text} (no finite solution vector returned)".strip()
-        elif not math.isfinite(float(_ADD(xv))):
-            xv = None
-            if status is Status.optimal or status is Status.inaccurate:
-                status = Status.error
-                text = f"{text} (non-finite solution vector)".strip()
-        else:
-            s = G @ xv
-            s -= h
-            residual = max(0.0, float(_MAX(s)))
-            if u_max is not None:
-                residual = max(residual, float(np.abs(xv).max()) - u_max)
-            if pdiag is None:
-                objective = float(xv @ (0.5 * (P @ xv) + q))
-            else:
-                xs = xv.tolist()
-                objective = 0.0
-                for xi, qi in zip(xs, q.tolist(), strict=True):
-                    objective += xi * (0.5 * pdiag * xi + qi)
-            return _finish(backend, status, xv, y, residual, objective, h, u_max, text,
-                           t_build, t_solve, info)
-    if xv is None:
-        y = None
-    sol = object.__new__(Solution)
-    sol.__dict__.update(
-        status=status, x=xv, u=u, mu=None, y=y, objective=objective, backend=backend,
-        backend_status=text, build_time_s=float(t_build), solve_time_s=float(t_solve),
-        primal_residual=residual, info=info,
-    )
-    return sol
-
-
-def _finish(backend: str, status: Status, xv: np.ndarray, y: dict | None, residual: float,
-            objective: float, h: np.ndarray, u_max: float | None, text: str, t_build: float,
-            t_solve: float, info: dict) -> Solution:
-    """The Solution of a finite x (owned, shape (n,)) with its residual and objective
-    computed (by :func:`_solution` or the numba kernel): ``optimal`` → ``inaccurate`` when
-    the residual exceeds ``OPTIMAL_TOL · (1 + max(|h|, u_max))``."""
-    xv.flags.writeable = False
-    # rhs_scale ≥ 1: only a residual above OPTIMAL_TOL needs the scale
-    if status is Status.optimal and residual > OPTIMAL_TOL:
-        scale = float(np.abs(h).max())
-        if u_max is not None:
-            scale = max(scale, u_max)
-        if not residual <= OPTIMAL_TOL * (1.0 + scale):
-            status = Status.inaccurate
-    sol = object.__new__(Solution)
-    sol.__dict__.update({
-        "status": status, "x": xv, "u": xv, "mu": None, "y": y, "objective": objective,
-        "backend": backend, "backend_status": text, "build_time_s": float(t_build),
-        "solve_time_s": float(t_solve), "primal_residual": residual, "info": info,
-    })
-    return sol
 
 
 _STEP: Any = False
@@ -172,12 +94,6 @@ def _step_kernel() -> Any:
 
         _STEP = numba_module("pcbfopt._step_nb")
     return _STEP
-
-
-def _diag(P: np.ndarray) -> float | None:
-    """c when ``P = c I``, else None."""
-    c = float(P[0, 0])
-    return c if np.array_equal(P, c * np.eye(P.shape[0])) else None
 
 
 class _Rows:
@@ -274,6 +190,7 @@ class StepQP:
         self._rows: dict[tuple, _Rows] = {}
         self._bounds: dict[float | None, tuple] = {}
         self._H: dict[int, tuple] = {}
+        self._vforms: dict[tuple, tuple] = {}
         self._names = tuple(f"u{i}" for i in range(self.n))
         if backend == "daqp":
             import daqp
@@ -375,8 +292,30 @@ class StepQP:
         program): rows ``[linearised; ball facets]``, the box as bounds."""
         prog = Program._trusted(P, q, rows.none, _EMPTY, G, h, lb, ub, names=self._names,
                                 polytope_facets=rows.m - rows.lin)
-        prog._cache["u_slice"] = slice(0, self.n)
-        prog._cache["mu_index"] = None
+        cache = prog._cache
+        cache["u_slice"] = slice(0, self.n)
+        cache["mu_index"] = None
+        # The matrices of the checks (Program._vform) depend on the structure only, but for r
+        # (h, then the bounds) and the scale (|q|): made once per structure and bounds, then per
+        # step only r, the scale and, with the linearised row, row 0 of E / column w0 of Z.
+        # Measured: a fresh _vform was about a third of the step's solve (≈ 10 of 30 µs).
+        key = (rows.lin, rows.k, id(lb), id(P))
+        t = self._vforms.get(key)
+        if t is None or t[0] is not lb or t[1] is not P:
+            if len(self._vforms) > 64:
+                self._vforms.clear()
+            form = prog._vform()
+            pmax = max(1.0, float(np.abs(P).max()))
+            self._vforms[key] = (lb, P, form, form[1][h.shape[0]:].copy(), pmax)
+            return prog
+        _, _, (E, r, K, k, spans, Z, w0, w1, big, me, sa), rb, pmax = t
+        if rows.lin:
+            E = E.copy()
+            E[0] = G[0]
+            Z = Z.copy()
+            Z[:, w0] = G[0]
+        cache["vform"] = (E, np.concatenate((h, rb)), K, k, spans, Z, w0, w1,
+                          max(pmax, float(np.abs(q).max())), me, sa)
         return prog
 
     def _daqp(self, P, q, G, h, lb, ub, u_max, rows: _Rows, t_build: float) -> Solution:
@@ -388,8 +327,8 @@ class StepQP:
             bl = rows.bl[u_max] = np.concatenate((lb, rows.minf))
         hit = self._H.get(id(P))
         if hit is None:  # writable, as bl; P is one of step_program's shared constants
-            hit = self._H[id(P)] = (np.array(P), _diag(P), P)
-        H, pdiag, _ = hit
+            hit = self._H[id(P)] = (np.array(P), P)
+        H = hit[0]
         # one daqp.Model (workspace) per structure, bounds and P: set up once, then only
         # f, bupper (and the linearised row) are updated; the settings are set once
         key = (rows.lin, rows.k, u_max, id(P))
@@ -421,39 +360,22 @@ class StepQP:
         info = {"iterations": int(inf.get("iterations", -1)), "facets": m - rows.lin,
                 "fast_path": True}
         text = self._text.get(flag, str(flag))
-        y = None
+        # the normal path's polytope program: its Solution is made by from_backend, as every
+        # backend's (the three checks, dual recovery, the same fields)
+        prog = self._program(P, q, G, h, lb, ub, rows)
         if status is Status.infeasible or status is Status.error:
             # DAQP gives no certificate: pcbfopt's Farkas check on the normal path's polytope
             # program decides infeasible (certificate found) or error (solvers.decide_infeasible)
-            sol = _solution(self.backend, status, None, None, P, pdiag, q, G, h, u_max, text,
-                            t_build, t1 - t0, info)
-            return decide_infeasible(self._program(P, q, G, h, lb, ub, rows), sol)
-        else:
-            lam = inf["lam"]
-            kern = _step_kernel()
-            if (kern is not None and not self.verify and x.__class__ is np.ndarray
-                    and x.dtype == np.float64 and x.shape == (n,) and x.flags.owndata
-                    and lam.__class__ is np.ndarray and lam.shape == (n + m,)):
-                # duals, residual and objective in one numba call (the numpy form below)
-                ineq, lbd, ubd, res, finite, obj = kern.post(
-                    x, lam, G, h, math.nan if u_max is None else u_max,
-                    math.nan if pdiag is None else pdiag, P, q)
-                y = {"eq": _EMPTY, "ineq": ineq, "lb": lbd, "ub": ubd, "soc": []}
-                if finite:
-                    return _finish(self.backend, status, x, y, res, obj, h, u_max, text,
-                                   t_build, t1 - t0, info)
-            else:
-                bd = lam[:n]
-                y = {"eq": _EMPTY, "ineq": np.maximum(lam[n:], 0.0),
-                     "lb": np.maximum(-bd, 0.0), "ub": np.maximum(bd, 0.0), "soc": []}
-        if self.verify:  # the normal path's rules on the normal path's polytope program
-            prog = self._program(P, q, G, h, lb, ub, rows)
-            sol = Solution.from_backend(prog, self.backend, status, x, backend_status=text,
-                                        y=y, build_time_s=t_build, solve_time_s=t1 - t0,
-                                        info=info)
-            return sol.verify_kkt(prog)
-        return _solution(self.backend, status, x, y, P, pdiag, q, G, h, u_max, text, t_build,
-                         t1 - t0, info)
+            sol = Solution.from_backend(prog, self.backend, status, None, backend_status=text,
+                                        build_time_s=t_build, solve_time_s=t1 - t0, info=info)
+            return decide_infeasible(prog, sol)
+        lam = inf["lam"]  # DAQP's multipliers: the bounds (+ upper, − lower), then the rows
+        bd = lam[:n]
+        y = {"eq": _EMPTY, "ineq": np.maximum(lam[n:], 0.0), "lb": np.maximum(-bd, 0.0),
+             "ub": np.maximum(bd, 0.0), "soc": []}
+        sol = Solution.from_backend(prog, self.backend, status, x, backend_status=text, y=y,
+                                    build_time_s=t_build, solve_time_s=t1 - t0, info=info)
+        return sol.verify_kkt(prog) if self.verify else sol
 
     def _clarabel(self, d: StepData, t0: float) -> Solution:
         """Exact cones on one kept ``clarabel.DefaultSolver`` per structure, ``update(q=, b=)``.

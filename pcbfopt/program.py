@@ -115,6 +115,39 @@ def _float_parts(parts: tuple) -> tuple | None:
     return tuple(out)
 
 
+def _figures_np(p: Program, x: np.ndarray, parts: tuple | None) -> tuple:
+    """The numpy form of :func:`pcbfopt._kkt.figures` (the reference of the kernel, and the
+    path without numba): ``(residual, objective, dual residual, dual scale, gap, gap scale)``,
+    the dual four nan without usable duals (``parts`` None or malformed)."""
+    nan = math.nan
+    if x.shape != (p.nv,) or not math.isfinite(float(x.sum())):
+        return math.inf, nan, nan, nan, nan, nan
+    E, r, K, k, spans, Z, w0, w1, big, me, sa = p._cache.get("vform") or p._vform()
+    s = r - E @ x
+    res = max(0.0, -float(s.min())) if s.size else 0.0
+    eqr = p.A @ x - p.b
+    if me:
+        res = max(res, float(np.abs(eqr).max()))
+    sv = K @ x + k
+    for o, o1, o2 in spans:
+        res = max(res, float(np.linalg.norm(sv[o1:o2])) - float(sv[o]))
+    obj = float(x @ (0.5 * (p.P @ x) + p.q))
+    v = None if parts is None else _stack(x, parts, w0, w1, Z.shape[1])
+    if v is None or not np.isfinite(v).all():
+        return res, obj, nan, nan, nan, nan
+    nv = p.nv
+    terms = Z * v  # row i: the terms of the stationarity sum
+    st = p.q + terms.sum(axis=1)
+    dsc = 1.0 + float((np.abs(p.q) + np.abs(terms).sum(axis=1)).max())
+    w = v[w0:w1]
+    lam = v[w1:]
+    dres = max(float(np.abs(st).max()), -float(w.min()) if w.size else 0.0)
+    gap = float(x @ st) + float(w @ s) - float(v[nv:w0] @ eqr) + float(lam @ sv)
+    for o, o1, o2 in spans:
+        dres = max(dres, float(np.linalg.norm(lam[o1:o2])) - float(lam[o]))
+    return res, obj, dres, dsc, abs(gap), 1.0 + max(abs(obj), abs(obj - gap))
+
+
 def _ro(a: np.ndarray) -> np.ndarray:
     a.setflags(write=False)
     return a
@@ -452,7 +485,7 @@ class Program:
         arrays are made read-only (they become the program's). Users call ``Program(...)``.
         """
         for a in (P, q, A, b, G, h, lb, ub):
-            a.flags.writeable = False
+            a.setflags(write=False)  # (half the cost of flags.writeable = False: 8 per step)
         prog = object.__new__(cls)
         prog.__dict__.update(
             P=P, q=q, A=A, b=b, G=G, h=h, lb=lb, ub=ub, cones=cones, names=names,
@@ -694,6 +727,27 @@ class Program:
         except (KeyError, ValueError, TypeError, IndexError):
             return res, math.nan
         return res, worst / (big * self.rhs_scale())
+
+    def _figures(self, x: np.ndarray, y: dict | None) -> tuple:
+        """The three optimality figures at ``(x, y)`` and their scales (SPEC §F, the verdict of
+        :meth:`Solution.from_backend`): ``(residual, objective, dual residual, dual scale, gap,
+        gap scale)``; see :func:`pcbfopt._kkt.figures` for the definitions. One numba call
+        (numpy without numba); the dual four are nan when ``y`` is None or malformed, all but
+        the residual (inf) nan when x is not finite. ``x``: float, shape (nv,)."""
+        E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()
+        kern = _KERNELS if _KERNELS is not False else _kernels()
+        parts = None if y is None else _pieces(y, spans)
+        if kern is None:
+            return _figures_np(self, x, parts)
+        if parts is not None:
+            for a in parts:  # what the kernel takes; else converted (or None)
+                if a.__class__ is not _ND or a.dtype is not _F64 or a.ndim != 1:
+                    parts = _float_parts(parts)
+                    break
+        if parts is None:  # (y_ub of size 0 ≠ nv: the kernel reports no duals)
+            parts = (_EMPTY, _EMPTY, _EMPTY, _EMPTY, _EMPTY)
+        return kern.figures(E, r, self.A, self.b, K, k, sa, x, self.P, self.q, Z, w0, w1,
+                            *parts)
 
     def _signed_duals(self, x: np.ndarray, lrow: np.ndarray, lbnd: np.ndarray,
                       checked: bool = False) -> dict | None:

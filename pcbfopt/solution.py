@@ -1,13 +1,24 @@
 """The one result type of every backend (SPEC §F): ``Status`` and ``Solution``.
 
 pcbfopt does not trust a solver's own verdict of optimality. :meth:`Solution.from_backend`
-applies the rules once, for every backend:
+applies the rules once, for every backend, on three figures pcbfopt computes itself
+(:meth:`Program._figures`, one numba call):
 
-- ``optimal`` only when pcbfopt's primal residual (:meth:`Program.residual`, the largest
-  constraint violation) is ≤ ``1e-6 · program.rhs_scale()``; a solver-optimal point that fails
-  this check becomes ``inaccurate``; where the backend returns duals, ``optimal`` also needs
-  pcbfopt's scaled KKT residual (stationarity, dual sign, complementarity) ≤ ``DUAL_TOL`` —
-  this catches a feasible point from a wrong active set, which no primal check can;
+- the primal residual (the largest violation of ``Ax = b``, ``Gx ≤ h``, the bounds and the
+  cones) ≤ ``OPTIMAL_TOL · rhs_scale``;
+- the dual residual (stationarity ``‖Px + q + Aᵀy + Gᵀz − y_lb + y_ub − Σ(c λ0 + Fᵀλ1)‖∞``,
+  with negative inequality multipliers and multipliers outside the dual cone counted)
+  ≤ ``DUAL_TOL · dual scale`` (1 + the largest sum of |terms| of one stationarity row);
+- the duality gap ``|primal − dual objective|`` ≤ ``GAP_TOL · (1 + max(|primal|, |dual|))``.
+
+``optimal`` iff all three pass; otherwise ``inaccurate``, with the failing check in
+``backend_status`` and ``info["verdict"]``. Where the backend's duals are missing, malformed
+or fail, pcbfopt recovers them from x (:func:`pcbfopt._duals.recover`, least squares on the
+active set) and judges those (``info["duals_recovered"]``). Why these checks: a primal check
+alone passes a feasible point from a wrong active set; the gap bounds the objective error of
+a feasible x by weak duality (``f(x) − p* ≤ gap`` for dual-feasible duals), so a 1e-5
+relative objective error cannot pass the 1e-6 gap tolerance.
+
 - on ``infeasible`` (and ``error``) ``x``, ``u`` and ``mu`` are None — never the finite garbage
   some solvers return (OSQP fills 2.1e9);
 - a backend exception becomes ``error`` with the exception's message (:meth:`Solution.failed`).
@@ -25,24 +36,40 @@ import numpy as np
 if TYPE_CHECKING:
     from .program import Program
 
-__all__ = ["Status", "Solution", "OPTIMAL_TOL", "DUAL_TOL", "kkt_residual"]
+__all__ = ["Status", "Solution", "OPTIMAL_TOL", "DUAL_TOL", "GAP_TOL", "KKT_TOL",
+           "kkt_residual"]
 
 _ND = np.ndarray
 _F64 = np.dtype(np.float64)
 
 OPTIMAL_TOL = 1e-6
-"""Relative primal-residual tolerance of ``optimal``: residual ≤ OPTIMAL_TOL · rhs_scale."""
+"""Primal tolerance of ``optimal``: residual ≤ OPTIMAL_TOL · rhs_scale (1 + the largest |right-hand
+side|)."""
 
-DUAL_TOL = 1e-5
-"""Relative KKT tolerance applied when a backend returns duals (see :func:`kkt_residual`)."""
+DUAL_TOL = 1e-6
+"""Dual-residual tolerance of ``optimal``: dual residual ≤ DUAL_TOL · dual scale, the scale
+``1 + max_i (|q_i| + Σ_j |Z_ij v_j|)`` (the size of the terms stationarity row i sums: a relative
+error on the terms, not on their near-zero sum)."""
+
+GAP_TOL = 1e-6
+"""Duality-gap tolerance of ``optimal``: ``|primal − dual objective| ≤ GAP_TOL · (1 +
+max(|primal|, |dual|))``. A feasible x whose objective is 1e-5 too high (relative) has a gap
+≥ 1e-5 · |p*| with any dual-feasible duals (weak duality): 5–10× the tolerance. Not tighter:
+a point the primal check accepts (a violation up to OPTIMAL_TOL · rhs_scale of a constraint
+with a unit multiplier) moves the objective, and so the gap, by about as much."""
+
+KKT_TOL = 1e-5
+"""The tolerance of the legacy combined figure :func:`kkt_residual` (a diagnostic in
+``info["kkt_residual"]``; the verdict uses the three figures above)."""
 
 
 def kkt_residual(program: Program, x: np.ndarray, y: dict) -> float:
     """Largest scaled violation of stationarity, dual sign and complementarity of (x, y).
 
     Uses the sign convention of :attr:`Solution.y`. Scaled by ``(1 + max|q|, |P|, |y|) ·
-    rhs_scale`` so that it is comparable to ``DUAL_TOL``. Infinite bounds carry no multiplier
-    (a nonzero one counts as a violation).
+    rhs_scale`` so that it is comparable to ``KKT_TOL`` (a diagnostic: the verdict of
+    :meth:`Solution.from_backend` uses the three figures of :meth:`Program._figures`).
+    Infinite bounds carry no multiplier (a nonzero one counts as a violation).
     """
     x = np.asarray(x, dtype=float)
     if x.shape != (program.nv,):
@@ -58,6 +85,52 @@ class Status(StrEnum):
     inaccurate = "inaccurate"
     max_iter = "max_iter"
     error = "error"
+
+
+def _passes(program: Program, residual: float, dres: float, dsc: float, gap: float,
+            gsc: float) -> str:
+    """"" when the three figures pass their tolerances, else the first failure, worded."""
+    if not residual <= OPTIMAL_TOL:  # rhs_scale ≥ 1: only a larger residual needs the scale
+        rs = program.rhs_scale()
+        if not residual <= OPTIMAL_TOL * rs:
+            return f"primal residual {residual:.2g} > {OPTIMAL_TOL:g}·{rs:.3g}"
+    if not dres <= DUAL_TOL * dsc:
+        if dres != dres:
+            return "no usable duals"
+        return f"dual residual {dres:.2g} > {DUAL_TOL:g}·{dsc:.3g}"
+    if not gap <= GAP_TOL * gsc:
+        return f"duality gap {gap:.2g} > {GAP_TOL:g}·{gsc:.3g}"
+    return ""
+
+
+def _verdict(program: Program, x: np.ndarray, y: dict | None, residual: float, dres: float,
+             dsc: float, gap: float, gsc: float, info: dict) -> tuple:
+    """``(status, y, dual residual, gap, reason)`` of a backend-optimal finite x: optimal when
+    the three figures pass on the backend's duals, or on duals recovered from x
+    (:func:`pcbfopt._duals.recover`) when the backend's are missing or fail while the primal
+    check passes; else inaccurate with the reason. Records ``info["duals_recovered"]`` and,
+    when inaccurate, ``info["verdict"]``."""
+    why = _passes(program, residual, dres, dsc, gap, gsc)
+    recovered = False
+    if why and not why.startswith("primal"):
+        from ._duals import recover
+
+        yr = recover(program, x)
+        if yr is not None:
+            fr = program._figures(x, yr)
+            why_r = _passes(program, *fr[:1], *fr[2:])
+            if not why_r:
+                y, dres, dsc, gap, gsc = yr, *fr[2:]
+                why, recovered = "", True
+            else:
+                why = f"{why}; recovered duals: {why_r}"
+        else:
+            why = f"{why}; no duals recovered"
+    info["duals_recovered"] = recovered
+    if why:
+        info["verdict"] = why
+        return Status.inaccurate, y, dres, gap, why
+    return Status.optimal, y, dres, gap, ""
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,7 +154,14 @@ class Solution:
     build_time_s, solve_time_s : float — matrix conversion / setup, and the solver call.
     primal_residual : float — pcbfopt's largest constraint violation at ``x`` (``nan`` when
         there is no ``x``).
-    info : dict — extra backend data (iterations, the polytope facet count, …).
+    info : dict — extra backend data (iterations, the polytope facet count, …) and pcbfopt's
+        ``duals_recovered`` (True when y was recovered from x, see :mod:`pcbfopt._duals`),
+        ``verdict`` (the failed check of an ``inaccurate`` answer, with the figure and its
+        scaled tolerance).
+    dual_residual : float — pcbfopt's dual residual at ``(x, y)``, unscaled (stationarity, dual
+        sign, dual cone; see the module); ``nan`` without usable duals.
+    duality_gap : float — ``|primal − dual objective|`` at ``(x, y)``, unscaled; ``nan``
+        without usable duals.
     """
 
     status: Status
@@ -96,6 +176,8 @@ class Solution:
     solve_time_s: float
     primal_residual: float
     info: dict = field(default_factory=dict)
+    dual_residual: float = math.nan
+    duality_gap: float = math.nan
 
     @property
     def ok(self) -> bool:
@@ -118,9 +200,13 @@ class Solution:
     ) -> Solution:
         """Apply pcbfopt's rules to a backend's raw answer.
 
-        ``raw_status`` is the backend's verdict mapped through its ``STATUS_MAP``. The residual
-        is computed here; ``optimal`` is downgraded to ``inaccurate`` when it fails the check,
-        and ``x`` is dropped on ``infeasible``/``error`` or when it is not a finite vector.
+        ``raw_status`` is the backend's verdict mapped through its ``STATUS_MAP``. The three
+        figures (primal residual, dual residual, duality gap) are computed here at ``(x, y)``
+        for every status that keeps x; a backend ``optimal`` stays ``optimal`` only when all
+        three pass their tolerances, on ``y`` or on duals recovered from x (see the module),
+        else it becomes ``inaccurate``. ``x`` is dropped on ``infeasible``/``error`` or when it
+        is not a finite vector. The fast path (:class:`pcbfopt.fast_step.StepQP`) builds its
+        Solutions here too.
         """
         status = raw_status if raw_status.__class__ is Status else Status(raw_status)
         xv: np.ndarray | None = None
@@ -135,6 +221,8 @@ class Solution:
                     xv = xv.reshape(-1)
             if xv.shape[0] != program.P.shape[0]:
                 xv = None
+        info = info if info is not None else {}
+        dres = gap = math.nan
         if xv is None:
             residual = math.nan
             if status is Status.optimal or status is Status.inaccurate:
@@ -143,24 +231,19 @@ class Solution:
             y = None
         else:
             xv.setflags(write=False)
-            if y is not None and status is Status.optimal:
-                # the duals' KKT residual in the same pass (one numba call): verify_kkt, which
-                # follows on a fresh Solution, takes it from the program's cache
-                residual, kkt = program._check(xv, y)  # inf when x is not finite
-                program._cache["last_kkt"] = (xv, y, residual, kkt)
-            else:
-                residual = program._check(xv, None)[0]  # inf when x is not finite
+            residual, objective, dres, dsc, gap, gsc = program._figures(xv, y)
             if residual == math.inf:
                 xv = None
                 y = None
-                residual = math.nan
+                residual = dres = gap = math.nan
                 if status is Status.optimal or status is Status.inaccurate:
                     status = Status.error
                     backend_status = f"{backend_status} (non-finite solution vector)".strip()
-            elif status is Status.optimal and not residual <= OPTIMAL_TOL:
-                # rhs_scale ≥ 1: only a residual above OPTIMAL_TOL (or nan) needs the scale
-                if not residual <= OPTIMAL_TOL * program.rhs_scale():
-                    status = Status.inaccurate
+            elif status is Status.optimal:
+                status, y, dres, gap, why = _verdict(program, xv, y, residual, dres, dsc, gap,
+                                                     gsc, info)
+                if why:
+                    backend_status = f"{backend_status} ({why})".strip()
 
         if xv is None:
             u = mu = objective = None
@@ -171,20 +254,19 @@ class Solution:
                 idx = program.u_index
                 ui = cache["u_slice"] = (slice(0, idx.size) if np.array_equal(
                     idx, np.arange(idx.size)) else idx)
-            u = xv[ui]
+            u = xv if ui.__class__ is slice and ui == slice(0, xv.shape[0]) else xv[ui]
             mi = cache.get("mu_index", -1)
             if mi == -1:
                 mi = cache["mu_index"] = program.mu_index
             mu = None if mi is None else float(xv[mi])
-            last = cache.get("last_objective")  # from the residual check of this very x
-            objective = last[1] if last is not None and last[0] is xv else program._objective(xv)
         sol = object.__new__(cls)
         sol.__dict__.update({
             "status": status, "x": xv, "u": u, "mu": mu, "y": y, "objective": objective,
             "backend": backend, "backend_status": backend_status
             if backend_status.__class__ is str else str(backend_status),
             "build_time_s": float(build_time_s), "solve_time_s": float(solve_time_s),
-            "primal_residual": residual, "info": info if info is not None else {},
+            "primal_residual": residual, "info": info, "dual_residual": dres,
+            "duality_gap": gap,
         })
         return sol
 
@@ -201,30 +283,28 @@ class Solution:
         )
 
     def verify_kkt(self, program: Program) -> Solution:
-        """Downgrade ``optimal`` to ``inaccurate`` when the returned duals fail the KKT check.
+        """Record the legacy combined KKT figure :func:`kkt_residual` in
+        ``info["kkt_residual"]`` (a diagnostic, compared with ``KKT_TOL`` nowhere).
 
-        Applied by the registry (setting ``verify``, default True) to every backend that returns
-        duals: a feasible point from a wrong active set passes the primal check but not this one.
-        Records ``info["kkt_residual"]``. Returns ``self`` (modified in place: call it only on a
-        Solution you have just made).
+        The verdict no longer lives here: :meth:`from_backend` decides ``optimal`` on the
+        three figures for every backend, with or without this call (the registry's ``verify``
+        setting now only controls this record). Returns ``self`` (``info`` updated in place:
+        call it only on a Solution you have just made).
         """
-        if self.status is not Status.optimal or self.y is None or self.x is None:
+        if self.y is None or self.x is None:
             return self
-        last = program._cache.pop("last_kkt", None)  # from from_backend: this very (x, y)
+        last = program._cache.pop("last_kkt", None)  # from a backend's kernel: this (x, y)
         if last is not None and last[0] is self.x and last[1] is self.y:
             kkt = last[3]
         else:
             kkt = program._check(self.x, self.y)[1]
         self.info["kkt_residual"] = kkt
-        if not kkt <= DUAL_TOL:  # nan (malformed duals) fails too
-            object.__setattr__(self, "status", Status.inaccurate)
-            object.__setattr__(self, "backend_status",
-                               f"{self.backend_status} (KKT residual {kkt:.2g} > {DUAL_TOL:g})")
         return self
 
     def __repr__(self) -> str:
         u = None if self.u is None else np.array2string(self.u, precision=6)
         return (
             f"Solution(status={self.status.value}, u={u}, mu={self.mu}, backend={self.backend!r},"
-            f" residual={self.primal_residual:.2g}, solve_time_s={self.solve_time_s:.2g})"
+            f" residual={self.primal_residual:.2g}, dual_residual={self.dual_residual:.2g},"
+            f" gap={self.duality_gap:.2g}, solve_time_s={self.solve_time_s:.2g})"
         )

@@ -20,7 +20,7 @@ from pcbfopt.solvers import available
 
 from pcbfopt.belief import Belief
 from pcbfopt.errors import ParameterError, ProgramError, SolverError
-from pcbfopt.fast_step import StepQP, _solution
+from pcbfopt.fast_step import StepQP
 from pcbfopt.observer import predict
 from pcbfopt.pcbf import certificates
 from pcbfopt.polytope import inscribed_gap
@@ -154,7 +154,9 @@ def test_one_kept_workspace_over_mixed_outcomes():
        status=st.sampled_from([Status.optimal, Status.inaccurate, Status.max_iter,
                                Status.infeasible, Status.error]))
 def test_fast_solution_rules_equal_from_backend(seed, n, box, shift, status):
-    """_solution (small dense arrays) against Solution.from_backend on the normal polytope."""
+    """The fast path's Solution is from_backend's on the normal polytope program: a DAQP answer
+    replaced by a perturbed one (x shifted, the status given) through a stub model gives the
+    same fields as from_backend on the normal path's polytope program with that answer."""
     sc, *_, d = random_data(seed, n, "certified", "track", box, 0.8, 0.8)
     if d.empty_reason() is not None:
         return
@@ -165,16 +167,37 @@ def test_fast_solution_rules_equal_from_backend(seed, n, box, shift, status):
     rng = np.random.default_rng(seed)
     x = np.array(ref0.x) + shift * rng.standard_normal(n) if shift != math.inf else np.full(
         n, np.inf)
-    a = Solution.from_backend(prog, "daqp", status, x.copy(), backend_status="T")
-    b = _solution("daqp", status, x.copy(), None, prog.P, float(prog.P[0, 0]), prog.q, prog.G,
-                  prog.h, box, "T", 0.0, 0.0, {})
-    assert a.status is b.status and a.backend_status == b.backend_status
+    lam = np.concatenate((ref0.y["ub"] - ref0.y["lb"], ref0.y["ineq"]))
+    qp = StepQP(sc, "daqp")
+    flag = {Status.optimal: 1, Status.inaccurate: 1, Status.max_iter: -4,
+            Status.infeasible: -1, Status.error: -2}[status]
+    qp.solve(d)  # the kept model for this structure, then its answer replaced
+
+    class Stub:
+        def update(self, **kw):
+            pass
+
+        def solve(self):
+            return x.copy(), 0.0, flag, {"iterations": 3, "lam": lam.copy()}
+
+    for key in qp._models:
+        qp._models[key] = Stub()
+    b = qp.solve(d)
+    raw = Status.optimal if flag == 1 else qp._status_map[flag]
+    a = Solution.from_backend(prog, "daqp", raw, x.copy(), backend_status=qp._text[flag],
+                              y={"eq": np.zeros(0), "ineq": ref0.y["ineq"], "lb": ref0.y["lb"],
+                                 "ub": ref0.y["ub"], "soc": []})
+    assert a.status is b.status or raw in (Status.infeasible, Status.error)
     if a.x is None:
         assert b.x is None and b.u is None and math.isnan(b.primal_residual)
     else:
-        assert b.primal_residual == pytest.approx(a.primal_residual, rel=1e-12, abs=1e-15)
-        assert b.objective == pytest.approx(a.objective, rel=1e-12, abs=1e-12)
+        assert a.backend_status == b.backend_status
+        # (the fast path's h is formed by its own kernel: equal to rounding)
+        for f in ("primal_residual", "dual_residual", "duality_gap", "objective"):
+            assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-9, abs=1e-12), f
         np.testing.assert_array_equal(a.u, b.u)
+        assert a.info["duals_recovered"] == b.info["duals_recovered"] if a.status in (
+            Status.optimal, Status.inaccurate) and raw is Status.optimal else True
 
 
 # --------------------------------------------------------------------------- empty constraints
