@@ -14,7 +14,7 @@ from types import ModuleType
 
 import numpy as np
 
-__all__ = ["numba_allowed", "numba_module", "flat", "as_tuple"]
+__all__ = ["numba_allowed", "numba_module", "numba_cache_cold", "flat", "as_tuple"]
 
 _LOADED: dict[str, ModuleType | None] = {}
 
@@ -36,6 +36,21 @@ def numba_module(name: str) -> ModuleType | None:
                 mod = None
         _LOADED[name] = mod
     return _LOADED[name]
+
+
+def numba_cache_cold() -> bool:
+    """True when numba's cache holds no compiled certificates' pass (pcbfopt._cloud's largest
+    kernel, compiled by every run that computes certificates): the next such run compiles the
+    kernels (the first run after an installation, or with an empty ``NUMBA_CACHE_DIR``). Only
+    the cache index's presence is checked, so a kernel whose source changed reads as warm; it
+    imports numba (not pcbfopt's kernels' compiled code). False without numba."""
+    if numba_module("pcbfopt._cloud") is None:
+        return False
+    d = _LOADED["pcbfopt._cloud"]._pass_kernels[0]
+    try:
+        return not os.path.exists(d._cache._cache_file._index_path)
+    except AttributeError:  # pragma: no cover - another numba's cache layout
+        return False
 
 
 # ------------------------------------------------------------ argument forms of the kernels

@@ -66,6 +66,117 @@ def _one(sc: Scenario, agent: str, observer: str, seed: int, opts: dict) -> Any:
     return simulate(sca, controller=ctl, seed=seed, observer=observer, **opts)
 
 
+# ------------------------------------------------------------------ first run: numpy, compile aside
+WARMUP_GROUPS = ("filter", "solver")
+"""The demo's numba kernels in two groups (:func:`_warm`): ``"filter"`` — the observer's
+fused predict and update, the certificates' passes (pcbfopt._cloud) and the Chebyshev centre;
+``"solver"`` — the step program's checks (pcbfopt._kkt) and the backend's compiled parts
+(clarabel's polish).
+
+First run (numba's cache empty, :func:`pcbfopt._optional.numba_cache_cold`): compiling them
+took ~8 min of one core on the 2-core machine here under load (~2 min unloaded), against a
+~1 min demo, and every loky worker compiled them again. So a first ``run_demo`` runs its
+workers on the numpy paths (``PCBFOPT_NO_NUMBA=1`` in their environment; the numpy twins are
+tested equal to the kernels; measured the numpy demo at 1.2x the warm one, 70 s vs 59 s) and
+starts one background process at the lowest CPU priority (:func:`compile_in_background`) that
+compiles both groups into the cache for later runs."""
+
+
+def _warm(sc: Scenario, group: str, observers: Sequence[str]) -> tuple[str, float]:
+    """Run a 3-step slice of the demo's work in this process so that the kernels of ``group``
+    are compiled (first run) or loaded from numba's cache; results are discarded.
+
+    ``"filter"``: a tracking run against each observer (observer kernels, certificates for the
+    log, the exact KL); ``"solver"``: a privacy-agent run with the observer's and the
+    certificates' numpy paths switched on for its duration, so that only the solve path's
+    kernels are compiled. The switches are restored afterwards.
+    """
+    import time as _time
+
+    from . import _kernels, chebyshev, pcbf
+
+    if group not in WARMUP_GROUPS:
+        raise ParameterError.of("group", group, "one of " + ", ".join(map(repr, WARMUP_GROUPS)))
+    t0 = _time.perf_counter()
+    opts = {"horizon": 3 * sc.dt, "exact_kl_every": 1, "exact_kl_samples": 64}
+    if group == "filter":
+        for o in observers:
+            _one(sc, "track", o, 0, opts)
+            _one(sc, "privacy", o, 0, opts)
+    else:
+        saved = (_kernels.enabled, pcbf._use_numba, chebyshev._use_numba)
+        _kernels.enabled = lambda: False  # type: ignore[assignment]
+        pcbf._use_numba = chebyshev._use_numba = False
+        try:
+            _one(sc, "privacy", observers[0], 0, opts)
+        finally:
+            _kernels.enabled, pcbf._use_numba, chebyshev._use_numba = saved
+    return group, _time.perf_counter() - t0
+
+
+def _lock_path() -> Path:
+    import hashlib
+    import os
+    import tempfile
+
+    key = os.environ.get("NUMBA_CACHE_DIR", "") + "|" + str(Path(__file__).resolve().parent)
+    h = hashlib.sha256(key.encode()).hexdigest()[:16]
+    return Path(tempfile.gettempdir()) / f"pcbfopt-numba-compile-{h}.lock"
+
+
+def compiling_in_background() -> bool:
+    """True while a :func:`compile_in_background` process for this cache holds its lock."""
+    import fcntl
+
+    p = _lock_path()
+    if not p.exists():
+        return False
+    with open(p, "a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return True
+        fcntl.flock(fh, fcntl.LOCK_UN)
+    return False
+
+
+def compile_in_background() -> int | None:
+    """Start ``python -m pcbfopt.demo --compile`` at the lowest CPU priority (nice 19), in its
+    own session so that it outlives the command: it compiles :data:`WARMUP_GROUPS` into
+    numba's cache (same ``NUMBA_CACHE_DIR``) for later runs, holding a lock file so that a
+    second run does not start another. Returns its pid (None when one is already running)."""
+    import os
+    import subprocess
+    import sys
+
+    if compiling_in_background():
+        return None
+    env = {k: v for k, v in os.environ.items() if k != "PCBFOPT_NO_NUMBA"}
+    p = subprocess.Popen(  # noqa: S603 - our own module, no shell
+        [sys.executable, "-m", "pcbfopt.demo", "--compile"], env=env,
+        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    return p.pid
+
+
+def _compile_main() -> int:
+    """``python -m pcbfopt.demo --compile``: the background compile (lock held throughout)."""
+    import fcntl
+    import os
+
+    os.nice(19)
+    with open(_lock_path(), "a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return 0  # another one is compiling
+        sc = Scenario.default()
+        for g in WARMUP_GROUPS:
+            _warm(sc, g, list(OBSERVERS))
+    return 0
+
+
 def _median(v: list[float]) -> float:
     a = np.array([x for x in v if x is not None and math.isfinite(x)], dtype=float)
     return float(np.median(a)) if a.size else float("nan")
@@ -211,7 +322,9 @@ def run_demo(
     Returns
     -------
     dict with ``rows`` (:func:`aggregate`), ``table`` (markdown), ``runs`` (per-run summaries),
-    ``figures`` (paths), ``wall_s``, ``out_dir``.
+    ``figures`` (paths), ``wall_s``, ``out_dir``, ``first_run`` (True when numba's cache was
+    empty: the workers ran the numpy paths and :func:`compile_in_background` was started; see
+    :data:`WARMUP_GROUPS`; never with ``n_jobs=1``, which compiles in-process).
     """
     t0 = time.perf_counter()
     sc = Scenario.default() if sc is None else sc
@@ -242,16 +355,30 @@ def run_demo(
             d["log_path"] = out / "logs" / f"{o}_{a}_{s}.csv"
         return d
 
+    import os
+
     from joblib import Parallel, delayed
 
+    from ._optional import numba_allowed, numba_cache_cold
+
     par = Parallel(n_jobs=n_jobs or -1, return_as="generator")
-    gen = par(delayed(_one)(sc, a, o, s, opts(a, o, s)) for a, o, s in jobs)
     results = []
     bar = None
+    # first run (WARMUP_GROUPS): workers on the numpy paths, the kernels compiled aside
+    first = (n_jobs != 1 and numba_allowed() and _has_numba()
+             and (numba_cache_cold() or compiling_in_background()))
+    pid = compile_in_background() if first else None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=len(jobs), desc="demo runs")
+        desc = "demo runs"
+        if first:
+            desc += (" (first run: numpy paths; numba kernels compiling in the background "
+                     "for later runs)")
+        bar = tqdm(total=len(jobs), desc=desc)
+    env_before = os.environ.get("PCBFOPT_NO_NUMBA")
+    if first:
+        os.environ["PCBFOPT_NO_NUMBA"] = "1"  # read by the workers as they start
     try:
         with warnings.catch_warnings():
             # loky restarts a worker whose memory grew by > 300 MB (its leak heuristic), and says
@@ -260,12 +387,18 @@ def run_demo(
             warnings.filterwarnings(
                 "ignore", "A worker stopped while some jobs were given", UserWarning
             )
+            gen = par(delayed(_one)(sc, a, o, s, opts(a, o, s)) for a, o, s in jobs)
             for (a, _o, _s), r in zip(jobs, gen, strict=True):
                 r.summary["agent"] = a
                 results.append(r)
                 if bar is not None:
                     bar.update(1)
     finally:
+        if first:
+            if env_before is None:
+                os.environ.pop("PCBFOPT_NO_NUMBA", None)
+            else:
+                os.environ["PCBFOPT_NO_NUMBA"] = env_before
         if bar is not None:
             bar.close()
 
@@ -287,6 +420,7 @@ def run_demo(
         "seeds": seed_list,
         "N": sc.observer.N,
         "horizon": H,
+        "first_run": bool(first),
     }
     (out / "summary.json").write_text(
         json.dumps({k: v for k, v in summary.items() if k != "table"}, indent=1, default=_json)
@@ -294,7 +428,16 @@ def run_demo(
     if print_table:
         print(table)
         print(f"figures and tables in {out}/ ({wall:.0f} s)")
+        if first:
+            print("first run: the demo ran on numpy; numba's kernels are being compiled in the "
+                  f"background{'' if pid is None else f' (pid {pid})'} for later runs")
     return summary
+
+
+def _has_numba() -> bool:
+    from . import _kernels
+
+    return _kernels.HAVE_NUMBA
 
 
 def _json(v: Any) -> Any:
@@ -384,3 +527,11 @@ def run_simulate_command(args: Any) -> dict[str, Any]:
             print(f"{k:<22} {v:.4g}" if isinstance(v, float) else f"{k:<22} {v}")
         print(f"log, summary and trajectory in {out}/")
     return s
+
+
+if __name__ == "__main__":  # pragma: no cover - the background compile (compile_in_background)
+    import sys
+
+    if sys.argv[1:] == ["--compile"]:
+        sys.exit(_compile_main())
+    sys.exit("usage: python -m pcbfopt.demo --compile")

@@ -81,3 +81,85 @@ def test_simulate_command(tmp_path, capsys):
     assert s["steps"] == 10 and s["observer"] == "robust"
     assert (tmp_path / "log.csv").exists() and (tmp_path / "trajectory.png").exists()
     assert "time_to_inference" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------- first run
+def test_first_run_uses_numpy_workers_and_compiles_aside(tmp_path, capsys, monkeypatch):
+    """A first run (cache cold; here faked) starts the background compile once, says so in
+    the progress bar and the printout, restores the environment, and its runs equal the same
+    runs made directly through simulate (numba in this process) to rounding."""
+    import os
+
+    import pcbfopt._optional as opt
+    import pcbfopt.demo as demo_mod
+    from pcbfopt.demo import agent_scenario
+    from pcbfopt.scenario import Scenario
+    from pcbfopt.simulate import simulate
+
+    calls = []
+    monkeypatch.setattr(opt, "numba_cache_cold", lambda: True)
+    monkeypatch.setattr(demo_mod, "compile_in_background", lambda: calls.append(1) or 4242)
+    env = os.environ.get("PCBFOPT_NO_NUMBA")
+    sc = Scenario.default().with_(observer={"N": 60, "N0": 30})
+    s = run_demo(tmp_path, seeds=1, progress=True, N=60, horizon=0.5, exact_kl_samples=200,
+                 n_jobs=2, plots=False, observers=("paper",))
+    out, err = capsys.readouterr()
+    assert os.environ.get("PCBFOPT_NO_NUMBA") == env
+    from pcbfopt._kernels import enabled
+
+    if enabled():
+        assert calls == [1] and s["first_run"] is True
+        assert "numpy paths" in err and "pid 4242" in out
+    for run in s["runs"]:
+        sca, ctl = agent_scenario(sc, run["agent"])
+        ref = simulate(sca, controller=ctl, seed=0, observer="paper", horizon=0.5,
+                       exact_kl_every=5, exact_kl_samples=200).summary
+        for k in ("exact_kl_end", "H_lower_end", "goal_err_end", "fallback_steps",
+                  "feasible_fraction"):
+            want = ref[k] if ref[k] is None else pytest.approx(ref[k], rel=1e-7, abs=1e-9)
+            assert run[k] == want, (run["agent"], k)
+    # n_jobs = 1 compiles in-process: no background compile, first_run False
+    s1 = run_demo(tmp_path / "one", seeds=1, progress=False, N=60, horizon=0.3,
+                  exact_kl_samples=100, n_jobs=1, plots=False, print_table=False,
+                  observers=("paper",), agents=("track",))
+    assert s1["first_run"] is False and calls == ([1] if enabled() else [])
+
+
+def test_warm_groups_restore_the_switches():
+    from pcbfopt import _kernels, chebyshev, pcbf
+    from pcbfopt.demo import WARMUP_GROUPS, _warm
+    from pcbfopt.scenario import Scenario
+
+    before = (_kernels.enabled, pcbf._use_numba, chebyshev._use_numba)
+    sc = Scenario.default().with_(observer={"N": 60, "N0": 30})
+    for g in WARMUP_GROUPS:
+        assert _warm(sc, g, ["robust"])[0] == g
+        assert (_kernels.enabled, pcbf._use_numba, chebyshev._use_numba) == before
+    with pytest.raises(ParameterError, match="group"):
+        _warm(sc, "all", ["robust"])
+
+
+def test_numba_cache_cold_sees_an_empty_cache(tmp_path):
+    """An empty NUMBA_CACHE_DIR reads cold (a fresh process, nothing compiled in it); this
+    process's cache, after a certificates call wrote or read it, reads warm."""
+    import os
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    import pcbfopt as po
+    from pcbfopt._kernels import enabled
+    from pcbfopt._optional import numba_cache_cold
+
+    code = "from pcbfopt._optional import numba_cache_cold as c; print(c())"
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=300, check=False)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == str(enabled())
+    sc = po.Scenario.default().with_(observer={"N": 40, "N0": 20})
+    z = po.Belief.initial(sc, sc.agent.x0, np.random.default_rng(0))
+    p = po.predict(z, sc, np.random.default_rng(0))
+    po.certificates(z, p, sc, x=sc.agent.x0, t=0.0)
+    assert numba_cache_cold() is False

@@ -1,0 +1,86 @@
+"""The first ``pcbfopt demo`` (empty numba cache) against a warm one, side by side (issue 12).
+
+Each repeat runs ``pcbfopt demo --quiet`` twice in fresh processes with the same new, empty
+``NUMBA_CACHE_DIR``: the first run compiles every numba kernel the demo needs (what a fresh
+``pip install ".[all]"`` sees), the second loads them from that cache. Wall time is the
+subprocess's, interpreter start and imports included. Writes ``first_run_report.md`` next to
+this script (or ``--out``) with the machine description and the load average before each run:
+the machine is shared, so the absolute numbers move with what else runs on it.
+
+    python benchmarks/bench_first_run.py [--repeats 1] [--seeds 3] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import describe_machine  # noqa: E402
+
+
+def _demo(cache: str, out: str, seeds: int) -> float:
+    exe = shutil.which("pcbfopt")
+    cmd = [exe] if exe else [sys.executable, "-m", "pcbfopt.cli"]
+    env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+    t0 = time.perf_counter()
+    r = subprocess.run([*cmd, "demo", "--quiet", "--seeds", str(seeds), "--out", out], env=env,
+                       capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t0
+    if r.returncode != 0:
+        raise SystemExit(f"pcbfopt demo failed (exit {r.returncode}):\n{r.stderr}")
+    return wall
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--seeds", type=int, default=3, help="the demo's --seeds (default 3)")
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent))
+    args = ap.parse_args(argv)
+    rows = []
+    for i in range(args.repeats):
+        with tempfile.TemporaryDirectory(prefix="pcbfopt-first-run-") as tmp:
+            cache = os.path.join(tmp, "numba-cache")
+            os.mkdir(cache)
+            load_cold = os.getloadavg()[0]
+            cold = _demo(cache, os.path.join(tmp, "cold"), args.seeds)
+            load_warm = os.getloadavg()[0]
+            warm = _demo(cache, os.path.join(tmp, "warm"), args.seeds)
+        rows.append((i + 1, cold, warm, load_cold, load_warm))
+        print(f"repeat {i + 1}: first run {cold:.1f} s, warm {warm:.1f} s "
+              f"({cold / warm:.2f}x; load {load_cold:.1f} / {load_warm:.1f})", flush=True)
+    lines = [
+        "# First run against a warm run: `pcbfopt demo`",
+        "",
+        describe_machine("joblib", "clarabel"),
+        "",
+        f"`pcbfopt demo --quiet --seeds {args.seeds}` in a fresh process, first with an empty "
+        "`NUMBA_CACHE_DIR` (every numba kernel compiled: the first run after an installation), "
+        "then again with the cache that run wrote. Wall time of the subprocess. The machine is "
+        "shared with other work: the 1-minute load average before each run is given (2 cores: "
+        "a load above 2 means the runs waited for a core).",
+        "",
+        "| repeat | first run [s] | warm run [s] | first / warm | load (first, warm) |",
+        "|---:|---:|---:|---:|---|",
+        *[f"| {i} | {c:.1f} | {w:.1f} | {c / w:.2f}× | {lc:.1f}, {lw:.1f} |"
+          for i, c, w, lc, lw in rows],
+        "",
+        f"Measured {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} with "
+        "`python benchmarks/bench_first_run.py`.",
+        "",
+    ]
+    out = Path(args.out) / "first_run_report.md"
+    out.write_text("\n".join(lines))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
