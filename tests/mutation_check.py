@@ -5,7 +5,7 @@ Not a test module (pytest collects ``test_*.py`` only); run it from the project 
     python tests/mutation_check.py              # all mutants, numpy paths (PCBFOPT_NO_NUMBA=1)
     python tests/mutation_check.py --list       # the mutants and the tests that must kill them
     python tests/mutation_check.py -k kappa     # the mutants whose name contains "kappa"
-    python tests/mutation_check.py --numba      # with the compiled kernels (compiles once)
+    python tests/mutation_check.py --numba      # with the compiled kernels (compiled first)
 
 How it works: the packages of ``[tool.setuptools] package-dir`` in pyproject.toml, ``tests/``
 and ``pyproject.toml`` are copied to a temporary directory (the working tree is never touched:
