@@ -7,8 +7,8 @@ line (y = x + noise, seeded) for 20 steps; the map is then taken at that step ov
 Timed (medians over ``--repeats`` runs, after one warm-up call that compiles/loads numba's
 cached kernels; the cold first call in a fresh process is reported on its own):
 
-- ``certificates``: :func:`pcbfopt.pcbf.certificates` (one pass over the particles);
-- ``map (from z, pred)``: :func:`pcbfopt.maps.feasibility_map` end to end, certificates
+- ``certificates``: :func:`pcbfopt.pcbf.step.certificates` (one pass over the particles);
+- ``map (from z, pred)``: :func:`pcbfopt.analysis.maps.feasibility_map` end to end, certificates
   included — the number the target is about;
 - ``map (given certs)``: the same with the certificates passed in (the grid alone);
 - the same map for the other analytic configurations (mode paper, interpolation family,
@@ -32,10 +32,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import describe_machine  # noqa: E402
 
-from pcbfopt.belief import Belief  # noqa: E402
-from pcbfopt.maps import feasibility_map  # noqa: E402
-from pcbfopt.observer import predict, step  # noqa: E402
-from pcbfopt.pcbf import certificates  # noqa: E402
+from pcbfopt.observer.belief import Belief  # noqa: E402
+from pcbfopt.analysis.maps import feasibility_map  # noqa: E402
+from pcbfopt.observer.filter import predict, step  # noqa: E402
+from pcbfopt.pcbf.step import certificates  # noqa: E402
 from pcbfopt.scenario import Scenario  # noqa: E402
 
 SIZE = 500
@@ -73,7 +73,7 @@ sys.path.insert(0, {here!r})
 from bench_maps import make_step, SIZE
 import numpy as np
 sc, z, pred, x, t = make_step()
-from pcbfopt.maps import feasibility_map
+from pcbfopt.analysis.maps import feasibility_map
 t0 = time.perf_counter()
 m = feasibility_map(z, pred, sc, x, t, betas=np.geomspace(0.1, 1e4, SIZE),
                     rhos=np.linspace(0, 3, SIZE), privacy="certified")

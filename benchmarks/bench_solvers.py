@@ -17,7 +17,7 @@ columns alike), medians over many repeats of:
   and polytope included); ``generic build+solve`` builds it with ``Program(...)`` instead;
 - ``cvxpy``: the same program written once in cvxpy with parameters (u_nom, centres, radii),
   parameters updated and re-solved on the same backend (where cvxpy has it);
-- ``fast build+solve``: ``pcbfopt.fast_step.StepQP(sc, backend).solve(StepData)`` — the
+- ``fast build+solve``: ``pcbfopt.program.fast_path.StepQP(sc, backend).solve(StepData)`` — the
   per-step fast path (constant matrices built once, right-hand sides filled, native call;
   daqp and clarabel), from the same certificate values.
 
@@ -38,12 +38,12 @@ from typing import Any
 import numpy as np
 import pcbfopt.solvers as solvers
 
-from pcbfopt.fast_step import NATIVE, StepQP
-from pcbfopt.pcbf import Increment
-from pcbfopt.polytope import unit_ball_polytope
-from pcbfopt.program import Program
+from pcbfopt.program.fast_path import NATIVE, StepQP
+from pcbfopt.pcbf.lemma1 import Increment
+from pcbfopt.program.polytope import unit_ball_polytope
+from pcbfopt.program.cone import Program
 from pcbfopt.scenario import Scenario
-from pcbfopt.step_program import StepData, program_from_data
+from pcbfopt.program.builder import StepData, program_from_data
 
 DT = 0.1
 FACETS = 32
@@ -452,7 +452,7 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
     fr = [r for r in rows if r["fast"] is not None]
     if fr:
         lines += ["", "### The per-step fast path (`StepQP`)", "",
-                  "`fast build+solve` is `pcbfopt.fast_step.StepQP(sc, backend).solve(StepData)` "
+                  "`fast build+solve` is `pcbfopt.program.fast_path.StepQP(sc, backend).solve(StepData)` "
                   "from the same certificate values, timed in the same interleaved loop as every "
                   "column above: the constraint matrix (the polytope's unit normals, or "
                   "clarabel's stacked cone rows) is built once per shape, each step fills the "

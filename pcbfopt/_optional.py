@@ -25,7 +25,7 @@ def numba_allowed() -> bool:
 
 
 def numba_module(name: str) -> ModuleType | None:
-    """The numba-compiled module ``name`` (e.g. ``"pcbfopt._kkt"``), imported on first use;
+    """The numba-compiled module ``name`` (e.g. ``"pcbfopt._compiled.kkt"``), imported on first use;
     None when numba is missing or not allowed (then the caller's numpy path runs)."""
     if name not in _LOADED:
         mod = None

@@ -14,7 +14,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from .errors import ParameterError, PcbfError
+from pcbfopt.errors import ParameterError, PcbfError
 
 __all__ = ["SUITES", "benchmark_folder", "run_suites", "plot_results", "run_bench_command"]
 

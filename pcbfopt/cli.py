@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import PcbfError
+from pcbfopt.errors import PcbfError
 
 __all__ = ["main", "jsonable"]
 
@@ -43,13 +43,13 @@ def jsonable(v: Any) -> Any:
 
 # --------------------------------------------------------------------------- shared loading
 def _scenario(path: str | None):
-    from .scenario import Scenario
+    from pcbfopt.scenario import Scenario
 
     return Scenario.default() if path is None else Scenario.from_toml(path)
 
 
 def _state(sc, values: list[float], name: str = "--state") -> np.ndarray:
-    from .errors import ParameterError
+    from pcbfopt.errors import ParameterError
 
     x = np.asarray(values, dtype=np.float64)
     if x.shape != (sc.n,) or not np.all(np.isfinite(x)):
@@ -58,7 +58,7 @@ def _state(sc, values: list[float], name: str = "--state") -> np.ndarray:
 
 
 def _time(t: float) -> float:
-    from .errors import ParameterError
+    from pcbfopt.errors import ParameterError
 
     if not math.isfinite(t) or t < 0:
         raise ParameterError(f"--time {t}: a finite time >= 0")
@@ -66,8 +66,8 @@ def _time(t: float) -> float:
 
 
 def _step_inputs(args):
-    from .belief import Belief
-    from .observer import predict
+    from pcbfopt.observer.belief import Belief
+    from pcbfopt.observer.filter import predict
 
     sc = _scenario(args.scenario)
     if args.backend is not None:
@@ -76,7 +76,7 @@ def _step_inputs(args):
         sc = sc.replace(solver=replace(sc.solver, backend=args.backend))
     z = Belief.load(args.belief)
     if z.n != sc.n:
-        from .errors import ParameterError
+        from pcbfopt.errors import ParameterError
 
         raise ParameterError(
             f"belief file {args.belief!r} has n = {z.n}: the scenario's n = {sc.n}"
@@ -89,7 +89,7 @@ def _step_inputs(args):
 
 # --------------------------------------------------------------------------- commands
 def cmd_step(args) -> int:
-    from .step_program import step_report
+    from pcbfopt.analysis.report import step_report
 
     sc, z, pred, x, t = _step_inputs(args)
     out = step_report(z, pred, sc, x=x, t=t, backend=sc.solver.backend)
@@ -106,7 +106,7 @@ def cmd_step(args) -> int:
 
 
 def cmd_feasibility(args) -> int:
-    from .feasibility import analyse
+    from pcbfopt.analysis.feasibility import analyse
 
     sc, z, pred, x, t = _step_inputs(args)
     rep = analyse(z, pred, sc, x=x, t=t, beta=args.beta)
@@ -118,7 +118,7 @@ def cmd_feasibility(args) -> int:
 
 
 def cmd_backends(args) -> int:
-    from . import solvers
+    from pcbfopt import solvers
 
     rows = [solvers.info(name).as_dict() for name in solvers.known()]
     if args.json:
@@ -135,42 +135,75 @@ def cmd_backends(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .demo import run_demo
+    from pcbfopt.experiments.demo import run_demo
 
     run_demo(Path(args.out), seeds=args.seeds, progress=not args.quiet)
     return 0
 
 
 def cmd_simulate(args) -> int:
-    from .demo import run_simulate_command
+    from pcbfopt.experiments.demo import run_simulate_command
 
     run_simulate_command(args)
     return 0
 
 
 def cmd_map(args) -> int:
-    from .maps import run_map_command
+    from pcbfopt.analysis.maps import run_map_command
 
     run_map_command(args)
     return 0
 
 
 def cmd_mc(args) -> int:
-    from .montecarlo import run_mc_command
+    """``pcbfopt mc [--scenario S.toml] [--draws M] [--seed S] [--jobs J] [--scheduler ADDR]
+    [--out DIR] [--quiet]``: :func:`~pcbfopt.experiments.montecarlo.run_mc` with M episodes
+    per controller; writes ``DIR/mc.csv``, ``DIR/mc.md``, ``DIR/mc.png`` and the resumable
+    chunks, prints the table.
 
-    run_mc_command(args)
+    Optional attributes read when present: ``horizon`` (s, default 1), ``controllers``
+    (list, default track and obfuscate), ``observer`` (default paper), ``mu``, ``chunk``.
+    """
+    from pcbfopt.experiments.montecarlo import run_mc
+    from pcbfopt.experiments.plots import plot_mc
+    from pcbfopt.scenario import Scenario
+
+    path = getattr(args, "scenario", None)
+    sc = Scenario.from_toml(path) if path else None
+    out = Path(getattr(args, "out", None) or "pcbfopt-out/mc")
+    quiet = bool(getattr(args, "quiet", False))
+    jobs = getattr(args, "jobs", None)
+    res = run_mc(
+        sc,
+        episodes=int(getattr(args, "draws", 2000)),
+        horizon=float(getattr(args, "horizon", None) or 1.0),
+        controllers=tuple(getattr(args, "controllers", None) or ("track", "obfuscate")),
+        observer=getattr(args, "observer", None) or "paper",
+        mu=getattr(args, "mu", None),
+        seed=int(getattr(args, "seed", 0) or 0),
+        chunk=int(getattr(args, "chunk", None) or 50),
+        n_jobs=None if jobs in (None, -1) else int(jobs),
+        out_dir=out,
+        scheduler=getattr(args, "scheduler", None),
+        progress=not quiet,
+    )
+    plot_mc(res, out / "mc.png", title=f"{res.config['episodes']} episodes of "
+            f"{res.config['steps']} steps, observer {res.config['observer']}")
+    if not quiet:
+        print(res.to_markdown())
+        print(f"results in {out}/")
     return 0
 
 
 def cmd_audit(args) -> int:
-    from .audit import run_audit_command
+    from pcbfopt.experiments.audit import run_audit_command
 
     run_audit_command(args)
     return 0
 
 
 def cmd_bench(args) -> int:
-    from .bench import run_bench_command
+    from pcbfopt.bench import run_bench_command
 
     run_bench_command(args)
     return 0

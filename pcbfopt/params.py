@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ParameterError
+from pcbfopt.errors import ParameterError
 
 __all__ = [
     "IntentDomain",

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ParameterError
-from .params import (
+from pcbfopt.errors import ParameterError
+from pcbfopt.params import (
     REFERENCES,
     AgentParams,
     Envelope,
@@ -255,7 +255,7 @@ class Scenario:
                 "observer.obs_std", ob["obs_std"], "absent when observer.Delta is given (not both)"
             )
         if "Delta" not in ob:
-            from .params import check_positive
+            from pcbfopt.params import check_positive
 
             s = check_positive("observer.obs_std", ob.pop("obs_std", 0.05))
             ob["Delta"] = s**2 * np.eye(n)

@@ -29,8 +29,8 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from pcbfopt.errors import ParameterError, SolverNotFound
-from pcbfopt.program import Program
-from pcbfopt.solution import Solution, Status
+from pcbfopt.program.cone import Program
+from pcbfopt.program.solution import Solution, Status
 
 __all__ = ["available", "known", "info", "solve", "Solver", "Backend", "BackendInfo"]
 
@@ -287,13 +287,13 @@ def solve(program: Program, backend: str = "clarabel", **settings: Any) -> Solut
         :class:`~pcbfopt.errors.SolverError`), plus ``facets`` (default 32) for the polytope
         that replaces each ball on a QP-only backend, and ``verify`` (default True): check the
         returned duals' KKT conditions before calling a point optimal (see
-        :meth:`~pcbfopt.solution.Solution.verify_kkt`; the KKT residual is computed in the
+        :meth:`~pcbfopt.program.solution.Solution.verify_kkt`; the KKT residual is computed in the
         same numba pass as the primal residual, so False saves only ~1 µs).
 
     Returns
     -------
     Solution
-        ``status`` is pcbfopt's verdict (see :class:`~pcbfopt.solution.Solution`); an exception
+        ``status`` is pcbfopt's verdict (see :class:`~pcbfopt.program.solution.Solution`); an exception
         inside the solver is ``status = error`` with its message.
 
     Raises

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from pcbfopt.program import Program
+from pcbfopt.program.cone import Program
 
 __all__ = ["QPForm", "qp_form", "csc", "light_csc", "triu_csc", "check_settings"]
 

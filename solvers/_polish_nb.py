@@ -3,7 +3,7 @@
 The numpy form is a few dozen small array operations (~10 µs for a step program, a quarter of
 clarabel's own solve); this is the same algorithm, step for step, on the same dense data, used
 when numba is importable. The residual check that ends the polish stays in Python (it is
-pcbfopt's :meth:`~pcbfopt.program.Program.residual`). ``tests/test_backends.py`` checks the two
+pcbfopt's :meth:`~pcbfopt.program.cone.Program.residual`). ``tests/test_backends.py`` checks the two
 forms against each other.
 """
 
@@ -14,7 +14,7 @@ import math
 import numba as _nb
 import numpy as np
 
-from pcbfopt._kkt import primal_kkt as _primal_kkt
+from pcbfopt._compiled.kkt import primal_kkt as _primal_kkt
 
 __all__ = ["polish_core", "cone_duals"]
 
@@ -228,7 +228,7 @@ def polish_core(A, b, P, q, x, z, m_eq, m_nn, soc_dims, tau, gscale):  # noqa: C
 def cone_duals(E, r, A, b, K, k, spans, x, P, q, Z, w0, w1, z, m_eq, m_in, ubi, lbi):
     """pcbfopt's bound duals from clarabel's stacked ``z = (eq, ineq, ub, lb, cones…)`` (the
     finite bounds' entries scattered into zeros of length nv, as ``clarabel_._duals``) and
-    :func:`pcbfopt._kkt.primal_kkt` on ``(x, y)``: ``(ub, lb, residual, objective, worst,
+    :func:`pcbfopt._compiled.kkt.primal_kkt` on ``(x, y)``: ``(ub, lb, residual, objective, worst,
     ymax)``."""
     nv = x.shape[0]
     ub = np.zeros(nv)

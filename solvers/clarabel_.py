@@ -46,8 +46,8 @@ import numpy as np
 
 from pcbfopt._optional import numba_module
 from pcbfopt.errors import SolverError
-from pcbfopt.program import Program
-from pcbfopt.solution import Solution, Status
+from pcbfopt.program.cone import Program
+from pcbfopt.program.solution import Solution, Status
 
 from ._common import check_settings, light_csc
 

@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from pcbfopt.program import Program
-from pcbfopt.solution import Solution, Status
+from pcbfopt.program.cone import Program
+from pcbfopt.program.solution import Solution, Status
 
 from ._common import check_settings, independent_equalities, qp_form
 

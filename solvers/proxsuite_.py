@@ -34,8 +34,8 @@ from typing import Any
 import numpy as np
 
 from pcbfopt.errors import SolverError
-from pcbfopt.program import Program
-from pcbfopt.solution import Solution, Status
+from pcbfopt.program.cone import Program
+from pcbfopt.program.solution import Solution, Status
 
 from ._common import check_settings, qp_form
 

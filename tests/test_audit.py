@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from pcbfopt import audit
+from pcbfopt.experiments import audit
 from pcbfopt.errors import ParameterError
 
 

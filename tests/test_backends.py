@@ -38,9 +38,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pcbfopt.errors import ParameterError, ProgramError, SolverError, SolverNotFound
-from pcbfopt.polytope import inscribed_gap, unit_ball_polytope
-from pcbfopt.program import SOC, Program
-from pcbfopt.solution import Status
+from pcbfopt.program.polytope import inscribed_gap, unit_ball_polytope
+from pcbfopt.program.cone import SOC, Program
+from pcbfopt.program.solution import Status
 
 BACKENDS = solvers.available()
 FACETS = 32
@@ -570,7 +570,7 @@ def test_clarabel_checked_duals_equal_reference(n, seed, box):
     are _duals' split of z, and the kept residual/KKT values are those of the numpy engine."""
     from pcbfopt.solvers import clarabel_
 
-    import pcbfopt.program as prog_mod
+    import pcbfopt.program.cone as prog_mod
 
     kern = clarabel_._polish_kernel()
     if kern is None:

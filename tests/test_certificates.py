@@ -20,11 +20,11 @@ from scipy import integrate
 from scipy.special import logsumexp
 from scipy.stats import chi2, multivariate_normal
 
-from pcbfopt import leakage
-from pcbfopt import pcbf as C
-from pcbfopt.belief import Belief
+from pcbfopt.leakage import bounds as leakage
+from pcbfopt.pcbf import chebyshev as _cheb, common, fused, lemma1, lemma2, sharp, step as pcbf_step, theorem2
+from pcbfopt.observer.belief import Belief
 from pcbfopt.errors import ParameterError
-from pcbfopt.observer import (
+from pcbfopt.observer.filter import (
     effective_sample_size,
     paper_copies,
     predict,
@@ -124,21 +124,21 @@ def test_log_r_and_B_match_a_particle_loop(state, mode) -> None:
     rng = np.random.default_rng(4)
     for _ in range(3):
         y = x + 0.5 * rng.standard_normal(sc.n)
-        lr = C.log_r(z, pred, y, sc, mode)
+        lr = lemma1.log_r(z, pred, y, sc, mode)
         ref = ref_log_r(z, pred, sc, y, mode)
         np.testing.assert_allclose(lr, ref, rtol=1e-9, atol=1e-9)
-        assert C.B(z, pred, y, sc, mode) == pytest.approx(ref_B(z, pred, sc, y, mode), rel=1e-9)
+        assert lemma1.B(z, pred, y, sc, mode) == pytest.approx(ref_B(z, pred, sc, y, mode), rel=1e-9)
     Y = x + rng.standard_normal((4, sc.n))
-    np.testing.assert_allclose(C.log_r(z, pred, Y, sc, mode)[2], C.log_r(z, pred, Y[2], sc, mode))
+    np.testing.assert_allclose(lemma1.log_r(z, pred, Y, sc, mode)[2], lemma1.log_r(z, pred, Y[2], sc, mode))
 
 
 @pytest.mark.parametrize("mode", ["sound", "paper"])
 def test_psi_is_B_at_the_chebyshev_centre_of_the_mode_cloud(state, mode) -> None:
     sc, z, pred, x, t = state
     pts = [(z.xhat if mode == "paper" else pred.a)[j] for j in range(z.N) if z.w[j] > 0]
-    g = C.chebyshev_cloud(z, pred, mode)
+    g = lemma1.chebyshev_cloud(z, pred, mode)
     assert np.max(np.linalg.norm(np.array(pts) - g.center, axis=1)) <= g.radius * (1 + 1e-9)
-    assert C.psi(z, pred, sc, mode) == pytest.approx(ref_B(z, pred, sc, g.center, mode), rel=1e-9)
+    assert lemma1.psi(z, pred, sc, mode) == pytest.approx(ref_B(z, pred, sc, g.center, mode), rel=1e-9)
 
 
 # ----------------------------------------------------------------------------- norms, m, dM
@@ -156,7 +156,7 @@ def test_spectral_norms_match_numpy(n, seed, kind) -> None:
         Q = np.linalg.qr(rng.normal(size=(n, n)))[0]
         A = np.stack([Q @ np.diag([2.0] * (n - 1) + [-7.0]) @ Q.T] * 20)
     ref = np.array([np.linalg.norm(a, 2) for a in A])
-    np.testing.assert_allclose(C.spectral_norms(A), ref, rtol=1e-9, atol=1e-12 * ref.max())
+    np.testing.assert_allclose(lemma1.spectral_norms(A), ref, rtol=1e-9, atol=1e-12 * ref.max())
 
 
 def test_curvature_bounds_loop(state) -> None:
@@ -164,7 +164,7 @@ def test_curvature_bounds_loop(state) -> None:
     sup = [j for j in range(z.N) if z.w[j] > 0]
     m = max(np.linalg.norm(pred.M[j], 2) for j in sup)
     dM = 2 * max(np.linalg.norm(pred.M[j] - pred.M[sup[0]], 2) for j in sup)
-    mm, dd = C.curvature_bounds(pred.M, z.support)
+    mm, dd = lemma1.curvature_bounds(pred.M, z.support)
     assert mm == pytest.approx(m, rel=1e-12)
     assert dd == pytest.approx(dM, rel=1e-9, abs=1e-12 * m)
 
@@ -173,17 +173,17 @@ def test_curvature_bounds_loop(state) -> None:
 def test_increment_bound_holds_on_random_y(state) -> None:
     """|log r_j(y) − log r_j(ȳ)| ≤ g(‖y − ȳ‖) for every j with w > 0 (mode sound)."""
     sc, z, pred, x, t = state
-    g = C.chebyshev_cloud(z, pred, "sound")
-    m, dM = C.curvature_bounds(pred.M, z.support)
+    g = lemma1.chebyshev_cloud(z, pred, "sound")
+    m, dM = lemma1.curvature_bounds(pred.M, z.support)
     k = m * g.diameter + dM * g.radius
     rng = np.random.default_rng(9)
-    base = C.log_r(z, pred, g.center, sc, "sound")[z.support]
+    base = lemma1.log_r(z, pred, g.center, sc, "sound")[z.support]
     for scale in (1e-3, 0.05, 0.5, 3.0, 30.0):
         Y = g.center + scale * rng.standard_normal((40, sc.n))
-        lr = C.log_r(z, pred, Y, sc, "sound")[:, z.support]
+        lr = lemma1.log_r(z, pred, Y, sc, "sound")[:, z.support]
         s = np.linalg.norm(Y - g.center, axis=1)
         lhs = np.max(np.abs(lr - base), axis=1)
-        assert np.all(lhs <= C.increment_bound(s, k, dM) * (1 + 1e-9) + 1e-9)
+        assert np.all(lhs <= lemma1.increment_bound(s, k, dM) * (1 + 1e-9) + 1e-9)
 
 
 @settings(max_examples=60, deadline=None)
@@ -193,25 +193,25 @@ def test_increment_bound_holds_on_random_y(state) -> None:
     v=st.just(0.0) | st.floats(1e-100, 1e6),
 )
 def test_increment_inverse_inverts(k, dM, v) -> None:
-    s = C.increment_bound_inverse(v, k, dM)
+    s = lemma1.increment_bound_inverse(v, k, dM)
     if k == 0 and dM == 0:
         assert s == math.inf
         return
     assert s >= 0
-    assert C.increment_bound(s, k, dM) == pytest.approx(v, rel=1e-9, abs=1e-300)
+    assert lemma1.increment_bound(s, k, dM) == pytest.approx(v, rel=1e-9, abs=1e-300)
 
 
 def test_increment_inverse_edge_cases() -> None:
-    assert C.increment_bound_inverse(-1e-12, 1.0, 1.0) is None
-    assert C.increment_bound_inverse(0.0, 0.0, 0.0) == math.inf
-    assert C.increment_bound_inverse(3.0, 2.0, 0.0) == 1.5
-    assert C.increment_bound_inverse(0.0, 2.0, 5.0) == 0.0
+    assert lemma1.increment_bound_inverse(-1e-12, 1.0, 1.0) is None
+    assert lemma1.increment_bound_inverse(0.0, 0.0, 0.0) == math.inf
+    assert lemma1.increment_bound_inverse(3.0, 2.0, 0.0) == 1.5
+    assert lemma1.increment_bound_inverse(0.0, 2.0, 5.0) == 0.0
     # stable form: no cancellation for tiny v
-    assert C.increment_bound_inverse(1e-20, 1.0, 1e6) == pytest.approx(1e-20, rel=1e-12)
-    G = C.Increment(2.0, 4.0)
+    assert lemma1.increment_bound_inverse(1e-20, 1.0, 1e6) == pytest.approx(1e-20, rel=1e-12)
+    G = lemma1.Increment(2.0, 4.0)
     assert G(1.5) == 2.0 * 1.5 + 2.0 * 1.5**2
     assert G.inverse(G(1.5)) == pytest.approx(1.5)
-    assert C.L_paper(np.diag([0.25, 4.0]), 3.0) == pytest.approx(12.0)
+    assert lemma1.L_paper(np.diag([0.25, 4.0]), 3.0) == pytest.approx(12.0)
 
 
 # ----------------------------------------------------------------------------- κ
@@ -219,7 +219,7 @@ def test_increment_inverse_edge_cases() -> None:
 @pytest.mark.parametrize("d1", [0.5, 0.1, 0.01, 1e-4])
 def test_kappa_bounds_the_chi2_quantile(n, d1) -> None:
     D = np.diag([0.3, 2.0, 0.7][:n])
-    kap = C.kappa_n(d1, D, n)
+    kap = lemma1.kappa_n(d1, D, n)
     assert kap**2 / 2.0 >= chi2.ppf(1 - d1, n)  # Laurent–Massart ≥ the exact quantile
     assert kap == pytest.approx(
         math.sqrt(2.0 * (n + 2 * math.sqrt(n * math.log(1 / d1)) - 2 * math.log(d1)))
@@ -246,7 +246,7 @@ def test_E_pi_gamma_x_2d_against_dblquad(goal) -> None:
         epsabs=1e-13,
         epsrel=1e-11,
     )
-    assert C.E_pi_gamma("x", sc) == pytest.approx(ref, rel=1e-7)
+    assert lemma2.E_pi_gamma("x", sc) == pytest.approx(ref, rel=1e-7)
 
 
 @pytest.mark.parametrize("goal", [[6.0, 4.0, 1.0], [0.0, 0.0, 0.0], [0.0, 0.0, 9.5]])
@@ -270,7 +270,7 @@ def test_E_pi_gamma_x_3d_against_tplquad(goal) -> None:
         lambda u, v: math.sqrt(max(R * R - u * u - v * v, 0.0)),
         epsabs=1e-10, epsrel=1e-8,
     )  # fmt: skip
-    assert C.E_pi_gamma("x", sc) == pytest.approx(ref, rel=1e-6)
+    assert lemma2.E_pi_gamma("x", sc) == pytest.approx(ref, rel=1e-6)
 
 
 @pytest.mark.parametrize("nu", ["r", "t"])
@@ -283,9 +283,9 @@ def test_E_pi_gamma_r_t_against_quad(nu, sig) -> None:
         lambda v: math.exp(-((v - star) ** 2) / (4 * sig * sig)), lo, hi,
         points=[star], epsabs=0, epsrel=1e-12,
     )  # fmt: skip
-    assert C.E_pi_gamma(nu, sc) == pytest.approx(ref / (hi - lo), rel=1e-10)
-    assert C.E_pi_gamma("joint", sc) == pytest.approx(
-        C.E_pi_gamma("x", sc) * C.E_pi_gamma("r", sc) * C.E_pi_gamma("t", sc), rel=1e-14
+    assert lemma2.E_pi_gamma(nu, sc) == pytest.approx(ref / (hi - lo), rel=1e-10)
+    assert lemma2.E_pi_gamma("joint", sc) == pytest.approx(
+        lemma2.E_pi_gamma("x", sc) * lemma2.E_pi_gamma("r", sc) * lemma2.E_pi_gamma("t", sc), rel=1e-14
     )
 
 
@@ -293,7 +293,7 @@ def test_E_pi_gamma_x_monte_carlo_sanity() -> None:
     sc = Scenario.default()
     x, r, t = sc.domain.sample(np.random.default_rng(0), 200000)
     g = np.exp(leakage.log_kernels(x, r, t, sc)["x"])
-    assert C.E_pi_gamma("x", sc) == pytest.approx(g.mean(), abs=4 * g.std() / math.sqrt(len(g)))
+    assert lemma2.E_pi_gamma("x", sc) == pytest.approx(g.mean(), abs=4 * g.std() / math.sqrt(len(g)))
 
 
 # ----------------------------------------------------------------------------- Lemma 2
@@ -308,7 +308,7 @@ def test_top_copies_equal_paper_copies() -> None:
             w[rng.integers(0, N, size=N // 3)] = 0.0
         w = w / w.sum()
         idx, cnt = paper_copies(w, N)
-        sel, cnt2 = C._top_copies(w, N)
+        sel, cnt2 = lemma2._top_copies(w, N)
         a = dict(zip(idx.tolist(), cnt.tolist(), strict=True))
         b = dict(zip(sel.tolist(), cnt2.tolist(), strict=True))
         assert a == b
@@ -340,7 +340,7 @@ def ref_Delta_r(z, pred, sc, y0, mode, kind):
     for j in range(N):
         for f, v in gam(j).items():
             S[f] += w[j] * v
-    E = {f: C.E_pi_gamma(f, sc) for f in A}
+    E = {f: lemma2.E_pi_gamma(f, sc) for f in A}
     d2 = sc.privacy.delta2
     if mode == "paper":
         eps = math.sqrt(math.log(3 / d2) / (2 * N0))
@@ -369,7 +369,7 @@ def test_Delta_r_matches_loop(mode, kind) -> None:
     for seed in range(4):
         sc, z, pred, x, t = make_state(N=80, N0=80, seed=seed, obs_std=0.2)
         y0 = sc.reference(t + sc.dt)
-        dr = C.Delta_r(z, pred, sc, y0, mode=mode, bound=kind)
+        dr = lemma2.Delta_r(z, pred, sc, y0, mode=mode, bound=kind)
         ref, Np = ref_Delta_r(z, pred, sc, y0, mode, kind)
         assert dr.conditional_on_y0 is True
         assert dr.value == pytest.approx(ref, rel=1e-9, abs=1e-12)
@@ -381,16 +381,16 @@ def test_Delta_r_matches_loop(mode, kind) -> None:
 
 def test_Delta_r_zero_without_resampling_and_none_for_jittered_schemes() -> None:
     sc, z, pred, x, t = make_state(N=80, N0=1, seed=0)
-    dr = C.Delta_r(z, pred, sc, x, mode="sound")
+    dr = lemma2.Delta_r(z, pred, sc, x, mode="sound")
     assert not dr.triggered and dr.value == 0.0
     for obs in ({"jitter": 0.1}, {"resampling": "systematic", "jitter": 0.1}):
         sc, z, pred, x, t = make_state(N=80, N0=80, seed=0, **obs)
-        dr = C.Delta_r(z, pred, sc, x, mode="sound")
+        dr = lemma2.Delta_r(z, pred, sc, x, mode="sound")
         assert dr.triggered and dr.value is None and "jitter" in dr.reason
     # systematic without jitter is certified (tests/test_systematic_lemma2.py checks the value)
     for mode in ("sound", "paper"):
         sc, z, pred, x, t = make_state(N=80, N0=80, seed=0, resampling="systematic")
-        dr = C.Delta_r(z, pred, sc, x, mode=mode)
+        dr = lemma2.Delta_r(z, pred, sc, x, mode=mode)
         assert dr.triggered and dr.reason is None and math.isfinite(dr.value)
         assert dr.N_prime == 0
 
@@ -398,7 +398,7 @@ def test_Delta_r_zero_without_resampling_and_none_for_jittered_schemes() -> None
 def test_Delta_r_with_fresh_fraction_counts_the_observers_slots() -> None:
     sc, z, pred, x, t = make_state(N=80, N0=80, seed=1, fresh=0.25)
     y0 = sc.reference(t + sc.dt)
-    dr = C.Delta_r(z, pred, sc, y0, mode="sound")
+    dr = lemma2.Delta_r(z, pred, sc, y0, mode="sound")
     zs = update(z, pred, y0, sc)
     z1 = resample(zs, sc, np.random.default_rng(0), y=y0)
     # the observer's fresh particles are the slots after the copies: count the non-copies
@@ -414,11 +414,11 @@ def test_barrier_sharp_matches_update_and_barrier(state, kind) -> None:
     sc, z, pred, x, t = state
     rng = np.random.default_rng(2)
     Y = x + 0.3 * rng.standard_normal((5, sc.n))
-    got = C.barrier_sharp(z, pred, Y, sc, kind=kind)
+    got = sharp.barrier_sharp(z, pred, Y, sc, kind=kind)
     for k in range(5):
         ref = leakage.barrier(update(z, pred, Y[k], sc), sc, kind=kind)
         assert got[k] == pytest.approx(ref, rel=1e-10, abs=1e-10)
-    assert C.barrier_sharp(z, pred, Y[1], sc, kind=kind) == pytest.approx(got[1])
+    assert sharp.barrier_sharp(z, pred, Y[1], sc, kind=kind) == pytest.approx(got[1])
 
 
 @pytest.mark.parametrize("kind", ["sound", "joint", "paper"])
@@ -426,7 +426,7 @@ def test_barrier_sharp_gradient_finite_differences(state, kind) -> None:
     sc, z, pred, x, t = state
     rng = np.random.default_rng(3)
     Y = x + 0.3 * rng.standard_normal((4, sc.n))
-    G = C.barrier_sharp_gradient(z, pred, Y, sc, kind=kind)
+    G = sharp.barrier_sharp_gradient(z, pred, Y, sc, kind=kind)
     h = 1e-6
     for k in range(4):
         fd = np.empty(sc.n)
@@ -434,11 +434,11 @@ def test_barrier_sharp_gradient_finite_differences(state, kind) -> None:
             e = np.zeros(sc.n)
             e[i] = h
             fd[i] = (
-                C.barrier_sharp(z, pred, Y[k] + e, sc, kind=kind)
-                - C.barrier_sharp(z, pred, Y[k] - e, sc, kind=kind)
+                sharp.barrier_sharp(z, pred, Y[k] + e, sc, kind=kind)
+                - sharp.barrier_sharp(z, pred, Y[k] - e, sc, kind=kind)
             ) / (2 * h)
         np.testing.assert_allclose(G[k], fd, rtol=1e-5, atol=1e-5 * (1 + np.abs(fd).max()))
-    np.testing.assert_allclose(C.barrier_sharp_gradient(z, pred, Y[0], sc, kind=kind), G[0])
+    np.testing.assert_allclose(sharp.barrier_sharp_gradient(z, pred, Y[0], sc, kind=kind), G[0])
 
 
 # ----------------------------------------------------------------------------- fused pass
@@ -446,16 +446,16 @@ def test_barrier_sharp_gradient_finite_differences(state, kind) -> None:
 @pytest.mark.parametrize("mode", ["sound", "paper"])
 def test_fused_pass_equals_numpy_reference(state, mode, chunk, monkeypatch) -> None:
     """One chunk (chunk 0's two sweeps) or many (the one-sweep chunks), both modes."""
-    if not C._cheb._HAVE_NUMBA:
+    if not _cheb._HAVE_NUMBA:
         pytest.skip("numba not installed")
-    from pcbfopt import _kernels
+    from pcbfopt._compiled import observer as _kernels
 
     monkeypatch.setattr(_kernels, "CHUNK", chunk)
     sc, z, pred, x, t = state
-    ybar = C.chebyshev_cloud(z, pred, mode).center
+    ybar = lemma1.chebyshev_cloud(z, pred, mode).center
     y0 = sc.reference(t + sc.dt)
-    a = C._stats_numpy(z, pred, sc, ybar, y0, mode)
-    b = C._stats_numba(z, pred, sc, ybar, y0, mode, int(np.argmax(z.support)))
+    a = fused._stats_numpy(z, pred, sc, ybar, y0, mode)
+    b = fused._stats_numba(z, pred, sc, ybar, y0, mode, int(np.argmax(z.support)))
     for f in ("lse_w", "log_r_max", "log_r_min", "m", "dM", "sum_w2_sharp", "lse_sharp"):
         assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
     for nu in ("x", "r", "t", "joint"):
@@ -467,8 +467,8 @@ def test_fused_pass_equals_numpy_reference(state, mode, chunk, monkeypatch) -> N
     assert a.sum_w2_sharp == pytest.approx(float(ws @ ws), rel=1e-10)
     ref_S = leakage.log_S(zs, sc)
     for use in (True, False):  # z♯(y0): weights, Σw², log S against the observer and leakage
-        monkeypatch.setattr(C, "_use_numba", use)
-        sh = C._sharp(z, pred, sc, y0)
+        monkeypatch.setattr(fused, "_use_numba", use)
+        sh = lemma2._sharp(z, pred, sc, y0)
         np.testing.assert_allclose(sh.w, ws, rtol=1e-9, atol=1e-300)
         assert sh.sum_w2 == pytest.approx(float(ws @ ws), rel=1e-10)
         assert math.floor((1 + 1e-9) / sh.sum_w2) == effective_sample_size(zs)
@@ -480,20 +480,20 @@ def test_fused_pass_equals_numpy_reference(state, mode, chunk, monkeypatch) -> N
 def test_fused_pass_chunked_threaded_and_curvature_norms_match_a_loop(threaded, monkeypatch):
     """Many chunks (threaded or not): the fused pass against the numpy reference, and its
     pruned curvature norms against numpy's eigenvalues particle by particle."""
-    if not C._cheb._HAVE_NUMBA:
+    if not _cheb._HAVE_NUMBA:
         pytest.skip("numba not installed")
-    from pcbfopt import _kernels
+    from pcbfopt._compiled import observer as _kernels
 
     monkeypatch.setattr(_kernels, "CHUNK", 37)
     if threaded:
         monkeypatch.setattr(_kernels, "PARALLEL_MIN_N", 0)
     for n in (2, 3):
         sc, z, pred, x, t = make_state(n=n, N=700, N0=350, seed=5)
-        ybar = C.chebyshev_cloud(z, pred, "sound").center
+        ybar = lemma1.chebyshev_cloud(z, pred, "sound").center
         y0 = sc.reference(t + sc.dt)
-        a = C._stats_numpy(z, pred, sc, ybar, y0, "sound")
+        a = fused._stats_numpy(z, pred, sc, ybar, y0, "sound")
         j1 = int(np.argmax(z.support))
-        b = C._stats_numba(z, pred, sc, ybar, y0, "sound", j1)
+        b = fused._stats_numba(z, pred, sc, ybar, y0, "sound", j1)
         s = z.support
         Ms = 0.5 * (pred.M + np.swapaxes(pred.M, 1, 2))[s]
         m_loop = max(np.abs(np.linalg.eigvalsh(Mj)).max() for Mj in Ms)
@@ -518,9 +518,9 @@ def test_chunk_curvature_norms_match_eigenvalues(n, seed, m, dead, kind) -> None
     """The chunk kernel's curvature norms (bounds maximised on their bit patterns, n = 3 exact
     norms pruned by them) against numpy's eigenvalues over the live particles; dead particles
     (w = 0) carry NaN matrices that must not count, and a live non-finite one sets the flag."""
-    if not C._cheb._HAVE_NUMBA:
+    if not _cheb._HAVE_NUMBA:
         pytest.skip("numba not installed")
-    from pcbfopt import _cloud
+    from pcbfopt._compiled import cloud as _cloud
 
     rng = np.random.default_rng(seed)
     A = rng.normal(size=(m, n, n)) * 10.0 ** rng.uniform(-3, 3)
@@ -555,9 +555,9 @@ def test_fused_pass_sweeps_a_chunk_again_when_its_terms_overflow(where, monkeypa
     exceed them by e^800 (its terms overflow there) is summed again at its own maxima, and the
     result is the numpy reference's (or the first chunk is the light one: nothing overflows,
     and the heavy chunks' sums are taken relative to a shift far below them)."""
-    if not C._cheb._HAVE_NUMBA:
+    if not _cheb._HAVE_NUMBA:
         pytest.skip("numba not installed")
-    from pcbfopt import _kernels
+    from pcbfopt._compiled import observer as _kernels
 
     monkeypatch.setattr(_kernels, "CHUNK", 37)
     for n in (2, 3):
@@ -567,10 +567,10 @@ def test_fused_pass_sweeps_a_chunk_again_when_its_terms_overflow(where, monkeypa
         lw[light] -= 800.0
         lw -= np.logaddexp.reduce(lw)
         z = Belief(z.x, z.r, z.t, z.xhat, z.P, lw)
-        ybar = C.chebyshev_cloud(z, pred, "sound").center
+        ybar = lemma1.chebyshev_cloud(z, pred, "sound").center
         y0 = sc.reference(t + sc.dt)
-        a = C._stats_numpy(z, pred, sc, ybar, y0, "sound")
-        b = C._stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
+        a = fused._stats_numpy(z, pred, sc, ybar, y0, "sound")
+        b = fused._stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
         for f in ("lse_w", "log_r_max", "log_r_min", "m", "dM", "sum_w2_sharp", "lse_sharp"):
             assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
         # v from every kind of chunk: chunk 0, the one-sweep chunks, the swept-again chunk
@@ -585,18 +585,18 @@ def test_fused_pass_sweeps_a_chunk_again_when_its_terms_overflow(where, monkeypa
 def test_fused_pass_kernel_widths_product_and_direct_forms(sigma, monkeypatch) -> None:
     """Narrow kernels (log γ far below 0 at every particle: the kernel families' sums one
     exponential each) and wide ones (the product form E·G): both equal the reference."""
-    if not C._cheb._HAVE_NUMBA:
+    if not _cheb._HAVE_NUMBA:
         pytest.skip("numba not installed")
-    from pcbfopt import _kernels
+    from pcbfopt._compiled import observer as _kernels
 
     monkeypatch.setattr(_kernels, "CHUNK", 37)
     for n in (2, 3):
         sc, z, pred, x, t = make_state(n=n, N=500, N0=250, seed=8, sigma_x=sigma,
                                        sigma_r=sigma, sigma_t=sigma)  # fmt: skip
-        ybar = C.chebyshev_cloud(z, pred, "sound").center
+        ybar = lemma1.chebyshev_cloud(z, pred, "sound").center
         y0 = sc.reference(t + sc.dt)
-        a = C._stats_numpy(z, pred, sc, ybar, y0, "sound")
-        b = C._stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
+        a = fused._stats_numpy(z, pred, sc, ybar, y0, "sound")
+        b = fused._stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
         for f in ("lse_w", "log_r_max", "log_r_min", "sum_w2_sharp", "lse_sharp"):
             assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
         for nu in ("x", "r", "t", "joint"):
@@ -607,33 +607,33 @@ def test_fused_pass_kernel_widths_product_and_direct_forms(sigma, monkeypatch) -
 def test_fused_pass_flags_a_non_finite_particle_in_a_later_chunk(monkeypatch) -> None:
     """A later chunk (summed in one sweep) with a NaN at a particle of w = 0 falls back to the
     reference, and with an inf at a particle of w > 0 is an error, as in the first chunk."""
-    if not C._cheb._HAVE_NUMBA:
+    if not _cheb._HAVE_NUMBA:
         pytest.skip("numba not installed")
-    from pcbfopt import _kernels
+    from pcbfopt._compiled import observer as _kernels
 
     monkeypatch.setattr(_kernels, "CHUNK", 37)
     sc, z, pred, x, t = make_state(n=2, N=300, N0=150, seed=2, zero=0)
     lw = z.logw.copy()
     lw[200] = -np.inf
     z = Belief(z.x, z.r, z.t, z.xhat, z.P, lw)
-    ybar = C.chebyshev_cloud(z, pred, "sound").center
+    ybar = lemma1.chebyshev_cloud(z, pred, "sound").center
     y0 = sc.reference(t + sc.dt)
     a = pred.a.copy()
     a[200] = np.nan
     bad = dataclasses.replace(pred, a=a)
-    got = C._stats_numba(z, bad, sc, ybar, y0, "sound", 0)
-    want = C._stats_numpy(z, pred, sc, ybar, y0, "sound")
+    got = fused._stats_numba(z, bad, sc, ybar, y0, "sound", 0)
+    want = fused._stats_numpy(z, pred, sc, ybar, y0, "sound")
     assert got.log_S_sharp["joint"] == pytest.approx(want.log_S_sharp["joint"], rel=1e-10)
     assert got.log_r_min == pytest.approx(want.log_r_min, rel=1e-10)
     c = pred.c.copy()
     c[150] = np.inf
     with pytest.raises(ParameterError, match="non-finite"):
-        C._stats_numba(z, dataclasses.replace(pred, c=c), sc, ybar, y0, "sound", 0)
+        fused._stats_numba(z, dataclasses.replace(pred, c=c), sc, ybar, y0, "sound", 0)
 
 
 def test_fused_pass_falls_back_when_a_dead_particle_is_not_finite() -> None:
     """A particle with w = 0 and a NaN likelihood is dropped, as by the reference."""
-    if not C._cheb._HAVE_NUMBA:
+    if not _cheb._HAVE_NUMBA:
         pytest.skip("numba not installed")
     sc, z, pred, x, t = make_state(n=2, N=200, N0=100, seed=2)
     j = int(np.flatnonzero(~z.support)[0])
@@ -641,19 +641,19 @@ def test_fused_pass_falls_back_when_a_dead_particle_is_not_finite() -> None:
     a[j] = np.nan
     bad = type(pred)(a=a, M=pred.M, c=pred.c, Pminus=pred.Pminus, Sinv=pred.Sinv,
                      filter=pred.filter)  # fmt: skip
-    ybar = C.chebyshev_cloud(z, pred, "sound").center
+    ybar = lemma1.chebyshev_cloud(z, pred, "sound").center
     y0 = sc.reference(t + sc.dt)
-    got = C._stats_numba(z, bad, sc, ybar, y0, "sound", int(np.argmax(z.support)))
-    want = C._stats_numpy(z, pred, sc, ybar, y0, "sound")
+    got = fused._stats_numba(z, bad, sc, ybar, y0, "sound", int(np.argmax(z.support)))
+    want = fused._stats_numpy(z, pred, sc, ybar, y0, "sound")
     assert got.log_S_sharp["joint"] == pytest.approx(want.log_S_sharp["joint"], rel=1e-10)
     assert got.sum_w2_sharp == pytest.approx(want.sum_w2_sharp, rel=1e-10)
 
 
 def test_log_kernel_sums_match_logsumexp() -> None:
     """The copies' kernel sums (Lemma 2's A_ν) against scipy's logsumexp of the kernel matrix."""
-    if not C._cheb._HAVE_NUMBA:
+    if not _cheb._HAVE_NUMBA:
         pytest.skip("numba not installed")
-    from pcbfopt import _cloud
+    from pcbfopt._compiled import cloud as _cloud
 
     for n in (2, 3):
         sc, z, pred, x, t = make_state(n=n, N=300, N0=150, seed=3)
@@ -662,7 +662,7 @@ def test_log_kernel_sums_match_logsumexp() -> None:
         lc = np.log(rng.integers(1, 9, 120).astype(float))
         th, ob = sc.task, sc.observer
         got = _cloud.log_kernel_sums(lc, idx, z.x, z.r, z.t, th.x, th.r, th.t,
-                                     *C._log_kernel_coefs(ob))  # fmt: skip
+                                     *fused._log_kernel_coefs(ob))  # fmt: skip
         L = leakage.log_kernel_matrix(z.x[idx], z.r[idx], z.t[idx], sc)
         want = logsumexp(lc[None, :] + L, axis=1)
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
@@ -676,9 +676,9 @@ def test_log_kernel_sums_match_logsumexp() -> None:
 def test_copies_kernel_sums_match_paper_copies_and_logsumexp(seed, n, ties, frac) -> None:
     """The fused copies of Lemma 2 (set, counts, A_ν) against the observer's paper_copies (a
     stable sort) and scipy's logsumexp over the kernel matrix, ties at the threshold included."""
-    if not C._cheb._HAVE_NUMBA:
+    if not _cheb._HAVE_NUMBA:
         pytest.skip("numba not installed")
-    from pcbfopt import _cloud
+    from pcbfopt._compiled import cloud as _cloud
 
     sc, z, pred, x, t = _STATES_BY_N[n]
     rng = np.random.default_rng(seed)
@@ -690,7 +690,7 @@ def test_copies_kernel_sums_match_paper_copies_and_logsumexp(seed, n, ties, frac
     k = max(1, int(frac * z.N))
     th, ob = sc.task, sc.observer
     got = _cloud.copies_kernel_sums(w, k, z.N, z.x, z.r, z.t, th.x, th.r, th.t,
-                                    *C._log_kernel_coefs(ob))  # fmt: skip
+                                    *fused._log_kernel_coefs(ob))  # fmt: skip
     assert got is not None
     order = np.argsort(-w, kind="stable")[:k]
     counts = np.floor((1.0 + 1e-12) * w[order] * z.N / w[order].sum()).astype(np.int64)
@@ -704,9 +704,9 @@ def test_copies_kernel_sums_match_paper_copies_and_logsumexp(seed, n, ties, frac
 def test_copies_kernel_sums_hand_over_when_a_kernel_overflows() -> None:
     """A copy whose log-kernel exceeds the heaviest copy's by more than ~709: the fused sums are
     not finite, None is returned, and Δ_r's gathered path gives the logsumexp value."""
-    if not C._cheb._HAVE_NUMBA:
+    if not _cheb._HAVE_NUMBA:
         pytest.skip("numba not installed")
-    from pcbfopt import _cloud
+    from pcbfopt._compiled import cloud as _cloud
 
     sc, z, pred, x, t = _STATES_BY_N[2]
     sc = sc.with_(observer={"sigma_x": 0.01})
@@ -718,9 +718,9 @@ def test_copies_kernel_sums_hand_over_when_a_kernel_overflows() -> None:
     w /= w.sum()
     zz = Belief(X, z.r, z.t, z.xhat, z.P, z.logw)
     th, ob = sc.task, sc.observer
-    args = (zz.x, zz.r, zz.t, th.x, th.r, th.t, *C._log_kernel_coefs(ob))
+    args = (zz.x, zz.r, zz.t, th.x, th.r, th.t, *fused._log_kernel_coefs(ob))
     assert _cloud.copies_kernel_sums(w, z.N, z.N, *args) is None
-    Np, log_A = C._paper_copies_log_A(w, zz, sc, z.N)
+    Np, log_A = lemma2._paper_copies_log_A(w, zz, sc, z.N)
     counts = np.floor((1.0 + 1e-12) * w * z.N / w.sum())
     L = leakage.log_kernel_matrix(X, zz.r, zz.t, sc)
     keep = counts > 0
@@ -732,10 +732,11 @@ def test_copies_kernel_sums_hand_over_when_a_kernel_overflows() -> None:
 def test_certificates_numba_and_numpy_paths_agree(state, monkeypatch) -> None:
     sc, z, pred, x, t = state
     for mode in ("sound", "paper"):
-        monkeypatch.setattr(C, "_use_numba", False)
-        a = C.certificates(z, pred, sc, x, t, mode=mode, beta=0.5)
-        monkeypatch.setattr(C, "_use_numba", C._cheb._HAVE_NUMBA)
-        b = C.certificates(z, pred, sc, x, t, mode=mode, beta=0.5)
+        monkeypatch.setattr(fused, "_use_numba", False)
+        a = pcbf_step.certificates(z, pred, sc, x, t, mode=mode, beta=0.5)
+        monkeypatch.setattr(fused, "_use_numba", _cheb._HAVE_NUMBA)
+        b = pcbf_step.certificates(z, pred, sc, x, t, mode=mode, beta=0.5)
+        a, b = a.to_dict(), b.to_dict()
         assert a.keys() == b.keys()
         for k in a:
             if isinstance(a[k], float):
@@ -749,166 +750,166 @@ def test_certificates_numba_and_numpy_paths_agree(state, monkeypatch) -> None:
 # ----------------------------------------------------------------------------- certificates()
 def test_certificates_keys_and_consistency(state) -> None:
     sc, z, pred, x, t = state
-    d = C.certificates(z, pred, sc, x, t, beta=0.7)
-    assert SPEC_KEYS <= d.keys()
-    assert not ({"status", "u", "mu", "backend", "solve_time_s"} & d.keys())
-    json.dumps(d)  # plain types only
-    assert d["conditional_on_y0"] is True
-    assert d["mode"] == "sound" and d["bound"] == "sound" and d["c_B"] == 1
-    assert d["H_lower"] == pytest.approx(leakage.lower_bound(z, sc, "sound"), rel=1e-10)
+    d = pcbf_step.certificates(z, pred, sc, x, t, beta=0.7)
+    assert SPEC_KEYS <= d.to_dict().keys()
+    assert not ({"status", "u", "mu", "backend", "solve_time_s"} & d.to_dict().keys())
+    assert json.loads(json.dumps(d.to_dict())) == d.to_dict()  # plain types only
+    assert d.conditional_on_y0 is True
+    assert d.mode == "sound" and d.bound == "sound" and d.c_B == 1
+    assert d.H_lower == pytest.approx(leakage.lower_bound(z, sc, "sound"), rel=1e-10)
     ls = leakage.log_S(z, sc)
     for nu in ("x", "r", "t", "joint"):
         assert d[f"log_S_{nu}"] == pytest.approx(ls[nu], rel=1e-10, abs=1e-12)
-    g = C.chebyshev_cloud(z, pred, "sound")
-    np.testing.assert_allclose(d["chebyshev_center"], g.center)
-    assert d["D"] == pytest.approx(g.diameter)
-    assert d["psi"] == pytest.approx(ref_B(z, pred, sc, g.center, "sound"), rel=1e-9)
-    m, dM = C.curvature_bounds(pred.M, z.support)
-    assert d["L"] == d["k"] == pytest.approx(m * g.diameter + dM * g.radius, rel=1e-9)
+    g = lemma1.chebyshev_cloud(z, pred, "sound")
+    np.testing.assert_allclose(d.chebyshev_center, g.center)
+    assert d.D == pytest.approx(g.diameter)
+    assert d.psi == pytest.approx(ref_B(z, pred, sc, g.center, "sound"), rel=1e-9)
+    m, dM = lemma1.curvature_bounds(pred.M, z.support)
+    assert d.L == d.k == pytest.approx(m * g.diameter + dM * g.radius, rel=1e-9)
     xq = sc.reference(t + sc.dt)
-    np.testing.assert_allclose(d["envelope_center"], xq)
-    assert d["envelope_radius"] == pytest.approx(sc.envelope(t + sc.dt) - sc.dbar * sc.dt)
-    assert d["D_q"] == pytest.approx(np.linalg.norm(xq - g.center))
+    np.testing.assert_allclose(d.envelope_center, xq)
+    assert d.envelope_radius == pytest.approx(sc.envelope(t + sc.dt) - sc.dbar * sc.dt)
+    assert d.D_q == pytest.approx(np.linalg.norm(xq - g.center))
     # default: Δ_b at the tracking control u_t (μ = 0)
-    assert d["Delta_b_at"] == "u_t"
-    G = C.Increment(d["k"], d["dM"])
-    assert d["Delta_b"] == pytest.approx(d["psi"] + G(d["D_q"] + d["e"]), rel=1e-12)
-    assert d["A1"] == pytest.approx(d["psi"] + G(d["e"]), rel=1e-12)
-    assert d["A1"] + d["B1"] == pytest.approx(d["Delta_b"], rel=1e-12)
-    assert d["Delta_tot"] == pytest.approx(d["Delta_b"] + d["Delta_r"])
-    assert d["delta_f"] == pytest.approx(1 - 0.99 * 0.99)
-    ut = np.asarray(d["u_t"])
-    e = C.certificates(z, pred, sc, x, t, u=ut)
-    assert e["Delta_b_at"] == "u" and e["Delta_b"] == pytest.approx(d["Delta_b"], rel=1e-12)
-    f = C.certificates(z, pred, sc, x, t, mu=1.0)
-    assert f["Delta_b"] == pytest.approx(d["A1"], rel=1e-12)
+    assert d.Delta_b_at == "u_t"
+    G = lemma1.Increment(d.k, d.dM)
+    assert d.Delta_b == pytest.approx(d.psi + G(d.D_q + d.e), rel=1e-12)
+    assert d.A1 == pytest.approx(d.psi + G(d.e), rel=1e-12)
+    assert d.A1 + d.B1 == pytest.approx(d.Delta_b, rel=1e-12)
+    assert d.Delta_tot == pytest.approx(d.Delta_b + d.Delta_r)
+    assert d.delta_f == pytest.approx(1 - 0.99 * 0.99)
+    ut = np.asarray(d.u_t)
+    e = pcbf_step.certificates(z, pred, sc, x, t, u=ut)
+    assert e.Delta_b_at == "u" and e.Delta_b == pytest.approx(d.Delta_b, rel=1e-12)
+    f = pcbf_step.certificates(z, pred, sc, x, t, mu=1.0)
+    assert f.Delta_b == pytest.approx(d.A1, rel=1e-12)
 
 
 def test_certificates_paper_mode_as_printed(state) -> None:
     sc, z, pred, x, t = state
-    d = C.certificates(z, pred, sc, x, t, mode="paper", mu=0.3)
-    assert d["mode"] == "paper" and d["bound"] == "paper" and d["c_B"] == 3
-    g = C.chebyshev_cloud(z, pred, "paper")
+    d = pcbf_step.certificates(z, pred, sc, x, t, mode="paper", mu=0.3)
+    assert d.mode == "paper" and d.bound == "paper" and d.c_B == 3
+    g = lemma1.chebyshev_cloud(z, pred, "paper")
     L = np.linalg.norm(np.linalg.inv(sc.Delta), 2) * g.diameter
-    assert d["L"] == pytest.approx(L, rel=1e-12)
-    assert d["psi"] == pytest.approx(ref_B(z, pred, sc, g.center, "paper"), rel=1e-9)
-    assert d["A1"] == pytest.approx(3 * (d["psi"] + L * d["e"]), rel=1e-12)
-    assert d["B1"] == pytest.approx(3 * L * d["D_q"], rel=1e-12)
-    assert d["Delta_b"] == pytest.approx(0.3 * d["A1"] + 0.7 * d["B1"], rel=1e-12)
-    assert d["H_lower"] == pytest.approx(leakage.lower_bound(z, sc, "paper"), rel=1e-10)
-    assert d["m"] is None and d["k"] is None
+    assert d.L == pytest.approx(L, rel=1e-12)
+    assert d.psi == pytest.approx(ref_B(z, pred, sc, g.center, "paper"), rel=1e-9)
+    assert d.A1 == pytest.approx(3 * (d.psi + L * d.e), rel=1e-12)
+    assert d.B1 == pytest.approx(3 * L * d.D_q, rel=1e-12)
+    assert d.Delta_b == pytest.approx(0.3 * d.A1 + 0.7 * d.B1, rel=1e-12)
+    assert d.H_lower == pytest.approx(leakage.lower_bound(z, sc, "paper"), rel=1e-10)
+    assert d.m is None and d.k is None
 
 
 def test_mode_override_follows_the_bound_default() -> None:
     sc, z, pred, x, t = make_state()
-    assert C.bound_kind(sc, "paper") == "paper"
+    assert common.bound_kind(sc, "paper") == "paper"
     sj = sc.with_(privacy={"bound": "joint"})
-    assert C.bound_kind(sj, "paper") == "joint"
-    assert C.bound_kind(sj, "sound", bound="paper") == "paper"
-    assert C.c_B("sound", "paper") == 3 and C.c_B("sound", "joint") == 1
-    assert C.c_B("paper", "sound") == 3
+    assert common.bound_kind(sj, "paper") == "joint"
+    assert common.bound_kind(sj, "sound", bound="paper") == "paper"
+    assert lemma1.c_B("sound", "paper") == 3 and lemma1.c_B("sound", "joint") == 1
+    assert lemma1.c_B("paper", "sound") == 3
     sp = sc.with_(privacy={"mode": "paper"})
-    assert C.certificates(z, pred, sp, x, t)["mode"] == "paper"
-    assert C.certificates(z, pred, sp, x, t, mode="sound")["bound"] == "sound"
+    assert pcbf_step.certificates(z, pred, sp, x, t).mode == "paper"
+    assert pcbf_step.certificates(z, pred, sp, x, t, mode="sound").bound == "sound"
 
 
 # ----------------------------------------------------------------------------- Remark 3, §6
 def test_mu_max_and_interval_formulas() -> None:
-    assert C.mu_max(0.5, 0.1, 0.1, 0.0) == 1.0
-    assert C.mu_max(0.5, 0.1, 0.1, 2.0) == pytest.approx(0.245)
-    assert C.mu_max(0.005, 0.1, 0.1, 2.0) < 0
-    assert C.mu_max(5.0, 0.1, 0.1, 2.0) == 1.0
-    assert C.mu_interval(None, 1.0, "sound", Delta_r=0.0, rho_priv=1.0, Dq=1.0) is None
+    assert theorem2.mu_max(0.5, 0.1, 0.1, 0.0) == 1.0
+    assert theorem2.mu_max(0.5, 0.1, 0.1, 2.0) == pytest.approx(0.245)
+    assert theorem2.mu_max(0.005, 0.1, 0.1, 2.0) < 0
+    assert theorem2.mu_max(5.0, 0.1, 0.1, 2.0) == 1.0
+    assert theorem2.mu_interval(None, 1.0, "sound", Delta_r=0.0, rho_priv=1.0, Dq=1.0) is None
     # sound: μ ≥ 1 − ρ/D_q
-    assert C.mu_interval(1.0, 0.9, "sound", Delta_r=0.0, rho_priv=0.5, Dq=2.0) == [0.75, 0.9]
-    assert C.mu_interval(1.0, 0.9, "sound", Delta_r=0.0, rho_priv=3.0, Dq=2.0) == [0.0, 0.9]
-    assert C.mu_interval(1.0, 0.9, "sound", Delta_r=0.0, rho_priv=-0.1, Dq=2.0) == [1.0, 0.0]
-    assert C.mu_interval(1.0, 0.9, "sound", Delta_r=0.0, rho_priv=None, Dq=2.0) == [1.0, 0.0]
-    lo, hi = C.mu_interval(1.0, 0.6, "sound", Delta_r=0.0, rho_priv=0.2, Dq=2.0)
+    assert theorem2.mu_interval(1.0, 0.9, "sound", Delta_r=0.0, rho_priv=0.5, Dq=2.0) == [0.75, 0.9]
+    assert theorem2.mu_interval(1.0, 0.9, "sound", Delta_r=0.0, rho_priv=3.0, Dq=2.0) == [0.0, 0.9]
+    assert theorem2.mu_interval(1.0, 0.9, "sound", Delta_r=0.0, rho_priv=-0.1, Dq=2.0) == [1.0, 0.0]
+    assert theorem2.mu_interval(1.0, 0.9, "sound", Delta_r=0.0, rho_priv=None, Dq=2.0) == [1.0, 0.0]
+    lo, hi = theorem2.mu_interval(1.0, 0.6, "sound", Delta_r=0.0, rho_priv=0.2, Dq=2.0)
     assert lo == 0.9 and hi == 0.6  # empty: lo > hi
     # paper as printed: μ(A1 − B1) ≤ β − Δ_r − B1
-    assert C.mu_interval(5.0, 1.0, "paper", Delta_r=1.0, A1=6.0, B1=2.0) == [0.0, 0.5]
-    assert C.mu_interval(5.0, 1.0, "paper", Delta_r=1.0, A1=2.0, B1=6.0) == [0.5, 1.0]
-    assert C.mu_interval(5.0, 1.0, "paper", Delta_r=1.0, A1=3.0, B1=3.0) == [0.0, 1.0]
-    assert C.mu_interval(1.0, 1.0, "paper", Delta_r=1.0, A1=3.0, B1=3.0) == [1.0, 0.0]
+    assert theorem2.mu_interval(5.0, 1.0, "paper", Delta_r=1.0, A1=6.0, B1=2.0) == [0.0, 0.5]
+    assert theorem2.mu_interval(5.0, 1.0, "paper", Delta_r=1.0, A1=2.0, B1=6.0) == [0.5, 1.0]
+    assert theorem2.mu_interval(5.0, 1.0, "paper", Delta_r=1.0, A1=3.0, B1=3.0) == [0.0, 1.0]
+    assert theorem2.mu_interval(1.0, 1.0, "paper", Delta_r=1.0, A1=3.0, B1=3.0) == [1.0, 0.0]
 
 
 def test_sound_mu_interval_is_where_Delta_tot_is_at_most_beta() -> None:
     sc, z, pred, x, t = make_state(obs_std=1.0, N=60, N0=1)
     sc = sc.with_(task={"envelope": {"rho0": 0.9}})
-    d = C.certificates(z, pred, sc, x, t)
-    beta = d["A1"] + 0.6 * d["B1"]  # feasible for μ close enough to 1
-    d = C.certificates(z, pred, sc, x, t, beta=beta)
-    lo, hi = d["mu_interval"]
+    d = pcbf_step.certificates(z, pred, sc, x, t)
+    beta = d.A1 + 0.6 * d.B1  # feasible for μ close enough to 1
+    d = pcbf_step.certificates(z, pred, sc, x, t, beta=beta)
+    lo, hi = d.mu_interval
     for mu in np.linspace(0, 1, 41):
-        Db = C.certificates(z, pred, sc, x, t, mu=float(mu))["Delta_b"]
+        Db = pcbf_step.certificates(z, pred, sc, x, t, mu=float(mu)).Delta_b
         inside = lo - 1e-9 <= mu <= hi + 1e-9
-        if mu <= d["mu_max"]:
-            assert inside == (Db + d["Delta_r"] <= beta * (1 + 1e-12)), mu
+        if mu <= d.mu_max:
+            assert inside == (Db + d.Delta_r <= beta * (1 + 1e-12)), mu
 
 
 def test_privacy_radius_is_the_budget_ball() -> None:
-    G = C.Increment(3.0, 2.0)
-    rho = C.privacy_radius(10.0, 1.0, 2.0, G, 0.1, 1)
-    assert C.Delta_b_at(np.array([rho, 0.0]), np.zeros(2), 2.0, G, 0.1, 1) + 1.0 == (
+    G = lemma1.Increment(3.0, 2.0)
+    rho = theorem2.privacy_radius(10.0, 1.0, 2.0, G, 0.1, 1)
+    assert lemma1.Delta_b_at(np.array([rho, 0.0]), np.zeros(2), 2.0, G, 0.1, 1) + 1.0 == (
         pytest.approx(10.0)
     )
-    assert C.privacy_radius(10.0, 1.0, 2.0, C.Increment(0.0, 0.0), 0.1, 1) == math.inf
-    assert C.privacy_radius(2.0, 1.0, 2.0, G, 0.1, 1) is None
-    assert C.privacy_radius(10.0, None, 2.0, G, 0.1, 1) is None
-    assert C.privacy_radius(3.01, 1.0, 2.0, G, 0.1, 1) < 0
+    assert theorem2.privacy_radius(10.0, 1.0, 2.0, lemma1.Increment(0.0, 0.0), 0.1, 1) == math.inf
+    assert theorem2.privacy_radius(2.0, 1.0, 2.0, G, 0.1, 1) is None
+    assert theorem2.privacy_radius(10.0, None, 2.0, G, 0.1, 1) is None
+    assert theorem2.privacy_radius(3.01, 1.0, 2.0, G, 0.1, 1) < 0
 
 
 def test_composite_and_horizon_helpers() -> None:
-    assert C.delta_f(0.01, 0.02) == pytest.approx(1 - 0.99 * 0.98)
-    assert C.alpha_thm2(1.0, 4.0) == pytest.approx(0.75)
-    assert C.alpha_thm2(4.0, 4.0) is None
-    assert C.alpha_thm2(1.0, None) is None
-    d = C.per_step_delta(0.05, 20)
+    assert theorem2.delta_f(0.01, 0.02) == pytest.approx(1 - 0.99 * 0.98)
+    assert theorem2.alpha_thm2(1.0, 4.0) == pytest.approx(0.75)
+    assert theorem2.alpha_thm2(4.0, 4.0) is None
+    assert theorem2.alpha_thm2(1.0, None) is None
+    d = theorem2.per_step_delta(0.05, 20)
     assert (1 - d) ** 20 == pytest.approx(0.95)
-    b, p = C.horizon_guarantee(10.0, [1.0, 2.0, 0.5], 0.01)
+    b, p = theorem2.horizon_guarantee(10.0, [1.0, 2.0, 0.5], 0.01)
     assert b == 6.5 and p == pytest.approx(0.99**3)
-    assert C.Delta_tot(1.0, 2.0) == 3.0
+    assert theorem2.Delta_tot(1.0, 2.0) == 3.0
     with pytest.raises(ParameterError, match="H"):
-        C.per_step_delta(0.1, 0)
+        theorem2.per_step_delta(0.1, 0)
     with pytest.raises(ParameterError, match="epsilon"):
-        C.per_step_delta(1.5, 3)
+        theorem2.per_step_delta(1.5, 3)
 
 
 def test_feasibility_reasons() -> None:
     sc, z, pred, x, t = make_state(obs_std=0.05)
-    d = C.certificates(z, pred, sc, x, t, beta=1e-3)
+    d = pcbf_step.certificates(z, pred, sc, x, t, beta=1e-3)
     # tiny Δ: ψ is huge, nothing is certified
-    assert "privacy_radius" in d["reasons"] and not d["feasible"]
-    assert d["privacy_radius"] is None
-    assert "beta_too_small" in d["reasons"] and "mu_interval_empty" in d["reasons"]
+    assert "privacy_radius" in d.reasons and not d.feasible
+    assert d.privacy_radius is None
+    assert "beta_too_small" in d.reasons and "mu_interval_empty" in d.reasons
     # envelope infeasible: ϱ(t1) < d̄Δt
     sc2, z2, pred2, x2, t2 = make_state(obs_std=2.0, N0=1, steps=0, zero=0)
     sc2 = sc2.with_(agent={"dbar": 5.0}, task={"envelope": {"rho0": 0.0}})
-    d2 = C.certificates(z2, pred2, sc2, x2, 0.0)
-    assert "envelope" in d2["reasons"] and d2["envelope_radius"] < 0
-    assert d2["mu_max"] < 0 or d2["D_q"] == 0
+    d2 = pcbf_step.certificates(z2, pred2, sc2, x2, 0.0)
+    assert "envelope" in d2.reasons and d2.envelope_radius < 0
+    assert d2.mu_max < 0 or d2.D_q == 0
     # a generous observation noise and a loose envelope: feasible
     sc3, z3, pred3, x3, t3 = make_state(obs_std=3.0, N0=1, steps=2, zero=0)
     sc3 = sc3.with_(task={"envelope": {"rho0": 0.9}})
-    d3 = C.certificates(z3, pred3, sc3, x3, t3)
-    assert d3["privacy_radius"] is not None
-    if d3["privacy_radius"] >= 0:
-        disjoint = d3["D_q"] > d3["privacy_radius"] + d3["envelope_radius"]
-        assert ("balls_disjoint" in d3["reasons"]) == disjoint
-    d4 = C.certificates(z3, pred3, sc3, x3, t3, beta=d3["b"] + 1.0)
-    assert "barrier_below_beta" in d4["reasons"]
+    d3 = pcbf_step.certificates(z3, pred3, sc3, x3, t3)
+    assert d3.privacy_radius is not None
+    if d3.privacy_radius >= 0:
+        disjoint = d3.D_q > d3.privacy_radius + d3.envelope_radius
+        assert ("balls_disjoint" in d3.reasons) == disjoint
+    d4 = pcbf_step.certificates(z3, pred3, sc3, x3, t3, beta=d3.b + 1.0)
+    assert "barrier_below_beta" in d4.reasons
     # Lemma 2 does not apply to jittered resampling; it does to systematic without jitter
     sc5, z5, pred5, x5, t5 = make_state(N0=120, resampling="systematic", jitter=0.1)
-    d5 = C.certificates(z5, pred5, sc5, x5, t5)
-    assert d5["resampling_triggered"]
-    assert "Delta_r_uncertified" in d5["reasons"] and d5["Delta_r"] is None
-    assert d5["Delta_tot"] is None
+    d5 = pcbf_step.certificates(z5, pred5, sc5, x5, t5)
+    assert d5.resampling_triggered
+    assert "Delta_r_uncertified" in d5.reasons and d5.Delta_r is None
+    assert d5.Delta_tot is None
     sc6 = sc5.with_(observer={"jitter": 0.0})
-    d6 = C.certificates(z5, pred5, sc6, x5, t5)
-    assert d6["resampling_triggered"] and "Delta_r_uncertified" not in d6["reasons"]
-    assert d6["Delta_r"] is not None and d6["Delta_tot"] == pytest.approx(
-        d6["Delta_b"] + d6["Delta_r"]
+    d6 = pcbf_step.certificates(z5, pred5, sc6, x5, t5)
+    assert d6.resampling_triggered and "Delta_r_uncertified" not in d6.reasons
+    assert d6.Delta_r is not None and d6.Delta_tot == pytest.approx(
+        d6.Delta_b + d6.Delta_r
     )
 
 
@@ -934,37 +935,37 @@ def test_bad_inputs_raise_before_work() -> None:
         args = dict(x=x, t=t)
         args.update(kw)
         with pytest.raises(ParameterError, match=field):
-            C.certificates(z, pred, sc, **args)
+            pcbf_step.certificates(z, pred, sc, **args)
     with pytest.raises(ParameterError, match="pred"):
-        C.certificates(z, "pred", sc, x, t)
+        pcbf_step.certificates(z, "pred", sc, x, t)
     with pytest.raises(ParameterError, match="z"):
-        C.certificates(None, pred, sc, x, t)
+        pcbf_step.certificates(None, pred, sc, x, t)
     with pytest.raises(ParameterError, match="sc"):
-        C.certificates(z, pred, {}, x, t)
+        pcbf_step.certificates(z, pred, {}, x, t)
     sc3 = make_state(n=3)[0]
     with pytest.raises(ParameterError, match="z.n"):
-        C.certificates(z, pred, sc3, x, t)
+        pcbf_step.certificates(z, pred, sc3, x, t)
     other = make_state(N=50, N0=10)[2]
     with pytest.raises(ParameterError, match="pred.a"):
-        C.certificates(z, other, sc, x, t)
+        pcbf_step.certificates(z, other, sc, x, t)
     with pytest.raises(ParameterError, match="delta1"):
-        C.kappa_n(1.0, sc.Delta, 2)
+        lemma1.kappa_n(1.0, sc.Delta, 2)
     with pytest.raises(ParameterError, match="nu"):
-        C.E_pi_gamma("s", sc)
+        lemma2.E_pi_gamma("s", sc)
     with pytest.raises(ParameterError, match="y"):
-        C.barrier_sharp(z, pred, np.zeros((2, 3)), sc)
+        sharp.barrier_sharp(z, pred, np.zeros((2, 3)), sc)
     with pytest.raises(ParameterError, match="M"):
-        C.spectral_norms(np.zeros((3, 4, 4)))
+        lemma1.spectral_norms(np.zeros((3, 4, 4)))
 
 
 def test_non_finite_prediction_is_rejected(monkeypatch) -> None:
     sc, z, pred, x, t = make_state(zero=0)
     bad = type(pred)(pred.a, pred.M.copy(), pred.c, pred.Pminus, pred.Sinv, pred.filter)
     bad.M[5, 0, 0] = np.nan
-    for use in (False, C._cheb._HAVE_NUMBA):
-        monkeypatch.setattr(C, "_use_numba", use)
+    for use in (False, _cheb._HAVE_NUMBA):
+        monkeypatch.setattr(fused, "_use_numba", use)
         with pytest.raises(ParameterError, match="non-finite"):
-            C.certificates(z, bad, sc, x, t)
+            pcbf_step.certificates(z, bad, sc, x, t)
 
 
 @pytest.mark.parametrize("n", [2, 3])
@@ -978,7 +979,7 @@ def test_top_copies_equal_paper_copies_with_ties(n) -> None:
         if trial % 2:  # ties: blocks of clones share a weight
             w = np.repeat(w[: N // 8], 8)[:N]
             w /= w.sum()
-        idx, counts = C._top_copies(w, N)
+        idx, counts = lemma2._top_copies(w, N)
         ref_idx, ref_counts = paper_copies(w, N)
         order = np.argsort(ref_idx)
         np.testing.assert_array_equal(idx, ref_idx[order])
@@ -998,9 +999,9 @@ def test_support_scan_matches_numpy(N, n, seed, dead, bad) -> None:
     all w > 0; and, from the extremes' order keys, every coordinate of the cloud finite (NaN of
     either sign, ±inf, and the largest finite values, which are finite), with the extremes
     themselves those of numpy's argmax/argmin when it is."""
-    if not C._cheb._HAVE_NUMBA:
+    if not _cheb._HAVE_NUMBA:
         pytest.skip("numba not installed")
-    from pcbfopt import _cloud
+    from pcbfopt._compiled import cloud as _cloud
 
     rng = np.random.default_rng(seed)
     logw = np.where(rng.random(N) < dead, -np.inf, -rng.random(N))
@@ -1011,12 +1012,12 @@ def test_support_scan_matches_numpy(N, n, seed, dead, bad) -> None:
     alive = np.isfinite(logw)
     assert j1 == (int(np.argmax(alive)) if alive.any() else -1)
     assert every == bool(alive.all())
-    keep = C._cheb._use_numba
+    keep = _cheb._use_numba
     try:
-        C._cheb._use_numba = True
-        core, finite = C._cheb.extremes_and_finite(pts)
+        _cheb._use_numba = True
+        core, finite = _cheb.extremes_and_finite(pts)
     finally:
-        C._cheb._use_numba = keep
+        _cheb._use_numba = keep
     assert finite == bool(np.isfinite(pts).all())
     if finite:
         assert core == set(np.argmax(pts, axis=0).tolist()) | set(np.argmin(pts, axis=0).tolist())

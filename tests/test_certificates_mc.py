@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from scipy.stats import beta as beta_dist
 
-from pcbfopt import leakage
-from pcbfopt import pcbf as C
-from pcbfopt.belief import Belief
-from pcbfopt.observer import log_likelihood, predict, resample, step, update
+from pcbfopt.leakage import bounds as leakage
+from pcbfopt.pcbf import step as pcbf_step
+from pcbfopt.observer.belief import Belief
+from pcbfopt.observer.filter import log_likelihood, predict, resample, step, update
 from pcbfopt.scenario import Scenario
 
 DRAWS = 2000
@@ -71,22 +71,22 @@ STATES = [
 def test_sound_Delta_b_holds_with_probability_1_minus_delta1(n, filt, seed, obs_std) -> None:
     sc, z, pred, x, t = tracked_state(n, filt, seed, obs_std)
     rng = np.random.default_rng(100 + seed)
-    base = C.certificates(z, pred, sc, x, t)
-    ut, up = np.asarray(base["u_t"]), np.asarray(base["u_p"])
-    u_rand = ut + rng.normal(size=n) * 0.5 * base["envelope_radius"] / sc.dt
+    base = pcbf_step.certificates(z, pred, sc, x, t)
+    ut, up = np.asarray(base.u_t), np.asarray(base.u_p)
+    u_rand = ut + rng.normal(size=n) * 0.5 * base.envelope_radius / sc.dt
     b0 = leakage.barrier(z, sc, kind="sound")
-    assert b0 == pytest.approx(base["b"], rel=1e-10)
+    assert b0 == pytest.approx(base.b, rel=1e-10)
     for kw, u in (
         (dict(mu=0.0), ut),
         (dict(mu=0.6), 0.6 * up + 0.4 * ut),
         (dict(u=u_rand), u_rand),
     ):
-        d = C.certificates(z, pred, sc, x, t, **kw)
+        d = pcbf_step.certificates(z, pred, sc, x, t, **kw)
         Y = x + sc.dt * (u + uniform_ball(rng, DRAWS, n, sc.dbar))
         Y = Y + rng.multivariate_normal(np.zeros(n), sc.Delta, size=DRAWS)
         bs = b_sharp_batch(z, pred, sc, Y, "sound")
-        k = int(np.sum(bs >= b0 - d["Delta_b"]))
-        assert cp_lower(k, DRAWS) >= 1 - sc.privacy.delta1, (kw, k, d["Delta_b"])
+        k = int(np.sum(bs >= b0 - d.Delta_b))
+        assert cp_lower(k, DRAWS) >= 1 - sc.privacy.delta1, (kw, k, d.Delta_b)
     # the batch b♯ above is the observer's update followed by the leakage barrier
     for y in Y[:3]:
         ref = leakage.barrier(update(z, pred, y, sc), sc, kind="sound")
@@ -117,16 +117,16 @@ def resampling_state(seed, n=2, N=200):
 def test_sound_Delta_r_holds_with_probability_1_minus_delta2(seed, n, kind) -> None:
     sc, z, pred, x, t = resampling_state(seed, n)
     sc = sc.with_(privacy={"bound": kind})
-    d = C.certificates(z, pred, sc, x, t)
-    assert d["resampling_triggered"] and d["Delta_r"] is not None and d["conditional_on_y0"]
-    y0 = np.asarray(d["y0"])
+    d = pcbf_step.certificates(z, pred, sc, x, t)
+    assert d.resampling_triggered and d.Delta_r is not None and d.conditional_on_y0
+    y0 = np.asarray(d.y0)
     zs = update(z, pred, y0, sc)
     b_sharp = leakage.barrier(zs, sc, kind=kind)
     rng = np.random.default_rng(200 + seed)
     ok = 0
     for _ in range(DRAWS):
-        ok += leakage.barrier(resample(zs, sc, rng, y=y0), sc, kind=kind) >= b_sharp - d["Delta_r"]
-    assert cp_lower(int(ok), DRAWS) >= 1 - sc.privacy.delta2, (ok, d["Delta_r"])
+        ok += leakage.barrier(resample(zs, sc, rng, y=y0), sc, kind=kind) >= b_sharp - d.Delta_r
+    assert cp_lower(int(ok), DRAWS) >= 1 - sc.privacy.delta2, (ok, d.Delta_r)
 
 
 def test_composite_bound_over_both_noises() -> None:
@@ -134,15 +134,15 @@ def test_composite_bound_over_both_noises() -> None:
     resampling is drawn at the real z♯(y). Δ_r is conditional on y0; here N0 = N, so resampling
     triggers for every y as it does for y0."""
     sc, z, pred, x, t = resampling_state(3, N=120)
-    d = C.certificates(z, pred, sc, x, t, mu=0.0)
+    d = pcbf_step.certificates(z, pred, sc, x, t, mu=0.0)
     rng = np.random.default_rng(300)
-    ut = np.asarray(d["u_t"])
+    ut = np.asarray(d.u_t)
     ok = 0
     for _ in range(DRAWS // 4):
         y = x + sc.dt * (ut + uniform_ball(rng, 1, 2, sc.dbar)[0])
         y = y + rng.multivariate_normal(np.zeros(2), sc.Delta)
         z1 = resample(update(z, pred, y, sc), sc, rng, y=y)
-        ok += leakage.barrier(z1, sc) >= d["b"] - d["Delta_tot"]
+        ok += leakage.barrier(z1, sc) >= d.b - d.Delta_tot
     assert ok == DRAWS // 4
     assert cp_lower(int(ok), DRAWS // 4) >= 1 - 0.05  # 500 draws: 1 − δ_f is not resolvable
 
@@ -164,12 +164,12 @@ def test_printed_Delta_b_fails_the_same_test() -> None:
     mu = 1e-3
     rng = np.random.default_rng(7)
     for mode, holds in (("paper", False), ("sound", True)):
-        d = C.certificates(z, pred, sc, x, t, mode=mode, mu=mu)
-        u = mu * np.asarray(d["u_p"]) + (1 - mu) * np.asarray(d["u_t"])
+        d = pcbf_step.certificates(z, pred, sc, x, t, mode=mode, mu=mu)
+        u = mu * np.asarray(d.u_p) + (1 - mu) * np.asarray(d.u_t)
         Y = x + sc.dt * (u + uniform_ball(rng, DRAWS, 2, sc.dbar))
         Y = Y + rng.multivariate_normal(np.zeros(2), sc.Delta, size=DRAWS)
-        bs = b_sharp_batch(z, pred, sc, Y, d["bound"])
-        k = int(np.sum(bs >= d["b"] - d["Delta_b"]))
+        bs = b_sharp_batch(z, pred, sc, Y, d.bound)
+        k = int(np.sum(bs >= d.b - d.Delta_b))
         assert (cp_lower(k, DRAWS) >= 1 - sc.privacy.delta1) == holds, (mode, k)
         if not holds:
             assert k / DRAWS < 0.05

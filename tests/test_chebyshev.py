@@ -18,8 +18,8 @@ from hypothesis.extra import numpy as hnp
 from scipy.optimize import nnls
 from scipy.spatial.distance import pdist
 
-from pcbfopt import chebyshev as ch
-from pcbfopt.chebyshev import chebyshev_center, cloud_geometry, diameter
+from pcbfopt.pcbf import chebyshev as ch
+from pcbfopt.pcbf.chebyshev import chebyshev_center, cloud_geometry, diameter
 from pcbfopt.errors import ParameterError
 
 PATHS = [False] + ([True] if ch._HAVE_NUMBA else [])
@@ -335,10 +335,10 @@ def test_pruning_too_far_is_caught_by_the_final_check(n: int, kind: str, path) -
     P = _cloud(kind, n, 20000, rng)
     core0 = np.asarray(sorted(ch._extremes(P)), dtype=np.int64)
     like = (0.0,) * n
-    ref = ch._meb_nb(P.ravel(), like, core0, ch._MAX_ROUNDS, ch._REL, ch._EPS, 0.0)
+    ref = ch._nbk._meb_nb(P.ravel(), like, core0, ch._MAX_ROUNDS, ch._REL, ch._EPS, 0.0)
     r0 = ref[1]
     for grow in (0.3 * r0, 0.9 * r0, 2.0 * r0):
-        c, r, _, core, _, _, _, _ = ch._meb_nb(P.ravel(), like, core0, ch._MAX_ROUNDS, ch._REL,
+        c, r, _, core, _, _, _, _ = ch._nbk._meb_nb(P.ravel(), like, core0, ch._MAX_ROUNDS, ch._REL,
                                               ch._EPS, grow)  # fmt: skip
         d = np.linalg.norm(P - c, axis=1)
         assert d.max() <= r * (1 + 1e-9)
@@ -427,7 +427,7 @@ def test_cached_meb_kernel_runs_in_a_new_process() -> None:
 
     code = (
         "import numpy as np\n"
-        "from pcbfopt.chebyshev import chebyshev_center\n"
+        "from pcbfopt.pcbf.chebyshev import chebyshev_center\n"
         "for n in (2, 3):\n"
         "    P = np.random.default_rng(n).normal(size=(5000, n))\n"
         "    c, r = chebyshev_center(P)\n"

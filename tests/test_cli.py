@@ -65,8 +65,8 @@ def test_step_json_has_every_spec_key(saved_step, capsys):
     # independent check: the JSON's certificate values are those of the library call
     pred = po.predict(z, sc, np.random.default_rng(sc.simulate.seed))
     c = po.certificates(z, pred, sc, x=x, t=0.5)
-    assert obj["b"] == pytest.approx(c["b"]) and obj["psi"] == pytest.approx(c["psi"])
-    np.testing.assert_allclose(obj["chebyshev_center"], c["chebyshev_center"])
+    assert obj["b"] == pytest.approx(c.b) and obj["psi"] == pytest.approx(c.psi)
+    np.testing.assert_allclose(obj["chebyshev_center"], c.chebyshev_center)
     if obj["status"] == "optimal":
         u = np.array(obj["u"])
         # the returned u keeps the tracking envelope (SPEC §F)

@@ -8,8 +8,8 @@ import math
 
 import pytest
 
-from pcbfopt import plots
-from pcbfopt.demo import AGENTS, aggregate, run_demo, run_simulate_command
+from pcbfopt.experiments import plots
+from pcbfopt.experiments.demo import AGENTS, aggregate, run_demo, run_simulate_command
 from pcbfopt.errors import ParameterError
 
 

@@ -1,4 +1,4 @@
-"""The per-step fast path (pcbfopt.fast_step.StepQP) against the normal path.
+"""The per-step fast path (pcbfopt.program.fast_path.StepQP) against the normal path.
 
 The reference is the normal path on the same backend — ``solve_data(d, backend)`` (builder,
 polytope conversion, backend module, KKT check on) — and, for the polytope, clarabel's exact
@@ -18,15 +18,16 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pcbfopt.solvers import available
 
-from pcbfopt.belief import Belief
+from pcbfopt.observer.belief import Belief
 from pcbfopt.errors import ParameterError, ProgramError, SolverError
-from pcbfopt.fast_step import StepQP, _solution
-from pcbfopt.observer import predict
-from pcbfopt.pcbf import certificates
-from pcbfopt.polytope import inscribed_gap
+from pcbfopt.program.fast_path import StepQP, _solution
+from pcbfopt.observer.filter import predict
+from pcbfopt.pcbf.step import Certificates, certificates
+from pcbfopt.program.polytope import inscribed_gap
 from pcbfopt.scenario import Scenario
-from pcbfopt.solution import Solution, Status
-from pcbfopt.step_program import program_from_data, solve_data, solve_step, step_data
+from pcbfopt.program.solution import Solution, Status
+from pcbfopt.program.builder import program_from_data, step_data
+from pcbfopt.program.solve import solve_data, solve_step
 
 pytestmark = pytest.mark.skipif("daqp" not in available(), reason="daqp not installed")
 
@@ -65,11 +66,11 @@ def make_step(seed: int, sc: Scenario):
     return z, predict(z, sc), x, t, rng
 
 
-def beta_for_radius(c: dict, s: float) -> float:
+def beta_for_radius(c: Certificates, s: float) -> float:
     """β with ρ_priv(β) = s (SPEC §F), written out from the certificate scalars."""
-    u = s + c["e"]
-    G = c["L"] * u if c["mode"] == "paper" else c["k"] * u + 0.5 * c["dM"] * u * u
-    return c["Delta_r"] + c["c_B"] * (c["psi"] + G)
+    u = s + c.e
+    G = c.L * u if c.mode == "paper" else c.k * u + 0.5 * c.dM * u * u
+    return c.Delta_r + c.c_B * (c.psi + G)
 
 
 def random_data(seed: int, n: int, privacy: str, objective: str, box: float | None,
@@ -78,12 +79,12 @@ def random_data(seed: int, n: int, privacy: str, objective: str, box: float | No
     sc = scenario(n)
     z, pred, x, t, rng = make_step(seed, sc)
     c = certificates(z, pred, sc, x=x, t=t, mode=mode)
-    Dq = max(float(c["D_q"]), 1e-3)
+    Dq = max(float(c.D_q), 1e-3)
     opts = dict(privacy=privacy, objective=objective, u_max=box, mode=mode,
                 rho_next=sc.dbar * sc.dt + f_env * Dq)
-    if privacy == "certified" and c["Delta_r"] is not None:
+    if privacy == "certified" and c.Delta_r is not None:
         opts.update(budget="beta", beta=beta_for_radius(c, f_priv * Dq))
-    u_nom = (np.asarray(c["envelope_center"]) - x) / sc.dt + rng.normal(0.0, 2.0, n)
+    u_nom = (np.asarray(c.envelope_center) - x) / sc.dt + rng.normal(0.0, 2.0, n)
     d = step_data(z, pred, sc, x, t, u_nom=u_nom, certs=None if privacy != "certified" else c,
                   **opts)
     return sc, z, pred, x, t, d
@@ -279,8 +280,8 @@ def test_matrices_not_shared_between_shapes():
             z, pred, x, t, rng = make_step(seed, sc)
             c = certificates(z, pred, sc, x=x, t=t)
             d = step_data(z, pred, sc, x, t, certs=c, privacy="certified", budget="beta",
-                          beta=beta_for_radius(c, 0.8 * max(c["D_q"], 1e-3)),
-                          rho_next=sc.dbar * sc.dt + 0.8 * max(c["D_q"], 1e-3))
+                          beta=beta_for_radius(c, 0.8 * max(c.D_q, 1e-3)),
+                          rho_next=sc.dbar * sc.dt + 0.8 * max(c.D_q, 1e-3))
             assert_same(qp.solve(d), solve_data(d, "daqp", facets=facets))
     a, b = StepQP(scenario(2, 0.1), "daqp"), StepQP(scenario(2, 0.05), "daqp")
     *_, d = random_data(1, 2, "certified", "track", None, 0.7, 0.7)
@@ -322,7 +323,7 @@ def test_bad_input_raises_parameter_error():
 def test_daqp_numba_step_equals_numpy_step(seed, n, privacy, objective, box, f_priv, f_env):
     """The fast path's two numba calls (right-hand sides; duals, residual, objective) give the
     Solution of its numpy form."""
-    import pcbfopt.fast_step as fs
+    import pcbfopt.program.fast_path as fs
 
     if fs._step_kernel() is None:
         pytest.skip("numba not installed: the numpy form is the only one")
@@ -351,7 +352,7 @@ def test_daqp_numba_step_equals_numpy_step(seed, n, privacy, objective, box, f_p
 def test_builder_u_and_mu_entries_equal_the_names(family):
     """program_from_data records the Solution's u slice and mu index; they are the ones the
     names give (Program.u_index, Program.mu_index), on the program and its polytope."""
-    from pcbfopt.program import Program
+    from pcbfopt.program.cone import Program
 
     for n in (2, 3):
         sc, z, pred, x, t, _ = random_data(3, n, "certified", "track", 3.0, 0.8, 0.8)

@@ -23,14 +23,14 @@ from hypothesis import strategies as st
 from pcbfopt.solvers import solve
 from test_step import beta_for_radius, cloud_center, make_step
 
-from pcbfopt.belief import Belief
+from pcbfopt.observer.belief import Belief
 from pcbfopt.errors import ParameterError
-from pcbfopt.feasibility import CHECKS, FeasibilityReport, analyse, grid_checks
-from pcbfopt.observer import predict, step
-from pcbfopt.pcbf import certificates
+from pcbfopt.analysis.feasibility import CHECKS, FeasibilityReport, analyse, grid_checks
+from pcbfopt.observer.filter import predict, step
+from pcbfopt.pcbf.step import certificates
 from pcbfopt.scenario import Scenario
-from pcbfopt.solution import Status
-from pcbfopt.step_program import build_step, step_data
+from pcbfopt.program.solution import Status
+from pcbfopt.program.builder import build_step, step_data
 
 HYP = settings(max_examples=40, deadline=None, derandomize=True,
                suppress_health_check=[HealthCheck.too_slow])
@@ -78,17 +78,17 @@ def test_certified_verdict_equals_brute_force(seed, n, mode, f1, f2):
     xq = sc.reference(t + sc.dt)
     Dq = float(np.linalg.norm(ybar - xq))
     # s < −e: undefined radius; −e ≤ s < 0: negative radius; the envelope radius may be < 0
-    s = f1 * Dq if f1 >= 0 else f1 * 2 * c["e"]
+    s = f1 * Dq if f1 >= 0 else f1 * 2 * c.e
     env_r = f2 * Dq
     rho_next = max(0.0, sc.dbar * sc.dt + env_r)
     env_r = rho_next - sc.dbar * sc.dt
-    beta = beta_for_radius(c, s) if s + c["e"] >= 0 else max(
-        1e-9, c["Delta_r"] + c["c_B"] * c["psi"] * (1 + f1) * 0.5)
+    beta = beta_for_radius(c, s) if s + c.e >= 0 else max(
+        1e-9, c.Delta_r + c.c_B * c.psi * (1 + f1) * 0.5)
     assume(beta > 0)
     opts = dict(mode=mode, privacy="certified", budget="beta", beta=beta, rho_next=rho_next)
     rep = analyse(z, pred, sc, x, t, certs=c, **opts)
     margin = s + env_r - Dq
-    radius_ok = s + c["e"] >= 0 and s >= 0 and env_r >= 0
+    radius_ok = s + c.e >= 0 and s >= 0 and env_r >= 0
     assume(not radius_ok or abs(margin) > 1e-6 * (1 + Dq))
     assume(abs(s) > 1e-9 and abs(env_r) > 1e-9)
     found, h = sampled_two_balls(ybar, s, xq, env_r, n) if radius_ok else (False, 0.0)
@@ -118,18 +118,18 @@ def test_linearised_verdict_equals_brute_force(seed, n, mode, alpha, f2, margin)
     d = step_data(z, pred, sc, x, t, **opts)
     rep = analyse(z, pred, sc, x, t, **opts)
     # brute force in p-space: the envelope ball ∩ {b♯(y0) + gᵀ(p − y0) − m ≥ α b + Δ_r}
-    from pcbfopt.pcbf import barrier_sharp, barrier_sharp_gradient
+    from pcbfopt.pcbf.sharp import barrier_sharp, barrier_sharp_gradient
 
     c = d.certs
-    y0 = np.array(c["y0"])
-    g = barrier_sharp_gradient(z, pred, y0, sc, kind=c["bound"])
-    b0 = barrier_sharp(z, pred, y0, sc, kind=c["bound"])
+    y0 = np.array(c.y0)
+    g = barrier_sharp_gradient(z, pred, y0, sc, kind=c.bound)
+    b0 = barrier_sharp(z, pred, y0, sc, kind=c.bound)
     m = 0.0
     if margin == "robust":
-        e = c["e"]
-        m = c["c_B"] * (c["L"] * e if mode == "paper" else c["k"] * e + 0.5 * c["dM"] * e * e)
-    need = alpha * c["b"] + c["Delta_r"]
-    xq = np.array(c["envelope_center"])
+        e = c.e
+        m = c.c_B * (c.L * e if mode == "paper" else c.k * e + 0.5 * c.dM * e * e)
+    need = alpha * c.b + c.Delta_r
+    xq = np.array(c.envelope_center)
     env_r = rho_next - sc.dbar * sc.dt
     best = b0 + g @ (xq - y0) + np.linalg.norm(g) * env_r - m  # max over the ball, by hand
     assume(abs(best - need) > 1e-6 * (1 + abs(need)))
@@ -149,8 +149,8 @@ def hand_mu_interval(c, beta, mu_max, mode, rho_beta, Dq):
     """The §6 interval written out from the SPEC (closed, within [0, μ_max])."""
     hi = min(1.0, mu_max)
     if mode == "paper":
-        rhs = beta - c["Delta_r"] - c["B1"]
-        slope = c["A1"] - c["B1"]
+        rhs = beta - c.Delta_r - c.B1
+        slope = c.A1 - c.B1
         if slope > 0:
             return 0.0, min(hi, rhs / slope)
         if slope < 0:
@@ -276,8 +276,8 @@ def test_beta_min_is_tight(seed, n, mode, f2, cfg):
     c = certificates(z, pred, sc, x=x, t=t, mode=mode)
     opts = dict(CONFIGS[cfg], mode=mode)
     if opts.get("u_max") == "box":
-        opts["u_max"] = 1.5 * float(np.abs(np.array(c["u_t"])).max())
-    Dq = c["D_q"]
+        opts["u_max"] = 1.5 * float(np.abs(np.array(c.u_t)).max())
+    Dq = c.D_q
     opts["rho_next"] = sc.dbar * sc.dt + f2 * Dq
     rep = analyse(z, pred, sc, x, t, beta=1.0, certs=c, **opts)
     bmin = rep.beta_min
@@ -305,8 +305,8 @@ def test_rho_min_is_tight(seed, n, mode, f1, cfg):
     c = certificates(z, pred, sc, x=x, t=t, mode=mode)
     opts = dict(CONFIGS[cfg], mode=mode)
     if opts.get("u_max") == "box":
-        opts["u_max"] = 1.5 * float(np.abs(np.array(c["u_t"])).max())
-    beta = beta_for_radius(c, f1 * c["D_q"])
+        opts["u_max"] = 1.5 * float(np.abs(np.array(c.u_t)).max())
+    beta = beta_for_radius(c, f1 * c.D_q)
     rep = analyse(z, pred, sc, x, t, beta=beta, certs=c, **opts)
     rmin = rep.rho_min
     if rmin is None:
@@ -361,7 +361,7 @@ def test_default_scenario_paper_bounds_are_infeasible_at_most_steps():
     # with the §6 level β = b(z_0) (z_0 in C^β), the paper's conditions fail too
     z0 = Belief.initial(sc, sc.agent.x0, np.random.default_rng(1))
     c0 = certificates(z0, predict(z0, sc), sc, x=sc.agent.x0, t=0.0, mode="paper")
-    rep = analyse(z, predict(z, sc), sc, x, t, beta=c0["b"], mode="paper", privacy="certified")
+    rep = analyse(z, predict(z, sc), sc, x, t, beta=c0.b, mode="paper", privacy="certified")
     assert not rep.feasible
     assert {"beta_too_small", "privacy_radius"} & set(rep.reasons)
 
@@ -370,7 +370,7 @@ def test_default_scenario_paper_bounds_are_infeasible_at_most_steps():
 def test_barrier_below_beta_is_its_own_failed_check():
     sc, z, pred, x, t = make_step(500)
     c = certificates(z, pred, sc, x=x, t=t)
-    b = c["b"]
+    b = c.b
     rep = analyse(z, pred, sc, x, t, beta=b * 1.5 + 1.0, privacy="certified")
     ch = rep.check("barrier_below_beta")
     assert ch.passed is False and ch.lhs == pytest.approx(b) and ch.rhs == pytest.approx(
@@ -387,8 +387,8 @@ def test_barrier_below_beta_is_its_own_failed_check():
 def test_reasons_match_certificates(mode, seed):
     sc, z, pred, x, t = make_step(600 + seed, mode=mode)
     c = certificates(z, pred, sc, x=x, t=t, mode=mode)
-    for s in (0.5 * c["D_q"], -0.5 * c["e"], -3 * c["e"]):
-        beta = beta_for_radius(c, s) if s + c["e"] >= 0 else 0.5 * (c["Delta_r"] + c["psi"])
+    for s in (0.5 * c.D_q, -0.5 * c.e, -3 * c.e):
+        beta = beta_for_radius(c, s) if s + c.e >= 0 else 0.5 * (c.Delta_r + c.psi)
         for budget, bb in (("beta", beta), ("alpha", None), ("alpha", beta)):
             pv = {"privacy": "certified", "budget": budget, "mode": mode}
             if bb is not None:
@@ -396,8 +396,8 @@ def test_reasons_match_certificates(mode, seed):
             sc2 = sc.with_(privacy=pv)
             cc = certificates(z, pred, sc2, x=x, t=t)
             rep = analyse(z, pred, sc2, x, t)
-            assert list(rep.reasons) == cc["reasons"], (budget, bb)
-            assert rep.feasible == cc["feasible"]
+            assert list(rep.reasons) == cc.reasons, (budget, bb)
+            assert rep.feasible == cc.feasible
 
 
 def test_report_is_json_and_explains():

@@ -15,7 +15,7 @@ from scipy import stats
 from scipy.special import logsumexp
 
 import pcbfopt as po
-from pcbfopt import leakage as lk
+from pcbfopt.leakage import bounds as lk
 from pcbfopt.errors import ParameterError
 
 LOG_E2 = 1.0 - math.log(2.0)

@@ -1,6 +1,6 @@
 """Feasibility maps (issue 4): cells equal the analyser, parallel equals serial, runs resume.
 
-- a map's cell verdicts equal :func:`pcbfopt.feasibility.analyse` at sampled cells (one step,
+- a map's cell verdicts equal :func:`pcbfopt.analysis.feasibility.analyse` at sampled cells (one step,
   every second-axis kind, both budgets, the solver-based input box), and a trajectory map's cell
   is the fraction of its steps that analyse calls feasible;
 - joblib (2 workers) and a local Dask cluster give the serial result;
@@ -18,19 +18,19 @@ import numpy as np
 import pytest
 from test_step import beta_for_radius, make_step
 
-import pcbfopt.maps as maps
+import pcbfopt.analysis.maps as maps
 from pcbfopt.errors import ParameterError
-from pcbfopt.feasibility import analyse
-from pcbfopt.maps import FeasibilityMap, envelope_values, feasibility_map, trajectory_map
+from pcbfopt.analysis.feasibility import analyse
+from pcbfopt.analysis.maps import FeasibilityMap, envelope_values, feasibility_map, trajectory_map
 from pcbfopt.params import Envelope
-from pcbfopt.pcbf import certificates
+from pcbfopt.pcbf.step import certificates
 
 
 def _step(seed=1, n=2, mode="sound"):
     sc, z, pred, x, t = make_step(seed, n=n)
     c = certificates(z, pred, sc, x=x, t=t, mode=mode)
-    Dq = c["D_q"]
-    lo, hi = beta_for_radius(c, -0.5 * c["e"]), beta_for_radius(c, 1.5 * Dq)
+    Dq = c.D_q
+    lo, hi = beta_for_radius(c, -0.5 * c.e), beta_for_radius(c, 1.5 * Dq)
     return sc, z, pred, x, t, c, np.linspace(lo, hi, 23), np.linspace(0.0, 2.0 * Dq, 17)
 
 
@@ -101,7 +101,7 @@ def test_envelope_family_axes(axis):
 
 def test_input_box_cells_use_the_solver_and_equal_analyse():
     sc, z, pred, x, t, c, betas, rhos = _step(5)
-    u_max = 0.8 * float(np.abs(np.array(c["u_t"])).max())
+    u_max = 0.8 * float(np.abs(np.array(c.u_t)).max())
     b, r = betas[::4], rhos[::3]
     m = feasibility_map(z, pred, sc, x, t, betas=b, rhos=r, certs=c, privacy="certified",
                         u_max=u_max)
@@ -260,7 +260,7 @@ def test_npz_round_trip_and_png(tmp_path):
 
 
 def test_matplotlib_is_imported_lazily():
-    code = "import sys, pcbfopt.maps, pcbfopt.feasibility; print('matplotlib' in sys.modules)"
+    code = "import sys, pcbfopt.analysis.maps, pcbfopt.analysis.feasibility; print('matplotlib' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"
@@ -305,7 +305,7 @@ def test_bad_input():
 def test_run_map_command_single_step(tmp_path):
     import argparse
 
-    from pcbfopt.observer import predict
+    from pcbfopt.observer.filter import predict
 
     sc, z, pred, x, t = make_step(12)
     sc = type(sc).default()  # the CLI's default scenario (n = 2)
@@ -349,11 +349,11 @@ def test_budget_alpha_map_ignores_the_scenarios_beta_budget():
                    rho_next=float(rhos[-1])).program_feasible
     m = feasibility_map(z, pred, sc2, x, t, betas=betas[::5], rhos=rhos[::4], budget="alpha",
                         privacy="certified")
-    assert m.program.max() == 0.0 and c["b"] < beta_for_radius(c, 0.0)
+    assert m.program.max() == 0.0 and c.b < beta_for_radius(c, 0.0)
     for i, bb in enumerate(betas[::5]):
         for j, r in enumerate(rhos[::4]):
             rep = analyse(z, pred, sc2, x, t, beta=float(bb), rho_next=float(r), budget="alpha",
                           privacy="certified")
-            assert rep.budget == pytest.approx(c["b"])  # (1 − α) b(z) with α = 0
+            assert rep.budget == pytest.approx(c.b)  # (1 − α) b(z) with α = 0
             assert m.verdict[i, j] == float(rep.feasible)
             assert m.program[i, j] == float(rep.program_feasible)

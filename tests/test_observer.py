@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import pcbfopt as po
-from pcbfopt.observer import (
+from pcbfopt.observer.filter import (
     Prediction,
     ScaledPrior,
     distinct_count,
@@ -116,7 +116,7 @@ def test_covariance_update_without_cancellation_when_the_prior_dwarfs_delta():
     (P⁻, Δ), K = P⁻(P⁻ + Δ)⁻¹ exactly."""
     from fractions import Fraction as F
 
-    from pcbfopt import _kernels
+    from pcbfopt._compiled import observer as _kernels
 
     if not _kernels.enabled():
         pytest.skip("numba not installed")
@@ -344,8 +344,8 @@ def test_bad_inputs_are_named():
 @pytest.mark.parametrize("n", [2, 3])
 @pytest.mark.parametrize("filt", ["consistent", "paper"])
 def test_fused_kernels_equal_numpy_reference(n, filt, threaded, monkeypatch):
-    from pcbfopt import _kernels
-    from pcbfopt.observer import _predict_numpy, _update_numpy
+    from pcbfopt._compiled import observer as _kernels
+    from pcbfopt.observer.filter import _predict_numpy, _update_numpy
 
     if not _kernels.HAVE_NUMBA:
         pytest.skip("numba not installed: only the numpy path exists")
@@ -393,7 +393,7 @@ def test_prediction_forms_its_prior_covariance_when_read():
     read, and a Prediction with an explicit P⁻ (or dataclasses.replace) updates alike."""
     import dataclasses
 
-    from pcbfopt.observer import _predict_numpy
+    from pcbfopt.observer.filter import _predict_numpy
 
     sc = scenario(3, N=300, N0=150)
     z = random_belief(sc, np.random.default_rng(12))
@@ -415,7 +415,7 @@ def test_prediction_forms_its_prior_covariance_when_read():
 
 
 def test_parallel_threshold_from_environment(monkeypatch):
-    from pcbfopt import _kernels
+    from pcbfopt._compiled import observer as _kernels
 
     monkeypatch.setenv("PCBFOPT_PARALLEL_MIN_N", "12345")
     assert _kernels._parallel_min_n() == 12345
@@ -434,7 +434,7 @@ def test_parallel_threshold_from_environment(monkeypatch):
 def test_paper_copies_order_is_the_full_stable_sort(seed, N, blocks):
     """The partition-based selection equals the first N_eff entries of a full stable
     descending sort, ties (clones share a weight) included."""
-    from pcbfopt.observer import top_weights
+    from pcbfopt.observer.filter import top_weights
 
     rng = np.random.default_rng(seed)
     w = rng.dirichlet(np.ones(min(blocks, N)) * 0.5)[rng.integers(0, min(blocks, N), N)]

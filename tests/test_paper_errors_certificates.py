@@ -14,10 +14,10 @@ import pytest
 from scipy.special import logsumexp
 from scipy.stats import beta as beta_dist
 
-from pcbfopt import leakage
-from pcbfopt import pcbf as C
-from pcbfopt.belief import Belief
-from pcbfopt.observer import log_likelihood, predict, resample, update
+from pcbfopt.leakage import bounds as leakage
+from pcbfopt.pcbf import common, lemma1, lemma2, step as pcbf_step, theorem2
+from pcbfopt.observer.belief import Belief
+from pcbfopt.observer.filter import log_likelihood, predict, resample, update
 from pcbfopt.scenario import Scenario
 
 DRAWS = 2000
@@ -87,15 +87,15 @@ def b_fixed_xhat(z, sc, Y):
 def test_E2_printed_Delta_b_fails_where_x_q_passes_through_ybar() -> None:
     sc, z, pred, x, t = through_ybar_state()
     mu = 1e-3
-    d = C.certificates(z, pred, sc, x, t, mode="paper", mu=mu)
-    assert d["bound"] == "paper" and d["c_B"] == 3
-    assert d["D_q"] < 1e-12 and d["B1"] < 1e-9
-    printed = d["Delta_b"]
-    assert printed == pytest.approx(mu * d["A1"] + (1 - mu) * d["B1"])
-    proof = d["A1"] + (1 - mu) * d["B1"]  # what the proof gives for a linear G
+    d = pcbf_step.certificates(z, pred, sc, x, t, mode="paper", mu=mu)
+    assert d.bound == "paper" and d.c_B == 3
+    assert d.D_q < 1e-12 and d.B1 < 1e-9
+    printed = d.Delta_b
+    assert printed == pytest.approx(mu * d.A1 + (1 - mu) * d.B1)
+    proof = d.A1 + (1 - mu) * d.B1  # what the proof gives for a linear G
     assert printed < 0.01 * proof
-    b0 = d["b"]
-    u = np.asarray(d["u_p"]) * mu + np.asarray(d["u_t"]) * (1 - mu)
+    b0 = d.b
+    u = np.asarray(d.u_p) * mu + np.asarray(d.u_t) * (1 - mu)
     rng = np.random.default_rng(11)
     Y = observations(sc, x, u, rng)
     # the paper's own likelihood reading: the printed claim fails, the proof's bound holds
@@ -111,19 +111,19 @@ def test_E2_printed_Delta_b_fails_where_x_q_passes_through_ybar() -> None:
         )
     bs_real = b_from_loglik(z, sc, log_likelihood(pred, Y), "paper")
     assert cp_upper(int(np.sum(bs_real >= b0 - printed)), DRAWS) < 0.05
-    ds = C.certificates(z, pred, sc, x, t, mode="sound", mu=mu)
+    ds = pcbf_step.certificates(z, pred, sc, x, t, mode="sound", mu=mu)
     bs_sound = b_from_loglik(z, sc, log_likelihood(pred, Y), "sound")
-    assert cp_lower(int(np.sum(bs_sound >= ds["b"] - ds["Delta_b"])), DRAWS) >= 0.99
+    assert cp_lower(int(np.sum(bs_sound >= ds.b - ds.Delta_b)), DRAWS) >= 0.99
 
 
 def test_E2_printed_u_b_lacks_the_one_over_dt() -> None:
     sc, z, pred, x, t = through_ybar_state()
-    d = C.certificates(z, pred, sc, x, t, mode="paper")
-    ybar, xq = np.asarray(d["chebyshev_center"]), np.asarray(d["envelope_center"])
+    d = pcbf_step.certificates(z, pred, sc, x, t, mode="paper")
+    ybar, xq = np.asarray(d.chebyshev_center), np.asarray(d.envelope_center)
     mu = 0.4
-    ours = C.u_b(mu, C.u_p(ybar, x, sc.dt), C.u_t(xq, x, sc.dt))
+    ours = lemma1.u_b(mu, lemma1.u_p(ybar, x, sc.dt), lemma1.u_t(xq, x, sc.dt))
     np.testing.assert_allclose(x + sc.dt * ours, mu * ybar + (1 - mu) * xq, atol=1e-12)
-    printed = mu * C.u_p(ybar, x, sc.dt) + (1 - mu) * (xq - x)  # as printed
+    printed = mu * lemma1.u_p(ybar, x, sc.dt) + (1 - mu) * (xq - x)  # as printed
     miss = np.linalg.norm(x + sc.dt * printed - (mu * ybar + (1 - mu) * xq))
     assert miss > 0.5 * (1 - mu) * (1 - sc.dt) * np.linalg.norm(xq - x)
 
@@ -153,12 +153,12 @@ def test_E3_gradient_formula_exact_for_the_fixed_xhat_likelihood() -> None:
     sc, z, pred = small_belief("consistent")
     Di = np.linalg.inv(sc.Delta)
     for y in (np.array([0.3, -0.2]), np.array([1.5, 2.0])):
-        lr = C.log_r(z, pred, y, sc, mode="paper")  # N(y; x̂_j, Δ)
+        lr = lemma1.log_r(z, pred, y, sc, mode="paper")  # N(y; x̂_j, Δ)
         ell = -0.5 * np.einsum("ji,il,jl->j", y - z.xhat, Di, y - z.xhat)
         ws = np.exp(z.logw + ell - logsumexp(z.logw + ell))
         mu_sharp = ws @ z.xhat
         for j in range(z.N):
-            fd = fd_grad(lambda v, j=j: C.log_r(z, pred, v, sc, mode="paper")[j], y)
+            fd = fd_grad(lambda v, j=j: lemma1.log_r(z, pred, v, sc, mode="paper")[j], y)
             np.testing.assert_allclose(fd, Di @ (z.xhat[j] - mu_sharp), rtol=1e-6, atol=1e-6)
         assert lr.shape == (z.N,)
 
@@ -171,7 +171,7 @@ def test_E3_gradient_formula_wrong_for_the_printed_posterior_likelihood() -> Non
     mu_sharp = zs.w @ zs.xhat
     worst = 0.0
     for j in range(z.N):
-        fd = fd_grad(lambda v, j=j: C.log_r(z, pred, v, sc, mode="sound")[j], y)
+        fd = fd_grad(lambda v, j=j: lemma1.log_r(z, pred, v, sc, mode="sound")[j], y)
         formula = Di @ (zs.xhat[j] - mu_sharp)  # the paper's formula with the x̂♯ in use
         worst = max(worst, np.linalg.norm(fd - formula) / np.linalg.norm(fd))
         # the exact gradient: −M_j(y − a_j) + Σ_i w♯_i M_i(y − a_i)
@@ -182,13 +182,13 @@ def test_E3_gradient_formula_wrong_for_the_printed_posterior_likelihood() -> Non
 
 def test_E3_no_global_lipschitz_constant_with_unequal_curvatures() -> None:
     sc, z, pred = small_belief("consistent", seed=2)
-    g = C.chebyshev_cloud(z, pred, "sound")
+    g = lemma1.chebyshev_cloud(z, pred, "sound")
     v = np.array([0.6, 0.8])
     norms = []
     for s in (10.0, 100.0, 1000.0):
         y = g.center + s * v
         gl = -np.einsum("jik,jk->ji", pred.M, y - pred.a)
-        ws = np.exp(C.log_r(z, pred, y, sc) + z.logw_normalised)
+        ws = np.exp(lemma1.log_r(z, pred, y, sc) + z.logw_normalised)
         norms.append(np.max(np.linalg.norm(gl - ws @ gl, axis=1)))
     assert norms[1] > 5 * norms[0] and norms[2] > 5 * norms[1]  # grows linearly in ‖y‖
 
@@ -212,10 +212,10 @@ def resampling_state(seed=0):
 def test_E4_lemma2_radius_holds_but_is_conservative(mode) -> None:
     sc, z, pred, x, t = resampling_state()
     y0 = sc.reference(t + sc.dt)
-    dr = C.Delta_r(z, pred, sc, y0, mode=mode)
+    dr = lemma2.Delta_r(z, pred, sc, y0, mode=mode)
     assert dr.triggered and dr.value is not None
     zs = update(z, pred, y0, sc)
-    kind = C.bound_kind(sc, mode)
+    kind = common.bound_kind(sc, mode)
     b_sharp = leakage.barrier(zs, sc, kind=kind)
     rng = np.random.default_rng(5)
     drops = np.array(
@@ -244,22 +244,22 @@ def test_E6_psi_grows_without_limit_with_the_spread(sigma) -> None:
             P=np.broadcast_to(sc.observer.P0, (3, 2, 2)).copy(), logw=np.full(3, -math.log(3)),
         )  # fmt: skip
         pred = predict(z, sc)
-        psi = C.psi(z, pred, sc, mode="paper")
+        psi = lemma1.psi(z, pred, sc, mode="paper")
         q = a * a / (2 * sigma**2)
         # log r_outer = −q − log((1 + 2e^{−q})/3): ψ = q − log 3 + log(1 + 2e^{−q}) ≈ q − log 3
         assert psi == pytest.approx(q - math.log(3) + math.log1p(2 * math.exp(-q)), rel=1e-9)
         assert psi == pytest.approx(q - math.log(3), rel=1e-3)
-        d = C.certificates(z, pred, sc, np.zeros(2), 0.0, mode="paper")
-        assert d["L"] == pytest.approx(2 * a / sigma**2, rel=1e-9)
-        vals.append((psi, d["L"], C.certificates(z, pred, sc, np.zeros(2), 0.0)["psi"]))
+        d = pcbf_step.certificates(z, pred, sc, np.zeros(2), 0.0, mode="paper")
+        assert d.L == pytest.approx(2 * a / sigma**2, rel=1e-9)
+        vals.append((psi, d.L, pcbf_step.certificates(z, pred, sc, np.zeros(2), 0.0).psi))
     psis, Ls, sound = zip(*vals, strict=True)
     assert psis[2] > 50 * psis[0] and Ls[2] > 5 * Ls[0] and sound[2] > 50 * sound[0]
 
 
 def test_E6_theorem2_cannot_be_iterated_on_C_beta() -> None:
     beta, Dtot = 2.0, 0.5
-    alpha = C.alpha_thm2(Dtot, beta)
+    alpha = theorem2.alpha_thm2(Dtot, beta)
     assert alpha * beta < beta  # b' ≥ α b(z) with b(z) = β leaves C^β: no second step
     # what does hold over a horizon: additive bounds chained
-    b_H, p = C.horizon_guarantee(5.0, [Dtot] * 10, C.delta_f(0.01, 0.01))
+    b_H, p = theorem2.horizon_guarantee(5.0, [Dtot] * 10, theorem2.delta_f(0.01, 0.01))
     assert b_H == pytest.approx(0.0) and p == pytest.approx(0.9801**10)

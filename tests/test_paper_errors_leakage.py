@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import pcbfopt as po
-from pcbfopt import leakage as lk
-from pcbfopt.observer import effective_sample_size
+from pcbfopt.leakage import bounds as lk
+from pcbfopt.observer.filter import effective_sample_size
 
 LOG_E2 = 1.0 - math.log(2.0)
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from pcbfopt import plots
-from pcbfopt.montecarlo import Estimate, MCResult
+from pcbfopt.experiments import plots
+from pcbfopt.experiments.montecarlo import Estimate, MCResult
 from pcbfopt.scenario import Scenario
-from pcbfopt.simulate import simulate
+from pcbfopt.experiments.simulate import simulate
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +62,7 @@ def test_plots_module_does_not_import_pyplot():
     import sys
 
     code = (
-        "import sys, pcbfopt.plots, pcbfopt.simulate; "
+        "import sys, pcbfopt.experiments.plots, pcbfopt.experiments.simulate; "
         "print('matplotlib.pyplot' in sys.modules, 'matplotlib' in sys.modules)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

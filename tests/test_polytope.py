@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pcbfopt.errors import ProgramError
-from pcbfopt.polytope import (
+from pcbfopt.program.polytope import (
     ball_halfspaces,
     fibonacci_sphere,
     inscribed_gap,

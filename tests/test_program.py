@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pcbfopt.errors import ProgramError
-from pcbfopt.program import SOC, Program
-from pcbfopt.solution import Solution, Status, kkt_residual
+from pcbfopt.program.cone import SOC, Program
+from pcbfopt.program.solution import Solution, Status, kkt_residual
 
 
 def _prog(**kw):
@@ -282,7 +282,7 @@ def _random_program(rng, nv, shared=None):
 @given(seed=st.integers(0, 10_000), nv=st.integers(1, 4))
 def test_fast_residual_and_kkt_equal_loops(seed, nv):
     """Both engines of Program._check (numba kernels when installed, numpy) against loops."""
-    import pcbfopt.program as prog_mod
+    import pcbfopt.program.cone as prog_mod
 
     saved = prog_mod._KERNELS
     engines = [None] + ([prog_mod._kernels()] if prog_mod._kernels() is not None else [])
@@ -333,7 +333,7 @@ def test_shared_structure_cache_keeps_programs_apart():
         x = rng.normal(size=2)
         for p in (p1, p2, p1.to_polytope(8), p2.to_polytope(8)):
             assert p.residual(x) == pytest.approx(max(_loop_residual(p, x), 0.0), abs=1e-12)
-    from pcbfopt.polytope import ball_halfspaces
+    from pcbfopt.program.polytope import ball_halfspaces
 
     for p in (p1, p2):
         G, h = ball_halfspaces(p.cones[0].F, -p.cones[0].g, p.cones[0].d, 8)
@@ -347,7 +347,7 @@ def test_shared_structure_cache_keeps_programs_apart():
 def test_signed_duals_equal_the_reference_mapping_and_checks(seed, nv):
     """Program._signed_duals (QP backends' multipliers and both checks in one numba call) gives
     the duals of the np.maximum mapping and the residual/KKT residual of the numpy engine."""
-    import pcbfopt.program as prog_mod
+    import pcbfopt.program.cone as prog_mod
 
     if prog_mod._kernels() is None:
         pytest.skip("numba not installed: the backends map the multipliers themselves")

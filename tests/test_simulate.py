@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from pcbfopt.belief import Belief
+from pcbfopt.observer.belief import Belief
 from pcbfopt.errors import ParameterError
-from pcbfopt.observer import step as observer_step
+from pcbfopt.observer.filter import step as observer_step
 from pcbfopt.scenario import Scenario
-from pcbfopt.simulate import (
+from pcbfopt.experiments.simulate import (
     freeze_time,
     read_log,
     robust_observer,
@@ -73,7 +73,7 @@ def test_dynamics_and_disturbance_ball(small):
     nd = np.linalg.norm(d[:-1], axis=1)
     assert np.all(nd <= small.dbar * (1 + 1e-12)) and np.all(nd > 0)
     # uniform in the ball: E‖d‖² = d̄² n/(n+2) — many draws from the stream's own generator
-    from pcbfopt.simulate import uniform_ball
+    from pcbfopt.experiments.simulate import uniform_ball
 
     rng = np.random.default_rng(0)
     pts = np.array([uniform_ball(rng, 2, 1.0) for _ in range(20000)])
@@ -162,7 +162,7 @@ def test_csv_log_written_per_step_and_round_trips(small, tmp_path):
 
 
 def test_logged_bounds_are_the_leakage_functions(small):
-    from pcbfopt.leakage import lower_bound, upper_bound
+    from pcbfopt.leakage.bounds import lower_bound, upper_bound
 
     r = simulate(small, controller="track", seed=0, horizon=1.0, snapshot_times=[0.0, 1.0])
     (t0, z0), (t1, z1) = r.snapshots
@@ -281,7 +281,7 @@ def test_summarise_tolerance_validation(small):
 def _replay(sc, r, k_max):
     """The observer's z_k and prediction for k < k_max, replayed from the logged y (consistent
     filter: predict draws nothing)."""
-    from pcbfopt.observer import predict, resample, update
+    from pcbfopt.observer.filter import predict, resample, update
 
     rng = np.random.default_rng(streams(r.seed)["observer"])
     y = r.vector("y")
@@ -297,7 +297,7 @@ def _replay(sc, r, k_max):
 def test_obfuscate_lands_on_the_interpolation_point(small):
     """u_b(μ_max): x_{k+1} − Δt d_k = μ ȳ + (1 − μ) x_q(t_{k+1}) with ȳ the Chebyshev centre of
     the likelihood centres (sound mode) and μ_max of Remark 3, recomputed independently."""
-    from pcbfopt.chebyshev import chebyshev_center
+    from pcbfopt.pcbf.chebyshev import chebyshev_center
 
     r = simulate(small, controller="obfuscate", seed=6, exact_kl_every=0, horizon=1.0)
     x, d = r.vector("x"), r.vector("d")
@@ -327,7 +327,7 @@ def test_proxy_differs_only_through_the_observer_randomness(small):
 
 
 def test_worst_disturbance_lowers_the_barrier_most(small):
-    from pcbfopt.pcbf import barrier_sharp
+    from pcbfopt.pcbf.sharp import barrier_sharp
 
     r = simulate(small, controller="track", seed=2, exact_kl_every=0, horizon=0.3,
                  disturbance="worst")
@@ -345,8 +345,8 @@ def test_worst_disturbance_lowers_the_barrier_most(small):
 
 
 def test_certified_columns_are_the_certificates_at_the_replayed_state(small):
-    from pcbfopt.leakage import lower_bound
-    from pcbfopt.pcbf import certificates
+    from pcbfopt.leakage.bounds import lower_bound
+    from pcbfopt.pcbf.step import certificates
 
     r = simulate(small, controller="track", seed=3, exact_kl_every=0, horizon=0.5,
                  certify_modes=("sound", "paper"), observer="paper")
@@ -355,13 +355,13 @@ def test_certified_columns_are_the_certificates_at_the_replayed_state(small):
         for m in ("sound", "paper"):
             c = certificates(z, pred, r.scenario, x=r.vector("x")[k], t=k * small.dt, mode=m,
                              mu=0.0, y=y[k + 1])
-            assert r.log[f"Delta_b_{m}"][k] == c["Delta_b"]
-            assert r.log[f"Delta_r_{m}"][k] == c["Delta_r"]
+            assert r.log[f"Delta_b_{m}"][k] == c.Delta_b
+            assert r.log[f"Delta_r_{m}"][k] == c.Delta_r
             assert r.log[f"b_{m}"][k] == pytest.approx(lower_bound(z, small, m), abs=0)
         cp = certificates(z, pred, r.scenario, x=r.vector("x")[k], t=k * small.dt,
                           mode="paper", mu=0.0)
         # the proof's A1 + (1 − μ)B1 at μ = 0
-        assert r.log["Delta_b_proof_paper"][k] == pytest.approx(cp["A1"] + cp["B1"])
+        assert r.log["Delta_b_proof_paper"][k] == pytest.approx(cp.A1 + cp.B1)
 
 
 # --------------------------------------------------------------------------- the step program

@@ -24,15 +24,18 @@ from hypothesis import strategies as st
 from pcbfopt.solvers import available, solve
 from scipy.stats import beta as beta_dist
 
-from pcbfopt.belief import Belief
-from pcbfopt.chebyshev import chebyshev_center
+from pcbfopt.observer.belief import Belief
+from pcbfopt.pcbf.chebyshev import chebyshev_center
 from pcbfopt.errors import ParameterError
-from pcbfopt.leakage import barrier
-from pcbfopt.observer import predict, update
-from pcbfopt.pcbf import barrier_sharp, certificates
+from pcbfopt.leakage.bounds import barrier
+from pcbfopt.observer.filter import predict, update
+from pcbfopt.pcbf.sharp import barrier_sharp
+from pcbfopt.pcbf.step import Certificates, certificates
 from pcbfopt.scenario import Scenario
-from pcbfopt.solution import Status
-from pcbfopt.step_program import EPS_PRIVACY, build_step, solve_step, step_data, step_report
+from pcbfopt.program.solution import Status
+from pcbfopt.analysis.report import step_report
+from pcbfopt.program.builder import EPS_PRIVACY, build_step, step_data
+from pcbfopt.program.solve import solve_step
 
 HYP = settings(max_examples=30, deadline=None, derandomize=True,
                suppress_health_check=[HealthCheck.too_slow])
@@ -64,11 +67,11 @@ def make_step(seed: int, n: int = 2, obs_std: float = 0.5, N: int = 30, spread: 
     return sc, z, predict(z, sc), x, t
 
 
-def beta_for_radius(c: dict, s: float) -> float:
+def beta_for_radius(c: Certificates, s: float) -> float:
     """β with ρ_priv(β) = s: Δ_r + c_B(ψ + G(s + e)) (SPEC §F), from the certificate scalars."""
-    u = s + c["e"]
-    G = c["L"] * u if c["mode"] == "paper" else c["k"] * u + 0.5 * c["dM"] * u * u
-    return c["Delta_r"] + c["c_B"] * (c["psi"] + G)
+    u = s + c.e
+    G = c.L * u if c.mode == "paper" else c.k * u + 0.5 * c.dM * u * u
+    return c.Delta_r + c.c_B * (c.psi + G)
 
 
 def cloud_center(z, pred, mode):
@@ -195,10 +198,10 @@ def test_linearised_constraint_matches_finite_differences(n, margin):
     # at u = u_nom the constraint reads b♯(y0) − margin ≥ α b(z) + Δ_r
     m = 0.0
     if margin == "robust":
-        ee = c["e"]
-        m = c["c_B"] * (c["k"] * ee + 0.5 * c["dM"] * ee * ee)
+        ee = c.e
+        m = c.c_B * (c.k * ee + 0.5 * c.dM * ee * ee)
     lhs_at_nom = prog.h[0] - prog.G[0] @ u_nom
-    expect = barrier_sharp(z, pred, y0, sc) - m - sc.privacy.alpha * c["b"] - c["Delta_r"]
+    expect = barrier_sharp(z, pred, y0, sc) - m - sc.privacy.alpha * c.b - c.Delta_r
     assert lhs_at_nom == pytest.approx(expect, rel=1e-9, abs=1e-9)
 
 
@@ -232,7 +235,7 @@ def test_certified_ball_boundary_keeps_lemma1_event(seed):
     p = ybar + s * direction  # on the boundary
     u = (p - x) / sc.dt
     # Δ_b at p, from the SPEC: c_B(ψ + g(‖p − ȳ‖ + e)); equals β − Δ_r by construction
-    Db = beta - c["Delta_r"]
+    Db = beta - c.Delta_r
     b0 = barrier(z, sc)
     draws = 2000
     L = np.linalg.cholesky(sc.Delta)
@@ -248,9 +251,9 @@ def test_certified_ball_boundary_keeps_lemma1_event(seed):
 def _empty_cases(sc, z, pred, x, t, c):
     return {
         "privacy_undefined": dict(privacy="certified", budget="beta",
-                                  beta=max(1e-9, c["Delta_r"] + c["psi"] * 0.5)),
+                                  beta=max(1e-9, c.Delta_r + c.psi * 0.5)),
         "privacy_negative": dict(privacy="certified", budget="beta",
-                                 beta=beta_for_radius(c, -0.5 * c["e"])),
+                                 beta=beta_for_radius(c, -0.5 * c.e)),
         "envelope": dict(rho_next=0.5 * sc.dbar * sc.dt),
         "mu_interval": dict(family="interpolation", rho_next=0.5 * sc.dbar * sc.dt),
     }
@@ -263,7 +266,7 @@ def test_empty_constraint_is_infeasible_everywhere(case):
     c = certificates(z, pred, sc, x=x, t=t)
     opts = _empty_cases(sc, z, pred, x, t, c)[case]
     if case == "privacy_undefined":
-        assert opts["beta"] < c["Delta_r"] + c["psi"]
+        assert opts["beta"] < c.Delta_r + c.psi
     prog = build_step(z, pred, sc, x, t, certs=c, **opts)
     for backend in [b for b in ("clarabel", "daqp", "piqp") if b in available()]:
         assert solve(prog, backend=backend).status is Status.infeasible, backend
@@ -279,7 +282,7 @@ def test_uncertified_delta_r_is_infeasible():
     sc, z, pred, x, t = make_step(3, N=20, N0=20)
     sc = sc.with_(observer={"resampling": "systematic", "jitter": 0.1})
     c = certificates(z, pred, sc, x=x, t=t)
-    assert c["resampling_triggered"] and c["Delta_r"] is None
+    assert c.resampling_triggered and c.Delta_r is None
     for priv in ("certified", "linearised"):
         prog = build_step(z, pred, sc, x, t, certs=c, privacy=priv)
         assert solve(prog, backend="clarabel").status is Status.infeasible
@@ -302,14 +305,14 @@ def test_interpolation_family_takes_the_least_mu(mode):
                                   budget="alpha", alpha=0.0, rho_next=rho_next,
                                   beta=None))
     # budget (1 − α) b(z) = b(z): the radius that gives, by hand
-    b = c["b"]
-    v = (b - c["Delta_r"]) / c["c_B"] - c["psi"]
+    b = c.b
+    v = (b - c.Delta_r) / c.c_B - c.psi
     if v < 0:
         assert sol.status is Status.infeasible
         return
-    k, dM = (c["L"], 0.0) if mode == "paper" else (c["k"], c["dM"])
+    k, dM = (c.L, 0.0) if mode == "paper" else (c.k, c.dM)
     ginv = 2 * v / (math.sqrt(k * k + 2 * dM * v) + k)
-    rp = ginv - c["e"]
+    rp = ginv - c.e
     lo = max(0.0, 1 - rp / Dq) if rp >= 0 else math.inf
     hi = min(1.0, 0.9)
     if lo > hi:
@@ -389,10 +392,10 @@ def test_step_report_has_every_spec_key_and_delta_b_at_u():
     u = np.array(rep["u"])
     p = x + sc.dt * u
     c = certificates(z, pred, sc, x=x, t=t)
-    dist = np.linalg.norm(p - np.array(c["chebyshev_center"])) + c["e"]
-    expect = c["c_B"] * (c["psi"] + c["k"] * dist + 0.5 * c["dM"] * dist * dist)
+    dist = np.linalg.norm(p - np.array(c.chebyshev_center)) + c.e
+    expect = c.c_B * (c.psi + c.k * dist + 0.5 * c.dM * dist * dist)
     assert rep["Delta_b"] == pytest.approx(expect, rel=1e-12)
-    assert rep["Delta_tot"] == pytest.approx(expect + c["Delta_r"], rel=1e-12)
+    assert rep["Delta_tot"] == pytest.approx(expect + c.Delta_r, rel=1e-12)
     # infeasible: Delta_b null, u null
     rep = step_report(z, pred, sc, x, t, options={"privacy": "certified", "budget": "beta",
                                                   "beta": 1e-6})
@@ -465,21 +468,21 @@ def test_bad_inputs_raise():
 
 def test_po_step_and_po_certificates_stay_functions_after_importing_the_modules():
     import pcbfopt as po
-    import pcbfopt.pcbf  # noqa: F401
-    import pcbfopt.step_program  # noqa: F401
-    from pcbfopt.observer import step as observer_step
+    import pcbfopt.pcbf.step  # noqa: F401
+    import pcbfopt.program.builder  # noqa: F401
+    from pcbfopt.observer.filter import step as observer_step
 
     sc, z, pred, x, t = make_step(80)
     a = po.step(z, x, sc, np.random.default_rng(1))
     b = observer_step(z, x, sc, np.random.default_rng(1))
     np.testing.assert_array_equal(a.logw, b.logw)
     np.testing.assert_array_equal(a.xhat, b.xhat)
-    assert callable(po.certificates) and po.certificates is pcbfopt.pcbf.certificates
+    assert callable(po.certificates) and po.certificates is pcbfopt.pcbf.step.certificates
 
 
 # --------------------------------------------------------------------------- trusted builder
 def _validated_copy(p):
-    from pcbfopt.program import SOC, Program
+    from pcbfopt.program.cone import SOC, Program
 
     return Program(np.array(p.P), np.array(p.q), A=np.array(p.A), b=np.array(p.b),
                    G=np.array(p.G), h=np.array(p.h), lb=np.array(p.lb), ub=np.array(p.ub),
@@ -497,7 +500,7 @@ def test_trusted_builder_equals_validated_program(seed, opts):
     the same solution as the validated copy (also when infeasible)."""
     from pcbfopt.solvers import Solver
 
-    from pcbfopt.step_program import program_from_data
+    from pcbfopt.program.builder import program_from_data
 
     sc, z, pred, x, t = make_step(seed, n=2 + seed % 2)
     d = step_data(z, pred, sc, x, t, **opts)
@@ -524,7 +527,7 @@ def test_trusted_builder_rejects_non_finite_data():
     import dataclasses
 
     from pcbfopt.errors import ProgramError
-    from pcbfopt.step_program import program_from_data
+    from pcbfopt.program.builder import program_from_data
 
     sc, z, pred, x, t = make_step(5)
     d = step_data(z, pred, sc, x, t)

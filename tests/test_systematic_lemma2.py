@@ -1,10 +1,10 @@
-"""Lemma 2 for systematic resampling without jitter (pcbfopt.pcbf, SPEC §D Δ_r).
+"""Lemma 2 for systematic resampling without jitter (pcbfopt.pcbf.step, SPEC §D Δ_r).
 
 Independent computations: ancestor counts of the observer's own ``systematic_ancestors`` over
 many fixed uniform draws (U = 0, U near 1, random) and the same counts in exact rational
 arithmetic; A_max against a brute-force maximum over all admissible count vectors on small N;
 Δ_r against a per-particle Python loop; and Monte Carlo over 2000 real resamplings
-(``pcbfopt.observer.resample``) of the probability that b(z') ≥ b(z♯) − Δ_r, judged by the
+(``pcbfopt.observer.filter.resample``) of the probability that b(z') ≥ b(z♯) − Δ_r, judged by the
 one-sided 95 % Clopper–Pearson lower bound (and in every draw when fresh = 0: the bound is then
 deterministic).
 """
@@ -21,11 +21,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import beta as beta_dist
 
-from pcbfopt import leakage
-from pcbfopt import pcbf as C
-from pcbfopt.belief import Belief
+from pcbfopt.leakage import bounds as leakage
+from pcbfopt.pcbf import common, lemma2, step as pcbf_step
+from pcbfopt.observer.belief import Belief
 from pcbfopt.errors import ParameterError
-from pcbfopt.observer import predict, resample, systematic_ancestors, update
+from pcbfopt.observer.filter import predict, resample, systematic_ancestors, update
 from pcbfopt.scenario import Scenario
 
 DRAWS = 2000
@@ -113,7 +113,7 @@ def test_implementation_counts_lie_in_the_bounds() -> None:
     rng = np.random.default_rng(1)
     clip_seen = 0
     for w, M in weight_cases(rng):
-        lo, hi = C.systematic_count_bounds(w, M)
+        lo, hi = lemma2.systematic_count_bounds(w, M)
         x = M * w
         generic = np.abs(x - np.round(x)) > 1e-6
         assert np.all(lo[generic] == np.floor(x[generic]))
@@ -133,14 +133,14 @@ def test_implementation_counts_lie_in_the_bounds() -> None:
                 assert np.all((lo <= c2) & (c2 <= hi))
                 clip_seen += 1
     assert clip_seen > 0  # the edge case exists and is what systematic_fp_slack covers
-    assert C.systematic_fp_slack(11, 40) >= 40 * 2.0**-51
+    assert lemma2.systematic_fp_slack(11, 40) >= 40 * 2.0**-51
 
 
 def test_count_bounds_validate_input() -> None:
     for w, M, name in (([0.5, -0.1], 2, "w"), ([0.0, 0.0], 2, "w"), ([np.nan], 1, "w"),
                        ([0.5, 0.5], -1, "M"), ([0.5, 0.5], 1.5, "M")):  # fmt: skip
         with pytest.raises(ParameterError, match=name):
-            C.systematic_count_bounds(np.asarray(w), M)
+            lemma2.systematic_count_bounds(np.asarray(w), M)
 
 
 # ------------------------------------------------------------------------------ A_max
@@ -164,9 +164,9 @@ def test_A_max_is_the_brute_force_maximum(raw, M, seed) -> None:
         w = np.ones_like(w)
     rng = np.random.default_rng(seed)
     f = rng.uniform(0.01, 1.0, w.shape[0])
-    lo, hi = C.systematic_count_bounds(w, M)
+    lo, hi = lemma2.systematic_count_bounds(w, M)
     ref = brute_A_max(f, lo, hi, M)
-    got = C.systematic_log_A_max(np.log(f), w, M)
+    got = lemma2.systematic_log_A_max(np.log(f), w, M)
     if M == 0:
         assert got == -math.inf
         return
@@ -187,7 +187,7 @@ def test_A_max_rows_and_scheme_family() -> None:
     w = np.full(4, 0.25)
     f = np.array([1.0, 0.9, 0.1, 0.05])
     L = np.log(np.vstack([f, f[::-1]]))
-    got = np.exp(C.systematic_log_A_max(L, w, 2))
+    got = np.exp(lemma2.systematic_log_A_max(L, w, 2))
     assert got == pytest.approx([1.9, 1.9])
     # M = 2 over four equal weights: one copy in {0, 1}, one in {2, 3}, never both of 0 and 1
     scheme = max(float(counts_of(w, 2, u) @ f) for u in np.linspace(0, 1, 101)[:-1])
@@ -224,7 +224,7 @@ def ref_Delta_r(zs, sc, kind, mode):
     F = round(sc.observer.fresh * N)
     M = N - F
     w = zs.w / zs.w.sum()
-    d2 = sc.privacy.delta2 - C.systematic_fp_slack(N, M)
+    d2 = sc.privacy.delta2 - lemma2.systematic_fp_slack(N, M)
     th, ob = sc.task, sc.observer
 
     def f_of(nu, j):
@@ -242,14 +242,14 @@ def ref_Delta_r(zs, sc, kind, mode):
                 frac.append(f_of(nu, j))
         R = M - sum(math.floor(M * w[j]) for j in range(N))
         A += sum(sorted(frac, reverse=True)[:R])
-        Y = F * C.E_pi_gamma(nu, sc) + math.sqrt(F * math.log(split / d2) / 2.0)
+        Y = F * lemma2.E_pi_gamma(nu, sc) + math.sqrt(F * math.log(split / d2) / 2.0)
         S = sum(w[j] * f_of(nu, j) for j in range(N))
         return math.log((A + Y) / (N * S))
 
     if kind == "paper":
         return sum(term(nu, 3) for nu in ("x", "r", "t")), "x+r+t"
     lb = leakage.lower_bound_terms(zs, sc)
-    f = "joint" if kind == "joint" else max(C.TERMS, key=lambda t: (lb[t], -C.TERMS.index(t)))
+    f = "joint" if kind == "joint" else max(common.TERMS, key=lambda t: (lb[t], -common.TERMS.index(t)))
     return term(f, 1), f
 
 
@@ -259,7 +259,7 @@ def ref_Delta_r(zs, sc, kind, mode):
 def test_Delta_r_matches_a_particle_loop(fresh, mode, kind) -> None:
     sc, z, pred, x, t = resampling_state(3, N=80, fresh=fresh)
     y0 = sc.reference(t + sc.dt)
-    dr = C.Delta_r(z, pred, sc, y0, mode=mode, bound=kind)
+    dr = lemma2.Delta_r(z, pred, sc, y0, mode=mode, bound=kind)
     zs = update(z, pred, y0, sc)
     ref, term = ref_Delta_r(zs, sc, kind, mode)
     assert dr.triggered and dr.reason is None and dr.term == term
@@ -278,19 +278,19 @@ def test_Delta_r_holds_over_real_resamplings(fresh, seed, n, kind) -> None:
     sc, z, pred, x, t = resampling_state(seed, n, fresh=fresh)
     mode = "paper" if kind == "paper" else "sound"
     sc = sc.with_(privacy={"bound": kind, "mode": mode})
-    d = C.certificates(z, pred, sc, x, t)
-    assert d["resampling_triggered"] and d["Delta_r"] is not None
-    assert "Delta_r_uncertified" not in d["reasons"]
-    y0 = np.asarray(d["y0"])
+    d = pcbf_step.certificates(z, pred, sc, x, t)
+    assert d.resampling_triggered and d.Delta_r is not None
+    assert "Delta_r_uncertified" not in d.reasons
+    y0 = np.asarray(d.y0)
     zs = update(z, pred, y0, sc)
     b_sharp = leakage.barrier(zs, sc, kind=kind)
     rng = np.random.default_rng(300 + seed)
     drops = np.array([b_sharp - leakage.barrier(resample(zs, sc, rng, y=y0), sc, kind=kind)
                       for _ in range(DRAWS)])  # fmt: skip
-    ok = int(np.sum(drops <= d["Delta_r"]))
+    ok = int(np.sum(drops <= d.Delta_r))
     if fresh == 0.0:
-        assert ok == DRAWS, (drops.max(), d["Delta_r"])  # deterministic bound
-    assert cp_lower(ok, DRAWS) >= 1 - sc.privacy.delta2, (ok, d["Delta_r"])
+        assert ok == DRAWS, (drops.max(), d.Delta_r)  # deterministic bound
+    assert cp_lower(ok, DRAWS) >= 1 - sc.privacy.delta2, (ok, d.Delta_r)
     assert drops.max() > 0.0  # the resampling does lower the barrier: the test has teeth
 
 
@@ -298,28 +298,28 @@ def test_Delta_r_holds_over_real_resamplings(fresh, seed, n, kind) -> None:
 def test_certificates_certify_systematic_and_not_jitter() -> None:
     for obs in ({"fresh": 0.0}, {"fresh": 0.05}):
         sc, z, pred, x, t = resampling_state(5, N=100, **obs)
-        d = C.certificates(z, pred, sc, x, t)
-        assert d["resampling_triggered"] and "Delta_r_uncertified" not in d["reasons"]
-        assert math.isfinite(d["Delta_r"]) and math.isfinite(d["Delta_tot"])
-        assert d["N_prime"] == round(obs["fresh"] * 100)
+        d = pcbf_step.certificates(z, pred, sc, x, t)
+        assert d.resampling_triggered and "Delta_r_uncertified" not in d.reasons
+        assert math.isfinite(d.Delta_r) and math.isfinite(d.Delta_tot)
+        assert d.N_prime == round(obs["fresh"] * 100)
     for obs in ({"jitter": 0.1}, {"jitter": 0.1, "fresh": 0.05}):
         sc, z, pred, x, t = resampling_state(5, N=100, **obs)
-        d = C.certificates(z, pred, sc, x, t)
-        assert d["resampling_triggered"] and d["Delta_r"] is None and d["Delta_tot"] is None
-        assert "Delta_r_uncertified" in d["reasons"]
-        dr = C.Delta_r(z, pred, sc, np.asarray(d["y0"]))
+        d = pcbf_step.certificates(z, pred, sc, x, t)
+        assert d.resampling_triggered and d.Delta_r is None and d.Delta_tot is None
+        assert "Delta_r_uncertified" in d.reasons
+        dr = lemma2.Delta_r(z, pred, sc, np.asarray(d.y0))
         assert dr.value is None and "jitter" in dr.reason
 
 
 def test_step_program_no_longer_short_circuits_systematic() -> None:
-    from pcbfopt.step_program import solve_step
+    from pcbfopt.program.solve import solve_step
 
     sc, z, pred, x, t = resampling_state(6, N=60)
-    c = C.certificates(z, pred, sc, x, t)
-    assert c["resampling_triggered"] and c["Delta_r"] is not None
+    c = pcbf_step.certificates(z, pred, sc, x, t)
+    assert c.resampling_triggered and c.Delta_r is not None
     sol = solve_step(z, pred, sc, x, t, certs=c, options={"privacy": "linearised"})
     assert "Delta_r_uncertified" not in (sol.backend_status or "")
     scj = sc.with_(observer={"jitter": 0.1})
-    cj = C.certificates(z, pred, scj, x, t)
+    cj = pcbf_step.certificates(z, pred, scj, x, t)
     solj = solve_step(z, pred, scj, x, t, certs=cj, options={"privacy": "linearised"})
     assert "Delta_r_uncertified" in solj.backend_status

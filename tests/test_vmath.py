@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 numba = pytest.importorskip("numba")
 
-from pcbfopt._vmath import fkey, fkey_inv, vexp, vlog  # noqa: E402
+from pcbfopt._compiled.vmath import fkey, fkey_inv, vexp, vlog  # noqa: E402
 
 ULP = np.finfo(np.float64).eps
 

@@ -1,0 +1,823 @@
+"""Why one step's program is (in)feasible: the feasibility analyser (paper §4.2, §6; SPEC §D, §F).
+
+:func:`analyse` evaluates every condition of the step program of SPEC §F and of Theorem 2 / §6
+as a named :class:`Check` (its two sides, the margin, passed or not), and says which fail, by
+how much, and what would make the step feasible: the smallest β at this ϱ(t_{k+1}) and the
+smallest ϱ(t_{k+1}) at this β.
+
+Check identifiers are those of :data:`pcbfopt.pcbf.step.REASONS` (the ``reasons`` of
+:func:`~pcbfopt.pcbf.step.certificates`), plus three for the parts of the program the
+certificates do not see:
+
+=====================  ============================================================  =========
+identifier             passes when                                                   applies
+=====================  ============================================================  =========
+envelope               ϱ(t_{k+1}) ≥ d̄Δt (Remark 3; the envelope ball is not empty)   always
+privacy_radius         ρ_priv defined and ≥ 0 (SPEC §F)                              certified
+balls_disjoint         ‖ȳ − x_q‖ ≤ ρ_priv + (ϱ(t_{k+1}) − d̄Δt): the balls meet        certified
+Delta_r_uncertified    Lemma 2 gives a Δ_r at z♯(y0) (or no resampling triggers)     always
+barrier_below_beta     b(z) ≥ β (Theorem 2 needs z ∈ C^β)                            β given
+beta_too_small         β > A1 + Δ_r (sound) / β > min(A1, B1) + Δ_r (paper, §6)      β given
+mu_interval_empty      the §6 μ-interval ∩ [0, μ_max] is not empty                   β given
+linearised_halfspace   the linearised b♯ constraint meets the envelope ball          linearised
+segment_empty          all constraints meet on the segment u_t + μ(u_p − u_t)        interpolation
+input_box              the box |u_i| ≤ u_max meets the rest of the program           u_max given
+=====================  ============================================================  =========
+
+``feasible`` is the conjunction of the checks that apply; ``program_feasible`` that of the checks
+that are constraints of the program itself (the β checks of the free family are Theorem 2's
+conditions, not constraints). The verdict is analytic (two balls, a halfspace and a ball, a
+segment: exact closed forms) except for the input box in the free family: there the check's
+left side is min ‖u‖_∞ over the rest of the program, solved by clarabel, whose infeasibility
+certificate decides when the rest is empty. Everything is conditional on y0 (SPEC §D).
+
+The conditions are evaluated by :func:`grid_checks`, vectorised over a grid of β (with
+``budget="beta"``) and ϱ(t_{k+1}) — the same code gives :func:`analyse`'s single step (a 1×1
+grid) and the feasibility maps of :mod:`pcbfopt.analysis.maps`, so a map cell equals :func:`analyse`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from pcbfopt.errors import ParameterError
+from pcbfopt.pcbf.step import REASONS
+from pcbfopt.pcbf.theorem2 import mu_interval, mu_max, privacy_radius
+from pcbfopt.program.builder import StepData, program_from_data, step_data
+from pcbfopt.program.cone import SOC, Program
+
+if TYPE_CHECKING:
+    from pcbfopt.observer.belief import Belief
+    from pcbfopt.observer.filter import Prediction
+    from pcbfopt.pcbf.step import Certificates
+    from pcbfopt.scenario import Scenario
+
+__all__ = [
+    "CHECKS",
+    "Check",
+    "CheckGrid",
+    "FeasibilityReport",
+    "analyse",
+    "analyse_data",
+    "grid_checks",
+    "grid_verdict",
+    "min_box_radius",
+]
+
+#: Every check identifier, in report order: the certificates' REASONS, then the program's own.
+CHECKS: tuple[str, ...] = tuple(REASONS) + ("linearised_halfspace", "segment_empty", "input_box")
+
+_THEOREM = ("barrier_below_beta", "beta_too_small")
+_CONDITIONS = {
+    "envelope": "ϱ(t_{k+1}) ≥ d̄Δt",
+    "privacy_radius": "ρ_priv ≥ 0 (defined)",
+    "balls_disjoint": "‖ȳ − x_q(t_{k+1})‖ ≤ ρ_priv + ρ_env",
+    "Delta_r_uncertified": "Δ_r certified by Lemma 2 at z♯(y0)",
+    "barrier_below_beta": "b(z) ≥ β",
+    "beta_too_small": "β > A1 + Δ_r",
+    "mu_interval_empty": "μ_lo ≤ μ_hi",
+    "linearised_halfspace": "max over the envelope ball of b♯(y0) + ∇b♯ᵀ(p − y0) − margin"
+                            " ≥ α b(z) + Δ_r",
+    "segment_empty": "μ_lo ≤ μ_hi on the segment u_t + μ(u_p − u_t)",
+    "input_box": "min ‖u‖_∞ over the rest ≤ u_max",
+}
+
+
+# ============================================================================ the vectorised checks
+@dataclass(frozen=True, eq=False)
+class CheckGrid:
+    """One condition over a grid (B betas × R rhos): sides, margin (lhs/rhs as stated), verdict.
+
+    ``evaluated`` is False where a prerequisite fails (the condition is then not a reason and
+    ``passed`` is True there); ``margin`` is NaN there. ``applies``: the condition is one of the
+    configured step's; ``program``: it is a constraint of the program (not of Theorem 2 only).
+    """
+
+    id: str
+    lhs: np.ndarray
+    rhs: np.ndarray
+    margin: np.ndarray
+    passed: np.ndarray
+    evaluated: np.ndarray
+    applies: bool
+    program: bool
+
+
+def _axis(v: Any, name: str) -> np.ndarray:
+    try:
+        a = np.asarray(v, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ParameterError.of(name, v, "a 1-D array of finite numbers") from None
+    if a.size == 0 or not np.all(np.isfinite(a)):
+        raise ParameterError.of(name, v, "a non-empty 1-D array of finite numbers")
+    return a
+
+
+def _nan(v: float | None) -> float:
+    return math.nan if v is None else float(v)
+
+
+def _grid(shape, v) -> np.ndarray:
+    return np.broadcast_to(np.asarray(v, dtype=np.float64), shape)
+
+
+def grid_checks(
+    d: StepData,
+    betas: Sequence[float] | np.ndarray | None = None,
+    rhos: Sequence[float] | np.ndarray | None = None,
+    budget_kind: str | None = None,
+) -> dict[str, CheckGrid]:
+    """Every analytic condition of one step over a grid of β × ϱ(t_{k+1}), vectorised.
+
+    Parameters
+    ----------
+    d : the step (:func:`pcbfopt.program.builder.step_data`).
+    betas : (B,) levels β; None uses the step's own β (or no β checks when it has none).
+    rhos : (R,) values of ϱ(t_{k+1}); None uses the step's own.
+    budget_kind : "alpha" | "beta" (default the step's); with "beta" the privacy ball's budget
+        is β (the §6 form of the maps).
+
+    Returns
+    -------
+    dict id → :class:`CheckGrid` of shape (B, R). ``input_box`` of the free family needs a
+    solver: it is absent here (see :func:`analyse_data` and :mod:`pcbfopt.analysis.maps`).
+
+    Only the axes are looped over (one call of :func:`~pcbfopt.pcbf.theorem2.privacy_radius`,
+    :func:`~pcbfopt.pcbf.theorem2.mu_interval` per β and :func:`~pcbfopt.pcbf.theorem2.mu_max`
+    per ϱ); the cells are numpy expressions.
+    """
+    budget_kind = budget_kind or d.budget_kind
+    if betas is None:
+        betas_a = None if d.beta is None else np.array([d.beta])
+    else:
+        betas_a = _axis(betas, "betas")
+        if np.any(betas_a <= 0):
+            raise ParameterError.of("betas", betas_a.tolist()[:5], "levels β > 0")
+    rhos_a = np.array([d.rho_next]) if rhos is None else _axis(rhos, "rhos")
+    if np.any(rhos_a < 0):
+        raise ParameterError.of("rhos", rhos_a.tolist()[:5], "values ϱ(t_{k+1}) >= 0")
+    if budget_kind == "beta" and betas_a is None:
+        raise ParameterError.of("betas", None, 'levels β when budget = "beta"')
+    B = 1 if betas_a is None else betas_a.size
+    R = rhos_a.size
+    shape = (B, R)
+    Dr = d.Delta_r
+    cert = d.privacy == "certified"
+    interp = d.family == "interpolation"
+
+    # ---- per-axis quantities (functions of pcbfopt.certificates)
+    if budget_kind == "beta":
+        rp = np.array([_nan(privacy_radius(bb, Dr, d.psi, d.G, d.e, d.cB)) for bb in betas_a])
+    else:
+        bud = (1.0 - d.alpha) * d.b
+        rp = np.full(B, _nan(d.rho_priv_for(bud) if math.isfinite(bud) else None))
+    rp = rp[:, None]
+    mmax = np.array([mu_max(r, d.dbar, d.dt, d.Dq) for r in rhos_a])[None, :]
+    env_r = (rhos_a - d.dbar * d.dt)[None, :]
+    out: dict[str, CheckGrid] = {}
+
+    def add(cid, lhs, rhs, margin, passed, evaluated=True, applies=True, program=True):
+        ev = _grid(shape, evaluated).astype(bool)
+        ps = _grid(shape, passed).astype(bool) | ~ev
+        out[cid] = CheckGrid(
+            cid, _grid(shape, lhs), _grid(shape, rhs), np.where(ev, _grid(shape, margin), np.nan),
+            ps, ev, bool(applies), bool(program),
+        )
+
+    # envelope (Remark 3)
+    add("envelope", rhos_a[None, :], d.dbar * d.dt, env_r, env_r >= 0)
+    env_ok = env_r >= 0
+    # privacy radius (SPEC §F)
+    defined = ~np.isnan(rp)
+    add("privacy_radius", rp, 0.0, np.where(defined, rp, -np.inf), defined & (rp >= 0),
+        applies=cert)
+    priv_ok = defined & (rp >= 0)
+    # the two balls (SPEC §F)
+    both = priv_ok & env_ok
+    s = np.where(both, rp + env_r, np.nan)
+    add("balls_disjoint", d.Dq, s, s - d.Dq, ~both | (d.Dq <= s), evaluated=both, applies=cert)
+    # Lemma 2
+    dr_ok = not (d.triggered and Dr is None)
+    add("Delta_r_uncertified", _nan(Dr), math.nan, math.nan, dr_ok)
+
+    # ---- β checks (Theorem 2, §6)
+    if betas_a is not None:
+        bcol = betas_a[:, None]
+        add("barrier_below_beta", d.b, bcol, d.b - bcol, d.b >= bcol, program=False)
+        if Dr is not None:
+            least = (min(d.A1, d.B1) if d.mode == "paper" else d.A1) + Dr
+            add("beta_too_small", bcol, least, bcol - least, bcol > least, program=False)
+        else:
+            add("beta_too_small", bcol, math.nan, math.nan, True, evaluated=False, program=False)
+        ivs = []
+        for i, bb in enumerate(betas_a):
+            rb = rp[i, 0] if budget_kind == "beta" else _nan(
+                privacy_radius(bb, Dr, d.psi, d.G, d.e, d.cB))
+            iv = mu_interval(bb, 1.0, d.mode, Delta_r=Dr, A1=d.A1, B1=d.B1,
+                             rho_priv=None if math.isnan(rb) else rb, Dq=d.Dq)
+            ivs.append(iv)
+        iv = np.array(ivs, dtype=np.float64)
+        mu_lo = np.broadcast_to(iv[:, :1], shape)
+        mu_hi = np.minimum(iv[:, 1:], mmax)
+        add("mu_interval_empty", mu_lo, mu_hi, mu_hi - mu_lo, mu_lo <= mu_hi, program=interp)
+    else:
+        mu_lo = np.zeros(shape)
+        mu_hi = np.broadcast_to(mmax, shape)
+
+    # ---- linearised halfspace ∇b♯ᵀ p ≥ c (SPEC §F)
+    lin = d.privacy == "linearised"
+    if lin and d.grad is not None and Dr is not None:
+        g = d.grad
+        best0 = d.bsharp0 + float(g @ (d.xq - d.y0)) - d.lin_margin
+        gn = float(np.linalg.norm(g))
+        lhs = np.where(env_ok, best0 + gn * env_r, np.nan)
+        rhs = d.lin_rhs()
+        add("linearised_halfspace", lhs, rhs, lhs - rhs, ~env_ok | (lhs >= rhs),
+            evaluated=env_ok)
+    elif lin:
+        add("linearised_halfspace", math.nan, math.nan, math.nan, True, evaluated=False)
+
+    # ---- the interpolation family: every constraint is an interval in μ
+    if interp:
+        lo = np.array(mu_lo, dtype=np.float64)
+        hi = np.array(mu_hi, dtype=np.float64)
+        Dq = d.Dq
+        if Dr is None:
+            lo = np.full(shape, np.inf)
+        if cert:
+            if Dq > 0:
+                lo = np.maximum(lo, np.where(defined, 1.0 - rp / Dq, np.inf))
+            else:
+                lo = np.maximum(lo, np.where(priv_ok, -np.inf, np.inf))
+        if Dq > 0:
+            hi = np.minimum(hi, env_r / Dq)
+        else:
+            hi = np.minimum(hi, np.where(env_ok, np.inf, -np.inf))
+        if lin and d.grad is not None and Dr is not None:
+            g = d.grad
+            slope = float(g @ (d.ybar - d.xq))
+            a0 = d.bsharp0 + float(g @ (d.xq - d.y0)) - d.lin_margin - d.lin_rhs()
+            if slope > 0:
+                lo = np.maximum(lo, -a0 / slope)
+            elif slope < 0:
+                hi = np.minimum(hi, -a0 / slope)
+            elif a0 < 0:
+                lo = np.full(shape, np.inf)
+        add("segment_empty", lo, hi, hi - lo, lo <= hi)
+        if d.u_max is not None:
+            blo, bhi = _box_mu(d)
+            seg = lo <= hi
+            l2, h2 = np.maximum(lo, blo), np.minimum(hi, bhi)
+            add("input_box", np.where(seg, l2, np.nan), np.where(seg, h2, np.nan), h2 - l2,
+                ~seg | (l2 <= h2), evaluated=seg)
+    return out
+
+
+def _box_mu(d: StepData) -> tuple[float, float]:
+    """The μ with |u_t + μ(u_p − u_t)|_i ≤ u_max for every i (an interval, maybe empty)."""
+    v = d.up - d.ut
+    lo, hi = -math.inf, math.inf
+    for i in range(d.n):
+        if v[i] > 0:
+            lo = max(lo, (-d.u_max - d.ut[i]) / v[i])
+            hi = min(hi, (d.u_max - d.ut[i]) / v[i])
+        elif v[i] < 0:
+            lo = max(lo, (d.u_max - d.ut[i]) / v[i])
+            hi = min(hi, (-d.u_max - d.ut[i]) / v[i])
+        elif abs(d.ut[i]) > d.u_max:
+            return math.inf, -math.inf
+    return lo, hi
+
+
+def grid_verdict(checks: dict[str, CheckGrid], *, program_only: bool = False,
+                 exclude: Sequence[str] = ()) -> np.ndarray:
+    """The conjunction of the applying checks of :func:`grid_checks` (bool (B, R))."""
+    v = None
+    for c in checks.values():
+        if not c.applies or c.id in exclude or (program_only and not c.program):
+            continue
+        v = c.passed.copy() if v is None else v & c.passed
+    assert v is not None
+    return v
+
+
+# ======================================================================= the input box (solver)
+def min_box_radius(d: StepData, backend: str = "clarabel") -> tuple[float | None, str]:
+    """min ‖u‖_∞ over the step program without its box (free family), by a solver.
+
+    The SOCP ``min s`` s.t. −s ≤ u_i ≤ s and the program's privacy and envelope constraints.
+    Returns (the minimum, the solver status); None when the rest is infeasible (the solver's
+    infeasibility certificate) or the solve failed.
+    """
+    from pcbfopt import solvers
+
+    base = program_from_data(dataclasses.replace(d, u_max=None, objective="track"))
+    n = d.n
+    nv = n + 1
+    Gs = [np.hstack([np.eye(n), -np.ones((n, 1))]), np.hstack([-np.eye(n), -np.ones((n, 1))])]
+    hs = [np.zeros(n), np.zeros(n)]
+    if base.n_in:
+        Gs.append(np.hstack([base.G, np.zeros((base.n_in, 1))]))
+        hs.append(np.asarray(base.h))
+    cones = tuple(
+        SOC(np.hstack([c.F, np.zeros((c.k, 1))]), c.g, np.append(c.c, 0.0), c.d)
+        for c in base.cones
+    )
+    lb = np.append(base.lb, 0.0)
+    ub = np.append(base.ub, np.inf)
+    q = np.zeros(nv)
+    q[-1] = 1.0
+    prog = Program(np.zeros((nv, nv)), q, G=np.vstack(Gs), h=np.concatenate(hs), lb=lb, ub=ub,
+                   cones=cones)
+    sol = solvers.solve(prog, backend=backend)
+    if sol.x is None or sol.status.value not in ("optimal", "inaccurate"):
+        return None, sol.status.value
+    return float(max(sol.x[-1], np.abs(sol.x[:n]).max())), sol.status.value
+
+
+# ============================================================================ the report
+@dataclass(frozen=True)
+class Check:
+    """One named condition of one step: ``lhs`` vs ``rhs``, ``margin`` (≥ 0 means satisfied,
+    in the units of the sides), ``passed`` (None: not evaluated, a prerequisite failed),
+    ``applies`` (a condition of the configured step), ``program`` (a constraint of the program,
+    not only of Theorem 2)."""
+
+    id: str
+    condition: str
+    lhs: float | None
+    rhs: float | None
+    margin: float | None
+    passed: bool | None
+    applies: bool
+    program: bool
+
+    def to_dict(self) -> dict:
+        return {
+            "id": self.id, "condition": self.condition, "lhs": _j(self.lhs),
+            "rhs": _j(self.rhs), "margin": _j(self.margin), "passed": self.passed,
+            "applies": self.applies, "program": self.program,
+        }
+
+
+def _j(v: float | None) -> float | None:
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+@dataclass(frozen=True)
+class FeasibilityReport:
+    """The analyser's verdict on one step (issue 4): see :func:`analyse`.
+
+    Attributes
+    ----------
+    feasible : every applying check passes.
+    program_feasible : the step program (SPEC §F) is not empty.
+    reasons : identifiers of the failed applying checks (the certificates' vocabulary).
+    checks : every :class:`Check`, applying or not.
+    mode, privacy, family, objective, budget_kind : the step's options.
+    budget, beta, alpha, b, rho_next, envelope_radius, privacy_radius, mu_interval : the levels.
+    beta_min : the least β (``budget="beta"``, §6) at which every applying check but
+        ``barrier_below_beta`` passes at this ϱ(t_{k+1}); None if no β does. ``beta_min_attained``
+        False when the bound is strict (β must exceed it). ``beta_max`` = b(z): Theorem 2 needs
+        β ≤ b(z).
+    rho_min : the least ϱ(t_{k+1}) at which every applying check but ``barrier_below_beta``
+        (which no ϱ changes) passes at this β (budget); None if no ϱ does; ``rho_min_attained``
+        likewise.
+    method : "analytic" or "solver" (the input box of the free family).
+    """
+
+    feasible: bool
+    program_feasible: bool
+    reasons: tuple[str, ...]
+    checks: tuple[Check, ...]
+    mode: str
+    privacy: str
+    family: str
+    objective: str
+    budget_kind: str
+    budget: float | None
+    beta: float | None
+    alpha: float
+    b: float | None
+    rho_next: float
+    envelope_radius: float
+    privacy_radius: float | None
+    mu_interval: list | None
+    beta_min: float | None
+    beta_min_attained: bool
+    beta_max: float | None
+    rho_min: float | None
+    rho_min_attained: bool
+    method: str
+    t: float
+    t_next: float
+    y0: list
+    solver_status: str | None = None
+    extra: dict = field(default_factory=dict)
+
+    def check(self, cid: str) -> Check:
+        """The check named ``cid``."""
+        for c in self.checks:
+            if c.id == cid:
+                return c
+        raise ParameterError.of("cid", cid, "one of " + ", ".join(c.id for c in self.checks))
+
+    def to_dict(self) -> dict:
+        """A JSON-able dict (non-finite numbers as None)."""
+        return {
+            "feasible": self.feasible,
+            "program_feasible": self.program_feasible,
+            "reasons": list(self.reasons),
+            "mode": self.mode,
+            "privacy": self.privacy,
+            "family": self.family,
+            "objective": self.objective,
+            "budget_kind": self.budget_kind,
+            "budget": _j(self.budget),
+            "beta": _j(self.beta),
+            "alpha": _j(self.alpha),
+            "b": _j(self.b),
+            "rho_next": _j(self.rho_next),
+            "envelope_radius": _j(self.envelope_radius),
+            "privacy_radius": _j(self.privacy_radius),
+            "mu_interval": None if self.mu_interval is None else [_j(v) for v in self.mu_interval],
+            "beta_min": _j(self.beta_min),
+            "beta_min_attained": self.beta_min_attained,
+            "beta_max": _j(self.beta_max),
+            "rho_min": _j(self.rho_min),
+            "rho_min_attained": self.rho_min_attained,
+            "method": self.method,
+            "solver_status": self.solver_status,
+            "t": self.t,
+            "t_next": self.t_next,
+            "y0": list(self.y0),
+            "conditional_on_y0": True,
+            "checks": [c.to_dict() for c in self.checks],
+            "explanation": self.explain(),
+            **{k: _j(v) if isinstance(v, float) else v for k, v in self.extra.items()},
+        }
+
+    def explain(self) -> str:
+        """One paragraph in plain words: verdict, the failing conditions and what would fix it."""
+        head = (f"Step t_k = {self.t:g} → t_{{k+1}} = {self.t_next:g} (mode {self.mode}, privacy "
+                f"{self.privacy}, family {self.family}, budget "
+                + (f"β = {self.beta:.6g}" if self.budget_kind == "beta" else
+                   f"(1 − α) b(z) = {_fmt(self.budget)} with α = {self.alpha:g}")
+                + f", b(z) = {_fmt(self.b)}): ")
+        if self.feasible:
+            body = "FEASIBLE — every applying condition holds"
+            tight = [c for c in self.checks if c.applies and c.passed and c.margin is not None
+                     and math.isfinite(c.margin)]
+            if tight:
+                c = min(tight, key=lambda c: c.margin)
+                body += f" (tightest: {c.id}, margin {c.margin:.3g})"
+            body += "."
+        else:
+            parts = []
+            for cid in self.reasons:
+                parts.append(_why(self.check(cid), self))
+            body = "INFEASIBLE — " + "; ".join(parts) + "."
+        fix = []
+        if self.beta_min is not None:
+            rel = "≥" if self.beta_min_attained else ">"
+            s = f"at this ϱ(t_{{k+1}}) = {self.rho_next:.6g} it needs β {rel} {self.beta_min:.6g}"
+            if self.beta_max is not None and self.beta_min > self.beta_max:
+                s += (f", which exceeds b(z) = {self.beta_max:.6g}, so no β keeps z in C^β"
+                      " (Theorem 2)")
+            fix.append(s)
+        else:
+            fix.append(f"no β makes it feasible at ϱ(t_{{k+1}}) = {self.rho_next:.6g}")
+        if self.feasible and self.beta_min is not None:
+            fix[-1] = fix[-1].replace("it needs", "Theorem 2's conditions need")
+        if self.rho_min is not None:
+            rel = "≥" if self.rho_min_attained else ">"
+            fix.append(f"at this budget the step needs ϱ(t_{{k+1}}) {rel} {self.rho_min:.6g}")
+        else:
+            fix.append("no envelope ϱ(t_{k+1}) makes it feasible at this budget")
+        lead = " Limits: " if self.feasible else " To be feasible: "
+        tail = (lead + "; ".join(fix) + ". Δ_r is conditional on y0 = "
+                + "(" + ", ".join(f"{v:.4g}" for v in self.y0) + ").")
+        return head + body + tail
+
+
+def _fmt(v: float | None) -> str:
+    return "undefined" if v is None or not math.isfinite(v) else f"{v:.6g}"
+
+
+def _why(c: Check, r: FeasibilityReport) -> str:
+    if c.id == "envelope":
+        return (f"envelope: ϱ(t_{{k+1}}) = {_fmt(c.lhs)} is below d̄Δt = {_fmt(c.rhs)}, so even "
+                "tracking cannot guarantee the envelope")
+    if c.id == "privacy_radius":
+        if c.lhs is None:
+            return ("privacy_radius: ρ_priv is undefined — the budget "
+                    f"{_fmt(r.budget)} is below Δ_r + c_B ψ, the certified barrier change at ȳ "
+                    "itself")
+        return (f"privacy_radius: ρ_priv = {_fmt(c.lhs)} < 0 — the budget {_fmt(r.budget)} "
+                "cannot pay for the noise radius e = d̄Δt + κ even at ȳ")
+    if c.id == "balls_disjoint":
+        return (f"balls_disjoint: the privacy ball and the envelope ball are "
+                f"{_fmt(c.lhs)} apart but their radii sum to {_fmt(c.rhs)} "
+                f"(short by {_fmt(-c.margin if c.margin is not None else None)})")
+    if c.id == "Delta_r_uncertified":
+        return ("Delta_r_uncertified: resampling triggers at z♯(y0) and Lemma 2 does not apply to "
+                "the configured resampling (jittered resampling has no certificate)")
+    if c.id == "barrier_below_beta":
+        return (f"barrier_below_beta: b(z) = {_fmt(c.lhs)} < β = {_fmt(c.rhs)}, so z ∉ C^β and "
+                "Theorem 2 does not apply")
+    if c.id == "beta_too_small":
+        return (f"beta_too_small: β = {_fmt(c.lhs)} ≤ {_fmt(c.rhs)} (the least Δ_tot over μ, "
+                "§6)")
+    if c.id == "mu_interval_empty":
+        return f"mu_interval_empty: the μ-interval [{_fmt(c.lhs)}, {_fmt(c.rhs)}] is empty"
+    if c.id == "linearised_halfspace":
+        return (f"linearised_halfspace: the linearised b♯ reaches at most {_fmt(c.lhs)} inside "
+                f"the envelope, below α b(z) + Δ_r = {_fmt(c.rhs)}")
+    if c.id == "segment_empty":
+        return (f"segment_empty: on u_t + μ(u_p − u_t) the constraints need μ ≥ {_fmt(c.lhs)} and "
+                f"μ ≤ {_fmt(c.rhs)}")
+    if c.id == "input_box":
+        return (f"input_box: the rest of the program needs ‖u‖_∞ ≥ {_fmt(c.lhs)} > u_max = "
+                f"{_fmt(c.rhs)}")
+    return c.id
+
+
+def _checks_at(d: StepData, solve_box: bool) -> tuple[list[Check], str, str | None]:
+    g = grid_checks(d)
+    out = []
+    for cid in CHECKS:
+        if cid not in g:
+            continue
+        c = g[cid]
+        ev = bool(c.evaluated[0, 0])
+        cond = _CONDITIONS[cid]
+        if cid == "beta_too_small" and d.mode == "paper":
+            cond = "β > min(A1, B1) + Δ_r"
+        out.append(Check(
+            cid, cond,
+            _j(c.lhs[0, 0]) if ev else None,
+            _j(c.rhs[0, 0]) if ev else None,
+            _j(c.margin[0, 0]) if ev else None,
+            bool(c.passed[0, 0]) if ev else None, c.applies, c.program,
+        ))
+    method, status = "analytic", None
+    if d.u_max is not None and d.family == "free":
+        rest = all(c.passed is not False for c in out if c.applies and c.program)
+        if rest and solve_box:
+            s, status = min_box_radius(d)
+            method = "solver"
+            if s is None:
+                out.append(Check("input_box", _CONDITIONS["input_box"], None, d.u_max, None,
+                                 False, True, True))
+            else:
+                out.append(Check("input_box", _CONDITIONS["input_box"], s, d.u_max, d.u_max - s,
+                                 s <= d.u_max * (1 + 1e-9), True, True))
+        else:
+            out.append(Check("input_box", _CONDITIONS["input_box"], None, d.u_max, None, None,
+                             True, True))
+    return out, method, status
+
+
+def _verdict(checks: Sequence[Check], program_only: bool = False,
+             exclude: Sequence[str] = ()) -> bool:
+    return all(
+        c.passed is not False
+        for c in checks
+        if c.applies and c.id not in exclude and (c.program or not program_only)
+    )
+
+
+def _at(d: StepData, beta: float | None = None, rho: float | None = None,
+        budget_kind: str | None = None, solve_box: bool = True) -> bool:
+    """Verdict (all applying checks but barrier_below_beta) at another β / ϱ."""
+    dd = d.with_levels(beta=d.beta if beta is None else beta, rho_next=rho,
+                       budget_kind=budget_kind)
+    checks, _, _ = _checks_at(dd, solve_box)
+    return _verdict(checks, exclude=("barrier_below_beta",))
+
+
+def _bisect(f, lo: float, hi: float, iters: int = 200) -> float:
+    """Least x in (lo, hi] with f(x) True, f monotone (False below, True above), f(hi) True."""
+    for _ in range(iters):
+        base = lo if lo > 0 else 1e-300
+        if hi / base > 2.0:
+            mid = math.sqrt(base) * math.sqrt(hi)  # geometric steps over a wide bracket
+        else:
+            mid = 0.5 * (lo + hi)
+        if not (lo < mid < hi):
+            break
+        if f(mid):
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+def _search(f, lo: float, cap: float) -> float | None:
+    """Least x ≥ lo with f(x) True for a monotone f; None if f(cap) is False.
+
+    ``cap`` is a level beyond which f no longer changes (the caller's geometry), so f(cap)
+    False means no level works.
+    """
+    cap = max(cap, lo)
+    if not math.isfinite(cap) or not f(cap):
+        return None
+    return _bisect(f, max(lo, 0.0), cap, iters=400)
+
+
+def _beta_min(d: StepData, solve_box: bool) -> tuple[float | None, bool]:
+    """Least β (budget = "beta") with every applying check but barrier_below_beta passing."""
+    Dr = d.Delta_r
+    if Dr is None:
+        return None, False
+    cert = d.privacy == "certified"
+    # β-independent conditions (at the §6 reading, budget = β)
+    dd = d.with_levels(beta=max(d.beta or 1.0, 1.0), budget_kind="beta")
+    g = grid_checks(dd)
+    for cid in ("envelope", "Delta_r_uncertified", "linearised_halfspace"):
+        if cid in g and g[cid].applies and not bool(g[cid].passed[0, 0]):
+            return None, False
+    if d.mode == "paper":
+        least = min(d.A1, d.B1) + Dr
+    else:
+        least = d.A1 + Dr
+    thr = [(least, False)]  # beta_too_small: β > least
+    env_r = d.env_r
+    if cert:
+        thr.append((d.radius_budget(0.0), True))
+        thr.append((d.radius_budget(max(0.0, d.Dq - env_r)), True))
+    # μ-interval (§6)
+    hi0 = min(1.0, d.mu_max)
+    if hi0 < 0:
+        return None, False
+    if d.mode == "sound":
+        thr.append((d.radius_budget(max(0.0, d.Dq * (1.0 - hi0))), True))
+    else:
+        slope = d.A1 - d.B1
+        thr.append((Dr + d.B1 + min(0.0, slope) * hi0, True))
+    val, attained = max(thr, key=lambda p: (p[0], not p[1]))
+    if not math.isfinite(val):
+        return None, False
+    attained = all(a for v, a in thr if v == val)
+    needs_search = d.family == "interpolation" or (d.u_max is not None and solve_box)
+    if not needs_search:
+        return val, attained
+
+    def f(bb: float) -> bool:
+        return _at(d, beta=bb, budget_kind="beta", solve_box=solve_box)
+
+    lo = max(val, 0.0)
+    if attained and f(lo):
+        return lo, True
+    # beyond cap the privacy ball holds the envelope ball and the §6 interval is [0, μ_max]
+    cap = max(2.0 * val + 1.0, Dr + max(d.A1, d.B1) + 1.0,
+              d.radius_budget(d.Dq + max(env_r, 0.0)) * (1 + 1e-9) + 1.0)
+    found = _search(f, lo, cap)
+    return (None, False) if found is None else (found, True)
+
+
+def _rho_min(d: StepData, solve_box: bool) -> tuple[float | None, bool]:
+    """Least ϱ(t_{k+1}) with every applying check but barrier_below_beta passing at this β."""
+    g = grid_checks(d)
+    for cid in ("privacy_radius", "Delta_r_uncertified", "beta_too_small"):
+        if cid in g and g[cid].applies and not bool(g[cid].passed[0, 0]):
+            return None, False
+    dbdt = d.dbar * d.dt
+    thr = [dbdt]
+    if d.privacy == "certified":
+        thr.append(dbdt + d.Dq - d.rho_priv)
+    if d.mu_iv is not None:
+        iv = mu_interval(d.beta, 1.0, d.mode, Delta_r=d.Delta_r, A1=d.A1, B1=d.B1,
+                         rho_priv=privacy_radius(d.beta, d.Delta_r, d.psi, d.G, d.e, d.cB),
+                         Dq=d.Dq)
+        if iv[0] > iv[1]:
+            return None, False
+        if d.Dq > 0:
+            thr.append(dbdt + iv[0] * d.Dq)
+    if d.privacy == "linearised" and d.grad is not None:
+        a0 = d.bsharp0 + float(d.grad @ (d.xq - d.y0)) - d.lin_margin - d.lin_rhs()
+        gn = float(np.linalg.norm(d.grad))
+        if gn > 0:
+            thr.append(dbdt - a0 / gn)
+        elif a0 < 0:
+            return None, False
+    val = max(thr)
+    needs_search = d.family == "interpolation" or (d.u_max is not None and solve_box)
+    if not needs_search:
+        return val, True
+
+    def f(r: float) -> bool:
+        return _at(d, rho=r, solve_box=solve_box)
+
+    lo = max(val, 0.0)
+    if f(lo):
+        return lo, True
+    # beyond cap the envelope ball holds everything else that can matter
+    span = float(np.linalg.norm(d.x - d.xq)) + d.Dq
+    if d.rho_priv is not None and math.isfinite(d.rho_priv):
+        span += max(d.rho_priv, 0.0)
+    if d.u_max is not None:
+        span += d.u_max * d.dt * math.sqrt(d.n)
+    found = _search(f, lo, dbdt + 2.0 * span + 1.0)
+    return (None, False) if found is None else (found, True)
+
+
+def analyse_data(d: StepData, *, solve_box: bool = True, thresholds: bool = True
+                 ) -> FeasibilityReport:
+    """:func:`analyse` from a prepared :class:`~pcbfopt.program.builder.StepData`."""
+    checks, method, status = _checks_at(d, solve_box)
+    feasible = _verdict(checks)
+    prog = _verdict(checks, program_only=True)
+    reasons = tuple(c.id for c in checks if c.applies and c.passed is False)
+    if thresholds:
+        bmin, batt = _beta_min(d, solve_box)
+        rmin, ratt = _rho_min(d, solve_box)
+    else:
+        bmin, batt, rmin, ratt = None, False, None, False
+    return FeasibilityReport(
+        feasible=feasible, program_feasible=prog, reasons=reasons, checks=tuple(checks),
+        mode=d.mode, privacy=d.privacy, family=d.family, objective=d.objective,
+        budget_kind=d.budget_kind, budget=d.budget, beta=d.beta, alpha=d.alpha,
+        b=_j(d.b), rho_next=d.rho_next, envelope_radius=d.env_r, privacy_radius=d.rho_priv,
+        mu_interval=None if d.mu_iv is None else [float(v) for v in d.mu_iv],
+        beta_min=bmin, beta_min_attained=batt, beta_max=_j(d.b), rho_min=rmin,
+        rho_min_attained=ratt, method=method, t=d.t, t_next=d.t + d.dt,
+        y0=[float(v) for v in d.y0], solver_status=status,
+        extra={"Delta_r": d.Delta_r, "psi": d.psi, "D_q": d.Dq, "e": d.e, "c_B": d.cB,
+               "A1": d.A1, "B1": d.B1, "mu_max": d.mu_max,
+               "resampling_triggered": d.triggered,
+               "chebyshev_center": [float(v) for v in d.ybar],
+               "envelope_center": [float(v) for v in d.xq]},
+    )
+
+
+def analyse(
+    z: Belief,
+    pred: Prediction,
+    sc: Scenario,
+    x: np.ndarray,
+    t: float,
+    beta: float | None = None,
+    alpha: float | None = None,
+    envelope_radius: float | None = None,
+    *,
+    rho_next: float | None = None,
+    u_nom: np.ndarray | None = None,
+    certs: Certificates | None = None,
+    solve_box: bool = True,
+    **overrides: Any,
+) -> FeasibilityReport:
+    """Analyse the feasibility of one step (issue 4; SPEC §D, §F; paper §4.2 Remark 3, §6).
+
+    Parameters
+    ----------
+    z, pred, sc, x, t : the step, as for :func:`pcbfopt.program.builder.build_step`.
+    beta : the level β; given, the privacy budget becomes β (``budget="beta"``, §6) unless a
+        ``budget`` override says otherwise. Default: the scenario's.
+    alpha : the PCBF decay α (budget (1 − α) b(z), and the linearised constraint's α b(z)).
+    envelope_radius : the radius ϱ(t_{k+1}) − d̄Δt of the envelope ball (SPEC §G's
+        ``envelope_radius``), replacing the scenario's envelope; or ``rho_next``: ϱ(t_{k+1})
+        itself (not both).
+    u_nom, certs : as for :func:`pcbfopt.program.builder.build_step`.
+    solve_box : allow the clarabel solve of the input-box check (free family with ``u_max``).
+    **overrides : builder options (:data:`pcbfopt.program.builder.OVERRIDES`): mode, privacy, family, …
+
+    Returns
+    -------
+    FeasibilityReport
+        Every check, ``feasible``, ``reasons`` (identifiers of the failed applying checks),
+        the least β at this ϱ and the least ϱ(t_{k+1}) at this β, and ``explain()``. Mode paper
+        evaluates the paper's conditions as printed (Δ_b = μA1 + (1−μ)B1 in the μ-interval),
+        mode sound the corrected ones. Conditional on y0 through Δ_r.
+    """
+    if envelope_radius is not None and rho_next is not None:
+        raise ParameterError.of("envelope_radius", envelope_radius,
+                                "None when rho_next is given (one of the two)")
+    if envelope_radius is not None:
+        try:
+            er = float(envelope_radius)
+        except (TypeError, ValueError):
+            raise ParameterError.of("envelope_radius", envelope_radius,
+                                    "a finite number") from None
+        if not math.isfinite(er) or er + sc.dbar * sc.dt < 0:
+            raise ParameterError.of("envelope_radius", envelope_radius,
+                                    f"a finite number >= −d̄Δt = {-sc.dbar * sc.dt:g}")
+        rho_next = er + sc.dbar * sc.dt
+    if beta is not None:
+        overrides.setdefault("budget", "beta")
+        overrides["beta"] = beta
+    if alpha is not None:
+        overrides["alpha"] = alpha
+    if rho_next is not None:
+        overrides["rho_next"] = rho_next
+    d = step_data(z, pred, sc, x, t, u_nom, certs=certs, **overrides)
+    return analyse_data(d, solve_box=solve_box)

@@ -1,0 +1,386 @@
+"""The demo and the study: baselines vs the privacy controller, against two observers.
+
+:func:`run_demo` (the engine of ``pcbfopt demo``) runs, on the built-in scenario, three agents —
+
+- ``compliant``: u = −λ(θ*)(x − x*), the Lyapunov controller the observer's model assumes (the
+  agent of the paper's premise);
+- ``track``: straight-line tracking of the reference, u = u_t;
+- ``privacy``: the step program of SPEC §F solved every step with ``objective = "privacy"``
+  (maximise the linearised b♯ inside the PCBF and envelope constraints), falling back to
+  tracking when a step program is infeasible —
+
+each against the paper's observer (its resampling can freeze, SPEC §B) and the robust one
+(systematic resampling + jitter 0.1), for a few seeds, in parallel (joblib). It prints a summary
+table (leakage, time to inference, goal reached, envelope kept, freezes) and writes it with the
+per-run rows and the figures into ``out_dir``. :func:`run_study` is the same with ≥ 20 seeds,
+whose numbers are committed under ``results/``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pcbfopt.errors import ParameterError
+from pcbfopt.scenario import Scenario
+
+__all__ = [
+    "AGENTS",
+    "OBSERVERS",
+    "run_demo",
+    "run_study",
+    "run_simulate_command",
+    "agent_scenario",
+    "aggregate",
+    "table_markdown",
+]
+
+AGENTS = ("compliant", "track", "privacy")
+"""Agents of the demo: label → controller (``privacy`` is the step program, objective privacy)."""
+OBSERVERS = ("paper", "robust")
+
+_CONTROLLER = {"compliant": "compliant", "track": "track", "privacy": "program"}
+
+
+def agent_scenario(sc: Scenario, agent: str) -> tuple[Scenario, str]:
+    """The scenario and controller of one demo agent (``privacy``: objective "privacy")."""
+    if agent not in _CONTROLLER:
+        raise ParameterError.of("agent", agent, "one of " + ", ".join(map(repr, AGENTS)))
+    if agent == "privacy":
+        return sc.with_(privacy={"objective": "privacy"}), "program"
+    return sc, _CONTROLLER[agent]
+
+
+def _one(sc: Scenario, agent: str, observer: str, seed: int, opts: dict) -> Any:
+    from pcbfopt.experiments.simulate import simulate
+
+    sca, ctl = agent_scenario(sc, agent)
+    return simulate(sca, controller=ctl, seed=seed, observer=observer, **opts)
+
+
+def _median(v: list[float]) -> float:
+    a = np.array([x for x in v if x is not None and math.isfinite(x)], dtype=float)
+    return float(np.median(a)) if a.size else float("nan")
+
+
+def aggregate(results: Sequence[Any]) -> list[dict[str, Any]]:
+    """One row per (observer, agent): medians over seeds and counts (see :func:`run_demo`)."""
+    groups: dict[tuple[str, str], list[Any]] = {}
+    for r in results:
+        groups.setdefault((r.observer, r.summary["agent"]), []).append(r)
+    rows = []
+    for (obs, agent), rs in groups.items():
+        S = [r.summary for r in rs]
+        n = len(S)
+        tti = [s["time_to_inference"] for s in S]
+        inferred = [x for x in tti if x is not None]
+        rows.append(
+            {
+                "observer": obs,
+                "agent": agent,
+                "runs": n,
+                "kl_0": _median([s["exact_kl_0"] for s in S]),
+                "kl_tstar": _median([s["exact_kl_tstar"] for s in S]),
+                "kl_end": _median([s["exact_kl_end"] for s in S]),
+                "kl_mean": _median([s["exact_kl_mean"] for s in S]),
+                "H_lower_end": _median([s["H_lower_end"] for s in S]),
+                "goal_err_end": _median([s["goal_err_end"] for s in S]),
+                "inferred": len(inferred),
+                # median over all runs, a run that never inferred counting as +inf
+                "tti_median": (
+                    float(np.median([math.inf if x is None else x for x in tti]))
+                ),
+                "goal_reached": sum(bool(s["goal_reached_by_tstar"]) for s in S),
+                "envelope_kept": sum(bool(s["envelope_kept"]) for s in S),
+                "froze": sum(bool(s["froze"]) for s in S),
+                "feasible_fraction": _median(
+                    [s["feasible_fraction"] for s in S if s["feasible_fraction"] is not None]
+                ),
+                "fallback_steps": _median([s["fallback_steps"] for s in S]),
+                "wall_s": _median([s["wall_s"] for s in S]),
+            }
+        )
+    order = {a: i for i, a in enumerate(AGENTS)}
+    rows.sort(key=lambda r: (OBSERVERS.index(r["observer"]) if r["observer"] in OBSERVERS
+                             else 9, order.get(r["agent"], 9)))
+    return rows
+
+
+def _fmt_tti(r: dict, horizon: float) -> str:
+    if r["inferred"] == 0:
+        return f"never (0/{r['runs']})"
+    med = r["tti_median"]
+    m = f"> {horizon:g}" if math.isinf(med) else f"{med:.1f}"
+    return f"{m} ({r['inferred']}/{r['runs']})"
+
+
+def table_markdown(rows: list[dict[str, Any]], horizon: float, tstar: float) -> str:
+    """The demo's summary table in markdown."""
+    head = (
+        "| observer | agent | H at t* | H at end | H_lower end | goal error end "
+        "| time to inference [s] | goal by t* | envelope kept | froze | feasible |\n"
+        "|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|\n"
+    )
+    lines = []
+    for r in rows:
+        n = r["runs"]
+        ff = r["feasible_fraction"]
+        lines.append(
+            f"| {r['observer']} | {r['agent']} | {r['kl_tstar']:.2f} | {r['kl_end']:.2f} "
+            f"| {r['H_lower_end']:.2f} | {r['goal_err_end']:.2f} | {_fmt_tti(r, horizon)} "
+            f"| {r['goal_reached']}/{n} | {r['envelope_kept']}/{n} | {r['froze']}/{n} "
+            f"| {'—' if not math.isfinite(ff) else f'{ff:.0%}'} |"
+        )
+    note = (
+        f"\nMedians over seeds; H = exact KL H(z) = KL(q_θ* ‖ Σ w_j q_θj) in nats (Monte Carlo), "
+        f"t* = {tstar:g} s, horizon {horizon:g} s. Time to inference: first time the observer's "
+        "goal estimate (weighted mean of the particle goals) stays within r* of x*, median over "
+        "runs (a run that never inferred counts as never), inferred runs in brackets.\n"
+    )
+    return head + "\n".join(lines) + "\n" + note
+
+
+def _write_runs_csv(results: Sequence[Any], path: Path) -> None:
+    keys = [
+        "observer", "agent", "seed", "time_to_inference", "exact_kl_0", "exact_kl_tstar",
+        "exact_kl_end", "exact_kl_mean", "H_lower_0", "H_lower_end", "goal_err_0",
+        "goal_err_end", "goal_reached_by_tstar", "final_dist", "envelope_kept",
+        "envelope_max_excess", "feasible_fraction", "fallback_steps", "froze", "froze_at",
+        "distinct_end", "neff_distinct_end", "resamplings", "wall_s",
+    ]
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(keys)
+        for r in results:
+            s = r.summary
+            row = []
+            for k in keys:
+                v = s.get(k)
+                if v is None:
+                    row.append("")
+                elif isinstance(v, bool):
+                    row.append(int(v))
+                elif isinstance(v, float):
+                    row.append(f"{v:.6g}")
+                else:
+                    row.append(v)
+            w.writerow(row)
+
+
+def run_demo(
+    out_dir: str | Path = "pcbfopt-demo",
+    seeds: int | Sequence[int] = 3,
+    progress: bool = True,
+    *,
+    sc: Scenario | None = None,
+    agents: Sequence[str] = AGENTS,
+    observers: Sequence[str] = OBSERVERS,
+    n_jobs: int | None = None,
+    horizon: float | None = None,
+    N: int | None = None,
+    exact_kl_samples: int = 4000,
+    exact_kl_every: int = 5,
+    logs: bool = False,
+    plots: bool = True,
+    print_table: bool = True,
+) -> dict[str, Any]:
+    """Run the demo: every agent against every observer for each seed; table and figures.
+
+    Parameters
+    ----------
+    out_dir : folder for ``summary.md`` (the table), ``runs.csv`` (one row per run),
+        ``summary.json`` and the PNGs ``trajectories_<observer>.png``, ``leakage.png``,
+        ``goal_error.png``, ``neff.png``; with ``logs`` also ``logs/<observer>_<agent>_<seed>.csv``.
+    seeds : number of seeds (0 … seeds−1) or the list of seeds.
+    progress : show a progress bar over the runs.
+    print_table : print the summary table when done (default True).
+    sc : scenario (default: the built-in one); ``N`` overrides its particle count (N0 = N/2).
+    agents, observers : subsets of :data:`AGENTS`, :data:`OBSERVERS`.
+    n_jobs : joblib workers (default: all cores).
+    horizon : seconds (default t* + 2).
+    exact_kl_samples, exact_kl_every : Monte-Carlo size and cadence of the exact KL.
+
+    Returns
+    -------
+    dict with ``rows`` (:func:`aggregate`), ``table`` (markdown), ``runs`` (per-run summaries),
+    ``figures`` (paths), ``wall_s``, ``out_dir``.
+    """
+    t0 = time.perf_counter()
+    sc = Scenario.default() if sc is None else sc
+    if N is not None:
+        sc = sc.with_(observer={"N": int(N), "N0": max(1, int(N) // 2)})
+    seed_list = list(range(seeds)) if isinstance(seeds, int | np.integer) else list(seeds)
+    if not seed_list:
+        raise ParameterError.of("seeds", seeds, "at least one seed")
+    for a in agents:
+        agent_scenario(sc, a)
+    for o in observers:
+        if o not in OBSERVERS:
+            raise ParameterError.of("observers", o, "names among 'paper', 'robust'")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    H = sc.horizon if horizon is None else float(horizon)
+    snaps = (0.0, round(H / 4, 1), round(H / 2, 1), H)
+    jobs = [(a, o, s) for o in observers for a in agents for s in seed_list]
+
+    def opts(a: str, o: str, s: int) -> dict:
+        d = {
+            "horizon": H,
+            "exact_kl_every": exact_kl_every,
+            "exact_kl_samples": exact_kl_samples,
+            "snapshot_times": snaps if s == seed_list[0] else (),
+        }
+        if logs:
+            d["log_path"] = out / "logs" / f"{o}_{a}_{s}.csv"
+        return d
+
+    from joblib import Parallel, delayed
+
+    par = Parallel(n_jobs=n_jobs or -1, return_as="generator")
+    gen = par(delayed(_one)(sc, a, o, s, opts(a, o, s)) for a, o, s in jobs)
+    results = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(jobs), desc="demo runs")
+    try:
+        with warnings.catch_warnings():
+            # loky restarts a worker whose memory grew by > 300 MB (its leak heuristic), and says
+            # so with this warning; a worker compiling numba's kernels on a first run grows that
+            # much. The restarted worker loads the compiled kernels from numba's cache.
+            warnings.filterwarnings(
+                "ignore", "A worker stopped while some jobs were given", UserWarning
+            )
+            for (a, _o, _s), r in zip(jobs, gen, strict=True):
+                r.summary["agent"] = a
+                results.append(r)
+                if bar is not None:
+                    bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    rows = aggregate(results)
+    table = table_markdown(rows, H, sc.task.t)
+    (out / "summary.md").write_text(table)
+    _write_runs_csv(results, out / "runs.csv")
+    figures: list[str] = []
+    if plots:
+        figures = _figures(results, out, observers, agents, seed_list[0])
+    wall = time.perf_counter() - t0
+    summary = {
+        "rows": rows,
+        "table": table,
+        "runs": [dict(r.summary) for r in results],
+        "figures": figures,
+        "wall_s": wall,
+        "out_dir": str(out),
+        "seeds": seed_list,
+        "N": sc.observer.N,
+        "horizon": H,
+    }
+    (out / "summary.json").write_text(
+        json.dumps({k: v for k, v in summary.items() if k != "table"}, indent=1, default=_json)
+    )
+    if print_table:
+        print(table)
+        print(f"figures and tables in {out}/ ({wall:.0f} s)")
+    return summary
+
+
+def _json(v: Any) -> Any:
+    if isinstance(v, np.integer | np.bool_):
+        return v.item()
+    if isinstance(v, np.floating):
+        return None if not math.isfinite(v) else float(v)
+    return str(v)
+
+
+def _figures(results, out: Path, observers, agents, seed0: int) -> list[str]:
+    from pcbfopt.experiments import plots
+
+    groups: dict[str, dict[str, list]] = {o: {a: [] for a in agents} for o in observers}
+    for r in results:
+        groups[r.observer][r.summary["agent"]].append(r)
+    paths = []
+    for o in observers:
+        first = {a: next(r for r in groups[o][a] if r.seed == seed0) for a in agents}
+        paths.append(
+            plots.plot_trajectories(
+                first, out / f"trajectories_{o}.png", title=f"observer: {o} (seed {seed0})"
+            )
+        )
+    paths.append(plots.plot_leakage(groups, out / "leakage.png"))
+    paths.append(plots.plot_goal_error(groups, out / "goal_error.png"))
+    paths.append(plots.plot_neff(groups, out / "neff.png"))
+    return [str(p) for p in paths]
+
+
+def run_study(
+    out_dir: str | Path = "results/demo_20seeds",
+    seeds: int = 20,
+    progress: bool = True,
+    **kw: Any,
+) -> dict[str, Any]:
+    """The committed study: :func:`run_demo` with ≥ 20 seeds and 20000-sample exact KL."""
+    kw.setdefault("exact_kl_samples", 20000)
+    return run_demo(out_dir, seeds=seeds, progress=progress, **kw)
+
+
+# --------------------------------------------------------------------------- CLI adapter
+def run_simulate_command(args: Any) -> dict[str, Any]:
+    """``pcbfopt simulate [SCENARIO.toml] [--controller C] [--observer paper|robust]
+    [--seed S] [--out DIR] [--quiet]``: one closed-loop run; writes ``DIR/log.csv`` (per step),
+    ``DIR/summary.json`` and ``DIR/trajectory.png``, and prints the summary.
+
+    Optional attributes read when present: ``observer_model``, ``horizon``, ``backend``,
+    ``fallback``, ``disturbance``.
+    """
+    from pcbfopt.experiments import plots
+    from pcbfopt.experiments.simulate import simulate
+
+    path = getattr(args, "scenario", None)
+    sc = Scenario.from_toml(path) if path else Scenario.default()
+    out = Path(getattr(args, "out", None) or "pcbfopt-out/simulate")
+    out.mkdir(parents=True, exist_ok=True)
+    quiet = bool(getattr(args, "quiet", False))
+    obs = getattr(args, "observer", None)
+    H = getattr(args, "horizon", None) or sc.horizon
+    r = simulate(
+        sc,
+        controller=getattr(args, "controller", None),
+        seed=getattr(args, "seed", None),
+        observer=None if obs in (None, "scenario") else obs,
+        observer_model=getattr(args, "observer_model", None),
+        backend=getattr(args, "backend", None),
+        fallback=getattr(args, "fallback", None),
+        disturbance=getattr(args, "disturbance", None),
+        horizon=H,
+        log_path=out / "log.csv",
+        progress=not quiet,
+        snapshot_times=(0.0, round(H / 4, 1), round(H / 2, 1), H),
+    )
+    s = dict(r.summary)
+    (out / "summary.json").write_text(json.dumps(s, indent=1, default=_json))
+    plots.plot_trajectories({f"{r.controller} (seed {r.seed})": r}, out / "trajectory.png",
+                            title=f"observer: {r.observer}")
+    if not quiet:
+        for k in (
+            "controller", "observer", "observer_model", "seed", "steps", "time_to_inference",
+            "exact_kl_0", "exact_kl_end", "H_lower_end", "goal_err_end",
+            "goal_reached_by_tstar", "envelope_kept", "feasible_fraction", "fallback_steps",
+            "froze", "froze_at",
+        ):
+            v = s.get(k)
+            print(f"{k:<22} {v:.4g}" if isinstance(v, float) else f"{k:<22} {v}")
+        print(f"log, summary and trajectory in {out}/")
+    return s

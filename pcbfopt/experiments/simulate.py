@@ -1,0 +1,759 @@
+"""The closed loop: agent, observer and controller (SPEC §H).
+
+One run, step k = 0 … K−1 (K = round(horizon / Δt)):
+
+1. the observer (and, in ``"proxy"`` mode, the agent's own copy of it) forms its prediction from
+   z_k (paper §2 propagation step, SPEC §B);
+2. the controller chooses u_k from the agent's model of the observer (``"exact"``: the observer's
+   own belief and prediction, the paper's setting; ``"proxy"``: an RBPF the agent runs itself);
+3. the true agent moves, x_{k+1} = x_k + Δt (u_k + d_k) (paper eq. dynamics), with d_k uniform in
+   d̄𝔹 (``"uniform"``), zero (``"none"``) or the direction that lowers the barrier most
+   (``"worst"``: −d̄ ∇b♯/‖∇b♯‖ at the nominal next position, SPEC §F's b♯);
+4. the observer sees y_{k+1} = x_{k+1} + ξ, ξ ~ N(0, Δ), and updates and resamples.
+
+Randomness comes from five independent streams spawned from ``numpy.random.SeedSequence(seed)``
+(see :func:`streams`): ``"disturbance"`` (d_k), ``"noise"`` (ξ), ``"observer"`` (the observer's
+initial particles, the paper filter's ξ draws and its resampling), ``"proxy"`` (the same for the
+agent's proxy RBPF) and ``"kl"`` (the Monte-Carlo samples of the exact KL). Because the streams are
+separate, ``"exact"`` and ``"proxy"`` runs differ only through the observer's randomness: with the
+proxy seeded like the observer (``proxy_seed=streams(seed)["observer"]``) they are bit-for-bit
+equal.
+
+Every step is written to a CSV log as the run goes (one flushed row per step, see :data:`COLUMNS`)
+and summarised by :func:`summarise`: time to inference, leakage over time, goal reached by t*,
+envelope kept, fraction of feasible step programs, and whether (and when) the observer froze.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from pcbfopt.errors import ParameterError
+from pcbfopt.observer.belief import Belief
+from pcbfopt.observer.filter import (
+    Prediction,
+    distinct_count,
+    effective_sample_size,
+    neff_distinct,
+    predict,
+    resample,
+    update,
+)
+from pcbfopt.params import CONTROLLERS, DISTURBANCES, check_choice, check_positive
+from pcbfopt.scenario import Scenario
+
+if TYPE_CHECKING:
+    from pcbfopt.pcbf.step import Certificates
+
+__all__ = [
+    "STREAMS",
+    "SimulationResult",
+    "streams",
+    "robust_observer",
+    "simulate",
+    "summarise",
+    "time_to_inference",
+    "freeze_time",
+    "log_columns",
+    "read_log",
+    "uniform_ball",
+]
+
+STREAMS = ("disturbance", "noise", "observer", "proxy", "kl")
+"""Names of the independent random streams of one run, in spawn order."""
+
+OBSERVERS = ("scenario", "paper", "robust")
+OBSERVER_MODELS = ("exact", "proxy")
+FALLBACKS = ("track", "max_mu")
+_BOUND_KINDS = ("sound", "joint", "paper")
+
+
+# --------------------------------------------------------------------------- randomness
+def streams(seed: int | np.random.SeedSequence) -> dict[str, np.random.SeedSequence]:
+    """The independent seed sequences of one run: ``SeedSequence(seed).spawn(5)``.
+
+    Keys, in spawn order: ``"disturbance"``, ``"noise"``, ``"observer"``, ``"proxy"``, ``"kl"``.
+    """
+    ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    return dict(zip(STREAMS, ss.spawn(len(STREAMS)), strict=True))
+
+
+def uniform_ball(rng: np.random.Generator, n: int, radius: float) -> np.ndarray:
+    """One point uniform in the ball radius·𝔹 ⊂ ℝⁿ (direction n+1 normals, radius U^{1/n})."""
+    g = rng.standard_normal(n)
+    nrm = float(np.linalg.norm(g))
+    g = g / nrm if nrm > 0 else np.eye(n)[0]
+    return radius * rng.random() ** (1.0 / n) * g
+
+
+# --------------------------------------------------------------------------- observers
+def robust_observer(sc: Scenario) -> Scenario:
+    """``sc`` with an observer that cannot freeze (SPEC §B remedies, §H).
+
+    Systematic resampling of all N by weight and Gaussian jitter of the copies' θ with standard
+    deviation 0.1 × the prior's per coordinate.
+    """
+    return sc.with_(observer={"resampling": "systematic", "jitter": 0.1})
+
+
+def paper_observer(sc: Scenario) -> Scenario:
+    """``sc`` with the paper's resampling and no remedies (SPEC §B: it can freeze)."""
+    return sc.with_(observer={"resampling": "paper", "jitter": 0.0, "fresh": 0.0})
+
+
+def _observer_scenario(sc: Scenario, observer: str | None) -> Scenario:
+    if observer is None or observer == "scenario":
+        return sc
+    check_choice("observer", observer, OBSERVERS)
+    return robust_observer(sc) if observer == "robust" else paper_observer(sc)
+
+
+# --------------------------------------------------------------------------- the log
+def log_columns(n: int, certify_modes: Sequence[str] = ()) -> list[str]:
+    """Column names of the per-step CSV log for dimension ``n``.
+
+    Row k describes time t_k = kΔt: the state (x_k, y_k, the observer's z_k and the update that
+    produced it) and the decision taken at t_k (u_k, μ_k, feasibility, solver; empty on the last
+    row). Per-coordinate columns are suffixed 0 … n−1.
+    """
+    v = lambda name: [f"{name}{i}" for i in range(n)]  # noqa: E731
+    cols = ["k", "t", *v("x"), *v("y"), *v("xref")]
+    cols += ["track_err", "rho", "envelope_ok"]
+    cols += ["b", "H_lower", "lb_sound", "lb_joint", "lb_paper", "H_upper", "b_sharp"]
+    cols += ["exact_kl", "exact_kl_se"]
+    cols += ["neff", "resampled", "distinct", "neff_distinct"]
+    cols += [*v("goal_est"), "r_est", "t_est", "goal_err"]
+    cols += [*v("u"), "mu", *v("d"), "controller_used", "feasible", "fallback"]
+    cols += ["status", "solve_time_s", "mu_max"]
+    for m in certify_modes:
+        cols += [f"b_{m}", f"b_sharp_{m}", f"Delta_b_{m}", f"Delta_b_proof_{m}"]
+        cols += [f"Delta_r_{m}", f"alpha_thm2_{m}"]
+    cols += ["wall_s"]
+    return cols
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool | np.bool_):
+        return "1" if v else "0"
+    if isinstance(v, float | np.floating):
+        return "" if math.isnan(v) else repr(float(v))
+    return str(v)
+
+
+def read_log(path: str | Path) -> dict[str, np.ndarray]:
+    """Read a CSV log written by :func:`simulate`: numeric columns as float arrays (empty = nan),
+    ``status`` and ``controller_used`` as string arrays."""
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    header, body = rows[0], rows[1:]
+    out: dict[str, np.ndarray] = {}
+    for j, name in enumerate(header):
+        col = [r[j] for r in body]
+        if name in ("status", "controller_used"):
+            out[name] = np.array(col, dtype=object)
+        else:
+            out[name] = np.array([float(c) if c != "" else np.nan for c in col])
+    return out
+
+
+# --------------------------------------------------------------------------- result
+@dataclass(frozen=True, eq=False)
+class SimulationResult:
+    """One closed-loop run.
+
+    Attributes
+    ----------
+    scenario : the scenario as run (with the chosen observer preset).
+    controller, observer, observer_model : what was run ("observer" is the preset label).
+    seed : the root seed of :func:`streams`.
+    log : column name → array over rows k = 0 … K (see :func:`log_columns`).
+    summary : :func:`summarise` of the log.
+    belief : the observer's final belief z_K.
+    snapshots : list of (t_k, Belief) at the requested snapshot times (for plots).
+    wall_s : seconds the run took.
+    """
+
+    scenario: Scenario
+    controller: str
+    observer: str
+    observer_model: str
+    seed: int
+    log: dict[str, np.ndarray]
+    summary: dict[str, Any]
+    belief: Belief
+    snapshots: list[tuple[float, Belief]] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    def column(self, name: str) -> np.ndarray:
+        return self.log[name]
+
+    def vector(self, name: str) -> np.ndarray:
+        """A per-coordinate quantity as an (K+1, n) array, e.g. ``vector("x")``."""
+        n = self.scenario.n
+        return np.column_stack([self.log[f"{name}{i}"] for i in range(n)])
+
+
+# --------------------------------------------------------------------------- diagnostics
+def freeze_time(
+    t: np.ndarray, neff_distinct_: np.ndarray, *, threshold: float = 1.5, min_steps: int = 10
+) -> float | None:
+    """When the observer froze: the first t_k from which N_eff over distinct θ stays below
+    ``threshold`` to the end of the run, for at least ``min_steps`` rows; None if it never did.
+
+    N_eff over distinct θ < 1.5 means one intent holds essentially all the mass (distinct θ = 1
+    gives exactly 1); with the paper's resampling such a belief never moves again (SPEC §B).
+    """
+    nd = np.asarray(neff_distinct_, dtype=np.float64)
+    low = nd < threshold
+    if nd.size == 0 or not low[-1]:
+        return None
+    # start of the final run of True values
+    idx = np.flatnonzero(~low)
+    start = 0 if idx.size == 0 else int(idx[-1]) + 1
+    if nd.size - start < min(min_steps, nd.size):
+        return None
+    return float(t[start])
+
+
+def time_to_inference(
+    t: np.ndarray,
+    err_x: np.ndarray,
+    tol_x: float,
+    *,
+    err_r: np.ndarray | None = None,
+    tol_r: float | None = None,
+    err_t: np.ndarray | None = None,
+    tol_t: float | None = None,
+) -> float | None:
+    """First t_k from which the observer's estimate stays within tolerance of θ* to the end.
+
+    Within tolerance at row k: ‖x̂_goal,k − x*‖ ≤ tol_x and, when given, |r̂_k − r*| ≤ tol_r and
+    |t̂_k − t*| ≤ tol_t. None if the estimate is not within tolerance at the last row.
+    """
+    ok = np.asarray(err_x) <= tol_x
+    if tol_r is not None and err_r is not None:
+        ok &= np.asarray(err_r) <= tol_r
+    if tol_t is not None and err_t is not None:
+        ok &= np.asarray(err_t) <= tol_t
+    if ok.size == 0 or not ok[-1]:
+        return None
+    idx = np.flatnonzero(~ok)
+    start = 0 if idx.size == 0 else int(idx[-1]) + 1
+    return float(np.asarray(t)[start])
+
+
+def _nanlast(a: np.ndarray) -> float:
+    f = np.flatnonzero(np.isfinite(a))
+    return float(a[f[-1]]) if f.size else float("nan")
+
+
+def _at_time(t: np.ndarray, a: np.ndarray, when: float) -> float:
+    """Value of ``a`` at the last finite row with t ≤ when (+1e-9)."""
+    m = (np.asarray(t) <= when + 1e-9) & np.isfinite(a)
+    f = np.flatnonzero(m)
+    return float(a[f[-1]]) if f.size else float("nan")
+
+
+def summarise(
+    log: dict[str, np.ndarray],
+    sc: Scenario,
+    *,
+    tol_x: float | None = None,
+    tol_r: float | None = None,
+    tol_t: float | None = None,
+    freeze_threshold: float = 1.5,
+    freeze_min_steps: int = 10,
+) -> dict[str, Any]:
+    """Summary of one run's log (SPEC §H, issue 5 item 2).
+
+    Parameters
+    ----------
+    tol_x : tolerance on the goal estimate ‖x̂ − x*‖ for time-to-inference; default r* (the
+        estimate lies inside the goal ball).
+    tol_r, tol_t : optional tolerances on |r̂ − r*|, |t̂ − t*| (None: not required).
+    freeze_threshold, freeze_min_steps : see :func:`freeze_time`.
+
+    Returns
+    -------
+    dict with ``time_to_inference`` (s, or None), ``goal_err_0``, ``goal_err_end``,
+    ``H_lower_0``/``_tstar``/``_end`` (the scenario's bound), ``exact_kl_0``/``_tstar``/``_end``
+    (last measured value)/``_mean``, ``goal_reached_by_tstar`` (‖x_k − x*‖ ≤ r* for some
+    t_k ≤ t*), ``goal_reached_time``, ``final_dist``, ``envelope_kept`` (‖x_k − x_q(t_k)‖ ≤ ϱ(t_k)
+    at every row, 1e-9 slack), ``envelope_max_excess``, ``feasible_fraction`` (program steps
+    solved optimal, None for baselines), ``fallback_steps``, ``froze``, ``froze_at``,
+    ``distinct_end``, ``neff_distinct_end``, ``resamplings``.
+    """
+    t = log["t"]
+    n = sc.n
+    xs = sc.task.x
+    x = np.column_stack([log[f"x{i}"] for i in range(n)])
+    dist = np.linalg.norm(x - xs, axis=1)
+    tol_x = sc.task.r if tol_x is None else check_positive("tol_x", tol_x)
+    err_r = np.abs(log["r_est"] - sc.task.r)
+    err_t = np.abs(log["t_est"] - sc.task.t)
+    tstar = sc.task.t
+    by_tstar = (t <= tstar + 1e-9) & (dist <= sc.task.r)
+    reached = np.flatnonzero(dist <= sc.task.r)
+    excess = log["track_err"] - log["rho"]
+    decided = np.isfinite(log["u0"])
+    used = log["controller_used"]
+    is_prog = np.array([c in ("program", "fallback") for c in used]) & decided
+    fro = freeze_time(
+        t, log["neff_distinct"], threshold=freeze_threshold, min_steps=freeze_min_steps
+    )
+    kl = log["exact_kl"]
+    return {
+        "steps": int(t.size - 1),
+        "time_to_inference": time_to_inference(
+            t, log["goal_err"], tol_x, err_r=err_r, tol_r=tol_r, err_t=err_t, tol_t=tol_t
+        ),
+        "tol_x": float(tol_x),
+        "goal_err_0": float(log["goal_err"][0]),
+        "goal_err_tstar": _at_time(t, log["goal_err"], tstar),
+        "goal_err_end": float(log["goal_err"][-1]),
+        "H_lower_0": float(log["H_lower"][0]),
+        "H_lower_tstar": _at_time(t, log["H_lower"], tstar),
+        "H_lower_end": float(log["H_lower"][-1]),
+        "exact_kl_0": float(kl[0]),
+        "exact_kl_tstar": _at_time(t, kl, tstar),
+        "exact_kl_end": _nanlast(kl),
+        "exact_kl_mean": float(np.nanmean(kl)) if np.any(np.isfinite(kl)) else float("nan"),
+        "goal_reached_by_tstar": bool(np.any(by_tstar)),
+        "goal_reached_time": float(t[reached[0]]) if reached.size else None,
+        "final_dist": float(dist[-1]),
+        "envelope_kept": bool(np.all(excess <= 1e-9)),
+        "envelope_max_excess": float(np.max(excess)),
+        "feasible_fraction": (
+            float(np.mean(log["feasible"][is_prog] > 0.5)) if np.any(is_prog) else None
+        ),
+        "fallback_steps": int(np.nansum(log["fallback"][decided])),
+        "froze": fro is not None,
+        "froze_at": fro,
+        "distinct_end": int(log["distinct"][-1]),
+        "neff_distinct_end": float(log["neff_distinct"][-1]),
+        "resamplings": int(np.nansum(log["resampled"])),
+    }
+
+
+# --------------------------------------------------------------------------- helpers
+def _goal_estimate(z: Belief) -> tuple[np.ndarray, float, float]:
+    """The observer's estimate of θ: weighted means of x_j, r_j, t_j."""
+    w = z.w
+    return w @ z.x, float(w @ z.r), float(w @ z.t)
+
+
+def _bounds(z: Belief, sc: Scenario, upper: bool = True) -> dict[str, float]:
+    """H_lower of every kind (one pass over the particles) and H̄ (SPEC §C)."""
+    from pcbfopt.leakage.bounds import bounds_from_log_S, log_S, upper_bound
+
+    b = bounds_from_log_S(log_S(z, sc), sc.n, sc.observer.sigma_x)
+    out = {k: float(b[k]) for k in _BOUND_KINDS}
+    if upper:
+        out["upper"] = float(upper_bound(z, sc))
+    return out
+
+
+def _kind(sc: Scenario) -> str:
+    return sc.privacy.bound
+
+
+def _u_t(sc: Scenario, x: np.ndarray, t_next: float) -> np.ndarray:
+    """u_t = (x_q(t_{k+1}) − x_k)/Δt (SPEC §D)."""
+    return (sc.reference(t_next) - x) / sc.dt
+
+
+def _u_b(sc: Scenario, x: np.ndarray, t_next: float, ybar: np.ndarray, mu: float) -> np.ndarray:
+    """u_b(μ) = μ u_p + (1 − μ) u_t with u_p = (ȳ − x_k)/Δt (SPEC §D, with the 1/Δt)."""
+    return (mu * (np.asarray(ybar) - x) + (1.0 - mu) * (sc.reference(t_next) - x)) / sc.dt
+
+
+def _certs(z, pred, sc, x, t, **kw) -> dict:
+    from pcbfopt.pcbf.step import certificates
+
+    return certificates(z, pred, sc, x=x, t=t, **kw)
+
+
+def _max_mu(certs: Certificates) -> float:
+    """The largest feasible μ on the u_b family: min(μ_max, the μ-interval's hi)."""
+    mu = float(certs.mu_max)
+    iv = certs.mu_interval
+    if iv is not None and iv[1] is not None and math.isfinite(iv[1]):
+        mu = min(mu, float(iv[1]))
+    return max(mu, 0.0)
+
+
+def _worst_direction(z: Belief, pred: Prediction, sc: Scenario, p: np.ndarray) -> np.ndarray:
+    """Unit direction that lowers b♯ most at the nominal next position p: −∇b♯(p)/‖∇b♯(p)‖."""
+    from pcbfopt.pcbf.sharp import barrier_sharp_gradient
+
+    g = np.asarray(barrier_sharp_gradient(z, pred, p, sc), dtype=np.float64)
+    nrm = float(np.linalg.norm(g))
+    if not math.isfinite(nrm) or nrm == 0.0:
+        return np.zeros(sc.n)
+    return -g / nrm
+
+
+# --------------------------------------------------------------------------- the loop
+def simulate(
+    sc: Scenario,
+    *,
+    controller: str | None = None,
+    seed: int | None = None,
+    observer: str | None = None,
+    observer_model: str | None = None,
+    log_path: str | Path | None = None,
+    backend: str | None = None,
+    progress: bool = False,
+    horizon: float | None = None,
+    disturbance: str | None = None,
+    fallback: str | None = None,
+    exact_kl_every: int | None = None,
+    exact_kl_samples: int = 4000,
+    mu: float | None = None,
+    certify_modes: Sequence[str] = (),
+    snapshot_times: Sequence[float] = (),
+    proxy_seed: int | np.random.SeedSequence | None = None,
+    tol_x: float | None = None,
+    tol_r: float | None = None,
+    tol_t: float | None = None,
+    callback: Callable[[dict], None] | None = None,
+) -> SimulationResult:
+    """Run the agent against the observer in closed loop (SPEC §H).
+
+    Parameters
+    ----------
+    sc : the scenario; its ``[simulate]`` table gives the defaults of the options below.
+    controller : ``"program"`` (the step program of SPEC §F, solved every step), ``"track"``
+        (u = u_t, the straight-line or compliant reference), ``"compliant"`` (u = f_θ*(x_k) =
+        −λ(θ*)(x_k − x*), the agent of the paper's premise) or ``"obfuscate"`` (u_b(μ_max),
+        paper Lemma 1 / Remark 3; with ``mu`` given, u_b(min(mu, μ_max))).
+    seed : root seed (default ``sc.simulate.seed``), see :func:`streams`.
+    observer : ``None``/"scenario" (the scenario's [observer]), ``"paper"`` (the paper's
+        resampling, no remedies) or ``"robust"`` (:func:`robust_observer`).
+    observer_model : the agent's model of the observer, ``"exact"`` or ``"proxy"``.
+    log_path : CSV file written row by row while the run goes (flushed every step).
+    backend : solver backend of the step program (default ``sc.solver.backend``).
+    progress : show a tqdm bar over the steps.
+    horizon : seconds (default ``sc.horizon`` = t* + 2); K = round(horizon/Δt) steps.
+    disturbance : ``"uniform"``, ``"none"`` or ``"worst"`` (default ``sc.agent.disturbance``).
+    fallback : what an infeasible (non-optimal) step program does: ``"track"`` (u = u_t) or
+        ``"max_mu"`` (u_b at the largest feasible μ, min(μ_max, the μ-interval's hi)); every
+        such step is logged (``fallback = 1``).
+    exact_kl_every : measure the exact KL (Monte Carlo, ``exact_kl_samples`` draws) every this
+        many steps and at the last row; 0 = never.
+    certify_modes : certificate modes ("sound", "paper") whose Δ_b (at the applied u_k, before
+        y; at u_b(μ_k) for the controllers on the u_b family), the proof's A1 + (1−μ)B1 (mode
+        paper) and Δ_r (at the realised z♯_k, after y) are logged with b and b♯ in that mode's
+        bound kind: what the Monte-Carlo checks of Lemma 1, Lemma 2 and Theorem 2 need.
+    snapshot_times : times at which to keep the observer's belief (for plots).
+    proxy_seed : seed of the proxy RBPF (default ``streams(seed)["proxy"]``).
+    tol_x, tol_r, tol_t : time-to-inference tolerances (see :func:`summarise`).
+    callback : called with each row dict after it is written.
+
+    Returns
+    -------
+    SimulationResult
+        the log (rows k = 0 … K, :func:`log_columns`), its :func:`summarise` summary, the final
+        belief and the snapshots. Everything but the timing columns ``wall_s`` and
+        ``solve_time_s`` is bit-for-bit reproducible from ``seed``.
+
+    Notes
+    -----
+    In ``"exact"`` mode the agent plans with the observer's own prediction (for
+    ``filter="paper"`` including its ξ draws), which the observer then updates with; baselines
+    (``track``, ``compliant``) never look at a model, so no proxy is run for them.
+    """
+    t_wall = time.perf_counter()
+    if not isinstance(sc, Scenario):
+        raise ParameterError.of("sc", type(sc).__name__, "a pcbfopt.Scenario")
+    sim = sc.simulate
+    controller = sim.controller if controller is None else controller
+    check_choice("controller", controller, CONTROLLERS)
+    seed = sim.seed if seed is None else seed
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ParameterError.of("seed", seed, "an integer >= 0")
+    seed = int(seed)
+    observer_label = "scenario" if observer is None else observer
+    sc = _observer_scenario(sc, observer)
+    observer_model = sim.observer_model if observer_model is None else observer_model
+    check_choice("observer_model", observer_model, OBSERVER_MODELS)
+    disturbance = sc.agent.disturbance if disturbance is None else disturbance
+    check_choice("disturbance", disturbance, DISTURBANCES)
+    fallback = sim.fallback if fallback is None else fallback
+    check_choice("fallback", fallback, FALLBACKS)
+    every = sim.exact_kl_every if exact_kl_every is None else exact_kl_every
+    if isinstance(every, bool) or not isinstance(every, int | np.integer) or every < 0:
+        raise ParameterError.of("exact_kl_every", every, "an integer >= 0 (0 = never)")
+    if isinstance(exact_kl_samples, bool) or not isinstance(exact_kl_samples, int | np.integer):
+        raise ParameterError.of("exact_kl_samples", exact_kl_samples, "an integer >= 2")
+    if exact_kl_samples < 2:
+        raise ParameterError.of("exact_kl_samples", exact_kl_samples, "an integer >= 2")
+    H = sc.horizon if horizon is None else check_positive("horizon", horizon)
+    K = int(round(H / sc.dt))
+    if K < 1:
+        raise ParameterError.of("horizon", H, f"at least one step dt = {sc.dt}")
+    if mu is not None:
+        mu = float(mu)
+        if not 0.0 <= mu <= 1.0:
+            raise ParameterError.of("mu", mu, "a number in [0, 1]")
+    certify_modes = tuple(certify_modes)
+    for m in certify_modes:
+        check_choice("certify_modes", m, ("sound", "paper"))
+    for s_ in snapshot_times:
+        if not (isinstance(s_, int | float) and math.isfinite(s_) and s_ >= 0):
+            raise ParameterError.of("snapshot_times", list(snapshot_times), "times >= 0")
+    if backend is not None:
+        sc = sc.with_(solver={"backend": backend})
+    snap_k = sorted({min(K, int(round(s_ / sc.dt))) for s_ in snapshot_times})
+
+    n, dt, dbar = sc.n, sc.dt, sc.dbar
+    ss = streams(seed)
+    rng_d = np.random.default_rng(ss["disturbance"])
+    rng_xi = np.random.default_rng(ss["noise"])
+    rng_obs = np.random.default_rng(ss["observer"])
+    rng_kl = np.random.default_rng(ss["kl"])
+    chol = np.linalg.cholesky(sc.Delta)
+    use_proxy = observer_model == "proxy" and controller in ("program", "obfuscate")
+    rng_px = None
+    if use_proxy:
+        rng_px = np.random.default_rng(ss["proxy"] if proxy_seed is None else proxy_seed)
+
+    from pcbfopt.leakage.bounds import exact_kl
+
+    x = sc.agent.x0.copy()
+    y = x + chol @ rng_xi.standard_normal(n)
+    z = Belief.initial(sc, y, rng_obs)
+    zp = Belief.initial(sc, y, rng_px) if use_proxy else None
+    cols = log_columns(n, certify_modes)
+    rows: list[dict[str, Any]] = []
+    snapshots: list[tuple[float, Belief]] = []
+    gamma = sc.privacy.gamma
+    kind = _kind(sc)
+    prev = {"neff": z.N, "resampled": False, "b_sharp": float("nan")}
+    prev_sharp_modes: dict[str, float] = {}
+
+    fh = None
+    writer = None
+    if log_path is not None:
+        Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+        fh = open(log_path, "w", newline="")  # noqa: SIM115 - closed in finally
+        writer = csv.writer(fh)
+        writer.writerow(cols)
+        fh.flush()
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=K, desc=f"{controller}/{observer_label} seed {seed}", leave=False)
+    try:
+        for k in range(K + 1):
+            t = k * dt
+            if k in snap_k:
+                snapshots.append((t, z))
+            bnd = _bounds(z, sc)
+            g_est, r_est, t_est = _goal_estimate(z)
+            xref = sc.reference(t)
+            rho = float(sc.envelope(t))
+            terr = float(np.linalg.norm(x - xref))
+            row: dict[str, Any] = {"k": k, "t": t}
+            row.update({f"x{i}": x[i] for i in range(n)})
+            row.update({f"y{i}": y[i] for i in range(n)})
+            row.update({f"xref{i}": xref[i] for i in range(n)})
+            row.update(track_err=terr, rho=rho, envelope_ok=terr <= rho + 1e-9)
+            row.update(
+                b=bnd[kind] - gamma,
+                H_lower=bnd[kind],
+                lb_sound=bnd["sound"],
+                lb_joint=bnd["joint"],
+                lb_paper=bnd["paper"],
+                H_upper=bnd["upper"],
+                b_sharp=prev["b_sharp"],
+            )
+            kl = kl_se = float("nan")
+            if every and (k % every == 0 or k == K):
+                kl, kl_se = exact_kl(z, sc, samples=int(exact_kl_samples), rng=rng_kl)
+            row.update(exact_kl=kl, exact_kl_se=kl_se)
+            row.update(
+                neff=prev["neff"],
+                resampled=prev["resampled"],
+                distinct=distinct_count(z),
+                neff_distinct=neff_distinct(z),
+            )
+            row.update({f"goal_est{i}": g_est[i] for i in range(n)})
+            row.update(
+                r_est=r_est, t_est=t_est, goal_err=float(np.linalg.norm(g_est - sc.task.x))
+            )
+            for m in certify_modes:
+                row[f"b_{m}"] = bnd[m] - gamma
+                row[f"b_sharp_{m}"] = prev_sharp_modes.get(m, float("nan"))
+            if k == K:
+                row.update({f"u{i}": float("nan") for i in range(n)})
+                row.update({f"d{i}": float("nan") for i in range(n)})
+                row.update(mu=float("nan"), controller_used="", feasible=None, fallback=None)
+                row.update(status="", solve_time_s=float("nan"), mu_max=float("nan"))
+                for m in certify_modes:
+                    row.update({f"Delta_b_{m}": None, f"Delta_r_{m}": None})
+                    row[f"Delta_b_proof_{m}"] = None
+                    row[f"alpha_thm2_{m}"] = None
+                _emit(row, cols, rows, writer, fh, t_wall, callback)
+                break
+
+            # ---- the observer's prediction, and the agent's model of it
+            pred = predict(z, sc, rng_obs)
+            if use_proxy:
+                pred_a = predict(zp, sc, rng_px)
+                z_a = zp
+            else:
+                pred_a, z_a = pred, z
+            t_next = (k + 1) * dt
+            u_t = _u_t(sc, x, t_next)
+            certs_a: dict | None = None
+            mu_k: float = float("nan")
+            feasible: bool | None = None
+            fb = False
+            status = ""
+            solve_s = float("nan")
+            used = controller
+            if controller == "track":
+                u, mu_k = u_t, 0.0
+            elif controller == "compliant":
+                u = -sc.lambda_star * (x - sc.task.x)
+            elif controller == "obfuscate":
+                certs_a = _certs(z_a, pred_a, sc, x, t)
+                mu_k = float(certs_a.mu_max) if mu is None else min(mu, certs_a.mu_max)
+                u = _u_b(sc, x, t_next, certs_a.chebyshev_center, mu_k)
+            else:
+                from pcbfopt.program.solve import solve_step
+
+                sol = solve_step(z_a, pred_a, sc, x=x, t=t)
+                status = str(sol.status)
+                solve_s = float(sol.solve_time_s)
+                feasible = sol.ok if hasattr(sol, "ok") else status == "optimal"
+                if feasible and sol.u is not None:
+                    u = np.asarray(sol.u, dtype=np.float64)[:n].copy()
+                    mu_k = float("nan") if sol.mu is None else float(sol.mu)
+                else:
+                    fb, used = True, "fallback"
+                    if fallback == "track":
+                        u, mu_k = u_t, 0.0
+                    else:
+                        certs_a = _certs(z_a, pred_a, sc, x, t)
+                        mu_k = _max_mu(certs_a)
+                        u = _u_b(sc, x, t_next, certs_a.chebyshev_center, mu_k)
+            u = np.asarray(u, dtype=np.float64)
+
+            # ---- the true agent moves, the observer sees it
+            if disturbance == "uniform":
+                d = uniform_ball(rng_d, n, dbar)
+            elif disturbance == "none":
+                d = np.zeros(n)
+            else:
+                d = dbar * _worst_direction(z, pred, sc, x + dt * u)
+            x1 = x + dt * (u + d)
+            y1 = x1 + chol @ rng_xi.standard_normal(n)
+            zs = update(z, pred, y1, sc)
+            neff = effective_sample_size(zs)
+            z1 = resample(zs, sc, rng_obs, y=y1)
+            if use_proxy:
+                zps = update(zp, pred_a, y1, sc)
+                zp = resample(zps, sc, rng_px, y=y1)
+
+            mu_max = float("nan")
+            if certs_a is not None:
+                mu_max = float(certs_a.mu_max)
+            row.update({f"u{i}": u[i] for i in range(n)})
+            row.update({f"d{i}": d[i] for i in range(n)})
+            row.update(mu=mu_k, controller_used=used, feasible=feasible, fallback=fb)
+            row.update(status=status, solve_time_s=solve_s, mu_max=mu_max)
+            prev_sharp_modes = {}
+            bsh = _bounds(zs, sc, upper=False)
+            if certify_modes:
+                on_family = controller in ("track", "obfuscate") or (
+                    fb and math.isfinite(mu_k)
+                )
+                for m in certify_modes:
+                    kw = {"mu": mu_k} if on_family else {"u": u}
+                    c = _certs(z, pred, sc, x, t, mode=m, y=y1, **kw)
+                    row[f"Delta_b_{m}"] = _num(c.Delta_b)
+                    # what the proof of Lemma 1 gives on the u_b family (SPEC §E2): A1 + (1−μ)B1
+                    # in mode paper (the printed μA1 + (1−μ)B1 drops (1−μ)A1); else Δ_b itself
+                    proof = row[f"Delta_b_{m}"]
+                    if m == "paper" and on_family:
+                        proof = _num(c.A1) + (1.0 - mu_k) * _num(c.B1)
+                    row[f"Delta_b_proof_{m}"] = proof
+                    # at y = y_{k+1}: Δ_r at the realised z♯_k (0 when no resampling; nan when
+                    # Lemma 2 does not apply to the configured resampling)
+                    row[f"Delta_r_{m}"] = _num(c.Delta_r)
+                    row[f"alpha_thm2_{m}"] = _num(c.alpha_thm2)
+                    prev_sharp_modes[m] = bsh[m] - gamma
+            _emit(row, cols, rows, writer, fh, t_wall, callback)
+
+            prev = {"neff": neff, "resampled": z1 is not zs, "b_sharp": bsh[kind] - gamma}
+            x, y, z = x1, y1, z1
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if fh is not None:
+            fh.close()
+        if bar is not None:
+            bar.close()
+
+    log = {c: _column(rows, c) for c in cols}
+    summary = summarise(log, sc, tol_x=tol_x, tol_r=tol_r, tol_t=tol_t)
+    summary.update(
+        controller=controller, observer=observer_label, observer_model=observer_model, seed=seed
+    )
+    wall = time.perf_counter() - t_wall
+    summary["wall_s"] = wall
+    return SimulationResult(
+        scenario=sc,
+        controller=controller,
+        observer=observer_label,
+        observer_model=observer_model,
+        seed=seed,
+        log=log,
+        summary=summary,
+        belief=z,
+        snapshots=snapshots,
+        wall_s=wall,
+    )
+
+
+def _num(v: Any) -> float:
+    if v is None:
+        return float("nan")
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return float("nan")
+    return f
+
+
+def _emit(row, cols, rows, writer, fh, t_wall, callback) -> None:
+    row["wall_s"] = time.perf_counter() - t_wall
+    rows.append(row)
+    if writer is not None:
+        writer.writerow([_fmt(row.get(c)) for c in cols])
+        fh.flush()
+    if callback is not None:
+        callback(row)
+
+
+def _column(rows: list[dict], c: str) -> np.ndarray:
+    if c in ("status", "controller_used"):
+        return np.array([r.get(c, "") for r in rows], dtype=object)
+    out = np.empty(len(rows))
+    for i, r in enumerate(rows):
+        v = r.get(c)
+        out[i] = np.nan if v is None else float(v)
+    return out

@@ -1,0 +1,123 @@
+"""What every certificate module shares: the modes, the terms of the sound bound, and the
+validation of (scenario, belief, prediction, points) done before any work (SPEC §A, §D)."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from pcbfopt.errors import ParameterError
+from pcbfopt.leakage.bounds import (
+    KINDS,
+)
+from pcbfopt.observer.belief import Belief
+from pcbfopt.observer.filter import (
+    Prediction,
+)
+
+if TYPE_CHECKING:
+    from pcbfopt.scenario import Scenario
+
+__all__ = ["MODES", "TERMS", "bound_kind"]
+
+#: Certificate modes (SPEC §D).
+MODES = ("sound", "paper")
+#: Terms of the sound bound, in the order that breaks ties (SPEC §D, Δ_r).
+TERMS = ("joint", "x", "r", "t")
+_CH = {"x": 0, "r": 1, "t": 2, "joint": 3}  # rows of leakage.log_kernel_matrix
+_CHUNK_BYTES = 64 * 2**20
+
+
+# ============================================================================ validation
+def _check_scenario(sc: object) -> None:
+    from pcbfopt.scenario import Scenario
+
+    if not isinstance(sc, Scenario):
+        raise ParameterError.of("sc", type(sc).__name__, "a pcbfopt.Scenario")
+
+
+def _check_mode(sc: Scenario, mode: object) -> str:
+    if mode is None:
+        return sc.privacy.mode
+    if mode not in MODES:
+        raise ParameterError.of("mode", mode, "None or one of " + ", ".join(map(repr, MODES)))
+    return mode  # type: ignore[return-value]
+
+
+def _check_zp(z: object, pred: object, sc: Scenario) -> None:
+    _check_scenario(sc)
+    if not isinstance(z, Belief):
+        raise ParameterError.of("z", type(z).__name__, "a pcbfopt.Belief")
+    if z.n != sc.n:
+        raise ParameterError.of("z.n", z.n, f"the scenario's n = {sc.n}")
+    if not isinstance(pred, Prediction):
+        raise ParameterError.of("pred", type(pred).__name__, "a pcbfopt.Prediction (predict())")
+    N, n = z.N, z.n
+    for name, arr, shape in (
+        ("pred.a", pred.a, (N, n)),
+        ("pred.M", pred.M, (N, n, n)),
+        ("pred.c", pred.c, (N,)),
+    ):
+        if np.shape(arr) != shape:
+            raise ParameterError(
+                f"{name} has shape {np.shape(arr)}: shape {shape} (the belief's N, n) is accepted",
+                name,
+            )
+
+
+def _check_points(name: str, v: object, n: int) -> tuple[np.ndarray, bool]:
+    """y of shape (n,) or (K, n); returns (array (K, n), was_single)."""
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ParameterError.of(name, v, f"a point ({n},) or a batch (K, {n})") from None
+    if a.ndim == 1 and a.shape == (n,):
+        single = True
+        a = a[None, :]
+    elif a.ndim == 2 and a.shape[1] == n and a.shape[0] >= 1:
+        single = False
+    else:
+        raise ParameterError(
+            f"{name} has shape {a.shape}: a point ({n},) or a batch (K, {n}) is accepted", name
+        )
+    if not np.all(np.isfinite(a)):
+        raise ParameterError(f"{name} contains non-finite values: finite numbers only", name)
+    return a, single
+
+
+def _check_real(name: str, v: object, accepted: str, lo: float = -math.inf) -> float:
+    try:
+        f = float(v)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ParameterError.of(name, v, accepted) from None
+    if isinstance(v, bool) or not math.isfinite(f) or f < lo:
+        raise ParameterError.of(name, v, accepted)
+    return f
+
+
+def _check_unit(name: str, v: object) -> float:
+    f = _check_real(name, v, "a number in the open interval (0, 1)")
+    if not 0.0 < f < 1.0:
+        raise ParameterError.of(name, v, "a number in the open interval (0, 1)")
+    return f
+
+
+def bound_kind(sc: Scenario, mode: str | None = None, bound: str | None = None) -> str:
+    """The lower-bound kind of the barrier b(z) = H_lower(z) − γ for a mode (SPEC §C).
+
+    ``bound`` if given; else the scenario's ``privacy.bound`` — except that when ``mode``
+    overrides the scenario's mode and the scenario's bound is its mode's default, the new mode's
+    default is taken ("paper" for mode paper, "sound" for mode sound).
+    """
+    _check_scenario(sc)
+    mode = _check_mode(sc, mode)
+    if bound is not None:
+        if bound not in KINDS:
+            raise ParameterError.of("bound", bound, "None or one of " + ", ".join(map(repr, KINDS)))
+        return bound
+    pv = sc.privacy
+    if mode != pv.mode and pv.bound == pv.mode:
+        return mode
+    return pv.bound

@@ -1,0 +1,489 @@
+"""Lemma 2: the resampling's drop Δ_r (SPEC §D), and its extension to systematic resampling.
+
+Paper: Δ_r = Σ_ν log((A_ν + N0(E_π[Ȳ_ν] + ε)) / (N S_ν(z♯))), ε = sqrt(log(3/δ2) / (2 N0)).
+Sound: the active term f of the sound bound only, with the Hoeffding radius of N' terms in
+[0, 1/N0]. Systematic resampling without jitter: the copies' sum bounded with probability 1
+(:func:`systematic_log_A_max`). E_π[γ_ν] in closed form (erf; the shell averages of SPEC §D).
+Δ_r is computed at z♯(y0) and is conditional on y0.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+from scipy.special import erf, erfc, i0e, logsumexp
+
+from pcbfopt.errors import ParameterError
+from pcbfopt.leakage.bounds import (
+    bounds_from_log_S,
+    log_kernel_matrix,
+    log_S_arrays,
+)
+from pcbfopt.observer.belief import Belief
+from pcbfopt.observer.filter import (
+    Prediction,
+    effective_sample_size,
+    log_likelihood,
+    paper_copies,
+    top_weights,
+)
+from pcbfopt.params import check_point
+from pcbfopt.pcbf import fused
+from pcbfopt.pcbf.common import _CH, TERMS, _check_mode, _check_scenario, _check_zp, bound_kind
+from pcbfopt.pcbf.fused import _log_kernel_coefs, _stats_numba
+
+if TYPE_CHECKING:
+    from pcbfopt.scenario import Scenario
+
+__all__ = [
+    "hoeffding_epsilon", "E_pi_gamma", "Delta_r_paper", "Delta_r_sound", "systematic_fp_slack",
+    "systematic_count_bounds", "systematic_log_A_max", "DeltaR", "Delta_r",
+]
+
+
+# ============================================================================ Lemma 2
+def hoeffding_epsilon(N0: int, N_prime: int, delta2: float, mode: str, terms: int = 1) -> float:
+    """Hoeffding radius of Lemma 2.
+
+    Mode paper (as printed): ε = sqrt(log(3/δ2) / (2 N0)). Mode sound: N' terms in [0, 1/N0],
+    ε = sqrt(N' log(terms/δ2) / (2 N0²)) (δ2 split over ``terms`` terms; 1 for the sound and
+    joint bounds, 3 for the paper kind).
+    """
+    if mode == "paper":
+        return math.sqrt(math.log(3.0 / delta2) / (2.0 * N0))
+    return math.sqrt(N_prime * math.log(terms / delta2) / (2.0 * N0 * N0))
+
+
+def _erf_diff(a: float, b: float) -> float:
+    """erf(b) − erf(a), b ≥ a, without cancellation in the tails."""
+    if a >= 0:
+        return float(erfc(a) - erfc(b))
+    if b <= 0:
+        return float(erfc(-b) - erfc(-a))
+    return float(erf(b) - erf(a))
+
+
+@lru_cache(maxsize=256)
+def _E_gamma_x(n: int, R: float, a: float, c: float) -> float:
+    from scipy.integrate import quad
+
+    if n == 2:
+
+        def A(s: float) -> float:
+            return float(i0e(2.0 * a * s / c)) * math.exp(-((a - s) ** 2) / c)
+    else:
+
+        def A(s: float) -> float:
+            u = 4.0 * a * s / c
+            f = 1.0 if u == 0.0 else -math.expm1(-u) / u
+            return math.exp(-((a - s) ** 2) / c) * f
+
+    def integrand(s: float) -> float:
+        return n * s ** (n - 1) / R**n * A(s)
+
+    pts = [a] if 0.0 < a < R else None
+    val, _ = quad(integrand, 0.0, R, points=pts, limit=200, epsabs=0.0, epsrel=1e-12)
+    return float(val)
+
+
+def E_pi_gamma(nu: str, sc: Scenario) -> float:
+    """E_π[γ_ν] for fresh particles θ ~ π, deterministic (Lemma 2; SPEC §D).
+
+    ν = r, t: uniform on [lo, hi], E = σ√π [erf((hi − ν*)/(2σ)) − erf((lo − ν*)/(2σ))]/(hi − lo).
+    ν = x: uniform in R𝔹, c = 4σ_x², a = ‖x*‖: E = ∫_0^R n s^{n−1}/Rⁿ A(s) ds with the shell
+    average A(s) = e^{−(a−s)²/c} i0e(2as/c) (n = 2) or (c/(4as))(e^{−(a−s)²/c} − e^{−(a+s)²/c})
+    (n = 3, limit e^{−s²/c} at a = 0), by adaptive quadrature (scipy.integrate.quad).
+    ν = joint: E_π[Γ] = Π_ν E_π[γ_ν] (π is a product measure). Both modes.
+    """
+    _check_scenario(sc)
+    if nu == "joint":
+        return E_pi_gamma("x", sc) * E_pi_gamma("r", sc) * E_pi_gamma("t", sc)
+    d, ob, th = sc.domain, sc.observer, sc.task
+    if nu == "r":
+        lo, hi, star, s = d.r_min, d.r_max, th.r, ob.sigma_r
+    elif nu == "t":
+        lo, hi, star, s = d.t_min, d.t_max, th.t, ob.sigma_t
+    elif nu == "x":
+        return _E_gamma_x(d.n, float(d.R), float(np.linalg.norm(th.x)), 4.0 * ob.sigma_x**2)
+    else:
+        raise ParameterError.of("nu", nu, "one of 'x', 'r', 't', 'joint'")
+    return (
+        s * math.sqrt(math.pi) * _erf_diff((lo - star) / (2 * s), (hi - star) / (2 * s)) / (hi - lo)
+    )
+
+
+def _log_add(la: float, b: float) -> float:
+    """log(e^la + b), b ≥ 0."""
+    if b <= 0.0:
+        return la
+    return float(np.logaddexp(la, math.log(b)))
+
+
+def Delta_r_paper(
+    log_A: dict, log_S_sharp: dict, N: int, N0: int, N_prime: int, E: dict, delta2: float
+) -> float:
+    """Lemma 2 as printed (mode paper), at z♯:
+
+    Δ_r = Σ_ν log((A_ν + N0(E_π[Ȳ_ν] + ε)) / (N S_ν(z♯))), E_π[Ȳ_ν] = (N'/N0) E_π[γ_ν],
+    ε = sqrt(log(3/δ2)/(2N0)); ν ∈ {x, r, t}. ``log_A``, ``log_S_sharp`` in log space.
+    """
+    eps = hoeffding_epsilon(N0, N_prime, delta2, "paper")
+    tot = 0.0
+    for nu in ("x", "r", "t"):
+        num = _log_add(log_A[nu], N_prime * E[nu] + N0 * eps)
+        tot += num - math.log(N) - log_S_sharp[nu]
+    return tot
+
+
+def Delta_r_sound(
+    log_A_f: float,
+    log_S_f: float,
+    N: int,
+    N0: int,
+    N_prime: int,
+    E_f: float,
+    delta2: float,
+    terms: int = 1,
+) -> float:
+    """Lemma 2 for one term f of the sound bound (mode sound), at z♯:
+
+    Δ_r = log((A_f + N0((N'/N0) E_π[f] + ε)) / (N S_f(z♯))), ε = sqrt(N' log(terms/δ2)/(2N0²))
+    (Hoeffding for the N' fresh terms f(θ_b)/N0 ∈ [0, 1/N0]). Then b(z') ≥ b(z♯) − Δ_r with
+    probability ≥ 1 − δ2/terms for this term.
+    """
+    eps = hoeffding_epsilon(N0, N_prime, delta2, "sound", terms)
+    return _log_add(log_A_f, N_prime * E_f + N0 * eps) - math.log(N) - log_S_f
+
+
+# ---------------------------------------------------------------- Lemma 2, systematic scheme
+#: Count-space tolerance per ancestor of :func:`systematic_count_bounds` (floating point).
+_SYS_TOL = 1e-9
+
+
+def systematic_fp_slack(N: int, M: int) -> float:
+    """Probability charged to floating-point events of the systematic certificate (sound mode).
+
+    η = (N + 1) M 2⁻⁴⁸, a generous cover of (i) the last grid point (U + M − 1)/M rounding to
+    1.0, which ``systematic_ancestors`` clips to particle N − 1 (possibly of zero weight), and
+    (ii) a particle whose cumulative-weight interval is empty in the certificate's cumsum but
+    not in the observer's (weights below one ulp of the running sum); each has probability
+    ≤ M 2⁻⁵¹ per particle. It is taken out of δ2 (the Hoeffding part gets δ2 − η).
+    """
+    return (N + 1) * M * 2.0**-48
+
+
+def systematic_count_bounds(w: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic bounds lo ≤ c ≤ hi on the ancestor counts of systematic resampling of M
+    ancestors by the weights w (:func:`pcbfopt.observer.filter.systematic_ancestors`), for every
+    uniform draw. Sound certificate for Lemma 2 (§4.3) under ``resampling="systematic"``.
+
+    Claim (exact arithmetic). With C_i = Σ_{j≤i} w_j / Σ w (C_{−1} = 0) and the grid
+    u_k = (U + k)/M, k = 0..M−1, U ∈ [0, 1), ``searchsorted(C, u, side="right")`` gives the least
+    i with C_i > u, i.e. u ∈ [C_{i−1}, C_i); so c_i = #{k ∈ {0..M−1}: M C_{i−1} − U ≤ k < M C_i
+    − U}. Because M C_{i−1} − U > −1 and M C_i − U ≤ M, the restriction k ∈ {0..M−1} is void
+    and c_i = ⌈M C_i − U⌉ − ⌈M C_{i−1} − U⌉. For reals p ≤ q, ⌈q⌉ − ⌈p⌉ is an integer in
+    (q − p − 1, q − p + 1), hence ⌊q − p⌋ or ⌈q − p⌉ (exactly q − p when that is an integer).
+    With q − p = M w_i/Σw = x_i: c_i ∈ {⌊x_i⌋, ⌈x_i⌉}, c_i = 0 when w_i = 0, and Σ c_i = M (the
+    intervals partition [0, 1), which holds every u_k). Each particle thus gets at most one copy
+    above ⌊x_i⌋, and exactly x_i copies when x_i is an integer.
+
+    Floating point. The observer works with the float cumsum Ĉ and rounded grid points; a
+    rounded grid point can cross a boundary Ĉ_i it is within a few ulps of. This moves one copy
+    between neighbours, and only matters when x_i is within rounding of an integer (seen in
+    practice: uniform weights, U = 0 or U near 1). So the bounds are taken on the float
+    interval lengths x_i = M(Ĉ_i − Ĉ_{i−1}) with a tolerance τ = 10⁻⁹ max(M, 1) (far above
+    the rounding, and above the ~10⁻¹² relative difference between the certificate's and the
+    observer's weights): lo_i = ⌊x_i⌋, hi_i = ⌈x_i⌉ when x_i is farther than τ from an integer;
+    lo_i = k − 1, hi_i = k + 1 when |x_i − k| ≤ τ, k ≥ 1; lo_i = 0, hi_i = 1 for 0 < x_i ≤ τ;
+    lo_i = hi_i = 0 when the interval is empty (Ĉ_i = Ĉ_{i−1}: no grid point can land in it);
+    hi ≤ M. The two float events this does not cover are charged to δ2
+    (:func:`systematic_fp_slack`).
+
+    Returns
+    -------
+    lo, hi : int64 arrays (N,), with Σ lo ≤ M ≤ Σ hi.
+    """
+    w = np.asarray(w, dtype=np.float64)
+    if w.ndim != 1 or w.size == 0 or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+        raise ParameterError.of("w", w, "a 1-D array of finite weights >= 0 with a positive sum")
+    if isinstance(M, bool) or not isinstance(M, int | np.integer) or M < 0:
+        raise ParameterError.of("M", M, "an integer >= 0")
+    C = np.cumsum(w)
+    C /= C[-1]  # the observer's normalisation, bit for bit
+    om = np.diff(C, prepend=0.0)
+    x = M * om
+    tau = _SYS_TOL * max(int(M), 1)
+    lo = np.maximum(np.ceil(x - tau) - 1.0, 0.0)
+    hi = np.minimum(np.floor(x + tau) + 1.0, float(M))
+    empty = om <= 0.0
+    lo[empty] = 0.0
+    hi[empty] = 0.0
+    return lo.astype(np.int64), hi.astype(np.int64)
+
+
+def systematic_log_A_max(log_f: np.ndarray, w: np.ndarray, M: int) -> float | np.ndarray:
+    """log A_max, the largest copies' contribution A = Σ_i c_i f_i over all count vectors
+    lo ≤ c ≤ hi, Σ c = M of :func:`systematic_count_bounds` (Lemma 2 for ``resampling=
+    "systematic"``, sound).
+
+    A_max = Σ_i lo_i f_i + the R = M − Σ lo largest f among the extra units (particle i offers
+    hi_i − lo_i units of f_i; in exact arithmetic one unit per particle with non-integer x_i).
+    This greedy choice is the exact maximum over that set (exchange argument: a feasible c
+    lacking a larger unit while using a smaller one is improved by swapping them). Systematic
+    resampling realises only a one-parameter family c(U) of that set, so A_max may exceed
+    max_U A(U); it holds with probability 1 (up to :func:`systematic_fp_slack`).
+
+    Parameters
+    ----------
+    log_f : (N,) or (K, N) log-kernels log f(θ_i) (f ∈ (0, 1]: Γ or γ_ν), one row per kernel.
+    w : (N,) weights of z♯ (normalised or not); M : the number of ancestors (N − round(fresh N)).
+
+    Returns
+    -------
+    float, or (K,) array for 2-D ``log_f``; −inf when M = 0.
+    """
+    lf = np.asarray(log_f, dtype=np.float64)
+    one = lf.ndim == 1
+    lf2 = np.atleast_2d(lf)
+    lo, hi = systematic_count_bounds(w, M)
+    if lf2.shape[1] != lo.shape[0]:
+        raise ParameterError.of("log_f", lf.shape, f"shape (N,) or (K, N) with N = {lo.shape[0]}")
+    R = int(M - lo.sum())
+    base_idx = np.flatnonzero(lo > 0)
+    base = logsumexp(np.log(lo[base_idx].astype(np.float64)) + lf2[:, base_idx], axis=1)
+    if R > 0:
+        units = np.repeat(np.arange(lo.shape[0]), hi - lo)
+        vals = lf2[:, units]
+        if R < units.shape[0]:
+            vals = -np.partition(-vals, R - 1, axis=1)[:, :R]
+        extra = logsumexp(vals, axis=1)
+        base = np.logaddexp(base, extra)
+    return float(base[0]) if one else base
+
+
+class DeltaR(NamedTuple):
+    """Result of :func:`Delta_r`.
+
+    value: Δ_r (0 when resampling is not triggered at z♯(y0); None when triggered but the
+    configured resampling is jittered, see ``reason``);
+    triggered: N_eff(z♯) ≤ N0; N_eff: N_eff(z♯); N_prime: fresh slots N'; term: the term(s) used;
+    epsilon: the Hoeffding radius; y0: the observation z♯ was formed with; conditional_on_y0:
+    always True.
+    """
+
+    value: float | None
+    triggered: bool
+    N_eff: int
+    N_prime: int | None
+    term: str | None
+    epsilon: float | None
+    y0: np.ndarray
+    reason: str | None = None
+    conditional_on_y0: bool = True
+
+
+def _top_copies(w: np.ndarray, N: int, neff: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The copies of :func:`pcbfopt.observer.filter.paper_copies` in O(N): the same set (the N_eff
+    largest weights, ties to the lower index) and counts, in index order instead of weight
+    order (the order matters only for the ``fresh`` truncation)."""
+    if neff is None:
+        neff = effective_sample_size(w)
+    sel = top_weights(w, neff)
+    weff = w[sel].sum()
+    counts = np.floor((1.0 + 1e-12) * w[sel] * N / weff).astype(np.int64)
+    return sel, counts
+
+
+def _copies(w: np.ndarray, sc: Scenario, neff: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic copies of the resampling at z♯: (idx, counts), as the observer makes them.
+
+    The paper scheme's N_a copies of the top-N_eff particles, truncated to N − round(fresh N)
+    slots when ``observer.fresh`` > 0 (the observer keeps the first slots of the copy list).
+    """
+    N = w.shape[0]
+    n_keep = N - int(round(sc.observer.fresh * N))
+    if n_keep == N:
+        return _top_copies(w, N, neff)
+    idx, counts = paper_copies(w, N)
+    cum = np.cumsum(counts)
+    if cum.size and cum[-1] > n_keep:
+        counts = np.minimum(counts, np.maximum(n_keep - (cum - counts), 0))
+    return idx, counts
+
+
+class _Sharp:
+    """z♯(y0): its weights ``w`` (computed on first use: Lemma 2 needs them only when the
+    resampling triggers), Σ (w♯_j)², log S_ν(z♯) (ν = x, r, t, joint)."""
+
+    __slots__ = ("_w", "_make", "sum_w2", "log_S")
+
+    def __init__(self, make, sum_w2: float, log_S: dict) -> None:
+        self._w = None
+        self._make = make
+        self.sum_w2 = sum_w2
+        self.log_S = log_S
+
+    @property
+    def w(self) -> np.ndarray:
+        if self._w is None:
+            self._w = self._make()
+        return self._w
+
+
+def _sharp(
+    z: Belief, pred: Prediction, sc: Scenario, y0: np.ndarray, st: fused.CloudStats | None = None
+) -> _Sharp:
+    """The weights of z♯(y0) = update(z, pred, y0, sc) (paper eq. weight update, log w + ℓ(y0)
+    − lse; tested equal to the observer's), without its Kalman update, with Σ w♯² and the
+    log-sums of z♯. ``st``: the fused pass at this y0, whose sums are reused (only the
+    weights are computed then, when asked for)."""
+    if fused._use_numba:
+        if st is None:
+            ybar = np.zeros(sc.n)  # ℓ(ȳ) is not used here
+            st = _stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
+        lse = st.lse_sharp
+        if st.v_sharp is not None:
+            make = lambda: fused._cloud.sharp_weights_from_v(st.v_sharp, lse)  # noqa: E731
+        else:  # the numpy reference of the pass was used (non-finite terms at w = 0)
+            make = lambda: fused._cloud.sharp_weights(z.logw, pred.a, pred.M, pred.c, y0, lse)  # noqa: E731
+        return _Sharp(make, st.sum_w2_sharp, st.log_S_sharp)
+    v = z.logw + log_likelihood(pred, y0)
+    lws = v - logsumexp(v)
+    w = np.exp(lws)
+    return _Sharp(
+        lambda: w, float(w @ w), log_S_arrays(lws, z.x, z.r, z.t, sc, engine="numpy")
+    )
+
+
+def _paper_copies_log_A(w: np.ndarray, z: Belief, sc: Scenario, neff: int) -> tuple[int, dict]:
+    """The paper scheme's copies at z♯ (weights w): N' = N − Σ N_a and log A_ν = log Σ_a N_a
+    γ_ν(θ_a) (ν = x, r, t, joint). numba: one fused kernel
+    (:func:`pcbfopt._compiled.cloud.copies_kernel_sums`) when ``fresh`` = 0, else the copies of :func:`_copies` and a gathered kernel sum."""
+    ob, th = sc.observer, sc.task
+    N = z.N
+    if fused._use_numba and int(round(ob.fresh * N)) == 0:
+        hit = fused._cloud.copies_kernel_sums(
+            w, neff, N, z.x, z.r, z.t, th.x, th.r, th.t, *_log_kernel_coefs(ob)
+        )
+        if hit is not None:
+            n_copies, la = hit
+            return N - n_copies, {nu: float(la[_CH[nu]]) for nu in _CH}
+    idx, counts = _copies(w, sc, neff)
+    keep = counts > 0
+    lc = np.log(counts[keep].astype(np.float64))
+    if fused._use_numba:
+        la = fused._cloud.log_kernel_sums(
+            lc, idx[keep], z.x, z.r, z.t, th.x, th.r, th.t, *_log_kernel_coefs(ob)
+        )
+        log_A = {nu: float(la[_CH[nu]]) for nu in _CH}
+    else:
+        Lk = log_kernel_matrix(z.x[idx[keep]], z.r[idx[keep]], z.t[idx[keep]], sc)
+        log_A = {nu: float(logsumexp(lc + Lk[_CH[nu]])) for nu in _CH}
+    return int(N - counts.sum()), log_A
+
+
+def _Delta_r_at(
+    sh: _Sharp, z: Belief, sc: Scenario, mode: str, kind: str, y0: np.ndarray
+) -> DeltaR:
+    """Lemma 2 at z♯ given by :func:`_sharp` (its θ are those of z).
+
+    Paper scheme: the deterministic copies of :func:`_copies`. Systematic scheme without jitter:
+    the copies' contribution bounded by :func:`systematic_log_A_max` (probability 1), the
+    F = round(fresh N) fresh particles by Hoeffding, δ2 less :func:`systematic_fp_slack`.
+    Jitter: uncertified (see :func:`Delta_r`).
+    """
+    ob, pv = sc.observer, sc.privacy
+    N, N0 = z.N, ob.N0
+    # N_eff = ⌊(1 + 1e-9)/Σw²⌋, the observer's formula (effective_sample_size), from the fused Σw²
+    neff = int(math.floor((1.0 + 1e-9) / sh.sum_w2))
+    if neff > N0:
+        return DeltaR(0.0, False, neff, None, None, None, y0)
+    d2 = pv.delta2
+    if ob.jitter > 0:
+        return DeltaR(
+            None, True, neff, None, None, None, y0,
+            reason="Lemma 2 has no bound for jittered copies (jitter > 0 moves them at random, "
+            "reflected into Θ, possibly towards θ*)",
+        )  # fmt: skip
+    if ob.resampling == "paper":
+        N_prime, log_A = _paper_copies_log_A(sh.w, z, sc, neff)
+    else:  # systematic, jitter 0
+        F = int(round(ob.fresh * N))
+        M = N - F
+        eta = systematic_fp_slack(N, M)
+        if not d2 > eta:
+            return DeltaR(
+                None, True, neff, F, None, None, y0,
+                reason=f"delta2 = {d2} is below the floating-point slack {eta:.3g}",
+            )  # fmt: skip
+        d2 = d2 - eta
+        N_prime = F
+        la = systematic_log_A_max(log_kernel_matrix(z.x, z.r, z.t, sc), sh.w, M)
+        log_A = {nu: float(la[_CH[nu]]) for nu in _CH}
+        # mode paper: no printed Lemma 2 for this scheme; the valid bound of the barrier's kind
+        # below (the paper kind, mode paper's default: the per-ν sum with δ2/3 each)
+    lS = sh.log_S
+    if mode == "paper" and ob.resampling == "paper":
+        E = {nu: E_pi_gamma(nu, sc) for nu in ("x", "r", "t")}
+        val = Delta_r_paper(log_A, lS, N, N0, N_prime, E, d2)
+        return DeltaR(
+            val, True, neff, N_prime, "x+r+t", hoeffding_epsilon(N0, N_prime, d2, mode), y0
+        )
+    if kind == "paper":
+        val = sum(
+            Delta_r_sound(log_A[nu], lS[nu], N, N0, N_prime, E_pi_gamma(nu, sc), d2, terms=3)
+            for nu in ("x", "r", "t")
+        )
+        eps = hoeffding_epsilon(N0, N_prime, d2, "sound", 3)
+        return DeltaR(val, True, neff, N_prime, "x+r+t", eps, y0)
+    if kind == "joint":
+        f = "joint"
+    else:
+        bd = bounds_from_log_S(lS, sc.n, ob.sigma_x)
+        f = TERMS[int(np.argmax([bd[t] for t in TERMS]))]
+    val = Delta_r_sound(log_A[f], lS[f], N, N0, N_prime, E_pi_gamma(f, sc), d2)
+    return DeltaR(val, True, neff, N_prime, f, hoeffding_epsilon(N0, N_prime, d2, "sound"), y0)
+
+
+def Delta_r(
+    z: Belief,
+    pred: Prediction,
+    sc: Scenario,
+    y0: np.ndarray,
+    mode: str | None = None,
+    bound: str | None = None,
+) -> DeltaR:
+    """Δ_r of Lemma 2 at z♯ = update(z, pred, y0, sc) (its weights), pointwise, **conditional
+    on y0**.
+
+    0 when N_eff(z♯) > N0 (no resampling). Otherwise, with the copies A_ν = Σ_copies γ_ν and
+    N' = N − Σ N_a fresh slots: mode paper — :func:`Delta_r_paper`; mode sound —
+    :func:`Delta_r_sound` for the term f of the sound bound attaining the max at z♯ (ties: joint,
+    x, r, t), the joint term for the joint bound, the three marginals with δ2/3 each for the
+    paper kind. ``fresh`` > 0 is accounted for (fewer copies, more fresh slots).
+
+    ``resampling="systematic"`` with ``jitter = 0`` (sound, both modes): the M = N − F ancestors
+    (F = round(fresh N)) get counts c_i ∈ {⌊M w_i⌋, ⌈M w_i⌉} summing to M for every uniform
+    draw (:func:`systematic_count_bounds`, proof there), so A_f ≤ A_max = Σ ⌊M w_i⌋ f_i + the
+    R = M − Σ⌊M w_i⌋ largest f_i among particles with non-integer M w_i
+    (:func:`systematic_log_A_max`) with probability 1, and the F fresh θ ~ π i.i.d. give
+    Y = Σ_fresh f ∈ [0, F] with P[Y ≥ F(E_π f + ε')] ≤ exp(−2Fε'²), ε' = sqrt(log(1/δ2)/(2F)) —
+    the sound radius N0 ε with N' = F. So Δ_r = log((A_max + F E_π f + N0 ε) / (N S_f(z♯))),
+    and b(z') ≥ b(z♯) − Δ_r with probability ≥ 1 − δ2 (F = 0: no randomness left; δ2 only
+    covers :func:`systematic_fp_slack`, which is also taken out of δ2 when F > 0). For the paper
+    kind the three marginals with δ2/3 each, as above. Mode paper has no printed Lemma 2 for this
+    scheme: the same valid construction for the barrier's kind (the paper kind by default).
+
+    ``jitter > 0``: a triggered Δ_r is None (reason given). The jittered copy θ_i + σξ, reflected
+    into Θ, can land closer to θ* than θ_i (f can rise from ≈ 0 to 1), the reflection folds the
+    Gaussian into a non-Gaussian law on Θ, and E[f] after jitter has no closed form; a
+    deterministic A_max would be M (all copies at θ*), which certifies nothing.
+    """
+    _check_zp(z, pred, sc)
+    mode = _check_mode(sc, mode)
+    kind = bound_kind(sc, mode, bound)
+    y0 = check_point("y0", y0, sc.n)
+    return _Delta_r_at(_sharp(z, pred, sc, y0), z, sc, mode, kind, y0)

@@ -1,0 +1,610 @@
+"""The step program of one control step (paper §5–§6, SPEC §F) and its one-call solve.
+
+One control step at agent position x_k, time t_k, belief z and prediction ``pred`` becomes one
+convex program in cone form (:class:`~pcbfopt.program.cone.Program`), built here from the
+certificates of :func:`pcbfopt.pcbf.step.certificates` and from no solver:
+
+variables
+    u ∈ ℝⁿ (named ``u0 … u{n−1}``), plus μ (``"mu"``) in the ``interpolation`` family;
+    p(u) = x_k + Δt u is the next nominal position.
+objective
+    ``"track"`` (default, the CBF form): ½‖u − u_nom‖², u_nom = u_t unless given;
+    ``"privacy"``: −∇b♯(y0)ᵀ Δt u + (ε/2)‖u − u_nom‖², ε = :data:`EPS_PRIVACY` = 1e-3 (maximise
+    the linearised b♯ within the constraints; ε makes the minimiser unique).
+privacy ``"certified"``
+    the ball ‖p(u) − ȳ‖ ≤ ρ_priv, ρ_priv = G⁻¹((budget − Δ_r)/c_B − ψ) − e
+    (:func:`~pcbfopt.pcbf.theorem2.privacy_radius`): exactly the p where Δ_b(p) + Δ_r ≤ budget
+    (Lemma 1's proof, mode paper or sound), budget = (1 − α) b(z) (``budget="alpha"``) or β
+    (``budget="beta"``, §6; Theorem 2 needs b(z) ≥ β, which :func:`pcbfopt.analysis.feasibility.analyse`
+    checks). Conditional on y0 through Δ_r (SPEC §D).
+privacy ``"linearised"``
+    b♯(y0) + ∇b♯(y0)ᵀ(p(u) − y0) − margin ≥ α b(z) + Δ_r, y0 = p(u_nom), with the exact gradient
+    of b♯(y) = b(z♯(y)) through the weight update
+    (:func:`~pcbfopt.pcbf.sharp.barrier_sharp_gradient`); margin 0 (``"nominal"``) or
+    c_B G(e) (``"robust"``). Not a certificate.
+tracking envelope
+    ‖p(u) − x_q(t_{k+1})‖ ≤ ϱ(t_{k+1}) − d̄Δt (Remark 3).
+family
+    ``"free"`` (any u) or ``"interpolation"``: u = u_t + μ(u_p − u_t) with μ in the §6 interval
+    (:func:`~pcbfopt.pcbf.theorem2.mu_interval`, or [0, μ_max] when β is not given). In this family
+    the privacy, envelope and box constraints stay in the program as well (they are then
+    intervals in μ; in mode sound with ``budget="beta"`` the ball and the μ-interval coincide).
+input box
+    |u_i| ≤ u_max when ``u_max`` is given (variable bounds).
+
+Balls are second-order cones in u-space: ‖u − u_p‖ ≤ ρ_priv/Δt and ‖u − u_t‖ ≤ (ϱ − d̄Δt)/Δt;
+QP-only backends receive the inscribed polytope from the registry (SPEC §F).
+
+Empty constraints. When ρ_priv is undefined (the argument of G⁻¹ is negative, or Δ_r has no
+certificate) the privacy ball is built with radius −1 (an empty ball); a negative ρ_priv or a
+negative envelope radius is kept as it is (also an empty ball); a linearised constraint without a
+Δ_r, and an empty μ-interval, become variable bounds with lb > ub. So a built program is
+infeasible on every backend. :func:`solve_step` does not call a backend at all in those cases:
+it returns ``Status.infeasible`` at once, with the reason in ``backend_status`` (measured: some
+QP backends report ``max_iter`` or ``error`` rather than infeasible on a ball of radius −1e-6).
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from pcbfopt.errors import ParameterError
+from pcbfopt.params import check_choice, check_point
+from pcbfopt.pcbf.lemma1 import Delta_b_at, Increment
+from pcbfopt.pcbf.sharp import barrier_sharp, barrier_sharp_gradient
+from pcbfopt.pcbf.step import Certificates, certificates
+from pcbfopt.pcbf.theorem2 import mu_interval, mu_max, privacy_radius
+from pcbfopt.program.cone import SOC, Program
+from pcbfopt.program.solution import Solution, Status
+
+if TYPE_CHECKING:
+    from pcbfopt.observer.belief import Belief
+    from pcbfopt.observer.filter import Prediction
+    from pcbfopt.scenario import Scenario
+
+__all__ = [
+    "EPS_PRIVACY",
+    "OVERRIDES",
+    "StepData",
+    "step_data",
+    "program_from_data",
+    "build_step",
+    "StepSolver",
+]
+
+#: ε of the ``"privacy"`` objective (SPEC §F).
+EPS_PRIVACY = 1e-3
+
+#: Keyword overrides of the scenario's ``[privacy]`` options accepted by the builder.
+OVERRIDES = (
+    "mode",
+    "bound",
+    "privacy",
+    "objective",
+    "family",
+    "margin",
+    "u_max",
+    "budget",
+    "alpha",
+    "beta",
+    "rho_next",
+)
+
+_CHOICES = {
+    "mode": ("sound", "paper"),
+    "privacy": ("certified", "linearised"),
+    "objective": ("track", "privacy"),
+    "family": ("free", "interpolation"),
+    "margin": ("nominal", "robust"),
+    "budget": ("alpha", "beta"),
+}
+
+
+def _inf_if_none(v: Any) -> float:
+    return math.inf if v is None else float(v)
+
+
+def _finite_or_none(v: float | None) -> float | None:
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+@dataclass(frozen=True, eq=False)
+class StepData:
+    """Everything the step program and the feasibility analyser need, as small arrays/scalars.
+
+    Built once per step by :func:`step_data` from :func:`~pcbfopt.pcbf.step.certificates`
+    (the belief-dependent part, one pass over the particles) and the step options (the rest is
+    O(1)). Attribute names follow the paper: ``ybar`` ȳ, ``xq`` x_q(t_{k+1}), ``Dq`` D_q,
+    ``up``/``ut`` u_p/u_t, ``psi`` ψ, ``G`` the increment bound (L s in mode paper, g in mode
+    sound), ``e`` = d̄Δt + κ, ``cB`` c_B, ``Delta_r`` Δ_r (None: triggered without a Lemma 2
+    certificate), ``rho_next`` ϱ(t_{k+1}), ``env_r`` ϱ(t_{k+1}) − d̄Δt, ``rho_priv`` ρ_priv
+    (None: undefined), ``mu_max`` μ_max, ``mu_iv`` the §6 μ-interval (None without β).
+    """
+
+    n: int
+    dt: float
+    dbar: float
+    x: np.ndarray
+    t: float
+    mode: str
+    bound: str
+    privacy: str
+    objective: str
+    family: str
+    margin_kind: str
+    u_max: float | None
+    budget_kind: str
+    alpha: float
+    beta: float | None
+    certs: Certificates
+    ybar: np.ndarray
+    xq: np.ndarray
+    Dq: float
+    up: np.ndarray
+    ut: np.ndarray
+    u_nom: np.ndarray
+    y0: np.ndarray
+    b: float
+    psi: float
+    G: Increment
+    e: float
+    cB: int
+    Delta_r: float | None
+    triggered: bool
+    A1: float
+    B1: float
+    rho_next: float
+    env_r: float
+    budget: float | None
+    rho_priv: float | None
+    mu_max: float
+    mu_iv: list | None
+    bsharp0: float | None = None
+    grad: np.ndarray | None = None
+    lin_margin: float = 0.0
+
+    # ------------------------------------------------------------------ derived quantities
+    def radius_budget(self, s: float) -> float:
+        """The budget at which ρ_priv = s ≥ 0: Δ_b at distance s from ȳ plus Δ_r (Lemma 1)."""
+        p = self.ybar.copy()
+        p[0] += s
+        return Delta_b_at(p, self.ybar, self.psi, self.G, self.e, self.cB) + (
+            math.inf if self.Delta_r is None else self.Delta_r
+        )
+
+    def rho_priv_for(self, budget: float) -> float | None:
+        """ρ_priv at another budget (:func:`~pcbfopt.pcbf.theorem2.privacy_radius`)."""
+        return privacy_radius(budget, self.Delta_r, self.psi, self.G, self.e, self.cB)
+
+    def lin_rhs(self) -> float:
+        """Right-hand side α b(z) + Δ_r of the linearised constraint (None Δ_r → +inf)."""
+        return self.alpha * self.b + (math.inf if self.Delta_r is None else self.Delta_r)
+
+    def lin_offset(self) -> float:
+        """c with the linearised constraint written ∇b♯(y0)ᵀ p ≥ c."""
+        assert self.grad is not None and self.bsharp0 is not None
+        return self.lin_rhs() + self.lin_margin - self.bsharp0 + float(self.grad @ self.y0)
+
+    def empty_reason(self) -> str | None:
+        """Why one constraint of the program is empty on its own (None if none is)."""
+        if self.env_r < 0:
+            return (f"envelope: ϱ(t_{{k+1}}) − d̄Δt = {self.env_r:.6g} < 0 (the envelope ball is "
+                    "empty)")
+        if self.Delta_r is None:
+            return ("Delta_r_uncertified: resampling triggers at z♯(y0) and Lemma 2 gives no Δ_r "
+                    "for the configured resampling")
+        if self.privacy == "certified":
+            if self.rho_priv is None:
+                return "privacy_radius: ρ_priv is undefined (the budget is below Δ_r + c_B ψ)"
+            if self.rho_priv < 0:
+                return f"privacy_radius: ρ_priv = {self.rho_priv:.6g} < 0"
+        if self.family == "interpolation":
+            lo, hi = self.mu_bounds()
+            if lo > hi:
+                return f"mu_interval_empty: μ ∈ [{lo:.6g}, {hi:.6g}]"
+        return None
+
+    def with_levels(
+        self,
+        *,
+        beta: float | None | str = "keep",
+        rho_next: float | None = None,
+        budget_kind: str | None = None,
+    ) -> StepData:
+        """This step at another β, ϱ(t_{k+1}) or budget kind (the belief-dependent part kept).
+
+        Recomputes env_r, μ_max, the budget, ρ_priv and the μ-interval with the functions of
+        :mod:`pcbfopt.certificates`. ``beta="keep"`` keeps β (None removes it).
+        """
+        beta = self.beta if beta == "keep" else beta
+        budget_kind = budget_kind or self.budget_kind
+        if budget_kind == "beta" and beta is None:
+            raise ParameterError.of("beta", None, 'a number > 0 when budget = "beta"')
+        rho_next = self.rho_next if rho_next is None else float(rho_next)
+        return _levels(self, beta=beta, rho_next=rho_next, budget_kind=budget_kind)
+
+    def mu_bounds(self) -> tuple[float, float]:
+        """The bounds on μ of the ``interpolation`` family: the §6 interval or [0, μ_max]."""
+        if self.mu_iv is not None:
+            return float(self.mu_iv[0]), float(self.mu_iv[1])
+        return 0.0, float(self.mu_max)
+
+
+def _check_overrides(overrides: dict) -> None:
+    for k in overrides:
+        if k not in OVERRIDES:
+            raise ParameterError.of(k, overrides[k], "an option of " + ", ".join(OVERRIDES))
+    for k, choices in _CHOICES.items():
+        if k in overrides and overrides[k] is not None:
+            check_choice(k, overrides[k], choices)
+
+
+def _real(name: str, v: Any, accepted: str, lo: float = -math.inf, strict: bool = False):
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ParameterError.of(name, v, accepted) from None
+    if isinstance(v, bool) or not math.isfinite(f) or f < lo or (strict and f <= lo):
+        raise ParameterError.of(name, v, accepted)
+    return f
+
+
+def step_data(
+    z: Belief,
+    pred: Prediction,
+    sc: Scenario,
+    x: np.ndarray,
+    t: float,
+    u_nom: np.ndarray | None = None,
+    *,
+    certs: Certificates | None = None,
+    **overrides: Any,
+) -> StepData:
+    """The data of one step program (SPEC §F), from the certificates and the options.
+
+    Parameters
+    ----------
+    z, pred, sc, x, t : belief, ``predict(z, sc, rng)``, scenario, x_k, t_k.
+    u_nom : nominal control (default u_t); y0 = p(u_nom).
+    certs : a dict from :func:`~pcbfopt.pcbf.step.certificates` for this (z, pred, x, t) —
+        reused as it is (its Δ_r is conditional on its ``y0``); computed here when None.
+    **overrides : any of :data:`OVERRIDES`, replacing the scenario's ``[privacy]`` option of the
+        same name; ``rho_next`` replaces ϱ(t_{k+1}) (the feasibility maps use it). Passing
+        ``beta`` without ``budget`` keeps the scenario's budget.
+    """
+    _check_overrides(overrides)
+    n = sc.n
+    x = check_point("x", x, n)
+    t = _real("t", t, "a finite time >= 0", lo=0.0)
+    pv = sc.privacy
+    mode = overrides.get("mode") or pv.mode
+    privacy = overrides.get("privacy") or pv.privacy
+    objective = overrides.get("objective") or pv.objective
+    family = overrides.get("family") or pv.family
+    margin_kind = overrides.get("margin") or pv.margin
+    budget_kind = overrides.get("budget") or pv.budget
+    alpha = pv.alpha
+    if overrides.get("alpha") is not None:
+        alpha = _real("alpha", overrides["alpha"], "0 <= alpha < 1", lo=0.0)
+        if not alpha < 1:
+            raise ParameterError.of("alpha", overrides["alpha"], "0 <= alpha < 1")
+    beta = pv.beta
+    if overrides.get("beta") is not None:
+        beta = _real("beta", overrides["beta"], "a finite number > 0", lo=0.0, strict=True)
+    if budget_kind == "beta" and beta is None:
+        raise ParameterError.of("beta", None, 'a number > 0 when budget = "beta"')
+    u_max = pv.u_max if "u_max" not in overrides else overrides["u_max"]
+    if u_max is not None:
+        u_max = _real("u_max", u_max, "None or a finite number > 0", lo=0.0, strict=True)
+    dt, dbar = sc.dt, sc.dbar
+
+    if certs is None:
+        y = None
+        if u_nom is not None:
+            u_nom = check_point("u_nom", u_nom, n)
+            y = x + dt * u_nom
+        certs = certificates(z, pred, sc, x=x, t=t, mode=mode, y=y, beta=beta,
+                             bound=overrides.get("bound"))
+    elif not isinstance(certs, Certificates):
+        raise ParameterError.of("certs", type(certs).__name__,
+                                "the Certificates returned by pcbfopt.certificates")
+    elif certs.mode != mode:
+        raise ParameterError.of("certs.mode", certs.mode,
+                                f"the step's mode {mode!r} (recompute the certificates)")
+    elif overrides.get("bound") is not None and certs.bound != overrides["bound"]:
+        raise ParameterError.of("certs.bound", certs.bound,
+                                f"the step's bound {overrides['bound']!r}")
+
+    ybar = np.asarray(certs.chebyshev_center, dtype=np.float64)
+    xq = np.asarray(certs.envelope_center, dtype=np.float64)
+    up = (ybar - x) / dt
+    ut = (xq - x) / dt
+    if u_nom is None:
+        u_nom = ut
+    else:
+        u_nom = check_point("u_nom", u_nom, n)
+    y0 = x + dt * u_nom
+    if mode == "paper":
+        G = Increment(_inf_if_none(certs.L), 0.0)
+    else:
+        G = Increment(_inf_if_none(certs.k), _inf_if_none(certs.dM))
+    psi = _inf_if_none(certs.psi)
+    e = float(certs.e)
+    cB = int(certs.c_B)
+    Dr = certs.Delta_r
+    Dq = float(certs.D_q)
+    b = certs.b
+    b = -math.inf if b is None else float(b)
+    if "rho_next" in overrides and overrides["rho_next"] is not None:
+        rho_next = _real("rho_next", overrides["rho_next"], "a finite number >= 0", lo=0.0)
+    else:
+        rho_next = float(certs.rho_next)
+    A1, B1 = _inf_if_none(certs.A1), _inf_if_none(certs.B1)
+
+    bsharp0 = grad = None
+    lin_margin = 0.0
+    if privacy == "linearised" or objective == "privacy":
+        kind = certs.bound
+        grad = np.asarray(barrier_sharp_gradient(z, pred, y0, sc, kind=kind), dtype=np.float64)
+        if privacy == "linearised":
+            bsharp0 = float(barrier_sharp(z, pred, y0, sc, kind=kind))
+            if margin_kind == "robust":
+                lin_margin = float(cB * G(e))
+        if not np.all(np.isfinite(grad)):
+            raise ParameterError("∇b♯(y0) is not finite: check the belief and prediction", "grad")
+
+    base = StepData(
+        n=n, dt=dt, dbar=dbar, x=x, t=t, mode=mode, bound=certs.bound, privacy=privacy,
+        objective=objective, family=family, margin_kind=margin_kind, u_max=u_max,
+        budget_kind=budget_kind, alpha=alpha, beta=beta, certs=certs, ybar=ybar, xq=xq, Dq=Dq,
+        up=up, ut=ut, u_nom=u_nom, y0=y0, b=b, psi=psi, G=G, e=e, cB=cB, Delta_r=Dr,
+        triggered=certs.resampling_triggered, A1=A1, B1=B1,
+        rho_next=rho_next, env_r=math.nan, budget=None, rho_priv=None, mu_max=math.nan,
+        mu_iv=None, bsharp0=bsharp0, grad=grad, lin_margin=lin_margin,
+    )
+    return _levels(base, beta=beta, rho_next=rho_next, budget_kind=budget_kind)
+
+
+def _levels(d: StepData, *, beta: float | None, rho_next: float, budget_kind: str) -> StepData:
+    """Fill the level-dependent fields of ``d`` (Remark 3, §6, §F) for β, ϱ(t_{k+1}), budget."""
+    env_r = rho_next - d.dbar * d.dt
+    mmax = mu_max(rho_next, d.dbar, d.dt, d.Dq)
+    budget = (1.0 - d.alpha) * d.b if budget_kind == "alpha" else beta
+    if budget is not None and not math.isfinite(budget):
+        budget = None
+    rho_priv = privacy_radius(budget, d.Delta_r, d.psi, d.G, d.e, d.cB)
+    mu_iv = None
+    if beta is not None:
+        rho_beta = rho_priv if budget_kind == "beta" else privacy_radius(
+            beta, d.Delta_r, d.psi, d.G, d.e, d.cB)
+        mu_iv = mu_interval(beta, mmax, d.mode, Delta_r=d.Delta_r, A1=d.A1, B1=d.B1,
+                            rho_priv=rho_beta, Dq=d.Dq)
+    return dataclasses.replace(
+        d, beta=beta, budget_kind=budget_kind, rho_next=rho_next, env_r=env_r, mu_max=mmax,
+        budget=budget, rho_priv=rho_priv, mu_iv=mu_iv,
+    )
+
+
+_CONST: dict[tuple, np.ndarray] = {}
+
+
+def _const(key: tuple) -> np.ndarray:
+    """Read-only structural arrays shared by every step program of one shape.
+
+    Sharing them (same objects at every step) lets :meth:`Program.to_polytope` and the
+    residual/KKT check reuse their products (caches keyed by array identity).
+    """
+    a = _CONST.get(key)
+    if a is None:
+        kind, n, nv = key[:3]
+        if kind == "S":
+            a = np.eye(n, nv)
+        elif kind == "P":
+            a = np.zeros((nv, nv))
+            a[:n, :n] = key[3] * np.eye(n)
+        elif kind == "c":
+            a = np.zeros(nv)
+        else:  # "0": no rows
+            a = np.zeros((0, nv))
+        a.setflags(write=False)
+        _CONST[key] = a
+    return a
+
+
+def step_objective(d: StepData, nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(P, q)`` of the step objective over ``nv`` variables (SPEC §F).
+
+    ``"track"``: P = I, q = −u_nom; ``"privacy"``: P = ε I, q = −Δt ∇b♯(y0) − ε u_nom.
+    ``P`` is the read-only array shared by every program of this shape.
+    """
+    n = d.n
+    if d.objective == "track":
+        P = _const(("P", n, nv, 1.0))
+        qu = -d.u_nom
+    else:
+        assert d.grad is not None
+        P = _const(("P", n, nv, EPS_PRIVACY))
+        qu = -d.dt * d.grad - EPS_PRIVACY * d.u_nom
+    if nv == n:
+        return P, np.array(qu, dtype=np.float64)
+    q = np.zeros(nv)
+    q[:n] = qu
+    return P, q
+
+
+def linearised_row(d: StepData, nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(G (1, nv), h (1,))`` of the linearised privacy constraint ``G u ≤ h`` (SPEC §F).
+
+    b♯(y0) + ∇b♯(y0)ᵀ(x_k + Δt u − y0) − margin ≥ α b(z) + Δ_r; needs ``d.Delta_r``.
+    """
+    assert d.grad is not None and d.Delta_r is not None
+    G = np.zeros((1, nv))
+    G[0, :d.n] = -d.dt * d.grad
+    h = np.array([d.bsharp0 + float(d.grad @ (d.x - d.y0)) - d.lin_margin - d.lin_rhs()])
+    return G, h
+
+
+def step_balls(d: StepData) -> list[tuple[np.ndarray, float]]:
+    """The balls ``‖u − centre‖ ≤ radius`` of the step program in u-space, in program order.
+
+    The certified privacy ball (centre u_p, radius ρ_priv/Δt; −1/Δt when ρ_priv is undefined,
+    absent when ρ_priv = +inf), then the envelope ball (centre u_t, radius (ϱ − d̄Δt)/Δt).
+    """
+    out = []
+    if d.privacy == "certified":
+        r = -1.0 if d.rho_priv is None else d.rho_priv
+        if r != math.inf:  # +inf: no privacy constraint at all
+            out.append((d.up, r / d.dt))
+    out.append((d.ut, d.env_r / d.dt))
+    return out
+
+
+def program_from_data(d: StepData) -> Program:
+    """The cone-form step program of SPEC §F from :class:`StepData` (small dense arrays).
+
+    Built with :meth:`Program._trusted` (its shapes are right by construction) when every
+    number is finite; otherwise through the validating constructor, which raises
+    :class:`~pcbfopt.errors.ProgramError` naming the bad array.
+    """
+    n = d.n
+    interp = d.family == "interpolation"
+    nv = n + 1 if interp else n
+    names = _NAMES.get(n) if not interp else _NAMES_MU.get(n)
+    if names is None:
+        names = tuple(f"u{i}" for i in range(n)) + (("mu",) if interp else ())
+        (_NAMES_MU if interp else _NAMES)[n] = names
+    P, q = step_objective(d, nv)
+    Su = _const(("S", n, nv))
+    c0 = _const(("c", n, nv))
+    cones = []
+    none = _const(("0", n, nv))
+    G = A = none
+    h = b = _EMPTY
+    lb = np.full(nv, -np.inf)
+    ub = np.full(nv, np.inf)
+    if d.u_max is not None:
+        lb[:n] = -d.u_max
+        ub[:n] = d.u_max
+    marker = False  # a constraint with no finite data: lb > ub
+    checks = [q]
+    if d.privacy == "certified":
+        pass
+    elif d.Delta_r is None:
+        marker = True
+    else:
+        G, h = linearised_row(d, nv)
+        checks += [G[0], h]
+    for centre, radius in step_balls(d):
+        g = -centre
+        cones.append(SOC._trusted(Su, g, c0, radius))
+        checks.append(g)
+    if interp:
+        A = np.zeros((n, nv))
+        A[:, :n] = np.eye(n)
+        A[:, n] = -(d.up - d.ut)
+        b = d.ut.copy()
+        checks.append(A[:, n])
+        lo, hi = d.mu_bounds()
+        if d.Delta_r is None or lo > hi:
+            marker = True
+        else:
+            lb[n], ub[n] = lo, hi
+    if marker:
+        lb[0], ub[0] = 1.0, -1.0
+    scalars = [c.d for c in cones]
+    if d.u_max is not None:
+        scalars.append(d.u_max)
+    if interp and not marker:
+        scalars += [0.0 if lo == -math.inf else lo, 0.0 if hi == math.inf else hi]
+    if math.isfinite(sum(float(v.sum()) for v in checks) + sum(scalars)):
+        for c in cones:
+            c.g.flags.writeable = False
+        prog = Program._trusted(P, q, A, b, G, h, lb, ub, tuple(cones), names)
+        # the Solution's u and mu by the names u0…u{n-1} (+ "mu"): known here, not searched
+        prog._cache["u_slice"] = slice(0, n)
+        prog._cache["mu_index"] = n if interp else None
+        return prog
+    # something is not finite: let the validating constructor name it
+    return Program(np.array(P), q, A=A, b=b, G=G, h=h, lb=lb, ub=ub,
+                   cones=tuple(SOC(c.F, c.g, c.c, c.d) for c in cones), names=names)
+
+
+_NAMES: dict[int, tuple[str, ...]] = {}
+_NAMES_MU: dict[int, tuple[str, ...]] = {}
+_EMPTY = np.zeros(0)
+_EMPTY.setflags(write=False)
+
+
+def build_step(
+    z: Belief,
+    pred: Prediction,
+    sc: Scenario,
+    x: np.ndarray,
+    t: float,
+    u_nom: np.ndarray | None = None,
+    *,
+    certs: Certificates | None = None,
+    **overrides: Any,
+) -> Program:
+    """The step program of one control step (SPEC §F, paper §5–§6) as a cone-form Program.
+
+    Parameters
+    ----------
+    z, pred : the belief z_k and ``predict(z, sc, rng)``.
+    sc : Scenario; its ``[privacy]`` table chooses mode (paper|sound), privacy
+        (certified|linearised), objective (track|privacy), family (free|interpolation), margin,
+        budget (alpha|beta), β, α and the input box u_max.
+    x, t : agent position x_k and time t_k (t_{k+1} = t_k + Δt).
+    u_nom : nominal control (default u_t = (x_q(t_{k+1}) − x_k)/Δt).
+    certs : precomputed ``certificates(z, pred, sc, x=x, t=t, mode=...)`` to reuse (a closed
+        loop computes them once per step).
+    **overrides : options of :data:`OVERRIDES` replacing the scenario's (e.g. ``privacy=
+        "certified"``, ``beta=2.0, budget="beta"``, ``rho_next=0.5``).
+
+    Returns
+    -------
+    Program
+        Variables ``u0 … u{n−1}`` (and ``mu``); see the module docstring for every constraint.
+        Backend independent.
+    """
+    return program_from_data(step_data(z, pred, sc, x, t, u_nom, certs=certs, **overrides))
+
+
+def scenario_settings(sc: Scenario, settings: dict) -> dict:
+    """The backend settings of a solve: ``sc.solver.settings`` (with ``facets``) under the call's."""
+    out = dict(sc.solver.settings)
+    out.setdefault("facets", sc.solver.facets)
+    out.update(settings)
+    return out
+
+
+class StepSolver(abc.ABC):
+    """What solves a :class:`StepData` directly (the per-step fast path,
+    :class:`pcbfopt.program.fast_path.StepQP`): :func:`pcbfopt.program.solve.solve_data` accepts
+    one as ``solver=`` beside a :class:`pcbfopt.solvers.Solver`. Defined here, below both, so
+    that neither module imports the other."""
+
+    @abc.abstractmethod
+    def solve(self, d: StepData) -> Solution:
+        """The Solution of the step program of ``d``."""
+
+
+def empty_solution(backend: str, why: str, build_time_s: float = 0.0) -> Solution:
+    """The ``infeasible`` Solution of a program with an empty constraint (no backend call).
+
+    ``why`` is :meth:`StepData.empty_reason`; shared by :func:`pcbfopt.program.solve.solve_data` and the per-step
+    fast path :class:`pcbfopt.program.fast_path.StepQP`.
+    """
+    return Solution.failed(
+        backend, f"infeasible before solving (pcbfopt): {why}", status=Status.infeasible,
+        build_time_s=build_time_s, info={"empty": why.split(":")[0]},
+    )
