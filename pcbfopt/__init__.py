@@ -80,6 +80,9 @@ _LAZY: dict[str, str] = {
     "u_t": "pcbf.step",
     "systematic_count_bounds": "pcbf.step",
     "systematic_log_A_max": "pcbf.step",
+    # sampled certificate (SPEC §I "sampled")
+    "verify_step": "pcbf.sampled",
+    "Verification": "pcbf.sampled",
     "cloud_geometry": "pcbf.chebyshev",
     # the step program (SPEC §F)
     "build_step": "program.builder",

@@ -31,7 +31,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("pcbfopt.program.cone", "pcbfopt.program.polytope", "pcbfopt.program.solution",
      "pcbfopt.program.builder"),
     ("pcbfopt.solvers",),
-    ("pcbfopt.program.fast_path", "pcbfopt.program.solve"),
+    ("pcbfopt.program.fast_path", "pcbfopt.program.solve", "pcbfopt.program.sampled"),
     ("pcbfopt.analysis",),
     ("pcbfopt.experiments",),
     ("pcbfopt.bench", "pcbfopt.cli", "pcbfopt"),

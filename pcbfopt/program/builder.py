@@ -98,7 +98,7 @@ OVERRIDES = (
 
 _CHOICES = {
     "mode": ("sound", "paper"),
-    "privacy": ("certified", "linearised"),
+    "privacy": ("certified", "linearised", "sampled"),
     "objective": ("track", "privacy"),
     "family": ("free", "interpolation"),
     "margin": ("nominal", "robust"),
@@ -171,6 +171,10 @@ class StepData:
     bsharp0: float | None = None
     grad: np.ndarray | None = None
     lin_margin: float = 0.0
+    #: privacy "sampled": the scenario constraints G u ≤ h of SPEC §I step 1, (G (K, n), h (K,))
+    #: from :func:`pcbfopt.pcbf.sampled.sampled_rows` (set by
+    #: :func:`pcbfopt.program.sampled.solve_sampled`); Δ_r is not used (the draws resample).
+    rows: tuple[np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ derived quantities
     def radius_budget(self, s: float) -> float:
@@ -199,7 +203,7 @@ class StepData:
         if self.env_r < 0:
             return (f"envelope: ϱ(t_{{k+1}}) − d̄Δt = {self.env_r:.6g} < 0 (the envelope ball is "
                     "empty)")
-        if self.Delta_r is None:
+        if self.Delta_r is None and self.privacy != "sampled":
             return ("Delta_r_uncertified: resampling triggers at z♯(y0) and Lemma 2 gives no Δ_r "
                     "for the configured resampling")
         if self.privacy == "certified":
@@ -234,7 +238,7 @@ class StepData:
 
     def mu_bounds(self) -> tuple[float, float]:
         """The bounds on μ of the ``interpolation`` family: the §6 interval or [0, μ_max]."""
-        if self.mu_iv is not None:
+        if self.mu_iv is not None and self.privacy != "sampled":
             return float(self.mu_iv[0]), float(self.mu_iv[1])
         return 0.0, float(self.mu_max)
 
@@ -498,6 +502,15 @@ def program_from_data(d: StepData) -> Program:
     checks = [q]
     if d.privacy == "certified":
         pass
+    elif d.privacy == "sampled":
+        if d.rows is None:
+            raise ParameterError.of(
+                "rows", None, 'the rows of privacy "sampled" (solve it with '
+                "pcbfopt.program.sampled.solve_sampled)")
+        Gs, h = d.rows
+        G = np.zeros((Gs.shape[0], nv))
+        G[:, :n] = Gs
+        checks += [G.ravel(), h]
     elif d.Delta_r is None:
         marker = True
     else:
@@ -514,7 +527,7 @@ def program_from_data(d: StepData) -> Program:
         b = d.ut.copy()
         checks.append(A[:, n])
         lo, hi = d.mu_bounds()
-        if d.Delta_r is None or lo > hi:
+        if (d.Delta_r is None and d.privacy != "sampled") or lo > hi:
             marker = True
         else:
             lb[n], ub[n] = lo, hi

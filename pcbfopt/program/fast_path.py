@@ -332,7 +332,7 @@ class StepQP(StepSolver):
         (only the work skipped).
         """
         self._check(d)
-        if not self.native or d.family == "interpolation" or (
+        if not self.native or d.family == "interpolation" or d.privacy == "sampled" or (
                 self.backend == "clarabel" and d.privacy != "certified"):
             return solve_data(d, solver=self._solver)
         t0 = time.perf_counter()

@@ -1,0 +1,154 @@
+"""The sampled step program with its a-posteriori check and bounded re-solves (SPEC §I
+"sampled", steps 1–3): :func:`solve_sampled`.
+
+Round r = 1..R: K fresh draws at u_nom give the scenario constraints of
+:func:`pcbfopt.pcbf.sampled.sampled_rows` (linear in u), added to the step program of §F (the
+envelope, family and input box; no Δ_r: the draws include the resampling); the configured backend
+solves it; M fresh draws at the solution u* give the check of
+:func:`pcbfopt.pcbf.sampled.verify_step` at confidence 1 − ε/R. Verified: done. Not verified: the
+margin is raised and round r + 1 re-solves with fresh draws. The ε/R split (a union bound over
+the at most R checks) keeps the overall statement: with confidence 1 − ε, a verified u* has
+P[b(z') ≥ level | z, u*] ≥ 1 − δ_f, under the stated law of d.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from pcbfopt.errors import ParameterError
+from pcbfopt.pcbf.common import _check_real, _check_unit
+from pcbfopt.pcbf.sampled import (
+    Verification,
+    _check_count,
+    _check_disturbance,
+    _check_rng,
+    _privacy_option,
+    draw_steps,
+    sampled_rows,
+    verdict,
+)
+from pcbfopt.pcbf.theorem2 import delta_f as _delta_f
+from pcbfopt.program.builder import scenario_settings, step_data
+from pcbfopt.program.solve import solve_data
+
+if TYPE_CHECKING:
+    from pcbfopt.observer.belief import Belief
+    from pcbfopt.observer.filter import Prediction
+    from pcbfopt.pcbf.step import Certificates
+    from pcbfopt.program.solution import Solution
+    from pcbfopt.scenario import Scenario
+
+__all__ = ["raised_margin", "solve_sampled"]
+
+
+def raised_margin(margin: float, b_next: np.ndarray, level: float, delta_f: float) -> float:
+    """The margin of the next round after a failed check (SPEC §I step 3).
+
+    With s_i = level − b(z'_i) the shortfalls of the M check draws, the next margin is
+    margin + max(Q_{1 − δ_f/2}(s), the median of the positive s_i): the shift that would leave
+    about δ_f/2 of the draws failing if the law of b(z') only moved, and at least half of this
+    round's failures mended. Strictly larger than ``margin`` when some draw failed.
+    """
+    b_next = np.asarray(b_next, dtype=np.float64)
+    s = level - b_next
+    fail = s[s > 0]
+    if fail.size == 0:
+        raise ParameterError.of("b_next", "no failed draw",
+                                "the barriers of a check that had failures")
+    q = float(np.quantile(s, 1.0 - 0.5 * delta_f))
+    return float(margin + max(q, float(np.median(fail))))
+
+
+def solve_sampled(
+    z: Belief,
+    pred: Prediction,
+    sc: Scenario,
+    x: np.ndarray,
+    t: float,
+    rng: np.random.Generator,
+    K: int | None = None,
+    M: int | None = None,
+    confidence: float | None = None,
+    rounds: int | None = None,
+    *,
+    u_nom: np.ndarray | None = None,
+    level: float | None = None,
+    disturbance: str | None = None,
+    backend: str | None = None,
+    certs: Certificates | None = None,
+    options: dict | None = None,
+    **settings: Any,
+) -> tuple[Solution, Verification]:
+    """Solve the sampled step program and verify its answer (SPEC §I "sampled", steps 1–3).
+
+    Parameters
+    ----------
+    z, pred, sc, x, t : belief, ``predict(z, sc, rng)``, scenario, x_k, t_k.
+    rng : the generator of every draw (rows and checks; each round's are fresh).
+    K, M, confidence, rounds : draws for the rows (200), draws for each check (500), the overall
+        confidence 1 − ε (0.99; each check at 1 − ε/R), the most rounds R (3). None: the
+        scenario's ``[privacy]`` samples / verify_draws / confidence / rounds where it has them.
+    u_nom : the nominal control, where the rows linearise (default u_t).
+    level : the event's level (default α b(z) or b(z) − β by the step's budget).
+    disturbance : the law of d ("uniform", "worst", "none"; default the scenario's or uniform).
+    backend, **settings : the backend (default ``sc.solver.backend``) and its settings.
+    certs, options : as for :func:`pcbfopt.program.solve.solve_step` (``options`` may not set a
+        privacy other than "sampled").
+
+    Returns
+    -------
+    (Solution, Verification)
+        The last round's solution (``u`` None when its program is infeasible; then
+        ``verified`` is False and p̂, p_lo are NaN) and its check; ``Solution.info["sampled"]``
+        holds the last round's rows G u ≤ h, the level and the margins.
+    """
+    t0 = time.perf_counter()
+    K = _check_count("K", _privacy_option(sc, "samples", 200) if K is None else K)
+    M = _check_count("M", _privacy_option(sc, "verify_draws", 500) if M is None else M)
+    conf = _check_unit(
+        "confidence", _privacy_option(sc, "confidence", 0.99) if confidence is None else confidence)
+    R = _check_count("rounds", _privacy_option(sc, "rounds", 3) if rounds is None else rounds)
+    rng = _check_rng(rng)
+    disturbance = _check_disturbance(sc, disturbance)
+    opts = dict(options or {})
+    if opts.get("privacy", "sampled") != "sampled":
+        raise ParameterError.of("options.privacy", opts["privacy"],
+                                '"sampled" (or leave it out) in solve_sampled')
+    opts["privacy"] = "sampled"
+    d0 = step_data(z, pred, sc, x, t, u_nom, certs=certs, **opts)
+    if level is None:
+        level = d0.alpha * d0.b if d0.budget_kind == "alpha" else d0.b - float(d0.beta)
+    level = _check_real("level", level, "a finite number (the event's level) or None")
+    conf_r = 1.0 - (1.0 - conf) / R
+    df = _delta_f(sc.privacy.delta1, sc.privacy.delta2)
+    best = (1.0 - conf_r) ** (1.0 / M)  # p_lo when every check draw succeeds
+    if best < 1.0 - df:
+        raise ParameterError.of(
+            "M", M, f"enough check draws that M of M successes verify: p_lo would be at most "
+            f"{best:.4f} < 1 - delta_f = {1.0 - df:.4f} at confidence {conf_r:.4g}")
+    name = backend or sc.solver.backend
+    sets = scenario_settings(sc, settings)
+    margin, margins = 0.0, []
+    for r in range(1, R + 1):
+        G, h, _ = sampled_rows(z, pred, sc, d0.x, d0.t, d0.u_nom, rng, K, level=level,
+                               margin=margin, disturbance=disturbance, kind=d0.bound)
+        margins.append(margin)
+        sol = solve_data(dataclasses.replace(d0, rows=(G, h)), name, **sets)
+        sol.info["sampled"] = {"G": G, "h": h, "level": level, "margins": list(margins)}
+        if sol.u is None:
+            ver = Verification(
+                verified=False, p_hat=math.nan, p_lo=math.nan, draws=0, failures=0, rounds=r,
+                margin=margin, seconds=time.perf_counter() - t0, level=level, confidence=conf_r,
+                delta_f=df, disturbance=disturbance, margins=tuple(margins))
+            break
+        vd = draw_steps(z, pred, sc, d0.x, d0.t, sol.u, M, rng, disturbance, kind=d0.bound)
+        ver = verdict(vd, level, conf_r, sc, rounds=r, margins=tuple(margins), t0=t0)
+        if ver.verified or r == R:
+            break
+        margin = raised_margin(margin, vd.b_next, level, df)
+    return sol, ver

@@ -1,0 +1,360 @@
+"""The sampled certificate (SPEC §I "sampled"): pcbf.sampled and program.sampled.
+
+Independent references:
+- Clopper–Pearson against scipy's exact binomial tail (and the montecarlo module's interval);
+- the draws against the law written out here: mean x + Δt u, covariance Δ + Δt² d̄²/(n+2) I,
+  ‖d‖ⁿ/d̄ⁿ uniform; the worst disturbance against a finite-difference gradient of b♯;
+- b(z'_i) against a direct call of update + resample with the draw's own seed (and against
+  b♯ bit for bit where the resampling does not trigger);
+- verify_step's statement against 5000 fresh steps of the observer (observer.filter.step) with
+  y drawn here (d by rejection sampling, not by the module's polar draw);
+- solve_sampled: its rows recomputed from direct update + resample and finite differences, the
+  rows satisfied, a verified u checked by an independent Monte Carlo, bounded rounds, margins.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.stats import beta as beta_dist
+from scipy.stats import binom, kstest
+
+import pcbfopt as po
+from pcbfopt.errors import ParameterError
+from pcbfopt.experiments.montecarlo import clopper_pearson
+from pcbfopt.leakage.bounds import barrier
+from pcbfopt.observer.belief import Belief
+from pcbfopt.observer.filter import effective_sample_size, predict, resample, step, update
+from pcbfopt.pcbf.sampled import (
+    Verification,
+    clopper_pearson_lower,
+    draw_steps,
+    sampled_level,
+    sampled_rows,
+    verify_step,
+)
+from pcbfopt.pcbf.sharp import barrier_sharp
+from pcbfopt.program.sampled import raised_margin, solve_sampled
+from pcbfopt.scenario import Scenario
+
+HYP = settings(max_examples=60, deadline=None, derandomize=True)
+
+
+# --------------------------------------------------------------------------- fixtures
+def _scenario(n: int = 2, N: int = 200, **observer) -> Scenario:
+    ob = {"N": N, "N0": N // 2, "resampling": "systematic", "jitter": 0.1, "fresh": 0.02}
+    ob.update(observer)
+    data: dict = {"observer": ob}
+    if n == 3:
+        data["domain"] = {"n": 3}
+        data["agent"] = {"x0": [-4.0, -3.0, -1.0]}
+        data["task"] = {"goal": [6.0, 4.0, 1.0]}
+    return Scenario.from_dict(data)
+
+
+def _run(sc: Scenario, steps: int = 25, seed: int = 0):
+    """A belief after ``steps`` observer steps along the reference: (z, pred, x, t, u_t)."""
+    rng = np.random.default_rng(seed)
+    x = np.array(sc.agent.x0, dtype=float)
+    z = Belief.initial(sc, x, rng)
+    t = 0.0
+    sd = np.sqrt(np.diag(sc.observer.Delta))
+    for _ in range(steps):
+        xn = sc.reference(t + sc.dt)
+        z = step(z, xn + sd * rng.standard_normal(sc.n), sc, rng)
+        x, t = xn, t + sc.dt
+    pred = predict(z, sc, rng)
+    ut = (sc.reference(t + sc.dt) - x) / sc.dt
+    return z, pred, x, t, ut
+
+
+@pytest.fixture(scope="module")
+def robust():
+    sc = _scenario()
+    return (sc, *_run(sc))
+
+
+def _ball(rng: np.random.Generator, K: int, n: int, r: float) -> np.ndarray:
+    """Uniform in the ball of radius r by rejection from the cube (independent of the module)."""
+    out = np.empty((0, n))
+    while out.shape[0] < K:
+        c = rng.uniform(-1.0, 1.0, (4 * K, n))
+        out = np.vstack([out, c[np.einsum("ij,ij->i", c, c) <= 1.0]])
+    return r * out[:K]
+
+
+def _mc_frequency(sc, z, x, u, level, n_steps, seed):
+    """Fresh observer steps (filter.step, its own predict) at u: #{b(z') ≥ level}, n_steps."""
+    rng = np.random.default_rng(seed)
+    chol = np.linalg.cholesky(sc.observer.Delta)
+    d = _ball(rng, n_steps, sc.n, sc.dbar)
+    xi = rng.standard_normal((n_steps, sc.n)) @ chol.T
+    Y = x + sc.dt * (u + d) + xi
+    c = sum(barrier(step(z, y, sc, rng), sc) >= level for y in Y)
+    return int(c), n_steps
+
+
+def _fd_grad(z, pred, sc, y, h=1e-6):
+    g = np.empty(sc.n)
+    for k in range(sc.n):
+        e = np.zeros(sc.n)
+        e[k] = h
+        g[k] = (barrier_sharp(z, pred, y + e, sc) - barrier_sharp(z, pred, y - e, sc)) / (2 * h)
+    return g
+
+
+# --------------------------------------------------------------------------- Clopper–Pearson
+@HYP
+@given(n=st.integers(1, 3000), frac=st.floats(0.0, 1.0), conf=st.floats(0.5, 0.9999))
+def test_clopper_pearson_lower_is_the_exact_binomial_tail(n, frac, conf):
+    k = int(round(frac * n))
+    p_lo = clopper_pearson_lower(k, n, conf)
+    assert p_lo == clopper_pearson(k, n, conf, "lower")[0]
+    if k == 0:
+        assert p_lo == 0.0
+        return
+    # P[Bin(n, p_lo) >= k] = 1 - conf: the one-sided tail holds all of 1 - conf
+    assert binom.sf(k - 1, n, p_lo) == pytest.approx(1.0 - conf, rel=1e-6, abs=1e-12)
+    # and it is the smallest such p: just below p_lo the tail is below 1 - conf
+    assert binom.sf(k - 1, n, p_lo * (1 - 1e-7)) < 1.0 - conf
+
+
+def test_clopper_pearson_lower_covers_at_the_claimed_level():
+    # exact coverage P_p[p_lo(C) <= p] by summing the binomial pmf, on a grid of p
+    n, conf = 60, 0.9
+    lows = np.array([clopper_pearson_lower(k, n, conf) for k in range(n + 1)])
+    cover = [binom.pmf(np.arange(n + 1), n, p)[lows <= p].sum() for p in np.linspace(0, 1, 401)]
+    assert min(cover) >= conf - 1e-12
+    # one-sided and exact: just below a jump of p_lo the coverage comes down to ~conf
+    assert min(cover) < conf + 0.05
+
+
+def test_clopper_pearson_bad_input():
+    for args, field in (((3, 0, 0.9), "n"), ((5, 4, 0.9), "k"), ((1, 4, 1.0), "confidence"),
+                        ((1.5, 4, 0.9), "k"), ((True, 4, 0.9), "k")):
+        with pytest.raises(ParameterError) as e:
+            clopper_pearson_lower(*args)
+        assert e.value.field == field
+
+
+# --------------------------------------------------------------------------- the law of the draws
+@pytest.mark.parametrize("n", [2, 3])
+def test_draws_follow_the_stated_law(n):
+    sc = _scenario(n, N=40, N0=1).with_(agent={"dbar": 1.0})
+    z, pred, x, t, ut = _run(sc, steps=1)
+    K = 20000
+    dr = draw_steps(z, pred, sc, x, t, ut, K, np.random.default_rng(1))
+    dt, dbar, D = sc.dt, sc.dbar, sc.observer.Delta
+    cov_d = dbar**2 / (n + 2) * np.eye(n)  # uniform in the ball of radius d̄
+    cov = D + dt**2 * cov_d
+    se = np.sqrt(np.diag(cov) / K)
+    assert np.all(np.abs(dr.y.mean(0) - (x + dt * ut)) < 4.5 * se)
+    C = np.cov(dr.y.T)
+    assert np.allclose(C, cov, rtol=0.06, atol=0.06 * cov[0, 0])
+    assert np.allclose(np.cov(dr.xi.T), D, rtol=0.06, atol=0.06 * D[0, 0])
+    r = np.linalg.norm(dr.d, axis=1)
+    assert r.max() <= dbar * (1 + 1e-12)
+    assert kstest((r / dbar) ** n, "uniform").pvalue > 1e-3
+    assert np.allclose(dr.y, x + dt * (ut + dr.d) + dr.xi, atol=1e-12)
+
+
+def test_no_disturbance_and_worst_disturbance(robust):
+    sc, z, pred, x, t, ut = robust
+    dr = draw_steps(z, pred, sc, x, t, ut, 50, np.random.default_rng(2), "none")
+    assert np.all(dr.d == 0)
+    dw = draw_steps(z, pred, sc, x, t, ut, 12, np.random.default_rng(3), "worst")
+    assert np.allclose(np.linalg.norm(dw.d, axis=1), sc.dbar, rtol=1e-12)
+    for i in range(12):
+        g = _fd_grad(z, pred, sc, dw.y[i] - sc.dt * dw.d[i])  # at the drawn y⁰ = y − Δt d
+        cos = float(dw.d[i] @ g) / (np.linalg.norm(g) * sc.dbar)
+        assert cos < -0.9999
+    # the worst law is worse than no disturbance on the same ξ (same seed, same first draws)
+    d0 = draw_steps(z, pred, sc, x, t, ut, 12, np.random.default_rng(3), "none")
+    assert np.allclose(d0.xi, dw.xi)
+    assert np.all(dw.b_sharp <= d0.b_sharp + 1e-12)
+
+
+# --------------------------------------------------------------------------- b(z'_i)
+def test_without_resampling_b_next_is_b_sharp_exactly():
+    sc = _scenario(N=150, N0=1, jitter=0.0, fresh=0.0)
+    z, pred, x, t, ut = _run(sc, steps=10)
+    dr = draw_steps(z, pred, sc, x, t, ut, 300, np.random.default_rng(4))
+    assert not dr.resampled.any()
+    np.testing.assert_array_equal(dr.b_next, dr.b_sharp)
+    np.testing.assert_array_equal(dr.b_sharp, barrier_sharp(z, pred, dr.y, sc))
+    for i in range(0, 300, 37):  # the observer's own update, not the sharp formula
+        assert dr.b_next[i] == pytest.approx(barrier(update(z, pred, dr.y[i], sc), sc), abs=1e-9)
+
+
+@pytest.mark.parametrize("scheme", [
+    {"resampling": "systematic", "jitter": 0.1, "fresh": 0.05},
+    {"resampling": "paper", "jitter": 0.0, "fresh": 0.0},
+    {"resampling": "paper", "jitter": 0.2, "fresh": 0.1},
+])
+def test_resampled_draws_equal_a_direct_update_and_resample(scheme):
+    sc = _scenario(N=200, **scheme)
+    z, pred, x, t, ut = _run(sc, steps=8)  # before the paper scheme freezes (N_eff all equal)
+    pilot = draw_steps(z, pred, sc, x, t, ut, 60, np.random.default_rng(5))
+    neff = [effective_sample_size(update(z, pred, y, sc)) for y in pilot.y]
+    # 200: every draw triggers; the median N_eff: some do, some do not
+    for N0 in (200, int(np.median(neff))):
+        scN = sc.with_(observer={"N0": N0})
+        dr = draw_steps(z, pred, scN, x, t, ut, 60, np.random.default_rng(5))
+        for i in range(60):
+            zs = update(z, pred, dr.y[i], scN)
+            z1 = resample(zs, scN, np.random.default_rng(int(dr.seeds[i])), y=dr.y[i])
+            assert dr.resampled[i] == (z1 is not zs)
+            if dr.resampled[i]:  # the same random numbers: the same z', bit for bit
+                assert dr.b_next[i] == barrier(z1, scN)
+            else:  # z' = z♯: b♯ by the sharp formula, against the observer's own update
+                assert dr.b_next[i] == pytest.approx(barrier(zs, scN), abs=1e-9)
+        if N0 == 200:
+            assert dr.resampled.all()
+            assert np.abs(dr.loss).max() > 1e-3  # the resampling does change the barrier
+        else:
+            assert 0 < dr.resampled.sum() < 60, dr.resampled.sum()
+    again = draw_steps(z, pred, scN, x, t, ut, 60, np.random.default_rng(5))
+    np.testing.assert_array_equal(again.b_next, dr.b_next)
+    np.testing.assert_array_equal(again.y, dr.y)
+
+
+# --------------------------------------------------------------------------- verify_step
+def test_verify_step_statement_against_fresh_observer_steps(robust):
+    sc, z, pred, x, t, ut = robust
+    # a level at which the event is uncertain (p ≈ 0.85), so the comparison has teeth
+    pilot = draw_steps(z, pred, sc, x, t, ut, 400, np.random.default_rng(6))
+    level = float(np.quantile(pilot.b_next, 0.15))
+    v = verify_step(z, pred, sc, x=x, t=t, u=ut, rng=np.random.default_rng(7), M=500,
+                    level=level)
+    c, m = _mc_frequency(sc, z, x, ut, level, 5000, seed=8)
+    freq = c / m
+    hi = beta_dist.ppf(0.999, c + 1, m - c)  # one-sided upper bound on the true p
+    lo = beta_dist.ppf(0.001, c, m - c + 1)
+    assert v.p_lo <= hi
+    assert lo - 0.06 < v.p_hat < hi + 0.06  # two binomial estimates of the same p
+    assert v.p_lo == clopper_pearson_lower(500 - v.failures, 500, 0.99)
+    assert 0.05 < 1 - freq < 0.3
+    df = 1 - (1 - sc.privacy.delta1) * (1 - sc.privacy.delta2)
+    assert v.delta_f == pytest.approx(df)
+    assert v.verified == (v.p_lo >= 1 - df) and not v.verified
+    assert (v.draws, v.rounds, v.level, v.disturbance) == (500, 1, level, "uniform")
+
+
+def test_verify_step_default_level_and_verdict(robust):
+    sc, z, pred, x, t, ut = robust
+    assert sampled_level(z, sc) == pytest.approx(sc.privacy.alpha * barrier(z, sc))
+    scb = sc.with_(privacy={"beta": 0.7, "budget": "beta"})
+    assert sampled_level(z, scb) == pytest.approx(barrier(z, sc) - 0.7)
+    v = verify_step(z, pred, sc, x=x, t=t, u=ut, rng=np.random.default_rng(9))
+    assert v.level == pytest.approx(sc.privacy.alpha * barrier(z, sc))
+    assert isinstance(v, po.Verification) and po.verify_step is verify_step
+    # an unreachable level: nothing verifies, and every draw fails
+    bad = verify_step(z, pred, sc, x=x, t=t, u=ut, rng=np.random.default_rng(9), M=100,
+                      level=barrier(z, sc) + 50.0)
+    assert (bad.failures, bad.p_hat, bad.p_lo, bad.verified) == (100, 0.0, 0.0, False)
+    assert set(v.to_dict()) >= {"verified", "p_hat", "p_lo", "draws", "failures", "rounds",
+                                "margin", "seconds", "level", "confidence", "delta_f"}
+
+
+def test_verify_step_bad_input(robust):
+    sc, z, pred, x, t, ut = robust
+    rng = np.random.default_rng(0)
+    base = dict(x=x, t=t, u=ut, rng=rng)
+    for change, field in (({"M": 0}, "M"), ({"rng": 3}, "rng"), ({"u": [1.0]}, "u"),
+                          ({"confidence": 1.0}, "confidence"), ({"level": np.nan}, "level"),
+                          ({"disturbance": "gust"}, "disturbance"), ({"t": -1.0}, "t"),
+                          ({"x": [np.inf, 0.0]}, "x")):
+        with pytest.raises(ParameterError) as e:
+            verify_step(z, pred, sc, **{**base, **change})
+        assert e.value.field == field, change
+    with pytest.raises(ParameterError) as e:
+        draw_steps(z, pred, sc, x, t, ut, 0, rng)
+    assert e.value.field == "K"
+
+
+# --------------------------------------------------------------------------- solve_sampled
+def test_sampled_rows_against_direct_steps_and_finite_differences():
+    sc = _scenario(N=200, N0=200)  # every draw resamples (systematic, jitter, fresh)
+    z, pred, x, t, ut = _run(sc, steps=20)
+    level, margin = 1.0, 0.3
+    G, h, dr = sampled_rows(z, pred, sc, x, t, ut, np.random.default_rng(10), 15, level=level,
+                            margin=margin)
+    assert G.shape == (15, 2) and h.shape == (15,)
+    for i in range(15):
+        zs = update(z, pred, dr.y[i], sc)
+        b1 = barrier(resample(zs, sc, np.random.default_rng(int(dr.seeds[i])), y=dr.y[i]), sc)
+        g = _fd_grad(z, pred, sc, dr.y[i])
+        assert np.allclose(G[i], -sc.dt * g, rtol=1e-4, atol=1e-6)
+        assert h[i] == pytest.approx(b1 - sc.dt * float(g @ ut) - margin - level, abs=1e-5)
+        # at u_nom the row says b(z'_i) ≥ level + margin
+        assert (G[i] @ ut <= h[i]) == (b1 >= level + margin)
+
+
+def _hard_level(sc, z, pred, x, t, ut):
+    """A level that u_t misses on about half of the draws."""
+    pilot = draw_steps(z, pred, sc, x, t, ut, 300, np.random.default_rng(11))
+    return float(np.median(pilot.b_next))
+
+
+def test_solve_sampled_rows_hold_and_a_verified_u_is_really_private(robust):
+    sc, z, pred, x, t, ut = robust
+    level = _hard_level(sc, z, pred, x, t, ut)
+    sol, v = solve_sampled(z, pred, sc, x, t, np.random.default_rng(12), K=200, M=500,
+                           level=level)
+    assert sol.u is not None and v.verified and 1 <= v.rounds <= 3
+    info = sol.info["sampled"]
+    G, h = info["G"], info["h"]
+    assert np.all(G @ sol.u <= h + 1e-6 * (1 + np.abs(h)))
+    env = np.linalg.norm(x + sc.dt * sol.u - sc.reference(t + sc.dt))
+    assert env <= sc.envelope(t + sc.dt) - sc.dbar * sc.dt + 1e-6
+    assert np.linalg.norm(sol.u - ut) > 0.1  # the program had to move off u_t
+    c, m = _mc_frequency(sc, z, x, sol.u, level, 3000, seed=13)
+    hi = beta_dist.ppf(0.999, c + 1, m - c)
+    assert hi >= 1 - v.delta_f, (c, m)
+    assert v.confidence == pytest.approx(1 - 0.01 / 3)
+
+
+def test_solve_sampled_raises_the_margin_and_stops_after_R_rounds(robust):
+    sc, z, pred, x, t, ut = robust
+    level = _hard_level(sc, z, pred, x, t, ut)
+    # K = 2 rows barely constrain u: the first check fails and the margin must grow
+    seen_growth = False
+    for seed in range(6):
+        sol, v = solve_sampled(z, pred, sc, x, t, np.random.default_rng(100 + seed), K=2,
+                               rounds=2, level=level)
+        assert 1 <= v.rounds <= 2 and len(v.margins) == v.rounds
+        assert v.margins[0] == 0.0 and v.margin == v.margins[-1]
+        if v.rounds == 2:
+            assert v.margins[1] > v.margins[0]
+            seen_growth = True
+    assert seen_growth
+
+
+def test_raised_margin_by_hand():
+    b = np.array([5.0, 4.0, 0.5, 1.5, 2.0, 3.0])
+    level, df = 2.5, 0.02
+    s = level - b
+    want = 0.1 + max(np.quantile(s, 0.99), np.median([2.0, 1.0, 0.5]))
+    assert raised_margin(0.1, b, level, df) == pytest.approx(want)
+    assert raised_margin(0.1, b, level, df) > 0.1
+    with pytest.raises(ParameterError):
+        raised_margin(0.0, np.array([3.0, 4.0]), level, df)
+
+
+def test_solve_sampled_bad_input(robust):
+    sc, z, pred, x, t, ut = robust
+    rng = np.random.default_rng(0)
+    for kw, field in (({"M": 50}, "M"), ({"K": 0}, "K"), ({"rounds": 0}, "rounds"),
+                      ({"options": {"privacy": "linearised"}}, "options.privacy"),
+                      ({"confidence": 0.0}, "confidence"), ({"disturbance": 1}, "disturbance")):
+        with pytest.raises(ParameterError) as e:
+            solve_sampled(z, pred, sc, x, t, rng, **kw)
+        assert e.value.field == field, kw
+
+
+def test_verification_is_frozen():
+    v = Verification(True, 1.0, 0.99, 500, 0, 1, 0.0, 0.1, 1.0, 0.99, 0.0199, "uniform")
+    with pytest.raises(AttributeError):
+        v.verified = False  # type: ignore[misc]
