@@ -25,7 +25,7 @@ def numba_allowed() -> bool:
 
 
 def numba_module(name: str) -> ModuleType | None:
-    """The numba-compiled module ``name`` (e.g. ``"pcbfopt._kkt"``), imported on first use;
+    """The numba-compiled module ``name`` (e.g. ``"pcbfopt._compiled.kkt"``), imported on first use;
     None when numba is missing or not allowed (then the caller's numpy path runs)."""
     if name not in _LOADED:
         mod = None
@@ -39,14 +39,14 @@ def numba_module(name: str) -> ModuleType | None:
 
 
 def numba_cache_cold() -> bool:
-    """True when numba's cache holds no compiled certificates' pass (pcbfopt._cloud's largest
+    """True when numba's cache holds no compiled certificates' pass (pcbfopt._compiled.cloud's largest
     kernel, compiled by every run that computes certificates): the next such run compiles the
     kernels (the first run after an installation, or with an empty ``NUMBA_CACHE_DIR``). Only
     the cache index's presence is checked, so a kernel whose source changed reads as warm; it
     imports numba (not pcbfopt's kernels' compiled code). False without numba."""
-    if numba_module("pcbfopt._cloud") is None:
+    if numba_module("pcbfopt._compiled.cloud") is None:
         return False
-    d = _LOADED["pcbfopt._cloud"]._pass_kernels[0]
+    d = _LOADED["pcbfopt._compiled.cloud"]._pass_kernels[0]
     try:
         return not os.path.exists(d._cache._cache_file._index_path)
     except AttributeError:  # pragma: no cover - another numba's cache layout

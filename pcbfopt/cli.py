@@ -12,11 +12,14 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .errors import PcbfError
+from pcbfopt.errors import ParameterError, PcbfError
+
+if TYPE_CHECKING:
+    from pcbfopt.analysis.maps import FeasibilityMap
 
 __all__ = ["main", "jsonable"]
 
@@ -43,13 +46,13 @@ def jsonable(v: Any) -> Any:
 
 # --------------------------------------------------------------------------- shared loading
 def _scenario(path: str | None):
-    from .scenario import Scenario
+    from pcbfopt.scenario import Scenario
 
     return Scenario.default() if path is None else Scenario.from_toml(path)
 
 
 def _state(sc, values: list[float], name: str = "--state") -> np.ndarray:
-    from .errors import ParameterError
+    from pcbfopt.errors import ParameterError
 
     x = np.asarray(values, dtype=np.float64)
     if x.shape != (sc.n,) or not np.all(np.isfinite(x)):
@@ -58,7 +61,7 @@ def _state(sc, values: list[float], name: str = "--state") -> np.ndarray:
 
 
 def _time(t: float) -> float:
-    from .errors import ParameterError
+    from pcbfopt.errors import ParameterError
 
     if not math.isfinite(t) or t < 0:
         raise ParameterError(f"--time {t}: a finite time >= 0")
@@ -66,8 +69,8 @@ def _time(t: float) -> float:
 
 
 def _step_inputs(args):
-    from .belief import Belief
-    from .observer import predict
+    from pcbfopt.observer.belief import Belief
+    from pcbfopt.observer.filter import predict
 
     sc = _scenario(args.scenario)
     if args.backend is not None:
@@ -76,7 +79,7 @@ def _step_inputs(args):
         sc = sc.replace(solver=replace(sc.solver, backend=args.backend))
     z = Belief.load(args.belief)
     if z.n != sc.n:
-        from .errors import ParameterError
+        from pcbfopt.errors import ParameterError
 
         raise ParameterError(
             f"belief file {args.belief!r} has n = {z.n}: the scenario's n = {sc.n}"
@@ -133,7 +136,7 @@ def _main_json(parser: argparse.ArgumentParser, argv: list[str]) -> int:
         print(json.dumps({"error": msg, "command": command}))
         return 2
     sys.stderr.write(err.getvalue())
-    from .solvers._quiet import stdout_to_stderr
+    from pcbfopt.solvers._quiet import stdout_to_stderr
 
     sink: list[str] = []
     args.json_sink = sink
@@ -164,10 +167,28 @@ def _main_json(parser: argparse.ArgumentParser, argv: list[str]) -> int:
 
 # --------------------------------------------------------------------------- commands
 def cmd_step(args) -> int:
-    from .step_program import step_report
+    """``pcbfopt step``: certificates, verdict and solve of one step (SPEC §G). Without
+    ``--belief`` (and ``--state``): the step of the scenario's seeded tracking run at ``--time``
+    (default t*/2), as ``pcbfopt feasibility``; a line on stderr says what it ran on, and the
+    JSON has it under ``ran_on``."""
+    from pcbfopt.analysis.report import step_report
 
-    sc, z, pred, x, t = _step_inputs(args)
+    info = None
+    if args.belief is None:
+        from pcbfopt.experiments.builtin import describe_builtin
+
+        sc, z, pred, x, t, info = _builtin_inputs(args)
+        print(f"pcbfopt step: {describe_builtin(info, args.scenario)}", file=sys.stderr)
+    else:
+        if args.state is None or args.time is None:
+            from pcbfopt.errors import ParameterError
+
+            raise ParameterError.of("--belief", args.belief,
+                                    "with --state X and --time T (or neither: the built-in run)")
+        sc, z, pred, x, t = _step_inputs(args)
     out = step_report(z, pred, sc, x=x, t=t, backend=sc.solver.backend)
+    if info is not None:
+        out["ran_on"] = info
     if args.json:
         _emit_json(args, out)
     else:
@@ -182,9 +203,9 @@ def cmd_step(args) -> int:
 
 def _builtin_inputs(args):
     """No ``--belief``: the step of the scenario's seeded tracking run at ``--time`` (default
-    :func:`pcbfopt.maps.builtin_time`), see :func:`pcbfopt.maps.builtin_step`."""
-    from .errors import ParameterError
-    from .maps import builtin_step
+    :func:`pcbfopt.experiments.builtin.builtin_time`), see :func:`pcbfopt.experiments.builtin.builtin_step`."""
+    from pcbfopt.errors import ParameterError
+    from pcbfopt.experiments.builtin import builtin_step
 
     if args.state is not None:
         raise ParameterError.of("--state", args.state,
@@ -201,23 +222,23 @@ def _builtin_inputs(args):
 
 
 def cmd_feasibility(args) -> int:
-    """``pcbfopt feasibility``: :func:`pcbfopt.feasibility.analyse` of one step. Without
+    """``pcbfopt feasibility``: :func:`pcbfopt.analysis.feasibility.analyse` of one step. Without
     ``--belief`` (and ``--state``), of the scenario's seeded tracking run at ``--time`` (default
     t*/2): a line on stderr says what it ran on, the JSON has it under ``ran_on``, and
     ``feasibility.json``, ``feasibility.txt`` and the belief ``belief.npz`` are written to
     ``--out`` (default ``pcbfopt-out/feasibility``, beside the demo's ``pcbfopt-out/demo``).
     With ``--belief`` it writes files only when ``--out`` is given."""
-    from .feasibility import analyse
+    from pcbfopt.analysis.feasibility import analyse
 
     info = None
     if args.belief is None:
         sc, z, pred, x, t, info = _builtin_inputs(args)
-        from .maps import describe_builtin
+        from pcbfopt.experiments.builtin import describe_builtin
 
         print(f"pcbfopt feasibility: {describe_builtin(info, args.scenario)}", file=sys.stderr)
     else:
         if args.state is None or args.time is None:
-            from .errors import ParameterError
+            from pcbfopt.errors import ParameterError
 
             raise ParameterError.of("--belief", args.belief,
                                     "with --state X and --time T (or neither: the built-in run)")
@@ -244,7 +265,7 @@ def cmd_feasibility(args) -> int:
 
 
 def cmd_backends(args) -> int:
-    from . import solvers
+    from pcbfopt import solvers
 
     rows = [solvers.info(name).as_dict() for name in solvers.known()]
     if args.json:
@@ -261,42 +282,73 @@ def cmd_backends(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .demo import run_demo
+    from pcbfopt.experiments.demo import run_demo
 
     run_demo(Path(args.out), seeds=args.seeds, progress=not args.quiet)
     return 0
 
 
 def cmd_simulate(args) -> int:
-    from .demo import run_simulate_command
+    from pcbfopt.experiments.demo import run_simulate_command
 
     run_simulate_command(args)
     return 0
 
 
 def cmd_map(args) -> int:
-    from .maps import run_map_command
-
     run_map_command(args)
     return 0
 
 
 def cmd_mc(args) -> int:
-    from .montecarlo import run_mc_command
+    """``pcbfopt mc [--scenario S.toml] [--draws M] [--seed S] [--jobs J] [--scheduler ADDR]
+    [--out DIR] [--quiet]``: :func:`~pcbfopt.experiments.montecarlo.run_mc` with M episodes
+    per controller; writes ``DIR/mc.csv``, ``DIR/mc.md``, ``DIR/mc.png`` and the resumable
+    chunks, prints the table.
 
-    run_mc_command(args)
+    Optional attributes read when present: ``horizon`` (s, default 1), ``controllers``
+    (list, default track and obfuscate), ``observer`` (default paper), ``mu``, ``chunk``.
+    """
+    from pcbfopt.experiments.montecarlo import run_mc
+    from pcbfopt.experiments.plots import plot_mc
+    from pcbfopt.scenario import Scenario
+
+    path = getattr(args, "scenario", None)
+    sc = Scenario.from_toml(path) if path else None
+    out = Path(getattr(args, "out", None) or "pcbfopt-out/mc")
+    quiet = bool(getattr(args, "quiet", False))
+    jobs = getattr(args, "jobs", None)
+    res = run_mc(
+        sc,
+        episodes=int(getattr(args, "draws", 2000)),
+        horizon=float(getattr(args, "horizon", None) or 1.0),
+        controllers=tuple(getattr(args, "controllers", None) or ("track", "obfuscate")),
+        observer=getattr(args, "observer", None) or "paper",
+        mu=getattr(args, "mu", None),
+        seed=int(getattr(args, "seed", 0) or 0),
+        chunk=int(getattr(args, "chunk", None) or 50),
+        n_jobs=None if jobs in (None, -1) else int(jobs),
+        out_dir=out,
+        scheduler=getattr(args, "scheduler", None),
+        progress=not quiet,
+    )
+    plot_mc(res, out / "mc.png", title=f"{res.config['episodes']} episodes of "
+            f"{res.config['steps']} steps, observer {res.config['observer']}")
+    if not quiet:
+        print(res.to_markdown())
+        print(f"results in {out}/")
     return 0
 
 
 def cmd_audit(args) -> int:
-    from .audit import run_audit_command
+    from pcbfopt.experiments.audit import run_audit_command
 
     run_audit_command(args)
     return 0
 
 
 def cmd_bench(args) -> int:
-    from .bench import run_bench_command
+    from pcbfopt.bench import run_bench_command
 
     run_bench_command(args)
     return 0
@@ -371,8 +423,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_simulate)
 
-    p = sub.add_parser("step", help="solve one control step from a saved belief")
-    _step_args(p)
+    p = sub.add_parser(
+        "step", help="solve one control step (default: the built-in run's step at t*/2)")
+    _step_args(p, builtin=True)
     p.set_defaults(func=cmd_step)
 
     p = sub.add_parser(
@@ -486,3 +539,82 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
+
+
+# --------------------------------------------------------------------------- pcbfopt map
+def run_map_command(args: Any) -> FeasibilityMap:
+    """``pcbfopt map``: compute a map from parsed arguments; write ``map.npz``, ``map.png``
+    (every applying check) and ``program.png`` (the program alone) to ``args.out``.
+
+    Expects the attributes of the CLI's ``map`` parser: scenario, belief, state, time,
+    trajectory, betas (lo, hi, count), rhos (lo, hi, count; the second axis), axis, mode,
+    scheduler, jobs, out, quiet.
+
+    Without ``--belief`` and ``--state`` the map is of the scenario's seeded tracking run (the
+    built-in scenario unless ``--scenario``): along all its steps (:func:`simulated_states`,
+    as ``--trajectory``), or with ``--time T`` of its step at T (:func:`builtin_step`). Such a
+    run says what it ran on in a line on stderr and in ``map.npz``'s ``meta["ran_on"]``.
+    """
+    from pcbfopt.analysis.maps import feasibility_map, trajectory_map
+    from pcbfopt.experiments.builtin import builtin_step, describe_builtin, simulated_states
+    from pcbfopt.observer.belief import Belief
+    from pcbfopt.observer.filter import predict
+    from pcbfopt.scenario import Scenario
+
+    sc = Scenario.default() if args.scenario is None else Scenario.from_toml(args.scenario)
+    lo, hi, cnt = args.betas
+    betas = _linspace("--betas", lo, hi, cnt)
+    lo, hi, cnt = args.rhos
+    vals = _linspace("--rhos", lo, hi, cnt)
+    axis_kw = {{"rho": "rhos", "rho0": "rho0s", "exponent": "exponents"}[args.axis]: vals}
+    ov = {k: getattr(args, k) for k in ("mode", "privacy") if getattr(args, k, None) is not None}
+    jobs = getattr(args, "jobs", -1)
+    common = dict(out=args.out, n_jobs=jobs, scheduler=args.scheduler,
+                  progress=not args.quiet, **axis_kw, **ov)
+    ran_on = None
+    builtin = args.belief is None and args.state is None
+    if args.trajectory or (builtin and args.time is None):
+        states = simulated_states(sc, seed=sc.simulate.seed)
+        fmap = trajectory_map(states, sc, betas=betas, **common)
+        if builtin and not args.trajectory:
+            z0 = states[0][0]
+            ran_on = {"run": "tracking run (controller 'track') of the scenario",
+                      "seed": int(sc.simulate.seed), "N": int(z0.N), "steps": len(states),
+                      "horizon": float(sc.horizon)}
+    elif builtin:  # --time alone: one step of the built-in run
+        z, pred, x, t, ran_on = builtin_step(sc, t=float(args.time))
+        fmap = feasibility_map(z, pred, sc, x, t, betas=betas, **common)
+    else:
+        if args.belief is None or args.state is None or args.time is None:
+            raise ParameterError.of("--belief/--state/--time", None,
+                                    "all three for a one-step map (or --trajectory)")
+        z = Belief.load(args.belief)
+        x = np.asarray(args.state, dtype=np.float64)
+        if x.shape != (sc.n,):
+            raise ParameterError.of("--state", list(args.state), f"{sc.n} numbers")
+        pred = predict(z, sc, np.random.default_rng(sc.simulate.seed))
+        fmap = feasibility_map(z, pred, sc, x, float(args.time), betas=betas, **common)
+    if ran_on is not None:  # say what the map is of: on stderr and in map.npz's meta
+        ran_on["scenario"] = args.scenario or "built-in"
+        fmap.meta["ran_on"] = ran_on
+        fmap.save_npz(Path(args.out) / "map.npz")
+        print(f"pcbfopt map: {describe_builtin(ran_on, args.scenario)}", file=sys.stderr)
+    png = Path(args.out) / "map.png"
+    fmap.plot(png)
+    fmap.plot(Path(args.out) / "program.png", which="program")
+    if not args.quiet:
+        v = fmap.verdict
+        print(f"map {v.shape[0]}×{v.shape[1]}: feasible cells {float(np.mean(v > 0.5)):.1%}, "
+              f"program non-empty {float(np.mean(fmap.program > 0.5)):.1%}; wrote "
+              f"{Path(args.out) / 'map.npz'}, {png} (every check) and program.png (the program)")
+    return fmap
+
+
+def _linspace(name: str, lo: float, hi: float, count: float) -> np.ndarray:
+    if not (math.isfinite(lo) and math.isfinite(hi)) or hi < lo:
+        raise ParameterError.of(name, [lo, hi, count], "LO <= HI, finite")
+    c = int(count)
+    if c != count or c < 1:
+        raise ParameterError.of(name, [lo, hi, count], "COUNT an integer >= 1")
+    return np.linspace(lo, hi, c)
+

@@ -29,8 +29,8 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from pcbfopt.errors import ParameterError, SolverNotFound
-from pcbfopt.program import Program
-from pcbfopt.solution import OPTIMAL_TOL, Solution, Status
+from pcbfopt.program.cone import Program
+from pcbfopt.program.solution import OPTIMAL_TOL, Solution, Status
 
 __all__ = ["available", "known", "info", "solve", "Solver", "Backend", "BackendInfo",
            "decide_infeasible"]
@@ -281,7 +281,7 @@ def decide_infeasible(program: Program, sol: Solution) -> Solution:
     """pcbfopt's verdict on a backend answer without a solution vector (issue 12, item 3).
 
     ``sol`` (status infeasible, error or max_iter, ``x`` None) becomes ``infeasible`` when
-    :func:`pcbfopt.farkas.certify` finds a certificate that pcbfopt's own check accepts (it is
+    :func:`pcbfopt.program.farkas.certify` finds a certificate that pcbfopt's own check accepts (it is
     stored JSON-friendly in ``sol.info["farkas"]``); otherwise a backend "infeasible" becomes
     ``error`` ("backend reported infeasible; no Farkas certificate found: …") and ``error`` /
     ``max_iter`` stay. The backend's own message is kept in ``backend_status``. The backend's
@@ -293,7 +293,7 @@ def decide_infeasible(program: Program, sol: Solution) -> Solution:
     becomes ``infeasible`` and the vector is dropped; without one it stays as it is.
     Modifies and returns ``sol`` (a Solution just made).
     """
-    from pcbfopt import farkas
+    from pcbfopt.program import farkas
 
     d = sol.__dict__
     info = d["info"]
@@ -334,13 +334,13 @@ def solve(program: Program, backend: str = "clarabel", **settings: Any) -> Solut
         :class:`~pcbfopt.errors.SolverError`), plus ``facets`` (default 32) for the polytope
         that replaces each ball on a QP-only backend, and ``verify`` (default True): check the
         returned duals' KKT conditions before calling a point optimal (see
-        :meth:`~pcbfopt.solution.Solution.verify_kkt`; the KKT residual is computed in the
+        :meth:`~pcbfopt.program.solution.Solution.verify_kkt`; the KKT residual is computed in the
         same numba pass as the primal residual, so False saves only ~1 µs).
 
     Returns
     -------
     Solution
-        ``status`` is pcbfopt's verdict (see :class:`~pcbfopt.solution.Solution`); an exception
+        ``status`` is pcbfopt's verdict (see :class:`~pcbfopt.program.solution.Solution`); an exception
         inside the solver is ``status = error`` with its message.
 
     Raises

@@ -46,8 +46,8 @@ import numpy as np
 
 from pcbfopt._optional import numba_module
 from pcbfopt.errors import SolverError
-from pcbfopt.program import Program
-from pcbfopt.solution import Solution, Status
+from pcbfopt.program.cone import Program
+from pcbfopt.program.solution import Solution, Status
 
 from ._common import check_settings, light_csc
 
@@ -400,7 +400,7 @@ def _solution(program: Program, f: _Form, res: Any, t_build: float, t_solve: flo
     x = y = None
     if status is Status.infeasible and text.endswith("PrimalInfeasible"):
         # clarabel's z is its certificate: Aᵀz = 0, bᵀz < 0, z ∈ K* — in _Form's row order,
-        # which is pcbfopt.farkas's stacking; checked by pcbfopt (solvers.decide_infeasible)
+        # which is pcbfopt.program.farkas's stacking; checked by pcbfopt (solvers.decide_infeasible)
         z = np.asarray(res.z, dtype=float)
         if z.shape[0] == f.b.shape[0]:
             program._cache["farkas_candidate"] = (NAME, _duals(program, f, z))

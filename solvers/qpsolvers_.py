@@ -16,7 +16,7 @@ Limitations, kept honest:
   ``Solution.extras`` where qpsolvers keeps it (osqp, piqp, proxqp, clarabel, scs) for the
   message, but the verdict on a not-found answer is pcbfopt's: the registry
   (:func:`pcbfopt.solvers.decide_infeasible`) looks for a Farkas certificate
-  (:mod:`pcbfopt.farkas`) and says ``infeasible`` only when pcbfopt's check accepts one, and
+  (:mod:`pcbfopt.program.farkas`) and says ``infeasible`` only when pcbfopt's check accepts one, and
   ``error`` otherwise — whatever the sub-solver's text says (quadprog's "constraints are
   inconsistent" was measured on feasible random QPs; ``qpsolvers:highs`` and
   ``qpsolvers:daqp`` say nothing at all).
@@ -50,8 +50,8 @@ from typing import Any
 
 import numpy as np
 
-from pcbfopt.program import Program
-from pcbfopt.solution import Solution, Status
+from pcbfopt.program.cone import Program
+from pcbfopt.program.solution import Solution, Status
 
 from ._common import check_settings, csc, independent_equalities, qp_form
 from ._quiet import capture

@@ -235,7 +235,7 @@ def slsqp_reference(program):
 
     from scipy.optimize import minimize
 
-    from pcbfopt.solution import Status
+    from pcbfopt.program.solution import Status
 
     P, q = np.asarray(program.P, float), np.asarray(program.q, float)
     cons = []

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from pcbfopt import audit
+from pcbfopt.experiments import audit
 from pcbfopt.errors import ParameterError
 
 
@@ -81,7 +81,7 @@ def test_theorem2_iteration_and_freezing(monkeypatch):
     """§E6's finding: on closed-loop runs with β = b(z_0), α = 0.5, steps whose event
     b(z_{k+1}) ≥ αb(z_k) held still left C^β (no guarantee after them). The counts are recomputed
     here from the runs' own logs (the simulate calls are recorded), not read off the row."""
-    import pcbfopt.simulate as sim
+    import pcbfopt.experiments.simulate as sim
 
     logs = []
     real = sim.simulate

@@ -40,9 +40,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pcbfopt.errors import ParameterError, ProgramError, SolverError, SolverNotFound
-from pcbfopt.polytope import inscribed_gap, unit_ball_polytope
-from pcbfopt.program import SOC, Program
-from pcbfopt.solution import Status
+from pcbfopt.program.polytope import inscribed_gap, unit_ball_polytope
+from pcbfopt.program.cone import SOC, Program
+from pcbfopt.program.solution import Status
 
 BACKENDS = solvers.available()
 FACETS = 32
@@ -592,7 +592,7 @@ def test_clarabel_checked_duals_equal_reference(n, seed, box):
     are _duals' split of z, and the kept residual/KKT values are those of the numpy engine."""
     from pcbfopt.solvers import clarabel_
 
-    import pcbfopt.program as prog_mod
+    import pcbfopt.program.checks as prog_checks
 
     kern = clarabel_._polish_kernel()
     if kern is None:
@@ -607,24 +607,24 @@ def test_clarabel_checked_duals_equal_reference(n, seed, box):
     for a, b in zip(y["soc"], want["soc"], strict=True):
         np.testing.assert_array_equal(a, b)
     got = p._check(x, y)  # the kept values
-    saved = prog_mod._KERNELS
+    saved = prog_checks._KERNELS
     try:
-        prog_mod._KERNELS = None
+        prog_checks._KERNELS = None
         fresh = Program(p.P, p.q, A=p.A, b=p.b, G=p.G, h=p.h, lb=p.lb, ub=p.ub, cones=p.cones)
         ref = fresh._check(np.array(x), want)
     finally:
-        prog_mod._KERNELS = saved
+        prog_checks._KERNELS = saved
     assert r == got[0] == pytest.approx(ref[0], rel=1e-9, abs=1e-15)
     assert got[1] == pytest.approx(ref[1], rel=1e-7, abs=1e-15)
     # the whole Solution agrees with the numpy path's
     sol = clarabel_._solution(p, f, res, 0.0, 0.0)
     try:
-        prog_mod._KERNELS = None
+        prog_checks._KERNELS = None
         clarabel_._POLISH = None
         fresh2 = Program(p.P, p.q, A=p.A, b=p.b, G=p.G, h=p.h, lb=p.lb, ub=p.ub, cones=p.cones)
         ref_sol = clarabel_._solution(fresh2, clarabel_._form(fresh2), res, 0.0, 0.0)
     finally:
-        prog_mod._KERNELS = saved
+        prog_checks._KERNELS = saved
         clarabel_._POLISH = kern
     assert sol.status == ref_sol.status and sol.info == ref_sol.info
     if sol.x is not None:

@@ -29,13 +29,13 @@ from scipy.optimize import brentq
 from scipy.special import logsumexp
 from scipy.stats import chi2, multivariate_normal
 
-from pcbfopt import pcbf as C
-from pcbfopt.belief import Belief
-from pcbfopt.leakage import barrier
-from pcbfopt.observer import predict, step, update
+from pcbfopt.pcbf import lemma1, step as pcbf_step
+from pcbfopt.observer.belief import Belief
+from pcbfopt.leakage.bounds import barrier
+from pcbfopt.observer.filter import predict, step, update
 from pcbfopt.params import lambda_gain
 from pcbfopt.scenario import Scenario
-from pcbfopt.step_program import build_step
+from pcbfopt.program.builder import build_step
 
 # non-diagonal, eigenvalues ≈ 0.0234 and 0.1466 (2-D); ≈ 0.0265 … 0.1688 (3-D)
 DELTA = {
@@ -145,7 +145,7 @@ def test_kappa_with_a_non_diagonal_Delta(n, d1) -> None:
     """κ_n(δ1) of SPEC §D with ‖Δ‖ the spectral norm; it bounds ‖ξ‖, ξ ~ N(0, Δ), at 1 − δ1:
     ‖ξ‖² ≤ ‖Δ‖ χ²_n, so κ²/‖Δ‖ ≥ the χ²_n quantile, and by Monte Carlo."""
     D = DELTA[n]
-    kap = C.kappa_n(d1, D, n)
+    kap = lemma1.kappa_n(d1, D, n)
     assert kap == pytest.approx(kappa_ref(d1, D, n), rel=1e-13)
     assert kap**2 / np.linalg.norm(D, 2) >= chi2.ppf(1 - d1, n)
     xi = np.random.default_rng(4).multivariate_normal(np.zeros(n), D, size=20000)
@@ -156,47 +156,47 @@ def test_kappa_with_a_non_diagonal_Delta(n, d1) -> None:
 @pytest.mark.parametrize("n,seed", STATES)
 def test_every_term_of_the_sound_Delta_b_against_a_loop(n, seed) -> None:
     sc, z, pred, x, t = make_state(n, seed)
-    c = C.certificates(z, pred, sc, x, t)
+    c = pcbf_step.certificates(z, pred, sc, x, t)
     r = chain_ref(sc, z, pred, x, t, c, "sound")
-    assert c["mode"] == "sound" and c["c_B"] == r["cB"] == 1
-    assert c["kappa"] == pytest.approx(kappa_ref(sc.privacy.delta1, sc.Delta, n), rel=1e-12)
-    assert c["e"] == pytest.approx(r["e"], rel=1e-12)
-    assert c["D"] == pytest.approx(r["D"], rel=1e-12)
-    assert c["chebyshev_radius"] == pytest.approx(r["rho_c"], rel=1e-9)
-    assert c["psi"] == pytest.approx(r["psi"], rel=1e-9, abs=1e-12)
+    assert c.mode == "sound" and c.c_B == r["cB"] == 1
+    assert c.kappa == pytest.approx(kappa_ref(sc.privacy.delta1, sc.Delta, n), rel=1e-12)
+    assert c.e == pytest.approx(r["e"], rel=1e-12)
+    assert c.D == pytest.approx(r["D"], rel=1e-12)
+    assert c.chebyshev_radius == pytest.approx(r["rho_c"], rel=1e-9)
+    assert c.psi == pytest.approx(r["psi"], rel=1e-9, abs=1e-12)
     m, dM = curvature_ref(z, pred, sc)
-    assert c["m"] == pytest.approx(m, rel=1e-9)
-    assert c["dM"] == pytest.approx(dM, rel=1e-7, abs=1e-12 * m)
+    assert c.m == pytest.approx(m, rel=1e-9)
+    assert c.dM == pytest.approx(dM, rel=1e-7, abs=1e-12 * m)
     assert dM > 1e-3 * m  # the curvatures differ: dM's terms matter here
-    assert c["k"] == c["L"] == pytest.approx(r["k"], rel=1e-9)
-    assert c["D_q"] == pytest.approx(r["Dq"], rel=1e-12)
+    assert c.k == c.L == pytest.approx(r["k"], rel=1e-9)
+    assert c.D_q == pytest.approx(r["Dq"], rel=1e-12)
     g, e, psi, Dq = r["g"], r["e"], r["psi"], r["Dq"]
-    assert c["A1"] == pytest.approx(psi + g(e), rel=1e-9)
-    assert c["B1"] == pytest.approx(g(Dq + e) - g(e), rel=1e-9)
-    assert c["Delta_b"] == pytest.approx(psi + g(Dq + e), rel=1e-9)  # at u_t (μ = 0)
+    assert c.A1 == pytest.approx(psi + g(e), rel=1e-9)
+    assert c.B1 == pytest.approx(g(Dq + e) - g(e), rel=1e-9)
+    assert c.Delta_b == pytest.approx(psi + g(Dq + e), rel=1e-9)  # at u_t (μ = 0)
     for mu in (0.3, 0.8, 1.0):
-        d = C.certificates(z, pred, sc, x, t, mu=mu)
-        assert d["Delta_b"] == pytest.approx(psi + g((1 - mu) * Dq + e), rel=1e-9), mu
+        d = pcbf_step.certificates(z, pred, sc, x, t, mu=mu)
+        assert d.Delta_b == pytest.approx(psi + g((1 - mu) * Dq + e), rel=1e-9), mu
     rng = np.random.default_rng(seed)
-    u = np.asarray(c["u_t"]) + rng.normal(size=n)
-    d = C.certificates(z, pred, sc, x, t, u=u)
+    u = np.asarray(c.u_t) + rng.normal(size=n)
+    d = pcbf_step.certificates(z, pred, sc, x, t, u=u)
     s = float(np.linalg.norm(x + sc.dt * u - r["ybar"]))
-    assert d["Delta_b"] == pytest.approx(psi + g(s + e), rel=1e-9)
+    assert d.Delta_b == pytest.approx(psi + g(s + e), rel=1e-9)
 
 
 @pytest.mark.parametrize("n,seed", STATES[:2])
 def test_every_term_of_the_printed_Delta_b_against_a_loop(n, seed) -> None:
     sc, z, pred, x, t = make_state(n, seed)
-    c = C.certificates(z, pred, sc, x, t, mode="paper", mu=0.35)
+    c = pcbf_step.certificates(z, pred, sc, x, t, mode="paper", mu=0.35)
     r = chain_ref(sc, z, pred, x, t, c, "paper")
-    assert c["c_B"] == r["cB"] == 3
-    assert c["L"] == pytest.approx(r["k"], rel=1e-12)
-    assert c["psi"] == pytest.approx(r["psi"], rel=1e-9)
+    assert c.c_B == r["cB"] == 3
+    assert c.L == pytest.approx(r["k"], rel=1e-12)
+    assert c.psi == pytest.approx(r["psi"], rel=1e-9)
     A1 = 3 * (r["psi"] + r["k"] * r["e"])
     B1 = 3 * r["k"] * r["Dq"]
-    assert c["A1"] == pytest.approx(A1, rel=1e-12)
-    assert c["B1"] == pytest.approx(B1, rel=1e-12)
-    assert c["Delta_b"] == pytest.approx(0.35 * A1 + 0.65 * B1, rel=1e-12)
+    assert c.A1 == pytest.approx(A1, rel=1e-12)
+    assert c.B1 == pytest.approx(B1, rel=1e-12)
+    assert c.Delta_b == pytest.approx(0.35 * A1 + 0.65 * B1, rel=1e-12)
 
 
 # ----------------------------------------------------------------------------- ρ_priv, ball
@@ -206,25 +206,25 @@ def test_privacy_radius_and_the_step_programs_ball(n, seed, mode) -> None:
     """ρ_priv = G⁻¹((β − Δ_r)/c_B − ψ) − e (SPEC §F) with G⁻¹ by a root finder; the program's
     privacy ball is ‖u − u_p‖ ≤ ρ_priv/Δt, its envelope ball ‖u − u_t‖ ≤ (ϱ − d̄Δt)/Δt."""
     sc, z, pred, x, t = make_state(n, seed)
-    c = C.certificates(z, pred, sc, x, t, mode=mode)
+    c = pcbf_step.certificates(z, pred, sc, x, t, mode=mode)
     r = chain_ref(sc, z, pred, x, t, c, mode)
-    assert c["Delta_r"] == 0.0  # N0 = 1: no resampling at z♯(y0)
+    assert c.Delta_r == 0.0  # N0 = 1: no resampling at z♯(y0)
     # a β whose ball radius is 0.3: β = c_B(ψ + G(0.3 + e)) with the reference e
     beta = r["cB"] * (r["psi"] + r["g"](0.3 + r["e"]))
     sb = sc.with_(privacy={"budget": "beta", "beta": beta})
-    d = C.certificates(z, pred, sb, x, t, mode=mode)
+    d = pcbf_step.certificates(z, pred, sb, x, t, mode=mode)
     v = beta / r["cB"] - r["psi"]
     rho = g_inverse_ref(v, r["k"], r["dM"]) - r["e"]
     assert rho == pytest.approx(0.3, rel=1e-9)
-    assert d["privacy_radius"] == pytest.approx(rho, rel=1e-9)
+    assert d.privacy_radius == pytest.approx(rho, rel=1e-9)
     # the alpha budget: (1 − α) b(z)
-    budget = (1 - sc.privacy.alpha) * c["b"]
+    budget = (1 - sc.privacy.alpha) * c.b
     v = budget / r["cB"] - r["psi"]
     if v >= 0:
-        assert c["privacy_radius"] == pytest.approx(
+        assert c.privacy_radius == pytest.approx(
             g_inverse_ref(v, r["k"], r["dM"]) - r["e"], rel=1e-9, abs=1e-12)
     else:
-        assert c["privacy_radius"] is None
+        assert c.privacy_radius is None
     prog = build_step(z, pred, sc, x, t, privacy="certified", budget="beta", beta=beta,
                       mode=mode)
     assert len(prog.cones) == 2
@@ -276,14 +276,14 @@ def test_sound_Delta_b_is_nearly_attained_on_a_two_particle_belief() -> None:
     t = 0.0
     ybar = centre
     u_p = (ybar - x) / sc.dt
-    c = C.certificates(z, pred, sc, x, t, u=u_p)
-    np.testing.assert_allclose(c["chebyshev_center"], ybar, atol=1e-12)
-    assert c["psi"] == pytest.approx(0.0, abs=1e-9)
-    assert c["dM"] == pytest.approx(0.0, abs=1e-9 * c["m"])
+    c = pcbf_step.certificates(z, pred, sc, x, t, u=u_p)
+    np.testing.assert_allclose(c.chebyshev_center, ybar, atol=1e-12)
+    assert c.psi == pytest.approx(0.0, abs=1e-9)
+    assert c.dM == pytest.approx(0.0, abs=1e-9 * c.m)
     e = e_ref(sc)
     m = np.linalg.norm(pred.M[0], 2)
-    assert c["Delta_b"] == pytest.approx(m * 0.1 * e, rel=1e-9)  # c_B (ψ + g(‖p − ȳ‖ + e))
-    assert c["Delta_b"] > 2.0  # a few nats: a real drop, not rounding
+    assert c.Delta_b == pytest.approx(m * 0.1 * e, rel=1e-9)  # c_B (ψ + g(‖p − ȳ‖ + e))
+    assert c.Delta_b > 2.0  # a few nats: a real drop, not rounding
     # the attained drop at the worst y of the ball B(p, e), p = ȳ (y − p = e v): b(z) − b(z♯(y))
     b0 = barrier(z, sc)
     drops = []
@@ -291,8 +291,8 @@ def test_sound_Delta_b_is_nearly_attained_on_a_two_particle_belief() -> None:
         y = ybar + s * e * v
         drops.append(b0 - barrier(update(z, pred, y, sc), sc))
     worst = max(drops)
-    assert worst <= c["Delta_b"] * (1 + 1e-12)  # Lemma 1 holds on the ball ...
-    assert c["Delta_b"] <= 1.05 * worst  # ... and is attained within 5 %
+    assert worst <= c.Delta_b * (1 + 1e-12)  # Lemma 1 holds on the ball ...
+    assert c.Delta_b <= 1.05 * worst  # ... and is attained within 5 %
     # and along other directions of the ball the drop is smaller (v is the worst direction)
     rng = np.random.default_rng(0)
     for _ in range(20):

@@ -65,8 +65,8 @@ def test_step_json_has_every_spec_key(saved_step, capsys):
     # independent check: the JSON's certificate values are those of the library call
     pred = po.predict(z, sc, np.random.default_rng(sc.simulate.seed))
     c = po.certificates(z, pred, sc, x=x, t=0.5)
-    assert obj["b"] == pytest.approx(c["b"]) and obj["psi"] == pytest.approx(c["psi"])
-    np.testing.assert_allclose(obj["chebyshev_center"], c["chebyshev_center"])
+    assert obj["b"] == pytest.approx(c.b) and obj["psi"] == pytest.approx(c.psi)
+    np.testing.assert_allclose(obj["chebyshev_center"], c.chebyshev_center)
     if obj["status"] == "optimal":
         u = np.array(obj["u"])
         # the returned u keeps the tracking envelope (SPEC §F)
@@ -272,9 +272,9 @@ def test_pcbfopt_demo_command_writes_images(tmp_path):
 # --------------------------------------------------------------------------- no arguments
 @pytest.fixture(scope="module")
 def builtin_run():
-    """The built-in run rebuilt through the API, independently of pcbfopt.maps.builtin_step:
+    """The built-in run rebuilt through the API, independently of pcbfopt.experiments.builtin.builtin_step:
     the default scenario's seeded tracking run with every step's belief kept."""
-    from pcbfopt.simulate import simulate
+    from pcbfopt.experiments.simulate import simulate
 
     sc = po.Scenario.default()
     seed = sc.simulate.seed
@@ -354,7 +354,7 @@ def test_map_without_arguments_maps_the_builtin_run(builtin_run, tmp_path, monke
     d = tmp_path / "pcbfopt-out" / "map"
     for f in ("map.npz", "map.png", "program.png"):
         assert (d / f).stat().st_size > 0
-    from pcbfopt.maps import FeasibilityMap, feasibility_map, trajectory_map
+    from pcbfopt.analysis.maps import FeasibilityMap, feasibility_map, trajectory_map
 
     m = FeasibilityMap.load_npz(d / "map.npz")
     assert m.meta["ran_on"]["steps"] == len(res.snapshots) and m.n_states == len(res.snapshots)

@@ -8,8 +8,8 @@ import math
 
 import pytest
 
-from pcbfopt import plots
-from pcbfopt.demo import AGENTS, aggregate, run_demo, run_simulate_command
+from pcbfopt.experiments import plots
+from pcbfopt.experiments.demo import AGENTS, aggregate, run_demo, run_simulate_command
 from pcbfopt.errors import ParameterError
 
 
@@ -91,10 +91,10 @@ def test_first_run_uses_numpy_workers_and_compiles_aside(tmp_path, capsys, monke
     import os
 
     import pcbfopt._optional as opt
-    import pcbfopt.demo as demo_mod
-    from pcbfopt.demo import agent_scenario
+    import pcbfopt.experiments.demo as demo_mod
+    from pcbfopt.experiments.demo import agent_scenario
     from pcbfopt.scenario import Scenario
-    from pcbfopt.simulate import simulate
+    from pcbfopt.experiments.simulate import simulate
 
     calls = []
     monkeypatch.setattr(opt, "numba_cache_cold", lambda: True)
@@ -105,7 +105,7 @@ def test_first_run_uses_numpy_workers_and_compiles_aside(tmp_path, capsys, monke
                  n_jobs=2, plots=False, observers=("paper",))
     out, err = capsys.readouterr()
     assert os.environ.get("PCBFOPT_NO_NUMBA") == env
-    from pcbfopt._kernels import enabled
+    from pcbfopt._compiled.observer import enabled
 
     if enabled():
         assert calls == [1] and s["first_run"] is True
@@ -127,7 +127,7 @@ def test_first_run_uses_numpy_workers_and_compiles_aside(tmp_path, capsys, monke
 
 def test_warm_groups_restore_the_switches():
     from pcbfopt import _kernels, chebyshev, pcbf
-    from pcbfopt.demo import WARMUP_GROUPS, _warm
+    from pcbfopt.experiments.demo import WARMUP_GROUPS, _warm
     from pcbfopt.scenario import Scenario
 
     before = (_kernels.enabled, pcbf._use_numba, chebyshev._use_numba)
@@ -149,7 +149,7 @@ def test_numba_cache_cold_sees_an_empty_cache(tmp_path):
     import numpy as np
 
     import pcbfopt as po
-    from pcbfopt._kernels import enabled
+    from pcbfopt._compiled.observer import enabled
     from pcbfopt._optional import numba_cache_cold
 
     code = "from pcbfopt._optional import numba_cache_cold as c; print(c())"

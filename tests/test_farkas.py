@@ -1,4 +1,4 @@
-"""Farkas certificates (pcbfopt.farkas, issue 12 item 3): infeasibility decided, not guessed.
+"""Farkas certificates (pcbfopt.program.farkas, issue 12 item 3): infeasibility decided, not guessed.
 
 Planted programs — infeasible by construction (two half-space families on either side of a
 separating plane, x_j ≥ a and x_j ≤ b < a through rows, inconsistent equalities, disjoint balls
@@ -24,9 +24,9 @@ from hypothesis import strategies as st
 from pcbfopt.solvers import Solver, available, decide_infeasible, info
 from scipy.optimize import linprog
 
-from pcbfopt import farkas
-from pcbfopt.program import SOC, Program
-from pcbfopt.solution import Solution, Status
+from pcbfopt.program import farkas
+from pcbfopt.program.cone import SOC, Program
+from pcbfopt.program.solution import Solution, Status
 
 HYP = settings(max_examples=25, deadline=None, derandomize=True,
                suppress_health_check=[HealthCheck.too_slow])
@@ -126,7 +126,7 @@ def _fr(a) -> list:
 
 def exact_check(program: Program, cert: dict) -> Fraction:
     """Re-check ``cert`` (``info["farkas"]``) in exact rationals: u ∈ K*, then the exact r, β,
-    m_B and X of the module docstring of pcbfopt.farkas. Returns the exact X (a Fraction, or
+    m_B and X of the module docstring of pcbfopt.program.farkas. Returns the exact X (a Fraction, or
     inf); asserts a contradiction at least as strong as the one reported."""
     mult = cert["multipliers"]
     nv = program.nv
@@ -422,10 +422,10 @@ def test_backend_candidates_are_used_where_given():
 def _step(seed: int, sc, f_priv: float, f_env: float):
     """A certified random step (as tests/test_fast_step.py): privacy radius f_priv·D_q,
     envelope f_env·D_q; small ones make the two balls disjoint."""
-    from pcbfopt.belief import Belief
-    from pcbfopt.observer import predict
-    from pcbfopt.pcbf import certificates
-    from pcbfopt.step_program import step_data
+    from pcbfopt.observer.belief import Belief
+    from pcbfopt.observer.filter import predict
+    from pcbfopt.pcbf.step import certificates
+    from pcbfopt.program.builder import step_data
 
     rng = np.random.default_rng(seed)
     n, N = sc.n, sc.observer.N
@@ -438,15 +438,15 @@ def _step(seed: int, sc, f_priv: float, f_env: float):
     z = Belief(xs, rs, ts, xhat, P, rng.normal(0.0, 1.0, N))
     pred = predict(z, sc)
     c = certificates(z, pred, sc, x=x, t=t, mode="sound")
-    Dq = max(float(c["D_q"]), 1e-3)
+    Dq = max(float(c.D_q), 1e-3)
     opts = dict(privacy="certified", objective="track", mode="sound",
                 rho_next=sc.dbar * sc.dt + f_env * Dq)
-    if c["Delta_r"] is not None:
+    if c.Delta_r is not None:
         s = f_priv * Dq
-        u = s + c["e"]
-        G = c["k"] * u + 0.5 * c["dM"] * u * u
-        opts.update(budget="beta", beta=c["Delta_r"] + c["c_B"] * (c["psi"] + G))
-    u_nom = (np.asarray(c["envelope_center"]) - x) / sc.dt
+        u = s + c.e
+        G = c.k * u + 0.5 * c.dM * u * u
+        opts.update(budget="beta", beta=c.Delta_r + c.c_B * (c.psi + G))
+    u_nom = (np.asarray(c.envelope_center) - x) / sc.dt
     return step_data(z, pred, sc, x, t, u_nom=u_nom, certs=c, **opts)
 
 
@@ -454,9 +454,10 @@ def _step(seed: int, sc, f_priv: float, f_env: float):
 def test_fast_path_infeasible_steps_carry_a_certificate():
     """StepQP (DAQP: pcbfopt's phase 1; clarabel: its own z) decides as the normal path, and
     each certificate passes the exact check on the program it refers to."""
-    from pcbfopt.fast_step import StepQP
+    from pcbfopt.program.fast_path import StepQP
     from pcbfopt.scenario import Scenario
-    from pcbfopt.step_program import program_from_data, solve_data
+    from pcbfopt.program.builder import program_from_data
+    from pcbfopt.program.solve import solve_data
 
     sc = Scenario.from_dict({"domain": {"n": 2}, "agent": {"dt": 0.1},
                              "observer": {"N": 30, "N0": 1, "obs_std": 0.5}})

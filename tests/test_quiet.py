@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 from pcbfopt.solvers import _quiet
 
 import pcbfopt as po
-from pcbfopt.program import Program
+from pcbfopt.program.cone import Program
 
 BACKENDS = po.solvers.available()
 # the children run as a user's script does: C stdio fully buffered into a file or a pipe
@@ -142,7 +142,7 @@ def test_programs_are_what_they_say(programs):
 CHILD = textwrap.dedent("""
     import ctypes, json, os, sys
     import pcbfopt as po
-    from pcbfopt.program import Program
+    from pcbfopt.program.cone import Program
     backends, paths, report, extra = json.loads(sys.argv[1])
     progs = {k: Program.load(v) for k, v in paths.items()}
     log = []

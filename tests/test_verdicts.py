@@ -1,6 +1,6 @@
-"""pcbfopt's verdict (SPEC §F; pcbfopt.solution): "optimal" means the three optimality
+"""pcbfopt's verdict (SPEC §F; pcbfopt.program.solution): "optimal" means the three optimality
 conditions hold — primal residual, dual residual, duality gap — on the backend's duals or on
-duals recovered from x (pcbfopt._duals).
+duals recovered from x (pcbfopt.program.duals).
 
 The references are planted programs: x*, y*, z* (and a cone multiplier) are drawn first and
 q, h, b, d, g derived so that the KKT conditions hold exactly at them, so the optimum
@@ -26,9 +26,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import pcbfopt.program as prog_mod
-from pcbfopt.program import SOC, Program
-from pcbfopt.solution import GAP_TOL, OPTIMAL_TOL, Solution, Status
+import pcbfopt.program.cone as prog_mod
+from pcbfopt.program.cone import SOC, Program
+from pcbfopt.program.solution import GAP_TOL, OPTIMAL_TOL, Solution, Status
 
 HYP = settings(max_examples=12, deadline=None, derandomize=True,
                suppress_health_check=[HealthCheck.too_slow])
@@ -438,8 +438,8 @@ def test_figures_kernel_equals_numpy(seed, n, cone, noise):
 def test_fast_path_and_normal_path_give_the_same_solution_fields(privacy):
     from test_fast_step import random_data
 
-    from pcbfopt.fast_step import StepQP
-    from pcbfopt.step_program import solve_data
+    from pcbfopt.program.fast_path import StepQP
+    from pcbfopt.program.solve import solve_data
 
     backends = [b for b in ("daqp", "clarabel") if b in BACKENDS]
     seen = set()
