@@ -343,8 +343,8 @@ def test_bad_input_raises_parameter_error():
 @HYP
 @given(**STEP)
 def test_daqp_numba_step_equals_numpy_step(seed, n, privacy, objective, box, f_priv, f_env):
-    """The fast path's two numba calls (right-hand sides; duals, residual, objective) give the
-    Solution of its numpy form."""
+    """The fast path's numba right-hand sides give the Solution of its numpy form (the
+    Solution itself is from_backend's in both)."""
     import pcbfopt.fast_step as fs
 
     if fs._step_kernel() is None:
