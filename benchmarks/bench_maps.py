@@ -32,8 +32,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import describe_machine  # noqa: E402
 
-from pcbfopt.observer.belief import Belief  # noqa: E402
 from pcbfopt.analysis.maps import feasibility_map  # noqa: E402
+from pcbfopt.observer.belief import Belief  # noqa: E402
 from pcbfopt.observer.filter import predict, step  # noqa: E402
 from pcbfopt.pcbf.step import certificates  # noqa: E402
 from pcbfopt.scenario import Scenario  # noqa: E402

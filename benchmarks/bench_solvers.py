@@ -40,14 +40,14 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-import pcbfopt.solvers as solvers
 
-from pcbfopt.program.fast_path import NATIVE, StepQP
+import pcbfopt.solvers as solvers
 from pcbfopt.pcbf.lemma1 import Increment
-from pcbfopt.program.polytope import unit_ball_polytope
-from pcbfopt.program.cone import Program
-from pcbfopt.scenario import Scenario
 from pcbfopt.program.builder import StepData, program_from_data
+from pcbfopt.program.cone import Program
+from pcbfopt.program.fast_path import NATIVE, StepQP
+from pcbfopt.program.polytope import unit_ball_polytope
+from pcbfopt.scenario import Scenario
 
 DT = 0.1
 FACETS = 32
@@ -112,6 +112,7 @@ def raw_call(backend: str, prog: Program) -> Callable[[], Any]:
     settings = dict(solvers._module(backend)[2].DEFAULTS)
     if backend == "clarabel":
         import clarabel
+
         from pcbfopt.solvers import clarabel_
 
         f = clarabel_._form(p)
@@ -119,8 +120,9 @@ def raw_call(backend: str, prog: Program) -> Callable[[], Any]:
         s = clarabel_._settings(settings)
         return lambda: clarabel.DefaultSolver(f.P, f.q, f.A, f.b, f.cones, s).solve()
     if backend == "proxsuite":
-        from pcbfopt.solvers._common import qp_form
         from proxsuite import proxqp
+
+        from pcbfopt.solvers._common import qp_form
 
         f = qp_form(p)
         box = bool(f.lbi.size or f.ubi.size)
@@ -139,6 +141,7 @@ def raw_call(backend: str, prog: Program) -> Callable[[], Any]:
         return go
     if backend == "piqp":
         import piqp
+
         from pcbfopt.solvers._common import qp_form
 
         f = qp_form(p)
@@ -154,6 +157,7 @@ def raw_call(backend: str, prog: Program) -> Callable[[], Any]:
         return go
     if backend == "daqp":
         import daqp
+
         from pcbfopt.solvers import daqp_
 
         H, q, M, bu, bl, sense, _me, _U = daqp_._form(p)
@@ -161,6 +165,7 @@ def raw_call(backend: str, prog: Program) -> Callable[[], Any]:
                                   sense.copy(), **settings)
     if backend == "osqp":
         import osqp
+
         from pcbfopt.solvers import osqp_
 
         P, q, M, lo, hi, _ = osqp_._form(p)
@@ -215,6 +220,7 @@ def raw_call(backend: str, prog: Program) -> Callable[[], Any]:
         # the backend's native API is qpsolvers' own: solve_problem on the built Problem (what
         # a user of qpsolvers calls); qpsolvers' own layer over quadprog.solve_qp is ~15 µs
         import qpsolvers
+
         from pcbfopt.solvers import qpsolvers_
 
         sub = backend.split(":", 1)[1]
@@ -539,7 +545,8 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
     fr = [r for r in rows if r["fast"] is not None]
     if fr:
         lines += ["", "### The per-step fast path (`StepQP`)", "",
-                  "`fast build+solve` is `pcbfopt.program.fast_path.StepQP(sc, backend).solve(StepData)` "
+                  "`fast build+solve` is "
+                  "`pcbfopt.program.fast_path.StepQP(sc, backend).solve(StepData)` "
                   "from the same certificate values, timed in the same interleaved loop as every "
                   "column above: the constraint matrix (the polytope's unit normals, or "
                   "clarabel's stacked cone rows) is built once per shape, each step fills the "

@@ -39,7 +39,8 @@ def numba_module(name: str) -> ModuleType | None:
 
 
 def numba_cache_cold() -> bool:
-    """True when numba's cache holds no compiled certificates' pass (pcbfopt._compiled.cloud's largest
+    """True when numba's cache holds no compiled certificates' pass (pcbfopt._compiled.cloud's
+    largest
     kernel, compiled by every run that computes certificates): the next such run compiles the
     kernels (the first run after an installation, or with an empty ``NUMBA_CACHE_DIR``). Only
     the cache index's presence is checked, so a kernel whose source changed reads as warm; it

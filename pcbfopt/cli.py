@@ -203,7 +203,8 @@ def cmd_step(args) -> int:
 
 def _builtin_inputs(args):
     """No ``--belief``: the step of the scenario's seeded tracking run at ``--time`` (default
-    :func:`pcbfopt.experiments.builtin.builtin_time`), see :func:`pcbfopt.experiments.builtin.builtin_step`."""
+    :func:`pcbfopt.experiments.builtin.builtin_time`), see
+    :func:`pcbfopt.experiments.builtin.builtin_step`."""
     from pcbfopt.errors import ParameterError
     from pcbfopt.experiments.builtin import builtin_step
 

@@ -281,7 +281,8 @@ def decide_infeasible(program: Program, sol: Solution) -> Solution:
     """pcbfopt's verdict on a backend answer without a solution vector (issue 12, item 3).
 
     ``sol`` (status infeasible, error or max_iter, ``x`` None) becomes ``infeasible`` when
-    :func:`pcbfopt.program.farkas.certify` finds a certificate that pcbfopt's own check accepts (it is
+    :func:`pcbfopt.program.farkas.certify` finds a certificate that pcbfopt's own check accepts (it
+    is
     stored JSON-friendly in ``sol.info["farkas"]``); otherwise a backend "infeasible" becomes
     ``error`` ("backend reported infeasible; no Farkas certificate found: …") and ``error`` /
     ``max_iter`` stay. The backend's own message is kept in ``backend_status``. The backend's
@@ -332,15 +333,16 @@ def solve(program: Program, backend: str = "clarabel", **settings: Any) -> Solut
     **settings
         The backend's own settings (validated against its option names; an unknown name raises
         :class:`~pcbfopt.errors.SolverError`), plus ``facets`` (default 32) for the polytope
-        that replaces each ball on a QP-only backend, and ``verify`` (default True): check the
-        returned duals' KKT conditions before calling a point optimal (see
-        :meth:`~pcbfopt.program.solution.Solution.verify_kkt`; the KKT residual is computed in the
-        same numba pass as the primal residual, so False saves only ~1 µs).
+        that replaces each ball on a QP-only backend, and ``verify`` (default True): also record
+        the legacy combined KKT figure in ``info["kkt_residual"]`` (a diagnostic only: the
+        verdict is :meth:`~pcbfopt.program.solution.Solution.from_backend`'s three optimality
+        figures, computed for every backend whatever ``verify`` says).
 
     Returns
     -------
     Solution
-        ``status`` is pcbfopt's verdict (see :class:`~pcbfopt.program.solution.Solution`); an exception
+        ``status`` is pcbfopt's verdict (see :class:`~pcbfopt.program.solution.Solution`); an
+        exception
         inside the solver is ``status = error`` with its message.
 
     Raises

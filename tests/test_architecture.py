@@ -113,7 +113,8 @@ def test_no_import_cycle():
         state[m] = 1
         for d in sorted(GRAPH.get(m, ())):
             if d == "pcbfopt" or (m.startswith(d + ".") and d != m):
-                continue  # a parent package's own __init__ (the lazy public API) is not a dependency
+                # a parent package's own __init__ (the lazy public API) is not a dependency
+                continue
             if state.get(d) == 1:
                 cycle.extend(stack[stack.index(d):] + [m, d] if d in stack else [m, d])
                 return True

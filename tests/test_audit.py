@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from pcbfopt.experiments import audit
 from pcbfopt.errors import ParameterError
+from pcbfopt.experiments import audit
 
 
 def test_theorem1_example_numbers():

@@ -15,7 +15,6 @@ import sys
 import warnings
 
 import numpy as np
-import pcbfopt.solvers as solvers
 import pytest
 from _backend_helpers import (
     ALWAYS_MAY_BE_INACCURATE,
@@ -39,9 +38,10 @@ from _backend_helpers import (
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import pcbfopt.solvers as solvers
 from pcbfopt.errors import ParameterError, ProgramError, SolverError, SolverNotFound
-from pcbfopt.program.polytope import inscribed_gap, unit_ball_polytope
 from pcbfopt.program.cone import SOC, Program
+from pcbfopt.program.polytope import inscribed_gap, unit_ball_polytope
 from pcbfopt.program.solution import Status
 
 BACKENDS = solvers.available()
@@ -517,6 +517,7 @@ def _raw_clarabel_case(n, seed, box):
     """A random feasible or infeasible program (box bounds added if asked), its clarabel form
     and clarabel's raw result with its (x, z), at pcbfopt's default settings."""
     import clarabel
+
     from pcbfopt.solvers import clarabel_
 
     p = _feasible_case(n, seed) if seed % 3 else _infeasible_case(n, seed)
@@ -590,9 +591,8 @@ def test_casadi_buffer_equals_dict_call(n, seed):
 def test_clarabel_checked_duals_equal_reference(n, seed, box):
     """clarabel's duals made in one numba call with the residual/KKT checks (_checked_duals)
     are _duals' split of z, and the kept residual/KKT values are those of the numpy engine."""
-    from pcbfopt.solvers import clarabel_
-
     import pcbfopt.program.checks as prog_checks
+    from pcbfopt.solvers import clarabel_
 
     kern = clarabel_._polish_kernel()
     if kern is None:

@@ -29,13 +29,14 @@ from scipy.optimize import brentq
 from scipy.special import logsumexp
 from scipy.stats import chi2, multivariate_normal
 
-from pcbfopt.pcbf import lemma1, step as pcbf_step
-from pcbfopt.observer.belief import Belief
 from pcbfopt.leakage.bounds import barrier
+from pcbfopt.observer.belief import Belief
 from pcbfopt.observer.filter import predict, step, update
 from pcbfopt.params import lambda_gain
-from pcbfopt.scenario import Scenario
+from pcbfopt.pcbf import lemma1
+from pcbfopt.pcbf import step as pcbf_step
 from pcbfopt.program.builder import build_step
+from pcbfopt.scenario import Scenario
 
 # non-diagonal, eigenvalues ≈ 0.0234 and 0.1466 (2-D); ≈ 0.0265 … 0.1688 (3-D)
 DELTA = {

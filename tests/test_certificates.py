@@ -20,10 +20,9 @@ from scipy import integrate
 from scipy.special import logsumexp
 from scipy.stats import chi2, multivariate_normal
 
-from pcbfopt.leakage import bounds as leakage
-from pcbfopt.pcbf import chebyshev as _cheb, common, fused, lemma1, lemma2, sharp, step as pcbf_step, theorem2
-from pcbfopt.observer.belief import Belief
 from pcbfopt.errors import ParameterError
+from pcbfopt.leakage import bounds as leakage
+from pcbfopt.observer.belief import Belief
 from pcbfopt.observer.filter import (
     effective_sample_size,
     paper_copies,
@@ -32,6 +31,9 @@ from pcbfopt.observer.filter import (
     step,
     update,
 )
+from pcbfopt.pcbf import chebyshev as _cheb
+from pcbfopt.pcbf import common, fused, lemma1, lemma2, sharp, theorem2
+from pcbfopt.pcbf import step as pcbf_step
 from pcbfopt.scenario import Scenario
 
 SPEC_KEYS = {
@@ -127,9 +129,11 @@ def test_log_r_and_B_match_a_particle_loop(state, mode) -> None:
         lr = lemma1.log_r(z, pred, y, sc, mode)
         ref = ref_log_r(z, pred, sc, y, mode)
         np.testing.assert_allclose(lr, ref, rtol=1e-9, atol=1e-9)
-        assert lemma1.B(z, pred, y, sc, mode) == pytest.approx(ref_B(z, pred, sc, y, mode), rel=1e-9)
+        assert lemma1.B(z, pred, y, sc, mode) == pytest.approx(ref_B(z, pred, sc, y, mode),
+                                                               rel=1e-9)
     Y = x + rng.standard_normal((4, sc.n))
-    np.testing.assert_allclose(lemma1.log_r(z, pred, Y, sc, mode)[2], lemma1.log_r(z, pred, Y[2], sc, mode))
+    np.testing.assert_allclose(lemma1.log_r(z, pred, Y, sc, mode)[2],
+                               lemma1.log_r(z, pred, Y[2], sc, mode))
 
 
 @pytest.mark.parametrize("mode", ["sound", "paper"])
@@ -138,7 +142,8 @@ def test_psi_is_B_at_the_chebyshev_centre_of_the_mode_cloud(state, mode) -> None
     pts = [(z.xhat if mode == "paper" else pred.a)[j] for j in range(z.N) if z.w[j] > 0]
     g = lemma1.chebyshev_cloud(z, pred, mode)
     assert np.max(np.linalg.norm(np.array(pts) - g.center, axis=1)) <= g.radius * (1 + 1e-9)
-    assert lemma1.psi(z, pred, sc, mode) == pytest.approx(ref_B(z, pred, sc, g.center, mode), rel=1e-9)
+    assert lemma1.psi(z, pred, sc, mode) == pytest.approx(ref_B(z, pred, sc, g.center, mode),
+                                                          rel=1e-9)
 
 
 # ----------------------------------------------------------------------------- norms, m, dM
@@ -285,7 +290,8 @@ def test_E_pi_gamma_r_t_against_quad(nu, sig) -> None:
     )  # fmt: skip
     assert lemma2.E_pi_gamma(nu, sc) == pytest.approx(ref / (hi - lo), rel=1e-10)
     assert lemma2.E_pi_gamma("joint", sc) == pytest.approx(
-        lemma2.E_pi_gamma("x", sc) * lemma2.E_pi_gamma("r", sc) * lemma2.E_pi_gamma("t", sc), rel=1e-14
+        lemma2.E_pi_gamma("x", sc) * lemma2.E_pi_gamma("r", sc) * lemma2.E_pi_gamma("t", sc),
+        rel=1e-14
     )
 
 
@@ -293,7 +299,8 @@ def test_E_pi_gamma_x_monte_carlo_sanity() -> None:
     sc = Scenario.default()
     x, r, t = sc.domain.sample(np.random.default_rng(0), 200000)
     g = np.exp(leakage.log_kernels(x, r, t, sc)["x"])
-    assert lemma2.E_pi_gamma("x", sc) == pytest.approx(g.mean(), abs=4 * g.std() / math.sqrt(len(g)))
+    assert lemma2.E_pi_gamma("x", sc) == pytest.approx(g.mean(),
+                                                       abs=4 * g.std() / math.sqrt(len(g)))
 
 
 # ----------------------------------------------------------------------------- Lemma 2

@@ -17,9 +17,9 @@ import pytest
 from scipy.stats import beta as beta_dist
 
 from pcbfopt.leakage import bounds as leakage
-from pcbfopt.pcbf import step as pcbf_step
 from pcbfopt.observer.belief import Belief
 from pcbfopt.observer.filter import log_likelihood, predict, resample, step, update
+from pcbfopt.pcbf import step as pcbf_step
 from pcbfopt.scenario import Scenario
 
 DRAWS = 2000

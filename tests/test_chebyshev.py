@@ -18,9 +18,9 @@ from hypothesis.extra import numpy as hnp
 from scipy.optimize import nnls
 from scipy.spatial.distance import pdist
 
+from pcbfopt.errors import ParameterError
 from pcbfopt.pcbf import chebyshev as ch
 from pcbfopt.pcbf.chebyshev import chebyshev_center, cloud_geometry, diameter
-from pcbfopt.errors import ParameterError
 
 PATHS = [False] + ([True] if ch._HAVE_NUMBA else [])
 

@@ -272,7 +272,8 @@ def test_pcbfopt_demo_command_writes_images(tmp_path):
 # --------------------------------------------------------------------------- no arguments
 @pytest.fixture(scope="module")
 def builtin_run():
-    """The built-in run rebuilt through the API, independently of pcbfopt.experiments.builtin.builtin_step:
+    """The built-in run rebuilt through the API, independently of
+    pcbfopt.experiments.builtin.builtin_step:
     the default scenario's seeded tracking run with every step's belief kept."""
     from pcbfopt.experiments.simulate import simulate
 

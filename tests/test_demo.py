@@ -8,9 +8,9 @@ import math
 
 import pytest
 
+from pcbfopt.errors import ParameterError
 from pcbfopt.experiments import plots
 from pcbfopt.experiments.demo import AGENTS, aggregate, run_demo, run_simulate_command
-from pcbfopt.errors import ParameterError
 
 
 @pytest.fixture(scope="module")
@@ -93,8 +93,8 @@ def test_first_run_uses_numpy_workers_and_compiles_aside(tmp_path, capsys, monke
     import pcbfopt._optional as opt
     import pcbfopt.experiments.demo as demo_mod
     from pcbfopt.experiments.demo import agent_scenario
-    from pcbfopt.scenario import Scenario
     from pcbfopt.experiments.simulate import simulate
+    from pcbfopt.scenario import Scenario
 
     calls = []
     monkeypatch.setattr(opt, "numba_cache_cold", lambda: True)

@@ -1,4 +1,5 @@
-"""Farkas certificates (pcbfopt.program.farkas, issue 12 item 3): infeasibility decided, not guessed.
+"""Farkas certificates (pcbfopt.program.farkas, issue 12 item 3): infeasibility decided, not
+guessed.
 
 Planted programs — infeasible by construction (two half-space families on either side of a
 separating plane, x_j ≥ a and x_j ≤ b < a through rows, inconsistent equalities, disjoint balls
@@ -21,12 +22,12 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from pcbfopt.solvers import Solver, available, decide_infeasible, info
 from scipy.optimize import linprog
 
 from pcbfopt.program import farkas
 from pcbfopt.program.cone import SOC, Program
 from pcbfopt.program.solution import Solution, Status
+from pcbfopt.solvers import Solver, available, decide_infeasible, info
 
 HYP = settings(max_examples=25, deadline=None, derandomize=True,
                suppress_health_check=[HealthCheck.too_slow])
@@ -454,10 +455,10 @@ def _step(seed: int, sc, f_priv: float, f_env: float):
 def test_fast_path_infeasible_steps_carry_a_certificate():
     """StepQP (DAQP: pcbfopt's phase 1; clarabel: its own z) decides as the normal path, and
     each certificate passes the exact check on the program it refers to."""
-    from pcbfopt.program.fast_path import StepQP
-    from pcbfopt.scenario import Scenario
     from pcbfopt.program.builder import program_from_data
+    from pcbfopt.program.fast_path import StepQP
     from pcbfopt.program.solve import solve_data
+    from pcbfopt.scenario import Scenario
 
     sc = Scenario.from_dict({"domain": {"n": 2}, "agent": {"dt": 0.1},
                              "observer": {"N": 30, "N0": 1, "obs_std": 0.5}})

@@ -16,18 +16,18 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from pcbfopt.solvers import available
 
-from pcbfopt.observer.belief import Belief
 from pcbfopt.errors import ParameterError, ProgramError, SolverError
-from pcbfopt.program.fast_path import StepQP
+from pcbfopt.observer.belief import Belief
 from pcbfopt.observer.filter import predict
 from pcbfopt.pcbf.step import Certificates, certificates
-from pcbfopt.program.polytope import inscribed_gap
-from pcbfopt.scenario import Scenario
-from pcbfopt.program.solution import Solution, Status
 from pcbfopt.program.builder import program_from_data, step_data
+from pcbfopt.program.fast_path import StepQP
+from pcbfopt.program.polytope import inscribed_gap
+from pcbfopt.program.solution import Solution, Status
 from pcbfopt.program.solve import solve_data, solve_step
+from pcbfopt.scenario import Scenario
+from pcbfopt.solvers import available
 
 pytestmark = pytest.mark.skipif("daqp" not in available(), reason="daqp not installed")
 
@@ -359,7 +359,14 @@ def test_daqp_numba_step_equals_numpy_step(seed, n, privacy, objective, box, f_p
     finally:
         fs._STEP = saved
     assert got.status is want.status and got.backend_status == want.backend_status
-    assert got.info == want.info
+    # the right-hand sides may differ in the last bit, and with them an infeasibility
+    # certificate's multipliers (a phase-1 solve): compare the certificate by what it proves
+    fg, fw = got.info.get("farkas"), want.info.get("farkas")
+    assert {k: v for k, v in got.info.items() if k != "farkas"} == {
+        k: v for k, v in want.info.items() if k != "farkas"}
+    assert (fg is None) == (fw is None)
+    if fw is not None:
+        assert fg["verified"] and fw["verified"] and fg["source"] == fw["source"]
     if want.x is None:
         assert got.x is None and got.y is None
         return

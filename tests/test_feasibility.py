@@ -20,17 +20,17 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
-from pcbfopt.solvers import solve
 from test_step import beta_for_radius, cloud_center, make_step
 
-from pcbfopt.observer.belief import Belief
-from pcbfopt.errors import ParameterError
 from pcbfopt.analysis.feasibility import CHECKS, FeasibilityReport, analyse, grid_checks
+from pcbfopt.errors import ParameterError
+from pcbfopt.observer.belief import Belief
 from pcbfopt.observer.filter import predict, step
 from pcbfopt.pcbf.step import certificates
-from pcbfopt.scenario import Scenario
-from pcbfopt.program.solution import Status
 from pcbfopt.program.builder import build_step, step_data
+from pcbfopt.program.solution import Status
+from pcbfopt.scenario import Scenario
+from pcbfopt.solvers import solve
 
 HYP = settings(max_examples=40, deadline=None, derandomize=True,
                suppress_health_check=[HealthCheck.too_slow])

@@ -15,8 +15,8 @@ from scipy import stats
 from scipy.special import logsumexp
 
 import pcbfopt as po
-from pcbfopt.leakage import bounds as lk
 from pcbfopt.errors import ParameterError
+from pcbfopt.leakage import bounds as lk
 
 LOG_E2 = 1.0 - math.log(2.0)
 

@@ -1,6 +1,7 @@
 """Feasibility maps (issue 4): cells equal the analyser, parallel equals serial, runs resume.
 
-- a map's cell verdicts equal :func:`pcbfopt.analysis.feasibility.analyse` at sampled cells (one step,
+- a map's cell verdicts equal :func:`pcbfopt.analysis.feasibility.analyse` at sampled cells (one
+step,
   every second-axis kind, both budgets, the solver-based input box), and a trajectory map's cell
   is the fraction of its steps that analyse calls feasible;
 - joblib (2 workers) and a local Dask cluster give the serial result;
@@ -19,11 +20,11 @@ import pytest
 from test_step import beta_for_radius, make_step
 
 import pcbfopt.analysis.maps as maps
-from pcbfopt.errors import ParameterError
 from pcbfopt.analysis.feasibility import analyse
-from pcbfopt.cli import run_map_command
-from pcbfopt.experiments.builtin import simulated_states
 from pcbfopt.analysis.maps import FeasibilityMap, envelope_values, feasibility_map, trajectory_map
+from pcbfopt.cli import run_map_command
+from pcbfopt.errors import ParameterError
+from pcbfopt.experiments.builtin import simulated_states
 from pcbfopt.params import Envelope
 from pcbfopt.pcbf.step import certificates
 
@@ -262,7 +263,8 @@ def test_npz_round_trip_and_png(tmp_path):
 
 
 def test_matplotlib_is_imported_lazily():
-    code = "import sys, pcbfopt.analysis.maps, pcbfopt.analysis.feasibility; print('matplotlib' in sys.modules)"
+    code = ("import sys, pcbfopt.analysis.maps, pcbfopt.analysis.feasibility; "
+            "print('matplotlib' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"

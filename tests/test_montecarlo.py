@@ -153,7 +153,8 @@ def test_closed_loop_sound_claims_hold_and_printed_delta_b_fails():
     bound < 1 − δ1). In closed loop its failures sit at the first step, where the paper's cloud
     x̂_j = y_0 is one point: L = ψ = 0 gives Δ_b = 0 — printed and proof's form alike — while the
     real update moves the weights. The one-step state where only the printed form fails (x_q
-    through ȳ, small μ, the fixed-x̂ likelihood) is `pcbfopt.experiments.audit.lemma1` (tested there)."""
+    through ȳ, small μ, the fixed-x̂ likelihood) is `pcbfopt.experiments.audit.lemma1` (tested
+    there)."""
     sc = Scenario.default().with_(observer={"N": 100, "N0": 50})
     ev = run_episodes(sc, 400, seed=11, chunk=50, n_jobs=2, progress=False,
                       controller="track", horizon=1.0, observer="paper")

@@ -15,9 +15,10 @@ from scipy.special import logsumexp
 from scipy.stats import beta as beta_dist
 
 from pcbfopt.leakage import bounds as leakage
-from pcbfopt.pcbf import common, lemma1, lemma2, step as pcbf_step, theorem2
 from pcbfopt.observer.belief import Belief
 from pcbfopt.observer.filter import log_likelihood, predict, resample, update
+from pcbfopt.pcbf import common, lemma1, lemma2, theorem2
+from pcbfopt.pcbf import step as pcbf_step
 from pcbfopt.scenario import Scenario
 
 DRAWS = 2000

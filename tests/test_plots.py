@@ -6,8 +6,8 @@ import pytest
 
 from pcbfopt.experiments import plots
 from pcbfopt.experiments.montecarlo import Estimate, MCResult
-from pcbfopt.scenario import Scenario
 from pcbfopt.experiments.simulate import simulate
+from pcbfopt.scenario import Scenario
 
 
 @pytest.fixture(scope="module")

@@ -97,6 +97,7 @@ def test_from_qp_large():
     program it makes is the QP — clarabel's solution satisfies the QP's own KKT conditions
     (recomputed here from P, q, G, h with the duals), and an active-set backend agrees."""
     from _backend_helpers import kkt_residuals
+
     from pcbfopt.solvers import available, solve
 
     rng = np.random.default_rng(0)

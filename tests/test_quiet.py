@@ -23,10 +23,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from pcbfopt.solvers import _quiet
 
 import pcbfopt as po
 from pcbfopt.program.cone import Program
+from pcbfopt.solvers import _quiet
 
 BACKENDS = po.solvers.available()
 # the children run as a user's script does: C stdio fully buffered into a file or a pipe
@@ -267,8 +267,9 @@ def test_qpsolvers_gets_the_matrix_format_it_wants(backend):
     raises no SparseConversionWarning; dense matrices do for the sparse-only solvers (so the
     check can fail)."""
     import qpsolvers
-    from pcbfopt.solvers import qpsolvers_
     from qpsolvers.warnings import SparseConversionWarning
+
+    from pcbfopt.solvers import qpsolvers_
 
     sub = backend.split(":", 1)[1]
     p = _hand_built()["qp_equality"][0]

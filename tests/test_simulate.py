@@ -7,10 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from pcbfopt.observer.belief import Belief
 from pcbfopt.errors import ParameterError
-from pcbfopt.observer.filter import step as observer_step
-from pcbfopt.scenario import Scenario
 from pcbfopt.experiments.simulate import (
     freeze_time,
     read_log,
@@ -20,6 +17,9 @@ from pcbfopt.experiments.simulate import (
     summarise,
     time_to_inference,
 )
+from pcbfopt.observer.belief import Belief
+from pcbfopt.observer.filter import step as observer_step
+from pcbfopt.scenario import Scenario
 
 
 @pytest.fixture(scope="module")

@@ -21,21 +21,21 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from pcbfopt.solvers import available, solve
 from scipy.stats import beta as beta_dist
 
-from pcbfopt.observer.belief import Belief
-from pcbfopt.pcbf.chebyshev import chebyshev_center
+from pcbfopt.analysis.report import step_report
 from pcbfopt.errors import ParameterError
 from pcbfopt.leakage.bounds import barrier
+from pcbfopt.observer.belief import Belief
 from pcbfopt.observer.filter import predict, update
+from pcbfopt.pcbf.chebyshev import chebyshev_center
 from pcbfopt.pcbf.sharp import barrier_sharp
 from pcbfopt.pcbf.step import Certificates, certificates
-from pcbfopt.scenario import Scenario
-from pcbfopt.program.solution import Status
-from pcbfopt.analysis.report import step_report
 from pcbfopt.program.builder import EPS_PRIVACY, build_step, step_data
+from pcbfopt.program.solution import Status
 from pcbfopt.program.solve import solve_step
+from pcbfopt.scenario import Scenario
+from pcbfopt.solvers import available, solve
 
 HYP = settings(max_examples=30, deadline=None, derandomize=True,
                suppress_health_check=[HealthCheck.too_slow])
@@ -563,9 +563,8 @@ def _validated_copy(p):
 def test_trusted_builder_equals_validated_program(seed, opts):
     """program_from_data's unchecked construction gives the program the checks accept, and
     the same solution as the validated copy (also when infeasible)."""
-    from pcbfopt.solvers import Solver
-
     from pcbfopt.program.builder import program_from_data
+    from pcbfopt.solvers import Solver
 
     sc, z, pred, x, t = make_step(seed, n=2 + seed % 2)
     d = step_data(z, pred, sc, x, t, **opts)

@@ -21,11 +21,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import beta as beta_dist
 
-from pcbfopt.leakage import bounds as leakage
-from pcbfopt.pcbf import common, lemma2, step as pcbf_step
-from pcbfopt.observer.belief import Belief
 from pcbfopt.errors import ParameterError
+from pcbfopt.leakage import bounds as leakage
+from pcbfopt.observer.belief import Belief
 from pcbfopt.observer.filter import predict, resample, systematic_ancestors, update
+from pcbfopt.pcbf import common, lemma2
+from pcbfopt.pcbf import step as pcbf_step
 from pcbfopt.scenario import Scenario
 
 DRAWS = 2000
@@ -249,7 +250,8 @@ def ref_Delta_r(zs, sc, kind, mode):
     if kind == "paper":
         return sum(term(nu, 3) for nu in ("x", "r", "t")), "x+r+t"
     lb = leakage.lower_bound_terms(zs, sc)
-    f = "joint" if kind == "joint" else max(common.TERMS, key=lambda t: (lb[t], -common.TERMS.index(t)))
+    f = "joint" if kind == "joint" else max(common.TERMS,
+                                            key=lambda t: (lb[t], -common.TERMS.index(t)))
     return term(f, 1), f
 
 

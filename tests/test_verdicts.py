@@ -21,12 +21,12 @@ import math
 import warnings
 
 import numpy as np
-import pcbfopt.solvers as solvers
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import pcbfopt.program.cone as prog_mod
+import pcbfopt.solvers as solvers
 from pcbfopt.program.cone import SOC, Program
 from pcbfopt.program.solution import GAP_TOL, OPTIMAL_TOL, Solution, Status
 

@@ -3,7 +3,8 @@
 :func:`pcbfopt.pcbf.fused._stats_numpy` is the reference; :func:`cloud_pass` computes the same
 quantities in one pass over memory: chunks of :data:`pcbfopt._compiled.observer.CHUNK` particles
 (threaded from :data:`pcbfopt._compiled.observer.PARALLEL_MIN_N` particles on), in loops that LLVM
-vectorises, with the exp of :mod:`pcbfopt._compiled.vmath`. Per chunk: the maxima of the eleven exponent
+vectorises, with the exp of :mod:`pcbfopt._compiled.vmath`. Per chunk: the maxima of the eleven
+exponent
 families below, max/min of ℓ_j(ȳ), the support size and finiteness flags; Σ_j exp(e_j − k) for
 each family and Σ exp(2(v_j − k)) for Σ w♯²; (mode sound) the curvature norms max ‖M_j‖,
 max ‖M_j − M_j1‖; and v_j itself, stored (z♯'s weights are then exp(v_j − lse) each: the

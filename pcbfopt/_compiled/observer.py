@@ -1,6 +1,7 @@
 """Fused single-pass kernels for the observer's hot path (optional, numba).
 
-The numpy implementation in :mod:`pcbfopt.observer.filter` is the reference; these kernels compute the
+The numpy implementation in :mod:`pcbfopt.observer.filter` is the reference; these kernels compute
+the
 same quantities in one pass over the particles, with the 2×2 / 3×3 inverses in closed form, and
 are used when numba is importable (the ``[fast]`` extra) unless ``PCBFOPT_NO_NUMBA=1``. The tests
 check both paths against a per-particle loop and against each other.

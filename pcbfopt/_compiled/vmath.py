@@ -26,7 +26,8 @@ calls them is vectorised (AVX2/AVX-512) like any other arithmetic:
 All are tested against numpy (``tests/test_vmath.py``; vexp and vlog over their whole ranges).
 
 Development note: numba's on-disk cache of a kernel is keyed on the kernel's own source file, so
-after editing this module (or :mod:`pcbfopt._compiled.tiny`) delete the ``__pycache__/*.nbi``/``*.nbc``
+after editing this module (or :mod:`pcbfopt._compiled.tiny`) delete the
+``__pycache__/*.nbi``/``*.nbc``
 files, or the kernels keep the old inlined code. (An installation writes every file anew, which
 invalidates every cache.)
 """

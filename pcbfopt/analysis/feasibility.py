@@ -33,7 +33,8 @@ certificate decides when the rest is empty. Everything is conditional on y0 (SPE
 
 The conditions are evaluated by :func:`grid_checks`, vectorised over a grid of β (with
 ``budget="beta"``) and ϱ(t_{k+1}) — the same code gives :func:`analyse`'s single step (a 1×1
-grid) and the feasibility maps of :mod:`pcbfopt.analysis.maps`, so a map cell equals :func:`analyse`.
+grid) and the feasibility maps of :mod:`pcbfopt.analysis.maps`, so a map cell equals
+:func:`analyse`.
 """
 
 from __future__ import annotations
@@ -789,7 +790,8 @@ def analyse(
         itself (not both).
     u_nom, certs : as for :func:`pcbfopt.program.builder.build_step`.
     solve_box : allow the clarabel solve of the input-box check (free family with ``u_max``).
-    **overrides : builder options (:data:`pcbfopt.program.builder.OVERRIDES`): mode, privacy, family, …
+    **overrides : builder options (:data:`pcbfopt.program.builder.OVERRIDES`): mode, privacy,
+    family, …
 
     Returns
     -------

@@ -1,6 +1,7 @@
 """Feasibility maps over (β, envelope): where the step program of SPEC §F is empty (issue 4).
 
-A map evaluates the analyser's checks (:func:`pcbfopt.analysis.feasibility.grid_checks`) over a grid of
+A map evaluates the analyser's checks (:func:`pcbfopt.analysis.feasibility.grid_checks`) over a
+grid of
 β (rows; with ``budget="beta"`` the privacy ball's budget is β, the §6 form) and an envelope
 parameter (columns): ϱ(t_{k+1}) itself (``rhos``), or the ``rho0`` or the growth ``exponent`` of
 the envelope family ϱ(t) = ϱ0 + (r* − ϱ0)(t/t*)^p (SPEC §G), evaluated at each step's t_{k+1}.
@@ -410,7 +411,8 @@ def feasibility_map(
 
     Parameters
     ----------
-    z, pred, sc, x, t : one step (as for :func:`pcbfopt.analysis.feasibility.analyse`); with ``states``
+    z, pred, sc, x, t : one step (as for :func:`pcbfopt.analysis.feasibility.analyse`); with
+    ``states``
         (a list of (z, pred, x, t)) pass ``z = pred = None``: see :func:`trajectory_map`.
     betas : (B,) levels β (rows).
     rhos | rho0s | exponents : (R,) the second axis — ϱ(t_{k+1}) directly, or the envelope
@@ -497,7 +499,8 @@ def trajectory_map(
 ) -> FeasibilityMap:
     """The fraction of a trajectory's steps that are feasible, per (β, envelope) cell.
 
-    ``states`` is a list of (z, pred, x, t) (e.g. :func:`pcbfopt.experiments.builtin.simulated_states`); each step's
+    ``states`` is a list of (z, pred, x, t) (e.g.
+    :func:`pcbfopt.experiments.builtin.simulated_states`); each step's
     certificates are computed once (in its block's worker) and its grid is analytic (numpy) as
     in :func:`feasibility_map`. Blocks of ``block_states`` states run in parallel (joblib, or
     Dask with ``scheduler``) and are written to ``out`` as they finish (resumable).

@@ -40,7 +40,8 @@ def step_report(
     """The JSON object of ``pcbfopt step`` (SPEC §G): certificates + the solve.
 
     The keys of :func:`~pcbfopt.pcbf.step.certificates` (its extras included), with
-    ``feasible``/``reasons`` from :func:`pcbfopt.analysis.feasibility.analyse` (the checks that apply to
+    ``feasible``/``reasons`` from :func:`pcbfopt.analysis.feasibility.analyse` (the checks that
+    apply to
     the configured program), plus ``status``, ``u``, ``mu``, ``backend``, ``solve_time_s``;
     ``Delta_b``, ``Delta_tot`` and ``alpha_thm2`` are at the returned u (None when infeasible),
     ``privacy_radius``/``mu_interval``/``mu_max``/``envelope_radius`` those of the program.
@@ -81,6 +82,11 @@ def step_report(
         backend=sol.backend,
         solve_time_s=float(sol.solve_time_s),
         backend_status=sol.backend_status,
+        primal_residual=_finite_or_none(sol.primal_residual),
+        dual_residual=_finite_or_none(sol.dual_residual),
+        duality_gap=_finite_or_none(sol.duality_gap),
+        farkas=sol.info.get("farkas"),
+        solver_output=sol.info.get("solver_output"),
         privacy=d.privacy,
         objective=d.objective,
         family=d.family,

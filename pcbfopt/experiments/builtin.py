@@ -26,7 +26,8 @@ def simulated_states(
     sc: Scenario, *, seed: int = 0, controller: str = "track", every: int = 1,
     horizon: float | None = None, observer: str | None = None,
 ) -> list[tuple]:
-    """States (z_k, pred_k, x_k, t_k) along one closed-loop run (:func:`pcbfopt.experiments.simulate.simulate`).
+    """States (z_k, pred_k, x_k, t_k) along one closed-loop run
+    (:func:`pcbfopt.experiments.simulate.simulate`).
 
     Every ``every``-th step of a run with ``controller`` (default ``"track"``: u = u_t, the agent
     of the paper's §6 discussion); pred_k = predict(z_k) with a seeded generator.
@@ -67,7 +68,8 @@ def builtin_step(
 ) -> tuple[Belief, Prediction, np.ndarray, float, dict]:
     """One step of the seeded tracking run: (z_k, pred_k, x_k, t_k, description).
 
-    The run is :func:`pcbfopt.experiments.simulate.simulate` with ``controller="track"`` (u = u_t, the
+    The run is :func:`pcbfopt.experiments.simulate.simulate` with ``controller="track"`` (u = u_t,
+    the
     agent of the paper's §6 discussion), seed ``seed`` (default ``sc.simulate.seed``) and the
     scenario's horizon — the run :func:`simulated_states` walks, whose states ``pcbfopt map``
     maps. z_k is the observer's belief at step k = round(t / Δt) (t default
@@ -76,8 +78,8 @@ def builtin_step(
     belief, so saving z_k and passing it back gives the same report. The description (a dict:
     run, seed, N, t, x, horizon) is what the commands print and store as ``ran_on``.
     """
-    from pcbfopt.observer.filter import predict
     from pcbfopt.experiments.simulate import simulate
+    from pcbfopt.observer.filter import predict
 
     seed = sc.simulate.seed if seed is None else seed
     t = builtin_time(sc) if t is None else t

@@ -69,7 +69,8 @@ def _one(sc: Scenario, agent: str, observer: str, seed: int, opts: dict) -> Any:
 # ------------------------------------------------------------------ first run: numpy, compile aside
 WARMUP_GROUPS = ("filter", "solver")
 """The demo's numba kernels in two groups (:func:`_warm`): ``"filter"`` — the observer's
-fused predict and update, the certificates' passes (pcbfopt._compiled.cloud) and the Chebyshev centre;
+fused predict and update, the certificates' passes (pcbfopt._compiled.cloud) and the Chebyshev
+centre;
 ``"solver"`` — the step program's checks (pcbfopt._compiled.kkt) and the backend's compiled parts
 (clarabel's polish).
 
@@ -142,7 +143,8 @@ def compiling_in_background() -> bool:
 
 
 def compile_in_background() -> int | None:
-    """Start ``python -m pcbfopt.experiments.demo --compile`` at the lowest CPU priority (nice 19), in its
+    """Start ``python -m pcbfopt.experiments.demo --compile`` at the lowest CPU priority (nice 19),
+    in its
     own session so that it outlives the command: it compiles :data:`WARMUP_GROUPS` into
     numba's cache (same ``NUMBA_CACHE_DIR``) for later runs, holding a lock file so that a
     second run does not start another. Returns its pid (None when one is already running)."""
@@ -162,7 +164,8 @@ def compile_in_background() -> int | None:
 
 
 def _compile_main() -> int:
-    """``python -m pcbfopt.experiments.demo --compile``: the background compile (lock held throughout)."""
+    """``python -m pcbfopt.experiments.demo --compile``: the background compile (lock held
+    throughout)."""
     import fcntl
     import os
 

@@ -1,6 +1,7 @@
 """Monte-Carlo checks of the paper's probability claims in closed loop (issue 5 item 3).
 
-M seeded closed-loop episodes (:func:`pcbfopt.experiments.simulate.simulate` with ``certify_modes``) are run
+M seeded closed-loop episodes (:func:`pcbfopt.experiments.simulate.simulate` with
+``certify_modes``) are run
 in parallel (joblib; or a Dask cluster with ``scheduler=ADDRESS``); each logs, per step and per
 certificate mode (paper, sound), the barrier b(z_k), b(z♯_k), b(z_{k+1}) and the certificates
 Δ_b (at the applied u_k, before y) and Δ_r (at the realised z♯_k). From them:

@@ -1,6 +1,7 @@
 """Figures of closed-loop runs and Monte-Carlo checks (PNG, matplotlib Agg, imported lazily).
 
-Presentation only: every number drawn comes from a :class:`~pcbfopt.experiments.simulate.SimulationResult`
+Presentation only: every number drawn comes from a
+:class:`~pcbfopt.experiments.simulate.SimulationResult`
 log or a :class:`~pcbfopt.experiments.montecarlo.MCResult`.
 
 - :func:`plot_trajectories` — the agent's path x_k, the reference x_{q,θ*}(t) with the envelope

@@ -335,7 +335,8 @@ def _get_numba_kl_kernel():
 
 
 def _log_S_numba(logw: np.ndarray, x, r, t, sc: Scenario) -> np.ndarray:
-    """The certificates' fused weighted kernel sums (:func:`pcbfopt._compiled.cloud.log_kernel_sums`)
+    """The certificates' fused weighted kernel sums
+    (:func:`pcbfopt._compiled.cloud.log_kernel_sums`)
     over every particle, normalised by log Σ w."""
     from pcbfopt._compiled import cloud as _cloud
 

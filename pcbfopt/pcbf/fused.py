@@ -96,7 +96,8 @@ def _stats_numpy(
 
 
 # The fused passes (numba) are in pcbfopt._compiled.cloud, chunked and vectorised (threaded from
-# pcbfopt._compiled.observer.PARALLEL_MIN_N particles on); this module keeps the numpy reference above.
+# pcbfopt._compiled.observer.PARALLEL_MIN_N particles on); this module keeps the numpy reference
+# above.
 if _cheb._HAVE_NUMBA:  # pragma: no cover - compiled
     from pcbfopt._compiled import cloud as _cloud
 

@@ -361,7 +361,8 @@ def _sharp(
 def _paper_copies_log_A(w: np.ndarray, z: Belief, sc: Scenario, neff: int) -> tuple[int, dict]:
     """The paper scheme's copies at z♯ (weights w): N' = N − Σ N_a and log A_ν = log Σ_a N_a
     γ_ν(θ_a) (ν = x, r, t, joint). numba: one fused kernel
-    (:func:`pcbfopt._compiled.cloud.copies_kernel_sums`) when ``fresh`` = 0, else the copies of :func:`_copies` and a gathered kernel sum."""
+    (:func:`pcbfopt._compiled.cloud.copies_kernel_sums`) when ``fresh`` = 0, else the copies of
+    :func:`_copies` and a gathered kernel sum."""
     ob, th = sc.observer, sc.task
     N = z.N
     if fused._use_numba and int(round(ob.fresh * N)) == 0:

@@ -1,7 +1,8 @@
 """Certificates of one control step: Lemma 1, Lemma 2, Theorem 2, Remark 3 and §6 (SPEC §D).
 
 Every quantity is evaluated **pointwise** at the current belief z and the observer's prediction
-(``pcbfopt.observer.filter.predict``), before the observation y is known. The paper takes sup's over the
+(``pcbfopt.observer.filter.predict``), before the observation y is known. The paper takes sup's
+over the
 whole information-state space 𝒵; those are infinite (ψ and L grow without limit with the cloud's
 spread, SPEC §E6), so a pointwise value is the only finite reading. Each function states its
 equation and its mode:
@@ -207,7 +208,8 @@ def certificates(
     Returns
     -------
     Certificates
-        A frozen dataclass; ``.to_dict()`` gives the keys of SPEC §G minus the solver's: H_lower, b, log_S_x, log_S_r, log_S_t,
+        A frozen dataclass; ``.to_dict()`` gives the keys of SPEC §G minus the solver's: H_lower,
+        b, log_S_x, log_S_r, log_S_t,
         log_S_joint, chebyshev_center, chebyshev_radius, psi, L (paper: ‖Δ⁻¹‖D; sound: k),
         kappa, A1, B1, Delta_b, Delta_r, Delta_tot, alpha, alpha_thm2, delta_f, mu_max,
         mu_interval, privacy_radius (budget (1 − α) b(z), or β when ``privacy.budget = "beta"``),
@@ -219,7 +221,8 @@ def certificates(
 
     ``feasible`` / ``reasons`` are the analytic checks of the *certified* program (Lemma 1's
     ball and §6), whatever ``privacy.privacy`` is configured; the verdict of the configured
-    program (e.g. the default linearised one) is :func:`pcbfopt.analysis.feasibility.analyse`'s, which
+    program (e.g. the default linearised one) is :func:`pcbfopt.analysis.feasibility.analyse`'s,
+    which
     ``pcbfopt step`` reports. Identifiers (in :data:`REASONS`): "envelope"
     (ϱ(t_{k+1}) < d̄Δt), "privacy_radius" (ρ_priv undefined or < 0), "balls_disjoint" (the
     privacy ball B(ȳ, ρ_priv) misses the envelope ball B(x_q, ϱ − d̄Δt)),

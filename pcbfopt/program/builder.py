@@ -15,7 +15,8 @@ privacy ``"certified"``
     the ball ‖p(u) − ȳ‖ ≤ ρ_priv, ρ_priv = G⁻¹((budget − Δ_r)/c_B − ψ) − e
     (:func:`~pcbfopt.pcbf.theorem2.privacy_radius`): exactly the p where Δ_b(p) + Δ_r ≤ budget
     (Lemma 1's proof, mode paper or sound), budget = (1 − α) b(z) (``budget="alpha"``) or β
-    (``budget="beta"``, §6; Theorem 2 needs b(z) ≥ β, which :func:`pcbfopt.analysis.feasibility.analyse`
+    (``budget="beta"``, §6; Theorem 2 needs b(z) ≥ β, which
+    :func:`pcbfopt.analysis.feasibility.analyse`
     checks). Conditional on y0 through Δ_r (SPEC §D).
 privacy ``"linearised"``
     b♯(y0) + ∇b♯(y0)ᵀ(p(u) − y0) − margin ≥ α b(z) + Δ_r, y0 = p(u_nom), with the exact gradient
@@ -593,7 +594,8 @@ def build_step(
 
 
 def scenario_settings(sc: Scenario, settings: dict) -> dict:
-    """The backend settings of a solve: ``sc.solver.settings`` (with ``facets``) under the call's."""
+    """The backend settings of a solve: ``sc.solver.settings`` (with ``facets``), overridden by
+    the call's."""
     out = dict(sc.solver.settings)
     out.setdefault("facets", sc.solver.facets)
     out.update(settings)
@@ -614,7 +616,8 @@ class StepSolver(abc.ABC):
 def empty_solution(backend: str, why: str, build_time_s: float = 0.0) -> Solution:
     """The ``infeasible`` Solution of a program with an empty constraint (no backend call).
 
-    ``why`` is :meth:`StepData.empty_reason`; shared by :func:`pcbfopt.program.solve.solve_data` and the per-step
+    ``why`` is :meth:`StepData.empty_reason`; shared by :func:`pcbfopt.program.solve.solve_data`
+    and the per-step
     fast path :class:`pcbfopt.program.fast_path.StepQP`.
     """
     return Solution.failed(

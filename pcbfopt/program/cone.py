@@ -553,8 +553,9 @@ class Program:
         parts = None if y is None else _pieces(y, spans)
         if parts is not None and kern is not None:
             eq, ineq, ub, lb, lam = parts
-            if not (eq.__class__ is np.ndarray and ineq.__class__ is np.ndarray and ub.__class__ is np.ndarray
-                    and lb.__class__ is np.ndarray and lam.__class__ is np.ndarray and eq.dtype is _F64
+            nd = np.ndarray
+            if not (eq.__class__ is nd and ineq.__class__ is nd and ub.__class__ is nd
+                    and lb.__class__ is nd and lam.__class__ is nd and eq.dtype is _F64
                     and ineq.dtype is _F64 and ub.dtype is _F64 and lb.dtype is _F64
                     and lam.dtype is _F64 and eq.ndim == 1 and ineq.ndim == 1
                     and ub.ndim == 1 and lb.ndim == 1 and lam.ndim == 1):
@@ -651,7 +652,8 @@ class Program:
                       checked: bool = False) -> dict | None:
         """pcbfopt's duals ``y`` of a QP backend's signed multipliers (``lrow`` of ``G x ≤ h``,
         ``lbnd`` of the bounds, + upper / − lower), made in one numba call
-        (:func:`pcbfopt._compiled.kkt.signed_qp`) with the residual and KKT checks of ``(x, y)``, which
+        (:func:`pcbfopt._compiled.kkt.signed_qp`) with the residual and KKT checks of ``(x, y)``,
+        which
         are kept for :meth:`Solution.from_backend` and :meth:`Solution.verify_kkt` (``x``
         must be the owned read-only vector passed on to ``from_backend``). None (the caller
         maps the multipliers itself) without numba, with equalities or cones, or for other
@@ -662,7 +664,8 @@ class Program:
             return None
         if not checked and (
                 x.flags.writeable or not x.flags.owndata or lrow.__class__ is not np.ndarray
-                or lbnd.__class__ is not np.ndarray or lrow.dtype is not _F64 or lbnd.dtype is not _F64
+                or lbnd.__class__ is not np.ndarray or lrow.dtype is not _F64
+                or lbnd.dtype is not _F64
                 or lrow.ndim != 1 or lbnd.ndim != 1 or lrow.shape[0] != self.G.shape[0]
                 or lbnd.shape[0] != x.shape[0]):
             return None

@@ -1,6 +1,7 @@
 """Dual recovery: multipliers for a primal point when a backend returns none usable (SPEC §F).
 
-:meth:`pcbfopt.program.solution.Solution.from_backend` calls :func:`recover` when the backend's duals
+:meth:`pcbfopt.program.solution.Solution.from_backend` calls :func:`recover` when the backend's
+duals
 are missing, malformed or fail the dual-residual or gap check while the primal residual
 passes. The duals are the least-squares solution of stationarity on the active set,
 

@@ -9,7 +9,8 @@ matvec per ball). The objective's ``P`` is I (``"track"``) or ε I (``"privacy"`
 linearised privacy halfspace is one more row, the input box is bounds.
 
 :class:`StepQP` builds those matrices once per (scenario shape, backend, facets, settings) and
-its :meth:`StepQP.solve` fills the right-hand sides from a :class:`~pcbfopt.program.builder.StepData`
+its :meth:`StepQP.solve` fills the right-hand sides from a
+:class:`~pcbfopt.program.builder.StepData`
 and calls the backend's native API directly:
 
 - ``daqp``: the polytope program of the normal path on one kept ``daqp.Model`` workspace per
@@ -46,10 +47,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pcbfopt.errors import ParameterError
-from pcbfopt.program.polytope import unit_ball_polytope
-from pcbfopt.program.cone import Program
-from pcbfopt.program.solution import Solution, Status
-from pcbfopt.solvers import decide_infeasible
 from pcbfopt.program.builder import (
     StepData,
     StepSolver,
@@ -61,7 +58,11 @@ from pcbfopt.program.builder import (
     step_data,
     step_objective,
 )
+from pcbfopt.program.cone import Program
+from pcbfopt.program.polytope import unit_ball_polytope
+from pcbfopt.program.solution import Solution, Status
 from pcbfopt.program.solve import solve_data
+from pcbfopt.solvers import decide_infeasible
 
 if TYPE_CHECKING:
     from pcbfopt.observer.belief import Belief
