@@ -212,7 +212,8 @@ def report(rows: list[dict], quick: bool) -> str:
         "The copy is the memory floor: one pass over 11 (n = 2) or 19 (n = 3) doubles per "
         "particle; at N = 1e5 the belief (9–15 MB) is served from the cache, at 1e6 from memory. "
         "predict and update are each one fused numba pass (`pcbfopt._compiled.observer`; "
-        "predict does not write P⁻ = sP + eI, only its scale s: update forms P⁻_j in registers; with the "
+        "predict does not write P⁻ = sP + eI, only its scale s: update forms P⁻_j in "
+        "registers; with the "
         "default diagonal Δ, update computes P♯ = KΔ); the certificates one fused pass over memory "
         "(`pcbfopt._compiled.cloud`: chunks of 4096 particles; "
         "chunk 0 swept for its maxima and then its sums, every other chunk summed in one sweep "
@@ -228,16 +229,19 @@ def report(rows: list[dict], quick: bool) -> str:
         "kernel for the counts and A_ν over the copies only). The loops are vectorised by LLVM: "
         "exp/log in plain arithmetic "
         "(`pcbfopt._compiled.vmath`, ≈ 1 ns each against libm's 6.6 ns), maxima on integer "
-        "order keys of the doubles (`_vmath.fkey`: LLVM vectorises an integer max reduction, not a float "
+        "order keys of the doubles (`_vmath.fkey`: LLVM vectorises an integer max "
+        "reduction, not a float "
         "one), 2×2/3×3 algebra in registers (`pcbfopt._compiled.tiny`), flat arrays so that "
-        "strides are compile-time constants, every chunk loop over views from index 0. What is left: per "
+        "strides are compile-time constants, every chunk loop over views from index 0. "
+        "What is left: per "
         "particle the pass evaluates 6 exponentials (the kernel families as products) and "
         "three quadratic forms, Lemma 2 (when resampling triggers) one exponential a particle "
         "and four a copy; predict and update run near the memory traffic of their arrays "
         "(their loops store strided matrices, which keeps them scalar). In this interleaved "
         "loop every cell's other columns evict the belief from the cache between repeats. "
         "Threads (prange over chunks, from `pcbfopt._compiled.observer.PARALLEL_MIN_N` "
-        "particles) gain little on this 2-vCPU VM (a trivially parallel loop runs 1.25× faster on 2 threads).",
+        "particles) gain little on this 2-vCPU VM (a trivially parallel loop runs 1.25× "
+        "faster on 2 threads).",
         "",
         "Regenerate: `python benchmarks/bench_observer.py` (or `pcbfopt bench run --suite "
         "observer`).",
