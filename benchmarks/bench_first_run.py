@@ -1,8 +1,9 @@
 """The first ``pcbfopt demo`` (empty numba cache) against a warm one, side by side (issue 12).
 
 Each repeat runs ``pcbfopt demo --quiet`` twice in fresh processes with the same new, empty
-``NUMBA_CACHE_DIR``: the first run compiles every numba kernel the demo needs (what a fresh
-``pip install ".[all]"`` sees), the second loads them from that cache. Wall time is the
+``NUMBA_CACHE_DIR``: the first run (what a fresh ``pip install ".[all]"`` sees) runs on the
+numpy paths while a background process compiles the kernels; once that has finished, the
+second run loads them from that cache. Wall time is the
 subprocess's, interpreter start and imports included. Writes ``first_run_report.md`` next to
 this script (or ``--out``) with the machine description and the load average before each run:
 the machine is shared, so the absolute numbers move with what else runs on it.
@@ -38,6 +39,27 @@ def _demo(cache: str, out: str, seeds: int) -> float:
     return wall
 
 
+def _wait_for_background_compile(cache: str) -> float:
+    """Seconds until the first run's background compile (pcbfopt.demo.compile_in_background)
+    for this cache has released its lock (it takes the lock a moment after the demo starts)."""
+    from pcbfopt import demo
+
+    before = os.environ.get("NUMBA_CACHE_DIR")
+    os.environ["NUMBA_CACHE_DIR"] = cache  # the lock's name depends on the cache directory
+    try:
+        t0 = time.perf_counter()
+        while not demo._lock_path().exists() and time.perf_counter() - t0 < 60:
+            time.sleep(0.5)
+        while demo.compiling_in_background():
+            time.sleep(1.0)
+        return time.perf_counter() - t0
+    finally:
+        if before is None:
+            os.environ.pop("NUMBA_CACHE_DIR", None)
+        else:
+            os.environ["NUMBA_CACHE_DIR"] = before
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=1)
@@ -51,11 +73,13 @@ def main(argv: list[str] | None = None) -> int:
             os.mkdir(cache)
             load_cold = os.getloadavg()[0]
             cold = _demo(cache, os.path.join(tmp, "cold"), args.seeds)
+            rest = _wait_for_background_compile(cache)
             load_warm = os.getloadavg()[0]
             warm = _demo(cache, os.path.join(tmp, "warm"), args.seeds)
-        rows.append((i + 1, cold, warm, load_cold, load_warm))
-        print(f"repeat {i + 1}: first run {cold:.1f} s, warm {warm:.1f} s "
-              f"({cold / warm:.2f}x; load {load_cold:.1f} / {load_warm:.1f})", flush=True)
+        rows.append((i + 1, cold, rest, warm, load_cold, load_warm))
+        print(f"repeat {i + 1}: first run {cold:.1f} s (+{rest:.0f} s background compile "
+              f"after it), warm {warm:.1f} s ({cold / warm:.2f}x; load {load_cold:.1f} / "
+              f"{load_warm:.1f})", flush=True)
     lines = [
         "# First run against a warm run: `pcbfopt demo`",
         "",
@@ -63,14 +87,18 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"`pcbfopt demo --quiet --seeds {args.seeds}` in a fresh process, first with an empty "
         "`NUMBA_CACHE_DIR` (every numba kernel compiled: the first run after an installation), "
-        "then again with the cache that run wrote. Wall time of the subprocess. The machine is "
+        "then again with the cache it left (the first run runs the numpy paths and compiles the "
+        "kernels in a nice-19 background process; the warm run starts once that has finished, "
+        "the column between gives how long it went on after the first run). Wall time of the "
+        "subprocess. The machine is "
         "shared with other work: the 1-minute load average before each run is given (2 cores: "
         "a load above 2 means the runs waited for a core).",
         "",
-        "| repeat | first run [s] | warm run [s] | first / warm | load (first, warm) |",
-        "|---:|---:|---:|---:|---|",
-        *[f"| {i} | {c:.1f} | {w:.1f} | {c / w:.2f}× | {lc:.1f}, {lw:.1f} |"
-          for i, c, w, lc, lw in rows],
+        "| repeat | first run [s] | background compile after it [s] | warm run [s] "
+        "| first / warm | load (first, warm) |",
+        "|---:|---:|---:|---:|---:|---|",
+        *[f"| {i} | {c:.1f} | {b:.0f} | {w:.1f} | {c / w:.2f}× | {lc:.1f}, {lw:.1f} |"
+          for i, c, b, w, lc, lw in rows],
         "",
         f"Measured {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} with "
         "`python benchmarks/bench_first_run.py`.",
