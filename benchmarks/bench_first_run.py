@@ -40,9 +40,10 @@ def _demo(cache: str, out: str, seeds: int) -> float:
 
 
 def _wait_for_background_compile(cache: str) -> float:
-    """Seconds until the first run's background compile (pcbfopt.demo.compile_in_background)
+    """Seconds until the first run's background compile
+    (pcbfopt.experiments.demo.compile_in_background)
     for this cache has released its lock (it takes the lock a moment after the demo starts)."""
-    from pcbfopt import demo
+    from pcbfopt.experiments import demo
 
     before = os.environ.get("NUMBA_CACHE_DIR")
     os.environ["NUMBA_CACHE_DIR"] = cache  # the lock's name depends on the cache directory
