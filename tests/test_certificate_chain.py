@@ -119,7 +119,7 @@ def g_inverse_ref(v, k, dM):
 
 def chain_ref(sc, z, pred, x, t, c, mode):
     """Every term of Lemma 1 recomputed; ȳ (the exact MEB centre) is taken from ``c``."""
-    ybar = np.asarray(c["chebyshev_center"])
+    ybar = np.asarray(c.chebyshev_center)
     pts = [z.xhat[j] if mode == "paper" else pred.a[j] for j in support(z)]
     D = diameter_ref(pts)
     rho_c = max(float(np.linalg.norm(p - ybar)) for p in pts)
@@ -129,7 +129,7 @@ def chain_ref(sc, z, pred, x, t, c, mode):
     else:
         m, dM = curvature_ref(z, pred, sc)
         k = m * D + dM * rho_c
-    cB = 3 if (mode == "paper" or c["bound"] == "paper") else 1
+    cB = 3 if (mode == "paper" or c.bound == "paper") else 1
     xq = sc.reference(t + sc.dt)
     return dict(ybar=ybar, D=D, rho_c=rho_c, psi=psi, k=k, dM=dM, cB=cB, e=e_ref(sc),
                 Dq=float(np.linalg.norm(xq - ybar)), xq=xq,

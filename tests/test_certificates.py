@@ -747,7 +747,7 @@ def test_certificates_numba_and_numpy_paths_agree(state, monkeypatch) -> None:
         monkeypatch.setattr(fused, "_use_numba", _cheb._HAVE_NUMBA)
         b = pcbf_step.certificates(z, pred, sc, x, t, mode=mode, beta=0.5)
         a, b = a.to_dict(), b.to_dict()
-        assert a.to_dict().keys() == b.to_dict().keys()
+        assert a.keys() == b.keys()
         for k in a:
             if isinstance(a[k], float):
                 assert b[k] == pytest.approx(a[k], rel=1e-9, abs=1e-9), k
@@ -764,12 +764,17 @@ def test_certificates_keys_and_consistency(state) -> None:
     assert SPEC_KEYS <= d.to_dict().keys()
     assert not ({"status", "u", "mu", "backend", "solve_time_s"} & d.to_dict().keys())
     assert json.loads(json.dumps(d.to_dict())) == d.to_dict()  # plain types only
+    assert list(d.to_dict()) == [f.name for f in dataclasses.fields(d)]  # SPEC §G's order
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        d.Delta_r = 0.0  # a result, not a scratch pad
+    d.to_dict()["reasons"].append("x")  # the dict is the caller's: the result is unchanged
+    assert "x" not in d.reasons
     assert d.conditional_on_y0 is True
     assert d.mode == "sound" and d.bound == "sound" and d.c_B == 1
     assert d.H_lower == pytest.approx(leakage.lower_bound(z, sc, "sound"), rel=1e-10)
     ls = leakage.log_S(z, sc)
     for nu in ("x", "r", "t", "joint"):
-        assert d[f"log_S_{nu}"] == pytest.approx(ls[nu], rel=1e-10, abs=1e-12)
+        assert getattr(d, f"log_S_{nu}") == pytest.approx(ls[nu], rel=1e-10, abs=1e-12)
     g = lemma1.chebyshev_cloud(z, pred, "sound")
     np.testing.assert_allclose(d.chebyshev_center, g.center)
     assert d.D == pytest.approx(g.diameter)
@@ -890,14 +895,14 @@ def test_feasibility_reasons() -> None:
     sc, z, pred, x, t = make_state(obs_std=0.05)
     d = pcbf_step.certificates(z, pred, sc, x, t, beta=1e-3)
     # tiny Δ: ψ is huge, nothing is certified
-    assert "privacy_radius" in d.to_dict().reasons and not d.feasible
+    assert "privacy_radius" in d.reasons and not d.feasible
     assert d.privacy_radius is None
-    assert "beta_too_small" in d.to_dict().reasons and "mu_interval_empty" in d.to_dict().reasons
+    assert "beta_too_small" in d.reasons and "mu_interval_empty" in d.reasons
     # envelope infeasible: ϱ(t1) < d̄Δt
     sc2, z2, pred2, x2, t2 = make_state(obs_std=2.0, N0=1, steps=0, zero=0)
     sc2 = sc2.with_(agent={"dbar": 5.0}, task={"envelope": {"rho0": 0.0}})
     d2 = pcbf_step.certificates(z2, pred2, sc2, x2, 0.0)
-    assert "envelope" in d2.to_dict().reasons and d2.envelope_radius < 0
+    assert "envelope" in d2.reasons and d2.envelope_radius < 0
     assert d2.mu_max < 0 or d2.D_q == 0
     # a generous observation noise and a loose envelope: feasible
     sc3, z3, pred3, x3, t3 = make_state(obs_std=3.0, N0=1, steps=2, zero=0)
@@ -906,14 +911,14 @@ def test_feasibility_reasons() -> None:
     assert d3.privacy_radius is not None
     if d3.privacy_radius >= 0:
         disjoint = d3.D_q > d3.privacy_radius + d3.envelope_radius
-        assert ("balls_disjoint" in d3.to_dict().reasons) == disjoint
+        assert ("balls_disjoint" in d3.reasons) == disjoint
     d4 = pcbf_step.certificates(z3, pred3, sc3, x3, t3, beta=d3.b + 1.0)
-    assert "barrier_below_beta" in d4.to_dict().reasons
+    assert "barrier_below_beta" in d4.reasons
     # Lemma 2 does not apply to jittered resampling; it does to systematic without jitter
     sc5, z5, pred5, x5, t5 = make_state(N0=120, resampling="systematic", jitter=0.1)
     d5 = pcbf_step.certificates(z5, pred5, sc5, x5, t5)
     assert d5.resampling_triggered
-    assert "Delta_r_uncertified" in d5.to_dict().reasons and d5.Delta_r is None
+    assert "Delta_r_uncertified" in d5.reasons and d5.Delta_r is None
     assert d5.Delta_tot is None
     sc6 = sc5.with_(observer={"jitter": 0.0})
     d6 = pcbf_step.certificates(z5, pred5, sc6, x5, t5)

@@ -126,15 +126,16 @@ def test_first_run_uses_numpy_workers_and_compiles_aside(tmp_path, capsys, monke
 
 
 def test_warm_groups_restore_the_switches():
-    from pcbfopt import _kernels, chebyshev, pcbf
+    from pcbfopt._compiled import observer as _kernels
+    from pcbfopt.pcbf import chebyshev, fused
     from pcbfopt.experiments.demo import WARMUP_GROUPS, _warm
     from pcbfopt.scenario import Scenario
 
-    before = (_kernels.enabled, pcbf._use_numba, chebyshev._use_numba)
+    before = (_kernels.enabled, fused._use_numba, chebyshev._use_numba)
     sc = Scenario.default().with_(observer={"N": 60, "N0": 30})
     for g in WARMUP_GROUPS:
         assert _warm(sc, g, ["robust"])[0] == g
-        assert (_kernels.enabled, pcbf._use_numba, chebyshev._use_numba) == before
+        assert (_kernels.enabled, fused._use_numba, chebyshev._use_numba) == before
     with pytest.raises(ParameterError, match="group"):
         _warm(sc, "all", ["robust"])
 

@@ -312,7 +312,7 @@ def test_E6_theorem2_cannot_be_iterated_on_C_beta() -> None:
     assert leakage.barrier(z1, sc) < beta
     pred1 = predict(z1, sc)
     c1 = pcbf_step.certificates(z1, pred1, sc, x + sc.dt * u, t + sc.dt, beta=beta)
-    assert "barrier_below_beta" in c1.to_dict().reasons
+    assert "barrier_below_beta" in c1.reasons
     # what does hold over the horizon: b(z_H) ≥ b(z_0) − Σ Δ_tot,k w.p. ≥ (1 − δ_f)^H
     b_H, p = theorem2.horizon_guarantee(b0, [Dtot, c1.Delta_tot], c.delta_f)
     assert b_H == pytest.approx(b0 - Dtot - c1.Delta_tot)

@@ -308,7 +308,7 @@ def test_certificates_certify_systematic_and_not_jitter() -> None:
         sc, z, pred, x, t = resampling_state(5, N=100, **obs)
         d = pcbf_step.certificates(z, pred, sc, x, t)
         assert d.resampling_triggered and d.Delta_r is None and d.Delta_tot is None
-        assert "Delta_r_uncertified" in d.to_dict().reasons
+        assert "Delta_r_uncertified" in d.reasons
         dr = lemma2.Delta_r(z, pred, sc, np.asarray(d.y0))
         assert dr.value is None and "jitter" in dr.reason
 
