@@ -127,8 +127,8 @@ def test_first_run_uses_numpy_workers_and_compiles_aside(tmp_path, capsys, monke
 
 def test_warm_groups_restore_the_switches():
     from pcbfopt._compiled import observer as _kernels
-    from pcbfopt.pcbf import chebyshev, fused
     from pcbfopt.experiments.demo import WARMUP_GROUPS, _warm
+    from pcbfopt.pcbf import chebyshev, fused
     from pcbfopt.scenario import Scenario
 
     before = (_kernels.enabled, fused._use_numba, chebyshev._use_numba)
