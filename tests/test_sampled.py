@@ -14,6 +14,8 @@ Independent references:
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -36,6 +38,7 @@ from pcbfopt.pcbf.sampled import (
     verify_step,
 )
 from pcbfopt.pcbf.sharp import barrier_sharp
+from pcbfopt.program.builder import program_from_data, step_data
 from pcbfopt.program.sampled import raised_margin, solve_sampled
 from pcbfopt.scenario import Scenario
 
@@ -254,6 +257,17 @@ def test_verify_step_default_level_and_verdict(robust):
     bad = verify_step(z, pred, sc, x=x, t=t, u=ut, rng=np.random.default_rng(9), M=100,
                       level=barrier(z, sc) + 50.0)
     assert (bad.failures, bad.p_hat, bad.p_lo, bad.verified) == (100, 0.0, 0.0, False)
+    # verified is decided on p_lo, not on p̂: 100 of 100 successes are not enough at 0.99
+    # (p_lo = 0.01^(1/100) = 0.955 < 1 − δ_f), 500 of 500 are (0.01^(1/500) = 0.9908)
+    easy = barrier(z, sc) - 50.0
+    v100 = verify_step(z, pred, sc, x=x, t=t, u=ut, rng=np.random.default_rng(9), M=100,
+                       level=easy)
+    assert (v100.p_hat, v100.verified) == (1.0, False)
+    assert v100.p_lo == pytest.approx(0.01 ** (1 / 100))
+    v500 = verify_step(z, pred, sc, x=x, t=t, u=ut, rng=np.random.default_rng(9), M=500,
+                       level=easy)
+    assert (v500.p_hat, v500.verified) == (1.0, True)
+    assert v500.p_lo == pytest.approx(0.01 ** (1 / 500))
     assert set(v.to_dict()) >= {"verified", "p_hat", "p_lo", "draws", "failures", "rounds",
                                 "margin", "seconds", "level", "confidence", "delta_f"}
 
@@ -358,3 +372,36 @@ def test_verification_is_frozen():
     v = Verification(True, 1.0, 0.99, 500, 0, 1, 0.0, 0.1, 1.0, 0.99, 0.0199, "uniform")
     with pytest.raises(AttributeError):
         v.verified = False  # type: ignore[misc]
+
+
+def test_solve_sampled_other_laws_families_and_n3(robust):
+    sc, z, pred, x, t, ut = robust
+    level = _hard_level(sc, z, pred, x, t, ut)
+    sol, v = solve_sampled(z, pred, sc, x, t, np.random.default_rng(14), level=level,
+                           disturbance="worst")
+    assert v.disturbance == "worst" and sol.u is not None
+    G, h = sol.info["sampled"]["G"], sol.info["sampled"]["h"]
+    assert np.all(G @ sol.u <= h + 1e-6 * (1 + np.abs(h)))
+    # the interpolation family: u on the segment u_t + μ(u_p − u_t), μ ∈ [0, μ_max]
+    d = step_data(z, pred, sc, x, t, privacy="sampled", family="interpolation")
+    sol, v = solve_sampled(z, pred, sc, x, t, np.random.default_rng(15),
+                           options={"family": "interpolation"})
+    assert sol.u is not None and -1e-9 <= sol.mu <= d.mu_max + 1e-9
+    assert np.allclose(sol.u, d.ut + sol.mu * (d.up - d.ut), atol=1e-6)
+    sc3 = _scenario(3)
+    z3, pred3, x3, t3, ut3 = _run(sc3)
+    sol, v = solve_sampled(z3, pred3, sc3, x3, t3, np.random.default_rng(16), M=300)
+    assert sol.u is not None and sol.u.shape == (3,) and v.draws == 300
+
+
+def test_builder_hook_for_sampled_rows(robust):
+    sc, z, pred, x, t, ut = robust
+    d = step_data(z, pred, sc, x, t, privacy="sampled")
+    with pytest.raises(ParameterError) as e:
+        program_from_data(d)
+    assert e.value.field == "rows"
+    # Δ_r does not enter the sampled program (the draws resample): no empty constraint
+    d = dataclasses.replace(d, Delta_r=None, rows=(np.array([[1.0, 0.0]]), np.array([0.5])))
+    assert d.empty_reason() is None
+    prog = program_from_data(d)
+    assert np.array_equal(prog.G, [[1.0, 0.0]]) and np.array_equal(prog.h, [0.5])

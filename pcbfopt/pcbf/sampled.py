@@ -352,7 +352,7 @@ def verify_step(
     ``disturbance`` None: the scenario's (``"uniform"`` when it has none). The statement, under
     that law of d and against the observer as configured: with confidence ``confidence`` over
     the draws, P[b(z') ≥ level | z, u] ≥ p_lo. With M draws p_lo ≤ (1 − confidence)^{1/M}, so
-    a check can only succeed when that is ≥ 1 − δ_f (M ≥ 229 at the defaults).
+    a check can only succeed when that is ≥ 1 − δ_f (M ≥ 230 at the defaults).
     """
     t0 = time.perf_counter()
     x, t, u = _check_step(z, pred, sc, x, t, u)
