@@ -405,3 +405,20 @@ def test_builder_hook_for_sampled_rows(robust):
     assert d.empty_reason() is None
     prog = program_from_data(d)
     assert np.array_equal(prog.G, [[1.0, 0.0]]) and np.array_equal(prog.h, [0.5])
+
+
+@settings(max_examples=15, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 10_000), steps=st.integers(0, 12), frac=st.floats(0.05, 1.0),
+       resampling=st.sampled_from(["paper", "systematic"]))
+def test_the_trigger_screen_never_misses_a_resampling(seed, steps, frac, resampling):
+    """Whatever the belief and N0, a draw is marked resampled iff resample() triggers on it."""
+    sc = _scenario(N=60, resampling=resampling)
+    z, pred, x, t, ut = _run(sc, steps=steps, seed=seed)
+    sc = sc.with_(observer={"N0": max(1, int(frac * 60))})
+    dr = draw_steps(z, pred, sc, x, t, ut, 25, np.random.default_rng(seed + 1))
+    for i in range(25):
+        zs = update(z, pred, dr.y[i], sc)
+        z1 = resample(zs, sc, np.random.default_rng(int(dr.seeds[i])), y=dr.y[i])
+        assert dr.resampled[i] == (z1 is not zs)
+        want = barrier(z1, sc)
+        assert dr.b_next[i] == (want if dr.resampled[i] else pytest.approx(want, abs=1e-9))
