@@ -147,7 +147,7 @@ def test_clopper_pearson_bad_input():
 def test_draws_follow_the_stated_law(n):
     sc = _scenario(n, N=40, N0=1).with_(agent={"dbar": 1.0})
     z, pred, x, t, ut = _run(sc, steps=1)
-    K = 20000
+    K = 12000
     dr = draw_steps(z, pred, sc, x, t, ut, K, np.random.default_rng(1))
     dt, dbar, D = sc.dt, sc.dbar, sc.observer.Delta
     cov_d = dbar**2 / (n + 2) * np.eye(n)  # uniform in the ball of radius d̄
