@@ -84,6 +84,10 @@ _LAZY: dict[str, str] = {
     "verify_step": "pcbf.sampled",
     "Verification": "pcbf.sampled",
     "cloud_geometry": "pcbf.chebyshev",
+    # tight certificate (SPEC §I)
+    "certify": "pcbf.certify",
+    "certify_ball": "pcbf.certify",
+    "Certificate": "pcbf.certify",
     # the step program (SPEC §F)
     "build_step": "program.builder",
     "solve_step": "program.solve",
