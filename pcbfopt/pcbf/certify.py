@@ -1,8 +1,8 @@
 """certify: a guaranteed lower bound of b♯ over a ball, by branch and bound (SPEC §I).
 
 m(Y) = min_{y ∈ Y} b♯(y), b♯(y) = b(z♯(y)), Y = B(c, R), n = 2 or 3. The ball is covered by
-boxes (cells); on a cell with expansion point y₀ (its centre, or the centre's projection on the
-sphere when that lies in the cell) and v = y − y₀ ranging over the cell, every log-likelihood is
+boxes (cells); on a cell with centre y₀ and v = y − y₀ ranging over the cell, every
+log-likelihood is
 
     ℓ_j(y) = ℓ_j(y₀) + ḡᵀv + [(g_j − ḡ)ᵀv − ½ vᵀM_j v],   g_j = M_j(a_j − y₀),
 
@@ -26,10 +26,12 @@ function is at most the circumscribed ball's). Two lower bounds on each term −
 The cell's bound of a term is the larger of the two. Barrier kinds (SPEC §C): sound = the
 largest of the four terms' lower bounds (joint, x, r, t), joint = the joint term's, paper =
 C_paper − Σ_ν log S♯_ν (the sum of the per-ν bounds, or the second-order bound of the sum,
-whichever is larger); b = H − γ. Upper values are b♯ at the cells' expansion points that lie
-in Y. The live cell with the least lower bound is split (in batches, one numpy expression per
-batch over cells and particles) until upper − lower ≤ tol or the cell budget is spent; the
-lower bound returned, the least over live (and discarded) cells, is valid whenever it stops.
+whichever is larger); b = H − γ. Upper values are b♯ at the cells' centres that lie in Y,
+at the centres' projections on the sphere for the cells that straddle it, and along a few
+projected-gradient steps from the best point found. The live cell with the least lower
+bound is split (in batches, one numpy expression per batch over cells and particles) until
+upper − lower ≤ tol or the cell budget is spent; the lower bound returned, the least over
+live (and discarded) cells, is valid whenever it stops.
 
 Exact reductions before the search: particles with w_j = 0 drop out; exact clones (equal a_j,
 M_j, c_j and kernels, as after resampling) are merged, their weights summed. Particles whose
@@ -273,13 +275,15 @@ def _cell_prep(cl: _Cloud, lo: np.ndarray, hi: np.ndarray, R: float) -> dict:
     yc = 0.5 * (lo + hi)
     nc = np.linalg.norm(yc, axis=1)
     out = nc > R
-    y0 = yc.copy()
+    y0 = yc  # the bounds expand at the centre (the smallest r₀ of the cell)
+    pt = yc.copy()  # the point of Y whose b♯ is the cell's upper value
+    proj = np.zeros(K, dtype=bool)
     if np.any(out):
         p = yc[out] * (R / nc[out])[:, None]
         inside = np.all((p >= lo[out]) & (p <= hi[out]), axis=1)
-        idx = np.flatnonzero(out)[inside]
-        y0[idx] = p[inside]
-    in_ball = np.linalg.norm(y0, axis=1) <= R * (1.0 + 1e-12)
+        proj[np.flatnonzero(out)[inside]] = True
+        pt[proj] = p[inside]
+    in_ball = ~out
     vl, vh = lo - y0, hi - y0  # ≤ 0 ≤
     m = np.maximum(-vl, vh)
     r2 = np.einsum("ki,ki->k", m, m)
@@ -295,8 +299,8 @@ def _cell_prep(cl: _Cloud, lo: np.ndarray, hi: np.ndarray, R: float) -> dict:
     # the bracket (g_j − ḡ)ᵀv − ½ vᵀ(M_j − M̄)v lies in [−dm, dp] on the cell
     dp = np.maximum(P, Q).sum(axis=2) + (0.5 * cl.dneg)[None, :] * r2[:, None]
     dm = -np.minimum(P, Q).sum(axis=2) + (0.5 * cl.dpos)[None, :] * r2[:, None]
-    return dict(K=K, y0=y0, in_ball=in_ball, vl=vl, vh=vh, r2=r2, L0=L0, G=G, m0=m0, E0=E0,
-                lse0=lse0, gbar=gbar, U=U, dp=dp, dm=dm)
+    return dict(K=K, y0=y0, in_ball=in_ball, pt=pt, proj=proj, vl=vl, vh=vh, r2=r2, L0=L0,
+                G=G, m0=m0, E0=E0, lse0=lse0, gbar=gbar, U=U, dp=dp, dm=dm)
 
 
 def _terms_reference(cl: _Cloud, c: dict, chans: tuple[int, ...]) -> dict:
@@ -424,9 +428,32 @@ def _cell_bounds(cl: _Cloud, lo: np.ndarray, hi: np.ndarray, R: float, kind: str
             lb = np.maximum(lb, C + np.maximum(lb1, lb2) - math.log1p(cl.rho[ch]))
             up = np.maximum(up, C + f)
         up = up + math.log1p(cl.rho_den)
+    up = np.where(c["in_ball"], up, np.inf)
+    if np.any(c["proj"]):
+        up[c["proj"]] = _values_at(cl, c["pt"][c["proj"]], kind, consts)
     lb = np.where(np.isnan(lb), -np.inf, lb) - gamma
-    up = np.where(c["in_ball"], up - gamma, np.inf)
-    return lb, up, y0
+    return lb, up - gamma, c["pt"]
+
+
+def _values_at(cl: _Cloud, P: np.ndarray, kind: str, consts: dict) -> np.ndarray:
+    """b♯ + γ at the rows of P from the search's particles, raised by the pruning's
+    log(1 + ρ_den) (so ≥ the b♯ of all particles): upper values at points of Y."""
+    L = cl.features(P) @ cl.W
+    m = L.max(axis=1)
+    E = np.exp(np.maximum(L - m[:, None], _FLUSH))
+    lS0 = np.log(E.sum(axis=1))
+    X = E @ cl.Kexp
+    chans = (0, 1, 2) if kind == "paper" else ((3,) if kind == "joint" else (3, 0, 1, 2))
+    f = {}
+    for ch in chans:
+        if X[:, ch].min() >= _TINY:
+            f[ch] = lS0 - np.log(X[:, ch]) - cl.mk[ch]
+        else:
+            f[ch] = (m + lS0) - _lse_rows(L + cl.LK[ch][None, :])
+    if kind == "paper":
+        return consts["paper"] + sum(f.values()) + 3.0 * math.log1p(cl.rho_den)
+    return (np.max(np.stack([consts[_CHANNELS[ch]] + f[ch] for ch in chans]), axis=0)
+            + math.log1p(cl.rho_den))
 
 
 def _children(lo: np.ndarray, hi: np.ndarray, R: float) -> tuple[np.ndarray, np.ndarray]:
