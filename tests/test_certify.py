@@ -470,3 +470,30 @@ def test_zeroth_order_bound_three_isotropic_particles(engine, n):
         T = _terms_dense(z, pred, sc, corner)
         C = -0.5 * n * LOG_E2
         assert C + float(res[0][2][0]) <= T["x"][0] + 1e-12
+
+
+@settings(max_examples=20, derandomize=True, deadline=None)
+@given(seed=st.integers(0, 10**6), n=st.sampled_from([2, 3]),
+       kind=st.sampled_from(["sound", "joint", "paper"]), h=st.sampled_from([0.01, 0.05, 0.2]),
+       engine=st.sampled_from(["fast", "reference"]))
+def test_assembled_cell_bound_is_valid(seed, n, kind, h, engine):
+    """The cell's bound of the barrier (kinds assembled, linear minimum over cell ∩ ball) is
+    ≤ b♯ at dense points of the cell ∩ ball, and its upper value is b♯ at a point of Y."""
+    rng = np.random.default_rng(seed)
+    sc = scenario(n)
+    z, pred = random_case(rng, sc, 25, 0.15)
+    c0, R = 0.05 * rng.standard_normal(n), 0.3
+    cl = cm._Cloud(z, pred, sc, c0, R, (0, 1, 2, 3), 0.0)
+    lo = rng.uniform(-R, R - h, size=(6, n))
+    hi = lo + h
+    consts = bounds_from_log_S({k: 0.0 for k in ("x", "r", "t", "joint")}, n, 1.0)
+    lb, up, pt = cm._cell_bounds(cl, lo, hi, R, kind, consts, sc.privacy.gamma, engine=engine)
+    for k in range(lo.shape[0]):
+        P = rng.uniform(lo[k], hi[k], size=(1500, n))
+        P = P[np.linalg.norm(P, axis=1) <= R]
+        if P.shape[0]:
+            assert lb[k] <= barrier_sharp(z, pred, P + c0, sc, kind=kind).min() + 1e-9
+        if np.isfinite(up[k]):
+            assert np.linalg.norm(pt[k]) <= R * (1 + 1e-12)
+            assert up[k] == pytest.approx(barrier_sharp(z, pred, pt[k] + c0, sc, kind=kind),
+                                          abs=1e-9)
