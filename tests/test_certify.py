@@ -475,7 +475,7 @@ def test_zeroth_order_bound_three_isotropic_particles(engine, n):
 @settings(max_examples=20, derandomize=True, deadline=None)
 @given(seed=st.integers(0, 10**6), n=st.sampled_from([2, 3]),
        kind=st.sampled_from(["sound", "joint", "paper"]), h=st.sampled_from([0.01, 0.05, 0.2]),
-       engine=st.sampled_from(["fast", "reference"]))
+       engine=st.sampled_from(["fast", "reference", "numba"]))
 def test_assembled_cell_bound_is_valid(seed, n, kind, h, engine):
     """The cell's bound of the barrier (kinds assembled, linear minimum over cell ∩ ball) is
     ≤ b♯ at dense points of the cell ∩ ball, and its upper value is b♯ at a point of Y."""
@@ -497,3 +497,33 @@ def test_assembled_cell_bound_is_valid(seed, n, kind, h, engine):
             assert np.linalg.norm(pt[k]) <= R * (1 + 1e-12)
             assert up[k] == pytest.approx(barrier_sharp(z, pred, pt[k] + c0, sc, kind=kind),
                                           abs=1e-9)
+
+
+
+
+@settings(max_examples=15, derandomize=True, deadline=None)
+@given(seed=st.integers(0, 10**6), n=st.sampled_from([2, 3]), h=st.sampled_from([0.005, 0.1]),
+       dead=st.sampled_from([0.0, 0.3]))
+def test_numba_sums_equal_numpy_reference(seed, n, h, dead):
+    """The compiled per-cell sums equal their numpy reference (to rounding)."""
+    from pcbfopt._optional import numba_module
+
+    if numba_module("pcbfopt._compiled.certify") is None:
+        pytest.skip("numba not available or PCBFOPT_NO_NUMBA set")
+    rng = np.random.default_rng(seed)
+    sc = scenario(n)
+    z, pred = random_case(rng, sc, 30, 0.2, dead=dead)
+    R = 0.3
+    cl = cm._Cloud(z, pred, sc, np.zeros(n), R, (0, 1, 2, 3), 0.0)
+    lo = rng.uniform(-R, R - h, size=(15, n))
+    hi = lo + h
+    a = cm._sums_numpy(cl, cm._cell_prep(cl, lo, hi, R))
+    b = cm._sums_numba(cl, cm._cell_geometry(lo, hi, R))
+    for x, y in zip(a, b, strict=True):  # signed sums cancel: tolerance of the array's scale
+        np.testing.assert_allclose(y, x, rtol=1e-11, atol=1e-12 * float(np.abs(x).max()))
+    consts = bounds_from_log_S({k: 0.0 for k in ("x", "r", "t", "joint")}, n, 1.0)
+    for kind in ("sound", "joint", "paper"):
+        f = cm._cell_bounds(cl, lo, hi, R, kind, consts, 0.0, engine="fast")
+        g = cm._cell_bounds(cl, lo, hi, R, kind, consts, 0.0, engine="numba")
+        np.testing.assert_allclose(g[0], f[0], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(g[1], f[1], rtol=1e-12, atol=1e-12)

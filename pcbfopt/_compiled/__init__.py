@@ -9,6 +9,8 @@ and ``PCBFOPT_NO_NUMBA`` is not set (see :mod:`pcbfopt._optional`).
   :mod:`pcbfopt.leakage.bounds`);
 - :mod:`~pcbfopt._compiled.chebyshev` — the MEB and diameter passes (reference: the numpy
   branches of :mod:`pcbfopt.pcbf.chebyshev`);
+- :mod:`~pcbfopt._compiled.certify` — the branch and bound's per-cell sums (reference:
+  :func:`pcbfopt.pcbf.certify._sums_numpy`);
 - :mod:`~pcbfopt._compiled.kkt` — the residual and KKT checks (reference:
   :meth:`pcbfopt.program.cone.Program._check`'s numpy path);
 - :mod:`~pcbfopt._compiled.step` — the fast path's build-and-check;

@@ -52,6 +52,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from pcbfopt._optional import numba_module
 from pcbfopt.errors import ParameterError
 from pcbfopt.leakage.bounds import bounds_from_log_S, log_kernel_matrix
 from pcbfopt.observer.belief import Belief
@@ -79,9 +80,9 @@ _FLUSH = -600.0
 #: the log-space reference.
 _TINY = 1e-250
 #: Local search for upper values: iterations, their step lengths (× R/‖∇b♯‖), and how often.
-_POLISH_STEPS = 6
+_POLISH_STEPS = 4
 _POLISH_T = 0.5 ** np.arange(12)
-_POLISH_MAX = 12
+_POLISH_MAX = 6
 
 
 # ============================================================================ result
@@ -242,6 +243,8 @@ class _Cloud:
                 lmin, lmax, Ma, ell0 = lmin[keep], lmax[keep], Ma[keep], ell0[keep]
         N = A.shape[0]
         self.N, self.n, self.index = N, n, index
+        self.A, self.M = np.ascontiguousarray(A), np.ascontiguousarray(M)
+        self.lwc = np.ascontiguousarray(lw + cc)
         self.lw, self.LK = lw, LK
         self.norm = np.maximum(np.abs(lmin), np.abs(lmax))  # ‖M_j‖
         self.Mtop = float(max(lmax.max(), 0.0)) + float(max(0.0, -lmin.min()))
@@ -267,26 +270,33 @@ class _Cloud:
         return np.concatenate([np.ones((K, 1)), Y, quad], axis=1)
 
 
-def _cell_prep(cl: _Cloud, lo: np.ndarray, hi: np.ndarray, R: float) -> dict:
-    """What both term evaluators share on cells [lo, hi] (K, n): y₀, the cell's extents, ℓ(y₀),
-    g_j(y₀), ḡ, U = g − ḡ and δ⁺, δ⁻ (module docstring), log w + ℓ(y₀) and its LSE."""
-    K, n = lo.shape
-    N = cl.N
+def _cell_geometry(lo: np.ndarray, hi: np.ndarray, R: float) -> dict:
+    """Cells [lo, hi] (K, n): centre y₀ (where the bounds expand: the smallest r₀), the
+    extents v ∈ [vl, vh] around it, r₀², and the point of Y whose b♯ is the cell's upper value
+    (the centre, or its projection on the sphere when that lies in the cell: ``proj``)."""
+    K = lo.shape[0]
     yc = 0.5 * (lo + hi)
     nc = np.linalg.norm(yc, axis=1)
     out = nc > R
-    y0 = yc  # the bounds expand at the centre (the smallest r₀ of the cell)
-    pt = yc.copy()  # the point of Y whose b♯ is the cell's upper value
+    pt = yc.copy()
     proj = np.zeros(K, dtype=bool)
     if np.any(out):
         p = yc[out] * (R / nc[out])[:, None]
         inside = np.all((p >= lo[out]) & (p <= hi[out]), axis=1)
         proj[np.flatnonzero(out)[inside]] = True
         pt[proj] = p[inside]
-    in_ball = ~out
-    vl, vh = lo - y0, hi - y0  # ≤ 0 ≤
+    vl, vh = lo - yc, hi - yc  # ≤ 0 ≤
     m = np.maximum(-vl, vh)
     r2 = np.einsum("ki,ki->k", m, m)
+    return dict(K=K, y0=yc, in_ball=~out, pt=pt, proj=proj, vl=vl, vh=vh, r2=r2)
+
+
+def _cell_prep(cl: _Cloud, lo: np.ndarray, hi: np.ndarray, R: float) -> dict:
+    """What both term evaluators share on cells [lo, hi] (K, n): y₀, the cell's extents, ℓ(y₀),
+    g_j(y₀), ḡ, U = g − ḡ and δ⁺, δ⁻ (module docstring), log w + ℓ(y₀) and its LSE."""
+    g = _cell_geometry(lo, hi, R)
+    K, n, N = g["K"], lo.shape[1], cl.N
+    y0, vl, vh, r2 = g["y0"], g["vl"], g["vh"], g["r2"]
     L0 = cl.features(y0) @ cl.W  # log w_j + ℓ_j(y₀), (K, N)
     G = cl.Ma[None, :, :] - (y0 @ cl.Mflat_T).reshape(K, N, n)  # g_j(y₀) = M_j(a_j − y₀)
     m0 = L0.max(axis=1)
@@ -299,8 +309,8 @@ def _cell_prep(cl: _Cloud, lo: np.ndarray, hi: np.ndarray, R: float) -> dict:
     # the bracket (g_j − ḡ)ᵀv − ½ vᵀ(M_j − M̄)v lies in [−dm, dp] on the cell
     dp = np.maximum(P, Q).sum(axis=2) + (0.5 * cl.dneg)[None, :] * r2[:, None]
     dm = -np.minimum(P, Q).sum(axis=2) + (0.5 * cl.dpos)[None, :] * r2[:, None]
-    return dict(K=K, y0=y0, in_ball=in_ball, pt=pt, proj=proj, vl=vl, vh=vh, r2=r2, L0=L0,
-                G=G, m0=m0, E0=E0, lse0=lse0, gbar=gbar, U=U, dp=dp, dm=dm)
+    g.update(L0=L0, G=G, m0=m0, E0=E0, lse0=lse0, gbar=gbar, U=U, dp=dp, dm=dm)
+    return g
 
 
 def _terms_reference(cl: _Cloud, c: dict, chans: tuple[int, ...]) -> dict:
@@ -330,11 +340,11 @@ def _terms_reference(cl: _Cloud, c: dict, chans: tuple[int, ...]) -> dict:
     return res
 
 
-def _terms_fast(cl: _Cloud, c: dict, chans: tuple[int, ...]) -> dict | None:
-    """:func:`_terms_reference` with three exponentials a (cell, particle) pair: the kernels
-    enter as one matrix product of channel-free arrays with k_{ν,j}/max_j k_{ν,j}, and
-    ‖g_j − ĝ_ν‖ ≤ ‖g_j − ḡ‖ + ‖ĝ_ν − ḡ‖ in the cross term of H (H ≥ the reference's).
-    None when a kernel-weighted sum underflows (the caller then takes the reference)."""
+def _sums_numpy(cl: _Cloud, c: dict) -> tuple:
+    """The fast path's sums over the particles as numpy expressions over (cells × particles):
+    (m0, S0, ḡ, m0p, m0m, Σ E0m, Σ E0p ‖M_j − M̄‖, X), X[k, f, ν] = Σ_j F_f[k, j] k_{ν,j}/max k_ν
+    for the channel-free arrays F of :func:`_terms_fast` (the reference of
+    :func:`pcbfopt._compiled.certify.cell_sums`)."""
     K, n = c["K"], cl.n
     E0, G, U, dp, dm, m0 = c["E0"], c["G"], c["U"], c["dp"], c["dm"], c["m0"]
     L0 = c["L0"]
@@ -344,7 +354,6 @@ def _terms_fast(cl: _Cloud, c: dict, chans: tuple[int, ...]) -> dict | None:
     Tm = L0 - dm
     m0m = Tm.max(axis=1)
     E0m = np.exp(np.maximum(Tm - m0m[:, None], _FLUSH))
-    den_lo = m0m + np.log(E0m.sum(axis=1))
     U2 = np.einsum("kji,kji->kj", U, U)
     normr = cl.norm[None, :] * np.sqrt(c["r2"])[:, None]
     F = np.empty((K, 2 * n + 8, cl.N))
@@ -359,16 +368,38 @@ def _terms_fast(cl: _Cloud, c: dict, chans: tuple[int, ...]) -> dict | None:
     F[:, 6 + 2 * n] = E0p * cl.dnorm[None, :]
     F[:, 7 + 2 * n] = E0m
     X = (F.reshape(-1, cl.N) @ cl.Kexp).reshape(K, 2 * n + 8, 4)
+    return (m0, E0.sum(axis=1), c["gbar"], m0p, m0m, E0m.sum(axis=1), E0p @ cl.dnorm, X)
+
+
+def _sums_numba(cl: _Cloud, g: dict) -> tuple:
+    """:func:`_sums_numpy` by the compiled kernel (from the cells' geometry alone)."""
+    from pcbfopt._compiled import certify as _k
+
+    return _k.cell_sums(g["y0"], g["vl"], g["vh"], g["r2"], cl.A, cl.M, cl.lwc, cl.dneg,
+                        cl.dpos, cl.norm, cl.dnorm, cl.Kexp, _FLUSH)
+
+
+def _terms_fast(cl: _Cloud, c: dict, chans: tuple[int, ...], sums: tuple | None = None,
+                ) -> dict | None:
+    """:func:`_terms_reference` with three exponentials a (cell, particle) pair: the kernels
+    enter as one matrix product of channel-free arrays with k_{ν,j}/max_j k_{ν,j}, and
+    ‖g_j − ĝ_ν‖ ≤ ‖g_j − ḡ‖ + ‖ĝ_ν − ḡ‖ in the cross term of H (H ≥ the reference's).
+    ``sums`` from :func:`_sums_numba` (default: :func:`_sums_numpy` of the prepared cells).
+    None when a kernel-weighted sum underflows (the caller then takes the reference)."""
+    n = cl.n
+    m0, S0, gbar, m0p, m0m, den, hM0, X = _sums_numpy(cl, c) if sums is None else sums
+    lse0 = m0 + np.log(S0)
+    den_lo = m0m + np.log(den)
     with np.errstate(divide="ignore", over="ignore"):
-        hMs = np.exp(m0p - den_lo) * (E0p @ cl.dnorm)  # Σ_j w♯⁺_j ‖M_j − M̄‖
+        hMs = np.exp(m0p - den_lo) * hM0  # Σ_j w♯⁺_j ‖M_j − M̄‖
     res = {}
     for ch in chans:
         Sv, Ap, Am = X[:, 0, ch], X[:, 1 + n, ch], X[:, 7 + 2 * n, ch]
         if min(Sv.min(), Ap.min(), Am.min()) < _TINY:
             return None
         mk = cl.mk[ch]
-        f = c["lse0"] - (m0 + np.log(Sv) + mk)
-        e = X[:, 1:1 + n, ch] / Sv[:, None] - c["gbar"]
+        f = lse0 - (m0 + np.log(Sv) + mk)
+        e = X[:, 1:1 + n, ch] / Sv[:, None] - gbar
         num_hi = m0p + np.log(Ap) + mk
         num_lo = m0m + np.log(Am) + mk
         lb1 = den_lo - num_hi
@@ -395,12 +426,20 @@ def _cell_bounds(cl: _Cloud, lo: np.ndarray, hi: np.ndarray, R: float, kind: str
     cells and particles; the formulas are the module docstring's. ``engine`` "fast" (falls
     back to the reference where a sum underflows) or "reference".
     """
-    c = _cell_prep(cl, lo, hi, R)
-    K, y0, vl, vh, r2 = c["K"], c["y0"], c["vl"], c["vh"], c["r2"]
     chans = (0, 1, 2) if kind == "paper" else ((3,) if kind == "joint" else (3, 0, 1, 2))
-    res = _terms_fast(cl, c, chans) if engine == "fast" else None
+    res = None
+    if engine == "numba":
+        c = _cell_geometry(lo, hi, R)
+        res = _terms_fast(cl, c, chans, _sums_numba(cl, c))
+        if res is None:
+            c = _cell_prep(cl, lo, hi, R)
+    else:
+        c = _cell_prep(cl, lo, hi, R)
+        if engine == "fast":
+            res = _terms_fast(cl, c, chans)
     if res is None:
         res = _terms_reference(cl, c, chans)
+    K, y0, vl, vh, r2 = c["K"], c["y0"], c["vl"], c["vh"], c["r2"]
 
     def linmin(grad: np.ndarray) -> np.ndarray:
         box = np.minimum(grad * vl, grad * vh).sum(axis=1)
@@ -539,19 +578,22 @@ def certify_ball(
     gamma = sc.privacy.gamma
 
     per = max(1, _BATCH_ELEMS // max(1, cl.N * n))  # cells per evaluation chunk
+    engine = "numba" if numba_module("pcbfopt._compiled.certify") is not None else "fast"
 
     def evaluate(lo, hi):
         lbs, ups, ys = [], [], []
         for k0 in range(0, lo.shape[0], per):
-            a, b_, y = _cell_bounds(cl, lo[k0:k0 + per], hi[k0:k0 + per], R, kind, consts, gamma)
+            a, b_, y = _cell_bounds(cl, lo[k0:k0 + per], hi[k0:k0 + per], R, kind, consts, gamma,
+                                    engine=engine)
             lbs.append(a)
             ups.append(b_)
             ys.append(y)
         return np.concatenate(lbs), np.concatenate(ups), np.concatenate(ys)
 
     def polish(y: np.ndarray, val: float) -> tuple[np.ndarray, float]:
-        """A few projected-gradient steps on the exact b♯ from y (shifted coordinates), all
-        step lengths of one iteration in one call: better upper values (any point of Y is)."""
+        """A few projected-gradient steps on b♯ from y (shifted coordinates; the exact
+        gradient, the search's upper values), all step lengths of one iteration in one call:
+        better upper values (any point of Y gives one)."""
         for _ in range(_POLISH_STEPS):
             g = barrier_sharp_gradient(z, pred, y + c, sc, kind=kind)
             gn = float(np.linalg.norm(g))
@@ -560,7 +602,7 @@ def certify_ball(
             Y = y[None, :] - (R / gn) * _POLISH_T[:, None] * g[None, :]
             nr = np.linalg.norm(Y, axis=1)
             Y = np.where((nr > R)[:, None], Y * (R / np.maximum(nr, 1e-300))[:, None], Y)
-            v = barrier_sharp(z, pred, Y + c, sc, kind=kind)
+            v = _values_at(cl, Y, kind, consts) - gamma  # ≥ b♯ at the points of Y
             i = int(np.argmin(v))
             if not v[i] < val:
                 break
@@ -572,8 +614,7 @@ def certify_ball(
     lb, up, y0 = evaluate(lo, hi)
     cells = 1
     best_i = int(np.argmin(up))
-    ybest, U = polish(y0[best_i].copy(), float(barrier_sharp(z, pred, y0[best_i] + c, sc,
-                                                                kind=kind)))
+    ybest, U = polish(y0[best_i].copy(), float(up[best_i]))
     polishes = 1
     floor = math.inf  # least lower bound of the discarded cells
     prune_at = 0.5 * tol
@@ -598,8 +639,7 @@ def certify_ball(
             if cup[i] < U:
                 U, ybest = float(cup[i]), cy[i].copy()
                 if polishes < _POLISH_MAX:
-                    exact = float(barrier_sharp(z, pred, ybest + c, sc, kind=kind))
-                    ybest, U = polish(ybest, exact)
+                    ybest, U = polish(ybest, U)
                     polishes += 1
             lo, hi = np.concatenate([lo, clo]), np.concatenate([hi, chi])
             lb = np.concatenate([lb, clb])
