@@ -143,3 +143,15 @@ def test_architecture_doc_lists_every_module():
     have = {m for m in MODULES if m != "pcbfopt"}
     assert sorted(have - listed) == [], "modules missing from docs/architecture.md"
     assert sorted(listed - have) == [], "docs/architecture.md lists modules that do not exist"
+
+
+def test_pyproject_ships_every_subpackage():
+    """A plain ``pip install .`` installs only the packages pyproject lists."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "packages"])
+    have = {"pcbfopt." + ".".join(p.parent.relative_to(PKG).parts)
+            for p in PKG.rglob("__init__.py")
+            if p.parent != PKG and p.parent.relative_to(PKG).parts[0] != "solvers"}
+    assert {"pcbfopt", "pcbfopt.solvers"} | have == listed
