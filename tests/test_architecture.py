@@ -155,3 +155,23 @@ def test_pyproject_ships_every_subpackage():
             for p in PKG.rglob("__init__.py")
             if p.parent != PKG and p.parent.relative_to(PKG).parts[0] != "solvers"}
     assert {"pcbfopt", "pcbfopt.solvers"} | have == listed
+
+
+def test_every_public_name_resolves():
+    """``po.<name>`` for every name of ``pcbfopt.__all__`` (the lazy table must follow the
+    modules when code moves; SPEC §A's names are fixed)."""
+    import pcbfopt as po
+
+    spec_a = {"Scenario", "Belief", "predict", "update", "resample", "step", "lower_bound",
+              "barrier", "upper_bound", "exact_kl", "chebyshev_center", "certificates",
+              "build_step", "solve_step", "Program", "solvers", "analyse", "certify",
+              "verify_step", "psi", "kappa_n", "increment_bound", "E_pi_gamma", "Delta_b",
+              "Delta_r", "mu_max", "mu_interval"}
+    assert spec_a <= set(po.__all__)
+    broken = []
+    for name in po.__all__:
+        try:
+            getattr(po, name)
+        except Exception as exc:  # noqa: BLE001 - collect every broken name
+            broken.append(f"{name}: {type(exc).__name__}: {exc}")
+    assert not broken, broken
