@@ -77,7 +77,6 @@ NATIVE = ("daqp", "clarabel")
 
 _EMPTY = np.zeros(0)
 _EMPTY.setflags(write=False)
-_ADD = np.add.reduce  # the ufunc reduction without ndarray.sum's Python wrapper
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
@@ -283,7 +282,7 @@ class StepQP(StepSolver):
                 G = np.vstack((Gl, rows.Aall))
             v = np.concatenate(([r for _, r in balls], *(c for c, _ in balls)))
             np.matmul(rows.K, v, out=bu[n + lin:])
-            finite = math.isfinite(float(_ADD(bu[n:])) + float(_ADD(q)))
+            finite = math.isfinite(float(bu[n:].sum()) + float(q.sum()))
         h = bu[n:]
         if not finite:
             return solve_data(d, solver=self._solver)  # raises the normal path's ProgramError

@@ -39,7 +39,6 @@ if TYPE_CHECKING:
 __all__ = ["Status", "Solution", "OPTIMAL_TOL", "DUAL_TOL", "GAP_TOL", "KKT_TOL",
            "kkt_residual"]
 
-_ND = np.ndarray
 _F64 = np.dtype(np.float64)
 
 OPTIMAL_TOL = 1e-6
@@ -211,7 +210,7 @@ class Solution:
         status = raw_status if raw_status.__class__ is Status else Status(raw_status)
         xv: np.ndarray | None = None
         if x is not None and status is not Status.infeasible and status is not Status.error:
-            if x.__class__ is _ND and x.dtype is _F64 and x.ndim == 1 and x.flags.owndata:
+            if x.__class__ is np.ndarray and x.dtype is _F64 and x.ndim == 1 and x.flags.owndata:
                 xv = x  # the common case: a fresh float vector, taken as it is
             else:
                 xv = np.asarray(x, dtype=float)
