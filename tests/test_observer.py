@@ -430,7 +430,9 @@ def test_prediction_forms_its_prior_covariance_when_read():
     z = random_belief(sc, np.random.default_rng(12))
     y = np.array([0.1, -0.2, 0.3])
     p1, p2 = predict(z, sc), predict(z, sc)
-    if po._kernels.enabled():
+    from pcbfopt._compiled import observer as _kernels
+
+    if _kernels.enabled():
         assert isinstance(p1.__dict__["_Pminus"], ScaledPrior)
     u1 = update(z, p1, y, sc)
     np.testing.assert_allclose(p2.Pminus, _predict_numpy(z, sc, None).Pminus, rtol=1e-13)
