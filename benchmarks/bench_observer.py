@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import describe_machine  # noqa: E402
 
 import pcbfopt as po  # noqa: E402
-from pcbfopt import _kernels  # noqa: E402
+from pcbfopt._compiled import observer as _kernels  # noqa: E402
 from pcbfopt.observer.filter import predict, resample, update  # noqa: E402
 from pcbfopt.pcbf.chebyshev import chebyshev_center  # noqa: E402
 from pcbfopt.pcbf.step import certificates  # noqa: E402

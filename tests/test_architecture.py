@@ -175,3 +175,16 @@ def test_every_public_name_resolves():
         except Exception as exc:  # noqa: BLE001 - collect every broken name
             broken.append(f"{name}: {type(exc).__name__}: {exc}")
     assert not broken, broken
+
+
+@pytest.mark.parametrize("script", sorted(p.name for p in (ROOT / "benchmarks").glob("*.py")))
+def test_benchmark_scripts_import(script):
+    """The benchmarks are not run by the suite (minutes each); their imports are, so that a
+    moved module cannot break one silently."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"_bench_{script[:-3]}",
+                                                  ROOT / "benchmarks" / script)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert script.startswith("bench_") <= callable(getattr(mod, "main", None)), script
