@@ -173,19 +173,7 @@ def cmd_step(args) -> int:
     JSON has it under ``ran_on``."""
     from pcbfopt.analysis.report import step_report
 
-    info = None
-    if args.belief is None:
-        from pcbfopt.experiments.builtin import describe_builtin
-
-        sc, z, pred, x, t, info = _builtin_inputs(args)
-        print(f"pcbfopt step: {describe_builtin(info, args.scenario)}", file=sys.stderr)
-    else:
-        if args.state is None or args.time is None:
-            from pcbfopt.errors import ParameterError
-
-            raise ParameterError.of("--belief", args.belief,
-                                    "with --state X and --time T (or neither: the built-in run)")
-        sc, z, pred, x, t = _step_inputs(args)
+    sc, z, pred, x, t, info = _one_step_inputs(args, "step")
     out = step_report(z, pred, sc, x=x, t=t, backend=sc.solver.backend)
     if info is not None:
         out["ran_on"] = info
@@ -222,6 +210,22 @@ def _builtin_inputs(args):
     return sc, z, pred, x, t, info
 
 
+def _one_step_inputs(args, command: str):
+    """(sc, z, pred, x, t, info) of a one-step command: from ``--belief --state --time`` (info
+    None), or without them the built-in run's step (:func:`_builtin_inputs`; a line on stderr
+    says what it ran on, info describes it)."""
+    if args.belief is None:
+        from pcbfopt.experiments.builtin import describe_builtin
+
+        sc, z, pred, x, t, info = _builtin_inputs(args)
+        print(f"pcbfopt {command}: {describe_builtin(info, args.scenario)}", file=sys.stderr)
+        return sc, z, pred, x, t, info
+    if args.state is None or args.time is None:
+        raise ParameterError.of("--belief", args.belief,
+                                "with --state X and --time T (or neither: the built-in run)")
+    return (*_step_inputs(args), None)
+
+
 def cmd_feasibility(args) -> int:
     """``pcbfopt feasibility``: :func:`pcbfopt.analysis.feasibility.analyse` of one step. Without
     ``--belief`` (and ``--state``), of the scenario's seeded tracking run at ``--time`` (default
@@ -231,19 +235,7 @@ def cmd_feasibility(args) -> int:
     With ``--belief`` it writes files only when ``--out`` is given."""
     from pcbfopt.analysis.feasibility import analyse
 
-    info = None
-    if args.belief is None:
-        sc, z, pred, x, t, info = _builtin_inputs(args)
-        from pcbfopt.experiments.builtin import describe_builtin
-
-        print(f"pcbfopt feasibility: {describe_builtin(info, args.scenario)}", file=sys.stderr)
-    else:
-        if args.state is None or args.time is None:
-            from pcbfopt.errors import ParameterError
-
-            raise ParameterError.of("--belief", args.belief,
-                                    "with --state X and --time T (or neither: the built-in run)")
-        sc, z, pred, x, t = _step_inputs(args)
+    sc, z, pred, x, t, info = _one_step_inputs(args, "feasibility")
     rep = analyse(z, pred, sc, x=x, t=t, beta=args.beta)
     doc = rep.to_dict()
     if info is not None:

@@ -26,11 +26,11 @@ import numpy as np
 from scipy.stats import beta as _beta
 
 from pcbfopt.errors import ParameterError
-from pcbfopt.leakage.bounds import barrier, bounds_from_log_S, log_kernel_matrix, log_S_batch
+from pcbfopt.leakage.bounds import barrier, log_kernel_matrix
 from pcbfopt.observer.filter import resample, update
 from pcbfopt.params import check_point
 from pcbfopt.pcbf.common import _check_real, _check_unit, _check_zp, bound_kind
-from pcbfopt.pcbf.sharp import _sharp_rows, barrier_sharp_gradient
+from pcbfopt.pcbf.sharp import _barrier_of_rows, _sharp_rows, barrier_sharp_gradient
 from pcbfopt.pcbf.theorem2 import delta_f as _delta_f
 
 if TYPE_CHECKING:
@@ -201,11 +201,7 @@ def _sharp_and_neff(z: Belief, pred: Prediction, Y: np.ndarray, sc: Scenario, ki
     bs = np.empty(Y.shape[0])
     q = np.empty(Y.shape[0])
     for sl, lw in _sharp_rows(z, pred, Y):
-        S = log_S_batch(lw, L4)
-        bd = bounds_from_log_S(
-            {"x": S[:, 0], "r": S[:, 1], "t": S[:, 2], "joint": S[:, 3]}, sc.n, sc.observer.sigma_x
-        )
-        bs[sl] = np.asarray(bd[kind]) - sc.privacy.gamma
+        bs[sl] = _barrier_of_rows(lw, L4, sc, kind)
         m = lw.max(axis=1, keepdims=True)
         e = np.exp(lw - m)
         s1 = e.sum(axis=1)

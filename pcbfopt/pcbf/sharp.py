@@ -52,12 +52,18 @@ def barrier_sharp(
     L4 = log_kernel_matrix(z.x, z.r, z.t, sc)
     out = np.empty(Y.shape[0])
     for sl, lw in _sharp_rows(z, pred, Y):
-        S = log_S_batch(lw, L4)
-        bd = bounds_from_log_S(
-            {"x": S[:, 0], "r": S[:, 1], "t": S[:, 2], "joint": S[:, 3]}, sc.n, sc.observer.sigma_x
-        )
-        out[sl] = np.asarray(bd[kind]) - sc.privacy.gamma
+        out[sl] = _barrier_of_rows(lw, L4, sc, kind)
     return float(out[0]) if single else out
+
+
+def _barrier_of_rows(lw: np.ndarray, L4: np.ndarray, sc: Scenario, kind: str) -> np.ndarray:
+    """b♯ for a chunk of rows of log-weights ``lw`` (K, N) (unnormalised log w♯ at K points):
+    the bound of kind ``kind`` from the four log-sums with the kernel rows ``L4``, minus γ."""
+    S = log_S_batch(lw, L4)
+    bd = bounds_from_log_S(
+        {"x": S[:, 0], "r": S[:, 1], "t": S[:, 2], "joint": S[:, 3]}, sc.n, sc.observer.sigma_x
+    )
+    return np.asarray(bd[kind]) - sc.privacy.gamma
 
 
 def _softmax_rows(A: np.ndarray) -> np.ndarray:
