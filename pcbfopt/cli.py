@@ -621,20 +621,57 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_audit)
 
-    p = sub.add_parser("bench", help="benchmarks: run, report, plot, generate the problem sets")
-    p.add_argument("action", choices=["run", "report", "plot", "generate"])
+    p = sub.add_parser(
+        "bench", help="solver benchmark: every installed backend on your problem files or "
+        "the built-in step programs; results and report under --out",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=(
+            "The solver benchmark (qpbenchmark's metrics: success rate, shifted geometric mean\n"
+            "of the runtime, primal/dual residuals, duality gap, cost error against a reference,\n"
+            "wrong-optimal count; build and solve time apart; warm start where a backend has it).\n"
+            "\n"
+            "  generate  write the built-in problem sets (step programs) to OUT/problems\n"
+            "  run       solve every problem with every backend x accuracy x start; one CSV row\n"
+            "            each, appended to OUT/results (built-in sets) or OUT/results-<folder>\n"
+            "            (--programs FOLDER); a rerun runs only the missing rows. Then writes\n"
+            "            report.md, summary.json and PNGs there. The input folder is only read.\n"
+            "  report    rewrite and print report.md of those results\n"
+            "  plot      redraw the PNGs of those results\n"
+            "\n"
+            "--programs FOLDER accepts pcbfopt program files (Program.save),\n"
+            "qpsolvers.Problem.save files, .npz files with keys P, q, G, h, A, b, lb, ub\n"
+            "(any sensible subset) and Maros-Meszaros .mat files (as qpbenchmark reads them);\n"
+            "each other file gets one line saying so. Sparse files stay sparse for backends\n"
+            "that take sparse matrices; a dense-only backend on a problem too large to densify\n"
+            "is a skipped row, with its reason.\n"
+            "\n"
+            "examples:\n"
+            "  pcbfopt bench run --programs ~/my_qps --out bench-out\n"
+            "  pcbfopt bench generate --out bench-out\n"
+            "  pcbfopt bench run --out bench-out --quick"),
+    )
+    p.add_argument("action", choices=["run", "report", "plot", "generate"],
+                   help="see above")
     p.add_argument("--suite", choices=["programs", "observer", "solvers", "maps", "all"],
-                   default="all", help="programs: the solver benchmark on step programs")
-    p.add_argument("--out", default="benchmarks", help="the benchmarks folder of a checkout")
-    p.add_argument("--quick", action="store_true", help="fewer repeats and sizes")
-    p.add_argument("--programs", help="a folder of your own .npz programs (Program.save) or "
-                   "of sets of them, instead of benchmarks/problems")
-    p.add_argument("--results", help="results folder (default benchmarks/results)")
-    p.add_argument("--set", nargs="+", help="only these problem sets")
+                   default="programs",
+                   help="programs (default): the solver benchmark; observer, solvers, maps: the "
+                   "scripts of a source checkout (then --out is its benchmarks/ folder); all: "
+                   "every suite")
+    p.add_argument("--out", default="pcbfopt-out/bench", metavar="OUT",
+                   help="output folder: OUT/problems (generated sets), OUT/results or "
+                   "OUT/results-<folder> (default pcbfopt-out/bench)")
+    p.add_argument("--quick", action="store_true",
+                   help="a smoke run: 3 problems per set, one timed solve (generate: 3 per set)")
+    p.add_argument("--programs", metavar="FOLDER",
+                   help="your own problem files (formats above), or a folder of such folders; "
+                   "only read")
+    p.add_argument("--results", metavar="DIR", help="results folder instead of the default")
+    p.add_argument("--set", nargs="+", help="only these problem sets (folder names)")
     p.add_argument("--backend", nargs="+", help="only these backends (cvxpy: the baseline)")
     p.add_argument("--accuracy", nargs="+", choices=["low", "mid", "high"],
                    help="accuracy levels: low 1e-3, mid 1e-6, high 1e-9 (default all)")
-    p.add_argument("--start", nargs="+", choices=["cold", "warm"], help="default both")
+    p.add_argument("--start", nargs="+", choices=["cold", "warm"],
+                   help="default both (warm: consecutive steps of a set with a manifest)")
     p.add_argument("--time-limit", type=float, default=2.0, help="seconds per solve")
     p.add_argument("--repeats", type=int, default=3, help="timed solves per row (median)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -1,7 +1,6 @@
-"""Problem sets of the solver benchmark: step programs saved as ``.npz`` (issue 15, item 1).
+"""Problem sets of the solver benchmark: folders of problem files (``.npz``, ``.mat``).
 
-A *set* is a folder of :meth:`pcbfopt.program.cone.Program.save` files (the Program format,
-read with :meth:`~pcbfopt.program.cone.Program.load`) plus an optional ``manifest.json``:
+A *set* is a folder of problem files plus an optional ``manifest.json``:
 
 .. code-block:: json
 
@@ -12,11 +11,13 @@ read with :meth:`~pcbfopt.program.cone.Program.load`) plus an optional ``manifes
 (:func:`pcbfopt.analysis.feasibility.analyse_data`, ``program_feasible``) where it knows it, else
 null; ``prev`` names the program of the previous control step (consecutive sets: a warm start
 starts from the previous step's solution), null for the first step and for independent sets.
-A folder without a manifest (the user's own programs) is read as one independent set named
-after the folder, every ``*.npz`` a program of kind ``cone`` or ``qp`` by its content.
+A folder without a manifest (the user's own problems) is read as one independent set named
+after the folder: every file in a format of :mod:`pcbfopt.bench.formats` is a problem (its
+format, sizes and sparsity in :attr:`ProblemEntry.info`); every other file is a
+:class:`Rejected` entry of the set, with its reason and what is accepted.
 
-:func:`generate_sets` writes the built-in sets (SPEC §F programs along closed-loop runs of the
-default scenario and its n = 3 variant, :func:`pcbfopt.experiments.builtin.simulated_states`):
+:func:`generate_sets` writes the built-in sets: step programs along closed-loop runs of the
+default scenario and its n = 3 variant (:func:`pcbfopt.experiments.builtin.simulated_states`):
 privacy certified, linearised (track and privacy objectives, input box, interpolation
 family, robust margin), sampled (K = 100 and 1000 rows of
 :func:`pcbfopt.pcbf.sampled.sampled_rows`) and tight (when the builder knows it); exact cones
@@ -39,11 +40,21 @@ from typing import Any
 
 import numpy as np
 
+from pcbfopt.bench.formats import (
+    ACCEPTED,
+    QP,
+    SUFFIXES,
+    ProblemInfo,
+    UnsupportedFile,
+    problem_info,
+    read_problem,
+)
 from pcbfopt.errors import ParameterError
 from pcbfopt.program.cone import Program
 
-__all__ = ["ProblemEntry", "ProblemSet", "SetSpec", "SET_SPECS", "load_sets", "program_kind",
-           "generate_sets", "save_program", "scenario_for"]
+__all__ = ["ProblemEntry", "ProblemSet", "Rejected", "SetSummary", "summarise_set", "SetSpec",
+           "SET_SPECS", "load_sets", "program_kind", "info_kind", "generate_sets", "save_program",
+           "scenario_for"]
 
 #: Rows of a QP above which a program is of kind ``qp-large`` (m = 128 polytopes, K = 1000).
 LARGE_ROWS = 64
@@ -59,6 +70,20 @@ class ProblemEntry:
     expected: str | None = None  # "feasible" / "infeasible" (the analyser), or None
     prev: str | None = None  # name of the previous step's program (warm start), or None
     meta: dict = field(default_factory=dict)
+    info: ProblemInfo | None = None  # format, sizes, sparsity (a user's file); None: built-in
+
+
+@dataclass(frozen=True)
+class Rejected:
+    """A file of a user's folder that is not a problem in an accepted format."""
+
+    path: Path
+    reason: str
+
+    @property
+    def line(self) -> str:
+        """The one line that says so, and what is accepted."""
+        return f"skipped {self.path}: {self.reason}; {ACCEPTED}"
 
 
 @dataclass(frozen=True)
@@ -70,15 +95,81 @@ class ProblemSet:
     kind: str
     description: str
     programs: tuple[ProblemEntry, ...]
+    rejected: tuple[Rejected, ...] = ()
+    user: bool = False  # a user's folder (no manifest)
 
 
-def program_kind(p: Program) -> str:
+def program_kind(p: Program | QP) -> str:
     """``cone`` (second-order cones) or ``qp`` (linear constraints only), with ``-large`` when
     the program has more than :data:`LARGE_ROWS` linear rows (128-facet polytopes, the K = 100
     and 1000 sampled rows)."""
     rows = p.n_in + p.n_eq
-    base = "cone" if p.cones else "qp"
+    base = "cone" if isinstance(p, Program) and p.cones else "qp"
     return f"{base}-large" if rows > LARGE_ROWS else base
+
+
+def info_kind(info: ProblemInfo) -> str:
+    """:func:`program_kind` from a :class:`ProblemInfo`."""
+    base = "cone" if info.n_cones else "qp"
+    return f"{base}-large" if info.n_in + info.n_eq > LARGE_ROWS else base
+
+
+def _problem_files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SUFFIXES)
+
+
+def _user_set(folder: Path) -> ProblemSet:
+    entries, rejected = [], []
+    stems = [f.stem for f in _problem_files(folder)]
+    for f in sorted(folder.iterdir()):
+        if not f.is_file() or f.name.startswith(".") or f.name == "manifest.json":
+            continue
+        try:
+            p = read_problem(f)
+        except UnsupportedFile as exc:
+            rejected.append(Rejected(f, exc.reason))
+            continue
+        name = f.stem if stems.count(f.stem) == 1 else f.name  # X.npz and X.mat: both names
+        entries.append(ProblemEntry(folder.name, name, f, info=problem_info(p)))
+    kinds = {info_kind(e.info) for e in entries if e.info is not None}
+    kind = kinds.pop() if len(kinds) == 1 else "mixed"
+    return ProblemSet(folder.name, folder, kind, f"the problems of {folder}", tuple(entries),
+                      tuple(rejected), user=True)
+
+
+@dataclass(frozen=True)
+class SetSummary:
+    """What a report says of a user's set, in the user's terms (written to ``run.json``)."""
+
+    folder: str
+    problems: int
+    rejected: int
+    formats: dict[str, int]
+    variables: tuple[int, int]  # smallest, largest
+    rows: tuple[int, int]  # equalities + inequalities, smallest and largest
+    bounds: int  # problems with finite bounds
+    cones: int  # problems with second-order cones
+    sparse: int  # problems stored sparse
+    nnz: tuple[int, int]
+    density: tuple[float, float]  # nnz of P, G, A over their dense size
+
+
+def summarise_set(s: ProblemSet) -> SetSummary | None:
+    """The :class:`SetSummary` of a user's set (None for a built-in one)."""
+    infos = [e.info for e in s.programs if e.info is not None]
+    if not infos:
+        return None
+    fmts: dict[str, int] = {}
+    for i in infos:
+        fmts[i.fmt.value] = fmts.get(i.fmt.value, 0) + 1
+    rows = [i.n_eq + i.n_in for i in infos]
+    dens = [i.density for i in infos if math.isfinite(i.density)] or [math.nan]
+    return SetSummary(str(s.folder), len(infos), len(s.rejected), fmts,
+                      (min(i.nv for i in infos), max(i.nv for i in infos)), (min(rows), max(rows)),
+                      sum(i.n_bounds > 0 for i in infos), sum(i.n_cones > 0 for i in infos),
+                      sum(i.sparse for i in infos), (min(i.nnz for i in infos),
+                                                     max(i.nnz for i in infos)),
+                      (min(dens), max(dens)))
 
 
 def _read_set(folder: Path) -> ProblemSet:
@@ -100,24 +191,24 @@ def _read_set(folder: Path) -> ProblemSet:
                 meta={k: v for k, v in rec.items() if k not in ("file", "expected", "prev")}))
         return ProblemSet(name, folder, str(data.get("kind", "")), str(data.get("description", "")),
                           tuple(entries))
-    files = sorted(folder.glob("*.npz"))
-    kinds = {program_kind(Program.load(f)) for f in files}
-    kind = kinds.pop() if len(kinds) == 1 else "mixed"
-    return ProblemSet(folder.name, folder, kind, "user programs",
-                      tuple(ProblemEntry(folder.name, f.stem, f) for f in files))
+    return _user_set(folder)
 
 
-def load_sets(root: str | os.PathLike, names: Sequence[str] | None = None) -> list[ProblemSet]:
-    """The sets under ``root``: each sub-folder holding ``.npz`` programs, or ``root`` itself
-    when it holds them directly (a user's folder). ``names`` keeps only those sets (a
-    ParameterError names the unknown ones)."""
+def load_sets(root: str | os.PathLike, names: Sequence[str] | None = None, *,
+              warn: Callable[[str], None] | None = None) -> list[ProblemSet]:
+    """The sets under ``root``: ``root`` itself when it holds problem files (``.npz``,
+    ``.mat``: a user's folder), else each sub-folder holding them. ``names`` keeps only those
+    sets (a ParameterError names the unknown ones). ``warn`` gets one line per rejected file
+    (:attr:`Rejected.line`); a set of which no file could be read is a ParameterError."""
     root = Path(root)
     if not root.is_dir():
-        raise ParameterError.of("programs", str(root), "a folder of .npz programs (or of sets)")
-    folders = [root] if any(root.glob("*.npz")) else sorted(
-        p for p in root.iterdir() if p.is_dir() and any(p.glob("*.npz")))
+        raise ParameterError.of("programs", str(root), "a folder of problem files (or of "
+                                "sub-folders of them); " + ACCEPTED)
+    folders = [root] if _problem_files(root) else sorted(
+        p for p in root.iterdir() if p.is_dir() and _problem_files(p))
     if not folders:
-        raise ParameterError(f"{root} holds no .npz programs (nor sub-folders of them)")
+        raise ParameterError(f"--programs {str(root)!r} holds no .npz or .mat problem files "
+                             f"(nor sub-folders of them); {ACCEPTED}")
     sets = [_read_set(f) for f in folders]
     if names:
         have = {s.name for s in sets}
@@ -126,6 +217,13 @@ def load_sets(root: str | os.PathLike, names: Sequence[str] | None = None) -> li
             raise ParameterError.of("set", unknown, "sets of " + str(root) + ": "
                                     + ", ".join(sorted(have)))
         sets = [s for s in sets if s.name in names]
+    for s in sets:
+        for r in s.rejected:
+            if warn is not None:
+                warn(r.line)
+        if not s.programs:
+            raise ParameterError(f"--programs: no file of {s.folder} could be read "
+                                 f"({len(s.rejected)} rejected); {ACCEPTED}")
     return sets
 
 
@@ -207,12 +305,13 @@ def _specs() -> list[SetSpec]:
                                facets=fac))
         out += [
             SetSpec(f"n{n}-sampled100-seq", n, 20 if big else 14, "seq", {"privacy": "sampled"},
-                    "privacy sampled, K = 100 scenario rows (SPEC §I step 1); consecutive steps",
+                    "privacy sampled, K = 100 scenario rows (the sampled certificate's first "
+                    "step); consecutive steps",
                     K=100),
             SetSpec(f"n{n}-sampled1000-ind", n, 10 if big else 8, "ind", {"privacy": "sampled"},
                     "privacy sampled, K = 1000 scenario rows; independent steps", K=1000),
             SetSpec(f"n{n}-tight-seq", n, 15 if big else 10, "seq", {"privacy": "tight"},
-                    "privacy tight (SPEC §I: the computed drop); consecutive steps",
+                    "privacy tight (the computed drop); consecutive steps",
                     needs="tight"),
         ]
         if big:

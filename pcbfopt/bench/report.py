@@ -1,4 +1,4 @@
-"""The solver benchmark's report (issue 15, item 3): Markdown tables and plots from the CSV.
+"""The solver benchmark's report: Markdown tables and plots from the CSV.
 
 Figures, per backend (and per accuracy level, set, program kind):
 
@@ -11,8 +11,14 @@ Figures, per backend (and per accuracy level, set, program kind):
   ratios between the fastest backends visible while damping the few-µs noise of the tiniest
   solves (a shift of 10 ms would make every backend ≈ 1.0, one of 10 ns would reward timer noise);
 - shifted geometric means of the primal residual, dual residual and duality gap (scaled as in
-  pcbfopt's verdict, SPEC §F) over the rows with a point, shift 1e-12 (below it a residual is
-  rounding), normalised to the best = 1.0.
+  pcbfopt's verdict) over the rows with a point, shift 1e-12 (below it a residual is
+  rounding), normalised to the best = 1.0;
+- qpbenchmark's own figures (:func:`qpbenchmark_stats`, computed as its ``results.py`` does):
+  success = found with absolute primal residual, dual residual and duality gap all < tol;
+  shifted geometric means with shift 10 of the runtime in seconds (a row without a solution
+  at the time limit) and of the three absolute figures (a row without a solution, or without
+  multipliers, at tol), each normalised so that the best backend is 1.0; the cost error
+  ``|f − f*| / (1 + |f*|)`` against the reference; build and solve times apart.
 
 :func:`recommend` picks a default backend per program kind from the mid-accuracy, cold-start
 rows: no wrong-optimal answer, a success rate within 1 point of the kind's best, then the
@@ -26,6 +32,7 @@ import math
 import os
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,24 +40,28 @@ import numpy as np
 
 from pcbfopt.bench.runner import LEVEL_NAMES, read_rows
 
-__all__ = ["TIME_SHIFT_US", "RESIDUAL_SHIFT", "shifted_geomean", "rejudge", "summarise",
-           "recommend",
+__all__ = ["TIME_SHIFT_US", "RESIDUAL_SHIFT", "QPB_SHIFT", "QpbStats", "qpbenchmark_stats",
+           "shifted_geomean", "rejudge", "summarise", "recommend",
            "render_markdown", "write_report", "plot_results"]
 
 #: Shift of the runtime's geometric mean, in µs.
 TIME_SHIFT_US = 10.0
 #: Shift of the residuals' geometric means (scaled residuals, dimensionless).
 RESIDUAL_SHIFT = 1e-12
+#: qpbenchmark's shift, for the runtime in seconds and for the absolute residuals alike.
+QPB_SHIFT = 10.0
 KINDS = ("cone", "cone-large", "qp", "qp-large")
 
 
 def shifted_geomean(values: Iterable[float], shift: float) -> float:
-    """``exp(mean(log(v + shift))) − shift`` over the finite values (nan when there are none)."""
+    """``exp(mean(log(v + shift))) − shift`` over the finite values (nan when there are none),
+    computed as ``shift · expm1(mean(log1p(v / shift)))``: the same number without the
+    cancellation that turns residuals far below the shift into rounding noise."""
     v = np.asarray([float(x) for x in values], dtype=float)
     v = v[np.isfinite(v)]
     if v.size == 0:
         return math.nan
-    return float(np.exp(np.mean(np.log(v + shift))) - shift)
+    return float(shift * np.expm1(np.mean(np.log1p(v / shift))))
 
 
 def _true(v: Any) -> bool:
@@ -123,6 +134,111 @@ def _group_stats(rows: Sequence[dict]) -> dict:
         "max_u_err_exact": max((_f(r.get("u_err_exact")) for r in pts
                                 if math.isfinite(_f(r.get("u_err_exact")))), default=math.nan),
     }
+
+
+@dataclass(frozen=True)
+class QpbStats:
+    """qpbenchmark's figures of one backend at one accuracy level (cold start)."""
+
+    rows: int  # attempted (skipped rows excluded)
+    skipped: int
+    feasible_rows: int  # rows of problems whose reference is not infeasible
+    success: int  # found, absolute primal, dual residual and gap < tol (feasible rows)
+    wrong_optimal: int
+    sgm_runtime_s: float  # shift 10; a row without a solution at its time limit
+    sgm_primal: float  # shift 10; a row without a solution (or the figure) at tol
+    sgm_dual: float
+    sgm_gap: float
+    cost_errors: int  # rows with a solution and |f - f*| / (1 + |f*|) > tol
+    max_cost_error: float
+    median_build_us: float
+    median_solve_us: float
+    sgm_runtime_norm: float = math.nan
+    sgm_primal_norm: float = math.nan
+    sgm_dual_norm: float = math.nan
+    sgm_gap_norm: float = math.nan
+
+    @property
+    def success_rate(self) -> float:
+        return self.success / self.feasible_rows if self.feasible_rows else math.nan
+
+
+def _at(v: float, fallback: float) -> float:
+    return v if math.isfinite(v) else fallback
+
+
+def _qpb_one(rows: Sequence[dict]) -> QpbStats:
+    attempted = [r for r in rows if r.get("status") != "skipped"]
+    feas = [r for r in attempted if r.get("reference") != "infeasible"]
+    ok = 0
+    rt, pr, du, ga = [], [], [], []
+    for r in attempted:
+        tol, lim = _f(r.get("tol")), _f(r.get("time_limit"))
+        found = _true(r.get("found"))
+        p, d, g = (_f(r.get(k)) for k in ("primal_residual", "dual_residual", "duality_gap"))
+        rt.append(_at(_f(r.get("runtime_s")), lim) if found else lim)
+        pr.append(_at(p, tol) if found else tol)
+        du.append(_at(d, tol) if found else tol)
+        ga.append(_at(g, tol) if found else tol)
+        if r.get("reference") != "infeasible" and found and p < tol and d < tol and g < tol:
+            ok += 1
+    with_pt = [r for r in attempted if _true(r.get("found"))]
+    errs = [(abs(_f(r.get("objective_err"))), _f(r.get("tol"))) for r in with_pt
+            if math.isfinite(_f(r.get("objective_err")))]
+    builds = [_f(r.get("build_time_s")) * 1e6 for r in with_pt]
+    solves = [_f(r.get("solve_time_s")) * 1e6 for r in with_pt]
+
+    def med(v: list[float]) -> float:
+        v = [x for x in v if math.isfinite(x)]
+        return float(np.median(v)) if v else math.nan
+
+    def sgm(v: list[float]) -> float:
+        return shifted_geomean(v, QPB_SHIFT) if v else math.nan
+
+    return QpbStats(len(attempted), len(rows) - len(attempted), len(feas), ok,
+                    sum(_true(r.get("wrong_optimal")) for r in attempted), sgm(rt), sgm(pr),
+                    sgm(du), sgm(ga), sum(e > t for e, t in errs),
+                    max((e for e, _ in errs), default=math.nan), med(builds),
+                    med(solves))
+
+
+def qpbenchmark_stats(rows: Sequence[dict]) -> dict[str, dict[str, QpbStats]]:
+    """``{level: {backend: QpbStats}}`` of the cold-start rows, normalised per level so that
+    the best backend's shifted geometric mean is 1.0 (see the module)."""
+    from dataclasses import replace
+
+    by: dict[tuple, list] = defaultdict(list)
+    for r in rows:
+        if r.get("start") == "cold":
+            by[(r["accuracy"], r["backend"])].append(r)
+    out: dict[str, dict[str, QpbStats]] = defaultdict(dict)
+    for (lv, b), rs in by.items():
+        out[lv][b] = _qpb_one(rs)
+    for table in out.values():
+        for key in ("sgm_runtime", "sgm_primal", "sgm_dual", "sgm_gap"):
+            attr = key + "_s" if key == "sgm_runtime" else key
+            vals = [getattr(t, attr) for t in table.values() if math.isfinite(getattr(t, attr))]
+            best = min(vals) if vals else math.nan
+            for b, t in table.items():
+                v = getattr(t, attr)
+                table[b] = replace(t, **{key + "_norm": v / best if best > 0 else math.nan})
+    return dict(out)
+
+
+def _qpb_table(table: dict[str, QpbStats]) -> list[str]:
+    lines = ["| backend | success | wrong optimal | skipped | sgm runtime (ms) | sgm primal | "
+             "sgm dual | sgm gap | cost error > tol (max) | build µs | solve µs |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for b in sorted(table, key=lambda k: _nan_last(table[k].sgm_runtime_norm)):
+        t = table[b]
+        lines.append(
+            f"| {b} | {_pct(t.success_rate)} ({t.success}/{t.feasible_rows}) | "
+            f"{t.wrong_optimal} | {t.skipped} | {_fmt(t.sgm_runtime_norm, '.2f')} "
+            f"({_fmt(1e3 * t.sgm_runtime_s, '.3g')}) | "
+            f"{_fmt(t.sgm_primal_norm, '.3g')} | {_fmt(t.sgm_dual_norm, '.3g')} | "
+            f"{_fmt(t.sgm_gap_norm, '.3g')} | {t.cost_errors} ({_fmt(t.max_cost_error, '.2g')}) "
+            f"| {_fmt(t.median_build_us, '.0f')} | {_fmt(t.median_solve_us, '.0f')} |")
+    return lines
 
 
 def _normalise(table: dict[str, dict], key: str) -> None:
@@ -247,7 +363,11 @@ def render_markdown(rows: Sequence[dict], meta: dict | None = None,
     levels = [lv for lv in LEVEL_NAMES if f"all|{lv}" in tables]
     sets = sorted({r["set"] for r in rows})
     backends = sorted({r["backend"] for r in rows})
-    L = ["# Solver benchmark: the step programs of pcbfopt", ""]
+    info = meta.get("set_info", {})
+    user = [st for st in sets if st in info]
+    title = ("the problems of " + ", ".join(f"`{st}`" for st in user) if user
+             else "the step programs of pcbfopt")
+    L = [f"# Solver benchmark: {title}", ""]
     if meta:
         L += [f"Generated by `{meta.get('command', 'pcbfopt bench run --suite programs')}` "
               f"(commit {meta.get('commit', '?')}), {meta.get('started', '?')} – "
@@ -295,24 +415,75 @@ def render_markdown(rows: Sequence[dict], meta: dict | None = None,
           "judged against the polytope's reference; cvxpy (the modelling-layer baseline) builds "
           "a cvxpy problem from the same arrays for every program and solves it with CLARABEL "
           "(build + solve timed).", ""]
-    L += ["## Problem sets", "",
-          "Step programs (SPEC §F) along closed-loop tracking runs of the default scenario "
-          "(n = 2) and its n = 3 variant, written by `pcbfopt bench generate` "
-          "(`benchmarks/problems/`, one `.npz` a program, `manifest.json` per set). "
-          "`seq`: consecutive steps of one run (warm start from the previous step's "
-          "solution); `ind`: steps drawn from four other runs.", "",
-          "| set | programs | kind | infeasible (reference) | what |", "|---|---|---|---|---|"]
     ref_status = {(r["set"], r["problem"]): r["status"] for r in refs
                   if r.get("form") == "exact"}
-    for st in sets:
-        probs = sorted({r["problem"] for r in rows if r["set"] == st})
-        kinds = sorted({r["kind"] for r in rows if r["set"] == st})
-        n_inf = sum(ref_status.get((st, p)) == "infeasible" for p in probs)
-        L.append(f"| {st} | {len(probs)} | {', '.join(kinds)} | {n_inf} | "
-                 f"{meta.get('sets', {}).get(st, '')} |")
-    L.append("")
+
+    def n_infeasible(st: str) -> int:
+        probs = {r["problem"] for r in rows if r["set"] == st}
+        return sum(ref_status.get((st, p)) == "infeasible" for p in probs)
+
+    if user:
+        L += ["## Your problems", "",
+              "| set | folder | problems | formats | variables | constraint rows | nonzeros "
+              "(P, G, A) | density | stored sparse | with bounds | infeasible (reference) | "
+              "files not read |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for st in user:
+            d = info[st]
+            fm = ", ".join(f"{v} {k}" for k, v in d.get("formats", {}).items())
+
+            def rng(v: Sequence, spec: str = "d") -> str:
+                a, b = (format(x, spec) for x in v)
+                return a if a == b else f"{a} – {b}"
+
+            L.append(f"| {st} | `{d['folder']}` | {d['problems']} | {fm} | "
+                     f"{rng(d['variables'])} | {rng(d['rows'])} | {rng(d['nnz'])} | "
+                     f"{rng(d['density'], '.2g')} | {d['sparse']} | {d['bounds']} | "
+                     f"{n_infeasible(st)} | {d['rejected']} |")
+        L += ["", "Rows: equalities and inequalities (two-sided rows of a `.mat` count once "
+              "per finite side, as qpbenchmark converts them). Stored sparse: solved sparse by "
+              "the backends that take sparse matrices (clarabel natively; osqp, piqp, "
+              "proxsuite and qpsolvers' sparse solvers through qpsolvers); a dense-only "
+              "backend gets the dense matrices, or a skipped row when they would be too "
+              "large.", ""]
+    builtin = [st for st in sets if st not in info]
+    if builtin:
+        L += ["## Problem sets", "",
+              "Built-in sets: step programs along closed-loop tracking runs of the default "
+              "scenario (n = 2) and its n = 3 variant, written by `pcbfopt bench generate` "
+              "(one `.npz` a program, `manifest.json` per set). `seq`: consecutive steps of "
+              "one run (warm start from the previous step's solution); `ind`: steps drawn "
+              "from four other runs.", "",
+              "| set | programs | kind | infeasible (reference) | what |", "|---|---|---|---|---|"]
+        for st in builtin:
+            probs = sorted({r["problem"] for r in rows if r["set"] == st})
+            kinds = sorted({r["kind"] for r in rows if r["set"] == st})
+            L.append(f"| {st} | {len(probs)} | {', '.join(kinds)} | {n_infeasible(st)} | "
+                     f"{meta.get('sets', {}).get(st, '')} |")
+        L.append("")
+    qpb = qpbenchmark_stats(rows)
+    if qpb:
+        L += ["## qpbenchmark's metrics (cold start)", "",
+              "Computed as qpbenchmark does: **success** = a solution with absolute primal "
+              "residual, dual residual and duality gap all < tol (over the problems the "
+              "reference does not find infeasible); **sgm** = shifted geometric mean, shift "
+              f"{QPB_SHIFT:g} (runtime in seconds; a row without a solution counts at the time "
+              "limit, and at tol for the residuals; a missing figure at tol), normalised so "
+              "that the best backend is 1.0; **cost error** |f − f\\*| / (1 + |f\\*|) against "
+              "the reference; **build** (matrix conversion, setup) and **solve** times apart, "
+              "medians over the rows with a solution (– where the backend's interface does not "
+              "split them); **skipped**: rows not run (a dense-only backend on a problem too "
+              "large to densify), not counted.", ""]
+        for lv in levels:
+            if lv in qpb:
+                L += [f"### Accuracy {lv} (tol {_fmt(_f(rows_tol(rows, lv)), 'g')})", ""]
+                L += _qpb_table(qpb[lv])
+                L.append("")
+        skips = sorted({r.get("error", "") for r in rows if r.get("status") == "skipped"})
+        if skips:
+            L += ["Skipped rows: " + "; ".join(skips[:5]) + ("; …" if len(skips) > 5 else ""),
+                  ""]
     rec = recommend(summ)
-    if rec:
+    if rec and not user:
         L += ["## Recommended default backend per program kind", "",
               "| kind | backend | why |", "|---|---|---|"]
         for kind, r in rec.items():
@@ -402,16 +573,22 @@ def render_markdown(rows: Sequence[dict], meta: dict | None = None,
     return "\n".join(L)
 
 
+def rows_tol(rows: Sequence[dict], level: str) -> float:
+    """The tolerance of ``level`` as the rows record it."""
+    return next((_f(r.get("tol")) for r in rows if r.get("accuracy") == level), math.nan)
+
+
 def _nan_last(v: float) -> float:
     return v if math.isfinite(v) else math.inf
 
 
 def _kinds_from(programs: str | os.PathLike) -> dict[tuple, str]:
-    """(set, program) -> :func:`pcbfopt.bench.problems.program_kind` of the program files."""
-    from pcbfopt.bench.problems import load_sets, program_kind
+    """(set, program) -> :func:`pcbfopt.bench.problems.program_kind` of the problem files."""
+    from pcbfopt.bench.problems import info_kind, load_sets, program_kind
     from pcbfopt.program.cone import Program
 
-    return {(s.name, e.name): program_kind(Program.load(e.path))
+    return {(s.name, e.name): info_kind(e.info) if e.info is not None
+            else program_kind(Program.load(e.path))
             for s in load_sets(programs) for e in s.programs}
 
 

@@ -1,12 +1,13 @@
-"""The solver benchmark's runner (issue 15, item 2): every backend × accuracy × start on every
-program of the problem sets, one long-form CSV row per (problem, backend, accuracy, start).
+"""The solver benchmark's runner: every backend × accuracy × start on every program of the
+problem sets, one long-form CSV row per (problem, backend, accuracy, start).
 
 What a row holds (:data:`FIELDS`): the median wall time of ``Solver.solve`` over ``repeats``
 solves of a freshly loaded program (one untimed solve first: a control loop re-solves programs
 of one structure, so the steady state is what it waits for), pcbfopt's status and the backend's
-own, pcbfopt's three optimality figures at the answer (SPEC §F; relative to their scales as in
-:mod:`pcbfopt.program.solution`), the objective error and the error in u against the reference,
-and the verdicts:
+own, the build (setup) and solve times of the last solve apart (``build_time_s``,
+``solve_time_s``), pcbfopt's three optimality figures at the answer (absolute, and relative to
+their scales as in :mod:`pcbfopt.program.solution`), the objective error and the error in u
+against the reference, how the backend got the problem (``route``), and the verdicts:
 
 - ``success``: a point with scaled primal residual ≤ tol and relative objective error
   ``|f(x) − f*| / (1 + |f*|)`` ≤ tol (tol the level's), or, on a program the reference finds
@@ -17,6 +18,12 @@ and the verdicts:
 - ``infeasible_right``: on an infeasible program, whether the backend said infeasible (pcbfopt's
   ``infeasible``, or its claim when pcbfopt found no certificate it could check); on a feasible
   one, False when the backend claimed infeasibility (empty otherwise).
+
+A user's QP read sparse from a file (:mod:`pcbfopt.bench.formats`) stays sparse for the
+backends that take sparse matrices (``route`` ``sparse:…``, :mod:`pcbfopt.bench.sparse`); a
+dense-only backend gets the densified :class:`Program` (``route`` ``dense``) when it has at most
+``dense_limit`` entries, else its row is recorded with status ``skipped`` and the reason in
+``error`` (and is not rerun). Every other row: ``route`` ``program``.
 
 The reference of each program (:func:`reference`) is computed once per program and form (the
 exact cones, and the 32-facet polytope a QP-only backend solves) with clarabel at pcbfopt's
@@ -38,6 +45,7 @@ is also ``timeout``. A backend exception (or bad settings) is a failed row (stat
 from __future__ import annotations
 
 import csv
+import dataclasses
 import functools
 import math
 import multiprocessing as mp
@@ -51,7 +59,9 @@ from typing import Any
 
 import numpy as np
 
-from pcbfopt.bench.problems import ProblemEntry, ProblemSet, program_kind
+from pcbfopt.bench import sparse
+from pcbfopt.bench.formats import QP, read_problem
+from pcbfopt.bench.problems import ProblemEntry, ProblemSet, info_kind, program_kind
 from pcbfopt.errors import ParameterError
 from pcbfopt.program.cone import Program
 
@@ -64,10 +74,10 @@ STARTS = ("cold", "warm")
 
 FIELDS = [
     "set", "problem", "kind", "backend", "accuracy", "tol", "start", "status", "backend_status",
-    "claimed_optimal", "claimed_infeasible", "found", "runtime_s", "solve_time_s", "repeats",
-    "time_limit",
+    "claimed_optimal", "claimed_infeasible", "found", "runtime_s", "build_time_s", "solve_time_s",
+    "repeats", "time_limit",
     "primal_residual", "dual_residual", "duality_gap", "primal_rel", "dual_rel", "gap_rel",
-    "objective", "objective_err", "u_err", "u_err_exact", "form", "reference", "expected",
+    "objective", "objective_err", "u_err", "u_err_exact", "form", "route", "reference", "expected",
     "success", "wrong_optimal", "infeasible_right", "iterations", "error",
 ]
 REF_FIELDS = ["set", "problem", "form", "status", "backend", "objective", "x", "u",
@@ -134,13 +144,25 @@ def _cvxpy_problem(p: Program) -> tuple[Any, Any]:
     return cp.Problem(cp.Minimize(obj), cons), x
 
 
+def _load(job: dict) -> Program | QP:
+    """The job's problem as its ``route`` needs it: ``program`` a pcbfopt program file,
+    ``dense`` any accepted file as a (dense) Program, ``sparse:…`` the file's QP as read."""
+    route = job.get("route", "program")
+    if route == "program":
+        return Program.load(job["path"])
+    p = read_problem(job["path"])
+    if route == "dense" and isinstance(p, QP):
+        return p.to_program()
+    return p
+
+
 def _timed(job: dict, solve) -> tuple[list[float], Program, object]:
     """``solve(program)`` on a fresh load of the job's program (no cached forms, as a new
     step's), once untimed and ``repeats`` times timed; a solve over the time limit is kept
     and ends the loop. Returns (wall times, the last program, its result)."""
     walls: list[float] = []
     for r in range(job["repeats"] + 1):
-        p = Program.load(job["path"])
+        p = _load(job)
         t0 = time.perf_counter()
         out = solve(p)
         w = time.perf_counter() - t0
@@ -180,9 +202,28 @@ def _execute_cvxpy(job: dict) -> dict:
     return out
 
 
+def _execute_sparse(job: dict) -> dict:
+    walls, qp, res = _timed(job, lambda q: sparse.solve(q, job["backend"], job["settings"]))
+    out = {"status": res.status, "backend_status": res.backend_status[:160],
+           "claimed_optimal": res.claimed_optimal, "claimed_infeasible": res.claimed_infeasible,
+           "found": res.x is not None, "runtime_s": statistics.median(walls),
+           "build_time_s": res.build_time_s, "solve_time_s": res.solve_time_s,
+           "repeats": len(walls), "x": None if res.x is None else res.x.tolist(),
+           "iterations": res.iterations}
+    if res.x is not None:
+        f = sparse.figures(qp, res.x, res.y, res.z, res.z_box)
+        out.update(primal_residual=f.primal_residual, dual_residual=f.dual_residual,
+                   duality_gap=f.duality_gap, primal_rel=f.primal_rel, dual_rel=f.dual_rel,
+                   gap_rel=f.gap_rel, objective=f.objective)
+    return out
+
+
 def execute(job: dict) -> dict:
     """Run one row's solves (in the worker): ``job`` has ``path``, ``backend``, ``settings``,
-    ``x0`` (or None), ``repeats``, ``time_limit``. Returns the measured fields (and ``x``)."""
+    ``x0`` (or None), ``repeats``, ``time_limit`` and ``route``. Returns the measured fields
+    (and ``x``)."""
+    if str(job.get("route", "")).startswith("sparse:"):
+        return _execute_sparse(job)
     if job["backend"] == "cvxpy":
         return _execute_cvxpy(job)
     from pcbfopt.program.solution import Status
@@ -201,7 +242,8 @@ def execute(job: dict) -> dict:
     out = {"status": sol.status.value, "backend_status": sol.backend_status[:160],
            "claimed_optimal": claimed_opt, "claimed_infeasible": claimed_inf,
            "found": sol.x is not None, "runtime_s": statistics.median(walls),
-           "solve_time_s": sol.solve_time_s, "repeats": len(walls),
+           "build_time_s": sol.build_time_s, "solve_time_s": sol.solve_time_s,
+           "repeats": len(walls),
            "x": None if sol.x is None else sol.x.tolist(),
            "iterations": info.get("iterations")}
     out.update(_figures(form, sol.x, sol.y))
@@ -320,10 +362,11 @@ class Worker:
 
 
 # ============================================================================ references
-def reference(p: Program) -> dict:
-    """The trusted answer of ``p`` (SPEC §F verdicts): clarabel at pcbfopt's defaults, kept when
-    pcbfopt says ``optimal`` or ``infeasible``; else IPOPT (cones) / DAQP (QP) under the same rule;
-    else ``unknown``. A second backend's u error is recorded beside an optimal reference."""
+def reference(p: Program, time_limit: float | None = None) -> dict:
+    """The trusted answer of ``p`` (pcbfopt's verdicts): clarabel at pcbfopt's defaults, kept
+    when pcbfopt says ``optimal`` or ``infeasible``; else IPOPT (cones) / DAQP (QP) under the same
+    rule; else ``unknown``. A second backend's u error is recorded beside an optimal reference.
+    ``time_limit``: clarabel's, in seconds (None: none)."""
     from pcbfopt import solvers
 
     second = "casadi:ipopt" if p.cones else "daqp"
@@ -333,7 +376,8 @@ def reference(p: Program) -> dict:
     for b in ("clarabel", second):
         if b not in avail:
             continue
-        sol = solvers.Solver(b).solve(p)
+        opts = {"time_limit": float(time_limit)} if b == "clarabel" and time_limit else {}
+        sol = solvers.Solver(b, **opts).solve(p)
         if sol.ok or sol.status.value == "infeasible":
             ref.update(status=sol.status.value, backend=b,
                        objective=math.nan if sol.objective is None else sol.objective,
@@ -348,14 +392,40 @@ def reference(p: Program) -> dict:
     return ref
 
 
-def _ref_forms(entry: ProblemEntry) -> dict[str, dict]:
-    p = Program.load(entry.path)
+def sparse_reference(qp: QP, time_limit: float | None = None) -> dict:
+    """The trusted answer of a sparse QP: clarabel (sparse) at pcbfopt's defaults, kept when
+    it says Solved (optimal) or PrimalInfeasible (infeasible), else ``unknown``."""
+    ref = {"status": "unknown", "backend": "", "objective": math.nan, "x": None, "u": None,
+           "second_backend": "", "second_u_err": math.nan}
+    res = sparse.solve(qp, "clarabel", {"time_limit": float(time_limit)} if time_limit else {})
+    if res.claimed_optimal and res.x is not None:
+        f = sparse.figures(qp, res.x, res.y, res.z, res.z_box)
+        ref.update(status="optimal", backend="clarabel (sparse)", objective=f.objective,
+                   x=res.x.tolist(), u=res.x.tolist())
+    elif res.claimed_infeasible:
+        ref.update(status="infeasible", backend="clarabel (sparse)")
+    return ref
+
+
+def _ref_forms(entry: ProblemEntry, time_limit: float | None = None) -> dict[str, dict]:
+    if entry.info is not None and entry.info.sparse:
+        qp = read_problem(entry.path)
+        if isinstance(qp, QP):
+            r = sparse_reference(qp, time_limit)
+            r["expected"] = entry.expected or ""
+            r["agrees_with_expected"] = ""
+            return {"exact": r}
+    if entry.info is None:
+        p = Program.load(entry.path)
+    else:
+        q = read_problem(entry.path)
+        p = q.to_program() if isinstance(q, QP) else q
     forms = {"exact": p}
     if p.cones:
         forms[f"poly{FACETS}"] = p.to_polytope(FACETS)
     out = {}
     for name, q in forms.items():
-        r = reference(q)
+        r = reference(q, time_limit)
         exp = entry.expected
         r["expected"] = exp or ""
         if r["status"] == "unknown" and exp == "infeasible":
@@ -512,6 +582,12 @@ def _write_meta(out: Path, sets: Sequence[ProblemSet], time_limit: float, repeat
         if command:
             meta["command"] = command
         meta.setdefault("sets", {}).update({s.name: s.description for s in sets})
+        from pcbfopt.bench.problems import summarise_set
+
+        for s in sets:
+            summ = summarise_set(s)
+            if summ is not None:
+                meta.setdefault("set_info", {})[s.name] = dataclasses.asdict(summ)
     path.write_text(json.dumps(meta, indent=1))
 
 
@@ -558,15 +634,55 @@ def _jobs(sets: Sequence[ProblemSet], backends: Sequence[str], levels: Sequence[
     return jobs
 
 
+def _route(e: ProblemEntry, backend: str, dense_limit: int) -> tuple[str, str]:
+    """(route, skip reason or ""): how ``backend`` gets the problem of ``e``."""
+    if e.info is None:
+        return "program", ""
+    if not e.info.sparse:
+        return "dense", ""
+    r = sparse.sparse_route(backend) if backend != "cvxpy" else None
+    if r is not None:
+        return ("sparse:clarabel" if r == "clarabel" else f"sparse:qpsolvers-{r}"), ""
+    entries = e.info.nv * (e.info.nv + e.info.n_eq + e.info.n_in)
+    if entries > dense_limit:
+        return "dense", (f"{backend} takes dense matrices only, and P, G, A of this problem "
+                         f"({e.info.nv} variables, {e.info.n_eq + e.info.n_in} rows) would be "
+                         f"{entries:.3g} dense entries ({8 * entries / 1e6:.0f} MB) > "
+                         f"{dense_limit:.3g}")
+    return "dense", ""
+
+
+def _upgrade_csv(path: Path) -> None:
+    """Rewrite a results CSV of an older column set with the current :data:`FIELDS` (columns
+    it lacks left empty), so that appended rows line up with the header."""
+    if not path.is_file():
+        return
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        if reader.fieldnames == FIELDS:
+            return
+        rows = list(reader)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, FIELDS, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(path)
+
+
 def run_benchmark(
     sets: Sequence[ProblemSet], out_dir: str | os.PathLike, *,
     backends: Sequence[str] | None = None, levels: Sequence[str] = LEVEL_NAMES,
     starts: Sequence[str] = STARTS, time_limit: float = 2.0, repeats: int = 3,
     grace: float = 20.0, progress: bool = True, worker: Worker | None = None,
     log: Callable[[str], None] | None = print, command: str | None = None,
+    dense_limit: int = sparse.DENSE_LIMIT,
 ) -> Path:
     """Run every (program, backend, level, start) not yet in ``out_dir/results.csv`` and append
-    its row; the references go to ``out_dir/references.csv`` (computed once). Returns the CSV.
+    its row; the references go to ``out_dir/references.csv`` (computed once, clarabel limited to
+    ``max(60, 10 × time_limit)`` s). Returns the CSV. What it prints (``log``) is what it does:
+    the number of rows it will append, the rows already there, the warm rows it cannot run (no
+    previous solution to start from) and the skipped rows (recorded, with their reason).
     ``worker`` (tests): a :class:`Worker`-like object with ``run(job, timeout)`` and ``close()``."""
     from tqdm import tqdm
 
@@ -588,46 +704,77 @@ def run_benchmark(
     out.mkdir(parents=True, exist_ok=True)
     csv_path, ref_path = out / "results.csv", out / "references.csv"
     _unpack(csv_path)
+    _upgrade_csv(csv_path)
     done = {(r["set"], r["problem"], r["backend"], r["accuracy"], r["start"])
             for r in read_rows(csv_path)}
     jobs = _jobs(sets, backends, levels, starts, done)
     _write_meta(out, sets, time_limit, repeats, command, finished=False)
-    if log:
-        log(f"{len(jobs)} rows to run ({len(done)} already in {csv_path})")
+    ref_limit = max(60.0, 10.0 * time_limit)
     refs = _load_refs(ref_path)
     need = [(s, e) for s, e in {(j[0].name, j[1].name): (j[0], j[1]) for j in jobs}.values()
             if (s.name, e.name, "exact") not in refs]
     for s, e in tqdm(need, desc="references", disable=not progress or not need):
-        for form, r in _ref_forms(e).items():
-            key = (s.name, e.name, form)
-            _write_ref(ref_path, key, r)
+        for form, r in _ref_forms(e, ref_limit).items():
+            _write_ref(ref_path, (s.name, e.name, form), r)
     refs = _load_refs(ref_path)
-    own = worker is None
-    worker = Worker() if own else worker
-    new = not csv_path.is_file()
     kinds: dict[str, str] = {}  # program file -> kind (cone programs have cones)
+
+    def kind_of(e: ProblemEntry) -> str:
+        k = kinds.get(str(e.path))
+        if k is None:
+            k = kinds[str(e.path)] = (info_kind(e.info) if e.info is not None
+                                      else program_kind(Program.load(e.path)))
+        return k
+
+    def form_of(e: ProblemEntry, b: str) -> str:
+        return ("exact" if (not kind_of(e).startswith("cone") or _cones_capable(b))
+                else f"poly{FACETS}")
+
+    # warm rows need the previous program's reference solution: decided before counting
+    no_start = [j for j in jobs if j[4] == "warm"
+                and refs.get((j[0].name, j[1].prev, form_of(j[1], j[2])), {}).get("x") is None]
+    jobs = [j for j in jobs if j not in no_start]
+    routes = {(s.name, e.name, b): _route(e, b, dense_limit) for s, e, b, _, _ in jobs}
+    n_skip = sum(bool(routes[(s.name, e.name, b)][1]) for s, e, b, _, _ in jobs)
+    if log:
+        msg = f"{len(jobs)} rows to run ({len(done)} already in {csv_path})"
+        if n_skip:
+            msg += f"; {n_skip} of them recorded as skipped (a dense-only backend on a problem " \
+                   "too large to densify)"
+        if no_start:
+            msg += f"; {len(no_start)} warm rows not run: the previous program has no " \
+                   "reference solution to start from"
+        log(msg)
+    own = worker is None
+    worker = Worker() if own and len(jobs) > n_skip else worker
+    new = not csv_path.is_file()
     try:
         with open(csv_path, "a", newline="") as f:
             w = csv.DictWriter(f, FIELDS, extrasaction="ignore")
             if new:
                 w.writeheader()
             for s, e, b, lv, st in tqdm(jobs, desc="solves", disable=not progress):
-                kind = kinds.get(str(e.path))
-                if kind is None:
-                    kind = kinds[str(e.path)] = program_kind(Program.load(e.path))
-                form = ("exact" if (not kind.startswith("cone") or _cones_capable(b))
-                        else f"poly{FACETS}")
+                kind = kind_of(e)
+                form = form_of(e, b)
+                route, skip = routes[(s.name, e.name, b)]
                 ref = refs.get((s.name, e.name, form), {})
+                tol = tolerance(lv)
+                row = {"set": s.name, "problem": e.name, "kind": kind, "backend": b,
+                       "accuracy": lv, "tol": tol, "start": st, "form": form, "route": route,
+                       "time_limit": time_limit, "expected": e.expected or ""}
+                if skip:
+                    row.update(status="skipped", error=skip, found=False, claimed_optimal=False,
+                               claimed_infeasible=False, success=False, wrong_optimal=False,
+                               reference=ref.get("status", "unknown"))
+                    w.writerow({k: _num(v) for k, v in row.items()})
+                    f.flush()
+                    continue
                 x0 = None
                 if st == "warm":
-                    pref = refs.get((s.name, e.prev, form), {})
-                    x0 = pref.get("x")
-                    if x0 is None:
-                        continue  # no previous solution to start from
-                tol = tolerance(lv)
+                    x0 = refs[(s.name, e.prev, form)]["x"]
                 settings = {**accuracy_settings(b, lv), **time_limit_settings(b, time_limit)}
                 job = {"path": str(e.path), "backend": b, "settings": settings, "x0": x0,
-                       "repeats": repeats, "time_limit": time_limit}
+                       "repeats": repeats, "time_limit": time_limit, "route": route}
                 res = worker.run(job, timeout=(repeats + 1) * time_limit + grace)
                 if res.get("status") not in ("timeout", "exception", "crash") and float(
                         res.get("runtime_s", 0.0)) > time_limit:
@@ -635,11 +782,7 @@ def run_benchmark(
                     res["error"] = f"a solve took {res['runtime_s']:.3g} s > {time_limit} s"
                     res["x"] = None
                     res["found"] = False
-                row = {"set": s.name, "problem": e.name, "kind": kind, "backend": b,
-                       "accuracy": lv, "tol": tol, "start": st, "form": form,
-                       "time_limit": time_limit,
-                       "expected": e.expected or "", **{k: v for k, v in res.items()
-                                                         if k in FIELDS}}
+                row.update({k: v for k, v in res.items() if k in FIELDS})
                 if res.get("status") in ("timeout", "exception", "crash"):
                     row.update(found=False, claimed_optimal=False, claimed_infeasible=False,
                                success=False, wrong_optimal=False,
@@ -650,7 +793,7 @@ def run_benchmark(
                 w.writerow({k: _num(v) for k, v in row.items()})
                 f.flush()
     finally:
-        if own:
+        if own and worker is not None:
             worker.close()
     _write_meta(out, sets, time_limit, repeats, command, finished=True)
     return csv_path

@@ -31,8 +31,9 @@ def benchmark_folder(folder: str | Path) -> Path:
     p = Path(folder)
     if not (p / SUITES["observer"][0]).is_file():
         raise ParameterError(
-            f"--out {str(p)!r} holds no benchmark scripts (bench_observer.py, ...): "
-            "run from a source checkout, or pass its benchmarks/ folder"
+            f"--out {str(p)!r} holds no benchmark scripts (bench_observer.py, ...): the "
+            "observer, solvers and maps suites are scripts of a source checkout, so pass its "
+            "benchmarks/ folder as --out (--suite programs, the default, runs anywhere)"
         )
     return p
 
