@@ -216,9 +216,12 @@ def test_audit_and_map_commands_write_results(tmp_path, saved_step, capsys):
     assert (tmp_path / "map" / "map.png").stat().st_size > 1000
 
 
-def test_bench_needs_the_benchmarks_folder(tmp_path, capsys):
+def test_bench_script_suites_need_the_benchmarks_folder(tmp_path, capsys):
+    rc, out, err = run_cli(["bench", "report", "--suite", "observer", "--out", str(tmp_path)],
+                           capsys)
+    assert rc == 2 and "benchmark scripts" in err and "runs anywhere" in err
     rc, out, err = run_cli(["bench", "report", "--out", str(tmp_path)], capsys)
-    assert rc == 2 and "benchmark scripts" in err
+    assert rc == 2 and "holds no rows" in err  # the programs suite: nothing run yet
 
 
 def test_jsonable_turns_non_finite_into_null():

@@ -285,7 +285,11 @@ def _qp(path: Path, arrays: dict[str, Any], fmt: FileFormat) -> QP:
     nv = q.shape[0] if q is not None else int(np.shape(P)[0])
     if nv == 0:
         raise UnsupportedFile(path, "no variables")
-    P = sp.csc_matrix((nv, nv)) if P is None else _matrix(path, "P", P, nv)
+    if P is None:  # a linear program: dense zeros, unless the constraints are sparse
+        sparse_in = any(sp.issparse(arrays.get(k)) for k in ("G", "A"))
+        P = sp.csc_matrix((nv, nv)) if sparse_in else np.zeros((nv, nv))
+    else:
+        P = _matrix(path, "P", P, nv)
     if P.shape != (nv, nv):
         raise UnsupportedFile(path, f"P has shape {P.shape}: expected ({nv}, {nv})")
     q = np.zeros(nv) if q is None else q
