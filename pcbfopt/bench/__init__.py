@@ -72,16 +72,20 @@ def _run_programs(args) -> None:
     from pcbfopt.bench.runner import LEVEL_NAMES, STARTS, bench_backends, run_benchmark
 
     progs, res = _dirs(args)
-    if not getattr(args, "programs", None) and not progs.is_dir():
-        raise ParameterError(
-            f"{progs} holds no problem sets: run `pcbfopt bench generate --out {args.out}` "
-            "first, or pass --programs FOLDER (your own problem files)")
-    sets = load_sets(progs, args.set or None, warn=_warn)
     have = bench_backends()
     backends = args.backend or have
     missing = [b for b in backends if b not in have]
     if missing:
         raise ParameterError.of("backend", missing, "installed backends: " + ", ".join(have))
+    if not (args.time_limit > 0 and args.time_limit < float("inf")):
+        raise ParameterError.of("time-limit", args.time_limit, "a number of seconds > 0")
+    if args.repeats < 1:
+        raise ParameterError.of("repeats", args.repeats, "an integer >= 1")
+    if not getattr(args, "programs", None) and not progs.is_dir():
+        raise ParameterError(
+            f"{progs} holds no problem sets: run `pcbfopt bench generate --out {args.out}` "
+            "first, or pass --programs FOLDER (your own problem files)")
+    sets = load_sets(progs, args.set or None, warn=_warn)
     levels = args.accuracy or list(LEVEL_NAMES)
     starts = args.start or list(STARTS)
     if args.quick:  # a smoke run: the first 3 programs of each set, one timed solve

@@ -444,7 +444,10 @@ def render_markdown(rows: Sequence[dict], meta: dict | None = None,
               "the backends that take sparse matrices (clarabel natively; osqp, piqp, "
               "proxsuite and qpsolvers' sparse solvers through qpsolvers); a dense-only "
               "backend gets the dense matrices, or a skipped row when they would be too "
-              "large.", ""]
+              "large. Warm start: the files of a folder without a `manifest.json` are "
+              "independent problems, so they run cold only (a manifest whose entries name their "
+              "`prev` problem makes a chain, warm-started from the previous reference "
+              "solution where a backend takes a start).", ""]
     builtin = [st for st in sets if st not in info]
     if builtin:
         L += ["## Problem sets", "",
@@ -472,7 +475,8 @@ def render_markdown(rows: Sequence[dict], meta: dict | None = None,
               "the reference; **build** (matrix conversion, setup) and **solve** times apart, "
               "medians over the rows with a solution (– where the backend's interface does not "
               "split them); **skipped**: rows not run (a dense-only backend on a problem too "
-              "large to densify), not counted.", ""]
+              "large to densify), not counted. cvxpy's duals are not read, so it never passes "
+              "the dual test here.", ""]
         for lv in levels:
             if lv in qpb:
                 L += [f"### Accuracy {lv} (tol {_fmt(_f(rows_tol(rows, lv)), 'g')})", ""]

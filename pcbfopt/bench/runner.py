@@ -203,7 +203,8 @@ def _execute_cvxpy(job: dict) -> dict:
 
 
 def _execute_sparse(job: dict) -> dict:
-    walls, qp, res = _timed(job, lambda q: sparse.solve(q, job["backend"], job["settings"]))
+    x0 = None if job.get("x0") is None else np.asarray(job["x0"], dtype=float)
+    walls, qp, res = _timed(job, lambda q: sparse.solve(q, job["backend"], job["settings"], x0))
     out = {"status": res.status, "backend_status": res.backend_status[:160],
            "claimed_optimal": res.claimed_optimal, "claimed_infeasible": res.claimed_infeasible,
            "found": res.x is not None, "runtime_s": statistics.median(walls),

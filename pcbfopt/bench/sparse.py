@@ -181,7 +181,8 @@ def _clarabel(qp: QP, settings: dict[str, Any]) -> SparseResult:
                         int(sol.iterations))
 
 
-def _qpsolvers(qp: QP, solver: str, settings: dict[str, Any]) -> SparseResult:
+def _qpsolvers(qp: QP, solver: str, settings: dict[str, Any],
+               x0: np.ndarray | None = None) -> SparseResult:
     import qpsolvers
 
     P, G, A = qp.csc()
@@ -191,7 +192,7 @@ def _qpsolvers(qp: QP, solver: str, settings: dict[str, Any]) -> SparseResult:
         qp.lb if np.isfinite(qp.lb).any() else None,
         qp.ub if np.isfinite(qp.ub).any() else None)
     t0 = time.perf_counter()
-    sol = qpsolvers.solve_problem(problem, solver=solver, **settings)
+    sol = qpsolvers.solve_problem(problem, solver=solver, initvals=x0, **settings)
     t1 = time.perf_counter()
     found = bool(sol.found) and sol.x is not None
     x = np.array(sol.x, dtype=float) if found else None
@@ -204,11 +205,15 @@ def _qpsolvers(qp: QP, solver: str, settings: dict[str, Any]) -> SparseResult:
         math.nan, t1 - t0, None)
 
 
-def solve(qp: QP, backend: str, settings: dict[str, Any]) -> SparseResult:
-    """Solve ``qp`` sparse with ``backend`` (:func:`sparse_route` must not be None)."""
+def solve(qp: QP, backend: str, settings: dict[str, Any],
+          x0: np.ndarray | None = None) -> SparseResult:
+    """Solve ``qp`` sparse with ``backend`` (:func:`sparse_route` must not be None); ``x0``
+    a warm start (qpsolvers' ``initvals``; clarabel takes none: an error)."""
     route = sparse_route(backend)
     if route is None:
         raise ValueError(f"backend {backend!r} takes no sparse matrices")
     if route == "clarabel":
+        if x0 is not None:
+            raise ValueError("clarabel takes no warm start")
         return _clarabel(qp, settings)
-    return _qpsolvers(qp, route, settings)
+    return _qpsolvers(qp, route, settings, x0)
