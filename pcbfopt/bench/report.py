@@ -124,8 +124,7 @@ def _group_stats(rows: Sequence[dict]) -> dict:
         "false_infeasible": sum(r.get("infeasible_right") == "False"
                                 and r.get("reference") == "optimal" for r in rows),
         "sgm_runtime_us": shifted_geomean((_runtime_us(r) for r in judged), TIME_SHIFT_US),
-        "median_runtime_us": float(np.nanmedian([_f(r.get("runtime_s")) * 1e6 for r in rows]))
-        if rows else math.nan,
+        "median_runtime_us": _median([_f(r.get("runtime_s")) * 1e6 for r in rows]),
         "sgm_primal": shifted_geomean((_f(r.get("primal_rel")) for r in pts), RESIDUAL_SHIFT),
         "sgm_dual": shifted_geomean((_f(r.get("dual_rel")) for r in pts), RESIDUAL_SHIFT),
         "sgm_gap": shifted_geomean((_f(r.get("gap_rel")) for r in pts), RESIDUAL_SHIFT),
@@ -163,6 +162,12 @@ class QpbStats:
         return self.success / self.feasible_rows if self.feasible_rows else math.nan
 
 
+def _median(v: Sequence[float]) -> float:
+    """The median of the finite values (nan, silently, when there are none: skipped rows)."""
+    w = [x for x in v if math.isfinite(x)]
+    return float(np.median(w)) if w else math.nan
+
+
 def _at(v: float, fallback: float) -> float:
     return v if math.isfinite(v) else fallback
 
@@ -188,18 +193,14 @@ def _qpb_one(rows: Sequence[dict]) -> QpbStats:
     builds = [_f(r.get("build_time_s")) * 1e6 for r in with_pt]
     solves = [_f(r.get("solve_time_s")) * 1e6 for r in with_pt]
 
-    def med(v: list[float]) -> float:
-        v = [x for x in v if math.isfinite(x)]
-        return float(np.median(v)) if v else math.nan
-
     def sgm(v: list[float]) -> float:
         return shifted_geomean(v, QPB_SHIFT) if v else math.nan
 
     return QpbStats(len(attempted), len(rows) - len(attempted), len(feas), ok,
                     sum(_true(r.get("wrong_optimal")) for r in attempted), sgm(rt), sgm(pr),
                     sgm(du), sgm(ga), sum(e > t for e, t in errs),
-                    max((e for e, _ in errs), default=math.nan), med(builds),
-                    med(solves))
+                    max((e for e, _ in errs), default=math.nan), _median(builds),
+                    _median(solves))
 
 
 def qpbenchmark_stats(rows: Sequence[dict]) -> dict[str, dict[str, QpbStats]]:
@@ -477,7 +478,8 @@ def render_markdown(rows: Sequence[dict], meta: dict | None = None,
               "the reference; **build** (matrix conversion, setup) and **solve** times apart, "
               "medians over the rows with a solution (– where the backend's interface does not "
               "split them); **skipped**: rows not run (a dense-only backend on a problem too "
-              "large to densify), not counted. cvxpy's duals are not read, so it never passes "
+              "large to densify), not counted: a backend with skipped rows is compared on fewer "
+              "(and smaller) problems. cvxpy's duals are not read, so it never passes "
               "the dual test here.", ""]
         for lv in levels:
             if lv in qpb:
