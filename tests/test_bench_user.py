@@ -241,3 +241,31 @@ def test_bench_help_says_what_a_run_does_and_where_it_writes(tmp_path):
     for words in ("OUT/results-<folder>", "OUT/problems", "rerun runs only the missing rows",
                   "qpsolvers.Problem.save", "Maros-Meszaros", "skipped row"):
         assert words in r.stdout
+
+
+@pytest.mark.slow
+def test_bench_run_from_a_built_wheel_outside_the_tree(mine, tmp_path):
+    """A non-editable copy: the wheel built from this tree, unpacked into a folder of its own
+    (its dependencies are this interpreter's), run from a folder outside the tree."""
+    root = Path(__file__).resolve().parents[1]
+    wheels, target, work = tmp_path / "wheels", tmp_path / "site", tmp_path / "work"
+    work.mkdir()
+    pip = [sys.executable, "-m", "pip", "-q"]
+    subprocess.run([*pip, "wheel", "--no-deps", "-w", str(wheels),
+                    str(root)], check=True, capture_output=True, timeout=600)
+    (whl,) = wheels.glob("pcbfopt-*.whl")
+    subprocess.run([*pip, "install", "--no-deps", "--target", str(target), str(whl)],
+                   check=True, capture_output=True, timeout=600)
+    env = dict(os.environ, PYTHONPATH=str(target), PYTHONWARNINGS="ignore")
+    where = subprocess.run([sys.executable, "-c", "import pcbfopt.bench.problems as m; "
+                            "print(m.__file__, hasattr(m, 'generate_sets'))"], cwd=work,
+                           env=env, capture_output=True, text=True, check=True)
+    assert where.stdout.startswith(str(target)) and "True" in where.stdout
+    r = subprocess.run([sys.executable, "-m", "pcbfopt.cli", "bench", "run", "--programs",
+                        str(mine), "--out", "o", "--backend", "clarabel", "daqp", "--accuracy",
+                        "mid", "--repeats", "1", "--no-progress"], cwd=work, env=env,
+                       capture_output=True, text=True, check=False, timeout=900)
+    assert r.returncode == 0, r.stderr
+    rows = _rows(work / "o" / "results-my_qps" / "results.csv")
+    assert len(rows) == 6 and {r["route"] for r in rows} == {"sparse:clarabel", "dense"}
+    assert "installed copy" in (work / "o" / "results-my_qps" / "report.md").read_text()
