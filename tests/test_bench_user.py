@@ -269,3 +269,28 @@ def test_bench_run_from_a_built_wheel_outside_the_tree(mine, tmp_path):
     rows = _rows(work / "o" / "results-my_qps" / "results.csv")
     assert len(rows) == 6 and {r["route"] for r in rows} == {"sparse:clarabel", "dense"}
     assert "installed copy" in (work / "o" / "results-my_qps" / "report.md").read_text()
+
+
+def test_a_results_csv_of_the_older_columns_is_upgraded_and_resumed(mine, tmp_path):
+    sets = problems.load_sets(mine, warn=None)
+    out = tmp_path / "out"
+    _run(sets, out, [], backends=["clarabel"])
+    old = [f for f in runner.FIELDS if f not in ("build_time_s", "route")]
+    rows = _rows(out / "results.csv")
+    with open(out / "results.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, old, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    logs: list[str] = []
+    _run(sets, out, logs, backends=["clarabel", "daqp"])
+    with open(out / "results.csv", newline="") as f:
+        assert next(csv.reader(f)) == runner.FIELDS
+    new = _rows(out / "results.csv")
+    assert len(new) == 6 and logs[0].startswith("3 rows to run (3 already")
+    assert all(r["route"] for r in new if r["backend"] == "daqp")
+
+
+def test_an_unknown_backend_is_refused_before_the_folder_is_read(tmp_path):
+    (tmp_path / "in").mkdir()
+    r = _cli(["bench", "run", "--programs", "in", "--backend", "gurobi"], tmp_path)
+    assert r.returncode == 2 and "backend = ['gurobi']" in r.stderr and "installed" in r.stderr
