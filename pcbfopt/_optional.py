@@ -1,57 +1,13 @@
-"""Optional compiled paths: whether numba may be used, and lazy loading of numba modules.
+"""The argument forms of the compiled kernels (flat arrays, tuples of floats).
 
-Every numba path of pcbfopt has a numpy twin (the reference the tests compare it with).
-``PCBFOPT_NO_NUMBA=1`` (or ``true``/``yes``) selects the numpy paths everywhere; without numba
-installed they are used anyway. Modules that import numba are loaded on first use, so that
-``import pcbfopt`` stays light.
+Whether compiled code runs at all is decided once, in :mod:`pcbfopt._compiled`.
 """
 
 from __future__ import annotations
 
-import importlib
-import os
-from types import ModuleType
-
 import numpy as np
 
-__all__ = ["numba_allowed", "numba_module", "numba_cache_cold", "flat", "as_tuple"]
-
-_LOADED: dict[str, ModuleType | None] = {}
-
-
-def numba_allowed() -> bool:
-    """False when ``PCBFOPT_NO_NUMBA`` is 1, true or yes."""
-    return os.environ.get("PCBFOPT_NO_NUMBA", "").lower() not in ("1", "true", "yes")
-
-
-def numba_module(name: str) -> ModuleType | None:
-    """The numba-compiled module ``name`` (e.g. ``"pcbfopt._compiled.kkt"``), imported on first use;
-    None when numba is missing or not allowed (then the caller's numpy path runs)."""
-    if name not in _LOADED:
-        mod = None
-        if numba_allowed():
-            try:
-                mod = importlib.import_module(name)
-            except ImportError:  # pragma: no cover - numba absent
-                mod = None
-        _LOADED[name] = mod
-    return _LOADED[name]
-
-
-def numba_cache_cold() -> bool:
-    """True when numba's cache holds no compiled certificates' pass (pcbfopt._compiled.cloud's
-    largest
-    kernel, compiled by every run that computes certificates): the next such run compiles the
-    kernels (the first run after an installation, or with an empty ``NUMBA_CACHE_DIR``). Only
-    the cache index's presence is checked, so a kernel whose source changed reads as warm; it
-    imports numba (not pcbfopt's kernels' compiled code). False without numba."""
-    if numba_module("pcbfopt._compiled.cloud") is None:
-        return False
-    d = _LOADED["pcbfopt._compiled.cloud"]._pass_kernels[0]
-    try:
-        return not os.path.exists(d._cache._cache_file._index_path)
-    except AttributeError:  # pragma: no cover - another numba's cache layout
-        return False
+__all__ = ["flat", "as_tuple"]
 
 
 # ------------------------------------------------------------ argument forms of the kernels

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from pcbfopt._optional import numba_module
+from pcbfopt._compiled import kernels
 from pcbfopt.errors import SolverError
 from pcbfopt.program.cone import Program
 from pcbfopt.program.solution import Solution, Status
@@ -279,16 +279,10 @@ def _checked_duals(kern: Any, program: Program, f: _Form, x: np.ndarray, z: np.n
     return y, res
 
 
-_POLISH: Any = False
-
-
 def _polish_kernel() -> Any:
-    """:mod:`pcbfopt.solvers._polish_nb` (numba) on first use; None without numba or with
-    ``PCBFOPT_NO_NUMBA=1``."""
-    global _POLISH
-    if _POLISH is False:
-        _POLISH = numba_module("pcbfopt.solvers._polish_nb")
-    return _POLISH
+    """:mod:`pcbfopt.solvers._polish_nb`, or None (then numpy): see
+    :func:`pcbfopt._compiled.kernels`."""
+    return kernels("polish")
 
 
 def _polish_numpy(program: Program, f: _Form, x: np.ndarray, z: np.ndarray
@@ -407,7 +401,7 @@ def _solution(program: Program, f: _Form, res: Any, t_build: float, t_solve: flo
     if status is not Status.infeasible and status is not Status.error:
         x = np.asarray(res.x, dtype=float)  # new arrays (clarabel returns lists)
         z = np.asarray(res.z, dtype=float)
-        kern = _POLISH if _POLISH is not False else _polish_kernel()
+        kern = _polish_kernel()
         if kern is None or x.shape[0] != f.P.shape[0] or z.shape[0] != f.b.shape[0]:
             if do_polish and status in (Status.optimal, Status.inaccurate) and x.size:
                 t0 = time.perf_counter()

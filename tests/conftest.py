@@ -2,7 +2,8 @@
 
 The profile is derandomized (the examples are a function of the test alone), so a run on a
 laptop, ``.ci/run`` and ``pytest -n 2`` all draw the same examples and give the same verdict; no
-``CI`` variable switches behaviour. To explore new examples on purpose, set
+``CI`` variable switches behaviour. Compiled kernels compile in the test process
+(``PCBFOPT_KERNELS=compile``). To explore new examples on purpose, set
 ``PCBFOPT_EXPLORE=<n>`` (random examples, the failures hypothesis saves are replayed; the
 backend tests also run n examples each, see tests/test_backends.py).
 """
@@ -13,6 +14,10 @@ import os
 
 import matplotlib
 from hypothesis import settings
+
+# the compiled passes compile in the test process on first use (not in a background process
+# while the numpy references run: the tests of the compiled passes need them compiled)
+os.environ.setdefault("PCBFOPT_KERNELS", "compile")
 
 matplotlib.use("Agg")
 

@@ -20,6 +20,7 @@ from scipy import integrate
 from scipy.special import logsumexp
 from scipy.stats import chi2, multivariate_normal
 
+from pcbfopt import _compiled
 from pcbfopt.errors import ParameterError
 from pcbfopt.leakage import bounds as leakage
 from pcbfopt.observer.belief import Belief
@@ -456,7 +457,7 @@ def test_barrier_sharp_gradient_finite_differences(state, kind) -> None:
 @pytest.mark.parametrize("mode", ["sound", "paper"])
 def test_fused_pass_equals_numpy_reference(state, mode, chunk, monkeypatch) -> None:
     """One chunk (chunk 0's two sweeps) or many (the one-sweep chunks), both modes."""
-    if not _cheb._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     from pcbfopt._compiled import observer as _kernels
 
@@ -477,7 +478,7 @@ def test_fused_pass_equals_numpy_reference(state, mode, chunk, monkeypatch) -> N
     assert a.sum_w2_sharp == pytest.approx(float(ws @ ws), rel=1e-10)
     ref_S = leakage.log_S(zs, sc)
     for use in (True, False):  # z♯(y0): weights, Σw², log S against the observer and leakage
-        monkeypatch.setattr(fused, "_use_numba", use)
+        monkeypatch.setitem(_compiled.FORCED, "cloud", use)
         sh = lemma2._sharp(z, pred, sc, y0)
         np.testing.assert_allclose(sh.w, ws, rtol=1e-9, atol=1e-300)
         assert sh.sum_w2 == pytest.approx(float(ws @ ws), rel=1e-10)
@@ -490,7 +491,7 @@ def test_fused_pass_equals_numpy_reference(state, mode, chunk, monkeypatch) -> N
 def test_fused_pass_chunked_threaded_and_curvature_norms_match_a_loop(threaded, monkeypatch):
     """Many chunks (threaded or not): the fused pass against the numpy reference, and its
     pruned curvature norms against numpy's eigenvalues particle by particle."""
-    if not _cheb._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     from pcbfopt._compiled import observer as _kernels
 
@@ -528,7 +529,7 @@ def test_chunk_curvature_norms_match_eigenvalues(n, seed, m, dead, kind) -> None
     """The chunk kernel's curvature norms (bounds maximised on their bit patterns, n = 3 exact
     norms pruned by them) against numpy's eigenvalues over the live particles; dead particles
     (w = 0) carry NaN matrices that must not count, and a live non-finite one sets the flag."""
-    if not _cheb._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     from pcbfopt._compiled import cloud as _cloud
 
@@ -565,7 +566,7 @@ def test_fused_pass_sweeps_a_chunk_again_when_its_terms_overflow(where, monkeypa
     exceed them by e^800 (its terms overflow there) is summed again at its own maxima, and the
     result is the numpy reference's (or the first chunk is the light one: nothing overflows,
     and the heavy chunks' sums are taken relative to a shift far below them)."""
-    if not _cheb._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     from pcbfopt._compiled import observer as _kernels
 
@@ -595,7 +596,7 @@ def test_fused_pass_sweeps_a_chunk_again_when_its_terms_overflow(where, monkeypa
 def test_fused_pass_kernel_widths_product_and_direct_forms(sigma, monkeypatch) -> None:
     """Narrow kernels (log γ far below 0 at every particle: the kernel families' sums one
     exponential each) and wide ones (the product form E·G): both equal the reference."""
-    if not _cheb._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     from pcbfopt._compiled import observer as _kernels
 
@@ -617,7 +618,7 @@ def test_fused_pass_kernel_widths_product_and_direct_forms(sigma, monkeypatch) -
 def test_fused_pass_flags_a_non_finite_particle_in_a_later_chunk(monkeypatch) -> None:
     """A later chunk (summed in one sweep) with a NaN at a particle of w = 0 falls back to the
     reference, and with an inf at a particle of w > 0 is an error, as in the first chunk."""
-    if not _cheb._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     from pcbfopt._compiled import observer as _kernels
 
@@ -643,7 +644,7 @@ def test_fused_pass_flags_a_non_finite_particle_in_a_later_chunk(monkeypatch) ->
 
 def test_fused_pass_falls_back_when_a_dead_particle_is_not_finite() -> None:
     """A particle with w = 0 and a NaN likelihood is dropped, as by the reference."""
-    if not _cheb._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     sc, z, pred, x, t = make_state(n=2, N=200, N0=100, seed=2)
     j = int(np.flatnonzero(~z.support)[0])
@@ -661,7 +662,7 @@ def test_fused_pass_falls_back_when_a_dead_particle_is_not_finite() -> None:
 
 def test_log_kernel_sums_match_logsumexp() -> None:
     """The copies' kernel sums (Lemma 2's A_ν) against scipy's logsumexp of the kernel matrix."""
-    if not _cheb._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     from pcbfopt._compiled import cloud as _cloud
 
@@ -686,7 +687,7 @@ def test_log_kernel_sums_match_logsumexp() -> None:
 def test_copies_kernel_sums_match_paper_copies_and_logsumexp(seed, n, ties, frac) -> None:
     """The fused copies of Lemma 2 (set, counts, A_ν) against the observer's paper_copies (a
     stable sort) and scipy's logsumexp over the kernel matrix, ties at the threshold included."""
-    if not _cheb._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     from pcbfopt._compiled import cloud as _cloud
 
@@ -714,7 +715,7 @@ def test_copies_kernel_sums_match_paper_copies_and_logsumexp(seed, n, ties, frac
 def test_copies_kernel_sums_hand_over_when_a_kernel_overflows() -> None:
     """A copy whose log-kernel exceeds the heaviest copy's by more than ~709: the fused sums are
     not finite, None is returned, and Δ_r's gathered path gives the logsumexp value."""
-    if not _cheb._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     from pcbfopt._compiled import cloud as _cloud
 
@@ -742,9 +743,9 @@ def test_copies_kernel_sums_hand_over_when_a_kernel_overflows() -> None:
 def test_certificates_numba_and_numpy_paths_agree(state, monkeypatch) -> None:
     sc, z, pred, x, t = state
     for mode in ("sound", "paper"):
-        monkeypatch.setattr(fused, "_use_numba", False)
+        monkeypatch.setitem(_compiled.FORCED, "cloud", False)
         a = pcbf_step.certificates(z, pred, sc, x, t, mode=mode, beta=0.5)
-        monkeypatch.setattr(fused, "_use_numba", _cheb._HAVE_NUMBA)
+        monkeypatch.setitem(_compiled.FORCED, "cloud", _compiled.ENABLED)
         b = pcbf_step.certificates(z, pred, sc, x, t, mode=mode, beta=0.5)
         a, b = a.to_dict(), b.to_dict()
         assert a.keys() == b.keys()
@@ -977,8 +978,8 @@ def test_non_finite_prediction_is_rejected(monkeypatch) -> None:
     sc, z, pred, x, t = make_state(zero=0)
     bad = type(pred)(pred.a, pred.M.copy(), pred.c, pred.Pminus, pred.Sinv, pred.filter)
     bad.M[5, 0, 0] = np.nan
-    for use in (False, _cheb._HAVE_NUMBA):
-        monkeypatch.setattr(fused, "_use_numba", use)
+    for use in (False, _compiled.ENABLED):
+        monkeypatch.setitem(_compiled.FORCED, "cloud", use)
         with pytest.raises(ParameterError, match="non-finite"):
             pcbf_step.certificates(z, bad, sc, x, t)
 
@@ -1014,7 +1015,7 @@ def test_support_scan_matches_numpy(N, n, seed, dead, bad) -> None:
     all w > 0; and, from the extremes' order keys, every coordinate of the cloud finite (NaN of
     either sign, ±inf, and the largest finite values, which are finite), with the extremes
     themselves those of numpy's argmax/argmin when it is."""
-    if not _cheb._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     from pcbfopt._compiled import cloud as _cloud
 
@@ -1027,12 +1028,13 @@ def test_support_scan_matches_numpy(N, n, seed, dead, bad) -> None:
     alive = np.isfinite(logw)
     assert j1 == (int(np.argmax(alive)) if alive.any() else -1)
     assert every == bool(alive.all())
-    keep = _cheb._use_numba
+    keep = dict(_compiled.FORCED)
     try:
-        _cheb._use_numba = True
+        _compiled.FORCED["chebyshev"] = True
         core, finite = _cheb.extremes_and_finite(pts)
     finally:
-        _cheb._use_numba = keep
+        _compiled.FORCED.clear()
+        _compiled.FORCED.update(keep)
     assert finite == bool(np.isfinite(pts).all())
     if finite:
         assert core == set(np.argmax(pts, axis=0).tolist()) | set(np.argmin(pts, axis=0).tolist())

@@ -471,9 +471,9 @@ def test_assembled_cell_bound_is_valid(seed, n, kind, h, engine):
        dead=st.sampled_from([0.0, 0.3]))
 def test_numba_sums_equal_numpy_reference(seed, n, h, dead):
     """The compiled per-cell sums equal their numpy reference (to rounding)."""
-    from pcbfopt._optional import numba_module
+    from pcbfopt._compiled import kernels
 
-    if numba_module("pcbfopt._compiled.certify") is None:
+    if kernels("certify") is None:
         pytest.skip("numba not available or PCBFOPT_NO_NUMBA set")
     rng = np.random.default_rng(seed)
     sc = scenario(n)
@@ -567,9 +567,9 @@ def test_clone_groups_equal_the_exact_row_sort():
 def test_small_batches_run_on_one_thread_with_the_same_sums(monkeypatch):
     """Below _SERIAL_PAIRS the kernel runs on the calling thread alone: the same sums as the
     threaded launch, and numba's thread count is restored afterwards."""
-    from pcbfopt._optional import numba_module
+    from pcbfopt._compiled import kernels
 
-    if numba_module("pcbfopt._compiled.certify") is None:
+    if kernels("certify") is None:
         pytest.skip("numba not available or PCBFOPT_NO_NUMBA set")
     import numba
 

@@ -18,16 +18,17 @@ from hypothesis.extra import numpy as hnp
 from scipy.optimize import nnls
 from scipy.spatial.distance import pdist
 
+from pcbfopt import _compiled
 from pcbfopt.errors import ParameterError
 from pcbfopt.pcbf import chebyshev as ch
 from pcbfopt.pcbf.chebyshev import chebyshev_center, cloud_geometry, diameter
 
-PATHS = [False] + ([True] if ch._HAVE_NUMBA else [])
+PATHS = [False] + ([True] if _compiled.ENABLED else [])
 
 
 @pytest.fixture(params=PATHS, ids=lambda v: "numba" if v else "numpy", autouse=True)
 def path(request, monkeypatch):
-    monkeypatch.setattr(ch, "_use_numba", request.param)
+    monkeypatch.setitem(_compiled.FORCED, "chebyshev", request.param)
     return request.param
 
 
@@ -218,14 +219,14 @@ def test_points_on_a_circle_use_antipodal_pairs() -> None:
 
 
 def test_numba_and_numpy_paths_agree(monkeypatch) -> None:
-    if not ch._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     rng = np.random.default_rng(5)
     for n in (2, 3):
         P = rng.normal(size=(20000, n)) * [1.0, 3.0, 0.5][:n]
-        monkeypatch.setattr(ch, "_use_numba", True)
+        monkeypatch.setitem(_compiled.FORCED, "chebyshev", True)
         a = cloud_geometry(P)
-        monkeypatch.setattr(ch, "_use_numba", False)
+        monkeypatch.setitem(_compiled.FORCED, "chebyshev", False)
         b = cloud_geometry(P)
         np.testing.assert_allclose(a.center, b.center, atol=1e-12)
         assert a.radius == pytest.approx(b.radius, rel=1e-13)
@@ -244,7 +245,7 @@ def test_vectorised_passes_match_numpy(n: int, seed: int, N: int, dup: bool) -> 
     block) against the numpy expressions: the same maxima and the first index attaining them,
     per orthant, per coordinate; the same candidates. Clouds of exact copies (ties), sizes
     around the block length, points on the centre's axes (d = 0 goes to the lower orthant)."""
-    if not ch._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     rng = np.random.default_rng(seed)
     P = rng.normal(size=(N, n))
@@ -257,14 +258,15 @@ def test_vectorised_passes_match_numpy(n: int, seed: int, N: int, dup: bool) -> 
     # off any point's distance (the numpy path sums the squares in another order: 1 ulp)
     lim2 = float(np.quantile(((P - c) ** 2).sum(axis=1), 0.9)) * (1 + 1e-9) + 1e-12
     out = {}
-    keep = ch._use_numba
+    keep = dict(_compiled.FORCED)
     try:
         for use in (True, False):
-            ch._use_numba = use
+            _compiled.FORCED["chebyshev"] = use
             out[use] = (ch._far(P, c), ch._extremes(P), ch._far_select(P, a, c, lim2, 50),
                         ch._select(P, c, lim2))  # fmt: skip
     finally:
-        ch._use_numba = keep
+        _compiled.FORCED.clear()
+        _compiled.FORCED.update(keep)
     (fa, ea, sa, la), (fb, eb, sb, lb) = out[True], out[False]
     np.testing.assert_allclose(fa[0], fb[0], rtol=1e-14, atol=0)
     np.testing.assert_array_equal(fa[1], fb[1])
@@ -303,17 +305,18 @@ def test_pruned_rounds_are_the_full_rounds(n: int, kind: str, N: int, seed: int)
     centre only; by the nested-MEB lemma (chebyshev._meb) they select what full passes select.
     The reference: the numpy loop's full passes. The same core, round by round (so the same
     final core), and the same ball."""
-    if not ch._use_numba:  # set by the path fixture
+    if _compiled.kernels("chebyshev") is None:  # set by the path fixture
         pytest.skip("the numba loop's pruning (the numpy path passes over all points)")
     P = _cloud(kind, n, N, np.random.default_rng(seed))
-    keep = ch._use_numba
+    keep = dict(_compiled.FORCED)
     try:
-        ch._use_numba = True
+        _compiled.FORCED["chebyshev"] = True
         c_a, r_a, _, core_a, hint = ch._meb(P, want_support=False)
-        ch._use_numba = False
+        _compiled.FORCED["chebyshev"] = False
         c_b, r_b, _, core_b, _ = ch._meb(P, want_support=False)
     finally:
-        ch._use_numba = keep
+        _compiled.FORCED.clear()
+        _compiled.FORCED.update(keep)
     assert core_a == core_b
     np.testing.assert_allclose(c_a, c_b, rtol=0, atol=1e-12 * (1 + np.abs(c_b).max()))
     assert r_a == pytest.approx(r_b, rel=1e-12)
@@ -335,10 +338,11 @@ def test_pruning_too_far_is_caught_by_the_final_check(n: int, kind: str, path) -
     P = _cloud(kind, n, 20000, rng)
     core0 = np.asarray(sorted(ch._extremes(P)), dtype=np.int64)
     like = (0.0,) * n
-    ref = ch._nbk._meb_nb(P.ravel(), like, core0, ch._MAX_ROUNDS, ch._REL, ch._EPS, 0.0)
+    nbk = _compiled.kernels("chebyshev")
+    ref = nbk._meb_nb(P.ravel(), like, core0, ch._MAX_ROUNDS, ch._REL, ch._EPS, 0.0)
     r0 = ref[1]
     for grow in (0.3 * r0, 0.9 * r0, 2.0 * r0):
-        c, r, _, core, _, _, _, _ = ch._nbk._meb_nb(P.ravel(), like, core0, ch._MAX_ROUNDS, ch._REL,
+        c, r, _, core, _, _, _, _ = nbk._meb_nb(P.ravel(), like, core0, ch._MAX_ROUNDS, ch._REL,
                                               ch._EPS, grow)  # fmt: skip
         d = np.linalg.norm(P - c, axis=1)
         assert d.max() <= r * (1 + 1e-9)
@@ -360,7 +364,7 @@ def test_far_candidates_hold_every_far_point(n: int, kind: str, N: int, q: float
     against brute force: every point whose squared distance from the centre reaches
     lim0²(1 − 1e-12) is among them, in index order, for a lim0 at any quantile of the
     distances (and exactly at a point's distance)."""
-    if not ch._use_numba:  # set by the path fixture
+    if _compiled.kernels("chebyshev") is None:  # set by the path fixture
         pytest.skip("the numba loop's pruning (the numpy path passes over all points)")
     P = _cloud(kind, n, N, np.random.default_rng(seed))
     c, r, _, _, hint = ch._meb(P, want_support=False)
@@ -381,18 +385,19 @@ def test_far_candidates_hold_every_far_point(n: int, kind: str, N: int, q: float
 def test_small_pairwise_max_matches_numpy(n: int, m: int, seed: int, grid: bool) -> None:
     """The numba pairwise maximum of small sets against the blocked numpy one: the same distance
     bit for bit and the same first pair in row-major order (ties on a coarse grid)."""
-    if not ch._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     rng = np.random.default_rng(seed)
     A = rng.integers(-3, 4, size=(m, n)).astype(float) if grid else rng.normal(size=(m, n))
-    keep = ch._use_numba
+    keep = dict(_compiled.FORCED)
     try:
         out = {}
         for use in (True, False):
-            ch._use_numba = use
+            _compiled.FORCED["chebyshev"] = use
             out[use] = ch._pairwise_max(A)
     finally:
-        ch._use_numba = keep
+        _compiled.FORCED.clear()
+        _compiled.FORCED.update(keep)
     assert out[True] == out[False]
     assert out[True][0] == pytest.approx(brute_diameter(A), rel=1e-15, abs=0)
 
@@ -420,7 +425,7 @@ def test_cached_meb_kernel_runs_in_a_new_process() -> None:
     cache in a fresh process crashed when the call's argument types made a second
     specialisation of it (numba issues 6061, 6713; see chebyshev._meb_nb). Two processes in
     turn: the second loads what the first compiled."""
-    if not ch._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     import subprocess
     import sys

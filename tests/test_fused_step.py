@@ -18,11 +18,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from pcbfopt import _compiled
 from pcbfopt.errors import ParameterError
 from pcbfopt.leakage import bounds as leakage
 from pcbfopt.observer.belief import Belief
 from pcbfopt.observer.filter import predict, step, update
-from pcbfopt.pcbf import chebyshev as _cheb
 from pcbfopt.pcbf import fused, sharp
 from pcbfopt.pcbf.step import certificates
 from pcbfopt.program import builder
@@ -131,9 +131,9 @@ def _scale(z, pred, y0) -> float:
 
 @pytest.fixture(params=[True, False], ids=["numba", "numpy"])
 def engine(request, monkeypatch):
-    if request.param and not _cheb._HAVE_NUMBA:
+    if request.param and not _compiled.ENABLED:
         pytest.skip("numba not installed")
-    monkeypatch.setattr(fused, "_use_numba", request.param)
+    monkeypatch.setitem(_compiled.FORCED, "cloud", request.param)
     return request.param
 
 
@@ -158,13 +158,13 @@ def test_fused_sharp_values_equal_the_references(
     """b♯(y0) against leakage's bound of the observer's z♯(y0) and ``barrier_sharp``; ∇b♯(y0)
     against the per-term loop and ``barrier_sharp_gradient``; on random beliefs with dead
     particles and clones, n = 2 and 3, both filters, every bound kind, one chunk or many."""
-    if numba and not _cheb._HAVE_NUMBA:
+    if numba and not _compiled.ENABLED:
         return
     from pcbfopt._compiled import observer as _kernels
 
     sc, z, pred, x, t = _random_state(n, filt, seed, dead, clones, spread, widths)
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(fused, "_use_numba", numba)
+        mp.setitem(_compiled.FORCED, "cloud", numba)
         mp.setattr(_kernels, "CHUNK", chunk)
         c = certificates(z, pred, sc, x, t, mode=mode, bound=kind, sharp=True)
     y0 = np.asarray(c.y0)
@@ -305,11 +305,11 @@ def test_step_data_falls_back_when_the_certificates_are_at_another_y0(engine) ->
 def test_threaded_pass_gives_the_same_gradient(monkeypatch) -> None:
     """The threaded pass (prange over chunks, taken from PARALLEL_MIN_N particles on) with the
     gradient sums: the same b♯(y0) and ∇b♯(y0) as the per-term loop, many chunks."""
-    if not _cheb._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
     from pcbfopt._compiled import observer as _kernels
 
-    monkeypatch.setattr(fused, "_use_numba", True)
+    monkeypatch.setitem(_compiled.FORCED, "cloud", True)
     monkeypatch.setattr(_kernels, "CHUNK", 37)
     monkeypatch.setattr(_kernels, "PARALLEL_MIN_N", 0)
     for n in (2, 3):
@@ -325,9 +325,9 @@ def test_threaded_pass_gives_the_same_gradient(monkeypatch) -> None:
 def test_non_finite_terms_at_dead_particles_take_the_numpy_reference(monkeypatch) -> None:
     """A particle with w = 0 whose likelihood is not finite (the pass's "None" case): the
     certificates' numpy reference drops it first and still gives b♯(y0) and ∇b♯(y0)."""
-    if not _cheb._HAVE_NUMBA:
+    if not _compiled.ENABLED:
         pytest.skip("numba not installed")
-    monkeypatch.setattr(fused, "_use_numba", True)
+    monkeypatch.setitem(_compiled.FORCED, "cloud", True)
     sc, z, p0, x, t = _random_state(2, "consistent", 2, 0.3, 4, 1.0)
     dead = int(np.flatnonzero(~z.support)[0])
     a = p0.a.copy()

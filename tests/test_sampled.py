@@ -24,7 +24,7 @@ from scipy.stats import beta as beta_dist
 from scipy.stats import binom, kstest
 
 import pcbfopt as po
-from pcbfopt._optional import numba_module
+from pcbfopt._compiled import kernels
 from pcbfopt.errors import ParameterError
 from pcbfopt.experiments.montecarlo import clopper_pearson
 from pcbfopt.leakage.bounds import barrier
@@ -181,7 +181,7 @@ def test_no_disturbance_and_worst_disturbance(robust):
 
 
 # --------------------------------------------------------------------------- b(z'_i)
-NUMBA = numba_module("pcbfopt._compiled.sampled") is not None
+NUMBA = kernels("sampled") is not None
 _NO_NUMBA = pytest.mark.skipif(not NUMBA, reason="numba not available or PCBFOPT_NO_NUMBA set")
 ENGINES = [pytest.param("numba", marks=_NO_NUMBA), "numpy", "observer"]
 

@@ -14,9 +14,9 @@ import os
 
 import numpy as np
 
+from pcbfopt._compiled import ENABLED
 from pcbfopt._optional import as_tuple as _tup
 from pcbfopt._optional import flat as _flat
-from pcbfopt._optional import numba_allowed
 from pcbfopt.errors import ParameterError
 
 __all__ = ["HAVE_NUMBA", "enabled", "predict_fused", "update_fused"]
@@ -55,8 +55,8 @@ def _threaded(N: int) -> bool:
 
 
 def enabled() -> bool:
-    """True when the fused kernels are used (numba present and not disabled)."""
-    return HAVE_NUMBA and numba_allowed()
+    """True when the switch of :mod:`pcbfopt._compiled` allows the fused kernels."""
+    return HAVE_NUMBA and ENABLED
 
 
 if HAVE_NUMBA:

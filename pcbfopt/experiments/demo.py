@@ -28,7 +28,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import time
 import warnings
 from collections.abc import Sequence
@@ -37,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from pcbfopt import _compiled
 from pcbfopt.errors import ParameterError
 from pcbfopt.scenario import Scenario
 
@@ -75,226 +75,21 @@ def agent_scenario(sc: Scenario, agent: str) -> tuple[Scenario, str]:
 def _one(sc: Scenario, agent: str, observer: str, seed: int, opts: dict) -> Any:
     from pcbfopt.experiments.simulate import simulate
 
-    if agent == "verified" and os.environ.get(_FIRST_RUN_ENV) == "1":
-        # a first run's worker: the verified runs come last; wait (bounded) for
-        # --compile-sampled, then draw with its cached kernels (~20× the numpy engine's speed)
-        _wait_for_sampled_compile(timeout=180.0)
-        if _sampled_done_path().exists():
-            _allow_sampled_kernels()
+    if agent == "verified":
+        # on a first run the verified runs come last; their draws are ~20× slower on numpy
+        # than compiled, so wait (bounded) for the background compile's sampled group
+        _compiled.wait_until_ready("sampled", timeout=180.0)
     sca, ctl = agent_scenario(sc, agent)
     return simulate(sca, controller=ctl, seed=seed, observer=observer, **opts)
 
 
-# ------------------------------------------------------------------ first run: numpy, compile aside
-WARMUP_GROUPS = ("filter", "solver", "sampled")
-"""The demo's numba kernels in three groups (:func:`_warm`): ``"filter"`` — the observer's
-fused predict and update, the certificates' passes (pcbfopt._compiled.cloud) and the Chebyshev
-centre;
-``"solver"`` — the step program's checks (pcbfopt._compiled.kkt) and the backend's compiled parts
-(clarabel's polish); ``"sampled"`` — the verified agent's draws of the observer's whole step
-(pcbfopt._compiled.sampled; ~30 s of one core unloaded, 86 s at load 4.6).
-
-First run (numba's cache empty, :func:`pcbfopt._optional.numba_cache_cold`): compiling them
-took ~8 min of one core on the 2-core machine here under load (~2 min unloaded), against a
-~1 min demo, and every loky worker compiled them again. So a first ``run_demo`` runs its
-workers on the numpy paths (``PCBFOPT_NO_NUMBA=1`` in their environment; the numpy twins are
-tested equal to the kernels; measured the numpy demo at 1.2x the warm one, 70 s vs 59 s) and
-starts one background process at the lowest CPU priority (:func:`compile_in_background`) that
-compiles the groups into the cache for later runs. The verified agent's draws are ~20× slower
-on numpy than their kernels (0.23 s a step against ~10 ms at N = 1000), so a second background
-process (``--compile-sampled``, normal priority, :func:`_compile_sampled_main`) compiles those
-kernels alone; the first run schedules its verified runs last, and their workers wait for it
-(bounded, :func:`_wait_for_sampled_compile`) and then draw with the cached kernels, every other
-path staying on numpy."""
-
-
-def _warm(sc: Scenario, group: str, observers: Sequence[str]) -> tuple[str, float]:
-    """Run a 3-step slice of the demo's work in this process so that the kernels of ``group``
-    are compiled (first run) or loaded from numba's cache; results are discarded.
-
-    ``"filter"``: a tracking run against each observer (observer kernels, certificates for the
-    log, the exact KL); ``"solver"``: a privacy-agent run with the observer's and the
-    certificates' numpy paths switched on for its duration, so that only the solve path's
-    kernels are compiled. The switches are restored afterwards. ``"sampled"``: a verified-agent
-    run against the robust observer (the sampled draws' kernels, with and without resampling).
-    """
-    import time as _time
-
-    from pcbfopt._compiled import observer as _kernels
-    from pcbfopt.pcbf import chebyshev, fused
-
-    if group not in WARMUP_GROUPS:
-        raise ParameterError.of("group", group, "one of " + ", ".join(map(repr, WARMUP_GROUPS)))
-    t0 = _time.perf_counter()
-    opts = {"horizon": 3 * sc.dt, "exact_kl_every": 1, "exact_kl_samples": 64}
-    if group == "filter":
-        for o in observers:
-            _one(sc, "track", o, 0, opts)
-            _one(sc, "privacy", o, 0, opts)
-    elif group == "sampled":
-        _one(sc, "verified", observers[-1], 0, opts)
-    else:
-        saved = (_kernels.enabled, fused._use_numba, chebyshev._use_numba)
-        _kernels.enabled = lambda: False  # type: ignore[assignment]
-        fused._use_numba = chebyshev._use_numba = False
-        try:
-            _one(sc, "privacy", observers[0], 0, opts)
-        finally:
-            _kernels.enabled, fused._use_numba, chebyshev._use_numba = saved
-    return group, _time.perf_counter() - t0
-
-
-def _lock_path() -> Path:
-    import hashlib
-    import os
-    import tempfile
-
-    key = os.environ.get("NUMBA_CACHE_DIR", "") + "|" + str(Path(__file__).resolve().parent)
-    h = hashlib.sha256(key.encode()).hexdigest()[:16]
-    return Path(tempfile.gettempdir()) / f"pcbfopt-numba-compile-{h}.lock"
-
-
-_SAMPLED = "pcbfopt._compiled.sampled"
-
-
-def _sampled_done_path() -> Path:
-    """The marker :func:`_compile_sampled_main` leaves once the sampled kernels are cached."""
-    p = _lock_path()
-    return p.with_name(p.stem + ".sampled.done")
-
-
-#: Set (with ``PCBFOPT_NO_NUMBA=1``) for the workers of a first run only: a user's own
-#: ``PCBFOPT_NO_NUMBA=1`` keeps every path on numpy, the sampled draws' too.
-_FIRST_RUN_ENV = "PCBFOPT_DEMO_FIRST_RUN"
-
-
-def _sampled_lock_path() -> Path:
-    p = _lock_path()
-    return p.with_name(p.stem + ".sampled.lock")
-
-
-def _wait_for_sampled_compile(timeout: float) -> None:
-    """Wait until :func:`_compile_sampled_main` has left its marker, while it still holds its
-    lock, at most ``timeout`` seconds (it compiles at normal priority: ~30–90 s on 2 cores)."""
-    import fcntl
-    import time as _time
-
-    t_end = _time.monotonic() + timeout
-    while not _sampled_done_path().exists() and _time.monotonic() < t_end:
-        p = _sampled_lock_path()
-        if not p.exists():
-            return
-        with open(p, "a") as fh:
-            try:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                pass  # still compiling
-            else:
-                fcntl.flock(fh, fcntl.LOCK_UN)
-                return  # finished (or died) without the marker: numpy paths
-        _time.sleep(0.5)
-
-
-def _allow_sampled_kernels() -> bool:
-    """Load the sampled draws' kernels in a process that runs the numpy paths otherwise
-    (``PCBFOPT_NO_NUMBA=1``: a first run's worker): the verified agent's draws are ~20× slower
-    on numpy, and their kernels are cached by then. The other modules keep their numpy paths.
-    True when the kernels are loaded."""
-    import os
-
-    from pcbfopt import _optional
-
-    if _optional._LOADED.get(_SAMPLED) is not None:
-        return True
-    saved = os.environ.pop("PCBFOPT_NO_NUMBA", None)
-    try:
-        _optional._LOADED.pop(_SAMPLED, None)
-        mod = _optional.numba_module(_SAMPLED)
-    finally:
-        if saved is not None:
-            os.environ["PCBFOPT_NO_NUMBA"] = saved
-    return mod is not None
-
-
-def compiling_in_background() -> bool:
-    """True while a :func:`compile_in_background` process for this cache holds its lock."""
-    import fcntl
-
-    p = _lock_path()
-    if not p.exists():
-        return False
-    with open(p, "a") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            return True
-        fcntl.flock(fh, fcntl.LOCK_UN)
-    return False
-
-
-def compile_in_background() -> int | None:
-    """Start ``python -m pcbfopt.experiments.demo --compile`` at the lowest CPU priority (nice 19),
-    in its
-    own session so that it outlives the command: it compiles :data:`WARMUP_GROUPS` into
-    numba's cache (same ``NUMBA_CACHE_DIR``) for later runs, holding a lock file so that a
-    second run does not start another. Returns its pid (None when one is already running)."""
-    import os
-    import subprocess
-    import sys
-
-    if compiling_in_background():
-        return None
-    _sampled_done_path().unlink(missing_ok=True)  # a marker left by an older cache
-    env = {k: v for k, v in os.environ.items() if k != "PCBFOPT_NO_NUMBA"}
-    quiet = {"stdin": subprocess.DEVNULL, "stdout": subprocess.DEVNULL,
-             "stderr": subprocess.DEVNULL, "start_new_session": True}
-    # the sampled kernels first, at normal priority: the run's verified agent waits for them
-    subprocess.Popen(  # noqa: S603 - our own module, no shell
-        [sys.executable, "-m", "pcbfopt.experiments.demo", "--compile-sampled"],
-        env={**env, "PCBFOPT_NO_NUMBA": "1"}, **quiet)
-    p = subprocess.Popen(  # noqa: S603 - our own module, no shell
-        [sys.executable, "-m", "pcbfopt.experiments.demo", "--compile"], env=env, **quiet)
-    return p.pid
-
-
-def _compile_main() -> int:
-    """``python -m pcbfopt.experiments.demo --compile``: the background compile (lock held
-    throughout)."""
-    import fcntl
-    import os
-
-    os.nice(19)
-    with open(_lock_path(), "a") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            return 0  # another one is compiling
-        sc = Scenario.default()
-        for g in WARMUP_GROUPS:  # "sampled" last: --compile-sampled has it cached by then
-            _warm(sc, g, list(OBSERVERS))
-    return 0
-
-
-def _compile_sampled_main() -> int:
-    """``python -m pcbfopt.experiments.demo --compile-sampled`` (``PCBFOPT_NO_NUMBA=1``): compile
-    only the sampled draws' kernels (a 3-step verified-agent run with every other path on
-    numpy), then leave :func:`_sampled_done_path` so that the first run's workers load them for
-    their verified runs (scheduled last)."""
-    import fcntl
-
-    from pcbfopt.experiments.simulate import simulate
-
-    with open(_sampled_lock_path(), "a") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            return 0  # another one is compiling
-        _allow_sampled_kernels()
-        sc = Scenario.default()
-        sca, ctl = agent_scenario(sc, "verified")
-        simulate(sca, controller=ctl, seed=0, observer="robust", horizon=3 * sc.dt,
-                 exact_kl_every=1, exact_kl_samples=64)
-        _sampled_done_path().touch()
+# ------------------------------------------------------------------ first run
+# A first run (numba's cache without the kernels) needs nothing of its own: every pass runs its
+# numpy reference until pcbfopt._compiled's background process has compiled the pass's group
+# (the observer's and the certificates' passes and the program's checks first, then the
+# sampled draws), and then the compiled one; the verified runs are scheduled last and wait for
+# the sampled group (bounded). Compiling in each loky worker took ~8 min of one core under load
+# against a ~1 min demo.
     return 0
 
 
@@ -457,9 +252,9 @@ def run_demo(
     Returns
     -------
     dict with ``rows`` (:func:`aggregate`), ``table`` (markdown), ``runs`` (per-run summaries),
-    ``figures`` (paths), ``wall_s``, ``out_dir``, ``first_run`` (True when numba's cache was
-    empty: the workers ran the numpy paths and :func:`compile_in_background` was started; see
-    :data:`WARMUP_GROUPS`; never with ``n_jobs=1``, which compiles in-process).
+    ``figures`` (paths), ``wall_s``, ``out_dir``, ``first_run`` (True when numba's cache did not
+    hold the kernels yet: the runs started on the numpy paths while
+    :func:`pcbfopt._compiled.prepare` compiled them in the background).
     """
     t0 = time.perf_counter()
     sc = Scenario.default() if sc is None else sc
@@ -490,39 +285,26 @@ def run_demo(
             d["log_path"] = out / "logs" / f"{o}_{a}_{s}.csv"
         return d
 
-    import os
 
     from joblib import Parallel, delayed
-
-    from pcbfopt._optional import numba_allowed, numba_cache_cold
 
     par = Parallel(n_jobs=n_jobs or -1, return_as="generator")
     results = []
     bar = None
-    # first run (WARMUP_GROUPS): workers on the numpy paths, the kernels compiled aside
-    first = (n_jobs != 1 and numba_allowed() and _has_numba()
-             and (numba_cache_cold() or compiling_in_background()))
-    pid = compile_in_background() if first else None
-    if first:  # the verified runs last: by then their kernels are compiled (--compile-sampled)
+    first = _compiled.ENABLED and not _compiled.prepare(notice=True)
+    if first:  # the verified runs last: by then their kernels are compiled
         jobs.sort(key=lambda j: j[0] == "verified")
     if progress:
         from tqdm.auto import tqdm
 
         desc = "demo runs"
         if first:
-            desc += (" (first run: numpy paths; numba kernels compiling in the background "
-                     "for later runs)")
+            desc += " (first run: numpy paths until the numba kernels are compiled)"
         bar = tqdm(total=len(jobs), desc=desc)
-    env_before = os.environ.get("PCBFOPT_NO_NUMBA")
-    first_before = os.environ.get(_FIRST_RUN_ENV)
-    if first:
-        os.environ["PCBFOPT_NO_NUMBA"] = "1"  # read by the workers as they start
-        os.environ[_FIRST_RUN_ENV] = "1"
     try:
         with warnings.catch_warnings():
             # loky restarts a worker whose memory grew by > 300 MB (its leak heuristic), and says
-            # so with this warning; a worker compiling numba's kernels on a first run grows that
-            # much. The restarted worker loads the compiled kernels from numba's cache.
+            # so with this warning; a worker loading numba's kernels can grow that much.
             warnings.filterwarnings(
                 "ignore", "A worker stopped while some jobs were given", UserWarning
             )
@@ -533,12 +315,6 @@ def run_demo(
                 if bar is not None:
                     bar.update(1)
     finally:
-        if first:
-            for k, v in (("PCBFOPT_NO_NUMBA", env_before), (_FIRST_RUN_ENV, first_before)):
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
         if bar is not None:
             bar.close()
 
@@ -569,15 +345,9 @@ def run_demo(
         print(table)
         print(f"figures and tables in {out}/ ({wall:.0f} s)")
         if first:
-            print("first run: the demo ran on numpy; numba's kernels are being compiled in the "
-                  f"background{'' if pid is None else f' (pid {pid})'} for later runs")
+            print("first run: the demo started on the numpy paths while numba's kernels were "
+                  "compiled in the background, for later runs")
     return summary
-
-
-def _has_numba() -> bool:
-    from pcbfopt._compiled import observer as _kernels
-
-    return _kernels.HAVE_NUMBA
 
 
 def _json(v: Any) -> Any:
@@ -675,13 +445,3 @@ def run_simulate_command(args: Any) -> dict[str, Any]:
             print(f"{k:<22} {v:.4g}" if isinstance(v, float) else f"{k:<22} {v}")
         print(f"log, summary and trajectory in {out}/")
     return s
-
-
-if __name__ == "__main__":  # pragma: no cover - the background compile (compile_in_background)
-    import sys
-
-    if sys.argv[1:] == ["--compile"]:
-        sys.exit(_compile_main())
-    if sys.argv[1:] == ["--compile-sampled"]:
-        sys.exit(_compile_sampled_main())
-    sys.exit("usage: python -m pcbfopt.experiments.demo --compile | --compile-sampled")

@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from pcbfopt import _compiled
 from pcbfopt.errors import ParameterError
 from pcbfopt.observer.belief import Belief
 
@@ -143,7 +144,8 @@ def _check_engine(engine: object) -> None:
         raise ParameterError.of("engine", engine, "None, " + ", ".join(repr(e) for e in ENGINES))
     if engine == "numba" and not numba_available():
         raise ParameterError.of(
-            "engine", engine, "'numpy' or None (numba is missing: pip install 'pcbfopt[fast]')"
+            "engine", engine, "'numpy' or None (numba is missing or PCBFOPT_NO_NUMBA is set; "
+            "numba: pip install 'pcbfopt[fast]')"
         )
 
 
@@ -258,12 +260,18 @@ def log_S_batch(logw, log_kernel, *, normalised: bool = False) -> np.ndarray:
     K = lw.shape[0]
     out = np.empty((K, M))
     rows = max(1, _CHUNK_BYTES // (8 * M * N))
+    Lmax = L2.max(axis=1)
+    G = np.exp(L2 - Lmax[:, None]) if np.all(np.isfinite(Lmax)) else None
     for k0 in range(0, K, rows):
         c = lw[k0 : k0 + rows]
-        A = c[:, None, :] + L2[None, :, :]
-        out[k0 : k0 + rows] = _lse_last_inplace(A)
+        fast = _lse_rows_fast(c, G, Lmax)
+        if fast is not None:  # one exp of the weights and a product: ~3x the form below
+            out[k0 : k0 + rows], norm = fast
+        else:
+            A = c[:, None, :] + L2[None, :, :]
+            out[k0 : k0 + rows] = _lse_last_inplace(A)
+            norm = None if normalised else _lse_last_inplace(c.copy())
         if not normalised:
-            norm = _lse_last_inplace(c.copy())
             if np.any(norm == -np.inf):
                 k = k0 + int(np.argmax(norm == -np.inf))
                 raise ParameterError(
@@ -275,6 +283,23 @@ def log_S_batch(logw, log_kernel, *, normalised: bool = False) -> np.ndarray:
     return out[:, 0] if one else out
 
 
+def _lse_rows_fast(c: np.ndarray, G: np.ndarray | None, Lmax: np.ndarray):
+    """(log Σ_j exp(c_kj + L_mj) (k, M), log Σ_j exp(c_kj) (k,)) as log((e^(c − m) G^T)) + m +
+    max L with G = exp(L − max L): one exponential of the rows instead of M. None when it
+    would lose accuracy (a row's sum underflows, or non-finite maxima): then the caller takes
+    the log-sum-exp of every term."""
+    if G is None:
+        return None
+    m = c.max(axis=1)
+    if not np.all(np.isfinite(m)):
+        return None
+    E = np.exp(c - m[:, None])
+    S = np.einsum("kj,mj->km", E, G)
+    if not np.all(S > 1e-250):  # underflow (or NaN): the exact form
+        return None
+    return np.log(S) + (m[:, None] + Lmax), np.log(E.sum(axis=1)) + m
+
+
 def _log_S_numpy(logw: np.ndarray, x, r, t, sc: Scenario) -> np.ndarray:
     L = _log_kernel_matrix(x, r, t, sc)
     L += logw
@@ -282,56 +307,10 @@ def _log_S_numpy(logw: np.ndarray, x, r, t, sc: Scenario) -> np.ndarray:
     return s - _lse(logw)
 
 
-_numba_kl_kernel = None
-
-
 def numba_available() -> bool:
-    """True if numba (the optional extra ``pcbfopt[fast]``) can be imported."""
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def _get_numba_kl_kernel():
-    """Compile (once) the fused numba kernel of the exact-KL summands (no (S, U) temporaries).
-
-    For each sample ε_s (parallel over samples): a_j = b_j + ε_s·δ_j into one (U,) buffer,
-    m = max_j a_j, then the sum of exp(a_j − m) over the terms with a_j ≥ m − cut (each term left
-    out is < e^−cut).
-    """
-    global _numba_kl_kernel
-    if _numba_kl_kernel is not None:
-        return _numba_kl_kernel
-    import numba
-
-    @numba.njit(parallel=True, cache=True)
-    def kernel(eps, delta, b, cut):  # pragma: no cover - jitted
-        S, d = eps.shape
-        U = delta.shape[0]
-        f = np.empty(S)
-        dT = np.ascontiguousarray(delta.T)
-        for s in numba.prange(S):
-            a = b.copy()
-            for k in range(d):
-                ek = eps[s, k]
-                for j in range(U):
-                    a[j] += ek * dT[k, j]
-            m = a[0]
-            for j in range(1, U):
-                if a[j] > m:
-                    m = a[j]
-            lo = m - cut
-            acc = 0.0
-            for j in range(U):
-                if a[j] >= lo:
-                    acc += np.exp(a[j] - m)
-            f[s] = -(m + np.log(acc))
-        return f
-
-    _numba_kl_kernel = kernel
-    return kernel
+    """True when the compiled engines may be used: the switch of :mod:`pcbfopt._compiled`
+    (numba importable, ``PCBFOPT_NO_NUMBA`` unset)."""
+    return _compiled.ENABLED
 
 
 def _log_S_numba(logw: np.ndarray, x, r, t, sc: Scenario) -> np.ndarray:
@@ -603,10 +582,13 @@ def exact_kl(
     U = delta.shape[0]
 
     if engine is None:
-        engine = "numba" if samples * U >= _NUMBA_MIN_PAIRS and numba_available() else "numpy"
+        big = samples * U >= _NUMBA_MIN_PAIRS
+        engine = "numba" if big and _compiled.kernels("kl") is not None else "numpy"
     if engine == "numba":
+        from pcbfopt._compiled import kl
+
         cut = math.log(U) + 40.0
-        f = _get_numba_kl_kernel()(eps, np.ascontiguousarray(delta), np.ascontiguousarray(b), cut)
+        f = kl.kl_summands(eps, np.ascontiguousarray(delta), np.ascontiguousarray(b), cut)
     else:
         f = np.empty(samples)
         rows = max(1, _CHUNK_BYTES // (8 * U))

@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 from scipy.special import logsumexp
 
-from pcbfopt._compiled import observer as _kernels
+from pcbfopt._compiled import kernels
 from pcbfopt.errors import ParameterError
 from pcbfopt.observer.belief import Belief
 from pcbfopt.params import check_point, lambda_gain
@@ -171,8 +171,9 @@ def predict(z: Belief, sc: Scenario, rng: np.random.Generator | None = None) -> 
     if paper:
         rng = _check_rng(rng)
         xi = (sc.dt * ob.sigma * sc.dbar) * rng.standard_normal(z.xhat.shape)
-    if _kernels.enabled():
-        a, M, c, (scale, e), Sinv = _kernels.predict_fused(
+    kern = kernels("observer")
+    if kern is not None:
+        a, M, c, (scale, e), Sinv = kern.predict_fused(
             z.x,
             z.r,
             z.t,
@@ -222,8 +223,15 @@ def log_likelihood(pred: Prediction, y: np.ndarray) -> np.ndarray:
     ``y`` of shape (n,) gives (N,); a batch (K, n) gives (K, N).
     """
     y = np.asarray(y, dtype=np.float64)
-    d = y[..., None, :] - pred.a  # (..., N, n)
-    q = np.einsum("...ji,jik,...jk->...j", d, pred.M, d, optimize=True)
+    a, M = pred.a, pred.M
+    n = a.shape[-1]
+    d = [y[..., None, i] - a[:, i] for i in range(n)]  # d_i = y_i − a_ji, each (..., N)
+    q = None
+    for i in range(n):  # Σ_i M_ii d_i² + Σ_{i<k} (M_ik + M_ki) d_i d_k: 3-4× an einsum
+        for k in range(i, n):
+            term = d[i] * d[k]
+            term *= M[:, i, i] if k == i else M[:, i, k] + M[:, k, i]
+            q = term if q is None else np.add(q, term, out=q)
     return pred.c - 0.5 * q
 
 
@@ -259,8 +267,9 @@ def update(z: Belief, pred: Prediction, y: np.ndarray, sc: Scenario) -> Belief:
                 f"{name} has shape {np.shape(arr)}: shape {shape} (the belief's N, n) is accepted",
                 name,
             )
-    if _kernels.enabled():
-        xhat, P, lw = _kernels.update_fused(
+    kern = kernels("observer")
+    if kern is not None:
+        xhat, P, lw = kern.update_fused(
             pred.a, pred.M, pred.c, prior.P, pred.Sinv, z.logw, y, sc.observer.Delta, prior.s,
             prior.e,
         )

@@ -52,7 +52,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pcbfopt._optional import numba_module
+from pcbfopt._compiled import kernels
 from pcbfopt.errors import ParameterError
 from pcbfopt.leakage.bounds import bounds_from_log_S, log_kernel_matrix
 from pcbfopt.observer.belief import Belief
@@ -657,7 +657,7 @@ def certify_ball(
     gamma = sc.privacy.gamma
 
     per = max(1, _BATCH_ELEMS // max(1, cl.N * n))  # cells per evaluation chunk
-    engine = "numba" if numba_module("pcbfopt._compiled.certify") is not None else "fast"
+    engine = "numba" if kernels("certify") is not None else "fast"
 
     def evaluate(lo, hi):
         lbs, ups, ys = [], [], []

@@ -32,9 +32,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from pcbfopt._compiled import kernels
 from pcbfopt._optional import as_tuple as _tup
 from pcbfopt._optional import flat as _flat
-from pcbfopt._optional import numba_allowed
 from pcbfopt.errors import ParameterError
 
 __all__ = ["chebyshev_center", "diameter", "cloud_geometry", "CloudGeometry"]
@@ -160,10 +160,10 @@ def _mtf(
 
 def _welzl(Q: np.ndarray, tol: float) -> tuple[np.ndarray, float]:
     """MEB (centre, r²) of the few points Q (shifted near the origin) by Welzl's algorithm."""
-    if _use_numba:
+    if (nbk := kernels("chebyshev")) is not None:
         m, d = Q.shape
         c = np.zeros(d)
-        r2 = _nbk._mtf_nb(np.ascontiguousarray(Q), np.arange(m), m, np.zeros(d + 1, dtype=np.int64),
+        r2 = nbk._mtf_nb(np.ascontiguousarray(Q), np.arange(m), m, np.zeros(d + 1, dtype=np.int64),
                      0, tol, 0.1 * _REL, c)  # fmt: skip
         return c, r2
     L = [tuple(map(float, q)) for q in Q]
@@ -216,17 +216,8 @@ def _meb_of_subset(P: np.ndarray, idx: list[int]) -> tuple[np.ndarray, float, np
 # ----------------------------------------------------------------------------- passes over N
 # Each pass over all N points is one fused loop when numba is installed (no temporaries, no
 # BLAS threads: a threaded gemv on a busy 2-core machine was 50x slower than this loop), and the
-# equivalent numpy expression otherwise; tests check both give the same results.
-try:  # pragma: no cover - exercised when numba is installed
-    from pcbfopt._compiled import chebyshev as _nbk
-
-    _HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - numba absent
-    _HAVE_NUMBA = False
-
-# the fused loops are used when numba is importable unless PCBFOPT_NO_NUMBA=1 (as the observer);
-# tests switch this flag to check the numpy path gives the same results
-_use_numba = _HAVE_NUMBA and numba_allowed()
+# equivalent numpy expression otherwise (kernels("chebyshev") None: the switch of
+# pcbfopt._compiled off, or its kernels not compiled yet); tests check both give the same results.
 
 
 def _sqdist(P: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -240,8 +231,8 @@ def _far(P: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     Returns (d2 (2n,), index (2n,)); an empty half-space has d2 = −1.
     """
-    if _use_numba:
-        return _nbk._far_nb(_flat(P), _tup(c))
+    if (nbk := kernels("chebyshev")) is not None:
+        return nbk._far_nb(_flat(P), _tup(c))
     X = P - c
     d2 = np.einsum("ij,ij->i", X, X)
     m = 2 * P.shape[1]
@@ -258,8 +249,8 @@ def _far(P: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _extremes(P: np.ndarray) -> set[int]:
     """Indices of the points with the smallest and largest value of each coordinate."""
-    if _use_numba:
-        ihi, ilo, _ = _nbk._extremes_nb(_flat(P), (0.0,) * P.shape[1])
+    if (nbk := kernels("chebyshev")) is not None:
+        ihi, ilo, _ = nbk._extremes_nb(_flat(P), (0.0,) * P.shape[1])
     else:
         ihi, ilo = np.argmax(P, axis=0), np.argmin(P, axis=0)
     return set(ihi.tolist()) | set(ilo.tolist())
@@ -269,8 +260,8 @@ def extremes_and_finite(P: np.ndarray) -> tuple[set[int], bool]:
     """(:func:`_extremes`, whether every coordinate of P is finite) in one pass (numba path;
     the certificates' check of the cloud and the MEB's first core). The extremes are valid
     only when P is finite."""
-    if _use_numba:
-        ihi, ilo, fin = _nbk._extremes_nb(_flat(P), (0.0,) * P.shape[1])
+    if (nbk := kernels("chebyshev")) is not None:
+        ihi, ilo, fin = nbk._extremes_nb(_flat(P), (0.0,) * P.shape[1])
         return set(ihi.tolist()) | set(ilo.tolist()), bool(fin)
     fin = bool(np.all(np.isfinite(P)))
     return (_extremes(P) if fin else set()), fin
@@ -278,8 +269,8 @@ def extremes_and_finite(P: np.ndarray) -> tuple[set[int], bool]:
 
 def _select(P: np.ndarray, c: np.ndarray, lim2: float) -> np.ndarray:
     """Indices of the points at squared distance >= lim2 from c."""
-    if _use_numba:
-        return _nbk._select_nb(_flat(P), _tup(c), lim2)
+    if (nbk := kernels("chebyshev")) is not None:
+        return nbk._select_nb(_flat(P), _tup(c), lim2)
     return np.flatnonzero(_sqdist(P, c) >= lim2)
 
 
@@ -288,8 +279,8 @@ def _far_select(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """:func:`_far` around a, and in the same pass the indices of the points at squared
     distance ≥ lim2 from c: (d2, index, candidates (at most cap), their full count)."""
-    if _use_numba:
-        best, bi, cand, cnt = _nbk._far_select_nb(_flat(P), _tup(a), _tup(c), lim2, cap)
+    if (nbk := kernels("chebyshev")) is not None:
+        best, bi, cand, cnt = nbk._far_select_nb(_flat(P), _tup(a), _tup(c), lim2, cap)
         return best, bi, cand, int(cnt)
     best, bi = _far(P, a)
     cand = np.flatnonzero(_sqdist(P, c) >= lim2)
@@ -336,8 +327,8 @@ def _meb(
     if N == 1:
         return P[0].copy(), 0.0, np.array([0]), [0], None
     core = sorted(_extremes(P) if core0 is None else core0)
-    if _use_numba:
-        c, r, r2, cr, c1, D2, tau, ids = _nbk._meb_nb(
+    if (nbk := kernels("chebyshev")) is not None:
+        c, r, r2, cr, c1, D2, tau, ids = nbk._meb_nb(
             _flat(P), (0.0,) * n, np.asarray(core, dtype=np.int64), _MAX_ROUNDS, _REL, _EPS, 0.0
         )
         core = cr.tolist()
@@ -367,8 +358,9 @@ def _meb(
 def _pairwise_max(A: np.ndarray, B: np.ndarray | None = None) -> tuple[float, int, int]:
     """max ‖a − b‖ over A × B (B = A if None), blocked; returns (D, i, j)."""
     if B is None:
-        if _use_numba and len(A) <= 256:  # the core, small candidate sets: no temporaries
-            best, i, j = _nbk._pairwise_nb(np.ascontiguousarray(A, dtype=np.float64))
+        # the core, small candidate sets: no temporaries
+        if len(A) <= 256 and (nbk := kernels("chebyshev")) is not None:
+            best, i, j = nbk._pairwise_nb(np.ascontiguousarray(A, dtype=np.float64))
             return math.sqrt(best), int(i), int(j)
         B = A
     best, bi, bj = -1.0, 0, 0
@@ -415,8 +407,8 @@ def _pruned_pairs(V: np.ndarray, c: np.ndarray, lb: float) -> tuple[float, int, 
     rad = np.sqrt(_sqdist(V, c))
     order = np.argsort(-rad, kind="stable")
     V, rad = np.ascontiguousarray(V[order]), rad[order]
-    if _use_numba:
-        best, bi, bj = _nbk._pruned_nb(V, rad, lb)
+    if (nbk := kernels("chebyshev")) is not None:
+        best, bi, bj = nbk._pruned_nb(V, rad, lb)
     else:
         best, bi, bj = lb, -1, -1
         step = max(1, 1_000_000 // max(len(V), 1))

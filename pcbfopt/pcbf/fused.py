@@ -5,17 +5,18 @@ One fused pass (numba: :func:`pcbfopt._compiled.cloud.cloud_pass`, chunked, thre
 gives what Lemma 1 and Lemma 2 need: log r_j's extremes at ȳ, the curvature norms m and dM, the
 sums S_ν at z and at z♯(y0), Σ w♯², and (``grad=True``) what the linearised step program needs
 at y0: the gradients of the four bound terms C_ν − log S_ν(z♯(y)) at y0 (SPEC §F), from the same
-pass. ``_use_numba`` selects the path (tests switch it).
+pass. :func:`pcbfopt._compiled.kernels` selects the path.
 """
 
 from __future__ import annotations
 
+from types import ModuleType
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from scipy.special import logsumexp
 
-from pcbfopt._optional import numba_allowed
+from pcbfopt._compiled import kernels
 from pcbfopt.errors import ParameterError
 from pcbfopt.leakage.bounds import (
     log_kernel_matrix,
@@ -27,7 +28,6 @@ from pcbfopt.observer.filter import (
     Prediction,
     log_likelihood,
 )
-from pcbfopt.pcbf import chebyshev as _cheb
 from pcbfopt.pcbf.lemma1 import _ell_paper, curvature_bounds
 
 if TYPE_CHECKING:
@@ -119,8 +119,10 @@ def _stats_numpy(
 # The fused passes (numba) are in pcbfopt._compiled.cloud, chunked and vectorised (threaded from
 # pcbfopt._compiled.observer.PARALLEL_MIN_N particles on); this module keeps the numpy reference
 # above.
-if _cheb._HAVE_NUMBA:  # pragma: no cover - compiled
-    from pcbfopt._compiled import cloud as _cloud
+def cloud_kernels() -> ModuleType | None:
+    """:mod:`pcbfopt._compiled.cloud`, or None: then the numpy references run (the switch of
+    :mod:`pcbfopt._compiled` is off, or the kernels are not compiled yet)."""
+    return kernels("cloud")
 
 
 def _log_kernel_coefs(ob) -> tuple[float, float, float]:
@@ -145,7 +147,7 @@ def _stats_numba(
     ob, th = sc.observer, sc.task
     paper = mode == "paper"
     Dinv = np.linalg.inv(sc.Delta) if paper else np.zeros((sc.n, sc.n))
-    res = _cloud.cloud_pass(
+    res = kernels("cloud").cloud_pass(
         z.logw, pred.a, pred.M, pred.c, z.xhat, Dinv, paper, not paper, z.x, z.r, z.t,
         th.x, th.r, th.t, *_log_kernel_coefs(ob), ybar, y0, j1, grad,
     )  # fmt: skip
@@ -180,13 +182,10 @@ def _stats_numba(
     )
 
 
-_use_numba = _cheb._HAVE_NUMBA and numba_allowed()
-
-
 def _stats(z, pred, sc, ybar, y0, mode, j1: int | None = None, grad: bool = False) -> CloudStats:
     """The fused pass (numba) or its numpy reference; j1: the first particle with w > 0, if
     known; grad: also the gradients of the bound terms at y0 (``CloudStats.grad_terms``)."""
-    if _use_numba:
+    if cloud_kernels() is not None:
         if j1 is None:
             j1 = int(np.argmax(np.isfinite(z.logw)))
         return _stats_numba(z, pred, sc, ybar, y0, mode, max(j1, 0), grad)

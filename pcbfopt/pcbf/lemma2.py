@@ -340,15 +340,16 @@ def _sharp(
     − lse; tested equal to the observer's), without its Kalman update, with Σ w♯² and the
     log-sums of z♯. ``st``: the fused pass at this y0, whose sums are reused (only the
     weights are computed then, when asked for)."""
-    if fused._use_numba:
+    cloud = fused.cloud_kernels()
+    if cloud is not None:
         if st is None:
             ybar = np.zeros(sc.n)  # ℓ(ȳ) is not used here
             st = _stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
         lse = st.lse_sharp
         if st.v_sharp is not None:
-            make = lambda: fused._cloud.sharp_weights_from_v(st.v_sharp, lse)  # noqa: E731
+            make = lambda: cloud.sharp_weights_from_v(st.v_sharp, lse)  # noqa: E731
         else:  # the numpy reference of the pass was used (non-finite terms at w = 0)
-            make = lambda: fused._cloud.sharp_weights(z.logw, pred.a, pred.M, pred.c, y0, lse)  # noqa: E731
+            make = lambda: cloud.sharp_weights(z.logw, pred.a, pred.M, pred.c, y0, lse)  # noqa: E731
         return _Sharp(make, st.sum_w2_sharp, st.log_S_sharp)
     v = z.logw + log_likelihood(pred, y0)
     lws = v - logsumexp(v)
@@ -365,8 +366,9 @@ def _paper_copies_log_A(w: np.ndarray, z: Belief, sc: Scenario, neff: int) -> tu
     :func:`_copies` and a gathered kernel sum."""
     ob, th = sc.observer, sc.task
     N = z.N
-    if fused._use_numba and int(round(ob.fresh * N)) == 0:
-        hit = fused._cloud.copies_kernel_sums(
+    cloud = fused.cloud_kernels()
+    if cloud is not None and int(round(ob.fresh * N)) == 0:
+        hit = cloud.copies_kernel_sums(
             w, neff, N, z.x, z.r, z.t, th.x, th.r, th.t, *_log_kernel_coefs(ob)
         )
         if hit is not None:
@@ -375,8 +377,8 @@ def _paper_copies_log_A(w: np.ndarray, z: Belief, sc: Scenario, neff: int) -> tu
     idx, counts = _copies(w, sc, neff)
     keep = counts > 0
     lc = np.log(counts[keep].astype(np.float64))
-    if fused._use_numba:
-        la = fused._cloud.log_kernel_sums(
+    if cloud is not None:
+        la = cloud.log_kernel_sums(
             lc, idx[keep], z.x, z.r, z.t, th.x, th.r, th.t, *_log_kernel_coefs(ob)
         )
         log_A = {nu: float(la[_CH[nu]]) for nu in _CH}

@@ -36,8 +36,8 @@ import numpy as np
 from scipy.special import logsumexp
 from scipy.stats import beta as _beta
 
+from pcbfopt import _compiled
 from pcbfopt._optional import flat as _flat
-from pcbfopt._optional import numba_module
 from pcbfopt.errors import ParameterError
 from pcbfopt.leakage.bounds import (
     CHANNELS,
@@ -225,10 +225,10 @@ _KIND_CODE = {"sound": 0, "joint": 1, "paper": 2}
 
 def _check_engine(engine: object) -> str:
     if engine is None:
-        return "numba" if numba_module("pcbfopt._compiled.sampled") is not None else "numpy"
+        return "numba" if _compiled.kernels("sampled") is not None else "numpy"
     if engine not in ENGINES:
         raise ParameterError.of("engine", engine, "None or one of " + ", ".join(map(repr, ENGINES)))
-    if engine == "numba" and numba_module("pcbfopt._compiled.sampled") is None:
+    if engine == "numba" and not _compiled.ENABLED:
         raise ParameterError.of("engine", engine, "'numpy', 'observer' or None (numba is missing "
                                 "or disabled by PCBFOPT_NO_NUMBA)")
     return str(engine)

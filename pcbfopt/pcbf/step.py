@@ -273,9 +273,10 @@ def certificates(
 
     # ---------------------------------------------------------------- cloud and one pass
     core0 = None
-    if fused._use_numba:  # the same checks in two scans (no N-sized masks unless some w = 0)
+    cloud = fused.cloud_kernels()
+    if cloud is not None:  # the same checks in two scans (no N-sized masks unless some w = 0)
         src = z.xhat if mode == "paper" else pred.a
-        j1, every = fused._cloud.support_scan(z.logw)
+        j1, every = cloud.support_scan(z.logw)
         pts = src if every else src[z.support]
         core0, finite = _cheb.extremes_and_finite(pts) if len(pts) else (None, True)
     else:

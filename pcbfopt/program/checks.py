@@ -11,20 +11,16 @@ from typing import Any
 
 import numpy as np
 
-from pcbfopt._optional import numba_module
+from pcbfopt._compiled import kernels
 
-_KERNELS: Any = False  # pcbfopt._compiled.kkt once loaded (None: numba missing or disabled)
 _SPANS: dict[tuple, np.ndarray] = {}
 _EMPTY = np.zeros(0)
 
 
 def _kernels() -> Any:
-    """The numba residual/KKT kernels (:mod:`pcbfopt._compiled.kkt`), imported on first use; None
-    without numba or with ``PCBFOPT_NO_NUMBA=1`` (then :meth:`Program._check` uses numpy)."""
-    global _KERNELS
-    if _KERNELS is False:
-        _KERNELS = numba_module("pcbfopt._compiled.kkt")
-    return _KERNELS
+    """The numba residual/KKT kernels (:mod:`pcbfopt._compiled.kkt`), or None (then
+    :meth:`Program._check` uses numpy): see :func:`pcbfopt._compiled.kernels`."""
+    return kernels("kkt")
 
 
 def _span_array(spans: tuple) -> np.ndarray:

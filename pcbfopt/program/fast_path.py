@@ -51,6 +51,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from pcbfopt._compiled import kernels
 from pcbfopt.errors import ParameterError
 from pcbfopt.program.builder import (
     StepData,
@@ -89,18 +90,10 @@ def _ro(a: np.ndarray) -> np.ndarray:
     return a
 
 
-_STEP: Any = False
-
-
 def _step_kernel() -> Any:
-    """:mod:`pcbfopt._compiled.step` (numba) on first use; None without numba or with
-    ``PCBFOPT_NO_NUMBA=1`` (then the numpy form runs)."""
-    global _STEP
-    if _STEP is False:
-        from pcbfopt._optional import numba_module
-
-        _STEP = numba_module("pcbfopt._compiled.step")
-    return _STEP
+    """:mod:`pcbfopt._compiled.step`, or None (then the numpy form runs): see
+    :func:`pcbfopt._compiled.kernels`."""
+    return kernels("step")
 
 
 class _Rows:

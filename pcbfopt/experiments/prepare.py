@@ -1,0 +1,126 @@
+"""The background compile of a first run: ``python -m pcbfopt.experiments.prepare``.
+
+Started by :func:`pcbfopt._compiled.prepare` (its own session, ``PCBFOPT_KERNELS=compile``,
+nice 10) when numba's cache does not hold the kernels yet. Holding
+:func:`pcbfopt._compiled.lock_path`, it runs, for each group of :data:`pcbfopt._compiled.GROUPS`
+in turn, a small workload that calls every kernel of the group with the argument types a script,
+the demo and the CLI use (2-D, the built-in scenario, both observers), so that numba compiles them
+into its cache; then it leaves the group's marker (:func:`pcbfopt._compiled.mark_ready`), from
+which moment the processes that are running on the numpy paths load that group from the cache.
+Results are discarded.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+
+import numpy as np
+
+from pcbfopt import _compiled
+from pcbfopt.scenario import Scenario
+
+__all__ = ["WORKLOADS", "main"]
+
+_OBSERVERS = ("paper", "robust")
+
+
+def _short(sc: Scenario) -> dict:
+    return {"horizon": 3 * sc.dt, "exact_kl_every": 1, "exact_kl_samples": 64}
+
+
+def _script_step(sc: Scenario) -> tuple:
+    """The quick start's calls on a 3-step belief: (z, pred, x, t, u)."""
+    from pcbfopt.leakage.bounds import exact_kl, lower_bound, upper_bound
+    from pcbfopt.observer.belief import Belief
+    from pcbfopt.observer.filter import predict, step
+    from pcbfopt.pcbf.step import certificates
+    from pcbfopt.program.solve import solve_step
+
+    rng = np.random.default_rng(0)
+    z = Belief.initial(sc, sc.agent.x0, rng)
+    x = sc.agent.x0
+    for k in range(1, 4):
+        x = sc.reference(k * sc.dt)
+        z = step(z, x + rng.multivariate_normal(np.zeros(sc.n), sc.Delta), sc, rng)
+    for kind in ("paper", "joint", "sound"):
+        lower_bound(z, sc, kind=kind)
+    upper_bound(z, sc)
+    exact_kl(z, sc, samples=20000, rng=rng)
+    t = 3 * sc.dt
+    pred = predict(z, sc, rng)
+    certificates(z, pred, sc, x=x, t=t)
+    sol = solve_step(z, pred, sc, x=x, t=t)
+    u = sol.u if sol.u is not None else np.zeros(sc.n)
+    return z, pred, x, t, u
+
+
+def _step_group(sc: Scenario) -> None:
+    """The observer, the certificates, the step program's checks, clarabel's polish: the quick
+    start's calls and 3-step runs of the tracking and privacy agents against both observers."""
+    from pcbfopt.experiments.simulate import simulate
+
+    _script_step(sc)
+    _script_step(sc.with_(observer={"resampling": "systematic"}))
+    for o in _OBSERVERS:
+        simulate(sc, controller="track", seed=0, observer=o, **_short(sc))
+        simulate(sc.with_(privacy={"objective": "privacy"}), controller="program", seed=0,
+                 observer=o, **_short(sc))
+
+
+def _sampled_group(sc: Scenario) -> None:
+    """The sampled mode's draws: a sampled step, and 3-step runs of the verified agent."""
+    from pcbfopt.experiments.simulate import simulate
+    from pcbfopt.program.solve import solve_step
+
+    for scs in (sc, sc.with_(observer={"resampling": "systematic"})):
+        z, pred, x, t, _ = _script_step(scs)
+        solve_step(z, pred, scs, x=x, t=t, options={"privacy": "sampled"},
+                   rng=np.random.default_rng(0))
+    ver = sc.with_(privacy={"objective": "privacy", "privacy": "sampled"})
+    for o in _OBSERVERS:
+        simulate(ver, controller="program", seed=0, observer=o, **_short(sc))
+
+
+def _certify_group(sc: Scenario) -> None:
+    """The branch and bound: ``certify`` and a tight step."""
+    from pcbfopt.pcbf.certify import certify
+    from pcbfopt.program.solve import solve_step
+
+    scs = sc.with_(observer={"resampling": "systematic"})
+    z, pred, x, t, u = _script_step(scs)
+    certify(z, pred, scs, x=x, t=t, u=u)
+    solve_step(z, pred, scs, x=x, t=t, options={"privacy": "tight"})
+
+
+#: The workload of each group of :data:`pcbfopt._compiled.GROUPS`.
+WORKLOADS: dict[str, Callable[[Scenario], None]] = {
+    "step": _step_group, "sampled": _sampled_group, "certify": _certify_group,
+}
+
+
+def main() -> int:
+    """Compile every group into numba's cache (nothing when another process is at it)."""
+    import fcntl
+    import os
+
+    if not _compiled.ENABLED:
+        return 0
+    try:
+        os.nice(10)
+    except OSError:  # pragma: no cover - not allowed
+        pass
+    with open(_compiled.lock_path(), "a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return 0  # another process is compiling for this cache
+        sc = Scenario.default()
+        for g in _compiled.GROUPS:
+            WORKLOADS[g](sc)
+            _compiled.mark_ready(g)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover - run by pcbfopt._compiled.prepare
+    sys.exit(main())
