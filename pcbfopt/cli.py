@@ -21,7 +21,7 @@ from pcbfopt.errors import ParameterError, PcbfError
 if TYPE_CHECKING:
     from pcbfopt.analysis.maps import FeasibilityMap
 
-__all__ = ["main", "jsonable"]
+__all__ = ["main", "jsonable", "validate"]
 
 
 def jsonable(v: Any) -> Any:
@@ -142,6 +142,7 @@ def _main_json(parser: argparse.ArgumentParser, argv: list[str]) -> int:
     args.json_sink = sink
     try:
         with stdout_to_stderr():
+            validate(args)
             rc = args.func(args)
     except PcbfError as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
@@ -163,6 +164,41 @@ def _main_json(parser: argparse.ArgumentParser, argv: list[str]) -> int:
         return 1
     print(sink[0], flush=True)
     return rc
+
+
+# --------------------------------------------------------------------------- validation
+#: Integer arguments and their least value (where a command has them).
+_AT_LEAST = {"seed": 0, "seeds": 1, "draws": 1, "beliefs": 1, "repeats": 1, "N": 1, "pool": 1,
+             "chunk": 1, "sampled_every": 1, "tight_every": 1, "tight_radii": 1}
+#: Real arguments that must be finite and > 0.
+_POSITIVE = {"beta": "--beta", "horizon": "--horizon", "time_limit": "--time-limit"}
+
+
+def validate(args: argparse.Namespace) -> None:
+    """The arguments' values, checked before any work: a bad one is a one-line
+    :class:`~pcbfopt.errors.ParameterError` naming the argument, its value and what is accepted
+    (an unknown or uninstalled backend: :class:`~pcbfopt.errors.SolverNotFound` with the names
+    or the install line)."""
+    for name, flag in _POSITIVE.items():
+        v = getattr(args, name, None)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise ParameterError.of(flag, v, "a finite number > 0")
+    for name, least in _AT_LEAST.items():
+        v = getattr(args, name, None)
+        if v is not None and v < least:
+            raise ParameterError.of("--" + name.replace("_", "-"), v, f"an integer >= {least}")
+    backend = getattr(args, "backend", None)
+    if isinstance(backend, str):  # (bench takes a list, with its own baseline names)
+        from pcbfopt import solvers
+        from pcbfopt.errors import SolverNotFound
+
+        known = solvers.known()
+        if backend not in known:
+            raise ParameterError.of("--backend", backend, "one of " + ", ".join(known))
+        hint = solvers.info(backend)
+        if not hint.installed:
+            raise SolverNotFound(f"--backend {backend!r} is not installed; install it with "
+                                 f"{hint.install}")
 
 
 # --------------------------------------------------------------------------- commands
@@ -289,13 +325,11 @@ def cmd_backends(args) -> int:
     if args.json:
         _emit_json(args, rows)
         return 0
-    print(f"{'backend':<22}{'installed':<16}{'cones':<7}{'warm start':<12}{'install with'}")
+    print(f"{'backend':<22}{'installed':<16}{'cones':<7}{'warm start':<56}{'install with'}")
     for r in rows:
         ver = r["version"] if r["installed"] else "not installed"
         cones = "yes" if r.get("cones") else "no"
-        ws = "yes" if r.get("warm_start") else "no"
-        extra = f'pip install "pcbfopt[{r["extra"]}]"' if r["extra"] != "clarabel" else "(core)"
-        print(f"{r['name']:<22}{ver:<16}{cones:<7}{ws:<12}{extra}")
+        print(f"{r['name']:<22}{ver:<16}{cones:<7}{r['warm_start_how']:<56}{r['install']}")
     return 0
 
 
@@ -652,6 +686,7 @@ def main(argv: list[str] | None = None) -> int:
         return _main_json(build_parser(), argv)
     args = build_parser().parse_args(argv)
     try:
+        validate(args)
         return args.func(args)
     except PcbfError as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__

@@ -31,6 +31,7 @@ __all__ = [
     "check_finite_array",
     "check_point",
     "check_spd",
+    "npz_problem",
 ]
 
 
@@ -99,6 +100,22 @@ def check_spd(name: str, value: Any, n: int) -> np.ndarray:
     if np.linalg.eigvalsh(a)[0] <= 0:
         raise ParameterError(f"{name} = {a.tolist()}: a positive definite matrix is accepted", name)
     return 0.5 * (a + a.T)
+
+
+def npz_problem(path: Any) -> str | None:
+    """Why ``path`` cannot be an ``.npz`` file (``"no such file"``, ``"not an .npz file"``), or
+    None. An ``.npz`` is a zip archive; numpy's own error for anything else reads "contains
+    pickled (object) data", which misleads."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+    except FileNotFoundError:
+        return "no such file"
+    except OSError as e:
+        return f"cannot be read ({e.strerror or e})"
+    if head[:2] != b"PK":
+        return "not an .npz file (an .npz is a zip archive of .npy arrays, as np.savez writes)"
+    return None
 
 
 def lambda_gain(r: np.ndarray | float, t: np.ndarray | float, dbar: float, R: float):

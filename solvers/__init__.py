@@ -66,16 +66,20 @@ class _Spec:
     import_name: str  # importable package, checked with find_spec
     dist: str  # distribution name for the version
     extra: str  # pip extra of pcbfopt
+    warm: str = "no"  # what a re-solve starts from (BackendInfo.warm_start_how)
 
 
 _SPECS: dict[str, _Spec] = {
-    "clarabel": _Spec("clarabel_", "solve", "", "clarabel", "clarabel", "clarabel"),
-    "proxsuite": _Spec("proxsuite_", "solve", "", "proxsuite", "proxsuite", "proxsuite"),
-    "piqp": _Spec("piqp_", "solve", "", "piqp", "piqp", "piqp"),
-    "daqp": _Spec("daqp_", "solve", "", "daqp", "daqp", "daqp"),
-    "osqp": _Spec("osqp_", "solve", "", "osqp", "osqp", "osqp"),
-    "casadi": _Spec("casadi_", "solve", "", "casadi", "casadi", "casadi"),
-    "casadi:ipopt": _Spec("casadi_", "solve_ipopt", "IPOPT", "casadi", "casadi", "casadi"),
+    "clarabel": _Spec("clarabel_", "solve", "", "clarabel", "clarabel", "clarabel",
+                      "no (interior point); ClarabelSession reuses the setup"),
+    "proxsuite": _Spec("proxsuite_", "solve", "", "proxsuite", "proxsuite", "proxsuite",
+                       "no (its warm start gave wrong answers)"),
+    "piqp": _Spec("piqp_", "solve", "", "piqp", "piqp", "piqp", "no (no initial guess)"),
+    "daqp": _Spec("daqp_", "solve", "", "daqp", "daqp", "daqp", "x0"),
+    "osqp": _Spec("osqp_", "solve", "", "osqp", "osqp", "osqp", "x0"),
+    "casadi": _Spec("casadi_", "solve", "", "casadi", "casadi", "casadi",
+                    "hot start (previous active set)"),
+    "casadi:ipopt": _Spec("casadi_", "solve_ipopt", "IPOPT", "casadi", "casadi", "casadi", "x0"),
 }
 
 # qpsolvers' solver names -> the importable package that provides each (find_spec, no import).
@@ -98,6 +102,14 @@ QPSOLVERS_PACKAGES: dict[str, str] = {
     "scs": "scs",
 }
 
+# qpsolvers' solver names -> the pip requirement that provides each (None: not on PyPI).
+QPSOLVERS_DISTS: dict[str, str | None] = {
+    "clarabel": "clarabel", "cvxopt": "cvxopt", "daqp": "daqp", "ecos": "ecos",
+    "gurobi": "gurobipy", "highs": "highspy", "hpipm": "hpipm-python", "kvxopt": "kvxopt",
+    "mosek": "mosek", "osqp": "osqp", "piqp": "piqp", "proxqp": "proxsuite", "qpalm": "qpalm",
+    "qpoases": None, "quadprog": "quadprog", "scs": "scs",
+}
+
 REGISTRY_SETTINGS = frozenset({"facets", "verify"})
 """Settings that the registry itself consumes (never passed to a backend)."""
 
@@ -115,6 +127,11 @@ class BackendInfo:
     cones: bool
     warm_start: bool
     extra: str
+    warm_start_how: str = "no"
+    """What a re-solve starts from: ``"x0"`` (an initial point the caller passes), ``"hot start"``
+    (the solver's own state from the previous solve), or ``"no"`` with why."""
+    install: str = ""
+    """The command that installs the backend (``"(core)"``: installed with pcbfopt)."""
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -147,10 +164,26 @@ def _spec(name: str) -> _Spec:
         sub = name.split(":", 1)[1]
         if sub in QPSOLVERS_PACKAGES:
             return _Spec("qpsolvers_", "solve", "", QPSOLVERS_PACKAGES[sub], "qpsolvers",
-                         "qpsolvers")
+                         "qpsolvers", "initvals (passed to the solver)")
     raise SolverNotFound(
         f"backend = {name!r}: unknown; choices: {', '.join(known())}"
     )
+
+
+def install_hint(name: str) -> str:
+    """The command that installs backend ``name``: ``pip install "pcbfopt[<extra>]"``, plus the
+    solver's own package for a ``qpsolvers:<solver>`` that the extra does not bring;
+    ``"(core)"`` for clarabel."""
+    spec = _spec(name)
+    if spec.module != "qpsolvers_":
+        return "(core)" if spec.extra == "clarabel" else f'pip install "pcbfopt[{spec.extra}]"'
+    sub = name.split(":", 1)[1]
+    dist = QPSOLVERS_DISTS.get(sub)
+    if dist is None:
+        return f'pip install "pcbfopt[qpsolvers]", then {sub}\'s Python interface (not on PyPI)'
+    if dist in ("clarabel", "quadprog"):  # a core dependency / in the extra
+        return 'pip install "pcbfopt[qpsolvers]"'
+    return f'pip install "pcbfopt[qpsolvers]" {dist}'
 
 
 def _not_installed(name: str, spec: _Spec) -> SolverNotFound:
@@ -158,7 +191,7 @@ def _not_installed(name: str, spec: _Spec) -> SolverNotFound:
         "qpsolvers" if not _installed("qpsolvers") else spec.import_name)
     return SolverNotFound(
         f"backend {name!r} is not installed (package {pkg!r} not found); install it with "
-        f'pip install "pcbfopt[{spec.extra}]"; installed: {", ".join(available()) or "none"}'
+        f'{install_hint(name)}; installed: {", ".join(available()) or "none"}'
     )
 
 
@@ -201,6 +234,7 @@ def info(name: str) -> BackendInfo:
         name=name, package=flags.PACKAGE, installed=installed,
         version=_version(spec.dist) if installed else None,
         cones=bool(flags.CONES), warm_start=bool(flags.WARM_START), extra=spec.extra,
+        warm_start_how=spec.warm, install=install_hint(name),
     )
 
 

@@ -77,3 +77,13 @@ def test_readme_links_exist():
     assert local, "the README links its figures and documents"
     missing = [x for x in local if not (ROOT / x).exists()]
     assert not missing, missing
+
+
+def test_readme_status_list_is_the_code_s():
+    """The statuses the README lists are exactly those a Solution can have."""
+    from pcbfopt.program.solution import Status
+
+    text = re.sub(r"\s+", " ", README.read_text())
+    m = re.search(r"Statuses: ((?:`\w+`(?:, )?)+)\.", text)
+    assert m, "README.md: no 'Statuses: `…`, …' sentence"
+    assert set(re.findall(r"`(\w+)`", m.group(1))) == {s.value for s in Status}

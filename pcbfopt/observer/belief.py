@@ -15,6 +15,7 @@ import numpy as np
 from scipy.special import logsumexp
 
 from pcbfopt.errors import ParameterError
+from pcbfopt.params import npz_problem
 
 if TYPE_CHECKING:
     from pcbfopt.scenario import Scenario
@@ -142,6 +143,9 @@ class Belief:
     def load(cls, path: str | Path) -> Belief:
         """Read and validate a belief ``.npz`` (SPEC §G)."""
         p = Path(path)
+        bad = npz_problem(p)
+        if bad is not None:
+            raise ParameterError(f"belief file {str(p)!r}: {bad}", "belief")
         try:
             with np.load(p, allow_pickle=False) as data:
                 missing = [f for f in _FIELDS if f not in data.files]

@@ -21,12 +21,13 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import KW_ONLY, dataclass, field
 from typing import Any
 
 import numpy as np
 
 from pcbfopt.errors import ProgramError
+from pcbfopt.params import npz_problem
 from pcbfopt.program.checks import (
     _F64,
     _figures_np,
@@ -243,6 +244,8 @@ class Program:
     ----------
     P : (nv, nv) symmetric positive semidefinite (dense; sparse input is densified).
     q : (nv,).
+    A, b, G, h, lb, ub, cones, names : keyword-only (positionally, qpsolvers' order
+        ``(P, q, G, h, A, b)`` would be misread; :meth:`from_qp` takes that order).
     A, b : (m_eq, nv), (m_eq,) or None.
     G, h : (m_in, nv), (m_in,) or None.
     lb, ub : (nv,) or None; entries may be ``-inf`` / ``+inf``. ``lb > ub`` is allowed and
@@ -260,6 +263,9 @@ class Program:
 
     P: np.ndarray
     q: np.ndarray
+    # everything after P and q by keyword: qpsolvers' order is (P, q, G, h, A, b), ours
+    # (A, b, G, h); a positional G must be an error, never an equality constraint
+    _: KW_ONLY
     A: np.ndarray | None = None
     b: np.ndarray | None = None
     G: np.ndarray | None = None
@@ -793,6 +799,9 @@ class Program:
     @classmethod
     def load(cls, path: str | os.PathLike) -> Program:
         """Read a program written by :meth:`save`; a bad file raises ProgramError naming it."""
+        bad = npz_problem(path)
+        if bad is not None:
+            raise ProgramError(f"{path}: {bad}")
         try:
             with np.load(path, allow_pickle=False) as f:
                 data = {k: f[k] for k in f.files}
