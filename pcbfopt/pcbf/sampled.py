@@ -33,8 +33,7 @@ from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.special import logsumexp
-from scipy.stats import beta as _beta
+from scipy.special import betaincinv, logsumexp
 
 from pcbfopt import _compiled
 from pcbfopt._optional import flat as _flat
@@ -94,7 +93,9 @@ def clopper_pearson_lower(k: int, n: int, confidence: float) -> float:
     if not 0 <= k <= n:
         raise ParameterError.of("k", k, f"an integer 0 <= k <= n = {n}")
     conf = _check_unit("confidence", confidence)
-    return 0.0 if k == 0 else float(_beta.ppf(1.0 - conf, k, n - k + 1))
+    # the Beta(k, n − k + 1) quantile (scipy.stats.beta.ppf is this function; importing
+    # scipy.stats costs a script's first solve_step ~1.5 s)
+    return 0.0 if k == 0 else float(betaincinv(k, n - k + 1, 1.0 - conf))
 
 
 # ============================================================================ results
