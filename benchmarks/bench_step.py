@@ -217,7 +217,7 @@ def report(every: list[dict], quick: bool, alloc: str) -> str:
         "# The control step: solve_step against certificates() (issue 15 item 5)",
         "",
         describe_machine("daqp"),
-        f"Fused numba kernels: {'on' if fused._use_numba else 'off'}. "
+        f"Fused numba kernels: {'on' if fused.cloud_kernels() is not None else 'off'}. "
         f"{'Quick run. ' if quick else ''}{alloc} Default scenario (n = 2, privacy "
         "\"linearised\", bound \"sound\"; objective \"track\", the default, and "
         "\"privacy\"), a belief after three observer steps; every column of an N timed in turn "

@@ -591,7 +591,7 @@ def test_casadi_buffer_equals_dict_call(n, seed):
 def test_clarabel_checked_duals_equal_reference(n, seed, box):
     """clarabel's duals made in one numba call with the residual/KKT checks (_checked_duals)
     are _duals' split of z, and the kept residual/KKT values are those of the numpy engine."""
-    import pcbfopt.program.checks as prog_checks
+    from pcbfopt import _compiled
     from pcbfopt.solvers import clarabel_
 
     kern = clarabel_._polish_kernel()
@@ -607,25 +607,25 @@ def test_clarabel_checked_duals_equal_reference(n, seed, box):
     for a, b in zip(y["soc"], want["soc"], strict=True):
         np.testing.assert_array_equal(a, b)
     got = p._check(x, y)  # the kept values
-    saved = prog_checks._KERNELS
+    saved = dict(_compiled.FORCED)
     try:
-        prog_checks._KERNELS = None
+        _compiled.FORCED["kkt"] = False
         fresh = Program(p.P, p.q, A=p.A, b=p.b, G=p.G, h=p.h, lb=p.lb, ub=p.ub, cones=p.cones)
         ref = fresh._check(np.array(x), want)
     finally:
-        prog_checks._KERNELS = saved
+        _compiled.FORCED.clear()
+        _compiled.FORCED.update(saved)
     assert r == got[0] == pytest.approx(ref[0], rel=1e-9, abs=1e-15)
     assert got[1] == pytest.approx(ref[1], rel=1e-7, abs=1e-15)
     # the whole Solution agrees with the numpy path's
     sol = clarabel_._solution(p, f, res, 0.0, 0.0)
     try:
-        prog_checks._KERNELS = None
-        clarabel_._POLISH = None
+        _compiled.FORCED.update(kkt=False, polish=False)
         fresh2 = Program(p.P, p.q, A=p.A, b=p.b, G=p.G, h=p.h, lb=p.lb, ub=p.ub, cones=p.cones)
         ref_sol = clarabel_._solution(fresh2, clarabel_._form(fresh2), res, 0.0, 0.0)
     finally:
-        prog_checks._KERNELS = saved
-        clarabel_._POLISH = kern
+        _compiled.FORCED.clear()
+        _compiled.FORCED.update(saved)
     assert sol.status == ref_sol.status and sol.info == ref_sol.info
     if sol.x is not None:
         np.testing.assert_allclose(sol.x, ref_sol.x, rtol=0, atol=1e-12)

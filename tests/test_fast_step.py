@@ -352,12 +352,15 @@ def test_daqp_numba_step_equals_numpy_step(seed, n, privacy, objective, box, f_p
         pytest.skip("numba not installed: the numpy form is the only one")
     sc, z, pred, x, t, d = random_data(seed, n, privacy, objective, box, f_priv, f_env)
     got = StepQP(sc, "daqp").solve(d)
-    saved = fs._STEP
+    from pcbfopt import _compiled
+
+    saved = dict(_compiled.FORCED)
     try:
-        fs._STEP = None
+        _compiled.FORCED["step"] = False
         want = StepQP(sc, "daqp").solve(d)
     finally:
-        fs._STEP = saved
+        _compiled.FORCED.clear()
+        _compiled.FORCED.update(saved)
     assert got.status is want.status and got.backend_status == want.backend_status
     # the right-hand sides may differ in the last bit, and with them an infeasibility
     # certificate's multipliers (a phase-1 solve): compare the certificate by what it proves

@@ -315,17 +315,17 @@ def _random_program(rng, nv, shared=None):
 @given(seed=st.integers(0, 10_000), nv=st.integers(1, 4))
 def test_fast_residual_and_kkt_equal_loops(seed, nv):
     """Both engines of Program._check (numba kernels when installed, numpy) against loops."""
-    import pcbfopt.program.checks as prog_checks
-    import pcbfopt.program.cone as prog_mod
+    from pcbfopt import _compiled
 
-    saved = prog_checks._KERNELS
-    engines = [None] + ([prog_mod._kernels()] if prog_mod._kernels() is not None else [])
+    saved = dict(_compiled.FORCED)
+    engines = [False] + ([True] if _compiled.kernels("kkt") is not None else [])
     try:
-        for eng in engines:
-            prog_checks._KERNELS = eng
+        for compiled in engines:
+            _compiled.FORCED["kkt"] = compiled
             _check_against_loops(seed, nv)
     finally:
-        prog_checks._KERNELS = saved
+        _compiled.FORCED.clear()
+        _compiled.FORCED.update(saved)
 
 
 def _check_against_loops(seed, nv):
@@ -381,7 +381,6 @@ def test_shared_structure_cache_keeps_programs_apart():
 def test_signed_duals_equal_the_reference_mapping_and_checks(seed, nv):
     """Program._signed_duals (QP backends' multipliers and both checks in one numba call) gives
     the duals of the np.maximum mapping and the residual/KKT residual of the numpy engine."""
-    import pcbfopt.program.checks as prog_checks
     import pcbfopt.program.cone as prog_mod
 
     if prog_mod._kernels() is None:
@@ -404,13 +403,16 @@ def test_signed_duals_equal_the_reference_mapping_and_checks(seed, nv):
         np.testing.assert_array_equal(y[key], val)
     assert y["eq"].shape == (0,) and y["soc"] == []
     got = p._check(x, y)  # the kept values
-    saved = prog_checks._KERNELS
+    from pcbfopt import _compiled
+
+    saved = dict(_compiled.FORCED)
     try:
-        prog_checks._KERNELS = None
+        _compiled.FORCED["kkt"] = False
         fresh = Program(p.P, p.q, G=p.G, h=p.h, lb=p.lb, ub=p.ub)
         ref = fresh._check(np.array(x), y)
     finally:
-        prog_checks._KERNELS = saved
+        _compiled.FORCED.clear()
+        _compiled.FORCED.update(saved)
     assert got[0] == pytest.approx(ref[0], rel=1e-12, abs=1e-14)
     if math.isnan(ref[1]):
         assert math.isnan(got[1])
