@@ -149,3 +149,27 @@ def test_log_S_batch_equals_a_log_sum_exp_per_kernel():
             ref -= logsumexp(w, axis=1)[:, None]
         np.testing.assert_allclose(log_S_batch(w, L, normalised=normalised), ref,
                                    rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.skipif(not _compiled.ENABLED, reason="numba not installed or switched off")
+def test_demo_first_run_runs_on_numpy_and_says_so_once(tmp_path):
+    """The demo on an empty cache (the background compile stubbed): its runs go through on the
+    numpy paths (the verified run last, not waiting for a compile that is not running), the
+    summary says it was a first run, and of the parent and its two workers only the parent
+    prints the notice."""
+    code = (
+        "import subprocess, json\n"
+        "class _Stub:\n"
+        "    def __init__(self, cmd, **kw):\n"
+        "        pass\n"
+        "subprocess.Popen = _Stub\n"
+        "from pcbfopt.experiments.demo import run_demo\n"
+        f"s = run_demo({str(tmp_path / 'demo')!r}, seeds=1, progress=False, N=60, horizon=0.6,\n"
+        "             exact_kl_samples=100, n_jobs=2, plots=False, print_table=False,\n"
+        "             agents=('verified', 'track'), observers=('robust',))\n"
+        "print(json.dumps([s['first_run'], len(s['runs'])]))\n"
+    )
+    r = _run(code, {"NUMBA_CACHE_DIR": str(tmp_path / "cache"), "PCBFOPT_KERNELS": "background"})
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1]) == [True, 2]
+    assert sum("compiling the numba kernels" in ln for ln in r.stderr.splitlines()) == 1, r.stderr
