@@ -153,10 +153,10 @@ def test_log_S_batch_equals_a_log_sum_exp_per_kernel():
 
 @pytest.mark.skipif(not _compiled.ENABLED, reason="numba not installed or switched off")
 def test_demo_first_run_runs_on_numpy_and_says_so_once(tmp_path):
-    """The demo on an empty cache (the background compile stubbed): its runs go through on the
-    numpy paths (the verified run last, not waiting for a compile that is not running), the
-    summary says it was a first run, and of the parent and its two workers only the parent
-    prints the notice."""
+    """The demo on an empty cache (the background compile stubbed; one job, so that no worker
+    process starts a real compile): its runs go through on the numpy paths (the verified run
+    last, not waiting for a compile that is not running), the summary says it was a first run,
+    and the notice is printed once."""
     code = (
         "import subprocess, json\n"
         "class _Stub:\n"
@@ -165,7 +165,7 @@ def test_demo_first_run_runs_on_numpy_and_says_so_once(tmp_path):
         "subprocess.Popen = _Stub\n"
         "from pcbfopt.experiments.demo import run_demo\n"
         f"s = run_demo({str(tmp_path / 'demo')!r}, seeds=1, progress=False, N=60, horizon=0.6,\n"
-        "             exact_kl_samples=100, n_jobs=2, plots=False, print_table=False,\n"
+        "             exact_kl_samples=100, n_jobs=1, plots=False, print_table=False,\n"
         "             agents=('verified', 'track'), observers=('robust',))\n"
         "print(json.dumps([s['first_run'], len(s['runs'])]))\n"
     )
