@@ -150,8 +150,10 @@ def grid_checks(
     betas: Sequence[float] | np.ndarray | None = None,
     rhos: Sequence[float] | np.ndarray | None = None,
     budget_kind: str | None = None,
+    *,
+    alphas: Sequence[float] | np.ndarray | None = None,
 ) -> dict[str, CheckGrid]:
-    """Every analytic condition of one step over a grid of β × ϱ(t_{k+1}), vectorised.
+    """Every analytic condition of one step over a grid of β (or α) × ϱ(t_{k+1}), vectorised.
 
     Parameters
     ----------
@@ -160,6 +162,9 @@ def grid_checks(
     rhos : (R,) values of ϱ(t_{k+1}); None uses the step's own.
     budget_kind : "alpha" | "beta" (default the step's); with "beta" the privacy ball's budget
         is β (the §6 form of the maps).
+    alphas : (B,) decays α in [0, 1) as the rows instead of ``betas`` (budget "alpha": row i's
+        budget is (1 − α_i) b(z) and its linearised right-hand side α_i b(z) + Δ_r); the step's
+        own β, if it has one, enters Theorem 2's checks in every row, as in :func:`analyse`.
 
     Returns
     -------
@@ -170,8 +175,20 @@ def grid_checks(
     :func:`~pcbfopt.pcbf.theorem2.mu_interval` per β and :func:`~pcbfopt.pcbf.theorem2.mu_max`
     per ϱ); the cells are numpy expressions.
     """
+    alphas_a: np.ndarray | None = None
+    if alphas is not None:
+        if betas is not None:
+            raise ParameterError.of("alphas", "given with betas", "rows of α or of β, not both")
+        if budget_kind == "beta":
+            raise ParameterError.of("budget_kind", budget_kind, '"alpha" with rows of α')
+        alphas_a = _axis(alphas, "alphas")
+        if np.any(alphas_a < 0) or np.any(alphas_a >= 1):
+            raise ParameterError.of("alphas", alphas_a.tolist()[:5], "decays 0 <= α < 1")
+        budget_kind = "alpha"
     budget_kind = budget_kind or d.budget_kind
-    if betas is None:
+    if alphas_a is not None:
+        betas_a = None if d.beta is None else np.full(alphas_a.size, float(d.beta))
+    elif betas is None:
         betas_a = None if d.beta is None else np.array([d.beta])
     else:
         betas_a = _axis(betas, "betas")
@@ -182,8 +199,10 @@ def grid_checks(
         raise ParameterError.of("rhos", rhos_a.tolist()[:5], "values ϱ(t_{k+1}) >= 0")
     if budget_kind == "beta" and betas_a is None:
         raise ParameterError.of("betas", None, 'levels β when budget = "beta"')
-    B = 1 if betas_a is None else betas_a.size
+    B = alphas_a.size if alphas_a is not None else (1 if betas_a is None else betas_a.size)
     R = rhos_a.size
+    # α per row (a column vector): the step's own unless rows of α are given
+    acol = (np.full((B, 1), d.alpha) if alphas_a is None else alphas_a[:, None])
     shape = (B, R)
     Dr = d.Delta_r
     cert = d.privacy == "certified"
@@ -194,6 +213,9 @@ def grid_checks(
     # ---- per-axis quantities (functions of pcbfopt.certificates)
     if budget_kind == "beta":
         rp = np.array([_nan(privacy_radius(bb, Dr, d.psi, d.G, d.e, d.cB)) for bb in betas_a])
+    elif alphas_a is not None:
+        rp = np.array([_nan(d.rho_priv_for((1.0 - a) * d.b) if math.isfinite(d.b) else None)
+                       for a in alphas_a])
     else:
         bud = (1.0 - d.alpha) * d.b
         rp = np.full(B, _nan(d.rho_priv_for(bud) if math.isfinite(bud) else None))
@@ -227,7 +249,7 @@ def grid_checks(
     add("Delta_r_uncertified", _nan(Dr), math.nan, math.nan, dr_ok, applies=lemma)
     # the tight ball (SPEC §I), per cell: radius (NaN: none), centre distance to x_q
     if tight:
-        trad, tdist, tcen = _tight_grid(d, betas_a, rhos_a, budget_kind)
+        trad, tdist, tcen = _tight_grid(d, betas_a, rhos_a, budget_kind, alphas_a)
         has = ~np.isnan(trad)
         add("tight_radius", trad, 0.0, np.where(has, trad, -np.inf), has, applies=True)
         both_t = has & env_ok
@@ -272,7 +294,7 @@ def grid_checks(
         best0 = d.bsharp0 + float(g @ (d.xq - d.y0)) - d.lin_margin
         gn = float(np.linalg.norm(g))
         lhs = np.where(env_ok, best0 + gn * env_r, np.nan)
-        rhs = d.lin_rhs()
+        rhs = d.lin_rhs() + (acol - d.alpha) * d.b  # α_i b(z) + Δ_r per row
         add("linearised_halfspace", lhs, rhs, lhs - rhs, ~env_ok | (lhs >= rhs),
             evaluated=env_ok)
     elif lin:
@@ -300,13 +322,14 @@ def grid_checks(
         if lin and d.grad is not None and Dr is not None:
             g = d.grad
             slope = float(g @ (d.ybar - d.xq))
-            a0 = d.bsharp0 + float(g @ (d.xq - d.y0)) - d.lin_margin - d.lin_rhs()
+            a0 = (d.bsharp0 + float(g @ (d.xq - d.y0)) - d.lin_margin - d.lin_rhs()
+                  - (acol - d.alpha) * d.b)  # (B, 1): α_i per row
             if slope > 0:
                 lo = np.maximum(lo, -a0 / slope)
             elif slope < 0:
                 hi = np.minimum(hi, -a0 / slope)
-            elif a0 < 0:
-                lo = np.full(shape, np.inf)
+            else:
+                lo = np.where(a0 < 0, np.inf, lo)
         add("segment_empty", lo, hi, hi - lo, lo <= hi)
         if d.u_max is not None:
             blo, bhi = _box_mu(d)
@@ -318,14 +341,20 @@ def grid_checks(
 
 
 def _tight_cells(d: StepData, betas_a: np.ndarray | None, rhos_a: np.ndarray,
-                 budget_kind: str) -> list[list[StepData]]:
+                 budget_kind: str, alphas_a: np.ndarray | None = None
+                 ) -> list[list[StepData]]:
     """The step at every (β, ϱ) cell of privacy "tight", its TightBall recomputed where the
     level or the centre changes (:meth:`StepData.with_levels`; along ϱ the ball of the previous
     cell is reused where that is valid, see :func:`pcbfopt.program.builder._tight`)."""
     out = []
     order = np.argsort(rhos_a, kind="stable")
-    for i in range(1 if betas_a is None else betas_a.size):
-        if betas_a is None or (float(betas_a[i]) == d.beta and budget_kind == d.budget_kind):
+    rows = (alphas_a.size if alphas_a is not None else (1 if betas_a is None else betas_a.size))
+    for i in range(rows):
+        if alphas_a is not None:
+            a = float(alphas_a[i])
+            base = d if (a == d.alpha and d.budget_kind == "alpha") else dataclasses.replace(
+                d, alpha=a).with_levels(budget_kind="alpha")
+        elif betas_a is None or (float(betas_a[i]) == d.beta and budget_kind == d.budget_kind):
             base = d
         else:
             base = d.with_levels(beta=float(betas_a[i]), budget_kind=budget_kind)
@@ -340,9 +369,10 @@ def _tight_cells(d: StepData, betas_a: np.ndarray | None, rhos_a: np.ndarray,
 
 
 def _tight_grid(d: StepData, betas_a: np.ndarray | None, rhos_a: np.ndarray,
-                budget_kind: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                budget_kind: str, alphas_a: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(ρ_tight (B, R), NaN where none; ‖c − x_q‖ (B, R); the centres c (B, R, n))."""
-    cells = _tight_cells(d, betas_a, rhos_a, budget_kind)
+    cells = _tight_cells(d, betas_a, rhos_a, budget_kind, alphas_a)
     B, R = len(cells), rhos_a.size
     rad = np.full((B, R), np.nan)
     cen = np.empty((B, R, d.n))
