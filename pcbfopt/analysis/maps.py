@@ -25,6 +25,7 @@ ones. The result is :class:`FeasibilityMap`: ``.save_npz`` (axes, verdict, margi
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -56,22 +57,21 @@ __all__ = [
 
 #: Second-axis kinds: ϱ(t_{k+1}) directly, the envelope's rho0, or its growth exponent.
 AXES = ("rho", "rho0", "exponent")
-_LABELS = {
-    "rho": r"$\varrho(t_{k+1})$",
-    "rho0": r"$\varrho_0$ in $\varrho(t)=\varrho_0+(r^*-\varrho_0)(t/t^*)^p$",
-    "exponent": r"$p$ in $\varrho(t)=\varrho_0+(r^*-\varrho_0)(t/t^*)^p$",
-}
+#: Row kinds: the decay α (budget (1 − α) b(z)) or the level β (budget β).
+ROW_AXES = ("alpha", "beta")
 _FORMAT = "pcbfopt.FeasibilityMap/1"
 
 
 # ============================================================================ result type
 @dataclass(frozen=True, eq=False)
 class FeasibilityMap:
-    """A feasibility map over β (rows) × an envelope parameter (columns).
+    """A feasibility map over the budget's parameter (rows) × an envelope parameter (columns).
 
     Attributes
     ----------
-    betas : (B,) levels β.
+    rows : (B,) the rows' values: decays α (``row_axis == "alpha"``, budget (1 − α) b(z)) or
+        levels β (``row_axis == "beta"``).
+    row_axis : "alpha" or "beta".
     axis : "rho" (ϱ(t_{k+1})), "rho0" or "exponent".
     values : (R,) the second axis.
     verdict : (B, R) fraction of steps feasible (every applying check; 0 or 1 for one step).
@@ -82,7 +82,8 @@ class FeasibilityMap:
     meta : options (mode, privacy, family, budget, times, …).
     """
 
-    betas: np.ndarray
+    rows: np.ndarray
+    row_axis: str
     axis: str
     values: np.ndarray
     verdict: np.ndarray
@@ -92,9 +93,27 @@ class FeasibilityMap:
     n_states: int
     meta: dict = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        if self.row_axis not in ROW_AXES:
+            raise ParameterError.of("row_axis", self.row_axis, "'alpha' or 'beta'")
+
     @property
     def shape(self) -> tuple[int, int]:
         return self.verdict.shape  # type: ignore[return-value]
+
+    @property
+    def betas(self) -> np.ndarray:
+        """The rows' levels β (a map over β only)."""
+        if self.row_axis != "beta":
+            raise ParameterError.of("betas", "of a map over α", "a map over β (use .rows)")
+        return self.rows
+
+    @property
+    def alphas(self) -> np.ndarray:
+        """The rows' decays α (a map over α only)."""
+        if self.row_axis != "alpha":
+            raise ParameterError.of("alphas", "of a map over β", "a map over α (use .rows)")
+        return self.rows
 
     def save_npz(self, path: str | Path) -> Path:
         """Write axes, verdict, program verdict, failure fractions and margins to ``.npz``."""
@@ -102,7 +121,8 @@ class FeasibilityMap:
         path.parent.mkdir(parents=True, exist_ok=True)
         data: dict[str, Any] = {
             "format": np.array(_FORMAT),
-            "betas": self.betas,
+            "rows": self.rows,
+            "row_axis": np.array(self.row_axis),
             "axis": np.array(self.axis),
             "values": self.values,
             "verdict": self.verdict,
@@ -128,8 +148,12 @@ class FeasibilityMap:
             raise ParameterError.of("path", str(path), f"a readable map .npz ({exc})") from None
         if str(data.get("format", "")) != _FORMAT:
             raise ParameterError.of("path", str(path), f"a {_FORMAT} file")
+        if "rows" in data:
+            rows, row_axis = data["rows"], str(data["row_axis"])
+        else:  # a map written before rows of α existed: rows of β
+            rows, row_axis = data["betas"], "beta"
         return cls(
-            betas=data["betas"], axis=str(data["axis"]), values=data["values"],
+            rows=rows, row_axis=row_axis, axis=str(data["axis"]), values=data["values"],
             verdict=data["verdict"], program=data["program"],
             failed={k[7:]: v for k, v in data.items() if k.startswith("failed_")},
             margins={k[7:]: v for k, v in data.items() if k.startswith("margin_")},
@@ -137,54 +161,32 @@ class FeasibilityMap:
         )
 
     def plot(self, path: str | Path, *, which: str = "verdict", title: str | None = None,
-             logx: bool | None = None, dpi: int = 120) -> Path:
-        """PNG heatmap of the verdict with the feasibility boundary (contour at 1/2).
+             dpi: int = 120) -> Path:
+        """PNG heatmap of the map with the feasibility boundary (contour at 1/2) and a caption.
 
         ``which``: "verdict" (every applying check) or "program" (the program alone, without
-        Theorem 2's conditions). Axes in the paper's symbols: β and ϱ(t_{k+1}) (or ϱ0, p); a
-        one-step map also marks β = b(z) (Theorem 2 needs β ≤ b(z)). ``logx`` None: logarithmic
-        β axis when the β range spans more than two decades. matplotlib (Agg canvas) is imported
-        here only.
+        the guarantee's conditions on β). The axes are labelled in words and end at the grid;
+        the scenario's own α or β is dashed; the caption
+        (:func:`pcbfopt.analysis.map_figures.caption`) says what the colours mean and why the
+        picture looks as it does. matplotlib (Agg canvas) is imported here only.
         """
         if which not in ("verdict", "program"):
             raise ParameterError.of("which", which, "'verdict' or 'program'")
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
+        from pcbfopt.analysis.map_figures import map_figure
 
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fig = Figure(figsize=(6.4, 4.8))
-        FigureCanvasAgg(fig)
-        ax = fig.add_subplot()
-        V = (self.verdict if which == "verdict" else self.program).T  # rows: 2nd axis
-        mesh = ax.pcolormesh(self.betas, self.values, V, cmap="RdYlGn", vmin=0.0, vmax=1.0,
-                             shading="nearest")
-        cb = fig.colorbar(mesh, ax=ax)
-        cb.set_label("fraction of steps feasible" if self.n_states > 1
-                     else "feasible (1) / infeasible (0)")
-        if self.betas.size > 1 and self.values.size > 1 and V.min() < 0.5 < V.max():
-            ax.contour(self.betas, self.values, V, levels=[0.5], colors="k", linewidths=1.5)
-        b = self.meta.get("b")
-        if self.n_states == 1 and isinstance(b, int | float) and math.isfinite(b):
-            ax.axvline(b, color="0.2", linestyle="--", linewidth=1.0, label=r"$\beta = b(z)$")
-            if self.betas.min() <= b <= self.betas.max():
-                ax.legend(loc="upper left", fontsize=8)
-        if logx is None:
-            logx = bool(self.betas.min() > 0 and self.betas.max() / self.betas.min() > 100)
-        if logx:
-            ax.set_xscale("log")
-        ax.set_xlabel(r"$\beta$")
-        ax.set_ylabel(_LABELS[self.axis])
-        if title is None:
-            m = self.meta
-            title = (f"{which}: mode {m.get('mode', '')}, {m.get('privacy', '')}, "
-                     f"{m.get('family', '')}, budget {m.get('budget', '')}"
-                     + (f", {self.n_states} steps" if self.n_states > 1
-                        else f", $t_k$ = {float(m.get('t', 0.0)):.4g}"))
-        ax.set_title(title, fontsize=10)
-        fig.tight_layout()
+        fig = map_figure(self, which, title=title)
         fig.savefig(path, dpi=dpi)
         return path
+
+    def figure(self, which: str = "verdict", *, title: str | None = None) -> Any:
+        """The matplotlib Figure of :meth:`plot` (Agg canvas), for inspection or tests."""
+        if which not in ("verdict", "program"):
+            raise ParameterError.of("which", which, "'verdict' or 'program'")
+        from pcbfopt.analysis.map_figures import map_figure
+
+        return map_figure(self, which, title=title)
 
 
 def _jsonable(v: Any) -> Any:
@@ -223,8 +225,6 @@ def _axes(sc: Scenario, betas, rhos, rho0s, exponents) -> tuple[np.ndarray, str,
                                 "exactly one of rhos, rho0s, exponents")
     axis, vals = given[0]
     b = _array(betas, "betas")
-    if np.any(b <= 0):
-        raise ParameterError.of("betas", b.tolist()[:5], "levels β > 0")
     v = _array(vals, {"rho": "rhos", "rho0": "rho0s", "exponent": "exponents"}[axis])
     if axis == "rho" and np.any(v < 0):
         raise ParameterError.of("rhos", v.tolist()[:5], "values ϱ(t_{k+1}) >= 0")
@@ -233,6 +233,31 @@ def _axes(sc: Scenario, betas, rhos, rho0s, exponents) -> tuple[np.ndarray, str,
     if axis == "exponent" and np.any(v <= 0):
         raise ParameterError.of("exponents", v.tolist()[:5], "exponents > 0")
     return b, axis, v
+
+
+def _rows(betas: Any, alphas: Any, budget: str | None) -> tuple[np.ndarray, str, str]:
+    """(row values, row kind, budget kind) of a map, checked before any work.
+
+    Rows of α: the budget is (1 − α) b(z) (``budget`` None or "alpha"). Rows of β: the budget
+    is β (``budget`` None or "beta"), or with ``budget="alpha"`` the scenario's (1 − α) b(z), β
+    then entering only the guarantee's conditions.
+    """
+    if budget is not None and budget not in ("alpha", "beta"):
+        raise ParameterError.of("budget", budget, "'alpha' or 'beta'")
+    if (betas is None) == (alphas is None):
+        raise ParameterError.of("betas/alphas", "both" if betas is not None else None,
+                                "exactly one of betas (rows of β) and alphas (rows of α)")
+    if alphas is not None:
+        if budget == "beta":
+            raise ParameterError.of("budget", budget, '"alpha" (or None) with rows of α')
+        a = _array(alphas, "alphas")
+        if np.any(a < 0) or np.any(a >= 1):
+            raise ParameterError.of("alphas", a.tolist()[:5], "decays 0 <= α < 1")
+        return a, "alpha", "alpha"
+    b = _array(betas, "betas")
+    if np.any(b <= 0):
+        raise ParameterError.of("betas", b.tolist()[:5], "levels β > 0")
+    return b, "beta", budget or "beta"
 
 
 def _array(v: Any, name: str) -> np.ndarray:
@@ -246,11 +271,15 @@ def _array(v: Any, name: str) -> np.ndarray:
 
 
 # ============================================================================ one state's grid
-def _state_grid(d: StepData, sc: Scenario, betas: np.ndarray, axis: str, values: np.ndarray,
-                budget: str, margins: bool) -> dict[str, np.ndarray]:
-    """Verdicts of one step over betas × values (analytic, plus clarabel for a free-family box)."""
+def _state_grid(d: StepData, sc: Scenario, rows: np.ndarray, row_axis: str, axis: str,
+                values: np.ndarray, budget: str, margins: bool) -> dict[str, np.ndarray]:
+    """Verdicts of one step over rows (α or β) × values (analytic, plus clarabel for a
+    free-family box)."""
     rhos = envelope_values(sc, axis, values, d.t + d.dt)
-    g = grid_checks(d, betas, rhos, budget_kind=budget)
+    if row_axis == "alpha":
+        g = grid_checks(d, None, rhos, alphas=rows)
+    else:
+        g = grid_checks(d, rows, rhos, budget_kind=budget)
     ok = grid_verdict(g)
     prog = grid_verdict(g, program_only=True)
     res: dict[str, np.ndarray] = {}
@@ -260,7 +289,12 @@ def _state_grid(d: StepData, sc: Scenario, betas: np.ndarray, axis: str, values:
         box_fail = np.zeros(ok.shape, dtype=bool)
         box_m = np.full(ok.shape, np.nan)
         for i, j in zip(*np.nonzero(prog), strict=True):
-            dd = d.with_levels(beta=float(betas[i]), rho_next=float(rhos[j]), budget_kind=budget)
+            if row_axis == "alpha":
+                dd = dataclasses.replace(d, alpha=float(rows[i])).with_levels(
+                    rho_next=float(rhos[j]), budget_kind="alpha")
+            else:
+                dd = d.with_levels(beta=float(rows[i]), rho_next=float(rhos[j]),
+                                   budget_kind=budget)
             s, _ = min_box_radius(dd)
             if s is None or not s <= d.u_max * (1 + 1e-9):
                 box_fail[i, j] = True
@@ -281,22 +315,54 @@ def _state_grid(d: StepData, sc: Scenario, betas: np.ndarray, axis: str, values:
 
 
 # ============================================================================ blocks
-def _single_block(i: int, d: StepData, sc: Scenario, betas: np.ndarray, axis: str,
-                  values: np.ndarray, budget: str) -> tuple[int, dict[str, np.ndarray]]:
-    r = _state_grid(d, sc, betas, axis, values, budget, margins=True)
+def _single_block(i: int, d: StepData, sc: Scenario, rows: np.ndarray, row_axis: str,
+                  axis: str, values: np.ndarray, budget: str
+                  ) -> tuple[int, dict[str, np.ndarray]]:
+    r = _state_grid(d, sc, rows, row_axis, axis, values, budget, margins=True)
     return i, {k: (v.astype(np.float64) if v.dtype == bool else v) for k, v in r.items()}
 
 
-def _traj_block(i: int, states: list, sc: Scenario, betas: np.ndarray, axis: str,
-                values: np.ndarray, budget: str, overrides: dict) -> tuple[int, dict]:
+def _step_stats(d: StepData) -> tuple[float, float]:
+    """(b(z), the least budget at which the certified privacy ball is not empty) of a step:
+    the numbers a caption quotes."""
+    least = d.radius_budget(0.0) if math.isfinite(d.b) else math.nan
+    return float(d.b), float(least)
+
+
+def _traj_block(i: int, states: list, sc: Scenario, rows: np.ndarray, row_axis: str,
+                axis: str, values: np.ndarray, budget: str, overrides: dict
+                ) -> tuple[int, dict]:
     acc: dict[str, np.ndarray] = {}
+    stats = []
     for z, pred, x, t in states:
         d = step_data(z, pred, sc, x, t, **overrides)
-        r = _state_grid(d, sc, betas, axis, values, budget, margins=False)
+        stats.append(_step_stats(d))
+        r = _state_grid(d, sc, rows, row_axis, axis, values, budget, margins=False)
         for k, v in r.items():
             acc[k] = acc.get(k, 0.0) + v.astype(np.float64)
     acc["_count"] = np.array(float(len(states)))
+    acc["_stats"] = np.array(stats, dtype=np.float64)  # (steps, 2): b(z), least budget
     return i, acc
+
+
+def _stats_meta(stats: np.ndarray, d: StepData) -> dict[str, float | None]:
+    """The caption's numbers: the largest b(z), the smallest least budget, d̄Δt."""
+    def fin(v: np.ndarray, f: Any) -> float | None:
+        v = v[np.isfinite(v)]
+        return float(f(v)) if v.size else None
+
+    return {"b_max": fin(stats[:, 0], np.max), "least_budget_min": fin(stats[:, 1], np.min),
+            "dbar_dt": float(d.dbar * d.dt)}
+
+
+def _scenario_row(sc: Scenario, row_axis: str, ov: dict) -> float | None:
+    """The scenario's own α or β when it is the budget ``pcbfopt feasibility`` uses by default
+    (the figure marks it), else None."""
+    pv = sc.privacy
+    if row_axis != pv.budget:
+        return None
+    return float(ov.get("alpha", pv.alpha)) if row_axis == "alpha" else (
+        None if pv.beta is None else float(pv.beta))
 
 
 def _digest(h: Any, *arrays: Any) -> None:
@@ -392,11 +458,12 @@ def feasibility_map(
     x: np.ndarray | None = None,
     t: float | None = None,
     *,
-    betas: Sequence[float] | np.ndarray,
+    betas: Sequence[float] | np.ndarray | None = None,
+    alphas: Sequence[float] | np.ndarray | None = None,
     rhos: Sequence[float] | np.ndarray | None = None,
     rho0s: Sequence[float] | np.ndarray | None = None,
     exponents: Sequence[float] | np.ndarray | None = None,
-    budget: str = "beta",
+    budget: str | None = None,
     states: Sequence[tuple] | None = None,
     certs: Certificates | None = None,
     out: str | Path | None = None,
@@ -407,22 +474,25 @@ def feasibility_map(
     progress: bool = False,
     **overrides: Any,
 ) -> FeasibilityMap:
-    """Feasibility of one step (or a trajectory) over a grid of β × an envelope parameter.
+    """Feasibility of one step (or a trajectory) over a grid of the budget × an envelope parameter.
 
     Parameters
     ----------
     z, pred, sc, x, t : one step (as for :func:`pcbfopt.analysis.feasibility.analyse`); with
-    ``states``
-        (a list of (z, pred, x, t)) pass ``z = pred = None``: see :func:`trajectory_map`.
-    betas : (B,) levels β (rows).
+        ``states`` (a list of (z, pred, x, t)) pass ``z = pred = None``: see
+        :func:`trajectory_map`.
+    betas | alphas : (B,) the rows (exactly one): levels β (the budget is β) or decays α in
+        [0, 1) (the budget is (1 − α) b(z), the scenario's default kind, as ``pcbfopt
+        feasibility`` at its defaults).
     rhos | rho0s | exponents : (R,) the second axis — ϱ(t_{k+1}) directly, or the envelope
         family's rho0 or growth exponent (exactly one).
-    budget : "beta" (default, §6: the privacy ball's budget is β) or "alpha" (the budget stays
-        (1 − α) b(z); β enters only Theorem 2's checks).
+    budget : None (the rows' own: β with ``betas``, (1 − α) b(z) with ``alphas``) or, with
+        ``betas``, "alpha": the budget stays (1 − α) b(z) and β enters only the guarantee's
+        conditions.
     certs : precomputed certificates of the step (reused).
     out : folder for the per-block results (resumable) and the final ``map.npz``.
     n_jobs, scheduler : joblib workers, or a Dask scheduler address (joblib's dask backend).
-    block_rows : rows of β per block (one step); ``block_states``: states per block.
+    block_rows : rows per block (one step); ``block_states``: states per block.
     progress : tqdm bar over blocks.
     **overrides : step options (:data:`pcbfopt.program.builder.OVERRIDES`), e.g. ``mode="paper",
         privacy="certified"``.
@@ -434,51 +504,61 @@ def feasibility_map(
     if states is not None:
         if z is not None or pred is not None:
             raise ParameterError.of("z", type(z).__name__, "None when states are given")
-        return trajectory_map(states, sc, betas=betas, rhos=rhos, rho0s=rho0s,
+        return trajectory_map(states, sc, betas=betas, alphas=alphas, rhos=rhos, rho0s=rho0s,
                               exponents=exponents, budget=budget, out=out, n_jobs=n_jobs,
                               scheduler=scheduler, block_states=block_states,
                               progress=progress, **overrides)
-    if budget not in ("alpha", "beta"):
-        raise ParameterError.of("budget", budget, "'alpha' or 'beta'")
+    rows, row_axis, budget = _rows(betas, alphas, budget)
     _check_run_opts(n_jobs, scheduler, block_rows, "block_rows")
-    b, axis, vals = _axes(sc, betas, rhos, rho0s, exponents)
+    _, axis, vals = _axes(sc, rows, rhos, rho0s, exponents)
     if x is None or t is None:
         raise ParameterError.of("x, t", (x, t), "the agent's position x_k and time t_k")
-    ov = {k: v for k, v in overrides.items() if k not in ("beta", "rho_next")}
-    if budget == "beta":
-        ov["budget"] = "beta"
-        ov["beta"] = float(b[0])
+    ov = _row_overrides(overrides, rows, row_axis, budget)
     d = step_data(z, pred, sc, x, t, certs=certs, **ov)
 
     h = hashlib.sha256()
     h.update(sc.to_toml().encode())
-    h.update(json.dumps({"ov": ov, "axis": axis, "budget": budget, "rows": block_rows},
-                        sort_keys=True, default=str).encode())
-    _digest(h, b, vals)
+    h.update(json.dumps({"ov": ov, "axis": axis, "budget": budget, "rows": block_rows,
+                         "row_axis": row_axis}, sort_keys=True, default=str).encode())
+    _digest(h, rows, vals)
     _state_digest(h, z, pred, x, t)
     fp = h.hexdigest()[:20]
-    starts = list(range(0, b.size, block_rows))
-    tasks = [(i, _single_block, (i, d, sc, b[s0:s0 + block_rows], axis, vals, budget))
-             for i, s0 in enumerate(starts)]
+    starts = list(range(0, rows.size, block_rows))
+    tasks = [(i, _single_block, (i, d, sc, rows[s0:s0 + block_rows], row_axis, axis, vals,
+                                 budget)) for i, s0 in enumerate(starts)]
     outp = None if out is None else Path(out)
     res = _run_blocks(tasks, fp, outp, n_jobs, scheduler, progress, "map blocks")
     keys = res[0].keys()
     full = {k: np.concatenate([res[i][k] for i in range(len(starts))], axis=0) for k in keys}
     fmap = FeasibilityMap(
-        betas=b, axis=axis, values=vals, verdict=full["verdict"], program=full["program"],
+        rows=rows, row_axis=row_axis, axis=axis, values=vals, verdict=full["verdict"],
+        program=full["program"],
         failed={k[7:]: v for k, v in full.items() if k.startswith("failed_")},
         margins={k[7:]: v for k, v in full.items() if k.startswith("margin_")},
-        n_states=1, meta=_meta(d, budget, t=float(t), b=d.b, fingerprint=fp),
+        n_states=1,
+        meta=_meta(d, budget, row_axis, t=float(t), b=d.b, fingerprint=fp,
+                   scenario_row=_scenario_row(sc, row_axis, ov),
+                   **_stats_meta(np.array([_step_stats(d)]), d)),
     )
     if outp is not None:
         fmap.save_npz(outp / "map.npz")
     return fmap
 
 
-def _meta(d: StepData, budget: str, **extra: Any) -> dict:
+def _row_overrides(overrides: dict, rows: np.ndarray, row_axis: str, budget: str) -> dict:
+    """The step options of a map: the rows' own level removed, the budget kind set."""
+    drop = ("beta", "rho_next", "budget") + (("alpha",) if row_axis == "alpha" else ())
+    ov = {k: v for k, v in overrides.items() if k not in drop}
+    ov["budget"] = budget
+    if budget == "beta":
+        ov["beta"] = float(rows[0])
+    return ov
+
+
+def _meta(d: StepData, budget: str, row_axis: str, **extra: Any) -> dict:
     return {"mode": d.mode, "privacy": d.privacy, "family": d.family, "objective": d.objective,
-            "budget": budget, "alpha": d.alpha, "u_max": d.u_max, "bound": d.bound,
-            "conditional_on_y0": True, **extra}
+            "budget": budget, "row_axis": row_axis, "alpha": d.alpha, "u_max": d.u_max,
+            "bound": d.bound, "conditional_on_y0": True, **extra}
 
 
 def _check_states(states: Any) -> list[tuple]:
@@ -497,11 +577,12 @@ def trajectory_map(
     states: Sequence[tuple],
     sc: Scenario,
     *,
-    betas: Sequence[float] | np.ndarray,
+    betas: Sequence[float] | np.ndarray | None = None,
+    alphas: Sequence[float] | np.ndarray | None = None,
     rhos: Sequence[float] | np.ndarray | None = None,
     rho0s: Sequence[float] | np.ndarray | None = None,
     exponents: Sequence[float] | np.ndarray | None = None,
-    budget: str = "beta",
+    budget: str | None = None,
     out: str | Path | None = None,
     n_jobs: int | None = 1,
     scheduler: str | None = None,
@@ -518,40 +599,39 @@ def trajectory_map(
     Dask with ``scheduler``) and are written to ``out`` as they finish (resumable).
     ``failed[id]`` is the fraction of steps where that check failed. Margins are not kept.
     """
-    if budget not in ("alpha", "beta"):
-        raise ParameterError.of("budget", budget, "'alpha' or 'beta'")
+    rows, row_axis, budget = _rows(betas, alphas, budget)
     _check_run_opts(n_jobs, scheduler, block_states, "block_states")
-    b, axis, vals = _axes(sc, betas, rhos, rho0s, exponents)
+    _, axis, vals = _axes(sc, rows, rhos, rho0s, exponents)
     states = _check_states(states)
-    ov = {k: v for k, v in overrides.items() if k not in ("beta", "rho_next")}
-    if budget == "beta":
-        ov["budget"] = "beta"
-        ov["beta"] = float(b[0])
+    ov = _row_overrides(overrides, rows, row_axis, budget)
     # validate the options and the first state before any parallel work
     z0, p0, x0, t0 = states[0]
     d0 = step_data(z0, p0, sc, x0, t0, **ov)
 
     h = hashlib.sha256()
     h.update(sc.to_toml().encode())
-    h.update(json.dumps({"ov": ov, "axis": axis, "budget": budget, "block": block_states},
-                        sort_keys=True, default=str).encode())
-    _digest(h, b, vals)
+    h.update(json.dumps({"ov": ov, "axis": axis, "budget": budget, "block": block_states,
+                         "row_axis": row_axis}, sort_keys=True, default=str).encode())
+    _digest(h, rows, vals)
     for z, pred, x, t in states:
         _state_digest(h, z, pred, x, t)
     fp = h.hexdigest()[:20]
     starts = list(range(0, len(states), block_states))
-    tasks = [(i, _traj_block, (i, states[s0:s0 + block_states], sc, b, axis, vals, budget, ov))
-             for i, s0 in enumerate(starts)]
+    tasks = [(i, _traj_block, (i, states[s0:s0 + block_states], sc, rows, row_axis, axis,
+                               vals, budget, ov)) for i, s0 in enumerate(starts)]
     outp = None if out is None else Path(out)
     res = _run_blocks(tasks, fp, outp, n_jobs, scheduler, progress, "map blocks (states)")
     total = sum(float(res[i]["_count"]) for i in range(len(starts)))
-    keys = [k for k in res[0] if k != "_count"]
+    keys = [k for k in res[0] if k not in ("_count", "_stats")]
     acc = {k: sum(res[i][k] for i in range(len(starts))) / total for k in keys}
+    stats = np.concatenate([res[i]["_stats"] for i in range(len(starts))], axis=0)
     fmap = FeasibilityMap(
-        betas=b, axis=axis, values=vals, verdict=acc["verdict"], program=acc["program"],
+        rows=rows, row_axis=row_axis, axis=axis, values=vals, verdict=acc["verdict"],
+        program=acc["program"],
         failed={k[7:]: v for k, v in acc.items() if k.startswith("failed_")},
         margins={}, n_states=len(states),
-        meta=_meta(d0, budget, t=[float(s[3]) for s in states], fingerprint=fp),
+        meta=_meta(d0, budget, row_axis, t=[float(s[3]) for s in states], fingerprint=fp,
+                   scenario_row=_scenario_row(sc, row_axis, ov), **_stats_meta(stats, d0)),
     )
     if outp is not None:
         fmap.save_npz(outp / "map.npz")

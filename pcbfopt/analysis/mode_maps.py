@@ -54,7 +54,9 @@ from pcbfopt.analysis.maps import (
     _check_run_opts,
     _check_states,
     _digest,
+    _rows,
     _run_blocks,
+    _scenario_row,
     _state_digest,
     envelope_values,
     feasibility_map,
@@ -76,10 +78,10 @@ MODES = ("paper", "sound", "tight", "sampled")
 
 #: What a feasible cell of each mode's map certifies (the panels' subtitles).
 CERTIFIES = {
-    "paper": "Lemma 1 as printed: not a certificate (SPEC §E2)",
-    "sound": "b(z') ≥ level w.p. ≥ 1−δ_f (sound Δ_b + Δ_r | y0)",
-    "tight": "b(z') ≥ level w.p. ≥ 1−δ_f (certified drop + worst Δ_r)",
-    "sampled": "P[b(z') ≥ level] ≥ 1−δ_f at conf. 1−ε (observer as it runs)",
+    "paper": "the paper's ball as printed: no guarantee (its bound is known to be wrong)",
+    "sound": "the barrier stays above the level with prob. ≥ 1−δ_f (given the observation)",
+    "tight": "the barrier stays above the level with prob. ≥ 1−δ_f (a tighter ball)",
+    "sampled": "checked by sampling the observer: holds with prob. ≥ 1−δ_f, high confidence",
 }
 
 #: Options of the step builder a mode map passes through (the rest are the modes' own).
@@ -87,14 +89,18 @@ _PASS = ("mode", "bound", "objective", "family", "margin", "u_max", "alpha")
 
 
 # ============================================================================ per-state grids
-def _levels(b: float, alpha: float, betas: np.ndarray, budget: str) -> np.ndarray:
-    """level per row: α b(z) (budget "alpha") or b(z) − β (budget "beta") (SPEC §I)."""
-    return np.full(betas.shape, alpha * b) if budget == "alpha" else b - betas
+def _levels(b: float, alpha: float, rows: np.ndarray, row_axis: str, budget: str
+            ) -> np.ndarray:
+    """level per row: α_i b(z) (rows of α), α b(z) (rows of β, budget "alpha") or b(z) − β_i
+    (rows of β, budget "beta")."""
+    if row_axis == "alpha":
+        return rows * b
+    return np.full(rows.shape, alpha * b) if budget == "alpha" else b - rows
 
 
 def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float,
-                betas: np.ndarray, axis: str, values: np.ndarray, budget: str, ov: dict,
-                opts: dict) -> dict[str, np.ndarray]:
+                betas: np.ndarray, row_axis: str, axis: str, values: np.ndarray, budget: str,
+                ov: dict, opts: dict) -> dict[str, np.ndarray]:
     """The tight mode's cells of one step (module docstring)."""
     from pcbfopt.pcbf.certify import certify_ball
     from pcbfopt.pcbf.tight import delta_r_over_ball
@@ -102,7 +108,7 @@ def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: flo
     d = step_data(z, pred, sc, x, t, privacy="certified", **ov)
     rho = envelope_values(sc, axis, values, d.t + d.dt)
     env_r = rho - d.dbar * d.dt
-    level = _levels(d.b, d.alpha, betas, budget)
+    level = _levels(d.b, d.alpha, betas, row_axis, budget)
     B, R = betas.size, values.size
     env_bad = env_r < 0
     ball = opts["delta_r"] == "ball"
@@ -158,15 +164,15 @@ def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: flo
 
 
 def _sampled_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float,
-                  betas: np.ndarray, axis: str, values: np.ndarray, budget: str, ov: dict,
-                  opts: dict, index: int) -> dict[str, np.ndarray]:
+                  betas: np.ndarray, row_axis: str, axis: str, values: np.ndarray, budget: str,
+                  ov: dict, opts: dict, index: int) -> dict[str, np.ndarray]:
     """The sampled mode's cells of one step: solve_sampled per cell (module docstring)."""
     from pcbfopt.pcbf.theorem2 import delta_f
 
     d = step_data(z, pred, sc, x, t, privacy="certified", **ov)
     rho = envelope_values(sc, axis, values, d.t + d.dt)
     env_r = rho - d.dbar * d.dt
-    level = _levels(d.b, d.alpha, betas, budget)
+    level = _levels(d.b, d.alpha, betas, row_axis, budget)
     B, R = betas.size, values.size
     df = delta_f(sc.privacy.delta1, sc.privacy.delta2)
     env_bad = np.broadcast_to((env_r < 0)[None, :], (B, R)).copy()
@@ -207,15 +213,15 @@ def sampled_cell(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: fl
 
 
 def _mode_block(i: int, mode: str, states: list, first: int, sc: Scenario, betas: np.ndarray,
-                axis: str, values: np.ndarray, budget: str, ov: dict, opts: dict,
+                row_axis: str, axis: str, values: np.ndarray, budget: str, ov: dict, opts: dict,
                 keep_margins: bool) -> tuple[int, dict]:
     acc: dict[str, np.ndarray] = {}
     for s, (z, pred, x, t) in enumerate(states):
         if mode == "tight":
-            r = _tight_grid(z, pred, sc, x, t, betas, axis, values, budget, ov, opts)
+            r = _tight_grid(z, pred, sc, x, t, betas, row_axis, axis, values, budget, ov, opts)
         else:
-            r = _sampled_grid(z, pred, sc, x, t, betas, axis, values, budget, ov, opts,
-                              first + s)
+            r = _sampled_grid(z, pred, sc, x, t, betas, row_axis, axis, values, budget, ov,
+                              opts, first + s)
         for k, v in r.items():
             if k.startswith("margin_"):
                 if keep_margins:
@@ -250,11 +256,12 @@ def mode_map(
     t: float | None = None,
     *,
     mode: str,
-    betas: Sequence[float] | np.ndarray,
+    betas: Sequence[float] | np.ndarray | None = None,
+    alphas: Sequence[float] | np.ndarray | None = None,
     rhos: Sequence[float] | np.ndarray | None = None,
     rho0s: Sequence[float] | np.ndarray | None = None,
     exponents: Sequence[float] | np.ndarray | None = None,
-    budget: str = "beta",
+    budget: str | None = None,
     states: Sequence[tuple] | None = None,
     centre: str | None = None,
     cert_tol: float = 1e-3,
@@ -275,8 +282,9 @@ def mode_map(
     ----------
     z, pred, sc, x, t : one step; or ``states`` (a list of (z, pred, x, t)) with z = pred = None.
     mode : "paper", "sound", "tight" or "sampled".
-    betas, rhos | rho0s | exponents, budget : the grid, as
-        :func:`pcbfopt.analysis.maps.feasibility_map` (budget "beta": level = b(z) − β).
+    betas | alphas, rhos | rho0s | exponents, budget : the grid, as
+        :func:`pcbfopt.analysis.maps.feasibility_map` (rows of β: level b(z) − β; rows of α:
+        level α b(z)).
     centre : the tight ball's centre, "chebyshev" (ȳ) or "nominal" (default the scenario's).
     cert_tol : the tight certificates' gap tolerance (nats).
     tight_radii : None (a certificate per distinct needed radius) or K ≥ 1 radii per step.
@@ -298,8 +306,7 @@ def mode_map(
     if "privacy" in overrides:
         raise ParameterError.of("privacy", overrides["privacy"],
                                 "no privacy override: each mode map uses its own")
-    if budget not in ("alpha", "beta"):
-        raise ParameterError.of("budget", budget, "'alpha' or 'beta'")
+    rows, row_axis, budget = _rows(betas, alphas, budget)
     one = states is None
     if one:
         if x is None or t is None:
@@ -309,16 +316,16 @@ def mode_map(
         raise ParameterError.of("z", type(z).__name__, "None when states are given")
     if mode in ("paper", "sound"):
         ov = {**overrides, "mode": mode, "privacy": "certified"}
-        kw: dict[str, Any] = dict(betas=betas, rhos=rhos, rho0s=rho0s, exponents=exponents,
-                                  budget=budget, out=out, n_jobs=n_jobs, scheduler=scheduler,
-                                  progress=progress, **ov)
+        kw: dict[str, Any] = dict(betas=betas, alphas=alphas, rhos=rhos, rho0s=rho0s,
+                                  exponents=exponents, budget=budget, out=out, n_jobs=n_jobs,
+                                  scheduler=scheduler, progress=progress, **ov)
         fmap = (feasibility_map(z, pred, sc, x, t, **kw) if one
                 else trajectory_map(states, sc, block_states=block_states, **kw))
         fmap.meta.update(privacy_mode=mode, certifies=CERTIFIES[mode])
         return fmap
 
     _check_run_opts(n_jobs, scheduler, block_states, "block_states")
-    b, axis, vals = _axes(sc, betas, rhos, rho0s, exponents)
+    b, axis, vals = _axes(sc, rows, rhos, rho0s, exponents)
     states = _check_states(states)
     for k in overrides:
         if k not in _PASS:
@@ -339,6 +346,8 @@ def mode_map(
             "delta_r": delta_r,
             "seed": int(seed), "sampled": _sampled_opts(sampled)}
     ov = dict(overrides)
+    if row_axis == "alpha":
+        ov.pop("alpha", None)
     # validate the options on the first state before any parallel work
     z0, p0, x0, t0 = states[0]
     d0 = step_data(z0, p0, sc, x0, t0, privacy="certified", **ov)
@@ -346,15 +355,16 @@ def mode_map(
     h = hashlib.sha256()
     h.update(sc.to_toml().encode())
     h.update(json.dumps({"mode": mode, "ov": ov, "opts": opts, "axis": axis, "budget": budget,
-                         "block": block_states}, sort_keys=True, default=str).encode())
+                         "block": block_states, "row_axis": row_axis},
+                        sort_keys=True, default=str).encode())
     _digest(h, b, vals)
     for s in states:
         _state_digest(h, *s)
     fp = h.hexdigest()[:20]
     step = 1 if one else block_states
     starts = list(range(0, len(states), step))
-    tasks = [(i, _mode_block, (i, mode, states[s0:s0 + step], s0, sc, b, axis, vals, budget,
-                               ov, opts, one)) for i, s0 in enumerate(starts)]
+    tasks = [(i, _mode_block, (i, mode, states[s0:s0 + step], s0, sc, b, row_axis, axis, vals,
+                               budget, ov, opts, one)) for i, s0 in enumerate(starts)]
     outp = None if out is None else Path(out)
     res = _run_blocks(tasks, fp, outp, n_jobs, scheduler, progress, f"{mode} map blocks")
     total = sum(float(res[i]["_count"]) for i in range(len(starts)))
@@ -362,7 +372,9 @@ def mode_map(
     acc = {k: sum(res[i][k] for i in range(len(starts))) / total for k in keys}
     margins = {k[7:]: v for k, v in res[0].items() if k.startswith("margin_")} if one else {}
     meta = {"mode": d0.mode, "privacy": mode, "privacy_mode": mode, "family": d0.family,
-            "objective": d0.objective, "budget": budget, "alpha": d0.alpha, "bound": d0.bound,
+            "objective": d0.objective, "budget": budget, "row_axis": row_axis,
+            "scenario_row": _scenario_row(sc, row_axis, ov), "alpha": d0.alpha,
+            "bound": d0.bound,
             "u_max": d0.u_max, "certifies": CERTIFIES[mode], "fingerprint": fp,
             "conditional_on_y0": mode == "tight" and delta_r == "y0",
             "t": float(t0) if one else [float(s[3]) for s in states]}
@@ -372,7 +384,7 @@ def mode_map(
         meta.update(centre=centre, cert_tol=cert_tol, tight_radii=tight_radii, delta_r=delta_r)
     else:
         meta.update(seed=int(seed), **opts["sampled"])
-    fmap = FeasibilityMap(betas=b, axis=axis, values=vals, verdict=acc["verdict"],
+    fmap = FeasibilityMap(rows=b, row_axis=row_axis, axis=axis, values=vals, verdict=acc["verdict"],
                           program=acc["program"],
                           failed={k[7:]: v for k, v in acc.items() if k.startswith("failed_")},
                           margins=margins, n_states=len(states), meta=meta)
@@ -401,7 +413,8 @@ def modes_map(
     t: float | None = None,
     *,
     modes: Sequence[str] = MODES,
-    betas: Sequence[float] | np.ndarray,
+    betas: Sequence[float] | np.ndarray | None = None,
+    alphas: Sequence[float] | np.ndarray | None = None,
     rhos: Sequence[float] | np.ndarray | None = None,
     rho0s: Sequence[float] | np.ndarray | None = None,
     exponents: Sequence[float] | np.ndarray | None = None,
@@ -414,7 +427,8 @@ def modes_map(
 ) -> dict[str, FeasibilityMap]:
     """The maps of several modes on one step or one trajectory: {mode: FeasibilityMap}.
 
-    ``sampled_grid = (B', R')`` maps the sampled mode on B' of the β values × R' of the second
+    ``betas`` or ``alphas``: the rows, as :func:`mode_map`. ``sampled_grid = (B', R')`` maps
+    the sampled mode on B' of the rows × R' of the second
     axis (:func:`subgrid`) and ``sampled_every = k`` on every k-th state of a trajectory
     (``tight_every`` the same for tight); each map's ``meta["reduced"]`` says what it was
     reduced to. ``out``: one sub-folder per mode (resumable). Other keywords go to
@@ -429,7 +443,8 @@ def modes_map(
         raise ParameterError.of("rhos/rho0s/exponents", name or None,
                                 "exactly one of rhos, rho0s, exponents")
     vals = np.asarray(given[name[0]], dtype=np.float64)
-    bet = np.asarray(betas, dtype=np.float64)
+    bet, row_axis, _ = _rows(betas, alphas, kw.get("budget"))
+    rkey = "alphas" if row_axis == "alpha" else "betas"
     for nm, k in (("sampled_every", sampled_every), ("tight_every", tight_every)):
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ParameterError.of(nm, k, "an integer >= 1")
@@ -451,24 +466,13 @@ def modes_map(
         if st is not None and len(st) < len(states):
             red["every"] = every
         sub = None if out is None else Path(out) / m
-        fmap = mode_map(z, pred, sc, x, t, mode=m, betas=b_m, **{name[0]: v_m}, states=st,
+        fmap = mode_map(z, pred, sc, x, t, mode=m, **{rkey: b_m, name[0]: v_m}, states=st,
                         out=sub, **kw)
         fmap.meta["reduced"] = red
         if sub is not None and red:
             fmap.save_npz(sub / "map.npz")
         maps[m] = fmap
     return maps
-
-
-def _edges(v: np.ndarray, log: bool) -> np.ndarray:
-    """Cell edges of a grid of centres (midpoints; geometric midpoints on a log axis), the
-    outer edges at the grid's ends (a single value gets a ±5 % cell)."""
-    v = np.asarray(v, dtype=np.float64)
-    if v.size == 1:
-        w = 0.05 * abs(float(v[0])) or 0.05
-        return np.array([v[0] - w, v[0] + w])
-    mid = np.sqrt(v[1:] * v[:-1]) if log else 0.5 * (v[1:] + v[:-1])
-    return np.concatenate([[v[0]], mid, [v[-1]]])
 
 
 def plot_modes(maps: dict[str, FeasibilityMap], path: str | Path, *, title: str | None = None,
@@ -487,55 +491,53 @@ def plot_modes(maps: dict[str, FeasibilityMap], path: str | Path, *, title: str 
 
 
 def modes_figure(maps: dict[str, FeasibilityMap], *, title: str | None = None) -> Any:
-    """The matplotlib Figure of :func:`plot_modes` (Agg canvas), one panel a mode."""
+    """The matplotlib Figure of :func:`plot_modes` (Agg canvas), one panel a mode, each with its
+    caption (:func:`pcbfopt.analysis.map_figures.caption`) below it; constrained layout."""
     if not maps:
         raise ParameterError.of("maps", maps, "at least one mode's map")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    from pcbfopt.analysis.map_figures import caption as map_caption
+    from pcbfopt.analysis.map_figures import draw_map, wrap
+
     order = [m for m in MODES if m in maps] + [m for m in maps if m not in MODES]
-    fig = Figure(figsize=(4.2 * len(order) + 1.2, 4.6))
+    fig = Figure(figsize=(4.3 * len(order) + 1.0, 6.4), layout="constrained")
     FigureCanvasAgg(fig)
-    axs = fig.subplots(1, len(order), squeeze=False)[0]
-    bmin = min(float(f.betas.min()) for f in maps.values())
-    bmax = max(float(f.betas.max()) for f in maps.values())
-    vmin = min(float(f.values.min()) for f in maps.values())
-    vmax = max(float(f.values.max()) for f in maps.values())
-    logx = bool(bmin > 0 and bmax / bmin > 100)
+    gs = fig.add_gridspec(2, len(order), height_ratios=[3.0, 1.6])
+    xlim = (min(float(f.rows.min()) for f in maps.values()),
+            max(float(f.rows.max()) for f in maps.values()))
+    ylim = (min(float(f.values.min()) for f in maps.values()),
+            max(float(f.values.max()) for f in maps.values()))
     mesh = None
-    for ax, m in zip(axs, order, strict=True):
+    axs = []
+    for c, m in enumerate(order):
         f = maps[m]
-        V = f.program.T
-        mesh = ax.pcolormesh(_edges(f.betas, logx), _edges(f.values, False), V, cmap="RdYlGn",
-                             vmin=0.0, vmax=1.0, shading="flat")
-        if min(V.shape) >= 8 and V.min() < 0.5 < V.max():
-            ax.contour(f.betas, f.values, V, levels=[0.5], colors="k", linewidths=1.2)
-        if logx:
-            ax.set_xscale("log")
-        ax.set_xlim(bmin, bmax)
-        ax.set_ylim(vmin, vmax)
-        ax.set_xlabel(r"$\beta$")
-        ax.set_ylabel({"rho": r"$\varrho(t_{k+1})$", "rho0": r"$\varrho_0$",
-                       "exponent": "envelope exponent p"}[f.axis])
+        ax = fig.add_subplot(gs[0, c])
+        axs.append(ax)
+        mesh = draw_map(ax, f, "program", xlim=xlim, ylim=ylim)
+        if c > 0:
+            ax.set_ylabel("")
         red = f.meta.get("reduced") or {}
         note = []
         if "grid" in red:
             note.append(f"{red['grid'][0]}×{red['grid'][1]} grid")
         if "every" in red:
-            note.append(f"every {red['every']}th step")
-        frac = float(np.mean(f.program))
-        what = "of cells×steps" if f.n_states > 1 else "of cells"
+            note.append(f"every {red['every']}th step, {f.n_states} steps")
         sub = CERTIFIES.get(m, str(f.meta.get("certifies", "")))
-        ax.set_title(f"{m}: {frac:.0%} {what} feasible\n{sub}"
-                     + (f"\n(reduced: {', '.join(note)}, {f.n_states} steps)" if note else ""),
-                     fontsize=8)
+        ax.set_title(f"{m}\n" + wrap(sub, 44)
+                     + (f"\n(coarser: {', '.join(note)})" if note else ""), fontsize=8)
+        cap = fig.add_subplot(gs[1, c])
+        cap.axis("off")
+        cap.text(0.0, 1.0, wrap(map_caption(f, "program"), 58), va="top", ha="left",
+                 fontsize=6.5, transform=cap.transAxes)
     assert mesh is not None
-    cb = fig.colorbar(mesh, ax=list(axs), fraction=0.025, pad=0.02)
+    cb = fig.colorbar(mesh, ax=axs, fraction=0.025, pad=0.02)
     first = maps[order[0]]
-    cb.set_label("fraction of steps feasible" if first.n_states > 1 else "feasible (1) / not (0)")
+    cb.set_label("share of steps feasible" if first.n_states > 1 else "feasible (1) / not (0)",
+                 fontsize=8)
     if title is None:
         n = max(f.n_states for f in maps.values())
-        title = ("privacy modes side by side" + (f", {n} steps" if n > 1 else "")
-                 + f", budget {first.meta.get('budget', '')}")
-    fig.suptitle(title, fontsize=10, y=1.06)
+        title = ("The four privacy modes side by side" + (f", {n} steps" if n > 1 else ""))
+    fig.suptitle(wrap(title, 150), fontsize=10)
     return fig
