@@ -165,6 +165,33 @@ def _main_json(parser: argparse.ArgumentParser, argv: list[str]) -> int:
     return rc
 
 
+# --------------------------------------------------------------------------- the budget
+#: Default grids of ``pcbfopt map``: rows of α or of β (LO, HI, COUNT), the envelope axis.
+MAP_ALPHAS = (0.0, 0.95, 39)
+MAP_BETAS = (0.1, 20.0, 100)
+MAP_RHOS = (0.0, 2.0, 101)
+
+BUDGET_NOTE = (
+    "Budget: how much of the barrier b(z) one step may lose. Without --alpha/--beta "
+    "(feasibility) or --alphas/--betas (map) both commands use the scenario's own budget, "
+    "the one the controller runs with ([privacy] budget; built-in: (1 − α)·b(z) with "
+    "α = 0.5), so the map's dashed line is the budget `pcbfopt feasibility` reports. "
+    "--beta/--betas switch to the budget β.")
+
+
+def map_rows(sc: Any, alphas: Any, betas: Any) -> tuple[str, tuple[float, float, float]]:
+    """The rows of ``pcbfopt map``: ("alpha" | "beta", (lo, hi, count)). Given --alphas or
+    --betas, those; else the scenario's budget kind with its default grid (the budget
+    ``pcbfopt feasibility`` uses at its defaults)."""
+    if alphas is not None:
+        return "alpha", tuple(alphas)
+    if betas is not None:
+        return "beta", tuple(betas)
+    if sc.privacy.budget == "alpha":
+        return "alpha", MAP_ALPHAS
+    return "beta", MAP_BETAS
+
+
 # --------------------------------------------------------------------------- commands
 def cmd_step(args) -> int:
     """``pcbfopt step``: certificates, verdict and solve of one step (SPEC §G). Without
@@ -259,9 +286,15 @@ def cmd_feasibility(args) -> int:
     With ``--belief`` it writes files only when ``--out`` is given."""
     from pcbfopt.analysis.feasibility import analyse
 
+    if args.alpha is not None and not (math.isfinite(args.alpha) and 0 <= args.alpha < 1):
+        raise ParameterError.of("--alpha", args.alpha, "a decay 0 <= α < 1")
+    if args.beta is not None and not (math.isfinite(args.beta) and args.beta > 0):
+        raise ParameterError.of("--beta", args.beta, "a level β > 0")
     sc, z, pred, x, t, info = _one_step_inputs(args, "feasibility")
     opts, rng = _mode_options(args, sc)
-    rep = analyse(z, pred, sc, x=x, t=t, beta=args.beta, rng=rng, **opts)
+    if args.alpha is not None:
+        opts["budget"] = "alpha"
+    rep = analyse(z, pred, sc, x=x, t=t, beta=args.beta, alpha=args.alpha, rng=rng, **opts)
     doc = rep.to_dict()
     if info is not None:
         doc["ran_on"] = info
@@ -275,11 +308,24 @@ def cmd_feasibility(args) -> int:
     if args.json:
         _emit_json(args, doc)
     else:
+        print(feasibility_budget_line(rep, args))
         print(rep.explain())
     if out is not None:
         print(f"pcbfopt feasibility: wrote {out}/feasibility.json, feasibility.txt and "
               "belief.npz", file=sys.stderr)
     return 0
+
+
+def feasibility_budget_line(rep: Any, args: Any) -> str:
+    """The budget of a ``pcbfopt feasibility`` report in one line, and where it came from."""
+    src = ("from --alpha" if args.alpha is not None else "from --beta" if args.beta is not None
+           else "the scenario's default, as `pcbfopt map` uses")
+    if rep.budget_kind == "beta":
+        what = f"β = {rep.beta:.6g} per step"
+    else:
+        b = "undefined" if rep.budget is None else f"{rep.budget:.6g}"
+        what = f"(1 − α)·b(z) = {b} per step with α = {rep.alpha:g}"
+    return f"budget: {what} ({src})"
 
 
 def cmd_backends(args) -> int:
@@ -511,7 +557,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="why one step's program is (in)feasible (default: the built-in run at t*/2)",
     )
     _step_args(p, builtin=True)
-    p.add_argument("--beta", type=float, help="barrier level β (budget='beta', §6)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--alpha", type=float, metavar="A",
+                   help="budget (1 − α)·b(z) with this decay α in [0, 1)")
+    g.add_argument("--beta", type=float, metavar="B", help="budget β: each step may lose β")
+    p.epilog = BUDGET_NOTE
     p.add_argument(
         "--out",
         metavar="DIR",
@@ -520,7 +570,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_feasibility)
 
-    p = sub.add_parser("map", help="feasibility map over (β, ϱ)")
+    p = sub.add_parser("map", help="feasibility map over (budget, envelope)",
+                       epilog=BUDGET_NOTE)
     p.add_argument("--scenario", metavar="S.toml")
     p.add_argument("--belief", metavar="B.npz", help="one step from a saved belief")
     p.add_argument("--state", type=float, nargs="+")
@@ -530,11 +581,18 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="fraction of steps feasible along a simulated trajectory",
     )
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--alphas", type=float, nargs=3, metavar=("LO", "HI", "COUNT"),
+        help="rows of α, budget (1 − α)·b(z) (default when the scenario's budget is α: "
+        f"{MAP_ALPHAS[0]:g} {MAP_ALPHAS[1]:g} {MAP_ALPHAS[2]})")
+    g.add_argument(
+        "--betas", type=float, nargs=3, metavar=("LO", "HI", "COUNT"),
+        help="rows of β, budget β (default when the scenario's budget is β: "
+        f"{MAP_BETAS[0]:g} {MAP_BETAS[1]:g} {MAP_BETAS[2]})")
     p.add_argument(
-        "--betas", type=float, nargs=3, metavar=("LO", "HI", "COUNT"), default=(0.1, 20.0, 200)
-    )
-    p.add_argument(
-        "--rhos", type=float, nargs=3, metavar=("LO", "HI", "COUNT"), default=(0.05, 10.0, 200)
+        "--rhos", type=float, nargs=3, metavar=("LO", "HI", "COUNT"), default=MAP_RHOS,
+        help="the second axis (default %(default)s)"
     )
     p.add_argument(
         "--axis",
@@ -552,12 +610,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--modes",
         nargs="+",
         choices=["paper", "sound", "tight", "sampled", "none"],
-        help="privacy modes mapped side by side in modes.png (SPEC §I; default on the built-in "
+        help="privacy modes mapped side by side in modes.png (default on the built-in "
         "run: all four; 'none': only the scenario's map)",
     )
     p.add_argument(
         "--sampled-grid", type=int, nargs=2, metavar=("ROWS", "COLS"), default=(5, 5),
-        help="the sampled panel's grid (a subgrid of --betas × --rhos; each cell solves and "
+        help="the sampled panel's grid (a subgrid of the rows × --rhos; each cell solves and "
         "verifies)",
     )
     p.add_argument("--sampled-every", type=int, metavar="K",
@@ -686,10 +744,17 @@ def run_map_command(args: Any) -> FeasibilityMap:
     from pcbfopt.scenario import Scenario
 
     sc = Scenario.default() if args.scenario is None else Scenario.from_toml(args.scenario)
-    lo, hi, cnt = args.betas
-    betas = _linspace("--betas", lo, hi, cnt)
+    row_axis, (lo, hi, cnt) = map_rows(sc, getattr(args, "alphas", None),
+                                       getattr(args, "betas", None))
+    flag = "--alphas" if row_axis == "alpha" else "--betas"
+    rows = _linspace(flag, lo, hi, cnt)
+    if row_axis == "alpha" and (rows[0] < 0 or rows[-1] >= 1):
+        raise ParameterError.of(flag, [lo, hi, cnt], "decays 0 <= LO <= HI < 1")
+    if row_axis == "beta" and rows[0] <= 0:
+        raise ParameterError.of(flag, [lo, hi, cnt], "levels 0 < LO <= HI")
     lo, hi, cnt = args.rhos
     vals = _linspace("--rhos", lo, hi, cnt)
+    row_kw = {"alphas" if row_axis == "alpha" else "betas": rows}
     axis_kw = {{"rho": "rhos", "rho0": "rho0s", "exponent": "exponents"}[args.axis]: vals}
     ov = {k: getattr(args, k) for k in ("mode", "privacy") if getattr(args, k, None) is not None}
     jobs = getattr(args, "jobs", -1)
@@ -701,7 +766,7 @@ def run_map_command(args: Any) -> FeasibilityMap:
     builtin = args.belief is None and args.state is None
     if args.trajectory or (builtin and args.time is None):
         states = simulated_states(sc, seed=sc.simulate.seed)
-        fmap = trajectory_map(states, sc, betas=betas, **common)
+        fmap = trajectory_map(states, sc, **row_kw, **common)
         if builtin and not args.trajectory:
             z0 = states[0][0]
             ran_on = {"run": "tracking run (controller 'track') of the scenario",
@@ -710,7 +775,7 @@ def run_map_command(args: Any) -> FeasibilityMap:
     elif builtin:  # --time alone: one step of the built-in run
         z, pred, x, t, ran_on = builtin_step(sc, t=float(args.time))
         one = (z, pred, x, t)
-        fmap = feasibility_map(z, pred, sc, x, t, betas=betas, **common)
+        fmap = feasibility_map(z, pred, sc, x, t, **row_kw, **common)
     else:
         if args.belief is None or args.state is None or args.time is None:
             raise ParameterError.of("--belief/--state/--time", None,
@@ -721,7 +786,7 @@ def run_map_command(args: Any) -> FeasibilityMap:
             raise ParameterError.of("--state", list(args.state), f"{sc.n} numbers")
         pred = predict(z, sc, np.random.default_rng(sc.simulate.seed))
         one = (z, pred, x, float(args.time))
-        fmap = feasibility_map(z, pred, sc, x, float(args.time), betas=betas, **common)
+        fmap = feasibility_map(z, pred, sc, x, float(args.time), **row_kw, **common)
     if ran_on is not None:  # say what the map is of: on stderr and in map.npz's meta
         ran_on["scenario"] = args.scenario or "built-in"
         fmap.meta["ran_on"] = ran_on
@@ -731,10 +796,14 @@ def run_map_command(args: Any) -> FeasibilityMap:
     fmap.plot(png)
     fmap.plot(Path(args.out) / "program.png", which="program")
     if not args.quiet:
+        from pcbfopt.analysis.map_figures import caption
+
         v = fmap.verdict
+        print(budget_line(fmap, sc))
         print(f"map {v.shape[0]}×{v.shape[1]}: feasible cells {float(np.mean(v > 0.5)):.1%}, "
               f"program non-empty {float(np.mean(fmap.program > 0.5)):.1%}; wrote "
               f"{Path(args.out) / 'map.npz'}, {png} (every check) and program.png (the program)")
+        print(caption(fmap))
     modes = getattr(args, "modes", None)
     if modes is None:
         modes = ["paper", "sound", "tight", "sampled"] if builtin else []
@@ -743,13 +812,13 @@ def run_map_command(args: Any) -> FeasibilityMap:
             raise ParameterError.of("--modes", modes, "'none' alone, or modes without 'none'")
         modes = []
     if modes:
-        _map_modes(args, sc, modes, axis_kw, jobs, ran_on, states, one, betas)
+        _map_modes(args, sc, modes, axis_kw, jobs, ran_on, states, one, row_kw)
     return fmap
 
 
 def _map_modes(args: Any, sc: Any, modes: list[str], axis_kw: dict, jobs: int,
                ran_on: dict | None, states: list | None, one: tuple | None,
-               betas: np.ndarray) -> dict:
+               row_kw: dict) -> dict:
     """``pcbfopt map --modes …``: the modes' maps (:func:`pcbfopt.analysis.mode_maps.modes_map`)
     on the same step or trajectory as the scenario's map, ``modes.png`` side by side and
     ``<mode>/map.npz`` for each (resumable blocks beside it)."""
@@ -774,7 +843,7 @@ def _map_modes(args: Any, sc: Any, modes: list[str], axis_kw: dict, jobs: int,
     t0 = time.perf_counter()
     z, pred, x, t = (None, None, None, None) if one is None else one
     maps = modes_map(
-        z, pred, sc, x, t, modes=modes, betas=betas, states=states,
+        z, pred, sc, x, t, modes=modes, **row_kw, states=states,
         sampled_grid=(int(g[0]), int(g[1])), sampled_every=int(s_every),
         tight_every=int(t_every), tight_radii=radii, seed=int(sc.simulate.seed), out=out,
         n_jobs=jobs, scheduler=args.scheduler, progress=not args.quiet, **axis_kw)
@@ -785,13 +854,43 @@ def _map_modes(args: Any, sc: Any, modes: list[str], axis_kw: dict, jobs: int,
             f.meta["ran_on"] = ran_on
         f.save_npz(out / f.meta["privacy_mode"] / "map.npz")
     what = "" if ran_on is None else " on " + describe_run(ran_on)
+    first = next(iter(maps.values()))
+    level = ("level α·b(z): each step may lose (1 − α)·b(z)" if first.row_axis == "alpha"
+             else "level b(z) − β: each step may lose β")
     png = plot_modes(maps, out / "modes.png",
-                     title=f"privacy modes side by side{what}, budget 'beta' (level = b(z) − β)")
+                     title=f"The privacy modes side by side{what}; {level}")
     if not args.quiet:
         fr = ", ".join(f"{m} {float(np.mean(f.program)):.1%}" for m, f in maps.items())
         print(f"modes ({secs:.1f} s): feasible cells×steps {fr}; wrote {png} and "
               f"{out}/<mode>/map.npz")
     return maps
+
+
+def budget_line(fmap: FeasibilityMap, sc: Any) -> str:
+    """The map's budget in one line, and the result at the scenario's own α or β (the budget
+    ``pcbfopt feasibility`` reports at its defaults)."""
+    r = fmap.rows
+    if fmap.row_axis == "alpha":
+        head = f"budget (1 − α)·b(z) per step, rows α from {r[0]:g} to {r[-1]:g}"
+    elif fmap.meta.get("budget") == "beta":
+        head = f"budget β per step, rows β from {r[0]:g} to {r[-1]:g}"
+    else:
+        head = (f"budget (1 − α)·b(z) with α = {fmap.meta.get('alpha')}, rows β from {r[0]:g} "
+                f"to {r[-1]:g} (β only in the guarantee's conditions)")
+    own = fmap.meta.get("scenario_row")
+    if own is None:
+        return head + f"; the scenario's budget is {sc.privacy.budget!r}, not these rows"
+    i = int(np.argmin(np.abs(r - own)))
+    sym = "α" if fmap.row_axis == "alpha" else "β"
+    line = (head + f"; at the scenario's {sym} = {own:g} (`pcbfopt feasibility`'s budget), "
+            f"{sym} = {r[i]:g} on the grid: feasible {float(np.mean(fmap.verdict[i])):.1%}")
+    rho = fmap.meta.get("rho_next")
+    if fmap.n_states == 1 and fmap.axis == "rho" and isinstance(rho, float):
+        j = int(np.argmin(np.abs(fmap.values - rho)))
+        ok = "feasible" if fmap.verdict[i, j] > 0.5 else "infeasible"
+        line += (f"; at the step's own envelope ϱ = {rho:.4g} (nearest grid value "
+                 f"{fmap.values[j]:.4g}): {ok}")
+    return line
 
 
 def describe_run(ran_on: dict) -> str:

@@ -157,7 +157,7 @@ def caption(fmap: FeasibilityMap, which: str = "verdict") -> str:
     parts = [colour_words(fmap)]
     failed = {k: np.asarray(v, dtype=np.float64) for k, v in fmap.failed.items()
               if not (which == "program" and k in _GUARANTEE_ONLY)}
-    bad = V < 0.5
+    bad = V < 1.0  # a cell where some step (the step, for one) is infeasible
     ranked = sorted(((float(f[bad].mean()) if bad.any() else 0.0, k)
                      for k, f in failed.items()), reverse=True)
     ranked = [(s, k) for s, k in ranked if s > 0]
@@ -167,7 +167,7 @@ def caption(fmap: FeasibilityMap, which: str = "verdict") -> str:
             top, k = ranked[0]
             why = _because(fmap, k)
             lead = ("Infeasible everywhere because " if top >= 0.999 else
-                    f"Infeasible everywhere; mostly ({top:.0%} of {cells}) because ")
+                    f"Infeasible everywhere; mostly ({_pct(top)} of {cells}) because ")
             parts.append(lead + why + ".")
             also = [REASON_WORDS.get(k2, k2) for s2, k2 in ranked[1:3] if s2 >= 0.5]
             if also:
@@ -177,11 +177,11 @@ def caption(fmap: FeasibilityMap, which: str = "verdict") -> str:
     elif frac == 1.0:
         parts.append("Feasible everywhere on this grid: no check fails.")
     else:
-        parts.append(f"Feasible in {frac:.0%} of the {cells}.")
+        parts.append(f"Feasible in {_pct(frac)} of the {cells}.")
         if ranked:
             s, k = ranked[0]
-            parts.append(f"Red cells are red ({s:.0%} of them) because " + _because(fmap, k)
-                         + ".")
+            where = "Red cells" if fmap.n_states == 1 else "Where not all steps are feasible"
+            parts.append(f"{where}: {_pct(s)} of it because " + _because(fmap, k) + ".")
         tr = _trend(V, fmap)
         if tr:
             parts.append(tr[0].upper() + tr[1:] + ".")
@@ -190,8 +190,17 @@ def caption(fmap: FeasibilityMap, which: str = "verdict") -> str:
         i = int(np.argmin(np.abs(fmap.rows - own)))
         f_own = float(V[i].mean())
         parts.append(f"Dashed: the scenario's {_sym(fmap.row_axis)} = {own:g}, the budget "
-                     f"`pcbfopt feasibility` uses; feasible in {f_own:.0%} of that column.")
+                     f"`pcbfopt feasibility` uses; feasible in {_pct(f_own)} of that column.")
     return " ".join(parts)
+
+
+def _pct(f: float) -> str:
+    """A share in percent that never rounds a partial share to 0 % or 100 %."""
+    if 0.0 < f < 0.005:
+        return "under 1%"
+    if 0.995 <= f < 1.0:
+        return "over 99%"
+    return f"{f:.0%}"
 
 
 def edges(v: np.ndarray, log: bool = False) -> np.ndarray:
@@ -252,7 +261,7 @@ def map_figure(fmap: FeasibilityMap, which: str = "verdict", *, title: str | Non
 
     fig = Figure(figsize=(7.0, 6.0), layout="constrained")
     FigureCanvasAgg(fig)
-    gs = fig.add_gridspec(2, 1, height_ratios=[4.0, 0.9])
+    gs = fig.add_gridspec(2, 1, height_ratios=[4.0, 0.7])
     ax = fig.add_subplot(gs[0])
     mesh = draw_map(ax, fmap, which)
     cb = fig.colorbar(mesh, ax=ax)

@@ -536,7 +536,7 @@ def feasibility_map(
         failed={k[7:]: v for k, v in full.items() if k.startswith("failed_")},
         margins={k[7:]: v for k, v in full.items() if k.startswith("margin_")},
         n_states=1,
-        meta=_meta(d, budget, row_axis, t=float(t), b=d.b, fingerprint=fp,
+        meta=_meta(d, budget, row_axis, t=float(t), b=d.b, rho_next=d.rho_next, fingerprint=fp,
                    scenario_row=_scenario_row(sc, row_axis, ov),
                    **_stats_meta(np.array([_step_stats(d)]), d)),
     )
