@@ -170,6 +170,10 @@ def _main_json(parser: argparse.ArgumentParser, argv: list[str]) -> int:
 MAP_ALPHAS = (0.0, 0.95, 39)
 MAP_BETAS = (0.1, 20.0, 100)
 MAP_RHOS = (0.0, 2.0, 101)
+#: The tight panel along a run: every TIGHT_EVERY-th step, TIGHT_RADII certificates a step
+#: (each costs a worst case of the resampling bound over a ball, about 2 s of one core).
+TIGHT_EVERY = 20
+TIGHT_RADII = 3
 
 BUDGET_NOTE = (
     "Budget: how much of the barrier b(z) one step may lose. Without --alpha/--beta "
@@ -298,18 +302,18 @@ def cmd_feasibility(args) -> int:
     doc = rep.to_dict()
     if info is not None:
         doc["ran_on"] = info
+    text = feasibility_budget_line(rep, args) + "\n" + rep.explain()
     out = args.out if args.out is not None or info is None else "pcbfopt-out/feasibility"
     if out is not None:
         d = Path(out)
         d.mkdir(parents=True, exist_ok=True)
         (d / "feasibility.json").write_text(json.dumps(jsonable(doc), indent=1))
-        (d / "feasibility.txt").write_text(rep.explain() + "\n")
+        (d / "feasibility.txt").write_text(text + "\n")
         z.save(d / "belief.npz")
     if args.json:
         _emit_json(args, doc)
     else:
-        print(feasibility_budget_line(rep, args))
-        print(rep.explain())
+        print(text)
     if out is not None:
         print(f"pcbfopt feasibility: wrote {out}/feasibility.json, feasibility.txt and "
               "belief.npz", file=sys.stderr)
@@ -621,9 +625,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sampled-every", type=int, metavar="K",
                    help="the sampled panel on every K-th step of a trajectory (default 24)")
     p.add_argument("--tight-every", type=int, metavar="K",
-                   help="the tight panel on every K-th step of a trajectory (default 6)")
+                   help="the tight panel on every K-th step of a trajectory (default "
+                   f"{TIGHT_EVERY}; its worst-case resampling bound is the slow part)")
     p.add_argument("--tight-radii", type=int, metavar="K",
-                   help="certificates per step of the tight panel (default: 6 along a "
+                   help=f"certificates per step of the tight panel (default: {TIGHT_RADII} along a "
                    "trajectory, one per needed radius for one step)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (optional)")
     p.add_argument("--jobs", type=int, default=-1, help="joblib workers")
@@ -837,9 +842,13 @@ def _map_modes(args: Any, sc: Any, modes: list[str], axis_kw: dict, jobs: int,
     if len(g) != 2 or min(g) < 1:
         raise ParameterError.of("--sampled-grid", list(g), "two integers >= 1")
     s_every = getattr(args, "sampled_every", None) or (24 if traj else 1)
-    t_every = getattr(args, "tight_every", None) or (6 if traj else 1)
-    radii = getattr(args, "tight_radii", None) or (6 if traj else None)
+    t_every = getattr(args, "tight_every", None) or (TIGHT_EVERY if traj else 1)
+    radii = getattr(args, "tight_radii", None) or (TIGHT_RADII if traj else None)
     out = Path(args.out)
+    if not args.quiet:
+        print("pcbfopt map: " + modes_plan(modes, states, t_every, radii, s_every, g)
+              + "; each part shows a bar with its estimate (--modes none: the map alone)",
+              file=sys.stderr)
     t0 = time.perf_counter()
     z, pred, x, t = (None, None, None, None) if one is None else one
     maps = modes_map(
@@ -864,6 +873,26 @@ def _map_modes(args: Any, sc: Any, modes: list[str], axis_kw: dict, jobs: int,
         print(f"modes ({secs:.1f} s): feasible cells×steps {fr}; wrote {png} and "
               f"{out}/<mode>/map.npz")
     return maps
+
+
+def modes_plan(modes: list[str], states: list | None, t_every: int, radii: int | None,
+               s_every: int, grid: tuple) -> str:
+    """What ``--modes`` will compute, in one line (said before the slow parts start)."""
+    n = 1 if states is None else len(states)
+    parts = []
+    for m in modes:
+        if m in ("paper", "sound"):
+            parts.append(f"{m} ({n} step{'s' if n > 1 else ''}, analytic: seconds)")
+        elif m == "tight":
+            k = len(range(0, n, t_every))
+            r = "one certificate per needed radius" if radii is None else f"{radii} radii"
+            parts.append(f"tight ({k} step{'s' if k > 1 else ''} × {r}, about 2 s of one core "
+                         "per radius)")
+        elif m == "sampled":
+            k = len(range(0, n, s_every))
+            parts.append(f"sampled ({k} step{'s' if k > 1 else ''} × {grid[0]}×{grid[1]} cells, "
+                         "each solved and checked)")
+    return "privacy modes " + ", ".join(parts)
 
 
 def budget_line(fmap: FeasibilityMap, sc: Any) -> str:

@@ -124,7 +124,8 @@ def test_caption_mixed_says_how_much_and_which_way():
     m = _fake(V, {"envelope": env}, dbar_dt=0.01)
     c = caption(m)
     assert "Feasible in 50% of the cells" in c
-    assert "tracking envelope is narrower" in c and "d̄Δt = 0.01" in c
+    assert "Infeasible where the tracking envelope is no wider" in c and "d̄Δt = 0.01" in c
+    assert "100% of the red cells" in c
     assert "wider envelope" in c
     m2 = _fake(np.ones((4, 4)), {})
     assert "Feasible everywhere" in caption(m2)

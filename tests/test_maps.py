@@ -513,10 +513,10 @@ def test_modes_figure_has_four_panels_saying_what_they_certify(observed_step, tm
     assert ms["sampled"].verdict.shape == (2, 2) and ms["sampled"].meta["reduced"]["grid"] == [2, 2]
     fig = modes_figure(ms)
     panels = [a for a in fig.axes if a.get_title()]
-    assert [a.get_title().split(":")[0] for a in panels] == list(MODES)
+    assert [a.get_title().split("\n")[0] for a in panels] == list(MODES)
     for a, mode in zip(panels, MODES, strict=True):
-        assert CERTIFIES[mode] in a.get_title()
-    assert "reduced: 2×2 grid" in panels[3].get_title()
+        assert CERTIFIES[mode] in " ".join(a.get_title().split())  # wrapped over lines
+    assert "coarser: 2×2 grid" in panels[3].get_title()
     p = plot_modes(ms, tmp_path / "modes.png")
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -32,9 +32,9 @@ __all__ = ["REASON_WORDS", "caption", "colour_words", "draw_map", "edges", "map_
 
 #: Each check that can fail, in plain words (the caption's "because …").
 REASON_WORDS: dict[str, str] = {
-    "envelope": "the tracking envelope is narrower than one step's disturbance",
+    "envelope": "the tracking envelope is no wider than one step's disturbance",
     "privacy_radius": "the budget is below the least leakage change the certificate allows at "
-                      "this belief (the privacy ball is empty)",
+                      "the step's belief (the privacy ball is empty)",
     "balls_disjoint": "the privacy ball and the tracking-envelope ball do not meet",
     "Delta_r_uncertified": "resampling would happen and its effect on leakage has no bound",
     "barrier_below_beta": "the barrier b(z) is below β (the step starts outside the safe set "
@@ -96,11 +96,18 @@ def _because(fmap: FeasibilityMap, reason: str) -> str:
     """The reason in words, with the numbers behind it when the map's meta has them."""
     m = fmap.meta
     one = fmap.n_states == 1
-    if reason == "privacy_radius":
+    if reason == "privacy_radius" and not one:
+        k, bm, lm = m.get("steps_b_below_least"), _num(m.get("b_median")), _num(
+            m.get("least_budget_median"))
+        if isinstance(k, int) and bm is not None and lm is not None:
+            return (f"{REASON_WORDS[reason]}; at {k} of the {fmap.n_states} steps even the "
+                    "whole barrier b(z) is below that least change (medians over the steps: "
+                    f"b(z) = {bm:.3g}, least change {lm:.3g})")
+    if reason == "privacy_radius" and one:
         least = _num(m.get("least_budget_min"))
         bmax = _num(m.get("b_max"))
         if least is not None:
-            where = "at this belief" if one else "at any of the steps (the smallest over them)"
+            where = "at this belief"
             if fmap.row_axis == "alpha" and bmax is not None:
                 return (f"the budget (1 − α)·b(z) ≤ b(z) = {bmax:.3g}"
                         + ("" if one else " (the largest over the steps)")
@@ -113,7 +120,7 @@ def _because(fmap: FeasibilityMap, reason: str) -> str:
     if reason == "envelope":
         dd = _num(m.get("dbar_dt"))
         if dd is not None:
-            return (f"{REASON_WORDS['envelope']} (ϱ must exceed d̄Δt = {dd:.3g})")
+            return f"{REASON_WORDS['envelope']}, ϱ ≤ d̄Δt = {dd:.3g}"
     if reason == "barrier_below_beta":
         bmax = _num(m.get("b_max"))
         if bmax is not None:
@@ -157,8 +164,9 @@ def caption(fmap: FeasibilityMap, which: str = "verdict") -> str:
     parts = [colour_words(fmap)]
     failed = {k: np.asarray(v, dtype=np.float64) for k, v in fmap.failed.items()
               if not (which == "program" and k in _GUARANTEE_ONLY)}
-    bad = V < 1.0  # a cell where some step (the step, for one) is infeasible
-    ranked = sorted(((float(f[bad].mean()) if bad.any() else 0.0, k)
+    # each check's share of the infeasible (cell, step) pairs (checks can fail together)
+    denom = float((1.0 - V).sum())
+    ranked = sorted(((min(1.0, float(f.sum()) / denom) if denom > 0 else 0.0, k)
                      for k, f in failed.items()), reverse=True)
     ranked = [(s, k) for s, k in ranked if s > 0]
     cells = "cells" if fmap.n_states == 1 else "cells × steps"
@@ -179,9 +187,10 @@ def caption(fmap: FeasibilityMap, which: str = "verdict") -> str:
     else:
         parts.append(f"Feasible in {_pct(frac)} of the {cells}.")
         if ranked:
-            s, k = ranked[0]
-            where = "Red cells" if fmap.n_states == 1 else "Where not all steps are feasible"
-            parts.append(f"{where}: {_pct(s)} of it because " + _because(fmap, k) + ".")
+            what = "red cells" if fmap.n_states == 1 else "infeasible steps over the cells"
+            why = [f"{_because(fmap, k)} ({_pct(s)} of the {what})" for s, k in ranked[:2]
+                   if s >= 0.1 or k == ranked[0][1]]
+            parts.append("Infeasible where " + "; and where ".join(why) + ".")
         tr = _trend(V, fmap)
         if tr:
             parts.append(tr[0].upper() + tr[1:] + ".")

@@ -351,8 +351,12 @@ def _stats_meta(stats: np.ndarray, d: StepData) -> dict[str, float | None]:
         v = v[np.isfinite(v)]
         return float(f(v)) if v.size else None
 
-    return {"b_max": fin(stats[:, 0], np.max), "least_budget_min": fin(stats[:, 1], np.min),
-            "dbar_dt": float(d.dbar * d.dt)}
+    b, least = stats[:, 0], stats[:, 1]
+    return {"b_max": fin(b, np.max), "least_budget_min": fin(least, np.min),
+            "b_median": fin(b, np.median), "least_budget_median": fin(least, np.median),
+            # steps where even the whole barrier is below the least change: no budget ≤ b(z)
+            # gives a certified ball there
+            "steps_b_below_least": int(np.sum(b < least)), "dbar_dt": float(d.dbar * d.dt)}
 
 
 def _scenario_row(sc: Scenario, row_axis: str, ov: dict) -> float | None:

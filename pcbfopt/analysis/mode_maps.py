@@ -466,8 +466,11 @@ def modes_map(
         if st is not None and len(st) < len(states):
             red["every"] = every
         sub = None if out is None else Path(out) / m
+        kw_m = dict(kw)
+        if m in ("tight", "sampled") and st is not None and "block_states" not in kw:
+            kw_m["block_states"] = 1  # the slow modes: a bar (and its estimate) per step
         fmap = mode_map(z, pred, sc, x, t, mode=m, **{rkey: b_m, name[0]: v_m}, states=st,
-                        out=sub, **kw)
+                        out=sub, **kw_m)
         fmap.meta["reduced"] = red
         if sub is not None and red:
             fmap.save_npz(sub / "map.npz")
