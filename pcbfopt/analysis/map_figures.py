@@ -20,12 +20,24 @@ from __future__ import annotations
 
 import math
 import textwrap
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from pcbfopt.analysis.maps import FeasibilityMap
+
+class FeasibilityMap(Protocol):
+    """What a figure reads of a :class:`pcbfopt.analysis.maps.FeasibilityMap` (a protocol, so
+    that this module, which ``maps`` imports to draw, does not import ``maps``)."""
+
+    rows: np.ndarray
+    row_axis: str
+    axis: str
+    values: np.ndarray
+    verdict: np.ndarray
+    program: np.ndarray
+    failed: dict[str, np.ndarray]
+    n_states: int
+    meta: dict
 
 __all__ = ["REASON_WORDS", "caption", "colour_words", "draw_map", "edges", "map_figure",
            "row_label", "col_label"]
