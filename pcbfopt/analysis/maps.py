@@ -1,9 +1,9 @@
-"""Feasibility maps over (β, envelope): where the step program of SPEC §F is empty (issue 4).
+"""Feasibility maps over (α or β, envelope): where the step program of SPEC §F is empty (issue 4).
 
 A map evaluates the analyser's checks (:func:`pcbfopt.analysis.feasibility.grid_checks`) over a
-grid of
-β (rows; with ``budget="beta"`` the privacy ball's budget is β, the §6 form) and an envelope
-parameter (columns): ϱ(t_{k+1}) itself (``rhos``), or the ``rho0`` or the growth ``exponent`` of
+grid of the budget's parameter (rows: α, the budget (1 − α) b(z) — the scenario's default and
+``pcbfopt feasibility``'s — or β, the budget β) and an envelope parameter (columns):
+ϱ(t_{k+1}) itself (``rhos``), or the ``rho0`` or the growth ``exponent`` of
 the envelope family ϱ(t) = ϱ0 + (r* − ϱ0)(t/t*)^p (SPEC §G), evaluated at each step's t_{k+1}.
 
 * One step (:func:`feasibility_map`): the certificates are computed once; every cell is then
@@ -594,7 +594,9 @@ def trajectory_map(
     progress: bool = False,
     **overrides: Any,
 ) -> FeasibilityMap:
-    """The fraction of a trajectory's steps that are feasible, per (β, envelope) cell.
+    """The fraction of a trajectory's steps that are feasible, per (α or β, envelope) cell.
+
+    ``betas`` | ``alphas`` and ``budget``: the rows, as :func:`feasibility_map`.
 
     ``states`` is a list of (z, pred, x, t) (e.g.
     :func:`pcbfopt.experiments.builtin.simulated_states`); each step's
