@@ -196,3 +196,17 @@ def test_modes_figure_axes_labels_and_no_spec():
             for ba in boxes(a):
                 assert not any(_boxes_overlap(ba, bb) for bb in boxes(b))
             assert not _boxes_overlap(a.get_window_extent(r), b.get_window_extent(r))
+
+
+@pytest.mark.parametrize("privacy", ["tight", "certified"])
+def test_alpha_rows_equal_analyse_in_every_cell(privacy):
+    sc, z, pred, x, t = _step(2)
+    d0 = analyse(z, pred, sc, x, t, privacy=privacy)
+    alphas = np.array([0.0, 0.3, 0.6, 0.9])
+    rhos = np.array([0.0, 0.5, 1.0, 2.0]) * max(d0.rho_next, 0.05)
+    m = feasibility_map(z, pred, sc, x, t, alphas=alphas, rhos=rhos, privacy=privacy)
+    for i, a in enumerate(alphas):
+        for j, r in enumerate(rhos):
+            rep = analyse(z, pred, sc, x, t, alpha=float(a), rho_next=float(r), budget="alpha",
+                          privacy=privacy)
+            assert bool(m.verdict[i, j]) is rep.feasible, (a, r, rep.reasons)

@@ -80,7 +80,8 @@ MODES = ("paper", "sound", "tight", "sampled")
 CERTIFIES = {
     "paper": "the paper's ball as printed: no guarantee (its bound is known to be wrong)",
     "sound": "the barrier stays above the level with prob. ≥ 1−δ_f (given the observation)",
-    "tight": "the barrier stays above the level with prob. ≥ 1−δ_f (a tighter ball)",
+    "tight": "the barrier stays above the level with prob. ≥ 1−δ_f (certified drop over a "
+             "tighter ball)",
     "sampled": "checked by sampling the observer: holds with prob. ≥ 1−δ_f, high confidence",
 }
 
