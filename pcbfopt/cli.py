@@ -12,16 +12,23 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from pcbfopt.errors import ParameterError, PcbfError
+from pcbfopt.experiments.map_command import (
+    MAP_ALPHAS,
+    MAP_BETAS,
+    MAP_RHOS,
+    TIGHT_EVERY,
+    TIGHT_RADII,
+    map_rows,
+    run_map_command,
+)
 
-if TYPE_CHECKING:
-    from pcbfopt.analysis.maps import FeasibilityMap
-
-__all__ = ["main", "jsonable", "validate"]
+__all__ = ["MAP_ALPHAS", "MAP_BETAS", "MAP_RHOS", "jsonable", "main", "map_rows",
+           "run_map_command", "validate"]
 
 
 def jsonable(v: Any) -> Any:
@@ -201,6 +208,15 @@ def validate(args: argparse.Namespace) -> None:
                                  f"{hint.install}")
 
 
+# --------------------------------------------------------------------------- the budget
+BUDGET_NOTE = (
+    "Budget: how much of the barrier b(z) one step may lose. Without --alpha/--beta "
+    "(feasibility) or --alphas/--betas (map) both commands use the scenario's own budget, "
+    "the one the controller runs with ([privacy] budget; built-in: (1 − α)·b(z) with "
+    "α = 0.5), so the map's dashed line is the budget `pcbfopt feasibility` reports. "
+    "--beta/--betas switch to the budget β.")
+
+
 # --------------------------------------------------------------------------- commands
 def cmd_step(args) -> int:
     """``pcbfopt step``: certificates, verdict and solve of one step (SPEC §G). Without
@@ -295,27 +311,46 @@ def cmd_feasibility(args) -> int:
     With ``--belief`` it writes files only when ``--out`` is given."""
     from pcbfopt.analysis.feasibility import analyse
 
+    if args.alpha is not None and not (math.isfinite(args.alpha) and 0 <= args.alpha < 1):
+        raise ParameterError.of("--alpha", args.alpha, "a decay 0 <= α < 1")
+    if args.beta is not None and not (math.isfinite(args.beta) and args.beta > 0):
+        raise ParameterError.of("--beta", args.beta, "a level β > 0")
     sc, z, pred, x, t, info = _one_step_inputs(args, "feasibility")
     opts, rng = _mode_options(args, sc)
-    rep = analyse(z, pred, sc, x=x, t=t, beta=args.beta, rng=rng, **opts)
+    if args.alpha is not None:
+        opts["budget"] = "alpha"
+    rep = analyse(z, pred, sc, x=x, t=t, beta=args.beta, alpha=args.alpha, rng=rng, **opts)
     doc = rep.to_dict()
     if info is not None:
         doc["ran_on"] = info
+    text = feasibility_budget_line(rep, args) + "\n" + rep.explain()
     out = args.out if args.out is not None or info is None else "pcbfopt-out/feasibility"
     if out is not None:
         d = Path(out)
         d.mkdir(parents=True, exist_ok=True)
         (d / "feasibility.json").write_text(json.dumps(jsonable(doc), indent=1))
-        (d / "feasibility.txt").write_text(rep.explain() + "\n")
+        (d / "feasibility.txt").write_text(text + "\n")
         z.save(d / "belief.npz")
     if args.json:
         _emit_json(args, doc)
     else:
-        print(rep.explain())
+        print(text)
     if out is not None:
         print(f"pcbfopt feasibility: wrote {out}/feasibility.json, feasibility.txt and "
               "belief.npz", file=sys.stderr)
     return 0
+
+
+def feasibility_budget_line(rep: Any, args: Any) -> str:
+    """The budget of a ``pcbfopt feasibility`` report in one line, and where it came from."""
+    src = ("from --alpha" if args.alpha is not None else "from --beta" if args.beta is not None
+           else "the scenario's default, as `pcbfopt map` uses")
+    if rep.budget_kind == "beta":
+        what = f"β = {rep.beta:.6g} per step"
+    else:
+        b = "undefined" if rep.budget is None else f"{rep.budget:.6g}"
+        what = f"(1 − α)·b(z) = {b} per step with α = {rep.alpha:g}"
+    return f"budget: {what} ({src})"
 
 
 def cmd_backends(args) -> int:
@@ -545,7 +580,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="why one step's program is (in)feasible (default: the built-in run at t*/2)",
     )
     _step_args(p, builtin=True)
-    p.add_argument("--beta", type=float, help="barrier level β (budget='beta', §6)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--alpha", type=float, metavar="A",
+                   help="budget (1 − α)·b(z) with this decay α in [0, 1)")
+    g.add_argument("--beta", type=float, metavar="B", help="budget β: each step may lose β")
+    p.epilog = BUDGET_NOTE
     p.add_argument(
         "--out",
         metavar="DIR",
@@ -554,7 +593,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_feasibility)
 
-    p = sub.add_parser("map", help="feasibility map over (β, ϱ)")
+    p = sub.add_parser("map", help="feasibility map over (budget, envelope)",
+                       epilog=BUDGET_NOTE)
     p.add_argument("--scenario", metavar="S.toml")
     p.add_argument("--belief", metavar="B.npz", help="one step from a saved belief")
     p.add_argument("--state", type=float, nargs="+")
@@ -564,11 +604,18 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="fraction of steps feasible along a simulated trajectory",
     )
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--alphas", type=float, nargs=3, metavar=("LO", "HI", "COUNT"),
+        help="rows of α, budget (1 − α)·b(z) (default when the scenario's budget is α: "
+        f"{MAP_ALPHAS[0]:g} {MAP_ALPHAS[1]:g} {MAP_ALPHAS[2]})")
+    g.add_argument(
+        "--betas", type=float, nargs=3, metavar=("LO", "HI", "COUNT"),
+        help="rows of β, budget β (default when the scenario's budget is β: "
+        f"{MAP_BETAS[0]:g} {MAP_BETAS[1]:g} {MAP_BETAS[2]})")
     p.add_argument(
-        "--betas", type=float, nargs=3, metavar=("LO", "HI", "COUNT"), default=(0.1, 20.0, 200)
-    )
-    p.add_argument(
-        "--rhos", type=float, nargs=3, metavar=("LO", "HI", "COUNT"), default=(0.05, 10.0, 200)
+        "--rhos", type=float, nargs=3, metavar=("LO", "HI", "COUNT"), default=MAP_RHOS,
+        help="the second axis (default %(default)s)"
     )
     p.add_argument(
         "--axis",
@@ -586,20 +633,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--modes",
         nargs="+",
         choices=["paper", "sound", "tight", "sampled", "none"],
-        help="privacy modes mapped side by side in modes.png (SPEC §I; default on the built-in "
+        help="privacy modes mapped side by side in modes.png (default on the built-in "
         "run: all four; 'none': only the scenario's map)",
     )
     p.add_argument(
         "--sampled-grid", type=int, nargs=2, metavar=("ROWS", "COLS"), default=(5, 5),
-        help="the sampled panel's grid (a subgrid of --betas × --rhos; each cell solves and "
+        help="the sampled panel's grid (a subgrid of the rows × --rhos; each cell solves and "
         "verifies)",
     )
     p.add_argument("--sampled-every", type=int, metavar="K",
                    help="the sampled panel on every K-th step of a trajectory (default 24)")
     p.add_argument("--tight-every", type=int, metavar="K",
-                   help="the tight panel on every K-th step of a trajectory (default 6)")
+                   help="the tight panel on every K-th step of a trajectory (default "
+                   f"{TIGHT_EVERY}; its worst-case resampling bound is the slow part)")
     p.add_argument("--tight-radii", type=int, metavar="K",
-                   help="certificates per step of the tight panel (default: 6 along a "
+                   help=f"certificates per step of the tight panel (default: {TIGHT_RADII} along a "
                    "trajectory, one per needed radius for one step)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (optional)")
     p.add_argument("--jobs", type=int, default=-1, help="joblib workers")
@@ -735,151 +783,6 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 130
-
-
-# --------------------------------------------------------------------------- pcbfopt map
-def run_map_command(args: Any) -> FeasibilityMap:
-    """``pcbfopt map``: compute a map from parsed arguments; write ``map.npz``, ``map.png``
-    (every applying check) and ``program.png`` (the program alone) to ``args.out``.
-
-    Expects the attributes of the CLI's ``map`` parser: scenario, belief, state, time,
-    trajectory, betas (lo, hi, count), rhos (lo, hi, count; the second axis), axis, mode,
-    scheduler, jobs, out, quiet.
-
-    Without ``--belief`` and ``--state`` the map is of the scenario's seeded tracking run (the
-    built-in scenario unless ``--scenario``): along all its steps (:func:`simulated_states`,
-    as ``--trajectory``), or with ``--time T`` of its step at T (:func:`builtin_step`). Such a
-    run says what it ran on in a line on stderr and in ``map.npz``'s ``meta["ran_on"]``.
-    """
-    from pcbfopt.analysis.maps import feasibility_map, trajectory_map
-    from pcbfopt.experiments.builtin import builtin_step, describe_builtin, simulated_states
-    from pcbfopt.observer.belief import Belief
-    from pcbfopt.observer.filter import predict
-    from pcbfopt.scenario import Scenario
-
-    sc = Scenario.default() if args.scenario is None else Scenario.from_toml(args.scenario)
-    lo, hi, cnt = args.betas
-    betas = _linspace("--betas", lo, hi, cnt)
-    lo, hi, cnt = args.rhos
-    vals = _linspace("--rhos", lo, hi, cnt)
-    axis_kw = {{"rho": "rhos", "rho0": "rho0s", "exponent": "exponents"}[args.axis]: vals}
-    ov = {k: getattr(args, k) for k in ("mode", "privacy") if getattr(args, k, None) is not None}
-    jobs = getattr(args, "jobs", -1)
-    common = dict(out=args.out, n_jobs=jobs, scheduler=args.scheduler,
-                  progress=not args.quiet, **axis_kw, **ov)
-    ran_on = None
-    states: list | None = None
-    one: tuple | None = None
-    builtin = args.belief is None and args.state is None
-    if args.trajectory or (builtin and args.time is None):
-        states = simulated_states(sc, seed=sc.simulate.seed)
-        fmap = trajectory_map(states, sc, betas=betas, **common)
-        if builtin and not args.trajectory:
-            z0 = states[0][0]
-            ran_on = {"run": "tracking run (controller 'track') of the scenario",
-                      "seed": int(sc.simulate.seed), "N": int(z0.N), "steps": len(states),
-                      "horizon": float(sc.horizon)}
-    elif builtin:  # --time alone: one step of the built-in run
-        z, pred, x, t, ran_on = builtin_step(sc, t=float(args.time))
-        one = (z, pred, x, t)
-        fmap = feasibility_map(z, pred, sc, x, t, betas=betas, **common)
-    else:
-        if args.belief is None or args.state is None or args.time is None:
-            raise ParameterError.of("--belief/--state/--time", None,
-                                    "all three for a one-step map (or --trajectory)")
-        z = Belief.load(args.belief)
-        x = np.asarray(args.state, dtype=np.float64)
-        if x.shape != (sc.n,):
-            raise ParameterError.of("--state", list(args.state), f"{sc.n} numbers")
-        pred = predict(z, sc, np.random.default_rng(sc.simulate.seed))
-        one = (z, pred, x, float(args.time))
-        fmap = feasibility_map(z, pred, sc, x, float(args.time), betas=betas, **common)
-    if ran_on is not None:  # say what the map is of: on stderr and in map.npz's meta
-        ran_on["scenario"] = args.scenario or "built-in"
-        fmap.meta["ran_on"] = ran_on
-        fmap.save_npz(Path(args.out) / "map.npz")
-        print(f"pcbfopt map: {describe_builtin(ran_on, args.scenario)}", file=sys.stderr)
-    png = Path(args.out) / "map.png"
-    fmap.plot(png)
-    fmap.plot(Path(args.out) / "program.png", which="program")
-    if not args.quiet:
-        v = fmap.verdict
-        print(f"map {v.shape[0]}×{v.shape[1]}: feasible cells {float(np.mean(v > 0.5)):.1%}, "
-              f"program non-empty {float(np.mean(fmap.program > 0.5)):.1%}; wrote "
-              f"{Path(args.out) / 'map.npz'}, {png} (every check) and program.png (the program)")
-    modes = getattr(args, "modes", None)
-    if modes is None:
-        modes = ["paper", "sound", "tight", "sampled"] if builtin else []
-    if "none" in modes:
-        if len(modes) > 1:
-            raise ParameterError.of("--modes", modes, "'none' alone, or modes without 'none'")
-        modes = []
-    if modes:
-        _map_modes(args, sc, modes, axis_kw, jobs, ran_on, states, one, betas)
-    return fmap
-
-
-def _map_modes(args: Any, sc: Any, modes: list[str], axis_kw: dict, jobs: int,
-               ran_on: dict | None, states: list | None, one: tuple | None,
-               betas: np.ndarray) -> dict:
-    """``pcbfopt map --modes …``: the modes' maps (:func:`pcbfopt.analysis.mode_maps.modes_map`)
-    on the same step or trajectory as the scenario's map, ``modes.png`` side by side and
-    ``<mode>/map.npz`` for each (resumable blocks beside it)."""
-    import time
-
-    from pcbfopt.analysis.mode_maps import modes_map, plot_modes
-
-    if len(set(modes)) != len(modes):
-        raise ParameterError.of("--modes", modes, "distinct modes")
-    traj = states is not None
-    for name in ("sampled_every", "tight_every", "tight_radii"):
-        v = getattr(args, name, None)
-        if v is not None and v < 1:
-            raise ParameterError.of("--" + name.replace("_", "-"), v, "an integer >= 1")
-    g = tuple(getattr(args, "sampled_grid", None) or (5, 5))
-    if len(g) != 2 or min(g) < 1:
-        raise ParameterError.of("--sampled-grid", list(g), "two integers >= 1")
-    s_every = getattr(args, "sampled_every", None) or (24 if traj else 1)
-    t_every = getattr(args, "tight_every", None) or (6 if traj else 1)
-    radii = getattr(args, "tight_radii", None) or (6 if traj else None)
-    out = Path(args.out)
-    t0 = time.perf_counter()
-    z, pred, x, t = (None, None, None, None) if one is None else one
-    maps = modes_map(
-        z, pred, sc, x, t, modes=modes, betas=betas, states=states,
-        sampled_grid=(int(g[0]), int(g[1])), sampled_every=int(s_every),
-        tight_every=int(t_every), tight_radii=radii, seed=int(sc.simulate.seed), out=out,
-        n_jobs=jobs, scheduler=args.scheduler, progress=not args.quiet, **axis_kw)
-    secs = time.perf_counter() - t0
-    for f in maps.values():
-        f.meta["seconds_all_modes"] = secs
-        if ran_on is not None:
-            f.meta["ran_on"] = ran_on
-        f.save_npz(out / f.meta["privacy_mode"] / "map.npz")
-    what = "" if ran_on is None else " on " + describe_run(ran_on)
-    png = plot_modes(maps, out / "modes.png",
-                     title=f"privacy modes side by side{what}, budget 'beta' (level = b(z) − β)")
-    if not args.quiet:
-        fr = ", ".join(f"{m} {float(np.mean(f.program)):.1%}" for m, f in maps.items())
-        print(f"modes ({secs:.1f} s): feasible cells×steps {fr}; wrote {png} and "
-              f"{out}/<mode>/map.npz")
-    return maps
-
-
-def describe_run(ran_on: dict) -> str:
-    """A short description of the built-in run a map is of (the figure's title)."""
-    if "t" in ran_on:
-        return f"the built-in run's step at t_k = {ran_on['t']:g} s (N = {ran_on['N']})"
-    return f"the built-in run's {ran_on['steps']} steps (N = {ran_on['N']})"
-
-
-def _linspace(name: str, lo: float, hi: float, count: float) -> np.ndarray:
-    if not (math.isfinite(lo) and math.isfinite(hi)) or hi < lo:
-        raise ParameterError.of(name, [lo, hi, count], "LO <= HI, finite")
-    c = int(count)
-    if c != count or c < 1:
-        raise ParameterError.of(name, [lo, hi, count], "COUNT an integer >= 1")
-    return np.linspace(lo, hi, c)
 
 
 if __name__ == "__main__":  # pragma: no cover
