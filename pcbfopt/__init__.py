@@ -94,6 +94,7 @@ _LAZY: dict[str, str] = {
     # the step program (SPEC §F)
     "build_step": "program.builder",
     "solve_step": "program.solve",
+    "warm": "program.warm",
     "step_report": "analysis.report",
     "step_data": "program.builder",
     "StepQP": "program.fast_path",
@@ -106,6 +107,7 @@ _LAZY: dict[str, str] = {
     "SOC": "program.cone",
     "Solution": "program.solution",
     "Status": "program.solution",
+    "Outcome": "program.solution",
     "unit_ball_polytope": "program.polytope",
     "Solver": "solvers",
 }

@@ -172,10 +172,14 @@ def cmd_step(args) -> int:
     (default t*/2), as ``pcbfopt feasibility``; a line on stderr says what it ran on, and the
     JSON has it under ``ran_on``."""
     from pcbfopt.analysis.report import step_report
+    from pcbfopt.params import check_time_budget
 
+    if args.time_budget is not None:  # before the work
+        check_time_budget("--time-budget", args.time_budget)
     sc, z, pred, x, t, info = _one_step_inputs(args, "step")
     opts, rng = _mode_options(args, sc)
-    out = step_report(z, pred, sc, x=x, t=t, backend=sc.solver.backend, options=opts, rng=rng)
+    out = step_report(z, pred, sc, x=x, t=t, backend=sc.solver.backend, options=opts, rng=rng,
+                      time_budget=args.time_budget)
     if info is not None:
         out["ran_on"] = info
     if args.json:
@@ -185,6 +189,10 @@ def cmd_step(args) -> int:
         print(f"status: {out['status']}  backend: {out['backend']}  feasible: {out['feasible']}"
               f"  privacy: {out['privacy']}")
         print(f"u = {u}  mu = {out['mu']}  solve {1e6 * (out['solve_time_s'] or 0):.0f} µs")
+        budget = out["time_budget_s"]
+        print(f"step {1e3 * out['time_used_s']:.1f} ms"
+              + ("" if budget is None else f" of a {1e3 * budget:.1f} ms budget")
+              + f"  budget cut: {out['budget_cut']}  outcome: {out['outcome']}")
         print(f"b(z) = {out['b']}  Delta_b = {out['Delta_b']}  Delta_r = {out['Delta_r']}")
         if out["privacy"] == "tight":
             print(f"tight ball: centre {out['tight_center']}  radius {out['tight_radius']}  "
@@ -496,6 +504,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--objective", choices=["track", "privacy"],
                    help="objective of controller 'program' (default: the scenario's)")
+    p.add_argument("--time-budget", dest="time_budget", type=float, metavar="S",
+                   help="seconds each step program may take (default: the scenario's [solver] "
+                   "time_budget; the log's time_used_s, budget_cut and outcome say per step)")
     p.add_argument("--seed", type=int)
     p.add_argument("--out", default="pcbfopt-out/simulate", help="output folder")
     p.add_argument("--quiet", action="store_true")
@@ -504,6 +515,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "step", help="solve one control step (default: the built-in run's step at t*/2)")
     _step_args(p, builtin=True)
+    p.add_argument("--time-budget", dest="time_budget", type=float, metavar="S",
+                   help="seconds the step may take (default: the scenario's [solver] "
+                   "time_budget): the best certified answer by then, or the fallback")
     p.set_defaults(func=cmd_step)
 
     p = sub.add_parser(

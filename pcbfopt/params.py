@@ -47,6 +47,22 @@ def check_positive(name: str, value: float, *, strict: bool = True) -> float:
     return v
 
 
+#: What a step returns when its time budget is spent before anything is certified:
+#: "previous" (the previous step's certified input if still feasible, else as "track"),
+#: "track" (the tracking input u_t) or "none" (no input).
+BUDGET_FALLBACKS = ("previous", "track", "none")
+
+
+def check_time_budget(name: str, value: Any) -> float:
+    """A time budget in seconds: a finite number > 0 (not a bool)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ParameterError.of(name, value, "a finite number of seconds > 0")
+    v = float(value)
+    if not (math.isfinite(v) and v > 0):
+        raise ParameterError.of(name, value, "a finite number of seconds > 0")
+    return v
+
+
 def check_unit_open(name: str, value: float) -> float:
     """Return ``float(value)`` if 0 < value < 1."""
     v = check_positive(name, value)
@@ -398,11 +414,15 @@ class PrivacyParams:
 
 @dataclass(frozen=True)
 class SolverParams:
-    """Backend choice and its settings (``[solver]``)."""
+    """Backend choice and its settings (``[solver]``); ``time_budget`` the seconds a step may
+    take (None: no deadline) and ``budget_fallback`` what a step returns when nothing is
+    certified in time (:data:`BUDGET_FALLBACKS`, see :func:`pcbfopt.solve_step`)."""
 
     backend: str = "clarabel"
     facets: int = 32
     settings: dict = field(default_factory=dict)
+    time_budget: float | None = None
+    budget_fallback: str = "previous"
 
     def __post_init__(self) -> None:
         if not isinstance(self.backend, str) or not self.backend:
@@ -411,6 +431,10 @@ class SolverParams:
             raise ParameterError.of("solver.facets", self.facets, "an integer >= 3")
         if not isinstance(self.settings, dict):
             raise ParameterError.of("solver.settings", self.settings, "a table of settings")
+        if self.time_budget is not None:
+            object.__setattr__(self, "time_budget",
+                               check_time_budget("solver.time_budget", self.time_budget))
+        check_choice("solver.budget_fallback", self.budget_fallback, BUDGET_FALLBACKS)
 
     __hash__ = None  # type: ignore[assignment]
 

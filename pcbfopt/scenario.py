@@ -72,7 +72,7 @@ _KEYS: dict[str, set[str]] = {
         "rounds",
         "disturbance",
     },
-    "solver": {"backend", "facets", "settings"},
+    "solver": {"backend", "facets", "settings", "time_budget", "budget_fallback"},
     "simulate": {
         "controller",
         "horizon",
@@ -320,6 +320,9 @@ class Scenario:
                 "backend": self.solver.backend,
                 "facets": self.solver.facets,
                 "settings": dict(self.solver.settings),
+                "budget_fallback": self.solver.budget_fallback,
+                **({} if self.solver.time_budget is None
+                   else {"time_budget": self.solver.time_budget}),
             },
             "simulate": {
                 k: getattr(sim, k) for k in _KEYS["simulate"] if getattr(sim, k) is not None

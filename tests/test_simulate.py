@@ -27,7 +27,7 @@ def small() -> Scenario:
     return Scenario.default().with_(observer={"N": 60, "N0": 30})
 
 
-def _same(a: dict, b: dict, skip=("wall_s", "solve_time_s")) -> bool:
+def _same(a: dict, b: dict, skip=("wall_s", "solve_time_s", "time_used_s")) -> bool:
     for c in a:
         if c in skip:
             continue

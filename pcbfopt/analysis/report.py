@@ -10,9 +10,7 @@ import numpy as np
 from pcbfopt.errors import ParameterError
 from pcbfopt.pcbf.lemma1 import Delta_b_at
 from pcbfopt.pcbf.theorem2 import alpha_thm2
-from pcbfopt.program.builder import _finite_or_none, scenario_settings, step_data
-from pcbfopt.program.dispatch import solve_data
-from pcbfopt.program.sampled import solve_sampled
+from pcbfopt.program.builder import _finite_or_none
 from pcbfopt.program.solution import Status
 
 if TYPE_CHECKING:
@@ -77,6 +75,7 @@ def step_report(
     *,
     options: dict | None = None,
     rng: np.random.Generator | None = None,
+    time_budget: float | None = None,
     **settings: Any,
 ) -> dict:
     """The JSON object of ``pcbfopt step`` (SPEC §G, §I): certificates + the solve.
@@ -89,22 +88,23 @@ def step_report(
     the program. Privacy "tight": the :data:`TIGHT_KEYS` (the program's ball ‖p(u) − c‖ ≤
     ρ_tight); privacy "sampled" (``rng`` needed): the :data:`VERIFICATION_KEYS` of the check of
     its answer; both null in the modes they do not belong to. Values not finite are None;
-    vectors are lists.
+    vectors are lists. The time keys: ``time_used_s`` (the whole step), ``time_budget_s``
+    (``time_budget``, default the scenario's ``[solver] time_budget``), ``budget_cut`` and
+    ``outcome`` (:func:`pcbfopt.program.solve.solve_step`); a fallback's ``u`` is reported
+    with ``status`` max_iter.
     """
     from pcbfopt.analysis.feasibility import analyse_data
+    from pcbfopt.program.solve import solve_with_data
 
     backend = backend or sc.solver.backend
-    d = step_data(z, pred, sc, x, t, u_nom, **(options or {}))
-    ver = None
-    if d.privacy == "sampled":
-        if not isinstance(rng, np.random.Generator):
-            raise ParameterError.of("rng", rng, 'a numpy.random.Generator for privacy "sampled" '
-                                    "(its draws)")
-        sol, v = solve_sampled(z, pred, sc, x, t, rng, u_nom=u_nom, backend=backend,
-                               certs=d.certs, options=options, **settings)
-        ver = v.to_dict()
-    else:
-        sol = solve_data(d, backend, **scenario_settings(sc, settings))
+    privacy = (options or {}).get("privacy") or sc.privacy.privacy
+    if privacy == "sampled" and not isinstance(rng, np.random.Generator):
+        raise ParameterError.of("rng", rng, 'a numpy.random.Generator for privacy "sampled" '
+                                "(its draws)")
+    sol, d = solve_with_data(z, pred, sc, x, t, backend, u_nom, options=options,
+                             rng=rng if privacy == "sampled" else None,
+                             time_budget=time_budget, **settings)
+    ver = sol.info.get("verification")
     rep = analyse_data(d, solve_box=True, thresholds=False, verification=ver)
     out = d.certs.to_dict()
     out["privacy_radius"] = _finite_or_none(d.rho_priv)
@@ -128,6 +128,8 @@ def step_report(
         u = None
         out["Delta_b"] = out["Delta_tot"] = out["alpha_thm2"] = None
         out["Delta_b_at"] = None
+        if sol.u is not None and sol.outcome in ("previous", "track"):
+            u = np.asarray(sol.u, dtype=np.float64)  # the time budget's fallback
     out.update(
         status=str(sol.status),
         u=None if u is None else [float(v) for v in u],
@@ -144,6 +146,10 @@ def step_report(
         objective=d.objective,
         family=d.family,
         centre=d.centre_kind if d.privacy == "tight" else None,
+        time_used_s=float(sol.time_used_s),
+        time_budget_s=sol.time_budget_s,
+        budget_cut=bool(sol.budget_cut),
+        outcome=str(sol.outcome),
     )
     out.update(_tight_fields(d.tight))
     out.update(_verification_fields(ver))

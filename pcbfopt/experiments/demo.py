@@ -627,7 +627,7 @@ def run_simulate_command(args: Any) -> dict[str, Any]:
 
     Optional attributes read when present: ``observer_model``, ``horizon``, ``backend``,
     ``fallback``, ``disturbance``, ``privacy`` (the program's privacy constraint, SPEC §F/§I),
-    ``objective`` (the program's objective).
+    ``objective`` (the program's objective), ``time_budget`` (seconds per step program).
     """
     from pcbfopt.experiments import plots
     from pcbfopt.experiments.simulate import simulate
@@ -651,6 +651,7 @@ def run_simulate_command(args: Any) -> dict[str, Any]:
         fallback=getattr(args, "fallback", None),
         disturbance=getattr(args, "disturbance", None),
         privacy=getattr(args, "privacy", None),
+        time_budget=getattr(args, "time_budget", None),
         horizon=H,
         log_path=out / "log.csv",
         progress=not quiet,

@@ -93,7 +93,7 @@ OBSERVERS = ("scenario", "paper", "robust")
 OBSERVER_MODELS = ("exact", "proxy")
 FALLBACKS = ("track", "max_mu")
 _BOUND_KINDS = ("sound", "joint", "paper")
-_TEXT_COLUMNS = ("status", "controller_used", "privacy")
+_TEXT_COLUMNS = ("status", "controller_used", "privacy", "outcome")
 PRIVACY_MODES = ("certified", "linearised", "tight", "sampled")
 
 
@@ -153,6 +153,11 @@ def log_columns(n: int, certify_modes: Sequence[str] = ()) -> list[str]:
     (privacy "tight": radius not None and the program solved; "certified": solved);
     ``verified``, ``p_hat``, ``p_lo``, ``draws``, ``failures``, ``rounds``, ``margin`` (privacy
     "sampled": the check of the applied u_k); ``tight_radius`` ρ_tight (privacy "tight").
+
+    The time columns of controller "program": ``time_used_s`` the whole step (certificates,
+    search, solve; ``solve_time_s`` is the backend's call alone), ``budget_cut`` 1 when the time
+    budget stopped the work, ``outcome`` what the step returned (complete, partial, previous,
+    track, none: :class:`~pcbfopt.program.solution.Outcome`).
     """
     v = lambda name: [f"{name}{i}" for i in range(n)]  # noqa: E731
     cols = ["k", "t", *v("x"), *v("y"), *v("xref")]
@@ -162,7 +167,7 @@ def log_columns(n: int, certify_modes: Sequence[str] = ()) -> list[str]:
     cols += ["neff", "resampled", "distinct", "neff_distinct"]
     cols += [*v("goal_est"), "r_est", "t_est", "goal_err"]
     cols += [*v("u"), "mu", *v("d"), "controller_used", "feasible", "fallback"]
-    cols += ["status", "solve_time_s", "mu_max"]
+    cols += ["status", "solve_time_s", "mu_max", "time_used_s", "budget_cut", "outcome"]
     cols += ["privacy", "level", "event", "certified", "verified", "p_hat", "p_lo", "draws"]
     cols += ["failures", "rounds", "margin", "tight_radius"]
     for m in certify_modes:
@@ -317,7 +322,7 @@ def _claim_row(pmode: str | None, level: float | None, event: bool | None) -> di
 
 def _solve_program(
     z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float, pmode: str,
-    seed: np.random.SeedSequence | None, level: float,
+    seed: np.random.SeedSequence | None, level: float, previous: Any = None,
 ) -> tuple[Any, dict[str, Any], float]:
     """One step program with the scenario's privacy ``pmode``: (Solution, claim columns, level).
 
@@ -325,17 +330,19 @@ def _solve_program(
     ``rng=default_rng(seed)`` (it runs :func:`~pcbfopt.program.sampled.solve_sampled`); the
     claim is ``info["verification"]`` and the level the one it checked. ``"tight"``: certified
     iff the program is solved and ``info["tight"]["radius"]`` is not None, the level the tight
-    ball's. ``"certified"``: certified iff solved. ``"linearised"``: no claim.
+    ball's. ``"certified"``: certified iff solved. ``"linearised"``: no claim. ``previous``
+    the previous step's Solution (the time budget's fallback, ``sc.solver``).
     """
     from pcbfopt.program.solve import solve_step
 
     if pmode == "sampled":
-        sol = solve_step(z, pred, sc, x=x, t=t, rng=np.random.default_rng(seed))
+        sol = solve_step(z, pred, sc, x=x, t=t, rng=np.random.default_rng(seed),
+                         previous=previous)
         ver = sol.info["verification"]
         claim = {k: ver[k] for k in ("verified", "p_hat", "p_lo", "draws", "failures",
                                      "rounds", "margin")}
         return sol, claim, float(ver["level"])
-    sol = solve_step(z, pred, sc, x=x, t=t)
+    sol = solve_step(z, pred, sc, x=x, t=t, previous=previous)
     solved = bool(sol.ok) and sol.u is not None
     claim: dict[str, Any] = {}
     if pmode == "tight":
@@ -386,6 +393,7 @@ def simulate(
     tol_r: float | None = None,
     tol_t: float | None = None,
     callback: Callable[[dict], None] | None = None,
+    time_budget: float | None = None,
 ) -> SimulationResult:
     """Run the agent against the observer in closed loop (SPEC §H).
 
@@ -431,14 +439,20 @@ def simulate(
     proxy_seed : seed of the proxy RBPF (default ``streams(seed)["proxy"]``).
     tol_x, tol_r, tol_t : time-to-inference tolerances (see :func:`summarise`).
     callback : called with each row dict after it is written.
+    time_budget : seconds each step program may take (default ``sc.solver.time_budget``; see
+        :func:`pcbfopt.program.solve.solve_step`). A step whose budget ran out before a
+        certified answer applies the fallback the Solution carries (``sc.solver
+        budget_fallback``; logged ``fallback = 1`` and its ``outcome``; "none" falls back as
+        ``fallback`` says).
 
     Returns
     -------
     SimulationResult
         the log (rows k = k0 … k0 + K, k0 = 0 unless ``start``, :func:`log_columns`), its
         :func:`summarise` summary, the final
-        belief and the snapshots. Everything but the timing columns ``wall_s`` and
-        ``solve_time_s`` is bit-for-bit reproducible from ``seed``.
+        belief and the snapshots. Everything but the timing columns ``wall_s``,
+        ``time_used_s`` and ``solve_time_s`` is bit-for-bit reproducible from ``seed`` (and,
+        under a time budget, the steps the budget cut).
 
     Notes
     -----
@@ -464,6 +478,14 @@ def simulate(
     check_choice("disturbance", disturbance, DISTURBANCES)
     fallback = sim.fallback if fallback is None else fallback
     check_choice("fallback", fallback, FALLBACKS)
+    if time_budget is not None:
+        from dataclasses import replace as _replace
+
+        from pcbfopt.params import check_time_budget
+
+        sc = sc.replace(solver=_replace(sc.solver,
+                                        time_budget=check_time_budget("time_budget",
+                                                                      time_budget)))
     every = sim.exact_kl_every if exact_kl_every is None else exact_kl_every
     if isinstance(every, bool) or not isinstance(every, int | np.integer) or every < 0:
         raise ParameterError.of("exact_kl_every", every, "an integer >= 0 (0 = never)")
@@ -530,6 +552,7 @@ def simulate(
     kind = _kind(sc)
     prev = {"neff": z.N, "resampled": False, "b_sharp": float("nan")}
     prev_sharp_modes: dict[str, float] = {}
+    prev_sol: Any = None  # the previous step's Solution (the time budget's fallback)
 
     fh = None
     writer = None
@@ -590,7 +613,8 @@ def simulate(
                 row.update({f"u{i}": float("nan") for i in range(n)})
                 row.update({f"d{i}": float("nan") for i in range(n)})
                 row.update(mu=float("nan"), controller_used="", feasible=None, fallback=None)
-                row.update(status="", solve_time_s=float("nan"), mu_max=float("nan"))
+                row.update(status="", solve_time_s=float("nan"), mu_max=float("nan"),
+                           time_used_s=float("nan"), budget_cut=None, outcome="")
                 row.update(_claim_row(None, None, None))
                 for m in certify_modes:
                     row.update({f"Delta_b_{m}": None, f"Delta_r_{m}": None})
@@ -609,6 +633,8 @@ def simulate(
             t_next = (k + 1) * dt
             u_t = _u_t(sc, x, t_next)
             certs_a: dict | None = None
+            timing: dict[str, Any] = {"time_used_s": float("nan"), "budget_cut": None,
+                                      "outcome": ""}
             mu_k: float = float("nan")
             feasible: bool | None = None
             fb = False
@@ -627,11 +653,19 @@ def simulate(
                 u = _u_b(sc, x, t_next, certs_a.chebyshev_center, mu_k)
             else:
                 sol, claim, level = _solve_program(
-                    z_a, pred_a, sc, x, t, pmode, step_seeds[j] if step_seeds else None, level)
+                    z_a, pred_a, sc, x, t, pmode, step_seeds[j] if step_seeds else None, level,
+                    prev_sol)
+                prev_sol = sol
                 status = str(sol.status)
                 solve_s = float(sol.solve_time_s)
+                timing = {"time_used_s": float(sol.time_used_s),
+                          "budget_cut": bool(sol.budget_cut), "outcome": str(sol.outcome)}
                 feasible = sol.ok if hasattr(sol, "ok") else status == "optimal"
-                if feasible and sol.u is not None:
+                if sol.outcome in ("previous", "track") and sol.u is not None:
+                    # the time budget's fallback, named by the Solution (not certified)
+                    fb, used = True, "fallback"
+                    u, mu_k = np.asarray(sol.u, dtype=np.float64)[:n].copy(), 0.0
+                elif feasible and sol.u is not None:
                     u = np.asarray(sol.u, dtype=np.float64)[:n].copy()
                     mu_k = float("nan") if sol.mu is None else float(sol.mu)
                 else:
@@ -666,7 +700,7 @@ def simulate(
             row.update({f"u{i}": u[i] for i in range(n)})
             row.update({f"d{i}": d[i] for i in range(n)})
             row.update(mu=mu_k, controller_used=used, feasible=feasible, fallback=fb)
-            row.update(status=status, solve_time_s=solve_s, mu_max=mu_max)
+            row.update(status=status, solve_time_s=solve_s, mu_max=mu_max, **timing)
             bnd_next = _bounds(z1, sc)
             b_next = bnd_next[kind] - gamma
             row.update(_claim_row(pmode, level, b_next >= level))

@@ -606,6 +606,7 @@ def certify_ball(
     max_cells: int = 20_000,
     prune: float | None = None,
     target: float | None = None,
+    deadline: float | None = None,
 ) -> Certificate:
     """Guaranteed lower bound L ≤ m(Y) = min_{y ∈ Y} b♯(y) over Y = B(center, radius) (SPEC §I).
 
@@ -626,6 +627,9 @@ def certify_ball(
         lower bound is ≥ target (decided "yes": m(Y) ≥ L ≥ target) or an upper value is
         < target (decided "no": b♯ at a point of Y is below it, so no valid bound can reach
         it); ``extra["decided"]`` is then True. The bound returned is as valid as without it.
+    deadline : a ``time.perf_counter()`` value (or None): the search stops once it is passed,
+        between two batches of cells (``extra["cut"]`` True); the lower bound stays valid, only
+        looser.
 
     Returns
     -------
@@ -699,10 +703,15 @@ def certify_ball(
     floor = math.inf  # least lower bound of the discarded cells
     prune_at = 0.5 * tol
     kids = 2**n
-    decided = False
+    decided = cut = False
+    if deadline is not None:
+        deadline = _check_real("deadline", deadline, "None or a time.perf_counter() value")
     while True:
         Lcur = min(float(lb.min()) if lb.size else math.inf, floor)
         if U - Lcur <= tol or lb.size == 0:
+            break
+        if deadline is not None and time.perf_counter() >= deadline:
+            cut = True
             break
         if target is not None and (Lcur - _ROUND * (1.0 + abs(Lcur)) >= target or U < target):
             decided = True
@@ -748,7 +757,8 @@ def certify_ball(
         seconds=time.perf_counter() - t0, converged=bool(gap <= tol), center=c, radius=R,
         kind=kind, tol=tol, particles=cl.N,
         pruned=float(max(math.log1p(r) for r in cl.rho)),
-        extra={"merged": cl.merged, "search_upper": U, "live": int(lb.size), "decided": decided},
+        extra={"merged": cl.merged, "search_upper": U, "live": int(lb.size), "decided": decided,
+               "cut": cut},
     )
 
 

@@ -100,6 +100,9 @@ class TightBall:
         a single point), or, y_d None, d = the constant Δ_r ("y0") or 0 (Δ_r ≥ 0 where no
         resampling can happen).
     unresolved : the least radius in (ρ_lo, ρ_hi) that was left undecided (None: none).
+    cut : True when the search stopped at its ``deadline``: ``radius`` is still one whose
+        certificate qualified (None when radius 0 was not proven in time), the bracket as far
+        as it got.
     """
 
     centre: np.ndarray
@@ -118,6 +121,7 @@ class TightBall:
     inconclusive: int = 0
     witness: tuple[np.ndarray, np.ndarray | None] | None = None
     unresolved: float | None = None
+    cut: bool = False
 
     def to_dict(self) -> dict:
         """JSON-ready dict (vectors as lists, the certificate as its own dict)."""
@@ -139,6 +143,7 @@ class TightBall:
             "witness": None if self.witness is None else [
                 None if p is None else [float(v) for v in p] for p in self.witness],
             "unresolved": self.unresolved,
+            "cut": self.cut,
         }
 
 
@@ -167,6 +172,7 @@ def tight_ball(
     cert_tol: float = 1e-3,
     max_cells: int = 20_000,
     delta_r: str = "ball",
+    deadline: float | None = None,
 ) -> TightBall:
     """ρ_tight = the largest ρ ∈ [0, rho_max] with L(B(centre, ρ + e)) − Δ_r ≥ level, by
     bisection (SPEC §I privacy "tight"; the module docstring proves the bracket).
@@ -191,6 +197,9 @@ def tight_ball(
         non-increasing and the bisection's argument holds), ``conditional_on_y0`` False; "y0":
         the Certificates' Δ_r at z♯(y0) (SPEC §D, conditional on y0: the real y may trigger a
         resampling y0 did not — tests/test_tight.py shows the boundary event failing then).
+    deadline : a ``time.perf_counter()`` value (or None): no new question is asked once it is
+        passed, and each branch and bound stops there too; ``radius`` is then the last radius
+        proven (``cut`` True; None when radius 0 was not).
 
     Returns
     -------
@@ -227,19 +236,24 @@ def tight_ball(
 
     if delta_r not in ("ball", "y0"):
         raise ParameterError.of("delta_r", delta_r, "'ball' or 'y0'")
+    if deadline is not None:
+        deadline = _check_real("deadline", deadline, "None or a time.perf_counter() value")
+
+    def late() -> bool:
+        return deadline is not None and time.perf_counter() >= deadline
     mode = certs.mode if certs is not None else _check_mode(sc, None)
     evals = 0
     inconclusive = 0
     Dcur: float | None = None  # Δ_r at the radius returned
 
-    def result(radius, bracket, cert, reason, Dr, witness=None, unresolved=None):
+    def result(radius, bracket, cert, reason, Dr, witness=None, unresolved=None, cut=False):
         return TightBall(
             centre=c, radius=radius, bracket=(float(bracket[0]), float(bracket[1])), level=level,
             e=e, Delta_r=Dr, conditional_on_y0=delta_r == "y0",
             lower_bound=None if cert is None else float(cert.lower_bound), certificate=cert,
             evaluations=evals, seconds=time.perf_counter() - t0, reason=reason, tol=tol,
             inconclusive=inconclusive, witness=witness,
-            unresolved=None if unresolved is None else float(unresolved),
+            unresolved=None if unresolved is None else float(unresolved), cut=cut,
         )
 
     # ---------------------------------------------------------------- one radius
@@ -258,9 +272,9 @@ def tight_ball(
         evals += 1
         if strong:  # the second try of an undecided question: finer gap, 4× the cells
             return certify_ball(z, pred, sc, c, rho + e, kind=kind, tol=1e-3 * cert_tol,
-                                max_cells=4 * max_cells, target=target)
+                                max_cells=4 * max_cells, target=target, deadline=deadline)
         return certify_ball(z, pred, sc, c, rho + e, kind=kind, tol=cert_tol,
-                            max_cells=max_cells, target=target)
+                            max_cells=max_cells, target=target, deadline=deadline)
 
     def refute(cert: Certificate, D: float | None, rho: float):
         """(ρ', witness) when a point of the segment from c to y_min refutes, else None. A
@@ -299,6 +313,8 @@ def tight_ball(
             r = refute(cert, D, rho)
             if r is not None:
                 return "refuted", cert, r[0], r[1]
+            if late():
+                return "cut", cert, rho, None
         return "unknown", cert, rho, None
 
     def run(rho: float):
@@ -315,6 +331,8 @@ def tight_ball(
             return st, cert, None, None, h, w
         d = None
         for budget in (_DR_CELLS, max_cells):  # a small Δ_r search first, the full one if needed
+            if late():
+                return "cut", cert, None, None, rho, None
             room = cert.lower_bound - level
             # a worst case over a larger ball holds on this one (its cells cover it)
             reuse = [v for r_, v in known if r_ >= rho and v <= room]
@@ -324,7 +342,7 @@ def tight_ball(
             # when that did not decide, converges (no target): the tightest D the budget gives
             d = delta_r_over_ball(z, pred, sc, c, rho + e, kind=kind, mode=mode,
                                   target=room if budget == _DR_CELLS else None,
-                                  max_cells=budget)
+                                  max_cells=budget, deadline=deadline)
             if d.value is None:
                 return "unknown", None, None, d.reason, rho, None
             known.append((rho, d.value))
@@ -352,7 +370,13 @@ def tight_ball(
                 cert = cert2
         return "unknown", cert, None if d is None else d.value, None, rho, None
 
+    if late():
+        return result(None, (0.0, 0.0), None, "time budget spent before radius 0 was asked",
+                      None, cut=True)
     st0, c0, D0, why0, _, _ = run(0.0)
+    if st0 == "cut":
+        return result(None, (0.0, 0.0), None, "time budget spent before radius 0 was certified",
+                      D0, cut=True)
     if st0 != "ok":
         if c0 is None:
             return result(None, (0.0, 0.0), None, why0, None)
@@ -365,8 +389,13 @@ def tight_ball(
                       f"{what}: L(B(c, e)) = {c0.lower_bound:.6g} < {need} = {tgt:.6g}", D0)
     lo, best, Dcur = 0.0, c0, D0
     hi, wit, unres = rho_max, None, math.inf
+    cut = False
+    if rho_max > 0 and late():
+        return result(lo, (lo, hi), best, None, Dcur, cut=True)
     if rho_max > 0:
         st, cm, Dm, _, hm, wm = run(rho_max)
+        if st == "cut":
+            return result(lo, (lo, hi), best, None, Dcur, cut=True)
         if st == "ok":
             return result(rho_max, (rho_max, rho_max), cm, None, Dm)
         if st == "refuted":
@@ -375,8 +404,14 @@ def tight_ball(
             inconclusive += 1
             unres = rho_max
     while min(hi, unres) - lo > tol:
+        if late():
+            cut = True
+            break
         mid = 0.5 * (lo + min(hi, unres))
         st, cmid, Dmid, _, hmid, wmid = run(mid)
+        if st == "cut":
+            cut = True
+            break
         if st == "ok":
             lo, best, Dcur = mid, cmid, Dmid
         elif st == "refuted":
@@ -384,7 +419,7 @@ def tight_ball(
         else:
             inconclusive += 1
             unres = mid
-    return result(lo, (lo, hi), best, None, Dcur, wit, unres if unres < hi else None)
+    return result(lo, (lo, hi), best, None, Dcur, wit, unres if unres < hi else None, cut)
 
 
 # ============================================================================ Δ_r over a ball
@@ -640,6 +675,7 @@ def delta_r_over_ball(
     tol: float = 1e-2,
     max_cells: int = 2_000,
     target: float | None = None,
+    deadline: float | None = None,
 ) -> DeltaRBall:
     """D ≥ max_{y ∈ B(centre, radius)} Δ_r(y): the unconditional Δ_r of SPEC §I.
 
@@ -692,7 +728,8 @@ def delta_r_over_ball(
     found at the cells' points by more than tol, until that holds or ``max_cells`` is spent.
 
     ``target`` (optional, finite): also stop once D ≤ target or a point's Δ_r(y) > target
-    (the question "D ≤ target?" is decided; D stays valid).
+    (the question "D ≤ target?" is decided; D stays valid). ``deadline`` (a
+    ``time.perf_counter()`` value, optional): also stop once it is passed (D stays valid).
 
     Jitter > 0: no Lemma 2 (see :func:`pcbfopt.pcbf.lemma2.Delta_r`), so value None when a cell
     can trigger — and 0 when none can (then no resampling happens on the ball at all).
@@ -763,6 +800,8 @@ def delta_r_over_ball(
                 if dr.value is not None and dr.value > best:
                     best, yw = float(dr.value), p.copy()
         if D - best <= tol or (target is not None and (D <= target or best > target)):
+            break
+        if deadline is not None and time.perf_counter() >= deadline:
             break
         room = (max_cells - cells) // (2**n)
         if room < 1:

@@ -197,6 +197,8 @@ class StepData:
     tight: TightBall | None = None
     #: (z, pred, sc) of the step, for recomputing the tight ball at other levels
     source: tuple | None = dataclasses.field(default=None, repr=False)
+    #: a ``time.perf_counter()`` value the tight ball's search stops at (None: no deadline)
+    deadline: float | None = None
 
     # ------------------------------------------------------------------ derived quantities
     def radius_budget(self, s: float) -> float:
@@ -317,6 +319,7 @@ def step_data(
     u_nom: np.ndarray | None = None,
     *,
     certs: Certificates | None = None,
+    deadline: float | None = None,
     **overrides: Any,
 ) -> StepData:
     """The data of one step program (SPEC §F), from the certificates and the options.
@@ -330,6 +333,8 @@ def step_data(
     **overrides : any of :data:`OVERRIDES`, replacing the scenario's ``[privacy]`` option of the
         same name; ``rho_next`` replaces ϱ(t_{k+1}) (the feasibility maps use it). Passing
         ``beta`` without ``budget`` keeps the scenario's budget.
+    deadline : privacy "tight": a ``time.perf_counter()`` value at which the tight ball's
+        search stops with the last radius proven (:func:`~pcbfopt.pcbf.tight.tight_ball`).
     """
     _check_overrides(overrides)
     n = sc.n
@@ -436,6 +441,7 @@ def step_data(
         rho_next=rho_next, env_r=math.nan, budget=None, rho_priv=None, mu_max=math.nan,
         mu_iv=None, bsharp0=bsharp0, grad=grad, lin_margin=lin_margin,
         centre_kind=centre_kind, source=(z, pred, sc) if privacy == "tight" else None,
+        deadline=deadline,
     )
     return _levels(base, beta=beta, rho_next=rho_next, budget_kind=budget_kind)
 
@@ -497,14 +503,14 @@ def _tight(d: StepData, old: TightBall | None) -> TightBall:
             and old.radius is not None and rho_max <= old.radius):
         return dataclasses.replace(old, radius=rho_max, bracket=(rho_max, rho_max))
     if (old is not None and old.level == level and np.array_equal(old.centre, c)
-            and old.radius is None):
+            and old.radius is None and not old.cut):
         return old  # nothing qualified at radius 0: no rho_max changes that
     if d.source is None:
         raise ParameterError.of("source", None, 'the (z, pred, sc) of the step (build privacy '
                                 '"tight" with step_data, not by replacing a StepData\'s privacy)')
     z, pred, sc = d.source
     return tight_ball(z, pred, sc, d.x, d.t, centre=c, level=level, rho_max=rho_max,
-                      certs=d.certs, kind=d.bound)
+                      certs=d.certs, kind=d.bound, deadline=d.deadline)
 
 
 _CONST: dict[tuple, np.ndarray] = {}

@@ -30,6 +30,7 @@ import numpy as np
 from pcbfopt.errors import ParameterError
 from pcbfopt.pcbf.common import _check_real, _check_unit
 from pcbfopt.pcbf.sampled import (
+    StepDraws,
     Verification,
     _check_count,
     _check_disturbance,
@@ -42,15 +43,37 @@ from pcbfopt.pcbf.sampled import (
 from pcbfopt.pcbf.theorem2 import delta_f as _delta_f
 from pcbfopt.program.builder import scenario_settings, step_data
 from pcbfopt.program.dispatch import solve_data
+from pcbfopt.program.solution import Solution, Status
 
 if TYPE_CHECKING:
     from pcbfopt.observer.belief import Belief
     from pcbfopt.observer.filter import Prediction
     from pcbfopt.pcbf.step import Certificates
-    from pcbfopt.program.solution import Solution
     from pcbfopt.scenario import Scenario
 
 __all__ = ["raised_margin", "solve_sampled"]
+
+#: Under a deadline the check's M draws are taken in this many pieces, the deadline looked at
+#: between them (the verdict is on all M together, so the statement is the same).
+_CHECK_PIECES = 4
+
+
+def _check_draws(z, pred, sc, x, t, u, M, rng, disturbance, kind, deadline):
+    """The M check draws at u (:func:`draw_steps`), or None when ``deadline`` passes first."""
+    if deadline is None:
+        return draw_steps(z, pred, sc, x, t, u, M, rng, disturbance, kind=kind)
+    sizes = [M // _CHECK_PIECES + (i < M % _CHECK_PIECES) for i in range(_CHECK_PIECES)]
+    parts: list[StepDraws] = []
+    for m in sizes:
+        if m == 0:
+            continue
+        if time.perf_counter() >= deadline:
+            return None
+        parts.append(draw_steps(z, pred, sc, x, t, u, m, rng, disturbance, kind=kind))
+    p0 = parts[0]
+    return StepDraws(u=p0.u, grad=None, disturbance=p0.disturbance, kind=p0.kind, **{
+        f: np.concatenate([getattr(q, f) for q in parts])
+        for f in ("y", "d", "xi", "seeds", "b_sharp", "b_next", "resampled")})
 
 
 def raised_margin(margin: float, b_next: np.ndarray, level: float, delta_f: float) -> float:
@@ -89,6 +112,7 @@ def solve_sampled(
     backend: str | None = None,
     certs: Certificates | None = None,
     options: dict | None = None,
+    deadline: float | None = None,
     **settings: Any,
 ) -> tuple[Solution, Verification]:
     """Solve the sampled step program and verify its answer (SPEC §I "sampled", steps 1–3).
@@ -106,6 +130,10 @@ def solve_sampled(
     backend, **settings : the backend (default ``sc.solver.backend``) and its settings.
     certs, options : as for :func:`pcbfopt.program.solve.solve_step` (``options`` may not set a
         privacy other than "sampled").
+    deadline : a ``time.perf_counter()`` value (or None): once passed, no new round, solve or
+        piece of a check starts; a round whose check did not finish is not verified, and the
+        Solution says ``budget_cut`` (``status`` ``max_iter`` with no u when the first solve
+        did not start in time).
 
     Returns
     -------
@@ -146,7 +174,25 @@ def solve_sampled(
     margin, margins = 0.0, []
     points: list[np.ndarray] = [d0.u_nom]  # where the rows linearise b♯
     rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (G, h at margin 0, loss r_i)
+    if deadline is not None:
+        deadline = _check_real("deadline", deadline, "None or a time.perf_counter() value")
+
+    def late() -> bool:
+        return deadline is not None and time.perf_counter() >= deadline
+
+    def unverified(r: int) -> Verification:
+        return Verification(
+            verified=False, p_hat=math.nan, p_lo=math.nan, draws=0, failures=0, rounds=r,
+            margin=margin, seconds=time.perf_counter() - t0, level=level, confidence=conf_r,
+            delta_f=df, disturbance=disturbance, margins=tuple(margins))
+
+    sol: Solution | None = None
     for r in range(1, R + 1):
+        if late():
+            if sol is None:
+                sol = Solution.failed(name, "time budget spent before the first solve",
+                                      status=Status.max_iter)
+            return dataclasses.replace(sol, budget_cut=True), unverified(r - 1)
         for p in points[len(rows):]:  # fresh draws at every new point
             G, h, dr = sampled_rows(z, pred, sc, d0.x, d0.t, p, rng, K, level=level,
                                     disturbance=disturbance, kind=d0.bound)  # fmt: skip
@@ -172,12 +218,12 @@ def solve_sampled(
                                "points": [np.array(p) for p in points],
                                "objective": objective}  # fmt: skip
         if sol.u is None:
-            ver = Verification(
-                verified=False, p_hat=math.nan, p_lo=math.nan, draws=0, failures=0, rounds=r,
-                margin=margin, seconds=time.perf_counter() - t0, level=level, confidence=conf_r,
-                delta_f=df, disturbance=disturbance, margins=tuple(margins))
+            ver = unverified(r)
             break
-        vd = draw_steps(z, pred, sc, d0.x, d0.t, sol.u, M, rng, disturbance, kind=d0.bound)
+        vd = _check_draws(z, pred, sc, d0.x, d0.t, sol.u, M, rng, disturbance, d0.bound,
+                          deadline)
+        if vd is None:
+            return dataclasses.replace(sol, budget_cut=True), unverified(r)
         ver = verdict(vd, level, conf_r, sc, rounds=r, margins=tuple(margins), t0=t0)
         if ver.verified or r == R:
             break

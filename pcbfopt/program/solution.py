@@ -36,7 +36,7 @@ import numpy as np
 if TYPE_CHECKING:
     from pcbfopt.program.cone import Program
 
-__all__ = ["Status", "Solution", "OPTIMAL_TOL", "DUAL_TOL", "GAP_TOL", "KKT_TOL",
+__all__ = ["Status", "Outcome", "Solution", "OPTIMAL_TOL", "DUAL_TOL", "GAP_TOL", "KKT_TOL",
            "kkt_residual"]
 
 _F64 = np.dtype(np.float64)
@@ -84,6 +84,25 @@ class Status(StrEnum):
     inaccurate = "inaccurate"
     max_iter = "max_iter"
     error = "error"
+
+
+class Outcome(StrEnum):
+    """What a step under a time budget returned (``solve_step(..., time_budget=)``).
+
+    ``complete``: the work ran to its end, the answer is the mode's own. ``partial``: the budget
+    cut the work and the answer is what was proven by then (privacy "tight": the last radius
+    whose certificate qualified, a smaller ball than the full search might give). The
+    fallbacks, returned when nothing was proven in time and saying so (their ``status`` is
+    ``max_iter``: no certificate of this step backs them): ``previous`` (the previous step's
+    certified input, still feasible for this step's envelope and box), ``track`` (the tracking
+    input u_t, projected onto the input box), ``none`` (no input).
+    """
+
+    complete = "complete"
+    partial = "partial"
+    previous = "previous"
+    track = "track"
+    none = "none"
 
 
 def _passes(program: Program, residual: float, dres: float, dsc: float, gap: float,
@@ -161,6 +180,11 @@ class Solution:
         sign, dual cone; see the module); ``nan`` without usable duals.
     duality_gap : float — ``|primal − dual objective|`` at ``(x, y)``, unscaled; ``nan``
         without usable duals.
+    outcome : Outcome — what a step returned under its time budget (``complete`` without one).
+    time_budget_s : float or None — the step's time budget (None: none).
+    time_used_s : float — wall time of the whole step (certificates, search, solve), set by
+        :func:`pcbfopt.program.solve.solve_step`; ``nan`` for a bare backend solve.
+    budget_cut : bool — True when the budget stopped the work before its end.
     """
 
     status: Status
@@ -177,6 +201,10 @@ class Solution:
     info: dict = field(default_factory=dict)
     dual_residual: float = math.nan
     duality_gap: float = math.nan
+    outcome: Outcome = Outcome.complete
+    time_budget_s: float | None = None
+    time_used_s: float = math.nan
+    budget_cut: bool = False
 
     @property
     def ok(self) -> bool:

@@ -15,10 +15,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pcbfopt.errors import ParameterError
-from pcbfopt.program.builder import _check_overrides, scenario_settings, step_data
+from pcbfopt.params import BUDGET_FALLBACKS, check_choice
+from pcbfopt.program.builder import StepData, _check_overrides, scenario_settings, step_data
+from pcbfopt.program.deadline import Deadline, finish
 from pcbfopt.program.dispatch import solve_data
 from pcbfopt.program.sampled import solve_sampled
-from pcbfopt.program.solution import Solution
+from pcbfopt.program.solution import Solution, Status
 
 if TYPE_CHECKING:
     from pcbfopt.observer.belief import Belief
@@ -26,7 +28,7 @@ if TYPE_CHECKING:
     from pcbfopt.pcbf.step import Certificates
     from pcbfopt.scenario import Scenario
 
-__all__ = ["solve_data", "solve_step", "step_privacy"]
+__all__ = ["solve_data", "solve_step", "solve_with_data", "step_privacy"]
 
 
 def step_privacy(sc: Scenario, options: dict | None) -> str:
@@ -51,6 +53,9 @@ def solve_step(
     options: dict | None = None,
     solver: Any = None,
     rng: np.random.Generator | None = None,
+    time_budget: float | None = None,
+    previous: Solution | None = None,
+    fallback: str | None = None,
     **settings: Any,
 ) -> Solution:
     """Build and solve one step program (SPEC §F, §I) in one call.
@@ -69,6 +74,17 @@ def solve_step(
         checks; the scenario's ``[privacy]`` samples, verify_draws, confidence, rounds and
         disturbance apply). Same seed, same answer. The other modes draw nothing and do not
         use it.
+    time_budget : seconds the step may take (default ``sc.solver.time_budget``; None: no
+        deadline), a finite number > 0. The step then returns the best answer certified when
+        the budget runs out — privacy "tight": the last radius proven (``outcome`` partial);
+        "sampled": an input whose check passed — or, with nothing certified, the ``fallback``
+        (``status`` max_iter, ``outcome`` previous / track / none; see
+        :mod:`pcbfopt.program.deadline`). What still runs after the deadline: the branch and
+        bound's batch of cells in flight, one QP, the certificates' own pass (not cut: a
+        budget below it always gives the fallback).
+    previous : the previous step's Solution (for the fallback "previous": its input, when it
+        was certified there and is still feasible here).
+    fallback : "previous", "track" or "none" (default ``sc.solver.budget_fallback``).
 
     Returns
     -------
@@ -81,8 +97,40 @@ def solve_step(
         ρ_tight). Privacy "sampled": ``info["verification"]`` the
         :class:`~pcbfopt.pcbf.sampled.Verification` as a dict (``verified``, ``p_hat``,
         ``p_lo``, ``draws``, ``failures``, ``rounds``, ``margin``, …) and ``info["sampled"]``
-        the last round's rows.
+        the last round's rows. Always: ``time_used_s`` (the whole call), ``time_budget_s``,
+        ``budget_cut`` and ``outcome``.
     """
+    return solve_with_data(z, pred, sc, x, t, backend, u_nom, certs=certs, options=options,
+                           solver=solver, rng=rng, time_budget=time_budget, previous=previous,
+                           fallback=fallback, **settings)[0]
+
+
+def solve_with_data(
+    z: Belief,
+    pred: Prediction,
+    sc: Scenario,
+    x: np.ndarray,
+    t: float,
+    backend: str | None = None,
+    u_nom: np.ndarray | None = None,
+    *,
+    certs: Certificates | None = None,
+    options: dict | None = None,
+    solver: Any = None,
+    rng: np.random.Generator | None = None,
+    time_budget: float | None = None,
+    previous: Solution | None = None,
+    fallback: str | None = None,
+    **settings: Any,
+) -> tuple[Solution, StepData]:
+    """:func:`solve_step` and the step's :class:`~pcbfopt.program.builder.StepData` (what
+    ``pcbfopt step`` reports beside the Solution)."""
+    clock = Deadline.start(sc.solver.time_budget if time_budget is None else time_budget)
+    policy = check_choice("fallback", sc.solver.budget_fallback if fallback is None
+                          else fallback, BUDGET_FALLBACKS)
+    if previous is not None and not isinstance(previous, Solution):
+        raise ParameterError.of("previous", type(previous).__name__,
+                                "None or the Solution of the previous step")
     privacy = step_privacy(sc, options)
     if privacy == "sampled":
         if rng is None or not isinstance(rng, np.random.Generator):
@@ -93,13 +141,27 @@ def solve_step(
             raise ParameterError.of(
                 "solver", repr(solver), 'None for privacy "sampled" (its rounds re-solve with '
                 "backend= and settings; pass those instead)")
+        opts = dict(options or {})
+        opts["privacy"] = "sampled"
+        d = step_data(z, pred, sc, x, t, u_nom, certs=certs, **opts)
         sol, ver = solve_sampled(z, pred, sc, x, t, rng, u_nom=u_nom, backend=backend,
-                                 certs=certs, options=options, **settings)
+                                 certs=d.certs, options=options, deadline=clock.at, **settings)
         sol.info["verification"] = ver.to_dict()
-        return sol
+        return finish(sol, d, clock, cut=sol.budget_cut, certified=ver.verified,
+                      policy=policy, previous=previous), d
     if rng is not None and not isinstance(rng, np.random.Generator):
         raise ParameterError.of("rng", rng, "None or a numpy.random.Generator")
-    d = step_data(z, pred, sc, x, t, u_nom, certs=certs, **(options or {}))
+    d = step_data(z, pred, sc, x, t, u_nom, certs=certs, deadline=clock.at, **(options or {}))
+    tight_cut = d.tight is not None and d.tight.cut
+    # nothing proven in time: the certificates outlasted the budget, or the tight search did
+    # not prove radius 0 (a radius it did prove is solved for: one QP)
+    if (tight_cut and d.tight.radius is None) or (d.tight is None and clock.passed()):
+        empty = Solution.failed(backend or sc.solver.backend, "not solved",
+                                status=Status.max_iter)
+        if d.tight is not None:
+            empty.info["tight"] = d.tight.to_dict()
+        return finish(empty, d, clock, cut=True, certified=False, policy=policy,
+                      previous=previous), d
     if solver is not None:
         if backend is not None or settings:
             raise ParameterError.of(
@@ -110,4 +172,6 @@ def solve_step(
         sol = solve_data(d, backend or sc.solver.backend, **scenario_settings(sc, settings))
     if d.tight is not None:
         sol.info["tight"] = d.tight.to_dict()
-    return sol
+    certified = sol.ok and (d.tight is None or d.tight.radius is not None)
+    return finish(sol, d, clock, cut=tight_cut, certified=certified, policy=policy,
+                  previous=previous), d

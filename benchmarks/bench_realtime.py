@@ -1,0 +1,193 @@
+"""Certified privacy in real time: the privacy agent's closed loop, step by step, in units of Δt.
+
+Per privacy mode and observer — linearised and tight against the systematic observer (no
+jitter: Δ_r has a certificate), sampled against the robust one (systematic + jitter 0.1) — at
+N ∈ {10³, 10⁴} and n ∈ {2, 3}: a closed loop of ``--steps`` steps of the privacy agent (the step
+program with objective "privacy", fallback to tracking) with a time budget per step (default
+one Δt), through the public API (``po.warm`` first, then ``simulate(..., time_budget=)``, i.e.
+``solve_step`` each step). Per run: median / p90 / p99 / max of the whole step
+(``Solution.time_used_s``: certificates, search, solve) in units of Δt, beside
+``po.certificates()`` timed on the same belief of the same step (after the run, from the run's
+snapshots: the ratio step / certificates is what to compare across machines, both measured in
+this process), how often the deadline cut the work and what was returned then (partial: a
+smaller proven ball; track / previous: the fallback). Also, N = 10³, n = 2, the loops of
+linearised and sampled without a budget (the "no cut" target).
+
+Rows go to ``benchmarks/results/realtime_results.csv`` (one per step); ``--report`` rewrites
+``benchmarks/results/realtime_report.md`` from it (also done at the end of a run).
+
+    python benchmarks/bench_realtime.py [--steps 40] [--budget 1.0] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import describe_machine  # noqa: E402
+
+import pcbfopt as po  # noqa: E402
+from pcbfopt.experiments.simulate import simulate  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+CSV = HERE / "results" / "realtime_results.csv"
+MD = HERE / "results" / "realtime_report.md"
+COLUMNS = ["mode", "observer", "N", "n", "budget_dt", "k", "t", "step_s", "certificates_s",
+           "budget_cut", "outcome", "status", "tight_radius", "verified"]
+#: (privacy mode, observer) as the issue measured them
+CONFIGS = (("linearised", "systematic"), ("tight", "systematic"), ("sampled", "robust"))
+
+
+def scenario(n: int, N: int, observer: str) -> po.Scenario:
+    d: dict = {"domain": {"n": n}, "observer": {"N": N, "N0": N // 2},
+               "privacy": {"objective": "privacy"}}
+    if observer == "systematic":
+        d["observer"]["resampling"] = "systematic"
+    else:  # the robust observer: cannot freeze
+        d["observer"].update(resampling="systematic", jitter=0.1)
+    return po.Scenario.from_dict(d)
+
+
+def run(mode: str, observer: str, N: int, n: int, steps: int, budget_dt: float | None,
+        seed: int = 0) -> list[dict]:
+    sc = scenario(n, N, observer)
+    dt = sc.dt
+    budget = None if budget_dt is None else budget_dt * dt
+    t_snap = tuple(round(k * dt, 10) for k in range(steps))
+    res = simulate(sc, controller="program", privacy=mode, seed=seed, horizon=steps * dt,
+                   exact_kl_every=0, time_budget=budget, snapshot_times=t_snap)
+    log = res.log
+    snaps = dict(res.snapshots)
+    rng = np.random.default_rng(seed)
+    rows = []
+    for k in range(steps):
+        t = float(log["t"][k])
+        x = np.array([log[f"x{i}"][k] for i in range(n)])
+        z = snaps.get(t)
+        cert_s = math.nan
+        if z is not None:
+            pred = po.predict(z, sc, rng)
+            t0 = time.perf_counter()
+            po.certificates(z, pred, sc, x, t)
+            cert_s = time.perf_counter() - t0
+        rows.append({
+            "mode": mode, "observer": observer, "N": N, "n": n,
+            "budget_dt": "" if budget_dt is None else budget_dt, "k": k, "t": t,
+            "step_s": float(log["time_used_s"][k]), "certificates_s": cert_s,
+            "budget_cut": int(log["budget_cut"][k] == 1), "outcome": log["outcome"][k],
+            "status": log["status"][k], "tight_radius": log["tight_radius"][k],
+            "verified": log["verified"][k],
+        })
+    return rows
+
+
+def _q(v: np.ndarray, p: float) -> float:
+    return float(np.quantile(v, p)) if v.size else math.nan
+
+
+def report(rows: list[dict], meta: str) -> str:
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        key = (r["mode"], r["observer"], int(r["N"]), int(r["n"]), str(r["budget_dt"]))
+        groups.setdefault(key, []).append(r)
+    lines = [
+        "# Certified privacy in real time: the privacy agent's closed loop",
+        "",
+        meta,
+        "",
+        "Produced by `python benchmarks/bench_realtime.py`. One closed loop per row (seed 0, "
+        "the privacy agent: objective \"privacy\"), `po.warm(sc)` before it; *step* is "
+        "`Solution.time_used_s` (certificates + search + solve) in units of Δt = 0.1 s; "
+        "*cert.* is `po.certificates()` timed afterwards on the same belief of the same step, "
+        "and *ratio* the median of step / certificates (machine-independent: both measured in "
+        "this process). *budget* is the time budget in Δt (blank: none). *cut* counts the "
+        "steps the deadline cut, and what they returned: partial (a smaller, proven ball), "
+        "track / previous (the fallback, not certified). The machine is 2 cores shared with "
+        "other jobs: absolute times are noisy, the ratios less so.",
+        "",
+        "| mode | observer | N | n | budget | steps | median | p90 | p99 | max | cert. median"
+        " | ratio | cut | partial | track | previous | certified/verified |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for key in sorted(groups, key=lambda k: (k[0], k[2], k[3], k[4])):
+        g = groups[key]
+        dt = 0.1
+        s = np.array([float(r["step_s"]) for r in g]) / dt
+        c = np.array([float(r["certificates_s"]) for r in g])
+        ratio = np.array([float(r["step_s"]) for r in g]) / c
+        ratio = ratio[np.isfinite(ratio)]
+        out = [r["outcome"] for r in g]
+        cut = sum(int(r["budget_cut"]) for r in g)
+        if key[0] == "tight":
+            good = sum(1 for r in g if r["status"] == "optimal"
+                       and str(r["tight_radius"]) not in ("", "nan"))
+        elif key[0] == "sampled":
+            good = sum(1 for r in g if str(r["verified"]) in ("1", "1.0", "True"))
+        else:
+            good = sum(1 for r in g if r["status"] == "optimal")
+        lines.append(
+            f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {key[4]} | {len(g)} "
+            f"| {np.median(s):.3f} | {_q(s, 0.9):.3f} | {_q(s, 0.99):.3f} | {s.max():.3f} "
+            f"| {1e3 * np.nanmedian(c):.1f} ms | {np.median(ratio) if ratio.size else math.nan:.1f}"
+            f" | {cut} | {out.count('partial')} | {out.count('track')} "
+            f"| {out.count('previous')} | {good} |")
+    return "\n".join(lines) + "\n"
+
+
+def read_rows() -> list[dict]:
+    if not CSV.exists():
+        return []
+    with open(CSV, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--budget", type=float, default=1.0, help="time budget per step, in Δt")
+    ap.add_argument("--N", type=int, nargs="+", default=[1000, 10000])
+    ap.add_argument("--n", type=int, nargs="+", default=[2, 3])
+    ap.add_argument("--modes", nargs="+", default=[m for m, _ in CONFIGS])
+    ap.add_argument("--quick", action="store_true", help="10 steps, N = 1000, n = 2")
+    ap.add_argument("--report", action="store_true", help="only rewrite the report")
+    a = ap.parse_args(argv)
+    meta = describe_machine("clarabel")
+    if a.report:
+        MD.write_text(report(read_rows(), meta))
+        return 0
+    if a.quick:
+        a.steps, a.N, a.n = 10, [1000], [2]
+    CSV.parent.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    t_all = time.perf_counter()
+    for n in a.n:
+        for mode, obs in CONFIGS:
+            if mode not in a.modes:
+                continue
+            po.warm(scenario(n, 1000, obs), [mode])
+            plan = [(N, a.budget) for N in a.N]
+            if n == 2 and 1000 in a.N and mode != "tight":
+                plan.append((1000, None))  # the no-cut target: without a budget
+            for N, b in plan:
+                t0 = time.perf_counter()
+                rows += run(mode, obs, N, n, a.steps, b)
+                print(f"{mode:10s} {obs:10s} N={N:6d} n={n} budget={b}: "
+                      f"{time.perf_counter() - t0:.1f} s", flush=True)
+    with open(CSV, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+    MD.write_text(report(rows, meta + f" Whole benchmark: {time.perf_counter() - t_all:.0f} s."))
+    print(MD.read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

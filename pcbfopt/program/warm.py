@@ -1,0 +1,80 @@
+"""Load what a control loop's steps need before the loop starts: :func:`warm`.
+
+The compiled kernels (:mod:`pcbfopt._compiled`) are compiled on a process's first call, or
+loaded from numba's on-disk cache, which still takes seconds per process (one kernel after
+another, as each is first called). A step whose first call pays that blows any time budget.
+``warm(sc)`` pays it up front: it runs the observer's step and one step program of each privacy
+mode asked for on a small belief of the scenario's shape (the kernels are specialised by type
+and dimension, not by N), so that the loop's first step runs at its steady speed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from pcbfopt.errors import ParameterError
+from pcbfopt.params import check_choice
+
+if TYPE_CHECKING:
+    from pcbfopt.scenario import Scenario
+
+__all__ = ["warm"]
+
+_MODES = ("linearised", "certified", "tight", "sampled")
+#: Particles of the warming belief: enough for every branch of the kernels (resampling, a
+#: branch and bound with a few cells), few enough to cost nothing beside the loading.
+_N = 64
+
+
+def warm(sc: Scenario, modes: Sequence[str] | None = None, *, seed: int = 0) -> dict[str, float]:
+    """Compile or load the kernels the steps of ``sc`` use (module docstring).
+
+    Parameters
+    ----------
+    sc : the scenario of the loop (its n, observer scheme, bound kind and backend).
+    modes : the privacy modes to warm (default: the scenario's ``privacy.privacy``); any of
+        "linearised", "certified", "tight", "sampled".
+    seed : the seed of the warming belief's draws (nothing of it is kept).
+
+    Returns
+    -------
+    dict
+        Seconds spent per part: ``"observer"`` (predict, update, resample) and each mode.
+    """
+    from pcbfopt.observer.belief import Belief
+    from pcbfopt.observer.filter import predict, resample, update
+    from pcbfopt.program.solve import solve_step
+    from pcbfopt.scenario import Scenario
+
+    if not isinstance(sc, Scenario):
+        raise ParameterError.of("sc", type(sc).__name__, "a pcbfopt.Scenario")
+    if modes is None:
+        modes = (sc.privacy.privacy,)
+    if isinstance(modes, str) or not all(isinstance(m, str) for m in modes):
+        raise ParameterError.of("modes", modes, "a list of privacy modes, e.g. ['tight']")
+    for m in modes:
+        check_choice("modes", m, _MODES)
+    rng = np.random.default_rng(seed)
+    small = sc.with_(observer={"N": _N, "N0": _N // 2})
+    small = small.replace(solver=dataclasses.replace(small.solver, time_budget=None))
+    out: dict[str, float] = {}
+    t0 = time.perf_counter()
+    x = np.asarray(small.agent.x0, dtype=np.float64)
+    z = Belief.initial(small, x, rng)
+    for _ in range(3):  # a few steps: the weights spread, the resampling triggers
+        pred = predict(z, small, rng)
+        y = x + small.dt * (small.reference(small.dt) - x) + 0.05 * rng.standard_normal(sc.n)
+        z = resample(update(z, pred, y, small), small, rng, y=y)
+    pred = predict(z, small, rng)
+    out["observer"] = time.perf_counter() - t0
+    for m in dict.fromkeys(modes):
+        t1 = time.perf_counter()
+        solve_step(z, pred, small, x, small.dt, options={"privacy": m},
+                   rng=np.random.default_rng(seed) if m == "sampled" else None)
+        out[m] = time.perf_counter() - t1
+    return out
