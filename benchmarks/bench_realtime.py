@@ -55,6 +55,10 @@ def scenario(n: int, N: int, observer: str) -> po.Scenario:
     return po.Scenario.from_dict(d)
 
 
+#: (mode, N, n) -> (scenario, snapshots, log) of the budgeted runs, for :func:`breakdown`
+KEPT: dict[tuple, tuple] = {}
+
+
 def run(mode: str, observer: str, N: int, n: int, steps: int, budget_dt: float | None,
         seed: int = 0) -> list[dict]:
     sc = scenario(n, N, observer)
@@ -65,6 +69,8 @@ def run(mode: str, observer: str, N: int, n: int, steps: int, budget_dt: float |
                    exact_kl_every=0, time_budget=budget, snapshot_times=t_snap)
     log = res.log
     snaps = dict(res.snapshots)
+    if budget_dt is not None:
+        KEPT[(mode, N, n)] = (sc, snaps, log)
     rng = np.random.default_rng(seed)
     rows = []
     for k in range(steps):
@@ -86,6 +92,75 @@ def run(mode: str, observer: str, N: int, n: int, steps: int, budget_dt: float |
             "verified": log["verified"][k],
         })
     return rows
+
+
+class _Timer:
+    """Wraps a module function: calls and seconds spent in it."""
+
+    def __init__(self, module, name: str) -> None:
+        self.module, self.name, self.f = module, name, getattr(module, name)
+        self.calls, self.seconds = 0, 0.0
+
+    def __enter__(self):
+        def wrapped(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return self.f(*a, **k)
+            finally:
+                self.calls += 1
+                self.seconds += time.perf_counter() - t0
+
+        setattr(self.module, self.name, wrapped)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        setattr(self.module, self.name, self.f)
+
+
+def breakdown(worst: int = 3) -> list[str]:
+    """Where the time of the slowest steps goes, re-run without a budget from the snapshots:
+    tight (the N = 10³, n = 2 run) — certificates, the branch and bounds of b♯
+    (``certify_ball``) and the worst Δ_r over the balls (``delta_r_over_ball``); sampled — the
+    rows (K draws with gradients), the checks (M draws of the whole step) and the solves."""
+    import pcbfopt.pcbf.tight as tight_mod
+    import pcbfopt.program.sampled as sampled_mod
+    from pcbfopt.program.builder import step_data
+
+    out = ["", "## Where the time goes (the slowest steps, re-run without a budget)", "",
+           "| mode | N | n | k | step | certificates | B&B of b♯ (calls) | Δ_r over the ball "
+           "(calls) | rows | checks | solves |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for (mode, N, n), (sc, snaps, log) in sorted(KEPT.items()):
+        if mode == "linearised" or n != 2 or N != 1000:
+            continue
+        ks = np.argsort(-np.nan_to_num(log["time_used_s"][:-1], nan=-1.0))[:worst]
+        for k in ks:
+            t = float(log["t"][k])
+            z = snaps[t]
+            x = np.array([log[f"x{i}"][k] for i in range(n)])
+            pred = po.predict(z, sc, np.random.default_rng(0))
+            t0 = time.perf_counter()
+            certs = po.certificates(z, pred, sc, x, t)
+            tc = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            if mode == "tight":
+                with _Timer(tight_mod, "certify_ball") as cb, \
+                        _Timer(tight_mod, "delta_r_over_ball") as dr:
+                    step_data(z, pred, sc, x, t, privacy="tight", certs=certs)
+                ts = time.perf_counter() - t0 + tc
+                out.append(f"| tight | {N} | {n} | {k} | {ts / sc.dt:.2f} Δt | {1e3 * tc:.0f} ms "
+                           f"| {1e3 * cb.seconds:.0f} ms ({cb.calls}) | {1e3 * dr.seconds:.0f} ms "
+                           f"({dr.calls}) | | | |")
+            else:
+                with _Timer(sampled_mod, "sampled_rows") as ro, \
+                        _Timer(sampled_mod, "_check_draws") as ch, \
+                        _Timer(sampled_mod, "solve_data") as so:
+                    po.solve_step(z, pred, sc, x, t, options={"privacy": "sampled"},
+                                  rng=np.random.default_rng(0), certs=certs)
+                ts = time.perf_counter() - t0 + tc
+                out.append(f"| sampled | {N} | {n} | {k} | {ts / sc.dt:.2f} Δt | {1e3 * tc:.0f} ms"
+                           f" | | | {1e3 * ro.seconds:.0f} ms ({ro.calls}) | {1e3 * ch.seconds:.0f}"
+                           f" ms ({ch.calls}) | {1e3 * so.seconds:.0f} ms ({so.calls}) |")
+    return out
 
 
 def _q(v: np.ndarray, p: float) -> float:
@@ -157,10 +232,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", nargs="+", default=[m for m, _ in CONFIGS])
     ap.add_argument("--quick", action="store_true", help="10 steps, N = 1000, n = 2")
     ap.add_argument("--report", action="store_true", help="only rewrite the report")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="only re-run tight and sampled at N = 1e3, n = 2 and rewrite the report "
+                    "from the CSV with where their slowest steps' time goes")
     a = ap.parse_args(argv)
     meta = describe_machine("clarabel")
     if a.report:
         MD.write_text(report(read_rows(), meta))
+        return 0
+    if a.breakdown:
+        for mode, obs in CONFIGS[1:]:
+            po.warm(scenario(2, 1000, obs), [mode])
+            run(mode, obs, 1000, 2, a.steps, a.budget)
+        MD.write_text(report(read_rows(), meta) + "\n".join(breakdown(2)) + "\n")
+        print(MD.read_text())
         return 0
     if a.quick:
         a.steps, a.N, a.n = 10, [1000], [2]
@@ -184,7 +269,9 @@ def main(argv: list[str] | None = None) -> int:
         w = csv.DictWriter(f, fieldnames=COLUMNS)
         w.writeheader()
         w.writerows(rows)
-    MD.write_text(report(rows, meta + f" Whole benchmark: {time.perf_counter() - t_all:.0f} s."))
+    extra = breakdown(2)
+    MD.write_text(report(rows, meta + f" Whole benchmark: {time.perf_counter() - t_all:.0f} s.")
+                  + "\n".join(extra) + "\n")
     print(MD.read_text())
     return 0
 
