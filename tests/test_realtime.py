@@ -229,6 +229,6 @@ def test_simulate_logs_the_budget():
 def test_warm_runs_each_mode():
     sc = po.Scenario.from_dict({"observer": {"N": 100, "N0": 50}})
     out = po.warm(sc, ["linearised", "tight"])
-    assert set(out) == {"observer", "linearised", "tight"}
+    assert set(out) == {"observer", "linearised", "tight", "full_N"}
     with pytest.raises(ParameterError, match="modes"):
         po.warm(sc, ["fast"])

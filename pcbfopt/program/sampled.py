@@ -53,20 +53,39 @@ if TYPE_CHECKING:
 
 __all__ = ["raised_margin", "solve_sampled"]
 
-#: Under a deadline the check's M draws are taken in this many pieces, the deadline looked at
-#: between them (the verdict is on all M together, so the statement is the same).
-_CHECK_PIECES = 4
+#: Under a deadline the check's M draws (and the rows' K) are taken in this many pieces, the
+#: deadline looked at between them (the verdict is on all M together, so the statement is the
+#: same; the rows only steer the solve).
+_PIECES = 8
+
+
+def _sizes(M: int) -> list[int]:
+    return [m for m in (M // _PIECES + (i < M % _PIECES) for i in range(_PIECES)) if m]
+
+
+def _rows(z, pred, sc, x, t, p, rng, K, level, disturbance, kind, deadline):
+    """(G, h, loss) of :func:`sampled_rows` at p, or None when ``deadline`` passes first."""
+    if deadline is None:
+        G, h, dr = sampled_rows(z, pred, sc, x, t, p, rng, K, level=level,
+                                disturbance=disturbance, kind=kind)
+        return G, h, dr.loss
+    parts = []
+    for k in _sizes(K):
+        if time.perf_counter() >= deadline:
+            return None
+        G, h, dr = sampled_rows(z, pred, sc, x, t, p, rng, k, level=level,
+                                disturbance=disturbance, kind=kind)
+        parts.append((G, h, dr.loss))
+    return tuple(np.concatenate([q[i] for q in parts]) for i in range(3))
 
 
 def _check_draws(z, pred, sc, x, t, u, M, rng, disturbance, kind, deadline):
     """The M check draws at u (:func:`draw_steps`), or None when ``deadline`` passes first."""
     if deadline is None:
         return draw_steps(z, pred, sc, x, t, u, M, rng, disturbance, kind=kind)
-    sizes = [M // _CHECK_PIECES + (i < M % _CHECK_PIECES) for i in range(_CHECK_PIECES)]
+    sizes = _sizes(M)
     parts: list[StepDraws] = []
     for m in sizes:
-        if m == 0:
-            continue
         if time.perf_counter() >= deadline:
             return None
         parts.append(draw_steps(z, pred, sc, x, t, u, m, rng, disturbance, kind=kind))
@@ -131,9 +150,9 @@ def solve_sampled(
     certs, options : as for :func:`pcbfopt.program.solve.solve_step` (``options`` may not set a
         privacy other than "sampled").
     deadline : a ``time.perf_counter()`` value (or None): once passed, no new round, solve or
-        piece of a check starts; a round whose check did not finish is not verified, and the
-        Solution says ``budget_cut`` (``status`` ``max_iter`` with no u when the first solve
-        did not start in time).
+        piece of the rows or of a check starts (each is drawn in pieces then); a round whose
+        check did not finish is not verified, and the Solution says ``budget_cut``
+        (``status`` ``max_iter`` with no u when the first solve did not start in time).
 
     Returns
     -------
@@ -194,9 +213,14 @@ def solve_sampled(
                                       status=Status.max_iter)
             return dataclasses.replace(sol, budget_cut=True), unverified(r - 1)
         for p in points[len(rows):]:  # fresh draws at every new point
-            G, h, dr = sampled_rows(z, pred, sc, d0.x, d0.t, p, rng, K, level=level,
-                                    disturbance=disturbance, kind=d0.bound)  # fmt: skip
-            rows.append((G, h, dr.loss))
+            got = _rows(z, pred, sc, d0.x, d0.t, p, rng, K, level, disturbance, d0.bound,
+                        deadline)
+            if got is None:
+                if sol is None:
+                    sol = Solution.failed(name, "time budget spent before the first solve",
+                                          status=Status.max_iter)
+                return dataclasses.replace(sol, budget_cut=True), unverified(r - 1)
+            rows.append(got)
         G = np.vstack([g for g, _, _ in rows])
         h = np.concatenate([hh for _, hh, _ in rows]) - margin
         margins.append(margin)
