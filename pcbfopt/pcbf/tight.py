@@ -793,6 +793,8 @@ def delta_r_over_ball(
         if jitter:
             break  # it can trigger, and no Lemma 2 exists
         D = max(float(v.max()) if v.size else -math.inf, retired)
+        if deadline is not None and time.perf_counter() >= deadline:
+            break  # D is valid as it stands
         if can.any():  # the largest Δ_r found at points: the cells with the largest values
             idx = np.argsort(-np.where(can, v, -np.inf))[:4]
             for p in point_of(lo[idx], hi[idx]):
@@ -800,8 +802,6 @@ def delta_r_over_ball(
                 if dr.value is not None and dr.value > best:
                     best, yw = float(dr.value), p.copy()
         if D - best <= tol or (target is not None and (D <= target or best > target)):
-            break
-        if deadline is not None and time.perf_counter() >= deadline:
             break
         room = (max_cells - cells) // (2**n)
         if room < 1:
