@@ -310,11 +310,11 @@ def tight_ball(
             cert = certify_at(rho, target, strong)
             if cert.lower_bound >= target:
                 return "ok", cert, rho, None
+            if late():  # a refutation would only say more about a radius not returned
+                return "cut", cert, rho, None
             r = refute(cert, D, rho)
             if r is not None:
                 return "refuted", cert, r[0], r[1]
-            if late():
-                return "cut", cert, rho, None
         return "unknown", cert, rho, None
 
     def run(rho: float):
@@ -350,6 +350,8 @@ def tight_ball(
                 no_trigger_upto = max(no_trigger_upto, rho)
             if d.value <= room:
                 return "ok", cert, d.value, None, rho, None
+            if late():
+                return "cut", cert, None, None, rho, None
             cert2 = certify_at(rho, level + d.value)
             if cert2.lower_bound >= level + d.value:
                 return "ok", cert2, d.value, None, rho, None
