@@ -815,8 +815,9 @@ def delta_r_over_ball(
         lo, hi, v, can = lo[live], hi[live], v[live], can[live]
         if not v.size:
             break
-        # under a deadline one chunk of children at a time: the deadline is looked at between
-        B = int(min(v.size, room, 64 if deadline is None else max(1, per // 2**n)))
+        # under a deadline at most 16 parents (and one chunk) at a time: the clock is looked
+        # at between
+        B = int(min(v.size, room, 64 if deadline is None else max(1, min(16, per // 2**n))))
         sel = np.argsort(-v)[:B]
         keep = np.ones(v.size, dtype=bool)
         keep[sel] = False
