@@ -41,7 +41,7 @@ CSV = HERE / "results" / "realtime_results.csv"
 MD = HERE / "results" / "realtime_report.md"
 COLUMNS = ["mode", "observer", "N", "n", "budget_dt", "k", "t", "step_s", "certificates_s",
            "budget_cut", "outcome", "status", "tight_radius", "verified"]
-#: (privacy mode, observer) as the issue measured them
+#: (privacy mode, observer): each mode against the observer its certificate is meant for
 CONFIGS = (("linearised", "systematic"), ("tight", "systematic"), ("sampled", "robust"))
 
 
@@ -184,12 +184,13 @@ def report(rows: list[dict], meta: str) -> str:
         "and *ratio* the median of step / certificates (machine-independent: both measured in "
         "this process). *budget* is the time budget in Δt (blank: none). *cut* counts the "
         "steps the deadline cut, and what they returned: partial (a smaller, proven ball), "
-        "track / previous (the fallback, not certified). The machine is 2 cores shared with "
+        "track / previous (the fallback, not certified); *past the budget* is the largest "
+        "step minus the budget (what ran after the deadline). The machine is 2 cores shared with "
         "other jobs: absolute times are noisy, the ratios less so.",
         "",
-        "| mode | observer | N | n | budget | steps | median | p90 | p99 | max | cert. median"
-        " | ratio | cut | partial | track | previous | certified/verified |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| mode | observer | N | n | budget | steps | median | p90 | p99 | max | past the budget"
+        " (max) | cert. median | ratio | cut | partial | track | previous | certified/verified |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key in sorted(groups, key=lambda k: (k[0], k[2], k[3], k[4])):
         g = groups[key]
@@ -207,9 +208,11 @@ def report(rows: list[dict], meta: str) -> str:
             good = sum(1 for r in g if str(r["verified"]) in ("1", "1.0", "True"))
         else:
             good = sum(1 for r in g if r["status"] == "optimal")
+        over = "" if key[4] == "" else f"{max(0.0, s.max() - float(key[4])):.3f}"
         lines.append(
             f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {key[4]} | {len(g)} "
             f"| {np.median(s):.3f} | {_q(s, 0.9):.3f} | {_q(s, 0.99):.3f} | {s.max():.3f} "
+            f"| {over} "
             f"| {1e3 * np.nanmedian(c):.1f} ms | {np.median(ratio) if ratio.size else math.nan:.1f}"
             f" | {cut} | {out.count('partial')} | {out.count('track')} "
             f"| {out.count('previous')} | {good} |")
