@@ -137,6 +137,17 @@ class Prediction:
     def N(self) -> int:
         return self.a.shape[0]
 
+    @property
+    def from_predict(self) -> bool:
+        """Whether :func:`predict` made it (M_j SPD by construction; a hand-made prediction is
+        validated by the certificates before any work)."""
+        return bool(self.__dict__.get("_from_predict", False))
+
+
+def _mark(pred: Prediction) -> Prediction:
+    pred.__dict__["_from_predict"] = True
+    return pred
+
 
 def _check_belief(z: Belief, sc: Scenario) -> None:
     if not isinstance(z, Belief):
@@ -187,8 +198,8 @@ def predict(z: Belief, sc: Scenario, rng: np.random.Generator | None = None) -> 
             xi,
         )
         Pm = ScaledPrior(z.P, scale, e)  # P⁻ = s P + e I, formed when read (or by update)
-        return Prediction(a=a, M=M, c=c, Pminus=Pm, Sinv=Sinv, filter=ob.filter)
-    return _predict_numpy(z, sc, xi)
+        return _mark(Prediction(a=a, M=M, c=c, Pminus=Pm, Sinv=Sinv, filter=ob.filter))
+    return _mark(_predict_numpy(z, sc, xi))
 
 
 def _predict_numpy(z: Belief, sc: Scenario, xi: np.ndarray | None) -> Prediction:

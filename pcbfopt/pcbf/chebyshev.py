@@ -380,7 +380,7 @@ def _pairwise_max(A: np.ndarray, B: np.ndarray | None = None) -> tuple[float, in
         i, j = divmod(k, len(B))
         if d2[i, j] > best:
             best, bi, bj = float(d2[i, j]), s + i, j
-    return math.sqrt(best), bi, bj
+    return math.sqrt(max(best, 0.0)), bi, bj
 
 
 def _calipers(V: np.ndarray) -> tuple[float, int, int]:
@@ -531,7 +531,11 @@ def _geometry(
     else:  # lim ≥ lim0: the candidates of lim are among those of lim0
         Q = V[cand]
         Q = Q[_sqdist(Q, c) >= lim * lim * (1 - 1e-12)]
-    D, i, j = _diameter_of(Q)
+    if Q.shape[0] < 2 or r <= 1e-8 * float(np.abs(P).max()):
+        # a cloud at the scale of rounding (points within ulps of each other): the MEB radius
+        # is then itself mostly rounding and the candidate filter's margins fail; all points
+        Q = P
+    D = _diameter_of(Q)[0]
     return CloudGeometry(c, r, max(D, lb), sup)
 
 

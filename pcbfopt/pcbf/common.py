@@ -65,6 +65,36 @@ def _check_zp(z: object, pred: object, sc: Scenario) -> None:
                 f"{name} has shape {np.shape(arr)}: shape {shape} (the belief's N, n) is accepted",
                 name,
             )
+    if not pred.from_predict:
+        _check_curvature(pred, z)
+
+
+def _check_curvature(pred: Prediction, z: Belief) -> None:
+    """A prediction not made by ``predict``: finite a, M, c and every M_j (w_j > 0) symmetric
+    positive semidefinite — the branch and bound's pruning (the quadratic ½ vᵀM_j v ≥ 0 of
+    ℓ_j's remainder) and Lemma 1's increment assume M_j ⪰ 0 (ℓ_j a concave Gaussian log-density).
+    Tolerance: 1e-10 of the largest |entry| of M_j."""
+    s = z.support
+    M = np.asarray(pred.M, dtype=np.float64)[s]
+    for name, arr in (("pred.a", np.asarray(pred.a)[s]), ("pred.M", M),
+                      ("pred.c", np.asarray(pred.c)[s])):
+        if not np.all(np.isfinite(arr)):
+            raise ParameterError(f"{name} has non-finite values at particles with w > 0: "
+                                 "finite only", name)
+    scale = np.abs(M).max(axis=(1, 2)) if M.size else np.zeros(0)
+    asym = np.abs(M - np.swapaxes(M, 1, 2)).max(axis=(1, 2)) if M.size else np.zeros(0)
+    bad = np.flatnonzero(asym > 1e-10 * scale)
+    if bad.size:
+        j = int(np.flatnonzero(s)[bad[0]])
+        raise ParameterError(f"pred.M[{j}] is not symmetric: symmetric positive semidefinite "
+                             "curvatures (as predict() gives) are accepted", "pred.M")
+    lam = np.linalg.eigvalsh(0.5 * (M + np.swapaxes(M, 1, 2)))[:, 0] if M.size else scale
+    bad = np.flatnonzero(lam < -1e-10 * scale)
+    if bad.size:
+        j = int(np.flatnonzero(s)[bad[0]])
+        raise ParameterError(f"pred.M[{j}] is indefinite (least eigenvalue {lam[bad[0]]:.6g}): "
+                             "symmetric positive semidefinite curvatures (as predict() gives) "
+                             "are accepted", "pred.M")
 
 
 def _check_points(name: str, v: object, n: int) -> tuple[np.ndarray, bool]:

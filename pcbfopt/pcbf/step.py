@@ -180,6 +180,10 @@ def _vec(v) -> list | None:
     return [_num(a) for a in np.asarray(v, dtype=np.float64).ravel()]
 
 
+#: Relative rounding margin added to ψ in mode sound (so to every Δ_b = c_B(ψ + G)).
+_PSI_ROUND = 1e-11
+
+
 def certificates(
     z: Belief,
     pred: Prediction,
@@ -302,6 +306,11 @@ def certificates(
     H = float(bounds[kind])
     b = H - pv.gamma
     ps = max(abs(st.log_r_max), abs(st.log_r_min))
+    if mode == "sound":
+        # rounding margin (as certify's): b(z♯) and b(z) are computed along different paths and
+        # differ by ~1e-14 where Δ_b = 0 in exact arithmetic; ψ carries it into every Δ_b, A1,
+        # ρ_priv and program built from these certificates
+        ps += _PSI_ROUND * (1.0 + abs(b) + ps)
     if mode == "paper":
         Lval = L_paper(sc.Delta, D)
         G = Increment(Lval, 0.0)

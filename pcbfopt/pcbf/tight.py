@@ -450,6 +450,7 @@ class _WeightCloud:
         jm = int(np.argmax(lw + ell0))
         dl, dh = eig_extremes(M - M[jm])
         self.N, self.n = N, n
+        self.N_belief = z.N  # the resampling's N: the observer resamples the belief's own N
         self.dpos, self.dneg = np.maximum(dh, 0.0), np.maximum(-dl, 0.0)
         self.Ma = Ma
         self.W = np.concatenate([(lw + ell0)[:, None], Ma, -0.5 * M.reshape(N, n * n)],
@@ -493,7 +494,7 @@ def _cell_delta_r(wc: _WeightCloud, lo: np.ndarray, hi: np.ndarray, R: float, sc
     :func:`delta_r_over_ball`), and whether each cell can trigger. Vectorised over cells and
     particles."""
     ob = sc.observer
-    Nfull, N0 = ob.N, ob.N0
+    Nfull, N0 = wc.N_belief, ob.N0  # the belief's N (the observer's resample uses it)
     cp = _cell_prep(wc, lo, hi, R)
     L0, dp, dm = cp["L0"], cp["dp"], cp["dm"]
     K = L0.shape[0]
@@ -716,7 +717,7 @@ def delta_r_over_ball(
     ob, pv = sc.observer, sc.privacy
     d2 = pv.delta2
     if ob.resampling == "systematic":
-        d2 = d2 - systematic_fp_slack(ob.N, ob.N - int(round(ob.fresh * ob.N)))
+        d2 = d2 - systematic_fp_slack(z.N, z.N - int(round(ob.fresh * z.N)))
     spec = _terms_of(mode, ob.resampling, kind)
     wc = _WeightCloud(z, pred, sc, c)
     per = max(1, 2_000_000 // max(1, wc.N * (n + 2)))
