@@ -45,10 +45,20 @@ def jsonable(v: Any) -> Any:
 
 
 # --------------------------------------------------------------------------- shared loading
-def _scenario(path: str | None):
+def _scenario(path: str | None, resampling_bound: str | None = None):
     from pcbfopt.scenario import Scenario
 
-    return Scenario.default() if path is None else Scenario.from_toml(path)
+    sc = Scenario.default() if path is None else Scenario.from_toml(path)
+    return _with_resampling_bound(sc, resampling_bound)
+
+
+def _with_resampling_bound(sc, value: str | None):
+    """The scenario with ``--resampling-bound`` applied (None: the scenario's setting)."""
+    if value is None:
+        return sc
+    from dataclasses import replace
+
+    return sc.replace(privacy=replace(sc.privacy, resampling_bound=value))
 
 
 def _state(sc, values: list[float], name: str = "--state") -> np.ndarray:
@@ -72,7 +82,7 @@ def _step_inputs(args):
     from pcbfopt.observer.belief import Belief
     from pcbfopt.observer.filter import predict
 
-    sc = _scenario(args.scenario)
+    sc = _scenario(args.scenario, getattr(args, "resampling_bound", None))
     if args.backend is not None:
         from dataclasses import replace
 
@@ -223,7 +233,7 @@ def _builtin_inputs(args):
     if args.state is not None:
         raise ParameterError.of("--state", args.state,
                                 "only with --belief (without both: the built-in run's step)")
-    sc = _scenario(args.scenario)
+    sc = _scenario(args.scenario, getattr(args, "resampling_bound", None))
     if args.backend is not None:
         from dataclasses import replace
 
@@ -374,6 +384,7 @@ def _cmd_mc_closed_loop(args) -> int:
     if path and dim is not None:
         raise ParameterError("--dim with --scenario: the scenario TOML sets its own dimension")
     sc = _scenario(path) if (path or dim != 3) else builtin_3d()
+    sc = _with_resampling_bound(sc, getattr(args, "resampling_bound", None))
     if getattr(args, "objective", None):
         sc = sc.with_(privacy={"objective": args.objective})
     out = Path(getattr(args, "out", None) or "pcbfopt-out/mc")
@@ -451,6 +462,9 @@ def _step_args(p: argparse.ArgumentParser, builtin: bool = False) -> None:
                    help="the privacy constraint (SPEC §F, §I; default: the scenario's)")
     p.add_argument("--centre", choices=["chebyshev", "nominal"],
                    help='centre of the "tight" ball (default: the scenario\'s)')
+    p.add_argument("--resampling-bound", dest="resampling_bound",
+                   choices=["auto", "none", "lemma2", "systematic", "jitter"],
+                   help="the bound on the resampling's drop (default: the scenario's, auto)")
     p.add_argument("--seed", type=int, metavar="S",
                    help='seed of the "sampled" draws (default: the scenario\'s [simulate] seed)')
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -602,6 +616,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--observer", choices=["scenario", "paper", "robust"],
                    help="default: paper (--check lemmas), robust (--check sampled/tight)")
+    p.add_argument("--resampling-bound", dest="resampling_bound",
+                   choices=["auto", "none", "lemma2", "systematic", "jitter"],
+                   help="--check tight: the bound on the resampling's drop (default auto)")
     p.add_argument("--mu", type=float, help="fixed μ for obfuscate (default μ_max)")
     p.add_argument("--chunk", type=int,
                    help="episodes per resumable chunk (default 50; 20 for --check sampled/tight)")

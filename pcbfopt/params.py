@@ -334,6 +334,10 @@ def check_count(name: str, value: Any, lo: int = 1) -> int:
     return int(value)
 
 
+#: Values of ``privacy.resampling_bound``.
+RESAMPLING_BOUND_SETTINGS = ("auto", "none", "lemma2", "systematic", "jitter")
+
+
 @dataclass(frozen=True)
 class PrivacyParams:
     """Barrier, PCBF and step-program options (SPEC §C, §D, §F, §G, §I ``[privacy]``).
@@ -364,6 +368,10 @@ class PrivacyParams:
     confidence: float = 0.99
     rounds: int = 3
     disturbance: str = "uniform"
+    #: the bound on the resampling's drop: "auto" (jitter > 0: "jitter", the jittered bound of
+    #: pcbf.jitter; else "systematic" / "lemma2" by the scheme), or one forced; "none": the
+    #: drop is left uncertified wherever resampling can trigger
+    resampling_bound: str = "auto"
 
     def __post_init__(self) -> None:
         check_choice("privacy.mode", self.mode, MODES)
@@ -394,6 +402,7 @@ class PrivacyParams:
         object.__setattr__(self, "confidence",
                            check_unit_open("privacy.confidence", self.confidence))
         check_choice("privacy.disturbance", self.disturbance, SAMPLED_DISTURBANCES)
+        check_choice("privacy.resampling_bound", self.resampling_bound, RESAMPLING_BOUND_SETTINGS)
 
 
 @dataclass(frozen=True)

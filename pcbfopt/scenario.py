@@ -71,6 +71,7 @@ _KEYS: dict[str, set[str]] = {
         "confidence",
         "rounds",
         "disturbance",
+        "resampling_bound",
     },
     "solver": {"backend", "facets", "settings"},
     "simulate": {

@@ -98,7 +98,7 @@ def test_delta_b_has_a_rounding_margin():
     rng = np.random.default_rng(6)
     sc = po.Scenario.default()
     worst = math.inf
-    for k in range(30):
+    for _ in range(30):
         N = 7
         x, r, t = sc.domain.sample(rng, 1)
         z = po.Belief(np.repeat(x, N, 0), np.repeat(r, N), np.repeat(t, N),

@@ -283,6 +283,10 @@ class DeltaR(NamedTuple):
     y0: np.ndarray
     reason: str | None = None
     conditional_on_y0: bool = True
+    #: which bound applied: "none" (no resampling at z♯(y0)), "lemma2", "systematic", "jitter"
+    resampling_bound: str = "none"
+    #: the jittered bound's parts (resampling_bound "jitter"), else None
+    jitter: object | None = None
 
 
 def _top_copies(w: np.ndarray, N: int, neff: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -403,12 +407,19 @@ def _Delta_r_at(
     if neff > N0:
         return DeltaR(0.0, False, neff, None, None, None, y0)
     d2 = pv.delta2
-    if ob.jitter > 0:
-        return DeltaR(
-            None, True, neff, None, None, None, y0,
-            reason="Lemma 2 has no bound for jittered copies (jitter > 0 moves them at random, "
-            "reflected into Θ, possibly towards θ*)",
-        )  # fmt: skip
+    from pcbfopt.pcbf.jitter import resampling_bound_at, resampling_bound_kind
+
+    which = resampling_bound_kind(sc)
+    if which == "none":
+        return DeltaR(None, True, neff, None, None, None, y0,
+                      reason="resampling_bound = 'none': the resampling's drop is not bounded")
+    if which == "jitter":
+        # b(z') ≥ J with probability ≥ 1 − δ2 (pcbf.jitter), J fixed before the jitter is drawn;
+        # the scalar drop is b♯(y0) − J (≥ 0 kept: Δ_r ≥ 0 is assumed downstream)
+        jb = resampling_bound_at(z, sh.w, sc, d2, kind=kind)
+        bs = float(bounds_from_log_S(sh.log_S, sc.n, ob.sigma_x)[kind]) - pv.gamma
+        return DeltaR(max(0.0, bs - jb.value), True, neff, int(round(ob.fresh * N)), jb.term,
+                      jb.deviation_part, y0, resampling_bound="jitter", jitter=jb)
     if ob.resampling == "paper":
         N_prime, log_A = _paper_copies_log_A(sh.w, z, sc, neff)
     else:  # systematic, jitter 0
@@ -431,7 +442,8 @@ def _Delta_r_at(
         E = {nu: E_pi_gamma(nu, sc) for nu in ("x", "r", "t")}
         val = Delta_r_paper(log_A, lS, N, N0, N_prime, E, d2)
         return DeltaR(
-            val, True, neff, N_prime, "x+r+t", hoeffding_epsilon(N0, N_prime, d2, mode), y0
+            val, True, neff, N_prime, "x+r+t", hoeffding_epsilon(N0, N_prime, d2, mode), y0,
+            resampling_bound=which,
         )
     if kind == "paper":
         val = sum(
@@ -439,14 +451,15 @@ def _Delta_r_at(
             for nu in ("x", "r", "t")
         )
         eps = hoeffding_epsilon(N0, N_prime, d2, "sound", 3)
-        return DeltaR(val, True, neff, N_prime, "x+r+t", eps, y0)
+        return DeltaR(val, True, neff, N_prime, "x+r+t", eps, y0, resampling_bound=which)
     if kind == "joint":
         f = "joint"
     else:
         bd = bounds_from_log_S(lS, sc.n, ob.sigma_x)
         f = TERMS[int(np.argmax([bd[t] for t in TERMS]))]
     val = Delta_r_sound(log_A[f], lS[f], N, N0, N_prime, E_pi_gamma(f, sc), d2)
-    return DeltaR(val, True, neff, N_prime, f, hoeffding_epsilon(N0, N_prime, d2, "sound"), y0)
+    return DeltaR(val, True, neff, N_prime, f, hoeffding_epsilon(N0, N_prime, d2, "sound"), y0,
+                  resampling_bound=which)
 
 
 def Delta_r(

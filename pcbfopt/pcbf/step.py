@@ -160,6 +160,9 @@ class Certificates:
     epsilon: float | None
     b_sharp: float | None = None
     grad_b_sharp: list[float] | None = None
+    #: which bound gave Delta_r: "none" (no resampling at z♯(y0)), "lemma2", "systematic",
+    #: "jitter" (the jittered bound of pcbf.jitter at z♯(y0): Δ_r = b♯(y0) − its value)
+    resampling_bound: str = "none"
 
     def to_dict(self) -> dict:
         """The fields as a dict with SPEC §G's keys (lists copied: the dict is the caller's)."""
@@ -419,6 +422,7 @@ def certificates(
         resampling_triggered=bool(dr.triggered),
         N_prime=dr.N_prime,
         Delta_r_term=dr.term,
+        resampling_bound=dr.resampling_bound,
         epsilon=_num(dr.epsilon),
         b_sharp=_num(b_sh),
         grad_b_sharp=None if g_sh is None or not all(map(math.isfinite, g_sh))

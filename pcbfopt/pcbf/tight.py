@@ -48,6 +48,7 @@ from pcbfopt.pcbf.certify import (
     eig_extremes,
 )
 from pcbfopt.pcbf.common import _CH, _check_mode, _check_real, _check_zp, bound_kind
+from pcbfopt.pcbf.jitter import ResamplingBound, resampling_bound, resampling_bound_kind
 from pcbfopt.pcbf.lemma1 import e_radius, kappa_n
 from pcbfopt.pcbf.lemma2 import Delta_r, E_pi_gamma, systematic_fp_slack
 from pcbfopt.pcbf.sharp import barrier_sharp
@@ -118,6 +119,11 @@ class TightBall:
     inconclusive: int = 0
     witness: tuple[np.ndarray, np.ndarray | None] | None = None
     unresolved: float | None = None
+    #: which bound covered the resampling at the radius returned: "none" (none can trigger on
+    #: the ball), "lemma2", "systematic", "jitter" (pcbf.jitter: b(z') ≥ min(L, J))
+    resampling_bound: str = "none"
+    #: the jittered bound J at the radius returned (resampling_bound "jitter"), else None
+    resampling: ResamplingBound | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready dict (vectors as lists, the certificate as its own dict)."""
@@ -139,6 +145,8 @@ class TightBall:
             "witness": None if self.witness is None else [
                 None if p is None else [float(v) for v in p] for p in self.witness],
             "unresolved": self.unresolved,
+            "resampling_bound": self.resampling_bound,
+            "resampling": None if self.resampling is None else self.resampling.to_dict(),
         }
 
 
@@ -228,12 +236,22 @@ def tight_ball(
     if delta_r not in ("ball", "y0"):
         raise ParameterError.of("delta_r", delta_r, "'ball' or 'y0'")
     mode = certs.mode if certs is not None else _check_mode(sc, None)
+    rb_kind = resampling_bound_kind(sc)
     evals = 0
     inconclusive = 0
     Dcur: float | None = None  # Δ_r at the radius returned
+    jbs: dict[float, ResamplingBound] = {}  # the jittered bound at each radius that used it
 
     def result(radius, bracket, cert, reason, Dr, witness=None, unresolved=None):
+        jb = None if radius is None else jbs.get(radius)
+        if delta_r == "y0":
+            label = certs.resampling_bound if certs is not None else "none"
+        elif jb is not None:
+            label = "jitter" if jb.can_trigger else "none"
+        else:
+            label = rb_kind if (radius is not None and Dr) else "none"
         return TightBall(
+            resampling_bound=label, resampling=jb,
             centre=c, radius=radius, bracket=(float(bracket[0]), float(bracket[1])), level=level,
             e=e, Delta_r=Dr, conditional_on_y0=delta_r == "y0",
             lower_bound=None if cert is None else float(cert.lower_bound), certificate=cert,
@@ -313,6 +331,8 @@ def tight_ball(
         st, cert, h, w = decide_const(rho, 0.0)
         if st != "ok":
             return st, cert, None, None, h, w
+        if rb_kind in ("jitter", "none"):
+            return run_jitter(rho, cert)
         d = None
         for budget in (_DR_CELLS, max_cells):  # a small Δ_r search first, the full one if needed
             room = cert.lower_bound - level
@@ -351,6 +371,29 @@ def tight_ball(
             if cert2.lower_bound > cert.lower_bound:
                 cert = cert2
         return "unknown", cert, None if d is None else d.value, None, rho, None
+
+    def run_jitter(rho: float, cert: Certificate):
+        """b(z') ≥ min(L, J) (L ≥ level already): J the jittered bound over the triggering
+        cells of B(c, ρ + e) (pcbf.jitter), with probability ≥ 1 − δ2; "ok" when J ≥ level
+        (Δ_r reported as max(0, L − J)), else, after a larger cell budget, "unknown"."""
+        nonlocal no_trigger_upto
+        jb = None
+        for budget in (_DR_CELLS, 4 * _DR_CELLS):
+            jb = resampling_bound(z, pred, sc, (c, rho + e), sc.privacy.delta2, kind=kind,
+                                  max_cells=budget, target=level)
+            if not jb.can_trigger:
+                no_trigger_upto = max(no_trigger_upto, rho)
+                jbs[rho] = jb
+                return "ok", cert, 0.0, None, rho, None
+            if rb_kind == "none":
+                break
+            if jb.value >= level:
+                jbs[rho] = jb
+                return "ok", cert, max(0.0, float(cert.lower_bound) - jb.value), None, rho, None
+        why = ("Delta_r_uncertified: resampling can trigger on the ball and resampling_bound = "
+               "'none'" if rb_kind == "none" else
+               f"the jittered resampling bound {jb.value:.6g} is below the level {level:.6g}")
+        return "unknown", None, None, why, rho, None
 
     st0, c0, D0, why0, _, _ = run(0.0)
     if st0 != "ok":
@@ -500,6 +543,7 @@ def _cell_delta_r(wc: _WeightCloud, lo: np.ndarray, hi: np.ndarray, R: float, sc
     K = L0.shape[0]
     up, dn = L0 + dp, L0 - dm
     lw_hi = up - _lse(dn)[:, None] + math.log1p(_WREL)  # log w♯_j(y) ≤, on the cell
+    lw_hi = np.minimum(lw_hi, 0.0)  # w♯ ≤ 1: also keeps exp(2 lw_hi) from overflowing
     lw_lo = dn - _lse(up)[:, None] - math.log1p(_WREL)  # ≥
     sw2_hi = np.exp(2.0 * lw_hi).sum(axis=1)
     sw2_lo = np.exp(2.0 * lw_lo).sum(axis=1)

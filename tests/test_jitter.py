@@ -1,0 +1,303 @@
+"""pcbf.jitter, the bound on b(z') after a jittered resampling, against independent computations.
+
+Components (they catch what a whole-bound test cannot, the bound being conservative):
+- f̃ and f̃₂ against Monte Carlo of the observer's own ``_jitter`` (10⁶ draws), particles at the
+  edges of Θ (‖x‖ near R, draws beyond 2R, r at r_min, t at t_min), n = 2, 3;
+- P[out] against ``scipy.stats.ncx2.sf`` (exact for n = 3, an upper bound for n = 2);
+- the folded densities of r and t against Monte Carlo of the reflection;
+- E_π[f²] against Monte Carlo of π; Bernstein's t solves its equation;
+- the greedy count maximum against brute force over small integer boxes;
+- the counts of systematic resampling at U = 0 and U → 1 inside the boxes; fresh N = k + ½;
+- a ball whose cells straddle N_eff = N0: the trigger is decided from the weight brackets.
+Whole bound: the observer's own update + resample + jitter, run many times, on adversarial
+beliefs: the frequency of b(z') < bound is ≤ δ at 99 % confidence (Clopper–Pearson).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import warnings
+
+import numpy as np
+import pytest
+from scipy.stats import beta as beta_dist
+from scipy.stats import ncx2
+
+import pcbfopt as po
+from pcbfopt.leakage.bounds import log_kernel_matrix
+from pcbfopt.observer import filter as F
+from pcbfopt.pcbf import jitter as J
+
+
+def scenario(n=2, N=200, N0=None, **observer):
+    d: dict = {"domain": {"n": n},
+               "observer": {"N": N, "N0": N0 if N0 is not None else N // 2,
+                            "resampling": "systematic", "jitter": 0.1, **observer}}
+    if n == 3:
+        d.update(agent={"x0": [-4.0, -3.0, -2.0]}, task={"goal": [6.0, 4.0, 2.0]})
+    return po.Scenario.from_dict(d)
+
+
+def _mc_kernels(sc, x, r, t, draws, rng):
+    """E f and E f² of the jittered, mapped copies (the observer's _jitter), by Monte Carlo."""
+    K = x.shape[0]
+    f1 = np.zeros((4, K))
+    f2 = np.zeros((4, K))
+    se = np.zeros((2, 4, K))
+    for i in range(K):
+        X = np.repeat(x[i:i + 1], draws, 0)
+        xs, rs, ts = F._jitter(sc, X, np.full(draws, r[i]), np.full(draws, t[i]), rng)
+        f = np.exp(log_kernel_matrix(xs, rs, ts, sc))
+        f1[:, i] = f.mean(axis=1)
+        f2[:, i] = (f * f).mean(axis=1)
+        se[0, :, i] = f.std(axis=1) / math.sqrt(draws)
+        se[1, :, i] = (f * f).std(axis=1) / math.sqrt(draws)
+    return f1, f2, se
+
+
+@pytest.mark.parametrize("n", [2, 3])
+@pytest.mark.parametrize("jit", [0.1, 1.0])
+def test_kernel_bounds_against_monte_carlo(n, jit):
+    """Particles at θ*, at ‖x‖ near R (towards θ*), at the edges of r and t, and a wide jitter
+    (draws beyond 2R go to the origin): f̃ ≥ E f and f̃₂ ≥ E f² (10⁶ draws each)."""
+    sc = scenario(n, jitter=jit)
+    d, th = sc.domain, sc.task
+    u = th.x / np.linalg.norm(th.x)
+    x = np.stack([th.x, 0.999 * d.R * u, 0.98 * d.R * u, th.x, -0.9 * d.R * u])
+    r = np.array([th.r, th.r, d.r_min, d.r_min + 1e-3, d.r_max])
+    t = np.array([th.t, d.t_min, th.t, d.t_min, d.t_max])
+    rng = np.random.default_rng(11)
+    mc1, mc2, se = _mc_kernels(sc, x, r, t, 10**6, rng)
+    kb = J.kernel_bounds(x, r, t, sc)
+    assert np.all(kb.f1 >= mc1 - 5 * se[0]), (kb.f1 - mc1) / se[0]
+    assert np.all(kb.f2 >= mc2 - 5 * se[1]), (kb.f2 - mc2) / se[1]
+    # and not absurdly loose at θ* (the Gaussian form is exact there up to the map)
+    if jit <= 0.1:
+        assert kb.f1[3, 0] <= 1.5 * mc1[3, 0] + 0.02
+
+
+def test_variance_is_halved_not_the_width():
+    """f² is the kernel with s → s/√2: at θ* without edges the Gaussian form is exact, so f̃₂
+    matches Monte Carlo closely (s/2 would be far below it)."""
+    sc = scenario(2, jitter=0.1)
+    th = sc.task
+    x, r, t = th.x[None, :], np.array([th.r]), np.array([th.t])
+    rng = np.random.default_rng(12)
+    mc1, mc2, se = _mc_kernels(sc, x, r, t, 10**6, rng)
+    kb = J.kernel_bounds(x, r, t, sc)
+    assert np.all(kb.f2[:, 0] >= mc2[:, 0] - 5 * se[1, :, 0])
+    assert kb.f2[0, 0] <= mc2[0, 0] * 1.01 + 1e-6  # the x row: no P[out] to speak of
+
+
+@pytest.mark.parametrize("b", [0.5, 2.0, 5.0, 10.0])
+def test_p_out_against_ncx2(b):
+    alpha = np.array([0.0, 1e-7, 0.3, 1.0, 3.0, 4.9, 9.5])
+    p3 = J.p_out_ball(alpha, b, 3)
+    np.testing.assert_allclose(p3, ncx2.sf(b * b, 3, alpha**2), rtol=1e-6, atol=1e-12)
+    p2 = J.p_out_ball(alpha, b, 2)
+    assert np.all(p2 >= ncx2.sf(b * b, 2, alpha**2) - 1e-12)
+
+
+@pytest.mark.parametrize("m", [0.5, 0.5001, 1.2, 2.0])
+@pytest.mark.parametrize("sigma", [0.05, 0.4, 3.0])
+def test_folded_kernel_mean_against_monte_carlo(m, sigma):
+    lo, hi, s, star = 0.5, 2.0, 0.5, 1.0
+    rng = np.random.default_rng(13)
+    v = F._reflect(m + sigma * rng.standard_normal(10**6), lo, hi)
+    for sk in (s, s / math.sqrt(2.0)):
+        f = np.exp(-((v - star) ** 2) / (4 * sk * sk))
+        mc, se = f.mean(), f.std() / 1e3
+        val = float(J.folded_kernel_mean(np.array([m]), lo, hi, sigma, sk, star)[0])
+        assert val >= mc - 5 * se, (val, mc)
+        assert val <= mc + 5 * se + 1e-9, (val, mc)  # exact up to Monte Carlo
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_E_pi_square_against_monte_carlo(n):
+    sc = scenario(n)
+    rng = np.random.default_rng(14)
+    x, r, t = sc.domain.sample(rng, 10**6)
+    f = np.exp(log_kernel_matrix(x, r, t, sc))
+    for nu, row in (("x", 0), ("r", 1), ("t", 2), ("joint", 3)):
+        mc = float((f[row] ** 2).mean())
+        se = float((f[row] ** 2).std()) / 1e3
+        assert J.E_pi_square(nu, sc) == pytest.approx(mc, abs=5 * se + 1e-12)
+
+
+def test_bernstein_t_solves_its_equation():
+    for V, ell in ((0.0, 4.6), (3.0, 4.6), (250.0, 2.0)):
+        t = J.bernstein_t(V, ell)
+        assert t * t / (2 * (V + t / 3)) == pytest.approx(ell, rel=1e-12)
+
+
+def test_greedy_max_against_brute_force():
+    rng = np.random.default_rng(15)
+    for _ in range(40):
+        N = 4
+        floors = rng.integers(0, 3, size=N).astype(float)
+        extra = rng.integers(0, 3, size=N).astype(float)
+        units = float(rng.integers(0, int(extra.sum()) + 1))
+        v = rng.random(N)
+        best = max(sum((floors[i] + e[i]) * v[i] for i in range(N))
+                   for e in itertools.product(*[range(int(k) + 1) for k in extra])
+                   if sum(e) <= units)
+        got = J.greedy_max(floors[None], extra[None], np.array([units]), v)[0]
+        assert got == pytest.approx(best, rel=1e-12)
+
+
+@pytest.mark.parametrize("U", [0.0, 1.0 - 1e-16, 0.5])
+def test_systematic_counts_inside_the_boxes(U):
+    from pcbfopt.pcbf.lemma2 import systematic_count_bounds
+
+    class _Fixed(np.random.Generator):
+        pass
+
+    for w in (np.full(10, 0.1), np.random.default_rng(16).dirichlet(np.ones(10))):
+        M = 7
+        cw = np.cumsum(w)
+        cw /= cw[-1]
+        u = (U + np.arange(M)) / M
+        anc = np.minimum(np.searchsorted(cw, u, side="right"), len(w) - 1)
+        c = np.bincount(anc, minlength=len(w))
+        lo, hi = systematic_count_bounds(w, M)
+        assert np.all(lo <= c) and np.all(c <= hi)
+
+
+@pytest.mark.parametrize("fresh", [0.1, 0.025])  # 0.025 × 200 = 5; 0.0125 × 200 = 2.5
+def test_fresh_count_is_the_observers(fresh):
+    sc = scenario(N=200, fresh=fresh)
+    assert J._fresh_count(sc, 200) == int(round(fresh * 200))
+    sc = scenario(N=200, fresh=0.0125)  # 2.5: Python rounds half to even
+    assert J._fresh_count(sc, 200) == 2
+
+
+# --------------------------------------------------------------------------- whole bound
+def _adversarial(rng, sc, N, heavy, spread=0.05, clones=0):
+    n = sc.n
+    x, r, t = sc.domain.sample(rng, N)
+    near = rng.random(N) < 0.5
+    x[near] = sc.task.x + 0.7 * rng.standard_normal((near.sum(), n))
+    r[near] = np.clip(sc.task.r + 0.3 * rng.standard_normal(near.sum()), sc.domain.r_min,
+                      sc.domain.r_max)
+    if clones:
+        src = rng.integers(0, N, size=clones)
+        x[:clones], r[:clones], t[:clones] = x[src], r[src], t[src]
+    xhat = spread * rng.standard_normal((N, n))
+    P = np.broadcast_to(0.002 * np.eye(n), (N, n, n)).copy()
+    lw = heavy * rng.standard_normal(N)
+    z = po.Belief(x, r, t, xhat, P, lw)
+    return z, po.predict(z, sc, rng)
+
+
+def _clopper_pearson_upper(k, n, conf=0.99):
+    return 1.0 if k == n else float(beta_dist.ppf(conf, k + 1, n - k))
+
+
+@pytest.mark.parametrize("case", [
+    dict(n=2, N=200, heavy=2.5, fresh=0.1),  # N_eff ≈ 10
+    dict(n=2, N=40, heavy=0.6, fresh=0.0, N0=39),  # N_eff just below N0
+    dict(n=2, N=30, heavy=4.0, fresh=0.1, clones=10),  # a few heavy particles, clones
+    dict(n=3, N=100, heavy=2.0, fresh=0.1),
+    dict(n=2, N=8, heavy=1.0, fresh=0.25, N0=8),  # small N
+    dict(n=2, N=60, heavy=2.0, fresh=0.1, resampling="paper"),
+    dict(n=2, N=60, heavy=2.0, fresh=0.1, kind="paper"),
+    dict(n=2, N=60, heavy=2.0, fresh=0.1, kind="joint", jitter=1.0),
+])
+def test_whole_bound_against_the_observer(case):
+    case = dict(case)
+    n, N, heavy = case.pop("n"), case.pop("N"), case.pop("heavy")
+    clones, kind = case.pop("clones", 0), case.pop("kind", None)
+    sc = scenario(n, N=N, **case)
+    if kind is not None:
+        sc = sc.with_(privacy={"bound": kind})
+    rng = np.random.default_rng(17)
+    z, pred = _adversarial(rng, sc, N, heavy, clones=clones)
+    y = pred.a[int(np.argmax(z.logw))] + 0.02
+    zs = po.update(z, pred, y, sc)
+    assert F.effective_sample_size(zs) <= sc.observer.N0
+    delta = 0.01
+    rb = J.resampling_bound_at(z, zs.w, sc, delta)
+    ball = J.resampling_bound(z, pred, sc, (y, 0.0), delta)
+    assert ball.value <= rb.value + 1e-9  # the cell boxes contain the point's
+    runs = 1500
+    b = np.array([po.barrier(F.resample(zs, sc, rng, y=y), sc) for _ in range(runs)])
+    fails = int(np.sum(b < rb.value))
+    assert _clopper_pearson_upper(fails, runs) <= 0.05 or fails / runs <= delta, (fails, rb)
+    assert fails / runs <= delta
+
+
+def test_ball_value_below_every_points_value():
+    """The ball's value (cells, boxes) ≤ the pointwise value at every triggering y of it."""
+    sc = scenario(2, N=60, N0=30, fresh=0.1)
+    rng = np.random.default_rng(18)
+    z, pred = _adversarial(rng, sc, 60, 1.2)
+    c, R = pred.a[int(np.argmax(z.logw))], 0.15
+    ball = J.resampling_bound(z, pred, sc, (c, R), 0.01)
+    g = rng.standard_normal((150, 2))
+    Y = c + g / np.linalg.norm(g, axis=1)[:, None] * R * np.sqrt(rng.random((150, 1)))
+    trig = 0
+    for y in Y:
+        zs = po.update(z, pred, y, sc)
+        if F.effective_sample_size(zs) <= sc.observer.N0:
+            trig += 1
+            assert ball.value <= J.resampling_bound_at(z, zs.w, sc, 0.01).value + 1e-9
+    assert trig > 0 and ball.can_trigger
+
+
+def test_trigger_decided_on_the_cells_not_at_the_centre():
+    """A ball whose centre does not trigger but whose edge does: the bound must see the
+    triggering part (can_trigger True, a finite value)."""
+    sc = scenario(2, N=40, N0=10, fresh=0.1)
+    rng = np.random.default_rng(19)
+    for _ in range(60):
+        z, pred = _adversarial(rng, sc, 40, 0.2, spread=0.01)
+        c = np.zeros(2)
+        if F.effective_sample_size(po.update(z, pred, c, sc)) <= 10:
+            continue
+        R = 0.3
+        g = rng.standard_normal((400, 2))
+        Y = c + g / np.linalg.norm(g, axis=1)[:, None] * R
+        hit = [y for y in Y if F.effective_sample_size(po.update(z, pred, y, sc)) <= 10]
+        if hit:
+            ball = J.resampling_bound(z, pred, sc, (c, R), 0.01, max_cells=1)
+            assert ball.can_trigger and math.isfinite(ball.value)
+            return
+    pytest.skip("no crossing case found")
+
+
+def test_no_overflow_warning_on_wide_cells():
+    """Σ w² over a wide cell: the weight bracket's upper end capped at 1 (no exp overflow)."""
+    from pcbfopt.pcbf.tight import delta_r_over_ball
+
+    sc = scenario(2, N=40, N0=20, jitter=0.0)
+    rng = np.random.default_rng(20)
+    z, pred = _adversarial(rng, sc, 40, 3.0, spread=2.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        delta_r_over_ball(z, pred, sc, np.zeros(2), 8.0, max_cells=50)
+        J.resampling_bound(z, pred, sc, (np.zeros(2), 8.0), 0.01, max_cells=50)
+
+
+def test_bad_input():
+    sc = scenario()
+    rng = np.random.default_rng(21)
+    z, pred = _adversarial(rng, sc, 200, 1.0)
+    with pytest.raises(po.ParameterError, match="delta"):
+        J.resampling_bound(z, pred, sc, (np.zeros(2), 0.1), 1.5)
+    with pytest.raises(po.ParameterError, match="ball"):
+        J.resampling_bound(z, pred, sc, np.zeros(2), 0.01)
+    with pytest.raises(po.ParameterError, match="radius"):
+        J.resampling_bound(z, pred, sc, (np.zeros(2), -1.0), 0.01)
+    with pytest.raises(po.ParameterError, match="resampling_bound"):
+        J.resampling_bound_kind(sc.with_(privacy={"resampling_bound": "lemma2"}))
+    with pytest.raises(po.ParameterError, match="resampling_bound"):
+        sc.with_(privacy={"resampling_bound": "magic"})
+
+
+def test_setting_labels():
+    assert J.resampling_bound_kind(scenario()) == "jitter"
+    assert J.resampling_bound_kind(scenario(jitter=0.0)) == "systematic"
+    assert J.resampling_bound_kind(scenario(jitter=0.0, resampling="paper")) == "lemma2"
+    sc = scenario(jitter=0.0).with_(privacy={"resampling_bound": "jitter"})
+    assert J.resampling_bound_kind(sc) == "jitter"
