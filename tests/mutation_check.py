@@ -39,6 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 CHAIN = ["tests/test_certificate_chain.py"]
 DELTA_R = ["tests/test_certificates.py::test_Delta_r_matches_loop"]
+JIT = "tests/test_jitter.py"
 STEP_LEAST_MU = "tests/test_step.py::test_interpolation_family_least_mu_on_a_feasible_step"
 
 
@@ -123,6 +124,45 @@ MUTANTS = [
            "    if effective_sample_size(w) >= ob.N0:\n        return zs\n",
            tests=["tests/test_observer.py::test_no_resampling_when_neff_exceeds_N0_and_resampling_at_N0"],
            why="resampling triggered only when N_eff < N0 (SPEC §B: N_eff ≤ N0)"),
+    # the jittered resampling bound (pcbf.jitter): each caught by a component test
+    Mutant("jitter_drops_variance_term", "pcbfopt/pcbf/jitter.py",
+           "        tt = deviation_t(V, ell)\n", "        tt = deviation_t(0.0 * V, ell)\n",
+           tests=[JIT + "::test_assembly_written_out"],
+           why="the deviation without the copies' and fresh draws' variance"),
+    Mutant("jitter_drops_reflection_term", "pcbfopt/pcbf/jitter.py",
+           "    fx1 = np.minimum(1.0, g1 + pout + _SLACK)\n",
+           "    fx1 = np.minimum(1.0, g1 + 0.0 * pout + _SLACK)\n",
+           tests=[JIT + "::test_kernel_bounds_against_monte_carlo"],
+           why="f̃_x = G_x without P[out]: E f(v) alone is too small near the edge of Θ"),
+    Mutant("jitter_drops_fresh_part", "pcbfopt/pcbf/jitter.py",
+           "        fresh = parts.nf_hi * E_pi_gamma(nu, sc)\n",
+           "        fresh = 0.0 * parts.nf_hi * E_pi_gamma(nu, sc)\n",
+           tests=[JIT + "::test_assembly_written_out"],
+           why="the fresh particles' mean N_f E_π f left out"),
+    Mutant("jitter_f2_width_halved", "pcbfopt/pcbf/jitter.py",
+           "    g2 = (s2 / (s2 + sx * sx)) ** (n / 2) * np.exp(-d2 / (2 * s2 + 2 * sx * sx))"
+           "\n",
+           "    g2 = (0.5 * s2 / (0.5 * s2 + sx * sx)) ** (n / 2)"
+           " * np.exp(-d2 / (s2 + 2 * sx * sx))\n",
+           tests=[JIT + "::test_variance_is_halved_not_the_width"],
+           why="f² as the kernel with s → s/2 (width halved) instead of s/√2 (variance halved)"),
+    Mutant("jitter_f2_width_halved_r", "pcbfopt/pcbf/jitter.py",
+           "    fr2 = folded_kernel_mean(r, d.r_min, d.r_max, sr, rs / math.sqrt(2.0), th.r)\n",
+           "    fr2 = folded_kernel_mean(r, d.r_min, d.r_max, sr, rs / 2.0, th.r)\n",
+           tests=[JIT + "::test_kernel_bounds_against_monte_carlo"],
+           why="the r row's f² with s/2"),
+    Mutant("jitter_trigger_at_cell_centre", "pcbfopt/pcbf/jitter.py",
+           "    can = neff_lo <= N0  # some y of the cell may trigger\n"
+           "    must = neff_hi <= N0  # every y of it does\n",
+           "    w0 = np.exp(L0 - _lse(L0)[:, None])\n"
+           "    can = must = np.floor((1.0 + 1e-9) / (w0 * w0).sum(axis=1)) <= N0\n",
+           tests=[JIT + "::test_trigger_decided_on_the_cells_not_at_the_centre"],
+           why="the trigger decided at the cell's centre, not from the weight brackets"),
+    Mutant("jitter_bernstein_range_term", "pcbfopt/pcbf/jitter.py",
+           "    out = ell / 3.0 + np.sqrt(ell * ell / 9.0 + 2.0 * np.maximum(V, 0.0) * ell)\n",
+           "    out = np.sqrt(2.0 * np.maximum(V, 0.0) * ell)\n",
+           tests=[JIT + "::test_bernstein_t_solves_its_equation"],
+           why="Bernstein's t without its range term ℓ/3"),
 ]
 
 

@@ -131,6 +131,35 @@ def test_bernstein_t_solves_its_equation():
         assert t * t / (2 * (V + t / 3)) == pytest.approx(ell, rel=1e-12)
 
 
+def _bennett_brentq(V, ell):
+    from scipy.optimize import brentq
+
+    def g(t):
+        u = t / V
+        return V * ((1 + u) * math.log1p(u) - u) - ell
+
+    return brentq(g, 0.0, 10 * ell + 10 * math.sqrt(V * ell) + 1.0, xtol=1e-14, rtol=1e-14)
+
+
+def test_bennett_t_against_brentq():
+    for V, ell in ((1e-6, 4.6), (1e-3, 4.6), (0.5, 4.6), (3.0, 4.6), (250.0, 2.0), (9e3, 5.3)):
+        t = J.bennett_t(V, ell)
+        ref = _bennett_brentq(V, ell)
+        assert ref <= t <= ref * (1 + 1e-9) + 1e-12, (V, t, ref)
+        assert t <= J.bernstein_t(V, ell)
+
+
+def test_bennett_tail_against_monte_carlo():
+    """Sums of independent [0, 1] terms with tiny means (the regime that matters): the
+    frequency of Σ X ≥ E Σ X + t is ≤ e^{−ℓ}."""
+    rng = np.random.default_rng(23)
+    p = np.full(1000, 2e-3)  # Bernoulli terms: Var ≤ E X² = p
+    ell = math.log(100)
+    t = J.bennett_t(p.sum(), ell)
+    S = rng.binomial(1000, 2e-3, size=200_000)
+    assert np.mean(S >= p.sum() + t) <= 0.01
+
+
 def test_greedy_max_against_brute_force():
     rng = np.random.default_rng(15)
     for _ in range(40):
@@ -173,10 +202,13 @@ def test_fresh_count_is_the_observers(fresh):
 
 
 # --------------------------------------------------------------------------- whole bound
-def _adversarial(rng, sc, N, heavy, spread=0.05, clones=0):
+def _adversarial(rng, sc, N, heavy, spread=0.05, clones=0, far=False):
+    """``far``: every particle far from θ* (the fresh draws then decide b(z'))."""
     n = sc.n
     x, r, t = sc.domain.sample(rng, N)
-    near = rng.random(N) < 0.5
+    if far:
+        x = -0.5 * sc.task.x + 0.3 * rng.standard_normal((N, n))
+    near = (rng.random(N) < 0.5) & (not far)
     x[near] = sc.task.x + 0.7 * rng.standard_normal((near.sum(), n))
     r[near] = np.clip(sc.task.r + 0.3 * rng.standard_normal(near.sum()), sc.domain.r_min,
                       sc.domain.r_max)
@@ -203,16 +235,18 @@ def _clopper_pearson_upper(k, n, conf=0.99):
     dict(n=2, N=60, heavy=2.0, fresh=0.1, resampling="paper"),
     dict(n=2, N=60, heavy=2.0, fresh=0.1, kind="paper"),
     dict(n=2, N=60, heavy=2.0, fresh=0.1, kind="joint", jitter=1.0),
+    dict(n=2, N=200, heavy=2.0, fresh=0.5, far=True),  # the fresh draws decide b(z')
+    dict(n=2, N=400, heavy=0.3, fresh=0.05, N0=399),  # many copies: the deviation matters
 ])
 def test_whole_bound_against_the_observer(case):
     case = dict(case)
     n, N, heavy = case.pop("n"), case.pop("N"), case.pop("heavy")
-    clones, kind = case.pop("clones", 0), case.pop("kind", None)
+    clones, kind, far = case.pop("clones", 0), case.pop("kind", None), case.pop("far", False)
     sc = scenario(n, N=N, **case)
     if kind is not None:
         sc = sc.with_(privacy={"bound": kind})
     rng = np.random.default_rng(17)
-    z, pred = _adversarial(rng, sc, N, heavy, clones=clones)
+    z, pred = _adversarial(rng, sc, N, heavy, clones=clones, far=far)
     y = pred.a[int(np.argmax(z.logw))] + 0.02
     zs = po.update(z, pred, y, sc)
     assert F.effective_sample_size(zs) <= sc.observer.N0
@@ -301,3 +335,71 @@ def test_setting_labels():
     assert J.resampling_bound_kind(scenario(jitter=0.0, resampling="paper")) == "lemma2"
     sc = scenario(jitter=0.0).with_(privacy={"resampling_bound": "jitter"})
     assert J.resampling_bound_kind(sc) == "jitter"
+
+
+@pytest.mark.parametrize("kind", ["sound", "joint", "paper"])
+@pytest.mark.parametrize("fresh", [0.0, 0.2])
+def test_assembly_written_out(kind, fresh):
+    """The bound from its parts, written out here: the paper scheme's deterministic copies
+    c_a (the observer's ``paper_copies``, truncated to N − round(fresh N)), N_f = N − Σ c,
+    M = Σ c f̃ + N_f E_π f, V = Σ c f̃₂ + N_f E_π f², t Bennett's (V h(t/V) = ℓ, brentq), value =
+    C_f − log((M + t)/N) (the best f for "sound", Γ for "joint", the sum over x, r, t with
+    δ/3 each for "paper"). Systematic: the value is at most the one of the counts at any U."""
+    from pcbfopt.leakage.bounds import bounds_from_log_S
+    from pcbfopt.pcbf.lemma2 import E_pi_gamma
+
+    sc = scenario(2, N=80, N0=40, fresh=fresh, resampling="paper").with_(
+        privacy={"bound": kind})
+    rng = np.random.default_rng(22)
+    z, pred = _adversarial(rng, sc, 80, 1.5)
+    y = pred.a[int(np.argmax(z.logw))]
+    zs = po.update(z, pred, y, sc)
+    assert F.effective_sample_size(zs) <= 40
+    N = 80
+    idx, counts = F.paper_copies(zs.w, N)
+    keep = N - int(round(fresh * N))
+    c = np.zeros(N)
+    left = keep
+    for i, k in zip(idx, counts, strict=True):
+        c[i] += min(k, left)
+        left -= min(k, left)
+    Nf = N - c.sum()
+    kb = J.kernel_bounds(z.x, z.r, z.t, sc)
+    C = bounds_from_log_S({"x": 0.0, "r": 0.0, "t": 0.0, "joint": 0.0}, 2, sc.observer.sigma_x)
+    delta = 0.01
+
+    def U(row, nu, ell):
+        M = c @ kb.f1[row] + Nf * E_pi_gamma(nu, sc)
+        V = c @ kb.f2[row] + Nf * J.E_pi_square(nu, sc)
+        t = _bennett_brentq(V, ell)
+        return min((M + t) / N, 1.0)
+
+    rows = {"x": 0, "r": 1, "t": 2, "joint": 3}
+    if kind == "paper":
+        want = C["paper"] - sum(math.log(U(rows[nu], nu, math.log(3 / delta)))
+                                for nu in ("x", "r", "t"))
+    elif kind == "joint":
+        want = C["joint"] - math.log(U(3, "joint", math.log(1 / delta)))
+    else:
+        want = max(C[nu] - math.log(U(rows[nu], nu, math.log(1 / delta))) for nu in rows)
+    got = J.resampling_bound_at(z, zs.w, sc, delta).value
+    assert got <= want + 1e-9 and got == pytest.approx(want, rel=1e-7, abs=1e-7)
+
+    # systematic: the boxes hold every U's counts, so the value is ≤ each U's own value
+    ss = sc.with_(observer={"resampling": "systematic"})
+    got_s = J.resampling_bound_at(z, zs.w, ss, delta).value
+    M_k = N - int(round(fresh * N))
+    cw = np.cumsum(zs.w)
+    cw /= cw[-1]
+    for Uo in np.linspace(0.0, 1.0, 41)[:-1]:
+        anc = np.minimum(np.searchsorted(cw, (Uo + np.arange(M_k)) / M_k, side="right"), N - 1)
+        c = np.bincount(anc, minlength=N).astype(float)
+        Nf = N - M_k
+        if kind == "joint":
+            own = C["joint"] - math.log(U(3, "joint", math.log(1 / delta)))
+        elif kind == "sound":
+            own = max(C[nu] - math.log(U(rows[nu], nu, math.log(1 / delta))) for nu in rows)
+        else:
+            own = C["paper"] - sum(math.log(U(rows[nu], nu, math.log(3 / delta)))
+                                   for nu in ("x", "r", "t"))
+        assert got_s <= own + 1e-9

@@ -306,11 +306,17 @@ def test_certificates_certify_systematic_and_not_jitter() -> None:
         assert d.N_prime == round(obs["fresh"] * 100)
     for obs in ({"jitter": 0.1}, {"jitter": 0.1, "fresh": 0.05}):
         sc, z, pred, x, t = resampling_state(5, N=100, **obs)
-        d = pcbf_step.certificates(z, pred, sc, x, t)
+        # resampling_bound "none": the jittered drop left uncertified, as Lemma 2 leaves it
+        none = sc.with_(privacy={"resampling_bound": "none"})
+        d = pcbf_step.certificates(z, pred, none, x, t)
         assert d.resampling_triggered and d.Delta_r is None and d.Delta_tot is None
         assert "Delta_r_uncertified" in d.reasons
-        dr = lemma2.Delta_r(z, pred, sc, np.asarray(d.y0))
-        assert dr.value is None and "jitter" in dr.reason
+        dr = lemma2.Delta_r(z, pred, none, np.asarray(d.y0))
+        assert dr.value is None and "none" in dr.reason
+        # default: the jittered bound (pcbf.jitter) at z♯(y0)
+        d = pcbf_step.certificates(z, pred, sc, x, t)
+        assert d.resampling_bound == "jitter" and math.isfinite(d.Delta_r)
+        assert "Delta_r_uncertified" not in d.reasons
 
 
 def test_step_program_no_longer_short_circuits_systematic() -> None:
@@ -321,7 +327,11 @@ def test_step_program_no_longer_short_circuits_systematic() -> None:
     assert c.resampling_triggered and c.Delta_r is not None
     sol = solve_step(z, pred, sc, x, t, certs=c, options={"privacy": "linearised"})
     assert "Delta_r_uncertified" not in (sol.backend_status or "")
-    scj = sc.with_(observer={"jitter": 0.1})
+    scj = sc.with_(observer={"jitter": 0.1}, privacy={"resampling_bound": "none"})
     cj = pcbf_step.certificates(z, pred, scj, x, t)
     solj = solve_step(z, pred, scj, x, t, certs=cj, options={"privacy": "linearised"})
     assert "Delta_r_uncertified" in solj.backend_status
+    scj = sc.with_(observer={"jitter": 0.1})
+    cj = pcbf_step.certificates(z, pred, scj, x, t)
+    solj = solve_step(z, pred, scj, x, t, certs=cj, options={"privacy": "linearised"})
+    assert "Delta_r_uncertified" not in (solj.backend_status or "")

@@ -257,9 +257,11 @@ def test_computes_certificates_when_not_given():
 
 
 def test_jittered_resampling_is_uncertified():
-    """Jitter: a triggered Δ_r has no certificate, so no radius (reason given)."""
+    """Jitter with resampling_bound "none": a triggered Δ_r has no certificate, so no radius
+    (reason given); by default the jittered bound (pcbf.jitter) gives one, and says so."""
     rng = np.random.default_rng(4)
-    sc = scenario(2, N=30, resampling="systematic", jitter=0.05)
+    sc0 = scenario(2, N=30, resampling="systematic", jitter=0.05)
+    sc = sc0.with_(privacy={"resampling_bound": "none"})
     z, pred = random_case(rng, sc, 30, 0.3)
     z = po.Belief(z.x, z.r, z.t, z.xhat, z.P, 8.0 * z.logw)  # N_eff ≪ N0: triggers
     certs = po.certificates(z, pred, sc, np.zeros(2), 1.0)
@@ -268,6 +270,8 @@ def test_jittered_resampling_is_uncertified():
                     certs=certs, delta_r="y0")
     assert tb.radius is None and tb.evaluations == 0
     assert tb.reason.startswith("Delta_r_uncertified")
+    certs = po.certificates(z, pred, sc0, np.zeros(2), 1.0)
+    assert certs.Delta_r is not None and certs.resampling_bound == "jitter"
 
 
 # --------------------------------------------------------------------------- bad input
@@ -377,9 +381,15 @@ def test_delta_r_over_ball_jitter_uncertified_when_it_can_trigger():
     z, pred = _near_trigger_case(rng, sc, 30, 0.2, 8.0)
     d = delta_r_over_ball(z, pred, sc, np.zeros(2), 0.2)
     assert d.value is None and d.can_trigger and d.reason.startswith("Delta_r_uncertified")
-    tb = tight_ball(z, pred, sc, np.zeros(2), 0.0, centre=np.zeros(2), level=-50.0,
+    none = sc.with_(privacy={"resampling_bound": "none"})
+    tb = tight_ball(z, pred, none, np.zeros(2), 0.0, centre=np.zeros(2), level=-50.0,
                     rho_max=0.2)
     assert tb.radius is None and tb.reason.startswith("Delta_r_uncertified")
+    # the jittered bound (default): b(z') ≥ min(L, J) ≥ a level far below
+    tb = tight_ball(z, pred, sc, np.zeros(2), 0.0, centre=np.zeros(2), level=-50.0,
+                    rho_max=0.2)
+    assert tb.radius == 0.2 and tb.resampling_bound == "jitter"
+    assert tb.resampling is not None and tb.resampling.value >= -50.0
 
 
 @settings(max_examples=8, derandomize=True, deadline=None)

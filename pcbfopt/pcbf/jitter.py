@@ -14,10 +14,13 @@ fresh draws θ ~ π) can be bounded with probability:
    f² being the same kernel with s → s/√2; for x, f̃ = min(1, G + P[out]) (valid for any map
    that is the identity on Θ, f ≤ 1), P[out] = P[‖x + σε‖ > R] exact for n = 3 and bounded for
    n = 2; for r and t the exact folded (reflected) density; Γ = Π_ν γ_ν exactly factorises.
-2. Bernstein's inequality over the N independent terms (copies and fresh particles):
+2. Bennett's inequality over the N independent terms (copies and fresh particles):
    P[N S_f(z') ≥ M_f + t] ≤ δ with M_f = Σ_i c_i f̃(θ_i) + N_f E_π[f], V_f = Σ_i c_i f̃₂(θ_i) +
-   N_f E_π[f²] and t = ℓ/3 + sqrt(ℓ²/9 + 2 V_f ℓ), ℓ = log(1/δ) (Bernstein: P[Σ(X − EX) ≥ t] ≤
-   exp(−t²/(2(Σ Var X + t/3))) for X ≤ EX + 1, and Var X ≤ E X²).
+   N_f E_π[f²] and t the least t with V_f h(t/V_f) ≥ ℓ, h(u) = (1 + u) log(1 + u) − u,
+   ℓ = log(1/δ) (Bennett: P[Σ(X − EX) ≥ t] ≤ exp(−V h(t/V)) for X ≤ EX + 1, Σ Var X ≤ V, and
+   Var X ≤ E X²). It is never above Bernstein's t = ℓ/3 + sqrt(ℓ²/9 + 2 V_f ℓ) (derived from it)
+   and much below where V_f is small: Bernstein's range term alone, 2ℓ/3 ≈ 3.1 for δ = 0.01,
+   caps the certified b(z') near C − log(3.1/N) however far the copies are from θ*.
 3. the counts c_i: for every offset U of systematic resampling they lie in the integer boxes
    [⌊N_k w_i⌋, ⌈N_k w_i⌉] (:func:`pcbfopt.pcbf.lemma2.systematic_count_bounds`), Σ c_i = N_k,
    and over a cell of y the boxes widen with the cell's weight intervals; M_f and V_f are each
@@ -57,8 +60,8 @@ if TYPE_CHECKING:
 
 __all__ = [
     "JitterKernels", "ResamplingBound", "kernel_bounds", "p_out_ball", "folded_kernel_mean",
-    "E_pi_square", "bernstein_t", "greedy_max", "resampling_bound", "resampling_bound_at",
-    "RESAMPLING_BOUNDS", "resampling_bound_kind",
+    "E_pi_square", "bernstein_t", "bennett_t", "deviation_t", "greedy_max",
+    "resampling_bound", "resampling_bound_at", "RESAMPLING_BOUNDS", "resampling_bound_kind",
 ]
 
 #: The resampling bounds a report can name: no resampling can trigger ("none"), Lemma 2 for the
@@ -233,6 +236,38 @@ def bernstein_t(V: np.ndarray | float, ell: float) -> np.ndarray | float:
     return float(out) if out.ndim == 0 else out
 
 
+def _bennett_h(u: np.ndarray) -> np.ndarray:
+    """h(u) = (1 + u) log(1 + u) − u, u ≥ 0."""
+    return (1.0 + u) * np.log1p(u) - u
+
+
+def bennett_t(V: np.ndarray | float, ell: float) -> np.ndarray | float:
+    """The least t with V h(t/V) ≥ ℓ, h(u) = (1 + u) log(1 + u) − u (Bennett's inequality:
+    P[Σ(X − EX) ≥ t] ≤ exp(−V h(t/V)) for independent X with X − EX ≤ 1 and Σ Var X ≤ V).
+
+    Never above :func:`bernstein_t` (h(u) ≥ u²/(2(1 + u/3)), which is how Bernstein's form is
+    derived from Bennett's), and far below it when V is small (the copies far from θ*): there
+    Bernstein's range term ℓ/3 caps b(z') at about C − log(2ℓ/(3N)). Bisection on
+    [0, bernstein_t], 80 halvings; the upper end is returned (V h(t/V) ≥ ℓ holds there).
+    """
+    Va = np.maximum(np.asarray(V, dtype=np.float64), 1e-300)
+    hi = np.asarray(bernstein_t(Va, ell), dtype=np.float64)
+    lo = np.zeros_like(hi)
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        ok = Va * _bennett_h(mid / Va) >= ell
+        hi = np.where(ok, mid, hi)
+        lo = np.where(ok, lo, mid)
+    out = np.minimum(hi * (1.0 + 1e-12), np.asarray(bernstein_t(Va, ell)))
+    return float(out) if out.ndim == 0 else out
+
+
+def deviation_t(V: np.ndarray | float, ell: float) -> np.ndarray | float:
+    """The deviation term of step 2: Bennett's t (:func:`bennett_t`), ≤ Bernstein's
+    t = ℓ/3 + sqrt(ℓ²/9 + 2Vℓ); both hold with probability ≥ 1 − e^{−ℓ}."""
+    return bennett_t(V, ell)
+
+
 # ============================================================================ 3. counts
 def greedy_max(floors: np.ndarray, extra: np.ndarray, units: np.ndarray,
                v: np.ndarray) -> np.ndarray:
@@ -310,7 +345,7 @@ def _bound_from_counts(parts: _Parts, jk: JitterKernels, N: int, sc: Scenario, k
 
         fresh = parts.nf_hi * E_pi_gamma(nu, sc)
         V = var_c + parts.nf_hi * E_pi_square(nu, sc)
-        tt = bernstein_t(V, ell)
+        tt = deviation_t(V, ell)
         U = np.minimum((mean_c + fresh + tt) / N, 1.0)
         C = Cs["paper"] if comb == "sum" else Cs[nu]
         vals.append((C if comb != "sum" else 0.0) - np.log(U))
@@ -405,8 +440,8 @@ def _cell_parts(wc, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario):
     sw2_lo = (wlo * wlo).sum(axis=1)
     neff_lo = np.floor((1.0 + 1e-9) / sw2_hi)
     neff_hi = np.floor((1.0 + 1e-9) / np.maximum(sw2_lo, 1e-300))
-    can = neff_lo <= N0
-    must = neff_hi <= N0
+    can = neff_lo <= N0  # some y of the cell may trigger
+    must = neff_hi <= N0  # every y of it does
     F = _fresh_count(sc, N)
     Mk = N - F
     K = L0.shape[0]

@@ -1,0 +1,131 @@
+"""tight against the robust observer (systematic + jitter 0.1), before and after the jittered
+resampling bound (pcbf.jitter): the fraction of the privacy agent's steps certified.
+
+The privacy agent (the demo's: objective "privacy", the scenario's linearised constraint,
+fallback to tracking) runs at α against the robust observer; at every ``--every``-th state of
+its run, with the same α, tight_ball (centre ȳ, as bench_modes.py) is certified when its radius
+reaches the envelope ball (radius ≥ ‖ȳ − x_q‖ − env_r, env_r ≥ 0). "before":
+``resampling_bound = "none"`` (the drop uncertified wherever resampling can trigger — what tight
+did under jitter); "after": the default ("auto" = "jitter"). Also the linearised program's
+Δ_r (finite = its level now has a resampling bound) and whether the step program is feasible.
+
+Run: ``python benchmarks/bench_jitter.py [--seeds 0] [--every 4] [--alphas 0.2 0.5 0.8]``;
+rows appended to ``jitter_results.csv``, a summary printed and written to
+``jitter_report.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pcbfopt.scenario import Scenario
+
+HERE = Path(__file__).resolve().parent
+COLUMNS = ["alpha", "seed", "k", "t", "b", "can_trigger_y0", "tight_before", "tight_after",
+           "radius_after", "J_after", "Delta_r_linearised", "linearised_feasible",
+           "seconds_after"]
+
+
+def state_row(z, pred, sc, x, t, alpha: float) -> dict:
+    from pcbfopt.pcbf.tight import tight_ball
+    from pcbfopt.program.builder import step_data
+    from pcbfopt.program.solve import solve_data
+
+    d = step_data(z, pred, sc, x, t, mode="sound", privacy="certified", budget="alpha",
+                  alpha=alpha)
+    dist = float(np.linalg.norm(d.ybar - d.xq))
+    need = max(0.0, dist - d.env_r)
+    env_ok = d.env_r >= 0
+    level = alpha * d.b
+    out = {"b": d.b, "can_trigger_y0": int(bool(d.certs.resampling_triggered))}
+    for label, setting in (("before", "none"), ("after", "auto")):
+        s2 = sc.with_(privacy={"resampling_bound": setting})
+        t0 = time.perf_counter()
+        tb = tight_ball(z, pred, s2, x, t, centre=d.ybar, level=level,
+                        rho_max=dist + max(d.env_r, 0.0))
+        out[f"tight_{label}"] = int(env_ok and tb.radius is not None and tb.radius >= need - 1e-12)
+        if label == "after":
+            out["seconds_after"] = time.perf_counter() - t0
+            out["radius_after"] = tb.radius
+            out["J_after"] = None if tb.resampling is None else tb.resampling.value
+    dl = step_data(z, pred, sc, x, t, privacy="linearised", alpha=alpha)
+    out["Delta_r_linearised"] = dl.Delta_r
+    out["linearised_feasible"] = int(solve_data(dl, sc.solver.backend).status == "optimal")
+    return out
+
+
+def run(alpha: float, seed: int, every: int) -> list[dict]:
+    from pcbfopt.experiments.demo import agent_scenario
+    from pcbfopt.experiments.simulate import simulate
+    from pcbfopt.observer.filter import predict
+
+    base = Scenario.default().with_(privacy={"alpha": alpha})
+    sca, ctl = agent_scenario(base, "privacy")
+    K = int(round(sca.horizon / sca.dt))
+    res = simulate(sca, controller=ctl, seed=seed, observer="robust", exact_kl_every=0,
+                   snapshot_times=[k * sca.dt for k in range(0, K, every)])
+    X = res.vector("x")
+    rng = np.random.default_rng(seed)
+    rows = []
+    for tk, z in res.snapshots:
+        k = int(round(tk / sca.dt))
+        pred = predict(z, res.scenario, rng)
+        r = {"alpha": alpha, "seed": seed, "k": k, "t": float(tk)}
+        r.update(state_row(z, pred, res.scenario, X[k].copy(), float(tk), alpha))
+        rows.append(r)
+        print(r, flush=True)
+    return rows
+
+
+def summary(rows: list[dict]) -> str:
+    lines = ["| α | steps | tight before | tight after | linearised Δ_r finite | "
+             "linearised feasible |", "|---|---|---|---|---|---|"]
+    for a in sorted({float(r["alpha"]) for r in rows}):
+        rs = [r for r in rows if float(r["alpha"]) == a]
+        n = len(rs)
+
+        def pct(key, rs=rs, n=n):
+            return f"{100.0 * sum(int(r[key]) for r in rs) / n:.0f} %"
+
+        fin = sum(r["Delta_r_linearised"] not in (None, "", "None") for r in rs)
+        lines.append(f"| {a:g} | {n} | {pct('tight_before')} | {pct('tight_after')} | "
+                     f"{100.0 * fin / n:.0f} % | {pct('linearised_feasible')} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--every", type=int, default=4)
+    ap.add_argument("--alphas", type=float, nargs="+", default=[0.2, 0.5, 0.8])
+    ap.add_argument("--out", default=str(HERE))
+    a = ap.parse_args(argv)
+    path = Path(a.out) / "jitter_results.csv"
+    rows = []
+    for alpha in a.alphas:
+        for seed in a.seeds:
+            new = run(alpha, seed, a.every)
+            rows += new
+            exists = path.exists()
+            with path.open("a", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=COLUMNS + [], extrasaction="ignore")
+                if not exists:
+                    w.writeheader()
+                w.writerows(new)
+    text = summary(rows)
+    print(text)
+    (Path(a.out) / "jitter_report.md").write_text(
+        "# tight against the robust observer, before/after the jittered resampling bound\n\n"
+        f"Generated by `python benchmarks/bench_jitter.py --seeds {' '.join(map(str, a.seeds))} "
+        f"--every {a.every}` (default scenario, δ1 = δ2 = 0.01; the privacy agent's own runs "
+        "against systematic resampling + jitter 0.1).\n\n" + text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
