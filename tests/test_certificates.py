@@ -395,8 +395,11 @@ def test_Delta_r_zero_without_resampling_and_none_for_jittered_schemes() -> None
     assert not dr.triggered and dr.value == 0.0
     for obs in ({"jitter": 0.1}, {"resampling": "systematic", "jitter": 0.1}):
         sc, z, pred, x, t = make_state(N=80, N0=80, seed=0, **obs)
-        dr = lemma2.Delta_r(z, pred, sc, x, mode="sound")
-        assert dr.triggered and dr.value is None and "jitter" in dr.reason
+        dr = lemma2.Delta_r(z, pred, sc.with_(privacy={"resampling_bound": "none"}), x,
+                            mode="sound")
+        assert dr.triggered and dr.value is None and "none" in dr.reason
+        dr = lemma2.Delta_r(z, pred, sc, x, mode="sound")  # default: the jittered bound
+        assert dr.triggered and dr.value >= 0.0 and dr.resampling_bound == "jitter"
     # systematic without jitter is certified (tests/test_systematic_lemma2.py checks the value)
     for mode in ("sound", "paper"):
         sc, z, pred, x, t = make_state(N=80, N0=80, seed=0, resampling="systematic")
@@ -916,7 +919,8 @@ def test_feasibility_reasons() -> None:
     assert "barrier_below_beta" in d4.reasons
     # Lemma 2 does not apply to jittered resampling; it does to systematic without jitter
     sc5, z5, pred5, x5, t5 = make_state(N0=120, resampling="systematic", jitter=0.1)
-    d5 = pcbf_step.certificates(z5, pred5, sc5, x5, t5)
+    sc5n = sc5.with_(privacy={"resampling_bound": "none"})  # (default: pcbf.jitter's bound)
+    d5 = pcbf_step.certificates(z5, pred5, sc5n, x5, t5)
     assert d5.resampling_triggered
     assert "Delta_r_uncertified" in d5.reasons and d5.Delta_r is None
     assert d5.Delta_tot is None

@@ -280,7 +280,8 @@ def test_uncertified_delta_r_is_infeasible():
     # systematic resampling with jitter triggers at z♯(y0) (N0 = N): Lemma 2 gives no Δ_r
     # (without jitter it is certified since the systematic Lemma 2)
     sc, z, pred, x, t = make_step(3, N=20, N0=20)
-    sc = sc.with_(observer={"resampling": "systematic", "jitter": 0.1})
+    sc = sc.with_(observer={"resampling": "systematic", "jitter": 0.1},
+                  privacy={"resampling_bound": "none"})  # default: pcbf.jitter's bound
     c = certificates(z, pred, sc, x=x, t=t)
     assert c.resampling_triggered and c.Delta_r is None
     for priv in ("certified", "linearised"):
