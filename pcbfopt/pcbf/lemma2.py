@@ -491,10 +491,13 @@ def Delta_r(
     kind the three marginals with δ2/3 each, as above. Mode paper has no printed Lemma 2 for this
     scheme: the same valid construction for the barrier's kind (the paper kind by default).
 
-    ``jitter > 0``: a triggered Δ_r is None (reason given). The jittered copy θ_i + σξ, reflected
-    into Θ, can land closer to θ* than θ_i (f can rise from ≈ 0 to 1), the reflection folds the
-    Gaussian into a non-Gaussian law on Θ, and E[f] after jitter has no closed form; a
-    deterministic A_max would be M (all copies at θ*), which certifies nothing.
+    ``jitter > 0`` (or ``privacy.resampling_bound = "jitter"``): Lemma 2's copies are not exact
+    (the jittered copy θ_i + σξ, reflected into Θ, can land closer to θ* than θ_i), so the
+    bound of :mod:`pcbfopt.pcbf.jitter` applies instead: b(z') ≥ J with probability ≥ 1 − δ2
+    over the jitter and the fresh draws, J from closed-form kernel bounds, Bennett's inequality
+    and the count boxes of every offset; Δ_r = max(0, b♯(y0) − J), ``resampling_bound``
+    "jitter" and the parts in ``jitter``. ``resampling_bound = "none"``: a triggered Δ_r is None
+    (reason given).
     """
     _check_zp(z, pred, sc)
     mode = _check_mode(sc, mode)

@@ -6,6 +6,8 @@ L the guaranteed lower bound of :func:`pcbfopt.pcbf.certify.certify_ball`, level
 y ∈ B(p(u), e) ⊆ B(c, ρ_tight + e) with probability ≥ 1 − δ1, so b(z♯) ≥ L ≥ level + Δ_r, and
 b(z') ≥ b(z♯) − Δ_r with probability ≥ 1 − δ2 (Lemma 2): b(z') ≥ level with probability
 ≥ 1 − δ_f. Rigorous wherever Δ_r is certified (paper resampling; systematic without jitter).
+With jitter (:mod:`pcbfopt.pcbf.jitter`): b(z') ≥ min(L, J), J the jittered bound over the cells
+of the ball where the resampling can trigger, so the radius qualifies when both reach the level.
 Δ_r is, by default, the worst case over the ball (:func:`delta_r_over_ball`, SPEC §I: the
 statement is then unconditional); ``delta_r="y0"`` takes the Certificates' Δ_r at z♯(y0)
 (SPEC §D), a statement conditional on y0.
