@@ -403,3 +403,27 @@ def test_assembly_written_out(kind, fresh):
             own = C["paper"] - sum(math.log(U(rows[nu], nu, math.log(3 / delta)))
                                    for nu in ("x", "r", "t"))
         assert got_s <= own + 1e-9
+
+
+def test_certify_resampled_against_the_observer():
+    """One step's certificate after the resampling: the frequency of b(z') below it over the
+    observer's whole step (y in the noise ball by the scenario's own noise, d uniform)."""
+    sc = scenario(2, N=100, N0=50, fresh=0.05)
+    rng = np.random.default_rng(24)
+    z, pred = _adversarial(rng, sc, 100, 1.5)
+    x = pred.a[int(np.argmax(z.logw))] - 0.05
+    u = np.zeros(2)
+    rc = J.certify_resampled(z, pred, sc, x, 0.0, u)
+    assert rc.resampling_bound == "jitter" and rc.lower_bound is not None
+    assert rc.lower_bound <= rc.sharp.lower_bound
+    runs, fails = 600, 0
+    for _ in range(runs):
+        d = sc.dbar * rng.standard_normal(2)
+        d *= min(1.0, sc.dbar / max(np.linalg.norm(d), 1e-300)) * rng.random() ** 0.5
+        y = x + sc.dt * (u + d) + rng.multivariate_normal(np.zeros(2), sc.Delta)
+        zs = po.update(z, pred, y, sc)
+        fails += po.barrier(F.resample(zs, sc, rng, y=y), sc) < rc.lower_bound
+    assert fails / runs <= rc.delta_f
+    none = J.certify_resampled(z, pred, sc.with_(privacy={"resampling_bound": "none"}), x, 0.0,
+                               u)
+    assert none.lower_bound is None and "none" in none.reason
