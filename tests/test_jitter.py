@@ -236,6 +236,7 @@ def _clopper_pearson_upper(k, n, conf=0.99):
     dict(n=2, N=60, heavy=2.0, fresh=0.1, kind="paper"),
     dict(n=2, N=60, heavy=2.0, fresh=0.1, kind="joint", jitter=1.0),
     dict(n=2, N=200, heavy=2.0, fresh=0.5, far=True),  # the fresh draws decide b(z')
+    dict(n=2, N=200, heavy=2.0, fresh=0.0, far=True, jitter=0.3),  # tiny mean: Markov's regime
     dict(n=2, N=400, heavy=0.3, fresh=0.05, N0=399),  # many copies: the deviation matters
 ])
 def test_whole_bound_against_the_observer(case):
@@ -342,7 +343,8 @@ def test_setting_labels():
 def test_assembly_written_out(kind, fresh):
     """The bound from its parts, written out here: the paper scheme's deterministic copies
     c_a (the observer's ``paper_copies``, truncated to N − round(fresh N)), N_f = N − Σ c,
-    M = Σ c f̃ + N_f E_π f, V = Σ c f̃₂ + N_f E_π f², t Bennett's (V h(t/V) = ℓ, brentq), value =
+    M = Σ c f̃ + N_f E_π f, V = Σ c f̃₂ + N_f E_π f², t = min(Bennett's (V h(t/V) = ℓ, by
+    brentq), Markov's M(e^ℓ − 1)), value =
     C_f − log((M + t)/N) (the best f for "sound", Γ for "joint", the sum over x, r, t with
     δ/3 each for "paper"). Systematic: the value is at most the one of the counts at any U."""
     from pcbfopt.leakage.bounds import bounds_from_log_S
@@ -371,7 +373,7 @@ def test_assembly_written_out(kind, fresh):
     def U(row, nu, ell):
         M = c @ kb.f1[row] + Nf * E_pi_gamma(nu, sc)
         V = c @ kb.f2[row] + Nf * J.E_pi_square(nu, sc)
-        t = _bennett_brentq(V, ell)
+        t = min(_bennett_brentq(V, ell), M * (math.exp(ell) - 1.0))  # Bennett or Markov
         return min((M + t) / N, 1.0)
 
     rows = {"x": 0, "r": 1, "t": 2, "joint": 3}

@@ -20,7 +20,10 @@ fresh draws θ ~ π) can be bounded with probability:
    ℓ = log(1/δ) (Bennett: P[Σ(X − EX) ≥ t] ≤ exp(−V h(t/V)) for X ≤ EX + 1, Σ Var X ≤ V, and
    Var X ≤ E X²). It is never above Bernstein's t = ℓ/3 + sqrt(ℓ²/9 + 2 V_f ℓ) (derived from it)
    and much below where V_f is small: Bernstein's range term alone, 2ℓ/3 ≈ 3.1 for δ = 0.01,
-   caps the certified b(z') near C − log(3.1/N) however far the copies are from θ*.
+   caps the certified b(z') near C − log(3.1/N) however far the copies are from θ*. Where the
+   mean itself is far below one count, Markov's P[N S_f ≥ M_f/δ] ≤ δ is tighter still (any
+   bound valid at level δ may be taken, the choice being made before the draws):
+   t = min(t_Bennett, M_f (e^ℓ − 1)).
 3. the counts c_i: for every offset U of systematic resampling they lie in the integer boxes
    [⌊N_k w_i⌋, ⌈N_k w_i⌉] (:func:`pcbfopt.pcbf.lemma2.systematic_count_bounds`), Σ c_i = N_k,
    and over a cell of y the boxes widen with the cell's weight intervals; M_f and V_f are each
@@ -347,6 +350,8 @@ def _bound_from_counts(parts: _Parts, jk: JitterKernels, N: int, sc: Scenario, k
         fresh = parts.nf_hi * E_pi_gamma(nu, sc)
         V = var_c + parts.nf_hi * E_pi_square(nu, sc)
         tt = deviation_t(V, ell)
+        # Markov, P[N S ≥ M e^ℓ] ≤ e^{−ℓ}, is the tighter where the mean is far below one count
+        tt = np.minimum(tt, (mean_c + fresh) * math.expm1(ell))
         U = np.minimum((mean_c + fresh + tt) / N, 1.0)
         C = Cs["paper"] if comb == "sum" else Cs[nu]
         vals.append((C if comb != "sum" else 0.0) - np.log(U))
