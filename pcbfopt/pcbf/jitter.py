@@ -48,7 +48,7 @@ from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.special import erf, ndtr
+from scipy.special import ndtr
 
 from pcbfopt.errors import ParameterError
 from pcbfopt.leakage.bounds import bounds_from_log_S, log_kernel_matrix
@@ -73,7 +73,8 @@ __all__ = [
 #: ("systematic"), the bound of this module ("jitter").
 RESAMPLING_BOUNDS = ("none", "lemma2", "systematic", "jitter")
 _TERM_ORDER = ("joint", "x", "r", "t")  # ties as in the sound bound
-_SLACK = 1e-12  # absolute slack added to every kernel bound (rounding of the closed forms)
+_SLACK = 1e-9  # relative slack on every kernel bound (rounding of the closed forms; relative,
+#               not absolute: an absolute 1e-12 per copy alone capped the certifiable b(z') near 22)
 _WREL = 1e-9  # relative widening of the cells' weight brackets (as tight's)
 
 
@@ -143,9 +144,16 @@ def folded_kernel_mean(m: np.ndarray, lo: float, hi: float, sigma: float, s: flo
                                                         / (2.0 * tau + 2.0 * sigma * sigma))
     sp = math.sqrt(tau * sigma * sigma / (tau + sigma * sigma))
     mu = (tau * imgs + sigma * sigma * star) / (tau + sigma * sigma)
-    mass = 0.5 * (erf((hi - mu) / (math.sqrt(2.0) * sp)) - erf((lo - mu) / (math.sqrt(2.0) * sp)))
+    mass = _normal_mass((lo - mu) / sp, (hi - mu) / sp)
     tail = ndtr((lo - 2.0 * K * L - m) / sigma) + ndtr((m - lo - 2.0 * (K + 1) * L) / sigma)
-    return np.minimum(1.0, (G * np.maximum(mass, 0.0)).sum(axis=1) + tail + _SLACK)
+    return np.minimum(1.0, ((G * mass).sum(axis=1) + tail) * (1.0 + _SLACK))
+
+
+def _normal_mass(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Φ(b) − Φ(a), b ≥ a, without cancellation in either tail (relative accuracy)."""
+    right = ndtr(-a) - ndtr(-b)  # both in the upper tail
+    left = ndtr(b) - ndtr(a)
+    return np.maximum(np.where(a >= 0.0, right, left), 0.0)
 
 
 @dataclass(frozen=True)
@@ -188,8 +196,8 @@ def kernel_bounds(x: np.ndarray, r: np.ndarray, t: np.ndarray, sc: Scenario,
     g1 = (2 * s2 / (2 * s2 + sx * sx)) ** (n / 2) * np.exp(-d2 / (4 * s2 + 2 * sx * sx))
     g2 = (s2 / (s2 + sx * sx)) ** (n / 2) * np.exp(-d2 / (2 * s2 + 2 * sx * sx))
     pout = p_out_ball(np.linalg.norm(x, axis=1) / sx, d.R / sx, n)
-    fx1 = np.minimum(1.0, g1 + pout + _SLACK)
-    fx2 = np.minimum(1.0, g2 + pout + _SLACK)
+    fx1 = np.minimum(1.0, (g1 + pout) * (1.0 + _SLACK))
+    fx2 = np.minimum(1.0, (g2 + pout) * (1.0 + _SLACK))
     rs = ob.sigma_r
     ts = ob.sigma_t
     fr1 = folded_kernel_mean(r, d.r_min, d.r_max, sr, rs, th.r)
