@@ -160,6 +160,9 @@ class Certificates:
     epsilon: float | None
     b_sharp: float | None = None
     grad_b_sharp: list[float] | None = None
+    #: which bound gave Delta_r: "none" (no resampling at z♯(y0)), "lemma2", "systematic",
+    #: "jitter" (the jittered bound of pcbf.jitter at z♯(y0): Δ_r = b♯(y0) − its value)
+    resampling_bound: str = "none"
 
     def to_dict(self) -> dict:
         """The fields as a dict with SPEC §G's keys (lists copied: the dict is the caller's)."""
@@ -178,6 +181,10 @@ def _vec(v) -> list | None:
     if v is None:
         return None
     return [_num(a) for a in np.asarray(v, dtype=np.float64).ravel()]
+
+
+#: Relative rounding margin added to ψ in mode sound (so to every Δ_b = c_B(ψ + G)).
+_PSI_ROUND = 1e-11
 
 
 def certificates(
@@ -303,6 +310,11 @@ def certificates(
     H = float(bounds[kind])
     b = H - pv.gamma
     ps = max(abs(st.log_r_max), abs(st.log_r_min))
+    if mode == "sound":
+        # rounding margin (as certify's): b(z♯) and b(z) are computed along different paths and
+        # differ by ~1e-14 where Δ_b = 0 in exact arithmetic; ψ carries it into every Δ_b, A1,
+        # ρ_priv and program built from these certificates
+        ps += _PSI_ROUND * (1.0 + abs(b) + ps)
     if mode == "paper":
         Lval = L_paper(sc.Delta, D)
         G = Increment(Lval, 0.0)
@@ -411,6 +423,7 @@ def certificates(
         resampling_triggered=bool(dr.triggered),
         N_prime=dr.N_prime,
         Delta_r_term=dr.term,
+        resampling_bound=dr.resampling_bound,
         epsilon=_num(dr.epsilon),
         b_sharp=_num(b_sh),
         grad_b_sharp=None if g_sh is None or not all(map(math.isfinite, g_sh))
