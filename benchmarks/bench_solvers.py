@@ -444,7 +444,7 @@ def capture_cost(backend: str, n: int, repeats: int, rounds: int) -> dict:
                         t0 = clk()
                         sol = solver.solve(q)
                         acc.append(clk() - t0)
-                        if f is not None and "solver_output" in sol.info:
+                        if f is not None and sol.solver_output is not None:
                             said += 1
         finally:
             mod.CAPTURE_OUTPUT = flag
@@ -465,7 +465,7 @@ def capture_report(rows: list[dict], repeats: int, rounds: int) -> str:
              "(`CAPTURE_OUTPUT = None`), alternating call by call; medians over "
              f"{repeats} × {rounds} solves. casadi: a fresh program per call (its capture "
              "wraps the per-program setup only). `said`: share of the solves whose "
-             "`info[\"solver_output\"]` is non-empty.", "",
+             "`Solution.solver_output` is non-empty.", "",
              "| backend | n | captured | with µs | without µs | difference µs | ratio | said |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:

@@ -224,7 +224,7 @@ class Solver:
     >>> for prog in programs: sol = fast.solve(prog)       # doctest: +SKIP
     """
 
-    __slots__ = ("backend", "settings", "facets", "verify", "_fn", "_merged", "_cones", "_pkey")
+    __slots__ = ("backend", "settings", "facets", "verify", "_fn", "_merged", "_cones")
 
     def __init__(self, backend: str = "clarabel", **settings: Any) -> None:
         spec, mod, flags = _module(backend)
@@ -245,7 +245,6 @@ class Solver:
         self._fn = fn
         self._merged = merged
         self._cones = bool(flags.CONES)
-        self._pkey = ("polytope", facets)  # the key of Program.to_polytope's cache
 
     def solve(self, program: Program) -> Solution:
         """Solve ``program``; never raises for a solver failure (see :func:`solve`)."""
@@ -257,17 +256,20 @@ class Solver:
         else:
             t0 = time.perf_counter()
             # Program.to_polytope's own cache entry, read directly (the call costs more)
-            prog = program._cache.get(self._pkey) or program.to_polytope(self.facets)
+            polys = program._polytopes
+            prog = (polys is not None and polys.get(self.facets)) or program.to_polytope(
+                self.facets)
             t_conv = time.perf_counter() - t0
         if prog.trivially_infeasible:
             return decide_infeasible(prog, Solution.failed(
                 self.backend, "lb > ub (detected by pcbfopt)", status=Status.infeasible,
-                info=_facet_info(prog, program)))
+                facets=_converted_facets(prog, program)))
         try:
             sol = self._fn(prog, self._merged)
         except Exception as exc:  # noqa: BLE001 - a backend exception is a status, not a crash
             return decide_infeasible(prog, Solution.failed(
-                self.backend, f"{type(exc).__name__}: {exc}", info=_facet_info(prog, program)))
+                self.backend, f"{type(exc).__name__}: {exc}",
+                facets=_converted_facets(prog, program)))
         if sol.x is None or (sol.status is not Status.optimal and not sol.primal_residual
                              <= OPTIMAL_TOL * prog.rhs_scale()):
             # no solution (or a vector that violates the constraints): infeasible only with a
@@ -276,9 +278,8 @@ class Solver:
         if self.verify:
             sol.verify_kkt(prog)
         if prog is not program:  # the Solution is ours until returned: record the conversion
-            d = sol.__dict__
-            d["build_time_s"] += t_conv
-            d["info"]["facets"] = prog.polytope_facets
+            sol.build_time_s += t_conv
+            sol.facets = prog.polytope_facets
         return sol
 
     def __repr__(self) -> str:
@@ -292,11 +293,11 @@ def decide_infeasible(program: Program, sol: Solution) -> Solution:
     ``sol`` (status infeasible, error or max_iter, ``x`` None) becomes ``infeasible`` when
     :func:`pcbfopt.program.farkas.certify` finds a certificate that pcbfopt's own check accepts (it
     is
-    stored JSON-friendly in ``sol.info["farkas"]``); otherwise a backend "infeasible" becomes
+    stored in ``sol.farkas``); otherwise a backend "infeasible" becomes
     ``error`` ("backend reported infeasible; no Farkas certificate found: …") and ``error`` /
     ``max_iter`` stay. The backend's own message is kept in ``backend_status``. The backend's
     own certificate, where it gives one, is left by the backend module in
-    ``program._cache["farkas_candidate"]`` as ``(backend name, multipliers)`` (clarabel, osqp)
+    ``program._farkas_candidate`` as ``(backend name, multipliers)`` (clarabel, osqp)
     and read (and removed) here.
     A non-optimal answer *with* a vector that violates the constraints (``max_iter`` or
     ``inaccurate`` above the residual tolerance) is also certified: with a certificate it
@@ -305,30 +306,30 @@ def decide_infeasible(program: Program, sol: Solution) -> Solution:
     """
     from pcbfopt.program import farkas
 
-    d = sol.__dict__
-    info = d["info"]
-    hit = program._cache.pop("farkas_candidate", None)
+    hit = program._farkas_candidate
+    program._farkas_candidate = None
     cand = hit[1] if hit is not None and hit[0] == sol.backend else None
     if sol.status is Status.optimal:
         return sol
     cert = farkas.certify(program, cand)
-    text = d["backend_status"]
+    text = sol.backend_status
     if sol.x is not None and not cert.verified:
         return sol
-    info["farkas"] = cert.as_dict()
+    sol.farkas = cert
     if cert.verified:
-        d.update(status=Status.infeasible, x=None, u=None, mu=None, y=None, objective=None,
-                 primal_residual=float("nan"))
-        d["backend_status"] = f"{text}; {cert.message}" if text else cert.message
+        sol.status = Status.infeasible
+        sol.x = sol.u = sol.mu = sol.y = sol.objective = None
+        sol.primal_residual = float("nan")
+        sol.backend_status = f"{text}; {cert.message}" if text else cert.message
     elif sol.status is Status.infeasible:
-        d["status"] = Status.error
-        d["backend_status"] = (f"backend reported infeasible; no Farkas certificate found: "
-                               f"{cert.message} (backend: {text})")
+        sol.status = Status.error
+        sol.backend_status = (f"backend reported infeasible; no Farkas certificate found: "
+                              f"{cert.message} (backend: {text})")
     return sol
 
 
-def _facet_info(prog: Program, program: Program) -> dict:
-    return {"facets": prog.polytope_facets} if prog is not program else {}
+def _converted_facets(prog: Program, program: Program) -> int | None:
+    return prog.polytope_facets if prog is not program else None
 
 
 def default_backend(program: Program) -> str:
@@ -356,7 +357,7 @@ def solve(program: Program, backend: str | None = None, **settings: Any) -> Solu
         The backend's own settings (validated against its option names; an unknown name raises
         :class:`~pcbfopt.errors.SolverError`), plus ``facets`` (default 32) for the polytope
         that replaces each ball on a QP-only backend, and ``verify`` (default True): also record
-        the legacy combined KKT figure in ``info["kkt_residual"]`` (a diagnostic only: the
+        the legacy combined KKT figure in ``Solution.kkt_residual`` (a diagnostic only: the
         verdict is :meth:`~pcbfopt.program.solution.Solution.from_backend`'s three optimality
         figures, computed for every backend whatever ``verify`` says).
 

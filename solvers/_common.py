@@ -95,7 +95,7 @@ class QPForm:
 
 def qp_form(program: Program) -> QPForm:
     """The cached :class:`QPForm` of a cone-free program."""
-    form = program._cache.get("qp_form")
+    form = program.backend_cache.get("qp_form")
     if form is None:
         if program.has_cones:
             raise ValueError("qp_form needs a cone-free program (use Program.to_polytope)")
@@ -104,7 +104,7 @@ def qp_form(program: Program) -> QPForm:
             program.lb, program.ub,
             np.flatnonzero(np.isfinite(program.lb)), np.flatnonzero(np.isfinite(program.ub)),
         )
-        program._cache["qp_form"] = form
+        program.backend_cache["qp_form"] = form
     return form
 
 

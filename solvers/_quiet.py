@@ -19,7 +19,7 @@ solver memory is created; qpsolvers: Python warnings about the sub-solver's stat
   each kept as ``"Category: message"``.
 
 The text is available after the block as ``Captured.text`` (``""`` when nothing was said); the
-backends put a non-empty one into ``Solution.info["solver_output"]``. If the block raises, the
+backends put a non-empty one into ``Solution.solver_output``. If the block raises, the
 text is attached to the exception as a note (``add_note``).
 
 Each backend decides whether it needs a capture (module flag ``CAPTURE_OUTPUT``) and skips it

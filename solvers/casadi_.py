@@ -30,7 +30,7 @@ subprocess), so the backend captures the Python streams (``_quiet.capture``,
 ``CAPTURE_OUTPUT``; no fd redirection, whose syscalls would cost ~20 µs on every new program)
 around the per-program setup (function and buffer, once per program and settings) and around
 the rarely used dict call (a concurrent solve may create a memory), never around the buffered
-hot call; the banner is kept in the ``Solution.info["solver_output"]`` of the solve that built
+hot call; the banner is kept in the ``Solution.solver_output`` of the solve that built
 the setup. A ``printLevel`` other than ``"none"`` or ``verbose = True`` turns the capture off
 (the user asked for the log).
 ``casadi:ipopt`` is silenced by its settings alone (``ipopt.print_level = 0``, ``ipopt.sb =
@@ -278,13 +278,13 @@ def _qp_setup(program: Program, settings: dict) -> _QPSetup | None:
     import casadi
 
     key = _settings_key(settings)
-    hit = program._cache.get(key, False)
+    hit = program.backend_cache.get(key, False)
     if hit is not False:
         return hit
     f = qp_form(program)
     eq = independent_equalities(f.A, f.b)
     if eq is None:
-        program._cache[key] = None
+        program.backend_cache[key] = None
         return None
     Ae, be, U = eq
     nv, me, mi = program.nv, Ae.shape[0], program.n_in
@@ -316,7 +316,7 @@ def _qp_setup(program: Program, settings: dict) -> _QPSetup | None:
                        ckey=ckey, make=make, quiet=out is not None)
     if out is not None:
         hit.output = out.text
-    program._cache[key] = hit
+    program.backend_cache[key] = hit
     return hit
 
 
@@ -386,7 +386,8 @@ def solve(program: Program, settings: dict) -> Solution:
     """Solve a cone-free program with qpOASES through ``casadi.conic``."""
     t0 = time.perf_counter()
     key = _KEYS.get(id(settings))  # _qp_setup's cache entry, looked up inline
-    setup = program._cache.get(key[1], False) if key is not None and key[0] is settings else False
+    setup = (program.backend_cache.get(key[1], False) if key is not None and key[0] is settings
+             else False)
     said = ""  # what qpOASES printed in this call (the banner of a setup built here)
     if setup is False:
         setup = _qp_setup(program, settings)
@@ -465,7 +466,7 @@ def solve(program: Program, settings: dict) -> Solution:
         solve_time_s=t2 - t1,
     )
     if said:  # kept, not printed
-        sol.info["solver_output"] = said
+        sol.solver_output = said
     return sol
 
 
@@ -569,5 +570,5 @@ def solve_ipopt(program: Program, settings: dict) -> Solution:
              "lb": np.maximum(-lx, 0.0), "ub": np.maximum(lx, 0.0), "soc": soc}
     return Solution.from_backend(
         program, IPOPT.NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
-        solve_time_s=t2 - t1, info={"iterations": int(stats.get("iter_count", -1))},
+        solve_time_s=t2 - t1, iterations=int(stats.get("iter_count", -1)),
     )

@@ -201,10 +201,10 @@ def _with_data(tmpl: _Form, q: np.ndarray, b: np.ndarray) -> _Form:
 
 
 def _form(program: Program) -> _Form:
-    f = program._cache.get("clarabel")
+    f = program.backend_cache.get("clarabel")
     if f is None:
         f = _Form(program)
-        program._cache["clarabel"] = f
+        program.backend_cache["clarabel"] = f
     return f
 
 
@@ -396,14 +396,14 @@ def _solution(program: Program, f: _Form, res: Any, t_build: float, t_solve: flo
               do_polish: bool = True) -> Solution:
     text = str(res.status)
     status = STATUS_MAP.get(text, Status.error)
-    info: dict[str, Any] = {"iterations": res.iterations}
+    polished = None
     x = y = None
     if status is Status.infeasible and text.endswith("PrimalInfeasible"):
         # clarabel's z is its certificate: Aᵀz = 0, bᵀz < 0, z ∈ K* — in _Form's row order,
         # which is pcbfopt.program.farkas's stacking; checked by pcbfopt (solvers.decide_infeasible)
         z = np.asarray(res.z, dtype=float)
         if z.shape[0] == f.b.shape[0]:
-            program._cache["farkas_candidate"] = (NAME, _duals(program, f, z))
+            program._farkas_candidate = (NAME, _duals(program, f, z))
     if status is not Status.infeasible and status is not Status.error:
         x = np.asarray(res.x, dtype=float)  # new arrays (clarabel returns lists)
         z = np.asarray(res.z, dtype=float)
@@ -412,7 +412,7 @@ def _solution(program: Program, f: _Form, res: Any, t_build: float, t_solve: flo
             if do_polish and status in (Status.optimal, Status.inaccurate) and x.size:
                 t0 = time.perf_counter()
                 out = polish(program, f, x, z)
-                info["polished"] = out is not None
+                polished = out is not None
                 if out is not None:
                     x, z = out
                     if status is Status.inaccurate:  # AlmostSolved made exact
@@ -433,14 +433,16 @@ def _solution(program: Program, f: _Form, res: Any, t_build: float, t_solve: flo
                         x, y = out[0], yk
                         if status is Status.inaccurate:  # AlmostSolved made exact
                             status = Status.optimal
-                info["polished"] = y is not None
+                polished = y is not None
                 t_solve += time.perf_counter() - t0
             if y is None:
                 y = _checked_duals(kern, program, f, x, z)[0]
-    return Solution.from_backend(
+    sol = Solution.from_backend(
         program, NAME, status, x, backend_status=text, y=y, build_time_s=t_build,
-        solve_time_s=t_solve, info=info,
+        solve_time_s=t_solve, iterations=res.iterations,
     )
+    sol.polished = polished
+    return sol
 
 
 _SOLVER: Any = None
@@ -460,7 +462,7 @@ def solve(program: Program, settings: dict) -> Solution:
     t0 = time.perf_counter()
     do_polish = bool(settings.get("polish", True))
     s = _settings(settings)
-    f = program._cache.get("clarabel") or _form(program)
+    f = program.backend_cache.get("clarabel") or _form(program)
     solver = (_SOLVER or _solver_class())(f.P, f.q, f.A, f.b, f.cones, s)
     t1 = time.perf_counter()
     res = solver.solve()

@@ -85,7 +85,7 @@ def _sense(nv: int, me: int, m: int) -> np.ndarray:
 
 
 def _form(program: Program) -> tuple | None:
-    c = program._cache.get("daqp", False)
+    c = program.backend_cache.get("daqp", False)
     if c is False:
         nv, mi = program.nv, program.n_in
         if program.n_eq == 0:  # the common case (step programs): no SVD
@@ -108,7 +108,7 @@ def _form(program: Program) -> tuple | None:
                 bl = np.concatenate((f.lb, be, np.full(mi, -np.inf)))
                 c = (np.array(f.P), np.array(f.q), np.array(M), bu, bl, _sense(nv, me, m),
                      me, U)
-        program._cache["daqp"] = c
+        program.backend_cache["daqp"] = c
     return c
 
 
@@ -159,7 +159,7 @@ def solve(program: Program, settings: dict) -> Solution:
             }
     return Solution.from_backend(
         program, NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
-        solve_time_s=t2 - t1, info={"iterations": int(inf.get("iterations", -1))},
+        solve_time_s=t2 - t1, iterations=int(inf.get("iterations", -1)),
     )
 
 

@@ -32,7 +32,7 @@ every polished solve without active constraints, even with ``verbose = False`` (
 bug). Its Python module prints through ``PySys_WriteStdout`` (the ``sys.stdout`` object, not fd
 1), so with ``verbose`` off the setup and solve run inside ``_quiet.capture`` of the Python
 streams (``CAPTURE_OUTPUT``; no fd redirection, which costs ~4 syscalls per descriptor); what
-was printed is kept in ``Solution.info["solver_output"]``. With ``verbose = True`` nothing is
+was printed is kept in ``Solution.solver_output``. With ``verbose = True`` nothing is
 captured: OSQP's log is printed as usual.
 """
 
@@ -101,7 +101,7 @@ def validate(backend: str, settings: dict) -> None:
 
 
 def _form(program: Program) -> tuple:
-    c = program._cache.get("osqp")
+    c = program.backend_cache.get("osqp")
     if c is None:
         f = qp_form(program)
         nv = program.nv
@@ -114,7 +114,7 @@ def _form(program: Program) -> tuple:
             M = np.zeros((1, nv))
             lo, hi = np.array([-np.inf]), np.array([np.inf])
         c = (csc(np.triu(f.P)), np.array(f.q), csc(M), lo, hi, idx)
-        program._cache["osqp"] = c
+        program.backend_cache["osqp"] = c
     return c
 
 
@@ -140,7 +140,6 @@ def solve(program: Program, settings: dict) -> Solution:
     status = STATUS_MAP.get(text, Status.error)
     x = np.array(res.x) if status not in (Status.infeasible, Status.error) else None
     y = None
-    info: dict[str, Any] = {"iterations": int(res.info.iter)}
     cert = getattr(res, "prim_inf_cert", None)
     if status is Status.infeasible and cert is not None:
         # OSQP's δy (Mᵀδy ≈ 0, uᵀδy₊ + lᵀδy₋ < 0) in pcbfopt's layout, checked by pcbfopt
@@ -150,7 +149,7 @@ def solve(program: Program, settings: dict) -> Solution:
         if dy.shape[0] == me + mi + idx.size:
             wb = np.zeros(program.nv)
             wb[idx] = dy[me + mi:]
-            program._cache["farkas_candidate"] = (NAME, {
+            program._farkas_candidate = (NAME, {
                 "eq": dy[:me].copy(), "ineq": dy[me:me + mi].copy(),
                 "lb": np.maximum(-wb, 0.0), "ub": np.maximum(wb, 0.0), "soc": []})
     if x is not None and res.y is not None:
@@ -163,8 +162,8 @@ def solve(program: Program, settings: dict) -> Solution:
              "lb": np.maximum(-zb, 0.0), "ub": np.maximum(zb, 0.0), "soc": []}
     sol = Solution.from_backend(
         program, NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
-        solve_time_s=t2 - t1, info=info,
+        solve_time_s=t2 - t1, iterations=int(res.info.iter),
     )
     if out is not None and out.text:  # what OSQP printed, kept (with verbose off)
-        sol.info["solver_output"] = out.text
+        sol.solver_output = out.text
     return sol

@@ -74,11 +74,11 @@ def solve(program: Program, settings: dict) -> Solution:
     import piqp
 
     t0 = time.perf_counter()
-    args = program._cache.get("piqp")
+    args = program.backend_cache.get("piqp")
     if args is None:  # PIQP's dense arrays (Fortran order), converted once per program
         f = qp_form(program)
         has_eq, has_in = program.n_eq > 0, program.n_in > 0
-        args = program._cache["piqp"] = (
+        args = program.backend_cache["piqp"] = (
             np.asfortranarray(f.P), f.q,
             np.asfortranarray(f.A) if has_eq else None, f.b if has_eq else None,
             np.asfortranarray(f.G) if has_in else None,
@@ -111,5 +111,5 @@ def solve(program: Program, settings: dict) -> Solution:
         }
     return Solution.from_backend(
         program, NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
-        solve_time_s=t2 - t1, info={"iterations": int(res.info.iter)},
+        solve_time_s=t2 - t1, iterations=int(res.info.iter),
     )

@@ -124,5 +124,5 @@ def solve(program: Program, settings: dict) -> Solution:
         }
     return Solution.from_backend(
         program, NAME, status, x, backend_status=text, y=y, build_time_s=t1 - t0,
-        solve_time_s=t2 - t1, info={"iterations": int(res.info.iter)},
+        solve_time_s=t2 - t1, iterations=int(res.info.iter),
     )

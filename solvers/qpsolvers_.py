@@ -38,7 +38,7 @@ so qpsolvers raises no ``SparseConversionWarning``; ``osqp`` gets ``raise_error 
 qpsolvers' own warnings on a not-found answer ("Clarabel.rs terminated with status …"), text a
 sub-solver prints through Python (OSQP's "Polishing not needed …") and, for sub-solvers not in
 ``SILENT_AT_FDS``, what native code writes to fds 1/2 (e.g. qpOASES' banner) — is captured
-around the call (:mod:`pcbfopt.solvers._quiet`) and kept in ``Solution.info["solver_output"]``.
+around the call (:mod:`pcbfopt.solvers._quiet`) and kept in ``Solution.solver_output``.
 With ``verbose = True`` nothing is captured.
 """
 
@@ -173,7 +173,7 @@ def problem_of(program: Program, sparse: bool = False) -> tuple | None:
     back in z. ``sparse``: ``P``, ``G``, ``A`` as ``scipy.sparse.csc_matrix`` (see
     :func:`wants_sparse`), otherwise dense arrays."""
     key = "qpsolvers_csc" if sparse else "qpsolvers"
-    hit = program._cache.get(key, False)
+    hit = program.backend_cache.get(key, False)
     if hit is not False:
         return hit
     import qpsolvers
@@ -181,7 +181,7 @@ def problem_of(program: Program, sparse: bool = False) -> tuple | None:
     f = qp_form(program)
     eq = independent_equalities(f.A, f.b)
     if eq is None:
-        program._cache[key] = None
+        program.backend_cache[key] = None
         return None
     Ae, be, U = eq
     me = Ae.shape[0]
@@ -194,7 +194,7 @@ def problem_of(program: Program, sparse: bool = False) -> tuple | None:
         mat(G) if G.shape[0] else None, h if G.shape[0] else None,
         mat(Ae) if me else None, be if me else None,
     )
-    hit = program._cache[key] = (problem, U, me)
+    hit = program.backend_cache[key] = (problem, U, me)
     return hit
 
 
@@ -254,5 +254,5 @@ def solve(program: Program, settings: dict, backend: str) -> Solution:
         build_time_s=t1 - t0, solve_time_s=t2 - t1,
     )
     if out is not None and out.text:  # what the sub-solver and qpsolvers said, kept
-        result.info["solver_output"] = out.text
+        result.solver_output = out.text
     return result

@@ -261,3 +261,19 @@ def slsqp_reference(program):
     x = np.asarray(res.x, float)
     assert program.residual(x) <= 1e-8 * program.rhs_scale(), (res.message, x)
     return SimpleNamespace(status=Status.optimal, x=x, objective=float(0.5 * x @ P @ x + q @ x))
+
+
+# --------------------------------------------------------------------------- a Solution's extras
+# The fields a Solution carries beyond its point and its three figures (pcbfopt's checks, the
+# solver's own output, the step's).
+EXTRAS = ("duals_recovered", "verdict", "kkt_residual", "farkas", "iterations", "polished",
+          "solver_output", "facets", "program_build_s", "fast_path", "empty", "tight",
+          "verification", "sampled")
+
+
+def extras(sol, skip=()) -> dict:
+    """The extras ``sol`` has (None fields and a False ``fast_path`` left out), JSON-ready, so
+    that two Solutions can be compared on what they recorded."""
+    d = sol.to_dict()
+    return {k: d[k] for k in EXTRAS
+            if k not in skip and d[k] is not None and not (k == "fast_path" and not d[k])}

@@ -27,6 +27,7 @@ from _backend_helpers import (
     MAY_HIT_MAX_ITER,
     SINGULAR_P_ERROR,
     dual_scale,
+    extras,
     kkt_residuals,
     polytope_projection_tol,
     project_ball,
@@ -626,7 +627,7 @@ def test_clarabel_checked_duals_equal_reference(n, seed, box):
     finally:
         prog_checks._KERNELS = saved
         clarabel_._POLISH = kern
-    assert sol.status == ref_sol.status and sol.info == ref_sol.info
+    assert sol.status == ref_sol.status and extras(sol) == extras(ref_sol)
     if sol.x is not None:
         np.testing.assert_allclose(sol.x, ref_sol.x, rtol=0, atol=1e-12)
         assert sol.primal_residual == pytest.approx(ref_sol.primal_residual, rel=1e-6,

@@ -86,8 +86,8 @@ def test_infeasible_set_then_feasible_step_gives_clarabels_verdicts(error_on_fai
 
 def _iterations(program: po.Program) -> int:
     """qpOASES' working-set changes in the last solve of the program's buffered setup."""
-    poly = program._cache.get(("polytope", 32), program)
-    setup = next(v for v in poly._cache.values() if isinstance(v, casadi_._QPSetup))
+    poly = program.to_polytope(32)
+    setup = next(v for v in poly.backend_cache.values() if isinstance(v, casadi_._QPSetup))
     return int(setup.buf.stats()["iter_count"])
 
 
@@ -102,7 +102,7 @@ def test_consecutive_feasible_steps_hot_start_and_a_failure_restarts_cold() -> N
         assert _clarabel(n)[0] is Status.optimal
     p = po.Program.load(_entries()[feasible[0]])
     _check(solver.solve(p), feasible[0])
-    fn = next(v for v in p._cache[("polytope", 32)]._cache.values()
+    fn = next(v for v in p.to_polytope(32).backend_cache.values()
               if isinstance(v, casadi_._QPSetup)).fn
     del p
     for n in feasible[1:]:
@@ -112,7 +112,7 @@ def test_consecutive_feasible_steps_hot_start_and_a_failure_restarts_cold() -> N
         q = po.Program.load(_entries()[n])  # the same step again: hot start from its solution
         _check(solver.solve(q), n)
         assert _iterations(q) == 0, n
-        setup = next(v for v in q._cache[("polytope", 32)]._cache.values()
+        setup = next(v for v in q.to_polytope(32).backend_cache.values()
                      if isinstance(v, casadi_._QPSetup))
         assert setup.fn is fn  # no rebuild after successful solves
         del q, setup
@@ -135,7 +135,7 @@ def test_consecutive_feasible_steps_hot_start_and_a_failure_restarts_cold() -> N
     q = po.Program.load(_entries()[feasible[-1]])
     _check(solver.solve(q), feasible[-1])
     assert _iterations(q) == n_cold  # cold, as on a fresh Function
-    setup = next(v for v in q._cache[("polytope", 32)]._cache.values()
+    setup = next(v for v in q.to_polytope(32).backend_cache.values()
                  if isinstance(v, casadi_._QPSetup))
     assert setup.fn is not fn
 

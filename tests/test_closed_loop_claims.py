@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -141,7 +142,7 @@ def test_linearised_and_baselines_log_the_event_but_claim_nothing(small):
 
 
 def test_tight_claim_columns_come_from_the_solution(small, monkeypatch):
-    """privacy "tight": certified iff the program was solved and info["tight"] has a radius;
+    """privacy "tight": certified iff the program was solved and its tight ball has a radius;
     the level is the tight ball's (a stand-in solve_step supplies both, alternating)."""
     import pcbfopt.program.solve as ps
 
@@ -152,7 +153,7 @@ def test_tight_claim_columns_come_from_the_solution(small, monkeypatch):
         sol = real(z, pred, sc.with_(privacy={"privacy": "linearised"}), x, t, **kw)
         k = len(calls)
         calls.append(k)
-        sol.info["tight"] = {"radius": None if k % 2 else 0.1 * (k + 1), "level": 0.5 * k}
+        sol.tight = SimpleNamespace(radius=None if k % 2 else 0.1 * (k + 1), level=0.5 * k)
         return sol
 
     monkeypatch.setattr(ps, "solve_step", fake)

@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 import pytest
+from _backend_helpers import extras
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -121,7 +122,7 @@ def test_daqp_fast_path_equals_normal_path(seed, n, privacy, objective, box, f_p
     assert_same(checked, ref)
     assert checked.backend_status == ref.backend_status
     if ref.u is not None:
-        assert fast.info["facets"] == ref.info["facets"]
+        assert fast.facets == ref.facets
         for k in ("ineq", "lb", "ub"):
             np.testing.assert_allclose(fast.y[k], ref.y[k], atol=1e-8)
     # solve_step with the StepQP as solver: the same
@@ -143,7 +144,7 @@ def test_one_kept_workspace_over_mixed_outcomes():
             *_, d = random_data(seed, 2, "certified", "track", None, fp, fe)
             sol = qp.solve(d)
             assert_same(sol, solve_data(d, "daqp"))
-            seen.add((sol.status.value, "empty" in sol.info))
+            seen.add((sol.status.value, sol.empty is not None))
     assert ("optimal", False) in seen
     assert ("infeasible", False) in seen  # disjoint balls: DAQP's own verdict
 
@@ -197,7 +198,7 @@ def test_fast_solution_rules_equal_from_backend(seed, n, box, shift, status):
         for f in ("primal_residual", "dual_residual", "duality_gap", "objective"):
             assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-9, abs=1e-12), f
         np.testing.assert_array_equal(a.u, b.u)
-        assert a.info["duals_recovered"] == b.info["duals_recovered"] if a.status in (
+        assert a.duals_recovered == b.duals_recovered if a.status in (
             Status.optimal, Status.inaccurate) and raw is Status.optimal else True
 
 
@@ -221,7 +222,7 @@ def test_empty_constraints_short_circuit_like_solve_data():
             sol = qp.solve(c)
             assert sol.status is Status.infeasible and sol.u is None and sol.x is None
             assert sol.backend_status == ref.backend_status
-            assert sol.info == ref.info
+            assert extras(sol) == extras(ref)
 
 
 def test_non_finite_data_raises_like_the_builder():
@@ -318,7 +319,7 @@ def test_matrices_not_shared_between_shapes():
     r8, r32 = s8.solve(d), s32.solve(d)
     assert_same(r8, solve_data(d, "daqp", facets=8))
     assert_same(r32, solve_data(d, "daqp", facets=32))
-    assert r8.info["facets"] != r32.info["facets"]
+    assert r8.facets != r32.facets
 
 
 # --------------------------------------------------------------------------- bad input
@@ -361,17 +362,17 @@ def test_daqp_numba_step_equals_numpy_step(seed, n, privacy, objective, box, f_p
     assert got.status is want.status and got.backend_status == want.backend_status
     # the right-hand sides may differ in the last bit, and with them an infeasibility
     # certificate's multipliers (a phase-1 solve): compare the certificate by what it proves
-    fg, fw = got.info.get("farkas"), want.info.get("farkas")
-    assert {k: v for k, v in got.info.items() if k != "farkas"} == {
-        k: v for k, v in want.info.items() if k != "farkas"}
+    fg, fw = got.farkas, want.farkas
+    assert extras(got, skip=("farkas",)) == extras(want, skip=("farkas",))
     assert (fg is None) == (fw is None)
     if fw is not None:
-        assert fg["verified"] and fw["verified"] and fg["source"] == fw["source"]
+        assert fg.verified and fw.verified and fg.source == fw.source
     if want.x is None:
         assert got.x is None and got.y is None
         return
     np.testing.assert_allclose(got.x, want.x, rtol=0, atol=1e-12 * (1 + np.abs(want.x).max()))
-    assert got.primal_residual == pytest.approx(want.primal_residual, rel=1e-9, abs=1e-14)
+    # (a residual at rounding level, e.g. 2.5e-14 against 3.6e-14 where the last bits differ)
+    assert got.primal_residual == pytest.approx(want.primal_residual, rel=1e-9, abs=1e-13)
     assert got.objective == pytest.approx(want.objective, rel=1e-12, abs=1e-12)
     for k in ("ineq", "lb", "ub"):
         np.testing.assert_allclose(got.y[k], want.y[k], rtol=0, atol=1e-12)
@@ -392,5 +393,5 @@ def test_builder_u_and_mu_entries_equal_the_names(family):
             fresh = Program(p.P, p.q, A=p.A, b=p.b, G=p.G, h=p.h, lb=p.lb, ub=p.ub,
                             cones=p.cones, names=p.names)
             idx = np.arange(p.nv)
-            np.testing.assert_array_equal(idx[p._cache["u_slice"]], fresh.u_index)
-            assert p._cache["mu_index"] == fresh.mu_index
+            np.testing.assert_array_equal(idx[p._u_take], fresh.u_index)
+            assert p._mu_index == fresh.mu_index

@@ -146,16 +146,16 @@ def test_solve_step_and_fast_path_on_tight(early):
     sc, z, pred, x, t, d = early
     sol = solve_step(z, pred, sc, x, t, options={"privacy": "tight"})
     assert sol.status is Status.optimal
-    info = sol.info["tight"]
-    assert info["radius"] == d.tight.radius and info["centre"] == d.tight.centre.tolist()
+    ball = sol.tight
+    assert ball.radius == d.tight.radius and ball.centre.tolist() == d.tight.centre.tolist()
     for backend in ("daqp", "clarabel"):
         qp = StepQP(sc, backend)
         fast = qp.solve(d)
         ref = solve_data(d, backend, facets=sc.solver.facets)
-        assert fast.info.get("fast_path") is True, backend
+        assert fast.fast_path is True, backend
         assert fast.status is ref.status is Status.optimal
         assert np.allclose(fast.u, ref.u, atol=1e-7), backend
-        assert fast.info["tight"]["radius"] == d.tight.radius
+        assert fast.tight.radius == d.tight.radius
 
 
 def test_with_levels_recomputes_the_tight_ball(early):
@@ -201,7 +201,7 @@ def test_sampled_through_solve_step_verifies_and_is_reproducible(builtin):
     opts = {"privacy": "sampled"}
     a = solve_step(z, pred, sc, x, t, options=opts, rng=np.random.default_rng(7))
     b = solve_step(z, pred, sc, x, t, options=opts, rng=np.random.default_rng(7))
-    va, vb = a.info["verification"], b.info["verification"]
+    va, vb = a.verification.to_dict(), b.verification.to_dict()
     assert va["verified"] is True and a.status is Status.optimal
     assert np.array_equal(a.u, b.u) and va == {**vb, "seconds": va["seconds"]}
     # the verdict's own arithmetic, recomputed: one-sided Clopper–Pearson at its confidence

@@ -255,7 +255,7 @@ def test_solution_optimal_needs_small_residual():
     # 0.5) the objective moves by 0.75e-6 only, within the gap tolerance too (solution.GAP_TOL)
     p = _prog(q=np.array([-1.5, 0.0]), cones=[SOC.ball(np.eye(2), [0, 0], 1.0)])
     edge = Solution.from_backend(p, "t", Status.optimal, [1.0 + 1.5e-6, 0.0])
-    assert edge.status is Status.optimal and edge.info["duals_recovered"]
+    assert edge.status is Status.optimal and edge.duals_recovered
     assert edge.primal_residual == pytest.approx(1.5e-6)
 
 
@@ -274,7 +274,7 @@ def test_solution_u_mu_from_names():
     np.testing.assert_array_equal(s.u, [1.0, 2.0])
     assert s.mu == 0.5 and s.objective == pytest.approx(0.5 * 5.25)
     # a str enum; (1, 2, 0.5) does not minimise ½‖x‖² (stationarity fails): not optimal
-    assert s.status == "inaccurate" and "dual residual" in s.info["verdict"]
+    assert s.status == "inaccurate" and "dual residual" in s.verdict
     assert Solution.from_backend(p, "t", Status.optimal, np.zeros(3)).status == "optimal"
 
 

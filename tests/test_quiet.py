@@ -235,9 +235,9 @@ def test_osqp_output_is_kept_in_info():
     p = _hand_built()["qp_box_inactive"][0]
     sol = po.solvers.solve(p, "osqp")
     assert sol.status is po.Status.optimal
-    assert "Polishing not needed" in sol.info["solver_output"]
+    assert "Polishing not needed" in sol.solver_output
     active = po.solvers.solve(_hand_built()["qp_active"][0], "osqp")
-    assert "solver_output" not in active.info  # only when non-empty
+    assert active.solver_output is None  # only when non-empty
 
 
 def test_casadi_banner_is_kept_in_info():
@@ -246,9 +246,9 @@ def test_casadi_banner_is_kept_in_info():
     p2 = Program(p.P, p.q, G=p.G, h=p.h, lb=p.lb, ub=p.ub)  # fresh: no cached setup
     sol = po.solvers.solve(p2, "casadi")
     assert sol.status is po.Status.optimal
-    assert "qpOASES" in sol.info["solver_output"]
+    assert "qpOASES" in sol.solver_output
     again = po.solvers.solve(p2, "casadi")  # the setup is cached: no new banner
-    assert "solver_output" not in again.info
+    assert again.solver_output is None
 
 
 @pytest.mark.skipif("qpsolvers:clarabel" not in BACKENDS, reason="qpsolvers or clarabel")
@@ -258,7 +258,7 @@ def test_qpsolvers_status_warning_is_kept_in_info():
         warnings.simplefilter("error")  # a warning escaping the capture would raise here
         sol = po.solvers.solve(p, "qpsolvers:clarabel")
     assert sol.x is None
-    assert "Clarabel.rs terminated with status" in sol.info["solver_output"]
+    assert "Clarabel.rs terminated with status" in sol.solver_output
 
 
 @pytest.mark.parametrize("backend", QPSOLVERS)
@@ -286,8 +286,8 @@ def test_qpsolvers_gets_the_matrix_format_it_wants(backend):
         conv = [x for x in w if issubclass(x.category, SparseConversionWarning)]
         assert bool(conv) == expect, (sub, fmt, [str(x.message) for x in w])
     sol = po.solvers.solve(p, backend)
-    assert "SparseConversionWarning" not in sol.info.get("solver_output", "")
-    assert "PendingDeprecationWarning" not in sol.info.get("solver_output", "")
+    assert "SparseConversionWarning" not in (sol.solver_output or "")
+    assert "PendingDeprecationWarning" not in (sol.solver_output or "")
 
 
 # --------------------------------------------------------------------------- _quiet itself

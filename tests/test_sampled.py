@@ -397,8 +397,7 @@ def test_solve_sampled_rows_hold_and_a_verified_u_is_really_private(robust):
     sol, v = solve_sampled(z, pred, sc, x, t, np.random.default_rng(12), K=200, M=500,
                            level=level)
     assert sol.u is not None and v.verified and 1 <= v.rounds <= 3
-    info = sol.info["sampled"]
-    G, h = info["G"], info["h"]
+    G, h = sol.sampled.G, sol.sampled.h
     assert np.all(G @ sol.u <= h + 1e-6 * (1 + np.abs(h)))
     env = np.linalg.norm(x + sc.dt * sol.u - sc.reference(t + sc.dt))
     assert env <= sc.envelope(t + sc.dt) - sc.dbar * sc.dt + 1e-6
@@ -459,7 +458,7 @@ def test_solve_sampled_other_laws_families_and_n3(robust):
     sol, v = solve_sampled(z, pred, sc, x, t, np.random.default_rng(14), level=level,
                            disturbance="worst")
     assert v.disturbance == "worst" and sol.u is not None
-    G, h = sol.info["sampled"]["G"], sol.info["sampled"]["h"]
+    G, h = sol.sampled.G, sol.sampled.h
     assert np.all(G @ sol.u <= h + 1e-6 * (1 + np.abs(h)))
     # the interpolation family: u on the segment u_t + μ(u_p − u_t), μ ∈ [0, μ_max]
     d = step_data(z, pred, sc, x, t, privacy="sampled", family="interpolation")
@@ -527,11 +526,11 @@ def test_privacy_objective_verifies_with_rows_relinearised_at_the_failed_u(built
         # with the cuts at the failed u*: verified in the second round
         sol, v = solve_sampled(z, pred, sc, x, t, np.random.default_rng(seed), options=opts)
         assert v.verified and v.rounds == 2, (seed, v)
-        info = sol.info["sampled"]
-        assert len(info["points"]) == 2 and np.allclose(info["points"][1], sol1.u)  # the cut
-        assert np.all(info["G"] @ sol.u <= info["h"] + 1e-6 * (1 + np.abs(info["h"])))
-        if info["objective"] == "privacy":  # else the cuts left no u and the round tracked
-            assert info["G"].shape[0] == 400
+        rows = sol.sampled
+        assert len(rows.points) == 2 and np.allclose(rows.points[1], sol1.u)  # the cut
+        assert np.all(rows.G @ sol.u <= rows.h + 1e-6 * (1 + np.abs(rows.h)))
+        if rows.objective == "privacy":  # else the cuts left no u and the round tracked
+            assert rows.G.shape[0] == 400
             private.append((sol, v))
     assert len(private) >= 3
     sol, v = private[0]

@@ -22,6 +22,7 @@ import warnings
 
 import numpy as np
 import pytest
+from _backend_helpers import extras
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -191,7 +192,7 @@ def invariant(pl: dict, p_solved: Program, sol: Solution, backend: str) -> None:
         tol = (1e-6 * (1 + abs(f_star)) + np.abs(w).sum() * sol.primal_residual
                + sol.dual_residual * np.abs(x - pl["x"]).sum())
         assert abs(sol.objective - f_star) <= tol, (
-            f"{backend}: objective {sol.objective!r} vs planted {f_star!r} ({sol.info})")
+            f"{backend}: objective {sol.objective!r} vs planted {f_star!r} ({extras(sol)})")
     assert sol.primal_residual <= OPTIMAL_TOL * p_solved.rhs_scale()
     assert_figures_match(p_solved, sol)
 
@@ -227,7 +228,7 @@ def test_the_planted_answers_are_optimal_and_their_figures_zero():
             sol = Solution.from_backend(pl["p"], "t", Status.optimal, pl["x"].copy(),
                                         y=pl["y"])
             assert sol.status is Status.optimal, (kw, sol.backend_status)
-            assert sol.info["duals_recovered"] is False
+            assert sol.duals_recovered is False
             assert sol.objective == pytest.approx(pl["f"], rel=1e-12, abs=1e-12)
             assert_figures_match(pl["p"], sol)
 
@@ -276,11 +277,11 @@ def test_a_wrong_answer_the_gap_alone_catches_is_never_optimal(seed, n):
     assert sol.primal_residual <= OPTIMAL_TOL and sol.dual_residual <= 1e-12 * (
         1 + np.abs(p.q).max() + np.abs(p.P).max() * np.abs(xw).max())
     assert sol.duality_gap > GAP_TOL * (1 + abs(f_star))
-    assert "duality gap" in sol.info["verdict"]
+    assert "duality gap" in sol.verdict
     assert Solution.from_backend(p, "t", Status.optimal, xw.copy()).status is Status.inaccurate
     # and the right answer of the same program passes, through recovery too
     right = Solution.from_backend(p, "t", Status.optimal, x.copy())
-    assert right.status is Status.optimal and right.info["duals_recovered"]
+    assert right.status is Status.optimal and right.duals_recovered
 
 
 @settings(HYP, max_examples=20)
@@ -299,7 +300,7 @@ def test_perturbed_x_is_never_optimal(seed, n, cone):
         if sol.status is Status.optimal:
             assert abs(sol.objective - pl["f"]) <= 1e-6 * (1 + abs(pl["f"]))
         else:
-            assert sol.status is Status.inaccurate and sol.info["verdict"]
+            assert sol.status is Status.inaccurate and sol.verdict
 
 
 def wrong_active_set_duals(pl: dict) -> dict:
@@ -351,7 +352,7 @@ def test_wrong_or_missing_duals_are_replaced_by_the_planted_ones(seed, n, cone):
     for y in (bad, None, {"eq": [1.0]}, dict(pl["y"], lb=np.full(n, np.nan))):
         sol = Solution.from_backend(p, "t", Status.optimal, x.copy(), y=y)
         assert sol.status is Status.optimal, sol.backend_status
-        assert sol.info["duals_recovered"] is True
+        assert sol.duals_recovered is True
         assert_duals_equal(sol.y, pl["y"], 1e-7)
         assert_figures_match(p, sol)
     # the wrong duals' own figures fail
@@ -370,11 +371,11 @@ def test_slightly_wrong_duals_fail_the_dual_tolerance(seed, n):
     y = {k: (v.copy() if k != "soc" else v) for k, v in pl["y"].items()}
     y["ineq"] = y["ineq"] * (1 + 1e-4)
     sol = Solution.from_backend(p, "t", Status.optimal, pl["x"].copy(), y=y)
-    assert sol.status is Status.optimal and sol.info["duals_recovered"] is True
+    assert sol.status is Status.optimal and sol.duals_recovered is True
     res, dres, gap = figures_ref(p, pl["x"], y)
     assert gap <= 1e-12 * term_scale(p, pl["x"], y)  # only the dual residual can tell
     ok = Solution.from_backend(p, "t", Status.optimal, pl["x"].copy(), y=pl["y"])
-    assert ok.status is Status.optimal and ok.info["duals_recovered"] is False
+    assert ok.status is Status.optimal and ok.duals_recovered is False
 
 
 def test_recovery_of_an_active_cone_multiplier():
@@ -384,7 +385,7 @@ def test_recovery_of_an_active_cone_multiplier():
     for seed in range(30):
         pl = nondegenerate(seed, 4, cone=True)
         sol = Solution.from_backend(pl["p"], "t", Status.optimal, pl["x"].copy())
-        assert sol.status is Status.optimal and sol.info["duals_recovered"]
+        assert sol.status is Status.optimal and sol.duals_recovered
         assert_duals_equal(sol.y, pl["y"], 1e-7)
         found += 1
     assert found == 30
@@ -392,7 +393,7 @@ def test_recovery_of_an_active_cone_multiplier():
     apex = Program(np.eye(2), np.array([1.0, 0.0]), cones=(SOC(np.eye(2), np.zeros(2),
                                                                np.zeros(2), 0.0),))
     sol = Solution.from_backend(apex, "t", Status.optimal, np.zeros(2))
-    assert sol.status is Status.inaccurate and "no duals recovered" in sol.info["verdict"]
+    assert sol.status is Status.inaccurate and "no duals recovered" in sol.verdict
 
 
 def test_no_recovery_when_the_primal_check_fails_and_figures_for_every_status():
@@ -400,8 +401,8 @@ def test_no_recovery_when_the_primal_check_fails_and_figures_for_every_status():
     p = pl["p"]
     far = pl["x"] + 1.0
     sol = Solution.from_backend(p, "t", Status.optimal, far.copy(), y=pl["y"])
-    assert sol.status is Status.inaccurate and "primal residual" in sol.info["verdict"]
-    assert sol.info["duals_recovered"] is False
+    assert sol.status is Status.inaccurate and "primal residual" in sol.verdict
+    assert sol.duals_recovered is False
     for status in (Status.inaccurate, Status.max_iter):
         s = Solution.from_backend(p, "t", status, pl["x"].copy(), y=pl["y"])
         assert s.status is status
@@ -453,8 +454,7 @@ def test_fast_path_and_normal_path_give_the_same_solution_fields(privacy):
                 seen.add((backend, fast.status.value))
                 assert fast.status is ref.status and fast.backend_status == ref.backend_status
                 skip = ("fast_path", "iterations", "program_build_s")  # how, not what
-                ia = {k: v for k, v in fast.info.items() if k not in skip}
-                ib = {k: v for k, v in ref.info.items() if k not in skip}
+                ia, ib = extras(fast, skip), extras(ref, skip)
                 assert ia.keys() == ib.keys()
                 if fast.x is None:
                     assert ref.x is None and fast.y is None and ref.y is None
@@ -463,5 +463,5 @@ def test_fast_path_and_normal_path_give_the_same_solution_fields(privacy):
                 for f in ("primal_residual", "dual_residual", "duality_gap", "objective"):
                     assert getattr(fast, f) == pytest.approx(getattr(ref, f), rel=1e-6,
                                                              abs=1e-9), (backend, f)
-                assert fast.info["duals_recovered"] == ref.info["duals_recovered"]
+                assert fast.duals_recovered == ref.duals_recovered
     assert ("daqp", "optimal") in seen

@@ -494,7 +494,7 @@ def _checks_at(d: StepData, solve_box: bool, verification: dict | None = None
             raise ParameterError.of(
                 "verification", None, 'the Verification of the sampled answer for privacy '
                 '"sampled" (analyse(..., rng=) solves and checks it; or pass '
-                'verification=sol.info["verification"] of solve_step(..., rng=))')
+                'verification=sol.verification of solve_step(..., rng=))')
         out.append(_sampled_check(verification))
     return out, method, status
 

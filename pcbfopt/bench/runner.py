@@ -12,7 +12,7 @@ and the verdicts:
   ``|f(x) − f*| / (1 + |f*|)`` ≤ tol (tol the level's), or, on a program the reference finds
   infeasible, the verdict infeasible (``infeasible_right``);
 - ``wrong_optimal``: the backend said optimal (before pcbfopt's verdict: its status or a
-  downgrade recorded in ``info["verdict"]``) but the program is infeasible, or the point is off
+  downgrade recorded in ``Solution.verdict``) but the program is infeasible, or the point is off
   by more than 10 × tol in residual or objective;
 - ``infeasible_right``: on an infeasible program, whether the backend said infeasible (pcbfopt's
   ``infeasible``, or its claim when pcbfopt found no certificate it could check); on a feasible
@@ -194,8 +194,7 @@ def execute(job: dict) -> dict:
     solver = Solver(job["backend"], **settings)
     walls, p, sol = _timed(job, solver.solve)
     form = p if (not p.cones or _cones_capable(job["backend"])) else p.to_polytope(FACETS)
-    info = sol.info
-    claimed_opt = sol.status is Status.optimal or "verdict" in info
+    claimed_opt = sol.status is Status.optimal or sol.verdict is not None
     claimed_inf = sol.status is Status.infeasible or sol.backend_status.startswith(
         "backend reported infeasible")
     out = {"status": sol.status.value, "backend_status": sol.backend_status[:160],
@@ -203,7 +202,7 @@ def execute(job: dict) -> dict:
            "found": sol.x is not None, "runtime_s": statistics.median(walls),
            "solve_time_s": sol.solve_time_s, "repeats": len(walls),
            "x": None if sol.x is None else sol.x.tolist(),
-           "iterations": info.get("iterations")}
+           "iterations": sol.iterations}
     out.update(_figures(form, sol.x, sol.y))
     return out
 

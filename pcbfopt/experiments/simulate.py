@@ -323,15 +323,15 @@ def _solve_program(
 
     Every mode through :func:`~pcbfopt.program.solve.solve_step`. ``"sampled"``: with
     ``rng=default_rng(seed)`` (it runs :func:`~pcbfopt.program.sampled.solve_sampled`); the
-    claim is ``info["verification"]`` and the level the one it checked. ``"tight"``: certified
-    iff the program is solved and ``info["tight"]["radius"]`` is not None, the level the tight
+    claim is the Solution's ``verification`` and the level the one it checked. ``"tight"``:
+    certified iff the program is solved and its ``tight.radius`` is not None, the level the tight
     ball's. ``"certified"``: certified iff solved. ``"linearised"``: no claim.
     """
     from pcbfopt.program.solve import solve_step
 
     if pmode == "sampled":
         sol = solve_step(z, pred, sc, x=x, t=t, rng=np.random.default_rng(seed))
-        ver = sol.info["verification"]
+        ver = sol.verification.to_dict()
         claim = {k: ver[k] for k in ("verified", "p_hat", "p_lo", "draws", "failures",
                                      "rounds", "margin")}
         return sol, claim, float(ver["level"])
@@ -339,11 +339,11 @@ def _solve_program(
     solved = bool(sol.ok) and sol.u is not None
     claim: dict[str, Any] = {}
     if pmode == "tight":
-        info = sol.info.get("tight") or {}
-        radius = info.get("radius")
+        ball = sol.tight
+        radius = None if ball is None else ball.radius
         claim = {"certified": solved and radius is not None, "tight_radius": radius}
-        if info.get("level") is not None:
-            level = float(info["level"])
+        if ball is not None and ball.level is not None:
+            level = float(ball.level)
     elif pmode == "certified":
         claim = {"certified": solved}
     return sol, claim, level
@@ -418,7 +418,7 @@ def simulate(
         last round's u whenever its program is feasible, verified or not (``verified`` says
         which); an infeasible program
         falls back as below. Privacy "tight" logs ``certified`` and ``tight_radius`` from
-        ``Solution.info["tight"]``.
+        ``Solution.tight``.
     start : ``(z, x, t)``: start from the observer's belief z, the agent at x, at time t
         (rounded to a multiple of Δt) instead of the prior at x0, t = 0 — e.g. a snapshot of
         another run; the first row's y is NaN (not observed in this run). Rows are numbered

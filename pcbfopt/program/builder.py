@@ -658,8 +658,8 @@ def program_from_data(d: StepData) -> Program:
             c.g.flags.writeable = False
         prog = Program._trusted(P, q, A, b, G, h, lb, ub, tuple(cones), names)
         # the Solution's u and mu by the names u0…u{n-1} (+ "mu"): known here, not searched
-        prog._cache["u_slice"] = slice(0, n)
-        prog._cache["mu_index"] = n if interp else None
+        prog._u_take = slice(0, n)
+        prog._mu_index = n if interp else None
         return prog
     # something is not finite: let the validating constructor name it
     return Program(np.array(P), q, A=A, b=b, G=G, h=h, lb=lb, ub=ub,
@@ -736,5 +736,5 @@ def empty_solution(backend: str, why: str, build_time_s: float = 0.0) -> Solutio
     """
     return Solution.failed(
         backend, f"infeasible before solving (pcbfopt): {why}", status=Status.infeasible,
-        build_time_s=build_time_s, info={"empty": why.split(":")[0]},
+        build_time_s=build_time_s, empty=why.split(":")[0],
     )

@@ -99,7 +99,7 @@ def _figures_np(p: Any, x: np.ndarray, parts: tuple | None) -> tuple:
     nan = math.nan
     if x.shape != (p.nv,) or not math.isfinite(float(x.sum())):
         return math.inf, nan, nan, nan, nan, nan
-    E, r, K, k, spans, Z, w0, w1, big, me, sa = p._cache.get("vform") or p._vform()
+    E, r, K, k, spans, Z, w0, w1, big, me, sa = p._form or p._vform()
     s = r - E @ x
     res = max(0.0, -float(s.min())) if s.size else 0.0
     eqr = p.A @ x - p.b

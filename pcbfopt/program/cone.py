@@ -11,16 +11,16 @@ backends take :meth:`Program.to_polytope` (each ball replaced by its inscribed p
 construction; a bad program raises :class:`~pcbfopt.errors.ProgramError` naming the array, its
 shape and what is expected. ``±inf`` is allowed in ``lb``/``ub`` only.
 
-A ``Program`` is immutable: its arrays are read-only, and derived data (the polytope version,
-each backend's matrices) is cached on the instance, so re-solving the same program costs only
-the solver call.
+A ``Program`` is treated as immutable: its arrays are read-only, and derived data (the
+polytope version, the matrices of the checks, each backend's matrices) is cached on the instance
+in typed slots, so re-solving the same program costs only the solver call.
 """
 
 from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -153,12 +153,16 @@ def _structure(p: Program, lfin: np.ndarray, ufin: np.ndarray) -> tuple:
     return out
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False)
 class SOC:
     """A second-order cone constraint ``‖F x + g‖₂ ≤ cᵀ x + d``.
 
     ``F`` has shape ``(k, nv)``, ``g`` ``(k,)``, ``c`` ``(nv,)``, ``d`` a float. A ball
     ``‖S x − center‖ ≤ radius`` is ``SOC.ball(S, center, radius)`` (``c = 0``, ``d = radius``).
+
+    Not frozen, so that :meth:`__post_init__` stores the validated read-only arrays and the
+    builders' :meth:`_trusted` makes a cone without the checks (the step program makes several
+    at every step) by plain assignment. Treat a cone as immutable: its arrays are read-only.
     """
 
     F: np.ndarray
@@ -181,10 +185,10 @@ class SOC:
             raise ProgramError(f"SOC.d = {self.d!r}: expected a float") from None
         for name, a in (("SOC.F", F), ("SOC.g", g), ("SOC.c", c), ("SOC.d", np.array([d]))):
             _finite(name, a)
-        object.__setattr__(self, "F", _ro(F))
-        object.__setattr__(self, "g", _ro(g))
-        object.__setattr__(self, "c", _ro(c))
-        object.__setattr__(self, "d", d)
+        self.F = _ro(F)
+        self.g = _ro(g)
+        self.c = _ro(c)
+        self.d = d
 
     @property
     def k(self) -> int:
@@ -227,7 +231,10 @@ class SOC:
         For pcbfopt's own builders only: nothing is checked. The arrays should be read-only.
         """
         cone = object.__new__(cls)
-        cone.__dict__.update(F=F, g=g, c=c, d=d)
+        cone.F = F
+        cone.g = g
+        cone.c = c
+        cone.d = d
         return cone
 
     def violation(self, x: np.ndarray) -> float:
@@ -235,7 +242,7 @@ class SOC:
         return max(float(np.linalg.norm(self.F @ x + self.g) - self.c @ x - self.d), 0.0)
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False)
 class Program:
     """A convex program ``min ½xᵀPx + qᵀx`` s.t. ``Ax = b``, ``Gx ≤ h``, ``lb ≤ x ≤ ub``, cones.
 
@@ -256,6 +263,14 @@ class Program:
     polytope_facets : int or None
         Set on a program made by :meth:`to_polytope`: the number of halfspaces that replaced
         its balls.
+
+    Not frozen, so that :meth:`__post_init__` stores the validated read-only arrays, the
+    builders' :meth:`_trusted` makes a program without the checks (one a control step) by plain
+    assignment, and derived data is kept in the typed slots below. Treat a program as
+    immutable: its arrays are read-only and the slots only cache what the arrays determine.
+    The slots are plain attributes with a class default rather than
+    ``functools.cached_property``: its first access costs about 2 µs (it takes a lock), and a
+    step program is new at every step, on a solve of about 5 µs.
     """
 
     P: np.ndarray
@@ -269,7 +284,33 @@ class Program:
     cones: tuple[SOC, ...] = ()
     names: tuple[str, ...] | None = None
     polytope_facets: int | None = None
-    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    # ---- derived data (what the arrays determine), computed on first use
+    _u_index: np.ndarray | None = field(default=None, init=False, repr=False)
+    #: how a Solution takes u from x: a slice when the u variables come first, else indices
+    _u_take: slice | np.ndarray | None = field(default=None, init=False, repr=False)
+    #: the index of "mu": -1 until known, then an index or None
+    _mu_index: int | None = field(default=-1, init=False, repr=False)
+    _trivially_infeasible: bool | None = field(default=None, init=False, repr=False)
+    _rhs_scale: float | None = field(default=None, init=False, repr=False)
+    #: the matrices of the residual and KKT checks (:meth:`_vform`)
+    _form: tuple | None = field(default=None, init=False, repr=False)
+    #: the arguments of the compiled checks (:meth:`_kernel_args`)
+    _kargs: tuple | None = field(default=None, init=False, repr=False)
+    #: the stacked matrices of the Farkas check (:func:`pcbfopt.program.farkas._stack`)
+    _farkas_stack: tuple | None = field(default=None, init=False, repr=False)
+    #: :meth:`to_polytope` by number of facets
+    _polytopes: dict[int, Program] | None = field(default=None, init=False, repr=False)
+    #: each backend's own build of this program (its matrices, its solver object), keyed by
+    #: the backend; read and written by the backend modules only
+    _backend_cache: dict[Hashable, Any] | None = field(default=None, init=False, repr=False)
+    # ---- what the last checks of this program found (for the Solution that follows)
+    #: ``(x, residual, slacks, cone values)`` of the last primal check of a Solution's x
+    _last_check: tuple | None = field(default=None, init=False, repr=False)
+    #: ``(x, y, residual, scaled KKT residual)`` computed in a backend's kernel
+    _last_kkt: tuple | None = field(default=None, init=False, repr=False)
+    #: ``(backend name, multipliers)``: a backend's own infeasibility certificate, for
+    #: :func:`pcbfopt.solvers.decide_infeasible`
+    _farkas_candidate: tuple | None = field(default=None, init=False, repr=False)
 
     # ------------------------------------------------------------------ construction
     def __post_init__(self) -> None:
@@ -317,11 +358,8 @@ class Program:
                 )
             if len(set(names)) != nv:
                 raise ProgramError(f"names = {names!r}: names must be distinct")
-        for attr, val in (
-            ("P", _ro(P)), ("q", _ro(q)), ("A", A), ("b", b), ("G", G), ("h", h),
-            ("lb", lb), ("ub", ub), ("cones", cones), ("names", names),
-        ):
-            object.__setattr__(self, attr, val)
+        self.P, self.q, self.A, self.b, self.G, self.h = _ro(P), _ro(q), A, b, G, h
+        self.lb, self.ub, self.cones, self.names = lb, ub, cones, names
 
     @staticmethod
     def _pair(mname: str, vname: str, M: Any, v: Any, nv: int) -> tuple[np.ndarray, np.ndarray]:
@@ -384,11 +422,10 @@ class Program:
         """
         for a in (P, q, A, b, G, h, lb, ub):
             a.setflags(write=False)  # (half the cost of flags.writeable = False: 8 per step)
-        prog = object.__new__(cls)
-        prog.__dict__.update(
-            P=P, q=q, A=A, b=b, G=G, h=h, lb=lb, ub=ub, cones=cones, names=names,
-            polytope_facets=polytope_facets, _cache={},
-        )
+        prog = object.__new__(cls)  # the derived slots keep their class defaults
+        prog.P, prog.q, prog.A, prog.b, prog.G, prog.h = P, q, A, b, G, h
+        prog.lb, prog.ub, prog.cones, prog.names = lb, ub, cones, names
+        prog.polytope_facets = polytope_facets
         return prog
 
     @classmethod
@@ -457,31 +494,53 @@ class Program:
     @property
     def u_index(self) -> np.ndarray:
         """Indices of the variables named ``u…`` (all variables when unnamed or none match)."""
-        key = "u_index"
-        if key not in self._cache:
+        idx = self._u_index
+        if idx is None:
             if self.names is None:
                 idx = np.arange(self.nv)
             else:
                 idx = np.array([i for i, s in enumerate(self.names) if s.startswith("u")], int)
                 if idx.size == 0:
                     idx = np.arange(self.nv)
-            self._cache[key] = _ro(idx)
-        return self._cache[key]
+            idx = self._u_index = _ro(idx)
+        return idx
+
+    @property
+    def u_take(self) -> slice | np.ndarray:
+        """:attr:`u_index` as a Solution takes u from x: ``slice(0, n)`` when the u variables
+        are the first n, else the index array."""
+        ui = self._u_take
+        if ui is None:
+            idx = self.u_index
+            ui = self._u_take = (slice(0, idx.size) if np.array_equal(idx, np.arange(idx.size))
+                                 else idx)
+        return ui
 
     @property
     def mu_index(self) -> int | None:
         """Index of the variable named ``"mu"``, or None."""
-        if self.names is not None and "mu" in self.names:
-            return self.names.index("mu")
-        return None
+        mi = self._mu_index
+        if mi == -1:
+            mi = self.names.index("mu") if self.names is not None and "mu" in self.names else None
+            self._mu_index = mi
+        return mi
 
     @property
     def trivially_infeasible(self) -> bool:
         """True when some ``lb > ub``: infeasible without any solver."""
-        v = self._cache.get("trivially_infeasible")
+        v = self._trivially_infeasible
         if v is None:
-            v = self._cache["trivially_infeasible"] = bool((self.lb > self.ub).any())
+            v = self._trivially_infeasible = bool((self.lb > self.ub).any())
         return v
+
+    @property
+    def backend_cache(self) -> dict[Hashable, Any]:
+        """Each backend's own build of this program (its matrices, its solver object), keyed
+        by the backend: for the backend modules, so that a re-solve skips the build."""
+        c = self._backend_cache
+        if c is None:
+            c = self._backend_cache = {}
+        return c
 
     # ------------------------------------------------------------------ evaluation
     def objective(self, x: Any) -> float:
@@ -513,7 +572,7 @@ class Program:
         ``F``/``c``, which bounds are finite) and are shared between programs built from the
         same read-only arrays (see :func:`_structure`).
         """
-        form = self._cache.get("vform")
+        form = self._form
         if form is None:
             nv, me = self.nv, self.n_eq
             lfin = np.isfinite(self.lb)
@@ -532,7 +591,7 @@ class Program:
             big = max(1.0, float(_MAXRED(np.abs(self.q))), Pmax)
             n_w = self.n_in + 2 * nv
             form = (E, r, K, k, spans, Z, nv + me, nv + me + n_w, big, me, _span_array(spans))
-            self._cache["vform"] = form
+            self._form = form
         return form
 
     def _check(self, x: np.ndarray, y: dict | None) -> tuple[float, float]:
@@ -545,10 +604,10 @@ class Program:
         solve.
         """
         if y is not None:  # computed with these very duals (from_backend, _signed_duals)
-            done = self._cache.get("last_kkt")
+            done = self._last_kkt
             if done is not None and done[0] is x and done[1] is y:
                 return done[2], done[3]
-        E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()
+        E, r, K, k, spans, Z, w0, w1, big, me, sa = self._form or self._vform()
         kern = _kernels()
         parts = None if y is None else _pieces(y, spans)
         if parts is not None and kern is not None:
@@ -560,7 +619,7 @@ class Program:
                     and lam.dtype is _F64 and eq.ndim == 1 and ineq.ndim == 1
                     and ub.ndim == 1 and lb.ndim == 1 and lam.ndim == 1):
                 parts = _float_parts(parts)  # what the kernels take, or None
-        last = self._cache.get("last_check")
+        last = self._last_check
         # the primal part of this very x (read-only); its slacks s, sv are None when it came
         # from the fused kernel, and only a KKT check needs them
         if last is not None and last[0] is x and (parts is None or last[2] is not None):
@@ -576,8 +635,7 @@ class Program:
             if res == math.inf:
                 return math.inf, math.nan
             if not x.flags.writeable and x.flags.owndata:  # a Solution's x: duals may follow
-                self._cache["last_check"] = (x, res, s, sv)
-                self._cache["last_objective"] = (x, obj)
+                self._last_check = (x, res, s, sv)
             if parts is not None:
                 return res, worst / (max(big, ymax) * self.rhs_scale())
         else:
@@ -593,7 +651,7 @@ class Program:
                 for o, o1, o2 in spans:
                     res = max(res, math.hypot(*sv[o1:o2]) - sv[o])
             if not x.flags.writeable and x.flags.owndata:  # a Solution's x: duals may follow
-                self._cache["last_check"] = (x, res, s, sv)
+                self._last_check = (x, res, s, sv)
         if parts is None:  # no duals, or malformed ones
             return res, math.nan
         if kern is not None:
@@ -633,7 +691,7 @@ class Program:
         gap scale)``; see :func:`pcbfopt._compiled.kkt.figures` for the definitions. One numba call
         (numpy without numba); the dual four are nan when ``y`` is None or malformed, all but
         the residual (inf) nan when x is not finite. ``x``: float, shape (nv,)."""
-        E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()
+        E, r, K, k, spans, Z, w0, w1, big, me, sa = self._form or self._vform()
         kern = _kernels()
         parts = None if y is None else _pieces(y, spans)
         if kern is None:
@@ -669,7 +727,7 @@ class Program:
                 or lrow.ndim != 1 or lbnd.ndim != 1 or lrow.shape[0] != self.G.shape[0]
                 or lbnd.shape[0] != x.shape[0]):
             return None
-        E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()
+        E, r, K, k, spans, Z, w0, w1, big, me, sa = self._form or self._vform()
         ineq, lb, ub, res, obj, worst, ymax = kern.signed_qp(
             E, r, self.A, self.b, K, k, sa, x, self.P, self.q, Z, w0, w1, lrow, lbnd)
         y = {"eq": _EMPTY, "ineq": ineq, "lb": lb, "ub": ub, "soc": []}
@@ -680,11 +738,10 @@ class Program:
         """``(E, r, A, b, K, k, spans, P, q, Z, w0, w1)``: the arguments of the numba checks
         (:func:`pcbfopt._compiled.kkt.primal_kkt`) other than x and the duals, for a backend that
         runs them inside its own kernel (then :meth:`_keep_checks`); cached."""
-        args = self._cache.get("kernel_args")
+        args = self._kargs
         if args is None:
-            E, r, K, k, spans, Z, w0, w1, big, me, sa = self._cache.get("vform") or self._vform()
-            args = self._cache["kernel_args"] = (E, r, self.A, self.b, K, k, sa, self.P, self.q,
-                                                 Z, w0, w1)
+            E, r, K, k, spans, Z, w0, w1, big, me, sa = self._form or self._vform()
+            args = self._kargs = (E, r, self.A, self.b, K, k, sa, self.P, self.q, Z, w0, w1)
         return args
 
     def _keep_checks(self, x: np.ndarray, y: dict, res: float, obj: float, worst: float,
@@ -694,23 +751,14 @@ class Program:
         the owned read-only x of a Solution, and a finite residual."""
         if res == math.inf or x.flags.writeable or not x.flags.owndata:
             return
-        cache = self._cache
-        big = (cache.get("vform") or self._vform())[8]
-        rs = cache.get("rhs_scale") or self.rhs_scale()
-        cache["last_check"] = (x, res, None, None)
-        cache["last_objective"] = (x, obj)
-        cache["last_kkt"] = (x, y, res, worst / (max(big, ymax) * rs))
-
-    def _objective(self, x: np.ndarray) -> float:
-        """½xᵀPx + qᵀx at x (taken from the last :meth:`_check` of this very x when it has it)."""
-        last = self._cache.get("last_objective")
-        if last is not None and last[0] is x:
-            return last[1]
-        return float(x @ (0.5 * (self.P @ x) + self.q))
+        big = (self._form or self._vform())[8]
+        rs = self._rhs_scale or self.rhs_scale()
+        self._last_check = (x, res, None, None)
+        self._last_kkt = (x, y, res, worst / (max(big, ymax) * rs))
 
     def rhs_scale(self) -> float:
         """``1 +`` the largest |right-hand side| over b, h, finite bounds, cone d and ‖g‖."""
-        v = self._cache.get("rhs_scale")
+        v = self._rhs_scale
         if v is None:  # once per program; Python floats (the arrays are tiny on step programs)
             m = 0.0
             for a in (self.b, self.h):
@@ -722,7 +770,7 @@ class Program:
                         m = abs(t)
             for cone in self.cones:
                 m = max(m, abs(cone.d), math.hypot(*cone.g.tolist()))
-            v = self._cache["rhs_scale"] = 1.0 + m
+            v = self._rhs_scale = 1.0 + m
         return v
 
     # ------------------------------------------------------------------ conversions
@@ -736,8 +784,11 @@ class Program:
         """
         if not self.cones:
             return self
-        key = ("polytope", int(facets))
-        cached = self._cache.get(key)
+        facets = int(facets)
+        polys = self._polytopes
+        if polys is None:
+            polys = self._polytopes = {}
+        cached = polys.get(facets)
         if cached is not None:
             return cached
         Gc = _cone_halfspaces(self.cones, facets)
@@ -750,11 +801,9 @@ class Program:
             self.P, self.q, self.A, self.b, G, np.concatenate(hs), self.lb, self.ub,
             names=self.names, polytope_facets=Gc.shape[0],
         )
-        out._cache["u_index"] = self.u_index
-        for k in ("u_slice", "mu_index"):  # the same variables: the Solution's u and mu
-            if k in self._cache:
-                out._cache[k] = self._cache[k]
-        self._cache[key] = out
+        # the same variables: the Solution's u and mu
+        out._u_index, out._u_take, out._mu_index = self.u_index, self._u_take, self._mu_index
+        polys[facets] = out
         return out
 
     def to_qpsolvers(self, facets: int = 32) -> Any:

@@ -67,5 +67,5 @@ def solve_data(
     if solver is None:
         solver = solvers.Solver(backend, **settings)
     sol = solver.solve(prog)
-    sol.info["program_build_s"] = t_build  # the Solution is ours until returned
+    sol.program_build_s = t_build  # the Solution is ours until returned
     return sol

@@ -50,7 +50,7 @@ def recover(program: Program, x: np.ndarray) -> dict | None:
     """
     from scipy.optimize import lsq_linear
 
-    E, r, K, k, spans, Z, w0, w1, big, me, sa = program._cache.get("vform") or program._vform()
+    E, r, K, k, spans, Z, w0, w1, big, me, sa = program._form or program._vform()
     nv = program.nv
     tau = ACTIVE_TOL * program.rhs_scale()
     s = r - E @ x

@@ -130,7 +130,7 @@ def _num(v: float) -> float | None:
 
 def _stack(program: Program) -> tuple:
     """``(M, β_vec, |M|, spans, lbi, ubi, x_limit)`` of the module docstring, cached."""
-    hit = program._cache.get("farkas_stack")
+    hit = program._farkas_stack
     if hit is not None:
         return hit
     nv = program.nv
@@ -154,7 +154,7 @@ def _stack(program: Program) -> tuple:
     a_min = min(1.0, float(nz.min())) if nz.size else 1.0
     x_limit = X_LIMIT * program.rhs_scale() / a_min
     hit = (M, bvec, absM, tuple(spans), lbi, ubi, x_limit)
-    program._cache["farkas_stack"] = hit
+    program._farkas_stack = hit
     return hit
 
 

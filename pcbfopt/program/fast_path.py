@@ -36,7 +36,7 @@ same ``backend_status``.
 
 What the fast path skips: the cone → polytope conversion and the backend's matrix form. The
 three checks run at every step as on the normal path (one numba call); ``verify`` only adds
-the legacy combined KKT figure ``info["kkt_residual"]`` (:meth:`Solution.verify_kkt`), and
+the legacy combined KKT figure ``Solution.kkt_residual`` (:meth:`Solution.verify_kkt`), and
 defaults to False for DAQP, True for clarabel, as before. (Until this change the DAQP fast
 path built its Solution itself, with the primal check only, in ``_solution``/``_finish`` and
 a fused numba kernel; measured side by side, building it through ``from_backend`` on the
@@ -263,7 +263,7 @@ class StepQP(StepSolver):
                 "rng=)")
         sol = self._solve(d)
         if d.tight is not None:
-            sol.info["tight"] = d.tight.to_dict()
+            sol.tight = d.tight
         return sol
 
     def _solve(self, d: StepData) -> Solution:
@@ -311,9 +311,8 @@ class StepQP(StepSolver):
         program): rows ``[linearised; ball facets]``, the box as bounds."""
         prog = Program._trusted(P, q, rows.none, _EMPTY, G, h, lb, ub, names=self._names,
                                 polytope_facets=rows.m - rows.lin)
-        cache = prog._cache
-        cache["u_slice"] = slice(0, self.n)
-        cache["mu_index"] = None
+        prog._u_take = slice(0, self.n)
+        prog._mu_index = None
         # The matrices of the checks (Program._vform) depend on the structure only, but for r
         # (h, then the bounds) and the scale (|q|): made once per structure and bounds, then per
         # step only r, the scale and, with the linearised row, row 0 of E / column w0 of Z.
@@ -333,8 +332,8 @@ class StepQP(StepSolver):
             E[0] = G[0]
             Z = Z.copy()
             Z[:, w0] = G[0]
-        cache["vform"] = (E, np.concatenate((h, rb)), K, k, spans, Z, w0, w1,
-                          max(pmax, float(np.abs(q).max())), me, sa)
+        prog._form = (E, np.concatenate((h, rb)), K, k, spans, Z, w0, w1,
+                      max(pmax, float(np.abs(q).max())), me, sa)
         return prog
 
     def _daqp(self, P, q, G, h, lb, ub, u_max, rows: _Rows, t_build: float) -> Solution:
@@ -372,12 +371,11 @@ class StepQP(StepSolver):
             return decide_infeasible(  # as the normal path: a certificate or error
                 self._program(P, q, G, h, lb, ub, rows),
                 Solution.failed(self.backend, f"{type(exc).__name__}: {exc}",
-                                info={"facets": m - rows.lin}))
+                                facets=m - rows.lin))
         t1 = time.perf_counter()
         flag = int(flag)
         status = self._status_map.get(flag, Status.error)
-        info = {"iterations": int(inf.get("iterations", -1)), "facets": m - rows.lin,
-                "fast_path": True}
+        iterations = int(inf.get("iterations", -1))
         text = self._text.get(flag, str(flag))
         # the normal path's polytope program: its Solution is made by from_backend, as every
         # backend's (the three checks, dual recovery, the same fields)
@@ -386,14 +384,18 @@ class StepQP(StepSolver):
             # DAQP gives no certificate: pcbfopt's Farkas check on the normal path's polytope
             # program decides infeasible (certificate found) or error (solvers.decide_infeasible)
             sol = Solution.from_backend(prog, self.backend, status, None, backend_status=text,
-                                        build_time_s=t_build, solve_time_s=t1 - t0, info=info)
+                                        build_time_s=t_build, solve_time_s=t1 - t0,
+                                        iterations=iterations)
+            sol.facets, sol.fast_path = m - rows.lin, True
             return decide_infeasible(prog, sol)
         lam = inf["lam"]  # DAQP's multipliers: the bounds (+ upper, − lower), then the rows
         bd = lam[:n]
         y = {"eq": _EMPTY, "ineq": np.maximum(lam[n:], 0.0), "lb": np.maximum(-bd, 0.0),
              "ub": np.maximum(bd, 0.0), "soc": []}
         sol = Solution.from_backend(prog, self.backend, status, x, backend_status=text, y=y,
-                                    build_time_s=t_build, solve_time_s=t1 - t0, info=info)
+                                    build_time_s=t_build, solve_time_s=t1 - t0,
+                                    iterations=iterations)
+        sol.facets, sol.fast_path = m - rows.lin, True
         return sol.verify_kkt(prog) if self.verify else sol
 
     def _clarabel(self, d: StepData, t0: float) -> Solution:
@@ -433,7 +435,7 @@ class StepQP(StepSolver):
             return decide_infeasible(prog, Solution.failed(self.backend,
                                                            f"{type(exc).__name__}: {exc}"))
         sol = clarabel_._solution(prog, f, res, t1 - t0, t2 - t1, self._polish)
-        sol.info["fast_path"] = True
+        sol.fast_path = True
         if sol.x is None:  # clarabel's certificate, checked by pcbfopt (as the normal path)
             return decide_infeasible(prog, sol)
         return sol.verify_kkt(prog) if self.verify else sol

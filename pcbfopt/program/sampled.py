@@ -42,6 +42,7 @@ from pcbfopt.pcbf.sampled import (
 from pcbfopt.pcbf.theorem2 import delta_f as _delta_f
 from pcbfopt.program.builder import scenario_settings, step_data
 from pcbfopt.program.dispatch import solve_data
+from pcbfopt.program.solution import SampledRows
 
 if TYPE_CHECKING:
     from pcbfopt.observer.belief import Belief
@@ -111,10 +112,11 @@ def solve_sampled(
     -------
     (Solution, Verification)
         The last round's solution (``u`` None when its program is infeasible; then
-        ``verified`` is False and p̂, p_lo are NaN) and its check; ``Solution.info["sampled"]``
-        holds the last round's rows G u ≤ h (margin included), the level, the margins and the
-        points the rows linearise at (u_nom, then the failed u* of the privacy objective) and the
-        objective the last round solved ("track" when the cuts left no u).
+        ``verified`` is False and p̂, p_lo are NaN) and its check; ``Solution.sampled``
+        (:class:`~pcbfopt.program.solution.SampledRows`) holds the last round's rows G u ≤ h
+        (margin included), the level, the margins and the points the rows linearise at (u_nom,
+        then the failed u* of the privacy objective) and the objective the last round solved
+        ("track" when the cuts left no u).
     """
     t0 = time.perf_counter()
     K = _check_count("K", _privacy_option(sc, "samples", 200) if K is None else K)
@@ -168,9 +170,8 @@ def solve_sampled(
             objective = "track"
         else:
             objective = d0.objective
-        sol.info["sampled"] = {"G": G, "h": h, "level": level, "margins": list(margins),
-                               "points": [np.array(p) for p in points],
-                               "objective": objective}  # fmt: skip
+        sol.sampled = SampledRows(G=G, h=h, level=level, margins=list(margins),
+                                  points=[np.array(p) for p in points], objective=objective)
         if sol.u is None:
             ver = Verification(
                 verified=False, p_hat=math.nan, p_lo=math.nan, draws=0, failures=0, rounds=r,

@@ -12,9 +12,9 @@ applies the rules once, for every backend, on three figures pcbfopt computes its
 - the duality gap ``|primal − dual objective|`` ≤ ``GAP_TOL · (1 + max(|primal|, |dual|))``.
 
 ``optimal`` iff all three pass; otherwise ``inaccurate``, with the failing check in
-``backend_status`` and ``info["verdict"]``. Where the backend's duals are missing, malformed
+``backend_status`` and :attr:`Solution.verdict`. Where the backend's duals are missing, malformed
 or fail, pcbfopt recovers them from x (:func:`pcbfopt.program.duals.recover`, least squares on the
-active set) and judges those (``info["duals_recovered"]``). Why these checks: a primal check
+active set) and judges those (:attr:`Solution.duals_recovered`). Why these checks: a primal check
 alone passes a feasible point from a wrong active set; the gap bounds the objective error of
 a feasible x by weak duality (``f(x) − p* ≤ gap`` for dual-feasible duals), so a 1e-5
 relative objective error cannot pass the 1e-6 gap tolerance.
@@ -27,16 +27,19 @@ relative objective error cannot pass the 1e-6 gap tolerance.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, fields
 from enum import StrEnum
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 if TYPE_CHECKING:
+    from pcbfopt.pcbf.sampled import Verification
+    from pcbfopt.pcbf.tight import TightBall
     from pcbfopt.program.cone import Program
+    from pcbfopt.program.farkas import FarkasCertificate
 
-__all__ = ["Status", "Solution", "OPTIMAL_TOL", "DUAL_TOL", "GAP_TOL", "KKT_TOL",
+__all__ = ["Status", "Solution", "SampledRows", "OPTIMAL_TOL", "DUAL_TOL", "GAP_TOL", "KKT_TOL",
            "kkt_residual"]
 
 _F64 = np.dtype(np.float64)
@@ -59,7 +62,7 @@ with a unit multiplier) moves the objective, and so the gap, by about as much.""
 
 KKT_TOL = 1e-5
 """The tolerance of the legacy combined figure :func:`kkt_residual` (a diagnostic in
-``info["kkt_residual"]``; the verdict uses the three figures above)."""
+:attr:`Solution.kkt_residual`; the verdict uses the three figures above)."""
 
 
 def kkt_residual(program: Program, x: np.ndarray, y: dict) -> float:
@@ -103,12 +106,11 @@ def _passes(program: Program, residual: float, dres: float, dsc: float, gap: flo
 
 
 def _verdict(program: Program, x: np.ndarray, y: dict | None, residual: float, dres: float,
-             dsc: float, gap: float, gsc: float, info: dict) -> tuple:
-    """``(status, y, dual residual, gap, reason)`` of a backend-optimal finite x: optimal when
-    the three figures pass on the backend's duals, or on duals recovered from x
+             dsc: float, gap: float, gsc: float) -> tuple:
+    """``(status, y, dual residual, gap, reason, recovered)`` of a backend-optimal finite x:
+    optimal when the three figures pass on the backend's duals, or on duals recovered from x
     (:func:`pcbfopt.program.duals.recover`) when the backend's are missing or fail while the primal
-    check passes; else inaccurate with the reason. Records ``info["duals_recovered"]`` and,
-    when inaccurate, ``info["verdict"]``."""
+    check passes; else inaccurate with the reason. ``recovered``: the duals came from x."""
     why = _passes(program, residual, dres, dsc, gap, gsc)
     recovered = False
     if why and not why.startswith("primal"):
@@ -125,16 +127,60 @@ def _verdict(program: Program, x: np.ndarray, y: dict | None, residual: float, d
                 why = f"{why}; recovered duals: {why_r}"
         else:
             why = f"{why}; no duals recovered"
-    info["duals_recovered"] = recovered
     if why:
-        info["verdict"] = why
-        return Status.inaccurate, y, dres, gap, why
-    return Status.optimal, y, dres, gap, ""
+        return Status.inaccurate, y, dres, gap, why, recovered
+    return Status.optimal, y, dres, gap, "", recovered
 
 
 @dataclass(frozen=True, eq=False)
+class SampledRows:
+    """The last round of the sampled program (:func:`pcbfopt.program.sampled.solve_sampled`).
+
+    G, h : its rows ``G u ≤ h`` (margin included). level : the event's level. margins : the
+    margin of every round. points : where the rows linearise (u_nom, then the failed u* of the
+    privacy objective). objective : what the last round solved (``"track"`` when the cuts left
+    no u).
+    """
+
+    G: np.ndarray
+    h: np.ndarray
+    level: float
+    margins: list[float]
+    points: list[np.ndarray]
+    objective: str
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (arrays as lists)."""
+        return {"G": np.asarray(self.G).tolist(), "h": np.asarray(self.h).tolist(),
+                "level": float(self.level), "margins": [float(m) for m in self.margins],
+                "points": [np.asarray(p).tolist() for p in self.points],
+                "objective": self.objective}
+
+
+def _json(v: Any) -> Any:
+    """``v`` with arrays as lists and non-finite floats as None (for :meth:`Solution.to_dict`)."""
+    if v is None or isinstance(v, bool | str | int):
+        return v
+    if isinstance(v, float | np.floating):
+        return float(v) if math.isfinite(v) else None
+    if isinstance(v, np.ndarray):
+        return [_json(a) for a in v.tolist()]
+    if isinstance(v, dict):
+        return {k: _json(a) for k, a in v.items()}
+    if isinstance(v, list | tuple):
+        return [_json(a) for a in v]
+    return v
+
+
+@dataclass(eq=False)
 class Solution:
     """Result of solving a :class:`~pcbfopt.program.cone.Program` with one backend.
+
+    Not frozen: a Solution is completed by the layers that own it before it is returned (the
+    backend records its iterations, the registry the polytope's facets, the Farkas certificate
+    and the KKT figure, :func:`~pcbfopt.program.solve.solve_step` the tight ball or the
+    verification). Rebuilding a frozen result at each layer would cost microseconds on a step
+    whose whole overhead is budgeted in tens of them. Treat a returned Solution as read-only.
 
     Attributes
     ----------
@@ -153,14 +199,37 @@ class Solution:
     build_time_s, solve_time_s : float — matrix conversion / setup, and the solver call.
     primal_residual : float — pcbfopt's largest constraint violation at ``x`` (``nan`` when
         there is no ``x``).
-    info : dict — extra backend data (iterations, the polytope facet count, …) and pcbfopt's
-        ``duals_recovered`` (True when y was recovered from x, see :mod:`pcbfopt.program.duals`),
-        ``verdict`` (the failed check of an ``inaccurate`` answer, with the figure and its
-        scaled tolerance).
     dual_residual : float — pcbfopt's dual residual at ``(x, y)``, unscaled (stationarity, dual
         sign, dual cone; see the module); ``nan`` without usable duals.
     duality_gap : float — ``|primal − dual objective|`` at ``(x, y)``, unscaled; ``nan``
         without usable duals.
+
+    pcbfopt's checks:
+
+    duals_recovered : bool or None — True when y was recovered from x (see
+        :mod:`pcbfopt.program.duals`); None when no verdict on optimality was made.
+    verdict : str or None — the failed check of an ``inaccurate`` answer, with the figure and
+        its scaled tolerance.
+    kkt_residual : float or None — the legacy combined figure :func:`kkt_residual`.
+    farkas : FarkasCertificate or None — the certificate checked on an answer without a point
+        (:func:`pcbfopt.solvers.decide_infeasible`).
+
+    The solver's own output:
+
+    iterations : int or None — the backend's iteration count.
+    polished : bool or None — clarabel: whether its polish step ran and gave the answer.
+    solver_output : str or None — what the native solver printed (only when non-empty).
+    facets : int or None — the halfspaces of the polytope that replaced the balls (a QP-only
+        backend on a program with cones).
+
+    The step's:
+
+    program_build_s : float or None — the step program's build time.
+    fast_path : bool — made by :class:`pcbfopt.program.fast_path.StepQP`'s native path.
+    empty : str or None — the empty constraint of a step program infeasible before solving.
+    tight : TightBall or None — privacy "tight": the program's ball ‖p(u) − c‖ ≤ ρ_tight.
+    verification : Verification or None — privacy "sampled": the check of u.
+    sampled : SampledRows or None — privacy "sampled": the last round's rows.
     """
 
     status: Status
@@ -174,9 +243,22 @@ class Solution:
     build_time_s: float
     solve_time_s: float
     primal_residual: float
-    info: dict = field(default_factory=dict)
     dual_residual: float = math.nan
     duality_gap: float = math.nan
+    duals_recovered: bool | None = None
+    verdict: str | None = None
+    kkt_residual: float | None = None
+    farkas: FarkasCertificate | None = None
+    iterations: int | None = None
+    polished: bool | None = None
+    solver_output: str | None = None
+    facets: int | None = None
+    program_build_s: float | None = None
+    fast_path: bool = False
+    empty: str | None = None
+    tight: TightBall | None = None
+    verification: Verification | None = None
+    sampled: SampledRows | None = None
 
     @property
     def ok(self) -> bool:
@@ -195,7 +277,7 @@ class Solution:
         y: dict | None = None,
         build_time_s: float = 0.0,
         solve_time_s: float = 0.0,
-        info: dict | None = None,
+        iterations: int | None = None,
     ) -> Solution:
         """Apply pcbfopt's rules to a backend's raw answer.
 
@@ -205,7 +287,7 @@ class Solution:
         three pass their tolerances, on ``y`` or on duals recovered from x (see the module),
         else it becomes ``inaccurate``. ``x`` is dropped on ``infeasible``/``error`` or when it
         is not a finite vector. The fast path (:class:`pcbfopt.program.fast_path.StepQP`) builds its
-        Solutions here too.
+        Solutions here too. ``iterations``: the backend's count, where it gives one.
         """
         status = raw_status if raw_status.__class__ is Status else Status(raw_status)
         xv: np.ndarray | None = None
@@ -220,7 +302,8 @@ class Solution:
                     xv = xv.reshape(-1)
             if xv.shape[0] != program.P.shape[0]:
                 xv = None
-        info = info if info is not None else {}
+        recovered = None
+        why = None
         dres = gap = math.nan
         if xv is None:
             residual = math.nan
@@ -239,66 +322,87 @@ class Solution:
                     status = Status.error
                     backend_status = f"{backend_status} (non-finite solution vector)".strip()
             elif status is Status.optimal:
-                status, y, dres, gap, why = _verdict(program, xv, y, residual, dres, dsc, gap,
-                                                     gsc, info)
+                status, y, dres, gap, why, recovered = _verdict(program, xv, y, residual, dres,
+                                                                dsc, gap, gsc)
                 if why:
                     backend_status = f"{backend_status} ({why})".strip()
+                else:
+                    why = None
 
         if xv is None:
             u = mu = objective = None
         else:
-            cache = program._cache
-            ui = cache.get("u_slice")
+            ui = program._u_take
             if ui is None:
-                idx = program.u_index
-                ui = cache["u_slice"] = (slice(0, idx.size) if np.array_equal(
-                    idx, np.arange(idx.size)) else idx)
+                ui = program.u_take
             u = xv if ui.__class__ is slice and ui == slice(0, xv.shape[0]) else xv[ui]
-            mi = cache.get("mu_index", -1)
+            mi = program._mu_index
             if mi == -1:
-                mi = cache["mu_index"] = program.mu_index
+                mi = program.mu_index
             mu = None if mi is None else float(xv[mi])
-        sol = object.__new__(cls)
-        sol.__dict__.update({
-            "status": status, "x": xv, "u": u, "mu": mu, "y": y, "objective": objective,
-            "backend": backend, "backend_status": backend_status
-            if backend_status.__class__ is str else str(backend_status),
-            "build_time_s": float(build_time_s), "solve_time_s": float(solve_time_s),
-            "primal_residual": residual, "info": info, "dual_residual": dres,
-            "duality_gap": gap,
-        })
-        return sol
+        return cls(
+            status=status, x=xv, u=u, mu=mu, y=y, objective=objective, backend=backend,
+            backend_status=backend_status if backend_status.__class__ is str
+            else str(backend_status),
+            build_time_s=float(build_time_s), solve_time_s=float(solve_time_s),
+            primal_residual=residual, dual_residual=dres, duality_gap=gap,
+            duals_recovered=recovered, verdict=why, iterations=iterations,
+        )
 
     @classmethod
     def failed(
         cls, backend: str, message: str, *, status: Status = Status.error,
-        build_time_s: float = 0.0, solve_time_s: float = 0.0, info: dict | None = None,
+        build_time_s: float = 0.0, solve_time_s: float = 0.0, facets: int | None = None,
+        empty: str | None = None,
     ) -> Solution:
-        """A solution without a point: ``error`` (a backend exception) or ``infeasible``."""
+        """A solution without a point: ``error`` (a backend exception) or ``infeasible``.
+
+        ``facets``: those of the polytope the backend was given; ``empty``: the empty
+        constraint of a step program infeasible before solving."""
         return cls(
             status=Status(status), x=None, u=None, mu=None, y=None, objective=None,
             backend=backend, backend_status=message, build_time_s=build_time_s,
-            solve_time_s=solve_time_s, primal_residual=float("nan"), info=dict(info or {}),
+            solve_time_s=solve_time_s, primal_residual=float("nan"), facets=facets, empty=empty,
         )
 
     def verify_kkt(self, program: Program) -> Solution:
         """Record the legacy combined KKT figure :func:`kkt_residual` in
-        ``info["kkt_residual"]`` (a diagnostic, compared with ``KKT_TOL`` nowhere).
+        :attr:`kkt_residual` (a diagnostic, compared with ``KKT_TOL`` nowhere).
 
-        The verdict no longer lives here: :meth:`from_backend` decides ``optimal`` on the
+        The verdict does not live here: :meth:`from_backend` decides ``optimal`` on the
         three figures for every backend, with or without this call (the registry's ``verify``
-        setting now only controls this record). Returns ``self`` (``info`` updated in place:
-        call it only on a Solution you have just made).
+        setting only controls this record). Returns ``self`` (updated in place: call it only
+        on a Solution you have just made).
         """
         if self.y is None or self.x is None:
             return self
-        last = program._cache.pop("last_kkt", None)  # from a backend's kernel: this (x, y)
+        last = program._last_kkt  # from a backend's kernel: this (x, y)
+        program._last_kkt = None
         if last is not None and last[0] is self.x and last[1] is self.y:
             kkt = last[3]
         else:
             kkt = program._check(self.x, self.y)[1]
-        self.info["kkt_residual"] = kkt
+        self.kkt_residual = kkt
         return self
+
+    def to_dict(self) -> dict:
+        """Every field, JSON-ready: arrays as lists, non-finite floats as None, the status as
+        its string, the tight ball, the verification, the Farkas certificate and the sampled
+        rows as their own dicts."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, Status):
+                v = v.value
+            elif f.name == "farkas" and v is not None:
+                v = v.as_dict()
+            elif hasattr(v, "to_dict"):
+                v = v.to_dict()
+            elif f.name == "y" and v is not None:
+                v = {k: ([np.asarray(a, dtype=float).tolist() for a in v[k]] if k == "soc"
+                         else np.asarray(v[k], dtype=float).tolist()) for k in v}
+            out[f.name] = _json(v)
+        return out
 
     def __repr__(self) -> str:
         u = None if self.u is None else np.array2string(self.u, precision=6)

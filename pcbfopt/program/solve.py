@@ -76,12 +76,12 @@ def solve_step(
         ``u`` the control (None when infeasible), ``mu`` in the interpolation family. When a
         constraint is empty on its own (ρ_priv undefined or < 0, no tight ball, ϱ(t_{k+1}) <
         d̄Δt, Δ_r uncertified, empty μ-interval) the status is ``infeasible`` without a backend
-        call and ``backend_status`` says why. Privacy "tight": ``info["tight"]`` is the
-        :class:`~pcbfopt.pcbf.tight.TightBall` as a dict (the program's ball ‖p(u) − c‖ ≤
-        ρ_tight). Privacy "sampled": ``info["verification"]`` the
-        :class:`~pcbfopt.pcbf.sampled.Verification` as a dict (``verified``, ``p_hat``,
-        ``p_lo``, ``draws``, ``failures``, ``rounds``, ``margin``, …) and ``info["sampled"]``
-        the last round's rows.
+        call and ``backend_status`` says why. Privacy "tight": ``tight`` is the
+        :class:`~pcbfopt.pcbf.tight.TightBall` (the program's ball ‖p(u) − c‖ ≤
+        ρ_tight). Privacy "sampled": ``verification`` the
+        :class:`~pcbfopt.pcbf.sampled.Verification` (``verified``, ``p_hat``,
+        ``p_lo``, ``draws``, ``failures``, ``rounds``, ``margin``, …) and ``sampled``
+        the last round's rows (:class:`~pcbfopt.program.solution.SampledRows`).
     """
     privacy = step_privacy(sc, options)
     if privacy == "sampled":
@@ -95,7 +95,7 @@ def solve_step(
                 "backend= and settings; pass those instead)")
         sol, ver = solve_sampled(z, pred, sc, x, t, rng, u_nom=u_nom, backend=backend,
                                  certs=certs, options=options, **settings)
-        sol.info["verification"] = ver.to_dict()
+        sol.verification = ver
         return sol
     if rng is not None and not isinstance(rng, np.random.Generator):
         raise ParameterError.of("rng", rng, "None or a numpy.random.Generator")
@@ -109,5 +109,5 @@ def solve_step(
     else:
         sol = solve_data(d, backend or sc.solver.backend, **scenario_settings(sc, settings))
     if d.tight is not None:
-        sol.info["tight"] = d.tight.to_dict()
+        sol.tight = d.tight
     return sol
