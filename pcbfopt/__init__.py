@@ -1,6 +1,9 @@
 """pcbfopt: intent-privacy control against a Rao–Blackwellized particle-filter observer.
 
-The public names of SPEC §A are importable from here. They load lazily, so ``import pcbfopt``
+The public API, by floor of the pipeline (observer → leakage → certificates → program →
+solvers → analysis). Every other name is reachable from its subpackage (``pcbfopt.params``,
+``pcbfopt.observer``, ``pcbfopt.leakage``, ``pcbfopt.pcbf``, ``pcbfopt.program``,
+``pcbfopt.analysis``, ``pcbfopt.experiments``). The names load lazily, so ``import pcbfopt``
 stays light: the solver backends, scipy.spatial, matplotlib and numba load only when used.
 """
 
@@ -12,121 +15,67 @@ from typing import Any
 
 from pcbfopt.errors import ParameterError, PcbfError, ProgramError, SolverError, SolverNotFound
 from pcbfopt.observer.belief import Belief
-from pcbfopt.params import (
-    AgentParams,
-    Envelope,
-    Intent,
-    IntentDomain,
-    ObserverParams,
-    PrivacyParams,
-    SimulateParams,
-    SolverParams,
-    lambda_gain,
-)
 from pcbfopt.scenario import Scenario
 
 __version__ = "0.1.0"
 
 # name -> module (relative to the package) for lazily loaded public names
 _LAZY: dict[str, str] = {
-    # observer (SPEC §B)
+    # the observer
     "Prediction": "observer.filter",
     "predict": "observer.filter",
     "update": "observer.filter",
     "resample": "observer.filter",
     "step": "observer.filter",
-    "effective_sample_size": "observer.filter",
-    "paper_copies": "observer.filter",
-    "distinct_count": "observer.filter",
-    "neff_distinct": "observer.filter",
-    "log_likelihood": "observer.filter",
-    "log_likelihood_ratio": "observer.filter",
-    "step_detailed": "observer.filter",
-    # leakage (SPEC §C)
-    "log_kernels": "leakage.bounds",
-    "log_S": "leakage.bounds",
-    "log_S_batch": "leakage.bounds",
+    # leakage: the bounds, the exact KL and the barrier
     "lower_bound": "leakage.bounds",
-    "lower_bound_terms": "leakage.bounds",
     "upper_bound": "leakage.bounds",
     "exact_kl": "leakage.bounds",
     "barrier": "leakage.bounds",
-    "effective_mass_bound": "leakage.bounds",
-    # Chebyshev centre (paper §4.2)
-    "chebyshev_center": "pcbf.chebyshev",
-    "diameter": "pcbf.chebyshev",
-    # certificates (SPEC §D)
+    # the step's certificates
     "certificates": "pcbf.step",
-    "Delta_r": "pcbf.lemma2",
-    "Delta_b": "pcbf.lemma1",
-    "Delta_b_at": "pcbf.lemma1",
+    "chebyshev_center": "pcbf.chebyshev",
     "psi": "pcbf.lemma1",
     "kappa_n": "pcbf.lemma1",
     "increment_bound": "pcbf.lemma1",
-    "increment_bound_inverse": "pcbf.lemma1",
+    "Delta_b": "pcbf.lemma1",
+    "Delta_r": "pcbf.lemma2",
     "E_pi_gamma": "pcbf.lemma2",
     "mu_max": "pcbf.theorem2",
     "mu_interval": "pcbf.theorem2",
-    "privacy_radius": "pcbf.theorem2",
-    "alpha_thm2": "pcbf.theorem2",
-    "delta_f": "pcbf.theorem2",
-    "barrier_sharp": "pcbf.sharp",
-    "barrier_sharp_gradient": "pcbf.sharp",
-    "horizon_guarantee": "pcbf.theorem2",
-    "per_step_delta": "pcbf.theorem2",
-    "L_paper": "pcbf.lemma1",
-    "u_b": "pcbf.lemma1",
-    "u_p": "pcbf.lemma1",
-    "u_t": "pcbf.lemma1",
-    "systematic_count_bounds": "pcbf.lemma2",
-    "systematic_log_A_max": "pcbf.lemma2",
-    # sampled certificate (SPEC §I "sampled")
-    "verify_step": "pcbf.sampled",
-    "Verification": "pcbf.sampled",
-    "cloud_geometry": "pcbf.chebyshev",
-    # tight certificate (SPEC §I)
+    # the tight and sampled certificates
     "certify": "pcbf.certify",
     "certify_ball": "pcbf.certify",
     "Certificate": "pcbf.certify",
     "tight_ball": "pcbf.tight",
     "TightBall": "pcbf.tight",
-    "solve_sampled": "program.sampled",
-    # the step program (SPEC §F)
-    "build_step": "program.builder",
-    "solve_step": "program.solve",
-    "step_report": "analysis.report",
-    "step_data": "program.builder",
-    "StepQP": "program.fast_path",
-    # feasibility (issue 4)
-    "analyse": "analysis.feasibility",
-    "FeasibilityReport": "analysis.feasibility",
-    "feasibility_map": "analysis.maps",
-    "FeasibilityMap": "analysis.maps",
+    "verify_step": "pcbf.sampled",
+    "Verification": "pcbf.sampled",
+    # the step program and its solution
     "Program": "program.cone",
-    "SOC": "program.cone",
     "Solution": "program.solution",
     "Status": "program.solution",
-    "unit_ball_polytope": "program.polytope",
-    "Solver": "solvers",
+    "build_step": "program.builder",
+    "solve_step": "program.solve",
+    "solve_sampled": "program.sampled",
+    "StepQP": "program.fast_path",
+    # feasibility
+    "analyse": "analysis.feasibility",
+    "feasibility_map": "analysis.maps",
+    "FeasibilityMap": "analysis.maps",
 }
 
 __all__ = [
-    "AgentParams",
-    "Belief",
-    "Envelope",
-    "Intent",
-    "IntentDomain",
-    "ObserverParams",
-    "ParameterError",
-    "PcbfError",
-    "PrivacyParams",
-    "ProgramError",
+    # configuration and errors
     "Scenario",
-    "SimulateParams",
+    "PcbfError",
+    "ParameterError",
+    "ProgramError",
     "SolverError",
     "SolverNotFound",
-    "SolverParams",
-    "lambda_gain",
+    # the belief (the rest of the observer is in _LAZY)
+    "Belief",
+    # the solver registry: pcbfopt.solvers.solve, Solver, available, …
     "solvers",
     *_LAZY,
 ]
