@@ -49,12 +49,6 @@ SIZES = (10**3, 10**4, 10**5, 10**6)
 TARGET = 2.0  # issue 15: solve_step from (z, pred) ≤ 2× certificates() alone
 OBJECTIVES = ("track", "privacy")  # the default, and the objective that maximises b♯
 
-# column: what it times (the phases, then the whole calls)
-PHASES = ("predict", "update", "certificates", "b♯ + ∇b♯ (before)", "certificates, sharp",
-          "build", "solve (StepQP)", "solve (daqp)")
-TOTALS = ("solve_step StepQP (before)", "solve_step StepQP (after)",
-          "solve_step daqp (before)", "solve_step daqp (after)")
-
 
 def _arrays(z, pred) -> list[np.ndarray]:
     """The arrays the step reads from (z, pred): log w, θ = (x, r, t), a, M, c."""

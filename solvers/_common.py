@@ -132,12 +132,6 @@ def independent_equalities(
     return Ur.T @ A, Ur.T @ b, Ur
 
 
-def split_box_duals(
-    program: Program, z: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Split a signed bound multiplier (``+`` upper active, ``−`` lower active) into (lb, ub)."""
-    z = np.asarray(z, dtype=float)
-    return np.maximum(-z, 0.0), np.maximum(z, 0.0)
 
 
 def check_settings(backend: str, settings: dict, accepted: frozenset[str] | set[str]) -> None:

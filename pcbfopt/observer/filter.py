@@ -153,7 +153,7 @@ def _check_rng(rng: object) -> np.random.Generator:
 
 def _inv_spd(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Batched inverse and log-determinant of SPD (N, n, n) matrices."""
-    sign, logdet = np.linalg.slogdet(S)
+    _, logdet = np.linalg.slogdet(S)
     return np.linalg.inv(S), logdet
 
 

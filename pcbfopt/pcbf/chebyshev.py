@@ -207,12 +207,6 @@ def _support(P: np.ndarray, idx: list[int], center: np.ndarray, r2: float, Q, to
     return ids
 
 
-def _meb_of_subset(P: np.ndarray, idx: list[int]) -> tuple[np.ndarray, float, np.ndarray]:
-    """Exact MEB of the points P[idx]; returns (centre, radius, support indices into P)."""
-    center, r2, Q, tol = _ball_of_subset(P, idx)
-    return center, math.sqrt(max(r2, 0.0)), _support(P, idx, center, r2, Q, tol)
-
-
 # ----------------------------------------------------------------------------- passes over N
 # Each pass over all N points is one fused loop when numba is installed (no temporaries, no
 # BLAS threads: a threaded gemv on a busy 2-core machine was 50x slower than this loop), and the

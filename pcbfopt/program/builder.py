@@ -215,11 +215,6 @@ class StepData:
         """Right-hand side α b(z) + Δ_r of the linearised constraint (None Δ_r → +inf)."""
         return self.alpha * self.b + (math.inf if self.Delta_r is None else self.Delta_r)
 
-    def lin_offset(self) -> float:
-        """c with the linearised constraint written ∇b♯(y0)ᵀ p ≥ c."""
-        assert self.grad is not None and self.bsharp0 is not None
-        return self.lin_rhs() + self.lin_margin - self.bsharp0 + float(self.grad @ self.y0)
-
     def tight_level(self) -> float:
         """The level of privacy "tight"/"sampled" (SPEC §I): α b(z) or b(z) − β by the budget."""
         if self.budget_kind == "alpha":
