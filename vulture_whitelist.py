@@ -47,9 +47,6 @@ signature  # vmath.py: the codegen callback's signature is (context, builder, si
 # pcbfopt/_compiled, which owns that file
 _vsum
 
-# the descriptor protocol: __get__(self, obj, objtype)
-objtype
-
 # public API, used by callers and the tests rather than inside the package
 load_npz  # FeasibilityMap.load_npz, the reader of save_npz
 column  # SimulationResult.column, a public accessor of its log

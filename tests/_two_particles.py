@@ -28,7 +28,7 @@ def two_particle_case(sc, m, sep, w1):
     M = np.broadcast_to(m * np.eye(n), (2, n, n)).copy()
     cst = np.full(2, 0.5 * n * math.log(m / (2 * math.pi)))
     Pm = np.broadcast_to(np.eye(n) / m, (2, n, n)).copy()
-    pred = Prediction(a=a, M=M, c=cst, Pminus=Pm, Sinv=M.copy(), filter="consistent")
+    pred = Prediction(a=a, M=M, c=cst, prior=Pm, Sinv=M.copy(), filter="consistent")
     return sc, z, pred
 
 

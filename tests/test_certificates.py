@@ -649,7 +649,7 @@ def test_fused_pass_falls_back_when_a_dead_particle_is_not_finite() -> None:
     j = int(np.flatnonzero(~z.support)[0])
     a = pred.a.copy()
     a[j] = np.nan
-    bad = type(pred)(a=a, M=pred.M, c=pred.c, Pminus=pred.Pminus, Sinv=pred.Sinv,
+    bad = type(pred)(a=a, M=pred.M, c=pred.c, prior=pred.Pminus, Sinv=pred.Sinv,
                      filter=pred.filter)  # fmt: skip
     ybar = lemma1.chebyshev_cloud(z, pred, "sound").center
     y0 = sc.reference(t + sc.dt)

@@ -394,7 +394,7 @@ def test_zeroth_order_bound_with_curvature_only(engine, n):
         M[j] = Q @ np.diag(rng.uniform(20.0, 400.0, n)) @ Q.T
     a = np.zeros((12, n))
     cst = 0.5 * np.log(np.linalg.det(M / (2 * math.pi)))
-    pred = Prediction(a=a, M=M, c=cst, Pminus=np.linalg.inv(M), Sinv=M.copy(),
+    pred = Prediction(a=a, M=M, c=cst, prior=np.linalg.inv(M), Sinv=M.copy(),
                       filter="consistent")
     R = 0.3
     cl = cm._Cloud(z, pred, sc, np.zeros(n), R, (0, 1, 2, 3), 0.0)
@@ -425,7 +425,7 @@ def test_zeroth_order_bound_three_isotropic_particles(engine, n):
                   np.log([0.01, 0.45, 0.54]))
     m = np.array([20.0, 300.0, 100.0])
     M = m[:, None, None] * np.eye(n)[None]
-    pred = Prediction(a=np.zeros((3, n)), M=M, c=np.zeros(3), Pminus=np.linalg.inv(M),
+    pred = Prediction(a=np.zeros((3, n)), M=M, c=np.zeros(3), prior=np.linalg.inv(M),
                       Sinv=M.copy(), filter="consistent")
     cl = cm._Cloud(z, pred, sc, np.zeros(n), 1.0, (0, 1, 2, 3), 0.0)
     for h in (0.05, 0.1):

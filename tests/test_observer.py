@@ -433,14 +433,14 @@ def test_prediction_forms_its_prior_covariance_when_read():
     from pcbfopt._compiled import observer as _kernels
 
     if _kernels.enabled():
-        assert isinstance(p1.__dict__["_Pminus"], ScaledPrior)
+        assert isinstance(p1.prior, ScaledPrior)
     u1 = update(z, p1, y, sc)
     np.testing.assert_allclose(p2.Pminus, _predict_numpy(z, sc, None).Pminus, rtol=1e-13)
     u2 = update(z, p2, y, sc)  # after the read
     for f in ("xhat", "P", "logw"):
         np.testing.assert_array_equal(getattr(u1, f), getattr(u2, f))
-    p3 = dataclasses.replace(p1, a=p1.a.copy())  # the formed array, given explicitly
-    p4 = Prediction(p1.a, p1.M, p1.c, p1.Pminus.copy(), p1.Sinv, p1.filter)
+    p3 = dataclasses.replace(p1, a=p1.a.copy())  # the same ScaledPrior, its array formed
+    p4 = Prediction(p1.a, p1.M, p1.c, p1.Pminus.copy(), p1.Sinv, p1.filter)  # the array
     for p in (p3, p4):
         u = update(z, p, y, sc)
         for f in ("xhat", "P", "logw"):

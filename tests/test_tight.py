@@ -363,7 +363,7 @@ def test_delta_r_over_ball_zero_when_no_resampling_can_happen():
         z, _ = random_case(rng, sc, 30, 0.0)
         z = po.Belief(z.x, z.r, z.t, z.xhat, z.P, np.zeros(30))
         M = np.broadcast_to(400.0 * np.eye(2), (30, 2, 2)).copy()
-        pred = Prediction(a=np.zeros((30, 2)), M=M, c=np.zeros(30), Pminus=np.linalg.inv(M),
+        pred = Prediction(a=np.zeros((30, 2)), M=M, c=np.zeros(30), prior=np.linalg.inv(M),
                           Sinv=M.copy(), filter="consistent")
         d = delta_r_over_ball(z, pred, sc, np.zeros(2), 0.5)
         assert d.value == 0.0 and not d.can_trigger and d.cells == 1

@@ -284,7 +284,7 @@ def gradient_formula(seed: int = 0) -> list[AuditRow]:
     # fixed-x̂: a = x̂, M = Δ⁻¹
     Sinv = np.linalg.inv(P_eq + Delta)
     fixed = Prediction(
-        a=xhat, M=np.broadcast_to(Dinv, (N, n, n)).copy(), c=np.zeros(N), Pminus=P_eq,
+        a=xhat, M=np.broadcast_to(Dinv, (N, n, n)).copy(), c=np.zeros(N), prior=P_eq,
         Sinv=Sinv, filter="consistent",
     )
     e_fixed = rel_err(z_eq, fixed, lambda y: xhat)
@@ -426,7 +426,7 @@ def lemma1_state(sc: Scenario | None = None, s: float = 0.1, t: float = 2.0):
     P = z.P
     pred = Prediction(
         a=xhat.copy(), M=np.broadcast_to(Dinv, (3, n, n)).copy(), c=np.full(3, -0.5 * logdet),
-        Pminus=P.copy(), Sinv=np.linalg.inv(P + sc.Delta), filter="consistent",
+        prior=P.copy(), Sinv=np.linalg.inv(P + sc.Delta), filter="consistent",
     )
     return sc, z, pred, sc.reference(t), t
 

@@ -26,6 +26,7 @@ re-drawn from π at every resampling).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -76,26 +77,6 @@ class ScaledPrior(NamedTuple):
         return self.s[:, None, None] * self.P + self.e * np.eye(self.P.shape[1])
 
 
-class _PminusField:
-    """The ``Pminus`` field of :class:`Prediction`: an array, or a :class:`ScaledPrior` that is
-    turned into the array on first access (and kept). predict's fused path passes the latter:
-    writing P⁻ (n² doubles a particle) cost about a quarter of the prediction's time, and
-    :func:`update` forms each P⁻_j in registers from it instead."""
-
-    def __get__(self, obj, objtype=None):
-        if obj is None:
-            raise AttributeError("Pminus")  # no default: the dataclass field stays required
-        v = obj.__dict__["_Pminus"]
-        if isinstance(v, ScaledPrior):
-            v = v.array()
-            obj.__dict__["_Pminus"] = v
-        return v
-
-    def __set__(self, obj, value) -> None:
-        obj.__dict__["_Pminus"] = value
-        obj.__dict__["_Pminus_parts"] = value if isinstance(value, ScaledPrior) else None
-
-
 @dataclass(frozen=True, eq=False)
 class Prediction:
     """The likelihood quadratic of one filter step (SPEC §B), known before y.
@@ -107,9 +88,11 @@ class Prediction:
     a : (N, n) prior means x̂⁻_j (for ``"paper"``, including the drawn ξ_j).
     M : (N, n, n) SPD curvature: (P⁻+Δ)⁻¹ (consistent) or (P⁻+Δ)⁻¹Δ(P⁻+Δ)⁻¹ (paper).
     c : (N,) log-normalisers: −½ log det 2π(P⁻+Δ) (consistent) or −½ log det 2πΔ (paper).
-    Pminus : (N, n, n) prior covariances P⁻_j. May be given as a :class:`ScaledPrior`
-        (predict's fused path does): the array is then formed on first access, from the
-        belief's P, which must not be modified in place meanwhile (pcbfopt never does).
+    prior : the prior covariances P⁻_j as given: an (N, n, n) array, or a :class:`ScaledPrior`
+        (predict's fused path gives one: writing P⁻, n² doubles a particle, cost about a quarter
+        of the prediction's time, and :func:`update` forms each P⁻_j in registers from it).
+    Pminus : (N, n, n) P⁻_j as an array (formed from a ScaledPrior on first access and kept,
+        from the belief's P, which must not be modified in place meanwhile; pcbfopt never does).
     Sinv : (N, n, n) (P⁻_j + Δ)⁻¹, used by the Kalman gain.
     filter : the filter variant that produced it.
     """
@@ -117,21 +100,27 @@ class Prediction:
     a: np.ndarray
     M: np.ndarray
     c: np.ndarray
-    Pminus: np.ndarray = _PminusField()  # type: ignore[assignment]  # required (no default)
+    prior: np.ndarray | ScaledPrior
     Sinv: np.ndarray
     filter: str
 
+    @functools.cached_property
+    def Pminus(self) -> np.ndarray:
+        """P⁻_j as an (N, n, n) array (see ``prior``)."""
+        p = self.prior
+        return p.array() if isinstance(p, ScaledPrior) else p
+
     def _scaled(self) -> bool:
         """Whether P⁻ was given as a :class:`ScaledPrior`."""
-        return self.__dict__["_Pminus_parts"] is not None
+        return isinstance(self.prior, ScaledPrior)
 
     def _prior_parts(self) -> ScaledPrior:
         """P⁻ as (P, s, e) for the fused update: the ScaledPrior given (also after the array
         was formed: the update is the same whether or not P⁻ was read), or (P⁻, 1, 0)."""
-        if self._scaled():
-            return self.__dict__["_Pminus_parts"]
-        Pm = self.__dict__["_Pminus"]
-        return ScaledPrior(Pm, np.ones(Pm.shape[0]), 0.0)
+        p = self.prior
+        if isinstance(p, ScaledPrior):
+            return p
+        return ScaledPrior(p, np.ones(p.shape[0]), 0.0)
 
     @property
     def N(self) -> int:
@@ -187,7 +176,7 @@ def predict(z: Belief, sc: Scenario, rng: np.random.Generator | None = None) -> 
             xi,
         )
         Pm = ScaledPrior(z.P, scale, e)  # P⁻ = s P + e I, formed when read (or by update)
-        return Prediction(a=a, M=M, c=c, Pminus=Pm, Sinv=Sinv, filter=ob.filter)
+        return Prediction(a=a, M=M, c=c, prior=Pm, Sinv=Sinv, filter=ob.filter)
     return _predict_numpy(z, sc, xi)
 
 
@@ -213,7 +202,7 @@ def _predict_numpy(z: Belief, sc: Scenario, xi: np.ndarray | None) -> Prediction
         M = Sinv @ ob.Delta @ Sinv
         _, logdetD = np.linalg.slogdet(ob.Delta)
         c = np.full(z.N, -0.5 * (n * _LOG_2PI + logdetD))
-    return Prediction(a=a, M=M, c=c, Pminus=Pm, Sinv=Sinv, filter=ob.filter)
+    return Prediction(a=a, M=M, c=c, prior=Pm, Sinv=Sinv, filter=ob.filter)
 
 
 def log_likelihood(pred: Prediction, y: np.ndarray) -> np.ndarray:
