@@ -271,8 +271,10 @@ class ObserverParams:
     N: int = 1000
     N0: int = 500
     sigma: float = 1.0
-    Delta: np.ndarray | None = None
-    P0: np.ndarray | None = None
+    # None is accepted and replaced in __post_init__ (the observer's defaults): once built,
+    # the parameters always have both matrices
+    Delta: np.ndarray = None  # type: ignore[assignment]
+    P0: np.ndarray = None  # type: ignore[assignment]
     sigma_x: float = 1.0
     sigma_r: float = 0.5
     sigma_t: float = 0.5

@@ -109,8 +109,10 @@ class Scenario:
     agent: AgentParams = field(default_factory=AgentParams)
     task: Intent = field(default_factory=lambda: Intent(np.array([6.0, 4.0]), 1.0, 10.0))
     reference_kind: str = "line"
-    envelope: Envelope | None = None
-    observer: ObserverParams | None = None
+    # None is accepted and replaced in __post_init__ (the envelope of the task, the observer
+    # of the domain's n): once built, a Scenario always has both
+    envelope: Envelope = None  # type: ignore[assignment]
+    observer: ObserverParams = None  # type: ignore[assignment]
     privacy: PrivacyParams = field(default_factory=PrivacyParams)
     solver: SolverParams = field(default_factory=SolverParams)
     simulate: SimulateParams = field(default_factory=SimulateParams)

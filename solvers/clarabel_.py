@@ -113,6 +113,7 @@ def _settings(settings: dict) -> Any:
         return hit[1]
     import clarabel
 
+    key: tuple | None
     try:
         key = tuple(settings.items())
         hit = _SETTINGS_CACHE.get(key)
@@ -239,7 +240,8 @@ def polish(program: Program, f: _Form, x: np.ndarray, z: np.ndarray
         out = _candidate(kern, program, f, x, z)
         # an owned read-only x: Program._check caches its primal part, which the Solution's
         # residual check (from_backend) then reuses instead of recomputing it
-        if out is None or program._check(out[0], None)[0] > f.scales[2]:
+        # (f.scales: set by _candidate whenever it returns a point)
+        if out is None or program._check(out[0], None)[0] > f.scales[2]:  # type: ignore[index]
             return None
         return out
     return _polish_numpy(program, f, x, z)
@@ -429,7 +431,7 @@ def _solution(program: Program, f: _Form, res: Any, t_build: float, t_solve: flo
                 out = _candidate(kern, program, f, x, z)
                 if out is not None:
                     yk, rk = _checked_duals(kern, program, f, out[0], out[1])
-                    if rk <= f.scales[2]:
+                    if rk <= f.scales[2]:  # type: ignore[index]  # set by _candidate
                         x, y = out[0], yk
                         if status is Status.inaccurate:  # AlmostSolved made exact
                             status = Status.optimal

@@ -100,7 +100,7 @@ def solve(program: Program, settings: dict) -> Solution:
     status = STATUS_MAP.get(text, Status.error)
     res = solver.result
     x = np.array(res.x) if status not in (Status.infeasible, Status.error) else None
-    y = None
+    y: dict | None = None
     if x is not None:
         y = {
             "eq": np.array(res.y) if has_eq else np.zeros(0),

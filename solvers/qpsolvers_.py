@@ -236,7 +236,7 @@ def solve(program: Program, settings: dict, backend: str) -> Solution:
         status = Status.error
     text = f"found={found}" + (f" ({text})" if text else "")
     x = sol.x if found else None
-    y = None
+    y: dict | None = None
     if found and sol.z is not None:
         mi = program.n_in
         z = np.asarray(sol.z, dtype=float)

@@ -160,7 +160,7 @@ class FeasibilityReport:
             tight = [c for c in self.checks if c.applies and c.passed and c.margin is not None
                      and math.isfinite(c.margin)]
             if tight:
-                c = min(tight, key=lambda c: c.margin)
+                c = min(tight, key=lambda c: c.margin if c.margin is not None else math.inf)
                 body += f" (tightest: {c.id}, margin {c.margin:.3g})"
             body += "."
         else:

@@ -121,11 +121,12 @@ def plot_trajectories(
         # envelope tube: discs of radius ϱ(t_k) around x_q(t_k)
         for k in range(0, len(t), 2):
             ax.add_patch(
-                Circle(xref[k, :2], rho[k], facecolor="#9ecae1", edgecolor="none", alpha=0.12)
+                Circle(tuple(xref[k, :2]), rho[k], facecolor="#9ecae1", edgecolor="none",
+                       alpha=0.12)
             )
         ax.plot(xref[:, 0], xref[:, 1], "--", color="#3182bd", lw=1, label=r"$x_{q,\theta^*}(t)$")
         ax.add_patch(
-            Circle(sc.task.x[:2], sc.task.r, facecolor="none", edgecolor="k", lw=1.5,
+            Circle(tuple(sc.task.x[:2]), sc.task.r, facecolor="none", edgecolor="k", lw=1.5,
                    label=r"goal ball $x^*+r^*\mathbb{B}$")
         )
         for j, (ts, z) in enumerate(r.snapshots):

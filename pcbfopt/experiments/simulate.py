@@ -331,6 +331,7 @@ def _solve_program(
 
     if pmode == "sampled":
         sol = solve_step(z, pred, sc, x=x, t=t, rng=np.random.default_rng(seed))
+        assert sol.verification is not None  # solve_step checks every sampled answer
         ver = sol.verification.to_dict()
         claim = {k: ver[k] for k in ("verified", "p_hat", "p_lo", "draws", "failures",
                                      "rounds", "margin")}

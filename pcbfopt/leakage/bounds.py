@@ -135,7 +135,7 @@ def _check_logw(logw, N: int | None = None, ndim: int = 1) -> np.ndarray:
 def _check_kind(kind: object) -> str:
     if kind not in KINDS:
         raise ParameterError.of("kind", kind, "one of " + ", ".join(repr(k) for k in KINDS))
-    return kind  # type: ignore[return-value]
+    return kind
 
 
 def _check_engine(engine: object) -> None:

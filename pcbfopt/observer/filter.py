@@ -383,7 +383,7 @@ def resample(
     if n_new > 0:
         xf, rf, tf = sc.domain.sample(rng, n_new)
         if ob.filter == "consistent":
-            xhf = np.broadcast_to(y, (n_new, n))
+            xhf = np.broadcast_to(y, (n_new, n))  # type: ignore[arg-type]  # y checked above
         else:
             xhf = sc.domain.sample_x(rng, n_new)
         Pf = np.broadcast_to(ob.P0, (n_new, n, n))

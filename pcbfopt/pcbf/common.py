@@ -43,7 +43,7 @@ def _check_mode(sc: Scenario, mode: object) -> str:
         return sc.privacy.mode
     if mode not in MODES:
         raise ParameterError.of("mode", mode, "None or one of " + ", ".join(map(repr, MODES)))
-    return mode  # type: ignore[return-value]
+    return mode
 
 
 def _check_zp(z: object, pred: object, sc: Scenario) -> None:

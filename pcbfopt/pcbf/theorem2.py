@@ -33,7 +33,7 @@ def delta_f(delta1: float, delta2: float) -> float:
     return 1.0 - (1.0 - delta1) * (1.0 - delta2)
 
 
-def alpha_thm2(Dtot: float, beta: float) -> float | None:
+def alpha_thm2(Dtot: float | None, beta: float | None) -> float | None:
     """α = 1 − Δ_tot/β when β > Δ_tot (Theorem 2), else None. Needs b(z) ≥ β (z ∈ C^β)."""
     if beta is None or Dtot is None or not beta > Dtot:
         return None

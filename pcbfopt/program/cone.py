@@ -275,12 +275,14 @@ class Program:
 
     P: np.ndarray
     q: np.ndarray
-    A: np.ndarray | None = None
-    b: np.ndarray | None = None
-    G: np.ndarray | None = None
-    h: np.ndarray | None = None
-    lb: np.ndarray | None = None
-    ub: np.ndarray | None = None
+    # None is accepted and replaced in __post_init__ (no rows: (0, nv) and (0,); no bounds:
+    # ∓inf): once built, a Program always has every array
+    A: np.ndarray = None  # type: ignore[assignment]
+    b: np.ndarray = None  # type: ignore[assignment]
+    G: np.ndarray = None  # type: ignore[assignment]
+    h: np.ndarray = None  # type: ignore[assignment]
+    lb: np.ndarray = None  # type: ignore[assignment]
+    ub: np.ndarray = None  # type: ignore[assignment]
     cones: tuple[SOC, ...] = ()
     names: tuple[str, ...] | None = None
     polytope_facets: int | None = None
@@ -446,7 +448,8 @@ class Program:
 
         The argument order is qpsolvers'. Dense or scipy.sparse matrices are accepted.
         """
-        return cls(P, q, A=A, b=b, G=G, h=h, lb=lb, ub=ub, names=names)
+        return cls(P, q, A=A, b=b, G=G, h=h, lb=lb, ub=ub,
+                   names=None if names is None else tuple(names))
 
     @staticmethod
     def ball_constraint(
@@ -645,7 +648,7 @@ class Program:
             res = max(0.0, -float(_MINRED(s)))
             if me:
                 res = max(res, float(np.abs(self.A @ x - self.b).max()))
-            sv: list = []
+            sv = []
             if spans:
                 sv = (K @ x + k).tolist()
                 for o, o1, o2 in spans:
@@ -822,7 +825,7 @@ class Program:
     # ------------------------------------------------------------------ files
     def save(self, path: str | os.PathLike) -> None:
         """Write the program to an ``.npz`` file (no pickles)."""
-        data: dict[str, np.ndarray] = {
+        data: dict[str, Any] = {
             "format": np.array("pcbfopt.Program/1"),
             "P": self.P, "q": self.q, "A": self.A, "b": self.b, "G": self.G, "h": self.h,
             "lb": self.lb, "ub": self.ub,

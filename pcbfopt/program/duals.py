@@ -59,7 +59,7 @@ def recover(program: Program, x: np.ndarray) -> dict | None:
     cols = [program.A.T, E[act].T]
     lo = [np.full(me, -np.inf), np.zeros(act.size)]
     sv = K @ x + k
-    cone_cols = []
+    cone_cols: list[np.ndarray | None] = []
     for o, o1, o2 in spans:
         s0, s1 = float(sv[o]), sv[o1:o2]
         if s0 - float(np.linalg.norm(s1)) > tau:
@@ -91,7 +91,7 @@ def recover(program: Program, x: np.ndarray) -> dict | None:
     m_in = program.n_in
     alphas = iter(w[me + act.size:].tolist())
     soc = []
-    for (o, _, o2), lam in zip(spans, cone_cols, strict=True):
-        soc.append(np.zeros(o2 - o) if lam is None else next(alphas) * lam)
+    for (o, _, o2), col in zip(spans, cone_cols, strict=True):
+        soc.append(np.zeros(o2 - o) if col is None else next(alphas) * col)
     return {"eq": w[:me].copy(), "ineq": v[:m_in].copy(), "ub": v[m_in:m_in + nv].copy(),
             "lb": v[m_in + nv:].copy(), "soc": soc}
