@@ -148,6 +148,8 @@ def test_solve_step_and_fast_path_on_tight(early):
     assert sol.status is Status.optimal
     ball = sol.tight
     assert ball.radius == d.tight.radius and ball.centre.tolist() == d.tight.centre.tolist()
+    assert sol.to_dict()["tight"]["radius"] == d.tight.radius
+    json.dumps(sol.to_dict(), allow_nan=False)
     for backend in ("daqp", "clarabel"):
         qp = StepQP(sc, backend)
         fast = qp.solve(d)
@@ -202,6 +204,7 @@ def test_sampled_through_solve_step_verifies_and_is_reproducible(builtin):
     a = solve_step(z, pred, sc, x, t, options=opts, rng=np.random.default_rng(7))
     b = solve_step(z, pred, sc, x, t, options=opts, rng=np.random.default_rng(7))
     va, vb = a.verification.to_dict(), b.verification.to_dict()
+    assert a.to_dict()["verification"] == va and a.to_dict()["sampled"]["G"]
     assert va["verified"] is True and a.status is Status.optimal
     assert np.array_equal(a.u, b.u) and va == {**vb, "seconds": va["seconds"]}
     # the verdict's own arithmetic, recomputed: one-sided Clopper–Pearson at its confidence

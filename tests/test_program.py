@@ -422,3 +422,24 @@ def test_signed_duals_equal_the_reference_mapping_and_checks(seed, nv):
     # not for a writable x, equalities, or arrays of the wrong size
     assert p._signed_duals(np.array(x), lrow, lbnd) is None
     assert p._signed_duals(x, lrow[:-1], lbnd) is None
+
+
+def test_solution_to_dict_is_json():
+    """Solution.to_dict: every field, JSON-ready (no NaN, arrays as lists), the Farkas
+    certificate of an infeasible answer as its own dict."""
+    import json
+
+    from pcbfopt.solvers import Solver
+
+    ok = Solver("clarabel").solve(Program(np.eye(2), -np.ones(2), G=[[1.0, 1.0]], h=[1.0],
+                                          cones=[SOC.ball(np.eye(2), np.zeros(2), 2.0)]))
+    bad = Solver("clarabel").solve(Program(np.eye(2), np.zeros(2), lb=[0.0, 2.0],
+                                           ub=[1.0, 1.0]))
+    for sol in (ok, bad):
+        d = sol.to_dict()
+        assert set(d) == set(Solution.__dataclass_fields__)
+        json.dumps(d, allow_nan=False)
+    assert ok.status is Status.optimal and ok.to_dict()["u"] == pytest.approx(ok.u.tolist())
+    assert ok.to_dict()["status"] == "optimal" and ok.to_dict()["y"]["soc"]
+    assert bad.to_dict()["farkas"] == bad.farkas.as_dict() and bad.farkas.verified
+    assert bad.to_dict()["x"] is None and bad.to_dict()["primal_residual"] is None
