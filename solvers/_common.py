@@ -95,7 +95,7 @@ class QPForm:
 
 def qp_form(program: Program) -> QPForm:
     """The cached :class:`QPForm` of a cone-free program."""
-    form = program._cache.get("qp_form")
+    form = program.backend_cache.get("qp_form")
     if form is None:
         if program.has_cones:
             raise ValueError("qp_form needs a cone-free program (use Program.to_polytope)")
@@ -104,7 +104,7 @@ def qp_form(program: Program) -> QPForm:
             program.lb, program.ub,
             np.flatnonzero(np.isfinite(program.lb)), np.flatnonzero(np.isfinite(program.ub)),
         )
-        program._cache["qp_form"] = form
+        program.backend_cache["qp_form"] = form
     return form
 
 
@@ -132,12 +132,6 @@ def independent_equalities(
     return Ur.T @ A, Ur.T @ b, Ur
 
 
-def split_box_duals(
-    program: Program, z: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Split a signed bound multiplier (``+`` upper active, ``−`` lower active) into (lb, ub)."""
-    z = np.asarray(z, dtype=float)
-    return np.maximum(-z, 0.0), np.maximum(z, 0.0)
 
 
 def check_settings(backend: str, settings: dict, accepted: frozenset[str] | set[str]) -> None:

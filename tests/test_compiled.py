@@ -126,7 +126,7 @@ def test_likelihood_equals_the_einsum_form():
         A = rng.normal(size=(N, n, n))
         M = A @ A.transpose(0, 2, 1)
         a, c, y = rng.normal(size=(N, n)), rng.normal(size=N), rng.normal(size=(K, n))
-        pred = Prediction(a=a, M=M, c=c, Pminus=M, Sinv=M, filter="exact")
+        pred = Prediction(a=a, M=M, c=c, prior=M, Sinv=M, filter="exact")
         for yy in (y, y[0]):
             d = yy[..., None, :] - a
             ref = c - 0.5 * np.einsum("...ji,jik,...jk->...j", d, M, d)

@@ -255,7 +255,7 @@ def test_solution_optimal_needs_small_residual():
     # 0.5) the objective moves by 0.75e-6 only, within the gap tolerance too (solution.GAP_TOL)
     p = _prog(q=np.array([-1.5, 0.0]), cones=[SOC.ball(np.eye(2), [0, 0], 1.0)])
     edge = Solution.from_backend(p, "t", Status.optimal, [1.0 + 1.5e-6, 0.0])
-    assert edge.status is Status.optimal and edge.info["duals_recovered"]
+    assert edge.status is Status.optimal and edge.duals_recovered
     assert edge.primal_residual == pytest.approx(1.5e-6)
 
 
@@ -274,7 +274,7 @@ def test_solution_u_mu_from_names():
     np.testing.assert_array_equal(s.u, [1.0, 2.0])
     assert s.mu == 0.5 and s.objective == pytest.approx(0.5 * 5.25)
     # a str enum; (1, 2, 0.5) does not minimise ½‖x‖² (stationarity fails): not optimal
-    assert s.status == "inaccurate" and "dual residual" in s.info["verdict"]
+    assert s.status == "inaccurate" and "dual residual" in s.verdict
     assert Solution.from_backend(p, "t", Status.optimal, np.zeros(3)).status == "optimal"
 
 
@@ -424,3 +424,24 @@ def test_signed_duals_equal_the_reference_mapping_and_checks(seed, nv):
     # not for a writable x, equalities, or arrays of the wrong size
     assert p._signed_duals(np.array(x), lrow, lbnd) is None
     assert p._signed_duals(x, lrow[:-1], lbnd) is None
+
+
+def test_solution_to_dict_is_json():
+    """Solution.to_dict: every field, JSON-ready (no NaN, arrays as lists), the Farkas
+    certificate of an infeasible answer as its own dict."""
+    import json
+
+    from pcbfopt.solvers import Solver
+
+    ok = Solver("clarabel").solve(Program(np.eye(2), -np.ones(2), G=[[1.0, 1.0]], h=[1.0],
+                                          cones=[SOC.ball(np.eye(2), np.zeros(2), 2.0)]))
+    bad = Solver("clarabel").solve(Program(np.eye(2), np.zeros(2), lb=[0.0, 2.0],
+                                           ub=[1.0, 1.0]))
+    for sol in (ok, bad):
+        d = sol.to_dict()
+        assert set(d) == set(Solution.__dataclass_fields__)
+        json.dumps(d, allow_nan=False)
+    assert ok.status is Status.optimal and ok.to_dict()["u"] == pytest.approx(ok.u.tolist())
+    assert ok.to_dict()["status"] == "optimal" and ok.to_dict()["y"]["soc"]
+    assert bad.to_dict()["farkas"] == bad.farkas.as_dict() and bad.farkas.verified
+    assert bad.to_dict()["x"] is None and bad.to_dict()["primal_residual"] is None

@@ -142,12 +142,12 @@ def test_cut_solve_step_is_partial_and_inside_the_proven_ball(step):
         sol = solve_step(z, pred, sc, x, t, options={"privacy": "tight"},
                          time_budget=frac * T + 1e-4)
         seen.add(sol.outcome)
-        tb = sol.info["tight"]
+        tb = sol.tight
         if sol.outcome in (Outcome.partial, Outcome.complete):
-            assert sol.ok and tb["radius"] is not None
+            assert sol.ok and tb is not None and tb.radius is not None
             p = x + sc.dt * np.asarray(sol.u)
-            assert np.linalg.norm(p - np.asarray(tb["centre"])) <= tb["radius"] * (1 + 1e-6) + 1e-9
-            assert sol.budget_cut == (sol.outcome is Outcome.partial) == tb["cut"]
+            assert np.linalg.norm(p - np.asarray(tb.centre)) <= tb.radius * (1 + 1e-6) + 1e-9
+            assert sol.budget_cut == (sol.outcome is Outcome.partial) == tb.cut
             P = ball_points(rng, np.asarray(tb["centre"]), tb["radius"] + tb["e"], sc.n, k=3000)
             v = barrier_sharp(z, pred, P, sc, kind=tb["certificate"]["kind"])
             assert float(v.min()) >= tb["level"] + tb["Delta_r"] - 1e-9
@@ -176,7 +176,7 @@ def test_sampled_cut_is_never_verified(step):
     sol = solve_step(z, pred, sc, x, t, options={"privacy": "sampled"},
                      rng=np.random.default_rng(1), time_budget=1e-9)
     assert sol.budget_cut and sol.outcome is Outcome.track
-    assert sol.info["verification"]["verified"] is False
+    assert sol.verification is not None and sol.verification.verified is False
 
 
 @pytest.mark.parametrize("bad", [0, -1.0, math.nan, math.inf, True, "1"])

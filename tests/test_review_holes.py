@@ -55,7 +55,7 @@ def _indefinite_prediction(sc, z):
     n = sc.n
     M = np.broadcast_to(np.diag([400.0] + [-50.0] * (n - 1)), (z.N, n, n)).copy()
     a = np.zeros((z.N, n))
-    return Prediction(a=a, M=M, c=np.zeros(z.N), Pminus=np.broadcast_to(np.eye(n), (z.N, n, n)),
+    return Prediction(a=a, M=M, c=np.zeros(z.N), prior=np.broadcast_to(np.eye(n), (z.N, n, n)),
                       Sinv=M.copy(), filter="consistent")
 
 

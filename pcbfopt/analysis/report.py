@@ -104,7 +104,7 @@ def step_report(
     sol, d = solve_with_data(z, pred, sc, x, t, backend, u_nom, options=options,
                              rng=rng if privacy == "sampled" else None,
                              time_budget=time_budget, **settings)
-    ver = sol.info.get("verification")
+    ver = None if sol.verification is None else sol.verification.to_dict()
     rep = analyse_data(d, solve_box=True, thresholds=False, verification=ver)
     out = d.certs.to_dict()
     out["privacy_radius"] = _finite_or_none(d.rho_priv)
@@ -140,8 +140,8 @@ def step_report(
         primal_residual=_finite_or_none(sol.primal_residual),
         dual_residual=_finite_or_none(sol.dual_residual),
         duality_gap=_finite_or_none(sol.duality_gap),
-        farkas=sol.info.get("farkas"),
-        solver_output=sol.info.get("solver_output"),
+        farkas=None if sol.farkas is None else sol.farkas.as_dict(),
+        solver_output=sol.solver_output,
         privacy=d.privacy,
         objective=d.objective,
         family=d.family,

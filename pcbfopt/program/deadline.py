@@ -112,10 +112,11 @@ def finish(sol: Solution, d: StepData, clock: Deadline, *, cut: bool, certified:
     """The step's Solution with its time fields: ``sol`` itself when the work was not cut
     (``complete``) or was cut with a certified answer (``partial``), else the fallback."""
     if cut and not certified:
-        work = sol.info  # what was done in time (the tight ball, the unverified check) stays
+        # what was done in time (the tight ball, the unverified check) stays
+        work = {"tight": sol.tight, "verification": sol.verification, "sampled": sol.sampled}
         sol = fallback(d, policy, previous, sol.backend,
                        f"time budget {clock.budget:.3g} s spent before a certified answer")
-        sol = dataclasses.replace(sol, info=work)
+        sol = dataclasses.replace(sol, **work)
         outcome = sol.outcome
     else:
         outcome = Outcome.partial if cut else Outcome.complete

@@ -92,13 +92,13 @@ def solve_step(
         ``u`` the control (None when infeasible), ``mu`` in the interpolation family. When a
         constraint is empty on its own (ρ_priv undefined or < 0, no tight ball, ϱ(t_{k+1}) <
         d̄Δt, Δ_r uncertified, empty μ-interval) the status is ``infeasible`` without a backend
-        call and ``backend_status`` says why. Privacy "tight": ``info["tight"]`` is the
-        :class:`~pcbfopt.pcbf.tight.TightBall` as a dict (the program's ball ‖p(u) − c‖ ≤
-        ρ_tight). Privacy "sampled": ``info["verification"]`` the
-        :class:`~pcbfopt.pcbf.sampled.Verification` as a dict (``verified``, ``p_hat``,
-        ``p_lo``, ``draws``, ``failures``, ``rounds``, ``margin``, …) and ``info["sampled"]``
-        the last round's rows. Always: ``time_used_s`` (the whole call), ``time_budget_s``,
-        ``budget_cut`` and ``outcome``.
+        call and ``backend_status`` says why. Privacy "tight": ``tight`` is the
+        :class:`~pcbfopt.pcbf.tight.TightBall` (the program's ball ‖p(u) − c‖ ≤
+        ρ_tight). Privacy "sampled": ``verification`` the
+        :class:`~pcbfopt.pcbf.sampled.Verification` (``verified``, ``p_hat``,
+        ``p_lo``, ``draws``, ``failures``, ``rounds``, ``margin``, …) and ``sampled``
+        the last round's rows (:class:`~pcbfopt.program.solution.SampledRows`). Always:
+        ``time_used_s`` (the whole call), ``time_budget_s``, ``budget_cut`` and ``outcome``.
     """
     return solve_with_data(z, pred, sc, x, t, backend, u_nom, certs=certs, options=options,
                            solver=solver, rng=rng, time_budget=time_budget, previous=previous,
@@ -146,7 +146,7 @@ def solve_with_data(
         d = step_data(z, pred, sc, x, t, u_nom, certs=certs, **opts)
         sol, ver = solve_sampled(z, pred, sc, x, t, rng, u_nom=u_nom, backend=backend,
                                  certs=d.certs, options=options, deadline=clock.at, **settings)
-        sol.info["verification"] = ver.to_dict()
+        sol.verification = ver
         return finish(sol, d, clock, cut=sol.budget_cut, certified=ver.verified,
                       policy=policy, previous=previous), d
     if rng is not None and not isinstance(rng, np.random.Generator):
@@ -159,7 +159,7 @@ def solve_with_data(
         empty = Solution.failed(backend or sc.solver.backend, "not solved",
                                 status=Status.max_iter)
         if d.tight is not None:
-            empty.info["tight"] = d.tight.to_dict()
+            empty.tight = d.tight
         return finish(empty, d, clock, cut=True, certified=False, policy=policy,
                       previous=previous), d
     if solver is not None:
@@ -171,7 +171,7 @@ def solve_with_data(
     else:
         sol = solve_data(d, backend or sc.solver.backend, **scenario_settings(sc, settings))
     if d.tight is not None:
-        sol.info["tight"] = d.tight.to_dict()
+        sol.tight = d.tight
     certified = sol.ok and (d.tight is None or d.tight.radius is not None)
     return finish(sol, d, clock, cut=tight_cut, certified=certified, policy=policy,
                   previous=previous), d
