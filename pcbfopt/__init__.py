@@ -36,9 +36,11 @@ _LAZY: dict[str, str] = {
     "certificates": "pcbf.step",
     "chebyshev_center": "pcbf.chebyshev",
     "psi": "pcbf.lemma1",
+    "kappa_n": "pcbf.lemma1",
     "increment_bound": "pcbf.lemma1",
     "Delta_b": "pcbf.lemma1",
     "Delta_r": "pcbf.lemma2",
+    "E_pi_gamma": "pcbf.lemma2",
     "mu_max": "pcbf.theorem2",
     "mu_interval": "pcbf.theorem2",
     # the tight and sampled certificates

@@ -33,7 +33,7 @@ from pcbfopt.observer.filter import (
     update,
 )
 from pcbfopt.pcbf import chebyshev as _cheb
-from pcbfopt.pcbf import common, fused, lemma1, lemma2, sharp, theorem2
+from pcbfopt.pcbf import common, fused, lemma1, lemma2, resampling, sharp, theorem2
 from pcbfopt.pcbf import step as pcbf_step
 from pcbfopt.scenario import Scenario
 
@@ -316,7 +316,7 @@ def test_top_copies_equal_paper_copies() -> None:
             w[rng.integers(0, N, size=N // 3)] = 0.0
         w = w / w.sum()
         idx, cnt = paper_copies(w, N)
-        sel, cnt2 = lemma2._top_copies(w, N)
+        sel, cnt2 = resampling._top_copies(w, N)
         a = dict(zip(idx.tolist(), cnt.tolist(), strict=True))
         b = dict(zip(sel.tolist(), cnt2.tolist(), strict=True))
         assert a == b
@@ -999,7 +999,7 @@ def test_top_copies_equal_paper_copies_with_ties(n) -> None:
         if trial % 2:  # ties: blocks of clones share a weight
             w = np.repeat(w[: N // 8], 8)[:N]
             w /= w.sum()
-        idx, counts = lemma2._top_copies(w, N)
+        idx, counts = resampling._top_copies(w, N)
         ref_idx, ref_counts = paper_copies(w, N)
         order = np.argsort(ref_idx)
         np.testing.assert_array_equal(idx, ref_idx[order])

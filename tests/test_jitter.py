@@ -28,6 +28,7 @@ import pcbfopt as po
 from pcbfopt.leakage.bounds import log_kernel_matrix
 from pcbfopt.observer import filter as F
 from pcbfopt.pcbf import jitter as J
+from pcbfopt.pcbf import jitter_point
 
 
 def scenario(n=2, N=200, N0=None, **observer):
@@ -196,9 +197,9 @@ def test_systematic_counts_inside_the_boxes(U):
 @pytest.mark.parametrize("fresh", [0.1, 0.025])  # 0.025 × 200 = 5; 0.0125 × 200 = 2.5
 def test_fresh_count_is_the_observers(fresh):
     sc = scenario(N=200, fresh=fresh)
-    assert J._fresh_count(sc, 200) == int(round(fresh * 200))
+    assert jitter_point._fresh_count(sc, 200) == int(round(fresh * 200))
     sc = scenario(N=200, fresh=0.0125)  # 2.5: Python rounds half to even
-    assert J._fresh_count(sc, 200) == 2
+    assert jitter_point._fresh_count(sc, 200) == 2
 
 
 # --------------------------------------------------------------------------- whole bound

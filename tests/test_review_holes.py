@@ -20,6 +20,7 @@ import pytest
 import pcbfopt as po
 from pcbfopt.errors import ParameterError
 from pcbfopt.observer.filter import Prediction
+from pcbfopt.pcbf.chebyshev import diameter
 
 
 def _small_belief(rng, sc, N, spread=0.05):
@@ -84,7 +85,7 @@ def test_diameter_of_points_within_an_ulp(n):
         base = rng.normal(size=n) * 10 ** rng.uniform(-2, 3)
         ulp = np.spacing(np.abs(base)).max()
         P = base + rng.integers(-3, 4, size=(int(rng.integers(2, 60)), n)) * ulp
-        D = po.diameter(P)
+        D = diameter(P)
         brute = max(float(np.linalg.norm(p - q)) for p in P for q in P)
         # exact up to the rounding of the coordinates themselves (a few ulps of |p|)
         assert math.isfinite(D) and abs(D - brute) <= 1e-9 * brute + 16 * ulp, (D, brute)

@@ -58,7 +58,7 @@ from pcbfopt.leakage.bounds import bounds_from_log_S, log_kernel_matrix
 from pcbfopt.observer.belief import Belief
 from pcbfopt.observer.filter import Prediction
 from pcbfopt.params import check_point
-from pcbfopt.pcbf.common import _check_real, _check_zp, bound_kind
+from pcbfopt.pcbf.common import _CH, _check_real, _check_zp, bound_kind
 from pcbfopt.pcbf.lemma1 import e_radius, kappa_n
 from pcbfopt.pcbf.sharp import barrier_sharp
 
@@ -577,6 +577,46 @@ def _children(lo: np.ndarray, hi: np.ndarray, R: float) -> tuple[np.ndarray, np.
     near = np.clip(0.0, clo, chi)
     keep = np.einsum("ki,ki->k", near, near) <= R * R
     return clo[keep], chi[keep]
+
+
+class _WeightCloud:
+    """The particles with w > 0, every one (no merging, no pruning: the resampling's counts are
+    per particle), in coordinates centred on the ball's centre: what
+    :func:`pcbfopt.pcbf.certify._cell_prep` needs for the cells' weight brackets."""
+
+    def __init__(self, z: Belief, pred: Prediction, sc: Scenario, c: np.ndarray) -> None:
+        s = z.support
+        n = sc.n
+        lw = z.logw[s] - float(np.max(z.logw[s]))
+        A = pred.a[s] - c
+        M = pred.M[s]
+        M = 0.5 * (M + np.swapaxes(M, 1, 2))
+        cc = pred.c[s]
+        N = lw.shape[0]
+        Ma = np.einsum("jik,jk->ji", M, A)
+        ell0 = cc - 0.5 * np.einsum("ji,ji->j", A, Ma)
+        jm = int(np.argmax(lw + ell0))
+        dl, dh = eig_extremes(M - M[jm])
+        self.N, self.n = N, n
+        self.N_belief = z.N  # the resampling's N: the observer resamples the belief's own N
+        self.dpos, self.dneg = np.maximum(dh, 0.0), np.maximum(-dl, 0.0)
+        self.Ma = Ma
+        self.W = np.concatenate([(lw + ell0)[:, None], Ma, -0.5 * M.reshape(N, n * n)],
+                                axis=1).T.copy()
+        self.Mflat_T = M.reshape(N * n, n).T.copy()
+        self.LK = log_kernel_matrix(z.x[s], z.r[s], z.t[s], sc)  # (4, N)
+        self.C = bounds_from_log_S({k: 0.0 for k in _CH}, n, sc.observer.sigma_x)  # C_ν
+
+    def features(self, Y: np.ndarray) -> np.ndarray:
+        K, n = Y.shape
+        quad = (Y[:, :, None] * Y[:, None, :]).reshape(K, n * n)
+        return np.concatenate([np.ones((K, 1)), Y, quad], axis=1)
+
+
+def _lse(A: np.ndarray) -> np.ndarray:
+    m = A.max(axis=1)
+    return m + np.log(np.exp(A - m[:, None]).sum(axis=1))
+
 
 
 # ============================================================================ public

@@ -38,7 +38,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from pcbfopt.errors import ParameterError
-from pcbfopt.leakage.bounds import bounds_from_log_S, log_kernel_matrix
 from pcbfopt.params import check_point
 from pcbfopt.pcbf.certify import (
     Certificate,
@@ -46,13 +45,16 @@ from pcbfopt.pcbf.certify import (
     _check_cells,
     _check_tol,
     _children,
+    _lse,
+    _WeightCloud,
     certify_ball,
-    eig_extremes,
 )
 from pcbfopt.pcbf.common import _CH, _check_mode, _check_real, _check_zp, bound_kind
-from pcbfopt.pcbf.jitter import ResamplingBound, resampling_bound, resampling_bound_kind
+from pcbfopt.pcbf.jitter_ball import resampling_bound
+from pcbfopt.pcbf.jitter_point import ResamplingBound
 from pcbfopt.pcbf.lemma1 import e_radius, kappa_n
-from pcbfopt.pcbf.lemma2 import Delta_r, E_pi_gamma, systematic_fp_slack
+from pcbfopt.pcbf.lemma2 import Delta_r
+from pcbfopt.pcbf.resampling import E_pi_gamma, resampling_bound_kind, systematic_fp_slack
 from pcbfopt.pcbf.sharp import barrier_sharp
 from pcbfopt.pcbf.step import Certificates, certificates
 
@@ -513,45 +515,6 @@ class DeltaRBall:
         }
 
 
-class _WeightCloud:
-    """The particles with w > 0, every one (no merging, no pruning: the resampling's counts are
-    per particle), in coordinates centred on the ball's centre: what
-    :func:`pcbfopt.pcbf.certify._cell_prep` needs for the cells' weight brackets."""
-
-    def __init__(self, z: Belief, pred: Prediction, sc: Scenario, c: np.ndarray) -> None:
-        s = z.support
-        n = sc.n
-        lw = z.logw[s] - float(np.max(z.logw[s]))
-        A = pred.a[s] - c
-        M = pred.M[s]
-        M = 0.5 * (M + np.swapaxes(M, 1, 2))
-        cc = pred.c[s]
-        N = lw.shape[0]
-        Ma = np.einsum("jik,jk->ji", M, A)
-        ell0 = cc - 0.5 * np.einsum("ji,ji->j", A, Ma)
-        jm = int(np.argmax(lw + ell0))
-        dl, dh = eig_extremes(M - M[jm])
-        self.N, self.n = N, n
-        self.N_belief = z.N  # the resampling's N: the observer resamples the belief's own N
-        self.dpos, self.dneg = np.maximum(dh, 0.0), np.maximum(-dl, 0.0)
-        self.Ma = Ma
-        self.W = np.concatenate([(lw + ell0)[:, None], Ma, -0.5 * M.reshape(N, n * n)],
-                                axis=1).T.copy()
-        self.Mflat_T = M.reshape(N * n, n).T.copy()
-        self.LK = log_kernel_matrix(z.x[s], z.r[s], z.t[s], sc)  # (4, N)
-        self.C = bounds_from_log_S({k: 0.0 for k in _CH}, n, sc.observer.sigma_x)  # C_ν
-
-    def features(self, Y: np.ndarray) -> np.ndarray:
-        K, n = Y.shape
-        quad = (Y[:, :, None] * Y[:, None, :]).reshape(K, n * n)
-        return np.concatenate([np.ones((K, 1)), Y, quad], axis=1)
-
-
-def _lse(A: np.ndarray) -> np.ndarray:
-    m = A.max(axis=1)
-    return m + np.log(np.exp(A - m[:, None]).sum(axis=1))
-
-
 #: Relative slack on the weight brackets for the observer's floating point (its weights agree
 #: with the exact ones to ~1e-12 relative; the counts' own tolerance is below).
 _WREL = 1e-9
@@ -741,7 +704,7 @@ def delta_r_over_ball(
     ⌊(1 + 1e-9)/Σ(w^hi)²⌋ and ⌊(1 + 1e-9)/Σ(w^lo)²⌋: if the first exceeds N0 no y of the cell
     triggers (Δ_r = 0 there). (ii) S_f(z♯(y)) = Σ_j w♯_j(y) f_j ≥ Σ_j w_j^lo f_j = S_f^lo.
     (iii) The copies: systematic — c_j(y) ≤ ⌈M w♯_j(y)⌉ (with the count tolerance τ of
-    :func:`pcbfopt.pcbf.lemma2.systematic_count_bounds`) ≤ cap_j = ⌊M w_j^hi + τ⌋ + 1 and
+    :func:`pcbfopt.pcbf.resampling.systematic_count_bounds`) ≤ cap_j = ⌊M w_j^hi + τ⌋ + 1 and
     c_j(y) ≥ ⌈M w♯_j(y) − τ⌉ − 1 ≥ floor_j = ⌈M w_j^lo − τ⌉ − 1 (≥ 0) and Σ_j c_j = M, so
     A_f(y) ≤ the greedy maximum of Σ c_j f_j over floor ≤ c ≤ cap, Σ c = M (Σ floor_j f_j plus
     the M − Σ floor extra units with the largest f), and y's own A_max (the value Lemma 2 uses)
@@ -782,7 +745,7 @@ def delta_r_over_ball(
 
     Jitter > 0: no Lemma 2 (see :func:`pcbfopt.pcbf.lemma2.Delta_r`), so value None when a cell
     can trigger — and 0 when none can (then no resampling happens on the ball at all).
-    Systematic: δ2 less :func:`pcbfopt.pcbf.lemma2.systematic_fp_slack`, as pointwise.
+    Systematic: δ2 less :func:`pcbfopt.pcbf.resampling.systematic_fp_slack`, as pointwise.
     """
     t0 = time.perf_counter()
     _check_zp(z, pred, sc)

@@ -267,13 +267,12 @@ class Program:
         Set on a program made by :meth:`to_polytope`: the number of halfspaces that replaced
         its balls.
 
-    Not frozen, so that :meth:`__post_init__` stores the validated read-only arrays, the
-    builders' :meth:`_trusted` makes a program without the checks (one a control step) by plain
-    assignment, and derived data is kept in the typed slots below. Treat a program as
-    immutable: its arrays are read-only and the slots only cache what the arrays determine.
-    The slots are plain attributes with a class default rather than
-    ``functools.cached_property``: its first access costs about 2 µs (it takes a lock), and a
-    step program is new at every step, on a solve of about 5 µs.
+    Not frozen, so that :meth:`__post_init__` stores the validated read-only arrays, the builders'
+    :meth:`_trusted` makes a program without the checks (one a control step) by plain assignment,
+    and derived data is kept in the typed slots below. Treat a program as immutable: its arrays are
+    read-only and the slots only cache what the arrays determine. The slots are plain attributes
+    with a class default rather than ``functools.cached_property``: its first access costs about
+    2 µs (it takes a lock), and a step program is new at every step, on a solve of about 5 µs.
     """
 
     P: np.ndarray
@@ -851,8 +850,7 @@ class Program:
     @classmethod
     def load(cls, path: str | os.PathLike) -> Program:
         """Read a program written by :meth:`save`; a bad file raises ProgramError naming it."""
-        bad = npz_problem(path)
-        if bad is not None:
+        if (bad := npz_problem(path)) is not None:
             raise ProgramError(f"{path}: {bad}")
         try:
             with np.load(path, allow_pickle=False) as f:

@@ -1,0 +1,179 @@
+"""The jittered resampling bound over a ball of observations (branch and bound over cells).
+
+Statement (:func:`resampling_bound`): for every y in the ball at which the resampling triggers
+and every offset U, P_{jitter, fresh}[b(z') ≥ value] ≥ 1 − δ. Where it does not trigger
+b(z') = b♯(y) (the certificate of :func:`pcbfopt.pcbf.certify.certify_ball` covers that).
+
+The kernels, the deviation and the assembly are those at one y (:mod:`pcbfopt.pcbf.jitter_point`,
+whose docstring derives them); only the counts change: on a cell of y the weight brackets of
+:class:`pcbfopt.pcbf.certify._WeightCloud` decide the trigger and widen the count boxes
+(:func:`_cell_parts`). :mod:`pcbfopt.pcbf.tight` bisects its radius with this bound.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from pcbfopt.errors import ParameterError
+from pcbfopt.params import check_point
+from pcbfopt.pcbf.certify import _cell_prep, _children, _lse, _WeightCloud
+from pcbfopt.pcbf.common import _check_real, _check_zp, bound_kind
+from pcbfopt.pcbf.jitter_point import (
+    JitterKernels,
+    ResamplingBound,
+    _bound_from_counts,
+    _check_delta,
+    _fresh_count,
+    _Parts,
+    _result,
+    kernel_bounds,
+)
+from pcbfopt.pcbf.resampling import systematic_fp_slack
+
+if TYPE_CHECKING:
+    from pcbfopt.observer.belief import Belief
+    from pcbfopt.observer.filter import Prediction
+    from pcbfopt.scenario import Scenario
+
+__all__ = ["resampling_bound"]
+
+_WREL = 1e-9  # relative widening of the cells' weight brackets (as tight's)
+
+
+def _cell_parts(wc, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario):
+    """Trigger decision and count boxes on cells (the weight brackets of certify's _WeightCloud).
+
+    Σ(w^lo)² ≤ Σ w♯(y)² ≤ Σ(w^hi)² on the cell, so N_eff(y) ∈ [⌊(1+1e-9)/Σ(w^hi)²⌋,
+    ⌊(1+1e-9)/Σ(w^lo)²⌋] (rigorous, with the brackets widened by 1e-9 relative for rounding).
+    Systematic: c_j ∈ [⌈M w^lo_j − τ⌉ − 1, ⌊M w^hi_j + τ⌋ + 1] ∩ [0, M], Σ c = M. Paper scheme:
+    c_j ≤ ⌊(1+1e-12)(1+1e-9) N w^hi_j / w_eff^lo⌋ (w_eff^lo = the sum of the k_lo largest w^lo)
+    and 0 for a particle never among the top k_max; floors 0; N_f ≤ N − C_lo,
+    C_lo = N − ⌊(1+1e-9)/Σ(w^lo)²⌋ (truncated at N − round(fresh N)).
+    """
+    ob = sc.observer
+    N, N0 = wc.N_belief, ob.N0
+    cp = _cell_prep(wc, lo, hi, R)
+    L0, dp, dm = cp["L0"], cp["dp"], cp["dm"]
+    up, dn = L0 + dp, L0 - dm
+    lw_hi = up - _lse(dn)[:, None] + math.log1p(_WREL)
+    lw_hi = np.minimum(lw_hi, 0.0)  # w♯ ≤ 1: also keeps exp(2 lw_hi) from overflowing
+    lw_lo = dn - _lse(up)[:, None] - math.log1p(_WREL)
+    whi, wlo = np.exp(lw_hi), np.exp(lw_lo)
+    sw2_hi = (whi * whi).sum(axis=1)
+    sw2_lo = (wlo * wlo).sum(axis=1)
+    neff_lo = np.floor((1.0 + 1e-9) / sw2_hi)
+    neff_hi = np.floor((1.0 + 1e-9) / np.maximum(sw2_lo, 1e-300))
+    can = neff_lo <= N0  # some y of the cell may trigger
+    must = neff_hi <= N0  # every y of it does
+    F = _fresh_count(sc, N)
+    Mk = N - F
+    K = L0.shape[0]
+    if ob.resampling == "systematic":
+        tau = 1e-9 * max(Mk, 1)
+        caps = np.minimum(np.floor(Mk * whi + tau) + 1.0, float(Mk))
+        floors = np.minimum(np.maximum(np.ceil(Mk * wlo - tau) - 1.0, 0.0), caps)
+        units = np.maximum(Mk - floors.sum(axis=1), 0.0)
+        parts = _Parts(floors, caps - floors, units, np.full(K, float(F)))
+    else:
+        k_lo = np.clip(neff_lo, 1, wc.N).astype(np.int64)
+        srt = -np.sort(-wlo, axis=1)
+        cs = np.cumsum(srt, axis=1)
+        rows = np.arange(K)
+        weff_lo = cs[rows, k_lo - 1]
+        caps = np.minimum(np.floor((1.0 + 1e-12) * (1.0 + _WREL) * N * whi / weff_lo[:, None]),
+                          float(N))
+        k_max = np.clip(np.minimum(neff_hi, N0), 1, wc.N).astype(np.int64)
+        th = srt[rows, k_max - 1]
+        caps = np.where(whi >= th[:, None], caps, 0.0)
+        Cmax = float(min(N, Mk))
+        Clo = np.minimum(np.maximum(N - neff_hi, 0.0), Cmax)
+        parts = _Parts(np.zeros_like(caps), caps, np.full(K, Cmax), N - Clo)
+    return parts, can, must
+
+
+def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
+                     ball: tuple[np.ndarray, float], delta: float, *, kind: str | None = None,
+                     max_cells: int = 400, target: float | None = None,
+                     tol: float = 1e-2) -> ResamplingBound:
+    """Lower bound on b(z') after a jittered resampling, valid for every y ∈ ball =
+    (centre, radius) at which N_eff(z♯(y)) ≤ N0 and every offset U, with probability
+    ≥ 1 − δ over the jitter and the fresh draws (the module docstrings; systematic: δ less
+    :func:`pcbfopt.pcbf.resampling.systematic_fp_slack`).
+
+    Branch and bound over boxes covering the ball: per cell, the weight brackets decide the
+    trigger (never the cell's centre) and give the count boxes; the value is the least cell
+    value over the cells that can trigger (+inf if none). Cells are split (lowest value first)
+    until the value reaches ``target``, the lowest cell is within ``tol`` of the pointwise bound
+    at its centre, or ``max_cells`` is spent; the value is valid whenever it stops.
+    """
+    t0 = time.perf_counter()
+    _check_zp(z, pred, sc)
+    kind = bound_kind(sc, None, kind)
+    delta = _check_delta(delta)
+    try:
+        centre, radius = ball
+    except (TypeError, ValueError):
+        raise ParameterError.of("ball", ball, "a pair (centre (n,), radius >= 0)") from None
+    c = check_point("ball centre", centre, sc.n)
+    R = _check_real("ball radius", radius, "a finite number >= 0", lo=0.0)
+    if isinstance(max_cells, bool) or not isinstance(max_cells, int) or max_cells < 1:
+        raise ParameterError.of("max_cells", max_cells, "an integer >= 1")
+    if target is not None:
+        target = _check_real("target", target, "None or a finite number")
+    N = z.N
+    d = delta
+    if sc.observer.resampling == "systematic":
+        d = delta - systematic_fp_slack(N, N - _fresh_count(sc, N))
+        if not d > 0:
+            raise ParameterError.of("delta", delta, "above the floating-point slack")
+    wc = _WeightCloud(z, pred, sc, c)
+    jk_full = kernel_bounds(z.x, z.r, z.t, sc)
+    s = z.support
+    jk = JitterKernels(jk_full.f1[:, s], jk_full.f2[:, s], jk_full.g1[:, s])
+    n = sc.n
+    lo = np.full((1, n), -R)
+    hi = np.full((1, n), R)
+
+    def evaluate(lo_, hi_):
+        parts, can_, must_ = _cell_parts(wc, lo_, hi_, R, sc)
+        v_, b_, info_ = _bound_from_counts(parts, jk, N, sc, kind, d)
+        return np.where(can_, v_, math.inf), can_, must_, b_, info_
+
+    v, can, must, best, info = evaluate(lo, hi)
+    cells = 1
+    while True:
+        if not can.any():
+            break
+        i = int(np.argmin(v))
+        if target is not None and v[i] >= target:
+            break
+        room = (max_cells - cells) // (2 ** n)
+        if room < 1 or float(np.max(hi[i] - lo[i])) <= 1e-12 * (1.0 + R):
+            break
+        B = int(min(int(can.sum()), room, 64))
+        sel = np.argsort(v)[:B]
+        keep = np.ones(v.size, dtype=bool)
+        keep[sel] = False
+        keep &= can  # cells that cannot trigger are retired: they never resample
+        clo, chi = _children(lo[sel], hi[sel], R)
+        cv, ccan, cmust, cbest, cinfo = evaluate(clo, chi)
+        cells += clo.shape[0]
+        prev = float(v[i])
+        lo, hi = np.concatenate([lo[keep], clo]), np.concatenate([hi[keep], chi])
+        v = np.concatenate([v[keep], cv])
+        can = np.concatenate([can[keep], ccan])
+        must = np.concatenate([must[keep], cmust])
+        best = np.concatenate([best[keep], cbest])
+        info = [(a[0], *(np.concatenate([a[k][keep], b[k]]) if np.ndim(a[k]) else a[k]
+                         for k in (1, 2, 3, 4))) for a, b in zip(info, cinfo, strict=True)]
+        if v.size and float(np.min(v)) - prev <= tol * 1e-3 and target is None and cells > 64:
+            break  # no progress at the bottom: splitting further does not pay
+    if not can.any():
+        return ResamplingBound(math.inf, False, False, None, None, None, None, None, delta,
+                               cells, time.perf_counter() - t0)
+    i = int(np.argmin(v))
+    return _result(v, best, info, i, True, bool(must[can].all()), delta, cells, t0, kind)

@@ -1,0 +1,405 @@
+"""The jittered resampling bound at one observation y: the kernels, the deviation and the counts.
+
+A rigorous lower bound on b(z') after resampling with jitter (the observer that cannot freeze).
+
+Lemma 2 bounds the resampling's drop for exact copies only. With jitter the copies' intents are
+θ'_j = R(θ_{a_j} + σ ⊙ ε_j), ε_j ~ N(0, I) independent of everything the agent does, σ = jitter ×
+the prior's standard deviation per coordinate (R/√(n+2) for x, width/√12 for r and t), R the
+observer's map into Θ (1-D reflection for r and t; for x the radial reflection ‖v‖ ↦ 2R − ‖v‖,
+a draw beyond 2R to the origin). So, as the observation noise in Lemma 1, the jitter (and the
+fresh draws θ ~ π) can be bounded with probability:
+
+1. kernels (per particle, per term f ∈ {γ_x, γ_r, γ_t, Γ}, f ∈ [0, 1]): upper bounds
+   f̃ ≥ E_ε f(R(θ + σ ⊙ ε)) and f̃₂ ≥ E_ε f²(R(θ + σ ⊙ ε)) (:func:`kernel_bounds`): the Gaussian
+   closed form for a kernel e^{−(v − m*)²/(4s²)} against N(m, σ²),
+       G(m) = sqrt(2s²/(2s² + σ²)) e^{−(m − m*)²/(4s² + 2σ²)}      (per coordinate),
+   f² being the same kernel with s → s/√2; for x, f̃ = min(1, G + P[out]) (valid for any map
+   that is the identity on Θ, f ≤ 1), P[out] = P[‖x + σε‖ > R] exact for n = 3 and bounded for
+   n = 2; for r and t the exact folded (reflected) density; Γ = Π_ν γ_ν exactly factorises.
+2. Bennett's inequality over the N independent terms (copies and fresh particles):
+   P[N S_f(z') ≥ M_f + t] ≤ δ with M_f = Σ_i c_i f̃(θ_i) + N_f E_π[f], V_f = Σ_i c_i f̃₂(θ_i) +
+   N_f E_π[f²] and t the least t with V_f h(t/V_f) ≥ ℓ, h(u) = (1 + u) log(1 + u) − u,
+   ℓ = log(1/δ) (Bennett: P[Σ(X − EX) ≥ t] ≤ exp(−V h(t/V)) for X ≤ EX + 1, Σ Var X ≤ V, and
+   Var X ≤ E X²). It is never above Bernstein's t = ℓ/3 + sqrt(ℓ²/9 + 2 V_f ℓ) (derived from it)
+   and much below where V_f is small: Bernstein's range term alone, 2ℓ/3 ≈ 3.1 for δ = 0.01,
+   caps the certified b(z') near C − log(3.1/N) however far the copies are from θ*. Where the
+   mean itself is far below one count, Markov's P[N S_f ≥ M_f/δ] ≤ δ is tighter still (any
+   bound valid at level δ may be taken, the choice being made before the draws):
+   t = min(t_Bennett, M_f (e^ℓ − 1)).
+3. the counts c_i: for every offset U of systematic resampling they lie in the integer boxes
+   [⌊N_k w_i⌋, ⌈N_k w_i⌉] (:func:`pcbfopt.pcbf.resampling.systematic_count_bounds`), Σ c_i = N_k,
+   and over a cell of y the boxes widen with the cell's weight intervals; M_f and V_f are each
+   maximised over the boxes greedily (largest value first: the exact maximum of a linear
+   function over such a box set). The paper scheme's counts are deterministic at a point, and
+   bounded by caps on a cell.
+4. b(z') ≥ C_f − log Ū_f − γ, Ū_f = (M_f + t_f)/N, for the term f of the bound kind (kind
+   "sound": the best f, the Ū_f fixed before the jitter is drawn so the choice costs no union
+   bound; "joint": Γ; "paper": the three marginals, δ/3 each).
+
+At one y (:func:`resampling_bound_at`, the weights w♯(y) given): P_{jitter, fresh}[b(z') ≥
+value] ≥ 1 − δ for every offset U; Lemma 2's Δ_r uses it (:mod:`pcbfopt.pcbf.lemma2`). The bound
+over a ball of y (:mod:`pcbfopt.pcbf.jitter_ball`) takes steps 1, 2 and 4 from here with step 3's
+counts over cells; :mod:`pcbfopt.pcbf.jitter` composes the one-step certificate and is where the
+public names are imported from.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.special import ndtr
+
+from pcbfopt.errors import ParameterError
+from pcbfopt.leakage.bounds import bounds_from_log_S, log_kernel_matrix
+from pcbfopt.observer.filter import prior_std
+from pcbfopt.pcbf.common import _CH, _check_unit, bound_kind
+from pcbfopt.pcbf.resampling import (
+    E_pi_gamma,
+    _copies,
+    _E_gamma_x,
+    _erf_diff,
+    systematic_count_bounds,
+    systematic_fp_slack,
+)
+
+if TYPE_CHECKING:
+    from pcbfopt.observer.belief import Belief
+    from pcbfopt.scenario import Scenario
+
+__all__ = [
+    "JitterKernels", "ResamplingBound", "kernel_bounds", "p_out_ball", "folded_kernel_mean",
+    "E_pi_square", "bernstein_t", "bennett_t", "deviation_t", "greedy_max",
+    "resampling_bound_at",
+]
+
+_TERM_ORDER = ("joint", "x", "r", "t")  # ties as in the sound bound
+_SLACK = 1e-9  # relative slack on every kernel bound (rounding of the closed forms; relative,
+#               not absolute: an absolute 1e-12 per copy alone capped the certifiable b(z') near 22)
+
+
+# ============================================================================ 1. kernels
+def p_out_ball(alpha: np.ndarray, b: float, n: int) -> np.ndarray:
+    """P[‖α e₁ + ε‖ > b], ε ~ N(0, I_n), upper bounds (n = 3: exact; n = 2: a bound).
+
+    n = 3 (noncentral χ with 3 degrees of freedom): Q(b − α) + Q(b + α) + (φ(b − α) −
+    φ(b + α))/α, limit 2Q(b) + 2bφ(b) at α = 0. n = 2: min(e^{−(b−α)²/2} (b ≥ α; the Rayleigh
+    tail of ‖ε‖ ≥ b − α), the n = 3 value) — a coordinate more only lengthens the vector.
+    """
+    a = np.asarray(alpha, dtype=np.float64)
+    phi = lambda v: np.exp(-0.5 * v * v) / math.sqrt(2.0 * math.pi)  # noqa: E731
+    small = a < 1e-6
+    asafe = np.where(small, 1.0, a)
+    p3 = ndtr(a - b) + ndtr(-b - a) + (phi(b - asafe) - phi(b + asafe)) / asafe
+    p3 = np.where(small, 2.0 * ndtr(-b) + 2.0 * b * phi(b) + 1e-9 * a, p3)
+    p3 = np.clip(p3, 0.0, 1.0)
+    if n == 3:
+        return p3
+    ray = np.where(b >= a, np.exp(-0.5 * np.maximum(b - a, 0.0) ** 2), 1.0)
+    return np.minimum(ray, p3)
+
+
+def folded_kernel_mean(m: np.ndarray, lo: float, hi: float, sigma: float, s: float,
+                       star: float) -> np.ndarray:
+    """Upper bound of E e^{−(u − star)²/(4s²)}, u = the reflection into [lo, hi] of
+    v ~ N(m, σ²) (the observer's ``_reflect``), by its exact folded density.
+
+    u has density Σ_k N(u; m − 2kL, σ²) + N(u; 2lo + 2L(k+1) − m, σ²) on [lo, hi], L = hi − lo
+    (the images of v ∈ [lo + 2kL, lo + (2k+1)L] and of [lo + (2k+1)L, lo + 2(k+1)L]); each term
+    is the Gaussian product G(m_img) N(u; μ', σ'²), σ'² = 2s²σ²/(2s² + σ²), μ' = (2s² m_img +
+    σ² star)/(2s² + σ²), integrated over [lo, hi] by erf. Images k ∈ [−K, K]; the mass of v
+    outside the range they cover is added (the kernel is ≤ 1).
+    """
+    m = np.asarray(m, dtype=np.float64)
+    L = hi - lo
+    if sigma == 0.0:
+        return np.exp(-((m - star) ** 2) / (4.0 * s * s))
+    K = int(math.ceil(8.0 * sigma / (2.0 * L))) + 1
+    k = np.arange(-K, K + 1, dtype=np.float64)
+    imgs = np.concatenate([m[:, None] - 2.0 * k[None, :] * L,
+                           2.0 * lo + 2.0 * L * (k[None, :] + 1.0) - m[:, None]], axis=1)
+    tau = 2.0 * s * s
+    G = math.sqrt(tau / (tau + sigma * sigma)) * np.exp(-((imgs - star) ** 2)
+                                                        / (2.0 * tau + 2.0 * sigma * sigma))
+    sp = math.sqrt(tau * sigma * sigma / (tau + sigma * sigma))
+    mu = (tau * imgs + sigma * sigma * star) / (tau + sigma * sigma)
+    mass = _normal_mass((lo - mu) / sp, (hi - mu) / sp)
+    tail = ndtr((lo - 2.0 * K * L - m) / sigma) + ndtr((m - lo - 2.0 * (K + 1) * L) / sigma)
+    return np.minimum(1.0, ((G * mass).sum(axis=1) + tail) * (1.0 + _SLACK))
+
+
+def _normal_mass(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Φ(b) − Φ(a), b ≥ a, without cancellation in either tail (relative accuracy)."""
+    right = ndtr(-a) - ndtr(-b)  # both in the upper tail
+    left = ndtr(b) - ndtr(a)
+    return np.maximum(np.where(a >= 0.0, right, left), 0.0)
+
+
+@dataclass(frozen=True)
+class JitterKernels:
+    """Per-particle kernel bounds (rows x, r, t, joint, as ``log_kernel_matrix``).
+
+    f1 ≥ E f(θ'), f2 ≥ E f²(θ') (θ' the jittered, mapped copy of θ_i); g1: the x-row's
+    Gaussian part without the map's term (f1 − g1 is the reflection term in the x row; r and t
+    are folded exactly, their g1 = f1).
+    """
+
+    f1: np.ndarray
+    f2: np.ndarray
+    g1: np.ndarray
+
+
+def kernel_bounds(x: np.ndarray, r: np.ndarray, t: np.ndarray, sc: Scenario,
+                  jitter: float | None = None) -> JitterKernels:
+    """f̃ and f̃₂ of every particle (module docstring, step 1), (4, N) each.
+
+    x row: G_x = (2s²/(2s²+σ²))^{n/2} e^{−‖x − x*‖²/(4s²+2σ²)} (s = σ_x), f² with s → s/√2
+    (2s² → s²), both + P[out] (:func:`p_out_ball`, α = ‖x‖/σ, b = R/σ), capped at 1. r, t rows:
+    :func:`folded_kernel_mean` (f²: s/√2). Joint: the product of the three rows (independent
+    blocks, R acts per block). ``jitter``: the observer's when None; 0 gives the kernels
+    themselves (f1 = f, f2 = f²).
+    """
+    ob, d, th = sc.observer, sc.domain, sc.task
+    j = float(ob.jitter if jitter is None else jitter)
+    x = np.asarray(x, dtype=np.float64)
+    r = np.asarray(r, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    n = x.shape[1]
+    if j == 0.0:
+        lk = log_kernel_matrix(x, r, t, sc)
+        f = np.exp(lk)
+        return JitterKernels(f, f * f, f)
+    sx, sr, st = (j * v for v in prior_std(sc))
+    d2 = np.sum((x - th.x) ** 2, axis=1)
+    s2 = ob.sigma_x ** 2
+    g1 = (2 * s2 / (2 * s2 + sx * sx)) ** (n / 2) * np.exp(-d2 / (4 * s2 + 2 * sx * sx))
+    g2 = (s2 / (s2 + sx * sx)) ** (n / 2) * np.exp(-d2 / (2 * s2 + 2 * sx * sx))
+    pout = p_out_ball(np.linalg.norm(x, axis=1) / sx, d.R / sx, n)
+    fx1 = np.minimum(1.0, (g1 + pout) * (1.0 + _SLACK))
+    fx2 = np.minimum(1.0, (g2 + pout) * (1.0 + _SLACK))
+    rs = ob.sigma_r
+    ts = ob.sigma_t
+    fr1 = folded_kernel_mean(r, d.r_min, d.r_max, sr, rs, th.r)
+    fr2 = folded_kernel_mean(r, d.r_min, d.r_max, sr, rs / math.sqrt(2.0), th.r)
+    ft1 = folded_kernel_mean(t, d.t_min, d.t_max, st, ts, th.t)
+    ft2 = folded_kernel_mean(t, d.t_min, d.t_max, st, ts / math.sqrt(2.0), th.t)
+    f1 = np.stack([fx1, fr1, ft1, fx1 * fr1 * ft1])
+    f2 = np.stack([fx2, fr2, ft2, fx2 * fr2 * ft2])
+    g = np.stack([np.minimum(g1, 1.0), fr1, ft1, np.minimum(g1, 1.0) * fr1 * ft1])
+    return JitterKernels(f1, f2, g)
+
+
+@lru_cache(maxsize=256)
+def _E_square(nu: str, n: int, R: float, a: float, sx: float, lo: float, hi: float,
+              star: float, s: float) -> float:
+    if nu == "x":
+        return _E_gamma_x(n, R, a, 2.0 * sx * sx)
+    s2 = s / math.sqrt(2.0)
+    return s2 * math.sqrt(math.pi) * _erf_diff((lo - star) / (2 * s2),
+                                               (hi - star) / (2 * s2)) / (hi - lo)
+
+
+def E_pi_square(nu: str, sc: Scenario) -> float:
+    """E_π[f²] for θ ~ π (the fresh particles' second moment), deterministic: the closed forms
+    of :func:`pcbfopt.pcbf.resampling.E_pi_gamma` with the variance halved (f² = the kernel with
+    s → s/√2: c = 2σ_x² for x; σ_ν/√2 in the erf form), joint = the product (π a product)."""
+    if nu == "joint":
+        return E_pi_square("x", sc) * E_pi_square("r", sc) * E_pi_square("t", sc)
+    d, ob, th = sc.domain, sc.observer, sc.task
+    a = float(np.linalg.norm(th.x))
+    if nu == "x":
+        return _E_square("x", d.n, float(d.R), a, ob.sigma_x, 0, 0, 0, 0)
+    if nu == "r":
+        return _E_square("r", d.n, 0.0, 0.0, 0.0, d.r_min, d.r_max, th.r, ob.sigma_r)
+    if nu == "t":
+        return _E_square("t", d.n, 0.0, 0.0, 0.0, d.t_min, d.t_max, th.t, ob.sigma_t)
+    raise ParameterError.of("nu", nu, "one of 'x', 'r', 't', 'joint'")
+
+
+# ============================================================================ 2. Bernstein
+def bernstein_t(V: np.ndarray | float, ell: float) -> np.ndarray | float:
+    """t = ℓ/3 + sqrt(ℓ²/9 + 2Vℓ): P[Σ X − E Σ X ≥ t] ≤ e^{−ℓ} for independent X ∈ [0, 1] with
+    Σ E X² ≤ V (Bernstein: exp(−t²/(2(V + t/3))) = e^{−ℓ} solved for t)."""
+    V = np.asarray(V, dtype=np.float64)
+    out = ell / 3.0 + np.sqrt(ell * ell / 9.0 + 2.0 * np.maximum(V, 0.0) * ell)
+    return float(out) if out.ndim == 0 else out
+
+
+def _bennett_h(u: np.ndarray) -> np.ndarray:
+    """h(u) = (1 + u) log(1 + u) − u, u ≥ 0."""
+    return (1.0 + u) * np.log1p(u) - u
+
+
+def bennett_t(V: np.ndarray | float, ell: float) -> np.ndarray | float:
+    """The least t with V h(t/V) ≥ ℓ, h(u) = (1 + u) log(1 + u) − u (Bennett's inequality:
+    P[Σ(X − EX) ≥ t] ≤ exp(−V h(t/V)) for independent X with X − EX ≤ 1 and Σ Var X ≤ V).
+
+    Never above :func:`bernstein_t` (h(u) ≥ u²/(2(1 + u/3)), which is how Bernstein's form is
+    derived from Bennett's), and far below it when V is small (the copies far from θ*): there
+    Bernstein's range term ℓ/3 caps b(z') at about C − log(2ℓ/(3N)). Bisection on
+    [0, bernstein_t], 80 halvings; the upper end is returned (V h(t/V) ≥ ℓ holds there).
+    """
+    Va = np.maximum(np.asarray(V, dtype=np.float64), 1e-300)
+    hi = np.asarray(bernstein_t(Va, ell), dtype=np.float64)
+    lo = np.zeros_like(hi)
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        ok = Va * _bennett_h(mid / Va) >= ell
+        hi = np.where(ok, mid, hi)
+        lo = np.where(ok, lo, mid)
+    out = np.minimum(hi * (1.0 + 1e-12), np.asarray(bernstein_t(Va, ell)))
+    return float(out) if out.ndim == 0 else out
+
+
+def deviation_t(V: np.ndarray | float, ell: float) -> np.ndarray | float:
+    """The deviation term of step 2: Bennett's t (:func:`bennett_t`), ≤ Bernstein's
+    t = ℓ/3 + sqrt(ℓ²/9 + 2Vℓ); both hold with probability ≥ 1 − e^{−ℓ}."""
+    return bennett_t(V, ell)
+
+
+# ============================================================================ 3. counts
+def greedy_max(floors: np.ndarray, extra: np.ndarray, units: np.ndarray,
+               v: np.ndarray) -> np.ndarray:
+    """max Σ_i c_i v_i over integer c with floors ≤ c ≤ floors + extra and Σ (c − floors) ≤
+    units, v ≥ 0: the floors' part plus the ``units`` largest extra units (exchange argument).
+    floors, extra (K, N); units (K,); v (N,). Returns (K,)."""
+    order = np.argsort(-v, kind="stable")
+    vs = v[order]
+    Cx = np.minimum(np.cumsum(extra[:, order], axis=1), units[:, None])
+    inc = np.diff(Cx, axis=1, prepend=0.0)
+    return floors @ v + inc @ vs
+
+
+# ============================================================================ 4. the bound
+@dataclass(frozen=True)
+class ResamplingBound:
+    """The jitter bound on b(z') after resampling (module docstring).
+
+    value : lower bound on b(z'), valid with probability ≥ 1 − delta for every y in the ball at
+        which the resampling triggers and every offset U; +inf when it provably triggers
+        nowhere on the ball (``can_trigger`` False); the least over the live cells.
+    can_trigger / must_trigger : some / every cell may / must trigger.
+    term : the term (or "x+r+t" for the paper kind) that gave ``value`` at the worst cell.
+    mean_part : Σ_i c_i f̃(θ_i) (the copies' mean, worst counts) at the worst cell, in units of
+        N S_f; of it, reflection_part comes from the map into Θ (f̃ − the Gaussian form);
+    fresh_part : N_f E_π[f]; deviation_part : Bernstein's t. Ū_f = (mean + fresh + t)/N.
+    delta, cells, seconds; resampling_bound : "jitter".
+    """
+
+    value: float
+    can_trigger: bool
+    must_trigger: bool
+    term: str | None
+    mean_part: float | None
+    reflection_part: float | None
+    fresh_part: float | None
+    deviation_part: float | None
+    delta: float
+    cells: int
+    seconds: float
+    resampling_bound: str = "jitter"
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def _terms(kind: str) -> tuple[tuple[str, ...], str, int]:
+    if kind == "paper":
+        return ("x", "r", "t"), "sum", 3
+    if kind == "joint":
+        return ("joint",), "max", 1
+    return _TERM_ORDER, "max", 1
+
+
+class _Parts:
+    """Per-cell counts (floors, extra units, units), fresh count bounds."""
+
+    def __init__(self, floors, extra, units, nf_hi):
+        self.floors, self.extra, self.units, self.nf_hi = floors, extra, units, nf_hi
+
+
+def _bound_from_counts(parts: _Parts, jk: JitterKernels, N: int, sc: Scenario, kind: str,
+                       delta: float):
+    """(value (K,), details of the argmin cell's active term) from count boxes."""
+    terms, comb, nterms = _terms(kind)
+    ell = math.log(nterms / delta)
+    Cs = bounds_from_log_S({k: 0.0 for k in _CH}, sc.n, sc.observer.sigma_x)
+    vals, info = [], []
+    for nu in terms:
+        row = _CH[nu]
+        mean_c = greedy_max(parts.floors, parts.extra, parts.units, jk.f1[row])
+        var_c = greedy_max(parts.floors, parts.extra, parts.units, jk.f2[row])
+        gauss_c = greedy_max(parts.floors, parts.extra, parts.units, jk.g1[row])
+        fresh = parts.nf_hi * E_pi_gamma(nu, sc)
+        V = var_c + parts.nf_hi * E_pi_square(nu, sc)
+        tt = deviation_t(V, ell)
+        # Markov, P[N S ≥ M e^ℓ] ≤ e^{−ℓ}, is the tighter where the mean is far below one count
+        tt = np.minimum(tt, (mean_c + fresh) * math.expm1(ell))
+        U = np.minimum((mean_c + fresh + tt) / N, 1.0)
+        C = Cs["paper"] if comb == "sum" else Cs[nu]
+        vals.append((C if comb != "sum" else 0.0) - np.log(U))
+        info.append((nu, mean_c, np.maximum(mean_c - gauss_c, 0.0), fresh, tt))
+    V = np.stack(vals)
+    if comb == "sum":
+        val = Cs["paper"] + V.sum(axis=0)
+        best = np.zeros(val.shape[0], dtype=np.int64)
+    else:
+        best = np.argmax(V, axis=0)
+        val = V[best, np.arange(V.shape[1])]
+    return val - sc.privacy.gamma, best, info
+
+
+def _check_delta(delta: object) -> float:
+    return _check_unit("delta", delta)
+
+
+def _fresh_count(sc: Scenario, N: int) -> int:
+    return int(round(sc.observer.fresh * N))
+
+
+def resampling_bound_at(z: Belief, w: np.ndarray, sc: Scenario, delta: float,
+                        kind: str | None = None) -> ResamplingBound:
+    """The bound at one y, given the weights w = w♯(y) of z♯(y) (θ those of z): counts from the
+    systematic boxes (every U) or the paper scheme's deterministic copies. Assumes the
+    resampling triggers at y (the caller checks N_eff ≤ N0)."""
+    t0 = time.perf_counter()
+    kind = bound_kind(sc, None, kind)
+    N = z.N
+    F = _fresh_count(sc, N)
+    Mk = N - F
+    w = np.asarray(w, dtype=np.float64)
+    d = delta
+    if sc.observer.resampling == "systematic":
+        d = delta - systematic_fp_slack(N, Mk)
+        if not d > 0:
+            raise ParameterError.of("delta", delta, "above the floating-point slack")
+        lo, hi = systematic_count_bounds(w, Mk)
+        parts = _Parts(lo[None, :].astype(float), (hi - lo)[None, :].astype(float),
+                       np.array([float(Mk - lo.sum())]), np.array([float(F)]))
+    else:
+        idx, counts = _copies(w, sc)
+        c = np.zeros(N)
+        np.add.at(c, idx, counts)
+        parts = _Parts(c[None, :], np.zeros((1, N)), np.zeros(1), np.array([float(N - c.sum())]))
+    jk = kernel_bounds(z.x, z.r, z.t, sc)
+    val, best, info = _bound_from_counts(parts, jk, N, sc, kind, d)
+    return _result(val, best, info, 0, True, True, delta, 1, t0, kind)
+
+
+def _result(val, best, info, i, can, must, delta, cells, t0, kind) -> ResamplingBound:
+    """The ResamplingBound of cell i, with the parts of its term (summed for the paper kind)."""
+    if kind == "paper":
+        nu = "x+r+t"
+        parts = [float(sum(np.asarray(p[k])[i] for p in info)) for k in (1, 2, 3, 4)]
+    else:
+        nu, *arrs = info[int(best[i])]
+        parts = [float(np.asarray(a)[i]) for a in arrs]
+    return ResamplingBound(
+        value=float(val[i]), can_trigger=bool(can), must_trigger=bool(must), term=nu,
+        mean_part=parts[0], reflection_part=parts[1], fresh_part=parts[2],
+        deviation_part=parts[3], delta=float(delta), cells=int(cells),
+        seconds=time.perf_counter() - t0)
