@@ -1,4 +1,5 @@
-"""Benchmark of po.certify and pcbf.tight.tight_ball (SPEC §I) on beliefs along a tracking run.
+"""Benchmark of po.certify and pcbf.tight.tight_ball
+(method.md §6.1) on beliefs along a tracking run.
 
 For N in 1e3, 1e4, 1e5 and n = 2, 3: run the consistent filter under the tracking controller,
 keep the beliefs at a few times, and at each

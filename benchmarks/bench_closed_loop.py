@@ -1,4 +1,4 @@
-"""Closed-loop benchmark of the verified mode (SPEC §I privacy "sampled"; issue 14).
+"""Closed-loop benchmark of the verified mode (method.md §6.4 privacy "sampled").
 
 Two parts, each resumable and written into ``--work`` (default ``/tmp/pcbfopt-closed-loop``):
 
@@ -6,7 +6,7 @@ Two parts, each resumable and written into ``--work`` (default ``/tmp/pcbfopt-cl
 constraint, verified = objective privacy on privacy "sampled") for ``--seeds`` seeds against
 the observers (default the robust one: systematic resampling + jitter 0.1), each run as the
 demo runs it (:func:`pcbfopt.experiments.demo.agent_scenario`) with ``--kl-samples`` exact-KL
-draws, one run at a time into ``WORK/study/runs.jsonl`` (resumable). Issue 14's
+draws, one run at a time into ``WORK/study/runs.jsonl`` (resumable). The
 target: the verified agent's final exact KL ≥ 3× the best baseline's against the robust
 observer, goal by t* and envelope kept in 20 of 20 seeds.
 
@@ -173,7 +173,7 @@ def report(work: Path, mc_dirs: list[Path], out_md: Path, out_csv: Path) -> str:
     lines += ["## The per-step claim in closed loop (`pcbfopt mc --check sampled`)", ""]
     lines += [
         "Each episode: a random start step k_s uniform along a seeded tracking run of the "
-        "scenario against the robust observer (systematic resampling + jitter 0.1, SPEC §H) — "
+        "scenario against the robust observer (systematic resampling + jitter 0.1, method.md §9) — "
         "one of a fixed pool of P runs (P stated below; P = 0: a fresh run per episode) — "
         "then the step program with privacy \"sampled\" and objective \"privacy\" from that "
         "state for the stated number of steps, against the same observer, with fresh seeds. "

@@ -1,4 +1,4 @@
-"""The first ``pcbfopt demo`` (empty numba cache) against a warm one, side by side (issue 12).
+"""The first ``pcbfopt demo`` (empty numba cache) against a warm one, side by side.
 
 Each repeat runs ``pcbfopt demo --quiet`` twice in fresh processes with the same new, empty
 ``NUMBA_CACHE_DIR``: the first run (what a fresh ``pip install ".[all]"`` sees) runs on the

@@ -1,4 +1,4 @@
-"""Feasibility-map speed: a 500 × 500 analytic map of one step at N = 10⁴ (issue 4, target ≤ 2 s).
+"""Feasibility-map speed: a 500 × 500 analytic map of one step at N = 10⁴ (target ≤ 2 s).
 
 The default scenario with N = 10⁴ particles (N0 = 5000): the observer watches the reference
 line (y = x + noise, seeded) for 20 steps; the map is then taken at that step over
@@ -152,7 +152,7 @@ def main() -> None:
         f"| cold first call in a new process (imports, numba cache load, certificates, map) | "
         f"{cold * 1e3:.1f} | — |",
         "",
-        f"Target (issue 4): a {SIZE}×{SIZE} analytic map for one step at N = 10⁴ in ≤ "
+        f"Target: a {SIZE}×{SIZE} analytic map for one step at N = 10⁴ in ≤ "
         f"{TARGET_S:g} s — **{'met' if target_med <= TARGET_S else 'missed'}** "
         f"({target_med:.3f} s warm, {cold:.3f} s cold).",
         "",

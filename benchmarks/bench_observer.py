@@ -1,4 +1,4 @@
-"""Observer and certificate timings at N = 1e4, 1e5, 1e6 for n = 2, 3 (issue 2).
+"""Observer and certificate timings at N = 1e4, 1e5, 1e6 for n = 2, 3.
 
 Every figure is a median over repeats, reported as a ratio to one numpy copy of the belief's
 arrays (x, r, t, x̂, P, log w) timed in the same run — the memory-bandwidth floor of this
@@ -206,7 +206,7 @@ def report(rows: list[dict], quick: bool) -> str:
             verdicts.append(f"Chebyshev centre n = {n}, N = 1e5: {c['median_ms']:.2f} ms ({ok})")
     lines += [
         "",
-        "Targets (issue 2): predict + update + certificates within 8× of the copy at N = 1e5 "
+        "Targets: predict + update + certificates within 8× of the copy at N = 1e5 "
         "and 1e6; Chebyshev centre ≤ 3 ms at N = 1e5. This run: " + "; ".join(verdicts) + ".",
         "",
         "The copy is the memory floor: one pass over 11 (n = 2) or 19 (n = 3) doubles per "

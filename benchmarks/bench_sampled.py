@@ -1,4 +1,4 @@
-"""Benchmark of one sampled step (SPEC §I "sampled"): rows, solve, check and their total.
+"""Benchmark of one sampled step (method.md §6.4 "sampled"): rows, solve, check and their total.
 
 On the built-in step (the scenario's seeded tracking run at t*/2, :func:`builtin_step`) with N
 particles (N0 = N/2, or the scenario's N0 = 500 with ``--N0 default``), against the robust

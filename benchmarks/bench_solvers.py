@@ -1,6 +1,6 @@
 """Per-step solve time: pcbfopt vs the raw native call vs cvxpy with parameters.
 
-The step program (SPEC §F, objective "track"): ``min ½‖u − u_nom‖²`` subject to the privacy
+The step program (method.md §5, objective "track"): ``min ½‖u − u_nom‖²`` subject to the privacy
 ball ``‖x_k + Δt u − ȳ‖ ≤ ρ_priv``, the envelope ball ``‖x_k + Δt u − x_q‖ ≤ ϱ`` and an
 optional input box ``|u_i| ≤ u_max``; n = 2 and 3. Cone backends solve the cones, QP-only
 backends the inscribed polytope (32 facets / 32 Fibonacci points).
@@ -510,8 +510,8 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
              "ratios are measured side by side in the same run.", "",
              "## Machine", "", *machine(), "",
              "## Program", "",
-             "Step program of SPEC §F: `min ½‖u − u_nom‖²` s.t. privacy ball and envelope ball "
-             "on `x_k + Δt u` (+ box `|u_i| ≤ 6` where marked); cone backends solve the "
+             "Step program of method.md §5: `min ½‖u − u_nom‖²` s.t. privacy ball and envelope "
+             "ball on `x_k + Δt u` (+ box `|u_i| ≤ 6` where marked); cone backends solve the "
              f"cones, the others the inscribed polytope ({FACETS} facets / {FACETS} Fibonacci "
              "points). Each backend runs with pcbfopt's default (tight) settings in every "
              "column; cvxpy receives the same program with parameters and its own defaults "
@@ -551,8 +551,8 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
                   "column above: the constraint matrix (the polytope's unit normals, or "
                   "clarabel's stacked cone rows) is built once per shape, each step fills the "
                   "right-hand sides and calls the backend natively; the primal-residual rule "
-                  "of SPEC §F is applied as always. DAQP runs with `verify=False` (its default "
-                  "on this path: exact active set, checked against the verified path in "
+                  "of method.md §5.6 is applied as always. DAQP runs with `verify=False` (its "
+                  "default on this path: exact active set, checked against the verified path in "
                   "tests/test_fast_step.py); clarabel keeps its polish and KKT check and "
                   "re-solves one kept solver after `update(q=, b=)`.", "",
                   "| backend | n | box | raw µs | build+solve µs | fast build+solve µs | cvxpy µs "
@@ -595,8 +595,8 @@ def report(rows: list[dict], repeats: int, rounds: int) -> str:
     lines += ["", "### Without pcbfopt's verification extras", "",
               "The default `solve` above includes pcbfopt's KKT verification of the returned "
               "duals (`verify=True`) and, for clarabel, the active-set polish (`polish=True`). "
-              "Switching them off leaves the primal-residual check (SPEC §F, always on), the "
-              "dual mapping and the Solution:", "",
+              "Switching them off leaves the primal-residual check (method.md §5.6, always on), "
+              "the dual mapping and the Solution:", "",
               "| backend | n | box | raw µs | solve µs (settings) | solve/raw | overhead µs "
               "| target max(1.5×, +20 µs) |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:

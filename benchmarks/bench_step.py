@@ -1,4 +1,4 @@
-"""The whole control step against N = 1e3 … 1e6, before and after the fused b♯ (issue 15 item 5).
+"""The whole control step against N = 1e3 … 1e6, before and after the fused b♯.
 
 What a user waits for at each step of the default scenario (n = 2, privacy "linearised"):
 ``solve_step(z, pred, sc, x, t, solver=StepQP(sc, "daqp"))`` (the per-step fast path) and
@@ -46,7 +46,7 @@ from pcbfopt.program.solve import solve_data, solve_step  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 SIZES = (10**3, 10**4, 10**5, 10**6)
-TARGET = 2.0  # issue 15: solve_step from (z, pred) ≤ 2× certificates() alone
+TARGET = 2.0  # the target: solve_step from (z, pred) ≤ 2× certificates() alone
 OBJECTIVES = ("track", "privacy")  # the default, and the objective that maximises b♯
 
 # column: what it times (the phases, then the whole calls)
@@ -214,7 +214,7 @@ def report(every: list[dict], quick: bool, alloc: str) -> str:
         return lambda r: f"{1e3 * r[k]:.3g} ms"
 
     lines = [
-        "# The control step: solve_step against certificates() (issue 15 item 5)",
+        "# The control step: solve_step against certificates()",
         "",
         describe_machine("daqp"),
         f"Fused numba kernels: {'on' if fused._use_numba else 'off'}. "
@@ -261,7 +261,7 @@ def report(every: list[dict], quick: bool, alloc: str) -> str:
     verdict = "met" if max(worst.values()) <= TARGET else "**missed**"
     lines += [
         "",
-        f"Target (issue 15): at most {TARGET:g}× certificates() at every N from 1e3 to 1e6: "
+        f"Target: at most {TARGET:g}× certificates() at every N from 1e3 to 1e6: "
         f"{verdict} (worst: " + ", ".join(f"{k.split()[-1]} {o} {v:.2f}×"
                                            for (o, k), v in worst.items()) + ").",
         "",

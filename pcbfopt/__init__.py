@@ -1,6 +1,6 @@
 """pcbfopt: intent-privacy control against a Rao–Blackwellized particle-filter observer.
 
-The public names of SPEC §A are importable from here. They load lazily, so ``import pcbfopt``
+The public names of method.md §1.4 are importable from here. They load lazily, so ``import pcbfopt``
 stays light: the solver backends, scipy.spatial, matplotlib and numba load only when used.
 """
 
@@ -29,7 +29,7 @@ __version__ = "0.1.0"
 
 # name -> module (relative to the package) for lazily loaded public names
 _LAZY: dict[str, str] = {
-    # observer (SPEC §B)
+    # observer (method.md §2)
     "Prediction": "observer.filter",
     "predict": "observer.filter",
     "update": "observer.filter",
@@ -42,7 +42,7 @@ _LAZY: dict[str, str] = {
     "log_likelihood": "observer.filter",
     "log_likelihood_ratio": "observer.filter",
     "step_detailed": "observer.filter",
-    # leakage (SPEC §C)
+    # leakage (method.md §3)
     "log_kernels": "leakage.bounds",
     "log_S": "leakage.bounds",
     "log_S_batch": "leakage.bounds",
@@ -55,7 +55,7 @@ _LAZY: dict[str, str] = {
     # Chebyshev centre (paper §4.2)
     "chebyshev_center": "pcbf.chebyshev",
     "diameter": "pcbf.chebyshev",
-    # certificates (SPEC §D)
+    # certificates (method.md §4)
     "certificates": "pcbf.step",
     "Delta_r": "pcbf.lemma2",
     "Delta_b": "pcbf.lemma1",
@@ -80,24 +80,24 @@ _LAZY: dict[str, str] = {
     "u_t": "pcbf.lemma1",
     "systematic_count_bounds": "pcbf.lemma2",
     "systematic_log_A_max": "pcbf.lemma2",
-    # sampled certificate (SPEC §I "sampled")
+    # sampled certificate (method.md §6.4 "sampled")
     "verify_step": "pcbf.sampled",
     "Verification": "pcbf.sampled",
     "cloud_geometry": "pcbf.chebyshev",
-    # tight certificate (SPEC §I)
+    # tight certificate (method.md §6)
     "certify": "pcbf.certify",
     "certify_ball": "pcbf.certify",
     "Certificate": "pcbf.certify",
     "tight_ball": "pcbf.tight",
     "TightBall": "pcbf.tight",
     "solve_sampled": "program.sampled",
-    # the step program (SPEC §F)
+    # the step program (method.md §5)
     "build_step": "program.builder",
     "solve_step": "program.solve",
     "step_report": "analysis.report",
     "step_data": "program.builder",
     "StepQP": "program.fast_path",
-    # feasibility (issue 4)
+    # feasibility
     "analyse": "analysis.feasibility",
     "FeasibilityReport": "analysis.feasibility",
     "feasibility_map": "analysis.maps",

@@ -1,4 +1,4 @@
-"""The command line: ``pcbfopt <command>`` (SPEC §G).
+"""The command line: ``pcbfopt <command>`` (method.md §10).
 
 Exit status 0 on success (an infeasible program is a success: ``"feasible": false``), 2 on bad
 input with a one-line message naming the problem. Commands import what they need lazily so that
@@ -25,7 +25,7 @@ __all__ = ["main", "jsonable"]
 
 
 def jsonable(v: Any) -> Any:
-    """Convert to JSON: arrays → lists, non-finite numbers → None (SPEC §G "null")."""
+    """Convert to JSON: arrays → lists, non-finite numbers → None (method.md §10.4 "null")."""
     if isinstance(v, dict):
         return {str(k): jsonable(x) for k, x in v.items()}
     if isinstance(v, list | tuple):
@@ -167,7 +167,7 @@ def _main_json(parser: argparse.ArgumentParser, argv: list[str]) -> int:
 
 # --------------------------------------------------------------------------- commands
 def cmd_step(args) -> int:
-    """``pcbfopt step``: certificates, verdict and solve of one step (SPEC §G). Without
+    """``pcbfopt step``: certificates, verdict and solve of one step (method.md §10). Without
     ``--belief`` (and ``--state``): the step of the scenario's seeded tracking run at ``--time``
     (default t*/2), as ``pcbfopt feasibility``; a line on stderr says what it ran on, and the
     JSON has it under ``ran_on``."""
@@ -427,7 +427,7 @@ def _step_args(p: argparse.ArgumentParser, builtin: bool = False) -> None:
         "--belief",
         metavar="B.npz",
         required=not builtin,
-        help="belief file (SPEC §G)" + ("; default: the built-in tracking run's" if builtin
+        help="belief file (method.md §10)" + ("; default: the built-in tracking run's" if builtin
                                         else ""),
     )
     p.add_argument(
@@ -448,7 +448,7 @@ def _step_args(p: argparse.ArgumentParser, builtin: bool = False) -> None:
     )
     p.add_argument("--backend", metavar="NAME", help="solver backend (see `pcbfopt backends`)")
     p.add_argument("--privacy", choices=["certified", "linearised", "tight", "sampled"],
-                   help="the privacy constraint (SPEC §F, §I; default: the scenario's)")
+                   help="the privacy constraint (method.md §5, §6; default: the scenario's)")
     p.add_argument("--centre", choices=["chebyshev", "nominal"],
                    help='centre of the "tight" ball (default: the scenario\'s)')
     p.add_argument("--seed", type=int, metavar="S",
@@ -552,8 +552,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--modes",
         nargs="+",
         choices=["paper", "sound", "tight", "sampled", "none"],
-        help="privacy modes mapped side by side in modes.png (SPEC §I; default on the built-in "
-        "run: all four; 'none': only the scenario's map)",
+        help="privacy modes mapped side by side in modes.png (method.md §6; default on the "
+        "built-in run: all four; 'none': only the scenario's map)",
     )
     p.add_argument(
         "--sampled-grid", type=int, nargs=2, metavar=("ROWS", "COLS"), default=(5, 5),
@@ -580,7 +580,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["lemmas", "sampled", "tight"],
         default="lemmas",
         help="lemmas: the paper's lemmas and theorems (default); sampled / tight: that privacy "
-        "mode's per-step claim on the steps it verified / certified (SPEC §I)",
+        "mode's per-step claim on the steps it verified / certified (method.md §6)",
     )
     p.add_argument("--dim", type=int, choices=[2, 3],
                    help="--check sampled/tight: the built-in scenario in 2-D or 3-D")

@@ -1,4 +1,4 @@
-"""Parameters of the problem (SPEC §A) and their validation.
+"""Parameters of the problem (method.md §1.3) and their validation.
 
 Every dataclass validates itself on construction and raises :class:`ParameterError` naming the
 field, the value and what is accepted, before any work is done. Use :func:`dataclasses.replace`
@@ -102,7 +102,7 @@ def check_spd(name: str, value: Any, n: int) -> np.ndarray:
 
 
 def lambda_gain(r: np.ndarray | float, t: np.ndarray | float, dbar: float, R: float):
-    """Observer-model gain λ(θ) = max(d̄ / r(θ), log(R / r(θ)) / t(θ)) (SPEC §B, paper §2)."""
+    """Observer-model gain λ(θ) = max(d̄ / r(θ), log(R / r(θ)) / t(θ)) (method.md §2, paper §2)."""
     r = np.asarray(r, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
     return np.maximum(dbar / r, np.log(R / r) / t)
@@ -225,7 +225,7 @@ ENVELOPE_KINDS = ("linear", "power")
 
 @dataclass(frozen=True)
 class Envelope:
-    """Tracking envelope ϱ(t) (SPEC §G), non-decreasing, ϱ(t*) = r*, held at r* after t*.
+    """Tracking envelope ϱ(t) (method.md §10.1), non-decreasing, ϱ(t*) = r*, held at r* after t*.
 
     linear: ϱ(t) = rho0 + (r* − rho0) t/t*; power: ϱ(t) = rho0 + (r* − rho0)(t/t*)^exponent.
     """
@@ -265,7 +265,7 @@ RESAMPLINGS = ("paper", "systematic")
 
 @dataclass(frozen=True)
 class ObserverParams:
-    """The observer's RBPF (SPEC §B) and its intent representation q_θ (SPEC §C)."""
+    """The observer's RBPF (method.md §2) and its intent representation q_θ (method.md §3)."""
 
     n: int
     N: int = 1000
@@ -319,11 +319,11 @@ class ObserverParams:
 # --------------------------------------------------------------------------- privacy, solver
 MODES = ("sound", "paper")
 BOUNDS = ("sound", "joint", "paper")
-#: The privacy constraints of the step program (SPEC §F, §I).
+#: The privacy constraints of the step program (method.md §5, §6).
 PRIVACIES = ("certified", "linearised", "tight", "sampled")
-#: Centres of the tight ball (SPEC §I): ȳ, or the envelope ball's point nearest p(u_nom).
+#: Centres of the tight ball (method.md §6): ȳ, or the envelope ball's point nearest p(u_nom).
 CENTRES = ("chebyshev", "nominal")
-#: Laws of d in the sampled mode's draws (SPEC §I).
+#: Laws of d in the sampled mode's draws (method.md §6).
 SAMPLED_DISTURBANCES = ("uniform", "worst")
 
 
@@ -336,13 +336,13 @@ def check_count(name: str, value: Any, lo: int = 1) -> int:
 
 @dataclass(frozen=True)
 class PrivacyParams:
-    """Barrier, PCBF and step-program options (SPEC §C, §D, §F, §G, §I ``[privacy]``).
+    """Barrier, PCBF and step-program options (method.md §3, §4, §5, §10.1, §6 ``[privacy]``).
 
-    privacy "certified" / "linearised" (§F), "tight" / "sampled" (§I). The §I options:
-    ``centre`` of the tight ball ("chebyshev" ȳ or "nominal", the envelope ball's point nearest
-    p(u_nom)); the sampled mode's ``samples`` K (rows), ``verify_draws`` M (each check),
-    ``confidence`` 1 − ε (overall, each check at 1 − ε/R), ``rounds`` R and the law of d in its
-    draws, ``disturbance`` ("uniform" in d̄𝔹 or "worst").
+    privacy "certified" / "linearised" (method.md §5), "tight" / "sampled" (method.md §6). The
+    method.md §6 options: ``centre`` of the tight ball ("chebyshev" ȳ or "nominal", the envelope
+    ball's point nearest p(u_nom)); the sampled mode's ``samples`` K (rows), ``verify_draws`` M
+    (each check), ``confidence`` 1 − ε (overall, each check at 1 − ε/R), ``rounds`` R and the law of
+    d in its draws, ``disturbance`` ("uniform" in d̄𝔹 or "worst").
     """
 
     mode: str = "sound"
@@ -420,7 +420,7 @@ CONTROLLERS = ("program", "track", "compliant", "obfuscate")
 
 @dataclass(frozen=True)
 class SimulateParams:
-    """Closed-loop options (``[simulate]``, SPEC §H). ``horizon`` None means t* + 2."""
+    """Closed-loop options (``[simulate]``, method.md §9). ``horizon`` None means t* + 2."""
 
     controller: str = "program"
     horizon: float | None = None

@@ -1,7 +1,7 @@
-"""The scenario: every parameter of one problem, read from TOML (SPEC §G) or built in.
+"""The scenario: every parameter of one problem, read from TOML (method.md §10.1) or built in.
 
 Every key is optional; absent keys take the built-in default scenario's value; unknown keys are
-errors. Validation happens here, before any work (SPEC §A).
+errors. Validation happens here, before any work (method.md §1.2).
 """
 
 from __future__ import annotations
@@ -101,7 +101,7 @@ def _check_keys(table: str, data: Any) -> dict:
 class Scenario:
     """One intent-privacy problem: domain Θ, agent, task θ*, observer, privacy, solver.
 
-    ``task`` is θ* (an :class:`Intent`); ``reference_kind`` chooses x_{q,θ*}(t) (SPEC §A);
+    ``task`` is θ* (an :class:`Intent`); ``reference_kind`` chooses x_{q,θ*}(t) (method.md §1.2);
     ``envelope`` is ϱ(t).
     """
 
@@ -180,7 +180,7 @@ class Scenario:
         return float(lambda_gain(self.task.r, self.task.t, self.dbar, self.domain.R))
 
     def reference(self, t: float, q: np.ndarray | None = None) -> np.ndarray:
-        """Reference point x_{q,θ*}(t) (SPEC §A), q = agent.x0 unless given.
+        """Reference point x_{q,θ*}(t) (method.md §1.2), q = agent.x0 unless given.
 
         ``"line"``: q + min(t/t*, 1)(x* − q) (paper eq. reference path: interval, held at x*);
         ``"compliant"``: x* + (q − x*) e^{−λ(θ*) t}, the observer model's own trajectory.
@@ -197,7 +197,7 @@ class Scenario:
     # ------------------------------------------------------------------ construction
     @classmethod
     def default(cls) -> Scenario:
-        """The built-in scenario of SPEC §G (n = 2, goal (6, 4), r* = 1, t* = 10)."""
+        """The built-in scenario of method.md §10.1 (n = 2, goal (6, 4), r* = 1, t* = 10)."""
         return cls()
 
     def with_(self, **tables: dict) -> Scenario:
@@ -218,7 +218,7 @@ class Scenario:
 
     @classmethod
     def from_toml(cls, path: str | Path) -> Scenario:
-        """Read a scenario TOML file (SPEC §G)."""
+        """Read a scenario TOML file (method.md §10.1)."""
         p = Path(path)
         try:
             text = p.read_text()
@@ -235,7 +235,7 @@ class Scenario:
 
     @classmethod
     def from_dict(cls, data: dict) -> Scenario:
-        """Build from the nested tables of SPEC §G (missing keys take their defaults)."""
+        """Build from the nested tables of method.md §10.1 (missing keys take their defaults)."""
         unknown = sorted(set(data) - {k for k in _KEYS if "." not in k})
         if unknown:
             raise ParameterError(
@@ -282,7 +282,7 @@ class Scenario:
         )
 
     def to_dict(self) -> dict:
-        """The nested tables of SPEC §G (round-trips through :meth:`from_dict`)."""
+        """The nested tables of method.md §10.1 (round-trips through :meth:`from_dict`)."""
         ob = self.observer
         pr = self.privacy
         sim = self.simulate

@@ -1,4 +1,4 @@
-"""Interchangeable convex backends behind one call (SPEC §F).
+"""Interchangeable convex backends behind one call (method.md §5.5).
 
 >>> import pcbfopt as po                                       # doctest: +SKIP
 >>> po.solvers.available()                                     # doctest: +SKIP
@@ -287,7 +287,7 @@ class Solver:
 
 
 def decide_infeasible(program: Program, sol: Solution) -> Solution:
-    """pcbfopt's verdict on a backend answer without a solution vector (issue 12, item 3).
+    """pcbfopt's verdict on a backend answer without a solution vector.
 
     ``sol`` (status infeasible, error or max_iter, ``x`` None) becomes ``infeasible`` when
     :func:`pcbfopt.program.farkas.certify` finds a certificate that pcbfopt's own check accepts (it

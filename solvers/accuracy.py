@@ -1,4 +1,4 @@
-"""Accuracy levels mapped to each backend's own parameter names (issue 15; SPEC §F).
+"""Accuracy levels mapped to each backend's own parameter names (method.md §5.5).
 
 Three levels: ``low`` 1e-3, ``mid`` 1e-6, ``high`` 1e-9. :func:`accuracy_settings` returns the
 settings that ask a backend for that tolerance, in the backend's own vocabulary, to pass to

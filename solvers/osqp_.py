@@ -4,7 +4,7 @@ The polytope program goes to ``osqp.OSQP().setup(P, q, A, l, u, **settings)`` wi
 ``A = [A_eq; G; I_finite-bounds]``, ``l = [b; −∞; lb]``, ``u = [b; h; ub]`` (upper triangle of
 ``P``, CSC).
 
-OSQP's defaults are not accurate enough for pcbfopt's check (SPEC §F measured errors up to
+OSQP's defaults are not accurate enough for pcbfopt's check (method.md §5.5 measured errors up to
 0.09 and, when infeasible, ``x`` filled with 2.1e9), so pcbfopt sets:
 
 ================  ========  =====================================================

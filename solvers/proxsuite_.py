@@ -17,12 +17,12 @@ max_iter          10000     outer iterations
 verbose           False
 ================  ========  ======================================================
 
-Why ``eps_primal_inf = 1e-12``: SPEC §F records that at proxsuite's default (1e-4) feasible
+Why ``eps_primal_inf = 1e-12``: method.md §5.5 records that at proxsuite's default (1e-4) feasible
 programs were declared infeasible; the infeasibility test compares a certificate residual with
 this tolerance, and 1e-12 (measured by tests/test_backends.py) keeps every feasible reference and
 random program feasible while disjoint balls are still reported infeasible.
 
-``WARM_START = False``: SPEC §F measured proxsuite's warm start returning wrong answers, and
+``WARM_START = False``: method.md §5.5 measured proxsuite's warm start returning wrong answers, and
 pcbfopt builds a fresh QP per solve; no initial guess is offered.
 """
 

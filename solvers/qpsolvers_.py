@@ -26,8 +26,8 @@ Limitations, kept honest:
   a wrong point that pcbfopt's KKT check marks ``inaccurate`` (measured: 42 of 600 random
   rank-deficient QPs).
 - ``proxqp`` through qpsolvers uses proxsuite's one-shot ``solve`` function, which does not
-  take ``eps_primal_inf``: it runs at proxsuite's default 1e-4, which SPEC §F found to declare
-  feasible programs infeasible; such a claim finds no certificate and is reported ``error``.
+  take ``eps_primal_inf``: it runs at proxsuite's default 1e-4, which method.md §5.5 found to
+  declare feasible programs infeasible; such a claim finds no certificate and is reported ``error``.
 - ``scs`` is a first-order conic solver: at 1e-9 tolerances it may hit its iteration limit,
   which comes back as ``found = False``.
 
@@ -70,7 +70,7 @@ STATUS_MAP: dict[str, Status] = {
 INFEASIBLE_WHEN_NOT_FOUND: frozenset[str] = frozenset()
 UNRELIABLE_INFEASIBLE = {
     "proxqp": "proxsuite's one-shot solve runs at eps_primal_inf = 1e-4, which declares "
-              "feasible programs infeasible (SPEC §F); use the native 'proxsuite' backend",
+              "feasible programs infeasible (method.md §5.5); use the native 'proxsuite' backend",
 }
 
 

@@ -122,7 +122,7 @@ MUTANTS = [
            "    if effective_sample_size(w) > ob.N0:\n        return zs\n",
            "    if effective_sample_size(w) >= ob.N0:\n        return zs\n",
            tests=["tests/test_observer.py::test_no_resampling_when_neff_exceeds_N0_and_resampling_at_N0"],
-           why="resampling triggered only when N_eff < N0 (SPEC §B: N_eff ≤ N0)"),
+           why="resampling triggered only when N_eff < N0 (method.md §2.5: N_eff ≤ N0)"),
 ]
 
 

@@ -160,7 +160,7 @@ def test_pyproject_ships_every_subpackage():
 
 def test_every_public_name_resolves():
     """``po.<name>`` for every name of ``pcbfopt.__all__`` (the lazy table must follow the
-    modules when code moves; SPEC §A's names are fixed)."""
+    modules when code moves; method.md §1's names are fixed)."""
     import pcbfopt as po
 
     spec_a = {"Scenario", "Belief", "predict", "update", "resample", "step", "lower_bound",

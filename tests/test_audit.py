@@ -1,4 +1,4 @@
-"""The audit reproduces SPEC §E with numbers: each false claim fails, each sound one holds."""
+"""The audit reproduces method.md §11 with numbers: each false claim fails, each sound one holds."""
 
 from __future__ import annotations
 
@@ -78,7 +78,7 @@ def test_sup_infinite_psi_grows_like_a_squared():
 
 
 def test_theorem2_iteration_and_freezing(monkeypatch):
-    """§E6's finding: on closed-loop runs with β = b(z_0), α = 0.5, steps whose event
+    """method.md §11.6's finding: on closed-loop runs with β = b(z_0), α = 0.5, steps whose event
     b(z_{k+1}) ≥ αb(z_k) held still left C^β (no guarantee after them). The counts are recomputed
     here from the runs' own logs (the simulate calls are recorded), not read off the row."""
     import pcbfopt.experiments.simulate as sim

@@ -1,4 +1,4 @@
-"""The solver benchmark suite (issue 15, items 1–4): problem sets, runner, resume, failed rows,
+"""The solver benchmark suite: problem sets, runner, resume, failed rows,
 time-outs, report and CLI, on a tiny set (two programs, one backend)."""
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The ``casadi`` backend's qpOASES state across solves (solvers/casadi_.py, "qpOASES state";
-SPEC §F, interchangeable backends): a failed or infeasible solve must not poison the later solves
-of the same shape, and consecutive feasible steps keep hot-starting.
+method.md §5.5, interchangeable backends): a failed or infeasible solve must not poison the later
+solves of the same shape, and consecutive feasible steps keep hot-starting.
 
 The reference is a second backend (clarabel), never casadi's own earlier answer; each step's
 program is loaded fresh and dropped after its solve, as in a control loop (a dropped program's

@@ -1,4 +1,5 @@
-"""The certificate chain of Lemma 1 (SPEC §D, §F) term by term, against independent computations.
+"""The certificate chain of Lemma 1 (method.md §4, §5) term by term,
+against independent computations.
 
 Every term of Δ_b is recomputed here from the belief and the scenario alone, with a
 **non-diagonal** Δ (so ‖Δ‖ is not an entry of Δ, and the largest eigenvalue differs from the
@@ -11,7 +12,7 @@ smallest):
 - ψ = B(z, ȳ) by a per-particle loop with scipy's Gaussian log-density N(y; a_j, P⁻_j + Δ);
 - m = max_j ‖M_j‖ and dM = 2 max_j ‖M_j − M_1‖ with M_j = (P⁻_j + Δ)⁻¹ (np.linalg.inv,
   np.linalg.norm(·, 2)); L = D/λ_min(Δ) in mode paper;
-- c_B from SPEC §D (1 for the sound and joint kinds in mode sound, 3 otherwise);
+- c_B from method.md §4.7 (1 for the sound and joint kinds in mode sound, 3 otherwise);
 - G⁻¹ by a root finder (scipy.optimize.brentq), not the closed form.
 
 From these: A1, B1, Δ_b (at μ, at u), ρ_priv and the step program's privacy ball. A last test
@@ -143,7 +144,7 @@ STATES = [(2, 0), (2, 1), (3, 2)]
 @pytest.mark.parametrize("n", [2, 3])
 @pytest.mark.parametrize("d1", [0.2, 0.01, 1e-4])
 def test_kappa_with_a_non_diagonal_Delta(n, d1) -> None:
-    """κ_n(δ1) of SPEC §D with ‖Δ‖ the spectral norm; it bounds ‖ξ‖, ξ ~ N(0, Δ), at 1 − δ1:
+    """κ_n(δ1) of method.md §4.5 with ‖Δ‖ the spectral norm; it bounds ‖ξ‖, ξ ~ N(0, Δ), at 1 − δ1:
     ‖ξ‖² ≤ ‖Δ‖ χ²_n, so κ²/‖Δ‖ ≥ the χ²_n quantile, and by Monte Carlo."""
     D = DELTA[n]
     kap = lemma1.kappa_n(d1, D, n)
@@ -204,7 +205,7 @@ def test_every_term_of_the_printed_Delta_b_against_a_loop(n, seed) -> None:
 @pytest.mark.parametrize("n,seed", STATES)
 @pytest.mark.parametrize("mode", ["sound", "paper"])
 def test_privacy_radius_and_the_step_programs_ball(n, seed, mode) -> None:
-    """ρ_priv = G⁻¹((β − Δ_r)/c_B − ψ) − e (SPEC §F) with G⁻¹ by a root finder; the program's
+    """ρ_priv = G⁻¹((β − Δ_r)/c_B − ψ) − e (method.md §5) with G⁻¹ by a root finder; the program's
     privacy ball is ‖u − u_p‖ ≤ ρ_priv/Δt, its envelope ball ‖u − u_t‖ ≤ (ϱ − d̄Δt)/Δt."""
     sc, z, pred, x, t = make_state(n, seed)
     c = pcbf_step.certificates(z, pred, sc, x, t, mode=mode)
@@ -243,7 +244,7 @@ def two_particle_state(e_scale=1.0):
     """Two particles with equal curvature M: θ_1 = θ* (weight 1e-4) and θ_2 far from θ* in x.
     Their likelihood centres a_1, a_2 are placed along the top eigenvector of M, so at ȳ (the
     midpoint) ψ = 0 and log r_1 grows at the rate m D in that direction: Lemma 1's increment
-    bound g(s) = m D s is attained up to log(w_2 + w_1 e^{mDs}) (SPEC §D, mode sound)."""
+    bound g(s) = m D s is attained up to log(w_2 + w_1 e^{mDs}) (method.md §4.4, mode sound)."""
     n = 2
     Delta = DELTA[2]
     sc = Scenario.default().with_(

@@ -1,4 +1,4 @@
-"""Certificates (SPEC §D) against independent computations.
+"""Certificates (method.md §4) against independent computations.
 
 References: per-particle Python loops (log r_j, B, ψ, m, dM, copies, A_ν, N', S_ν), scipy's
 multivariate normal log-density, np.linalg.norm(·, 2) per matrix, finite differences (∇b♯), the
@@ -764,7 +764,7 @@ def test_certificates_keys_and_consistency(state) -> None:
     assert SPEC_KEYS <= d.to_dict().keys()
     assert not ({"status", "u", "mu", "backend", "solve_time_s"} & d.to_dict().keys())
     assert json.loads(json.dumps(d.to_dict())) == d.to_dict()  # plain types only
-    assert list(d.to_dict()) == [f.name for f in dataclasses.fields(d)]  # SPEC §G's order
+    assert list(d.to_dict()) == [f.name for f in dataclasses.fields(d)]  # method.md §10.4's order
     with pytest.raises(dataclasses.FrozenInstanceError):
         d.Delta_r = 0.0  # a result, not a scratch pad
     d.to_dict()["reasons"].append("x")  # the dict is the caller's: the result is unchanged

@@ -5,7 +5,7 @@ y = x_k + Δt(u + d) + ξ, the observer's own update gives z♯, and b(z♯) ≥
 for Δ_r, the observer's own resampling of z♯(y0) is drawn 2000 times and b(z') ≥ b(z♯) − Δ_r is
 counted. A claim passes when the one-sided 95 % Clopper–Pearson lower bound on the success
 probability is ≥ 1 − δ (2000 successes out of 2000 give 0.9985). The printed Δ_b of the paper
-fails the same test (SPEC §E2).
+fails the same test (method.md §11.2).
 """
 
 from __future__ import annotations
@@ -148,7 +148,7 @@ def test_composite_bound_over_both_noises() -> None:
 
 
 def test_printed_Delta_b_fails_the_same_test() -> None:
-    """SPEC §E2 in the Monte-Carlo harness: x_q(t_{k+1}) = ȳ, μ = 0.001, mode paper."""
+    """method.md §11.2 in the Monte-Carlo harness: x_q(t_{k+1}) = ȳ, μ = 0.001, mode paper."""
     sc = Scenario.default().with_(
         privacy={"mode": "paper", "bound": "paper"}, observer={"N": 3, "N0": 1}
     )

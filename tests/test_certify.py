@@ -1,4 +1,4 @@
-"""po.certify / certify_ball (SPEC §I) against independent computations.
+"""po.certify / certify_ball (method.md §6.1) against independent computations.
 
 - never claims more than holds: on random beliefs (n = 2, 3; narrow and wide clouds; dead
   particles; resampled clones; both filters; the three bound kinds; budgets from one cell on),

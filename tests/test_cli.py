@@ -1,4 +1,5 @@
-"""The command line (SPEC §G): keys, exit codes, one-line errors; the commands run end to end."""
+"""The command line (method.md §10.4): keys, exit codes, one-line errors;
+the commands run end to end."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ SPEC_STEP_KEYS = (
 
 @pytest.fixture(scope="module")
 def saved_step(tmp_path_factory):
-    """A belief after a few observer steps along the reference, saved as SPEC §G's .npz."""
+    """A belief after a few observer steps along the reference, saved as method.md §10.3's .npz."""
     d = tmp_path_factory.mktemp("cli")
     sc = po.Scenario.default().with_(observer={"N": 300, "N0": 150})
     (d / "s.toml").write_text(sc.to_toml())
@@ -69,7 +70,7 @@ def test_step_json_has_every_spec_key(saved_step, capsys):
     np.testing.assert_allclose(obj["chebyshev_center"], c.chebyshev_center)
     if obj["status"] == "optimal":
         u = np.array(obj["u"])
-        # the returned u keeps the tracking envelope (SPEC §F)
+        # the returned u keeps the tracking envelope (method.md §5)
         p = x + sc.dt * u
         assert np.linalg.norm(p - np.array(obj["envelope_center"])) <= (
             obj["envelope_radius"] + 1e-6

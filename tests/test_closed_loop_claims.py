@@ -1,4 +1,4 @@
-"""The per-step claims of privacy "sampled" / "tight" in closed loop (SPEC §I, issue 14):
+"""The per-step claims of privacy "sampled" / "tight" in closed loop (method.md §6):
 the log's claim columns against independent recomputations, and ``pcbfopt mc --check``'s
 episodes, estimates and resume."""
 

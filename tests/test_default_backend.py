@@ -1,4 +1,4 @@
-"""The code's default backend follows the solver benchmark's recommendation (issue 15 item 4).
+"""The code's default backend follows the solver benchmark's recommendation.
 
 ``pcbfopt.solvers.DEFAULT_BACKENDS`` must be what the committed report
 (benchmarks/results/summary.json, written by ``pcbfopt bench report --suite programs``)

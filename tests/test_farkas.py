@@ -1,4 +1,4 @@
-"""Farkas certificates (pcbfopt.program.farkas, issue 12 item 3): infeasibility decided, not
+"""Farkas certificates (pcbfopt.program.farkas): infeasibility decided, not
 guessed.
 
 Planted programs — infeasible by construction (two half-space families on either side of a

@@ -67,7 +67,7 @@ def make_step(seed: int, sc: Scenario):
 
 
 def beta_for_radius(c: Certificates, s: float) -> float:
-    """β with ρ_priv(β) = s (SPEC §F), written out from the certificate scalars."""
+    """β with ρ_priv(β) = s (method.md §5.7), written out from the certificate scalars."""
     u = s + c.e
     G = c.L * u if c.mode == "paper" else c.k * u + 0.5 * c.dM * u * u
     return c.Delta_r + c.c_B * (c.psi + G)

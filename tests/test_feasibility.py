@@ -1,4 +1,4 @@
-"""The feasibility analyser (issue 4) against brute force, and the paper's tension.
+"""The feasibility analyser against brute force, and the paper's tension.
 
 - the analytic verdict equals a brute-force verdict — dense sampling of the next position over a
   box covering both balls (or of μ on the segment), plus clarabel's infeasibility certificate on
@@ -419,7 +419,7 @@ def test_report_is_json_and_explains():
     assert list(rep.reasons) == [c["id"] for c in d["checks"] if c["passed"] is False]
     assert set(rep.reasons) == {"privacy_radius", "beta_too_small", "mu_interval_empty"}
     c = certificates(z, pred, sc, x=x, t=t, beta=1e-3)
-    least = c.A1 + c.Delta_r  # SPEC §D: the least Δ_tot over μ, mode sound
+    least = c.A1 + c.Delta_r  # method.md §4.11: the least Δ_tot over μ, mode sound
     assert d["beta_min"] == pytest.approx(least, rel=1e-12)
     chk = {k["id"]: k for k in d["checks"]}
     assert chk["beta_too_small"]["lhs"] == 1e-3

@@ -1,4 +1,4 @@
-"""b♯(y0) and ∇b♯(y0) from the certificates' one pass (issue 15 item 5; SPEC §D, §F).
+"""b♯(y0) and ∇b♯(y0) from the certificates' one pass (method.md §4, §5).
 
 ``certificates(..., sharp=True)`` returns ``b_sharp`` and ``grad_b_sharp`` from the same pass
 over the particles as every other certificate (numba: :func:`pcbfopt._compiled.cloud.cloud_pass`

@@ -1,4 +1,4 @@
-"""Leakage (SPEC §C) against independent computations: per-particle loops, closed forms, a
+"""Leakage (method.md §3) against independent computations: per-particle loops, closed forms, a
 Gauss–Hermite quadrature of the KL in the paper's literal (x, R, T) coordinates with log-normal
 densities, and the laws lower ≤ exact ≤ upper as property tests."""
 
@@ -482,7 +482,7 @@ def test_lower_bounds_below_exact_below_upper(case):
 @given(cases(), st.floats(0.05, 20.0))
 def test_unit_of_length_invariance(case, c):
     """Scale x, θ*.x, σ_x (and R) by c: exact KL, joint and sound do not move; the paper's
-    bound moves by (n − 1) log c (SPEC §E1)."""
+    bound moves by (n − 1) log c (method.md §11.1)."""
     sc, z, _ = case
     n = sc.n
     ob = sc.observer

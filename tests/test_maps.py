@@ -1,4 +1,4 @@
-"""Feasibility maps (issue 4): cells equal the analyser, parallel equals serial, runs resume.
+"""Feasibility maps: cells equal the analyser, parallel equals serial, runs resume.
 
 - a map's cell verdicts equal :func:`pcbfopt.analysis.feasibility.analyse` at sampled cells (one
 step,

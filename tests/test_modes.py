@@ -1,4 +1,4 @@
-"""The privacy modes everywhere (SPEC §F, §I; issue 14 item 4): "tight" and "sampled" in the
+"""The privacy modes everywhere (method.md §5, §6): "tight" and "sampled" in the
 scenario, the builder, every backend, the fast path, solve_step, the analyser and the CLI.
 
 Independent references:

@@ -1,6 +1,6 @@
 """Monte-Carlo machinery: Clopper–Pearson against an independent inversion of the binomial
 tail, event extraction against hand-computed logs, resumable chunks; and the closed-loop check
-of the paper's claims (sound claims hold, the printed Δ_b fails where SPEC §E2 says)."""
+of the paper's claims (sound claims hold, the printed Δ_b fails where method.md §11.2 says)."""
 
 from __future__ import annotations
 
@@ -169,7 +169,7 @@ def test_closed_loop_sound_claims_hold_and_printed_delta_b_fails():
     assert p.trials >= 2000 and p.upper < p.bound
     fails_k = ev["lemma1_k_paper"][~ev["lemma1_paper"]]
     assert np.mean(fails_k == 0) > 0.9
-    # paper-mode Lemma 2 holds too (conservative, SPEC §E4)
+    # paper-mode Lemma 2 holds too (conservative, method.md §11.4)
     assert est[("lemma2", "paper")].verdict == "holds"
 
 

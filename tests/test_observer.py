@@ -1,4 +1,4 @@
-"""Observer (SPEC §B) against a direct per-particle loop, plus its laws as property tests."""
+"""Observer (method.md §2) against a direct per-particle loop, plus its laws as property tests."""
 
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ def mvn_logpdf(y, mean, cov):
 
 
 def loop_step(z, sc, y, xi=None):
-    """Reference: the filter of SPEC §B written particle by particle."""
+    """Reference: the filter of method.md §2 written particle by particle."""
     ob = sc.observer
     n = sc.n
     Sigma = (ob.sigma * sc.dbar) ** 2 * np.eye(n)
@@ -252,7 +252,7 @@ def test_update_normalises_and_resampling_laws(args):
 @pytest.mark.parametrize("filt", ["consistent", "paper"])
 @pytest.mark.parametrize("scheme", ["paper", "systematic"])
 def test_no_resampling_when_neff_exceeds_N0_and_resampling_at_N0(filt, scheme):
-    """The branch N_eff(z♯) > N0 of SPEC §B, forced (the property test above may not reach it):
+    """The branch N_eff(z♯) > N0 of method.md §2, forced (the property test above may not reach it):
     K equal weights and N − K zeros give Σ w² = 1/K, so N_eff = K exactly. K = N0 + 1 returns
     z♯ itself and draws nothing; K = N0 resamples (uniform weights, not the same object)."""
     sc = scenario(2, filter=filt, resampling=scheme)

@@ -1,4 +1,5 @@
-"""Known errors of the paper in its certificates (SPEC §E2, §E3, §E4, §E6), each shown with numbers.
+"""Known errors of the paper in its certificates (method.md §11.2, §11.3, §11.4, §11.6),
+each shown with numbers.
 
 Every check is against an independent computation: Monte Carlo over the agent's disturbance and
 the observation noise (E2) or over the resampling's fresh particles (E4), finite differences of
@@ -39,7 +40,7 @@ def uniform_ball(rng, K, n, radius):
     return g * radius * rng.random(K)[:, None] ** (1.0 / n)
 
 
-# ----------------------------------------------------------------------------- §E2
+# ----------------------------------------------------------------- method.md §11.2
 def through_ybar_state():
     """x_q(t_{k+1}) = ȳ: particle A (θ = θ*) sits at x_q, B and C (far intents) at x_q ± (1, 0).
 
@@ -129,7 +130,7 @@ def test_E2_printed_u_b_lacks_the_one_over_dt() -> None:
     assert miss > 0.5 * (1 - mu) * (1 - sc.dt) * np.linalg.norm(xq - x)
 
 
-# ----------------------------------------------------------------------------- §E3
+# ----------------------------------------------------------------- method.md §11.3
 def small_belief(filt, seed=0, N=5, obs_std=0.3):
     sc = Scenario.default().with_(observer={"N": N, "N0": 1, "filter": filt, "obs_std": obs_std})
     rng = np.random.default_rng(seed)
@@ -194,7 +195,7 @@ def test_E3_no_global_lipschitz_constant_with_unequal_curvatures() -> None:
     assert norms[1] > 5 * norms[0] and norms[2] > 5 * norms[1]  # grows linearly in ‖y‖
 
 
-# ----------------------------------------------------------------------------- §E4
+# ----------------------------------------------------------------- method.md §11.4
 def resampling_state(seed=0):
     sc = Scenario.default().with_(
         observer={"N": 200, "N0": 200, "obs_std": 0.2}, privacy={"delta2": 0.05}
@@ -232,7 +233,7 @@ def test_E4_lemma2_radius_holds_but_is_conservative(mode) -> None:
     assert dr.value - q > 0.5 * spread  # ... with room to spare: conservative, not tight
 
 
-# ----------------------------------------------------------------------------- §E6
+# ----------------------------------------------------------------- method.md §11.6
 @pytest.mark.parametrize("sigma", [0.05, 0.3])
 def test_E6_psi_grows_without_limit_with_the_spread(sigma) -> None:
     sc = Scenario.default().with_(observer={"N": 3, "N0": 1, "obs_std": sigma})

@@ -1,4 +1,5 @@
-"""Known errors of the paper in the leakage part (SPEC §E1, §E5), each shown with numbers."""
+"""Known errors of the paper in the leakage part (method.md §11.1, §11.5),
+each shown with numbers."""
 
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ def belief(x, r, t, logw):
 
 
 def example(unit=1.0):
-    """SPEC §E1: n = 2, σ_x = 1, σ_r = σ_t = 0.5, θ* = (6, 4, 1, 10); particles θ* (w = 0.01)
+    """method.md §11.1: n = 2, σ_x = 1, σ_r = σ_t = 0.5, θ* = (6, 4, 1, 10); particles θ* (w = 0.01)
     and (−6, −6, 2, 20) (w = 0.99). ``unit`` rescales lengths (x, θ*.x, σ_x, R)."""
     sc = scenario(sx=unit, goal=(6.0 * unit, 4.0 * unit), R=10.0 * unit)
     z = belief(unit * np.array([[6.0, 4.0], [-6.0, -6.0]]), [1.0, 2.0], [10.0, 20.0],
@@ -42,7 +43,7 @@ def example(unit=1.0):
     return z, sc
 
 
-# --------------------------------------------------------------------------- §E1
+# --------------------------------------------------------------- method.md §11.1
 def test_E1_theorem1_exceeds_the_exact_kl_in_the_example():
     z, sc = example()
     kl, se = lk.exact_kl(z, sc, samples=20000, rng=np.random.default_rng(0))
@@ -63,7 +64,7 @@ def test_E1_theorem1_exceeds_the_exact_kl_in_the_example():
     assert lk.lower_bound(z, sc, "paper") == pytest.approx(printed, rel=1e-12)
     assert lk.lower_bound(z, sc, "joint") == pytest.approx(joint, rel=1e-12)
     assert lk.lower_bound(z, sc, "sound") == pytest.approx(sound, rel=1e-12)
-    # the numbers of SPEC §E1
+    # the numbers of method.md §11.1
     assert round(kl, 2) == 4.61
     assert round(printed, 2) == 9.58
     assert round(joint, 2) == 3.99
@@ -123,7 +124,7 @@ def test_E1_theorem1_fails_on_random_beliefs():
     assert sound_fail == 0
 
 
-# --------------------------------------------------------------------------- §E5
+# --------------------------------------------------------------- method.md §11.5
 def test_E5_quoted_effective_mass_bound_is_false():
     N = 10
     w = np.array([0.501, 0.499] + [1e-12] * 8)

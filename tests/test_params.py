@@ -1,4 +1,5 @@
-"""SPEC §A validation: one test per rule; the scenario TOML of §G; the belief file."""
+"""method.md §1.3 validation: one test per rule; the scenario TOML of method.md §10;
+the belief file."""
 
 from __future__ import annotations
 

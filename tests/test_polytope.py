@@ -1,4 +1,5 @@
-"""The inscribed polytope of SPEC §F: vertices on the sphere, polytope ⊂ ball, exact k = 1."""
+"""The inscribed polytope of method.md §5.4: vertices on the sphere, polytope ⊂ ball,
+exact k = 1."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Backends print nothing; `--json` stdout is one JSON document (issue 12, item 1).
+"""Backends print nothing; `--json` stdout is one JSON document.
 
 The silence tests run every installed backend in a *subprocess* whose stdout and stderr are
 files (so C stdio buffers them fully, as in a pipe): text a native library leaves in a buffer
@@ -388,7 +388,7 @@ def test_capture_flushes_c_stdio_before_restoring(tmp_path):
 # --------------------------------------------------------------------------- the CLI
 @pytest.fixture(scope="module")
 def saved_step(tmp_path_factory):
-    """A belief after a few observer steps, saved as SPEC §G's .npz (as in test_cli.py)."""
+    """A belief after a few observer steps, saved as method.md §10.3's .npz (as in test_cli.py)."""
     d = tmp_path_factory.mktemp("cli_quiet")
     sc = po.Scenario.default().with_(observer={"N": 300, "N0": 150})
     (d / "s.toml").write_text(sc.to_toml())

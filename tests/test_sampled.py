@@ -1,4 +1,4 @@
-"""The sampled certificate (SPEC §I "sampled"): pcbf.sampled and program.sampled.
+"""The sampled certificate (method.md §6.4 "sampled"): pcbf.sampled and program.sampled.
 
 Independent references:
 - Clopper–Pearson against scipy's exact binomial tail (and the montecarlo module's interval);

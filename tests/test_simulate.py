@@ -1,4 +1,5 @@
-"""Closed loop (SPEC §H): dynamics, reproducibility, random streams, log, summary, freezing."""
+"""Closed loop (method.md §9.1): dynamics, reproducibility, random streams, log, summary,
+freezing."""
 
 from __future__ import annotations
 
@@ -217,7 +218,7 @@ def test_robust_observer_preset():
 @pytest.mark.parametrize("controller", ["compliant", "track"])
 def test_robust_observer_learns(controller):
     """Default scenario: against the robust observer the goal estimate ends far better than it
-    starts (SPEC §H measured 0.3 under tracking, 0.45–0.7 compliant, from ≈ 7 at t = 0)."""
+    starts (method.md §9.2 measured 0.3 under tracking, 0.45–0.7 compliant, from ≈ 7 at t = 0)."""
     sc = Scenario.default()
     for seed in (0, 1):
         r = simulate(sc, controller=controller, seed=seed, observer="robust", exact_kl_every=0)
@@ -376,7 +377,7 @@ def test_envelope_never_exceeded_when_programs_feasible(observer, disturbance, f
     log = r.log
     x, xref = r.vector("x"), r.vector("xref")
     feas = log["feasible"][:-1] > 0.5
-    assert feas.any() or observer == "robust"  # robust: Δ_r is often uncertified (SPEC §D)
+    assert feas.any() or observer == "robust"  # robust: Δ_r is often uncertified (method.md §4)
     err_next = np.linalg.norm(x[1:] - xref[1:], axis=1)
     assert np.all(err_next[feas] <= log["rho"][1:][feas] + 1e-9)
     # every infeasible step is logged as a fallback with the configured policy

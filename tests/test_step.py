@@ -1,4 +1,4 @@
-"""The step program builder (SPEC §F) against independent references.
+"""The step program builder (method.md §5) against independent references.
 
 - certified + track: the solution is the projection of u_nom onto the intersection of the two
   balls, computed here in closed form (2-D) or by dense sampling (3-D);
@@ -68,7 +68,8 @@ def make_step(seed: int, n: int = 2, obs_std: float = 0.5, N: int = 30, spread: 
 
 
 def beta_for_radius(c: Certificates, s: float) -> float:
-    """β with ρ_priv(β) = s: Δ_r + c_B(ψ + G(s + e)) (SPEC §F), from the certificate scalars."""
+    """β with ρ_priv(β) = s: Δ_r + c_B(ψ + G(s + e)) (method.md §5),
+    from the certificate scalars."""
     u = s + c.e
     G = c.L * u if c.mode == "paper" else c.k * u + 0.5 * c.dM * u * u
     return c.Delta_r + c.c_B * (c.psi + G)
@@ -329,8 +330,8 @@ def test_interpolation_family_takes_the_least_mu(mode):
     ("paper", 21, 0.5, 0.3), ("paper", 23, 0.05, 0.05), ("sound", 21, 0.5, 0.3)])
 def test_interpolation_family_least_mu_on_a_feasible_step(mode, seed, obs_std, spread):
     """The least μ of the interpolation family (track objective: ½μ²‖u_p − u_t‖² grows with μ)
-    on a step that is feasible, against a hand computation from SPEC §D/§6 with e = d̄Δt + κ_n
-    and L (paper) recomputed here: the ball (1 − μ)D_q ≤ ρ_priv, the printed interval
+    on a step that is feasible, against a hand computation from method.md §4/paper §6 with e = d̄Δt
+    + κ_n and L (paper) recomputed here: the ball (1 − μ)D_q ≤ ρ_priv, the printed interval
     μA1 + (1 − μ)B1 + Δ_r ≤ β (paper; A1 > B1 in the first case, A1 < B1 in the second) and the
     envelope μ ≤ μ_max; checked on a μ grid too. With ρ_priv from the same β the ball is the
     binding constraint: 1 − s/(D_q − e − ψ/L) < 1 − s/D_q for the printed interval."""

@@ -1,4 +1,4 @@
-"""Lemma 2 for systematic resampling without jitter (pcbfopt.pcbf.step, SPEC §D Δ_r).
+"""Lemma 2 for systematic resampling without jitter (pcbfopt.pcbf.step, method.md §4.8 Δ_r).
 
 Independent computations: ancestor counts of the observer's own ``systematic_ancestors`` over
 many fixed uniform draws (U = 0, U near 1, random) and the same counts in exact rational

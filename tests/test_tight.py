@@ -1,4 +1,4 @@
-"""pcbf.tight.tight_ball (SPEC §I privacy "tight") against independent computations.
+"""pcbf.tight.tight_ball (method.md §6.3 privacy "tight") against independent computations.
 
 - valid: on random beliefs (n = 2, 3; narrow and wide clouds; dead particles; clones), dense
   sampling of b♯ over B(c, ρ_tight + e) is never below level + Δ_r;
@@ -456,7 +456,7 @@ def _boundary_frequency(sc, z, pred, x, tb, draws, rng):
     ("paper", 0.05, 4.0, 0.2, False),
 ])
 def test_boundary_event_monte_carlo(resampling, fresh, t_snap, alpha, resamples):
-    """Issue 14: at p(u) on the tight ball's boundary, the real observation noise, disturbance,
+    """At p(u) on the tight ball's boundary, the real observation noise, disturbance,
     update and resampling keep b(z') ≥ level with frequency whose one-sided Clopper–Pearson
     lower bound (confidence 0.99) is ≥ 1 − δ_f (beliefs of the default scenario's tracking
     run, N = 200, N0 = 100, Δ_r the worst case over the ball). In the systematic cases the real

@@ -1,6 +1,6 @@
-"""pcbfopt's verdict (SPEC §F; pcbfopt.program.solution): "optimal" means the three optimality
-conditions hold — primal residual, dual residual, duality gap — on the backend's duals or on
-duals recovered from x (pcbfopt.program.duals).
+"""pcbfopt's verdict (method.md §5.6; pcbfopt.program.solution): "optimal" means the three
+optimality conditions hold — primal residual, dual residual, duality gap — on the backend's duals or
+on duals recovered from x (pcbfopt.program.duals).
 
 The references are planted programs: x*, y*, z* (and a cone multiplier) are drawn first and
 q, h, b, d, g derived so that the KKT conditions hold exactly at them, so the optimum

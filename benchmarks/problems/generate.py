@@ -1,4 +1,4 @@
-"""Write the solver benchmark's problem sets into this folder (issue 15, item 1).
+"""Write the solver benchmark's problem sets into this folder.
 
 Each set is a sub-folder of ``.npz`` step programs (the ``Program.save`` format) with a
 ``manifest.json``; what each set holds is in ``pcbfopt.bench.problems.SET_SPECS`` and in the

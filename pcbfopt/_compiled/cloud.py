@@ -29,7 +29,7 @@ v = lw + ℓ_j(y0) (the unnormalised log w♯_j at z♯(y0)) and g_ν = log γ_�
 g_joint (log S_ν(z)); 7–10 v + g_x, g_r, g_t, g_joint (log S_ν(z♯(y0))). Particles with w_j = 0
 (lw = −inf) drop out of every family.
 
-With ``grad`` (:func:`cloud_pass`; the step program's b♯(y0) and ∇b♯(y0), SPEC §F) the sums'
+With ``grad`` (:func:`cloud_pass`; the step program's b♯(y0) and ∇b♯(y0), method.md §5) the sums'
 loop also stores, per particle, the weights of families 2, 7–10 (E_v and its products with the
 kernel factors, which it computes anyway) in a chunk buffer, and a short loop of its own over
 the chunk (in the cache) accumulates Σ_j weight·(m_j − m_ref), m_j = M_j (y0 − a_j), for the

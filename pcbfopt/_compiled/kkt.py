@@ -1,6 +1,6 @@
 """The residual and KKT checks of :meth:`pcbfopt.program.cone.Program._check` as two numba calls.
 
-Every solve runs the primal residual check (SPEC §F) and, with ``verify``, the KKT check of
+Every solve runs the primal residual check (method.md §5.6) and, with ``verify``, the KKT check of
 the returned duals. For a step program (2–3 variables, a few dozen rows) the numpy form is a
 dozen array operations of about 1 µs each, which is most of pcbfopt's overhead over a fast
 backend (DAQP solves one in 5 µs). These kernels compute the same quantities in one loop each;

@@ -16,7 +16,7 @@ over the particles a plain loop that LLVM vectorises (the exp of :mod:`pcbfopt._
     q = (1 + 1e-9) s0²/s2 (N_eff = ⌊q⌋); optionally the weights w♯ = e/s0 of the draws whose
     resampling triggers (⌊q⌋ ≤ N0) and ∇b♯(y_i) = Σ_j (ŵ^f_j − w♯_j) M_j (y_i − a_j).
 :func:`ancestors`
-    per triggered draw, the ancestors of the observer's scheme from w♯ (SPEC §B): systematic —
+    per triggered draw, the ancestors of the observer's scheme from w♯ (method.md §2): systematic —
     cw = cumsum(w)/cw[-1], U_m = (u0 + m)/n_keep, anc_m = min(#{cw ≤ U_m}, N − 1) by a merge walk
     (:func:`pcbfopt.observer.filter.systematic_ancestors`); paper — the copies of the ⌊q⌋
     largest weights (ties to the lower index), N_a = ⌊(1 + 1e-12) w_a N / w_eff⌋, in descending

@@ -1,6 +1,7 @@
-"""Why one step's program is (in)feasible: the feasibility analyser (paper §4.2, §6; SPEC §D, §F).
+"""Why one step's program is (in)feasible: the feasibility analyser (method.md §4, §5; paper
+§4.2, §6).
 
-:func:`analyse` evaluates every condition of the step program of SPEC §F and of Theorem 2 / §6
+:func:`analyse` evaluates every condition of the step program of method.md §5 and of Theorem 2 / §6
 as a named :class:`Check` (its two sides, the margin, passed or not), and says which fail, by
 how much, and what would make the step feasible: the smallest β at this ϱ(t_{k+1}) and the
 smallest ϱ(t_{k+1}) at this β.
@@ -13,7 +14,7 @@ certificates do not see:
 identifier             passes when                                                   applies
 =====================  ============================================================  =========
 envelope               ϱ(t_{k+1}) ≥ d̄Δt (Remark 3; the envelope ball is not empty)   always
-privacy_radius         ρ_priv defined and ≥ 0 (SPEC §F)                              certified
+privacy_radius         ρ_priv defined and ≥ 0 (method.md §5)                         certified
 balls_disjoint         ‖ȳ − x_q‖ ≤ ρ_priv + (ϱ(t_{k+1}) − d̄Δt): the balls meet        certified
 Delta_r_uncertified    Lemma 2 gives a Δ_r at z♯(y0) (or no resampling triggers)     cert./lin.
 barrier_below_beta     b(z) ≥ β (Theorem 2 needs z ∈ C^β)                            β given
@@ -21,14 +22,14 @@ beta_too_small         β > A1 + Δ_r (sound) / β > min(A1, B1) + Δ_r (paper, 
 mu_interval_empty      the §6 μ-interval ∩ [0, μ_max] is not empty                   β, c./l.
 linearised_halfspace   the linearised b♯ constraint meets the envelope ball          linearised
 tight_radius           a ρ_tight ≥ 0 qualifies: L(B(c, e)) − Δ_r ≥ level, Δ_r        tight
-                       certified, level ≥ 0 (SPEC §I)
+                       certified, level ≥ 0 (method.md §6)
 tight_balls_disjoint   ‖c − x_q‖ ≤ ρ_tight + (ϱ(t_{k+1}) − d̄Δt): the balls meet      tight
 segment_empty          all constraints meet on the segment u_t + μ(u_p − u_t)        interpolation
 input_box              the box |u_i| ≤ u_max meets the rest of the program           u_max given
-sampled_verified       the check of the sampled answer: p_lo ≥ 1 − δ_f (SPEC §I 2)   sampled
+sampled_verified       the check of the sampled answer: p_lo ≥ 1 − δ_f (method.md §6.4)   sampled
 =====================  ============================================================  =========
 
-Privacy "tight" (SPEC §I) replaces ρ_priv and ȳ by the :class:`~pcbfopt.pcbf.tight.TightBall`
+Privacy "tight" (method.md §6) replaces ρ_priv and ȳ by the :class:`~pcbfopt.pcbf.tight.TightBall`
 of the step (its radius from a branch and bound, so the analyser reads it, it does not re-derive
 it); the §6 conditions (beta_too_small, the μ-interval) are Lemma 1's and do not apply to it.
 Privacy "sampled" has no analytic condition but the envelope: its verdict is the check of its
@@ -40,7 +41,7 @@ that are constraints of the program itself (the β checks of the free family are
 conditions, not constraints). The verdict is analytic (two balls, a halfspace and a ball, a
 segment: exact closed forms) except for the input box in the free family: there the check's
 left side is min ‖u‖_∞ over the rest of the program, solved by clarabel, whose infeasibility
-certificate decides when the rest is empty. Everything is conditional on y0 (SPEC §D).
+certificate decides when the rest is empty. Everything is conditional on y0 (method.md §4).
 
 The conditions are evaluated by :func:`grid_checks`, vectorised over a grid of β (with
 ``budget="beta"``) and ϱ(t_{k+1}) — the same code gives :func:`analyse`'s single step (a 1×1
@@ -213,19 +214,19 @@ def grid_checks(
     # envelope (Remark 3)
     add("envelope", rhos_a[None, :], d.dbar * d.dt, env_r, env_r >= 0)
     env_ok = env_r >= 0
-    # privacy radius (SPEC §F)
+    # privacy radius (method.md §5)
     defined = ~np.isnan(rp)
     add("privacy_radius", rp, 0.0, np.where(defined, rp, -np.inf), defined & (rp >= 0),
         applies=cert)
     priv_ok = defined & (rp >= 0)
-    # the two balls (SPEC §F)
+    # the two balls (method.md §5)
     both = priv_ok & env_ok
     s = np.where(both, rp + env_r, np.nan)
     add("balls_disjoint", d.Dq, s, s - d.Dq, ~both | (d.Dq <= s), evaluated=both, applies=cert)
     # Lemma 2
     dr_ok = not (d.triggered and Dr is None)
     add("Delta_r_uncertified", _nan(Dr), math.nan, math.nan, dr_ok, applies=lemma)
-    # the tight ball (SPEC §I), per cell: radius (NaN: none), centre distance to x_q
+    # the tight ball (method.md §6), per cell: radius (NaN: none), centre distance to x_q
     if tight:
         trad, tdist, tcen = _tight_grid(d, betas_a, rhos_a, budget_kind)
         has = ~np.isnan(trad)
@@ -258,14 +259,14 @@ def grid_checks(
         mu_hi = np.minimum(iv[:, 1:], mmax)
         add("mu_interval_empty", mu_lo, mu_hi, mu_hi - mu_lo, mu_lo <= mu_hi, program=interp,
             applies=lemma)
-        if not lemma:  # tight, sampled: the family's μ ∈ [0, μ_max] (SPEC §I)
+        if not lemma:  # tight, sampled: the family's μ ∈ [0, μ_max] (method.md §6)
             mu_lo = np.zeros(shape)
             mu_hi = np.broadcast_to(mmax, shape)
     else:
         mu_lo = np.zeros(shape)
         mu_hi = np.broadcast_to(mmax, shape)
 
-    # ---- linearised halfspace ∇b♯ᵀ p ≥ c (SPEC §F)
+    # ---- linearised halfspace ∇b♯ᵀ p ≥ c (method.md §5)
     lin = d.privacy == "linearised"
     if lin and d.grad is not None and Dr is not None:
         g = d.grad
@@ -445,7 +446,7 @@ def min_box_radius(d: StepData, backend: str = "clarabel") -> tuple[float | None
 
 # ============================================================================ the report
 def _sampled_check(ver: dict) -> Check:
-    """The check of the sampled answer (SPEC §I step 2) from a Verification's dict."""
+    """The check of the sampled answer (method.md §6.4 step 2) from a Verification's dict."""
     cond = _CONDITIONS["sampled_verified"]
     need = 1.0 - float(ver["delta_f"])
     if not ver.get("draws"):  # the program was infeasible: nothing was checked
@@ -547,7 +548,7 @@ def _search(f, lo: float, cap: float) -> float | None:
 
 
 def _beta_min_tight(d: StepData, solve_box: bool) -> tuple[float | None, bool]:
-    """Least β of privacy "tight" (SPEC §I): the tight ball at β is non-empty and meets the
+    """Least β of privacy "tight" (method.md §6): the tight ball at β is non-empty and meets the
     envelope ball iff ρ* = max(0, ‖c − x_q‖ − env_r) qualifies, i.e. L(B(c, ρ* + e)) − Δ_r ≥
     b(z) − β (L is non-increasing and Δ_r non-decreasing in the ball; c does not depend on β),
     so β_min = b(z) − L(B(c, ρ* + e)) + Δ_r with one converged
@@ -566,7 +567,7 @@ def _beta_min_tight(d: StepData, solve_box: bool) -> tuple[float | None, bool]:
     z, pred, sc = d.source
     cert = certify_ball(z, pred, sc, c, rstar + d.e, kind=d.bound)
     if d.tight is not None and not d.tight.conditional_on_y0:
-        # the unconditional Δ_r of SPEC §I: the worst case over the same ball
+        # the unconditional Δ_r of method.md §6.2: the worst case over the same ball
         from pcbfopt.pcbf.tight import delta_r_over_ball
 
         Dr = delta_r_over_ball(z, pred, sc, c, rstar + d.e, kind=d.bound, mode=d.mode).value
@@ -592,10 +593,10 @@ def _beta_min_tight(d: StepData, solve_box: bool) -> tuple[float | None, bool]:
 
 
 def _rho_min_tight(d: StepData, solve_box: bool) -> tuple[float | None, bool]:
-    """Least ϱ(t_{k+1}) of privacy "tight", centre "chebyshev" (SPEC §I): the ball B(ȳ, ρ_tight)
-    does not depend on ϱ but through its cap ‖ȳ − x_q‖ + env_r (:func:`~pcbfopt.program.builder.
-    _tight` keeps the radius found), so the balls meet iff env_r ≥ max(0, ‖ȳ − x_q‖ − ρ_tight):
-    ϱ_min = d̄Δt + max(0, ‖ȳ − x_q‖ − ρ_tight), exactly the boundary of
+    """Least ϱ(t_{k+1}) of privacy "tight", centre "chebyshev" (method.md §6): the ball B(ȳ,
+    ρ_tight) does not depend on ϱ but through its cap ‖ȳ − x_q‖ + env_r
+    (:func:`~pcbfopt.program.builder. _tight` keeps the radius found), so the balls meet iff env_r ≥
+    max(0, ‖ȳ − x_q‖ − ρ_tight): ϱ_min = d̄Δt + max(0, ‖ȳ − x_q‖ − ρ_tight), exactly the boundary of
     :meth:`StepData.with_levels`. None when no tight radius qualifies (no ϱ changes that), and
     for centre "nominal" (the centre moves with ϱ; feasibility need not be monotone in ϱ)."""
     tb = d.tight
@@ -793,7 +794,7 @@ def analyse(
     backend: str | None = None,
     **overrides: Any,
 ) -> FeasibilityReport:
-    """Analyse the feasibility of one step (issue 4; SPEC §D, §F; paper §4.2 Remark 3, §6).
+    """Analyse the feasibility of one step (method.md §4, §5; paper §4.2 Remark 3, §6).
 
     Parameters
     ----------
@@ -801,7 +802,7 @@ def analyse(
     beta : the level β; given, the privacy budget becomes β (``budget="beta"``, §6) unless a
         ``budget`` override says otherwise. Default: the scenario's.
     alpha : the PCBF decay α (budget (1 − α) b(z), and the linearised constraint's α b(z)).
-    envelope_radius : the radius ϱ(t_{k+1}) − d̄Δt of the envelope ball (SPEC §G's
+    envelope_radius : the radius ϱ(t_{k+1}) − d̄Δt of the envelope ball (method.md §10's
         ``envelope_radius``), replacing the scenario's envelope; or ``rho_next``: ϱ(t_{k+1})
         itself (not both).
     u_nom, certs : as for :func:`pcbfopt.program.builder.build_step`.

@@ -1,5 +1,5 @@
 """The analyser's verdict on one step: :class:`Check` and :class:`FeasibilityReport` with its
-plain-words explanation (SPEC §D, §F, §I; the checks themselves are computed by
+plain-words explanation (method.md §4, §5, §6; the checks themselves are computed by
 :mod:`pcbfopt.analysis.feasibility`, which re-exports both names)."""
 
 from __future__ import annotations
@@ -45,12 +45,12 @@ def _j(v: float | None) -> float | None:
 
 @dataclass(frozen=True)
 class FeasibilityReport:
-    """The analyser's verdict on one step (issue 4): see :func:`analyse`.
+    """The analyser's verdict on one step: see :func:`analyse`.
 
     Attributes
     ----------
     feasible : every applying check passes.
-    program_feasible : the step program (SPEC §F) is not empty.
+    program_feasible : the step program (method.md §5) is not empty.
     reasons : identifiers of the failed applying checks (the certificates' vocabulary).
     checks : every :class:`Check`, applying or not.
     mode, privacy, family, objective, budget_kind : the step's options.
@@ -138,7 +138,7 @@ class FeasibilityReport:
 
     def explain(self) -> str:
         """One paragraph in plain words: verdict, the failing conditions and what would fix it."""
-        if self.privacy in ("tight", "sampled"):  # SPEC §I: a level, not a budget
+        if self.privacy in ("tight", "sampled"):  # method.md §6: a level, not a budget
             lv = (f"level b(z) − β with β = {self.beta:.6g}" if self.budget_kind == "beta" else
                   f"level α b(z) with α = {self.alpha:g}")
         else:
@@ -203,8 +203,8 @@ class FeasibilityReport:
 
     @property
     def conditional_on_y0(self) -> bool:
-        """Whether the verdict's Δ_r is conditional on y0 (SPEC §D): False for a tight ball whose
-        Δ_r is the worst case over its ball (SPEC §I)."""
+        """Whether the verdict's Δ_r is conditional on y0 (method.md §4): False for a tight ball
+        whose Δ_r is the worst case over its ball (method.md §6)."""
         tb = self.extra.get("tight")
         return True if tb is None else bool(tb.get("conditional_on_y0", True))
 

@@ -1,10 +1,11 @@
-"""Feasibility maps over (β, envelope): where the step program of SPEC §F is empty (issue 4).
+"""Feasibility maps over (β, envelope): where the step program of method.md §5 is empty.
 
 A map evaluates the analyser's checks (:func:`pcbfopt.analysis.feasibility.grid_checks`) over a
 grid of
 β (rows; with ``budget="beta"`` the privacy ball's budget is β, the §6 form) and an envelope
 parameter (columns): ϱ(t_{k+1}) itself (``rhos``), or the ``rho0`` or the growth ``exponent`` of
-the envelope family ϱ(t) = ϱ0 + (r* − ϱ0)(t/t*)^p (SPEC §G), evaluated at each step's t_{k+1}.
+the envelope family ϱ(t) = ϱ0 + (r* − ϱ0)(t/t*)^p (method.md §10.2),
+evaluated at each step's t_{k+1}.
 
 * One step (:func:`feasibility_map`): the certificates are computed once; every cell is then
   numpy over the grid — no Python loop over cells in the analytic modes. A cell's verdict equals
@@ -75,7 +76,7 @@ class FeasibilityMap:
     axis : "rho" (ϱ(t_{k+1})), "rho0" or "exponent".
     values : (R,) the second axis.
     verdict : (B, R) fraction of steps feasible (every applying check; 0 or 1 for one step).
-    program : (B, R) fraction of steps whose program (SPEC §F) is not empty.
+    program : (B, R) fraction of steps whose program (method.md §5) is not empty.
     failed : id → (B, R) fraction of steps where that applying check failed.
     margins : id → (B, R) the check's margin (one step only; NaN where not evaluated).
     n_states : number of steps.
@@ -197,7 +198,7 @@ def _jsonable(v: Any) -> Any:
 
 # ============================================================================ axes
 def envelope_values(sc: Scenario, axis: str, values: np.ndarray, t_next: float) -> np.ndarray:
-    """ϱ(t_{k+1}) for each value of the second axis (SPEC §G envelope family).
+    """ϱ(t_{k+1}) for each value of the second axis (method.md §10.2 envelope family).
 
     ``"rho"``: the values themselves; ``"rho0"``: the scenario's envelope kind and exponent with
     that rho0; ``"exponent"``: the power envelope with the scenario's rho0 and that exponent.

@@ -1,14 +1,14 @@
-"""Feasibility maps of the four privacy modes side by side (SPEC §I, issue 14 item 4).
+"""Feasibility maps of the four privacy modes side by side (method.md §6).
 
 One map per mode over β (rows) × an envelope parameter (columns), as
 :mod:`pcbfopt.analysis.maps`, each cell computed with that mode's own condition:
 
 * ``"paper"`` — the certified ball of Lemma 1 as printed (c_B = 3, one Lipschitz constant,
   paper Δ_r): :func:`pcbfopt.analysis.maps.feasibility_map` with ``mode="paper",
-  privacy="certified"``; the program's verdict. Not a certificate (SPEC §E2).
-* ``"sound"`` — the same with the sound Δ_b (SPEC §D): b(z') ≥ b(z) − budget with probability
+  privacy="certified"``; the program's verdict. Not a certificate (method.md §11.2).
+* ``"sound"`` — the same with the sound Δ_b (method.md §4): b(z') ≥ b(z) − budget with probability
   ≥ 1 − δ_f, conditional on y0 through Δ_r.
-* ``"tight"`` — the tight ball of SPEC §I meets the envelope ball. With c the ball's centre
+* ``"tight"`` — the tight ball of method.md §6.3 meets the envelope ball. With c the ball's centre
   (ȳ for ``centre = "chebyshev"``, the envelope point nearest p(u_nom) for ``"nominal"``) and
   env_r = ϱ(t_{k+1}) − d̄Δt, the two balls meet iff ρ_tight ≥ ρ_need = max(0, ‖c − x_q‖ − env_r),
   and since L(B(c, ρ + e)) is non-increasing in ρ that is (up to the certificates' gaps) the
@@ -23,7 +23,7 @@ One map per mode over β (rows) × an envelope parameter (columns), as
   computes the certificates at no more than K radii per step
   (each column takes the smallest computed radius ≥ its ρ_need: a bound over a larger ball,
   valid and conservative).
-* ``"sampled"`` — the sampled program of SPEC §I solved and verified in that cell:
+* ``"sampled"`` — the sampled program of method.md §6.4 solved and verified in that cell:
   :func:`pcbfopt.program.sampled.solve_sampled` at the cell's level and ϱ(t_{k+1}), one seeded
   generator per cell (``SeedSequence([seed, step, row, column])``), verified iff p_lo ≥ 1 − δ_f.
   Costly (K + M draws of the observer's whole step per round, per cell), so
@@ -76,7 +76,7 @@ MODES = ("paper", "sound", "tight", "sampled")
 
 #: What a feasible cell of each mode's map certifies (the panels' subtitles).
 CERTIFIES = {
-    "paper": "Lemma 1 as printed: not a certificate (SPEC §E2)",
+    "paper": "Lemma 1 as printed: not a certificate (method.md §11.2)",
     "sound": "b(z') ≥ level w.p. ≥ 1−δ_f (sound Δ_b + Δ_r | y0)",
     "tight": "b(z') ≥ level w.p. ≥ 1−δ_f (certified drop + worst Δ_r)",
     "sampled": "P[b(z') ≥ level] ≥ 1−δ_f at conf. 1−ε (observer as it runs)",
@@ -88,7 +88,7 @@ _PASS = ("mode", "bound", "objective", "family", "margin", "u_max", "alpha")
 
 # ============================================================================ per-state grids
 def _levels(b: float, alpha: float, betas: np.ndarray, budget: str) -> np.ndarray:
-    """level per row: α b(z) (budget "alpha") or b(z) − β (budget "beta") (SPEC §I)."""
+    """level per row: α b(z) (budget "alpha") or b(z) − β (budget "beta") (method.md §6)."""
     return np.full(betas.shape, alpha * b) if budget == "alpha" else b - betas
 
 
@@ -134,7 +134,7 @@ def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: flo
                 rad = float(need[j]) + d.e
                 cert = certify_ball(z, pred, sc, C[j], rad, kind=d.bound, tol=opts["cert_tol"])
                 dj = D[j]
-                if ball:  # the worst Δ_r over the same ball (SPEC §I), as tight_ball takes it
+                if ball:  # worst Δ_r over the same ball, as tight_ball takes it (method.md §6.2)
                     v = delta_r_over_ball(z, pred, sc, C[j], rad, kind=d.bound,
                                           mode=d.mode).value
                     dj = np.nan if v is None else float(v)
@@ -269,7 +269,7 @@ def mode_map(
     progress: bool = False,
     **overrides: Any,
 ) -> FeasibilityMap:
-    """The map of one privacy mode (SPEC §I; the module docstring says what each cell is).
+    """The map of one privacy mode (method.md §6.5; the module docstring says what each cell is).
 
     Parameters
     ----------

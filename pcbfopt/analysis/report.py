@@ -1,4 +1,4 @@
-"""The one-step report of ``pcbfopt step`` (SPEC §G, §I): the certificates, the analyser's
+"""The one-step report of ``pcbfopt step`` (method.md §10.4, §6): the certificates, the analyser's
 verdict and the solve, as one JSON-ready dict."""
 
 from __future__ import annotations
@@ -22,11 +22,12 @@ if TYPE_CHECKING:
 
 __all__ = ["TIGHT_KEYS", "VERIFICATION_KEYS", "step_report"]
 
-#: The tight ball's keys of the report (SPEC §I privacy "tight"; null in the other modes).
+#: The tight ball's keys of the report (method.md §6.3 privacy "tight"; null in the other modes).
 TIGHT_KEYS = ("tight_center", "tight_radius", "tight_bracket", "tight_lower_bound",
               "tight_level", "tight_Delta_r", "tight_conditional_on_y0", "tight_evaluations",
               "tight_seconds", "tight_reason")
-#: The sampled check's keys of the report (SPEC §I privacy "sampled"; null in the other modes).
+#: The sampled check's keys of the report (method.md §6.4 privacy "sampled";
+#: null in the other modes).
 VERIFICATION_KEYS = ("verified", "p_hat", "p_lo", "draws", "failures", "rounds", "margin",
                      "sampled_level", "confidence", "sampled_disturbance", "sampled_seconds")
 
@@ -79,7 +80,7 @@ def step_report(
     rng: np.random.Generator | None = None,
     **settings: Any,
 ) -> dict:
-    """The JSON object of ``pcbfopt step`` (SPEC §G, §I): certificates + the solve.
+    """The JSON object of ``pcbfopt step`` (method.md §10.4, §6): certificates + the solve.
 
     The keys of :func:`~pcbfopt.pcbf.step.certificates` (its extras included), with
     ``feasible``/``reasons`` from :func:`pcbfopt.analysis.feasibility.analyse_data` (the checks

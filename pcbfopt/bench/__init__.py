@@ -1,4 +1,4 @@
-"""``pcbfopt bench run|report|plot|generate``: the benchmarks of ``benchmarks/`` (issue 15).
+"""``pcbfopt bench run|report|plot|generate``: the benchmarks of ``benchmarks/``.
 
 Two kinds of suite:
 

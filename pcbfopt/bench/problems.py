@@ -1,4 +1,4 @@
-"""Problem sets of the solver benchmark: step programs saved as ``.npz`` (issue 15, item 1).
+"""Problem sets of the solver benchmark: step programs saved as ``.npz``.
 
 A *set* is a folder of :meth:`pcbfopt.program.cone.Program.save` files (the Program format,
 read with :meth:`~pcbfopt.program.cone.Program.load`) plus an optional ``manifest.json``:
@@ -15,7 +15,7 @@ starts from the previous step's solution), null for the first step and for indep
 A folder without a manifest (the user's own programs) is read as one independent set named
 after the folder, every ``*.npz`` a program of kind ``cone`` or ``qp`` by its content.
 
-:func:`generate_sets` writes the built-in sets (SPEC §F programs along closed-loop runs of the
+:func:`generate_sets` writes the built-in sets (method.md §5 programs along closed-loop runs of the
 default scenario and its n = 3 variant, :func:`pcbfopt.experiments.builtin.simulated_states`):
 privacy certified, linearised (track and privacy objectives, input box, interpolation
 family, robust margin), sampled (K = 100 and 1000 rows of
@@ -207,12 +207,13 @@ def _specs() -> list[SetSpec]:
                                facets=fac))
         out += [
             SetSpec(f"n{n}-sampled100-seq", n, 20 if big else 14, "seq", {"privacy": "sampled"},
-                    "privacy sampled, K = 100 scenario rows (SPEC §I step 1); consecutive steps",
+                    "privacy sampled, K = 100 scenario rows (method.md §6.4 step 1); "
+                    "consecutive steps",
                     K=100),
             SetSpec(f"n{n}-sampled1000-ind", n, 10 if big else 8, "ind", {"privacy": "sampled"},
                     "privacy sampled, K = 1000 scenario rows; independent steps", K=1000),
             SetSpec(f"n{n}-tight-seq", n, 15 if big else 10, "seq", {"privacy": "tight"},
-                    "privacy tight (SPEC §I: the computed drop); consecutive steps",
+                    "privacy tight (method.md §6.3: the computed drop); consecutive steps",
                     needs="tight"),
         ]
         if big:

@@ -1,4 +1,4 @@
-"""The solver benchmark's report (issue 15, item 3): Markdown tables and plots from the CSV.
+"""The solver benchmark's report: Markdown tables and plots from the CSV.
 
 Figures, per backend (and per accuracy level, set, program kind):
 
@@ -11,7 +11,7 @@ Figures, per backend (and per accuracy level, set, program kind):
   ratios between the fastest backends visible while damping the few-µs noise of the tiniest
   solves (a shift of 10 ms would make every backend ≈ 1.0, one of 10 ns would reward timer noise);
 - shifted geometric means of the primal residual, dual residual and duality gap (scaled as in
-  pcbfopt's verdict, SPEC §F) over the rows with a point, shift 1e-12 (below it a residual is
+  pcbfopt's verdict, method.md §5.6) over the rows with a point, shift 1e-12 (below it a residual is
   rounding), normalised to the best = 1.0.
 
 :func:`recommend` picks a default backend per program kind from the mid-accuracy, cold-start
@@ -296,7 +296,7 @@ def render_markdown(rows: Sequence[dict], meta: dict | None = None,
           "a cvxpy problem from the same arrays for every program and solves it with CLARABEL "
           "(build + solve timed).", ""]
     L += ["## Problem sets", "",
-          "Step programs (SPEC §F) along closed-loop tracking runs of the default scenario "
+          "Step programs (method.md §5) along closed-loop tracking runs of the default scenario "
           "(n = 2) and its n = 3 variant, written by `pcbfopt bench generate` "
           "(`benchmarks/problems/`, one `.npz` a program, `manifest.json` per set). "
           "`seq`: consecutive steps of one run (warm start from the previous step's "

@@ -1,10 +1,11 @@
-"""The solver benchmark's runner (issue 15, item 2): every backend × accuracy × start on every
+"""The solver benchmark's runner: every backend × accuracy × start on every
 program of the problem sets, one long-form CSV row per (problem, backend, accuracy, start).
 
 What a row holds (:data:`FIELDS`): the median wall time of ``Solver.solve`` over ``repeats``
 solves of a freshly loaded program (one untimed solve first: a control loop re-solves programs
 of one structure, so the steady state is what it waits for), pcbfopt's status and the backend's
-own, pcbfopt's three optimality figures at the answer (SPEC §F; relative to their scales as in
+own, pcbfopt's three optimality figures at the answer (method.md §5.6;
+relative to their scales as in
 :mod:`pcbfopt.program.solution`), the objective error and the error in u against the reference,
 and the verdicts:
 
@@ -321,9 +322,9 @@ class Worker:
 
 # ============================================================================ references
 def reference(p: Program) -> dict:
-    """The trusted answer of ``p`` (SPEC §F verdicts): clarabel at pcbfopt's defaults, kept when
-    pcbfopt says ``optimal`` or ``infeasible``; else IPOPT (cones) / DAQP (QP) under the same rule;
-    else ``unknown``. A second backend's u error is recorded beside an optimal reference."""
+    """The trusted answer of ``p`` (method.md §5.6 verdicts): clarabel at pcbfopt's defaults, kept
+    when pcbfopt says ``optimal`` or ``infeasible``; else IPOPT (cones) / DAQP (QP) under the same
+    rule; else ``unknown``. A second backend's u error is recorded beside an optimal reference."""
     from pcbfopt import solvers
 
     second = "casadi:ipopt" if p.cones else "daqp"

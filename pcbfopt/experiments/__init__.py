@@ -1,4 +1,4 @@
-"""Closed loops built from the rooms below (SPEC §H): :mod:`~pcbfopt.experiments.simulate`
+"""Closed loops built from the rooms below (method.md §9): :mod:`~pcbfopt.experiments.simulate`
 (one episode), :mod:`~pcbfopt.experiments.montecarlo` (the probability claims checked over
 many), :mod:`~pcbfopt.experiments.audit` (which of the paper's claims hold),
 :mod:`~pcbfopt.experiments.demo` (the built-in study) and :mod:`~pcbfopt.experiments.plots`

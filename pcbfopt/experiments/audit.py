@@ -1,4 +1,5 @@
-"""The paper audit: each claim SPEC §E lists as false, and each that holds, reproduced with numbers.
+"""The paper audit: each claim method.md §11 lists as false, and each that holds,
+reproduced with numbers.
 
 :func:`run_audit` returns :class:`AuditRow` (claim, what the paper says, what is measured, holds?)
 rows; :func:`to_markdown` prints them as a table. Every number comes from the library's own
@@ -101,9 +102,9 @@ def _fmt(v: float, p: int = 3) -> str:
     return f"{v:.{p}g}"
 
 
-# --------------------------------------------------------------------------- §E1 Theorem 1
+# --------------------------------------------------------------- method.md §11.1 Theorem 1
 def theorem1_example(samples: int = 20000, seed: int = 0) -> AuditRow:
-    """SPEC §E1's example: n = 2, σ_x = 1, σ_r = σ_t = 0.5, θ* = (6, 4, 1, 10); particles θ*
+    """method.md §11.1's example: n = 2, σ_x = 1, σ_r = σ_t = 0.5, θ* = (6, 4, 1, 10); particles θ*
     (weight 0.01) and (−6, −6, 2, 20) (0.99). Exact KL ≈ log 100 = 4.61."""
     from pcbfopt.leakage.bounds import exact_kl, lower_bound
 
@@ -212,9 +213,9 @@ def unit_dependence(scale: float = 100.0, samples: int = 20000, seed: int = 0) -
     )
 
 
-# --------------------------------------------------------------------------- §E5
+# --------------------------------------------------------------- method.md §11.5
 def effective_mass() -> AuditRow:
-    """SPEC §E5: N = 10, w = (0.501, 0.499, ε, …): N_eff = 1, 1 − w_eff = 0.499 > bound."""
+    """method.md §11.5: N = 10, w = (0.501, 0.499, ε, …): N_eff = 1, 1 − w_eff = 0.499 > bound."""
     from pcbfopt.leakage.bounds import effective_mass_bound
     from pcbfopt.observer.filter import effective_sample_size
 
@@ -237,7 +238,7 @@ def effective_mass() -> AuditRow:
     )
 
 
-# --------------------------------------------------------------------------- §E3 gradient
+# --------------------------------------------------------------- method.md §11.3 gradient
 def _grad_fd(f: Callable[[np.ndarray], np.ndarray], y: np.ndarray, h: float) -> np.ndarray:
     """Central finite differences of a vector function f: (n,) → (N,), returns (N, n)."""
     n = y.size
@@ -250,7 +251,7 @@ def _grad_fd(f: Callable[[np.ndarray], np.ndarray], y: np.ndarray, h: float) -> 
 
 
 def gradient_formula(seed: int = 0) -> list[AuditRow]:
-    """SPEC §E3: ∇_y log r_j(y) = Δ⁻¹(x̂_j − μ♯(y)) against finite differences, for the
+    """method.md §11.3: ∇_y log r_j(y) = Δ⁻¹(x̂_j − μ♯(y)) against finite differences, for the
     fixed-x̂ likelihood N(y; x̂_j, Δ), the innovation likelihood N(y; x̂⁻_j, P⁻+Δ) (with x̂♯),
     and the paper filter's printed posterior likelihood N(y; x̂♯_j(y), Δ); and the growth of
     the gradient with ‖y‖ when the M_j differ (no global Lipschitz constant)."""
@@ -325,7 +326,7 @@ def gradient_formula(seed: int = 0) -> list[AuditRow]:
         ),
         AuditRow(
             claim="same formula for the innovation likelihood N(y; x̂⁻_j, P⁻+Δ), with x̂♯_j",
-            paper_says="(not stated; SPEC §E3: exact)",
+            paper_says="(not stated; method.md §11.3: exact)",
             measured=f"relative error {e_innov:.1g} (equal P⁻_j)",
             holds=e_innov < 1e-5,
             ref="§E3",
@@ -354,10 +355,10 @@ def gradient_formula(seed: int = 0) -> list[AuditRow]:
     return rows
 
 
-# --------------------------------------------------------------------------- §E2 u_b
+# --------------------------------------------------------------- method.md §11.2 u_b
 def u_b_scaling() -> AuditRow:
-    """SPEC §E2: the printed u_b = μu_p + (1−μ)(x_q(t_{k+1}) − x_k) lacks 1/Δt. At μ = 0 on the
-    default scenario (line reference, no disturbance) it lags the reference and leaves the
+    """method.md §11.2: the printed u_b = μu_p + (1−μ)(x_q(t_{k+1}) − x_k) lacks 1/Δt. At μ = 0 on
+    the default scenario (line reference, no disturbance) it lags the reference and leaves the
     envelope; with the 1/Δt it tracks exactly. A direct loop, independent of the library."""
     sc = Scenario.default()
     dt = sc.dt
@@ -389,7 +390,7 @@ def u_b_scaling() -> AuditRow:
     )
 
 
-# --------------------------------------------------------------------------- §E2 Lemma 1
+# --------------------------------------------------------------- method.md §11.2 Lemma 1
 def _cp_text(k: int, n: int, bound: float) -> tuple[str, bool]:
     """'p̂ (95 % CP lower/upper)' and whether the one-sided lower bound reaches ``bound``."""
     from pcbfopt.experiments.montecarlo import clopper_pearson
@@ -403,7 +404,7 @@ def _cp_text(k: int, n: int, bound: float) -> tuple[str, bool]:
 
 
 def lemma1_state(sc: Scenario | None = None, s: float = 0.1, t: float = 2.0):
-    """A one-step state where the reference passes through the Chebyshev centre (SPEC §E2).
+    """A one-step state where the reference passes through the Chebyshev centre (method.md §11.2).
 
     Three particles with x̂ at p* = x_q(t_{k+1}) and p* ± (s, 0); θ* on the centre particle, two
     far intents on the others; equal weights. The prediction is the fixed-x̂ likelihood
@@ -517,7 +518,7 @@ def lemma1(draws: int = 2000, seed: int = 0, mu: float = 0.0) -> list[AuditRow]:
     ]
 
 
-# --------------------------------------------------------------------------- §E4 Lemma 2
+# --------------------------------------------------------------- method.md §11.4 Lemma 2
 def lemma2_state(sc: Scenario | None = None, seed: int = 0, steps: int = 3):
     """A belief z whose update z♯ triggers the paper's resampling (N_eff(z♯) ≤ N0): a few
     observer steps along the reference from the prior (N = 200, N0 = 100, paper resampling).
@@ -588,10 +589,10 @@ def lemma2(draws: int = 2000, seed: int = 0) -> list[AuditRow]:
     return rows
 
 
-# --------------------------------------------------------------------------- §E6
+# --------------------------------------------------------------- method.md §11.6
 def sup_infinite(spacings: tuple[float, ...] = (0.1, 1.0, 10.0)) -> AuditRow:
-    """SPEC §E6: ψ and L grow without limit with the cloud's spread: three particles on a line at
-    spacing a give ψ ≈ a²/(2‖Δ‖) − log 3 (paper mode, x̂ cloud), L = ‖Δ⁻¹‖ 2a."""
+    """method.md §11.6: ψ and L grow without limit with the cloud's spread: three particles on a
+    line at spacing a give ψ ≈ a²/(2‖Δ‖) − log 3 (paper mode, x̂ cloud), L = ‖Δ⁻¹‖ 2a."""
     from pcbfopt.observer.filter import predict
     from pcbfopt.pcbf.lemma1 import L_paper, psi
 
@@ -617,7 +618,7 @@ def sup_infinite(spacings: tuple[float, ...] = (0.1, 1.0, 10.0)) -> AuditRow:
 
 
 def theorem2_iteration(seeds: int = 6, n_jobs: int | None = None) -> AuditRow:
-    """SPEC §E6: Theorem 2 cannot be iterated — b(z') ≥ αb(z) lets z' leave C^β, where the
+    """method.md §11.6: Theorem 2 cannot be iterated — b(z') ≥ αb(z) lets z' leave C^β, where the
     theorem no longer applies. Measured on closed-loop runs (track, paper observer, default
     scenario): with β = b(z_0) and α = 0.5, steps whose PCBF event held while z_{k+1} left
     C^β; and the precondition β > Δ_tot (sound certificates at every step)."""
@@ -660,10 +661,10 @@ def theorem2_iteration(seeds: int = 6, n_jobs: int | None = None) -> AuditRow:
     )
 
 
-# --------------------------------------------------------------------------- §B freezing
+# ----------------------------------------------------------------- method.md §2 freezing
 def freezing(seeds: int = 6, controller: str = "track", n_jobs: int | None = None) -> AuditRow:
-    """SPEC §B: the paper's resampling freezes the observer in closed loop (default scenario);
-    the robust observer (systematic + jitter 0.1) does not."""
+    """method.md §2.5: the paper's resampling freezes the observer in closed loop (default
+    scenario); the robust observer (systematic + jitter 0.1) does not."""
     from joblib import Parallel, delayed
 
     from pcbfopt.experiments.simulate import simulate
@@ -709,7 +710,7 @@ def run_audit(
     n_jobs: int | None = None,
     only: list[str] | None = None,
 ) -> list[AuditRow]:
-    """Run the whole audit (SPEC §E and what holds) and return its rows in a fixed order.
+    """Run the whole audit (method.md §11 and what holds) and return its rows in a fixed order.
 
     Parameters
     ----------

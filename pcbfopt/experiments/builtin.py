@@ -1,7 +1,8 @@
 """The built-in run: the states of the scenario's seeded tracking run, and its step at t*/2.
 
 What ``pcbfopt feasibility`` and ``pcbfopt map`` run on when no belief file is given
-(SPEC §G defaults): :func:`simulated_states` (every state of the run, for a map along it) and
+(method.md §10.1 defaults): :func:`simulated_states` (every state of the run,
+for a map along it) and
 :func:`builtin_step` (one step of it, at :func:`builtin_time`).
 """
 

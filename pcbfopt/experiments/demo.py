@@ -5,17 +5,17 @@
 - ``compliant``: u = −λ(θ*)(x − x*), the Lyapunov controller the observer's model assumes (the
   agent of the paper's premise);
 - ``track``: straight-line tracking of the reference, u = u_t;
-- ``privacy``: the step program of SPEC §F solved every step with ``objective = "privacy"``
+- ``privacy``: the step program of method.md §5 solved every step with ``objective = "privacy"``
   (maximise the linearised b♯ inside the PCBF and envelope constraints), falling back to
   tracking when a step program is infeasible; its privacy constraint is the scenario's
   (default "linearised": not a certificate);
-- ``verified``: the same objective with privacy ``"sampled"`` (SPEC §I): the scenario
+- ``verified``: the same objective with privacy ``"sampled"`` (method.md §6): the scenario
   constraints of K draws of the observer's whole step, each answer checked with M fresh draws
   (Clopper–Pearson), re-solved at most R times; the log says per step whether the applied u
   was verified, P[b(z') ≥ α b(z)] ≥ 1 − δ_f with confidence 1 − ε against the observer as it
   runs (the configured one or the robust one) —
 
-each against the paper's observer (its resampling can freeze, SPEC §B) and the robust one
+each against the paper's observer (its resampling can freeze, method.md §2) and the robust one
 (systematic resampling + jitter 0.1), for a few seeds, in parallel (joblib). It prints a summary
 table (leakage, time to inference, goal reached, envelope kept, freezes, the fraction of
 feasible and of verified steps) and writes it with the
@@ -53,7 +53,7 @@ __all__ = [
 
 AGENTS = ("compliant", "track", "privacy", "verified")
 """Agents of the demo: label → controller (``privacy`` is the step program, objective privacy;
-``verified`` the same with privacy "sampled", SPEC §I)."""
+``verified`` the same with privacy "sampled", method.md §6)."""
 OBSERVERS = ("paper", "robust")
 
 _CONTROLLER = {"compliant": "compliant", "track": "track", "privacy": "program",
@@ -387,7 +387,7 @@ def table_markdown(rows: list[dict[str, Any]], horizon: float, tstar: float) -> 
         "goal estimate (weighted mean of the particle goals) stays within r* of x*, median over "
         "runs (a run that never inferred counts as never), inferred runs in brackets. Feasible: "
         "steps whose program was solved; verified: steps whose applied u passed the sampled "
-        "check (privacy \"sampled\", SPEC §I); b' ≥ αb: steps with b(z_{k+1}) ≥ α b(z_k) "
+        "check (privacy \"sampled\", method.md §6); b' ≥ αb: steps with b(z_{k+1}) ≥ α b(z_k) "
         "observed (every agent).\n"
     )
     return head + "\n".join(lines) + "\n" + note
@@ -626,7 +626,7 @@ def run_simulate_command(args: Any) -> dict[str, Any]:
     ``DIR/summary.json`` and ``DIR/trajectory.png``, and prints the summary.
 
     Optional attributes read when present: ``observer_model``, ``horizon``, ``backend``,
-    ``fallback``, ``disturbance``, ``privacy`` (the program's privacy constraint, SPEC §F/§I),
+    ``fallback``, ``disturbance``, ``privacy`` (the program's privacy constraint, method.md §5/§6),
     ``objective`` (the program's objective).
     """
     from pcbfopt.experiments import plots

@@ -1,4 +1,4 @@
-"""Monte-Carlo checks of the paper's probability claims in closed loop (issue 5 item 3).
+"""Monte-Carlo checks of the paper's probability claims in closed loop.
 
 M seeded closed-loop episodes (:func:`pcbfopt.experiments.simulate.simulate` with
 ``certify_modes``) are run
@@ -13,7 +13,7 @@ certificate mode (paper, sound), the barrier b(z_k), b(z♯_k), b(z_{k+1}) and t
 | ``step`` | b(z_{k+1}) ≥ b(z_k) − Δ_tot,k (the composite one-step bound) | ≥ 1 − δ_f |
 | ``pcbf`` | b(z_{k+1}) ≥ α b(z_k), α the scenario's (the PCBF condition) | ≥ 1 − δ_f |
 | ``thm2`` | b(z_{k+1}) ≥ α_thm2 b(z_k), steps with b(z_k) ≥ β > Δ_tot (Theorem 2) | ≥ 1 − δ_f |
-| ``horizon`` | b(z_H) ≥ b(z_0) − Σ_k Δ_tot,k, one draw per episode (SPEC §D) | ≥ (1 − δ_f)^H |
+| ``horizon`` | b(z_H) ≥ b(z_0) − Σ_k Δ_tot,k, one draw per episode (method.md §4) | ≥ (1 − δ_f)^H |
 
 Every inequality is judged with a rounding slack of 1e-9 (1 + |b(z_k)|) (a frozen belief has
 Δ_b = 0 while b moves by 1e-14). Per-step events are pooled over steps and episodes. This is
@@ -202,7 +202,7 @@ def _events_from_log(log: dict[str, np.ndarray], sc: Scenario, modes) -> dict[st
 
     A step enters an estimate only where its certificates are defined (finite): Lemma 1 where
     Δ_b is, Lemma 2 on resampling steps where Δ_r is (it is undefined for a random resampling
-    scheme, SPEC §D), the one-step bound where both are; the horizon event only when every step
+    scheme, method.md §4), the one-step bound where both are; the horizon event only when every step
     is certified. ``uncertified_<m>`` counts the steps left out.
     """
     out: dict[str, np.ndarray] = {}
@@ -600,7 +600,7 @@ def run_mc(
 
 # =========================================================================== the sampled claim
 CLAIMED_MODES = ("sampled", "tight")
-"""Privacy modes whose per-step claim :func:`run_closed_loop_mc` checks (SPEC §I)."""
+"""Privacy modes whose per-step claim :func:`run_closed_loop_mc` checks (method.md §6)."""
 
 
 def closed_loop_episode(
@@ -615,7 +615,7 @@ def closed_loop_episode(
     pool: int = 0,
     pool_seed: int = 0,
 ) -> dict[str, np.ndarray]:
-    """One episode of the closed-loop check of a privacy mode's per-step claim (SPEC §I).
+    """One episode of the closed-loop check of a privacy mode's per-step claim (method.md §6).
 
     From ``SeedSequence(seed)``: a start step k_s uniform in {0, …, K − H} (K the steps of the
     scenario's horizon t* + 2, H = round(horizon/Δt)), a run of the ``prefix`` controller (a
@@ -765,7 +765,7 @@ def run_closed_loop_mc(
     label: str = "",
     pool: int = 0,
 ) -> MCResult:
-    """Check a privacy mode's per-step claim in closed loop (SPEC §I; issue 14).
+    """Check a privacy mode's per-step claim in closed loop (method.md §6).
 
     The claim of privacy "sampled": with confidence 1 − ε over the check's draws, a verified
     u_k has P[b(z_{k+1}) ≥ level | z_k, u_k] ≥ 1 − δ_f, under the check's law of d (the
@@ -773,7 +773,7 @@ def run_closed_loop_mc(
     a certified step has that probability ≥ 1 − δ_f (rigorous where Δ_r is certified). Here
     ``episodes`` independent episodes (:func:`closed_loop_episode`: a random start along a
     seeded run of ``prefix``, then ``horizon`` seconds of the step program) are run against
-    ``observer`` (default the robust one: systematic resampling + jitter 0.1, SPEC §H), and
+    ``observer`` (default the robust one: systematic resampling + jitter 0.1, method.md §9.3), and
     the observed events b(z_{k+1}) ≥ level on the claiming steps are counted.
 
     What is pooled, and why the test is valid. Steps within an episode are dependent, so the

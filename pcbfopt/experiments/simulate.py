@@ -1,23 +1,23 @@
-"""The closed loop: agent, observer and controller (SPEC §H).
+"""The closed loop: agent, observer and controller (method.md §9.1).
 
 One run, step k = 0 … K−1 (K = round(horizon / Δt)):
 
 1. the observer (and, in ``"proxy"`` mode, the agent's own copy of it) forms its prediction from
-   z_k (paper §2 propagation step, SPEC §B);
+   z_k (paper §2 propagation step, method.md §2);
 2. the controller chooses u_k from the agent's model of the observer (``"exact"``: the observer's
    own belief and prediction, the paper's setting; ``"proxy"``: an RBPF the agent runs itself);
 3. the true agent moves, x_{k+1} = x_k + Δt (u_k + d_k) (paper eq. dynamics), with d_k uniform in
    d̄𝔹 (``"uniform"``), zero (``"none"``) or the direction that lowers the barrier most
-   (``"worst"``: −d̄ ∇b♯/‖∇b♯‖ at the nominal next position, SPEC §F's b♯);
+   (``"worst"``: −d̄ ∇b♯/‖∇b♯‖ at the nominal next position, method.md §5's b♯);
 4. the observer sees y_{k+1} = x_{k+1} + ξ, ξ ~ N(0, Δ), and updates and resamples.
 
 Randomness comes from six independent streams spawned from ``numpy.random.SeedSequence(seed)``
 (see :func:`streams`): ``"disturbance"`` (d_k), ``"noise"`` (ξ), ``"observer"`` (the observer's
 initial particles, the paper filter's ξ draws and its resampling), ``"proxy"`` (the same for the
 agent's proxy RBPF), ``"kl"`` (the Monte-Carlo samples of the exact KL) and ``"sampled"`` (the
-draws of privacy "sampled", SPEC §I: step j of the run draws from its own child ``spawn(K)[j]``
-of that stream, so a step's draws do not depend on how many rounds earlier steps took). Because
-the streams are
+draws of privacy "sampled", method.md §6.4: step j of the run draws from its own child
+``spawn(K)[j]`` of that stream, so a step's draws do not depend on how many rounds earlier steps
+took). Because the streams are
 separate, ``"exact"`` and ``"proxy"`` runs differ only through the observer's randomness: with the
 proxy seeded like the observer (``proxy_seed=streams(seed)["observer"]``) they are bit-for-bit
 equal.
@@ -27,8 +27,8 @@ Every step is written to a CSV log as the run goes (one flushed row per step, se
 goal reached by t*, envelope kept, fraction of feasible step programs, and whether (and when) the
 observer froze.
 
-The per-step claim of the privacy modes (SPEC §I) can be checked from the log alone: row k holds
-the event's ``level`` (α b(z_k) or b(z_k) − β; for privacy "tight" and "sampled" the level the
+The per-step claim of the privacy modes (method.md §6) can be checked from the log alone: row k
+holds the event's ``level`` (α b(z_k) or b(z_k) − β; for privacy "tight" and "sampled" the level the
 mode certified), ``event`` = [b(z_{k+1}) ≥ level] with b(z_{k+1}) the ``b`` of row k+1, and what
 the mode claimed: ``certified`` (privacy "tight": a tight radius exists and the program was
 solved; privacy "certified": the program was solved) or ``verified`` with ``p_hat``, ``p_lo``,
@@ -119,7 +119,7 @@ def uniform_ball(rng: np.random.Generator, n: int, radius: float) -> np.ndarray:
 
 # --------------------------------------------------------------------------- observers
 def robust_observer(sc: Scenario) -> Scenario:
-    """``sc`` with an observer that cannot freeze (SPEC §B remedies, §H).
+    """``sc`` with an observer that cannot freeze (method.md §2.6 remedies, §9.1).
 
     Systematic resampling of all N by weight and Gaussian jitter of the copies' θ with standard
     deviation 0.1 × the prior's per coordinate.
@@ -128,7 +128,7 @@ def robust_observer(sc: Scenario) -> Scenario:
 
 
 def paper_observer(sc: Scenario) -> Scenario:
-    """``sc`` with the paper's resampling and no remedies (SPEC §B: it can freeze)."""
+    """``sc`` with the paper's resampling and no remedies (method.md §2: it can freeze)."""
     return sc.with_(observer={"resampling": "paper", "jitter": 0.0, "fresh": 0.0})
 
 
@@ -147,7 +147,7 @@ def log_columns(n: int, certify_modes: Sequence[str] = ()) -> list[str]:
     produced it) and the decision taken at t_k (u_k, μ_k, feasibility, solver; empty on the last
     row). Per-coordinate columns are suffixed 0 … n−1.
 
-    The claim columns (SPEC §I; empty on the last row and where they do not apply):
+    The claim columns (method.md §6; empty on the last row and where they do not apply):
     ``privacy`` the program's privacy constraint (empty for the baselines); ``level`` the event's
     level, ``event`` 1 iff b(z_{k+1}) ≥ level (b(z_{k+1}) is row k+1's ``b``); ``certified``
     (privacy "tight": radius not None and the program solved; "certified": solved);
@@ -242,7 +242,7 @@ def _goal_estimate(z: Belief) -> tuple[np.ndarray, float, float]:
 
 
 def _bounds(z: Belief, sc: Scenario, upper: bool = True) -> dict[str, float]:
-    """H_lower of every kind (one pass over the particles) and H̄ (SPEC §C)."""
+    """H_lower of every kind (one pass over the particles) and H̄ (method.md §3)."""
     from pcbfopt.leakage.bounds import bounds_from_log_S, log_S, upper_bound
 
     b = bounds_from_log_S(log_S(z, sc), sc.n, sc.observer.sigma_x)
@@ -257,12 +257,12 @@ def _kind(sc: Scenario) -> str:
 
 
 def _u_t(sc: Scenario, x: np.ndarray, t_next: float) -> np.ndarray:
-    """u_t = (x_q(t_{k+1}) − x_k)/Δt (SPEC §D)."""
+    """u_t = (x_q(t_{k+1}) − x_k)/Δt (method.md §4)."""
     return (sc.reference(t_next) - x) / sc.dt
 
 
 def _u_b(sc: Scenario, x: np.ndarray, t_next: float, ybar: np.ndarray, mu: float) -> np.ndarray:
-    """u_b(μ) = μ u_p + (1 − μ) u_t with u_p = (ȳ − x_k)/Δt (SPEC §D, with the 1/Δt)."""
+    """u_b(μ) = μ u_p + (1 − μ) u_t with u_p = (ȳ − x_k)/Δt (method.md §4, with the 1/Δt)."""
     return (mu * (np.asarray(ybar) - x) + (1.0 - mu) * (sc.reference(t_next) - x)) / sc.dt
 
 
@@ -300,7 +300,8 @@ def _check_start(start: Any, sc: Scenario) -> tuple[Belief, np.ndarray, float]:
 
 
 def _level(sc: Scenario, b: float) -> float:
-    """The event's level for barrier value b = b(z_k): α b (budget "alpha") or b − β (SPEC §I)."""
+    """The event's level for barrier value b = b(z_k): α b (budget "alpha") or b − β
+    (method.md §6)."""
     pv = sc.privacy
     return b - float(pv.beta) if pv.budget == "beta" else pv.alpha * b
 
@@ -387,12 +388,12 @@ def simulate(
     tol_t: float | None = None,
     callback: Callable[[dict], None] | None = None,
 ) -> SimulationResult:
-    """Run the agent against the observer in closed loop (SPEC §H).
+    """Run the agent against the observer in closed loop (method.md §9.1).
 
     Parameters
     ----------
     sc : the scenario; its ``[simulate]`` table gives the defaults of the options below.
-    controller : ``"program"`` (the step program of SPEC §F, solved every step), ``"track"``
+    controller : ``"program"`` (the step program of method.md §5, solved every step), ``"track"``
         (u = u_t, the straight-line or compliant reference), ``"compliant"`` (u = f_θ*(x_k) =
         −λ(θ*)(x_k − x*), the agent of the paper's premise) or ``"obfuscate"`` (u_b(μ_max),
         paper Lemma 1 / Remark 3; with ``mu`` given, u_b(min(mu, μ_max))).
@@ -411,7 +412,7 @@ def simulate(
     exact_kl_every : measure the exact KL (Monte Carlo, ``exact_kl_samples`` draws) every this
         many steps and at the last row; 0 = never.
     privacy : the step program's privacy constraint, ``"certified"``, ``"linearised"``,
-        ``"tight"`` or ``"sampled"`` (SPEC §F, §I; default the scenario's ``privacy.privacy``).
+        ``"tight"`` or ``"sampled"`` (method.md §5, §6; default the scenario's ``privacy.privacy``).
         Privacy "sampled" solves with :func:`pcbfopt.program.sampled.solve_sampled` (through
         ``solve_step(..., rng=)``; the scenario's samples, verify_draws, confidence, rounds and
         disturbance; step j's draws from the ``"sampled"`` stream's child j) and applies the
@@ -681,8 +682,9 @@ def simulate(
                     kw = {"mu": mu_k} if on_family else {"u": u}
                     c = _certs(z, pred, sc, x, t, mode=m, y=y1, **kw)
                     row[f"Delta_b_{m}"] = _num(c.Delta_b)
-                    # what the proof of Lemma 1 gives on the u_b family (SPEC §E2): A1 + (1−μ)B1
-                    # in mode paper (the printed μA1 + (1−μ)B1 drops (1−μ)A1); else Δ_b itself
+                    # what the proof of Lemma 1 gives on the u_b family (method.md §11.2): A1 +
+                    # (1−μ)B1 in mode paper (the printed μA1 + (1−μ)B1 drops (1−μ)A1);
+                    # else Δ_b itself
                     proof = row[f"Delta_b_{m}"]
                     if m == "paper" and on_family:
                         proof = _num(c.A1) + (1.0 - mu_k) * _num(c.B1)

@@ -1,4 +1,4 @@
-"""The summary of one closed-loop run (SPEC §H): what a log says about privacy and tracking.
+"""The summary of one closed-loop run (method.md §9.1): what a log says about privacy and tracking.
 
 :func:`summarise` turns the per-step log of :func:`pcbfopt.experiments.simulate.simulate` into
 the run's figures (exact KL at t* and at the end, the goal error, the freeze and inference
@@ -30,7 +30,7 @@ def freeze_time(
     ``threshold`` to the end of the run, for at least ``min_steps`` rows; None if it never did.
 
     N_eff over distinct θ < 1.5 means one intent holds essentially all the mass (distinct θ = 1
-    gives exactly 1); with the paper's resampling such a belief never moves again (SPEC §B).
+    gives exactly 1); with the paper's resampling such a belief never moves again (method.md §2).
     """
     nd = np.asarray(neff_distinct_, dtype=np.float64)
     low = nd < threshold
@@ -93,7 +93,7 @@ def summarise(
     freeze_threshold: float = 1.5,
     freeze_min_steps: int = 10,
 ) -> dict[str, Any]:
-    """Summary of one run's log (SPEC §H, issue 5 item 2).
+    """Summary of one run's log (method.md §9.1).
 
     Parameters
     ----------
@@ -168,7 +168,7 @@ def summarise(
 
 
 def _claim_summary(log: dict[str, np.ndarray], decided: np.ndarray) -> dict[str, Any]:
-    """The claim's fractions over the decided steps (SPEC §I): ``event_fraction`` (b(z_{k+1}) ≥
+    """The claim's fractions over the decided steps (method.md §6): ``event_fraction`` (b(z_{k+1}) ≥
     level), ``certified_fraction`` / ``verified_fraction`` (None where the mode claims none),
     ``event_fraction_claimed`` (the event on the certified or verified steps; None if none),
     ``claimed_steps``, ``p_lo_median`` (verified steps)."""

@@ -1,4 +1,4 @@
-"""Information leakage H(z) = KL(q_θ* ‖ Σ_j w_j q_θj) and its bounds (paper §2, §4.1; SPEC §C).
+"""Information leakage H(z) = KL(q_θ* ‖ Σ_j w_j q_θj) and its bounds (paper §2, §4.1; method.md §3).
 
 q_θ is the paper's eq. (probabilistic representation of intent) read literally: a product of
 N(x(θ), σ_x² I_n) in the goal centre and log-normals in the radius and time, log R ~ N(r(θ), σ_r²),
@@ -13,7 +13,7 @@ underflow long before the bounds are uninteresting, so everything is computed in
 
 - ``lower_bound(kind="paper")``: C_paper − Σ_ν log S_ν,
   C_paper = (n−1) log σ_x − ((n+2)/2) log(e/2). Mode paper: Theorem 1 as printed;
-  **not a lower bound** (SPEC §E1).
+  **not a lower bound** (method.md §11.1).
 - ``lower_bound(kind="joint")``: −((n+2)/2) log(e/2) − log S_J. Sound (Jensen).
 - marginal bound ν: −(d_ν/2) log(e/2) − log S_ν, d_x = n, d_r = d_t = 1. Sound (data processing).
 - ``lower_bound(kind="sound")`` (default): max(joint, the three marginals). Sound.
@@ -199,7 +199,7 @@ def log_kernel_matrix(x, r, t, sc: Scenario) -> np.ndarray:
     """Log-kernels as one (4, N) array, rows in :data:`CHANNELS` order (x, r, t, joint).
 
     Row ν is log γ_ν(θ_j) = −‖ν(θ*) − ν(θ_j)‖² / (4σ_ν²) (paper Theorem 1); the joint row is
-    log Γ = log γ_x + log γ_r + log γ_t (SPEC §C). This is the form :func:`log_S_batch` takes.
+    log Γ = log γ_x + log γ_r + log γ_t (method.md §3). This is the form :func:`log_S_batch` takes.
 
     Parameters
     ----------
@@ -227,7 +227,7 @@ def log_kernels(x, r, t, sc: Scenario) -> dict[str, np.ndarray]:
 
 # --------------------------------------------------------------------------- log S
 def log_S_batch(logw, log_kernel, *, normalised: bool = False) -> np.ndarray:
-    """log S = log Σ_j w_j γ(θ_j) for a batch of weight vectors (SPEC §C), in log space.
+    """log S = log Σ_j w_j γ(θ_j) for a batch of weight vectors (method.md §3), in log space.
 
     The hot-path form for the certificates, which evaluate S at z♯(y) for many y: the particles
     (hence the kernels) are fixed and only the weights change. Particles with w_j = 0 (log-weight
@@ -369,7 +369,7 @@ def _log_S_vector(logw, x, r, t, sc: Scenario, engine: str | None) -> np.ndarray
 
 
 def log_S_arrays(logw, x, r, t, sc: Scenario, *, engine: str | None = None) -> dict[str, float]:
-    """log S_ν = log Σ_j w_j γ_ν(θ_j), ν ∈ {x, r, t}, and log S_J (paper Theorem 1, SPEC §C).
+    """log S_ν = log Σ_j w_j γ_ν(θ_j), ν ∈ {x, r, t}, and log S_J (paper Theorem 1, method.md §3).
 
     Pure-array form of :func:`log_S` (no :class:`Belief` needed). ``logw`` need not be
     normalised; particles with log-weight −inf (w = 0) drop out exactly.
@@ -397,7 +397,7 @@ def log_S_arrays(logw, x, r, t, sc: Scenario, *, engine: str | None = None) -> d
 
 
 def log_S(z: Belief, sc: Scenario, *, engine: str | None = None) -> dict[str, float]:
-    """log S_ν(z), ν ∈ {x, r, t}, and log S_J(z) of a belief (paper §4.1, SPEC §C), log space.
+    """log S_ν(z), ν ∈ {x, r, t}, and log S_J(z) of a belief (paper §4.1, method.md §3), log space.
 
     Only particles with w_j > 0 contribute. See :func:`log_S_arrays`.
     """
@@ -408,7 +408,7 @@ def log_S(z: Belief, sc: Scenario, *, engine: str | None = None) -> dict[str, fl
 
 # --------------------------------------------------------------------------- bounds
 def bounds_from_log_S(log_s: Mapping[str, object], n: int, sigma_x: float) -> dict:
-    """All lower bounds of SPEC §C from the log-sums (floats or arrays, broadcast).
+    """All lower bounds of method.md §3.3 from the log-sums (floats or arrays, broadcast).
 
     The one place the bound formulas live; :func:`lower_bound` and the certificates use it.
 
@@ -419,7 +419,7 @@ def bounds_from_log_S(log_s: Mapping[str, object], n: int, sigma_x: float) -> di
         ``"x"``, ``"r"``, ``"t"``: −(d_ν/2) log(e/2) − log S_ν, d_x = n, d_r = d_t = 1 (sound,
         data processing); ``"sound"``: the maximum of those four;
         ``"paper"``: (n−1) log σ_x − ((n+2)/2) log(e/2) − Σ_ν log S_ν (Theorem 1 as printed,
-        mode paper — **not a lower bound**, SPEC §E1).
+        mode paper — **not a lower bound**, method.md §11.1).
     """
     lx = np.asarray(log_s["x"], dtype=np.float64)
     lr = np.asarray(log_s["r"], dtype=np.float64)
@@ -439,7 +439,7 @@ def bounds_from_log_S(log_s: Mapping[str, object], n: int, sigma_x: float) -> di
 
 
 def lower_bound_terms(z: Belief, sc: Scenario) -> dict[str, float]:
-    """The four valid lower bounds on H(z) (SPEC §C): ``"joint"``, ``"x"``, ``"r"``, ``"t"``.
+    """The four valid lower bounds on H(z) (method.md §3): ``"joint"``, ``"x"``, ``"r"``, ``"t"``.
 
     joint: −((n+2)/2) log(e/2) − log S_J(z); marginal ν: −(d_ν/2) log(e/2) − log S_ν(z),
     d_x = n, d_r = d_t = 1. Mode sound. Their maximum is ``lower_bound(kind="sound")``.
@@ -449,7 +449,7 @@ def lower_bound_terms(z: Belief, sc: Scenario) -> dict[str, float]:
 
 
 def lower_bound(z: Belief, sc: Scenario, kind: str = "sound") -> float:
-    """Lower bound H_lower(z) on the leakage H(z) = KL(q_θ* ‖ Σ_j w_j q_θj) (SPEC §C).
+    """Lower bound H_lower(z) on the leakage H(z) = KL(q_θ* ‖ Σ_j w_j q_θj) (method.md §3).
 
     Parameters
     ----------
@@ -458,7 +458,7 @@ def lower_bound(z: Belief, sc: Scenario, kind: str = "sound") -> float:
         ``"joint"``: −((n+2)/2) log(e/2) − log S_J (valid);
         ``"paper"``: Theorem 1 as printed, C_paper − Σ_ν log S_ν with
         C_paper = (n−1) log σ_x − ((n+2)/2) log(e/2) — mode paper, **not a lower bound**: it
-        exceeds the exact KL and changes with the unit of length (SPEC §E1).
+        exceeds the exact KL and changes with the unit of length (method.md §11.1).
     """
     kind = _check_kind(kind)
     _check_belief(z, sc)
@@ -477,7 +477,7 @@ def upper_bound(z: Belief, sc: Scenario) -> float:
 
 
 def barrier(z: Belief, sc: Scenario, kind: str | None = None) -> float:
-    """Barrier b(z) = H_lower(z) − γ (paper §4.2, SPEC §C).
+    """Barrier b(z) = H_lower(z) − γ (paper §4.2, method.md §3).
 
     ``kind`` None takes ``sc.privacy.bound`` (which defaults to the mode: "paper" in mode paper,
     "sound" in mode sound); γ is ``sc.privacy.gamma``.
@@ -543,7 +543,7 @@ def exact_kl(
     control: str = "quadratic",
     engine: str | None = None,
 ) -> tuple[float, float]:
-    """Monte-Carlo estimate of H(z) = KL(q_θ* ‖ Σ_j w_j q_θj) and its standard error (SPEC §C).
+    """Monte-Carlo estimate of H(z) = KL(q_θ* ‖ Σ_j w_j q_θj) and its standard error (method.md §3).
 
     Draws u ~ q_θ* in (x, ρ, τ) (``samples`` draws, all through ``rng``) and averages
     log q_θ*(u) − log Σ_j w_j q_θj(u), the mixture by log-sum-exp. With ε = (u − μ*)/σ and
@@ -634,12 +634,12 @@ def exact_kl(
     return value, se
 
 
-# --------------------------------------------------------------------------- §E5
+# --------------------------------------------------------------- method.md §11.5
 def effective_mass_bound(N: int, N_eff: int) -> float:
     """The paper's quoted effective-mass bound (§2, citing [wang2025effective, Prop. 1]).
 
     Returns ((N − N_eff)/N) · (1 − sqrt((N − N_eff − 1) / ((N_eff + 1)(N − 1)))), the printed
-    right-hand side of 1 − w_eff ≤ …. **The claim is false** (SPEC §E5): N = 10,
+    right-hand side of 1 − w_eff ≤ …. **The claim is false** (method.md §11.5): N = 10,
     w = (0.501, 0.499, ≈0, …) has N_eff = 1 and 1 − w_eff = 0.499 > 0.300. Implemented for
     reproduction only (mode paper); nothing in pcbfopt relies on it. N_eff = N gives 0.
     """

@@ -1,4 +1,4 @@
-"""The observer (SPEC §B): the belief z and the Rao–Blackwellized particle filter.
+"""The observer (method.md §2): the belief z and the Rao–Blackwellized particle filter.
 
 Modules: :mod:`~pcbfopt.observer.belief` (the information state z = (θ, x̂, P, log w), its file
 format) and :mod:`~pcbfopt.observer.filter` (predict → ``Prediction(a, M, c)``, update → z♯,

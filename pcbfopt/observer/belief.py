@@ -1,7 +1,7 @@
 """The observer's information state z = (θ, x̂, ω) plus the covariances P (paper §4.1).
 
 Weights are kept in log scale (``logw``); ``w`` gives them normalised. All arrays float64.
-File format (SPEC §G): ``.npz`` with ``x (N,n)``, ``r (N,)``, ``t (N,)``, ``xhat (N,n)``,
+File format (method.md §10.3): ``.npz`` with ``x (N,n)``, ``r (N,)``, ``t (N,)``, ``xhat (N,n)``,
 ``P (N,n,n)``, ``logw (N,)``.
 """
 
@@ -29,7 +29,7 @@ class Belief:
     """RBPF information state: intents (x, r, t), Kalman estimates (xhat, P), log-weights.
 
     Construction validates shapes, finiteness, r, t > 0, every P_j symmetric positive definite
-    and that not all log-weights are −inf (SPEC §A). The observer builds its outputs through
+    and that not all log-weights are −inf (method.md §1). The observer builds its outputs through
     :meth:`trusted`, which skips the checks on the hot path.
     """
 
@@ -135,12 +135,12 @@ class Belief:
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | Path) -> None:
-        """Write the ``.npz`` file of SPEC §G."""
+        """Write the ``.npz`` file of method.md §10.3."""
         np.savez(path, **{f: getattr(self, f) for f in _FIELDS})
 
     @classmethod
     def load(cls, path: str | Path) -> Belief:
-        """Read and validate a belief ``.npz`` (SPEC §G)."""
+        """Read and validate a belief ``.npz`` (method.md §10.3)."""
         p = Path(path)
         try:
             with np.load(p, allow_pickle=False) as data:

@@ -1,4 +1,4 @@
-"""The observer: a Rao–Blackwellized particle filter over intents (paper §2, SPEC §B).
+"""The observer: a Rao–Blackwellized particle filter over intents (paper §2, method.md §2).
 
 Each particle j carries an intent θ_j = (x_j, r_j, t_j) and a Kalman estimate (x̂_j, P_j) of the
 agent's position under the observer's model ẋ = f_θ(x) + d̄𝔹, f_θ(x) = −λ(θ)(x − x(θ)).
@@ -19,7 +19,7 @@ y is known.
 
 Resampling (``observer.resampling``): ``"paper"`` — the top-N_eff replication scheme of §2
 (copies of the N_eff highest-weight particles, the rest re-initialised from π); ``"systematic"``
-— systematic resampling of all N by weight. Remedies against freezing (SPEC §B): ``jitter``
+— systematic resampling of all N by weight. Remedies against freezing (method.md §2): ``jitter``
 (Gaussian jitter of the copies' θ, reflected into Θ) and ``fresh`` (a fraction of particles
 re-drawn from π at every resampling).
 """
@@ -98,7 +98,7 @@ class _PminusField:
 
 @dataclass(frozen=True, eq=False)
 class Prediction:
-    """The likelihood quadratic of one filter step (SPEC §B), known before y.
+    """The likelihood quadratic of one filter step (method.md §2), known before y.
 
     ℓ_j(y) = c_j − ½ (y − a_j)ᵀ M_j (y − a_j) = log p_j(y).
 
@@ -158,7 +158,7 @@ def _inv_spd(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def predict(z: Belief, sc: Scenario, rng: np.random.Generator | None = None) -> Prediction:
-    """Propagation step and likelihood quadratic (paper §2 "Propagation Step", SPEC §B).
+    """Propagation step and likelihood quadratic (paper §2 "Propagation Step", method.md §2).
 
     ``filter="paper"`` draws ξ_j ~ N(0, Δt² Σ) per particle and needs ``rng``. With the fused
     kernels, ``Pminus`` is held as a :class:`ScaledPrior` (s_j P_j + e I over the belief's own
@@ -217,7 +217,7 @@ def _predict_numpy(z: Belief, sc: Scenario, xi: np.ndarray | None) -> Prediction
 
 
 def log_likelihood(pred: Prediction, y: np.ndarray) -> np.ndarray:
-    """ℓ_j(y) = c_j − ½ (y − a_j)ᵀ M_j (y − a_j) (SPEC §B).
+    """ℓ_j(y) = c_j − ½ (y − a_j)ᵀ M_j (y − a_j) (method.md §2).
 
     ``y`` of shape (n,) gives (N,); a batch (K, n) gives (K, N).
     """
@@ -283,7 +283,7 @@ def _update_numpy(z: Belief, pred: Prediction, y: np.ndarray):
 
 # --------------------------------------------------------------------------- resampling
 def effective_sample_size(z: Belief | np.ndarray) -> int:
-    """N_eff = ⌊(1 + 1e-9) / Σ w²⌋ (paper eq. effective sample size; SPEC §B tolerance)."""
+    """N_eff = ⌊(1 + 1e-9) / Σ w²⌋ (paper eq. effective sample size; method.md §2.4 tolerance)."""
     w = z.w if isinstance(z, Belief) else np.asarray(z, dtype=np.float64)
     return int(np.floor((1.0 + 1e-9) / np.dot(w, w)))
 
@@ -361,7 +361,7 @@ def _jitter(sc: Scenario, x, r, t, rng: np.random.Generator):
 def resample(
     zs: Belief, sc: Scenario, rng: np.random.Generator, y: np.ndarray | None = None
 ) -> Belief:
-    """Resampling z♯ ↦ z' (paper §2 "Resampling Step", SPEC §B).
+    """Resampling z♯ ↦ z' (paper §2 "Resampling Step", method.md §2).
 
     Triggered iff N_eff(z♯) ≤ N0 (paper §4.3); otherwise ``zs`` itself is returned. ``y`` (the
     current observation) is needed by the consistent filter to re-initialise x̂ = y.
@@ -449,7 +449,7 @@ def distinct_count(z: Belief) -> int:
 
 
 def neff_distinct(z: Belief) -> float:
-    """N_eff over distinct θ: 1 / Σ_g W_g², W_g the summed weight of identical θ (SPEC §B)."""
+    """N_eff over distinct θ: 1 / Σ_g W_g², W_g the summed weight of identical θ (method.md §2)."""
     inv, w = _theta_groups(z)
     W = np.bincount(inv, weights=w)
     return float(1.0 / np.dot(W, W))

@@ -1,4 +1,4 @@
-"""The certificates of one control step (SPEC §D, §E): the PCBF's drop bounds.
+"""The certificates of one control step (method.md §4, §11): the PCBF's drop bounds.
 
 Down the pipeline: :mod:`~pcbfopt.pcbf.chebyshev` (the cloud's minimum enclosing ball and
 diameter, §4.2) → :mod:`~pcbfopt.pcbf.lemma1` (ψ, the increment bound, κ_n, Δ_b) and

@@ -1,4 +1,4 @@
-"""certify: a guaranteed lower bound of b♯ over a ball, by branch and bound (SPEC §I).
+"""certify: a guaranteed lower bound of b♯ over a ball, by branch and bound (method.md §6.1).
 
 m(Y) = min_{y ∈ Y} b♯(y), b♯(y) = b(z♯(y)), Y = B(c, R), n = 2 or 3. The ball is covered by
 boxes (cells); on a cell with centre y₀ and v = y − y₀ ranging over the cell, every
@@ -10,10 +10,10 @@ with ḡ the z♯(y₀)-weighted mean of the g_j. S♯_ν(y) = Σ w_j e^{ℓ_j(y
 does not see the common term ḡᵀv, and the bracket lies in [−δ⁻_j, δ⁺_j]:
 δ⁺_j = max_v (g_j − ḡ)ᵀv (+ ½ max(0, −λ_min(M_j)) r₀², zero for M_j ⪰ 0),
 δ⁻_j = −min_v (g_j − ḡ)ᵀv + ½ min(λ_max(M_j) r₀², mᵀ|M_j| m), m the cell's half-extents around
-y₀, r₀ = ‖m‖. Both are at most SPEC §I's δ_j = ‖g_j − ḡ‖ r + ½‖M_j‖ r² (the box's support
+y₀, r₀ = ‖m‖. Both are at most method.md §6.1's δ_j = ‖g_j − ḡ‖ r + ½‖M_j‖ r² (the box's support
 function is at most the circumscribed ball's). Two lower bounds on each term −log S♯_ν:
 
-1. zeroth order (SPEC §I): −log S♯_ν(y) ≥ LSE_j(log w_j + ℓ_j(y₀) − δ⁻_j)
+1. zeroth order (method.md §6.1): −log S♯_ν(y) ≥ LSE_j(log w_j + ℓ_j(y₀) − δ⁻_j)
    − LSE_j(log w_j + log k_{ν,j} + ℓ_j(y₀) + δ⁺_j);
 2. second order (Taylor with Lagrange remainder, valid because the segment [y₀, y] lies in the
    cell): f(y) ≥ f(y₀) + min_v ∇f(y₀)ᵀv − ½ H r₀², v over the cell ∩ Y (the larger of the box's
@@ -23,7 +23,7 @@ function is at most the circumscribed ball's). Two lower bounds on each term −
    ŵ⁺_j = exp(log w_j + log k_{ν,j} + ℓ_j(y₀) + δ⁺_j − LSE_i(… − δ⁻_i)) ≥ ŵ_{ν,j}(y) on the
    cell, ĝ_ν = E_{ŵ_ν(y₀)}[g] (Cov ⪯ E‖g − ĝ‖² I for any fixed ĝ).
 
-The cell's bound of a term is the larger of the two. Barrier kinds (SPEC §C): sound = the
+The cell's bound of a term is the larger of the two. Barrier kinds (method.md §3): sound = the
 largest of the four terms' lower bounds (joint, x, r, t), joint = the joint term's, paper =
 C_paper − Σ_ν log S♯_ν (the sum of the per-ν bounds, or the second-order bound of the sum,
 whichever is larger); b = H − γ. Upper values are b♯ at the cells' centres that lie in Y,
@@ -88,7 +88,7 @@ _POLISH_MAX = 6
 # ============================================================================ result
 @dataclass(frozen=True)
 class Certificate:
-    """A guaranteed lower bound of b♯ over a ball Y = B(center, radius) (SPEC §I).
+    """A guaranteed lower bound of b♯ over a ball Y = B(center, radius) (method.md §6.1).
 
     Attributes
     ----------
@@ -607,10 +607,11 @@ def certify_ball(
     prune: float | None = None,
     target: float | None = None,
 ) -> Certificate:
-    """Guaranteed lower bound L ≤ m(Y) = min_{y ∈ Y} b♯(y) over Y = B(center, radius) (SPEC §I).
+    """Guaranteed lower bound L ≤ m(Y) = min_{y ∈ Y} b♯(y) over Y = B(center, radius)
+    (method.md §6.1).
 
-    Branch and bound over boxes covering Y with the cell bounds of the module docstring (SPEC
-    §I's per-particle bound and a second-order one, the larger); n = 2 and 3.
+    Branch and bound over boxes covering Y with the cell bounds of the module docstring (method.md
+    §6.1's per-particle bound and a second-order one, the larger); n = 2 and 3.
 
     Parameters
     ----------
@@ -767,7 +768,7 @@ def certify(
     prune: float | None = None,
     target: float | None = None,
 ) -> Certificate:
-    """The certificate of one step (SPEC §A, §I): :func:`certify_ball` on the noise ball
+    """The certificate of one step (method.md §1, §6.1): :func:`certify_ball` on the noise ball
     B(x + Δt u, e), e = d̄Δt + κ_n(δ1) (Lemma 1): y ∈ that ball with probability ≥ 1 − δ1, so
     b(z♯) ≥ lower_bound with probability ≥ 1 − δ1 (before resampling: Δ_r is not included).
 

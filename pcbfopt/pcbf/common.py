@@ -1,5 +1,5 @@
 """What every certificate module shares: the modes, the terms of the sound bound, and the
-validation of (scenario, belief, prediction, points) done before any work (SPEC §A, §D)."""
+validation of (scenario, belief, prediction, points) done before any work (method.md §1, §4)."""
 
 from __future__ import annotations
 
@@ -22,9 +22,9 @@ if TYPE_CHECKING:
 
 __all__ = ["MODES", "TERMS", "bound_kind"]
 
-#: Certificate modes (SPEC §D).
+#: Certificate modes (method.md §4).
 MODES = ("sound", "paper")
-#: Terms of the sound bound, in the order that breaks ties (SPEC §D, Δ_r).
+#: Terms of the sound bound, in the order that breaks ties (method.md §4.8, Δ_r).
 TERMS = ("joint", "x", "r", "t")
 _CH = {"x": 0, "r": 1, "t": 2, "joint": 3}  # rows of leakage.log_kernel_matrix
 _CHUNK_BYTES = 64 * 2**20
@@ -105,7 +105,7 @@ def _check_unit(name: str, v: object) -> float:
 
 
 def bound_kind(sc: Scenario, mode: str | None = None, bound: str | None = None) -> str:
-    """The lower-bound kind of the barrier b(z) = H_lower(z) − γ for a mode (SPEC §C).
+    """The lower-bound kind of the barrier b(z) = H_lower(z) − γ for a mode (method.md §3).
 
     ``bound`` if given; else the scenario's ``privacy.bound`` — except that when ``mode``
     overrides the scenario's mode and the scenario's bound is its mode's default, the new mode's

@@ -1,11 +1,12 @@
-"""The certificates' one pass over the particles (SPEC §D): :class:`CloudStats` at (z, pred, ȳ, y0).
+"""The certificates' one pass over the particles (method.md §4): :class:`CloudStats` at (z, pred, ȳ,
+y0).
 
 One fused pass (numba: :func:`pcbfopt._compiled.cloud.cloud_pass`, chunked, threaded from
 ``PARALLEL_MIN_N`` particles) or its numpy reference :func:`_stats_numpy` (same values, tested)
 gives what Lemma 1 and Lemma 2 need: log r_j's extremes at ȳ, the curvature norms m and dM, the
 sums S_ν at z and at z♯(y0), Σ w♯², and (``grad=True``) what the linearised step program needs
-at y0: the gradients of the four bound terms C_ν − log S_ν(z♯(y)) at y0 (SPEC §F), from the same
-pass. ``_use_numba`` selects the path (tests switch it).
+at y0: the gradients of the four bound terms C_ν − log S_ν(z♯(y)) at y0 (method.md §5), from the
+same pass. ``_use_numba`` selects the path (tests switch it).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ class CloudStats(NamedTuple):
     v_sharp: log w_j + ℓ_j(y0) per particle (the fused pass only), from which z♯'s weights are
     one exponential each; grad_terms (``grad=True`` only): (4, n), row ν = x, r, t, joint the
     gradient at y0 of the bound term C_ν − log S_ν(z♯(y)), Σ_j (ŵ^ν_j − w♯_j) M_j (y0 − a_j)
-    with ŵ^ν ∝ w♯ γ_ν (SPEC §F; :func:`pcbfopt.pcbf.sharp.barrier_sharp_gradient`).
+    with ŵ^ν ∝ w♯ γ_ν (method.md §5; :func:`pcbfopt.pcbf.sharp.barrier_sharp_gradient`).
     """
 
     lse_w: float
@@ -124,7 +125,7 @@ if _cheb._HAVE_NUMBA:  # pragma: no cover - compiled
 
 
 def _log_kernel_coefs(ob) -> tuple[float, float, float]:
-    """−1/(4σ_ν²), ν = x, r, t: log γ_ν = coefficient × squared distance (SPEC §C)."""
+    """−1/(4σ_ν²), ν = x, r, t: log γ_ν = coefficient × squared distance (method.md §3)."""
     return (
         -1.0 / (4.0 * ob.sigma_x**2),
         -1.0 / (4.0 * ob.sigma_r**2),

@@ -1,10 +1,10 @@
-"""Lemma 1: the barrier's drop over the observation ball, Δ_b (SPEC §D, eqs. rsp_bound, lip).
+"""Lemma 1: the barrier's drop over the observation ball, Δ_b (method.md §4.7, eqs. rsp_bound, lip).
 
 The cloud (paper: the x̂_j of z; sound: the likelihood centres a_j), the log-ratios log r_j(y)
 and ψ = B(z, ȳ), the increment bound (paper: L s, L = ‖Δ⁻¹‖ D; sound: g(s) = k s + dM s²/2),
 κ_n(δ1) (Laurent–Massart), the controls u_p, u_t, u_b(μ), e = d̄Δt + κ_n, and Δ_b itself
-(paper: μA1 + (1−μ)B1 as printed, SPEC §E2; sound: c_B(ψ + g((1−μ)D_q + e))). Every quantity
-is evaluated pointwise at (belief, prediction) (SPEC §E6).
+(paper: μA1 + (1−μ)B1 as printed, method.md §11.2; sound: c_B(ψ + g((1−μ)D_q + e))). Every quantity
+is evaluated pointwise at (belief, prediction) (method.md §11.6).
 """
 
 from __future__ import annotations
@@ -150,7 +150,7 @@ def spectral_norms(M: np.ndarray) -> np.ndarray:
 
 
 def curvature_bounds(M: np.ndarray, support: np.ndarray | None = None) -> tuple[float, float]:
-    """m = max_j ‖M_j‖ and dM = 2 max_j ‖M_j − M_1‖ over w_j > 0 (SPEC §D, mode sound).
+    """m = max_j ‖M_j‖ and dM = 2 max_j ‖M_j − M_1‖ over w_j > 0 (method.md §4.4, mode sound).
 
     M_1 is the first particle with w > 0; dM = 0 when all M_j are equal.
     """
@@ -170,7 +170,8 @@ def L_paper(Delta: np.ndarray, D: float) -> float:
 
 
 def increment_bound(s, k: float, dM: float):
-    """g(s) = k s + dM s²/2 ≥ |log r_j(y) − log r_j(ȳ)| for ‖y − ȳ‖ ≤ s (SPEC §D, mode sound).
+    """g(s) = k s + dM s²/2 ≥ |log r_j(y) − log r_j(ȳ)| for ‖y − ȳ‖ ≤ s (method.md §4.4,
+    mode sound).
 
     With k = m D + dM ρ_c it bounds the increment of every log r_j: ‖∇ log r_j(ȳ + v)‖ ≤
     Σ_i w♯_i ‖∇ℓ_j − ∇ℓ_i‖ ≤ dM(‖v‖ + ρ_c) + m D. With dM = 0 and k = L it is the paper's L s.
@@ -199,7 +200,7 @@ def increment_bound_inverse(v: float, k: float, dM: float) -> float | None:
 
 
 class Increment(NamedTuple):
-    """The increment bound G(s) = k s + dM s²/2 and its inverse (SPEC §D).
+    """The increment bound G(s) = k s + dM s²/2 and its inverse (method.md §4.7).
 
     Mode paper: k = L = ‖Δ⁻¹‖ D, dM = 0 (G(s) = L s); mode sound: g with k = m D + dM ρ_c.
     """
@@ -244,8 +245,8 @@ def u_t(xq: np.ndarray, x: np.ndarray, dt: float) -> np.ndarray:
 
 
 def u_b(mu: float, up: np.ndarray, ut: np.ndarray) -> np.ndarray:
-    """u_b(μ) = μ u_p + (1 − μ) u_t; x_k + Δt u_b = μ ȳ + (1 − μ) x_q (SPEC §D; the printed
-    u_b lacks the 1/Δt, SPEC §E2)."""
+    """u_b(μ) = μ u_p + (1 − μ) u_t; x_k + Δt u_b = μ ȳ + (1 − μ) x_q (method.md §4.7; the printed
+    u_b lacks the 1/Δt, method.md §11.2)."""
     return mu * np.asarray(up) + (1.0 - mu) * np.asarray(ut)
 
 
@@ -282,7 +283,7 @@ def Delta_b(mu: float, psi: float, G: Increment, e: float, Dq: float, cB: int, m
     """Δ_b(μ) at u_b(μ) (Lemma 1).
 
     Mode paper, **as printed**: μ A1 + (1 − μ) B1 — it drops (1 − μ) A1 and fails its
-    probability claim where x_q passes through ȳ with small μ (SPEC §E2). Mode sound:
+    probability claim where x_q passes through ȳ with small μ (method.md §11.2). Mode sound:
     c_B (ψ + g((1 − μ) D_q + e)), since ‖p − ȳ‖ = (1 − μ) D_q at u_b(μ).
     """
     if mode == "paper":

@@ -1,9 +1,9 @@
-"""Lemma 2: the resampling's drop Δ_r (SPEC §D), and its extension to systematic resampling.
+"""Lemma 2: the resampling's drop Δ_r (method.md §4.8), and its extension to systematic resampling.
 
 Paper: Δ_r = Σ_ν log((A_ν + N0(E_π[Ȳ_ν] + ε)) / (N S_ν(z♯))), ε = sqrt(log(3/δ2) / (2 N0)).
 Sound: the active term f of the sound bound only, with the Hoeffding radius of N' terms in
 [0, 1/N0]. Systematic resampling without jitter: the copies' sum bounded with probability 1
-(:func:`systematic_log_A_max`). E_π[γ_ν] in closed form (erf; the shell averages of SPEC §D).
+(:func:`systematic_log_A_max`). E_π[γ_ν] in closed form (erf; the shell averages of method.md §4.9).
 Δ_r is computed at z♯(y0) and is conditional on y0.
 """
 
@@ -90,7 +90,7 @@ def _E_gamma_x(n: int, R: float, a: float, c: float) -> float:
 
 
 def E_pi_gamma(nu: str, sc: Scenario) -> float:
-    """E_π[γ_ν] for fresh particles θ ~ π, deterministic (Lemma 2; SPEC §D).
+    """E_π[γ_ν] for fresh particles θ ~ π, deterministic (Lemma 2; method.md §4.8).
 
     ν = r, t: uniform on [lo, hi], E = σ√π [erf((hi − ν*)/(2σ)) − erf((lo − ν*)/(2σ))]/(hi − lo).
     ν = x: uniform in R𝔹, c = 4σ_x², a = ‖x*‖: E = ∫_0^R n s^{n−1}/Rⁿ A(s) ds with the shell

@@ -1,5 +1,5 @@
-"""The sampled certificate of one step (SPEC §I "sampled"): draws of the observer's whole step
-and the a-posteriori check :func:`verify_step`.
+"""The sampled certificate of one step (method.md §6.4 "sampled"): draws of the observer's whole
+step and the a-posteriori check :func:`verify_step`.
 
 The event of one step is E = {b(z_{k+1}) ≥ level}, z_{k+1} the observer's *whole* step — the
 Bayesian update z♯(y) and then its resampling with its real scheme (paper or systematic, with
@@ -10,8 +10,8 @@ the step is verified iff p_lo ≥ 1 − δ_f. It holds for any u (not only the s
 the stated law of d, and for the observer as configured in the scenario.
 
 level = α b(z) (budget ``"alpha"``) or b(z) − β (budget ``"beta"``), b the scenario's bound kind.
-The scenario constraints of SPEC §I step 1 (:func:`sampled_rows`) linearise b♯ at K draws made at
-a point (u_nom, or a failed u*); the solve with bounded re-solves is
+The scenario constraints of method.md §6.4 step 1 (:func:`sampled_rows`) linearise b♯ at K draws
+made at a point (u_nom, or a failed u*); the solve with bounded re-solves is
 :func:`pcbfopt.program.sampled.solve_sampled` (a program needs the builder, which is above this
 layer).
 
@@ -71,7 +71,7 @@ __all__ = [
     "verify_step",
 ]
 
-#: Laws of the disturbance d of one draw (SPEC §I): uniform in the ball d̄𝔹, the first-order
+#: Laws of the disturbance d of one draw (method.md §6.4): uniform in the ball d̄𝔹, the first-order
 #: worst case −d̄ ∇b♯/‖∇b♯‖, or none (d = 0).
 DISTURBANCES = ("uniform", "worst", "none")
 _SEED_HI = 2**63 - 1
@@ -79,7 +79,7 @@ _SEED_HI = 2**63 - 1
 
 # ============================================================================ statistics
 def clopper_pearson_lower(k: int, n: int, confidence: float) -> float:
-    """One-sided Clopper–Pearson lower bound p_lo on a binomial proportion (SPEC §I step 2).
+    """One-sided Clopper–Pearson lower bound p_lo on a binomial proportion (method.md §6.4 step 2).
 
     p_lo = Beta⁻¹(1 − confidence; k, n − k + 1), 0 when k = 0: the p at which
     P[Bin(n, p) ≥ k] = 1 − confidence, so P[p_lo ≤ p] ≥ confidence for every p (exact, not
@@ -133,7 +133,7 @@ class StepDraws:
 
 @dataclass(frozen=True)
 class Verification:
-    """The a-posteriori check of one step's u (SPEC §I step 2, ``Verification``).
+    """The a-posteriori check of one step's u (method.md §6.4 step 2, ``Verification``).
 
     verified : p_lo ≥ 1 − δ_f.
     p_hat, p_lo : c/M and the one-sided Clopper–Pearson lower bound at ``confidence``.
@@ -171,7 +171,7 @@ class Verification:
 
 # ============================================================================ validation
 def _privacy_option(sc: Scenario, name: str, default):
-    """``sc.privacy.<name>`` where the scenario has that option, else the SPEC §I default."""
+    """``sc.privacy.<name>`` where the scenario has that option, else the method.md §6.4 default."""
     v = getattr(sc.privacy, name, None)
     return default if v is None else v
 
@@ -205,8 +205,8 @@ def _check_step(z, pred, sc, x, t, u) -> tuple[np.ndarray, float, np.ndarray]:
 
 
 def sampled_level(z: Belief, sc: Scenario, kind: str | None = None) -> float:
-    """level = α b(z) (``budget="alpha"``) or b(z) − β (``budget="beta"``) (SPEC §I), from the
-    scenario's ``[privacy]`` options; b the barrier of ``kind`` (default the scenario's)."""
+    """level = α b(z) (``budget="alpha"``) or b(z) − β (``budget="beta"``) (method.md §6.4), from
+    the scenario's ``[privacy]`` options; b the barrier of ``kind`` (default the scenario's)."""
     pv = sc.privacy
     b = barrier(z, sc, bound_kind(sc, None, kind))
     if pv.budget == "beta":
@@ -242,7 +242,7 @@ def draw_generator(seed: int) -> np.random.Generator:
 
 def _sharp_and_neff(z: Belief, pred: Prediction, Y: np.ndarray, sc: Scenario, kind: str):
     """b♯(y_i) (as :func:`~pcbfopt.pcbf.sharp.barrier_sharp`) and q_i = (1 + 1e-9)/Σ_j w♯_j²
-    (N_eff(z♯(y_i)) = ⌊q_i⌋, SPEC §B) from one evaluation of the likelihoods per chunk."""
+    (N_eff(z♯(y_i)) = ⌊q_i⌋, method.md §2) from one evaluation of the likelihoods per chunk."""
     L4 = log_kernel_matrix(z.x, z.r, z.t, sc)
     bs = np.empty(Y.shape[0])
     q = np.empty(Y.shape[0])
@@ -257,7 +257,7 @@ def _sharp_and_neff(z: Belief, pred: Prediction, Y: np.ndarray, sc: Scenario, ki
 
 class _Cloud:
     """What every draw of one call shares: the kernels of the particles, the observer's
-    scheme and its constants (SPEC §B, §C)."""
+    scheme and its constants (method.md §2, §3)."""
 
     def __init__(self, z: Belief, pred: Prediction, sc: Scenario, kind: str, engine: str):
         ob, d = sc.observer, sc.domain
@@ -350,7 +350,7 @@ class _Cloud:
         return logS
 
     def barrier(self, logS: np.ndarray) -> np.ndarray:
-        """b = the bound of the call's kind from log S (K, 4), minus γ (SPEC §C)."""
+        """b = the bound of the call's kind from log S (K, 4), minus γ (method.md §3)."""
         bd = bounds_from_log_S({c: logS[:, i] for i, c in enumerate(CHANNELS)}, self.n,
                                self.sc.observer.sigma_x)  # fmt: skip
         return np.asarray(bd[self.kind], dtype=np.float64) - self.sc.privacy.gamma
@@ -529,7 +529,8 @@ def draw_steps(
     kind: str | None = None,
     engine: str | None = None,
 ) -> StepDraws:
-    """K independent draws of the observer's whole step after y = x + Δt(u + d) + ξ (SPEC §I).
+    """K independent draws of the observer's whole step after y = x + Δt(u + d) + ξ
+    (method.md §6.4).
 
     ξ_i ~ N(0, Δ); d_i from ``disturbance``: ``"uniform"`` in the ball d̄𝔹, ``"worst"``
     d_i = −d̄ ∇b♯(y⁰_i)/‖∇b♯(y⁰_i)‖ at the drawn y⁰_i = x + Δt u + ξ_i (0 where the gradient is
@@ -604,7 +605,7 @@ def sampled_rows(
     kind: str | None = None,
     engine: str | None = None,
 ) -> tuple[np.ndarray, np.ndarray, StepDraws]:
-    """The scenario constraints of SPEC §I step 1 as rows ``G u ≤ h`` (G (K, n), h (K,)).
+    """The scenario constraints of method.md §6.4 step 1 as rows ``G u ≤ h`` (G (K, n), h (K,)).
 
     K draws ω_i at u_nom (common random numbers: the same ω_i for every u), r_i the resampling
     loss b♯(y_i) − b(z'_i) of draw i, and the constraint linear in u
@@ -645,7 +646,8 @@ def verify_step(
     disturbance: str | None = None,
     kind: str | None = None,
 ) -> Verification:
-    """The a-posteriori check of any control u for one step (SPEC §A ``po.verify_step``, §I 2).
+    """The a-posteriori check of any control u for one step (method.md §1.4 ``po.verify_step``,
+    §6.4 step 2).
 
     M fresh draws of the observer's whole step at u (:func:`draw_steps`), c = #{b(z'_i) ≥ level},
     p̂ = c/M, p_lo = the one-sided Clopper–Pearson lower bound at ``confidence``
@@ -680,7 +682,7 @@ def verdict(
     margins: tuple[float, ...] = (0.0,),
     t0: float | None = None,
 ) -> Verification:
-    """The :class:`Verification` of fresh ``draws`` at ``level`` (SPEC §I step 2): c =
+    """The :class:`Verification` of fresh ``draws`` at ``level`` (method.md §6.4 step 2): c =
     #{b(z'_i) ≥ level}, p_lo = :func:`clopper_pearson_lower` (c, M, ``confidence``), verified iff
     p_lo ≥ 1 − δ_f. ``margins`` the margin of every round so far (the last is ``margin``);
     ``t0`` the ``time.perf_counter()`` the seconds count from (default: now)."""

@@ -1,7 +1,7 @@
-"""b♯(y) = b(z♯(y)) and its exact gradient through the weight update (SPEC §F, "linearised").
+"""b♯(y) = b(z♯(y)) and its exact gradient through the weight update (method.md §5, "linearised").
 
 z♯(y) is the observer's update after observation y; the weights are w♯_j ∝ w_j e^{ℓ_j(y)}
-(SPEC §B), so log S♯_ν(y) = LSE_j(log w_j + ℓ_j(y) + log k_{ν,j}) − LSE_j(log w_j + ℓ_j(y)).
+(method.md §2), so log S♯_ν(y) = LSE_j(log w_j + ℓ_j(y) + log k_{ν,j}) − LSE_j(log w_j + ℓ_j(y)).
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ def _softmax_rows(A: np.ndarray) -> np.ndarray:
 def barrier_sharp_gradient(
     z: Belief, pred: Prediction, y: np.ndarray, sc: Scenario, kind: str | None = None
 ):
-    """Exact gradient ∇_y b♯(y) of b♯(y) = b(z♯(y)) through the weight update (SPEC §F).
+    """Exact gradient ∇_y b♯(y) of b♯(y) = b(z♯(y)) through the weight update (method.md §5).
 
     d/dy log S_f(z♯(y)) = Σ_j (ŵ^f_j − w♯_j) ∇ℓ_j(y), ∇ℓ_j(y) = −M_j (y − a_j), ŵ^f ∝ w♯ f, so
     a term C_f − log S_f has gradient Σ_j (ŵ^f_j − w♯_j) M_j (y − a_j). The sound bound's

@@ -1,17 +1,17 @@
-"""Certificates of one control step: Lemma 1, Lemma 2, Theorem 2, Remark 3 and §6 (SPEC §D).
+"""Certificates of one control step: Lemma 1, Lemma 2, Theorem 2, Remark 3 and §6 (method.md §4).
 
 Every quantity is evaluated **pointwise** at the current belief z and the observer's prediction
 (``pcbfopt.observer.filter.predict``), before the observation y is known. The paper takes sup's
 over the
 whole information-state space 𝒵; those are infinite (ψ and L grow without limit with the cloud's
-spread, SPEC §E6), so a pointwise value is the only finite reading. Each function states its
+spread, method.md §11.6), so a pointwise value is the only finite reading. Each function states its
 equation and its mode:
 
 ``mode="paper"``
     the formulas as printed: the cloud is the x̂_j of z, r_j from N(y; x̂_j, Δ) (the fixed-x̂
     reading under which the paper's gradient formula is exact), L = ‖Δ⁻¹‖ D, c_B = 3,
     Δ_b = μA1 + (1−μ)B1, Lemma 2 with ε = sqrt(log(3/δ2) / (2N0)). Reproduction only: the
-    printed Δ_b fails its own probability claim (SPEC §E2).
+    printed Δ_b fails its own probability claim (method.md §11.2).
 ``mode="sound"`` (default)
     corrected and provably valid: the cloud is the likelihood centres a_j of the prediction, r_j
     from the prediction's exact quadratic ℓ_j, the increment bound g(s) = k s + dM s²/2, c_B = 1
@@ -29,7 +29,7 @@ importable and not disabled by ``PCBFOPT_NO_NUMBA=1``; the numpy reference path 
 values, tested) after the Chebyshev-centre passes; the update z♯(y0) is formed only when
 resampling may trigger. With ``sharp`` (by default when the scenario's step program is the
 linearised one or maximises privacy) the same pass also gives b♯(y0) and ∇b♯(y0), which the
-step program needs (SPEC §F): the builder then makes no pass of its own over the particles.
+step program needs (method.md §5): the builder then makes no pass of its own over the particles.
 """
 from __future__ import annotations
 
@@ -82,9 +82,9 @@ __all__ = ["REASONS", "certificates", "Certificates"]
 
 
 
-#: Certificate modes (SPEC §D).
+#: Certificate modes (method.md §4).
 MODES = ("sound", "paper")
-#: Terms of the sound bound, in the order that breaks ties (SPEC §D, Δ_r).
+#: Terms of the sound bound, in the order that breaks ties (method.md §4.8, Δ_r).
 REASONS = (
     "envelope",
     "privacy_radius",
@@ -101,12 +101,12 @@ REASONS = (
 
 @dataclass(frozen=True, slots=True)
 class Certificates:
-    """What :func:`certificates` returns: every certificate of one step (SPEC §D, §G).
+    """What :func:`certificates` returns: every certificate of one step (method.md §4, §10.4).
 
     Attribute access (``c.Delta_r``, ``c.chebyshev_center``); :meth:`to_dict` gives the keys of
-    ``pcbfopt step --json`` in that order (the JSON of SPEC §G minus the solver's keys). ``None``
-    means "does not apply, or not finite"; vectors are lists. The fields, in SPEC §G's order, are
-    documented in :func:`certificates`.
+    ``pcbfopt step --json`` in that order (the JSON of method.md §10.4 minus the solver's keys).
+    ``None`` means "does not apply, or not finite"; vectors are lists. The fields, in method.md
+    §10.4's order, are documented in :func:`certificates`.
     """
 
     H_lower: float | None
@@ -162,7 +162,8 @@ class Certificates:
     grad_b_sharp: list[float] | None = None
 
     def to_dict(self) -> dict:
-        """The fields as a dict with SPEC §G's keys (lists copied: the dict is the caller's)."""
+        """The fields as a dict with method.md §10.4's keys (lists copied:
+        the dict is the caller's)."""
         return {f: (list(v) if isinstance(v := getattr(self, f), list) else v)
                 for f in self.__slots__}
 
@@ -194,7 +195,8 @@ def certificates(
     bound: str | None = None,
     sharp: bool | None = None,
 ) -> Certificates:
-    """All certificates of one step at (z, pred), agent at x = x_k, time t = t_k (SPEC §D, §G).
+    """All certificates of one step at (z, pred), agent at x = x_k, time t = t_k (method.md §4,
+    §10.4).
 
     Parameters
     ----------
@@ -213,12 +215,13 @@ def certificates(
         the same pass over the particles: the values of :func:`pcbfopt.pcbf.sharp.barrier_sharp`
         and :func:`~pcbfopt.pcbf.sharp.barrier_sharp_gradient` at y0 for this bound kind
         (tested equal). None (default): when the scenario's step program needs them
-        (``privacy.privacy = "linearised"`` or ``privacy.objective = "privacy"``, SPEC §F).
+        (``privacy.privacy = "linearised"`` or ``privacy.objective = "privacy"``, method.md §5).
 
     Returns
     -------
     Certificates
-        A frozen dataclass; ``.to_dict()`` gives the keys of SPEC §G minus the solver's: H_lower,
+        A frozen dataclass; ``.to_dict()`` gives the keys of method.md §10.4 minus the solver's:
+        H_lower,
         b, log_S_x, log_S_r, log_S_t,
         log_S_joint, chebyshev_center, chebyshev_radius, psi, L (paper: ‖Δ⁻¹‖D; sound: k),
         kappa, A1, B1, Delta_b, Delta_r, Delta_tot, alpha, alpha_thm2, delta_f, mu_max,
@@ -333,7 +336,7 @@ def certificates(
     Dtot = None if Dr is None else Delta_tot(Db, Dr)
     b_sh, g_sh = _sharp_at_y0(st, bounds_sharp, kind, pv.gamma) if sharp else (None, None)
 
-    # ---------------------------------------------------------------- Remark 3, §6, §F
+    # ------------------------------------------------------ Remark 3, §6, method.md §5
     mmax = mu_max(rho1, dbar, dt, Dq)
     env_r = rho1 - dbar * dt
     budget = (1.0 - pv.alpha) * b if pv.budget == "alpha" else beta
@@ -421,7 +424,7 @@ def _sharp_at_y0(
     st: fused.CloudStats, bd: dict, kind: str, gamma: float
 ) -> tuple[float, list[float]]:
     """b♯(y0) and ∇b♯(y0) for the bound ``kind`` from the bounds ``bd`` of the pass's
-    log S_ν(z♯(y0)) and the gradients of its four terms (SPEC §F;
+    log S_ν(z♯(y0)) and the gradients of its four terms (method.md §5;
     :func:`pcbfopt.pcbf.sharp.barrier_sharp_gradient`'s rule: the sound bound's gradient is
     its active term's, ties in TERMS order; the paper kind sums the three marginal terms)."""
     g = st.grad_terms.tolist()  # (4, n) in Python floats: n-vectors, no numpy calls

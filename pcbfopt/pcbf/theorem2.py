@@ -1,4 +1,4 @@
-"""Theorem 2, the horizon, Remark 3 and §6 (SPEC §D): Δ_tot = Δ_b + Δ_r,
+"""Theorem 2, the horizon, Remark 3 and §6 (method.md §4.10): Δ_tot = Δ_b + Δ_r,
 δ_f = 1 − (1−δ1)(1−δ2), α = 1 − Δ_tot/β, the per-step guarantee over a horizon, μ_max, the
 privacy radius ρ_priv and the μ-interval."""
 
@@ -49,9 +49,9 @@ def per_step_delta(epsilon: float, H: int) -> float:
 
 
 def horizon_guarantee(b0: float, Delta_tots, delta_f: float) -> tuple[float, float]:
-    """What holds over a horizon (SPEC §D): b(z_H) ≥ b(z_0) − Σ_k Δ_tot,k with probability
+    """What holds over a horizon (method.md §4.10): b(z_H) ≥ b(z_0) − Σ_k Δ_tot,k with probability
     ≥ (1 − δ_f)^H (per-step additive bounds chained; Theorem 2 itself cannot be iterated,
-    SPEC §E6). Returns (the lower bound on b(z_H), the probability)."""
+    method.md §11.6). Returns (the lower bound on b(z_H), the probability)."""
     D = np.asarray(Delta_tots, dtype=np.float64).ravel()
     if not np.all(np.isfinite(D)):
         raise ParameterError(
@@ -74,7 +74,7 @@ def mu_max(rho_next: float, dbar: float, dt: float, Dq: float) -> float:
 def privacy_radius(
     budget: float, Delta_r: float | None, psi: float, G: Increment, e: float, cB: int
 ) -> float | None:
-    """ρ_priv = G⁻¹((budget − Δ_r)/c_B − ψ) − e (SPEC §F): the ball ‖p − ȳ‖ ≤ ρ_priv is where
+    """ρ_priv = G⁻¹((budget − Δ_r)/c_B − ψ) − e (method.md §5): the ball ‖p − ȳ‖ ≤ ρ_priv is where
     Δ_b(p) + Δ_r ≤ budget. Negative when negative, +inf possible, None when undefined (the
     argument of G⁻¹ is negative, or Δ_r is None). Both modes (the mode's G, ψ, c_B)."""
     if Delta_r is None or budget is None:

@@ -1,4 +1,4 @@
-"""privacy "tight": the certified ball of SPEC §F with the computed drop (SPEC §I).
+"""privacy "tight": the certified ball of method.md §5 with the computed drop (method.md §6.3).
 
 ρ_tight = the largest ρ ≥ 0 with L(B(c, ρ + e)) − Δ_r ≥ level, e = d̄Δt + κ_n(δ1) (Lemma 1),
 L the guaranteed lower bound of :func:`pcbfopt.pcbf.certify.certify_ball`, level = α b(z)
@@ -6,9 +6,9 @@ L the guaranteed lower bound of :func:`pcbfopt.pcbf.certify.certify_ball`, level
 y ∈ B(p(u), e) ⊆ B(c, ρ_tight + e) with probability ≥ 1 − δ1, so b(z♯) ≥ L ≥ level + Δ_r, and
 b(z') ≥ b(z♯) − Δ_r with probability ≥ 1 − δ2 (Lemma 2): b(z') ≥ level with probability
 ≥ 1 − δ_f. Rigorous wherever Δ_r is certified (paper resampling; systematic without jitter).
-Δ_r is, by default, the worst case over the ball (:func:`delta_r_over_ball`, SPEC §I: the
+Δ_r is, by default, the worst case over the ball (:func:`delta_r_over_ball`, method.md §6.3: the
 statement is then unconditional); ``delta_r="y0"`` takes the Certificates' Δ_r at z♯(y0)
-(SPEC §D), a statement conditional on y0.
+(method.md §4.8), a statement conditional on y0.
 
 Bisection: m(B(c, ρ + e)) = min of b♯ over the ball is non-increasing in ρ and the worst Δ_r
 over it non-decreasing, so the set of ρ with m − max Δ_r ≥ level is an interval [0, ρ*]. Each
@@ -70,7 +70,7 @@ _SEG = np.linspace(0.0, 1.0, 33)[1:]
 
 @dataclass(frozen=True)
 class TightBall:
-    """The tight privacy ball ‖p(u) − centre‖ ≤ radius (SPEC §I privacy "tight").
+    """The tight privacy ball ‖p(u) − centre‖ ≤ radius (method.md §6.3 privacy "tight").
 
     Attributes
     ----------
@@ -84,7 +84,7 @@ class TightBall:
     level : the level b(z') must keep (α b(z) or b(z) − β).
     e : d̄Δt + κ_n(δ1).
     Delta_r : the Δ_r used (None: uncertified).
-    conditional_on_y0 : False when Δ_r is the worst case over the ball (SPEC §I).
+    conditional_on_y0 : False when Δ_r is the worst case over the ball (method.md §6.3).
     lower_bound : L(B(c, radius + e)), the certificate's lower bound at the radius returned.
     certificate : that certificate (None when no radius qualifies).
     evaluations : certify_ball calls.
@@ -169,7 +169,7 @@ def tight_ball(
     delta_r: str = "ball",
 ) -> TightBall:
     """ρ_tight = the largest ρ ∈ [0, rho_max] with L(B(centre, ρ + e)) − Δ_r ≥ level, by
-    bisection (SPEC §I privacy "tight"; the module docstring proves the bracket).
+    bisection (method.md §6.3 privacy "tight"; the module docstring proves the bracket).
 
     Parameters
     ----------
@@ -186,10 +186,10 @@ def tight_ball(
     kind : the barrier's bound kind (default: the Certificates' ``bound``, else the scenario's).
     tol : stop when ρ_hi − ρ_lo ≤ tol (default 1e-3 (e + rho_max)), > 0.
     cert_tol, max_cells : each certify_ball's gap tolerance (nats) and cell budget.
-    delta_r : "ball" (default, SPEC §I unconditional): at each ρ, Δ_r = the worst case over
+    delta_r : "ball" (default, method.md §6.2 unconditional): at each ρ, Δ_r = the worst case over
         B(c, ρ + e) (:func:`delta_r_over_ball`; it is non-decreasing in ρ, so L − Δ_r stays
         non-increasing and the bisection's argument holds), ``conditional_on_y0`` False; "y0":
-        the Certificates' Δ_r at z♯(y0) (SPEC §D, conditional on y0: the real y may trigger a
+        the Certificates' Δ_r at z♯(y0) (method.md §4.8, conditional on y0: the real y may trigger a
         resampling y0 did not — tests/test_tight.py shows the boundary event failing then).
 
     Returns
@@ -390,7 +390,7 @@ def tight_ball(
 # ============================================================================ Δ_r over a ball
 @dataclass(frozen=True)
 class DeltaRBall:
-    """The worst Δ_r(y) over a ball Y (SPEC §I: the unconditional Δ_r).
+    """The worst Δ_r(y) over a ball Y (method.md §6.2: the unconditional Δ_r).
 
     Attributes
     ----------
@@ -641,7 +641,7 @@ def delta_r_over_ball(
     max_cells: int = 2_000,
     target: float | None = None,
 ) -> DeltaRBall:
-    """D ≥ max_{y ∈ B(centre, radius)} Δ_r(y): the unconditional Δ_r of SPEC §I.
+    """D ≥ max_{y ∈ B(centre, radius)} Δ_r(y): the unconditional Δ_r of method.md §6.3.
 
     Δ_r(y) is Lemma 2 at z♯(y) as :func:`pcbfopt.pcbf.lemma2.Delta_r` computes it (0 when
     N_eff(z♯(y)) > N0; the paper scheme's copies, or the systematic scheme's count bounds).

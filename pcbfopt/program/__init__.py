@@ -1,4 +1,4 @@
-"""The step program (SPEC §F): one convex program type, its polytope form, its Solution.
+"""The step program (method.md §5): one convex program type, its polytope form, its Solution.
 
 Modules: :mod:`~pcbfopt.program.cone` (``Program``, ``SOC``: cone form, checks, ``.npz``),
 :mod:`~pcbfopt.program.polytope` (inscribed polytopes of balls), :mod:`~pcbfopt.program.solution`

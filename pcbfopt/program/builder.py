@@ -1,4 +1,4 @@
-"""The step program of one control step (paper §5–§6, SPEC §F) and its one-call solve.
+"""The step program of one control step (paper §5–§6, method.md §5) and its one-call solve.
 
 One control step at agent position x_k, time t_k, belief z and prediction ``pred`` becomes one
 convex program in cone form (:class:`~pcbfopt.program.cone.Program`), built here from the
@@ -17,16 +17,16 @@ privacy ``"certified"``
     (Lemma 1's proof, mode paper or sound), budget = (1 − α) b(z) (``budget="alpha"``) or β
     (``budget="beta"``, §6; Theorem 2 needs b(z) ≥ β, which
     :func:`pcbfopt.analysis.feasibility.analyse`
-    checks). Conditional on y0 through Δ_r (SPEC §D).
-privacy ``"tight"`` (SPEC §I)
+    checks). Conditional on y0 through Δ_r (method.md §4).
+privacy ``"tight"`` (method.md §6)
     the ball ‖p(u) − c‖ ≤ ρ_tight of :func:`pcbfopt.pcbf.tight.tight_ball`: c = ȳ
     (``centre="chebyshev"``) or the point of the envelope ball B(x_q, ϱ − d̄Δt) nearest
     p(u_nom) (``"nominal"``); ρ_tight the largest ρ ≤ ‖c − x_q‖ + (ϱ − d̄Δt) with
     L(B(c, ρ + e)) − Δ_r ≥ level, level = α b(z) (``budget="alpha"``) or b(z) − β
     (``"beta"``). The same second-order cone as the certified ball, so every backend solves it.
     Empty (radius None: no ρ ≥ 0 qualifies, Δ_r uncertified, or a level < 0) → ``infeasible``
-    before solving, with the TightBall's reason. Conditional on y0 through Δ_r (SPEC §D).
-privacy ``"sampled"`` (SPEC §I)
+    before solving, with the TightBall's reason. Conditional on y0 through Δ_r (method.md §4).
+privacy ``"sampled"`` (method.md §6)
     K linear rows from draws of the observer's whole step (set by
     :func:`pcbfopt.program.sampled.solve_sampled`, which also verifies the answer); no Δ_r.
 privacy ``"linearised"``
@@ -45,7 +45,7 @@ input box
     |u_i| ≤ u_max when ``u_max`` is given (variable bounds).
 
 Balls are second-order cones in u-space: ‖u − u_p‖ ≤ ρ_priv/Δt and ‖u − u_t‖ ≤ (ϱ − d̄Δt)/Δt;
-QP-only backends receive the inscribed polytope from the registry (SPEC §F).
+QP-only backends receive the inscribed polytope from the registry (method.md §5).
 
 Empty constraints. When ρ_priv is undefined (the argument of G⁻¹ is negative, or Δ_r has no
 certificate) the privacy ball is built with radius −1 (an empty ball); a negative ρ_priv or a
@@ -91,7 +91,7 @@ __all__ = [
     "StepSolver",
 ]
 
-#: ε of the ``"privacy"`` objective (SPEC §F).
+#: ε of the ``"privacy"`` objective (method.md §5).
 EPS_PRIVACY = 1e-3
 
 #: Keyword overrides of the scenario's ``[privacy]`` options accepted by the builder.
@@ -188,11 +188,11 @@ class StepData:
     bsharp0: float | None = None
     grad: np.ndarray | None = None
     lin_margin: float = 0.0
-    #: privacy "sampled": the scenario constraints G u ≤ h of SPEC §I step 1, (G (K, n), h (K,))
-    #: from :func:`pcbfopt.pcbf.sampled.sampled_rows` (set by
+    #: privacy "sampled": the scenario constraints G u ≤ h of method.md §6.4 step 1, (G (K, n), h
+    #: (K,)) from :func:`pcbfopt.pcbf.sampled.sampled_rows` (set by
     #: :func:`pcbfopt.program.sampled.solve_sampled`); Δ_r is not used (the draws resample).
     rows: tuple[np.ndarray, np.ndarray] | None = None
-    #: privacy "tight" (SPEC §I): the centre's kind and the ball (None in the other modes)
+    #: privacy "tight" (method.md §6): the centre's kind and the ball (None in the other modes)
     centre_kind: str = "chebyshev"
     tight: TightBall | None = None
     #: (z, pred, sc) of the step, for recomputing the tight ball at other levels
@@ -221,13 +221,14 @@ class StepData:
         return self.lin_rhs() + self.lin_margin - self.bsharp0 + float(self.grad @ self.y0)
 
     def tight_level(self) -> float:
-        """The level of privacy "tight"/"sampled" (SPEC §I): α b(z) or b(z) − β by the budget."""
+        """The level of privacy "tight"/"sampled" (method.md §6):
+        α b(z) or b(z) − β by the budget."""
         if self.budget_kind == "alpha":
             return self.alpha * self.b
         return self.b - float(self.beta)
 
     def tight_centre(self, env_r: float | None = None) -> np.ndarray:
-        """The tight ball's centre (SPEC §I): ȳ (``"chebyshev"``), or the point of the envelope
+        """The tight ball's centre (method.md §6): ȳ (``"chebyshev"``), or the point of the envelope
         ball B(x_q, env_r) nearest p(u_nom) (``"nominal"``; env_r < 0 is taken as 0)."""
         if self.centre_kind == "chebyshev":
             return self.ybar
@@ -319,7 +320,7 @@ def step_data(
     certs: Certificates | None = None,
     **overrides: Any,
 ) -> StepData:
-    """The data of one step program (SPEC §F), from the certificates and the options.
+    """The data of one step program (method.md §5), from the certificates and the options.
 
     Parameters
     ----------
@@ -441,7 +442,8 @@ def step_data(
 
 
 def _levels(d: StepData, *, beta: float | None, rho_next: float, budget_kind: str) -> StepData:
-    """Fill the level-dependent fields of ``d`` (Remark 3, §6, §F) for β, ϱ(t_{k+1}), budget."""
+    """Fill the level-dependent fields of ``d`` (Remark 3, §6, method.md §5) for β, ϱ(t_{k+1}),
+    budget."""
     env_r = rho_next - d.dbar * d.dt
     mmax = mu_max(rho_next, d.dbar, d.dt, d.Dq)
     budget = (1.0 - d.alpha) * d.b if budget_kind == "alpha" else beta
@@ -470,7 +472,7 @@ def _no_ball(centre: np.ndarray, level: float, d: StepData, reason: str) -> Tigh
 
 
 def _tight(d: StepData, old: TightBall | None) -> TightBall:
-    """The tight ball of ``d``'s levels (SPEC §I), by :func:`~pcbfopt.pcbf.tight.tight_ball`.
+    """The tight ball of ``d``'s levels (method.md §6), by :func:`~pcbfopt.pcbf.tight.tight_ball`.
 
     rho_max = ‖c − x_q‖ + max(env_r, 0): beyond it the ball holds the whole envelope ball.
     ``old`` (the ball at the previous levels) is reused when only rho_max changed (same level,
@@ -534,7 +536,7 @@ def _const(key: tuple) -> np.ndarray:
 
 
 def step_objective(d: StepData, nv: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(P, q)`` of the step objective over ``nv`` variables (SPEC §F).
+    """``(P, q)`` of the step objective over ``nv`` variables (method.md §5).
 
     ``"track"``: P = I, q = −u_nom; ``"privacy"``: P = ε I, q = −Δt ∇b♯(y0) − ε u_nom.
     ``P`` is the read-only array shared by every program of this shape.
@@ -555,7 +557,7 @@ def step_objective(d: StepData, nv: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def linearised_row(d: StepData, nv: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(G (1, nv), h (1,))`` of the linearised privacy constraint ``G u ≤ h`` (SPEC §F).
+    """``(G (1, nv), h (1,))`` of the linearised privacy constraint ``G u ≤ h`` (method.md §5).
 
     b♯(y0) + ∇b♯(y0)ᵀ(x_k + Δt u − y0) − margin ≥ α b(z) + Δ_r; needs ``d.Delta_r``.
     """
@@ -588,7 +590,7 @@ def step_balls(d: StepData) -> list[tuple[np.ndarray, float]]:
 
 
 def program_from_data(d: StepData) -> Program:
-    """The cone-form step program of SPEC §F from :class:`StepData` (small dense arrays).
+    """The cone-form step program of method.md §5 from :class:`StepData` (small dense arrays).
 
     Built with :meth:`Program._trusted` (its shapes are right by construction) when every
     number is finite; otherwise through the validating constructor, which raises
@@ -683,7 +685,7 @@ def build_step(
     certs: Certificates | None = None,
     **overrides: Any,
 ) -> Program:
-    """The step program of one control step (SPEC §F, paper §5–§6) as a cone-form Program.
+    """The step program of one control step (method.md §5, paper §5–§6) as a cone-form Program.
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""pcbfopt's own arithmetic on a backend's answer (SPEC §F): the stacked dual vector and the
+"""pcbfopt's own arithmetic on a backend's answer (method.md §5.6): the stacked dual vector and the
 three optimality figures — primal residual, dual residual, duality gap — of
 :meth:`pcbfopt.program.cone.Program._figures`. :func:`_figures_np` is the numpy reference of
 the compiled :func:`pcbfopt._compiled.kkt.figures` (tests/test_verdicts.py checks both).

@@ -1,4 +1,4 @@
-"""The one convex program type of pcbfopt, in cone form (SPEC §F).
+"""The one convex program type of pcbfopt, in cone form (method.md §5.4).
 
 .. math::
 
@@ -628,7 +628,8 @@ class Program:
         return res, worst / (big * self.rhs_scale())
 
     def _figures(self, x: np.ndarray, y: dict | None) -> tuple:
-        """The three optimality figures at ``(x, y)`` and their scales (SPEC §F, the verdict of
+        """The three optimality figures at ``(x, y)`` and their scales (method.md §5.6,
+        the verdict of
         :meth:`Solution.from_backend`): ``(residual, objective, dual residual, dual scale, gap,
         gap scale)``; see :func:`pcbfopt._compiled.kkt.figures` for the definitions. One numba call
         (numpy without numba); the dual four are nan when ``y`` is None or malformed, all but
@@ -727,7 +728,7 @@ class Program:
 
     # ------------------------------------------------------------------ conversions
     def to_polytope(self, facets: int = 32) -> Program:
-        """This program with every ball replaced by its inscribed polytope (SPEC §F).
+        """This program with every ball replaced by its inscribed polytope (method.md §5.4).
 
         Each cone must be a ball (``c = 0``) of dimension 1..3: dimension 1 becomes an exact
         interval, 2 a regular ``facets``-gon, 3 the hull of ``facets`` Fibonacci points. The

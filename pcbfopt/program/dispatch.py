@@ -1,4 +1,5 @@
-"""One :class:`~pcbfopt.program.builder.StepData` to one Solution: :func:`solve_data` (SPEC §F).
+"""One :class:`~pcbfopt.program.builder.StepData` to one Solution: :func:`solve_data`
+(method.md §5).
 
 The builder's program (:func:`~pcbfopt.program.builder.program_from_data`) handed to a backend of
 :mod:`pcbfopt.solvers`, or the StepData itself to a

@@ -1,4 +1,5 @@
-"""Dual recovery: multipliers for a primal point when a backend returns none usable (SPEC §F).
+"""Dual recovery: multipliers for a primal point when a backend returns none usable
+(method.md §5.6).
 
 :meth:`pcbfopt.program.solution.Solution.from_backend` calls :func:`recover` when the backend's
 duals

@@ -1,7 +1,7 @@
-"""The per-step fast path of the step program (SPEC §F): constant matrices built once.
+"""The per-step fast path of the step program (method.md §5.7): constant matrices built once.
 
 At every control step the step program has the same structure: with p(u) = x_k + Δt u, a ball
-‖p(u) − c‖ ≤ ρ is ‖u − (c − x_k)/Δt‖ ≤ ρ/Δt in u-space, whose inscribed polytope (SPEC §F) is
+‖p(u) − c‖ ≤ ρ is ‖u − (c − x_k)/Δt‖ ≤ ρ/Δt in u-space, whose inscribed polytope (method.md §5.7) is
 ``A u ≤ (ρ/Δt) b + A (c − x_k)/Δt`` with the unit polytope ``(A, b)`` of
 :func:`~pcbfopt.program.polytope.unit_ball_polytope` — the constraint *matrix* is the same at every
 step (it depends only on n and the facet count), only the right-hand side changes (one small
@@ -20,7 +20,7 @@ and calls the backend's native API directly:
 - any other backend, and the ``interpolation`` family: the normal path
   (:func:`~pcbfopt.program.solve.solve_data` with a :class:`pcbfopt.solvers.Solver`).
 
-Privacy "tight" (SPEC §I) is a ball like the certified one (centre (c − x_k)/Δt, radius
+Privacy "tight" (method.md §6) is a ball like the certified one (centre (c − x_k)/Δt, radius
 ρ_tight/Δt), so it takes the same native paths; privacy "sampled" is refused with a
 :class:`~pcbfopt.errors.ParameterError` (its K rows change at every round of
 :func:`~pcbfopt.program.sampled.solve_sampled`, which solves them on the normal path).
@@ -28,7 +28,7 @@ Privacy "tight" (SPEC §I) is a ball like the certified one (centre (c − x_k)/
 Every formula comes from :mod:`pcbfopt.program.builder` (:func:`step_objective`,
 :func:`linearised_row`, :func:`step_balls`, :meth:`StepData.empty_reason`) and the result is
 made by :meth:`Solution.from_backend` on the same program the normal path solves (one way to
-build a Solution), so the rules of SPEC §F hold unchanged: ``optimal`` only when pcbfopt's
+build a Solution), so the rules of method.md §5.6 hold unchanged: ``optimal`` only when pcbfopt's
 primal residual, dual residual and duality gap pass (:mod:`pcbfopt.program.solution`), otherwise
 ``inaccurate``; ``infeasible`` gives ``u = None``; an empty constraint (ρ_priv undefined or
 < 0, ϱ(t_{k+1}) < d̄Δt, Δ_r uncertified) is ``infeasible`` without a backend call, with the
@@ -248,7 +248,7 @@ class StepQP(StepSolver):
 
     # ------------------------------------------------------------------ solving
     def solve(self, d: StepData) -> Solution:
-        """Solve the step program of ``d`` (SPEC §F); the same Solution as the normal path.
+        """Solve the step program of ``d`` (method.md §5.7); the same Solution as the normal path.
 
         The normal path is :func:`~pcbfopt.program.solve.solve_data` with
         ``Solver(backend, facets=..., verify=...)``; see the module docstring for what differs

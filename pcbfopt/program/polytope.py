@@ -1,4 +1,4 @@
-"""Inscribed polytopes of the unit ball (SPEC §F): how a ball reaches a QP-only backend.
+"""Inscribed polytopes of the unit ball (method.md §5.4): how a ball reaches a QP-only backend.
 
 A ball ``‖S x − center‖ ≤ radius`` (a second-order cone with ``c = 0``) is replaced by the
 polytope ``A (S x − center) ≤ radius · b``, where ``{v : A v ≤ b}`` is *inscribed* in the unit

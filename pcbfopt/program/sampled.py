@@ -1,10 +1,10 @@
-"""The sampled step program with its a-posteriori check and bounded re-solves (SPEC §I
+"""The sampled step program with its a-posteriori check and bounded re-solves (method.md §6.4
 "sampled", steps 1–3): :func:`solve_sampled`.
 
 Round r = 1..R: K fresh draws at u_nom give the scenario constraints of
-:func:`pcbfopt.pcbf.sampled.sampled_rows` (linear in u), added to the step program of §F (the
-envelope, family and input box; no Δ_r: the draws include the resampling); the configured backend
-solves it; M fresh draws at the solution u* give the check of
+:func:`pcbfopt.pcbf.sampled.sampled_rows` (linear in u), added to the step program of method.md §5
+(the envelope, family and input box; no Δ_r: the draws include the resampling); the configured
+backend solves it; M fresh draws at the solution u* give the check of
 :func:`pcbfopt.pcbf.sampled.verify_step` at confidence 1 − ε/R. Verified: done. Not verified:
 round r + 1 re-solves — with the tracking objective after raising the margin (u* stays near
 u_nom, where the rows are accurate, and the shortfall is statistical); with the privacy
@@ -54,7 +54,7 @@ __all__ = ["raised_margin", "solve_sampled"]
 
 
 def raised_margin(margin: float, b_next: np.ndarray, level: float, delta_f: float) -> float:
-    """The margin of the next round after a failed check (SPEC §I step 3).
+    """The margin of the next round after a failed check (method.md §6.4 step 3).
 
     With s_i = level − b(z'_i) the shortfalls of the M check draws, the next margin is
     margin + max(Q_{1 − δ_f/2}(s), the median of the positive s_i): the shift that would leave
@@ -91,7 +91,7 @@ def solve_sampled(
     options: dict | None = None,
     **settings: Any,
 ) -> tuple[Solution, Verification]:
-    """Solve the sampled step program and verify its answer (SPEC §I "sampled", steps 1–3).
+    """Solve the sampled step program and verify its answer (method.md §6.4 "sampled", steps 1–3).
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""The one result type of every backend (SPEC §F): ``Status`` and ``Solution``.
+"""The one result type of every backend (method.md §5.6): ``Status`` and ``Solution``.
 
 pcbfopt does not trust a solver's own verdict of optimality. :meth:`Solution.from_backend`
 applies the rules once, for every backend, on three figures pcbfopt computes itself

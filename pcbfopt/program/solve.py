@@ -1,4 +1,4 @@
-"""Solve one step program in one call: :func:`solve_step` (SPEC §A, §F, §I).
+"""Solve one step program in one call: :func:`solve_step` (method.md §1, §5, §6).
 
 ``solve_step`` = :func:`~pcbfopt.program.builder.step_data` (certificates → StepData) →
 :func:`~pcbfopt.program.builder.program_from_data` (the cone-form Program) → a backend of
@@ -53,7 +53,7 @@ def solve_step(
     rng: np.random.Generator | None = None,
     **settings: Any,
 ) -> Solution:
-    """Build and solve one step program (SPEC §F, §I) in one call.
+    """Build and solve one step program (method.md §5, §6) in one call.
 
     Parameters
     ----------
