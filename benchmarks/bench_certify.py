@@ -18,7 +18,7 @@ of ``--repeat``; prints the two times, their ratio, and the cells and lower boun
 (they must agree).
 
     python benchmarks/bench_certify.py [--N 1000 10000] [--n 2 3] [--times 1 3 5 7 9]
-        [--alpha 0.5] [--out benchmarks/certify_results.csv] [--against HEAD~1 --repeat 5]
+        [--alpha 0.5] [--out benchmarks/results/certify_results.csv] [--against HEAD~1 --repeat 5]
 """
 
 from __future__ import annotations

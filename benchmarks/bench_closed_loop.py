@@ -1,6 +1,7 @@
 """Closed-loop benchmark of the verified mode (method.md §6.4 privacy "sampled").
 
-Two parts, each resumable and written into ``--work`` (default ``/tmp/pcbfopt-closed-loop``):
+Two parts, each resumable and written into ``--work`` (default ``pcbfopt-out/closed-loop``, under
+the working directory; not committed):
 
 ``study``: the demo's agents (compliant, track, privacy = objective privacy on the linearised
 constraint, verified = objective privacy on privacy "sampled") for ``--seeds`` seeds against
@@ -19,8 +20,8 @@ e.g. ::
         --draws 2000 --out W/mc_3d
 
 ``report``: reads ``W/study/runs.jsonl`` and ``W/mc_*/closed_loop_sampled.json|.csv`` and
-writes ``benchmarks/closed_loop_report.md`` and ``benchmarks/closed_loop_results.csv`` (one row
-per study run).
+writes ``benchmarks/results/closed_loop_report.md`` and
+``benchmarks/results/closed_loop_results.csv`` (one row per study run).
 
     python benchmarks/bench_closed_loop.py study [--seeds 20] [--observers robust]
     python benchmarks/bench_closed_loop.py report [--mc W/mc_2d W/mc_3d]
@@ -165,7 +166,7 @@ def _f(v, fmt=".3g") -> str:
 
 
 def report(work: Path, mc_dirs: list[Path], out_md: Path, out_csv: Path) -> str:
-    from machine import describe_machine
+    from pcbfopt.bench.machine import describe_machine
 
     lines = ["# Closed loop: the verified mode (privacy \"sampled\") — claims and study",
              "", describe_machine("clarabel"), ""]
@@ -248,7 +249,7 @@ def report(work: Path, mc_dirs: list[Path], out_md: Path, out_csv: Path) -> str:
         _write_csv(runs, out_csv)
         lines += [f"Per-run rows: `{out_csv.name}`.", ""]
     lines += _reading(mc_dirs, st)
-    lines += ["## Reproduce", "", "```bash", "W=/tmp/pcbfopt-closed-loop",
+    lines += ["## Reproduce", "", "```bash", "W=pcbfopt-out/closed-loop",
               "pcbfopt mc --check sampled --objective privacy --horizon 0.1 --draws 2000 "
               "--pool 20 --jobs 1 --out $W/mc_2d",
               "pcbfopt mc --check sampled --dim 3 --objective privacy --horizon 0.1 --draws 2000 "
@@ -311,9 +312,8 @@ def _reading(mc_dirs: list[Path], st) -> list[str]:
             "steps it certifies from the others instead of certifying an event that always "
             "holds.")
     out += [
-        f"- Report generated at commit {_git_head()}. The machine's 2 cores were shared with "
-        "other jobs during the runs (load average 6–11), so the seconds per run are loaded "
-        "wall times, for comparing the agents with each other only.",
+        f"- Report generated at commit {_git_head()}. The seconds per run are wall times, for "
+        "comparing the agents with each other only.",
         "- 1-step episodes (the primary rows) start from the pool's tracking states; the "
         "10-step episodes also visit the verified agent's own states (the pooled row there, "
         "approximate, see `run_closed_loop_mc`).",
@@ -378,13 +378,13 @@ def _write_csv(runs: list[dict], path: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("part", choices=["study", "report"])
-    ap.add_argument("--work", type=Path, default=Path("/tmp/pcbfopt-closed-loop"))
+    ap.add_argument("--work", type=Path, default=Path("pcbfopt-out/closed-loop"))
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--observers", nargs="+", default=["robust"])
     ap.add_argument("--kl-samples", type=int, default=10000)
     ap.add_argument("--mc", type=Path, nargs="*", default=None,
                     help="mc output folders (default WORK/mc_2d WORK/mc_3d)")
-    ap.add_argument("--out", type=Path, default=HERE)
+    ap.add_argument("--out", type=Path, default=HERE / "results")
     a = ap.parse_args()
     a.work.mkdir(parents=True, exist_ok=True)
     if a.part == "study":

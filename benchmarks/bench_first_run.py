@@ -4,9 +4,8 @@ Each repeat runs ``pcbfopt demo --quiet`` twice in fresh processes with the same
 ``NUMBA_CACHE_DIR``: the first run (what a fresh ``pip install ".[all]"`` sees) runs on the
 numpy paths while a background process compiles the kernels; once that has finished, the
 second run loads them from that cache. Wall time is the
-subprocess's, interpreter start and imports included. Writes ``first_run_report.md`` next to
-this script (or ``--out``) with the machine description and the load average before each run:
-the machine is shared, so the absolute numbers move with what else runs on it.
+subprocess's, interpreter start and imports included. Writes ``first_run_report.md`` into
+``benchmarks/results/`` (or ``--out``) with the machine description.
 
     python benchmarks/bench_first_run.py [--repeats 1] [--seeds 3] [--out DIR]
 """
@@ -23,7 +22,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import describe_machine  # noqa: E402
+from pcbfopt.bench.machine import describe_machine  # noqa: E402
 
 
 def _demo(cache: str, out: str, seeds: int) -> float:
@@ -65,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--seeds", type=int, default=3, help="the demo's --seeds (default 3)")
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parent))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     args = ap.parse_args(argv)
     rows = []
     for i in range(args.repeats):
@@ -91,15 +90,13 @@ def main(argv: list[str] | None = None) -> int:
         "then again with the cache it left (the first run runs the numpy paths and compiles the "
         "kernels in a nice-19 background process; the warm run starts once that has finished, "
         "the column between gives how long it went on after the first run). Wall time of the "
-        "subprocess. The machine is "
-        "shared with other work: the 1-minute load average before each run is given (2 cores: "
-        "a load above 2 means the runs waited for a core).",
+        "subprocess.",
         "",
         "| repeat | first run [s] | background compile after it [s] | warm run [s] "
-        "| first / warm | load (first, warm) |",
-        "|---:|---:|---:|---:|---:|---|",
-        *[f"| {i} | {c:.1f} | {b:.0f} | {w:.1f} | {c / w:.2f}× | {lc:.1f}, {lw:.1f} |"
-          for i, c, b, w, lc, lw in rows],
+        "| first / warm |",
+        "|---:|---:|---:|---:|---:|",
+        *[f"| {i} | {c:.1f} | {b:.0f} | {w:.1f} | {c / w:.2f}× |"
+          for i, c, b, w, _lc, _lw in rows],
         "",
         f"Measured {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} with "
         "`python benchmarks/bench_first_run.py`.",

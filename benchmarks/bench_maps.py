@@ -14,7 +14,7 @@ cached kernels; the cold first call in a fresh process is reported on its own):
 - the same map for the other analytic configurations (mode paper, interpolation family,
   linearised privacy), and with ``out=`` (per-block ``.npz`` files written as they finish).
 
-Run: ``python benchmarks/bench_maps.py [--repeats 7] [--out benchmarks/maps_report.md]``.
+Run: ``python benchmarks/bench_maps.py [--repeats 7] [--out benchmarks/results/maps_report.md]``.
 """
 
 from __future__ import annotations
@@ -30,9 +30,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import describe_machine  # noqa: E402
-
 from pcbfopt.analysis.maps import feasibility_map  # noqa: E402
+from pcbfopt.bench.machine import describe_machine  # noqa: E402
 from pcbfopt.observer.belief import Belief  # noqa: E402
 from pcbfopt.observer.filter import predict, step  # noqa: E402
 from pcbfopt.pcbf.step import certificates  # noqa: E402
@@ -84,7 +83,8 @@ print(time.perf_counter() - t0)
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--out", default=str(Path(__file__).with_name("maps_report.md")))
+    ap.add_argument("--out",
+                    default=str(Path(__file__).resolve().parent / "results" / "maps_report.md"))
     args = ap.parse_args()
 
     sc, z, pred, x, t = make_step()

@@ -47,8 +47,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import describe_machine  # noqa: E402
-
+from pcbfopt.bench.machine import describe_machine  # noqa: E402
 from pcbfopt.scenario import Scenario  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -546,9 +545,8 @@ def _verdict(sysr: list, rob: list, tim: list) -> list[str]:
         if (10_000, "sampled") in by:
             out += [f"- time per step at N = 10⁴: paper {by[(10_000, 'paper')]:.3f} s, sound "
                     f"{by[(10_000, 'sound')]:.3f} s, tight {by[(10_000, 'tight')]:.3f} s, "
-                    f"sampled {by[(10_000, 'sampled')]:.3f} s (measured under load 6–10 on "
-                    "2 cores; the issue's 100 ms for one sampled step is the sampled "
-                    "helper's target, measured on its own benchmark)."]
+                    f"sampled {by[(10_000, 'sampled')]:.3f} s (one sampled step's own timing is "
+                    "benchmarks/bench_sampled.py's)."]
     out += ["- the oracle fractions here are far above method.md §6's 92 / 72 / 46 % (measured "
             "along a tracking run): the privacy agent keeps b♯ high, and the systematic "
             "observer without jitter collapses to one distinct particle within ~1 s on most "
@@ -591,7 +589,7 @@ def main(argv=None) -> int:
                     choices=["systematic", "robust", "time", "map"])
     ap.add_argument("--quick", action="store_true", help="1 seed, every 20th robust step")
     ap.add_argument("--report", action="store_true", help="only rewrite the report")
-    ap.add_argument("--out", default=str(HERE))
+    ap.add_argument("--out", default=str(HERE / "results"))
     ap.add_argument("--note", help="a line for the report's header (e.g. how long it took)")
     a = ap.parse_args(argv)
     out = Path(a.out)

@@ -4,7 +4,7 @@ Every figure is a median over repeats, reported as a ratio to one numpy copy of 
 arrays (x, r, t, x̂, P, log w) timed in the same run — the memory-bandwidth floor of this
 machine. All operations of a cell are timed in turn within each repeat (interleaved), so that
 the noise of this shared machine falls on the copy and the operations alike. Writes
-``benchmarks/observer_report.md`` and ``benchmarks/observer_results.csv``.
+``benchmarks/results/observer_report.md`` and ``benchmarks/results/observer_results.csv``.
 
 Run: ``python benchmarks/bench_observer.py [--quick]``.
 """
@@ -21,10 +21,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from machine import describe_machine  # noqa: E402
-
 import pcbfopt as po  # noqa: E402
 from pcbfopt._compiled import observer as _kernels  # noqa: E402
+from pcbfopt.bench.machine import describe_machine  # noqa: E402
 from pcbfopt.observer.filter import predict, resample, update  # noqa: E402
 from pcbfopt.pcbf.chebyshev import chebyshev_center  # noqa: E402
 from pcbfopt.pcbf.step import certificates  # noqa: E402
@@ -252,7 +251,7 @@ def report(rows: list[dict], quick: bool) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=str(HERE))
+    ap.add_argument("--out", default=str(HERE / "results"))
     args = ap.parse_args(argv)
     global ALLOC_NOTE
     ALLOC_NOTE = steady_allocator()

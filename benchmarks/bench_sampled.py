@@ -37,7 +37,7 @@ from pcbfopt.program.builder import scenario_settings, step_data
 from pcbfopt.program.dispatch import solve_data
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import describe_machine  # noqa: E402
+from pcbfopt.bench.machine import describe_machine  # noqa: E402
 
 OBSERVERS = {"robust": robust_observer, "paper": paper_observer}
 COLUMNS = ["observer", "N", "N0", "K", "M", "engine", "rows_s", "solve_s", "check_s", "total_s",

@@ -13,9 +13,9 @@ gradient, the certificates of the issue) and the builder's own ``barrier_sharp``
 no b♯ at its y0). *After*: ``certificates()`` with the scenario's default ``sharp`` (the same pass
 also gives b♯(y0) and ∇b♯(y0)), which the builder reads.
 
-Every column of an N is timed in turn within each repeat (a slow spell of this shared machine
-hits all of them), medians over repeats, ratios paired per repeat. Writes
-``benchmarks/step_report.md``, ``benchmarks/step_results.csv`` and ``benchmarks/step_results.png``.
+Every column of an N is timed in turn within each repeat (a slow spell of the machine hits all
+of them), medians over repeats, ratios paired per repeat. Writes ``step_report.md``,
+``step_results.csv`` and ``step_results.png`` into ``benchmarks/results/``.
 
 Run: ``python benchmarks/bench_step.py [--quick]``.
 """
@@ -33,9 +33,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_observer import belief_after_some_steps, steady_allocator  # noqa: E402
-from machine import describe_machine  # noqa: E402
 
 import pcbfopt as po  # noqa: E402
+from pcbfopt.bench.machine import describe_machine  # noqa: E402
 from pcbfopt.observer.filter import predict, update  # noqa: E402
 from pcbfopt.pcbf import fused  # noqa: E402
 from pcbfopt.pcbf.sharp import barrier_sharp, barrier_sharp_gradient  # noqa: E402
@@ -223,9 +223,7 @@ def report(every: list[dict], quick: bool, alloc: str) -> str:
         "\"privacy\"), a belief after three observer steps; every column of an N timed in turn "
         "within each repeat (repeats: "
         + ", ".join(f"{r['repeats']} at {r['N']:.0e}" for r in rows)
-        + "), medians; ratios are medians of the per-repeat ratios. Other helpers shared the "
-        "two cores during the run (load 10–13): an operation is often descheduled for "
-        "~8 ms, which inflates the medians of the longer calls at small N most.",
+        + "), medians; ratios are medians of the per-repeat ratios.",
         "",
         "## solve_step from (z, pred) over certificates() alone",
         "",
@@ -306,7 +304,7 @@ def report(every: list[dict], quick: bool, alloc: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=str(HERE))
+    ap.add_argument("--out", default=str(HERE / "results"))
     args = ap.parse_args(argv)
     alloc = steady_allocator()
     rows = run(args.quick)

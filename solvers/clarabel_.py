@@ -23,7 +23,7 @@ of the interior-point answer's active set (active linear rows, active cones as
 ``½(‖v‖² − t²) = 0``, apex cones as equalities), kept only if they converge with correctly
 signed multipliers and no larger residual. Measured on 600 random step programs: largest
 ‖x − x_exact‖∞ 2.2e-6 → 1e-9, and the 1.5 % ``AlmostSolved`` answers become exact. Cost
-0–110 µs (see benchmarks/solvers_report.md); ``polish=False`` skips it.
+0–110 µs (see benchmarks/results/solvers_report.md); ``polish=False`` skips it.
 
 Why so tight: an interior point method's error in ``x`` along an active cone's boundary
 scales like the square root of the gap (the objective is flat to first order there). At

@@ -62,7 +62,7 @@ def _run_programs(args) -> None:
     run_benchmark(sets, res, backends=backends, levels=levels, starts=starts,
                   time_limit=args.time_limit, repeats=1 if args.quick else args.repeats,
                   progress=not args.no_progress,
-                  command="pcbfopt " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+                  command="pcbfopt " + " ".join(shlex.quote(_relative(a)) for a in sys.argv[1:]))
     print(f"wrote {write_report(res, programs=progs)}")
     for png in plot_programs(res):
         print(f"wrote {png}")
@@ -104,3 +104,15 @@ def run_bench_command(args) -> None:
 
             for png in plot_programs(_dirs(args)[1]):
                 print(f"wrote {png}")
+
+
+def _relative(arg: str) -> str:
+    """A command-line argument as a report records it: a path under the working directory
+    relative to it (a report names the command that regenerates it, not the machine's paths)."""
+    import os
+
+    if os.path.isabs(arg):
+        rel = os.path.relpath(arg)
+        if not rel.startswith(".."):
+            return rel
+    return arg

@@ -256,14 +256,13 @@ def render_markdown(rows: Sequence[dict], meta: dict | None = None,
               f"untimed one.", ""]
         for rr in meta.get("reruns", ()):
             L += [f"Rerun: the {rr.get('rows', '?')} rows of `{rr.get('backend', '?')}` at "
-                  f"commit {rr.get('commit', '?')}, {rr.get('started', '?')} UTC (load "
-                  f"{rr.get('load', '?')}): {rr.get('why', '')}", ""]
+                  f"commit {rr.get('commit', '?')}, {rr.get('started', '?')} UTC: "
+                  f"{rr.get('why', '')}", ""]
         mach = meta.get("machine", {})
         if mach:
             L += ["## Machine and versions", "",
                   f"- {mach.get('cpu', '?')}, {mach.get('cores', '?')} logical cores, "
-                  f"{mach.get('platform', '?')}; shared with other jobs (load at start "
-                  f"{mach.get('load', '?')})",
+                  f"{mach.get('platform', '?')}",
                   "- " + ", ".join(f"{k} {v}" for k, v in meta.get("versions", {}).items()), ""]
     L += ["## What is measured", "",
           f"{len(rows)} rows: {len({(r['set'], r['problem']) for r in rows})} programs in "

@@ -52,6 +52,7 @@ from typing import Any
 
 import numpy as np
 
+from pcbfopt.bench.machine import machine
 from pcbfopt.bench.problems import ProblemEntry, ProblemSet, program_kind
 from pcbfopt.errors import ParameterError
 from pcbfopt.program.cone import Program
@@ -451,36 +452,6 @@ def evaluate(res: dict, ref: dict, ref_exact: dict | None, tol: float) -> dict:
 
 
 # ============================================================================ the run
-def machine() -> dict:
-    """The machine and every version that matters (python, numpy, scipy, numba, each backend)."""
-    import importlib.metadata as md
-    import platform
-
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
-        load = " ".join(f"{v:.1f}" for v in os.getloadavg())
-    except OSError:
-        load = "?"
-    versions = {"python": platform.python_version()}
-    for dist in ("numpy", "scipy", "numba", "pcbfopt", "clarabel", "proxsuite", "piqp", "daqp",
-                 "osqp", "casadi", "qpsolvers", "quadprog", "highspy", "scs", "cvxpy"):
-        try:
-            versions[dist] = md.version(dist)
-        except md.PackageNotFoundError:
-            pass
-    return {"machine": {"cpu": cpu, "cores": os.cpu_count(), "load": load,
-                        "platform": f"{platform.system()} {platform.release()}"},
-            "versions": versions}
-
-
 def _commit() -> str:
     import subprocess
 
@@ -508,7 +479,8 @@ def _write_meta(out: Path, sets: Sequence[ProblemSet], time_limit: float, repeat
         meta["finished"] = now
     else:
         meta.setdefault("started", now)
-        meta.update(machine())
+        meta.update(machine("clarabel", "proxsuite", "piqp", "daqp", "osqp", "casadi",
+                            "qpsolvers", "quadprog", "highspy", "scs", "cvxpy"))
         meta.update(time_limit=time_limit, repeats=repeats, commit=_commit())
         if command:
             meta["command"] = command

@@ -2,9 +2,10 @@
 
 These suites are scripts in a source checkout (``benchmarks/bench_*.py``); each writes a Markdown
 report naming the machine (``*_report.md``) and, where it has a table of ratios, a CSV
-(``*_results.csv``). ``run`` executes them in this interpreter, one after another (side by side
-ratios are measured inside each script, in one run); ``report`` prints the reports; ``plot``
-draws the ratio tables as PNG bar charts.
+(``*_results.csv``), into ``benchmarks/results/`` (:func:`results_folder`). ``run`` executes them
+in this interpreter, one after another (side by side ratios are measured inside each script, in
+one run); ``report`` prints the reports; ``plot`` draws the ratio tables as PNG bar charts.
+``benchmarks/run_all.py`` regenerates every report of ``benchmarks/results/``.
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ from pathlib import Path
 
 from pcbfopt.errors import ParameterError, PcbfError
 
-__all__ = ["SUITES", "benchmark_folder", "run_suites", "plot_results", "print_reports"]
+__all__ = ["SUITES", "benchmark_folder", "results_folder", "run_suites", "plot_results",
+           "print_reports"]
 
 SUITES: dict[str, tuple[str, list[str], list[str]]] = {
     # suite: (script, arguments, arguments with --quick)
@@ -37,13 +39,18 @@ def benchmark_folder(folder: str | Path) -> Path:
     return p
 
 
+def results_folder(folder: Path) -> Path:
+    """Where the suites' reports live: ``results/`` of the benchmarks folder (one place for every
+    benchmark's report)."""
+    return Path(folder) / "results"
+
+
 def run_suites(folder: Path, suites: list[str], quick: bool) -> None:
     """Run each suite's script with this Python; a failing script is an error."""
     for name in suites:
         script, args, quick_args = SUITES[name]
-        out = ["--out", str(folder / f"{name}_report.md")] if name != "observer" else []
-        if name == "observer":
-            out = ["--out", str(folder)]
+        res = results_folder(folder)
+        out = ["--out", str(res if name == "observer" else res / f"{name}_report.md")]
         cmd = [sys.executable, str(folder / script), *(quick_args if quick else args), *out]
         print("$ " + " ".join(cmd), flush=True)
         rc = subprocess.run(cmd, check=False).returncode
@@ -59,7 +66,7 @@ def plot_results(folder: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     written = []
-    for path in sorted(folder.glob("*_results.csv")):
+    for path in sorted(results_folder(folder).glob("*_results.csv")):
         with open(path, newline="") as f:
             rows = list(csv.DictReader(f))
         if not rows or "ratio_to_copy" not in rows[0]:
@@ -100,7 +107,7 @@ def plot_results(folder: Path) -> list[Path]:
 def print_reports(folder: Path, suites: list[str]) -> None:
     """Print each suite's Markdown report (an error when one is missing)."""
     for name in suites:
-        rep = folder / f"{name}_report.md"
+        rep = results_folder(folder) / f"{name}_report.md"
         if not rep.is_file():
             raise ParameterError(f"{rep} does not exist: run `pcbfopt bench run` first")
         print(rep.read_text())

@@ -20,7 +20,7 @@ each against the paper's observer (its resampling can freeze, method.md §2) and
 table (leakage, time to inference, goal reached, envelope kept, freezes, the fraction of
 feasible and of verified steps) and writes it with the
 per-run rows and the figures into ``out_dir``. :func:`run_study` is the same with ≥ 20 seeds,
-whose numbers are committed under ``results/``.
+whose numbers are committed under ``benchmarks/results/demo_20seeds/``.
 """
 
 from __future__ import annotations
@@ -562,9 +562,10 @@ def run_demo(
         "horizon": H,
         "first_run": bool(first),
     }
-    (out / "summary.json").write_text(
-        json.dumps({k: v for k, v in summary.items() if k != "table"}, indent=1, default=_json)
-    )
+    # the file names the figures next to it, not the folder it was written in
+    saved = {k: v for k, v in summary.items() if k not in ("table", "out_dir")}
+    saved["figures"] = [Path(f).name for f in figures]
+    (out / "summary.json").write_text(json.dumps(saved, indent=1, default=_json))
     if print_table:
         print(table)
         print(f"figures and tables in {out}/ ({wall:.0f} s)")
@@ -609,7 +610,7 @@ def _figures(results, out: Path, observers, agents, seed0: int) -> list[str]:
 
 
 def run_study(
-    out_dir: str | Path = "results/demo_20seeds",
+    out_dir: str | Path = "benchmarks/results/demo_20seeds",
     seeds: int = 20,
     progress: bool = True,
     **kw: Any,

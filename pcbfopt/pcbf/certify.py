@@ -401,7 +401,7 @@ def _sums_numpy(cl: _Cloud, c: dict) -> tuple:
 #: Batches below this many (cell, particle) pairs (~40 ms of sums on one core) run the
 #: kernel on the calling thread alone: a parallel launch waits for a second core, which on a
 #: loaded machine cost 2-18 ms per batch (N = 1e4, load 4-5: 180-320 ms a call with two
-#: threads against 30-70 ms with one, benchmarks/certify_report.md).
+#: threads against 30-70 ms with one, benchmarks/results/certify_report.md).
 _SERIAL_PAIRS = 1_000_000
 
 
