@@ -8,7 +8,7 @@
   observer watching the reference line, and the report names the failing condition;
 - b(z) < β with budget="beta" is its own failed check; reasons match certificates().
 
-Radii are set through β(s) = Δ_r + c_B(ψ + G(s + e)) written out from the SPEC (test_step).
+Radii are set through β(s) = Δ_r + c_B(ψ + G(s + e)) written out from method.md §5.2 (test_step).
 """
 
 from __future__ import annotations
@@ -146,7 +146,7 @@ def test_linearised_verdict_equals_brute_force(seed, n, mode, alpha, f2, margin)
 
 # --------------------------------------------------------------------------- interpolation
 def hand_mu_interval(c, beta, mu_max, mode, rho_beta, Dq):
-    """The §6 interval written out from the SPEC (closed, within [0, μ_max])."""
+    """The §6 interval written out from method.md §4.11 (closed, within [0, μ_max])."""
     hi = min(1.0, mu_max)
     if mode == "paper":
         rhs = beta - c.Delta_r - c.B1

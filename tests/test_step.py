@@ -9,7 +9,7 @@
   solve_step reports it without a backend call; bad input raises ParameterError.
 
 Radii are chosen through β: β(s) = Δ_r + c_B(ψ + G(s + e)) with G(s) = L s (paper) or
-k s + dM s²/2 (sound), written out here from the SPEC, so the privacy ball has radius s.
+k s + dM s²/2 (sound), written out here from method.md §4.4, so the privacy ball has radius s.
 """
 
 from __future__ import annotations
@@ -235,7 +235,7 @@ def test_certified_ball_boundary_keeps_lemma1_event(seed):
     direction /= np.linalg.norm(direction)
     p = ybar + s * direction  # on the boundary
     u = (p - x) / sc.dt
-    # Δ_b at p, from the SPEC: c_B(ψ + g(‖p − ȳ‖ + e)); equals β − Δ_r by construction
+    # Δ_b at p, from method.md §4.7: c_B(ψ + g(‖p − ȳ‖ + e)); equals β − Δ_r by construction
     Db = beta - c.Delta_r
     b0 = barrier(z, sc)
     draws = 2000
