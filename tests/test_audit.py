@@ -116,7 +116,7 @@ def test_theorem2_iteration_and_freezing(monkeypatch):
 
 def test_run_audit_table_and_selection():
     rows = audit.run_audit(draws=200, beliefs=10, only=["effective_mass", "u_b_scaling"])
-    assert [r.ref for r in rows] == ["§E5", "§E2"]
+    assert [r.ref for r in rows] == ["§11.5", "§11.2"]
     md = audit.to_markdown(rows)
     assert md.count("\n") == 4 and "**no**" in md
     with pytest.raises(ParameterError, match="only"):

@@ -44,7 +44,8 @@ __all__ = [
 
 @dataclass(frozen=True)
 class AuditRow:
-    """One audited claim: ``holds`` is True when the paper's statement is confirmed."""
+    """One audited claim: ``holds`` is True when the paper's statement is confirmed; ``ref`` is
+    its section of docs/method.md (§11 for the paper's errata)."""
 
     claim: str
     paper_says: str
@@ -65,7 +66,7 @@ class AuditRow:
 
 def to_markdown(rows: list[AuditRow]) -> str:
     """The audit as a markdown table (ref, claim, paper says, measured, holds?)."""
-    out = ["| ref | claim | the paper says | measured | holds? |", "|---|---|---|---|---|"]
+    out = ["| method.md | claim | the paper says | measured | holds? |", "|---|---|---|---|---|"]
     for r in rows:
         cells = [r.ref, r.claim, r.paper_says, r.measured, "yes" if r.holds else "**no**"]
         out.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
@@ -120,7 +121,7 @@ def theorem1_example(samples: int = 20000, seed: int = 0) -> AuditRow:
             f"joint {lb['joint']:.2f}, sound {lb['sound']:.2f}"
         ),
         holds=bool(lb["paper"] <= kl + 3 * se),
-        ref="§E1, Thm 1",
+        ref="§11.1, Thm 1",
         values={"exact_kl": kl, "se": se, **lb},
     )
 
@@ -159,7 +160,7 @@ def theorem1_random(
             f"(by up to {max(mx['paper'], 0):.2f} nats beyond 3 s.e.)"
         ),
         holds=cnt["paper"] == 0,
-        ref="§E1, Thm 1",
+        ref="§11.1, Thm 1",
         values={"exceed": cnt["paper"], "max_excess": mx["paper"], "beliefs": beliefs},
     )
     valid_row = AuditRow(
@@ -170,7 +171,7 @@ def theorem1_random(
             f"marginals {cnt['marg']}, sound {cnt['sound']}, H̄ {cnt['upper']}"
         ),
         holds=cnt["joint"] == cnt["marg"] == cnt["sound"] == cnt["upper"] == 0,
-        ref="§C",
+        ref="§3.3",
         values=cnt,
     )
     return [paper_row, valid_row]
@@ -208,7 +209,7 @@ def unit_dependence(scale: float = 100.0, samples: int = 20000, seed: int = 0) -
             f"sound bound {s1:.3f} → {s2:.3f}"
         ),
         holds=bool(abs(p2 - p1) < 1e-9),
-        ref="§E1",
+        ref="§11.1",
         values={"kl": (kl1, kl2), "paper": (p1, p2), "sound": (s1, s2)},
     )
 
@@ -233,7 +234,7 @@ def effective_mass() -> AuditRow:
         measured=f"N = {N}, w = (0.501, 0.499, ≈0, …): N_eff = {neff}, 1 − w_eff = {lhs:.3f} > "
         f"{rhs:.3f}",
         holds=bool(lhs <= rhs),
-        ref="§E5",
+        ref="§11.5",
         values={"N_eff": neff, "lhs": lhs, "rhs": rhs},
     )
 
@@ -321,7 +322,7 @@ def gradient_formula(seed: int = 0) -> list[AuditRow]:
             paper_says="exact (a direct computation)",
             measured=f"relative error against finite differences {e_fixed:.1g}",
             holds=e_fixed < 1e-5,
-            ref="§E3",
+            ref="§11.3",
             values={"rel_err": e_fixed},
         ),
         AuditRow(
@@ -329,7 +330,7 @@ def gradient_formula(seed: int = 0) -> list[AuditRow]:
             paper_says="(not stated; method.md §11.3: exact)",
             measured=f"relative error {e_innov:.1g} (equal P⁻_j)",
             holds=e_innov < 1e-5,
-            ref="§E3",
+            ref="§11.3",
             values={"rel_err": e_innov},
         ),
         AuditRow(
@@ -337,7 +338,7 @@ def gradient_formula(seed: int = 0) -> list[AuditRow]:
             paper_says="p(y | x̂_j) ~ N(x̂_j, Δ) 'by the weight update'",
             measured=f"relative error {e_post:.2g}",
             holds=e_post < 1e-5,
-            ref="§E3",
+            ref="§11.3",
             values={"rel_err": e_post},
         ),
         AuditRow(
@@ -348,7 +349,7 @@ def gradient_formula(seed: int = 0) -> list[AuditRow]:
                 f"{gnorm[2]:.3g} at ‖y − ȳ‖ ≈ 1, 10, 100 vs L = {L:.3g}"
             ),
             holds=bool(max(gnorm) <= L * (1 + 1e-6)),
-            ref="§E3",
+            ref="§11.3",
             values={"grad_norms": gnorm, "L": L},
         ),
     ]
@@ -385,7 +386,7 @@ def u_b_scaling() -> AuditRow:
             f"(max excess {worst_pr:.2f}); with 1/Δt the excess is {worst_ok:.1g} (never out)"
         ),
         holds=first_out is None,
-        ref="§E2",
+        ref="§11.2",
         values={"first_out": first_out, "excess": worst_pr},
     )
 
@@ -495,7 +496,7 @@ def lemma1(draws: int = 2000, seed: int = 0, mu: float = 0.0) -> list[AuditRow]:
                 f"P = {t_pr}"
             ),
             holds=h_pr,
-            ref="§E2, Lemma 1",
+            ref="§11.2, Lemma 1",
             values={"printed": printed, "successes": k_pr, "draws": draws},
         ),
         AuditRow(
@@ -503,7 +504,7 @@ def lemma1(draws: int = 2000, seed: int = 0, mu: float = 0.0) -> list[AuditRow]:
             paper_says="(what the proof shows)",
             measured=f"{where}: Δ_b = {proof:.3g}; P = {t_pf}",
             holds=h_pf,
-            ref="§E2, Lemma 1",
+            ref="§11.2, Lemma 1",
             values={"proof": proof, "successes": k_pf},
         ),
         AuditRow(
@@ -512,7 +513,7 @@ def lemma1(draws: int = 2000, seed: int = 0, mu: float = 0.0) -> list[AuditRow]:
             measured=f"Δ_b = {cs.Delta_b:.3g}; P = {t_s}; under the real consistent filter "
             f"(Δ_b = {cr.Delta_b:.3g}): P = {t_r}",
             holds=h_s and h_r,
-            ref="§D, Lemma 1",
+            ref="§4.7, Lemma 1",
             values={"sound": cs.Delta_b, "successes": (k_s, k_r)},
         ),
     ]
@@ -582,7 +583,7 @@ def lemma2(draws: int = 2000, seed: int = 0) -> list[AuditRow]:
                     f"the drop {q:.3g} (conservative by {dr.value - q:.3g} nats)"
                 ),
                 holds=ok,
-                ref="§E4, Lemma 2",
+                ref="§11.4, Lemma 2",
                 values={"Delta_r": dr.value, "quantile": q, "successes": k, "gamma": gam},
             )
         )
@@ -612,7 +613,7 @@ def sup_infinite(spacings: tuple[float, ...] = (0.1, 1.0, 10.0)) -> AuditRow:
         paper_says="A1 = sup_z 3ψ(z) + 3L(z)(d̄Δt + κ), B1 = sup_z 3L(z)‖x_q − ȳ‖, Δ_r = sup …",
         measured=txt + " — unbounded, so pcbfopt evaluates pointwise",
         holds=False,
-        ref="§E6",
+        ref="§11.6",
         values={"psi": [v[1] for v in vals]},
     )
 
@@ -656,7 +657,7 @@ def theorem2_iteration(seeds: int = 6, n_jobs: int | None = None) -> AuditRow:
             "b(z_H) ≥ b(z_0) − Σ Δ_tot,k w.p. ≥ (1−δ_f)^H (see `pcbfopt mc`)"
         ),
         holds=left == 0,
-        ref="§E6, Thm 2",
+        ref="§11.6, Thm 2",
         values={"inside": inside, "held": held, "left": left, "precondition": pre},
     )
 
@@ -692,7 +693,7 @@ def freezing(seeds: int = 6, controller: str = "track", n_jobs: int | None = Non
             f"{fr}/{seeds}, median goal error {ge_r:.2f}"
         ),
         holds=fp == 0,
-        ref="§B",
+        ref="§2.6",
         values={"froze_paper": fp, "froze_robust": fr, "goal_err": (ge_p, ge_r)},
     )
 
