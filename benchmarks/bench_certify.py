@@ -1,4 +1,5 @@
-"""Benchmark of po.certify and pcbf.tight.tight_ball (SPEC §I) on beliefs along a tracking run.
+"""Benchmark of po.certify and pcbf.tight.tight_ball
+(method.md §6.1) on beliefs along a tracking run.
 
 For N in 1e3, 1e4, 1e5 and n = 2, 3: run the consistent filter under the tracking controller,
 keep the beliefs at a few times, and at each
@@ -17,7 +18,7 @@ of ``--repeat``; prints the two times, their ratio, and the cells and lower boun
 (they must agree).
 
     python benchmarks/bench_certify.py [--N 1000 10000] [--n 2 3] [--times 1 3 5 7 9]
-        [--alpha 0.5] [--out benchmarks/certify_results.csv] [--against HEAD~1 --repeat 5]
+        [--alpha 0.5] [--out benchmarks/results/certify_results.csv] [--against HEAD~1 --repeat 5]
 """
 
 from __future__ import annotations

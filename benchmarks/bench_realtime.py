@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import describe_machine  # noqa: E402
+from pcbfopt.bench.machine import describe_machine  # noqa: E402
 
 import pcbfopt as po  # noqa: E402
 from pcbfopt.experiments.simulate import simulate  # noqa: E402

@@ -1,4 +1,4 @@
-"""Benchmark of one sampled step (SPEC §I "sampled"): rows, solve, check and their total.
+"""Benchmark of one sampled step (method.md §6.4 "sampled"): rows, solve, check and their total.
 
 On the built-in step (the scenario's seeded tracking run at t*/2, :func:`builtin_step`) with N
 particles (N0 = N/2, or the scenario's N0 = 500 with ``--N0 default``), against the robust
@@ -37,7 +37,7 @@ from pcbfopt.program.builder import scenario_settings, step_data
 from pcbfopt.program.dispatch import solve_data
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import describe_machine  # noqa: E402
+from pcbfopt.bench.machine import describe_machine  # noqa: E402
 
 OBSERVERS = {"robust": robust_observer, "paper": paper_observer}
 COLUMNS = ["observer", "N", "N0", "K", "M", "engine", "rows_s", "solve_s", "check_s", "total_s",

@@ -75,7 +75,7 @@ class FeasibilityMap:
     axis : "rho" (ϱ(t_{k+1})), "rho0" or "exponent".
     values : (R,) the second axis.
     verdict : (B, R) fraction of steps feasible (every applying check; 0 or 1 for one step).
-    program : (B, R) fraction of steps whose program (SPEC §F) is not empty.
+    program : (B, R) fraction of steps whose program (method.md §5) is not empty.
     failed : id → (B, R) fraction of steps where that applying check failed.
     margins : id → (B, R) the check's margin (one step only; NaN where not evaluated).
     n_states : number of steps.
@@ -199,7 +199,7 @@ def _jsonable(v: Any) -> Any:
 
 # ============================================================================ axes
 def envelope_values(sc: Scenario, axis: str, values: np.ndarray, t_next: float) -> np.ndarray:
-    """ϱ(t_{k+1}) for each value of the second axis (SPEC §G envelope family).
+    """ϱ(t_{k+1}) for each value of the second axis (method.md §10.2 envelope family).
 
     ``"rho"``: the values themselves; ``"rho0"``: the scenario's envelope kind and exponent with
     that rho0; ``"exponent"``: the power envelope with the scenario's rho0 and that exponent.
