@@ -123,7 +123,7 @@ MUTANTS = [
            "    if effective_sample_size(w) > ob.N0:\n        return zs\n",
            "    if effective_sample_size(w) >= ob.N0:\n        return zs\n",
            tests=["tests/test_observer.py::test_no_resampling_when_neff_exceeds_N0_and_resampling_at_N0"],
-           why="resampling triggered only when N_eff < N0 (SPEC §B: N_eff ≤ N0)"),
+           why="resampling triggered only when N_eff < N0 (method.md §2.5: N_eff ≤ N0)"),
     # the jittered resampling bound (pcbf.jitter): each caught by a component test
     Mutant("jitter_drops_variance_term", "pcbfopt/pcbf/jitter.py",
            "        tt = deviation_t(V, ell)\n", "        tt = deviation_t(0.0 * V, ell)\n",

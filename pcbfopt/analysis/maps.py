@@ -1,10 +1,11 @@
-"""Feasibility maps over (α or β, envelope): where the step program of SPEC §F is empty (issue 4).
+"""Feasibility maps over (α or β, envelope): where the step program of method.md §5 is empty.
 
 A map evaluates the analyser's checks (:func:`pcbfopt.analysis.feasibility.grid_checks`) over a
 grid of the budget's parameter (rows: α, the budget (1 − α) b(z) — the scenario's default and
 ``pcbfopt feasibility``'s — or β, the budget β) and an envelope parameter (columns):
 ϱ(t_{k+1}) itself (``rhos``), or the ``rho0`` or the growth ``exponent`` of
-the envelope family ϱ(t) = ϱ0 + (r* − ϱ0)(t/t*)^p (SPEC §G), evaluated at each step's t_{k+1}.
+the envelope family ϱ(t) = ϱ0 + (r* − ϱ0)(t/t*)^p (method.md §10.2),
+evaluated at each step's t_{k+1}.
 
 * One step (:func:`feasibility_map`): the certificates are computed once; every cell is then
   numpy over the grid — no Python loop over cells in the analytic modes. A cell's verdict equals

@@ -397,7 +397,7 @@ def run_simulate_command(args: Any) -> dict[str, Any]:
     ``DIR/summary.json`` and ``DIR/trajectory.png``, and prints the summary.
 
     Optional attributes read when present: ``observer_model``, ``horizon``, ``backend``,
-    ``fallback``, ``disturbance``, ``privacy`` (the program's privacy constraint, SPEC §F/§I),
+    ``fallback``, ``disturbance``, ``privacy`` (the program's privacy constraint, method.md §5/§6),
     ``objective`` (the program's objective), ``time_budget`` (seconds per step program).
     """
     from pcbfopt.experiments import plots

@@ -5,8 +5,8 @@ One fused pass (numba: :func:`pcbfopt._compiled.cloud.cloud_pass`, chunked, thre
 ``PARALLEL_MIN_N`` particles) or its numpy reference :func:`_stats_numpy` (same values, tested)
 gives what Lemma 1 and Lemma 2 need: log r_j's extremes at ȳ, the curvature norms m and dM, the
 sums S_ν at z and at z♯(y0), Σ w♯², and (``grad=True``) what the linearised step program needs
-at y0: the gradients of the four bound terms C_ν − log S_ν(z♯(y)) at y0 (SPEC §F), from the same
-pass. :func:`pcbfopt._compiled.kernels` selects the path.
+at y0: the gradients of the four bound terms C_ν − log S_ν(z♯(y)) at y0 (method.md §5), from the
+same pass. :func:`pcbfopt._compiled.kernels` selects the path.
 """
 
 from __future__ import annotations

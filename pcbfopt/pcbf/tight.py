@@ -8,7 +8,7 @@ b(z') ≥ b(z♯) − Δ_r with probability ≥ 1 − δ2 (Lemma 2): b(z') ≥ l
 ≥ 1 − δ_f. Rigorous wherever Δ_r is certified (paper resampling; systematic without jitter).
 With jitter (:mod:`pcbfopt.pcbf.jitter`): b(z') ≥ min(L, J), J the jittered bound over the cells
 of the ball where the resampling can trigger, so the radius qualifies when both reach the level.
-Δ_r is, by default, the worst case over the ball (:func:`delta_r_over_ball`, SPEC §I: the
+Δ_r is, by default, the worst case over the ball (:func:`delta_r_over_ball`, method.md §6.3: the
 statement is then unconditional); ``delta_r="y0"`` takes the Certificates' Δ_r at z♯(y0)
 (method.md §4.8), a statement conditional on y0.
 
