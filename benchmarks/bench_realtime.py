@@ -31,9 +31,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from pcbfopt.bench.machine import describe_machine  # noqa: E402
-
 import pcbfopt as po  # noqa: E402
+from pcbfopt.bench.machine import describe_machine  # noqa: E402
 from pcbfopt.experiments.simulate import simulate  # noqa: E402
 
 HERE = Path(__file__).resolve().parent

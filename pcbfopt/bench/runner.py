@@ -61,6 +61,7 @@ import numpy as np
 
 from pcbfopt.bench import sparse
 from pcbfopt.bench.formats import QP, read_problem
+from pcbfopt.bench.machine import machine
 from pcbfopt.bench.problems import ProblemEntry, ProblemSet, info_kind, program_kind
 from pcbfopt.errors import ParameterError
 from pcbfopt.program.cone import Program
