@@ -35,7 +35,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
-from machine import describe_machine  # noqa: E402
+from pcbfopt.bench.machine import describe_machine  # noqa: E402
 
 #: The README's examples, each call timed (the keys of the report's rows, in order).
 SCRIPT = r'''

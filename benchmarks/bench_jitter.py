@@ -103,7 +103,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--every", type=int, default=4)
     ap.add_argument("--alphas", type=float, nargs="+", default=[0.2, 0.5, 0.8])
-    ap.add_argument("--out", default=str(HERE))
+    ap.add_argument("--out", default=str(HERE / "results"))
     a = ap.parse_args(argv)
     path = Path(a.out) / "jitter_results.csv"
     rows = []

@@ -1,4 +1,4 @@
-"""Feasibility-map speed: a 500 × 500 analytic map of one step at N = 10⁴ (issue 4, target ≤ 2 s).
+"""Feasibility-map speed: a 500 × 500 analytic map of one step at N = 10⁴ (target ≤ 2 s).
 
 The default scenario with N = 10⁴ particles (N0 = 5000): the observer watches the reference
 line (y = x + noise, seeded) for 20 steps; the map is then taken at that step over
@@ -14,7 +14,7 @@ cached kernels; the cold first call in a fresh process is reported on its own):
 - the same map for the other analytic configurations (mode paper, interpolation family,
   linearised privacy), and with ``out=`` (per-block ``.npz`` files written as they finish).
 
-Run: ``python benchmarks/bench_maps.py [--repeats 7] [--out benchmarks/maps_report.md]``.
+Run: ``python benchmarks/bench_maps.py [--repeats 7] [--out benchmarks/results/maps_report.md]``.
 """
 
 from __future__ import annotations
@@ -30,9 +30,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import describe_machine  # noqa: E402
-
 from pcbfopt.analysis.maps import feasibility_map  # noqa: E402
+from pcbfopt.bench.machine import describe_machine  # noqa: E402
 from pcbfopt.observer.belief import Belief  # noqa: E402
 from pcbfopt.observer.filter import predict, step  # noqa: E402
 from pcbfopt.pcbf.step import certificates  # noqa: E402
@@ -84,7 +83,8 @@ print(time.perf_counter() - t0)
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--out", default=str(Path(__file__).with_name("maps_report.md")))
+    ap.add_argument("--out",
+                    default=str(Path(__file__).resolve().parent / "results" / "maps_report.md"))
     args = ap.parse_args()
 
     sc, z, pred, x, t = make_step()
@@ -152,7 +152,7 @@ def main() -> None:
         f"| cold first call in a new process (imports, numba cache load, certificates, map) | "
         f"{cold * 1e3:.1f} | — |",
         "",
-        f"Target (issue 4): a {SIZE}×{SIZE} analytic map for one step at N = 10⁴ in ≤ "
+        f"Target: a {SIZE}×{SIZE} analytic map for one step at N = 10⁴ in ≤ "
         f"{TARGET_S:g} s — **{'met' if target_med <= TARGET_S else 'missed'}** "
         f"({target_med:.3f} s warm, {cold:.3f} s cold).",
         "",

@@ -1,4 +1,4 @@
-"""The whole control step against N = 1e3 … 1e6, before and after the fused b♯ (issue 15 item 5).
+"""The whole control step against N = 1e3 … 1e6, before and after the fused b♯.
 
 What a user waits for at each step of the default scenario (n = 2, privacy "linearised"):
 ``solve_step(z, pred, sc, x, t, solver=StepQP(sc, "daqp"))`` (the per-step fast path) and
@@ -13,9 +13,9 @@ gradient, the certificates of the issue) and the builder's own ``barrier_sharp``
 no b♯ at its y0). *After*: ``certificates()`` with the scenario's default ``sharp`` (the same pass
 also gives b♯(y0) and ∇b♯(y0)), which the builder reads.
 
-Every column of an N is timed in turn within each repeat (a slow spell of this shared machine
-hits all of them), medians over repeats, ratios paired per repeat. Writes
-``benchmarks/step_report.md``, ``benchmarks/step_results.csv`` and ``benchmarks/step_results.png``.
+Every column of an N is timed in turn within each repeat (a slow spell of the machine hits all
+of them), medians over repeats, ratios paired per repeat. Writes ``step_report.md``,
+``step_results.csv`` and ``step_results.png`` into ``benchmarks/results/``.
 
 Run: ``python benchmarks/bench_step.py [--quick]``.
 """
@@ -33,9 +33,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_observer import belief_after_some_steps, steady_allocator  # noqa: E402
-from machine import describe_machine  # noqa: E402
 
 import pcbfopt as po  # noqa: E402
+from pcbfopt.bench.machine import describe_machine  # noqa: E402
 from pcbfopt.observer.filter import predict, update  # noqa: E402
 from pcbfopt.pcbf import fused  # noqa: E402
 from pcbfopt.pcbf.sharp import barrier_sharp, barrier_sharp_gradient  # noqa: E402
@@ -46,7 +46,7 @@ from pcbfopt.program.solve import solve_data, solve_step  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 SIZES = (10**3, 10**4, 10**5, 10**6)
-TARGET = 2.0  # issue 15: solve_step from (z, pred) ≤ 2× certificates() alone
+TARGET = 2.0  # the target: solve_step from (z, pred) ≤ 2× certificates() alone
 OBJECTIVES = ("track", "privacy")  # the default, and the objective that maximises b♯
 
 
@@ -208,7 +208,7 @@ def report(every: list[dict], quick: bool, alloc: str) -> str:
         return lambda r: f"{1e3 * r[k]:.3g} ms"
 
     lines = [
-        "# The control step: solve_step against certificates() (issue 15 item 5)",
+        "# The control step: solve_step against certificates()",
         "",
         describe_machine("daqp"),
         f"Fused numba kernels: {'on' if fused.cloud_kernels() is not None else 'off'}. "
@@ -217,9 +217,7 @@ def report(every: list[dict], quick: bool, alloc: str) -> str:
         "\"privacy\"), a belief after three observer steps; every column of an N timed in turn "
         "within each repeat (repeats: "
         + ", ".join(f"{r['repeats']} at {r['N']:.0e}" for r in rows)
-        + "), medians; ratios are medians of the per-repeat ratios. Other helpers shared the "
-        "two cores during the run (load 10–13): an operation is often descheduled for "
-        "~8 ms, which inflates the medians of the longer calls at small N most.",
+        + "), medians; ratios are medians of the per-repeat ratios.",
         "",
         "## solve_step from (z, pred) over certificates() alone",
         "",
@@ -255,7 +253,7 @@ def report(every: list[dict], quick: bool, alloc: str) -> str:
     verdict = "met" if max(worst.values()) <= TARGET else "**missed**"
     lines += [
         "",
-        f"Target (issue 15): at most {TARGET:g}× certificates() at every N from 1e3 to 1e6: "
+        f"Target: at most {TARGET:g}× certificates() at every N from 1e3 to 1e6: "
         f"{verdict} (worst: " + ", ".join(f"{k.split()[-1]} {o} {v:.2f}×"
                                            for (o, k), v in worst.items()) + ").",
         "",
@@ -300,7 +298,7 @@ def report(every: list[dict], quick: bool, alloc: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=str(HERE))
+    ap.add_argument("--out", default=str(HERE / "results"))
     args = ap.parse_args(argv)
     alloc = steady_allocator()
     rows = run(args.quick)

@@ -1,4 +1,4 @@
-"""The command line: ``pcbfopt <command>`` (SPEC §G).
+"""The command line: ``pcbfopt <command>`` (method.md §10).
 
 Exit status 0 on success (an infeasible program is a success: ``"feasible": false``), 2 on bad
 input with a one-line message naming the problem. Commands import what they need lazily so that
@@ -32,7 +32,7 @@ __all__ = ["MAP_ALPHAS", "MAP_BETAS", "MAP_RHOS", "jsonable", "main", "map_rows"
 
 
 def jsonable(v: Any) -> Any:
-    """Convert to JSON: arrays → lists, non-finite numbers → None (SPEC §G "null")."""
+    """Convert to JSON: arrays → lists, non-finite numbers → None (method.md §10.4 "null")."""
     if isinstance(v, dict):
         return {str(k): jsonable(x) for k, x in v.items()}
     if isinstance(v, list | tuple):
@@ -229,7 +229,7 @@ BUDGET_NOTE = (
 
 # --------------------------------------------------------------------------- commands
 def cmd_step(args) -> int:
-    """``pcbfopt step``: certificates, verdict and solve of one step (SPEC §G). Without
+    """``pcbfopt step``: certificates, verdict and solve of one step (method.md §10). Without
     ``--belief`` (and ``--state``): the step of the scenario's seeded tracking run at ``--time``
     (default t*/2), as ``pcbfopt feasibility``; a line on stderr says what it ran on, and the
     JSON has it under ``ran_on``."""
@@ -515,7 +515,7 @@ def _step_args(p: argparse.ArgumentParser, builtin: bool = False) -> None:
         "--belief",
         metavar="B.npz",
         required=not builtin,
-        help="belief file (SPEC §G)" + ("; default: the built-in tracking run's" if builtin
+        help="belief file (method.md §10)" + ("; default: the built-in tracking run's" if builtin
                                         else ""),
     )
     p.add_argument(
@@ -536,7 +536,7 @@ def _step_args(p: argparse.ArgumentParser, builtin: bool = False) -> None:
     )
     p.add_argument("--backend", metavar="NAME", help="solver backend (see `pcbfopt backends`)")
     p.add_argument("--privacy", choices=["certified", "linearised", "tight", "sampled"],
-                   help="the privacy constraint (SPEC §F, §I; default: the scenario's)")
+                   help="the privacy constraint (method.md §5, §6; default: the scenario's)")
     p.add_argument("--centre", choices=["chebyshev", "nominal"],
                    help='centre of the "tight" ball (default: the scenario\'s)')
     p.add_argument("--resampling-bound", dest="resampling_bound",
@@ -690,7 +690,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["lemmas", "sampled", "tight"],
         default="lemmas",
         help="lemmas: the paper's lemmas and theorems (default); sampled / tight: that privacy "
-        "mode's per-step claim on the steps it verified / certified (SPEC §I)",
+        "mode's per-step claim on the steps it verified / certified (method.md §6)",
     )
     p.add_argument("--dim", type=int, choices=[2, 3],
                    help="--check sampled/tight: the built-in scenario in 2-D or 3-D")

@@ -1,4 +1,4 @@
-"""The feasibility analyser (issue 4) against brute force, and the paper's tension.
+"""The feasibility analyser against brute force, and the paper's tension.
 
 - the analytic verdict equals a brute-force verdict — dense sampling of the next position over a
   box covering both balls (or of μ on the segment), plus clarabel's infeasibility certificate on
@@ -8,7 +8,7 @@
   observer watching the reference line, and the report names the failing condition;
 - b(z) < β with budget="beta" is its own failed check; reasons match certificates().
 
-Radii are set through β(s) = Δ_r + c_B(ψ + G(s + e)) written out from the SPEC (test_step).
+Radii are set through β(s) = Δ_r + c_B(ψ + G(s + e)) written out from method.md §5.2 (test_step).
 """
 
 from __future__ import annotations
@@ -146,7 +146,7 @@ def test_linearised_verdict_equals_brute_force(seed, n, mode, alpha, f2, margin)
 
 # --------------------------------------------------------------------------- interpolation
 def hand_mu_interval(c, beta, mu_max, mode, rho_beta, Dq):
-    """The §6 interval written out from the SPEC (closed, within [0, μ_max])."""
+    """The §6 interval written out from method.md §4.11 (closed, within [0, μ_max])."""
     hi = min(1.0, mu_max)
     if mode == "paper":
         rhs = beta - c.Delta_r - c.B1
@@ -419,7 +419,7 @@ def test_report_is_json_and_explains():
     assert list(rep.reasons) == [c["id"] for c in d["checks"] if c["passed"] is False]
     assert set(rep.reasons) == {"privacy_radius", "beta_too_small", "mu_interval_empty"}
     c = certificates(z, pred, sc, x=x, t=t, beta=1e-3)
-    least = c.A1 + c.Delta_r  # SPEC §D: the least Δ_tot over μ, mode sound
+    least = c.A1 + c.Delta_r  # method.md §4.11: the least Δ_tot over μ, mode sound
     assert d["beta_min"] == pytest.approx(least, rel=1e-12)
     chk = {k["id"]: k for k in d["checks"]}
     assert chk["beta_too_small"]["lhs"] == 1e-3

@@ -1,4 +1,5 @@
-"""The paper audit: each claim SPEC §E lists as false, and each that holds, reproduced with numbers.
+"""The paper audit: each claim method.md §11 lists as false, and each that holds,
+reproduced with numbers.
 
 :func:`run_audit` returns :class:`AuditRow` (claim, what the paper says, what is measured, holds?)
 rows; :func:`to_markdown` prints them as a table. Every number comes from the library's own
@@ -43,7 +44,8 @@ __all__ = [
 
 @dataclass(frozen=True)
 class AuditRow:
-    """One audited claim: ``holds`` is True when the paper's statement is confirmed."""
+    """One audited claim: ``holds`` is True when the paper's statement is confirmed; ``ref`` is
+    its section of docs/method.md (§11 for the paper's errata)."""
 
     claim: str
     paper_says: str
@@ -64,7 +66,7 @@ class AuditRow:
 
 def to_markdown(rows: list[AuditRow]) -> str:
     """The audit as a markdown table (ref, claim, paper says, measured, holds?)."""
-    out = ["| ref | claim | the paper says | measured | holds? |", "|---|---|---|---|---|"]
+    out = ["| method.md | claim | the paper says | measured | holds? |", "|---|---|---|---|---|"]
     for r in rows:
         cells = [r.ref, r.claim, r.paper_says, r.measured, "yes" if r.holds else "**no**"]
         out.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
@@ -101,9 +103,9 @@ def _fmt(v: float, p: int = 3) -> str:
     return f"{v:.{p}g}"
 
 
-# --------------------------------------------------------------------------- §E1 Theorem 1
+# --------------------------------------------------------------- method.md §11.1 Theorem 1
 def theorem1_example(samples: int = 20000, seed: int = 0) -> AuditRow:
-    """SPEC §E1's example: n = 2, σ_x = 1, σ_r = σ_t = 0.5, θ* = (6, 4, 1, 10); particles θ*
+    """method.md §11.1's example: n = 2, σ_x = 1, σ_r = σ_t = 0.5, θ* = (6, 4, 1, 10); particles θ*
     (weight 0.01) and (−6, −6, 2, 20) (0.99). Exact KL ≈ log 100 = 4.61."""
     from pcbfopt.leakage.bounds import exact_kl, lower_bound
 
@@ -119,7 +121,7 @@ def theorem1_example(samples: int = 20000, seed: int = 0) -> AuditRow:
             f"joint {lb['joint']:.2f}, sound {lb['sound']:.2f}"
         ),
         holds=bool(lb["paper"] <= kl + 3 * se),
-        ref="§E1, Thm 1",
+        ref="§11.1, Thm 1",
         values={"exact_kl": kl, "se": se, **lb},
     )
 
@@ -158,7 +160,7 @@ def theorem1_random(
             f"(by up to {max(mx['paper'], 0):.2f} nats beyond 3 s.e.)"
         ),
         holds=cnt["paper"] == 0,
-        ref="§E1, Thm 1",
+        ref="§11.1, Thm 1",
         values={"exceed": cnt["paper"], "max_excess": mx["paper"], "beliefs": beliefs},
     )
     valid_row = AuditRow(
@@ -169,7 +171,7 @@ def theorem1_random(
             f"marginals {cnt['marg']}, sound {cnt['sound']}, H̄ {cnt['upper']}"
         ),
         holds=cnt["joint"] == cnt["marg"] == cnt["sound"] == cnt["upper"] == 0,
-        ref="§C",
+        ref="§3.3",
         values=cnt,
     )
     return [paper_row, valid_row]
@@ -207,14 +209,14 @@ def unit_dependence(scale: float = 100.0, samples: int = 20000, seed: int = 0) -
             f"sound bound {s1:.3f} → {s2:.3f}"
         ),
         holds=bool(abs(p2 - p1) < 1e-9),
-        ref="§E1",
+        ref="§11.1",
         values={"kl": (kl1, kl2), "paper": (p1, p2), "sound": (s1, s2)},
     )
 
 
-# --------------------------------------------------------------------------- §E5
+# --------------------------------------------------------------- method.md §11.5
 def effective_mass() -> AuditRow:
-    """SPEC §E5: N = 10, w = (0.501, 0.499, ε, …): N_eff = 1, 1 − w_eff = 0.499 > bound."""
+    """method.md §11.5: N = 10, w = (0.501, 0.499, ε, …): N_eff = 1, 1 − w_eff = 0.499 > bound."""
     from pcbfopt.leakage.bounds import effective_mass_bound
     from pcbfopt.observer.filter import effective_sample_size
 
@@ -232,12 +234,12 @@ def effective_mass() -> AuditRow:
         measured=f"N = {N}, w = (0.501, 0.499, ≈0, …): N_eff = {neff}, 1 − w_eff = {lhs:.3f} > "
         f"{rhs:.3f}",
         holds=bool(lhs <= rhs),
-        ref="§E5",
+        ref="§11.5",
         values={"N_eff": neff, "lhs": lhs, "rhs": rhs},
     )
 
 
-# --------------------------------------------------------------------------- §E3 gradient
+# --------------------------------------------------------------- method.md §11.3 gradient
 def _grad_fd(f: Callable[[np.ndarray], np.ndarray], y: np.ndarray, h: float) -> np.ndarray:
     """Central finite differences of a vector function f: (n,) → (N,), returns (N, n)."""
     n = y.size
@@ -250,7 +252,7 @@ def _grad_fd(f: Callable[[np.ndarray], np.ndarray], y: np.ndarray, h: float) -> 
 
 
 def gradient_formula(seed: int = 0) -> list[AuditRow]:
-    """SPEC §E3: ∇_y log r_j(y) = Δ⁻¹(x̂_j − μ♯(y)) against finite differences, for the
+    """method.md §11.3: ∇_y log r_j(y) = Δ⁻¹(x̂_j − μ♯(y)) against finite differences, for the
     fixed-x̂ likelihood N(y; x̂_j, Δ), the innovation likelihood N(y; x̂⁻_j, P⁻+Δ) (with x̂♯),
     and the paper filter's printed posterior likelihood N(y; x̂♯_j(y), Δ); and the growth of
     the gradient with ‖y‖ when the M_j differ (no global Lipschitz constant)."""
@@ -320,15 +322,15 @@ def gradient_formula(seed: int = 0) -> list[AuditRow]:
             paper_says="exact (a direct computation)",
             measured=f"relative error against finite differences {e_fixed:.1g}",
             holds=e_fixed < 1e-5,
-            ref="§E3",
+            ref="§11.3",
             values={"rel_err": e_fixed},
         ),
         AuditRow(
             claim="same formula for the innovation likelihood N(y; x̂⁻_j, P⁻+Δ), with x̂♯_j",
-            paper_says="(not stated; SPEC §E3: exact)",
+            paper_says="(not stated; method.md §11.3: exact)",
             measured=f"relative error {e_innov:.1g} (equal P⁻_j)",
             holds=e_innov < 1e-5,
-            ref="§E3",
+            ref="§11.3",
             values={"rel_err": e_innov},
         ),
         AuditRow(
@@ -336,7 +338,7 @@ def gradient_formula(seed: int = 0) -> list[AuditRow]:
             paper_says="p(y | x̂_j) ~ N(x̂_j, Δ) 'by the weight update'",
             measured=f"relative error {e_post:.2g}",
             holds=e_post < 1e-5,
-            ref="§E3",
+            ref="§11.3",
             values={"rel_err": e_post},
         ),
         AuditRow(
@@ -347,17 +349,17 @@ def gradient_formula(seed: int = 0) -> list[AuditRow]:
                 f"{gnorm[2]:.3g} at ‖y − ȳ‖ ≈ 1, 10, 100 vs L = {L:.3g}"
             ),
             holds=bool(max(gnorm) <= L * (1 + 1e-6)),
-            ref="§E3",
+            ref="§11.3",
             values={"grad_norms": gnorm, "L": L},
         ),
     ]
     return rows
 
 
-# --------------------------------------------------------------------------- §E2 u_b
+# --------------------------------------------------------------- method.md §11.2 u_b
 def u_b_scaling() -> AuditRow:
-    """SPEC §E2: the printed u_b = μu_p + (1−μ)(x_q(t_{k+1}) − x_k) lacks 1/Δt. At μ = 0 on the
-    default scenario (line reference, no disturbance) it lags the reference and leaves the
+    """method.md §11.2: the printed u_b = μu_p + (1−μ)(x_q(t_{k+1}) − x_k) lacks 1/Δt. At μ = 0 on
+    the default scenario (line reference, no disturbance) it lags the reference and leaves the
     envelope; with the 1/Δt it tracks exactly. A direct loop, independent of the library."""
     sc = Scenario.default()
     dt = sc.dt
@@ -384,12 +386,12 @@ def u_b_scaling() -> AuditRow:
             f"(max excess {worst_pr:.2f}); with 1/Δt the excess is {worst_ok:.1g} (never out)"
         ),
         holds=first_out is None,
-        ref="§E2",
+        ref="§11.2",
         values={"first_out": first_out, "excess": worst_pr},
     )
 
 
-# --------------------------------------------------------------------------- §E2 Lemma 1
+# --------------------------------------------------------------- method.md §11.2 Lemma 1
 def _cp_text(k: int, n: int, bound: float) -> tuple[str, bool]:
     """'p̂ (95 % CP lower/upper)' and whether the one-sided lower bound reaches ``bound``."""
     from pcbfopt.experiments.montecarlo import clopper_pearson
@@ -403,7 +405,7 @@ def _cp_text(k: int, n: int, bound: float) -> tuple[str, bool]:
 
 
 def lemma1_state(sc: Scenario | None = None, s: float = 0.1, t: float = 2.0):
-    """A one-step state where the reference passes through the Chebyshev centre (SPEC §E2).
+    """A one-step state where the reference passes through the Chebyshev centre (method.md §11.2).
 
     Three particles with x̂ at p* = x_q(t_{k+1}) and p* ± (s, 0); θ* on the centre particle, two
     far intents on the others; equal weights. The prediction is the fixed-x̂ likelihood
@@ -494,7 +496,7 @@ def lemma1(draws: int = 2000, seed: int = 0, mu: float = 0.0) -> list[AuditRow]:
                 f"P = {t_pr}"
             ),
             holds=h_pr,
-            ref="§E2, Lemma 1",
+            ref="§11.2, Lemma 1",
             values={"printed": printed, "successes": k_pr, "draws": draws},
         ),
         AuditRow(
@@ -502,7 +504,7 @@ def lemma1(draws: int = 2000, seed: int = 0, mu: float = 0.0) -> list[AuditRow]:
             paper_says="(what the proof shows)",
             measured=f"{where}: Δ_b = {proof:.3g}; P = {t_pf}",
             holds=h_pf,
-            ref="§E2, Lemma 1",
+            ref="§11.2, Lemma 1",
             values={"proof": proof, "successes": k_pf},
         ),
         AuditRow(
@@ -511,13 +513,13 @@ def lemma1(draws: int = 2000, seed: int = 0, mu: float = 0.0) -> list[AuditRow]:
             measured=f"Δ_b = {cs.Delta_b:.3g}; P = {t_s}; under the real consistent filter "
             f"(Δ_b = {cr.Delta_b:.3g}): P = {t_r}",
             holds=h_s and h_r,
-            ref="§D, Lemma 1",
+            ref="§4.7, Lemma 1",
             values={"sound": cs.Delta_b, "successes": (k_s, k_r)},
         ),
     ]
 
 
-# --------------------------------------------------------------------------- §E4 Lemma 2
+# --------------------------------------------------------------- method.md §11.4 Lemma 2
 def lemma2_state(sc: Scenario | None = None, seed: int = 0, steps: int = 3):
     """A belief z whose update z♯ triggers the paper's resampling (N_eff(z♯) ≤ N0): a few
     observer steps along the reference from the prior (N = 200, N0 = 100, paper resampling).
@@ -581,17 +583,17 @@ def lemma2(draws: int = 2000, seed: int = 0) -> list[AuditRow]:
                     f"the drop {q:.3g} (conservative by {dr.value - q:.3g} nats)"
                 ),
                 holds=ok,
-                ref="§E4, Lemma 2",
+                ref="§11.4, Lemma 2",
                 values={"Delta_r": dr.value, "quantile": q, "successes": k, "gamma": gam},
             )
         )
     return rows
 
 
-# --------------------------------------------------------------------------- §E6
+# --------------------------------------------------------------- method.md §11.6
 def sup_infinite(spacings: tuple[float, ...] = (0.1, 1.0, 10.0)) -> AuditRow:
-    """SPEC §E6: ψ and L grow without limit with the cloud's spread: three particles on a line at
-    spacing a give ψ ≈ a²/(2‖Δ‖) − log 3 (paper mode, x̂ cloud), L = ‖Δ⁻¹‖ 2a."""
+    """method.md §11.6: ψ and L grow without limit with the cloud's spread: three particles on a
+    line at spacing a give ψ ≈ a²/(2‖Δ‖) − log 3 (paper mode, x̂ cloud), L = ‖Δ⁻¹‖ 2a."""
     from pcbfopt.observer.filter import predict
     from pcbfopt.pcbf.lemma1 import L_paper, psi
 
@@ -611,13 +613,13 @@ def sup_infinite(spacings: tuple[float, ...] = (0.1, 1.0, 10.0)) -> AuditRow:
         paper_says="A1 = sup_z 3ψ(z) + 3L(z)(d̄Δt + κ), B1 = sup_z 3L(z)‖x_q − ȳ‖, Δ_r = sup …",
         measured=txt + " — unbounded, so pcbfopt evaluates pointwise",
         holds=False,
-        ref="§E6",
+        ref="§11.6",
         values={"psi": [v[1] for v in vals]},
     )
 
 
 def theorem2_iteration(seeds: int = 6, n_jobs: int | None = None) -> AuditRow:
-    """SPEC §E6: Theorem 2 cannot be iterated — b(z') ≥ αb(z) lets z' leave C^β, where the
+    """method.md §11.6: Theorem 2 cannot be iterated — b(z') ≥ αb(z) lets z' leave C^β, where the
     theorem no longer applies. Measured on closed-loop runs (track, paper observer, default
     scenario): with β = b(z_0) and α = 0.5, steps whose PCBF event held while z_{k+1} left
     C^β; and the precondition β > Δ_tot (sound certificates at every step)."""
@@ -655,15 +657,15 @@ def theorem2_iteration(seeds: int = 6, n_jobs: int | None = None) -> AuditRow:
             "b(z_H) ≥ b(z_0) − Σ Δ_tot,k w.p. ≥ (1−δ_f)^H (see `pcbfopt mc`)"
         ),
         holds=left == 0,
-        ref="§E6, Thm 2",
+        ref="§11.6, Thm 2",
         values={"inside": inside, "held": held, "left": left, "precondition": pre},
     )
 
 
-# --------------------------------------------------------------------------- §B freezing
+# ----------------------------------------------------------------- method.md §2 freezing
 def freezing(seeds: int = 6, controller: str = "track", n_jobs: int | None = None) -> AuditRow:
-    """SPEC §B: the paper's resampling freezes the observer in closed loop (default scenario);
-    the robust observer (systematic + jitter 0.1) does not."""
+    """method.md §2.5: the paper's resampling freezes the observer in closed loop (default
+    scenario); the robust observer (systematic + jitter 0.1) does not."""
     from joblib import Parallel, delayed
 
     from pcbfopt.experiments.simulate import simulate
@@ -691,7 +693,7 @@ def freezing(seeds: int = 6, controller: str = "track", n_jobs: int | None = Non
             f"{fr}/{seeds}, median goal error {ge_r:.2f}"
         ),
         holds=fp == 0,
-        ref="§B",
+        ref="§2.6",
         values={"froze_paper": fp, "froze_robust": fr, "goal_err": (ge_p, ge_r)},
     )
 
@@ -709,7 +711,7 @@ def run_audit(
     n_jobs: int | None = None,
     only: list[str] | None = None,
 ) -> list[AuditRow]:
-    """Run the whole audit (SPEC §E and what holds) and return its rows in a fixed order.
+    """Run the whole audit (method.md §11 and what holds) and return its rows in a fixed order.
 
     Parameters
     ----------

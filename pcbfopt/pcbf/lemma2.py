@@ -1,4 +1,4 @@
-"""Lemma 2: the resampling's drop Δ_r (SPEC §D), and its extension to systematic resampling.
+"""Lemma 2: the resampling's drop Δ_r (method.md §4.8), and its extension to systematic resampling.
 
 Paper: Δ_r = Σ_ν log((A_ν + N0(E_π[Ȳ_ν] + ε)) / (N S_ν(z♯))), ε = sqrt(log(3/δ2) / (2 N0)).
 Sound: the active term f of the sound bound only, with the Hoeffding radius of N' terms in

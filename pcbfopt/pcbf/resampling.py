@@ -95,7 +95,7 @@ def _E_gamma_x(n: int, R: float, a: float, c: float) -> float:
 
 
 def E_pi_gamma(nu: str, sc: Scenario) -> float:
-    """E_π[γ_ν] for fresh particles θ ~ π, deterministic (Lemma 2; SPEC §D).
+    """E_π[γ_ν] for fresh particles θ ~ π, deterministic (Lemma 2; method.md §4.8).
 
     ν = r, t: uniform on [lo, hi], E = σ√π [erf((hi − ν*)/(2σ)) − erf((lo − ν*)/(2σ))]/(hi − lo).
     ν = x: uniform in R𝔹, c = 4σ_x², a = ‖x*‖: E = ∫_0^R n s^{n−1}/Rⁿ A(s) ds with the shell
