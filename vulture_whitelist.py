@@ -84,3 +84,18 @@ tol_gap_abs
 tol_gap_rel
 has_canonical_format  # scipy.sparse's flags on the light CSC matrix handed to backends
 has_sorted_indices
+
+# fields of typed results read by their to_dict()/asdict() (the JSON a run writes) and by the
+# CLI's tables, not by attribute in the package
+_.must_trigger  # ResamplingBound (pcbf.jitter_point): printed by certify --json
+_.mean_part
+_.reflection_part
+_.fresh_part
+_.problems  # SetSummary (bench.problems): written to run.json
+_.formats
+_.sgm_primal  # SolverTotals (bench.report): the report's table and summary.json
+_.sgm_dual
+_.sgm_gap
+_.warm_start_how  # solvers.info(): `pcbfopt backends`
+# public methods for users and tests (not called inside the package)
+_.figure  # FeasibilityMap.figure: the Figure of .plot, for inspection

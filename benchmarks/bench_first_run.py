@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         demo_cold = _demo(py, tmp / "demo-first", env) if args.demo else None
         rest = wait_for_cache(cache, args.timeout)
         load_warm = os.getloadavg()[0]
-        warm, warm_err, warm_wall = run_script(py, tmp / "warm", env)
+        warm, warm_err, _ = run_script(py, tmp / "warm", env)
         demo_warm = _demo(py, tmp / "demo-warm", env) if args.demo else None
         numpy_t, _, _ = run_script(py, tmp / "numpy", _env(NUMBA_CACHE_DIR=str(cache),
                                                            PCBFOPT_NO_NUMBA="1"))

@@ -29,15 +29,24 @@ class FeasibilityMap(Protocol):
     """What a figure reads of a :class:`pcbfopt.analysis.maps.FeasibilityMap` (a protocol, so
     that this module, which ``maps`` imports to draw, does not import ``maps``)."""
 
-    rows: np.ndarray
-    row_axis: str
-    axis: str
-    values: np.ndarray
-    verdict: np.ndarray
-    program: np.ndarray
-    failed: dict[str, np.ndarray]
-    n_states: int
-    meta: dict
+    @property
+    def rows(self) -> np.ndarray: ...
+    @property
+    def row_axis(self) -> str: ...
+    @property
+    def axis(self) -> str: ...
+    @property
+    def values(self) -> np.ndarray: ...
+    @property
+    def verdict(self) -> np.ndarray: ...
+    @property
+    def program(self) -> np.ndarray: ...
+    @property
+    def failed(self) -> dict[str, np.ndarray]: ...
+    @property
+    def n_states(self) -> int: ...
+    @property
+    def meta(self) -> dict: ...
 
 __all__ = ["REASON_WORDS", "caption", "colour_words", "draw_map", "edges", "map_figure",
            "row_label", "col_label"]
@@ -200,9 +209,9 @@ def caption(fmap: FeasibilityMap, which: str = "verdict") -> str:
         parts.append(f"Feasible in {_pct(frac)} of the {cells}.")
         if ranked:
             what = "red cells" if fmap.n_states == 1 else "infeasible steps over the cells"
-            why = [f"{_because(fmap, k)} ({_pct(s)} of the {what})" for s, k in ranked[:2]
-                   if s >= 0.1 or k == ranked[0][1]]
-            parts.append("Infeasible where " + "; and where ".join(why) + ".")
+            reasons = [f"{_because(fmap, k)} ({_pct(s)} of the {what})" for s, k in ranked[:2]
+                       if s >= 0.1 or k == ranked[0][1]]
+            parts.append("Infeasible where " + "; and where ".join(reasons) + ".")
         tr = _trend(V, fmap)
         if tr:
             parts.append(tr[0].upper() + tr[1:] + ".")

@@ -119,10 +119,6 @@ class QP:
         return sum(int(M.nnz) if sp.issparse(M) else int(np.count_nonzero(M))
                    for M in (self.P, self.G, self.A))
 
-    def dense_entries(self) -> int:
-        """Entries of P, G and A stored dense: what densifying costs (8 bytes each)."""
-        return self.nv * (self.nv + self.n_in + self.n_eq)
-
     def to_program(self) -> Program:
         """The same problem as a (dense) :class:`Program`."""
         def dense(M: Any) -> np.ndarray:
@@ -195,9 +191,9 @@ def _pickle_globals(data: bytes) -> list[str]:
         elif op.name == "MEMOIZE":
             memo[len(memo)] = pushed[-1] if pushed else None
         elif op.name in ("PUT", "BINPUT", "LONG_BINPUT"):
-            memo[int(arg)] = pushed[-1] if pushed else None
+            memo[int(arg)] = pushed[-1] if pushed else None  # type: ignore[arg-type]
         elif op.name in ("GET", "BINGET", "LONG_BINGET"):
-            pushed.append(memo.get(int(arg)))
+            pushed.append(memo.get(int(arg)))  # type: ignore[arg-type]
         elif op.name == "GLOBAL":
             names.append(str(arg).replace(" ", "."))
             pushed.append(None)
@@ -282,7 +278,7 @@ def _qp(path: Path, arrays: dict[str, Any], fmt: FileFormat) -> QP:
         raise UnsupportedFile(path, "neither P nor q: the number of variables is unknown")
     if q is not None:
         q = _vector(path, "q", q, None)
-    nv = q.shape[0] if q is not None else int(np.shape(P)[0])
+    nv = q.shape[0] if q is not None else int(np.shape(P)[0])  # type: ignore[arg-type]
     if nv == 0:
         raise UnsupportedFile(path, "no variables")
     if P is None:  # a linear program: dense zeros, unless the constraints are sparse
@@ -305,8 +301,8 @@ def _qp(path: Path, arrays: dict[str, Any], fmt: FileFormat) -> QP:
         out[M] = _matrix(path, M, Mv, nv)
         out[v] = _vector(path, v, vv, out[M].shape[0])
     for name, fill in (("lb", -np.inf), ("ub", np.inf)):
-        v = arrays.get(name)
-        out[name] = np.full(nv, fill) if v is None else _vector(path, name, v, nv)
+        bound = arrays.get(name)
+        out[name] = np.full(nv, fill) if bound is None else _vector(path, name, bound, nv)
         if np.isnan(out[name]).any():
             raise UnsupportedFile(path, f"{name} has nan entries")
     for name in ("P", "G", "A"):
@@ -340,7 +336,6 @@ def _read_npz(path: Path) -> Program | QP:
         if extra:
             raise UnsupportedFile(path, f"unknown arrays {extra}")
         arrays: dict[str, Any] = {}
-        nones = 0
         try:
             npz = np.load(path, allow_pickle=False)
         except Exception as exc:  # noqa: BLE001 - unreadable
@@ -357,7 +352,6 @@ def _read_npz(path: Path) -> Program | QP:
                     except ValueError as exc:
                         raise UnsupportedFile(path, f"{key} is {exc}") from None
                     arrays[key] = None
-                    nones += 1
                 except Exception as exc:  # noqa: BLE001 - a broken member
                     raise UnsupportedFile(path, f"{key} is unreadable ({exc})") from None
     fmt = FileFormat.qpsolvers if set(members) == set(_QP_KEYS) else FileFormat.npz

@@ -222,7 +222,8 @@ def qpbenchmark_stats(rows: Sequence[dict]) -> dict[str, dict[str, QpbStats]]:
             best = min(vals) if vals else math.nan
             for b, t in table.items():
                 v = getattr(t, attr)
-                table[b] = replace(t, **{key + "_norm": v / best if best > 0 else math.nan})
+                norm: dict[str, Any] = {key + "_norm": v / best if best > 0 else math.nan}
+                table[b] = replace(t, **norm)
     return dict(out)
 
 

@@ -90,7 +90,6 @@ def _one(sc: Scenario, agent: str, observer: str, seed: int, opts: dict) -> Any:
 # sampled draws), and then the compiled one; the verified runs are scheduled last and wait for
 # the sampled group (bounded). Compiling in each loky worker took ~8 min of one core under load
 # against a ~1 min demo.
-    return 0
 
 
 def _median(v: list[float]) -> float:

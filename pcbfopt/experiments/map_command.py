@@ -76,11 +76,12 @@ def run_map_command(args: Any) -> FeasibilityMap:
         raise ParameterError.of(flag, [lo, hi, cnt], "levels 0 < LO <= HI")
     lo, hi, cnt = args.rhos
     vals = _linspace("--rhos", lo, hi, cnt)
-    row_kw = {"alphas" if row_axis == "alpha" else "betas": rows}
-    axis_kw = {{"rho": "rhos", "rho0": "rho0s", "exponent": "exponents"}[args.axis]: vals}
+    row_kw: dict[str, Any] = {"alphas" if row_axis == "alpha" else "betas": rows}
+    axis_name = {"rho": "rhos", "rho0": "rho0s", "exponent": "exponents"}[args.axis]
+    axis_kw: dict[str, Any] = {axis_name: vals}
     ov = {k: getattr(args, k) for k in ("mode", "privacy") if getattr(args, k, None) is not None}
     jobs = getattr(args, "jobs", -1)
-    common = dict(out=args.out, n_jobs=jobs, scheduler=args.scheduler,
+    common: dict[str, Any] = dict(out=args.out, n_jobs=jobs, scheduler=args.scheduler,
                   progress=not args.quiet, **axis_kw, **ov)
     ran_on = None
     states: list | None = None

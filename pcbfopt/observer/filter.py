@@ -232,6 +232,7 @@ def log_likelihood(pred: Prediction, y: np.ndarray) -> np.ndarray:
             term = d[i] * d[k]
             term *= M[:, i, i] if k == i else M[:, i, k] + M[:, k, i]
             q = term if q is None else np.add(q, term, out=q)
+    assert q is not None  # n ≥ 1
     return pred.c - 0.5 * q
 
 

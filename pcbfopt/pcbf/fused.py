@@ -148,7 +148,10 @@ def _stats_numba(
     ob, th = sc.observer, sc.task
     paper = mode == "paper"
     Dinv = np.linalg.inv(sc.Delta) if paper else np.zeros((sc.n, sc.n))
-    res = kernels("cloud").cloud_pass(
+    k = kernels("cloud")
+    if k is None:  # callers check cloud_kernels() first
+        raise RuntimeError("the compiled cloud pass is not available (pcbfopt._compiled)")
+    res = k.cloud_pass(
         z.logw, pred.a, pred.M, pred.c, z.xhat, Dinv, paper, not paper, z.x, z.r, z.t,
         th.x, th.r, th.t, *_log_kernel_coefs(ob), ybar, y0, j1, grad,
     )  # fmt: skip

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from typing import Any
 
 import numpy as np
 
@@ -113,7 +114,8 @@ def finish(sol: Solution, d: StepData, clock: Deadline, *, cut: bool, certified:
     (``complete``) or was cut with a certified answer (``partial``), else the fallback."""
     if cut and not certified:
         # what was done in time (the tight ball, the unverified check) stays
-        work = {"tight": sol.tight, "verification": sol.verification, "sampled": sol.sampled}
+        work: dict[str, Any] = {"tight": sol.tight, "verification": sol.verification,
+                                "sampled": sol.sampled}
         sol = fallback(d, policy, previous, sol.backend,
                        f"time budget {clock.budget:.3g} s spent before a certified answer")
         sol = dataclasses.replace(sol, **work)

@@ -152,10 +152,11 @@ def solve_with_data(
     if rng is not None and not isinstance(rng, np.random.Generator):
         raise ParameterError.of("rng", rng, "None or a numpy.random.Generator")
     d = step_data(z, pred, sc, x, t, u_nom, certs=certs, deadline=clock.at, **(options or {}))
-    tight_cut = d.tight is not None and d.tight.cut
+    tb = d.tight
+    tight_cut = tb is not None and tb.cut
     # nothing proven in time: the certificates outlasted the budget, or the tight search did
     # not prove radius 0 (a radius it did prove is solved for: one QP)
-    if (tight_cut and d.tight.radius is None) or (d.tight is None and clock.passed()):
+    if (tb is not None and tight_cut and tb.radius is None) or (tb is None and clock.passed()):
         empty = Solution.failed(backend or sc.solver.backend, "not solved",
                                 status=Status.max_iter)
         if d.tight is not None:
