@@ -195,7 +195,7 @@ def test_belief_file_round_trip_and_bad_files(tmp_path):
     with pytest.raises(po.ParameterError, match="lacks array 'r'"):
         po.Belief.load(tmp_path / "partial.npz")
     (tmp_path / "junk.npz").write_text("not a zip")
-    with pytest.raises(po.ParameterError, match="cannot be read"):
+    with pytest.raises(po.ParameterError, match="not an .npz file"):
         po.Belief.load(tmp_path / "junk.npz")
     kw = _belief()
     kw["r"] = -kw["r"]

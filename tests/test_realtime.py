@@ -148,9 +148,9 @@ def test_cut_solve_step_is_partial_and_inside_the_proven_ball(step):
             p = x + sc.dt * np.asarray(sol.u)
             assert np.linalg.norm(p - np.asarray(tb.centre)) <= tb.radius * (1 + 1e-6) + 1e-9
             assert sol.budget_cut == (sol.outcome is Outcome.partial) == tb.cut
-            P = ball_points(rng, np.asarray(tb["centre"]), tb["radius"] + tb["e"], sc.n, k=3000)
-            v = barrier_sharp(z, pred, P, sc, kind=tb["certificate"]["kind"])
-            assert float(v.min()) >= tb["level"] + tb["Delta_r"] - 1e-9
+            P = ball_points(rng, np.asarray(tb.centre), tb.radius + tb.e, sc.n, k=3000)
+            v = barrier_sharp(z, pred, P, sc, kind=tb.certificate.kind)
+            assert float(v.min()) >= tb.level + tb.Delta_r - 1e-9
         else:
             assert sol.budget_cut and not sol.ok
     assert full.outcome is Outcome.complete

@@ -140,8 +140,7 @@ def _structure(p: Program, lfin: np.ndarray, ufin: np.ndarray) -> tuple:
         K = np.vstack([np.vstack((c.c[None, :], c.F)) for c in p.cones])
     else:
         K = np.zeros((0, nv))
-    spans = []
-    o = 0
+    spans, o = [], 0
     for c in p.cones:
         spans.append((o, o + 1, o + 1 + c.k))
         o += 1 + c.k
@@ -694,12 +693,12 @@ class Program:
         return res, worst / (big * self.rhs_scale())
 
     def _figures(self, x: np.ndarray, y: dict | None) -> tuple:
-        """The three optimality figures at ``(x, y)`` and their scales (method.md §5.6,
-        the verdict of
-        :meth:`Solution.from_backend`): ``(residual, objective, dual residual, dual scale, gap,
-        gap scale)``; see :func:`pcbfopt._compiled.kkt.figures` for the definitions. One numba call
-        (numpy without numba); the dual four are nan when ``y`` is None or malformed, all but
-        the residual (inf) nan when x is not finite. ``x``: float, shape (nv,)."""
+        """The three optimality figures at ``(x, y)`` and their scales (method.md §5.6, the
+        verdict of :meth:`Solution.from_backend`): ``(residual, objective, dual residual,
+        dual scale, gap, gap scale)``; see :func:`pcbfopt._compiled.kkt.figures` for the
+        definitions. One numba call (numpy without numba); the dual four are nan when ``y`` is
+        None or malformed, all but the residual (inf) nan when x is not finite. ``x``: float,
+        shape (nv,)."""
         E, r, K, k, spans, Z, w0, w1, big, me, sa = self._form or self._vform()
         kern = _kernels()
         parts = None if y is None else _pieces(y, spans)
