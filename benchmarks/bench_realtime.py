@@ -41,7 +41,8 @@ MD = HERE / "results" / "realtime_report.md"
 COLUMNS = ["mode", "observer", "N", "n", "budget_dt", "k", "t", "step_s", "certificates_s",
            "budget_cut", "outcome", "status", "tight_radius", "verified"]
 #: (privacy mode, observer): each mode against the observer its certificate is meant for
-CONFIGS = (("linearised", "systematic"), ("tight", "systematic"), ("sampled", "robust"))
+CONFIGS = (("linearised", "systematic"), ("tight", "systematic"), ("tight", "robust"),
+           ("sampled", "robust"))
 
 
 def scenario(n: int, N: int, observer: str) -> po.Scenario:
@@ -54,7 +55,7 @@ def scenario(n: int, N: int, observer: str) -> po.Scenario:
     return po.Scenario.from_dict(d)
 
 
-#: (mode, N, n) -> (scenario, snapshots, log) of the budgeted runs, for :func:`breakdown`
+#: (mode, observer, N, n) -> (scenario, snapshots, log) of the budgeted runs, for :func:`breakdown`
 KEPT: dict[tuple, tuple] = {}
 
 
@@ -69,7 +70,7 @@ def run(mode: str, observer: str, N: int, n: int, steps: int, budget_dt: float |
     log = res.log
     snaps = dict(res.snapshots)
     if budget_dt is not None:
-        KEPT[(mode, N, n)] = (sc, snaps, log)
+        KEPT[(mode, observer, N, n)] = (sc, snaps, log)
     rng = np.random.default_rng(seed)
     rows = []
     for k in range(steps):
@@ -118,17 +119,19 @@ class _Timer:
 
 def breakdown(worst: int = 3) -> list[str]:
     """Where the time of the slowest steps goes, re-run without a budget from the snapshots:
-    tight (the N = 10³, n = 2 run) — certificates, the branch and bounds of b♯
-    (``certify_ball``) and the worst Δ_r over the balls (``delta_r_over_ball``); sampled — the
+    tight (the N = 10³, n = 2 runs) — certificates, the branch and bounds of b♯
+    (``certify_ball``), the worst Δ_r over the balls (``delta_r_over_ball``, systematic) and
+    the jittered bound over the balls (``resampling_bound``, robust); sampled — the
     rows (K draws with gradients), the checks (M draws of the whole step) and the solves."""
     import pcbfopt.pcbf.tight as tight_mod
     import pcbfopt.program.sampled as sampled_mod
     from pcbfopt.program.builder import step_data
 
     out = ["", "## Where the time goes (the slowest steps, re-run without a budget)", "",
-           "| mode | N | n | k | step | certificates | B&B of b♯ (calls) | Δ_r over the ball "
-           "(calls) | rows | checks | solves |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for (mode, N, n), (sc, snaps, log) in sorted(KEPT.items()):
+           "| mode | observer | N | n | k | step | certificates | B&B of b♯ (calls) | Δ_r over "
+           "the ball (calls) | jittered bound (calls) | rows | checks | solves |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for (mode, obs, N, n), (sc, snaps, log) in sorted(KEPT.items()):
         if mode == "linearised" or n != 2 or N != 1000:
             continue
         ks = np.argsort(-np.nan_to_num(log["time_used_s"][:-1], nan=-1.0))[:worst]
@@ -143,12 +146,14 @@ def breakdown(worst: int = 3) -> list[str]:
             t0 = time.perf_counter()
             if mode == "tight":
                 with _Timer(tight_mod, "certify_ball") as cb, \
-                        _Timer(tight_mod, "delta_r_over_ball") as dr:
+                        _Timer(tight_mod, "delta_r_over_ball") as dr, \
+                        _Timer(tight_mod, "resampling_bound") as jb:
                     step_data(z, pred, sc, x, t, privacy="tight", certs=certs)
                 ts = time.perf_counter() - t0 + tc
-                out.append(f"| tight | {N} | {n} | {k} | {ts / sc.dt:.2f} Δt | {1e3 * tc:.0f} ms "
-                           f"| {1e3 * cb.seconds:.0f} ms ({cb.calls}) | {1e3 * dr.seconds:.0f} ms "
-                           f"({dr.calls}) | | | |")
+                out.append(f"| tight | {obs} | {N} | {n} | {k} | {ts / sc.dt:.2f} Δt "
+                           f"| {1e3 * tc:.0f} ms | {1e3 * cb.seconds:.0f} ms ({cb.calls}) "
+                           f"| {1e3 * dr.seconds:.0f} ms ({dr.calls}) "
+                           f"| {1e3 * jb.seconds:.0f} ms ({jb.calls}) | | | |")
             else:
                 with _Timer(sampled_mod, "sampled_rows") as ro, \
                         _Timer(sampled_mod, "_check_draws") as ch, \
@@ -156,9 +161,10 @@ def breakdown(worst: int = 3) -> list[str]:
                     po.solve_step(z, pred, sc, x, t, options={"privacy": "sampled"},
                                   rng=np.random.default_rng(0), certs=certs)
                 ts = time.perf_counter() - t0 + tc
-                out.append(f"| sampled | {N} | {n} | {k} | {ts / sc.dt:.2f} Δt | {1e3 * tc:.0f} ms"
-                           f" | | | {1e3 * ro.seconds:.0f} ms ({ro.calls}) | {1e3 * ch.seconds:.0f}"
-                           f" ms ({ch.calls}) | {1e3 * so.seconds:.0f} ms ({so.calls}) |")
+                out.append(f"| sampled | {obs} | {N} | {n} | {k} | {ts / sc.dt:.2f} Δt "
+                           f"| {1e3 * tc:.0f} ms | | | | {1e3 * ro.seconds:.0f} ms ({ro.calls}) "
+                           f"| {1e3 * ch.seconds:.0f} ms ({ch.calls}) "
+                           f"| {1e3 * so.seconds:.0f} ms ({so.calls}) |")
     return out
 
 
@@ -191,7 +197,7 @@ def report(rows: list[dict], meta: str) -> str:
         " (max) | cert. median | ratio | cut | partial | track | previous | certified/verified |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for key in sorted(groups, key=lambda k: (k[0], k[2], k[3], k[4])):
+    for key in sorted(groups, key=lambda k: (k[0], k[1], k[2], k[3], k[4])):
         g = groups[key]
         dt = 0.1
         s = np.array([float(r["step_s"]) for r in g]) / dt

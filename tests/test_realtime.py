@@ -42,6 +42,19 @@ def step():
     return sc, z, pred, x, t
 
 
+@pytest.fixture(scope="module")
+def robust_step():
+    """The step at t = 3 s of the seeded tracking run against the robust observer (systematic
+    resampling, jitter 0.1, N = 200): tight bisects its radius with the jittered resampling
+    bound there (about a dozen radii, seconds of work: deadlines fall inside the bound)."""
+    from pcbfopt.experiments.builtin import builtin_step
+
+    sc = po.Scenario.from_dict({"observer": {"N": 200, "N0": 100, "resampling": "systematic",
+                                             "jitter": 0.1}})
+    z, pred, x, t, _ = builtin_step(sc, t=3.0)
+    return sc, z, pred, x, t
+
+
 def _modes_rng(mode):
     return np.random.default_rng(0) if mode == "sampled" else None
 
@@ -232,3 +245,61 @@ def test_warm_runs_each_mode():
     assert set(out) == {"observer", "linearised", "tight", "full_N"}
     with pytest.raises(ParameterError, match="modes"):
         po.warm(sc, ["fast"])
+
+
+def test_jittered_bound_cut_by_its_deadline_stays_below_every_points_bound(robust_step):
+    """A deadline stops the jittered bound's branch and bound with a coarser cover, never a
+    wrong value: at or below the full search's, and below the pointwise bound at every
+    triggering y of the ball (the points' own count boxes, independent of the cells)."""
+    from pcbfopt.observer.filter import effective_sample_size
+    from pcbfopt.pcbf.jitter_ball import resampling_bound
+    from pcbfopt.pcbf.jitter_point import resampling_bound_at
+
+    sc, z, pred, x, t = robust_step
+    ball, delta = (x, 0.5), sc.privacy.delta2
+    full = resampling_bound(z, pred, sc, ball, delta)
+    t0 = time.perf_counter()
+    cut = resampling_bound(z, pred, sc, ball, delta, deadline=t0)
+    assert time.perf_counter() - t0 < 0.5 * full.seconds + 0.05  # one evaluation, no splits
+    assert full.can_trigger and cut.can_trigger and cut.cells < full.cells
+    assert cut.value <= full.value
+    later = resampling_bound(z, pred, sc, ball, delta, deadline=t0 + 0.3 * full.seconds)
+    rng = np.random.default_rng(23)
+    P = ball_points(rng, x, 0.5, sc.n, k=200)
+    trig = 0
+    for y in P:
+        zs = po.update(z, pred, y, sc)
+        if effective_sample_size(zs.w) <= sc.observer.N0:
+            trig += 1
+            at = resampling_bound_at(z, zs.w, sc, delta).value
+            assert max(cut.value, later.value, full.value) <= at + 1e-9
+    assert trig > 0
+    with pytest.raises(ParameterError, match="deadline"):
+        resampling_bound(z, pred, sc, ball, delta, deadline=math.nan)
+
+
+@pytest.mark.parametrize("frac", [0.05, 0.3, 0.7])
+def test_tight_against_the_robust_observer_keeps_its_deadline(robust_step, frac):
+    """Tight with the jittered bound under a budget: within the budget plus the overhead, and
+    a partial answer is a radius proven before the cut (b♯ ≥ level over its ball by dense
+    sampling, the jittered bound ≥ level where resampling can trigger)."""
+    sc, z, pred, x, t = robust_step
+    t0 = time.perf_counter()
+    full = solve_step(z, pred, sc, x, t, options={"privacy": "tight"})
+    T = time.perf_counter() - t0
+    assert full.outcome is Outcome.complete and full.tight.resampling_bound == "jitter"
+    budget = frac * T
+    sol = solve_step(z, pred, sc, x, t, options={"privacy": "tight"}, time_budget=budget)
+    assert sol.time_used_s <= budget + OVERHEAD_S, (sol.time_used_s, budget, sol.outcome)
+    tb = sol.tight
+    if sol.outcome is Outcome.partial:
+        assert sol.ok and tb.cut and tb.radius is not None
+        assert tb.radius <= full.tight.bracket[1] + 1e-12
+        P = ball_points(np.random.default_rng(7), np.asarray(tb.centre), tb.radius + tb.e,
+                        sc.n, k=2000)
+        v = barrier_sharp(z, pred, P, sc, kind=tb.certificate.kind)
+        assert float(v.min()) >= tb.level - 1e-9
+        if tb.resampling_bound == "jitter":
+            assert tb.resampling.value >= tb.level
+    else:
+        assert sol.outcome is not Outcome.complete or not sol.budget_cut

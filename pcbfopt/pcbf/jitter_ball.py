@@ -98,7 +98,7 @@ def _cell_parts(wc, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario):
 def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
                      ball: tuple[np.ndarray, float], delta: float, *, kind: str | None = None,
                      max_cells: int = 400, target: float | None = None,
-                     tol: float = 1e-2) -> ResamplingBound:
+                     tol: float = 1e-2, deadline: float | None = None) -> ResamplingBound:
     """Lower bound on b(z') after a jittered resampling, valid for every y ∈ ball =
     (centre, radius) at which N_eff(z♯(y)) ≤ N0 and every offset U, with probability
     ≥ 1 − δ over the jitter and the fresh draws (the module docstrings; systematic: δ less
@@ -108,7 +108,9 @@ def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
     trigger (never the cell's centre) and give the count boxes; the value is the least cell
     value over the cells that can trigger (+inf if none). Cells are split (lowest value first)
     until the value reaches ``target``, the lowest cell is within ``tol`` of the pointwise bound
-    at its centre, or ``max_cells`` is spent; the value is valid whenever it stops.
+    at its centre, ``max_cells`` is spent, or ``deadline`` (a ``time.perf_counter()`` value) has
+    passed; the value is valid whenever it stops (every cell of the cover keeps its bound). Under
+    a deadline at most 16 cells are split at a time, so that the clock is read often.
     """
     t0 = time.perf_counter()
     _check_zp(z, pred, sc)
@@ -124,6 +126,8 @@ def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
         raise ParameterError.of("max_cells", max_cells, "an integer >= 1")
     if target is not None:
         target = _check_real("target", target, "None or a finite number")
+    if deadline is not None:
+        deadline = _check_real("deadline", deadline, "None or a time.perf_counter() value")
     N = z.N
     d = delta
     if sc.observer.resampling == "systematic":
@@ -154,7 +158,9 @@ def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
         room = (max_cells - cells) // (2 ** n)
         if room < 1 or float(np.max(hi[i] - lo[i])) <= 1e-12 * (1.0 + R):
             break
-        B = int(min(int(can.sum()), room, 64))
+        if deadline is not None and time.perf_counter() >= deadline:
+            break
+        B = int(min(int(can.sum()), room, 64 if deadline is None else 16))
         sel = np.argsort(v)[:B]
         keep = np.ones(v.size, dtype=bool)
         keep[sel] = False

@@ -403,8 +403,10 @@ def tight_ball(
         nonlocal no_trigger_upto
         jb = None
         for budget in (_DR_CELLS, 4 * _DR_CELLS):
+            if late():
+                return "cut", cert, None, None, rho, None
             jb = resampling_bound(z, pred, sc, (c, rho + e), sc.privacy.delta2, kind=kind,
-                                  max_cells=budget, target=level)
+                                  max_cells=budget, target=level, deadline=deadline)
             if not jb.can_trigger:
                 no_trigger_upto = max(no_trigger_upto, rho)
                 jbs[rho] = jb
@@ -414,6 +416,9 @@ def tight_ball(
             if jb.value >= level:
                 jbs[rho] = jb
                 return "ok", cert, max(0.0, float(cert.lower_bound) - jb.value), None, rho, None
+            if late():  # the bound as it stood at the deadline did not reach the level
+                return "cut", cert, None, None, rho, None
+        assert jb is not None
         why = ("Delta_r_uncertified: resampling can trigger on the ball and resampling_bound = "
                "'none'" if rb_kind == "none" else
                f"the jittered resampling bound {jb.value:.6g} is below the level {level:.6g}")
