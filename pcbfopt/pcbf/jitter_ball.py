@@ -12,6 +12,7 @@ whose docstring derives them); only the counts change: on a cell of y the weight
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from typing import TYPE_CHECKING
@@ -182,4 +183,8 @@ def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
         return ResamplingBound(math.inf, False, False, None, None, None, None, None, delta,
                                cells, time.perf_counter() - t0)
     i = int(np.argmin(v))
-    return _result(v, best, info, i, True, bool(must[can].all()), delta, cells, t0, kind)
+    y = 0.5 * (lo[i] + hi[i])
+    ny = float(np.linalg.norm(y))
+    y_low = c + (y * (R / ny) if ny > R else y)
+    out = _result(v, best, info, i, True, bool(must[can].all()), delta, cells, t0, kind)
+    return dataclasses.replace(out, y_low=y_low)

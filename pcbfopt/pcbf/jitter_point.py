@@ -288,6 +288,8 @@ class ResamplingBound:
         N S_f; of it, reflection_part comes from the map into Θ (f̃ − the Gaussian form);
     fresh_part : N_f E_π[f]; deviation_part : Bernstein's t. Ū_f = (mean + fresh + t)/N.
     delta, cells, seconds; resampling_bound : "jitter".
+    y_low : over a ball, the centre of the cell that gave ``value`` (projected into the ball): a
+        point whose own bound (at one y) caps what any finer cover can reach; None at one y.
     """
 
     value: float
@@ -302,9 +304,11 @@ class ResamplingBound:
     cells: int
     seconds: float
     resampling_bound: str = "jitter"
+    y_low: np.ndarray | None = None
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                for k in self.__dataclass_fields__ for v in (getattr(self, k),)}
 
 
 def _terms(kind: str) -> tuple[tuple[str, ...], str, int]:

@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from pcbfopt.errors import ParameterError
+from pcbfopt.observer.filter import effective_sample_size, update
 from pcbfopt.params import check_point
 from pcbfopt.pcbf.certify import (
     Certificate,
@@ -51,7 +52,7 @@ from pcbfopt.pcbf.certify import (
 )
 from pcbfopt.pcbf.common import _CH, _check_mode, _check_real, _check_zp, bound_kind
 from pcbfopt.pcbf.jitter_ball import resampling_bound
-from pcbfopt.pcbf.jitter_point import ResamplingBound
+from pcbfopt.pcbf.jitter_point import ResamplingBound, resampling_bound_at
 from pcbfopt.pcbf.lemma1 import e_radius, kappa_n
 from pcbfopt.pcbf.lemma2 import Delta_r
 from pcbfopt.pcbf.resampling import E_pi_gamma, resampling_bound_kind, systematic_fp_slack
@@ -396,6 +397,15 @@ def tight_ball(
                 cert = cert2
         return "unknown", cert, None if d is None else d.value, None, rho, None
 
+    def _point_below(y: np.ndarray, lvl: float) -> bool:
+        """The jittered bound at the one point y (its own count boxes) is below ``lvl`` where
+        the resampling triggers at y: every cover's value over a ball holding y is at most it
+        (tests/test_jitter.py), so a larger cell budget cannot reach ``lvl``."""
+        zs = update(z, pred, y, sc)
+        if effective_sample_size(zs) > sc.observer.N0:
+            return False
+        return resampling_bound_at(z, zs.w, sc, sc.privacy.delta2, kind=kind).value < lvl
+
     def run_jitter(rho: float, cert: Certificate):
         """b(z') ≥ min(L, J) (L ≥ level already): J the jittered bound over the triggering
         cells of B(c, ρ + e) (pcbf.jitter), with probability ≥ 1 − δ2; "ok" when J ≥ level
@@ -418,6 +428,8 @@ def tight_ball(
                 return "ok", cert, max(0.0, float(cert.lower_bound) - jb.value), None, rho, None
             if late():  # the bound as it stood at the deadline did not reach the level
                 return "cut", cert, None, None, rho, None
+            if jb.y_low is not None and _point_below(jb.y_low, level):
+                break  # no finer cover can reach the level: skip the larger budget
         assert jb is not None
         why = ("Delta_r_uncertified: resampling can trigger on the ball and resampling_bound = "
                "'none'" if rb_kind == "none" else
