@@ -218,18 +218,22 @@ def _merge_groups(keys: np.ndarray, lw: np.ndarray) -> tuple[np.ndarray, np.ndar
     return first, gmax + np.log(s)
 
 
+def _centred(z: Belief, pred: Prediction, c: np.ndarray) -> tuple:
+    """The particles with w > 0 in coordinates centred on c: (support mask, log w − max, a − c,
+    M symmetrised, c of ℓ), what both clouds start from."""
+    s = z.support
+    M = pred.M[s]
+    return (s, z.logw[s] - float(np.max(z.logw[s])), pred.a[s] - c,
+            0.5 * (M + np.swapaxes(M, 1, 2)), pred.c[s])
+
+
 class _Cloud:
     """The particles the search uses, in coordinates centred on the ball's centre."""
 
     def __init__(self, z: Belief, pred: Prediction, sc: Scenario, c: np.ndarray, R: float,
                  channels: tuple[int, ...], eps: float) -> None:
         n = sc.n
-        s = z.support
-        lw = z.logw[s] - float(np.max(z.logw[s]))
-        A = pred.a[s] - c
-        M = pred.M[s]
-        M = 0.5 * (M + np.swapaxes(M, 1, 2))
-        cc = pred.c[s]
+        s, lw, A, M, cc = _centred(z, pred, c)
         LK = log_kernel_matrix(z.x[s], z.r[s], z.t[s], sc)  # (4, N)
         N0 = lw.shape[0]
         index = np.flatnonzero(s)  # rows of the belief the search's particles stand for
@@ -585,13 +589,8 @@ class _WeightCloud:
     :func:`pcbfopt.pcbf.certify._cell_prep` needs for the cells' weight brackets."""
 
     def __init__(self, z: Belief, pred: Prediction, sc: Scenario, c: np.ndarray) -> None:
-        s = z.support
         n = sc.n
-        lw = z.logw[s] - float(np.max(z.logw[s]))
-        A = pred.a[s] - c
-        M = pred.M[s]
-        M = 0.5 * (M + np.swapaxes(M, 1, 2))
-        cc = pred.c[s]
+        s, lw, A, M, cc = _centred(z, pred, c)
         N = lw.shape[0]
         Ma = np.einsum("jik,jk->ji", M, A)
         ell0 = cc - 0.5 * np.einsum("ji,ji->j", A, Ma)
