@@ -484,7 +484,9 @@ def test_boundary_event_monte_carlo(resampling, fresh, t_snap, alpha, resamples)
     M = 300
     ok, trig = _boundary_frequency(sc, z, pred, x, tb, M, np.random.default_rng(0))
     if resamples:
-        assert trig > M // 2 and tb.Delta_r > 0
+        # the drop is paid: subtracted from L, or inside the paired bound of a ball that triggers
+        assert trig > M // 2
+        assert tb.Delta_r > 0 or (tb.paired is not None and tb.paired.can_trigger)
     df = delta_f(sc.privacy.delta1, sc.privacy.delta2)
     assert clopper_pearson_lower(ok, M, 0.99) >= 1 - df, (ok, M)
 
@@ -571,7 +573,7 @@ def _check_witness(tb, z, pred, sc, kind, level, Dr0):
 @given(
     seed=st.integers(0, 10**6),
     n=st.sampled_from([2, 3]),
-    delta_r=st.sampled_from(["y0", "ball"]),
+    delta_r=st.sampled_from(["y0", "ball", "cells"]),
     wscale=st.sampled_from([0.3, 1.0]),
     q=st.sampled_from([(0.2, 0.6), (0.5, 0.8)]),
     cells=st.sampled_from([3000, 1]),
@@ -608,7 +610,8 @@ def _monotone_case(seed, n, delta_r, wscale, q, cells, resampling):
     levels = [m_hi + f * (m_e - m_hi) for f in q]
     if delta_r == "y0" and certs.Delta_r is not None:
         levels = [lv - certs.Delta_r for lv in levels]
-    if delta_r == "ball":  # below by the worst Δ_r over B(c, e): some radius can qualify
+    if delta_r in ("ball", "cells"):  # below by the worst Δ_r over B(c, e): some radius can
+        # qualify
         from pcbfopt.pcbf.tight import delta_r_over_ball
 
         De = delta_r_over_ball(z, pred, sc, c, e).value

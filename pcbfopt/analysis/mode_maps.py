@@ -18,7 +18,9 @@ One map per mode over β (rows) × an envelope parameter (columns), as
   only compare levels), instead of one bisection (:func:`pcbfopt.pcbf.tight.tight_ball`) per
   cell; a cell is feasible only where a certificate qualified. Δ_r as
   :func:`~pcbfopt.pcbf.tight.tight_ball` takes it: by default the worst case over the same ball
-  (:func:`~pcbfopt.pcbf.tight.delta_r_over_ball`, unconditional), or with ``delta_r="y0"`` the
+  (:func:`~pcbfopt.pcbf.tight.delta_r_over_ball`, unconditional), paired with b♯ per cell where
+  that falls short (:func:`~pcbfopt.pcbf.drop_ball.paired_bound`; the cell's L − Δ_r is then
+  the paired bound), with ``delta_r="ball"`` the worst case alone, or with ``delta_r="y0"`` the
   step's Certificates' (conditional on y0); uncertified Δ_r: infeasible. ``tight_radii = K``
   computes the certificates at no more than K radii per step
   (each column takes the smallest computed radius ≥ its ρ_need: a bound over a larger ball,
@@ -104,7 +106,7 @@ def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: flo
                 ov: dict, opts: dict) -> dict[str, np.ndarray]:
     """The tight mode's cells of one step (module docstring)."""
     from pcbfopt.pcbf.certify import certify_ball
-    from pcbfopt.pcbf.tight import delta_r_over_ball
+    from pcbfopt.pcbf.drop_ball import delta_r_over_ball, paired_bound
 
     d = step_data(z, pred, sc, x, t, privacy="certified", **ov)
     rho = envelope_values(sc, axis, values, d.t + d.dt)
@@ -112,7 +114,9 @@ def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: flo
     level = _levels(d.b, d.alpha, betas, row_axis, budget)
     B, R = betas.size, values.size
     env_bad = env_r < 0
-    ball = opts["delta_r"] == "ball"
+    ball = opts["delta_r"] in ("ball", "cells")
+    paired = opts["delta_r"] == "cells"
+    lv_lo, lv_hi = float(np.min(level)), float(np.max(level))
     dr_bad = (not ball) and d.Delta_r is None
     L = np.full(R, -np.inf)
     D = np.full(R, np.nan if ball else (0.0 if dr_bad else float(d.Delta_r)))
@@ -145,7 +149,16 @@ def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: flo
                     v = delta_r_over_ball(z, pred, sc, C[j], rad, kind=d.bound,
                                           mode=d.mode).value
                     dj = np.nan if v is None else float(v)
-                cache[key] = (float(cert.lower_bound), dj)
+                Lj = float(cert.lower_bound)
+                if (paired and dj > 0 and Lj - dj < lv_hi
+                        and Lj + opts["cert_tol"] >= lv_lo):
+                    # the drop paired with b♯ per cell (tight_ball's "cells"), where it can
+                    # change a row's verdict; L − Δ_r stands for the paired bound P then
+                    pb = paired_bound(z, pred, sc, C[j], rad, kind=d.bound, mode=d.mode,
+                                      tol=opts["cert_tol"])
+                    if pb.value is not None and pb.value > Lj - dj:
+                        dj = Lj - pb.value
+                cache[key] = (Lj, dj)
             L[j], D[j] = cache[key]
     col_bad = np.broadcast_to((np.isnan(D) & ~env_bad)[None, :] | dr_bad, (B, R))
     margin = L[None, :] - np.nan_to_num(D, nan=0.0)[None, :] - level[:, None]
@@ -267,7 +280,7 @@ def mode_map(
     centre: str | None = None,
     cert_tol: float = 1e-3,
     tight_radii: int | None = None,
-    delta_r: str = "ball",
+    delta_r: str = "cells",
     seed: int = 0,
     sampled: dict | None = None,
     out: str | Path | None = None,
@@ -289,8 +302,10 @@ def mode_map(
     centre : the tight ball's centre, "chebyshev" (ȳ) or "nominal" (default the scenario's).
     cert_tol : the tight certificates' gap tolerance (nats).
     tight_radii : None (a certificate per distinct needed radius) or K ≥ 1 radii per step.
-    delta_r : the tight cells' Δ_r, as :func:`~pcbfopt.pcbf.tight.tight_ball`'s: "ball" (the
-        worst case over the same ball, unconditional) or "y0" (the Certificates', conditional).
+    delta_r : the tight cells' Δ_r, as :func:`~pcbfopt.pcbf.tight.tight_ball`'s: "cells" (the
+        worst case over the same ball, and where that falls short the drop paired with b♯ per
+        cell; unconditional), "ball" (the worst case alone) or "y0" (the Certificates',
+        conditional).
     seed : root of the sampled cells' generators.
     sampled : options of :func:`~pcbfopt.program.sampled.solve_sampled` (K, M, confidence,
         rounds, disturbance, backend).
@@ -341,8 +356,8 @@ def mode_map(
         raise ParameterError.of("tight_radii", tight_radii, "None or an integer >= 1")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ParameterError.of("seed", seed, "an integer >= 0")
-    if delta_r not in ("ball", "y0"):
-        raise ParameterError.of("delta_r", delta_r, "'ball' or 'y0'")
+    if delta_r not in ("cells", "ball", "y0"):
+        raise ParameterError.of("delta_r", delta_r, "'cells', 'ball' or 'y0'")
     opts = {"centre": centre, "cert_tol": float(cert_tol), "tight_radii": tight_radii,
             "delta_r": delta_r,
             "seed": int(seed), "sampled": _sampled_opts(sampled)}
