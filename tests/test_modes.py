@@ -332,6 +332,8 @@ def test_cli_step_json_for_each_mode(early, tmp_path, capsys, mode):
         assert obj["tight_center"] == d.tight.centre.tolist()
         assert obj["tight_bracket"] == list(d.tight.bracket)
         assert obj["tight_conditional_on_y0"] is d.tight.conditional_on_y0
+        assert obj["tight_resampling_bound"] == d.tight.resampling_bound
+        assert obj["tight_paired"] == (None if d.tight.paired is None else d.tight.paired.value)
     else:
         assert all(obj[k] is None for k in TIGHT_KEYS)
     if mode == "sampled":

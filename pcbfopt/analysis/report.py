@@ -23,7 +23,7 @@ __all__ = ["TIGHT_KEYS", "VERIFICATION_KEYS", "step_report"]
 #: The tight ball's keys of the report (method.md §6.3 privacy "tight"; null in the other modes).
 TIGHT_KEYS = ("tight_center", "tight_radius", "tight_bracket", "tight_lower_bound",
               "tight_level", "tight_Delta_r", "tight_conditional_on_y0", "tight_evaluations",
-              "tight_seconds", "tight_reason")
+              "tight_seconds", "tight_reason", "tight_resampling_bound", "tight_paired")
 #: The sampled check's keys of the report (method.md §6.4 privacy "sampled";
 #: null in the other modes).
 VERIFICATION_KEYS = ("verified", "p_hat", "p_lo", "draws", "failures", "rounds", "margin",
@@ -44,6 +44,9 @@ def _tight_fields(tb: Any) -> dict:
         "tight_evaluations": int(tb.evaluations),
         "tight_seconds": float(tb.seconds),
         "tight_reason": tb.reason,
+        "tight_resampling_bound": tb.resampling_bound,
+        # b♯ and the drop paired per cell (Δ_r is then L − the paired bound): its value
+        "tight_paired": None if tb.paired is None else _finite_or_none(tb.paired.value),
     }
 
 

@@ -42,7 +42,7 @@ if TYPE_CHECKING:
     from pcbfopt.observer.filter import Prediction
     from pcbfopt.scenario import Scenario
 
-__all__ = ["DeltaRBall", "PairedBound", "delta_r_over_ball", "paired_bound"]
+__all__ = ["DeltaRBall", "PairedBound", "PairedCover", "delta_r_over_ball", "paired_bound"]
 
 
 @dataclass(frozen=True)
@@ -426,6 +426,21 @@ def delta_r_over_ball(
 
 # ============================================================================ paired per cell
 @dataclass(frozen=True)
+class PairedCover:
+    """The cells a :func:`paired_bound` search ended with (coordinates centred on ``centre``):
+    boxes [lo, hi] covering B(centre, radius), each with its valid value lb − D and whether it
+    can trigger. A search over a ball of the same centre and a radius ≤ this one may start from
+    it (a cell's bound over cell ∩ a ball holds on cell ∩ every smaller ball)."""
+
+    centre: np.ndarray
+    radius: float
+    lo: np.ndarray
+    hi: np.ndarray
+    value: np.ndarray
+    can: np.ndarray
+
+
+@dataclass(frozen=True)
 class PairedBound:
     """min_{y ∈ Y} [b♯(y) − Δ_r(y)] over a ball Y, bounded below (Lemma 2 paired per cell).
 
@@ -440,6 +455,7 @@ class PairedBound:
     can_trigger : some cell could not exclude N_eff(z♯(y)) ≤ N0.
     cells, seconds, converged (upper − value ≤ tol), decided (``target`` reached or refuted),
     centre, radius, tol, reason (why value is None, else None).
+    cover : the cells the search ended with (:class:`PairedCover`; None when value is None).
     """
 
     value: float | None
@@ -454,9 +470,10 @@ class PairedBound:
     radius: float
     tol: float
     reason: str | None = None
+    cover: PairedCover | None = None
 
     def to_dict(self) -> dict:
-        """JSON-ready dict."""
+        """JSON-ready dict (without the cover)."""
         return {
             "value": self.value, "upper": self.upper,
             "y_upper": [float(v) for v in self.y_upper], "can_trigger": self.can_trigger,
@@ -479,6 +496,7 @@ def paired_bound(
     max_cells: int = 20_000,
     target: float | None = None,
     deadline: float | None = None,
+    cover: PairedCover | None = None,
 ) -> PairedBound:
     """P ≤ min_{y ∈ B(centre, radius)} [b♯(y) − Δ_r(y)]: the least b♯ and the largest drop
     taken at the same y, cell by cell, instead of apart (min b♯ − max Δ_r ≤ this minimum).
@@ -498,6 +516,10 @@ def paired_bound(
     ``deadline`` (a ``time.perf_counter()`` value) has passed, or — with ``target`` — value ≥
     target or upper < target (the question is decided). Jitter > 0: value None (Lemma 2 has no
     bound for jittered copies; :mod:`pcbfopt.pcbf.jitter_ball` covers that observer).
+
+    ``cover``: the :class:`PairedCover` of an earlier search on the same belief, prediction,
+    scenario, kind and mode, with the same centre and a radius ≥ ``radius``: its cells that meet
+    the ball (and their values) start this search, ``max_cells`` counting the new cells only.
     """
     t0 = time.perf_counter()
     _check_zp(z, pred, sc)
@@ -512,6 +534,10 @@ def paired_bound(
         target = _check_real("target", target, "None or a finite number")
     if deadline is not None:
         deadline = _check_real("deadline", deadline, "None or a time.perf_counter() value")
+    if cover is not None and not (isinstance(cover, PairedCover) and cover.radius >= R
+                                  and np.array_equal(cover.centre, c)):
+        raise ParameterError.of("cover", type(cover).__name__, "None or the PairedCover of a "
+                                "search with the same centre and a radius >= this one")
     for name, arr in (("pred.a", pred.a), ("pred.M", pred.M), ("pred.c", pred.c)):
         if not np.all(np.isfinite(arr[z.support])):
             raise ParameterError(f"{name} has non-finite values at particles with w > 0: "
@@ -553,22 +579,37 @@ def paired_bound(
                 best_, yb = u, q.copy()
         return best_, yb
 
+    aside: list[tuple[np.ndarray, ...]] = []  # cells set aside: (lo, hi, value, can)
+
     def result(value, U, yU, can_any, cells, decided, reason=None):
         conv = value is not None and U - value <= tol
+        cov = None
+        if value is not None:
+            parts = [(lo, hi, v, can), *aside]
+            cov = PairedCover(c, R, *(np.concatenate([p_[i] for p_ in parts])
+                                      for i in range(4)))
         return PairedBound(value=value, upper=float(U), y_upper=yU, can_trigger=bool(can_any),
                            cells=cells, seconds=time.perf_counter() - t0, converged=bool(conv),
-                           decided=bool(decided), centre=c, radius=R, tol=tol, reason=reason)
+                           decided=bool(decided), centre=c, radius=R, tol=tol, reason=reason,
+                           cover=cov)
 
-    lo = np.full((1, n), -R)
-    hi = np.full((1, n), R)
-    v, can = evaluate(lo, hi)
+    if cover is None:
+        lo = np.full((1, n), -R)
+        hi = np.full((1, n), R)
+        v, can = evaluate(lo, hi)
+        cells = 1
+    else:
+        near = np.clip(0.0, cover.lo, cover.hi)
+        meet = np.einsum("ki,ki->k", near, near) <= R * R
+        lo, hi, v, can = cover.lo[meet], cover.hi[meet], cover.value[meet], cover.can[meet]
+        cells = 0
     ever_can = bool(can.any())
-    U, yU = upper_at(lo, hi)
+    first = np.argsort(v)[:4]
+    U, yU = upper_at(lo[first], hi[first])
     if ob.jitter > 0 and ever_can:
-        return result(None, U, yU, True, 1, False,
+        return result(None, U, yU, True, cells, False,
                       "Delta_r_uncertified: resampling can trigger on the ball and Lemma 2 has "
                       "no bound for jittered copies")
-    cells = 1
     floor = math.inf  # least value of the cells set aside
     decided = False
     while True:
@@ -588,7 +629,7 @@ def paired_bound(
         rest = np.ones(v.size, dtype=bool)
         rest[sel] = False
         clo, chi = _children(lo[sel], hi[sel], R)
-        lo, hi, v = lo[rest], hi[rest], v[rest]
+        lo, hi, v, can = lo[rest], hi[rest], v[rest], can[rest]
         if clo.shape[0]:
             cv, ccan = evaluate(clo, chi)
             cells += clo.shape[0]
@@ -598,11 +639,12 @@ def paired_bound(
             if u < U:
                 U, yU = u, yu
             lo, hi = np.concatenate([lo, clo]), np.concatenate([hi, chi])
-            v = np.concatenate([v, cv])
+            v, can = np.concatenate([v, cv]), np.concatenate([can, ccan])
         dead = v >= U - 0.5 * tol  # never the least value again
         if np.any(dead):
             floor = min(floor, float(v[dead].min()))
-            lo, hi, v = lo[~dead], hi[~dead], v[~dead]
+            aside.append((lo[dead], hi[dead], v[dead], can[dead]))
+            lo, hi, v, can = lo[~dead], hi[~dead], v[~dead], can[~dead]
     if ob.resampling == "systematic" and ever_can and not d2 > 0:
         return result(None, U, yU, True, cells, False,
                       f"Delta_r_uncertified: delta2 = {sc.privacy.delta2} is below the "

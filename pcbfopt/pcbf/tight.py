@@ -50,7 +50,13 @@ from pcbfopt.pcbf.certify import (
     certify_ball,
 )
 from pcbfopt.pcbf.common import _check_mode, _check_real, _check_zp, bound_kind
-from pcbfopt.pcbf.drop_ball import DeltaRBall, PairedBound, delta_r_over_ball, paired_bound
+from pcbfopt.pcbf.drop_ball import (
+    DeltaRBall,
+    PairedBound,
+    PairedCover,
+    delta_r_over_ball,
+    paired_bound,
+)
 from pcbfopt.pcbf.jitter_ball import resampling_bound
 from pcbfopt.pcbf.jitter_point import ResamplingBound, resampling_bound_at
 from pcbfopt.pcbf.lemma1 import e_radius, kappa_n
@@ -271,6 +277,7 @@ def tight_ball(
     Dcur: float | None = None  # Δ_r at the radius returned
     jbs: dict[float, ResamplingBound] = {}  # the jittered bound at each radius that used it
     pbs: dict[float, PairedBound] = {}  # the paired bound at each radius that used it
+    covers: list[PairedCover] = []  # the paired searches' final cells, one per search
 
     def result(radius, bracket, cert, reason, Dr, witness=None, unresolved=None, cut=False):
         jb = None if radius is None else jbs.get(radius)
@@ -414,18 +421,28 @@ def tight_ball(
     def run_paired(rho: float, cert: Certificate):
         """b(z') ≥ P (pcbf.drop_ball.paired_bound: b♯ and Lemma 2's drop paired per cell of
         B(c, ρ + e)): "ok" when P ≥ level (Δ_r reported as max(0, L − P)), "refuted" when a
-        point y of the ball has b♯(y) − Δ_r(y) < level, else, after a finer try, "unknown"."""
+        point y of the ball has b♯(y) − Δ_r(y) < level, else, after a finer try (the full cell
+        budget, from the first try's cells; at ρ > 0 spent only where the level lies nearer P
+        than the upper value), "unknown". Each search starts from the cells of the smallest
+        larger ball searched before (valid: a cell's bound holds on every smaller ball's part
+        of it)."""
         nonlocal evals
         pb = None
+        # the search goes on from the cells of the smallest larger ball already searched
+        # (the latest of equal radii: the most refined)
+        larger = [(cv.radius, -i) for i, cv in enumerate(covers) if cv.radius >= rho + e]
+        cover = covers[-min(larger)[1]] if larger else None
         for strong in (False, True):
             evals += 1
             pb = paired_bound(z, pred, sc, c, rho + e, kind=kind, mode=mode,
                               tol=cert_tol * (1e-3 if strong else 1.0),
                               max_cells=max_cells if strong else min(max_cells, _PAIR_CELLS),
-                              target=level,
-                              deadline=deadline)
+                              target=level, deadline=deadline, cover=cover)
             if pb.value is None:
                 return "unknown", None, None, pb.reason, rho, None
+            assert pb.cover is not None
+            cover = pb.cover
+            covers.append(cover)
             if pb.value >= level:
                 pbs[rho] = pb
                 D = max(0.0, float(cert.lower_bound) - pb.value)
@@ -436,6 +453,9 @@ def tight_ball(
                         (pb.y_upper.copy(), pb.y_upper.copy()))
             if late():
                 return "cut", cert, None, None, rho, None
+            if rho > 0 and level - pb.value > pb.upper - level:
+                break  # the level nearer the upper value: more cells seldom decide; unknown
+                # (radius 0, whether anything qualifies, always gets the second try)
         assert pb is not None
         return "unknown", cert, None, None, rho, None
 
