@@ -135,3 +135,25 @@ def test_tight_cells_radius_valid_and_never_below_ball(seed, n, resampling):
     if tc.witness is not None and tc.inconclusive == 0:  # refuted by one point: b♯ − Δ_r < level
         (w,), _ = pointwise(z, pred, sc, tc.witness[0][None, :], "sound", "sound")
         assert w < level
+
+
+@pytest.mark.parametrize("seed, n, resampling", [(0, 2, "systematic"), (1, 3, "paper")])
+def test_paired_bound_from_a_larger_cover_stays_valid(seed, n, resampling):
+    """A search started from the cells of a larger ball (what tight's bisection does) keeps
+    P ≤ b♯(y) − Δ_r(y) at dense points of the smaller ball, spends only its own cells, and a
+    cover of another centre or a smaller radius is refused."""
+    rng = np.random.default_rng(seed)
+    sc = scenario(n, N=40, resampling=resampling, fresh=0.1)
+    z, pred = _near_trigger_case(rng, sc, 40, 0.1, 1.0)
+    c = 0.03 * rng.standard_normal(n)
+    big = paired_bound(z, pred, sc, c, 0.3, max_cells=3000)
+    assert big.cover is not None and big.cover.lo.shape[0] == big.cover.value.shape[0]
+    small = paired_bound(z, pred, sc, c, 0.15, max_cells=500, cover=big.cover)
+    v, _ = pointwise(z, pred, sc, ball_points(rng, c, 0.15, n, k=600), "sound", "sound")
+    assert float(v.min()) >= small.value - 1e-9
+    assert small.cells <= 500 and small.value >= big.value - 1e-9
+    assert np.linalg.norm(small.y_upper - c) <= 0.15 * (1 + 1e-9)
+    with pytest.raises(ParameterError, match="cover"):
+        paired_bound(z, pred, sc, c, 0.4, cover=big.cover)
+    with pytest.raises(ParameterError, match="cover"):
+        paired_bound(z, pred, sc, c + 0.01, 0.1, cover=big.cover)

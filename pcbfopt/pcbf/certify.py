@@ -322,7 +322,7 @@ def _cell_geometry(lo: np.ndarray, hi: np.ndarray, R: float) -> dict:
     return dict(K=K, y0=yc, in_ball=~out, pt=pt, proj=proj, vl=vl, vh=vh, r2=r2)
 
 
-def _cell_prep(cl: _Cloud, lo: np.ndarray, hi: np.ndarray, R: float) -> dict:
+def _cell_prep(cl: _Cloud | _WeightCloud, lo: np.ndarray, hi: np.ndarray, R: float) -> dict:
     """What both term evaluators share on cells [lo, hi] (K, n): y₀, the cell's extents, ℓ(y₀),
     g_j(y₀), ḡ, U = g − ḡ and δ⁺, δ⁻ (module docstring), log w + ℓ(y₀) and its LSE."""
     g = _cell_geometry(lo, hi, R)

@@ -428,15 +428,17 @@ def delta_r_over_ball(
 @dataclass(frozen=True)
 class PairedCover:
     """The cells a :func:`paired_bound` search ended with (coordinates centred on ``centre``):
-    boxes [lo, hi] covering B(centre, radius), each with its valid value lb − D and whether it
-    can trigger. A search over a ball of the same centre and a radius ≤ this one may start from
-    it (a cell's bound over cell ∩ a ball holds on cell ∩ every smaller ball)."""
+    boxes [lo, hi] covering B(centre, radius), each with its valid value lb − D, its lb (b♯ ≥
+    lb on it) and whether it can trigger. A search over a ball of the same centre and a radius
+    ≤ this one may start from it (a cell's bound over cell ∩ a ball holds on cell ∩ every
+    smaller ball)."""
 
     centre: np.ndarray
     radius: float
     lo: np.ndarray
     hi: np.ndarray
     value: np.ndarray
+    sharp: np.ndarray
     can: np.ndarray
 
 
@@ -452,6 +454,8 @@ class PairedBound:
     upper : the least b♯(y) − Δ_r(y) at the points y of Y evaluated (value ≤ the true minimum
         ≤ upper): ``upper`` < a level refutes every ball holding ``y_upper``.
     y_upper : that point.
+    sharp_lower : the least lb over the same cells: a lower bound of b♯ over Y (value ≤ it; the
+        drop the pairing accounts for is sharp_lower − value at most).
     can_trigger : some cell could not exclude N_eff(z♯(y)) ≤ N0.
     cells, seconds, converged (upper − value ≤ tol), decided (``target`` reached or refuted),
     centre, radius, tol, reason (why value is None, else None).
@@ -461,6 +465,7 @@ class PairedBound:
     value: float | None
     upper: float
     y_upper: np.ndarray
+    sharp_lower: float
     can_trigger: bool
     cells: int
     seconds: float
@@ -476,7 +481,8 @@ class PairedBound:
         """JSON-ready dict (without the cover)."""
         return {
             "value": self.value, "upper": self.upper,
-            "y_upper": [float(v) for v in self.y_upper], "can_trigger": self.can_trigger,
+            "y_upper": [float(v) for v in self.y_upper], "sharp_lower": self.sharp_lower,
+            "can_trigger": self.can_trigger,
             "cells": self.cells, "seconds": self.seconds, "converged": self.converged,
             "decided": self.decided, "centre": [float(v) for v in self.centre],
             "radius": self.radius, "tol": self.tol, "reason": self.reason,
@@ -556,14 +562,15 @@ def paired_bound(
     per = max(1, 2_000_000 // max(1, wc.N * (n + 2)))
 
     def evaluate(lo_, hi_):
-        vs, cans = [], []
+        vs, cans, lbs = [], [], []
         for k0 in range(0, lo_.shape[0], per):
             a, b = lo_[k0:k0 + per], hi_[k0:k0 + per]
             lb, _, _ = _cell_bounds(cl, a, b, R, kind, consts, gamma, engine=engine)
             D, can_ = _cell_delta_r(wc, a, b, R, sc, spec, max(d2, 1e-300))
             vs.append(lb - D)
             cans.append(can_)
-        return np.concatenate(vs), np.concatenate(cans)
+            lbs.append(lb)
+        return np.concatenate(vs), np.concatenate(cans), np.concatenate(lbs)
 
     def upper_at(lo_, hi_):
         """(least b♯(p) − Δ_r(p), p) over the cells' centres projected into the ball."""
@@ -579,16 +586,17 @@ def paired_bound(
                 best_, yb = u, q.copy()
         return best_, yb
 
-    aside: list[tuple[np.ndarray, ...]] = []  # cells set aside: (lo, hi, value, can)
+    aside: list[tuple[np.ndarray, ...]] = []  # cells set aside: (lo, hi, value, lb, can)
 
     def result(value, U, yU, can_any, cells, decided, reason=None):
         conv = value is not None and U - value <= tol
-        cov = None
-        if value is not None:
-            parts = [(lo, hi, v, can), *aside]
-            cov = PairedCover(c, R, *(np.concatenate([p_[i] for p_ in parts])
-                                      for i in range(4)))
-        return PairedBound(value=value, upper=float(U), y_upper=yU, can_trigger=bool(can_any),
+        parts = [(lo, hi, v, lb, can), *aside]
+        cov = PairedCover(c, R, *(np.concatenate([p_[i] for p_ in parts]) for i in range(5)))
+        sl = float(cov.sharp.min()) - _ROUND * (1.0 + abs(float(cov.sharp.min())))
+        if value is None:
+            cov = None
+        return PairedBound(value=value, upper=float(U), y_upper=yU, sharp_lower=sl,
+                           can_trigger=bool(can_any),
                            cells=cells, seconds=time.perf_counter() - t0, converged=bool(conv),
                            decided=bool(decided), centre=c, radius=R, tol=tol, reason=reason,
                            cover=cov)
@@ -596,12 +604,13 @@ def paired_bound(
     if cover is None:
         lo = np.full((1, n), -R)
         hi = np.full((1, n), R)
-        v, can = evaluate(lo, hi)
+        v, can, lb = evaluate(lo, hi)
         cells = 1
     else:
         near = np.clip(0.0, cover.lo, cover.hi)
         meet = np.einsum("ki,ki->k", near, near) <= R * R
         lo, hi, v, can = cover.lo[meet], cover.hi[meet], cover.value[meet], cover.can[meet]
+        lb = cover.sharp[meet]
         cells = 0
     ever_can = bool(can.any())
     first = np.argsort(v)[:4]
@@ -629,9 +638,9 @@ def paired_bound(
         rest = np.ones(v.size, dtype=bool)
         rest[sel] = False
         clo, chi = _children(lo[sel], hi[sel], R)
-        lo, hi, v, can = lo[rest], hi[rest], v[rest], can[rest]
+        lo, hi, v, can, lb = lo[rest], hi[rest], v[rest], can[rest], lb[rest]
         if clo.shape[0]:
-            cv, ccan = evaluate(clo, chi)
+            cv, ccan, clb = evaluate(clo, chi)
             cells += clo.shape[0]
             ever_can = ever_can or bool(ccan.any())
             low = np.argsort(cv)[:4]
@@ -640,11 +649,12 @@ def paired_bound(
                 U, yU = u, yu
             lo, hi = np.concatenate([lo, clo]), np.concatenate([hi, chi])
             v, can = np.concatenate([v, cv]), np.concatenate([can, ccan])
+            lb = np.concatenate([lb, clb])
         dead = v >= U - 0.5 * tol  # never the least value again
         if np.any(dead):
             floor = min(floor, float(v[dead].min()))
-            aside.append((lo[dead], hi[dead], v[dead], can[dead]))
-            lo, hi, v, can = lo[~dead], hi[~dead], v[~dead], can[~dead]
+            aside.append((lo[dead], hi[dead], v[dead], lb[dead], can[dead]))
+            lo, hi, v, can, lb = lo[~dead], hi[~dead], v[~dead], can[~dead], lb[~dead]
     if ob.resampling == "systematic" and ever_can and not d2 > 0:
         return result(None, U, yU, True, cells, False,
                       f"Delta_r_uncertified: delta2 = {sc.privacy.delta2} is below the "

@@ -143,7 +143,9 @@ class TightBall:
     #: the jittered bound J at the radius returned (resampling_bound "jitter"), else None
     resampling: ResamplingBound | None = None
     #: the bound of b♯ − Δ_r paired per cell at the radius returned, when the worst cases apart
-    #: did not qualify (``delta_r="cells"``; ``Delta_r`` is then L − its value), else None
+    #: did not qualify (``delta_r="cells"``; ``lower_bound`` is then the larger of the
+    #: certificate's L and the paired cells' own bound of b♯, ``Delta_r`` that less its value),
+    #: else None
     paired: PairedBound | None = None
 
     def to_dict(self) -> dict:
@@ -278,6 +280,7 @@ def tight_ball(
     jbs: dict[float, ResamplingBound] = {}  # the jittered bound at each radius that used it
     pbs: dict[float, PairedBound] = {}  # the paired bound at each radius that used it
     covers: list[PairedCover] = []  # the paired searches' final cells, one per search
+    Ls: dict[float, float] = {}  # at a radius the paired bound decided: max(L, its own b♯ bound)
 
     def result(radius, bracket, cert, reason, Dr, witness=None, unresolved=None, cut=False):
         jb = None if radius is None else jbs.get(radius)
@@ -292,7 +295,9 @@ def tight_ball(
             paired=None if radius is None else pbs.get(radius),
             centre=c, radius=radius, bracket=(float(bracket[0]), float(bracket[1])), level=level,
             e=e, Delta_r=Dr, conditional_on_y0=delta_r == "y0",
-            lower_bound=None if cert is None else float(cert.lower_bound), certificate=cert,
+            lower_bound=(None if cert is None else
+                         Ls.get(radius, float(cert.lower_bound))),
+            certificate=cert,
             evaluations=evals, seconds=time.perf_counter() - t0, reason=reason, tol=tol,
             inconclusive=inconclusive, witness=witness,
             unresolved=None if unresolved is None else float(unresolved), cut=cut,
@@ -420,7 +425,8 @@ def tight_ball(
 
     def run_paired(rho: float, cert: Certificate):
         """b(z') ≥ P (pcbf.drop_ball.paired_bound: b♯ and Lemma 2's drop paired per cell of
-        B(c, ρ + e)): "ok" when P ≥ level (Δ_r reported as max(0, L − P)), "refuted" when a
+        B(c, ρ + e)): "ok" when P ≥ level (Δ_r reported as L − P, L the larger of the
+        certificate's and the paired cells' bound of b♯), "refuted" when a
         point y of the ball has b♯(y) − Δ_r(y) < level, else, after a finer try (the full cell
         budget, from the first try's cells; at ρ > 0 spent only where the level lies nearer P
         than the upper value), "unknown". Each search starts from the cells of the smallest
@@ -445,8 +451,8 @@ def tight_ball(
             covers.append(cover)
             if pb.value >= level:
                 pbs[rho] = pb
-                D = max(0.0, float(cert.lower_bound) - pb.value)
-                return "ok", cert, D, None, rho, None
+                Ls[rho] = max(float(cert.lower_bound), pb.sharp_lower)
+                return "ok", cert, max(0.0, Ls[rho] - pb.value), None, rho, None
             if pb.upper < level:
                 far = float(np.linalg.norm(pb.y_upper - c))
                 return ("refuted", cert, None, None, min(rho, max(0.0, far - e)),
