@@ -219,8 +219,25 @@ def resampling_state(seed, n=2, N=200, fresh=0.0, **obs):
     return sc, z, predict(z, sc), sc.agent.x0, 0.0
 
 
+def fresh_tail_ref(F, nu, sc, delta):
+    """The fresh sum's tail written out: the least of Hoeffding sqrt(F ℓ/2), Bennett (the root
+    of V h(t/V) = ℓ by brentq, V = F E_π f²) and Markov F E_π f (e^ℓ − 1), ℓ = log(1/δ)."""
+    from scipy.optimize import brentq
+
+    from pcbfopt.pcbf.jitter_point import E_pi_square
+
+    if F == 0:
+        return 0.0
+    ell = math.log(1.0 / delta)
+    V = F * E_pi_square(nu, sc)
+    h = lambda u: (1 + u) * math.log1p(u) - u  # noqa: E731
+    t_ben = brentq(lambda t: V * h(t / V) - ell, 0.0, 10.0 * (ell + math.sqrt(V * ell) + 1))
+    return min(math.sqrt(F * ell / 2.0), t_ben, F * lemma2.E_pi_gamma(nu, sc) * math.expm1(ell))
+
+
 def ref_Delta_r(zs, sc, kind, mode):
-    """Δ_r by a per-particle loop: floor/ceil counts, the R largest fractional f, Hoeffding."""
+    """Δ_r by a per-particle loop: floor/ceil counts, the R largest fractional f, the fresh
+    sum's tail (fresh_tail_ref)."""
     N = zs.N
     F = round(sc.observer.fresh * N)
     M = N - F
@@ -243,7 +260,7 @@ def ref_Delta_r(zs, sc, kind, mode):
                 frac.append(f_of(nu, j))
         R = M - sum(math.floor(M * w[j]) for j in range(N))
         A += sum(sorted(frac, reverse=True)[:R])
-        Y = F * lemma2.E_pi_gamma(nu, sc) + math.sqrt(F * math.log(split / d2) / 2.0)
+        Y = F * lemma2.E_pi_gamma(nu, sc) + fresh_tail_ref(F, nu, sc, d2 / split)
         S = sum(w[j] * f_of(nu, j) for j in range(N))
         return math.log((A + Y) / (N * S))
 

@@ -33,6 +33,7 @@ from pcbfopt.pcbf.certify import (
     _WeightCloud,
 )
 from pcbfopt.pcbf.common import _CH, _check_mode, _check_real, _check_zp, bound_kind
+from pcbfopt.pcbf.jitter_point import fresh_tail
 from pcbfopt.pcbf.lemma2 import Delta_r
 from pcbfopt.pcbf.resampling import E_pi_gamma, systematic_fp_slack
 from pcbfopt.pcbf.sharp import barrier_sharp
@@ -239,7 +240,7 @@ def _cell_delta_r(wc: _WeightCloud, lo: np.ndarray, hi: np.ndarray, R: float, sc
         else:
             with np.errstate(divide="ignore"):
                 lAe = np.log(Acum[:, -1]) + fmax
-            rest = F * E + (math.sqrt(F * math.log(nterms / d2) / 2.0) if F > 0 else 0.0)
+            rest = F * E + fresh_tail(F, nu, sc, d2 / nterms)  # as Lemma 2 at a point
             lT = lAe if rest <= 0 else np.logaddexp(lAe, math.log(rest))
         vals.append(np.where(active[nu], lT - math.log(Nfull) - lS_lo[nu], -np.inf))
     V = np.max(np.stack(vals), axis=0) if comb == "max" else np.sum(np.stack(vals), axis=0)

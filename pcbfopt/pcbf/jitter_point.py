@@ -73,7 +73,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "JitterKernels", "ResamplingBound", "kernel_bounds", "p_out_ball", "folded_kernel_mean",
-    "E_pi_square", "bernstein_t", "bennett_t", "deviation_t", "greedy_max",
+    "E_pi_square", "bernstein_t", "bennett_t", "deviation_t", "fresh_tail", "greedy_max",
     "resampling_bound_at",
 ]
 
@@ -259,6 +259,20 @@ def deviation_t(V: np.ndarray | float, ell: float) -> np.ndarray | float:
     """The deviation term of step 2: Bennett's t (:func:`bennett_t`), ≤ Bernstein's
     t = ℓ/3 + sqrt(ℓ²/9 + 2Vℓ); both hold with probability ≥ 1 − e^{−ℓ}."""
     return bennett_t(V, ell)
+
+
+def fresh_tail(F: int, nu: str, sc: Scenario, delta: float) -> float:
+    """t with P[Σ_{b ≤ F} f(θ_b) ≥ F E_π f + t] ≤ δ for F fresh θ_b ~ π i.i.d., f = γ_ν ∈ [0, 1]:
+    the least of Hoeffding's sqrt(F ℓ/2), Bennett's (:func:`bennett_t`, V = F E_π f²) and
+    Markov's F E_π f (e^ℓ − 1), ℓ = log(1/δ) — each valid at level δ and the choice fixed
+    before the draws, so their minimum is too. Where the fresh particles' mean is tiny (θ* far
+    from most of Θ) Hoeffding's range term dominates what Lemma 2 subtracts; Bennett and Markov
+    see the small mean and variance. 0 when F = 0."""
+    if F <= 0:
+        return 0.0
+    ell = math.log(1.0 / delta)
+    m, V = F * E_pi_gamma(nu, sc), F * E_pi_square(nu, sc)
+    return float(min(math.sqrt(F * ell / 2.0), float(bennett_t(V, ell)), m * math.expm1(ell)))
 
 
 # ============================================================================ 3. counts

@@ -31,7 +31,7 @@ from pcbfopt.params import check_point
 from pcbfopt.pcbf import fused
 from pcbfopt.pcbf.common import _CH, TERMS, _check_mode, _check_zp, bound_kind
 from pcbfopt.pcbf.fused import _log_kernel_coefs, _stats_numba
-from pcbfopt.pcbf.jitter_point import resampling_bound_at
+from pcbfopt.pcbf.jitter_point import fresh_tail, resampling_bound_at
 from pcbfopt.pcbf.resampling import (
     E_pi_gamma,
     _copies,
@@ -94,15 +94,19 @@ def Delta_r_sound(
     E_f: float,
     delta2: float,
     terms: int = 1,
+    tail: float | None = None,
 ) -> float:
     """Lemma 2 for one term f of the sound bound (mode sound), at z♯:
 
     Δ_r = log((A_f + N0((N'/N0) E_π[f] + ε)) / (N S_f(z♯))), ε = sqrt(N' log(terms/δ2)/(2N0²))
     (Hoeffding for the N' fresh terms f(θ_b)/N0 ∈ [0, 1/N0]). Then b(z') ≥ b(z♯) − Δ_r with
-    probability ≥ 1 − δ2/terms for this term.
+    probability ≥ 1 − δ2/terms for this term. ``tail``: another valid deviation of the fresh
+    sum at level δ2/terms in place of N0 ε (the systematic scheme's
+    :func:`pcbfopt.pcbf.jitter_point.fresh_tail`).
     """
-    eps = hoeffding_epsilon(N0, N_prime, delta2, "sound", terms)
-    return _log_add(log_A_f, N_prime * E_f + N0 * eps) - math.log(N) - log_S_f
+    if tail is None:
+        tail = N0 * hoeffding_epsilon(N0, N_prime, delta2, "sound", terms)
+    return _log_add(log_A_f, N_prime * E_f + tail) - math.log(N) - log_S_f
 
 
 # ---------------------------------------------------------------- Lemma 2, systematic scheme
@@ -252,7 +256,8 @@ def _Delta_r_at(
 
     Paper scheme: the deterministic copies of :func:`_copies`. Systematic scheme without jitter:
     the copies' contribution bounded by :func:`systematic_log_A_max` (probability 1), the
-    F = round(fresh N) fresh particles by Hoeffding, δ2 less :func:`systematic_fp_slack`.
+    F = round(fresh N) fresh particles by the least of Hoeffding, Bennett and Markov
+    (:func:`pcbfopt.pcbf.jitter_point.fresh_tail`), δ2 less :func:`systematic_fp_slack`.
     Jitter: uncertified (see :func:`Delta_r`).
     """
     ob, pv = sc.observer, sc.privacy
@@ -298,9 +303,15 @@ def _Delta_r_at(
             val, True, neff, N_prime, "x+r+t", hoeffding_epsilon(N0, N_prime, d2, mode), y0,
             resampling_bound=which,
         )
+    syst = ob.resampling == "systematic"  # F fixed: the fresh sum's tail by fresh_tail
+
+    def tail(nu: str, terms: int) -> float | None:
+        return fresh_tail(N_prime, nu, sc, d2 / terms) if syst else None
+
     if kind == "paper":
         val = sum(
-            Delta_r_sound(log_A[nu], lS[nu], N, N0, N_prime, E_pi_gamma(nu, sc), d2, terms=3)
+            Delta_r_sound(log_A[nu], lS[nu], N, N0, N_prime, E_pi_gamma(nu, sc), d2, terms=3,
+                          tail=tail(nu, 3))
             for nu in ("x", "r", "t")
         )
         eps = hoeffding_epsilon(N0, N_prime, d2, "sound", 3)
@@ -310,9 +321,10 @@ def _Delta_r_at(
     else:
         bd = bounds_from_log_S(lS, sc.n, ob.sigma_x)
         f = TERMS[int(np.argmax([bd[t] for t in TERMS]))]
-    val = Delta_r_sound(log_A[f], lS[f], N, N0, N_prime, E_pi_gamma(f, sc), d2)
-    return DeltaR(val, True, neff, N_prime, f, hoeffding_epsilon(N0, N_prime, d2, "sound"), y0,
-                  resampling_bound=which)
+    tf = tail(f, 1)
+    val = Delta_r_sound(log_A[f], lS[f], N, N0, N_prime, E_pi_gamma(f, sc), d2, tail=tf)
+    eps = hoeffding_epsilon(N0, N_prime, d2, "sound") if tf is None else tf / N0
+    return DeltaR(val, True, neff, N_prime, f, eps, y0, resampling_bound=which)
 
 
 def Delta_r(
@@ -337,10 +349,12 @@ def Delta_r(
     draw (:func:`systematic_count_bounds`, proof there), so A_f ≤ A_max = Σ ⌊M w_i⌋ f_i + the
     R = M − Σ⌊M w_i⌋ largest f_i among particles with non-integer M w_i
     (:func:`systematic_log_A_max`) with probability 1, and the F fresh θ ~ π i.i.d. give
-    Y = Σ_fresh f ∈ [0, F] with P[Y ≥ F(E_π f + ε')] ≤ exp(−2Fε'²), ε' = sqrt(log(1/δ2)/(2F)) —
-    the sound radius N0 ε with N' = F. So Δ_r = log((A_max + F E_π f + N0 ε) / (N S_f(z♯))),
-    and b(z') ≥ b(z♯) − Δ_r with probability ≥ 1 − δ2 (F = 0: no randomness left; δ2 only
-    covers :func:`systematic_fp_slack`, which is also taken out of δ2 when F > 0). For the paper
+    Y = Σ_fresh f ∈ [0, F] with P[Y ≥ F E_π f + t] ≤ δ2, t the least of Hoeffding's
+    sqrt(F log(1/δ2)/2), Bennett's (variance F E_π f²) and Markov's
+    (:func:`pcbfopt.pcbf.jitter_point.fresh_tail`). So
+    Δ_r = log((A_max + F E_π f + t) / (N S_f(z♯))), and b(z') ≥ b(z♯) − Δ_r with probability
+    ≥ 1 − δ2 (F = 0: no randomness left; δ2 only covers :func:`systematic_fp_slack`, which is
+    also taken out of δ2 when F > 0). For the paper
     kind the three marginals with δ2/3 each, as above. Mode paper has no printed Lemma 2 for this
     scheme: the same valid construction for the barrier's kind (the paper kind by default).
 
