@@ -157,3 +157,21 @@ def test_paired_bound_from_a_larger_cover_stays_valid(seed, n, resampling):
         paired_bound(z, pred, sc, c, 0.4, cover=big.cover)
     with pytest.raises(ParameterError, match="cover"):
         paired_bound(z, pred, sc, c + 0.01, 0.1, cover=big.cover)
+
+
+def test_kernel_sums_by_one_product_agree_with_logsumexp():
+    """drop_ball._lse_kernels (one exponential, one matrix product) against scipy's logsumexp,
+    with rows whose kernel sums underflow (the exact fallback) and rows that do not."""
+    from scipy.special import logsumexp
+
+    from pcbfopt.pcbf.drop_ball import _lse_kernels
+
+    rng = np.random.default_rng(0)
+    A = 30.0 * rng.standard_normal((50, 200))
+    LK = -rng.exponential(5.0, (4, 200))
+    LK[2, :100] = -900.0  # kernel 2 negligible on half the particles …
+    A[:10, 100:] = -2000.0  # … and on ten rows the other half carries no weight: underflow
+    lse, out = _lse_kernels(A, LK)
+    np.testing.assert_allclose(lse, logsumexp(A, axis=1), rtol=1e-12, atol=1e-9)
+    ref = np.stack([logsumexp(A + LK[ch][None, :], axis=1) for ch in range(4)], axis=1)
+    np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-9)

@@ -336,10 +336,13 @@ def _cell_prep(cl: _Cloud | _WeightCloud, lo: np.ndarray, hi: np.ndarray, R: flo
     lse0 = m0 + np.log(S0)
     gbar = np.einsum("kj,kji->ki", E0, G) / S0[:, None]
     U = G - gbar[:, None, :]
-    P, Q = U * vh[:, None, :], U * vl[:, None, :]
-    # the bracket (g_j − ḡ)ᵀv − ½ vᵀ(M_j − M̄)v lies in [−dm, dp] on the cell
-    dp = np.maximum(P, Q).sum(axis=2) + (0.5 * cl.dneg)[None, :] * r2[:, None]
-    dm = -np.minimum(P, Q).sum(axis=2) + (0.5 * cl.dpos)[None, :] * r2[:, None]
+    # the bracket (g_j − ḡ)ᵀv − ½ vᵀ(M_j − M̄)v lies in [−dm, dp] on the cell; per coordinate
+    # (vl ≤ 0 ≤ vh) max(U vh, U vl) = ½(|U|(vh − vl) + U(vh + vl)), −min(…) = ½(|U|(vh − vl)
+    # − U(vh + vl)): two products instead of four arrays
+    a = np.einsum("kji,ki->kj", np.abs(U), 0.5 * (vh - vl))
+    b = np.einsum("kji,ki->kj", U, 0.5 * (vh + vl))
+    dp = a + b + (0.5 * cl.dneg)[None, :] * r2[:, None]
+    dm = a - b + (0.5 * cl.dpos)[None, :] * r2[:, None]
     g.update(L0=L0, G=G, m0=m0, E0=E0, lse0=lse0, gbar=gbar, U=U, dp=dp, dm=dm)
     return g
 

@@ -107,6 +107,23 @@ def _terms_of(mode: str, resampling: str, kind: str) -> tuple[tuple[str, ...], s
     return ("joint", "x", "r", "t"), "max", 1
 
 
+def _lse_kernels(A: np.ndarray, LK: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(LSE_j A_kj, LSE_j (A_kj + LK_νj) for the four kernel rows ν) for A (K, N), LK (4, N):
+    one exponential of A and one matrix product; the exact :func:`_lse` for the sums that fall
+    below 1e-250 (whatever the product drops is then below 1e-70 of what it keeps)."""
+    m = A.max(axis=1)
+    E = np.exp(A - m[:, None])
+    mk = LK.max(axis=1)
+    S = E @ np.exp(LK - mk[:, None]).T  # (K, 4)
+    with np.errstate(divide="ignore"):
+        out = m[:, None] + mk[None, :] + np.log(S)
+    bad = ~(S > 1e-250)
+    for ch in np.flatnonzero(bad.any(axis=0)):
+        rows = bad[:, ch]
+        out[rows, ch] = _lse(A[rows] + LK[ch][None, :])
+    return m + np.log(E.sum(axis=1)), out
+
+
 def _cell_delta_r(wc: _WeightCloud, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario,
                   spec: tuple, d2: float) -> tuple[np.ndarray, np.ndarray]:
     """Upper bounds of Δ_r(y) over the cells [lo, hi] ∩ B(0, R) (module docstring of
@@ -118,9 +135,11 @@ def _cell_delta_r(wc: _WeightCloud, lo: np.ndarray, hi: np.ndarray, R: float, sc
     L0, dp, dm = cp["L0"], cp["dp"], cp["dm"]
     K = L0.shape[0]
     up, dn = L0 + dp, L0 - dm
-    lw_hi = up - _lse(dn)[:, None] + math.log1p(_WREL)  # log w♯_j(y) ≤, on the cell
+    lse_dn, lk_dn = _lse_kernels(dn, wc.LK)
+    lse_up, lk_up = _lse_kernels(up, wc.LK)
+    lw_hi = up - lse_dn[:, None] + math.log1p(_WREL)  # log w♯_j(y) ≤, on the cell
     lw_hi = np.minimum(lw_hi, 0.0)  # w♯ ≤ 1: also keeps exp(2 lw_hi) from overflowing
-    lw_lo = dn - _lse(up)[:, None] - math.log1p(_WREL)  # ≥
+    lw_lo = dn - lse_up[:, None] - math.log1p(_WREL)  # ≥
     sw2_hi = np.exp(2.0 * lw_hi).sum(axis=1)
     sw2_lo = np.exp(2.0 * lw_lo).sum(axis=1)
     # N_eff = ⌊(1 + 1e-9)/Σw²⌋ (the observer's), bracketed by the brackets of Σw²
@@ -133,6 +152,7 @@ def _cell_delta_r(wc: _WeightCloud, lo: np.ndarray, hi: np.ndarray, R: float, sc
         return val, can
     k = np.flatnonzero(can)
     lw_hi, lw_lo, up, dn = lw_hi[k], lw_lo[k], up[k], dn[k]
+    lse_up, lse_dn, lk_up, lk_dn = lse_up[k], lse_dn[k], lk_up[k], lk_dn[k]
     terms, comb, nterms = spec
     F = int(round(ob.fresh * Nfull))
     Mk = Nfull - F
@@ -189,13 +209,12 @@ def _cell_delta_r(wc: _WeightCloud, lo: np.ndarray, hi: np.ndarray, R: float, sc
         R_units = np.maximum(Mk - floors.sum(axis=1), 0.0)[:, None]
         caps = caps - floors  # the extra units a particle may take
         Cmax = float(Mk)
-    lse_up, lse_dn = _lse(up), _lse(dn)
-    lS_lo = {nu: _lse(dn + wc.LK[_CH[nu]][None, :]) - lse_up for nu in terms}  # log S_ν ≥
+    lS_lo = {nu: lk_dn[:, _CH[nu]] - lse_up for nu in terms}  # log S_ν ≥
     active = {nu: np.ones(k.size, dtype=bool) for nu in terms}
     if comb == "max" and len(terms) > 1:
         # the active term at y maximises C_ν − log S_ν(z♯(y)): a term whose largest value on
         # the cell is below another's least cannot be it
-        lS_hi = {nu: _lse(up + wc.LK[_CH[nu]][None, :]) - lse_dn for nu in terms}
+        lS_hi = {nu: lk_up[:, _CH[nu]] - lse_dn for nu in terms}
         hmax = {nu: wc.C[nu] - lS_lo[nu] for nu in terms}
         best_lo = np.max(np.stack([wc.C[nu] - lS_hi[nu] for nu in terms]), axis=0)
         active = {nu: hmax[nu] >= best_lo - 1e-9 for nu in terms}

@@ -270,8 +270,12 @@ def fresh_tail(F: int, nu: str, sc: Scenario, delta: float) -> float:
     see the small mean and variance. 0 when F = 0."""
     if F <= 0:
         return 0.0
-    ell = math.log(1.0 / delta)
-    m, V = F * E_pi_gamma(nu, sc), F * E_pi_square(nu, sc)
+    return _fresh_tail(F, E_pi_gamma(nu, sc), E_pi_square(nu, sc), math.log(1.0 / delta))
+
+
+@lru_cache(maxsize=256)
+def _fresh_tail(F: int, E1: float, E2: float, ell: float) -> float:
+    m, V = F * E1, F * E2
     return float(min(math.sqrt(F * ell / 2.0), float(bennett_t(V, ell)), m * math.expm1(ell)))
 
 
