@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from pcbfopt.errors import ParameterError, PcbfError
+from pcbfopt.experiments.demo import AGENTS, DEFAULT_AGENTS, OBSERVERS
 from pcbfopt.experiments.map_command import (
     MAP_ALPHAS,
     MAP_BETAS,
@@ -389,7 +390,8 @@ def cmd_backends(args) -> int:
 def cmd_demo(args) -> int:
     from pcbfopt.experiments.demo import run_demo
 
-    run_demo(Path(args.out), seeds=args.seeds, progress=not args.quiet)
+    run_demo(Path(args.out), seeds=args.seeds, progress=not args.quiet, agents=args.agents,
+             observers=args.observers)
     return 0
 
 
@@ -558,6 +560,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="pcbfopt-out/demo", help="output folder")
     p.add_argument("--seeds", type=int, default=3, help="seeds per configuration")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--agents", nargs="+", metavar="AGENT", choices=AGENTS,
+                   default=list(DEFAULT_AGENTS),
+                   help="agents to run: " + ", ".join(AGENTS) + " (default: "
+                   + " ".join(DEFAULT_AGENTS) + "; tight: privacy 'tight', each step within Δt)")
+    p.add_argument("--observers", nargs="+", metavar="OBSERVER", choices=OBSERVERS,
+                   default=list(OBSERVERS), help="observers: " + ", ".join(OBSERVERS))
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("simulate", help="closed loop on a scenario TOML")

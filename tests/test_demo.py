@@ -10,7 +10,13 @@ import pytest
 
 from pcbfopt.errors import ParameterError
 from pcbfopt.experiments import plots
-from pcbfopt.experiments.demo import AGENTS, aggregate, run_demo, run_simulate_command
+from pcbfopt.experiments.demo import (
+    DEFAULT_AGENTS,
+    agent_scenario,
+    aggregate,
+    run_demo,
+    run_simulate_command,
+)
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +36,7 @@ def test_demo_writes_table_rows_and_figures(demo):
     for f in s["figures"]:
         info = plots.figure_is_image(f)
         assert info["shape"][0] > 200 and info["shape"][1] > 400 and info["distinct"] > 50
-    assert len(list((out / "logs").glob("*.csv"))) == 2 * len(AGENTS) * 2
+    assert len(list((out / "logs").glob("*.csv"))) == 2 * len(DEFAULT_AGENTS) * 2
     js = json.loads((out / "summary.json").read_text())
     assert js["seeds"] == [0, 1] and js["N"] == 100
 
@@ -39,7 +45,7 @@ def test_demo_table_covers_every_agent_and_observer(demo):
     out, s = demo
     rows = s["rows"]
     assert [(r["observer"], r["agent"]) for r in rows] == [
-        (o, a) for o in ("paper", "robust") for a in AGENTS
+        (o, a) for o in ("paper", "robust") for a in DEFAULT_AGENTS
     ]
     assert all(r["runs"] == 2 for r in rows)
     table = (out / "summary.md").read_text()
@@ -66,6 +72,22 @@ def test_aggregate_medians_by_hand(demo):
     ends = sorted(x["exact_kl_end"] for x in s["runs"]
                   if x["agent"] == "track" and x["observer"] == "robust")
     assert row["kl_end"] == pytest.approx(0.5 * (ends[0] + ends[1]))
+
+
+def test_the_tight_agent_runs_in_real_time(tmp_path):
+    """The opt-in tight agent: privacy "tight" with a deadline of Δt a step; its row has a
+    feasible fraction (it runs the step program) and no verified steps."""
+    from pcbfopt.scenario import Scenario
+
+    sc = Scenario.default()
+    sca, ctl = agent_scenario(sc, "tight")
+    assert ctl == "program" and sca.privacy.privacy == "tight"
+    assert sca.solver.time_budget == sc.dt
+    s = run_demo(tmp_path, seeds=1, progress=False, N=100, horizon=0.5, exact_kl_samples=200,
+                 n_jobs=1, agents=("track", "tight"), observers=("robust",), plots=False,
+                 print_table=False)
+    (row,) = [r for r in s["rows"] if r["agent"] == "tight"]
+    assert math.isfinite(row["feasible_fraction"]) and not math.isfinite(row["verified_fraction"])
 
 
 def test_demo_validation(tmp_path):

@@ -175,3 +175,25 @@ def test_kernel_sums_by_one_product_agree_with_logsumexp():
     np.testing.assert_allclose(lse, logsumexp(A, axis=1), rtol=1e-12, atol=1e-9)
     ref = np.stack([logsumexp(A + LK[ch][None, :], axis=1) for ch in range(4)], axis=1)
     np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_wide_cells_raise_no_floating_point_warning(seed):
+    """Balls far wider than the cloud (every weight's lower bracket underflows on the first
+    cells; the second-order curvature overflows): the bounds stay valid numbers and nothing
+    reaches the caller's stderr (a user saw "overflow encountered in divide" from tight)."""
+    import warnings
+
+    from pcbfopt.pcbf.jitter_ball import resampling_bound
+
+    rng = np.random.default_rng(seed)
+    sc = scenario(2, N=40, resampling="paper", fresh=0.0)
+    z, pred = _near_trigger_case(rng, sc, 40, 1.0, 3.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for R in (3.0, 10.0):
+            d = delta_r_over_ball(z, pred, sc, np.zeros(2), R, max_cells=200)
+            p = paired_bound(z, pred, sc, np.zeros(2), R, max_cells=200)
+            j = resampling_bound(z, pred, scenario(2, N=40, resampling="paper", jitter=0.1),
+                                 (np.zeros(2), R), 0.01, max_cells=200)
+            assert np.isfinite(d.value) and np.isfinite(p.value) and not np.isnan(j.value)

@@ -42,6 +42,7 @@ from pcbfopt.scenario import Scenario
 
 __all__ = [
     "AGENTS",
+    "DEFAULT_AGENTS",
     "OBSERVERS",
     "run_demo",
     "run_study",
@@ -51,24 +52,32 @@ __all__ = [
     "table_markdown",
 ]
 
-AGENTS = ("compliant", "track", "privacy", "verified")
+AGENTS = ("compliant", "track", "privacy", "verified", "tight")
 """Agents of the demo: label → controller (``privacy`` is the step program, objective privacy;
-``verified`` the same with privacy "sampled", method.md §6)."""
+``verified`` the same with privacy "sampled", method.md §6; ``tight`` with privacy "tight" and
+each step within its period Δt — ``[solver] time_budget`` = Δt, the best certified answer by
+then — a real-time worst-case agent)."""
+DEFAULT_AGENTS = ("compliant", "track", "privacy", "verified")
+"""The agents ``pcbfopt demo`` runs unless told (``--agents``)."""
 OBSERVERS = ("paper", "robust")
 
 _CONTROLLER = {"compliant": "compliant", "track": "track", "privacy": "program",
-               "verified": "program"}
+               "verified": "program", "tight": "program"}
 
 
 def agent_scenario(sc: Scenario, agent: str) -> tuple[Scenario, str]:
     """The scenario and controller of one demo agent (``privacy``: objective "privacy";
-    ``verified``: objective "privacy" and privacy "sampled")."""
+    ``verified``: objective "privacy" and privacy "sampled"; ``tight``: privacy "tight" with a
+    deadline of Δt a step)."""
     if agent not in _CONTROLLER:
         raise ParameterError.of("agent", agent, "one of " + ", ".join(map(repr, AGENTS)))
     if agent == "privacy":
         return sc.with_(privacy={"objective": "privacy"}), "program"
     if agent == "verified":
         return sc.with_(privacy={"objective": "privacy", "privacy": "sampled"}), "program"
+    if agent == "tight":
+        return sc.with_(privacy={"objective": "privacy", "privacy": "tight"},
+                        solver={"time_budget": sc.dt}), "program"
     return sc, _CONTROLLER[agent]
 
 
@@ -221,7 +230,7 @@ def run_demo(
     progress: bool = True,
     *,
     sc: Scenario | None = None,
-    agents: Sequence[str] = AGENTS,
+    agents: Sequence[str] = DEFAULT_AGENTS,
     observers: Sequence[str] = OBSERVERS,
     n_jobs: int | None = None,
     horizon: float | None = None,
@@ -243,7 +252,8 @@ def run_demo(
     progress : show a progress bar over the runs.
     print_table : print the summary table when done (default True).
     sc : scenario (default: the built-in one); ``N`` overrides its particle count (N0 = N/2).
-    agents, observers : subsets of :data:`AGENTS`, :data:`OBSERVERS`.
+    agents, observers : subsets of :data:`AGENTS` (default :data:`DEFAULT_AGENTS`),
+        :data:`OBSERVERS`.
     n_jobs : joblib workers (default: all cores).
     horizon : seconds (default t* + 2).
     exact_kl_samples, exact_kl_every : Monte-Carlo size and cadence of the exact KL.

@@ -502,11 +502,12 @@ def _cell_bounds(cl: _Cloud, lo: np.ndarray, hi: np.ndarray, R: float, kind: str
         Cp = consts["paper"]
         drop = sum(math.log1p(cl.rho[ch]) for ch in chans)
         F = sum(fs)
-        lb_sum = Cp + sum(
-            np.maximum(lbs[i], fs[i] + linmin(gs[i]) - 0.5 * hs[i] * r2) for i in range(3)
-        )
-        lb_F = Cp + F + linmin(sum(gs)) - 0.5 * sum(hs) * r2
-        lb = np.maximum(lb_sum, lb_F) - drop
+        with np.errstate(over="ignore", invalid="ignore"):  # H = inf: that bound is void
+            lb_sum = Cp + sum(
+                np.fmax(lbs[i], fs[i] + linmin(gs[i]) - 0.5 * hs[i] * r2) for i in range(3)
+            )
+            lb_F = Cp + F + linmin(sum(gs)) - 0.5 * sum(hs) * r2
+        lb = np.fmax(lb_sum, lb_F) - drop
         up = Cp + F + 3.0 * math.log1p(cl.rho_den)
     else:
         lb = np.full(K, -np.inf)
@@ -514,8 +515,9 @@ def _cell_bounds(cl: _Cloud, lo: np.ndarray, hi: np.ndarray, R: float, kind: str
         for ch in chans:
             f, grad, lb1, H = res[ch]
             C = consts[_CHANNELS[ch]]
-            lb2 = f + linmin(grad) - 0.5 * H * r2
-            lb = np.maximum(lb, C + np.maximum(lb1, lb2) - math.log1p(cl.rho[ch]))
+            with np.errstate(over="ignore", invalid="ignore"):  # H = inf: lb2 is void
+                lb2 = f + linmin(grad) - 0.5 * H * r2
+            lb = np.fmax(lb, C + np.fmax(lb1, lb2) - math.log1p(cl.rho[ch]))
             up = np.maximum(up, C + f)
         up = up + math.log1p(cl.rho_den)
     up = np.where(c["in_ball"], up, np.inf)
@@ -613,6 +615,15 @@ class _WeightCloud:
         K, n = Y.shape
         quad = (Y[:, :, None] * Y[:, None, :]).reshape(K, n * n)
         return np.concatenate([np.ones((K, 1)), Y, quad], axis=1)
+
+
+def _ratio_cap(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """⌊(1 + 1e-12)(1 + 1e-9) num / den⌋ per row (den (K,) ≥ 0), +inf where den underflowed to
+    0 (no cap from the ratio: the caller's min with N applies), without a floating-point
+    warning on the caller's stderr."""
+    with np.errstate(over="ignore"):  # a tiny den: q = inf, as for den = 0
+        q = np.divide(num, den[:, None], out=np.full_like(num, np.inf), where=den[:, None] > 0)
+        return np.floor((1.0 + 1e-12) * (1.0 + 1e-9) * q)
 
 
 def _lse(A: np.ndarray) -> np.ndarray:

@@ -30,6 +30,7 @@ from pcbfopt.pcbf.certify import (
     _children,
     _Cloud,
     _lse,
+    _ratio_cap,
     _WeightCloud,
 )
 from pcbfopt.pcbf.common import _CH, _check_mode, _check_real, _check_zp, bound_kind
@@ -162,9 +163,7 @@ def _cell_delta_r(wc: _WeightCloud, lo: np.ndarray, hi: np.ndarray, R: float, sc
         srt = -np.sort(-np.exp(lw_lo), axis=1)
         cs = np.cumsum(srt, axis=1)
         weff_lo = cs[np.arange(k.size), np.minimum(k_lo, wc.N) - 1]
-        caps = np.floor((1.0 + 1e-12) * (1.0 + _WREL) * Nfull * np.exp(lw_hi)
-                        / weff_lo[:, None])
-        caps = np.minimum(caps, float(Nfull))
+        caps = np.minimum(_ratio_cap(Nfull * np.exp(lw_hi), weff_lo), float(Nfull))
         # only the N_eff(y) ≤ k_max = min(neff_hi, N0) largest get copies: a particle whose
         # w_hi is below the k_max-th largest w_lo is never among them
         k_max = np.clip(np.minimum(neff_hi[k], N0), 1, wc.N).astype(np.int64)

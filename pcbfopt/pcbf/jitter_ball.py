@@ -21,7 +21,7 @@ import numpy as np
 
 from pcbfopt.errors import ParameterError
 from pcbfopt.params import check_point
-from pcbfopt.pcbf.certify import _cell_prep, _children, _lse, _WeightCloud
+from pcbfopt.pcbf.certify import _cell_prep, _children, _lse, _ratio_cap, _WeightCloud
 from pcbfopt.pcbf.common import _check_real, _check_zp, bound_kind
 from pcbfopt.pcbf.jitter_point import (
     JitterKernels,
@@ -85,8 +85,7 @@ def _cell_parts(wc, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario):
         cs = np.cumsum(srt, axis=1)
         rows = np.arange(K)
         weff_lo = cs[rows, k_lo - 1]
-        caps = np.minimum(np.floor((1.0 + 1e-12) * (1.0 + _WREL) * N * whi / weff_lo[:, None]),
-                          float(N))
+        caps = np.minimum(_ratio_cap(N * whi, weff_lo), float(N))
         k_max = np.clip(np.minimum(neff_hi, N0), 1, wc.N).astype(np.int64)
         th = srt[rows, k_max - 1]
         caps = np.where(whi >= th[:, None], caps, 0.0)
