@@ -464,6 +464,7 @@ def _boundary_frequency(sc, z, pred, x, tb, draws, rng):
     ("systematic", 0.0, 2.0, 0.5, True),
     ("systematic", 0.0, 4.0, 0.2, True),
     ("paper", 0.05, 4.0, 0.2, False),
+    ("systematic", 0.05, 1.0, 0.2, True),  # fresh particles: Bennett/Markov tail, paired cells
 ])
 def test_boundary_event_monte_carlo(resampling, fresh, t_snap, alpha, resamples):
     """At p(u) on the tight ball's boundary, the real observation noise, disturbance,
@@ -481,6 +482,8 @@ def test_boundary_event_monte_carlo(resampling, fresh, t_snap, alpha, resamples)
     tb = tight_ball(z, pred, sc, x, t, centre=c, level=alpha * certs.b, rho_max=rho_max,
                     certs=certs)
     assert tb.radius is not None and tb.radius > 0 and not tb.conditional_on_y0
+    if fresh > 0 and resampling == "systematic":
+        assert tb.paired is not None  # the case exercises the drop paired per cell
     M = 300
     ok, trig = _boundary_frequency(sc, z, pred, x, tb, M, np.random.default_rng(0))
     if resamples:
