@@ -39,13 +39,14 @@ REPORTS: dict[str, list[list[str]]] = {
     "first_run": [[PY, "benchmarks/bench_first_run.py"]],
     "realtime": [[PY, "benchmarks/bench_realtime.py"]],
     "jitter": [[PY, "benchmarks/bench_jitter.py"]],
+    "paired": [[PY, "benchmarks/bench_paired.py"]],
     "audit": [["pcbfopt", "audit", "--out", "benchmarks/results/audit.md"]],
     "map": [["pcbfopt", "map", "--scenario", "benchmarks/results/map/certified.toml",
              "--trajectory", "--betas", "0.5", "40", "120", "--rhos", "0", "2", "100",
              "--out", "benchmarks/results/map"]],
     "programs": [["pcbfopt", "bench", "run", "--suite", "programs", "--out", "benchmarks"]],
-    "demo_20seeds": [[PY, "-c", "from pcbfopt.experiments.demo import run_study; "
-                      "run_study('benchmarks/results/demo_20seeds', seeds=20)"]],
+    "demo_20seeds": [[PY, "-c", "from pcbfopt.experiments.demo import run_study, AGENTS; "
+                      "run_study('benchmarks/results/demo_20seeds', seeds=20, agents=AGENTS)"]],
     "mc_closed_loop": [[PY, "-c", (
         "from pcbfopt.experiments.montecarlo import run_mc\n"
         "from pcbfopt.experiments.plots import plot_mc\n"
