@@ -173,3 +173,21 @@ def test_demo_first_run_runs_on_numpy_and_says_so_once(tmp_path):
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout.strip().splitlines()[-1]) == [True, 2]
     assert sum("compiling the numba kernels" in ln for ln in r.stderr.splitlines()) == 1, r.stderr
+
+
+def test_background_compile_covers_both_dimensions_before_each_marker(tmp_path, monkeypatch):
+    """The background process runs every group's workload on the 2-D and the 3-D built-in
+    scenario before it marks the group ready (a 3-D script that found a group ready used to
+    compile its kernels in the foreground: 72 s, silent)."""
+    from pcbfopt import _compiled
+    from pcbfopt.experiments import prepare
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(_compiled, "ENABLED", True)
+    events: list = []
+    monkeypatch.setattr(prepare, "WORKLOADS", {
+        g: (lambda sc, g=g: events.append((g, sc.n))) for g in _compiled.GROUPS})
+    monkeypatch.setattr(_compiled, "mark_ready", lambda g: events.append((g, "ready")))
+    monkeypatch.setattr("os.nice", lambda k: 0)
+    assert prepare.main() == 0
+    assert events == [e for g in _compiled.GROUPS for e in ((g, 2), (g, 3), (g, "ready"))]

@@ -4,9 +4,10 @@ Started by :func:`pcbfopt._compiled.prepare` (its own session, ``PCBFOPT_KERNELS
 nice 10) when numba's cache does not hold the kernels yet. Holding
 :func:`pcbfopt._compiled.lock_path`, it runs, for each group of :data:`pcbfopt._compiled.GROUPS`
 in turn, a small workload that calls every kernel of the group with the argument types a script,
-the demo and the CLI use (2-D, the built-in scenario, both observers), so that numba compiles them
-into its cache; then it leaves the group's marker (:func:`pcbfopt._compiled.mark_ready`), from
-which moment the processes that are running on the numpy paths load that group from the cache.
+the demo and the CLI use (the built-in scenario in 2-D and in 3-D, both observers), so that numba
+compiles them into its cache; then it leaves the group's marker
+(:func:`pcbfopt._compiled.mark_ready`), from which moment the processes that are running on the
+numpy paths load that group from the cache.
 Results are discarded.
 """
 
@@ -18,6 +19,7 @@ from collections.abc import Callable
 import numpy as np
 
 from pcbfopt import _compiled
+from pcbfopt.experiments.builtin import builtin_3d
 from pcbfopt.scenario import Scenario
 
 __all__ = ["WORKLOADS", "main"]
@@ -115,9 +117,10 @@ def main() -> int:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             return 0  # another process is compiling for this cache
-        sc = Scenario.default()
+        scenarios = (Scenario.default(), builtin_3d())
         for g in _compiled.GROUPS:
-            WORKLOADS[g](sc)
+            for sc in scenarios:  # both dimensions before the marker: a 3-D script that
+                WORKLOADS[g](sc)  # found the group ready compiled its kernels itself (72 s)
             _compiled.mark_ready(g)
     return 0
 
