@@ -27,13 +27,17 @@ from __future__ import annotations
 
 import argparse
 import csv
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from pcbfopt.bench.machine import describe_machine
-from pcbfopt.scenario import Scenario
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_modes import POINTS, _ball_points  # noqa: E402  (the oracle's dense points)
+
+from pcbfopt.bench.machine import describe_machine  # noqa: E402
+from pcbfopt.scenario import Scenario  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 CSV = HERE / "results" / "paired_results.csv"
@@ -42,7 +46,6 @@ COLUMNS = ["alpha", "seed", "k", "t", "b", "level", "rho_need", "env_ok", "dense
            "dense_max_drop", "dense_min_paired", "oracle_y", "oracle_apart", "tight_ball",
            "tight_cells", "radius_ball", "radius_cells", "paired_used", "seconds_ball",
            "seconds_cells"]
-POINTS = 1500
 
 
 def scenario(alpha: float, budget: float) -> Scenario:
@@ -52,13 +55,6 @@ def scenario(alpha: float, budget: float) -> Scenario:
         observer={"resampling": "systematic", "jitter": 0.0, "fresh": 0.05},
         privacy={"objective": "privacy", "privacy": "tight", "alpha": alpha},
         solver={"time_budget": budget})
-
-
-def _ball_points(rng, c, R, n, count=POINTS):
-    g = rng.standard_normal((count, n))
-    g /= np.linalg.norm(g, axis=1, keepdims=True)
-    inner = c + g[: count // 2] * (R * rng.random(count // 2) ** (1.0 / n))[:, None]
-    return np.vstack([inner, c + R * g[count // 2:], c[None, :]])
 
 
 def state_row(z, pred, sc, x, t, alpha: float, rng) -> dict:
@@ -73,7 +69,7 @@ def state_row(z, pred, sc, x, t, alpha: float, rng) -> dict:
     need = max(0.0, dist - d.env_r)
     env_ok = d.env_r >= 0
     level = alpha * d.b
-    P = _ball_points(rng, np.asarray(d.ybar, float), need + d.e, sc.n)
+    P = _ball_points(rng, np.asarray(d.ybar, float), need + d.e, sc.n, POINTS)
     bs = barrier_sharp(z, pred, P, sc, kind=d.bound)
     dr = np.array([Delta_r(z, pred, sc, p, mode=d.mode, bound=d.bound).value for p in P])
     row = {"b": d.b, "level": level, "rho_need": need, "env_ok": int(env_ok),

@@ -646,6 +646,32 @@ def _check_cells(max_cells: object) -> int:
     return int(max_cells)
 
 
+def _channels(kind: str) -> tuple[int, ...]:
+    """The kernel rows (x, r, t = 0, 1, 2; joint = 3) the barrier kind's terms use."""
+    return (3,) if kind == "joint" else ((0, 1, 2) if kind == "paper" else (0, 1, 2, 3))
+
+
+def _check_ball_search(z: Belief, pred: Prediction, sc: Scenario, centre: object,
+                       radius: object, tol: object, max_cells: object, target: object,
+                       deadline: object, centre_name: str = "centre") -> tuple:
+    """The arguments every search over a ball of observations shares, checked before any work:
+    (centre (n,), radius ≥ 0, tol > 0, max_cells ≥ 1, target, deadline); the prediction must be
+    finite at the particles with w > 0."""
+    c = check_point(centre_name, centre, sc.n)
+    R = _check_real("radius", radius, "a finite number >= 0", lo=0.0)
+    tol_ = _check_tol(tol)
+    cells = _check_cells(max_cells)
+    if target is not None:
+        target = _check_real("target", target, "None or a finite number")
+    if deadline is not None:
+        deadline = _check_real("deadline", deadline, "None or a time.perf_counter() value")
+    for name, arr in (("pred.a", pred.a), ("pred.M", pred.M), ("pred.c", pred.c)):
+        if not np.all(np.isfinite(arr[z.support])):
+            raise ParameterError(f"{name} has non-finite values at particles with w > 0: "
+                                 "finite only", name)
+    return c, R, tol_, cells, target, deadline
+
+
 def certify_ball(
     z: Belief,
     pred: Prediction,
@@ -694,21 +720,13 @@ def certify_ball(
     _check_zp(z, pred, sc)
     kind = bound_kind(sc, mode, kind)
     n = sc.n
-    c = check_point("center", center, n)
-    R = _check_real("radius", radius, "a finite number >= 0", lo=0.0)
-    tol = _check_tol(tol)
-    max_cells = _check_cells(max_cells)
+    c, R, tol, max_cells, target, deadline = _check_ball_search(
+        z, pred, sc, center, radius, tol, max_cells, target, deadline, "center")
     eps = tol / 100.0 if prune is None else _check_real("prune", prune, "a number in [0, 1)", 0.0)
     if eps >= 1.0:
         raise ParameterError.of("prune", prune, "a number in [0, 1)")
-    if target is not None:
-        target = _check_real("target", target, "None or a finite number")
-    for name, arr in (("pred.a", pred.a), ("pred.M", pred.M), ("pred.c", pred.c)):
-        if not np.all(np.isfinite(arr[z.support])):
-            raise ParameterError(f"{name} has non-finite values at particles with w > 0: "
-                                 "finite only", name)
 
-    channels = (3,) if kind == "joint" else ((0, 1, 2) if kind == "paper" else (0, 1, 2, 3))
+    channels = _channels(kind)
     cl = _Cloud(z, pred, sc, c, R, channels, eps)
     z0 = {k: 0.0 for k in _CHANNELS}
     consts = bounds_from_log_S(z0, n, sc.observer.sigma_x)  # the kinds' constants C
@@ -758,8 +776,6 @@ def certify_ball(
     prune_at = 0.5 * tol
     kids = 2**n
     decided = cut = False
-    if deadline is not None:
-        deadline = _check_real("deadline", deadline, "None or a time.perf_counter() value")
     while True:
         Lcur = min(float(lb.min()) if lb.size else math.inf, floor)
         if U - Lcur <= tol or lb.size == 0:

@@ -19,21 +19,20 @@ import numpy as np
 from pcbfopt._compiled import kernels
 from pcbfopt.errors import ParameterError
 from pcbfopt.leakage.bounds import bounds_from_log_S
-from pcbfopt.params import check_point
 from pcbfopt.pcbf.certify import (
     _CHANNELS,
     _ROUND,
     _cell_bounds,
     _cell_prep,
-    _check_cells,
-    _check_tol,
+    _channels,
+    _check_ball_search,
     _children,
     _Cloud,
     _lse,
     _ratio_cap,
     _WeightCloud,
 )
-from pcbfopt.pcbf.common import _CH, _check_mode, _check_real, _check_zp, bound_kind
+from pcbfopt.pcbf.common import _CH, _check_mode, _check_zp, bound_kind
 from pcbfopt.pcbf.jitter_point import fresh_tail
 from pcbfopt.pcbf.lemma2 import Delta_r
 from pcbfopt.pcbf.resampling import E_pi_gamma, systematic_fp_slack
@@ -344,16 +343,8 @@ def delta_r_over_ball(
     mode = _check_mode(sc, mode)
     kind = bound_kind(sc, mode, kind)
     n = sc.n
-    c = check_point("centre", centre, n)
-    R = _check_real("radius", radius, "a finite number >= 0", lo=0.0)
-    tol = _check_tol(tol)
-    max_cells = _check_cells(max_cells)
-    if target is not None:
-        target = _check_real("target", target, "None or a finite number")
-    for name, arr in (("pred.a", pred.a), ("pred.M", pred.M), ("pred.c", pred.c)):
-        if not np.all(np.isfinite(arr[z.support])):
-            raise ParameterError(f"{name} has non-finite values at particles with w > 0: "
-                                 "finite only", name)
+    c, R, tol, max_cells, target, deadline = _check_ball_search(
+        z, pred, sc, centre, radius, tol, max_cells, target, deadline)
     ob, pv = sc.observer, sc.privacy
     d2 = pv.delta2
     if ob.resampling == "systematic":
@@ -551,29 +542,18 @@ def paired_bound(
     mode = _check_mode(sc, mode)
     kind = bound_kind(sc, mode, kind)
     n = sc.n
-    c = check_point("centre", centre, n)
-    R = _check_real("radius", radius, "a finite number >= 0", lo=0.0)
-    tol = _check_tol(tol)
-    max_cells = _check_cells(max_cells)
-    if target is not None:
-        target = _check_real("target", target, "None or a finite number")
-    if deadline is not None:
-        deadline = _check_real("deadline", deadline, "None or a time.perf_counter() value")
+    c, R, tol, max_cells, target, deadline = _check_ball_search(
+        z, pred, sc, centre, radius, tol, max_cells, target, deadline)
     if cover is not None and not (isinstance(cover, PairedCover) and cover.radius >= R
                                   and np.array_equal(cover.centre, c)):
         raise ParameterError.of("cover", type(cover).__name__, "None or the PairedCover of a "
                                 "search with the same centre and a radius >= this one")
-    for name, arr in (("pred.a", pred.a), ("pred.M", pred.M), ("pred.c", pred.c)):
-        if not np.all(np.isfinite(arr[z.support])):
-            raise ParameterError(f"{name} has non-finite values at particles with w > 0: "
-                                 "finite only", name)
     ob = sc.observer
     d2 = sc.privacy.delta2
     if ob.resampling == "systematic":
         d2 = d2 - systematic_fp_slack(z.N, z.N - int(round(ob.fresh * z.N)))
     spec = _terms_of(mode, ob.resampling, kind)
-    channels = (3,) if kind == "joint" else ((0, 1, 2) if kind == "paper" else (0, 1, 2, 3))
-    cl = _Cloud(z, pred, sc, c, R, channels, tol / 100.0)
+    cl = _Cloud(z, pred, sc, c, R, _channels(kind), tol / 100.0)
     wc = _WeightCloud(z, pred, sc, c)
     consts = bounds_from_log_S({k: 0.0 for k in _CHANNELS}, n, ob.sigma_x)
     gamma = sc.privacy.gamma
