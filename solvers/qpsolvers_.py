@@ -44,6 +44,7 @@ With ``verbose = True`` nothing is captured.
 
 from __future__ import annotations
 
+import math
 import time
 from contextlib import nullcontext
 from typing import Any
@@ -198,6 +199,27 @@ def problem_of(program: Program, sparse: bool = False) -> tuple | None:
     return hit
 
 
+def own_setup_seconds(sub: str, extras: dict, wall: float) -> float:
+    """The sub-solver's own setup time (factorisation, workspace) inside ``solve_problem``'s call.
+
+    qpsolvers times nothing itself; some sub-solvers say in ``Solution.extras`` how long their
+    setup took: osqp (``info.setup_time``, seconds), scs (``setup_time``, milliseconds), clarabel
+    (``solve_time``, seconds, the iterations only: its setup is the rest of the call). Others
+    report nothing (or zeros unless asked for timings): 0, and their setup stays in the solve
+    time, as the benchmark report says. Clamped to [0, wall].
+    """
+    if sub == "osqp":
+        info = extras.get("info")
+        setup = float(getattr(info, "setup_time", 0.0) or 0.0)
+    elif sub == "scs":
+        setup = float(extras.get("setup_time", 0.0) or 0.0) * 1e-3
+    elif sub == "clarabel" and "solve_time" in extras:
+        setup = wall - float(extras["solve_time"])
+    else:
+        setup = 0.0
+    return min(max(setup, 0.0), wall) if math.isfinite(setup) else 0.0
+
+
 def solve(program: Program, settings: dict, backend: str) -> Solution:
     """Solve a cone-free program with ``qpsolvers.solve_problem(..., solver=<sub>)``."""
     import qpsolvers
@@ -236,6 +258,7 @@ def solve(program: Program, settings: dict, backend: str) -> Solution:
         status = Status.error
     text = f"found={found}" + (f" ({text})" if text else "")
     x = sol.x if found else None
+    setup = own_setup_seconds(sub, sol.extras if isinstance(sol.extras, dict) else {}, t2 - t1)
     y: dict | None = None
     if found and sol.z is not None:
         mi = program.n_in
@@ -251,7 +274,7 @@ def solve(program: Program, settings: dict, backend: str) -> Solution:
         }
     result = Solution.from_backend(
         program, backend, status, x, backend_status=text, y=y,
-        build_time_s=t1 - t0, solve_time_s=t2 - t1,
+        build_time_s=t1 - t0 + setup, solve_time_s=t2 - t1 - setup,
     )
     if out is not None and out.text:  # what the sub-solver and qpsolvers said, kept
         result.solver_output = out.text

@@ -308,3 +308,42 @@ def test_cli_bench_runs_a_user_folder(tiny, capsys):
     rc = main(["bench", "report", "--suite", "programs", "--programs", str(tiny / "sets"),
                "--results", str(tiny / "r")])
     assert rc == 0 and "Solver benchmark" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(("sub", "extras", "setup"), [
+    ("osqp", {"info": type("Info", (), {"setup_time": 0.03})()}, 0.03),
+    ("scs", {"setup_time": 30.0}, 0.03),  # scs reports milliseconds
+    ("clarabel", {"solve_time": 0.07}, 0.03),  # clarabel times its iterations only
+    ("daqp", {}, 0.0),  # reports nothing: its setup stays in the solve time
+    ("osqp", {"info": type("Info", (), {"setup_time": 5.0})()}, 0.1),  # clamped to the call
+])
+def test_qpsolvers_sub_solver_setup_counts_as_build(sub, extras, setup):
+    from pcbfopt.solvers.qpsolvers_ import own_setup_seconds
+
+    assert own_setup_seconds(sub, extras, 0.1) == pytest.approx(setup)
+
+
+def test_qpsolvers_rows_split_build_and_solve_by_the_sub_solvers_own_setup(monkeypatch):
+    """A qpsolvers row's build holds osqp's own setup and its solve the rest of the call."""
+    pytest.importorskip("qpsolvers")
+    pytest.importorskip("osqp")
+    import qpsolvers
+
+    from pcbfopt import solvers
+
+    real = qpsolvers.solve_problem
+
+    def slow(problem, solver, **kw):
+        t = time.perf_counter()
+        while time.perf_counter() - t < 0.05:  # 50 ms of which osqp "says" 40 were setup
+            pass
+        sol = real(problem, solver=solver, **kw)
+        sol.extras = {"info": type("Info", (), {"setup_time": 0.04})()}
+        return sol
+
+    monkeypatch.setattr(qpsolvers, "solve_problem", slow)
+    prog = Program(np.eye(2), -A, G=np.array([[1.0, 1.0]]), h=np.array([1.0]))
+    sol = solvers.solve(prog, backend="qpsolvers:osqp")
+    assert sol.status.value == "optimal"
+    assert sol.build_time_s >= 0.04
+    assert 0.01 <= sol.solve_time_s < 0.04

@@ -476,8 +476,9 @@ def render_markdown(rows: Sequence[dict], meta: dict | None = None,
               "limit, and at tol for the residuals; a missing figure at tol), normalised so "
               "that the best backend is 1.0; **cost error** |f − f\\*| / (1 + |f\\*|) against "
               "the reference; **build** (matrix conversion, setup) and **solve** times apart, "
-              "medians over the rows with a solution (– where the backend's interface does not "
-              "split them); **skipped**: rows not run (a dense-only backend on a problem too "
+              "medians over the rows with a solution (through qpsolvers, the sub-solver's own "
+              "setup counts as build where it reports one: osqp, scs, clarabel; otherwise it "
+              "stays in solve); **skipped**: rows not run (a dense-only backend on a problem too "
               "large to densify), not counted: a backend with skipped rows is compared on fewer "
               "(and smaller) problems. cvxpy's duals are not read, so it never passes "
               "the dual test here.", ""]
