@@ -456,6 +456,14 @@ def test_barrier_sharp_gradient_finite_differences(state, kind) -> None:
 
 
 # ----------------------------------------------------------------------------- fused pass
+def _cloud():
+    """The compiled cloud pass (these tests compare it with its numpy reference)."""
+    k = fused.cloud_kernels()
+    if k is None:
+        pytest.skip("the compiled passes are off (PCBFOPT_NO_NUMBA or no numba)")
+    return k
+
+
 @pytest.mark.parametrize("chunk", [4096, 37])
 @pytest.mark.parametrize("mode", ["sound", "paper"])
 def test_fused_pass_equals_numpy_reference(state, mode, chunk, monkeypatch) -> None:
@@ -469,7 +477,8 @@ def test_fused_pass_equals_numpy_reference(state, mode, chunk, monkeypatch) -> N
     ybar = lemma1.chebyshev_cloud(z, pred, mode).center
     y0 = sc.reference(t + sc.dt)
     a = fused._stats_numpy(z, pred, sc, ybar, y0, mode)
-    b = fused._stats_numba(z, pred, sc, ybar, y0, mode, int(np.argmax(z.support)))
+    b = fused._stats_numba(z, pred, sc, ybar, y0, mode, int(np.argmax(z.support)), False,
+                               _cloud())
     for f in ("lse_w", "log_r_max", "log_r_min", "m", "dM", "sum_w2_sharp", "lse_sharp"):
         assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
     for nu in ("x", "r", "t", "joint"):
@@ -507,7 +516,7 @@ def test_fused_pass_chunked_threaded_and_curvature_norms_match_a_loop(threaded, 
         y0 = sc.reference(t + sc.dt)
         a = fused._stats_numpy(z, pred, sc, ybar, y0, "sound")
         j1 = int(np.argmax(z.support))
-        b = fused._stats_numba(z, pred, sc, ybar, y0, "sound", j1)
+        b = fused._stats_numba(z, pred, sc, ybar, y0, "sound", j1, False, _cloud())
         s = z.support
         Ms = 0.5 * (pred.M + np.swapaxes(pred.M, 1, 2))[s]
         m_loop = max(np.abs(np.linalg.eigvalsh(Mj)).max() for Mj in Ms)
@@ -584,7 +593,8 @@ def test_fused_pass_sweeps_a_chunk_again_when_its_terms_overflow(where, monkeypa
         ybar = lemma1.chebyshev_cloud(z, pred, "sound").center
         y0 = sc.reference(t + sc.dt)
         a = fused._stats_numpy(z, pred, sc, ybar, y0, "sound")
-        b = fused._stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
+        b = fused._stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)), False,
+                               _cloud())
         for f in ("lse_w", "log_r_max", "log_r_min", "m", "dM", "sum_w2_sharp", "lse_sharp"):
             assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
         # v from every kind of chunk: chunk 0, the one-sweep chunks, the swept-again chunk
@@ -610,7 +620,8 @@ def test_fused_pass_kernel_widths_product_and_direct_forms(sigma, monkeypatch) -
         ybar = lemma1.chebyshev_cloud(z, pred, "sound").center
         y0 = sc.reference(t + sc.dt)
         a = fused._stats_numpy(z, pred, sc, ybar, y0, "sound")
-        b = fused._stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
+        b = fused._stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)), False,
+                               _cloud())
         for f in ("lse_w", "log_r_max", "log_r_min", "sum_w2_sharp", "lse_sharp"):
             assert getattr(b, f) == pytest.approx(getattr(a, f), rel=1e-10, abs=1e-10), f
         for nu in ("x", "r", "t", "joint"):
@@ -635,14 +646,15 @@ def test_fused_pass_flags_a_non_finite_particle_in_a_later_chunk(monkeypatch) ->
     a = pred.a.copy()
     a[200] = np.nan
     bad = dataclasses.replace(pred, a=a)
-    got = fused._stats_numba(z, bad, sc, ybar, y0, "sound", 0)
+    got = fused._stats_numba(z, bad, sc, ybar, y0, "sound", 0, False, _cloud())
     want = fused._stats_numpy(z, pred, sc, ybar, y0, "sound")
     assert got.log_S_sharp["joint"] == pytest.approx(want.log_S_sharp["joint"], rel=1e-10)
     assert got.log_r_min == pytest.approx(want.log_r_min, rel=1e-10)
     c = pred.c.copy()
     c[150] = np.inf
     with pytest.raises(ParameterError, match="non-finite"):
-        fused._stats_numba(z, dataclasses.replace(pred, c=c), sc, ybar, y0, "sound", 0)
+        fused._stats_numba(z, dataclasses.replace(pred, c=c), sc, ybar, y0, "sound", 0, False,
+                           _cloud())
 
 
 def test_fused_pass_falls_back_when_a_dead_particle_is_not_finite() -> None:
@@ -657,7 +669,8 @@ def test_fused_pass_falls_back_when_a_dead_particle_is_not_finite() -> None:
                      filter=pred.filter)  # fmt: skip
     ybar = lemma1.chebyshev_cloud(z, pred, "sound").center
     y0 = sc.reference(t + sc.dt)
-    got = fused._stats_numba(z, bad, sc, ybar, y0, "sound", int(np.argmax(z.support)))
+    got = fused._stats_numba(z, bad, sc, ybar, y0, "sound", int(np.argmax(z.support)), False,
+                               _cloud())
     want = fused._stats_numpy(z, pred, sc, ybar, y0, "sound")
     assert got.log_S_sharp["joint"] == pytest.approx(want.log_S_sharp["joint"], rel=1e-10)
     assert got.sum_w2_sharp == pytest.approx(want.sum_w2_sharp, rel=1e-10)
@@ -1032,13 +1045,9 @@ def test_support_scan_matches_numpy(N, n, seed, dead, bad) -> None:
     alive = np.isfinite(logw)
     assert j1 == (int(np.argmax(alive)) if alive.any() else -1)
     assert every == bool(alive.all())
-    keep = dict(_compiled.FORCED)
-    try:
-        _compiled.FORCED["chebyshev"] = True
-        core, finite = _cheb.extremes_and_finite(pts)
-    finally:
-        _compiled.FORCED.clear()
-        _compiled.FORCED.update(keep)
-    assert finite == bool(np.isfinite(pts).all())
-    if finite:
-        assert core == set(np.argmax(pts, axis=0).tolist()) | set(np.argmin(pts, axis=0).tolist())
+    for nbk in (_compiled.kernels("chebyshev"), None):  # the compiled pass and its reference
+        core, finite = _cheb.extremes_and_finite(pts, nbk)
+        assert finite == bool(np.isfinite(pts).all())
+        if finite:
+            assert core == (set(np.argmax(pts, axis=0).tolist())
+                            | set(np.argmin(pts, axis=0).tolist()))

@@ -32,6 +32,14 @@ def path(request, monkeypatch):
     return request.param
 
 
+def _numba():
+    """The compiled passes (the tests that call this compare them with the numpy ones)."""
+    nbk = _compiled.kernels("chebyshev") if _compiled.ENABLED else None
+    if nbk is None:
+        pytest.skip("numba not installed, or the compiled passes are off")
+    return nbk
+
+
 # ----------------------------------------------------------------------------- references
 def brute_meb(P: np.ndarray) -> tuple[np.ndarray, float]:
     """Smallest circumball, over all subsets of <= n + 1 points, that contains every point."""
@@ -258,15 +266,9 @@ def test_vectorised_passes_match_numpy(n: int, seed: int, N: int, dup: bool) -> 
     # off any point's distance (the numpy path sums the squares in another order: 1 ulp)
     lim2 = float(np.quantile(((P - c) ** 2).sum(axis=1), 0.9)) * (1 + 1e-9) + 1e-12
     out = {}
-    keep = dict(_compiled.FORCED)
-    try:
-        for use in (True, False):
-            _compiled.FORCED["chebyshev"] = use
-            out[use] = (ch._far(P, c), ch._extremes(P), ch._far_select(P, a, c, lim2, 50),
-                        ch._select(P, c, lim2))  # fmt: skip
-    finally:
-        _compiled.FORCED.clear()
-        _compiled.FORCED.update(keep)
+    for use, nbk in ((True, _numba()), (False, None)):
+        out[use] = (ch._far(P, c, nbk), ch._extremes(P, nbk),
+                    ch._far_select(P, a, c, lim2, 50, nbk), ch._select(P, c, lim2, nbk))
     (fa, ea, sa, la), (fb, eb, sb, lb) = out[True], out[False]
     np.testing.assert_allclose(fa[0], fb[0], rtol=1e-14, atol=0)
     np.testing.assert_array_equal(fa[1], fb[1])
@@ -308,15 +310,8 @@ def test_pruned_rounds_are_the_full_rounds(n: int, kind: str, N: int, seed: int)
     if _compiled.kernels("chebyshev") is None:  # set by the path fixture
         pytest.skip("the numba loop's pruning (the numpy path passes over all points)")
     P = _cloud(kind, n, N, np.random.default_rng(seed))
-    keep = dict(_compiled.FORCED)
-    try:
-        _compiled.FORCED["chebyshev"] = True
-        c_a, r_a, _, core_a, hint = ch._meb(P, want_support=False)
-        _compiled.FORCED["chebyshev"] = False
-        c_b, r_b, _, core_b, _ = ch._meb(P, want_support=False)
-    finally:
-        _compiled.FORCED.clear()
-        _compiled.FORCED.update(keep)
+    c_a, r_a, _, core_a, hint = ch._meb(P, False, None, _numba())
+    c_b, r_b, _, core_b, _ = ch._meb(P, False, None, None)
     assert core_a == core_b
     np.testing.assert_allclose(c_a, c_b, rtol=0, atol=1e-12 * (1 + np.abs(c_b).max()))
     assert r_a == pytest.approx(r_b, rel=1e-12)
@@ -336,7 +331,7 @@ def test_pruning_too_far_is_caught_by_the_final_check(n: int, kind: str, path) -
         pytest.skip("the numba loop's pruning (the numpy path passes over all points)")
     rng = np.random.default_rng(11)
     P = _cloud(kind, n, 20000, rng)
-    core0 = np.asarray(sorted(ch._extremes(P)), dtype=np.int64)
+    core0 = np.asarray(sorted(ch._extremes(P, None)), dtype=np.int64)
     like = (0.0,) * n
     nbk = _compiled.kernels("chebyshev")
     ref = nbk._meb_nb(P.ravel(), like, core0, ch._MAX_ROUNDS, ch._REL, ch._EPS, 0.0)
@@ -367,7 +362,7 @@ def test_far_candidates_hold_every_far_point(n: int, kind: str, N: int, q: float
     if _compiled.kernels("chebyshev") is None:  # set by the path fixture
         pytest.skip("the numba loop's pruning (the numpy path passes over all points)")
     P = _cloud(kind, n, N, np.random.default_rng(seed))
-    c, r, _, _, hint = ch._meb(P, want_support=False)
+    c, r, _, _, hint = ch._meb(P, False, None, _compiled.kernels("chebyshev"))
     d = np.sqrt(ch._sqdist(P, c))
     d2 = ch._sqdist(P, c)
     for lim0 in (float(np.quantile(d, q)), float(d[int(q * (N - 1))]), 0.0):
@@ -389,15 +384,7 @@ def test_small_pairwise_max_matches_numpy(n: int, m: int, seed: int, grid: bool)
         pytest.skip("numba not installed")
     rng = np.random.default_rng(seed)
     A = rng.integers(-3, 4, size=(m, n)).astype(float) if grid else rng.normal(size=(m, n))
-    keep = dict(_compiled.FORCED)
-    try:
-        out = {}
-        for use in (True, False):
-            _compiled.FORCED["chebyshev"] = use
-            out[use] = ch._pairwise_max(A)
-    finally:
-        _compiled.FORCED.clear()
-        _compiled.FORCED.update(keep)
+    out = {use: ch._pairwise_max(A, nbk) for use, nbk in ((True, _numba()), (False, None))}
     assert out[True] == out[False]
     assert out[True][0] == pytest.approx(brute_diameter(A), rel=1e-15, abs=0)
 

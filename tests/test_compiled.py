@@ -191,3 +191,33 @@ def test_background_compile_covers_both_dimensions_before_each_marker(tmp_path, 
     monkeypatch.setattr("os.nice", lambda k: 0)
     assert prepare.main() == 0
     assert events == [e for g in _compiled.GROUPS for e in ((g, 2), (g, 3), (g, "ready"))]
+
+
+def test_a_step_chooses_each_pass_once(monkeypatch):
+    """Dispatch per whole pass: one linearised ``solve_step`` asks the switch once for each pass
+    it runs (the certificates' cloud pass, the cloud's geometry, the checks), never once per
+    helper, so a group that becomes ready in the middle of a call cannot mix the two paths
+    inside one pass."""
+    import collections
+    import sys as _sys
+
+    import pcbfopt as po
+    from pcbfopt.experiments.builtin import builtin_step
+
+    sc = po.Scenario.default()
+    z, pred, x, t, _ = builtin_step(sc)  # a cloud of many distinct points: the whole geometry
+    po.solve_step(z, pred, sc, x, t)
+    asked: collections.Counter = collections.Counter()
+    real = _compiled.kernels
+
+    def counting(name: str):
+        asked[name] += 1
+        return real(name)
+
+    for mod in list(_sys.modules.values()):
+        if getattr(mod, "__name__", "").startswith("pcbfopt") and getattr(
+                mod, "kernels", None) is real:
+            monkeypatch.setattr(mod, "kernels", counting)
+    po.solve_step(z, pred, sc, x, t)
+    assert asked["chebyshev"] == 1, asked
+    assert max(asked.values()) == 1, asked

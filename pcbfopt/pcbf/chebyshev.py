@@ -28,6 +28,7 @@ The paper's ȳ(z) = argmin_y max_j ‖y − x̂_j‖ is the centre of the cloud'
 from __future__ import annotations
 
 import math
+from types import ModuleType
 from typing import NamedTuple
 
 import numpy as np
@@ -158,9 +159,9 @@ def _mtf(
     return c, r2
 
 
-def _welzl(Q: np.ndarray, tol: float) -> tuple[np.ndarray, float]:
+def _welzl(Q: np.ndarray, tol: float, nbk: ModuleType | None) -> tuple[np.ndarray, float]:
     """MEB (centre, r²) of the few points Q (shifted near the origin) by Welzl's algorithm."""
-    if (nbk := kernels("chebyshev")) is not None:
+    if nbk is not None:
         m, d = Q.shape
         c = np.zeros(d)
         r2 = nbk._mtf_nb(np.ascontiguousarray(Q), np.arange(m), m, np.zeros(d + 1, dtype=np.int64),
@@ -179,9 +180,10 @@ def _shifted(P: np.ndarray, idx: list[int]) -> tuple[np.ndarray, np.ndarray, flo
 
 
 def _ball_of_subset(P: np.ndarray, idx: list[int]) -> tuple[np.ndarray, float, np.ndarray, float]:
-    """Exact MEB of the points P[idx]: (centre, r², Q = P[idx] − P[idx[0]], tolerance)."""
+    """Exact MEB of the points P[idx]: (centre, r², Q = P[idx] − P[idx[0]], tolerance); the
+    numpy rounds' subset ball (the compiled MEB loop has its own)."""
     o, Q, tol = _shifted(P, idx)
-    c, r2 = _welzl(Q, tol)
+    c, r2 = _welzl(Q, tol, None)
     return o + c, r2, Q, tol
 
 
@@ -210,8 +212,10 @@ def _support(P: np.ndarray, idx: list[int], center: np.ndarray, r2: float, Q, to
 # ----------------------------------------------------------------------------- passes over N
 # Each pass over all N points is one fused loop when numba is installed (no temporaries, no
 # BLAS threads: a threaded gemv on a busy 2-core machine was 50x slower than this loop), and the
-# equivalent numpy expression otherwise (kernels("chebyshev") None: the switch of
-# pcbfopt._compiled off, or its kernels not compiled yet); tests check both give the same results.
+# equivalent numpy expression otherwise; tests check both give the same results. Which of the
+# two runs is decided once per geometry (``nbk``: kernels("chebyshev") at the start of the
+# public call, None when the switch of pcbfopt._compiled is off or its kernels are not compiled
+# yet) and handed down, so one call never mixes the two.
 
 
 def _sqdist(P: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -219,13 +223,13 @@ def _sqdist(P: np.ndarray, c: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", X, X)
 
 
-def _far(P: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _far(P: np.ndarray, c: np.ndarray, nbk: ModuleType | None) -> tuple[np.ndarray, np.ndarray]:
     """In each of the 2n half-spaces around c ({(p − c)_k > 0} at 2k, {(p − c)_k ≤ 0} at
     2k + 1), the largest squared distance from c and its first index.
 
     Returns (d2 (2n,), index (2n,)); an empty half-space has d2 = −1.
     """
-    if (nbk := kernels("chebyshev")) is not None:
+    if nbk is not None:
         return nbk._far_nb(_flat(P), _tup(c))
     X = P - c
     d2 = np.einsum("ij,ij->i", X, X)
@@ -241,42 +245,42 @@ def _far(P: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return best, bi
 
 
-def _extremes(P: np.ndarray) -> set[int]:
+def _extremes(P: np.ndarray, nbk: ModuleType | None) -> set[int]:
     """Indices of the points with the smallest and largest value of each coordinate."""
-    if (nbk := kernels("chebyshev")) is not None:
+    if nbk is not None:
         ihi, ilo, _ = nbk._extremes_nb(_flat(P), (0.0,) * P.shape[1])
     else:
         ihi, ilo = np.argmax(P, axis=0), np.argmin(P, axis=0)
     return set(ihi.tolist()) | set(ilo.tolist())
 
 
-def extremes_and_finite(P: np.ndarray) -> tuple[set[int], bool]:
+def extremes_and_finite(P: np.ndarray, nbk: ModuleType | None) -> tuple[set[int], bool]:
     """(:func:`_extremes`, whether every coordinate of P is finite) in one pass (numba path;
     the certificates' check of the cloud and the MEB's first core). The extremes are valid
     only when P is finite."""
-    if (nbk := kernels("chebyshev")) is not None:
+    if nbk is not None:
         ihi, ilo, fin = nbk._extremes_nb(_flat(P), (0.0,) * P.shape[1])
         return set(ihi.tolist()) | set(ilo.tolist()), bool(fin)
     fin = bool(np.all(np.isfinite(P)))
-    return (_extremes(P) if fin else set()), fin
+    return (_extremes(P, None) if fin else set()), fin
 
 
-def _select(P: np.ndarray, c: np.ndarray, lim2: float) -> np.ndarray:
+def _select(P: np.ndarray, c: np.ndarray, lim2: float, nbk: ModuleType | None) -> np.ndarray:
     """Indices of the points at squared distance >= lim2 from c."""
-    if (nbk := kernels("chebyshev")) is not None:
+    if nbk is not None:
         return nbk._select_nb(_flat(P), _tup(c), lim2)
     return np.flatnonzero(_sqdist(P, c) >= lim2)
 
 
 def _far_select(
-    P: np.ndarray, a: np.ndarray, c: np.ndarray, lim2: float, cap: int
+    P: np.ndarray, a: np.ndarray, c: np.ndarray, lim2: float, cap: int, nbk: ModuleType | None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """:func:`_far` around a, and in the same pass the indices of the points at squared
     distance ≥ lim2 from c: (d2, index, candidates (at most cap), their full count)."""
-    if (nbk := kernels("chebyshev")) is not None:
+    if nbk is not None:
         best, bi, cand, cnt = nbk._far_select_nb(_flat(P), _tup(a), _tup(c), lim2, cap)
         return best, bi, cand, int(cnt)
-    best, bi = _far(P, a)
+    best, bi = _far(P, a, None)
     cand = np.flatnonzero(_sqdist(P, c) >= lim2)
     return best, bi, cand[:cap], int(cand.size)
 
@@ -294,7 +298,7 @@ class _Pruned(NamedTuple):
 
 
 def _meb(
-    P: np.ndarray, want_support: bool = True, core0: set[int] | None = None
+    P: np.ndarray, want_support: bool, core0: set[int] | None, nbk: ModuleType | None
 ) -> tuple[np.ndarray, float, np.ndarray | None, list[int], _Pruned | None]:
     """Core-set MEB: centre, radius, support indices (None unless ``want_support``), final core
     set, and (numba path) the first round's distances (:class:`_Pruned`, for the diameter).
@@ -320,8 +324,8 @@ def _meb(
     N, n = P.shape
     if N == 1:
         return P[0].copy(), 0.0, np.array([0]), [0], None
-    core = sorted(_extremes(P) if core0 is None else core0)
-    if (nbk := kernels("chebyshev")) is not None:
+    core = sorted(_extremes(P, nbk) if core0 is None else core0)
+    if nbk is not None:
         c, r, r2, cr, c1, D2, tau, ids = nbk._meb_nb(
             _flat(P), (0.0,) * n, np.asarray(core, dtype=np.int64), _MAX_ROUNDS, _REL, _EPS, 0.0
         )
@@ -336,7 +340,7 @@ def _meb(
         c, r2, Q, tol = _ball_of_subset(P, core)
         r = math.sqrt(max(r2, 0.0))
         thr = (r * (1 + _REL) + 4 * _EPS * (float(np.abs(c).max()) + r)) ** 2
-        best, bi = _far(P, c)
+        best, bi = _far(P, c, None)
         have = set(core)
         new = sorted(
             {int(j) for d2, j in zip(best.tolist(), bi.tolist(), strict=True) if d2 > thr} - have
@@ -349,14 +353,13 @@ def _meb(
 
 
 # ----------------------------------------------------------------------------- the diameter
-def _pairwise_max(A: np.ndarray, B: np.ndarray | None = None) -> tuple[float, int, int]:
-    """max ‖a − b‖ over A × B (B = A if None), blocked; returns (D, i, j)."""
-    if B is None:
-        # the core, small candidate sets: no temporaries
-        if len(A) <= 256 and (nbk := kernels("chebyshev")) is not None:
-            best, i, j = nbk._pairwise_nb(np.ascontiguousarray(A, dtype=np.float64))
-            return math.sqrt(best), int(i), int(j)
-        B = A
+def _pairwise_max(A: np.ndarray, nbk: ModuleType | None) -> tuple[float, int, int]:
+    """max ‖a − b‖ over pairs of A, blocked; returns (D, i, j)."""
+    # the core, small candidate sets: no temporaries
+    if len(A) <= 256 and nbk is not None:
+        best, i, j = nbk._pairwise_nb(np.ascontiguousarray(A, dtype=np.float64))
+        return math.sqrt(best), int(i), int(j)
+    B = A
     best, bi, bj = -1.0, 0, 0
     step = max(1, 2_000_000 // max(len(B), 1))
     for s in range(0, len(A), step):
@@ -392,7 +395,9 @@ def _calipers(V: np.ndarray) -> tuple[float, int, int]:
     return math.sqrt(float(d2[m])), int(I[m]), int(J[m])
 
 
-def _pruned_pairs(V: np.ndarray, c: np.ndarray, lb: float) -> tuple[float, int, int]:
+def _pruned_pairs(
+    V: np.ndarray, c: np.ndarray, lb: float, nbk: ModuleType | None
+) -> tuple[float, int, int]:
     """Diameter of a point set V by a pairwise search pruned with the bound ‖p−c‖ + ‖q−c‖.
 
     Returns (D, i, j), or (lb, −1, −1) when no pair is longer than lb. O(h²) at worst (nearly
@@ -401,7 +406,7 @@ def _pruned_pairs(V: np.ndarray, c: np.ndarray, lb: float) -> tuple[float, int, 
     rad = np.sqrt(_sqdist(V, c))
     order = np.argsort(-rad, kind="stable")
     V, rad = np.ascontiguousarray(V[order]), rad[order]
-    if (nbk := kernels("chebyshev")) is not None:
+    if nbk is not None:
         best, bi, bj = nbk._pruned_nb(V, rad, lb)
     else:
         best, bi, bj = lb, -1, -1
@@ -423,11 +428,11 @@ def _pruned_pairs(V: np.ndarray, c: np.ndarray, lb: float) -> tuple[float, int, 
     return float(best), int(order[bi]), int(order[bj])
 
 
-def _diameter_of(Q: np.ndarray) -> tuple[float, int, int]:
+def _diameter_of(Q: np.ndarray, nbk: ModuleType | None) -> tuple[float, int, int]:
     """Exact diameter of the candidate points Q (m, d), d ≤ 3; returns (D, i, j) into Q."""
     m, d = Q.shape
     if m <= _SMALL:
-        return _pairwise_max(Q)
+        return _pairwise_max(Q, nbk)
     if d == 1:
         i, j = int(np.argmin(Q[:, 0])), int(np.argmax(Q[:, 0]))
         return float(Q[j, 0] - Q[i, 0]), i, j
@@ -444,17 +449,17 @@ def _diameter_of(Q: np.ndarray) -> tuple[float, int, int]:
         if rank == 0:
             return 0.0, 0, 0
         rank = min(rank, d - 1)
-        _, i, j = _diameter_of(X @ Vt[:rank].T)
+        _, i, j = _diameter_of(X @ Vt[:rank].T, nbk)
         return float(np.linalg.norm(Q[i] - Q[j])), i, j
     vid = hull.vertices
     V = Q[vid]
     if len(V) <= _SMALL:
-        D, i, j = _pairwise_max(V)
+        D, i, j = _pairwise_max(V, nbk)
     elif d == 2:
         D, i, j = _calipers(V)
     else:
-        lb, i0, j0 = _pairwise_max(V[:: max(1, len(V) // _SMALL)])
-        D, i, j = _pruned_pairs(V, mean, lb)
+        lb, i0, j0 = _pairwise_max(V[:: max(1, len(V) // _SMALL)], nbk)
+        D, i, j = _pruned_pairs(V, mean, lb, nbk)
         if i < 0:
             step = max(1, len(V) // _SMALL)
             i, j = i0 * step, j0 * step
@@ -489,17 +494,19 @@ def _far_candidates(h: _Pruned, c: np.ndarray, lim0: float) -> np.ndarray | None
 
 
 def _geometry(
-    P: np.ndarray, want_diameter: bool, want_support: bool = True, core0: set[int] | None = None
+    P: np.ndarray, want_diameter: bool, want_support: bool = True,
+    core0: set[int] | None = None, *, nbk: ModuleType | None,
 ) -> CloudGeometry:
     """MEB and (if asked) diameter; ``want_support=False`` leaves ``support`` None (the
     certificates use the centre, radius and diameter only; the support costs an NNLS);
-    ``core0``: the extreme points' indices if known."""
-    c, r, sup, core, hint = _meb(P, want_support, core0)
+    ``core0``: the extreme points' indices if known. ``nbk``: the compiled passes
+    (kernels("chebyshev"), decided once by the caller) or None, the numpy reference."""
+    c, r, sup, core, hint = _meb(P, want_support, core0, nbk)
     if not want_diameter:
         return CloudGeometry(c, r, math.nan, sup)
     if len(P) == 1 or r == 0.0:  # one point, or all points equal
         return CloudGeometry(c, r, 0.0, sup)
-    lb, i, _ = _pairwise_max(P[core])
+    lb, i, _ = _pairwise_max(P[core], nbk)
     # one farthest-point ("double normal") pass from an endpoint q of the core's longest pair
     # raises the lower bound; the same pass collects the candidates for the core's bound. A
     # point p farther than lb from q has ‖p − c‖ ≥ lb − ‖q − c‖ ≥ lim0, so both may run over
@@ -507,13 +514,14 @@ def _geometry(
     lim0 = _lim(lb, r)
     ids = None if hint is None else _far_candidates(hint, c, lim0)
     V = P if ids is None else P[ids]
-    best, bi, cand, count = _far_select(V, P[core[i]], c, lim0 * lim0 * (1 - 1e-12), _CAND_CAP)
+    best, bi, cand, count = _far_select(V, P[core[i]], c, lim0 * lim0 * (1 - 1e-12), _CAND_CAP,
+                                     nbk)
     lb = max(lb, math.sqrt(float(best.max())))
     lim = _lim(lb, r)
     if lim <= 0:
         Q = P
     elif count > _CAND_CAP:  # too many for the core's bound: select again with the better one
-        Q = V[_select(V, c, lim * lim * (1 - 1e-12))]
+        Q = V[_select(V, c, lim * lim * (1 - 1e-12), nbk)]
     else:  # lim ≥ lim0: the candidates of lim are among those of lim0
         Q = V[cand]
         Q = Q[_sqdist(Q, c) >= lim * lim * (1 - 1e-12)]
@@ -521,7 +529,7 @@ def _geometry(
         # a cloud at the scale of rounding (points within ulps of each other): the MEB radius
         # is then itself mostly rounding and the candidate filter's margins fail; all points
         Q = P
-    D = _diameter_of(Q)[0]
+    D = _diameter_of(Q, nbk)[0]
     return CloudGeometry(c, r, max(D, lb), sup)
 
 
@@ -543,7 +551,7 @@ def chebyshev_center(points: np.ndarray) -> tuple[np.ndarray, float]:
     radius : float
     """
     P = _check_points(points)
-    g = _geometry(P, want_diameter=False)
+    g = _geometry(P, want_diameter=False, nbk=kernels("chebyshev"))
     return g.center, g.radius
 
 
@@ -554,7 +562,7 @@ def diameter(points: np.ndarray) -> float:
     (never an O(N²) pass over all points).
     """
     P = _check_points(points)
-    return _geometry(P, want_diameter=True).diameter
+    return _geometry(P, want_diameter=True, nbk=kernels("chebyshev")).diameter
 
 
 def cloud_geometry(points: np.ndarray) -> CloudGeometry:
@@ -564,4 +572,4 @@ def cloud_geometry(points: np.ndarray) -> CloudGeometry:
     (the diameter's candidate filter reuses the MEB's last distance pass).
     """
     P = _check_points(points)
-    return _geometry(P, want_diameter=True)
+    return _geometry(P, want_diameter=True, nbk=kernels("chebyshev"))

@@ -143,14 +143,14 @@ def _stats_numba(
     y0: np.ndarray,
     mode: str,
     j1: int,
-    grad: bool = False,
+    grad: bool,
+    k: ModuleType,
 ) -> CloudStats:
+    """The fused pass by the compiled module ``k`` (:func:`cloud_kernels`, decided by the
+    caller for its whole pass)."""
     ob, th = sc.observer, sc.task
     paper = mode == "paper"
     Dinv = np.linalg.inv(sc.Delta) if paper else np.zeros((sc.n, sc.n))
-    k = kernels("cloud")
-    if k is None:  # callers check cloud_kernels() first
-        raise RuntimeError("the compiled cloud pass is not available (pcbfopt._compiled)")
     res = k.cloud_pass(
         z.logw, pred.a, pred.M, pred.c, z.xhat, Dinv, paper, not paper, z.x, z.r, z.t,
         th.x, th.r, th.t, *_log_kernel_coefs(ob), ybar, y0, j1, grad,
@@ -186,11 +186,14 @@ def _stats_numba(
     )
 
 
-def _stats(z, pred, sc, ybar, y0, mode, j1: int | None = None, grad: bool = False) -> CloudStats:
-    """The fused pass (numba) or its numpy reference; j1: the first particle with w > 0, if
+def _stats(
+    z, pred, sc, ybar, y0, mode, j1: int | None, grad: bool, *, k: ModuleType | None
+) -> CloudStats:
+    """The fused pass: compiled (``k``, :func:`cloud_kernels` as the caller decided it for its
+    whole pass) or its numpy reference (``k`` None); j1: the first particle with w > 0, if
     known; grad: also the gradients of the bound terms at y0 (``CloudStats.grad_terms``)."""
-    if cloud_kernels() is not None:
+    if k is not None:
         if j1 is None:
             j1 = int(np.argmax(np.isfinite(z.logw)))
-        return _stats_numba(z, pred, sc, ybar, y0, mode, max(j1, 0), grad)
+        return _stats_numba(z, pred, sc, ybar, y0, mode, max(j1, 0), grad, k)
     return _stats_numpy(z, pred, sc, ybar, y0, mode, grad)

@@ -205,7 +205,8 @@ def _sharp(
     if cloud is not None:
         if st is None:
             ybar = np.zeros(sc.n)  # ℓ(ȳ) is not used here
-            st = _stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)))
+            st = _stats_numba(z, pred, sc, ybar, y0, "sound", int(np.argmax(z.support)), False,
+                              cloud)
         lse = st.lse_sharp
         if st.v_sharp is not None:
             make = lambda: cloud.sharp_weights_from_v(st.v_sharp, lse)  # noqa: E731

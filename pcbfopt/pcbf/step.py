@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from pcbfopt._compiled import kernels
 from pcbfopt.errors import ParameterError
 from pcbfopt.leakage.bounds import (
     bounds_from_log_S,
@@ -282,13 +283,14 @@ def certificates(
     y0 = xq if y is None else y
 
     # ---------------------------------------------------------------- cloud and one pass
+    # the compiled passes or their numpy references, decided once for the whole pass
     core0 = None
-    cloud = fused.cloud_kernels()
+    cloud, cheb = fused.cloud_kernels(), kernels("chebyshev")
     if cloud is not None:  # the same checks in two scans (no N-sized masks unless some w = 0)
         src = z.xhat if mode == "paper" else pred.a
         j1, every = cloud.support_scan(z.logw)
         pts = src if every else src[z.support]
-        core0, finite = _cheb.extremes_and_finite(pts) if len(pts) else (None, True)
+        core0, finite = _cheb.extremes_and_finite(pts, cheb) if len(pts) else (None, True)
     else:
         pts = cloud_points(z, pred, mode)
         finite = bool(np.all(np.isfinite(pts)))
@@ -299,9 +301,9 @@ def certificates(
             + " has non-finite values at particles with w > 0: finite only",
             "pred",
         )
-    geo = _cheb._geometry(pts, want_diameter=True, want_support=False, core0=core0)
+    geo = _cheb._geometry(pts, want_diameter=True, want_support=False, core0=core0, nbk=cheb)
     ybar, rho_c, D = geo.center, geo.radius, geo.diameter
-    st = fused._stats(z, pred, sc, ybar, y0, mode, j1, grad=sharp)
+    st = fused._stats(z, pred, sc, ybar, y0, mode, j1, sharp, k=cloud)
 
     if sharp:  # z and z♯(y0) in one call (a call costs more than its arithmetic)
         both = bounds_from_log_S({nu: np.array((st.log_S[nu], st.log_S_sharp[nu]))
