@@ -258,7 +258,7 @@ def solve(program: Program, settings: dict, backend: str) -> Solution:
         status = Status.error
     text = f"found={found}" + (f" ({text})" if text else "")
     x = sol.x if found else None
-    setup = own_setup_seconds(sub, sol.extras if isinstance(sol.extras, dict) else {}, t2 - t1)
+    own_setup = own_setup_seconds(sub, sol.extras if isinstance(sol.extras, dict) else {}, t2 - t1)
     y: dict | None = None
     if found and sol.z is not None:
         mi = program.n_in
@@ -274,7 +274,7 @@ def solve(program: Program, settings: dict, backend: str) -> Solution:
         }
     result = Solution.from_backend(
         program, backend, status, x, backend_status=text, y=y,
-        build_time_s=t1 - t0 + setup, solve_time_s=t2 - t1 - setup,
+        build_time_s=t1 - t0 + own_setup, solve_time_s=t2 - t1 - own_setup,
     )
     if out is not None and out.text:  # what the sub-solver and qpsolvers said, kept
         result.solver_output = out.text
