@@ -15,9 +15,12 @@ example — in a fresh process from an empty folder, timing each call:
 
 The report (``benchmarks/results/first_run_report.md``, or ``--out``) gives per call the
 first and the warm time and their ratio, the first run's stderr, and the machine and load.
-``--demo`` also times ``pcbfopt demo --quiet --seeds 3`` first and warm.
+``pcbfopt map`` at its defaults is timed the same way (first: in a second empty cache, after
+the script's background compile has ended, so that it waits only for its own; warm: that
+cache filled); ``--no-map`` skips it. ``--demo`` also times ``pcbfopt demo --quiet --seeds 3``
+first and warm.
 
-    python benchmarks/bench_first_run.py [--full-install] [--demo] [--out DIR]
+    python benchmarks/bench_first_run.py [--full-install] [--demo] [--no-map] [--out DIR]
 """
 
 from __future__ import annotations
@@ -141,6 +144,14 @@ def _env(**kw: str) -> dict:
     return {**{k: v for k, v in os.environ.items() if k not in drop}, **kw}
 
 
+def _map(py: Path, folder: Path, env: dict) -> tuple[float, str]:
+    """``pcbfopt map`` at its defaults (no options but the output folder): seconds, stderr."""
+    t0 = time.perf_counter()
+    r = subprocess.run([str(py), "-m", "pcbfopt.cli", "map", "--quiet", "--out", str(folder)],
+                       env=env, capture_output=True, text=True, check=True, cwd=folder.parent)
+    return time.perf_counter() - t0, r.stderr
+
+
 def _demo(py: Path, folder: Path, env: dict) -> float:
     t0 = time.perf_counter()
     subprocess.run([str(py), "-m", "pcbfopt.cli", "demo", "--quiet", "--seeds", "3", "--out",
@@ -153,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--full-install", action="store_true",
                     help='install the dependencies too (pip install "<wheel>[all]")')
     ap.add_argument("--demo", action="store_true", help="also time pcbfopt demo")
+    ap.add_argument("--no-map", action="store_true", help="do not time pcbfopt map")
     ap.add_argument("--timeout", type=float, default=1800.0,
                     help="seconds to wait for the background compile (default 1800)")
     ap.add_argument("--out", default=str(HERE / "results"))
@@ -168,6 +180,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"first run: {cold_wall:.1f} s; waiting for the background compile", flush=True)
         demo_cold = _demo(py, tmp / "demo-first", env) if args.demo else None
         rest = wait_for_cache(cache, args.timeout)
+        map_cold = map_warm = None
+        map_err = ""
+        if not args.no_map:
+            cache_map = tmp / "numba-cache-map"
+            cache_map.mkdir()
+            env_map = _env(NUMBA_CACHE_DIR=str(cache_map))
+            load_map = os.getloadavg()[0]
+            map_cold, map_err = _map(py, tmp / "map-first", env_map)
+            print(f"map, first: {map_cold:.1f} s; waiting for its background compile",
+                  flush=True)
+            wait_for_cache(cache_map, args.timeout)
+            map_warm, _ = _map(py, tmp / "map-warm", env_map)
         load_warm = os.getloadavg()[0]
         warm, warm_err, _ = run_script(py, tmp / "warm", env)
         demo_warm = _demo(py, tmp / "demo-warm", env) if args.demo else None
@@ -207,6 +231,13 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"The warm run's stderr: {'nothing' if not warm_err.strip() else repr(warm_err[:200])}.",
     ]
+    if map_cold is not None and map_warm is not None:
+        map_notice = [ln for ln in map_err.splitlines() if ln.startswith("pcbfopt:")]
+        lines += ["", f"`pcbfopt map` at its defaults, from an empty folder: first (an empty "
+                  f"cache of its own; load {load_map:.1f}) {map_cold:.1f} s, warm "
+                  f"{map_warm:.1f} s: **{map_cold / map_warm:.2f}×**. What it said on stderr "
+                  "first (before any work; the progress bars are off with `--quiet`):", "",
+                  "```", *(map_notice or ["(nothing)"]), "```"]
     if args.demo:
         lines += ["", f"`pcbfopt demo --quiet --seeds 3`: first {demo_cold:.1f} s, warm "
                   f"{demo_warm:.1f} s ({demo_cold / demo_warm:.2f}×)."]
