@@ -347,3 +347,23 @@ def test_qpsolvers_rows_split_build_and_solve_by_the_sub_solvers_own_setup(monke
     assert sol.status.value == "optimal"
     assert sol.build_time_s >= 0.04
     assert 0.01 <= sol.solve_time_s < 0.04
+
+
+def test_a_new_run_does_not_inherit_the_old_runs_metadata(tiny):
+    """run.json of an earlier run (its start, its reruns) is continued by a resumed run, and
+    replaced by a run that starts with no rows recorded."""
+    sets = problems.load_sets(tiny / "sets")
+    out = tiny / "res"
+    out.mkdir()
+    old = {"started": "2000-01-01 00:00", "reruns": [{"backend": "casadi", "note": "old"}]}
+    (out / "run.json").write_text(json.dumps(old))
+    kw = dict(backends=["clarabel"], levels=("low",), repeats=1, progress=False,
+              worker=runner.InProcessWorker(), log=None)
+    runner.run_benchmark(sets, out, **kw)
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["started"] != old["started"] and "reruns" not in meta
+    meta["reruns"] = old["reruns"]  # a note added to this run is kept when it resumes
+    (out / "run.json").write_text(json.dumps(meta))
+    runner.run_benchmark(sets, out, **kw)
+    again = json.loads((out / "run.json").read_text())
+    assert again["started"] == meta["started"] and again["reruns"] == old["reruns"]

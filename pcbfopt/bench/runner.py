@@ -537,12 +537,15 @@ def _commit() -> str:
 
 
 def _write_meta(out: Path, sets: Sequence[ProblemSet], time_limit: float, repeats: int,
-                command: str | None, finished: bool) -> None:
+                command: str | None, finished: bool, fresh: bool = False) -> None:
+    """Write ``run.json``: the run's start and end, machine, versions, commit, command, sets.
+    ``fresh``: no row was recorded yet, so a ``run.json`` left there describes another run
+    (its start, its notes of reruns) and is replaced, not continued."""
     import datetime
     import json
 
     path = out / "run.json"
-    meta = json.loads(path.read_text()) if path.is_file() else {}
+    meta = json.loads(path.read_text()) if path.is_file() and not fresh else {}
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M")
     if finished:
         meta["finished"] = now
@@ -680,7 +683,7 @@ def run_benchmark(
     done = {(r["set"], r["problem"], r["backend"], r["accuracy"], r["start"])
             for r in read_rows(csv_path)}
     jobs = _jobs(sets, backends, levels, starts, done)
-    _write_meta(out, sets, time_limit, repeats, command, finished=False)
+    _write_meta(out, sets, time_limit, repeats, command, finished=False, fresh=not done)
     ref_limit = max(60.0, 10.0 * time_limit)
     refs = _load_refs(ref_path)
     need = [(s, e) for s, e in {(j[0].name, j[1].name): (j[0], j[1]) for j in jobs}.values()
