@@ -418,7 +418,8 @@ def cmd_mc(args) -> int:
 
     ``--check sampled`` / ``--check tight``: the per-step claim of that privacy mode in closed
     loop (:func:`~pcbfopt.experiments.montecarlo.run_closed_loop_mc`; observer default robust,
-    ``--dim 3`` the 3-D built-in scenario, ``--N``, ``--objective``, ``--prefix``); writes
+    ``--dim 3`` the 3-D built-in scenario, ``--N``, ``--objective``, ``--prefix``,
+    ``--time-budget``); writes
     ``DIR/closed_loop_<mode>.csv/.md/.json`` and the resumable chunks under ``DIR/<mode>/``.
     """
     if getattr(args, "check", "lemmas") in ("sampled", "tight"):
@@ -457,13 +458,19 @@ def cmd_mc(args) -> int:
 def _cmd_mc_closed_loop(args) -> int:
     from pcbfopt.experiments.builtin import builtin_3d
     from pcbfopt.experiments.montecarlo import run_closed_loop_mc
+    from pcbfopt.params import check_time_budget
 
     path = getattr(args, "scenario", None)
     dim = getattr(args, "dim", None)
     if path and dim is not None:
         raise ParameterError("--dim with --scenario: the scenario TOML sets its own dimension")
+    budget = getattr(args, "time_budget", None)
+    if budget is not None:  # before the work
+        check_time_budget("--time-budget", budget)
     sc = _scenario(path) if (path or dim != 3) else builtin_3d()
     sc = _with_resampling_bound(sc, getattr(args, "resampling_bound", None))
+    if budget is not None:
+        sc = sc.with_(solver={"time_budget": budget})
     if getattr(args, "objective", None):
         sc = sc.with_(privacy={"objective": args.objective})
     out = Path(getattr(args, "out", None) or "pcbfopt-out/mc")
@@ -703,6 +710,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dim", type=int, choices=[2, 3],
                    help="--check sampled/tight: the built-in scenario in 2-D or 3-D")
     p.add_argument("--N", type=int, help="--check sampled/tight: particles (N0 = N/2)")
+    p.add_argument("--time-budget", dest="time_budget", type=float, metavar="S",
+                   help="--check sampled/tight: seconds each step may take (default: the "
+                   "scenario's [solver] time_budget); the claim is checked on the steps "
+                   "certified within it")
     p.add_argument("--objective", choices=["track", "privacy"],
                    help="--check sampled/tight: the program's objective (default: the scenario's)")
     p.add_argument("--prefix", choices=["track", "compliant"],

@@ -338,3 +338,25 @@ def test_mc_check_tight_runs_end_to_end(small):
     assert est["tight_pooled"].trials + est["tight_unclaimed"].trials == 2
     assert est["tight_first"].trials == est["tight_pooled"].trials
     assert res.config["privacy"] == "tight" and res.config["p_lo_median"] is None
+
+
+def test_cli_mc_time_budget_reaches_the_run_and_bad_budgets_stop_first(monkeypatch, capsys):
+    """``mc --check tight --time-budget S``: the scenario's [solver] time_budget of the run (and
+    of its config record); a budget that is not a number > 0 exits 2 before any work."""
+    from pcbfopt.cli import main
+    from pcbfopt.experiments import montecarlo
+
+    seen = {}
+
+    def fake(sc, **kw):
+        seen["budget"] = sc.solver.time_budget
+        seen["privacy"] = kw["privacy"]
+        return mc.MCResult([], config={"claimed_fraction": 0.0, "p_lo_median": None})
+
+    monkeypatch.setattr(montecarlo, "run_closed_loop_mc", fake)
+    assert main(["mc", "--check", "tight", "--time-budget", "0.1", "--draws", "1",
+                 "--quiet"]) == 0
+    assert seen == {"budget": 0.1, "privacy": "tight"}
+    seen.clear()
+    assert main(["mc", "--check", "tight", "--time-budget", "-1", "--draws", "1"]) == 2
+    assert not seen and "time-budget" in capsys.readouterr().err

@@ -845,7 +845,7 @@ def run_closed_loop_mc(
         "prefix": prefix, "pool": int(pool), "N": int(sc.observer.N), "n": int(sc.n),
         "seed": int(seed),
         "objective": sc.privacy.objective, "alpha": sc.privacy.alpha,
-        "confidence": sc.privacy.confidence,
+        "confidence": sc.privacy.confidence, "time_budget": sc.solver.time_budget,
         "claimed_fraction": claimed / steps if steps else None,
         "episodes_claiming": int(ev["first"].size),
         "p_lo_median": float(np.median(ev["p_lo"])) if ev["p_lo"].size and np.any(
