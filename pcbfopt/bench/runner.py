@@ -54,8 +54,11 @@ import statistics
 import time
 import traceback
 from collections.abc import Callable, Sequence
+from multiprocessing.connection import Connection
+from multiprocessing.context import DefaultContext
+from multiprocessing.process import BaseProcess
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar, cast
 
 import numpy as np
 
@@ -70,6 +73,8 @@ __all__ = ["FIELDS", "REF_FIELDS", "Worker", "InProcessWorker", "bench_backends"
            "reference", "run_benchmark", "read_rows", "evaluate"]
 
 FACETS = 32
+_Form = TypeVar("_Form", Program, QP)
+_Out = TypeVar("_Out")
 LEVEL_NAMES = ("low", "mid", "high")
 STARTS = ("cold", "warm")
 
@@ -157,13 +162,19 @@ def _load(job: dict) -> Program | QP:
     return p
 
 
-def _timed(job: dict, solve) -> tuple[list[float], Program, object]:
+def _timed(job: dict, solve: Callable[[_Form], _Out],
+           form: type[_Form]) -> tuple[list[float], _Form, _Out]:
     """``solve(program)`` on a fresh load of the job's program (no cached forms, as a new
     step's), once untimed and ``repeats`` times timed; a solve over the time limit is kept
-    and ends the loop. Returns (wall times, the last program, its result)."""
+    and ends the loop. ``form``: the class the job's route loads (:class:`QP` on a ``sparse:``
+    route, else :class:`Program`). Returns (wall times, the last program, its result)."""
     walls: list[float] = []
     for r in range(job["repeats"] + 1):
-        p = _load(job)
+        loaded = _load(job)
+        if not isinstance(loaded, form):
+            raise TypeError(f"route {job.get('route', 'program')!r} of {job['path']} gave a "
+                            f"{type(loaded).__name__}, not a {form.__name__}")
+        p = loaded
         t0 = time.perf_counter()
         out = solve(p)
         w = time.perf_counter() - t0
@@ -181,12 +192,12 @@ def _execute_cvxpy(job: dict) -> dict:
     settings = dict(job["settings"])
     stime = math.nan
 
-    def solve(p: Program):
+    def solve(p: Program) -> tuple[Any, Any]:
         prob, x = _cvxpy_problem(p)
         prob.solve(solver=cp.CLARABEL, **settings)
         return prob, x
 
-    walls, p, (prob, x) = _timed(job, solve)
+    walls, p, (prob, x) = _timed(job, solve, Program)
     status = str(prob.status)
     xv = None if x.value is None else np.array(x.value, dtype=float)
     stats = prob.solver_stats
@@ -205,7 +216,8 @@ def _execute_cvxpy(job: dict) -> dict:
 
 def _execute_sparse(job: dict) -> dict:
     x0 = None if job.get("x0") is None else np.asarray(job["x0"], dtype=float)
-    walls, qp, res = _timed(job, lambda q: sparse.solve(q, job["backend"], job["settings"], x0))
+    walls, qp, res = _timed(job, lambda q: sparse.solve(q, job["backend"], job["settings"], x0),
+                            QP)
     out = {"status": res.status, "backend_status": res.backend_status[:160],
            "claimed_optimal": res.claimed_optimal, "claimed_infeasible": res.claimed_infeasible,
            "found": res.x is not None, "runtime_s": statistics.median(walls),
@@ -235,7 +247,7 @@ def execute(job: dict) -> dict:
     if job.get("x0") is not None:
         settings["x0"] = np.asarray(job["x0"], dtype=float)
     solver = Solver(job["backend"], **settings)
-    walls, p, sol = _timed(job, solver.solve)
+    walls, p, sol = _timed(job, solver.solve, Program)
     form = p if (not p.cones or _cones_capable(job["backend"])) else p.to_polytope(FACETS)
     claimed_opt = sol.status is Status.optimal or sol.verdict is not None
     claimed_inf = sol.status is Status.infeasible or sol.backend_status.startswith(
@@ -307,11 +319,13 @@ class Worker:
 
     def __init__(self, fn: Callable[[dict], dict] | None = None, context: str = "spawn",
                  start_timeout: float = 600.0) -> None:
-        self._ctx = mp.get_context(context)
+        # every start method's context has ``Process`` (the stubs give it to the concrete
+        # context classes only, not to the ``BaseContext`` that ``get_context(str)`` returns)
+        self._ctx = cast(DefaultContext, mp.get_context(context))
         self.fn = fn or execute
         self.start_timeout = start_timeout
-        self._proc = None
-        self._conn = None
+        self._proc: BaseProcess | None = None
+        self._conn: Connection | None = None
 
     def _start(self) -> None:
         parent, child = self._ctx.Pipe()
@@ -330,11 +344,14 @@ class Worker:
         child does not answer within ``timeout`` seconds or dies."""
         if self._proc is None or not self._proc.is_alive():
             self._start()
+        conn = self._conn
+        if conn is None:
+            raise RuntimeError("the benchmark worker has no connection to its child")
         t0 = time.perf_counter()
         try:
-            self._conn.send(job)
-            if self._conn.poll(timeout):
-                return self._conn.recv()
+            conn.send(job)
+            if conn.poll(timeout):
+                return conn.recv()
         except (EOFError, OSError, BrokenPipeError) as exc:
             self.kill()
             return {"status": "crash", "error": f"worker died: {type(exc).__name__}"}
@@ -353,7 +370,8 @@ class Worker:
         self._proc = self._conn = None
 
     def close(self) -> None:
-        if self._proc is not None and self._proc.is_alive():
+        # (the child and its connection are set and cleared together)
+        if self._proc is not None and self._proc.is_alive() and self._conn is not None:
             try:
                 self._conn.send(None)
                 self._proc.join(5)
@@ -646,7 +664,8 @@ def run_benchmark(
     sets: Sequence[ProblemSet], out_dir: str | os.PathLike, *,
     backends: Sequence[str] | None = None, levels: Sequence[str] = LEVEL_NAMES,
     starts: Sequence[str] = STARTS, time_limit: float = 2.0, repeats: int = 3,
-    grace: float = 20.0, progress: bool = True, worker: Worker | None = None,
+    grace: float = 20.0, progress: bool = True,
+    worker: Worker | InProcessWorker | None = None,
     log: Callable[[str], None] | None = print, command: str | None = None,
     dense_limit: int = sparse.DENSE_LIMIT,
 ) -> Path:
@@ -747,6 +766,8 @@ def run_benchmark(
                 settings = {**accuracy_settings(b, lv), **time_limit_settings(b, time_limit)}
                 job = {"path": str(e.path), "backend": b, "settings": settings, "x0": x0,
                        "repeats": repeats, "time_limit": time_limit, "route": route}
+                if worker is None:  # made above whenever a row is not skipped
+                    raise RuntimeError("run_benchmark: no worker for a row to run")
                 res = worker.run(job, timeout=(repeats + 1) * time_limit + grace)
                 if res.get("status") not in ("timeout", "exception", "crash") and float(
                         res.get("runtime_s", 0.0)) > time_limit:
