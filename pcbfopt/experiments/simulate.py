@@ -44,7 +44,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
@@ -93,6 +93,7 @@ OBSERVERS = ("scenario", "paper", "robust")
 OBSERVER_MODELS = ("exact", "proxy")
 FALLBACKS = ("track", "max_mu")
 _BOUND_KINDS = ("sound", "joint", "paper")
+_T = TypeVar("_T")
 _TEXT_COLUMNS = ("status", "controller_used", "privacy", "outcome")
 PRIVACY_MODES = ("certified", "linearised", "tight", "sampled")
 
@@ -258,7 +259,10 @@ def _bounds(z: Belief, sc: Scenario, upper: bool = True) -> dict[str, float]:
 
 
 def _kind(sc: Scenario) -> str:
-    return sc.privacy.bound
+    bound = sc.privacy.bound
+    if bound is None:  # Privacy.__post_init__ sets it (to the mode when not given)
+        raise ParameterError.of("privacy.bound", bound, "a bound kind (set by Privacy)")
+    return bound
 
 
 def _u_t(sc: Scenario, x: np.ndarray, t_next: float) -> np.ndarray:
@@ -266,20 +270,29 @@ def _u_t(sc: Scenario, x: np.ndarray, t_next: float) -> np.ndarray:
     return (sc.reference(t_next) - x) / sc.dt
 
 
-def _u_b(sc: Scenario, x: np.ndarray, t_next: float, ybar: np.ndarray, mu: float) -> np.ndarray:
+def _u_b(sc: Scenario, x: np.ndarray, t_next: float, ybar: np.ndarray | Sequence[float],
+         mu: float) -> np.ndarray:
     """u_b(μ) = μ u_p + (1 − μ) u_t with u_p = (ȳ − x_k)/Δt (method.md §4, with the 1/Δt)."""
     return (mu * (np.asarray(ybar) - x) + (1.0 - mu) * (sc.reference(t_next) - x)) / sc.dt
 
 
-def _certs(z, pred, sc, x, t, **kw) -> dict:
+def _certs(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float,
+           **kw: Any) -> Certificates:
     from pcbfopt.pcbf.step import certificates
 
     return certificates(z, pred, sc, x=x, t=t, **kw)
 
 
+def _given(v: _T | None, name: str) -> _T:
+    """A certificate the controller needs (``None``: not finite, where the step gives one)."""
+    if v is None:
+        raise TypeError(f"the step's certificates give no {name} (None: not finite)")
+    return v
+
+
 def _max_mu(certs: Certificates) -> float:
     """The largest feasible μ on the u_b family: min(μ_max, the μ-interval's hi)."""
-    mu = float(certs.mu_max)
+    mu = float(_given(certs.mu_max, "mu_max"))
     iv = certs.mu_interval
     if iv is not None and iv[1] is not None and math.isfinite(iv[1]):
         mu = min(mu, float(iv[1]))
@@ -308,7 +321,11 @@ def _level(sc: Scenario, b: float) -> float:
     """The event's level for barrier value b = b(z_k): α b (budget "alpha") or b − β
     (method.md §6)."""
     pv = sc.privacy
-    return b - float(pv.beta) if pv.budget == "beta" else pv.alpha * b
+    if pv.budget != "beta":
+        return pv.alpha * b
+    if pv.beta is None:  # Privacy.__post_init__ requires it with budget "beta"
+        raise ParameterError.of("privacy.beta", None, 'a number > 0 when budget = "beta"')
+    return b - float(pv.beta)
 
 
 _CLAIM_KEYS = ("certified", "verified", "p_hat", "p_lo", "draws", "failures", "rounds", "margin",
@@ -341,12 +358,12 @@ def _solve_program(
                          previous=previous)
         assert sol.verification is not None  # solve_step checks every sampled answer
         ver = sol.verification.to_dict()
-        claim = {k: ver[k] for k in ("verified", "p_hat", "p_lo", "draws", "failures",
-                                     "rounds", "margin")}
+        claim: dict[str, Any] = {k: ver[k] for k in ("verified", "p_hat", "p_lo", "draws",
+                                                     "failures", "rounds", "margin")}
         return sol, claim, float(ver["level"])
     sol = solve_step(z, pred, sc, x=x, t=t, previous=previous)
     solved = bool(sol.ok) and sol.u is not None
-    claim: dict[str, Any] = {}
+    claim = {}
     if pmode == "tight":
         ball = sol.tight
         radius = None if ball is None else ball.radius
@@ -534,7 +551,7 @@ def simulate(
     step_seeds = ss["sampled"].spawn(K) if pmode == "sampled" else []
     chol = np.linalg.cholesky(sc.Delta)
     use_proxy = observer_model == "proxy" and controller in ("program", "obfuscate")
-    rng_px = None
+    rng_px: np.random.Generator | None = None
     if use_proxy:
         rng_px = np.random.default_rng(ss["proxy"] if proxy_seed is None else proxy_seed)
 
@@ -546,7 +563,8 @@ def simulate(
         z = Belief.initial(sc, y, rng_obs)
     else:
         x, y, z = start_x.copy(), np.full(n, np.nan), start_z
-    zp = Belief.initial(sc, y, rng_px) if use_proxy else None
+    # the agent's proxy model of the observer (use_proxy: rng_px and zp are set)
+    zp = Belief.initial(sc, y, rng_px) if rng_px is not None else None
     cols = log_columns(n, certify_modes)
     rows: list[dict[str, Any]] = []
     snapshots: list[tuple[float, Belief]] = []
@@ -627,14 +645,14 @@ def simulate(
 
             # ---- the observer's prediction, and the agent's model of it
             pred = predict(z, sc, rng_obs)
-            if use_proxy:
+            if zp is not None and rng_px is not None:  # use_proxy
                 pred_a = predict(zp, sc, rng_px)
                 z_a = zp
             else:
                 pred_a, z_a = pred, z
             t_next = (k + 1) * dt
             u_t = _u_t(sc, x, t_next)
-            certs_a: dict | None = None
+            certs_a: Certificates | None = None
             timing: dict[str, Any] = {"time_used_s": float("nan"), "budget_cut": None,
                                       "outcome": ""}
             mu_k: float = float("nan")
@@ -651,9 +669,13 @@ def simulate(
                 u = -sc.lambda_star * (x - sc.task.x)
             elif controller == "obfuscate":
                 certs_a = _certs(z_a, pred_a, sc, x, t)
-                mu_k = float(certs_a.mu_max) if mu is None else min(mu, certs_a.mu_max)
-                u = _u_b(sc, x, t_next, certs_a.chebyshev_center, mu_k)
+                mmax = _given(certs_a.mu_max, "mu_max")
+                mu_k = float(mmax) if mu is None else min(mu, mmax)
+                u = _u_b(sc, x, t_next, _given(certs_a.chebyshev_center, "chebyshev_center"),
+                         mu_k)
             else:
+                if pmode is None:  # set whenever controller == "program"
+                    raise ParameterError.of("privacy", pmode, "a privacy mode")
                 sol, claim, level = _solve_program(
                     z_a, pred_a, sc, x, t, pmode, step_seeds[j] if step_seeds else None, level,
                     prev_sol)
@@ -677,7 +699,8 @@ def simulate(
                     else:
                         certs_a = _certs(z_a, pred_a, sc, x, t)
                         mu_k = _max_mu(certs_a)
-                        u = _u_b(sc, x, t_next, certs_a.chebyshev_center, mu_k)
+                        u = _u_b(sc, x, t_next,
+                                 _given(certs_a.chebyshev_center, "chebyshev_center"), mu_k)
             u = np.asarray(u, dtype=np.float64)
 
             # ---- the true agent moves, the observer sees it
@@ -692,13 +715,13 @@ def simulate(
             zs = update(z, pred, y1, sc)
             neff = effective_sample_size(zs)
             z1 = resample(zs, sc, rng_obs, y=y1)
-            if use_proxy:
+            if zp is not None and rng_px is not None:  # use_proxy
                 zps = update(zp, pred_a, y1, sc)
                 zp = resample(zps, sc, rng_px, y=y1)
 
             mu_max = float("nan")
             if certs_a is not None:
-                mu_max = float(certs_a.mu_max)
+                mu_max = float(_given(certs_a.mu_max, "mu_max"))
             row.update({f"u{i}": u[i] for i in range(n)})
             row.update({f"d{i}": d[i] for i in range(n)})
             row.update(mu=mu_k, controller_used=used, feasible=feasible, fallback=fb)
