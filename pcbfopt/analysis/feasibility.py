@@ -55,7 +55,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
@@ -126,6 +126,17 @@ class CheckGrid:
     evaluated: np.ndarray
     applies: bool
     program: bool
+
+
+_T = TypeVar("_T")
+
+
+def _set(v: _T | None, name: str) -> _T:
+    """A field of the step's data that its privacy mode / options set (``b♯(y0)`` with
+    ∇b♯(y0) in privacy "linearised", ρ_priv and β with a μ-interval, ``u_max`` with the box)."""
+    if v is None:
+        raise TypeError(f"the step's data have no {name} where its options set it")
+    return v
 
 
 def _axis(v: Any, name: str) -> np.ndarray:
@@ -212,7 +223,7 @@ def grid_checks(
     interp = d.family == "interpolation"
 
     # ---- per-axis quantities (functions of pcbfopt.certificates)
-    if budget_kind == "beta":
+    if budget_kind == "beta" and betas_a is not None:  # (budget "beta" has β: checked above)
         rp = np.array([_nan(privacy_radius(bb, Dr, d.psi, d.G, d.e, d.cB)) for bb in betas_a])
     elif alphas_a is not None:
         rp = np.array([_nan(d.rho_priv_for((1.0 - a) * d.b) if math.isfinite(d.b) else None)
@@ -273,9 +284,8 @@ def grid_checks(
         for i, bb in enumerate(betas_a):
             rb = rp[i, 0] if budget_kind == "beta" else _nan(
                 privacy_radius(bb, Dr, d.psi, d.G, d.e, d.cB))
-            iv = mu_interval(bb, 1.0, d.mode, Delta_r=Dr, A1=d.A1, B1=d.B1,
-                             rho_priv=None if math.isnan(rb) else rb, Dq=d.Dq)
-            ivs.append(iv)
+            ivs.append(mu_interval(bb, 1.0, d.mode, Delta_r=Dr, A1=d.A1, B1=d.B1,
+                                   rho_priv=None if math.isnan(rb) else rb, Dq=d.Dq))
         iv = np.array(ivs, dtype=np.float64)
         mu_lo = np.broadcast_to(iv[:, :1], shape)
         mu_hi = np.minimum(iv[:, 1:], mmax)
@@ -292,7 +302,7 @@ def grid_checks(
     lin = d.privacy == "linearised"
     if lin and d.grad is not None and Dr is not None:
         g = d.grad
-        best0 = d.bsharp0 + float(g @ (d.xq - d.y0)) - d.lin_margin
+        best0 = _set(d.bsharp0, "bsharp0") + float(g @ (d.xq - d.y0)) - d.lin_margin
         gn = float(np.linalg.norm(g))
         lhs = np.where(env_ok, best0 + gn * env_r, np.nan)
         rhs = d.lin_rhs() + (acol - d.alpha) * d.b  # α_i b(z) + Δ_r per row
@@ -323,7 +333,7 @@ def grid_checks(
         if lin and d.grad is not None and Dr is not None:
             g = d.grad
             slope = float(g @ (d.ybar - d.xq))
-            a0 = (d.bsharp0 + float(g @ (d.xq - d.y0)) - d.lin_margin - d.lin_rhs()
+            a0 = (_set(d.bsharp0, "bsharp0") + float(g @ (d.xq - d.y0)) - d.lin_margin - d.lin_rhs()
                   - (acol - d.alpha) * d.b)  # (B, 1): α_i per row
             if slope > 0:
                 lo = np.maximum(lo, -a0 / slope)
@@ -359,13 +369,13 @@ def _tight_cells(d: StepData, betas_a: np.ndarray | None, rhos_a: np.ndarray,
             base = d
         else:
             base = d.with_levels(beta=float(betas_a[i]), budget_kind=budget_kind)
-        row: list[StepData | None] = [None] * rhos_a.size
+        row: dict[int, StepData] = {}  # ϱ's index -> the cell (every index: order is a permutation)
         prev = base
         for j in order:
             r = float(rhos_a[j])
             prev = prev if r == prev.rho_next else prev.with_levels(rho_next=r)
-            row[j] = prev
-        out.append(row)
+            row[int(j)] = prev
+        out.append([row[j] for j in range(rhos_a.size)])
     return out
 
 
@@ -415,15 +425,16 @@ def _tight_segment(d: StepData, cen: np.ndarray, trad: np.ndarray, shape: tuple
 def _box_mu(d: StepData) -> tuple[float, float]:
     """The μ with |u_t + μ(u_p − u_t)|_i ≤ u_max for every i (an interval, maybe empty)."""
     v = d.up - d.ut
+    u_max = _set(d.u_max, "u_max")
     lo, hi = -math.inf, math.inf
     for i in range(d.n):
         if v[i] > 0:
-            lo = max(lo, (-d.u_max - d.ut[i]) / v[i])
-            hi = min(hi, (d.u_max - d.ut[i]) / v[i])
+            lo = max(lo, (-u_max - d.ut[i]) / v[i])
+            hi = min(hi, (u_max - d.ut[i]) / v[i])
         elif v[i] < 0:
-            lo = max(lo, (d.u_max - d.ut[i]) / v[i])
-            hi = min(hi, (-d.u_max - d.ut[i]) / v[i])
-        elif abs(d.ut[i]) > d.u_max:
+            lo = max(lo, (u_max - d.ut[i]) / v[i])
+            hi = min(hi, (-u_max - d.ut[i]) / v[i])
+        elif abs(d.ut[i]) > u_max:
             return math.inf, -math.inf
     return lo, hi
 
@@ -717,17 +728,18 @@ def _rho_min(d: StepData, solve_box: bool) -> tuple[float | None, bool]:
     dbdt = d.dbar * d.dt
     thr = [dbdt]
     if d.privacy == "certified":
-        thr.append(dbdt + d.Dq - d.rho_priv)
+        thr.append(dbdt + d.Dq - _set(d.rho_priv, "rho_priv"))
     if d.mu_iv is not None:
-        iv = mu_interval(d.beta, 1.0, d.mode, Delta_r=d.Delta_r, A1=d.A1, B1=d.B1,
-                         rho_priv=privacy_radius(d.beta, d.Delta_r, d.psi, d.G, d.e, d.cB),
-                         Dq=d.Dq)
+        beta = _set(d.beta, "beta")  # a μ-interval is there with β only
+        iv = _set(mu_interval(beta, 1.0, d.mode, Delta_r=d.Delta_r, A1=d.A1, B1=d.B1,
+                              rho_priv=privacy_radius(beta, d.Delta_r, d.psi, d.G, d.e, d.cB),
+                              Dq=d.Dq), "mu_interval")
         if iv[0] > iv[1]:
             return None, False
         if d.Dq > 0:
             thr.append(dbdt + iv[0] * d.Dq)
     if d.privacy == "linearised" and d.grad is not None:
-        a0 = d.bsharp0 + float(d.grad @ (d.xq - d.y0)) - d.lin_margin - d.lin_rhs()
+        a0 = _set(d.bsharp0, "bsharp0") + float(d.grad @ (d.xq - d.y0)) - d.lin_margin - d.lin_rhs()
         gn = float(np.linalg.norm(d.grad))
         if gn > 0:
             thr.append(dbdt - a0 / gn)
