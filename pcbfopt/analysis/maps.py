@@ -33,7 +33,7 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -100,7 +100,7 @@ class FeasibilityMap:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.verdict.shape  # type: ignore[return-value]
+        return self.verdict.shape
 
     @property
     def betas(self) -> np.ndarray:
@@ -445,6 +445,12 @@ def _run_blocks(tasks: list, fingerprint: str, out: Path | None, n_jobs: int | N
     return results
 
 
+def _block_means(res: dict[int, dict], n: int, keys: Iterable[str],
+                 total: float) -> dict[str, np.ndarray]:
+    """Each key's array summed over the ``n`` blocks of ``res`` and divided by ``total``."""
+    return {k: cast(np.ndarray, sum(res[i][k] for i in range(n))) / total for k in keys}
+
+
 def _check_run_opts(n_jobs: Any, scheduler: Any, block: Any, name: str) -> None:
     if n_jobs is not None and (isinstance(n_jobs, bool) or not isinstance(n_jobs, int)
                                or n_jobs == 0 or n_jobs < -1):
@@ -518,6 +524,9 @@ def feasibility_map(
     _, axis, vals = _axes(sc, rows, rhos, rho0s, exponents)
     if x is None or t is None:
         raise ParameterError.of("x, t", (x, t), "the agent's position x_k and time t_k")
+    if z is None or pred is None:
+        raise ParameterError.of("z, pred", (type(z).__name__, type(pred).__name__),
+                                "the step's belief and prediction (or states)")
     ov = _row_overrides(overrides, rows, row_axis, budget)
     d = step_data(z, pred, sc, x, t, certs=certs, **ov)
 
@@ -630,7 +639,7 @@ def trajectory_map(
     res = _run_blocks(tasks, fp, outp, n_jobs, scheduler, progress, "map blocks (states)")
     total = sum(float(res[i]["_count"]) for i in range(len(starts)))
     keys = [k for k in res[0] if k not in ("_count", "_stats")]
-    acc = {k: sum(res[i][k] for i in range(len(starts))) / total for k in keys}
+    acc = _block_means(res, len(starts), keys, total)
     stats = np.concatenate([res[i]["_stats"] for i in range(len(starts))], axis=0)
     fmap = FeasibilityMap(
         rows=rows, row_axis=row_axis, axis=axis, values=vals, verdict=acc["verdict"],

@@ -46,13 +46,14 @@ import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypedDict
 
 import numpy as np
 
 from pcbfopt.analysis.maps import (
     FeasibilityMap,
     _axes,
+    _block_means,
     _check_run_opts,
     _check_states,
     _digest,
@@ -91,6 +92,17 @@ CERTIFIES = {
 _PASS = ("mode", "bound", "objective", "family", "margin", "u_max", "alpha")
 
 
+class _ModeOpts(TypedDict):
+    """The tight and sampled modes' own options of :func:`mode_map` (checked there)."""
+
+    centre: str
+    cert_tol: float
+    tight_radii: int | None
+    delta_r: str
+    seed: int
+    sampled: dict[str, Any]
+
+
 # ============================================================================ per-state grids
 def _levels(b: float, alpha: float, rows: np.ndarray, row_axis: str, budget: str
             ) -> np.ndarray:
@@ -103,7 +115,7 @@ def _levels(b: float, alpha: float, rows: np.ndarray, row_axis: str, budget: str
 
 def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float,
                 betas: np.ndarray, row_axis: str, axis: str, values: np.ndarray, budget: str,
-                ov: dict, opts: dict) -> dict[str, np.ndarray]:
+                ov: dict, opts: _ModeOpts) -> dict[str, np.ndarray]:
     """The tight mode's cells of one step (module docstring)."""
     from pcbfopt.pcbf.certify import certify_ball
     from pcbfopt.pcbf.drop_ball import delta_r_over_ball, paired_bound
@@ -119,7 +131,7 @@ def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: flo
     lv_lo, lv_hi = float(np.min(level)), float(np.max(level))
     dr_bad = (not ball) and d.Delta_r is None
     L = np.full(R, -np.inf)
-    D = np.full(R, np.nan if ball else (0.0 if dr_bad else float(d.Delta_r)))
+    D = np.full(R, np.nan if ball else (0.0 if d.Delta_r is None else float(d.Delta_r)))
     if not dr_bad:
         if opts["centre"] == "nominal":
             p = d.x + d.dt * d.u_nom
@@ -179,7 +191,7 @@ def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: flo
 
 def _sampled_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float,
                   betas: np.ndarray, row_axis: str, axis: str, values: np.ndarray, budget: str,
-                  ov: dict, opts: dict, index: int) -> dict[str, np.ndarray]:
+                  ov: dict, opts: _ModeOpts, index: int) -> dict[str, np.ndarray]:
     """The sampled mode's cells of one step: solve_sampled per cell (module docstring)."""
     from pcbfopt.pcbf.theorem2 import delta_f
 
@@ -227,8 +239,8 @@ def sampled_cell(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: fl
 
 
 def _mode_block(i: int, mode: str, states: list, first: int, sc: Scenario, betas: np.ndarray,
-                row_axis: str, axis: str, values: np.ndarray, budget: str, ov: dict, opts: dict,
-                keep_margins: bool) -> tuple[int, dict]:
+                row_axis: str, axis: str, values: np.ndarray, budget: str, ov: dict,
+                opts: _ModeOpts, keep_margins: bool) -> tuple[int, dict]:
     acc: dict[str, np.ndarray] = {}
     for s, (z, pred, x, t) in enumerate(states):
         if mode == "tight":
@@ -324,7 +336,7 @@ def mode_map(
                                 "no privacy override: each mode map uses its own")
     rows, row_axis, budget = _rows(betas, alphas, budget)
     one = states is None
-    if one:
+    if states is None:
         if x is None or t is None:
             raise ParameterError.of("x, t", (x, t), "the agent's position x_k and time t_k")
         states = [(z, pred, x, t)]
@@ -358,9 +370,9 @@ def mode_map(
         raise ParameterError.of("seed", seed, "an integer >= 0")
     if delta_r not in ("cells", "ball", "y0"):
         raise ParameterError.of("delta_r", delta_r, "'cells', 'ball' or 'y0'")
-    opts = {"centre": centre, "cert_tol": float(cert_tol), "tight_radii": tight_radii,
-            "delta_r": delta_r,
-            "seed": int(seed), "sampled": _sampled_opts(sampled)}
+    opts: _ModeOpts = {"centre": centre, "cert_tol": float(cert_tol),
+                       "tight_radii": tight_radii, "delta_r": delta_r,
+                       "seed": int(seed), "sampled": _sampled_opts(sampled)}
     ov = dict(overrides)
     if row_axis == "alpha":
         ov.pop("alpha", None)
@@ -385,7 +397,7 @@ def mode_map(
     res = _run_blocks(tasks, fp, outp, n_jobs, scheduler, progress, f"{mode} map blocks")
     total = sum(float(res[i]["_count"]) for i in range(len(starts)))
     keys = [k for k in res[0] if k != "_count" and not k.startswith("margin_")]
-    acc = {k: sum(res[i][k] for i in range(len(starts))) / total for k in keys}
+    acc = _block_means(res, len(starts), keys, total)
     margins = {k[7:]: v for k, v in res[0].items() if k.startswith("margin_")} if one else {}
     meta = {"mode": d0.mode, "privacy": mode, "privacy_mode": mode, "family": d0.family,
             "objective": d0.objective, "budget": budget, "row_axis": row_axis,
@@ -479,14 +491,14 @@ def modes_map(
             st = list(states)[::every]
         if b_m.size < bet.size or v_m.size < vals.size:
             red["grid"] = [int(b_m.size), int(v_m.size)]
-        if st is not None and len(st) < len(states):
+        if st is not None and states is not None and len(st) < len(states):
             red["every"] = every
         sub = None if out is None else Path(out) / m
         kw_m = dict(kw)
         if m in ("tight", "sampled") and st is not None and "block_states" not in kw:
             kw_m["block_states"] = 1  # the slow modes: a bar (and its estimate) per step
-        fmap = mode_map(z, pred, sc, x, t, mode=m, **{rkey: b_m, name[0]: v_m}, states=st,
-                        out=sub, **kw_m)
+        grid: dict[str, Any] = {rkey: b_m, name[0]: v_m}
+        fmap = mode_map(z, pred, sc, x, t, mode=m, **grid, states=st, out=sub, **kw_m)
         fmap.meta["reduced"] = red
         if sub is not None and red:
             fmap.save_npz(sub / "map.npz")
