@@ -138,7 +138,7 @@ def theorem1_random(
 
     sc = Scenario.default()
     rng = np.random.default_rng(seed)
-    ex = {"paper": [], "sound": [], "joint": [], "marg": [], "upper": []}
+    ex: dict[str, list[float]] = {"paper": [], "sound": [], "joint": [], "marg": [], "upper": []}
     for _ in range(beliefs):
         z = _random_belief(rng, sc, int(rng.integers(1, max_particles + 1)))
         kl, se = exact_kl(z, sc, samples=samples, rng=rng)
@@ -469,7 +469,10 @@ def lemma1(draws: int = 2000, seed: int = 0, mu: float = 0.0) -> list[AuditRow]:
     b0p = lower_bound(z, sc, "paper") - sc.privacy.gamma
     b0s = lower_bound(z, sc, "sound") - sc.privacy.gamma
     printed = cp.Delta_b
-    proof = cp.A1 + (1 - mu) * cp.B1
+    A1, B1 = cp.A1, cp.B1
+    if A1 is None or B1 is None:  # None: not finite
+        raise TypeError("the paper-mode certificates give no A1, B1 at Lemma 1's state")
+    proof = A1 + (1 - mu) * B1
     tp, ts = 1e-9 * (1 + abs(b0p)), 1e-9 * (1 + abs(b0s))  # rounding slack
     k_pr = int(np.sum(bsharp["paper"] >= b0p - printed - tp))
     k_pf = int(np.sum(bsharp["paper"] >= b0p - proof - tp))
@@ -561,7 +564,7 @@ def lemma2(draws: int = 2000, seed: int = 0) -> list[AuditRow]:
         return bounds_from_log_S(log_S(zz, sc), sc.n, sc.observer.sigma_x)
 
     bsh = bounds(zs)
-    drops = {"sound": [], "paper": []}
+    drops: dict[str, list[float]] = {"sound": [], "paper": []}
     for _ in range(draws):
         bz = bounds(resample(zs, sc, rng, y=y))
         for m in drops:
@@ -569,6 +572,8 @@ def lemma2(draws: int = 2000, seed: int = 0) -> list[AuditRow]:
     rows = []
     for m in ("paper", "sound"):
         dr = Delta_r(z, pred, sc, y, mode=m)
+        if dr.value is None:  # no Lemma 2 certificate for the configured resampling
+            raise TypeError(f"Lemma 2 gives no Δ_r ({m}) at the audit's state")
         d = np.array(drops[m])
         k = int(np.sum(d <= dr.value + 1e-9 * (1 + abs(bsh[m]))))
         txt, ok = _cp_text(k, draws, bound)

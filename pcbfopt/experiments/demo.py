@@ -111,7 +111,7 @@ def aggregate(results: Sequence[Any]) -> list[dict[str, Any]]:
     groups: dict[tuple[str, str], list[Any]] = {}
     for r in results:
         groups.setdefault((r.observer, r.summary["agent"]), []).append(r)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for (obs, agent), rs in groups.items():
         S = [r.summary for r in rs]
         n = len(S)
@@ -210,7 +210,7 @@ def _write_runs_csv(results: Sequence[Any], path: Path) -> None:
         w.writerow(keys)
         for r in results:
             s = r.summary
-            row = []
+            row: list[object] = []
             for k in keys:
                 v = s.get(k)
                 if v is None:
@@ -284,7 +284,7 @@ def run_demo(
     jobs = [(a, o, s) for o in observers for a in agents for s in seed_list]
 
     def opts(a: str, o: str, s: int) -> dict:
-        d = {
+        d: dict[str, Any] = {
             "horizon": H,
             "exact_kl_every": exact_kl_every,
             "exact_kl_samples": exact_kl_samples,
