@@ -19,9 +19,10 @@ One map per mode over β (rows) × an envelope parameter (columns), as
   cell; a cell is feasible only where a certificate qualified. Δ_r as
   :func:`~pcbfopt.pcbf.tight.tight_ball` takes it: by default the worst case over the same ball
   (:func:`~pcbfopt.pcbf.tight.delta_r_over_ball`, unconditional), paired with b♯ per cell where
-  that falls short (:func:`~pcbfopt.pcbf.drop_ball.paired_bound`; the cell's L − Δ_r is then
-  the paired bound), with ``delta_r="ball"`` the worst case alone, or with ``delta_r="y0"`` the
-  step's Certificates' (conditional on y0); uncertified Δ_r: infeasible. ``tight_radii = K``
+  that falls short (:func:`~pcbfopt.pcbf.drop_ball.paired_bound` with :data:`MAP_PAIR_CELLS`
+  cells; the cell's L − Δ_r is then the paired bound), with ``delta_r="ball"`` the worst case
+  alone, or with ``delta_r="y0"`` the step's Certificates' (conditional on y0); uncertified
+  Δ_r: infeasible. ``tight_radii = K``
   computes the certificates at no more than K radii per step
   (each column takes the smallest computed radius ≥ its ρ_need: a bound over a larger ball,
   valid and conservative).
@@ -113,6 +114,14 @@ def _levels(b: float, alpha: float, rows: np.ndarray, row_axis: str, budget: str
     return np.full(rows.shape, alpha * b) if budget == "alpha" else b - rows
 
 
+#: The paired search's cell budget per radius in a map: tight_ball's first search (it goes on to
+#: 20,000 cells where a finer cover could still decide). A bounded, machine-independent amount
+#: of work, so the default map stays within seconds; its tight cells are certified (a valid,
+#: slightly looser bound: on the default map 75.6 % of the cells × steps against 77.4 % with
+#: 20,000 cells, in a third of the time).
+MAP_PAIR_CELLS = 2_000
+
+
 def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float,
                 betas: np.ndarray, row_axis: str, axis: str, values: np.ndarray, budget: str,
                 ov: dict, opts: _ModeOpts) -> dict[str, np.ndarray]:
@@ -167,7 +176,7 @@ def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: flo
                     # the drop paired with b♯ per cell (tight_ball's "cells"), where it can
                     # change a row's verdict; L − Δ_r stands for the paired bound P then
                     pb = paired_bound(z, pred, sc, C[j], rad, kind=d.bound, mode=d.mode,
-                                      tol=opts["cert_tol"])
+                                      tol=opts["cert_tol"], max_cells=MAP_PAIR_CELLS)
                     if pb.value is not None and pb.value > Lj - dj:
                         dj = Lj - pb.value
                 cache[key] = (Lj, dj)
