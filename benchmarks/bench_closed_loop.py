@@ -317,9 +317,9 @@ def _reading(mc_dirs: list[Path], st) -> list[str]:
         "- 1-step episodes (the primary rows) start from the pool's tracking states; the "
         "10-step episodes also visit the verified agent's own states (the pooled row there, "
         "approximate, see `run_closed_loop_mc`).",
-        "- privacy \"tight\": `pcbfopt mc --check tight` runs the same check, but one tight "
-        "step costs ~4.5 s at N = 1000 here (the bisection of certify_ball), so 2000 episodes "
-        "(~2.5 h of one core) were not run this session.",
+        "- privacy \"tight\": the same check, each step within Δt (`--time-budget 0.1`), is "
+        "in `mc_tight_2d/closed_loop_tight.md` and `mc_tight_3d/closed_loop_tight.md` "
+        "(`python benchmarks/run_all.py mc_tight`).",
     ]
     if st is not None:
         meta, runs = st

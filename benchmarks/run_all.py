@@ -56,6 +56,14 @@ REPORTS: dict[str, list[list[str]]] = {
         "r = run_mc(sc, episodes=2000, horizon=1.0, controllers=('track', 'obfuscate', 'program'),"
         " observer='paper', seed=0, out_dir='benchmarks/results/mc_closed_loop')\n"
         "plot_mc(r, 'benchmarks/results/mc_closed_loop/mc.png')")]],
+    "mc_tight": [
+        ["pcbfopt", "mc", "--check", "tight", "--objective", "privacy", "--pool", "20",
+         "--horizon", "0.1", "--draws", "2000", "--time-budget", "0.1", "--jobs", "2",
+         "--out", "benchmarks/results/mc_tight_2d", "--quiet"],
+        ["pcbfopt", "mc", "--check", "tight", "--dim", "3", "--objective", "privacy", "--pool",
+         "20", "--horizon", "0.1", "--draws", "6000", "--time-budget", "0.1", "--jobs", "2",
+         "--out", "benchmarks/results/mc_tight_3d", "--quiet"],
+    ],
     "closed_loop": [
         [*MC, "--horizon", "0.1", "--draws", "2000", "--out", f"{W}/mc_2d"],
         [*MC, "--dim", "3", "--horizon", "0.1", "--draws", "2000", "--out", f"{W}/mc_3d"],
