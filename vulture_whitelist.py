@@ -43,6 +43,8 @@ _kalman_cov_post_diag
 __qualname__  # tiny.py: the Python stub of a numba-only helper names itself in its error
 typingctx  # vmath.py: an @intrinsic's signature is (typingctx, *args), fixed by numba
 signature  # vmath.py: the codegen callback's signature is (context, builder, signature, args)
+error_model  # JitOptions (pcbfopt._compiled): keys of a TypedDict, passed as **options to njit
+fastmath
 # not a false positive: cloud.py's _vsum is unused; it is left to the compiled-pass rework of
 # pcbfopt/_compiled, which owns that file
 _vsum

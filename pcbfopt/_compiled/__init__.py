@@ -51,9 +51,19 @@ import tempfile
 import time
 from pathlib import Path
 from types import ModuleType
+from typing import Literal, TypedDict
 
-__all__ = ["ENABLED", "FORCED", "GROUPS", "PASSES", "kernels", "lock_path", "mark_ready", "prepare",
-           "ready", "wait_until_ready"]
+__all__ = ["ENABLED", "FORCED", "GROUPS", "PASSES", "JitOptions", "kernels", "lock_path",
+           "mark_ready", "prepare", "ready", "wait_until_ready"]
+
+
+class JitOptions(TypedDict, total=False):
+    """The ``numba.njit`` options the kernels' modules keep in a dict (``_JIT``) and pass as
+    ``**options``: typed, so that those calls are checked against numba's signature."""
+
+    cache: bool
+    error_model: Literal["python", "numpy"]
+    fastmath: bool | set[str]
 
 
 def _switch() -> bool:

@@ -55,6 +55,7 @@ import numba as _nb
 import numpy as np
 from numba.extending import overload
 
+from pcbfopt._compiled import JitOptions
 from pcbfopt._compiled import observer as _kernels
 from pcbfopt._compiled.observer import _chunks, _threaded
 from pcbfopt._compiled.tiny import (
@@ -84,7 +85,7 @@ FAMILIES = 11
 """Number of exponent families of :func:`cloud_pass` (see the module docstring)."""
 
 _JIT = _kernels._JIT
-_JIT_SUM = {**_JIT, "fastmath": {"contract", "reassoc"}}
+_JIT_SUM: JitOptions = {**_JIT, "fastmath": {"contract", "reassoc"}}
 
 
 @_nb.njit(inline="always")

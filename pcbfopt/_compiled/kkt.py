@@ -20,9 +20,11 @@ import math
 import numba as _nb
 import numpy as np
 
+from pcbfopt._compiled import JitOptions
+
 __all__ = ["primal", "kkt", "stack", "primal_kkt", "kkt_parts", "signed_qp", "figures"]
 
-_JIT = {"cache": True, "error_model": "numpy"}
+_JIT: JitOptions = {"cache": True, "error_model": "numpy"}
 
 
 @_nb.njit(**_JIT)

@@ -14,7 +14,7 @@ import os
 
 import numpy as np
 
-from pcbfopt._compiled import ENABLED
+from pcbfopt._compiled import ENABLED, JitOptions
 from pcbfopt._optional import as_tuple as _tup
 from pcbfopt._optional import flat as _flat
 from pcbfopt.errors import ParameterError
@@ -26,7 +26,7 @@ try:  # pragma: no cover - exercised when numba is installed
 
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
-    _nb = None
+    _nb = None  # type: ignore[assignment]  # then no kernel is defined nor _threaded called
     HAVE_NUMBA = False
 
 
@@ -51,7 +51,8 @@ PARALLEL_MIN_N = _parallel_min_n()
 
 
 def _threaded(N: int) -> bool:
-    return N >= PARALLEL_MIN_N and _nb.config.NUMBA_NUM_THREADS > 1
+    # numba.config sets its options in a function, by name: unknown to a type checker
+    return N >= PARALLEL_MIN_N and _nb.config.NUMBA_NUM_THREADS > 1  # type: ignore[attr-defined]
 
 
 def enabled() -> bool:
@@ -85,7 +86,8 @@ if HAVE_NUMBA:
     _LOG2PI = float(np.log(2.0 * np.pi))
     # error_model="numpy": float division by zero gives inf/nan instead of a Python exception
     # check, which keeps the loops vectorisable; fastmath "contract" allows fused multiply-adds.
-    _JIT = {"cache": True, "error_model": "numpy", "fastmath": {"contract"}}
+    _JIT: JitOptions = {"cache": True, "error_model": "numpy", "fastmath": {"contract"}}
+    _JIT_SUM: JitOptions = {**_JIT, "fastmath": {"contract", "reassoc"}}  # the sums' loops
 
     def _predict_py(x, r, t, xhat, P, dt, dbar, logR, sig2, Dt, paper, xi, a, scl, Sinv, M, c,
                     nch):  # fmt: skip
@@ -191,10 +193,8 @@ if HAVE_NUMBA:
     _predict_parallel = _nb.njit(parallel=True, **_JIT)(_predict_py)
     _update_serial = _nb.njit(**_JIT)(_update_py)
     _update_parallel = _nb.njit(parallel=True, **_JIT)(_update_py)
-    _sumexp_serial = _nb.njit(**{**_JIT, "fastmath": {"contract", "reassoc"}})(_sumexp_py)
-    _sumexp_parallel = _nb.njit(parallel=True, **{**_JIT, "fastmath": {"contract", "reassoc"}})(
-        _sumexp_py
-    )
+    _sumexp_serial = _nb.njit(**_JIT_SUM)(_sumexp_py)
+    _sumexp_parallel = _nb.njit(parallel=True, **_JIT_SUM)(_sumexp_py)
     _shift_serial = _nb.njit(**_JIT)(_shift_py)
     _shift_parallel = _nb.njit(parallel=True, **_JIT)(_shift_py)
 

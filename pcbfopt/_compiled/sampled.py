@@ -38,6 +38,7 @@ import numba as _nb
 import numpy as np
 from numba.extending import overload
 
+from pcbfopt._compiled import JitOptions
 from pcbfopt._compiled.observer import _JIT
 from pcbfopt._compiled.tiny import (
     ld_mat,
@@ -53,7 +54,7 @@ from pcbfopt._compiled.vmath import fkey, fkey_inv
 
 __all__ = ["ancestors", "resampled_log_S", "sharp_draws"]
 
-_JIT_SUM = {**_JIT, "fastmath": {"contract", "reassoc"}}
+_JIT_SUM: JitOptions = {**_JIT, "fastmath": {"contract", "reassoc"}}
 #: A factored sum below this is recomputed as a log-sum-exp (its terms may have lost digits).
 TINY = 1e-280
 

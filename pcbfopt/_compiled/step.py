@@ -15,9 +15,11 @@ import math
 import numba as _nb
 import numpy as np
 
+from pcbfopt._compiled import JitOptions
+
 __all__ = ["rhs"]
 
-_JIT = {"cache": True, "error_model": "numpy"}
+_JIT: JitOptions = {"cache": True, "error_model": "numpy"}
 
 
 @_nb.njit(**_JIT)

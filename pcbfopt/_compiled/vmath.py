@@ -44,6 +44,9 @@ from numba.extending import intrinsic as _intrinsic
 __all__ = ["vexp", "vlog", "fkey", "fkey_inv"]
 
 
+# numba's stubs type a call of an intrinsic with its typing function's parameters (typingctx
+# too, which numba supplies in a kernel) and as raising (it does, called from Python): the calls
+# below carry `type: ignore[call-arg]`, and the code after one is unreachable to mypy
 @_intrinsic
 def _bits_to_f64(typingctx, x):
     """Reinterpret the bits of an int64 as a float64 (a free bit cast)."""
@@ -80,7 +83,7 @@ def vexp(x: float) -> float:
     """e^x (see the module docstring for range and accuracy)."""
     xc = min(max(x, -708.0), _XMAX)
     kf = xc * _LOG2E + _ROUND
-    k = _f64_to_bits(kf) - _f64_to_bits(_ROUND)  # round(x log2 e) as an integer
+    k: int = _f64_to_bits(kf) - _f64_to_bits(_ROUND)  # type: ignore[call-arg]  # round(x log2 e)
     kf = kf - _ROUND
     r = (xc - kf * _LN2_HI) - kf * _LN2_LO
     p = 1.0 / 6227020800.0
@@ -110,7 +113,7 @@ def vlog(x: float) -> float:
     """log x (see the module docstring for range and accuracy)."""
     sub = x < 2.2250738585072014e-308
     xs = x * 18014398509481984.0 if sub else x  # 2^54
-    b = _f64_to_bits(xs)
+    b: int = _f64_to_bits(xs)  # type: ignore[call-arg]  # see the intrinsics
     e = (b >> 52) - (1077 if sub else 1023)
     m = _bits_to_f64((b & _MANT) | _ONE_BITS)  # in [1, 2)
     big = m > _SQRT2
@@ -144,11 +147,11 @@ _MAG = 0x7FFFFFFFFFFFFFFF
 def fkey(x: float) -> int:
     """The order key of a double (module docstring): its bits, the magnitude bits flipped when
     the sign bit is set."""
-    b = _f64_to_bits(x)
+    b: int = _f64_to_bits(x)  # type: ignore[call-arg]  # see the intrinsics
     return b ^ ((b >> 63) & _MAG)
 
 
 @_nb.njit(cache=True, inline="always")
 def fkey_inv(k: int) -> float:
     """The double of an order key (the transform is its own inverse on the bits)."""
-    return _bits_to_f64(k ^ ((k >> 63) & _MAG))
+    return _bits_to_f64(k ^ ((k >> 63) & _MAG))  # type: ignore[call-arg]  # see the intrinsics
