@@ -55,13 +55,13 @@ class CloudGeometry(NamedTuple):
     radius : float, the MEB radius ρ_c.
     diameter : float, the exact diameter D (max pairwise distance).
     support : (k,) int array, indices of the points on the ball's boundary (k ≤ n + 1) whose
-        circumball is the MEB.
+        circumball is the MEB; None when not asked for (the certificates' internal geometry).
     """
 
     center: np.ndarray
     radius: float
     diameter: float
-    support: np.ndarray
+    support: np.ndarray | None
 
 
 # ----------------------------------------------------------------------------- validation
@@ -137,6 +137,8 @@ def _ball_of_few(B: list[tuple]) -> tuple[tuple | None, float]:
     for k in range(1, len(B)):
         for sub in combinations(B, k):
             c, r2 = _circumball(list(sub))
+            if c is None:  # no subset of sub enclosed it: not so, its MEB's support is one
+                raise RuntimeError(f"no enclosing ball among the subsets of {sub}")
             if all(_d2(p, c) <= r2 * (1 + 1e-12) + 1e-300 for p in B) and r2 < best[1]:
                 best = (c, r2)
     return best
@@ -168,8 +170,8 @@ def _welzl(Q: np.ndarray, tol: float, nbk: ModuleType | None) -> tuple[np.ndarra
                      0, tol, 0.1 * _REL, c)  # fmt: skip
         return c, r2
     L = [tuple(map(float, q)) for q in Q]
-    c, r2 = _mtf(L, len(L), [], Q.shape[1], tol)
-    return np.asarray(c), r2
+    cq, r2 = _mtf(L, len(L), [], Q.shape[1], tol)
+    return np.asarray(cq), r2
 
 
 def _shifted(P: np.ndarray, idx: list[int]) -> tuple[np.ndarray, np.ndarray, float]:
