@@ -375,6 +375,8 @@ def certificates(
             least = (min(A1, B1) if mode == "paper" else A1) + Dr
             if beta <= least:
                 reasons.append("beta_too_small")
+        if interval is None:  # mu_interval gives one for every β
+            raise RuntimeError("mu_interval returned None for a β")
         if interval[0] > interval[1]:
             reasons.append("mu_interval_empty")
 
@@ -443,6 +445,8 @@ def _sharp_at_y0(
     log S_ν(z♯(y0)) and the gradients of its four terms (method.md §5;
     :func:`pcbfopt.pcbf.sharp.barrier_sharp_gradient`'s rule: the sound bound's gradient is
     its active term's, ties in TERMS order; the paper kind sums the three marginal terms)."""
+    if st.grad_terms is None:  # the pass ran with grad=True whenever sharp is asked for
+        raise RuntimeError("the certificates' pass has no gradients of the bound terms")
     g = st.grad_terms.tolist()  # (4, n) in Python floats: n-vectors, no numpy calls
     if kind == "paper":
         grad = [a + b + c for a, b, c in zip(g[_CH["x"]], g[_CH["r"]], g[_CH["t"]], strict=True)]

@@ -72,11 +72,12 @@ def mu_max(rho_next: float, dbar: float, dt: float, Dq: float) -> float:
 
 
 def privacy_radius(
-    budget: float, Delta_r: float | None, psi: float, G: Increment, e: float, cB: int
+    budget: float | None, Delta_r: float | None, psi: float, G: Increment, e: float, cB: int
 ) -> float | None:
     """ρ_priv = G⁻¹((budget − Δ_r)/c_B − ψ) − e (method.md §5): the ball ‖p − ȳ‖ ≤ ρ_priv is where
     Δ_b(p) + Δ_r ≤ budget. Negative when negative, +inf possible, None when undefined (the
-    argument of G⁻¹ is negative, or Δ_r is None). Both modes (the mode's G, ψ, c_B)."""
+    argument of G⁻¹ is negative, or Δ_r or the budget is None). Both modes (the mode's G, ψ,
+    c_B)."""
     if Delta_r is None or budget is None:
         return None
     g = G.inverse((budget - Delta_r) / cB - psi)
@@ -112,6 +113,8 @@ def mu_interval(
     if Delta_r is None:
         return empty
     if mode == "paper":
+        if A1 is None or B1 is None:
+            raise ParameterError("mu_interval in mode paper needs A1 and B1", "A1")
         rhs = beta - Delta_r - B1
         slope = A1 - B1
         if slope > 0:
@@ -121,6 +124,10 @@ def mu_interval(
         return [0.0, hi] if rhs >= 0 else empty
     if rho_priv is None or rho_priv < 0:
         return empty
-    if Dq == 0.0 or rho_priv == math.inf or Dq <= rho_priv:
+    if Dq == 0.0 or rho_priv == math.inf:
+        return [0.0, hi]
+    if Dq is None:
+        raise ParameterError("mu_interval in mode sound needs Dq", "Dq")
+    if Dq <= rho_priv:
         return [0.0, hi]
     return [max(0.0, 1.0 - rho_priv / Dq), hi]
