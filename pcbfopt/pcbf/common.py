@@ -148,6 +148,8 @@ def bound_kind(sc: Scenario, mode: str | None = None, bound: str | None = None) 
             raise ParameterError.of("bound", bound, "None or one of " + ", ".join(map(repr, KINDS)))
         return bound
     pv = sc.privacy
+    if pv.bound is None:  # Privacy.__post_init__ sets it (to the mode when not given)
+        raise RuntimeError("privacy.bound is None: the Privacy was not initialised")
     if mode != pv.mode and pv.bound == pv.mode:
         return mode
     return pv.bound

@@ -211,6 +211,8 @@ def sampled_level(z: Belief, sc: Scenario, kind: str | None = None) -> float:
     pv = sc.privacy
     b = barrier(z, sc, bound_kind(sc, None, kind))
     if pv.budget == "beta":
+        if pv.beta is None:  # Privacy.__post_init__ refuses budget "beta" without a β
+            raise RuntimeError('privacy.beta is None with budget "beta"')
         return b - float(pv.beta)
     return pv.alpha * b
 
