@@ -48,7 +48,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
@@ -192,10 +192,10 @@ def _group_rows(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     every row equals its group's representative exactly; when a projection is not finite or
     two different rows collide, the exact row sort ``np.unique(keys, axis=0)`` (the reference,
     5-10x slower at 1e4 rows)."""
-    v = _HASH_V.get(keys.shape[1])
+    width: int = keys.shape[1]
+    v = _HASH_V.get(width)
     if v is None:
-        v = _HASH_V[keys.shape[1]] = np.random.default_rng(_HASH_SEED).standard_normal(
-            keys.shape[1])
+        v = _HASH_V[width] = np.random.default_rng(_HASH_SEED).standard_normal(width)
     with np.errstate(invalid="ignore", over="ignore"):
         h = keys @ v
     if np.all(np.isfinite(h)):
@@ -506,7 +506,7 @@ def _cell_bounds(cl: _Cloud, lo: np.ndarray, hi: np.ndarray, R: float, kind: str
             lb_sum = Cp + sum(
                 np.fmax(lbs[i], fs[i] + linmin(gs[i]) - 0.5 * hs[i] * r2) for i in range(3)
             )
-            lb_F = Cp + F + linmin(sum(gs)) - 0.5 * sum(hs) * r2
+            lb_F = Cp + F + linmin(cast(np.ndarray, sum(gs))) - 0.5 * sum(hs) * r2
         lb = np.fmax(lb_sum, lb_F) - drop
         up = Cp + F + 3.0 * math.log1p(cl.rho_den)
     else:

@@ -11,7 +11,8 @@ systematic count boxes are in :mod:`pcbfopt.pcbf.resampling` (shared with the ji
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, NamedTuple
+from collections.abc import Callable
+from typing import TYPE_CHECKING, NamedTuple, cast
 
 import numpy as np
 from scipy.special import logsumexp
@@ -181,8 +182,8 @@ class _Sharp:
 
     __slots__ = ("_w", "_make", "sum_w2", "log_S")
 
-    def __init__(self, make, sum_w2: float, log_S: dict) -> None:
-        self._w = None
+    def __init__(self, make: Callable[[], np.ndarray], sum_w2: float, log_S: dict) -> None:
+        self._w: np.ndarray | None = None
         self._make = make
         self.sum_w2 = sum_w2
         self.log_S = log_S
@@ -292,7 +293,8 @@ def _Delta_r_at(
             )  # fmt: skip
         d2 = d2 - eta
         N_prime = F
-        la = systematic_log_A_max(log_kernel_matrix(z.x, z.r, z.t, sc), sh.w, M)
+        # the (4, N) log-kernels: one log A_max per row, an array
+        la = cast(np.ndarray, systematic_log_A_max(log_kernel_matrix(z.x, z.r, z.t, sc), sh.w, M))
         log_A = {nu: float(la[_CH[nu]]) for nu in _CH}
         # mode paper: no printed Lemma 2 for this scheme; the valid bound of the barrier's kind
         # below (the paper kind, mode paper's default: the per-ν sum with δ2/3 each)
