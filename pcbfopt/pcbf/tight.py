@@ -304,13 +304,14 @@ def tight_ball(
         )
 
     # ---------------------------------------------------------------- one radius
-    Dr0 = None
+    Dr0 = 0.0  # delta_r "y0": the certificates' Δ_r (not used otherwise)
     if delta_r == "y0":
         if certs is None:
             certs = certificates(z, pred, sc, x, t, bound=kind)
-        Dr0, why = _delta_r_from_certs(certs)
-        if Dr0 is None:
+        dr_y0, why = _delta_r_from_certs(certs)
+        if dr_y0 is None:
             return result(None, (0.0, 0.0), None, why, None)
+        Dr0 = dr_y0
     no_trigger_upto = -1.0  # every ρ ≤ this has no resampling on B(c, ρ + e) (Δ_r = 0)
     known: list[tuple[float, float]] = []  # (ρ, a worst Δ_r over B(c, ρ + e)) computed
 
