@@ -125,6 +125,15 @@ def _inf_if_none(v: Any) -> float:
     return math.inf if v is None else float(v)
 
 
+def _given(name: str, v: float | None) -> float:
+    """``certs.<name>``, which the step needs: None (not finite) only in Certificates not made by
+    :func:`~pcbfopt.pcbf.step.certificates` for a valid scenario."""
+    if v is None:
+        raise ParameterError.of(f"certs.{name}", None,
+                                "a finite number (recompute the certificates)")
+    return v
+
+
 def _finite_or_none(v: float | None) -> float | None:
     if v is None:
         return None
@@ -222,6 +231,8 @@ class StepData:
         α b(z) or b(z) − β by the budget."""
         if self.budget_kind == "alpha":
             return self.alpha * self.b
+        if self.beta is None:  # step_data and with_levels refuse budget "beta" without a β
+            raise ParameterError.of("beta", None, 'a number > 0 when budget = "beta"')
         return self.b - float(self.beta)
 
     def tight_centre(self, env_r: float | None = None) -> np.ndarray:
@@ -272,12 +283,17 @@ class StepData:
         :func:`~pcbfopt.pcbf.tight.tight_ball` when the level or the centre changes; see
         :func:`_tight`). ``beta="keep"`` keeps β (None removes it).
         """
-        beta = self.beta if beta == "keep" else beta
+        if beta == "keep":
+            new_beta = self.beta
+        elif isinstance(beta, str):
+            raise ParameterError.of("beta", beta, 'a number > 0, None or "keep"')
+        else:
+            new_beta = beta
         budget_kind = budget_kind or self.budget_kind
-        if budget_kind == "beta" and beta is None:
+        if budget_kind == "beta" and new_beta is None:
             raise ParameterError.of("beta", None, 'a number > 0 when budget = "beta"')
         rho_next = self.rho_next if rho_next is None else float(rho_next)
-        return _levels(self, beta=beta, rho_next=rho_next, budget_kind=budget_kind)
+        return _levels(self, beta=new_beta, rho_next=rho_next, budget_kind=budget_kind)
 
     def mu_bounds(self) -> tuple[float, float]:
         """The bounds on μ of the ``interpolation`` family: the §6 interval (certified,
@@ -393,16 +409,16 @@ def step_data(
     else:
         G = Increment(_inf_if_none(certs.k), _inf_if_none(certs.dM))
     psi = _inf_if_none(certs.psi)
-    e = float(certs.e)
+    e = float(_given("e", certs.e))
     cB = int(certs.c_B)
     Dr = certs.Delta_r
-    Dq = float(certs.D_q)
+    Dq = float(_given("D_q", certs.D_q))
     b = certs.b
     b = -math.inf if b is None else float(b)
     if "rho_next" in overrides and overrides["rho_next"] is not None:
         rho_next = _real("rho_next", overrides["rho_next"], "a finite number >= 0", lo=0.0)
     else:
-        rho_next = float(certs.rho_next)
+        rho_next = float(_given("rho_next", certs.rho_next))
     A1, B1 = _inf_if_none(certs.A1), _inf_if_none(certs.B1)
 
     bsharp0 = grad = None
@@ -421,7 +437,8 @@ def step_data(
         else:
             grad = np.asarray(barrier_sharp_gradient(z, pred, y0, sc, kind=kind), dtype=np.float64)
         if privacy == "linearised":
-            bsharp0 = (float(certs.b_sharp) if fused_here
+            # (fused_here: certs.b_sharp is not None)
+            bsharp0 = (float(certs.b_sharp) if fused_here and certs.b_sharp is not None
                        else float(barrier_sharp(z, pred, y0, sc, kind=kind)))
             if margin_kind == "robust":
                 lin_margin = float(cB * G(e))
@@ -562,7 +579,7 @@ def linearised_row(d: StepData, nv: int) -> tuple[np.ndarray, np.ndarray]:
 
     b♯(y0) + ∇b♯(y0)ᵀ(x_k + Δt u − y0) − margin ≥ α b(z) + Δ_r; needs ``d.Delta_r``.
     """
-    assert d.grad is not None and d.Delta_r is not None
+    assert d.grad is not None and d.Delta_r is not None and d.bsharp0 is not None
     G = np.zeros((1, nv))
     G[0, :d.n] = -d.dt * d.grad
     h = np.array([d.bsharp0 + float(d.grad @ (d.x - d.y0)) - d.lin_margin - d.lin_rhs()])

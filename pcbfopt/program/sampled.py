@@ -79,7 +79,10 @@ def _rows(z, pred, sc, x, t, p, rng, K, level, disturbance, kind, deadline):
     return tuple(np.concatenate([q[i] for q in parts]) for i in range(3))
 
 
-def _check_draws(z, pred, sc, x, t, u, M, rng, disturbance, kind, deadline):
+def _check_draws(
+    z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float, u: np.ndarray, M: int,
+    rng: np.random.Generator, disturbance: str | None, kind: str | None, deadline: float | None,
+) -> StepDraws | None:
     """The M check draws at u (:func:`draw_steps`), or None when ``deadline`` passes first."""
     if deadline is None:
         return draw_steps(z, pred, sc, x, t, u, M, rng, disturbance, kind=kind)
@@ -179,7 +182,7 @@ def solve_sampled(
     opts["privacy"] = "sampled"
     d0 = step_data(z, pred, sc, x, t, u_nom, certs=certs, **opts)
     if level is None:
-        level = d0.alpha * d0.b if d0.budget_kind == "alpha" else d0.b - float(d0.beta)
+        level = d0.tight_level()  # α b(z) or b(z) − β by the budget
     level = _check_real("level", level, "a finite number (the event's level) or None")
     conf_r = 1.0 - (1.0 - conf) / R
     df = _delta_f(sc.privacy.delta1, sc.privacy.delta2)
@@ -191,7 +194,8 @@ def solve_sampled(
     name = backend or sc.solver.backend
     sets = scenario_settings(sc, settings)
     privacy_objective = d0.objective == "privacy"
-    margin, margins = 0.0, []
+    margin = 0.0
+    margins: list[float] = []
     points: list[np.ndarray] = [d0.u_nom]  # where the rows linearise b♯
     rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (G, h at margin 0, loss r_i)
     if deadline is not None:
@@ -258,4 +262,6 @@ def solve_sampled(
             points.append(np.array(sol.u, dtype=np.float64))
         else:
             margin = raised_margin(margin, vd.b_next, level, df)
+    if sol is None:  # R ≥ 1 rounds ran, each solved
+        raise RuntimeError("solve_sampled ran no round")
     return sol, ver
