@@ -71,9 +71,10 @@ from __future__ import annotations
 import time
 import weakref
 from collections import OrderedDict
+from collections.abc import Callable
 from contextlib import nullcontext
 from types import SimpleNamespace
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -82,6 +83,9 @@ from pcbfopt.program.solution import Solution, Status
 
 from ._common import check_settings, independent_equalities, qp_form
 from ._quiet import capture
+
+if TYPE_CHECKING:
+    import threading
 
 NAME = "casadi"
 PACKAGE = "casadi"
@@ -212,6 +216,23 @@ class _QPSetup:
     __slots__ = ("fn", "args", "me", "U", "buf", "ev", "arrays", "x", "lam_a", "lam_x",
                  "lock", "_dm", "output", "ckey", "make", "quiet")
 
+    fn: Any  # a casadi.Function (casadi has no type information)
+    args: dict
+    me: int
+    U: np.ndarray
+    buf: Any  # its casadi.FunctionBuffer; None: the dict call only
+    ev: Callable[[], object] | None  # the buffer's evaluation, or _rebind (see _forget)
+    arrays: list[np.ndarray]
+    x: np.ndarray
+    lam_a: np.ndarray
+    lam_x: np.ndarray
+    lock: threading.Lock
+    _dm: dict | None
+    output: str
+    ckey: tuple
+    make: Any
+    quiet: bool
+
     def __init__(self, fn: Any, args: dict, me: int, U: np.ndarray, buffered: bool,
                  ckey: tuple = (), make: Any = None, quiet: bool = False) -> None:
         self.fn, self.args, self.me, self.U = fn, args, me, U
@@ -244,13 +265,14 @@ class _QPSetup:
             if a.shape != (nnz,):
                 return  # not the dense layout expected: the dict call only
             arrays.append(a)
-            buf.set_arg(i, memoryview(a))
+            # a.data is memoryview(a) (numpy's stubs give ndarray the buffer protocol on 3.12+)
+            buf.set_arg(i, a.data)
         outs = {}
         for i, name in enumerate(fn.name_out()):
             o = outs[name] = np.zeros(fn.nnz_out(i))
             arrays.append(o)
             if o.size:
-                buf.set_res(i, memoryview(o))
+                buf.set_res(i, o.data)
         self.fn, self.buf, self.ev = fn, buf, ev  # the previous buffer (if any) is dropped
         self.arrays = arrays  # the buffer points into these: keep them alive
         self.x, self.lam_a, self.lam_x = outs["x"], outs["lam_a"], outs["lam_x"]
@@ -262,6 +284,8 @@ class _QPSetup:
         quiet = capture(**CAPTURE_OUTPUT) if self.quiet and CAPTURE_OUTPUT else None
         with quiet or _NO_CAPTURE:  # the banner of a new memory: dropped
             self._bind(_cached(self.ckey, self.make))
+        if self.ev is None:  # not so: ev is this method (set by _forget) or the new buffer's
+            raise RuntimeError("a qpOASES setup without an evaluation")
         self.ev()
 
     def dm_args(self) -> dict:
@@ -386,13 +410,15 @@ def solve(program: Program, settings: dict) -> Solution:
     """Solve a cone-free program with qpOASES through ``casadi.conic``."""
     t0 = time.perf_counter()
     key = _KEYS.get(id(settings))  # _qp_setup's cache entry, looked up inline
-    setup = (program.backend_cache.get(key[1], False) if key is not None and key[0] is settings
-             else False)
+    hit = (program.backend_cache.get(key[1], False) if key is not None and key[0] is settings
+           else False)
     said = ""  # what qpOASES printed in this call (the banner of a setup built here)
-    if setup is False:
+    if hit is False:
         setup = _qp_setup(program, settings)
         if setup is not None:
             said = setup.output
+    else:  # _qp_setup's entry
+        setup = cast("_QPSetup | None", hit)
     if setup is None:
         return Solution.failed(NAME, "inconsistent equalities A x = b (detected by pcbfopt)",
                                status=Status.infeasible)
@@ -404,7 +430,10 @@ def solve(program: Program, settings: dict) -> Solution:
     if lock is not None and lock.acquire(blocking=False):
         try:
             t1 = time.perf_counter()
-            setup.ev()
+            ev = setup.ev  # read under the lock: a failed solve may have set it to _rebind
+            if ev is None:  # not so: the lock is a buffered setup's, whose ev stays set
+                raise RuntimeError("a buffered qpOASES setup without an evaluation")
+            ev()
             t2 = time.perf_counter()
             # ret() is CasADi's unified return code: 0 exactly when qpOASES returned
             # SUCCESSFUL_RETURN (stats()["success"]); stats() (a 13-entry dict, ~4 µs) is
@@ -527,10 +556,11 @@ def solve_ipopt(program: Program, settings: dict) -> Solution:
     cs = tuple(not c.is_ball for c in program.cones)
     fn = _cached(("ipopt", nv, me, mi, dims, cs, _key(opts)),
                  lambda: _nlp(nv, me, mi, dims, cs, opts))
-    pv = [program.P.ravel(order="F"), program.q, Ae.ravel(order="F"), be,
-          program.G.ravel(order="F"), program.h]
-    ubg = [np.zeros(me), np.zeros(mi)]
-    lbg = [np.zeros(me), np.full(mi, -np.inf)]
+    pv: list[np.ndarray | list[float]] = [program.P.ravel(order="F"), program.q,
+                                          Ae.ravel(order="F"), be, program.G.ravel(order="F"),
+                                          program.h]
+    ubg: list[np.ndarray | list[float]] = [np.zeros(me), np.zeros(mi)]
+    lbg: list[np.ndarray | list[float]] = [np.zeros(me), np.full(mi, -np.inf)]
     for cone, has_c in zip(program.cones, cs, strict=True):
         pv += [cone.F.ravel(order="F"), cone.g, cone.c, [cone.d]]
         ubg.append([0.0])
