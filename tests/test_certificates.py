@@ -864,6 +864,13 @@ def test_mu_max_and_interval_formulas() -> None:
     assert theorem2.mu_interval(5.0, 1.0, "paper", Delta_r=1.0, A1=2.0, B1=6.0) == [0.5, 1.0]
     assert theorem2.mu_interval(5.0, 1.0, "paper", Delta_r=1.0, A1=3.0, B1=3.0) == [0.0, 1.0]
     assert theorem2.mu_interval(1.0, 1.0, "paper", Delta_r=1.0, A1=3.0, B1=3.0) == [1.0, 0.0]
+    # the arguments a mode needs: a ParameterError naming them, not a TypeError on None
+    with pytest.raises(ParameterError, match="A1 and B1"):
+        theorem2.mu_interval(5.0, 1.0, "paper", Delta_r=1.0, A1=6.0)
+    with pytest.raises(ParameterError, match="Dq"):
+        theorem2.mu_interval(1.0, 0.9, "sound", Delta_r=0.0, rho_priv=0.5)
+    # ... only where it is read: ρ_priv = inf allows any μ whatever D_q
+    assert theorem2.mu_interval(1.0, 0.9, "sound", Delta_r=0.0, rho_priv=math.inf) == [0.0, 0.9]
 
 
 def test_sound_mu_interval_is_where_Delta_tot_is_at_most_beta() -> None:

@@ -160,6 +160,13 @@ def test_solve_step_and_fast_path_on_tight(early):
         assert fast.tight.radius == d.tight.radius
 
 
+def test_with_levels_takes_keep_none_or_a_number_as_beta(early):
+    d = early[-1]
+    assert d.with_levels(beta="keep").beta == d.beta
+    with pytest.raises(ParameterError, match="keep"):  # was a TypeError, or β when Δ_r is None
+        d.with_levels(beta="0.5")
+
+
 def test_with_levels_recomputes_the_tight_ball(early):
     sc, z, pred, x, t, d = early
     tb = d.tight
