@@ -36,7 +36,7 @@ def _numba():
     """The compiled passes (the tests that call this compare them with the numpy ones)."""
     nbk = _compiled.kernels("chebyshev") if _compiled.ENABLED else None
     if nbk is None:
-        pytest.skip("numba not installed, or the compiled passes are off")
+        pytest.skip("compares the compiled passes with the numpy ones: runs in the numba case")
     return nbk
 
 
