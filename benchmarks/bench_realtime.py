@@ -190,8 +190,8 @@ def report(rows: list[dict], meta: str) -> str:
         "this process). *budget* is the time budget in Δt (blank: none). *cut* counts the "
         "steps the deadline cut, and what they returned: partial (a smaller, proven ball), "
         "track / previous (the fallback, not certified); *past the budget* is the largest "
-        "step minus the budget (what ran after the deadline). The machine is 2 cores shared with "
-        "other jobs: absolute times are noisy, the ratios less so.",
+        "step minus the budget (what ran after the deadline). Absolute times depend on the "
+        "machine and its load; the ratios less so.",
         "",
         "| mode | observer | N | n | budget | steps | median | p90 | p99 | max | past the budget"
         " (max) | cert. median | ratio | cut | partial | track | previous | certified/verified |",
@@ -221,7 +221,50 @@ def report(rows: list[dict], meta: str) -> str:
             f"| {1e3 * np.nanmedian(c):.1f} ms | {np.median(ratio) if ratio.size else math.nan:.1f}"
             f" | {cut} | {out.count('partial')} | {out.count('track')} "
             f"| {out.count('previous')} | {good} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + targets(groups)) + "\n"
+
+
+def targets(groups: dict[tuple, list[dict]]) -> list[str]:
+    """The real-time targets, each read off the rows above: met or not, with its numbers."""
+    def steps(mode: str, obs: str, N: int, n: int, budgeted: bool) -> np.ndarray | None:
+        for key, g in groups.items():
+            if key[:4] == (mode, obs, N, n) and (key[4] != "") == budgeted:
+                return np.array([float(r["step_s"]) for r in g]) / 0.1
+        return None
+
+    def cuts(mode: str, obs: str, N: int, n: int) -> int:
+        return sum(int(r["budget_cut"]) for key, g in groups.items()
+                   if key[:4] == (mode, obs, N, n) and key[4] != "" for r in g)
+
+    out = ["", "## The targets, measured", ""]
+    for mode, obs in CONFIGS:
+        free = steps(mode, obs, 1000, 2, False)
+        cut = cuts(mode, obs, 1000, 2)
+        if free is not None:
+            ok = free.max() <= 1.0 and np.median(free) <= 0.1
+            what = (f"without a budget every step ≤ {free.max():.2f} Δt, median "
+                    f"{np.median(free):.3f} Δt")
+        else:
+            b = steps(mode, obs, 1000, 2, True)
+            if b is None:
+                continue
+            ok = cut == 0 and np.median(b) <= 0.1
+            what = f"with the budget {cut} of {b.size} steps cut, median {np.median(b):.3f} Δt"
+        out.append(f"- N = 10³, n = 2, {mode} against the {obs} observer (every step ≤ 1 Δt "
+                   f"without a cut, median ≤ 0.1 Δt): {'met' if ok else 'not met'}; {what}.")
+    for N, n in ((10_000, 2), (1000, 3)):
+        for mode, obs in CONFIGS:
+            b = steps(mode, obs, N, n, True)
+            if b is None:
+                continue
+            p90 = _q(b, 0.9)
+            out.append(f"- N = {N:,}, n = {n}, {mode} against the {obs} observer (p90 ≤ 1 Δt): "
+                       f"{'met' if p90 <= 1.0 else 'not met'}; p90 {p90:.2f} Δt, "
+                       f"{cuts(mode, obs, N, n)} of {b.size} steps cut by the budget.")
+    out += ["- `certify` at N = 10⁴: `certify_report.md`; `pcbfopt mc --check tight` over "
+            "2000 episodes, each step within the budget: `mc_tight_2d/`, `mc_tight_3d/` "
+            "(`python benchmarks/run_all.py mc_tight`)."]
+    return out
 
 
 def read_rows() -> list[dict]:
