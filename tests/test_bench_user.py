@@ -147,6 +147,7 @@ def test_the_report_describes_the_users_set_in_their_terms(mine, tmp_path):
     assert "## qpbenchmark's metrics (cold start)" in text and "shift 10" in text
     assert "build µs" in text and "solve µs" in text and "cost error" in text
     assert "| clarabel |" in text and "| daqp |" in text
+    assert "accuracy mid (tolerance 1e-06," in text  # the levels run, not all three
 
 
 # ---------------------------------------------------------------------------- metrics

@@ -391,7 +391,8 @@ def render_markdown(rows: Sequence[dict], meta: dict | None = None,
     L += ["## What is measured", "",
           f"{len(rows)} rows: {len({(r['set'], r['problem']) for r in rows})} programs in "
           f"{len(sets)} sets × {len(backends)} backends × accuracy {', '.join(levels)} "
-          "(tolerance 1e-3 / 1e-6 / 1e-9, each backend's own parameters: "
+          f"(tolerance {' / '.join(_fmt(rows_tol(rows, lv), 'g') for lv in levels)}, each "
+          "backend's own parameters: "
           "`pcbfopt.solvers.accuracy`) × cold start, and warm start (from the previous step's "
           "reference solution) for the backends that take one on consecutive steps.",
           "",
