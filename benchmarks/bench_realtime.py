@@ -120,8 +120,9 @@ class _Timer:
 def breakdown(worst: int = 3) -> list[str]:
     """Where the time of the slowest steps goes, re-run without a budget from the snapshots:
     tight (the N = 10³, n = 2 runs) — certificates, the branch and bounds of b♯
-    (``certify_ball``), the worst Δ_r over the balls (``delta_r_over_ball``, systematic) and
-    the jittered bound over the balls (``resampling_bound``, robust); sampled — the
+    (``certify_ball``), the worst Δ_r over the balls (``delta_r_over_ball``, systematic), the
+    drop paired with b♯ per cell (``paired_bound``, systematic) and the jittered bound over the
+    balls (``resampling_bound``, robust); sampled — the
     rows (K draws with gradients), the checks (M draws of the whole step) and the solves."""
     import pcbfopt.pcbf.tight as tight_mod
     import pcbfopt.program.sampled as sampled_mod
@@ -129,8 +130,9 @@ def breakdown(worst: int = 3) -> list[str]:
 
     out = ["", "## Where the time goes (the slowest steps, re-run without a budget)", "",
            "| mode | observer | N | n | k | step | certificates | B&B of b♯ (calls) | Δ_r over "
-           "the ball (calls) | jittered bound (calls) | rows | checks | solves |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "the ball (calls) | paired search (calls) | jittered bound (calls) | rows | checks "
+           "| solves |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (mode, obs, N, n), (sc, snaps, log) in sorted(KEPT.items()):
         if mode == "linearised" or n != 2 or N != 1000:
             continue
@@ -147,12 +149,14 @@ def breakdown(worst: int = 3) -> list[str]:
             if mode == "tight":
                 with _Timer(tight_mod, "certify_ball") as cb, \
                         _Timer(tight_mod, "delta_r_over_ball") as dr, \
+                        _Timer(tight_mod, "paired_bound") as pb, \
                         _Timer(tight_mod, "resampling_bound") as jb:
                     step_data(z, pred, sc, x, t, privacy="tight", certs=certs)
                 ts = time.perf_counter() - t0 + tc
                 out.append(f"| tight | {obs} | {N} | {n} | {k} | {ts / sc.dt:.2f} Δt "
                            f"| {1e3 * tc:.0f} ms | {1e3 * cb.seconds:.0f} ms ({cb.calls}) "
                            f"| {1e3 * dr.seconds:.0f} ms ({dr.calls}) "
+                           f"| {1e3 * pb.seconds:.0f} ms ({pb.calls}) "
                            f"| {1e3 * jb.seconds:.0f} ms ({jb.calls}) | | | |")
             else:
                 with _Timer(sampled_mod, "sampled_rows") as ro, \
@@ -162,7 +166,7 @@ def breakdown(worst: int = 3) -> list[str]:
                                   rng=np.random.default_rng(0), certs=certs)
                 ts = time.perf_counter() - t0 + tc
                 out.append(f"| sampled | {obs} | {N} | {n} | {k} | {ts / sc.dt:.2f} Δt "
-                           f"| {1e3 * tc:.0f} ms | | | | {1e3 * ro.seconds:.0f} ms ({ro.calls}) "
+                           f"| {1e3 * tc:.0f} ms | | | | | {1e3 * ro.seconds:.0f} ms ({ro.calls}) "
                            f"| {1e3 * ch.seconds:.0f} ms ({ch.calls}) "
                            f"| {1e3 * so.seconds:.0f} ms ({so.calls}) |")
     return out
