@@ -7,7 +7,11 @@ its run, with the same α, tight_ball (centre ȳ, as bench_modes.py) is certifie
 reaches the envelope ball (radius ≥ ‖ȳ − x_q‖ − env_r, env_r ≥ 0). "before":
 ``resampling_bound = "none"`` (the drop uncertified wherever resampling can trigger — what tight
 did under jitter); "after": the default ("auto" = "jitter"). Also the linearised program's
-Δ_r (finite = its level now has a resampling bound) and whether the step program is feasible.
+Δ_r (finite = its level now has a resampling bound) and whether the step program is feasible;
+and, on the same states, what the sampled mode verifies (``solve_step(..., privacy "sampled")``
+at the same level, seeded) and what a dense-sampling oracle of the update allows (the least
+b♯ over 1501 points of tight's envelope ball ≥ the level, as bench_modes.py: it ignores the
+resampling, so it bounds what any certificate of the whole step can certify).
 
 Run: ``python benchmarks/bench_jitter.py [--seeds 0] [--every 4] [--alphas 0.2 0.5 0.8]``;
 rows appended to ``jitter_results.csv``, a summary printed and written to
@@ -18,17 +22,21 @@ from __future__ import annotations
 
 import argparse
 import csv
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from pcbfopt.scenario import Scenario
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_modes import dense_min  # noqa: E402
+
+from pcbfopt.scenario import Scenario  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 COLUMNS = ["alpha", "seed", "k", "t", "b", "can_trigger_y0", "tight_before", "tight_after",
            "radius_after", "J_after", "Delta_r_linearised", "linearised_feasible",
-           "seconds_after"]
+           "seconds_after", "oracle_min", "oracle", "sampled_verified"]
 
 
 def state_row(z, pred, sc, x, t, alpha: float) -> dict:
@@ -56,6 +64,15 @@ def state_row(z, pred, sc, x, t, alpha: float) -> dict:
     dl = step_data(z, pred, sc, x, t, privacy="linearised", alpha=alpha)
     out["Delta_r_linearised"] = dl.Delta_r
     out["linearised_feasible"] = int(solve_data(dl, sc.solver.backend).status == "optimal")
+    # the oracle over tight's envelope ball (the ball a certified radius must reach)
+    omin = dense_min(z, pred, sc, d.ybar, need + d.e, np.random.default_rng(1))
+    out["oracle_min"] = omin
+    out["oracle"] = int(env_ok and omin >= level)
+    from pcbfopt.program.solve import solve_step
+
+    smp = solve_step(z, pred, sc.with_(privacy={"alpha": alpha, "budget": "alpha"}), x, t,
+                     options={"privacy": "sampled"}, rng=np.random.default_rng(2))
+    out["sampled_verified"] = int(smp.verification is not None and smp.verification.verified)
     return out
 
 
@@ -83,8 +100,9 @@ def run(alpha: float, seed: int, every: int) -> list[dict]:
 
 
 def summary(rows: list[dict]) -> str:
-    lines = ["| α | steps | tight before | tight after | linearised Δ_r finite | "
-             "linearised feasible |", "|---|---|---|---|---|---|"]
+    lines = ["| α | steps | tight before | tight after | oracle (update) | tight ∧ ¬oracle | "
+             "sampled verified | linearised Δ_r finite | linearised feasible |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for a in sorted({float(r["alpha"]) for r in rows}):
         rs = [r for r in rows if float(r["alpha"]) == a]
         n = len(rs)
@@ -93,7 +111,11 @@ def summary(rows: list[dict]) -> str:
             return f"{100.0 * sum(int(r[key]) for r in rs) / n:.0f} %"
 
         fin = sum(r["Delta_r_linearised"] not in (None, "", "None") for r in rs)
+        has = all(r.get("oracle") not in (None, "") for r in rs)
+        bad = sum(int(r["tight_after"]) and not int(r["oracle"]) for r in rs) if has else None
         lines.append(f"| {a:g} | {n} | {pct('tight_before')} | {pct('tight_after')} | "
+                     f"{pct('oracle') if has else '–'} | {'–' if bad is None else bad} | "
+                     f"{pct('sampled_verified') if has else '–'} | "
                      f"{100.0 * fin / n:.0f} % | {pct('linearised_feasible')} |")
     return "\n".join(lines)
 

@@ -38,7 +38,7 @@ REPORTS: dict[str, list[list[str]]] = {
     "modes": [[PY, "benchmarks/bench_modes.py"]],
     "first_run": [[PY, "benchmarks/bench_first_run.py"]],
     "realtime": [[PY, "benchmarks/bench_realtime.py"]],
-    "jitter": [[PY, "benchmarks/bench_jitter.py"]],
+    "jitter": [[PY, "benchmarks/bench_jitter.py", "--seeds", "0", "--every", "6"]],
     "paired": [[PY, "benchmarks/bench_paired.py"]],
     "audit": [["pcbfopt", "audit", "--out", "benchmarks/results/audit.md"]],
     "map": [["pcbfopt", "map", "--scenario", "benchmarks/results/map/certified.toml",
