@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_modes import dense_min  # noqa: E402
+from bench_modes import dense_min, envelope_ball  # noqa: E402
 
 from pcbfopt.scenario import Scenario  # noqa: E402
 
@@ -46,9 +46,7 @@ def state_row(z, pred, sc, x, t, alpha: float) -> dict:
 
     d = step_data(z, pred, sc, x, t, mode="sound", privacy="certified", budget="alpha",
                   alpha=alpha)
-    dist = float(np.linalg.norm(d.ybar - d.xq))
-    need = max(0.0, dist - d.env_r)
-    env_ok = d.env_r >= 0
+    dist, need, env_ok = envelope_ball(d)
     level = alpha * d.b
     out = {"b": d.b, "can_trigger_y0": int(bool(d.certs.resampling_triggered))}
     for label, setting in (("before", "none"), ("after", "auto")):

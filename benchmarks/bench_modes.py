@@ -108,6 +108,14 @@ def certified_ok(z, pred, sc, x, t, mode, alpha) -> bool:
     return solve_data(d, sc.solver.backend).status == "optimal"
 
 
+def envelope_ball(d) -> tuple[float, float, bool]:
+    """Of a step's StepData ``d``: (‖ȳ − x_q‖, ρ_need = max(0, ‖ȳ − x_q‖ − env_r), whether the
+    envelope ball exists, env_r ≥ 0). A tight ball centred at ȳ certifies the step when its
+    radius reaches ρ_need (the oracles sample the ball of radius ρ_need + e)."""
+    dist = float(np.linalg.norm(d.ybar - d.xq))
+    return dist, max(0.0, dist - d.env_r), d.env_r >= 0
+
+
 def state_rows(z, pred, sc, x, t, alphas, *, sampled: bool, seed: int, key: dict) -> list[dict]:
     """Rows of one state: every mode and the oracle at each α (the α-free parts once)."""
     from pcbfopt.observer.filter import distinct_count
@@ -117,9 +125,7 @@ def state_rows(z, pred, sc, x, t, alphas, *, sampled: bool, seed: int, key: dict
     d = step_data(z, pred, sc, x, t, mode="sound", privacy="certified", budget="alpha")
     col = _collapsed(z, pred)
     rng = np.random.default_rng([seed, int(key["k"]), 7])
-    dist = float(np.linalg.norm(d.ybar - d.xq))
-    need = max(0.0, dist - d.env_r)
-    env_ok = d.env_r >= 0
+    dist, need, env_ok = envelope_ball(d)
     Dr = d.Delta_r
     rows = []
     cache: dict = {}

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_modes import POINTS, _ball_points  # noqa: E402  (the oracle's dense points)
+from bench_modes import POINTS, _ball_points, envelope_ball  # noqa: E402  (the oracle's points)
 
 from pcbfopt.bench.machine import describe_machine  # noqa: E402
 from pcbfopt.scenario import Scenario  # noqa: E402
@@ -65,9 +65,7 @@ def state_row(z, pred, sc, x, t, alpha: float, rng) -> dict:
 
     d = step_data(z, pred, sc, x, t, mode="sound", privacy="certified", budget="alpha",
                   alpha=alpha)
-    dist = float(np.linalg.norm(d.ybar - d.xq))
-    need = max(0.0, dist - d.env_r)
-    env_ok = d.env_r >= 0
+    dist, need, env_ok = envelope_ball(d)
     level = alpha * d.b
     P = _ball_points(rng, np.asarray(d.ybar, float), need + d.e, sc.n, POINTS)
     bs = barrier_sharp(z, pred, P, sc, kind=d.bound)
