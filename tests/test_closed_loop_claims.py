@@ -17,6 +17,8 @@ from pcbfopt.errors import ParameterError
 from pcbfopt.experiments.simulate import log_columns, read_log, simulate, streams
 from pcbfopt.scenario import Scenario
 
+from _sampled_checks import first_look_draws, look_confidence
+
 CLAIM = ["privacy", "level", "event", "certified", "verified", "p_hat", "p_lo", "draws",
          "failures", "rounds", "margin", "tight_radius"]
 
@@ -63,17 +65,21 @@ def test_p_lo_and_verdict_recomputed_with_scipy(sampled_run):
     M, fail = L["draws"][k].astype(int), L["failures"][k].astype(int)
     pv = sc.privacy
     # a step whose last program was infeasible has no check (0 draws, p_lo undefined) and
-    # falls back; every other step was checked with M = verify_draws draws
+    # falls back; every other step was checked with the first look's M₁ draws (all of them
+    # successes) or all M = verify_draws
+    df = 1.0 - (1.0 - pv.delta1) * (1.0 - pv.delta2)
+    m1 = first_look_draws(pv.confidence, pv.rounds, df)
     checked = L["feasible"][k] > 0.5
-    assert np.all(M[checked] == pv.verify_draws) and np.all(M[~checked] == 0)
+    assert np.all(np.isin(M[checked], (m1, pv.verify_draws))) and np.all(M[~checked] == 0)
+    assert np.all(fail[checked & (M == m1)] == 0)
+    assert np.any(M[checked] == m1)  # the first look does stop a check
     assert np.all(np.isnan(L["p_lo"][k][~checked])) and not np.any(L["verified"][k][~checked])
     M, fail = M[checked], fail[checked]
     c = M - fail
-    conf_r = 1.0 - (1.0 - pv.confidence) / pv.rounds  # each check at 1 − ε/R
-    p_lo = np.where(c > 0, beta_dist.ppf(1.0 - conf_r, np.maximum(c, 1), M - c + 1), 0.0)
+    conf_look = look_confidence(pv.confidence, pv.rounds)  # each look at 1 − ε/(2R)
+    p_lo = np.where(c > 0, beta_dist.ppf(1.0 - conf_look, np.maximum(c, 1), M - c + 1), 0.0)
     np.testing.assert_allclose(L["p_lo"][k][checked], p_lo, rtol=1e-12, atol=0)
     np.testing.assert_allclose(L["p_hat"][k][checked], c / M, rtol=0, atol=1e-15)
-    df = 1.0 - (1.0 - pv.delta1) * (1.0 - pv.delta2)
     np.testing.assert_array_equal(L["verified"][k][checked] > 0.5, p_lo >= 1.0 - df)
     rounds = L["rounds"][k]
     assert np.all((rounds >= 1) & (rounds <= pv.rounds))

@@ -37,6 +37,8 @@ from pcbfopt.program.solution import Status
 from pcbfopt.program.solve import solve_data, solve_step
 from pcbfopt.scenario import Scenario
 
+from _sampled_checks import first_look_draws, look_confidence
+
 SPEC_STEP_KEYS = (
     "H_lower b log_S_x log_S_r log_S_t log_S_joint chebyshev_center chebyshev_radius psi L "
     "kappa A1 B1 Delta_b Delta_r Delta_tot alpha alpha_thm2 delta_f mu_max mu_interval "
@@ -219,7 +221,10 @@ def test_sampled_through_solve_step_verifies_and_is_reproducible(builtin):
     p_lo = 0.0 if c == 0 else beta_dist.ppf(1 - va["confidence"], c, va["draws"] - c + 1)
     assert va["p_lo"] == pytest.approx(p_lo, rel=1e-12)
     assert va["verified"] == (p_lo >= 1 - va["delta_f"])
-    assert va["draws"] == sc.privacy.verify_draws
+    pv = sc.privacy
+    m1 = first_look_draws(pv.confidence, pv.rounds, va["delta_f"])
+    assert (va["looks"], va["draws"]) in ((1, m1), (2, pv.verify_draws))
+    assert va["confidence"] == pytest.approx(look_confidence(pv.confidence, pv.rounds))
 
 
 def test_bad_inputs_give_clear_errors(early, builtin):
@@ -344,7 +349,10 @@ def test_cli_step_json_for_each_mode(early, tmp_path, capsys, mode):
     else:
         assert all(obj[k] is None for k in TIGHT_KEYS)
     if mode == "sampled":
-        assert isinstance(obj["verified"], bool) and obj["draws"] == sc.privacy.verify_draws
+        pv = sc.privacy
+        m1 = first_look_draws(pv.confidence, pv.rounds, obj["delta_f"])
+        assert isinstance(obj["verified"], bool)
+        assert (obj["looks"], obj["draws"]) in ((1, m1), (2, pv.verify_draws))
         assert obj["p_lo"] <= obj["p_hat"] <= 1 and obj["rounds"] >= 1
         main(args)  # the same seed, the same answer
         again = json.loads(capsys.readouterr()[0])

@@ -40,7 +40,7 @@ from pcbfopt.pcbf.sampled import (
 )
 from pcbfopt.pcbf.sharp import barrier_sharp
 from pcbfopt.program.builder import program_from_data, step_data
-from pcbfopt.program.sampled import raised_margin, solve_sampled
+from pcbfopt.program.sampled import first_look, raised_margin, solve_sampled
 from pcbfopt.scenario import Scenario
 
 HYP = settings(max_examples=60, deadline=None, derandomize=True)
@@ -405,7 +405,9 @@ def test_solve_sampled_rows_hold_and_a_verified_u_is_really_private(robust):
     c, m = _mc_frequency(sc, z, x, sol.u, level, 3000, seed=13)
     hi = beta_dist.ppf(0.999, c + 1, m - c)
     assert hi >= 1 - v.delta_f, (c, m)
-    assert v.confidence == pytest.approx(1 - 0.01 / 3)
+    # each check at 1 − ε/R, split over its two looks (319 draws, then all 500)
+    assert v.confidence == pytest.approx(1 - 0.01 / 3 / 2)
+    assert (v.looks, v.draws) in ((1, 319), (2, 500))
 
 
 def test_solve_sampled_raises_the_margin_and_stops_after_R_rounds(robust):
@@ -558,3 +560,59 @@ def test_threaded_fill_gives_the_same_numbers(monkeypatch):
         dr = draw_steps(z, pred, sc, x, t, ut, 40, np.random.default_rng(41), engine=engine)
         assert dr.resampled.all()
         np.testing.assert_allclose(dr.b_next, serial.b_next, rtol=0, atol=1e-10)
+
+
+# --------------------------------------------------------------------------- the two looks
+def _threshold(m: int, conf: float, delta_f: float) -> int:
+    """The fewest successes c of m whose Clopper–Pearson bound (scipy's Beta quantile) at
+    ``conf`` is ≥ 1 − δ_f (m + 1: none)."""
+    c = np.arange(1, m + 1)
+    ok = beta_dist.ppf(1.0 - conf, c, m - c + 1) >= 1.0 - delta_f
+    return int(c[ok][0]) if ok.any() else m + 1
+
+
+def _risk(p: float, M: int, m1: int, c1: float, c2: float, delta_f: float) -> float:
+    """P[a check verifies | success probability p], summed exactly over the binomial outcomes:
+    a first look of m1 draws at confidence c1, then (if it did not verify and m1 < M) all M at
+    c2. Verifying is monotone in the successes, so each look is one threshold."""
+    t1 = _threshold(m1, c1, delta_f)
+    risk = binom.sf(t1 - 1, m1, p)
+    if m1 < M:
+        t2 = _threshold(M, c2, delta_f)
+        c = np.arange(min(t1, m1 + 1))  # the first looks that did not verify
+        risk += float(np.sum(binom.pmf(c, m1, p) * binom.sf(t2 - c - 1, M - m1, p)))
+    return float(risk)
+
+
+def test_first_look_at_the_defaults():
+    df = 1 - 0.99 * 0.99
+    conf_r = 1 - 0.01 / 3
+    # 319 successes of 319 verify at 1 − ε/(2R); 318 do not
+    m1, c2 = first_look(500, conf_r, df)
+    assert (m1, c2) == (319, pytest.approx(1 - 0.01 / 6))
+    assert _threshold(319, c2, df) == 319 and _threshold(318, c2, df) == 319
+    # too few draws for two looks: one look of all M at the check's confidence
+    assert first_look(300, conf_r, df) == (300, conf_r)
+
+
+@settings(max_examples=40, deadline=None)
+@given(M=st.integers(150, 2000), eps=st.floats(1e-3, 0.1), delta_f=st.floats(0.005, 0.05),
+       shortfall=st.floats(0.0, 0.02))
+def test_two_looks_keep_the_checks_confidence(M, eps, delta_f, shortfall):
+    """Where the step is not private enough (p ≤ 1 − δ_f), the check's looks together verify
+    with probability ≤ ε, as one look of M at 1 − ε would."""
+    p = 1.0 - delta_f - shortfall
+    m1, c = first_look(M, 1.0 - eps, delta_f)
+    assert _risk(p, M, m1, c, c, delta_f) <= eps * (1 + 1e-9)
+
+
+def test_a_first_look_at_the_whole_confidence_would_break_it():
+    """The mutant that takes its first look at the check's whole confidence 1 − ε (284 draws at
+    the defaults) and then all 500: at p = 1 − δ_f it verifies with probability above ε."""
+    df, eps, M = 1 - 0.99 * 0.99, 0.01 / 3, 500
+    m1 = int(np.ceil(np.log(eps) / np.log1p(-df)))
+    assert m1 == 284
+    assert _risk(1 - df, M, m1, 1 - eps, 1 - eps, df) > eps
+    # and the real split is within ε
+    m1, c = first_look(M, 1 - eps, df)
+    assert _risk(1 - df, M, m1, c, c, df) <= eps

@@ -27,7 +27,8 @@ TIGHT_KEYS = ("tight_center", "tight_radius", "tight_bracket", "tight_lower_boun
 #: The sampled check's keys of the report (method.md §6.4 privacy "sampled";
 #: null in the other modes).
 VERIFICATION_KEYS = ("verified", "p_hat", "p_lo", "draws", "failures", "rounds", "margin",
-                     "sampled_level", "confidence", "sampled_disturbance", "sampled_seconds")
+                     "sampled_level", "confidence", "looks", "sampled_disturbance",
+                     "sampled_seconds")
 
 
 def _tight_fields(tb: Any) -> dict:
@@ -63,6 +64,7 @@ def _verification_fields(v: dict | None) -> dict:
         "margin": _finite_or_none(v["margin"]),
         "sampled_level": _finite_or_none(v["level"]),
         "confidence": _finite_or_none(v["confidence"]),
+        "looks": int(v["looks"]),
         "sampled_disturbance": v["disturbance"],
         "sampled_seconds": _finite_or_none(v["seconds"]),
     }

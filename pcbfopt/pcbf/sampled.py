@@ -143,6 +143,8 @@ class Verification:
         the scenario constraints (0 for a plain check), margins the margin of every round.
     seconds : wall time. level, confidence, delta_f : the event's level, the confidence of
         p_lo, δ_f = 1 − (1 − δ1)(1 − δ2). disturbance : the law of d the claim holds under.
+    looks : the looks the check took (2: its first look did not verify and it drew the rest,
+        :func:`pcbfopt.program.sampled.first_look`).
     The statement: with confidence ``confidence`` over the draws, P[b(z') ≥ level | z, u] ≥ p_lo.
     """
 
@@ -159,6 +161,7 @@ class Verification:
     delta_f: float
     disturbance: str
     margins: tuple[float, ...] = ()
+    looks: int = 1
 
     def to_dict(self) -> dict:
         """The fields as a JSON-ready dict (non-finite numbers as None)."""
@@ -684,11 +687,13 @@ def verdict(
     rounds: int = 1,
     margins: tuple[float, ...] = (0.0,),
     t0: float | None = None,
+    looks: int = 1,
 ) -> Verification:
     """The :class:`Verification` of fresh ``draws`` at ``level`` (method.md §6.4 step 2): c =
     #{b(z'_i) ≥ level}, p_lo = :func:`clopper_pearson_lower` (c, M, ``confidence``), verified iff
     p_lo ≥ 1 − δ_f. ``margins`` the margin of every round so far (the last is ``margin``);
-    ``t0`` the ``time.perf_counter()`` the seconds count from (default: now)."""
+    ``t0`` the ``time.perf_counter()`` the seconds count from (default: now); ``looks`` the looks
+    the check took."""
     if not isinstance(draws, StepDraws):
         raise ParameterError.of("draws", type(draws).__name__, "the StepDraws of draw_steps")
     conf = _check_unit("confidence", confidence)
@@ -704,4 +709,5 @@ def verdict(
         verified=bool(p_lo >= 1.0 - df), p_hat=c / M, p_lo=p_lo, draws=M, failures=M - c,
         rounds=rounds, margin=float(margin), seconds=time.perf_counter() - t0, level=float(level),
         confidence=conf, delta_f=df, disturbance=disturbance, margins=tuple(margins),
+        looks=looks,
     )

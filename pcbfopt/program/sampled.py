@@ -16,6 +16,14 @@ points (nearer u_nom the draws need not resample), and when still none, that rou
 the rows at u_nom alone. The rows only steer the solve; the statement rests on the checks alone,
 and the ε/R split (a union bound over the at most R checks) keeps it: with confidence 1 − ε, a
 verified u* has P[b(z') ≥ level | z, u*] ≥ 1 − δ_f, under the stated law of d.
+
+A check looks twice (:func:`first_look`, method.md §6.4 step 2): after the first M₁ of its M
+draws, the fewest with which M₁ successes of M₁ verify at confidence 1 − ε/(2R), it stops when
+they verify; otherwise it draws the other M − M₁ and decides on all M at 1 − ε/(2R). A wrong
+verification needs one of the two looks to be wrong, each with probability ≤ ε/(2R): the union
+bound keeps each check at 1 − ε/R. At the defaults M₁ = 319 of M = 500, so a step whose draws
+all succeed takes 36 % fewer check draws; when M is too small for two looks, one look of M at
+1 − ε/R.
 """
 
 from __future__ import annotations
@@ -51,7 +59,7 @@ if TYPE_CHECKING:
     from pcbfopt.pcbf.step import Certificates
     from pcbfopt.scenario import Scenario
 
-__all__ = ["raised_margin", "solve_sampled"]
+__all__ = ["first_look", "raised_margin", "solve_sampled"]
 
 #: Under a deadline the check's M draws (and the rows' K) are taken in this many pieces, the
 #: deadline looked at between them (the verdict is on all M together, so the statement is the
@@ -86,12 +94,34 @@ def _check_draws(
     """The M check draws at u (:func:`draw_steps`), or None when ``deadline`` passes first."""
     if deadline is None:
         return draw_steps(z, pred, sc, x, t, u, M, rng, disturbance, kind=kind)
-    sizes = _sizes(M)
     parts: list[StepDraws] = []
-    for m in sizes:
+    for m in _sizes(M):
         if time.perf_counter() >= deadline:
             return None
         parts.append(draw_steps(z, pred, sc, x, t, u, m, rng, disturbance, kind=kind))
+    return _joined(parts)
+
+
+def first_look(M: int, confidence: float, delta_f: float) -> tuple[int, float]:
+    """(M₁, the confidence of each look) of a check of at most M draws at ``confidence``
+    (method.md §6.4 step 2).
+
+    Two looks at confidence c₂ = 1 − (1 − confidence)/2 each: M₁ = ⌈ln(1 − c₂)/ln(1 − δ_f)⌉, the
+    fewest draws whose M₁ successes verify (Clopper–Pearson's p_lo at M₁ of M₁ is
+    (1 − c₂)^{1/M₁} ≥ 1 − δ_f), when M₁ < M and M of M successes verify at c₂ too. Otherwise
+    one look of all M at ``confidence``: (M, confidence).
+    """
+    c2 = 1.0 - 0.5 * (1.0 - confidence)
+    m1 = math.ceil(math.log(1.0 - c2) / math.log1p(-delta_f))
+    if m1 < M and (1.0 - c2) ** (1.0 / M) >= 1.0 - delta_f:
+        return m1, c2
+    return M, confidence
+
+
+def _joined(parts: list[StepDraws]) -> StepDraws:
+    """Draws taken in pieces at one u, as one StepDraws."""
+    if len(parts) == 1:
+        return parts[0]
     p0 = parts[0]
     return StepDraws(u=p0.u, grad=None, disturbance=p0.disturbance, kind=p0.kind, **{
         f: np.concatenate([getattr(q, f) for q in parts])
@@ -143,8 +173,9 @@ def solve_sampled(
     ----------
     z, pred, sc, x, t : belief, ``predict(z, sc, rng)``, scenario, x_k, t_k.
     rng : the generator of every draw (rows and checks; each round's are fresh).
-    K, M, confidence, rounds : draws for the rows (200), draws for each check (500), the overall
-        confidence 1 − ε (0.99; each check at 1 − ε/R), the most rounds R (3). None: the
+    K, M, confidence, rounds : draws for the rows (200), the most draws of each check (500; it
+        stops after :func:`first_look`'s M₁ when they verify), the overall confidence 1 − ε
+        (0.99; each check at 1 − ε/R), the most rounds R (3). None: the
         scenario's ``[privacy]`` samples / verify_draws / confidence / rounds where it has them.
     u_nom : the nominal control, where the rows linearise (default u_t).
     level : the event's level (default α b(z) or b(z) − β by the step's budget).
@@ -186,6 +217,7 @@ def solve_sampled(
     level = _check_real("level", level, "a finite number (the event's level) or None")
     conf_r = 1.0 - (1.0 - conf) / R
     df = _delta_f(sc.privacy.delta1, sc.privacy.delta2)
+    m1, conf_look = first_look(M, conf_r, df)
     best = (1.0 - conf_r) ** (1.0 / M)  # p_lo when every check draw succeeds
     if best < 1.0 - df:
         raise ParameterError.of(
@@ -207,7 +239,7 @@ def solve_sampled(
     def unverified(r: int) -> Verification:
         return Verification(
             verified=False, p_hat=math.nan, p_lo=math.nan, draws=0, failures=0, rounds=r,
-            margin=margin, seconds=time.perf_counter() - t0, level=level, confidence=conf_r,
+            margin=margin, seconds=time.perf_counter() - t0, level=level, confidence=conf_look,
             delta_f=df, disturbance=disturbance, margins=tuple(margins))
 
     sol: Solution | None = None
@@ -248,11 +280,20 @@ def solve_sampled(
         if sol.u is None:
             ver = unverified(r)
             break
-        vd = _check_draws(z, pred, sc, d0.x, d0.t, sol.u, M, rng, disturbance, d0.bound,
+        # the check's first look (M₁ draws), and the rest of its M when that did not verify
+        vd = _check_draws(z, pred, sc, d0.x, d0.t, sol.u, m1, rng, disturbance, d0.bound,
                           deadline)
         if vd is None:
             return dataclasses.replace(sol, budget_cut=True), unverified(r)
-        ver = verdict(vd, level, conf_r, sc, rounds=r, margins=tuple(margins), t0=t0)
+        ver = verdict(vd, level, conf_look, sc, rounds=r, margins=tuple(margins), t0=t0)
+        if not ver.verified and m1 < M:
+            rest = _check_draws(z, pred, sc, d0.x, d0.t, sol.u, M - m1, rng, disturbance,
+                                d0.bound, deadline)
+            if rest is None:
+                return dataclasses.replace(sol, budget_cut=True), unverified(r)
+            vd = _joined([vd, rest])
+            ver = verdict(vd, level, conf_look, sc, rounds=r, margins=tuple(margins), t0=t0,
+                          looks=2)
         if ver.verified or r == R:
             break
         if privacy_objective:
