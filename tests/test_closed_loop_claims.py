@@ -10,14 +10,13 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from _sampled_checks import first_look_draws, look_confidence
 from scipy.stats import beta as beta_dist
 
 import pcbfopt.experiments.montecarlo as mc
 from pcbfopt.errors import ParameterError
 from pcbfopt.experiments.simulate import log_columns, read_log, simulate, streams
 from pcbfopt.scenario import Scenario
-
-from _sampled_checks import first_look_draws, look_confidence
 
 CLAIM = ["privacy", "level", "event", "certified", "verified", "p_hat", "p_lo", "draws",
          "failures", "rounds", "margin", "tight_radius"]

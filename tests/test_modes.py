@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 import pytest
+from _sampled_checks import first_look_draws, look_confidence
 from scipy.stats import beta as beta_dist
 
 import pcbfopt as po
@@ -36,8 +37,6 @@ from pcbfopt.program.fast_path import StepQP
 from pcbfopt.program.solution import Status
 from pcbfopt.program.solve import solve_data, solve_step
 from pcbfopt.scenario import Scenario
-
-from _sampled_checks import first_look_draws, look_confidence
 
 SPEC_STEP_KEYS = (
     "H_lower b log_S_x log_S_r log_S_t log_S_joint chebyshev_center chebyshev_radius psi L "
