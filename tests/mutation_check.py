@@ -5,7 +5,8 @@ Not a test module (pytest collects ``test_*.py`` only); run it from the project 
     python tests/mutation_check.py              # all mutants, numpy paths (PCBFOPT_NO_NUMBA=1)
     python tests/mutation_check.py --list       # the mutants and the tests that must kill them
     python tests/mutation_check.py -k kappa     # the mutants whose name contains "kappa"
-    python tests/mutation_check.py --numba      # with the compiled kernels (compiled first)
+    python tests/mutation_check.py --numba      # with the compiled kernels (compiled first),
+                                                # and the mutants of compiled passes
 
 How it works: the packages of ``[tool.setuptools] package-dir`` in pyproject.toml, ``tests/``
 and ``pyproject.toml`` are copied to a temporary directory (the working tree is never touched:
@@ -51,6 +52,7 @@ class Mutant:
     new: str
     tests: list[str] = field(default_factory=lambda: list(CHAIN))
     why: str = ""
+    compiled: bool = False  # a mutant of a compiled pass: checked with --numba only
 
 
 MUTANTS = [
@@ -163,6 +165,19 @@ MUTANTS = [
            "    out = np.sqrt(2.0 * np.maximum(V, 0.0) * ell)\n",
            tests=[JIT + "::test_bernstein_t_solves_its_equation"],
            why="Bernstein's t without its range term ℓ/3"),
+    # Lemma 2's drop over cells, systematic scheme: the numpy reference (caught by the validity
+    # test on the numpy paths, by the agreement test with --numba) and the compiled pass
+    Mutant("drop_cells_caps_without_their_unit", "pcbfopt/pcbf/drop_ball.py",
+           "        caps = np.minimum(np.floor(Mk * np.exp(lw_hi) + tau) + 1.0, float(Mk))\n",
+           "        caps = np.minimum(np.floor(Mk * np.exp(lw_hi) + tau), float(Mk))\n",
+           tests=["tests/test_paired.py::test_paired_bound_below_every_point",
+                  "tests/test_paired.py::test_compiled_drop_pass_agrees_with_numpy"],
+           why="a copy count capped at ⌊M w♯_j + τ⌋ (systematic counts reach it + 1)"),
+    Mutant("drop_cells_compiled_caps_without_their_unit", "pcbfopt/_compiled/drop_ball.py",
+           "            cj = min(math.floor(Mk * wh[j] + tau) + 1.0, Mk)\n",
+           "            cj = min(math.floor(Mk * wh[j] + tau), Mk)\n",
+           tests=["tests/test_paired.py::test_compiled_drop_pass_agrees_with_numpy"],
+           why="the compiled pass's caps without their unit", compiled=True),
 ]
 
 
@@ -236,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--list", action="store_true", help="list the mutants and exit")
     ap.add_argument("--numba", action="store_true", help="run with the compiled kernels")
     args = ap.parse_args(argv)
-    chosen = [m for m in MUTANTS if args.k in m.name]
+    chosen = [m for m in MUTANTS if args.k in m.name and (args.numba or not m.compiled)]
     if args.list:
         for m in chosen:
             print(f"{m.name:38s} {m.file}: {m.why}\n{'':38s} tests: {' '.join(m.tests)}")

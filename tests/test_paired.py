@@ -18,6 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_tight import _near_trigger_case, ball_points, e_of, few_points, scenario
 
+from pcbfopt._compiled import kernels
 from pcbfopt.errors import ParameterError
 from pcbfopt.pcbf.drop_ball import delta_r_over_ball, paired_bound
 from pcbfopt.pcbf.lemma2 import Delta_r
@@ -157,6 +158,58 @@ def test_paired_bound_from_a_larger_cover_stays_valid(seed, n, resampling):
         paired_bound(z, pred, sc, c, 0.4, cover=big.cover)
     with pytest.raises(ParameterError, match="cover"):
         paired_bound(z, pred, sc, c + 0.01, 0.1, cover=big.cover)
+
+
+@pytest.mark.skipif(kernels("drop_ball") is None, reason="numba is missing or switched off")
+@settings(max_examples=30, derandomize=True, deadline=None)
+@given(
+    seed=st.integers(0, 10**6),
+    n=st.sampled_from([2, 3]),
+    fresh=st.sampled_from([0.0, 0.1]),
+    kind=st.sampled_from(["sound", "joint", "paper"]),
+    wscale=st.sampled_from([0.3, 1.0, 3.0]),
+    width=st.sampled_from([0.02, 0.3, 3.0]),
+)
+def test_compiled_drop_pass_agrees_with_numpy(seed, n, fresh, kind, wscale, width):
+    """The systematic scheme's cell bound of Δ_r: the compiled pass and its numpy reference on
+    the same random cells (narrow ones, and wide ones where the weight brackets underflow and
+    the upper factor overflows), the same trigger verdicts and values to 1e-9."""
+    from pcbfopt.pcbf.certify import _WeightCloud
+    from pcbfopt.pcbf.drop_ball import _DropPass, _terms_of
+
+    rng = np.random.default_rng(seed)
+    sc = scenario(n, N=40, resampling="systematic", fresh=fresh)
+    z, pred = _near_trigger_case(rng, sc, 40, 0.1, wscale)
+    c, R = 0.03 * rng.standard_normal(n), 0.15 * width / 0.3
+    wc = _WeightCloud(z, pred, sc, c)
+    spec = _terms_of("sound", "systematic", kind)
+    lo = rng.uniform(-R, R, (60, n))
+    hi = lo + rng.uniform(0.01, 1.0, (60, n)) * width
+    v0, c0 = _DropPass(wc, sc, spec, 0.009, None)(lo, hi, R)
+    v1, c1 = _DropPass(wc, sc, spec, 0.009, kernels("drop_ball"))(lo, hi, R)
+    np.testing.assert_array_equal(c1, c0)
+    np.testing.assert_array_equal(np.isfinite(v1), np.isfinite(v0))
+    f = np.isfinite(v0)
+    np.testing.assert_allclose(v1[f], v0[f], rtol=1e-9, atol=1e-9)
+
+
+def test_paired_search_is_the_same_through_either_pass(monkeypatch):
+    """One paired search with the compiled drop pass and once with the numpy reference
+    (``_compiled.FORCED``): the same bound, the same cells."""
+    from pcbfopt import _compiled
+
+    if kernels("drop_ball") is None:
+        pytest.skip("numba is missing or switched off")
+    rng = np.random.default_rng(5)
+    sc = scenario(2, N=40, resampling="systematic", fresh=0.1)
+    z, pred = _near_trigger_case(rng, sc, 40, 0.1, 1.0)
+    out = []
+    for forced in (True, False):
+        monkeypatch.setitem(_compiled.FORCED, "drop_ball", forced)
+        pb = paired_bound(z, pred, sc, np.zeros(2), 0.15, max_cells=400)
+        out.append((pb.value, pb.cells, pb.can_trigger))
+    assert out[0][1:] == out[1][1:] and out[0][0] == pytest.approx(out[1][0], abs=1e-9)
+    assert out[0][2]  # the case does trigger: the drop pass ran on cells that count
 
 
 def test_kernel_sums_by_one_product_agree_with_logsumexp():

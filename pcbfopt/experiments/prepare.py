@@ -85,14 +85,17 @@ def _sampled_group(sc: Scenario) -> None:
 
 
 def _certify_group(sc: Scenario) -> None:
-    """The branch and bound: ``certify`` and a tight step."""
+    """The branch and bound: ``certify``, a tight step and the drop bound over a ball (which
+    a tight step reaches only past radius 0)."""
     from pcbfopt.pcbf.certify import certify
+    from pcbfopt.pcbf.drop_ball import delta_r_over_ball
     from pcbfopt.program.solve import solve_step
 
     scs = sc.with_(observer={"resampling": "systematic"})
     z, pred, x, t, u = _script_step(scs)
     certify(z, pred, scs, x=x, t=t, u=u)
     solve_step(z, pred, scs, x=x, t=t, options={"privacy": "tight"})
+    delta_r_over_ball(z, pred, scs, x + scs.dt * u, 0.1, max_cells=64)
 
 
 #: The workload of each group of :data:`pcbfopt._compiled.GROUPS`.

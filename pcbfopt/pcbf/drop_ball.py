@@ -21,8 +21,10 @@ from pcbfopt.errors import ParameterError
 from pcbfopt.leakage.bounds import bounds_from_log_S
 from pcbfopt.pcbf.certify import (
     _CHANNELS,
+    _FLUSH,
     _ROUND,
     _cell_bounds,
+    _cell_geometry,
     _cell_prep,
     _channels,
     _check_ball_search,
@@ -124,11 +126,54 @@ def _lse_kernels(A: np.ndarray, LK: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return m + np.log(E.sum(axis=1)), out
 
 
-def _cell_delta_r(wc: _WeightCloud, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario,
-                  spec: tuple, d2: float) -> tuple[np.ndarray, np.ndarray]:
+class _DropPass:
+    """The cells' drop bound of one search, its pass chosen once (method.md §6.3): the compiled
+    kernel :func:`pcbfopt._compiled.drop_ball.cell_delta_r` for the systematic scheme when
+    ``nbk`` (``kernels("drop_ball")``) is given, else the numpy reference
+    :func:`_cell_delta_r_numpy` (both schemes). What the kernel needs per term (the particles
+    in the kernel's order, f/f_max, the fresh particles' part) is computed here once."""
+
+    def __init__(self, wc: _WeightCloud, sc: Scenario, spec: tuple, d2: float, nbk) -> None:
+        ob = sc.observer
+        self.wc, self.sc, self.spec, self.d2 = wc, sc, spec, d2
+        self.nbk = nbk if ob.resampling == "systematic" else None
+        if self.nbk is None:
+            return
+        terms, comb, nterms = spec
+        Nfull = wc.N_belief
+        F = int(round(ob.fresh * Nfull))
+        chans = np.array([_CH[nu] for nu in terms], dtype=np.int64)
+        lks = wc.LK[chans]  # (T, N)
+        order = np.argsort(-lks, axis=1, kind="stable")
+        fmax = np.take_along_axis(lks, order[:, :1], axis=1)[:, 0]
+        ekf = np.exp(lks - fmax[:, None])
+        rest = np.array([F * E_pi_gamma(nu, sc) + fresh_tail(F, nu, sc, d2 / nterms)
+                         for nu in terms])
+        with np.errstate(divide="ignore"):
+            lrest = np.where(rest > 0, np.log(np.maximum(rest, 1e-300)), -np.inf)
+        mk = wc.LK.max(axis=1)
+        self.args = (
+            wc.A, wc.M, wc.lwc, wc.dneg, wc.dpos, wc.LK,
+            np.exp(wc.LK - mk[:, None]), mk, _FLUSH, chans,
+            np.array([float(wc.C[nu]) for nu in terms]), order,
+            np.ascontiguousarray(np.take_along_axis(ekf, order, axis=1)), ekf, fmax, lrest,
+            comb == "max", float(Nfull), float(ob.N0), float(Nfull - F),
+            1e-9 * max(Nfull - F, 1), math.log1p(_WREL),
+        )  # fmt: skip
+
+    def __call__(self, lo: np.ndarray, hi: np.ndarray, R: float) -> tuple[np.ndarray, np.ndarray]:
+        """(upper bounds of Δ_r over the cells [lo, hi] ∩ B(0, R), whether each can trigger)."""
+        if self.nbk is None:
+            return _cell_delta_r_numpy(self.wc, lo, hi, R, self.sc, self.spec, self.d2)
+        g = _cell_geometry(lo, hi, R)
+        return self.nbk.cell_delta_r(g["y0"], g["vl"], g["vh"], g["r2"], *self.args)
+
+
+def _cell_delta_r_numpy(wc: _WeightCloud, lo: np.ndarray, hi: np.ndarray, R: float,
+                        sc: Scenario, spec: tuple, d2: float) -> tuple[np.ndarray, np.ndarray]:
     """Upper bounds of Δ_r(y) over the cells [lo, hi] ∩ B(0, R) (module docstring of
     :func:`delta_r_over_ball`), and whether each cell can trigger. Vectorised over cells and
-    particles."""
+    particles: the numpy reference of :func:`pcbfopt._compiled.drop_ball.cell_delta_r`."""
     ob = sc.observer
     Nfull, N0 = wc.N_belief, ob.N0  # the belief's N (the observer's resample uses it)
     cp = _cell_prep(wc, lo, hi, R)
@@ -351,13 +396,13 @@ def delta_r_over_ball(
         d2 = d2 - systematic_fp_slack(z.N, z.N - int(round(ob.fresh * z.N)))
     spec = _terms_of(mode, ob.resampling, kind)
     wc = _WeightCloud(z, pred, sc, c)
+    drop = _DropPass(wc, sc, spec, max(d2, 1e-300), kernels("drop_ball"))
     per = max(1, 2_000_000 // max(1, wc.N * (n + 2)))
 
     def bounds(lo_, hi_):
         out_v, out_c = [], []
         for k0 in range(0, lo_.shape[0], per):
-            v, cn = _cell_delta_r(wc, lo_[k0:k0 + per], hi_[k0:k0 + per], R, sc, spec,
-                                  max(d2, 1e-300))
+            v, cn = drop(lo_[k0:k0 + per], hi_[k0:k0 + per], R)
             out_v.append(v)
             out_c.append(cn)
         return np.concatenate(out_v), np.concatenate(out_c)
@@ -558,6 +603,7 @@ def paired_bound(
     consts = bounds_from_log_S({k: 0.0 for k in _CHANNELS}, n, ob.sigma_x)
     gamma = sc.privacy.gamma
     engine = "numba" if kernels("certify") is not None else "fast"
+    drop = _DropPass(wc, sc, spec, max(d2, 1e-300), kernels("drop_ball"))
     per = max(1, 2_000_000 // max(1, wc.N * (n + 2)))
 
     def evaluate(lo_, hi_):
@@ -565,7 +611,7 @@ def paired_bound(
         for k0 in range(0, lo_.shape[0], per):
             a, b = lo_[k0:k0 + per], hi_[k0:k0 + per]
             lb, _, _ = _cell_bounds(cl, a, b, R, kind, consts, gamma, engine=engine)
-            D, can_ = _cell_delta_r(wc, a, b, R, sc, spec, max(d2, 1e-300))
+            D, can_ = drop(a, b, R)
             vs.append(lb - D)
             cans.append(can_)
             lbs.append(lb)

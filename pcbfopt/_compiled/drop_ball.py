@@ -1,0 +1,199 @@
+"""Lemma 2's drop over cells of observations, systematic scheme (numba; imported only with it).
+
+Reference: :func:`pcbfopt.pcbf.drop_ball._cell_delta_r_numpy` (the same bound as numpy
+expressions over (cells × particles), both schemes); the tests compare both. Per cell k
+(threaded over cells): ℓ_j(y₀), g_j(y₀) = M_j(a_j − y₀), ḡ and the brackets v ± δ of
+log w_j + ℓ_j(y) on the cell (as :func:`pcbfopt._compiled.certify.cell_sums`); their
+log-sum-exps, alone and with each kernel row; the weight brackets w♯_j ∈ [e^{lw_lo}, e^{lw_hi}]
+and N_eff's bracket; then, where the resampling can trigger, the count caps and floors of the
+systematic scheme and per term ν the greedy fill of the spare units in the order of the kernel
+(largest f first), which is the reference's ``min(cumsum(caps), R)`` written as a loop.
+Sums differ from the reference's order by rounding only (tested to 1e-9).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+#: fastmath flags: reassociation and contraction only (NaN/inf semantics kept).
+_FM = {"reassoc", "contract", "arcp", "nsz"}
+
+
+@numba.njit(cache=True, inline="always")
+def _lse_with(e, m, kexp, mk, N):  # pragma: no cover
+    """log Σ_j e^{T_j + LK_j} from e_j = e^{T_j − m} and kexp_j = e^{LK_j − mk}; the exact
+    two-pass sum when the product underflows (below 1e-250, as the reference)."""
+    s = 0.0
+    for j in range(N):
+        s += e[j] * kexp[j]
+    if s > 1e-250:
+        return m + mk + math.log(s)
+    return -np.inf  # the caller takes the exact sum
+
+
+@numba.njit(cache=True)
+def _lse_exact(T, LKrow, N):  # pragma: no cover
+    mx = -np.inf
+    for j in range(N):
+        mx = max(mx, T[j] + LKrow[j])
+    if mx == -np.inf:
+        return -np.inf
+    s = 0.0
+    for j in range(N):
+        s += math.exp(T[j] + LKrow[j] - mx)
+    return mx + math.log(s)
+
+
+@numba.njit(parallel=True, cache=True, fastmath=_FM)
+def cell_delta_r(y0, vl, vh, r2, A, M, lwc, dneg, dpos, LK, kexp, mk, flush, chans, C, order,
+                 ft, ekf, fmax, lrest, comb_max, Nfull, N0, Mk, tau, lwrel):  # pragma: no cover
+    """Upper bounds of Δ_r(y) over cells (K,) and whether each can trigger (K,) bool.
+
+    y0, vl, vh, r2 : the cells' geometry (:func:`pcbfopt.pcbf.certify._cell_geometry`);
+    A, M, lwc, dneg, dpos : the weight cloud; LK (4, N) the log-kernels, kexp = e^{LK − mk};
+    chans (T,) the terms' kernel rows; C (T,) their constants C_ν; order (T, N) the particles
+    by descending kernel, ft (T, N) = f/f_max in that order, ekf (T, N) = f/f_max unsorted,
+    fmax (T,); lrest (T,) the log of the fresh particles' part (−inf: none); comb_max: the
+    terms combine by max (else by sum); Nfull, N0, Mk = N − F, tau = 1e-9 max(Mk, 1),
+    lwrel = log1p(1e-9).
+    """
+    K, n = y0.shape
+    N = A.shape[0]
+    nt = chans.shape[0]
+    val = np.zeros(K)
+    can = np.zeros(K, dtype=np.bool_)
+    for k in numba.prange(K):
+        L = np.empty(N)
+        G = np.empty((n, N))
+        tp = np.empty(N)
+        tm = np.empty(N)
+        m0 = -np.inf
+        for j in range(N):
+            q = 0.0
+            for i in range(n):
+                s = 0.0
+                for l in range(n):
+                    s += M[j, i, l] * (y0[k, l] - A[j, l])
+                G[i, j] = -s
+                q += (y0[k, i] - A[j, i]) * s
+            L[j] = lwc[j] - 0.5 * q
+            m0 = max(m0, L[j])
+        S0 = 0.0
+        gs = np.zeros(n)
+        for j in range(N):
+            e0 = math.exp(max(L[j] - m0, flush))
+            S0 += e0
+            for i in range(n):
+                gs[i] += e0 * G[i, j]
+        for i in range(n):
+            gs[i] /= S0
+        r2k = r2[k]
+        mp = -np.inf
+        mm = -np.inf
+        for j in range(N):
+            lu = 0.0
+            ld = 0.0
+            for i in range(n):
+                u = G[i, j] - gs[i]
+                a = u * vh[k, i]
+                b = u * vl[k, i]
+                lu += max(a, b)
+                ld -= min(a, b)
+            tp[j] = L[j] + lu + 0.5 * dneg[j] * r2k
+            tm[j] = L[j] - (ld + 0.5 * dpos[j] * r2k)
+            mp = max(mp, tp[j])
+            mm = max(mm, tm[j])
+        # log-sum-exps of the brackets, alone and with each kernel row
+        ep = np.empty(N)
+        em = np.empty(N)
+        sp = 0.0
+        sm = 0.0
+        for j in range(N):
+            ep[j] = math.exp(tp[j] - mp)
+            em[j] = math.exp(tm[j] - mm)
+            sp += ep[j]
+            sm += em[j]
+        lse_up = mp + math.log(sp)
+        lse_dn = mm + math.log(sm)
+        lk_up = np.empty(nt)
+        lk_dn = np.empty(nt)
+        for c in range(nt):
+            ch = chans[c]
+            v = _lse_with(ep, mp, kexp[ch], mk[ch], N)
+            lk_up[c] = v if v > -np.inf else _lse_exact(tp, LK[ch], N)
+            v = _lse_with(em, mm, kexp[ch], mk[ch], N)
+            lk_dn[c] = v if v > -np.inf else _lse_exact(tm, LK[ch], N)
+        # the weight brackets and N_eff's (the observer's ⌊(1 + 1e-9)/Σw²⌋)
+        # (e^{t − m} times one factor a cell: two exponentials a pair, not four; the factor of
+        # w_lo is ≤ 1, that of w_hi exact per pair where it would overflow)
+        wh = np.empty(N)
+        wl = np.empty(N)
+        s2h = 0.0
+        s2l = 0.0
+        fh = mp - lse_dn + lwrel
+        gh = math.exp(fh) if fh < 700.0 else 0.0
+        gl = math.exp(mm - lse_up - lwrel)
+        for j in range(N):
+            if gh > 0.0:
+                w = min(ep[j] * gh, 1.0)
+            else:
+                w = math.exp(min(tp[j] - lse_dn + lwrel, 0.0))
+            wh[j] = w
+            s2h += w * w
+            w = em[j] * gl
+            wl[j] = w
+            s2l += w * w
+        neff_lo = math.floor((1.0 + 1e-9) / s2h)
+        neff_hi = math.floor((1.0 + 1e-9) / max(s2l, 1e-300))
+        if not neff_lo <= N0:
+            continue
+        can[k] = True
+        must = neff_hi <= N0
+        # the systematic scheme's counts: c_j ≤ caps_j, c_j ≥ floors_j; R spare units
+        caps = np.empty(N)
+        floors = np.empty(N)
+        fsum = 0.0
+        for j in range(N):
+            cj = min(math.floor(Mk * wh[j] + tau) + 1.0, Mk)
+            fj = min(max(math.ceil(Mk * wl[j] - tau) - 1.0, 0.0), cj)
+            floors[j] = fj
+            caps[j] = cj - fj
+            fsum += fj
+        Ru = max(Mk - fsum, 0.0)
+        # the active terms (max): a term whose largest value is below another's least is not
+        best_lo = -np.inf
+        if comb_max and nt > 1:
+            for c in range(nt):
+                best_lo = max(best_lo, C[c] - (lk_up[c] - lse_dn))
+        V = -np.inf if comb_max else 0.0
+        for c in range(nt):
+            lS_lo = lk_dn[c] - lse_up
+            if comb_max and nt > 1 and C[c] - lS_lo < best_lo - 1e-9:
+                continue
+            base = 0.0
+            for j in range(N):
+                base += floors[j] * ekf[c, j]
+            rem = Ru
+            Acum = base
+            for p in range(N):
+                if rem <= 0.0:
+                    break
+                take = min(caps[order[c, p]], rem)
+                Acum += take * ft[c, p]
+                rem -= take
+            lAe = math.log(Acum) + fmax[c] if Acum > 0.0 else -np.inf
+            if lrest[c] > -np.inf:
+                hi_ = max(lAe, lrest[c])
+                lT = hi_ + math.log(math.exp(lAe - hi_) + math.exp(lrest[c] - hi_))
+            else:
+                lT = lAe
+            vc = lT - math.log(Nfull) - lS_lo
+            if comb_max:
+                V = max(V, vc)
+            else:
+                V += vc
+        val[k] = V if must else max(V, 0.0)
+    return val, can
