@@ -173,11 +173,16 @@ MUTANTS = [
            tests=["tests/test_paired.py::test_paired_bound_below_every_point",
                   "tests/test_paired.py::test_compiled_drop_pass_agrees_with_numpy"],
            why="a copy count capped at ⌊M w♯_j + τ⌋ (systematic counts reach it + 1)"),
-    Mutant("drop_cells_compiled_caps_without_their_unit", "pcbfopt/_compiled/drop_ball.py",
+    Mutant("drop_cells_compiled_caps_without_their_unit", "pcbfopt/_compiled/cells.py",
            "            cj = min(math.floor(Mk * wh[j] + tau) + 1.0, Mk)\n",
            "            cj = min(math.floor(Mk * wh[j] + tau), Mk)\n",
            tests=["tests/test_paired.py::test_compiled_drop_pass_agrees_with_numpy"],
            why="the compiled pass's caps without their unit", compiled=True),
+    Mutant("greedy_compiled_overfills", "pcbfopt/_compiled/cells.py",
+           "            take = min(extra[k, j], rem)\n", "            take = extra[k, j]\n",
+           tests=["tests/test_jitter.py::test_greedy_max_against_brute_force"],
+           why="the compiled greedy count maximum takes a particle's extra units past the "
+               "units left", compiled=True),
 ]
 
 

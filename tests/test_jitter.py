@@ -25,6 +25,7 @@ from scipy.stats import beta as beta_dist
 from scipy.stats import ncx2
 
 import pcbfopt as po
+from pcbfopt._compiled import kernels
 from pcbfopt.leakage.bounds import log_kernel_matrix
 from pcbfopt.observer import filter as F
 from pcbfopt.pcbf import jitter as J
@@ -161,7 +162,12 @@ def test_bennett_tail_against_monte_carlo():
     assert np.mean(S >= p.sum() + t) <= 0.01
 
 
-def test_greedy_max_against_brute_force():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_greedy_max_against_brute_force(compiled):
+    """The numpy reference and the compiled pass, each against every count vector."""
+    nbk = kernels("cells") if compiled else None
+    if compiled and nbk is None:
+        pytest.skip("numba is missing or switched off")
     rng = np.random.default_rng(15)
     for _ in range(40):
         N = 4
@@ -172,8 +178,55 @@ def test_greedy_max_against_brute_force():
         best = max(sum((floors[i] + e[i]) * v[i] for i in range(N))
                    for e in itertools.product(*[range(int(k) + 1) for k in extra])
                    if sum(e) <= units)
-        got = J.greedy_max(floors[None], extra[None], np.array([units]), v)[0]
+        got = J.greedy_max(floors[None], extra[None], np.array([units]), v, nbk)[0]
         assert got == pytest.approx(best, rel=1e-12)
+
+
+@pytest.mark.skipif(kernels("cells") is None, reason="numba is missing or switched off")
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("n", [2, 3])
+@pytest.mark.parametrize("width", [0.02, 0.3, 3.0])
+def test_compiled_cell_weights_agree_with_numpy(seed, n, width):
+    """The cells' weight brackets and N_eff's bracket: the compiled pass against its numpy
+    reference on the same random cells (narrow, and wide ones where brackets under/overflow)."""
+    from pcbfopt.pcbf.certify import _WeightCloud
+    from pcbfopt.pcbf.jitter_ball import _cell_weights
+
+    rng = np.random.default_rng(seed)
+    sc = scenario(n, N=60, N0=30, fresh=0.1)
+    z, pred = _adversarial(rng, sc, 60, 1.2)
+    c, R = pred.a[int(np.argmax(z.logw))], width
+    wc = _WeightCloud(z, pred, sc, c)
+    lo = rng.uniform(-R, R, (50, n))
+    hi = lo + rng.uniform(0.01, 1.0, (50, n)) * width
+    a = _cell_weights(wc, lo, hi, R, None)
+    b = _cell_weights(wc, lo, hi, R, kernels("cells"))
+    for u, v in zip(a[:2], b[:2], strict=True):
+        np.testing.assert_allclose(v, u, rtol=1e-9, atol=1e-300)
+    # N_eff's bracket exactly where it can matter (a bracket above 1e6 ≫ N is never ≤ N0;
+    # beyond, the two sums' rounding differs in the 12th digit)
+    for u, v in zip(a[2:], b[2:], strict=True):
+        np.testing.assert_array_equal(np.minimum(v, 1e6), np.minimum(u, 1e6))
+
+
+@pytest.mark.skipif(kernels("cells") is None, reason="numba is missing or switched off")
+def test_jittered_search_is_the_same_through_either_pass(monkeypatch):
+    """One jittered bound over a ball with the compiled cell passes and once with the numpy
+    references (``_compiled.FORCED``): the same value and cells."""
+    from pcbfopt import _compiled
+    from pcbfopt.pcbf.jitter_ball import resampling_bound
+
+    rng = np.random.default_rng(18)
+    sc = scenario(2, N=60, N0=30, fresh=0.1)
+    z, pred = _adversarial(rng, sc, 60, 1.2)
+    c = pred.a[int(np.argmax(z.logw))]
+    out = []
+    for forced in (True, False):
+        monkeypatch.setitem(_compiled.FORCED, "cells", forced)
+        jb = resampling_bound(z, pred, sc, (c, 0.15), 0.01, max_cells=200)
+        out.append((jb.value, jb.cells, jb.can_trigger))
+    assert out[0][2] and out[0][1:] == out[1][1:]
+    assert out[0][0] == pytest.approx(out[1][0], rel=1e-9)
 
 
 @pytest.mark.parametrize("U", [0.0, 1.0 - 1e-16, 0.5])

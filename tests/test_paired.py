@@ -160,7 +160,7 @@ def test_paired_bound_from_a_larger_cover_stays_valid(seed, n, resampling):
         paired_bound(z, pred, sc, c + 0.01, 0.1, cover=big.cover)
 
 
-@pytest.mark.skipif(kernels("drop_ball") is None, reason="numba is missing or switched off")
+@pytest.mark.skipif(kernels("cells") is None, reason="numba is missing or switched off")
 @settings(max_examples=30, derandomize=True, deadline=None)
 @given(
     seed=st.integers(0, 10**6),
@@ -186,7 +186,7 @@ def test_compiled_drop_pass_agrees_with_numpy(seed, n, fresh, kind, wscale, widt
     lo = rng.uniform(-R, R, (60, n))
     hi = lo + rng.uniform(0.01, 1.0, (60, n)) * width
     v0, c0 = _DropPass(wc, sc, spec, 0.009, None)(lo, hi, R)
-    v1, c1 = _DropPass(wc, sc, spec, 0.009, kernels("drop_ball"))(lo, hi, R)
+    v1, c1 = _DropPass(wc, sc, spec, 0.009, kernels("cells"))(lo, hi, R)
     np.testing.assert_array_equal(c1, c0)
     np.testing.assert_array_equal(np.isfinite(v1), np.isfinite(v0))
     f = np.isfinite(v0)
@@ -198,14 +198,14 @@ def test_paired_search_is_the_same_through_either_pass(monkeypatch):
     (``_compiled.FORCED``): the same bound, the same cells."""
     from pcbfopt import _compiled
 
-    if kernels("drop_ball") is None:
+    if kernels("cells") is None:
         pytest.skip("numba is missing or switched off")
     rng = np.random.default_rng(5)
     sc = scenario(2, N=40, resampling="systematic", fresh=0.1)
     z, pred = _near_trigger_case(rng, sc, 40, 0.1, 1.0)
     out = []
     for forced in (True, False):
-        monkeypatch.setitem(_compiled.FORCED, "drop_ball", forced)
+        monkeypatch.setitem(_compiled.FORCED, "cells", forced)
         pb = paired_bound(z, pred, sc, np.zeros(2), 0.15, max_cells=400)
         out.append((pb.value, pb.cells, pb.can_trigger))
     assert out[0][1:] == out[1][1:] and out[0][0] == pytest.approx(out[1][0], abs=1e-9)

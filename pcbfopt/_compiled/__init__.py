@@ -29,8 +29,10 @@ The kernels and their numpy references:
   :func:`pcbfopt.leakage.bounds.exact_kl`);
 - :mod:`~pcbfopt._compiled.certify` — the branch and bound's per-cell sums (reference:
   :func:`pcbfopt.pcbf.certify._sums_numpy`);
-- :mod:`~pcbfopt._compiled.drop_ball` — Lemma 2's drop bound over cells, systematic scheme
-  (reference: :func:`pcbfopt.pcbf.drop_ball._cell_delta_r_numpy`);
+- :mod:`~pcbfopt._compiled.cells` — passes over the cells of a ball of observations: their
+  weight brackets, Lemma 2's drop (systematic scheme), the greedy count maximum (references:
+  :func:`pcbfopt.pcbf.jitter_ball._cell_weights_numpy`,
+  :func:`pcbfopt.pcbf.drop_ball._cell_delta_r_numpy`, :func:`pcbfopt.pcbf.jitter_point.greedy_max`);
 - :mod:`~pcbfopt._compiled.sampled` — the sampled mode's draws of the observer's whole step:
   b♯, N_eff, ∇b♯ per draw, the resampling's ancestor counts, b(z') of the resampled belief
   (reference: the numpy engine of :func:`pcbfopt.pcbf.sampled.draw_steps`);
@@ -93,7 +95,7 @@ PASSES: dict[str, tuple[str, str]] = {
     "polish": ("pcbfopt.solvers._polish_nb", "step"),
     "sampled": ("pcbfopt._compiled.sampled", "sampled"),
     "certify": ("pcbfopt._compiled.certify", "certify"),
-    "drop_ball": ("pcbfopt._compiled.drop_ball", "certify"),
+    "cells": ("pcbfopt._compiled.cells", "certify"),
 }
 
 #: The groups in the order the background process compiles them: a step's passes (the

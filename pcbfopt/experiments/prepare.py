@@ -85,17 +85,21 @@ def _sampled_group(sc: Scenario) -> None:
 
 
 def _certify_group(sc: Scenario) -> None:
-    """The branch and bound: ``certify``, a tight step and the drop bound over a ball (which
-    a tight step reaches only past radius 0)."""
+    """The branch and bound: ``certify``, a tight step, and the cells' passes a tight step
+    reaches only past radius 0 (the drop bound over a ball; the jittered bound over one)."""
     from pcbfopt.pcbf.certify import certify
     from pcbfopt.pcbf.drop_ball import delta_r_over_ball
+    from pcbfopt.pcbf.jitter_ball import resampling_bound
     from pcbfopt.program.solve import solve_step
 
     scs = sc.with_(observer={"resampling": "systematic"})
     z, pred, x, t, u = _script_step(scs)
     certify(z, pred, scs, x=x, t=t, u=u)
     solve_step(z, pred, scs, x=x, t=t, options={"privacy": "tight"})
-    delta_r_over_ball(z, pred, scs, x + scs.dt * u, 0.1, max_cells=64)
+    y = x + scs.dt * u
+    delta_r_over_ball(z, pred, scs, y, 0.1, max_cells=64)
+    robust = scs.with_(observer={"jitter": 0.1})
+    resampling_bound(z, pred, robust, (y, 0.1), robust.privacy.delta2, max_cells=64)
 
 
 #: The workload of each group of :data:`pcbfopt._compiled.GROUPS`.

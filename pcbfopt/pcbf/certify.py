@@ -603,7 +603,7 @@ class _WeightCloud:
         dl, dh = eig_extremes(M - M[jm])
         self.N, self.n = N, n
         self.N_belief = z.N  # the resampling's N: the observer resamples the belief's own N
-        # the compiled drop pass's form (pcbfopt._compiled.drop_ball): a_j, M_j, log w_j + c_j
+        # the compiled drop pass's form (pcbfopt._compiled.cells): a_j, M_j, log w_j + c_j
         self.A, self.M = np.ascontiguousarray(A), np.ascontiguousarray(M)
         self.lwc = np.ascontiguousarray(lw + cc)
         self.dpos, self.dneg = np.maximum(dh, 0.0), np.maximum(-dl, 0.0)

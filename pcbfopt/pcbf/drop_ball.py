@@ -128,8 +128,8 @@ def _lse_kernels(A: np.ndarray, LK: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 class _DropPass:
     """The cells' drop bound of one search, its pass chosen once (method.md §6.3): the compiled
-    kernel :func:`pcbfopt._compiled.drop_ball.cell_delta_r` for the systematic scheme when
-    ``nbk`` (``kernels("drop_ball")``) is given, else the numpy reference
+    kernel :func:`pcbfopt._compiled.cells.cell_delta_r` for the systematic scheme when
+    ``nbk`` (``kernels("cells")``) is given, else the numpy reference
     :func:`_cell_delta_r_numpy` (both schemes). What the kernel needs per term (the particles
     in the kernel's order, f/f_max, the fresh particles' part) is computed here once."""
 
@@ -173,7 +173,7 @@ def _cell_delta_r_numpy(wc: _WeightCloud, lo: np.ndarray, hi: np.ndarray, R: flo
                         sc: Scenario, spec: tuple, d2: float) -> tuple[np.ndarray, np.ndarray]:
     """Upper bounds of Δ_r(y) over the cells [lo, hi] ∩ B(0, R) (module docstring of
     :func:`delta_r_over_ball`), and whether each cell can trigger. Vectorised over cells and
-    particles: the numpy reference of :func:`pcbfopt._compiled.drop_ball.cell_delta_r`."""
+    particles: the numpy reference of :func:`pcbfopt._compiled.cells.cell_delta_r`."""
     ob = sc.observer
     Nfull, N0 = wc.N_belief, ob.N0  # the belief's N (the observer's resample uses it)
     cp = _cell_prep(wc, lo, hi, R)
@@ -396,7 +396,7 @@ def delta_r_over_ball(
         d2 = d2 - systematic_fp_slack(z.N, z.N - int(round(ob.fresh * z.N)))
     spec = _terms_of(mode, ob.resampling, kind)
     wc = _WeightCloud(z, pred, sc, c)
-    drop = _DropPass(wc, sc, spec, max(d2, 1e-300), kernels("drop_ball"))
+    drop = _DropPass(wc, sc, spec, max(d2, 1e-300), kernels("cells"))
     per = max(1, 2_000_000 // max(1, wc.N * (n + 2)))
 
     def bounds(lo_, hi_):
@@ -603,7 +603,7 @@ def paired_bound(
     consts = bounds_from_log_S({k: 0.0 for k in _CHANNELS}, n, ob.sigma_x)
     gamma = sc.privacy.gamma
     engine = "numba" if kernels("certify") is not None else "fast"
-    drop = _DropPass(wc, sc, spec, max(d2, 1e-300), kernels("drop_ball"))
+    drop = _DropPass(wc, sc, spec, max(d2, 1e-300), kernels("cells"))
     per = max(1, 2_000_000 // max(1, wc.N * (n + 2)))
 
     def evaluate(lo_, hi_):

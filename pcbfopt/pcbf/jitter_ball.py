@@ -19,9 +19,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from pcbfopt._compiled import kernels
 from pcbfopt.errors import ParameterError
 from pcbfopt.params import check_point
-from pcbfopt.pcbf.certify import _cell_prep, _children, _lse, _ratio_cap, _WeightCloud
+from pcbfopt.pcbf.certify import (
+    _FLUSH,
+    _cell_geometry,
+    _cell_prep,
+    _children,
+    _lse,
+    _ratio_cap,
+    _WeightCloud,
+)
 from pcbfopt.pcbf.common import _check_real, _check_zp, bound_kind
 from pcbfopt.pcbf.jitter_point import (
     JitterKernels,
@@ -36,6 +45,8 @@ from pcbfopt.pcbf.jitter_point import (
 from pcbfopt.pcbf.resampling import systematic_fp_slack
 
 if TYPE_CHECKING:
+    from types import ModuleType
+
     from pcbfopt.observer.belief import Belief
     from pcbfopt.observer.filter import Prediction
     from pcbfopt.scenario import Scenario
@@ -45,18 +56,10 @@ __all__ = ["resampling_bound"]
 _WREL = 1e-9  # relative widening of the cells' weight brackets (as tight's)
 
 
-def _cell_parts(wc, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario):
-    """Trigger decision and count boxes on cells (the weight brackets of certify's _WeightCloud).
-
-    Σ(w^lo)² ≤ Σ w♯(y)² ≤ Σ(w^hi)² on the cell, so N_eff(y) ∈ [⌊(1+1e-9)/Σ(w^hi)²⌋,
-    ⌊(1+1e-9)/Σ(w^lo)²⌋] (rigorous, with the brackets widened by 1e-9 relative for rounding).
-    Systematic: c_j ∈ [⌈M w^lo_j − τ⌉ − 1, ⌊M w^hi_j + τ⌋ + 1] ∩ [0, M], Σ c = M. Paper scheme:
-    c_j ≤ ⌊(1+1e-12)(1+1e-9) N w^hi_j / w_eff^lo⌋ (w_eff^lo = the sum of the k_lo largest w^lo)
-    and 0 for a particle never among the top k_max; floors 0; N_f ≤ N − C_lo,
-    C_lo = N − ⌊(1+1e-9)/Σ(w^lo)²⌋ (truncated at N − round(fresh N)).
-    """
-    ob = sc.observer
-    N, N0 = wc.N_belief, ob.N0
+def _cell_weights_numpy(wc, lo: np.ndarray, hi: np.ndarray, R: float):
+    """The cells' weight brackets w^hi ≥ w♯(y) ≥ w^lo (K, N) on [lo, hi] ∩ B(0, R) and N_eff's
+    bracket (K,), (K,) (:func:`_cell_parts`' docstring): the numpy reference of
+    :func:`pcbfopt._compiled.cells.cell_weights`."""
     cp = _cell_prep(wc, lo, hi, R)
     L0, dp, dm = cp["L0"], cp["dp"], cp["dm"]
     up, dn = L0 + dp, L0 - dm
@@ -68,11 +71,38 @@ def _cell_parts(wc, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario):
     sw2_lo = (wlo * wlo).sum(axis=1)
     neff_lo = np.floor((1.0 + 1e-9) / sw2_hi)
     neff_hi = np.floor((1.0 + 1e-9) / np.maximum(sw2_lo, 1e-300))
+    return whi, wlo, neff_lo, neff_hi
+
+
+def _cell_weights(wc, lo: np.ndarray, hi: np.ndarray, R: float, nbk: ModuleType | None):
+    """:func:`_cell_weights_numpy` by the compiled pass when ``nbk`` is given."""
+    if nbk is None:
+        return _cell_weights_numpy(wc, lo, hi, R)
+    g = _cell_geometry(lo, hi, R)
+    return nbk.cell_weights(g["y0"], g["vl"], g["vh"], g["r2"], wc.A, wc.M, wc.lwc, wc.dneg,
+                            wc.dpos, _FLUSH, math.log1p(_WREL))
+
+
+def _cell_parts(wc, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario,
+                nbk: ModuleType | None = None):
+    """Trigger decision and count boxes on cells (the weight brackets of certify's _WeightCloud,
+    by the compiled pass ``nbk`` or the numpy reference).
+
+    Σ(w^lo)² ≤ Σ w♯(y)² ≤ Σ(w^hi)² on the cell, so N_eff(y) ∈ [⌊(1+1e-9)/Σ(w^hi)²⌋,
+    ⌊(1+1e-9)/Σ(w^lo)²⌋] (rigorous, with the brackets widened by 1e-9 relative for rounding).
+    Systematic: c_j ∈ [⌈M w^lo_j − τ⌉ − 1, ⌊M w^hi_j + τ⌋ + 1] ∩ [0, M], Σ c = M. Paper scheme:
+    c_j ≤ ⌊(1+1e-12)(1+1e-9) N w^hi_j / w_eff^lo⌋ (w_eff^lo = the sum of the k_lo largest w^lo)
+    and 0 for a particle never among the top k_max; floors 0; N_f ≤ N − C_lo,
+    C_lo = N − ⌊(1+1e-9)/Σ(w^lo)²⌋ (truncated at N − round(fresh N)).
+    """
+    ob = sc.observer
+    N, N0 = wc.N_belief, ob.N0
+    whi, wlo, neff_lo, neff_hi = _cell_weights(wc, lo, hi, R, nbk)
     can = neff_lo <= N0  # some y of the cell may trigger
     must = neff_hi <= N0  # every y of it does
     F = _fresh_count(sc, N)
     Mk = N - F
-    K = L0.shape[0]
+    K = lo.shape[0]
     if ob.resampling == "systematic":
         tau = 1e-9 * max(Mk, 1)
         caps = np.minimum(np.floor(Mk * whi + tau) + 1.0, float(Mk))
@@ -142,9 +172,11 @@ def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
     lo = np.full((1, n), -R)
     hi = np.full((1, n), R)
 
+    nbk = kernels("cells")  # the compiled passes of this search, chosen once
+
     def evaluate(lo_, hi_):
-        parts, can_, must_ = _cell_parts(wc, lo_, hi_, R, sc)
-        v_, b_, info_ = _bound_from_counts(parts, jk, N, sc, kind, d)
+        parts, can_, must_ = _cell_parts(wc, lo_, hi_, R, sc, nbk)
+        v_, b_, info_ = _bound_from_counts(parts, jk, N, sc, kind, d, nbk)
         return np.where(can_, v_, math.inf), can_, must_, b_, info_
 
     v, can, must, best, info = evaluate(lo, hi)

@@ -68,6 +68,8 @@ from pcbfopt.pcbf.resampling import (
 )
 
 if TYPE_CHECKING:
+    from types import ModuleType
+
     from pcbfopt.observer.belief import Belief
     from pcbfopt.scenario import Scenario
 
@@ -241,12 +243,14 @@ def bennett_t(V: np.ndarray | float, ell: float) -> np.ndarray | float:
     Never above :func:`bernstein_t` (h(u) ≥ u²/(2(1 + u/3)), which is how Bernstein's form is
     derived from Bennett's), and far below it when V is small (the copies far from θ*): there
     Bernstein's range term ℓ/3 caps b(z') at about C − log(2ℓ/(3N)). Bisection on
-    [0, bernstein_t], 80 halvings; the upper end is returned (V h(t/V) ≥ ℓ holds there).
+    [0, bernstein_t], 48 halvings (to 2⁻⁴⁸ of Bernstein's t, which is at most ~500 t for
+    V ≥ 1e-300: ≤ 2e-12 of t); the upper end is returned (V h(t/V) ≥ ℓ holds there, however
+    many halvings).
     """
     Va = np.maximum(np.asarray(V, dtype=np.float64), 1e-300)
     hi = np.asarray(bernstein_t(Va, ell), dtype=np.float64)
     lo = np.zeros_like(hi)
-    for _ in range(80):
+    for _ in range(48):
         mid = 0.5 * (lo + hi)
         ok = Va * _bennett_h(mid / Va) >= ell
         hi = np.where(ok, mid, hi)
@@ -281,11 +285,18 @@ def _fresh_tail(F: int, E1: float, E2: float, ell: float) -> float:
 
 # ============================================================================ 3. counts
 def greedy_max(floors: np.ndarray, extra: np.ndarray, units: np.ndarray,
-               v: np.ndarray) -> np.ndarray:
+               v: np.ndarray, nbk: ModuleType | None = None) -> np.ndarray:
     """max Σ_i c_i v_i over integer c with floors ≤ c ≤ floors + extra and Σ (c − floors) ≤
     units, v ≥ 0: the floors' part plus the ``units`` largest extra units (exchange argument).
-    floors, extra (K, N); units (K,); v (N,). Returns (K,)."""
+    floors, extra (K, N); units (K,); v (N,). Returns (K,). ``nbk``: the compiled pass
+    (``kernels("cells")``, :func:`pcbfopt._compiled.cells.greedy_max`, which stops a row when
+    its units are spent), chosen by the caller; None: this numpy reference."""
     order = np.argsort(-v, kind="stable")
+    if nbk is not None:
+        return nbk.greedy_max(np.ascontiguousarray(floors, dtype=np.float64),
+                              np.ascontiguousarray(extra, dtype=np.float64),
+                              np.ascontiguousarray(units, dtype=np.float64),
+                              np.ascontiguousarray(v, dtype=np.float64), order)
     vs = v[order]
     Cx = np.minimum(np.cumsum(extra[:, order], axis=1), units[:, None])
     inc = np.diff(Cx, axis=1, prepend=0.0)
@@ -345,17 +356,18 @@ class _Parts:
 
 
 def _bound_from_counts(parts: _Parts, jk: JitterKernels, N: int, sc: Scenario, kind: str,
-                       delta: float):
-    """(value (K,), details of the argmin cell's active term) from count boxes."""
+                       delta: float, nbk: ModuleType | None = None):
+    """(value (K,), details of the argmin cell's active term) from count boxes; ``nbk`` the
+    compiled greedy pass (:func:`greedy_max`) or None."""
     terms, comb, nterms = _terms(kind)
     ell = math.log(nterms / delta)
     Cs = bounds_from_log_S({k: 0.0 for k in _CH}, sc.n, sc.observer.sigma_x)
     vals, info = [], []
     for nu in terms:
         row = _CH[nu]
-        mean_c = greedy_max(parts.floors, parts.extra, parts.units, jk.f1[row])
-        var_c = greedy_max(parts.floors, parts.extra, parts.units, jk.f2[row])
-        gauss_c = greedy_max(parts.floors, parts.extra, parts.units, jk.g1[row])
+        mean_c = greedy_max(parts.floors, parts.extra, parts.units, jk.f1[row], nbk)
+        var_c = greedy_max(parts.floors, parts.extra, parts.units, jk.f2[row], nbk)
+        gauss_c = greedy_max(parts.floors, parts.extra, parts.units, jk.g1[row], nbk)
         fresh = parts.nf_hi * E_pi_gamma(nu, sc)
         V = var_c + parts.nf_hi * E_pi_square(nu, sc)
         tt = deviation_t(V, ell)

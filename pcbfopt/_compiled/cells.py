@@ -1,0 +1,260 @@
+"""Passes over the cells of a ball of observations (numba; imported only with it): the cells'
+weight brackets, Lemma 2's drop over cells (systematic scheme), the greedy count maximum.
+
+References, compared with these in the tests: :func:`pcbfopt.pcbf.jitter_ball._cell_weights_numpy`
+(:func:`cell_weights`), :func:`pcbfopt.pcbf.drop_ball._cell_delta_r_numpy` (both schemes;
+:func:`cell_delta_r`) and :func:`pcbfopt.pcbf.jitter_point._greedy_max_numpy`
+(:func:`greedy_max`). Per cell k (threaded over cells): ℓ_j(y₀), g_j(y₀) = M_j(a_j − y₀), ḡ and
+the brackets v ± δ of log w_j + ℓ_j(y) on the cell (as :func:`pcbfopt._compiled.certify.cell_sums`,
+:func:`_brackets`); the weight brackets w♯_j ∈ [e^{lw_lo}, e^{lw_hi}] and N_eff's bracket; for
+the drop, where the resampling can trigger, the count caps and floors of the systematic scheme
+and per term ν the greedy fill of the spare units in the order of the kernel (largest f first),
+which is the references' ``min(cumsum(caps), R)`` written as a loop that stops when the units
+are spent. Sums differ from the references' order by rounding only (tested to 1e-9).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+#: fastmath flags: reassociation and contraction only (NaN/inf semantics kept).
+_FM = {"reassoc", "contract", "arcp", "nsz"}
+
+
+@numba.njit(cache=True, inline="always")
+def _lse_with(e, m, kexp, mk, N):  # pragma: no cover
+    """log Σ_j e^{T_j + LK_j} from e_j = e^{T_j − m} and kexp_j = e^{LK_j − mk}; the exact
+    two-pass sum when the product underflows (below 1e-250, as the reference)."""
+    s = 0.0
+    for j in range(N):
+        s += e[j] * kexp[j]
+    if s > 1e-250:
+        return m + mk + math.log(s)
+    return -np.inf  # the caller takes the exact sum
+
+
+@numba.njit(cache=True)
+def _lse_exact(T, LKrow, N):  # pragma: no cover
+    mx = -np.inf
+    for j in range(N):
+        mx = max(mx, T[j] + LKrow[j])
+    if mx == -np.inf:
+        return -np.inf
+    s = 0.0
+    for j in range(N):
+        s += math.exp(T[j] + LKrow[j] - mx)
+    return mx + math.log(s)
+
+
+@numba.njit(cache=True, fastmath=_FM, inline="always")
+def _brackets(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, tp, tm, ep, em):  # pragma: no cover
+    """Cell k: tp = v + δ⁺ and tm = v − δ⁻ (v_j = log w_j + ℓ_j(y₀), the brackets of
+    log w_j + ℓ_j(y) on the cell), ep = e^{tp − mp}, em = e^{tm − mm}; returns (mp, mm,
+    LSE tp, LSE tm)."""
+    n = y0.shape[1]
+    N = A.shape[0]
+    L = np.empty(N)
+    G = np.empty((n, N))
+    m0 = -np.inf
+    for j in range(N):
+        q = 0.0
+        for i in range(n):
+            s = 0.0
+            for l in range(n):
+                s += M[j, i, l] * (y0[k, l] - A[j, l])
+            G[i, j] = -s
+            q += (y0[k, i] - A[j, i]) * s
+        L[j] = lwc[j] - 0.5 * q
+        m0 = max(m0, L[j])
+    S0 = 0.0
+    gs = np.zeros(n)
+    for j in range(N):
+        e0 = math.exp(max(L[j] - m0, flush))
+        S0 += e0
+        for i in range(n):
+            gs[i] += e0 * G[i, j]
+    for i in range(n):
+        gs[i] /= S0
+    r2k = r2[k]
+    mp = -np.inf
+    mm = -np.inf
+    for j in range(N):
+        lu = 0.0
+        ld = 0.0
+        for i in range(n):
+            u = G[i, j] - gs[i]
+            a = u * vh[k, i]
+            b = u * vl[k, i]
+            lu += max(a, b)
+            ld -= min(a, b)
+        tp[j] = L[j] + lu + 0.5 * dneg[j] * r2k
+        tm[j] = L[j] - (ld + 0.5 * dpos[j] * r2k)
+        mp = max(mp, tp[j])
+        mm = max(mm, tm[j])
+    sp = 0.0
+    sm = 0.0
+    for j in range(N):
+        ep[j] = math.exp(tp[j] - mp)
+        em[j] = math.exp(tm[j] - mm)
+        sp += ep[j]
+        sm += em[j]
+    return mp, mm, mp + math.log(sp), mm + math.log(sm)
+
+
+@numba.njit(cache=True, fastmath=_FM, inline="always")
+def _weights(tp, ep, em, mp, mm, lse_up, lse_dn, lwrel, wh, wl):  # pragma: no cover
+    """The weight brackets wh_j = min(e^{tp_j − LSE tm} (1 + 1e-9), 1) ≥ w♯_j(y) ≥
+    wl_j = e^{tm_j − LSE tp}/(1 + 1e-9) on the cell, and N_eff's bracket (⌊(1 + 1e-9)/Σ wh²⌋,
+    ⌊(1 + 1e-9)/Σ wl²⌋). e^{t − m} times one factor a cell: two exponentials a pair, not four
+    (the factor of wl is ≤ 1; that of wh is taken per pair where it would overflow)."""
+    N = tp.shape[0]
+    s2h = 0.0
+    s2l = 0.0
+    fh = mp - lse_dn + lwrel
+    gh = math.exp(fh) if fh < 700.0 else 0.0
+    gl = math.exp(mm - lse_up - lwrel)
+    for j in range(N):
+        if gh > 0.0:
+            w = min(ep[j] * gh, 1.0)
+        else:
+            w = math.exp(min(tp[j] - lse_dn + lwrel, 0.0))
+        wh[j] = w
+        s2h += w * w
+        w = em[j] * gl
+        wl[j] = w
+        s2l += w * w
+    return np.floor((1.0 + 1e-9) / s2h), np.floor((1.0 + 1e-9) / max(s2l, 1e-300))
+
+
+@numba.njit(parallel=True, cache=True, fastmath=_FM)
+def cell_weights(y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel):  # pragma: no cover
+    """The cells' weight brackets: wh, wl (K, N) and N_eff's bracket neff_lo, neff_hi (K,)."""
+    K = y0.shape[0]
+    N = A.shape[0]
+    wh = np.empty((K, N))
+    wl = np.empty((K, N))
+    nlo = np.empty(K)
+    nhi = np.empty(K)
+    for k in numba.prange(K):
+        tp = np.empty(N)
+        tm = np.empty(N)
+        ep = np.empty(N)
+        em = np.empty(N)
+        mp, mm, lse_up, lse_dn = _brackets(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush,
+                                           tp, tm, ep, em)
+        nlo[k], nhi[k] = _weights(tp, ep, em, mp, mm, lse_up, lse_dn, lwrel, wh[k], wl[k])
+    return wh, wl, nlo, nhi
+
+
+@numba.njit(parallel=True, cache=True)
+def greedy_max(floors, extra, units, v, order):  # pragma: no cover
+    """max Σ_i c_i v_i over floors ≤ c ≤ floors + extra, Σ (c − floors) ≤ units (v ≥ 0,
+    ``order`` the indices of v descending): per row the floors' part and the greedy fill."""
+    K, N = floors.shape
+    out = np.empty(K)
+    for k in numba.prange(K):
+        s = 0.0
+        for j in range(N):
+            s += floors[k, j] * v[j]
+        rem = units[k]
+        for p in range(N):
+            if rem <= 0.0:
+                break
+            j = order[p]
+            take = min(extra[k, j], rem)
+            s += take * v[j]
+            rem -= take
+        out[k] = s
+    return out
+
+
+@numba.njit(parallel=True, cache=True, fastmath=_FM)
+def cell_delta_r(y0, vl, vh, r2, A, M, lwc, dneg, dpos, LK, kexp, mk, flush, chans, C, order,
+                 ft, ekf, fmax, lrest, comb_max, Nfull, N0, Mk, tau, lwrel):  # pragma: no cover
+    """Upper bounds of Δ_r(y) over cells (K,) and whether each can trigger (K,) bool.
+
+    y0, vl, vh, r2 : the cells' geometry (:func:`pcbfopt.pcbf.certify._cell_geometry`);
+    A, M, lwc, dneg, dpos : the weight cloud; LK (4, N) the log-kernels, kexp = e^{LK − mk};
+    chans (T,) the terms' kernel rows; C (T,) their constants C_ν; order (T, N) the particles
+    by descending kernel, ft (T, N) = f/f_max in that order, ekf (T, N) = f/f_max unsorted,
+    fmax (T,); lrest (T,) the log of the fresh particles' part (−inf: none); comb_max: the
+    terms combine by max (else by sum); Nfull, N0, Mk = N − F, tau = 1e-9 max(Mk, 1),
+    lwrel = log1p(1e-9).
+    """
+    K, n = y0.shape
+    N = A.shape[0]
+    nt = chans.shape[0]
+    val = np.zeros(K)
+    can = np.zeros(K, dtype=np.bool_)
+    for k in numba.prange(K):
+        tp = np.empty(N)
+        tm = np.empty(N)
+        ep = np.empty(N)
+        em = np.empty(N)
+        mp, mm, lse_up, lse_dn = _brackets(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush,
+                                           tp, tm, ep, em)
+        # log-sum-exps of the brackets with each kernel row
+        lk_up = np.empty(nt)
+        lk_dn = np.empty(nt)
+        for c in range(nt):
+            ch = chans[c]
+            v = _lse_with(ep, mp, kexp[ch], mk[ch], N)
+            lk_up[c] = v if v > -np.inf else _lse_exact(tp, LK[ch], N)
+            v = _lse_with(em, mm, kexp[ch], mk[ch], N)
+            lk_dn[c] = v if v > -np.inf else _lse_exact(tm, LK[ch], N)
+        # the weight brackets and N_eff's (the observer's ⌊(1 + 1e-9)/Σw²⌋)
+        wh = np.empty(N)
+        wl = np.empty(N)
+        neff_lo, neff_hi = _weights(tp, ep, em, mp, mm, lse_up, lse_dn, lwrel, wh, wl)
+        if not neff_lo <= N0:
+            continue
+        can[k] = True
+        must = neff_hi <= N0
+        # the systematic scheme's counts: c_j ≤ caps_j, c_j ≥ floors_j; R spare units
+        caps = np.empty(N)
+        floors = np.empty(N)
+        fsum = 0.0
+        for j in range(N):
+            cj = min(np.floor(Mk * wh[j] + tau) + 1.0, Mk)
+            fj = min(max(np.ceil(Mk * wl[j] - tau) - 1.0, 0.0), cj)
+            floors[j] = fj
+            caps[j] = cj - fj
+            fsum += fj
+        Ru = max(Mk - fsum, 0.0)
+        # the active terms (max): a term whose largest value is below another's least is not
+        best_lo = -np.inf
+        if comb_max and nt > 1:
+            for c in range(nt):
+                best_lo = max(best_lo, C[c] - (lk_up[c] - lse_dn))
+        V = -np.inf if comb_max else 0.0
+        for c in range(nt):
+            lS_lo = lk_dn[c] - lse_up
+            if comb_max and nt > 1 and C[c] - lS_lo < best_lo - 1e-9:
+                continue
+            base = 0.0
+            for j in range(N):
+                base += floors[j] * ekf[c, j]
+            rem = Ru
+            Acum = base
+            for p in range(N):
+                if rem <= 0.0:
+                    break
+                take = min(caps[order[c, p]], rem)
+                Acum += take * ft[c, p]
+                rem -= take
+            lAe = math.log(Acum) + fmax[c] if Acum > 0.0 else -np.inf
+            if lrest[c] > -np.inf:
+                hi_ = max(lAe, lrest[c])
+                lT = hi_ + math.log(math.exp(lAe - hi_) + math.exp(lrest[c] - hi_))
+            else:
+                lT = lAe
+            vc = lT - math.log(Nfull) - lS_lo
+            if comb_max:
+                V = max(V, vc)
+            else:
+                V += vc
+        val[k] = V if must else max(V, 0.0)
+    return val, can
