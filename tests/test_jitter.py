@@ -21,6 +21,8 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.stats import beta as beta_dist
 from scipy.stats import ncx2
 
@@ -30,6 +32,7 @@ from pcbfopt.leakage.bounds import log_kernel_matrix
 from pcbfopt.observer import filter as F
 from pcbfopt.pcbf import jitter as J
 from pcbfopt.pcbf import jitter_point
+from pcbfopt.pcbf.common import _CH as _CH_ROWS
 
 
 def scenario(n=2, N=200, N0=None, **observer):
@@ -162,12 +165,7 @@ def test_bennett_tail_against_monte_carlo():
     assert np.mean(S >= p.sum() + t) <= 0.01
 
 
-@pytest.mark.parametrize("compiled", [False, True])
-def test_greedy_max_against_brute_force(compiled):
-    """The numpy reference and the compiled pass, each against every count vector."""
-    nbk = kernels("cells") if compiled else None
-    if compiled and nbk is None:
-        pytest.skip("numba is missing or switched off")
+def test_greedy_max_against_brute_force():
     rng = np.random.default_rng(15)
     for _ in range(40):
         N = 4
@@ -178,8 +176,42 @@ def test_greedy_max_against_brute_force(compiled):
         best = max(sum((floors[i] + e[i]) * v[i] for i in range(N))
                    for e in itertools.product(*[range(int(k) + 1) for k in extra])
                    if sum(e) <= units)
-        got = J.greedy_max(floors[None], extra[None], np.array([units]), v, nbk)[0]
+        got = J.greedy_max(floors[None], extra[None], np.array([units]), v)[0]
         assert got == pytest.approx(best, rel=1e-12)
+
+
+@pytest.mark.skipif(kernels("cells") is None, reason="numba is missing or switched off")
+@settings(max_examples=30, derandomize=True, deadline=None)
+@given(seed=st.integers(0, 10**6), K=st.integers(1, 6), N=st.integers(1, 9),
+       kind=st.sampled_from(["sound", "joint", "paper"]), spare=st.integers(0, 12))
+def test_compiled_count_parts_agree_with_numpy(seed, K, N, kind, spare):
+    """The jittered bound's parts from count boxes: the compiled pass (greedy fill, Bennett's
+    bisection, Markov's cap) against its numpy reference on random boxes and kernels, and its
+    greedy means against the best count vector by brute force."""
+    from pcbfopt.pcbf.jitter_point import _bound_from_counts, _Parts
+
+    rng = np.random.default_rng(seed)
+    sc = scenario(2, N=N, N0=max(1, N // 2), fresh=0.1)
+    floors = rng.integers(0, 3, (K, N)).astype(float)
+    extra = rng.integers(0, 3, (K, N)).astype(float)
+    units = np.minimum(rng.integers(0, spare + 1, K), extra.sum(axis=1)).astype(float)
+    parts = _Parts(floors, extra, units, rng.integers(0, 3, K).astype(float))
+    f = rng.random((4, N)) ** 3
+    jk = J.JitterKernels(f, f * f * rng.random((4, N)), f * rng.random((4, N)))
+    a = _bound_from_counts(parts, jk, N, sc, kind, 0.01)
+    b = _bound_from_counts(parts, jk, N, sc, kind, 0.01, kernels("cells"))
+    np.testing.assert_allclose(b[0], a[0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(b[1], a[1])
+    for ia, ib in zip(a[2], b[2], strict=True):
+        assert ia[0] == ib[0]
+        for u, v in zip(ia[1:], ib[1:], strict=True):
+            np.testing.assert_allclose(v, u, rtol=1e-12, atol=1e-12)
+    k, row = 0, _CH_ROWS[a[2][0][0]]
+    best = max(sum((floors[k, i] + e[i]) * jk.f1[row, i] for i in range(N))
+               for e in itertools.product(*[range(int(x) + 1) for x in extra[k]])
+               if sum(e) <= units[k]) if N <= 5 else None
+    if best is not None:
+        assert b[2][0][1][k] == pytest.approx(best, rel=1e-12)
 
 
 @pytest.mark.skipif(kernels("cells") is None, reason="numba is missing or switched off")

@@ -1,16 +1,19 @@
 """Passes over the cells of a ball of observations (numba; imported only with it): the cells'
-weight brackets, Lemma 2's drop over cells (systematic scheme), the greedy count maximum.
+weight brackets, Lemma 2's drop over cells (systematic scheme), the jittered bound's parts from
+count boxes.
 
 References, compared with these in the tests: :func:`pcbfopt.pcbf.jitter_ball._cell_weights_numpy`
 (:func:`cell_weights`), :func:`pcbfopt.pcbf.drop_ball._cell_delta_r_numpy` (both schemes;
-:func:`cell_delta_r`) and :func:`pcbfopt.pcbf.jitter_point._greedy_max_numpy`
-(:func:`greedy_max`). Per cell k (threaded over cells): ℓ_j(y₀), g_j(y₀) = M_j(a_j − y₀), ḡ and
-the brackets v ± δ of log w_j + ℓ_j(y) on the cell (as :func:`pcbfopt._compiled.certify.cell_sums`,
-:func:`_brackets`); the weight brackets w♯_j ∈ [e^{lw_lo}, e^{lw_hi}] and N_eff's bracket; for
-the drop, where the resampling can trigger, the count caps and floors of the systematic scheme
-and per term ν the greedy fill of the spare units in the order of the kernel (largest f first),
-which is the references' ``min(cumsum(caps), R)`` written as a loop that stops when the units
-are spent. Sums differ from the references' order by rounding only (tested to 1e-9).
+:func:`cell_delta_r`) and :func:`pcbfopt.pcbf.jitter_point._term_parts_numpy`
+(:func:`counts_bound`). Per cell k (threaded over cells): ℓ_j(y₀), g_j(y₀) = M_j(a_j − y₀), ḡ
+and the brackets v ± δ of log w_j + ℓ_j(y) on the cell (as
+:func:`pcbfopt._compiled.certify.cell_sums`, :func:`_brackets`); the weight brackets
+w♯_j ∈ [e^{lw_lo}, e^{lw_hi}] and N_eff's bracket; for the drop, where the resampling can
+trigger, the count caps and floors of the systematic scheme and per term ν the greedy fill of
+the spare units in the order of the kernel (largest f first): the references'
+``min(cumsum(caps), R)`` written as a loop that stops when the units are spent (as in
+:func:`counts_bound`). Sums differ from the references' order by rounding only (tested to
+1e-9).
 """
 
 from __future__ import annotations
@@ -149,28 +152,6 @@ def cell_weights(y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel):  # pragma
     return wh, wl, nlo, nhi
 
 
-@numba.njit(parallel=True, cache=True)
-def greedy_max(floors, extra, units, v, order):  # pragma: no cover
-    """max Σ_i c_i v_i over floors ≤ c ≤ floors + extra, Σ (c − floors) ≤ units (v ≥ 0,
-    ``order`` the indices of v descending): per row the floors' part and the greedy fill."""
-    K, N = floors.shape
-    out = np.empty(K)
-    for k in numba.prange(K):
-        s = 0.0
-        for j in range(N):
-            s += floors[k, j] * v[j]
-        rem = units[k]
-        for p in range(N):
-            if rem <= 0.0:
-                break
-            j = order[p]
-            take = min(extra[k, j], rem)
-            s += take * v[j]
-            rem -= take
-        out[k] = s
-    return out
-
-
 @numba.njit(parallel=True, cache=True, fastmath=_FM)
 def cell_delta_r(y0, vl, vh, r2, A, M, lwc, dneg, dpos, LK, kexp, mk, flush, chans, C, order,
                  ft, ekf, fmax, lrest, comb_max, Nfull, N0, Mk, tau, lwrel):  # pragma: no cover
@@ -258,3 +239,71 @@ def cell_delta_r(y0, vl, vh, r2, A, M, lwc, dneg, dpos, LK, kexp, mk, flush, cha
                 V += vc
         val[k] = V if must else max(V, 0.0)
     return val, can
+
+
+@numba.njit(cache=True, inline="always")
+def _greedy_row(floors, extra, units, v, order):  # pragma: no cover
+    """One row of :func:`greedy_max`."""
+    N = floors.shape[0]
+    s = 0.0
+    for j in range(N):
+        s += floors[j] * v[j]
+    rem = units
+    for p in range(N):
+        if rem <= 0.0:
+            break
+        j = order[p]
+        take = min(extra[j], rem)
+        s += take * v[j]
+        rem -= take
+    return s
+
+
+@numba.njit(cache=True, inline="always")
+def _bennett_t(V, ell):  # pragma: no cover
+    """:func:`pcbfopt.pcbf.jitter_point.bennett_t` for one V (the same 48 halvings)."""
+    Va = max(V, 1e-300)
+    bern = ell / 3.0 + math.sqrt(ell * ell / 9.0 + 2.0 * max(Va, 0.0) * ell)
+    lo = 0.0
+    hi = bern
+    for _ in range(48):
+        mid = 0.5 * (lo + hi)
+        u = mid / Va
+        if Va * ((1.0 + u) * math.log1p(u) - u) >= ell:
+            hi = mid
+        else:
+            lo = mid
+    return min(hi * (1.0 + 1e-12), bern)
+
+
+@numba.njit(parallel=True, cache=True)
+def counts_bound(floors, extra, units, nf_hi, F1, F2, G1, orders, E1, E2, C, ell, N,
+                 markov):  # pragma: no cover
+    """Per term ν (rows of F1, F2, G1: f̃, f̃₂, the Gaussian part) and cell k, the jittered
+    bound's parts from the count boxes (the terms of
+    :func:`pcbfopt.pcbf.jitter_point._term_parts_numpy`): the worst counts' mean, second
+    moment and Gaussian part (greedy, ``orders`` (3T, N) the particles by descending f̃, f̃₂,
+    Gaussian part), the fresh part, Bennett's deviation capped by Markov's (``markov`` =
+    e^ℓ − 1) and the term's value C_ν − log Ū. Returns (value, mean, gauss, fresh, t), each
+    (T, K)."""
+    K, Np = floors.shape
+    T = F1.shape[0]
+    val = np.empty((T, K))
+    mean = np.empty((T, K))
+    gauss = np.empty((T, K))
+    fresh = np.empty((T, K))
+    dev = np.empty((T, K))
+    for k in numba.prange(K):
+        for c in range(T):
+            m_c = _greedy_row(floors[k], extra[k], units[k], F1[c], orders[3 * c])
+            v_c = _greedy_row(floors[k], extra[k], units[k], F2[c], orders[3 * c + 1])
+            g_c = _greedy_row(floors[k], extra[k], units[k], G1[c], orders[3 * c + 2])
+            fr = nf_hi[k] * E1[c]
+            tt = min(_bennett_t(v_c + nf_hi[k] * E2[c], ell), (m_c + fr) * markov)
+            U = min((m_c + fr + tt) / N, 1.0)
+            val[c, k] = C[c] - math.log(U)
+            mean[c, k] = m_c
+            gauss[c, k] = g_c
+            fresh[c, k] = fr
+            dev[c, k] = tt
+    return val, mean, gauss, fresh, dev

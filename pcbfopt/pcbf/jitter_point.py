@@ -48,7 +48,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -153,6 +153,13 @@ class JitterKernels:
     f1: np.ndarray
     f2: np.ndarray
     g1: np.ndarray
+
+    @cached_property
+    def orders(self) -> np.ndarray:
+        """(3, 4, N): the particles by descending f̃, f̃₂ and Gaussian part, per kernel row (what
+        the greedy count maximum visits; computed once per bound)."""
+        return np.stack([np.argsort(-a, axis=1, kind="stable") for a in (self.f1, self.f2,
+                                                                         self.g1)])
 
 
 def kernel_bounds(x: np.ndarray, r: np.ndarray, t: np.ndarray, sc: Scenario,
@@ -285,18 +292,13 @@ def _fresh_tail(F: int, E1: float, E2: float, ell: float) -> float:
 
 # ============================================================================ 3. counts
 def greedy_max(floors: np.ndarray, extra: np.ndarray, units: np.ndarray,
-               v: np.ndarray, nbk: ModuleType | None = None) -> np.ndarray:
+               v: np.ndarray) -> np.ndarray:
     """max Σ_i c_i v_i over integer c with floors ≤ c ≤ floors + extra and Σ (c − floors) ≤
     units, v ≥ 0: the floors' part plus the ``units`` largest extra units (exchange argument).
-    floors, extra (K, N); units (K,); v (N,). Returns (K,). ``nbk``: the compiled pass
-    (``kernels("cells")``, :func:`pcbfopt._compiled.cells.greedy_max`, which stops a row when
-    its units are spent), chosen by the caller; None: this numpy reference."""
+    floors, extra (K, N); units (K,); v (N,). Returns (K,). (The compiled pass of the jittered
+    bound, :func:`pcbfopt._compiled.cells.counts_bound`, fills row by row and stops when the
+    units are spent.)"""
     order = np.argsort(-v, kind="stable")
-    if nbk is not None:
-        return nbk.greedy_max(np.ascontiguousarray(floors, dtype=np.float64),
-                              np.ascontiguousarray(extra, dtype=np.float64),
-                              np.ascontiguousarray(units, dtype=np.float64),
-                              np.ascontiguousarray(v, dtype=np.float64), order)
     vs = v[order]
     Cx = np.minimum(np.cumsum(extra[:, order], axis=1), units[:, None])
     inc = np.diff(Cx, axis=1, prepend=0.0)
@@ -355,29 +357,51 @@ class _Parts:
         self.floors, self.extra, self.units, self.nf_hi = floors, extra, units, nf_hi
 
 
-def _bound_from_counts(parts: _Parts, jk: JitterKernels, N: int, sc: Scenario, kind: str,
-                       delta: float, nbk: ModuleType | None = None):
-    """(value (K,), details of the argmin cell's active term) from count boxes; ``nbk`` the
-    compiled greedy pass (:func:`greedy_max`) or None."""
-    terms, comb, nterms = _terms(kind)
-    ell = math.log(nterms / delta)
-    Cs = bounds_from_log_S({k: 0.0 for k in _CH}, sc.n, sc.observer.sigma_x)
-    vals, info = [], []
-    for nu in terms:
+def _term_parts_numpy(parts: _Parts, jk: JitterKernels, sc: Scenario, terms: tuple[str, ...],
+                      ell: float, N: int, C: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per term ν and cell: (C_ν − log Ū, the worst counts' mean, their Gaussian part, the fresh
+    part, the deviation), each (T, K) — the numpy reference of
+    :func:`pcbfopt._compiled.cells.counts_bound`."""
+    out: list[list[np.ndarray]] = [[], [], [], [], []]
+    for i, nu in enumerate(terms):
         row = _CH[nu]
-        mean_c = greedy_max(parts.floors, parts.extra, parts.units, jk.f1[row], nbk)
-        var_c = greedy_max(parts.floors, parts.extra, parts.units, jk.f2[row], nbk)
-        gauss_c = greedy_max(parts.floors, parts.extra, parts.units, jk.g1[row], nbk)
+        mean_c = greedy_max(parts.floors, parts.extra, parts.units, jk.f1[row])
+        var_c = greedy_max(parts.floors, parts.extra, parts.units, jk.f2[row])
+        gauss_c = greedy_max(parts.floors, parts.extra, parts.units, jk.g1[row])
         fresh = parts.nf_hi * E_pi_gamma(nu, sc)
         V = var_c + parts.nf_hi * E_pi_square(nu, sc)
         tt = deviation_t(V, ell)
         # Markov, P[N S ≥ M e^ℓ] ≤ e^{−ℓ}, is the tighter where the mean is far below one count
         tt = np.minimum(tt, (mean_c + fresh) * math.expm1(ell))
         U = np.minimum((mean_c + fresh + tt) / N, 1.0)
-        C = Cs["paper"] if comb == "sum" else Cs[nu]
-        vals.append((C if comb != "sum" else 0.0) - np.log(U))
-        info.append((nu, mean_c, np.maximum(mean_c - gauss_c, 0.0), fresh, tt))
-    V = np.stack(vals)
+        for lst, v in zip(out, (C[i] - np.log(U), mean_c, gauss_c, fresh, tt), strict=True):
+            lst.append(np.asarray(v, dtype=np.float64))
+    return tuple(np.stack(lst) for lst in out)
+
+
+def _bound_from_counts(parts: _Parts, jk: JitterKernels, N: int, sc: Scenario, kind: str,
+                       delta: float, nbk: ModuleType | None = None):
+    """(value (K,), details of the argmin cell's active term) from count boxes; the terms'
+    parts by the compiled pass ``nbk`` (``kernels("cells")``) or :func:`_term_parts_numpy`."""
+    terms, comb, nterms = _terms(kind)
+    ell = math.log(nterms / delta)
+    Cs = bounds_from_log_S({k: 0.0 for k in _CH}, sc.n, sc.observer.sigma_x)
+    C = np.array([0.0 if comb == "sum" else float(Cs[nu]) for nu in terms])
+    if nbk is None:
+        V, mean, gauss, fresh, tt = _term_parts_numpy(parts, jk, sc, terms, ell, N, C)
+    else:
+        rows = [_CH[nu] for nu in terms]
+        f = np.ascontiguousarray
+        V, mean, gauss, fresh, tt = nbk.counts_bound(
+            f(parts.floors, dtype=np.float64), f(parts.extra, dtype=np.float64),
+            f(parts.units, dtype=np.float64), f(parts.nf_hi, dtype=np.float64),
+            f(jk.f1[rows]), f(jk.f2[rows]), f(jk.g1[rows]), jk.orders[:, rows].transpose(1, 0, 2)
+            .reshape(3 * len(rows), -1).copy(),
+            np.array([E_pi_gamma(nu, sc) for nu in terms]),
+            np.array([E_pi_square(nu, sc) for nu in terms]), C, ell, float(N),
+            math.expm1(ell))  # fmt: skip
+    info = [(nu, mean[i], np.maximum(mean[i] - gauss[i], 0.0), fresh[i], tt[i])
+            for i, nu in enumerate(terms)]
     if comb == "sum":
         val = Cs["paper"] + V.sum(axis=0)
         best = np.zeros(val.shape[0], dtype=np.int64)
