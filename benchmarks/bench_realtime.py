@@ -265,10 +265,40 @@ def targets(groups: dict[tuple, list[dict]]) -> list[str]:
             out.append(f"- N = {N:,}, n = {n}, {mode} against the {obs} observer (p90 ≤ 1 Δt): "
                        f"{'met' if p90 <= 1.0 else 'not met'}; p90 {p90:.2f} Δt, "
                        f"{cuts(mode, obs, N, n)} of {b.size} steps cut by the budget.")
+    out += sampled_floor()
     out += ["- `certify` at N = 10⁴: `certify_report.md`; `pcbfopt mc --check tight` over "
             "2000 episodes, each step within the budget: `mc_tight_2d/`, `mc_tight_3d/` "
             "(`python benchmarks/run_all.py mc_tight`)."]
     return out
+
+
+def sampled_floor() -> list[str]:
+    """What the sampled step cannot go below on this machine: where every draw resamples, each
+    of the K row draws and the first look's M₁ check draws takes the observer's jitter normals
+    (N (n + 2)) and its fresh particles' numbers (F n normals, 3 F uniforms) from its own
+    generator; at the rate numpy fills normals here, split over the two cores the draws use."""
+    sc = scenario(2, 1000, "robust")
+    from pcbfopt.pcbf.theorem2 import delta_f
+    from pcbfopt.program.sampled import first_look
+
+    pv = sc.privacy
+    m1, _ = first_look(pv.verify_draws, 1.0 - (1.0 - pv.confidence) / pv.rounds,
+                       delta_f(pv.delta1, pv.delta2))
+    g = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    g.standard_normal(2_000_000)
+    ns = (time.perf_counter() - t0) / 2e6 * 1e9
+    lines = []
+    for N, n in ((1000, 2), (10_000, 2), (1000, 3)):
+        F = round(sc.observer.fresh * N)
+        per = (N - F) * (n + 2) + F * (n + 3)
+        floor = (pv.samples + m1) * per * ns * 1e-9 / 2.0
+        lines.append(f"- The sampled step's floor at N = {N:,}, n = {n}: (K + M₁) = "
+                     f"{pv.samples} + {m1} draws × {per:,} random numbers each = "
+                     f"{(pv.samples + m1) * per / 1e6:.1f} M numbers at {ns:.1f} ns each "
+                     f"(numpy, measured here) on two cores: {floor / sc.dt:.2f} Δt before any "
+                     "arithmetic, where every draw resamples.")
+    return lines
 
 
 def read_rows() -> list[dict]:
