@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from pcbfopt.analysis.maps import feasibility_map  # noqa: E402
+from pcbfopt.analysis.maps import MapGrid, MapRun, feasibility_map  # noqa: E402
 from pcbfopt.bench.machine import describe_machine  # noqa: E402
 from pcbfopt.observer.belief import Belief  # noqa: E402
 from pcbfopt.observer.filter import predict, step  # noqa: E402
@@ -72,10 +72,10 @@ sys.path.insert(0, {here!r})
 from bench_maps import make_step, SIZE
 import numpy as np
 sc, z, pred, x, t = make_step()
-from pcbfopt.analysis.maps import feasibility_map
+from pcbfopt.analysis.maps import MapGrid, feasibility_map
 t0 = time.perf_counter()
-m = feasibility_map(z, pred, sc, x, t, betas=np.geomspace(0.1, 1e4, SIZE),
-                    rhos=np.linspace(0, 3, SIZE), privacy="certified")
+m = feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=np.geomspace(0.1, 1e4, SIZE),
+                    rhos=np.linspace(0, 3, SIZE)), privacy="certified")
 print(time.perf_counter() - t0)
 """
 
@@ -90,12 +90,13 @@ def main() -> None:
     sc, z, pred, x, t = make_step()
     betas = np.geomspace(0.1, 1e4, SIZE)
     rhos = np.linspace(0.0, 3.0, SIZE)
+    grid = MapGrid(betas=betas, rhos=rhos)
     cold = float(subprocess.run(
         [sys.executable, "-c", COLD.format(here=str(Path(__file__).resolve().parent))],
         capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1])
 
     c = certificates(z, pred, sc, x=x, t=t)
-    feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, privacy="certified")  # warm-up
+    feasibility_map(z, pred, sc, x, t, grid=grid, privacy="certified")  # warm-up
     rows = []
 
     def row(label, fn, target=False):
@@ -105,32 +106,33 @@ def main() -> None:
 
     row("certificates (N = 10⁴)", lambda: certificates(z, pred, sc, x=x, t=t))
     row("map 500×500 from (z, pred): sound, certified, free",
-        lambda: feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos,
+        lambda: feasibility_map(z, pred, sc, x, t, grid=grid,
                                 privacy="certified"), target=True)
     row("map 500×500 given certs: sound, certified, free",
-        lambda: feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, certs=c,
+        lambda: feasibility_map(z, pred, sc, x, t, grid=grid, certs=c,
                                 privacy="certified"))
     cp = certificates(z, pred, sc, x=x, t=t, mode="paper")
     row("map 500×500 given certs: paper, certified, free",
-        lambda: feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, certs=cp,
+        lambda: feasibility_map(z, pred, sc, x, t, grid=grid, certs=cp,
                                 mode="paper", privacy="certified"))
     row("map 500×500 given certs: sound, certified, interpolation",
-        lambda: feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, certs=c,
+        lambda: feasibility_map(z, pred, sc, x, t, grid=grid, certs=c,
                                 privacy="certified", family="interpolation"))
     row("map 500×500 from (z, pred): sound, linearised, free",
-        lambda: feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos,
+        lambda: feasibility_map(z, pred, sc, x, t, grid=grid,
                                 privacy="linearised"))
     with tempfile.TemporaryDirectory() as tmp:
         k = [0]
 
         def with_out():
             k[0] += 1
-            feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, certs=c,
-                            privacy="certified", out=Path(tmp) / f"run{k[0]}")
+            feasibility_map(z, pred, sc, x, t, grid=grid, certs=c,
+                            privacy="certified", run=MapRun(out=Path(tmp) / f"run{k[0]}"))
 
         row("map 500×500 given certs, out= folder (8 block files + map.npz)", with_out)
 
-    m = feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, privacy="certified")
+    m = feasibility_map(z, pred, sc, x, t, grid=grid,
+                        privacy="certified")
     target_med = next(r[1] for r in rows if r[3])
     lines = [
         "# Feasibility-map benchmark",

@@ -359,7 +359,7 @@ def test_map_without_arguments_maps_the_builtin_run(builtin_run, tmp_path, monke
     d = tmp_path / "pcbfopt-out" / "map"
     for f in ("map.npz", "map.png", "program.png"):
         assert (d / f).stat().st_size > 0
-    from pcbfopt.analysis.maps import FeasibilityMap, feasibility_map, trajectory_map
+    from pcbfopt.analysis.maps import FeasibilityMap, MapGrid, feasibility_map, trajectory_map
 
     m = FeasibilityMap.load_npz(d / "map.npz")
     assert m.meta["ran_on"]["steps"] == len(res.snapshots) and m.n_states == len(res.snapshots)
@@ -368,7 +368,7 @@ def test_map_without_arguments_maps_the_builtin_run(builtin_run, tmp_path, monke
     X = res.vector("x")
     states = [(z, po.predict(z, sc, rng), X[k], tk) for k, (tk, z) in enumerate(res.snapshots)]
     betas, rhos = np.linspace(0.5, 40, 4), np.linspace(0.05, 2, 3)
-    ref = trajectory_map(states, sc, betas=betas, rhos=rhos)
+    ref = trajectory_map(states, sc, grid=MapGrid(betas=betas, rhos=rhos))
     np.testing.assert_array_equal(m.verdict, ref.verdict)
     np.testing.assert_array_equal(m.program, ref.program)
     assert 0 < m.program.mean() < 1  # the grid spans cells with and without a program
@@ -379,7 +379,7 @@ def test_map_without_arguments_maps_the_builtin_run(builtin_run, tmp_path, monke
     m1 = FeasibilityMap.load_npz(tmp_path / "one" / "map.npz")
     tk, z = res.snapshots[50]
     pred = po.predict(z, sc, np.random.default_rng(seed))
-    ref1 = feasibility_map(z, pred, sc, X[50], tk, betas=betas, rhos=rhos)
+    ref1 = feasibility_map(z, pred, sc, X[50], tk, grid=MapGrid(betas=betas, rhos=rhos))
     np.testing.assert_array_equal(m1.verdict, ref1.verdict)
     for k in ref1.margins:
         np.testing.assert_array_equal(m1.margins[k], ref1.margins[k])

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from test_step import make_step
 
+from pcbfopt.analysis import MapGrid
 from pcbfopt.analysis.feasibility import analyse
 from pcbfopt.analysis.map_figures import caption
 from pcbfopt.analysis.maps import FeasibilityMap, feasibility_map
@@ -52,7 +53,7 @@ def test_default_budgets_of_map_and_feasibility_are_the_same():
     assert fa.alpha is None and fa.beta is None  # → the scenario's budget, as the map
     sc2, z, pred, x, t = _step()
     rep = analyse(z, pred, sc2, x, t)
-    m = feasibility_map(z, pred, sc2, x, t, alphas=ALPHAS, rhos=[rep.rho_next])
+    m = feasibility_map(z, pred, sc2, x, t, grid=MapGrid(alphas=ALPHAS, rhos=[rep.rho_next]))
     assert rep.budget_kind == m.meta["budget"] == m.row_axis == "alpha"
     assert rep.alpha == m.meta["scenario_row"] == sc2.privacy.alpha
 
@@ -66,7 +67,7 @@ def test_map_cells_equal_the_feasibility_command(tmp_path, capsys, privacy):
     z.save(bp)
     d0 = analyse(z, pred, sc, x, t, privacy=privacy)
     rhos = np.array([0.0, 0.5 * d0.rho_next, d0.rho_next, 3.0 * d0.rho_next])
-    m = feasibility_map(z, pred, sc, x, t, alphas=ALPHAS, rhos=rhos, privacy=privacy)
+    m = feasibility_map(z, pred, sc, x, t, grid=MapGrid(alphas=ALPHAS, rhos=rhos), privacy=privacy)
     for i in (0, 7, 10, 19):
         a = float(ALPHAS[i])
         # the column of the scenario's own envelope: `pcbfopt feasibility --alpha a`
@@ -88,11 +89,11 @@ def test_map_cells_equal_the_feasibility_command(tmp_path, capsys, privacy):
 def test_alpha_rows_are_checked_before_work():
     sc, z, pred, x, t = _step()
     with pytest.raises(ParameterError, match="alphas"):
-        feasibility_map(z, pred, sc, x, t, alphas=[0.5, 1.0], rhos=[0.1])
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(alphas=[0.5, 1.0], rhos=[0.1]))
     with pytest.raises(ParameterError, match="betas/alphas"):
-        feasibility_map(z, pred, sc, x, t, alphas=[0.5], betas=[1.0], rhos=[0.1])
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(alphas=[0.5], betas=[1.0], rhos=[0.1]))
     with pytest.raises(ParameterError, match="budget"):
-        feasibility_map(z, pred, sc, x, t, alphas=[0.5], rhos=[0.1], budget="beta")
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(alphas=[0.5], rhos=[0.1], budget="beta"))
     assert main(["map", "--alphas", "0", "1.2", "5", "--out", "unused"]) == 2
     assert main(["feasibility", "--alpha", "1.5"]) == 2
 
@@ -133,7 +134,8 @@ def test_caption_mixed_says_how_much_and_which_way():
 
 def test_caption_of_a_real_certified_map_is_all_infeasible():
     sc, z, pred, x, t = _step()
-    m = feasibility_map(z, pred, sc, x, t, alphas=ALPHAS, rhos=np.linspace(0.0, 1.0, 9),
+    m = feasibility_map(z, pred, sc, x, t,
+                        grid=MapGrid(alphas=ALPHAS, rhos=np.linspace(0.0, 1.0, 9)),
                         privacy="certified")
     assert m.verdict.max() == 0.0
     c = caption(m)
@@ -155,7 +157,7 @@ def _boxes_overlap(a, b) -> bool:
 def test_map_figure_axes_end_at_the_grid_and_say_no_spec(tmp_path):
     sc, z, pred, x, t = _step()
     rhos = np.linspace(0.0, 1.0, 9)
-    m = feasibility_map(z, pred, sc, x, t, alphas=ALPHAS, rhos=rhos)
+    m = feasibility_map(z, pred, sc, x, t, grid=MapGrid(alphas=ALPHAS, rhos=rhos))
     for which in ("verdict", "program"):
         fig = m.figure(which)
         ax = fig.axes[0]
@@ -174,7 +176,7 @@ def test_modes_figure_axes_labels_and_no_spec():
     sc, z, pred, x, t = _step()
     rhos = np.linspace(0.05, 1.0, 4)
     maps = modes_map(z, pred, sc, x, t, modes=["paper", "sound", "tight"],
-                     alphas=np.linspace(0.0, 0.9, 4), rhos=rhos)
+                     grid=MapGrid(alphas=np.linspace(0.0, 0.9, 4), rhos=rhos))
     fig = modes_figure(maps)
     texts = _texts(fig)
     assert not any("SPEC" in s or "§" in s for s in texts)
@@ -204,7 +206,7 @@ def test_alpha_rows_equal_analyse_in_every_cell(privacy):
     d0 = analyse(z, pred, sc, x, t, privacy=privacy)
     alphas = np.array([0.0, 0.3, 0.6, 0.9])
     rhos = np.array([0.0, 0.5, 1.0, 2.0]) * max(d0.rho_next, 0.05)
-    m = feasibility_map(z, pred, sc, x, t, alphas=alphas, rhos=rhos, privacy=privacy)
+    m = feasibility_map(z, pred, sc, x, t, grid=MapGrid(alphas=alphas, rhos=rhos), privacy=privacy)
     for i, a in enumerate(alphas):
         for j, r in enumerate(rhos):
             rep = analyse(z, pred, sc, x, t, alpha=float(a), rho_next=float(r), budget="alpha",

@@ -20,6 +20,7 @@ import pytest
 from test_step import beta_for_radius, make_step
 
 import pcbfopt.analysis.maps as maps
+from pcbfopt.analysis import MapGrid, MapRun, ModeOptions
 from pcbfopt.analysis.feasibility import analyse
 from pcbfopt.analysis.maps import FeasibilityMap, envelope_values, feasibility_map, trajectory_map
 from pcbfopt.cli import run_map_command
@@ -60,8 +61,8 @@ def test_cells_equal_analyse(opts, n):
     sc, z, pred, x, t, c, betas, rhos = _step(3, n, opts.get("mode", "sound"))
     opts = dict(opts)
     budget = opts.pop("budget", "beta")
-    m = feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, budget=budget, certs=c,
-                        **opts)
+    m = feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos, budget=budget),
+                        certs=c, **opts)
     assert m.shape == (betas.size, rhos.size)
     if budget == "beta":
         assert 0 < m.program.mean() < 1  # the grid crosses the boundary
@@ -88,7 +89,8 @@ def test_envelope_family_axes(axis):
     sc, z, pred, x, t, c, betas, _ = _step(4)
     vals = np.linspace(0.0, 0.9, 7) if axis == "rho0" else np.linspace(0.2, 3.0, 7)
     kw = {"rho0s": vals} if axis == "rho0" else {"exponents": vals}
-    m = feasibility_map(z, pred, sc, x, t, betas=betas, certs=c, privacy="certified", **kw)
+    m = feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, **kw), certs=c,
+                        privacy="certified")
     assert m.axis == axis
     env = sc.envelope
     for j, v in enumerate(vals):
@@ -106,8 +108,8 @@ def test_input_box_cells_use_the_solver_and_equal_analyse():
     sc, z, pred, x, t, c, betas, rhos = _step(5)
     u_max = 0.8 * float(np.abs(np.array(c.u_t)).max())
     b, r = betas[::4], rhos[::3]
-    m = feasibility_map(z, pred, sc, x, t, betas=b, rhos=r, certs=c, privacy="certified",
-                        u_max=u_max)
+    m = feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=b, rhos=r), certs=c,
+                        privacy="certified", u_max=u_max)
     assert "input_box" in m.failed
     for i in range(b.size):
         for j in range(r.size):
@@ -123,7 +125,7 @@ def test_trajectory_cell_is_the_fraction_of_feasible_steps():
         states.append((z, pred, x, t))
     betas = np.geomspace(0.5, 5e3, 9)
     rhos = np.linspace(0.0, 1.0, 6)
-    m = trajectory_map(states, sc, betas=betas, rhos=rhos, privacy="certified")
+    m = trajectory_map(states, sc, grid=MapGrid(betas=betas, rhos=rhos), privacy="certified")
     assert m.n_states == 5
     for i in range(betas.size):
         for j in range(rhos.size):
@@ -131,7 +133,7 @@ def test_trajectory_cell_is_the_fraction_of_feasible_steps():
                                  rho_next=float(rhos[j]), privacy="certified").feasible
                          for z, pred, x, t in states])
             assert m.verdict[i, j] == pytest.approx(v)
-    m2 = feasibility_map(None, None, sc, betas=betas, rhos=rhos, states=states,
+    m2 = feasibility_map(None, None, sc, grid=MapGrid(betas=betas, rhos=rhos), states=states,
                          privacy="certified")
     _assert_same(m, m2)
 
@@ -148,15 +150,16 @@ def _states(k=6):
 def test_joblib_equals_serial():
     sc, states = _states()
     betas, rhos = np.geomspace(0.5, 5e3, 11), np.linspace(0.0, 1.0, 7)
-    a = trajectory_map(states, sc, betas=betas, rhos=rhos, block_states=2, privacy="certified")
-    b = trajectory_map(states, sc, betas=betas, rhos=rhos, block_states=2, n_jobs=2,
+    a = trajectory_map(states, sc, grid=MapGrid(betas=betas, rhos=rhos), run=MapRun(block_states=2),
                        privacy="certified")
+    b = trajectory_map(states, sc, grid=MapGrid(betas=betas, rhos=rhos),
+                       run=MapRun(block_states=2, n_jobs=2), privacy="certified")
     _assert_same(a, b)
     sc, z, pred, x, t, c, betas, rhos = _step(7)
-    a = feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, block_rows=5, certs=c,
-                        privacy="certified")
-    b = feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, block_rows=5, certs=c,
-                        n_jobs=2, privacy="certified")
+    a = feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos),
+                        run=MapRun(block_rows=5), certs=c, privacy="certified")
+    b = feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos),
+                        run=MapRun(block_rows=5, n_jobs=2), certs=c, privacy="certified")
     _assert_same(a, b)
 
 
@@ -164,18 +167,21 @@ def test_dask_equals_serial():
     distributed = pytest.importorskip("distributed")
     sc, states = _states(4)
     betas, rhos = np.geomspace(0.5, 5e3, 9), np.linspace(0.0, 1.0, 5)
-    a = trajectory_map(states, sc, betas=betas, rhos=rhos, block_states=1, privacy="certified")
+    a = trajectory_map(states, sc, grid=MapGrid(betas=betas, rhos=rhos), run=MapRun(block_states=1),
+                       privacy="certified")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
                                   dashboard_address=None) as cluster:
-        b = trajectory_map(states, sc, betas=betas, rhos=rhos, block_states=1,
-                           scheduler=cluster.scheduler_address, privacy="certified")
+        b = trajectory_map(states, sc, grid=MapGrid(betas=betas, rhos=rhos),
+                           run=MapRun(block_states=1, scheduler=cluster.scheduler_address),
+                           privacy="certified")
         # the work ran on the cluster's workers
         assert sum(w.state.transition_counter for w in cluster.workers.values()) > 0
         sc1, z, pred, x, t, c, bb, rr = _step(8)
-        s1 = feasibility_map(z, pred, sc1, x, t, betas=bb, rhos=rr, block_rows=4, certs=c,
+        s1 = feasibility_map(z, pred, sc1, x, t, grid=MapGrid(betas=bb, rhos=rr),
+                             run=MapRun(block_rows=4), certs=c, privacy="certified")
+        s2 = feasibility_map(z, pred, sc1, x, t, grid=MapGrid(betas=bb, rhos=rr),
+                             run=MapRun(block_rows=4, scheduler=cluster.scheduler_address), certs=c,
                              privacy="certified")
-        s2 = feasibility_map(z, pred, sc1, x, t, betas=bb, rhos=rr, block_rows=4, certs=c,
-                             privacy="certified", scheduler=cluster.scheduler_address)
     _assert_same(a, b)
     _assert_same(s1, s2)
 
@@ -183,7 +189,8 @@ def test_dask_equals_serial():
 # --------------------------------------------------------------------------- resume
 def test_resume_recomputes_only_missing_blocks(tmp_path, monkeypatch):
     sc, z, pred, x, t, c, betas, rhos = _step(9)
-    kw = dict(betas=betas, rhos=rhos, block_rows=4, certs=c, privacy="certified", out=tmp_path)
+    kw = dict(grid=MapGrid(betas=betas, rhos=rhos), run=MapRun(block_rows=4, out=tmp_path),
+              certs=c, privacy="certified")
     full = feasibility_map(z, pred, sc, x, t, **kw)
     blocks = sorted(tmp_path.glob("block_*.npz"))
     assert len(blocks) == 6 and (tmp_path / "map.npz").exists()
@@ -205,14 +212,14 @@ def test_resume_recomputes_only_missing_blocks(tmp_path, monkeypatch):
     _assert_same(full, again)
     # another configuration does not reuse the blocks (fingerprint)
     calls.clear()
-    feasibility_map(z, pred, sc, x, t, **{**kw, "betas": betas * 1.01})
+    feasibility_map(z, pred, sc, x, t, **{**kw, "grid": MapGrid(betas=betas * 1.01, rhos=rhos)})
     assert sorted(calls) == list(range(6))
 
 
 def test_interrupted_run_keeps_finished_blocks(tmp_path, monkeypatch):
     sc, states = _states(6)
-    kw = dict(betas=np.geomspace(0.5, 5e3, 7), rhos=np.linspace(0, 1, 5), block_states=1,
-              privacy="certified", out=tmp_path)
+    kw = dict(grid=MapGrid(betas=np.geomspace(0.5, 5e3, 7), rhos=np.linspace(0, 1, 5)),
+              run=MapRun(block_states=1, out=tmp_path), privacy="certified")
     orig = maps._traj_block
 
     def dying(i, *a):
@@ -235,14 +242,15 @@ def test_interrupted_run_keeps_finished_blocks(tmp_path, monkeypatch):
     m = trajectory_map(states, sc, **kw)
     assert sorted(calls) == [3, 4, 5]
     monkeypatch.setattr(maps, "_traj_block", orig)
-    ref = trajectory_map(states, sc, **{**kw, "out": None})
+    ref = trajectory_map(states, sc, **{**kw, "run": MapRun(block_states=1)})
     _assert_same(m, ref)
 
 
 # --------------------------------------------------------------------------- files, plot
 def test_npz_round_trip_and_png(tmp_path):
     sc, z, pred, x, t, c, betas, rhos = _step(10)
-    m = feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, certs=c, privacy="certified")
+    m = feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos), certs=c,
+                        privacy="certified")
     p = m.save_npz(tmp_path / "m.npz")
     m2 = FeasibilityMap.load_npz(p)
     _assert_same(m, m2)
@@ -274,35 +282,38 @@ def test_matplotlib_is_imported_lazily():
 def test_bad_input():
     sc, z, pred, x, t, c, betas, rhos = _step(11)
     with pytest.raises(ParameterError, match="exactly one"):
-        feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, rho0s=[0.1])
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos, rho0s=[0.1]))
     with pytest.raises(ParameterError, match="exactly one"):
-        feasibility_map(z, pred, sc, x, t, betas=betas)
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas))
     with pytest.raises(ParameterError, match="rho0s"):
-        feasibility_map(z, pred, sc, x, t, betas=betas, rho0s=[sc.task.r])
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rho0s=[sc.task.r]))
     with pytest.raises(ParameterError, match="exponents"):
-        feasibility_map(z, pred, sc, x, t, betas=betas, exponents=[0.0])
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, exponents=[0.0]))
     with pytest.raises(ParameterError, match="betas"):
-        feasibility_map(z, pred, sc, x, t, betas=[-1.0], rhos=rhos)
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=[-1.0], rhos=rhos))
     with pytest.raises(ParameterError, match="betas"):
-        feasibility_map(z, pred, sc, x, t, betas=[], rhos=rhos)
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=[], rhos=rhos))
     with pytest.raises(ParameterError, match="rhos"):
-        feasibility_map(z, pred, sc, x, t, betas=betas, rhos=[np.nan])
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=[np.nan]))
     with pytest.raises(ParameterError, match="n_jobs"):
-        feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, n_jobs=0)
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos),
+                        run=MapRun(n_jobs=0))
     with pytest.raises(ParameterError, match="scheduler"):
-        feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, scheduler=5)
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos),
+                        run=MapRun(scheduler=5))
     with pytest.raises(ParameterError, match="budget"):
-        feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, budget="gamma")
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos, budget="gamma"))
     with pytest.raises(ParameterError, match="block_rows"):
-        feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, block_rows=0)
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos),
+                        run=MapRun(block_rows=0))
     with pytest.raises(ParameterError, match="privacy"):
-        feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, privacy="exact")
+        feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos), privacy="exact")
     with pytest.raises(ParameterError, match="states"):
-        trajectory_map([], sc, betas=betas, rhos=rhos)
+        trajectory_map([], sc, grid=MapGrid(betas=betas, rhos=rhos))
     with pytest.raises(ParameterError, match="states"):
-        trajectory_map([(z, pred)], sc, betas=betas, rhos=rhos)
+        trajectory_map([(z, pred)], sc, grid=MapGrid(betas=betas, rhos=rhos))
     with pytest.raises(ParameterError, match="z"):
-        feasibility_map(z, pred, sc, betas=betas, rhos=rhos, states=[(z, pred, x, t)])
+        feasibility_map(z, pred, sc, grid=MapGrid(betas=betas, rhos=rhos), states=[(z, pred, x, t)])
 
 
 # --------------------------------------------------------------------------- CLI adapter
@@ -324,8 +335,9 @@ def test_run_map_command_single_step(tmp_path):
         assert (tmp_path / "out" / f).stat().st_size > 0
     zz = type(z).load(bpath)
     pz = predict(zz, sc, np.random.default_rng(sc.simulate.seed))
-    ref = feasibility_map(zz, pz, sc, x, t, betas=np.linspace(1.0, 500.0, 6),
-                          rhos=np.linspace(0.0, 1.0, 5), mode="paper")
+    ref = feasibility_map(zz, pz, sc, x, t, grid=MapGrid(betas=np.linspace(1.0, 500.0, 6),
+                                                         rhos=np.linspace(0.0, 1.0, 5)),
+                          mode="paper")
     _assert_same(m, ref)
     bad = argparse.Namespace(**{**vars(args), "belief": None})
     with pytest.raises(ParameterError):
@@ -340,7 +352,7 @@ def test_simulated_states_feed_a_trajectory_map():
     states = simulated_states(sc, seed=3, horizon=0.6, every=2)
     assert len(states) == 3
     assert [s[3] for s in states] == pytest.approx([0.0, 0.2, 0.4])
-    m = trajectory_map(states, sc, betas=[1.0, 10.0], rhos=[0.1, 1.0])
+    m = trajectory_map(states, sc, grid=MapGrid(betas=[1.0, 10.0], rhos=[0.1, 1.0]))
     assert m.n_states == 3 and m.verdict.shape == (2, 2)
 
 
@@ -351,7 +363,8 @@ def test_budget_alpha_map_ignores_the_scenarios_beta_budget():
     sc2 = sc.with_(privacy={"budget": "beta", "beta": float(betas[-1]), "alpha": 0.0})
     assert analyse(z, pred, sc2, x, t, privacy="certified",
                    rho_next=float(rhos[-1])).program_feasible
-    m = feasibility_map(z, pred, sc2, x, t, betas=betas[::5], rhos=rhos[::4], budget="alpha",
+    m = feasibility_map(z, pred, sc2, x, t,
+                        grid=MapGrid(betas=betas[::5], rhos=rhos[::4], budget="alpha"),
                         privacy="certified")
     assert m.program.max() == 0.0 and c.b < beta_for_radius(c, 0.0)
     for i, bb in enumerate(betas[::5]):
@@ -403,7 +416,7 @@ def test_tight_cells_agree_with_tight_ball(observed_step):
     rhos = d.dbar * d.dt + np.array([0.0, 0.6, 1.1]) * dist
     # level b − β, some < 0 (the last far below: tight_ball's cheaper Δ_r bound qualifies)
     betas = np.array([0.5, 1.0, 1.5, 2.2, 5.0]) * (d.b + d.Delta_r) / 2
-    m = mode_map(z, pred, sc, x, t, mode="tight", betas=betas, rhos=rhos)
+    m = mode_map(z, pred, sc, x, t, mode="tight", grid=MapGrid(betas=betas, rhos=rhos))
     assert m.meta["privacy_mode"] == "tight" and "certified drop" in m.meta["certifies"]
     checked = {True: 0, False: 0}
     for i, b_ in enumerate(betas):
@@ -452,8 +465,9 @@ def test_tight_radii_are_conservative(observed_step):
     d, dist = _tight_setup(sc, z, pred, x, t)
     rhos = np.linspace(0.05, dist + 0.3, 9)
     betas = np.geomspace(0.05, d.b, 7)
-    full = mode_map(z, pred, sc, x, t, mode="tight", betas=betas, rhos=rhos)
-    few = mode_map(z, pred, sc, x, t, mode="tight", betas=betas, rhos=rhos, tight_radii=2)
+    full = mode_map(z, pred, sc, x, t, mode="tight", grid=MapGrid(betas=betas, rhos=rhos))
+    few = mode_map(z, pred, sc, x, t, mode="tight", grid=MapGrid(betas=betas, rhos=rhos),
+                   options=ModeOptions(tight_radii=2))
     assert np.all(few.verdict <= full.verdict)
     assert np.all(few.margins["tight"][np.isfinite(few.margins["tight"])]
                   <= full.margins["tight"][np.isfinite(few.margins["tight"])] + 1e-12)
@@ -464,9 +478,10 @@ def test_paper_and_sound_panels_are_the_certified_maps(observed_step):
 
     sc, z, pred, x, t = observed_step
     betas, rhos = np.geomspace(0.5, 500.0, 5), np.linspace(0.05, 2.0, 4)
-    ms = modes_map(z, pred, sc, x, t, modes=("paper", "sound"), betas=betas, rhos=rhos)
+    ms = modes_map(z, pred, sc, x, t, modes=("paper", "sound"),
+                   grid=MapGrid(betas=betas, rhos=rhos))
     for mode in ("paper", "sound"):
-        ref = feasibility_map(z, pred, sc, x, t, betas=betas, rhos=rhos, mode=mode,
+        ref = feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos), mode=mode,
                               privacy="certified")
         np.testing.assert_array_equal(ms[mode].program, ref.program)
         assert ms[mode].meta["privacy_mode"] == mode
@@ -484,8 +499,8 @@ def test_sampled_cells_agree_with_solve_sampled_and_verify_step(observed_step):
     opts = {"K": 60, "M": 300, "rounds": 1}
     betas = np.array([0.02, d.b])  # level b − 0.02 (hard) and 0 (trivial)
     rhos = np.array([0.02, 1.0])  # envelope radius ϱ − d̄Δt = 0.01 and 0.99
-    m = mode_map(z, pred, sc, x, t, mode="sampled", betas=betas, rhos=rhos, sampled=opts,
-                 seed=5)
+    m = mode_map(z, pred, sc, x, t, mode="sampled", grid=MapGrid(betas=betas, rhos=rhos),
+                 options=ModeOptions(sampled=opts, seed=5))
     assert m.verdict[1].tolist() == [1.0, 1.0]  # level 0: any u keeps b(z') ≥ 0
     for i in range(2):
         for j in range(2):
@@ -507,8 +522,9 @@ def test_modes_figure_has_four_panels_saying_what_they_certify(observed_step, tm
 
     sc, z, pred, x, t = observed_step
     betas, rhos = np.geomspace(0.05, 30.0, 4), np.linspace(0.05, 2.0, 3)
-    ms = modes_map(z, pred, sc, x, t, betas=betas, rhos=rhos, sampled_grid=(2, 2),
-                   sampled={"K": 40, "M": 250, "rounds": 1}, tight_radii=3)
+    ms = modes_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos),
+                   options=ModeOptions(sampled_grid=(2, 2), tight_radii=3,
+                                       sampled={"K": 40, "M": 250, "rounds": 1}))
     assert list(ms) == list(MODES)
     assert ms["sampled"].verdict.shape == (2, 2) and ms["sampled"].meta["reduced"]["grid"] == [2, 2]
     fig = modes_figure(ms)

@@ -7,6 +7,8 @@ grid of the budget's parameter (rows: α, the budget (1 − α) b(z) — the sce
 the envelope family ϱ(t) = ϱ0 + (r* − ϱ0)(t/t*)^p (method.md §10.2),
 evaluated at each step's t_{k+1}.
 
+The grid — rows, columns and budget — is one :class:`MapGrid`, checked when it is made.
+
 * One step (:func:`feasibility_map`): the certificates are computed once; every cell is then
   numpy over the grid — no Python loop over cells in the analytic modes. A cell's verdict equals
   :func:`pcbfopt.analysis.feasibility.analyse` at that (β, ϱ).
@@ -15,13 +17,14 @@ evaluated at each step's t_{k+1}.
 * The input box of the free family is the one non-analytic check: its cells (only those where
   every other program check passes) are solved one by one with clarabel.
 
-Work is split in blocks (rows of β for one step, groups of states for a trajectory), run in
-parallel through joblib, or on a Dask cluster with ``scheduler=ADDRESS``
-(``distributed.Client(ADDRESS)`` and joblib's dask backend). With ``out=DIR`` every block is
-written to ``DIR/block_<i>.npz`` as soon as it is done, with a fingerprint of the inputs; a run
-that is interrupted and started again loads the blocks that exist and computes only the missing
-ones. The result is :class:`FeasibilityMap`: ``.save_npz`` (axes, verdict, margins) and
-``.plot`` (PNG heatmap with the feasibility boundary, matplotlib imported lazily, Agg).
+How a map runs is one :class:`MapRun`. Work is split in blocks (rows of β for one step, groups
+of states for a trajectory), run in parallel through joblib, or on a Dask cluster with
+``MapRun(scheduler=ADDRESS)`` (``distributed.Client(ADDRESS)`` and joblib's dask backend). With
+``MapRun(out=DIR)`` every block is written to ``DIR/block_<i>.npz`` as soon as it is done, with
+a fingerprint of the inputs; a run that is interrupted and started again loads the blocks that
+exist and computes only the missing ones. The result is :class:`FeasibilityMap`: ``.save_npz``
+(axes, verdict, margins) and ``.plot`` (PNG heatmap with the feasibility boundary, matplotlib
+imported lazily, Agg).
 """
 
 from __future__ import annotations
@@ -51,9 +54,12 @@ if TYPE_CHECKING:
 __all__ = [
     "AXES",
     "FeasibilityMap",
+    "MapGrid",
+    "MapRun",
     "feasibility_map",
     "trajectory_map",
     "envelope_values",
+    "subgrid",
 ]
 
 #: Second-axis kinds: ϱ(t_{k+1}) directly, the envelope's rho0, or its growth exponent.
@@ -218,47 +224,168 @@ def envelope_values(sc: Scenario, axis: str, values: np.ndarray, t_next: float) 
     return out
 
 
-def _axes(sc: Scenario, betas, rhos, rho0s, exponents) -> tuple[np.ndarray, str, np.ndarray]:
-    given = [(a, v) for a, v in (("rho", rhos), ("rho0", rho0s), ("exponent", exponents))
-             if v is not None]
-    if len(given) != 1:
-        raise ParameterError.of("rhos/rho0s/exponents", [a for a, _ in given] or None,
-                                "exactly one of rhos, rho0s, exponents")
-    axis, vals = given[0]
-    b = _array(betas, "betas")
-    v = _array(vals, {"rho": "rhos", "rho0": "rho0s", "exponent": "exponents"}[axis])
-    if axis == "rho" and np.any(v < 0):
-        raise ParameterError.of("rhos", v.tolist()[:5], "values ϱ(t_{k+1}) >= 0")
-    if axis == "rho0" and (np.any(v < 0) or np.any(v >= sc.task.r)):
-        raise ParameterError.of("rho0s", v.tolist()[:5], f"values in [0, r* = {sc.task.r})")
-    if axis == "exponent" and np.any(v <= 0):
-        raise ParameterError.of("exponents", v.tolist()[:5], "exponents > 0")
-    return b, axis, v
+#: A grid's axis kind → the MapGrid field holding its values.
+_COLUMN_FIELDS = {"rho": "rhos", "rho0": "rho0s", "exponent": "exponents"}
+
+_Values = Sequence[float] | np.ndarray
 
 
-def _rows(betas: Any, alphas: Any, budget: str | None) -> tuple[np.ndarray, str, str]:
-    """(row values, row kind, budget kind) of a map, checked before any work.
+@dataclass(frozen=True, eq=False)
+class MapGrid:
+    """The grid of a feasibility map (method.md §8): rows × columns, and the budget.
 
-    Rows of α: the budget is (1 − α) b(z) (``budget`` None or "alpha"). Rows of β: the budget
-    is β (``budget`` None or "beta"), or with ``budget="alpha"`` the scenario's (1 − α) b(z), β
-    then entering only the guarantee's conditions.
+    Rows (exactly one): ``betas``, levels β > 0 (the budget is β), or ``alphas``, decays
+    0 ≤ α < 1 (the budget is (1 − α) b(z), the scenario's default kind and ``pcbfopt
+    feasibility``'s at its defaults). Columns (exactly one): ``rhos``, ϱ(t_{k+1}) ≥ 0 itself, or
+    the envelope family's ``rho0s`` (each < r*, checked against the scenario when the map runs)
+    or growth ``exponents`` > 0 (method.md §10.2). ``budget``: None (the rows' own) or, with
+    ``betas``, "alpha": the budget stays (1 − α) b(z) and β enters only the guarantee's
+    conditions. Each given axis is kept as a read-only float64 array; a bad value raises
+    :class:`~pcbfopt.errors.ParameterError` naming the field, before any work.
     """
-    if budget is not None and budget not in ("alpha", "beta"):
-        raise ParameterError.of("budget", budget, "'alpha' or 'beta'")
-    if (betas is None) == (alphas is None):
-        raise ParameterError.of("betas/alphas", "both" if betas is not None else None,
-                                "exactly one of betas (rows of β) and alphas (rows of α)")
-    if alphas is not None:
-        if budget == "beta":
-            raise ParameterError.of("budget", budget, '"alpha" (or None) with rows of α')
-        a = _array(alphas, "alphas")
-        if np.any(a < 0) or np.any(a >= 1):
-            raise ParameterError.of("alphas", a.tolist()[:5], "decays 0 <= α < 1")
-        return a, "alpha", "alpha"
-    b = _array(betas, "betas")
-    if np.any(b <= 0):
-        raise ParameterError.of("betas", b.tolist()[:5], "levels β > 0")
-    return b, "beta", budget or "beta"
+
+    betas: _Values | None = None
+    alphas: _Values | None = None
+    rhos: _Values | None = None
+    rho0s: _Values | None = None
+    exponents: _Values | None = None
+    budget: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.budget is not None and self.budget not in ROW_AXES:
+            raise ParameterError.of("budget", self.budget, "'alpha' or 'beta'")
+        if (self.betas is None) == (self.alphas is None):
+            raise ParameterError.of("betas/alphas", "both" if self.betas is not None else None,
+                                    "exactly one of betas (rows of β) and alphas (rows of α)")
+        if self.alphas is not None:
+            if self.budget == "beta":
+                raise ParameterError.of("budget", self.budget,
+                                        '"alpha" (or None) with rows of α')
+            a = _array(self.alphas, "alphas")
+            if np.any(a < 0) or np.any(a >= 1):
+                raise ParameterError.of("alphas", a.tolist()[:5], "decays 0 <= α < 1")
+            object.__setattr__(self, "alphas", a)
+        else:
+            b = _array(self.betas, "betas")
+            if np.any(b <= 0):
+                raise ParameterError.of("betas", b.tolist()[:5], "levels β > 0")
+            object.__setattr__(self, "betas", b)
+        given = [a for a, f in _COLUMN_FIELDS.items() if getattr(self, f) is not None]
+        if len(given) != 1:
+            raise ParameterError.of("rhos/rho0s/exponents", given or None,
+                                    "exactly one of rhos, rho0s, exponents")
+        name = _COLUMN_FIELDS[given[0]]
+        v = _array(getattr(self, name), name)
+        if given[0] == "rho" and np.any(v < 0):
+            raise ParameterError.of("rhos", v.tolist()[:5], "values ϱ(t_{k+1}) >= 0")
+        if given[0] == "rho0" and np.any(v < 0):
+            raise ParameterError.of("rho0s", v.tolist()[:5], "values >= 0 (and < r*)")
+        if given[0] == "exponent" and np.any(v <= 0):
+            raise ParameterError.of("exponents", v.tolist()[:5], "exponents > 0")
+        object.__setattr__(self, name, v)
+
+    @property
+    def row_axis(self) -> str:
+        """"alpha" (rows of α) or "beta" (rows of β)."""
+        return "alpha" if self.alphas is not None else "beta"
+
+    @property
+    def rows(self) -> np.ndarray:
+        """The rows' values (α or β), a read-only float64 array."""
+        return cast(np.ndarray, self.alphas if self.alphas is not None else self.betas)
+
+    @property
+    def budget_kind(self) -> str:
+        """The budget the rows mean: "alpha" ((1 − α) b(z)) or "beta" (β)."""
+        return "alpha" if self.alphas is not None else (self.budget or "beta")
+
+    @property
+    def axis(self) -> str:
+        """The columns' kind: "rho", "rho0" or "exponent" (:data:`AXES`)."""
+        return next(a for a, f in _COLUMN_FIELDS.items() if getattr(self, f) is not None)
+
+    @property
+    def values(self) -> np.ndarray:
+        """The columns' values, a read-only float64 array."""
+        cols = {"rho": self.rhos, "rho0": self.rho0s, "exponent": self.exponents}
+        return cast(np.ndarray, cols[self.axis])
+
+    def with_axes(self, rows: _Values, values: _Values) -> MapGrid:
+        """The same kinds of rows, columns and budget over other values."""
+        axes: dict[str, Any] = {f"{self.row_axis}s": rows, _COLUMN_FIELDS[self.axis]: values}
+        return dataclasses.replace(self, **axes)
+
+    def subgrid(self, rows: int | None, values: int | None) -> MapGrid:
+        """``rows`` of the rows × ``values`` of the columns, evenly spaced in index with the
+        ends kept (all of an axis for None or at least its size)."""
+        return self.with_axes(subgrid(self.rows, rows), subgrid(self.values, values))
+
+    def check(self, sc: Scenario) -> None:
+        """The one check that needs the scenario: each rho0 < r*."""
+        if self.rho0s is not None and np.any(self.values >= sc.task.r):
+            raise ParameterError.of("rho0s", self.values.tolist()[:5],
+                                    f"values in [0, r* = {sc.task.r})")
+
+
+@dataclass(frozen=True)
+class MapRun:
+    """How a map runs: where it is kept, and how its blocks are spread.
+
+    ``out``: folder for the per-block results (resumable: blocks already there with the same
+    inputs are loaded, the rest computed) and the final ``map.npz``; None keeps nothing.
+    ``n_jobs``: joblib workers (None or -1: all cores; 1: in this process); ``scheduler``: a
+    Dask scheduler address instead (joblib's dask backend). ``block_rows``: rows of one step's
+    map per block; ``block_states``: states of a trajectory per block (None: 4, and 1 for
+    the tight and sampled maps of :func:`~pcbfopt.analysis.mode_maps.modes_map`, so that each
+    step moves the bar). ``progress``: a tqdm bar over the blocks.
+    """
+
+    out: str | Path | None = None
+    n_jobs: int | None = 1
+    scheduler: str | None = None
+    block_rows: int = 64
+    block_states: int | None = None
+    progress: bool = False
+
+    def __post_init__(self) -> None:
+        if self.out is not None and not isinstance(self.out, str | Path):
+            raise ParameterError.of("out", self.out, "None or a folder (str or Path)")
+        n = self.n_jobs
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n == 0 or n < -1):
+            raise ParameterError.of("n_jobs", n, "None, -1 (all cores) or an integer >= 1")
+        if self.scheduler is not None and not isinstance(self.scheduler, str):
+            raise ParameterError.of("scheduler", self.scheduler,
+                                    "None or a Dask scheduler address")
+        for name in ("block_rows", "block_states"):
+            b = getattr(self, name)
+            if b is None and name == "block_states":
+                continue
+            if isinstance(b, bool) or not isinstance(b, int) or b < 1:
+                raise ParameterError.of(name, b, "an integer >= 1")
+        if not isinstance(self.progress, bool):
+            raise ParameterError.of("progress", self.progress, "True or False")
+
+    @property
+    def states_per_block(self) -> int:
+        """``block_states``, 4 when None."""
+        return 4 if self.block_states is None else self.block_states
+
+    @property
+    def folder(self) -> Path | None:
+        """``out`` as a Path (None: nothing kept)."""
+        return None if self.out is None else Path(self.out)
+
+
+def subgrid(values: np.ndarray, count: int | None) -> np.ndarray:
+    """``count`` values of a grid, evenly spaced in index, ends kept (all when count is None or
+    at least the grid's size)."""
+    v = np.asarray(values, dtype=np.float64)
+    if count is None or count >= v.size:
+        return v
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ParameterError.of("count", count, "None or an integer >= 1")
+    idx = np.unique(np.round(np.linspace(0, v.size - 1, count)).astype(int))
+    return v[idx]
 
 
 def _array(v: Any, name: str) -> np.ndarray:
@@ -268,6 +395,8 @@ def _array(v: Any, name: str) -> np.ndarray:
         raise ParameterError.of(name, v, "a 1-D array of finite numbers") from None
     if a.ndim != 1 or a.size == 0 or not np.all(np.isfinite(a)):
         raise ParameterError.of(name, v, "a non-empty 1-D array of finite numbers")
+    a = a.copy()
+    a.setflags(write=False)
     return a
 
 
@@ -451,17 +580,23 @@ def _block_means(res: dict[int, dict], n: int, keys: Iterable[str],
     return {k: cast(np.ndarray, sum(res[i][k] for i in range(n))) / total for k in keys}
 
 
-def _check_run_opts(n_jobs: Any, scheduler: Any, block: Any, name: str) -> None:
-    if n_jobs is not None and (isinstance(n_jobs, bool) or not isinstance(n_jobs, int)
-                               or n_jobs == 0 or n_jobs < -1):
-        raise ParameterError.of("n_jobs", n_jobs, "None, -1 (all cores) or an integer >= 1")
-    if scheduler is not None and not isinstance(scheduler, str):
-        raise ParameterError.of("scheduler", scheduler, "None or a Dask scheduler address")
-    if isinstance(block, bool) or not isinstance(block, int) or block < 1:
-        raise ParameterError.of(name, block, "an integer >= 1")
-
-
 # ============================================================================ public API
+def _grid(grid: Any) -> MapGrid:
+    if not isinstance(grid, MapGrid):
+        raise ParameterError.of("grid", type(grid).__name__,
+                                "a MapGrid (pcbfopt.analysis.MapGrid(betas=…, rhos=…))")
+    return grid
+
+
+def _run(run: Any) -> MapRun:
+    if run is None:
+        return MapRun()
+    if not isinstance(run, MapRun):
+        raise ParameterError.of("run", type(run).__name__,
+                                "None or a MapRun (pcbfopt.analysis.MapRun(n_jobs=…, out=…))")
+    return run
+
+
 def feasibility_map(
     z: Belief | None,
     pred: Prediction | None,
@@ -469,20 +604,10 @@ def feasibility_map(
     x: np.ndarray | None = None,
     t: float | None = None,
     *,
-    betas: Sequence[float] | np.ndarray | None = None,
-    alphas: Sequence[float] | np.ndarray | None = None,
-    rhos: Sequence[float] | np.ndarray | None = None,
-    rho0s: Sequence[float] | np.ndarray | None = None,
-    exponents: Sequence[float] | np.ndarray | None = None,
-    budget: str | None = None,
+    grid: MapGrid,
     states: Sequence[tuple] | None = None,
     certs: Certificates | None = None,
-    out: str | Path | None = None,
-    n_jobs: int | None = 1,
-    scheduler: str | None = None,
-    block_rows: int = 64,
-    block_states: int = 4,
-    progress: bool = False,
+    run: MapRun | None = None,
     **overrides: Any,
 ) -> FeasibilityMap:
     """Feasibility of one step (or a trajectory) over a grid of the budget × an envelope parameter.
@@ -492,19 +617,11 @@ def feasibility_map(
     z, pred, sc, x, t : one step (as for :func:`pcbfopt.analysis.feasibility.analyse`); with
         ``states`` (a list of (z, pred, x, t)) pass ``z = pred = None``: see
         :func:`trajectory_map`.
-    betas | alphas : (B,) the rows (exactly one): levels β (the budget is β) or decays α in
-        [0, 1) (the budget is (1 − α) b(z), the scenario's default kind, as ``pcbfopt
-        feasibility`` at its defaults).
-    rhos | rho0s | exponents : (R,) the second axis — ϱ(t_{k+1}) directly, or the envelope
-        family's rho0 or growth exponent (exactly one).
-    budget : None (the rows' own: β with ``betas``, (1 − α) b(z) with ``alphas``) or, with
-        ``betas``, "alpha": the budget stays (1 − α) b(z) and β enters only the guarantee's
-        conditions.
+    grid : the rows (levels β or decays α), the columns (ϱ(t_{k+1}), or the envelope family's
+        rho0 or growth exponent) and the budget: a :class:`MapGrid`.
     certs : precomputed certificates of the step (reused).
-    out : folder for the per-block results (resumable) and the final ``map.npz``.
-    n_jobs, scheduler : joblib workers, or a Dask scheduler address (joblib's dask backend).
-    block_rows : rows per block (one step); ``block_states``: states per block.
-    progress : tqdm bar over blocks.
+    run : where the map is kept and how its blocks run (:class:`MapRun`; default one process,
+        nothing kept, blocks of ``block_rows`` rows).
     **overrides : step options (:data:`pcbfopt.program.builder.OVERRIDES`), e.g. ``mode="paper",
         privacy="certified"``.
 
@@ -512,16 +629,14 @@ def feasibility_map(
     -------
     FeasibilityMap
     """
+    grid, run = _grid(grid), _run(run)
     if states is not None:
         if z is not None or pred is not None:
             raise ParameterError.of("z", type(z).__name__, "None when states are given")
-        return trajectory_map(states, sc, betas=betas, alphas=alphas, rhos=rhos, rho0s=rho0s,
-                              exponents=exponents, budget=budget, out=out, n_jobs=n_jobs,
-                              scheduler=scheduler, block_states=block_states,
-                              progress=progress, **overrides)
-    rows, row_axis, budget = _rows(betas, alphas, budget)
-    _check_run_opts(n_jobs, scheduler, block_rows, "block_rows")
-    _, axis, vals = _axes(sc, rows, rhos, rho0s, exponents)
+        return trajectory_map(states, sc, grid=grid, run=run, **overrides)
+    rows, row_axis, budget = grid.rows, grid.row_axis, grid.budget_kind
+    grid.check(sc)
+    axis, vals = grid.axis, grid.values
     if x is None or t is None:
         raise ParameterError.of("x, t", (x, t), "the agent's position x_k and time t_k")
     if z is None or pred is None:
@@ -530,6 +645,7 @@ def feasibility_map(
     ov = _row_overrides(overrides, rows, row_axis, budget)
     d = step_data(z, pred, sc, x, t, certs=certs, **ov)
 
+    block_rows = run.block_rows
     h = hashlib.sha256()
     h.update(sc.to_toml().encode())
     h.update(json.dumps({"ov": ov, "axis": axis, "budget": budget, "rows": block_rows,
@@ -540,8 +656,8 @@ def feasibility_map(
     starts = list(range(0, rows.size, block_rows))
     tasks = [(i, _single_block, (i, d, sc, rows[s0:s0 + block_rows], row_axis, axis, vals,
                                  budget)) for i, s0 in enumerate(starts)]
-    outp = None if out is None else Path(out)
-    res = _run_blocks(tasks, fp, outp, n_jobs, scheduler, progress, "map blocks")
+    outp = run.folder
+    res = _run_blocks(tasks, fp, outp, run.n_jobs, run.scheduler, run.progress, "map blocks")
     keys = res[0].keys()
     full = {k: np.concatenate([res[i][k] for i in range(len(starts))], axis=0) for k in keys}
     fmap = FeasibilityMap(
@@ -591,33 +707,26 @@ def trajectory_map(
     states: Sequence[tuple],
     sc: Scenario,
     *,
-    betas: Sequence[float] | np.ndarray | None = None,
-    alphas: Sequence[float] | np.ndarray | None = None,
-    rhos: Sequence[float] | np.ndarray | None = None,
-    rho0s: Sequence[float] | np.ndarray | None = None,
-    exponents: Sequence[float] | np.ndarray | None = None,
-    budget: str | None = None,
-    out: str | Path | None = None,
-    n_jobs: int | None = 1,
-    scheduler: str | None = None,
-    block_states: int = 4,
-    progress: bool = False,
+    grid: MapGrid,
+    run: MapRun | None = None,
     **overrides: Any,
 ) -> FeasibilityMap:
     """The fraction of a trajectory's steps that are feasible, per (α or β, envelope) cell.
 
-    ``betas`` | ``alphas`` and ``budget``: the rows, as :func:`feasibility_map`.
+    ``grid``: the rows, columns and budget (:class:`MapGrid`), as :func:`feasibility_map`.
 
     ``states`` is a list of (z, pred, x, t) (e.g.
     :func:`pcbfopt.experiments.builtin.simulated_states`); each step's
     certificates are computed once (in its block's worker) and its grid is analytic (numpy) as
-    in :func:`feasibility_map`. Blocks of ``block_states`` states run in parallel (joblib, or
-    Dask with ``scheduler``) and are written to ``out`` as they finish (resumable).
+    in :func:`feasibility_map`. Blocks of ``run.block_states`` states run in parallel (joblib,
+    or Dask with ``run.scheduler``) and are written to ``run.out`` as they finish (resumable).
     ``failed[id]`` is the fraction of steps where that check failed. Margins are not kept.
     """
-    rows, row_axis, budget = _rows(betas, alphas, budget)
-    _check_run_opts(n_jobs, scheduler, block_states, "block_states")
-    _, axis, vals = _axes(sc, rows, rhos, rho0s, exponents)
+    grid, run = _grid(grid), _run(run)
+    rows, row_axis, budget = grid.rows, grid.row_axis, grid.budget_kind
+    grid.check(sc)
+    axis, vals = grid.axis, grid.values
+    block_states = run.states_per_block
     states = _check_states(states)
     ov = _row_overrides(overrides, rows, row_axis, budget)
     # validate the options and the first state before any parallel work
@@ -635,8 +744,9 @@ def trajectory_map(
     starts = list(range(0, len(states), block_states))
     tasks = [(i, _traj_block, (i, states[s0:s0 + block_states], sc, rows, row_axis, axis,
                                vals, budget, ov)) for i, s0 in enumerate(starts)]
-    outp = None if out is None else Path(out)
-    res = _run_blocks(tasks, fp, outp, n_jobs, scheduler, progress, "map blocks (states)")
+    outp = run.folder
+    res = _run_blocks(tasks, fp, outp, run.n_jobs, run.scheduler, run.progress,
+                      "map blocks (states)")
     total = sum(float(res[i]["_count"]) for i in range(len(starts)))
     keys = [k for k in res[0] if k not in ("_count", "_stats")]
     acc = _block_means(res, len(starts), keys, total)

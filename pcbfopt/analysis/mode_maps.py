@@ -42,10 +42,12 @@ panel a mode, each saying what it certifies.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypedDict
 
@@ -53,17 +55,19 @@ import numpy as np
 
 from pcbfopt.analysis.maps import (
     FeasibilityMap,
-    _axes,
+    MapGrid,
+    MapRun,
     _block_means,
-    _check_run_opts,
     _check_states,
     _digest,
-    _rows,
+    _grid,
+    _run,
     _run_blocks,
     _scenario_row,
     _state_digest,
     envelope_values,
     feasibility_map,
+    subgrid,
     trajectory_map,
 )
 from pcbfopt.errors import ParameterError
@@ -74,8 +78,8 @@ if TYPE_CHECKING:
     from pcbfopt.observer.filter import Prediction
     from pcbfopt.scenario import Scenario
 
-__all__ = ["CERTIFIES", "MODES", "mode_map", "modes_figure", "modes_map", "plot_modes",
-           "sampled_cell", "subgrid"]
+__all__ = ["CERTIFIES", "MODES", "ModeOptions", "mode_map", "modes_figure", "modes_map",
+           "plot_modes", "sampled_cell", "subgrid"]
 
 #: The privacy modes of the side-by-side map, in panel order.
 MODES = ("paper", "sound", "tight", "sampled")
@@ -102,6 +106,83 @@ class _ModeOpts(TypedDict):
     delta_r: str
     seed: int
     sampled: dict[str, Any]
+
+
+#: The options of :func:`~pcbfopt.program.sampled.solve_sampled` a sampled map may set.
+_SAMPLED_KEYS = ("K", "M", "confidence", "rounds", "disturbance", "backend")
+
+
+def _count(name: str, v: object) -> None:
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ParameterError.of(name, v, "an integer >= 1")
+
+
+@dataclass(frozen=True)
+class ModeOptions:
+    """How the tight and sampled maps are computed, and on how much of the grid and the steps
+    (the paper and sound maps use none of it; see the module docstring).
+
+    ``centre``: the tight ball's centre, "chebyshev" (ȳ) or "nominal" (None: the scenario's).
+    ``cert_tol``: the tight certificates' gap tolerance (nats, > 0). ``tight_radii``: None (a
+    certificate per distinct needed radius) or K ≥ 1 radii per step. ``delta_r``: the tight
+    cells' Δ_r, as :func:`~pcbfopt.pcbf.tight.tight_ball`'s: "cells" (the worst case over the
+    same ball, and where that falls short the drop paired with b♯ per cell; unconditional),
+    "ball" (the worst case alone) or "y0" (the Certificates', conditional). ``seed``: root of
+    the sampled cells' generators (≥ 0). ``sampled``: options of
+    :func:`~pcbfopt.program.sampled.solve_sampled` (K, M, confidence, rounds, disturbance,
+    backend). ``sampled_grid = (B', R')``: the sampled map on B' of the rows × R' of the
+    columns (:func:`subgrid`); ``sampled_every = k``: on every k-th state of a trajectory;
+    ``tight_every``: the same for tight. A reduced map's ``meta["reduced"]`` says to what.
+    """
+
+    centre: str | None = None
+    cert_tol: float = 1e-3
+    tight_radii: int | None = None
+    delta_r: str = "cells"
+    seed: int = 0
+    sampled: dict[str, Any] | None = None
+    sampled_grid: tuple[int, int] | None = None
+    sampled_every: int = 1
+    tight_every: int = 1
+
+    def __post_init__(self) -> None:
+        if self.centre is not None and self.centre not in ("chebyshev", "nominal"):
+            raise ParameterError.of("centre", self.centre, "None, 'chebyshev' or 'nominal'")
+        tol = self.cert_tol
+        if not (isinstance(tol, int | float) and not isinstance(tol, bool)
+                and math.isfinite(tol) and tol > 0):
+            raise ParameterError.of("cert_tol", tol, "a finite number > 0")
+        if self.tight_radii is not None:
+            _count("tight_radii", self.tight_radii)
+        if self.delta_r not in ("cells", "ball", "y0"):
+            raise ParameterError.of("delta_r", self.delta_r, "'cells', 'ball' or 'y0'")
+        seed = self.seed
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise ParameterError.of("seed", seed, "an integer >= 0")
+        if self.sampled is not None and not isinstance(self.sampled, dict):
+            raise ParameterError.of("sampled", self.sampled, "None or a dict of options")
+        for k in self.sampled or {}:
+            if k not in _SAMPLED_KEYS:
+                raise ParameterError.of("sampled", k, "keys among " + ", ".join(_SAMPLED_KEYS))
+        g = self.sampled_grid
+        if g is not None:
+            if (not isinstance(g, tuple | list) or len(g) != 2
+                    or any(isinstance(c, bool) or not isinstance(c, int) or c < 1 for c in g)):
+                raise ParameterError.of("sampled_grid", g, "None or (rows, columns) >= 1")
+            object.__setattr__(self, "sampled_grid", (int(g[0]), int(g[1])))
+        _count("sampled_every", self.sampled_every)
+        _count("tight_every", self.tight_every)
+
+    def every(self, mode: str) -> int:
+        """The states a mode's map keeps along a trajectory: every ``every(mode)``-th."""
+        return {"sampled": self.sampled_every, "tight": self.tight_every}.get(mode, 1)
+
+    def _opts(self, sc: Scenario) -> _ModeOpts:
+        """The cells' options (the map's fingerprint), the centre resolved from the scenario."""
+        return {"centre": sc.privacy.centre if self.centre is None else self.centre,
+                "cert_tol": float(self.cert_tol), "tight_radii": self.tight_radii,
+                "delta_r": self.delta_r, "seed": int(self.seed),
+                "sampled": dict(self.sampled or {})}
 
 
 # ============================================================================ per-state grids
@@ -274,15 +355,6 @@ def _check_mode(mode: object) -> str:
     return str(mode)
 
 
-def _sampled_opts(sampled: dict | None) -> dict:
-    allowed = ("K", "M", "confidence", "rounds", "disturbance", "backend")
-    s = dict(sampled or {})
-    for k in s:
-        if k not in allowed:
-            raise ParameterError.of("sampled", k, "keys among " + ", ".join(allowed))
-    return s
-
-
 def mode_map(
     z: Belief | None,
     pred: Prediction | None,
@@ -291,24 +363,10 @@ def mode_map(
     t: float | None = None,
     *,
     mode: str,
-    betas: Sequence[float] | np.ndarray | None = None,
-    alphas: Sequence[float] | np.ndarray | None = None,
-    rhos: Sequence[float] | np.ndarray | None = None,
-    rho0s: Sequence[float] | np.ndarray | None = None,
-    exponents: Sequence[float] | np.ndarray | None = None,
-    budget: str | None = None,
+    grid: MapGrid,
     states: Sequence[tuple] | None = None,
-    centre: str | None = None,
-    cert_tol: float = 1e-3,
-    tight_radii: int | None = None,
-    delta_r: str = "cells",
-    seed: int = 0,
-    sampled: dict | None = None,
-    out: str | Path | None = None,
-    n_jobs: int | None = 1,
-    scheduler: str | None = None,
-    block_states: int = 4,
-    progress: bool = False,
+    options: ModeOptions | None = None,
+    run: MapRun | None = None,
     **overrides: Any,
 ) -> FeasibilityMap:
     """The map of one privacy mode (method.md §6.5; the module docstring says what each cell is).
@@ -317,33 +375,30 @@ def mode_map(
     ----------
     z, pred, sc, x, t : one step; or ``states`` (a list of (z, pred, x, t)) with z = pred = None.
     mode : "paper", "sound", "tight" or "sampled".
-    betas | alphas, rhos | rho0s | exponents, budget : the grid, as
+    grid : the rows, columns and budget (:class:`~pcbfopt.analysis.maps.MapGrid`), as
         :func:`pcbfopt.analysis.maps.feasibility_map` (rows of β: level b(z) − β; rows of α:
         level α b(z)).
-    centre : the tight ball's centre, "chebyshev" (ȳ) or "nominal" (default the scenario's).
-    cert_tol : the tight certificates' gap tolerance (nats).
-    tight_radii : None (a certificate per distinct needed radius) or K ≥ 1 radii per step.
-    delta_r : the tight cells' Δ_r, as :func:`~pcbfopt.pcbf.tight.tight_ball`'s: "cells" (the
-        worst case over the same ball, and where that falls short the drop paired with b♯ per
-        cell; unconditional), "ball" (the worst case alone) or "y0" (the Certificates',
-        conditional).
-    seed : root of the sampled cells' generators.
-    sampled : options of :func:`~pcbfopt.program.sampled.solve_sampled` (K, M, confidence,
-        rounds, disturbance, backend).
-    out, n_jobs, scheduler, block_states, progress : as for the analytic maps (resumable).
+    options : the tight and sampled cells' options and reductions (:class:`ModeOptions`;
+        default ``ModeOptions()``).
+    run : as for the analytic maps (:class:`~pcbfopt.analysis.maps.MapRun`, resumable).
     **overrides : step options (mode of the bound, family, objective, u_max, alpha, bound,
         margin); ``privacy`` is the mode's own and may not be given.
 
     Returns
     -------
     FeasibilityMap
-        ``meta["certifies"]`` the statement of a feasible cell, ``meta["privacy_mode"]`` the mode.
+        ``meta["certifies"]`` the statement of a feasible cell, ``meta["privacy_mode"]`` the
+        mode, ``meta["reduced"]`` (when ``options`` reduced it) the grid or the steps kept.
     """
     mode = _check_mode(mode)
+    grid, run = _grid(grid), _run(run)
+    if options is None:
+        options = ModeOptions()
+    elif not isinstance(options, ModeOptions):
+        raise ParameterError.of("options", type(options).__name__, "None or a ModeOptions")
     if "privacy" in overrides:
         raise ParameterError.of("privacy", overrides["privacy"],
                                 "no privacy override: each mode map uses its own")
-    rows, row_axis, budget = _rows(betas, alphas, budget)
     one = states is None
     if states is None:
         if x is None or t is None:
@@ -351,37 +406,40 @@ def mode_map(
         states = [(z, pred, x, t)]
     elif z is not None or pred is not None:
         raise ParameterError.of("z", type(z).__name__, "None when states are given")
+    red: dict[str, Any] = {}
+    if mode == "sampled" and options.sampled_grid is not None:
+        small = grid.subgrid(*options.sampled_grid)
+        if small.rows.size < grid.rows.size or small.values.size < grid.values.size:
+            red["grid"] = [int(small.rows.size), int(small.values.size)]
+        grid = small
+    every = options.every(mode)
+    if not one and every > 1:
+        kept = list(states)[::every]
+        if len(kept) < len(states):
+            red["every"] = every
+        states = kept
     if mode in ("paper", "sound"):
         ov = {**overrides, "mode": mode, "privacy": "certified"}
-        kw: dict[str, Any] = dict(betas=betas, alphas=alphas, rhos=rhos, rho0s=rho0s,
-                                  exponents=exponents, budget=budget, out=out, n_jobs=n_jobs,
-                                  scheduler=scheduler, progress=progress, **ov)
-        fmap = (feasibility_map(z, pred, sc, x, t, **kw) if one
-                else trajectory_map(states, sc, block_states=block_states, **kw))
+        fmap = (feasibility_map(z, pred, sc, x, t, grid=grid, run=run, **ov) if one
+                else trajectory_map(states, sc, grid=grid, run=run, **ov))
         fmap.meta.update(privacy_mode=mode, certifies=CERTIFIES[mode])
+        if red:
+            fmap.meta["reduced"] = red
+            if run.folder is not None:
+                fmap.save_npz(run.folder / "map.npz")
         return fmap
 
-    _check_run_opts(n_jobs, scheduler, block_states, "block_states")
-    b, axis, vals = _axes(sc, rows, rhos, rho0s, exponents)
+    block_states = run.states_per_block
+    rows, row_axis, budget = grid.rows, grid.row_axis, grid.budget_kind
+    grid.check(sc)
+    b, axis, vals = rows, grid.axis, grid.values
     states = _check_states(states)
     for k in overrides:
         if k not in _PASS:
             raise ParameterError.of(k, overrides[k], "an option of " + ", ".join(_PASS))
-    centre = sc.privacy.centre if centre is None else centre
-    if centre not in ("chebyshev", "nominal"):
-        raise ParameterError.of("centre", centre, "'chebyshev' or 'nominal'")
-    if not (isinstance(cert_tol, int | float) and math.isfinite(cert_tol) and cert_tol > 0):
-        raise ParameterError.of("cert_tol", cert_tol, "a finite number > 0")
-    if tight_radii is not None and (isinstance(tight_radii, bool)
-                                    or not isinstance(tight_radii, int) or tight_radii < 1):
-        raise ParameterError.of("tight_radii", tight_radii, "None or an integer >= 1")
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ParameterError.of("seed", seed, "an integer >= 0")
-    if delta_r not in ("cells", "ball", "y0"):
-        raise ParameterError.of("delta_r", delta_r, "'cells', 'ball' or 'y0'")
-    opts: _ModeOpts = {"centre": centre, "cert_tol": float(cert_tol),
-                       "tight_radii": tight_radii, "delta_r": delta_r,
-                       "seed": int(seed), "sampled": _sampled_opts(sampled)}
+    opts = options._opts(sc)
+    centre, cert_tol, tight_radii, delta_r = (opts["centre"], options.cert_tol,
+                                              options.tight_radii, options.delta_r)
     ov = dict(overrides)
     if row_axis == "alpha":
         ov.pop("alpha", None)
@@ -402,13 +460,15 @@ def mode_map(
     starts = list(range(0, len(states), step))
     tasks = [(i, _mode_block, (i, mode, states[s0:s0 + step], s0, sc, b, row_axis, axis, vals,
                                budget, ov, opts, one)) for i, s0 in enumerate(starts)]
-    outp = None if out is None else Path(out)
-    res = _run_blocks(tasks, fp, outp, n_jobs, scheduler, progress, f"{mode} map blocks")
+    outp = run.folder
+    res = _run_blocks(tasks, fp, outp, run.n_jobs, run.scheduler, run.progress,
+                      f"{mode} map blocks")
     total = sum(float(res[i]["_count"]) for i in range(len(starts)))
     keys = [k for k in res[0] if k != "_count" and not k.startswith("margin_")]
     acc = _block_means(res, len(starts), keys, total)
     margins = {k[7:]: v for k, v in res[0].items() if k.startswith("margin_")} if one else {}
-    meta = {"mode": d0.mode, "privacy": mode, "privacy_mode": mode, "family": d0.family,
+    meta: dict[str, Any] = {
+            "mode": d0.mode, "privacy": mode, "privacy_mode": mode, "family": d0.family,
             "objective": d0.objective, "budget": budget, "row_axis": row_axis,
             "scenario_row": _scenario_row(sc, row_axis, ov), "alpha": d0.alpha,
             "bound": d0.bound,
@@ -420,7 +480,9 @@ def mode_map(
     if mode == "tight":
         meta.update(centre=centre, cert_tol=cert_tol, tight_radii=tight_radii, delta_r=delta_r)
     else:
-        meta.update(seed=int(seed), **opts["sampled"])
+        meta.update(seed=int(options.seed), **opts["sampled"])
+    if red:
+        meta["reduced"] = red
     fmap = FeasibilityMap(rows=b, row_axis=row_axis, axis=axis, values=vals, verdict=acc["verdict"],
                           program=acc["program"],
                           failed={k[7:]: v for k, v in acc.items() if k.startswith("failed_")},
@@ -430,18 +492,6 @@ def mode_map(
     return fmap
 
 
-def subgrid(values: np.ndarray, count: int | None) -> np.ndarray:
-    """``count`` values of a grid, evenly spaced in index, ends kept (all when count is None or
-    at least the grid's size)."""
-    v = np.asarray(values, dtype=np.float64)
-    if count is None or count >= v.size:
-        return v
-    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
-        raise ParameterError.of("count", count, "None or an integer >= 1")
-    idx = np.unique(np.round(np.linspace(0, v.size - 1, count)).astype(int))
-    return v[idx]
-
-
 def modes_map(
     z: Belief | None,
     pred: Prediction | None,
@@ -449,68 +499,35 @@ def modes_map(
     x: np.ndarray | None = None,
     t: float | None = None,
     *,
+    grid: MapGrid,
     modes: Sequence[str] = MODES,
-    betas: Sequence[float] | np.ndarray | None = None,
-    alphas: Sequence[float] | np.ndarray | None = None,
-    rhos: Sequence[float] | np.ndarray | None = None,
-    rho0s: Sequence[float] | np.ndarray | None = None,
-    exponents: Sequence[float] | np.ndarray | None = None,
     states: Sequence[tuple] | None = None,
-    sampled_grid: tuple[int, int] | None = None,
-    sampled_every: int = 1,
-    tight_every: int = 1,
-    out: str | Path | None = None,
-    **kw: Any,
+    options: ModeOptions | None = None,
+    run: MapRun | None = None,
+    **overrides: Any,
 ) -> dict[str, FeasibilityMap]:
     """The maps of several modes on one step or one trajectory: {mode: FeasibilityMap}.
 
-    ``betas`` or ``alphas``: the rows, as :func:`mode_map`. ``sampled_grid = (B', R')`` maps
-    the sampled mode on B' of the rows × R' of the second
-    axis (:func:`subgrid`) and ``sampled_every = k`` on every k-th state of a trajectory
-    (``tight_every`` the same for tight); each map's ``meta["reduced"]`` says what it was
-    reduced to. ``out``: one sub-folder per mode (resumable). Other keywords go to
-    :func:`mode_map`.
+    ``grid``, ``options`` and ``overrides``: as :func:`mode_map` (``options`` maps the sampled
+    mode on a coarser grid and the tight and sampled modes on fewer steps when asked; each
+    map's ``meta["reduced"]`` says what it was reduced to, {} when nothing). ``run.out``: one
+    sub-folder per mode (resumable); along a trajectory the tight and sampled maps run one
+    state per block unless ``run.block_states`` says otherwise.
     """
     modes = [_check_mode(m) for m in modes]
     if not modes or len(set(modes)) != len(modes):
         raise ParameterError.of("modes", list(modes), "distinct modes among " + ", ".join(MODES))
-    given = {"rhos": rhos, "rho0s": rho0s, "exponents": exponents}
-    name = [k for k, v in given.items() if v is not None]
-    if len(name) != 1:
-        raise ParameterError.of("rhos/rho0s/exponents", name or None,
-                                "exactly one of rhos, rho0s, exponents")
-    vals = np.asarray(given[name[0]], dtype=np.float64)
-    bet, row_axis, _ = _rows(betas, alphas, kw.get("budget"))
-    rkey = "alphas" if row_axis == "alpha" else "betas"
-    for nm, k in (("sampled_every", sampled_every), ("tight_every", tight_every)):
-        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-            raise ParameterError.of(nm, k, "an integer >= 1")
-    if sampled_grid is not None and (len(sampled_grid) != 2
-                                     or any(isinstance(c, bool) or not isinstance(c, int)
-                                            or c < 1 for c in sampled_grid)):
-        raise ParameterError.of("sampled_grid", sampled_grid, "None or (rows, columns) >= 1")
+    grid, run = _grid(grid), _run(run)
+    if options is not None and not isinstance(options, ModeOptions):
+        raise ParameterError.of("options", type(options).__name__, "None or a ModeOptions")
     maps: dict[str, FeasibilityMap] = {}
     for m in modes:
-        b_m, v_m, st = bet, vals, states
-        red: dict[str, Any] = {}
-        if m == "sampled" and sampled_grid is not None:
-            b_m, v_m = subgrid(bet, sampled_grid[0]), subgrid(vals, sampled_grid[1])
-        every = sampled_every if m == "sampled" else (tight_every if m == "tight" else 1)
-        if states is not None and every > 1:
-            st = list(states)[::every]
-        if b_m.size < bet.size or v_m.size < vals.size:
-            red["grid"] = [int(b_m.size), int(v_m.size)]
-        if st is not None and states is not None and len(st) < len(states):
-            red["every"] = every
-        sub = None if out is None else Path(out) / m
-        kw_m = dict(kw)
-        if m in ("tight", "sampled") and st is not None and "block_states" not in kw:
-            kw_m["block_states"] = 1  # the slow modes: a bar (and its estimate) per step
-        grid: dict[str, Any] = {rkey: b_m, name[0]: v_m}
-        fmap = mode_map(z, pred, sc, x, t, mode=m, **grid, states=st, out=sub, **kw_m)
-        fmap.meta["reduced"] = red
-        if sub is not None and red:
-            fmap.save_npz(sub / "map.npz")
+        run_m = dataclasses.replace(run, out=None if run.folder is None else run.folder / m)
+        if m in ("tight", "sampled") and states is not None and run.block_states is None:
+            run_m = dataclasses.replace(run_m, block_states=1)  # a bar (and estimate) per step
+        fmap = mode_map(z, pred, sc, x, t, mode=m, grid=grid, states=states, options=options,
+                        run=run_m, **overrides)
+        fmap.meta.setdefault("reduced", {})
         maps[m] = fmap
     return maps
 

@@ -18,7 +18,7 @@ import numpy as np
 from pcbfopt.errors import ParameterError
 
 if TYPE_CHECKING:
-    from pcbfopt.analysis.maps import FeasibilityMap
+    from pcbfopt.analysis.maps import FeasibilityMap, MapGrid, MapRun
 
 __all__ = ["MAP_ALPHAS", "MAP_BETAS", "MAP_RHOS", "TIGHT_EVERY", "TIGHT_RADII", "budget_line",
            "describe_run", "map_rows", "modes_plan", "run_map_command"]
@@ -59,7 +59,7 @@ def run_map_command(args: Any) -> FeasibilityMap:
     as ``--trajectory``), or with ``--time T`` of its step at T (:func:`builtin_step`). Such a
     run says what it ran on in a line on stderr and in ``map.npz``'s ``meta["ran_on"]``.
     """
-    from pcbfopt.analysis.maps import feasibility_map, trajectory_map
+    from pcbfopt.analysis.maps import MapGrid, MapRun, feasibility_map, trajectory_map
     from pcbfopt.experiments.builtin import builtin_step, describe_builtin, simulated_states
     from pcbfopt.observer.belief import Belief
     from pcbfopt.observer.filter import predict
@@ -76,20 +76,19 @@ def run_map_command(args: Any) -> FeasibilityMap:
         raise ParameterError.of(flag, [lo, hi, cnt], "levels 0 < LO <= HI")
     lo, hi, cnt = args.rhos
     vals = _linspace("--rhos", lo, hi, cnt)
-    row_kw: dict[str, Any] = {"alphas" if row_axis == "alpha" else "betas": rows}
     axis_name = {"rho": "rhos", "rho0": "rho0s", "exponent": "exponents"}[args.axis]
-    axis_kw: dict[str, Any] = {axis_name: vals}
+    axes: dict[str, Any] = {"alphas" if row_axis == "alpha" else "betas": rows, axis_name: vals}
+    grid = MapGrid(**axes)
     ov = {k: getattr(args, k) for k in ("mode", "privacy") if getattr(args, k, None) is not None}
-    jobs = getattr(args, "jobs", -1)
-    common: dict[str, Any] = dict(out=args.out, n_jobs=jobs, scheduler=args.scheduler,
-                  progress=not args.quiet, **axis_kw, **ov)
+    run = MapRun(out=args.out, n_jobs=getattr(args, "jobs", -1), scheduler=args.scheduler,
+                 progress=not args.quiet)
     ran_on = None
     states: list | None = None
     one: tuple | None = None
     builtin = args.belief is None and args.state is None
     if args.trajectory or (builtin and args.time is None):
         states = simulated_states(sc, seed=sc.simulate.seed)
-        fmap = trajectory_map(states, sc, **row_kw, **common)
+        fmap = trajectory_map(states, sc, grid=grid, run=run, **ov)
         if builtin and not args.trajectory:
             z0 = states[0][0]
             ran_on = {"run": "tracking run (controller 'track') of the scenario",
@@ -98,7 +97,7 @@ def run_map_command(args: Any) -> FeasibilityMap:
     elif builtin:  # --time alone: one step of the built-in run
         z, pred, x, t, ran_on = builtin_step(sc, t=float(args.time))
         one = (z, pred, x, t)
-        fmap = feasibility_map(z, pred, sc, x, t, **row_kw, **common)
+        fmap = feasibility_map(z, pred, sc, x, t, grid=grid, run=run, **ov)
     else:
         if args.belief is None or args.state is None or args.time is None:
             raise ParameterError.of("--belief/--state/--time", None,
@@ -109,7 +108,7 @@ def run_map_command(args: Any) -> FeasibilityMap:
             raise ParameterError.of("--state", list(args.state), f"{sc.n} numbers")
         pred = predict(z, sc, np.random.default_rng(sc.simulate.seed))
         one = (z, pred, x, float(args.time))
-        fmap = feasibility_map(z, pred, sc, x, float(args.time), **row_kw, **common)
+        fmap = feasibility_map(z, pred, sc, x, float(args.time), grid=grid, run=run, **ov)
     if ran_on is not None:  # say what the map is of: on stderr and in map.npz's meta
         ran_on["scenario"] = args.scenario or "built-in"
         fmap.meta["ran_on"] = ran_on
@@ -135,19 +134,18 @@ def run_map_command(args: Any) -> FeasibilityMap:
             raise ParameterError.of("--modes", modes, "'none' alone, or modes without 'none'")
         modes = []
     if modes:
-        _map_modes(args, sc, modes, axis_kw, jobs, ran_on, states, one, row_kw)
+        _map_modes(args, sc, modes, grid, run, ran_on, states, one)
     return fmap
 
 
-def _map_modes(args: Any, sc: Any, modes: list[str], axis_kw: dict, jobs: int,
-               ran_on: dict | None, states: list | None, one: tuple | None,
-               row_kw: dict) -> dict:
+def _map_modes(args: Any, sc: Any, modes: list[str], grid: MapGrid, run: MapRun,
+               ran_on: dict | None, states: list | None, one: tuple | None) -> dict:
     """``pcbfopt map --modes …``: the modes' maps (:func:`pcbfopt.analysis.mode_maps.modes_map`)
     on the same step or trajectory as the scenario's map, ``modes.png`` side by side and
     ``<mode>/map.npz`` for each (resumable blocks beside it)."""
     import time
 
-    from pcbfopt.analysis.mode_maps import modes_map, plot_modes
+    from pcbfopt.analysis.mode_maps import ModeOptions, modes_map, plot_modes
 
     if len(set(modes)) != len(modes):
         raise ParameterError.of("--modes", modes, "distinct modes")
@@ -169,11 +167,11 @@ def _map_modes(args: Any, sc: Any, modes: list[str], axis_kw: dict, jobs: int,
               file=sys.stderr)
     t0 = time.perf_counter()
     z, pred, x, t = (None, None, None, None) if one is None else one
-    maps = modes_map(
-        z, pred, sc, x, t, modes=modes, **row_kw, states=states,
-        sampled_grid=(int(g[0]), int(g[1])), sampled_every=int(s_every),
-        tight_every=int(t_every), tight_radii=radii, seed=int(sc.simulate.seed), out=out,
-        n_jobs=jobs, scheduler=args.scheduler, progress=not args.quiet, **axis_kw)
+    options = ModeOptions(tight_radii=radii, seed=int(sc.simulate.seed),
+                          sampled_grid=(int(g[0]), int(g[1])), sampled_every=int(s_every),
+                          tight_every=int(t_every))
+    maps = modes_map(z, pred, sc, x, t, grid=grid, modes=modes, states=states, options=options,
+                     run=run)
     secs = time.perf_counter() - t0
     for f in maps.values():
         f.meta["seconds_all_modes"] = secs
