@@ -30,6 +30,7 @@ import time
 import numpy as np
 
 import pcbfopt as po
+from pcbfopt.experiments import SimulationSettings
 from pcbfopt.experiments.simulate import simulate
 from pcbfopt.pcbf.tight import tight_ball
 
@@ -47,7 +48,8 @@ def scenario(n: int, N: int) -> po.Scenario:
 def snapshots(n: int, N: int, times):
     """(sc, t, z_k, x_k, u_t, pred) at the given times of the seeded tracking run."""
     sc = scenario(n, N)
-    res = simulate(sc, controller="track", seed=0, snapshot_times=times, exact_kl_every=0)
+    res = simulate(sc, SimulationSettings(controller="track", seed=0, exact_kl_every=0),
+                   snapshot_times=times)
     for t, z in res.snapshots:
         k = int(round(t / sc.dt))
         x = np.array([res.log[f"x{i}"][k] for i in range(n)])

@@ -75,6 +75,7 @@ def state_row(z, pred, sc, x, t, alpha: float) -> dict:
 
 
 def run(alpha: float, seed: int, every: int) -> list[dict]:
+    from pcbfopt.experiments import SimulationSettings
     from pcbfopt.experiments.demo import agent_scenario
     from pcbfopt.experiments.simulate import simulate
     from pcbfopt.observer.filter import predict
@@ -82,7 +83,8 @@ def run(alpha: float, seed: int, every: int) -> list[dict]:
     base = Scenario.default().with_(privacy={"alpha": alpha})
     sca, ctl = agent_scenario(base, "privacy")
     K = int(round(sca.horizon / sca.dt))
-    res = simulate(sca, controller=ctl, seed=seed, observer="robust", exact_kl_every=0,
+    res = simulate(sca, SimulationSettings(controller=ctl, seed=seed, observer="robust",
+                                           exact_kl_every=0),
                    snapshot_times=[k * sca.dt for k in range(0, K, every)])
     X = res.vector("x")
     rng = np.random.default_rng(seed)

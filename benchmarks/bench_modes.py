@@ -197,13 +197,15 @@ def state_rows(z, pred, sc, x, t, alphas, *, sampled: bool, seed: int, key: dict
 def run_states(sc: Scenario, alpha: float, seed: int, observer: str | None,
                agent: str = "privacy"):
     """States (k, z_k, pred_k, x_k, t_k) of a demo agent's run (α, seed, observer)."""
+    from pcbfopt.experiments import SimulationSettings
     from pcbfopt.experiments.demo import agent_scenario
     from pcbfopt.experiments.simulate import simulate
     from pcbfopt.observer.filter import predict
 
     sca, ctl = agent_scenario(sc.with_(privacy={"alpha": alpha}), agent)
     K = int(round(sca.horizon / sca.dt))
-    res = simulate(sca, controller=ctl, seed=seed, observer=observer, exact_kl_every=0,
+    res = simulate(sca, SimulationSettings(controller=ctl, seed=seed, observer=observer,
+                                           exact_kl_every=0),
                    snapshot_times=[k * sca.dt for k in range(K)])
     X = res.vector("x")
     rng = np.random.default_rng(seed)

@@ -89,6 +89,7 @@ def state_row(z, pred, sc, x, t, alpha: float, rng) -> dict:
 
 
 def run(seeds, every: int, alpha: float, horizon: float, budget: float) -> None:
+    from pcbfopt.experiments import SimulationSettings
     from pcbfopt.experiments.simulate import simulate
     from pcbfopt.observer.filter import predict
 
@@ -106,8 +107,8 @@ def run(seeds, every: int, alpha: float, horizon: float, budget: float) -> None:
         for seed in seeds:
             if all((alpha, seed, k) in done for k in range(0, K, every)):
                 continue
-            res = simulate(sca, controller="program", seed=seed, exact_kl_every=0,
-                           horizon=horizon,
+            res = simulate(sca, SimulationSettings(controller="program", seed=seed,
+                                                   exact_kl_every=0, horizon=horizon),
                            snapshot_times=[k * sca.dt for k in range(0, K, every)])
             X = res.vector("x")
             rng = np.random.default_rng(seed)

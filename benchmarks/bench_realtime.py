@@ -65,8 +65,9 @@ def run(mode: str, observer: str, N: int, n: int, steps: int, budget_dt: float |
     dt = sc.dt
     budget = None if budget_dt is None else budget_dt * dt
     t_snap = tuple(round(k * dt, 10) for k in range(steps))
-    res = simulate(sc, controller="program", privacy=mode, seed=seed, horizon=steps * dt,
-                   exact_kl_every=0, time_budget=budget, snapshot_times=t_snap)
+    res = simulate(sc, po.experiments.SimulationSettings(
+        controller="program", privacy=mode, seed=seed, horizon=steps * dt, exact_kl_every=0,
+        time_budget=budget), snapshot_times=t_snap)
     log = res.log
     snaps = dict(res.snapshots)
     if budget_dt is not None:

@@ -50,11 +50,13 @@ REPORTS: dict[str, list[list[str]]] = {
     "mc_closed_loop": [[PY, "-c", (
         "from pcbfopt.experiments.montecarlo import run_mc\n"
         "from pcbfopt.experiments.plots import plot_mc\n"
+        "from pcbfopt.experiments.settings import SimulationSettings\n"
         "from pcbfopt.scenario import Scenario\n"
         "sc = Scenario.default().with_(observer={'N': 200, 'N0': 100},"
         " privacy={'objective': 'privacy'})\n"
-        "r = run_mc(sc, episodes=2000, horizon=1.0, controllers=('track', 'obfuscate', 'program'),"
-        " observer='paper', seed=0, out_dir='benchmarks/results/mc_closed_loop')\n"
+        "r = run_mc(sc, SimulationSettings(horizon=1.0, observer='paper'), episodes=2000,"
+        " controllers=('track', 'obfuscate', 'program'), seed=0,"
+        " out_dir='benchmarks/results/mc_closed_loop')\n"
         "plot_mc(r, 'benchmarks/results/mc_closed_loop/mc.png')")]],
     "mc_tight": [
         ["pcbfopt", "mc", "--check", "tight", "--objective", "privacy", "--pool", "20",

@@ -426,6 +426,7 @@ def cmd_mc(args) -> int:
         return _cmd_mc_closed_loop(args)
     from pcbfopt.experiments.montecarlo import run_mc
     from pcbfopt.experiments.plots import plot_mc
+    from pcbfopt.experiments.settings import SimulationSettings
     from pcbfopt.scenario import Scenario
 
     path = getattr(args, "scenario", None)
@@ -433,13 +434,14 @@ def cmd_mc(args) -> int:
     out = Path(getattr(args, "out", None) or "pcbfopt-out/mc")
     quiet = bool(getattr(args, "quiet", False))
     jobs = getattr(args, "jobs", None)
+    settings = SimulationSettings(horizon=float(getattr(args, "horizon", None) or 1.0),
+                                  observer=getattr(args, "observer", None) or "paper",
+                                  mu=getattr(args, "mu", None))
     res = run_mc(
         sc,
+        settings,
         episodes=int(getattr(args, "draws", 2000)),
-        horizon=float(getattr(args, "horizon", None) or 1.0),
         controllers=tuple(getattr(args, "controllers", None) or ("track", "obfuscate")),
-        observer=getattr(args, "observer", None) or "paper",
-        mu=getattr(args, "mu", None),
         seed=int(getattr(args, "seed", 0) or 0),
         chunk=int(getattr(args, "chunk", None) or 50),
         n_jobs=None if jobs in (None, -1) else int(jobs),
@@ -458,6 +460,7 @@ def cmd_mc(args) -> int:
 def _cmd_mc_closed_loop(args) -> int:
     from pcbfopt.experiments.builtin import builtin_3d
     from pcbfopt.experiments.montecarlo import run_closed_loop_mc
+    from pcbfopt.experiments.settings import SimulationSettings
     from pcbfopt.params import check_time_budget
 
     path = getattr(args, "scenario", None)
@@ -473,19 +476,24 @@ def _cmd_mc_closed_loop(args) -> int:
         sc = sc.with_(solver={"time_budget": budget})
     if getattr(args, "objective", None):
         sc = sc.with_(privacy={"objective": args.objective})
+    N = getattr(args, "N", None)
+    if N is not None:
+        if isinstance(N, bool) or not isinstance(N, int) or N < 2:
+            raise ParameterError.of("--N", N, "an integer >= 2")
+        sc = sc.with_(observer={"N": N, "N0": max(1, N // 2)})
     out = Path(getattr(args, "out", None) or "pcbfopt-out/mc")
     quiet = bool(getattr(args, "quiet", False))
     jobs = getattr(args, "jobs", None)
     obs = getattr(args, "observer", None)
+    settings = SimulationSettings(
+        privacy=args.check, horizon=float(getattr(args, "horizon", None) or 1.0),
+        observer="robust" if obs is None else (None if obs == "scenario" else obs))
     res = run_closed_loop_mc(
         sc,
-        privacy=args.check,
+        settings,
         episodes=int(getattr(args, "draws", 2000)),
-        horizon=float(getattr(args, "horizon", None) or 1.0),
-        observer="robust" if obs is None else (None if obs == "scenario" else obs),
         prefix=getattr(args, "prefix", None) or "track",
         pool=int(getattr(args, "pool", None) or 0),
-        N=getattr(args, "N", None),
         seed=int(getattr(args, "seed", 0) or 0),
         chunk=int(getattr(args, "chunk", None) or 20),
         n_jobs=None if jobs in (None, -1) else int(jobs),

@@ -140,10 +140,12 @@ def test_valid_with_pruned_particles(seed, n, kind):
 def test_converges_on_a_tracking_belief():
     """A belief of the default scenario's tracking run (consistent filter): converged, gap ≤ tol,
     and the bound below the dense-sampling minimum."""
+    from pcbfopt.experiments import SimulationSettings
     from pcbfopt.experiments.simulate import simulate
 
     sc = po.Scenario.from_dict({"observer": {"N": 300, "N0": 150}})
-    res = simulate(sc, controller="track", seed=3, snapshot_times=[2.0], exact_kl_every=0)
+    res = simulate(sc, SimulationSettings(controller="track", seed=3, exact_kl_every=0),
+                   snapshot_times=[2.0])
     t, z = res.snapshots[0]
     k = int(round(t / sc.dt))
     x = np.array([res.log["x0"][k], res.log["x1"][k]])

@@ -279,12 +279,13 @@ def builtin_run():
     """The built-in run rebuilt through the API, independently of
     pcbfopt.experiments.builtin.builtin_step:
     the default scenario's seeded tracking run with every step's belief kept."""
+    from pcbfopt.experiments import SimulationSettings
     from pcbfopt.experiments.simulate import simulate
 
     sc = po.Scenario.default()
     seed = sc.simulate.seed
     K = int(round(sc.horizon / sc.dt))
-    res = simulate(sc, controller="track", seed=seed, horizon=sc.horizon,
+    res = simulate(sc, SimulationSettings(controller="track", seed=seed, horizon=sc.horizon),
                    snapshot_times=[k * sc.dt for k in range(K)])
     return sc, seed, res
 

@@ -14,6 +14,7 @@ from scipy.stats import beta as beta_dist
 
 import pcbfopt.experiments.montecarlo as mc
 from pcbfopt.errors import ParameterError
+from pcbfopt.experiments import SimulationSettings
 from pcbfopt.experiments.simulate import log_columns, read_log, simulate, streams
 from pcbfopt.scenario import Scenario
 
@@ -33,8 +34,9 @@ def sampled_run(small, tmp_path_factory):
     # α = 0.8, seed 5: checks with failures, re-solves, infeasible programs (no check: draws
     # 0) and verified steps
     sc = small.with_(privacy={"alpha": 0.8})
-    r = simulate(sc, controller="program", privacy="sampled", seed=5, observer="robust",
-                 horizon=0.6, exact_kl_every=0, log_path=path)
+    r = simulate(sc, SimulationSettings(controller="program", privacy="sampled", seed=5,
+                                        observer="robust", horizon=0.6, exact_kl_every=0),
+                 log_path=path)
     return sc, r, path
 
 
@@ -108,10 +110,10 @@ def test_a_run_that_makes_the_check_fail_logs_it(sampled_run):
 
 
 def test_sampled_run_is_reproducible_and_its_draws_come_from_their_own_stream(small):
-    kw = dict(controller="program", privacy="sampled", observer="robust", horizon=0.2,
-              exact_kl_every=0)
-    a = simulate(small, seed=9, **kw).log
-    b = simulate(small, seed=9, **kw).log
+    kw = SimulationSettings(controller="program", privacy="sampled", observer="robust",
+                            horizon=0.2, exact_kl_every=0, seed=9)
+    a = simulate(small, kw).log
+    b = simulate(small, kw).log
     for c in CLAIM + ["u0", "u1", "b"]:
         if a[c].dtype == object:
             assert list(a[c]) == list(b[c])
@@ -123,21 +125,22 @@ def test_sampled_run_is_reproducible_and_its_draws_come_from_their_own_stream(sm
     assert [q.spawn_key for q in list(s.values())[:5]] == [q.spawn_key for q in old]
     assert s["sampled"].spawn_key == (5,)
     # the disturbance and noise do not depend on the privacy mode's draws
-    t = simulate(small, seed=9, controller="track", observer="robust", horizon=0.2,
-                 exact_kl_every=0).log
+    t = simulate(small, SimulationSettings(seed=9, controller="track", observer="robust",
+                                           horizon=0.2, exact_kl_every=0)).log
     np.testing.assert_array_equal(a["d0"][:-1], t["d0"][:-1])
 
 
 def test_linearised_and_baselines_log_the_event_but_claim_nothing(small):
-    r = simulate(small, controller="program", privacy="linearised", seed=2, horizon=0.3,
-                 exact_kl_every=0)
+    r = simulate(small, SimulationSettings(controller="program", privacy="linearised", seed=2,
+                                           horizon=0.3, exact_kl_every=0))
     L = r.log
     assert set(L["privacy"][:-1]) == {"linearised"}
     assert np.all(np.isnan(L["verified"])) and np.all(np.isnan(L["certified"]))
     np.testing.assert_array_equal(L["event"][:-1] > 0.5,
                                   L["b"][1:] >= small.privacy.alpha * L["b"][:-1])
     assert r.summary["verified_fraction"] is None and r.summary["claimed_steps"] == 0
-    t = simulate(small, controller="track", seed=2, horizon=0.3, exact_kl_every=0)
+    t = simulate(small,
+                 SimulationSettings(controller="track", seed=2, horizon=0.3, exact_kl_every=0))
     assert set(t.log["privacy"]) == {""} and np.all(np.isfinite(t.log["event"][:-1]))
 
 
@@ -157,8 +160,8 @@ def test_tight_claim_columns_come_from_the_solution(small, monkeypatch):
         return sol
 
     monkeypatch.setattr(ps, "solve_step", fake)
-    r = simulate(small, controller="program", privacy="tight", seed=3, horizon=0.4,
-                 exact_kl_every=0)
+    r = simulate(small, SimulationSettings(controller="program", privacy="tight", seed=3,
+                                           horizon=0.4, exact_kl_every=0))
     L = r.log
     k = np.arange(4)
     rad = np.where(k % 2, np.nan, 0.1 * (k + 1))
@@ -171,12 +174,12 @@ def test_tight_claim_columns_come_from_the_solution(small, monkeypatch):
 
 
 def test_start_from_a_state_continues_another_run(small):
-    pre = simulate(small, controller="track", seed=1, observer="robust", horizon=1.0,
-                   exact_kl_every=0, snapshot_times=(1.0,))
+    pre = simulate(small, SimulationSettings(controller="track", seed=1, observer="robust",
+                                             horizon=1.0, exact_kl_every=0), snapshot_times=(1.0,))
     (t1, z1), = pre.snapshots
     x1 = pre.vector("x")[10]
-    r = simulate(small, controller="track", seed=5, observer="robust", horizon=0.3,
-                 exact_kl_every=0, start=(z1, x1, t1))
+    r = simulate(small, SimulationSettings(controller="track", seed=5, observer="robust",
+                                           horizon=0.3, exact_kl_every=0), start=(z1, x1, t1))
     np.testing.assert_array_equal(r.log["k"], [10, 11, 12, 13])
     np.testing.assert_allclose(r.log["t"], [1.0, 1.1, 1.2, 1.3])
     np.testing.assert_array_equal(r.vector("x")[0], x1)
@@ -186,11 +189,12 @@ def test_start_from_a_state_continues_another_run(small):
 
     assert r.log["b"][0] == pytest.approx(barrier(z1, pre.scenario), rel=1e-12)
     with pytest.raises(ParameterError, match="start"):
-        simulate(small, controller="track", start=(z1, x1))
+        simulate(small, SimulationSettings(controller="track"), start=(z1, x1))
     with pytest.raises(ParameterError, match="start"):
-        simulate(small, controller="program", observer_model="proxy", start=(z1, x1, t1))
+        simulate(small, SimulationSettings(controller="program", observer_model="proxy"),
+                 start=(z1, x1, t1))
     with pytest.raises(ParameterError, match="privacy"):
-        simulate(small, controller="program", privacy="psychic")
+        simulate(small, SimulationSettings(controller="program", privacy="psychic"))
 
 
 # --------------------------------------------------------------------------- pcbfopt mc
@@ -211,19 +215,21 @@ def _episode_by_hand(sc: Scenario, seed: int, horizon: float, pool: int = 0,
         p = int(ra.integers(0, pool))
         if (pool_seed, p) not in _HAND_POOL:
             _HAND_POOL[(pool_seed, p)] = simulate(
-                sc, controller="track", seed=mc.episode_seed(pool_seed, p), observer="robust",
-                horizon=K * sc.dt, exact_kl_every=0,
+                sc, SimulationSettings(controller="track", seed=mc.episode_seed(pool_seed, p),
+                                       observer="robust", horizon=K * sc.dt, exact_kl_every=0),
                 snapshot_times=[j * sc.dt for j in range(K + 1)])
         run = _HAND_POOL[(pool_seed, p)]
         start = (run.snapshots[k_s][1], run.vector("x")[k_s], k_s * sc.dt)
     elif k_s:
-        pre = simulate(sc, controller="track", seed=int(b.generate_state(1, np.uint32)[0]),
-                       observer="robust", horizon=k_s * sc.dt, exact_kl_every=0,
-                       snapshot_times=(k_s * sc.dt,))
+        pre = simulate(sc, SimulationSettings(controller="track",
+                                              seed=int(b.generate_state(1, np.uint32)[0]),
+                                              observer="robust", horizon=k_s * sc.dt,
+                                              exact_kl_every=0), snapshot_times=(k_s * sc.dt,))
         start = (pre.snapshots[0][1], pre.vector("x")[k_s], k_s * sc.dt)
-    r = simulate(sc, controller="program", privacy="sampled",
-                 seed=int(c.generate_state(1, np.uint32)[0]), observer="robust",
-                 horizon=horizon, exact_kl_every=0, start=start)
+    r = simulate(sc, SimulationSettings(controller="program", privacy="sampled",
+                                        seed=int(c.generate_state(1, np.uint32)[0]),
+                                        observer="robust", horizon=horizon, exact_kl_every=0),
+                 start=start)
     v = r.log["verified"][:-1] > 0.5
     ev = r.log["b"][1:] >= r.log["level"][:-1]
     return {"k_s": k_s, "first": ev[v][:1], "pooled": ev[v], "unclaimed": ev[~v]}
@@ -231,8 +237,8 @@ def _episode_by_hand(sc: Scenario, seed: int, horizon: float, pool: int = 0,
 
 @pytest.mark.slow
 def test_mc_claim_check_on_a_tiny_run(small, tmp_path):
-    res = mc.run_closed_loop_mc(small, episodes=5, horizon=0.2, chunk=5, n_jobs=1,
-                                out_dir=tmp_path, progress=False, seed=3)
+    res = mc.run_closed_loop_mc(small, mc.CLOSED_LOOP_EPISODE.replace(horizon=0.2), episodes=5,
+                                chunk=5, n_jobs=1, out_dir=tmp_path, progress=False, seed=3)
     est = {e.name: e for e in res.estimates}
     hand = [_episode_by_hand(small, mc.episode_seed(3, e), 0.2) for e in range(5)]
     for key in ("first", "pooled", "unclaimed"):
@@ -253,8 +259,8 @@ def test_mc_claim_check_on_a_tiny_run(small, tmp_path):
 
 @pytest.mark.slow
 def test_mc_with_a_pool_of_start_runs(small):
-    res = mc.run_closed_loop_mc(small, episodes=4, horizon=0.1, chunk=4, n_jobs=1,
-                                progress=False, seed=6, pool=2)
+    res = mc.run_closed_loop_mc(small, mc.CLOSED_LOOP_EPISODE.replace(horizon=0.1), episodes=4,
+                                chunk=4, n_jobs=1, progress=False, seed=6, pool=2)
     hand = [_episode_by_hand(small, mc.episode_seed(6, e), 0.1, pool=2, pool_seed=6)
             for e in range(4)]
     est = {e.name: e for e in res.estimates}
@@ -267,7 +273,8 @@ def test_mc_with_a_pool_of_start_runs(small):
 
 @pytest.mark.slow
 def test_mc_resume_after_an_interruption_gives_the_uninterrupted_result(small, tmp_path):
-    kw = dict(episodes=4, horizon=0.1, chunk=1, n_jobs=1, progress=False, seed=8)
+    kw = dict(settings=mc.CLOSED_LOOP_EPISODE.replace(horizon=0.1), episodes=4, chunk=1,
+              n_jobs=1, progress=False, seed=8)
     full = mc.run_closed_loop_mc(small, out_dir=tmp_path / "full", **kw)
 
     real = mc._run_chunk
@@ -303,11 +310,22 @@ def test_mc_resume_after_an_interruption_gives_the_uninterrupted_result(small, t
 
 def test_mc_closed_loop_validation(small):
     with pytest.raises(ParameterError, match="privacy"):
-        mc.run_closed_loop_mc(small, privacy="linearised", episodes=1)
+        mc.run_closed_loop_mc(small, SimulationSettings(privacy="linearised"), episodes=1)
+    with pytest.raises(ParameterError, match="privacy"):  # the scenario's: linearised
+        mc.run_closed_loop_mc(small, SimulationSettings(horizon=0.1), episodes=1)
     with pytest.raises(ParameterError, match="disturbance"):
         mc.run_closed_loop_mc(small.with_(agent={"disturbance": "none"}), episodes=1)
-    with pytest.raises(ParameterError, match="N"):
-        mc.run_closed_loop_mc(small, N=1, episodes=1)
+    with pytest.raises(ParameterError, match="disturbance"):
+        mc.run_closed_loop_mc(small, mc.CLOSED_LOOP_EPISODE.replace(disturbance="worst"),
+                              episodes=1)
+    for field, v in (("controller", "track"), ("seed", 1), ("exact_kl_every", 1)):
+        with pytest.raises(ParameterError) as e:  # the check's own: not silently replaced
+            mc.run_closed_loop_mc(small, mc.CLOSED_LOOP_EPISODE.replace(**{field: v}),
+                                  episodes=1)
+        assert e.value.field == f"settings.{field}"
+    from pcbfopt.cli import main
+
+    assert main(["mc", "--check", "sampled", "--N", "1", "--draws", "1"]) == 2
     with pytest.raises(ParameterError, match="episode"):
         mc.run_episodes(small, 1, episode="nope")
 
@@ -331,8 +349,9 @@ def test_cli_mc_check_parses_and_rejects_dim_with_scenario(tmp_path):
 def test_mc_check_tight_runs_end_to_end(small):
     """privacy "tight" through the same machinery (against the paper's observer, where its Δ_r
     is certified): estimates named tight_*, trials only on certified steps."""
-    res = mc.run_closed_loop_mc(small, privacy="tight", episodes=2, horizon=0.1, chunk=2,
-                                n_jobs=1, progress=False, observer="paper", seed=1, pool=1)
+    res = mc.run_closed_loop_mc(small, SimulationSettings(privacy="tight", horizon=0.1,
+                                                          observer="paper"),
+                                episodes=2, chunk=2, n_jobs=1, progress=False, seed=1, pool=1)
     est = {e.name: e for e in res.estimates}
     assert set(est) == {"tight_first", "tight_pooled", "tight_unclaimed"}
     assert est["tight_pooled"].trials + est["tight_unclaimed"].trials == 2
@@ -348,9 +367,9 @@ def test_cli_mc_time_budget_reaches_the_run_and_bad_budgets_stop_first(monkeypat
 
     seen = {}
 
-    def fake(sc, **kw):
+    def fake(sc, settings, **kw):
         seen["budget"] = sc.solver.time_budget
-        seen["privacy"] = kw["privacy"]
+        seen["privacy"] = settings.privacy
         return mc.MCResult([], config={"claimed_fraction": 0.0, "p_lo_median": None})
 
     monkeypatch.setattr(montecarlo, "run_closed_loop_mc", fake)

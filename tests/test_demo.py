@@ -9,7 +9,7 @@ import math
 import pytest
 
 from pcbfopt.errors import ParameterError
-from pcbfopt.experiments import plots
+from pcbfopt.experiments import SimulationSettings, plots
 from pcbfopt.experiments.demo import (
     DEFAULT_AGENTS,
     agent_scenario,
@@ -17,13 +17,15 @@ from pcbfopt.experiments.demo import (
     run_demo,
     run_simulate_command,
 )
+from pcbfopt.scenario import Scenario
 
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    s = run_demo(out, seeds=2, progress=False, N=100, horizon=3.0, exact_kl_samples=500,
-                 n_jobs=2, logs=True)
+    s = run_demo(out, seeds=2, progress=False, sc=Scenario.default().with_(
+        observer={"N": 100, "N0": 50}), settings=SimulationSettings(
+        horizon=3.0, exact_kl_samples=500), n_jobs=2, logs=True)
     return out, s
 
 
@@ -83,7 +85,8 @@ def test_the_tight_agent_runs_in_real_time(tmp_path):
     sca, ctl = agent_scenario(sc, "tight")
     assert ctl == "program" and sca.privacy.privacy == "tight"
     assert sca.solver.time_budget == sc.dt
-    s = run_demo(tmp_path, seeds=1, progress=False, N=100, horizon=0.5, exact_kl_samples=200,
+    s = run_demo(tmp_path, seeds=1, progress=False, sc=sc.with_(observer={"N": 100, "N0": 50}),
+                 settings=SimulationSettings(horizon=0.5, exact_kl_samples=200),
                  n_jobs=1, agents=("track", "tight"), observers=("robust",), plots=False,
                  print_table=False)
     (row,) = [r for r in s["rows"] if r["agent"] == "tight"]
@@ -97,6 +100,11 @@ def test_demo_validation(tmp_path):
         run_demo(tmp_path, observers=("psychic",), progress=False)
     with pytest.raises(ParameterError, match="seeds"):
         run_demo(tmp_path, seeds=[], progress=False)
+    for field, v in (("controller", "track"), ("privacy", "tight"), ("observer", "paper"),
+                     ("seed", 3)):  # the demo's own: not silently replaced
+        with pytest.raises(ParameterError) as e:
+            run_demo(tmp_path, settings=SimulationSettings(**{field: v}), progress=False)
+        assert e.value.field == f"settings.{field}"
 
 
 def test_simulate_command(tmp_path, capsys):

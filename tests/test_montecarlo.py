@@ -12,6 +12,7 @@ from scipy.stats import binom
 
 import pcbfopt.experiments.montecarlo as mc
 from pcbfopt.errors import ParameterError
+from pcbfopt.experiments import SimulationSettings
 from pcbfopt.experiments.montecarlo import Estimate, clopper_pearson, episode_seed, run_episodes
 from pcbfopt.scenario import Scenario
 
@@ -121,16 +122,19 @@ def test_run_episodes_resumes_from_chunk_files(tmp_path, monkeypatch):
 
     monkeypatch.setattr(mc, "episode_events", fake)
     sc = Scenario.default()
-    a = run_episodes(sc, 25, chunk=10, n_jobs=1, out_dir=tmp_path, progress=False, horizon=0.3)
+    a = run_episodes(sc, 25, chunk=10, n_jobs=1, out_dir=tmp_path, progress=False,
+                     settings=SimulationSettings(horizon=0.3))
     assert len(calls) == 25 and sorted(p.name for p in tmp_path.iterdir()) == [
         "chunk_00000.npz", "chunk_00001.npz", "chunk_00002.npz"
     ]
     assert a["lemma1_sound"].shape == (75,)
     (tmp_path / "chunk_00001.npz").unlink()
-    b = run_episodes(sc, 25, chunk=10, n_jobs=1, out_dir=tmp_path, progress=False, horizon=0.3)
+    b = run_episodes(sc, 25, chunk=10, n_jobs=1, out_dir=tmp_path, progress=False,
+                     settings=SimulationSettings(horizon=0.3))
     assert len(calls) == 35  # only the missing chunk ran again
     np.testing.assert_array_equal(a["lemma1_sound"], b["lemma1_sound"])
-    run_episodes(sc, 25, chunk=10, n_jobs=1, out_dir=tmp_path, progress=False, horizon=0.5)
+    run_episodes(sc, 25, chunk=10, n_jobs=1, out_dir=tmp_path, progress=False,
+                 settings=SimulationSettings(horizon=0.5))
     assert len(calls) == 60  # another configuration: nothing reused
 
 
@@ -141,7 +145,9 @@ def test_run_episodes_validation():
     with pytest.raises(ParameterError, match="chunk"):
         run_episodes(sc, 5, chunk=0)
     with pytest.raises(ParameterError, match="controller"):
-        run_episodes(sc, 5, controller="nope")
+        run_episodes(sc, 5, settings=SimulationSettings(controller="nope"))
+    with pytest.raises(ParameterError, match="settings"):
+        run_episodes(sc, 5, settings={"controller": "track"})
 
 
 # --------------------------------------------------------------------------- closed loop
@@ -157,7 +163,8 @@ def test_closed_loop_sound_claims_hold_and_printed_delta_b_fails():
     there)."""
     sc = Scenario.default().with_(observer={"N": 100, "N0": 50})
     ev = run_episodes(sc, 400, seed=11, chunk=50, n_jobs=2, progress=False,
-                      controller="track", horizon=1.0, observer="paper")
+                      settings=SimulationSettings(controller="track", horizon=1.0,
+                                                  observer="paper"))
     est = {(e.name, e.mode): e for e in mc.estimates_from_events(ev, sc, controller="track")}
     for name in ("lemma1", "lemma2", "step"):
         e = est[(name, "sound")]
@@ -176,7 +183,8 @@ def test_closed_loop_sound_claims_hold_and_printed_delta_b_fails():
 def test_dask_scheduler_gives_the_serial_result():
     distributed = pytest.importorskip("distributed")
     sc = Scenario.default().with_(observer={"N": 40, "N0": 20})
-    kw = {"chunk": 4, "progress": False, "controller": "track", "horizon": 0.3}
+    kw = {"chunk": 4, "progress": False,
+          "settings": SimulationSettings(controller="track", horizon=0.3)}
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
                                   dashboard_address=None) as cluster:
         a = run_episodes(sc, 8, scheduler=cluster.scheduler_address, **kw)

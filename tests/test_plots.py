@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from pcbfopt.experiments import plots
+from pcbfopt.experiments import SimulationSettings, plots
 from pcbfopt.experiments.montecarlo import Estimate, MCResult
 from pcbfopt.experiments.simulate import simulate
 from pcbfopt.scenario import Scenario
@@ -17,8 +17,9 @@ def runs():
     for obs in ("paper", "robust"):
         out[obs] = {
             ctl: [
-                simulate(sc, controller=ctl, seed=s, observer=obs, horizon=2.0,
-                         exact_kl_every=5, exact_kl_samples=200, snapshot_times=[0, 1, 2])
+                simulate(sc, SimulationSettings(controller=ctl, seed=s, observer=obs, horizon=2.0,
+                                                exact_kl_every=5, exact_kl_samples=200),
+                         snapshot_times=[0, 1, 2])
                 for s in (0, 1)
             ]
             for ctl in ("compliant", "track")

@@ -226,15 +226,17 @@ def test_scenario_carries_the_budget(step, tmp_path):
 
 
 def test_simulate_logs_the_budget():
+    from pcbfopt.experiments import SimulationSettings
     from pcbfopt.experiments.simulate import simulate
 
     sc = po.Scenario.default().with_(observer={"N": 60, "N0": 30})
-    res = simulate(sc, controller="program", horizon=0.3, exact_kl_every=0, time_budget=1e-9)
+    res = simulate(sc, SimulationSettings(controller="program", horizon=0.3, exact_kl_every=0,
+                                          time_budget=1e-9))
     out = res.log["outcome"][:-1]
     assert list(out) == ["track"] * len(out)
     assert np.all(res.log["budget_cut"][:-1] == 1) and np.all(res.log["fallback"][:-1] == 1)
     assert np.all(np.isfinite(res.log["time_used_s"][:-1]))
-    free = simulate(sc, controller="program", horizon=0.3, exact_kl_every=0)
+    free = simulate(sc, SimulationSettings(controller="program", horizon=0.3, exact_kl_every=0))
     assert np.all(free.log["budget_cut"][:-1] == 0)
     assert set(free.log["outcome"][:-1]) == {"complete"}
 

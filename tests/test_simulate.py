@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from pcbfopt.errors import ParameterError
+from pcbfopt.experiments import SimulationSettings
 from pcbfopt.experiments.simulate import (
     freeze_time,
     read_log,
@@ -49,7 +50,7 @@ def test_zero_noise_track_follows_reference(reference):
         agent={"disturbance": "none"},
         task={"reference": reference},
     )
-    r = simulate(sc, controller="track", seed=3, exact_kl_every=0)
+    r = simulate(sc, SimulationSettings(controller="track", seed=3, exact_kl_every=0))
     x = r.vector("x")
     ref = np.array([sc.reference(t) for t in r.log["t"]])
     np.testing.assert_allclose(x, ref, rtol=0, atol=1e-12)
@@ -63,7 +64,8 @@ def test_zero_noise_track_follows_reference(reference):
 
 
 def test_dynamics_and_disturbance_ball(small):
-    r = simulate(small, controller="compliant", seed=5, exact_kl_every=0, horizon=3.0)
+    r = simulate(small,
+                 SimulationSettings(controller="compliant", seed=5, exact_kl_every=0, horizon=3.0))
     x, u, d = r.vector("x"), r.vector("u"), r.vector("d")
     dt = small.dt
     # x_{k+1} = x_k + Δt (u_k + d_k), an independent recomputation
@@ -83,7 +85,8 @@ def test_dynamics_and_disturbance_ball(small):
 
 
 def test_none_disturbance_and_track_envelope(small):
-    r = simulate(small, controller="track", seed=1, exact_kl_every=0, disturbance="none")
+    r = simulate(small, SimulationSettings(controller="track", seed=1, exact_kl_every=0,
+                                           disturbance="none"))
     assert np.all(r.vector("d")[:-1] == 0.0)
     assert r.summary["envelope_kept"]
     assert r.summary["feasible_fraction"] is None  # a baseline has no step program
@@ -91,14 +94,16 @@ def test_none_disturbance_and_track_envelope(small):
 
 # --------------------------------------------------------------------------- randomness
 def test_seeded_run_is_bit_for_bit_reproducible(small, tmp_path):
-    a = simulate(small, controller="track", seed=11, log_path=tmp_path / "a.csv", horizon=3.0)
-    b = simulate(small, controller="track", seed=11, log_path=tmp_path / "b.csv", horizon=3.0)
+    a = simulate(small, SimulationSettings(controller="track", seed=11, horizon=3.0),
+                 log_path=tmp_path / "a.csv")
+    b = simulate(small, SimulationSettings(controller="track", seed=11, horizon=3.0),
+                 log_path=tmp_path / "b.csv")
     assert _same(a.log, b.log)
     ta = (tmp_path / "a.csv").read_text().splitlines()
     tb = (tmp_path / "b.csv").read_text().splitlines()
     cut = lambda lines: [ln.rsplit(",", 1)[0] for ln in lines]  # noqa: E731 - drop wall_s
     assert cut(ta) == cut(tb)
-    c = simulate(small, controller="track", seed=12, horizon=3.0)
+    c = simulate(small, SimulationSettings(controller="track", seed=12, horizon=3.0))
     assert not np.array_equal(a.log["y0"], c.log["y0"])
 
 
@@ -113,7 +118,8 @@ def test_streams_are_independent_spawns():
 
 def test_observer_matches_a_direct_replay(small):
     """The logged observer is exactly observer.step fed the logged y with the observer stream."""
-    r = simulate(small, controller="track", seed=4, exact_kl_every=0, horizon=2.0)
+    r = simulate(small,
+                 SimulationSettings(controller="track", seed=4, exact_kl_every=0, horizon=2.0))
     rng = np.random.default_rng(streams(4)["observer"])
     y = r.vector("y")
     z = Belief.initial(small, y[0], rng)
@@ -126,8 +132,10 @@ def test_observer_matches_a_direct_replay(small):
 
 
 def test_disturbance_and_noise_do_not_depend_on_controller(small):
-    a = simulate(small, controller="track", seed=9, exact_kl_every=0, horizon=2.0)
-    b = simulate(small, controller="compliant", seed=9, exact_kl_every=0, horizon=2.0)
+    a = simulate(small,
+                 SimulationSettings(controller="track", seed=9, exact_kl_every=0, horizon=2.0))
+    b = simulate(small,
+                 SimulationSettings(controller="compliant", seed=9, exact_kl_every=0, horizon=2.0))
     np.testing.assert_array_equal(a.vector("d")[:-1], b.vector("d")[:-1])
     np.testing.assert_allclose(
         a.vector("y") - a.vector("x"), b.vector("y") - b.vector("x"), atol=1e-13
@@ -136,8 +144,10 @@ def test_disturbance_and_noise_do_not_depend_on_controller(small):
 
 def test_exact_and_proxy_identical_for_baselines(small):
     """A baseline never looks at the agent's model: exact and proxy runs are the same run."""
-    a = simulate(small, controller="track", seed=2, observer_model="exact", horizon=2.0)
-    b = simulate(small, controller="track", seed=2, observer_model="proxy", horizon=2.0)
+    a = simulate(small, SimulationSettings(controller="track", seed=2, observer_model="exact",
+                                           horizon=2.0))
+    b = simulate(small, SimulationSettings(controller="track", seed=2, observer_model="proxy",
+                                           horizon=2.0))
     assert _same(a.log, b.log)
 
 
@@ -149,7 +159,8 @@ def test_csv_log_written_per_step_and_round_trips(small, tmp_path):
     def cb(row):
         seen.append(len(path.read_text().splitlines()))  # flushed before the callback
 
-    r = simulate(small, controller="track", seed=0, log_path=path, horizon=1.0, callback=cb)
+    r = simulate(small, SimulationSettings(controller="track", seed=0, horizon=1.0), log_path=path,
+                 callback=cb)
     assert seen == list(range(2, len(r.log["t"]) + 2))
     back = read_log(path)
     assert _same(r.log, back)
@@ -165,7 +176,8 @@ def test_csv_log_written_per_step_and_round_trips(small, tmp_path):
 def test_logged_bounds_are_the_leakage_functions(small):
     from pcbfopt.leakage.bounds import lower_bound, upper_bound
 
-    r = simulate(small, controller="track", seed=0, horizon=1.0, snapshot_times=[0.0, 1.0])
+    r = simulate(small, SimulationSettings(controller="track", seed=0, horizon=1.0),
+                 snapshot_times=[0.0, 1.0])
     (t0, z0), (t1, z1) = r.snapshots
     assert (t0, t1) == (0.0, 1.0)
     assert z1 is r.belief
@@ -192,7 +204,8 @@ def test_time_to_inference_and_freeze_time_by_hand():
 
 
 def test_summary_against_direct_computation(small):
-    r = simulate(small, controller="compliant", seed=3, horizon=12.0, exact_kl_every=10)
+    r = simulate(small, SimulationSettings(controller="compliant", seed=3, horizon=12.0,
+                                           exact_kl_every=10))
     s, log = r.summary, r.log
     x = r.vector("x")
     d = np.linalg.norm(x - small.task.x, axis=1)
@@ -221,7 +234,8 @@ def test_robust_observer_learns(controller):
     starts (method.md §9.2 measured 0.3 under tracking, 0.45–0.7 compliant, from ≈ 7 at t = 0)."""
     sc = Scenario.default()
     for seed in (0, 1):
-        r = simulate(sc, controller=controller, seed=seed, observer="robust", exact_kl_every=0)
+        r = simulate(sc, SimulationSettings(controller=controller, seed=seed, observer="robust",
+                                            exact_kl_every=0))
         s = r.summary
         assert s["goal_err_0"] > 3.0
         assert s["goal_err_end"] < 0.2 * s["goal_err_0"]
@@ -231,7 +245,8 @@ def test_robust_observer_learns(controller):
 
 def test_freeze_diagnostic_detects_paper_observer():
     sc = Scenario.default()
-    r = simulate(sc, controller="track", seed=1, observer="paper", exact_kl_every=0)
+    r = simulate(sc,
+                 SimulationSettings(controller="track", seed=1, observer="paper", exact_kl_every=0))
     s = r.summary
     assert s["froze"] and s["froze_at"] is not None and s["froze_at"] < sc.horizon
     k = int(round(s["froze_at"] / sc.dt))
@@ -240,7 +255,8 @@ def test_freeze_diagnostic_detects_paper_observer():
     # frozen: every particle carries the same θ
     z = r.belief
     assert np.all(z.x == z.x[0]) and np.all(z.r == z.r[0]) and np.all(z.t == z.t[0])
-    rr = simulate(sc, controller="track", seed=1, observer="robust", exact_kl_every=0)
+    rr = simulate(sc, SimulationSettings(controller="track", seed=1, observer="robust",
+                                         exact_kl_every=0))
     assert not rr.summary["froze"]
 
 
@@ -266,12 +282,16 @@ def test_freeze_diagnostic_detects_paper_observer():
 )
 def test_bad_input_raises_naming_the_parameter(small, kw, field):
     with pytest.raises(ParameterError) as e:
-        simulate(small, **kw)
-    assert field in str(e.value)
+        if field in ("certify_modes", "snapshot_times"):  # simulate's own keywords
+            simulate(small, **kw)
+        else:  # the settings' fields; a horizon under one step Δt is simulate's to refuse
+            simulate(small, SimulationSettings(**kw))
+    assert e.value.field == field
 
 
 def test_summarise_tolerance_validation(small):
-    r = simulate(small, controller="track", seed=0, horizon=0.5, exact_kl_every=0)
+    r = simulate(small,
+                 SimulationSettings(controller="track", seed=0, horizon=0.5, exact_kl_every=0))
     with pytest.raises(ParameterError, match="tol_x"):
         summarise(r.log, small, tol_x=-1.0)
     s = summarise(r.log, small, tol_x=100.0)
@@ -300,7 +320,8 @@ def test_obfuscate_lands_on_the_interpolation_point(small):
     the likelihood centres (sound mode) and μ_max of Remark 3, recomputed independently."""
     from pcbfopt.pcbf.chebyshev import chebyshev_center
 
-    r = simulate(small, controller="obfuscate", seed=6, exact_kl_every=0, horizon=1.0)
+    r = simulate(small,
+                 SimulationSettings(controller="obfuscate", seed=6, exact_kl_every=0, horizon=1.0))
     x, d = r.vector("x"), r.vector("d")
     dt = small.dt
     for k, (z, pred) in enumerate(_replay(small, r, 10)):
@@ -314,11 +335,11 @@ def test_obfuscate_lands_on_the_interpolation_point(small):
 
 
 def test_proxy_differs_only_through_the_observer_randomness(small):
-    kw = {"controller": "obfuscate", "seed": 8, "exact_kl_every": 0, "horizon": 1.5}
-    ex = simulate(small, observer_model="exact", **kw)
-    same = simulate(small, observer_model="proxy", proxy_seed=streams(8)["observer"], **kw)
+    kw = SimulationSettings(controller="obfuscate", seed=8, exact_kl_every=0, horizon=1.5)
+    ex = simulate(small, kw.replace(observer_model="exact"))
+    same = simulate(small, kw.replace(observer_model="proxy", proxy_seed=streams(8)["observer"]))
     assert _same(ex.log, same.log)  # a proxy seeded like the observer is the observer
-    px = simulate(small, observer_model="proxy", **kw)
+    px = simulate(small, kw.replace(observer_model="proxy"))
     assert not np.array_equal(ex.log["u0"][:-1], px.log["u0"][:-1])
     # the world's randomness is untouched: same disturbances, same noise, same initial observer
     np.testing.assert_array_equal(ex.vector("d"), px.vector("d"))
@@ -330,8 +351,8 @@ def test_proxy_differs_only_through_the_observer_randomness(small):
 def test_worst_disturbance_lowers_the_barrier_most(small):
     from pcbfopt.pcbf.sharp import barrier_sharp
 
-    r = simulate(small, controller="track", seed=2, exact_kl_every=0, horizon=0.3,
-                 disturbance="worst")
+    r = simulate(small, SimulationSettings(controller="track", seed=2, exact_kl_every=0,
+                                           horizon=0.3, disturbance="worst"))
     rng = np.random.default_rng(0)
     dt = small.dt
     for k, (z, pred) in enumerate(_replay(small, r, 3)):
@@ -349,8 +370,9 @@ def test_certified_columns_are_the_certificates_at_the_replayed_state(small):
     from pcbfopt.leakage.bounds import lower_bound
     from pcbfopt.pcbf.step import certificates
 
-    r = simulate(small, controller="track", seed=3, exact_kl_every=0, horizon=0.5,
-                 certify_modes=("sound", "paper"), observer="paper")
+    r = simulate(small, SimulationSettings(controller="track", seed=3, exact_kl_every=0,
+                                           horizon=0.5, observer="paper"),
+                 certify_modes=("sound", "paper"))
     y = r.vector("y")
     for k, (z, pred) in enumerate(_replay(r.scenario, r, 5)):
         for m in ("sound", "paper"):
@@ -372,8 +394,9 @@ def test_certified_columns_are_the_certificates_at_the_replayed_state(small):
 )
 def test_envelope_never_exceeded_when_programs_feasible(observer, disturbance, fallback):
     sc = Scenario.default().with_(observer={"N": 100, "N0": 50}, privacy={"objective": "privacy"})
-    r = simulate(sc, controller="program", seed=4, observer=observer, disturbance=disturbance,
-                 fallback=fallback, exact_kl_every=0, horizon=4.0)
+    r = simulate(sc, SimulationSettings(controller="program", seed=4, observer=observer,
+                                        disturbance=disturbance, fallback=fallback,
+                                        exact_kl_every=0, horizon=4.0))
     log = r.log
     x, xref = r.vector("x"), r.vector("xref")
     feas = log["feasible"][:-1] > 0.5
@@ -394,10 +417,10 @@ def test_envelope_never_exceeded_when_programs_feasible(observer, disturbance, f
 
 def test_program_run_is_reproducible_and_uses_the_agent_model():
     sc = Scenario.default().with_(observer={"N": 60, "N0": 30}, privacy={"objective": "privacy"})
-    kw = {"controller": "program", "seed": 5, "exact_kl_every": 0, "horizon": 1.0}
-    a = simulate(sc, **kw)
-    b = simulate(sc, **kw)
+    kw = SimulationSettings(controller="program", seed=5, exact_kl_every=0, horizon=1.0)
+    a = simulate(sc, kw)
+    b = simulate(sc, kw)
     assert _same(a.log, b.log)
-    px = simulate(sc, observer_model="proxy", **kw)
+    px = simulate(sc, kw.replace(observer_model="proxy"))
     assert not np.array_equal(a.log["u0"][:-1], px.log["u0"][:-1])
     np.testing.assert_array_equal(a.vector("d"), px.vector("d"))

@@ -422,12 +422,13 @@ def test_unconditional_ball_is_certified(seed, n, resampling, q):
 
 # --------------------------------------------------------------------------- Monte Carlo
 def _tracking_case(resampling, fresh, t_snap, seed=1, N=200):
+    from pcbfopt.experiments import SimulationSettings
     from pcbfopt.experiments.simulate import simulate
 
     sc = po.Scenario.from_dict({"observer": {"N": N, "N0": N // 2, "resampling": resampling,
                                              "fresh": fresh}})
-    res = simulate(sc, controller="track", seed=seed, snapshot_times=[t_snap],
-                   exact_kl_every=0)
+    res = simulate(sc, SimulationSettings(controller="track", seed=seed, exact_kl_every=0),
+                   snapshot_times=[t_snap])
     t, z = res.snapshots[0]
     k = int(round(t / sc.dt))
     x = np.array([res.log["x0"][k], res.log["x1"][k]])

@@ -3,4 +3,29 @@
 many), :mod:`~pcbfopt.experiments.audit` (which of the paper's claims hold),
 :mod:`~pcbfopt.experiments.demo` (the built-in study) and :mod:`~pcbfopt.experiments.plots`
 (figures of their results; presentation only).
+
+A run's settings are one :class:`SimulationSettings` (:mod:`~pcbfopt.experiments.settings`),
+exported here (loaded on first use).
 """
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__all__ = ["SimulationSettings"]
+
+_LAZY = {"SimulationSettings": "settings"}
+
+
+def __getattr__(name: str) -> Any:
+    mod = _LAZY.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{mod}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -630,13 +630,15 @@ def theorem2_iteration(seeds: int = 6, n_jobs: int | None = None) -> AuditRow:
     C^β; and the precondition β > Δ_tot (sound certificates at every step)."""
     from joblib import Parallel, delayed
 
+    from pcbfopt.experiments.settings import SimulationSettings
     from pcbfopt.experiments.simulate import simulate
 
     sc = Scenario.default().with_(observer={"N": 200, "N0": 100}, privacy={"alpha": 0.5})
 
     def one(s):
-        r = simulate(sc, controller="track", seed=s, observer="paper", exact_kl_every=0,
-                     horizon=3.0, certify_modes=("sound",))
+        r = simulate(sc, SimulationSettings(controller="track", seed=s, observer="paper",
+                                            exact_kl_every=0, horizon=3.0),
+                     certify_modes=("sound",))
         return r.log
 
     logs = Parallel(n_jobs=n_jobs or -1)(delayed(one)(s) for s in range(seeds))
@@ -673,12 +675,14 @@ def freezing(seeds: int = 6, controller: str = "track", n_jobs: int | None = Non
     scenario); the robust observer (systematic + jitter 0.1) does not."""
     from joblib import Parallel, delayed
 
+    from pcbfopt.experiments.settings import SimulationSettings
     from pcbfopt.experiments.simulate import simulate
 
     sc = Scenario.default()
 
     def one(obs: str, s: int) -> dict:
-        r = simulate(sc, controller=controller, seed=s, observer=obs, exact_kl_every=0)
+        r = simulate(sc, SimulationSettings(controller=controller, seed=s, observer=obs,
+                                            exact_kl_every=0))
         return r.summary
 
     jobs = [(o, s) for o in ("paper", "robust") for s in range(seeds)]

@@ -49,6 +49,7 @@ def simulated_states(
     Every ``every``-th step of a run with ``controller`` (default ``"track"``: u = u_t, the agent
     of the paper's §6 discussion); pred_k = predict(z_k) with a seeded generator.
     """
+    from pcbfopt.experiments.settings import SimulationSettings
     from pcbfopt.experiments.simulate import simulate
     from pcbfopt.observer.filter import predict
 
@@ -56,8 +57,8 @@ def simulated_states(
         raise ParameterError.of("every", every, "an integer >= 1")
     H = sc.horizon if horizon is None else horizon
     times = [k * sc.dt for k in range(0, int(round(H / sc.dt)), every)]
-    res = simulate(sc, controller=controller, seed=seed, observer=observer, horizon=H,
-                   snapshot_times=times)
+    res = simulate(sc, SimulationSettings(controller=controller, seed=seed, observer=observer,
+                                          horizon=H), snapshot_times=times)
     X = res.vector("x")
     rng = np.random.default_rng(seed)
     out = []
@@ -95,6 +96,7 @@ def builtin_step(
     belief, so saving z_k and passing it back gives the same report. The description (a dict:
     run, seed, N, t, x, horizon) is what the commands print and store as ``ran_on``.
     """
+    from pcbfopt.experiments.settings import SimulationSettings
     from pcbfopt.experiments.simulate import simulate
     from pcbfopt.observer.filter import predict
 
@@ -108,7 +110,8 @@ def builtin_step(
     if not 0 <= k < K:
         raise ParameterError.of("--time", t, f"a time in [0, {H:g}) s on the built-in run")
     tk = k * sc.dt
-    res = simulate(sc, controller="track", seed=seed, horizon=H, snapshot_times=(tk,))
+    res = simulate(sc, SimulationSettings(controller="track", seed=seed, horizon=H),
+                   snapshot_times=(tk,))
     (_, z), = res.snapshots
     x = res.vector("x")[k].copy()
     pred = predict(z, res.scenario, np.random.default_rng(seed))

@@ -38,6 +38,7 @@ import numpy as np
 
 from pcbfopt import _compiled
 from pcbfopt.errors import ParameterError
+from pcbfopt.experiments.settings import SimulationSettings
 from pcbfopt.scenario import Scenario
 
 __all__ = [
@@ -81,7 +82,8 @@ def agent_scenario(sc: Scenario, agent: str) -> tuple[Scenario, str]:
     return sc, _CONTROLLER[agent]
 
 
-def _one(sc: Scenario, agent: str, observer: str, seed: int, opts: dict) -> Any:
+def _one(sc: Scenario, agent: str, observer: str, seed: int, settings: SimulationSettings,
+         opts: dict) -> Any:
     from pcbfopt.experiments.simulate import simulate
 
     if agent == "verified":
@@ -89,7 +91,7 @@ def _one(sc: Scenario, agent: str, observer: str, seed: int, opts: dict) -> Any:
         # than compiled, so wait (bounded) for the background compile's sampled group
         _compiled.wait_until_ready("sampled", timeout=180.0)
     sca, ctl = agent_scenario(sc, agent)
-    return simulate(sca, controller=ctl, seed=seed, observer=observer, **opts)
+    return simulate(sca, settings.replace(controller=ctl, seed=seed, observer=observer), **opts)
 
 
 # ------------------------------------------------------------------ first run
@@ -230,13 +232,10 @@ def run_demo(
     progress: bool = True,
     *,
     sc: Scenario | None = None,
+    settings: SimulationSettings | None = None,
     agents: Sequence[str] = DEFAULT_AGENTS,
     observers: Sequence[str] = OBSERVERS,
     n_jobs: int | None = None,
-    horizon: float | None = None,
-    N: int | None = None,
-    exact_kl_samples: int = 4000,
-    exact_kl_every: int = 5,
     logs: bool = False,
     plots: bool = True,
     print_table: bool = True,
@@ -251,12 +250,15 @@ def run_demo(
     seeds : number of seeds (0 … seeds−1) or the list of seeds.
     progress : show a progress bar over the runs.
     print_table : print the summary table when done (default True).
-    sc : scenario (default: the built-in one); ``N`` overrides its particle count (N0 = N/2).
+    sc : scenario (default: the built-in one; its particle count, e.g.
+        ``sc.with_(observer={"N": 100, "N0": 50})``).
+    settings : every run's settings (:class:`~pcbfopt.experiments.settings.SimulationSettings`:
+        horizon, default t* + 2; the exact KL's cadence and Monte-Carlo size; backend, …; None:
+        the scenario's); the controller, the privacy mode, the observer and the seed are the
+        demo's (each agent's, each observer, each seed: None there).
     agents, observers : subsets of :data:`AGENTS` (default :data:`DEFAULT_AGENTS`),
         :data:`OBSERVERS`.
     n_jobs : joblib workers (default: all cores).
-    horizon : seconds (default t* + 2).
-    exact_kl_samples, exact_kl_every : Monte-Carlo size and cadence of the exact KL.
 
     Returns
     -------
@@ -267,8 +269,12 @@ def run_demo(
     """
     t0 = time.perf_counter()
     sc = Scenario.default() if sc is None else sc
-    if N is not None:
-        sc = sc.with_(observer={"N": int(N), "N0": max(1, int(N) // 2)})
+    if settings is None:
+        settings = SimulationSettings()
+    elif not isinstance(settings, SimulationSettings):
+        raise ParameterError.of("settings", type(settings).__name__,
+                                "None or a SimulationSettings")
+    settings.require_unset("run_demo", "controller", "privacy", "observer", "seed")
     seed_list = list(range(seeds)) if isinstance(seeds, int | np.integer) else list(seeds)
     if not seed_list:
         raise ParameterError.of("seeds", seeds, "at least one seed")
@@ -279,17 +285,13 @@ def run_demo(
             raise ParameterError.of("observers", o, "names among 'paper', 'robust'")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    H = sc.horizon if horizon is None else float(horizon)
+    H = sc.horizon if settings.horizon is None else float(settings.horizon)
+    settings = settings.replace(horizon=H)
     snaps = (0.0, round(H / 4, 1), round(H / 2, 1), H)
     jobs = [(a, o, s) for o in observers for a in agents for s in seed_list]
 
     def opts(a: str, o: str, s: int) -> dict:
-        d: dict[str, Any] = {
-            "horizon": H,
-            "exact_kl_every": exact_kl_every,
-            "exact_kl_samples": exact_kl_samples,
-            "snapshot_times": snaps if s == seed_list[0] else (),
-        }
+        d: dict[str, Any] = {"snapshot_times": snaps if s == seed_list[0] else ()}
         if logs:
             d["log_path"] = out / "logs" / f"{o}_{a}_{s}.csv"
         return d
@@ -317,7 +319,7 @@ def run_demo(
             warnings.filterwarnings(
                 "ignore", "A worker stopped while some jobs were given", UserWarning
             )
-            gen = par(delayed(_one)(sc, a, o, s, opts(a, o, s)) for a, o, s in jobs)
+            gen = par(delayed(_one)(sc, a, o, s, settings, opts(a, o, s)) for a, o, s in jobs)
             for (a, _o, _s), r in zip(jobs, gen, strict=True):
                 r.summary["agent"] = a
                 results.append(r)
@@ -394,8 +396,9 @@ def run_study(
     progress: bool = True,
     **kw: Any,
 ) -> dict[str, Any]:
-    """The committed study: :func:`run_demo` with ≥ 20 seeds and 20000-sample exact KL."""
-    kw.setdefault("exact_kl_samples", 20000)
+    """The committed study: :func:`run_demo` with ≥ 20 seeds and 20000-sample exact KL (unless
+    ``settings`` says otherwise)."""
+    kw.setdefault("settings", SimulationSettings(exact_kl_samples=20000))
     return run_demo(out_dir, seeds=seeds, progress=progress, **kw)
 
 
@@ -421,8 +424,7 @@ def run_simulate_command(args: Any) -> dict[str, Any]:
     if getattr(args, "objective", None):
         sc = sc.with_(privacy={"objective": args.objective})
     H = getattr(args, "horizon", None) or sc.horizon
-    r = simulate(
-        sc,
+    settings = SimulationSettings(
         controller=getattr(args, "controller", None),
         seed=getattr(args, "seed", None),
         observer=None if obs in (None, "scenario") else obs,
@@ -433,10 +435,9 @@ def run_simulate_command(args: Any) -> dict[str, Any]:
         privacy=getattr(args, "privacy", None),
         time_budget=getattr(args, "time_budget", None),
         horizon=H,
-        log_path=out / "log.csv",
-        progress=not quiet,
-        snapshot_times=(0.0, round(H / 4, 1), round(H / 2, 1), H),
     )
+    r = simulate(sc, settings, log_path=out / "log.csv", progress=not quiet,
+                 snapshot_times=(0.0, round(H / 4, 1), round(H / 2, 1), H))
     s = dict(r.summary)
     (out / "summary.json").write_text(json.dumps(s, indent=1, default=_json))
     plots.plot_trajectories({f"{r.controller} (seed {r.seed})": r}, out / "trajectory.png",

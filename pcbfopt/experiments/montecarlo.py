@@ -41,7 +41,8 @@ import numpy as np
 from scipy.stats import beta as _beta
 
 from pcbfopt.errors import ParameterError
-from pcbfopt.params import check_choice
+from pcbfopt.experiments.settings import SimulationSettings
+from pcbfopt.params import CONTROLLERS, check_choice
 from pcbfopt.scenario import Scenario
 
 __all__ = [
@@ -163,18 +164,31 @@ def episode_seed(root: int, e: int) -> int:
     return int(s[0]) << 32 | int(s[1])
 
 
+def _settings(settings: Any, default: SimulationSettings) -> SimulationSettings:
+    if settings is None:
+        return default
+    if not isinstance(settings, SimulationSettings):
+        raise ParameterError.of("settings", type(settings).__name__,
+                                "None or a SimulationSettings")
+    return settings
+
+
+#: The episodes of :func:`episode_events` unless told: the tracking controller for 1 s.
+EPISODE = SimulationSettings(controller="track", horizon=1.0)
+
+
 def episode_events(
     sc: Scenario,
     seed: int,
     *,
-    controller: str = "track",
-    horizon: float = 1.0,
-    observer: str | None = None,
-    mu: float | None = None,
+    settings: SimulationSettings | None = None,
     modes: Sequence[str] = MODES,
-    backend: str | None = None,
 ) -> dict[str, np.ndarray]:
     """Run one closed-loop episode and return its event indicators (see the module table).
+
+    ``settings``: the episode's run (default :data:`EPISODE`: tracking, 1 s; the controller,
+    observer, μ, horizon, backend … of :class:`~pcbfopt.experiments.settings.SimulationSettings`)
+    but its seed, which is ``seed``, and the exact KL, which is off.
 
     Returns a dict with, per mode m, ``"<event>_<m>"`` boolean arrays over the steps where the
     event is defined (for ``lemma2`` the resampling steps, for ``thm2`` the steps in C^β with
@@ -183,17 +197,10 @@ def episode_events(
     """
     from pcbfopt.experiments.simulate import simulate
 
-    res = simulate(
-        sc,
-        controller=controller,
-        seed=seed,
-        observer=observer,
-        horizon=horizon,
-        exact_kl_every=0,
-        mu=mu,
-        certify_modes=tuple(modes),
-        backend=backend,
-    )
+    settings = _settings(settings, EPISODE)
+    settings.require_unset("an episode", "seed", "exact_kl_every")
+    res = simulate(sc, settings.replace(seed=seed, exact_kl_every=0),
+                   certify_modes=tuple(modes))
     return _events_from_log(res.log, sc, modes)
 
 
@@ -293,9 +300,8 @@ def run_episodes(
     scheduler : address of a Dask distributed scheduler; the chunks then run on that cluster
         (``joblib.parallel_config(backend="dask")``).
     progress : tqdm bar over chunks.
-    opts : passed to :func:`episode_events` (controller, horizon, observer, mu, modes, backend);
-        with ``episode="closed_loop"`` to :func:`closed_loop_episode` instead (privacy, horizon,
-        observer, prefix, backend).
+    opts : passed to :func:`episode_events` (settings, modes); with ``episode="closed_loop"``
+        to :func:`closed_loop_episode` instead (settings, prefix, pool, pool_seed).
 
     Returns
     -------
@@ -307,10 +313,8 @@ def run_episodes(
     if opts.get("episode", "certificates") not in _EPISODES:
         raise ParameterError.of("episode", opts["episode"], "one of " + ", ".join(
             map(repr, _EPISODES)))
-    if "controller" in opts:
-        from pcbfopt.params import CONTROLLERS
-
-        check_choice("controller", opts["controller"], CONTROLLERS)
+    if opts.get("settings") is not None:
+        _settings(opts["settings"], EPISODE)
     fp = _fingerprint(sc, {"seed": seed, "chunk": chunk, **opts})
     starts = list(range(0, int(episodes), int(chunk)))
     todo: list[int] = []
@@ -516,14 +520,17 @@ class MCResult:
         return text
 
 
+#: The episodes of :func:`run_mc` unless told: 1 s against the paper's observer (the lemmas'
+#: setting; Lemma 2 needs the paper's deterministic copies).
+MC_EPISODE = SimulationSettings(horizon=1.0, observer="paper")
+
+
 def run_mc(
     sc: Scenario | None = None,
+    settings: SimulationSettings | None = None,
     *,
     episodes: int = 2000,
-    horizon: float = 1.0,
     controllers: Sequence[str] = ("track", "obfuscate"),
-    observer: str | None = "paper",
-    mu: float | None = None,
     modes: Sequence[str] = MODES,
     seed: int = 0,
     chunk: int = 50,
@@ -531,7 +538,6 @@ def run_mc(
     out_dir: str | Path | None = None,
     scheduler: str | None = None,
     progress: bool = True,
-    backend: str | None = None,
 ) -> MCResult:
     """Monte-Carlo check of Lemma 1, Lemma 2, the one-step and PCBF conditions, Theorem 2 and
     the horizon statement, for each controller (paper and sound modes; see the module table).
@@ -539,21 +545,27 @@ def run_mc(
     Parameters
     ----------
     sc : scenario (default: the built-in one with N = 200, N0 = 100 particles).
+    settings : the episodes' runs (:class:`~pcbfopt.experiments.settings.SimulationSettings`;
+        default :data:`MC_EPISODE`: 1 s against the paper's observer — ``observer="robust"``
+        certifies only Lemma 1 — the scenario's otherwise), H = round(horizon/Δt) steps; its
+        ``mu`` caps the obfuscating controller only. The controller, the seed and the exact
+        KL are run_mc's (None there).
     episodes : episodes per controller (≥ 2000 for committed results).
-    horizon : seconds per episode (H = round(horizon/Δt) steps).
     controllers : closed-loop controllers to check (``"obfuscate"`` uses ``mu`` when given).
-    observer : observer preset (``"paper"``, the default: the lemmas' setting, and Lemma 2 needs
-        the paper's deterministic copies; ``"robust"``: only Lemma 1 is certified; None: the
-        scenario's).
     out_dir : resumable chunk files under ``out_dir/<controller>/``; the estimates are also
         written to ``out_dir/mc.csv`` and ``out_dir/mc.md``.
     scheduler : Dask scheduler address (optional).
     """
     if sc is None:
         sc = Scenario.default().with_(observer={"N": 200, "N0": 100})
+    settings = _settings(settings, MC_EPISODE)
+    settings.require_unset("run_mc", "controller", "seed", "exact_kl_every")
+    mu = settings.mu
+    horizon = sc.horizon if settings.horizon is None else settings.horizon
     allm = []
     context: dict[str, Any] = {}
     for ctl in controllers:
+        check_choice("controllers", ctl, CONTROLLERS)
         sub = None if out_dir is None else Path(out_dir) / (
             ctl if mu is None or ctl != "obfuscate" else f"{ctl}_mu{mu:g}"
         )
@@ -566,12 +578,8 @@ def run_mc(
             out_dir=sub,
             scheduler=scheduler,
             progress=progress,
-            controller=ctl,
-            horizon=horizon,
-            observer=observer,
-            mu=mu if ctl == "obfuscate" else None,
+            settings=settings.replace(controller=ctl, mu=mu if ctl == "obfuscate" else None),
             modes=tuple(modes),
-            backend=backend,
         )
         label = ctl if mu is None or ctl != "obfuscate" else f"obfuscate(μ≤{mu:g})"
         allm += estimates_from_events(ev, sc, controller=label, modes=modes)
@@ -583,7 +591,7 @@ def run_mc(
             "horizon": horizon,
             "steps": int(round(horizon / sc.dt)),
             "controllers": list(controllers),
-            "observer": observer,
+            "observer": settings.observer,
             "mu": mu,
             "seed": seed,
             "N": sc.observer.N,
@@ -603,26 +611,45 @@ CLAIMED_MODES = ("sampled", "tight")
 """Privacy modes whose per-step claim :func:`run_closed_loop_mc` checks (method.md §6)."""
 
 
+#: The episodes of :func:`closed_loop_episode` and :func:`run_closed_loop_mc` unless told:
+#: privacy "sampled", 1 s of program against the robust observer.
+CLOSED_LOOP_EPISODE = SimulationSettings(privacy="sampled", horizon=1.0, observer="robust")
+
+
+def _claimed_privacy(sc: Scenario, settings: SimulationSettings) -> str:
+    """The privacy mode whose claim an episode checks: the settings', else the scenario's."""
+    privacy = sc.privacy.privacy if settings.privacy is None else settings.privacy
+    check_choice("privacy", privacy, CLAIMED_MODES)
+    return privacy
+
+
+def _prefix_settings(settings: SimulationSettings, prefix: str) -> SimulationSettings:
+    """The run an episode starts on: ``prefix`` against the same observer and disturbance."""
+    return SimulationSettings(controller=prefix, observer=settings.observer,
+                              disturbance=settings.disturbance, exact_kl_every=0)
+
+
 def closed_loop_episode(
     sc: Scenario,
     seed: int,
     *,
-    privacy: str = "sampled",
-    horizon: float = 1.0,
-    observer: str | None = "robust",
+    settings: SimulationSettings | None = None,
     prefix: str = "track",
-    backend: str | None = None,
     pool: int = 0,
     pool_seed: int = 0,
 ) -> dict[str, np.ndarray]:
     """One episode of the closed-loop check of a privacy mode's per-step claim (method.md §6).
 
-    From ``SeedSequence(seed)``: a start step k_s uniform in {0, …, K − H} (K the steps of the
+    ``settings``: the program's run (default :data:`CLOSED_LOOP_EPISODE`; its privacy mode,
+    "sampled" or "tight", else the scenario's; its horizon, observer, backend, …); the
+    controller ("program"), the seed and the exact KL (off) are the episode's. From
+    ``SeedSequence(seed)``: a start step k_s uniform in {0, …, K − H} (K the steps of the
     scenario's horizon t* + 2, H = round(horizon/Δt)), a run of the ``prefix`` controller (a
-    seeded tracking run by default) against ``observer`` up to t = k_s Δt, and from its state
-    (belief z, position x) H steps of the step program with privacy ``privacy`` against the
-    same observer, with fresh seeds (:func:`pcbfopt.experiments.simulate.simulate` with
-    ``start``; k_s = 0 starts from the prior). With ``pool`` = P > 0 the prefix is not run
+    seeded tracking run by default) against the same observer (and disturbance) up to
+    t = k_s Δt, and from its state (belief z, position x) H steps of the step program with
+    that privacy mode against the same observer, with fresh seeds
+    (:func:`pcbfopt.experiments.simulate.simulate` with ``start``; k_s = 0 starts from the
+    prior). With ``pool`` = P > 0 the prefix is not run
     per episode: the start is step k_s of run p (p uniform in {0 … P−1}) of a fixed pool of P
     seeded ``prefix`` runs over the whole horizon (run p seeded :func:`episode_seed`
     (``pool_seed``, p); built once per process, :func:`_start_pool`). A step *claims* when
@@ -639,7 +666,10 @@ def closed_loop_episode(
     """
     from pcbfopt.experiments.simulate import simulate
 
-    check_choice("privacy", privacy, CLAIMED_MODES)
+    settings = _settings(settings, CLOSED_LOOP_EPISODE)
+    settings.require_unset("an episode", "controller", "seed", "exact_kl_every")
+    privacy = _claimed_privacy(sc, settings)
+    horizon = sc.horizon if settings.horizon is None else settings.horizon
     ss = np.random.SeedSequence(int(seed))
     s_start, s_prefix, s_run = ss.spawn(3)
     H = int(round(float(horizon) / sc.dt))
@@ -650,18 +680,19 @@ def closed_loop_episode(
     k_s = int(rs.integers(0, max(K - H, 0) + 1))
     seed_of = lambda q: int(q.generate_state(1, np.uint32)[0])  # noqa: E731
     start = None
+    base = _prefix_settings(settings, prefix)
     if pool:
         p = int(rs.integers(0, int(pool)))
-        z_s, x_s = _start_pool(sc, observer, prefix, int(pool), int(pool_seed))[p][k_s]
+        z_s, x_s = _start_pool(sc, base, int(pool), int(pool_seed))[p][k_s]
         start = (z_s, x_s, k_s * sc.dt)
     elif k_s > 0:
-        pre = simulate(sc, controller=prefix, seed=seed_of(s_prefix), observer=observer,
-                       horizon=k_s * sc.dt, exact_kl_every=0, snapshot_times=(k_s * sc.dt,))
+        pre = simulate(sc, base.replace(seed=seed_of(s_prefix), horizon=k_s * sc.dt),
+                       snapshot_times=(k_s * sc.dt,))
         (t_s, z_s), = pre.snapshots
         start = (z_s, pre.vector("x")[k_s].copy(), t_s)
-    run = simulate(sc, controller="program", privacy=privacy, seed=seed_of(s_run),
-                   observer=observer, horizon=H * sc.dt, exact_kl_every=0, start=start,
-                   backend=backend)
+    run = simulate(sc, settings.replace(controller="program", privacy=privacy,
+                                        seed=seed_of(s_run), horizon=H * sc.dt,
+                                        exact_kl_every=0), start=start)
     log = run.log
     name = "verified" if privacy == "sampled" else "certified"
     c = log[name][:-1] > 0.5
@@ -685,20 +716,20 @@ def closed_loop_episode(
 _POOLS: dict[tuple, list] = {}
 
 
-def _start_pool(sc: Scenario, observer: str | None, prefix: str, size: int,
+def _start_pool(sc: Scenario, base: SimulationSettings, size: int,
                 seed: int) -> list[list[tuple]]:
     """The start states of :func:`closed_loop_episode` with ``pool``: for each of ``size``
-    seeded runs of ``prefix`` (run p seeded :func:`episode_seed` (seed, p), the scenario's
-    horizon) the (belief, position) of every row k. Built once per process and configuration."""
+    seeded runs of ``base`` (the prefix's settings; run p seeded :func:`episode_seed` (seed, p),
+    the scenario's horizon) the (belief, position) of every row k. Built once per process and
+    configuration."""
     from pcbfopt.experiments.simulate import simulate
 
-    key = (sc.to_toml(), observer, prefix, size, seed)
+    key = (sc.to_toml(), repr(base), size, seed)
     if key not in _POOLS:
         K = int(round(sc.horizon / sc.dt))
         runs = []
         for p in range(size):
-            r = simulate(sc, controller=prefix, seed=episode_seed(seed, p), observer=observer,
-                         horizon=K * sc.dt, exact_kl_every=0,
+            r = simulate(sc, base.replace(seed=episode_seed(seed, p), horizon=K * sc.dt),
                          snapshot_times=[k * sc.dt for k in range(K + 1)])
             X = r.vector("x")
             runs.append([(z, X[int(round(t / sc.dt))].copy()) for t, z in r.snapshots])
@@ -748,22 +779,17 @@ def closed_loop_estimates(
 
 def run_closed_loop_mc(
     sc: Scenario | None = None,
+    settings: SimulationSettings | None = None,
     *,
-    privacy: str = "sampled",
     episodes: int = 2000,
-    horizon: float = 1.0,
-    observer: str | None = "robust",
     prefix: str = "track",
-    N: int | None = None,
+    pool: int = 0,
     seed: int = 0,
     chunk: int = 20,
     n_jobs: int | None = None,
     out_dir: str | Path | None = None,
     scheduler: str | None = None,
     progress: bool = True,
-    backend: str | None = None,
-    label: str = "",
-    pool: int = 0,
 ) -> MCResult:
     """Check a privacy mode's per-step claim in closed loop (method.md §6).
 
@@ -797,10 +823,16 @@ def run_closed_loop_mc(
 
     Parameters
     ----------
-    sc : scenario (default the built-in one); ``N`` overrides its particle count (N0 = N/2).
-    privacy : ``"sampled"`` or ``"tight"`` (:data:`CLAIMED_MODES`).
-    episodes, horizon : number of episodes, seconds of program per episode.
-    observer, prefix : the observer preset; the controller of the run the episodes start on.
+    sc : scenario (default the built-in one; its particle count N, e.g.
+        ``sc.with_(observer={"N": 500, "N0": 250})``).
+    settings : the episodes' program runs
+        (:class:`~pcbfopt.experiments.settings.SimulationSettings`; default
+        :data:`CLOSED_LOOP_EPISODE`): the privacy mode, ``"sampled"`` or ``"tight"``
+        (:data:`CLAIMED_MODES`; None: the scenario's), the seconds of program per episode
+        (``horizon``), the observer preset, backend, time budget, …; the controller, the seed
+        and the exact KL are the check's (None there).
+    episodes : number of episodes.
+    prefix : the controller of the run the episodes start on.
     pool : 0 (default): a fresh ``prefix`` run per episode; P > 0: the starts are drawn from a
         fixed pool of P seeded runs (:func:`closed_loop_episode`), which saves the prefix's
         cost (most of an episode's when it has one program step). The test stays exact:
@@ -815,37 +847,38 @@ def run_closed_loop_mc(
     MCResult with :func:`closed_loop_estimates` and ``config`` (episodes, steps, observer,
     prefix, N, n, seed, the fraction of steps claimed, the median p_lo and the least slack).
     """
-    check_choice("privacy", privacy, CLAIMED_MODES)
     sc = Scenario.default() if sc is None else sc
     if not isinstance(sc, Scenario):
         raise ParameterError.of("sc", type(sc).__name__, "a pcbfopt.Scenario or None")
-    if N is not None:
-        if isinstance(N, bool) or not isinstance(N, int | np.integer) or N < 2:
-            raise ParameterError.of("N", N, "an integer >= 2")
-        sc = sc.with_(observer={"N": int(N), "N0": max(1, int(N) // 2)})
-    if privacy == "sampled" and (sc.agent.disturbance, sc.privacy.disturbance) != (
-            "uniform", "uniform"):
+    settings = _settings(settings, CLOSED_LOOP_EPISODE)
+    settings.require_unset("run_closed_loop_mc", "controller", "seed", "exact_kl_every")
+    privacy = _claimed_privacy(sc, settings)
+    horizon = sc.horizon if settings.horizon is None else settings.horizon
+    disturbance = sc.agent.disturbance if settings.disturbance is None else settings.disturbance
+    if privacy == "sampled" and (disturbance, sc.privacy.disturbance) != ("uniform", "uniform"):
         raise ParameterError.of(
-            "disturbance", (sc.agent.disturbance, sc.privacy.disturbance),
+            "disturbance", (disturbance, sc.privacy.disturbance),
             'agent.disturbance = privacy.disturbance = "uniform": the claim holds under the '
             "law the check draws from, and only the uniform law is the same in the closed loop "
             "(its worst case is taken at the nominal position, the check's at each drawn y)")
     sub = None if out_dir is None else Path(out_dir) / privacy
     ev = run_episodes(sc, episodes, seed=seed, chunk=chunk, n_jobs=n_jobs, out_dir=sub,
                       scheduler=scheduler, progress=progress, episode="closed_loop",
-                      privacy=privacy, horizon=float(horizon), observer=observer,
-                      prefix=prefix, backend=backend, pool=int(pool), pool_seed=int(seed))
-    label = label or f"{privacy} (n = {sc.n}, N = {sc.observer.N})"
+                      settings=settings, prefix=prefix, pool=int(pool), pool_seed=int(seed))
+    label = f"{privacy} (n = {sc.n}, N = {sc.observer.N})"
     est = closed_loop_estimates(ev, sc, privacy=privacy, label=label)
     steps = int(np.sum(ev["steps"]))
     claimed = int(np.sum(ev["claimed_steps"]))
     config = {
         "check": "closed_loop", "privacy": privacy, "episodes": int(episodes),
-        "horizon": float(horizon), "steps": int(round(horizon / sc.dt)), "observer": observer,
+        "horizon": float(horizon), "steps": int(round(horizon / sc.dt)),
+        "observer": settings.observer,
         "prefix": prefix, "pool": int(pool), "N": int(sc.observer.N), "n": int(sc.n),
         "seed": int(seed),
         "objective": sc.privacy.objective, "alpha": sc.privacy.alpha,
-        "confidence": sc.privacy.confidence, "time_budget": sc.solver.time_budget,
+        "confidence": sc.privacy.confidence,
+        "time_budget": (sc.solver.time_budget if settings.time_budget is None
+                        else settings.time_budget),
         "claimed_fraction": claimed / steps if steps else None,
         "episodes_claiming": int(ev["first"].size),
         "p_lo_median": float(np.median(ev["p_lo"])) if ev["p_lo"].size and np.any(

@@ -20,6 +20,7 @@ import numpy as np
 
 from pcbfopt import _compiled
 from pcbfopt.experiments.builtin import builtin_3d
+from pcbfopt.experiments.settings import SimulationSettings
 from pcbfopt.scenario import Scenario
 
 __all__ = ["WORKLOADS", "main"]
@@ -27,8 +28,10 @@ __all__ = ["WORKLOADS", "main"]
 _OBSERVERS = ("paper", "robust")
 
 
-def _short(sc: Scenario) -> dict:
-    return {"horizon": 3 * sc.dt, "exact_kl_every": 1, "exact_kl_samples": 64}
+def _short(sc: Scenario, controller: str, observer: str) -> SimulationSettings:
+    """A 3-step run that measures the exact KL at every step (64 draws)."""
+    return SimulationSettings(controller=controller, seed=0, observer=observer,
+                              horizon=3 * sc.dt, exact_kl_every=1, exact_kl_samples=64)
 
 
 def _script_step(sc: Scenario) -> tuple:
@@ -65,9 +68,8 @@ def _step_group(sc: Scenario) -> None:
     _script_step(sc)
     _script_step(sc.with_(observer={"resampling": "systematic"}))
     for o in _OBSERVERS:
-        simulate(sc, controller="track", seed=0, observer=o, **_short(sc))
-        simulate(sc.with_(privacy={"objective": "privacy"}), controller="program", seed=0,
-                 observer=o, **_short(sc))
+        simulate(sc, _short(sc, "track", o))
+        simulate(sc.with_(privacy={"objective": "privacy"}), _short(sc, "program", o))
 
 
 def _sampled_group(sc: Scenario) -> None:
@@ -81,7 +83,7 @@ def _sampled_group(sc: Scenario) -> None:
                    rng=np.random.default_rng(0))
     ver = sc.with_(privacy={"objective": "privacy", "privacy": "sampled"})
     for o in _OBSERVERS:
-        simulate(ver, controller="program", seed=0, observer=o, **_short(sc))
+        simulate(ver, _short(sc, "program", o))
 
 
 def _certify_group(sc: Scenario) -> None:

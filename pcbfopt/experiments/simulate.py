@@ -49,6 +49,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 
 from pcbfopt.errors import ParameterError
+from pcbfopt.experiments.settings import OBSERVERS, SimulationSettings
 
 # re-exported: the run summary lives in its own module
 from pcbfopt.experiments.summary import (  # noqa: F401
@@ -66,7 +67,7 @@ from pcbfopt.observer.filter import (
     resample,
     update,
 )
-from pcbfopt.params import CONTROLLERS, DISTURBANCES, check_choice, check_positive
+from pcbfopt.params import check_choice
 from pcbfopt.scenario import Scenario
 
 if TYPE_CHECKING:
@@ -89,13 +90,9 @@ __all__ = [
 STREAMS = ("disturbance", "noise", "observer", "proxy", "kl", "sampled")
 """Names of the independent random streams of one run, in spawn order."""
 
-OBSERVERS = ("scenario", "paper", "robust")
-OBSERVER_MODELS = ("exact", "proxy")
-FALLBACKS = ("track", "max_mu")
 _BOUND_KINDS = ("sound", "joint", "paper")
 _T = TypeVar("_T")
 _TEXT_COLUMNS = ("status", "controller_used", "privacy", "outcome")
-PRIVACY_MODES = ("certified", "linearised", "tight", "sampled")
 
 
 # --------------------------------------------------------------------------- randomness
@@ -389,80 +386,47 @@ def _worst_direction(z: Belief, pred: Prediction, sc: Scenario, p: np.ndarray) -
 # --------------------------------------------------------------------------- the loop
 def simulate(
     sc: Scenario,
+    settings: SimulationSettings | None = None,
     *,
-    controller: str | None = None,
-    seed: int | None = None,
-    observer: str | None = None,
-    observer_model: str | None = None,
-    log_path: str | Path | None = None,
-    backend: str | None = None,
-    progress: bool = False,
-    horizon: float | None = None,
-    disturbance: str | None = None,
-    fallback: str | None = None,
-    exact_kl_every: int | None = None,
-    exact_kl_samples: int = 4000,
-    mu: float | None = None,
-    privacy: str | None = None,
     start: tuple[Belief, np.ndarray, float] | None = None,
     certify_modes: Sequence[str] = (),
     snapshot_times: Sequence[float] = (),
-    proxy_seed: int | np.random.SeedSequence | None = None,
-    tol_x: float | None = None,
-    tol_r: float | None = None,
-    tol_t: float | None = None,
+    log_path: str | Path | None = None,
+    progress: bool = False,
     callback: Callable[[dict], None] | None = None,
-    time_budget: float | None = None,
 ) -> SimulationResult:
     """Run the agent against the observer in closed loop (method.md §9.1).
 
     Parameters
     ----------
-    sc : the scenario; its ``[simulate]`` table gives the defaults of the options below.
-    controller : ``"program"`` (the step program of method.md §5, solved every step), ``"track"``
-        (u = u_t, the straight-line or compliant reference), ``"compliant"`` (u = f_θ*(x_k) =
-        −λ(θ*)(x_k − x*), the agent of the paper's premise) or ``"obfuscate"`` (u_b(μ_max),
-        paper Lemma 1 / Remark 3; with ``mu`` given, u_b(min(mu, μ_max))).
-    seed : root seed (default ``sc.simulate.seed``), see :func:`streams`.
-    observer : ``None``/"scenario" (the scenario's [observer]), ``"paper"`` (the paper's
-        resampling, no remedies) or ``"robust"`` (:func:`robust_observer`).
-    observer_model : the agent's model of the observer, ``"exact"`` or ``"proxy"``.
-    log_path : CSV file written row by row while the run goes (flushed every step).
-    backend : solver backend of the step program (default ``sc.solver.backend``).
-    progress : show a tqdm bar over the steps.
-    horizon : seconds (default ``sc.horizon`` = t* + 2); K = round(horizon/Δt) steps.
-    disturbance : ``"uniform"``, ``"none"`` or ``"worst"`` (default ``sc.agent.disturbance``).
-    fallback : what an infeasible (non-optimal) step program does: ``"track"`` (u = u_t) or
-        ``"max_mu"`` (u_b at the largest feasible μ, min(μ_max, the μ-interval's hi)); every
-        such step is logged (``fallback = 1``).
-    exact_kl_every : measure the exact KL (Monte Carlo, ``exact_kl_samples`` draws) every this
-        many steps and at the last row; 0 = never.
-    privacy : the step program's privacy constraint, ``"certified"``, ``"linearised"``,
-        ``"tight"`` or ``"sampled"`` (method.md §5, §6; default the scenario's ``privacy.privacy``).
-        Privacy "sampled" solves with :func:`pcbfopt.program.sampled.solve_sampled` (through
-        ``solve_step(..., rng=)``; the scenario's samples, verify_draws, confidence, rounds and
-        disturbance; step j's draws from the ``"sampled"`` stream's child j) and applies the
-        last round's u whenever its program is feasible, verified or not (``verified`` says
-        which); an infeasible program
-        falls back as below. Privacy "tight" logs ``certified`` and ``tight_radius`` from
-        ``Solution.tight``.
+    sc : the scenario; its ``[simulate]`` table (and ``[privacy]``, ``[solver]``, ``[agent]``)
+        gives the defaults of the settings.
+    settings : what the run runs (:class:`~pcbfopt.experiments.settings.SimulationSettings`:
+        controller, observer and the agent's model of it, privacy mode, backend, time budget,
+        disturbance, fallback, μ, horizon, seeds, exact KL, tolerances); None: all the
+        scenario's. Privacy "sampled" solves with
+        :func:`pcbfopt.program.sampled.solve_sampled` (through ``solve_step(..., rng=)``; the
+        scenario's samples, verify_draws, confidence, rounds and disturbance; step j's draws
+        from the ``"sampled"`` stream's child j) and applies the last round's u whenever its
+        program is feasible, verified or not (``verified`` says which); an infeasible program
+        falls back as ``fallback`` says: ``"track"`` (u = u_t) or ``"max_mu"`` (u_b at the
+        largest feasible μ, min(μ_max, the μ-interval's hi)); every such step is logged
+        (``fallback = 1``). Privacy "tight" logs ``certified`` and ``tight_radius`` from
+        ``Solution.tight``. A step whose time budget ran out before a certified answer applies
+        the fallback the Solution carries (``sc.solver budget_fallback``; logged ``fallback =
+        1`` and its ``outcome``; "none" falls back as ``fallback`` says).
     start : ``(z, x, t)``: start from the observer's belief z, the agent at x, at time t
         (rounded to a multiple of Δt) instead of the prior at x0, t = 0 — e.g. a snapshot of
         another run; the first row's y is NaN (not observed in this run). Rows are numbered
-        k = round(t/Δt) … on, ``horizon`` counts from t. Not with the proxy observer model.
+        k = round(t/Δt) … on, the horizon counts from t. Not with the proxy observer model.
     certify_modes : certificate modes ("sound", "paper") whose Δ_b (at the applied u_k, before
         y; at u_b(μ_k) for the controllers on the u_b family), the proof's A1 + (1−μ)B1 (mode
         paper) and Δ_r (at the realised z♯_k, after y) are logged with b and b♯ in that mode's
         bound kind: what the Monte-Carlo checks of Lemma 1, Lemma 2 and Theorem 2 need.
     snapshot_times : times at which to keep the observer's belief (for plots).
-    proxy_seed : seed of the proxy RBPF (default ``streams(seed)["proxy"]``).
-    tol_x, tol_r, tol_t : time-to-inference tolerances (see :func:`summarise`).
+    log_path : CSV file written row by row while the run goes (flushed every step).
+    progress : show a tqdm bar over the steps.
     callback : called with each row dict after it is written.
-    time_budget : seconds each step program may take (default ``sc.solver.time_budget``; see
-        :func:`pcbfopt.program.solve.solve_step`). A step whose budget ran out before a
-        certified answer applies the fallback the Solution carries (``sc.solver
-        budget_fallback``; logged ``fallback = 1`` and its ``outcome``; "none" falls back as
-        ``fallback`` says).
 
     Returns
     -------
@@ -470,7 +434,7 @@ def simulate(
         the log (rows k = k0 … k0 + K, k0 = 0 unless ``start``, :func:`log_columns`), its
         :func:`summarise` summary, the final
         belief and the snapshots. Everything but the timing columns ``wall_s``,
-        ``time_used_s`` and ``solve_time_s`` is bit-for-bit reproducible from ``seed`` (and,
+        ``time_used_s`` and ``solve_time_s`` is bit-for-bit reproducible from the seed (and,
         under a time budget, the steps the budget cut).
 
     Notes
@@ -482,48 +446,34 @@ def simulate(
     t_wall = time.perf_counter()
     if not isinstance(sc, Scenario):
         raise ParameterError.of("sc", type(sc).__name__, "a pcbfopt.Scenario")
+    if settings is None:
+        settings = SimulationSettings()
+    elif not isinstance(settings, SimulationSettings):
+        raise ParameterError.of("settings", type(settings).__name__,
+                                "None or a SimulationSettings")
+    s = settings
     sim = sc.simulate
-    controller = sim.controller if controller is None else controller
-    check_choice("controller", controller, CONTROLLERS)
-    seed = sim.seed if seed is None else seed
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ParameterError.of("seed", seed, "an integer >= 0")
-    seed = int(seed)
-    observer_label = "scenario" if observer is None else observer
-    sc = _observer_scenario(sc, observer)
-    observer_model = sim.observer_model if observer_model is None else observer_model
-    check_choice("observer_model", observer_model, OBSERVER_MODELS)
-    disturbance = sc.agent.disturbance if disturbance is None else disturbance
-    check_choice("disturbance", disturbance, DISTURBANCES)
-    fallback = sim.fallback if fallback is None else fallback
-    check_choice("fallback", fallback, FALLBACKS)
-    if time_budget is not None:
+    controller = sim.controller if s.controller is None else s.controller
+    seed = sim.seed if s.seed is None else s.seed
+    observer_label = "scenario" if s.observer is None else s.observer
+    sc = _observer_scenario(sc, s.observer)
+    observer_model = sim.observer_model if s.observer_model is None else s.observer_model
+    disturbance = sc.agent.disturbance if s.disturbance is None else s.disturbance
+    fallback = sim.fallback if s.fallback is None else s.fallback
+    if s.time_budget is not None:
         from dataclasses import replace as _replace
 
-        from pcbfopt.params import check_time_budget
-
-        sc = sc.replace(solver=_replace(sc.solver,
-                                        time_budget=check_time_budget("time_budget",
-                                                                      time_budget)))
-    every = sim.exact_kl_every if exact_kl_every is None else exact_kl_every
-    if isinstance(every, bool) or not isinstance(every, int | np.integer) or every < 0:
-        raise ParameterError.of("exact_kl_every", every, "an integer >= 0 (0 = never)")
-    if isinstance(exact_kl_samples, bool) or not isinstance(exact_kl_samples, int | np.integer):
-        raise ParameterError.of("exact_kl_samples", exact_kl_samples, "an integer >= 2")
-    if exact_kl_samples < 2:
-        raise ParameterError.of("exact_kl_samples", exact_kl_samples, "an integer >= 2")
-    H = sc.horizon if horizon is None else check_positive("horizon", horizon)
+        sc = sc.replace(solver=_replace(sc.solver, time_budget=s.time_budget))
+    every = sim.exact_kl_every if s.exact_kl_every is None else s.exact_kl_every
+    exact_kl_samples = s.exact_kl_samples
+    H = sc.horizon if s.horizon is None else s.horizon
     K = int(round(H / sc.dt))
     if K < 1:
         raise ParameterError.of("horizon", H, f"at least one step dt = {sc.dt}")
-    if mu is not None:
-        mu = float(mu)
-        if not 0.0 <= mu <= 1.0:
-            raise ParameterError.of("mu", mu, "a number in [0, 1]")
-    if privacy is not None:
-        check_choice("privacy", privacy, PRIVACY_MODES)
-        if privacy != sc.privacy.privacy:
-            sc = sc.with_(privacy={"privacy": privacy})
+    mu = s.mu
+    privacy = s.privacy
+    if privacy is not None and privacy != sc.privacy.privacy:
+        sc = sc.with_(privacy={"privacy": privacy})
     pmode = sc.privacy.privacy if controller == "program" else None
     k0 = 0
     if start is not None:
@@ -538,8 +488,9 @@ def simulate(
     for s_ in snapshot_times:
         if not (isinstance(s_, int | float) and math.isfinite(s_) and s_ >= 0):
             raise ParameterError.of("snapshot_times", list(snapshot_times), "times >= 0")
-    if backend is not None:
-        sc = sc.with_(solver={"backend": backend})
+    if s.backend is not None:
+        sc = sc.with_(solver={"backend": s.backend})
+    proxy_seed = s.proxy_seed
     snap_k = sorted({min(k0 + K, int(round(s_ / sc.dt))) for s_ in snapshot_times})
 
     n, dt, dbar = sc.n, sc.dt, sc.dbar
@@ -765,7 +716,7 @@ def simulate(
             bar.close()
 
     log = {c: _column(rows, c) for c in cols}
-    summary = summarise(log, sc, tol_x=tol_x, tol_r=tol_r, tol_t=tol_t)
+    summary = summarise(log, sc, tol_x=settings.tol_x, tol_r=settings.tol_r, tol_t=settings.tol_t)
     summary.update(
         controller=controller, observer=observer_label, observer_model=observer_model, seed=seed
     )
