@@ -6,6 +6,10 @@ work it configures.
   field's name, at construction; a map built through the grid has the grid's rows, columns and
   budget in every cell (against the analyser and the envelope family computed here), the run's
   folder and blocks are the ones asked for, the modes' options reach the tight and sampled maps.
+- :class:`~pcbfopt.experiments.SimulationSettings`: a bad field raises at construction; a run
+  with one setting is the run of the scenario with that value in its table (and not the run
+  without it), and the settings without a table (μ, exact-KL draws, tolerances, time budget,
+  proxy seed) show in the log or the summary.
 """
 
 from __future__ import annotations
@@ -21,7 +25,10 @@ from pcbfopt.analysis.feasibility import analyse
 from pcbfopt.analysis.maps import envelope_values, feasibility_map, trajectory_map
 from pcbfopt.analysis.mode_maps import mode_map, modes_map
 from pcbfopt.errors import ParameterError
+from pcbfopt.experiments import SimulationSettings
+from pcbfopt.experiments.simulate import robust_observer, simulate
 from pcbfopt.params import Envelope
+from pcbfopt.scenario import Scenario
 
 B, R = [1.0, 5.0, 50.0], [0.05, 0.5, 1.5]
 
@@ -203,3 +210,157 @@ def test_mode_options_reach_the_tight_and_sampled_maps(tmp_path):
     assert ms["sampled"].n_states == 2 and ms["sampled"].meta["reduced"] == {"every": 3}
     assert (tmp_path / "sound" / "map.npz").exists()
     assert len(list((tmp_path / "sampled").glob("block_*.npz"))) == 2  # one state a block
+
+
+# =========================================================================== a run's settings
+@pytest.mark.parametrize(("kw", "field"), [
+    ({"controller": "teleport"}, "controller"),
+    ({"observer": "psychic"}, "observer"),
+    ({"observer_model": "oracle"}, "observer_model"),
+    ({"privacy": "exact"}, "privacy"),
+    ({"backend": ""}, "backend"),
+    ({"backend": 3}, "backend"),
+    ({"time_budget": 0.0}, "time_budget"),
+    ({"time_budget": True}, "time_budget"),
+    ({"disturbance": "gale"}, "disturbance"),
+    ({"fallback": "pray"}, "fallback"),
+    ({"mu": 1.5}, "mu"),
+    ({"mu": "half"}, "mu"),
+    ({"horizon": -1.0}, "horizon"),
+    ({"horizon": math.inf}, "horizon"),
+    ({"seed": -1}, "seed"),
+    ({"seed": 1.5}, "seed"),
+    ({"seed": True}, "seed"),
+    ({"proxy_seed": -3}, "proxy_seed"),
+    ({"proxy_seed": "x"}, "proxy_seed"),
+    ({"exact_kl_every": -2}, "exact_kl_every"),
+    ({"exact_kl_samples": 1}, "exact_kl_samples"),
+    ({"tol_x": 0.0}, "tol_x"),
+    ({"tol_r": -1.0}, "tol_r"),
+    ({"tol_t": math.nan}, "tol_t"),
+])
+def test_simulation_settings_refuse_bad_fields(kw, field):
+    with pytest.raises(ParameterError) as e:
+        SimulationSettings(**kw)
+    assert e.value.field == field
+
+
+def test_simulate_takes_only_settings():
+    sc = Scenario.default().with_(observer={"N": 30, "N0": 15})
+    with pytest.raises(ParameterError, match="settings"):
+        simulate(sc, {"controller": "track"})
+    assert SimulationSettings(seed=np.int64(3)).seed == 3
+    assert SimulationSettings(mu=1).mu == 1.0 and isinstance(SimulationSettings(mu=1).mu, float)
+    s = SimulationSettings(controller="track")
+    assert s.replace(seed=2) == SimulationSettings(controller="track", seed=2)
+    with pytest.raises(ParameterError, match="seed"):
+        s.replace(seed=-2)
+
+
+_TIMING = ("wall_s", "solve_time_s", "time_used_s")
+
+
+def _log_equal(a: dict, b: dict) -> bool:
+    for c in a:
+        if c in _TIMING:
+            continue
+        x, y = np.asarray(a[c]), np.asarray(b[c])
+        if x.dtype == object or y.dtype == object:
+            if list(x) != list(y):
+                return False
+        elif not np.array_equal(x, y, equal_nan=True):
+            return False
+    return True
+
+
+#: Each field that overrides a table of the scenario: (field, value, the scenario with it).
+_OVERRIDES = [
+    ("controller", "track", lambda sc: sc.with_(simulate={"controller": "track"})),
+    ("seed", 4, lambda sc: sc.with_(simulate={"seed": 4})),
+    ("horizon", 0.2, lambda sc: sc.with_(simulate={"horizon": 0.2})),
+    ("observer_model", "proxy", lambda sc: sc.with_(simulate={"observer_model": "proxy"})),
+    ("exact_kl_every", 1, lambda sc: sc.with_(simulate={"exact_kl_every": 1})),
+    ("disturbance", "none", lambda sc: sc.with_(agent={"disturbance": "none"})),
+    ("privacy", "certified", lambda sc: sc.with_(privacy={"privacy": "certified"})),
+    ("fallback", "max_mu", lambda sc: sc.with_(simulate={"fallback": "max_mu"})),
+    ("backend", "daqp", lambda sc: sc.with_(solver={"backend": "daqp"})),
+    ("observer", "robust", robust_observer),
+]
+
+
+@pytest.mark.parametrize(("field", "value", "table"), _OVERRIDES, ids=[f for f, *_ in _OVERRIDES])
+def test_each_setting_reaches_the_run(field, value, table):
+    """A run with one setting is the run of the scenario that has that value in its table, and
+    not the run without it: a setting silently dropped fails here."""
+    sc = Scenario.default().with_(observer={"N": 40, "N0": 20},
+                                  privacy={"objective": "privacy", "alpha": 0.9},
+                                  simulate={"horizon": 0.4, "exact_kl_every": 0})
+    if field == "backend":
+        pytest.importorskip("daqp")
+    if field == "fallback":  # the certified program is empty here: every step falls back
+        sc = sc.with_(privacy={"privacy": "certified"})
+    base = SimulationSettings(exact_kl_samples=50)
+    ref = simulate(sc, base).log
+    got = simulate(sc, base.replace(**{field: value})).log
+    want = simulate(table(sc), base).log
+    assert _log_equal(got, want)
+    if field == "backend":  # the same answers: the backend is in the Solutions, not the log
+        return
+    assert not _log_equal(got, ref), f"{field} = {value!r} changed nothing"
+
+
+def test_the_settings_without_a_table_reach_the_run():
+    sc = Scenario.default().with_(observer={"N": 40, "N0": 20}, simulate={"horizon": 0.4})
+    base = SimulationSettings(exact_kl_every=1)
+    r = simulate(sc, base.replace(controller="obfuscate"))
+    capped = simulate(sc, base.replace(controller="obfuscate", mu=0.05))
+    assert np.all(capped.log["mu"][:-1] <= 0.05) and np.any(r.log["mu"][:-1] > 0.05)
+    few = simulate(sc, base.replace(exact_kl_samples=20)).log
+    many = simulate(sc, base.replace(exact_kl_samples=4000)).log
+    assert np.nanmean(few["exact_kl_se"]) > np.nanmean(many["exact_kl_se"])
+    assert simulate(sc, base.replace(tol_x=3.0)).summary["tol_x"] == 3.0
+    b = simulate(sc, base.replace(time_budget=5.0)).log
+    assert set(b["outcome"][:-1]) == {"complete"}
+    assert np.all(b["time_used_s"][:-1] > 0)
+    proxy = base.replace(controller="obfuscate", observer_model="proxy")
+    p1 = simulate(sc, proxy.replace(proxy_seed=1)).log
+    p2 = simulate(sc, proxy.replace(proxy_seed=2)).log
+    assert not np.array_equal(p1["u0"][:-1], p2["u0"][:-1])
+
+
+def test_the_monte_carlo_and_the_demo_pass_the_settings_on(monkeypatch, tmp_path):
+    """run_mc, run_closed_loop_mc and run_demo hand their one SimulationSettings to every run,
+    with only the fields they own (controller, seed, exact KL, …) set by them."""
+    import pcbfopt.experiments.montecarlo as mc
+    import pcbfopt.experiments.simulate as sim
+    from pcbfopt.experiments.demo import run_demo
+
+    real, seen = sim.simulate, []
+
+    def spy(sc, settings=None, **kw):
+        seen.append(settings)
+        return real(sc, settings, **kw)
+
+    monkeypatch.setattr(sim, "simulate", spy)
+    sc = Scenario.default().with_(observer={"N": 30, "N0": 15})
+    mc.run_mc(sc, mc.MC_EPISODE.replace(horizon=0.2, disturbance="none", mu=0.1), episodes=2,
+              chunk=2, n_jobs=1, progress=False, controllers=("track", "obfuscate"))
+    assert [s.controller for s in seen] == ["track", "track", "obfuscate", "obfuscate"]
+    assert [s.mu for s in seen] == [None, None, 0.1, 0.1]  # μ caps the obfuscating agent only
+    assert all((s.disturbance, s.horizon, s.observer, s.exact_kl_every) == ("none", 0.2, "paper", 0)
+               for s in seen)
+    assert seen[0].seed == seen[2].seed != seen[1].seed  # the episodes' seeds
+    seen.clear()
+    mc.run_closed_loop_mc(sc, mc.CLOSED_LOOP_EPISODE.replace(horizon=0.1, backend="clarabel"),
+                          episodes=1, chunk=1, n_jobs=1, progress=False, seed=2)
+    prog = seen[-1]
+    assert (prog.controller, prog.privacy, prog.backend, prog.observer, prog.horizon) == (
+        "program", "sampled", "clarabel", "robust", 0.1)
+    assert all(s.observer == "robust" for s in seen[:-1])  # the start's run: the same observer
+    seen.clear()
+    run_demo(tmp_path, seeds=[3], progress=False, sc=sc, n_jobs=1, plots=False,
+             print_table=False, agents=("track",), observers=("robust",),
+             settings=SimulationSettings(horizon=0.2, exact_kl_every=0, disturbance="none"))
+    (s,) = seen
+    assert (s.controller, s.observer, s.seed, s.horizon, s.exact_kl_every, s.disturbance) == (
+        "track", "robust", 3, 0.2, 0, "none")
