@@ -111,9 +111,9 @@ def cell(N: int, repeats: int, objective: str) -> dict:
             z, pred, sc, x, t, certs=certificates(z, pred, sc, x, t, sharp=False), solver=qp),
         "solve_step StepQP (after)": lambda: solve_step(z, pred, sc, x, t, solver=qp),
         "solve_step daqp (before)": lambda: solve_step(
-            z, pred, sc, x, t, backend="daqp",
+            z, pred, sc, x, t, solver="daqp",
             certs=certificates(z, pred, sc, x, t, sharp=False)),
-        "solve_step daqp (after)": lambda: solve_step(z, pred, sc, x, t, backend="daqp"),
+        "solve_step daqp (after)": lambda: solve_step(z, pred, sc, x, t, solver="daqp"),
     }
     ts = interleaved(fns, repeats)
     base = ts["certificates"]

@@ -339,7 +339,8 @@ def test_bad_input_raises_parameter_error():
         StepQP(sc, "daqp", facets=2)
     z, pred, x, t, _ = make_step(0, sc)
     with pytest.raises(ParameterError, match="solver"):
-        solve_step(z, pred, sc, x, t, "daqp", solver=StepQP(sc, "daqp"))
+        solve_step(z, pred, sc, x, t, solver=StepQP(sc, "daqp"), options={"privacy": "sampled"},
+                   rng=np.random.default_rng(0))
 
 
 @HYP

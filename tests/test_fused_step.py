@@ -264,7 +264,7 @@ def test_solve_step_uses_the_fused_values_and_equals_the_unfused_path(
     qp = StepQP(sc, "daqp")
     old = [solve_step(z, pred, sc, x, t, certs=certificates(z, pred, sc, x, t, sharp=False),
                       solver=qp),
-           solve_step(z, pred, sc, x, t, backend="daqp",
+           solve_step(z, pred, sc, x, t, solver="daqp",
                       certs=certificates(z, pred, sc, x, t, sharp=False))]
     d_old = builder.step_data(z, pred, sc, x, t, certs=certificates(z, pred, sc, x, t,
                                                                     sharp=False))
@@ -272,7 +272,7 @@ def test_solve_step_uses_the_fused_values_and_equals_the_unfused_path(
         mp.setattr(builder, "barrier_sharp", _no_pass)
         mp.setattr(builder, "barrier_sharp_gradient", _no_pass)
         new = [solve_step(z, pred, sc, x, t, solver=qp), solve_step(z, pred, sc, x, t,
-                                                                    backend="daqp")]
+                                                                    solver="daqp")]
         d_new = builder.step_data(z, pred, sc, x, t)
     scale = _scale(z, pred, d_new.y0)
     np.testing.assert_allclose(d_new.grad, d_old.grad, rtol=0, atol=1e-10 * scale)

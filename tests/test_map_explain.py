@@ -80,7 +80,7 @@ def test_map_cells_equal_the_feasibility_command(tmp_path, capsys, privacy):
         assert bool(m.verdict[i, 2]) is doc["feasible"], (a, privacy)
         # every column: a solver on that cell's program (an independent computation)
         for j, r in enumerate(rhos):
-            sol = solve_step(z, pred, sc, x, t, "clarabel",
+            sol = solve_step(z, pred, sc, x, t, solver="clarabel",
                              options={"privacy": privacy, "alpha": a, "budget": "alpha",
                                       "rho_next": float(r)})
             assert (sol.status.value == "optimal") is bool(m.program[i, j]), (a, r, sol.status)

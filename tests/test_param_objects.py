@@ -10,6 +10,9 @@ work it configures.
   with one setting is the run of the scenario with that value in its table (and not the run
   without it), and the settings without a table (μ, exact-KL draws, tolerances, time budget,
   proxy seed) show in the log or the summary.
+- :class:`~pcbfopt.program.StepDeadline`: a bad field raises at construction; its seconds and
+  fallback act as the scenario's [solver] time_budget and budget_fallback, its previous Solution
+  is the fallback "previous".
 """
 
 from __future__ import annotations
@@ -28,6 +31,9 @@ from pcbfopt.errors import ParameterError
 from pcbfopt.experiments import SimulationSettings
 from pcbfopt.experiments.simulate import robust_observer, simulate
 from pcbfopt.params import Envelope
+from pcbfopt.program import StepDeadline
+from pcbfopt.program.solution import Outcome
+from pcbfopt.program.solve import solve_step
 from pcbfopt.scenario import Scenario
 
 B, R = [1.0, 5.0, 50.0], [0.05, 0.5, 1.5]
@@ -364,3 +370,42 @@ def test_the_monte_carlo_and_the_demo_pass_the_settings_on(monkeypatch, tmp_path
     (s,) = seen
     assert (s.controller, s.observer, s.seed, s.horizon, s.exact_kl_every, s.disturbance) == (
         "track", "robust", 3, 0.2, 0, "none")
+
+
+# =========================================================================== the step's deadline
+@pytest.mark.parametrize(("kw", "field"), [
+    ({"seconds": 0.0}, "seconds"),
+    ({"seconds": -1.0}, "seconds"),
+    ({"seconds": math.inf}, "seconds"),
+    ({"seconds": True}, "seconds"),
+    ({"seconds": "1"}, "seconds"),
+    ({"fallback": "hope"}, "fallback"),
+    ({"previous": np.zeros(2)}, "previous"),
+])
+def test_step_deadline_refuses_bad_fields(kw, field):
+    with pytest.raises(ParameterError) as e:
+        StepDeadline(**kw)
+    assert e.value.field == field
+
+
+def test_each_deadline_field_reaches_the_step():
+    """A deadline's seconds and fallback are the scenario's [solver] time_budget and
+    budget_fallback with the same values; its previous Solution is the fallback "previous"."""
+    sc, z, pred, x, t = make_step(7)
+    with pytest.raises(ParameterError, match="deadline"):
+        solve_step(z, pred, sc, x, t, deadline=0.1)
+    free = solve_step(z, pred, sc, x, t)
+    assert free.outcome is Outcome.complete and free.time_budget_s is None and free.ok
+    for fallback, outcome in (("track", Outcome.track), ("none", Outcome.none)):
+        got = solve_step(z, pred, sc, x, t, deadline=StepDeadline(1e-9, fallback=fallback))
+        want = solve_step(z, pred, sc.with_(solver={"time_budget": 1e-9,
+                                                    "budget_fallback": fallback}), x, t)
+        assert got.outcome is want.outcome is outcome
+        assert got.time_budget_s == want.time_budget_s == 1e-9
+        assert (got.u is None and want.u is None) or np.array_equal(got.u, want.u)
+    prev = solve_step(z, pred, sc, x, t, deadline=StepDeadline(1e-9, previous=free))
+    assert prev.outcome is Outcome.previous and np.array_equal(prev.u, free.u)
+    # the scenario's budget holds where the deadline gives none; its fallback too
+    sc2 = sc.with_(solver={"time_budget": 1e-9, "budget_fallback": "none"})
+    assert solve_step(z, pred, sc2, x, t, deadline=StepDeadline(previous=free)).outcome is (
+        Outcome.none)

@@ -23,6 +23,7 @@ import pcbfopt as po
 from pcbfopt.errors import ParameterError
 from pcbfopt.pcbf.sharp import barrier_sharp
 from pcbfopt.pcbf.tight import tight_ball
+from pcbfopt.program import StepDeadline
 from pcbfopt.program.solution import Outcome, Status
 from pcbfopt.program.solve import solve_step
 
@@ -63,7 +64,7 @@ def _modes_rng(mode):
 def test_tiny_budget_gives_the_fallback(step, mode):
     sc, z, pred, x, t = step
     sol = solve_step(z, pred, sc, x, t, options={"privacy": mode}, rng=_modes_rng(mode),
-                     time_budget=1e-9, fallback="track")
+                     deadline=StepDeadline(seconds=1e-9, fallback="track"))
     assert sol.budget_cut and sol.outcome is Outcome.track
     assert sol.status is Status.max_iter and not sol.ok
     d = po.certificates(z, pred, sc, x, t)
@@ -73,7 +74,7 @@ def test_tiny_budget_gives_the_fallback(step, mode):
     assert sol.time_budget_s == 1e-9 and sol.time_used_s > 0
 
     none = solve_step(z, pred, sc, x, t, options={"privacy": mode}, rng=_modes_rng(mode),
-                      time_budget=1e-9, fallback="none")
+                      deadline=StepDeadline(seconds=1e-9, fallback="none"))
     assert none.outcome is Outcome.none and none.u is None and none.status is Status.max_iter
 
 
@@ -82,18 +83,18 @@ def test_previous_fallback_only_when_certified_and_feasible(step):
     full = solve_step(z, pred, sc, x, t, options={"privacy": "tight"})
     assert full.outcome is Outcome.complete and not full.budget_cut
     assert full.ok and full.u is not None
-    prev = solve_step(z, pred, sc, x, t, options={"privacy": "tight"}, time_budget=1e-9,
-                      previous=full)
+    prev = solve_step(z, pred, sc, x, t, options={"privacy": "tight"},
+                      deadline=StepDeadline(seconds=1e-9, previous=full))
     assert prev.outcome is Outcome.previous and prev.status is Status.max_iter
     np.testing.assert_array_equal(prev.u, full.u)
     # a fallback is not certified: it is never passed on as a previous step's input
-    again = solve_step(z, pred, sc, x, t, options={"privacy": "tight"}, time_budget=1e-9,
-                       previous=prev)
+    again = solve_step(z, pred, sc, x, t, options={"privacy": "tight"},
+                       deadline=StepDeadline(seconds=1e-9, previous=prev))
     assert again.outcome is Outcome.track
     # an input outside this step's envelope is not reused
     far = dataclasses.replace(full, u=full.u + 100.0)
-    moved = solve_step(z, pred, sc, x, t, options={"privacy": "tight"}, time_budget=1e-9,
-                       previous=far)
+    moved = solve_step(z, pred, sc, x, t, options={"privacy": "tight"},
+                       deadline=StepDeadline(seconds=1e-9, previous=far))
     assert moved.outcome is Outcome.track
 
 
@@ -153,7 +154,7 @@ def test_cut_solve_step_is_partial_and_inside_the_proven_ball(step):
     seen = set()
     for frac in (0.3, 0.5, 0.7, 0.9):
         sol = solve_step(z, pred, sc, x, t, options={"privacy": "tight"},
-                         time_budget=frac * T + 1e-4)
+                         deadline=StepDeadline(seconds=frac * T + 1e-4))
         seen.add(sol.outcome)
         tb = sol.tight
         if sol.outcome in (Outcome.partial, Outcome.complete):
@@ -176,7 +177,7 @@ def test_time_used_within_budget_plus_overhead(step, mode, budget):
     solve_step(z, pred, sc, x, t, options={"privacy": mode}, rng=_modes_rng(mode))  # warm
     t0 = time.perf_counter()
     sol = solve_step(z, pred, sc, x, t, options={"privacy": mode}, rng=_modes_rng(mode),
-                     time_budget=budget)
+                     deadline=StepDeadline(seconds=budget))
     wall = time.perf_counter() - t0
     assert sol.time_used_s <= wall + 1e-3
     assert sol.time_used_s <= budget + OVERHEAD_S, (sol.time_used_s, sol.outcome)
@@ -187,7 +188,7 @@ def test_time_used_within_budget_plus_overhead(step, mode, budget):
 def test_sampled_cut_is_never_verified(step):
     sc, z, pred, x, t = step
     sol = solve_step(z, pred, sc, x, t, options={"privacy": "sampled"},
-                     rng=np.random.default_rng(1), time_budget=1e-9)
+                     rng=np.random.default_rng(1), deadline=StepDeadline(seconds=1e-9))
     assert sol.budget_cut and sol.outcome is Outcome.track
     assert sol.verification is not None and sol.verification.verified is False
 
@@ -195,8 +196,8 @@ def test_sampled_cut_is_never_verified(step):
 @pytest.mark.parametrize("bad", [0, -1.0, math.nan, math.inf, True, "1"])
 def test_bad_budget_is_refused(step, bad):
     sc, z, pred, x, t = step
-    with pytest.raises(ParameterError, match="time_budget"):
-        solve_step(z, pred, sc, x, t, time_budget=bad)
+    with pytest.raises(ParameterError, match="seconds"):
+        solve_step(z, pred, sc, x, t, deadline=StepDeadline(seconds=bad))
     with pytest.raises(ParameterError, match="time_budget"):
         po.Scenario.from_dict({"solver": {"time_budget": bad}})
 
@@ -204,11 +205,11 @@ def test_bad_budget_is_refused(step, bad):
 def test_bad_fallback_is_refused(step):
     sc, z, pred, x, t = step
     with pytest.raises(ParameterError, match="fallback"):
-        solve_step(z, pred, sc, x, t, time_budget=1.0, fallback="hope")
+        solve_step(z, pred, sc, x, t, deadline=StepDeadline(seconds=1.0, fallback="hope"))
     with pytest.raises(ParameterError, match="budget_fallback"):
         po.Scenario.from_dict({"solver": {"budget_fallback": "hope"}})
     with pytest.raises(ParameterError, match="previous"):
-        solve_step(z, pred, sc, x, t, time_budget=1.0, previous=np.zeros(2))
+        solve_step(z, pred, sc, x, t, deadline=StepDeadline(seconds=1.0, previous=np.zeros(2)))
 
 
 def test_scenario_carries_the_budget(step, tmp_path):
@@ -291,7 +292,8 @@ def test_tight_against_the_robust_observer_keeps_its_deadline(robust_step, frac)
     T = time.perf_counter() - t0
     assert full.outcome is Outcome.complete and full.tight.resampling_bound == "jitter"
     budget = frac * T
-    sol = solve_step(z, pred, sc, x, t, options={"privacy": "tight"}, time_budget=budget)
+    sol = solve_step(z, pred, sc, x, t, options={"privacy": "tight"},
+                     deadline=StepDeadline(seconds=budget))
     assert sol.time_used_s <= budget + OVERHEAD_S, (sol.time_used_s, budget, sol.outcome)
     tb = sol.tight
     if sol.outcome is Outcome.partial:

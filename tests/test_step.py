@@ -35,7 +35,7 @@ from pcbfopt.program.builder import EPS_PRIVACY, build_step, step_data
 from pcbfopt.program.solution import Status
 from pcbfopt.program.solve import solve_step
 from pcbfopt.scenario import Scenario
-from pcbfopt.solvers import available, solve
+from pcbfopt.solvers import Solver, available, solve
 
 HYP = settings(max_examples=30, deadline=None, derandomize=True,
                suppress_health_check=[HealthCheck.too_slow])
@@ -474,11 +474,12 @@ def test_reusing_certificates_gives_the_same_program():
 
 def test_solve_step_default_backend_and_settings():
     """The backend defaults to ``sc.solver.backend``, the settings to ``sc.solver.settings``
-    (they reach the backend: max_iter = 1 stops clarabel), and keyword settings override them."""
+    (they reach the backend: max_iter = 1 stops clarabel); a backend name takes the scenario's
+    settings, a Solver made with its own settings does not read the scenario's."""
     sc, z, pred, x, t = make_step(62)
     sol = solve_step(z, pred, sc, x, t)
     assert sol.backend == sc.solver.backend == "clarabel" and sol.status is Status.optimal
-    sol2 = solve_step(z, pred, sc, x, t, backend="clarabel", max_iter=50)
+    sol2 = solve_step(z, pred, sc, x, t, solver=Solver("clarabel", max_iter=50))
     np.testing.assert_allclose(sol.u, sol2.u, atol=1e-8)
     if "daqp" in available():  # another default backend, from the scenario
         sd = solve_step(z, pred, sc.with_(solver={"backend": "daqp"}), x, t)
@@ -487,7 +488,9 @@ def test_solve_step_default_backend_and_settings():
     s1 = sc.with_(solver={"settings": {"max_iter": 1}})
     stopped = solve_step(z, pred, s1, x, t)
     assert stopped.backend == "clarabel" and stopped.status is Status.max_iter
-    assert solve_step(z, pred, s1, x, t, max_iter=50).status is Status.optimal  # keyword wins
+    assert solve_step(z, pred, s1, x, t, solver="clarabel").status is Status.max_iter
+    own = solve_step(z, pred, s1, x, t, solver=Solver("clarabel", max_iter=50))
+    assert own.status is Status.optimal  # the Solver's own settings
 
 
 # --------------------------------------------------------------------------- bad input
@@ -528,9 +531,9 @@ def test_bad_inputs_raise():
     from pcbfopt.errors import SolverNotFound
 
     with pytest.raises(SolverNotFound):
-        solve_step(z, pred, sc, x, t, backend="nope")
+        solve_step(z, pred, sc, x, t, solver="nope")
     with pytest.raises(SolverNotFound):  # also on the short-circuit path
-        solve_step(z, pred, sc, x, t, backend="nope", options={"rho_next": 0.0})
+        solve_step(z, pred, sc, x, t, solver="nope", options={"rho_next": 0.0})
 
 
 def test_po_step_and_po_certificates_stay_functions_after_importing_the_modules():
@@ -582,7 +585,7 @@ def test_trusted_builder_equals_validated_program(seed, opts):
         assert np.allclose(a.u, b.u, atol=1e-12)
     # the Solver object through solve_step equals the string backend
     s1 = solve_step(z, pred, sc, x, t, options=opts, solver=fast)
-    s2 = solve_step(z, pred, sc, x, t, "clarabel", options=opts)
+    s2 = solve_step(z, pred, sc, x, t, solver="clarabel", options=opts)
     assert s1.status == s2.status
     assert (s1.u is None) == (s2.u is None)
     if s1.u is not None:
@@ -603,13 +606,12 @@ def test_trusted_builder_rejects_non_finite_data():
         program_from_data(dataclasses.replace(d, ut=np.array([np.inf, 0.0])))
 
 
-def test_solve_step_solver_object_excludes_backend_and_settings():
-    from pcbfopt.solvers import Solver
-
+def test_solve_step_solver_is_a_name_a_solver_or_a_step_qp():
     sc, z, pred, x, t = make_step(6)
-    with pytest.raises(ParameterError):
-        solve_step(z, pred, sc, x, t, "clarabel", solver=Solver("clarabel"))
-    with pytest.raises(ParameterError):
-        solve_step(z, pred, sc, x, t, solver=Solver("clarabel"), max_iter=5)
-    with pytest.raises(ParameterError):
-        solve_step(z, pred, sc, x, t, solver="clarabel")
+    with pytest.raises(ParameterError, match="solver"):
+        solve_step(z, pred, sc, x, t, solver=3)
+    with pytest.raises(ParameterError, match="solver"):
+        solve_step(z, pred, sc, x, t, solver="")
+    with pytest.raises(ParameterError, match="solver"):  # sampled re-solves: a name only
+        solve_step(z, pred, sc, x, t, solver=Solver("clarabel"), options={"privacy": "sampled"},
+                   rng=np.random.default_rng(0))

@@ -80,7 +80,6 @@ def step_report(
     options: dict | None = None,
     rng: np.random.Generator | None = None,
     time_budget: float | None = None,
-    **settings: Any,
 ) -> dict:
     """The JSON object of ``pcbfopt step`` (method.md §10.4, §6): certificates + the solve.
 
@@ -93,11 +92,13 @@ def step_report(
     ρ_tight); privacy "sampled" (``rng`` needed): the :data:`VERIFICATION_KEYS` of the check of
     its answer; both null in the modes they do not belong to. Values not finite are None;
     vectors are lists. The time keys: ``time_used_s`` (the whole step), ``time_budget_s``
-    (``time_budget``, default the scenario's ``[solver] time_budget``), ``budget_cut`` and
+    (``time_budget`` seconds, default the scenario's ``[solver] time_budget``; the fallback the
+    scenario's ``budget_fallback``), ``budget_cut`` and
     ``outcome`` (:func:`pcbfopt.program.solve.solve_step`); a fallback's ``u`` is reported
     with ``status`` max_iter.
     """
     from pcbfopt.analysis.feasibility import analyse_data
+    from pcbfopt.program.deadline import StepDeadline
     from pcbfopt.program.solve import solve_with_data
 
     backend = backend or sc.solver.backend
@@ -105,9 +106,9 @@ def step_report(
     if privacy == "sampled" and not isinstance(rng, np.random.Generator):
         raise ParameterError.of("rng", rng, 'a numpy.random.Generator for privacy "sampled" '
                                 "(its draws)")
-    sol, d = solve_with_data(z, pred, sc, x, t, backend, u_nom, options=options,
+    sol, d = solve_with_data(z, pred, sc, x, t, u_nom, options=options, solver=backend,
                              rng=rng if privacy == "sampled" else None,
-                             time_budget=time_budget, **settings)
+                             deadline=StepDeadline(seconds=time_budget))
     ver = None if sol.verification is None else sol.verification.to_dict()
     rep = analyse_data(d, solve_box=True, thresholds=False, verification=ver)
     out = d.certs.to_dict()

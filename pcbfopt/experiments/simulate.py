@@ -348,17 +348,19 @@ def _solve_program(
     ball's. ``"certified"``: certified iff solved. ``"linearised"``: no claim. ``previous``
     the previous step's Solution (the time budget's fallback, ``sc.solver``).
     """
+    from pcbfopt.program.deadline import StepDeadline
     from pcbfopt.program.solve import solve_step
 
+    deadline = StepDeadline(previous=previous)  # the scenario's budget and fallback
     if pmode == "sampled":
         sol = solve_step(z, pred, sc, x=x, t=t, rng=np.random.default_rng(seed),
-                         previous=previous)
+                         deadline=deadline)
         assert sol.verification is not None  # solve_step checks every sampled answer
         ver = sol.verification.to_dict()
         claim: dict[str, Any] = {k: ver[k] for k in ("verified", "p_hat", "p_lo", "draws",
                                                      "failures", "rounds", "margin")}
         return sol, claim, float(ver["level"])
-    sol = solve_step(z, pred, sc, x=x, t=t, previous=previous)
+    sol = solve_step(z, pred, sc, x=x, t=t, deadline=deadline)
     solved = bool(sol.ok) and sol.u is not None
     claim = {}
     if pmode == "tight":

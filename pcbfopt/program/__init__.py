@@ -4,6 +4,31 @@ Modules: :mod:`~pcbfopt.program.cone` (``Program``, ``SOC``: cone form, checks, 
 :mod:`~pcbfopt.program.polytope` (inscribed polytopes of balls), :mod:`~pcbfopt.program.solution`
 (``Status``, ``Solution``: pcbfopt's verdict on a backend's answer), :mod:`~pcbfopt.program.builder`
 (``step_data``, ``build_step``: from certificates to a Program), :mod:`~pcbfopt.program.fast_path`
-(``StepQP``: the per-step fast path), :mod:`~pcbfopt.program.solve` (``solve_step``). A program
-knows no particular solver; the backends in :mod:`pcbfopt.solvers` know only programs.
+(``StepQP``: the per-step fast path), :mod:`~pcbfopt.program.solve` (``solve_step``),
+:mod:`~pcbfopt.program.deadline` (``StepDeadline``: a step's time budget and fallback). A
+program knows no particular solver; the backends in :mod:`pcbfopt.solvers` know only programs.
+
+Exported here (loaded on first use): :class:`StepDeadline`.
 """
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__all__ = ["StepDeadline"]
+
+_LAZY = {"StepDeadline": "deadline"}
+
+
+def __getattr__(name: str) -> Any:
+    mod = _LAZY.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{mod}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -32,7 +32,7 @@ from pcbfopt.params import BUDGET_FALLBACKS, check_choice, check_time_budget
 from pcbfopt.program.builder import StepData
 from pcbfopt.program.solution import Outcome, Solution, Status
 
-__all__ = ["Deadline", "finish"]
+__all__ = ["Deadline", "StepDeadline", "finish"]
 
 #: Relative slack of the envelope test of a previous input (the QP's own feasibility tolerance).
 _ENV_TOL = 1e-9
@@ -60,6 +60,33 @@ class Deadline:
     def passed(self) -> bool:
         """True once the budget is spent (never without a budget)."""
         return self.budget is not None and time.perf_counter() >= self.t0 + self.budget
+
+
+@dataclasses.dataclass(frozen=True)
+class StepDeadline:
+    """A step's time budget, and what the step returns when it runs out with nothing certified
+    (the rule of this module; :func:`pcbfopt.program.solve.solve_step`'s ``deadline``).
+
+    ``seconds``: the budget, a finite number > 0 (None: the scenario's ``[solver]
+    time_budget``; None there too: no deadline). ``fallback``: "previous", "track" or "none"
+    (None: the scenario's ``[solver] budget_fallback``). ``previous``: the previous step's
+    Solution, for the fallback "previous" (its input, when it was certified there and is still
+    feasible here). Checked when made (:class:`~pcbfopt.errors.ParameterError` naming the
+    field).
+    """
+
+    seconds: float | None = None
+    fallback: str | None = None
+    previous: Solution | None = None
+
+    def __post_init__(self) -> None:
+        if self.seconds is not None:
+            object.__setattr__(self, "seconds", check_time_budget("seconds", self.seconds))
+        if self.fallback is not None:
+            check_choice("fallback", self.fallback, BUDGET_FALLBACKS)
+        if self.previous is not None and not isinstance(self.previous, Solution):
+            raise ParameterError.of("previous", type(self.previous).__name__,
+                                    "None or the Solution of the previous step")
 
 
 def _previous_input(d: StepData, previous: Solution | None) -> np.ndarray | None:

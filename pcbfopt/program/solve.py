@@ -15,9 +15,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pcbfopt.errors import ParameterError
-from pcbfopt.params import BUDGET_FALLBACKS, check_choice
 from pcbfopt.program.builder import StepData, _check_overrides, scenario_settings, step_data
-from pcbfopt.program.deadline import Deadline, finish
+from pcbfopt.program.deadline import Deadline, StepDeadline, finish
 from pcbfopt.program.dispatch import solve_data
 from pcbfopt.program.sampled import solve_sampled
 from pcbfopt.program.solution import Solution, Status
@@ -46,45 +45,40 @@ def solve_step(
     sc: Scenario,
     x: np.ndarray,
     t: float,
-    backend: str | None = None,
     u_nom: np.ndarray | None = None,
     *,
     certs: Certificates | None = None,
     options: dict | None = None,
     solver: Any = None,
     rng: np.random.Generator | None = None,
-    time_budget: float | None = None,
-    previous: Solution | None = None,
-    fallback: str | None = None,
-    **settings: Any,
+    deadline: StepDeadline | None = None,
 ) -> Solution:
     """Build and solve one step program (method.md §5, §6) in one call.
 
     Parameters
     ----------
-    backend : a name of :func:`pcbfopt.solvers.available` (default ``sc.solver.backend``).
     u_nom, certs : as in :func:`build_step`.
     options : builder overrides (:data:`OVERRIDES`), e.g. ``{"privacy": "tight"}``.
-    **settings : the backend's own settings (plus ``facets``), over ``sc.solver.settings``.
-    solver : a :class:`pcbfopt.solvers.Solver` made once and reused at every step, instead of
-        ``backend`` and ``settings`` (its own settings apply; ``sc.solver`` is not read), or a
+    solver : what solves the program: None (the scenario's ``[solver] backend``, with its
+        ``settings`` and ``facets``), a backend name of :func:`pcbfopt.solvers.available` (with
+        the scenario's settings), a :class:`pcbfopt.solvers.Solver` made once with its own
+        settings and reused at every step (``sc.solver`` is not read), or a
         :class:`pcbfopt.program.fast_path.StepQP` (the fast path on precomputed matrices).
-        Not with privacy "sampled" (its rounds re-solve with ``backend`` and ``settings``).
+        Privacy "sampled" takes a name or None only (its rounds re-solve with that backend and
+        the scenario's settings).
     rng : privacy "sampled" only, and needed there: the generator of every draw (rows and
         checks; the scenario's ``[privacy]`` samples, verify_draws, confidence, rounds and
         disturbance apply). Same seed, same answer. The other modes draw nothing and do not
         use it.
-    time_budget : seconds the step may take (default ``sc.solver.time_budget``; None: no
-        deadline), a finite number > 0. The step then returns the best answer certified when
-        the budget runs out — privacy "tight": the last radius proven (``outcome`` partial);
-        "sampled": an input whose check passed — or, with nothing certified, the ``fallback``
-        (``status`` max_iter, ``outcome`` previous / track / none; see
-        :mod:`pcbfopt.program.deadline`). What still runs after the deadline: the branch and
-        bound's batch of cells in flight, one QP, the certificates' own pass (not cut: a
-        budget below it always gives the fallback).
-    previous : the previous step's Solution (for the fallback "previous": its input, when it
-        was certified there and is still feasible here).
-    fallback : "previous", "track" or "none" (default ``sc.solver.budget_fallback``).
+    deadline : the step's time budget and fallback
+        (:class:`~pcbfopt.program.deadline.StepDeadline`; None: the scenario's ``[solver]
+        time_budget`` and ``budget_fallback``, no previous step). With a budget the step
+        returns the best answer certified when it runs out — privacy "tight": the last radius
+        proven (``outcome`` partial); "sampled": an input whose check passed — or, with
+        nothing certified, the fallback (``status`` max_iter, ``outcome`` previous / track /
+        none; see :mod:`pcbfopt.program.deadline`). What still runs after the deadline: the
+        branch and bound's batch of cells in flight, one QP, the certificates' own pass (not
+        cut: a budget below it always gives the fallback).
 
     Returns
     -------
@@ -100,9 +94,8 @@ def solve_step(
         the last round's rows (:class:`~pcbfopt.program.solution.SampledRows`). Always:
         ``time_used_s`` (the whole call), ``time_budget_s``, ``budget_cut`` and ``outcome``.
     """
-    return solve_with_data(z, pred, sc, x, t, backend, u_nom, certs=certs, options=options,
-                           solver=solver, rng=rng, time_budget=time_budget, previous=previous,
-                           fallback=fallback, **settings)[0]
+    return solve_with_data(z, pred, sc, x, t, u_nom, certs=certs, options=options,
+                           solver=solver, rng=rng, deadline=deadline)[0]
 
 
 def solve_with_data(
@@ -111,26 +104,30 @@ def solve_with_data(
     sc: Scenario,
     x: np.ndarray,
     t: float,
-    backend: str | None = None,
     u_nom: np.ndarray | None = None,
     *,
     certs: Certificates | None = None,
     options: dict | None = None,
     solver: Any = None,
     rng: np.random.Generator | None = None,
-    time_budget: float | None = None,
-    previous: Solution | None = None,
-    fallback: str | None = None,
-    **settings: Any,
+    deadline: StepDeadline | None = None,
 ) -> tuple[Solution, StepData]:
     """:func:`solve_step` and the step's :class:`~pcbfopt.program.builder.StepData` (what
     ``pcbfopt step`` reports beside the Solution)."""
-    clock = Deadline.start(sc.solver.time_budget if time_budget is None else time_budget)
-    policy = check_choice("fallback", sc.solver.budget_fallback if fallback is None
-                          else fallback, BUDGET_FALLBACKS)
-    if previous is not None and not isinstance(previous, Solution):
-        raise ParameterError.of("previous", type(previous).__name__,
-                                "None or the Solution of the previous step")
+    if deadline is None:
+        deadline = StepDeadline()
+    elif not isinstance(deadline, StepDeadline):
+        raise ParameterError.of("deadline", type(deadline).__name__,
+                                "None or a StepDeadline (pcbfopt.program.StepDeadline(…))")
+    clock = Deadline.start(sc.solver.time_budget if deadline.seconds is None
+                           else deadline.seconds)
+    policy = sc.solver.budget_fallback if deadline.fallback is None else deadline.fallback
+    previous = deadline.previous
+    backend: str | None = None
+    if isinstance(solver, str):
+        if not solver:
+            raise ParameterError.of("solver", solver, "a backend name, a Solver or a StepQP")
+        backend, solver = solver, None
     privacy = step_privacy(sc, options)
     if privacy == "sampled":
         if rng is None or not isinstance(rng, np.random.Generator):
@@ -139,13 +136,13 @@ def solve_with_data(
                 "rng=numpy.random.default_rng(seed))")
         if solver is not None:
             raise ParameterError.of(
-                "solver", repr(solver), 'None for privacy "sampled" (its rounds re-solve with '
-                "backend= and settings; pass those instead)")
+                "solver", repr(solver), 'None or a backend name for privacy "sampled" (its '
+                "rounds re-solve with that backend and the scenario's settings)")
         opts = dict(options or {})
         opts["privacy"] = "sampled"
         d = step_data(z, pred, sc, x, t, u_nom, certs=certs, **opts)
         sol, ver = solve_sampled(z, pred, sc, x, t, rng, u_nom=u_nom, backend=backend,
-                                 certs=d.certs, options=options, deadline=clock.at, **settings)
+                                 certs=d.certs, options=options, deadline=clock.at)
         sol.verification = ver
         return finish(sol, d, clock, cut=sol.budget_cut, certified=ver.verified,
                       policy=policy, previous=previous), d
@@ -164,13 +161,9 @@ def solve_with_data(
         return finish(empty, d, clock, cut=True, certified=False, policy=policy,
                       previous=previous), d
     if solver is not None:
-        if backend is not None or settings:
-            raise ParameterError.of(
-                "solver", repr(solver),
-                "either solver=Solver(...) or backend + settings, not both")
         sol = solve_data(d, solver=solver)
     else:
-        sol = solve_data(d, backend or sc.solver.backend, **scenario_settings(sc, settings))
+        sol = solve_data(d, backend or sc.solver.backend, **scenario_settings(sc, {}))
     if d.tight is not None:
         sol.tight = d.tight
     certified = sol.ok and (d.tight is None or d.tight.radius is not None)

@@ -54,6 +54,7 @@ def warm(sc: Scenario, modes: Sequence[str] | None = None, *, seed: int = 0) -> 
     """
     from pcbfopt.observer.belief import Belief
     from pcbfopt.observer.filter import predict, resample, update
+    from pcbfopt.program.deadline import StepDeadline
     from pcbfopt.program.solve import solve_step
     from pcbfopt.scenario import Scenario
 
@@ -91,7 +92,8 @@ def warm(sc: Scenario, modes: Sequence[str] | None = None, *, seed: int = 0) -> 
     if sc.observer.N > _N:
         z, pred, x = belief(sc)
         for m in dict.fromkeys(modes):
-            solve_step(z, pred, sc, x, sc.dt, options={"privacy": m}, time_budget=_FULL_BUDGET,
+            solve_step(z, pred, sc, x, sc.dt, options={"privacy": m},
+                       deadline=StepDeadline(seconds=_FULL_BUDGET),
                        rng=np.random.default_rng(seed) if m == "sampled" else None)
     out["full_N"] = time.perf_counter() - t1
     return out
