@@ -825,15 +825,11 @@ def analyse(
     x: np.ndarray,
     t: float,
     beta: float | None = None,
-    alpha: float | None = None,
     envelope_radius: float | None = None,
     *,
-    rho_next: float | None = None,
     u_nom: np.ndarray | None = None,
     certs: Certificates | None = None,
-    solve_box: bool = True,
     rng: np.random.Generator | None = None,
-    backend: str | None = None,
     **overrides: Any,
 ) -> FeasibilityReport:
     """Analyse the feasibility of one step (method.md §4, §5; paper §4.2 Remark 3, §6).
@@ -843,17 +839,17 @@ def analyse(
     z, pred, sc, x, t : the step, as for :func:`pcbfopt.program.builder.build_step`.
     beta : the level β; given, the privacy budget becomes β (``budget="beta"``, §6) unless a
         ``budget`` override says otherwise. Default: the scenario's.
-    alpha : the PCBF decay α (budget (1 − α) b(z), and the linearised constraint's α b(z)).
     envelope_radius : the radius ϱ(t_{k+1}) − d̄Δt of the envelope ball (method.md §10's
-        ``envelope_radius``), replacing the scenario's envelope; or ``rho_next``: ϱ(t_{k+1})
-        itself (not both).
+        ``envelope_radius``), replacing the scenario's envelope; or the override ``rho_next``:
+        ϱ(t_{k+1}) itself (not both).
     u_nom, certs : as for :func:`pcbfopt.program.builder.build_step`.
-    solve_box : allow the clarabel solve of the input-box check (free family with ``u_max``).
-    rng, backend : privacy "sampled" only, ``rng`` needed there: the sampled step is solved and
-        checked (:func:`pcbfopt.program.sampled.solve_sampled` with ``backend``, default the
-        scenario's) and the check is ``sampled_verified``.
-    **overrides : builder options (:data:`pcbfopt.program.builder.OVERRIDES`): mode, privacy,
-    family, …
+    rng : privacy "sampled" only, and needed there: the sampled step is solved and checked
+        (:func:`pcbfopt.program.sampled.solve_sampled` with the scenario's ``[solver]``
+        backend) and the check is ``sampled_verified``.
+    **overrides : builder options (:data:`pcbfopt.program.builder.OVERRIDES`): ``alpha`` (the
+        PCBF decay: budget (1 − α) b(z), and the linearised constraint's α b(z)),
+        ``rho_next``, mode, privacy, family, … The input-box check of the free family is solved
+        with clarabel (:func:`analyse_data` with ``solve_box=False`` skips that solve).
 
     Returns
     -------
@@ -863,6 +859,7 @@ def analyse(
         evaluates the paper's conditions as printed (Δ_b = μA1 + (1−μ)B1 in the μ-interval),
         mode sound the corrected ones. Conditional on y0 through Δ_r.
     """
+    rho_next = overrides.get("rho_next")
     if envelope_radius is not None and rho_next is not None:
         raise ParameterError.of("envelope_radius", envelope_radius,
                                 "None when rho_next is given (one of the two)")
@@ -875,14 +872,10 @@ def analyse(
         if not math.isfinite(er) or er + sc.dbar * sc.dt < 0:
             raise ParameterError.of("envelope_radius", envelope_radius,
                                     f"a finite number >= −d̄Δt = {-sc.dbar * sc.dt:g}")
-        rho_next = er + sc.dbar * sc.dt
+        overrides["rho_next"] = er + sc.dbar * sc.dt
     if beta is not None:
         overrides.setdefault("budget", "beta")
         overrides["beta"] = beta
-    if alpha is not None:
-        overrides["alpha"] = alpha
-    if rho_next is not None:
-        overrides["rho_next"] = rho_next
     d = step_data(z, pred, sc, x, t, u_nom, certs=certs, **overrides)
     ver = None
     if d.privacy == "sampled":
@@ -891,7 +884,7 @@ def analyse(
         if not isinstance(rng, np.random.Generator):
             raise ParameterError.of("rng", rng, 'a numpy.random.Generator for privacy "sampled" '
                                     "(the analyser solves and checks the sampled step)")
-        _, v = solve_sampled(z, pred, sc, x, t, rng, u_nom=u_nom, backend=backend,
-                             certs=d.certs, options=overrides)
+        _, v = solve_sampled(z, pred, sc, x, t, rng, u_nom=u_nom, certs=d.certs,
+                             options=overrides)
         ver = v.to_dict()
-    return analyse_data(d, solve_box=solve_box, verification=ver)
+    return analyse_data(d, verification=ver)
