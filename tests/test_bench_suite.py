@@ -145,7 +145,8 @@ def test_runner_rows_and_verdicts_then_resume(tiny):
     sets = problems.load_sets(tiny / "sets")
     out = tiny / "res"
     runner.run_benchmark(sets, out, backends=["clarabel"], levels=("low", "high"),
-                         repeats=1, progress=False, worker=runner.InProcessWorker(), log=None)
+                         limits=runner.SolveLimits(repeats=1), progress=False,
+                         worker=runner.InProcessWorker(), log=None)
     rows = _rows(out / "results.csv")
     # two programs × two levels, cold only (clarabel takes no warm start)
     assert len(rows) == 4 and {r["start"] for r in rows} == {"cold"}
@@ -161,7 +162,8 @@ def test_runner_rows_and_verdicts_then_resume(tiny):
             assert r["success"] == "True" and r["found"] == "False"
     # resume: nothing new; then drop one row and only it is run again
     runner.run_benchmark(sets, out, backends=["clarabel"], levels=("low", "high"),
-                         repeats=1, progress=False, worker=runner.InProcessWorker(), log=None)
+                         limits=runner.SolveLimits(repeats=1), progress=False,
+                         worker=runner.InProcessWorker(), log=None)
     assert len(_rows(out / "results.csv")) == 4
     with open(out / "results.csv", newline="") as f:
         lines = f.readlines()
@@ -174,8 +176,8 @@ def test_runner_rows_and_verdicts_then_resume(tiny):
         return runner.execute(job)
 
     runner.run_benchmark(sets, out, backends=["clarabel"], levels=("low", "high"),
-                         repeats=1, progress=False, worker=runner.InProcessWorker(counting),
-                         log=None)
+                         limits=runner.SolveLimits(repeats=1), progress=False,
+                         worker=runner.InProcessWorker(counting), log=None)
     assert len(calls) == 1 and len(_rows(out / "results.csv")) == 4
 
 
@@ -185,7 +187,8 @@ def test_a_deflated_csv_is_read_and_resumed(tiny):
 
     sets = problems.load_sets(tiny / "sets")
     out = tiny / "res"
-    kw = dict(backends=["clarabel"], levels=("mid",), repeats=1, progress=False, log=None)
+    kw = dict(backends=["clarabel"], levels=("mid",), limits=runner.SolveLimits(repeats=1),
+              progress=False, log=None)
     runner.run_benchmark(sets, out, worker=runner.InProcessWorker(), **kw)
     with open(out / "results.csv", "rb") as src, gzip.open(out / "results.csv.gz", "wb") as d:
         shutil.copyfileobj(src, d)
@@ -203,8 +206,9 @@ def test_warm_start_rows_start_from_the_previous_reference(tiny):
         seen.append((job["path"].endswith("001.npz"), job["x0"]))
         return runner.execute(job)
 
-    runner.run_benchmark(sets, tiny / "res", backends=["daqp"], levels=("mid",), repeats=1,
-                         progress=False, worker=runner.InProcessWorker(spy), log=None)
+    runner.run_benchmark(sets, tiny / "res", backends=["daqp"], levels=("mid",),
+                         limits=runner.SolveLimits(repeats=1), progress=False,
+                         worker=runner.InProcessWorker(spy), log=None)
     warm = [x0 for second, x0 in seen if x0 is not None]
     assert len(warm) == 1 and seen[-1][0]  # program 001 warm-started
     assert np.allclose(warm[0], runner.reference(_projection().to_polytope(32))["x"])
@@ -218,7 +222,7 @@ def test_a_backend_that_raises_is_a_failed_row_not_a_crash(tiny):
 
     out = tiny / "res"
     runner.run_benchmark(problems.load_sets(tiny / "sets"), out, backends=["clarabel"],
-                         levels=("mid",), repeats=1, progress=False,
+                         levels=("mid",), limits=runner.SolveLimits(repeats=1), progress=False,
                          worker=runner.InProcessWorker(boom), log=None)
     rows = {r["problem"]: r for r in _rows(out / "results.csv")}
     assert rows["000"]["status"] == "exception" and "solver exploded" in rows["000"]["error"]
@@ -242,7 +246,8 @@ def test_a_runaway_solve_is_killed_and_the_row_fails(tiny):
         w.close()
     out = tiny / "res"
     runner.run_benchmark(problems.load_sets(tiny / "sets"), out, backends=["clarabel"],
-                         levels=("mid",), repeats=1, time_limit=0.1, grace=0.3,
+                         levels=("mid",),
+                         limits=runner.SolveLimits(repeats=1, time_limit=0.1, grace=0.3),
                          progress=False, worker=runner.Worker(_sleepy, context="fork"), log=None)
     rows = _rows(out / "results.csv")
     assert [r["status"] for r in rows] == ["timeout", "timeout"]
@@ -287,7 +292,7 @@ def test_summary_counts_failures_at_the_time_limit_and_normalises():
 def test_report_and_plots_of_a_run(tiny):
     out = tiny / "res"
     runner.run_benchmark(problems.load_sets(tiny / "sets"), out, backends=["clarabel", "daqp"],
-                         levels=("mid",), repeats=1, progress=False,
+                         levels=("mid",), limits=runner.SolveLimits(repeats=1), progress=False,
                          worker=runner.InProcessWorker(), log=None)
     text = report.write_report(out).read_text()
     assert "## All programs, accuracy mid, cold start" in text and "| clarabel |" in text
@@ -357,8 +362,8 @@ def test_a_new_run_does_not_inherit_the_old_runs_metadata(tiny):
     out.mkdir()
     old = {"started": "2000-01-01 00:00", "reruns": [{"backend": "casadi", "note": "old"}]}
     (out / "run.json").write_text(json.dumps(old))
-    kw = dict(backends=["clarabel"], levels=("low",), repeats=1, progress=False,
-              worker=runner.InProcessWorker(), log=None)
+    kw = dict(backends=["clarabel"], levels=("low",), limits=runner.SolveLimits(repeats=1),
+              progress=False, worker=runner.InProcessWorker(), log=None)
     runner.run_benchmark(sets, out, **kw)
     meta = json.loads((out / "run.json").read_text())
     assert meta["started"] != old["started"] and "reruns" not in meta

@@ -42,8 +42,10 @@ def mine(tmp_path) -> Path:
     return folder
 
 
-def _run(sets, out, logs, **kw):
-    kw = {"backends": ["clarabel", "daqp"], "levels": ("mid",), "repeats": 1,
+def _run(sets, out, logs, dense_limit=None, **kw):
+    limits = runner.SolveLimits(repeats=1) if dense_limit is None else runner.SolveLimits(
+        repeats=1, dense_limit=dense_limit)
+    kw = {"backends": ["clarabel", "daqp"], "levels": ("mid",), "limits": limits,
           "progress": False, "worker": runner.InProcessWorker(), "log": logs.append, **kw}
     return runner.run_benchmark(sets, out, **kw)
 

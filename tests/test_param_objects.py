@@ -409,3 +409,51 @@ def test_each_deadline_field_reaches_the_step():
     sc2 = sc.with_(solver={"time_budget": 1e-9, "budget_fallback": "none"})
     assert solve_step(z, pred, sc2, x, t, deadline=StepDeadline(previous=free)).outcome is (
         Outcome.none)
+
+
+# =========================================================================== the benchmark's solves
+@pytest.mark.parametrize(("kw", "field"), [
+    ({"time_limit": 0.0}, "time_limit"),
+    ({"time_limit": math.nan}, "time_limit"),
+    ({"time_limit": True}, "time_limit"),
+    ({"repeats": 0}, "repeats"),
+    ({"repeats": 2.0}, "repeats"),
+    ({"grace": -1.0}, "grace"),
+    ({"grace": math.inf}, "grace"),
+    ({"dense_limit": 0}, "dense_limit"),
+    ({"dense_limit": "big"}, "dense_limit"),
+])
+def test_solve_limits_refuse_bad_fields(kw, field):
+    from pcbfopt.bench import SolveLimits
+
+    with pytest.raises(ParameterError) as e:
+        SolveLimits(**kw)
+    assert e.value.field == field
+
+
+def test_solve_limits_reach_every_row(tmp_path):
+    """Each limit reaches the worker's job (time limit, repeats, the worker's timeout) or the
+    row's route (the dense limit): a limit silently dropped fails here."""
+    from pcbfopt.bench import SolveLimits, runner
+    from pcbfopt.bench.problems import load_sets
+    from pcbfopt.program.cone import Program
+
+    folder = tmp_path / "sets" / "tiny"
+    folder.mkdir(parents=True)
+    Program.from_qp(P=np.eye(2), q=np.array([-1.0, -1.0]), G=np.array([[1.0, 1.0]]),
+                    h=np.array([1.0])).save(folder / "p0.npz")
+    seen = []
+
+    class Spy(runner.InProcessWorker):
+        def run(self, job, timeout):
+            seen.append((job["time_limit"], job["repeats"], timeout))
+            return super().run(job, timeout)
+
+    sets = load_sets(tmp_path / "sets")
+    lim = SolveLimits(time_limit=0.5, repeats=2, grace=1.5)
+    runner.run_benchmark(sets, tmp_path / "out", backends=["clarabel"], levels=("mid",),
+                         starts=("cold",), limits=lim, progress=False, worker=Spy(), log=None)
+    assert seen == [(0.5, 2, (2 + 1) * 0.5 + 1.5)]
+    with pytest.raises(ParameterError, match="limits"):
+        runner.run_benchmark(sets, tmp_path / "x", backends=["clarabel"], limits={"repeats": 1},
+                             progress=False, log=None)

@@ -21,15 +21,26 @@ from __future__ import annotations
 import shlex
 import sys
 from pathlib import Path
+from typing import Any
 
 from pcbfopt.bench.suites import SUITES, benchmark_folder, plot_results, print_reports, run_suites
 from pcbfopt.errors import ParameterError
 
-__all__ = ["SUITES", "ALL_SUITES", "benchmark_folder", "run_suites", "plot_results",
-           "run_bench_command", "bench_dirs"]
+__all__ = ["SUITES", "ALL_SUITES", "SolveLimits", "benchmark_folder", "run_suites",
+           "plot_results", "run_bench_command", "bench_dirs"]
 
 #: Every suite name ``--suite`` accepts (besides ``all``).
 ALL_SUITES = ("programs", *SUITES)
+
+
+def __getattr__(name: str) -> Any:
+    """:class:`~pcbfopt.bench.runner.SolveLimits` (how each row of the benchmark is solved),
+    loaded on first use."""
+    if name == "SolveLimits":
+        from pcbfopt.bench.runner import SolveLimits
+
+        return SolveLimits
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _inside(path: Path, folder: Path) -> bool:
@@ -69,7 +80,13 @@ def _run_programs(args) -> None:
     from pcbfopt.bench.problems import load_sets
     from pcbfopt.bench.report import plot_results as plot_programs
     from pcbfopt.bench.report import write_report
-    from pcbfopt.bench.runner import LEVEL_NAMES, STARTS, bench_backends, run_benchmark
+    from pcbfopt.bench.runner import (
+        LEVEL_NAMES,
+        STARTS,
+        SolveLimits,
+        bench_backends,
+        run_benchmark,
+    )
 
     progs, res = _dirs(args)
     have = bench_backends()
@@ -95,8 +112,8 @@ def _run_programs(args) -> None:
     n = sum(len(s.programs) for s in sets)
     print(f"benchmark: {n} problems in {len(sets)} set(s) from {progs}; backends "
           f"{', '.join(backends)}; results in {res}", flush=True)
-    run_benchmark(sets, res, backends=backends, levels=levels, starts=starts,
-                  time_limit=args.time_limit, repeats=1 if args.quick else args.repeats,
+    limits = SolveLimits(time_limit=args.time_limit, repeats=1 if args.quick else args.repeats)
+    run_benchmark(sets, res, backends=backends, levels=levels, starts=starts, limits=limits,
                   progress=not args.no_progress,
                   command="pcbfopt " + " ".join(shlex.quote(_relative(a)) for a in sys.argv[1:]))
     print(f"wrote {write_report(res, programs=progs)}")

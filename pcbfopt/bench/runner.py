@@ -69,8 +69,8 @@ from pcbfopt.bench.problems import ProblemEntry, ProblemSet, info_kind, program_
 from pcbfopt.errors import ParameterError
 from pcbfopt.program.cone import Program
 
-__all__ = ["FIELDS", "REF_FIELDS", "Worker", "InProcessWorker", "bench_backends", "execute",
-           "reference", "run_benchmark", "read_rows", "evaluate"]
+__all__ = ["FIELDS", "REF_FIELDS", "SolveLimits", "Worker", "InProcessWorker", "bench_backends",
+           "execute", "reference", "run_benchmark", "read_rows", "evaluate"]
 
 FACETS = 32
 _Form = TypeVar("_Form", Program, QP)
@@ -663,18 +663,46 @@ def _upgrade_csv(path: Path) -> None:
     tmp.replace(path)
 
 
+@dataclasses.dataclass(frozen=True)
+class SolveLimits:
+    """How each row of :func:`run_benchmark` is solved: ``time_limit`` seconds a solve may take
+    (> 0; also passed to the backends that take one, and clarabel's references get
+    ``max(60, 10 × time_limit)``), ``repeats`` timed solves a row (≥ 1, the median kept),
+    ``grace`` seconds beyond ``(repeats + 1) × time_limit`` before the worker is stopped
+    (≥ 0), ``dense_limit`` the most dense entries of P, G, A a dense-only backend is given (≥ 1;
+    a larger problem's row is recorded as skipped). Checked when made."""
+
+    time_limit: float = 2.0
+    repeats: int = 3
+    grace: float = 20.0
+    dense_limit: int = sparse.DENSE_LIMIT
+
+    def __post_init__(self) -> None:
+        t = self.time_limit
+        if isinstance(t, bool) or not (isinstance(t, int | float) and math.isfinite(t) and t > 0):
+            raise ParameterError.of("time_limit", t, "a number of seconds > 0")
+        r = self.repeats
+        if isinstance(r, bool) or not isinstance(r, int) or r < 1:
+            raise ParameterError.of("repeats", r, "an integer >= 1")
+        g = self.grace
+        if isinstance(g, bool) or not (isinstance(g, int | float) and math.isfinite(g) and g >= 0):
+            raise ParameterError.of("grace", g, "a number of seconds >= 0")
+        n = self.dense_limit
+        if isinstance(n, bool) or not isinstance(n, int | float) or not n >= 1:
+            raise ParameterError.of("dense_limit", n, "a number of entries >= 1")
+
+
 def run_benchmark(
     sets: Sequence[ProblemSet], out_dir: str | os.PathLike, *,
     backends: Sequence[str] | None = None, levels: Sequence[str] = LEVEL_NAMES,
-    starts: Sequence[str] = STARTS, time_limit: float = 2.0, repeats: int = 3,
-    grace: float = 20.0, progress: bool = True,
+    starts: Sequence[str] = STARTS, limits: SolveLimits | None = None, progress: bool = True,
     worker: Worker | InProcessWorker | None = None,
     log: Callable[[str], None] | None = print, command: str | None = None,
-    dense_limit: int = sparse.DENSE_LIMIT,
 ) -> Path:
     """Run every (program, backend, level, start) not yet in ``out_dir/results.csv`` and append
     its row; the references go to ``out_dir/references.csv`` (computed once, clarabel limited to
-    ``max(60, 10 × time_limit)`` s). Returns the CSV. What it prints (``log``) is what it does:
+    ``max(60, 10 × time_limit)`` s). ``limits``: how each row is solved (:class:`SolveLimits`;
+    default 2 s, 3 repeats). Returns the CSV. What it prints (``log``) is what it does:
     the number of rows it will append, the rows already there, the warm rows it cannot run (no
     previous solution to start from) and the skipped rows (recorded, with their reason).
     ``worker`` (tests): a :class:`Worker`-like object with ``run(job, timeout)`` and ``close()``."""
@@ -682,6 +710,12 @@ def run_benchmark(
 
     from pcbfopt.solvers.accuracy import accuracy_settings, time_limit_settings, tolerance
 
+    if limits is None:
+        limits = SolveLimits()
+    elif not isinstance(limits, SolveLimits):
+        raise ParameterError.of("limits", type(limits).__name__, "None or a SolveLimits")
+    time_limit, repeats, grace = limits.time_limit, limits.repeats, limits.grace
+    dense_limit = limits.dense_limit
     backends = bench_backends() if backends is None else list(backends)
     if not backends:
         raise ParameterError.of("backend", backends, "at least one installed backend")
@@ -690,10 +724,6 @@ def run_benchmark(
     for st in starts:
         if st not in STARTS:
             raise ParameterError.of("start", st, "cold or warm")
-    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
-        raise ParameterError.of("repeats", repeats, "an integer >= 1")
-    if not (isinstance(time_limit, int | float) and math.isfinite(time_limit) and time_limit > 0):
-        raise ParameterError.of("time_limit", time_limit, "a number of seconds > 0")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, ref_path = out / "results.csv", out / "references.csv"
