@@ -90,7 +90,7 @@ class Status(StrEnum):
 
 
 class Outcome(StrEnum):
-    """What a step under a time budget returned (``solve_step(..., time_budget=)``).
+    """What a step under a time budget returned (``solve_step(..., deadline=StepDeadline(s))``).
 
     ``complete``: the work ran to its end, the answer is the mode's own. ``partial``: the budget
     cut the work and the answer is what was proven by then (privacy "tight": the last radius
