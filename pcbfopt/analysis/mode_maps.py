@@ -159,11 +159,15 @@ class ModeOptions:
         seed = self.seed
         if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
             raise ParameterError.of("seed", seed, "an integer >= 0")
-        if self.sampled is not None and not isinstance(self.sampled, dict):
-            raise ParameterError.of("sampled", self.sampled, "None or a dict of options")
-        for k in self.sampled or {}:
-            if k not in _SAMPLED_KEYS:
-                raise ParameterError.of("sampled", k, "keys among " + ", ".join(_SAMPLED_KEYS))
+        if self.sampled is not None:
+            if not isinstance(self.sampled, dict):
+                raise ParameterError.of("sampled", self.sampled, "None or a dict of options")
+            for k in self.sampled:
+                if k not in _SAMPLED_KEYS:
+                    raise ParameterError.of("sampled", k,
+                                            "keys among " + ", ".join(_SAMPLED_KEYS))
+            # a copy: the caller's dict may change later, the options may not
+            object.__setattr__(self, "sampled", dict(self.sampled))
         g = self.sampled_grid
         if g is not None:
             if (not isinstance(g, tuple | list) or len(g) != 2
