@@ -40,65 +40,74 @@ B, R = [1.0, 5.0, 50.0], [0.05, 0.5, 1.5]
 
 
 # =========================================================================== the maps
-@pytest.mark.parametrize(("kw", "field"), [
-    ({"rhos": R}, "betas/alphas"),
-    ({"betas": B, "alphas": [0.5], "rhos": R}, "betas/alphas"),
-    ({"betas": [0.0, 1.0], "rhos": R}, "betas"),
-    ({"betas": [[1.0]], "rhos": R}, "betas"),
-    ({"betas": "many", "rhos": R}, "betas"),
-    ({"alphas": [1.0], "rhos": R}, "alphas"),
-    ({"alphas": [-0.1], "rhos": R}, "alphas"),
-    ({"betas": B}, "rhos/rho0s/exponents"),
-    ({"betas": B, "rhos": R, "exponents": [1.0]}, "rhos/rho0s/exponents"),
-    ({"betas": B, "rhos": [-0.1]}, "rhos"),
-    ({"betas": B, "rhos": [math.inf]}, "rhos"),
-    ({"betas": B, "rhos": []}, "rhos"),
-    ({"betas": B, "rho0s": [-0.1]}, "rho0s"),
-    ({"betas": B, "exponents": [0.0]}, "exponents"),
-    ({"betas": B, "rhos": R, "budget": "gamma"}, "budget"),
-    ({"alphas": [0.5], "rhos": R, "budget": "beta"}, "budget"),
-])
+@pytest.mark.parametrize(
+    ("kw", "field"),
+    [
+        ({"rhos": R}, "betas/alphas"),
+        ({"betas": B, "alphas": [0.5], "rhos": R}, "betas/alphas"),
+        ({"betas": [0.0, 1.0], "rhos": R}, "betas"),
+        ({"betas": [[1.0]], "rhos": R}, "betas"),
+        ({"betas": "many", "rhos": R}, "betas"),
+        ({"alphas": [1.0], "rhos": R}, "alphas"),
+        ({"alphas": [-0.1], "rhos": R}, "alphas"),
+        ({"betas": B}, "rhos/rho0s/exponents"),
+        ({"betas": B, "rhos": R, "exponents": [1.0]}, "rhos/rho0s/exponents"),
+        ({"betas": B, "rhos": [-0.1]}, "rhos"),
+        ({"betas": B, "rhos": [math.inf]}, "rhos"),
+        ({"betas": B, "rhos": []}, "rhos"),
+        ({"betas": B, "rho0s": [-0.1]}, "rho0s"),
+        ({"betas": B, "exponents": [0.0]}, "exponents"),
+        ({"betas": B, "rhos": R, "budget": "gamma"}, "budget"),
+        ({"alphas": [0.5], "rhos": R, "budget": "beta"}, "budget"),
+    ],
+)
 def test_map_grid_refuses_bad_fields(kw, field):
     with pytest.raises(ParameterError) as e:
         MapGrid(**kw)
     assert e.value.field == field
 
 
-@pytest.mark.parametrize(("kw", "field"), [
-    ({"out": 3}, "out"),
-    ({"n_jobs": 0}, "n_jobs"),
-    ({"n_jobs": -2}, "n_jobs"),
-    ({"n_jobs": True}, "n_jobs"),
-    ({"n_jobs": 2.0}, "n_jobs"),
-    ({"scheduler": 5}, "scheduler"),
-    ({"block_rows": 0}, "block_rows"),
-    ({"block_rows": None}, "block_rows"),
-    ({"block_states": 0}, "block_states"),
-    ({"block_states": 1.5}, "block_states"),
-    ({"progress": "yes"}, "progress"),
-])
+@pytest.mark.parametrize(
+    ("kw", "field"),
+    [
+        ({"out": 3}, "out"),
+        ({"n_jobs": 0}, "n_jobs"),
+        ({"n_jobs": -2}, "n_jobs"),
+        ({"n_jobs": True}, "n_jobs"),
+        ({"n_jobs": 2.0}, "n_jobs"),
+        ({"scheduler": 5}, "scheduler"),
+        ({"block_rows": 0}, "block_rows"),
+        ({"block_rows": None}, "block_rows"),
+        ({"block_states": 0}, "block_states"),
+        ({"block_states": 1.5}, "block_states"),
+        ({"progress": "yes"}, "progress"),
+    ],
+)
 def test_map_run_refuses_bad_fields(kw, field):
     with pytest.raises(ParameterError) as e:
         MapRun(**kw)
     assert e.value.field == field
 
 
-@pytest.mark.parametrize(("kw", "field"), [
-    ({"centre": "middle"}, "centre"),
-    ({"cert_tol": 0.0}, "cert_tol"),
-    ({"cert_tol": math.nan}, "cert_tol"),
-    ({"cert_tol": True}, "cert_tol"),
-    ({"tight_radii": 0}, "tight_radii"),
-    ({"delta_r": "y1"}, "delta_r"),
-    ({"seed": -1}, "seed"),
-    ({"seed": 1.5}, "seed"),
-    ({"sampled": {"K": 10, "draws": 5}}, "sampled"),
-    ({"sampled": [("K", 10)]}, "sampled"),
-    ({"sampled_grid": (2,)}, "sampled_grid"),
-    ({"sampled_grid": (2, 0)}, "sampled_grid"),
-    ({"sampled_every": 0}, "sampled_every"),
-    ({"tight_every": 1.5}, "tight_every"),
-])
+@pytest.mark.parametrize(
+    ("kw", "field"),
+    [
+        ({"centre": "middle"}, "centre"),
+        ({"cert_tol": 0.0}, "cert_tol"),
+        ({"cert_tol": math.nan}, "cert_tol"),
+        ({"cert_tol": True}, "cert_tol"),
+        ({"tight_radii": 0}, "tight_radii"),
+        ({"delta_r": "y1"}, "delta_r"),
+        ({"seed": -1}, "seed"),
+        ({"seed": 1.5}, "seed"),
+        ({"sampled": {"K": 10, "draws": 5}}, "sampled"),
+        ({"sampled": [("K", 10)]}, "sampled"),
+        ({"sampled_grid": (2,)}, "sampled_grid"),
+        ({"sampled_grid": (2, 0)}, "sampled_grid"),
+        ({"sampled_every": 0}, "sampled_every"),
+        ({"tight_every": 1.5}, "tight_every"),
+    ],
+)
 def test_mode_options_refuse_bad_fields(kw, field):
     with pytest.raises(ParameterError) as e:
         ModeOptions(**kw)
@@ -112,8 +121,9 @@ def test_the_map_functions_take_only_the_objects():
     with pytest.raises(ParameterError, match="run"):
         feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=B, rhos=R), run={"n_jobs": 2})
     with pytest.raises(ParameterError, match="options"):
-        mode_map(z, pred, sc, x, t, mode="tight", grid=MapGrid(betas=B, rhos=R),
-                 options={"seed": 1})
+        mode_map(
+            z, pred, sc, x, t, mode="tight", grid=MapGrid(betas=B, rhos=R), options={"seed": 1}
+        )
     with pytest.raises(ParameterError, match="rho0s"):  # the check that needs the scenario
         feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=B, rho0s=[0.1, sc.task.r]))
 
@@ -140,38 +150,62 @@ def test_every_grid_field_reaches_the_cells():
     betas = np.geomspace(0.5, 4.0 * c.b + 10.0, 5)
     rhos = np.linspace(0.0, 2.0, 4)
     for budget in (None, "alpha"):
-        m = feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos,
-                                                             budget=budget),
-                            privacy="certified")
+        m = feasibility_map(
+            z,
+            pred,
+            sc,
+            x,
+            t,
+            grid=MapGrid(betas=betas, rhos=rhos, budget=budget),
+            privacy="certified",
+        )
         assert m.row_axis == "beta" and m.meta["budget"] == (budget or "beta")
         np.testing.assert_array_equal(m.rows, betas)
         np.testing.assert_array_equal(m.values, rhos)
         for i, j in ((0, 3), (2, 1), (4, 3), (3, 2)):
-            rep = analyse(z, pred, sc, x, t, beta=float(betas[i]), rho_next=float(rhos[j]),
-                          budget=budget or "beta", privacy="certified")
+            rep = analyse(
+                z,
+                pred,
+                sc,
+                x,
+                t,
+                beta=float(betas[i]),
+                rho_next=float(rhos[j]),
+                budget=budget or "beta",
+                privacy="certified",
+            )
             assert m.verdict[i, j] == float(rep.feasible), (budget, i, j)
     alphas = np.array([0.0, 0.4, 0.9])
     m = feasibility_map(z, pred, sc, x, t, grid=MapGrid(alphas=alphas, rhos=rhos))
     assert m.row_axis == "alpha"
     for i in range(3):
         for j in (0, 3):
-            rep = analyse(z, pred, sc, x, t, alpha=float(alphas[i]), rho_next=float(rhos[j]),
-                          budget="alpha")
+            rep = analyse(
+                z, pred, sc, x, t, alpha=float(alphas[i]), rho_next=float(rhos[j]), budget="alpha"
+            )
             assert m.verdict[i, j] == float(rep.feasible)
     # the envelope family's columns: the map over the ϱ(t_{k+1}) they give
     env = sc.envelope
     for axis, vals in (("rho0", [0.0, 0.3, 0.8]), ("exponent", [0.5, 1.0, 3.0])):
         field = {"rho0": "rho0s", "exponent": "exponents"}[axis]
-        m = feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, **{field: vals}),
-                            privacy="certified")
+        m = feasibility_map(
+            z, pred, sc, x, t, grid=MapGrid(betas=betas, **{field: vals}), privacy="certified"
+        )
         assert m.axis == axis
-        rho = [float((Envelope(env.r_star, env.t_star, env.kind, v, env.exponent)
-                      if axis == "rho0" else
-                      Envelope(env.r_star, env.t_star, "power", env.rho0, v))(t + sc.dt))
-               for v in vals]
+        rho = [
+            float(
+                (
+                    Envelope(env.r_star, env.t_star, env.kind, v, env.exponent)
+                    if axis == "rho0"
+                    else Envelope(env.r_star, env.t_star, "power", env.rho0, v)
+                )(t + sc.dt)
+            )
+            for v in vals
+        ]
         np.testing.assert_allclose(envelope_values(sc, axis, np.array(vals), t + sc.dt), rho)
-        ref = feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rho),
-                              privacy="certified")
+        ref = feasibility_map(
+            z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rho), privacy="certified"
+        )
         np.testing.assert_array_equal(m.verdict, ref.verdict)
 
 
@@ -179,16 +213,32 @@ def test_the_run_is_the_one_asked_for(tmp_path, capsys):
     sc, z, pred, x, t = make_step(4)
     grid = MapGrid(betas=np.geomspace(0.5, 500.0, 7), rhos=[0.1, 1.0])
     ref = feasibility_map(z, pred, sc, x, t, grid=grid, privacy="certified")
-    m = feasibility_map(z, pred, sc, x, t, grid=grid, privacy="certified",
-                        run=MapRun(out=tmp_path / "one", block_rows=3, progress=True))
+    m = feasibility_map(
+        z,
+        pred,
+        sc,
+        x,
+        t,
+        grid=grid,
+        privacy="certified",
+        run=MapRun(out=tmp_path / "one", block_rows=3, progress=True),
+    )
     np.testing.assert_array_equal(m.verdict, ref.verdict)
     assert sorted(p.name for p in (tmp_path / "one").glob("block_*.npz")) == [
-        "block_00000.npz", "block_00001.npz", "block_00002.npz"]  # 7 rows, 3 a block
+        "block_00000.npz",
+        "block_00001.npz",
+        "block_00002.npz",
+    ]  # 7 rows, 3 a block
     assert (tmp_path / "one" / "map.npz").exists()
     assert "map blocks" in capsys.readouterr().err  # the bar
     states = [(z, pred, x, t)] * 5
-    tm = trajectory_map(states, sc, grid=grid, privacy="certified",
-                        run=MapRun(out=str(tmp_path / "traj"), block_states=2))
+    tm = trajectory_map(
+        states,
+        sc,
+        grid=grid,
+        privacy="certified",
+        run=MapRun(out=str(tmp_path / "traj"), block_states=2),
+    )
     assert len(list((tmp_path / "traj").glob("block_*.npz"))) == 3  # 5 states, 2 a block
     np.testing.assert_array_equal(tm.verdict, ref.verdict)
     assert capsys.readouterr().err == ""  # progress False: no bar
@@ -200,18 +250,33 @@ def test_mode_options_reach_the_tight_and_sampled_maps(tmp_path):
     o = ModeOptions(centre="nominal", cert_tol=2e-3, tight_radii=1, delta_r="ball")
     m = mode_map(z, pred, sc, x, t, mode="tight", grid=grid, options=o)
     assert {k: m.meta[k] for k in ("centre", "cert_tol", "tight_radii", "delta_r")} == {
-        "centre": "nominal", "cert_tol": 2e-3, "tight_radii": 1, "delta_r": "ball"}
-    assert mode_map(z, pred, sc, x, t, mode="tight", grid=grid,
-                    options=ModeOptions(tight_radii=1)).meta["centre"] == sc.privacy.centre
+        "centre": "nominal",
+        "cert_tol": 2e-3,
+        "tight_radii": 1,
+        "delta_r": "ball",
+    }
+    assert (
+        mode_map(
+            z, pred, sc, x, t, mode="tight", grid=grid, options=ModeOptions(tight_radii=1)
+        ).meta["centre"]
+        == sc.privacy.centre
+    )
     s = ModeOptions(seed=7, sampled={"K": 20, "M": 250, "rounds": 1}, sampled_grid=(1, 2))
     m = mode_map(z, pred, sc, x, t, mode="sampled", grid=grid, options=s)
     assert m.verdict.shape == (1, 2) and m.meta["reduced"] == {"grid": [1, 2]}
     assert (m.meta["seed"], m.meta["K"], m.meta["M"], m.meta["rounds"]) == (7, 20, 250, 1)
     # every k-th step of a trajectory, per mode, in modes_map; one sub-folder a mode
     states = [(z, pred, x, t)] * 4
-    ms = modes_map(None, None, sc, grid=grid, modes=("sound", "sampled"), states=states,
-                   options=ModeOptions(sampled={"K": 20, "M": 250, "rounds": 1},
-                                       sampled_every=3), run=MapRun(out=tmp_path))
+    ms = modes_map(
+        None,
+        None,
+        sc,
+        grid=grid,
+        modes=("sound", "sampled"),
+        states=states,
+        options=ModeOptions(sampled={"K": 20, "M": 250, "rounds": 1}, sampled_every=3),
+        run=MapRun(out=tmp_path),
+    )
     assert ms["sound"].n_states == 4 and ms["sound"].meta["reduced"] == {}
     assert ms["sampled"].n_states == 2 and ms["sampled"].meta["reduced"] == {"every": 3}
     assert (tmp_path / "sound" / "map.npz").exists()
@@ -219,32 +284,35 @@ def test_mode_options_reach_the_tight_and_sampled_maps(tmp_path):
 
 
 # =========================================================================== a run's settings
-@pytest.mark.parametrize(("kw", "field"), [
-    ({"controller": "teleport"}, "controller"),
-    ({"observer": "psychic"}, "observer"),
-    ({"observer_model": "oracle"}, "observer_model"),
-    ({"privacy": "exact"}, "privacy"),
-    ({"backend": ""}, "backend"),
-    ({"backend": 3}, "backend"),
-    ({"time_budget": 0.0}, "time_budget"),
-    ({"time_budget": True}, "time_budget"),
-    ({"disturbance": "gale"}, "disturbance"),
-    ({"fallback": "pray"}, "fallback"),
-    ({"mu": 1.5}, "mu"),
-    ({"mu": "half"}, "mu"),
-    ({"horizon": -1.0}, "horizon"),
-    ({"horizon": math.inf}, "horizon"),
-    ({"seed": -1}, "seed"),
-    ({"seed": 1.5}, "seed"),
-    ({"seed": True}, "seed"),
-    ({"proxy_seed": -3}, "proxy_seed"),
-    ({"proxy_seed": "x"}, "proxy_seed"),
-    ({"exact_kl_every": -2}, "exact_kl_every"),
-    ({"exact_kl_samples": 1}, "exact_kl_samples"),
-    ({"tol_x": 0.0}, "tol_x"),
-    ({"tol_r": -1.0}, "tol_r"),
-    ({"tol_t": math.nan}, "tol_t"),
-])
+@pytest.mark.parametrize(
+    ("kw", "field"),
+    [
+        ({"controller": "teleport"}, "controller"),
+        ({"observer": "psychic"}, "observer"),
+        ({"observer_model": "oracle"}, "observer_model"),
+        ({"privacy": "exact"}, "privacy"),
+        ({"backend": ""}, "backend"),
+        ({"backend": 3}, "backend"),
+        ({"time_budget": 0.0}, "time_budget"),
+        ({"time_budget": True}, "time_budget"),
+        ({"disturbance": "gale"}, "disturbance"),
+        ({"fallback": "pray"}, "fallback"),
+        ({"mu": 1.5}, "mu"),
+        ({"mu": "half"}, "mu"),
+        ({"horizon": -1.0}, "horizon"),
+        ({"horizon": math.inf}, "horizon"),
+        ({"seed": -1}, "seed"),
+        ({"seed": 1.5}, "seed"),
+        ({"seed": True}, "seed"),
+        ({"proxy_seed": -3}, "proxy_seed"),
+        ({"proxy_seed": "x"}, "proxy_seed"),
+        ({"exact_kl_every": -2}, "exact_kl_every"),
+        ({"exact_kl_samples": 1}, "exact_kl_samples"),
+        ({"tol_x": 0.0}, "tol_x"),
+        ({"tol_r": -1.0}, "tol_r"),
+        ({"tol_t": math.nan}, "tol_t"),
+    ],
+)
 def test_simulation_settings_refuse_bad_fields(kw, field):
     with pytest.raises(ParameterError) as e:
         SimulationSettings(**kw)
@@ -298,9 +366,11 @@ _OVERRIDES = [
 def test_each_setting_reaches_the_run(field, value, table):
     """A run with one setting is the run of the scenario that has that value in its table, and
     not the run without it: a setting silently dropped fails here."""
-    sc = Scenario.default().with_(observer={"N": 40, "N0": 20},
-                                  privacy={"objective": "privacy", "alpha": 0.9},
-                                  simulate={"horizon": 0.4, "exact_kl_every": 0})
+    sc = Scenario.default().with_(
+        observer={"N": 40, "N0": 20},
+        privacy={"objective": "privacy", "alpha": 0.9},
+        simulate={"horizon": 0.4, "exact_kl_every": 0},
+    )
     if field == "backend":
         pytest.importorskip("daqp")
     if field == "fallback":  # the certified program is empty here: every step falls back
@@ -349,39 +419,78 @@ def test_the_monte_carlo_and_the_demo_pass_the_settings_on(monkeypatch, tmp_path
 
     monkeypatch.setattr(sim, "simulate", spy)
     sc = Scenario.default().with_(observer={"N": 30, "N0": 15})
-    mc.run_mc(sc, mc.MC_EPISODE.replace(horizon=0.2, disturbance="none", mu=0.1), episodes=2,
-              chunk=2, n_jobs=1, progress=False, controllers=("track", "obfuscate"))
+    mc.run_mc(
+        sc,
+        mc.MC_EPISODE.replace(horizon=0.2, disturbance="none", mu=0.1),
+        episodes=2,
+        chunk=2,
+        n_jobs=1,
+        progress=False,
+        controllers=("track", "obfuscate"),
+    )
     assert [s.controller for s in seen] == ["track", "track", "obfuscate", "obfuscate"]
     assert [s.mu for s in seen] == [None, None, 0.1, 0.1]  # μ caps the obfuscating agent only
-    assert all((s.disturbance, s.horizon, s.observer, s.exact_kl_every) == ("none", 0.2, "paper", 0)
-               for s in seen)
+    assert all(
+        (s.disturbance, s.horizon, s.observer, s.exact_kl_every) == ("none", 0.2, "paper", 0)
+        for s in seen
+    )
     assert seen[0].seed == seen[2].seed != seen[1].seed  # the episodes' seeds
     seen.clear()
-    mc.run_closed_loop_mc(sc, mc.CLOSED_LOOP_EPISODE.replace(horizon=0.1, backend="clarabel"),
-                          episodes=1, chunk=1, n_jobs=1, progress=False, seed=2)
+    mc.run_closed_loop_mc(
+        sc,
+        mc.CLOSED_LOOP_EPISODE.replace(horizon=0.1, backend="clarabel"),
+        episodes=1,
+        chunk=1,
+        n_jobs=1,
+        progress=False,
+        seed=2,
+    )
     prog = seen[-1]
     assert (prog.controller, prog.privacy, prog.backend, prog.observer, prog.horizon) == (
-        "program", "sampled", "clarabel", "robust", 0.1)
+        "program",
+        "sampled",
+        "clarabel",
+        "robust",
+        0.1,
+    )
     assert all(s.observer == "robust" for s in seen[:-1])  # the start's run: the same observer
     seen.clear()
-    run_demo(tmp_path, seeds=[3], progress=False, sc=sc, n_jobs=1, plots=False,
-             print_table=False, agents=("track",), observers=("robust",),
-             settings=SimulationSettings(horizon=0.2, exact_kl_every=0, disturbance="none"))
+    run_demo(
+        tmp_path,
+        seeds=[3],
+        progress=False,
+        sc=sc,
+        n_jobs=1,
+        plots=False,
+        print_table=False,
+        agents=("track",),
+        observers=("robust",),
+        settings=SimulationSettings(horizon=0.2, exact_kl_every=0, disturbance="none"),
+    )
     (s,) = seen
     assert (s.controller, s.observer, s.seed, s.horizon, s.exact_kl_every, s.disturbance) == (
-        "track", "robust", 3, 0.2, 0, "none")
+        "track",
+        "robust",
+        3,
+        0.2,
+        0,
+        "none",
+    )
 
 
 # =========================================================================== the step's deadline
-@pytest.mark.parametrize(("kw", "field"), [
-    ({"seconds": 0.0}, "seconds"),
-    ({"seconds": -1.0}, "seconds"),
-    ({"seconds": math.inf}, "seconds"),
-    ({"seconds": True}, "seconds"),
-    ({"seconds": "1"}, "seconds"),
-    ({"fallback": "hope"}, "fallback"),
-    ({"previous": np.zeros(2)}, "previous"),
-])
+@pytest.mark.parametrize(
+    ("kw", "field"),
+    [
+        ({"seconds": 0.0}, "seconds"),
+        ({"seconds": -1.0}, "seconds"),
+        ({"seconds": math.inf}, "seconds"),
+        ({"seconds": True}, "seconds"),
+        ({"seconds": "1"}, "seconds"),
+        ({"fallback": "hope"}, "fallback"),
+        ({"previous": np.zeros(2)}, "previous"),
+    ],
+)
 def test_step_deadline_refuses_bad_fields(kw, field):
     with pytest.raises(ParameterError) as e:
         StepDeadline(**kw)
@@ -398,8 +507,9 @@ def test_each_deadline_field_reaches_the_step():
     assert free.outcome is Outcome.complete and free.time_budget_s is None and free.ok
     for fallback, outcome in (("track", Outcome.track), ("none", Outcome.none)):
         got = solve_step(z, pred, sc, x, t, deadline=StepDeadline(1e-9, fallback=fallback))
-        want = solve_step(z, pred, sc.with_(solver={"time_budget": 1e-9,
-                                                    "budget_fallback": fallback}), x, t)
+        want = solve_step(
+            z, pred, sc.with_(solver={"time_budget": 1e-9, "budget_fallback": fallback}), x, t
+        )
         assert got.outcome is want.outcome is outcome
         assert got.time_budget_s == want.time_budget_s == 1e-9
         assert (got.u is None and want.u is None) or np.array_equal(got.u, want.u)
@@ -408,21 +518,25 @@ def test_each_deadline_field_reaches_the_step():
     # the scenario's budget holds where the deadline gives none; its fallback too
     sc2 = sc.with_(solver={"time_budget": 1e-9, "budget_fallback": "none"})
     assert solve_step(z, pred, sc2, x, t, deadline=StepDeadline(previous=free)).outcome is (
-        Outcome.none)
+        Outcome.none
+    )
 
 
 # =========================================================================== the benchmark's solves
-@pytest.mark.parametrize(("kw", "field"), [
-    ({"time_limit": 0.0}, "time_limit"),
-    ({"time_limit": math.nan}, "time_limit"),
-    ({"time_limit": True}, "time_limit"),
-    ({"repeats": 0}, "repeats"),
-    ({"repeats": 2.0}, "repeats"),
-    ({"grace": -1.0}, "grace"),
-    ({"grace": math.inf}, "grace"),
-    ({"dense_limit": 0}, "dense_limit"),
-    ({"dense_limit": "big"}, "dense_limit"),
-])
+@pytest.mark.parametrize(
+    ("kw", "field"),
+    [
+        ({"time_limit": 0.0}, "time_limit"),
+        ({"time_limit": math.nan}, "time_limit"),
+        ({"time_limit": True}, "time_limit"),
+        ({"repeats": 0}, "repeats"),
+        ({"repeats": 2.0}, "repeats"),
+        ({"grace": -1.0}, "grace"),
+        ({"grace": math.inf}, "grace"),
+        ({"dense_limit": 0}, "dense_limit"),
+        ({"dense_limit": "big"}, "dense_limit"),
+    ],
+)
 def test_solve_limits_refuse_bad_fields(kw, field):
     from pcbfopt.bench import SolveLimits
 
@@ -440,8 +554,9 @@ def test_solve_limits_reach_every_row(tmp_path):
 
     folder = tmp_path / "sets" / "tiny"
     folder.mkdir(parents=True)
-    Program.from_qp(P=np.eye(2), q=np.array([-1.0, -1.0]), G=np.array([[1.0, 1.0]]),
-                    h=np.array([1.0])).save(folder / "p0.npz")
+    Program.from_qp(
+        P=np.eye(2), q=np.array([-1.0, -1.0]), G=np.array([[1.0, 1.0]]), h=np.array([1.0])
+    ).save(folder / "p0.npz")
     seen = []
 
     class Spy(runner.InProcessWorker):
@@ -451,9 +566,24 @@ def test_solve_limits_reach_every_row(tmp_path):
 
     sets = load_sets(tmp_path / "sets")
     lim = SolveLimits(time_limit=0.5, repeats=2, grace=1.5)
-    runner.run_benchmark(sets, tmp_path / "out", backends=["clarabel"], levels=("mid",),
-                         starts=("cold",), limits=lim, progress=False, worker=Spy(), log=None)
+    runner.run_benchmark(
+        sets,
+        tmp_path / "out",
+        backends=["clarabel"],
+        levels=("mid",),
+        starts=("cold",),
+        limits=lim,
+        progress=False,
+        worker=Spy(),
+        log=None,
+    )
     assert seen == [(0.5, 2, (2 + 1) * 0.5 + 1.5)]
     with pytest.raises(ParameterError, match="limits"):
-        runner.run_benchmark(sets, tmp_path / "x", backends=["clarabel"], limits={"repeats": 1},
-                             progress=False, log=None)
+        runner.run_benchmark(
+            sets,
+            tmp_path / "x",
+            backends=["clarabel"],
+            limits={"repeats": 1},
+            progress=False,
+            log=None,
+        )

@@ -100,17 +100,23 @@ class SimulationSettings:
     tol_t: float | None = None
 
     def __post_init__(self) -> None:
-        for name, choices in (("controller", CONTROLLERS), ("observer", OBSERVERS),
-                              ("observer_model", OBSERVER_MODELS), ("privacy", PRIVACY_MODES),
-                              ("disturbance", DISTURBANCES), ("fallback", FALLBACKS)):
+        for name, choices in (
+            ("controller", CONTROLLERS),
+            ("observer", OBSERVERS),
+            ("observer_model", OBSERVER_MODELS),
+            ("privacy", PRIVACY_MODES),
+            ("disturbance", DISTURBANCES),
+            ("fallback", FALLBACKS),
+        ):
             v = getattr(self, name)
             if v is not None:
                 check_choice(name, v, choices)
         if self.backend is not None and (not isinstance(self.backend, str) or not self.backend):
             raise ParameterError.of("backend", self.backend, "None or a backend name")
         if self.time_budget is not None:
-            object.__setattr__(self, "time_budget",
-                               check_time_budget("time_budget", self.time_budget))
+            object.__setattr__(
+                self, "time_budget", check_time_budget("time_budget", self.time_budget)
+            )
         if self.mu is not None:
             try:
                 mu = float(self.mu)
