@@ -4,14 +4,15 @@ Per privacy mode and observer — linearised and tight against the systematic ob
 jitter: Δ_r has a certificate), sampled against the robust one (systematic + jitter 0.1) — at
 N ∈ {10³, 10⁴} and n ∈ {2, 3}: a closed loop of ``--steps`` steps of the privacy agent (the step
 program with objective "privacy", fallback to tracking) with a time budget per step (default
-one Δt), through the public API (``po.warm`` first, then ``simulate(..., time_budget=)``, i.e.
-``solve_step`` each step). Per run: median / p90 / p99 / max of the whole step
-(``Solution.time_used_s``: certificates, search, solve) in units of Δt, beside
+one Δt), through the public API (``po.warm`` first, then
+``simulate(sc, SimulationSettings(..., time_budget=))``, i.e. ``solve_step`` each step). Per
+run: median / p90 / p99 / max of the whole step (``Solution.time_used_s``: certificates, search,
+solve) in units of Δt, beside
 ``po.certificates()`` timed on the same belief of the same step (after the run, from the run's
 snapshots: the ratio step / certificates is what to compare across machines, both measured in
 this process), how often the deadline cut the work and what was returned then (partial: a
-smaller proven ball; track / previous: the fallback). Also, N = 10³, n = 2, the loops of
-linearised and sampled without a budget (the "no cut" target).
+smaller proven ball; track / previous: the fallback). Also, N = 10³, n = 2, every mode's loop
+without a budget (the "no cut" target).
 
 Rows go to ``benchmarks/results/realtime_results.csv`` (one per step); ``--report`` rewrites
 ``benchmarks/results/realtime_report.md`` from it (also done at the end of a run).
@@ -247,8 +248,9 @@ def targets(groups: dict[tuple, list[dict]]) -> list[str]:
         cut = cuts(mode, obs, 1000, 2)
         if free is not None:
             ok = free.max() <= 1.0 and np.median(free) <= 0.1
-            what = (f"without a budget every step ≤ {free.max():.2f} Δt, median "
-                    f"{np.median(free):.3f} Δt")
+            what = (f"without a budget every step ≤ {free.max():.2f} Δt "
+                    f"({int((free > 1.0).sum())} of {free.size} over 1 Δt), median "
+                    f"{np.median(free):.3f} Δt, p90 {_q(free, 0.9):.2f} Δt")
         else:
             b = steps(mode, obs, 1000, 2, True)
             if b is None:
@@ -344,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             po.warm(scenario(n, 1000, obs), [mode])
             plan = [(N, a.budget) for N in a.N]
-            if n == 2 and 1000 in a.N and mode != "tight":
+            if n == 2 and 1000 in a.N:
                 plan.append((1000, None))  # the no-cut target: without a budget
             for N, b in plan:
                 t0 = time.perf_counter()
