@@ -239,6 +239,18 @@ def test_compiled_cell_weights_agree_with_numpy(seed, n, width):
     # beyond, the two sums' rounding differs in the 12th digit)
     for u, v in zip(a[2:], b[2:], strict=True):
         np.testing.assert_array_equal(np.minimum(v, 1e6), np.minimum(u, 1e6))
+    # the systematic count boxes in the same pass (cell_counts) against the numpy counts of
+    # the numpy brackets
+    from pcbfopt.pcbf.certify import _FLUSH, _cell_geometry
+    from pcbfopt.pcbf.jitter_ball import _systematic_counts
+
+    Mk, tau = 54, 54e-9
+    g = _cell_geometry(lo, hi, R)
+    got = kernels("cells").cell_counts(g["y0"], g["vl"], g["vh"], g["r2"], wc.A, wc.M, wc.lwc,
+                                       wc.dneg, wc.dpos, _FLUSH, math.log1p(1e-9), float(Mk), tau)
+    want = _systematic_counts(a[0], a[1], Mk, tau)
+    for u, v in zip(want, got[:3], strict=True):
+        np.testing.assert_array_equal(v, u)
 
 
 @pytest.mark.skipif(kernels("cells") is None, reason="numba is missing or switched off")

@@ -3,7 +3,8 @@ weight brackets, Lemma 2's drop over cells (systematic scheme), the jittered bou
 count boxes.
 
 References, compared with these in the tests: :func:`pcbfopt.pcbf.jitter_ball._cell_weights_numpy`
-(:func:`cell_weights`), :func:`pcbfopt.pcbf.drop_ball._cell_delta_r_numpy` (both schemes;
+(:func:`cell_weights`; with :func:`pcbfopt.pcbf.jitter_ball._systematic_counts`,
+:func:`cell_counts`), :func:`pcbfopt.pcbf.drop_ball._cell_delta_r_numpy` (both schemes;
 :func:`cell_delta_r`) and :func:`pcbfopt.pcbf.jitter_point._term_parts_numpy`
 (:func:`counts_bound`). Per cell k (threaded over cells): ℓ_j(y₀), g_j(y₀) = M_j(a_j − y₀), ḡ
 and the brackets v ± δ of log w_j + ℓ_j(y) on the cell (as
@@ -150,6 +151,40 @@ def cell_weights(y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel):  # pragma
                                            tp, tm, ep, em)
         nlo[k], nhi[k] = _weights(tp, ep, em, mp, mm, lse_up, lse_dn, lwrel, wh[k], wl[k])
     return wh, wl, nlo, nhi
+
+
+@numba.njit(parallel=True, cache=True, fastmath=_FM)
+def cell_counts(y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel, Mk, tau):  # pragma: no cover
+    """The systematic scheme's count boxes on cells: floors, extra (K, N) with
+    c_j ∈ [floors_j, floors_j + extra_j], the spare units Mk − Σ floors (K,), and N_eff's
+    bracket (K,), (K,) — from the weight brackets of :func:`cell_weights`, without storing
+    them."""
+    K = y0.shape[0]
+    N = A.shape[0]
+    floors = np.empty((K, N))
+    extra = np.empty((K, N))
+    units = np.empty(K)
+    nlo = np.empty(K)
+    nhi = np.empty(K)
+    for k in numba.prange(K):
+        tp = np.empty(N)
+        tm = np.empty(N)
+        ep = np.empty(N)
+        em = np.empty(N)
+        wh = np.empty(N)
+        wl = np.empty(N)
+        mp, mm, lse_up, lse_dn = _brackets(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush,
+                                           tp, tm, ep, em)
+        nlo[k], nhi[k] = _weights(tp, ep, em, mp, mm, lse_up, lse_dn, lwrel, wh, wl)
+        fsum = 0.0
+        for j in range(N):
+            cj = min(np.floor(Mk * wh[j] + tau) + 1.0, Mk)
+            fj = min(max(np.ceil(Mk * wl[j] - tau) - 1.0, 0.0), cj)
+            floors[k, j] = fj
+            extra[k, j] = cj - fj
+            fsum += fj
+        units[k] = max(Mk - fsum, 0.0)
+    return floors, extra, units, nlo, nhi
 
 
 @numba.njit(parallel=True, cache=True, fastmath=_FM)

@@ -83,6 +83,16 @@ def _cell_weights(wc, lo: np.ndarray, hi: np.ndarray, R: float, nbk: ModuleType 
                             wc.dpos, _FLUSH, math.log1p(_WREL))
 
 
+def _systematic_counts(whi: np.ndarray, wlo: np.ndarray, Mk: int, tau: float):
+    """The systematic scheme's count boxes from the weight brackets: floors, extra (K, N) with
+    c_j ∈ [⌈M w^lo_j − τ⌉ − 1, ⌊M w^hi_j + τ⌋ + 1] ∩ [0, M] = [floors_j, floors_j + extra_j],
+    and the spare units M − Σ floors (K,)."""
+    caps = np.minimum(np.floor(Mk * whi + tau) + 1.0, float(Mk))
+    floors = np.minimum(np.maximum(np.ceil(Mk * wlo - tau) - 1.0, 0.0), caps)
+    units = np.maximum(Mk - floors.sum(axis=1), 0.0)
+    return floors, caps - floors, units
+
+
 def _cell_parts(wc, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario,
                 nbk: ModuleType | None = None):
     """Trigger decision and count boxes on cells (the weight brackets of certify's _WeightCloud,
@@ -97,31 +107,37 @@ def _cell_parts(wc, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario,
     """
     ob = sc.observer
     N, N0 = wc.N_belief, ob.N0
-    whi, wlo, neff_lo, neff_hi = _cell_weights(wc, lo, hi, R, nbk)
-    can = neff_lo <= N0  # some y of the cell may trigger
-    must = neff_hi <= N0  # every y of it does
     F = _fresh_count(sc, N)
     Mk = N - F
     K = lo.shape[0]
     if ob.resampling == "systematic":
         tau = 1e-9 * max(Mk, 1)
-        caps = np.minimum(np.floor(Mk * whi + tau) + 1.0, float(Mk))
-        floors = np.minimum(np.maximum(np.ceil(Mk * wlo - tau) - 1.0, 0.0), caps)
-        units = np.maximum(Mk - floors.sum(axis=1), 0.0)
-        parts = _Parts(floors, caps - floors, units, np.full(K, float(F)))
-    else:
-        k_lo = np.clip(neff_lo, 1, wc.N).astype(np.int64)
-        srt = -np.sort(-wlo, axis=1)
-        cs = np.cumsum(srt, axis=1)
-        rows = np.arange(K)
-        weff_lo = cs[rows, k_lo - 1]
-        caps = np.minimum(_ratio_cap(N * whi, weff_lo), float(N))
-        k_max = np.clip(np.minimum(neff_hi, N0), 1, wc.N).astype(np.int64)
-        th = srt[rows, k_max - 1]
-        caps = np.where(whi >= th[:, None], caps, 0.0)
-        Cmax = float(min(N, Mk))
-        Clo = np.minimum(np.maximum(N - neff_hi, 0.0), Cmax)
-        parts = _Parts(np.zeros_like(caps), caps, np.full(K, Cmax), N - Clo)
+        if nbk is None:
+            whi, wlo, neff_lo, neff_hi = _cell_weights_numpy(wc, lo, hi, R)
+            floors, extra, units = _systematic_counts(whi, wlo, Mk, tau)
+        else:  # the count boxes in the weights' own pass
+            g = _cell_geometry(lo, hi, R)
+            floors, extra, units, neff_lo, neff_hi = nbk.cell_counts(
+                g["y0"], g["vl"], g["vh"], g["r2"], wc.A, wc.M, wc.lwc, wc.dneg, wc.dpos,
+                _FLUSH, math.log1p(_WREL), float(Mk), tau)
+        parts = _Parts(floors, extra, units, np.full(K, float(F)))
+        return parts, neff_lo <= N0, neff_hi <= N0
+    whi, wlo, neff_lo, neff_hi = _cell_weights(wc, lo, hi, R, nbk)
+    can = neff_lo <= N0  # some y of the cell may trigger
+    must = neff_hi <= N0  # every y of it does
+    # the paper scheme
+    k_lo = np.clip(neff_lo, 1, wc.N).astype(np.int64)
+    srt = -np.sort(-wlo, axis=1)
+    cs = np.cumsum(srt, axis=1)
+    rows = np.arange(K)
+    weff_lo = cs[rows, k_lo - 1]
+    caps = np.minimum(_ratio_cap(N * whi, weff_lo), float(N))
+    k_max = np.clip(np.minimum(neff_hi, N0), 1, wc.N).astype(np.int64)
+    th = srt[rows, k_max - 1]
+    caps = np.where(whi >= th[:, None], caps, 0.0)
+    Cmax = float(min(N, Mk))
+    Clo = np.minimum(np.maximum(N - neff_hi, 0.0), Cmax)
+    parts = _Parts(np.zeros_like(caps), caps, np.full(K, Cmax), N - Clo)
     return parts, can, must
 
 
