@@ -154,10 +154,11 @@ MUTANTS = [
            tests=[JIT + "::test_kernel_bounds_against_monte_carlo"],
            why="the r row's f² with s/2"),
     Mutant("jitter_trigger_at_cell_centre", "pcbfopt/pcbf/jitter_ball.py",
-           "    can = neff_lo <= N0  # some y of the cell may trigger\n"
-           "    must = neff_hi <= N0  # every y of it does\n",
-           "    w0 = np.exp(L0 - _lse(L0)[:, None])\n"
-           "    can = must = np.floor((1.0 + 1e-9) / (w0 * w0).sum(axis=1)) <= N0\n",
+           "        return parts, neff_lo <= N0, neff_hi <= N0\n",
+           "        yc = 0.5 * (lo + hi)  # a cell of one point: its centre\n"
+           "        w0 = _cell_weights_numpy(wc, yc, yc, R)[0]\n"
+           "        c0 = np.floor((1.0 + 1e-9) / (w0 * w0).sum(axis=1)) <= N0\n"
+           "        return parts, c0, c0\n",
            tests=[JIT + "::test_trigger_decided_on_the_cells_not_at_the_centre"],
            why="the trigger decided at the cell's centre, not from the weight brackets"),
     Mutant("jitter_bernstein_range_term", "pcbfopt/pcbf/jitter_point.py",
