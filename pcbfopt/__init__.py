@@ -13,6 +13,7 @@ import importlib
 import importlib.util
 from typing import Any
 
+from pcbfopt._lazy import load
 from pcbfopt.errors import ParameterError, PcbfError, ProgramError, SolverError, SolverNotFound
 from pcbfopt.observer.belief import Belief
 from pcbfopt.scenario import Scenario
@@ -88,11 +89,7 @@ def __getattr__(name: str) -> Any:
     mod = _LAZY.get(name)
     if mod is None and importlib.util.find_spec(f"{__name__}.{name}") is not None:
         return importlib.import_module(f".{name}", __name__)
-    if mod is None:
-        raise AttributeError(f"module 'pcbfopt' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{mod}", __name__), name)
-    globals()[name] = value
-    return value
+    return load(__name__, _LAZY, name)
 
 
 def __dir__() -> list[str]:

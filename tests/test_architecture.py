@@ -22,7 +22,7 @@ SOLVERS = ROOT / "solvers"
 
 #: Layers, bottom up; a module may import from its own layer and the layers below it.
 LAYERS: list[tuple[str, ...]] = [
-    ("pcbfopt.errors", "pcbfopt._optional"),
+    ("pcbfopt.errors", "pcbfopt._optional", "pcbfopt._lazy"),
     ("pcbfopt.params", "pcbfopt.scenario"),
     ("pcbfopt._compiled",),
     ("pcbfopt.observer",),

@@ -10,8 +10,9 @@ rows, columns and budget), :class:`MapRun` (where it is kept, how its blocks run
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
+
+from pcbfopt._lazy import load
 
 __all__ = ["MapGrid", "MapRun", "ModeOptions"]
 
@@ -19,12 +20,7 @@ _LAZY = {"MapGrid": "maps", "MapRun": "maps", "ModeOptions": "mode_maps"}
 
 
 def __getattr__(name: str) -> Any:
-    mod = _LAZY.get(name)
-    if mod is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{mod}", __name__), name)
-    globals()[name] = value
-    return value
+    return load(__name__, _LAZY, name)
 
 
 def __dir__() -> list[str]:

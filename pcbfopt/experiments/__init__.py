@@ -10,8 +10,9 @@ exported here (loaded on first use).
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
+
+from pcbfopt._lazy import load
 
 __all__ = ["SimulationSettings"]
 
@@ -19,12 +20,7 @@ _LAZY = {"SimulationSettings": "settings"}
 
 
 def __getattr__(name: str) -> Any:
-    mod = _LAZY.get(name)
-    if mod is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{mod}", __name__), name)
-    globals()[name] = value
-    return value
+    return load(__name__, _LAZY, name)
 
 
 def __dir__() -> list[str]:

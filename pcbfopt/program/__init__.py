@@ -13,8 +13,9 @@ Exported here (loaded on first use): :class:`StepDeadline`.
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
+
+from pcbfopt._lazy import load
 
 __all__ = ["StepDeadline"]
 
@@ -22,12 +23,7 @@ _LAZY = {"StepDeadline": "deadline"}
 
 
 def __getattr__(name: str) -> Any:
-    mod = _LAZY.get(name)
-    if mod is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{mod}", __name__), name)
-    globals()[name] = value
-    return value
+    return load(__name__, _LAZY, name)
 
 
 def __dir__() -> list[str]:
