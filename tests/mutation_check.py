@@ -168,9 +168,9 @@ MUTANTS = [
            why="Bernstein's t without its range term ℓ/3"),
     # Lemma 2's drop over cells, systematic scheme: the numpy reference (caught by the validity
     # test on the numpy paths, by the agreement test with --numba) and the compiled pass
-    Mutant("drop_cells_caps_without_their_unit", "pcbfopt/pcbf/drop_ball.py",
-           "        caps = np.minimum(np.floor(Mk * np.exp(lw_hi) + tau) + 1.0, float(Mk))\n",
-           "        caps = np.minimum(np.floor(Mk * np.exp(lw_hi) + tau), float(Mk))\n",
+    Mutant("drop_cells_caps_without_their_unit", "pcbfopt/pcbf/certify.py",
+           "    caps = np.minimum(np.floor(Mk * whi + tau) + 1.0, float(Mk))\n",
+           "    caps = np.minimum(np.floor(Mk * whi + tau), float(Mk))\n",
            tests=["tests/test_paired.py::test_paired_bound_below_every_point",
                   "tests/test_paired.py::test_compiled_drop_pass_agrees_with_numpy"],
            why="a copy count capped at ⌊M w♯_j + τ⌋ (systematic counts reach it + 1)"),
@@ -180,8 +180,8 @@ MUTANTS = [
            why="the compiled Bennett bisection returns the lower end (where V h(t/V) < ℓ)",
            compiled=True),
     Mutant("drop_cells_compiled_caps_without_their_unit", "pcbfopt/_compiled/cells.py",
-           "            cj = min(np.floor(Mk * wh[j] + tau) + 1.0, Mk)\n",
-           "            cj = min(np.floor(Mk * wh[j] + tau), Mk)\n",
+           "        cj = min(np.floor(Mk * wh[j] + tau) + 1.0, Mk)\n",
+           "        cj = min(np.floor(Mk * wh[j] + tau), Mk)\n",
            tests=["tests/test_paired.py::test_compiled_drop_pass_agrees_with_numpy"],
            why="the compiled pass's caps without their unit", compiled=True),
     Mutant("greedy_compiled_overfills", "pcbfopt/_compiled/cells.py",

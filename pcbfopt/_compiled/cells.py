@@ -3,7 +3,7 @@ weight brackets, Lemma 2's drop over cells (systematic scheme), the jittered bou
 count boxes.
 
 References, compared with these in the tests: :func:`pcbfopt.pcbf.jitter_ball._cell_weights_numpy`
-(:func:`cell_weights`; with :func:`pcbfopt.pcbf.jitter_ball._systematic_counts`,
+(:func:`cell_weights`; with :func:`pcbfopt.pcbf.certify._systematic_counts`,
 :func:`cell_counts`), :func:`pcbfopt.pcbf.drop_ball._cell_delta_r_numpy` (both schemes;
 :func:`cell_delta_r`) and :func:`pcbfopt.pcbf.jitter_point._term_parts_numpy`
 (:func:`counts_bound`). Per cell k (threaded over cells): ℓ_j(y₀), g_j(y₀) = M_j(a_j − y₀), ḡ
@@ -23,6 +23,8 @@ import math
 
 import numba
 import numpy as np
+
+from pcbfopt._compiled.certify import _ell_and_g
 
 #: fastmath flags: reassociation and contraction only (NaN/inf semantics kept).
 _FM = {"reassoc", "contract", "arcp", "nsz"}
@@ -62,17 +64,7 @@ def _brackets(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, tp, tm, ep, em): 
     N = A.shape[0]
     L = np.empty(N)
     G = np.empty((n, N))
-    m0 = -np.inf
-    for j in range(N):
-        q = 0.0
-        for i in range(n):
-            s = 0.0
-            for l in range(n):
-                s += M[j, i, l] * (y0[k, l] - A[j, l])
-            G[i, j] = -s
-            q += (y0[k, i] - A[j, i]) * s
-        L[j] = lwc[j] - 0.5 * q
-        m0 = max(m0, L[j])
+    m0 = _ell_and_g(k, y0, A, M, lwc, L, G)
     S0 = 0.0
     gs = np.zeros(n)
     for j in range(N):
@@ -133,6 +125,35 @@ def _weights(tp, ep, em, mp, mm, lse_up, lse_dn, lwrel, wh, wl):  # pragma: no c
     return np.floor((1.0 + 1e-9) / s2h), np.floor((1.0 + 1e-9) / max(s2l, 1e-300))
 
 
+@numba.njit(cache=True, fastmath=_FM, inline="always")
+def _row_weights(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel, wh,
+                 wl):  # pragma: no cover
+    """Cell k's weight brackets into wh, wl (N,); returns N_eff's bracket."""
+    N = A.shape[0]
+    tp = np.empty(N)
+    tm = np.empty(N)
+    ep = np.empty(N)
+    em = np.empty(N)
+    mp, mm, lse_up, lse_dn = _brackets(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush,
+                                       tp, tm, ep, em)
+    return _weights(tp, ep, em, mp, mm, lse_up, lse_dn, lwrel, wh, wl)
+
+
+@numba.njit(cache=True, inline="always")
+def _row_counts(wh, wl, Mk, tau, floors, extra):  # pragma: no cover
+    """The systematic scheme's count box of one cell from its weight brackets: floors_j =
+    max(⌈M w^lo_j − τ⌉ − 1, 0) ≤ c_j ≤ min(⌊M w^hi_j + τ⌋ + 1, M) = floors_j + extra_j;
+    returns the spare units max(M − Σ floors, 0)."""
+    fsum = 0.0
+    for j in range(wh.shape[0]):
+        cj = min(np.floor(Mk * wh[j] + tau) + 1.0, Mk)
+        fj = min(max(np.ceil(Mk * wl[j] - tau) - 1.0, 0.0), cj)
+        floors[j] = fj
+        extra[j] = cj - fj
+        fsum += fj
+    return max(Mk - fsum, 0.0)
+
+
 @numba.njit(parallel=True, cache=True, fastmath=_FM)
 def cell_weights(y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel):  # pragma: no cover
     """The cells' weight brackets: wh, wl (K, N) and N_eff's bracket neff_lo, neff_hi (K,)."""
@@ -143,13 +164,8 @@ def cell_weights(y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel):  # pragma
     nlo = np.empty(K)
     nhi = np.empty(K)
     for k in numba.prange(K):
-        tp = np.empty(N)
-        tm = np.empty(N)
-        ep = np.empty(N)
-        em = np.empty(N)
-        mp, mm, lse_up, lse_dn = _brackets(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush,
-                                           tp, tm, ep, em)
-        nlo[k], nhi[k] = _weights(tp, ep, em, mp, mm, lse_up, lse_dn, lwrel, wh[k], wl[k])
+        nlo[k], nhi[k] = _row_weights(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel,
+                                      wh[k], wl[k])
     return wh, wl, nlo, nhi
 
 
@@ -167,23 +183,11 @@ def cell_counts(y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel, Mk, tau):  
     nlo = np.empty(K)
     nhi = np.empty(K)
     for k in numba.prange(K):
-        tp = np.empty(N)
-        tm = np.empty(N)
-        ep = np.empty(N)
-        em = np.empty(N)
         wh = np.empty(N)
         wl = np.empty(N)
-        mp, mm, lse_up, lse_dn = _brackets(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush,
-                                           tp, tm, ep, em)
-        nlo[k], nhi[k] = _weights(tp, ep, em, mp, mm, lse_up, lse_dn, lwrel, wh, wl)
-        fsum = 0.0
-        for j in range(N):
-            cj = min(np.floor(Mk * wh[j] + tau) + 1.0, Mk)
-            fj = min(max(np.ceil(Mk * wl[j] - tau) - 1.0, 0.0), cj)
-            floors[k, j] = fj
-            extra[k, j] = cj - fj
-            fsum += fj
-        units[k] = max(Mk - fsum, 0.0)
+        nlo[k], nhi[k] = _row_weights(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel,
+                                      wh, wl)
+        units[k] = _row_counts(wh, wl, Mk, tau, floors[k], extra[k])
     return floors, extra, units, nlo, nhi
 
 
@@ -229,17 +233,10 @@ def cell_delta_r(y0, vl, vh, r2, A, M, lwc, dneg, dpos, LK, kexp, mk, flush, cha
             continue
         can[k] = True
         must = neff_hi <= N0
-        # the systematic scheme's counts: c_j ≤ caps_j, c_j ≥ floors_j; R spare units
+        # the systematic scheme's counts: floors_j ≤ c_j ≤ floors_j + caps_j; Ru spare units
         caps = np.empty(N)
         floors = np.empty(N)
-        fsum = 0.0
-        for j in range(N):
-            cj = min(np.floor(Mk * wh[j] + tau) + 1.0, Mk)
-            fj = min(max(np.ceil(Mk * wl[j] - tau) - 1.0, 0.0), cj)
-            floors[j] = fj
-            caps[j] = cj - fj
-            fsum += fj
-        Ru = max(Mk - fsum, 0.0)
+        Ru = _row_counts(wh, wl, Mk, tau, floors, caps)
         # the active terms (max): a term whose largest value is below another's least is not
         best_lo = -np.inf
         if comb_max and nt > 1:

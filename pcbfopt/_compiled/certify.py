@@ -31,6 +31,25 @@ def _dot(a, b, N):  # pragma: no cover
     return s
 
 
+@numba.njit(cache=True, fastmath=_FM, inline="always")
+def _ell_and_g(k, y0, A, M, lwc, L, G):  # pragma: no cover
+    """Cell k's centre y₀: L_j = log w_j + c_j − ½(y₀ − a_j)ᵀM_j(y₀ − a_j) = log w_j + ℓ_j(y₀)
+    and G[:, j] = g_j(y₀) = M_j(a_j − y₀); returns max_j L_j."""
+    n = y0.shape[1]
+    m0 = -np.inf
+    for j in range(A.shape[0]):
+        q = 0.0
+        for i in range(n):
+            s = 0.0
+            for l in range(n):
+                s += M[j, i, l] * (y0[k, l] - A[j, l])
+            G[i, j] = -s
+            q += (y0[k, i] - A[j, i]) * s
+        L[j] = lwc[j] - 0.5 * q
+        m0 = max(m0, L[j])
+    return m0
+
+
 @numba.njit(parallel=True, cache=True, fastmath=_FM)
 def cell_sums(y0, vl, vh, r2, A, M, lwc, dneg, dpos, norm, dnorm, Kt, flush):  # pragma: no cover
     K, n = y0.shape
@@ -48,17 +67,7 @@ def cell_sums(y0, vl, vh, r2, A, M, lwc, dneg, dpos, norm, dnorm, Kt, flush):  #
         L = np.empty(N)
         G = np.empty((n, N))
         W = np.empty((F, N))
-        m0 = -np.inf
-        for j in range(N):
-            q = 0.0
-            for i in range(n):
-                s = 0.0
-                for l in range(n):
-                    s += M[j, i, l] * (y0[k, l] - A[j, l])
-                G[i, j] = -s
-                q += (y0[k, i] - A[j, i]) * s
-            L[j] = lwc[j] - 0.5 * q
-            m0 = max(m0, L[j])
+        m0 = _ell_and_g(k, y0, A, M, lwc, L, G)
         S0 = 0.0
         for j in range(N):
             e0 = math.exp(max(L[j] - m0, flush))

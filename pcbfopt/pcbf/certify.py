@@ -620,6 +620,16 @@ class _WeightCloud:
         return np.concatenate([np.ones((K, 1)), Y, quad], axis=1)
 
 
+def _systematic_counts(whi: np.ndarray, wlo: np.ndarray, Mk: int, tau: float):
+    """The systematic scheme's count boxes from the weight brackets: floors, extra (K, N) with
+    c_j ∈ [⌈M w^lo_j − τ⌉ − 1, ⌊M w^hi_j + τ⌋ + 1] ∩ [0, M] = [floors_j, floors_j + extra_j],
+    and the spare units M − Σ floors (K,)."""
+    caps = np.minimum(np.floor(Mk * whi + tau) + 1.0, float(Mk))
+    floors = np.minimum(np.maximum(np.ceil(Mk * wlo - tau) - 1.0, 0.0), caps)
+    units = np.maximum(Mk - floors.sum(axis=1), 0.0)
+    return floors, caps - floors, units
+
+
 def _ratio_cap(num: np.ndarray, den: np.ndarray) -> np.ndarray:
     """⌊(1 + 1e-12)(1 + 1e-9) num / den⌋ per row (den (K,) ≥ 0), +inf where den underflowed to
     0 (no cap from the ratio: the caller's min with N applies), without a floating-point

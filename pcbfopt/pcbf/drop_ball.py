@@ -32,6 +32,7 @@ from pcbfopt.pcbf.certify import (
     _Cloud,
     _lse,
     _ratio_cap,
+    _systematic_counts,
     _WeightCloud,
 )
 from pcbfopt.pcbf.common import _CH, _check_mode, _check_zp, bound_kind
@@ -245,12 +246,10 @@ def _cell_delta_r_numpy(wc: _WeightCloud, lo: np.ndarray, hi: np.ndarray, R: flo
         Clo = np.maximum(Clo, np.minimum(F0[:, 0], Cmax))
         caps = caps - floors
     else:
-        tau = 1e-9 * max(Mk, 1)
-        caps = np.minimum(np.floor(Mk * np.exp(lw_hi) + tau) + 1.0, float(Mk))
-        # every y keeps c_j ≥ ⌈M w♯_j(y) − τ⌉ − 1 ≥ floors (systematic_count_bounds' lo)
-        floors = np.minimum(np.maximum(np.ceil(Mk * np.exp(lw_lo) - tau) - 1.0, 0.0), caps)
-        R_units = np.maximum(Mk - floors.sum(axis=1), 0.0)[:, None]
-        caps = caps - floors  # the extra units a particle may take
+        # every y keeps c_j within systematic_count_bounds' box: [floors_j, floors_j + caps_j]
+        floors, caps, R_units = _systematic_counts(np.exp(lw_hi), np.exp(lw_lo), Mk,
+                                                   1e-9 * max(Mk, 1))
+        R_units = R_units[:, None]
         Cmax = float(Mk)
     lS_lo = {nu: lk_dn[:, _CH[nu]] - lse_up for nu in terms}  # log S_ν ≥
     active = {nu: np.ones(k.size, dtype=bool) for nu in terms}

@@ -29,6 +29,7 @@ from pcbfopt.pcbf.certify import (
     _children,
     _lse,
     _ratio_cap,
+    _systematic_counts,
     _WeightCloud,
 )
 from pcbfopt.pcbf.common import _check_real, _check_zp, bound_kind
@@ -81,16 +82,6 @@ def _cell_weights(wc, lo: np.ndarray, hi: np.ndarray, R: float, nbk: ModuleType 
     g = _cell_geometry(lo, hi, R)
     return nbk.cell_weights(g["y0"], g["vl"], g["vh"], g["r2"], wc.A, wc.M, wc.lwc, wc.dneg,
                             wc.dpos, _FLUSH, math.log1p(_WREL))
-
-
-def _systematic_counts(whi: np.ndarray, wlo: np.ndarray, Mk: int, tau: float):
-    """The systematic scheme's count boxes from the weight brackets: floors, extra (K, N) with
-    c_j ∈ [⌈M w^lo_j − τ⌉ − 1, ⌊M w^hi_j + τ⌋ + 1] ∩ [0, M] = [floors_j, floors_j + extra_j],
-    and the spare units M − Σ floors (K,)."""
-    caps = np.minimum(np.floor(Mk * whi + tau) + 1.0, float(Mk))
-    floors = np.minimum(np.maximum(np.ceil(Mk * wlo - tau) - 1.0, 0.0), caps)
-    units = np.maximum(Mk - floors.sum(axis=1), 0.0)
-    return floors, caps - floors, units
 
 
 def _cell_parts(wc, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario,
