@@ -172,7 +172,8 @@ def state_rows(z, pred, sc, x, t, alphas, *, sampled: bool, seed: int, key: dict
 
             t0 = time.perf_counter()
             g = np.random.default_rng([seed, int(key["k"]), int(round(100 * a))])
-            sol, ver = solve_sampled(z, pred, sc, x, t, g, level=level)
+            sol, ver = solve_sampled(step_data(z, pred, sc, x, t, privacy="sampled"), g,
+                                     level=level)
             r["seconds_sampled"] = time.perf_counter() - t0
             r["sampled"] = int(bool(ver.verified))
             r["sampled_p_hat"], r["sampled_p_lo"] = ver.p_hat, ver.p_lo
@@ -255,7 +256,8 @@ def _timed_calls(z, pred, sc, x, t) -> dict:
                           rho_max=dist + max(d.env_r, 0.0), certs=d.certs)
 
     return {"paper": lambda: cert("paper"), "sound": lambda: cert("sound"), "tight": tight,
-            "sampled": lambda: solve_sampled(z, pred, sc, x, t, np.random.default_rng(1))}
+            "sampled": lambda: solve_sampled(step_data(z, pred, sc, x, t, privacy="sampled"),
+                                             np.random.default_rng(1))}
 
 
 def time_rows(Ns, repeats: int, done: set) -> list[dict]:

@@ -59,7 +59,6 @@ _LAZY: dict[str, str] = {
     "build_step": "program.builder",
     "solve_step": "program.solve",
     "warm": "program.warm",
-    "solve_sampled": "program.sampled",
     "StepQP": "program.fast_path",
     # feasibility
     "analyse": "analysis.feasibility",

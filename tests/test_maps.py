@@ -496,17 +496,17 @@ def test_sampled_cells_agree_with_solve_sampled_and_verify_step(observed_step):
 
     sc, z, pred, x, t = observed_step
     d, dist = _tight_setup(sc, z, pred, x, t)
-    opts = {"K": 60, "M": 300, "rounds": 1}
+    sc = sc.with_(privacy={"samples": 60, "verify_draws": 300, "rounds": 1})
     betas = np.array([0.02, d.b])  # level b − 0.02 (hard) and 0 (trivial)
     rhos = np.array([0.02, 1.0])  # envelope radius ϱ − d̄Δt = 0.01 and 0.99
     m = mode_map(z, pred, sc, x, t, mode="sampled", grid=MapGrid(betas=betas, rhos=rhos),
-                 options=ModeOptions(sampled=opts, seed=5))
+                 options=ModeOptions(seed=5))
     assert m.verdict[1].tolist() == [1.0, 1.0]  # level 0: any u keeps b(z') ≥ 0
     for i in range(2):
         for j in range(2):
             rng = np.random.default_rng(np.random.SeedSequence([5, 0, i, j]))
             sol, ver = sampled_cell(z, pred, sc, x, t, rng, level=float(d.b - betas[i]),
-                                    rho_next=float(rhos[j]), **opts)
+                                    rho_next=float(rhos[j]))
             assert float(ver.verified) == m.verdict[i, j]
             if sol.u is None:
                 continue
@@ -522,9 +522,9 @@ def test_modes_figure_has_four_panels_saying_what_they_certify(observed_step, tm
 
     sc, z, pred, x, t = observed_step
     betas, rhos = np.geomspace(0.05, 30.0, 4), np.linspace(0.05, 2.0, 3)
+    sc = sc.with_(privacy={"samples": 40, "verify_draws": 250, "rounds": 1})
     ms = modes_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos),
-                   options=ModeOptions(sampled_grid=(2, 2), tight_radii=3,
-                                       sampled={"K": 40, "M": 250, "rounds": 1}))
+                   options=ModeOptions(sampled_grid=(2, 2), tight_radii=3))
     assert list(ms) == list(MODES)
     assert ms["sampled"].verdict.shape == (2, 2) and ms["sampled"].meta["reduced"]["grid"] == [2, 2]
     fig = modes_figure(ms)

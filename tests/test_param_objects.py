@@ -100,8 +100,6 @@ def test_map_run_refuses_bad_fields(kw, field):
         ({"delta_r": "y1"}, "delta_r"),
         ({"seed": -1}, "seed"),
         ({"seed": 1.5}, "seed"),
-        ({"sampled": {"K": 10, "draws": 5}}, "sampled"),
-        ({"sampled": [("K", 10)]}, "sampled"),
         ({"sampled_grid": (2,)}, "sampled_grid"),
         ({"sampled_grid": (2, 0)}, "sampled_grid"),
         ({"sampled_every": 0}, "sampled_every"),
@@ -261,10 +259,13 @@ def test_mode_options_reach_the_tight_and_sampled_maps(tmp_path):
         ).meta["centre"]
         == sc.privacy.centre
     )
-    s = ModeOptions(seed=7, sampled={"K": 20, "M": 250, "rounds": 1}, sampled_grid=(1, 2))
+    # the sampled cells' draws are the scenario's; the map's meta says which
+    sc = sc.with_(privacy={"samples": 20, "verify_draws": 250, "rounds": 1})
+    s = ModeOptions(seed=7, sampled_grid=(1, 2))
     m = mode_map(z, pred, sc, x, t, mode="sampled", grid=grid, options=s)
     assert m.verdict.shape == (1, 2) and m.meta["reduced"] == {"grid": [1, 2]}
-    assert (m.meta["seed"], m.meta["K"], m.meta["M"], m.meta["rounds"]) == (7, 20, 250, 1)
+    assert (m.meta["seed"], m.meta["samples"], m.meta["verify_draws"], m.meta["rounds"]) == (
+        7, 20, 250, 1)
     # every k-th step of a trajectory, per mode, in modes_map; one sub-folder a mode
     states = [(z, pred, x, t)] * 4
     ms = modes_map(
@@ -274,7 +275,7 @@ def test_mode_options_reach_the_tight_and_sampled_maps(tmp_path):
         grid=grid,
         modes=("sound", "sampled"),
         states=states,
-        options=ModeOptions(sampled={"K": 20, "M": 250, "rounds": 1}, sampled_every=3),
+        options=ModeOptions(sampled_every=3),
         run=MapRun(out=tmp_path),
     )
     assert ms["sound"].n_states == 4 and ms["sound"].meta["reduced"] == {}

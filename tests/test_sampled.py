@@ -368,6 +368,14 @@ def test_verify_step_bad_input(robust):
 
 
 # --------------------------------------------------------------------------- solve_sampled
+def _solve(sc, z, pred, x, t, rng, *, level=None, options=None, **privacy):
+    """solve_sampled on the step's data, the scenario's [privacy] options changed by
+    ``privacy`` (samples K, verify_draws M, rounds, confidence, disturbance)."""
+    if privacy:
+        sc = sc.with_(privacy=privacy)
+    d = step_data(z, pred, sc, x, t, **{**(options or {}), "privacy": "sampled"})
+    return solve_sampled(d, rng, level=level)
+
 def test_sampled_rows_against_direct_steps_and_finite_differences():
     sc = _scenario(N=200, N0=200)  # every draw resamples (systematic, jitter, fresh)
     z, pred, x, t, ut = _run(sc, steps=20)
@@ -394,8 +402,8 @@ def _hard_level(sc, z, pred, x, t, ut):
 def test_solve_sampled_rows_hold_and_a_verified_u_is_really_private(robust):
     sc, z, pred, x, t, ut = robust
     level = _hard_level(sc, z, pred, x, t, ut)
-    sol, v = solve_sampled(z, pred, sc, x, t, np.random.default_rng(12), K=200, M=500,
-                           level=level)
+    sol, v = _solve(sc, z, pred, x, t, np.random.default_rng(12), samples=200,
+                    verify_draws=500, level=level)
     assert sol.u is not None and v.verified and 1 <= v.rounds <= 3
     G, h = sol.sampled.G, sol.sampled.h
     assert np.all(G @ sol.u <= h + 1e-6 * (1 + np.abs(h)))
@@ -416,8 +424,8 @@ def test_solve_sampled_raises_the_margin_and_stops_after_R_rounds(robust):
     # K = 2 rows barely constrain u: the first check fails and the margin must grow
     seen_growth = False
     for seed in range(6):
-        sol, v = solve_sampled(z, pred, sc, x, t, np.random.default_rng(100 + seed), K=2,
-                               rounds=2, level=level)
+        sol, v = _solve(sc, z, pred, x, t, np.random.default_rng(100 + seed), samples=2,
+                        rounds=2, level=level)
         assert 1 <= v.rounds <= 2 and len(v.margins) == v.rounds
         assert v.margins[0] == 0.0 and v.margin == v.margins[-1]
         if v.rounds == 2:
@@ -440,12 +448,25 @@ def test_raised_margin_by_hand():
 def test_solve_sampled_bad_input(robust):
     sc, z, pred, x, t, ut = robust
     rng = np.random.default_rng(0)
-    for kw, field in (({"M": 50}, "M"), ({"K": 0}, "K"), ({"rounds": 0}, "rounds"),
-                      ({"options": {"privacy": "linearised"}}, "options.privacy"),
-                      ({"confidence": 0.0}, "confidence"), ({"disturbance": 1}, "disturbance")):
+    d = step_data(z, pred, sc, x, t, privacy="sampled")
+    # the draws' options are the scenario's, refused there by name
+    for kw, field in (({"samples": 0}, "privacy.samples"), ({"rounds": 0}, "privacy.rounds"),
+                      ({"verify_draws": 0}, "privacy.verify_draws"),
+                      ({"confidence": 0.0}, "privacy.confidence"),
+                      ({"disturbance": 1}, "privacy.disturbance")):
         with pytest.raises(ParameterError) as e:
-            solve_sampled(z, pred, sc, x, t, rng, **kw)
+            sc.with_(privacy=kw)
         assert e.value.field == field, kw
+    # too few check draws to verify at all: refused before any draw
+    with pytest.raises(ParameterError) as e:
+        _solve(sc, z, pred, x, t, rng, verify_draws=50)
+    assert e.value.field == "privacy.verify_draws"
+    # the data of another privacy mode, a bad generator, a level that is not a number
+    for args, kw, field in (((step_data(z, pred, sc, x, t, privacy="linearised"), rng), {}, "d"),
+                            ((d, 3), {}, "rng"), ((d, rng), {"level": np.nan}, "level")):
+        with pytest.raises(ParameterError) as e:
+            solve_sampled(*args, **kw)
+        assert e.value.field == field, field
 
 
 def test_verification_is_frozen():
@@ -457,20 +478,20 @@ def test_verification_is_frozen():
 def test_solve_sampled_other_laws_families_and_n3(robust):
     sc, z, pred, x, t, ut = robust
     level = _hard_level(sc, z, pred, x, t, ut)
-    sol, v = solve_sampled(z, pred, sc, x, t, np.random.default_rng(14), level=level,
-                           disturbance="worst")
+    sol, v = _solve(sc, z, pred, x, t, np.random.default_rng(14), level=level,
+                    disturbance="worst")
     assert v.disturbance == "worst" and sol.u is not None
     G, h = sol.sampled.G, sol.sampled.h
     assert np.all(G @ sol.u <= h + 1e-6 * (1 + np.abs(h)))
     # the interpolation family: u on the segment u_t + μ(u_p − u_t), μ ∈ [0, μ_max]
     d = step_data(z, pred, sc, x, t, privacy="sampled", family="interpolation")
-    sol, v = solve_sampled(z, pred, sc, x, t, np.random.default_rng(15),
-                           options={"family": "interpolation"})
+    sol, v = _solve(sc, z, pred, x, t, np.random.default_rng(15),
+                    options={"family": "interpolation"})
     assert sol.u is not None and -1e-9 <= sol.mu <= d.mu_max + 1e-9
     assert np.allclose(sol.u, d.ut + sol.mu * (d.up - d.ut), atol=1e-6)
     sc3 = _scenario(3)
     z3, pred3, x3, t3, ut3 = _run(sc3)
-    sol, v = solve_sampled(z3, pred3, sc3, x3, t3, np.random.default_rng(16), M=300)
+    sol, v = _solve(sc3, z3, pred3, x3, t3, np.random.default_rng(16), verify_draws=300)
     assert sol.u is not None and sol.u.shape == (3,) and v.draws == 300
 
 
@@ -522,11 +543,11 @@ def test_privacy_objective_verifies_with_rows_relinearised_at_the_failed_u(built
     for seed in range(5):
         # the rows at u_nom alone (the first round, all the privacy objective had): u* is far
         # out and the check fails badly
-        sol1, v1 = solve_sampled(z, pred, sc, x, t, np.random.default_rng(seed), rounds=1,
-                                 options=opts)
+        sol1, v1 = _solve(sc, z, pred, x, t, np.random.default_rng(seed), rounds=1,
+                          options=opts)
         assert sol1.u is not None and not v1.verified and v1.p_hat < 0.5
         # with the cuts at the failed u*: verified in the second round
-        sol, v = solve_sampled(z, pred, sc, x, t, np.random.default_rng(seed), options=opts)
+        sol, v = _solve(sc, z, pred, x, t, np.random.default_rng(seed), options=opts)
         assert v.verified and v.rounds == 2, (seed, v)
         rows = sol.sampled
         assert len(rows.points) == 2 and np.allclose(rows.points[1], sol1.u)  # the cut

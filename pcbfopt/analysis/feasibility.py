@@ -884,7 +884,6 @@ def analyse(
         if not isinstance(rng, np.random.Generator):
             raise ParameterError.of("rng", rng, 'a numpy.random.Generator for privacy "sampled" '
                                     "(the analyser solves and checks the sampled step)")
-        _, v = solve_sampled(z, pred, sc, x, t, rng, u_nom=u_nom, certs=d.certs,
-                             options=overrides)
+        _, v = solve_sampled(d, rng)
         ver = v.to_dict()
     return analyse_data(d, verification=ver)

@@ -76,6 +76,7 @@ from pcbfopt.program.builder import step_data
 if TYPE_CHECKING:
     from pcbfopt.observer.belief import Belief
     from pcbfopt.observer.filter import Prediction
+    from pcbfopt.pcbf.step import Certificates
     from pcbfopt.scenario import Scenario
 
 __all__ = ["CERTIFIES", "MODES", "ModeOptions", "mode_map", "modes_figure", "modes_map",
@@ -105,11 +106,6 @@ class _ModeOpts(TypedDict):
     tight_radii: int | None
     delta_r: str
     seed: int
-    sampled: dict[str, Any]
-
-
-#: The options of :func:`~pcbfopt.program.sampled.solve_sampled` a sampled map may set.
-_SAMPLED_KEYS = ("K", "M", "confidence", "rounds", "disturbance", "backend")
 
 
 def _count(name: str, v: object) -> None:
@@ -128,9 +124,9 @@ class ModeOptions:
     cells' Δ_r, as :func:`~pcbfopt.pcbf.tight.tight_ball`'s: "cells" (the worst case over the
     same ball, and where that falls short the drop paired with b♯ per cell; unconditional),
     "ball" (the worst case alone) or "y0" (the Certificates', conditional). ``seed``: root of
-    the sampled cells' generators (≥ 0). ``sampled``: options of
-    :func:`~pcbfopt.program.sampled.solve_sampled` (K, M, confidence, rounds, disturbance,
-    backend). ``sampled_grid = (B', R')``: the sampled map on B' of the rows × R' of the
+    the sampled cells' generators (≥ 0); their draws and checks are the scenario's
+    ``[privacy]`` samples, verify_draws, confidence, rounds and disturbance.
+    ``sampled_grid = (B', R')``: the sampled map on B' of the rows × R' of the
     columns (:func:`subgrid`); ``sampled_every = k``: on every k-th state of a trajectory;
     ``tight_every``: the same for tight. A reduced map's ``meta["reduced"]`` says to what.
     """
@@ -140,7 +136,6 @@ class ModeOptions:
     tight_radii: int | None = None
     delta_r: str = "cells"
     seed: int = 0
-    sampled: dict[str, Any] | None = None
     sampled_grid: tuple[int, int] | None = None
     sampled_every: int = 1
     tight_every: int = 1
@@ -159,15 +154,6 @@ class ModeOptions:
         seed = self.seed
         if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
             raise ParameterError.of("seed", seed, "an integer >= 0")
-        if self.sampled is not None:
-            if not isinstance(self.sampled, dict):
-                raise ParameterError.of("sampled", self.sampled, "None or a dict of options")
-            for k in self.sampled:
-                if k not in _SAMPLED_KEYS:
-                    raise ParameterError.of("sampled", k,
-                                            "keys among " + ", ".join(_SAMPLED_KEYS))
-            # a copy: the caller's dict may change later, the options may not
-            object.__setattr__(self, "sampled", dict(self.sampled))
         g = self.sampled_grid
         if g is not None:
             if (not isinstance(g, tuple | list) or len(g) != 2
@@ -185,8 +171,7 @@ class ModeOptions:
         """The cells' options (the map's fingerprint), the centre resolved from the scenario."""
         return {"centre": sc.privacy.centre if self.centre is None else self.centre,
                 "cert_tol": float(self.cert_tol), "tight_radii": self.tight_radii,
-                "delta_r": self.delta_r, "seed": int(self.seed),
-                "sampled": dict(self.sampled or {})}
+                "delta_r": self.delta_r, "seed": int(self.seed)}
 
 
 # ============================================================================ per-state grids
@@ -306,7 +291,7 @@ def _sampled_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: f
                 continue
             rng = np.random.default_rng(np.random.SeedSequence([opts["seed"], index, i, j]))
             sol, ver = sampled_cell(z, pred, sc, x, t, rng, level=float(level[i]),
-                                    rho_next=float(rho[j]), options=ov, **opts["sampled"])
+                                    rho_next=float(rho[j]), options=ov, certs=d.certs)
             rounds[i, j] = ver.rounds
             if sol.u is None:
                 infeas[i, j] = True
@@ -321,15 +306,16 @@ def _sampled_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: f
 
 def sampled_cell(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float,
                  rng: np.random.Generator, *, level: float, rho_next: float,
-                 options: dict | None = None, **kw: Any):
+                 options: dict | None = None, certs: Certificates | None = None):
     """One cell of the sampled map: :func:`pcbfopt.program.sampled.solve_sampled` at ``level``
-    with ϱ(t_{k+1}) = ``rho_next`` (``options`` the step's builder options; ``kw`` K, M,
-    confidence, rounds, disturbance, backend). Returns (Solution, Verification)."""
+    with ϱ(t_{k+1}) = ``rho_next`` (``options`` the step's builder options, ``certs`` the step's
+    Certificates when already computed; K, M, confidence, rounds, disturbance and the backend
+    are the scenario's). Returns (Solution, Verification)."""
     from pcbfopt.program.sampled import solve_sampled
 
     o = dict(options or {})
-    o["rho_next"] = rho_next
-    return solve_sampled(z, pred, sc, x, t, rng, level=level, options=o, **kw)
+    o.update(rho_next=rho_next, privacy="sampled")
+    return solve_sampled(step_data(z, pred, sc, x, t, certs=certs, **o), rng, level=level)
 
 
 def _mode_block(i: int, mode: str, states: list, first: int, sc: Scenario, betas: np.ndarray,
@@ -484,7 +470,9 @@ def mode_map(
     if mode == "tight":
         meta.update(centre=centre, cert_tol=cert_tol, tight_radii=tight_radii, delta_r=delta_r)
     else:
-        meta.update(seed=int(options.seed), **opts["sampled"])
+        pv = sc.privacy
+        meta.update(seed=int(options.seed), samples=pv.samples, verify_draws=pv.verify_draws,
+                    confidence=pv.confidence, rounds=pv.rounds, disturbance=pv.disturbance)
     if red:
         meta["reduced"] = red
     fmap = FeasibilityMap(rows=b, row_axis=row_axis, axis=axis, values=vals, verdict=acc["verdict"],

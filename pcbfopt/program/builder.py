@@ -204,7 +204,8 @@ class StepData:
     #: privacy "tight" (method.md §6): the centre's kind and the ball (None in the other modes)
     centre_kind: str = "chebyshev"
     tight: TightBall | None = None
-    #: (z, pred, sc) of the step, for recomputing the tight ball at other levels
+    #: (z, pred, sc) of the step (privacy "tight": for recomputing the tight ball at other
+    #: levels; "sampled": what the draws start from), else None
     source: tuple | None = dataclasses.field(default=None, repr=False)
     #: a ``time.perf_counter()`` value the tight ball's search stops at (None: no deadline)
     deadline: float | None = None
@@ -453,7 +454,8 @@ def step_data(
         triggered=certs.resampling_triggered, A1=A1, B1=B1,
         rho_next=rho_next, env_r=math.nan, budget=None, rho_priv=None, mu_max=math.nan,
         mu_iv=None, bsharp0=bsharp0, grad=grad, lin_margin=lin_margin,
-        centre_kind=centre_kind, source=(z, pred, sc) if privacy == "tight" else None,
+        centre_kind=centre_kind,
+        source=(z, pred, sc) if privacy in ("tight", "sampled") else None,
         deadline=deadline,
     )
     return _levels(base, beta=beta, rho_next=rho_next, budget_kind=budget_kind)

@@ -31,33 +31,23 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from pcbfopt.errors import ParameterError
-from pcbfopt.pcbf.common import _check_real, _check_unit
+from pcbfopt.pcbf.common import _check_real
 from pcbfopt.pcbf.sampled import (
     StepDraws,
     Verification,
-    _check_count,
-    _check_disturbance,
     _check_rng,
-    _privacy_option,
     draw_steps,
     sampled_rows,
     verdict,
 )
 from pcbfopt.pcbf.theorem2 import delta_f as _delta_f
-from pcbfopt.program.builder import scenario_settings, step_data
+from pcbfopt.program.builder import StepData, scenario_settings
 from pcbfopt.program.dispatch import solve_data
 from pcbfopt.program.solution import SampledRows, Solution, Status
-
-if TYPE_CHECKING:
-    from pcbfopt.observer.belief import Belief
-    from pcbfopt.observer.filter import Prediction
-    from pcbfopt.pcbf.step import Certificates
-    from pcbfopt.scenario import Scenario
 
 __all__ = ["first_look", "raised_margin", "solve_sampled"]
 
@@ -71,34 +61,37 @@ def _sizes(M: int) -> list[int]:
     return [m for m in (M // _PIECES + (i < M % _PIECES) for i in range(_PIECES)) if m]
 
 
-def _rows(z, pred, sc, x, t, p, rng, K, level, disturbance, kind, deadline):
-    """(G, h, loss) of :func:`sampled_rows` at p, or None when ``deadline`` passes first."""
-    if deadline is None:
-        G, h, dr = sampled_rows(z, pred, sc, x, t, p, rng, K, level=level,
-                                disturbance=disturbance, kind=kind)
-        return G, h, dr.loss
+def _rows(d: StepData, p: np.ndarray, rng: np.random.Generator, K: int, level: float,
+          disturbance: str, deadline: float | None):
+    """(G, h, loss) of :func:`sampled_rows` at p for the step ``d``, or None when ``deadline``
+    passes first."""
+    assert d.source is not None  # solve_sampled checked it
+    z, pred, sc = d.source
+    sizes = [K] if deadline is None else _sizes(K)
     parts = []
-    for k in _sizes(K):
-        if time.perf_counter() >= deadline:
+    for k in sizes:
+        if deadline is not None and time.perf_counter() >= deadline:
             return None
-        G, h, dr = sampled_rows(z, pred, sc, x, t, p, rng, k, level=level,
-                                disturbance=disturbance, kind=kind)
+        G, h, dr = sampled_rows(z, pred, sc, d.x, d.t, p, rng, k, level=level,
+                                disturbance=disturbance, kind=d.bound)
         parts.append((G, h, dr.loss))
+    if len(parts) == 1:
+        return parts[0]
     return tuple(np.concatenate([q[i] for q in parts]) for i in range(3))
 
 
-def _check_draws(
-    z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float, u: np.ndarray, M: int,
-    rng: np.random.Generator, disturbance: str | None, kind: str | None, deadline: float | None,
-) -> StepDraws | None:
-    """The M check draws at u (:func:`draw_steps`), or None when ``deadline`` passes first."""
-    if deadline is None:
-        return draw_steps(z, pred, sc, x, t, u, M, rng, disturbance, kind=kind)
+def _check_draws(d: StepData, u: np.ndarray, M: int, rng: np.random.Generator,
+                 disturbance: str, deadline: float | None) -> StepDraws | None:
+    """The M check draws at u (:func:`draw_steps`) for the step ``d``, or None when
+    ``deadline`` passes first."""
+    assert d.source is not None  # solve_sampled checked it
+    z, pred, sc = d.source
+    sizes = [M] if deadline is None else _sizes(M)
     parts: list[StepDraws] = []
-    for m in _sizes(M):
-        if time.perf_counter() >= deadline:
+    for m in sizes:
+        if deadline is not None and time.perf_counter() >= deadline:
             return None
-        parts.append(draw_steps(z, pred, sc, x, t, u, m, rng, disturbance, kind=kind))
+        parts.append(draw_steps(z, pred, sc, d.x, d.t, u, m, rng, disturbance, kind=d.bound))
     return _joined(parts)
 
 
@@ -147,42 +140,27 @@ def raised_margin(margin: float, b_next: np.ndarray, level: float, delta_f: floa
 
 
 def solve_sampled(
-    z: Belief,
-    pred: Prediction,
-    sc: Scenario,
-    x: np.ndarray,
-    t: float,
+    d: StepData,
     rng: np.random.Generator,
-    K: int | None = None,
-    M: int | None = None,
-    confidence: float | None = None,
-    rounds: int | None = None,
     *,
-    u_nom: np.ndarray | None = None,
     level: float | None = None,
-    disturbance: str | None = None,
     backend: str | None = None,
-    certs: Certificates | None = None,
-    options: dict | None = None,
     deadline: float | None = None,
-    **settings: Any,
 ) -> tuple[Solution, Verification]:
-    """Solve the sampled step program and verify its answer (method.md §6.4 "sampled", steps 1–3).
+    """Solve the sampled step program of ``d`` and verify its answer (method.md §6.4 "sampled",
+    steps 1–3).
 
     Parameters
     ----------
-    z, pred, sc, x, t : belief, ``predict(z, sc, rng)``, scenario, x_k, t_k.
+    d : the step's data, built with privacy "sampled" (:func:`pcbfopt.program.builder.step_data`
+        with ``privacy="sampled"``; it carries the belief, prediction and scenario the draws
+        start from). The scenario's ``[privacy]`` samples K (the rows' draws), verify_draws M
+        (the most draws of each check; it stops after :func:`first_look`'s M₁ when they
+        verify), confidence 1 − ε (overall; each check at 1 − ε/R), rounds R and disturbance
+        (the law of d in the draws) apply, and its ``[solver]`` settings.
     rng : the generator of every draw (rows and checks; each round's are fresh).
-    K, M, confidence, rounds : draws for the rows (200), the most draws of each check (500; it
-        stops after :func:`first_look`'s M₁ when they verify), the overall confidence 1 − ε
-        (0.99; each check at 1 − ε/R), the most rounds R (3). None: the
-        scenario's ``[privacy]`` samples / verify_draws / confidence / rounds where it has them.
-    u_nom : the nominal control, where the rows linearise (default u_t).
     level : the event's level (default α b(z) or b(z) − β by the step's budget).
-    disturbance : the law of d ("uniform", "worst", "none"; default the scenario's or uniform).
-    backend, **settings : the backend (default ``sc.solver.backend``) and its settings.
-    certs, options : as for :func:`pcbfopt.program.solve.solve_step` (``options`` may not set a
-        privacy other than "sampled").
+    backend : the backend of every round's solve (default ``sc.solver.backend``).
     deadline : a ``time.perf_counter()`` value (or None): once passed, no new round, solve or
         piece of the rows or of a check starts (each is drawn in pieces then); a round whose
         check did not finish is not verified, and the Solution says ``budget_cut``
@@ -199,36 +177,33 @@ def solve_sampled(
         ("track" when the cuts left no u).
     """
     t0 = time.perf_counter()
-    K = _check_count("K", _privacy_option(sc, "samples", 200) if K is None else K)
-    M = _check_count("M", _privacy_option(sc, "verify_draws", 500) if M is None else M)
-    conf = _check_unit(
-        "confidence", _privacy_option(sc, "confidence", 0.99) if confidence is None else confidence)
-    R = _check_count("rounds", _privacy_option(sc, "rounds", 3) if rounds is None else rounds)
+    if not isinstance(d, StepData) or d.privacy != "sampled" or d.source is None:
+        raise ParameterError.of(
+            "d", getattr(d, "privacy", type(d).__name__),
+            'the StepData of privacy "sampled" (step_data(..., privacy="sampled"))')
+    z, pred, sc = d.source
+    pv = sc.privacy
+    K, M, conf, R = pv.samples, pv.verify_draws, pv.confidence, pv.rounds
+    disturbance = pv.disturbance
     rng = _check_rng(rng)
-    disturbance = _check_disturbance(sc, disturbance)
-    opts = dict(options or {})
-    if opts.get("privacy", "sampled") != "sampled":
-        raise ParameterError.of("options.privacy", opts["privacy"],
-                                '"sampled" (or leave it out) in solve_sampled')
-    opts["privacy"] = "sampled"
-    d0 = step_data(z, pred, sc, x, t, u_nom, certs=certs, **opts)
     if level is None:
-        level = d0.tight_level()  # α b(z) or b(z) − β by the budget
+        level = d.tight_level()  # α b(z) or b(z) − β by the budget
     level = _check_real("level", level, "a finite number (the event's level) or None")
     conf_r = 1.0 - (1.0 - conf) / R
-    df = _delta_f(sc.privacy.delta1, sc.privacy.delta2)
+    df = _delta_f(pv.delta1, pv.delta2)
     m1, conf_look = first_look(M, conf_r, df)
     best = (1.0 - conf_r) ** (1.0 / M)  # p_lo when every check draw succeeds
     if best < 1.0 - df:
         raise ParameterError.of(
-            "M", M, f"enough check draws that M of M successes verify: p_lo would be at most "
-            f"{best:.4f} < 1 - delta_f = {1.0 - df:.4f} at confidence {conf_r:.4g}")
+            "privacy.verify_draws", M, f"enough check draws that M of M successes verify: p_lo "
+            f"would be at most {best:.4f} < 1 - delta_f = {1.0 - df:.4f} at confidence "
+            f"{conf_r:.4g}")
     name = backend or sc.solver.backend
-    sets = scenario_settings(sc, settings)
-    privacy_objective = d0.objective == "privacy"
+    sets = scenario_settings(sc, {})
+    privacy_objective = d.objective == "privacy"
     margin = 0.0
     margins: list[float] = []
-    points: list[np.ndarray] = [d0.u_nom]  # where the rows linearise b♯
+    points: list[np.ndarray] = [d.u_nom]  # where the rows linearise b♯
     rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (G, h at margin 0, loss r_i)
     if deadline is not None:
         deadline = _check_real("deadline", deadline, "None or a time.perf_counter() value")
@@ -250,8 +225,7 @@ def solve_sampled(
                                       status=Status.max_iter)
             return dataclasses.replace(sol, budget_cut=True), unverified(r - 1)
         for p in points[len(rows):]:  # fresh draws at every new point
-            got = _rows(z, pred, sc, d0.x, d0.t, p, rng, K, level, disturbance, d0.bound,
-                        deadline)
+            got = _rows(d, p, rng, K, level, disturbance, deadline)
             if got is None:
                 if sol is None:
                     sol = Solution.failed(name, "time budget spent before the first solve",
@@ -261,34 +235,32 @@ def solve_sampled(
         G = np.vstack([g for g, _, _ in rows])
         h = np.concatenate([hh for _, hh, _ in rows]) - margin
         margins.append(margin)
-        sol = solve_data(dataclasses.replace(d0, rows=(G, h)), name, **sets)
+        sol = solve_data(dataclasses.replace(d, rows=(G, h)), name, **sets)
         if sol.u is None and len(rows) > 1:
             # the cuts' resampling losses were seen at the failed u* only: nearer u_nom the
             # draws need not resample, so the cuts without them (b♯ linearised) are retried
             h = h + np.concatenate([np.zeros(K)] + [ls for _, _, ls in rows[1:]])
-            sol = solve_data(dataclasses.replace(d0, rows=(G, h)), name, **sets)
+            sol = solve_data(dataclasses.replace(d, rows=(G, h)), name, **sets)
         if sol.u is None and len(rows) > 1:
             # still none: this round tracks, under the rows at u_nom alone
             G, h = rows[0][0], rows[0][1] - margin
-            sol = solve_data(dataclasses.replace(d0, rows=(G, h), objective="track"), name,
+            sol = solve_data(dataclasses.replace(d, rows=(G, h), objective="track"), name,
                              **sets)  # fmt: skip
             objective = "track"
         else:
-            objective = d0.objective
+            objective = d.objective
         sol.sampled = SampledRows(G=G, h=h, level=level, margins=list(margins),
                                   points=[np.array(p) for p in points], objective=objective)
         if sol.u is None:
             ver = unverified(r)
             break
         # the check's first look (M₁ draws), and the rest of its M when that did not verify
-        vd = _check_draws(z, pred, sc, d0.x, d0.t, sol.u, m1, rng, disturbance, d0.bound,
-                          deadline)
+        vd = _check_draws(d, sol.u, m1, rng, disturbance, deadline)
         if vd is None:
             return dataclasses.replace(sol, budget_cut=True), unverified(r)
         ver = verdict(vd, level, conf_look, sc, rounds=r, margins=tuple(margins), t0=t0)
         if not ver.verified and m1 < M:
-            rest = _check_draws(z, pred, sc, d0.x, d0.t, sol.u, M - m1, rng, disturbance,
-                                d0.bound, deadline)
+            rest = _check_draws(d, sol.u, M - m1, rng, disturbance, deadline)
             if rest is None:
                 return dataclasses.replace(sol, budget_cut=True), unverified(r)
             vd = _joined([vd, rest])

@@ -141,8 +141,7 @@ def solve_with_data(
         opts = dict(options or {})
         opts["privacy"] = "sampled"
         d = step_data(z, pred, sc, x, t, u_nom, certs=certs, **opts)
-        sol, ver = solve_sampled(z, pred, sc, x, t, rng, u_nom=u_nom, backend=backend,
-                                 certs=d.certs, options=options, deadline=clock.at)
+        sol, ver = solve_sampled(d, rng, backend=backend, deadline=clock.at)
         sol.verification = ver
         return finish(sol, d, clock, cut=sol.budget_cut, certified=ver.verified,
                       policy=policy, previous=previous), d
