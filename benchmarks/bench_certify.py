@@ -32,7 +32,7 @@ import numpy as np
 import pcbfopt as po
 from pcbfopt.experiments import SimulationSettings
 from pcbfopt.experiments.simulate import simulate
-from pcbfopt.pcbf.tight import tight_ball
+from pcbfopt.pcbf.tight import TightSearch, tight_ball
 
 COLUMNS = ("n,N,t,particles,cells,seconds,gap,converged,lower,upper,certificates_s,ratio,"
            "tight_s,tight_evals,tight_radius,tight_Delta_r,tight_reason")
@@ -73,8 +73,8 @@ def rows(n: int, N: int, times, tol: float, max_cells: int, alpha: float):
         c = np.array(certs.chebyshev_center)
         rho_max = float(np.linalg.norm(c - np.array(certs.envelope_center))
                         + certs.envelope_radius)
-        tb = tight_ball(z, pred, sc, x, t, centre=c, level=alpha * certs.b, rho_max=rho_max,
-                        certs=certs, max_cells=max_cells)
+        tb = tight_ball(z, pred, sc, centre=c, level=alpha * certs.b, rho_max=rho_max, certs=certs,
+                        search=TightSearch(max_cells=max_cells))
         reason = "" if tb.reason is None else tb.reason.split(":")[0]
         yield (f"{n},{N},{t:g},{cert.particles},{cert.cells},{cert.seconds:.4f},"
                f"{cert.gap:.2e},{int(cert.converged)},{cert.lower_bound:.5f},"

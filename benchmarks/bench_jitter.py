@@ -52,8 +52,7 @@ def state_row(z, pred, sc, x, t, alpha: float) -> dict:
     for label, setting in (("before", "none"), ("after", "auto")):
         s2 = sc.with_(privacy={"resampling_bound": setting})
         t0 = time.perf_counter()
-        tb = tight_ball(z, pred, s2, x, t, centre=d.ybar, level=level,
-                        rho_max=dist + max(d.env_r, 0.0))
+        tb = tight_ball(z, pred, s2, centre=d.ybar, level=level, rho_max=dist + max(d.env_r, 0.0))
         out[f"tight_{label}"] = int(env_ok and tb.radius is not None and tb.radius >= need - 1e-12)
         if label == "after":
             out["seconds_after"] = time.perf_counter() - t0

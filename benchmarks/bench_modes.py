@@ -136,10 +136,10 @@ def state_rows(z, pred, sc, x, t, alphas, *, sampled: bool, seed: int, key: dict
         r["sound"] = int(certified_ok(z, pred, sc, x, t, "sound", a))
         level = a * d.b
         t0 = time.perf_counter()
-        tb = tight_ball(z, pred, sc, x, t, centre=d.ybar, level=level,
-                        rho_max=dist + max(d.env_r, 0.0), certs=d.certs)
-        tn = tight_ball(z, pred, sc, x, t, centre=d.xq, level=level,
-                        rho_max=max(d.env_r, 0.0), certs=d.certs)
+        tb = tight_ball(z, pred, sc, centre=d.ybar, level=level, rho_max=dist + max(d.env_r, 0.0),
+                        certs=d.certs)
+        tn = tight_ball(z, pred, sc, centre=d.xq, level=level, rho_max=max(d.env_r, 0.0),
+                        certs=d.certs)
         r["seconds_tight"] = time.perf_counter() - t0
         r["tight"] = int(env_ok and tb.radius is not None and tb.radius >= need - 1e-12)
         r["tight_nom"] = int(env_ok and tn.radius is not None)
@@ -252,7 +252,7 @@ def _timed_calls(z, pred, sc, x, t) -> dict:
     def tight():
         d = step_data(z, pred, sc, x, t, privacy="certified")
         dist = float(np.linalg.norm(d.ybar - d.xq))
-        return tight_ball(z, pred, sc, x, t, centre=d.ybar, level=d.alpha * d.b,
+        return tight_ball(z, pred, sc, centre=d.ybar, level=d.alpha * d.b,
                           rho_max=dist + max(d.env_r, 0.0), certs=d.certs)
 
     return {"paper": lambda: cert("paper"), "sound": lambda: cert("sound"), "tight": tight,

@@ -60,7 +60,7 @@ def scenario(alpha: float, budget: float) -> Scenario:
 def state_row(z, pred, sc, x, t, alpha: float, rng) -> dict:
     from pcbfopt.pcbf.lemma2 import Delta_r
     from pcbfopt.pcbf.sharp import barrier_sharp
-    from pcbfopt.pcbf.tight import tight_ball
+    from pcbfopt.pcbf.tight import TightSearch, tight_ball
     from pcbfopt.program.builder import step_data
 
     d = step_data(z, pred, sc, x, t, mode="sound", privacy="certified", budget="alpha",
@@ -77,8 +77,8 @@ def state_row(z, pred, sc, x, t, alpha: float, rng) -> dict:
     row["oracle_apart"] = int(env_ok and row["dense_min_sharp"] - row["dense_max_drop"] >= level)
     for how in ("ball", "cells"):
         t0 = time.perf_counter()
-        tb = tight_ball(z, pred, sc, x, t, centre=d.ybar, level=level,
-                        rho_max=dist + max(d.env_r, 0.0), certs=d.certs, delta_r=how)
+        tb = tight_ball(z, pred, sc, centre=d.ybar, level=level, rho_max=dist + max(d.env_r, 0.0),
+                        certs=d.certs, search=TightSearch(delta_r=how))
         row[f"seconds_{how}"] = time.perf_counter() - t0
         row[f"tight_{how}"] = int(env_ok and tb.radius is not None
                                   and tb.radius >= need - 1e-12)

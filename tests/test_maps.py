@@ -422,8 +422,8 @@ def test_tight_cells_agree_with_tight_ball(observed_step):
     for i, b_ in enumerate(betas):
         for j, r in enumerate(rhos):
             env_r = r - d.dbar * d.dt
-            tb = tight_ball(z, pred, sc, x, t, centre=d.ybar, level=d.b - b_,
-                            rho_max=dist + env_r, certs=d.certs)
+            tb = tight_ball(z, pred, sc, centre=d.ybar, level=d.b - b_, rho_max=dist + env_r,
+                            certs=d.certs)
             meets = tb.radius is not None and tb.radius + env_r >= dist - 1e-9
             margin = m.margins["tight"][i, j]
             # tight_ball certifies ⇒ the cell is feasible (the map's certificate is at the very

@@ -174,9 +174,9 @@ def test_with_levels_recomputes_the_tight_ball(early):
     # a different level (budget beta): a fresh ball, as tight_ball computes it directly
     dd = d.with_levels(beta=0.7 * d.b, budget_kind="beta")  # level 0.3 b(z) < α b(z)
     assert dd.tight.level == pytest.approx(0.3 * d.b)
-    direct = po.pcbf.tight.tight_ball(
-        z, pred, sc, x, t, centre=d.ybar, level=dd.tight.level,
-        rho_max=float(np.linalg.norm(d.ybar - d.xq)) + d.env_r, certs=d.certs, kind=d.bound)
+    direct = po.pcbf.tight.tight_ball(z, pred, sc, centre=d.ybar, level=dd.tight.level,
+                                      rho_max=float(np.linalg.norm(d.ybar - d.xq)) + d.env_r,
+                                      certs=d.certs, kind=d.bound)
     assert dd.tight.radius == direct.radius and dd.tight.bracket == direct.bracket
     # only ϱ changes: the same ball (its radius qualified and is below the new cap)
     de = d.with_levels(rho_next=d.rho_next * 0.5)

@@ -23,7 +23,7 @@ from pcbfopt.errors import ParameterError
 from pcbfopt.pcbf.drop_ball import delta_r_over_ball, paired_bound
 from pcbfopt.pcbf.lemma2 import Delta_r
 from pcbfopt.pcbf.sharp import barrier_sharp
-from pcbfopt.pcbf.tight import tight_ball
+from pcbfopt.pcbf.tight import TightSearch, tight_ball
 
 
 def pointwise(z, pred, sc, P, kind, mode):
@@ -104,8 +104,8 @@ def test_paired_bound_refuses_what_it_cannot_bound():
     with pytest.raises(ParameterError, match="radius"):
         paired_bound(z, pred, sc, np.zeros(2), -1.0)
     with pytest.raises(ParameterError, match="delta_r"):
-        tight_ball(z, pred, sc, np.zeros(2), 0.0, centre=np.zeros(2), level=0.0, rho_max=0.1,
-                   delta_r="pairs")
+        tight_ball(z, pred, sc, centre=np.zeros(2), level=0.0, rho_max=0.1,
+                   search=TightSearch(delta_r="pairs"))
 
 
 @pytest.mark.parametrize("seed, n, resampling", [(0, 2, "paper"), (2, 2, "systematic"),
@@ -115,14 +115,13 @@ def test_tight_cells_radius_valid_and_never_below_ball(seed, n, resampling):
     sc = scenario(n, N=40, resampling=resampling, fresh=0.1)
     z, pred = _near_trigger_case(rng, sc, 40, 0.1, 1.0)
     c = 0.03 * rng.standard_normal(n)
-    x = np.zeros(n)
     level = float(barrier_sharp(z, pred, c[None, :], sc)[0]) - 1.0
     e = e_of(sc, n)
     De = delta_r_over_ball(z, pred, sc, c, e).value
     out = {}
     for dr in ("ball", "cells"):
-        out[dr] = tight_ball(z, pred, sc, x, 0.0, centre=c, level=level, rho_max=0.3,
-                             delta_r=dr)
+        out[dr] = tight_ball(z, pred, sc, centre=c, level=level, rho_max=0.3,
+                             search=TightSearch(delta_r=dr))
     tc, tb = out["cells"], out["ball"]
     assert De > 0  # the worst case over B(c, e) triggers: the drop matters
     assert tc.radius is not None and tc.paired is not None and not tc.conditional_on_y0

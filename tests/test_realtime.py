@@ -22,7 +22,7 @@ from test_tight import ball_points
 import pcbfopt as po
 from pcbfopt.errors import ParameterError
 from pcbfopt.pcbf.sharp import barrier_sharp
-from pcbfopt.pcbf.tight import tight_ball
+from pcbfopt.pcbf.tight import TightSearch, tight_ball
 from pcbfopt.program import StepDeadline
 from pcbfopt.program.solution import Outcome, Status
 from pcbfopt.program.solve import solve_step
@@ -123,9 +123,9 @@ def test_cut_search_returns_a_proven_radius(step):
     b_c = float(barrier_sharp(z, pred, c, sc, kind=d.bound))
     for q in (0.2, 0.4, 0.1, 0.6, 0.05):
         kw = dict(centre=c, level=m_hi + q * (b_c - m_hi), rho_max=rho_max, certs=d.certs,
-                  tol=1e-7)
+                  search=TightSearch(tol=1e-7))
         t0 = time.perf_counter()
-        full = tight_ball(z, pred, sc, x, t, **kw)
+        full = tight_ball(z, pred, sc, **kw)
         T = time.perf_counter() - t0
         if full.radius is not None and 0 < full.radius < rho_max:
             break
@@ -133,7 +133,7 @@ def test_cut_search_returns_a_proven_radius(step):
     _dense_ok(z, pred, sc, full, rng)
     cut_with_radius = 0
     for frac in (0.1, 0.25, 0.4, 0.6, 0.8):
-        tb = tight_ball(z, pred, sc, x, t, **kw, deadline=time.perf_counter() + frac * T)
+        tb = tight_ball(z, pred, sc, **kw, deadline=time.perf_counter() + frac * T)
         if tb.radius is None:
             assert tb.cut and "time budget" in tb.reason
             continue

@@ -24,7 +24,7 @@ import pcbfopt as po
 from pcbfopt.errors import ParameterError
 from pcbfopt.observer.filter import Prediction
 from pcbfopt.pcbf.sharp import barrier_sharp
-from pcbfopt.pcbf.tight import TightBall, tight_ball
+from pcbfopt.pcbf.tight import TightBall, TightSearch, tight_ball
 
 
 # --------------------------------------------------------------------------- helpers
@@ -140,8 +140,8 @@ def test_ball_is_certified_and_tight(seed, n, spread, kind, dead, clones, q):
     m_hi = dense_min(z, pred, sc, c, rho_max + e, kind, rng)
     b_c = float(barrier_sharp(z, pred, c, sc, kind=kind))
     level = m_hi + q * (b_c - m_hi) - Dr
-    tb = tight_ball(z, pred, sc, x, t, centre=c, level=level, rho_max=rho_max, certs=certs,
-                    cert_tol=CT, max_cells=3000, delta_r="y0")
+    tb = tight_ball(z, pred, sc, centre=c, level=level, rho_max=rho_max, certs=certs,
+                    search=TightSearch(cert_tol=CT, max_cells=3000, delta_r="y0"))
     assert tb.e == pytest.approx(e)
     assert tb.conditional_on_y0
     if certs.Delta_r is None:
@@ -180,11 +180,11 @@ def test_one_particle_all_or_nothing():
         b = po.barrier(z, sc)
         certs = po.certificates(z, pred, sc, np.zeros(n), 0.0)
         Dr = certs.Delta_r
-        tb = tight_ball(z, pred, sc, np.zeros(n), 0.0, centre=np.zeros(n),
-                        level=b - Dr - 1e-4, rho_max=0.7, certs=certs, delta_r="y0")
+        tb = tight_ball(z, pred, sc, centre=np.zeros(n), level=b - Dr - 1e-4, rho_max=0.7,
+                        certs=certs, search=TightSearch(delta_r="y0"))
         assert tb.radius == 0.7 and tb.bracket == (0.7, 0.7) and tb.evaluations == 2
-        tb = tight_ball(z, pred, sc, np.zeros(n), 0.0, centre=np.zeros(n),
-                        level=b - Dr + 1e-4, rho_max=0.7, certs=certs, delta_r="y0")
+        tb = tight_ball(z, pred, sc, centre=np.zeros(n), level=b - Dr + 1e-4, rho_max=0.7,
+                        certs=certs, search=TightSearch(delta_r="y0"))
         assert tb.radius is None and tb.certificate is None and "no radius" in tb.reason
         assert tb.to_dict()["radius"] is None
 
@@ -211,8 +211,8 @@ def test_two_particles_radius_in_closed_form(n, kind):
 
     rho_star = brentq(f, 0.0, 0.5, xtol=1e-14)
     assert rho_star == pytest.approx(rho_true, abs=1e-9)
-    tb = tight_ball(z, pred, sc, np.zeros(n), 0.0, centre=c, level=level, rho_max=0.5,
-                    certs=certs, tol=1e-5, cert_tol=1e-7, delta_r="y0")
+    tb = tight_ball(z, pred, sc, centre=c, level=level, rho_max=0.5, certs=certs,
+                    search=TightSearch(tol=1e-5, cert_tol=1e-7, delta_r="y0"))
     lo, hi = tb.bracket
     assert tb.radius == lo <= rho_star + 1e-12
     # the certificates' gap (1e-7 nats) over the slope of m gives a radius error ≪ 1e-4
@@ -228,25 +228,26 @@ def test_refuting_point_shortens_the_bracket():
     e = e_of(sc, 2)
     u = np.array([1.0, 0.0])
     target = two_particle_barrier(sc, z, pred, (0.1 + e) * u, "joint")
-    tb = tight_ball(z, pred, sc, np.zeros(2), 0.0, centre=np.zeros(2),
-                    level=target - certs.Delta_r, rho_max=5.0, certs=certs, tol=1e-4,
-                    delta_r="y0")
+    tb = tight_ball(z, pred, sc, centre=np.zeros(2), level=target - certs.Delta_r, rho_max=5.0,
+                    certs=certs, search=TightSearch(tol=1e-4, delta_r="y0"))
     assert tb.radius is not None and tb.radius <= 0.1 + 1e-12
     # (+ 3: the finer second tries at radii whose certificate straddles the target)
     assert tb.evaluations < math.log2(5.0 / 1e-4) + 3
 
 
-def test_computes_certificates_when_not_given():
+def test_the_y0_drop_needs_the_certificates():
     rng = np.random.default_rng(3)
     sc = scenario(2)
     z, pred = random_case(rng, sc, 30, 0.1)
     certs = po.certificates(z, pred, sc, np.zeros(2), 1.0)
-    a = tight_ball(z, pred, sc, np.zeros(2), 1.0, centre=np.zeros(2), level=1.0, rho_max=0.3,
-                   delta_r="y0")
-    b = tight_ball(z, pred, sc, np.zeros(2), 1.0, centre=np.zeros(2), level=1.0, rho_max=0.3,
-                   certs=certs, delta_r="y0")
+    with pytest.raises(ParameterError) as ei:  # their Δ_r is the one "y0" uses
+        tight_ball(z, pred, sc, centre=np.zeros(2), level=1.0, rho_max=0.3,
+                   search=TightSearch(delta_r="y0"))
+    assert ei.value.field == "certs"
+    a = tight_ball(z, pred, sc, centre=np.zeros(2), level=1.0, rho_max=0.3, certs=certs,
+                   search=TightSearch(delta_r="y0"))
     assert isinstance(a, TightBall)
-    assert a.radius == b.radius and a.Delta_r == b.Delta_r == certs.Delta_r
+    assert a.Delta_r == certs.Delta_r
     d = a.to_dict()
     assert set(d) >= {"centre", "radius", "bracket", "level", "e", "Delta_r",
                       "conditional_on_y0", "lower_bound", "certificate", "evaluations",
@@ -266,8 +267,8 @@ def test_jittered_resampling_is_uncertified():
     z = po.Belief(z.x, z.r, z.t, z.xhat, z.P, 8.0 * z.logw)  # N_eff ≪ N0: triggers
     certs = po.certificates(z, pred, sc, np.zeros(2), 1.0)
     assert certs.resampling_triggered and certs.Delta_r is None
-    tb = tight_ball(z, pred, sc, np.zeros(2), 1.0, centre=np.zeros(2), level=0.0, rho_max=0.3,
-                    certs=certs, delta_r="y0")
+    tb = tight_ball(z, pred, sc, centre=np.zeros(2), level=0.0, rho_max=0.3, certs=certs,
+                    search=TightSearch(delta_r="y0"))
     assert tb.radius is None and tb.evaluations == 0
     assert tb.reason.startswith("Delta_r_uncertified")
     certs = po.certificates(z, pred, sc0, np.zeros(2), 1.0)
@@ -284,24 +285,39 @@ def test_jittered_resampling_is_uncertified():
         ({"level": "a"}, "level"),
         ({"rho_max": -0.1}, "rho_max"),
         ({"rho_max": float("nan")}, "rho_max"),
-        ({"tol": 0.0}, "tol"),
-        ({"tol": -1.0}, "tol"),
-        ({"cert_tol": 0.0}, "cert_tol"),
         ({"kind": "exact"}, "bound"),
         ({"certs": "c"}, "certs"),
-        ({"t": -1.0}, "t"),
-        ({"x": [0.0, 0.0, 0.0]}, "x"),
-        ({"delta_r": "worst"}, "delta_r"),
+        ({"search": {"tol": 1e-3}}, "search"),
+        ({"deadline": "soon"}, "deadline"),
     ],
 )
 def test_bad_input(change, field):
     rng = np.random.default_rng(6)
     sc = scenario(2)
     z, pred = random_case(rng, sc, 30, 0.1)
-    kw = {"x": np.zeros(2), "t": 0.0, "centre": np.zeros(2), "level": 1.0, "rho_max": 0.2,
-          **change}
+    kw = {"centre": np.zeros(2), "level": 1.0, "rho_max": 0.2, **change}
     with pytest.raises(ParameterError) as ei:
-        tight_ball(z, pred, sc, kw.pop("x"), kw.pop("t"), **kw)
+        tight_ball(z, pred, sc, **kw)
+    assert ei.value.field == field
+
+
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        ({"tol": 0.0}, "tol"),
+        ({"tol": -1.0}, "tol"),
+        ({"tol": float("nan")}, "tol"),
+        ({"cert_tol": 0.0}, "cert_tol"),
+        ({"cert_tol": "a"}, "cert_tol"),
+        ({"max_cells": 0}, "max_cells"),
+        ({"max_cells": 2.5}, "max_cells"),
+        ({"max_cells": True}, "max_cells"),
+        ({"delta_r": "worst"}, "delta_r"),
+    ],
+)
+def test_search_settings_refused_by_name(change, field):
+    with pytest.raises(ParameterError) as ei:
+        TightSearch(**change)
     assert ei.value.field == field
 
 
@@ -311,8 +327,8 @@ def test_kind_must_match_the_certificates():
     z, pred = random_case(rng, sc, 30, 0.1)
     certs = po.certificates(z, pred, sc, np.zeros(2), 0.0, bound="joint")
     with pytest.raises(ParameterError) as ei:
-        tight_ball(z, pred, sc, np.zeros(2), 0.0, centre=np.zeros(2), level=1.0, rho_max=0.2,
-                   certs=certs, kind="sound")
+        tight_ball(z, pred, sc, centre=np.zeros(2), level=1.0, rho_max=0.2, certs=certs,
+                   kind="sound")
     assert ei.value.field == "kind"
 
 
@@ -382,12 +398,10 @@ def test_delta_r_over_ball_jitter_uncertified_when_it_can_trigger():
     d = delta_r_over_ball(z, pred, sc, np.zeros(2), 0.2)
     assert d.value is None and d.can_trigger and d.reason.startswith("Delta_r_uncertified")
     none = sc.with_(privacy={"resampling_bound": "none"})
-    tb = tight_ball(z, pred, none, np.zeros(2), 0.0, centre=np.zeros(2), level=-50.0,
-                    rho_max=0.2)
+    tb = tight_ball(z, pred, none, centre=np.zeros(2), level=-50.0, rho_max=0.2)
     assert tb.radius is None and tb.reason.startswith("Delta_r_uncertified")
     # the jittered bound (default): b(z') ≥ min(L, J) ≥ a level far below
-    tb = tight_ball(z, pred, sc, np.zeros(2), 0.0, centre=np.zeros(2), level=-50.0,
-                    rho_max=0.2)
+    tb = tight_ball(z, pred, sc, centre=np.zeros(2), level=-50.0, rho_max=0.2)
     assert tb.radius == 0.2 and tb.resampling_bound == "jitter"
     assert tb.resampling is not None and tb.resampling.value >= -50.0
 
@@ -408,8 +422,8 @@ def test_unconditional_ball_is_certified(seed, n, resampling, q):
     m_hi = dense_min(z, pred, sc, c, 0.3 + e, "sound", rng)
     b_c = float(barrier_sharp(z, pred, c, sc))
     level = m_hi + q * (b_c - m_hi)
-    tb = tight_ball(z, pred, sc, np.zeros(n), 0.0, centre=c, level=level, rho_max=0.3,
-                    cert_tol=1e-2, max_cells=3000)
+    tb = tight_ball(z, pred, sc, centre=c, level=level, rho_max=0.3,
+                    search=TightSearch(cert_tol=1e-2, max_cells=3000))
     assert not tb.conditional_on_y0
     if tb.radius is None:
         return
@@ -480,8 +494,7 @@ def test_boundary_event_monte_carlo(resampling, fresh, t_snap, alpha, resamples)
     certs = po.certificates(z, pred, sc, x, t)
     c, xq = np.array(certs.chebyshev_center), np.array(certs.envelope_center)
     rho_max = float(np.linalg.norm(c - xq) + certs.envelope_radius)
-    tb = tight_ball(z, pred, sc, x, t, centre=c, level=alpha * certs.b, rho_max=rho_max,
-                    certs=certs)
+    tb = tight_ball(z, pred, sc, centre=c, level=alpha * certs.b, rho_max=rho_max, certs=certs)
     assert tb.radius is not None and tb.radius > 0 and not tb.conditional_on_y0
     if fresh > 0 and resampling == "systematic":
         assert tb.paired is not None  # the case exercises the drop paired per cell
@@ -511,16 +524,15 @@ def test_conditional_ball_fails_where_the_real_y_resamples():
     c, xq = np.array(certs.chebyshev_center), np.array(certs.envelope_center)
     rho_max = float(np.linalg.norm(c - xq) + certs.envelope_radius)
     df = delta_f(sc.privacy.delta1, sc.privacy.delta2)
-    tb = tight_ball(z, pred, sc, x, t, centre=c, level=0.2 * certs.b, rho_max=rho_max,
-                    certs=certs, delta_r="y0")
+    tb = tight_ball(z, pred, sc, centre=c, level=0.2 * certs.b, rho_max=rho_max, certs=certs,
+                    search=TightSearch(delta_r="y0"))
     assert tb.conditional_on_y0 and tb.Delta_r == 0.0 and not certs.resampling_triggered
     M = 200
     ok, trig = _boundary_frequency(sc, z, pred, x, tb, M, np.random.default_rng(1))
     assert trig > 0
     upper = float(beta.ppf(0.99, ok + 1, M - ok)) if ok < M else 1.0
     assert upper < 1 - df, (ok, M)
-    tu = tight_ball(z, pred, sc, x, t, centre=c, level=0.2 * certs.b, rho_max=rho_max,
-                    certs=certs)
+    tu = tight_ball(z, pred, sc, centre=c, level=0.2 * certs.b, rho_max=rho_max, certs=certs)
     assert not tu.conditional_on_y0
     assert tu.radius is None or tu.radius < tb.radius
     if tu.radius is not None and tu.radius > 0:
@@ -620,8 +632,9 @@ def _monotone_case(seed, n, delta_r, wscale, q, cells, resampling):
 
         De = delta_r_over_ball(z, pred, sc, c, e).value
         levels = [lv - (De if De is not None else 0.0) for lv in levels]
-    tbs = [tight_ball(z, pred, sc, x, t, centre=c, level=lv, rho_max=rho_max, certs=certs,
-                      cert_tol=1e-2, max_cells=cells, delta_r=delta_r) for lv in levels]
+    search = TightSearch(cert_tol=1e-2, max_cells=cells, delta_r=delta_r)
+    tbs = [tight_ball(z, pred, sc, centre=c, level=lv, rho_max=rho_max, certs=certs,
+                      search=search) for lv in levels]
     for tb, lv in zip(tbs, levels, strict=True):
         if tb.radius is None:
             continue
@@ -653,10 +666,10 @@ def test_undecided_certificate_is_not_a_refutation():
     e = e_of(sc, 2)
     m_hi = dense_min(z, pred, sc, c, 0.4 + e, "sound", rng)
     level = m_hi + 0.5 * (dense_min(z, pred, sc, c, e, "sound", rng) - m_hi) - certs.Delta_r
-    full = tight_ball(z, pred, sc, np.zeros(2), 1.0, centre=c, level=level, rho_max=0.4,
-                      certs=certs, delta_r="y0")
-    tiny = tight_ball(z, pred, sc, np.zeros(2), 1.0, centre=c, level=level, rho_max=0.4,
-                      certs=certs, delta_r="y0", max_cells=1)
+    full = tight_ball(z, pred, sc, centre=c, level=level, rho_max=0.4, certs=certs,
+                      search=TightSearch(delta_r="y0"))
+    tiny = tight_ball(z, pred, sc, centre=c, level=level, rho_max=0.4, certs=certs,
+                      search=TightSearch(delta_r="y0", max_cells=1))
     assert full.radius is not None and full.inconclusive == 0 and full.witness is not None
     assert tiny.radius is None or tiny.radius <= full.bracket[1]
     if tiny.witness is None:

@@ -63,14 +63,14 @@ from pcbfopt.pcbf.lemma1 import e_radius, kappa_n
 from pcbfopt.pcbf.lemma2 import Delta_r
 from pcbfopt.pcbf.resampling import resampling_bound_kind
 from pcbfopt.pcbf.sharp import barrier_sharp
-from pcbfopt.pcbf.step import Certificates, certificates
+from pcbfopt.pcbf.step import Certificates
 
 if TYPE_CHECKING:
     from pcbfopt.observer.belief import Belief
     from pcbfopt.observer.filter import Prediction
     from pcbfopt.scenario import Scenario
 
-__all__ = ["DeltaRBall", "TightBall", "delta_r_over_ball", "tight_ball"]
+__all__ = ["DeltaRBall", "TightBall", "TightSearch", "delta_r_over_ball", "tight_ball"]
 
 #: Default bisection tolerance, relative to e + rho_max.
 _REL_TOL = 1e-3
@@ -81,6 +81,42 @@ _DR_CELLS = 600
 _PAIR_CELLS = 2_000
 #: Fractions of the segment from c to a refuting point where b♯ is evaluated.
 _SEG = np.linspace(0.0, 1.0, 33)[1:]
+
+
+@dataclass(frozen=True)
+class TightSearch:
+    """How :func:`tight_ball` searches (each field checked here, before any work).
+
+    ``tol``: stop the bisection when ρ_hi − ρ_lo ≤ tol (None: 1e-3 (e + rho_max)), > 0.
+    ``cert_tol``, ``max_cells``: each certify_ball's gap tolerance (nats, > 0) and cell budget
+    (≥ 1). ``delta_r``: "cells" (default, unconditional): L − D with D the worst Δ_r over
+    B(c, ρ + e), and where that falls short the drop paired with b♯ cell by cell
+    (:func:`pcbfopt.pcbf.drop_ball.paired_bound`; the TightBall's ``paired`` holds it, Δ_r =
+    L − its value); "ball" (method.md §6.2): the worst cases apart only
+    (:func:`delta_r_over_ball`; it is non-decreasing in ρ, so L − Δ_r stays non-increasing and
+    the bisection's argument holds); ``conditional_on_y0`` False for both; "y0": the
+    Certificates' Δ_r at z♯(y0) (method.md §4.8, conditional on y0: the real y may trigger a
+    resampling y0 did not — tests/test_tight.py shows the boundary event failing then).
+    """
+
+    tol: float | None = None
+    cert_tol: float = 1e-3
+    max_cells: int = 20_000
+    delta_r: str = "cells"
+
+    def __post_init__(self) -> None:
+        if self.tol is not None:
+            tol = _check_real("tol", self.tol, "None or a finite number > 0")
+            if not tol > 0:
+                raise ParameterError.of("tol", self.tol, "None or a finite number > 0")
+        cert_tol = _check_real("cert_tol", self.cert_tol, "a finite number > 0")
+        if not cert_tol > 0:
+            raise ParameterError.of("cert_tol", self.cert_tol, "a finite number > 0")
+        m = self.max_cells
+        if isinstance(m, bool) or not isinstance(m, int | np.integer) or m < 1:
+            raise ParameterError.of("max_cells", m, "an integer >= 1")
+        if self.delta_r not in ("cells", "ball", "y0"):
+            raise ParameterError.of("delta_r", self.delta_r, "'cells', 'ball' or 'y0'")
 
 
 @dataclass(frozen=True)
@@ -188,18 +224,13 @@ def tight_ball(
     z: Belief,
     pred: Prediction,
     sc: Scenario,
-    x: np.ndarray,
-    t: float,
     *,
     centre: np.ndarray,
     level: float,
     rho_max: float,
     certs: Certificates | None = None,
     kind: str | None = None,
-    tol: float | None = None,
-    cert_tol: float = 1e-3,
-    max_cells: int = 20_000,
-    delta_r: str = "cells",
+    search: TightSearch | None = None,
     deadline: float | None = None,
 ) -> TightBall:
     """ρ_tight = the largest ρ ∈ [0, rho_max] with L(B(centre, ρ + e)) − Δ_r ≥ level, by
@@ -209,25 +240,16 @@ def tight_ball(
     ----------
     z, pred : the belief and ``predict(z, sc, rng)``.
     sc : the scenario (e from d̄, Δt, δ1, Δ).
-    x, t : x_k and t_k ≥ 0 (for the Certificates when ``certs`` is None).
     centre : (n,) c (ȳ for centre "chebyshev", the envelope point nearest p(u_nom) for
         "nominal"; the builder computes it).
     level : α b(z) (budget "alpha") or b(z) − β (budget "beta"), finite.
     rho_max : the largest radius of interest ≥ 0 (‖c − x_q‖ + env_r: beyond it the ball holds
         the whole envelope ball).
-    certs : the step's Certificates (their mode; with ``delta_r="y0"`` their Δ_r, computed
-        here when None).
+    certs : the step's Certificates (their mode; needed with ``search.delta_r = "y0"``, whose
+        Δ_r they carry).
     kind : the barrier's bound kind (default: the Certificates' ``bound``, else the scenario's).
-    tol : stop when ρ_hi − ρ_lo ≤ tol (default 1e-3 (e + rho_max)), > 0.
-    cert_tol, max_cells : each certify_ball's gap tolerance (nats) and cell budget.
-    delta_r : "cells" (default, unconditional): L − D with D the worst Δ_r over B(c, ρ + e),
-        and where that falls short the drop paired with b♯ cell by cell
-        (:func:`pcbfopt.pcbf.drop_ball.paired_bound`; ``paired`` holds it, Δ_r = L − its
-        value); "ball" (method.md §6.2): the worst cases apart only (:func:`delta_r_over_ball`;
-        it is non-decreasing in ρ, so L − Δ_r stays non-increasing and the bisection's
-        argument holds); ``conditional_on_y0`` False for both; "y0": the Certificates' Δ_r at
-        z♯(y0) (method.md §4.8, conditional on y0: the real y may trigger a resampling y0 did
-        not — tests/test_tight.py shows the boundary event failing then).
+    search : the bisection's tolerance, each certificate's gap and cell budget, and how the
+        drop Δ_r is bounded (:class:`TightSearch`; None: its defaults).
     deadline : a ``time.perf_counter()`` value (or None): no new question is asked once it is
         passed, and each branch and bound stops there too; ``radius`` is then the last radius
         proven (``cut`` True; None when radius 0 was not).
@@ -240,13 +262,19 @@ def tight_ball(
     t0 = time.perf_counter()
     _check_zp(z, pred, sc)
     n = sc.n
-    x = check_point("x", x, n)
-    t = _check_real("t", t, "a finite time >= 0", lo=0.0)
     c = check_point("centre", centre, n)
     level = _check_real("level", level, "a finite number")
     rho_max = _check_real("rho_max", rho_max, "a finite number >= 0", lo=0.0)
     if certs is not None and not isinstance(certs, Certificates):
         raise ParameterError.of("certs", type(certs).__name__, "None or a pcbfopt Certificates")
+    if search is None:
+        search = TightSearch()
+    elif not isinstance(search, TightSearch):
+        raise ParameterError.of("search", type(search).__name__, "None or a TightSearch")
+    delta_r, cert_tol, max_cells = search.delta_r, float(search.cert_tol), int(search.max_cells)
+    if delta_r == "y0" and certs is None:
+        raise ParameterError.of("certs", None, 'the step\'s Certificates with delta_r "y0" '
+                                "(their Δ_r is the one used: po.certificates(z, pred, sc, x, t))")
     if kind is None:
         kind = certs.bound if certs is not None else bound_kind(sc)
     else:
@@ -255,18 +283,7 @@ def tight_ball(
         raise ParameterError.of("kind", kind, f"the Certificates' bound {certs.bound!r} "
                                 "(their Δ_r is for that kind)")
     e = e_radius(sc.dbar, sc.dt, kappa_n(sc.privacy.delta1, sc.Delta, n))
-    if tol is None:
-        tol = _REL_TOL * (e + rho_max)
-    else:
-        tol = _check_real("tol", tol, "a finite number > 0")
-        if not tol > 0:
-            raise ParameterError.of("tol", tol, "a finite number > 0")
-    cert_tol = _check_real("cert_tol", cert_tol, "a finite number > 0")
-    if not cert_tol > 0:
-        raise ParameterError.of("cert_tol", cert_tol, "a finite number > 0")
-
-    if delta_r not in ("cells", "ball", "y0"):
-        raise ParameterError.of("delta_r", delta_r, "'cells', 'ball' or 'y0'")
+    tol = _REL_TOL * (e + rho_max) if search.tol is None else float(search.tol)
     if deadline is not None:
         deadline = _check_real("deadline", deadline, "None or a time.perf_counter() value")
 
@@ -306,8 +323,7 @@ def tight_ball(
     # ---------------------------------------------------------------- one radius
     Dr0 = 0.0  # delta_r "y0": the certificates' Δ_r (not used otherwise)
     if delta_r == "y0":
-        if certs is None:
-            certs = certificates(z, pred, sc, x, t, bound=kind)
+        assert certs is not None  # checked above
         dr_y0, why = _delta_r_from_certs(certs)
         if dr_y0 is None:
             return result(None, (0.0, 0.0), None, why, None)

@@ -525,8 +525,8 @@ def _tight(d: StepData, old: TightBall | None) -> TightBall:
         raise ParameterError.of("source", None, 'the (z, pred, sc) of the step (build privacy '
                                 '"tight" with step_data, not by replacing a StepData\'s privacy)')
     z, pred, sc = d.source
-    return tight_ball(z, pred, sc, d.x, d.t, centre=c, level=level, rho_max=rho_max,
-                      certs=d.certs, kind=d.bound, deadline=d.deadline)
+    return tight_ball(z, pred, sc, centre=c, level=level, rho_max=rho_max, certs=d.certs,
+                      kind=d.bound, deadline=d.deadline)
 
 
 _CONST: dict[tuple, np.ndarray] = {}
