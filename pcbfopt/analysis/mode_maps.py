@@ -49,7 +49,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypedDict
+from typing import TYPE_CHECKING, Any, NamedTuple, TypedDict
 
 import numpy as np
 
@@ -96,6 +96,17 @@ CERTIFIES = {
 
 #: Options of the step builder a mode map passes through (the rest are the modes' own).
 _PASS = ("mode", "bound", "objective", "family", "margin", "u_max", "alpha")
+
+
+class _Axes(NamedTuple):
+    """A mode map's resolved grid: the rows (α or β values, ``row_axis``), the columns' axis and
+    values, and the budget the rows' levels follow."""
+
+    rows: np.ndarray
+    row_axis: str
+    axis: str
+    values: np.ndarray
+    budget: str
 
 
 class _ModeOpts(TypedDict):
@@ -193,9 +204,9 @@ MAP_PAIR_CELLS = 2_000
 
 
 def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float,
-                betas: np.ndarray, row_axis: str, axis: str, values: np.ndarray, budget: str,
-                ov: dict, opts: _ModeOpts) -> dict[str, np.ndarray]:
+                grid: _Axes, ov: dict, opts: _ModeOpts) -> dict[str, np.ndarray]:
     """The tight mode's cells of one step (module docstring)."""
+    betas, row_axis, axis, values, budget = grid
     from pcbfopt.pcbf.certify import certify_ball
     from pcbfopt.pcbf.drop_ball import delta_r_over_ball, paired_bound
 
@@ -226,9 +237,9 @@ def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: flo
         if K is not None and opts["centre"] != "nominal":
             ok = ~env_bad
             top = float(need[ok].max()) if np.any(ok) else 0.0
-            grid = np.linspace(0.0, top, K) if K > 1 else np.array([top])
-            need = np.where(ok, grid[np.searchsorted(grid, need * (1 - 1e-12), side="left")
-                                     .clip(0, grid.size - 1)], need)
+            radii = np.linspace(0.0, top, K) if K > 1 else np.array([top])
+            need = np.where(ok, radii[np.searchsorted(radii, need * (1 - 1e-12), side="left")
+                                      .clip(0, radii.size - 1)], need)
         cache: dict[bytes, tuple[float, float]] = {}
         for j in np.flatnonzero(~env_bad):
             key = np.concatenate([C[j], [need[j]]]).tobytes()
@@ -269,9 +280,9 @@ def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: flo
 
 
 def _sampled_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float,
-                  betas: np.ndarray, row_axis: str, axis: str, values: np.ndarray, budget: str,
-                  ov: dict, opts: _ModeOpts, index: int) -> dict[str, np.ndarray]:
+                  grid: _Axes, ov: dict, opts: _ModeOpts, index: int) -> dict[str, np.ndarray]:
     """The sampled mode's cells of one step: solve_sampled per cell (module docstring)."""
+    betas, row_axis, axis, values, budget = grid
     from pcbfopt.pcbf.theorem2 import delta_f
 
     d = step_data(z, pred, sc, x, t, privacy="certified", **ov)
@@ -318,16 +329,14 @@ def sampled_cell(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: fl
     return solve_sampled(step_data(z, pred, sc, x, t, certs=certs, **o), rng, level=level)
 
 
-def _mode_block(i: int, mode: str, states: list, first: int, sc: Scenario, betas: np.ndarray,
-                row_axis: str, axis: str, values: np.ndarray, budget: str, ov: dict,
-                opts: _ModeOpts, keep_margins: bool) -> tuple[int, dict]:
+def _mode_block(i: int, mode: str, states: list, first: int, sc: Scenario, grid: _Axes,
+                ov: dict, opts: _ModeOpts, keep_margins: bool) -> tuple[int, dict]:
     acc: dict[str, np.ndarray] = {}
     for s, (z, pred, x, t) in enumerate(states):
         if mode == "tight":
-            r = _tight_grid(z, pred, sc, x, t, betas, row_axis, axis, values, budget, ov, opts)
+            r = _tight_grid(z, pred, sc, x, t, grid, ov, opts)
         else:
-            r = _sampled_grid(z, pred, sc, x, t, betas, row_axis, axis, values, budget, ov,
-                              opts, first + s)
+            r = _sampled_grid(z, pred, sc, x, t, grid, ov, opts, first + s)
         for k, v in r.items():
             if k.startswith("margin_"):
                 if keep_margins:
@@ -448,8 +457,9 @@ def mode_map(
     fp = h.hexdigest()[:20]
     step = 1 if one else block_states
     starts = list(range(0, len(states), step))
-    tasks = [(i, _mode_block, (i, mode, states[s0:s0 + step], s0, sc, b, row_axis, axis, vals,
-                               budget, ov, opts, one)) for i, s0 in enumerate(starts)]
+    axes = _Axes(b, row_axis, axis, vals, budget)
+    tasks = [(i, _mode_block, (i, mode, states[s0:s0 + step], s0, sc, axes, ov, opts, one))
+             for i, s0 in enumerate(starts)]
     outp = run.folder
     res = _run_blocks(tasks, fp, outp, run.n_jobs, run.scheduler, run.progress,
                       f"{mode} map blocks")
