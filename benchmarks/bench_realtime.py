@@ -23,10 +23,13 @@ Rows go to ``benchmarks/results/realtime_results.csv`` (one per step); ``--repor
 from __future__ import annotations
 
 import argparse
+import cProfile
 import csv
 import math
+import pstats
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -96,31 +99,30 @@ def run(mode: str, observer: str, N: int, n: int, steps: int, budget_dt: float |
     return rows
 
 
-class _Timer:
-    """Wraps a module function: calls and seconds spent in it."""
+def _profiled(call, *functions) -> list[tuple[int, float]]:
+    """Run ``call()`` under cProfile; (calls, seconds inclusive) of each of ``functions``."""
+    prof = cProfile.Profile()
+    prof.runcall(call)
+    stats = pstats.Stats(prof).stats  # type: ignore[attr-defined]
+    out = []
+    for f in functions:
+        code = f.__code__
+        key = (code.co_filename, code.co_firstlineno, code.co_name)
+        _, ncalls, _, cum, _ = stats.get(key, (0, 0, 0.0, 0.0, {}))
+        out.append((ncalls, cum))
+    return out
 
-    def __init__(self, module, name: str) -> None:
-        self.module, self.name, self.f = module, name, getattr(module, name)
-        self.calls, self.seconds = 0, 0.0
 
-    def __enter__(self):
-        def wrapped(*a, **k):
-            t0 = time.perf_counter()
-            try:
-                return self.f(*a, **k)
-            finally:
-                self.calls += 1
-                self.seconds += time.perf_counter() - t0
-
-        setattr(self.module, self.name, wrapped)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        setattr(self.module, self.name, self.f)
+def _sampled_step(z, pred, sc, x, t, certs):
+    """The sampled step with the same draws each time it is called (seed 0)."""
+    return po.solve_step(z, pred, sc, x, t, options={"privacy": "sampled"},
+                         rng=np.random.default_rng(0), certs=certs)
 
 
 def breakdown(worst: int = 3) -> list[str]:
-    """Where the time of the slowest steps goes, re-run without a budget from the snapshots:
+    """Where the time of the slowest steps goes, re-run without a budget from the snapshots
+    (the step timed alone, then once more under cProfile for the parts' inclusive seconds, which
+    the profiler's own overhead inflates somewhat):
     tight (the N = 10³, n = 2 runs) — certificates, the branch and bounds of b♯
     (``certify_ball``), the worst Δ_r over the balls (``delta_r_over_ball``, systematic), the
     drop paired with b♯ per cell (``paired_bound``, systematic) and the jittered bound over the
@@ -147,30 +149,30 @@ def breakdown(worst: int = 3) -> list[str]:
             t0 = time.perf_counter()
             certs = po.certificates(z, pred, sc, x, t)
             tc = time.perf_counter() - t0
-            t0 = time.perf_counter()
             if mode == "tight":
-                with _Timer(tight_mod, "certify_ball") as cb, \
-                        _Timer(tight_mod, "delta_r_over_ball") as dr, \
-                        _Timer(tight_mod, "paired_bound") as pb, \
-                        _Timer(tight_mod, "resampling_bound") as jb:
-                    step_data(z, pred, sc, x, t, privacy="tight", certs=certs)
-                ts = time.perf_counter() - t0 + tc
-                out.append(f"| tight | {obs} | {N} | {n} | {k} | {ts / sc.dt:.2f} Δt "
-                           f"| {1e3 * tc:.0f} ms | {1e3 * cb.seconds:.0f} ms ({cb.calls}) "
-                           f"| {1e3 * dr.seconds:.0f} ms ({dr.calls}) "
-                           f"| {1e3 * pb.seconds:.0f} ms ({pb.calls}) "
-                           f"| {1e3 * jb.seconds:.0f} ms ({jb.calls}) | | | |")
+                again = partial(step_data, z, pred, sc, x, t, privacy="tight", certs=certs)
             else:
-                with _Timer(sampled_mod, "sampled_rows") as ro, \
-                        _Timer(sampled_mod, "_check_draws") as ch, \
-                        _Timer(sampled_mod, "solve_data") as so:
-                    po.solve_step(z, pred, sc, x, t, options={"privacy": "sampled"},
-                                  rng=np.random.default_rng(0), certs=certs)
-                ts = time.perf_counter() - t0 + tc
+                again = partial(_sampled_step, z, pred, sc, x, t, certs)
+            t0 = time.perf_counter()
+            again()  # timed without the profiler, which slows the Python parts
+            ts = time.perf_counter() - t0 + tc
+            if mode == "tight":
+                (cb, dr, pb, jb) = _profiled(
+                    again, tight_mod.certify_ball, tight_mod.delta_r_over_ball,
+                    tight_mod.paired_bound, tight_mod.resampling_bound)
+                out.append(f"| tight | {obs} | {N} | {n} | {k} | {ts / sc.dt:.2f} Δt "
+                           f"| {1e3 * tc:.0f} ms | {1e3 * cb[1]:.0f} ms ({cb[0]}) "
+                           f"| {1e3 * dr[1]:.0f} ms ({dr[0]}) "
+                           f"| {1e3 * pb[1]:.0f} ms ({pb[0]}) "
+                           f"| {1e3 * jb[1]:.0f} ms ({jb[0]}) | | | |")
+            else:
+                (ro, ch, so) = _profiled(
+                    again, sampled_mod.sampled_rows, sampled_mod._check_draws,
+                    sampled_mod.solve_data)
                 out.append(f"| sampled | {obs} | {N} | {n} | {k} | {ts / sc.dt:.2f} Δt "
-                           f"| {1e3 * tc:.0f} ms | | | | | {1e3 * ro.seconds:.0f} ms ({ro.calls}) "
-                           f"| {1e3 * ch.seconds:.0f} ms ({ch.calls}) "
-                           f"| {1e3 * so.seconds:.0f} ms ({so.calls}) |")
+                           f"| {1e3 * tc:.0f} ms | | | | | {1e3 * ro[1]:.0f} ms ({ro[0]}) "
+                           f"| {1e3 * ch[1]:.0f} ms ({ch[0]}) "
+                           f"| {1e3 * so[1]:.0f} ms ({so[0]}) |")
     return out
 
 
