@@ -677,3 +677,43 @@ def test_undecided_certificate_is_not_a_refutation():
         assert tiny.inconclusive > 0
     else:
         _check_witness(tiny, z, pred, sc, "sound", level, certs.Delta_r)
+
+
+def test_an_undecided_end_stops_the_bisection_coarser_and_the_radius_stays_valid():
+    """Against the robust observer the jittered bound leaves radii undecided (neither certified
+    nor refuted). Those above the least undecided one are not known to fail: the bisection stops
+    within 1/32 of e + rho_max of it, in fewer questions than the tolerance alone would take,
+    and the radius it returns is still one whose certificate and jittered bound qualified."""
+    from pcbfopt.experiments.builtin import builtin_step
+    from pcbfopt.program.builder import step_data
+
+    sc = po.Scenario.from_dict({"observer": {"N": 200, "N0": 100, "resampling": "systematic",
+                                             "jitter": 0.1}, "privacy": {"objective": "privacy"}})
+    z, pred, x, t, _ = builtin_step(sc, t=3.0)
+    d = step_data(z, pred, sc, x, t, privacy="tight")
+    tb = d.tight
+    rho_max = float(np.linalg.norm(d.tight_centre() - d.xq)) + max(d.env_r, 0.0)
+    assert tb.radius is not None and tb.unresolved is not None and tb.inconclusive > 0
+    top = min(tb.unresolved, tb.bracket[1])
+    assert tb.tol < top - tb.radius <= (tb.e + rho_max) / 32 * (1 + 1e-12)
+    assert tb.evaluations < math.log2((tb.e + rho_max) / tb.tol)
+    assert tb.lower_bound >= tb.level
+    assert tb.resampling is not None
+    assert not tb.resampling.can_trigger or tb.resampling.value >= tb.level
+
+
+def test_rho_max_gets_the_second_try():
+    """The privacy agent's first step against the systematic observer: the whole range
+    qualifies, but only after the paired search's second, finer try at rho_max (the first stops
+    short of the level). A search that skipped that try would bisect down below rho_max."""
+    from pcbfopt.experiments.builtin import builtin_step
+    from pcbfopt.program.builder import step_data
+
+    sc = po.Scenario.from_dict({"observer": {"N": 1000, "N0": 500, "resampling": "systematic"},
+                                "privacy": {"objective": "privacy"}})
+    z, pred, x, t, _ = builtin_step(sc, t=0.0)
+    d = step_data(z, pred, sc, x, t, privacy="tight")
+    tb = d.tight
+    rho_max = float(np.linalg.norm(d.tight_centre() - d.xq)) + max(d.env_r, 0.0)
+    assert tb.radius == pytest.approx(rho_max) and tb.paired is not None
+    assert tb.evaluations <= 6

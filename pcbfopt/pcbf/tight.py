@@ -29,7 +29,9 @@ the point(s): ρ* < ρ'. "unknown": neither, after a second, finer try
 counted as failing; the bisection continues below it and counts it in ``inconclusive``. The
 bracket [ρ_lo, ρ_hi] therefore means: ρ_lo qualified (the radius returned; never one that did
 not), ρ_hi was refuted by ``witness`` or is rho_max, so ρ_lo ≤ ρ* ≤ ρ_hi; it is at most the
-bisection's tolerance wide unless an evaluation was inconclusive. Since a higher level only
+bisection's tolerance wide unless an evaluation was inconclusive. Below an inconclusive radius
+(``unresolved``) the search stops once ρ_lo is within 1/32 of e + rho_max of it: those radii are
+not known to fail, and each halving there costs a search that ends undecided. Since a higher level only
 shrinks the set that qualifies, the radius is monotone in the level up to that tolerance
 (tests/test_tight.py).
 """
@@ -74,6 +76,11 @@ __all__ = ["DeltaRBall", "TightBall", "TightSearch", "delta_r_over_ball", "tight
 
 #: Default bisection tolerance, relative to e + rho_max.
 _REL_TOL = 1e-3
+#: Against an undecided upper end (a radius neither certified nor refuted), the bisection stops
+#: once the gap is at most this, relative to e + rho_max (or at ``tol`` if that is larger): the
+#: radii in the gap are not known to fail, so narrowing it further chases the bounds' slack, at
+#: a failed search (two bounds) per halving, not the largest qualifying radius.
+_UNDECIDED_REL_TOL = 1.0 / 32.0
 #: Cell budget of each worst-case Δ_r inside the bisection (a smaller budget: a looser, valid D).
 _DR_CELLS = 600
 #: Cell budget of the paired bound inside the bisection (its count boxes keep a gap of about a
@@ -445,8 +452,8 @@ def tight_ball(
         B(c, ρ + e)): "ok" when P ≥ level (Δ_r reported as L − P, L the larger of the
         certificate's and the paired cells' bound of b♯), "refuted" when a
         point y of the ball has b♯(y) − Δ_r(y) < level, else, after a finer try (the full cell
-        budget, from the first try's cells; at ρ > 0 spent only where the level lies nearer P
-        than the upper value), "unknown". Each search starts from the cells of the smallest
+        budget, from the first try's cells; at 0 < ρ < rho_max spent only where the level lies
+        nearer P than the upper value), "unknown". Each search starts from the cells of the smallest
         larger ball searched before (valid: a cell's bound holds on every smaller ball's part
         of it)."""
         nonlocal evals
@@ -476,9 +483,10 @@ def tight_ball(
                         (pb.y_upper.copy(), pb.y_upper.copy()))
             if late():
                 return "cut", cert, None, None, rho, None
-            if rho > 0 and level - pb.value > pb.upper - level:
+            if 0 < rho < rho_max and level - pb.value > pb.upper - level:
                 break  # the level nearer the upper value: more cells seldom decide; unknown
-                # (radius 0, whether anything qualifies, always gets the second try)
+                # (radius 0, whether anything qualifies, and rho_max, whether everything does
+                # — the answer of most steps — always get the second try)
         assert pb is not None
         return "unknown", cert, None, None, rho, None
 
@@ -554,7 +562,8 @@ def tight_ball(
         else:
             inconclusive += 1
             unres = rho_max
-    while min(hi, unres) - lo > tol:
+    gap_undecided = max(tol, _UNDECIDED_REL_TOL * (e + rho_max))
+    while min(hi, unres) - lo > (gap_undecided if unres <= hi else tol):
         if late():
             cut = True
             break
