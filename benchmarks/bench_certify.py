@@ -9,7 +9,7 @@ keep the beliefs at a few times, and at each
   the same process, side by side, so the machine's load cancels);
 - run tight_ball (centre ȳ, level α b(z), rho_max = ‖ȳ − x_q‖ + env_r, Δ_r the worst case over
   the ball) and report its time, certify_ball calls and the radius.
-Prints CSV rows (and writes them with --out).
+Prints CSV rows (and writes them with --out; the Markdown report with --report).
 
 ``--against REV``: instead, time certify_ball of git revision REV's pcbf/certify.py and its
 kernel _compiled/certify.py (loaded as modules next to the current ones) and the current one
@@ -18,18 +18,24 @@ of ``--repeat``; prints the two times, their ratio, and the cells and lower boun
 (they must agree).
 
     python benchmarks/bench_certify.py [--N 1000 10000] [--n 2 3] [--times 1 3 5 7 9]
-        [--alpha 0.5] [--out benchmarks/results/certify_results.csv] [--against HEAD~1 --repeat 5]
+        [--alpha 0.5] [--out benchmarks/results/certify_results.csv]
+        [--report benchmarks/results/certify_report.md] [--against HEAD~1 --repeat 5]
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
+import io
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 import pcbfopt as po
+from pcbfopt.bench.machine import describe_machine
 from pcbfopt.experiments import SimulationSettings
 from pcbfopt.experiments.simulate import simulate
 from pcbfopt.pcbf.tight import TightSearch, tight_ball
@@ -57,7 +63,8 @@ def snapshots(n: int, N: int, times):
         yield sc, t, z, x, u, po.predict(z, sc, np.random.default_rng(0))
 
 
-def rows(n: int, N: int, times, tol: float, max_cells: int, alpha: float):
+def rows(n: int, N: int, times, tol: float, max_cells: int, alpha: float,
+         tight_max_N: int):
     for sc, t, z, x, u, pred in snapshots(n, N, times):
         certs = po.certificates(z, pred, sc, x, t)  # warm (numba, caches)
         t0 = time.perf_counter()
@@ -73,12 +80,16 @@ def rows(n: int, N: int, times, tol: float, max_cells: int, alpha: float):
         c = np.array(certs.chebyshev_center)
         rho_max = float(np.linalg.norm(c - np.array(certs.envelope_center))
                         + certs.envelope_radius)
+        head = (f"{n},{N},{t:g},{cert.particles},{cert.cells},{cert.seconds:.4f},"
+                f"{cert.gap:.2e},{int(cert.converged)},{cert.lower_bound:.5f},"
+                f"{cert.upper_bound:.5f},{tc:.5f},{cert.seconds / tc:.1f}")
+        if N > tight_max_N:
+            yield head + ",,,,,not run"
+            continue
         tb = tight_ball(z, pred, sc, centre=c, level=alpha * certs.b, rho_max=rho_max, certs=certs,
                         search=TightSearch(max_cells=max_cells))
         reason = "" if tb.reason is None else tb.reason.split(":")[0]
-        yield (f"{n},{N},{t:g},{cert.particles},{cert.cells},{cert.seconds:.4f},"
-               f"{cert.gap:.2e},{int(cert.converged)},{cert.lower_bound:.5f},"
-               f"{cert.upper_bound:.5f},{tc:.5f},{cert.seconds / tc:.1f},{tb.seconds:.4f},"
+        yield (f"{head},{tb.seconds:.4f},"
                f"{tb.evaluations},{'' if tb.radius is None else f'{tb.radius:.4f}'},"
                f"{'' if tb.Delta_r is None else f'{tb.Delta_r:.3f}'},{reason}")
 
@@ -142,6 +153,10 @@ def main() -> None:
     ap.add_argument("--max-cells", type=int, default=20000)
     ap.add_argument("--alpha", type=float, default=0.5)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--report", default=None)
+    ap.add_argument("--tight-max-N", type=int, default=10_000,
+                    help="run tight_ball only where N is at most this (its paired drop per cell "
+                    "is numpy for the paper scheme: minutes a step at N = 1e5)")
     ap.add_argument("--against", default=None)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None)
@@ -162,12 +177,69 @@ def main() -> None:
     print(COLUMNS, flush=True)
     for n in a.n:
         for N in a.N:
-            for row in rows(n, N, a.times, a.tol, a.max_cells, a.alpha):
+            for row in rows(n, N, a.times, a.tol, a.max_cells, a.alpha, a.tight_max_N):
                 print(row, flush=True)
                 out.append(row)
     if a.out:
         with open(a.out, "w") as f:
             f.write("\n".join(out) + "\n")
+    if a.report:
+        Path(a.report).write_text(report("\n".join(out), " ".join(sys.argv[1:]), a))
+
+
+#: below this many (cell, particle) pairs the report leaves "ns a pair" blank
+_PAIRS_SHOWN = 100_000
+
+
+def report(text: str, args: str, a) -> str:
+    """The Markdown report of one run's rows (``text``: the CSV)."""
+    rows = list(csv.DictReader(io.StringIO(text)))
+    head = [
+        "# certify and privacy \"tight\" on beliefs along a tracking run (method.md §6.1, §6.3)",
+        "",
+        f"Produced by `python benchmarks/bench_certify.py {args}` (rows: `certify_results.csv`)."
+        " Beliefs of the default scenario's seeded tracking run (N0 = N/2, paper resampling) "
+        "at the times t. *certify*: `po.certify` of the noise ball of the tracking control "
+        f"(gap tolerance {a.tol:g} nats, at most {a.max_cells:,} cells; warm, best of 3); "
+        "*cert.* `po.certificates()` of the same step, measured beside it, and *ratio* "
+        "certify / certificates (the machine's speed cancels). *ns a pair*: certify's time "
+        "over cells × particles, what each cell costs per particle it bounds (blank below "
+        f"{_PAIRS_SHOWN:,} pairs, where the call's fixed costs dominate). *tight*: "
+        f"`tight_ball` with centre ȳ, level {a.alpha:g} b(z), rho_max = ‖ȳ − x_q‖ + env_r and "
+        "the drop paired with b♯ per cell (the default); its time, its questions (certify_ball "
+        "calls and drop searches) and the radius, at N ≤ "
+        f"{a.tight_max_N:,} (its paired drop per cell is numpy for the paper scheme: "
+        "minutes a step above).",
+        "",
+        describe_machine("clarabel"),
+        "",
+        "| n | N | t | particles | cells | certify ms | ns a pair | gap | cert. ms | ratio | "
+        "tight ms | tight questions | ρ_tight | Δ_r |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        sec, cells, parts = float(r["seconds"]), int(r["cells"]), int(r["particles"])
+        tight_ms = f"{1e3 * float(r['tight_s']):.0f}" if r["tight_s"] else "not run"
+        radius = r["tight_radius"] or ("" if not r["tight_s"] else f"— {r['tight_reason']}")
+        pair = (f"{1e9 * sec / (cells * parts):.0f}" if cells * parts >= _PAIRS_SHOWN
+                else "")
+        head.append(
+            f"| {r['n']} | {int(r['N']):,} | {r['t']} | {parts:,} | {cells:,} | "
+            f"{1e3 * sec:.1f} | {pair} | {float(r['gap']):.1e} | "
+            f"{1e3 * float(r['certificates_s']):.2f} | {r['ratio']} | "
+            f"{tight_ms} | "
+            f"{r['tight_evals']} | "
+            f"{radius} | "
+            f"{r['tight_Delta_r'] or '—'} |")
+    at = [float(r["seconds"]) for r in rows if r["n"] == "2" and r["N"] == "10000"]
+    if at:
+        worst = max(at)
+        ok = "met" if worst <= 0.020 else "not met"
+        head += ["", f"Target `certify` ≤ 20 ms at N = 10⁴, n = 2: **{ok}** — {1e3 * min(at):.1f}"
+                 f"–{1e3 * worst:.1f} ms over the {len(at)} times (each cell costs the pass "
+                 "over its particles: fewer cells, from bounds that hold up on coarse cells, or "
+                 "cheaper pairs would move it)."]
+    return "\n".join(head) + "\n"
 
 
 if __name__ == "__main__":
