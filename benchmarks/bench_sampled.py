@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import sys
 import time
 from pathlib import Path
@@ -41,7 +40,7 @@ from pcbfopt.bench.machine import describe_machine  # noqa: E402
 
 OBSERVERS = {"robust": robust_observer, "paper": paper_observer}
 COLUMNS = ["observer", "N", "N0", "K", "M", "engine", "rows_s", "solve_s", "check_s", "total_s",
-           "resampled_rows", "resampled_check", "normals_s", "reps", "load"]
+           "resampled_rows", "resampled_check", "normals_s", "reps"]
 
 
 def normal_seconds(count: int) -> float:
@@ -115,7 +114,7 @@ def main() -> None:
                     jit = N * (sc.n + 2) if sc.observer.jitter > 0 else 0
                     floor = normal_seconds(int(round((fr * K + fc * M) * jit)))
                     row = [obs, N, sc.observer.N0, K, M, e, rs, ss, cs, rs + ss + cs, fr, fc,
-                           floor, reps, os.getloadavg()[0]]
+                           floor, reps]
                     rows.append(row)
                     print(",".join(f"{v:.4f}" if isinstance(v, float) else str(v) for v in row),
                           flush=True)
@@ -126,14 +125,29 @@ def main() -> None:
                 f.write(",".join(f"{v:.5g}" if isinstance(v, float) else str(v) for v in row)
                         + "\n")
     if a.report:
-        write_report(a.report, rows)
+        write_report(a.report, rows, " ".join(sys.argv[1:]))
 
 
-def write_report(path: str, rows: list) -> None:
-    """The Markdown table of the run: per (observer, N, N0, K, M) each engine's times, the
-    jitter normals' floor and the speed-up of numba over the observer path."""
+def write_report(path: str, rows: list, args: str) -> None:
+    """The Markdown report of the run: per (observer, N, N0, K, M) each engine's times, the
+    jitter normals' floor, the speed-up of numba over the observer path, and the target."""
     old = {tuple(r[:5]): r[9] for r in rows if r[5] == "observer"}
     lines = [
+        '# One sampled step: rows, solve, check (method.md §6.4 "sampled")',
+        "",
+        f"Produced by `python benchmarks/bench_sampled.py {args}`. The built-in step (the "
+        "scenario's seeded tracking run at t*/2, n = 2) with N particles; one round of the "
+        "sampled step: **rows** = `sampled_rows` (K draws of the observer's whole step at "
+        "u_nom, b(z'_i) and ∇b♯(y_i)), **solve** = the step program with the K rows, **check** "
+        "= `draw_steps` at the solution with M fresh draws and the verdict. The engines of "
+        "`draw_steps` on the same draws in the same run, interleaved, the least time over the "
+        "repetitions: **numba** (the default), **numpy** (its reference, the same algorithm) "
+        "and **observer** (the observer's own `update` and `resample` per triggered draw). "
+        "*normals ms*: numpy's generator alone, timed in the same run, for the jitter normals "
+        "of the triggered draws (N(n + 2) a draw): no engine that draws them goes below it.",
+        "",
+        describe_machine("clarabel"),
+        "",
         "| observer | N | N0 | K | M | engine | rows ms | solve ms | check ms | total ms | "
         "resampled (rows / check) | normals ms | × observer path |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -145,8 +159,17 @@ def write_report(path: str, rows: list) -> None:
                      f"{1e3 * r[6]:.1f} | {1e3 * r[7]:.1f} | {1e3 * r[8]:.1f} | "
                      f"{1e3 * r[9]:.1f} | {r[10]:.2f} / {r[11]:.2f} | {1e3 * r[12]:.1f} | "
                      f"{sp} |")
-    text = "\n".join(lines) + "\n\n" + describe_machine("clarabel") + "\n"
-    Path(path).write_text(text)
+    at = [r for r in rows if r[0] == "robust" and r[1] == 10000 and r[5] == "numba"
+          and (r[3], r[4]) == (200, 500)]
+    if at:
+        r = at[0]
+        ok = "met" if r[9] <= 0.1 else "not met"
+        lines += ["", f"Target: one sampled step at N = 10⁴ ≤ 100 ms also where most draws "
+                  f"resample (robust observer, N0 = {r[2]}, {r[10]:.0%} / {r[11]:.0%} of the "
+                  f"draws resample): **{ok}**, {1e3 * r[9]:.0f} ms; the jitter normals alone "
+                  f"take {1e3 * r[12]:.0f} ms of numpy's generator, the rest is the draws' "
+                  "arithmetic (the update, the resampling and b(z') over N particles a draw)."]
+    Path(path).write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
