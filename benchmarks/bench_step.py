@@ -1,4 +1,4 @@
-"""The whole control step against N = 1e3 … 1e6, before and after the fused b♯.
+"""The whole control step against N = 1e3 … 1e6, with b♯ apart and in the certificates' pass.
 
 What a user waits for at each step of the default scenario (n = 2, privacy "linearised"):
 ``solve_step(z, pred, sc, x, t, solver=StepQP(sc, "daqp"))`` (the per-step fast path) and
@@ -7,11 +7,11 @@ alone and the phases of the step (predict, update, certificates, b♯ and its gr
 solve), with this machine's memory-bandwidth floor measured in the same run: one read (``sum``)
 and one copy of the arrays the step reads (log w, θ = (x, r, t), a, M, c), bytes / time.
 
-*Before* is the path as it was: ``certificates(..., sharp=False)`` (the pass without the
-gradient, the certificates of the issue) and the builder's own ``barrier_sharp`` and
-``barrier_sharp_gradient`` at y0 (kept: the builder takes them whenever the certificates carry
-no b♯ at its y0). *After*: ``certificates()`` with the scenario's default ``sharp`` (the same pass
-also gives b♯(y0) and ∇b♯(y0)), which the builder reads.
+*b♯ apart*: ``certificates(..., sharp=False)`` (the pass without the gradient) and the
+builder's own ``barrier_sharp`` and ``barrier_sharp_gradient`` at y0 (the builder takes them
+whenever the certificates carry no b♯ at its y0). *b♯ in the pass*: ``certificates()`` with the
+scenario's default ``sharp`` (the same pass also gives b♯(y0) and ∇b♯(y0)), which the builder
+reads.
 
 Every column of an N is timed in turn within each repeat (a slow spell of the machine hits all
 of them), medians over repeats, ratios paired per repeat. Writes ``step_report.md``,
@@ -49,6 +49,10 @@ SIZES = (10**3, 10**4, 10**5, 10**6)
 TARGET = 2.0  # the target: solve_step from (z, pred) ≤ 2× certificates() alone
 OBJECTIVES = ("track", "privacy")  # the default, and the objective that maximises b♯
 
+
+#: the ratio columns of the step in the pass over certificates(sharp=True)
+_QP_SHARP = "solve_step StepQP (in pass) / certificates, sharp"
+_DAQP_SHARP = "solve_step daqp (in pass) / certificates, sharp"
 
 def _arrays(z, pred) -> list[np.ndarray]:
     """The arrays the step reads from (z, pred): log w, θ = (x, r, t), a, M, c."""
@@ -101,19 +105,19 @@ def cell(N: int, repeats: int, objective: str) -> dict:
         "update": lambda: update(z, pred, y, sc),
         "certificates": lambda: certificates(z, pred, sc, x, t, sharp=False),
         "certificates, sharp": lambda: certificates(z, pred, sc, x, t, sharp=True),
-        "b♯ + ∇b♯ (before)": lambda: (barrier_sharp(z, pred, y0, sc, kind=kind),
+        "b♯ + ∇b♯ (apart)": lambda: (barrier_sharp(z, pred, y0, sc, kind=kind),
                                       barrier_sharp_gradient(z, pred, y0, sc, kind=kind)),
         "build": lambda: step_data(z, pred, sc, x, t, certs=c_new),
         "solve (StepQP)": lambda: qp.solve(d),
         "solve (daqp)": lambda: solve_data(d, "daqp"),
         "program_from_data": lambda: program_from_data(d),
-        "solve_step StepQP (before)": lambda: solve_step(
+        "solve_step StepQP (apart)": lambda: solve_step(
             z, pred, sc, x, t, certs=certificates(z, pred, sc, x, t, sharp=False), solver=qp),
-        "solve_step StepQP (after)": lambda: solve_step(z, pred, sc, x, t, solver=qp),
-        "solve_step daqp (before)": lambda: solve_step(
+        "solve_step StepQP (in pass)": lambda: solve_step(z, pred, sc, x, t, solver=qp),
+        "solve_step daqp (apart)": lambda: solve_step(
             z, pred, sc, x, t, solver="daqp",
             certs=certificates(z, pred, sc, x, t, sharp=False)),
-        "solve_step daqp (after)": lambda: solve_step(z, pred, sc, x, t, solver="daqp"),
+        "solve_step daqp (in pass)": lambda: solve_step(z, pred, sc, x, t, solver="daqp"),
     }
     ts = interleaved(fns, repeats)
     base = ts["certificates"]
@@ -138,10 +142,10 @@ def run(quick: bool) -> list[dict]:
         r = cell(N, reps, objective)
         rows.append(r)
         print(f"{objective:>7} N={N:>8}  certificates {1e3 * r['certificates']:8.3f} ms  "
-              f"StepQP before {r['solve_step StepQP (before) / certificates']:5.2f}x  "
-              f"after {r['solve_step StepQP (after) / certificates']:5.2f}x  "
-              f"daqp before {r['solve_step daqp (before) / certificates']:5.2f}x  "
-              f"after {r['solve_step daqp (after) / certificates']:5.2f}x  "
+              f"StepQP apart {r['solve_step StepQP (apart) / certificates']:5.2f}x  "
+              f"in pass {r['solve_step StepQP (in pass) / certificates']:5.2f}x  "
+              f"daqp apart {r['solve_step daqp (apart) / certificates']:5.2f}x  "
+              f"in pass {r['solve_step daqp (in pass) / certificates']:5.2f}x  "
               f"floor (read) {1e3 * r['read (sum)']:.3f} ms", flush=True)
     return rows
 
@@ -158,14 +162,14 @@ def plot(rows: list[dict], path: Path) -> None:
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 6.2))
     styles = {
         "predict": ("C0", "-"), "update": ("C1", "-"), "certificates": ("C2", "-"),
-        "b♯ + ∇b♯ (before)": ("C3", ":"), "build": ("C4", "-"), "solve (StepQP)": ("C5", "-"),
-        "solve_step StepQP (before)": ("k", ":"), "solve_step StepQP (after)": ("k", "-"),
+        "b♯ + ∇b♯ (apart)": ("C3", ":"), "build": ("C4", "-"), "solve (StepQP)": ("C5", "-"),
+        "solve_step StepQP (apart)": ("k", ":"), "solve_step StepQP (in pass)": ("k", "-"),
     }
     for k, (col, ls) in styles.items():
         ax.loglog(Ns, [1e3 * r[k] for r in rows], ls, color=col, marker="o", ms=3, label=k)
     extra = [(r["certificates, sharp / certificates"] - 1.0) * r["certificates"] for r in rows]
     ax.loglog(Ns, [1e3 * e if e > 0 else np.nan for e in extra],
-              "-", color="C3", marker="o", ms=3, label="b♯ + ∇b♯ (after: in the pass)")
+              "-", color="C3", marker="o", ms=3, label="b♯ + ∇b♯ (in the pass)")
     ax.fill_between(Ns, 1e-3, [1e3 * r["read (sum)"] for r in rows], color="0.85",
                     label="memory floor: one read of the step's arrays")
     ax.loglog(Ns, [1e3 * r["copy"] for r in rows], "--", color="0.5",
@@ -179,10 +183,10 @@ def plot(rows: list[dict], path: Path) -> None:
         rs = [r for r in every if r["objective"] == obj]
         Nb = [r["N"] for r in rs]
         for k, col in (("solve_step StepQP", "k"), ("solve_step daqp", "C0")):
-            bx.semilogx(Nb, [r[f"{k} (before) / certificates"] for r in rs], ":", color=col,
-                        marker=mk, label=f"{k} before, {obj}")
-            bx.semilogx(Nb, [r[f"{k} (after) / certificates"] for r in rs], "-", color=col,
-                        marker=mk, label=f"{k} after, {obj}")
+            bx.semilogx(Nb, [r[f"{k} (apart) / certificates"] for r in rs], ":", color=col,
+                        marker=mk, label=f"{k}, b♯ apart, {obj}")
+            bx.semilogx(Nb, [r[f"{k} (in pass) / certificates"] for r in rs], "-", color=col,
+                        marker=mk, label=f"{k}, b♯ in the pass, {obj}")
     bx.axhline(TARGET, color="r", lw=0.8, label="target 2×")
     bx.axhline(1.0, color="0.6", lw=0.5)
     bx.set_xlabel("particles N")
@@ -221,11 +225,10 @@ def report(every: list[dict], quick: bool, alloc: str) -> str:
         "",
         "## solve_step from (z, pred) over certificates() alone",
         "",
-        "*certificates()* is `certificates(z, pred, sc, x, t, sharp=False)`: the pass as it was "
-        "(the baseline of the issue). *Before*: the builder's own `barrier_sharp` and "
-        "`barrier_sharp_gradient` (the path as it was, still taken when the certificates carry "
-        "no b♯ at the step's y0). *After*: the default `certificates()`, whose pass also gives "
-        "b♯(y0) and ∇b♯(y0).",
+        "*certificates()* is `certificates(z, pred, sc, x, t, sharp=False)`: the pass without "
+        "b♯. *b♯ apart*: the builder's own `barrier_sharp` and `barrier_sharp_gradient` (the "
+        "path taken when the certificates carry no b♯ at the step's y0). *b♯ in the pass*: the "
+        "default `certificates()`, whose pass also gives b♯(y0) and ∇b♯(y0).",
     ]
     worst: dict = {}
     for obj, rs in by.items():
@@ -236,20 +239,18 @@ def report(every: list[dict], quick: bool, alloc: str) -> str:
                  f"ms ({r['certificates, sharp / certificates']:.2f}×)", rs),
         ]
         for k in ("solve_step StepQP", "solve_step daqp"):
-            for when in ("before", "after"):
+            for when in ("apart", "in pass"):
                 key = f"{k} ({when})"
                 lines.append(line(f"{k}, {when}", lambda r, key=key: f"{1e3 * r[key]:.3g} ms "
                                   f"(**{r[key + ' / certificates']:.2f}×**)", rs))
-        lines.append(line("the same after, over certificates(sharp=True)",
-                          lambda r: f"{r['solve_step StepQP (after) / certificates, sharp']:.2f}"
-                                    f"× / {r['solve_step daqp (after) / certificates, sharp']:.2f}"
-                                    "×", rs))
-        lines.append(line("max |u_after − u_before|",
+        lines.append(line("the same, in pass, over certificates(sharp=True)",
+                          lambda r: f"{r[_QP_SHARP]:.2f}× / {r[_DAQP_SHARP]:.2f}×", rs))
+        lines.append(line("max |u (in pass) − u (apart)|",
                           lambda r: "—" if r["du"] is None else f"{r['du']:.1e}", rs))
         lines.append(line("resampling triggered at z♯(y0)",
                           lambda r: "yes" if r["resampling"] else "no", rs))
         for k in ("solve_step StepQP", "solve_step daqp"):
-            worst[(obj, k)] = max(r[f"{k} (after) / certificates"] for r in rs)
+            worst[(obj, k)] = max(r[f"{k} (in pass) / certificates"] for r in rs)
     verdict = "met" if max(worst.values()) <= TARGET else "**missed**"
     lines += [
         "",
@@ -259,7 +260,7 @@ def report(every: list[dict], quick: bool, alloc: str) -> str:
         "",
         "## The phases of the step (objective \"track\")",
         "",
-        "b♯ + ∇b♯ *after* is what certificates(sharp=True) takes over certificates(), the "
+        "b♯ + ∇b♯ *in the pass* is what certificates(sharp=True) takes over certificates(), the "
         "median of the per-repeat ratios (within this machine's noise it can read below 0); "
         "build is `step_data` from the certificates; solve (StepQP) is `StepQP.solve` on that "
         "StepData (right-hand sides, DAQP, the verdict), solve (daqp) the normal path "
@@ -276,15 +277,15 @@ def report(every: list[dict], quick: bool, alloc: str) -> str:
         line("predict", ms("predict")),
         line("update", ms("update")),
         line("certificates()", ms("certificates")),
-        line("b♯ + ∇b♯, before (barrier_sharp*)", ms("b♯ + ∇b♯ (before)")),
-        line("b♯ + ∇b♯, after (in the pass; paired, % of certificates())",
+        line("b♯ + ∇b♯, apart (barrier_sharp*)", ms("b♯ + ∇b♯ (apart)")),
+        line("b♯ + ∇b♯, in the pass (paired, % of certificates())",
              lambda r: f"{100 * (r['certificates, sharp / certificates'] - 1):+.0f} %"),
         line("build (step_data from certs)", ms("build")),
         line("program_from_data", ms("program_from_data")),
         line("solve (StepQP)", ms("solve (StepQP)")),
         line("solve (daqp, normal path)", ms("solve (daqp)")),
-        line("solve_step StepQP after / floor",
-             lambda r: f"{r['solve_step StepQP (after)'] / r['read (sum)']:.1f}×"),
+        line("solve_step StepQP in pass / floor",
+             lambda r: f"{r['solve_step StepQP (in pass)'] / r['read (sum)']:.1f}×"),
         line("certificates() / floor",
              lambda r: f"{r['certificates'] / r['read (sum)']:.1f}×"),
         "",
