@@ -31,9 +31,9 @@ bracket [ρ_lo, ρ_hi] therefore means: ρ_lo qualified (the radius returned; ne
 not), ρ_hi was refuted by ``witness`` or is rho_max, so ρ_lo ≤ ρ* ≤ ρ_hi; it is at most the
 bisection's tolerance wide unless an evaluation was inconclusive. Below an inconclusive radius
 (``unresolved``) the search stops once ρ_lo is within 1/32 of e + rho_max of it: those radii are
-not known to fail, and each halving there costs a search that ends undecided. Since a higher level only
-shrinks the set that qualifies, the radius is monotone in the level up to that tolerance
-(tests/test_tight.py).
+not known to fail, and each halving there costs a search that ends undecided. Since a higher
+level only shrinks the set that qualifies, the radius is monotone in the level up to that
+tolerance (tests/test_tight.py).
 """
 from __future__ import annotations
 
