@@ -14,7 +14,7 @@ example — in a fresh process from an empty folder, timing each call:
 3. numpy run: ``PCBFOPT_NO_NUMBA=1`` (the reference paths), for comparison.
 
 The report (``benchmarks/results/first_run_report.md``, or ``--out``) gives per call the
-first and the warm time and their ratio, the first run's stderr, and the machine and load.
+first and the warm time and their ratio, the first run's stderr, and the machine.
 ``pcbfopt map`` at its defaults is timed the same way (first: in a second empty cache, after
 the script's background compile has ended, so that it waits only for its own; warm: that
 cache filled); ``--no-map`` skips it. ``--demo`` also times ``pcbfopt demo --quiet --seeds 3``
@@ -175,7 +175,6 @@ def main(argv: list[str] | None = None) -> int:
         cache = tmp / "numba-cache"
         cache.mkdir()
         env = _env(NUMBA_CACHE_DIR=str(cache))
-        load_cold = os.getloadavg()[0]
         cold, cold_err, cold_wall = run_script(py, tmp / "first", env)
         print(f"first run: {cold_wall:.1f} s; waiting for the background compile", flush=True)
         demo_cold = _demo(py, tmp / "demo-first", env) if args.demo else None
@@ -186,13 +185,11 @@ def main(argv: list[str] | None = None) -> int:
             cache_map = tmp / "numba-cache-map"
             cache_map.mkdir()
             env_map = _env(NUMBA_CACHE_DIR=str(cache_map))
-            load_map = os.getloadavg()[0]
             map_cold, map_err = _map(py, tmp / "map-first", env_map)
             print(f"map, first: {map_cold:.1f} s; waiting for its background compile",
                   flush=True)
             wait_for_cache(cache_map, args.timeout)
             map_warm, _ = _map(py, tmp / "map-warm", env_map)
-        load_warm = os.getloadavg()[0]
         warm, warm_err, _ = run_script(py, tmp / "warm", env)
         demo_warm = _demo(py, tmp / "demo-warm", env) if args.demo else None
         numpy_t, _, _ = run_script(py, tmp / "numpy", _env(NUMBA_CACHE_DIR=str(cache),
@@ -216,8 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         "(s), in a fresh process: **first** with an empty `NUMBA_CACHE_DIR`, **warm** with the "
         f"cache the first run's background compile left ({rest:.0f} s after the first run "
         "ended), **numpy** with `PCBFOPT_NO_NUMBA=1`. Target: each marked call's first time ≤ 3× "
-        "its warm time. 1-minute load average before the first and the warm run: "
-        f"{load_cold:.1f}, {load_warm:.1f} (2 cores: above 2 the runs waited for a core).",
+        "its warm time.",
         "",
         "| call | first [s] | warm [s] | first / warm | numpy [s] |",
         "|---|---:|---:|---:|---:|",
@@ -234,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     if map_cold is not None and map_warm is not None:
         map_notice = [ln for ln in map_err.splitlines() if ln.startswith("pcbfopt:")]
         lines += ["", f"`pcbfopt map` at its defaults, from an empty folder: first (an empty "
-                  f"cache of its own; load {load_map:.1f}) {map_cold:.1f} s, warm "
+                  f"cache of its own) {map_cold:.1f} s, warm "
                   f"{map_warm:.1f} s: **{map_cold / map_warm:.2f}×**. What it said on stderr "
                   "first (before any work; the progress bars are off with `--quiet`):", "",
                   "```", *(map_notice or ["(nothing)"]), "```"]
