@@ -7,7 +7,9 @@
 Run from the repository's root (the commands are relative to it). Each report names the
 machine; the long ones (closed_loop, demo_20seeds, programs, mc_closed_loop) take tens of
 minutes to hours on two cores. Intermediate files of the closed-loop runs go to
-``pcbfopt-out/`` (not committed).
+``pcbfopt-out/`` (not committed). The Monte-Carlo runs resume from the chunk files of their
+output folder (``<out>/<mode>/chunk_*.npz``) whose scenario and options match: remove that folder
+to rerun them after a change of the code.
 """
 
 from __future__ import annotations
