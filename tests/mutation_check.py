@@ -189,6 +189,24 @@ MUTANTS = [
            tests=["tests/test_jitter.py::test_compiled_count_parts_agree_with_numpy"],
            why="the compiled greedy count maximum takes a particle's extra units past the "
                "units left", compiled=True),
+    # the tight search's stopping rules (pcbf/tight.py)
+    Mutant("tight_undecided_end_at_full_tol", "pcbfopt/pcbf/tight.py",
+           "    while min(hi, unres) - lo > (gap_undecided if unres <= hi else tol):\n",
+           "    while min(hi, unres) - lo > tol:\n",
+           tests=["tests/test_tight.py::"
+                  "test_an_undecided_end_stops_the_bisection_coarser_and_the_radius_stays_valid"],
+           why="the bisection narrows an undecided end to tol (a search that ends undecided "
+               "per halving)"),
+    Mutant("tight_refuted_end_at_the_coarse_gap", "pcbfopt/pcbf/tight.py",
+           "    while min(hi, unres) - lo > (gap_undecided if unres <= hi else tol):\n",
+           "    while min(hi, unres) - lo > gap_undecided:\n",
+           tests=["tests/test_tight.py::test_ball_is_certified_and_tight"],
+           why="a refuted end left 1/32 of the range away instead of within tol"),
+    Mutant("tight_rho_max_without_second_try", "pcbfopt/pcbf/tight.py",
+           "            if 0 < rho < rho_max and level - pb.value > pb.upper - level:\n",
+           "            if rho > 0 and level - pb.value > pb.upper - level:\n",
+           tests=["tests/test_tight.py::test_rho_max_gets_the_second_try"],
+           why="rho_max's paired search stops after its first try"),
 ]
 
 
