@@ -681,10 +681,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="privacy constraint (default: the scenario's)",
     )
     p.add_argument(
-        "--modes",
+        "--claims",
         nargs="+",
         choices=["paper", "sound", "tight", "sampled", "none"],
-        help="privacy modes mapped side by side in modes.png (default on the built-in "
+        help="claims mapped side by side in claims.png (default on the built-in "
         "run: all four; 'none': only the scenario's map)",
     )
     p.add_argument(

@@ -18,10 +18,10 @@ import pytest
 from test_step import make_step
 
 from pcbfopt.analysis import MapGrid
+from pcbfopt.analysis.claim_maps import claims_figure
 from pcbfopt.analysis.feasibility import analyse
 from pcbfopt.analysis.map_figures import caption
 from pcbfopt.analysis.maps import FeasibilityMap, feasibility_map
-from pcbfopt.analysis.mode_maps import modes_figure
 from pcbfopt.cli import MAP_ALPHAS, build_parser, main, map_rows
 from pcbfopt.errors import ParameterError
 from pcbfopt.observer.filter import predict
@@ -170,14 +170,14 @@ def test_map_figure_axes_end_at_the_grid_and_say_no_spec(tmp_path):
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_modes_figure_axes_labels_and_no_spec():
-    from pcbfopt.analysis.mode_maps import modes_map
+def test_claims_figure_axes_labels_and_no_spec():
+    from pcbfopt.analysis.claim_maps import claims_map
 
     sc, z, pred, x, t = _step()
     rhos = np.linspace(0.05, 1.0, 4)
-    maps = modes_map(z, pred, sc, x, t, modes=["paper", "sound", "tight"],
-                     grid=MapGrid(alphas=np.linspace(0.0, 0.9, 4), rhos=rhos))
-    fig = modes_figure(maps)
+    maps = claims_map(z, pred, sc, x, t, claims=["paper", "sound", "tight"],
+                      grid=MapGrid(alphas=np.linspace(0.0, 0.9, 4), rhos=rhos))
+    fig = claims_figure(maps)
     texts = _texts(fig)
     assert not any("SPEC" in s or "§" in s for s in texts)
     fig.canvas.draw()

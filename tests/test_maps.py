@@ -20,7 +20,7 @@ import pytest
 from test_step import beta_for_radius, make_step
 
 import pcbfopt.analysis.maps as maps
-from pcbfopt.analysis import MapGrid, MapRun, ModeOptions
+from pcbfopt.analysis import ClaimOptions, MapGrid, MapRun
 from pcbfopt.analysis.feasibility import analyse
 from pcbfopt.analysis.maps import FeasibilityMap, envelope_values, feasibility_map, trajectory_map
 from pcbfopt.cli import run_map_command
@@ -376,7 +376,7 @@ def test_budget_alpha_map_ignores_the_scenarios_beta_budget():
             assert m.program[i, j] == float(rep.program_feasible)
 
 
-# --------------------------------------------------------------------------- the four modes
+# -------------------------------------------------------------------------- the four claims
 @pytest.fixture(scope="module")
 def observed_step():
     """A belief of the default scenario (N = 200) after 6 observer steps along the reference:
@@ -405,7 +405,7 @@ def test_tight_cells_agree_with_tight_ball(observed_step):
     """Each tight cell (direct condition L(B(ȳ, ρ_need + e)) − D ≥ b − β, D the worst Δ_r over
     that ball) against the bisection of tight_ball at that cell's level, and whether its ball
     meets the envelope ball."""
-    from pcbfopt.analysis.mode_maps import mode_map
+    from pcbfopt.analysis.claim_maps import claim_map
     from pcbfopt.pcbf.tight import tight_ball
 
     sc, z, pred, x, t = observed_step
@@ -416,8 +416,8 @@ def test_tight_cells_agree_with_tight_ball(observed_step):
     rhos = d.dbar * d.dt + np.array([0.0, 0.6, 1.1]) * dist
     # level b − β, some < 0 (the last far below: tight_ball's cheaper Δ_r bound qualifies)
     betas = np.array([0.5, 1.0, 1.5, 2.2, 5.0]) * (d.b + d.Delta_r) / 2
-    m = mode_map(z, pred, sc, x, t, mode="tight", grid=MapGrid(betas=betas, rhos=rhos))
-    assert m.meta["privacy_mode"] == "tight" and "certified drop" in m.meta["certifies"]
+    m = claim_map(z, pred, sc, x, t, claim="tight", grid=MapGrid(betas=betas, rhos=rhos))
+    assert m.meta["claim"] == "tight" and "certified drop" in m.meta["certifies"]
     checked = {True: 0, False: 0}
     for i, b_ in enumerate(betas):
         for j, r in enumerate(rhos):
@@ -459,39 +459,39 @@ def test_tight_cells_agree_with_tight_ball(observed_step):
 
 def test_tight_radii_are_conservative(observed_step):
     """Fewer certificates per step (each column takes a larger ball): never more cells."""
-    from pcbfopt.analysis.mode_maps import mode_map
+    from pcbfopt.analysis.claim_maps import claim_map
 
     sc, z, pred, x, t = observed_step
     d, dist = _tight_setup(sc, z, pred, x, t)
     rhos = np.linspace(0.05, dist + 0.3, 9)
     betas = np.geomspace(0.05, d.b, 7)
-    full = mode_map(z, pred, sc, x, t, mode="tight", grid=MapGrid(betas=betas, rhos=rhos))
-    few = mode_map(z, pred, sc, x, t, mode="tight", grid=MapGrid(betas=betas, rhos=rhos),
-                   options=ModeOptions(tight_radii=2))
+    full = claim_map(z, pred, sc, x, t, claim="tight", grid=MapGrid(betas=betas, rhos=rhos))
+    few = claim_map(z, pred, sc, x, t, claim="tight", grid=MapGrid(betas=betas, rhos=rhos),
+                    options=ClaimOptions(tight_radii=2))
     assert np.all(few.verdict <= full.verdict)
     assert np.all(few.margins["tight"][np.isfinite(few.margins["tight"])]
                   <= full.margins["tight"][np.isfinite(few.margins["tight"])] + 1e-12)
 
 
 def test_paper_and_sound_panels_are_the_certified_maps(observed_step):
-    from pcbfopt.analysis.mode_maps import modes_map
+    from pcbfopt.analysis.claim_maps import claims_map
 
     sc, z, pred, x, t = observed_step
     betas, rhos = np.geomspace(0.5, 500.0, 5), np.linspace(0.05, 2.0, 4)
-    ms = modes_map(z, pred, sc, x, t, modes=("paper", "sound"),
-                   grid=MapGrid(betas=betas, rhos=rhos))
-    for mode in ("paper", "sound"):
-        ref = feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos), mode=mode,
-                              privacy="certified")
-        np.testing.assert_array_equal(ms[mode].program, ref.program)
-        assert ms[mode].meta["privacy_mode"] == mode
+    ms = claims_map(z, pred, sc, x, t, claims=("paper", "sound"),
+                    grid=MapGrid(betas=betas, rhos=rhos))
+    for claim in ("paper", "sound"):
+        ref = feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos),
+                              mode=claim, privacy="certified")
+        np.testing.assert_array_equal(ms[claim].program, ref.program)
+        assert ms[claim].meta["claim"] == claim
 
 
 def test_sampled_cells_agree_with_solve_sampled_and_verify_step(observed_step):
     """A sampled cell is solve_sampled at that cell's level and ϱ with the cell's own seed; its u
     verified again by verify_step with fresh draws gives the same verdict where p_lo is clear of
     the threshold."""
-    from pcbfopt.analysis.mode_maps import mode_map, sampled_cell
+    from pcbfopt.analysis.claim_maps import claim_map, sampled_cell
     from pcbfopt.pcbf.sampled import verify_step
 
     sc, z, pred, x, t = observed_step
@@ -499,8 +499,8 @@ def test_sampled_cells_agree_with_solve_sampled_and_verify_step(observed_step):
     sc = sc.with_(privacy={"samples": 60, "verify_draws": 300, "rounds": 1})
     betas = np.array([0.02, d.b])  # level b − 0.02 (hard) and 0 (trivial)
     rhos = np.array([0.02, 1.0])  # envelope radius ϱ − d̄Δt = 0.01 and 0.99
-    m = mode_map(z, pred, sc, x, t, mode="sampled", grid=MapGrid(betas=betas, rhos=rhos),
-                 options=ModeOptions(seed=5))
+    m = claim_map(z, pred, sc, x, t, claim="sampled", grid=MapGrid(betas=betas, rhos=rhos),
+                  options=ClaimOptions(seed=5))
     assert m.verdict[1].tolist() == [1.0, 1.0]  # level 0: any u keeps b(z') ≥ 0
     for i in range(2):
         for j in range(2):
@@ -517,27 +517,33 @@ def test_sampled_cells_agree_with_solve_sampled_and_verify_step(observed_step):
                 assert v2.verified == ver.verified
 
 
-def test_modes_figure_has_four_panels_saying_what_they_certify(observed_step, tmp_path):
-    from pcbfopt.analysis.mode_maps import CERTIFIES, MODES, modes_figure, modes_map, plot_modes
+def test_claims_figure_has_four_panels_saying_what_they_certify(observed_step, tmp_path):
+    from pcbfopt.analysis.claim_maps import (
+        CERTIFIES,
+        CLAIMS,
+        claims_figure,
+        claims_map,
+        plot_claims,
+    )
 
     sc, z, pred, x, t = observed_step
     betas, rhos = np.geomspace(0.05, 30.0, 4), np.linspace(0.05, 2.0, 3)
     sc = sc.with_(privacy={"samples": 40, "verify_draws": 250, "rounds": 1})
-    ms = modes_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos),
-                   options=ModeOptions(sampled_grid=(2, 2), tight_radii=3))
-    assert list(ms) == list(MODES)
+    ms = claims_map(z, pred, sc, x, t, grid=MapGrid(betas=betas, rhos=rhos),
+                    options=ClaimOptions(sampled_grid=(2, 2), tight_radii=3))
+    assert list(ms) == list(CLAIMS)
     assert ms["sampled"].verdict.shape == (2, 2) and ms["sampled"].meta["reduced"]["grid"] == [2, 2]
-    fig = modes_figure(ms)
+    fig = claims_figure(ms)
     panels = [a for a in fig.axes if a.get_title()]
-    assert [a.get_title().split("\n")[0] for a in panels] == list(MODES)
-    for a, mode in zip(panels, MODES, strict=True):
-        assert CERTIFIES[mode] in " ".join(a.get_title().split())  # wrapped over lines
+    assert [a.get_title().split("\n")[0] for a in panels] == list(CLAIMS)
+    for a, claim in zip(panels, CLAIMS, strict=True):
+        assert CERTIFIES[claim] in " ".join(a.get_title().split())  # wrapped over lines
     assert "coarser: 2×2 grid" in panels[3].get_title()
-    p = plot_modes(ms, tmp_path / "modes.png")
+    p = plot_claims(ms, tmp_path / "claims.png")
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_cli_map_modes_parses_and_writes(tmp_path, observed_step, capsys):
+def test_cli_map_claims_parses_and_writes(tmp_path, observed_step, capsys):
     from pcbfopt.cli import build_parser, main
 
     sc, z, pred, x, t = observed_step
@@ -546,21 +552,21 @@ def test_cli_map_modes_parses_and_writes(tmp_path, observed_step, capsys):
     base = ["map", "--scenario", str(tmp_path / "s.toml"), "--belief", str(tmp_path / "z.npz"),
             "--state", *map(str, x), "--time", str(t), "--betas", "0.05", "30", "4",
             "--rhos", "0.05", "2", "3", "--jobs", "1", "--quiet"]
-    a = build_parser().parse_args([*base, "--modes", "tight", "paper", "--tight-radii", "2"])
-    assert a.modes == ["tight", "paper"] and a.tight_radii == 2 and a.sampled_grid == (5, 5)
+    a = build_parser().parse_args([*base, "--claims", "tight", "paper", "--tight-radii", "2"])
+    assert a.claims == ["tight", "paper"] and a.tight_radii == 2 and a.sampled_grid == (5, 5)
     out = tmp_path / "out"
-    assert main([*base, "--modes", "tight", "paper", "--out", str(out)]) == 0
-    assert (out / "modes.png").stat().st_size > 1000
-    for mode in ("tight", "paper"):
-        f = FeasibilityMap.load_npz(out / mode / "map.npz")
-        assert f.meta["privacy_mode"] == mode and f.verdict.shape == (4, 3)
+    assert main([*base, "--claims", "tight", "paper", "--out", str(out)]) == 0
+    assert (out / "claims.png").stat().st_size > 1000
+    for claim in ("tight", "paper"):
+        f = FeasibilityMap.load_npz(out / claim / "map.npz")
+        assert f.meta["claim"] == claim and f.verdict.shape == (4, 3)
     assert not (out / "sampled").exists()
-    # without --modes a belief file gives only the scenario's map
+    # without --claims a belief file gives only the scenario's map
     out2 = tmp_path / "out2"
     assert main([*base, "--out", str(out2)]) == 0
-    assert (out2 / "map.npz").exists() and not (out2 / "modes.png").exists()
+    assert (out2 / "map.npz").exists() and not (out2 / "claims.png").exists()
     capsys.readouterr()
-    assert main([*base, "--modes", "none", "tight", "--out", str(out2)]) == 2
-    assert "--modes" in capsys.readouterr().err
+    assert main([*base, "--claims", "none", "tight", "--out", str(out2)]) == 2
+    assert "--claims" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        build_parser().parse_args([*base, "--modes", "bogus"])
+        build_parser().parse_args([*base, "--claims", "bogus"])

@@ -2,10 +2,10 @@
 work it configures.
 
 - :class:`~pcbfopt.analysis.MapGrid`, :class:`~pcbfopt.analysis.MapRun`,
-  :class:`~pcbfopt.analysis.ModeOptions` (the maps): a bad field raises ParameterError with the
+  :class:`~pcbfopt.analysis.ClaimOptions` (the maps): a bad field raises ParameterError with the
   field's name, at construction; a map built through the grid has the grid's rows, columns and
   budget in every cell (against the analyser and the envelope family computed here), the run's
-  folder and blocks are the ones asked for, the modes' options reach the tight and sampled maps.
+  folder and blocks are the ones asked for, the claims' options reach the tight and sampled maps.
 - :class:`~pcbfopt.experiments.SimulationSettings`: a bad field raises at construction; a run
   with one setting is the run of the scenario with that value in its table (and not the run
   without it), and the settings without a table (μ, exact-KL draws, tolerances, time budget,
@@ -23,10 +23,10 @@ import numpy as np
 import pytest
 from test_step import make_step
 
-from pcbfopt.analysis import MapGrid, MapRun, ModeOptions
+from pcbfopt.analysis import ClaimOptions, MapGrid, MapRun
+from pcbfopt.analysis.claim_maps import claim_map, claims_map
 from pcbfopt.analysis.feasibility import analyse
 from pcbfopt.analysis.maps import envelope_values, feasibility_map, trajectory_map
-from pcbfopt.analysis.mode_maps import mode_map, modes_map
 from pcbfopt.errors import ParameterError
 from pcbfopt.experiments import SimulationSettings
 from pcbfopt.experiments.simulate import robust_observer, simulate
@@ -106,9 +106,9 @@ def test_map_run_refuses_bad_fields(kw, field):
         ({"tight_every": 1.5}, "tight_every"),
     ],
 )
-def test_mode_options_refuse_bad_fields(kw, field):
+def test_claim_options_refuse_bad_fields(kw, field):
     with pytest.raises(ParameterError) as e:
-        ModeOptions(**kw)
+        ClaimOptions(**kw)
     assert e.value.field == field
 
 
@@ -119,8 +119,8 @@ def test_the_map_functions_take_only_the_objects():
     with pytest.raises(ParameterError, match="run"):
         feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=B, rhos=R), run={"n_jobs": 2})
     with pytest.raises(ParameterError, match="options"):
-        mode_map(
-            z, pred, sc, x, t, mode="tight", grid=MapGrid(betas=B, rhos=R), options={"seed": 1}
+        claim_map(
+            z, pred, sc, x, t, claim="tight", grid=MapGrid(betas=B, rhos=R), options={"seed": 1}
         )
     with pytest.raises(ParameterError, match="rho0s"):  # the check that needs the scenario
         feasibility_map(z, pred, sc, x, t, grid=MapGrid(betas=B, rho0s=[0.1, sc.task.r]))
@@ -242,11 +242,11 @@ def test_the_run_is_the_one_asked_for(tmp_path, capsys):
     assert capsys.readouterr().err == ""  # progress False: no bar
 
 
-def test_mode_options_reach_the_tight_and_sampled_maps(tmp_path):
+def test_claim_options_reach_the_tight_and_sampled_maps(tmp_path):
     sc, z, pred, x, t = make_step(5)
     grid = MapGrid(betas=[0.5, 2.0], rhos=[0.2, 1.0])
-    o = ModeOptions(centre="nominal", cert_tol=2e-3, tight_radii=1, delta_r="ball")
-    m = mode_map(z, pred, sc, x, t, mode="tight", grid=grid, options=o)
+    o = ClaimOptions(centre="nominal", cert_tol=2e-3, tight_radii=1, delta_r="ball")
+    m = claim_map(z, pred, sc, x, t, claim="tight", grid=grid, options=o)
     assert {k: m.meta[k] for k in ("centre", "cert_tol", "tight_radii", "delta_r")} == {
         "centre": "nominal",
         "cert_tol": 2e-3,
@@ -254,28 +254,28 @@ def test_mode_options_reach_the_tight_and_sampled_maps(tmp_path):
         "delta_r": "ball",
     }
     assert (
-        mode_map(
-            z, pred, sc, x, t, mode="tight", grid=grid, options=ModeOptions(tight_radii=1)
+        claim_map(
+            z, pred, sc, x, t, claim="tight", grid=grid, options=ClaimOptions(tight_radii=1)
         ).meta["centre"]
         == sc.privacy.centre
     )
     # the sampled cells' draws are the scenario's; the map's meta says which
     sc = sc.with_(privacy={"samples": 20, "verify_draws": 250, "rounds": 1})
-    s = ModeOptions(seed=7, sampled_grid=(1, 2))
-    m = mode_map(z, pred, sc, x, t, mode="sampled", grid=grid, options=s)
+    s = ClaimOptions(seed=7, sampled_grid=(1, 2))
+    m = claim_map(z, pred, sc, x, t, claim="sampled", grid=grid, options=s)
     assert m.verdict.shape == (1, 2) and m.meta["reduced"] == {"grid": [1, 2]}
     assert (m.meta["seed"], m.meta["samples"], m.meta["verify_draws"], m.meta["rounds"]) == (
         7, 20, 250, 1)
-    # every k-th step of a trajectory, per mode, in modes_map; one sub-folder a mode
+    # every k-th step of a trajectory, per claim, in claims_map; one sub-folder a claim
     states = [(z, pred, x, t)] * 4
-    ms = modes_map(
+    ms = claims_map(
         None,
         None,
         sc,
         grid=grid,
-        modes=("sound", "sampled"),
+        claims=("sound", "sampled"),
         states=states,
-        options=ModeOptions(sampled_every=3),
+        options=ClaimOptions(sampled_every=3),
         run=MapRun(out=tmp_path),
     )
     assert ms["sound"].n_states == 4 and ms["sound"].meta["reduced"] == {}

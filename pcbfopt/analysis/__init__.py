@@ -5,7 +5,7 @@
 
 The maps' parameter objects are exported here (loaded on first use): :class:`MapGrid` (a map's
 rows, columns and budget), :class:`MapRun` (where it is kept, how its blocks run) and
-:class:`ModeOptions` (the tight and sampled modes' maps).
+:class:`ClaimOptions` (the tight and sampled claims' maps).
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ from typing import Any
 
 from pcbfopt._lazy import load
 
-__all__ = ["MapGrid", "MapRun", "ModeOptions"]
+__all__ = ["ClaimOptions", "MapGrid", "MapRun"]
 
-_LAZY = {"MapGrid": "maps", "MapRun": "maps", "ModeOptions": "mode_maps"}
+_LAZY = {"ClaimOptions": "claim_maps", "MapGrid": "maps", "MapRun": "maps"}
 
 
 def __getattr__(name: str) -> Any:

@@ -1,7 +1,7 @@
 """Figures of feasibility maps that explain themselves: colours, axes and a caption from the data.
 
 Every figure of :class:`~pcbfopt.analysis.maps.FeasibilityMap` (``map.png``, ``program.png``)
-and of the privacy modes side by side (``modes.png``) is drawn here:
+and of the claims side by side (``claims.png``) is drawn here:
 
 * the axes in plain words (the budget's parameter α or β, the envelope parameter), ending at
   the grid (``xlim``/``ylim`` are the first and last grid values);

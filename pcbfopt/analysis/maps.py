@@ -336,7 +336,7 @@ class MapRun:
     ``n_jobs``: joblib workers (None or -1: all cores; 1: in this process); ``scheduler``: a
     Dask scheduler address instead (joblib's dask backend). ``block_rows``: rows of one step's
     map per block; ``block_states``: states of a trajectory per block (None: 4, and 1 for
-    the tight and sampled maps of :func:`~pcbfopt.analysis.mode_maps.modes_map`, so that each
+    the tight and sampled maps of :func:`~pcbfopt.analysis.claim_maps.claims_map`, so that each
     step moves the bar). ``progress``: a tqdm bar over the blocks.
     """
 

@@ -2,7 +2,7 @@
 
 The map's rows follow the one budget ``pcbfopt map`` and ``pcbfopt feasibility`` share (see
 docs/maps.md): without ``--alphas``/``--betas`` the scenario's own ([privacy] budget; built in
-(1 − α) b(z), α = 0.5). Along the built-in run the privacy modes follow (``modes.png``); the
+(1 − α) b(z), α = 0.5). Along the built-in run the claims follow (``claims.png``); the
 tight and sampled panels are the slow part and run on every k-th step, said before they start.
 """
 
@@ -21,7 +21,7 @@ if TYPE_CHECKING:
     from pcbfopt.analysis.maps import FeasibilityMap, MapGrid, MapRun
 
 __all__ = ["MAP_ALPHAS", "MAP_BETAS", "MAP_RHOS", "TIGHT_EVERY", "TIGHT_RADII", "budget_line",
-           "describe_run", "map_rows", "modes_plan", "run_map_command"]
+           "claims_plan", "describe_run", "map_rows", "run_map_command"]
 
 #: Default grids of ``pcbfopt map``: rows of α or of β (LO, HI, COUNT), the envelope axis.
 MAP_ALPHAS = (0.0, 0.95, 39)
@@ -126,29 +126,30 @@ def run_map_command(args: Any) -> FeasibilityMap:
               f"program non-empty {float(np.mean(fmap.program > 0.5)):.1%}; wrote "
               f"{Path(args.out) / 'map.npz'}, {png} (every check) and program.png (the program)")
         print(caption(fmap))
-    modes = getattr(args, "modes", None)
-    if modes is None:
-        modes = ["paper", "sound", "tight", "sampled"] if builtin else []
-    if "none" in modes:
-        if len(modes) > 1:
-            raise ParameterError.of("--modes", modes, "'none' alone, or modes without 'none'")
-        modes = []
-    if modes:
-        _map_modes(args, sc, modes, grid, run, ran_on, states, one)
+    claims = getattr(args, "claims", None)
+    if claims is None:
+        claims = ["paper", "sound", "tight", "sampled"] if builtin else []
+    if "none" in claims:
+        if len(claims) > 1:
+            raise ParameterError.of("--claims", claims, "'none' alone, or claims without 'none'")
+        claims = []
+    if claims:
+        _map_claims(args, sc, claims, grid, run, ran_on, states, one)
     return fmap
 
 
-def _map_modes(args: Any, sc: Any, modes: list[str], grid: MapGrid, run: MapRun,
-               ran_on: dict | None, states: list | None, one: tuple | None) -> dict:
-    """``pcbfopt map --modes …``: the modes' maps (:func:`pcbfopt.analysis.mode_maps.modes_map`)
-    on the same step or trajectory as the scenario's map, ``modes.png`` side by side and
-    ``<mode>/map.npz`` for each (resumable blocks beside it)."""
+def _map_claims(args: Any, sc: Any, claims: list[str], grid: MapGrid, run: MapRun,
+                ran_on: dict | None, states: list | None, one: tuple | None) -> dict:
+    """``pcbfopt map --claims …``: the claims' maps
+    (:func:`pcbfopt.analysis.claim_maps.claims_map`) on the same step or trajectory as the
+    scenario's map, ``claims.png`` side by side and ``<claim>/map.npz`` for each (resumable
+    blocks beside it)."""
     import time
 
-    from pcbfopt.analysis.mode_maps import ModeOptions, modes_map, plot_modes
+    from pcbfopt.analysis.claim_maps import ClaimOptions, claims_map, plot_claims
 
-    if len(set(modes)) != len(modes):
-        raise ParameterError.of("--modes", modes, "distinct modes")
+    if len(set(claims)) != len(claims):
+        raise ParameterError.of("--claims", claims, "distinct claims")
     traj = states is not None
     for name in ("sampled_every", "tight_every", "tight_radii"):
         v = getattr(args, name, None)
@@ -162,53 +163,53 @@ def _map_modes(args: Any, sc: Any, modes: list[str], grid: MapGrid, run: MapRun,
     radii = getattr(args, "tight_radii", None) or (TIGHT_RADII if traj else None)
     out = Path(args.out)
     if not args.quiet:
-        print("pcbfopt map: " + modes_plan(modes, states, t_every, radii, s_every, g)
-              + "; each part shows a bar with its estimate (--modes none: the map alone)",
+        print("pcbfopt map: " + claims_plan(claims, states, t_every, radii, s_every, g)
+              + "; each part shows a bar with its estimate (--claims none: the map alone)",
               file=sys.stderr)
     t0 = time.perf_counter()
     z, pred, x, t = (None, None, None, None) if one is None else one
-    options = ModeOptions(tight_radii=radii, seed=int(sc.simulate.seed),
-                          sampled_grid=(int(g[0]), int(g[1])), sampled_every=int(s_every),
-                          tight_every=int(t_every))
-    maps = modes_map(z, pred, sc, x, t, grid=grid, modes=modes, states=states, options=options,
-                     run=run)
+    options = ClaimOptions(tight_radii=radii, seed=int(sc.simulate.seed),
+                           sampled_grid=(int(g[0]), int(g[1])), sampled_every=int(s_every),
+                           tight_every=int(t_every))
+    maps = claims_map(z, pred, sc, x, t, grid=grid, claims=claims, states=states,
+                      options=options, run=run)
     secs = time.perf_counter() - t0
     for f in maps.values():
-        f.meta["seconds_all_modes"] = secs
+        f.meta["seconds_all_claims"] = secs
         if ran_on is not None:
             f.meta["ran_on"] = ran_on
-        f.save_npz(out / f.meta["privacy_mode"] / "map.npz")
+        f.save_npz(out / f.meta["claim"] / "map.npz")
     what = "" if ran_on is None else " on " + describe_run(ran_on)
     first = next(iter(maps.values()))
     level = ("level α·b(z): each step may lose (1 − α)·b(z)" if first.row_axis == "alpha"
              else "level b(z) − β: each step may lose β")
-    png = plot_modes(maps, out / "modes.png",
-                     title=f"The privacy modes side by side{what}; {level}")
+    png = plot_claims(maps, out / "claims.png",
+                      title=f"The claims side by side{what}; {level}")
     if not args.quiet:
-        fr = ", ".join(f"{m} {float(np.mean(f.program)):.1%}" for m, f in maps.items())
-        print(f"modes ({secs:.1f} s): feasible cells×steps {fr}; wrote {png} and "
-              f"{out}/<mode>/map.npz")
+        fr = ", ".join(f"{c} {float(np.mean(f.program)):.1%}" for c, f in maps.items())
+        print(f"claims ({secs:.1f} s): feasible cells×steps {fr}; wrote {png} and "
+              f"{out}/<claim>/map.npz")
     return maps
 
 
-def modes_plan(modes: list[str], states: list | None, t_every: int, radii: int | None,
-               s_every: int, grid: tuple) -> str:
-    """What ``--modes`` will compute, in one line (said before the slow parts start)."""
+def claims_plan(claims: list[str], states: list | None, t_every: int, radii: int | None,
+                s_every: int, grid: tuple) -> str:
+    """What ``--claims`` will compute, in one line (said before the slow parts start)."""
     n = 1 if states is None else len(states)
     parts = []
-    for m in modes:
-        if m in ("paper", "sound"):
-            parts.append(f"{m} ({n} step{'s' if n > 1 else ''}, analytic: seconds)")
-        elif m == "tight":
+    for c in claims:
+        if c in ("paper", "sound"):
+            parts.append(f"{c} ({n} step{'s' if n > 1 else ''}, analytic: seconds)")
+        elif c == "tight":
             k = len(range(0, n, t_every))
             r = "one certificate per needed radius" if radii is None else f"{radii} radii"
             parts.append(f"tight ({k} step{'s' if k > 1 else ''} × {r}, about 2 s of one core "
                          "per radius)")
-        elif m == "sampled":
+        elif c == "sampled":
             k = len(range(0, n, s_every))
             parts.append(f"sampled ({k} step{'s' if k > 1 else ''} × {grid[0]}×{grid[1]} cells, "
                          "each solved and checked)")
-    return "privacy modes " + ", ".join(parts)
+    return "claims " + ", ".join(parts)
 
 
 def budget_line(fmap: FeasibilityMap, sc: Any) -> str:

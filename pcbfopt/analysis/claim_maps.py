@@ -1,7 +1,7 @@
-"""Feasibility maps of the four privacy modes side by side (method.md §6).
+"""Feasibility maps of the four claims side by side (method.md §6).
 
-One map per mode over β (rows) × an envelope parameter (columns), as
-:mod:`pcbfopt.analysis.maps`, each cell computed with that mode's own condition:
+One map per claim over β (rows) × an envelope parameter (columns), as
+:mod:`pcbfopt.analysis.maps`, each cell computed with that claim's own condition:
 
 * ``"paper"`` — the certified ball of Lemma 1 as printed (c_B = 3, one Lipschitz constant,
   paper Δ_r): :func:`pcbfopt.analysis.maps.feasibility_map` with ``mode="paper",
@@ -30,14 +30,14 @@ One map per mode over β (rows) × an envelope parameter (columns), as
   :func:`pcbfopt.program.sampled.solve_sampled` at the cell's level and ϱ(t_{k+1}), one seeded
   generator per cell (``SeedSequence([seed, step, row, column])``), verified iff p_lo ≥ 1 − δ_f.
   Costly (K + M draws of the observer's whole step per round, per cell), so
-  :func:`modes_map` maps it on a coarser grid and fewer steps when asked (``sampled_grid``,
+  :func:`claims_map` maps it on a coarser grid and fewer steps when asked (``sampled_grid``,
   ``sampled_every``) and the figure says so.
 
 Every map is a :class:`~pcbfopt.analysis.maps.FeasibilityMap` (``program`` = ``verdict`` = the
-mode's condition; ``failed`` per reason; margins for one step: tight L − Δ_r − level, sampled
+claim's condition; ``failed`` per reason; margins for one step: tight L − Δ_r − level, sampled
 p_lo − (1 − δ_f)). Blocks of states run through the same joblib/Dask/resume machinery as the
-analytic maps (``out=DIR`` per mode). :func:`plot_modes` draws the maps side by side, one
-panel a mode, each saying what it certifies.
+analytic maps (``out=DIR`` per claim). :func:`plot_claims` draws the maps side by side, one
+panel a claim, each saying what it certifies.
 """
 
 from __future__ import annotations
@@ -79,13 +79,13 @@ if TYPE_CHECKING:
     from pcbfopt.pcbf.step import Certificates
     from pcbfopt.scenario import Scenario
 
-__all__ = ["CERTIFIES", "MODES", "ModeOptions", "mode_map", "modes_figure", "modes_map",
-           "plot_modes", "sampled_cell", "subgrid"]
+__all__ = ["CERTIFIES", "CLAIMS", "ClaimOptions", "claim_map", "claims_figure", "claims_map",
+           "plot_claims", "sampled_cell", "subgrid"]
 
-#: The privacy modes of the side-by-side map, in panel order.
-MODES = ("paper", "sound", "tight", "sampled")
+#: The claims of the side-by-side map, in panel order.
+CLAIMS = ("paper", "sound", "tight", "sampled")
 
-#: What a feasible cell of each mode's map certifies (the panels' subtitles).
+#: What a feasible cell of each claim's map certifies (the panels' subtitles).
 CERTIFIES = {
     "paper": "the paper's ball as printed: no guarantee (its bound is known to be wrong)",
     "sound": "the barrier stays above the level with prob. ≥ 1−δ_f (given the observation)",
@@ -94,12 +94,12 @@ CERTIFIES = {
     "sampled": "checked by sampling the observer: holds with prob. ≥ 1−δ_f, high confidence",
 }
 
-#: Options of the step builder a mode map passes through (the rest are the modes' own).
+#: Options of the step builder a claim map passes through (the rest are the claims' own).
 _PASS = ("mode", "bound", "objective", "family", "margin", "u_max", "alpha")
 
 
 class _Axes(NamedTuple):
-    """A mode map's resolved grid: the rows (α or β values, ``row_axis``), the columns' axis and
+    """A claim map's resolved grid: the rows (α or β values, ``row_axis``), the columns' axis and
     values, and the budget the rows' levels follow."""
 
     rows: np.ndarray
@@ -109,8 +109,8 @@ class _Axes(NamedTuple):
     budget: str
 
 
-class _ModeOpts(TypedDict):
-    """The tight and sampled modes' own options of :func:`mode_map` (checked there)."""
+class _ClaimOpts(TypedDict):
+    """The tight and sampled claims' own options of :func:`claim_map` (checked there)."""
 
     centre: str
     cert_tol: float
@@ -125,7 +125,7 @@ def _count(name: str, v: object) -> None:
 
 
 @dataclass(frozen=True)
-class ModeOptions:
+class ClaimOptions:
     """How the tight and sampled maps are computed, and on how much of the grid and the steps
     (the paper and sound maps use none of it; see the module docstring).
 
@@ -174,11 +174,11 @@ class ModeOptions:
         _count("sampled_every", self.sampled_every)
         _count("tight_every", self.tight_every)
 
-    def every(self, mode: str) -> int:
-        """The states a mode's map keeps along a trajectory: every ``every(mode)``-th."""
-        return {"sampled": self.sampled_every, "tight": self.tight_every}.get(mode, 1)
+    def every(self, claim: str) -> int:
+        """The states a claim's map keeps along a trajectory: every ``every(claim)``-th."""
+        return {"sampled": self.sampled_every, "tight": self.tight_every}.get(claim, 1)
 
-    def _opts(self, sc: Scenario) -> _ModeOpts:
+    def _opts(self, sc: Scenario) -> _ClaimOpts:
         """The cells' options (the map's fingerprint), the centre resolved from the scenario."""
         return {"centre": sc.privacy.centre if self.centre is None else self.centre,
                 "cert_tol": float(self.cert_tol), "tight_radii": self.tight_radii,
@@ -204,8 +204,8 @@ MAP_PAIR_CELLS = 2_000
 
 
 def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float,
-                grid: _Axes, ov: dict, opts: _ModeOpts) -> dict[str, np.ndarray]:
-    """The tight mode's cells of one step (module docstring)."""
+                grid: _Axes, ov: dict, opts: _ClaimOpts) -> dict[str, np.ndarray]:
+    """The tight claim's cells of one step (module docstring)."""
     betas, row_axis, axis, values, budget = grid
     from pcbfopt.pcbf.certify import certify_ball
     from pcbfopt.pcbf.drop_ball import delta_r_over_ball, paired_bound
@@ -280,8 +280,8 @@ def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: flo
 
 
 def _sampled_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float,
-                  grid: _Axes, ov: dict, opts: _ModeOpts, index: int) -> dict[str, np.ndarray]:
-    """The sampled mode's cells of one step: solve_sampled per cell (module docstring)."""
+                  grid: _Axes, ov: dict, opts: _ClaimOpts, index: int) -> dict[str, np.ndarray]:
+    """The sampled claim's cells of one step: solve_sampled per cell (module docstring)."""
     betas, row_axis, axis, values, budget = grid
     from pcbfopt.pcbf.theorem2 import delta_f
 
@@ -329,11 +329,11 @@ def sampled_cell(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: fl
     return solve_sampled(step_data(z, pred, sc, x, t, certs=certs, **o), rng, level=level)
 
 
-def _mode_block(i: int, mode: str, states: list, first: int, sc: Scenario, grid: _Axes,
-                ov: dict, opts: _ModeOpts, keep_margins: bool) -> tuple[int, dict]:
+def _claim_block(i: int, claim: str, states: list, first: int, sc: Scenario, grid: _Axes,
+                ov: dict, opts: _ClaimOpts, keep_margins: bool) -> tuple[int, dict]:
     acc: dict[str, np.ndarray] = {}
     for s, (z, pred, x, t) in enumerate(states):
-        if mode == "tight":
+        if claim == "tight":
             r = _tight_grid(z, pred, sc, x, t, grid, ov, opts)
         else:
             r = _sampled_grid(z, pred, sc, x, t, grid, ov, opts, first + s)
@@ -348,56 +348,56 @@ def _mode_block(i: int, mode: str, states: list, first: int, sc: Scenario, grid:
 
 
 # ============================================================================ public API
-def _check_mode(mode: object) -> str:
-    if mode not in MODES:
-        raise ParameterError.of("mode", mode, "one of " + ", ".join(map(repr, MODES)))
-    return str(mode)
+def _check_claim(claim: object) -> str:
+    if claim not in CLAIMS:
+        raise ParameterError.of("claim", claim, "one of " + ", ".join(map(repr, CLAIMS)))
+    return str(claim)
 
 
-def mode_map(
+def claim_map(
     z: Belief | None,
     pred: Prediction | None,
     sc: Scenario,
     x: np.ndarray | None = None,
     t: float | None = None,
     *,
-    mode: str,
+    claim: str,
     grid: MapGrid,
     states: Sequence[tuple] | None = None,
-    options: ModeOptions | None = None,
+    options: ClaimOptions | None = None,
     run: MapRun | None = None,
     **overrides: Any,
 ) -> FeasibilityMap:
-    """The map of one privacy mode (method.md §6.5; the module docstring says what each cell is).
+    """The map of one claim (method.md §6.5; the module docstring says what each cell is).
 
     Parameters
     ----------
     z, pred, sc, x, t : one step; or ``states`` (a list of (z, pred, x, t)) with z = pred = None.
-    mode : "paper", "sound", "tight" or "sampled".
+    claim : "paper", "sound", "tight" or "sampled".
     grid : the rows, columns and budget (:class:`~pcbfopt.analysis.maps.MapGrid`), as
         :func:`pcbfopt.analysis.maps.feasibility_map` (rows of β: level b(z) − β; rows of α:
         level α b(z)).
-    options : the tight and sampled cells' options and reductions (:class:`ModeOptions`;
-        default ``ModeOptions()``).
+    options : the tight and sampled cells' options and reductions (:class:`ClaimOptions`;
+        default ``ClaimOptions()``).
     run : as for the analytic maps (:class:`~pcbfopt.analysis.maps.MapRun`, resumable).
     **overrides : step options (mode of the bound, family, objective, u_max, alpha, bound,
-        margin); ``privacy`` is the mode's own and may not be given.
+        margin); ``privacy`` is the claim's own and may not be given.
 
     Returns
     -------
     FeasibilityMap
-        ``meta["certifies"]`` the statement of a feasible cell, ``meta["privacy_mode"]`` the
-        mode, ``meta["reduced"]`` (when ``options`` reduced it) the grid or the steps kept.
+        ``meta["certifies"]`` the statement of a feasible cell, ``meta["claim"]`` the
+        claim, ``meta["reduced"]`` (when ``options`` reduced it) the grid or the steps kept.
     """
-    mode = _check_mode(mode)
+    claim = _check_claim(claim)
     grid, run = _grid(grid), _run(run)
     if options is None:
-        options = ModeOptions()
-    elif not isinstance(options, ModeOptions):
-        raise ParameterError.of("options", type(options).__name__, "None or a ModeOptions")
+        options = ClaimOptions()
+    elif not isinstance(options, ClaimOptions):
+        raise ParameterError.of("options", type(options).__name__, "None or a ClaimOptions")
     if "privacy" in overrides:
         raise ParameterError.of("privacy", overrides["privacy"],
-                                "no privacy override: each mode map uses its own")
+                                "no privacy override: each claim map uses its own")
     one = states is None
     if states is None:
         if x is None or t is None:
@@ -406,22 +406,22 @@ def mode_map(
     elif z is not None or pred is not None:
         raise ParameterError.of("z", type(z).__name__, "None when states are given")
     red: dict[str, Any] = {}
-    if mode == "sampled" and options.sampled_grid is not None:
+    if claim == "sampled" and options.sampled_grid is not None:
         small = grid.subgrid(*options.sampled_grid)
         if small.rows.size < grid.rows.size or small.values.size < grid.values.size:
             red["grid"] = [int(small.rows.size), int(small.values.size)]
         grid = small
-    every = options.every(mode)
+    every = options.every(claim)
     if not one and every > 1:
         kept = list(states)[::every]
         if len(kept) < len(states):
             red["every"] = every
         states = kept
-    if mode in ("paper", "sound"):
-        ov = {**overrides, "mode": mode, "privacy": "certified"}
+    if claim in ("paper", "sound"):
+        ov = {**overrides, "mode": claim, "privacy": "certified"}
         fmap = (feasibility_map(z, pred, sc, x, t, grid=grid, run=run, **ov) if one
                 else trajectory_map(states, sc, grid=grid, run=run, **ov))
-        fmap.meta.update(privacy_mode=mode, certifies=CERTIFIES[mode])
+        fmap.meta.update(claim=claim, certifies=CERTIFIES[claim])
         if red:
             fmap.meta["reduced"] = red
             if run.folder is not None:
@@ -448,7 +448,7 @@ def mode_map(
 
     h = hashlib.sha256()
     h.update(sc.to_toml().encode())
-    h.update(json.dumps({"mode": mode, "ov": ov, "opts": opts, "axis": axis, "budget": budget,
+    h.update(json.dumps({"claim": claim, "ov": ov, "opts": opts, "axis": axis, "budget": budget,
                          "block": block_states, "row_axis": row_axis},
                         sort_keys=True, default=str).encode())
     _digest(h, b, vals)
@@ -458,26 +458,26 @@ def mode_map(
     step = 1 if one else block_states
     starts = list(range(0, len(states), step))
     axes = _Axes(b, row_axis, axis, vals, budget)
-    tasks = [(i, _mode_block, (i, mode, states[s0:s0 + step], s0, sc, axes, ov, opts, one))
+    tasks = [(i, _claim_block, (i, claim, states[s0:s0 + step], s0, sc, axes, ov, opts, one))
              for i, s0 in enumerate(starts)]
     outp = run.folder
     res = _run_blocks(tasks, fp, outp, run.n_jobs, run.scheduler, run.progress,
-                      f"{mode} map blocks")
+                      f"{claim} map blocks")
     total = sum(float(res[i]["_count"]) for i in range(len(starts)))
     keys = [k for k in res[0] if k != "_count" and not k.startswith("margin_")]
     acc = _block_means(res, len(starts), keys, total)
     margins = {k[7:]: v for k, v in res[0].items() if k.startswith("margin_")} if one else {}
     meta: dict[str, Any] = {
-            "mode": d0.mode, "privacy": mode, "privacy_mode": mode, "family": d0.family,
+            "mode": d0.mode, "privacy": claim, "claim": claim, "family": d0.family,
             "objective": d0.objective, "budget": budget, "row_axis": row_axis,
             "scenario_row": _scenario_row(sc, row_axis, ov), "alpha": d0.alpha,
             "bound": d0.bound,
-            "u_max": d0.u_max, "certifies": CERTIFIES[mode], "fingerprint": fp,
-            "conditional_on_y0": mode == "tight" and delta_r == "y0",
+            "u_max": d0.u_max, "certifies": CERTIFIES[claim], "fingerprint": fp,
+            "conditional_on_y0": claim == "tight" and delta_r == "y0",
             "t": float(t0) if one else [float(s[3]) for s in states]}
     if one:
         meta["b"] = d0.b
-    if mode == "tight":
+    if claim == "tight":
         meta.update(centre=centre, cert_tol=cert_tol, tight_radii=tight_radii, delta_r=delta_r)
     else:
         pv = sc.privacy
@@ -494,7 +494,7 @@ def mode_map(
     return fmap
 
 
-def modes_map(
+def claims_map(
     z: Belief | None,
     pred: Prediction | None,
     sc: Scenario,
@@ -502,65 +502,66 @@ def modes_map(
     t: float | None = None,
     *,
     grid: MapGrid,
-    modes: Sequence[str] = MODES,
+    claims: Sequence[str] = CLAIMS,
     states: Sequence[tuple] | None = None,
-    options: ModeOptions | None = None,
+    options: ClaimOptions | None = None,
     run: MapRun | None = None,
     **overrides: Any,
 ) -> dict[str, FeasibilityMap]:
-    """The maps of several modes on one step or one trajectory: {mode: FeasibilityMap}.
+    """The maps of several claims on one step or one trajectory: {claim: FeasibilityMap}.
 
-    ``grid``, ``options`` and ``overrides``: as :func:`mode_map` (``options`` maps the sampled
-    mode on a coarser grid and the tight and sampled modes on fewer steps when asked; each
+    ``grid``, ``options`` and ``overrides``: as :func:`claim_map` (``options`` maps the sampled
+    claim on a coarser grid and the tight and sampled claims on fewer steps when asked; each
     map's ``meta["reduced"]`` says what it was reduced to, {} when nothing). ``run.out``: one
-    sub-folder per mode (resumable); along a trajectory the tight and sampled maps run one
+    sub-folder per claim (resumable); along a trajectory the tight and sampled maps run one
     state per block unless ``run.block_states`` says otherwise.
     """
-    modes = [_check_mode(m) for m in modes]
-    if not modes or len(set(modes)) != len(modes):
-        raise ParameterError.of("modes", list(modes), "distinct modes among " + ", ".join(MODES))
+    claims = [_check_claim(c) for c in claims]
+    if not claims or len(set(claims)) != len(claims):
+        raise ParameterError.of("claims", list(claims),
+                                "distinct claims among " + ", ".join(CLAIMS))
     grid, run = _grid(grid), _run(run)
-    if options is not None and not isinstance(options, ModeOptions):
-        raise ParameterError.of("options", type(options).__name__, "None or a ModeOptions")
+    if options is not None and not isinstance(options, ClaimOptions):
+        raise ParameterError.of("options", type(options).__name__, "None or a ClaimOptions")
     maps: dict[str, FeasibilityMap] = {}
-    for m in modes:
-        run_m = dataclasses.replace(run, out=None if run.folder is None else run.folder / m)
-        if m in ("tight", "sampled") and states is not None and run.block_states is None:
-            run_m = dataclasses.replace(run_m, block_states=1)  # a bar (and estimate) per step
-        fmap = mode_map(z, pred, sc, x, t, mode=m, grid=grid, states=states, options=options,
-                        run=run_m, **overrides)
+    for claim in claims:
+        run_c = dataclasses.replace(run, out=None if run.folder is None else run.folder / claim)
+        if claim in ("tight", "sampled") and states is not None and run.block_states is None:
+            run_c = dataclasses.replace(run_c, block_states=1)  # a bar (and estimate) per step
+        fmap = claim_map(z, pred, sc, x, t, claim=claim, grid=grid, states=states,
+                         options=options, run=run_c, **overrides)
         fmap.meta.setdefault("reduced", {})
-        maps[m] = fmap
+        maps[claim] = fmap
     return maps
 
 
-def plot_modes(maps: dict[str, FeasibilityMap], path: str | Path, *, title: str | None = None,
+def plot_claims(maps: dict[str, FeasibilityMap], path: str | Path, *, title: str | None = None,
                dpi: int = 110) -> Path:
-    """One PNG with the modes' maps side by side (one panel a mode, in :data:`MODES` order).
+    """One PNG with the claims' maps side by side (one panel a claim, in :data:`CLAIMS` order).
 
-    Each panel: the fraction of steps (or 0/1 for one step) whose program of that mode is
-    feasible, its title the mode and what a feasible cell certifies, and a note where the
-    mode's grid or steps were reduced. matplotlib (Agg) is imported here only.
+    Each panel: the fraction of steps (or 0/1 for one step) whose program of that claim is
+    feasible, its title the claim and what a feasible cell certifies, and a note where the
+    claim's grid or steps were reduced. matplotlib (Agg) is imported here only.
     """
     path = Path(path)
-    fig = modes_figure(maps, title=title)
+    fig = claims_figure(maps, title=title)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=dpi, bbox_inches="tight")
     return path
 
 
-def modes_figure(maps: dict[str, FeasibilityMap], *, title: str | None = None) -> Any:
-    """The matplotlib Figure of :func:`plot_modes` (Agg canvas), one panel a mode, each with its
+def claims_figure(maps: dict[str, FeasibilityMap], *, title: str | None = None) -> Any:
+    """The matplotlib Figure of :func:`plot_claims` (Agg canvas), one panel a claim, each with its
     caption (:func:`pcbfopt.analysis.map_figures.caption`) below it; constrained layout."""
     if not maps:
-        raise ParameterError.of("maps", maps, "at least one mode's map")
+        raise ParameterError.of("maps", maps, "at least one claim's map")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     from pcbfopt.analysis.map_figures import caption as map_caption
     from pcbfopt.analysis.map_figures import draw_map, wrap
 
-    order = [m for m in MODES if m in maps] + [m for m in maps if m not in MODES]
+    order = [c for c in CLAIMS if c in maps] + [c for c in maps if c not in CLAIMS]
     fig = Figure(figsize=(4.3 * len(order) + 1.0, 6.4), layout="constrained")
     FigureCanvasAgg(fig)
     gs = fig.add_gridspec(2, len(order), height_ratios=[3.0, 1.6])
@@ -570,8 +571,8 @@ def modes_figure(maps: dict[str, FeasibilityMap], *, title: str | None = None) -
             max(float(f.values.max()) for f in maps.values()))
     mesh = None
     axs = []
-    for c, m in enumerate(order):
-        f = maps[m]
+    for c, claim in enumerate(order):
+        f = maps[claim]
         ax = fig.add_subplot(gs[0, c])
         axs.append(ax)
         mesh = draw_map(ax, f, "program", xlim=xlim, ylim=ylim)
@@ -583,8 +584,8 @@ def modes_figure(maps: dict[str, FeasibilityMap], *, title: str | None = None) -
             note.append(f"{red['grid'][0]}×{red['grid'][1]} grid")
         if "every" in red:
             note.append(f"every {red['every']}th step, {f.n_states} steps")
-        sub = CERTIFIES.get(m, str(f.meta.get("certifies", "")))
-        ax.set_title(f"{m}\n" + wrap(sub, 44)
+        sub = CERTIFIES.get(claim, str(f.meta.get("certifies", "")))
+        ax.set_title(f"{claim}\n" + wrap(sub, 44)
                      + (f"\n(coarser: {', '.join(note)})" if note else ""), fontsize=8)
         cap = fig.add_subplot(gs[1, c])
         cap.axis("off")
@@ -597,6 +598,6 @@ def modes_figure(maps: dict[str, FeasibilityMap], *, title: str | None = None) -
                  fontsize=8)
     if title is None:
         n = max(f.n_states for f in maps.values())
-        title = ("The four privacy modes side by side" + (f", {n} steps" if n > 1 else ""))
+        title = ("The four claims side by side" + (f", {n} steps" if n > 1 else ""))
     fig.suptitle(wrap(title, 150), fontsize=10)
     return fig
