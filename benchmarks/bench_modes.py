@@ -28,8 +28,8 @@ per step against N. Three parts, every row appended to ``modes_results.csv`` as 
    (N0 = N/2): seconds per step of each mode (median of ``--repeats``).
 
 ``--report`` rewrites ``modes_report.md`` and ``modes_alpha.png`` from the CSV (also done at the
-end of a run); ``modes_map.png`` is ``pcbfopt map --modes`` on the built-in run's step at t = 1 s
-(:func:`pcbfopt.analysis.mode_maps.modes_map`).
+end of a run); ``modes_map.png`` is ``pcbfopt map --claims`` on the built-in run's step at t = 1 s
+(:func:`pcbfopt.analysis.claim_maps.claims_map`).
 
 Run: ``python benchmarks/bench_modes.py [--seeds 3] [--jobs 2] [--quick]``.
 """
@@ -285,8 +285,8 @@ def time_rows(Ns, repeats: int, done: set) -> list[dict]:
 
 
 def map_rows(out: Path, done: set) -> list[dict]:
-    """``pcbfopt map`` without arguments (the built-in run, all four modes) timed in a fresh
-    process; its modes.png becomes ``modes_map.png``."""
+    """``pcbfopt map`` without arguments (the built-in run, all four claims) timed in a fresh
+    process; its claims.png becomes ``modes_map.png``."""
     import shutil
     import subprocess
     import tempfile
@@ -304,7 +304,7 @@ def map_rows(out: Path, done: set) -> list[dict]:
             rows.append({"part": "map", "N": 0, "mode": label,
                          "seconds": time.perf_counter() - t0})
             name = "modes_map_trajectory.png" if not extra else "modes_map.png"
-            shutil.copy(d / "modes.png", out / name)
+            shutil.copy(d / "claims.png", out / name)
     return rows
 
 
