@@ -4,14 +4,14 @@ agent's steps certified.
 
 The privacy agent (the demo's: objective "privacy", the scenario's linearised constraint,
 fallback to tracking) runs at α against the robust observer; at every ``--every``-th state of
-its run, with the same α, tight_ball (centre ȳ, as bench_modes.py) is certified when its radius
+its run, with the same α, tight_ball (centre ȳ, as bench_claims.py) is certified when its radius
 reaches the envelope ball (radius ≥ ‖ȳ − x_q‖ − env_r, env_r ≥ 0). "drop unbounded":
 ``resampling_bound = "none"`` (the drop uncertified wherever resampling can trigger); "jittered
 bound": the default ("auto" = "jitter"). Also the linearised program's Δ_r (finite: its level
 has a resampling bound) and whether the step program is feasible; and, on the same states, what
 the sampled mode verifies (``solve_step(..., privacy "sampled")`` at the same level, seeded) and
 what a dense-sampling oracle of the update allows (the least b♯ over 1501 points of tight's
-envelope ball ≥ the level, as bench_modes.py: it ignores the resampling, so it bounds what any
+envelope ball ≥ the level, as bench_claims.py: it ignores the resampling, so it bounds what any
 certificate of the whole step can certify).
 
 Run: ``python benchmarks/bench_jitter.py [--seeds 0] [--every 4] [--alphas 0.2 0.5 0.8]``;
@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_modes import dense_min, envelope_ball  # noqa: E402
+from bench_claims import dense_min, envelope_ball  # noqa: E402
 
 from pcbfopt.scenario import Scenario  # noqa: E402
 

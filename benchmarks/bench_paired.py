@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_modes import POINTS, _ball_points, envelope_ball  # noqa: E402  (the oracle's points)
+from bench_claims import POINTS, _ball_points, envelope_ball  # noqa: E402  (the oracle's points)
 
 from pcbfopt.bench.machine import describe_machine  # noqa: E402
 from pcbfopt.scenario import Scenario  # noqa: E402

@@ -38,7 +38,7 @@ REPORTS: dict[str, list[list[str]]] = {
     "sampled": [[PY, "benchmarks/bench_sampled.py",
                  "--csv", "benchmarks/results/sampled_results.csv",
                  "--report", "benchmarks/results/sampled_report.md"]],
-    "modes": [[PY, "benchmarks/bench_modes.py"]],
+    "claims": [[PY, "benchmarks/bench_claims.py"]],
     "first_run": [[PY, "benchmarks/bench_first_run.py"]],
     "realtime": [[PY, "benchmarks/bench_realtime.py"]],
     "jitter": [[PY, "benchmarks/bench_jitter.py", "--seeds", "0", "--every", "6"]],

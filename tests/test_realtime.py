@@ -242,12 +242,16 @@ def test_simulate_logs_the_budget():
     assert set(free.log["outcome"][:-1]) == {"complete"}
 
 
-def test_warm_runs_each_mode():
+def test_warm_runs_each_privacy_mode():
     sc = po.Scenario.from_dict({"observer": {"N": 100, "N0": 50}})
     out = po.warm(sc, ["linearised", "tight"])
     assert set(out) == {"observer", "linearised", "tight", "full_N"}
-    with pytest.raises(ParameterError, match="modes"):
+    with pytest.raises(ParameterError) as e:
         po.warm(sc, ["fast"])
+    assert e.value.field == "privacy"
+    with pytest.raises(ParameterError) as e:
+        po.warm(sc, "tight")  # one mode, not a list of them
+    assert e.value.field == "privacy"
 
 
 def test_jittered_bound_cut_by_its_deadline_stays_below_every_points_bound(robust_step):

@@ -27,7 +27,7 @@ if TYPE_CHECKING:
 
 __all__ = ["warm"]
 
-_MODES = ("linearised", "certified", "tight", "sampled")
+_PRIVACY = ("linearised", "certified", "tight", "sampled")
 #: Particles of the warming belief: enough for every branch of the kernels (resampling, a
 #: branch and bound with a few cells), few enough to cost nothing beside the loading.
 _N = 64
@@ -36,13 +36,14 @@ _N = 64
 _FULL_BUDGET = 1.0
 
 
-def warm(sc: Scenario, modes: Sequence[str] | None = None, *, seed: int = 0) -> dict[str, float]:
+def warm(sc: Scenario, privacy: Sequence[str] | None = None, *,
+         seed: int = 0) -> dict[str, float]:
     """Compile or load the kernels the steps of ``sc`` use (module docstring).
 
     Parameters
     ----------
     sc : the scenario of the loop (its n, observer scheme, bound kind and backend).
-    modes : the privacy modes to warm (default: the scenario's ``privacy.privacy``); any of
+    privacy : the privacy modes to warm (default: the scenario's ``privacy.privacy``); any of
         "linearised", "certified", "tight", "sampled".
     seed : the seed of the warming belief's draws (nothing of it is kept).
 
@@ -60,12 +61,12 @@ def warm(sc: Scenario, modes: Sequence[str] | None = None, *, seed: int = 0) -> 
 
     if not isinstance(sc, Scenario):
         raise ParameterError.of("sc", type(sc).__name__, "a pcbfopt.Scenario")
-    if modes is None:
-        modes = (sc.privacy.privacy,)
-    if isinstance(modes, str) or not all(isinstance(m, str) for m in modes):
-        raise ParameterError.of("modes", modes, "a list of privacy modes, e.g. ['tight']")
-    for m in modes:
-        check_choice("modes", m, _MODES)
+    if privacy is None:
+        privacy = (sc.privacy.privacy,)
+    if isinstance(privacy, str) or not all(isinstance(m, str) for m in privacy):
+        raise ParameterError.of("privacy", privacy, "a list of privacy modes, e.g. ['tight']")
+    for m in privacy:
+        check_choice("privacy", m, _PRIVACY)
     rng = np.random.default_rng(seed)
 
     def belief(s: Scenario):
@@ -83,7 +84,7 @@ def warm(sc: Scenario, modes: Sequence[str] | None = None, *, seed: int = 0) -> 
     t0 = time.perf_counter()
     z, pred, x = belief(small)
     out["observer"] = time.perf_counter() - t0
-    for m in dict.fromkeys(modes):
+    for m in dict.fromkeys(privacy):
         t1 = time.perf_counter()
         solve_step(z, pred, small, x, small.dt, options={"privacy": m},
                    rng=np.random.default_rng(seed) if m == "sampled" else None)
@@ -91,7 +92,7 @@ def warm(sc: Scenario, modes: Sequence[str] | None = None, *, seed: int = 0) -> 
     t1 = time.perf_counter()
     if sc.observer.N > _N:
         z, pred, x = belief(sc)
-        for m in dict.fromkeys(modes):
+        for m in dict.fromkeys(privacy):
             solve_step(z, pred, sc, x, sc.dt, options={"privacy": m},
                        deadline=StepDeadline(seconds=_FULL_BUDGET),
                        rng=np.random.default_rng(seed) if m == "sampled" else None)

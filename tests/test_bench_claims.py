@@ -1,4 +1,4 @@
-"""benchmarks/bench_modes.py: its oracle and its collapse shortcut against independent values.
+"""benchmarks/bench_claims.py: its oracle and its collapse shortcut against independent values.
 
 - where every supported particle is the same (θ, a, M, c) the script takes b♯ ≡ b(z); checked
   against barrier_sharp at random points;
@@ -26,8 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def bm():
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("bench_modes", ROOT / "benchmarks" /
-                                                  "bench_modes.py")
+    spec = importlib.util.spec_from_file_location("bench_claims", ROOT / "benchmarks" /
+                                                  "bench_claims.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod

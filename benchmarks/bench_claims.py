@@ -1,9 +1,9 @@
-"""Privacy modes along closed-loop runs: feasible fractions, the oracle, time against N
-(method.md §6).
+"""The four claims (paper, sound, tight, sampled) along closed-loop runs: feasible fractions,
+the oracle, time against N (method.md §6).
 
-Per mode (paper, sound, tight, sampled) the fraction of steps
+Per claim (paper, sound, tight, sampled) the fraction of steps
 with a feasible certified program along closed-loop runs of the default scenario, and the time
-per step against N. Three parts, every row appended to ``modes_results.csv`` as it is computed
+per step against N. Three parts, every row appended to ``claims_results.csv`` as it is computed
 (a rerun skips the rows it finds: resumable):
 
 1. ``systematic`` — the privacy agent (the demo's: the step program with objective "privacy",
@@ -25,13 +25,13 @@ per step against N. Three parts, every row appended to ``modes_results.csv`` as 
    the update (the oracle above with Δ_r = 0: min b♯ over B(ȳ, ρ_need + e) and over B(x_q, e)
    ≥ α b(z)), beside paper, sound and tight (Δ_r has no certificate with jitter: uncertified).
 3. ``time`` — one step of the built-in tracking run at t = 1 s with N ∈ {10³, 10⁴, 10⁵}
-   (N0 = N/2): seconds per step of each mode (median of ``--repeats``).
+   (N0 = N/2): seconds per step of each claim (median of ``--repeats``).
 
-``--report`` rewrites ``modes_report.md`` and ``modes_alpha.png`` from the CSV (also done at the
-end of a run); ``modes_map.png`` is ``pcbfopt map --claims`` on the built-in run's step at t = 1 s
+``--report`` rewrites ``claims_report.md`` and ``claims_alpha.png`` from the CSV (also done at the
+end of a run); ``claims_map.png`` is ``pcbfopt map --claims`` on the built-in run's step at t = 1 s
 (:func:`pcbfopt.analysis.claim_maps.claims_map`).
 
-Run: ``python benchmarks/bench_modes.py [--seeds 3] [--jobs 2] [--quick]``.
+Run: ``python benchmarks/bench_claims.py [--seeds 3] [--jobs 2] [--quick]``.
 """
 
 from __future__ import annotations
@@ -117,7 +117,7 @@ def envelope_ball(d) -> tuple[float, float, bool]:
 
 
 def state_rows(z, pred, sc, x, t, alphas, *, sampled: bool, seed: int, key: dict) -> list[dict]:
-    """Rows of one state: every mode and the oracle at each α (the α-free parts once)."""
+    """Rows of one state: every claim and the oracle at each α (the α-free parts once)."""
     from pcbfopt.observer.filter import distinct_count
     from pcbfopt.pcbf.tight import tight_ball
     from pcbfopt.program.builder import step_data
@@ -239,7 +239,7 @@ def job(part: str, alpha: float, seed: int, every: int, alphas: tuple, done: set
 
 
 def _timed_calls(z, pred, sc, x, t) -> dict:
-    """The per-step call of each mode at one state (for the timing part)."""
+    """The per-step call of each claim at one state (for the timing part)."""
     from pcbfopt.pcbf.tight import tight_ball
     from pcbfopt.program.builder import step_data
     from pcbfopt.program.sampled import solve_sampled
@@ -261,7 +261,7 @@ def _timed_calls(z, pred, sc, x, t) -> dict:
 
 
 def time_rows(Ns, repeats: int, done: set) -> list[dict]:
-    """Seconds per step of each mode at one state of the tracking run (t = 1 s), per N."""
+    """Seconds per step of each claim at one state of the tracking run (t = 1 s), per N."""
     from pcbfopt.experiments.builtin import builtin_step
 
     rows = []
@@ -272,21 +272,21 @@ def time_rows(Ns, repeats: int, done: set) -> list[dict]:
         z, pred, x, t, _ = builtin_step(sc, t=1.0)
 
         fns = _timed_calls(z, pred, sc, x, t)
-        for mode, fn in fns.items():
+        for claim, fn in fns.items():
             fn()  # warm-up (numba cache, imports)
             ts = []
             for _ in range(repeats):
                 t0 = time.perf_counter()
                 fn()
                 ts.append(time.perf_counter() - t0)
-            rows.append({"part": "time", "N": int(N), "mode": mode,
+            rows.append({"part": "time", "N": int(N), "mode": claim,
                          "seconds": statistics.median(ts), "t": t, "k": int(round(t / sc.dt))})
     return rows
 
 
 def map_rows(out: Path, done: set) -> list[dict]:
     """``pcbfopt map`` without arguments (the built-in run, all four claims) timed in a fresh
-    process; its claims.png becomes ``modes_map.png``."""
+    process; its claims.png becomes ``claims_map.png``."""
     import shutil
     import subprocess
     import tempfile
@@ -303,7 +303,7 @@ def map_rows(out: Path, done: set) -> list[dict]:
                             "--quiet"], check=True)
             rows.append({"part": "map", "N": 0, "mode": label,
                          "seconds": time.perf_counter() - t0})
-            name = "modes_map_trajectory.png" if not extra else "modes_map.png"
+            name = "claims_map_trajectory.png" if not extra else "claims_map.png"
             shutil.copy(d / "claims.png", out / name)
     return rows
 
@@ -368,17 +368,17 @@ def report(csv_path: Path, md: Path, png: Path, meta: dict) -> str:
     rob = [r for r in rows if r["part"] == "robust"]
     tim = [r for r in rows if r["part"] == "time"]
     mp = [r for r in rows if r["part"] == "map"]
-    L = ["# Privacy modes along closed-loop runs (method.md §6)", "",
-         f"Generated by `python benchmarks/bench_modes.py` ({meta.get('how', '')}). Default "
+    L = ["# The four claims along closed-loop runs (method.md §6, §8.4)", "",
+         f"Generated by `python benchmarks/bench_claims.py` ({meta.get('how', '')}). Default "
          "scenario (n = 2, N = 1000, N0 = 500, Δ = 0.05² I, δ1 = δ2 = 0.01). The agent is the "
          "demo's privacy agent (the step program with objective \"privacy\" on the scenario's "
-         "linearised constraint, falling back to tracking); every mode is evaluated at every "
-         "state of the agent's own runs. Raw rows: `modes_results.csv`.", "",
+         "linearised constraint, falling back to tracking); every claim is evaluated at every "
+         "state of the agent's own runs. Raw rows: `claims_results.csv`.", "",
          "## Machine", "", describe_machine(), ""]
     L += _verdict(sysr, rob, tim)
     if sysr:
         L += ["## Against the systematic observer without jitter (Δ_r certified)", "",
-              "Fraction of steps whose program is feasible, per mode, at the agent's own α "
+              "Fraction of steps whose program is feasible, per claim, at the agent's own α "
               f"(seeds {sorted({int(r['seed']) for r in sysr})}, every step of each run). "
               "tight: centre ȳ (the ball must meet the envelope); tight (nominal):"
               " centre x_q. oracle: the perfect certificate over the same ball.", "",
@@ -494,14 +494,14 @@ def report(csv_path: Path, md: Path, png: Path, meta: dict) -> str:
                                for m in ("paper", "sound", "tight", "sampled"))
             L.append(f"| 10^{round(math.log10(N))} | {cells} |")
         L += [""]
-    L += ["## The side-by-side map", "", "![four modes](modes_map.png)", "",
+    L += ["## The side-by-side map", "", "![four claims](claims_map.png)", "",
           "`pcbfopt map --time 1` (the built-in run's step at t = 1 s): paper, sound, tight and "
           "sampled over β × ϱ(t_{k+1}) (200 × 200; sampled on a 5 × 5 subgrid), each cell with "
-          "its mode's own condition. Along the whole run (`pcbfopt map`, the default: tight on "
+          "its claim's own condition. Along the whole run (`pcbfopt map`, the default: tight on "
           "every 6th step with 6 certificates a step, sampled on 5 × 5 cells of every 24th "
-          "step): `modes_map_trajectory.png`.", ""]
+          "step): `claims_map_trajectory.png`.", ""]
     if mp:
-        L += ["| command (fresh process, all four modes) | seconds |", "|---|---|"]
+        L += ["| command (fresh process, all four claims) | seconds |", "|---|---|"]
         L += [f"| `pcbfopt {r['mode']}` | {_f(r['seconds']):.1f} |" for r in mp]
         L += [""]
     text = "\n".join(L) + "\n"
@@ -604,7 +604,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    csv_path = out / "modes_results.csv"
+    csv_path = out / "claims_results.csv"
     seeds = 1 if a.quick else a.seeds
     every = 20 if a.quick else a.every
     how = f"{seeds} seeds; robust part: one step in {every} of each run" + (
@@ -629,7 +629,7 @@ def main(argv=None) -> int:
         if "map" in a.parts:
             append_rows(csv_path, map_rows(out, done))
             print(f"[{time.perf_counter() - t0:6.0f} s] map rows", flush=True)
-    text = report(csv_path, out / "modes_report.md", out / "modes_alpha.png", {"how": how})
+    text = report(csv_path, out / "claims_report.md", out / "claims_alpha.png", {"how": how})
     print(text)
     return 0
 
