@@ -71,7 +71,7 @@ from pcbfopt.analysis.maps import (
     trajectory_map,
 )
 from pcbfopt.errors import ParameterError
-from pcbfopt.program.builder import step_data
+from pcbfopt.program.builder import StepData, step_data
 
 if TYPE_CHECKING:
     from pcbfopt.observer.belief import Belief
@@ -195,6 +195,17 @@ def _levels(b: float, alpha: float, rows: np.ndarray, row_axis: str, budget: str
     return np.full(rows.shape, alpha * b) if budget == "alpha" else b - rows
 
 
+def _step_cells(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float,
+                grid: _Axes, ov: dict) -> tuple[StepData, np.ndarray, np.ndarray, np.ndarray]:
+    """What the tight and sampled cells of one step share: the step's data (privacy
+    "certified", for its levels and envelope), ϱ(t_{k+1}) and env_r = ϱ(t_{k+1}) − d̄Δt per
+    column, and the level per row."""
+    d = step_data(z, pred, sc, x, t, privacy="certified", **ov)
+    rho = envelope_values(sc, grid.axis, grid.values, d.t + d.dt)
+    level = _levels(d.b, d.alpha, grid.rows, grid.row_axis, grid.budget)
+    return d, rho, rho - d.dbar * d.dt, level
+
+
 #: The paired search's cell budget per radius in a map: tight_ball's first search (it goes on to
 #: 20,000 cells where a finer cover could still decide). A bounded, machine-independent amount
 #: of work, so the default map stays within seconds; its tight cells are certified (a valid,
@@ -206,15 +217,11 @@ MAP_PAIR_CELLS = 2_000
 def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float,
                 grid: _Axes, ov: dict, opts: _ClaimOpts) -> dict[str, np.ndarray]:
     """The tight claim's cells of one step (module docstring)."""
-    betas, row_axis, axis, values, budget = grid
     from pcbfopt.pcbf.certify import certify_ball
     from pcbfopt.pcbf.drop_ball import delta_r_over_ball, paired_bound
 
-    d = step_data(z, pred, sc, x, t, privacy="certified", **ov)
-    rho = envelope_values(sc, axis, values, d.t + d.dt)
-    env_r = rho - d.dbar * d.dt
-    level = _levels(d.b, d.alpha, betas, row_axis, budget)
-    B, R = betas.size, values.size
+    d, _, env_r, level = _step_cells(z, pred, sc, x, t, grid, ov)
+    B, R = grid.rows.size, grid.values.size
     env_bad = env_r < 0
     ball = opts["delta_r"] in ("ball", "cells")
     paired = opts["delta_r"] == "cells"
@@ -282,14 +289,10 @@ def _tight_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: flo
 def _sampled_grid(z: Belief, pred: Prediction, sc: Scenario, x: np.ndarray, t: float,
                   grid: _Axes, ov: dict, opts: _ClaimOpts, index: int) -> dict[str, np.ndarray]:
     """The sampled claim's cells of one step: solve_sampled per cell (module docstring)."""
-    betas, row_axis, axis, values, budget = grid
     from pcbfopt.pcbf.theorem2 import delta_f
 
-    d = step_data(z, pred, sc, x, t, privacy="certified", **ov)
-    rho = envelope_values(sc, axis, values, d.t + d.dt)
-    env_r = rho - d.dbar * d.dt
-    level = _levels(d.b, d.alpha, betas, row_axis, budget)
-    B, R = betas.size, values.size
+    d, rho, env_r, level = _step_cells(z, pred, sc, x, t, grid, ov)
+    B, R = grid.rows.size, grid.values.size
     df = delta_f(sc.privacy.delta1, sc.privacy.delta2)
     env_bad = np.broadcast_to((env_r < 0)[None, :], (B, R)).copy()
     infeas = np.zeros((B, R), dtype=bool)
