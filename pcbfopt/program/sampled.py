@@ -57,7 +57,10 @@ __all__ = ["first_look", "raised_margin", "solve_sampled"]
 _PIECES = 8
 
 
-def _sizes(M: int) -> list[int]:
+def _pieces(M: int, deadline: float | None) -> list[int]:
+    """The sizes M draws are taken in: all at once without a deadline, else :data:`_PIECES`."""
+    if deadline is None:
+        return [M]
     return [m for m in (M // _PIECES + (i < M % _PIECES) for i in range(_PIECES)) if m]
 
 
@@ -67,9 +70,8 @@ def _rows(d: StepData, p: np.ndarray, rng: np.random.Generator, K: int, level: f
     passes first."""
     assert d.source is not None  # solve_sampled checked it
     z, pred, sc = d.source
-    sizes = [K] if deadline is None else _sizes(K)
     parts = []
-    for k in sizes:
+    for k in _pieces(K, deadline):
         if deadline is not None and time.perf_counter() >= deadline:
             return None
         G, h, dr = sampled_rows(z, pred, sc, d.x, d.t, p, rng, k, level=level,
@@ -86,9 +88,8 @@ def _check_draws(d: StepData, u: np.ndarray, M: int, rng: np.random.Generator,
     ``deadline`` passes first."""
     assert d.source is not None  # solve_sampled checked it
     z, pred, sc = d.source
-    sizes = [M] if deadline is None else _sizes(M)
     parts: list[StepDraws] = []
-    for m in sizes:
+    for m in _pieces(M, deadline):
         if deadline is not None and time.perf_counter() >= deadline:
             return None
         parts.append(draw_steps(z, pred, sc, d.x, d.t, u, m, rng, disturbance, kind=d.bound))
