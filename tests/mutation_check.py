@@ -189,6 +189,21 @@ MUTANTS = [
            tests=["tests/test_jitter.py::test_compiled_count_parts_agree_with_numpy"],
            why="the compiled greedy count maximum takes a particle's extra units past the "
                "units left", compiled=True),
+    Mutant("centre_brackets_curvature_halved", "pcbfopt/_compiled/certify.py",
+           "        tp[j] = L[j] + (a + b) + 0.5 * dneg[j] * r2k\n",
+           "        tp[j] = L[j] + (a + b) + 0.25 * dneg[j] * r2k\n",
+           tests=["tests/test_certify.py::test_numba_sums_equal_numpy_reference",
+                  "tests/test_paired.py::test_compiled_drop_pass_agrees_with_numpy"],
+           why="the cells' upper bracket with half its curvature term (shared by the sums "
+               "and the drop's weight brackets)", compiled=True),
+    Mutant("cell_sums_fastmath_nsz", "pcbfopt/_compiled/certify.py",
+           "inlined: LLVM then folds its rounding step away, :mod:`pcbfopt._compiled.vmath`).\n"
+           "_FM = {\"reassoc\", \"contract\"}\n",
+           "inlined: LLVM then folds its rounding step away, :mod:`pcbfopt._compiled.vmath`).\n"
+           "_FM = {\"reassoc\", \"contract\", \"nsz\"}\n",
+           tests=["tests/test_certify.py::test_numba_sums_equal_numpy_reference"],
+           why="the sums' kernel allowed nsz with vexp inlined (its exponentials then wrong)",
+           compiled=True),
     # the tight search's stopping rules (pcbf/tight.py)
     Mutant("tight_undecided_end_at_full_tol", "pcbfopt/pcbf/tight.py",
            "    while min(hi, unres) - lo > (gap_undecided if unres <= hi else tol):\n",

@@ -43,6 +43,29 @@ def test_vexp_within_two_ulp_over_its_range():
     assert np.all(np.abs(got - want) <= 2 * ULP * want)
 
 
+def test_vexp_inlined_under_the_kernels_fastmath_flags_and_the_nsz_trap():
+    """The summing kernels inline vexp under fastmath "reassoc" + "contract": still within 2 ulp.
+    With "nsz" added LLVM folds the rounding step away (the module docstring's warning): this
+    test fails the day that stops being true, and the warning can go."""
+    x = np.linspace(-600.0, 0.0, 20_001)
+    want = np.exp(x)
+
+    def loop(flags):
+        @numba.njit(fastmath=flags)
+        def f(x, out):
+            for i in range(x.shape[0]):
+                out[i] = vexp(x[i])
+
+        return f
+
+    from pcbfopt._compiled import certify, cloud
+
+    for flags in (certify._FM, cloud._JIT_SUM["fastmath"]):
+        assert "nsz" not in flags
+        assert np.all(np.abs(_apply(loop(flags), x) - want) <= 2 * ULP * want)
+    assert np.max(np.abs(_apply(loop({"reassoc", "contract", "nsz"}), x) / want - 1)) > 1e-3
+
+
 def test_vexp_flushes_below_minus_708_and_handles_specials():
     x = np.array([-708.0, -708.3, -745.2, -1e300, -np.inf, 709.79, 1e10, np.inf, np.nan])
     got = _apply(_exp_loop, x)

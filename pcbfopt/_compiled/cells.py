@@ -24,10 +24,12 @@ import math
 import numba
 import numpy as np
 
-from pcbfopt._compiled.certify import _ell_and_g
+from pcbfopt._compiled.certify import centre_brackets, particle_rows
+from pcbfopt._compiled.vmath import vexp
 
-#: fastmath flags: reassociation and contraction only (NaN/inf semantics kept).
-_FM = {"reassoc", "contract", "arcp", "nsz"}
+#: fastmath flags: reassociation and contraction only (NaN/inf semantics kept; never "nsz" with
+#: ``vexp`` inlined, :mod:`pcbfopt._compiled.vmath`).
+_FM = {"reassoc", "contract"}
 
 
 @numba.njit(cache=True, inline="always")
@@ -56,47 +58,26 @@ def _lse_exact(T, LKrow, N):  # pragma: no cover
 
 
 @numba.njit(cache=True, fastmath=_FM, inline="always")
-def _brackets(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, tp, tm, ep, em):  # pragma: no cover
+def _brackets(k, y0, vl, vh, r2, AT, MT, lwc, dneg, dpos, flush, tp, tm, ep,
+              em):  # pragma: no cover
     """Cell k: tp = v + δ⁺ and tm = v − δ⁻ (v_j = log w_j + ℓ_j(y₀), the brackets of
-    log w_j + ℓ_j(y) on the cell), ep = e^{tp − mp}, em = e^{tm − mm}; returns (mp, mm,
-    LSE tp, LSE tm)."""
-    n = y0.shape[1]
-    N = A.shape[0]
-    L = np.empty(N)
+    log w_j + ℓ_j(y) on the cell, :func:`pcbfopt._compiled.certify.centre_brackets`),
+    ep = e^{tp − mp}, em = e^{tm − mm}; returns (mp, mm, LSE tp, LSE tm)."""
+    n, N = AT.shape
     G = np.empty((n, N))
-    m0 = _ell_and_g(k, y0, A, M, lwc, L, G)
-    S0 = 0.0
-    gs = np.zeros(n)
-    for j in range(N):
-        e0 = math.exp(max(L[j] - m0, flush))
-        S0 += e0
-        for i in range(n):
-            gs[i] += e0 * G[i, j]
-    for i in range(n):
-        gs[i] /= S0
-    r2k = r2[k]
-    mp = -np.inf
-    mm = -np.inf
-    for j in range(N):
-        lu = 0.0
-        ld = 0.0
-        for i in range(n):
-            u = G[i, j] - gs[i]
-            a = u * vh[k, i]
-            b = u * vl[k, i]
-            lu += max(a, b)
-            ld -= min(a, b)
-        tp[j] = L[j] + lu + 0.5 * dneg[j] * r2k
-        tm[j] = L[j] - (ld + 0.5 * dpos[j] * r2k)
-        mp = max(mp, tp[j])
-        mm = max(mm, tm[j])
+    U = np.empty((n, N))
+    L = np.empty(N)
+    _, _, _, mp, mm = centre_brackets(k, y0, vl, vh, r2, AT, MT, lwc, dneg, dpos, flush, G, U,
+                                      L, ep, tp, tm)  # ep: scratch for e0
     sp = 0.0
     sm = 0.0
     for j in range(N):
-        ep[j] = math.exp(tp[j] - mp)
-        em[j] = math.exp(tm[j] - mm)
-        sp += ep[j]
-        sm += em[j]
+        a = vexp(tp[j] - mp)
+        b = vexp(tm[j] - mm)
+        ep[j] = a
+        em[j] = b
+        sp += a
+        sm += b
     return mp, mm, mp + math.log(sp), mm + math.log(sm)
 
 
@@ -126,15 +107,15 @@ def _weights(tp, ep, em, mp, mm, lse_up, lse_dn, lwrel, wh, wl):  # pragma: no c
 
 
 @numba.njit(cache=True, fastmath=_FM, inline="always")
-def _row_weights(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel, wh,
+def _row_weights(k, y0, vl, vh, r2, AT, MT, lwc, dneg, dpos, flush, lwrel, wh,
                  wl):  # pragma: no cover
     """Cell k's weight brackets into wh, wl (N,); returns N_eff's bracket."""
-    N = A.shape[0]
+    N = AT.shape[1]
     tp = np.empty(N)
     tm = np.empty(N)
     ep = np.empty(N)
     em = np.empty(N)
-    mp, mm, lse_up, lse_dn = _brackets(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush,
+    mp, mm, lse_up, lse_dn = _brackets(k, y0, vl, vh, r2, AT, MT, lwc, dneg, dpos, flush,
                                        tp, tm, ep, em)
     return _weights(tp, ep, em, mp, mm, lse_up, lse_dn, lwrel, wh, wl)
 
@@ -159,12 +140,13 @@ def cell_weights(y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel):  # pragma
     """The cells' weight brackets: wh, wl (K, N) and N_eff's bracket neff_lo, neff_hi (K,)."""
     K = y0.shape[0]
     N = A.shape[0]
+    AT, MT = particle_rows(A, M)
     wh = np.empty((K, N))
     wl = np.empty((K, N))
     nlo = np.empty(K)
     nhi = np.empty(K)
     for k in numba.prange(K):
-        nlo[k], nhi[k] = _row_weights(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel,
+        nlo[k], nhi[k] = _row_weights(k, y0, vl, vh, r2, AT, MT, lwc, dneg, dpos, flush, lwrel,
                                       wh[k], wl[k])
     return wh, wl, nlo, nhi
 
@@ -177,6 +159,7 @@ def cell_counts(y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel, Mk, tau):  
     them."""
     K = y0.shape[0]
     N = A.shape[0]
+    AT, MT = particle_rows(A, M)
     floors = np.empty((K, N))
     extra = np.empty((K, N))
     units = np.empty(K)
@@ -185,7 +168,7 @@ def cell_counts(y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel, Mk, tau):  
     for k in numba.prange(K):
         wh = np.empty(N)
         wl = np.empty(N)
-        nlo[k], nhi[k] = _row_weights(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel,
+        nlo[k], nhi[k] = _row_weights(k, y0, vl, vh, r2, AT, MT, lwc, dneg, dpos, flush, lwrel,
                                       wh, wl)
         units[k] = _row_counts(wh, wl, Mk, tau, floors[k], extra[k])
     return floors, extra, units, nlo, nhi
@@ -206,6 +189,7 @@ def cell_delta_r(y0, vl, vh, r2, A, M, lwc, dneg, dpos, LK, kexp, mk, flush, cha
     """
     K, n = y0.shape
     N = A.shape[0]
+    AT, MT = particle_rows(A, M)
     nt = chans.shape[0]
     val = np.zeros(K)
     can = np.zeros(K, dtype=np.bool_)
@@ -214,8 +198,8 @@ def cell_delta_r(y0, vl, vh, r2, A, M, lwc, dneg, dpos, LK, kexp, mk, flush, cha
         tm = np.empty(N)
         ep = np.empty(N)
         em = np.empty(N)
-        mp, mm, lse_up, lse_dn = _brackets(k, y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush,
-                                           tp, tm, ep, em)
+        mp, mm, lse_up, lse_dn = _brackets(k, y0, vl, vh, r2, AT, MT, lwc, dneg, dpos,
+                                           flush, tp, tm, ep, em)
         # log-sum-exps of the brackets with each kernel row
         lk_up = np.empty(nt)
         lk_dn = np.empty(nt)

@@ -12,6 +12,9 @@ calls them is vectorised (AVX2/AVX-512) like any other arithmetic:
     subnormal (that would cost a microcode assist, 10× the whole call). **Results for x ≤ −708
     (below 3.3e-308) are flushed to 0**: the kernels only take exp(v − max v) ≤ 1 inside sums
     that contain the term 1, where such a term changes nothing. Larger x gives +inf, NaN gives NaN.
+    **A kernel that inlines it must not allow fastmath "nsz" together with "reassoc"**: LLVM
+    then folds (x + 1.5·2^52) − 1.5·2^52 to x, the reduction is lost and results are off by up
+    to 40 % ("reassoc" and "contract" alone are safe; ``tests/test_vmath.py`` checks both).
 ``vlog(x)``
     x = 2^e m with m ∈ [√½, √2); log m = 2 atanh(f), f = (m − 1)/(m + 1), by its series to
     f^23 (truncation < 1e-18 relative); subnormal x rescaled by 2^54 first. Accurate to a few
