@@ -19,6 +19,7 @@ from scipy.special import logsumexp
 
 from pcbfopt.errors import ParameterError
 from pcbfopt.leakage.bounds import (
+    _lse_last_inplace,
     bounds_from_log_S,
     log_kernel_matrix,
     log_S_arrays,
@@ -140,13 +141,17 @@ def systematic_log_A_max(log_f: np.ndarray, w: np.ndarray, M: int) -> float | np
         raise ParameterError.of("log_f", lf.shape, f"shape (N,) or (K, N) with N = {lo.shape[0]}")
     R = int(M - lo.sum())
     base_idx = np.flatnonzero(lo > 0)
-    base = logsumexp(np.log(lo[base_idx].astype(np.float64)) + lf2[:, base_idx], axis=1)
+    # log-sum-exps of fresh temporaries (scipy's logsumexp costs ~6x: ~0.2 ms a call at N = 10³)
+    if base_idx.size:
+        base = _lse_last_inplace(np.log(lo[base_idx].astype(np.float64)) + lf2[:, base_idx])
+    else:
+        base = np.full(lf2.shape[0], -np.inf)
     if R > 0:
         units = np.repeat(np.arange(lo.shape[0]), hi - lo)
         vals = lf2[:, units]
         if R < units.shape[0]:
             vals = -np.partition(-vals, R - 1, axis=1)[:, :R]
-        extra = logsumexp(vals, axis=1)
+        extra = _lse_last_inplace(vals)
         base = np.logaddexp(base, extra)
     return float(base[0]) if one else base
 
