@@ -31,6 +31,7 @@ _add_eye
 _sym
 _vadd
 _vaxpy
+_dot
 _sq_norm
 _mm
 _quad

@@ -311,3 +311,59 @@ def test_tight_against_the_robust_observer_keeps_its_deadline(robust_step, frac)
             assert tb.resampling.value >= tb.level
     else:
         assert sol.outcome is not Outcome.complete or not sol.budget_cut
+
+
+def test_round_sizer_fits_a_round_into_half_the_time_left():
+    """The cell searches' round size under a deadline: ``cap`` without one, ``first`` before
+    any cost is known, then ⌊½ · time left / cost per parent⌋ within [1, cap] — recomputed
+    from the clock (a plausible bug: the time left read once, at the start)."""
+    from pcbfopt.pcbf.common import RoundSizer
+
+    assert RoundSizer(None).parents() == 64
+    now = time.perf_counter()
+    s = RoundSizer(now + 1.0, cap=64, first=16)
+    assert s.parents() == 16
+    s.record(4, 0.04)  # 10 ms a parent: half of ~1 s left is ~50 parents
+    assert 40 <= s.parents() <= 50
+    s.record(2, 0.2)  # 100 ms a parent: ~5
+    assert 3 <= s.parents() <= 5
+    s.record(1, 1e-6)  # cheap parents: the cap
+    assert s.parents() == 64
+    late = RoundSizer(now - 1.0)
+    late.record(1, 0.01)
+    assert late.parents() == 1  # past the deadline: one parent (the caller stops first)
+    s2 = RoundSizer(time.perf_counter() + 0.3)
+    s2.record(1, 0.01)
+    first = s2.parents()
+    time.sleep(0.2)
+    assert s2.parents() < first  # the time left shrinks as the clock runs
+
+
+@pytest.mark.parametrize("search", ["paired", "jitter"])
+def test_a_far_deadline_searches_as_without_one(step, robust_step, search):
+    """A deadline that never binds leaves the cell searches' answers as they are without one
+    (rounds as large once the cost is known): the same value, the same cells (to the first
+    round's smaller split)."""
+    from pcbfopt.pcbf.drop_ball import paired_bound
+    from pcbfopt.pcbf.jitter_ball import resampling_bound
+
+    if search == "paired":  # t = 0: the drop is paired over ~7,700 cells (at t = 3 none trigger)
+        from pcbfopt.experiments.builtin import builtin_step
+
+        sc = step[0]
+        z, pred, x, t, _ = builtin_step(sc, t=0.0)
+    else:
+        sc, z, pred, x, t = robust_step
+    c = sc.reference(t + sc.dt)
+    if search == "paired":
+        def run(deadline):
+            return paired_bound(z, pred, sc, c, 0.4, deadline=deadline)
+    else:
+        def run(deadline):
+            return resampling_bound(z, pred, sc, (c, 0.4), sc.privacy.delta2,
+                                    deadline=deadline)
+    a = run(None)
+    b = run(time.perf_counter() + 1e6)
+    assert a.can_trigger and a.cells > 100  # a search that splits
+    assert b.value == pytest.approx(a.value, abs=2e-3 * (1 + abs(a.value)))
+    assert b.cells <= 1.5 * a.cells + 64

@@ -4,6 +4,7 @@ validation of (scenario, belief, prediction, points) done before any work (metho
 from __future__ import annotations
 
 import math
+import time
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -153,3 +154,37 @@ def bound_kind(sc: Scenario, mode: str | None = None, bound: str | None = None) 
     if mode != pv.mode and pv.bound == pv.mode:
         return mode
     return pv.bound
+
+
+# ============================================================================ deadlines
+class RoundSizer:
+    """How many parent cells one round of a cell search splits (the branch and bounds of
+    :mod:`pcbfopt.pcbf.drop_ball` and :mod:`pcbfopt.pcbf.jitter_ball`).
+
+    Without a deadline: ``cap``. Under one (a ``time.perf_counter()`` value), the clock is looked
+    at between rounds, so a round must not run far past it: the first round splits ``first``
+    parents; every later one as many as half the time left allows at the cost per parent of the
+    round before (:meth:`record`), between 1 and ``cap``. A fixed small round under every
+    deadline made a search whose deadline never binds 1.5–2× slower (rounds of a few cells
+    pay the round's fixed costs — the upper values' pointwise evaluations — per few cells);
+    this way a round overruns the deadline by at most about its own estimate's error.
+    """
+
+    __slots__ = ("deadline", "cap", "first", "rate")
+
+    def __init__(self, deadline: float | None, cap: int = 64, first: int = 16) -> None:
+        self.deadline, self.cap, self.first = deadline, cap, first
+        self.rate: float | None = None  # seconds a parent took in the last round
+
+    def parents(self) -> int:
+        if self.deadline is None:
+            return self.cap
+        if self.rate is None:
+            return self.first
+        left = self.deadline - time.perf_counter()
+        return int(max(1, min(self.cap, 0.5 * left / max(self.rate, 1e-9))))
+
+    def record(self, parents: int, seconds: float) -> None:
+        """The last round split ``parents`` parents in ``seconds``."""
+        if parents > 0:
+            self.rate = seconds / parents

@@ -35,7 +35,7 @@ from pcbfopt.pcbf.certify import (
     _systematic_counts,
     _WeightCloud,
 )
-from pcbfopt.pcbf.common import _CH, _check_mode, _check_zp, bound_kind
+from pcbfopt.pcbf.common import _CH, RoundSizer, _check_mode, _check_zp, bound_kind
 from pcbfopt.pcbf.jitter_point import fresh_tail
 from pcbfopt.pcbf.lemma2 import Delta_r
 from pcbfopt.pcbf.resampling import E_pi_gamma, systematic_fp_slack
@@ -426,7 +426,9 @@ def delta_r_over_ball(
     best, yw = -math.inf, None  # the largest Δ_r(y) at evaluated points y
     retired, retired_can = -math.inf, False  # cells set aside: their values stay in D
     jitter = ob.jitter > 0
+    sizer = RoundSizer(deadline)
     while True:
+        tr = time.perf_counter()
         if not (can.any() or retired_can):
             break  # no cell of the cover can trigger: Δ_r = 0 on the whole ball
         if jitter:
@@ -452,15 +454,14 @@ def delta_r_over_ball(
         lo, hi, v, can = lo[live], hi[live], v[live], can[live]
         if not v.size:
             break
-        # under a deadline at most 16 parents (and one chunk) at a time: the clock is looked
-        # at between
-        B = int(min(v.size, room, 64 if deadline is None else max(1, min(16, per // 2**n))))
+        B = int(min(v.size, room, sizer.parents()))  # the clock is looked at between rounds
         sel = np.argsort(-v)[:B]
         keep = np.ones(v.size, dtype=bool)
         keep[sel] = False
         clo, chi = _children(lo[sel], hi[sel], R)
         cv, ccan = bounds(clo, chi)
         cells += clo.shape[0]
+        sizer.record(B, time.perf_counter() - tr)
         lo, hi = np.concatenate([lo[keep], clo]), np.concatenate([hi[keep], chi])
         v, can = np.concatenate([v[keep], cv]), np.concatenate([can[keep], ccan])
     ever_can = bool(can.any()) or retired_can
@@ -571,10 +572,11 @@ def paired_bound(
     y ∈ Y. Upper values: b♯(p) − Δ_r(p) at points p of Y (the lowest cells' centres, projected
     into the ball), exact pointwise evaluations.
 
-    The cell with the least value is split (in batches, 2ⁿ children each; at most 16 parents at a
-    time under a ``deadline``) until upper − value ≤ ``tol``, ``max_cells`` is spent, the
-    ``deadline`` (a ``time.perf_counter()`` value) has passed, or — with ``target`` — value ≥
-    target or upper < target (the question is decided). Jitter > 0: value None (Lemma 2 has no
+    The cell with the least value is split (in batches, 2ⁿ children each; under a ``deadline``
+    as many parents as half the time left allows, :class:`pcbfopt.pcbf.common.RoundSizer`)
+    until upper − value ≤ ``tol``, ``max_cells`` is spent, the ``deadline`` (a
+    ``time.perf_counter()`` value) has passed, or — with ``target`` — value ≥ target or
+    upper < target (the question is decided). Jitter > 0: value None (Lemma 2 has no
     bound for jittered copies; :mod:`pcbfopt.pcbf.jitter_ball` covers that observer).
 
     ``cover``: the :class:`PairedCover` of an earlier search on the same belief, prediction,
@@ -665,7 +667,9 @@ def paired_bound(
                       "no bound for jittered copies")
     floor = math.inf  # least value of the cells set aside
     decided = False
+    sizer = RoundSizer(deadline)
     while True:
+        tr = time.perf_counter()
         P = min(float(v.min()) if v.size else math.inf, floor)
         if U - P <= tol or not v.size:
             break
@@ -677,7 +681,7 @@ def paired_bound(
         room = (max_cells - cells) // (2**n)
         if room < 1:
             break
-        B = int(min(v.size, room, 64 if deadline is None else 16))
+        B = int(min(v.size, room, sizer.parents()))
         sel = np.argpartition(v, B - 1)[:B] if B < v.size else np.arange(v.size)
         rest = np.ones(v.size, dtype=bool)
         rest[sel] = False
@@ -694,6 +698,7 @@ def paired_bound(
             lo, hi = np.concatenate([lo, clo]), np.concatenate([hi, chi])
             v, can = np.concatenate([v, cv]), np.concatenate([can, ccan])
             lb = np.concatenate([lb, clb])
+        sizer.record(B, time.perf_counter() - tr)
         dead = v >= U - 0.5 * tol  # never the least value again
         if np.any(dead):
             floor = min(floor, float(v[dead].min()))

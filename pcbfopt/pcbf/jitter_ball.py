@@ -32,7 +32,7 @@ from pcbfopt.pcbf.certify import (
     _systematic_counts,
     _WeightCloud,
 )
-from pcbfopt.pcbf.common import _check_real, _check_zp, bound_kind
+from pcbfopt.pcbf.common import RoundSizer, _check_real, _check_zp, bound_kind
 from pcbfopt.pcbf.jitter_point import (
     JitterKernels,
     ResamplingBound,
@@ -147,7 +147,8 @@ def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
     until the value reaches ``target``, the lowest cell is within ``tol`` of the pointwise bound
     at its centre, ``max_cells`` is spent, or ``deadline`` (a ``time.perf_counter()`` value) has
     passed; the value is valid whenever it stops (every cell of the cover keeps its bound). Under
-    a deadline at most 16 cells are split at a time, so that the clock is read often.
+    a deadline a round splits as many cells as half the time left allows
+    (:class:`pcbfopt.pcbf.common.RoundSizer`), so that the clock is read in time.
     """
     t0 = time.perf_counter()
     _check_zp(z, pred, sc)
@@ -188,7 +189,9 @@ def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
 
     v, can, must, best, info = evaluate(lo, hi)
     cells = 1
+    sizer = RoundSizer(deadline)
     while True:
+        tr = time.perf_counter()
         if not can.any():
             break
         i = int(np.argmin(v))
@@ -199,7 +202,7 @@ def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
             break
         if deadline is not None and time.perf_counter() >= deadline:
             break
-        B = int(min(int(can.sum()), room, 64 if deadline is None else 16))
+        B = int(min(int(can.sum()), room, sizer.parents()))
         sel = np.argsort(v)[:B]
         keep = np.ones(v.size, dtype=bool)
         keep[sel] = False
@@ -207,6 +210,7 @@ def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
         clo, chi = _children(lo[sel], hi[sel], R)
         cv, ccan, cmust, cbest, cinfo = evaluate(clo, chi)
         cells += clo.shape[0]
+        sizer.record(B, time.perf_counter() - tr)
         prev = float(v[i])
         lo, hi = np.concatenate([lo[keep], clo]), np.concatenate([hi[keep], chi])
         v = np.concatenate([v[keep], cv])
