@@ -199,7 +199,11 @@ def report(rows: list[dict], meta: str) -> str:
         "steps the deadline cut, and what they returned: partial (a smaller, proven ball), "
         "track / previous (the fallback, not certified); *past the budget* is the largest "
         "step minus the budget (what ran after the deadline). Absolute times depend on the "
-        "machine and its load; the ratios less so.",
+        "machine and its load; the ratios less so. A budgeted loop is its own closed loop: "
+        "where the deadline cuts, the fallback or a smaller ball moves the agent elsewhere, "
+        "often into states whose tight search bisects its radius (the whole range does not "
+        "qualify), so its median is not the unbudgeted loop's with cuts added "
+        "(docs/performance.md).",
         "",
         "| mode | observer | N | n | budget | steps | median | p90 | p99 | max | past the budget"
         " (max) | cert. median | ratio | cut | partial | track | previous | certified/verified |",
