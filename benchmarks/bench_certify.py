@@ -155,8 +155,8 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     ap.add_argument("--report", default=None)
     ap.add_argument("--tight-max-N", type=int, default=10_000,
-                    help="run tight_ball only where N is at most this (its paired drop per cell "
-                    "is numpy for the paper scheme: minutes a step at N = 1e5)")
+                    help="run tight_ball only where N is at most this (a tight search is "
+                    "seconds to minutes a step above 1e4: left out to keep the run short)")
     ap.add_argument("--against", default=None)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None)
@@ -208,8 +208,8 @@ def report(text: str, args: str, a) -> str:
         f"`tight_ball` with centre ȳ, level {a.alpha:g} b(z), rho_max = ‖ȳ − x_q‖ + env_r and "
         "the drop paired with b♯ per cell (the default); its time, its questions (certify_ball "
         "calls and drop searches) and the radius, at N ≤ "
-        f"{a.tight_max_N:,} (its paired drop per cell is numpy for the paper scheme: "
-        "minutes a step above).",
+        f"{a.tight_max_N:,} (above, seconds to minutes a step: left out to keep the run "
+        "short).",
         "",
         describe_machine("clarabel"),
         "",

@@ -160,28 +160,32 @@ def test_paired_bound_from_a_larger_cover_stays_valid(seed, n, resampling):
 
 
 @pytest.mark.skipif(kernels("cells") is None, reason="numba is missing or switched off")
-@settings(max_examples=30, derandomize=True, deadline=None)
+@settings(max_examples=60, derandomize=True, deadline=None)
 @given(
     seed=st.integers(0, 10**6),
     n=st.sampled_from([2, 3]),
+    resampling=st.sampled_from(["systematic", "paper"]),
+    mode=st.sampled_from(["sound", "paper"]),
     fresh=st.sampled_from([0.0, 0.1]),
     kind=st.sampled_from(["sound", "joint", "paper"]),
     wscale=st.sampled_from([0.3, 1.0, 3.0]),
     width=st.sampled_from([0.02, 0.3, 3.0]),
 )
-def test_compiled_drop_pass_agrees_with_numpy(seed, n, fresh, kind, wscale, width):
-    """The systematic scheme's cell bound of Δ_r: the compiled pass and its numpy reference on
-    the same random cells (narrow ones, and wide ones where the weight brackets underflow and
-    the upper factor overflows), the same trigger verdicts and values to 1e-9."""
+def test_compiled_drop_pass_agrees_with_numpy(seed, n, resampling, mode, fresh, kind, wscale,
+                                              width):
+    """Both schemes' cell bound of Δ_r (the paper scheme in both modes: Hoeffding's ε and the
+    paper's constant one): the compiled pass and its numpy reference on the same random cells
+    (narrow ones, and wide ones where the weight brackets underflow and the upper factor
+    overflows), the same trigger verdicts and values to 1e-9."""
     from pcbfopt.pcbf.certify import _WeightCloud
     from pcbfopt.pcbf.drop_ball import _DropPass, _terms_of
 
     rng = np.random.default_rng(seed)
-    sc = scenario(n, N=40, resampling="systematic", fresh=fresh)
+    sc = scenario(n, N=40, resampling=resampling, fresh=fresh)
     z, pred = _near_trigger_case(rng, sc, 40, 0.1, wscale)
     c, R = 0.03 * rng.standard_normal(n), 0.15 * width / 0.3
     wc = _WeightCloud(z, pred, sc, c)
-    spec = _terms_of("sound", "systematic", kind)
+    spec = _terms_of(mode, resampling, kind)
     lo = rng.uniform(-R, R, (60, n))
     hi = lo + rng.uniform(0.01, 1.0, (60, n)) * width
     v0, c0 = _DropPass(wc, sc, spec, 0.009, None)(lo, hi, R)
@@ -192,7 +196,8 @@ def test_compiled_drop_pass_agrees_with_numpy(seed, n, fresh, kind, wscale, widt
     np.testing.assert_allclose(v1[f], v0[f], rtol=1e-9, atol=1e-9)
 
 
-def test_paired_search_is_the_same_through_either_pass(monkeypatch):
+@pytest.mark.parametrize("resampling", ["systematic", "paper"])
+def test_paired_search_is_the_same_through_either_pass(monkeypatch, resampling):
     """One paired search with the compiled drop pass and once with the numpy reference
     (``_compiled.FORCED``): the same bound, the same cells."""
     from pcbfopt import _compiled
@@ -200,7 +205,7 @@ def test_paired_search_is_the_same_through_either_pass(monkeypatch):
     if kernels("cells") is None:
         pytest.skip("numba is missing or switched off")
     rng = np.random.default_rng(5)
-    sc = scenario(2, N=40, resampling="systematic", fresh=0.1)
+    sc = scenario(2, N=40, resampling=resampling, fresh=0.1)
     z, pred = _near_trigger_case(rng, sc, 40, 0.1, 1.0)
     out = []
     for forced in (True, False):

@@ -1,5 +1,5 @@
 """Passes over the cells of a ball of observations (numba; imported only with it): the cells'
-weight brackets, Lemma 2's drop over cells (systematic scheme), the jittered bound's parts from
+weight brackets, Lemma 2's drop over cells (both schemes), the jittered bound's parts from
 count boxes.
 
 References, compared with these in the tests: :func:`pcbfopt.pcbf.jitter_ball._cell_weights_numpy`
@@ -13,7 +13,9 @@ w♯_j ∈ [e^{lw_lo}, e^{lw_hi}] and N_eff's bracket; for the drop, where the r
 trigger, the count caps and floors of the systematic scheme and per term ν the greedy fill of
 the spare units in the order of the kernel (largest f first): the references'
 ``min(cumsum(caps), R)`` written as a loop that stops when the units are spent (as in
-:func:`counts_bound`). Sums differ from the references' order by rounding only (tested to
+:func:`counts_bound`); for the paper scheme its copies' count brackets (:func:`_paper_counts`:
+two sorts of the weight brackets a cell) and the rest's maximum piece by piece
+(:func:`_paper_term`). Sums differ from the references' order by rounding only (tested to
 1e-9).
 """
 
@@ -174,18 +176,140 @@ def cell_counts(y0, vl, vh, r2, A, M, lwc, dneg, dpos, flush, lwrel, Mk, tau):  
     return floors, extra, units, nlo, nhi
 
 
+@numba.njit(cache=True, inline="always")
+def _logaddexp(a, b):  # pragma: no cover
+    """log(e^a + e^b) (numpy's logaddexp: −inf with −inf, the larger plus log1p of the rest)."""
+    m = max(a, b)
+    if m == -np.inf:
+        return -np.inf
+    return m + math.log1p(math.exp(-abs(a - b)))
+
+
+@numba.njit(cache=True, fastmath=_FM)
+def _paper_counts(wh, wl, neff_lo, neff_hi, Nfull, N0, Mk, floors, caps):  # pragma: no cover
+    """The paper scheme's copy counts on one cell from its weight brackets wl ≤ w♯ ≤ wh
+    (the branch of :func:`pcbfopt.pcbf.drop_ball._cell_delta_r_numpy`, line by line): caps_j
+    from the weights' ratio to the least w_eff (Σ of the N_eff ≥ k_lo largest w♯ ≥ Σ of the
+    k_lo largest wl), zero for a particle never among the k_max = min(N_eff_hi, N0) largest;
+    without truncation (Mk = N) the floors of the particles sure to be among them (and, the set
+    itself known, both from the set's own brackets). Writes floors and caps − floors; returns
+    (F0 = Σ floors, Clo: the fewest copies in all)."""
+    N = wh.shape[0]
+    k_lo = int(max(neff_lo, 1.0))
+    k_max = int(min(max(min(neff_hi, N0), 1.0), float(N)))
+    srt = np.sort(wl)[::-1]
+    weff_lo = 0.0
+    for i in range(min(k_lo, N)):
+        weff_lo += srt[i]
+    th = srt[k_max - 1]
+    for j in range(N):
+        cap = np.inf
+        if weff_lo > 0.0:
+            cap = np.floor((1.0 + 1e-12) * (1.0 + 1e-9) * (Nfull * wh[j] / weff_lo))
+        caps[j] = min(cap, Nfull) if wh[j] >= th else 0.0
+        floors[j] = 0.0
+    Cmax = min(Nfull, Mk)
+    Clo = min(max(Nfull - neff_hi, 0.0), Cmax)
+    if Mk == Nfull:  # no truncation: a particle sure to be among the copies keeps its floor
+        srt_hi = np.sort(wh)[::-1]
+        weff_hi = 0.0
+        for i in range(k_max):
+            weff_hi += srt_hi[i]
+        weff_hi = min(weff_hi, 1.0 + 1e-9)
+        nxt = srt_hi[min(k_lo, N - 1)] if k_lo < N else -np.inf
+        nsure = 0
+        Sh = 0.0
+        Sl = 0.0
+        for j in range(N):
+            if wl[j] > nxt:  # at most k_lo − 1 others can reach it: in the top k_lo
+                nsure += 1
+                Sh += wh[j]
+                Sl += wl[j]
+                floors[j] = np.floor((1.0 - 1e-9) * Nfull * wl[j] / weff_hi)
+        if k_lo == k_max and nsure == k_max:  # the set itself known
+            for j in range(N):
+                if wl[j] > nxt:
+                    r_lo = wl[j] / (wl[j] + max(Sh - wh[j], 0.0))
+                    r_hi = wh[j] / (wh[j] + max(Sl - wl[j], 0.0))
+                    floors[j] = np.floor((1.0 + 1e-12) * (1.0 - 1e-14) * Nfull * r_lo)
+                    caps[j] = min(caps[j],
+                                  np.floor((1.0 + 1e-12) * (1.0 + 1e-14) * Nfull * r_hi))
+                else:
+                    floors[j] = 0.0
+                    caps[j] = 0.0
+        for j in range(N):
+            floors[j] = min(floors[j], caps[j])
+    F0 = 0.0
+    for j in range(N):
+        F0 += floors[j]
+        caps[j] -= floors[j]
+    return F0, max(Clo, min(F0, Cmax))
+
+
+@numba.njit(cache=True, fastmath=_FM)
+def _paper_term(caps, ft, order, fmax, base, F0, Clo, room, Nfull, E, comb_paper, h,
+                kap):  # pragma: no cover
+    """log of the paper scheme's largest A(C) + (N − C)E + ε(N − C) over the copies' counts
+    (the per-term maximum of :func:`pcbfopt.pcbf.drop_ball._cell_delta_r_numpy`): the caps
+    filled in the kernel's order (largest f first) give A piece by piece, linear on a piece
+    (slope f of its particle) with the rest concave, so each piece's maximum is at
+    C* = clip(N − N'*, start, end), N'* where the slopes meet; pieces that end below Clo are
+    none. base: the floors' part of A / f_max."""
+    N = caps.shape[0]
+    tot = 0.0
+    for j in range(N):
+        tot += caps[j]
+    lo_c = min(Clo, F0 + min(tot, room))
+    ef = math.exp(fmax)
+    cum = 0.0
+    Cx_prev = 0.0
+    Acum = base
+    lT = -np.inf
+    for p in range(N):
+        cum += caps[order[p]]
+        Cx = min(cum, room)
+        inc = Cx - Cx_prev
+        Cx_prev = Cx
+        f = ft[p]
+        Acum += inc * f
+        Cc = F0 + Cx
+        if Cc < lo_c:
+            continue
+        S0 = Cc - inc
+        Cs = max(S0, lo_c)
+        As = Acum - inc * f + f * (Cs - S0)
+        fa = f * ef
+        if comb_paper:
+            Cst = Cc if fa > E else Cs
+        elif fa > E:
+            Cst = min(max(Nfull - kap / (4.0 * (fa - E) ** 2), Cs), Cc)
+        else:
+            Cst = Cs
+        Np = Nfull - Cst
+        rest = Np * E + (h if comb_paper else math.sqrt(Np * kap))
+        a = As + f * (Cst - Cs)
+        la = math.log(a) + fmax if a > 0.0 else -np.inf
+        lr = math.log(rest) if rest > 0.0 else -np.inf
+        lT = max(lT, _logaddexp(la, lr))
+    return lT
+
+
 @numba.njit(parallel=True, cache=True, fastmath=_FM)
 def cell_delta_r(y0, vl, vh, r2, A, M, lwc, dneg, dpos, LK, kexp, mk, flush, chans, C, order,
-                 ft, ekf, fmax, lrest, comb_max, Nfull, N0, Mk, tau, lwrel):  # pragma: no cover
+                 ft, ekf, fmax, lrest, comb_max, Nfull, N0, Mk, tau, lwrel, paper, comb_paper,
+                 Es, h, kap):  # pragma: no cover
     """Upper bounds of Δ_r(y) over cells (K,) and whether each can trigger (K,) bool.
 
     y0, vl, vh, r2 : the cells' geometry (:func:`pcbfopt.pcbf.certify._cell_geometry`);
     A, M, lwc, dneg, dpos : the weight cloud; LK (4, N) the log-kernels, kexp = e^{LK − mk};
     chans (T,) the terms' kernel rows; C (T,) their constants C_ν; order (T, N) the particles
     by descending kernel, ft (T, N) = f/f_max in that order, ekf (T, N) = f/f_max unsorted,
-    fmax (T,); lrest (T,) the log of the fresh particles' part (−inf: none); comb_max: the
-    terms combine by max (else by sum); Nfull, N0, Mk = N − F, tau = 1e-9 max(Mk, 1),
-    lwrel = log1p(1e-9).
+    fmax (T,); lrest (T,) the log of the fresh particles' part (−inf: none; systematic);
+    comb_max: the terms combine by max (else by sum); Nfull, N0, Mk = N − F,
+    tau = 1e-9 max(Mk, 1), lwrel = log1p(1e-9); paper: the paper scheme (its copies' count
+    brackets, :func:`_paper_counts`, and the rest's piecewise maximum, :func:`_paper_term`),
+    else the systematic one; comb_paper: the paper's constant ε (h = N0 √(log(3/δ2)/(2 N0))),
+    else Hoeffding's with kap = log(T/δ2)/2; Es (T,) the terms' E_π γ_ν.
     """
     K, n = y0.shape
     N = A.shape[0]
@@ -217,10 +341,18 @@ def cell_delta_r(y0, vl, vh, r2, A, M, lwc, dneg, dpos, LK, kexp, mk, flush, cha
             continue
         can[k] = True
         must = neff_hi <= N0
-        # the systematic scheme's counts: floors_j ≤ c_j ≤ floors_j + caps_j; Ru spare units
+        # the copies' counts: floors_j ≤ c_j ≤ floors_j + caps_j; systematic: Ru spare units;
+        # paper: F0 = Σ floors, C ∈ [Clo, Cmax] copies in all, room = Cmax − F0 for the caps
         caps = np.empty(N)
         floors = np.empty(N)
-        Ru = _row_counts(wh, wl, Mk, tau, floors, caps)
+        Ru = 0.0
+        F0 = 0.0
+        Clo = 0.0
+        if paper:
+            F0, Clo = _paper_counts(wh, wl, neff_lo, neff_hi, Nfull, N0, Mk, floors, caps)
+        else:
+            Ru = _row_counts(wh, wl, Mk, tau, floors, caps)
+        room = max(min(Nfull, Mk) - F0, 0.0)
         # the active terms (max): a term whose largest value is below another's least is not
         best_lo = -np.inf
         if comb_max and nt > 1:
@@ -234,20 +366,20 @@ def cell_delta_r(y0, vl, vh, r2, A, M, lwc, dneg, dpos, LK, kexp, mk, flush, cha
             base = 0.0
             for j in range(N):
                 base += floors[j] * ekf[c, j]
-            rem = Ru
-            Acum = base
-            for p in range(N):
-                if rem <= 0.0:
-                    break
-                take = min(caps[order[c, p]], rem)
-                Acum += take * ft[c, p]
-                rem -= take
-            lAe = math.log(Acum) + fmax[c] if Acum > 0.0 else -np.inf
-            if lrest[c] > -np.inf:
-                hi_ = max(lAe, lrest[c])
-                lT = hi_ + math.log(math.exp(lAe - hi_) + math.exp(lrest[c] - hi_))
+            if paper:
+                lT = _paper_term(caps, ft[c], order[c], fmax[c], base, F0, Clo, room, Nfull,
+                                 Es[c], comb_paper, h, kap)
             else:
-                lT = lAe
+                rem = Ru
+                Acum = base
+                for p in range(N):
+                    if rem <= 0.0:
+                        break
+                    take = min(caps[order[c, p]], rem)
+                    Acum += take * ft[c, p]
+                    rem -= take
+                lAe = math.log(Acum) + fmax[c] if Acum > 0.0 else -np.inf
+                lT = _logaddexp(lAe, lrest[c])
             vc = lT - math.log(Nfull) - lS_lo
             if comb_max:
                 V = max(V, vc)

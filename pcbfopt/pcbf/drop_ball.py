@@ -129,15 +129,15 @@ def _lse_kernels(A: np.ndarray, LK: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 class _DropPass:
     """The cells' drop bound of one search, its pass chosen once (method.md §6.3): the compiled
-    kernel :func:`pcbfopt._compiled.cells.cell_delta_r` for the systematic scheme when
-    ``nbk`` (``kernels("cells")``) is given, else the numpy reference
-    :func:`_cell_delta_r_numpy` (both schemes). What the kernel needs per term (the particles
-    in the kernel's order, f/f_max, the fresh particles' part) is computed here once."""
+    kernel :func:`pcbfopt._compiled.cells.cell_delta_r` when ``nbk`` (``kernels("cells")``) is
+    given, else the numpy reference :func:`_cell_delta_r_numpy` (both schemes, both tested
+    equal). What the kernel needs per term (the particles in the kernel's order, f/f_max, the
+    fresh particles' part, E_π γ_ν) is computed here once."""
 
     def __init__(self, wc: _WeightCloud, sc: Scenario, spec: tuple, d2: float, nbk) -> None:
         ob = sc.observer
         self.wc, self.sc, self.spec, self.d2 = wc, sc, spec, d2
-        self.nbk = nbk if ob.resampling == "systematic" else None
+        self.nbk = nbk
         if self.nbk is None:
             return
         terms, comb, nterms = spec
@@ -160,6 +160,10 @@ class _DropPass:
             np.ascontiguousarray(np.take_along_axis(ekf, order, axis=1)), ekf, fmax, lrest,
             comb == "max", float(Nfull), float(ob.N0), float(Nfull - F),
             1e-9 * max(Nfull - F, 1), math.log1p(_WREL),
+            ob.resampling == "paper", comb == "paper",
+            np.array([float(E_pi_gamma(nu, sc)) for nu in terms]),
+            float(ob.N0 * math.sqrt(math.log(3.0 / d2) / (2.0 * ob.N0))),
+            float(math.log(nterms / d2) / 2.0),
         )  # fmt: skip
 
     def __call__(self, lo: np.ndarray, hi: np.ndarray, R: float) -> tuple[np.ndarray, np.ndarray]:
