@@ -14,7 +14,7 @@ trigger, the count caps and floors of the systematic scheme and per term ν the 
 the spare units in the order of the kernel (largest f first): the references'
 ``min(cumsum(caps), R)`` written as a loop that stops when the units are spent (as in
 :func:`counts_bound`); for the paper scheme its copies' count brackets (:func:`_paper_counts`:
-two sorts of the weight brackets a cell) and the rest's maximum piece by piece
+order statistics of the weight brackets by partition) and the rest's maximum piece by piece
 (:func:`_paper_term`). Sums differ from the references' order by rounding only (tested to
 1e-9).
 """
@@ -185,6 +185,18 @@ def _logaddexp(a, b):  # pragma: no cover
     return m + math.log1p(math.exp(-abs(a - b)))
 
 
+@numba.njit(cache=True)
+def _top(x, k):  # pragma: no cover
+    """(Σ of the k largest x, the k-th largest), 1 ≤ k ≤ len(x): one partition, not a sort
+    (~40 µs against ~0.7 ms at 10⁴; the sum's order differs from the reference's by rounding)."""
+    N = x.shape[0]
+    p = np.partition(x, N - k)
+    s = 0.0
+    for i in range(N - k, N):
+        s += p[i]
+    return s, p[N - k]
+
+
 @numba.njit(cache=True, fastmath=_FM)
 def _paper_counts(wh, wl, neff_lo, neff_hi, Nfull, N0, Mk, floors, caps):  # pragma: no cover
     """The paper scheme's copy counts on one cell from its weight brackets wl ≤ w♯ ≤ wh
@@ -197,11 +209,8 @@ def _paper_counts(wh, wl, neff_lo, neff_hi, Nfull, N0, Mk, floors, caps):  # pra
     N = wh.shape[0]
     k_lo = int(max(neff_lo, 1.0))
     k_max = int(min(max(min(neff_hi, N0), 1.0), float(N)))
-    srt = np.sort(wl)[::-1]
-    weff_lo = 0.0
-    for i in range(min(k_lo, N)):
-        weff_lo += srt[i]
-    th = srt[k_max - 1]
+    weff_lo = _top(wl, min(k_lo, N))[0]
+    th = _top(wl, k_max)[1]
     for j in range(N):
         cap = np.inf
         if weff_lo > 0.0:
@@ -211,12 +220,8 @@ def _paper_counts(wh, wl, neff_lo, neff_hi, Nfull, N0, Mk, floors, caps):  # pra
     Cmax = min(Nfull, Mk)
     Clo = min(max(Nfull - neff_hi, 0.0), Cmax)
     if Mk == Nfull:  # no truncation: a particle sure to be among the copies keeps its floor
-        srt_hi = np.sort(wh)[::-1]
-        weff_hi = 0.0
-        for i in range(k_max):
-            weff_hi += srt_hi[i]
-        weff_hi = min(weff_hi, 1.0 + 1e-9)
-        nxt = srt_hi[min(k_lo, N - 1)] if k_lo < N else -np.inf
+        weff_hi = min(_top(wh, k_max)[0], 1.0 + 1e-9)
+        nxt = _top(wh, k_lo + 1)[1] if k_lo < N else -np.inf
         nsure = 0
         Sh = 0.0
         Sl = 0.0
@@ -254,13 +259,17 @@ def _paper_term(caps, ft, order, fmax, base, F0, Clo, room, Nfull, E, comb_paper
     filled in the kernel's order (largest f first) give A piece by piece, linear on a piece
     (slope f of its particle) with the rest concave, so each piece's maximum is at
     C* = clip(N − N'*, start, end), N'* where the slopes meet; pieces that end below Clo are
-    none. base: the floors' part of A / f_max."""
+    none. base: the floors' part of A / f_max. The maximum is taken over A f_max + rest itself
+    (one log at the end instead of three a piece) unless e^{f_max} could underflow, where the
+    log-space form of the reference is kept."""
     N = caps.shape[0]
     tot = 0.0
     for j in range(N):
         tot += caps[j]
     lo_c = min(Clo, F0 + min(tot, room))
     ef = math.exp(fmax)
+    linear = fmax > -600.0  # A e^{f_max} + rest stays a normal double (A, rest ≤ N + h)
+    best = 0.0
     cum = 0.0
     Cx_prev = 0.0
     Acum = base
@@ -288,9 +297,14 @@ def _paper_term(caps, ft, order, fmax, base, F0, Clo, room, Nfull, E, comb_paper
         Np = Nfull - Cst
         rest = Np * E + (h if comb_paper else math.sqrt(Np * kap))
         a = As + f * (Cst - Cs)
-        la = math.log(a) + fmax if a > 0.0 else -np.inf
-        lr = math.log(rest) if rest > 0.0 else -np.inf
-        lT = max(lT, _logaddexp(la, lr))
+        if linear:
+            best = max(best, a * ef + rest)
+        else:
+            la = math.log(a) + fmax if a > 0.0 else -np.inf
+            lr = math.log(rest) if rest > 0.0 else -np.inf
+            lT = max(lT, _logaddexp(la, lr))
+    if linear:
+        return math.log(best) if best > 0.0 else -np.inf
     return lT
 
 
