@@ -176,7 +176,7 @@ def prepare(notice: bool = True) -> bool:
             return False
         os.environ[_NOTICED] = "1"  # inherited by worker processes started from here on
         print("pcbfopt: compiling the numba kernels in a background process (first run with "
-              "this cache: ~4 min of one core, longer on a busy machine); numpy paths "
+              "this cache: ~5 min of one core, longer on a busy machine); numpy paths "
               "meanwhile, same results", file=sys.stderr, flush=True)
     return False
 
