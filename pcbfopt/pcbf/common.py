@@ -164,10 +164,10 @@ class RoundSizer:
     Without a deadline: ``cap``. Under one (a ``time.perf_counter()`` value), the clock is looked
     at between rounds, so a round must not run far past it: the first round splits ``first``
     parents; every later one as many as half the time left allows at the cost per parent of the
-    round before (:meth:`record`), between 1 and ``cap``. A fixed small round under every
-    deadline made a search whose deadline never binds 1.5–2× slower (rounds of a few cells
-    pay the round's fixed costs — the upper values' pointwise evaluations — per few cells);
-    this way a round overruns the deadline by at most about its own estimate's error.
+    round before (:meth:`record`), between 1 and ``cap``. A round overruns the deadline by
+    about its own estimate's error at most, and a deadline far away leaves the rounds as large
+    as without one (small rounds pay a round's fixed costs — the upper values' pointwise
+    evaluations — per few cells: a fixed 16 made such a search 1.5–2× slower).
     """
 
     __slots__ = ("deadline", "cap", "first", "rate")
