@@ -106,8 +106,10 @@ def _dense_ok(z, pred, sc, tb, rng) -> None:
     assert tb.lower_bound >= tb.level + tb.Delta_r - 1e-12
 
 
-def test_cut_search_returns_a_proven_radius(step):
-    """Deadlines at fractions of the full search's time: every cut answer's radius holds."""
+@pytest.mark.parametrize("method", ["cover", "bisection"])
+def test_cut_search_returns_a_proven_radius(step, method):
+    """Deadlines at fractions of the full search's time: every cut answer's radius holds (the
+    bisection: a deadline between the radii it asks; the cover: inside its one search)."""
     from pcbfopt.program.builder import step_data
 
     sc, z, pred, x, t = step
@@ -123,13 +125,14 @@ def test_cut_search_returns_a_proven_radius(step):
     b_c = float(barrier_sharp(z, pred, c, sc, kind=d.bound))
     for q in (0.2, 0.4, 0.1, 0.6, 0.05):
         kw = dict(centre=c, level=m_hi + q * (b_c - m_hi), rho_max=rho_max, certs=d.certs,
-                  search=TightSearch(tol=1e-7))
+                  search=TightSearch(tol=1e-7, method=method))
         t0 = time.perf_counter()
         full = tight_ball(z, pred, sc, **kw)
         T = time.perf_counter() - t0
         if full.radius is not None and 0 < full.radius < rho_max:
             break
-    assert full.radius is not None and not full.cut and full.evaluations >= 4
+    assert full.radius is not None and not full.cut
+    assert full.evaluations >= (4 if method == "bisection" else 1)
     _dense_ok(z, pred, sc, full, rng)
     cut_with_radius = 0
     for frac in (0.1, 0.25, 0.4, 0.6, 0.8):
@@ -142,7 +145,7 @@ def test_cut_search_returns_a_proven_radius(step):
         if tb.cut:
             cut_with_radius += 1
             assert tb.radius <= full.radius + full.tol + 1e-12
-    assert cut_with_radius >= 1, "no deadline cut the bisection after radius 0 (too fast?)"
+    assert cut_with_radius >= 1, "no deadline cut the search after radius 0 (too fast?)"
 
 
 def test_cut_solve_step_is_partial_and_inside_the_proven_ball(step):

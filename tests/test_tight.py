@@ -691,8 +691,9 @@ def test_an_undecided_end_stops_the_bisection_coarser_and_the_radius_stays_valid
                                              "jitter": 0.1}, "privacy": {"objective": "privacy"}})
     z, pred, x, t, _ = builtin_step(sc, t=3.0)
     d = step_data(z, pred, sc, x, t, privacy="tight")
-    tb = d.tight
     rho_max = float(np.linalg.norm(d.tight_centre() - d.xq)) + max(d.env_r, 0.0)
+    tb = tight_ball(z, pred, sc, centre=d.tight.centre, level=d.tight.level, rho_max=rho_max,
+                    certs=d.certs, kind=d.bound, search=TightSearch(method="bisection"))
     assert tb.radius is not None and tb.unresolved is not None and tb.inconclusive > 0
     top = min(tb.unresolved, tb.bracket[1])
     assert tb.tol < top - tb.radius <= (tb.e + rho_max) / 32 * (1 + 1e-12)
@@ -705,7 +706,8 @@ def test_an_undecided_end_stops_the_bisection_coarser_and_the_radius_stays_valid
 def test_rho_max_gets_the_second_try():
     """The privacy agent's first step against the systematic observer: the whole range
     qualifies, but only after the paired search's second, finer try at rho_max (the first stops
-    short of the level). A search that skipped that try would bisect down below rho_max."""
+    short of the level). A bisection that skipped that try would bisect down below rho_max; the
+    cover search must split until every cell of the whole ball reaches the level."""
     from pcbfopt.experiments.builtin import builtin_step
     from pcbfopt.program.builder import step_data
 
@@ -713,7 +715,11 @@ def test_rho_max_gets_the_second_try():
                                 "privacy": {"objective": "privacy"}})
     z, pred, x, t, _ = builtin_step(sc, t=0.0)
     d = step_data(z, pred, sc, x, t, privacy="tight")
-    tb = d.tight
     rho_max = float(np.linalg.norm(d.tight_centre() - d.xq)) + max(d.env_r, 0.0)
-    assert tb.radius == pytest.approx(rho_max) and tb.paired is not None
-    assert tb.evaluations <= 6
+    for method in ("bisection", "cover"):
+        tb = tight_ball(z, pred, sc, centre=d.tight.centre, level=d.tight.level,
+                        rho_max=rho_max, certs=d.certs, kind=d.bound,
+                        search=TightSearch(method=method))
+        assert tb.radius == pytest.approx(rho_max) and tb.paired is not None
+        assert tb.paired.value >= tb.level
+        assert tb.evaluations <= 6

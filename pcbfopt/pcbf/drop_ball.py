@@ -18,20 +18,16 @@ import numpy as np
 
 from pcbfopt._compiled import kernels
 from pcbfopt.errors import ParameterError
-from pcbfopt.leakage.bounds import bounds_from_log_S
 from pcbfopt.pcbf.certify import (
-    _CHANNELS,
     _FLUSH,
     _ROUND,
-    _cell_bounds,
     _cell_geometry,
     _cell_prep,
-    _channels,
     _check_ball_search,
     _children,
-    _Cloud,
     _lse,
     _ratio_cap,
+    _SharpCells,
     _systematic_counts,
     _WeightCloud,
 )
@@ -548,6 +544,56 @@ class PairedBound:
         }
 
 
+class _PairedCells:
+    """b♯'s bound less the drop's, cell by cell, on cells [lo, hi] ∩ B(0, R) (centred on c):
+    what :func:`paired_bound` and the tight radius's cover search
+    (:mod:`pcbfopt.pcbf.cover_radius`) evaluate, and the exact pointwise b♯(p) − Δ_r(p).
+
+    ``d2``: Lemma 2's δ2 less the systematic scheme's floating-point slack (the drop is
+    uncertified where anything triggers and it is not > 0)."""
+
+    def __init__(self, z: Belief, pred: Prediction, sc: Scenario, c: np.ndarray, R: float,
+                 kind: str, mode: str, tol: float) -> None:
+        ob = sc.observer
+        d2 = sc.privacy.delta2
+        if ob.resampling == "systematic":
+            d2 = d2 - systematic_fp_slack(z.N, z.N - int(round(ob.fresh * z.N)))
+        self.d2 = d2
+        self.z, self.pred, self.sc, self.kind, self.mode, self.R = z, pred, sc, kind, mode, R
+        self.sharp = _SharpCells(z, pred, sc, c, R, kind, tol / 100.0)
+        wc = _WeightCloud(z, pred, sc, c)
+        self.drop = _DropPass(wc, sc, _terms_of(mode, ob.resampling, kind), max(d2, 1e-300),
+                              kernels("cells"))
+        self.per = max(1, 2_000_000 // max(1, wc.N * (sc.n + 2)))
+
+    def values(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(lb − D, can trigger, lb), each (K,)."""
+        vs, cans, lbs = [], [], []
+        per = self.per
+        for k0 in range(0, lo.shape[0], per):
+            a, b = lo[k0:k0 + per], hi[k0:k0 + per]
+            lb = self.sharp(a, b)
+            D, can_ = self.drop(a, b, self.R)
+            vs.append(lb - D)
+            cans.append(can_)
+            lbs.append(lb)
+        return np.concatenate(vs), np.concatenate(cans), np.concatenate(lbs)
+
+    def pointwise(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(b♯(p) − Δ_r(p), whether Lemma 2 gives Δ_r(p)) at absolute points P (k, n): exact
+        pointwise values (b♯ alone where Δ_r(p) is None)."""
+        z, pred, sc = self.z, self.pred, self.sc
+        P = np.atleast_2d(P)
+        bs = np.atleast_1d(barrier_sharp(z, pred, P, sc, kind=self.kind)).astype(float)
+        has = np.zeros(P.shape[0], dtype=bool)
+        for i, q in enumerate(P):
+            dr = Delta_r(z, pred, sc, q, mode=self.mode, bound=self.kind).value
+            if dr is not None:
+                bs[i] -= float(dr)
+                has[i] = True
+        return bs, has
+
+
 def paired_bound(
     z: Belief,
     pred: Prediction,
@@ -599,42 +645,20 @@ def paired_bound(
         raise ParameterError.of("cover", type(cover).__name__, "None or the PairedCover of a "
                                 "search with the same centre and a radius >= this one")
     ob = sc.observer
-    d2 = sc.privacy.delta2
-    if ob.resampling == "systematic":
-        d2 = d2 - systematic_fp_slack(z.N, z.N - int(round(ob.fresh * z.N)))
-    spec = _terms_of(mode, ob.resampling, kind)
-    cl = _Cloud(z, pred, sc, c, R, _channels(kind), tol / 100.0)
-    wc = _WeightCloud(z, pred, sc, c)
-    consts = bounds_from_log_S({k: 0.0 for k in _CHANNELS}, n, ob.sigma_x)
-    gamma = sc.privacy.gamma
-    engine = "numba" if kernels("certify") is not None else "fast"
-    drop = _DropPass(wc, sc, spec, max(d2, 1e-300), kernels("cells"))
-    per = max(1, 2_000_000 // max(1, wc.N * (n + 2)))
-
-    def evaluate(lo_, hi_):
-        vs, cans, lbs = [], [], []
-        for k0 in range(0, lo_.shape[0], per):
-            a, b = lo_[k0:k0 + per], hi_[k0:k0 + per]
-            lb, _, _ = _cell_bounds(cl, a, b, R, kind, consts, gamma, engine=engine)
-            D, can_ = drop(a, b, R)
-            vs.append(lb - D)
-            cans.append(can_)
-            lbs.append(lb)
-        return np.concatenate(vs), np.concatenate(cans), np.concatenate(lbs)
+    pc = _PairedCells(z, pred, sc, c, R, kind, mode, tol)
+    d2 = pc.d2
+    evaluate = pc.values
 
     def upper_at(lo_, hi_):
         """(least b♯(p) − Δ_r(p), p) over the cells' centres projected into the ball."""
         p = 0.5 * (lo_ + hi_)
         nr = np.linalg.norm(p, axis=1)
         p = np.where((nr > R)[:, None], p * (R / np.maximum(nr, 1e-300))[:, None], p) + c
-        bs = barrier_sharp(z, pred, p, sc, kind=kind)
-        best_, yb = math.inf, p[0]
-        for q, b_ in zip(p, np.atleast_1d(bs), strict=True):
-            dr = Delta_r(z, pred, sc, q, mode=mode, bound=kind).value
-            u = float(b_) - (0.0 if dr is None else float(dr))
-            if dr is not None and u < best_:
-                best_, yb = u, q.copy()
-        return best_, yb
+        u, has = pc.pointwise(p)
+        if not has.any():
+            return math.inf, p[0]
+        j = int(np.argmin(np.where(has, u, math.inf)))
+        return float(u[j]), p[j].copy()
 
     aside: list[tuple[np.ndarray, ...]] = []  # cells set aside: (lo, hi, value, lb, can)
 

@@ -132,6 +132,29 @@ def _cell_parts(wc, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario,
     return parts, can, must
 
 
+class _JitterCells:
+    """The jittered bound on cells [lo, hi] ∩ B(0, R) (centred on c): what
+    :func:`resampling_bound` and the tight radius's cover search (:mod:`pcbfopt.pcbf.tight`)
+    evaluate. ``d``: δ less the systematic slack (checked > 0 by the caller)."""
+
+    def __init__(self, z: Belief, pred: Prediction, sc: Scenario, c: np.ndarray, R: float,
+                 kind: str, d: float) -> None:
+        self.wc = _WeightCloud(z, pred, sc, c)
+        jk = kernel_bounds(z.x, z.r, z.t, sc)
+        s = z.support
+        self.jk = JitterKernels(jk.f1[:, s], jk.f2[:, s], jk.g1[:, s])
+        self.sc, self.R, self.kind, self.d, self.N = sc, R, kind, d, z.N
+        self.nbk = kernels("cells")  # the compiled passes of this search, chosen once
+
+    def values(self, lo: np.ndarray, hi: np.ndarray) -> tuple:
+        """(value (K,), +inf where no y of the cell triggers; can, must trigger (K,); the
+        term that gave the value and its parts, as :func:`_bound_from_counts`)."""
+        parts, can, must = _cell_parts(self.wc, lo, hi, self.R, self.sc, self.nbk)
+        v, best, info = _bound_from_counts(parts, self.jk, self.N, self.sc, self.kind, self.d,
+                                           self.nbk)
+        return np.where(can, v, math.inf), can, must, best, info
+
+
 def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
                      ball: tuple[np.ndarray, float], delta: float, *, kind: str | None = None,
                      max_cells: int = 400, target: float | None = None,
@@ -172,21 +195,11 @@ def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
         d = delta - systematic_fp_slack(N, N - _fresh_count(sc, N))
         if not d > 0:
             raise ParameterError.of("delta", delta, "above the floating-point slack")
-    wc = _WeightCloud(z, pred, sc, c)
-    jk_full = kernel_bounds(z.x, z.r, z.t, sc)
-    s = z.support
-    jk = JitterKernels(jk_full.f1[:, s], jk_full.f2[:, s], jk_full.g1[:, s])
+    jc = _JitterCells(z, pred, sc, c, R, kind, d)
+    evaluate = jc.values
     n = sc.n
     lo = np.full((1, n), -R)
     hi = np.full((1, n), R)
-
-    nbk = kernels("cells")  # the compiled passes of this search, chosen once
-
-    def evaluate(lo_, hi_):
-        parts, can_, must_ = _cell_parts(wc, lo_, hi_, R, sc, nbk)
-        v_, b_, info_ = _bound_from_counts(parts, jk, N, sc, kind, d, nbk)
-        return np.where(can_, v_, math.inf), can_, must_, b_, info_
-
     v, can, must, best, info = evaluate(lo, hi)
     cells = 1
     sizer = RoundSizer(deadline)

@@ -37,6 +37,7 @@ tolerance (tests/test_tight.py).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -48,22 +49,31 @@ from pcbfopt.errors import ParameterError
 from pcbfopt.observer.filter import effective_sample_size, update
 from pcbfopt.params import check_point
 from pcbfopt.pcbf.certify import (
+    _ROUND,
     Certificate,
+    _SharpCells,
     certify_ball,
 )
 from pcbfopt.pcbf.common import _check_mode, _check_real, _check_zp, bound_kind
+from pcbfopt.pcbf.cover_radius import cover_radius
 from pcbfopt.pcbf.drop_ball import (
     DeltaRBall,
     PairedBound,
     PairedCover,
+    _PairedCells,
     delta_r_over_ball,
     paired_bound,
 )
-from pcbfopt.pcbf.jitter_ball import resampling_bound
-from pcbfopt.pcbf.jitter_point import ResamplingBound, resampling_bound_at
+from pcbfopt.pcbf.jitter_ball import _JitterCells, resampling_bound
+from pcbfopt.pcbf.jitter_point import (
+    ResamplingBound,
+    _fresh_count,
+    _result,
+    resampling_bound_at,
+)
 from pcbfopt.pcbf.lemma1 import e_radius, kappa_n
 from pcbfopt.pcbf.lemma2 import Delta_r
-from pcbfopt.pcbf.resampling import resampling_bound_kind
+from pcbfopt.pcbf.resampling import resampling_bound_kind, systematic_fp_slack
 from pcbfopt.pcbf.sharp import barrier_sharp
 from pcbfopt.pcbf.step import Certificates
 
@@ -104,14 +114,25 @@ class TightSearch:
     the bisection's argument holds); ``conditional_on_y0`` False for both; "y0": the
     Certificates' Δ_r at z♯(y0) (method.md §4.8, conditional on y0: the real y may trigger a
     resampling y0 did not — tests/test_tight.py shows the boundary event failing then).
+    ``method``: "cover" (the default with delta_r "cells"): one branch and bound over the
+    cells of B(c, rho_max + e), the radius read off where the cells below the level begin
+    (:mod:`pcbfopt.pcbf.cover_radius`); "bisection" (the default otherwise): a certificate per
+    radius tried (the module docstring).
     """
 
     tol: float | None = None
     cert_tol: float = 1e-3
     max_cells: int = 20_000
     delta_r: str = "cells"
+    method: str | None = None
 
     def __post_init__(self) -> None:
+        if self.method not in (None, "cover", "bisection"):
+            raise ParameterError.of("method", self.method, "None, 'cover' or 'bisection'")
+        if self.method == "cover" and self.delta_r != "cells":
+            raise ParameterError.of("method", self.method, "'bisection' (or None) with delta_r "
+                                    f"{self.delta_r!r}: the cover search pairs the drop per "
+                                    "cell (delta_r 'cells')")
         if self.tol is not None:
             tol = _check_real("tol", self.tol, "None or a finite number > 0")
             if not tol > 0:
@@ -225,6 +246,114 @@ def _delta_r_from_certs(certs: Certificates) -> tuple[float | None, str | None]:
     if certs.resampling_triggered:
         return None, "Delta_r_uncertified: resampling triggers at z♯(y0) and Lemma 2 gives no Δ_r"
     return None, "Delta_r_uncertified: the Certificates carry no finite Δ_r"
+
+
+def _by_cover(z, pred, sc, c, e, level, rho_max, kind, mode, rb_kind, tol, gap, search,
+              deadline):
+    """The tight radius by one cover search (:func:`pcbfopt.pcbf.cover_radius.cover_radius`):
+    (RadiusCover, witness, certificate at the radius, lower bound of b♯ there, Δ_r,
+    PairedBound, ResamplingBound), or None where the cover search does not apply (no bound
+    for the drop, or δ2 below the systematic scheme's floating-point slack: the bisection
+    says why).
+
+    Cell values: b♯'s bound less the drop's (Lemma 2 paired per cell, systematic or paper
+    scheme), or min(b♯'s bound, the jittered bound) (jitter: b(z') = b♯(y) where the cell
+    cannot trigger, ≥ the jittered bound where it does). Point tests: b♯(p) − Δ_r(p) (or
+    b♯(p)) below the level refutes; the jittered bound of a cell of width 0 at p below it
+    leaves p undecided.
+    """
+    if rb_kind not in ("systematic", "lemma2", "jitter"):
+        return None
+    with_dr: dict[bytes, bool] = {}  # refuting points of the paired test: Δ_r(p) in the value?
+    t0 = time.perf_counter()
+    R = rho_max + e
+    d2 = sc.privacy.delta2
+    cert_tol = float(search.cert_tol)
+    if rb_kind == "jitter":
+        N = z.N
+        d = d2
+        if sc.observer.resampling == "systematic":
+            d = d2 - systematic_fp_slack(N, N - _fresh_count(sc, N))
+        if not d > 0:
+            return None
+        sharp = _SharpCells(z, pred, sc, c, R, kind, cert_tol / 100.0)
+        jc = _JitterCells(z, pred, sc, c, R, kind, d)
+
+        def values(lo, hi):
+            lb = sharp(lo, hi)
+            J, can, must, _, _ = jc.values(lo, hi)
+            return {"value": np.minimum(lb, J), "lb": lb, "J": J, "can": can, "must": must}
+
+        def point(p):
+            if float(barrier_sharp(z, pred, p, sc, kind=kind)) < level:
+                return "below"
+            q = (p - c)[None, :]
+            J = float(jc.values(q, q)[0][0])  # the cell of width 0 at p (+inf: no trigger)
+            return "undecided" if J < level else "above"
+    else:
+        pc = _PairedCells(z, pred, sc, c, R, kind, mode, cert_tol)
+        if not pc.d2 > 0:
+            return None
+
+        def values(lo, hi):
+            v, can, lb = pc.values(lo, hi)
+            return {"value": v, "lb": lb, "can": can}
+
+        def point(p):
+            u, has = pc.pointwise(p[None, :])
+            if u[0] < level:  # Δ_r ≥ 0: b♯ alone below the level refutes too
+                with_dr[p.tobytes()] = bool(has[0])
+                return "below"
+            return "above" if has[0] else "undecided"
+
+    def sharp_at(P):
+        return barrier_sharp(z, pred, P, sc, kind=kind)
+
+    rc = cover_radius(values, point, sharp_at, centre=c, rho_max=rho_max, e=e, level=level, tol=tol,
+                      gap_undecided=gap, max_cells=int(search.max_cells), deadline=deadline)
+    wit = None
+    if rc.witness is not None:
+        p = rc.witness
+        wit = (p.copy(), p.copy() if with_dr.get(p.tobytes(), False) else None)
+    if rc.radius is None:
+        return rc, wit, None, None, None, None, None
+    r = rc.radius + e
+    A = rc.arrays
+    m = rc.meeting(r)
+    cert = certify_ball(z, pred, sc, c, r, kind=kind, tol=cert_tol,
+                        max_cells=int(search.max_cells), target=level, deadline=deadline)
+    lb_min = float(A["lb"][m].min())
+    lower = max(float(cert.lower_bound), lb_min - _ROUND * (1.0 + abs(lb_min)))
+    if rb_kind != "jitter":
+        # the paired bound of B(c, r): its cells' least lb − D (each at or above the level),
+        # the upper value b♯ − Δ_r at the lowest cell's centre (projected into the ball)
+        vm = A["value"][m]
+        P = float(vm.min())
+        P -= _ROUND * (1.0 + abs(P))
+        k = int(np.flatnonzero(m)[np.argmin(vm)])
+        y = 0.5 * (A["lo"][k] + A["hi"][k])
+        ny = float(np.linalg.norm(y))
+        y = c + (y * (r / ny) if ny > r else y)
+        U, has = pc.pointwise(y[None, :])
+        U0 = float(U[0]) if has[0] else math.inf
+        cov = PairedCover(c, r, *(A[key][m] for key in ("lo", "hi", "value", "lb", "can")))
+        pb = PairedBound(value=P, upper=U0, y_upper=y, sharp_lower=lb_min - _ROUND * (
+            1.0 + abs(lb_min)), can_trigger=bool(cov.can.any()), cells=rc.cells,
+            seconds=time.perf_counter() - t0, converged=U0 - P <= cert_tol, decided=True,
+            centre=c, radius=r, tol=cert_tol, reason=None, cover=cov)
+        return rc, wit, cert, lower, max(0.0, lower - P), pb, None
+    idx = np.flatnonzero(m & A["can"])
+    if not idx.size:
+        jb = ResamplingBound(math.inf, False, False, None, None, None, None, None, d2, rc.cells,
+                             time.perf_counter() - t0)
+        return rc, wit, cert, lower, 0.0, None, jb
+    j = int(idx[np.argmin(A["J"][idx])])
+    v1, _, _, best1, info1 = jc.values(A["lo"][j:j + 1], A["hi"][j:j + 1])
+    jb = _result(v1, best1, info1, 0, True, bool(A["must"][idx].all()), d2, rc.cells, t0, kind)
+    y = 0.5 * (A["lo"][j] + A["hi"][j])
+    ny = float(np.linalg.norm(y))
+    jb = dataclasses.replace(jb, y_low=c + (y * (r / ny) if ny > r else y))
+    return rc, wit, cert, lower, max(0.0, lower - jb.value), None, jb
 
 
 def tight_ball(
@@ -532,6 +661,32 @@ def tight_ball(
     if late():
         return result(None, (0.0, 0.0), None, "time budget spent before radius 0 was asked",
                       None, cut=True)
+    if (search.method or ("cover" if delta_r == "cells" else "bisection")) == "cover":
+        found = _by_cover(z, pred, sc, c, e, level, rho_max, kind, mode, rb_kind, tol,
+                          max(tol, _UNDECIDED_REL_TOL * (e + rho_max)), search, deadline)
+        if found is not None:
+            rc, wit, cert, lower, Dr, pb, jb = found
+            evals = 1 + (cert is not None)
+            inconclusive = int(rc.unresolved is not None)
+            if rc.radius is None and not (rc.refuted_at_zero or rc.capped_at_zero or rc.cut):
+                # the cells stopped short of e: radius 0 on its own ball (cells cut to B(c, e))
+                st0, c0, D0, _, _, _ = run(0.0)
+                if st0 == "ok":
+                    return result(0.0, (0.0, rc.upper), c0, None, D0, wit, 0.0)
+            if rc.radius is None:
+                why = ("time budget spent before radius 0 was certified" if rc.cut else
+                       "no radius qualifies: a point of B(c, e) has b♯(y) − Δ_r(y) below the "
+                       f"level {level:.6g}" if rc.refuted_at_zero else
+                       "no radius certified (inconclusive: the cells of B(c, e) neither "
+                       f"certified nor refuted the level {level:.6g})")
+                return result(None, (0.0, 0.0), None, why, None, wit, rc.unresolved, rc.cut)
+            rho = rc.radius
+            if pb is not None:
+                pbs[rho] = pb
+            if jb is not None:
+                jbs[rho] = jb
+            Ls[rho] = lower
+            return result(rho, (rho, rc.upper), cert, None, Dr, wit, rc.unresolved, rc.cut)
     st0, c0, D0, why0, _, _ = run(0.0)
     if st0 == "cut":
         return result(None, (0.0, 0.0), None, "time budget spent before radius 0 was certified",
