@@ -42,6 +42,7 @@ CHAIN = ["tests/test_certificate_chain.py"]
 DELTA_R = ["tests/test_certificates.py::test_Delta_r_matches_loop"]
 JIT = "tests/test_jitter.py"
 STEP_LEAST_MU = "tests/test_step.py::test_interpolation_family_least_mu_on_a_feasible_step"
+COVER = "tests/test_cover_radius.py"
 
 
 @dataclass(frozen=True)
@@ -244,6 +245,27 @@ MUTANTS = [
            "            if rho > 0 and level - pb.value > pb.upper - level:\n",
            tests=["tests/test_tight.py::test_rho_max_gets_the_second_try"],
            why="rho_max's paired search stops after its first try"),
+    # the cover search of the tight radius (pcbf/cover_radius.py, pcbf/tight.py)
+    Mutant("cover_distance_to_the_far_corner", "pcbfopt/pcbf/cover_radius.py",
+           "    near = np.clip(0.0, lo, hi)\n    return np.sqrt(",
+           "    near = np.maximum(np.abs(lo), np.abs(hi))\n    return np.sqrt(",
+           tests=[COVER + "::test_radius_of_a_ball_shaped_level_set"],
+           why="a cell's distance from c taken to its far corner: the radius reaches into "
+               "cells below the level"),
+    Mutant("cover_above_read_as_a_refutation", "pcbfopt/pcbf/cover_radius.py",
+           '                if verdict == "below":\n                    r_hi, witness, learnt',
+           '                if verdict != "undecided":\n                    r_hi, witness, learnt',
+           tests=[COVER + "::test_radius_of_a_ball_shaped_level_set"],
+           why="a point whose value is above the level taken as refuting the radii past it"),
+    Mutant("cover_jitter_cells_without_the_jittered_bound", "pcbfopt/pcbf/tight.py",
+           '            return {"value": np.minimum(lb, J), "lb": lb,',
+           '            return {"value": lb + 0.0 * J, "lb": lb,',
+           tests=[COVER + "::test_cover_radius_against_the_robust_observer"],
+           why="the robust observer's cells valued by b♯ alone, as if nothing resampled"),
+    Mutant("cover_paired_cells_without_the_drop", "pcbfopt/pcbf/drop_ball.py",
+           "            vs.append(lb - D)\n", "            vs.append(lb - 0.0 * D)\n",
+           tests=["tests/test_paired.py", COVER],
+           why="the paired cells' value without Lemma 2's drop"),
 ]
 
 

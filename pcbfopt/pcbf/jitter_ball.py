@@ -7,7 +7,8 @@ b(z') = b♯(y) (the certificate of :func:`pcbfopt.pcbf.certify.certify_ball` co
 The kernels, the deviation and the assembly are those at one y (:mod:`pcbfopt.pcbf.jitter_point`,
 whose docstring derives them); only the counts change: on a cell of y the weight brackets of
 :class:`pcbfopt.pcbf.certify._WeightCloud` decide the trigger and widen the count boxes
-(:func:`_cell_parts`). :mod:`pcbfopt.pcbf.tight` bisects its radius with this bound.
+(:func:`_cell_parts`). :mod:`pcbfopt.pcbf.tight` finds its radius with this bound (its cells, or
+this search per radius bisected).
 """
 
 from __future__ import annotations

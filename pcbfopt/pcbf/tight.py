@@ -16,7 +16,17 @@ drop; Δ_r is then reported as L − P). ``delta_r="ball"`` keeps the worst case
 only, method.md §6.3); ``"y0"`` takes the Certificates' Δ_r at z♯(y0) (method.md §4.8), a
 statement conditional on y0.
 
-Bisection: the quantity q(ρ) = min over B(c, ρ + e) of b♯(y) − Δ_r(y) ("cells"; for "ball"
+Search "cover" (the default with ``delta_r="cells"``, :mod:`pcbfopt.pcbf.cover_radius`): one
+branch and bound over the cells of B(c, rho_max + e), each valued by b♯'s cell bound less the
+drop's (paired, as :func:`pcbfopt.pcbf.drop_ball.paired_bound`) or, with jitter, by the least of
+b♯'s cell bound and the jittered one (b(z') = b♯(y) where no y of the cell triggers); the radius
+is the distance from c to the nearest cell below the level, less e, so that every ball it
+returns lies in cells at or above the level. Only the cells below the level are split. The
+certificate reported is certify_ball's at that radius; ``lower_bound`` the larger of its L and
+the cells' least bound of b♯. Where the cells stop short of e with nothing refuted or undecided
+in B(c, e), radius 0 is asked as the bisection asks it.
+
+Search "bisection": the quantity q(ρ) = min over B(c, ρ + e) of b♯(y) − Δ_r(y) ("cells"; for "ball"
 min b♯ − max Δ_r; for "y0" min b♯ − the constant) is non-increasing in ρ (a minimum over a
 growing ball), so the set of ρ with q(ρ) ≥ level is an interval [0, ρ*]. Each evaluation at ρ
 ends in one of three ways. "ok": a certificate (L ≥ level + Δ_r, or P ≥ level) certifies every
@@ -166,7 +176,8 @@ class TightBall:
     conditional_on_y0 : False when Δ_r is the worst case over the ball (method.md §6.3).
     lower_bound : L(B(c, radius + e)), the certificate's lower bound at the radius returned.
     certificate : that certificate (None when no radius qualifies).
-    evaluations : certify_ball calls.
+    evaluations : certify_ball calls (bisection); the cover search and the certificate at its
+        radius (search "cover": 2, or 1 when no radius qualifies).
     seconds : wall time.
     reason : why radius is None (one line), else None.
     tol : the bisection tolerance (stop when ρ_hi − ρ_lo ≤ tol).
@@ -675,7 +686,7 @@ def tight_ball(
                     return result(0.0, (0.0, rc.upper), c0, None, D0, wit, 0.0)
             if rc.radius is None:
                 why = ("time budget spent before radius 0 was certified" if rc.cut else
-                       "no radius qualifies: a point of B(c, e) has b♯(y) − Δ_r(y) below the "
+                       "no radius qualifies: a point of B(c, e) (the witness) refutes the "
                        f"level {level:.6g}" if rc.refuted_at_zero else
                        "no radius certified (inconclusive: the cells of B(c, e) neither "
                        f"certified nor refuted the level {level:.6g})")
