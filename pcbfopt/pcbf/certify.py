@@ -527,27 +527,6 @@ def _cell_bounds(cl: _Cloud, lo: np.ndarray, hi: np.ndarray, R: float, kind: str
     return lb, up - gamma, c["pt"]
 
 
-class _SharpCells:
-    """Lower bounds of b♯ on cells [lo, hi] ∩ B(0, R) (centred on c), as :func:`certify_ball`'s
-    branch and bound evaluates them, in chunks: for the searches that pair them with another
-    bound per cell (:mod:`pcbfopt.pcbf.drop_ball`, :mod:`pcbfopt.pcbf.tight`)."""
-
-    def __init__(self, z: Belief, pred: Prediction, sc: Scenario, c: np.ndarray, R: float,
-                 kind: str, eps: float) -> None:
-        self.cl = _Cloud(z, pred, sc, c, R, _channels(kind), eps)
-        self.R, self.kind, self.gamma = R, kind, sc.privacy.gamma
-        self.consts = bounds_from_log_S({k: 0.0 for k in _CHANNELS}, sc.n, sc.observer.sigma_x)
-        self.per = max(1, _BATCH_ELEMS // max(1, self.cl.N * sc.n))
-        self.engine = "numba" if kernels("certify") is not None else "fast"
-
-    def __call__(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        per = self.per
-        return np.concatenate([
-            _cell_bounds(self.cl, lo[k0:k0 + per], hi[k0:k0 + per], self.R, self.kind,
-                         self.consts, self.gamma, engine=self.engine)[0]
-            for k0 in range(0, lo.shape[0], per)])
-
-
 def _values_at(cl: _Cloud, P: np.ndarray, kind: str, consts: dict) -> np.ndarray:
     """b♯ + γ at the rows of P from the search's particles, raised by the pruning's
     log(1 + ρ_den) (so ≥ the b♯ of all particles): upper values at points of Y."""

@@ -27,7 +27,6 @@ from pcbfopt.pcbf.certify import (
     _children,
     _lse,
     _ratio_cap,
-    _SharpCells,
     _systematic_counts,
     _WeightCloud,
 )
@@ -36,6 +35,7 @@ from pcbfopt.pcbf.jitter_point import fresh_tail
 from pcbfopt.pcbf.lemma2 import Delta_r
 from pcbfopt.pcbf.resampling import E_pi_gamma, systematic_fp_slack
 from pcbfopt.pcbf.sharp import barrier_sharp
+from pcbfopt.pcbf.sharp_cells import _SharpCells
 
 if TYPE_CHECKING:
     from pcbfopt.observer.belief import Belief

@@ -22,9 +22,9 @@ drop's (paired, as :func:`pcbfopt.pcbf.drop_ball.paired_bound`) or, with jitter,
 b♯'s cell bound and the jittered one (b(z') = b♯(y) where no y of the cell triggers); the radius
 is the distance from c to the nearest cell below the level, less e, so that every ball it
 returns lies in cells at or above the level. Only the cells below the level are split. The
-certificate reported is certify_ball's at that radius; ``lower_bound`` the larger of its L and
-the cells' least bound of b♯. Where the cells stop short of e with nothing refuted or undecided
-in B(c, e), radius 0 is asked as the bisection asks it.
+certificate reported is that of the same cells over the ball returned (L their least bound of
+b♯, the upper value b♯ at the least one's centre). Where the cells stop short of e with
+nothing refuted or undecided in B(c, e), radius 0 is asked as the bisection asks it.
 
 Search "bisection": the quantity q(ρ) = min over B(c, ρ + e) of b♯(y) − Δ_r(y) ("cells"; for "ball"
 min b♯ − max Δ_r; for "y0" min b♯ − the constant) is non-increasing in ρ (a minimum over a
@@ -61,7 +61,6 @@ from pcbfopt.params import check_point
 from pcbfopt.pcbf.certify import (
     _ROUND,
     Certificate,
-    _SharpCells,
     certify_ball,
 )
 from pcbfopt.pcbf.common import _check_mode, _check_real, _check_zp, bound_kind
@@ -85,6 +84,7 @@ from pcbfopt.pcbf.lemma1 import e_radius, kappa_n
 from pcbfopt.pcbf.lemma2 import Delta_r
 from pcbfopt.pcbf.resampling import resampling_bound_kind, systematic_fp_slack
 from pcbfopt.pcbf.sharp import barrier_sharp
+from pcbfopt.pcbf.sharp_cells import _SharpCells
 from pcbfopt.pcbf.step import Certificates
 
 if TYPE_CHECKING:
@@ -331,10 +331,9 @@ def _by_cover(z, pred, sc, c, e, level, rho_max, kind, mode, rb_kind, tol, gap, 
     r = rc.radius + e
     A = rc.arrays
     m = rc.meeting(r)
-    cert = certify_ball(z, pred, sc, c, r, kind=kind, tol=cert_tol,
-                        max_cells=int(search.max_cells), target=level, deadline=deadline)
-    lb_min = float(A["lb"][m].min())
-    lower = max(float(cert.lower_bound), lb_min - _ROUND * (1.0 + abs(lb_min)))
+    cert = (sharp if rb_kind == "jitter" else pc.sharp).certificate(
+        z, pred, sc, c, r, A["lo"][m], A["hi"][m], A["lb"][m], cert_tol, rc.cells, t0)
+    lower = float(cert.lower_bound)
     if rb_kind != "jitter":
         # the paired bound of B(c, r): its cells' least lb − D (each at or above the level),
         # the upper value b♯ − Δ_r at the lowest cell's centre (projected into the ball)
@@ -348,8 +347,8 @@ def _by_cover(z, pred, sc, c, e, level, rho_max, kind, mode, rb_kind, tol, gap, 
         U, has = pc.pointwise(y[None, :])
         U0 = float(U[0]) if has[0] else math.inf
         cov = PairedCover(c, r, *(A[key][m] for key in ("lo", "hi", "value", "lb", "can")))
-        pb = PairedBound(value=P, upper=U0, y_upper=y, sharp_lower=lb_min - _ROUND * (
-            1.0 + abs(lb_min)), can_trigger=bool(cov.can.any()), cells=rc.cells,
+        pb = PairedBound(value=P, upper=U0, y_upper=y, sharp_lower=lower,
+            can_trigger=bool(cov.can.any()), cells=rc.cells,
             seconds=time.perf_counter() - t0, converged=U0 - P <= cert_tol, decided=True,
             centre=c, radius=r, tol=cert_tol, reason=None, cover=cov)
         return rc, wit, cert, lower, max(0.0, lower - P), pb, None
