@@ -167,6 +167,15 @@ def test_cover_radius_is_certified_and_agrees_with_the_bisection(seed, n, resamp
     Q = ball_points(rng, c, cov.radius + e, n, k=300)
     vq, _ = pointwise(z, pred, sc, Q, "sound", "sound")
     assert float(vq.min()) >= level - 1e-9
+    # the certificate the cover's cells give the ball: L below b♯ at every dense point, the
+    # upper value b♯ itself at a point of the ball
+    cert = cov.certificate
+    assert cert is not None and cert.radius == pytest.approx(cov.radius + e)
+    bs_q = barrier_sharp(z, pred, Q, sc)
+    assert cert.lower_bound <= float(bs_q.min()) + 1e-9
+    assert np.linalg.norm(cert.y_min - c) <= cert.radius * (1 + 1e-12)
+    assert cert.upper_bound == pytest.approx(
+        float(barrier_sharp(z, pred, cert.y_min[None, :], sc)[0]), rel=1e-9, abs=1e-12)
     if cov.witness is not None and cov.inconclusive == 0:
         (w,), _ = pointwise(z, pred, sc, cov.witness[0][None, :], "sound", "sound")
         assert w < level

@@ -176,8 +176,8 @@ class TightBall:
     conditional_on_y0 : False when Δ_r is the worst case over the ball (method.md §6.3).
     lower_bound : L(B(c, radius + e)), the certificate's lower bound at the radius returned.
     certificate : that certificate (None when no radius qualifies).
-    evaluations : certify_ball calls (bisection); the cover search and the certificate at its
-        radius (search "cover": 2, or 1 when no radius qualifies).
+    evaluations : certify_ball calls (bisection); for search "cover" 1, its one branch and
+        bound (whose cells give the certificate too), 2 when radius 0 was then asked alone.
     seconds : wall time.
     reason : why radius is None (one line), else None.
     tol : the bisection tolerance (stop when ρ_hi − ρ_lo ≤ tol).
@@ -676,7 +676,7 @@ def tight_ball(
                           max(tol, _UNDECIDED_REL_TOL * (e + rho_max)), search, deadline)
         if found is not None:
             rc, wit, cert, lower, Dr, pb, jb = found
-            evals = 1 + (cert is not None)
+            evals = 1  # the one branch and bound (its cells give the certificate too)
             inconclusive = int(rc.unresolved is not None)
             if rc.radius is None and not (rc.refuted_at_zero or rc.capped_at_zero or rc.cut):
                 # the cells stopped short of e: radius 0 on its own ball (cells cut to B(c, e))
