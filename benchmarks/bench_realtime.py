@@ -123,19 +123,23 @@ def breakdown(worst: int = 3) -> list[str]:
     """Where the time of the slowest steps goes, re-run without a budget from the snapshots
     (the step timed alone, then once more under cProfile for the parts' inclusive seconds, which
     the profiler's own overhead inflates somewhat):
-    tight (the N = 10³, n = 2 runs) — certificates, the branch and bounds of b♯
-    (``certify_ball``), the worst Δ_r over the balls (``delta_r_over_ball``, systematic), the
-    drop paired with b♯ per cell (``paired_bound``, systematic) and the jittered bound over the
-    balls (``resampling_bound``, robust); sampled — the
+    tight (the N = 10³, n = 2 runs) — certificates, the cover search (``cover_radius``, its
+    cells and point tests) and within it the b♯ cell bounds (``_SharpCells``), the drop's
+    (``_PairedCells``, systematic) and the jittered bound's (``_JitterCells``, robust); the
+    bisection's branch and bounds where it still runs (radius 0 alone, ``certify_ball`` and
+    ``paired_bound`` / ``resampling_bound``); sampled — the
     rows (K draws with gradients), the checks (M draws of the whole step) and the solves."""
     import pcbfopt.pcbf.tight as tight_mod
     import pcbfopt.program.sampled as sampled_mod
+    from pcbfopt.pcbf.drop_ball import _PairedCells
+    from pcbfopt.pcbf.jitter_ball import _JitterCells
+    from pcbfopt.pcbf.sharp_cells import _SharpCells
     from pcbfopt.program.builder import step_data
 
     out = ["", "## Where the time goes (the slowest steps, re-run without a budget)", "",
-           "| mode | observer | N | n | k | step | certificates | B&B of b♯ (calls) | Δ_r over "
-           "the ball (calls) | paired search (calls) | jittered bound (calls) | rows | checks "
-           "| solves |",
+           "| mode | observer | N | n | k | step | certificates | cover search (cells) | b♯ "
+           "cells (calls) | drop / jittered cells (calls) | bisection's B&Bs (calls) | rows "
+           "| checks | solves |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (mode, obs, N, n), (sc, snaps, log) in sorted(KEPT.items()):
         if mode == "linearised" or n != 2 or N != 1000:
@@ -154,17 +158,22 @@ def breakdown(worst: int = 3) -> list[str]:
             else:
                 again = partial(_sampled_step, z, pred, sc, x, t, certs)
             t0 = time.perf_counter()
-            again()  # timed without the profiler, which slows the Python parts
+            d = again()  # timed without the profiler, which slows the Python parts
             ts = time.perf_counter() - t0 + tc
             if mode == "tight":
-                (cb, dr, pb, jb) = _profiled(
-                    again, tight_mod.certify_ball, tight_mod.delta_r_over_ball,
-                    tight_mod.paired_bound, tight_mod.resampling_bound)
+                tb = d.tight
+                cells = "" if tb is None or tb.certificate is None else tb.certificate.cells
+                (cv, sh, pc, jc, cb, pb, jb) = _profiled(
+                    again, tight_mod.cover_radius, _SharpCells.__call__, _PairedCells.values,
+                    _JitterCells.values, tight_mod.certify_ball, tight_mod.paired_bound,
+                    tight_mod.resampling_bound)
+                other = pc if obs == "systematic" else jc
+                bis = (cb[0] + pb[0] + jb[0], cb[1] + pb[1] + jb[1])
                 out.append(f"| tight | {obs} | {N} | {n} | {k} | {ts / sc.dt:.2f} Δt "
-                           f"| {1e3 * tc:.0f} ms | {1e3 * cb[1]:.0f} ms ({cb[0]}) "
-                           f"| {1e3 * dr[1]:.0f} ms ({dr[0]}) "
-                           f"| {1e3 * pb[1]:.0f} ms ({pb[0]}) "
-                           f"| {1e3 * jb[1]:.0f} ms ({jb[0]}) | | | |")
+                           f"| {1e3 * tc:.0f} ms | {1e3 * cv[1]:.0f} ms ({cells}) "
+                           f"| {1e3 * sh[1]:.0f} ms ({sh[0]}) "
+                           f"| {1e3 * other[1]:.0f} ms ({other[0]}) "
+                           f"| {1e3 * bis[1]:.0f} ms ({bis[0]}) | | | |")
             else:
                 (ro, ch, so) = _profiled(
                     again, sampled_mod.sampled_rows, sampled_mod._check_draws,

@@ -423,8 +423,14 @@ def test_Delta_r_with_fresh_fraction_counts_the_observers_slots() -> None:
 
 
 # ----------------------------------------------------------------------------- b♯ and ∇b♯
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "numpy"])
 @pytest.mark.parametrize("kind", ["sound", "joint", "paper"])
-def test_barrier_sharp_matches_update_and_barrier(state, kind) -> None:
+def test_barrier_sharp_matches_update_and_barrier(state, kind, compiled, monkeypatch) -> None:
+    """Both paths of b♯ (the compiled pass of the sampled draws, its numpy reference) against
+    the observer's own update and the barrier of the updated belief."""
+    if compiled and not _compiled.ENABLED:
+        pytest.skip("the compiled passes are off")
+    monkeypatch.setitem(_compiled.FORCED, "sampled", compiled)
     sc, z, pred, x, t = state
     rng = np.random.default_rng(2)
     Y = x + 0.3 * rng.standard_normal((5, sc.n))

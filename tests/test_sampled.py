@@ -24,6 +24,7 @@ from scipy.stats import beta as beta_dist
 from scipy.stats import binom, kstest
 
 import pcbfopt as po
+from pcbfopt import _compiled
 from pcbfopt._compiled import kernels
 from pcbfopt.errors import ParameterError
 from pcbfopt.experiments.montecarlo import clopper_pearson
@@ -187,12 +188,13 @@ ENGINES = [pytest.param("numba", marks=_NO_NUMBA), "numpy", "observer"]
 
 
 @pytest.mark.parametrize("engine", ENGINES)
-def test_without_resampling_b_next_is_b_sharp_exactly(engine):
+def test_without_resampling_b_next_is_b_sharp_exactly(engine, monkeypatch):
     sc = _scenario(N=150, N0=1, jitter=0.0, fresh=0.0)
     z, pred, x, t, ut = _run(sc, steps=10)
     dr = draw_steps(z, pred, sc, x, t, ut, 300, np.random.default_rng(4), engine=engine)
     assert not dr.resampled.any()
     np.testing.assert_array_equal(dr.b_next, dr.b_sharp)  # z' = z♯: the same number, no copy
+    monkeypatch.setitem(_compiled.FORCED, "sampled", False)  # b♯'s numpy path
     want = barrier_sharp(z, pred, dr.y, sc)
     if engine == "numba":  # its own arithmetic (products of exponentials, not log-sum-exp)
         np.testing.assert_allclose(dr.b_sharp, want, rtol=0, atol=1e-10)

@@ -48,7 +48,12 @@ from pcbfopt.leakage.bounds import (
 from pcbfopt.observer.filter import _reflect, paper_copies, prior_std, resample, update
 from pcbfopt.params import check_point
 from pcbfopt.pcbf.common import _CHUNK_BYTES, _check_real, _check_unit, _check_zp, bound_kind
-from pcbfopt.pcbf.sharp import _barrier_of_rows, _sharp_rows, barrier_sharp_gradient
+from pcbfopt.pcbf.sharp import (
+    _barrier_of_rows,
+    _sharp_rows,
+    barrier_sharp_gradient,
+    compiled_cloud,
+)
 from pcbfopt.pcbf.theorem2 import delta_f as _delta_f
 
 if TYPE_CHECKING:
@@ -283,14 +288,7 @@ class _Cloud:
         self.consts = (z0["joint"], z0["x"], z0["r"], z0["t"])
         if engine == "numba":
             self.kexp = np.exp(self.L4)
-            a, M, c = pred.a, pred.M, pred.c
-            dead = ~z.support
-            if dead.any():  # w_j = 0: their terms are 0 in every sum; keep them finite
-                a, M, c = a.copy(), M.copy(), c.copy()
-                a[dead], M[dead], c[dead] = 0.0, 0.0, 0.0
-            self.a, self.M = _flat(a), _flat(M)
-            self.c = np.ascontiguousarray(c, dtype=np.float64)
-            self.lw = np.ascontiguousarray(z.logw, dtype=np.float64)
+            self.a, self.M, self.c, self.lw = compiled_cloud(z, pred)
             self.xf = _flat(z.x)
             self.r = np.ascontiguousarray(z.r, dtype=np.float64)
             self.t = np.ascontiguousarray(z.t, dtype=np.float64)

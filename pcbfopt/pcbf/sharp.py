@@ -10,7 +10,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from pcbfopt._compiled import kernels
+from pcbfopt._optional import flat
 from pcbfopt.leakage.bounds import (
+    CHANNELS,
     bounds_from_log_S,
     log_kernel_matrix,
     log_S_batch,
@@ -44,16 +47,45 @@ def barrier_sharp(
     """b♯(y) = b(z♯(y)), the barrier after the Bayesian update with observation y (§4.2).
 
     y (n,) gives a float, a batch (K, n) gives (K,) (vectorised over K and the particles).
-    ``kind`` None takes ``sc.privacy.bound``. Uses the configured filter's exact update.
+    ``kind`` None takes ``sc.privacy.bound``. Uses the configured filter's exact update. One
+    pass over the particles per row: compiled (:func:`pcbfopt._compiled.sampled.sharp_draws`,
+    the sampled draws' pass) when :func:`pcbfopt._compiled.kernels` gives it, else numpy by
+    log-sum-exp; the two agree to ~1e-13 (tests/test_certificates.py). The searches over balls
+    (``tight``, ``certify``) ask it at a few points many times: at N = 10⁴, 16 points take
+    0.8 ms compiled against 2.1 ms in numpy (this machine).
     """
     _check_zp(z, pred, sc)
     kind = bound_kind(sc, None, kind)
     Y, single = _check_points("y", y, sc.n)
     L4 = log_kernel_matrix(z.x, z.r, z.t, sc)
-    out = np.empty(Y.shape[0])
-    for sl, lw in _sharp_rows(z, pred, Y):
-        out[sl] = _barrier_of_rows(lw, L4, sc, kind)
+    nb = kernels("sampled")
+    if nb is not None:  # one compiled pass over the particles per row (no gradient: the
+        # kind code and the bounds' constants are not read)
+        logS = np.empty((Y.shape[0], 4))
+        nb.sharp_draws(flat(Y), (0.0,) * sc.n, *compiled_cloud(z, pred), np.exp(L4), L4,
+                       0, (0.0,) * 4, False, -1, logS, np.empty(Y.shape[0]),
+                       np.empty((1, sc.n)), np.empty((1, z.N)),
+                       np.empty(Y.shape[0], dtype=np.int64))  # fmt: skip
+        bd = bounds_from_log_S({c: logS[:, i] for i, c in enumerate(CHANNELS)}, sc.n,
+                               sc.observer.sigma_x)  # fmt: skip
+        out = np.asarray(bd[kind], dtype=np.float64) - sc.privacy.gamma
+    else:
+        out = np.empty(Y.shape[0])
+        for sl, lw in _sharp_rows(z, pred, Y):
+            out[sl] = _barrier_of_rows(lw, L4, sc, kind)
     return float(out[0]) if single else out
+
+
+def compiled_cloud(z: Belief, pred: Prediction) -> tuple[np.ndarray, ...]:
+    """(a, M, c, log w) in the compiled passes' form (flat, C-contiguous float64), a, M and c
+    set to 0 where w_j = 0 (their terms are 0 in every sum; the arithmetic stays finite)."""
+    a, M, c = pred.a, pred.M, pred.c
+    dead = ~z.support
+    if dead.any():
+        a, M, c = a.copy(), M.copy(), c.copy()
+        a[dead], M[dead], c[dead] = 0.0, 0.0, 0.0
+    return flat(a), flat(M), np.ascontiguousarray(c, dtype=np.float64), np.ascontiguousarray(
+        z.logw, dtype=np.float64)
 
 
 def _barrier_of_rows(lw: np.ndarray, L4: np.ndarray, sc: Scenario, kind: str) -> np.ndarray:
