@@ -135,10 +135,10 @@ def folded_kernel_mean(m: np.ndarray, lo: float, hi: float, sigma: float, s: flo
 
 
 def _normal_mass(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Φ(b) − Φ(a), b ≥ a, without cancellation in either tail (relative accuracy)."""
-    right = ndtr(-a) - ndtr(-b)  # both in the upper tail
-    left = ndtr(b) - ndtr(a)
-    return np.maximum(np.where(a >= 0.0, right, left), 0.0)
+    """Φ(b) − Φ(a), b ≥ a, without cancellation in either tail (relative accuracy): as
+    Φ(−a) − Φ(−b) where a ≥ 0 (both in the upper tail), else Φ(b) − Φ(a); two Φ per pair."""
+    up = a >= 0.0
+    return np.maximum(ndtr(np.where(up, -a, b)) - ndtr(np.where(up, -b, a)), 0.0)
 
 
 @dataclass(frozen=True)
