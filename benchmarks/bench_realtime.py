@@ -210,8 +210,9 @@ def report(rows: list[dict], meta: str) -> str:
         "step minus the budget (what ran after the deadline). Absolute times depend on the "
         "machine and its load; the ratios less so. A budgeted loop is its own closed loop: "
         "where the deadline cuts, the fallback or a smaller ball moves the agent elsewhere, "
-        "often into states whose tight search bisects its radius (the whole range does not "
-        "qualify), so its median is not the unbudgeted loop's with cuts added "
+        "often into states whose radius lies inside the range (the cover search then splits "
+        "cells down to it; where the whole range qualifies a few rounds suffice), so its "
+        "median is not the unbudgeted loop's with cuts added "
         "(docs/performance.md).",
         "",
         "| mode | observer | N | n | budget | steps | median | p90 | p99 | max | past the budget"
