@@ -86,10 +86,6 @@ def _one(sc: Scenario, agent: str, observer: str, seed: int, settings: Simulatio
          opts: dict) -> Any:
     from pcbfopt.experiments.simulate import simulate
 
-    if agent == "verified":
-        # on a first run the verified runs come last; their draws are ~20× slower on numpy
-        # than compiled, so wait (bounded) for the background compile's sampled group
-        _compiled.wait_until_ready("sampled", timeout=180.0)
     sca, ctl = agent_scenario(sc, agent)
     return simulate(sca, settings.replace(controller=ctl, seed=seed, observer=observer), **opts)
 
@@ -98,9 +94,11 @@ def _one(sc: Scenario, agent: str, observer: str, seed: int, settings: Simulatio
 # A first run (numba's cache without the kernels) needs nothing of its own: every pass runs its
 # numpy reference until pcbfopt._compiled's background process has compiled the pass's group
 # (the observer's and the certificates' passes and the program's checks first, then the
-# sampled draws), and then the compiled one; the verified runs are scheduled last and wait for
-# the sampled group (bounded). Compiling in each loky worker took ~8 min of one core under load
-# against a ~1 min demo.
+# sampled draws), and then the compiled one; the verified runs are scheduled last, so that they
+# may find the sampled group compiled, but do not wait for it: a worker that waited for it (at
+# most 180 s) made a first demo 301 s against 64 s on numpy alone and 30 s warm (the numpy
+# draws are no longer ~20× the compiled ones). Compiling in each loky worker took ~8 min of
+# one core under load against a ~1 min demo.
 
 
 def _median(v: list[float]) -> float:
@@ -303,7 +301,7 @@ def run_demo(
     results = []
     bar = None
     first = _compiled.ENABLED and not _compiled.prepare(notice=True)
-    if first:  # the verified runs last: by then their kernels are compiled
+    if first:  # the verified runs last: by then their kernels may be compiled
         jobs.sort(key=lambda j: j[0] == "verified")
     if progress:
         from tqdm.auto import tqdm
