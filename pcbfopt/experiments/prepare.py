@@ -60,11 +60,29 @@ def _script_step(sc: Scenario) -> tuple:
     return z, pred, x, t, u
 
 
+def _qp_duals() -> None:
+    """A QP backend's signed multipliers made into pcbfopt's duals (``kkt.signed_qp``, which no
+    step program reaches): a small inequality QP on DAQP, when it is installed. Without it a
+    user's first ``pcbfopt bench run`` on QP files compiled it in the foreground (~5 s)."""
+    import importlib.util
+
+    if importlib.util.find_spec("daqp") is None:
+        return
+    from pcbfopt.program.cone import Program
+    from pcbfopt.solvers import solve
+
+    G = np.array([[-1.0, 0.0], [0.0, -1.0], [1.0, 1.0]])
+    solve(Program(np.array([[4.0, 1.0], [1.0, 2.0]]), np.ones(2), G=G,
+                  h=np.array([0.0, 0.0, 1.0])), "daqp")
+
+
 def _step_group(sc: Scenario) -> None:
     """The observer, the certificates, the step program's checks, clarabel's polish: the quick
-    start's calls and 3-step runs of the tracking and privacy agents against both observers."""
+    start's calls and 3-step runs of the tracking and privacy agents against both observers;
+    a QP backend's duals (:func:`_qp_duals`)."""
     from pcbfopt.experiments.simulate import simulate
 
+    _qp_duals()
     _script_step(sc)
     _script_step(sc.with_(observer={"resampling": "systematic"}))
     for o in _OBSERVERS:
