@@ -11,8 +11,8 @@ solve) in units of Δt, beside
 ``po.certificates()`` timed on the same belief of the same step (after the run, from the run's
 snapshots: the ratio step / certificates is what to compare across machines, both measured in
 this process), how often the deadline cut the work and what was returned then (partial: a
-smaller proven ball; track / previous: the fallback). Also, N = 10³, n = 2, every mode's loop
-without a budget (the "no cut" target).
+smaller proven ball; track / previous: the fallback). Also, at n = 2 and N ∈ {10³, 10⁴}, every
+mode's loop without a budget (the "no cut" target, and the steps' own speed at N = 10⁴).
 
 Rows go to ``benchmarks/results/realtime_results.csv`` (one per step); ``--report`` rewrites
 ``benchmarks/results/realtime_report.md`` from it (also done at the end of a run).
@@ -281,9 +281,19 @@ def targets(groups: dict[tuple, list[dict]]) -> list[str]:
             if b is None:
                 continue
             p90 = _q(b, 0.9)
+            free = steps(mode, obs, N, n, False)
+            if free is None:
+                out.append(f"- N = {N:,}, n = {n}, {mode} against the {obs} observer (p90 ≤ 1 "
+                           f"Δt): {'met' if p90 <= 1.0 else 'not met'}; p90 {p90:.2f} Δt, "
+                           f"{cuts(mode, obs, N, n)} of {b.size} steps cut by the budget.")
+                continue
+            f90 = _q(free, 0.9)
+            verdict = ("met" if p90 <= 1.0 else "met without a budget" if f90 <= 1.0 else
+                       "not met")
             out.append(f"- N = {N:,}, n = {n}, {mode} against the {obs} observer (p90 ≤ 1 Δt): "
-                       f"{'met' if p90 <= 1.0 else 'not met'}; p90 {p90:.2f} Δt, "
-                       f"{cuts(mode, obs, N, n)} of {b.size} steps cut by the budget.")
+                       f"{verdict}; without a budget p90 {f90:.2f} Δt ({int((free > 1).sum())} "
+                       f"of {free.size} steps over 1 Δt); with it p90 {p90:.2f} Δt, "
+                       f"{cuts(mode, obs, N, n)} of {b.size} steps cut (its own closed loop).")
     out += sampled_floor()
     out += ["- `certify` at N = 10⁴: `certify_report.md`; `pcbfopt mc --check tight` over "
             "2000 episodes, each step within the budget: `mc_tight_2d/`, `mc_tight_3d/` "
@@ -362,8 +372,8 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             po.warm(scenario(n, 1000, obs), [mode])
             plan = [(N, a.budget) for N in a.N]
-            if n == 2 and 1000 in a.N:
-                plan.append((1000, None))  # the no-cut target: without a budget
+            if n == 2:  # the no-cut target, and N = 10⁴'s speed: without a budget
+                plan += [(N, None) for N in a.N if N in (1000, 10_000)]
             for N, b in plan:
                 t0 = time.perf_counter()
                 rows += run(mode, obs, N, n, a.steps, b)
