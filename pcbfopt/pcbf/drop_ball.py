@@ -33,7 +33,7 @@ from pcbfopt.pcbf.certify import (
 from pcbfopt.pcbf.common import _CH, RoundSizer, _check_mode, _check_zp, bound_kind
 from pcbfopt.pcbf.jitter_point import fresh_tail
 from pcbfopt.pcbf.lemma2 import Delta_r
-from pcbfopt.pcbf.resampling import E_pi_gamma, systematic_fp_slack
+from pcbfopt.pcbf.resampling import E_pi_gamma, delta_less_fp_slack
 from pcbfopt.pcbf.sharp import barrier_sharp
 from pcbfopt.pcbf.sharp_cells import _SharpCells
 
@@ -389,10 +389,8 @@ def delta_r_over_ball(
     n = sc.n
     c, R, tol, max_cells, target, deadline = _check_ball_search(
         z, pred, sc, centre, radius, tol, max_cells, target, deadline)
-    ob, pv = sc.observer, sc.privacy
-    d2 = pv.delta2
-    if ob.resampling == "systematic":
-        d2 = d2 - systematic_fp_slack(z.N, z.N - int(round(ob.fresh * z.N)))
+    ob = sc.observer
+    d2 = delta_less_fp_slack(sc, z.N, sc.privacy.delta2)
     spec = _terms_of(mode, ob.resampling, kind)
     wc = _WeightCloud(z, pred, sc, c)
     drop = _DropPass(wc, sc, spec, max(d2, 1e-300), kernels("cells"))
@@ -471,8 +469,8 @@ def delta_r_over_ball(
                       "no bound for jittered copies")
     if ob.resampling == "systematic" and ever_can and not d2 > 0:
         return result(None, True, 0.0, None, cells,
-                      f"Delta_r_uncertified: delta2 = {pv.delta2} is below the floating-point "
-                      "slack")
+                      f"Delta_r_uncertified: delta2 = {sc.privacy.delta2} is below the "
+                      "floating-point slack")
     D = max(float(v.max()) if v.size else -math.inf, retired)
     if not ever_can:
         D, best = 0.0, 0.0
@@ -555,10 +553,7 @@ class _PairedCells:
     def __init__(self, z: Belief, pred: Prediction, sc: Scenario, c: np.ndarray, R: float,
                  kind: str, mode: str, tol: float) -> None:
         ob = sc.observer
-        d2 = sc.privacy.delta2
-        if ob.resampling == "systematic":
-            d2 = d2 - systematic_fp_slack(z.N, z.N - int(round(ob.fresh * z.N)))
-        self.d2 = d2
+        self.d2 = d2 = delta_less_fp_slack(sc, z.N, sc.privacy.delta2)
         self.z, self.pred, self.sc, self.kind, self.mode, self.R = z, pred, sc, kind, mode, R
         self.sharp = _SharpCells(z, pred, sc, c, R, kind, tol / 100.0)
         wc = _WeightCloud(z, pred, sc, c)

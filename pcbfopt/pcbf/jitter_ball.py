@@ -44,7 +44,7 @@ from pcbfopt.pcbf.jitter_point import (
     _result,
     kernel_bounds,
 )
-from pcbfopt.pcbf.resampling import systematic_fp_slack
+from pcbfopt.pcbf.resampling import delta_less_fp_slack
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -191,11 +191,9 @@ def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
     if deadline is not None:
         deadline = _check_real("deadline", deadline, "None or a time.perf_counter() value")
     N = z.N
-    d = delta
-    if sc.observer.resampling == "systematic":
-        d = delta - systematic_fp_slack(N, N - _fresh_count(sc, N))
-        if not d > 0:
-            raise ParameterError.of("delta", delta, "above the floating-point slack")
+    d = delta_less_fp_slack(sc, N, delta)
+    if not d > 0:
+        raise ParameterError.of("delta", delta, "above the floating-point slack")
     jc = _JitterCells(z, pred, sc, c, R, kind, d)
     evaluate = jc.values
     n = sc.n

@@ -31,7 +31,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "RESAMPLING_BOUNDS", "resampling_bound_kind", "E_pi_gamma", "systematic_fp_slack",
-    "systematic_count_bounds",
+    "delta_less_fp_slack", "systematic_count_bounds",
 ]
 
 #: The resampling bounds a report can name: no resampling can trigger ("none"), Lemma 2 for the
@@ -164,6 +164,16 @@ def systematic_fp_slack(N: int, M: int) -> float:
     ≤ M 2⁻⁵¹ per particle. It is taken out of δ2 (the Hoeffding part gets δ2 − η).
     """
     return (N + 1) * M * 2.0**-48
+
+
+def delta_less_fp_slack(sc: Scenario, N: int, delta: float) -> float:
+    """δ less :func:`systematic_fp_slack` under the systematic scheme (M = N less the fresh
+    particles, the ancestors it draws), δ itself under the paper scheme: the probability the
+    count boxes' Hoeffding or Bennett part may use (the caller checks it is > 0)."""
+    ob = sc.observer
+    if ob.resampling != "systematic":
+        return delta
+    return delta - systematic_fp_slack(N, N - int(round(ob.fresh * N)))
 
 
 def systematic_count_bounds(w: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray]:

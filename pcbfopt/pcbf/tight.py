@@ -23,7 +23,7 @@ b♯'s cell bound and the jittered one (b(z') = b♯(y) where no y of the cell t
 is the distance from c to the nearest cell below the level, less e, so that every ball it
 returns lies in cells at or above the level. Only the cells below the level are split. The
 certificate reported is that of the same cells over the ball returned (L their least bound of
-b♯, the upper value b♯ at the least one's centre). Where the cells stop short of e with
+b♯, the upper value the least b♯ at the lowest ones' centres). Where the cells stop short of e with
 nothing refuted or undecided in B(c, e), radius 0 is asked as the bisection asks it.
 
 Search "bisection": the quantity q(ρ) = min over B(c, ρ + e) of b♯(y) − Δ_r(y) ("cells"; for "ball"
@@ -64,7 +64,7 @@ from pcbfopt.pcbf.certify import (
     certify_ball,
 )
 from pcbfopt.pcbf.common import _check_mode, _check_real, _check_zp, bound_kind
-from pcbfopt.pcbf.cover_radius import cover_radius
+from pcbfopt.pcbf.cover_radius import _inside, cover_radius
 from pcbfopt.pcbf.drop_ball import (
     DeltaRBall,
     PairedBound,
@@ -76,13 +76,12 @@ from pcbfopt.pcbf.drop_ball import (
 from pcbfopt.pcbf.jitter_ball import _JitterCells, resampling_bound
 from pcbfopt.pcbf.jitter_point import (
     ResamplingBound,
-    _fresh_count,
     _result,
     resampling_bound_at,
 )
 from pcbfopt.pcbf.lemma1 import e_radius, kappa_n
 from pcbfopt.pcbf.lemma2 import Delta_r
-from pcbfopt.pcbf.resampling import resampling_bound_kind, systematic_fp_slack
+from pcbfopt.pcbf.resampling import delta_less_fp_slack, resampling_bound_kind
 from pcbfopt.pcbf.sharp import barrier_sharp
 from pcbfopt.pcbf.sharp_cells import _SharpCells
 from pcbfopt.pcbf.step import Certificates
@@ -281,10 +280,7 @@ def _by_cover(z, pred, sc, c, e, level, rho_max, kind, mode, rb_kind, tol, gap, 
     d2 = sc.privacy.delta2
     cert_tol = float(search.cert_tol)
     if rb_kind == "jitter":
-        N = z.N
-        d = d2
-        if sc.observer.resampling == "systematic":
-            d = d2 - systematic_fp_slack(N, N - _fresh_count(sc, N))
+        d = delta_less_fp_slack(sc, z.N, d2)
         if not d > 0:
             return None
         sharp = _SharpCells(z, pred, sc, c, R, kind, cert_tol / 100.0)
@@ -341,9 +337,7 @@ def _by_cover(z, pred, sc, c, e, level, rho_max, kind, mode, rb_kind, tol, gap, 
         P = float(vm.min())
         P -= _ROUND * (1.0 + abs(P))
         k = int(np.flatnonzero(m)[np.argmin(vm)])
-        y = 0.5 * (A["lo"][k] + A["hi"][k])
-        ny = float(np.linalg.norm(y))
-        y = c + (y * (r / ny) if ny > r else y)
+        y = c + _inside(0.5 * (A["lo"][k] + A["hi"][k]), r)
         U, has = pc.pointwise(y[None, :])
         U0 = float(U[0]) if has[0] else math.inf
         cov = PairedCover(c, r, *(A[key][m] for key in ("lo", "hi", "value", "lb", "can")))
@@ -360,9 +354,7 @@ def _by_cover(z, pred, sc, c, e, level, rho_max, kind, mode, rb_kind, tol, gap, 
     j = int(idx[np.argmin(A["J"][idx])])
     v1, _, _, best1, info1 = jc.values(A["lo"][j:j + 1], A["hi"][j:j + 1])
     jb = _result(v1, best1, info1, 0, True, bool(A["must"][idx].all()), d2, rc.cells, t0, kind)
-    y = 0.5 * (A["lo"][j] + A["hi"][j])
-    ny = float(np.linalg.norm(y))
-    jb = dataclasses.replace(jb, y_low=c + (y * (r / ny) if ny > r else y))
+    jb = dataclasses.replace(jb, y_low=c + _inside(0.5 * (A["lo"][j] + A["hi"][j]), r))
     return rc, wit, cert, lower, max(0.0, lower - jb.value), None, jb
 
 
