@@ -270,6 +270,18 @@ MUTANTS = [
            "            vs.append(lb - D)\n", "            vs.append(lb - 0.0 * D)\n",
            tests=["tests/test_paired.py", COVER],
            why="the paired cells' value without Lemma 2's drop"),
+    # the sampled check's bounded draws (pcbf/sampled.py, pcbf/jitter_point.py)
+    Mutant("bounded_draws_without_the_deviation", "pcbfopt/pcbf/jitter_point.py",
+           "    tt = np.minimum(deviation_t(V, ell), M * math.expm1(ell))\n    neg_log_U",
+           "    tt = 0.0 * M\n    neg_log_U",
+           tests=["tests/test_sampled.py::test_bounded_value_holds_with_its_probability_against"
+                  "_the_observer"],
+           why="a bounded draw valued by its counts' mean alone: about its median, not a bound"),
+    Mutant("bounded_check_keeps_its_tail", "pcbfopt/pcbf/sampled.py",
+           "clopper_pearson_lower(c, M, conf) - draws.tail)",
+           "clopper_pearson_lower(c, M, conf) - 0.0 * draws.tail)",
+           tests=["tests/test_sampled.py::test_bounded_check_takes_the_tail_off_p_lo"],
+           why="a check with bounded draws claiming Clopper-Pearson's p_lo whole"),
 ]
 
 

@@ -20,7 +20,7 @@ from pcbfopt.experiments.simulate import log_columns, read_log, simulate, stream
 from pcbfopt.scenario import Scenario
 
 CLAIM = ["privacy", "level", "event", "certified", "verified", "p_hat", "p_lo", "draws",
-         "failures", "rounds", "margin", "tight_radius"]
+         "failures", "rounds", "margin", "bounded", "bound_tail", "tight_radius"]
 
 
 @pytest.fixture(scope="module")
@@ -79,6 +79,11 @@ def test_p_lo_and_verdict_recomputed_with_scipy(sampled_run):
     c = M - fail
     conf_look = look_confidence(pv.confidence, pv.rounds)  # each look at 1 − ε/(2R)
     p_lo = np.where(c > 0, beta_dist.ppf(1.0 - conf_look, np.maximum(c, 1), M - c + 1), 0.0)
+    # the robust observer's check bounds draws and gives up their tail η (method.md §6.4)
+    tail = L["bound_tail"][k][checked]
+    assert np.all(tail == 1e-6)  # the run's observer is the robust one (jitter)
+    assert np.all(L["bounded"][k][checked] <= M)
+    p_lo = np.maximum(p_lo - tail, 0.0)
     np.testing.assert_allclose(L["p_lo"][k][checked], p_lo, rtol=1e-12, atol=0)
     np.testing.assert_allclose(L["p_hat"][k][checked], c / M, rtol=0, atol=1e-15)
     np.testing.assert_array_equal(L["verified"][k][checked] > 0.5, p_lo >= 1.0 - df)

@@ -318,7 +318,9 @@ def test_verify_step_statement_against_fresh_observer_steps(robust):
     lo = beta_dist.ppf(0.001, c, m - c + 1)
     assert v.p_lo <= hi
     assert lo - 0.06 < v.p_hat < hi + 0.06  # two binomial estimates of the same p
-    assert v.p_lo == clopper_pearson_lower(500 - v.failures, 500, 0.99)
+    # the robust observer's check may bound draws: p_lo loses their tail η
+    assert v.bound_tail == po.pcbf.sampled.BOUND_TAIL
+    assert v.p_lo == clopper_pearson_lower(500 - v.failures, 500, 0.99) - v.bound_tail
     assert 0.05 < 1 - freq < 0.3
     df = 1 - (1 - sc.privacy.delta1) * (1 - sc.privacy.delta2)
     assert v.delta_f == pytest.approx(df)
@@ -344,11 +346,13 @@ def test_verify_step_default_level_and_verdict(robust):
     v100 = verify_step(z, pred, sc, x=x, t=t, u=ut, rng=np.random.default_rng(9), M=100,
                        level=easy)
     assert (v100.p_hat, v100.verified) == (1.0, False)
-    assert v100.p_lo == pytest.approx(0.01 ** (1 / 100))
+    assert v100.p_lo == pytest.approx(0.01 ** (1 / 100) - v100.bound_tail, rel=1e-12)
     v500 = verify_step(z, pred, sc, x=x, t=t, u=ut, rng=np.random.default_rng(9), M=500,
                        level=easy)
     assert (v500.p_hat, v500.verified) == (1.0, True)
-    assert v500.p_lo == pytest.approx(0.01 ** (1 / 500))
+    assert v500.p_lo == pytest.approx(0.01 ** (1 / 500) - v500.bound_tail, rel=1e-12)
+    # an easy level: the robust observer's triggered draws are decided by their bound
+    assert v500.bounded > 0 and v500.bound_tail == po.pcbf.sampled.BOUND_TAIL
     assert set(v.to_dict()) >= {"verified", "p_hat", "p_lo", "draws", "failures", "rounds",
                                 "margin", "seconds", "level", "confidence", "delta_f"}
 
@@ -367,6 +371,124 @@ def test_verify_step_bad_input(robust):
     with pytest.raises(ParameterError) as e:
         draw_steps(z, pred, sc, x, t, ut, 0, rng)
     assert e.value.field == "K"
+
+
+# --------------------------------------------------------------------------- bounded check draws
+ENGINES_HERE = ("numba", "numpy") if NUMBA else ("numpy",)
+
+
+@pytest.mark.parametrize("engine", ENGINES_HERE)
+def test_bounded_draws_are_the_whole_draws_below_their_bound(robust, engine):
+    """With a level, the same draws (same ξ, d, seeds); a bounded draw's b_next is its jittered
+    bound at its own counts, and the whole draw's b(z') (its jitter really drawn) is above it;
+    every other draw is the whole draw itself."""
+    sc, z, pred, x, t, ut = robust
+    whole = draw_steps(z, pred, sc, x, t, ut, 300, np.random.default_rng(3), engine=engine)
+    every = draw_steps(z, pred, sc, x, t, ut, 300, np.random.default_rng(3), engine=engine,
+                       level=-1e300, bound_tail=1e-6)  # every triggered draw bounded
+    assert np.array_equal(every.bounded, every.resampled) and every.resampled.any()
+    level = float(np.median(every.b_next[every.bounded]))
+    bd = draw_steps(z, pred, sc, x, t, ut, 300, np.random.default_rng(3), engine=engine,
+                    level=level, bound_tail=1e-6)
+    np.testing.assert_array_equal(bd.seeds, whole.seeds)
+    np.testing.assert_array_equal(bd.y, whole.y)
+    assert bd.tail == 1e-6 and whole.tail == 0.0 and not whole.bounded.any()
+    b = bd.bounded
+    assert 20 < b.sum() < bd.resampled.sum()  # some triggered draws bounded, not all
+    assert not (b & ~bd.resampled).any()
+    assert np.all(bd.b_next[b] >= level)
+    assert np.all(whole.b_next[b] >= bd.b_next[b])  # each fails with probability ≤ 1e-6
+    np.testing.assert_array_equal(bd.b_next[~b], whole.b_next[~b])
+    # the bound leaves room: not the whole draw's value by another name
+    assert np.median(whole.b_next[b] - bd.b_next[b]) > 0.05
+
+
+def test_bounded_draws_engines_agree(robust):
+    if not NUMBA:
+        pytest.skip("numba not installed")
+    sc, z, pred, x, t, ut = robust
+    out = [draw_steps(z, pred, sc, x, t, ut, 200, np.random.default_rng(4), engine=e,
+                      level=-1e300, bound_tail=0.01) for e in ("numba", "numpy")]
+    np.testing.assert_array_equal(out[0].bounded, out[1].bounded)
+    assert out[0].bounded.sum() == out[0].resampled.sum() > 0  # every triggered draw
+    np.testing.assert_allclose(out[0].b_next, out[1].b_next, rtol=1e-12, atol=1e-12)
+
+
+def test_bounded_value_holds_with_its_probability_against_the_observer(robust):
+    """One y, 1500 seeds: each seed's bounded value B(η) at η = 0.2 (its own U), and the
+    observer's own update + resample with that seed (its U and its jitter): the real b(z') is
+    below B(η) for at most a fraction η of the seeds. A bound without its deviation term (the
+    counts' mean alone) sits near the median and fails here."""
+    from pcbfopt.pcbf.sampled import _Cloud, _whole_steps
+
+    sc, z, pred, x, t, ut = robust
+    pilot = draw_steps(z, pred, sc, x, t, ut, 50, np.random.default_rng(5))
+    y = pilot.y[np.flatnonzero(pilot.resampled)[0]]
+    S = 1500
+    seeds = np.arange(1, S + 1, dtype=np.int64)
+    cl = _Cloud(z, pred, sc, "sound", "numpy")
+    _, bnd, res, bounded, _ = _whole_steps(cl, np.repeat(y[None], S, axis=0), seeds, False,
+                                           -1e300, 0.2)
+    assert res.all() and bounded.all()
+    zs = update(z, pred, y, sc)
+    real = np.array([barrier(resample(zs, sc, np.random.default_rng(int(s)), y=y), sc)
+                     for s in seeds])
+    below = int(np.count_nonzero(real < bnd))
+    assert below <= binom.ppf(0.999, S, 0.2)
+    # and it is a real bound, not −inf: within a few nats of the real values
+    assert np.median(real - bnd) < 3.0
+
+
+def test_bounded_values_against_the_box_bound_at_zero_width(robust):
+    """bound_from_sums at a draw's counts equals the box bound of jitter_point (greedy over
+    integer boxes) with boxes of width 0 at those counts."""
+    from pcbfopt.pcbf.jitter_point import (
+        _bound_from_counts,
+        _Parts,
+        bound_from_sums,
+        kernel_bounds,
+        kind_kernels,
+    )
+
+    sc, z, pred, x, t, ut = robust
+    rng = np.random.default_rng(8)
+    N = z.N
+    for kind in ("sound", "joint", "paper"):
+        C = rng.multinomial(N - 4, np.full(N, 1.0 / N), size=3).astype(float)
+        F = np.full(3, 4.0)
+        jk = kernel_bounds(z.x, z.r, z.t, sc)
+        got = bound_from_sums(C @ kind_kernels(jk, kind), F, sc, kind, 0.01)
+        want, _, _ = _bound_from_counts(_Parts(C, np.zeros_like(C), np.zeros(3), F), jk, N, sc,
+                                        kind, 0.01)
+        np.testing.assert_allclose(got, want, rtol=1e-12)
+
+
+def test_bounded_check_takes_the_tail_off_p_lo(robust):
+    sc, z, pred, x, t, ut = robust
+    level = barrier(z, sc) - 50.0  # every triggered draw is bounded
+    kw = dict(x=x, t=t, u=ut, M=400, level=level)
+    v = verify_step(z, pred, sc, rng=np.random.default_rng(2), bound_tail=0.003, **kw)
+    w = verify_step(z, pred, sc, rng=np.random.default_rng(2), bound_tail=0.0, **kw)
+    assert v.bounded > 0 and w.bounded == 0 and w.bound_tail == 0.0
+    assert (v.failures, w.failures) == (0, 0)
+    assert v.p_lo == pytest.approx(w.p_lo - 0.003, rel=1e-12)
+    # without jitter nothing is bounded, and nothing is taken off
+    sc0 = sc.with_(observer={"jitter": 0.0})
+    v0 = verify_step(z, pred, sc0, rng=np.random.default_rng(2), **kw)
+    assert (v0.bounded, v0.bound_tail) == (0, 0.0)
+    assert v0.p_lo == clopper_pearson_lower(400, 400, 0.99)
+    for bad in (-0.1, 1.0, np.nan):
+        with pytest.raises(ParameterError) as e:
+            verify_step(z, pred, sc, rng=np.random.default_rng(2), bound_tail=bad, **kw)
+        assert e.value.field == "bound_tail"
+
+
+def test_first_look_with_a_tail():
+    df, conf_r = 1 - 0.99 * 0.99, 1 - 0.01 / 3
+    m1, c2 = first_look(500, conf_r, df, tail=0.002)
+    # M₁ successes of M₁ verify once the tail is taken off; one fewer do not
+    assert (1 - c2) ** (1 / m1) - 0.002 >= 1 - df > (1 - c2) ** (1 / (m1 - 1)) - 0.002
+    assert m1 > first_look(500, conf_r, df)[0]
 
 
 # --------------------------------------------------------------------------- solve_sampled

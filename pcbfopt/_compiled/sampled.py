@@ -4,7 +4,7 @@ Reference: the numpy path of :mod:`pcbfopt.pcbf.sampled` (``_sharp_numpy``,
 ``_ancestors_numpy``, ``_resampled_numpy``), itself checked against the observer's own
 ``update`` + ``resample`` draw by draw; the tests run every path on the same draws.
 
-Three kernels, serial over draws (2-core machines: threads did not pay here), each inner loop
+Four kernels, serial over draws (2-core machines: threads did not pay here), each inner loop
 over the particles a plain loop that LLVM vectorises (the exp of :mod:`pcbfopt._compiled.vmath`):
 
 :func:`sharp_draws`
@@ -22,6 +22,9 @@ over the particles a plain loop that LLVM vectorises (the exp of :mod:`pcbfopt._
     largest weights (ties to the lower index), N_a = ⌊(1 + 1e-12) w_a N / w_eff⌋, in descending
     weight order when the order matters (jitter, or fewer than N kept)
     (:func:`pcbfopt.observer.filter.paper_copies`).
+:func:`copies_sums`
+    per triggered draw, Σ_c K(θ_c) over its copies for per-particle values K (the jittered
+    bound's f̃, f̃₂ of a check's bounded draws, :func:`pcbfopt.pcbf.sampled.draw_steps`).
 :func:`resampled_log_S`
     per triggered draw, log S_ν(z') of the resampled belief (uniform weights): the copies' θ,
     jittered with the draw's normals and reflected into Θ as
@@ -52,7 +55,7 @@ from pcbfopt._compiled.tiny import (
 )
 from pcbfopt._compiled.vmath import fkey, fkey_inv
 
-__all__ = ["ancestors", "resampled_log_S", "sharp_draws"]
+__all__ = ["ancestors", "copies_sums", "resampled_log_S", "sharp_draws"]
 
 _JIT_SUM: JitOptions = {**_JIT, "fastmath": {"contract", "reassoc"}}
 #: A factored sum below this is recomputed as a log-sum-exp (its terms may have lost digits).
@@ -298,6 +301,21 @@ def ancestors(W, u0, q, paper, nk, ordered, src, cnt, ns, L):
             ns[t], L[t] = _paper_row(W[t], int(math.floor(q[t])), nk, ordered, src[t], cnt[t])
         else:
             ns[t], L[t] = _systematic_row(W[t], u0[t], nk, cw, src[t], cnt[t])
+
+
+@_nb.njit(**_JIT_SUM)
+def copies_sums(src, cnt, ns, K, out):  # pragma: no cover - jitted
+    """out[t, r] = Σ_{s < ns[t]} cnt[t, s] K[src[t, s], r]: the copies' sums of per-particle
+    values K (N, R) — the jittered bound's means and second moments at a draw's own counts.
+    Reference: the counts (``np.bincount`` of the ancestors) times K."""
+    R = K.shape[1]
+    for t in range(src.shape[0]):
+        for r in range(R):
+            out[t, r] = 0.0
+        for s in range(ns[t]):
+            a, c = src[t, s], float(cnt[t, s])
+            for r in range(R):
+                out[t, r] += c * K[a, r]
 
 
 # ============================================================================ b(z') of a draw

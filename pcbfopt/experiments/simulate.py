@@ -149,8 +149,10 @@ def log_columns(n: int, certify_modes: Sequence[str] = ()) -> list[str]:
     ``privacy`` the program's privacy constraint (empty for the baselines); ``level`` the event's
     level, ``event`` 1 iff b(z_{k+1}) ≥ level (b(z_{k+1}) is row k+1's ``b``); ``certified``
     (privacy "tight": radius not None and the program solved; "certified": solved);
-    ``verified``, ``p_hat``, ``p_lo``, ``draws``, ``failures``, ``rounds``, ``margin`` (privacy
-    "sampled": the check of the applied u_k); ``tight_radius`` ρ_tight (privacy "tight").
+    ``verified``, ``p_hat``, ``p_lo``, ``draws``, ``failures``, ``rounds``, ``margin``,
+    ``bounded``, ``bound_tail`` (privacy "sampled": the check of the applied u_k; the draws its
+    jittered bound decided and the η taken off p_lo for them); ``tight_radius`` ρ_tight
+    (privacy "tight").
 
     The time columns of controller "program": ``time_used_s`` the whole step (certificates,
     search, solve; ``solve_time_s`` is the backend's call alone), ``budget_cut`` 1 when the time
@@ -167,7 +169,7 @@ def log_columns(n: int, certify_modes: Sequence[str] = ()) -> list[str]:
     cols += [*v("u"), "mu", *v("d"), "controller_used", "feasible", "fallback"]
     cols += ["status", "solve_time_s", "mu_max", "time_used_s", "budget_cut", "outcome"]
     cols += ["privacy", "level", "event", "certified", "verified", "p_hat", "p_lo", "draws"]
-    cols += ["failures", "rounds", "margin", "tight_radius"]
+    cols += ["failures", "rounds", "margin", "bounded", "bound_tail", "tight_radius"]
     for m in certify_modes:
         cols += [f"b_{m}", f"b_sharp_{m}", f"Delta_b_{m}", f"Delta_b_proof_{m}"]
         cols += [f"Delta_r_{m}", f"alpha_thm2_{m}"]
@@ -326,7 +328,7 @@ def _level(sc: Scenario, b: float) -> float:
 
 
 _CLAIM_KEYS = ("certified", "verified", "p_hat", "p_lo", "draws", "failures", "rounds", "margin",
-               "tight_radius")
+               "bounded", "bound_tail", "tight_radius")
 
 
 def _claim_row(pmode: str | None, level: float | None, event: bool | None) -> dict[str, Any]:
@@ -358,7 +360,8 @@ def _solve_program(
         assert sol.verification is not None  # solve_step checks every sampled answer
         ver = sol.verification.to_dict()
         claim: dict[str, Any] = {k: ver[k] for k in ("verified", "p_hat", "p_lo", "draws",
-                                                     "failures", "rounds", "margin")}
+                                                     "failures", "rounds", "margin", "bounded",
+                                                     "bound_tail")}
         return sol, claim, float(ver["level"])
     sol = solve_step(z, pred, sc, x=x, t=t, deadline=deadline)
     solved = bool(sol.ok) and sol.u is not None

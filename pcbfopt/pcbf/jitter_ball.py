@@ -42,7 +42,7 @@ from pcbfopt.pcbf.jitter_point import (
     _fresh_count,
     _Parts,
     _result,
-    kernel_bounds,
+    belief_kernels,
 )
 from pcbfopt.pcbf.resampling import delta_less_fp_slack
 
@@ -141,7 +141,7 @@ class _JitterCells:
     def __init__(self, z: Belief, pred: Prediction, sc: Scenario, c: np.ndarray, R: float,
                  kind: str, d: float) -> None:
         self.wc = _WeightCloud(z, pred, sc, c)
-        jk = kernel_bounds(z.x, z.r, z.t, sc)
+        jk = belief_kernels(z, sc)
         s = z.support
         self.jk = JitterKernels(jk.f1[:, s], jk.f2[:, s], jk.g1[:, s])
         self.sc, self.R, self.kind, self.d, self.N = sc, R, kind, d, z.N

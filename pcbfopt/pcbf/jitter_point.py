@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from typing import TYPE_CHECKING
@@ -76,7 +77,7 @@ if TYPE_CHECKING:
 __all__ = [
     "JitterKernels", "ResamplingBound", "kernel_bounds", "p_out_ball", "folded_kernel_mean",
     "E_pi_square", "bernstein_t", "bennett_t", "deviation_t", "fresh_tail", "greedy_max",
-    "resampling_bound_at",
+    "resampling_bound_at", "belief_kernels", "kind_kernels", "bound_from_sums",
 ]
 
 _TERM_ORDER = ("joint", "x", "r", "t")  # ties as in the sound bound
@@ -200,6 +201,21 @@ def kernel_bounds(x: np.ndarray, r: np.ndarray, t: np.ndarray, sc: Scenario,
     f2 = np.stack([fx2, fr2, ft2, fx2 * fr2 * ft2])
     g = np.stack([np.minimum(g1, 1.0), fr1, ft1, np.minimum(g1, 1.0) * fr1 * ft1])
     return JitterKernels(f1, f2, g)
+
+
+#: kernel_bounds per belief (and the scenario it was computed for): a step's rows, checks and
+#: cells share one (12 ms at N = 10⁴); gone with the belief.
+_BELIEF_KERNELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def belief_kernels(z: Belief, sc: Scenario) -> JitterKernels:
+    """:func:`kernel_bounds` of z's particles under sc's observer, computed once per belief."""
+    got = _BELIEF_KERNELS.get(z)
+    if got is not None and got[0] is sc:
+        return got[1]
+    jk = kernel_bounds(z.x, z.r, z.t, sc)
+    _BELIEF_KERNELS[z] = (sc, jk)
+    return jk
 
 
 @lru_cache(maxsize=256)
@@ -411,6 +427,40 @@ def _bound_from_counts(parts: _Parts, jk: JitterKernels, N: int, sc: Scenario, k
     return val - sc.privacy.gamma, best, info
 
 
+def kind_kernels(jk: JitterKernels, kind: str) -> np.ndarray:
+    """(N, 2R): f̃ then f̃₂ of every particle for the R terms of ``kind`` (step 4's order) — what
+    the copies' sums of :func:`bound_from_sums` are taken against."""
+    rows = [_CH[nu] for nu in _terms(kind)[0]]
+    return np.ascontiguousarray(np.concatenate([jk.f1[rows], jk.f2[rows]]).T)
+
+
+def bound_from_sums(sums: np.ndarray, F: np.ndarray, sc: Scenario, kind: str,
+                    delta: float) -> np.ndarray:
+    """The bound of step 4 at exact counts, one row per resampling, valid with probability
+    ≥ 1 − δ over the jitter and the fresh draws of that resampling (no box: the counts are
+    known). ``sums`` (T, 2R): Σ_i c_i f̃(θ_i) then Σ_i c_i f̃₂(θ_i) for the R terms of ``kind``
+    (the counts against :func:`kind_kernels`), F (T,) the fresh particles. M_f = Σ c f̃ +
+    F E_π[f], V_f = Σ c f̃₂ + F E_π[f²], t_f = min(Bennett's t, Markov's M_f (e^ℓ − 1)),
+    Ū_f = (M_f + t_f)/N; value = max_f C_f − log Ū_f − γ ("sound": the four terms; "joint": Γ;
+    "paper": the three marginals summed, δ/3 each). (T,)."""
+    terms, comb, nterms = _terms(kind)
+    ell = math.log(nterms / delta)
+    R = len(terms)
+    sums = np.asarray(sums, dtype=np.float64)
+    F = np.asarray(F, dtype=np.float64)[:, None]
+    N = sc.observer.N
+    M = sums[:, :R] + F * np.array([E_pi_gamma(nu, sc) for nu in terms])
+    V = sums[:, R:] + F * np.array([E_pi_square(nu, sc) for nu in terms])
+    tt = np.minimum(deviation_t(V, ell), M * math.expm1(ell))
+    neg_log_U = -np.log(np.minimum((M + tt) / N, 1.0))
+    Cs = bounds_from_log_S({k: 0.0 for k in _CH}, sc.n, sc.observer.sigma_x)
+    if comb == "sum":
+        val = Cs["paper"] + neg_log_U.sum(axis=1)
+    else:
+        val = np.max(np.array([float(Cs[nu]) for nu in terms]) + neg_log_U, axis=1)
+    return val - sc.privacy.gamma
+
+
 def _check_delta(delta: object) -> float:
     return _check_unit("delta", delta)
 
@@ -443,7 +493,7 @@ def resampling_bound_at(z: Belief, w: np.ndarray, sc: Scenario, delta: float,
         c = np.zeros(N)
         np.add.at(c, idx, counts)
         parts = _Parts(c[None, :], np.zeros((1, N)), np.zeros(1), np.array([float(N - c.sum())]))
-    jk = kernel_bounds(z.x, z.r, z.t, sc)
+    jk = belief_kernels(z, sc)
     val, best, info = _bound_from_counts(parts, jk, N, sc, kind, d)
     return _result(val, best, info, 0, True, True, delta, 1, t0, kind)
 

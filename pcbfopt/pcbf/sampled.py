@@ -48,6 +48,7 @@ from pcbfopt.leakage.bounds import (
 from pcbfopt.observer.filter import _reflect, paper_copies, prior_std, resample, update
 from pcbfopt.params import check_point
 from pcbfopt.pcbf.common import _CHUNK_BYTES, _check_real, _check_unit, _check_zp, bound_kind
+from pcbfopt.pcbf.jitter_point import belief_kernels, bound_from_sums, kind_kernels
 from pcbfopt.pcbf.sharp import (
     _barrier_of_rows,
     _sharp_rows,
@@ -62,6 +63,7 @@ if TYPE_CHECKING:
     from pcbfopt.scenario import Scenario
 
 __all__ = [
+    "BOUND_TAIL",
     "DISTURBANCES",
     "ENGINES",
     "StepDraws",
@@ -79,6 +81,10 @@ __all__ = [
 #: worst case −d̄ ∇b♯/‖∇b♯‖, or none (d = 0).
 DISTURBANCES = ("uniform", "worst", "none")
 _SEED_HI = 2**63 - 1
+#: η of a check's bounded draws (method.md §6.4 step 2): a triggered draw whose jittered bound at
+#: its own counts, valid with probability ≥ 1 − η, clears the level counts as a success without
+#: its jitter being drawn, and p_lo loses η. 1e-6: at most ~5e-4 of a 500-draw check's p_lo.
+BOUND_TAIL = 1e-6
 
 
 # ============================================================================ statistics
@@ -113,6 +119,10 @@ class StepDraws:
     b_sharp (K,) b♯(y_i) = b(z♯(y_i)); b_next (K,) b(z'_i), the barrier after the resampling
     (b_sharp itself where it did not trigger); resampled (K,) whether it triggered;
     grad (K, n) ∇b♯(y_i) (None unless asked for); u the control, kind the bound kind.
+    bounded (K,) whether draw i was decided by the jittered bound at its own counts (a check's
+    draws, :func:`draw_steps` with a level; its b_next is then that bound, which the real b(z'_i)
+    is above with probability ≥ 1 − tail); tail η the bound's failure probability (0: every draw
+    was computed whole).
     """
 
     u: np.ndarray
@@ -126,6 +136,8 @@ class StepDraws:
     grad: np.ndarray | None
     disturbance: str
     kind: str
+    bounded: np.ndarray
+    tail: float = 0.0
 
     @property
     def K(self) -> int:
@@ -150,6 +162,9 @@ class Verification:
         p_lo, δ_f = 1 − (1 − δ1)(1 − δ2). disturbance : the law of d the claim holds under.
     looks : the looks the check took (2: its first look did not verify and it drew the rest,
         :func:`pcbfopt.program.sampled.first_look`).
+    bounded : how many of the draws were decided by the jittered bound at their own counts
+        (:func:`draw_steps` with a level); bound_tail η : what that may cost, already taken
+        off p_lo (p_lo = the Clopper–Pearson bound − η; 0 when no draw could be bounded).
     The statement: with confidence ``confidence`` over the draws, P[b(z') ≥ level | z, u] ≥ p_lo.
     """
 
@@ -167,6 +182,8 @@ class Verification:
     disturbance: str
     margins: tuple[float, ...] = ()
     looks: int = 1
+    bounded: int = 0
+    bound_tail: float = 0.0
 
     def to_dict(self) -> dict:
         """The fields as a JSON-ready dict (non-finite numbers as None)."""
@@ -245,6 +262,13 @@ def _check_engine(engine: object) -> str:
     return str(engine)
 
 
+def _check_tail(v: object) -> float:
+    t = _check_real("bound_tail", v, "a number in [0, 1)", lo=0.0)
+    if not t < 1.0:
+        raise ParameterError.of("bound_tail", v, "a number in [0, 1)")
+    return t
+
+
 def draw_generator(seed: int) -> np.random.Generator:
     """The generator of one draw's resampling: ``numpy.random.default_rng(seed)`` (the same
     stream; built without default_rng's argument handling, half its cost)."""
@@ -321,37 +345,66 @@ class _Cloud:
         return _sharp_numpy(self, Y, gradient, trigger)
 
     # ------------------------------------------------------------------ b(z') of triggered draws
-    def resampled(self, W: np.ndarray, q: np.ndarray, seeds: np.ndarray) -> np.ndarray:
-        """log S_ν(z'_t) (T, 4) of the triggered draws with weights W (T, N), q (T,) and the
-        seeds of their generators (:func:`draw_generator`)."""
-        T = W.shape[0]
+    def resampled(self, W: np.ndarray, q: np.ndarray, seeds: np.ndarray,
+                  level: float | None = None, tail: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(b(z'_t) (T,), bounded (T,)) of the triggered draws with weights W (T, N), q (T,) and
+        the seeds of their generators (:func:`draw_generator`).
+
+        With a ``level`` and a ``tail`` η > 0 (the check's bounded draws, :data:`BOUND_TAIL`;
+        the caller allows them only with jitter): a draw whose jittered bound at its own counts
+        (:func:`~pcbfopt.pcbf.jitter_point.bound_at_counts`, δ = η) is ≥ level is *bounded*: its
+        jitter and fresh particles are not drawn and its b(z') is that bound, which holds with
+        probability ≥ 1 − η over them. Every other draw is computed whole."""
+        T, N = W.shape[0], self.N
         gens = [draw_generator(s) for s in seeds]
         u0 = np.zeros(T) if self.paper else np.array([g.random() for g in gens])
-        if self.engine != "numba":
-            out = np.empty((T, 4))
-            for i, g in enumerate(gens):
-                anc = _ancestors_numpy(self, W[i], float(u0[i]))
-                ng, nu = self.numbers(anc.shape[0])
-                out[i] = _resampled_numpy(self, anc, g.standard_normal(ng), g.random(nu))
-            return out
-        from pcbfopt._compiled import sampled as _k
+        numba = self.engine == "numba"
+        if numba:
+            from pcbfopt._compiled import sampled as _k
 
-        N = self.N
-        src = np.empty((T, N), dtype=np.int64)
-        cnt = np.empty((T, N), dtype=np.int64)
-        ns = np.empty(T, dtype=np.int64)
-        L = np.empty(T, dtype=np.int64)
-        ordered = self.jitter or self.nk < N
-        _k.ancestors(W, u0, np.ascontiguousarray(q, dtype=np.float64), self.paper, self.nk,
-                     ordered, src, cnt, ns, L)  # fmt: skip
+            src = np.empty((T, N), dtype=np.int64)
+            cnt = np.empty((T, N), dtype=np.int64)
+            ns = np.empty(T, dtype=np.int64)
+            L = np.empty(T, dtype=np.int64)
+            ordered = self.jitter or self.nk < N
+            _k.ancestors(W, u0, np.ascontiguousarray(q, dtype=np.float64), self.paper, self.nk,
+                         ordered, src, cnt, ns, L)  # fmt: skip
+        else:
+            ancs = [_ancestors_numpy(self, W[i], float(u0[i])) for i in range(T)]
+            L = np.array([a.shape[0] for a in ancs], dtype=np.int64)
+        b = np.empty(T)
+        bounded = np.zeros(T, dtype=bool)
+        if level is not None and tail > 0.0 and T:
+            kk = kind_kernels(belief_kernels(self.z, self.sc), self.kind)
+            if numba:
+                sums = np.empty((T, kk.shape[1]))
+                _k.copies_sums(src, cnt, ns, kk, sums)
+            else:
+                sums = np.stack([np.bincount(a, minlength=N) for a in ancs]) @ kk
+            bnd = bound_from_sums(sums, N - L, self.sc, self.kind, tail)
+            bounded = bnd >= level
+            b[bounded] = bnd[bounded]
+        ex = np.flatnonzero(~bounded)
+        if ex.size == 0:
+            return b, bounded
+        if not numba:
+            logS = np.empty((ex.size, 4))
+            for k, i in enumerate(ex):
+                ng, nu = self.numbers(int(L[i]))
+                g = gens[i]
+                logS[k] = _resampled_numpy(self, ancs[i], g.standard_normal(ng), g.random(nu))
+            b[ex] = self.barrier(logS)
+            return b, bounded
+        src, cnt, ns, L = src[ex], cnt[ex], ns[ex], L[ex]
         sizes = [self.numbers(int(Li)) for Li in L]
-        gauss = np.empty((T, max(1, max(s[0] for s in sizes))))
-        unif = np.empty((T, max(1, max(s[1] for s in sizes))))
-        _fill(gens, sizes, gauss, unif)
-        logS = np.empty((T, 4))
+        gauss = np.empty((ex.size, max(1, max(s[0] for s in sizes))))
+        unif = np.empty((ex.size, max(1, max(s[1] for s in sizes))))
+        _fill([gens[i] for i in ex], sizes, gauss, unif)
+        logS = np.empty((ex.size, 4))
         _k.resampled_log_S(self.xf, self.r, self.t, self.L4, self.kexp, src, cnt, ns, L, gauss,
                            unif, self.jitter, self.sds, self.dom, self.task, self.coefs, logS)
-        return logS
+        b[ex] = self.barrier(logS)
+        return b, bounded
 
     def barrier(self, logS: np.ndarray) -> np.ndarray:
         """b = the bound of the call's kind from log S (K, 4), minus γ (method.md §3)."""
@@ -471,11 +524,14 @@ def _resampled_numpy(cl: _Cloud, anc: np.ndarray, gauss: np.ndarray, unif: np.nd
     return logsumexp(Lk, axis=1) - math.log(N)
 
 
-def _whole_steps(cl: _Cloud, Y: np.ndarray, seeds: np.ndarray, gradient: bool):
-    """b♯(y_i), b(z'_i), whether draw i resampled, ∇b♯(y_i) (or None), in chunks of draws."""
+def _whole_steps(cl: _Cloud, Y: np.ndarray, seeds: np.ndarray, gradient: bool,
+                 level: float | None = None, tail: float = 0.0):
+    """b♯(y_i), b(z'_i), whether draw i resampled, whether it was bounded
+    (:meth:`_Cloud.resampled`), ∇b♯(y_i) (or None), in chunks of draws."""
     K, N, n = Y.shape[0], cl.N, cl.n
     b_sharp, b_next = np.empty(K), np.empty(K)
     resampled = np.zeros(K, dtype=bool)
+    bounded = np.zeros(K, dtype=bool)
     grad = np.empty((K, n)) if gradient else None
     rows = max(1, _CHUNK_BYTES // (8 * N * (n + 4)))  # w♯ rows and the draws' normals
     for k0 in range(0, K, rows):
@@ -486,9 +542,10 @@ def _whole_steps(cl: _Cloud, Y: np.ndarray, seeds: np.ndarray, gradient: bool):
         if grad is not None:
             grad[sl] = G
         if trig.size:
-            b_next[trig + k0] = cl.barrier(cl.resampled(W, q[trig], seeds[sl][trig]))
+            b_next[trig + k0], bounded[trig + k0] = cl.resampled(W, q[trig], seeds[sl][trig],
+                                                                  level, tail)
             resampled[trig + k0] = True
-    return b_sharp, b_next, resampled, grad
+    return b_sharp, b_next, resampled, bounded, grad
 
 
 def _whole_steps_observer(z, pred, sc, Y, seeds, kind):
@@ -532,6 +589,8 @@ def draw_steps(
     gradient: bool = False,
     kind: str | None = None,
     engine: str | None = None,
+    level: float | None = None,
+    bound_tail: float = 0.0,
 ) -> StepDraws:
     """K independent draws of the observer's whole step after y = x + Δt(u + d) + ξ
     (method.md §6.4).
@@ -556,6 +615,13 @@ def draw_steps(
     (K,) (uniform only), the K resampling seeds; each triggered draw's resampling then draws from
     its own generator exactly what ``resample`` draws (the systematic uniform, the copies'
     jitter normals, the fresh particles' normals and uniforms).
+
+    Bounded draws (a check's, method.md §6.4 step 2): with a ``level``, a ``bound_tail`` η > 0,
+    an observer with jitter and the "numba" or "numpy" engine, a triggered draw whose jittered
+    bound at its own counts (method.md §7, δ = η) is ≥ level is decided by it: its U is drawn,
+    its jitter and fresh particles are not, ``bounded[i]`` is True and ``b_next[i]`` is the
+    bound (P[b(z'_i) < b_next[i] | y_i, U_i] ≤ η). The draws and their seeds are the same as
+    without it; the StepDraws's ``tail`` is η then, else 0.
     """
     x, t, u = _check_step(z, pred, sc, x, t, u)
     K = _check_count("K", K)
@@ -563,6 +629,11 @@ def draw_steps(
     disturbance = _check_disturbance(sc, disturbance)
     kind = bound_kind(sc, None, kind)
     engine = _check_engine(engine)
+    tail = _check_tail(bound_tail)
+    if level is None or sc.observer.jitter == 0 or engine == "observer":
+        tail = 0.0
+    else:
+        level = _check_real("level", level, "None or a finite number (the event's level)")
     n, dt, dbar = sc.n, sc.dt, sc.dbar
     chol = np.linalg.cholesky(sc.observer.Delta)
     xi = rng.standard_normal((K, n)) @ chol.T
@@ -582,13 +653,15 @@ def draw_steps(
     y = y0 + dt * d
     if engine == "observer":
         b_sharp, b_next, resampled = _whole_steps_observer(z, pred, sc, y, seeds, kind)
+        bounded = np.zeros(K, dtype=bool)
         grad = _gradients(z, pred, sc, y, kind, engine) if gradient else None
     else:
         cl = _Cloud(z, pred, sc, kind, engine)
-        b_sharp, b_next, resampled, grad = _whole_steps(cl, y, seeds, gradient)
+        b_sharp, b_next, resampled, bounded, grad = _whole_steps(cl, y, seeds, gradient, level,
+                                                                 tail)
     return StepDraws(
         u=u, y=y, d=d, xi=xi, seeds=seeds, b_sharp=b_sharp, b_next=b_next, resampled=resampled,
-        grad=grad, disturbance=disturbance, kind=kind,
+        grad=grad, disturbance=disturbance, kind=kind, bounded=bounded, tail=tail,
     )
 
 
@@ -649,6 +722,7 @@ def verify_step(
     level: float | None = None,
     disturbance: str | None = None,
     kind: str | None = None,
+    bound_tail: float = BOUND_TAIL,
 ) -> Verification:
     """The a-posteriori check of any control u for one step (method.md §1.4 ``po.verify_step``,
     §6.4 step 2).
@@ -661,6 +735,11 @@ def verify_step(
     that law of d and against the observer as configured: with confidence ``confidence`` over
     the draws, P[b(z') ≥ level | z, u] ≥ p_lo. With M draws p_lo ≤ (1 − confidence)^{1/M}, so
     a check can only succeed when that is ≥ 1 − δ_f (M ≥ 230 at the defaults).
+
+    Against an observer with jitter the draws may be bounded (:func:`draw_steps`, η =
+    ``bound_tail``; 0 computes every draw whole): x_i = 1 for a bounded draw, else 1{b(z'_i) ≥
+    level}. The x_i are i.i.d. with E x ≤ P[E] + P[bounded, not E] ≤ P[E] + η, so
+    P[E] ≥ p_lo_CP − η, and p_lo is that.
     """
     t0 = time.perf_counter()
     x, t, u = _check_step(z, pred, sc, x, t, u)
@@ -672,7 +751,8 @@ def verify_step(
         level = sampled_level(z, sc, kind)
     level = _check_real("level", level, "a finite number (the event's level) or None")
     rng = _check_rng(rng)
-    dr = draw_steps(z, pred, sc, x, t, u, M, rng, disturbance, kind=kind)
+    dr = draw_steps(z, pred, sc, x, t, u, M, rng, disturbance, kind=kind, level=level,
+                    bound_tail=bound_tail)
     return verdict(dr, level, conf, sc, t0=t0)
 
 
@@ -688,8 +768,9 @@ def verdict(
     looks: int = 1,
 ) -> Verification:
     """The :class:`Verification` of fresh ``draws`` at ``level`` (method.md §6.4 step 2): c =
-    #{b(z'_i) ≥ level}, p_lo = :func:`clopper_pearson_lower` (c, M, ``confidence``), verified iff
-    p_lo ≥ 1 − δ_f. ``margins`` the margin of every round so far (the last is ``margin``);
+    #{b(z'_i) ≥ level}, p_lo = :func:`clopper_pearson_lower` (c, M, ``confidence``) − the
+    draws' tail η (their bounded draws', :func:`verify_step`), verified iff p_lo ≥ 1 − δ_f.
+    ``margins`` the margin of every round so far (the last is ``margin``);
     ``t0`` the ``time.perf_counter()`` the seconds count from (default: now); ``looks`` the looks
     the check took."""
     if not isinstance(draws, StepDraws):
@@ -701,11 +782,11 @@ def verdict(
     b_next = draws.b_next
     M = int(b_next.shape[0])
     c = int(np.count_nonzero(b_next >= level))
-    p_lo = clopper_pearson_lower(c, M, conf)
+    p_lo = max(0.0, clopper_pearson_lower(c, M, conf) - draws.tail)
     df = _delta_f(sc.privacy.delta1, sc.privacy.delta2)
     return Verification(
         verified=bool(p_lo >= 1.0 - df), p_hat=c / M, p_lo=p_lo, draws=M, failures=M - c,
         rounds=rounds, margin=float(margin), seconds=time.perf_counter() - t0, level=float(level),
         confidence=conf, delta_f=df, disturbance=disturbance, margins=tuple(margins),
-        looks=looks,
+        looks=looks, bounded=int(np.count_nonzero(draws.bounded)), bound_tail=draws.tail,
     )

@@ -37,6 +37,7 @@ import numpy as np
 from pcbfopt.errors import ParameterError
 from pcbfopt.pcbf.common import _check_real
 from pcbfopt.pcbf.sampled import (
+    BOUND_TAIL,
     StepDraws,
     Verification,
     _check_rng,
@@ -83,8 +84,9 @@ def _rows(d: StepData, p: np.ndarray, rng: np.random.Generator, K: int, level: f
 
 
 def _check_draws(d: StepData, u: np.ndarray, M: int, rng: np.random.Generator,
-                 disturbance: str, deadline: float | None) -> StepDraws | None:
-    """The M check draws at u (:func:`draw_steps`) for the step ``d``, or None when
+                 disturbance: str, deadline: float | None, level: float) -> StepDraws | None:
+    """The M check draws at u (:func:`draw_steps`, bounded at ``level`` against an observer
+    with jitter: :data:`~pcbfopt.pcbf.sampled.BOUND_TAIL`) for the step ``d``, or None when
     ``deadline`` passes first."""
     assert d.source is not None  # solve_sampled checked it
     z, pred, sc = d.source
@@ -92,22 +94,26 @@ def _check_draws(d: StepData, u: np.ndarray, M: int, rng: np.random.Generator,
     for m in _pieces(M, deadline):
         if deadline is not None and time.perf_counter() >= deadline:
             return None
-        parts.append(draw_steps(z, pred, sc, d.x, d.t, u, m, rng, disturbance, kind=d.bound))
+        parts.append(draw_steps(z, pred, sc, d.x, d.t, u, m, rng, disturbance, kind=d.bound,
+                                level=level, bound_tail=BOUND_TAIL))
     return _joined(parts)
 
 
-def first_look(M: int, confidence: float, delta_f: float) -> tuple[int, float]:
+def first_look(M: int, confidence: float, delta_f: float,
+               tail: float = 0.0) -> tuple[int, float]:
     """(M₁, the confidence of each look) of a check of at most M draws at ``confidence``
     (method.md §6.4 step 2).
 
-    Two looks at confidence c₂ = 1 − (1 − confidence)/2 each: M₁ = ⌈ln(1 − c₂)/ln(1 − δ_f)⌉, the
+    Two looks at confidence c₂ = 1 − (1 − confidence)/2 each: M₁ = ⌈ln(1 − c₂)/ln(1 − δ)⌉, the
     fewest draws whose M₁ successes verify (Clopper–Pearson's p_lo at M₁ of M₁ is
-    (1 − c₂)^{1/M₁} ≥ 1 − δ_f), when M₁ < M and M of M successes verify at c₂ too. Otherwise
-    one look of all M at ``confidence``: (M, confidence).
+    (1 − c₂)^{1/M₁} ≥ 1 − δ), when M₁ < M and M of M successes verify at c₂ too; δ = δ_f − the
+    bounded draws' ``tail`` (p_lo loses it). Otherwise one look of all M at ``confidence``:
+    (M, confidence).
     """
     c2 = 1.0 - 0.5 * (1.0 - confidence)
-    m1 = math.ceil(math.log(1.0 - c2) / math.log1p(-delta_f))
-    if m1 < M and (1.0 - c2) ** (1.0 / M) >= 1.0 - delta_f:
+    d = delta_f - tail
+    m1 = math.ceil(math.log(1.0 - c2) / math.log1p(-d)) if d > 0 else M
+    if m1 < M and (1.0 - c2) ** (1.0 / M) >= 1.0 - d:
         return m1, c2
     return M, confidence
 
@@ -117,9 +123,10 @@ def _joined(parts: list[StepDraws]) -> StepDraws:
     if len(parts) == 1:
         return parts[0]
     p0 = parts[0]
-    return StepDraws(u=p0.u, grad=None, disturbance=p0.disturbance, kind=p0.kind, **{
+    return StepDraws(u=p0.u, grad=None, disturbance=p0.disturbance, kind=p0.kind,
+                     tail=max(q.tail for q in parts), **{
         f: np.concatenate([getattr(q, f) for q in parts])
-        for f in ("y", "d", "xi", "seeds", "b_sharp", "b_next", "resampled")})
+        for f in ("y", "d", "xi", "seeds", "b_sharp", "b_next", "resampled", "bounded")})
 
 
 def raised_margin(margin: float, b_next: np.ndarray, level: float, delta_f: float) -> float:
@@ -192,8 +199,9 @@ def solve_sampled(
     level = _check_real("level", level, "a finite number (the event's level) or None")
     conf_r = 1.0 - (1.0 - conf) / R
     df = _delta_f(pv.delta1, pv.delta2)
-    m1, conf_look = first_look(M, conf_r, df)
-    best = (1.0 - conf_r) ** (1.0 / M)  # p_lo when every check draw succeeds
+    tail = BOUND_TAIL if sc.observer.jitter > 0 else 0.0  # what bounded check draws cost
+    m1, conf_look = first_look(M, conf_r, df, tail)
+    best = (1.0 - conf_r) ** (1.0 / M) - tail  # p_lo when every check draw succeeds
     if best < 1.0 - df:
         raise ParameterError.of(
             "privacy.verify_draws", M, f"enough check draws that M of M successes verify: p_lo "
@@ -256,12 +264,12 @@ def solve_sampled(
             ver = unverified(r)
             break
         # the check's first look (M₁ draws), and the rest of its M when that did not verify
-        vd = _check_draws(d, sol.u, m1, rng, disturbance, deadline)
+        vd = _check_draws(d, sol.u, m1, rng, disturbance, deadline, level)
         if vd is None:
             return dataclasses.replace(sol, budget_cut=True), unverified(r)
         ver = verdict(vd, level, conf_look, sc, rounds=r, margins=tuple(margins), t0=t0)
         if not ver.verified and m1 < M:
-            rest = _check_draws(d, sol.u, M - m1, rng, disturbance, deadline)
+            rest = _check_draws(d, sol.u, M - m1, rng, disturbance, deadline, level)
             if rest is None:
                 return dataclasses.replace(sol, budget_cut=True), unverified(r)
             vd = _joined([vd, rest])
