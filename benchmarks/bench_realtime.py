@@ -43,7 +43,7 @@ HERE = Path(__file__).resolve().parent
 CSV = HERE / "results" / "realtime_results.csv"
 MD = HERE / "results" / "realtime_report.md"
 COLUMNS = ["mode", "observer", "N", "n", "budget_dt", "k", "t", "step_s", "certificates_s",
-           "budget_cut", "outcome", "status", "tight_radius", "verified"]
+           "budget_cut", "outcome", "status", "tight_radius", "verified", "draws", "bounded"]
 #: (privacy mode, observer): each mode against the observer its certificate is meant for
 CONFIGS = (("linearised", "systematic"), ("tight", "systematic"), ("tight", "robust"),
            ("sampled", "robust"))
@@ -94,7 +94,8 @@ def run(mode: str, observer: str, N: int, n: int, steps: int, budget_dt: float |
             "step_s": float(log["time_used_s"][k]), "certificates_s": cert_s,
             "budget_cut": int(log["budget_cut"][k] == 1), "outcome": log["outcome"][k],
             "status": log["status"][k], "tight_radius": log["tight_radius"][k],
-            "verified": log["verified"][k],
+            "verified": log["verified"][k], "draws": log["draws"][k],
+            "bounded": log["bounded"][k],
         })
     return rows
 
@@ -123,7 +124,7 @@ def breakdown(worst: int = 3) -> list[str]:
     """Where the time of the slowest steps goes, re-run without a budget from the snapshots
     (the step timed alone, then once more under cProfile for the parts' inclusive seconds, which
     the profiler's own overhead inflates somewhat):
-    tight (the N = 10³, n = 2 runs) — certificates, the cover search (``cover_radius``, its
+    tight (the n = 2 runs, N = 10³ and 10⁴) — certificates, the cover search (``cover_radius``, its
     cells and point tests) and within it the b♯ cell bounds (``_SharpCells``), the drop's
     (``_PairedCells``, systematic) and the jittered bound's (``_JitterCells``, robust); the
     bisection's branch and bounds where it still runs (radius 0 alone, ``certify_ball`` and
@@ -142,7 +143,7 @@ def breakdown(worst: int = 3) -> list[str]:
            "| checks | solves |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (mode, obs, N, n), (sc, snaps, log) in sorted(KEPT.items()):
-        if mode == "linearised" or n != 2 or N != 1000:
+        if mode == "linearised" or n != 2:
             continue
         ks = np.argsort(-np.nan_to_num(log["time_used_s"][:-1], nan=-1.0))[:worst]
         for k in ks:
@@ -178,9 +179,11 @@ def breakdown(worst: int = 3) -> list[str]:
                 (ro, ch, so) = _profiled(
                     again, sampled_mod.sampled_rows, sampled_mod._check_draws,
                     sampled_mod.solve_data)
+                v = d.verification
+                bd = "" if v is None else f"; {v.bounded} of {v.draws} draws bounded"
                 out.append(f"| sampled | {obs} | {N} | {n} | {k} | {ts / sc.dt:.2f} Δt "
                            f"| {1e3 * tc:.0f} ms | | | | | {1e3 * ro[1]:.0f} ms ({ro[0]}) "
-                           f"| {1e3 * ch[1]:.0f} ms ({ch[0]}) "
+                           f"| {1e3 * ch[1]:.0f} ms ({ch[0]}{bd}) "
                            f"| {1e3 * so[1]:.0f} ms ({so[0]}) |")
     return out
 
@@ -213,11 +216,13 @@ def report(rows: list[dict], meta: str) -> str:
         "often into states whose radius lies inside the range (the cover search then splits "
         "cells down to it; where the whole range qualifies a few rounds suffice), so its "
         "median is not the unbudgeted loop's with cuts added "
-        "(docs/performance.md).",
+        "(docs/performance.md). *bounded* (sampled): of the check draws of the loop, how "
+        "many their jittered bound decided without drawing the jitter (method.md §6.4).",
         "",
         "| mode | observer | N | n | budget | steps | median | p90 | p99 | max | past the budget"
-        " (max) | cert. median | ratio | cut | partial | track | previous | certified/verified |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        " (max) | cert. median | ratio | cut | partial | track | previous | certified/verified "
+        "| bounded |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key in sorted(groups, key=lambda k: (k[0], k[1], k[2], k[3], k[4])):
         g = groups[key]
@@ -236,13 +241,18 @@ def report(rows: list[dict], meta: str) -> str:
         else:
             good = sum(1 for r in g if r["status"] == "optimal")
         over = "" if key[4] == "" else f"{max(0.0, s.max() - float(key[4])):.3f}"
+        bounded = ""
+        if key[0] == "sampled":
+            num = lambda v: float(v) if str(v) not in ("", "nan") else 0.0  # noqa: E731
+            drawn = sum(num(r.get("draws", "")) for r in g)
+            bounded = f"{sum(num(r.get('bounded', '')) for r in g):.0f} of {drawn:.0f}"
         lines.append(
             f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {key[4]} | {len(g)} "
             f"| {np.median(s):.3f} | {_q(s, 0.9):.3f} | {_q(s, 0.99):.3f} | {s.max():.3f} "
             f"| {over} "
             f"| {1e3 * np.nanmedian(c):.1f} ms | {np.median(ratio) if ratio.size else math.nan:.1f}"
             f" | {cut} | {out.count('partial')} | {out.count('track')} "
-            f"| {out.count('previous')} | {good} |")
+            f"| {out.count('previous')} | {good} | {bounded} |")
     return "\n".join(lines + targets(groups)) + "\n"
 
 
@@ -326,7 +336,8 @@ def sampled_floor() -> list[str]:
                      f"{pv.samples} + {m1} draws × {per:,} random numbers each = "
                      f"{(pv.samples + m1) * per / 1e6:.1f} M numbers at {ns:.1f} ns each "
                      f"(numpy, measured here) on two cores: {floor / sc.dt:.2f} Δt before any "
-                     "arithmetic, where every draw resamples.")
+                     "arithmetic, where every draw resamples and no check draw is bounded "
+                     "(a bounded draw takes one uniform).")
     return lines
 
 

@@ -143,7 +143,8 @@ class _JitterCells:
         self.wc = _WeightCloud(z, pred, sc, c)
         jk = belief_kernels(z, sc)
         s = z.support
-        self.jk = JitterKernels(jk.f1[:, s], jk.f2[:, s], jk.g1[:, s])
+        # all weights > 0 (the rule): the belief's own kernels, their greedy orders computed once
+        self.jk = jk if s.all() else JitterKernels(jk.f1[:, s], jk.f2[:, s], jk.g1[:, s])
         self.sc, self.R, self.kind, self.d, self.N = sc, R, kind, d, z.N
         self.nbk = kernels("cells")  # the compiled passes of this search, chosen once
 

@@ -55,6 +55,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.special import ndtr
 
+from pcbfopt._compiled import kernels
 from pcbfopt.errors import ParameterError
 from pcbfopt.leakage.bounds import bounds_from_log_S, log_kernel_matrix
 from pcbfopt.observer.filter import prior_std
@@ -493,8 +494,8 @@ def resampling_bound_at(z: Belief, w: np.ndarray, sc: Scenario, delta: float,
         c = np.zeros(N)
         np.add.at(c, idx, counts)
         parts = _Parts(c[None, :], np.zeros((1, N)), np.zeros(1), np.array([float(N - c.sum())]))
-    jk = belief_kernels(z, sc)
-    val, best, info = _bound_from_counts(parts, jk, N, sc, kind, d)
+    jk = belief_kernels(z, sc)  # its greedy orders then serve the step's cells too
+    val, best, info = _bound_from_counts(parts, jk, N, sc, kind, d, kernels("cells"))
     return _result(val, best, info, 0, True, True, delta, 1, t0, kind)
 
 

@@ -95,6 +95,11 @@ __all__ = ["DeltaRBall", "TightBall", "TightSearch", "delta_r_over_ball", "tight
 
 #: Default bisection tolerance, relative to e + rho_max.
 _REL_TOL = 1e-3
+#: Default tolerance of the cover search, relative to e + rho_max: the radius it returns is
+#: within about this of the largest its cells could certify. At 1e-3 the hard steps of the
+#: robust observer at N = 10⁴ split 1,200–2,100 cells to place the radius; at 1e-2, 270–940
+#: (p90 of a 40-step loop 3.6 → 2.2 Δt, radii smaller by ≤ 3 %; docs/performance.md).
+_COVER_REL_TOL = 1e-2
 #: Against an undecided upper end (a radius neither certified nor refuted), the bisection stops
 #: once the gap is at most this, relative to e + rho_max (or at ``tol`` if that is larger): the
 #: radii in the gap are not known to fail, so narrowing it further chases the bounds' slack, at
@@ -113,7 +118,9 @@ _SEG = np.linspace(0.0, 1.0, 33)[1:]
 class TightSearch:
     """How :func:`tight_ball` searches (each field checked here, before any work).
 
-    ``tol``: stop the bisection when ρ_hi − ρ_lo ≤ tol (None: 1e-3 (e + rho_max)), > 0.
+    ``tol``: stop the bisection when ρ_hi − ρ_lo ≤ tol, the cover search when its radius is
+    within tol of what its cells could reach (None: 1e-3 (e + rho_max) for the bisection,
+    1e-2 (e + rho_max) for the cover search, a real-time default), > 0.
     ``cert_tol``, ``max_cells``: each certify_ball's gap tolerance (nats, > 0) and cell budget
     (≥ 1). ``delta_r``: "cells" (default, unconditional): L − D with D the worst Δ_r over
     B(c, ρ + e), and where that falls short the drop paired with b♯ cell by cell
@@ -421,7 +428,9 @@ def tight_ball(
         raise ParameterError.of("kind", kind, f"the Certificates' bound {certs.bound!r} "
                                 "(their Δ_r is for that kind)")
     e = e_radius(sc.dbar, sc.dt, kappa_n(sc.privacy.delta1, sc.Delta, n))
-    tol = _REL_TOL * (e + rho_max) if search.tol is None else float(search.tol)
+    method = search.method or ("cover" if delta_r == "cells" else "bisection")
+    rel = _COVER_REL_TOL if method == "cover" else _REL_TOL
+    tol = rel * (e + rho_max) if search.tol is None else float(search.tol)
     if deadline is not None:
         deadline = _check_real("deadline", deadline, "None or a time.perf_counter() value")
 
@@ -663,7 +672,7 @@ def tight_ball(
     if late():
         return result(None, (0.0, 0.0), None, "time budget spent before radius 0 was asked",
                       None, cut=True)
-    if (search.method or ("cover" if delta_r == "cells" else "bisection")) == "cover":
+    if method == "cover":
         found = _by_cover(z, pred, sc, c, e, level, rho_max, kind, mode, rb_kind, tol,
                           max(tol, _UNDECIDED_REL_TOL * (e + rho_max)), search, deadline)
         if found is not None:
