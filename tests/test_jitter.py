@@ -61,6 +61,22 @@ def _mc_kernels(sc, x, r, t, draws, rng):
     return f1, f2, se
 
 
+def test_belief_kernels_are_the_kernel_bounds_once_per_belief_and_scenario():
+    sc = scenario()
+    z = po.Belief.initial(sc, np.array(sc.agent.x0, dtype=float), np.random.default_rng(0))
+    a = jitter_point.belief_kernels(z, sc)
+    ref = jitter_point.kernel_bounds(z.x, z.r, z.t, sc)
+    for f in ("f1", "f2", "g1"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(ref, f))
+    assert jitter_point.belief_kernels(z, sc) is a  # the same belief and scenario: cached
+    wider = sc.with_(observer={"jitter": 0.5})
+    b = jitter_point.belief_kernels(z, wider)  # another scenario: recomputed, not reused
+    np.testing.assert_array_equal(b.f1, jitter_point.kernel_bounds(z.x, z.r, z.t, wider).f1)
+    assert not np.array_equal(b.f1, a.f1)
+    z2 = z.copy()  # another belief with the same numbers: its own entry
+    assert jitter_point.belief_kernels(z2, sc) is not a
+
+
 @pytest.mark.parametrize("n", [2, 3])
 @pytest.mark.parametrize("jit", [0.1, 1.0])
 def test_kernel_bounds_against_monte_carlo(n, jit):
