@@ -457,7 +457,7 @@ def test_bounded_values_against_the_box_bound_at_zero_width(robust):
         C = rng.multinomial(N - 4, np.full(N, 1.0 / N), size=3).astype(float)
         F = np.full(3, 4.0)
         jk = kernel_bounds(z.x, z.r, z.t, sc)
-        got = bound_from_sums(C @ kind_kernels(jk, kind), F, sc, kind, 0.01)
+        got = bound_from_sums(C @ kind_kernels(jk, kind), F, N, sc, kind, 0.01)
         want, _, _ = _bound_from_counts(_Parts(C, np.zeros_like(C), np.zeros(3), F), jk, N, sc,
                                         kind, 0.01)
         np.testing.assert_allclose(got, want, rtol=1e-12)
@@ -481,6 +481,25 @@ def test_bounded_check_takes_the_tail_off_p_lo(robust):
         with pytest.raises(ParameterError) as e:
             verify_step(z, pred, sc, rng=np.random.default_rng(2), bound_tail=bad, **kw)
         assert e.value.field == "bound_tail"
+
+
+def test_bounded_rows_are_the_whole_rows_or_more_cautious(robust):
+    """sampled_rows with a tail: the same draws and gradients; where a draw is bounded its h is
+    the whole draw's less (b(z'_i) − its bound) ≥ 0, every other row the whole row itself."""
+    sc, z, pred, x, t, ut = robust
+    every = draw_steps(z, pred, sc, x, t, ut, 150, np.random.default_rng(12), level=-1e300,
+                       bound_tail=1e-6)
+    level = float(np.median(every.b_next[every.bounded]))
+    G0, h0, d0 = sampled_rows(z, pred, sc, x, t, ut, np.random.default_rng(12), 150,
+                              level=level)
+    G1, h1, d1 = sampled_rows(z, pred, sc, x, t, ut, np.random.default_rng(12), 150,
+                              level=level, bound_tail=1e-6)
+    np.testing.assert_array_equal(G0, G1)
+    b = d1.bounded
+    assert b.any() and not d0.bounded.any()
+    np.testing.assert_array_equal(h1[~b], h0[~b])
+    assert np.all(h1[b] <= h0[b])
+    np.testing.assert_allclose(h0[b] - h1[b], d0.b_next[b] - d1.b_next[b], rtol=1e-12)
 
 
 def test_first_look_with_a_tail():

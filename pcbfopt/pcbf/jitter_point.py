@@ -435,12 +435,13 @@ def kind_kernels(jk: JitterKernels, kind: str) -> np.ndarray:
     return np.ascontiguousarray(np.concatenate([jk.f1[rows], jk.f2[rows]]).T)
 
 
-def bound_from_sums(sums: np.ndarray, F: np.ndarray, sc: Scenario, kind: str,
+def bound_from_sums(sums: np.ndarray, F: np.ndarray, N: int, sc: Scenario, kind: str,
                     delta: float) -> np.ndarray:
     """The bound of step 4 at exact counts, one row per resampling, valid with probability
     ≥ 1 − δ over the jitter and the fresh draws of that resampling (no box: the counts are
     known). ``sums`` (T, 2R): Σ_i c_i f̃(θ_i) then Σ_i c_i f̃₂(θ_i) for the R terms of ``kind``
-    (the counts against :func:`kind_kernels`), F (T,) the fresh particles. M_f = Σ c f̃ +
+    (the counts against :func:`kind_kernels`), F (T,) the fresh particles, N the particles
+    after the resampling. M_f = Σ c f̃ +
     F E_π[f], V_f = Σ c f̃₂ + F E_π[f²], t_f = min(Bennett's t, Markov's M_f (e^ℓ − 1)),
     Ū_f = (M_f + t_f)/N; value = max_f C_f − log Ū_f − γ ("sound": the four terms; "joint": Γ;
     "paper": the three marginals summed, δ/3 each). (T,)."""
@@ -449,7 +450,6 @@ def bound_from_sums(sums: np.ndarray, F: np.ndarray, sc: Scenario, kind: str,
     R = len(terms)
     sums = np.asarray(sums, dtype=np.float64)
     F = np.asarray(F, dtype=np.float64)[:, None]
-    N = sc.observer.N
     M = sums[:, :R] + F * np.array([E_pi_gamma(nu, sc) for nu in terms])
     V = sums[:, R:] + F * np.array([E_pi_square(nu, sc) for nu in terms])
     tt = np.minimum(deviation_t(V, ell), M * math.expm1(ell))

@@ -381,7 +381,7 @@ class _Cloud:
                 _k.copies_sums(src, cnt, ns, kk, sums)
             else:
                 sums = np.stack([np.bincount(a, minlength=N) for a in ancs]) @ kk
-            bnd = bound_from_sums(sums, N - L, self.sc, self.kind, tail)
+            bnd = bound_from_sums(sums, N - L, N, self.sc, self.kind, tail)
             bounded = bnd >= level
             b[bounded] = bnd[bounded]
         ex = np.flatnonzero(~bounded)
@@ -681,6 +681,7 @@ def sampled_rows(
     disturbance: str | None = None,
     kind: str | None = None,
     engine: str | None = None,
+    bound_tail: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, StepDraws]:
     """The scenario constraints of method.md §6.4 step 1 as rows ``G u ≤ h`` (G (K, n), h (K,)).
 
@@ -690,8 +691,11 @@ def sampled_rows(
         b♯(y_i) + Δt ∇b♯(y_i)ᵀ(u − u_nom) − r_i − margin ≥ level,
 
     i.e. G_i = −Δt ∇b♯(y_i), h_i = b(z'_i) − Δt ∇b♯(y_i)ᵀ u_nom − margin − level. ``level``
-    None takes :func:`sampled_level`; ``engine`` as for :func:`draw_steps`. Returns (G, h, the
-    draws).
+    None takes :func:`sampled_level`; ``engine`` as for :func:`draw_steps`; ``bound_tail`` η > 0:
+    a triggered draw whose jittered bound clears the level takes that bound as its b(z'_i)
+    (:func:`draw_steps`), a row more cautious than the whole draw's, its jitter not drawn
+    (:func:`pcbfopt.program.sampled.solve_sampled` keeps 0: docs/performance.md). Returns (G,
+    h, the draws).
     """
     x, t, u_nom = _check_step(z, pred, sc, x, t, u_nom)
     margin = _check_real("margin", margin, "a finite number >= 0", lo=0.0)
@@ -700,7 +704,7 @@ def sampled_rows(
         level = sampled_level(z, sc, kind)
     level = _check_real("level", level, "a finite number (the event's level) or None")
     dr = draw_steps(z, pred, sc, x, t, u_nom, K, rng, disturbance, gradient=True, kind=kind,
-                    engine=engine)
+                    engine=engine, level=level, bound_tail=bound_tail)
     assert dr.grad is not None
     G = -sc.dt * dr.grad
     h = dr.b_next - sc.dt * (dr.grad @ u_nom) - margin - level
