@@ -270,6 +270,11 @@ MUTANTS = [
            "            vs.append(lb - D)\n", "            vs.append(lb - 0.0 * D)\n",
            tests=["tests/test_paired.py", COVER],
            why="the paired cells' value without Lemma 2's drop"),
+    Mutant("cover_tol_zero_ignored", "pcbfopt/pcbf/cover_radius.py",
+           "        t_here = tol if r_c >= e or tol_zero is None else tol_zero\n",
+           "        t_here = tol\n",
+           tests=[COVER + "::test_a_coarse_tolerance_still_finds_a_small_radius_with_tol_zero"],
+           why="the coarse tolerance used near B(c, e) too: a small radius left undecided"),
     # the sampled check's bounded draws (pcbf/sampled.py, pcbf/jitter_point.py)
     Mutant("bounded_draws_without_the_deviation", "pcbfopt/pcbf/jitter_point.py",
            "    tt = np.minimum(deviation_t(V, ell), M * math.expm1(ell))\n    neg_log_U",

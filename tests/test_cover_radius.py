@@ -61,6 +61,24 @@ def _ball_level_set(c, w, rho0, slope, level, undecided=False):
     return values, point, sharp
 
 
+@pytest.mark.parametrize("n", [2])  # (n = 3 needs ~10⁶ cells at this resolution)
+def test_a_coarse_tolerance_still_finds_a_small_radius_with_tol_zero(n):
+    """The level set reaches just past B(c, e) (ρ* = 0.3 tol): with a coarse ``tol`` alone the
+    cells straddling ‖y − c‖ = e stop undecided (no radius), with the finer ``tol_zero`` near
+    B(c, e) the search splits on and certifies a radius in [0, ρ*]."""
+    c = np.zeros(n)
+    e, rho_max, level, tol = 0.2, 0.8, 2.0, 1e-2
+    star = 0.3 * tol
+    values, point, sharp = _ball_level_set(c, np.zeros(n), e + star, 5.0, level)
+    kw = dict(centre=c, rho_max=rho_max, e=e, level=level, tol=tol, gap_undecided=0.05,
+              max_cells=200_000)
+    coarse = cover_radius(values, point, sharp, **kw)
+    fine = cover_radius(values, point, sharp, tol_zero=1e-3 * (e + rho_max), **kw)
+    assert coarse.radius is None  # stopped short of e: undecided there, refuted just past
+    assert fine.radius is not None and 0.0 <= fine.radius <= star
+    assert fine.upper <= star + tol  # refuted just past it
+
+
 @settings(max_examples=40, derandomize=True, deadline=None)
 @given(n=st.sampled_from([2, 3]), wx=st.floats(-0.3, 0.3), wy=st.floats(-0.3, 0.3),
        rho0=st.floats(0.35, 1.2), e=st.floats(0.05, 0.3), slope=st.floats(0.5, 20.0))

@@ -118,8 +118,14 @@ def cover_radius(
     gap_undecided: float,
     max_cells: int,
     deadline: float | None = None,
+    tol_zero: float | None = None,
 ) -> RadiusCover:
     """The largest ρ ≤ rho_max whose ball B(centre, ρ + e) the cells certify (module docstring).
+
+    ``tol_zero`` (default ``tol``): the tolerance while the nearest cell below the level meets
+    B(centre, e), where the question is whether any radius qualifies, not where the radius
+    lies: a coarse ``tol`` there stops the search undecided short of a refutation, and radius 0
+    is then asked again on its own (:mod:`pcbfopt.pcbf.tight`).
 
     ``values(lo, hi)``: per-cell arrays for boxes [lo, hi] (K, n), centred coordinates, on
     their part of B(0, rho_max + e); key "value" is the valid lower bound v (K,). ``point(p)``:
@@ -155,7 +161,8 @@ def cover_radius(
         r_top = min(r_hi, r_und, R)
         if r_top <= e:  # a point of B(c, e) refuted or undecided: nothing can qualify
             break
-        if r_top - r_c <= (tol if r_hi <= r_und else max(tol, gap_undecided)):
+        t_here = tol if r_c >= e or tol_zero is None else tol_zero
+        if r_top - r_c <= (t_here if r_hi <= r_und else max(t_here, gap_undecided)):
             break
         if deadline is not None and time.perf_counter() >= deadline:
             cut = True
@@ -194,7 +201,7 @@ def cover_radius(
                     r_und, r_pt, learnt = ny, min(r_pt, ny), True
             if learnt:
                 continue
-        if diam <= tol:  # splitting it cannot move the radius by more than tol: undecided
+        if diam <= t_here:  # splitting it cannot move the radius by more than that: undecided
             r_und = min(r_und, r_c)
             continue
         room = (max_cells - cells) // (2**n)

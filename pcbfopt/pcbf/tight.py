@@ -120,7 +120,8 @@ class TightSearch:
 
     ``tol``: stop the bisection when ρ_hi − ρ_lo ≤ tol, the cover search when its radius is
     within tol of what its cells could reach (None: 1e-3 (e + rho_max) for the bisection,
-    1e-2 (e + rho_max) for the cover search, a real-time default), > 0.
+    1e-2 (e + rho_max) for the cover search, a real-time default, and 1e-3 (e + rho_max) while
+    its nearest cell below the level meets B(c, e)), > 0.
     ``cert_tol``, ``max_cells``: each certify_ball's gap tolerance (nats, > 0) and cell budget
     (≥ 1). ``delta_r``: "cells" (default, unconditional): L − D with D the worst Δ_r over
     B(c, ρ + e), and where that falls short the drop paired with b♯ cell by cell
@@ -323,8 +324,11 @@ def _by_cover(z, pred, sc, c, e, level, rho_max, kind, mode, rb_kind, tol, gap, 
     def sharp_at(P):
         return barrier_sharp(z, pred, P, sc, kind=kind)
 
+    # near B(c, e) (whether anything qualifies) the bisection's finer default, unless asked
+    tol0 = _REL_TOL * (e + rho_max) if search.tol is None else tol
     rc = cover_radius(values, point, sharp_at, centre=c, rho_max=rho_max, e=e, level=level, tol=tol,
-                      gap_undecided=gap, max_cells=int(search.max_cells), deadline=deadline)
+                      gap_undecided=gap, max_cells=int(search.max_cells), deadline=deadline,
+                      tol_zero=min(tol, tol0))
     wit = None
     if rc.witness is not None:
         p = rc.witness
