@@ -352,7 +352,7 @@ class _Cloud:
 
         With a ``level`` and a ``tail`` η > 0 (the check's bounded draws, :data:`BOUND_TAIL`;
         the caller allows them only with jitter): a draw whose jittered bound at its own counts
-        (:func:`~pcbfopt.pcbf.jitter_point.bound_at_counts`, δ = η) is ≥ level is *bounded*: its
+        (:func:`~pcbfopt.pcbf.jitter_point.bound_from_sums`, δ = η) is ≥ level is *bounded*: its
         jitter and fresh particles are not drawn and its b(z') is that bound, which holds with
         probability ≥ 1 − η over them. Every other draw is computed whole."""
         T, N = W.shape[0], self.N
