@@ -129,7 +129,8 @@ MUTANTS = [
            why="resampling triggered only when N_eff < N0 (method.md §2.5: N_eff ≤ N0)"),
     # the jittered resampling bound (pcbf.jitter_point, jitter_ball): each caught by a test
     Mutant("jitter_drops_variance_term", "pcbfopt/pcbf/jitter_point.py",
-           "        tt = deviation_t(V, ell)\n", "        tt = deviation_t(0.0 * V, ell)\n",
+           "    tt = np.minimum(deviation_t(V, ell), M * math.expm1(ell))\n",
+           "    tt = np.minimum(deviation_t(0.0 * V, ell), M * math.expm1(ell))\n",
            tests=[JIT + "::test_assembly_written_out"],
            why="the deviation without the copies' and fresh draws' variance"),
     Mutant("jitter_drops_reflection_term", "pcbfopt/pcbf/jitter_point.py",
@@ -277,8 +278,8 @@ MUTANTS = [
            why="the coarse tolerance used near B(c, e) too: a small radius left undecided"),
     # the sampled check's bounded draws (pcbf/sampled.py, pcbf/jitter_point.py)
     Mutant("bounded_draws_without_the_deviation", "pcbfopt/pcbf/jitter_point.py",
-           "    tt = np.minimum(deviation_t(V, ell), M * math.expm1(ell))\n    neg_log_U",
-           "    tt = 0.0 * M\n    neg_log_U",
+           "    tt = np.minimum(deviation_t(V, ell), M * math.expm1(ell))\n    return tt,",
+           "    tt = 0.0 * M\n    return tt,",
            tests=["tests/test_sampled.py::test_bounded_value_holds_with_its_probability_against"
                   "_the_observer"],
            why="a bounded draw valued by its counts' mean alone: about its median, not a bound"),

@@ -374,6 +374,31 @@ class _Parts:
         self.floors, self.extra, self.units, self.nf_hi = floors, extra, units, nf_hi
 
 
+def _term_constants(sc: Scenario, terms: tuple[str, ...], comb: str) -> tuple[np.ndarray, float]:
+    """(C_ν per term, 0 for the paper kind's summed marginals; the paper kind's constant)."""
+    Cs = bounds_from_log_S({k: 0.0 for k in _CH}, sc.n, sc.observer.sigma_x)
+    C = np.array([0.0 if comb == "sum" else float(Cs[nu]) for nu in terms])
+    return C, float(Cs["paper"])
+
+
+def _deviation_and_log_U(M: np.ndarray, V: np.ndarray, ell: float,
+                         N: float) -> tuple[np.ndarray, np.ndarray]:
+    """Step 2 for a mean M and second moment V of N S_f: (t, −log Ū), t = Bennett's deviation
+    capped by Markov's M (e^ℓ − 1) (the tighter where the mean is far below one count:
+    P[N S ≥ M e^ℓ] ≤ e^{−ℓ}), Ū = min((M + t)/N, 1)."""
+    tt = np.minimum(deviation_t(V, ell), M * math.expm1(ell))
+    return tt, -np.log(np.minimum((M + tt) / N, 1.0))
+
+
+def _combined(V: np.ndarray, comb: str, c_paper: float) -> tuple[np.ndarray, np.ndarray]:
+    """(value, the term that gave it) from the terms' values V (R, …): the paper kind sums its
+    marginals (plus its constant), the others take the best term."""
+    if comb == "sum":
+        return c_paper + V.sum(axis=0), np.zeros(V.shape[1:], dtype=np.int64)
+    best = np.argmax(V, axis=0)
+    return np.take_along_axis(V, best[None], axis=0)[0], best
+
+
 def _term_parts_numpy(parts: _Parts, jk: JitterKernels, sc: Scenario, terms: tuple[str, ...],
                       ell: float, N: int, C: np.ndarray) -> tuple[np.ndarray, ...]:
     """Per term ν and cell: (C_ν − log Ū, the worst counts' mean, their Gaussian part, the fresh
@@ -387,11 +412,8 @@ def _term_parts_numpy(parts: _Parts, jk: JitterKernels, sc: Scenario, terms: tup
         gauss_c = greedy_max(parts.floors, parts.extra, parts.units, jk.g1[row])
         fresh = parts.nf_hi * E_pi_gamma(nu, sc)
         V = var_c + parts.nf_hi * E_pi_square(nu, sc)
-        tt = deviation_t(V, ell)
-        # Markov, P[N S ≥ M e^ℓ] ≤ e^{−ℓ}, is the tighter where the mean is far below one count
-        tt = np.minimum(tt, (mean_c + fresh) * math.expm1(ell))
-        U = np.minimum((mean_c + fresh + tt) / N, 1.0)
-        for lst, v in zip(out, (C[i] - np.log(U), mean_c, gauss_c, fresh, tt), strict=True):
+        tt, neg_log_U = _deviation_and_log_U(mean_c + fresh, V, ell, N)
+        for lst, v in zip(out, (C[i] + neg_log_U, mean_c, gauss_c, fresh, tt), strict=True):
             lst.append(np.asarray(v, dtype=np.float64))
     return tuple(np.stack(lst) for lst in out)
 
@@ -402,8 +424,7 @@ def _bound_from_counts(parts: _Parts, jk: JitterKernels, N: int, sc: Scenario, k
     parts by the compiled pass ``nbk`` (``kernels("cells")``) or :func:`_term_parts_numpy`."""
     terms, comb, nterms = _terms(kind)
     ell = math.log(nterms / delta)
-    Cs = bounds_from_log_S({k: 0.0 for k in _CH}, sc.n, sc.observer.sigma_x)
-    C = np.array([0.0 if comb == "sum" else float(Cs[nu]) for nu in terms])
+    C, c_paper = _term_constants(sc, terms, comb)
     if nbk is None:
         V, mean, gauss, fresh, tt = _term_parts_numpy(parts, jk, sc, terms, ell, N, C)
     else:
@@ -419,12 +440,7 @@ def _bound_from_counts(parts: _Parts, jk: JitterKernels, N: int, sc: Scenario, k
             math.expm1(ell))  # fmt: skip
     info = [(nu, mean[i], np.maximum(mean[i] - gauss[i], 0.0), fresh[i], tt[i])
             for i, nu in enumerate(terms)]
-    if comb == "sum":
-        val = Cs["paper"] + V.sum(axis=0)
-        best = np.zeros(val.shape[0], dtype=np.int64)
-    else:
-        best = np.argmax(V, axis=0)
-        val = V[best, np.arange(V.shape[1])]
+    val, best = _combined(V, comb, c_paper)
     return val - sc.privacy.gamma, best, info
 
 
@@ -452,13 +468,9 @@ def bound_from_sums(sums: np.ndarray, F: np.ndarray, N: int, sc: Scenario, kind:
     F = np.asarray(F, dtype=np.float64)[:, None]
     M = sums[:, :R] + F * np.array([E_pi_gamma(nu, sc) for nu in terms])
     V = sums[:, R:] + F * np.array([E_pi_square(nu, sc) for nu in terms])
-    tt = np.minimum(deviation_t(V, ell), M * math.expm1(ell))
-    neg_log_U = -np.log(np.minimum((M + tt) / N, 1.0))
-    Cs = bounds_from_log_S({k: 0.0 for k in _CH}, sc.n, sc.observer.sigma_x)
-    if comb == "sum":
-        val = Cs["paper"] + neg_log_U.sum(axis=1)
-    else:
-        val = np.max(np.array([float(Cs[nu]) for nu in terms]) + neg_log_U, axis=1)
+    _, neg_log_U = _deviation_and_log_U(M, V, ell, N)
+    C, c_paper = _term_constants(sc, terms, comb)
+    val, _ = _combined((C + neg_log_U).T, comb, c_paper)
     return val - sc.privacy.gamma
 
 

@@ -68,6 +68,7 @@ __all__ = [
     "ENGINES",
     "StepDraws",
     "Verification",
+    "bounded_tail",
     "clopper_pearson_lower",
     "draw_generator",
     "draw_steps",
@@ -262,11 +263,14 @@ def _check_engine(engine: object) -> str:
     return str(engine)
 
 
-def _check_tail(v: object) -> float:
-    t = _check_real("bound_tail", v, "a number in [0, 1)", lo=0.0)
+def bounded_tail(sc: Scenario, bound_tail: float = BOUND_TAIL, engine: str = "numba") -> float:
+    """η a check's bounded draws cost against sc's observer (:func:`draw_steps`): ``bound_tail``
+    where the observer jitters (its bound, method.md §7) and the engine is not the observer's
+    own, else 0 (every draw whole). ``bound_tail`` checked: a number in [0, 1)."""
+    t = _check_real("bound_tail", bound_tail, "a number in [0, 1)", lo=0.0)
     if not t < 1.0:
-        raise ParameterError.of("bound_tail", v, "a number in [0, 1)")
-    return t
+        raise ParameterError.of("bound_tail", bound_tail, "a number in [0, 1)")
+    return t if sc.observer.jitter > 0 and engine != "observer" else 0.0
 
 
 def draw_generator(seed: int) -> np.random.Generator:
@@ -629,8 +633,8 @@ def draw_steps(
     disturbance = _check_disturbance(sc, disturbance)
     kind = bound_kind(sc, None, kind)
     engine = _check_engine(engine)
-    tail = _check_tail(bound_tail)
-    if level is None or sc.observer.jitter == 0 or engine == "observer":
+    tail = bounded_tail(sc, bound_tail, engine)
+    if level is None:
         tail = 0.0
     else:
         level = _check_real("level", level, "None or a finite number (the event's level)")

@@ -41,6 +41,7 @@ from pcbfopt.pcbf.sampled import (
     StepDraws,
     Verification,
     _check_rng,
+    bounded_tail,
     draw_steps,
     sampled_rows,
     verdict,
@@ -199,7 +200,7 @@ def solve_sampled(
     level = _check_real("level", level, "a finite number (the event's level) or None")
     conf_r = 1.0 - (1.0 - conf) / R
     df = _delta_f(pv.delta1, pv.delta2)
-    tail = BOUND_TAIL if sc.observer.jitter > 0 else 0.0  # what bounded check draws cost
+    tail = bounded_tail(sc)  # what the check's bounded draws cost
     m1, conf_look = first_look(M, conf_r, df, tail)
     best = (1.0 - conf_r) ** (1.0 / M) - tail  # p_lo when every check draw succeeds
     if best < 1.0 - df:
