@@ -134,8 +134,8 @@ MUTANTS = [
            tests=[JIT + "::test_assembly_written_out"],
            why="the deviation without the copies' and fresh draws' variance"),
     Mutant("jitter_drops_reflection_term", "pcbfopt/pcbf/jitter_point.py",
-           "    fx1 = np.minimum(1.0, (g1 + pout) * (1.0 + _SLACK))\n",
-           "    fx1 = np.minimum(1.0, (g1 + 0.0 * pout) * (1.0 + _SLACK))\n",
+           "    fx1 = np.exp(block_log_moment(Dx, pout, sx, ob.sigma_x, n, 1.0))\n",
+           "    fx1 = np.exp(block_log_moment(Dx, 0.0 * pout, sx, ob.sigma_x, n, 1.0))\n",
            tests=[JIT + "::test_kernel_bounds_against_monte_carlo"],
            why="f̃_x = G_x without P[out]: E f(v) alone is too small near the edge of Θ"),
     Mutant("jitter_drops_fresh_part", "pcbfopt/pcbf/jitter_point.py",
@@ -144,10 +144,8 @@ MUTANTS = [
            tests=[JIT + "::test_assembly_written_out"],
            why="the fresh particles' mean N_f E_π f left out"),
     Mutant("jitter_f2_width_halved", "pcbfopt/pcbf/jitter_point.py",
-           "    g2 = (s2 / (s2 + sx * sx)) ** (n / 2) * np.exp(-d2 / (2 * s2 + 2 * sx * sx))"
-           "\n",
-           "    g2 = (0.5 * s2 / (0.5 * s2 + sx * sx)) ** (n / 2)"
-           " * np.exp(-d2 / (s2 + 2 * sx * sx))\n",
+           "    fx2 = np.exp(block_log_moment(Dx, pout, sx, ob.sigma_x, n, 2.0))\n",
+           "    fx2 = np.exp(block_log_moment(Dx, pout, sx, ob.sigma_x, n, 4.0))\n",
            tests=[JIT + "::test_variance_is_halved_not_the_width"],
            why="f² as the kernel with s → s/2 (width halved) instead of s/√2 (variance halved)"),
     Mutant("jitter_f2_width_halved_r", "pcbfopt/pcbf/jitter_point.py",
@@ -278,8 +276,8 @@ MUTANTS = [
            why="the coarse tolerance used near B(c, e) too: a small radius left undecided"),
     # the sampled check's bounded draws (pcbf/sampled.py, pcbf/jitter_point.py)
     Mutant("bounded_draws_without_the_deviation", "pcbfopt/pcbf/jitter_point.py",
-           "    tt = np.minimum(deviation_t(V, ell), M * math.expm1(ell))\n    return tt,",
-           "    tt = 0.0 * M\n    return tt,",
+           "    return tt, -np.log(np.minimum((M + tt) / N, 1.0))",
+           "    tt = 0.0 * M\n    return tt, -np.log(np.minimum((M + tt) / N, 1.0))",
            tests=["tests/test_sampled.py::test_bounded_value_holds_with_its_probability_against"
                   "_the_observer"],
            why="a bounded draw valued by its counts' mean alone: about its median, not a bound"),
@@ -288,6 +286,30 @@ MUTANTS = [
            "clopper_pearson_lower(c, M, conf) - 0.0 * draws.tail)",
            tests=["tests/test_sampled.py::test_bounded_check_takes_the_tail_off_p_lo"],
            why="a check with bounded draws claiming Clopper-Pearson's p_lo whole"),
+    # the copies' tails (pcbf/jitter_tail.py; the leaving draws' part in jitter_point)
+    Mutant("tail_without_union_term", "pcbfopt/pcbf/jitter_tail.py",
+           "    ok = Tsum <= eta1\n",
+           "    ok = Tsum <= np.inf\n",
+           tests=["tests/test_jitter_tail.py::test_tail_levels_is_the_largest_qualifying_level_by"
+                  "_a_direct_loop"],
+           why="truncating at any τ as if no copy could exceed it (the union term P[max > τ])"),
+    Mutant("tail_leaving_draws_worth_nothing", "pcbfopt/pcbf/jitter_point.py",
+           "        lo = np.minimum(np.log(p_out), out_log_moment(D, sigma, s, n, k))\n",
+           "        lo = np.full_like(lg, -np.inf)\n",
+           tests=["tests/test_jitter_tail.py::test_block_moments_bound_monte_carlo"],
+           why="the draws that leave Θ (mapped back toward θ*) left out of a block's moments"),
+    Mutant("tail_H_without_its_chi2_factor", "pcbfopt/pcbf/jitter_point.py",
+           "    return np.min(coef[0][:, None] * D2.reshape(1, -1) + cterm[0][:, None],",
+           "    return np.min(coef[0][:, None] * D2.reshape(1, -1) + 0.0 * cterm[0][:, None],",
+           tests=["tests/test_jitter_tail.py::test_out_moment_bounds_the_integral_over_the"
+                  "_jitter_length"],
+           why="H_k without E e^{cρ²} = (1 − 2c)^{−n/2}: the leaving draws' jitter length"),
+    Mutant("tail_markov_power_inverted", "pcbfopt/pcbf/jitter_tail.py",
+           "        out = np.minimum(out, logm[i][None, :] + k * g)\n",
+           "        out = np.minimum(out, logm[i][None, :] - k * g)\n",
+           tests=["tests/test_jitter_tail.py::test_tail_table_bounds_the_frequency_of_large"
+                  "_kernels"],
+           why="Markov on the k-th power with τ^k instead of τ^{−k}"),
 ]
 
 

@@ -55,7 +55,8 @@ from pcbfopt._compiled.tiny import (
 )
 from pcbfopt._compiled.vmath import fkey, fkey_inv
 
-__all__ = ["ancestors", "copies_sums", "resampled_log_S", "sharp_draws"]
+__all__ = ["ancestors", "copies_sums", "resampled_log_S", "sharp_draws", "tail_levels",
+           "tail_table"]
 
 _JIT_SUM: JitOptions = {**_JIT, "fastmath": {"contract", "reassoc"}}
 #: A factored sum below this is recomputed as a log-sum-exp (its terms may have lost digits).
@@ -519,3 +520,65 @@ def resampled_log_S(x, r, t, L4, kexp, src, cnt, ns, L, gauss, unif, jit, sds, d
                 logS[i, ch] = _lse_counts(L4[ch], src[i], cnt[i], 0, Gc, N) - lN
             else:
                 logS[i, ch] = _lse_counts(L4[ch], src[i], cnt[i], ns[i], Gc, nf) - lN
+
+
+# ============================================================================ the copies' tails
+@_nb.njit(**_JIT)
+def tail_table(D2, lpout, lgc, lgq, coef, cterm, ks, codes, slack, out):  # pragma: no cover
+    """out[r, g, j] ≥ P[f_r(θ'_j) > e^{−g}] (:func:`pcbfopt.pcbf.jitter_tail.tail_table`):
+    per particle j and block b (x, r, t) the log-moments log min(1, (G_k + min(P[out], H_k))
+    (1 + slack)) from its squared distance D2[b, j], log P[out] lpout[b, j] and the constants
+    of :func:`pcbfopt.pcbf.jitter_point.block_constants` (lgc, lgq (3, K); coef, cterm
+    (3, K, B)); then per term (codes: 0 Γ, the sum of the three blocks; 1, 2, 3 one block) and
+    level g the best k: min(1, e^{min_k (log m_k + k g)}); column g = 0 is 0. Reference: the
+    numpy :func:`~pcbfopt.pcbf.jitter_tail.tail_table`."""
+    K, B = lgc.shape[1], coef.shape[2]
+    R, G, m = out.shape
+    lm = np.empty((4, K))
+    ls = math.log1p(slack)
+    for j in range(m):
+        for b in range(3):
+            d2 = D2[b, j]
+            for i in range(K):
+                lg = lgc[b, i] - d2 * lgq[b, i]
+                h = math.inf
+                for q in range(B):
+                    h = min(h, coef[b, i, q] * d2 + cterm[b, i, q])
+                lo = min(lpout[b, j], h)
+                hi_, lo_ = (lg, lo) if lg >= lo else (lo, lg)
+                v = hi_ + math.log1p(math.exp(lo_ - hi_)) if lo_ > -math.inf else hi_
+                lm[b + 1, i] = min(v + ls, 0.0)
+        for i in range(K):
+            lm[0, i] = lm[1, i] + lm[2, i] + lm[3, i]
+        for r in range(R):
+            c = codes[r]
+            out[r, 0, j] = 0.0
+            for g in range(1, G):
+                best = math.inf
+                for i in range(K):
+                    best = min(best, lm[c, i] + ks[i] * g)
+                out[r, g, j] = math.exp(min(best, 0.0))
+
+
+@_nb.njit(**_JIT)
+def tail_levels(src, cnt, ns, col, table, pf, F, use, eta1, g_out):  # pragma: no cover
+    """g_out[t, r]: the largest g with Σ_{s < ns[t]} cnt[t, s] table[r, g, col[src[t, s]]] +
+    F[t] pf[r, g] ≤ eta1, by bisection over g (the sum grows with g; g = 0, whose column is 0,
+    always qualifies); 0 where use[t, r] is False. Reference:
+    :func:`pcbfopt.pcbf.jitter_tail.tail_levels`."""
+    R, G = table.shape[0], table.shape[1]
+    for t in range(src.shape[0]):
+        for r in range(R):
+            lo, hi = 0, G
+            if not use[t, r]:
+                hi = 1
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                s = F[t] * pf[r, mid]
+                for q in range(ns[t]):
+                    s += cnt[t, q] * table[r, mid, col[src[t, q]]]
+                if s <= eta1:
+                    lo = mid
+                else:
+                    hi = mid
+            g_out[t, r] = lo

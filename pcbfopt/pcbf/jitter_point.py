@@ -77,8 +77,10 @@ if TYPE_CHECKING:
 
 __all__ = [
     "JitterKernels", "ResamplingBound", "kernel_bounds", "p_out_ball", "folded_kernel_mean",
-    "E_pi_square", "bernstein_t", "bennett_t", "deviation_t", "fresh_tail", "greedy_max",
+    "E_pi_square", "E_pi_power", "block_constants", "block_log_moment", "out_log_moment",
+    "bernstein_t", "bennett_t", "deviation_t", "fresh_tail", "greedy_max",
     "resampling_bound_at", "belief_kernels", "kind_kernels", "bound_from_sums",
+    "moments_from_sums", "term_ceilings",
 ]
 
 _TERM_ORDER = ("joint", "x", "r", "t")  # ties as in the sound bound
@@ -105,6 +107,61 @@ def p_out_ball(alpha: np.ndarray, b: float, n: int) -> np.ndarray:
         return p3
     ray = np.where(b >= a, np.exp(-0.5 * np.maximum(b - a, 0.0) ** 2), 1.0)
     return np.minimum(ray, p3)
+
+
+#: The λ of :func:`out_log_moment`, as fractions of the way from its λ_min to 1.
+_LAMBDAS: tuple[float, ...] = (0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 0.9)
+
+
+def block_constants(sigma: float, s: float, n: int,
+                    ks: tuple[float, ...]) -> tuple[np.ndarray, ...]:
+    """The per-k constants of :func:`block_log_moment` for a block of dimension n, jitter σ and
+    kernel width s: (log (a/(a + σ²))^{n/2}, 1/(2a + 2σ²)) (K,) of G_k, a = 2s²/k, and
+    (−k(1 − λ)/(4s²), −(n/2) log(1 − 2c)) (K, B) of H_k at the λ of :data:`_LAMBDAS`
+    (:func:`out_log_moment`)."""
+    K, B = len(ks), len(_LAMBDAS)
+    lgc, lgq = np.empty(K), np.empty(K)
+    coef, cterm = np.empty((K, B)), np.empty((K, B))
+    for i, k in enumerate(ks):
+        a = 2.0 * s * s / k
+        lgc[i] = 0.5 * n * math.log(a / (a + sigma * sigma))
+        lgq[i] = 1.0 / (2.0 * a + 2.0 * sigma * sigma)
+        lam_min = k * sigma * sigma / (2.0 * s * s + k * sigma * sigma)
+        for b, frac in enumerate(_LAMBDAS):
+            lam = lam_min + (1.0 - lam_min) * frac
+            c = k * (1.0 - lam) * sigma * sigma / (4.0 * lam * s * s)
+            coef[i, b] = -k * (1.0 - lam) / (4.0 * s * s)
+            cterm[i, b] = -0.5 * n * math.log1p(-2.0 * c)
+    return lgc, lgq, coef, cterm
+
+
+def out_log_moment(D: np.ndarray, sigma: float, s: float, n: int, k: float) -> np.ndarray:
+    """log H_k ≥ log E[h(‖ε‖)^k], h(ρ) = e^{−(D − σρ)₊²/(4s²)}, ε ~ N(0, I_n): what a kernel
+    of width s at distance D from the copy can be worth on the draws its jitter σε leaves Θ
+    (the map into Θ moves a draw no farther from the copy than the draw itself, step 1).
+    (D − σρ)₊² ≥ (1 − λ)D² − (1/λ − 1)σ²ρ² for λ ∈ (0, 1), and E e^{cρ²} =
+    (1 − 2c)^{−n/2} (χ²_n, c < ½), so H_k = e^{−k(1−λ)D²/(4s²)} (1 − 2c)^{−n/2},
+    c = k(1 − λ)σ²/(4λs²), at the best λ of a grid above λ_min = kσ²/(2s² + kσ²) (where c = ½)."""
+    _, _, coef, cterm = block_constants(sigma, s, n, (float(k),))
+    D2 = np.asarray(D, dtype=np.float64) ** 2
+    return np.min(coef[0][:, None] * D2.reshape(1, -1) + cterm[0][:, None],
+                  axis=0).reshape(D2.shape)
+
+
+def block_log_moment(D: np.ndarray, p_out: np.ndarray, sigma: float, s: float, n: int,
+                     k: float) -> np.ndarray:
+    """log of min(1, (G_k + min(P[out], H_k))(1 + 1e-9)) ≥ log E γ(θ')^k for one coordinate block
+    of dimension n (step 1): G_k = (a/(a + σ²))^{n/2} e^{−D²/(2a + 2σ²)}, a = 2s²/k,
+    the draws that stay in Θ (exact for the unreflected Gaussian); H_k
+    (:func:`out_log_moment`) or P[out] (γ ≤ 1) for those that leave it. (The compiled
+    :func:`pcbfopt._compiled.sampled.tail_table` computes the same from
+    :func:`block_constants`.)"""
+    lgc, lgq, _, _ = block_constants(sigma, s, n, (float(k),))
+    D2 = np.asarray(D, dtype=np.float64) ** 2
+    lg = lgc[0] - D2 * lgq[0]
+    with np.errstate(divide="ignore"):
+        lo = np.minimum(np.log(p_out), out_log_moment(D, sigma, s, n, k))
+    return np.minimum(np.logaddexp(lg, lo) + math.log1p(_SLACK), 0.0)
 
 
 def folded_kernel_mean(m: np.ndarray, lo: float, hi: float, sigma: float, s: float,
@@ -169,7 +226,9 @@ def kernel_bounds(x: np.ndarray, r: np.ndarray, t: np.ndarray, sc: Scenario,
     """f̃ and f̃₂ of every particle (module docstring, step 1), (4, N) each.
 
     x row: G_x = (2s²/(2s²+σ²))^{n/2} e^{−‖x − x*‖²/(4s²+2σ²)} (s = σ_x), f² with s → s/√2
-    (2s² → s²), both + P[out] (:func:`p_out_ball`, α = ‖x‖/σ, b = R/σ), capped at 1. r, t rows:
+    (2s² → s²), both + min(P[out], H) (:func:`block_log_moment`: P[out] by :func:`p_out_ball`,
+    α = ‖x‖/σ, b = R/σ; H what the kernel can be worth where the jitter leaves the ball, the
+    map moving a draw no farther from the copy), capped at 1. r, t rows:
     :func:`folded_kernel_mean` (f²: s/√2). Joint: the product of the three rows (independent
     blocks, R acts per block). ``jitter``: the observer's when None; 0 gives the kernels
     themselves (f1 = f, f2 = f²).
@@ -188,10 +247,10 @@ def kernel_bounds(x: np.ndarray, r: np.ndarray, t: np.ndarray, sc: Scenario,
     d2 = np.sum((x - th.x) ** 2, axis=1)
     s2 = ob.sigma_x ** 2
     g1 = (2 * s2 / (2 * s2 + sx * sx)) ** (n / 2) * np.exp(-d2 / (4 * s2 + 2 * sx * sx))
-    g2 = (s2 / (s2 + sx * sx)) ** (n / 2) * np.exp(-d2 / (2 * s2 + 2 * sx * sx))
     pout = p_out_ball(np.linalg.norm(x, axis=1) / sx, d.R / sx, n)
-    fx1 = np.minimum(1.0, (g1 + pout) * (1.0 + _SLACK))
-    fx2 = np.minimum(1.0, (g2 + pout) * (1.0 + _SLACK))
+    Dx = np.sqrt(d2)
+    fx1 = np.exp(block_log_moment(Dx, pout, sx, ob.sigma_x, n, 1.0))
+    fx2 = np.exp(block_log_moment(Dx, pout, sx, ob.sigma_x, n, 2.0))
     rs = ob.sigma_r
     ts = ob.sigma_t
     fr1 = folded_kernel_mean(r, d.r_min, d.r_max, sr, rs, th.r)
@@ -219,31 +278,38 @@ def belief_kernels(z: Belief, sc: Scenario) -> JitterKernels:
     return jk
 
 
-@lru_cache(maxsize=256)
-def _E_square(nu: str, n: int, R: float, a: float, sx: float, lo: float, hi: float,
-              star: float, s: float) -> float:
+@lru_cache(maxsize=512)
+def _E_power(nu: str, n: int, R: float, a: float, sx: float, lo: float, hi: float,
+             star: float, s: float, k: float) -> float:
     if nu == "x":
-        return _E_gamma_x(n, R, a, 2.0 * sx * sx)
-    s2 = s / math.sqrt(2.0)
-    return s2 * math.sqrt(math.pi) * _erf_diff((lo - star) / (2 * s2),
-                                               (hi - star) / (2 * s2)) / (hi - lo)
+        return _E_gamma_x(n, R, a, 4.0 * sx * sx / k)
+    sk = s / math.sqrt(k)
+    return sk * math.sqrt(math.pi) * _erf_diff((lo - star) / (2 * sk),
+                                               (hi - star) / (2 * sk)) / (hi - lo)
+
+
+def E_pi_power(nu: str, sc: Scenario, k: float) -> float:
+    """E_π[f^k], k ≥ 1, for θ ~ π (the fresh particles' moments), deterministic: f^k is the
+    kernel with s → s/√k, so the closed forms of :func:`pcbfopt.pcbf.resampling.E_pi_gamma`
+    with c = 4σ_x²/k for x and σ_ν/√k in the erf form; joint = the product (π a product)."""
+    if nu == "joint":
+        return E_pi_power("x", sc, k) * E_pi_power("r", sc, k) * E_pi_power("t", sc, k)
+    d, ob, th = sc.domain, sc.observer, sc.task
+    k = float(k)
+    if nu == "x":
+        return _E_power("x", d.n, float(d.R), float(np.linalg.norm(th.x)), ob.sigma_x, 0, 0, 0,
+                        0, k)
+    if nu == "r":
+        return _E_power("r", d.n, 0.0, 0.0, 0.0, d.r_min, d.r_max, th.r, ob.sigma_r, k)
+    if nu == "t":
+        return _E_power("t", d.n, 0.0, 0.0, 0.0, d.t_min, d.t_max, th.t, ob.sigma_t, k)
+    raise ParameterError.of("nu", nu, "one of 'x', 'r', 't', 'joint'")
 
 
 def E_pi_square(nu: str, sc: Scenario) -> float:
-    """E_π[f²] for θ ~ π (the fresh particles' second moment), deterministic: the closed forms
-    of :func:`pcbfopt.pcbf.resampling.E_pi_gamma` with the variance halved (f² = the kernel with
-    s → s/√2: c = 2σ_x² for x; σ_ν/√2 in the erf form), joint = the product (π a product)."""
-    if nu == "joint":
-        return E_pi_square("x", sc) * E_pi_square("r", sc) * E_pi_square("t", sc)
-    d, ob, th = sc.domain, sc.observer, sc.task
-    a = float(np.linalg.norm(th.x))
-    if nu == "x":
-        return _E_square("x", d.n, float(d.R), a, ob.sigma_x, 0, 0, 0, 0)
-    if nu == "r":
-        return _E_square("r", d.n, 0.0, 0.0, 0.0, d.r_min, d.r_max, th.r, ob.sigma_r)
-    if nu == "t":
-        return _E_square("t", d.n, 0.0, 0.0, 0.0, d.t_min, d.t_max, th.t, ob.sigma_t)
-    raise ParameterError.of("nu", nu, "one of 'x', 'r', 't', 'joint'")
+    """E_π[f²] for θ ~ π (the fresh particles' second moment): :func:`E_pi_power` at k = 2
+    (the variance halved: c = 2σ_x² for x; σ_ν/√2 in the erf form)."""
+    return E_pi_power(nu, sc, 2.0)
 
 
 # ============================================================================ 2. Bernstein
@@ -381,12 +447,15 @@ def _term_constants(sc: Scenario, terms: tuple[str, ...], comb: str) -> tuple[np
     return C, float(Cs["paper"])
 
 
-def _deviation_and_log_U(M: np.ndarray, V: np.ndarray, ell: float,
-                         N: float) -> tuple[np.ndarray, np.ndarray]:
+def _deviation_and_log_U(M: np.ndarray, V: np.ndarray, ell: float, N: float,
+                         t_alt: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Step 2 for a mean M and second moment V of N S_f: (t, −log Ū), t = Bennett's deviation
     capped by Markov's M (e^ℓ − 1) (the tighter where the mean is far below one count:
-    P[N S ≥ M e^ℓ] ≤ e^{−ℓ}), Ū = min((M + t)/N, 1)."""
+    P[N S ≥ M e^ℓ] ≤ e^{−ℓ}) and by ``t_alt`` (another deviation valid at the same level,
+    fixed before the draws), Ū = min((M + t)/N, 1)."""
     tt = np.minimum(deviation_t(V, ell), M * math.expm1(ell))
+    if t_alt is not None:
+        tt = np.minimum(tt, t_alt)
     return tt, -np.log(np.minimum((M + tt) / N, 1.0))
 
 
@@ -451,24 +520,47 @@ def kind_kernels(jk: JitterKernels, kind: str) -> np.ndarray:
     return np.ascontiguousarray(np.concatenate([jk.f1[rows], jk.f2[rows]]).T)
 
 
-def bound_from_sums(sums: np.ndarray, F: np.ndarray, N: int, sc: Scenario, kind: str,
-                    delta: float) -> np.ndarray:
-    """The bound of step 4 at exact counts, one row per resampling, valid with probability
-    ≥ 1 − δ over the jitter and the fresh draws of that resampling (no box: the counts are
-    known). ``sums`` (T, 2R): Σ_i c_i f̃(θ_i) then Σ_i c_i f̃₂(θ_i) for the R terms of ``kind``
-    (the counts against :func:`kind_kernels`), F (T,) the fresh particles, N the particles
-    after the resampling. M_f = Σ c f̃ +
-    F E_π[f], V_f = Σ c f̃₂ + F E_π[f²], t_f = min(Bennett's t, Markov's M_f (e^ℓ − 1)),
-    Ū_f = (M_f + t_f)/N; value = max_f C_f − log Ū_f − γ ("sound": the four terms; "joint": Γ;
-    "paper": the three marginals summed, δ/3 each). (T,)."""
-    terms, comb, nterms = _terms(kind)
-    ell = math.log(nterms / delta)
+def moments_from_sums(sums: np.ndarray, F: np.ndarray, sc: Scenario,
+                      kind: str) -> tuple[np.ndarray, np.ndarray]:
+    """(M_f, V_f) (T, R) of step 2 at exact counts: ``sums`` (T, 2R) Σ_i c_i f̃(θ_i) then
+    Σ_i c_i f̃₂(θ_i) for the R terms of ``kind`` (the counts against :func:`kind_kernels`), F (T,)
+    the fresh particles: M_f = Σ c f̃ + F E_π[f], V_f = Σ c f̃₂ + F E_π[f²]."""
+    terms = _terms(kind)[0]
     R = len(terms)
     sums = np.asarray(sums, dtype=np.float64)
     F = np.asarray(F, dtype=np.float64)[:, None]
     M = sums[:, :R] + F * np.array([E_pi_gamma(nu, sc) for nu in terms])
     V = sums[:, R:] + F * np.array([E_pi_square(nu, sc) for nu in terms])
-    _, neg_log_U = _deviation_and_log_U(M, V, ell, N)
+    return M, V
+
+
+def term_ceilings(M: np.ndarray, N: int, sc: Scenario, kind: str,
+                  level: float) -> np.ndarray:
+    """(T, R) bool: whether term f of ``kind`` could bring the bound of step 4 to ``level``
+    with no deviation at all (t_f = 0, Ū_f = M_f/N): the terms a smaller deviation can help
+    (for the paper kind, all three where their sum could, else none)."""
+    terms, comb, _ = _terms(kind)
+    C, c_paper = _term_constants(sc, terms, comb)
+    val = C - np.log(np.minimum(np.asarray(M, dtype=np.float64) / N, 1.0)) - sc.privacy.gamma
+    if comb == "sum":
+        return np.repeat((c_paper + val.sum(axis=1) >= level)[:, None], len(terms), axis=1)
+    return val >= level
+
+
+def bound_from_sums(sums: np.ndarray, F: np.ndarray, N: int, sc: Scenario, kind: str,
+                    delta: float, t_alt: np.ndarray | None = None) -> np.ndarray:
+    """The bound of step 4 at exact counts, one row per resampling, valid with probability
+    ≥ 1 − δ over the jitter and the fresh draws of that resampling (no box: the counts are
+    known). ``sums`` (T, 2R) and F (T,) as :func:`moments_from_sums`, N the particles after the
+    resampling. t_f = min(Bennett's t, Markov's M_f (e^ℓ − 1), ``t_alt``), ``t_alt`` (T, R) a
+    deviation valid at each term's level δ/R (R = 3 for "paper", else δ: the copies' tails,
+    :func:`pcbfopt.pcbf.jitter_tail.tail_deviation`); Ū_f = (M_f + t_f)/N; value =
+    max_f C_f − log Ū_f − γ ("sound": the four terms; "joint": Γ; "paper": the three marginals
+    summed, δ/3 each). (T,)."""
+    terms, comb, nterms = _terms(kind)
+    ell = math.log(nterms / delta)
+    M, V = moments_from_sums(sums, F, sc, kind)
+    _, neg_log_U = _deviation_and_log_U(M, V, ell, N, t_alt)
     C, c_paper = _term_constants(sc, terms, comb)
     val, _ = _combined((C + neg_log_U).T, comb, c_paper)
     return val - sc.privacy.gamma

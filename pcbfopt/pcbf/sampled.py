@@ -48,7 +48,14 @@ from pcbfopt.leakage.bounds import (
 from pcbfopt.observer.filter import _reflect, paper_copies, prior_std, resample, update
 from pcbfopt.params import check_point
 from pcbfopt.pcbf.common import _CHUNK_BYTES, _check_real, _check_unit, _check_zp, bound_kind
-from pcbfopt.pcbf.jitter_point import belief_kernels, bound_from_sums, kind_kernels
+from pcbfopt.pcbf.jitter_point import (
+    belief_kernels,
+    bound_from_sums,
+    kind_kernels,
+    moments_from_sums,
+    term_ceilings,
+)
+from pcbfopt.pcbf.jitter_tail import copies_tail_deviation
 from pcbfopt.pcbf.sharp import (
     _barrier_of_rows,
     _sharp_rows,
@@ -384,8 +391,23 @@ class _Cloud:
                 sums = np.empty((T, kk.shape[1]))
                 _k.copies_sums(src, cnt, ns, kk, sums)
             else:
-                sums = np.stack([np.bincount(a, minlength=N) for a in ancs]) @ kk
-            bnd = bound_from_sums(sums, N - L, N, self.sc, self.kind, tail)
+                counts = np.stack([np.bincount(a, minlength=N) for a in ancs]).astype(float)
+                sums = counts @ kk
+            F = (N - L).astype(np.float64)
+            bnd = bound_from_sums(sums, F, N, self.sc, self.kind, tail)
+            M, V = moments_from_sums(sums, F, self.sc, self.kind)
+            use = term_ceilings(M, N, self.sc, self.kind, level) & (bnd < level)[:, None]
+            low = np.flatnonzero(use.any(axis=1))
+            if low.size:  # where the mean and variance alone do not clear it: the tails
+                z, sc = self.z, self.sc
+                if numba:
+                    t_alt = copies_tail_deviation(
+                        z, sc, self.kind, tail, V[low], F[low], use[low],
+                        ancestors=(src[low], cnt[low], ns[low]), nbk=_k)
+                else:
+                    t_alt = copies_tail_deviation(z, sc, self.kind, tail, V[low], F[low],
+                                                  use[low], counts=counts[low])
+                bnd[low] = bound_from_sums(sums[low], F[low], N, sc, self.kind, tail, t_alt)
             bounded = bnd >= level
             b[bounded] = bnd[bounded]
         ex = np.flatnonzero(~bounded)
