@@ -102,6 +102,23 @@ def _sampled_group(sc: Scenario) -> None:
     ver = sc.with_(privacy={"objective": "privacy", "privacy": "sampled"})
     for o in _OBSERVERS:
         simulate(ver, _short(sc, "program", o))
+    _tail_passes(sc)
+
+
+def _tail_passes(sc: Scenario) -> None:
+    """The copies' tails of a check's bounded draws (reached only where a draw's mean and
+    variance do not clear the level): the table and the levels, for every kind."""
+    from pcbfopt._compiled import sampled as nbk
+    from pcbfopt.experiments.simulate import robust_observer
+    from pcbfopt.pcbf.jitter_tail import copies_tail_deviation
+
+    scr = robust_observer(sc)
+    z = _script_step(scr)[0]
+    src = np.arange(z.N, dtype=np.int64)[None, :]
+    for kind, R in (("sound", 4), ("joint", 1), ("paper", 3)):
+        copies_tail_deviation(z, scr, kind, 1e-6, np.ones((1, R)), np.zeros(1),
+                              np.ones((1, R), dtype=bool), nbk=nbk,
+                              ancestors=(src, np.ones_like(src), np.array([z.N])))
 
 
 def _certify_group(sc: Scenario) -> None:
