@@ -334,3 +334,115 @@ def test_out_moment_bounds_the_integral_over_the_jitter_length(n):
                 assert bound >= exact * (1 - 1e-7), (sigma, D, k, bound, exact)
                 close |= D >= 6.0 and bound <= exact * np.exp(3.0)
     assert close
+
+
+# --------------------------------------------------------------------------- the box bound's tails
+def test_box_tail_levels_cover_every_count_vector_of_the_box():
+    """Brute force over every integer count vector of small boxes (floors ≤ c ≤ floors + extra,
+    Σ (c − floors) ≤ units): the box level is the largest g at which every vector's tail sum
+    is ≤ η₁ — valid for all counts the cell allows, and no more cautious than they need."""
+    import itertools
+
+    from pcbfopt.pcbf.jitter_point import _box_tail_levels_numpy
+
+    sc = _sc(0.1)
+    rng = np.random.default_rng(11)
+    x, r, t = sc.domain.sample(rng, 6)
+    x[:2] = sc.task.x + 0.5 * rng.standard_normal((2, 2))  # two near x*, tails that matter
+    tab = tail_table(x, r, t, sc, "sound")
+    pf = fresh_table(sc, "sound")
+    floors = rng.integers(0, 3, (4, 6)).astype(float)
+    extra = rng.integers(0, 2, (4, 6)).astype(float)
+    units = np.array([1.0, 2.0, 0.0, 3.0])
+    nf = np.array([0.0, 1.0, 0.0, 2.0])
+    use = np.ones((4, 4), dtype=bool)
+    for eta in (1e-6, 1e-3, 0.1):
+        g = _box_tail_levels_numpy(floors, extra, units, nf, tab, pf, use, eta)
+        for k in range(4):
+            vecs = [floors[k] + np.array(add)
+                    for add in itertools.product(*[range(int(e) + 1) for e in extra[k]])
+                    if sum(add) <= units[k]]
+            for c in range(4):
+                most = np.array([max(v @ tab[c, gg] for v in vecs) + nf[k] * pf[c, gg]
+                                 for gg in range(TAIL_GRID)])
+                want = next((gg - 1 for gg in range(TAIL_GRID) if most[gg] > eta),
+                            TAIL_GRID - 1)
+                assert g[c, k] == want
+    assert np.any(g > 0)
+
+
+@pytest.mark.skipif(not NUMBA, reason="numba not installed")
+def test_box_tail_levels_compiled_agrees():
+    from pcbfopt._compiled import cells
+    from pcbfopt.pcbf.jitter_point import _box_tail_levels_numpy
+
+    sc = _sc(0.3)
+    rng = np.random.default_rng(12)
+    x, r, t = sc.domain.sample(rng, 200)
+    tab = tail_table(x, r, t, sc, "sound")
+    pf = fresh_table(sc, "sound")
+    floors = rng.integers(0, 4, (30, 200)).astype(float)
+    extra = rng.integers(0, 3, (30, 200)).astype(float)
+    units = rng.integers(0, 150, 30).astype(float)
+    nf = rng.integers(0, 3, 30).astype(float)
+    use = rng.random((4, 30)) < 0.7
+    for eta in (1e-8, 1e-3):
+        want = _box_tail_levels_numpy(floors, extra, units, nf, tab, pf, use, eta)
+        got = np.empty((4, 30), dtype=np.int64)
+        cells.box_tail_levels(floors, extra, units, nf, tab, pf, use, eta, got)
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.fixture(scope="module")
+def private_states():
+    """The privacy agent's tight closed loop against the robust observer (N = 1000, as the
+    realtime benchmark): its beliefs at steps 16–28, where tight's balls have their jittered
+    bound near the level."""
+    from pcbfopt.experiments.settings import SimulationSettings
+    from pcbfopt.experiments.simulate import simulate
+
+    sc = Scenario.from_dict({"observer": {"N": 1000, "N0": 500, "resampling": "systematic",
+                                          "jitter": 0.1}, "privacy": {"objective": "privacy"}})
+    times = tuple(round(k * sc.dt, 10) for k in range(16, 29, 2))
+    res = simulate(sc, SimulationSettings(controller="program", privacy="tight", seed=0,
+                                          horizon=29 * sc.dt, exact_kl_every=0),
+                   snapshot_times=times)
+    log = res.log
+    out = []
+    for t, z in res.snapshots:
+        k = int(round(t / sc.dt))
+        x = np.array([log["x0"][k], log["x1"][k]])
+        out.append((z, predict(z, sc, np.random.default_rng(0)), x, t))
+    return sc, out
+
+
+def test_box_bound_with_tails_holds_against_the_observer(private_states):
+    """The box bound over tight's ball (every y of it, every offset U) with the tails
+    (``resampling_bound(…, target=…)``, a target above the bound without them) at δ₂: never
+    below it without them, above it on some of the states, and the observer's own resample at
+    the worst cell's centre falls below it for at most a fraction δ₂ of 600 seeds."""
+    from pcbfopt.pcbf.jitter_ball import resampling_bound
+    from pcbfopt.program.builder import step_data
+
+    sc, states = private_states
+    d2 = sc.privacy.delta2
+    gains = []
+    for z, pred, x, t in states:
+        d = step_data(z, pred, sc, x, t, privacy="tight")
+        tb, level = d.tight, d.tight_level()
+        if tb is None or tb.radius is None:
+            continue
+        ball = (tb.centre, tb.radius + tb.e)
+        plain = resampling_bound(z, pred, sc, ball, d2)
+        if not np.isfinite(plain.value):
+            continue
+        tails = resampling_bound(z, pred, sc, ball, d2, target=max(level, plain.value + 0.3))
+        assert tails.value >= plain.value - 1e-12
+        gains.append(tails.value - plain.value)
+        if tails.value - plain.value > 0.05 and len(gains) <= 3:
+            y = tails.y_low
+            zs = update(z, pred, y, sc)
+            real = np.array([barrier(resample(zs, sc, np.random.default_rng(s), y=y), sc)
+                             for s in range(1, 601)])
+            assert np.count_nonzero(real < tails.value) <= binom.ppf(0.999, 600, d2)
+    assert max(gains) > 0.05, gains

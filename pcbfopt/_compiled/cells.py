@@ -446,8 +446,8 @@ def counts_bound(floors, extra, units, nf_hi, F1, F2, G1, orders, E1, E2, C, ell
     :func:`pcbfopt.pcbf.jitter_point._term_parts_numpy`): the worst counts' mean, second
     moment and Gaussian part (greedy, ``orders`` (3T, N) the particles by descending f̃, f̃₂,
     Gaussian part), the fresh part, Bennett's deviation capped by Markov's (``markov`` =
-    e^ℓ − 1) and the term's value C_ν − log Ū. Returns (value, mean, gauss, fresh, t), each
-    (T, K)."""
+    e^ℓ − 1) and the term's value C_ν − log Ū. Returns (value, mean, gauss, fresh, t, second
+    moment V), each (T, K)."""
     K, Np = floors.shape
     T = F1.shape[0]
     val = np.empty((T, K))
@@ -455,17 +455,75 @@ def counts_bound(floors, extra, units, nf_hi, F1, F2, G1, orders, E1, E2, C, ell
     gauss = np.empty((T, K))
     fresh = np.empty((T, K))
     dev = np.empty((T, K))
+    var = np.empty((T, K))
     for k in numba.prange(K):
         for c in range(T):
             m_c = _greedy_row(floors[k], extra[k], units[k], F1[c], orders[3 * c])
             v_c = _greedy_row(floors[k], extra[k], units[k], F2[c], orders[3 * c + 1])
             g_c = _greedy_row(floors[k], extra[k], units[k], G1[c], orders[3 * c + 2])
             fr = nf_hi[k] * E1[c]
-            tt = min(_bennett_t(v_c + nf_hi[k] * E2[c], ell), (m_c + fr) * markov)
+            var[c, k] = v_c + nf_hi[k] * E2[c]
+            tt = min(_bennett_t(var[c, k], ell), (m_c + fr) * markov)
             U = min((m_c + fr + tt) / N, 1.0)
             val[c, k] = C[c] - math.log(U)
             mean[c, k] = m_c
             gauss[c, k] = g_c
             fresh[c, k] = fr
             dev[c, k] = tt
-    return val, mean, gauss, fresh, dev
+    return val, mean, gauss, fresh, dev, var
+
+
+@numba.njit(cache=True)
+def _box_most(floors, extra, units, v, buf):  # pragma: no cover
+    """max Σ_j c_j v_j over the count box (floors ≤ c ≤ floors + extra, Σ (c − floors) ≤
+    units), v ≥ 0: the floors' part plus the ``units`` largest extra units (each j offers
+    extra_j units of value v_j; a partition, not a sort)."""
+    s = 0.0
+    m = 0
+    for j in range(floors.size):
+        s += floors[j] * v[j]
+        for _ in range(int(extra[j])):
+            buf[m] = v[j]
+            m += 1
+    u = min(int(units), m)
+    if u <= 0:
+        return s
+    if u >= m:
+        for i in range(m):
+            s += buf[i]
+        return s
+    part = np.partition(buf[:m], m - u)
+    for i in range(m - u, m):
+        s += part[i]
+    return s
+
+
+@numba.njit(parallel=True, cache=True)
+def box_tail_levels(floors, extra, units, nf_hi, tab, pf, use, eta1, g_out):  # pragma: no cover
+    """g_out[c, k]: the largest g with max over cell k's count box of Σ_j c_j tab[c, g, j] +
+    nf_hi[k] pf[c, g] ≤ eta1 (:func:`_box_most`: the copies' tail term of term c at its worst
+    counts), by bisection over g (the sum grows with g; g = 0 always qualifies); 0 where
+    use[c, k] is False. Reference: :func:`pcbfopt.pcbf.jitter_point._box_tail_levels_numpy`."""
+    K, Np = floors.shape
+    T, G = tab.shape[0], tab.shape[1]
+    cap = 0
+    for k in range(K):
+        e = 0
+        for j in range(Np):
+            e += int(extra[k, j])
+        cap = max(cap, e)
+    for k in numba.prange(K):
+        buf = np.empty(max(cap, 1))
+        for c in range(T):
+            lo, hi = 0, G
+            if not use[c, k]:
+                hi = 1
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                s = nf_hi[k] * pf[c, mid] + _box_most(floors[k], extra[k], units[k],
+                                                      tab[c, mid], buf)
+                if s <= eta1:
+                    lo = mid
+                else:
+                    hi = mid
+            g_out[c, k] = lo

@@ -35,6 +35,7 @@ from pcbfopt.pcbf.certify import (
 )
 from pcbfopt.pcbf.common import RoundSizer, _check_real, _check_zp, bound_kind
 from pcbfopt.pcbf.jitter_point import (
+    BoxTails,
     JitterKernels,
     ResamplingBound,
     _bound_from_counts,
@@ -42,8 +43,10 @@ from pcbfopt.pcbf.jitter_point import (
     _fresh_count,
     _Parts,
     _result,
+    _terms,
     belief_kernels,
 )
+from pcbfopt.pcbf.jitter_tail import belief_table, fresh_table
 from pcbfopt.pcbf.resampling import delta_less_fp_slack
 
 if TYPE_CHECKING:
@@ -136,10 +139,12 @@ def _cell_parts(wc, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario,
 class _JitterCells:
     """The jittered bound on cells [lo, hi] ∩ B(0, R) (centred on c): what
     :func:`resampling_bound` and the tight radius's cover search (:mod:`pcbfopt.pcbf.tight`)
-    evaluate. ``d``: δ less the systematic slack (checked > 0 by the caller)."""
+    evaluate. ``d``: δ less the systematic slack (checked > 0 by the caller). With a
+    ``level`` (the value the search decides against) the copies' tails lower the deviation
+    where they decide (method.md §7.4; not for the paper kind)."""
 
     def __init__(self, z: Belief, pred: Prediction, sc: Scenario, c: np.ndarray, R: float,
-                 kind: str, d: float) -> None:
+                 kind: str, d: float, level: float | None = None) -> None:
         self.wc = _WeightCloud(z, pred, sc, c)
         jk = belief_kernels(z, sc)
         s = z.support
@@ -147,13 +152,27 @@ class _JitterCells:
         self.jk = jk if s.all() else JitterKernels(jk.f1[:, s], jk.f2[:, s], jk.g1[:, s])
         self.sc, self.R, self.kind, self.d, self.N = sc, R, kind, d, z.N
         self.nbk = kernels("cells")  # the compiled passes of this search, chosen once
+        self.tails: BoxTails | None = None
+        if level is not None and _terms(kind)[1] == "max":
+            cols = np.flatnonzero(s)
+            sliced: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
+
+            def table(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                key = tuple(int(r) for r in rows)
+                if key not in sliced:
+                    full = belief_table(z, sc, kind, rows, cols, kernels("sampled"))
+                    sliced[key] = (np.ascontiguousarray(full[rows][:, :, cols]),
+                                   np.ascontiguousarray(fresh_table(sc, kind)[rows]))
+                return sliced[key]
+
+            self.tails = BoxTails(float(level) + sc.privacy.gamma, table)
 
     def values(self, lo: np.ndarray, hi: np.ndarray) -> tuple:
         """(value (K,), +inf where no y of the cell triggers; can, must trigger (K,); the
         term that gave the value and its parts, as :func:`_bound_from_counts`)."""
         parts, can, must = _cell_parts(self.wc, lo, hi, self.R, self.sc, self.nbk)
         v, best, info = _bound_from_counts(parts, self.jk, self.N, self.sc, self.kind, self.d,
-                                           self.nbk)
+                                           self.nbk, self.tails)
         return np.where(can, v, math.inf), can, must, best, info
 
 
@@ -195,7 +214,7 @@ def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
     d = delta_less_fp_slack(sc, N, delta)
     if not d > 0:
         raise ParameterError.of("delta", delta, "above the floating-point slack")
-    jc = _JitterCells(z, pred, sc, c, R, kind, d)
+    jc = _JitterCells(z, pred, sc, c, R, kind, d, level=target)
     evaluate = jc.values
     n = sc.n
     lo = np.full((1, n), -R)

@@ -48,6 +48,7 @@ from __future__ import annotations
 import math
 import time
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from typing import TYPE_CHECKING
@@ -80,7 +81,7 @@ __all__ = [
     "E_pi_square", "E_pi_power", "block_constants", "block_log_moment", "out_log_moment",
     "bernstein_t", "bennett_t", "deviation_t", "fresh_tail", "greedy_max",
     "resampling_bound_at", "belief_kernels", "kind_kernels", "bound_from_sums",
-    "moments_from_sums", "term_ceilings",
+    "moments_from_sums", "term_ceilings", "BoxTails", "tail_deviation",
 ]
 
 _TERM_ORDER = ("joint", "x", "r", "t")  # ties as in the sound bound
@@ -471,9 +472,9 @@ def _combined(V: np.ndarray, comb: str, c_paper: float) -> tuple[np.ndarray, np.
 def _term_parts_numpy(parts: _Parts, jk: JitterKernels, sc: Scenario, terms: tuple[str, ...],
                       ell: float, N: int, C: np.ndarray) -> tuple[np.ndarray, ...]:
     """Per term ν and cell: (C_ν − log Ū, the worst counts' mean, their Gaussian part, the fresh
-    part, the deviation), each (T, K) — the numpy reference of
+    part, the deviation, the second moment V), each (T, K) — the numpy reference of
     :func:`pcbfopt._compiled.cells.counts_bound`."""
-    out: list[list[np.ndarray]] = [[], [], [], [], []]
+    out: list[list[np.ndarray]] = [[], [], [], [], [], []]
     for i, nu in enumerate(terms):
         row = _CH[nu]
         mean_c = greedy_max(parts.floors, parts.extra, parts.units, jk.f1[row])
@@ -482,24 +483,95 @@ def _term_parts_numpy(parts: _Parts, jk: JitterKernels, sc: Scenario, terms: tup
         fresh = parts.nf_hi * E_pi_gamma(nu, sc)
         V = var_c + parts.nf_hi * E_pi_square(nu, sc)
         tt, neg_log_U = _deviation_and_log_U(mean_c + fresh, V, ell, N)
-        for lst, v in zip(out, (C[i] + neg_log_U, mean_c, gauss_c, fresh, tt), strict=True):
+        for lst, v in zip(out, (C[i] + neg_log_U, mean_c, gauss_c, fresh, tt, V), strict=True):
             lst.append(np.asarray(v, dtype=np.float64))
     return tuple(np.stack(lst) for lst in out)
 
 
+@dataclass(frozen=True)
+class BoxTails:
+    """The copies' tails for the box bound (method.md §7.4): ``level`` the value a cell must
+    reach (the bound's level plus γ, before γ is taken off) — the tails are computed only for
+    the terms and cells whose mean alone reaches it and whose step-2 value does not — and
+    ``table(rows)`` → (tab (len(rows), G, Np), pf (len(rows), G)): the particles' tail table
+    (:func:`pcbfopt.pcbf.jitter_tail.tail_table`, the columns those of the kernels) and the
+    fresh particles' (:func:`pcbfopt.pcbf.jitter_tail.fresh_table`) for the kind's terms
+    ``rows``."""
+
+    level: float
+    table: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def tail_deviation(g: np.ndarray, V: np.ndarray, eta2: float) -> np.ndarray:
+    """t = τ_g · bennett_t(V/τ_g², log(1/η₂)), τ_g = e^{−g}: Bennett's deviation of the terms
+    truncated at τ_g (min(X, τ_g), whose range is τ_g; method.md §7.4), g and V arrays of one
+    shape."""
+    tau = np.exp(-np.asarray(g, dtype=np.float64))
+    V = np.asarray(V, dtype=np.float64)
+    return tau * np.asarray(bennett_t(V / (tau * tau), math.log(1.0 / eta2)))
+
+
+def _box_tail_levels_numpy(floors: np.ndarray, extra: np.ndarray, units: np.ndarray,
+                           nf_hi: np.ndarray, tab: np.ndarray, pf: np.ndarray, use: np.ndarray,
+                           eta1: float) -> np.ndarray:
+    """(T, K): per term c and cell k the largest g with max over the cell's count box of
+    Σ_j c_j tab[c, g, j] (:func:`greedy_max`) + nf_hi[k] pf[c, g] ≤ η₁, 0 where ``use`` is
+    False — the numpy reference of :func:`pcbfopt._compiled.cells.box_tail_levels`."""
+    T, G = tab.shape[0], tab.shape[1]
+    Tsum = np.stack([np.stack([greedy_max(floors, extra, units, tab[c, g]) for g in range(G)],
+                              axis=1) for c in range(T)])  # (T, K, G)
+    Tsum = Tsum + nf_hi[None, :, None] * pf[:, None, :]
+    ok = Tsum <= eta1
+    g = np.where(ok.all(axis=2), G, np.argmin(ok, axis=2)) - 1
+    return np.where(use, g, 0).astype(np.int64)
+
+
+def _with_tails(parts: _Parts, N: int, C: np.ndarray, delta_term: float, tails: BoxTails,
+                val: np.ndarray, mean: np.ndarray, fresh: np.ndarray, tt: np.ndarray,
+                V: np.ndarray, nbk: ModuleType | None) -> None:
+    """Lower the deviation tt (and raise the value val) in place where the copies' tails give
+    less (method.md §7.4): for the terms and cells whose mean alone reaches ``tails.level``
+    and whose value does not."""
+    ceiling = C[:, None] - np.log(np.minimum((mean + fresh) / N, 1.0))
+    use = (ceiling >= tails.level) & (val < tails.level)
+    rows = np.flatnonzero(use.any(axis=1))
+    if rows.size == 0:
+        return
+    tab, pf = tails.table(rows)
+    eta = delta_term / 2.0
+    u = np.ascontiguousarray(use[rows])
+    f = np.ascontiguousarray
+    if nbk is None:
+        g = _box_tail_levels_numpy(parts.floors, parts.extra, parts.units, parts.nf_hi, tab, pf,
+                                   u, eta)
+    else:
+        g = np.empty(u.shape, dtype=np.int64)
+        nbk.box_tail_levels(f(parts.floors, dtype=np.float64), f(parts.extra, dtype=np.float64),
+                            f(parts.units, dtype=np.float64), f(parts.nf_hi, dtype=np.float64),
+                            f(tab), f(pf), u, eta, g)
+    t2 = np.where(u, tail_deviation(g, V[rows], eta), np.inf)
+    t_new = np.minimum(tt[rows], t2)
+    tt[rows] = t_new
+    val[rows] = C[rows][:, None] - np.log(np.minimum((mean[rows] + fresh[rows] + t_new) / N,
+                                                     1.0))
+
+
 def _bound_from_counts(parts: _Parts, jk: JitterKernels, N: int, sc: Scenario, kind: str,
-                       delta: float, nbk: ModuleType | None = None):
+                       delta: float, nbk: ModuleType | None = None,
+                       tails: BoxTails | None = None):
     """(value (K,), details of the argmin cell's active term) from count boxes; the terms'
-    parts by the compiled pass ``nbk`` (``kernels("cells")``) or :func:`_term_parts_numpy`."""
+    parts by the compiled pass ``nbk`` (``kernels("cells")``) or :func:`_term_parts_numpy`;
+    with ``tails`` (not for the paper kind, whose terms are summed) the copies' tails where
+    they decide (:func:`_with_tails`)."""
     terms, comb, nterms = _terms(kind)
     ell = math.log(nterms / delta)
     C, c_paper = _term_constants(sc, terms, comb)
     if nbk is None:
-        V, mean, gauss, fresh, tt = _term_parts_numpy(parts, jk, sc, terms, ell, N, C)
+        V, mean, gauss, fresh, tt, var = _term_parts_numpy(parts, jk, sc, terms, ell, N, C)
     else:
         rows = [_CH[nu] for nu in terms]
         f = np.ascontiguousarray
-        V, mean, gauss, fresh, tt = nbk.counts_bound(
+        V, mean, gauss, fresh, tt, var = nbk.counts_bound(
             f(parts.floors, dtype=np.float64), f(parts.extra, dtype=np.float64),
             f(parts.units, dtype=np.float64), f(parts.nf_hi, dtype=np.float64),
             f(jk.f1[rows]), f(jk.f2[rows]), f(jk.g1[rows]), jk.orders[:, rows].transpose(1, 0, 2)
@@ -507,6 +579,8 @@ def _bound_from_counts(parts: _Parts, jk: JitterKernels, N: int, sc: Scenario, k
             np.array([E_pi_gamma(nu, sc) for nu in terms]),
             np.array([E_pi_square(nu, sc) for nu in terms]), C, ell, float(N),
             math.expm1(ell))  # fmt: skip
+    if tails is not None and comb == "max":
+        _with_tails(parts, N, C, delta / nterms, tails, V, mean, fresh, tt, var, nbk)
     info = [(nu, mean[i], np.maximum(mean[i] - gauss[i], 0.0), fresh[i], tt[i])
             for i, nu in enumerate(terms)]
     val, best = _combined(V, comb, c_paper)

@@ -57,10 +57,10 @@ from pcbfopt.pcbf.jitter_point import (
     _SLACK,
     E_pi_power,
     _terms,
-    bennett_t,
     block_constants,
     block_log_moment,
     p_out_ball,
+    tail_deviation,
 )
 
 if TYPE_CHECKING:
@@ -177,15 +177,6 @@ def tail_levels(counts: np.ndarray, F: np.ndarray, table: np.ndarray, pf: np.nda
     ok = Tsum <= eta1
     first_bad = np.where(ok.all(axis=2), TAIL_GRID, np.argmin(ok, axis=2))
     return (first_bad - 1).astype(np.int64)
-
-
-def tail_deviation(g: np.ndarray, V: np.ndarray, eta2: float) -> np.ndarray:
-    """t = τ_g · bennett_t(V/τ_g², log(1/η₂)) (T, R): Bennett's deviation of the truncated terms
-    min(X, τ_g), whose range is τ_g (module docstring). ``g`` (T, R) from :func:`tail_levels`,
-    V (T, R) the terms' second moments (:func:`~pcbfopt.pcbf.jitter_point.moments_from_sums`)."""
-    tau = np.exp(-np.asarray(g, dtype=np.float64))
-    V = np.asarray(V, dtype=np.float64)
-    return tau * np.asarray(bennett_t(V / (tau * tau), math.log(1.0 / eta2)))
 
 
 #: The tail tables of a belief (and the scenario they were computed for): rows of terms and
