@@ -137,6 +137,14 @@ def _certify_group(sc: Scenario) -> None:
     delta_r_over_ball(z, pred, scs, y, 0.1, max_cells=64)
     robust = scs.with_(observer={"jitter": 0.1})
     resampling_bound(z, pred, robust, (y, 0.1), robust.privacy.delta2, max_cells=64)
+    # the copies' tails of a cell (reached where a term's mean alone clears the level and its
+    # Bennett value does not): the box levels, as jitter_point._with_tails calls them
+    from pcbfopt._compiled import cells as nbk
+
+    K, Np, T, G = 2, 3, 1, 4
+    nbk.box_tail_levels(np.ones((K, Np)), np.ones((K, Np)), np.ones(K), np.zeros(K),
+                        np.zeros((T, G, Np)), np.zeros((T, G)), np.ones((T, K), dtype=bool),
+                        1e-6, np.empty((T, K), dtype=np.int64))
 
 
 #: The workload of each group of :data:`pcbfopt._compiled.GROUPS`.
