@@ -25,7 +25,10 @@ fresh draws θ ~ π) can be bounded with probability:
    caps the certified b(z') near C − log(3.1/N) however far the copies are from θ*. Where the
    mean itself is far below one count, Markov's P[N S_f ≥ M_f/δ] ≤ δ is tighter still (any
    bound valid at level δ may be taken, the choice being made before the draws):
-   t = min(t_Bennett, M_f (e^ℓ − 1)).
+   t = min(t_Bennett, M_f (e^ℓ − 1)); and where the copies are far from θ*, the copies'
+   tails (:mod:`pcbfopt.pcbf.jitter_tail`: truncation at τ, each copy's P[f(θ') > τ] by
+   Chernoff on its moments; at exact counts through ``t_alt`` of :func:`bound_from_sums`,
+   over a cell's count boxes through :class:`BoxTails`).
 3. the counts c_i: for every offset U of systematic resampling they lie in the integer boxes
    [⌊N_k w_i⌋, ⌈N_k w_i⌉] (:func:`pcbfopt.pcbf.resampling.systematic_count_bounds`), Σ c_i = N_k,
    and over a cell of y the boxes widen with the cell's weight intervals; M_f and V_f are each

@@ -1,4 +1,4 @@
-"""The copies' tails: the jittered resampling bound where the copies lie far from θ* (§7.4).
+"""The copies' tails: the jittered bound where the copies lie far from θ* (method.md §7.4).
 
 Step 2 of :mod:`pcbfopt.pcbf.jitter_point` bounds N S_f = Σ_j X_j, X_j = f(θ'_j) ∈ [0, 1],
 from the terms' means and second moments alone. Where the copies are far from θ* (the privacy
@@ -38,9 +38,12 @@ each capped at 1 (:func:`tail_table`). No additive floor enters where a copy is 
 edges of Θ: an additive P[out] of 10⁻⁹ per copy, summed over 10⁴ copies, would exceed η₁. The
 fresh particles' tails: min_k E_π[f^k] τ^{−k} (:func:`~pcbfopt.pcbf.jitter_point.E_pi_power`).
 
-The tables go over the particles a call's draws copy (:func:`tail_table`); the sums over a draw's
-counts are the compiled :func:`pcbfopt._compiled.sampled.tail_levels` or :func:`tail_levels`,
-their numpy reference; :func:`tail_deviation` turns the level found into t.
+The table (:func:`tail_table`, per belief :func:`belief_table`) goes over the particles the
+draws copy; the sums over a draw's counts are the compiled
+:func:`pcbfopt._compiled.sampled.tail_levels` or :func:`tail_levels`, their numpy reference;
+:func:`~pcbfopt.pcbf.jitter_point.tail_deviation` turns the level found into t. Over a cell of
+the branch and bound the counts lie in boxes, and the union term is taken at its worst counts
+(:class:`pcbfopt.pcbf.jitter_point.BoxTails`, :func:`pcbfopt._compiled.cells.box_tail_levels`).
 """
 
 from __future__ import annotations
