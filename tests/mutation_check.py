@@ -305,8 +305,8 @@ MUTANTS = [
                   "_jitter_length"],
            why="H_k without E e^{cρ²} = (1 − 2c)^{−n/2}: the leaving draws' jitter length"),
     Mutant("box_tails_without_the_extra_copies", "pcbfopt/pcbf/jitter_point.py",
-           "greedy_max(floors, extra, units, tab[c, g])",
-           "greedy_max(floors, 0.0 * extra, units, tab[c, g])",
+           '    Tsum = np.einsum("kj,cgj->ckg", floors + extra, tab)',
+           '    Tsum = np.einsum("kj,cgj->ckg", floors + 0.0 * extra, tab)',
            tests=["tests/test_jitter_tail.py::test_box_tail_levels_cover_every_count_vector_of"
                   "_the_box"],
            why="a cell's tail term at its floors only: counts the box allows left out"),

@@ -339,8 +339,9 @@ def test_out_moment_bounds_the_integral_over_the_jitter_length(n):
 # --------------------------------------------------------------------------- the box bound's tails
 def test_box_tail_levels_cover_every_count_vector_of_the_box():
     """Brute force over every integer count vector of small boxes (floors ≤ c ≤ floors + extra,
-    Σ (c − floors) ≤ units): the box level is the largest g at which every vector's tail sum
-    is ≤ η₁ — valid for all counts the cell allows, and no more cautious than they need."""
+    Σ (c − floors) ≤ units): at the level g the box pass returns each vector's tail sum is
+    ≤ η₁ (valid for all counts the cell allows), and g is the largest at which the box's most
+    (floors + extra) qualifies (a direct loop)."""
     import itertools
 
     from pcbfopt.pcbf.jitter_point import _box_tail_levels_numpy
@@ -357,17 +358,18 @@ def test_box_tail_levels_cover_every_count_vector_of_the_box():
     nf = np.array([0.0, 1.0, 0.0, 2.0])
     use = np.ones((4, 4), dtype=bool)
     for eta in (1e-6, 1e-3, 0.1):
-        g = _box_tail_levels_numpy(floors, extra, units, nf, tab, pf, use, eta)
+        g = _box_tail_levels_numpy(floors, extra, nf, tab, pf, use, eta)
         for k in range(4):
             vecs = [floors[k] + np.array(add)
                     for add in itertools.product(*[range(int(e) + 1) for e in extra[k]])
                     if sum(add) <= units[k]]
             for c in range(4):
-                most = np.array([max(v @ tab[c, gg] for v in vecs) + nf[k] * pf[c, gg]
-                                 for gg in range(TAIL_GRID)])
+                most = (floors[k] + extra[k]) @ tab[c].T + nf[k] * pf[c]
                 want = next((gg - 1 for gg in range(TAIL_GRID) if most[gg] > eta),
                             TAIL_GRID - 1)
                 assert g[c, k] == want
+                for v in vecs:
+                    assert v @ tab[c, g[c, k]] + nf[k] * pf[c, g[c, k]] <= eta
     assert np.any(g > 0)
 
 
@@ -382,14 +384,13 @@ def test_box_tail_levels_compiled_agrees():
     tab = tail_table(x, r, t, sc, "sound")
     pf = fresh_table(sc, "sound")
     floors = rng.integers(0, 4, (30, 200)).astype(float)
-    extra = rng.integers(0, 3, (30, 200)).astype(float)
-    units = rng.integers(0, 150, 30).astype(float)
+    extra = rng.integers(0, 2, (30, 200)).astype(float)
     nf = rng.integers(0, 3, 30).astype(float)
     use = rng.random((4, 30)) < 0.7
     for eta in (1e-8, 1e-3):
-        want = _box_tail_levels_numpy(floors, extra, units, nf, tab, pf, use, eta)
+        want = _box_tail_levels_numpy(floors, extra, nf, tab, pf, use, eta)
         got = np.empty((4, 30), dtype=np.int64)
-        cells.box_tail_levels(floors, extra, units, nf, tab, pf, use, eta, got)
+        cells.box_tail_levels(floors, extra, nf, tab, pf, use, eta, got)
         np.testing.assert_array_equal(got, want)
 
 

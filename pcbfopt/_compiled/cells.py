@@ -473,55 +473,25 @@ def counts_bound(floors, extra, units, nf_hi, F1, F2, G1, orders, E1, E2, C, ell
     return val, mean, gauss, fresh, dev, var
 
 
-@numba.njit(cache=True)
-def _box_most(floors, extra, units, v, buf):  # pragma: no cover
-    """max Σ_j c_j v_j over the count box (floors ≤ c ≤ floors + extra, Σ (c − floors) ≤
-    units), v ≥ 0: the floors' part plus the ``units`` largest extra units (each j offers
-    extra_j units of value v_j; a partition, not a sort)."""
-    s = 0.0
-    m = 0
-    for j in range(floors.size):
-        s += floors[j] * v[j]
-        for _ in range(int(extra[j])):
-            buf[m] = v[j]
-            m += 1
-    u = min(int(units), m)
-    if u <= 0:
-        return s
-    if u >= m:
-        for i in range(m):
-            s += buf[i]
-        return s
-    part = np.partition(buf[:m], m - u)
-    for i in range(m - u, m):
-        s += part[i]
-    return s
-
-
 @numba.njit(parallel=True, cache=True)
-def box_tail_levels(floors, extra, units, nf_hi, tab, pf, use, eta1, g_out):  # pragma: no cover
-    """g_out[c, k]: the largest g with max over cell k's count box of Σ_j c_j tab[c, g, j] +
-    nf_hi[k] pf[c, g] ≤ eta1 (:func:`_box_most`: the copies' tail term of term c at its worst
-    counts), by bisection over g (the sum grows with g; g = 0 always qualifies); 0 where
-    use[c, k] is False. Reference: :func:`pcbfopt.pcbf.jitter_point._box_tail_levels_numpy`."""
+def box_tail_levels(floors, extra, nf_hi, tab, pf, use, eta1, g_out):  # pragma: no cover
+    """g_out[c, k]: the largest g with Σ_j (floors + extra)[k, j] tab[c, g, j] + nf_hi[k]
+    pf[c, g] ≤ eta1 (the copies' tail term of term c with every copy cell k's count box
+    allows: c_j ≤ floor_j + extra_j, p ≥ 0), by bisection over g (the sum grows with g; g = 0
+    always qualifies); 0 where use[c, k] is False. Reference:
+    :func:`pcbfopt.pcbf.jitter_point._box_tail_levels_numpy`."""
     K, Np = floors.shape
     T, G = tab.shape[0], tab.shape[1]
-    cap = 0
-    for k in range(K):
-        e = 0
-        for j in range(Np):
-            e += int(extra[k, j])
-        cap = max(cap, e)
     for k in numba.prange(K):
-        buf = np.empty(max(cap, 1))
         for c in range(T):
             lo, hi = 0, G
             if not use[c, k]:
                 hi = 1
             while hi - lo > 1:
                 mid = (lo + hi) // 2
-                s = nf_hi[k] * pf[c, mid] + _box_most(floors[k], extra[k], units[k],
-                                                      tab[c, mid], buf)
+                s = nf_hi[k] * pf[c, mid]
+                for j in range(Np):
+                    s += (floors[k, j] + extra[k, j]) * tab[c, mid, j]
                 if s <= eta1:
                     lo = mid
                 else:

@@ -514,18 +514,17 @@ def tail_deviation(g: np.ndarray, V: np.ndarray, eta2: float) -> np.ndarray:
     return tau * np.asarray(bennett_t(V / (tau * tau), math.log(1.0 / eta2)))
 
 
-def _box_tail_levels_numpy(floors: np.ndarray, extra: np.ndarray, units: np.ndarray,
-                           nf_hi: np.ndarray, tab: np.ndarray, pf: np.ndarray, use: np.ndarray,
+def _box_tail_levels_numpy(floors: np.ndarray, extra: np.ndarray, nf_hi: np.ndarray,
+                           tab: np.ndarray, pf: np.ndarray, use: np.ndarray,
                            eta1: float) -> np.ndarray:
-    """(T, K): per term c and cell k the largest g with max over the cell's count box of
-    Σ_j c_j tab[c, g, j] (:func:`greedy_max`) + nf_hi[k] pf[c, g] ≤ η₁, 0 where ``use`` is
-    False — the numpy reference of :func:`pcbfopt._compiled.cells.box_tail_levels`."""
-    T, G = tab.shape[0], tab.shape[1]
-    Tsum = np.stack([np.stack([greedy_max(floors, extra, units, tab[c, g]) for g in range(G)],
-                              axis=1) for c in range(T)])  # (T, K, G)
-    Tsum = Tsum + nf_hi[None, :, None] * pf[:, None, :]
+    """(T, K): per term c and cell k the largest g with Σ_j (floors + extra)[k, j] tab[c, g, j]
+    + nf_hi[k] pf[c, g] ≤ η₁ (every copy the count box allows: c_j ≤ floor_j + extra_j, p ≥
+    0; the greedy maximum under the box's units would be tighter and, per level, a sort), 0
+    where ``use`` is False — the numpy reference of
+    :func:`pcbfopt._compiled.cells.box_tail_levels`."""
+    Tsum = np.einsum("kj,cgj->ckg", floors + extra, tab) + nf_hi[None, :, None] * pf[:, None, :]
     ok = Tsum <= eta1
-    g = np.where(ok.all(axis=2), G, np.argmin(ok, axis=2)) - 1
+    g = np.where(ok.all(axis=2), ok.shape[2], np.argmin(ok, axis=2)) - 1
     return np.where(use, g, 0).astype(np.int64)
 
 
@@ -545,13 +544,11 @@ def _with_tails(parts: _Parts, N: int, C: np.ndarray, delta_term: float, tails: 
     u = np.ascontiguousarray(use[rows])
     f = np.ascontiguousarray
     if nbk is None:
-        g = _box_tail_levels_numpy(parts.floors, parts.extra, parts.units, parts.nf_hi, tab, pf,
-                                   u, eta)
+        g = _box_tail_levels_numpy(parts.floors, parts.extra, parts.nf_hi, tab, pf, u, eta)
     else:
         g = np.empty(u.shape, dtype=np.int64)
         nbk.box_tail_levels(f(parts.floors, dtype=np.float64), f(parts.extra, dtype=np.float64),
-                            f(parts.units, dtype=np.float64), f(parts.nf_hi, dtype=np.float64),
-                            f(tab), f(pf), u, eta, g)
+                            f(parts.nf_hi, dtype=np.float64), f(tab), f(pf), u, eta, g)
     t2 = np.where(u, tail_deviation(g, V[rows], eta), np.inf)
     t_new = np.minimum(tt[rows], t2)
     tt[rows] = t_new
