@@ -390,7 +390,7 @@ def test_box_tail_levels_compiled_agrees():
     for eta in (1e-8, 1e-3):
         want = _box_tail_levels_numpy(floors, extra, nf, tab, pf, use, eta)
         got = np.empty((4, 30), dtype=np.int64)
-        cells.box_tail_levels(floors, extra, nf, tab, pf, use, eta, got)
+        cells.box_tail_levels(floors, extra, nf, tab, np.arange(4), pf, use, eta, got)
         np.testing.assert_array_equal(got, want)
 
 
@@ -447,3 +447,33 @@ def test_box_bound_with_tails_holds_against_the_observer(private_states):
                              for s in range(1, 601)])
             assert np.count_nonzero(real < tails.value) <= binom.ppf(0.999, 600, d2)
     assert max(gains) > 0.05, gains
+
+
+def test_a_deadline_too_near_for_the_table_goes_without_the_tails(private_states):
+    """Under a deadline a term's tail table (not interruptible) is built only when it fits: with
+    the deadline already passed the cells' values are those without the tails, with time
+    enough they are at least those."""
+    import time
+
+    from pcbfopt.pcbf.jitter_ball import _JitterCells
+    from pcbfopt.pcbf.resampling import delta_less_fp_slack
+    from pcbfopt.program.builder import step_data
+
+    sc, states = private_states
+    z, pred, x, t = states[len(states) // 2]
+    d = step_data(z, pred, sc, x, t, privacy="tight")
+    c, R = d.tight_centre(), 0.6
+    dd = delta_less_fp_slack(sc, z.N, sc.privacy.delta2)
+    lo, hi = np.full((16, 2), -R), np.full((16, 2), R)
+    lo[:, 0] = np.linspace(-R, R, 17)[:-1]
+    hi[:, 0] = np.linspace(-R, R, 17)[1:]
+    plain = _JitterCells(z, pred, sc, c, R, "sound", dd).values(lo, hi)[0]
+    finite = np.isfinite(plain)
+    assert finite.any()
+    level = float(np.max(plain[finite])) + 0.3
+    late = _JitterCells(z, pred, sc, c, R, "sound", dd, level=level,
+                        deadline=time.perf_counter() - 1.0).values(lo, hi)[0]
+    np.testing.assert_array_equal(late, plain)
+    early = _JitterCells(z, pred, sc, c, R, "sound", dd, level=level,
+                         deadline=time.perf_counter() + 60.0).values(lo, hi)[0]
+    assert np.all(early[finite] >= plain[finite] - 1e-12)

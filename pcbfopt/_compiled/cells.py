@@ -474,24 +474,25 @@ def counts_bound(floors, extra, units, nf_hi, F1, F2, G1, orders, E1, E2, C, ell
 
 
 @numba.njit(parallel=True, cache=True)
-def box_tail_levels(floors, extra, nf_hi, tab, pf, use, eta1, g_out):  # pragma: no cover
-    """g_out[c, k]: the largest g with Σ_j (floors + extra)[k, j] tab[c, g, j] + nf_hi[k]
-    pf[c, g] ≤ eta1 (the copies' tail term of term c with every copy cell k's count box
-    allows: c_j ≤ floor_j + extra_j, p ≥ 0), by bisection over g (the sum grows with g; g = 0
-    always qualifies); 0 where use[c, k] is False. Reference:
+def box_tail_levels(floors, extra, nf_hi, tab, rows, pf, use, eta1, g_out):  # pragma: no cover
+    """g_out[c, k]: the largest g with Σ_j (floors + extra)[k, j] tab[rows[c], g, j] + nf_hi[k]
+    pf[rows[c], g] ≤ eta1 (the copies' tail term of term rows[c] with every copy cell k's
+    count box allows: c_j ≤ floor_j + extra_j, p ≥ 0), by bisection over g (the sum grows
+    with g; g = 0 always qualifies); 0 where use[c, k] is False. Reference:
     :func:`pcbfopt.pcbf.jitter_point._box_tail_levels_numpy`."""
     K, Np = floors.shape
-    T, G = tab.shape[0], tab.shape[1]
+    T, G = rows.size, tab.shape[1]
     for k in numba.prange(K):
         for c in range(T):
+            r = rows[c]
             lo, hi = 0, G
             if not use[c, k]:
                 hi = 1
             while hi - lo > 1:
                 mid = (lo + hi) // 2
-                s = nf_hi[k] * pf[c, mid]
+                s = nf_hi[k] * pf[r, mid]
                 for j in range(Np):
-                    s += (floors[k, j] + extra[k, j]) * tab[c, mid, j]
+                    s += (floors[k, j] + extra[k, j]) * tab[r, mid, j]
                 if s <= eta1:
                     lo = mid
                 else:

@@ -59,6 +59,9 @@ if TYPE_CHECKING:
 __all__ = ["resampling_bound"]
 
 _WREL = 1e-9  # relative widening of the cells' weight brackets (as tight's)
+#: What a term's tail table costs per particle (the compiled pass, measured 1.1 µs on 2 busy
+#: cores at N = 1e4; doubled): how a search under a deadline decides whether it has the time.
+_TABLE_S_PER_PARTICLE = 2.2e-6
 
 
 def _cell_weights_numpy(wc, lo: np.ndarray, hi: np.ndarray, R: float):
@@ -141,10 +144,14 @@ class _JitterCells:
     :func:`resampling_bound` and the tight radius's cover search (:mod:`pcbfopt.pcbf.tight`)
     evaluate. ``d``: δ less the systematic slack (checked > 0 by the caller). With a
     ``level`` (the value the search decides against) the copies' tails lower the deviation
-    where they decide (method.md §7.4; not for the paper kind)."""
+    where they decide (method.md §7.4; not for the paper kind); under a ``deadline`` (a
+    ``time.perf_counter()`` value) a term's tail table, not interruptible, is built only when
+    it fits before the deadline at :data:`_TABLE_S_PER_PARTICLE` (else that call goes without
+    the tails: a valid, weaker bound)."""
 
     def __init__(self, z: Belief, pred: Prediction, sc: Scenario, c: np.ndarray, R: float,
-                 kind: str, d: float, level: float | None = None) -> None:
+                 kind: str, d: float, level: float | None = None,
+                 deadline: float | None = None) -> None:
         self.wc = _WeightCloud(z, pred, sc, c)
         jk = belief_kernels(z, sc)
         s = z.support
@@ -155,15 +162,25 @@ class _JitterCells:
         self.tails: BoxTails | None = None
         if level is not None and _terms(kind)[1] == "max":
             cols = np.flatnonzero(s)
-            sliced: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
+            pf = np.ascontiguousarray(fresh_table(sc, kind))
+            held: dict[int, np.ndarray] = {}  # the rows filled, and (support not all) a copy
 
-            def table(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                key = tuple(int(r) for r in rows)
-                if key not in sliced:
-                    full = belief_table(z, sc, kind, rows, cols, kernels("sampled"))
-                    sliced[key] = (np.ascontiguousarray(full[rows][:, :, cols]),
-                                   np.ascontiguousarray(fresh_table(sc, kind)[rows]))
-                return sliced[key]
+            def table(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+                new = [int(r) for r in rows if int(r) not in held]
+                cost = _TABLE_S_PER_PARTICLE * cols.size * len(new)
+                if new and deadline is not None and time.perf_counter() + cost > deadline:
+                    return None
+                if new:
+                    full = belief_table(z, sc, kind, np.array(new), cols, kernels("sampled"))
+                    if s.all():
+                        tab = full
+                    else:  # the kernels' columns: the support's
+                        tab = held.get(-1, np.empty((full.shape[0], full.shape[1], cols.size)))
+                        for r in new:
+                            tab[r] = full[r][:, cols]
+                    held.update({r: tab for r in new})
+                    held[-1] = tab
+                return held[-1], pf
 
             self.tails = BoxTails(float(level) + sc.privacy.gamma, table)
 
@@ -214,7 +231,7 @@ def resampling_bound(z: Belief, pred: Prediction, sc: Scenario,
     d = delta_less_fp_slack(sc, N, delta)
     if not d > 0:
         raise ParameterError.of("delta", delta, "above the floating-point slack")
-    jc = _JitterCells(z, pred, sc, c, R, kind, d, level=target)
+    jc = _JitterCells(z, pred, sc, c, R, kind, d, level=target, deadline=deadline)
     evaluate = jc.values
     n = sc.n
     lo = np.full((1, n), -R)

@@ -496,13 +496,13 @@ class BoxTails:
     """The copies' tails for the box bound (method.md §7.4): ``level`` the value a cell must
     reach (the bound's level plus γ, before γ is taken off) — the tails are computed only for
     the terms and cells whose mean alone reaches it and whose step-2 value does not — and
-    ``table(rows)`` → (tab (len(rows), G, Np), pf (len(rows), G)): the particles' tail table
+    ``table(rows)`` → (tab (R, G, Np), pf (R, G)): the particles' tail table
     (:func:`pcbfopt.pcbf.jitter_tail.tail_table`, the columns those of the kernels) and the
-    fresh particles' (:func:`pcbfopt.pcbf.jitter_tail.fresh_table`) for the kind's terms
-    ``rows``."""
+    fresh particles' (:func:`pcbfopt.pcbf.jitter_tail.fresh_table`) for the kind's R terms,
+    at least the rows ``rows`` filled; or None (no time to build them: no tails then)."""
 
     level: float
-    table: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+    table: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray] | None]
 
 
 def tail_deviation(g: np.ndarray, V: np.ndarray, eta2: float) -> np.ndarray:
@@ -539,16 +539,21 @@ def _with_tails(parts: _Parts, N: int, C: np.ndarray, delta_term: float, tails: 
     rows = np.flatnonzero(use.any(axis=1))
     if rows.size == 0:
         return
-    tab, pf = tails.table(rows)
+    got = tails.table(rows)
+    if got is None:
+        return
+    tab, pf = got
     eta = delta_term / 2.0
     u = np.ascontiguousarray(use[rows])
     f = np.ascontiguousarray
     if nbk is None:
-        g = _box_tail_levels_numpy(parts.floors, parts.extra, parts.nf_hi, tab, pf, u, eta)
+        g = _box_tail_levels_numpy(parts.floors, parts.extra, parts.nf_hi, tab[rows], pf[rows],
+                                   u, eta)
     else:
         g = np.empty(u.shape, dtype=np.int64)
         nbk.box_tail_levels(f(parts.floors, dtype=np.float64), f(parts.extra, dtype=np.float64),
-                            f(parts.nf_hi, dtype=np.float64), f(tab), f(pf), u, eta, g)
+                            f(parts.nf_hi, dtype=np.float64), tab, rows.astype(np.int64), pf,
+                            u, eta, g)
     t2 = np.where(u, tail_deviation(g, V[rows], eta), np.inf)
     t_new = np.minimum(tt[rows], t2)
     tt[rows] = t_new

@@ -292,7 +292,7 @@ def _by_cover(z, pred, sc, c, e, level, rho_max, kind, mode, rb_kind, tol, gap, 
         if not d > 0:
             return None
         sharp = _SharpCells(z, pred, sc, c, R, kind, cert_tol / 100.0)
-        jc = _JitterCells(z, pred, sc, c, R, kind, d, level=level)
+        jc = _JitterCells(z, pred, sc, c, R, kind, d, level=level, deadline=deadline)
 
         def values(lo, hi):
             lb = sharp(lo, hi)
