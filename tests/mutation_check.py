@@ -288,8 +288,8 @@ MUTANTS = [
            why="a check with bounded draws claiming Clopper-Pearson's p_lo whole"),
     # the copies' tails (pcbf/jitter_tail.py; the leaving draws' part in jitter_point)
     Mutant("tail_without_union_term", "pcbfopt/pcbf/jitter_tail.py",
-           "    ok = Tsum <= eta1\n",
-           "    ok = Tsum <= np.inf\n",
+           "    return largest_level(Tsum, eta1)",
+           "    return largest_level(Tsum, np.inf)",
            tests=["tests/test_jitter_tail.py::test_tail_levels_is_the_largest_qualifying_level_by"
                   "_a_direct_loop"],
            why="truncating at any τ as if no copy could exceed it (the union term P[max > τ])"),

@@ -84,7 +84,7 @@ __all__ = [
     "E_pi_square", "E_pi_power", "block_constants", "block_log_moment", "out_log_moment",
     "bernstein_t", "bennett_t", "deviation_t", "fresh_tail", "greedy_max",
     "resampling_bound_at", "belief_kernels", "kind_kernels", "bound_from_sums",
-    "moments_from_sums", "term_ceilings", "BoxTails", "tail_deviation",
+    "moments_from_sums", "term_ceilings", "BoxTails", "tail_deviation", "largest_level",
 ]
 
 _TERM_ORDER = ("joint", "x", "r", "t")  # ties as in the sound bound
@@ -523,9 +523,15 @@ def _box_tail_levels_numpy(floors: np.ndarray, extra: np.ndarray, nf_hi: np.ndar
     where ``use`` is False — the numpy reference of
     :func:`pcbfopt._compiled.cells.box_tail_levels`."""
     Tsum = np.einsum("kj,cgj->ckg", floors + extra, tab) + nf_hi[None, :, None] * pf[:, None, :]
+    return np.where(use, largest_level(Tsum, eta1), 0).astype(np.int64)
+
+
+def largest_level(Tsum: np.ndarray, eta1: float) -> np.ndarray:
+    """The largest g with Tsum[..., g'] ≤ η₁ for every g' ≤ g (the tail sums over the levels
+    g of the last axis, which grow with g; g = 0 always qualifies): what the compiled
+    bisections over g find."""
     ok = Tsum <= eta1
-    g = np.where(ok.all(axis=2), ok.shape[2], np.argmin(ok, axis=2)) - 1
-    return np.where(use, g, 0).astype(np.int64)
+    return (np.where(ok.all(axis=-1), ok.shape[-1], np.argmin(ok, axis=-1)) - 1).astype(np.int64)
 
 
 def _with_tails(parts: _Parts, N: int, C: np.ndarray, delta_term: float, tails: BoxTails,

@@ -62,6 +62,7 @@ from pcbfopt.pcbf.jitter_point import (
     _terms,
     block_constants,
     block_log_moment,
+    largest_level,
     p_out_ball,
     tail_deviation,
 )
@@ -177,9 +178,7 @@ def tail_levels(counts: np.ndarray, F: np.ndarray, table: np.ndarray, pf: np.nda
     :func:`pcbfopt._compiled.sampled.tail_levels` (which bisects over g)."""
     Tsum = np.einsum("tm,rgm->trg", np.asarray(counts, dtype=np.float64), table)
     Tsum += np.asarray(F, dtype=np.float64)[:, None, None] * pf[None, :, :]
-    ok = Tsum <= eta1
-    first_bad = np.where(ok.all(axis=2), TAIL_GRID, np.argmin(ok, axis=2))
-    return (first_bad - 1).astype(np.int64)
+    return largest_level(Tsum, eta1)
 
 
 #: The tail tables of a belief (and the scenario they were computed for): rows of terms and
