@@ -139,15 +139,49 @@ def _cell_parts(wc, lo: np.ndarray, hi: np.ndarray, R: float, sc: Scenario,
     return parts, can, must
 
 
+class _CellTables:
+    """The copies' tail tables for a search's cells (:class:`BoxTails`' ``table``): the
+    belief's (:func:`pcbfopt.pcbf.jitter_tail.belief_table`) at the support's columns, a term's
+    row built when first asked for — and, under a ``deadline``, only when it fits before it at
+    :data:`_TABLE_S_PER_PARTICLE` (else None: that call goes without the tails)."""
+
+    def __init__(self, z: Belief, sc: Scenario, kind: str, support: np.ndarray,
+                 deadline: float | None) -> None:
+        self.z, self.sc, self.kind, self.deadline = z, sc, kind, deadline
+        self.every = bool(support.all())
+        self.cols = np.flatnonzero(support)
+        self.pf = np.ascontiguousarray(fresh_table(sc, kind))
+        self.tab: np.ndarray | None = None
+        self.filled: set[int] = set()
+
+    def __call__(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        new = [int(r) for r in rows if int(r) not in self.filled]
+        if new:
+            cost = _TABLE_S_PER_PARTICLE * self.cols.size * len(new)
+            if self.deadline is not None and time.perf_counter() + cost > self.deadline:
+                return None
+            full = belief_table(self.z, self.sc, self.kind, np.array(new), self.cols,
+                                kernels("sampled"))
+            if self.every:
+                self.tab = full
+            else:  # the kernels' columns: the support's
+                if self.tab is None:
+                    self.tab = np.empty((full.shape[0], full.shape[1], self.cols.size))
+                for r in new:
+                    self.tab[r] = full[r][:, self.cols]
+            self.filled.update(new)
+        assert self.tab is not None
+        return self.tab, self.pf
+
+
 class _JitterCells:
     """The jittered bound on cells [lo, hi] ∩ B(0, R) (centred on c): what
     :func:`resampling_bound` and the tight radius's cover search (:mod:`pcbfopt.pcbf.tight`)
     evaluate. ``d``: δ less the systematic slack (checked > 0 by the caller). With a
     ``level`` (the value the search decides against) the copies' tails lower the deviation
     where they decide (method.md §7.4; not for the paper kind); under a ``deadline`` (a
-    ``time.perf_counter()`` value) a term's tail table, not interruptible, is built only when
-    it fits before the deadline at :data:`_TABLE_S_PER_PARTICLE` (else that call goes without
-    the tails: a valid, weaker bound)."""
+    ``time.perf_counter()`` value) their tables are built only when they fit before it
+    (:class:`_CellTables`)."""
 
     def __init__(self, z: Belief, pred: Prediction, sc: Scenario, c: np.ndarray, R: float,
                  kind: str, d: float, level: float | None = None,
@@ -161,28 +195,8 @@ class _JitterCells:
         self.nbk = kernels("cells")  # the compiled passes of this search, chosen once
         self.tails: BoxTails | None = None
         if level is not None and _terms(kind)[1] == "max":
-            cols = np.flatnonzero(s)
-            pf = np.ascontiguousarray(fresh_table(sc, kind))
-            held: dict[int, np.ndarray] = {}  # the rows filled, and (support not all) a copy
-
-            def table(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-                new = [int(r) for r in rows if int(r) not in held]
-                cost = _TABLE_S_PER_PARTICLE * cols.size * len(new)
-                if new and deadline is not None and time.perf_counter() + cost > deadline:
-                    return None
-                if new:
-                    full = belief_table(z, sc, kind, np.array(new), cols, kernels("sampled"))
-                    if s.all():
-                        tab = full
-                    else:  # the kernels' columns: the support's
-                        tab = held.get(-1, np.empty((full.shape[0], full.shape[1], cols.size)))
-                        for r in new:
-                            tab[r] = full[r][:, cols]
-                    held.update({r: tab for r in new})
-                    held[-1] = tab
-                return held[-1], pf
-
-            self.tails = BoxTails(float(level) + sc.privacy.gamma, table)
+            self.tails = BoxTails(float(level) + sc.privacy.gamma,
+                                  _CellTables(z, sc, kind, s, deadline))
 
     def values(self, lo: np.ndarray, hi: np.ndarray) -> tuple:
         """(value (K,), +inf where no y of the cell triggers; can, must trigger (K,); the

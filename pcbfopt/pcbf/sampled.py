@@ -386,28 +386,11 @@ class _Cloud:
         b = np.empty(T)
         bounded = np.zeros(T, dtype=bool)
         if level is not None and tail > 0.0 and T:
-            kk = kind_kernels(belief_kernels(self.z, self.sc), self.kind)
             if numba:
-                sums = np.empty((T, kk.shape[1]))
-                _k.copies_sums(src, cnt, ns, kk, sums)
+                bnd = self._bounds(L, level, tail, ancestors=(src, cnt, ns))
             else:
-                counts = np.stack([np.bincount(a, minlength=N) for a in ancs]).astype(float)
-                sums = counts @ kk
-            F = (N - L).astype(np.float64)
-            bnd = bound_from_sums(sums, F, N, self.sc, self.kind, tail)
-            M, V = moments_from_sums(sums, F, self.sc, self.kind)
-            use = term_ceilings(M, N, self.sc, self.kind, level) & (bnd < level)[:, None]
-            low = np.flatnonzero(use.any(axis=1))
-            if low.size:  # where the mean and variance alone do not clear it: the tails
-                z, sc = self.z, self.sc
-                if numba:
-                    t_alt = copies_tail_deviation(
-                        z, sc, self.kind, tail, V[low], F[low], use[low],
-                        ancestors=(src[low], cnt[low], ns[low]), nbk=_k)
-                else:
-                    t_alt = copies_tail_deviation(z, sc, self.kind, tail, V[low], F[low],
-                                                  use[low], counts=counts[low])
-                bnd[low] = bound_from_sums(sums[low], F[low], N, sc, self.kind, tail, t_alt)
+                bnd = self._bounds(L, level, tail, counts=np.stack(
+                    [np.bincount(a, minlength=N) for a in ancs]).astype(float))
             bounded = bnd >= level
             b[bounded] = bnd[bounded]
         ex = np.flatnonzero(~bounded)
@@ -431,6 +414,42 @@ class _Cloud:
                            unif, self.jitter, self.sds, self.dom, self.task, self.coefs, logS)
         b[ex] = self.barrier(logS)
         return b, bounded
+
+    def _bounds(self, L: np.ndarray, level: float, tail: float, *,
+                counts: np.ndarray | None = None,
+                ancestors: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                ) -> np.ndarray:
+        """The jittered bound (δ = ``tail``) of each triggered draw at its own counts, L[t]
+        copies kept: from the counts' means and variances (:func:`bound_from_sums`), and where
+        that does not clear ``level`` but a term's mean could, with the copies' tails
+        (:func:`~pcbfopt.pcbf.jitter_tail.copies_tail_deviation`). The counts dense (numpy) or
+        as the compiled ancestors (src, cnt, ns)."""
+        z, sc, N = self.z, self.sc, self.N
+        kk = kind_kernels(belief_kernels(z, sc), self.kind)
+        if ancestors is not None:
+            from pcbfopt._compiled import sampled as _k
+
+            sums = np.empty((L.shape[0], kk.shape[1]))
+            _k.copies_sums(*ancestors, kk, sums)
+        else:
+            assert counts is not None
+            sums = counts @ kk
+        F = (N - L).astype(np.float64)
+        bnd = bound_from_sums(sums, F, N, sc, self.kind, tail)
+        M, V = moments_from_sums(sums, F, sc, self.kind)
+        use = term_ceilings(M, N, sc, self.kind, level) & (bnd < level)[:, None]
+        low = np.flatnonzero(use.any(axis=1))
+        if low.size:
+            if ancestors is not None:
+                src, cnt, ns = ancestors
+                t_alt = copies_tail_deviation(z, sc, self.kind, tail, V[low], F[low], use[low],
+                                              ancestors=(src[low], cnt[low], ns[low]), nbk=_k)
+            else:
+                assert counts is not None
+                t_alt = copies_tail_deviation(z, sc, self.kind, tail, V[low], F[low], use[low],
+                                              counts=counts[low])
+            bnd[low] = bound_from_sums(sums[low], F[low], N, sc, self.kind, tail, t_alt)
+        return bnd
 
     def barrier(self, logS: np.ndarray) -> np.ndarray:
         """b = the bound of the call's kind from log S (K, 4), minus γ (method.md §3)."""
