@@ -387,11 +387,16 @@ def test_box_tail_levels_compiled_agrees():
     extra = rng.integers(0, 2, (30, 200)).astype(float)
     nf = rng.integers(0, 3, 30).astype(float)
     use = rng.random((4, 30)) < 0.7
+    V = rng.random((4, 30)) * 10.0 ** rng.integers(-12, 1, (4, 30))
     for eta in (1e-8, 1e-3):
         want = _box_tail_levels_numpy(floors, extra, nf, tab, pf, use, eta)
         got = np.empty((4, 30), dtype=np.int64)
-        cells.box_tail_levels(floors, extra, nf, tab, np.arange(4), pf, use, eta, got)
+        t = np.empty((4, 30))
+        cells.box_tail_levels(floors, extra, nf, tab, np.arange(4), pf, use, V, eta,
+                              np.log(1 / eta), got, t)
         np.testing.assert_array_equal(got, want)
+        np.testing.assert_allclose(t, np.where(use, tail_deviation(want, V, eta), np.inf),
+                                   rtol=1e-10)
 
 
 @pytest.fixture(scope="module")

@@ -474,20 +474,25 @@ def counts_bound(floors, extra, units, nf_hi, F1, F2, G1, orders, E1, E2, C, ell
 
 
 @numba.njit(parallel=True, cache=True)
-def box_tail_levels(floors, extra, nf_hi, tab, rows, pf, use, eta1, g_out):  # pragma: no cover
+def box_tail_levels(floors, extra, nf_hi, tab, rows, pf, use, V, eta1, ell2, g_out,
+                    t_out):  # pragma: no cover
     """g_out[c, k]: the largest g with Σ_j (floors + extra)[k, j] tab[rows[c], g, j] + nf_hi[k]
     pf[rows[c], g] ≤ eta1 (the copies' tail term of term rows[c] with every copy cell k's
     count box allows: c_j ≤ floor_j + extra_j, p ≥ 0), by bisection over g (the sum grows
-    with g; g = 0 always qualifies); 0 where use[c, k] is False. Reference:
-    :func:`pcbfopt.pcbf.jitter_point._box_tail_levels_numpy`."""
+    with g; g = 0 always qualifies), and t_out[c, k] = τ_g · bennett(V[c, k]/τ_g², ell2),
+    τ_g = e^{−g}, the truncated terms' deviation; 0 and +inf where use[c, k] is False.
+    Reference: :func:`pcbfopt.pcbf.jitter_point._box_tail_levels_numpy` and
+    :func:`pcbfopt.pcbf.jitter_point.tail_deviation`."""
     K, Np = floors.shape
     T, G = rows.size, tab.shape[1]
     for k in numba.prange(K):
         for c in range(T):
             r = rows[c]
-            lo, hi = 0, G
             if not use[c, k]:
-                hi = 1
+                g_out[c, k] = 0
+                t_out[c, k] = math.inf
+                continue
+            lo, hi = 0, G
             while hi - lo > 1:
                 mid = (lo + hi) // 2
                 s = nf_hi[k] * pf[r, mid]
@@ -498,3 +503,5 @@ def box_tail_levels(floors, extra, nf_hi, tab, rows, pf, use, eta1, g_out):  # p
                 else:
                     hi = mid
             g_out[c, k] = lo
+            tau = math.exp(-lo)
+            t_out[c, k] = tau * _bennett_t(V[c, k] / (tau * tau), ell2)

@@ -144,7 +144,8 @@ def _certify_group(sc: Scenario) -> None:
     K, Np, T, G = 2, 3, 1, 4
     nbk.box_tail_levels(np.ones((K, Np)), np.ones((K, Np)), np.zeros(K),
                         np.zeros((T, G, Np)), np.zeros(T, dtype=np.int64), np.zeros((T, G)),
-                        np.ones((T, K), dtype=bool), 1e-6, np.empty((T, K), dtype=np.int64))
+                        np.ones((T, K), dtype=bool), np.ones((T, K)), 1e-6, 13.8,
+                        np.empty((T, K), dtype=np.int64), np.empty((T, K)))
 
 
 #: The workload of each group of :data:`pcbfopt._compiled.GROUPS`.

@@ -555,12 +555,13 @@ def _with_tails(parts: _Parts, N: int, C: np.ndarray, delta_term: float, tails: 
     if nbk is None:
         g = _box_tail_levels_numpy(parts.floors, parts.extra, parts.nf_hi, tab[rows], pf[rows],
                                    u, eta)
+        t2 = np.where(u, tail_deviation(g, V[rows], eta), np.inf)
     else:
         g = np.empty(u.shape, dtype=np.int64)
+        t2 = np.empty(u.shape)
         nbk.box_tail_levels(f(parts.floors, dtype=np.float64), f(parts.extra, dtype=np.float64),
                             f(parts.nf_hi, dtype=np.float64), tab, rows.astype(np.int64), pf,
-                            u, eta, g)
-    t2 = np.where(u, tail_deviation(g, V[rows], eta), np.inf)
+                            u, f(V[rows]), eta, math.log(1.0 / eta), g, t2)
     t_new = np.minimum(tt[rows], t2)
     tt[rows] = t_new
     val[rows] = C[rows][:, None] - np.log(np.minimum((mean[rows] + fresh[rows] + t_new) / N,
