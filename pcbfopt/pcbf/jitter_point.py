@@ -148,24 +148,33 @@ def out_log_moment(D: np.ndarray, sigma: float, s: float, n: int, k: float) -> n
     c = k(1 − λ)σ²/(4λs²), at the best λ of a grid above λ_min = kσ²/(2s² + kσ²) (where c = ½)."""
     _, _, coef, cterm = block_constants(sigma, s, n, (float(k),))
     D2 = np.asarray(D, dtype=np.float64) ** 2
-    return np.min(coef[0][:, None] * D2.reshape(1, -1) + cterm[0][:, None],
-                  axis=0).reshape(D2.shape)
+    return _log_H(D2.reshape(-1), coef, cterm)[0].reshape(D2.shape)
+
+
+def _log_H(D2: np.ndarray, coef: np.ndarray, cterm: np.ndarray) -> np.ndarray:
+    """(K, m): log H_k of :func:`out_log_moment` at squared distances D2 (m,) from the
+    constants (coef, cterm) (K, B) of :func:`block_constants`: the best λ of the grid."""
+    return np.min(coef[:, :, None] * D2[None, None, :] + cterm[:, :, None], axis=1)
 
 
 def block_log_moment(D: np.ndarray, p_out: np.ndarray, sigma: float, s: float, n: int,
-                     k: float) -> np.ndarray:
+                     k: float | tuple[float, ...]) -> np.ndarray:
     """log of min(1, (G_k + min(P[out], H_k))(1 + 1e-9)) ≥ log E γ(θ')^k for one coordinate block
     of dimension n (step 1): G_k = (a/(a + σ²))^{n/2} e^{−D²/(2a + 2σ²)}, a = 2s²/k,
     the draws that stay in Θ (exact for the unreflected Gaussian); H_k
-    (:func:`out_log_moment`) or P[out] (γ ≤ 1) for those that leave it. (The compiled
+    (:func:`out_log_moment`) or P[out] (γ ≤ 1) for those that leave it. ``k`` one power
+    (the result shaped as D) or a tuple of them (one row each). (The compiled
     :func:`pcbfopt._compiled.sampled.tail_table` computes the same from
     :func:`block_constants`.)"""
-    lgc, lgq, _, _ = block_constants(sigma, s, n, (float(k),))
-    D2 = np.asarray(D, dtype=np.float64) ** 2
-    lg = lgc[0] - D2 * lgq[0]
+    ks = k if isinstance(k, tuple) else (float(k),)
+    lgc, lgq, coef, cterm = block_constants(sigma, s, n, ks)
+    D2 = np.asarray(D, dtype=np.float64).reshape(-1) ** 2
+    lg = lgc[:, None] - D2[None, :] * lgq[:, None]
     with np.errstate(divide="ignore"):
-        lo = np.minimum(np.log(p_out), out_log_moment(D, sigma, s, n, k))
-    return np.minimum(np.logaddexp(lg, lo) + math.log1p(_SLACK), 0.0)
+        lo = np.minimum(np.log(np.asarray(p_out, dtype=np.float64).reshape(-1))[None, :],
+                        _log_H(D2, coef, cterm))
+    out = np.minimum(np.logaddexp(lg, lo) + math.log1p(_SLACK), 0.0)
+    return out if isinstance(k, tuple) else out[0].reshape(np.shape(D))
 
 
 def folded_kernel_mean(m: np.ndarray, lo: float, hi: float, sigma: float, s: float,

@@ -55,6 +55,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.special import ndtr
 
+from pcbfopt.errors import ParameterError
 from pcbfopt.observer.filter import prior_std
 from pcbfopt.pcbf.jitter_point import (
     _SLACK,
@@ -112,7 +113,7 @@ def block_moments(x: np.ndarray, r: np.ndarray, t: np.ndarray,
     """(log m_x, log m_r, log m_t), each (K, m), one row per k of :data:`TAIL_K`: upper bounds
     of E γ_ν(θ'_ν)^k for the particles θ = (x, r, t) under sc's jitter, θ'_ν the block jittered
     and mapped into Θ (:func:`~pcbfopt.pcbf.jitter_point.block_log_moment`)."""
-    out = [np.array([block_log_moment(D, p, sig, s, dim, k) for k in TAIL_K])
+    out = [block_log_moment(D, p, sig, s, dim, TAIL_K)
            for D, p, sig, s, dim in _blocks(x, r, t, sc)]
     return out[0], out[1], out[2]
 
@@ -238,7 +239,7 @@ def copies_tail_deviation(z: Belief, sc: Scenario, kind: str, delta: float, V: n
         nbk.tail_levels(src, cnt, ns, np.arange(z.N), table, pf, F, use, eta, g)
     else:
         if counts is None:
-            raise ValueError("copies_tail_deviation needs counts or (ancestors and nbk)")
+            raise ParameterError.of("counts", None, "the (T, N) counts, or ancestors with nbk")
         counts = np.asarray(counts, dtype=np.float64)
         idx = np.flatnonzero(counts.sum(axis=0) > 0)
         table = belief_table(z, sc, kind, terms, idx)

@@ -26,6 +26,7 @@ update + resample per draw (the independent computation the tests compare both w
 
 from __future__ import annotations
 
+import importlib
 import math
 import os
 import time
@@ -65,6 +66,8 @@ from pcbfopt.pcbf.sharp import (
 from pcbfopt.pcbf.theorem2 import delta_f as _delta_f
 
 if TYPE_CHECKING:
+    from types import ModuleType
+
     from pcbfopt.observer.belief import Belief
     from pcbfopt.observer.filter import Prediction
     from pcbfopt.scenario import Scenario
@@ -426,11 +429,11 @@ class _Cloud:
         as the compiled ancestors (src, cnt, ns)."""
         z, sc, N = self.z, self.sc, self.N
         kk = kind_kernels(belief_kernels(z, sc), self.kind)
+        nbk: ModuleType | None = None
         if ancestors is not None:
-            from pcbfopt._compiled import sampled as _k
-
+            nbk = importlib.import_module("pcbfopt._compiled.sampled")
             sums = np.empty((L.shape[0], kk.shape[1]))
-            _k.copies_sums(*ancestors, kk, sums)
+            nbk.copies_sums(*ancestors, kk, sums)
         else:
             assert counts is not None
             sums = counts @ kk
@@ -443,7 +446,7 @@ class _Cloud:
             if ancestors is not None:
                 src, cnt, ns = ancestors
                 t_alt = copies_tail_deviation(z, sc, self.kind, tail, V[low], F[low], use[low],
-                                              ancestors=(src[low], cnt[low], ns[low]), nbk=_k)
+                                              ancestors=(src[low], cnt[low], ns[low]), nbk=nbk)
             else:
                 assert counts is not None
                 t_alt = copies_tail_deviation(z, sc, self.kind, tail, V[low], F[low], use[low],
